@@ -1,0 +1,44 @@
+"""Options and helpers shared by subcommands."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from ..machine import Machine, load_machine
+
+
+def add_machine_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--machine", metavar="FILE", default=None,
+                   help="machine description (TOML); default: the built-in reference machine")
+
+
+def machine_from(args: argparse.Namespace) -> Machine:
+    return load_machine(args.machine)
+
+
+def positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+    return v
+
+
+def positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if v < 2:
+        raise argparse.ArgumentTypeError(f"must be at least 2, got {text!r}")
+    return v
+
+
+def print_json(data: Any) -> None:
+    json.dump(data, sys.stdout, indent=2)
+    sys.stdout.write("\n")

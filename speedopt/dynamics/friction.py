@@ -1,0 +1,29 @@
+"""Slider-on-rail friction model (symbolic).
+
+Force opposing the slider's motion: (coulomb + normal_coefficient * |N|) * sgn(v) + viscous * v.
+sgn is smoothed as tanh(v / sign_velocity_scale) and |N| as sqrt(N.N + NORMAL_EPS^2), so that the
+model is differentiable for the optimisers.  With the default scale of 1 mm/s, the smooth sign
+reaches 0.995 of full Coulomb friction at 3 mm/s, far below printing speeds.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+
+from ..machine import Friction
+
+NORMAL_EPS = 1e-6  # N: smoothing of |N| near zero, far below any physical normal force
+
+
+def smooth_sign(v: ca.SX, scale: float) -> ca.SX:
+    return ca.tanh(v / scale)
+
+
+def smooth_norm(vec: ca.SX) -> ca.SX:
+    return ca.sqrt(ca.dot(vec, vec) + NORMAL_EPS**2)
+
+
+def friction_force(friction: Friction, velocity: ca.SX, normal: ca.SX) -> ca.SX:
+    """Force the drive must add to overcome friction (same sign as the velocity), N."""
+    sgn = smooth_sign(velocity, friction.sign_velocity_scale)
+    return (friction.coulomb + friction.normal_coefficient * smooth_norm(normal)) * sgn + friction.viscous * velocity

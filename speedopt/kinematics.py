@@ -1,0 +1,229 @@
+"""Kinematics of the four-pod 3T1R machine as CasADi functions of the pose p = (x, y, z, theta).
+
+(x, y, z) is the point O on the platform's rotation axis (direction x) and theta the platform's
+rotation about it.  The drive coordinate q_i is the slider's position along its rail.  Units SI.
+
+Everything symbolic is built once per machine (:func:`kinematics_for`) and reused; numeric
+helpers (forward kinematics, workspace check, tip <-> pose with derivatives) live here too but
+only call the built functions.  This module knows no masses and no time laws.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import casadi as ca
+import numpy as np
+
+from .errors import SpeedoptError
+
+from .machine import Machine
+
+RAD_PER_DEG = math.pi / 180.0
+
+
+class WorkspaceError(SpeedoptError):
+    """A pose (or a tip point) cannot be reached, or only near a singularity."""
+
+
+def rot_x(theta: ca.SX | float) -> ca.SX:
+    """Rotation matrix about x (symbolic)."""
+    c, s = ca.cos(theta), ca.sin(theta)
+    return ca.vertcat(ca.horzcat(1, 0, 0), ca.horzcat(0, c, -s), ca.horzcat(0, s, c))
+
+
+@dataclass(frozen=True)
+class SymbolicKinematics:
+    """Symbolic expressions in p (4), shared by the dynamics builders."""
+
+    p: ca.SX
+    attachments: list[ca.SX]  # A_i(p), world frame
+    sliders: list[ca.SX]  # S_i(p) = rail_point + q_i(p) * k_i
+    q: ca.SX  # drive positions (4)
+
+
+def symbolic_kinematics(machine: Machine) -> SymbolicKinematics:
+    """Build A_i(p), S_i(p) and q(p) for ``machine`` (fresh symbols each call)."""
+    p = ca.SX.sym("p", 4)
+    origin, rot = p[:3], rot_x(p[3])
+    L = machine.link_length
+    attachments, sliders, qs = [], [], []
+    for pod in machine.pods:
+        att = ca.DM(pod.attachment)
+        a = origin + (rot @ att if pod.body == "platform" else att)
+        k = ca.DM(pod.rail_direction)
+        d = a - ca.DM(pod.rail_point)
+        along = ca.dot(k, d)
+        # The slider sits on the far side of its attachment point along the rail (+ root).
+        q = along + ca.sqrt(along**2 - ca.dot(d, d) + L**2)
+        attachments.append(a)
+        sliders.append(ca.DM(pod.rail_point) + q * k)
+        qs.append(q)
+    return SymbolicKinematics(p, attachments, sliders, ca.vertcat(*qs))
+
+
+def time_derivative(expr: ca.SX, x: ca.SX, xdot: ca.SX) -> ca.SX:
+    """d/dt expr(x) = (d expr / dx) xdot, by forward-mode AD (no Jacobian formed)."""
+    return ca.jtimes(expr, x, xdot)
+
+
+class Kinematics:
+    """CasADi functions of one machine's kinematics; use :func:`kinematics_for` to get one."""
+
+    def __init__(self, machine: Machine):
+        self.machine = machine
+        sk = symbolic_kinematics(machine)
+        p = sk.p
+        pd, pdd = ca.SX.sym("pd", 4), ca.SX.sym("pdd", 4)
+        q = sk.q
+        J = ca.jacobian(q, p)
+        qd = J @ pd
+        qdd = J @ pdd + time_derivative(qd, p, pd)
+        # Radicand of the inverse kinematics: L^2 minus the squared distance perpendicular to the rail.
+        perp2 = []
+        for pod, a in zip(machine.pods, sk.attachments):
+            d = a - ca.DM(pod.rail_point)
+            k = ca.DM(pod.rail_direction)
+            perp2.append(ca.dot(d, d) - ca.dot(k, d) ** 2)
+        perp = ca.sqrt(ca.vertcat(*perp2))
+        self.inverse = ca.Function("inverse_kinematics", [p], [q], ["p"], ["q"])
+        self.jacobian = ca.Function("jacobian", [p], [J], ["p"], ["J"])
+        self.rates = ca.Function("drive_rates", [p, pd, pdd], [q, qd, qdd], ["p", "pd", "pdd"], ["q", "qd", "qdd"])
+        self.perpendicular_distance = ca.Function("perpendicular_distance", [p], [perp], ["p"], ["d"])
+        # Forward kinematics: Newton on q(p) - q_target, from a guess.
+        q_target = ca.SX.sym("q", 4)
+        residual = ca.Function("fk_residual", [p, q_target], [q - q_target])
+        self._fk = ca.rootfinder("forward_kinematics", "newton", residual,
+                                 {"abstol": 1e-13, "max_iter": 50, "error_on_fail": False})
+        self._mapped: dict[tuple[str, int], ca.Function] = {}
+
+    def mapped(self, name: str, n: int) -> ca.Function:
+        """``getattr(self, name).map(n)``, built once per size."""
+        key = (name, n)
+        if key not in self._mapped:
+            self._mapped[key] = getattr(self, name).map(n)
+        return self._mapped[key]
+
+    # --- numeric helpers (arrays of shape (N, 4)) --------------------------------------------
+
+    def drive_positions(self, poses: np.ndarray) -> np.ndarray:
+        poses = np.atleast_2d(poses)
+        return np.asarray(self.mapped("inverse", len(poses))(poses.T)).T
+
+    def drive_rates(self, p: np.ndarray, pd: np.ndarray, pdd: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(q, qd, qdd), each (N, 4), for N states."""
+        f = self.mapped("rates", len(p))
+        return tuple(np.asarray(x).T for x in f(p.T, pd.T, pdd.T))
+
+    def forward(self, q: np.ndarray, guess: np.ndarray | None = None) -> np.ndarray:
+        """Poses (N, 4) with drive positions q (N, 4), by Newton from ``guess`` (default: home)."""
+        q = np.atleast_2d(q)
+        if guess is None:
+            guess = np.tile(self.home_pose(), (len(q), 1))
+        sol = np.asarray(self._fk.map(len(q))(np.atleast_2d(guess).T, q.T)).T
+        err = np.abs(self.drive_positions(sol) - q).max(axis=1)
+        if np.any(~(err < 1e-9)):
+            bad = int(np.argmax(~(err < 1e-9)))
+            raise WorkspaceError(f"forward kinematics did not converge for q = {q[bad]} (residual {err[bad]:.2e} m)")
+        return sol
+
+    def home_pose(self) -> np.ndarray:
+        """Pose whose tip is at the centre of the printable region, theta = 0."""
+        ws = self.machine.workspace
+        tip = np.array([[0.0, 0.0, 0.5 * (ws.z_min + ws.z_max), 0.0]])
+        return pose_from_tip(self.machine, [tip])[0][0]
+
+    def check_workspace(self, poses: np.ndarray) -> list[str | None]:
+        """For each pose: None if usable, else why not, naming the pod.
+
+        Checks, per pod, that it reaches (perpendicular distance < link length), that its links
+        keep ``min_link_elevation_deg`` away from perpendicular to the rail, and that the scaled
+        Jacobian's condition number stays below ``max_condition``.
+        """
+        poses = np.atleast_2d(poses)
+        ws = self.machine.workspace
+        L = self.machine.link_length
+        n = len(poses)
+        perp = np.asarray(self.mapped("perpendicular_distance", n)(poses.T)).T
+        min_along = L * math.sin(ws.min_link_elevation_deg * RAD_PER_DEG)
+        out: list[str | None] = [None] * n
+        reach_ok = perp < L
+        along = np.sqrt(np.clip(L**2 - perp**2, 0.0, None))
+        elev_ok = along >= min_along
+        J = np.asarray(self.mapped("jacobian", n)(poses.T)).T.reshape(n, 4, 4).transpose(0, 2, 1)
+        J = J * np.array([1.0, 1.0, 1.0, 1.0 / ws.theta_scale])
+        finite = np.isfinite(J).all(axis=(1, 2))
+        cond = np.full(n, np.inf)
+        cond[finite] = np.linalg.cond(J[finite])
+        for i in np.flatnonzero(~(reach_ok.all(axis=1) & elev_ok.all(axis=1) & (cond <= ws.max_condition))):
+            if not reach_ok[i].all():
+                j = int(np.argmax(perp[i]))
+                out[i] = (f"pod {j + 1} cannot reach: distance to its rail {perp[i, j]:.4f} m "
+                          f">= link length {L:.4f} m")
+            elif not elev_ok[i].all():
+                j = int(np.argmin(along[i]))
+                ang = math.degrees(math.asin(min(1.0, along[i, j] / L)))
+                out[i] = (f"pod {j + 1} links are {ang:.2f} deg from perpendicular to the rail "
+                          f"(minimum {ws.min_link_elevation_deg} deg): near-singular")
+            else:
+                u, _, _ = np.linalg.svd(J[i])
+                j = int(np.argmax(np.abs(u[:, -1])))
+                out[i] = (f"Jacobian condition number {cond[i]:.1f} > {ws.max_condition} "
+                          f"(pod {j + 1} contributes most to the weak direction): near-singular pose")
+        return out
+
+
+@lru_cache(maxsize=16)
+def kinematics_for(machine: Machine) -> Kinematics:
+    """The (cached) :class:`Kinematics` of ``machine``."""
+    return Kinematics(machine)
+
+
+def _rot_yz(theta: np.ndarray, v: np.ndarray, quarter_turns: int) -> np.ndarray:
+    """Rx(theta + k*pi/2) v for k = quarter_turns, zeroing x for k >= 1 (derivatives of Rx)."""
+    ang = theta + quarter_turns * math.pi / 2
+    c, s = np.cos(ang), np.sin(ang)
+    out = np.empty((len(theta), 3))
+    out[:, 0] = v[0] if quarter_turns == 0 else 0.0
+    out[:, 1] = c * v[1] - s * v[2]
+    out[:, 2] = s * v[1] + c * v[2]
+    return out
+
+
+def pose_from_tip(machine: Machine, tip_derivs: list[np.ndarray]) -> list[np.ndarray]:
+    """Poses from tip data: ``tip_derivs[k]`` is the k-th derivative (N, 4) of (tip x, y, z, theta).
+
+    O = tip - Rx(theta) nozzle; derivatives follow by the chain rule (orders 0..3 supported).
+    Returns the pose derivatives of the same orders.
+    """
+    nozzle = np.array(machine.nozzle)
+    th = tip_derivs[0][:, 3]
+    r = [_rot_yz(th, nozzle, k) for k in range(len(tip_derivs))]  # d^k/dtheta^k Rx(theta) n
+    out = []
+    for order, tip in enumerate(tip_derivs):
+        pose = tip.copy()
+        if order == 0:
+            off = r[0]
+        elif order == 1:
+            off = r[1] * tip_derivs[1][:, 3:4]
+        elif order == 2:
+            t1, t2 = tip_derivs[1][:, 3:4], tip_derivs[2][:, 3:4]
+            off = r[2] * t1**2 + r[1] * t2
+        elif order == 3:
+            t1, t2, t3 = (tip_derivs[k][:, 3:4] for k in (1, 2, 3))
+            off = r[3] * t1**3 + 3 * r[2] * t1 * t2 + r[1] * t3
+        else:
+            raise ValueError("orders 0..3 only")
+        pose[:, :3] -= off
+        out.append(pose)
+    return out
+
+
+def tip_from_pose(machine: Machine, poses: np.ndarray) -> np.ndarray:
+    """Tip (x, y, z, theta) for poses (N, 4)."""
+    poses = np.atleast_2d(poses)
+    out = poses.copy()
+    out[:, :3] += _rot_yz(poses[:, 3], np.array(machine.nozzle), 0)
+    return out

@@ -1,0 +1,351 @@
+"""Machine description: geometry, bodies, friction, drive limits and printable region.
+
+A machine is read from TOML (see ``speedopt/machines/reference.toml``, the built-in default)
+into frozen dataclasses.  Every value is validated; an error names the file and the key, e.g.
+``reference.toml: [links] length: must be > 0, got -0.4``.  SI units throughout.
+
+This module knows nothing of CasADi or paths.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from importlib import resources
+from pathlib import Path as FilePath
+from typing import Any
+
+import numpy as np
+
+from .errors import SpeedoptError
+
+N_PODS = 4
+REFERENCE = "reference"
+
+
+class MachineError(SpeedoptError):
+    """A machine description is missing, malformed or physically inconsistent."""
+
+    def __init__(self, source: str, key: str, message: str):
+        self.source, self.key = source, key
+        super().__init__(f"{source}: {key}: {message}")
+
+
+@dataclass(frozen=True)
+class Pod:
+    """One rail with its slider and parallelogram pod.
+
+    ``rail_point`` and ``rail_direction`` (unit) give the slider-side edge midpoint
+    ``S = rail_point + q * rail_direction``; ``attachment`` is the platform-side edge midpoint
+    relative to the axis point O, in the frame of ``body`` ("platform" rotates with theta,
+    "connector" sits on the rotation axis and does not rotate).
+    """
+
+    rail_point: tuple[float, float, float]
+    rail_direction: tuple[float, float, float]
+    attachment: tuple[float, float, float]
+    body: str
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Per-drive limits, applied to every drive; None means unlimited.
+
+    force N (|f_i|), power W (|f_i qd_i|), velocity m/s, acceleration m/s^2, jerk m/s^3.
+    """
+
+    force: float | None = 20.0
+    power: float | None = 10.0
+    velocity: float | None = 1.5
+    acceleration: float | None = 50.0
+    jerk: float | None = 5000.0
+
+    def replace(self, **changes: float | None) -> Limits:
+        """A copy with the given limits changed (None values in ``changes`` are ignored)."""
+        return replace(self, **{k: v for k, v in changes.items() if v is not None})
+
+    def as_dict(self) -> dict[str, float | None]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass(frozen=True)
+class Friction:
+    """Slider-on-rail friction: (coulomb + normal_coefficient*|N|) * sgn(v) + viscous * v.
+
+    sgn is smoothed as tanh(v / sign_velocity_scale) so optimisers can differentiate it.
+    """
+
+    coulomb: float
+    normal_coefficient: float
+    viscous: float
+    sign_velocity_scale: float
+
+    @property
+    def is_zero(self) -> bool:
+        return self.coulomb == 0 and self.normal_coefficient == 0 and self.viscous == 0
+
+
+@dataclass(frozen=True)
+class Workspace:
+    """Printable region of the tip, and the margins the workspace check enforces."""
+
+    radius: float
+    z_min: float
+    z_max: float
+    theta_max_deg: float
+    min_link_elevation_deg: float
+    max_condition: float
+    theta_scale: float
+
+    def contains_tip(self, tip: np.ndarray, theta: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+        """Boolean mask: which tip positions (N, 3) and angles (N,) lie in the region."""
+        tip = np.atleast_2d(tip)
+        r2 = tip[:, 0] ** 2 + tip[:, 1] ** 2
+        return (
+            (r2 <= (self.radius + tol) ** 2)
+            & (tip[:, 2] >= self.z_min - tol)
+            & (tip[:, 2] <= self.z_max + tol)
+            & (np.abs(np.atleast_1d(theta)) <= math.radians(self.theta_max_deg) + tol)
+        )
+
+
+@dataclass(frozen=True)
+class Machine:
+    """A complete 3T1R four-pod machine (see the module docstring for units)."""
+
+    name: str
+    description: str
+    gravity: tuple[float, float, float]
+    pods: tuple[Pod, ...]
+    link_length: float
+    link_spacing: float
+    link_mass: float
+    slider_mass: float
+    connector_mass: float
+    platform_mass: float
+    platform_com: tuple[float, float, float]
+    platform_inertia: tuple[float, float, float]
+    nozzle: tuple[float, float, float]
+    friction: Friction
+    limits: Limits
+    workspace: Workspace
+    source: str = field(default="<built-in>", compare=False)
+
+    @property
+    def moving_mass(self) -> float:
+        """Total mass carried by the drives (kg)."""
+        n_conn = sum(p.body == "connector" for p in self.pods)
+        return (
+            N_PODS * self.slider_mass
+            + 2 * N_PODS * self.link_mass
+            + n_conn * self.connector_mass
+            + self.platform_mass
+        )
+
+    def without_friction(self) -> Machine:
+        return replace(self, friction=replace(self.friction, coulomb=0.0, normal_coefficient=0.0, viscous=0.0))
+
+    def with_values(self, **changes: Any) -> Machine:
+        """A copy with top-level fields changed (used by design sweeps), re-validated."""
+        m = replace(self, **changes)
+        _check_consistency(m, m.source)
+        return m
+
+
+# --- loading -------------------------------------------------------------------------------
+
+# section -> key -> kind; kinds: "pos" (> 0), "nonneg" (>= 0), "vec3", "unit3", "str", "any"
+_SCHEMA: dict[str, dict[str, str]] = {
+    "machine": {"name": "str", "description": "str", "gravity": "vec3"},
+    "platform": {"mass": "pos", "centre_of_mass": "vec3", "inertia": "vec3nonneg", "nozzle": "vec3"},
+    "links": {"length": "pos", "spacing": "pos", "mass": "nonneg"},
+    "slider": {"mass": "nonneg"},
+    "connector": {"mass": "nonneg"},
+    "friction": {"coulomb": "nonneg", "normal_coefficient": "nonneg", "viscous": "nonneg",
+                 "sign_velocity_scale": "pos"},
+    "limits": {"force": "limit", "power": "limit", "velocity": "limit", "acceleration": "limit",
+               "jerk": "limit"},
+    "workspace": {"radius": "pos", "z_min": "float", "z_max": "float", "theta_max_deg": "nonneg",
+                  "min_link_elevation_deg": "nonneg", "max_condition": "pos", "theta_scale": "pos"},
+}
+_POD_SCHEMA = {"rail_point": "vec3", "rail_direction": "unit3", "attachment": "vec3", "body": "body"}
+_OPTIONAL = {("machine", "description"), ("limits", "jerk")}
+
+
+def _unknown(source: str, where: str, key: str, allowed: list[str]) -> MachineError:
+    hint = difflib.get_close_matches(key, allowed, n=1)
+    extra = f" (did you mean '{hint[0]}'?)" if hint else f" (allowed: {', '.join(allowed)})"
+    return MachineError(source, f"{where}{key}", "unknown key" + extra)
+
+
+def _value(source: str, key: str, kind: str, v: Any) -> Any:
+    def number(x: Any) -> float:
+        if isinstance(x, bool) or not isinstance(x, int | float):
+            raise MachineError(source, key, f"must be a number, got {x!r}")
+        if not math.isfinite(x):
+            raise MachineError(source, key, f"must be finite, got {x!r}")
+        return float(x)
+
+    if kind == "str":
+        if not isinstance(v, str):
+            raise MachineError(source, key, f"must be a string, got {v!r}")
+        return v
+    if kind == "body":
+        if v not in ("platform", "connector"):
+            raise MachineError(source, key, f"must be 'platform' or 'connector', got {v!r}")
+        return v
+    if kind.startswith("vec3") or kind == "unit3":
+        if not isinstance(v, list) or len(v) != 3:
+            raise MachineError(source, key, f"must be a list of 3 numbers, got {v!r}")
+        vec = tuple(number(x) for x in v)
+        if kind == "vec3nonneg" and min(vec) < 0:
+            raise MachineError(source, key, f"must not be negative, got {v!r}")
+        if kind == "unit3":
+            n = math.sqrt(sum(x * x for x in vec))
+            if n < 1e-12:
+                raise MachineError(source, key, "must not be the zero vector")
+            vec = tuple(x / n for x in vec)
+        return vec
+    if kind == "limit":
+        if v is False or v == "none":
+            return None
+        x = number(v)
+        if x <= 0:
+            raise MachineError(source, key, f"must be > 0 (or \"none\"), got {v!r}")
+        return x
+    x = number(v)
+    if kind == "pos" and x <= 0:
+        raise MachineError(source, key, f"must be > 0, got {v!r}")
+    if kind == "nonneg" and x < 0:
+        raise MachineError(source, key, f"must not be negative, got {v!r}")
+    return x
+
+
+def machine_from_dict(data: dict[str, Any], source: str = "<dict>") -> Machine:
+    """Validate a parsed TOML document and build a :class:`Machine`."""
+    allowed = [*_SCHEMA, "pods"]
+    for section in data:
+        if section not in allowed:
+            raise _unknown(source, "", f"[{section}]", [f"[{s}]" for s in allowed])
+    vals: dict[str, dict[str, Any]] = {}
+    for section, keys in _SCHEMA.items():
+        table = data.get(section)
+        if table is None:
+            raise MachineError(source, f"[{section}]", "missing section")
+        if not isinstance(table, dict):
+            raise MachineError(source, f"[{section}]", "must be a table")
+        for key in table:
+            if key not in keys:
+                raise _unknown(source, f"[{section}] ", key, list(keys))
+        vals[section] = {}
+        for key, kind in keys.items():
+            if key not in table:
+                if (section, key) in _OPTIONAL:
+                    vals[section][key] = None if section == "limits" else ""
+                    continue
+                raise MachineError(source, f"[{section}] {key}", "missing key")
+            vals[section][key] = _value(source, f"[{section}] {key}", kind, table[key])
+
+    pods_data = data.get("pods")
+    if not isinstance(pods_data, list):
+        raise MachineError(source, "[[pods]]", "missing: give exactly four [[pods]] tables")
+    if len(pods_data) != N_PODS:
+        raise MachineError(source, "[[pods]]", f"this machine family has exactly {N_PODS} pods, got {len(pods_data)}")
+    pods = []
+    for i, pod in enumerate(pods_data, start=1):
+        where = f"[[pods]] #{i} "
+        for key in pod:
+            if key not in _POD_SCHEMA:
+                raise _unknown(source, where, key, list(_POD_SCHEMA))
+        for key in _POD_SCHEMA:
+            if key not in pod:
+                raise MachineError(source, f"{where}{key}", "missing key")
+        pods.append(Pod(**{k: _value(source, f"{where}{k}", kind, pod[k]) for k, kind in _POD_SCHEMA.items()}))
+
+    m, p, w = vals["machine"], vals["platform"], vals["workspace"]
+    machine = Machine(
+        name=m["name"], description=m["description"] or "", gravity=m["gravity"], pods=tuple(pods),
+        link_length=vals["links"]["length"], link_spacing=vals["links"]["spacing"],
+        link_mass=vals["links"]["mass"], slider_mass=vals["slider"]["mass"],
+        connector_mass=vals["connector"]["mass"], platform_mass=p["mass"],
+        platform_com=p["centre_of_mass"], platform_inertia=p["inertia"], nozzle=p["nozzle"],
+        friction=Friction(**vals["friction"]), limits=Limits(**vals["limits"]),
+        workspace=Workspace(**w), source=source,
+    )
+    _check_consistency(machine, source)
+    return machine
+
+
+def _check_consistency(machine: Machine, source: str) -> None:
+    """Relations between values that no single key can show."""
+    ws = machine.workspace
+    if ws.z_max <= ws.z_min:
+        raise MachineError(source, "[workspace] z_max", f"must exceed z_min ({ws.z_min}), got {ws.z_max}")
+    Ixx, Iyy, Izz = machine.platform_inertia
+    if Ixx + Iyy < Izz or Iyy + Izz < Ixx or Izz + Ixx < Iyy:
+        raise MachineError(source, "[platform] inertia", "principal moments violate the triangle inequality")
+    for i, pod in enumerate(machine.pods, start=1):
+        if pod.body == "connector" and (abs(pod.attachment[1]) > 1e-12 or abs(pod.attachment[2]) > 1e-12):
+            raise MachineError(source, f"[[pods]] #{i} attachment",
+                               "a connector sits on the rotation axis: its y and z must be 0")
+    _check_reach(machine, source)
+
+
+def _check_reach(machine: Machine, source: str) -> None:
+    """Every pod must reach every corner of the printable region (links longer than the distance)."""
+    ws = machine.workspace
+    th = math.radians(ws.theta_max_deg)
+    nozzle = np.array(machine.nozzle)
+    for ang in np.linspace(0, 2 * np.pi, 16, endpoint=False):
+        for z in (ws.z_min, ws.z_max):
+            for theta in (-th, 0.0, th):
+                tip = np.array([ws.radius * math.cos(ang), ws.radius * math.sin(ang), z])
+                c, s = math.cos(theta), math.sin(theta)
+                rot = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+                origin = tip - rot @ nozzle
+                for i, pod in enumerate(machine.pods, start=1):
+                    att = np.array(pod.attachment)
+                    a = origin + (rot @ att if pod.body == "platform" else att)
+                    d = a - np.array(pod.rail_point)
+                    k = np.array(pod.rail_direction)
+                    perp = d - (d @ k) * k
+                    if np.linalg.norm(perp) >= machine.link_length:
+                        raise MachineError(
+                            source, "[links] length",
+                            f"{machine.link_length} m is too short: pod {i} cannot reach tip "
+                            f"({tip[0]:.3f}, {tip[1]:.3f}, {tip[2]:.3f}) m at theta = {math.degrees(theta):.0f} deg "
+                            f"(needs > {np.linalg.norm(perp):.3f} m)")
+
+
+def load_machine(path: str | FilePath | None = None) -> Machine:
+    """Load a machine TOML file; ``None`` or ``"reference"`` gives the built-in reference machine."""
+    if path is None or str(path) == REFERENCE:
+        text = resources.files("speedopt.machines").joinpath("reference.toml").read_text("utf-8")
+        source = "reference.toml (built-in)"
+    else:
+        fp = FilePath(path)
+        source = str(fp)
+        try:
+            text = fp.read_text("utf-8")
+        except FileNotFoundError:
+            raise MachineError(source, "file", "not found") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise MachineError(source, "file", f"cannot be read: {exc}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise MachineError(source, "TOML syntax", str(exc)) from None
+    return machine_from_dict(data, source)
+
+
+_REFERENCE_CACHE: Machine | None = None
+
+
+def reference_machine() -> Machine:
+    """The built-in reference machine (loaded once)."""
+    global _REFERENCE_CACHE
+    if _REFERENCE_CACHE is None:
+        _REFERENCE_CACHE = load_machine(None)
+    return _REFERENCE_CACHE

@@ -1,0 +1,400 @@
+"""G-code geometry as a :class:`ToolPath`: lines, helical arcs, and corner blending.
+
+Everything here is SI (metres, radians).  Internally a path lives in the scaled space
+``q = (x, y, z, ROTATION_RADIUS * theta)`` and ``s`` is Euclidean arc length in that space, so a
+pure A rotation advances ``s`` by ``ROTATION_RADIUS * |dtheta|`` and ``|d tip/ds| = 1`` wherever
+theta is constant.
+
+Every segment is stored in flat arrays and evaluated with one formula::
+
+    q(s) = C + r(s) (cos phi e1 + sin phi e2) + v s,   phi = phi0 + omega s,   r(s) = r0 + rr s
+
+with ``s`` local to the segment.  A line has ``r = 0`` and ``v`` its unit direction; a G2/G3
+arc has ``e1, e2`` the (signed) XY axes and ``v`` its Z/theta slope (a helix); a blend arc is a
+planar circle in q-space.  ``rr`` absorbs the small start/end radius mismatch the reader
+tolerates on I/J arcs, so that the path stays continuous.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from .base import ROTATION_RADIUS, PathSource, ToolPath
+from .gcode import Item, Move, Passthrough, arc_sweep
+
+LINE, ARC = 0, 1
+DEFAULT_TOLERANCE = 0.02e-3  # m
+COLLINEAR_ANGLE = 1e-6  # rad: line-line joins straighter than this need no blend
+ARC_JOIN_ANGLE = 1e-3  # rad: joins involving an arc straighter than this need no blend
+CUSP_ANGLE = math.pi - 1e-6  # rad: a reversal this sharp is left as a cusp (stop there)
+_CONTINUITY_TOL = 1e-9  # m
+
+# Commands that neither move nor stop the motion, so they do not split a print chain.
+CHAIN_SAFE_COMMANDS = frozenset({
+    "G20", "G21", "G90", "G91", "M82", "M83", "M73", "M104", "M106", "M107", "M117", "M118",
+    "M140", "M141", "M204", "M205", "M220", "M221", "M486",
+})
+
+
+@dataclass(slots=True)
+class _Seg:
+    kind: int
+    length: float
+    c: np.ndarray  # (4,)
+    e1: np.ndarray
+    e2: np.ndarray
+    v: np.ndarray
+    r: float = 0.0
+    rr: float = 0.0
+    phi0: float = 0.0
+    omega: float = 0.0
+
+    def point(self, sl: float) -> np.ndarray:
+        phi = self.phi0 + self.omega * sl
+        return self.c + (self.r + self.rr * sl) * (math.cos(phi) * self.e1 + math.sin(phi) * self.e2) + self.v * sl
+
+    def tangent(self, sl: float) -> np.ndarray:
+        phi = self.phi0 + self.omega * sl
+        cs = math.cos(phi) * self.e1 + math.sin(phi) * self.e2
+        p = -math.sin(phi) * self.e1 + math.cos(phi) * self.e2
+        t = self.rr * cs + (self.r + self.rr * sl) * self.omega * p + self.v
+        return t / np.linalg.norm(t)
+
+    def sub(self, a: float, b: float) -> _Seg:
+        """The part between local arc lengths a and b."""
+        return _Seg(self.kind, b - a, self.c + self.v * a, self.e1, self.e2, self.v,
+                    self.r + self.rr * a, self.rr, self.phi0 + self.omega * a, self.omega)
+
+
+_ZERO4 = np.zeros(4)
+
+
+def _q(p: Sequence[float], theta: float) -> np.ndarray:
+    return np.array([p[0], p[1], p[2], ROTATION_RADIUS * theta], dtype=float)
+
+
+def _line_seg(p0: np.ndarray, p1: np.ndarray) -> _Seg:
+    d = p1 - p0
+    length = float(np.linalg.norm(d))
+    v = d / length if length > 0 else _ZERO4
+    return _Seg(LINE, length, p0.copy(), _ZERO4, _ZERO4, v)
+
+
+def _arc_through(p: np.ndarray, t: np.ndarray, end: np.ndarray) -> _Seg:
+    """Circular arc (in q-space) starting at p with unit tangent t and ending at end."""
+    chord = end - p
+    along = float(chord @ t)
+    perp = chord - along * t
+    h = float(np.linalg.norm(perp))
+    c2 = float(chord @ chord)
+    if h <= 1e-12 * math.sqrt(c2):
+        return _line_seg(p, end)
+    n = perp / h
+    r = c2 / (2 * h)
+    sweep = 2 * math.atan2(h, along)
+    return _Seg(ARC, r * sweep, p + r * n, -n, t.copy(), _ZERO4, r, 0.0, 0.0, 1.0 / r)
+
+
+def _move_seg(m: Move) -> _Seg | None:
+    """The segment of one move in q-space, or None when it has zero length."""
+    q0, q1 = _q(m.start, m.theta_start), _q(m.end, m.theta_end)
+    if m.arc is None:
+        seg = _line_seg(q0, q1)
+        return seg if seg.length > 0 else None
+    (cx, cy), cw = m.arc
+    sweep = abs(arc_sweep(m.start, m.end, (cx, cy), cw))
+    r0 = math.hypot(m.start[0] - cx, m.start[1] - cy)
+    r1 = math.hypot(m.end[0] - cx, m.end[1] - cy)
+    dz, dq = q1[2] - q0[2], q1[3] - q0[3]
+    length = math.sqrt((0.5 * (r0 + r1) * sweep) ** 2 + (r1 - r0) ** 2 + dz * dz + dq * dq)
+    phi_s = math.atan2(m.start[1] - cy, m.start[0] - cx)
+    sign = -1.0 if cw else 1.0
+    return _Seg(ARC, length, np.array([cx, cy, q0[2], q0[3]]), np.array([1.0, 0, 0, 0]),
+                np.array([0, sign, 0, 0]), np.array([0, 0, dz / length, dq / length]),
+                r0, (r1 - r0) / length, sign * phi_s, sweep / length)
+
+
+class SegmentPath(ToolPath):
+    """A ToolPath made of line and arc segments held in flat arrays (vectorised evaluate)."""
+
+    def __init__(self, segments: Sequence[_Seg], name: str = "path", origin: np.ndarray | None = None,
+                 description: str | None = None):
+        self.name = name
+        self.description = description
+        if not segments:
+            p = origin if origin is not None else np.zeros(4)
+            segments = [_Seg(LINE, 0.0, p, _ZERO4, _ZERO4, _ZERO4)]
+        self.kind = np.array([sg.kind for sg in segments], dtype=np.int8)
+        self.seg_length = np.array([sg.length for sg in segments])
+        self.s0 = np.concatenate([[0.0], np.cumsum(self.seg_length)[:-1]])
+        self._length = float(self.seg_length.sum())
+        self._c = np.array([sg.c for sg in segments])
+        self._e1 = np.array([sg.e1 for sg in segments])
+        self._e2 = np.array([sg.e2 for sg in segments])
+        self._v = np.array([sg.v for sg in segments])
+        self._r = np.array([sg.r for sg in segments])
+        self._rr = np.array([sg.rr for sg in segments])
+        self._phi0 = np.array([sg.phi0 for sg in segments])
+        self._omega = np.array([sg.omega for sg in segments])
+
+    @property
+    def length(self) -> float:
+        """Total path parameter (m)."""
+        return self._length
+
+    def evaluate(self, s: np.ndarray, order: int = 0) -> np.ndarray:
+        """Tip ``(x, y, z, theta)`` or its ``order``-th s-derivative (0..3), shape ``(len(s), 4)``; m, rad."""
+        if order not in (0, 1, 2, 3):
+            raise ValueError(f"order must be 0..3, not {order}")
+        s = np.clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self._length)
+        i = np.clip(np.searchsorted(self.s0, s, side="right") - 1, 0, len(self.s0) - 1)
+        sl = np.minimum(s - self.s0[i], self.seg_length[i])
+        phi = self._phi0[i] + self._omega[i] * sl
+        cos, sin = np.cos(phi)[:, None], np.sin(phi)[:, None]
+        e1, e2 = self._e1[i], self._e2[i]
+        c = cos * e1 + sin * e2  # radial unit vector
+        p = cos * e2 - sin * e1  # its derivative with respect to phi
+        rr, w = self._rr[i][:, None], self._omega[i][:, None]
+        r = self._r[i][:, None] + rr * sl[:, None]
+        if order == 0:
+            out = self._c[i] + r * c + self._v[i] * sl[:, None]
+        elif order == 1:
+            out = rr * c + r * w * p + self._v[i]
+        elif order == 2:
+            out = 2 * rr * w * p - r * w * w * c
+        else:
+            out = -3 * rr * w * w * c - r * w ** 3 * p
+        out[:, 3] /= ROTATION_RADIUS
+        return out
+
+    def breakpoints(self) -> np.ndarray:
+        """All segment joins, including 0 and length (m)."""
+        return np.unique(np.concatenate([self.s0, [self._length]]))
+
+    def source(self, s: float) -> PathSource:
+        """The description given at construction, else the default."""
+        if self.description is not None:
+            return PathSource(self.description)
+        return super().source(s)
+
+
+class BlendedPath(SegmentPath):
+    """A print chain with blended corners.
+
+    ``moves[k]`` occupies ``intervals[k] = (s_start, s_end)`` (m); zero-length moves get empty
+    intervals.  ``max_deviation_m`` is the largest measured tip distance from the original
+    moves; ``cusps`` lists the s of reversals left unblended (the tangent flips there).
+    """
+
+    def __init__(self, segments: Sequence[_Seg], moves: Sequence[Move], intervals: np.ndarray,
+                 max_deviation_m: float, cusps: np.ndarray, tolerance: float, file: str | None,
+                 origin: np.ndarray | None = None):
+        super().__init__(segments, name=file or "G-code", origin=origin)
+        self.moves = list(moves)
+        self.intervals = intervals
+        self.max_deviation_m = max_deviation_m
+        self.cusps = cusps
+        self.tolerance = tolerance
+        self.file = file
+        keep = np.flatnonzero(intervals[:, 1] > intervals[:, 0]) if len(intervals) else np.array([], int)
+        if len(keep) == 0 and len(intervals):
+            keep = np.array([0])
+        self._lookup = keep
+        self._lookup_s = intervals[keep, 0] if len(keep) else np.array([0.0])
+
+    def move_at(self, s: float) -> Move:
+        """The original move whose interval contains s."""
+        j = int(np.clip(np.searchsorted(self._lookup_s, s, side="right") - 1, 0, len(self._lookup) - 1))
+        return self.moves[int(self._lookup[j])]
+
+    def source(self, s: float) -> PathSource:
+        """G-code file and line of the move at s."""
+        if not self.moves:
+            return super().source(s)
+        return PathSource(self.file or "G-code", self.move_at(s).line)
+
+
+def line_path(start: Sequence[float], end: Sequence[float], theta0: float = 0.0, theta1: float = 0.0,
+              *, name: str = "line", description: str | None = None) -> SegmentPath:
+    """A single straight ToolPath from ``start`` to ``end`` (m), A from theta0 to theta1 (rad)."""
+    q0, q1 = _q(start, theta0), _q(end, theta1)
+    seg = _line_seg(q0, q1)
+    return SegmentPath([seg] if seg.length > 0 else [], name=name, origin=q0, description=description)
+
+
+def _tip_distance(points: np.ndarray, poly: np.ndarray) -> float:
+    """Largest distance (xyz) from points (M, 4) to the polyline through poly (K, 4)."""
+    pts, a, b = points[:, None, :3], poly[None, :-1, :3], poly[None, 1:, :3]
+    ab = b - a
+    den = np.maximum(np.sum(ab * ab, axis=2), 1e-300)
+    t = np.clip(np.sum((pts - a) * ab, axis=2) / den, 0.0, 1.0)
+    d = np.linalg.norm(pts - (a + t[..., None] * ab), axis=2)
+    return float(d.min(axis=1).max())
+
+
+def _q_distance(points: np.ndarray, poly: np.ndarray) -> float:
+    pts, a, b = points[:, None, :], poly[None, :-1, :], poly[None, 1:, :]
+    ab = b - a
+    den = np.maximum(np.sum(ab * ab, axis=2), 1e-300)
+    t = np.clip(np.sum((pts - a) * ab, axis=2) / den, 0.0, 1.0)
+    return float(np.linalg.norm(pts - (a + t[..., None] * ab), axis=2).min(axis=1).max())
+
+
+def _sample(segs: Sequence[_Seg], n: int) -> np.ndarray:
+    return np.array([sg.point(sg.length * k / (n - 1)) for sg in segs for k in range(n)])
+
+
+def _original_near(a: _Seg, b: _Seg, d: float, n: int) -> np.ndarray:
+    """Polyline of the original path from d before the join to d after it."""
+    if a.kind == LINE and b.kind == LINE:
+        return np.array([a.point(a.length - d), a.point(a.length), b.point(d)])
+    na = n if a.kind == ARC else 2
+    nb = n if b.kind == ARC else 2
+    first = [a.point(a.length - d + d * k / (na - 1)) for k in range(na)]
+    second = [b.point(d * k / (nb - 1)) for k in range(1, nb)]
+    return np.array(first + second)
+
+
+def _biarc(p1: np.ndarray, t1: np.ndarray, p2: np.ndarray, t2: np.ndarray) -> list[_Seg]:
+    """Two tangent-continuous circular arcs from (p1, t1) to (p2, t2), equal tangent lengths."""
+    v = p2 - p1
+    t = t1 + t2
+    c = 1.0 - float(t1 @ t2)
+    vt = float(v @ t)
+    a = (-vt + math.sqrt(vt * vt + 2 * c * float(v @ v))) / (2 * c)
+    q1, q2 = p1 + a * t1, p2 - a * t2
+    mid = 0.5 * (q1 + q2)
+    tm = q2 - q1
+    norm = float(np.linalg.norm(tm))
+    tm = tm / norm if norm > 0 else t1
+    return [_arc_through(p1, t1, mid), _arc_through(mid, tm, p2)]
+
+
+def _blend_join(a: _Seg, b: _Seg, tolerance: float) -> tuple[float, list[_Seg], float] | None | str:
+    """Set-back d, blend segments and measured tip deviation for the join a->b; None: no blend."""
+    t1, t2 = a.tangent(a.length), b.tangent(0.0)
+    cosang = float(np.clip(t1 @ t2, -1.0, 1.0))
+    angle = math.atan2(float(np.linalg.norm(t2 - cosang * t1)), cosang)
+    lines = a.kind == LINE and b.kind == LINE
+    if angle < (COLLINEAR_ANGLE if lines else ARC_JOIN_ANGLE):
+        return None
+    if angle > CUSP_ANGLE:
+        return "cusp"
+    # Set-back at which the arc midpoint is `tolerance` from the corner: d = tol * cot(angle / 4).
+    d = min(tolerance / math.tan(angle / 4), 0.5 * a.length, 0.5 * b.length)
+    if lines:
+        corner = a.point(a.length)
+        segs = [_arc_through(corner - d * t1, t1, corner + d * t2)]
+        dev = _tip_distance(_sample(segs, 17), _original_near(a, b, d, 2))
+        return d, segs, dev
+    for _ in range(40):
+        p1, p2 = a.point(a.length - d), b.point(d)
+        segs = _biarc(p1, a.tangent(a.length - d), p2, b.tangent(d))
+        pts = _sample(segs, 33)
+        orig = _original_near(a, b, d, 129)
+        if _q_distance(pts, orig) <= tolerance:
+            return d, segs, _tip_distance(pts, orig)
+        d *= 0.5
+    return "cusp"
+
+
+def blend_corners(moves: Sequence[Move], tolerance: float = DEFAULT_TOLERANCE, *,
+                  file: str | None = None) -> BlendedPath:
+    """Blend the corners of a continuous chain of moves into a C1 path (tolerance in m).
+
+    Each corner is replaced by a circular arc (a biarc where an arc is involved) that stays within
+    ``tolerance`` of the corner and sets back at most half of each adjacent segment.  ``file``
+    names the G-code for :meth:`BlendedPath.source`.
+    """
+    for prev, cur in zip(moves, moves[1:], strict=False):
+        if max(abs(x - y) for x, y in zip(prev.end, cur.start, strict=True)) > _CONTINUITY_TOL \
+                or abs(prev.theta_end - cur.theta_start) > _CONTINUITY_TOL:
+            raise ValueError(f"moves at lines {prev.line} and {cur.line} do not connect")
+    segs = [_move_seg(m) for m in moves]
+    prims = [k for k, sg in enumerate(segs) if sg is not None]
+    blends: dict[int, tuple[float, list[_Seg]]] = {}  # keyed by the move before the join
+    cusp_after: set[int] = set()
+    max_dev = 0.0
+    for ka, kb in zip(prims, prims[1:], strict=False):
+        result = _blend_join(segs[ka], segs[kb], tolerance)
+        if result == "cusp":
+            cusp_after.add(ka)
+        elif result is not None:
+            d, bsegs, dev = result
+            blends[ka] = (d, bsegs)
+            max_dev = max(max_dev, dev)
+
+    out: list[_Seg] = []
+    intervals = np.zeros((len(moves), 2))
+    cusps: list[float] = []
+    s = 0.0
+    cur = 0.0
+    trim_start = 0.0
+    for k, sg in enumerate(segs):
+        if sg is None:
+            intervals[k] = cur, cur
+            continue
+        trim_end = blends[k][0] if k in blends else 0.0
+        body = sg.sub(trim_start, sg.length - trim_end) if (trim_start or trim_end) else sg
+        if body.length > 0:
+            out.append(body)
+            s += body.length
+        if k in blends:
+            bsegs = blends[k][1]
+            total = sum(b.length for b in bsegs)
+            intervals[k] = cur, s + 0.5 * total
+            cur = s + 0.5 * total
+            out.extend(bsegs)
+            s += total
+            trim_start = blends[k][0]
+        else:
+            intervals[k] = cur, s
+            cur = s
+            trim_start = 0.0
+            if k in cusp_after:
+                cusps.append(s)
+    origin = _q(moves[0].start, moves[0].theta_start) if moves else None
+    return BlendedPath(out, moves, intervals, max_dev, np.array(cusps), tolerance, file, origin)
+
+
+def chains(items: Iterable[Item]) -> Iterator[tuple[str, list[Move] | Move]]:
+    """Group a parsed stream into ``("print", [moves])``, ``("travel", move)``, ``("retract", move)``.
+
+    A print chain is a run of connected extrusion moves; travels, retractions and commands that
+    matter (G92, G4, M400, T0, ... anything not in CHAIN_SAFE_COMMANDS) end it; comments do not.
+    Zero-length travels (e.g. ``G1 F1800``) inside a chain join it with an empty interval.
+    """
+    chain: list[Move] = []
+    pending: list[Move] = []
+
+    def close() -> Iterator[tuple[str, list[Move] | Move]]:
+        nonlocal chain, pending
+        if chain:
+            yield "print", chain
+        for m in pending:
+            yield "travel", m
+        chain, pending = [], []
+
+    for item in items:
+        if isinstance(item, Passthrough):
+            if item.command is not None and item.command not in CHAIN_SAFE_COMMANDS:
+                yield from close()
+            continue
+        if item.kind == "extrude":
+            if chain and item.start == chain[-1].end and item.theta_start == chain[-1].theta_end:
+                chain.extend(pending)
+                pending = []
+                chain.append(item)
+            else:
+                yield from close()
+                chain = [item]
+        elif item.kind == "travel" and item.is_zero_length and chain:
+            pending.append(item)
+        else:
+            yield from close()
+            yield item.kind, item
+    yield from close()

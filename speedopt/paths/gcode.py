@@ -1,0 +1,456 @@
+"""Streaming G-code reader: moves with their source line numbers, in SI units.
+
+We parse G-code ourselves because the existing libraries (gcodeparser, pygcode) neither stream
+large files with line numbers nor implement Marlin's arc and E-mode semantics the way we need.
+
+This module is the unit boundary of the project: G-code is in mm (or inches after G20), mm/min
+and degrees; a :class:`Move` carries its tip positions in **metres** and its A angle in
+**radians**, while ``e_delta`` (mm of filament) and ``feed`` (mm/min) stay in G-code units.
+
+Model of the machine state, following Marlin:
+
+* Positions start at the machine origin ``(0, 0, 0)``, A = 0, E = 0: a move made before any
+  absolute position is known (before a G92 or an absolute move naming every axis) starts
+  there.  G28 resets nothing in this model (it is passed through).
+* G90/G91 set XYZ(A) absolute/relative and make E follow them; M82/M83 then override the E
+  mode until the next G90/G91 (so ``G91`` alone makes E relative, ``G91`` + ``M82`` keeps
+  it absolute).
+* G20/G21 switch inches/mm for X Y Z E I J R and F.  A is always degrees.
+* ``F`` is modal; a non-positive F is ignored as Marlin does, so ``feed`` is None only before
+  the first F.
+* G2/G3 arcs are in the XY plane (G17); Z, A and E change linearly along the arc.  ``I``/``J``
+  are always offsets from the start; ``R > 0`` picks the short arc and ``R < 0`` the long one.
+* ``G92`` with no axis sets every axis to zero (RepRap convention).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+MM = 1e-3  # m per mm
+INCH_MM = 25.4
+MAX_MAGNITUDE_MM = 1e6
+# An I/J arc whose end radius differs from its start radius by more than this is rejected.
+ARC_RADIUS_ABS_TOL_MM = 1e-3
+ARC_RADIUS_REL_TOL = 1e-4
+
+Vec3 = tuple[float, float, float]
+
+
+class GcodeError(ValueError):
+    """A G-code file that cannot be read; ``str()`` is ``file:line: message``."""
+
+    def __init__(self, message: str, line: int, file: str | None = None):
+        self.file = file
+        self.line = line
+        self.reason = message
+        super().__init__(f"{file if file is not None else '<gcode>'}:{line}: {message}")
+
+
+@dataclass(slots=True)
+class Move:
+    """One motion command (G0/G1/G2/G3) with its resolved start and end.
+
+    ``start``/``end`` are tip positions in metres, ``theta_*`` the A angle in radians,
+    ``e_delta`` the filament increment in mm, ``feed`` the modal F in mm/min (None before any F).
+    ``kind`` is "extrude" (positive E and the move goes somewhere), "travel" or "retract"
+    (E changes but nothing moves).  ``arc`` is ``((cx, cy) in m, clockwise)`` for G2/G3.
+    The mode flags record how the file expresses the move, for re-writing it.
+    """
+
+    line: int
+    kind: str
+    start: Vec3
+    end: Vec3
+    theta_start: float
+    theta_end: float
+    e_delta: float
+    feed: float | None
+    feature: str | None
+    arc: tuple[tuple[float, float], bool] | None
+    text: str
+    command: str = "G1"
+    layer: int = 0
+    layer_z: float | None = None  # m, from the last ";Z:" comment
+    relative_xyz: bool = False
+    relative_e: bool = False
+    inches: bool = False
+
+    @property
+    def is_zero_length(self) -> bool:
+        """True when neither the tip nor A moves (F-only or E-only commands)."""
+        return self.start == self.end and self.theta_start == self.theta_end
+
+
+@dataclass(slots=True, frozen=True)
+class Passthrough:
+    """A line that is not a move, to be re-emitted verbatim; ``command`` is e.g. "G92" or None."""
+
+    line: int
+    text: str
+    command: str | None = None
+
+
+Item = Move | Passthrough
+
+_NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)"
+_SINGLE_WORD = re.compile(rf"([A-Za-z])({_NUMBER}(?:[eE][-+]?\d+)?)")
+_COMPACT_WORD = re.compile(rf"([A-Za-z])({_NUMBER})")
+_COMPACT = re.compile(rf"(?:[A-Za-z]{_NUMBER})+")
+_NUMBER_ONLY = re.compile(_NUMBER)
+_PAREN_COMMENT = re.compile(r"\([^)]*\)")
+_CHECKSUM = re.compile(r"\*\d+\s*$")
+_NON_FINITE = re.compile(r"[-+]?(nan|inf|infinity)", re.IGNORECASE)
+_CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f\ufffd]")
+
+# Commands whose argument is free text, not words.
+_STRING_COMMANDS = {"M23", "M28", "M30", "M32", "M117", "M118", "M0", "M1", "M16"}
+_MODE_COMMANDS = {"G20", "G21", "G90", "G91", "M82", "M83"}
+_MOVE_LETTERS = set("XYZAEFIJRNS")
+_MAGNITUDE_LETTERS = set("XYZAEFIJR")
+
+
+def split_comment(text: str) -> tuple[str, str]:
+    """Split a line into its code and its ';' comment (the comment keeps its ';')."""
+    i = text.find(";")
+    return (text, "") if i < 0 else (text[:i], text[i:])
+
+
+def _fail(message: str, line: int, file: str | None) -> GcodeError:
+    return GcodeError(message, line, file)
+
+
+def tokenize(code: str, line: int = 0, file: str | None = None) -> list[tuple[str, str]]:
+    """Words ``(LETTER, value text)`` of the code part of a line (comments already removed)."""
+    code = _CHECKSUM.sub("", _PAREN_COMMENT.sub(" ", code))
+    if "(" in code or ")" in code:
+        raise _fail("unbalanced parenthesis comment", line, file)
+    words: list[tuple[str, str]] = []
+    chunks = code.split()
+    i = 0
+    while i < len(chunks):
+        chunk = chunks[i]
+        m = _SINGLE_WORD.fullmatch(chunk)
+        if m:
+            words.append((m.group(1).upper(), m.group(2)))
+        elif _COMPACT.fullmatch(chunk):
+            words.extend((a.upper(), b) for a, b in _COMPACT_WORD.findall(chunk))
+        elif len(chunk) == 1 and chunk.isalpha() and i + 1 < len(chunks) and _NUMBER_ONLY.fullmatch(chunks[i + 1]):
+            words.append((chunk.upper(), chunks[i + 1]))  # "X 10": a space inside a word
+            i += 1
+        else:
+            letter, value = chunk[0], chunk[1:]
+            if not letter.isalpha():
+                raise _fail(f"unexpected text {chunk!r} (a word is a letter and a number)", line, file)
+            if value == "":
+                raise _fail(f"word {letter.upper()} has no number", line, file)
+            if _NON_FINITE.fullmatch(value):
+                raise _fail(f"{letter.upper()} value {value!r} is not a finite number", line, file)
+            raise _fail(f"{letter.upper()} value {value!r} is not a number", line, file)
+        i += 1
+    return words
+
+
+def _number(letter: str, text: str, line: int, file: str | None) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise _fail(f"{letter} value {text!r} is not a finite number", line, file)
+    if letter in _MAGNITUDE_LETTERS and abs(value) > MAX_MAGNITUDE_MM:
+        raise _fail(f"{letter} value {text!r} is out of range (|value| > {MAX_MAGNITUDE_MM:g})", line, file)
+    return value
+
+
+def arc_sweep(start: Vec3, end: Vec3, center: tuple[float, float], clockwise: bool) -> float:
+    """Signed XY sweep (rad, negative for clockwise) of an arc; equal start and end is a full turn."""
+    a0 = math.atan2(start[1] - center[1], start[0] - center[0])
+    a1 = math.atan2(end[1] - center[1], end[0] - center[0])
+    if clockwise:
+        sweep = (a0 - a1) % (2 * math.pi)
+    else:
+        sweep = (a1 - a0) % (2 * math.pi)
+    if abs(end[0] - start[0]) < 1e-12 and abs(end[1] - start[1]) < 1e-12:
+        sweep = 2 * math.pi
+    return -sweep if clockwise else sweep
+
+
+class _State:
+    __slots__ = ("pos", "a", "e", "feed", "relative", "e_mode", "inches", "feature", "layer", "layer_z")
+
+    def __init__(self) -> None:
+        self.pos = [0.0, 0.0, 0.0]  # mm
+        self.a = 0.0  # degrees
+        self.e = 0.0  # mm, in the file's (G92-shifted) coordinate
+        self.feed: float | None = None  # mm/min
+        self.relative = False
+        self.e_mode: str | None = None  # "abs"/"rel" after M82/M83, None = follow G90/G91
+        self.inches = False
+        self.feature: str | None = None
+        self.layer = 0
+        self.layer_z: float | None = None
+
+    @property
+    def relative_e(self) -> bool:
+        return self.e_mode == "rel" or (self.e_mode is None and self.relative)
+
+
+def _comment_hints(state: _State, comment: str) -> None:
+    body = comment[1:].strip()
+    if body.startswith("TYPE:"):
+        state.feature = body[5:].strip()
+    elif body == "LAYER_CHANGE":
+        state.layer += 1
+    elif body.startswith("Z:"):
+        try:
+            z = float(body[2:])
+        except ValueError:
+            return
+        if math.isfinite(z):
+            state.layer_z = z * MM
+
+
+def parse_gcode(lines: Iterable[str], file: str | None = None) -> Iterator[Item]:
+    """Parse G-code lines (with or without newlines) into Moves and Passthroughs, streaming.
+
+    Line numbers are 1-based.  Raises :class:`GcodeError` naming ``file`` and the line.
+    """
+    state = _State()
+    for number, raw in enumerate(lines, 1):
+        text = raw.rstrip("\r\n")
+        if number == 1 and text.startswith("\ufeff"):
+            text = text[1:]
+        if "\x00" in text:
+            raise _fail("NUL byte in line (binary junk?)", number, file)
+        code, comment = split_comment(text)
+        if comment:
+            _comment_hints(state, comment)
+        if not code.strip():
+            yield Passthrough(number, text, None)
+            continue
+        if _CONTROL.search(code):
+            raise _fail("control or undecodable character in a command (binary junk?)", number, file)
+        head = code.split(None, 1)
+        first = head[0].upper()
+        if first.startswith("N") and len(head) > 1:
+            first = head[1].split(None, 1)[0].upper()
+        if first in _STRING_COMMANDS:
+            yield Passthrough(number, text, first)
+            continue
+        words = tokenize(code, number, file)
+        item = _apply(state, words, number, text, file)
+        if item is not None:
+            yield item
+
+
+def _command_name(letter: str, value: str) -> str:
+    v = float(value)
+    return f"{letter}{int(v)}" if v == int(v) else f"{letter}{value}"
+
+
+def _apply(state: _State, words: list[tuple[str, str]], number: int, text: str, file: str | None) -> Item | None:
+    commands = [_command_name(letter, v) for letter, v in words if letter in "GMT"]
+    if not commands:
+        if all(letter == "N" for letter, _ in words):
+            return Passthrough(number, text, None)
+        raise _fail("parameters without a G, M or T command", number, file)
+    if len(commands) > 1:
+        if all(c in _MODE_COMMANDS for c in commands):
+            for c in commands:
+                _set_mode(state, c)
+            return Passthrough(number, text, commands[0])
+        raise _fail(f"more than one command on a line: {' '.join(commands)}", number, file)
+    command = commands[0]
+    if command in _MODE_COMMANDS:
+        _set_mode(state, command)
+        return Passthrough(number, text, command)
+    if command in ("G18", "G19"):
+        raise _fail(f"{command}: only XY-plane (G17) arcs are supported", number, file)
+    if command not in ("G0", "G1", "G2", "G3", "G92"):
+        return Passthrough(number, text, command)
+
+    params: dict[str, float] = {}
+    for letter, value in words:
+        if letter in "GMTN":
+            continue
+        if letter in params:
+            raise _fail(f"word {letter} given twice", number, file)
+        if letter not in _MOVE_LETTERS:
+            raise _fail(f"unsupported word {letter} on {command}", number, file)
+        params[letter] = _number(letter, value, number, file)
+    unit = INCH_MM if state.inches else 1.0
+
+    if command == "G92":
+        if not any(k in params for k in "XYZAE"):
+            params = {"X": 0.0, "Y": 0.0, "Z": 0.0, "A": 0.0, "E": 0.0}
+        for i, axis in enumerate("XYZ"):
+            if axis in params:
+                state.pos[i] = params[axis] * unit
+        if "A" in params:
+            state.a = params["A"]
+        if "E" in params:
+            state.e = params["E"] * unit
+        return Passthrough(number, text, command)
+
+    if "F" in params:
+        if params["F"] < 0:
+            raise _fail(f"F value {params['F']:g} is negative", number, file)
+        if params["F"] > 0:
+            state.feed = params["F"] * unit
+    start = tuple(state.pos)
+    end = list(state.pos)
+    for i, axis in enumerate("XYZ"):
+        if axis in params:
+            end[i] = (end[i] if state.relative else 0.0) + params[axis] * unit
+    a_end = state.a
+    if "A" in params:
+        a_end = (state.a if state.relative else 0.0) + params["A"]
+    e_delta = 0.0
+    if "E" in params:
+        e_value = params["E"] * unit
+        e_delta = e_value if state.relative_e else e_value - state.e
+        state.e = state.e + e_value if state.relative_e else e_value
+
+    arc = None
+    if command in ("G2", "G3"):
+        arc = _arc_center(params, start, end, command == "G2", unit, number, file)
+    elif any(k in params for k in "IJR"):
+        raise _fail(f"I, J or R on {command}", number, file)
+
+    moved = tuple(end) != start or a_end != state.a
+    if moved:
+        kind = "extrude" if e_delta > 0 and command != "G0" else "travel"
+    else:
+        kind = "retract" if e_delta != 0 else "travel"
+    move = Move(
+        line=number,
+        kind=kind,
+        start=(start[0] * MM, start[1] * MM, start[2] * MM),
+        end=(end[0] * MM, end[1] * MM, end[2] * MM),
+        theta_start=math.radians(state.a),
+        theta_end=math.radians(a_end),
+        e_delta=e_delta,
+        feed=state.feed,
+        feature=state.feature,
+        arc=None if arc is None else ((arc[0] * MM, arc[1] * MM), command == "G2"),
+        text=text,
+        command=command,
+        layer=state.layer,
+        layer_z=state.layer_z,
+        relative_xyz=state.relative,
+        relative_e=state.relative_e,
+        inches=state.inches,
+    )
+    state.pos = end
+    state.a = a_end
+    return move
+
+
+def _set_mode(state: _State, command: str) -> None:
+    if command == "G20":
+        state.inches = True
+    elif command == "G21":
+        state.inches = False
+    elif command == "G90":
+        state.relative, state.e_mode = False, None
+    elif command == "G91":
+        state.relative, state.e_mode = True, None
+    elif command == "M82":
+        state.e_mode = "abs"
+    elif command == "M83":
+        state.e_mode = "rel"
+
+
+def _arc_center(params: dict[str, float], start: tuple[float, ...], end: list[float], clockwise: bool,
+                unit: float, number: int, file: str | None) -> tuple[float, float]:
+    """Centre (mm) of a G2/G3 arc, validating its radius."""
+    name = "G2" if clockwise else "G3"
+    has_ij = "I" in params or "J" in params
+    if "P" in params:
+        raise _fail(f"{name} P (full turns) is not supported", number, file)
+    if has_ij and "R" in params:
+        raise _fail(f"{name} with both I/J and R", number, file)
+    x0, y0, x1, y1 = start[0], start[1], end[0], end[1]
+    if has_ij:
+        cx = x0 + params.get("I", 0.0) * unit
+        cy = y0 + params.get("J", 0.0) * unit
+        r0 = math.hypot(x0 - cx, y0 - cy)
+        r1 = math.hypot(x1 - cx, y1 - cy)
+        if r0 == 0.0:
+            raise _fail(f"{name} arc has zero radius (I and J are 0)", number, file)
+        if abs(r1 - r0) > ARC_RADIUS_ABS_TOL_MM + ARC_RADIUS_REL_TOL * r0:
+            raise _fail(f"{name} arc radius inconsistent: {r0:.4f} mm at start, {r1:.4f} mm at end", number, file)
+        return cx, cy
+    if "R" not in params:
+        raise _fail(f"{name} needs I/J or R", number, file)
+    r = params["R"] * unit
+    dx, dy = x1 - x0, y1 - y0
+    chord = math.hypot(dx, dy)
+    if chord == 0.0:
+        raise _fail(f"{name} R-form arc with the same start and end is undefined", number, file)
+    half = chord / 2
+    if r == 0.0 or half > abs(r) + ARC_RADIUS_ABS_TOL_MM + ARC_RADIUS_REL_TOL * abs(r):
+        raise _fail(f"{name} arc radius inconsistent: R {abs(r):.4f} mm for a {chord:.4f} mm chord", number, file)
+    k = math.sqrt(max(r * r - half * half, 0.0))
+    sign = 1.0 if (not clockwise) != (r < 0) else -1.0  # centre left of the chord for short G3 arcs
+    return x0 + dx / 2 - sign * k * dy / chord, y0 + dy / 2 + sign * k * dx / chord
+
+
+def read_gcode(path: str | Path) -> Iterator[Item]:
+    """Parse a G-code file (strict UTF-8), streaming; a bad byte raises GcodeError with its line."""
+    name = str(path)
+
+    def lines() -> Iterator[str]:
+        with open(path, "rb") as f:
+            for number, raw in enumerate(f, 1):
+                try:
+                    yield raw.decode("utf-8", errors="strict")
+                except UnicodeDecodeError as exc:
+                    raise GcodeError(f"not valid UTF-8 ({exc.reason} at byte {exc.start})", number, name) from None
+
+    yield from parse_gcode(lines(), name)
+
+
+_DURATION = re.compile(r"(?:(\d+)d)?\s*(?:(\d+)h)?\s*(?:(\d+)m(?!s))?\s*(?:(\d+(?:\.\d+)?)s)?")
+
+
+def _duration_s(text: str) -> float | None:
+    m = _DURATION.match(text.strip())
+    if not m or not any(m.groups()):
+        return None
+    d, h, mi, s = (float(g) if g else 0.0 for g in m.groups())
+    return ((d * 24 + h) * 60 + mi) * 60 + s
+
+
+def slicer_estimate_s(lines: Iterable[str]) -> float | None:
+    """The slicer's own print-time estimate in seconds, or None.
+
+    Reads PrusaSlicer/OrcaSlicer ``; estimated printing time (normal mode) = 1h 2m 3s``,
+    OrcaSlicer ``; total estimated time: 1h 2m 3s`` and Cura ``;TIME:1234``; the first is preferred.
+    """
+    found: dict[str, float] = {}
+    for raw in lines:
+        if not raw.startswith(";"):
+            continue
+        body = raw[1:].strip()
+        low = body.lower()
+        if low.startswith("time:") and "cura" not in found:
+            try:
+                found["cura"] = float(body[5:])
+            except ValueError:
+                pass
+        if "total estimated time" in low and "total" not in found:
+            value = _duration_s(re.split(r"total estimated time\s*[:=]", body, flags=re.I)[-1].split(";")[0])
+            if value is not None:
+                found["total"] = value
+        if low.startswith("estimated printing time") and "=" in body:
+            value = _duration_s(body.split("=", 1)[1])
+            if value is not None:
+                key = "normal" if "normal" in low or "(" not in low else "other"
+                found.setdefault(key, value)
+    for key in ("normal", "total", "other", "cura"):
+        if key in found:
+            return found[key]
+    return None

@@ -1,0 +1,86 @@
+"""Tip paths through given points: a cubic spline for CSV input (SI units: m and rad)."""
+
+from __future__ import annotations
+
+from pathlib import Path as FilePath
+
+import numpy as np
+
+from ..errors import SpeedoptError
+from scipy.interpolate import CubicSpline
+
+from .base import ROTATION_RADIUS, PathSource, ToolPath
+
+
+class PathFileError(SpeedoptError):
+    """A path file is malformed; the message names the file and line."""
+
+
+class SplinePath(ToolPath):
+    """C2 cubic spline through points (N, 4) = (x, y, z, theta), parameterised by chord length.
+
+    Chord length (with rotation counted as ROTATION_RADIUS * dtheta) approximates arc length
+    closely for densely sampled paths; s is still exact for the timing, which uses dp/ds as given.
+    """
+
+    def __init__(self, points: np.ndarray, name: str = "spline", lines: list[int] | None = None):
+        pts = np.asarray(points, dtype=float)
+        if pts.ndim != 2 or pts.shape[1] != 4 or len(pts) < 2:
+            raise ValueError("need at least two points of (x, y, z, theta)")
+        step = pts[1:] - pts[:-1]
+        step[:, 3] *= ROTATION_RADIUS
+        seg = np.linalg.norm(step, axis=1)
+        keep = np.concatenate([[True], seg > 1e-12])  # drop repeated points
+        pts, seg = pts[keep], seg[keep[1:]]
+        if len(pts) < 2:
+            raise ValueError("all points coincide")
+        self._s = np.concatenate([[0.0], np.cumsum(seg)])
+        self._lines = None if lines is None else np.asarray(lines)[keep]
+        self._spline = CubicSpline(self._s, pts, bc_type="natural")
+        self.name = name
+
+    @property
+    def length(self) -> float:
+        return float(self._s[-1])
+
+    def evaluate(self, s: np.ndarray, order: int = 0) -> np.ndarray:
+        s = np.clip(np.atleast_1d(np.asarray(s, dtype=float)), 0.0, self.length)
+        return self._spline(s, order)
+
+    def source(self, s: float) -> PathSource:
+        if self._lines is None:
+            return super().source(s)
+        i = int(np.clip(np.searchsorted(self._s, s), 0, len(self._lines) - 1))
+        return PathSource(self.name, int(self._lines[i]))
+
+
+def read_csv_path(path: str | FilePath) -> SplinePath:
+    """Read a tip path from CSV with a header naming columns x, y, z and optionally theta (m, rad)."""
+    fp = FilePath(path)
+    try:
+        text = fp.read_text("utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise PathFileError(f"{fp}: cannot be read: {exc}") from None
+    if not text:
+        raise PathFileError(f"{fp}:1: empty file")
+    header = [h.strip().lower() for h in text[0].split(",")]
+    for col in ("x", "y", "z"):
+        if col not in header:
+            raise PathFileError(f"{fp}:1: header must name columns x, y, z (and optionally theta), got {text[0]!r}")
+    idx = [header.index(c) for c in ("x", "y", "z")] + ([header.index("theta")] if "theta" in header else [])
+    rows, lines = [], []
+    for n, line in enumerate(text[1:], start=2):
+        if not line.strip():
+            continue
+        cells = line.split(",")
+        try:
+            vals = [float(cells[i]) for i in idx]
+        except (ValueError, IndexError):
+            raise PathFileError(f"{fp}:{n}: expected numbers in columns {', '.join(header)}, got {line!r}") from None
+        if not np.all(np.isfinite(vals)):
+            raise PathFileError(f"{fp}:{n}: non-finite value in {line!r}")
+        rows.append(vals + ([0.0] if len(idx) == 3 else []))
+        lines.append(n)
+    if len(rows) < 2:
+        raise PathFileError(f"{fp}: need at least two points")
+    return SplinePath(np.array(rows), name=fp.name, lines=lines)

@@ -1,0 +1,101 @@
+"""Re-checking a trajectory against the exact limits, with the exact inverse dynamics.
+
+Every timing method's result goes through :func:`check_trajectory` before it is returned: a
+method never marks its own homework.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from ..machine import Limits
+from .trajectory import Samples, Trajectory
+
+LIMIT_NAMES = ("force", "power", "velocity", "acceleration", "jerk")
+UNITS = {"force": "N", "power": "W", "velocity": "m/s", "acceleration": "m/s^2", "jerk": "m/s^3"}
+
+
+@dataclass
+class Violation:
+    limit: str
+    drive: int  # 1-based
+    value: float
+    bound: float
+    t: float
+    s: float
+    place: str
+
+    def __str__(self) -> str:
+        u = UNITS[self.limit]
+        return (f"drive {self.drive} {self.limit} {self.value:.4g} {u} exceeds the limit {self.bound:.4g} {u} "
+                f"at {self.place} (t = {self.t:.4g} s)")
+
+
+@dataclass
+class LimitCheck:
+    """Peaks per drive (absolute values) and the utilisation of each limit (peak / limit)."""
+
+    peaks: dict[str, np.ndarray]
+    utilisation: dict[str, float]
+    violations: list[Violation] = field(default_factory=list)
+    energy_j: float = 0.0  # work delivered by the drives (positive power only)
+    net_work_j: float = 0.0  # integral of sum f qd over time
+
+    @property
+    def ok(self) -> bool:
+        return not self.violations
+
+    @property
+    def binding(self) -> str:
+        """The limit closest to (or furthest beyond) its bound."""
+        if not self.utilisation:
+            return "none"
+        return max(self.utilisation, key=self.utilisation.get)
+
+
+def jerk_of(samples: Samples) -> np.ndarray:
+    """Drive jerk between consecutive samples (N-1, 4), by differences of qdd over time."""
+    dt = np.diff(samples.t)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        j = np.diff(samples.qdd, axis=0) / dt[:, None]
+    return np.where(dt[:, None] > 0, j, 0.0)
+
+
+def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance: float = 0.005,
+                  jerk_samples: Samples | None = None) -> LimitCheck:
+    """Compare the samples with the limits; a violation is beyond ``(1 + tolerance) * limit``."""
+    values = {"force": np.abs(samples.f), "power": np.abs(samples.power), "velocity": np.abs(samples.qd),
+              "acceleration": np.abs(samples.qdd)}
+    times, positions = {k: samples.t for k in values}, {k: samples.s for k in values}
+    js = jerk_samples if jerk_samples is not None else samples
+    if len(js.t) > 1:
+        values["jerk"] = np.abs(jerk_of(js))
+        times["jerk"], positions["jerk"] = js.t[1:], js.s[1:]
+    peaks = {k: v.max(axis=0) for k, v in values.items()}
+    util, violations = {}, []
+    for name, v in values.items():
+        bound = getattr(limits, name)
+        if bound is None:
+            continue
+        util[name] = float(peaks[name].max() / bound)
+        over = v > bound * (1 + tolerance)
+        for drive in np.flatnonzero(over.any(axis=0)):
+            i = int(np.argmax(v[:, drive]))
+            s = float(positions[name][i])
+            violations.append(Violation(name, int(drive) + 1, float(v[i, drive]), bound,
+                                        float(times[name][i]), s, str(traj.path.source(s))))
+    p = samples.power.sum(axis=1)
+    energy = float(np.trapezoid(np.clip(samples.power, 0, None).sum(axis=1), samples.t))
+    return LimitCheck(peaks, util, violations, energy, float(np.trapezoid(p, samples.t)))
+
+
+def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = 4000, tolerance: float = 0.005,
+                     check_jerk: bool = False) -> LimitCheck:
+    """Sample ``traj`` densely and check every limit (jerk only if ``check_jerk``)."""
+    samples = traj.sample(traj.law.check_times(n_samples))
+    jerk_samples = traj.sample(traj.law.jerk_times(n_samples)) if check_jerk else None
+    if not check_jerk:
+        limits = replace(limits, jerk=None)
+    return check_samples(traj, samples, limits, tolerance, jerk_samples)

@@ -1,0 +1,148 @@
+"""Time laws s(t) along a path: analytic ones (the paper's study) and grid ones (optimisers).
+
+A law maps time t in [0, duration] to (s, sd, sdd): path position (m), speed (m/s) and
+acceleration (m/s^2) along the path.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import numpy as np
+
+LAWS = ("constant", "quintic")
+DEFAULT_RAMP_FRACTION = 0.05  # of the duration, for each of the start and stop ramps
+
+
+class TimeLaw(ABC):
+    name: str
+    duration: float
+    length: float
+
+    @abstractmethod
+    def state(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(s, sd, sdd) at times t (vectorised; t is clipped to [0, duration])."""
+
+    def check_times(self, n: int) -> np.ndarray:
+        """Times at which to check limits: n evenly spaced samples by default."""
+        return np.linspace(0.0, self.duration, n)
+
+    def jerk_times(self, n: int) -> np.ndarray:
+        """Times between which jerk is taken as a difference quotient of acceleration."""
+        return self.check_times(n)
+
+
+class QuinticLaw(TimeLaw):
+    """Rest to rest: s = S (10 tau^3 - 15 tau^4 + 6 tau^5), tau = t / T."""
+
+    name = "quintic"
+
+    def __init__(self, length: float, duration: float):
+        if duration <= 0:
+            raise ValueError("duration must be > 0")
+        self.length, self.duration = length, duration
+
+    def state(self, t):
+        T, S = self.duration, self.length
+        x = np.clip(np.asarray(t, dtype=float) / T, 0.0, 1.0)
+        s = S * x**3 * (10 - 15 * x + 6 * x**2)
+        sd = S / T * 30 * x**2 * (1 - x) ** 2
+        sdd = S / T**2 * 60 * x * (1 - x) * (1 - 2 * x)
+        return s, sd, sdd
+
+
+class ConstantSpeedLaw(TimeLaw):
+    """Constant speed V between smooth start and stop ramps of ``ramp_fraction * T`` each.
+
+    The ramps follow the quintic smoothstep h(x) = 10x^3 - 15x^4 + 6x^5 in speed, so
+    acceleration is continuous and jerk bounded; V = S / (T (1 - ramp_fraction)).
+    """
+
+    name = "constant"
+
+    def __init__(self, length: float, duration: float, ramp_fraction: float = DEFAULT_RAMP_FRACTION):
+        if duration <= 0:
+            raise ValueError("duration must be > 0")
+        if not 0 < ramp_fraction <= 0.5:
+            raise ValueError("ramp_fraction must be in (0, 0.5]")
+        self.length, self.duration, self.ramp_fraction = length, duration, ramp_fraction
+        self.speed = length / (duration * (1 - ramp_fraction))
+
+    def state(self, t):
+        T, V = self.duration, self.speed
+        tr = self.ramp_fraction * T
+        t = np.clip(np.asarray(t, dtype=float), 0.0, T)
+        # Time from the nearer end, and +1 for the start ramp, -1 for the stop ramp.
+        start = t < 0.5 * T
+        tau = np.where(start, t, T - t)
+        x = np.clip(tau / tr, 0.0, 1.0)
+        h = x**3 * (10 - 15 * x + 6 * x**2)
+        dh = 30 * x**2 * (1 - x) ** 2 / tr
+        H = tr * x**4 * (2.5 - 3 * x + x**2)  # integral of h over the ramp, tr/2 at x = 1
+        in_ramp = tau < tr
+        dist = np.where(in_ramp, V * H, V * (0.5 * tr + (tau - tr)))
+        s = np.where(start, dist, self.length - dist)
+        sd = np.where(in_ramp, V * h, V)
+        sdd = np.where(in_ramp, np.where(start, V * dh, -V * dh), 0.0)
+        return s, sd, sdd
+
+
+def make_law(name: str, length: float, duration: float) -> TimeLaw:
+    """A law by name: 'constant' or 'quintic'."""
+    if name == "constant":
+        return ConstantSpeedLaw(length, duration)
+    if name == "quintic":
+        return QuinticLaw(length, duration)
+    raise ValueError(f"unknown time law {name!r}; choose from {', '.join(LAWS)}")
+
+
+class GridLaw(TimeLaw):
+    """Speeds sd_k at grid points s_k with constant sdd on each interval (the TOPP model).
+
+    On interval k: sdd = (sd_{k+1}^2 - sd_k^2) / (2 ds_k) and dt_k = 2 ds_k / (sd_k + sd_{k+1}).
+    """
+
+    def __init__(self, s: np.ndarray, sd: np.ndarray, name: str):
+        self.s = np.asarray(s, dtype=float)
+        self.sd = np.maximum(np.asarray(sd, dtype=float), 0.0)
+        self.name = name
+        ds = np.diff(self.s)
+        speed_sum = self.sd[:-1] + self.sd[1:]
+        if np.any(speed_sum <= 0):
+            k = int(np.argmax(speed_sum <= 0))
+            raise ValueError(f"speed is zero on both ends of grid interval {k} (s = {self.s[k]:.4g} m)")
+        self.dt = 2 * ds / speed_sum
+        self.t = np.concatenate([[0.0], np.cumsum(self.dt)])
+        self.sdd = (self.sd[1:] ** 2 - self.sd[:-1] ** 2) / (2 * ds)
+        self.duration = float(self.t[-1])
+        self.length = float(self.s[-1] - self.s[0])
+
+    def state(self, t):
+        t = np.clip(np.asarray(t, dtype=float), 0.0, self.duration)
+        k = np.clip(np.searchsorted(self.t, t, side="right") - 1, 0, len(self.dt) - 1)
+        tau = t - self.t[k]
+        u = self.sdd[k]
+        return self.s[k] + self.sd[k] * tau + 0.5 * u * tau**2, self.sd[k] + u * tau, u
+
+    def jerk_times(self, n: int) -> np.ndarray:
+        """The grid points: sdd is constant between them, so jerk is the jump over the interval."""
+        return self.t
+
+    def check_times(self, n: int) -> np.ndarray:
+        """Grid points plus evenly spaced points inside intervals, at least n in all."""
+        per = max(1, int(np.ceil(n / len(self.dt))))
+        frac = np.arange(per) / per
+        # Split each interval evenly in s; invert s(t) on the interval for the times.
+        ds = np.diff(self.s)
+        s_in = self.s[:-1, None] + ds[:, None] * frac[None, :]
+        tau = _time_to_reach(self.sd[:-1, None], self.sdd[:, None], s_in - self.s[:-1, None])
+        times = (self.t[:-1, None] + tau).ravel()
+        return np.concatenate([times, [self.duration]])
+
+
+def _time_to_reach(v0: np.ndarray, a: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Time to cover distance d from speed v0 at constant acceleration a (stable form)."""
+    disc = np.sqrt(np.maximum(v0**2 + 2 * a * d, 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(v0 + disc > 0, 2 * d / (v0 + disc), 0.0)
+    return t

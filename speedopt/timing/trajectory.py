@@ -1,0 +1,79 @@
+"""A time-parameterised trajectory: a tip path, a machine and a time law, sampled at any t."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..dynamics import dynamics_for
+from ..kinematics import pose_from_tip
+from ..machine import Machine
+from ..paths.base import ToolPath
+from .laws import TimeLaw
+
+CSV_COLUMNS = ("t,x,y,z,theta,q1,q2,q3,q4,qd1,qd2,qd3,qd4,qdd1,qdd2,qdd3,qdd4,"
+               "f1,f2,f3,f4,p1,p2,p3,p4").split(",")
+
+
+@dataclass
+class Samples:
+    """States at times t (N,); each other array is (N, 4). SI units.
+
+    pose = (x, y, z, theta) of the axis point O; tip = nozzle tip (x, y, z, theta);
+    power = f * qd per drive.
+    """
+
+    t: np.ndarray
+    s: np.ndarray
+    sd: np.ndarray
+    sdd: np.ndarray
+    tip: np.ndarray
+    pose: np.ndarray
+    pd: np.ndarray
+    pdd: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    f: np.ndarray
+    f_rigid: np.ndarray
+    normal: np.ndarray
+
+    @property
+    def power(self) -> np.ndarray:
+        return self.f * self.qd
+
+    def table(self) -> np.ndarray:
+        """Rows in the order of :data:`CSV_COLUMNS`."""
+        return np.column_stack([self.t, self.pose, self.q, self.qd, self.qdd, self.f, self.power])
+
+
+def path_states(machine: Machine, path: ToolPath, s: np.ndarray, sd: np.ndarray, sdd: np.ndarray):
+    """Poses and their time derivatives at path positions s with speeds sd and accelerations sdd."""
+    tip = [path.evaluate(s, k) for k in range(3)]
+    p, dp, ddp = pose_from_tip(machine, tip)
+    sd, sdd = np.asarray(sd)[:, None], np.asarray(sdd)[:, None]
+    return tip[0], p, dp * sd, dp * sdd + ddp * sd**2
+
+
+class Trajectory:
+    """``path`` traversed under ``law`` on ``machine``; ``method`` names who made the law."""
+
+    def __init__(self, path: ToolPath, machine: Machine, law: TimeLaw, method: str = ""):
+        self.path, self.machine, self.law, self.method = path, machine, law, method
+
+    @property
+    def duration(self) -> float:
+        return self.law.duration
+
+    def sample(self, t: np.ndarray) -> Samples:
+        """Every state quantity at times t (s), by the exact inverse dynamics."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        s, sd, sdd = (np.broadcast_to(x, t.shape).astype(float) for x in self.law.state(t))
+        tip, p, pd, pdd = path_states(self.machine, self.path, s, sd, sdd)
+        out = dynamics_for(self.machine).full(p, pd, pdd)
+        return Samples(t=t, s=s, sd=sd, sdd=sdd, tip=tip, pose=p, pd=pd, pdd=pdd, q=out["q"],
+                       qd=out["qd"], qdd=out["qdd"], f=out["f"], f_rigid=out["f_rigid"], normal=out["normal"])
+
+    def sample_uniform(self, n: int) -> Samples:
+        return self.sample(np.linspace(0.0, self.duration, n))

@@ -1,0 +1,73 @@
+import tomllib
+from importlib import resources
+
+import pytest
+
+from speedopt import MachineError, load_machine, reference_machine
+from speedopt.machine import machine_from_dict
+
+
+def reference_dict():
+    text = resources.files("speedopt.machines").joinpath("reference.toml").read_text("utf-8")
+    return tomllib.loads(text)
+
+
+def test_reference_machine_values():
+    m = reference_machine()
+    assert m.link_length == 0.40 and m.slider_mass == 0.30 and len(m.pods) == 4
+    assert m.moving_mass == pytest.approx(4 * 0.30 + 8 * 0.020 + 2 * 0.015 + 0.25)
+    assert m.limits.force == 20.0 and m.limits.power == 10.0
+    assert [p.body for p in m.pods] == ["connector", "platform", "connector", "platform"]
+
+
+def write(tmp_path, data_text):
+    f = tmp_path / "bad.toml"
+    f.write_text(data_text)
+    return f
+
+
+
+
+@pytest.mark.parametrize(
+    "edit, key, words",
+    [
+        (lambda d: d["links"].pop("length"), "[links] length", "missing key"),
+        (lambda d: d["links"].__setitem__("lenght", 0.4), "[links] lenght", "did you mean 'length'"),
+        (lambda d: d["slider"].__setitem__("mass", -0.3), "[slider] mass", "must not be negative"),
+        (lambda d: d["platform"].__setitem__("mass", "heavy"), "[platform] mass", "must be a number"),
+        (lambda d: d["links"].__setitem__("length", 0.2), "[links] length", "too short"),
+        (lambda d: d["pods"][0].__setitem__("attachment", [-0.04, 0.01, 0.0]), "[[pods]] #1 attachment",
+         "rotation axis"),
+        (lambda d: d["pods"].pop(), "[[pods]]", "exactly 4"),
+        (lambda d: d["pods"][2].__setitem__("body", "frame"), "[[pods]] #3 body", "'platform' or 'connector'"),
+        (lambda d: d["workspace"].__setitem__("z_max", -1.0), "[workspace] z_max", "must exceed"),
+        (lambda d: d["pods"][1].__setitem__("rail_direction", [0, 0, 0]), "[[pods]] #2 rail_direction", "zero"),
+        (lambda d: d.pop("friction"), "[friction]", "missing section"),
+        (lambda d: d["limits"].__setitem__("force", float("nan")), "[limits] force", "finite"),
+    ],
+)
+def test_bad_machine_names_key_and_file(edit, key, words):
+    d = reference_dict()
+    edit(d)
+    with pytest.raises(MachineError) as err:
+        machine_from_dict(d, "bad.toml")
+    msg = str(err.value)
+    assert msg.startswith("bad.toml: ") and key in msg and words in msg, msg
+
+
+def test_file_errors(tmp_path):
+    with pytest.raises(MachineError, match="not found"):
+        load_machine(tmp_path / "nope.toml")
+    f = tmp_path / "broken.toml"
+    f.write_text("[links\nlength = 0.4\n")
+    with pytest.raises(MachineError, match="broken.toml: TOML syntax"):
+        load_machine(f)
+
+
+def test_machine_file_round_trip(tmp_path):
+    text = resources.files("speedopt.machines").joinpath("reference.toml").read_text("utf-8")
+    f = tmp_path / "copy.toml"
+    f.write_text(text.replace("mass = 0.25", "mass = 0.35"))
+    m = load_machine(f)
+    assert m.platform_mass == 0.35 and m.source == str(f)
+    assert m != reference_machine()
