@@ -130,8 +130,9 @@ class SegmentPath(ToolPath):
             segments = [_Seg(LINE, 0.0, p, _ZERO4, _ZERO4, _ZERO4)]
         self.kind = np.array([sg.kind for sg in segments], dtype=np.int8)
         self.seg_length = np.array([sg.length for sg in segments])
-        self.s0 = np.concatenate([[0.0], np.cumsum(self.seg_length)[:-1]])
-        self._length = float(self.seg_length.sum())
+        ends = np.cumsum(self.seg_length)  # sequential sums, as blend_corners accumulates s
+        self.s0 = np.concatenate([[0.0], ends[:-1]])
+        self._length = float(ends[-1])
         self._c = np.array([sg.c for sg in segments])
         self._e1 = np.array([sg.e1 for sg in segments])
         self._e2 = np.array([sg.e2 for sg in segments])
@@ -349,7 +350,8 @@ def blend_corners(moves: Sequence[Move], tolerance: float = DEFAULT_TOLERANCE, *
             intervals[k] = cur, s + 0.5 * total
             cur = s + 0.5 * total
             out.extend(bsegs)
-            s += total
+            for b in bsegs:
+                s += b.length
             trim_start = blends[k][0]
         else:
             intervals[k] = cur, s

@@ -31,6 +31,8 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..errors import SpeedoptError
+
 MM = 1e-3  # m per mm
 INCH_MM = 25.4
 MAX_MAGNITUDE_MM = 1e6
@@ -41,8 +43,8 @@ ARC_RADIUS_REL_TOL = 1e-4
 Vec3 = tuple[float, float, float]
 
 
-class GcodeError(ValueError):
-    """A G-code file that cannot be read; ``str()`` is ``file:line: message``."""
+class GcodeError(SpeedoptError):
+    """A G-code file that cannot be read (a ValueError); ``str()`` is ``file:line: message``."""
 
     def __init__(self, message: str, line: int, file: str | None = None):
         self.file = file

@@ -1,0 +1,217 @@
+"""Geometry: segment evaluation, corner blending on the fixtures, chains."""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from speedopt.paths.base import ROTATION_RADIUS
+from speedopt.paths.blend import BlendedPath, blend_corners, chains, line_path
+from speedopt.paths.gcode import Move, parse_gcode, read_gcode
+
+DATA = Path(__file__).parent / "data"
+TOL = 0.02e-3
+
+
+def moves_of(text: str) -> list[Move]:
+    return [m for m in parse_gcode(text.splitlines(), "t.gcode") if isinstance(m, Move)]
+
+
+@pytest.fixture(scope="module")
+def box_chains() -> list[list[Move]]:
+    return [obj for kind, obj in chains(read_gcode(DATA / "box-20mm.gcode")) if kind == "print"]
+
+
+def samples(path: BlendedPath, per_segment: int = 8) -> np.ndarray:
+    bp = path.breakpoints()
+    fine = [np.linspace(a, b, per_segment, endpoint=False) for a, b in zip(bp[:-1], bp[1:], strict=True)]
+    return np.concatenate(fine + [[path.length]])
+
+
+def distance_to_moves(path: BlendedPath, s: np.ndarray) -> np.ndarray:
+    """Tip distance from path(s) to the straight moves around the move owning each s."""
+    pts = path.evaluate(s)[:, :3]
+    starts = np.array([m.start for m in path.moves])
+    ends = np.array([m.end for m in path.moves])
+    owner = np.clip(np.searchsorted(path.intervals[:, 0], s, side="right") - 1, 0, len(path.moves) - 1)
+    best = np.full(len(s), np.inf)
+    for shift in range(-2, 3):
+        k = np.clip(owner + shift, 0, len(path.moves) - 1)
+        a, b = starts[k], ends[k]
+        ab = b - a
+        t = np.clip(np.sum((pts - a) * ab, axis=1) / np.maximum(np.sum(ab * ab, axis=1), 1e-300), 0, 1)
+        best = np.minimum(best, np.linalg.norm(pts - (a + t[:, None] * ab), axis=1))
+    return best
+
+
+def test_box_blends_within_tolerance_and_partition(box_chains):
+    worst = 0.0
+    for chain in box_chains:
+        path = blend_corners(chain, TOL, file="box-20mm.gcode")
+        s = samples(path)
+        d = distance_to_moves(path, s)
+        worst = max(worst, d.max())
+        assert d.max() <= TOL * (1 + 1e-6)
+        assert path.max_deviation_m <= TOL * (1 + 1e-9)
+        assert path.max_deviation_m == pytest.approx(d.max(), abs=2e-7)
+        iv = path.intervals
+        assert iv[0, 0] == 0.0 and iv[-1, 1] == pytest.approx(path.length, abs=1e-15)
+        assert np.all(iv[1:, 0] == iv[:-1, 1]) and np.all(iv[:, 1] >= iv[:, 0])
+    assert worst > 0.5 * TOL  # the corners really were cut
+
+
+def tangent_jumps(path, h: float = 1e-9) -> np.ndarray:
+    """Finite-difference tangent jump |left - right| of the tip at interior breakpoints."""
+    bp = path.breakpoints()[1:-1]
+    left = (path.evaluate(bp)[:, :3] - path.evaluate(bp - h)[:, :3]) / h
+    right = (path.evaluate(bp + h)[:, :3] - path.evaluate(bp)[:, :3]) / h
+    return np.linalg.norm(left - right, axis=1)
+
+
+def test_box_c1_at_breakpoints(box_chains):
+    raw = 0.0
+    for chain in box_chains[:80]:
+        assert tangent_jumps(blend_corners(chain, TOL)).max(initial=0.0) < 1e-2
+        raw = max(raw, tangent_jumps(blend_corners(chain, 1e-30)).max(initial=0.0))
+    assert raw > 1.0  # without blending the same test sees the 90-degree corners
+
+
+def test_box_derivatives_and_unit_speed(box_chains):
+    path = blend_corners(box_chains[3], TOL)
+    rng = np.random.default_rng(1)
+    s = np.sort(rng.uniform(0, path.length, 4000))
+    bp = path.breakpoints()
+    h = 1e-8
+    near = np.min(np.abs(s[:, None] - bp[None, :]), axis=1) < 3 * h
+    s = s[~near]
+    d1, d2 = path.evaluate(s, 1), path.evaluate(s, 2)
+    fd1 = (path.evaluate(s + h) - path.evaluate(s - h)) / (2 * h)
+    fd2 = (path.evaluate(s + h, 1) - path.evaluate(s - h, 1)) / (2 * h)
+    assert np.allclose(d1, fd1, atol=1e-5)
+    scale = np.maximum(1.0, np.linalg.norm(d2, axis=1))[:, None]
+    assert np.allclose(d2 / scale, fd2 / scale, atol=1e-4)
+    assert np.allclose(np.linalg.norm(d1[:, :3], axis=1), 1.0, atol=1e-12)
+
+
+def test_arc_corners_blended_and_c1():
+    text = ("G1 X0 Y0 F600\nG1 X10 Y0 E1\nG3 X20 Y10 I0 J10 E2\n"  # line -> arc, tangent, no corner
+            "G1 X20 Y20 E3\n"  # arc -> line, tangent
+            "G2 X30 Y30 I10 J0 E4\n"  # line -> arc, tangent
+            "G3 X40 Y20 I10 J0 E5\n"  # arc -> arc with a 90-degree corner
+            "G1 X50 Y25 E6\n"  # arc -> line with a corner
+            "G2 X60 Y25 R5 E7\n")  # line -> arc with a corner
+    moves = moves_of(text)[1:]
+    path = blend_corners(moves, TOL)
+    s = samples(path, 40)
+    assert distance_to_arcs(path, s) <= TOL * (1 + 1e-6)
+    bp = path.breakpoints()[1:-1]
+    t_left = path.evaluate(bp - 1e-10, 1)
+    t_right = path.evaluate(bp + 1e-10, 1)
+    assert np.linalg.norm(t_left - t_right, axis=1).max() < 1e-3
+    assert np.allclose(np.linalg.norm(path.evaluate(s, 1)[:, :3], axis=1), 1.0, atol=1e-9)
+    assert path.max_deviation_m <= TOL
+    n_arcs_blended = len(bp) - (len(moves) - 1)
+    assert n_arcs_blended >= 3  # three real corners got a blend (one or two arcs each)
+
+
+def distance_to_arcs(path: BlendedPath, s: np.ndarray) -> float:
+    """Distance to the original moves, arcs sampled finely."""
+    from speedopt.paths.gcode_writer import _position
+    pts = path.evaluate(s)[:, :3]
+    poly = np.array([np.array(_position(m, f)[:3]) * 1e-3 for m in path.moves for f in np.linspace(0, 1, 4001)])
+    a, b = poly[:-1], poly[1:]
+    best = np.full(len(pts), np.inf)
+    for i in range(0, len(a), 4000):
+        aa, ab = a[i:i + 4000], b[i:i + 4000] - a[i:i + 4000]
+        t = np.clip(np.einsum("nkd,kd->nk", pts[:, None] - aa[None], ab) / np.maximum((ab * ab).sum(1), 1e-300), 0, 1)
+        d = np.linalg.norm(pts[:, None] - (aa[None] + t[..., None] * ab[None]), axis=2).min(axis=1)
+        best = np.minimum(best, d)
+    return float(best.max())
+
+
+def test_helical_arc_evaluate():
+    m = moves_of("G1 X10 Y0 Z1 A0\nG2 X10 Y0 Z3 A45 I-10 J0 E2")[1]
+    path = blend_corners([m])
+    r, dz, dq = 10e-3, 2e-3, ROTATION_RADIUS * math.pi / 4
+    assert path.length == pytest.approx(math.sqrt((2 * math.pi * r) ** 2 + dz ** 2 + dq ** 2))
+    s = np.linspace(0, path.length, 9)
+    q = path.evaluate(s)
+    ang = -2 * math.pi * s / path.length
+    assert np.allclose(q[:, 0], r * np.cos(ang), atol=1e-12) and np.allclose(q[:, 1], r * np.sin(ang), atol=1e-12)
+    assert np.allclose(q[:, 2], 1e-3 + dz * s / path.length)
+    assert np.allclose(q[:, 3], math.pi / 4 * s / path.length)
+    h = 1e-7
+    for order in (1, 2, 3):
+        fd = (path.evaluate(s[1:-1] + h, order - 1) - path.evaluate(s[1:-1] - h, order - 1)) / (2 * h)
+        assert np.allclose(path.evaluate(s[1:-1], order), fd, rtol=1e-5, atol=1e-6)
+    d1 = path.evaluate(s, 1)
+    assert np.allclose(np.linalg.norm(d1[:, :3], axis=1) ** 2 + (ROTATION_RADIUS * d1[:, 3]) ** 2, 1.0)
+
+
+def test_line_path_and_rotation():
+    p = line_path((0, 0, 0), (3e-3, 4e-3, 0), 0.0, 0.0)
+    assert p.length == pytest.approx(5e-3)
+    assert np.allclose(p.evaluate(np.array([2.5e-3]))[0], [1.5e-3, 2e-3, 0, 0])
+    assert np.allclose(p.evaluate(np.array([1e-3]), 1)[0], [0.6, 0.8, 0, 0])
+    assert np.all(p.evaluate(np.array([1e-3]), 2) == 0) and np.all(p.evaluate(np.array([1e-3]), 3) == 0)
+    rot = line_path((1e-3, 0, 0), (1e-3, 0, 0), 0.0, 0.5)
+    assert rot.length == pytest.approx(ROTATION_RADIUS * 0.5)
+    assert np.allclose(rot.evaluate(np.array([rot.length]))[0], [1e-3, 0, 0, 0.5])
+    still = line_path((1e-3, 0, 0), (1e-3, 0, 0))
+    assert still.length == 0.0 and np.allclose(still.evaluate(np.array([0.0]))[0], [1e-3, 0, 0, 0])
+    assert list(p.breakpoints()) == [0.0, p.length]
+
+
+def test_evaluate_is_vectorised(box_chains):
+    path = blend_corners(max(box_chains, key=len), TOL)
+    s = np.linspace(0, path.length, 100_000)
+    t0 = time.perf_counter()
+    for order in range(4):
+        out = path.evaluate(s, order)
+        assert out.shape == (100_000, 4) and np.all(np.isfinite(out))
+    assert time.perf_counter() - t0 < 2.0
+
+
+def test_collinear_cusp_and_short_segments():
+    moves = moves_of("G1 X0 Y0\nG1 X1 Y0 E1\nG1 X2 Y0 E2\nG1 X0 Y0 E3\nG1 X0 Y0.01 E4\nG1 X0.02 Y0.01 E5")[1:]
+    path = blend_corners(moves, TOL)
+    assert len(path.cusps) == 1 and path.cusps[0] == pytest.approx(2e-3)
+    # The 0.01 mm segment: both blends together use at most all of it.
+    k = 3
+    assert path.intervals[k, 1] > path.intervals[k, 0]
+    assert distance_to_moves(path, samples(path, 50)).max() <= TOL * (1 + 1e-6)
+    # collinear join: no breakpoint besides the segment join itself
+    assert np.any(np.isclose(path.breakpoints(), 1e-3))
+
+
+def test_source_and_continuity_check():
+    moves = moves_of("G1 X0 Y0\nG1 X1 Y0 E1\nG1 X1 Y1 E2")[1:]
+    path = blend_corners(moves, TOL, file="t.gcode")
+    assert path.source(0.0).line == 2 and path.source(path.length).line == 3
+    assert str(path.source(path.length)) == "t.gcode, line 3"
+    with pytest.raises(ValueError, match="do not connect"):
+        blend_corners([moves[1], moves[0]])
+
+
+def test_chains_stream_and_order():
+    items = list(read_gcode(DATA / "paper-cylinder-vase.gcode"))
+    out = list(chains(iter(items)))
+    flat = [m for kind, obj in out for m in (obj if kind == "print" else [obj])]
+    assert [m.line for m in flat] == [m.line for m in items if isinstance(m, Move)]
+    prints = [obj for kind, obj in out if kind == "print"]
+    # The spiral's F-only and zero-length Z moves and M106 do not break it.
+    assert max(len(c) for c in prints) > 5000
+    assert all(m.kind == "extrude" or m.is_zero_length for c in prints for m in c)
+    for kind, obj in out:
+        if kind == "retract":
+            assert obj.kind == "retract"
+        elif kind == "travel":
+            assert obj.kind == "travel"
+    text = "G1 X0 Y0\nG1 X1 E1\nM106 S100\nG1 X2 E2\nG92 E0\nG1 X3 E1\nG1 E0.5\nG1 X4 E1\nG1 X5\nG1 X6 E2\n"
+    kinds = [(k, [m.line for m in o] if k == "print" else o.line) for k, o in chains(parse_gcode(text.splitlines()))]
+    assert kinds == [("travel", 1), ("print", [2, 4]), ("print", [6]), ("retract", 7), ("print", [8]),
+                     ("travel", 9), ("print", [10])]

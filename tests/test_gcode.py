@@ -1,0 +1,265 @@
+"""G-code reader and writer: fixtures, modes, arcs, errors, re-timed round trip."""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from speedopt.paths.gcode import GcodeError, Move, Passthrough, parse_gcode, read_gcode, slicer_estimate_s
+from speedopt.paths.gcode_writer import atomic_write_lines, write_retimed
+
+DATA = Path(__file__).parent / "data"
+FIXTURES = ["box-20mm.gcode", "paper-cylinder-solid.gcode", "paper-cylinder-vase.gcode"]
+
+
+def moves_of(text: str, file: str | None = "t.gcode") -> list[Move]:
+    return [m for m in parse_gcode(text.splitlines(), file) if isinstance(m, Move)]
+
+
+def simple_positive_e(path: Path) -> float:
+    """Independent sum of positive E increments: absolute E (M82) with G92 E resets only."""
+    e, total = 0.0, 0.0
+    for line in path.read_text().splitlines():
+        code = line.split(";", 1)[0]
+        m = re.search(r"\bE([-+]?[\d.]+)", code)
+        if code.startswith("G92") and m:
+            e = float(m.group(1))
+        elif code.startswith(("G1 ", "G0 ")) and m:
+            new = float(m.group(1))
+            total += max(new - e, 0.0)
+            e = new
+    return total
+
+
+@pytest.mark.parametrize("name", FIXTURES)
+def test_fixture_parses_and_e_matches(name):
+    path = DATA / name
+    items = list(read_gcode(path))
+    assert len(items) == len(path.read_text().splitlines())
+    assert [it.line for it in items] == list(range(1, len(items) + 1))
+    moves = [m for m in items if isinstance(m, Move)]
+    e_pos = sum(m.e_delta for m in moves if m.e_delta > 0)
+    assert e_pos == pytest.approx(simple_positive_e(path), abs=1e-6)
+    assert {m.kind for m in moves} == {"extrude", "travel", "retract"}
+    for it in items:
+        if isinstance(it, Passthrough):
+            continue
+        assert (it.kind == "retract") == (it.is_zero_length and it.e_delta != 0)
+
+
+def test_box_spot_checks():
+    items = list(read_gcode(DATA / "box-20mm.gcode"))
+    retract = items[28 - 1]
+    assert isinstance(retract, Move) and retract.line == 28 and retract.text == "G1 E-2 F2400"
+    assert retract.kind == "retract" and retract.e_delta == pytest.approx(-2.0) and retract.feed == 2400
+    m = items[80 - 1]
+    assert m.text == "G1 X9.65 Y-9.65 E16.41985" and m.kind == "extrude"
+    assert m.feature == "External perimeter" and m.feed == 1800
+    assert m.start == pytest.approx((-9.65e-3, -9.65e-3, 0.35e-3))
+    assert m.end == pytest.approx((9.65e-3, -9.65e-3, 0.35e-3))
+    assert m.layer == 1 and m.layer_z == pytest.approx(0.35e-3)
+    features = {it.feature for it in items if isinstance(it, Move)}
+    assert {"Skirt/Brim", "Perimeter", "External perimeter", "Internal infill", "Solid infill",
+            "Top solid infill", "Bridge infill", "Custom"} == features
+    passthrough = [it for it in items if isinstance(it, Passthrough)]
+    assert any(p.command == "G28" for p in passthrough) and any(p.command == "M104" for p in passthrough)
+
+
+@pytest.mark.parametrize("name,seconds", [("paper-cylinder-vase.gcode", 8 * 60 + 28),
+                                          ("box-20mm.gcode", 19 * 60 + 8),
+                                          ("paper-cylinder-solid.gcode", 3600 + 26 * 60 + 16)])
+def test_slicer_estimate(name, seconds):
+    with open(DATA / name) as f:
+        assert slicer_estimate_s(f) == seconds
+
+
+def test_slicer_estimate_other_slicers():
+    assert slicer_estimate_s([";FLAVOR:Marlin", ";TIME:1234", "G1 X1"]) == 1234
+    assert slicer_estimate_s(["; model printing time: 22m 27s; total estimated time: 28m 39s"]) == 28 * 60 + 39
+    assert slicer_estimate_s(["; estimated printing time (normal mode) = 1d 2h 3m 4s"]) == 93784
+    assert slicer_estimate_s(["G1 X1"]) is None
+
+
+def test_inches_and_modal_feed():
+    ms = moves_of("G20\nG1 X1 Y2 Z0.5 F10\nG21\nG1 X10\n")
+    assert ms[0].end == pytest.approx((0.0254, 0.0508, 0.0127))
+    assert ms[0].feed == pytest.approx(254.0) and ms[0].inches
+    assert ms[1].end == pytest.approx((0.010, 0.0508, 0.0127))
+    assert ms[1].feed == pytest.approx(254.0)  # F persists (in mm/min)
+
+
+def test_relative_absolute_switching():
+    ms = moves_of("G92 X1 Y1 Z1 E0\nG91\nG1 X1 E1\nG1 X1 E1\nM82\nG1 X1 E5\nG90\nG1 X0 E6\nM83\nG1 X1 E0.5\n"
+                  "G91\nG1 Y1 E2\n")
+    ends = [tuple(round(v * 1e3, 9) for v in m.end) for m in ms]
+    assert ends == [(2, 1, 1), (3, 1, 1), (4, 1, 1), (0, 1, 1), (1, 1, 1), (1, 2, 1)]
+    assert [m.e_delta for m in ms] == pytest.approx([1, 1, 3, 1, 0.5, 2])
+    assert [m.relative_e for m in ms] == [True, True, False, False, True, True]
+    assert ms[0].start == pytest.approx((1e-3, 1e-3, 1e-3))
+
+
+def test_origin_and_g92_and_a_axis():
+    ms = moves_of("G1 X5 F600\nG92 X0 A0\nG1 X1 A90 E1\nG1 A180\n")
+    assert ms[0].start == (0.0, 0.0, 0.0)
+    assert ms[1].start[0] == 0.0 and ms[1].end[0] == pytest.approx(1e-3)
+    assert ms[1].theta_end == pytest.approx(math.pi / 2) and ms[1].kind == "extrude"
+    assert ms[2].kind == "travel" and not ms[2].is_zero_length and ms[2].theta_end == pytest.approx(math.pi)
+
+
+def test_zero_length_moves():
+    ms = moves_of("G1 X1 F600\nG1 F1800\nG1 E-1\nG1 E1\n")
+    assert ms[1].is_zero_length and ms[1].kind == "travel" and ms[1].feed == 1800
+    assert ms[2].kind == "retract" and ms[3].kind == "retract"
+
+
+def _arc_xy(m: Move, f: float) -> np.ndarray:
+    from speedopt.paths.gcode_writer import _position
+    return np.array(_position(m, f)[:2])
+
+
+@pytest.mark.parametrize("text,center,cw", [
+    ("G1 X10 Y0\nG3 X0 Y10 I-10 J0 E1", (0, 0), False),
+    ("G1 X10 Y0\nG2 X0 Y-10 I-10 J0 E1", (0, 0), True),
+    ("G1 X10 Y0\nG3 X0 Y10 R10 E1", (0, 0), False),
+    ("G1 X10 Y0\nG3 X0 Y10 R-10 E1", (10, 10), False),
+    ("G1 X10 Y0\nG2 X0 Y10 R10 E1", (10, 10), True),
+    ("G1 X10 Y0\nG2 X0 Y10 R-10 E1", (0, 0), True),
+])
+def test_arcs(text, center, cw):
+    m = moves_of(text)[1]
+    assert m.arc is not None and m.arc[1] == cw
+    assert m.arc[0] == pytest.approx((center[0] * 1e-3, center[1] * 1e-3), abs=1e-12)
+    assert m.end == pytest.approx((0.0, (-10e-3 if "Y-10" in text else 10e-3), 0.0))
+
+
+def test_full_circle_and_helix():
+    from speedopt.paths.gcode import arc_sweep
+    m = moves_of("G1 X10 Y0 Z1\nG2 X10 Y0 Z3 I-10 J0 E2")[1]
+    assert arc_sweep(m.start, m.end, m.arc[0], m.arc[1]) == pytest.approx(-2 * math.pi)
+    assert m.start[2] == pytest.approx(1e-3) and m.end[2] == pytest.approx(3e-3) and m.e_delta == 2
+    half = moves_of("G1 X10 Y0 Z0\nG3 X-10 Y0 Z2 I-10 J0")[1]
+    from speedopt.paths.gcode_writer import _position
+    x, y, z, _ = _position(half, 0.5)
+    assert (x, y, z) == pytest.approx((0.0, 10.0, 1.0), abs=1e-9)
+
+
+@pytest.mark.parametrize("text,line,fragment", [
+    ("G1 X1\nG1 Xnan Y0\n", 2, "X value 'nan' is not a finite number"),
+    ("G1 X1\n\nG1 Y-inf\n", 3, "not a finite number"),
+    ("G1 X1e308\n", 1, "out of range"),
+    ("G1 X2000000\n", 1, "out of range"),
+    ("G1 X1.2.3\n", 1, "not a number"),
+    ("G1 X\n", 1, "no number"),
+    ("G1 X1 Y2\nG1 X\x00\x01\x02\n", 2, "NUL"),
+    ("G1 X1\x07\x1b[\n", 1, "binary junk"),
+    ("G1 X10 Y0\nG3 X0 Y11 I-10 J0\n", 2, "radius inconsistent"),
+    ("G1 X10 Y0\nG3 X0 Y40 R10\n", 2, "radius inconsistent"),
+    ("G1 X10 Y0\nG3 X0 Y10\n", 2, "needs I/J or R"),
+])
+def test_errors(text, line, fragment):
+    with pytest.raises(GcodeError) as info:
+        list(parse_gcode(text.splitlines(), "bad.gcode"))
+    err = info.value
+    assert err.line == line and err.file == "bad.gcode"
+    assert str(err).startswith(f"bad.gcode:{line}: ") and fragment in str(err)
+    assert isinstance(err, ValueError)
+
+
+def test_comments_are_fine():
+    items = list(parse_gcode(["; just a comment", "", "   ", "(paren comment)", "G1 X1 (inline) Y2 ; tail"]))
+    assert [type(i).__name__ for i in items] == ["Passthrough"] * 4 + ["Move"]
+    assert items[-1].end == pytest.approx((1e-3, 2e-3, 0.0))
+
+
+def test_read_gcode_bad_utf8(tmp_path):
+    p = tmp_path / "junk.gcode"
+    p.write_bytes(b"G1 X1\n; ok\nG1 X2 \xff\xfe\n")
+    with pytest.raises(GcodeError) as info:
+        list(read_gcode(p))
+    assert info.value.line == 3 and "junk.gcode" in str(info.value)
+
+
+def _position_sequence(items) -> list[tuple]:
+    return [tuple(round(v * 1e6) for v in m.end) for m in items if isinstance(m, Move)]
+
+
+def test_round_trip_retimed():
+    src = DATA / "box-20mm.gcode"
+    items = list(read_gcode(src))
+    moves = [m for m in items if isinstance(m, Move)]
+    timing = {}
+    for k, m in enumerate(moves):
+        if k % 3 == 0:
+            timing[m.line] = [(1 / 3, 1000.0 + k), (2 / 3, 1500.5), (1.0, 1200.0)]
+        elif k % 3 == 1:
+            timing[m.line] = [(1.0, 900.0)]
+    out = list(write_retimed(items, timing, ["; re-timed by speedopt"]))
+    assert out[0] == "; re-timed by speedopt"
+    again = list(parse_gcode(out[1:], "out.gcode"))
+    new_moves = [m for m in again if isinstance(m, Move)]
+    assert new_moves[-1].end == moves[-1].end
+    e_old = sum(m.e_delta for m in moves if m.e_delta > 0)
+    e_new = sum(m.e_delta for m in new_moves if m.e_delta > 0)
+    assert e_new == pytest.approx(e_old, abs=1e-4)
+    # Every original move end is reached, in order.
+    ends_new = iter(_position_sequence(again))
+    assert all(any(p == q for q in ends_new) for p in _position_sequence(items))
+    # Passthrough lines are kept verbatim and in order.
+    assert [p.text for p in again if isinstance(p, Passthrough)] == \
+        [p.text for p in items if isinstance(p, Passthrough)]
+    # Feeds as given; untouched moves keep their own modal feed.
+    by_text = iter(new_moves)
+    for m in moves:
+        if m.line in timing:
+            for _, feed in timing[m.line]:
+                assert next(by_text).feed == pytest.approx(feed)
+        else:
+            assert next(by_text).feed == pytest.approx(m.feed)
+
+
+def test_round_trip_relative_arcs_and_comments():
+    text = ("G21\nG91\nM83\nG1 X10 Y0 E1 F600 ; go\nG3 X-10 Y10 I-10 J0 E2 ; arc\nG90\nM82\nG92 E0\n"
+            "G1 X5 E0.33333 ; abs\nG1 A30 E0.5\n")
+    items = list(parse_gcode(text.splitlines(), "r.gcode"))
+    moves = [m for m in items if isinstance(m, Move)]
+    timing = {m.line: [(0.25, 100.0), (0.5, 200.0), (1.0, 300.0)] for m in moves}
+    out = list(write_retimed(items, timing, []))
+    assert sum(1 for line in out if line.startswith("G1")) == 12
+    assert "; go" in out[3] and "; arc" in out[6]
+    assert "G3" not in "\n".join(out)
+    new = [m for m in parse_gcode(out) if isinstance(m, Move)]
+    for k, m in enumerate(moves):
+        assert new[3 * k + 2].end == pytest.approx(m.end, abs=1e-9)
+        assert new[3 * k + 2].theta_end == pytest.approx(m.theta_end, abs=1e-6)
+        assert sum(n.e_delta for n in new[3 * k:3 * k + 3]) == pytest.approx(m.e_delta, abs=1e-5)
+    arc_pts = [n.end for n in new[3:6]]
+    for p in arc_pts:  # pieces of the arc are on its circle, centre (0, 0) mm
+        assert math.hypot(p[0], p[1]) == pytest.approx(10e-3, abs=1e-6)
+    assert out[-1].split()[-2] == "E0.5"  # absolute E: last piece keeps the original string
+
+
+def test_verbatim_move_gets_modal_feed_back():
+    text = "G1 X1 F600\nG1 X2\nG1 X3\n"
+    items = list(parse_gcode(text.splitlines()))
+    out = list(write_retimed(items, {2: [(1.0, 1234.0)]}))
+    assert out == ["G1 X1 F600", "G1 X2 F1234.0", "G1 X3 F600.0"]
+
+
+def test_atomic_write_lines(tmp_path):
+    target = tmp_path / "out.gcode"
+    target.write_text("original\n")
+
+    def broken():
+        yield "G1 X1"
+        raise RuntimeError("midway")
+
+    with pytest.raises(RuntimeError):
+        atomic_write_lines(target, broken())
+    assert target.read_text() == "original\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.gcode"]
+    atomic_write_lines(target, ["G1 X1", "G1 X2"])
+    assert target.read_text() == "G1 X1\nG1 X2\n"
