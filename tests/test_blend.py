@@ -215,3 +215,45 @@ def test_chains_stream_and_order():
     kinds = [(k, [m.line for m in o] if k == "print" else o.line) for k, o in chains(parse_gcode(text.splitlines()))]
     assert kinds == [("travel", 1), ("print", [2, 4]), ("print", [6]), ("retract", 7), ("print", [8]),
                      ("travel", 9), ("print", [10])]
+
+
+def test_vase_spiral_blends_within_tolerance():
+    prints = [obj for kind, obj in chains(read_gcode(DATA / "paper-cylinder-vase.gcode")) if kind == "print"]
+    path = blend_corners(max(prints, key=len), TOL)
+    d = distance_to_moves(path, samples(path))
+    assert d.max() <= TOL * (1 + 1e-6)
+    assert tangent_jumps(path).max() < 1e-2
+    assert path.evaluate(np.array([path.length]))[0, 2] == pytest.approx(0.01)  # the spiral climbs to the 10 mm top
+
+
+try:
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+except ImportError:  # pragma: no cover - hypothesis is a test extra
+    given = None
+
+if given is not None:
+    coords = st.integers(-20000, 20000).map(lambda v: v / 1000)
+
+    @settings(max_examples=40, deadline=None)
+    @given(st.lists(st.tuples(coords, coords, st.integers(0, 3), st.integers(-2, 2)), min_size=2, max_size=12))
+    def test_random_polylines_blend(points):
+        lines = ["G1 X0 Y0 Z0 A0 F600"]
+        z, a = 0.0, 0.0
+        for k, (x, y, dz, da) in enumerate(points):
+            z, a = z + dz * 0.1, a + da * 5
+            lines.append(f"G1 X{x} Y{y} Z{z:.1f} A{a} E{k + 1}")
+        moves = [m for m in moves_of("\n".join(lines))[1:] if m.kind == "extrude"]
+        if not moves:
+            return
+        path = blend_corners(moves, TOL)
+        s = samples(path, 16)
+        assert distance_to_moves(path, s).max() <= TOL * (1 + 1e-6)
+        assert path.max_deviation_m <= TOL * (1 + 1e-9)
+        iv = path.intervals
+        assert iv[0, 0] == 0.0 and iv[-1, 1] == path.length and np.all(iv[1:, 0] == iv[:-1, 1])
+        # C1 except at cusps (exact reversals are left for the timing layer to stop at).
+        bp = path.breakpoints()[1:-1]
+        ok = np.min(np.abs(bp[:, None] - np.r_[path.cusps, -1.0][None, :]), axis=1) > 1e-12
+        t_l, t_r = path.evaluate(bp - 1e-11, 1), path.evaluate(bp + 1e-11, 1)
+        assert np.all(np.linalg.norm((t_l - t_r)[:, :3], axis=1)[ok] < 1e-3)

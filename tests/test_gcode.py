@@ -263,3 +263,19 @@ def test_atomic_write_lines(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.gcode"]
     atomic_write_lines(target, ["G1 X1", "G1 X2"])
     assert target.read_text() == "G1 X1\nG1 X2\n"
+
+
+def test_line_numbers_checksums_and_passthrough_commands():
+    items = list(parse_gcode(["N10 G1 X1 Y2 F600*71", "M117 Hello: world (1)", "T0", "G4 P100", "G90 G21"]))
+    assert isinstance(items[0], Move) and items[0].end == pytest.approx((1e-3, 2e-3, 0.0))
+    assert [p.command for p in items[1:]] == ["M117", "T0", "G4", "G90"]
+
+
+def test_inch_round_trip():
+    items = list(parse_gcode(["G20", "M83", "G1 X1 Y1 F10", "G1 X2 Y1.5 E0.1"]))
+    timing = {4: [(0.5, 254.0), (1.0, 508.0)]}
+    out = list(write_retimed(items, timing))
+    assert out[-2:] == ["G1 X1.5000 Y1.2500 E0.05000 F10.00", "G1 X2 Y1.5 E0.05000 F20.00"]
+    new = [m for m in parse_gcode(out) if isinstance(m, Move)]
+    assert new[-1].end == pytest.approx((2 * 0.0254, 1.5 * 0.0254, 0.0))
+    assert [m.feed for m in new[-2:]] == pytest.approx([254.0, 508.0])
