@@ -95,6 +95,13 @@ def test_box_derivatives_and_unit_speed(box_chains):
     scale = np.maximum(1.0, np.linalg.norm(d2, axis=1))[:, None]
     assert np.allclose(d2 / scale, fd2 / scale, atol=1e-4)
     assert np.allclose(np.linalg.norm(d1[:, :3], axis=1), 1.0, atol=1e-12)
+    # Second derivative straight from positions (order 0), away from joins.
+    h2 = 1e-6
+    far = np.min(np.abs(s[:, None] - bp[None, :]), axis=1) > 3 * h2
+    s2 = s[far]
+    fd2_0 = (path.evaluate(s2 + h2) - 2 * path.evaluate(s2) + path.evaluate(s2 - h2)) / h2 ** 2
+    assert np.allclose(path.evaluate(s2, 2), fd2_0, rtol=1e-3, atol=1e-3)
+    assert np.abs(path.evaluate(s2, 2)).max() > 1e3  # some samples are on blend arcs
 
 
 def test_arc_corners_blended_and_c1():
