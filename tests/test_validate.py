@@ -4,6 +4,7 @@ Skipped without the optional extra ``speedopt[validate]``.  One validation run (
 """
 
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -15,9 +16,15 @@ import pytest
 mujoco = pytest.importorskip("mujoco", reason="MuJoCo validation needs the optional extra: pip install "
                                                 "'speedopt[validate]'")
 
+from dataclasses import replace  # noqa: E402
+
 from speedopt import reference_machine  # noqa: E402
+from speedopt.paths import paper_helix  # noqa: E402
+from speedopt.paths.base import ToolPath  # noqa: E402
+from speedopt.timing.laws import make_law  # noqa: E402
+from speedopt.timing.trajectory import Trajectory  # noqa: E402
 from speedopt.validate import build_model, validate  # noqa: E402
-from speedopt.validate.compare import N_COMPARE  # noqa: E402
+from speedopt.validate.compare import N_COMPARE, inverse_forces  # noqa: E402
 
 # Friction on: MuJoCo's frictionloss is a constraint (static friction at rest, a stiff but finite
 # transition through zero velocity) while speedopt's Coulomb term is 0.8 N tanh(v / 1 mm/s).  The two
@@ -53,6 +60,51 @@ def test_inverse_problem_is_well_posed(result):
     assert result.inverse_residual_N < 1e-8
     assert result.null_space_f < 1e-9  # the drive forces are unique despite redundant closures
     assert result.violation_inverse_m < 1e-12  # speedopt's state closes every loop
+
+
+class TiltingHelix(ToolPath):
+    """The paper's helix with the platform rocking, theta = amp sin(2 pi cycles s / length): the paper's
+    path keeps theta = 0, which leaves the rotation terms (Ixx theta'', Rx(theta), connectors) untested."""
+
+    name = "tilting-helix"
+
+    def __init__(self, amp: float = 0.4, cycles: float = 5.0):
+        self.helix, self.amp = paper_helix(), amp
+        self.w = 2 * math.pi * cycles / self.helix.length
+
+    @property
+    def length(self):
+        return self.helix.length
+
+    def evaluate(self, s, order=0):
+        out = self.helix.evaluate(s, order)
+        out[:, 3] = self.amp * self.w**order * np.sin(self.w * np.atleast_1d(s) + order * math.pi / 2)
+        return out
+
+
+def _general_machine():
+    """Tilted rails at different heights, heavier links and connectors, an off-axis centre of mass,
+    a non-symmetric inertia and tilted gravity: nothing of the reference machine's symmetry."""
+    m = reference_machine()
+    pods = []
+    for i, p in enumerate(m.pods):
+        k = np.array([0.15 * np.sign(p.rail_point[0]), 0.1 * np.sign(p.rail_point[1]), 1.0])
+        pods.append(replace(p, rail_direction=tuple(k / np.linalg.norm(k)),
+                            rail_point=(p.rail_point[0], p.rail_point[1], 0.02 * i)))
+    return m.with_values(pods=tuple(pods), link_mass=0.05, connector_mass=0.04, platform_com=(0.01, 0.005, -0.03),
+                         platform_inertia=(4e-4, 3e-4, 2e-4), gravity=(0.5, 0.0, -9.81))
+
+
+@pytest.mark.parametrize("machine_kind", ["reference", "general"])
+def test_inverse_with_rotation_and_any_machine(machine_kind):
+    machine = (reference_machine() if machine_kind == "reference" else _general_machine()).without_friction()
+    path = TiltingHelix()
+    s = Trajectory(path, machine, make_law("quintic", path.length, 10.0)).sample(np.linspace(0, 10, 201))
+    assert np.ptp(s.pose[:, 3]) > 0.7  # the platform really rotates
+    f, residual, null_f, gap = inverse_forces(machine, s)
+    rel = np.sqrt(np.mean((f - s.f_rigid) ** 2, axis=0) / np.mean(s.f_rigid**2, axis=0))
+    assert np.all(rel < 0.01), rel
+    assert residual < 1e-8 and null_f < 1e-9 and gap < 1e-12
 
 
 def test_friction_on(result):

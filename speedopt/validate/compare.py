@@ -262,9 +262,10 @@ def plot(result: Validation, filename: str | Path) -> None:
                      f"{100 * fr.relative_rms[i]:.2g} % (on)", fontsize=9)
         ax.grid(alpha=0.3)
     axes[-1].set_xlabel("time (s)")
-    axes[0].legend(fontsize=7, ncol=2, loc="upper right")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=8, ncol=2, loc="lower center")  # below the plots, hiding no data
     fig.suptitle(f"Drive forces, {result.machine} machine, paper helix in {result.duration_s:g} s "
                  f"({result.law} law): speedopt vs MuJoCo")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
     fig.savefig(filename, dpi=120)
     plt.close(fig)

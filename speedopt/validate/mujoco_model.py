@@ -24,9 +24,9 @@ Model (SI units, world frame = speedopt's base frame):
 * one ``general`` actuator per slider: force = ctrl - kp q - kv qd, so ctrl = kp q_ref + kv qd_ref
   (+ feed-forward) makes a stiff PD servo whose damping the implicit integrator treats implicitly.
 
-The mechanism is over-constrained (24 connect rows for 28 joint DOF and 4 DOF of motion
-leave 2 redundant rows, the parallelogram couples), which MuJoCo's solver handles since the
-constraints are soft; the inverse problem below is solved by least squares.
+The mechanism is over-constrained: the 24 connect rows have rank 22 for 28 joint DOF, a mobility
+of 6 = 4 drives + 2 connector spins, so 2 rows are redundant (the parallelogram couples).  MuJoCo's
+solver handles that since the constraints are soft; the inverse problem is solved by least squares.
 """
 
 from __future__ import annotations
