@@ -18,7 +18,6 @@ import casadi as ca
 import numpy as np
 
 from .errors import SpeedoptError
-
 from .machine import Machine
 
 RAD_PER_DEG = math.pi / 180.0

@@ -23,7 +23,12 @@ def smooth_norm(vec: ca.SX) -> ca.SX:
     return ca.sqrt(ca.dot(vec, vec) + NORMAL_EPS**2)
 
 
+def dry_friction_magnitude(friction: Friction, normal: ca.SX) -> ca.SX:
+    """|Coulomb + normal-proportional friction| once sliding, N."""
+    return friction.coulomb + friction.normal_coefficient * smooth_norm(normal)
+
+
 def friction_force(friction: Friction, velocity: ca.SX, normal: ca.SX) -> ca.SX:
     """Force the drive must add to overcome friction (same sign as the velocity), N."""
     sgn = smooth_sign(velocity, friction.sign_velocity_scale)
-    return (friction.coulomb + friction.normal_coefficient * smooth_norm(normal)) * sgn + friction.viscous * velocity
+    return dry_friction_magnitude(friction, normal) * sgn + friction.viscous * velocity

@@ -27,7 +27,6 @@ from ..kinematics import symbolic_kinematics, time_derivative
 from ..machine import Machine
 from .friction import friction_force
 
-
 OUTPUTS = ["f", "f_rigid", "normal_vec", "normal", "q", "qd", "qdd"]
 
 

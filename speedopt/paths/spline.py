@@ -5,10 +5,9 @@ from __future__ import annotations
 from pathlib import Path as FilePath
 
 import numpy as np
-
-from ..errors import SpeedoptError
 from scipy.interpolate import CubicSpline
 
+from ..errors import SpeedoptError
 from .base import ROTATION_RADIUS, PathSource, ToolPath
 
 

@@ -1,0 +1,296 @@
+"""Time-optimal path parameterisation with toppra, constrained by the CasADi inverse dynamics.
+
+toppra solves for x = sd^2 and u = sdd on a grid, under constraints linear in (u, x).  The rigid
+-body drive forces are exactly linear, f = a u + b x + c, with a, b, c from the symbolic dynamics
+(:mod:`speedopt.timing.grid`, one mapped CasADi call for the whole grid).  The friction and power
+terms are not linear in (u, x); each is handled so that the constraint handed to toppra is never
+looser than the true one (a solution of the linear problem is a feasible timing):
+
+========================  =======================================================================
+term                      treatment
+========================  =======================================================================
+rigid-body forces         exact
+Coulomb friction          exact in sign (sd > 0, so sign(qd) = sign(k)); bounded by its full value
+                          where it opposes the limit, dropped where it helps (conservative)
+mu * |N|                  |N| <= sec(pi/M) max_m d_m . N over M directions in the plane normal to
+                          the rail: M linear rows, exact up to sec(pi/8) - 1 = 8 % of this 5 % term
+viscous c_v k sd          sd = sqrt(x) <= tangent of sqrt at x0 (conservative, exact at x0)
+power |f k sd| <= P       divide by sd: |f k| <= P / sqrt(x) >= its tangent at x0 (conservative,
+                          exact at x0)
+drive velocity            exact (bound on x)
+drive acceleration        exact (k u + k2 x)
+jerk                      not expressible: use the ``nlp`` method
+========================  =======================================================================
+
+The tangent points x0 start at the solution without power and viscous terms and are moved to
+each new solution; every solution is feasible and the profile only improves, so a few rounds
+converge.  toppra's interpolation discretisation is used, and the result is re-checked with the
+full inverse dynamics between grid points like every other method's.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+import toppra
+import toppra.algorithm
+import toppra.constraint
+
+from ..errors import InfeasibleError
+from ..machine import Limits, Machine
+from ..paths.base import ToolPath
+from .check import check_trajectory
+from .grid import PathGrid, make_grid, path_grid, velocity_bound_x
+from .laws import GridLaw
+from .result import TimingResult, rechecked
+from .statics import assert_quasi_static_feasible
+from .trajectory import Trajectory
+
+logging.getLogger("toppra").setLevel(logging.ERROR)
+
+NORMAL_DIRECTIONS = 8  # polygon approximating |N| from above
+SPEED_CAP = 5.0  # m/s along the path when no velocity limit applies
+X_FLOOR = 1e-6  # (m/s)^2: tangent points never sit below this
+TINY_RATE = 1e-9
+REPAIR_ATTEMPTS = 2  # |dq/ds| below this: the drive is at a reversal, friction sign unknown
+
+
+@dataclass
+class RowSet:
+    """Linear rows ``a u + b x + c <= 0`` per grid point, with what each row stands for."""
+
+    a: np.ndarray  # (n, r)
+    b: np.ndarray
+    c: np.ndarray
+    drive: np.ndarray  # (r,) 1-based
+    limit: list[str]  # (r,)
+
+
+def _rail_basis(machine: Machine) -> np.ndarray:
+    """Two unit vectors spanning the plane normal to each rail, (4, 2, 3)."""
+    out = []
+    for pod in machine.pods:
+        k = np.array(pod.rail_direction)
+        e1 = np.cross(k, [1.0, 0, 0] if abs(k[0]) < 0.9 else [0, 1.0, 0])
+        e1 /= np.linalg.norm(e1)
+        out.append([e1, np.cross(k, e1)])
+    return np.array(out)
+
+
+def constraint_rows(grid: PathGrid, machine: Machine, limits: Limits, x0: np.ndarray | None,
+                    xbound_x: np.ndarray) -> RowSet:
+    """All rows for force, power and acceleration limits; ``x0`` None means rigid-body + Coulomb only."""
+    fr = machine.friction
+    n = grid.n
+    cols_a, cols_b, cols_c, drives, names = [], [], [], [], []
+
+    def add(a, b, c, drive, name):
+        cols_a.append(np.broadcast_to(a, (n,)))
+        cols_b.append(np.broadcast_to(b, (n,)))
+        cols_c.append(np.broadcast_to(c, (n,)))
+        drives.append(drive)
+        names.append(name)
+
+    m_dirs = NORMAL_DIRECTIONS if fr.normal_coefficient > 0 else 1
+    n_rows = max(m_dirs, 4 if x0 is not None else 1)  # per drive and side; cycles shorter lists
+    basis = _rail_basis(machine)
+    reversals = reversal_flags(grid.k).astype(bool)
+    if x0 is not None and limits.power is not None:
+        r0 = np.sqrt(np.maximum(x0, X_FLOOR))
+        inv_tan = (1.5 * limits.power / r0, -0.5 * limits.power / r0**3)  # P/sqrt(x) >= g0 + g1 x
+    for i in range(4):
+        k = grid.k[:, i]
+        sigma = np.sign(k)
+        ambiguous = reversals[:, i]
+        a, b, c = grid.a[:, i], grid.b[:, i], grid.c[:, i]
+        ak = np.abs(k)
+        for side in (+1.0, -1.0):
+            # Friction counts against this side of the limit where it pushes the force that way
+            # (an upper bound on it is added); elsewhere it helps (a lower bound is subtracted).
+            opposing = ((sigma * side) > 0) | ambiguous
+            w = opposing[:, None].astype(float)
+            cyc = np.arange(n_rows) % m_dirs
+            up_a, up_b, up_c = (r[:, cyc] for r in _opposing_friction(grid, i, basis[i], fr, m_dirs, x0))
+            lo_a, lo_b, lo_c = _helping_friction(k, fr, x0, xbound_x, n_rows)
+            fa = side * a[:, None] + w * up_a - (1 - w) * lo_a
+            fb = side * b[:, None] + w * up_b - (1 - w) * lo_b
+            fc = side * c[:, None] + w * up_c - (1 - w) * lo_c
+            for r in range(fa.shape[1]):
+                if limits.force is not None:
+                    add(fa[:, r], fb[:, r], fc[:, r] - limits.force, i + 1, "force")
+                if x0 is not None and limits.power is not None:
+                    # (side f) |k| <= P / sqrt(x) >= g0 + g1 x; one side is motoring, the other braking.
+                    add(ak * fa[:, r], ak * fb[:, r] - inv_tan[1], ak * fc[:, r] - inv_tan[0], i + 1, "power")
+        if limits.acceleration is not None:
+            for side in (+1.0, -1.0):
+                add(side * k, side * grid.k2[:, i], -limits.acceleration, i + 1, "acceleration")
+    return RowSet(np.column_stack(cols_a), np.column_stack(cols_b), np.column_stack(cols_c),
+                  np.array(drives), names)
+
+
+def _opposing_friction(grid: PathGrid, i: int, basis: np.ndarray, fr, m_dirs: int, x0):
+    """Upper bounds on drive i's friction as rows (n, m_dirs) of (a, b, c): Coulomb, mu |N| by a
+    polygon of m_dirs directions, viscous by the tangent of sqrt at x0 (omitted when x0 is None)."""
+    angles = 2 * math.pi * np.arange(m_dirs) / m_dirs
+    sec = 1.0 / math.cos(math.pi / m_dirs) if m_dirs > 2 else 1.0
+    d = np.cos(angles)[:, None] * basis[0] + np.sin(angles)[:, None] * basis[1]  # (m, 3)
+    mu = fr.normal_coefficient * sec
+    ra, rb, rc = (mu * (coef[:, i] @ d.T) for coef in (grid.normal_a, grid.normal_b, grid.normal_c))
+    rc = rc + fr.coulomb
+    if x0 is not None:
+        r0 = np.sqrt(np.maximum(x0, X_FLOOR))[:, None]
+        ak = np.abs(grid.k[:, i])[:, None]
+        rb = rb + fr.viscous * ak * 0.5 / r0
+        rc = rc + fr.viscous * ak * 0.5 * r0
+    return ra, rb, rc
+
+
+def _helping_friction(k: np.ndarray, fr, x0, xmax: np.ndarray, n_rows: int):
+    """Lower bounds on friction where it helps, as rows (n, n_rows) whose maximum is taken.
+
+    Once sliding at |qd| >= 3 * sign scale the smooth Coulomb term is >= 0.995 of its value:
+    Coulomb >= 0.995 Fc min(x / x1, 1).  Viscous: sqrt(x) >= the chords through (0, x0, xmax).
+    Each combination of the two minimums is a row; none when x0 is None.
+    """
+    n = len(k)
+    zeros = np.zeros((n, n_rows))
+    if x0 is None:
+        return zeros, zeros, zeros
+    ak = np.maximum(np.abs(k), TINY_RATE)
+    x1 = (3 * fr.sign_velocity_scale / ak) ** 2
+    sat = math.tanh(3.0)
+    coulomb = [(sat * fr.coulomb / x1, 0.0 * x1), (0.0 * x1, sat * fr.coulomb + 0.0 * x1)]  # (b, c) pairs
+    r0 = np.sqrt(np.maximum(x0, X_FLOOR))
+    top = np.maximum(xmax, 1.01 * np.maximum(x0, X_FLOOR))
+    slope = (np.sqrt(top) - r0) / (top - np.maximum(x0, X_FLOOR))
+    chords = [(1.0 / r0, 0.0 * r0), (slope, r0 - slope * np.maximum(x0, X_FLOOR))]
+    a_out, b_out, c_out = zeros.copy(), zeros.copy(), zeros.copy()
+    combos = [(cb, vb) for cb in coulomb for vb in chords]
+    for r in range(n_rows):
+        (cb, cc), (vb, vc) = combos[r % len(combos)]
+        b_out[:, r] = cb + fr.viscous * ak * vb
+        c_out[:, r] = cc + fr.viscous * ak * vc
+    return a_out, b_out, c_out
+
+
+def reversal_flags(k: np.ndarray) -> np.ndarray:
+    """1.0 where a drive reverses within an adjacent grid interval (friction may point either way)."""
+    sigma = np.sign(k)
+    flips = sigma[1:] * sigma[:-1] <= 0
+    out = np.abs(k) < TINY_RATE
+    out[1:] |= flips
+    out[:-1] |= flips
+    return out.astype(float)
+
+
+class _RowsConstraint(toppra.constraint.LinearConstraint):
+    """toppra's canonical linear constraint F (a u + b x + c) <= g with F = I, g = 0."""
+
+    def __init__(self, rows: RowSet, xbound: np.ndarray):
+        super().__init__()
+        self.rows, self.xbound = rows, xbound
+        self.set_discretization_type(toppra.constraint.DiscretizationType.Interpolation)
+        self.identical = True
+        m = rows.a.shape[1]
+        self._F, self._g = np.eye(m), np.zeros(m)
+
+    def compute_constraint_params(self, path, gridpoints, *args, **kwargs):
+        r = self.rows
+        xb = np.column_stack([np.zeros_like(self.xbound), self.xbound])
+        # Each interval's (u_i, x_i) must satisfy the rows at both of its ends.
+        a, b, c, F, g, xb, ub = toppra.constraint.canlinear_colloc_to_interpolate(
+            r.a, r.b, r.c, self._F, self._g, xb, None, gridpoints, identical=True)
+        return a, b, c, F, g, ub, xb  # toppra's order: ubound before xbound
+
+
+class _PathAdapter:
+    """The minimal geometric-path interface toppra asks of a path (it never evaluates it here)."""
+
+    def __init__(self, length: float):
+        self.path_interval = np.array([0.0, length])
+        self.dof = 4
+
+    def __call__(self, s, order=0):  # pragma: no cover - toppra does not call it for our constraint
+        raise NotImplementedError
+
+
+def _solve(grid: PathGrid, rows: RowSet, xbound: np.ndarray, sd_start: float, sd_end: float,
+           path: ToolPath) -> np.ndarray:
+    """One toppra run; returns x = sd^2 on the grid or raises InfeasibleError saying where."""
+    algo = toppra.algorithm.TOPPRA([_RowsConstraint(rows, xbound)], _PathAdapter(float(grid.s[-1])),
+                                   gridpoints=grid.s, solver_wrapper="seidel")
+    _, sd, _, K = algo.compute_parameterization(sd_start, sd_end, return_data=True)
+    if sd is not None:
+        return np.asarray(sd) ** 2
+    raise _diagnose(grid, rows, xbound, K, path, sd_start, sd_end)
+
+
+def _diagnose(grid, rows, xbound, K, path, sd_start, sd_end) -> InfeasibleError:
+    """Name the drive, the limit and the path position where no timing is feasible."""
+    bad = np.flatnonzero(~np.isfinite(K).all(axis=1) | (K[:, 1] < K[:, 0] - 1e-9)) if K is not None else []
+    i = int(bad[-1]) if len(bad) else 0  # the backward pass fails first near the end
+    # At rest (x = 0) the best u satisfies every row only if no row has c > 0 with a = 0.
+    slack = rows.c[i] + np.minimum(rows.a[i] * 0, 0)
+    j = int(np.argmax(slack))
+    place = str(path.source(float(grid.s[i])))
+    if slack[j] > 0:
+        return InfeasibleError(f"topp: the {rows.limit[j]} limit of drive {rows.drive[j]} cannot be met even at rest "
+                               f"at {place}", rows.limit[j], int(rows.drive[j]), place)
+    if len(bad) == 0 or i == 0:
+        return InfeasibleError(f"topp: start or end speeds ({sd_start:g}, {sd_end:g} m/s) are not reachable "
+                               f"within the limits at {place}", None, None, place)
+    ratio = rows.c[i] / np.maximum(np.abs(rows.a[i]), 1e-12)
+    j = int(np.argmax(ratio))
+    return InfeasibleError(f"topp: no speed profile passes {place}: the {rows.limit[j]} limit of drive "
+                           f"{rows.drive[j]} leaves no admissible path acceleration there",
+                           rows.limit[j], int(rows.drive[j]), place)
+
+
+def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: int = 2000,
+                 sd_start: float = 0.0, sd_end: float = 0.0, max_rounds: int = 8,
+                 rel_tol: float = 1e-4) -> tuple[PathGrid, np.ndarray, dict]:
+    """Grid and optimal x = sd^2 on it, with the round count; see the module docstring."""
+    grid = path_grid(path, machine, make_grid(path, grid_points))
+    xbound = velocity_bound_x(grid, limits.velocity, SPEED_CAP**2)
+    x = _solve(grid, constraint_rows(grid, machine, limits, None, xbound), xbound, sd_start, sd_end, path)
+    needs_rounds = limits.power is not None or not machine.friction.is_zero
+    durations, rounds = [], 0
+    while needs_rounds and rounds < max_rounds:
+        rounds += 1
+        x = _solve(grid, constraint_rows(grid, machine, limits, x, xbound), xbound, sd_start, sd_end, path)
+        durations.append(GridLaw(grid.s, np.sqrt(x), "topp").duration)
+        if len(durations) > 1 and abs(durations[-2] - durations[-1]) <= rel_tol * durations[-1]:
+            break
+    return grid, x, {"grid_points": grid.n, "rounds": rounds}
+
+
+def optimise_topp(path: ToolPath, machine: Machine, limits: Limits, grid_points: int = 2000,
+                  sd_start: float = 0.0, sd_end: float = 0.0) -> TimingResult:
+    """Time-optimal timing of ``path`` under force, power, velocity and acceleration limits."""
+    start = time.perf_counter()
+    limits = replace(limits, jerk=None)  # not expressible here; see the nlp method
+    assert_quasi_static_feasible(path, machine, limits)
+    # Limits hold at grid points; between them a coarse grid can overshoot slightly.  If the
+    # re-check finds that, refine the grid, then tighten the overshooting limits by the overshoot.
+    solve_limits, n = limits, grid_points
+    for attempt in range(REPAIR_ATTEMPTS + 1):
+        grid, x, info = topp_profile(path, machine, solve_limits, n, sd_start, sd_end)
+        law = GridLaw(grid.s, np.sqrt(np.maximum(x, 0.0)), "topp")
+        traj = Trajectory(path, machine, law, method="topp")
+        try:
+            return rechecked("topp", traj, limits, time.perf_counter() - start, repairs=attempt, **info)
+        except InfeasibleError:
+            if attempt == REPAIR_ATTEMPTS:
+                raise
+        check = check_trajectory(traj, limits)
+        if attempt == 0:
+            n *= 2
+        else:
+            solve_limits = replace(solve_limits, **{
+                name: getattr(solve_limits, name) / max(1.0, u) * 0.999
+                for name, u in check.utilisation.items() if u > 1.0})
+    raise AssertionError("unreachable")

@@ -1,0 +1,111 @@
+"""Shortest traversal time: uniform (the paper's method), topp (toppra) and nlp (IPOPT)."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from speedopt import Limits
+from speedopt.errors import InfeasibleError
+from speedopt.paths import HelixPath, paper_helix
+from speedopt.timing import optimise_duration, optimise_methods
+from speedopt.timing.check import check_trajectory, jerk_of
+from speedopt.timing.laws import ConstantSpeedLaw, GridLaw, QuinticLaw
+
+GRID = 600
+
+
+@pytest.fixture(scope="module")
+def limits(machine):
+    return replace(machine.limits, jerk=None)
+
+
+@pytest.fixture(scope="module")
+def all_three(machine, limits):
+    return {r.method: r for r in optimise_methods(paper_helix(), machine, limits, ["uniform", "topp", "nlp"], GRID)}
+
+
+@pytest.mark.parametrize("law", [ConstantSpeedLaw(2.0, 3.0), QuinticLaw(2.0, 3.0)])
+def test_time_laws_are_consistent(law):
+    t = np.linspace(0, law.duration, 20001)
+    s, sd, sdd = law.state(t)
+    assert s[0] == pytest.approx(0) and s[-1] == pytest.approx(law.length)
+    assert sd[0] == pytest.approx(0, abs=1e-12) and sd[-1] == pytest.approx(0, abs=1e-12)
+    assert np.allclose(np.gradient(s, t), sd, atol=2e-3 * sd.max())
+    assert np.allclose(np.gradient(sd, t), sdd, atol=2e-3 * np.abs(sdd).max())
+
+
+def test_grid_law_is_consistent():
+    s = np.linspace(0, 1, 51)
+    sd = np.sin(np.pi * s) + 0.1
+    law = GridLaw(s, sd, "test")
+    t = np.linspace(0, law.duration, 50001)
+    pos, vel, _ = law.state(t)
+    assert np.allclose(np.gradient(pos, t), vel, atol=1e-3)
+    assert np.allclose(law.state(law.t)[1], sd)
+    assert pos[-1] == pytest.approx(1.0)
+
+
+def test_every_method_respects_every_limit(all_three, limits):
+    for res in all_three.values():
+        # An independent, denser re-check than the one each method ran.
+        check = check_trajectory(res.trajectory, limits, n_samples=12000, tolerance=0.005)
+        assert check.ok, (res.method, [str(v) for v in check.violations])
+        assert check.binding in ("force", "power")
+        assert max(check.utilisation.values()) > 0.99  # and the fastest timing uses the drives fully
+
+
+def test_topp_beats_the_paper_method(all_three):
+    assert all_three["topp"].duration < all_three["uniform"].duration
+    assert all_three["nlp"].duration < all_three["uniform"].duration
+
+
+def test_topp_and_nlp_agree_on_force_only_problem(machine):
+    force_only = Limits(force=20.0, power=None, velocity=None, acceleration=None, jerk=None)
+    topp = optimise_duration(paper_helix(), machine, force_only, "topp", grid=1000)
+    nlp = optimise_duration(paper_helix(), machine, force_only, "nlp", grid=1000)
+    assert not nlp.info.get("fallback")
+    assert nlp.duration == pytest.approx(topp.duration, rel=0.01)
+    assert nlp.duration <= topp.duration * 1.001  # exact friction model: never worse than topp's bound
+
+
+def test_power_limit_never_shortens(machine):
+    path = HelixPath(radius=0.05, turns=3, height=0.005)
+    base = Limits(force=20.0, power=None, velocity=1.5, acceleration=50.0, jerk=None)
+    times = [optimise_duration(path, machine, base.replace(power=p) if p else base, "topp", grid=GRID).duration
+             for p in (None, 20.0, 10.0, 5.0)]
+    assert all(a <= b * (1 + 1e-9) for a, b in zip(times, times[1:])), times
+    assert times[-1] > times[0] * 1.05  # the limit does bind
+
+
+def test_tighter_force_limit_never_shortens(machine):
+    path = HelixPath(radius=0.05, turns=3, height=0.005)
+    times = [optimise_duration(path, machine, Limits(force=f, power=None, velocity=None, acceleration=None,
+                                                     jerk=None), "topp", grid=GRID).duration
+             for f in (30.0, 20.0, 12.0, 8.0)]
+    assert all(a < b for a, b in zip(times, times[1:])), times
+
+
+def test_impossible_force_limit_names_limit_drive_and_place(machine):
+    with pytest.raises(InfeasibleError) as err:
+        optimise_duration(paper_helix(), machine, Limits(force=3.0), "topp", grid=GRID)
+    e = err.value
+    assert e.limit == "force" and e.drive in (1, 2, 3, 4) and "paper-helix at s =" in e.place
+    assert f"drive {e.drive}" in str(e) and "3 N" in str(e)
+
+
+def test_nlp_jerk_limit_holds(machine, limits):
+    path = HelixPath(radius=0.05, turns=2, height=0.005)
+    jl = replace(limits, jerk=2000.0)
+    res = optimise_duration(path, machine, jl, "nlp", grid=400)
+    free = optimise_duration(path, machine, limits, "nlp", grid=400)
+    smp = res.trajectory.sample(res.trajectory.law.jerk_times(0))
+    assert np.abs(jerk_of(smp)).max() <= 2000.0 * 1.005
+    assert res.duration >= free.duration * (1 - 1e-6)
+
+
+def test_start_and_end_speeds(machine, limits):
+    path = HelixPath(radius=0.05, turns=1, height=0.0)
+    res = optimise_duration(path, machine, limits, "topp", grid=GRID, sd_start=0.3, sd_end=0.2)
+    law = res.trajectory.law
+    assert law.sd[0] == pytest.approx(0.3, rel=1e-6) and law.sd[-1] == pytest.approx(0.2, rel=1e-6)
