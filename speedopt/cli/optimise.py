@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     if args.csv:
         write_csv(args.csv, CSV_COLUMNS, best.trajectory.sample(best.trajectory.law.check_times(4000)).table())
     if args.plot:
-        from ..plots import plot_timing_results
+        from ..plots.timing import plot_timing_results
 
         plot_timing_results(results, args.plot)
     if args.json:

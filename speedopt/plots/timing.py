@@ -1,24 +1,15 @@
-"""Figures (matplotlib, headless Agg backend, saved to files)."""
+"""Figures of timing results: speed along the path, drive forces and powers against limits."""
 
 from __future__ import annotations
 
 import os
 from collections.abc import Sequence
 
-import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from .timing.result import TimingResult  # noqa: E402
-
-DRIVE_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
-
-
-def save(fig: plt.Figure, path: str | os.PathLike) -> None:
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
+from ..timing.result import TimingResult
+from . import DRIVE_COLOURS, save
 
 
 def plot_timing_results(results: Sequence[TimingResult], path: str | os.PathLike, samples: int = 3000) -> None:
