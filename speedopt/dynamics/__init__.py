@@ -9,11 +9,17 @@
   qd = k sd, qdd = k sdd + k2 sd^2.  Derived symbolically from the Newton-Euler expressions;
 * ``evaluate(fn, *arrays)``: mapped evaluation of N states at once (arrays of shape (N, n)).
 
+Numbers go in and out as numpy arrays converted once per call; CasADi's ``Function.buffer``
+(copy-free) would avoid the conversion, but its ``set_arg`` accepts no numpy or memoryview object
+in the CasADi 3.8 Python bindings, so it is not used.
+
 Everything is SI.  The dynamics know nothing of paths or solvers.
 """
 
 from __future__ import annotations
 
+import os
+import warnings
 from functools import lru_cache
 
 import casadi as ca
@@ -26,19 +32,32 @@ from .virtual_work import build_virtual_work
 __all__ = ["Dynamics", "dynamics_for", "build_newton_euler", "build_virtual_work"]
 
 MAP_CHUNK = 4096  # largest mapped size built; longer inputs are evaluated chunk by chunk
+JIT_OPTIONS = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False}}
+
+
+def _jitted(fn: ca.Function) -> ca.Function:
+    """The same Function compiled to machine code with the system C compiler (CasADi's JIT)."""
+    args = [ca.SX.sym(fn.name_in(i), fn.sparsity_in(i)) for i in range(fn.n_in())]
+    return ca.Function(fn.name(), args, fn.call(args), fn.name_in(), fn.name_out(), JIT_OPTIONS)
 
 
 class Dynamics:
     """Symbolic inverse dynamics of one machine; get it through :func:`dynamics_for`."""
 
-    def __init__(self, machine: Machine):
+    def __init__(self, machine: Machine, jit: bool = False):
         self.machine = machine
         ne = build_newton_euler(machine)
-        self.newton_euler = ne
         p, pd, pdd = (ca.SX.sym(n, 4) for n in ("p", "pd", "pdd"))
-        self.inverse_dynamics = ca.Function("inverse_dynamics", [p, pd, pdd], [ne(p, pd, pdd)[0]],
-                                            ["p", "pd", "pdd"], ["f"])
-        self.path_coefficients = _build_path_coefficients(ne)
+        functions = [ne, ca.Function("inverse_dynamics", [p, pd, pdd], [ne(p, pd, pdd)[0]], ["p", "pd", "pdd"], ["f"]),
+                     _build_path_coefficients(ne)]
+        self.jit = False
+        if jit:
+            try:
+                functions = [_jitted(f) for f in functions]
+                self.jit = True
+            except RuntimeError as exc:  # no working C compiler: the virtual machine is as exact
+                warnings.warn(f"CasADi JIT unavailable, evaluating without it: {exc}", RuntimeWarning, stacklevel=2)
+        self.newton_euler, self.inverse_dynamics, self.path_coefficients = functions
         self._maps: dict[tuple[str, int], ca.Function] = {}
 
     def mapped(self, fn: ca.Function, n: int) -> ca.Function:
@@ -115,7 +134,17 @@ def _build_path_coefficients(ne: ca.Function) -> ca.Function:
                        ["p", "dp", "ddp"], ["a", "b", "c", "normal_a", "normal_b", "normal_c", "k", "k2"])
 
 
+def dynamics_for(machine: Machine, jit: bool | None = None) -> Dynamics:
+    """The (cached) :class:`Dynamics` of ``machine``.
+
+    ``jit`` compiles the Functions with the system C compiler (about 2x faster evaluation, about
+    a second to build); None reads the environment variable SPEEDOPT_JIT (default off).
+    """
+    if jit is None:
+        jit = os.environ.get("SPEEDOPT_JIT", "").lower() in ("1", "true", "yes")
+    return _cached_dynamics(machine, bool(jit))
+
+
 @lru_cache(maxsize=32)
-def dynamics_for(machine: Machine) -> Dynamics:
-    """The (cached) :class:`Dynamics` of ``machine``."""
-    return Dynamics(machine)
+def _cached_dynamics(machine: Machine, jit: bool) -> Dynamics:
+    return Dynamics(machine, jit)

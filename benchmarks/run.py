@@ -1,0 +1,61 @@
+"""Run the benchmarks and write benchmarks/RESULTS.md and benchmarks/results.json.
+
+    python -m benchmarks.run            # everything
+    python -m benchmarks.run --quick    # smaller sizes, a few minutes
+    python -m benchmarks.run dynamics timing   # some of them
+
+Each benchmark is a module ``benchmarks/bench_NAME.py`` with ``run(quick) -> {"title", "markdown", "data"}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import importlib
+import json
+import pkgutil
+import sys
+import time
+from pathlib import Path
+
+from .common import machine_description
+
+HERE = Path(__file__).parent
+
+
+def available() -> list[str]:
+    return sorted(m.name[len("bench_"):] for m in pkgutil.iter_modules([str(HERE)]) if m.name.startswith("bench_"))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("names", nargs="*", help=f"benchmarks to run (default all: {', '.join(available())})")
+    ap.add_argument("--quick", action="store_true", help="smaller problem sizes")
+    ap.add_argument("--out", default=str(HERE), help="directory for RESULTS.md and results.json")
+    args = ap.parse_args(argv)
+    names = args.names or available()
+    desc = machine_description()
+    sections, data = [], {"machine": desc, "quick": args.quick,
+                          "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
+    for name in names:
+        print(f"running {name} ...", file=sys.stderr, flush=True)
+        t = time.perf_counter()
+        res = importlib.import_module(f".bench_{name}", __package__).run(quick=args.quick)
+        elapsed = time.perf_counter() - t
+        sections.append(f"## {res['title']}\n\n{res['markdown']}\n\n_(benchmark `{name}`: {elapsed:.0f} s)_\n")
+        data[name] = res["data"]
+        print(f"  {name}: {elapsed:.1f} s", file=sys.stderr)
+    pk = ", ".join(f"{k} {v}" for k, v in desc["packages"].items())
+    head = (f"# speedopt benchmarks\n\nMeasured {data['date']} on {desc['cpu']} ({desc['cores']} cores), Python "
+            f"{desc['python']}, {pk}. Command: `python -m benchmarks.run{' --quick' if args.quick else ''}"
+            f"{' ' + ' '.join(args.names) if args.names else ''}`. Comparisons are timed in the same run and "
+            f"reported as ratios (shared, noisy machines); each timing is the best of a few repeats.\n")
+    out = Path(args.out)
+    (out / "RESULTS.md").write_text(head + "\n" + "\n".join(sections))
+    (out / "results.json").write_text(json.dumps(data, indent=2, default=float) + "\n")
+    print(f"wrote {out / 'RESULTS.md'} and {out / 'results.json'}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
