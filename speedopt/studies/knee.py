@@ -8,11 +8,12 @@ force reduction.  Returns None when the curve has no knee (for example fewer tha
 from __future__ import annotations
 
 import numpy as np
-from kneed import KneeLocator
 
 
 def knee_of(x: np.ndarray, y: np.ndarray, curve: str = "convex", direction: str = "decreasing") -> float | None:
     """x at the knee of y(x) (x ascending); None if there is none."""
+    from kneed import KneeLocator  # imports scipy.signal: half a second, so only when needed
+
     x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
     order = np.argsort(x)
     x, y = x[order], y[order]
