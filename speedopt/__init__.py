@@ -2,7 +2,8 @@
 
 from .dynamics import Dynamics, dynamics_for
 from .kinematics import Kinematics, WorkspaceError, kinematics_for
-from .machine import Limits, Machine, MachineError, load_machine, reference_machine
+from .kinematics import load_checked_machine as load_machine
+from .machine import Limits, Machine, MachineError, reference_machine
 
 __version__ = "0.1.0"
 

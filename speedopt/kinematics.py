@@ -18,7 +18,8 @@ import casadi as ca
 import numpy as np
 
 from .errors import SpeedoptError
-from .machine import Machine
+from .machine import Machine, MachineError
+from .machine import load_machine as _load_machine_file
 
 RAD_PER_DEG = math.pi / 180.0
 
@@ -91,11 +92,11 @@ class Kinematics:
         self.jacobian = ca.Function("jacobian", [p], [J], ["p"], ["J"])
         self.rates = ca.Function("drive_rates", [p, pd, pdd], [q, qd, qdd], ["p", "pd", "pdd"], ["q", "qd", "qdd"])
         self.perpendicular_distance = ca.Function("perpendicular_distance", [p], [perp], ["p"], ["d"])
-        # Forward kinematics: Newton on q(p) - q_target, from a guess.
+        # Forward kinematics: Newton on q(p) - q_target, from a guess (built on first use: CasADi
+        # refuses a structurally singular Jacobian, which only a broken geometry has).
         q_target = ca.SX.sym("q", 4)
-        residual = ca.Function("fk_residual", [p, q_target], [q - q_target])
-        self._fk = ca.rootfinder("forward_kinematics", "newton", residual,
-                                 {"abstol": 1e-13, "max_iter": 50, "error_on_fail": False})
+        self._fk_residual = ca.Function("fk_residual", [p, q_target], [q - q_target])
+        self._fk: ca.Function | None = None
         self._mapped: dict[tuple[str, int], ca.Function] = {}
 
     def mapped(self, name: str, n: int) -> ca.Function:
@@ -119,6 +120,12 @@ class Kinematics:
     def forward(self, q: np.ndarray, guess: np.ndarray | None = None) -> np.ndarray:
         """Poses (N, 4) with drive positions q (N, 4), by Newton from ``guess`` (default: home)."""
         q = np.atleast_2d(q)
+        if self._fk is None:
+            try:
+                self._fk = ca.rootfinder("forward_kinematics", "newton", self._fk_residual,
+                                         {"abstol": 1e-13, "max_iter": 50, "error_on_fail": False})
+            except RuntimeError as exc:
+                raise WorkspaceError(f"forward kinematics impossible: the drive Jacobian is singular ({exc})") from None
         if guess is None:
             guess = np.tile(self.home_pose(), (len(q), 1))
         sol = np.asarray(self._fk.map(len(q))(np.atleast_2d(guess).T, q.T)).T
@@ -169,8 +176,9 @@ class Kinematics:
             else:
                 u, _, _ = np.linalg.svd(J[i])
                 j = int(np.argmax(np.abs(u[:, -1])))
-                out[i] = (f"Jacobian condition number {cond[i]:.1f} > {ws.max_condition} "
-                          f"(pod {j + 1} contributes most to the weak direction): near-singular pose")
+                what = "singular" if not np.isfinite(cond[i]) or cond[i] > 1e12 else "near-singular"
+                out[i] = (f"Jacobian condition number {cond[i]:.3g} > {ws.max_condition:g} "
+                          f"(pod {j + 1} contributes most to the weak direction): {what} pose")
         return out
 
 
@@ -226,3 +234,37 @@ def tip_from_pose(machine: Machine, poses: np.ndarray) -> np.ndarray:
     out = poses.copy()
     out[:, :3] += _rot_yz(poses[:, 3], np.array(machine.nozzle), 0)
     return out
+
+
+def check_region(machine: Machine, per_axis: int = 9) -> None:
+    """Raise MachineError if the declared printable region holds a pose the workspace check rejects.
+
+    Samples tips on a grid over the region (boundary included) at theta = -max, 0, +max; names the
+    ``[workspace]`` table and the first failing point and pod.
+    """
+    ws = machine.workspace
+    g = np.linspace(-ws.radius, ws.radius, per_axis)
+    X, Y, Z = np.meshgrid(g, g, np.linspace(ws.z_min, ws.z_max, max(2, per_axis // 2)))
+    inside = X**2 + Y**2 <= ws.radius**2 * (1 + 1e-12)
+    ring = np.linspace(0, 2 * np.pi, 4 * per_axis, endpoint=False)
+    xs = np.concatenate([X[inside], np.repeat(ws.radius * np.cos(ring), 2)])
+    ys = np.concatenate([Y[inside], np.repeat(ws.radius * np.sin(ring), 2)])
+    zs = np.concatenate([Z[inside], np.tile([ws.z_min, ws.z_max], len(ring))])
+    th_max = math.radians(ws.theta_max_deg)
+    for theta in (0.0, -th_max, th_max):
+        tips = np.column_stack([xs, ys, zs, np.full(len(xs), theta)])
+        poses = pose_from_tip(machine, [tips])[0]
+        for tip, msg in zip(tips, kinematics_for(machine).check_workspace(poses)):
+            if msg is not None:
+                raise MachineError(
+                    machine.source, "[workspace]",
+                    f"the printable region contains an unusable pose at tip ({tip[0] * 1e3:.1f}, {tip[1] * 1e3:.1f}, "
+                    f"{tip[2] * 1e3:.1f}) mm, theta = {math.degrees(theta):.1f} deg: {msg}; shrink the region "
+                    f"(radius, z_min/z_max, theta_max_deg) or change the geometry")
+
+
+def load_checked_machine(path: str | None = None) -> Machine:
+    """:func:`speedopt.machine.load_machine` plus :func:`check_region`: the loader users call."""
+    machine = _load_machine_file(path)
+    check_region(machine)
+    return machine

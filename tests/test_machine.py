@@ -71,3 +71,57 @@ def test_machine_file_round_trip(tmp_path):
     m = load_machine(f)
     assert m.platform_mass == 0.35 and m.source == str(f)
     assert m != reference_machine()
+
+
+def test_singular_geometry_inside_region_names_workspace(tmp_path):
+    """Pods 2 and 4 on the rotation axis leave theta uncontrolled: singular everywhere."""
+    d = reference_dict()
+    d["pods"][1]["attachment"] = [-0.04, 0.0, 0.0]
+    d["pods"][3]["attachment"] = [0.04, 0.0, 0.0]
+    f = tmp_path / "singular.toml"
+    import speedopt
+
+    f.write_text(_to_toml(d))
+    with pytest.raises(MachineError) as err:
+        speedopt.load_machine(f)
+    msg = str(err.value)
+    assert msg.startswith(f"{f}: [workspace]:") and "singular pose" in msg and "pod" in msg
+
+
+def test_near_singular_geometry_inside_region_is_rejected(tmp_path):
+    d = reference_dict()
+    d["pods"][1]["attachment"] = [-0.04, -0.004, 0.0]
+    d["pods"][3]["attachment"] = [0.04, 0.004, 0.0]
+    f = tmp_path / "weak.toml"
+    f.write_text(_to_toml(d))
+    import speedopt
+
+    with pytest.raises(MachineError, match=r"\[workspace\]: .*condition number"):
+        speedopt.load_machine(f)
+
+
+def _to_toml(d) -> str:
+    """Minimal TOML writer for the machine schema (tables, arrays of tables, numbers, strings, lists)."""
+    def val(v):
+        if isinstance(v, str):
+            return '"' + v + '"'
+        if isinstance(v, list):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        return repr(v)
+
+    out = []
+    for section, table in d.items():
+        if isinstance(table, list):
+            for item in table:
+                out.append(f"[[{section}]]")
+                out += [f"{k} = {val(v)}" for k, v in item.items()]
+        else:
+            out.append(f"[{section}]")
+            out += [f"{k} = {val(v)}" for k, v in table.items()]
+    return "\n".join(out) + "\n"
+
+
+def test_toml_writer_round_trips_reference(tmp_path):
+    f = tmp_path / "ref.toml"
+    f.write_text(_to_toml(reference_dict()))
+    assert load_machine(f) == reference_machine()

@@ -7,7 +7,8 @@ import json
 import sys
 from typing import Any
 
-from ..machine import Machine, load_machine
+from ..kinematics import load_checked_machine
+from ..machine import Machine
 
 
 def add_machine_option(p: argparse.ArgumentParser) -> None:
@@ -16,7 +17,7 @@ def add_machine_option(p: argparse.ArgumentParser) -> None:
 
 
 def machine_from(args: argparse.Namespace) -> Machine:
-    return load_machine(args.machine)
+    return load_checked_machine(args.machine)
 
 
 def positive_float(text: str) -> float:
