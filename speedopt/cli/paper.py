@@ -117,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"limits: force {study.limits.force} N, power {study.limits.power} W, velocity {study.limits.velocity} m/s, "
           f"acceleration {study.limits.acceleration} m/s^2")
     print(f"{'T [s]':>6} {'peak |f| per drive [N]':>28} {'peak |f qd| per drive [W]':>27} {'energy':>8} "
-          f"{'limits':>7}  {'(f - f_qs) at peak, drive with max |f|: viscous / inertia / other [N]'}")
+          f"{'limits':>7}  {'(f - f_qs) at peak, drive with max |f|: viscous / inertia / dry friction [N]'}")
     for T, r in study.results.items():
         d = r.decomposition
         j = int(r.peak_force_N.argmax())
@@ -125,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"{T:6g} {' '.join(f'{v:6.2f}' for v in r.peak_force_N):>28} "
               f"{' '.join(f'{v:6.2f}' for v in r.peak_power_W):>27} {r.energy_J:7.2f}J "
               f"{'ok' if r.feasible else r.check.binding:>7}  drive {j + 1}: {d.at_peak['viscous'][j]:+.2f} / "
-              f"{inertia:+.2f} / {d.at_peak['other'][j]:+.2f}")
+              f"{inertia:+.2f} / {d.at_peak['dry_friction'][j]:+.2f}")
     print(f"quasi-static peak |f| per drive: {' '.join(f'{v:.2f}' for v in study.quasi_static_peak_N)} N")
     knee = "none" if study.knee_s is None else f"{study.knee_s:.2f} s"
     print(f"knee of peak |f| against T (Kneedle, {study.knee_range_s[0]:g}-{study.knee_range_s[1]:g} s): {knee}")

@@ -12,15 +12,16 @@ Per duration T the study reports, per drive (SI units: s, N, W, J):
   :func:`speedopt.timing.check.check_trajectory` on 4000 samples, and the energy the drives
   deliver (positive power only, ``LimitCheck.energy_j``); whether T respects the machine's limits;
 - a decomposition of the force at the instant of each drive's peak,
-  ``f - f_qs = viscous + inertia_tangential + inertia_velocity + other`` where
+  ``f - f_qs = viscous + inertia_tangential + inertia_velocity + dry_friction`` where
   ``f_qs`` is the quasi-static force at the same path position (creep speed, no acceleration:
   gravity and dry friction), ``viscous = machine.friction.viscous * qd``, ``inertia = f_rigid(s, sd,
   sdd) - f_rigid(s, 0, 0)`` (rigid-body force minus its static, gravity-only value) split into a
   tangential part (the path acceleration sdd, i.e. the ramps) and a velocity-product part
-  (terms in sd^2: centripetal and Coriolis), and ``other`` the rest (change of the
-  normal-force-dependent Coulomb term, the smoothed sign near rest, the creep speed's own tiny
-  viscous term).  The sup over the whole trajectory of each term is reported too: by the triangle
-  inequality ``|peak|f| - peak|f_qs|| <= sum of the sups`` when both are taken on the same samples.
+  (terms in sd^2: centripetal and Coriolis), and ``dry_friction`` the rest: mostly the change of
+  the normal-force-dependent Coulomb term 0.05 |N| (inertia loads the rails too), plus the smoothed
+  sign near rest and slider reversals and the creep speed's own tiny viscous term.  The sup over
+  the whole trajectory of each term is reported too: by the triangle inequality
+  ``|peak|f| - peak|f_qs|| <= sum of the sups`` when both are taken on the same samples.
 
 Over the whole study: the quasi-static force (``quasi_static_forces``, peak per drive); the
 shortest duration of this law under ``default_limits(machine)`` (``shortest_uniform_duration``,
@@ -32,7 +33,12 @@ the same grid for both laws so their knees compare); both axes are normalised to
 is the duration where the normalised curve lies furthest below the chord joining its ends (convex,
 decreasing), i.e. where a longer print stops buying a meaningful force reduction.  The knee depends
 on the range (Kneedle is scale-free but not range-free), so the range is part of every output;
-``knee_feasible_s`` repeats the computation on the feasible part [min duration, 60 s].
+``knee_feasible_s`` repeats the computation on the feasible part [min duration, 60 s].  Because the
+peak force is close to ``a + b / T^2`` (rates scale as 1/T, inertial forces as 1/T^2) and Kneedle
+normalises away a and b, the knee is essentially fixed by the range: ``knee_inverse_square_s`` is
+the knee of the pure ``1 / T^2`` curve on the same grid, for comparison.  A range-free measure is
+``near_quasi_static_s``: the shortest grid duration from which the peak force stays within
+(1 + x) times the quasi-static peak, for x = 100 %, 50 %, 10 %.
 """
 
 from __future__ import annotations
@@ -61,7 +67,8 @@ PAPER_DURATIONS_S = (5.0, 10.0, 20.0, 40.0)
 KNEE_RANGE_S = (3.0, 60.0)
 KNEE_POINTS = 60
 CHECK_SAMPLES = 4000
-DECOMPOSITION_TERMS = ("viscous", "inertia_tangential", "inertia_velocity", "other")
+EXCESS_FRACTIONS = (1.0, 0.5, 0.1)  # peak force at most (1 + x) times the quasi-static peak
+DECOMPOSITION_TERMS = ("viscous", "inertia_tangential", "inertia_velocity", "dry_friction")
 
 __all__ = ["Decomposition", "DurationResult", "PaperStudy", "decompose", "paper_study", "peak_force_curve"]
 
@@ -132,6 +139,8 @@ class PaperStudy:
     knee_feasible_s: float | None
     min_duration_s: float | None
     min_duration_binding: str | None
+    knee_inverse_square_s: float | None = None  # knee of a + b / T^2 on the same grid: range-only
+    near_quasi_static_s: dict[float, float | None] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -159,6 +168,8 @@ class PaperStudy:
             "knee_duration_s": self.knee_s,
             "knee_range_s": list(self.knee_range_s),
             "knee_feasible_duration_s": self.knee_feasible_s,
+            "knee_of_a_plus_b_over_T2_s": self.knee_inverse_square_s,
+            "shortest_duration_within_quasi_static_s": {f"{x:g}": v for x, v in self.near_quasi_static_s.items()},
             "min_duration_s": self.min_duration_s,
             "min_duration_binding": self.min_duration_binding,
             "decomposition": {key[T]: r.decomposition.as_dict() for T, r in self.results.items()},
@@ -177,7 +188,7 @@ def _static_states(machine: Machine, path: ToolPath, s: np.ndarray) -> tuple[np.
 
 
 def decompose(traj: Trajectory, samples: Samples) -> Decomposition:
-    """Split ``samples.f`` minus its quasi-static value into viscous, inertial and other parts (N)."""
+    """Split ``samples.f`` minus its quasi-static value into viscous, inertial and dry-friction parts (N)."""
     machine, path = traj.machine, traj.path
     f_qs, f_static = _static_states(machine, path, samples.s)
     # The rigid force without path acceleration: only the sd^2 (centripetal/Coriolis) terms remain.
@@ -186,7 +197,7 @@ def decompose(traj: Trajectory, samples: Samples) -> Decomposition:
     terms = {"viscous": machine.friction.viscous * samples.qd,
              "inertia_tangential": samples.f_rigid - f_no_sdd,
              "inertia_velocity": f_no_sdd - f_static}
-    terms["other"] = samples.f - f_qs - sum(terms.values())
+    terms["dry_friction"] = samples.f - f_qs - sum(terms.values())
     i = np.argmax(np.abs(samples.f), axis=0)
     cols = np.arange(4)
     return Decomposition(
@@ -234,7 +245,8 @@ def paper_study(machine: Machine | None = None, law: str = "constant",
         traj = Trajectory(path, machine, make_law(law, path.length, T), method=law)
         smp = traj.sample_uniform(samples)
         check = check_trajectory(traj, limits, CHECK_SAMPLES)
-        results[T] = DurationResult(T, smp, check, decompose(traj, smp))
+        # Decompose on the check's own samples, so that the peak instant is that of the reported peak.
+        results[T] = DurationResult(T, smp, check, decompose(traj, traj.sample(traj.law.check_times(CHECK_SAMPLES))))
         tick(f"{T:g} s")
 
     qs_s, qs_f = quasi_static_forces(path, machine)
@@ -256,9 +268,17 @@ def paper_study(machine: Machine | None = None, law: str = "constant",
     if min_duration is not None:
         keep = grid >= min_duration
         knee_feasible = knee_of(grid[keep], worst[keep])
+    # Shortest grid duration from which the max peak stays within (1 + x) of the quasi-static peak.
+    floor = float(np.abs(qs_f).max())
+    near: dict[float, float | None] = {}
+    for x in EXCESS_FRACTIONS:
+        above = np.flatnonzero(worst > (1 + x) * floor)
+        k = 0 if len(above) == 0 else above[-1] + 1
+        near[x] = float(grid[k]) if k < len(grid) else None
     if knee is None:
         notes.append(f"the peak-force curve has no knee on {lo:g}-{hi:g} s")
     return PaperStudy(law=law, machine_name=machine.name, limits=limits, results=results, quasi_static_s=qs_s,
                       quasi_static_f=qs_f, curve_durations_s=grid, curve_peak_force_N=curve, knee_s=knee,
                       knee_range_s=(float(lo), float(hi)), knee_feasible_s=knee_feasible,
-                      min_duration_s=min_duration, min_duration_binding=binding, notes=notes)
+                      min_duration_s=min_duration, min_duration_binding=binding,
+                      knee_inverse_square_s=knee_of(grid, grid**-2.0), near_quasi_static_s=near, notes=notes)
