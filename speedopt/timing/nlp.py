@@ -10,7 +10,8 @@ symbolic coefficients of :mod:`speedopt.timing.grid`, plus the friction model of
 to the rail normal reaction, viscous), the power limit |f_i qd_i| <= P is imposed
 as it is (nonconvex), and an optional jerk limit bounds the change of drive acceleration between
 grid points over the interval's duration.  Like toppra's interpolation scheme, each interval's
-(x, u) must satisfy the limits at both of its ends.  Warm-started from ``topp``.
+(x, u) must satisfy the limits at both of its ends, and here also at its midpoint, which keeps
+the overshoot between grid points small.  Warm-started from ``topp``.
 
 The solver is built once per (machine, grid size, jerk on/off) and cached; path data and limits
 are parameters and bounds, so repeated solves (sweeps, G-code windows) reuse it.
@@ -78,18 +79,19 @@ class NlpSolver:
         mapped = point.map(n, "serial")
 
         X, U = ca.MX.sym("X", n + 1), ca.MX.sym("U", n)
-        left, right = ca.MX.sym("left", POINT_DATA, n), ca.MX.sym("right", POINT_DATA, n)
+        left, mid, right = (ca.MX.sym(name, POINT_DATA, n) for name in ("left", "mid", "right"))
         ds = ca.MX.sym("ds", n)
         at_left = mapped(left, X[:-1].T, U.T)  # (12, n): interval k at its start
         at_right = mapped(right, X[1:].T, U.T)  # interval k at its end
+        at_mid = mapped(mid, 0.5 * (X[:-1] + X[1:]).T, U.T)  # and halfway: x is linear in s there
         root = ca.sqrt(X + SQRT_EPS)
         objective = ca.sum1(2 * ds / (root[:-1] + root[1:]))
-        g = [X[1:] - X[:-1] - 2 * ds * U, ca.vec(at_left), ca.vec(at_right)]
+        g = [X[1:] - X[:-1] - 2 * ds * U, ca.vec(at_left), ca.vec(at_mid), ca.vec(at_right)]
         if with_jerk:
             qdd_grid = ca.horzcat(at_left[12:16, :], at_right[12:16, -1])  # qdd at s_0..s_N
             g.append(ca.vec((qdd_grid[:, 1:] - qdd_grid[:, :-1]) * ca.repmat(((root[:-1] + root[1:]) / (2 * ds)).T,
                                                                                4, 1)))
-        nlp = {"x": ca.vertcat(X, U), "p": ca.vertcat(ca.vec(left), ca.vec(right), ds), "f": objective,
+        nlp = {"x": ca.vertcat(X, U), "p": ca.vertcat(ca.vec(left), ca.vec(mid), ca.vec(right), ds), "f": objective,
                "g": ca.vertcat(*g)}
         self.solver = ca.nlpsol("speedopt_nlp", "ipopt", nlp, IPOPT_OPTIONS)
 
@@ -100,19 +102,24 @@ class NlpSolver:
         # Rows per point: f_hi <= F, f_lo >= -F, |f qd| <= P, |qdd| <= A.
         ub_pt = np.concatenate([force, np.full(4, inf), power, accel])
         lb_pt = np.concatenate([np.full(4, -inf), -force, -power, -accel])
-        ub = [np.zeros(n), np.tile(ub_pt, n), np.tile(ub_pt, n)]
-        lb = [np.zeros(n), np.tile(lb_pt, n), np.tile(lb_pt, n)]
+        ub = [np.zeros(n)] + [np.tile(ub_pt, n)] * 3
+        lb = [np.zeros(n)] + [np.tile(lb_pt, n)] * 3
         if self.with_jerk:
             ub.append(np.full(4 * n, limits.jerk))
             lb.append(np.full(4 * n, -limits.jerk))
         return np.concatenate(lb), np.concatenate(ub)
 
-    def solve(self, grid: PathGrid, limits: Limits, x_start: np.ndarray, xmax: np.ndarray,
+    def solve(self, grid: PathGrid, mid: PathGrid, limits: Limits, x_start: np.ndarray, xmax: np.ndarray,
               sd_start: float, sd_end: float) -> tuple[np.ndarray, dict]:
+        """Solve on ``grid`` with ``mid`` its interval midpoints; returns x on the grid and solver info."""
         n = self.n
-        data = point_data(grid).T  # (POINT_DATA, n + 1)
+        flags = reversal_flags(grid.k)
+        data = point_data(grid, flags).T  # (POINT_DATA, n + 1)
+        # A midpoint is flagged when its interval holds a reversal (both its ends are then flagged).
+        mid_data = point_data(mid, flags[:-1] * flags[1:]).T
         ds = np.diff(grid.s)
-        params = np.concatenate([data[:, :-1].ravel(order="F"), data[:, 1:].ravel(order="F"), ds])
+        params = np.concatenate([data[:, :-1].ravel(order="F"), mid_data.ravel(order="F"),
+                                 data[:, 1:].ravel(order="F"), ds])
         lbx = np.concatenate([np.zeros(n + 1), np.full(n, -np.inf)])
         ubx = np.concatenate([xmax, np.full(n, np.inf)])
         lbx[0] = ubx[0] = sd_start**2
@@ -127,11 +134,11 @@ class NlpSolver:
                    "ipopt_success": bool(stats["success"])}
 
 
-def point_data(grid: PathGrid) -> np.ndarray:
+def point_data(grid: PathGrid, reversing: np.ndarray) -> np.ndarray:
     """Per grid point, the coefficients the NLP reads, (n, POINT_DATA)."""
     n = grid.n
     return np.column_stack([grid.a, grid.b, grid.c, grid.normal_a.reshape(n, 12), grid.normal_b.reshape(n, 12),
-                            grid.normal_c.reshape(n, 12), grid.k, grid.k2, reversal_flags(grid.k)])
+                            grid.normal_c.reshape(n, 12), grid.k, grid.k2, reversing])
 
 
 @lru_cache(maxsize=8)
@@ -152,6 +159,7 @@ def optimise_nlp(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     if warm_start is None:
         warm_start = optimise_topp(path, machine, limits, grid_points, sd_start, sd_end)
     grid = path_grid(path, machine, make_grid(path, grid_points))
+    mid = path_grid(path, machine, 0.5 * (grid.s[:-1] + grid.s[1:]))
     topp_law = warm_start.trajectory.law
     x_warm = np.interp(grid.s, topp_law.s, topp_law.sd**2)
     xmax = velocity_bound_x(grid, limits.velocity, SPEED_CAP**2)
@@ -169,7 +177,7 @@ def optimise_nlp(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     # with the overshooting limits tightened by the overshoot, warm-started from the last answer.
     solve_limits, x = limits, x_warm
     for attempt in range(REPAIR_ATTEMPTS + 1):
-        x, info = solver.solve(grid, solve_limits, x, xmax, sd_start, sd_end)
+        x, info = solver.solve(grid, mid, solve_limits, x, xmax, sd_start, sd_end)
         info.update(grid_points=grid.n, repairs=attempt)
         if not info["ipopt_success"]:
             return fallback(f"IPOPT did not converge ({info['ipopt_status']})")
