@@ -109,3 +109,14 @@ def test_start_and_end_speeds(machine, limits):
     res = optimise_duration(path, machine, limits, "topp", grid=GRID, sd_start=0.3, sd_end=0.2)
     law = res.trajectory.law
     assert law.sd[0] == pytest.approx(0.3, rel=1e-6) and law.sd[-1] == pytest.approx(0.2, rel=1e-6)
+
+
+def test_path_leaving_the_region_is_named(machine, limits, tmp_path):
+    from speedopt.kinematics import WorkspaceError
+    from speedopt.paths import read_csv_path
+
+    f = tmp_path / "far.csv"
+    f.write_text("x,y,z\n0,0,0.01\n0.05,0.075,0.01\n")
+    for method in ("uniform", "topp", "nlp"):
+        with pytest.raises(WorkspaceError, match=r"far.csv, line 3: tip .* outside the printable region"):
+            optimise_duration(read_csv_path(f), machine, limits, method, grid=100)

@@ -6,6 +6,7 @@ import numpy as np
 
 from ..dynamics import dynamics_for
 from ..errors import InfeasibleError
+from ..kinematics import WorkspaceError, kinematics_for, pose_from_tip
 from ..machine import Limits, Machine
 from ..paths.base import ToolPath
 from .trajectory import path_states
@@ -27,8 +28,28 @@ def quasi_static_forces(path: ToolPath, machine: Machine, n: int = 2000) -> tupl
     return s, dynamics_for(machine).forces(p, pd, pdd)
 
 
+def assert_path_usable(path: ToolPath, machine: Machine, n: int = 2000) -> None:
+    """Raise :class:`WorkspaceError` naming the place if the path leaves the printable region or
+    passes a pose the kinematics reject (out of reach, near-singular)."""
+    s = np.union1d(np.linspace(0.0, path.length, n), path.breakpoints())
+    tips = path.evaluate(s, 0)
+    inside = machine.workspace.contains_tip(tips[:, :3], tips[:, 3], tol=1e-7)
+    if not inside.all():
+        i = int(np.argmin(inside))
+        x, y, z = tips[i, :3] * 1e3
+        raise WorkspaceError(f"{path.source(float(s[i]))}: tip ({x:.3f}, {y:.3f}, {z:.3f}) mm, theta "
+                             f"{np.degrees(tips[i, 3]):.2f} deg is outside the printable region of machine "
+                             f"'{machine.name}'")
+    poses = pose_from_tip(machine, [tips])[0]
+    for i, msg in enumerate(kinematics_for(machine).check_workspace(poses)):
+        if msg is not None:
+            raise WorkspaceError(f"{path.source(float(s[i]))}: {msg}")
+
+
 def assert_quasi_static_feasible(path: ToolPath, machine: Machine, limits: Limits, n: int = 2000) -> None:
-    """Raise :class:`InfeasibleError` if creeping along the path already exceeds the force limit."""
+    """Raise if the path is unusable (:func:`assert_path_usable`) or if creeping along it already
+    exceeds the force limit (:class:`InfeasibleError`)."""
+    assert_path_usable(path, machine, n)
     if limits.force is None:
         return
     s, f = quasi_static_forces(path, machine, n)
