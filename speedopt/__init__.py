@@ -1,13 +1,23 @@
-"""speedopt: print-time optimiser for parallel-kinematics 3D printers."""
+"""speedopt: print-time optimiser for parallel-kinematics 3D printers.
+
+The public API, in the order data flows: machine -> kinematics -> dynamics -> path -> timing -> outputs.
+"""
 
 from .dynamics import Dynamics, dynamics_for
+from .errors import InfeasibleError, SpeedoptError
 from .kinematics import Kinematics, WorkspaceError, kinematics_for
 from .kinematics import load_checked_machine as load_machine
 from .machine import Limits, Machine, MachineError, reference_machine
+from .paths import HelixPath, SplinePath, ToolPath, load_path, paper_helix
+from .timing import METHODS, TimingResult, default_limits, optimise_duration, optimise_methods
+from .timing.laws import make_law
+from .timing.trajectory import Samples, Trajectory
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "Dynamics", "Kinematics", "Limits", "Machine", "MachineError", "WorkspaceError",
-    "dynamics_for", "kinematics_for", "load_machine", "reference_machine",
+    "METHODS", "Dynamics", "HelixPath", "InfeasibleError", "Kinematics", "Limits", "Machine", "MachineError",
+    "Samples", "SpeedoptError", "SplinePath", "TimingResult", "ToolPath", "Trajectory", "WorkspaceError",
+    "default_limits", "dynamics_for", "kinematics_for", "load_machine", "load_path", "make_law",
+    "optimise_duration", "optimise_methods", "paper_helix", "reference_machine",
 ]
