@@ -138,7 +138,7 @@ def test_machine_sweep_pareto(machine):
     res = run_sweep(tasks, progress=False)
     rows = res.rows
     assert [r["platform_mass"] for r in rows] == [0.1, 0.1, 0.3, 0.3, 0.5, 0.5]
-    assert res.objectives == ["duration_s", "peak_force_max_N", "energy_J"] and res.varied == ["platform_mass"]
+    assert res.objectives == ["duration_s", "force_limit_N", "energy_J"] and res.varied == ["platform_mass"]
     # A lighter hotend is never slower at the same force limit.
     for f in (10.0, 16.0):
         t = [r["duration_s"] for r in rows if r["force_limit_N"] == f]
@@ -151,9 +151,12 @@ def test_machine_sweep_pareto(machine):
             assert not any(dominates(pts[j], pts[i]) for j in range(len(rows)))
         else:
             assert any(dominates(pts[j], pts[i]) for j in par)
-    # Infeasible rows are never on the front.
+    # Infeasible rows are never on the front; an unlimited limit is the costliest.
     marked = mark_pareto([{"a": 1.0, "infeasible": True}, {"a": 2.0, "infeasible": False}], ["a"])
     assert [r["pareto"] for r in marked] == [False, True]
+    marked = mark_pareto([{"duration_s": 3.0, "power_limit_W": None}, {"duration_s": 3.0, "power_limit_W": 10.0},
+                          {"duration_s": 2.0, "power_limit_W": None}], ["duration_s", "power_limit_W"])
+    assert [r["pareto"] for r in marked] == [False, True, True]
 
 
 def test_machine_variants_validate(machine):

@@ -316,19 +316,29 @@ def pareto_mask(points: np.ndarray) -> np.ndarray:
     return mask
 
 
+def _objective_value(row: dict[str, Any], key: str) -> float | None:
+    v = row.get(key)
+    if v is None and key.endswith(("_limit_N", "_limit_W")):
+        return math.inf  # an unlimited drive is the costliest choice
+    if isinstance(v, bool) or not isinstance(v, int | float) or math.isnan(v):
+        return None
+    return float(v)
+
+
 def mark_pareto(rows: list[dict[str, Any]], objectives: Sequence[str]) -> list[dict[str, Any]]:
-    """Set ``row["pareto"]`` on every row: True for the non-dominated feasible rows (all minimised)."""
-    usable = []
+    """Set ``row["pareto"]`` on every row: True for the non-dominated feasible rows (all minimised).
+
+    An unlimited limit (None in a ``*_limit_N``/``*_limit_W`` column) counts as infinitely large.
+    """
+    usable, pts = [], []
     for i, r in enumerate(rows):
-        vals = [r.get(k) for k in objectives]
-        ok = not r.get("infeasible") and all(isinstance(v, int | float) and math.isfinite(v) for v in vals)
-        if ok:
-            usable.append(i)
-    for r in rows:
         r["pareto"] = False
+        vals = [_objective_value(r, k) for k in objectives]
+        if not r.get("infeasible") and all(v is not None for v in vals):
+            usable.append(i)
+            pts.append(vals)
     if usable:
-        pts = np.array([[float(rows[i][k]) for k in objectives] for i in usable])
-        for i, keep in zip(usable, pareto_mask(pts)):
+        for i, keep in zip(usable, pareto_mask(np.array(pts))):
             rows[i]["pareto"] = bool(keep)
     return rows
 
@@ -363,6 +373,9 @@ class ProcessExecutor:
     def run(self, fn, tasks):
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
+        if len(tasks) <= 1 or self.jobs == 1:  # a pool would only add its start-up
+            yield from SerialExecutor().run(fn, tasks)
+            return
         ctx = multiprocessing.get_context(self.start_method)
         if self.start_method == "forkserver":
             ctx.set_forkserver_preload([__name__])  # workers start with the heavy imports done
@@ -433,6 +446,7 @@ class SweepResult:
     objectives: list[str]
     knee: float | None
     seconds: float
+    limits: dict[str, float | None] | None = None  # the limits shared by every task, if they are shared
 
     def as_json(self) -> dict[str, Any]:
         out: dict[str, Any] = {"sweep": self.kind, "rows": self.rows, "objectives": self.objectives}
@@ -443,16 +457,16 @@ class SweepResult:
 
 
 def default_objectives(kind: str, tasks: Sequence[Task]) -> list[str]:
-    """What trades off: duration against peak force (duration sweeps), the shortest time against
-    the swept limits (limit sweeps), and with varied machines also against energy."""
-    varied_machine = bool(tasks and tasks[0].label)
+    """What trades off, all minimised: duration against the largest peak force (duration sweeps),
+    the shortest time against the swept limits (limit sweeps; peak force sits at the limit), and
+    with varied machines also the work delivered by the drives."""
+    machine_varied = bool(tasks and tasks[0].label)
     if kind == "duration":
-        return ["duration_s", "peak_force_max_N"] + (["energy_J"] if varied_machine else [])
-    if varied_machine:
-        return ["duration_s", "peak_force_max_N", "energy_J"]
+        return ["duration_s", "peak_force_max_N"] + (["energy_J"] if machine_varied else [])
     swept = [k for k, attr in (("force_limit_N", "force"), ("power_limit_W", "power"))
-             if len({getattr(t.limits, attr) for t in tasks}) > 1
-             and all(getattr(t.limits, attr) is not None for t in tasks)]
+             if len({getattr(t.limits, attr) for t in tasks}) > 1]
+    if machine_varied:
+        return ["duration_s", *swept, "energy_J"]
     return ["duration_s", *swept] if swept else ["duration_s", "peak_force_max_N"]
 
 
@@ -500,7 +514,9 @@ def run_sweep(tasks: Sequence[Task], executor: Executor | None = None, objective
     mark_pareto(done, objectives)
     varied = [k for k, _ in tasks[0].label]
     knee = None if varied else _knee(kind, done)
-    return SweepResult(kind, done, varied, objectives, knee, time.perf_counter() - start)
+    shared = {t.limits for t in tasks}
+    limits = next(iter(shared)).as_dict() if len(shared) == 1 and None not in shared else None
+    return SweepResult(kind, done, varied, objectives, knee, time.perf_counter() - start, limits)
 
 
 def sweep_throughput(jobs: int = 1, points: int = 8, kind: str = "limits", grid: int = 300,
