@@ -9,7 +9,6 @@ from ..errors import InfeasibleError
 from ..kinematics import WorkspaceError, kinematics_for, pose_from_tip
 from ..machine import Limits, Machine
 from ..paths.base import ToolPath
-from .trajectory import path_states
 
 
 def creep_speed(machine: Machine) -> float:
@@ -20,12 +19,14 @@ def creep_speed(machine: Machine) -> float:
 def quasi_static_forces(path: ToolPath, machine: Machine, n: int = 2000) -> tuple[np.ndarray, np.ndarray]:
     """Path positions s (n,) and drive forces (n, 4) when creeping along the path.
 
-    Exact inverse dynamics at the creep speed with no path acceleration: gravity plus friction.
+    Exact inverse dynamics with the pose velocity of the creep speed (so friction points the way
+    the drives move) and no acceleration at all: the limit of slow motion, gravity plus friction.
+    The curvature term p'' sd^2 is left out on purpose: it vanishes as the speed goes to zero, but
+    on a tight corner blend it is not small at any fixed creep speed.
     """
     s = np.union1d(np.linspace(0.0, path.length, n), path.breakpoints())
-    v = np.full_like(s, creep_speed(machine))
-    _, p, pd, pdd = path_states(machine, path, s, v, np.zeros_like(s))
-    return s, dynamics_for(machine).forces(p, pd, pdd)
+    p, dp = pose_from_tip(machine, [path.evaluate(s, k) for k in range(2)])
+    return s, dynamics_for(machine).forces(p, dp * creep_speed(machine), np.zeros_like(p))
 
 
 def assert_path_usable(path: ToolPath, machine: Machine, n: int = 2000) -> None:
