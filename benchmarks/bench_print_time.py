@@ -42,7 +42,7 @@ from speedopt.paths.base import ToolPath
 from speedopt.paths.blend import BlendedPath, blend_corners, chains
 from speedopt.paths.gcode import read_gcode
 from speedopt.timing import default_limits, optimise_duration
-from speedopt.timing.laws import TimeLaw
+from speedopt.timing.laws import TimeLaw, make_law
 from speedopt.timing.trajectory import Trajectory
 from speedopt.timing.uniform import shortest_uniform_duration
 
@@ -54,6 +54,9 @@ VASE = ROOT / "tests" / "data" / "paper-cylinder-vase.gcode"
 BOX = ROOT / "tests" / "data" / "box-20mm.gcode"
 HELIX_CAP = 5.0  # m/s: the helix has no F; a cap that never binds (centripetal rule does)
 NLP_MAX_GRID = 6000  # above this nlp takes well over 60 s: skipped, and the table says so
+NLP_BUDGET_S = 120.0  # nlp stops starting new chains of a case after this
+MARGINS = (1.0, 0.98, 0.95, 0.9)  # topp/nlp retried at these fractions of the force and power limits
+OVER_TOLERANCE = 0.005  # "above the limit" means beyond it by more than speedopt's re-check tolerance
 BISECT_REL_TOL = 2e-3
 CHUNK = 50_000  # samples per inverse-dynamics call
 
@@ -123,7 +126,8 @@ class _Acc:
         self.peaks["p"] = max(self.peaks["p"], float(ap.max()))
         self.peaks["v"] = max(self.peaks["v"], float(np.abs(qd).max()))
         self.peaks["a"] = max(self.peaks["a"], float(np.abs(qdd).max()))
-        over_f, over_p = af > limits.force, ap > limits.power
+        over_f = af > limits.force * (1 + OVER_TOLERANCE)
+        over_p = ap > limits.power * (1 + OVER_TOLERANCE)
         self.t_over_f += float(w[over_f].sum())
         self.t_over_p += float(w[over_p].sum())
         self.n_over_f += int(over_f.sum())
@@ -186,10 +190,10 @@ def make_cases(quick: bool) -> list[Case]:
     cases = [Case("helix", "paper helix (20 turns, r 50 mm, 10 mm high), no F", [helix], [2000])]
     vase_chain = max(_print_chains(VASE), key=len)
     if quick:
-        vase_chain = vase_chain[:150]
+        vase_chain = vase_chain[-300:]  # the spiral end
     vase = blend_corners(vase_chain, file=str(VASE.relative_to(ROOT)))
-    cases.append(Case("vase", f"vase fixture, its long spiral chain ({'first 150 of ' if quick else ''}"
-                      f"{len(vase_chain)} moves)", [vase], [_grid_for(vase)], VASE,
+    which = "last 300 moves only" if quick else f"{len(vase_chain)} moves"
+    cases.append(Case("vase", f"vase fixture, its long spiral chain ({which})", [vase], [_grid_for(vase)], VASE,
                       [{m.line for m in vase_chain}]))
     n_box = 3 if quick else 10
     box_chains = _print_chains(BOX)[:n_box]
@@ -217,6 +221,32 @@ def lenient_statics() -> Iterator[None]:
             m.assert_quasi_static_feasible = f
 
 
+class LeftLimitGrid(ToolPath):
+    """``path`` with an extra breakpoint just before each join, for the topp/nlp grids.
+
+    ``evaluate`` at a join returns the segment to its right, so a grid interval that is a whole
+    blend arc would be constrained at its end with the next line's (zero) curvature and overshoot
+    inside the arc; a point ``eps`` before the join carries the arc's own curvature.
+    """
+
+    def __init__(self, path: ToolPath, eps: float = 1e-9):
+        self.path, self.eps, self.name = path, eps, path.name
+
+    @property
+    def length(self) -> float:
+        return self.path.length
+
+    def evaluate(self, s, order: int = 0):
+        return self.path.evaluate(s, order)
+
+    def source(self, s: float):
+        return self.path.source(s)
+
+    def breakpoints(self) -> np.ndarray:
+        bp = np.asarray(self.path.breakpoints(), dtype=float)
+        return np.union1d(bp, np.clip(bp[1:] - self.eps, 0.0, None))
+
+
 # ----------------------------------------------------------------------------- planners
 
 
@@ -233,18 +263,51 @@ def run_speedopt(case: Case, machine: Machine, limits: Limits, method: str, law:
         return "skipped in the quick run"
     if method == "nlp" and max(case.grids) > NLP_MAX_GRID:
         return f"skipped: grid {max(case.grids)} points (> {NLP_MAX_GRID}) would take well over 60 s"
-    laws = []
+    laws, margins = [], []
+    start = time.perf_counter()
     with lenient_statics():
-        for path, g in zip(case.paths, case.grids, strict=True):
-            try:
-                if method == "uniform":
-                    r = shortest_uniform_duration(path, machine, limits, law)
-                else:
-                    r = optimise_duration(path, machine, limits, method, grid=g)
-            except SpeedoptError as exc:
-                return f"failed: {exc}"
+        for k, (path, g) in enumerate(zip(case.paths, case.grids, strict=True)):
+            if method == "nlp" and time.perf_counter() - start > NLP_BUDGET_S:
+                return f"skipped after {k} of {len(case.paths)} chains ({NLP_BUDGET_S:.0f} s budget)"
+            if method == "uniform":
+                laws.append(uniform_dense(path, machine, limits, law, quick))
+                margins.append(1.0)
+                continue
+            grid_path = LeftLimitGrid(path) if isinstance(path, BlendedPath) else path
+            for margin in MARGINS:
+                lim = limits.replace(force=limits.force * margin, power=limits.power * margin)
+                try:
+                    r = optimise_duration(grid_path, machine, lim, method, grid=g)
+                    break
+                except SpeedoptError as exc:
+                    if "fails its re-check" not in str(exc) or margin == MARGINS[-1]:
+                        return f"failed: {exc}"
             laws.append(r.trajectory.law)
-    return laws
+            margins.append(margin)
+    return laws, min(margins)
+
+
+def uniform_dense(path: ToolPath, machine: Machine, limits: Limits, law: str, quick: bool) -> TimeLaw:
+    """The paper's method with the dense check: speedopt's bisection (4000 samples uniform in t, which
+    step over micrometre blend arcs), then longer durations until the dense check passes too."""
+    t0 = shortest_uniform_duration(path, machine, limits, law).duration
+    per = 1 if quick else 3
+
+    def ok(T: float) -> bool:
+        ev = evaluate([(path, make_law(law, path.length, T))], machine, limits, per_phase=per)
+        return max(ev.force_ratio, ev.power_ratio, ev.velocity_ratio, ev.acceleration_ratio) <= 1.0
+
+    if ok(t0):
+        return make_law(law, path.length, t0)
+    lo, hi = t0, 2 * t0
+    while not ok(hi):
+        lo, hi = hi, 2 * hi
+    while hi - lo > (10 if quick else 1) * BISECT_REL_TOL * hi:
+        mid = math.sqrt(lo * hi)
+        lo, hi = (lo, mid) if ok(mid) else (mid, hi)
+    law_ = make_law(law, path.length, hi)
+    law_.library_duration = t0  # what speedopt's own check accepted
+    return law_
 
 
 def firmware_settings(case: Case, accel: float, scv: float = KLIPPER_SCV, use_feed: bool = True) -> FirmwareSettings:
@@ -396,11 +459,20 @@ def run_case(case: Case, machine: Machine, limits: Limits, quick: bool) -> dict:
     solve: dict[str, float] = {}
 
     def speedopt_row(key: str, method: str, law: str = "constant") -> None:
-        laws, dt = _timed(lambda: run_speedopt(case, machine, limits, method, law, quick))
+        out, dt = _timed(lambda: run_speedopt(case, machine, limits, method, law, quick))
         solve[key] = dt
-        rows[key] = laws if isinstance(laws, str) else evaluate(
-            list(zip(case.paths, laws, strict=True)), machine, limits)
         notes[key] = f"solve {dt:.1f} s"
+        if isinstance(out, str):
+            rows[key] = out
+            return
+        laws, margin = out
+        rows[key] = evaluate(list(zip(case.paths, laws, strict=True)), machine, limits)
+        if margin < 1:
+            notes[key] += f"; solved at {100 * margin:.0f} % of the force/power limits (its re-check failed at 100 %)"
+        lib = sum(getattr(x, "library_duration", x.duration) for x in laws)
+        if method == "uniform" and lib < rows[key].duration * (1 - 1e-9):
+            notes[key] += (f"; speedopt's own uniform check accepted {lib:.2f} s "
+                           f"({rows[key].duration / lib:.2f}x shorter), which exceeds the limits inside blend arcs")
 
     print(f"  {case.name}: speedopt", file=sys.stderr, flush=True)
     speedopt_row("speedopt topp", "topp")
