@@ -1,0 +1,74 @@
+"""``speedopt retime``: re-time a slicer's G-code for the machine's drive limits.
+
+Usable as a PrusaSlicer / OrcaSlicer post-processing script: they append the G-code path as the
+last argument and expect the file edited in place, which is what happens without ``-o``.  The
+rewrite is atomic (temporary file in the same directory, then ``os.replace``); on bad input the
+command prints one line naming the file and line, exits 2 and leaves the input untouched.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from ..paths.gcode_writer import atomic_write_lines
+from ..report import rounded, write_json
+from ..retime import read_lines, retime_gcode
+from .common import add_machine_option, machine_from, positive_float, print_json
+
+
+def offset_mm(text: str) -> tuple[float, float, float]:
+    try:
+        parts = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X,Y,Z in mm, got {text!r}") from None
+    if len(parts) != 3 or not all(abs(v) < 1e6 for v in parts):
+        raise argparse.ArgumentTypeError(f"expected three finite numbers X,Y,Z in mm, got {text!r}")
+    return parts[0] * 1e-3, parts[1] * 1e-3, parts[2] * 1e-3
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "retime", help="re-time G-code so the print is as fast as the drives allow (in place by default)",
+        description="Re-time a slicer's G-code (mm, mm/min; bed origin = machine origin): corners are blended "
+                    "within --tolerance, print chains get time-optimal speeds under the drive force, power, "
+                    "velocity and acceleration limits, travels jerk-limited rest-to-rest motions, and every move "
+                    "a feed rate per piece. Every limit is re-checked with the exact inverse dynamics. Without -o "
+                    "the input file is rewritten in place, atomically, so the command works as a PrusaSlicer or "
+                    "OrcaSlicer post-processing script (they append the G-code path as the last argument).")
+    p.add_argument("input", metavar="IN.gcode", help="G-code file to re-time")
+    p.add_argument("-o", "--output", metavar="OUT.gcode",
+                   help="write here instead of rewriting IN in place ('-' for standard output)")
+    p.add_argument("--report", metavar="R.json", help="write the JSON report here")
+    p.add_argument("--csv", metavar="FILE", help="write the drive trajectory as CSV (decimated, SI units)")
+    p.add_argument("--tolerance", type=positive_float, default=0.02, metavar="MM",
+                   help="corner-blend tolerance in mm (default 0.02)")
+    p.add_argument("--offset", type=offset_mm, default=(0.0, 0.0, 0.0), metavar="X,Y,Z",
+                   help="machine position of the G-code origin in mm (default 0,0,0)")
+    add_machine_option(p)
+    p.add_argument("--json", action="store_true", help="print the report as JSON on standard output")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    machine = machine_from(args)
+    lines = read_lines(args.input)
+    out, report = retime_gcode(lines, machine, args.tolerance * 1e-3, file=args.input, offset=args.offset,
+                               csv=args.csv)
+    if args.output == "-":
+        sys.stdout.writelines(line + "\n" for line in out)
+    else:
+        atomic_write_lines(args.output or args.input, out)
+    if args.report:
+        write_json(args.report, rounded(report.as_json()))
+    if args.json:
+        print_json(rounded(report.as_json()))
+    elif args.output != "-":
+        est = report.slicer_estimate_s
+        slicer = f" (slicer estimate {est:.0f} s)" if est is not None else ""
+        target = args.output or f"{args.input} (in place)"
+        print(f"{os.path.basename(args.input)}: {report.moves} moves re-timed, estimated {report.duration_s:.1f} s"
+              f"{slicer}; peak |f| {max(report.peak_force_N):.2f} N, peak |P| {max(report.peak_power_W):.2f} W; "
+              f"written to {target}")
+    return 0

@@ -1,0 +1,50 @@
+"""A view of part of a :class:`ToolPath`: the stretch ``[s0, s1]`` re-parameterised from 0.
+
+Used by the windowed whole-file timing (:mod:`speedopt.timing.windows`): each window is solved
+on a ``SubPath`` so that the solver only ever sees a bounded piece of geometry, while errors
+still name the parent's source (the G-code file and line).  Everything is SI (m, rad).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .base import PathSource, ToolPath
+
+
+class SubPath(ToolPath):
+    """``parent`` restricted to ``[s0, s1]`` (m), with local arc length ``s - s0``.
+
+    ``grid_hint`` (local s, m) are extra points returned by :meth:`breakpoints`, so that
+    :func:`speedopt.timing.grid.make_grid` (which always includes every breakpoint) puts grid
+    points there; they do not change the geometry.
+    """
+
+    def __init__(self, parent: ToolPath, s0: float, s1: float, grid_hint: np.ndarray | None = None):
+        if not 0.0 <= s0 <= s1 <= parent.length * (1 + 1e-12) + 1e-15:
+            raise ValueError(f"sub-path [{s0}, {s1}] m is not inside [0, {parent.length}] m")
+        self.parent = parent
+        self.s0, self.s1 = float(s0), float(min(s1, parent.length))
+        self.name = f"{parent.name} [{self.s0 * 1e3:.3f}, {self.s1 * 1e3:.3f}] mm"
+        self._hint = np.zeros(0) if grid_hint is None else np.asarray(grid_hint, dtype=float)
+
+    @property
+    def length(self) -> float:
+        """Length of the view (m)."""
+        return self.s1 - self.s0
+
+    def evaluate(self, s: np.ndarray, order: int = 0) -> np.ndarray:
+        """The parent's tip pose or s-derivative at ``s0 + s`` (s clipped to the view)."""
+        s = np.clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self.length)
+        return self.parent.evaluate(self.s0 + s, order)
+
+    def source(self, s: float) -> PathSource:
+        """The parent's source at ``s0 + s`` (e.g. the G-code line)."""
+        return self.parent.source(self.s0 + min(max(float(s), 0.0), self.length))
+
+    def breakpoints(self) -> np.ndarray:
+        """The parent's breakpoints inside the view (local s), its ends, and the grid hints."""
+        bp = self.parent.breakpoints()
+        inside = bp[(bp > self.s0) & (bp < self.s1)] - self.s0
+        hint = self._hint[(self._hint > 0.0) & (self._hint < self.length)]
+        return np.unique(np.concatenate([[0.0], inside, hint, [self.length]]))

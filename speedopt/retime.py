@@ -1,0 +1,465 @@
+"""Re-time a slicer's G-code so that the print is as fast as the drives allow.
+
+``retime_gcode(lines)`` reads G-code (mm, mm/min; the bed origin is the machine origin, shifted
+by ``offset`` in metres), turns every print chain into a corner-blended path within
+``tolerance`` (m) and times it with windowed time-optimal topp (force, power, velocity and
+acceleration limits; :mod:`speedopt.timing.windows`), plans every travel as a jerk-limited
+ruckig motion (:mod:`speedopt.timing.travel`), and writes the G-code back with a feed rate per
+piece of each move (:func:`speedopt.paths.gcode_writer.write_retimed`).  Every timing is
+re-checked with the exact inverse dynamics.
+
+Timing model of the output:
+
+* print chains and travels start and end at rest (the slicer's own joins are kept: a chain
+  ends where the slicer travels, retracts or issues a command that is not motion-neutral);
+* a move is split into pieces where the optimal speed changes by more than ``split_fraction``;
+  each piece gets ``F = piece length / piece time`` (mm/min) along the *original* G-code move,
+  so the sum of the pieces' times is the optimised time of that move (blends included);
+* retractions and other E-only moves take the time their own F implies, ``|E| / F``, and leave
+  their line untouched; F-only moves take no time; dwell (G4) and heating waits are not counted.
+
+The estimate in the header and the report is the sum of these times.  Everything inside is SI;
+mm and mm/min appear only at the G-code boundary and in the report's ``_mm`` fields.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import sys
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+from tqdm import tqdm
+
+from . import __version__
+from .machine import Limits, Machine, reference_machine
+from .paths.base import PathSource, ToolPath
+from .paths.blend import DEFAULT_TOLERANCE, BlendedPath, blend_corners, chains, line_path
+from .paths.gcode import GcodeError, Move, arc_sweep, parse_gcode, slicer_estimate_s
+from .paths.gcode_writer import write_retimed
+from .timing import default_limits
+from .timing.check import LimitCheck
+from .timing.trajectory import CSV_COLUMNS, Trajectory
+from .timing.travel import plan_travel, rest_time
+from .timing.windows import UnreachableError, WindowedTiming, WindowSettings, assert_reachable, time_at
+
+__all__ = ["RetimeReport", "UnreachableError", "retime_gcode", "retime_file"]
+
+SPLIT_FRACTION = 0.2  # a move is split where the optimal speed changes by more than this
+MIN_PIECE_MM = 0.5  # ... but no piece is shorter than this (mm)
+MAX_PIECES = 16  # ... and no move has more pieces than this
+CSV_ROWS = 20000  # the drive-trajectory CSV is decimated to at most this many rows
+CSV_DT0 = 1e-3  # s: initial CSV sample interval (doubled whenever the rows would exceed CSV_ROWS)
+TRAVEL_CHECK_SPACING = 2e-3  # m: travel lines are checked for reachability this often
+
+
+@dataclass
+class RetimeReport:
+    """What a re-timing found.  ``as_json()`` is the JSON report (seconds, N, W, mm)."""
+
+    file: str | None
+    machine: str
+    moves: int = 0
+    duration_s: float = 0.0
+    slicer_estimate_s: float | None = None
+    peak_force_N: list[float] = field(default_factory=lambda: [0.0] * 4)
+    peak_power_W: list[float] = field(default_factory=lambda: [0.0] * 4)
+    max_blend_deviation_mm: float = 0.0
+    by_feature: dict[str, float] = field(default_factory=dict)
+    chains: int = 0
+    travels: int = 0
+    retractions: int = 0
+    windows: int = 0
+    grid_points: int = 0
+    tolerance_mm: float = DEFAULT_TOLERANCE * 1e3
+    limits: dict[str, float | None] = field(default_factory=dict)
+    trajectories: list[tuple[str, float, Trajectory]] = field(default_factory=list, repr=False)
+
+    def as_json(self) -> dict[str, Any]:
+        """The report as JSON-ready data (``trajectories`` left out)."""
+        out = {
+            "file": self.file,
+            "machine": self.machine,
+            "moves": self.moves,
+            "duration_s": self.duration_s,
+            "peak_force_N": list(self.peak_force_N),
+            "peak_power_W": list(self.peak_power_W),
+            "max_blend_deviation_mm": self.max_blend_deviation_mm,
+            "by_feature": dict(self.by_feature),
+            "chains": self.chains,
+            "travels": self.travels,
+            "retractions": self.retractions,
+            "windows": self.windows,
+            "grid_points": self.grid_points,
+            "tolerance_mm": self.tolerance_mm,
+            "limits": dict(self.limits),
+        }
+        if self.slicer_estimate_s is not None:
+            out["slicer_estimate_s"] = self.slicer_estimate_s
+        return out
+
+    def _add_check(self, check: LimitCheck) -> None:
+        self.peak_force_N = np.maximum(self.peak_force_N, check.peaks["force"]).tolist()
+        self.peak_power_W = np.maximum(self.peak_power_W, check.peaks["power"]).tolist()
+
+    def _add_time(self, feature: str, seconds: float) -> None:
+        self.by_feature[feature] = self.by_feature.get(feature, 0.0) + seconds
+        self.duration_s += seconds
+
+
+class _MovePath(ToolPath):
+    """A path of one G-code move whose source is the move's file and line."""
+
+    def __init__(self, inner: ToolPath, file: str, line: int):
+        self.inner, self.file, self.line = inner, file, line
+        self.name = f"{file}, line {line}"
+
+    @property
+    def length(self) -> float:
+        return self.inner.length
+
+    def evaluate(self, s: np.ndarray, order: int = 0) -> np.ndarray:
+        return self.inner.evaluate(s, order)
+
+    def breakpoints(self) -> np.ndarray:
+        return self.inner.breakpoints()
+
+    def source(self, s: float) -> PathSource:
+        return PathSource(self.file, self.line)
+
+
+class _CsvSink:
+    """Drive-trajectory rows on a global time grid k * dt, decimated to at most ``max_rows``."""
+
+    def __init__(self, max_rows: int = CSV_ROWS):
+        self.max_rows, self.dt = max(2, max_rows), CSV_DT0
+        self.k: list[np.ndarray] = []
+        self.rows: list[np.ndarray] = []
+        self.count = 0
+
+    def add(self, traj: Trajectory, t_global0: float, t_local0: float = 0.0, t_local1: float | None = None) -> None:
+        t1 = traj.duration if t_local1 is None else t_local1
+        g0, g1 = t_global0 + t_local0, t_global0 + t1
+        k = np.arange(math.ceil(g0 / self.dt - 1e-9), math.floor(g1 / self.dt - 1e-9) + 1)
+        if len(k) == 0:
+            return
+        table = traj.sample(k * self.dt - t_global0).table()
+        table[:, 0] = k * self.dt
+        self.k.append(k)
+        self.rows.append(table)
+        self.count += len(k)
+        while self.count > self.max_rows:
+            self.dt *= 2
+            keep = [kk % 2 == 0 for kk in self.k]
+            self.k = [kk[m] // 2 for kk, m in zip(self.k, keep, strict=True)]
+            self.rows = [r[m] for r, m in zip(self.rows, keep, strict=True)]
+            self.count = sum(len(kk) for kk in self.k)
+
+    def table(self) -> np.ndarray:
+        return np.vstack(self.rows) if self.rows else np.zeros((0, len(CSV_COLUMNS)))
+
+
+def _move_length_mm(m: Move) -> float:
+    """Length of the original move as the printer measures it for F: XYZ in mm (A in degrees if
+    only A moves)."""
+    if m.arc is None:
+        d = math.dist(m.start, m.end)
+    else:
+        (cx, cy), cw = m.arc
+        sweep = abs(arc_sweep(m.start, m.end, (cx, cy), cw))
+        r0 = math.hypot(m.start[0] - cx, m.start[1] - cy)
+        r1 = math.hypot(m.end[0] - cx, m.end[1] - cy)
+        d = math.hypot(0.5 * (r0 + r1) * sweep, m.end[2] - m.start[2])
+    if d > 0:
+        return d * 1e3
+    return abs(math.degrees(m.theta_end - m.theta_start))
+
+
+def _pieces(a: float, b: float, s: np.ndarray, sd: np.ndarray, split_fraction: float, min_piece: float,
+            max_pieces: int) -> list[float]:
+    """Cut positions (m) of [a, b]: where sd changed by more than split_fraction since the last cut."""
+    lo, hi = np.searchsorted(s, a, "right"), np.searchsorted(s, b, "left")
+    cuts: list[float] = []
+    if hi > lo and max_pieces > 1:
+        ref = float(np.interp(a, s, sd))
+        last = a
+        for si, vi in zip(s[lo:hi].tolist(), sd[lo:hi].tolist(), strict=True):
+            if si - last >= min_piece and b - si >= min_piece and abs(vi - ref) > split_fraction * max(ref, vi):
+                cuts.append(si)
+                last, ref = si, vi
+                if len(cuts) == max_pieces - 1:
+                    break
+    cuts.append(b)
+    return cuts
+
+
+def _timing_entry(m: Move, a: float, b: float, cuts: list[float], times: np.ndarray) -> list[tuple[float, float]]:
+    """[(fraction, F mm/min)] for a move occupying [a, b] (m) cut at ``cuts`` with times at a and cuts."""
+    length_mm = _move_length_mm(m)
+    out, prev_f = [], 0.0
+    for n, c in enumerate(cuts):
+        f = 1.0 if n == len(cuts) - 1 else (c - a) / (b - a)
+        dt = float(times[n + 1] - times[n])
+        piece_mm = (f - prev_f) * length_mm
+        feed = piece_mm / dt * 60.0 if dt > 0 else 6e5
+        out.append((f, max(feed, 1e-3)))
+        prev_f = f
+    return out
+
+
+class _Retimer:
+    def __init__(self, machine: Machine, limits: Limits, tolerance: float, file: str,
+                 offset: tuple[float, float, float], settings: WindowSettings, split_fraction: float,
+                 min_piece: float, max_pieces: int, csv: _CsvSink | None, keep: bool, report: RetimeReport,
+                 bar: tqdm):
+        self.machine, self.limits, self.tolerance, self.file = machine, limits, tolerance, file
+        self.offset = tuple(float(v) for v in offset)
+        self.settings, self.split, self.min_piece, self.max_pieces = settings, split_fraction, min_piece, max_pieces
+        self.csv, self.keep, self.report, self.bar = csv, keep, report, bar
+        self.timing: dict[int, list[tuple[float, float]]] = {}
+        self.t = 0.0  # s: time since the start of the print
+
+    def _shift(self, m: Move) -> Move:
+        if not any(self.offset):
+            return m
+        ox, oy, oz = self.offset
+        arc = None if m.arc is None else ((m.arc[0][0] + ox, m.arc[0][1] + oy), m.arc[1])
+        return replace(m, start=(m.start[0] + ox, m.start[1] + oy, m.start[2] + oz),
+                       end=(m.end[0] + ox, m.end[1] + oy, m.end[2] + oz), arc=arc)
+
+    # --- print chains ----------------------------------------------------------------------
+
+    def chain(self, moves: list[Move]) -> None:
+        path = blend_corners([self._shift(m) for m in moves], self.tolerance, file=self.file)
+        self._timed_path(path, moves, None)
+        self.report.chains += 1
+        self.report.max_blend_deviation_mm = max(self.report.max_blend_deviation_mm, path.max_deviation_m * 1e3)
+
+    def _timed_path(self, path: BlendedPath, moves: list[Move], feature: str | None) -> None:
+        """Time a blended path window by window; finalise moves as soon as their interval is timed.
+
+        Only the profile from the first unfinished move on is kept, so memory is bounded by a
+        window plus the longest move.  ``feature`` overrides the moves' own for the report.
+        """
+        rep = self.report
+        wt = WindowedTiming(path, self.machine, self.limits, self.settings, move_intervals=path.intervals)
+        iv = path.intervals
+        j = 0  # next move to finalise
+        S = np.zeros(0)
+        T = np.zeros(0)
+        V = np.zeros(0)
+        piece, piece_t0, piece_end = -1, self.t, self.t
+        for index, win in wt.pieces(path.cusps):
+            if index != piece:
+                piece, piece_t0 = index, piece_end
+            t_abs = piece_t0 + win.t
+            piece_end = float(t_abs[-1])
+            skip = 1 if len(S) and S[-1] == win.s[0] else 0  # the join point is in both windows
+            S, T, V = (np.concatenate([old, new[skip:]]) for old, new in ((S, win.s), (T, t_abs), (V, win.sd)))
+            rep._add_check(win.check)
+            if self.csv is not None:
+                self.csv.add(win.trajectory, float(piece_t0 + win.t_start))
+            if self.keep:
+                self.report.trajectories.append(("print", float(piece_t0 + win.t_start), win.trajectory))
+            last = win.s1 >= path.length - 1e-12
+            while j < len(moves) and (iv[j, 1] <= win.s1 + 1e-15 or last):
+                self._finalise(moves[j], float(iv[j, 0]), float(iv[j, 1]), S, T, V, feature)
+                j += 1
+            if j < len(moves):  # keep the profile from the start of the next unfinished move on
+                cut = max(0, int(np.searchsorted(S, iv[j, 0], "right")) - 1)
+                S, T, V = S[cut:], T[cut:], V[cut:]
+            self.bar.update(0)
+        rep.windows += wt.windows_solved
+        rep.grid_points += wt.grid_points
+        self.t = piece_end
+        self.bar.update(len(moves))
+
+    def _finalise(self, m: Move, a: float, b: float, S: np.ndarray, T: np.ndarray, V: np.ndarray,
+                  feature: str | None) -> None:
+        if b <= a or len(S) < 2:
+            return  # zero-length moves (F-only) keep their line and take no time
+        cuts = _pieces(a, b, S, V, self.split, self.min_piece, self.max_pieces)
+        times = time_at(S, T, V, np.array([a, *cuts]))
+        self.timing[m.line] = _timing_entry(m, a, b, cuts, times)
+        self.report._add_time(feature or m.feature or "unknown", float(times[-1] - times[0]))
+
+    # --- travels and retractions -----------------------------------------------------------
+
+    def travel(self, m: Move) -> None:
+        rep = self.report
+        rep.travels += 1
+        if m.is_zero_length:
+            self.bar.update(1)
+            return  # F-only: no motion, no time
+        sm = self._shift(m)
+        if m.arc is not None:  # an arc travel: time it like a print chain of one move
+            self._timed_path(blend_corners([sm], self.tolerance, file=self.file), [m], "travel")
+            return
+        path = _MovePath(line_path(sm.start, sm.end, sm.theta_start, sm.theta_end), self.file, m.line)
+        n = max(2, int(math.ceil(path.length / TRAVEL_CHECK_SPACING)) + 1)
+        assert_reachable(path, self.machine, np.linspace(0.0, path.length, n))
+        res = plan_travel(path, self.machine, self.limits)
+        law = res.law
+        cuts = _travel_cuts(law, path.length, self.split, self.min_piece, self.max_pieces)
+        times = np.array([0.0] + [law.time_at(c) for c in cuts[:-1]] + [law.duration])
+        self.timing[m.line] = _timing_entry(m, 0.0, path.length, cuts, times)
+        rep._add_check(res.check)
+        if self.csv is not None:
+            self.csv.add(res.trajectory, self.t)
+        if self.keep:
+            rep.trajectories.append(("travel", self.t, res.trajectory))
+        rep._add_time("travel", res.duration)
+        self.t += res.duration
+        self.bar.update(1)
+
+    def retract(self, m: Move) -> None:
+        seconds = rest_time(m.e_delta, m.feed)
+        self.report.retractions += 1
+        self.report._add_time("retract", seconds)
+        self.t += seconds
+        self.bar.update(1)
+
+
+def _travel_cuts(law, length: float, split: float, min_piece: float, max_pieces: int) -> list[float]:
+    """Cut positions of a travel: the ruckig profile sampled densely, split like a print move."""
+    t = np.linspace(0.0, law.duration, 33)
+    s, sd, _ = law.state(t)
+    s = np.maximum.accumulate(np.clip(s, 0.0, length))
+    return _pieces(0.0, length, s, sd, split, min_piece, max_pieces)
+
+
+def _format_duration(seconds: float) -> str:
+    s = int(round(seconds))
+    d, s = divmod(s, 86400)
+    h, s = divmod(s, 3600)
+    m, s = divmod(s, 60)
+    return (f"{d}d " if d else "") + (f"{h}h " if h or d else "") + f"{m}m {s}s"
+
+
+def header_lines(report: RetimeReport) -> list[str]:
+    """The comment lines speedopt puts at the top of a re-timed file."""
+    est = report.slicer_estimate_s
+    slicer = f"; slicer estimate {_format_duration(est)} ({est:.0f} s)" if est is not None else ""
+    return [f"; re-timed by speedopt {__version__} for machine {report.machine!r} "
+            f"(blend tolerance {report.tolerance_mm:g} mm, every limit re-checked with the exact inverse dynamics)",
+            f"; speedopt estimated printing time = {_format_duration(report.duration_s)} "
+            f"({report.duration_s:.1f} s){slicer}"]
+
+
+@contextlib.contextmanager
+def _single_threaded_blas() -> Iterator[None]:
+    """The many small matrix products here run far faster on one BLAS thread than on several."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # optional: without it BLAS keeps its default threads
+        yield
+        return
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
+
+
+def _count_moves(lines: list[str]) -> int:
+    n = 0
+    for line in lines:
+        head = line.lstrip()[:3].upper()
+        if head.startswith(("G0", "G1", "G2", "G3")) and (len(head) < 3 or not head[2].isdigit()):
+            n += 1
+    return n
+
+
+def retime_gcode(lines: Iterable[str], machine: Machine | None = None, tolerance: float = DEFAULT_TOLERANCE,
+                 file: str | None = None, *, limits: Limits | None = None,
+                 offset: tuple[float, float, float] = (0.0, 0.0, 0.0), settings: WindowSettings | None = None,
+                 split_fraction: float = SPLIT_FRACTION, min_piece_mm: float = MIN_PIECE_MM,
+                 max_pieces: int = MAX_PIECES, csv: str | Path | TextIO | None = None, csv_rows: int = CSV_ROWS,
+                 progress: bool | None = None, keep_trajectories: bool = False) -> tuple[list[str], RetimeReport]:
+    """Re-time G-code ``lines`` (str, with or without newlines) for ``machine`` (default: reference).
+
+    ``tolerance`` (m) bounds the corner blends; ``offset`` (m) is added to G-code coordinates to
+    get machine coordinates; ``limits`` default to the machine's (jerk: the machine's, for
+    travels).  Returns the output lines (no newlines) and a :class:`RetimeReport`.
+    ``csv`` (path or open text file) receives the drive trajectory (columns ``CSV_COLUMNS``, at
+    most ``csv_rows`` rows, evenly decimated in time).  ``progress`` None shows a bar only on a TTY.
+    ``keep_trajectories`` keeps every timed trajectory in ``report.trajectories`` (memory grows
+    with the file; for tests and studies).
+
+    Raises :class:`speedopt.paths.gcode.GcodeError` / :class:`UnreachableError` /
+    :class:`speedopt.errors.InfeasibleError` (all SpeedoptError) naming the file and line.
+    """
+    machine = machine or reference_machine()
+    base_limits = limits or default_limits(machine)
+    name = file if file is not None else "<gcode>"
+    lines = [line.rstrip("\r\n") for line in lines]
+    report = RetimeReport(file=file, machine=machine.name, tolerance_mm=tolerance * 1e3,
+                          limits=base_limits.as_dict())
+    sink = _CsvSink(csv_rows) if csv is not None else None
+    show = sys.stderr.isatty() if progress is None else progress
+    with _single_threaded_blas(), tqdm(total=_count_moves(lines), unit="move", desc="re-timing", file=sys.stderr,
+                                       disable=not show) as bar:
+        rt = _Retimer(machine, base_limits, tolerance, name, offset, settings or WindowSettings(), split_fraction,
+                      min_piece_mm * 1e-3, max_pieces, sink, keep_trajectories, report, bar)
+        for kind, obj in chains(parse_gcode(lines, name)):
+            if kind == "print":
+                report.moves += len(obj)
+                rt.chain(obj)
+            elif kind == "travel":
+                report.moves += 1
+                rt.travel(obj)
+            else:
+                report.moves += 1
+                rt.retract(obj)
+    report.slicer_estimate_s = slicer_estimate_s(lines)
+    items = parse_gcode(lines, name)
+    out = list(_with_header(write_retimed(items, rt.timing), header_lines(report)))
+    if sink is not None:
+        from .report import format_csv, write_csv
+
+        if hasattr(csv, "write"):
+            format_csv(CSV_COLUMNS, sink.table(), csv)
+        else:
+            write_csv(csv, CSV_COLUMNS, sink.table())
+    return out, report
+
+
+def _with_header(lines: Iterator[str], header: list[str]) -> Iterator[str]:
+    """Header after the slicer's "generated by" first line (tools look for it there), else first."""
+    first = next(lines, None)
+    if first is not None and first.lstrip("; ").lower().startswith("generated by"):
+        yield first
+        yield from header
+    else:
+        yield from header
+        if first is not None:
+            yield first
+    yield from lines
+
+
+def read_lines(path: str | Path) -> list[str]:
+    """The lines of a G-code file (strict UTF-8, numbered like :func:`read_gcode`), newlines removed."""
+    out = []
+    with open(path, "rb") as f:
+        for number, raw in enumerate(f, 1):
+            try:
+                out.append(raw.decode("utf-8", errors="strict").rstrip("\r\n"))
+            except UnicodeDecodeError as exc:
+                raise GcodeError(f"not valid UTF-8 ({exc.reason} at byte {exc.start})", number, str(path)) from None
+    return out
+
+
+def retime_file(path: str | Path, output: str | Path | None = None, **kwargs: Any) -> RetimeReport:
+    """Re-time the G-code file ``path`` into ``output`` (default: in place), atomically.
+
+    The file is read completely and re-timed before anything is written; on any error the
+    target is untouched.  ``kwargs`` go to :func:`retime_gcode`.
+    """
+    from .paths.gcode_writer import atomic_write_lines
+
+    path = Path(path)
+    lines = read_lines(path)
+    out, report = retime_gcode(lines, file=kwargs.pop("file", str(path)), **kwargs)
+    atomic_write_lines(output if output is not None else path, out)
+    return report

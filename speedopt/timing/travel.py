@@ -1,0 +1,249 @@
+"""Travel moves: straight, jerk-limited rest-to-rest motions planned with ruckig.
+
+A travel (G0, or a G1 without extrusion) is a straight line in tip space.  Its time law is a
+one-degree-of-freedom ruckig trajectory of the arc length s, from rest to rest, under a path
+velocity, acceleration and jerk ``(v, a, j)``.  The triple starts from the drive limits mapped
+onto the line (``limit / max |dq/ds|``) and is scaled as ``(lam v, lam^2 a, lam^3 j)`` -- a pure
+time scaling of the same profile -- with ``lam`` found by bisection so that the exact inverse
+dynamics (force, power, velocity, acceleration, and drive jerk against ``limits.jerk``, else
+``machine.limits.jerk``) stay within the limits.  Because the profile is only time-scaled, every
+candidate passes through the same poses, and its exact inverse dynamics follow from two CasADi
+evaluations of the base profile (see :class:`_ScaledProfile`).  The chosen law is then re-checked
+by sampling it with the exact inverse dynamics (:func:`~speedopt.timing.check.check_samples`,
+the core of ``check_trajectory``, jerk included), like every other timing.
+
+Units SI: m, s, m/s, m/s^2, m/s^3.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import ruckig
+
+from ..dynamics import dynamics_for
+from ..dynamics.friction import NORMAL_EPS
+from ..errors import InfeasibleError
+from ..kinematics import kinematics_for, pose_from_tip
+from ..machine import Limits, Machine
+from ..paths.base import ToolPath
+from .check import LimitCheck, check_samples, jerk_of
+from .laws import TimeLaw
+from .trajectory import Samples, Trajectory
+
+SPEED_CAP = 5.0  # m/s along the path when no drive velocity limit applies
+ACCEL_CAP = 500.0  # m/s^2 likewise
+JERK_CAP = 1e6  # m/s^3 likewise
+N_PROBE = 9  # points along the line where dq/ds is probed for the starting triple
+N_SAMPLES = 48  # time samples of the profile for the bisection (plus the phase boundaries)
+N_CHECK = 96  # time samples of the final exact re-check (plus the phase boundaries)
+BISECTION_TOL = 2e-3  # relative width of the final bracket on lam
+BACKOFF, BACKOFFS = 0.99, 6  # lam is reduced by this factor if the final re-check fails
+MIN_SCALE = 1e-4
+
+
+class RuckigLaw(TimeLaw):
+    """s(t) from a one-DoF ruckig :class:`ruckig.Trajectory` (rest to rest, s from 0 to length).
+
+    ``state`` is vectorised from the profile's seven constant-jerk phases.
+    """
+
+    name = "ruckig"
+
+    def __init__(self, trajectory: ruckig.Trajectory, length: float):
+        self.trajectory = trajectory
+        self.length = float(length)
+        self.duration = float(trajectory.duration)
+        prof = trajectory.profiles[0][0]
+        self._t = np.concatenate([[0.0], np.cumsum(prof.t)])  # phase start times
+        self._p, self._v, self._a = np.array(prof.p), np.array(prof.v), np.array(prof.a)
+        self._j = np.array(prof.j)
+        # A rest start has no braking pre-phase; keep the slow exact path otherwise.
+        self._vectorised = prof.brake.duration == 0.0 and len(self._j) == 7
+
+    def at_time(self, t: float) -> tuple[float, float, float]:
+        """ruckig's own (s, sd, sdd) at time t (s)."""
+        p, v, a = self.trajectory.at_time(min(max(float(t), 0.0), self.duration))
+        return p[0], v[0], a[0]
+
+    def state(self, t):
+        t = np.clip(np.asarray(t, dtype=float), 0.0, self.duration)
+        if not self._vectorised:
+            out = np.array([self.at_time(x) for x in np.ravel(t)]).reshape(*np.shape(t), 3)
+            return out[..., 0], out[..., 1], out[..., 2]
+        k = np.clip(np.searchsorted(self._t, t, side="right") - 1, 0, 6)
+        d = t - self._t[k]
+        j, a, v, p = self._j[k], self._a[k], self._v[k], self._p[k]
+        s = p + d * (v + d * (a / 2 + d * j / 6))
+        return np.clip(s, 0.0, self.length), v + d * (a + d * j / 2), a + d * j
+
+    def phase_times(self) -> np.ndarray:
+        """Times where the jerk switches (acceleration peaks sit there)."""
+        return self._t
+
+    def check_times(self, n: int) -> np.ndarray:
+        return np.union1d(np.linspace(0.0, self.duration, n), np.clip(self._t, 0.0, self.duration))
+
+    def jerk_times(self, n: int) -> np.ndarray:
+        return self.check_times(n)
+
+    def time_at(self, s: float) -> float:
+        """First time (s) the law reaches position s (m)."""
+        if s <= 0.0:
+            return 0.0
+        if s >= self.length:
+            return self.duration
+        t = self.trajectory.get_first_time_at_position(0, float(s))
+        if t is None:  # rounding at the very end
+            return self.duration
+        return float(t)
+
+
+def ruckig_law(length: float, v: float, a: float, j: float) -> RuckigLaw:
+    """Time-optimal rest-to-rest law over ``length`` (m) under path limits v, a, j."""
+    otg = ruckig.Ruckig(1)
+    inp = ruckig.InputParameter(1)
+    inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [0.0], [0.0]
+    inp.target_position, inp.target_velocity, inp.target_acceleration = [float(length)], [0.0], [0.0]
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = [float(v)], [float(a)], [float(j)]
+    traj = ruckig.Trajectory(1)
+    result = otg.calculate(inp, traj)
+    if result not in (ruckig.Result.Working, ruckig.Result.Finished):
+        raise InfeasibleError(f"ruckig could not plan a {length * 1e3:.3f} mm travel ({result})")
+    return RuckigLaw(traj, length)
+
+
+@dataclass
+class TravelResult:
+    """A planned travel: its ruckig law, trajectory, exact re-check and the chosen path limits."""
+
+    trajectory: Trajectory
+    check: LimitCheck
+    v: float  # m/s along the line
+    a: float  # m/s^2
+    j: float  # m/s^3
+    scale: float  # lam: fraction of the drive-limit triple kept
+    info: dict = field(default_factory=dict)
+
+    @property
+    def duration(self) -> float:
+        return self.trajectory.duration
+
+    @property
+    def law(self) -> RuckigLaw:
+        return self.trajectory.law
+
+    def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Path states (s m, sd m/s, sdd m/s^2) at times t (s)."""
+        return self.trajectory.law.state(np.asarray(t, dtype=float))
+
+
+def travel_limits(machine: Machine, limits: Limits) -> Limits:
+    """The limits a travel is checked against: ``limits`` with jerk from the machine if unset."""
+    return limits if limits.jerk is not None else replace(limits, jerk=machine.limits.jerk)
+
+
+def _base_triple(path: ToolPath, machine: Machine, limits: Limits) -> tuple[float, float, float]:
+    """Path (v, a, j) at which the drive velocity/acceleration/jerk limits would just bind if
+    dq/ds were constant: ``limit / max_i |dq_i/ds|`` along the line (dq/ds by differences)."""
+    s = np.linspace(0.0, path.length, N_PROBE)
+    poses = pose_from_tip(machine, [path.evaluate(s)])[0]
+    q = kinematics_for(machine).drive_positions(poses)
+    k = np.abs(np.diff(q, axis=0)).max() / max(path.length / (N_PROBE - 1), 1e-15)
+    k = max(float(k), 1e-9) if np.isfinite(k) else 1.0
+    v = SPEED_CAP if limits.velocity is None else min(SPEED_CAP, limits.velocity / k)
+    a = ACCEL_CAP if limits.acceleration is None else min(ACCEL_CAP, limits.acceleration / k)
+    j = JERK_CAP if limits.jerk is None else min(JERK_CAP, limits.jerk / k)
+    return v, a, j
+
+
+class _ScaledProfile:
+    """The exact inverse dynamics of one profile under every time scaling lam, cheaply.
+
+    Time scaling keeps the poses and multiplies pose rates by lam (velocities) and lam^2
+    (accelerations).  The rigid-body forces and rail normal reactions are then exactly
+    ``g + lam^2 (r1 - g)`` (g: at rest, r1: at lam = 1), drive velocity, acceleration and jerk
+    scale by lam, lam^2, lam^3, and the friction model (:mod:`speedopt.dynamics.friction`) is
+    applied to the scaled velocity and normal reaction.  One batched CasADi call serves every
+    candidate of the bisection.
+    """
+
+    def __init__(self, machine: Machine, base: Samples):
+        n = len(base.t)
+        dyn = dynamics_for(machine)
+        zeros = np.zeros_like(base.pd)
+        out = dyn.full(np.vstack([base.pose, base.pose]), np.vstack([base.pd, zeros]), np.vstack([base.pdd, zeros]))
+        self.fr = machine.friction
+        self.rigid1, self.rigid0 = out["f_rigid"][:n], out["f_rigid"][n:]
+        nv = out["normal_vec"]  # (2n, 3, 4)
+        self.normal1, self.normal0 = nv[:n], nv[n:]
+        self.qd1, self.qdd1 = out["qd"][:n], out["qdd"][:n]
+        self.jerk1 = np.abs(jerk_of(base)).max() if n > 1 else 0.0
+
+    def ok(self, lam: float, limits: Limits) -> bool:
+        l2 = lam * lam
+        rigid = self.rigid0 + l2 * (self.rigid1 - self.rigid0)
+        normal = self.normal0 + l2 * (self.normal1 - self.normal0)
+        qd = lam * self.qd1
+        fr = self.fr
+        mag = fr.coulomb + fr.normal_coefficient * np.sqrt(np.sum(normal**2, axis=1) + NORMAL_EPS**2)
+        f = rigid + mag * np.tanh(qd / fr.sign_velocity_scale) + fr.viscous * qd
+        checks = ((f, limits.force), (f * qd, limits.power), (qd, limits.velocity),
+                  (l2 * self.qdd1, limits.acceleration))
+        if any(bound is not None and np.abs(v).max() > bound for v, bound in checks):
+            return False
+        return limits.jerk is None or self.jerk1 * lam**3 <= limits.jerk
+
+
+def plan_travel(path: ToolPath, machine: Machine, limits: Limits, n_check: int = N_CHECK) -> TravelResult:
+    """The fastest straight rest-to-rest ruckig travel along ``path`` within ``limits``.
+
+    ``limits.jerk`` None means the machine's jerk limit.  Raises InfeasibleError if even a very
+    slow travel violates a limit (e.g. gravity alone needs more than the force limit).
+    """
+    limits = travel_limits(machine, limits)
+    v0, a0, j0 = _base_triple(path, machine, limits)
+    base_law = ruckig_law(path.length, v0, a0, j0)
+    base = Trajectory(path, machine, base_law, method="travel").sample(base_law.check_times(N_SAMPLES))
+    profile = _ScaledProfile(machine, base)
+
+    # Bisection on lam (feasibility is monotone in practice: every term grows with speed).
+    if profile.ok(1.0, limits):
+        lo = 1.0
+    else:
+        lo, hi = 0.0, 1.0
+        while not profile.ok(hi, limits):
+            lo, hi = 0.0, hi * 0.5
+            if hi < MIN_SCALE:
+                place = str(path.source(0.0))
+                raise InfeasibleError(f"travel: no speed satisfies the limits at {place} (even {MIN_SCALE:g} of "
+                                      "the drive-limit profile fails)", None, None, place)
+        lo, hi = hi, min(1.0, 2 * hi)
+        while hi - lo > BISECTION_TOL * hi:
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if profile.ok(mid, limits) else (lo, mid)
+    # Re-check the chosen law with the exact inverse dynamics (one sampling serves every limit,
+    # jerk included); back off a little if samples between the bisection's find an overshoot.
+    check_jerk = limits.jerk is not None
+    for attempt in range(BACKOFFS):
+        lam = lo * BACKOFF**attempt
+        law = ruckig_law(path.length, v0 * lam, a0 * lam**2, j0 * lam**3)
+        traj = Trajectory(path, machine, law, method="travel")
+        samples = traj.sample(law.check_times(n_check))
+        check = check_samples(traj, samples, limits if check_jerk else replace(limits, jerk=None),
+                              jerk_samples=samples if check_jerk else None)
+        if check.ok:
+            return TravelResult(traj, check, v0 * lam, a0 * lam**2, j0 * lam**3, lam, {"backoffs": attempt})
+    v = check.violations[0]
+    raise InfeasibleError(f"travel: result fails its re-check: {v}", v.limit, v.drive, v.place)
+
+
+def rest_time(e_delta_mm: float, feed_mm_min: float | None, default_feed_mm_min: float = 2400.0) -> float:
+    """Time (s) of an E-only move (retraction/unretraction): |E| / F, the time its F implies.
+
+    G-code units: E in mm of filament, F in mm/min; with no F yet, ``default_feed_mm_min``.
+    """
+    feed = feed_mm_min if feed_mm_min and feed_mm_min > 0 else default_feed_mm_min
+    return abs(e_delta_mm) / feed * 60.0 if math.isfinite(e_delta_mm) else 0.0

@@ -1,0 +1,331 @@
+"""Time-optimal timing of arbitrarily long paths: topp on bounded windows with look-ahead.
+
+A receding horizon keeps cost linear in the path length and memory bounded by the window:
+window k solves ``[s_a, s_a + W + lookahead]`` with the entry speed left by window k-1 and a
+rest end condition at the far end of the look-ahead, and keeps only ``[s_a, s_a + W]``.  The
+kept part ends at a speed from which the path can still stop within the look-ahead, so the next
+window (which starts there and is at least as long as the look-ahead) is feasible: joins never
+violate a limit.  topp's power and viscous-friction treatment is conservative but linearised at
+each window's own speed profile, so in rare cases a window cannot accept the entry speed; the
+previous kept part is then re-solved to end slower (half the speed, then at rest).
+
+Grid: about one point per ``spacing`` along the path, at least ``min_points_per_move`` per move
+(G-code moves of a :class:`~speedopt.paths.blend.BlendedPath`, else the segments between
+breakpoints), every breakpoint, and a point just before every breakpoint so that the geometry
+of both sides of a curvature jump (line into blend arc) is constrained.  Every kept window is
+re-checked with the exact inverse dynamics (:func:`~speedopt.timing.check.check_trajectory`);
+a window whose re-check finds an overshoot between grid points is re-solved with the
+overshooting limits tightened by the overshoot.
+
+Units SI: m, s, m/s.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from ..errors import InfeasibleError, SpeedoptError
+from ..kinematics import kinematics_for, pose_from_tip
+from ..machine import Limits, Machine
+from ..paths.base import PathSource, ToolPath
+from ..paths.blend import ARC, SegmentPath
+from ..paths.subpath import SubPath
+from .check import LimitCheck, check_trajectory
+from .grid import make_grid
+from .laws import GridLaw
+from .topp import topp_profile
+from .trajectory import Trajectory
+
+BREAK_EPS = 1e-7  # m: the extra grid point before each breakpoint sits this far before it
+MIN_LENGTH = 1e-9  # m: pieces shorter than this take no time
+MIN_GAP = 2e-8  # m: grid hints closer than this to a breakpoint or another hint are dropped
+REPAIRS = 2
+KEEP_SLACK = 0.3  # the kept part ends at the slowest grid point in its last 30 %
+FALLBACK_SPEEDS = (0.9, 0.6)  # entry-speed reductions tried before a stop
+
+
+@dataclass(frozen=True)
+class WindowSettings:
+    """Receding-horizon and grid settings (m unless stated)."""
+
+    window: float = 0.1  # kept length per window
+    lookahead: float = 0.03  # extra length solved beyond the kept part, ending at rest
+    spacing: float = 2e-3  # grid spacing along the path
+    min_points_per_move: int = 1  # evenly spaced grid points inside every move at least
+    check_per_interval: int = 4  # re-check samples per grid interval (grid point + 3 inside)
+    max_rounds: int = 1  # topp's tangent-point rounds for power/viscous friction
+    rel_tol: float = 1e-3  # stop those rounds when the duration changes less than this
+    max_turn: float = 0.3  # rad: curved segments get grid points at least this often in turning angle
+    margin: float = 0.985  # solve within this fraction of each limit: overshoots between grid
+    # points then stay inside the exact limit and re-solves (repairs) are rare
+
+
+class UnreachableError(SpeedoptError):
+    """A path point lies outside the printable region or at a pose the kinematics reject.
+
+    ``str()`` is ``file:line: message`` when the place has a line (G-code), else ``place: message``.
+    """
+
+    def __init__(self, reason: str, place: PathSource):
+        self.reason, self.place = reason, place
+        self.file, self.line = place.description, place.line
+        prefix = f"{place.description}:{place.line}" if place.line is not None else place.description
+        super().__init__(f"{prefix}: {reason}")
+
+
+def assert_reachable(path: ToolPath, machine: Machine, s: np.ndarray, tips: np.ndarray | None = None) -> None:
+    """Raise :class:`UnreachableError` for the first s (m) whose tip is outside the printable
+    region (``machine.workspace.contains_tip``) or whose pose ``check_workspace`` rejects."""
+    s = np.asarray(s, dtype=float)
+    tips = path.evaluate(s) if tips is None else tips
+    inside = machine.workspace.contains_tip(tips[:, :3], tips[:, 3])
+    bad = np.flatnonzero(~inside)
+    if len(bad):
+        i = int(bad[0])
+        x, y, z = tips[i, :3] * 1e3
+        ws = machine.workspace
+        raise UnreachableError(
+            f"point ({x:.3f}, {y:.3f}, {z:.3f}) mm, A {math.degrees(tips[i, 3]):.2f} deg is outside the printable "
+            f"region (radius {ws.radius * 1e3:g} mm, z {ws.z_min * 1e3:g} to {ws.z_max * 1e3:g} mm, "
+            f"|A| <= {ws.theta_max_deg:g} deg)", path.source(float(s[i])))
+    poses = pose_from_tip(machine, [tips])[0]
+    for i, msg in enumerate(kinematics_for(machine).check_workspace(poses)):
+        if msg is not None:
+            x, y, z = tips[i, :3] * 1e3
+            raise UnreachableError(f"pose at ({x:.3f}, {y:.3f}, {z:.3f}) mm is not usable: {msg}",
+                                   path.source(float(s[i])))
+
+
+@dataclass
+class Window:
+    """One kept stretch ``[s0, s1]`` (m, on the parent path) of a windowed timing.
+
+    ``s`` (parent arc length, m) and ``sd`` (m/s) are the grid and speeds; ``t_start`` the time
+    (s) at ``s0`` since the start of the piece; ``trajectory`` runs on a :class:`SubPath` from
+    ``s0`` with a :class:`GridLaw`; ``check`` is its exact re-check.
+    """
+
+    s0: float
+    s1: float
+    s: np.ndarray
+    sd: np.ndarray
+    t_start: float
+    trajectory: Trajectory
+    check: LimitCheck
+    info: dict = field(default_factory=dict)
+
+    @property
+    def duration(self) -> float:
+        return self.trajectory.duration
+
+    @property
+    def t(self) -> np.ndarray:
+        """Times (s since the piece start) at the grid points."""
+        return self.t_start + self.trajectory.law.t
+
+
+def _time_to_reach(v0: np.ndarray, a: np.ndarray, d: np.ndarray) -> np.ndarray:
+    disc = np.sqrt(np.maximum(v0**2 + 2 * a * d, 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(v0 + disc > 0, 2 * d / (v0 + disc), 0.0)
+
+
+def time_at(s_grid: np.ndarray, t_grid: np.ndarray, sd_grid: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Time at positions s of a grid profile with constant sdd per interval (the GridLaw model)."""
+    s = np.asarray(s, dtype=float)
+    k = np.clip(np.searchsorted(s_grid, s, side="right") - 1, 0, len(s_grid) - 2)
+    ds = s_grid[k + 1] - s_grid[k]
+    sdd = (sd_grid[k + 1] ** 2 - sd_grid[k] ** 2) / (2 * np.where(ds > 0, ds, 1.0))
+    d = np.clip(s - s_grid[k], 0.0, ds)
+    return t_grid[k] + _time_to_reach(sd_grid[k], sdd, d)
+
+
+class WindowedTiming:
+    """Windowed topp over one path; :meth:`pieces` yields kept :class:`Window` s in order."""
+
+    def __init__(self, path: ToolPath, machine: Machine, limits: Limits, settings: WindowSettings | None = None,
+                 move_intervals: np.ndarray | None = None, check_reach: bool = True):
+        self.path, self.machine = path, machine
+        self.limits = replace(limits, jerk=None)  # topp does not model jerk
+        m = (settings or WindowSettings()).margin
+        self.solve_limits = replace(self.limits, **{k: v * m for k, v in self.limits.as_dict().items()
+                                                    if v is not None and k != "jerk"})
+        self.settings = settings or WindowSettings()
+        self.check_reach = check_reach
+        self._bp = np.asarray(path.breakpoints(), dtype=float)
+        # Curvature jumps where a segment ends; evaluate() is right-continuous, so only the end of
+        # a curved segment needs a point just before it (a line's end has the line's zero curvature).
+        # Inside a sharply turning arc (a blend of a near-reversal) the force direction swings:
+        # grid points every max_turn of turning angle keep the constraint between them tight.
+        self._turn_pts = np.zeros(0)
+        if isinstance(path, SegmentPath):
+            ends = path.s0 + path.seg_length
+            arcs = path.kind == ARC
+            self._eps_at = np.sort(ends[arcs])
+            turn = np.abs(path._omega) * path.seg_length
+            sharp = np.flatnonzero(arcs & (turn > self.settings.max_turn))
+            if len(sharp):
+                n = np.ceil(turn[sharp] / self.settings.max_turn).astype(int)
+                pts = [path.s0[i] + path.seg_length[i] * np.arange(1, k) / k for i, k in zip(sharp, n, strict=True)]
+                self._turn_pts = np.sort(np.concatenate(pts))
+        else:
+            self._eps_at = self._bp
+        if move_intervals is None:
+            move_intervals = np.column_stack([self._bp[:-1], self._bp[1:]])
+        iv = np.asarray(move_intervals, dtype=float).reshape(-1, 2)
+        self._iv = iv[iv[:, 1] > iv[:, 0]]
+        self.windows_solved = 0
+        self.fallbacks = 0
+        self.grid_points = 0
+
+    # --- grid ----------------------------------------------------------------------------
+
+    def _hints(self, s0: float, s1: float) -> np.ndarray:
+        """Extra grid points (local s) in [s0, s1]: per-move minimum and before-breakpoint points."""
+        e = self._eps_at
+        bp = e[np.searchsorted(e, s0, "right"):np.searchsorted(e, s1, "left")]
+        parts = [bp - s0 - np.minimum(BREAK_EPS, 0.25 * (bp - s0))]
+        tp = self._turn_pts
+        parts.append(tp[np.searchsorted(tp, s0, "right"):np.searchsorted(tp, s1, "left")] - s0)
+        m = self.settings.min_points_per_move
+        if m > 0 and len(self._iv):
+            lo = np.searchsorted(self._iv[:, 1], s0, "right")
+            hi = np.searchsorted(self._iv[:, 0], s1, "left")
+            iv = self._iv[lo:hi]
+            if len(iv):
+                frac = np.arange(1, m + 1) / (m + 1)
+                pts = iv[:, :1] + (iv[:, 1:] - iv[:, :1]) * frac[None, :]
+                parts.append(pts.ravel() - s0)
+        hint = np.concatenate(parts)
+        return hint[(hint > 0) & (hint < s1 - s0)]
+
+    def _sub(self, s0: float, s1: float) -> SubPath:
+        bp = self._bp
+        return _FastSubPath(self.path, s0, s1, self._hints(s0, s1),
+                            bp[np.searchsorted(bp, s0, "right"):np.searchsorted(bp, s1, "left")] - s0)
+
+    # --- solving -------------------------------------------------------------------------
+
+    def _solve(self, s0: float, s1: float, sd_start: float, sd_end: float, limits: Limits):
+        sub = self._sub(s0, s1)
+        n = max(2, int(math.ceil(sub.length / self.settings.spacing)) + 1)
+        if self.check_reach:
+            s = make_grid(sub, n)
+            assert_reachable(sub, self.machine, s)
+        grid, x, info = topp_profile(sub, self.machine, limits, n, sd_start, sd_end,
+                                     max_rounds=self.settings.max_rounds, rel_tol=self.settings.rel_tol)
+        self.windows_solved += 1
+        self.grid_points += grid.n
+        return grid.s, np.sqrt(np.maximum(x, 0.0)), info
+
+    def _kept(self, s0: float, s_local: np.ndarray, sd: np.ndarray, k: int, t_start: float,
+              info: dict) -> Window:
+        s_local, sd = s_local[:k + 1], sd[:k + 1]
+        sub = SubPath(self.path, s0, s0 + float(s_local[-1]))
+        try:
+            law = GridLaw(s_local, sd, "topp")
+        except ValueError as exc:
+            place = str(self.path.source(s0))
+            raise InfeasibleError(f"topp: no motion possible near {place} ({exc})", None, None, place) from None
+        traj = Trajectory(sub, self.machine, law, method="topp-windows")
+        n = max(2, self.settings.check_per_interval * (len(s_local) - 1))
+        check = check_trajectory(traj, self.limits, n_samples=n)
+        return Window(s0, s0 + float(s_local[-1]), s0 + s_local, sd, t_start, traj, check, dict(info))
+
+    def _window(self, s0: float, s_far: float, s_keep: float | None, sd_start: float, sd_end: float,
+                t_start: float, **info) -> Window:
+        """Solve [s0, s_far] from sd_start to sd_end and keep [s0, s_k] (all if s_keep is None),
+        re-checked; s_k is the slowest grid point in the last KEEP_SLACK of the kept length
+        before s_keep (a corner, where the next window's entry is least sensitive)."""
+        limits = self.solve_limits
+        for attempt in range(REPAIRS + 1):
+            s, sd, sinfo = self._solve(s0, s_far, sd_start, sd_end, limits)
+            if s_keep is None:
+                k = len(s) - 1
+            else:
+                hi = int(np.clip(np.searchsorted(s, s_keep - s0), 1, len(s) - 2))
+                lo = int(np.clip(np.searchsorted(s, (s_keep - s0) * (1 - KEEP_SLACK)), 1, hi))
+                k = lo + int(np.argmin(sd[lo:hi + 1]))
+            win = self._kept(s0, s, sd, k, t_start, {**sinfo, **info, "repairs": attempt})
+            if win.check.ok:
+                return win
+            if attempt == REPAIRS:
+                v = win.check.violations[0]
+                raise InfeasibleError(f"topp-windows: window fails its re-check: {v}", v.limit, v.drive, v.place)
+            limits = replace(limits, **{name: getattr(limits, name) / max(1.0, u) * 0.995
+                                        for name, u in win.check.utilisation.items() if u > 1.0})
+        raise AssertionError("unreachable")
+
+    def piece(self, a: float, b: float) -> Iterator[Window]:
+        """Rest-to-rest timing of ``[a, b]`` (m) as kept windows; times start at 0 at ``a``."""
+        if b - a < MIN_LENGTH:
+            return
+        st = self.settings
+        pending: Window | None = None
+        s_a, v, t = a, 0.0, 0.0
+        while True:
+            s_far = min(s_a + st.window + st.lookahead, b)
+            last = s_far >= b - MIN_LENGTH
+            try:
+                win = self._window(s_a, b if last else s_far, None if last else s_a + st.window, v, 0.0, t)
+            except InfeasibleError:
+                if pending is None or v == 0.0:
+                    raise
+                # The entry speed is not accepted under this window's linearisation: end the
+                # previous kept part slower and retry from there.
+                self.fallbacks += 1
+                tries = pending.info.get("fallback", 0)
+                v = v * FALLBACK_SPEEDS[tries] if tries < len(FALLBACK_SPEEDS) else 0.0
+                pending = self._window(pending.s0, pending.s1, None, float(pending.sd[0]), v, pending.t_start,
+                                       fallback=tries + 1)
+                t = pending.t_start + pending.duration
+                continue
+            if pending is not None:
+                yield pending
+            pending = win
+            if last:
+                break
+            s_a, v, t = win.s1, float(win.sd[-1]), win.t_start + win.duration
+        yield pending
+
+    def pieces(self, stops: np.ndarray | None = None) -> Iterator[tuple[int, Window]]:
+        """The whole path, rest to rest between ``stops`` (e.g. cusps, m): (piece index, window)."""
+        cuts = np.unique(np.concatenate([[0.0], np.asarray(stops if stops is not None else [], float),
+                                         [self.path.length]]))
+        cuts = cuts[(cuts >= 0) & (cuts <= self.path.length)]
+        for i, (a, b) in enumerate(zip(cuts[:-1], cuts[1:], strict=True)):
+            for win in self.piece(float(a), float(b)):
+                yield i, win
+
+
+class _FastSubPath(SubPath):
+    """A SubPath whose breakpoints were cut from the parent's once (no O(parent) work per window).
+
+    Grid hints closer than MIN_GAP to a breakpoint or to each other are dropped: a near-empty
+    grid interval would turn rounding of sd into a huge sdd.
+    """
+
+    def __init__(self, parent: ToolPath, s0: float, s1: float, hint: np.ndarray, local_bp: np.ndarray):
+        super().__init__(parent, s0, s1, hint)
+        bp = np.concatenate([[0.0], local_bp, [self.length]])
+        h = np.unique(hint[(hint > 0) & (hint < self.length)])
+        if len(h):
+            j = np.clip(np.searchsorted(bp, h), 1, len(bp) - 1)
+            near = np.minimum(np.abs(h - bp[j - 1]), np.abs(bp[j] - h))
+            h = h[near > MIN_GAP]
+            if len(h) > 1:
+                h = h[np.concatenate([[True], np.diff(h) > MIN_GAP])]
+        self._points = np.unique(np.concatenate([bp, h]))
+
+    def breakpoints(self) -> np.ndarray:
+        return self._points
+
+
+def optimise_windows(path: ToolPath, machine: Machine, limits: Limits, settings: WindowSettings | None = None,
+                     stops: np.ndarray | None = None) -> list[Window]:
+    """All kept windows of a rest-to-rest windowed topp timing of ``path`` (convenience)."""
+    return [w for _, w in WindowedTiming(path, machine, limits, settings).pieces(stops)]
