@@ -25,6 +25,7 @@ SI units throughout.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
 import multiprocessing
@@ -345,6 +346,28 @@ def mark_pareto(rows: list[dict[str, Any]], objectives: Sequence[str]) -> list[d
 
 # --- executors -------------------------------------------------------------------------------
 
+def single_threaded_blas() -> contextlib.AbstractContextManager:
+    """Limit BLAS/OpenMP to one thread while sweeping (if threadpoolctl is installed).
+
+    A sweep runs many small problems; BLAS threads only contend with each other and with the
+    other workers (measured: a topp point at 300 grid points is about 2x faster single-threaded
+    on 2 cores).  Every executor applies the same limit, so all run the same arithmetic.
+    """
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1)
+
+
+_WORKER_LIMITS: list[Any] = []
+
+
+def _init_worker() -> None:
+    # Kept referenced for the worker's lifetime so the limit stays in force.
+    _WORKER_LIMITS.append(single_threaded_blas().__enter__())
+
+
 class Executor(Protocol):
     """Runs ``fn`` over tasks and yields (index, result) as results arrive, in any order."""
 
@@ -379,7 +402,8 @@ class ProcessExecutor:
         ctx = multiprocessing.get_context(self.start_method)
         if self.start_method == "forkserver":
             ctx.set_forkserver_preload([__name__])  # workers start with the heavy imports done
-        with ProcessPoolExecutor(max_workers=min(self.jobs, max(1, len(tasks))), mp_context=ctx) as pool:
+        with ProcessPoolExecutor(max_workers=min(self.jobs, len(tasks)), mp_context=ctx,
+                                 initializer=_init_worker) as pool:
             futures = {pool.submit(fn, t): i for i, t in enumerate(tasks)}
             try:
                 for fut in as_completed(futures):
@@ -395,7 +419,7 @@ _DASK_LOCK = threading.Lock()
 def _locked_call(fn: Callable[[Any], Any], task: Any) -> Any:
     # A Dask worker may run several threads; one point at a time per process keeps CasADi's
     # per-machine caches and toppra free of concurrent use.
-    with _DASK_LOCK:
+    with _DASK_LOCK, single_threaded_blas():
         return fn(task)
 
 
@@ -501,9 +525,10 @@ def run_sweep(tasks: Sequence[Task], executor: Executor | None = None, objective
     bar = tqdm(total=len(tasks), desc=f"sweep ({kind})", unit="point", file=sys.stderr,
                disable=(not sys.stderr.isatty()) if progress is None else not progress)
     try:
-        for i, row in executor.run(evaluate_point, tasks):
-            rows[i] = row
-            bar.update()
+        with single_threaded_blas():
+            for i, row in executor.run(evaluate_point, tasks):
+                rows[i] = row
+                bar.update()
     finally:
         bar.close()
     done: list[dict[str, Any]] = [r for r in rows if r is not None]
