@@ -525,7 +525,7 @@ def _paragraph(res: dict) -> str:
     case, rows = res["case"], res["rows"]
     topp = rows["speedopt topp"]
     if not isinstance(topp, Evaluation):
-        return f"speedopt topp failed on this case: {topp}"
+        return f"speedopt topp failed on this case ({topp}); see the table for the other planners."
 
     def ratio(key: str) -> str:
         v = rows.get(key)
@@ -586,6 +586,17 @@ NOTES = """Notes.
 * speedopt's quasi-static pre-check (`assert_quasi_static_feasible`) is skipped here: it creeps at a fixed
   20 mm/s, and on the blend arcs of these chains (radii down to 2 µm) that is hundreds of m/s² of centripetal
   acceleration, so it reports the chains as infeasible although they are not.
+* topp and nlp get a grid point 1 nm before every segment join (`LeftLimitGrid`): speedopt evaluates the path at a
+  join on the segment to its right, so without it a grid interval that is a whole blend arc is constrained at its
+  end by the next line's zero curvature, overshoots inside the arc, and the re-check's repairs then lower the
+  limits for the whole path (on the short box chains that made topp about 3.6x slower).  Where topp still fails
+  its own re-check (overshoots of about 1 % between grid points), it is re-run at 98, 95 or 90 % of the force
+  and power limits; the notes column says so.
+* The paper's uniform durations are re-checked with the dense sampling and lengthened by bisection where
+  speedopt's own 4000-sample check (uniform in t) stepped over a blend arc; the notes column gives both.
+* On the helix the firmware planner sees 1 mm chords (as from a slicer or Klipper's arc support); with the
+  square-corner velocity fixed at 5 mm/s its junction-deviation rule caps the speed on those chords at about
+  0.45 m/s whatever the acceleration, which is why scaling the square-corner velocity matters there.
 * pyGCodeDecode replays Marlin's junction-deviation planner on the whole file (its chain rows add up the time
   of the chain's own lines, so the chain's ends need not be at rest); its corners are sharp, so the velocity
   jumps there are left out of its force evaluation (reported in the notes column)."""
