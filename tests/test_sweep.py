@@ -12,6 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from speedopt.cli.sweep import parse_vary
 from speedopt.errors import SpeedoptError
 from speedopt.studies.sweep import (
     DaskExecutor,
@@ -47,6 +48,12 @@ def dominates(a, b):
 def force_sweep(machine):
     tasks = limit_tasks(machine, "paper-helix", [4.0, 8.0, 12.0, 20.0, 40.0], grid=GRID, samples=1500)
     return tasks, run_sweep(tasks, SerialExecutor(), progress=False)
+
+
+def test_core_does_not_import_dask():
+    code = "import sys, speedopt.studies.sweep, speedopt.cli.sweep; print('distributed' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"
 
 
 def test_values():
@@ -114,7 +121,11 @@ def test_dask_local_cluster_identical_rows(force_sweep):
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
                                   silence_logs=logging.ERROR) as cluster:
         res = run_sweep(tasks, DaskExecutor(cluster.scheduler_address), progress=False)
+        # The console script on the same cluster, against its own in-process run.
+        args = ("--durations", "5,9", "--samples", "800", "--json")
+        on_dask = json.loads(run_cli(*args, "--scheduler", cluster.scheduler_address).stdout)
     assert res.rows == serial.rows[:3]
+    assert on_dask["rows"] == json.loads(run_cli(*args, "--jobs", "1").stdout)["rows"]
 
 
 @settings(max_examples=60, deadline=None)
@@ -191,9 +202,12 @@ def test_cli_csv_png_json(tmp_path):
 
 def test_cli_bad_vary_is_one_line_error():
     for arg, text in (("platform_mas=0.1:0.5:0.1", "--vary platform_mas: not a machine parameter"),
-                      ("link_length=0.1", "--vary link_length=0.1:"),
-                      ("platform_mass", "expected NAME=SPEC"),
-                      ("platform_mass=a:b", "--vary platform_mass: expected start:stop:step")):
+                      ("link_length=0.1", "--vary link_length=0.1:")):
         res = run_cli("--vary", arg, ok=False)
         assert res.returncode == 2, res.stderr
         assert text in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert parse_vary(["platform_mass=0.1,0.2"]) == [("platform_mass", [0.1, 0.2])]
+    for arg, text in (("platform_mass", "expected NAME=SPEC"),
+                      ("platform_mass=a:b", "--vary platform_mass: expected start:stop:step")):
+        with pytest.raises(SpeedoptError, match=text):
+            parse_vary([arg])

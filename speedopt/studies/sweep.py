@@ -436,7 +436,7 @@ class DaskExecutor:
             raise SpeedoptError("--scheduler needs dask: pip install 'speedopt[distributed]'") from None
         own = not isinstance(self.address, Client)
         try:
-            client = Client(self.address) if own else self.address
+            client = Client(self.address, timeout="20s") if own else self.address
         except OSError as exc:
             raise SpeedoptError(f"cannot reach the Dask scheduler at {self.address}: {exc}") from None
         try:
