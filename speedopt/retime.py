@@ -74,6 +74,7 @@ class RetimeReport:
     travels: int = 0
     retractions: int = 0
     windows: int = 0
+    fallbacks: int = 0  # windows whose entry speed had to be lowered (see timing.windows)
     grid_points: int = 0
     tolerance_mm: float = DEFAULT_TOLERANCE * 1e3
     limits: dict[str, float | None] = field(default_factory=dict)
@@ -94,6 +95,7 @@ class RetimeReport:
             "travels": self.travels,
             "retractions": self.retractions,
             "windows": self.windows,
+            "fallbacks": self.fallbacks,
             "grid_points": self.grid_points,
             "tolerance_mm": self.tolerance_mm,
             "limits": dict(self.limits),
@@ -274,6 +276,7 @@ class _Retimer:
                 S, T, V = S[cut:], T[cut:], V[cut:]
             self.bar.update(0)
         rep.windows += wt.windows_solved
+        rep.fallbacks += wt.fallbacks
         rep.grid_points += wt.grid_points
         self.t = piece_end
         self.bar.update(len(moves))

@@ -52,11 +52,11 @@ FALLBACK_SPEEDS = (0.9, 0.6)  # entry-speed reductions tried before a stop
 class WindowSettings:
     """Receding-horizon and grid settings (m unless stated)."""
 
-    window: float = 0.1  # kept length per window
-    lookahead: float = 0.03  # extra length solved beyond the kept part, ending at rest
+    window: float = 0.2  # kept length per window
+    lookahead: float = 0.04  # extra length solved beyond the kept part, ending at rest
     spacing: float = 2e-3  # grid spacing along the path
     min_points_per_move: int = 1  # evenly spaced grid points inside every move at least
-    check_per_interval: int = 4  # re-check samples per grid interval (grid point + 3 inside)
+    check_per_interval: int = 3  # re-check samples per grid interval (grid point + 2 inside)
     max_rounds: int = 1  # topp's tangent-point rounds for power/viscous friction
     rel_tol: float = 1e-3  # stop those rounds when the duration changes less than this
     max_turn: float = 0.3  # rad: curved segments get grid points at least this often in turning angle
@@ -210,14 +210,23 @@ class WindowedTiming:
 
     # --- solving -------------------------------------------------------------------------
 
-    def _solve(self, s0: float, s1: float, sd_start: float, sd_end: float, limits: Limits):
+    def _solve(self, s0: float, s1: float, sd_start: float, sd_end: float, limits: Limits,
+               s_keep: float | None = None):
         sub = self._sub(s0, s1)
         n = max(2, int(math.ceil(sub.length / self.settings.spacing)) + 1)
+        s = make_grid(sub, n)  # the grid topp_profile builds from the same arguments
         if self.check_reach:
-            s = make_grid(sub, n)
-            assert_reachable(sub, self.machine, s)
-        grid, x, info = topp_profile(sub, self.machine, limits, n, sd_start, sd_end,
-                                     max_rounds=self.settings.max_rounds, rel_tol=self.settings.rel_tol)
+            # The look-ahead beyond s_keep is checked when a later window keeps it (or below, if
+            # topp fails there first).
+            reach = s if s_keep is None else s[s <= s_keep - s0]
+            assert_reachable(sub, self.machine, reach)
+        try:
+            grid, x, info = topp_profile(sub, self.machine, limits, n, sd_start, sd_end,
+                                         max_rounds=self.settings.max_rounds, rel_tol=self.settings.rel_tol)
+        except InfeasibleError:
+            if self.check_reach and s_keep is not None:
+                assert_reachable(sub, self.machine, s)  # an unreachable point is the better message
+            raise
         self.windows_solved += 1
         self.grid_points += grid.n
         return grid.s, np.sqrt(np.maximum(x, 0.0)), info
@@ -243,7 +252,7 @@ class WindowedTiming:
         before s_keep (a corner, where the next window's entry is least sensitive)."""
         limits = self.solve_limits
         for attempt in range(REPAIRS + 1):
-            s, sd, sinfo = self._solve(s0, s_far, sd_start, sd_end, limits)
+            s, sd, sinfo = self._solve(s0, s_far, sd_start, sd_end, limits, s_keep)
             if s_keep is None:
                 k = len(s) - 1
             else:
