@@ -13,6 +13,7 @@ import io
 import sys
 
 from ..errors import SpeedoptError
+from ..paths import load_path
 from ..report import atomic_open, rounded
 from ..studies.sweep import (
     LIMIT_METHODS,
@@ -98,6 +99,7 @@ def parse_vary(items: list[str]) -> list[tuple[str, list[float]]]:
 def build_tasks(args: argparse.Namespace) -> list:
     machine = machine_from(args)
     vary = parse_vary(args.vary)
+    load_path(args.path)  # a bad path is one error here, not one per point
     limits_swept = args.force_limits is not None or args.power_limits is not None
     if limits_swept and args.durations is not None:
         raise SpeedoptError("sweep either durations or limits, not both")

@@ -416,15 +416,21 @@ class ProcessExecutor:
 _DASK_LOCK = threading.Lock()
 
 
-def _locked_call(fn: Callable[[Any], Any], task: Any) -> Any:
+def _locked_call(fn: Callable[[Any], Any], task: Any, path: ToolPath | None = None) -> Any:
     # A Dask worker may run several threads; one point at a time per process keeps CasADi's
     # per-machine caches and toppra free of concurrent use.
+    if path is not None:
+        task = replace(task, path=path)
     with _DASK_LOCK, single_threaded_blas():
         return fn(task)
 
 
 class DaskExecutor:
-    """An existing Dask cluster at ``address`` (or a ``distributed.Client``); needs dask[distributed]."""
+    """An existing Dask cluster at ``address`` (or a ``distributed.Client``); needs dask[distributed].
+
+    Path files (CSV, G-code) are read here and sent to the workers once, so the workers need not
+    see this machine's files.
+    """
 
     def __init__(self, address: Any):
         self.address = address
@@ -440,7 +446,10 @@ class DaskExecutor:
         except OSError as exc:
             raise SpeedoptError(f"cannot reach the Dask scheduler at {self.address}: {exc}") from None
         try:
-            futures = [client.submit(_locked_call, fn, t, pure=False) for t in tasks]
+            files = {t.path for t in tasks if isinstance(getattr(t, "path", None), str) and t.path != "paper-helix"}
+            scattered = {spec: client.scatter(_path(spec), broadcast=True) for spec in sorted(files)}
+            futures = [client.submit(_locked_call, fn, t, scattered.get(getattr(t, "path", None)), pure=False)
+                       for t in tasks]
             index = {f.key: i for i, f in enumerate(futures)}
             for fut, res in as_completed(futures, with_results=True):
                 yield index[fut.key], res
