@@ -158,13 +158,13 @@ def plot_machine_sweep(rows: Sequence[dict[str, Any]], path: str | os.PathLike, 
                                                                          else "energy_J")
     sc = ax.scatter([r[a] for r in ok], [r[b] for r in ok], c=[r[key] for r in ok], cmap="plasma", s=25)
     par = [r for r in ok if r.get("pareto")]
-    ax.plot([r[a] for r in par], [r[b] for r in par], ls="none", marker="o", ms=10, mfc="none", mec="k",
-            label="Pareto: non-dominated in " + ", ".join(_short(o) for o in objectives))
+    ax.plot([r[a] for r in par], [r[b] for r in par], ls="none", marker="o", ms=10, mfc="none", mec="k")
+    ax.set_title("circled: the Pareto set, non-dominated in\n" + ", ".join(_short(o) for o in objectives),
+                 fontsize=9)
     fig.colorbar(sc, ax=ax, label=_label(key))
     ax.set_xlabel(_label(a))
     ax.set_ylabel(_label(b))
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8)
     fig.suptitle(title or f"What the {_short(key)} buys")
     save(fig, path)
 
