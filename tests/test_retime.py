@@ -281,3 +281,25 @@ def test_subpath_view():
     assert bp[0] == 0.0 and bp[-1] == pytest.approx(0.02) and np.all(np.diff(bp) > 0)
     with pytest.raises(ValueError):
         SubPath(path, 0.02, 0.01)
+
+
+def test_cura_script_keeps_the_chunk_structure():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "cura_speedopt", Path(__file__).parent.parent / "docs" / "examples" / "cura_speedopt.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    script = module.cura_speedopt()
+    assert script.getSettingValueByKey("tolerance") == 0.02
+    lines = read_lines(DATA / "box-20mm.gcode")[:500]
+    # Cura's chunks: a header, then one string per layer, each ending with a newline.
+    cuts = [0, 12] + [i for i, line in enumerate(lines) if line == ";LAYER_CHANGE"] + [len(lines)]
+    data = ["\n".join(lines[a:b]) + "\n" for a, b in zip(cuts, cuts[1:]) if b > a]
+    out = script.execute(data)
+    assert len(out) == len(data) and all(chunk.endswith("\n") for chunk in out)
+    expected, _ = retime_gcode("".join(data).split("\n"), file="Cura G-code", progress=False)
+    assert "".join(out).split("\n") == expected
+    for before, after in zip(data, out):  # each layer's comments stay in their chunk
+        assert [x for x in before.split("\n") if x.startswith(";")] == \
+            [x for x in after.split("\n") if x.startswith(";") and "speedopt" not in x]
