@@ -44,7 +44,7 @@ from .paths.gcode_writer import write_retimed
 from .timing import default_limits
 from .timing.check import LimitCheck
 from .timing.trajectory import CSV_COLUMNS, Trajectory
-from .timing.travel import plan_travel, rest_time
+from .timing.travel import plan_travels, rest_time
 from .timing.windows import UnreachableError, WindowedTiming, WindowSettings, assert_reachable, time_at
 
 __all__ = ["RetimeReport", "UnreachableError", "retime_gcode", "retime_file"]
@@ -55,6 +55,7 @@ MAX_PIECES = 16  # ... and no move has more pieces than this
 CSV_ROWS = 20000  # the drive-trajectory CSV is decimated to at most this many rows
 CSV_DT0 = 1e-3  # s: initial CSV sample interval (doubled whenever the rows would exceed CSV_ROWS)
 TRAVEL_CHECK_SPACING = 2e-3  # m: travel lines are checked for reachability this often
+TRAVEL_BATCH = 64  # travels planned together
 
 
 @dataclass
@@ -223,6 +224,7 @@ class _Retimer:
         self.settings, self.split, self.min_piece, self.max_pieces = settings, split_fraction, min_piece, max_pieces
         self.csv, self.keep, self.report, self.bar = csv, keep, report, bar
         self.timing: dict[int, list[tuple[float, float]]] = {}
+        self._travels: list[tuple[Move, ToolPath]] = []
         self.t = 0.0  # s: time since the start of the print
 
     def _shift(self, m: Move) -> Move:
@@ -305,19 +307,32 @@ class _Retimer:
         path = _MovePath(line_path(sm.start, sm.end, sm.theta_start, sm.theta_end), self.file, m.line)
         n = max(2, int(math.ceil(path.length / TRAVEL_CHECK_SPACING)) + 1)
         assert_reachable(path, self.machine, np.linspace(0.0, path.length, n))
-        res = plan_travel(path, self.machine, self.limits)
-        law = res.law
-        cuts = _travel_cuts(law, path.length, self.split, self.min_piece, self.max_pieces)
-        times = np.array([0.0] + [law.time_at(c) for c in cuts[:-1]] + [law.duration])
-        self.timing[m.line] = _timing_entry(m, 0.0, path.length, cuts, times)
-        rep._add_check(res.check)
-        if self.csv is not None:
-            self.csv.add(res.trajectory, self.t)
-        if self.keep:
-            rep.trajectories.append(("travel", self.t, res.trajectory))
-        rep._add_time("travel", res.duration)
-        self.t += res.duration
-        self.bar.update(1)
+        self._travels.append((m, path))
+        # Travels are independent rest-to-rest motions: plan them in batches (one set of CasADi
+        # calls per batch), unless the time line must be known at once (CSV, kept trajectories).
+        if len(self._travels) >= TRAVEL_BATCH or self.csv is not None or self.keep:
+            self.flush()
+
+    def flush(self) -> None:
+        """Plan the pending travels."""
+        batch, self._travels = self._travels, []
+        if not batch:
+            return
+        rep = self.report
+        for (m, path), res in zip(batch, plan_travels([p for _, p in batch], self.machine, self.limits),
+                                  strict=True):
+            law = res.law
+            cuts = _travel_cuts(law, path.length, self.split, self.min_piece, self.max_pieces)
+            times = np.array([0.0] + [law.time_at(c) for c in cuts[:-1]] + [law.duration])
+            self.timing[m.line] = _timing_entry(m, 0.0, path.length, cuts, times)
+            rep._add_check(res.check)
+            if self.csv is not None:
+                self.csv.add(res.trajectory, self.t)
+            if self.keep:
+                rep.trajectories.append(("travel", self.t, res.trajectory))
+            rep._add_time("travel", res.duration)
+            self.t += res.duration
+        self.bar.update(len(batch))
 
     def retract(self, m: Move) -> None:
         seconds = rest_time(m.e_delta, m.feed)
@@ -415,6 +430,7 @@ def retime_gcode(lines: Iterable[str], machine: Machine | None = None, tolerance
             else:
                 report.moves += 1
                 rt.retract(obj)
+        rt.flush()
     report.slicer_estimate_s = slicer_estimate_s(lines)
     items = parse_gcode(lines, name)
     out = list(_with_header(write_retimed(items, rt.timing), header_lines(report)))

@@ -29,15 +29,15 @@ from ..errors import InfeasibleError
 from ..kinematics import kinematics_for, pose_from_tip
 from ..machine import Limits, Machine
 from ..paths.base import ToolPath
-from .check import LimitCheck, check_samples, jerk_of
+from .check import LimitCheck, check_samples
 from .laws import TimeLaw
-from .trajectory import Samples, Trajectory
+from .trajectory import Samples, Trajectory, path_states
 
 SPEED_CAP = 5.0  # m/s along the path when no drive velocity limit applies
 ACCEL_CAP = 500.0  # m/s^2 likewise
 JERK_CAP = 1e6  # m/s^3 likewise
 N_PROBE = 9  # points along the line where dq/ds is probed for the starting triple
-N_SAMPLES = 48  # time samples of the profile for the bisection (plus the phase boundaries)
+N_SAMPLES = 96  # time samples of the profile for the bisection (plus the phase boundaries)
 N_CHECK = 96  # time samples of the final exact re-check (plus the phase boundaries)
 BISECTION_TOL = 2e-3  # relative width of the final bracket on lam
 BACKOFF, BACKOFFS = 0.99, 6  # lam is reduced by this factor if the final re-check fails
@@ -145,18 +145,29 @@ def travel_limits(machine: Machine, limits: Limits) -> Limits:
     return limits if limits.jerk is not None else replace(limits, jerk=machine.limits.jerk)
 
 
-def _base_triple(path: ToolPath, machine: Machine, limits: Limits) -> tuple[float, float, float]:
-    """Path (v, a, j) at which the drive velocity/acceleration/jerk limits would just bind if
-    dq/ds were constant: ``limit / max_i |dq_i/ds|`` along the line (dq/ds by differences)."""
-    s = np.linspace(0.0, path.length, N_PROBE)
-    poses = pose_from_tip(machine, [path.evaluate(s)])[0]
-    q = kinematics_for(machine).drive_positions(poses)
-    k = np.abs(np.diff(q, axis=0)).max() / max(path.length / (N_PROBE - 1), 1e-15)
-    k = max(float(k), 1e-9) if np.isfinite(k) else 1.0
-    v = SPEED_CAP if limits.velocity is None else min(SPEED_CAP, limits.velocity / k)
-    a = ACCEL_CAP if limits.acceleration is None else min(ACCEL_CAP, limits.acceleration / k)
-    j = JERK_CAP if limits.jerk is None else min(JERK_CAP, limits.jerk / k)
-    return v, a, j
+def _base_triples(paths: list[ToolPath], machine: Machine, limits: Limits) -> list[tuple[float, float, float]]:
+    """Path (v, a, j) per line at which the drive velocity/acceleration/jerk limits would just
+    bind if dq/ds were constant: ``limit / max_i |dq_i/ds|`` along the line (dq/ds by differences
+    of the inverse kinematics, one CasADi call for every line)."""
+    tips = np.vstack([p.evaluate(np.linspace(0.0, p.length, N_PROBE)) for p in paths])
+    q = kinematics_for(machine).drive_positions(pose_from_tip(machine, [tips])[0]).reshape(len(paths), N_PROBE, 4)
+    out = []
+    for path, qi in zip(paths, q, strict=True):
+        k = np.abs(np.diff(qi, axis=0)).max() / max(path.length / (N_PROBE - 1), 1e-15)
+        k = max(float(k), 1e-9) if np.isfinite(k) else 1.0
+        v = SPEED_CAP if limits.velocity is None else min(SPEED_CAP, limits.velocity / k)
+        a = ACCEL_CAP if limits.acceleration is None else min(ACCEL_CAP, limits.acceleration / k)
+        j = JERK_CAP if limits.jerk is None else min(JERK_CAP, limits.jerk / k)
+        out.append((v, a, j))
+    return out
+
+
+def _full_batched(machine: Machine, states: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> list[dict]:
+    """``dynamics_for(machine).full`` of several state sets in one CasADi call, split back."""
+    sizes = [len(p) for p, _, _ in states]
+    out = dynamics_for(machine).full(*(np.vstack([st[i] for st in states]) for i in range(3)))
+    edges = np.concatenate([[0], np.cumsum(sizes)])
+    return [{k: v[a:b] for k, v in out.items()} for a, b in zip(edges[:-1], edges[1:], strict=True)]
 
 
 class _ScaledProfile:
@@ -166,35 +177,116 @@ class _ScaledProfile:
     (accelerations).  The rigid-body forces and rail normal reactions are then exactly
     ``g + lam^2 (r1 - g)`` (g: at rest, r1: at lam = 1), drive velocity, acceleration and jerk
     scale by lam, lam^2, lam^3, and the friction model (:mod:`speedopt.dynamics.friction`) is
-    applied to the scaled velocity and normal reaction.  One batched CasADi call serves every
-    candidate of the bisection.
+    applied to the scaled velocity and normal reaction.  Three evaluations of the inverse
+    dynamics (lam^2 = 0, 1/2, 1) serve every candidate of the bisection.
     """
 
-    def __init__(self, machine: Machine, base: Samples):
-        n = len(base.t)
-        dyn = dynamics_for(machine)
-        zeros = np.zeros_like(base.pd)
-        out = dyn.full(np.vstack([base.pose, base.pose]), np.vstack([base.pd, zeros]), np.vstack([base.pdd, zeros]))
+    def __init__(self, machine: Machine, t: np.ndarray, moving: dict, rest: dict, half: dict):
         self.fr = machine.friction
-        self.rigid1, self.rigid0 = out["f_rigid"][:n], out["f_rigid"][n:]
-        nv = out["normal_vec"]  # (2n, 3, 4)
-        self.normal1, self.normal0 = nv[:n], nv[n:]
-        self.qd1, self.qdd1 = out["qd"][:n], out["qdd"][:n]
-        self.jerk1 = np.abs(jerk_of(base)).max() if n > 1 else 0.0
+        self.rigid1, self.rigid0 = moving["f_rigid"], rest["f_rigid"]
+        # |N|^2 is exactly quadratic in mu = lam^2 (N is affine in mu): fit it through mu = 0, 1/2, 1.
+        # (The magnitudes are used, not the vectors, which Dynamics.full mis-orders; see the report.)
+        y0, yh, y1 = rest["normal"] ** 2, half["normal"] ** 2, moving["normal"] ** 2
+        self.n2 = (y0, (y1 - y0) - 2 * (y1 - 2 * yh + y0), 2 * (y1 - 2 * yh + y0))
+        self.qd1, self.qdd1 = moving["qd"], moving["qdd"]
+        dt = np.diff(t)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            jerk = np.where(dt[:, None] > 0, np.diff(self.qdd1, axis=0) / dt[:, None], 0.0)
+        self.jerk1 = float(np.abs(jerk).max()) if len(jerk) else 0.0
 
     def ok(self, lam: float, limits: Limits) -> bool:
         l2 = lam * lam
         rigid = self.rigid0 + l2 * (self.rigid1 - self.rigid0)
-        normal = self.normal0 + l2 * (self.normal1 - self.normal0)
+        a, b, c = self.n2
+        normal2 = np.maximum(a + l2 * (b + l2 * c), 0.0)
         qd = lam * self.qd1
         fr = self.fr
-        mag = fr.coulomb + fr.normal_coefficient * np.sqrt(np.sum(normal**2, axis=1) + NORMAL_EPS**2)
+        mag = fr.coulomb + fr.normal_coefficient * np.sqrt(normal2 + NORMAL_EPS**2)
         f = rigid + mag * np.tanh(qd / fr.sign_velocity_scale) + fr.viscous * qd
         checks = ((f, limits.force), (f * qd, limits.power), (qd, limits.velocity),
                   (l2 * self.qdd1, limits.acceleration))
         if any(bound is not None and np.abs(v).max() > bound for v, bound in checks):
             return False
         return limits.jerk is None or self.jerk1 * lam**3 <= limits.jerk
+
+    def largest_scale(self, limits: Limits, place: str) -> float:
+        """The largest lam in (0, 1] passing :meth:`ok`, by bisection (feasibility is monotone in
+        practice: every term grows with speed)."""
+        if self.ok(1.0, limits):
+            return 1.0
+        lo, hi = 0.0, 1.0
+        while not self.ok(hi, limits):
+            lo, hi = 0.0, hi * 0.5
+            if hi < MIN_SCALE:
+                raise InfeasibleError(f"travel: no speed satisfies the limits at {place} (even {MIN_SCALE:g} of "
+                                      "the drive-limit profile fails)", None, None, place)
+        lo, hi = hi, min(1.0, 2 * hi)
+        while hi - lo > BISECTION_TOL * hi:
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if self.ok(mid, limits) else (lo, mid)
+        return lo
+
+
+def _samples(traj: Trajectory, t: np.ndarray, out: dict) -> Samples:
+    s, sd, sdd = (np.asarray(x, dtype=float) for x in traj.law.state(t))
+    tip, p, pd, pdd = path_states(traj.machine, traj.path, s, sd, sdd)
+    return Samples(t=t, s=s, sd=sd, sdd=sdd, tip=tip, pose=p, pd=pd, pdd=pdd, q=out["q"], qd=out["qd"],
+                   qdd=out["qdd"], f=out["f"], f_rigid=out["f_rigid"], normal=out["normal"])
+
+
+def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
+                 n_check: int = N_CHECK) -> list[TravelResult]:
+    """:func:`plan_travel` for several lines, with the inverse dynamics of all of them evaluated
+    together (a few large CasADi calls instead of a few small ones per line)."""
+    if not paths:
+        return []
+    limits = travel_limits(machine, limits)
+    check_limits = limits if limits.jerk is not None else replace(limits, jerk=None)
+    triples = _base_triples(paths, machine, limits)
+    base_states, base_t = [], []
+    for path, (v0, a0, j0) in zip(paths, triples, strict=True):
+        law = ruckig_law(path.length, v0, a0, j0)
+        t = law.check_times(N_SAMPLES)
+        s, sd, sdd = law.state(t)
+        _, p, pd, pdd = path_states(machine, path, s, sd, sdd)
+        base_states += [(p, pd, pdd), (p, np.zeros_like(pd), np.zeros_like(pdd)),
+                        (p, pd * math.sqrt(0.5), pdd * 0.5)]
+        base_t.append(t)
+    outs = _full_batched(machine, base_states)
+    lams = [_ScaledProfile(machine, t, *outs[3 * i:3 * i + 3]).largest_scale(limits, str(path.source(0.0)))
+            for i, (path, t) in enumerate(zip(paths, base_t, strict=True))]
+    # Re-check every chosen law with the exact inverse dynamics (one sampling serves every limit,
+    # jerk included); a line whose samples between the bisection's find an overshoot backs off.
+    results: list[TravelResult | None] = [None] * len(paths)
+    todo = list(range(len(paths)))
+    for attempt in range(BACKOFFS):
+        trajs, times, states = {}, {}, []
+        for i in todo:
+            lam = lams[i] * BACKOFF**attempt
+            v0, a0, j0 = triples[i]
+            law = ruckig_law(paths[i].length, v0 * lam, a0 * lam**2, j0 * lam**3)
+            trajs[i] = Trajectory(paths[i], machine, law, method="travel")
+            times[i] = law.check_times(n_check)
+            s, sd, sdd = law.state(times[i])
+            states.append(path_states(machine, paths[i], s, sd, sdd)[1:])
+        outs = _full_batched(machine, states)
+        failed = []
+        for i, out in zip(todo, outs, strict=True):
+            samples = _samples(trajs[i], times[i], out)
+            check = check_samples(trajs[i], samples, check_limits,
+                                  jerk_samples=samples if limits.jerk is not None else None)
+            if check.ok:
+                lam = lams[i] * BACKOFF**attempt
+                v0, a0, j0 = triples[i]
+                results[i] = TravelResult(trajs[i], check, v0 * lam, a0 * lam**2, j0 * lam**3, lam,
+                                          {"backoffs": attempt})
+            else:
+                failed.append((i, check))
+        if not failed:
+            return results  # type: ignore[return-value]
+        todo = [i for i, _ in failed]
+    v = failed[0][1].violations[0]
+    raise InfeasibleError(f"travel: result fails its re-check: {v}", v.limit, v.drive, v.place)
 
 
 def plan_travel(path: ToolPath, machine: Machine, limits: Limits, n_check: int = N_CHECK) -> TravelResult:
@@ -203,41 +295,7 @@ def plan_travel(path: ToolPath, machine: Machine, limits: Limits, n_check: int =
     ``limits.jerk`` None means the machine's jerk limit.  Raises InfeasibleError if even a very
     slow travel violates a limit (e.g. gravity alone needs more than the force limit).
     """
-    limits = travel_limits(machine, limits)
-    v0, a0, j0 = _base_triple(path, machine, limits)
-    base_law = ruckig_law(path.length, v0, a0, j0)
-    base = Trajectory(path, machine, base_law, method="travel").sample(base_law.check_times(N_SAMPLES))
-    profile = _ScaledProfile(machine, base)
-
-    # Bisection on lam (feasibility is monotone in practice: every term grows with speed).
-    if profile.ok(1.0, limits):
-        lo = 1.0
-    else:
-        lo, hi = 0.0, 1.0
-        while not profile.ok(hi, limits):
-            lo, hi = 0.0, hi * 0.5
-            if hi < MIN_SCALE:
-                place = str(path.source(0.0))
-                raise InfeasibleError(f"travel: no speed satisfies the limits at {place} (even {MIN_SCALE:g} of "
-                                      "the drive-limit profile fails)", None, None, place)
-        lo, hi = hi, min(1.0, 2 * hi)
-        while hi - lo > BISECTION_TOL * hi:
-            mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if profile.ok(mid, limits) else (lo, mid)
-    # Re-check the chosen law with the exact inverse dynamics (one sampling serves every limit,
-    # jerk included); back off a little if samples between the bisection's find an overshoot.
-    check_jerk = limits.jerk is not None
-    for attempt in range(BACKOFFS):
-        lam = lo * BACKOFF**attempt
-        law = ruckig_law(path.length, v0 * lam, a0 * lam**2, j0 * lam**3)
-        traj = Trajectory(path, machine, law, method="travel")
-        samples = traj.sample(law.check_times(n_check))
-        check = check_samples(traj, samples, limits if check_jerk else replace(limits, jerk=None),
-                              jerk_samples=samples if check_jerk else None)
-        if check.ok:
-            return TravelResult(traj, check, v0 * lam, a0 * lam**2, j0 * lam**3, lam, {"backoffs": attempt})
-    v = check.violations[0]
-    raise InfeasibleError(f"travel: result fails its re-check: {v}", v.limit, v.drive, v.place)
+    return plan_travels([path], machine, limits, n_check)[0]
 
 
 def rest_time(e_delta_mm: float, feed_mm_min: float | None, default_feed_mm_min: float = 2400.0) -> float:

@@ -34,6 +34,7 @@ from ..machine import Limits, Machine
 from ..paths.base import PathSource, ToolPath
 from ..paths.blend import ARC, SegmentPath
 from ..paths.subpath import SubPath
+from . import grid as _grid
 from .check import LimitCheck, check_trajectory
 from .grid import make_grid
 from .laws import GridLaw
@@ -44,6 +45,7 @@ BREAK_EPS = 1e-7  # m: the extra grid point before each breakpoint sits this far
 MIN_LENGTH = 1e-9  # m: pieces shorter than this take no time
 MIN_GAP = 2e-8  # m: grid hints closer than this to a breakpoint or another hint are dropped
 REPAIRS = 2
+_GRID_ADDS_LEFT_POINTS = hasattr(_grid, "join_points")  # newer make_grid: a point just before each join
 KEEP_SLACK = 0.3  # the kept part ends at the slowest grid point in its last 30 %
 FALLBACK_SPEEDS = (0.9, 0.6)  # entry-speed reductions tried before a stop
 
@@ -188,7 +190,8 @@ class WindowedTiming:
         """Extra grid points (local s) in [s0, s1]: per-move minimum and before-breakpoint points."""
         e = self._eps_at
         bp = e[np.searchsorted(e, s0, "right"):np.searchsorted(e, s1, "left")]
-        parts = [bp - s0 - np.minimum(BREAK_EPS, 0.25 * (bp - s0))]
+        # (make_grid may add such left-side points itself; then ours would only double them.)
+        parts = [] if _GRID_ADDS_LEFT_POINTS else [bp - s0 - np.minimum(BREAK_EPS, 0.25 * (bp - s0))]
         tp = self._turn_pts
         parts.append(tp[np.searchsorted(tp, s0, "right"):np.searchsorted(tp, s1, "left")] - s0)
         m = self.settings.min_points_per_move
