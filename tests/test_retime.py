@@ -303,3 +303,19 @@ def test_cura_script_keeps_the_chunk_structure():
     for before, after in zip(data, out):  # each layer's comments stay in their chunk
         assert [x for x in before.split("\n") if x.startswith(";")] == \
             [x for x in after.split("\n") if x.startswith(";") and "speedopt" not in x]
+
+
+def test_csv_trajectory_is_decimated_and_continuous(tmp_path):
+    import csv as csvmod
+
+    from speedopt.timing.trajectory import CSV_COLUMNS
+
+    lines = read_lines(DATA / "box-20mm.gcode")[:300]
+    target = tmp_path / "traj.csv"
+    _, report = retime_gcode(lines, file="box", csv=target, csv_rows=400)
+    rows = list(csvmod.reader(target.open()))
+    assert rows[0] == CSV_COLUMNS
+    t = np.array([float(r[0]) for r in rows[1:]])
+    assert 100 < len(t) <= 400 and np.all(np.diff(t) > 0) and t[-1] <= report.duration_s
+    dt = np.diff(t)
+    assert np.allclose(dt[dt < 2 * dt.min()], dt.min())  # one global time step (gaps: retractions)
