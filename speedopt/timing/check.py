@@ -11,9 +11,11 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ..machine import Limits
+from .grid import join_points, refine_by_turning
 from .trajectory import Samples, Trajectory
 
 LIMIT_NAMES = ("force", "power", "velocity", "acceleration", "jerk")
+CHECK_TURN = np.radians(3.0)  # the re-check samples a turn at least this finely
 UNITS = {"force": "N", "power": "W", "velocity": "m/s", "acceleration": "m/s^2", "jerk": "m/s^3"}
 
 
@@ -93,8 +95,17 @@ def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance:
 
 def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = 4000, tolerance: float = 0.005,
                      check_jerk: bool = False) -> LimitCheck:
-    """Sample ``traj`` densely and check every limit (jerk only if ``check_jerk``)."""
-    samples = traj.sample(traj.law.check_times(n_samples))
+    """Sample ``traj`` densely and check every limit (jerk only if ``check_jerk``).
+
+    Samples: ``n_samples`` spread over time by the law, plus both sides of every geometric
+    breakpoint, the middle of every segment between breakpoints and a point every 3 degrees of
+    turning, so that no corner blend, however short, is stepped over.
+    """
+    b = join_points(traj.path)
+    at_s = np.union1d(b, 0.5 * (b[1:] + b[:-1])) if len(b) > 2 else b
+    at_s = refine_by_turning(traj.path, at_s, CHECK_TURN)
+    times = np.union1d(traj.law.check_times(n_samples), traj.law.times_at(at_s))
+    samples = traj.sample(times)
     jerk_samples = traj.sample(traj.law.jerk_times(n_samples)) if check_jerk else None
     if not check_jerk:
         limits = replace(limits, jerk=None)

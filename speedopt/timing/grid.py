@@ -39,19 +39,64 @@ class PathGrid:
         return len(self.s)
 
 
+LEFT_EPS = 1e-10  # m: "just before" a grid point, for the data of the segment that ends there
+CHECK_OFFSET = 1e-9  # m: the re-check samples this far either side of every join
+
+
+def join_points(path: ToolPath) -> np.ndarray:
+    """Every breakpoint and a point CHECK_OFFSET before each interior one (for the re-check).
+
+    At a join the path gives the segment that starts there; the point just before it shows the
+    one that ends there, whose curvature (and so drive forces) can differ a lot.
+    """
+    b = np.unique(np.clip(path.breakpoints(), 0.0, path.length))
+    inner = b[1:-1]
+    return np.union1d(b, inner[np.diff(b)[:-1] > 2 * CHECK_OFFSET] - CHECK_OFFSET)
+
+
+GRID_TURN = np.radians(10.0)  # largest change of tangent direction across one grid interval
+
+
+def refine_by_turning(path: ToolPath, s: np.ndarray, max_turn: float) -> np.ndarray:
+    """Add points so that the tip's direction turns by at most ``max_turn`` (rad) per interval.
+
+    A tight corner blend turns the acceleration direction by up to 180 degrees within microns;
+    the largest drive force can sit anywhere inside it, so it needs points inside.
+    """
+    d = path.evaluate(s, 1)[:, :3]
+    norm = np.linalg.norm(d, axis=1, keepdims=True)
+    u = np.divide(d, norm, out=np.zeros_like(d), where=norm > 0)
+    turn = np.arccos(np.clip((u[1:] * u[:-1]).sum(axis=1), -1.0, 1.0))
+    extra = np.maximum(np.ceil(turn / max_turn).astype(int) - 1, 0)
+    if not extra.any():
+        return s
+    idx = np.flatnonzero(extra > 0)
+    reps = extra[idx]
+    base = np.repeat(idx, reps)
+    frac = np.concatenate([np.arange(1, k + 1) / (k + 1) for k in reps])
+    new = s[base] + frac * (s[base + 1] - s[base])
+    return np.union1d(s, new)
+
+
 def make_grid(path: ToolPath, n: int) -> np.ndarray:
-    """About n points evenly over the path, plus every geometric breakpoint."""
+    """About n points evenly over the path, plus every geometric breakpoint and points inside
+    tight turns (:func:`refine_by_turning`)."""
     s = np.linspace(0.0, path.length, max(2, n))
-    s = np.union1d(s, np.clip(path.breakpoints(), 0.0, path.length))
-    keep = np.concatenate([[True], np.diff(s) > 1e-12 * max(1.0, path.length)])
+    s = refine_by_turning(path, np.union1d(s, np.clip(path.breakpoints(), 0.0, path.length)), GRID_TURN)
+    keep = np.concatenate([[True], np.diff(s) > 1e-9])
     s = s[keep]
     s[-1] = path.length
     return s
 
 
-def path_grid(path: ToolPath, machine: Machine, s: np.ndarray) -> PathGrid:
-    """Evaluate the path and the dynamics coefficients at the grid ``s``."""
-    p, dp, ddp = pose_from_tip(machine, [path.evaluate(s, k) for k in range(3)])
+def path_grid(path: ToolPath, machine: Machine, s: np.ndarray, side: str = "right") -> PathGrid:
+    """Evaluate the path and the dynamics coefficients at the grid ``s``.
+
+    ``side="left"`` evaluates just before each point (the segment ending there), which is what
+    the end of a grid interval must be constrained with; the first point has no left side.
+    """
+    at = s if side == "right" else np.concatenate([s[:1], np.maximum(s[1:] - LEFT_EPS, s[:-1])])
+    p, dp, ddp = pose_from_tip(machine, [path.evaluate(at, k) for k in range(3)])
     dyn = dynamics_for(machine)
     a, b, c, na, nb, nc, k, k2 = dyn.evaluate(dyn.path_coefficients, p, dp, ddp)
     n = len(s)

@@ -31,6 +31,15 @@ class TimeLaw(ABC):
         """Times between which jerk is taken as a difference quotient of acceleration."""
         return self.check_times(n)
 
+    def times_at(self, s: np.ndarray) -> np.ndarray:
+        """Times at which the law reaches path positions s (s(t) is non-decreasing).
+
+        By interpolation in a dense table of s(t); exact where a law knows better.
+        """
+        t = np.linspace(0.0, self.duration, 200001)
+        pos = np.maximum.accumulate(self.state(t)[0])
+        return np.interp(s, pos, t)
+
 
 class QuinticLaw(TimeLaw):
     """Rest to rest: s = S (10 tau^3 - 15 tau^4 + 6 tau^5), tau = t / T."""
@@ -127,6 +136,11 @@ class GridLaw(TimeLaw):
     def jerk_times(self, n: int) -> np.ndarray:
         """The grid points: sdd is constant between them, so jerk is the jump over the interval."""
         return self.t
+
+    def times_at(self, s: np.ndarray) -> np.ndarray:
+        s = np.clip(np.asarray(s, dtype=float), self.s[0], self.s[-1])
+        k = np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self.dt) - 1)
+        return self.t[k] + _time_to_reach(self.sd[k], self.sdd[k], s - self.s[k])
 
     def check_times(self, n: int) -> np.ndarray:
         """Grid points plus evenly spaced points inside intervals, at least n in all."""

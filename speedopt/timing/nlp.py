@@ -109,17 +109,20 @@ class NlpSolver:
             lb.append(np.full(4 * n, -limits.jerk))
         return np.concatenate(lb), np.concatenate(ub)
 
-    def solve(self, grid: PathGrid, mid: PathGrid, limits: Limits, x_start: np.ndarray, xmax: np.ndarray,
-              sd_start: float, sd_end: float) -> tuple[np.ndarray, dict]:
-        """Solve on ``grid`` with ``mid`` its interval midpoints; returns x on the grid and solver info."""
+    def solve(self, grid: PathGrid, mid: PathGrid, left: PathGrid, limits: Limits, x_start: np.ndarray,
+              xmax: np.ndarray, sd_start: float, sd_end: float) -> tuple[np.ndarray, dict]:
+        """Solve on ``grid``; ``mid`` holds the interval midpoints and ``left`` the data just before
+        each grid point (an interval's end belongs to the segment ending there).  Returns x on the
+        grid and solver info."""
         n = self.n
         flags = reversal_flags(grid.k)
         data = point_data(grid, flags).T  # (POINT_DATA, n + 1)
+        ends = point_data(left, flags).T
         # A midpoint is flagged when its interval holds a reversal (both its ends are then flagged).
         mid_data = point_data(mid, flags[:-1] * flags[1:]).T
         ds = np.diff(grid.s)
         params = np.concatenate([data[:, :-1].ravel(order="F"), mid_data.ravel(order="F"),
-                                 data[:, 1:].ravel(order="F"), ds])
+                                 ends[:, 1:].ravel(order="F"), ds])
         lbx = np.concatenate([np.zeros(n + 1), np.full(n, -np.inf)])
         ubx = np.concatenate([xmax, np.full(n, np.inf)])
         lbx[0] = ubx[0] = sd_start**2
@@ -158,8 +161,9 @@ def optimise_nlp(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     assert_quasi_static_feasible(path, machine, limits)
     if warm_start is None:
         warm_start = optimise_topp(path, machine, limits, grid_points, sd_start, sd_end)
-    grid = path_grid(path, machine, make_grid(path, grid_points))
-    mid = path_grid(path, machine, 0.5 * (grid.s[:-1] + grid.s[1:]))
+    s = make_grid(path, grid_points)
+    grid, left = path_grid(path, machine, s), path_grid(path, machine, s, side="left")
+    mid = path_grid(path, machine, 0.5 * (s[:-1] + s[1:]))
     topp_law = warm_start.trajectory.law
     x_warm = np.interp(grid.s, topp_law.s, topp_law.sd**2)
     xmax = velocity_bound_x(grid, limits.velocity, SPEED_CAP**2)
@@ -177,7 +181,7 @@ def optimise_nlp(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     # with the overshooting limits tightened by the overshoot, warm-started from the last answer.
     solve_limits, x = limits, x_warm
     for attempt in range(REPAIR_ATTEMPTS + 1):
-        x, info = solver.solve(grid, mid, solve_limits, x, xmax, sd_start, sd_end)
+        x, info = solver.solve(grid, mid, left, solve_limits, x, xmax, sd_start, sd_end)
         info.update(grid_points=grid.n, repairs=attempt)
         if not info["ipopt_success"]:
             return fallback(f"IPOPT did not converge ({info['ipopt_status']})")

@@ -100,7 +100,10 @@ def constraint_rows(grid: PathGrid, machine: Machine, limits: Limits, x0: np.nda
     basis = _rail_basis(machine)
     reversals = reversal_flags(grid.k).astype(bool)
     if x0 is not None and limits.power is not None:
-        r0 = np.sqrt(np.maximum(x0, X_FLOOR))
+        # The tangent of P/sqrt(x) at x0 bounds it from below everywhere but is poor far below x0;
+        # never place it above the speed at which creeping forces alone reach the power limit, so
+        # that standing still always stays admissible.
+        r0 = np.sqrt(np.clip(x0, X_FLOOR, power_speed_bound(grid, machine, limits.power) ** 2))
         inv_tan = (1.5 * limits.power / r0, -0.5 * limits.power / r0**3)  # P/sqrt(x) >= g0 + g1 x
     for i in range(4):
         k = grid.k[:, i]
@@ -130,6 +133,14 @@ def constraint_rows(grid: PathGrid, machine: Machine, limits: Limits, x0: np.nda
                 add(side * k, side * grid.k2[:, i], -limits.acceleration, i + 1, "acceleration")
     return RowSet(np.column_stack(cols_a), np.column_stack(cols_b), np.column_stack(cols_c),
                   np.array(drives), names)
+
+
+def power_speed_bound(grid: PathGrid, machine: Machine, power: float) -> np.ndarray:
+    """Path speed (m/s) at which the creeping force of some drive reaches ``power``, per point."""
+    fr = machine.friction
+    creep = np.abs(grid.c) + fr.coulomb + fr.normal_coefficient * np.linalg.norm(grid.normal_c, axis=2)
+    with np.errstate(divide="ignore"):
+        return power / (np.abs(grid.k) * creep).max(axis=1)
 
 
 def _opposing_friction(grid: PathGrid, i: int, basis: np.ndarray, fr, m_dirs: int, x0):
@@ -188,23 +199,28 @@ def reversal_flags(k: np.ndarray) -> np.ndarray:
 
 
 class _RowsConstraint(toppra.constraint.LinearConstraint):
-    """toppra's canonical linear constraint F (a u + b x + c) <= g with F = I, g = 0."""
+    """toppra's canonical linear constraint F (a u + b x + c) <= g with F = I, g = 0.
 
-    def __init__(self, rows: RowSet, xbound: np.ndarray):
+    Interpolation discretisation, written out here because each interval's end must use the
+    path data just before the grid point (``left``), not the data of the next segment: interval
+    i's (u_i, x_i) satisfies ``rows`` at s_i and ``left`` at s_{i+1}, where x = x_i + 2 ds_i u_i.
+    """
+
+    def __init__(self, rows: RowSet, left: RowSet, xbound: np.ndarray):
         super().__init__()
-        self.rows, self.xbound = rows, xbound
-        self.set_discretization_type(toppra.constraint.DiscretizationType.Interpolation)
+        self.rows, self.left, self.xbound = rows, left, xbound
         self.identical = True
         m = rows.a.shape[1]
-        self._F, self._g = np.eye(m), np.zeros(m)
+        self._F, self._g = np.eye(2 * m), np.zeros(2 * m)
 
     def compute_constraint_params(self, path, gridpoints, *args, **kwargs):
-        r = self.rows
+        r, lf = self.rows, self.left
+        ds = np.diff(gridpoints)[:, None]
+        a = np.hstack([r.a, np.vstack([lf.a[1:] + 2 * ds * lf.b[1:], r.a[-1:]])])
+        b = np.hstack([r.b, np.vstack([lf.b[1:], r.b[-1:]])])
+        c = np.hstack([r.c, np.vstack([lf.c[1:], r.c[-1:]])])
         xb = np.column_stack([np.zeros_like(self.xbound), self.xbound])
-        # Each interval's (u_i, x_i) must satisfy the rows at both of its ends.
-        a, b, c, F, g, xb, ub = toppra.constraint.canlinear_colloc_to_interpolate(
-            r.a, r.b, r.c, self._F, self._g, xb, None, gridpoints, identical=True)
-        return a, b, c, F, g, ub, xb  # toppra's order: ubound before xbound
+        return a, b, c, self._F, self._g, None, xb
 
 
 class _PathAdapter:
@@ -218,10 +234,10 @@ class _PathAdapter:
         raise NotImplementedError
 
 
-def _solve(grid: PathGrid, rows: RowSet, xbound: np.ndarray, sd_start: float, sd_end: float,
+def _solve(grid: PathGrid, rows: RowSet, left: RowSet, xbound: np.ndarray, sd_start: float, sd_end: float,
            path: ToolPath) -> np.ndarray:
     """One toppra run; returns x = sd^2 on the grid or raises InfeasibleError saying where."""
-    algo = toppra.algorithm.TOPPRA([_RowsConstraint(rows, xbound)], _PathAdapter(float(grid.s[-1])),
+    algo = toppra.algorithm.TOPPRA([_RowsConstraint(rows, left, xbound)], _PathAdapter(float(grid.s[-1])),
                                    gridpoints=grid.s, solver_wrapper="seidel")
     _, sd, _, K = algo.compute_parameterization(sd_start, sd_end, return_data=True)
     if sd is not None:
@@ -254,14 +270,20 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
                  sd_start: float = 0.0, sd_end: float = 0.0, max_rounds: int = 8,
                  rel_tol: float = 1e-4) -> tuple[PathGrid, np.ndarray, dict]:
     """Grid and optimal x = sd^2 on it, with the round count; see the module docstring."""
-    grid = path_grid(path, machine, make_grid(path, grid_points))
-    xbound = velocity_bound_x(grid, limits.velocity, SPEED_CAP**2)
-    x = _solve(grid, constraint_rows(grid, machine, limits, None, xbound), xbound, sd_start, sd_end, path)
+    s = make_grid(path, grid_points)
+    grid, left = path_grid(path, machine, s), path_grid(path, machine, s, side="left")
+    xbound = np.minimum(velocity_bound_x(grid, limits.velocity, SPEED_CAP**2),
+                        velocity_bound_x(left, limits.velocity, SPEED_CAP**2))
+
+    def rows(x0):
+        return (constraint_rows(grid, machine, limits, x0, xbound), constraint_rows(left, machine, limits, x0, xbound))
+
+    x = _solve(grid, *rows(None), xbound, sd_start, sd_end, path)
     needs_rounds = limits.power is not None or not machine.friction.is_zero
     durations, rounds = [], 0
     while needs_rounds and rounds < max_rounds:
         rounds += 1
-        x = _solve(grid, constraint_rows(grid, machine, limits, x, xbound), xbound, sd_start, sd_end, path)
+        x = _solve(grid, *rows(x), xbound, sd_start, sd_end, path)
         durations.append(GridLaw(grid.s, np.sqrt(x), "topp").duration)
         if len(durations) > 1 and abs(durations[-2] - durations[-1]) <= rel_tol * durations[-1]:
             break
