@@ -120,3 +120,21 @@ def test_path_leaving_the_region_is_named(machine, limits, tmp_path):
     for method in ("uniform", "topp", "nlp"):
         with pytest.raises(WorkspaceError, match=r"far.csv, line 3: tip .* outside the printable region"):
             optimise_duration(read_csv_path(f), machine, limits, method, grid=100)
+
+
+def test_gcode_chain_with_sharp_corners(machine, limits):
+    """The box's perimeter chain (90-degree corners blended within 0.02 mm): every limit holds
+    inside the micron-sized blends, and the time-optimal profile beats any constant speed, which
+    must crawl through the tightest blend."""
+    from pathlib import Path
+
+    from speedopt.paths import load_path
+
+    path = load_path(str(Path(__file__).parent / "data" / "box-20mm.gcode"))
+    topp = optimise_duration(path, machine, limits, "topp", grid=1000)
+    uniform = optimise_duration(path, machine, limits, "uniform")
+    for res in (topp, uniform):
+        check = check_trajectory(res.trajectory, limits, n_samples=20000)
+        assert check.ok, (res.method, [str(v) for v in check.violations])
+    assert topp.info["repairs"] == 0
+    assert uniform.duration > 5 * topp.duration
