@@ -24,15 +24,12 @@ import json
 import math
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-import speedopt.timing.nlp as _nlp_mod
-import speedopt.timing.topp as _topp_mod
-import speedopt.timing.uniform as _uniform_mod
 from speedopt.dynamics import dynamics_for
 from speedopt.errors import SpeedoptError
 from speedopt.kinematics import pose_from_tip
@@ -55,7 +52,6 @@ BOX = ROOT / "tests" / "data" / "box-20mm.gcode"
 HELIX_CAP = 5.0  # m/s: the helix has no F; a cap that never binds (centripetal rule does)
 NLP_MAX_GRID = 6000  # above this nlp takes well over 60 s: skipped, and the table says so
 NLP_BUDGET_S = 120.0  # nlp stops starting new chains of a case after this
-MARGINS = (1.0, 0.98, 0.95, 0.9)  # topp/nlp retried at these fractions of the force and power limits
 OVER_TOLERANCE = 0.005  # "above the limit" means beyond it by more than speedopt's re-check tolerance
 BISECT_REL_TOL = 2e-3
 CHUNK = 50_000  # samples per inverse-dynamics call
@@ -204,49 +200,6 @@ def make_cases(quick: bool) -> list[Case]:
     return cases
 
 
-@contextlib.contextmanager
-def lenient_statics() -> Iterator[None]:
-    """Skip speedopt's quasi-static pre-check (a false alarm on these chains, see the notes).
-
-    It creeps at a fixed 20 mm/s, which on blend arcs of a few micrometres radius means
-    hundreds of m/s^2 of centripetal acceleration; a truly infeasible path still fails in the solver.
-    """
-    saved = [(m, m.assert_quasi_static_feasible) for m in (_topp_mod, _nlp_mod, _uniform_mod)]
-    for m, _ in saved:
-        m.assert_quasi_static_feasible = lambda *a, **k: None
-    try:
-        yield
-    finally:
-        for m, f in saved:
-            m.assert_quasi_static_feasible = f
-
-
-class LeftLimitGrid(ToolPath):
-    """``path`` with an extra breakpoint just before each join, for the topp/nlp grids.
-
-    ``evaluate`` at a join returns the segment to its right, so a grid interval that is a whole
-    blend arc would be constrained at its end with the next line's (zero) curvature and overshoot
-    inside the arc; a point ``eps`` before the join carries the arc's own curvature.
-    """
-
-    def __init__(self, path: ToolPath, eps: float = 1e-9):
-        self.path, self.eps, self.name = path, eps, path.name
-
-    @property
-    def length(self) -> float:
-        return self.path.length
-
-    def evaluate(self, s, order: int = 0):
-        return self.path.evaluate(s, order)
-
-    def source(self, s: float):
-        return self.path.source(s)
-
-    def breakpoints(self) -> np.ndarray:
-        bp = np.asarray(self.path.breakpoints(), dtype=float)
-        return np.union1d(bp, np.clip(bp[1:] - self.eps, 0.0, None))
-
-
 # ----------------------------------------------------------------------------- planners
 
 
@@ -263,28 +216,19 @@ def run_speedopt(case: Case, machine: Machine, limits: Limits, method: str, law:
         return "skipped in the quick run"
     if method == "nlp" and max(case.grids) > NLP_MAX_GRID:
         return f"skipped: grid {max(case.grids)} points (> {NLP_MAX_GRID}) would take well over 60 s"
-    laws, margins = [], []
+    laws = []
     start = time.perf_counter()
-    with lenient_statics():
-        for k, (path, g) in enumerate(zip(case.paths, case.grids, strict=True)):
-            if method == "nlp" and time.perf_counter() - start > NLP_BUDGET_S:
-                return f"skipped after {k} of {len(case.paths)} chains ({NLP_BUDGET_S:.0f} s budget)"
-            if method == "uniform":
-                laws.append(uniform_dense(path, machine, limits, law, quick))
-                margins.append(1.0)
-                continue
-            grid_path = LeftLimitGrid(path) if isinstance(path, BlendedPath) else path
-            for margin in MARGINS:
-                lim = limits.replace(force=limits.force * margin, power=limits.power * margin)
-                try:
-                    r = optimise_duration(grid_path, machine, lim, method, grid=g)
-                    break
-                except SpeedoptError as exc:
-                    if "fails its re-check" not in str(exc) or margin == MARGINS[-1]:
-                        return f"failed: {exc}"
-            laws.append(r.trajectory.law)
-            margins.append(margin)
-    return laws, min(margins)
+    for k, (path, g) in enumerate(zip(case.paths, case.grids, strict=True)):
+        if method == "nlp" and time.perf_counter() - start > NLP_BUDGET_S:
+            return f"skipped after {k} of {len(case.paths)} chains ({NLP_BUDGET_S:.0f} s budget)"
+        if method == "uniform":
+            laws.append(uniform_dense(path, machine, limits, law, quick))
+            continue
+        try:
+            laws.append(optimise_duration(path, machine, limits, method, grid=g).trajectory.law)
+        except SpeedoptError as exc:
+            return f"failed: {exc}"
+    return laws
 
 
 def uniform_dense(path: ToolPath, machine: Machine, limits: Limits, law: str, quick: bool) -> TimeLaw:
@@ -465,10 +409,8 @@ def run_case(case: Case, machine: Machine, limits: Limits, quick: bool) -> dict:
         if isinstance(out, str):
             rows[key] = out
             return
-        laws, margin = out
+        laws = out
         rows[key] = evaluate(list(zip(case.paths, laws, strict=True)), machine, limits)
-        if margin < 1:
-            notes[key] += f"; solved at {100 * margin:.0f} % of the force/power limits (its re-check failed at 100 %)"
         lib = sum(getattr(x, "library_duration", x.duration) for x in laws)
         if method == "uniform" and lib < rows[key].duration * (1 - 1e-9):
             notes[key] += (f"; speedopt's own uniform check accepted {lib:.2f} s "
@@ -583,17 +525,9 @@ def run(quick: bool = False) -> dict:
 
 
 NOTES = """Notes.
-* speedopt's quasi-static pre-check (`assert_quasi_static_feasible`) is skipped here: it creeps at a fixed
-  20 mm/s, and on the blend arcs of these chains (radii down to 2 µm) that is hundreds of m/s² of centripetal
-  acceleration, so it reports the chains as infeasible although they are not.
-* topp and nlp get a grid point 1 nm before every segment join (`LeftLimitGrid`): speedopt evaluates the path at a
-  join on the segment to its right, so without it a grid interval that is a whole blend arc is constrained at its
-  end by the next line's zero curvature, overshoots inside the arc, and the re-check's repairs then lower the
-  limits for the whole path (on the short box chains that made topp about 3.6x slower).  Where topp still fails
-  its own re-check (overshoots of about 1 % between grid points), it is re-run at 98, 95 or 90 % of the force
-  and power limits; the notes column says so.
-* The paper's uniform durations are re-checked with the dense sampling and lengthened by bisection where
-  speedopt's own 4000-sample check (uniform in t) stepped over a blend arc; the notes column gives both.
+* Every speedopt result is used as the library returns it (re-checked by speedopt itself), and checked again
+  here with this benchmark's own dense sampling, inside every blend arc; the paper's uniform durations would be
+  lengthened by bisection if that second check disagreed (the notes column would then give both).
 * On the helix the firmware planner sees 1 mm chords (as from a slicer or Klipper's arc support); with the
   square-corner velocity fixed at 5 mm/s its junction-deviation rule caps the speed on those chords at about
   0.45 m/s whatever the acceleration, which is why scaling the square-corner velocity matters there.
