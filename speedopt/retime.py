@@ -14,7 +14,8 @@ Timing model of the output:
   ends where the slicer travels, retracts or issues a command that is not motion-neutral);
 * a move is split into pieces where the optimal speed changes by more than ``split_fraction``;
   each piece gets ``F = piece length / piece time`` (mm/min) along the *original* G-code move,
-  so the sum of the pieces' times is the optimised time of that move (blends included);
+  so the sum of the pieces' times is the optimised time of that move (blends included); G2/G3
+  arcs keep one piece (split, they would become chords off the arc);
 * retractions and other E-only moves take the time their own F implies, ``|E| / F``, and leave
   their line untouched; F-only moves take no time; dwell (G4) and heating waits are not counted.
 
@@ -287,7 +288,8 @@ class _Retimer:
                   feature: str | None) -> None:
         if b <= a or len(S) < 2:
             return  # zero-length moves (F-only) keep their line and take no time
-        cuts = _pieces(a, b, S, V, self.split, self.min_piece, self.max_pieces)
+        # An arc keeps one piece (and stays a G2/G3): split, it would become chords off the arc.
+        cuts = [b] if m.arc is not None else _pieces(a, b, S, V, self.split, self.min_piece, self.max_pieces)
         times = time_at(S, T, V, np.array([a, *cuts]))
         self.timing[m.line] = _timing_entry(m, a, b, cuts, times)
         self.report._add_time(feature or m.feature or "unknown", float(times[-1] - times[0]))
@@ -297,7 +299,7 @@ class _Retimer:
     def travel(self, m: Move) -> None:
         rep = self.report
         rep.travels += 1
-        if m.is_zero_length:
+        if m.is_zero_length and m.arc is None:
             self.bar.update(1)
             return  # F-only: no motion, no time
         sm = self._shift(m)
@@ -427,6 +429,9 @@ def retime_gcode(lines: Iterable[str], machine: Machine | None = None, tolerance
             elif kind == "travel":
                 report.moves += 1
                 rt.travel(obj)
+            elif obj.arc is not None:  # a full-circle G2/G3 with E: the reader calls it E-only
+                report.moves += 1
+                rt.chain([obj])
             else:
                 report.moves += 1
                 rt.retract(obj)

@@ -319,3 +319,16 @@ def test_csv_trajectory_is_decimated_and_continuous(tmp_path):
     assert 100 < len(t) <= 400 and np.all(np.diff(t) > 0) and t[-1] <= report.duration_s
     dt = np.diff(t)
     assert np.allclose(dt[dt < 2 * dt.min()], dt.min())  # one global time step (gaps: retractions)
+
+
+def test_arcs_keep_one_piece_and_full_circles_are_timed():
+    text = ("G21\nG90\nM83\nG1 Z0.3 F600\nG1 X10 Y0 F1200\nG3 X0 Y10 I-10 J0 E1\nG2 X-10 Y0 I0 J-10 E1\n"
+            "G0 X5 Y5\nG3 X5 Y5 I2 J0\nG2 X5 Y5 I-2 J0 E0.5\n")
+    out, report = retime_gcode(text.splitlines(), file="arcs.gcode")
+    arcs = [line for line in out if line.split()[0] in ("G2", "G3")]
+    assert [a.split()[0] for a in arcs] == ["G3", "G2", "G3", "G2"] and all(" F" in a for a in arcs)
+    moves = _moves(out)
+    full = [m for m in moves if m.arc is not None and m.start == m.end]
+    assert len(full) == 2 and all(m.feed > 1200 for m in full)  # re-timed, not left at the slicer's F
+    assert report.chains == 2 and report.retractions == 0
+    assert sum(m.e_delta for m in moves) == pytest.approx(2.5, abs=1e-9)
