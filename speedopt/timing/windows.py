@@ -22,6 +22,7 @@ Units SI: m, s, m/s.
 
 from __future__ import annotations
 
+import inspect
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
@@ -45,7 +46,10 @@ BREAK_EPS = 1e-7  # m: the extra grid point before each breakpoint sits this far
 MIN_LENGTH = 1e-9  # m: pieces shorter than this take no time
 MIN_GAP = 2e-8  # m: grid hints closer than this to a breakpoint or another hint are dropped
 REPAIRS = 2
-_GRID_ADDS_LEFT_POINTS = hasattr(_grid, "join_points")  # newer make_grid: a point just before each join
+# Newer topp constrains each interval's end with the segment ending there (path_grid side="left")
+# and make_grid refines tight turns itself; then the corresponding hints here would only add points.
+_TOPP_SEES_LEFT_SIDES = "side" in inspect.signature(_grid.path_grid).parameters
+_GRID_REFINES_TURNS = hasattr(_grid, "refine_by_turning")
 KEEP_SLACK = 0.3  # the kept part ends at the slowest grid point in its last 30 %
 FALLBACK_SPEEDS = (0.9, 0.6)  # entry-speed reductions tried before a stop
 
@@ -62,7 +66,7 @@ class WindowSettings:
     max_rounds: int = 1  # topp's tangent-point rounds for power/viscous friction
     rel_tol: float = 1e-3  # stop those rounds when the duration changes less than this
     max_turn: float = 0.3  # rad: curved segments get grid points at least this often in turning angle
-    margin: float = 0.985  # solve within this fraction of each limit: overshoots between grid
+    margin: float = 0.995  # solve within this fraction of each limit: overshoots between grid
     # points then stay inside the exact limit and re-solves (repairs) are rare
 
 
@@ -159,23 +163,21 @@ class WindowedTiming:
         self.settings = settings or WindowSettings()
         self.check_reach = check_reach
         self._bp = np.asarray(path.breakpoints(), dtype=float)
-        # Curvature jumps where a segment ends; evaluate() is right-continuous, so only the end of
-        # a curved segment needs a point just before it (a line's end has the line's zero curvature).
-        # Inside a sharply turning arc (a blend of a near-reversal) the force direction swings:
-        # grid points every max_turn of turning angle keep the constraint between them tight.
-        self._turn_pts = np.zeros(0)
+        # Curvature jumps where a segment ends; evaluate() is right-continuous, so (unless topp
+        # evaluates interval ends on the left itself) the end of a curved segment needs a point
+        # just before it (a line's end has the line's zero curvature).  Inside a sharply turning
+        # arc (the blend of a near-reversal) the force direction swings: grid points every
+        # max_turn of turning angle (unless make_grid adds such points itself).
+        self._eps_at, self._turn_pts = self._bp, np.zeros(0)
         if isinstance(path, SegmentPath):
-            ends = path.s0 + path.seg_length
             arcs = path.kind == ARC
-            self._eps_at = np.sort(ends[arcs])
+            self._eps_at = np.sort((path.s0 + path.seg_length)[arcs])
             turn = np.abs(path._omega) * path.seg_length
             sharp = np.flatnonzero(arcs & (turn > self.settings.max_turn))
-            if len(sharp):
+            if len(sharp) and not _GRID_REFINES_TURNS:
                 n = np.ceil(turn[sharp] / self.settings.max_turn).astype(int)
                 pts = [path.s0[i] + path.seg_length[i] * np.arange(1, k) / k for i, k in zip(sharp, n, strict=True)]
                 self._turn_pts = np.sort(np.concatenate(pts))
-        else:
-            self._eps_at = self._bp
         if move_intervals is None:
             move_intervals = np.column_stack([self._bp[:-1], self._bp[1:]])
         iv = np.asarray(move_intervals, dtype=float).reshape(-1, 2)
@@ -190,8 +192,7 @@ class WindowedTiming:
         """Extra grid points (local s) in [s0, s1]: per-move minimum and before-breakpoint points."""
         e = self._eps_at
         bp = e[np.searchsorted(e, s0, "right"):np.searchsorted(e, s1, "left")]
-        # (make_grid may add such left-side points itself; then ours would only double them.)
-        parts = [] if _GRID_ADDS_LEFT_POINTS else [bp - s0 - np.minimum(BREAK_EPS, 0.25 * (bp - s0))]
+        parts = [] if _TOPP_SEES_LEFT_SIDES else [bp - s0 - np.minimum(BREAK_EPS, 0.25 * (bp - s0))]
         tp = self._turn_pts
         parts.append(tp[np.searchsorted(tp, s0, "right"):np.searchsorted(tp, s1, "left")] - s0)
         m = self.settings.min_points_per_move
