@@ -11,10 +11,12 @@ previous kept part is then re-solved to end slower (half the speed, then at rest
 
 Grid: about one point per ``spacing`` along the path, at least ``min_points_per_move`` per move
 (G-code moves of a :class:`~speedopt.paths.blend.BlendedPath`, else the segments between
-breakpoints), every breakpoint, and a point just before every breakpoint so that the geometry
-of both sides of a curvature jump (line into blend arc) is constrained.  Every kept window is
-re-checked with the exact inverse dynamics (:func:`~speedopt.timing.check.check_trajectory`);
-a window whose re-check finds an overshoot between grid points is re-solved with the
+breakpoints), and every breakpoint (make_grid adds points inside tight turns, and topp
+constrains each interval's end with the segment ending there; with an older topp/make_grid
+without these, the windows add a point just before each arc's end and points inside sharply
+turning arcs themselves).  Limits are solved at ``margin`` of their value; every kept window is
+re-checked with the exact inverse dynamics (:func:`~speedopt.timing.check.check_trajectory`),
+and a window whose re-check finds an overshoot between grid points is re-solved with the
 overshooting limits tightened by the overshoot.
 
 Units SI: m, s, m/s.
