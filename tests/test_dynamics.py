@@ -108,3 +108,14 @@ def test_mapped_evaluation_matches_single_calls(machine, random_poses):
     mapped = dyn.forces(p, pd, pdd)
     single = np.array([np.asarray(dyn.inverse_dynamics(*x)).ravel() for x in zip(p, pd, pdd)])
     assert np.allclose(mapped, single, rtol=1e-14, atol=1e-13)
+
+
+def test_mapped_matrix_outputs_keep_states_apart(machine, random_poses):
+    """normal_vec (3 x 4 per state) through the mapped evaluation matches single calls."""
+    dyn = dynamics_for(machine)
+    p, pd, pdd = random_states(random_poses[:37], np.random.default_rng(11))
+    out = dyn.full(p, pd, pdd)
+    single = np.array([np.asarray(dyn.newton_euler(*x)[2]) for x in zip(p, pd, pdd)])
+    assert out["normal_vec"].shape == (37, 3, 4)
+    assert np.allclose(out["normal_vec"], single, atol=1e-12)
+    assert np.allclose(np.linalg.norm(out["normal_vec"], axis=1), out["normal"], atol=1e-12)

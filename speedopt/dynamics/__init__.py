@@ -92,8 +92,8 @@ class Dynamics:
             res = res if isinstance(res, tuple) else (res,)
             for i, r in enumerate(res):
                 rows, cols = fn.size_out(i)
-                arr = np.asarray(r).reshape(rows, size, cols, order="F") if cols > 1 else np.asarray(r)
-                arr = arr.transpose(1, 0, 2) if cols > 1 else arr.T
+                # A mapped r x c output is r x (c * size), state after state.
+                arr = np.asarray(r).reshape(rows, size, cols).transpose(1, 0, 2) if cols > 1 else np.asarray(r).T
                 parts[i].append(arr[:m])
         return [np.concatenate(pl) for pl in parts]
 
