@@ -83,56 +83,59 @@ def _rail_basis(machine: Machine) -> np.ndarray:
 
 def constraint_rows(grid: PathGrid, machine: Machine, limits: Limits, x0: np.ndarray | None,
                     xbound_x: np.ndarray) -> RowSet:
-    """All rows for force, power and acceleration limits; ``x0`` None means rigid-body + Coulomb only."""
+    """All rows for force, power and acceleration limits; ``x0`` None means rigid-body + Coulomb only.
+
+    Built as whole (n, rows) blocks per drive and side, stacked once.
+    """
     fr = machine.friction
     n = grid.n
-    cols_a, cols_b, cols_c, drives, names = [], [], [], [], []
+    blocks_a, blocks_b, blocks_c, drives, names = [], [], [], [], []
 
     def add(a, b, c, drive, name):
-        cols_a.append(np.broadcast_to(a, (n,)))
-        cols_b.append(np.broadcast_to(b, (n,)))
-        cols_c.append(np.broadcast_to(c, (n,)))
-        drives.append(drive)
-        names.append(name)
+        blocks_a.append(a)
+        blocks_b.append(b)
+        blocks_c.append(c)
+        drives.extend([drive] * a.shape[1])
+        names.extend([name] * a.shape[1])
 
     m_dirs = NORMAL_DIRECTIONS if fr.normal_coefficient > 0 else 1
     n_rows = max(m_dirs, 4 if x0 is not None else 1)  # per drive and side; cycles shorter lists
+    cyc = np.arange(n_rows) % m_dirs
     basis = _rail_basis(machine)
     reversals = reversal_flags(grid.k).astype(bool)
-    if x0 is not None and limits.power is not None:
+    power = x0 is not None and limits.power is not None
+    if power:
         # The tangent of P/sqrt(x) at x0 bounds it from below everywhere but is poor far below x0;
         # never place it above the speed at which creeping forces alone reach the power limit, so
         # that standing still always stays admissible.
         r0 = np.sqrt(np.clip(x0, X_FLOOR, power_speed_bound(grid, machine, limits.power) ** 2))
-        inv_tan = (1.5 * limits.power / r0, -0.5 * limits.power / r0**3)  # P/sqrt(x) >= g0 + g1 x
+        g0, g1 = (1.5 * limits.power / r0)[:, None], (-0.5 * limits.power / r0**3)[:, None]  # P/sqrt(x) >= g0 + g1 x
     for i in range(4):
         k = grid.k[:, i]
-        sigma = np.sign(k)
-        ambiguous = reversals[:, i]
-        a, b, c = grid.a[:, i], grid.b[:, i], grid.c[:, i]
-        ak = np.abs(k)
+        ak = np.abs(k)[:, None]
+        a, b, c = grid.a[:, i:i + 1], grid.b[:, i:i + 1], grid.c[:, i:i + 1]
+        up_a, up_b, up_c = (r[:, cyc] for r in _opposing_friction(grid, i, basis[i], fr, m_dirs, x0))
+        lo_a, lo_b, lo_c = _helping_friction(k, fr, x0, xbound_x, n_rows)
         for side in (+1.0, -1.0):
             # Friction counts against this side of the limit where it pushes the force that way
             # (an upper bound on it is added); elsewhere it helps (a lower bound is subtracted).
-            opposing = ((sigma * side) > 0) | ambiguous
-            w = opposing[:, None].astype(float)
-            cyc = np.arange(n_rows) % m_dirs
-            up_a, up_b, up_c = (r[:, cyc] for r in _opposing_friction(grid, i, basis[i], fr, m_dirs, x0))
-            lo_a, lo_b, lo_c = _helping_friction(k, fr, x0, xbound_x, n_rows)
-            fa = side * a[:, None] + w * up_a - (1 - w) * lo_a
-            fb = side * b[:, None] + w * up_b - (1 - w) * lo_b
-            fc = side * c[:, None] + w * up_c - (1 - w) * lo_c
-            for r in range(fa.shape[1]):
-                if limits.force is not None:
-                    add(fa[:, r], fb[:, r], fc[:, r] - limits.force, i + 1, "force")
-                if x0 is not None and limits.power is not None:
-                    # (side f) |k| <= P / sqrt(x) >= g0 + g1 x; one side is motoring, the other braking.
-                    add(ak * fa[:, r], ak * fb[:, r] - inv_tan[1], ak * fc[:, r] - inv_tan[0], i + 1, "power")
+            w = (((np.sign(k) * side) > 0) | reversals[:, i])[:, None].astype(float)
+            fa = side * a + w * up_a - (1 - w) * lo_a
+            fb = side * b + w * up_b - (1 - w) * lo_b
+            fc = side * c + w * up_c - (1 - w) * lo_c
+            if limits.force is not None:
+                add(fa, fb, fc - limits.force, i + 1, "force")
+            if power:
+                # (side f) |k| <= P / sqrt(x) >= g0 + g1 x; one side is motoring, the other braking.
+                add(ak * fa, ak * fb - g1, ak * fc - g0, i + 1, "power")
         if limits.acceleration is not None:
-            for side in (+1.0, -1.0):
-                add(side * k, side * grid.k2[:, i], -limits.acceleration, i + 1, "acceleration")
-    return RowSet(np.column_stack(cols_a), np.column_stack(cols_b), np.column_stack(cols_c),
-                  np.array(drives), names)
+            kk, k2 = grid.k[:, i:i + 1], grid.k2[:, i:i + 1]
+            add(np.hstack([kk, -kk]), np.hstack([k2, -k2]), np.full((n, 2), -limits.acceleration), i + 1,
+                "acceleration")
+    if not blocks_a:
+        zeros = np.zeros((n, 1))
+        return RowSet(zeros, zeros, zeros - 1.0, np.array([0]), ["none"])  # 0 <= 1: no limit at all
+    return RowSet(np.hstack(blocks_a), np.hstack(blocks_b), np.hstack(blocks_c), np.array(drives), names)
 
 
 def power_speed_bound(grid: PathGrid, machine: Machine, power: float) -> np.ndarray:
