@@ -429,9 +429,6 @@ def retime_gcode(lines: Iterable[str], machine: Machine | None = None, tolerance
             elif kind == "travel":
                 report.moves += 1
                 rt.travel(obj)
-            elif obj.arc is not None:  # a full-circle G2/G3 with E: the reader calls it E-only
-                report.moves += 1
-                rt.chain([obj])
             else:
                 report.moves += 1
                 rt.retract(obj)

@@ -279,3 +279,11 @@ def test_inch_round_trip():
     new = [m for m in parse_gcode(out) if isinstance(m, Move)]
     assert new[-1].end == pytest.approx((2 * 0.0254, 1.5 * 0.0254, 0.0))
     assert [m.feed for m in new[-2:]] == pytest.approx([254.0, 508.0])
+
+
+def test_full_circle_arc_is_a_move():
+    """G2/G3 ending where it starts is a full circle: it prints, it is not an E-only retraction."""
+    items = list(parse_gcode(["G21", "G90", "M82", "G92 E0", "G1 X10 Y0 Z0.2 F1200", "G2 X10 Y0 I-10 J0 E5"],
+                             "circle.gcode"))
+    circle = [i for i in items if isinstance(i, Move)][-1]
+    assert circle.kind == "extrude" and not circle.is_zero_length

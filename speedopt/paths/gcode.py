@@ -84,8 +84,8 @@ class Move:
 
     @property
     def is_zero_length(self) -> bool:
-        """True when neither the tip nor A moves (F-only or E-only commands)."""
-        return self.start == self.end and self.theta_start == self.theta_end
+        """True when neither the tip nor A moves (F-only or E-only commands); a full circle moves."""
+        return self.start == self.end and self.theta_start == self.theta_end and self.arc is None
 
 
 @dataclass(slots=True, frozen=True)
@@ -321,7 +321,8 @@ def _apply(state: _State, words: list[tuple[str, str]], number: int, text: str, 
     elif any(k in params for k in "IJR"):
         raise _fail(f"I, J or R on {command}", number, file)
 
-    moved = tuple(end) != start or a_end != state.a
+    # A G2/G3 that ends where it starts is a full circle (arc_sweep treats it so): it moves.
+    moved = tuple(end) != start or a_end != state.a or arc is not None
     if moved:
         kind = "extrude" if e_delta > 0 and command != "G0" else "travel"
     else:
