@@ -25,7 +25,6 @@ mm and mm/min appear only at the G-code boundary and in the report's ``_mm`` fie
 
 from __future__ import annotations
 
-import contextlib
 import math
 import sys
 from collections.abc import Iterable, Iterator
@@ -37,6 +36,7 @@ import numpy as np
 from tqdm import tqdm
 
 from . import __version__
+from .blas import single_threaded_blas
 from .machine import Limits, Machine, reference_machine
 from .paths.base import PathSource, ToolPath
 from .paths.blend import DEFAULT_TOLERANCE, BlendedPath, blend_corners, chains, line_path
@@ -370,18 +370,6 @@ def header_lines(report: RetimeReport) -> list[str]:
             f"({report.duration_s:.1f} s){slicer}"]
 
 
-@contextlib.contextmanager
-def _single_threaded_blas() -> Iterator[None]:
-    """The many small matrix products here run far faster on one BLAS thread than on several."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # optional: without it BLAS keeps its default threads
-        yield
-        return
-    with threadpool_limits(limits=1, user_api="blas"):
-        yield
-
-
 def _count_moves(lines: list[str]) -> int:
     n = 0
     for line in lines:
@@ -418,7 +406,7 @@ def retime_gcode(lines: Iterable[str], machine: Machine | None = None, tolerance
                           limits=base_limits.as_dict())
     sink = _CsvSink(csv_rows) if csv is not None else None
     show = sys.stderr.isatty() if progress is None else progress
-    with _single_threaded_blas(), tqdm(total=_count_moves(lines), unit="move", desc="re-timing", file=sys.stderr,
+    with single_threaded_blas(), tqdm(total=_count_moves(lines), unit="move", desc="re-timing", file=sys.stderr,
                                        disable=not show) as bar:
         rt = _Retimer(machine, base_limits, tolerance, name, offset, settings or WindowSettings(), split_fraction,
                       min_piece_mm * 1e-3, max_pieces, sink, keep_trajectories, report, bar)

@@ -25,7 +25,6 @@ SI units throughout.
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import math
 import multiprocessing
@@ -39,6 +38,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from ..blas import single_threaded_blas
 from ..errors import InfeasibleError, SpeedoptError
 from ..machine import Limits, Machine, MachineError, reference_machine
 from ..paths import ToolPath, load_path
@@ -345,20 +345,6 @@ def mark_pareto(rows: list[dict[str, Any]], objectives: Sequence[str]) -> list[d
 
 
 # --- executors -------------------------------------------------------------------------------
-
-def single_threaded_blas() -> contextlib.AbstractContextManager:
-    """Limit BLAS/OpenMP to one thread while sweeping (if threadpoolctl is installed).
-
-    A sweep runs many small problems; BLAS threads only contend with each other and with the
-    other workers (measured: a topp point at 300 grid points is about 2x faster single-threaded
-    on 2 cores).  Every executor applies the same limit, so all run the same arithmetic.
-    """
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:
-        return contextlib.nullcontext()
-    return threadpool_limits(limits=1)
-
 
 _WORKER_LIMITS: list[Any] = []
 
