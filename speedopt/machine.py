@@ -148,7 +148,15 @@ class Machine:
         return replace(self, friction=replace(self.friction, coulomb=0.0, normal_coefficient=0.0, viscous=0.0))
 
     def with_values(self, **changes: Any) -> Machine:
-        """A copy with top-level fields changed (used by design sweeps), re-validated."""
+        """A copy with top-level fields changed (used by design sweeps), re-validated.
+
+        Scalar fields are checked with the same rules as the file's keys (a mass must not be
+        negative, a length must be positive); errors name the field.
+        """
+        for name, value in changes.items():
+            kind = _FIELD_KINDS.get(name)
+            if kind is not None:
+                changes[name] = _value(f"{self.source} (changed)", name, kind, value)
         m = replace(self, **changes)
         _check_consistency(m, m.source)
         return m
@@ -171,6 +179,10 @@ _SCHEMA: dict[str, dict[str, str]] = {
                   "min_link_elevation_deg": "nonneg", "max_condition": "pos", "theta_scale": "pos"},
 }
 _POD_SCHEMA = {"rail_point": "vec3", "rail_direction": "unit3", "attachment": "vec3", "body": "body"}
+# Machine fields that with_values validates, by the kinds of their file keys.
+_FIELD_KINDS = {"link_length": "pos", "link_spacing": "pos", "link_mass": "nonneg", "slider_mass": "nonneg",
+                "connector_mass": "nonneg", "platform_mass": "pos", "platform_com": "vec3",
+                "platform_inertia": "vec3nonneg", "nozzle": "vec3", "gravity": "vec3"}
 _OPTIONAL = {("machine", "description"), ("limits", "jerk")}
 
 

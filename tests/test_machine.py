@@ -125,3 +125,14 @@ def test_toml_writer_round_trips_reference(tmp_path):
     f = tmp_path / "ref.toml"
     f.write_text(_to_toml(reference_dict()))
     assert load_machine(f) == reference_machine()
+
+
+def test_with_values_validates_fields():
+    m = reference_machine()
+    assert m.with_values(platform_mass=0.4).platform_mass == 0.4
+    with pytest.raises(MachineError, match="slider_mass: must not be negative"):
+        m.with_values(slider_mass=-0.1)
+    with pytest.raises(MachineError, match="link_length: must be > 0"):
+        m.with_values(link_length=0.0)
+    with pytest.raises(MachineError, match=r"\[links\] length: .* too short"):
+        m.with_values(link_length=0.2)
