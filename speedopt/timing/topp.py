@@ -34,6 +34,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, replace
+from functools import lru_cache
 
 import numpy as np
 import toppra
@@ -70,6 +71,7 @@ class RowSet:
     limit: list[str]  # (r,)
 
 
+@lru_cache(maxsize=32)
 def _rail_basis(machine: Machine) -> np.ndarray:
     """Two unit vectors spanning the plane normal to each rail, (4, 2, 3)."""
     out = []
@@ -99,7 +101,7 @@ def constraint_rows(grid: PathGrid, machine: Machine, limits: Limits, x0: np.nda
         names.extend([name] * a.shape[1])
 
     m_dirs = NORMAL_DIRECTIONS if fr.normal_coefficient > 0 else 1
-    n_rows = max(m_dirs, 4 if x0 is not None else 1)  # per drive and side; cycles shorter lists
+    n_rows = max(m_dirs, 4 if x0 is not None else 2)  # per drive and side; cycles shorter lists
     cyc = np.arange(n_rows) % m_dirs
     basis = _rail_basis(machine)
     reversals = reversal_flags(grid.k).astype(bool)
@@ -168,20 +170,22 @@ def _helping_friction(k: np.ndarray, fr, x0, xmax: np.ndarray, n_rows: int):
 
     Once sliding at |qd| >= 3 * sign scale the smooth Coulomb term is >= 0.995 of its value:
     Coulomb >= 0.995 Fc min(x / x1, 1).  Viscous: sqrt(x) >= the chords through (0, x0, xmax).
-    Each combination of the two minimums is a row; none when x0 is None.
+    Each combination of the two minimums is a row.  Without x0 (the first solve) only the
+    Coulomb bound is used, so that the first solve is no stricter than the later rounds there.
     """
     n = len(k)
     zeros = np.zeros((n, n_rows))
-    if x0 is None:
-        return zeros, zeros, zeros
     ak = np.maximum(np.abs(k), TINY_RATE)
     x1 = (3 * fr.sign_velocity_scale / ak) ** 2
     sat = math.tanh(3.0)
     coulomb = [(sat * fr.coulomb / x1, 0.0 * x1), (0.0 * x1, sat * fr.coulomb + 0.0 * x1)]  # (b, c) pairs
-    r0 = np.sqrt(np.maximum(x0, X_FLOOR))
-    top = np.maximum(xmax, 1.01 * np.maximum(x0, X_FLOOR))
-    slope = (np.sqrt(top) - r0) / (top - np.maximum(x0, X_FLOOR))
-    chords = [(1.0 / r0, 0.0 * r0), (slope, r0 - slope * np.maximum(x0, X_FLOOR))]
+    if x0 is None:
+        chords = [(0.0 * ak, 0.0 * ak)]
+    else:
+        r0 = np.sqrt(np.maximum(x0, X_FLOOR))
+        top = np.maximum(xmax, 1.01 * np.maximum(x0, X_FLOOR))
+        slope = (np.sqrt(top) - r0) / (top - np.maximum(x0, X_FLOOR))
+        chords = [(1.0 / r0, 0.0 * r0), (slope, r0 - slope * np.maximum(x0, X_FLOOR))]
     a_out, b_out, c_out = zeros.copy(), zeros.copy(), zeros.copy()
     combos = [(cb, vb) for cb in coulomb for vb in chords]
     for r in range(n_rows):
