@@ -1,6 +1,6 @@
 """A single tool path from a G-code file, for studies of one continuous print (optimise-duration).
 
-Whole files are re-timed by :mod:`speedopt.gcode_retime`; this picks the longest continuous
+Whole files are re-timed by :func:`speedopt.retime_gcode`; this picks the longest continuous
 printing chain (between travels and retractions, and between cusps where the tangent reverses),
 corner-blended within ``tolerance`` (m).
 """
