@@ -26,8 +26,11 @@ mm and mm/min appear only at the G-code boundary and in the report's ``_mm`` fie
 from __future__ import annotations
 
 import math
+import shutil
 import sys
-from collections.abc import Iterable, Iterator
+import tempfile
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, TextIO
@@ -40,8 +43,8 @@ from .blas import single_threaded_blas
 from .machine import Limits, Machine, reference_machine
 from .paths.base import PathSource, ToolPath
 from .paths.blend import DEFAULT_TOLERANCE, BlendedPath, blend_corners, chains, line_path
-from .paths.gcode import GcodeError, Move, arc_sweep, parse_gcode, slicer_estimate_s
-from .paths.gcode_writer import write_retimed
+from .paths.gcode import GcodeError, Item, Move, Passthrough, arc_sweep, parse_gcode, slicer_estimate_s
+from .paths.gcode_writer import OutputError, RetimedWriter, atomic_output
 from .timing import default_limits
 from .timing.check import LimitCheck
 from .timing.trajectory import CSV_COLUMNS, Trajectory
@@ -379,6 +382,115 @@ def _count_moves(lines: list[str]) -> int:
     return n
 
 
+class _EstimateLines:
+    """Pass lines through, keeping the few comment lines where slicers state their time estimate."""
+
+    def __init__(self, lines: Iterable[str], keep: int = 1000):
+        self.source, self.keep, self.kept = lines, keep, []
+
+    def __iter__(self) -> Iterator[str]:
+        kept = self.kept
+        for raw in self.source:
+            if raw.startswith(";") and len(kept) < self.keep and "time" in raw.lower():
+                kept.append(raw.rstrip("\r\n"))
+            yield raw
+
+    def estimate(self) -> float | None:
+        return slicer_estimate_s(self.kept)
+
+
+class _Stream:
+    """One pass over the G-code: chains are timed one by one and written as soon as they are.
+
+    Items read from the parser wait in ``buf`` until every move before them has its final timing
+    (its chain was timed, its travel batch planned); then they go through the writer and are
+    dropped, together with their timing entries.  Memory is bounded by one chain (plus at most a
+    batch of pending travels), not by the file.
+    """
+
+    def __init__(self, rt: _Retimer, emit: Callable[[str], None]):
+        self.rt, self.emit = rt, emit
+        self.buf: deque[Item] = deque()
+        self.writer = RetimedWriter()
+        self.done_line = 0  # every move up to this line has been given to the retimer
+
+    def _record(self, items: Iterable[Item]) -> Iterator[Item]:
+        for item in items:
+            if not self.buf and isinstance(item, Passthrough):
+                self._write(item, None)  # nothing before it is waiting
+            else:
+                self.buf.append(item)
+            yield item
+
+    def _write(self, item: Item, pieces: list[tuple[float, float]] | None) -> None:
+        for line in self.writer.lines(item, pieces):
+            self.emit(line)
+
+    def _drain(self) -> None:
+        rt, buf = self.rt, self.buf
+        blocked = rt._travels[0][0].line if rt._travels else math.inf
+        while buf:
+            item = buf[0]
+            pieces = None
+            if isinstance(item, Move):
+                if item.line > self.done_line or item.line >= blocked:
+                    break
+                pieces = rt.timing.pop(item.line, None)
+            buf.popleft()
+            self._write(item, pieces)
+
+    def run(self, items: Iterable[Item]) -> None:
+        rt, report = self.rt, self.rt.report
+        for kind, obj in chains(self._record(items)):
+            if kind == "print":
+                report.moves += len(obj)
+                rt.chain(obj)
+                self.done_line = obj[-1].line
+            else:
+                report.moves += 1
+                rt.travel(obj) if kind == "travel" else rt.retract(obj)
+                self.done_line = obj.line
+            if len(self.buf) > MAX_BUFFERED:
+                rt.flush()  # pending travels hold back the output: plan them now
+            self._drain()
+        rt.flush()
+        self.done_line = math.inf
+        self._drain()
+
+
+MAX_BUFFERED = 20000  # items waiting for pending travels before these are planned early
+
+
+def _retime_stream(lines: Iterable[str], emit: Callable[[str], None], machine: Machine | None,
+                   tolerance: float, file: str | None, *, limits: Limits | None,
+                   offset: tuple[float, float, float], settings: WindowSettings | None, split_fraction: float,
+                   min_piece_mm: float, max_pieces: int, csv: str | Path | TextIO | None, csv_rows: int,
+                   progress: bool | None, keep_trajectories: bool, total: int | None) -> RetimeReport:
+    """Re-time ``lines`` in one streaming pass, giving each output line (no header) to ``emit``."""
+    machine = machine or reference_machine()
+    base_limits = limits or default_limits(machine)
+    name = file if file is not None else "<gcode>"
+    report = RetimeReport(file=file, machine=machine.name, tolerance_mm=tolerance * 1e3,
+                          limits=base_limits.as_dict())
+    sink = _CsvSink(csv_rows) if csv is not None else None
+    show = sys.stderr.isatty() if progress is None else progress
+    source = _EstimateLines(lines)
+    with single_threaded_blas(), tqdm(total=total, unit="move", desc="re-timing", file=sys.stderr,
+                                       disable=not show) as bar:
+        rt = _Retimer(machine, base_limits, tolerance, name, offset, settings or WindowSettings(), split_fraction,
+                      min_piece_mm * 1e-3, max_pieces, sink, keep_trajectories, report, bar)
+        _Stream(rt, emit).run(parse_gcode(source, name))
+    report.slicer_estimate_s = source.estimate()
+    if sink is not None:
+        from .report import format_csv, write_csv
+
+        if hasattr(csv, "write"):
+            format_csv(CSV_COLUMNS, sink.table(), csv)
+        else:
+            write_csv(csv, CSV_COLUMNS, sink.table())
+    return report
+
+
 def retime_gcode(lines: Iterable[str], machine: Machine | None = None, tolerance: float = DEFAULT_TOLERANCE,
                  file: str | None = None, *, limits: Limits | None = None,
                  offset: tuple[float, float, float] = (0.0, 0.0, 0.0), settings: WindowSettings | None = None,
@@ -393,51 +505,25 @@ def retime_gcode(lines: Iterable[str], machine: Machine | None = None, tolerance
     ``csv`` (path or open text file) receives the drive trajectory (columns ``CSV_COLUMNS``, at
     most ``csv_rows`` rows, evenly decimated in time).  ``progress`` None shows a bar only on a TTY.
     ``keep_trajectories`` keeps every timed trajectory in ``report.trajectories`` (memory grows
-    with the file; for tests and studies).
+    with the file; for tests and studies).  The output list is as long as the file; for files,
+    :func:`retime_file` streams with bounded memory and writes the same lines.
 
     Raises :class:`speedopt.paths.gcode.GcodeError` / :class:`UnreachableError` /
     :class:`speedopt.errors.InfeasibleError` (all SpeedoptError) naming the file and line.
     """
-    machine = machine or reference_machine()
-    base_limits = limits or default_limits(machine)
-    name = file if file is not None else "<gcode>"
     lines = [line.rstrip("\r\n") for line in lines]
-    report = RetimeReport(file=file, machine=machine.name, tolerance_mm=tolerance * 1e3,
-                          limits=base_limits.as_dict())
-    sink = _CsvSink(csv_rows) if csv is not None else None
-    show = sys.stderr.isatty() if progress is None else progress
-    with single_threaded_blas(), tqdm(total=_count_moves(lines), unit="move", desc="re-timing", file=sys.stderr,
-                                       disable=not show) as bar:
-        rt = _Retimer(machine, base_limits, tolerance, name, offset, settings or WindowSettings(), split_fraction,
-                      min_piece_mm * 1e-3, max_pieces, sink, keep_trajectories, report, bar)
-        for kind, obj in chains(parse_gcode(lines, name)):
-            if kind == "print":
-                report.moves += len(obj)
-                rt.chain(obj)
-            elif kind == "travel":
-                report.moves += 1
-                rt.travel(obj)
-            else:
-                report.moves += 1
-                rt.retract(obj)
-        rt.flush()
-    report.slicer_estimate_s = slicer_estimate_s(lines)
-    items = parse_gcode(lines, name)
-    out = list(_with_header(write_retimed(items, rt.timing), header_lines(report)))
-    if sink is not None:
-        from .report import format_csv, write_csv
-
-        if hasattr(csv, "write"):
-            format_csv(CSV_COLUMNS, sink.table(), csv)
-        else:
-            write_csv(csv, CSV_COLUMNS, sink.table())
-    return out, report
+    body: list[str] = []
+    report = _retime_stream(lines, body.append, machine, tolerance, file, limits=limits, offset=offset,
+                            settings=settings, split_fraction=split_fraction, min_piece_mm=min_piece_mm,
+                            max_pieces=max_pieces, csv=csv, csv_rows=csv_rows, progress=progress,
+                            keep_trajectories=keep_trajectories, total=_count_moves(lines))
+    return list(_with_header(iter(body), header_lines(report))), report
 
 
 def _with_header(lines: Iterator[str], header: list[str]) -> Iterator[str]:
     """Header after the slicer's "generated by" first line (tools look for it there), else first."""
     first = next(lines, None)
-    if first is not None and first.lstrip("; ").lower().startswith("generated by"):
+    if first is not None and _generated_by(first):
         yield first
         yield from header
     else:
@@ -447,28 +533,98 @@ def _with_header(lines: Iterator[str], header: list[str]) -> Iterator[str]:
     yield from lines
 
 
-def read_lines(path: str | Path) -> list[str]:
-    """The lines of a G-code file (strict UTF-8, numbered like :func:`read_gcode`), newlines removed."""
-    out = []
+def _generated_by(line: str) -> bool:
+    return line.lstrip("; ").lower().startswith("generated by")
+
+
+def iter_lines(path: str | Path) -> Iterator[str]:
+    """The lines of a G-code file, read lazily (strict UTF-8; a bad byte raises GcodeError with its
+    line), newlines removed."""
     with open(path, "rb") as f:
         for number, raw in enumerate(f, 1):
             try:
-                out.append(raw.decode("utf-8", errors="strict").rstrip("\r\n"))
+                yield raw.decode("utf-8", errors="strict").rstrip("\r\n")
             except UnicodeDecodeError as exc:
                 raise GcodeError(f"not valid UTF-8 ({exc.reason} at byte {exc.start})", number, str(path)) from None
-    return out
+
+
+def read_lines(path: str | Path) -> list[str]:
+    """The lines of a G-code file (strict UTF-8, numbered like :func:`read_gcode`), newlines removed."""
+    return list(iter_lines(path))
+
+
+def _copy_with_header(body: TextIO, out: TextIO, header: list[str]) -> None:
+    """Copy the re-timed body to ``out`` with the header after a "generated by" first line."""
+    body.seek(0)
+    first = body.readline()
+    if first and _generated_by(first):
+        out.write(first)
+        first = ""
+    out.write("".join(h + "\n" for h in header) + first)
+    shutil.copyfileobj(body, out, 1 << 20)
+
+
+def retime_stream_to(path: str | Path, out: TextIO, **kwargs: Any) -> RetimeReport:
+    """Re-time the G-code file ``path`` and write the result to the text stream ``out``.
+
+    One streaming pass: each chain's lines go to an anonymous temporary body file (in the
+    output's directory when known; the OS removes it even after a kill) as soon as the chain is
+    timed; at the end the two header lines (the total time is known only then) and the body are
+    copied to ``out``.  Memory stays bounded by one chain, not by the file.  ``kwargs`` are
+    :func:`retime_gcode`'s.
+    """
+    name = kwargs.pop("file", str(path))
+    where = kwargs.pop("_tmp_dir", None)
+    machine = kwargs.pop("machine", None)
+    tolerance = kwargs.pop("tolerance", DEFAULT_TOLERANCE)
+    opts = _stream_options(kwargs)
+    with open(path, "rb"):
+        pass  # a missing or unreadable input fails here, before anything else
+    try:
+        body = tempfile.TemporaryFile("w+", encoding="utf-8", newline="\n", dir=where)
+    except OSError as exc:
+        raise OutputError(f"cannot create a temporary file in {where or tempfile.gettempdir()}: "
+                          f"{exc.strerror or exc}") from None
+    with body:
+        def emit(line: str) -> None:
+            try:
+                body.write(line + "\n")
+            except OSError as exc:
+                raise OutputError(f"cannot write the temporary re-timed file for {name}: {exc.strerror or exc}; "
+                                  "nothing changed") from None
+
+        report = _retime_stream(iter_lines(path), emit, machine, tolerance, name, **opts)
+        try:
+            body.flush()
+        except OSError as exc:
+            raise OutputError(f"cannot write the temporary re-timed file for {name}: {exc.strerror or exc}; "
+                              "nothing changed") from None
+        _copy_with_header(body, out, header_lines(report))
+    return report
+
+
+def _stream_options(kwargs: dict[str, Any]) -> dict[str, Any]:
+    opts = {"limits": None, "offset": (0.0, 0.0, 0.0), "settings": None, "split_fraction": SPLIT_FRACTION,
+            "min_piece_mm": MIN_PIECE_MM, "max_pieces": MAX_PIECES, "csv": None, "csv_rows": CSV_ROWS,
+            "progress": None, "keep_trajectories": False}
+    unknown = set(kwargs) - set(opts)
+    if unknown:
+        raise TypeError(f"unexpected arguments: {', '.join(sorted(unknown))}")
+    opts.update(kwargs)
+    return {**opts, "total": None}
 
 
 def retime_file(path: str | Path, output: str | Path | None = None, **kwargs: Any) -> RetimeReport:
-    """Re-time the G-code file ``path`` into ``output`` (default: in place), atomically.
+    """Re-time the G-code file ``path`` into ``output`` (default: in place), atomically, streaming.
 
-    The file is read completely and re-timed before anything is written; on any error the
-    target is untouched.  ``kwargs`` go to :func:`retime_gcode`.
+    The result is written to a temporary file beside the target (``.<name>.speedopt-<pid>-*.tmp``)
+    and renamed over it only when it is complete: on any error, a full disk or a kill the target
+    is untouched (a temporary file left by a kill is removed by the next run for that target).
+    ``kwargs`` go to :func:`retime_gcode` (``machine``, ``tolerance``, ``limits``, ...).
     """
-    from .paths.gcode_writer import atomic_write_lines
-
     path = Path(path)
-    lines = read_lines(path)
-    out, report = retime_gcode(lines, file=kwargs.pop("file", str(path)), **kwargs)
-    atomic_write_lines(output if output is not None else path, out)
-    return report
+    target = Path(output) if output is not None else path
+    with open(path, "rb"):
+        pass  # a missing input is reported as such, not as an unwritable output
+    with atomic_output(target) as out:
+        return retime_stream_to(path, out, _tmp_dir=target.parent, **kwargs)

@@ -12,9 +12,8 @@ import argparse
 import os
 import sys
 
-from ..paths.gcode_writer import atomic_write_lines
 from ..report import rounded, write_json
-from ..retime import read_lines, retime_gcode
+from ..retime import retime_file, retime_stream_to
 from .common import add_machine_option, machine_from, positive_float, print_json
 
 
@@ -53,13 +52,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     machine = machine_from(args)
-    lines = read_lines(args.input)
-    out, report = retime_gcode(lines, machine, args.tolerance * 1e-3, file=args.input, offset=args.offset,
-                               csv=args.csv)
+    options = dict(machine=machine, tolerance=args.tolerance * 1e-3, file=args.input, offset=args.offset,
+                   csv=args.csv)
+    # Streaming, memory bounded by one print chain: in place / -o through a temporary file renamed
+    # over the target when complete (input untouched on any error), '-' to standard output.
     if args.output == "-":
-        sys.stdout.writelines(line + "\n" for line in out)
+        report = retime_stream_to(args.input, sys.stdout, **options)
     else:
-        atomic_write_lines(args.output or args.input, out)
+        report = retime_file(args.input, args.output, **options)
     if args.report:
         write_json(args.report, rounded(report.as_json()))
     if args.json:

@@ -16,7 +16,9 @@ import stat
 import tempfile
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
+from typing import TextIO
 
+from ..errors import SpeedoptError
 from .gcode import INCH_MM, Item, Move, Passthrough, arc_sweep, split_comment, tokenize
 
 Timing = Mapping[int, Sequence[tuple[float, float]]]
@@ -113,6 +115,33 @@ def _pieces(move: Move, pieces: Sequence[tuple[float, float]]) -> Iterator[str]:
         yield " ".join(parts) + (tail if n == 0 else "")
 
 
+class RetimedWriter:
+    """Re-emit a parsed stream item by item, keeping the printer's modal F across calls.
+
+    The streaming form of :func:`write_retimed`: ``lines(item, pieces)`` yields the output lines
+    of one item (``pieces`` as in a timing entry, or None for verbatim).
+    """
+
+    def __init__(self) -> None:
+        self.feed_now: float | None = None  # the F the printer has after what we wrote (mm/min)
+
+    def lines(self, item: Item, pieces: Sequence[tuple[float, float]] | None) -> Iterator[str]:
+        if isinstance(item, Passthrough):
+            yield item.text
+            return
+        if pieces is not None:
+            yield from _pieces(item, pieces)
+            self.feed_now = float(pieces[-1][1])
+            return
+        text = item.text
+        if item.feed is not None and self.feed_now is not None and self.feed_now != item.feed \
+                and "F" not in _words(item)[0]:
+            text = _with_feed(item, item.feed)
+        if item.feed is not None:
+            self.feed_now = item.feed
+        yield text
+
+
 def write_retimed(items: Iterable[Item], timing: Timing, header_lines: Iterable[str] = ()) -> Iterator[str]:
     """Re-emit a parsed stream with ``timing[line] = [(fraction_of_move_end, feed_mm_per_min), ...]``.
 
@@ -121,43 +150,126 @@ def write_retimed(items: Iterable[Item], timing: Timing, header_lines: Iterable[
     The last fraction of each entry must be 1.0.  ``header_lines`` come first.
     """
     yield from header_lines
-    feed_now: float | None = None  # the F the printer has after what we wrote (mm/min)
+    writer = RetimedWriter()
     for item in items:
-        if isinstance(item, Passthrough):
-            yield item.text
-            continue
-        pieces = timing.get(item.line)
-        if pieces is not None:
-            yield from _pieces(item, pieces)
-            feed_now = float(pieces[-1][1])
-            continue
-        text = item.text
-        if item.feed is not None and feed_now is not None and feed_now != item.feed and "F" not in _words(item)[0]:
-            text = _with_feed(item, item.feed)
-        if item.feed is not None:
-            feed_now = item.feed
-        yield text
+        yield from writer.lines(item, None if isinstance(item, Passthrough) else timing.get(item.line))
 
 
-def atomic_write_lines(path: str | Path, lines: Iterable[str]) -> None:
-    """Write lines (newline added) to ``path`` atomically: temp file, fsync, os.replace.
+class OutputError(SpeedoptError):
+    """The output could not be written (disk full, permissions...); the target is untouched."""
 
-    On any exception the temporary file is removed and an existing ``path`` is left untouched.
+
+TEMP_MARK = ".speedopt-"  # temporary outputs are ".<name>.speedopt-<pid>-<random>.tmp" beside the target
+
+
+def temp_prefix(path: Path) -> str:
+    """Prefix of this process's temporary files for ``path``."""
+    return f".{path.name}{TEMP_MARK}{os.getpid()}-"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True
+    return True
+
+
+def clean_stale_temps(path: str | Path) -> list[Path]:
+    """Remove temporary outputs for ``path`` left by a killed speedopt (their process is gone).
+
+    A process killed between creating its temporary file and renaming it over the target (SIGKILL,
+    power loss) leaves ``.<name>.speedopt-<pid>-<random>.tmp``; the next run for the same target
+    removes those whose process no longer exists.  Returns the removed paths.
     """
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    removed = []
+    head = f".{path.name}{TEMP_MARK}"
+    with contextlib.suppress(OSError):
+        for entry in os.scandir(path.parent if str(path.parent) else "."):
+            name = entry.name
+            if not (name.startswith(head) and name.endswith(".tmp")):
+                continue
+            pid_text = name[len(head):].split("-", 1)[0]
+            if pid_text.isdigit() and not _pid_alive(int(pid_text)):
+                with contextlib.suppress(OSError):
+                    os.unlink(entry.path)
+                    removed.append(Path(entry.path))
+    return removed
+
+
+def _output_error(exc: OSError, path: Path) -> OutputError:
+    reason = exc.strerror or str(exc)
+    return OutputError(f"cannot write {path}: {reason} (errno {exc.errno}); {path} left untouched")
+
+
+class _GuardedFile:
+    """A text file whose write errors (disk full, ...) are :class:`OutputError` s naming the target."""
+
+    def __init__(self, f: TextIO, target: Path):
+        self._f, self._target = f, target
+
+    def write(self, text: str) -> int:
+        try:
+            return self._f.write(text)
+        except OSError as exc:
+            raise _output_error(exc, self._target) from None
+
+    def writelines(self, lines: Iterable[str]) -> None:
+        for line in lines:
+            self.write(line)
+
+    def flush(self) -> None:
+        try:
+            self._f.flush()
+        except OSError as exc:
+            raise _output_error(exc, self._target) from None
+
+    def fileno(self) -> int:
+        return self._f.fileno()
+
+
+@contextlib.contextmanager
+def atomic_output(path: str | Path) -> Iterator[TextIO]:
+    """A text file (UTF-8, "\\n" newlines) that replaces ``path`` atomically when the block ends.
+
+    Writes go to ``.<name>.speedopt-<pid>-<random>.tmp`` in the same directory, which is flushed,
+    fsynced, given the target's mode and renamed over it (``os.replace``).  On any exception the
+    temporary file is removed and ``path`` is untouched; an OSError (disk full, ...) becomes an
+    :class:`OutputError` naming the target.  Stale temporary files of killed runs are removed
+    first (:func:`clean_stale_temps`).
+    """
+    path = Path(path)
+    clean_stale_temps(path)
     try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
-            for line in lines:
-                f.write(line if line.endswith("\n") else line + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        mode = stat.S_IMODE(os.stat(path).st_mode) if path.exists() else 0o644
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=temp_prefix(path), suffix=".tmp")
+    except OSError as exc:
+        raise _output_error(exc, path) from None
+    f = os.fdopen(fd, "w", encoding="utf-8", newline="\n")
+    try:
+        yield _GuardedFile(f, path)
+    except BaseException:  # the caller failed (bad input, a kill signal, a write error): keep the target
+        with contextlib.suppress(OSError):
+            f.close()
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    try:
+        f.flush()
+        os.fsync(f.fileno())
+        f.close()
+        mode = stat.S_IMODE(os.stat(path).st_mode) if path.exists() else 0o666 & ~_umask()
         os.chmod(tmp, mode)  # mkstemp makes 0600 files
         os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
+    except BaseException as exc:
+        with contextlib.suppress(OSError):
+            f.close()
+        with contextlib.suppress(OSError):
             os.unlink(tmp)
+        if isinstance(exc, OSError):
+            raise _output_error(exc, path) from None
         raise
     with contextlib.suppress(OSError):  # make the rename itself durable where the OS allows
         dir_fd = os.open(path.parent, os.O_RDONLY)
@@ -165,3 +277,19 @@ def atomic_write_lines(path: str | Path, lines: Iterable[str]) -> None:
             os.fsync(dir_fd)
         finally:
             os.close(dir_fd)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def atomic_write_lines(path: str | Path, lines: Iterable[str]) -> None:
+    """Write lines (newline added) to ``path`` atomically (:func:`atomic_output`).
+
+    On any exception the temporary file is removed and an existing ``path`` is left untouched.
+    """
+    with atomic_output(path) as f:
+        for line in lines:
+            f.write(line if line.endswith("\n") else line + "\n")
