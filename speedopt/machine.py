@@ -209,7 +209,7 @@ def _value(source: str, key: str, kind: str, v: Any) -> Any:
             raise MachineError(source, key, f"must be 'platform' or 'connector', got {v!r}")
         return v
     if kind.startswith("vec3") or kind == "unit3":
-        if not isinstance(v, list) or len(v) != 3:
+        if not isinstance(v, list | tuple) or len(v) != 3:
             raise MachineError(source, key, f"must be a list of 3 numbers, got {v!r}")
         vec = tuple(number(x) for x in v)
         if kind == "vec3nonneg" and min(vec) < 0:
