@@ -42,14 +42,22 @@ from . import __version__
 from .blas import single_threaded_blas
 from .machine import Limits, Machine, reference_machine
 from .paths.base import PathSource, ToolPath
-from .paths.blend import DEFAULT_TOLERANCE, BlendedPath, blend_corners, chains, line_path
+from .paths.blend import CHAIN_SAFE_COMMANDS, DEFAULT_TOLERANCE, blend_corners, line_path
 from .paths.gcode import GcodeError, Item, Move, Passthrough, arc_sweep, parse_gcode, slicer_estimate_s
 from .paths.gcode_writer import OutputError, RetimedWriter, atomic_output
 from .timing import default_limits
 from .timing.check import LimitCheck
 from .timing.trajectory import CSV_COLUMNS, Trajectory
 from .timing.travel import plan_travels, rest_time
-from .timing.windows import UnreachableError, WindowedTiming, WindowSettings, assert_reachable, time_at
+from .timing.windows import (
+    Carry,
+    UnreachableError,
+    Window,
+    WindowedTiming,
+    WindowSettings,
+    assert_reachable,
+    time_at,
+)
 
 __all__ = ["RetimeReport", "UnreachableError", "retime_gcode", "retime_file"]
 
@@ -213,9 +221,138 @@ def _timing_entry(m: Move, a: float, b: float, cuts: list[float], times: np.ndar
         dt = float(times[n + 1] - times[n])
         piece_mm = (f - prev_f) * length_mm
         feed = piece_mm / dt * 60.0 if dt > 0 else 6e5
-        out.append((f, max(feed, 1e-3)))
+        out.append((f, max(feed, 1e-9)))
         prev_f = f
     return out
+
+
+CHAIN_PART_MOVES = 2000  # a print chain is timed in parts of about this many moves (memory bound)
+
+
+class _ChainTimer:
+    """Times one print chain window by window, fed whole or in parts of CHAIN_PART_MOVES moves.
+
+    A part's path is blended from the first move that the previous part did not finish with
+    (so every corner is blended exactly as in the whole chain); its geometry is the chain's only
+    up to its last move's start, so the previous part's timing stops there and hands its speed
+    and last kept window on (:class:`~speedopt.timing.windows.Carry`): the speed is carried
+    across the cut, not a stop.  Moves are finalised as soon as their interval is timed and the
+    profile is kept only from the first unfinished move on, so memory is bounded by a part plus
+    a window, not by the chain (a spiral vase is one chain).
+    """
+
+    def __init__(self, rt: _Retimer, feature: str | None):
+        self.rt, self.feature = rt, feature
+        self.moves: list[Move] = []  # unfinished moves and those the next part's path starts with
+        self.iv = np.zeros((0, 2))  # their intervals along the chain (m); NaN while unknown
+        self.j = 0  # index in moves of the next move to finalise
+        self.p0 = 0  # index in moves where the next part's path starts
+        self.carry: Carry | None = None
+        self.anchor = 0.0  # chain position of the end of moves[p0]'s interval
+        self.S, self.T, self.V = np.zeros(0), np.zeros(0), np.zeros(0)  # profile: chain s, time, speed
+        self.piece, self.piece_t0, self.piece_end = -1, rt.t, rt.t
+
+    @property
+    def open_line(self) -> float:
+        return self.moves[self.j].line if self.j < len(self.moves) else math.inf
+
+    def add(self, moves: list[Move], more: bool) -> None:
+        self.moves.extend(moves)
+        self.iv = np.vstack([self.iv, np.full((len(moves), 2), np.nan)])
+        self.rt.bar.update(len(moves))
+        if more:
+            st = self.rt.settings
+            waiting = self.moves[self.p0:]
+            if len(waiting) < CHAIN_PART_MOVES or \
+                    sum(math.dist(m.start, m.end) for m in waiting) < 4 * (st.window + st.lookahead):
+                return  # too little new geometry for a part yet
+        self._time(more)
+
+    def _time(self, more: bool) -> None:
+        rt, rep = self.rt, self.rt.report
+        moves = self.moves[self.p0:]
+        path = blend_corners([rt._shift(m) for m in moves], rt.tolerance, file=rt.file)
+        rep.max_blend_deviation_mm = max(rep.max_blend_deviation_mm, path.max_deviation_m * 1e3)
+        ivl = path.intervals
+        if self.carry is None:
+            offset, start, first = 0.0, 0.0, 0
+        else:  # the first move keeps the previous part's interval (that path saw its start corner)
+            offset = self.anchor - float(ivl[0, 1])
+            start, first = min(max(self.carry.s - offset, 0.0), path.length), 1
+        self.iv[self.p0 + first:] = ivl[first:] + offset
+        wt = WindowedTiming(path, rt.machine, rt.limits, rt.settings, move_intervals=ivl)
+        wt.offset = offset
+        valid_end = float(ivl[-1, 0]) if more else None
+        if self.carry is not None:
+            self.piece = 0  # this part's first piece continues the previous part's last one
+        end = offset + path.length
+        gen = wt.pieces(path.cusps, start, self.carry, valid_end)
+        result = None
+        while True:
+            try:
+                index, win = next(gen)
+            except StopIteration as stop:
+                result = stop.value
+                break
+            self._window(index, win, last=not more and win.s1 + win.offset >= end - 1e-12)
+        rep.windows += wt.windows_solved
+        rep.fallbacks += wt.fallbacks
+        rep.grid_points += wt.grid_points
+        rt.t = self.piece_end
+        if not more:
+            return
+        self.carry = result
+        # The next part's path starts at the last move with length before the one holding the
+        # carry point, so that the corners from that point on are blended as in this part.
+        c = result.s
+        iv = self.iv[self.p0:]
+        with np.errstate(invalid="ignore"):
+            moving = iv[:, 1] > iv[:, 0]
+            holding = np.flatnonzero(moving & (iv[:, 0] <= c) & (iv[:, 1] > c))
+            before = np.flatnonzero(moving)
+        p = self.p0
+        if len(holding):
+            i = self.p0 + int(holding[0])
+            prior = self.p0 + before[self.p0 + before < i]
+            if len(prior):
+                p = int(prior[-1])
+        self.p0 = p
+        self.anchor = float(self.iv[p, 1])
+        drop = min(self.j, self.p0)
+        if drop:
+            del self.moves[:drop]
+            self.iv = self.iv[drop:]
+            self.j -= drop
+            self.p0 -= drop
+
+    def _window(self, index: int, win: Window, last: bool) -> None:
+        rt, rep = self.rt, self.rt.report
+        if index != self.piece:
+            self.piece, self.piece_t0 = index, self.piece_end
+        t_abs = self.piece_t0 + win.t
+        self.piece_end = float(t_abs[-1])
+        s = win.s + win.offset
+        S = self.S
+        skip = 0
+        if len(S) and abs(S[-1] - s[0]) <= 1e-12:  # the join point is in both windows
+            skip = 1
+        self.S, self.T, self.V = (np.concatenate([old, new[skip:]])
+                                  for old, new in ((S, s), (self.T, t_abs), (self.V, win.sd)))
+        rep._add_check(win.check)
+        t0 = float(self.piece_t0 + win.t_start)
+        if rt.csv is not None:
+            rt.csv.add(win.trajectory, t0)
+        if rt.keep:
+            rep.trajectories.append(("print", t0, win.trajectory))
+        s1 = win.s1 + win.offset
+        moves, iv = self.moves, self.iv
+        while self.j < len(moves) and (iv[self.j, 1] <= s1 + 1e-12 or last):
+            rt._finalise(moves[self.j], float(iv[self.j, 0]), float(iv[self.j, 1]), self.S, self.T, self.V,
+                         self.feature)
+            self.j += 1
+        if self.j < len(moves) and math.isfinite(iv[self.j, 0]):  # keep the profile from the next unfinished move
+            cut = max(0, int(np.searchsorted(self.S, iv[self.j, 0], "right")) - 1)
+            self.S, self.T, self.V = self.S[cut:], self.T[cut:], self.V[cut:]
 
 
 class _Retimer:
@@ -229,6 +366,7 @@ class _Retimer:
         self.csv, self.keep, self.report, self.bar = csv, keep, report, bar
         self.timing: dict[int, list[tuple[float, float]]] = {}
         self._travels: list[tuple[Move, ToolPath]] = []
+        self._chain: _ChainTimer | None = None
         self.t = 0.0  # s: time since the start of the print
 
     def _shift(self, m: Move) -> Move:
@@ -241,51 +379,19 @@ class _Retimer:
 
     # --- print chains ----------------------------------------------------------------------
 
-    def chain(self, moves: list[Move]) -> None:
-        path = blend_corners([self._shift(m) for m in moves], self.tolerance, file=self.file)
-        self._timed_path(path, moves, None)
-        self.report.chains += 1
-        self.report.max_blend_deviation_mm = max(self.report.max_blend_deviation_mm, path.max_deviation_m * 1e3)
+    def chain(self, moves: list[Move], more: bool = False) -> None:
+        """Time a print chain, or the next part of one (``more``: further parts follow)."""
+        if self._chain is None:
+            self._chain = _ChainTimer(self, None)
+            self.report.chains += 1
+        self._chain.add(moves, more)
+        if not more:
+            self._chain = None
 
-    def _timed_path(self, path: BlendedPath, moves: list[Move], feature: str | None) -> None:
-        """Time a blended path window by window; finalise moves as soon as their interval is timed.
-
-        Only the profile from the first unfinished move on is kept, so memory is bounded by a
-        window plus the longest move.  ``feature`` overrides the moves' own for the report.
-        """
-        rep = self.report
-        wt = WindowedTiming(path, self.machine, self.limits, self.settings, move_intervals=path.intervals)
-        iv = path.intervals
-        j = 0  # next move to finalise
-        S = np.zeros(0)
-        T = np.zeros(0)
-        V = np.zeros(0)
-        piece, piece_t0, piece_end = -1, self.t, self.t
-        for index, win in wt.pieces(path.cusps):
-            if index != piece:
-                piece, piece_t0 = index, piece_end
-            t_abs = piece_t0 + win.t
-            piece_end = float(t_abs[-1])
-            skip = 1 if len(S) and S[-1] == win.s[0] else 0  # the join point is in both windows
-            S, T, V = (np.concatenate([old, new[skip:]]) for old, new in ((S, win.s), (T, t_abs), (V, win.sd)))
-            rep._add_check(win.check)
-            if self.csv is not None:
-                self.csv.add(win.trajectory, float(piece_t0 + win.t_start))
-            if self.keep:
-                self.report.trajectories.append(("print", float(piece_t0 + win.t_start), win.trajectory))
-            last = win.s1 >= path.length - 1e-12
-            while j < len(moves) and (iv[j, 1] <= win.s1 + 1e-15 or last):
-                self._finalise(moves[j], float(iv[j, 0]), float(iv[j, 1]), S, T, V, feature)
-                j += 1
-            if j < len(moves):  # keep the profile from the start of the next unfinished move on
-                cut = max(0, int(np.searchsorted(S, iv[j, 0], "right")) - 1)
-                S, T, V = S[cut:], T[cut:], V[cut:]
-            self.bar.update(0)
-        rep.windows += wt.windows_solved
-        rep.fallbacks += wt.fallbacks
-        rep.grid_points += wt.grid_points
-        self.t = piece_end
-        self.bar.update(len(moves))
+    @property
+    def open_line(self) -> float:
+        """The first line of a chain in progress whose timing is not final yet (inf: none)."""
+        return self._chain.open_line if self._chain is not None else math.inf
 
     def _finalise(self, m: Move, a: float, b: float, S: np.ndarray, T: np.ndarray, V: np.ndarray,
                   feature: str | None) -> None:
@@ -307,7 +413,7 @@ class _Retimer:
             return  # F-only: no motion, no time
         sm = self._shift(m)
         if m.arc is not None:  # an arc travel: time it like a print chain of one move
-            self._timed_path(blend_corners([sm], self.tolerance, file=self.file), [m], "travel")
+            _ChainTimer(self, "travel").add([m], more=False)
             return
         path = _MovePath(line_path(sm.start, sm.end, sm.theta_start, sm.theta_end), self.file, m.line)
         n = max(2, int(math.ceil(path.length / TRAVEL_CHECK_SPACING)) + 1)
@@ -341,6 +447,9 @@ class _Retimer:
 
     def retract(self, m: Move) -> None:
         seconds = rest_time(m.e_delta, m.feed)
+        if not math.isfinite(seconds):  # a positive F so tiny that |E| / F overflows
+            raise GcodeError(f"F {m.feed:g} mm/min is too small: this E-only move would take forever", m.line,
+                             self.file)
         self.report.retractions += 1
         self.report._add_time("retract", seconds)
         self.t += seconds
@@ -356,6 +465,8 @@ def _travel_cuts(law, length: float, split: float, min_piece: float, max_pieces:
 
 
 def _format_duration(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return str(seconds)
     s = int(round(seconds))
     d, s = divmod(s, 86400)
     h, s = divmod(s, 3600)
@@ -399,6 +510,47 @@ class _EstimateLines:
         return slicer_estimate_s(self.kept)
 
 
+def _chain_parts(items: Iterable[Item], part: int) -> Iterator[tuple[str, Any, bool]]:
+    """:func:`~speedopt.paths.blend.chains` with long print chains handed out in parts:
+    ``(kind, moves or move, more)``; ``more`` is True while further parts of the same chain follow
+    (the last part may then be empty)."""
+    chain: list[Move] = []  # moves of the current chain not handed out yet
+    last: Move | None = None  # the chain's last extrusion (None: no chain)
+    pending: list[Move] = []  # zero-length travels that join the chain if it goes on
+
+    def close() -> Iterator[tuple[str, Any, bool]]:
+        nonlocal chain, last, pending
+        if last is not None:
+            yield "print", chain, False
+        for m in pending:
+            yield "travel", m, False
+        chain, last, pending = [], None, []
+
+    for item in items:
+        if isinstance(item, Passthrough):
+            if item.command is not None and item.command not in CHAIN_SAFE_COMMANDS:
+                yield from close()
+            continue
+        if item.kind == "extrude":
+            if last is not None and item.start == last.end and item.theta_start == last.theta_end:
+                chain.extend(pending)
+                pending = []
+                chain.append(item)
+            else:
+                yield from close()
+                chain = [item]
+            last = item
+            if len(chain) >= part:
+                yield "print", chain, True
+                chain = []
+        elif item.kind == "travel" and item.is_zero_length and last is not None:
+            pending.append(item)
+        else:
+            yield from close()
+            yield item.kind, item, False
+    yield from close()
+
+
 class _Stream:
     """One pass over the G-code: chains are timed one by one and written as soon as they are.
 
@@ -428,7 +580,7 @@ class _Stream:
 
     def _drain(self) -> None:
         rt, buf = self.rt, self.buf
-        blocked = rt._travels[0][0].line if rt._travels else math.inf
+        blocked = min(rt._travels[0][0].line if rt._travels else math.inf, rt.open_line)
         while buf:
             item = buf[0]
             pieces = None
@@ -441,11 +593,12 @@ class _Stream:
 
     def run(self, items: Iterable[Item]) -> None:
         rt, report = self.rt, self.rt.report
-        for kind, obj in chains(self._record(items)):
+        for kind, obj, more in _chain_parts(self._record(items), CHAIN_PART_MOVES):
             if kind == "print":
                 report.moves += len(obj)
-                rt.chain(obj)
-                self.done_line = obj[-1].line
+                rt.chain(obj, more)
+                if obj:
+                    self.done_line = obj[-1].line
             else:
                 report.moves += 1
                 rt.travel(obj) if kind == "travel" else rt.retract(obj)

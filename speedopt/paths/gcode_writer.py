@@ -29,6 +29,16 @@ def _fmt(value: float, decimals: int) -> str:
     return text[1:] if text.startswith("-") and float(text) == 0.0 else text
 
 
+def _fmt_feed(value: float, decimals: int) -> str:
+    """A feed with ``decimals`` decimals, or more when that would round a tiny positive feed to 0
+    (a printer ignores F0 and would keep the previous, faster feed)."""
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"feed must be finite and > 0, got {value!r}")
+    if value < 10.0 ** -decimals:
+        decimals = min(40, decimals + 2 - math.floor(math.log10(value)))
+    return f"{value:.{decimals}f}"
+
+
 def _words(move: Move) -> tuple[dict[str, str], str]:
     code, comment = split_comment(move.text)
     return {letter: value for letter, value in tokenize(code, move.line)}, comment
@@ -38,7 +48,7 @@ def _with_feed(move: Move, feed: float) -> str:
     """The move's own line with an F word added (its original modal F was displaced by ours)."""
     code, comment = split_comment(move.text)
     decimals = 2 if move.inches else 1
-    text = f"{code.rstrip()} F{_fmt(feed / (INCH_MM if move.inches else 1.0), decimals)}"
+    text = f"{code.rstrip()} F{_fmt_feed(feed / (INCH_MM if move.inches else 1.0), decimals)}"
     return f"{text} {comment}" if comment else text
 
 
@@ -74,7 +84,7 @@ def _pieces(move: Move, pieces: Sequence[tuple[float, float]]) -> Iterator[str]:
         command = move.command if move.arc is not None else "G1"
         kept = " ".join(f"{k}{v}" for k, v in words.items() if k not in "GMTNF")
         body = f"{command} {kept}".rstrip()
-        yield f"{body} F{_fmt(pieces[0][1] / unit, feed_dec)}{tail}"
+        yield f"{body} F{_fmt_feed(pieces[0][1] / unit, feed_dec)}{tail}"
         return
 
     axes = [a for a in "XYZA" if a in words or (move.arc is not None and a in "XY")]
@@ -111,7 +121,7 @@ def _pieces(move: Move, pieces: Sequence[tuple[float, float]]) -> Iterator[str]:
                 value = _fmt(f * move.e_delta / unit - emitted["E"], 5)
                 emitted["E"] += float(value)
             parts.append(f"E{value}")
-        parts.append(f"F{_fmt(feed / unit, feed_dec)}")
+        parts.append(f"F{_fmt_feed(feed / unit, feed_dec)}")
         yield " ".join(parts) + (tail if n == 0 else "")
 
 

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import inspect
 import math
-from collections.abc import Iterator
+from collections.abc import Generator
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -125,6 +125,7 @@ class Window:
     trajectory: Trajectory
     check: LimitCheck
     info: dict = field(default_factory=dict)
+    offset: float = 0.0  # m: add to s0, s1, s for the position along a chain timed in parts (Carry)
 
     @property
     def duration(self) -> float:
@@ -187,6 +188,7 @@ class WindowedTiming:
         self.windows_solved = 0
         self.fallbacks = 0
         self.grid_points = 0
+        self.offset = 0.0  # m: this path's start along a longer chain timed in parts (see Carry)
 
     # --- grid ----------------------------------------------------------------------------
 
@@ -249,7 +251,7 @@ class WindowedTiming:
         traj = Trajectory(sub, self.machine, law, method="topp-windows")
         n = max(2, self.settings.check_per_interval * (len(s_local) - 1))
         check = check_trajectory(traj, self.limits, n_samples=n)
-        return Window(s0, s0 + float(s_local[-1]), s0 + s_local, sd, t_start, traj, check, dict(info))
+        return Window(s0, s0 + float(s_local[-1]), s0 + s_local, sd, t_start, traj, check, dict(info), self.offset)
 
     def _window(self, s0: float, s_far: float, s_keep: float | None, sd_start: float, sd_end: float,
                 t_start: float, **info) -> Window:
@@ -275,16 +277,33 @@ class WindowedTiming:
                                         for name, u in win.check.utilisation.items() if u > 1.0})
         raise AssertionError("unreachable")
 
-    def piece(self, a: float, b: float) -> Iterator[Window]:
-        """Rest-to-rest timing of ``[a, b]`` (m) as kept windows; times start at 0 at ``a``."""
-        if b - a < MIN_LENGTH:
-            return
+    def piece(self, a: float, b: float, carry: Carry | None = None,
+              valid_end: float | None = None) -> Generator[Window, None, Carry | None]:
+        """Rest-to-rest timing of ``[a, b]`` (m) as kept windows; times start at 0 at ``a``.
+
+        Parts of a long chain: ``carry`` (returned by the previous part's last piece) gives the
+        entry speed and time at ``a`` and the previous part's last kept window, which is yielded
+        first (re-solved to end slower if this part cannot accept its end speed).  With
+        ``valid_end`` the piece is open: this path's geometry is only the chain's up to
+        ``valid_end``, so no window reaches beyond it; the timing stops before such a window and
+        returns a :class:`Carry` for the next part (its last kept window is not yielded).
+        """
         st = self.settings
-        pending: Window | None = None
-        s_a, v, t = a, 0.0, 0.0
+        pending = carry.pending if carry is not None else None
+        owner = carry.timing if carry is not None else self  # the WindowedTiming pending belongs to
+        v, t = (carry.v, carry.t) if carry is not None else (0.0, 0.0)
+        if b - a < MIN_LENGTH and valid_end is None:
+            if pending is not None:
+                yield pending
+            return None
+        s_a = a
         while True:
             s_far = min(s_a + st.window + st.lookahead, b)
             last = s_far >= b - MIN_LENGTH
+            if valid_end is not None and (s_far > valid_end or last):
+                if pending is None and carry is not None:
+                    return carry  # no progress on this part: hand the same state on
+                return Carry(owner, pending, s_a + self.offset, v, t)
             try:
                 win = self._window(s_a, b if last else s_far, None if last else s_a + st.window, v, 0.0, t)
             except InfeasibleError:
@@ -295,26 +314,60 @@ class WindowedTiming:
                 self.fallbacks += 1
                 tries = pending.info.get("fallback", 0)
                 v = v * FALLBACK_SPEEDS[tries] if tries < len(FALLBACK_SPEEDS) else 0.0
-                pending = self._window(pending.s0, pending.s1, None, float(pending.sd[0]), v, pending.t_start,
-                                       fallback=tries + 1)
+                pending = owner._window(pending.s0, pending.s1, None, float(pending.sd[0]), v, pending.t_start,
+                                        fallback=tries + 1)
                 t = pending.t_start + pending.duration
                 continue
             if pending is not None:
                 yield pending
-            pending = win
+            pending, owner = win, self
             if last:
                 break
             s_a, v, t = win.s1, float(win.sd[-1]), win.t_start + win.duration
         yield pending
+        return None
 
-    def pieces(self, stops: np.ndarray | None = None) -> Iterator[tuple[int, Window]]:
-        """The whole path, rest to rest between ``stops`` (e.g. cusps, m): (piece index, window)."""
-        cuts = np.unique(np.concatenate([[0.0], np.asarray(stops if stops is not None else [], float),
-                                         [self.path.length]]))
-        cuts = cuts[(cuts >= 0) & (cuts <= self.path.length)]
+    def pieces(self, stops: np.ndarray | None = None, start: float = 0.0, carry: Carry | None = None,
+               valid_end: float | None = None) -> Generator[tuple[int, Window], None, Carry | None]:
+        """The path from ``start``, rest to rest between ``stops`` (e.g. cusps, m): (piece index,
+        window).  ``carry`` and ``valid_end`` (a long chain timed in parts) apply to the first and
+        the last piece, as in :meth:`piece`; the open last piece's :class:`Carry` is returned."""
+        stops = np.asarray(stops if stops is not None else [], float)
+        if valid_end is not None:
+            stops = stops[stops < valid_end]  # beyond it this path is not the chain's
+        cuts = np.unique(np.concatenate([[start], stops, [self.path.length]]))
+        cuts = cuts[(cuts >= start) & (cuts <= self.path.length)]
+        if len(cuts) < 2:
+            cuts = np.array([start, max(start, self.path.length)])
+        result = None
+        n = len(cuts) - 1
         for i, (a, b) in enumerate(zip(cuts[:-1], cuts[1:], strict=True)):
-            for win in self.piece(float(a), float(b)):
+            gen = self.piece(float(a), float(b), carry if i == 0 else None, valid_end if i == n - 1 else None)
+            while True:
+                try:
+                    win = next(gen)
+                except StopIteration as stop:
+                    result = stop.value
+                    break
                 yield i, win
+        return result
+
+
+@dataclass
+class Carry:
+    """Where the timing of one part of a long chain stopped: the next part starts there.
+
+    ``s`` is the position along the chain (m, including the part's ``offset``), ``v`` the speed
+    (m/s) and ``t`` the time (s since the piece start) there; ``pending`` is the last kept window
+    of ``timing`` (the previous part), not yet handed out, so that it can still be re-solved to end
+    slower if the next part cannot accept ``v``.  The speed is carried across: no stop at the cut.
+    """
+
+    timing: WindowedTiming
+    pending: Window | None
+    s: float
+    v: float
+    t: float
 
 
 class _FastSubPath(SubPath):
