@@ -264,7 +264,7 @@ class _ChainTimer:
             st = self.rt.settings
             waiting = self.moves[self.p0:]
             if len(waiting) < CHAIN_PART_MOVES or \
-                    sum(math.dist(m.start, m.end) for m in waiting) < 4 * (st.window + st.lookahead):
+                    sum(math.dist(m.start, m.end) for m in waiting) < 2 * (st.window + st.lookahead):
                 return  # too little new geometry for a part yet
         self._time(more)
 
