@@ -81,14 +81,14 @@ def run(args: argparse.Namespace) -> int:
     print(f"path: {path.name} ({path.length * 1e3:.1f} mm)   machine: {machine.name}")
     print("limits: " + ", ".join(f"{k} {v:g}" for k, v in limits.as_dict().items() if v is not None)
           + "  (N, W, m/s, m/s^2, m/s^3)")
-    print(f"{'method':8} {'duration':>10} {'vs uniform':>10}  {'binding':12} {'peak |f| per drive [N]':>28} "
+    print(f"{'method':18} {'duration':>10} {'saved':>10}  {'binding':12} {'peak |f| per drive [N]':>28} "
           f"{'peak |P| per drive [W]':>26} {'solve':>7}")
     ref = next((r.duration for r in results if r.method == "uniform"), None)
     for r in results:
-        gain = f"{(1 - r.duration / ref) * 100:+.1f} %" if ref and r.method != "uniform" else ""
+        gain = f"{(1 - r.duration / ref) * 100:.1f} %" if ref and r.method != "uniform" else ""  # vs uniform
         label = r.method + (f" ({r.trajectory.law.name})" if r.method == "uniform" else "")
         note = " (fell back to topp)" if r.info.get("fallback") else ""
-        print(f"{label:8} {r.duration:9.3f}s {gain:>10}  {r.check.binding:12} "
+        print(f"{label:18} {r.duration:9.3f}s {gain:>10}  {r.check.binding:12} "
               f"{' '.join(f'{v:6.2f}' for v in r.check.peaks['force']):>28} "
               f"{' '.join(f'{v:5.2f}' for v in r.check.peaks['power']):>26} {r.solve_time_s:6.1f}s{note}")
     print(f"fastest: {best.method}, {best.duration:.3f} s; every result re-checked with the exact inverse dynamics")
