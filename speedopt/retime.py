@@ -40,6 +40,7 @@ from tqdm import tqdm
 
 from . import __version__
 from .blas import single_threaded_blas
+from .errors import SpeedoptError
 from .machine import Limits, Machine, reference_machine
 from .paths.base import PathSource, ToolPath
 from .paths.blend import CHAIN_SAFE_COMMANDS, DEFAULT_TOLERANCE, blend_corners, line_path
@@ -384,7 +385,11 @@ class _Retimer:
         if self._chain is None:
             self._chain = _ChainTimer(self, None)
             self.report.chains += 1
-        self._chain.add(moves, more)
+        try:
+            self._chain.add(moves, more)
+        except SpeedoptError:
+            self.flush()  # an earlier travel of the batch may fail too: report the first bad line
+            raise
         if not more:
             self._chain = None
 

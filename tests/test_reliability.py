@@ -360,11 +360,16 @@ def test_stdout_route_streams_the_same_lines(tmp_path, capfd):
 
 # --- limits and solvers -------------------------------------------------------------------------
 
-def test_infeasible_limits_name_the_place_in_the_gcode():
-    lines = HEAD + ["G1 X10 E1", "G1 X10 Y10 E2"]
+def test_infeasible_limits_name_the_first_place_in_the_gcode():
+    weak = replace(default_limits(MACHINE), force=0.05)  # gravity alone needs more
+    chain = ["G21", "G90", "M82", "G92 E0", "G1 X10 E1", "G1 X10 Y10 E2"]
     with pytest.raises(InfeasibleError) as info:
-        retime_gcode(lines, file="w.gcode", limits=replace(default_limits(MACHINE), force=0.05), progress=False)
-    assert info.value.place and "w.gcode" in str(info.value) and info.value.limit == "force"
+        retime_gcode(chain, file="w.gcode", limits=weak, progress=False)
+    assert info.value.limit == "force" and info.value.place.startswith("w.gcode, line ")
+    # A travel before the chain is planned in a batch, later; its error still comes first.
+    with pytest.raises(InfeasibleError) as info:
+        retime_gcode(HEAD + ["G1 X10 E1", "G1 X10 Y10 E2"], file="w.gcode", limits=weak, progress=False)
+    assert info.value.place == "w.gcode, line 6" and "travel" in str(info.value)
 
 
 @pytest.mark.parametrize("method", ["uniform", "topp", "nlp"])
@@ -452,6 +457,8 @@ def test_cli_bad_input_is_one_line_and_non_zero(tmp_path, capsys, command, case)
         assert len(err) == 1 and err[0].startswith(f"speedopt {command}: error: "), err
     assert code == 2
     assert "Traceback" not in "\n".join(err)
+    if case == "bad machine":
+        assert "bad.toml" in err[-1] and "[slider] mass" in err[-1] and "negative" in err[-1], err
     assert gcode.read_bytes() == before
 
 
