@@ -2,8 +2,11 @@
 
 Usable as a PrusaSlicer / OrcaSlicer post-processing script: they append the G-code path as the
 last argument and expect the file edited in place, which is what happens without ``-o``.  The
-rewrite is atomic (temporary file in the same directory, then ``os.replace``); on bad input the
-command prints one line naming the file and line, exits 2 and leaves the input untouched.
+file is streamed (memory bounded by a print chain, not by the file) and the rewrite is atomic
+(``.<name>.speedopt-<pid>-<random>.tmp`` in the same directory, fsynced, then ``os.replace``; a
+temporary file left by a killed run is removed by the next run).  On bad input, an infeasible
+limit or a write error (disk full) the command prints one line naming the file (and line),
+exits 2 and leaves the input untouched.
 """
 
 from __future__ import annotations
