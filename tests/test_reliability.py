@@ -426,7 +426,7 @@ def _bad_machine(tmp_path: Path) -> Path:
 
 
 CASES = {
-    "optimise-duration": (["--grid", "40"], ["--path", "{missing}"], ["--force-limit", "-3"]),
+    "optimise-duration": (["--grid", "60"], ["--path", "{missing}"], ["--force-limit", "-3"]),
     "trajectory": ([], ["--path", "{missing}"], ["--samples", "1"]),
     "paper": (["--out", "{tmp}/p"], ["--out", "{tmp}/p", "--durations", "x"], ["--law", "cubic", "--out", "x"]),
     "sweep": (["--durations", "1"], ["--path", "{missing}", "--durations", "1"], ["--grid", "1"]),

@@ -44,6 +44,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except BrokenPipeError:
         return 0
+    except KeyboardInterrupt:
+        print(f"speedopt {args.command}: interrupted (no file was changed)", file=sys.stderr)
+        return 130
     except OSError as exc:
         print(f"speedopt {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -12,7 +12,7 @@ from ..report import rounded, write_csv
 from ..timing import METHODS, default_limits, optimise_methods
 from ..timing.laws import LAWS
 from ..timing.trajectory import CSV_COLUMNS
-from .common import add_machine_option, machine_from, positive_float, positive_int, print_json
+from .common import add_machine_option, grid_size, machine_from, positive_float, print_json
 
 
 def method_list(text: str) -> list[str]:
@@ -47,7 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--method", type=method_list, default=list(METHODS),
                    help="comma-separated subset of uniform,topp,nlp (default: all three)")
     p.add_argument("--law", choices=LAWS, default="constant", help="time law of the uniform method (default constant)")
-    p.add_argument("--grid", type=positive_int, metavar="N", help="grid points for topp and nlp (default 2000)")
+    p.add_argument("--grid", type=grid_size, metavar="N", help="grid points for topp and nlp (default 2000)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--csv", metavar="FILE", help="write the fastest trajectory found (columns of speedopt trajectory)")
     p.add_argument("--plot", metavar="FILE", help="PNG: speed along the path, drive forces and powers per method")

@@ -55,8 +55,10 @@ def assert_quasi_static_feasible(path: ToolPath, machine: Machine, limits: Limit
         return
     s, f = quasi_static_forces(path, machine, n)
     over = np.abs(f) - limits.force
-    i, j = np.unravel_index(np.argmax(over), over.shape)
-    if over[i, j] > 0:
+    bad = np.flatnonzero(over.max(axis=1) > 0)
+    if len(bad):  # name the first place along the path, and its worst drive
+        i = int(bad[0])
+        j = int(np.argmax(over[i]))
         place = str(path.source(float(s[i])))
         raise InfeasibleError(
             f"force limit {limits.force:g} N is infeasible: drive {j + 1} needs {abs(f[i, j]):.3f} N "

@@ -256,8 +256,11 @@ def _diagnose(grid, rows, xbound, K, path, sd_start, sd_end) -> InfeasibleError:
     """Name the drive, the limit and the path position where no timing is feasible."""
     bad = np.flatnonzero(~np.isfinite(K).all(axis=1) | (K[:, 1] < K[:, 0] - 1e-9)) if K is not None else []
     i = int(bad[-1]) if len(bad) else 0  # the backward pass fails first near the end
-    # At rest (x = 0) the best u satisfies every row only if no row has c > 0 with a = 0.
-    slack = rows.c[i] + np.minimum(rows.a[i] * 0, 0)
+    # A row with c > 0 and a = 0 fails at rest whatever the acceleration: name the first such place.
+    stuck = np.flatnonzero(((rows.c > 0) & (np.abs(rows.a) < 1e-12)).any(axis=1))
+    if len(stuck):
+        i = int(stuck[0])
+    slack = np.where(np.abs(rows.a[i]) < 1e-12, rows.c[i], -np.inf)
     j = int(np.argmax(slack))
     place = str(path.source(float(grid.s[i])))
     if slack[j] > 0:

@@ -195,6 +195,10 @@ class _ScaledProfile:
         self.jerk1 = float(np.abs(jerk).max()) if len(jerk) else 0.0
 
     def ok(self, lam: float, limits: Limits) -> bool:
+        return self.failing(lam, limits) is None
+
+    def failing(self, lam: float, limits: Limits) -> tuple[str, int | None] | None:
+        """(limit, 1-based drive) of the first limit exceeded at scale ``lam``, or None."""
         l2 = lam * lam
         rigid = self.rigid0 + l2 * (self.rigid1 - self.rigid0)
         a, b, c = self.n2
@@ -203,11 +207,14 @@ class _ScaledProfile:
         fr = self.fr
         mag = fr.coulomb + fr.normal_coefficient * np.sqrt(normal2 + NORMAL_EPS**2)
         f = rigid + mag * np.tanh(qd / fr.sign_velocity_scale) + fr.viscous * qd
-        checks = ((f, limits.force), (f * qd, limits.power), (qd, limits.velocity),
-                  (l2 * self.qdd1, limits.acceleration))
-        if any(bound is not None and np.abs(v).max() > bound for v, bound in checks):
-            return False
-        return limits.jerk is None or self.jerk1 * lam**3 <= limits.jerk
+        checks = (("force", f, limits.force), ("power", f * qd, limits.power), ("velocity", qd, limits.velocity),
+                  ("acceleration", l2 * self.qdd1, limits.acceleration))
+        for name, v, bound in checks:
+            if bound is not None and np.abs(v).max() > bound:
+                return name, int(np.argmax(np.abs(v).max(axis=0))) + 1
+        if limits.jerk is not None and self.jerk1 * lam**3 > limits.jerk:
+            return "jerk", None
+        return None
 
     def largest_scale(self, limits: Limits, place: str) -> float:
         """The largest lam in (0, 1] passing :meth:`ok`, by bisection (feasibility is monotone in
@@ -218,8 +225,10 @@ class _ScaledProfile:
         while not self.ok(hi, limits):
             lo, hi = 0.0, hi * 0.5
             if hi < MIN_SCALE:
-                raise InfeasibleError(f"travel: no speed satisfies the limits at {place} (even {MIN_SCALE:g} of "
-                                      "the drive-limit profile fails)", None, None, place)
+                limit, drive = self.failing(hi, limits) or (None, None)
+                which = f"the {limit} limit" + (f" of drive {drive}" if drive else "") if limit else "the limits"
+                raise InfeasibleError(f"travel: {which} cannot be met at any speed at {place} (even {MIN_SCALE:g} of "
+                                      "the drive-limit profile fails)", limit, drive, place)
         lo, hi = hi, min(1.0, 2 * hi)
         while hi - lo > BISECTION_TOL * hi:
             mid = 0.5 * (lo + hi)
