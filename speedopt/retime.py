@@ -56,7 +56,7 @@ from .blas import single_threaded_blas
 from .errors import SpeedoptError
 from .machine import Limits, Machine, reference_machine
 from .paths.base import PathSource, ToolPath
-from .paths.blend import CHAIN_SAFE_COMMANDS, DEFAULT_TOLERANCE, blend_corners, line_path
+from .paths.blend import DEFAULT_TOLERANCE, blend_corners, chain_parts, line_path
 from .paths.gcode import GcodeError, Item, Move, Passthrough, arc_sweep, parse_gcode, slicer_estimate_s
 from .paths.gcode_writer import OutputError, RetimedWriter, atomic_output
 from .timing import default_limits
@@ -532,47 +532,6 @@ class _EstimateLines:
         return slicer_estimate_s(self.kept)
 
 
-def _chain_parts(items: Iterable[Item], part: int) -> Iterator[tuple[str, Any, bool]]:
-    """:func:`~speedopt.paths.blend.chains` with long print chains handed out in parts:
-    ``(kind, moves or move, more)``; ``more`` is True while further parts of the same chain follow
-    (the last part may then be empty)."""
-    chain: list[Move] = []  # moves of the current chain not handed out yet
-    last: Move | None = None  # the chain's last extrusion (None: no chain)
-    pending: list[Move] = []  # zero-length travels that join the chain if it goes on
-
-    def close() -> Iterator[tuple[str, Any, bool]]:
-        nonlocal chain, last, pending
-        if last is not None:
-            yield "print", chain, False
-        for m in pending:
-            yield "travel", m, False
-        chain, last, pending = [], None, []
-
-    for item in items:
-        if isinstance(item, Passthrough):
-            if item.command is not None and item.command not in CHAIN_SAFE_COMMANDS:
-                yield from close()
-            continue
-        if item.kind == "extrude":
-            if last is not None and item.start == last.end and item.theta_start == last.theta_end:
-                chain.extend(pending)
-                pending = []
-                chain.append(item)
-            else:
-                yield from close()
-                chain = [item]
-            last = item
-            if len(chain) >= part:
-                yield "print", chain, True
-                chain = []
-        elif item.kind == "travel" and item.is_zero_length and last is not None:
-            pending.append(item)
-        else:
-            yield from close()
-            yield item.kind, item, False
-    yield from close()
-
-
 class _Stream:
     """One pass over the G-code: chains are timed one by one and written as soon as they are.
 
@@ -615,7 +574,7 @@ class _Stream:
 
     def run(self, items: Iterable[Item]) -> None:
         rt, report = self.rt, self.rt.report
-        for kind, obj, more in _chain_parts(self._record(items), CHAIN_PART_MOVES):
+        for kind, obj, more in chain_parts(self._record(items), CHAIN_PART_MOVES):
             if kind == "print":
                 report.moves += len(obj)
                 rt.chain(obj, more)

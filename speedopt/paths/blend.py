@@ -363,23 +363,27 @@ def blend_corners(moves: Sequence[Move], tolerance: float = DEFAULT_TOLERANCE, *
     return BlendedPath(out, moves, intervals, max_dev, np.array(cusps), tolerance, file, origin)
 
 
-def chains(items: Iterable[Item]) -> Iterator[tuple[str, list[Move] | Move]]:
-    """Group a parsed stream into ``("print", [moves])``, ``("travel", move)``, ``("retract", move)``.
+def chain_parts(items: Iterable[Item], part: int | None = None) -> Iterator[tuple[str, list[Move] | Move, bool]]:
+    """Group a parsed stream into ``("print", [moves], more)``, ``("travel", move, False)`` and
+    ``("retract", move, False)``, streaming.
 
     A print chain is a run of connected extrusion moves; travels, retractions and commands that
     matter (G92, G4, M400, T0, ... anything not in CHAIN_SAFE_COMMANDS) end it; comments do not.
-    Zero-length travels (e.g. ``G1 F1800``) inside a chain join it with an empty interval.
+    Zero-length travels (e.g. ``G1 F1800``) inside a chain join it with an empty interval.  With
+    ``part``, a chain is handed out every ``part`` moves, ``more`` True while the same chain goes
+    on (its last part may then be empty), so that memory is bounded by a part, not a chain.
     """
-    chain: list[Move] = []
-    pending: list[Move] = []
+    chain: list[Move] = []  # moves of the current chain not handed out yet
+    last: Move | None = None  # the chain's last extrusion (None: no chain)
+    pending: list[Move] = []  # zero-length travels that join the chain if it goes on
 
-    def close() -> Iterator[tuple[str, list[Move] | Move]]:
-        nonlocal chain, pending
-        if chain:
-            yield "print", chain
+    def close() -> Iterator[tuple[str, list[Move] | Move, bool]]:
+        nonlocal chain, last, pending
+        if last is not None:
+            yield "print", chain, False
         for m in pending:
-            yield "travel", m
-        chain, pending = [], []
+            yield "travel", m, False
+        chain, last, pending = [], None, []
 
     for item in items:
         if isinstance(item, Passthrough):
@@ -387,16 +391,26 @@ def chains(items: Iterable[Item]) -> Iterator[tuple[str, list[Move] | Move]]:
                 yield from close()
             continue
         if item.kind == "extrude":
-            if chain and item.start == chain[-1].end and item.theta_start == chain[-1].theta_end:
+            if last is not None and item.start == last.end and item.theta_start == last.theta_end:
                 chain.extend(pending)
                 pending = []
                 chain.append(item)
             else:
                 yield from close()
                 chain = [item]
-        elif item.kind == "travel" and item.is_zero_length and chain:
+            last = item
+            if part is not None and len(chain) >= part:
+                yield "print", chain, True
+                chain = []
+        elif item.kind == "travel" and item.is_zero_length and last is not None:
             pending.append(item)
         else:
             yield from close()
-            yield item.kind, item
+            yield item.kind, item, False
     yield from close()
+
+
+def chains(items: Iterable[Item]) -> Iterator[tuple[str, list[Move] | Move]]:
+    """Whole print chains and single travels/retractions: :func:`chain_parts` without parts."""
+    for kind, obj, _ in chain_parts(items):
+        yield kind, obj
