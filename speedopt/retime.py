@@ -54,9 +54,11 @@ from tqdm import tqdm
 from . import __version__
 from .blas import single_threaded_blas
 from .errors import SpeedoptError
+from .kinematics import kinematics_for, pose_from_tip
 from .machine import Limits, Machine, reference_machine
 from .paths.base import PathSource, ToolPath
-from .paths.blend import DEFAULT_TOLERANCE, blend_corners, chain_parts, line_path
+from .paths.blend import DEFAULT_TOLERANCE, BlendedPath, blend_corners, chain_parts, line_path
+from .paths.concat import ConcatPath
 from .paths.gcode import GcodeError, Item, Move, Passthrough, arc_sweep, parse_gcode, slicer_estimate_s
 from .paths.gcode_writer import OutputError, RetimedWriter, atomic_output
 from .timing import default_limits
@@ -82,6 +84,7 @@ CSV_ROWS = 20000  # the drive-trajectory CSV is decimated to at most this many r
 CSV_DT0 = 1e-3  # s: initial CSV sample interval (doubled whenever the rows would exceed CSV_ROWS)
 TRAVEL_CHECK_SPACING = 2e-3  # m: travel lines are checked for reachability this often
 TRAVEL_BATCH = 64  # travels planned together
+MIN_BATCH_LENGTH = 1e-6  # m: shorter chains are timed alone (a stop on both ends of a tiny stretch)
 
 
 @dataclass
@@ -381,6 +384,8 @@ class _Retimer:
         self.timing: dict[int, list[tuple[float, float]]] = {}
         self._travels: list[tuple[Move, ToolPath]] = []
         self._chain: _ChainTimer | None = None
+        self._batch: list[tuple[list[Move], BlendedPath]] = []  # short chains waiting to be timed together
+        self._batch_length = 0.0  # m
         self.t = 0.0  # s: time since the start of the print
 
     def _shift(self, m: Move) -> Move:
@@ -395,6 +400,9 @@ class _Retimer:
 
     def chain(self, moves: list[Move], more: bool = False) -> None:
         """Time a print chain, or the next part of one (``more``: further parts follow)."""
+        if self._chain is None and not more and self._batch_chain(moves):
+            return
+        self.time_batch()  # earlier short chains come first on the time line
         if self._chain is None:
             self._chain = _ChainTimer(self, None)
             self.report.chains += 1
@@ -409,7 +417,85 @@ class _Retimer:
     @property
     def open_line(self) -> float:
         """The first line of a chain in progress whose timing is not final yet (inf: none)."""
-        return self._chain.open_line if self._chain is not None else math.inf
+        line = self._chain.open_line if self._chain is not None else math.inf
+        return min(line, self._batch[0][0][0].line) if self._batch else line
+
+    # Short chains (a box's perimeters, infill lines) are timed together: one topp solve with a
+    # forced stop at every joint (and cusp) and one exact re-check serve many chains, instead of
+    # one window each.  Each chain still starts and ends at rest, so the timing model is the
+    # same; the re-check runs on the real chains' geometry (a ConcatPath of their blends).
+
+    def _batch_chain(self, moves: list[Move]) -> bool:
+        """Queue a whole short chain for :meth:`time_batch`; False if it must be timed alone."""
+        st = self.settings
+        if self.csv is not None or not moves or sum(math.dist(m.start, m.end) for m in moves) > st.window:
+            return False  # the CSV wants the time line in order; long chains take the windowed route
+        path = blend_corners([self._shift(m) for m in moves], self.tolerance, file=self.file)
+        if not MIN_BATCH_LENGTH < path.length <= st.window:
+            return False
+        if self._batch and self._batch_length + path.length > st.window + st.lookahead:
+            self.time_batch()
+        self._batch.append((moves, path))
+        self._batch_length += path.length
+        self.report.chains += 1
+        self.bar.update(len(moves))
+        return True
+
+    def time_batch(self) -> None:
+        """Time the queued short chains (see :meth:`_batch_chain`)."""
+        batch, self._batch, self._batch_length = self._batch, [], 0.0
+        if not batch:
+            return
+        rep = self.report
+        if len(batch) > 1:
+            saved = (rep.duration_s, dict(rep.by_feature), list(rep.peak_force_N), list(rep.peak_power_W),
+                     rep.max_blend_deviation_mm, len(rep.trajectories), self.t, rep.windows, rep.fallbacks,
+                     rep.grid_points)
+            try:
+                self._time_together(batch)
+                return
+            except SpeedoptError:
+                # Time them one by one instead: the same result where that works, else the error
+                # of the first chain that fails (naming its line), as without batching.
+                (rep.duration_s, rep.by_feature, rep.peak_force_N, rep.peak_power_W, rep.max_blend_deviation_mm,
+                 n_traj, self.t, rep.windows, rep.fallbacks, rep.grid_points) = saved
+                del rep.trajectories[n_traj:]
+                for moves, _ in batch:
+                    for m in moves:
+                        self.timing.pop(m.line, None)
+        for moves, _ in batch:
+            self.bar.update(-len(moves))  # _ChainTimer.add counts them again
+            try:
+                _ChainTimer(self, None).add(moves, more=False)
+            except SpeedoptError:
+                # Travels read before this chain come first: an error of theirs wins.
+                first = moves[0].line
+                earlier = [tr for tr in self._travels if tr[0].line < first]
+                self._travels = earlier
+                self.flush()
+                raise
+
+    def _time_together(self, batch: list[tuple[list[Move], BlendedPath]]) -> None:
+        rep = self.report
+        paths = [p for _, p in batch]
+        path = ConcatPath(paths, name=f"{self.file}, {len(paths)} chains")
+        off = path.offsets[:-1]
+        ivl = np.vstack([p.intervals + o for p, o in zip(paths, off, strict=True)])
+        cusps = [np.asarray(p.cusps, float) + o for p, o in zip(paths, off, strict=True)]
+        rep.max_blend_deviation_mm = max(rep.max_blend_deviation_mm, max(p.max_deviation_m for p in paths) * 1e3)
+        wt = WindowedTiming(path, self.machine, self.limits, self.settings, move_intervals=ivl)
+        stops = np.unique(np.concatenate([path.joints, *cusps]))
+        wt.joints = stops[(stops > 0) & (stops < path.length)]
+        timer = _ChainTimer(self, None)
+        timer.moves = [m for moves, _ in batch for m in moves]
+        timer.iv = ivl
+        end = path.length
+        for index, win in wt.pieces(None):
+            timer._window(index, win, last=win.s1 >= end - 1e-12)
+        rep.windows += wt.windows_solved
+        rep.fallbacks += wt.fallbacks
+        rep.grid_points += wt.grid_points
+        self.t = timer.piece_end
 
     def _finalise(self, m: Move, a: float, b: float, S: np.ndarray, T: np.ndarray, V: np.ndarray,
                   feature: str | None) -> None:
@@ -434,17 +520,45 @@ class _Retimer:
             _ChainTimer(self, "travel").add([m], more=False)
             return
         path = _MovePath(line_path(sm.start, sm.end, sm.theta_start, sm.theta_end), self.file, m.line)
-        n = max(2, int(math.ceil(path.length / TRAVEL_CHECK_SPACING)) + 1)
-        assert_reachable(path, self.machine, np.linspace(0.0, path.length, n))
-        self._travels.append((m, path))
+        self._travels.append((m, path))  # checked for reachability in flush, all at once
         # Travels are independent rest-to-rest motions: plan them in batches (one set of CasADi
         # calls per batch), unless the time line must be known at once (CSV, kept trajectories).
         if len(self._travels) >= TRAVEL_BATCH or self.csv is not None or self.keep:
             self.flush()
 
     def flush(self) -> None:
-        """Plan the pending travels."""
-        batch, self._travels = self._travels, []
+        """Plan the pending travels (first checked for reachability, in order)."""
+        batch = self._travels
+        if not batch:
+            return
+        samples = [np.linspace(0.0, p.length, max(2, int(math.ceil(p.length / TRAVEL_CHECK_SPACING)) + 1))
+                   for _, p in batch]
+        bad = self._first_unreachable(batch, samples)
+        if bad is not None and self._batch:
+            self.time_batch()  # a queued chain before the bad travel fails first (with its own line)
+        self._travels = []
+        try:
+            if bad is not None:
+                self._plan(batch[:bad])  # an earlier travel's error names the earlier line
+                assert_reachable(batch[bad][1], self.machine, samples[bad])  # raises, naming the line
+            self._plan(batch)
+        except SpeedoptError:
+            self.time_batch()
+            raise
+
+    def _first_unreachable(self, batch: list[tuple[Move, ToolPath]], samples: list[np.ndarray]) -> int | None:
+        """Index of the first travel with a point outside the printable region or at a pose the
+        kinematics reject (one set of CasADi calls for the whole batch), else None."""
+        tips = np.vstack([p.evaluate(s) for (_, p), s in zip(batch, samples, strict=True)])
+        owner = np.repeat(np.arange(len(batch)), [len(s) for s in samples])
+        ok = self.machine.workspace.contains_tip(tips[:, :3], tips[:, 3])
+        if ok.all():
+            poses = pose_from_tip(self.machine, [tips])[0]
+            ok = np.array([msg is None for msg in kinematics_for(self.machine).check_workspace(poses)])
+        wrong = np.flatnonzero(~ok)
+        return int(owner[wrong[0]]) if len(wrong) else None
+
+    def _plan(self, batch: list[tuple[Move, ToolPath]]) -> None:
         if not batch:
             return
         rep = self.report
@@ -573,6 +687,16 @@ class _Stream:
             self._write(item, pieces)
 
     def run(self, items: Iterable[Item]) -> None:
+        try:
+            self._run(items)
+        except SpeedoptError:
+            # Short chains queued for timing together and pending travels come before whatever
+            # failed: their own error (the earlier line) wins.
+            self.rt.time_batch()
+            self.rt.flush()
+            raise
+
+    def _run(self, items: Iterable[Item]) -> None:
         rt, report = self.rt, self.rt.report
         for kind, obj, more in chain_parts(self._record(items), CHAIN_PART_MOVES):
             if kind == "print":
@@ -585,8 +709,10 @@ class _Stream:
                 rt.travel(obj) if kind == "travel" else rt.retract(obj)
                 self.done_line = obj.line
             if len(self.buf) > MAX_BUFFERED:
-                rt.flush()  # pending travels hold back the output: plan them now
+                rt.time_batch()  # queued chains and pending travels hold back the output: time them now
+                rt.flush()
             self._drain()
+        rt.time_batch()
         rt.flush()
         self.done_line = math.inf
         self._drain()

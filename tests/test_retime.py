@@ -332,3 +332,27 @@ def test_arcs_keep_one_piece_and_full_circles_are_timed():
     assert len(full) == 2 and all(m.feed > 1200 for m in full)  # re-timed, not left at the slicer's F
     assert report.chains == 2 and report.retractions == 0
     assert sum(m.e_delta for m in moves) == pytest.approx(2.5, abs=1e-9)
+
+
+def test_short_chains_timed_together_stop_at_every_joint(machine):
+    # Short chains are batched into one ConcatPath timing with forced stops at the joints; the
+    # positions jump there, so the speed must be zero at each joint and the exact re-check of the
+    # whole batch must hold (also just before each joint, on the previous chain's geometry).
+    from speedopt.paths.concat import ConcatPath
+
+    parts = [line_path((0.0, 0.0, 0.05), (0.03, 0.0, 0.05)), line_path((0.0, 0.01, 0.05), (0.0, 0.05, 0.05)),
+             line_path((0.02, 0.02, 0.05), (-0.01, 0.0, 0.05))]
+    path = ConcatPath(parts)
+    assert np.allclose(path.evaluate(path.joints), [p.evaluate(np.array([0.0]))[0] for p in parts[1:]])
+    assert np.allclose(path.evaluate(path.joints - 1e-10), [p.evaluate(np.array([p.length]))[0] for p in parts[:-1]])
+    wt = WindowedTiming(path, machine, default_limits(machine))
+    wt.joints = path.joints
+    wins = [w for _, w in wt.pieces(None)]
+    assert len(wins) == 1 and wins[0].check.ok and wt.windows_solved == 1
+    w = wins[0]
+    assert np.interp(path.joints, w.s, w.sd) == pytest.approx(0.0, abs=1e-9)
+    assert w.sd.max() > 0.05
+    # Timed together, the chains take about as long as timed one by one (same rest-to-rest model).
+    alone = [WindowedTiming(p, machine, default_limits(machine)) for p in parts]
+    total = sum(x.duration for t in alone for _, x in t.pieces(None))
+    assert w.duration == pytest.approx(total, rel=0.05)

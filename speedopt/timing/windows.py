@@ -189,6 +189,9 @@ class WindowedTiming:
         self.fallbacks = 0
         self.grid_points = 0
         self.offset = 0.0  # m: this path's start along a longer chain timed in parts (see Carry)
+        # m: interior points where the timing must stop (sd = 0) inside one window, e.g. the joints
+        # of a ConcatPath of short chains (each must be a breakpoint, so that it is a grid point)
+        self.joints = np.zeros(0)
 
     # --- grid ----------------------------------------------------------------------------
 
@@ -228,9 +231,15 @@ class WindowedTiming:
             # topp fails there first).
             reach = s if s_keep is None else s[s <= s_keep - s0]
             assert_reachable(sub, self.machine, reach)
+        j = self.joints
+        stops = j[(j > s0 + MIN_GAP) & (j < s1 - MIN_GAP)] - s0
         try:
-            grid, x, info = topp_profile(sub, self.machine, limits, n, sd_start, sd_end,
-                                         max_rounds=self.settings.max_rounds, rel_tol=self.settings.rel_tol)
+            if len(stops):
+                grid, x, info = _topp_with_stops(sub, self.machine, limits, n, sd_start, sd_end, stops,
+                                                 self.settings.max_rounds, self.settings.rel_tol)
+            else:
+                grid, x, info = topp_profile(sub, self.machine, limits, n, sd_start, sd_end,
+                                             max_rounds=self.settings.max_rounds, rel_tol=self.settings.rel_tol)
         except InfeasibleError:
             if self.check_reach and s_keep is not None:
                 assert_reachable(sub, self.machine, s)  # an unreachable point is the better message
@@ -391,6 +400,46 @@ class _FastSubPath(SubPath):
 
     def breakpoints(self) -> np.ndarray:
         return self._points
+
+
+def _topp_with_stops(path: ToolPath, machine: Machine, limits: Limits, grid_points: int, sd_start: float,
+                     sd_end: float, stops: np.ndarray, max_rounds: int, rel_tol: float):
+    """:func:`~speedopt.timing.topp.topp_profile` with x = sd^2 forced to 0 at the grid points
+    ``stops`` (local s, m; grid points because they are breakpoints): one solve for several
+    rest-to-rest stretches.  The rows are topp's own; only the upper bound on x differs."""
+    from .grid import path_grid, velocity_bound_x
+    from .topp import SPEED_CAP, _solve, constraint_rows
+
+    s = make_grid(path, grid_points)
+    grid, left = path_grid(path, machine, s), path_grid(path, machine, s, side="left")
+    xbound = np.minimum(velocity_bound_x(grid, limits.velocity, SPEED_CAP**2),
+                        velocity_bound_x(left, limits.velocity, SPEED_CAP**2))
+    at = np.clip(np.searchsorted(s, stops - 1e-12), 0, len(s) - 1)
+    if np.any(np.abs(s[at] - stops) > 1e-9):
+        raise AssertionError("a forced stop is not a grid point")
+    xbound = xbound.copy()
+    xbound[at] = 0.0
+
+    def rows(x0):
+        return (constraint_rows(grid, machine, limits, x0, xbound), constraint_rows(left, machine, limits, x0, xbound))
+
+    def solve(x0):
+        # toppra takes sqrt of x at the stops, which can come out a rounding below 0 (NaN)
+        x = np.nan_to_num(np.asarray(_solve(grid, *rows(x0), xbound, sd_start, sd_end, path), float), nan=0.0)
+        x = np.clip(x, 0.0, None)
+        x[at] = 0.0
+        return x
+
+    x = solve(None)
+    needs_rounds = limits.power is not None or not machine.friction.is_zero
+    durations, rounds = [], 0
+    while needs_rounds and rounds < max_rounds:
+        rounds += 1
+        x = solve(x)
+        durations.append(GridLaw(grid.s, np.sqrt(x), "topp").duration)
+        if len(durations) > 1 and abs(durations[-2] - durations[-1]) <= rel_tol * durations[-1]:
+            break
+    return grid, x, {"grid_points": grid.n, "rounds": rounds}
 
 
 def optimise_windows(path: ToolPath, machine: Machine, limits: Limits, settings: WindowSettings | None = None,

@@ -1,0 +1,94 @@
+"""Several tool paths laid end to end along one arc length, for timing them as one problem.
+
+The retimer batches short print chains (:mod:`speedopt.retime`) into one
+:class:`ConcatPath` so that one windowed topp solve and one exact re-check serve many chains;
+the timing forces a stop (sd = 0) at every joint, where the position may jump (a travel
+happens there).  ``evaluate`` is right-continuous like every path here: at a joint it gives the
+next part's start; just before it the previous part's end.  Units SI (m, rad).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from .base import PathSource, ToolPath
+
+SNAP = 1e-13  # m: positions this close to a part's breakpoint are that breakpoint (rounding of offsets)
+
+
+class ConcatPath(ToolPath):
+    """``parts`` one after the other: part i occupies ``[offsets[i], offsets[i] + length_i]`` (m)."""
+
+    def __init__(self, parts: Sequence[ToolPath], name: str = "chains"):
+        if not parts:
+            raise ValueError("a concatenated path needs at least one part")
+        self.parts = list(parts)
+        lengths = np.array([p.length for p in self.parts], dtype=float)
+        self.offsets = np.concatenate([[0.0], np.cumsum(lengths)])
+        self.name = name
+        self._bp = np.unique(np.concatenate(
+            [np.clip(np.asarray(p.breakpoints(), float), 0.0, p.length) + o
+             for p, o in zip(self.parts, self.offsets[:-1], strict=True)] + [self.offsets]))
+        self.moves = [m for p in self.parts for m in getattr(p, "moves", [])]
+        # Each part's own breakpoints (exact local values) and where they sit along this path:
+        # s near one (s - offset rounds) is evaluated exactly there, so that a grid point at a
+        # breakpoint sees the segment starting there, as on the part itself.  A part's end is
+        # left out: there the next part starts (right-continuous).
+        local, where, owner = [], [], []
+        for i, (p, o) in enumerate(zip(self.parts, self.offsets[:-1], strict=True)):
+            b = np.unique(np.clip(np.asarray(p.breakpoints(), float), 0.0, p.length))
+            b = np.union1d(b, [0.0])
+            if i < len(self.parts) - 1:
+                b = b[b < p.length]
+            local.append(b)
+            where.append(b + o)
+            owner.append(np.full(len(b), i))
+        self._snap_s, self._snap_local = np.concatenate(where), np.concatenate(local)
+        self._snap_part = np.concatenate(owner)
+
+    @property
+    def length(self) -> float:
+        return float(self.offsets[-1])
+
+    @property
+    def joints(self) -> np.ndarray:
+        """Interior joints between parts (m)."""
+        return self.offsets[1:-1]
+
+    def _index(self, s: np.ndarray) -> np.ndarray:
+        return np.clip(np.searchsorted(self.offsets, s, side="right") - 1, 0, len(self.parts) - 1)
+
+    def evaluate(self, s: np.ndarray, order: int = 0) -> np.ndarray:
+        s = np.clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self.length)
+        idx = self._index(s)
+        local = s - self.offsets[idx]
+        g = self._snap_s
+        j = np.clip(np.searchsorted(g, s), 1, len(g) - 1)
+        j = np.where(np.abs(g[j - 1] - s) <= np.abs(g[j] - s), j - 1, j)
+        snap = np.abs(g[j] - s) <= SNAP
+        idx = np.where(snap, self._snap_part[j], idx)
+        local = np.where(snap, self._snap_local[j], local)
+        out = np.empty((len(s), 4))
+        for i in np.unique(idx):
+            sel = idx == i
+            part = self.parts[i]
+            out[sel] = part.evaluate(np.clip(local[sel], 0.0, part.length), order)
+        return out
+
+    def breakpoints(self) -> np.ndarray:
+        return self._bp
+
+    def _part(self, s: float) -> tuple[ToolPath, float]:
+        i = int(self._index(np.array([min(max(float(s), 0.0), self.length)]))[0])
+        return self.parts[i], min(max(float(s) - float(self.offsets[i]), 0.0), self.parts[i].length)
+
+    def source(self, s: float) -> PathSource:
+        part, local = self._part(s)
+        return part.source(local)
+
+    def move_at(self, s: float):
+        """The G-code move at s (parts that are blended G-code chains)."""
+        part, local = self._part(s)
+        return part.move_at(local)
