@@ -278,22 +278,37 @@ def _diagnose(grid, rows, xbound, K, path, sd_start, sd_end) -> InfeasibleError:
 
 def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: int = 2000,
                  sd_start: float = 0.0, sd_end: float = 0.0, max_rounds: int = 8,
-                 rel_tol: float = 1e-4) -> tuple[PathGrid, np.ndarray, dict]:
-    """Grid and optimal x = sd^2 on it, with the round count; see the module docstring."""
+                 rel_tol: float = 1e-4, stops: np.ndarray | None = None) -> tuple[PathGrid, np.ndarray, dict]:
+    """Grid and optimal x = sd^2 on it, with the round count; see the module docstring.
+
+    ``stops``: path positions (m, breakpoints of ``path``, hence grid points) where the speed
+    must be zero, so that one solve times several rest-to-rest stretches.
+    """
     s = make_grid(path, grid_points)
     grid, left = path_grid(path, machine, s), path_grid(path, machine, s, side="left")
     xbound = np.minimum(velocity_bound_x(grid, limits.velocity, SPEED_CAP**2),
                         velocity_bound_x(left, limits.velocity, SPEED_CAP**2))
+    at = np.array([], dtype=int)
+    if stops is not None and len(stops):
+        at = np.clip(np.searchsorted(s, np.asarray(stops) - 1e-12), 0, len(s) - 1)
+        if np.any(np.abs(s[at] - stops) > 1e-9):
+            raise AssertionError("a forced stop is not a grid point")
+        xbound[at] = 0.0
 
-    def rows(x0):
-        return (constraint_rows(grid, machine, limits, x0, xbound), constraint_rows(left, machine, limits, x0, xbound))
+    def solve(x0):
+        rows = (constraint_rows(grid, machine, limits, x0, xbound), constraint_rows(left, machine, limits, x0, xbound))
+        x = _solve(grid, *rows, xbound, sd_start, sd_end, path)
+        if len(at):  # toppra takes sqrt of x at the stops, which can come out a rounding below 0 (NaN)
+            x = np.clip(np.nan_to_num(np.asarray(x, float), nan=0.0), 0.0, None)
+            x[at] = 0.0
+        return x
 
-    x = _solve(grid, *rows(None), xbound, sd_start, sd_end, path)
+    x = solve(None)
     needs_rounds = limits.power is not None or not machine.friction.is_zero
     durations, rounds = [], 0
     while needs_rounds and rounds < max_rounds:
         rounds += 1
-        x = _solve(grid, *rows(x), xbound, sd_start, sd_end, path)
+        x = solve(x)
         durations.append(GridLaw(grid.s, np.sqrt(x), "topp").duration)
         if len(durations) > 1 and abs(durations[-2] - durations[-1]) <= rel_tol * durations[-1]:
             break

@@ -12,19 +12,17 @@ previous kept part is then re-solved to end slower (half the speed, then at rest
 Grid: about one point per ``spacing`` along the path, at least ``min_points_per_move`` per move
 (G-code moves of a :class:`~speedopt.paths.blend.BlendedPath`, else the segments between
 breakpoints), and every breakpoint (make_grid adds points inside tight turns, and topp
-constrains each interval's end with the segment ending there; with an older topp/make_grid
-without these, the windows add a point just before each arc's end and points inside sharply
-turning arcs themselves).  Limits are solved at ``margin`` of their value; every kept window is
-re-checked with the exact inverse dynamics (:func:`~speedopt.timing.check.check_trajectory`),
-and a window whose re-check finds an overshoot between grid points is re-solved with the
-overshooting limits tightened by the overshoot.
+constrains each interval's end with the segment ending there).  Limits are solved at
+``margin`` of their value; every kept window is re-checked with the exact inverse dynamics
+(:func:`~speedopt.timing.check.check_trajectory`), and a window whose re-check finds an
+overshoot between grid points is re-solved with the overshooting limits tightened by the
+overshoot.
 
 Units SI: m, s, m/s.
 """
 
 from __future__ import annotations
 
-import inspect
 import math
 from collections.abc import Generator
 from dataclasses import dataclass, field, replace
@@ -35,23 +33,16 @@ from ..errors import InfeasibleError, SpeedoptError
 from ..kinematics import kinematics_for, pose_from_tip
 from ..machine import Limits, Machine
 from ..paths.base import PathSource, ToolPath
-from ..paths.blend import ARC, SegmentPath
 from ..paths.subpath import SubPath
-from . import grid as _grid
 from .check import LimitCheck, check_trajectory
 from .grid import make_grid
-from .laws import GridLaw
+from .laws import GridLaw, _time_to_reach
 from .topp import topp_profile
 from .trajectory import Trajectory
 
-BREAK_EPS = 1e-7  # m: the extra grid point before each breakpoint sits this far before it
 MIN_LENGTH = 1e-9  # m: pieces shorter than this take no time
 MIN_GAP = 2e-8  # m: grid hints closer than this to a breakpoint or another hint are dropped
 REPAIRS = 2
-# Newer topp constrains each interval's end with the segment ending there (path_grid side="left")
-# and make_grid refines tight turns itself; then the corresponding hints here would only add points.
-_TOPP_SEES_LEFT_SIDES = "side" in inspect.signature(_grid.path_grid).parameters
-_GRID_REFINES_TURNS = hasattr(_grid, "refine_by_turning")
 KEEP_SLACK = 0.3  # the kept part ends at the slowest grid point in its last 30 %
 FALLBACK_SPEEDS = (0.9, 0.6)  # entry-speed reductions tried before a stop
 
@@ -67,7 +58,6 @@ class WindowSettings:
     check_per_interval: int = 3  # re-check samples per grid interval (grid point + 2 inside)
     max_rounds: int = 1  # topp's tangent-point rounds for power/viscous friction
     rel_tol: float = 1e-3  # stop those rounds when the duration changes less than this
-    max_turn: float = 0.3  # rad: curved segments get grid points at least this often in turning angle
     margin: float = 0.995  # solve within this fraction of each limit: overshoots between grid
     # points then stay inside the exact limit and re-solves (repairs) are rare
 
@@ -137,12 +127,6 @@ class Window:
         return self.t_start + self.trajectory.law.t
 
 
-def _time_to_reach(v0: np.ndarray, a: np.ndarray, d: np.ndarray) -> np.ndarray:
-    disc = np.sqrt(np.maximum(v0**2 + 2 * a * d, 0.0))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(v0 + disc > 0, 2 * d / (v0 + disc), 0.0)
-
-
 def time_at(s_grid: np.ndarray, t_grid: np.ndarray, sd_grid: np.ndarray, s: np.ndarray) -> np.ndarray:
     """Time at positions s of a grid profile with constant sdd per interval (the GridLaw model)."""
     s = np.asarray(s, dtype=float)
@@ -166,21 +150,6 @@ class WindowedTiming:
         self.settings = settings or WindowSettings()
         self.check_reach = check_reach
         self._bp = np.asarray(path.breakpoints(), dtype=float)
-        # Curvature jumps where a segment ends; evaluate() is right-continuous, so (unless topp
-        # evaluates interval ends on the left itself) the end of a curved segment needs a point
-        # just before it (a line's end has the line's zero curvature).  Inside a sharply turning
-        # arc (the blend of a near-reversal) the force direction swings: grid points every
-        # max_turn of turning angle (unless make_grid adds such points itself).
-        self._eps_at, self._turn_pts = self._bp, np.zeros(0)
-        if isinstance(path, SegmentPath):
-            arcs = path.kind == ARC
-            self._eps_at = np.sort((path.s0 + path.seg_length)[arcs])
-            turn = np.abs(path._omega) * path.seg_length
-            sharp = np.flatnonzero(arcs & (turn > self.settings.max_turn))
-            if len(sharp) and not _GRID_REFINES_TURNS:
-                n = np.ceil(turn[sharp] / self.settings.max_turn).astype(int)
-                pts = [path.s0[i] + path.seg_length[i] * np.arange(1, k) / k for i, k in zip(sharp, n, strict=True)]
-                self._turn_pts = np.sort(np.concatenate(pts))
         if move_intervals is None:
             move_intervals = np.column_stack([self._bp[:-1], self._bp[1:]])
         iv = np.asarray(move_intervals, dtype=float).reshape(-1, 2)
@@ -196,12 +165,9 @@ class WindowedTiming:
     # --- grid ----------------------------------------------------------------------------
 
     def _hints(self, s0: float, s1: float) -> np.ndarray:
-        """Extra grid points (local s) in [s0, s1]: per-move minimum and before-breakpoint points."""
-        e = self._eps_at
-        bp = e[np.searchsorted(e, s0, "right"):np.searchsorted(e, s1, "left")]
-        parts = [] if _TOPP_SEES_LEFT_SIDES else [bp - s0 - np.minimum(BREAK_EPS, 0.25 * (bp - s0))]
-        tp = self._turn_pts
-        parts.append(tp[np.searchsorted(tp, s0, "right"):np.searchsorted(tp, s1, "left")] - s0)
+        """Extra grid points (local s) in [s0, s1]: at least ``min_points_per_move`` inside each move
+        (the joins and tight turns are make_grid's own)."""
+        parts = [np.zeros(0)]
         m = self.settings.min_points_per_move
         if m > 0 and len(self._iv):
             lo = np.searchsorted(self._iv[:, 1], s0, "right")
@@ -234,12 +200,9 @@ class WindowedTiming:
         j = self.joints
         stops = j[(j > s0 + MIN_GAP) & (j < s1 - MIN_GAP)] - s0
         try:
-            if len(stops):
-                grid, x, info = _topp_with_stops(sub, self.machine, limits, n, sd_start, sd_end, stops,
-                                                 self.settings.max_rounds, self.settings.rel_tol)
-            else:
-                grid, x, info = topp_profile(sub, self.machine, limits, n, sd_start, sd_end,
-                                             max_rounds=self.settings.max_rounds, rel_tol=self.settings.rel_tol)
+            grid, x, info = topp_profile(sub, self.machine, limits, n, sd_start, sd_end,
+                                         max_rounds=self.settings.max_rounds, rel_tol=self.settings.rel_tol,
+                                         stops=stops)
         except InfeasibleError:
             if self.check_reach and s_keep is not None:
                 assert_reachable(sub, self.machine, s)  # an unreachable point is the better message
@@ -400,46 +363,6 @@ class _FastSubPath(SubPath):
 
     def breakpoints(self) -> np.ndarray:
         return self._points
-
-
-def _topp_with_stops(path: ToolPath, machine: Machine, limits: Limits, grid_points: int, sd_start: float,
-                     sd_end: float, stops: np.ndarray, max_rounds: int, rel_tol: float):
-    """:func:`~speedopt.timing.topp.topp_profile` with x = sd^2 forced to 0 at the grid points
-    ``stops`` (local s, m; grid points because they are breakpoints): one solve for several
-    rest-to-rest stretches.  The rows are topp's own; only the upper bound on x differs."""
-    from .grid import path_grid, velocity_bound_x
-    from .topp import SPEED_CAP, _solve, constraint_rows
-
-    s = make_grid(path, grid_points)
-    grid, left = path_grid(path, machine, s), path_grid(path, machine, s, side="left")
-    xbound = np.minimum(velocity_bound_x(grid, limits.velocity, SPEED_CAP**2),
-                        velocity_bound_x(left, limits.velocity, SPEED_CAP**2))
-    at = np.clip(np.searchsorted(s, stops - 1e-12), 0, len(s) - 1)
-    if np.any(np.abs(s[at] - stops) > 1e-9):
-        raise AssertionError("a forced stop is not a grid point")
-    xbound = xbound.copy()
-    xbound[at] = 0.0
-
-    def rows(x0):
-        return (constraint_rows(grid, machine, limits, x0, xbound), constraint_rows(left, machine, limits, x0, xbound))
-
-    def solve(x0):
-        # toppra takes sqrt of x at the stops, which can come out a rounding below 0 (NaN)
-        x = np.nan_to_num(np.asarray(_solve(grid, *rows(x0), xbound, sd_start, sd_end, path), float), nan=0.0)
-        x = np.clip(x, 0.0, None)
-        x[at] = 0.0
-        return x
-
-    x = solve(None)
-    needs_rounds = limits.power is not None or not machine.friction.is_zero
-    durations, rounds = [], 0
-    while needs_rounds and rounds < max_rounds:
-        rounds += 1
-        x = solve(x)
-        durations.append(GridLaw(grid.s, np.sqrt(x), "topp").duration)
-        if len(durations) > 1 and abs(durations[-2] - durations[-1]) <= rel_tol * durations[-1]:
-            break
-    return grid, x, {"grid_points": grid.n, "rounds": rounds}
 
 
 def optimise_windows(path: ToolPath, machine: Machine, limits: Limits, settings: WindowSettings | None = None,
