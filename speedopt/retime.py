@@ -63,17 +63,10 @@ from .paths.gcode import GcodeError, Item, Move, Passthrough, arc_sweep, parse_g
 from .paths.gcode_writer import OutputError, RetimedWriter, atomic_output
 from .timing import default_limits
 from .timing.check import LimitCheck
+from .timing.statics import UnreachableError, assert_reachable
 from .timing.trajectory import CSV_COLUMNS, Trajectory
 from .timing.travel import plan_travels, rest_time
-from .timing.windows import (
-    Carry,
-    UnreachableError,
-    Window,
-    WindowedTiming,
-    WindowSettings,
-    assert_reachable,
-    time_at,
-)
+from .timing.windows import Carry, Window, WindowedTiming, WindowSettings, time_at
 
 __all__ = ["RetimeReport", "UnreachableError", "retime_gcode", "retime_file"]
 

@@ -58,7 +58,7 @@ def test_topp_on_random_splines_respects_every_limit_or_says_why(points):
     if len(points) < 2:
         return
     path = SplinePath(points, name="random spline")
-    tips = path.evaluate(np.linspace(0, path.length, 200))
+    tips = path.evaluate(np.union1d(np.linspace(0, path.length, 2000), path.breakpoints()))  # as the method samples
     if not MACHINE.workspace.contains_tip(tips[:, :3], tips[:, 3]).all():
         return  # the spline overshoots the region between waypoints: not a valid input
     try:

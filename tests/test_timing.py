@@ -118,7 +118,7 @@ def test_path_leaving_the_region_is_named(machine, limits, tmp_path):
     f = tmp_path / "far.csv"
     f.write_text("x,y,z\n0,0,0.01\n0.05,0.075,0.01\n")
     for method in ("uniform", "topp", "nlp"):
-        with pytest.raises(WorkspaceError, match=r"far.csv, line 3: tip .* outside the printable region"):
+        with pytest.raises(WorkspaceError, match=r"far.csv:3: point .* is outside the printable region"):
             optimise_duration(read_csv_path(f), machine, limits, method, grid=100)
 
 

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..dynamics import dynamics_for
 from ..errors import InfeasibleError
 from ..kinematics import WorkspaceError, kinematics_for, pose_from_tip
 from ..machine import Limits, Machine
-from ..paths.base import ToolPath
+from ..paths.base import PathSource, ToolPath
 
 
 def creep_speed(machine: Machine) -> float:
@@ -29,22 +31,45 @@ def quasi_static_forces(path: ToolPath, machine: Machine, n: int = 2000) -> tupl
     return s, dynamics_for(machine).forces(p, dp * creep_speed(machine), np.zeros_like(p))
 
 
-def assert_path_usable(path: ToolPath, machine: Machine, n: int = 2000) -> None:
-    """Raise :class:`WorkspaceError` naming the place if the path leaves the printable region or
-    passes a pose the kinematics reject (out of reach, near-singular)."""
-    s = np.union1d(np.linspace(0.0, path.length, n), path.breakpoints())
-    tips = path.evaluate(s, 0)
-    inside = machine.workspace.contains_tip(tips[:, :3], tips[:, 3], tol=1e-7)
-    if not inside.all():
-        i = int(np.argmin(inside))
+class UnreachableError(WorkspaceError):
+    """A path point lies outside the printable region or at a pose the kinematics reject.
+
+    ``str()`` is ``file:line: message`` when the place has a line (G-code), else ``place: message``.
+    """
+
+    def __init__(self, reason: str, place: PathSource):
+        self.reason, self.place = reason, place
+        self.file, self.line = place.description, place.line
+        prefix = f"{place.description}:{place.line}" if place.line is not None else place.description
+        super().__init__(f"{prefix}: {reason}")
+
+
+def assert_reachable(path: ToolPath, machine: Machine, s: np.ndarray, tips: np.ndarray | None = None) -> None:
+    """Raise :class:`UnreachableError` for the first s (m) whose tip is outside the printable
+    region (``machine.workspace.contains_tip``) or whose pose ``check_workspace`` rejects."""
+    s = np.asarray(s, dtype=float)
+    tips = path.evaluate(s) if tips is None else tips
+    inside = machine.workspace.contains_tip(tips[:, :3], tips[:, 3])
+    bad = np.flatnonzero(~inside)
+    if len(bad):
+        i = int(bad[0])
         x, y, z = tips[i, :3] * 1e3
-        raise WorkspaceError(f"{path.source(float(s[i]))}: tip ({x:.3f}, {y:.3f}, {z:.3f}) mm, theta "
-                             f"{np.degrees(tips[i, 3]):.2f} deg is outside the printable region of machine "
-                             f"'{machine.name}'")
+        ws = machine.workspace
+        raise UnreachableError(
+            f"point ({x:.3f}, {y:.3f}, {z:.3f}) mm, A {math.degrees(tips[i, 3]):.2f} deg is outside the printable "
+            f"region (radius {ws.radius * 1e3:g} mm, z {ws.z_min * 1e3:g} to {ws.z_max * 1e3:g} mm, "
+            f"|A| <= {ws.theta_max_deg:g} deg)", path.source(float(s[i])))
     poses = pose_from_tip(machine, [tips])[0]
     for i, msg in enumerate(kinematics_for(machine).check_workspace(poses)):
         if msg is not None:
-            raise WorkspaceError(f"{path.source(float(s[i]))}: {msg}")
+            x, y, z = tips[i, :3] * 1e3
+            raise UnreachableError(f"pose at ({x:.3f}, {y:.3f}, {z:.3f}) mm is not usable: {msg}",
+                                   path.source(float(s[i])))
+
+
+def assert_path_usable(path: ToolPath, machine: Machine, n: int = 2000) -> None:
+    """:func:`assert_reachable` on ``n`` points along the path and every breakpoint."""
+    assert_reachable(path, machine, np.union1d(np.linspace(0.0, path.length, n), path.breakpoints()))
 
 
 def assert_quasi_static_feasible(path: ToolPath, machine: Machine, limits: Limits, n: int = 2000) -> None:

@@ -29,14 +29,14 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..errors import InfeasibleError, SpeedoptError
-from ..kinematics import kinematics_for, pose_from_tip
+from ..errors import InfeasibleError
 from ..machine import Limits, Machine
-from ..paths.base import PathSource, ToolPath
+from ..paths.base import ToolPath
 from ..paths.subpath import SubPath
 from .check import LimitCheck, check_trajectory
 from .grid import make_grid
 from .laws import GridLaw, _time_to_reach
+from .statics import assert_reachable
 from .topp import topp_profile
 from .trajectory import Trajectory
 
@@ -60,42 +60,6 @@ class WindowSettings:
     rel_tol: float = 1e-3  # stop those rounds when the duration changes less than this
     margin: float = 0.995  # solve within this fraction of each limit: overshoots between grid
     # points then stay inside the exact limit and re-solves (repairs) are rare
-
-
-class UnreachableError(SpeedoptError):
-    """A path point lies outside the printable region or at a pose the kinematics reject.
-
-    ``str()`` is ``file:line: message`` when the place has a line (G-code), else ``place: message``.
-    """
-
-    def __init__(self, reason: str, place: PathSource):
-        self.reason, self.place = reason, place
-        self.file, self.line = place.description, place.line
-        prefix = f"{place.description}:{place.line}" if place.line is not None else place.description
-        super().__init__(f"{prefix}: {reason}")
-
-
-def assert_reachable(path: ToolPath, machine: Machine, s: np.ndarray, tips: np.ndarray | None = None) -> None:
-    """Raise :class:`UnreachableError` for the first s (m) whose tip is outside the printable
-    region (``machine.workspace.contains_tip``) or whose pose ``check_workspace`` rejects."""
-    s = np.asarray(s, dtype=float)
-    tips = path.evaluate(s) if tips is None else tips
-    inside = machine.workspace.contains_tip(tips[:, :3], tips[:, 3])
-    bad = np.flatnonzero(~inside)
-    if len(bad):
-        i = int(bad[0])
-        x, y, z = tips[i, :3] * 1e3
-        ws = machine.workspace
-        raise UnreachableError(
-            f"point ({x:.3f}, {y:.3f}, {z:.3f}) mm, A {math.degrees(tips[i, 3]):.2f} deg is outside the printable "
-            f"region (radius {ws.radius * 1e3:g} mm, z {ws.z_min * 1e3:g} to {ws.z_max * 1e3:g} mm, "
-            f"|A| <= {ws.theta_max_deg:g} deg)", path.source(float(s[i])))
-    poses = pose_from_tip(machine, [tips])[0]
-    for i, msg in enumerate(kinematics_for(machine).check_workspace(poses)):
-        if msg is not None:
-            x, y, z = tips[i, :3] * 1e3
-            raise UnreachableError(f"pose at ({x:.3f}, {y:.3f}, {z:.3f}) mm is not usable: {msg}",
-                                   path.source(float(s[i])))
 
 
 @dataclass
