@@ -20,6 +20,7 @@ import numpy as np
 from .errors import SpeedoptError
 from .machine import Machine, MachineError
 from .machine import load_machine as _load_machine_file
+from .numeric import BatchEvaluator
 
 RAD_PER_DEG = math.pi / 180.0
 
@@ -97,25 +98,23 @@ class Kinematics:
         q_target = ca.SX.sym("q", 4)
         self._fk_residual = ca.Function("fk_residual", [p, q_target], [q - q_target])
         self._fk: ca.Function | None = None
-        self._mapped: dict[tuple[str, int], ca.Function] = {}
+        self._batch: dict[str, BatchEvaluator] = {}
 
-    def mapped(self, name: str, n: int) -> ca.Function:
-        """``getattr(self, name).map(n)``, built once per size."""
-        key = (name, n)
-        if key not in self._mapped:
-            self._mapped[key] = getattr(self, name).map(n)
-        return self._mapped[key]
+    def batch(self, name: str) -> BatchEvaluator:
+        """Numeric evaluation of ``getattr(self, name)`` over many states (built once)."""
+        if name not in self._batch:
+            self._batch[name] = BatchEvaluator(getattr(self, name))
+        return self._batch[name]
 
     # --- numeric helpers (arrays of shape (N, 4)) --------------------------------------------
 
     def drive_positions(self, poses: np.ndarray) -> np.ndarray:
         poses = np.atleast_2d(poses)
-        return np.asarray(self.mapped("inverse", len(poses))(poses.T)).T
+        return self.batch("inverse")(poses)[0]
 
     def drive_rates(self, p: np.ndarray, pd: np.ndarray, pdd: np.ndarray) -> tuple[np.ndarray, ...]:
         """(q, qd, qdd), each (N, 4), for N states."""
-        f = self.mapped("rates", len(p))
-        return tuple(np.asarray(x).T for x in f(p.T, pd.T, pdd.T))
+        return tuple(self.batch("rates")(p, pd, pdd))
 
     def forward(self, q: np.ndarray, guess: np.ndarray | None = None) -> np.ndarray:
         """Poses (N, 4) with drive positions q (N, 4), by Newton from ``guess`` (default: home)."""
@@ -152,13 +151,13 @@ class Kinematics:
         ws = self.machine.workspace
         L = self.machine.link_length
         n = len(poses)
-        perp = np.asarray(self.mapped("perpendicular_distance", n)(poses.T)).T
+        perp = self.batch("perpendicular_distance")(poses)[0]
         min_along = L * math.sin(ws.min_link_elevation_deg * RAD_PER_DEG)
         out: list[str | None] = [None] * n
         reach_ok = perp < L
         along = np.sqrt(np.clip(L**2 - perp**2, 0.0, None))
         elev_ok = along >= min_along
-        J = np.asarray(self.mapped("jacobian", n)(poses.T)).T.reshape(n, 4, 4).transpose(0, 2, 1)
+        J = self.batch("jacobian")(poses)[0]
         J = J * np.array([1.0, 1.0, 1.0, 1.0 / ws.theta_scale])
         finite = np.isfinite(J).all(axis=(1, 2))
         cond = np.full(n, np.inf)

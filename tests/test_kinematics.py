@@ -109,6 +109,6 @@ def test_reference_region_well_conditioned(machine, theta_deg, bound):
     keep = X**2 + Y**2 <= ws.radius**2
     tips = np.column_stack([X[keep], Y[keep], Z[keep], np.full(keep.sum(), np.radians(theta_deg))])
     poses = pose_from_tip(machine, [tips])[0]
-    J = np.asarray(kin.mapped("jacobian", len(poses))(poses.T)).T.reshape(-1, 4, 4).transpose(0, 2, 1)
+    J = kin.batch("jacobian")(poses)[0]
     J = J * np.array([1, 1, 1, 1 / ws.theta_scale])
     assert np.linalg.cond(J).max() < bound

@@ -7,95 +7,57 @@
 * ``path_coefficients``: Function (p, dp, ddp) -> the coefficients of the drive forces along a
   path, f_rigid(s) = a sdd + b sd^2 + c, the normal reactions likewise, and the drive rates
   qd = k sd, qdd = k sdd + k2 sd^2.  Derived symbolically from the Newton-Euler expressions;
-* ``evaluate(fn, *arrays)``: mapped evaluation of N states at once (arrays of shape (N, n)).
+* ``evaluate(fn, *arrays)``: numeric evaluation of N states at once (arrays of shape (N, n)),
+  mapped, copy-free and compiled once it pays (:mod:`speedopt.numeric`).
 
-Numbers go in and out as numpy arrays converted once per call; CasADi's ``Function.buffer``
-(copy-free) would avoid the conversion, but its ``set_arg`` accepts no numpy or memoryview object
-in the CasADi 3.8 Python bindings, so it is not used.
-
-Everything is SI.  The dynamics know nothing of paths or solvers.
+The Functions themselves stay symbolic (the NLP embeds them).  Everything is SI.  The dynamics
+know nothing of paths or solvers.
 """
 
 from __future__ import annotations
 
-import os
-import warnings
 from functools import lru_cache
 
 import casadi as ca
 import numpy as np
 
 from ..machine import Machine
+from ..numeric import BatchEvaluator, jit_mode
 from .newton_euler import build_newton_euler
 from .virtual_work import build_virtual_work
 
 __all__ = ["Dynamics", "dynamics_for", "build_newton_euler", "build_virtual_work"]
 
-MAP_CHUNK = 4096  # largest mapped size built; longer inputs are evaluated chunk by chunk
-JIT_OPTIONS = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False}}
-
-
-def _jitted(fn: ca.Function) -> ca.Function:
-    """The same Function compiled to machine code with the system C compiler (CasADi's JIT)."""
-    args = [ca.SX.sym(fn.name_in(i), fn.sparsity_in(i)) for i in range(fn.n_in())]
-    return ca.Function(fn.name(), args, fn.call(args), fn.name_in(), fn.name_out(), JIT_OPTIONS)
-
 
 class Dynamics:
-    """Symbolic inverse dynamics of one machine; get it through :func:`dynamics_for`."""
+    """Symbolic inverse dynamics of one machine; get it through :func:`dynamics_for`.
 
-    def __init__(self, machine: Machine, jit: bool = False):
+    ``jit``: ``auto`` compiles a Function after enough evaluations, ``always`` before the first,
+    ``never`` keeps CasADi's virtual machine (see :mod:`speedopt.numeric`); results are the same.
+    """
+
+    def __init__(self, machine: Machine, jit: str = "auto"):
         self.machine = machine
         ne = build_newton_euler(machine)
         p, pd, pdd = (ca.SX.sym(n, 4) for n in ("p", "pd", "pdd"))
-        functions = [ne, ca.Function("inverse_dynamics", [p, pd, pdd], [ne(p, pd, pdd)[0]], ["p", "pd", "pdd"], ["f"]),
-                     _build_path_coefficients(ne)]
-        self.jit = False
-        if jit:
-            try:
-                functions = [_jitted(f) for f in functions]
-                self.jit = True
-            except RuntimeError as exc:  # no working C compiler: the virtual machine is as exact
-                warnings.warn(f"CasADi JIT unavailable, evaluating without it: {exc}", RuntimeWarning, stacklevel=2)
-        self.newton_euler, self.inverse_dynamics, self.path_coefficients = functions
-        self._maps: dict[tuple[str, int], ca.Function] = {}
+        self.newton_euler = ne
+        self.inverse_dynamics = ca.Function("inverse_dynamics", [p, pd, pdd], [ne(p, pd, pdd)[0]],
+                                            ["p", "pd", "pdd"], ["f"])
+        self.path_coefficients = _build_path_coefficients(ne)
+        self.jit = jit
+        self._evaluators: dict[str, BatchEvaluator] = {}
 
-    def mapped(self, fn: ca.Function, n: int) -> ca.Function:
-        """``fn.map(n)``, built once per (function, n)."""
-        key = (fn.name(), n)
-        if key not in self._maps:
-            self._maps[key] = fn.map(n)
-        return self._maps[key]
-
-    def inverse_dynamics_mapped(self, n: int) -> ca.Function:
-        """``inverse_dynamics`` mapped over n states (columns)."""
-        return self.mapped(self.inverse_dynamics, n)
+    def evaluator(self, fn: ca.Function) -> BatchEvaluator:
+        """The (cached) :class:`~speedopt.numeric.BatchEvaluator` of one of this machine's Functions."""
+        ev = self._evaluators.get(fn.name())
+        if ev is None:
+            ev = self._evaluators[fn.name()] = BatchEvaluator(fn, self.jit)
+        return ev
 
     def evaluate(self, fn: ca.Function, *arrays: np.ndarray) -> list[np.ndarray]:
-        """Evaluate ``fn`` on N states given as (N, n_i) arrays; returns (N, ...) arrays.
-
-        Matrix outputs (r x c) come back as (N, r, c).  Sizes are padded to powers of two
-        (at most MAP_CHUNK) so only a handful of mapped Functions are ever built.
-        """
-        n = len(arrays[0])
-        if n == 0:
-            return [np.zeros((0, *fn.size_out(i))) for i in range(fn.n_out())]
-        size = min(MAP_CHUNK, 1 << max(0, (n - 1).bit_length()))
-        mf = self.mapped(fn, size)
-        parts: list[list[np.ndarray]] = [[] for _ in range(fn.n_out())]
-        for start in range(0, n, size):
-            chunk = [np.asarray(a[start:start + size], dtype=float) for a in arrays]
-            m = len(chunk[0])
-            if m < size:  # pad with the last state
-                chunk = [np.vstack([c, np.repeat(c[-1:], size - m, axis=0)]) for c in chunk]
-            res = mf(*(c.T for c in chunk))
-            res = res if isinstance(res, tuple) else (res,)
-            for i, r in enumerate(res):
-                rows, cols = fn.size_out(i)
-                # A mapped r x c output is r x (c * size), state after state.
-                arr = np.asarray(r).reshape(rows, size, cols).transpose(1, 0, 2) if cols > 1 else np.asarray(r).T
-                parts[i].append(arr[:m])
-        return [np.concatenate(pl) for pl in parts]
+        """Evaluate ``fn`` on N states given as (N, n_i) arrays; returns (N, r) arrays, or
+        (N, r, c) for matrix outputs."""
+        return self.evaluator(fn)(*arrays)
 
     def forces(self, p: np.ndarray, pd: np.ndarray, pdd: np.ndarray) -> np.ndarray:
         """Drive forces (N, 4) for N states (each (N, 4))."""
@@ -134,17 +96,17 @@ def _build_path_coefficients(ne: ca.Function) -> ca.Function:
                        ["p", "dp", "ddp"], ["a", "b", "c", "normal_a", "normal_b", "normal_c", "k", "k2"])
 
 
-def dynamics_for(machine: Machine, jit: bool | None = None) -> Dynamics:
+def dynamics_for(machine: Machine, jit: bool | str | None = None) -> Dynamics:
     """The (cached) :class:`Dynamics` of ``machine``.
 
-    ``jit`` compiles the Functions with the system C compiler (about 2x faster evaluation, about
-    a second to build); None reads the environment variable SPEEDOPT_JIT (default off).
+    ``jit``: True compiles the numeric evaluation with the system C compiler before first use,
+    False never does, None (default) follows SPEEDOPT_JIT (``auto``: compile once a Function has
+    evaluated enough states to pay for it).
     """
-    if jit is None:
-        jit = os.environ.get("SPEEDOPT_JIT", "").lower() in ("1", "true", "yes")
-    return _cached_dynamics(machine, bool(jit))
+    mode = jit_mode() if jit is None else {True: "always", False: "never"}.get(jit, jit)
+    return _cached_dynamics(machine, str(mode))
 
 
 @lru_cache(maxsize=32)
-def _cached_dynamics(machine: Machine, jit: bool) -> Dynamics:
+def _cached_dynamics(machine: Machine, jit: str) -> Dynamics:
     return Dynamics(machine, jit)

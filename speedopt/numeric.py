@@ -1,0 +1,187 @@
+"""Numeric evaluation of CasADi Functions over many states: mapped, copy-free, compiled when it pays.
+
+``BatchEvaluator(fn)(*arrays)`` evaluates ``fn`` on N states given as (N, n_i) arrays and returns
+(N, r) arrays, or (N, r, c) for matrix outputs.  Three things make it fast:
+
+* ``Function.map`` over chunks whose sizes are powers of two (a handful of mapped Functions per
+  function, at most MIN_CHUNK - 1 padded states per call);
+* ``Function.buffer``: inputs and outputs are bound once to preallocated numpy arrays, so a call
+  converts nothing (going through DM costs more than the evaluation itself for wide outputs);
+* tiered compilation: after JIT_AFTER states on CasADi's virtual machine, the Function is
+  generated as C, compiled with the system compiler and loaded with ``casadi.external``.  The
+  compiled code performs the same floating-point operations in the same order (no fast-math), so
+  results do not change; only the speed does (about 10x).  The shared library is cached on disk
+  under its source's hash (``$SPEEDOPT_CACHE`` or ``$XDG_CACHE_HOME/speedopt``), so a machine is
+  compiled once, ever.  Without a working compiler the virtual machine is used.
+
+``SPEEDOPT_JIT``: ``auto`` (default, as above), ``1`` (compile before the first evaluation) or
+``0`` (never compile).  Symbolic code stays in the modules that build the Functions.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import shutil
+import subprocess
+import tempfile
+import threading
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+MIN_CHUNK = 16
+MAX_CHUNK = 4096
+JIT_AFTER = 50_000  # states: compiling (~0.2 s) costs about as much as this many VM evaluations
+COMPILE_FLAGS = ("-O2", "-fPIC", "-shared")  # no -ffast-math: results must stay bit-identical
+
+
+def jit_mode() -> str:
+    """``auto``, ``always`` or ``never`` from the environment variable SPEEDOPT_JIT."""
+    v = os.environ.get("SPEEDOPT_JIT", "auto").strip().lower()
+    if v in ("1", "true", "yes", "always", "on"):
+        return "always"
+    if v in ("0", "false", "no", "never", "off"):
+        return "never"
+    return "auto"
+
+
+def cache_dir() -> Path:
+    """Where compiled Functions are kept."""
+    if os.environ.get("SPEEDOPT_CACHE"):
+        return Path(os.environ["SPEEDOPT_CACHE"])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "speedopt"
+
+
+class CompileError(RuntimeError):
+    """The system C compiler is missing or failed; the virtual machine is used instead."""
+
+
+def compile_function(fn: ca.Function) -> ca.Function:
+    """``fn`` generated as C, compiled (or found in the cache) and loaded; raises CompileError."""
+    compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
+    if compiler is None:
+        raise CompileError("no C compiler found (set CC)")
+    with tempfile.TemporaryDirectory(prefix="speedopt-jit-") as tmp:
+        name = f"{fn.name()}.c"
+        gen = ca.CodeGenerator(name, {"with_header": False})
+        gen.add(fn)
+        gen.generate(tmp + os.sep)
+        source = Path(tmp, name).read_bytes()
+        digest = hashlib.sha256(source + " ".join(COMPILE_FLAGS).encode() + ca.__version__.encode()).hexdigest()[:20]
+        target = cache_dir() / f"{fn.name()}-{digest}.so"
+        if not target.exists():
+            so = Path(tmp, "out.so")
+            try:
+                subprocess.run([compiler, *COMPILE_FLAGS, str(Path(tmp, name)), "-o", str(so), "-lm"],
+                               check=True, capture_output=True, timeout=300)
+            except (OSError, subprocess.SubprocessError) as exc:
+                detail = getattr(exc, "stderr", b"") or b""
+                raise CompileError(f"{compiler} failed: {exc} {detail.decode(errors='replace')[:300]}") from None
+            try:
+                target.parent.mkdir(parents=True, exist_ok=True)
+                staged = target.with_suffix(f".{os.getpid()}.tmp")
+                shutil.copyfile(so, staged)
+                os.replace(staged, target)  # atomic: concurrent processes see all or nothing
+            except OSError:
+                target = so  # no writable cache: load from the temporary directory (dlopen keeps it)
+        try:
+            return ca.external(fn.name(), str(target))
+        except RuntimeError as exc:
+            raise CompileError(f"loading {target} failed: {exc}") from None
+
+
+class _Bound:
+    """One mapped size with its buffers bound: inputs (size, n_i), output nonzeros (size, nnz)."""
+
+    def __init__(self, fn: ca.Function, size: int):
+        self.mapped = fn.map(size)
+        self.buffer, self.run = self.mapped.buffer()
+        self.inputs = [np.zeros((size, fn.nnz_in(i))) for i in range(fn.n_in())]
+        self.outputs = [np.zeros((size, fn.nnz_out(i))) for i in range(fn.n_out())]
+        for i, a in enumerate(self.inputs):
+            self.buffer.set_arg(i, memoryview(a))
+        for i, a in enumerate(self.outputs):
+            self.buffer.set_res(i, memoryview(a))
+
+
+class BatchEvaluator:
+    """Evaluate one CasADi Function on many states; see the module docstring."""
+
+    def __init__(self, fn: ca.Function, mode: str | None = None):
+        for i in range(fn.n_in()):
+            if not fn.sparsity_in(i).is_dense():
+                raise ValueError(f"{fn.name()}: input {fn.name_in(i)} is not dense")
+        self.fn = fn
+        self.mode = mode or jit_mode()
+        self.compiled = False
+        self.states = 0
+        self._bound: dict[int, _Bound] = {}
+        self._lock = threading.Lock()
+        # Output i's nonzero t sits at (row, col) of a (rows, cols) state: its flat C-order index.
+        self._scatter = []
+        for i in range(fn.n_out()):
+            sp = fn.sparsity_out(i)
+            rows, cols = sp.get_triplet()
+            idx = np.asarray(rows) * fn.size2_out(i) + np.asarray(cols)
+            dense_vector = fn.size2_out(i) == 1 and sp.is_dense()
+            self._scatter.append(None if dense_vector else idx)
+        if self.mode == "always":
+            self._compile()
+
+    def _compile(self) -> None:
+        self.mode = "done"  # one attempt only
+        try:
+            self.fn = compile_function(self.fn)
+        except CompileError as exc:
+            log.info("%s stays on the CasADi virtual machine: %s", self.fn.name(), exc)
+            return
+        self.compiled = True
+        self._bound.clear()
+
+    def _chunks(self, n: int) -> list[tuple[int, int, int]]:
+        """(start, count, mapped size) covering n states: powers of two, the last one padded."""
+        out, start = [], 0
+        while start < n:
+            rest = n - start
+            size = MAX_CHUNK if rest >= MAX_CHUNK else max(MIN_CHUNK, 1 << (rest.bit_length() - 1))
+            count = min(size, rest)
+            out.append((start, count, size))
+            start += count
+        return out
+
+    def __call__(self, *arrays: np.ndarray) -> list[np.ndarray]:
+        fn = self.fn
+        arrays = [np.asarray(a, dtype=float).reshape(len(a), fn.nnz_in(i)) for i, a in enumerate(arrays)]
+        n = len(arrays[0])
+        shapes = [(fn.size1_out(i),) if fn.size2_out(i) == 1 else (fn.size1_out(i), fn.size2_out(i))
+                  for i in range(fn.n_out())]
+        results = [np.zeros((n, int(np.prod(s)))) for s in shapes]
+        if n == 0:
+            return [r.reshape(0, *s) for r, s in zip(results, shapes)]
+        with self._lock:
+            self.states += n
+            if self.mode == "auto" and self.states > JIT_AFTER:
+                self._compile()
+            for start, count, size in self._chunks(n):
+                b = self._bound.get(size)
+                if b is None:
+                    b = self._bound[size] = _Bound(self.fn, size)
+                for buf, a in zip(b.inputs, arrays):
+                    buf[:count] = a[start:start + count]
+                    if count < size:
+                        buf[count:] = a[start + count - 1]  # pad with the last state
+                b.run()
+                if b.buffer.ret() != 0:
+                    raise RuntimeError(f"{fn.name()}: evaluation failed (code {b.buffer.ret()})")
+                for res, out, idx in zip(results, b.outputs, self._scatter):
+                    if idx is None:
+                        res[start:start + count] = out[:count]
+                    else:
+                        res[start:start + count, idx] = out[:count]
+        return [r.reshape(n, *s) for r, s in zip(results, shapes)]

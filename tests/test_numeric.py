@@ -1,0 +1,97 @@
+"""Batched numeric evaluation of CasADi Functions (speedopt.numeric)."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from speedopt.dynamics import dynamics_for
+from speedopt.numeric import BatchEvaluator, compile_function
+
+
+def _direct(fn: ca.Function, arrays: list[np.ndarray]) -> list[np.ndarray]:
+    """One plain DM call per state: the reference."""
+    out = [[] for _ in range(fn.n_out())]
+    for row in zip(*arrays):
+        res = fn(*row)
+        res = res if isinstance(res, tuple) else (res,)
+        for i, r in enumerate(res):
+            out[i].append(np.asarray(r).reshape(fn.size_out(i)))
+    return [np.array(o).reshape(len(arrays[0]), *((fn.size1_out(i),) if fn.size2_out(i) == 1 else fn.size_out(i)))
+            for i, o in enumerate(out)]
+
+
+@pytest.fixture(scope="module")
+def states():
+    rng = np.random.default_rng(3)
+    n = 37
+    p = np.column_stack([rng.uniform(-0.03, 0.03, n), rng.uniform(-0.03, 0.03, n), rng.uniform(0.0, 0.05, n),
+                         rng.uniform(-0.3, 0.3, n)])
+    return [p, rng.normal(0.0, 0.2, (n, 4)), rng.normal(0.0, 3.0, (n, 4))]
+
+
+def test_matches_plain_calls_with_sparse_and_matrix_outputs(machine, states):
+    dyn = dynamics_for(machine, jit=False)
+    fn = dyn.newton_euler  # has a 3 x 4 matrix output
+    got = BatchEvaluator(fn, "never")(*states)
+    want = _direct(fn, states)
+    for g, w in zip(got, want, strict=True):
+        assert g.shape == w.shape
+        np.testing.assert_allclose(g, w, rtol=0, atol=1e-12)
+    # path_coefficients has structurally sparse outputs (normal reaction coefficients)
+    pc = dyn.path_coefficients
+    assert any(not pc.sparsity_out(i).is_dense() for i in range(pc.n_out()))
+    for g, w in zip(BatchEvaluator(pc, "never")(*states), _direct(pc, states), strict=True):
+        np.testing.assert_allclose(g, w, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("n", [1, 15, 16, 17, 300, 4097])
+def test_every_size_covered_once(machine, n):
+    """Chunks of powers of two (the last padded) give each state its own result."""
+    fn = dynamics_for(machine, jit=False).inverse_dynamics
+    rng = np.random.default_rng(n)
+    p = np.column_stack([rng.uniform(-0.02, 0.02, (n, 2)), rng.uniform(0.0, 0.04, n), np.zeros(n)])
+    pd, pdd = rng.normal(0, 0.1, (n, 4)), rng.normal(0, 2.0, (n, 4))
+    ev = BatchEvaluator(fn, "never")
+    got = ev(p, pd, pdd)[0]
+    idx = [0, n // 2, n - 1]
+    np.testing.assert_allclose(got[idx], _direct(fn, [p[idx], pd[idx], pdd[idx]])[0], rtol=0, atol=1e-12)
+    assert ev.states == n
+    assert ev(p[:0], pd[:0], pdd[:0])[0].shape == (0, 4)
+
+
+def test_compiled_is_bit_identical(machine, states, tmp_path, monkeypatch):
+    """The compiled code performs the same operations: switching to it changes no result."""
+    monkeypatch.setenv("SPEEDOPT_CACHE", str(tmp_path))
+    fn = dynamics_for(machine, jit=False).path_coefficients
+    ev = BatchEvaluator(fn, "always")
+    if not ev.compiled:
+        pytest.skip("no working C compiler")
+    for g, w in zip(ev(*states), BatchEvaluator(fn, "never")(*states), strict=True):
+        assert np.array_equal(g, w)
+    assert list(tmp_path.glob("path_coefficients-*.so"))  # cached for the next process
+    again = compile_function(fn)  # found in the cache, not rebuilt
+    assert again.name() == fn.name()
+
+
+def test_auto_compiles_after_enough_states(machine, states, tmp_path, monkeypatch):
+    import speedopt.numeric as numeric
+
+    monkeypatch.setenv("SPEEDOPT_CACHE", str(tmp_path))
+    monkeypatch.setattr(numeric, "JIT_AFTER", 50)
+    ev = BatchEvaluator(dynamics_for(machine, jit=False).inverse_dynamics, "auto")
+    first = ev(*states)[0]
+    assert not ev.compiled
+    second = ev(*states)[0]  # 74 states > 50: compiled (if a compiler works) before this call
+    assert np.array_equal(first, second)
+    assert ev.mode == "done"
+
+
+def test_missing_compiler_falls_back(machine, states, monkeypatch, tmp_path):
+    monkeypatch.setenv("CC", "/nonexistent/cc")
+    monkeypatch.setenv("PATH", str(tmp_path))  # no gcc either
+    fn = dynamics_for(machine, jit=False).inverse_dynamics
+    ev = BatchEvaluator(fn, "always")
+    assert not ev.compiled
+    np.testing.assert_allclose(ev(*states)[0], _direct(fn, states)[0], rtol=0, atol=1e-12)
