@@ -52,3 +52,7 @@ class ToolPath(ABC):
     def breakpoints(self) -> np.ndarray:
         """Values of s where the geometry is only C0/C1 (segment joins); the grid includes them."""
         return np.array([0.0, self.length])
+
+    def joins(self) -> np.ndarray:
+        """The breakpoints where derivatives may really jump (not mere grid hints); default: all."""
+        return self.breakpoints()

@@ -303,6 +303,66 @@ def _blend_join(a: _Seg, b: _Seg, tolerance: float) -> tuple[float, list[_Seg], 
     return "cusp"
 
 
+_SCALAR = object()  # _line_joins: this join goes through _blend_join
+
+
+def _line_joins(pairs: Sequence[tuple[_Seg, _Seg]], tolerance: float) -> list:
+    """:func:`_blend_join`'s result for every line-line join, all at once (numpy over the joins);
+    ``_SCALAR`` for the others.  Same formulas: one arc tangent to both lines, its tip deviation
+    measured on 17 points against the two lines."""
+    out: list = [_SCALAR] * len(pairs)
+    idx = [i for i, (a, b) in enumerate(pairs) if a.kind == LINE and b.kind == LINE]
+    if not idx:
+        return out
+    t1 = np.array([pairs[i][0].v for i in idx])
+    t2 = np.array([pairs[i][1].v for i in idx])
+    la = np.array([pairs[i][0].length for i in idx])
+    lb = np.array([pairs[i][1].length for i in idx])
+    corner = np.array([pairs[i][0].c for i in idx]) + t1 * la[:, None]
+    cosang = np.clip(np.einsum("ij,ij->i", t1, t2), -1.0, 1.0)
+    angle = np.arctan2(np.linalg.norm(t2 - cosang[:, None] * t1, axis=1), cosang)
+    blend = (angle >= COLLINEAR_ANGLE) & (angle <= CUSP_ANGLE)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d = np.minimum(np.minimum(tolerance / np.tan(angle / 4), 0.5 * la), 0.5 * lb)
+        p0, p1 = corner - d[:, None] * t1, corner + d[:, None] * t2
+        chord = p1 - p0
+        along = np.einsum("ij,ij->i", chord, t1)
+        perp = chord - along[:, None] * t1
+        h = np.linalg.norm(perp, axis=1)
+        c2 = np.einsum("ij,ij->i", chord, chord)
+        n = perp / h[:, None]
+        r = c2 / (2 * h)
+        sweep = 2 * np.arctan2(h, along)
+        centre = p0 + r[:, None] * n
+        # 17 points along each arc, as _sample(segs, 17) takes them
+        phi = (r * sweep)[:, None] * (np.arange(17) / 16.0)[None, :] * (1.0 / r)[:, None]
+        pts = centre[:, None, :] + r[:, None, None] * (np.cos(phi)[..., None] * -n[:, None, :]
+                                                       + np.sin(phi)[..., None] * t1[:, None, :])
+    dev = _tip_distance_many(pts, np.stack([p0, corner, p1], axis=1))
+    for j, i in enumerate(idx):
+        if angle[j] < COLLINEAR_ANGLE:
+            out[i] = None
+        elif angle[j] > CUSP_ANGLE:
+            out[i] = "cusp"
+        elif not (blend[j] and h[j] > 1e-12 * math.sqrt(c2[j]) and np.isfinite(dev[j])):
+            continue  # degenerate arc: the scalar route handles it
+        else:
+            seg = _Seg(ARC, float(r[j] * sweep[j]), centre[j], -n[j], t1[j].copy(), _ZERO4, float(r[j]), 0.0,
+                       0.0, float(1.0 / r[j]))
+            out[i] = (float(d[j]), [seg], float(dev[j]))
+    return out
+
+
+def _tip_distance_many(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """:func:`_tip_distance` for J point sets (J, M, 4) against J polylines (J, K, 4)."""
+    pts, a, b = points[:, :, None, :3], poly[:, None, :-1, :3], poly[:, None, 1:, :3]
+    ab = b - a
+    den = np.maximum(np.sum(ab * ab, axis=3), 1e-300)
+    t = np.clip(np.sum((pts - a) * ab, axis=3) / den, 0.0, 1.0)
+    d = np.linalg.norm(pts - (a + t[..., None] * ab), axis=3)
+    return d.min(axis=2).max(axis=1)
+
+
 def blend_corners(moves: Sequence[Move], tolerance: float = DEFAULT_TOLERANCE, *,
                   file: str | None = None) -> BlendedPath:
     """Blend the corners of a continuous chain of moves into a C1 path (tolerance in m).
@@ -320,8 +380,10 @@ def blend_corners(moves: Sequence[Move], tolerance: float = DEFAULT_TOLERANCE, *
     blends: dict[int, tuple[float, list[_Seg]]] = {}  # keyed by the move before the join
     cusp_after: set[int] = set()
     max_dev = 0.0
-    for ka, kb in zip(prims, prims[1:], strict=False):
-        result = _blend_join(segs[ka], segs[kb], tolerance)
+    pairs = list(zip(prims, prims[1:], strict=False))
+    line_joins = _line_joins([(segs[ka], segs[kb]) for ka, kb in pairs], tolerance)
+    for (ka, kb), quick in zip(pairs, line_joins, strict=True):
+        result = quick if quick is not _SCALAR else _blend_join(segs[ka], segs[kb], tolerance)
         if result == "cusp":
             cusp_after.add(ka)
         elif result is not None:

@@ -48,3 +48,9 @@ class SubPath(ToolPath):
         inside = bp[(bp > self.s0) & (bp < self.s1)] - self.s0
         hint = self._hint[(self._hint > 0.0) & (self._hint < self.length)]
         return np.unique(np.concatenate([[0.0], inside, hint, [self.length]]))
+
+    def joins(self) -> np.ndarray:
+        """The parent's joins inside the view (local s) and its ends; no grid hints."""
+        bp = self.parent.joins()
+        inside = bp[(bp > self.s0) & (bp < self.s1)] - self.s0
+        return np.unique(np.concatenate([[0.0], inside, [self.length]]))

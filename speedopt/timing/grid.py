@@ -7,7 +7,7 @@ CasADi call evaluates all of them for every grid point; both TOPP and the NLP re
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -101,6 +101,29 @@ def path_grid(path: ToolPath, machine: Machine, s: np.ndarray, side: str = "righ
     a, b, c, na, nb, nc, k, k2 = dyn.evaluate(dyn.path_coefficients, p, dp, ddp)
     n = len(s)
     return PathGrid(s, p, dp, ddp, a, b, c, na.reshape(n, 4, 3), nb.reshape(n, 4, 3), nc.reshape(n, 4, 3), k, k2)
+
+
+def path_grid_pair(path: ToolPath, machine: Machine, s: np.ndarray) -> tuple[PathGrid, PathGrid, np.ndarray]:
+    """``path_grid(..., "right")`` and ``path_grid(..., "left")`` with the left side evaluated only
+    where it can differ: at interior grid points that are joins of the path (:meth:`ToolPath.joins`).
+    Elsewhere the path is smooth and the left data are the right data.  Also returns those indices.
+    """
+    grid = path_grid(path, machine, s)
+    joins = np.asarray(path.joins(), dtype=float)
+    k = np.clip(np.searchsorted(joins, s[1:]), 0, max(len(joins) - 1, 0))
+    near = np.abs(joins[k] - s[1:]) <= 1e-12 if len(joins) else np.zeros(len(s) - 1, bool)
+    if len(joins):
+        km = np.clip(k - 1, 0, len(joins) - 1)
+        near |= np.abs(joins[km] - s[1:]) <= 1e-12
+    jumps = 1 + np.flatnonzero(near)
+    left = PathGrid(*(np.array(getattr(grid, f.name), copy=True) for f in fields(PathGrid)))
+    if len(jumps):
+        at = np.maximum(s[jumps] - LEFT_EPS, s[jumps - 1])
+        sub = path_grid(path, machine, at)
+        for f in fields(PathGrid):
+            if f.name != "s":
+                getattr(left, f.name)[jumps] = getattr(sub, f.name)
+    return grid, left, jumps
 
 
 def velocity_bound_x(grid: PathGrid, velocity_limit: float | None, cap: float) -> np.ndarray:

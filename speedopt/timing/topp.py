@@ -33,7 +33,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from functools import lru_cache
 
 import numpy as np
@@ -45,7 +45,7 @@ from ..errors import InfeasibleError
 from ..machine import Limits, Machine
 from ..paths.base import ToolPath
 from .check import check_trajectory
-from .grid import PathGrid, make_grid, path_grid, velocity_bound_x
+from .grid import PathGrid, make_grid, path_grid_pair, velocity_bound_x
 from .laws import GridLaw
 from .result import TimingResult, rechecked
 from .statics import assert_quasi_static_feasible
@@ -84,10 +84,11 @@ def _rail_basis(machine: Machine) -> np.ndarray:
 
 
 def constraint_rows(grid: PathGrid, machine: Machine, limits: Limits, x0: np.ndarray | None,
-                    xbound_x: np.ndarray) -> RowSet:
+                    xbound_x: np.ndarray, reversals: np.ndarray | None = None) -> RowSet:
     """All rows for force, power and acceleration limits; ``x0`` None means rigid-body + Coulomb only.
 
-    Built as whole (n, rows) blocks per drive and side, stacked once.
+    Built as whole (n, rows) blocks per drive and side, stacked once.  ``reversals`` (n, 4), bool:
+    where a drive may reverse (default :func:`reversal_flags` of the grid's own neighbours).
     """
     fr = machine.friction
     n = grid.n
@@ -104,7 +105,8 @@ def constraint_rows(grid: PathGrid, machine: Machine, limits: Limits, x0: np.nda
     n_rows = max(m_dirs, 4 if x0 is not None else 2)  # per drive and side; cycles shorter lists
     cyc = np.arange(n_rows) % m_dirs
     basis = _rail_basis(machine)
-    reversals = reversal_flags(grid.k).astype(bool)
+    if reversals is None:
+        reversals = reversal_flags(grid.k).astype(bool)
     power = x0 is not None and limits.power is not None
     if power:
         # The tangent of P/sqrt(x) at x0 bounds it from below everywhere but is poor far below x0;
@@ -285,7 +287,7 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     must be zero, so that one solve times several rest-to-rest stretches.
     """
     s = make_grid(path, grid_points)
-    grid, left = path_grid(path, machine, s), path_grid(path, machine, s, side="left")
+    grid, left, jumps = path_grid_pair(path, machine, s)
     xbound = np.minimum(velocity_bound_x(grid, limits.velocity, SPEED_CAP**2),
                         velocity_bound_x(left, limits.velocity, SPEED_CAP**2))
     at = np.array([], dtype=int)
@@ -294,10 +296,19 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
         if np.any(np.abs(s[at] - stops) > 1e-9):
             raise AssertionError("a forced stop is not a grid point")
         xbound[at] = 0.0
+    # The left rows equal the right ones except at joins and where the reversal flags differ.
+    rev_right, rev_left = (reversal_flags(g.k).astype(bool) for g in (grid, left))
+    redo = np.union1d(jumps, np.flatnonzero((rev_right != rev_left).any(axis=1)))
+    left_sub = PathGrid(*(getattr(left, f.name)[redo] for f in fields(PathGrid)))
 
     def solve(x0):
-        rows = (constraint_rows(grid, machine, limits, x0, xbound), constraint_rows(left, machine, limits, x0, xbound))
-        x = _solve(grid, *rows, xbound, sd_start, sd_end, path)
+        rows = constraint_rows(grid, machine, limits, x0, xbound, rev_right)
+        lrows = RowSet(rows.a.copy(), rows.b.copy(), rows.c.copy(), rows.drive, rows.limit)
+        if len(redo):
+            sub = constraint_rows(left_sub, machine, limits, None if x0 is None else x0[redo], xbound[redo],
+                                  rev_left[redo])
+            lrows.a[redo], lrows.b[redo], lrows.c[redo] = sub.a, sub.b, sub.c
+        x = _solve(grid, rows, lrows, xbound, sd_start, sd_end, path)
         if len(at):  # toppra takes sqrt of x at the stops, which can come out a rounding below 0 (NaN)
             x = np.clip(np.nan_to_num(np.asarray(x, float), nan=0.0), 0.0, None)
             x[at] = 0.0

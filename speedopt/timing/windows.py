@@ -324,9 +324,13 @@ class _FastSubPath(SubPath):
             if len(h) > 1:
                 h = h[np.concatenate([[True], np.diff(h) > MIN_GAP])]
         self._points = np.unique(np.concatenate([bp, h]))
+        self._joins = bp
 
     def breakpoints(self) -> np.ndarray:
         return self._points
+
+    def joins(self) -> np.ndarray:
+        return self._joins
 
 
 def optimise_windows(path: ToolPath, machine: Machine, limits: Limits, settings: WindowSettings | None = None,
