@@ -138,3 +138,29 @@ def test_gcode_chain_with_sharp_corners(machine, limits):
         assert check.ok, (res.method, [str(v) for v in check.violations])
     assert topp.info["repairs"] == 0
     assert uniform.duration > 5 * topp.duration
+
+
+def test_estimated_start_is_as_good_as_a_solved_start(machine, limits):
+    """topp's closed-form starting profile saves the first toppra run: with the same number of
+    runs it is at least as short as the start from a solve without power and viscous terms, with
+    one run fewer within 1 %, and both converge to the same timing.  The estimate itself respects
+    the speed cap and the rest end conditions."""
+    from speedopt.timing.grid import make_grid, path_grid, velocity_bound_x
+    from speedopt.timing.topp import SPEED_CAP, _estimate, constraint_rows, topp_profile
+
+    path = paper_helix()
+
+    def duration(rounds, estimate):
+        grid, x, _ = topp_profile(path, machine, limits, 600, max_rounds=rounds, estimate_start=estimate)
+        return GridLaw(grid.s, np.sqrt(np.maximum(x, 0.0)), "topp").duration
+
+    solved_1 = duration(1, False)  # two toppra runs
+    assert duration(2, True) <= solved_1  # two toppra runs
+    assert duration(1, True) == pytest.approx(solved_1, rel=1e-2)  # one run
+    assert duration(8, True) == pytest.approx(duration(8, False), rel=1e-4)
+    s = make_grid(path, 600)
+    grid = path_grid(path, machine, s)
+    xb = velocity_bound_x(grid, limits.velocity, SPEED_CAP**2)
+    est = _estimate(s, constraint_rows(grid, machine, limits, None, xb), xb, 0.0, 0.0)
+    assert est[0] == 0.0 and est[-1] == 0.0
+    assert np.all(est <= xb + 1e-12) and est.max() > 0

@@ -22,9 +22,11 @@ drive acceleration        exact (k u + k2 x)
 jerk                      not expressible: use the ``nlp`` method
 ========================  =======================================================================
 
-The tangent points x0 start at the solution without power and viscous terms and are moved to
-each new solution; every solution is feasible and the profile only improves, so a few rounds
-converge.  toppra's interpolation discretisation is used, and the result is re-checked with the
+The tangent points x0 start at the solution without power and viscous terms (or, with
+``estimate_start``, at a closed-form estimate: the speed cap at zero path acceleration and
+forward/backward passes at the acceleration allowed at rest, which saves that solve) and are
+moved to each new solution; every solution is feasible, whatever the tangent points, and a few
+rounds converge.  toppra's interpolation discretisation is used, and the result is re-checked with the
 full inverse dynamics between grid points like every other method's.
 """
 
@@ -248,7 +250,8 @@ def _solve(grid: PathGrid, rows: RowSet, left: RowSet, xbound: np.ndarray, sd_st
     """One toppra run; returns x = sd^2 on the grid or raises InfeasibleError saying where."""
     algo = toppra.algorithm.TOPPRA([_RowsConstraint(rows, left, xbound)], _PathAdapter(float(grid.s[-1])),
                                    gridpoints=grid.s, solver_wrapper="seidel")
-    _, sd, _, K = algo.compute_parameterization(sd_start, sd_end, return_data=True)
+    with np.errstate(invalid="ignore"):  # toppra's sqrt of a rounding below 0 at a forced stop
+        _, sd, _, K = algo.compute_parameterization(sd_start, sd_end, return_data=True)
     if sd is not None:
         return np.asarray(sd) ** 2
     raise _diagnose(grid, rows, xbound, K, path, sd_start, sd_end)
@@ -278,10 +281,37 @@ def _diagnose(grid, rows, xbound, K, path, sd_start, sd_end) -> InfeasibleError:
                            rows.limit[j], int(rows.drive[j]), place)
 
 
+def _estimate(s: np.ndarray, rows: RowSet, xbound: np.ndarray, sd_start: float, sd_end: float) -> np.ndarray:
+    """A quick x = sd^2 profile for placing the first tangent points: the speed cap where the rows
+    hold at zero path acceleration, and forward/backward passes at the path acceleration the rows
+    allow at rest, each pass in closed form (x_i = min_j (cap_j + sum_{k=j}^{i-1} 2 ds_k u_k))."""
+    a, b, c = rows.a, rows.b, rows.c
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cap = np.where(b > 0, -c / b, np.inf).min(axis=1)
+        cap = np.minimum(np.maximum(cap, 0.0), xbound)
+        u_up = np.where(a > 0, -c / a, np.inf).min(axis=1)
+        u_dn = np.where(a < 0, c / a, np.inf).min(axis=1)
+    u_up, u_dn = np.clip(u_up, 0.0, 1e4), np.clip(u_dn, 0.0, 1e4)
+    ds = np.diff(s)
+    gain = np.concatenate([[0.0], np.cumsum(2 * ds * u_up[:-1])])
+    start = cap.copy()
+    start[0] = min(cap[0], sd_start**2)
+    fwd = gain + np.minimum.accumulate(start - gain)
+    loss = np.concatenate([np.cumsum((2 * ds * u_dn[1:])[::-1])[::-1], [0.0]])
+    end = cap.copy()
+    end[-1] = min(cap[-1], sd_end**2)
+    bwd = loss + np.minimum.accumulate((end - loss)[::-1])[::-1]
+    return np.minimum(fwd, bwd)
+
+
 def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: int = 2000,
                  sd_start: float = 0.0, sd_end: float = 0.0, max_rounds: int = 8,
-                 rel_tol: float = 1e-4, stops: np.ndarray | None = None) -> tuple[PathGrid, np.ndarray, dict]:
+                 rel_tol: float = 1e-4, stops: np.ndarray | None = None,
+                 estimate_start: bool = False) -> tuple[PathGrid, np.ndarray, dict]:
     """Grid and optimal x = sd^2 on it, with the round count; see the module docstring.
+
+    ``estimate_start``: place the first tangent points at :func:`_estimate`'s profile instead of
+    solving without power and viscous terms first (one toppra run fewer).
 
     ``stops``: path positions (m, breakpoints of ``path``, hence grid points) where the speed
     must be zero, so that one solve times several rest-to-rest stretches.
@@ -314,7 +344,12 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
             x[at] = 0.0
         return x
 
-    x = solve(None)
+    needs_rounds = limits.power is not None or not machine.friction.is_zero
+    if estimate_start and needs_rounds and max_rounds > 0:
+        rows = constraint_rows(grid, machine, limits, None, xbound, rev_right)
+        x = _estimate(grid.s, rows, xbound, sd_start, sd_end)
+    else:
+        x = solve(None)
     needs_rounds = limits.power is not None or not machine.friction.is_zero
     durations, rounds = [], 0
     while needs_rounds and rounds < max_rounds:

@@ -57,6 +57,8 @@ class WindowSettings:
     min_points_per_move: int = 1  # evenly spaced grid points inside every move at least
     check_per_interval: int = 3  # re-check samples per grid interval (grid point + 2 inside)
     max_rounds: int = 1  # topp's tangent-point rounds for power/viscous friction
+    estimate_start: bool = True  # first tangent points from topp's closed-form estimate, not a solve
+    # (one toppra run per window instead of two; as good a profile on the fixtures)
     rel_tol: float = 1e-3  # stop those rounds when the duration changes less than this
     margin: float = 0.995  # solve within this fraction of each limit: overshoots between grid
     # points then stay inside the exact limit and re-solves (repairs) are rare
@@ -166,7 +168,7 @@ class WindowedTiming:
         try:
             grid, x, info = topp_profile(sub, self.machine, limits, n, sd_start, sd_end,
                                          max_rounds=self.settings.max_rounds, rel_tol=self.settings.rel_tol,
-                                         stops=stops)
+                                         stops=stops, estimate_start=self.settings.estimate_start)
         except InfeasibleError:
             if self.check_reach and s_keep is not None:
                 assert_reachable(sub, self.machine, s)  # an unreachable point is the better message
