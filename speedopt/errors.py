@@ -7,6 +7,18 @@ The CLI prints these as one line and exits non-zero; anything else is a bug and 
 class SpeedoptError(ValueError):
     """Bad input, an unreachable pose or an infeasible problem; the message says where."""
 
+    def __reduce__(self):
+        # Subclasses take other constructor arguments than their args: rebuild from the state, so
+        # that an error raised in a worker process reaches the parent intact (retime --jobs).
+        return _rebuild, (type(self), self.args, self.__dict__)
+
+
+def _rebuild(cls: type, args: tuple, state: dict) -> SpeedoptError:
+    err = cls.__new__(cls)
+    err.args = args
+    err.__dict__.update(state)
+    return err
+
 
 class InfeasibleError(SpeedoptError):
     """No timing satisfies the limits; names the limit, the drive and the place along the path."""

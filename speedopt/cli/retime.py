@@ -17,7 +17,7 @@ import sys
 
 from ..report import rounded, write_json
 from ..retime import retime_file, retime_stream_to
-from .common import add_machine_option, machine_from, positive_float, print_json
+from .common import add_machine_option, available_cpus, jobs_count, machine_from, positive_float, print_json
 
 
 def offset_mm(text: str) -> tuple[float, float, float]:
@@ -48,6 +48,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="corner-blend tolerance in mm (default 0.02)")
     p.add_argument("--offset", type=offset_mm, default=(0.0, 0.0, 0.0), metavar="X,Y,Z",
                    help="machine position of the G-code origin in mm (default 0,0,0)")
+    p.add_argument("--jobs", type=jobs_count, default=None, metavar="N",
+                   help="worker processes timing the file's segments (cut at travels) in parallel; the output is "
+                        "the same for any N (default: all cores; 1 = in this process; a file of one segment (under "
+                        "about 1000 moves), a spiral vase and --csv run in this process)")
     add_machine_option(p)
     p.add_argument("--json", action="store_true", help="print the report as JSON on standard output")
     p.set_defaults(func=run)
@@ -56,7 +60,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     machine = machine_from(args)
     options = dict(machine=machine, tolerance=args.tolerance * 1e-3, file=args.input, offset=args.offset,
-                   csv=args.csv)
+                   csv=args.csv, jobs=args.jobs or available_cpus())
     # Streaming, memory bounded by one print chain: in place / -o through a temporary file renamed
     # over the target when complete (input untouched on any error), '-' to standard output.
     if args.output == "-":

@@ -27,19 +27,9 @@ from ..studies.sweep import (
     run_sweep,
 )
 from ..timing.laws import LAWS
-from .common import add_machine_option, machine_from, positive_int, print_json
+from .common import add_machine_option, jobs_count, machine_from, positive_int, print_json
 
 DEFAULT_DURATIONS = "4:40:2"
-
-
-def jobs_count(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {text!r}")
-    return v
 
 
 def register(sub: argparse._SubParsersAction) -> None:

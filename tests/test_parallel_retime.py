@@ -1,0 +1,130 @@
+"""Re-timing in independent segments, in this process or in worker processes (``jobs``).
+
+The output must not depend on ``jobs``, and errors must come in file order as in one pass.
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import pytest
+
+import speedopt.retime as retime
+from speedopt.paths.gcode import GcodeError, Move, parse_gcode
+from speedopt.retime import RetimeReport, UnreachableError, read_lines, retime_file, retime_gcode
+
+DATA = Path(__file__).parent / "data"
+LINES = read_lines(DATA / "box-20mm.gcode")[:3200]  # about 2500 moves: three segments
+
+
+@pytest.fixture(scope="module")
+def serial():
+    return retime_gcode(LINES, file="box.gcode")
+
+
+def _bad(lines: list[str], *numbers: int) -> list[str]:
+    out = list(lines)
+    for n in numbers:
+        assert out[n - 1].startswith("G1 X") and " E" in out[n - 1]
+        out[n - 1] = "G1 X95 Y0 E9.5"  # beyond the 90 mm printable radius
+    return out
+
+
+def test_file_has_several_segments():
+    moves = sum(isinstance(i, Move) for i in parse_gcode(LINES))
+    assert moves > 2 * retime.SEGMENT_MOVES
+
+
+def test_worker_processes_give_the_same_output(serial):
+    out, report = retime_gcode(LINES, file="box.gcode", jobs=2)
+    assert out == serial[0]
+    assert report.as_json() == serial[1].as_json()
+
+
+def test_file_route_with_workers(serial, tmp_path):
+    src = tmp_path / "box.gcode"
+    src.write_text("\n".join(LINES) + "\n")
+    report = retime_file(src, tmp_path / "out.gcode", file="box.gcode", jobs=2)
+    assert (tmp_path / "out.gcode").read_text().splitlines() == serial[0]
+    assert report.duration_s == serial[1].duration_s
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_error_in_a_late_segment_names_its_line(jobs):
+    with pytest.raises(UnreachableError) as info:
+        retime_gcode(_bad(LINES, 2503), file="bad.gcode", jobs=jobs)
+    assert info.value.line == 2503
+
+
+def test_the_earliest_error_wins_across_segments():
+    with pytest.raises(UnreachableError) as info:
+        retime_gcode(_bad(LINES, 201, 2503), file="bad.gcode", jobs=2)
+    assert info.value.line == 201
+
+
+def test_malformed_line_after_segments_comes_after_their_errors():
+    tail = ["G1 X10 YNaN E1"]
+    with pytest.raises(UnreachableError) as info:  # an earlier segment's error comes first
+        retime_gcode(_bad(LINES, 201) + tail, file="bad.gcode", jobs=2)
+    assert info.value.line == 201
+    with pytest.raises(GcodeError) as parse:
+        retime_gcode(LINES + tail, file="bad.gcode", jobs=2)
+    assert parse.value.line == len(LINES) + 1
+
+
+def test_workers_that_cannot_start_fall_back_to_this_process(serial, monkeypatch):
+    class Broken:
+        def __init__(self, *args, **kwargs):
+            pass
+
+        def submit(self, *args, **kwargs):
+            raise retime.BrokenProcessPool("cannot start")
+
+        def shutdown(self, **kwargs):
+            pass
+
+    monkeypatch.setattr(retime, "ProcessPoolExecutor", Broken)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        out, report = retime_gcode(LINES, file="box.gcode", jobs=2)
+    assert out == serial[0] and report.duration_s == serial[1].duration_s
+    assert any("worker processes failed" in str(w.message) for w in caught)
+
+
+def test_report_merge_adds_and_takes_maxima():
+    a = RetimeReport(file="f", machine="m", moves=2, duration_s=1.5, peak_force_N=[1, 5, 0, 0],
+                     by_feature={"perimeter": 1.0, "travel": 0.5}, max_blend_deviation_mm=0.01, windows=3)
+    b = RetimeReport(file="f", machine="m", moves=3, duration_s=2.0, peak_force_N=[2, 1, 0, 0],
+                     by_feature={"travel": 2.0}, max_blend_deviation_mm=0.02, windows=1)
+    a.merge(b)
+    assert (a.moves, a.duration_s, a.windows) == (5, 3.5, 4)
+    assert a.peak_force_N == [2, 5, 0, 0] and a.max_blend_deviation_mm == 0.02
+    assert a.by_feature == {"perimeter": 1.0, "travel": 2.5}
+
+
+def test_long_chain_streamed_here_between_segments(monkeypatch):
+    """A stretch with no rest point within MAX_SEGMENT_ITEMS items (the vase's spiral) is streamed
+    in this process up to the next rest point; segments resume after it; same output for any jobs."""
+    lines = read_lines(DATA / "paper-cylinder-vase.gcode")[:1400]
+    monkeypatch.setattr(retime, "SEGMENT_MOVES", 150)
+    monkeypatch.setattr(retime, "MAX_SEGMENT_ITEMS", 400)
+    calls = {"stream": 0, "segment": 0}
+    stream, segment = retime._Segmented._stream_here, retime._Segmented._segment
+
+    def spy_stream(self, items):
+        calls["stream"] += 1
+        return stream(self, items)
+
+    def spy_segment(self, items):
+        calls["segment"] += 1
+        return segment(self, items)
+
+    monkeypatch.setattr(retime._Segmented, "_stream_here", spy_stream)
+    monkeypatch.setattr(retime._Segmented, "_segment", spy_segment)
+    one, r1 = retime_gcode(lines, file="vase.gcode", jobs=1)
+    assert calls["stream"] >= 1 and calls["segment"] >= 2
+    two, r2 = retime_gcode(lines, file="vase.gcode", jobs=2)
+    assert one == two and r1.as_json() == r2.as_json()
+    whole, _ = retime_gcode(lines, file="vase.gcode")  # the default segmentation: same motion
+    assert len(whole) == len(one)
