@@ -835,7 +835,8 @@ class _Segmented:
     def __init__(self, cfg: _Config, report: RetimeReport, emit: Callable[[str], None], csv: _CsvSink | None,
                  keep: bool, bar: tqdm, jobs: int):
         self.cfg, self.report, self.emit, self.csv, self.keep, self.bar = cfg, report, emit, csv, keep, bar
-        self.jobs = 1 if (csv is not None or keep) else max(1, int(jobs))
+        self._on_time_line = csv is not None or keep  # these need one time line: all in this process
+        self.jobs = 1 if self._on_time_line else max(1, int(jobs))
         self.writer = RetimedWriter()
         self.t = 0.0
         self.pool: Any = None
@@ -855,20 +856,20 @@ class _Segmented:
         # Times along a segment start at 0, as in a worker (durations are differences of them, so
         # their rounding would otherwise depend on where the segment was timed), except where the
         # CSV or kept trajectories need the time line of the whole print.
-        on_time_line = self.csv is not None or self.keep
-        timing, part, t = _time_segment(self.cfg, items, self.bar, self.csv, self.keep, self.t if on_time_line else 0.0)
-        self.t = t if on_time_line else self.t + part.duration_s
+        t0 = self.t if self._on_time_line else 0.0
+        timing, part, t = _time_segment(self.cfg, items, self.bar, self.csv, self.keep, t0)
+        self.t = t if self._on_time_line else self.t + part.duration_s
         self._write(items, timing, part)
 
     def _stream_here(self, items: Iterable[Item]) -> None:
         """The rest of the file streamed in this process (writing as chains are timed)."""
         part = self.cfg.report()
-        rt = self.cfg.retimer(part, self.bar, self.csv, self.keep, self.t)
+        rt = self.cfg.retimer(part, self.bar, self.csv, self.keep, self.t if self._on_time_line else 0.0)
         try:
             _Stream(rt, self._write_item).run(items)
         finally:
             self.report.merge(part)
-        self.t = rt.t
+        self.t = rt.t if self._on_time_line else self.t + part.duration_s
 
     def _submit(self, items: list[Item]) -> None:
         if self.pool is None:
@@ -899,6 +900,7 @@ class _Segmented:
             return
         self.inflight.popleft()
         self._write(items, timing, part)
+        self.t += part.duration_s
         self.bar.update(part.moves)
 
     def _without_pool(self) -> None:

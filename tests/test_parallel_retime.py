@@ -107,8 +107,8 @@ def test_long_chain_streamed_here_between_segments(monkeypatch):
     """A stretch with no rest point within MAX_SEGMENT_ITEMS items (the vase's spiral) is streamed
     in this process up to the next rest point; segments resume after it; same output for any jobs."""
     lines = read_lines(DATA / "paper-cylinder-vase.gcode")[:1400]
-    monkeypatch.setattr(retime, "SEGMENT_MOVES", 150)
-    monkeypatch.setattr(retime, "MAX_SEGMENT_ITEMS", 400)
+    monkeypatch.setattr(retime, "SEGMENT_MOVES", 5)
+    monkeypatch.setattr(retime, "MAX_SEGMENT_ITEMS", 300)
     calls = {"stream": 0, "segment": 0}
     stream, segment = retime._Segmented._stream_here, retime._Segmented._segment
 
