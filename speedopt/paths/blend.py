@@ -153,7 +153,12 @@ class SegmentPath(ToolPath):
             raise ValueError(f"order must be 0..3, not {order}")
         s = np.clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self._length)
         i = np.clip(np.searchsorted(self.s0, s, side="right") - 1, 0, len(self.s0) - 1)
-        sl = np.minimum(s - self.s0[i], self.seg_length[i])
+        return self.evaluate_segments(i, np.minimum(s - self.s0[i], self.seg_length[i]), order)
+
+    def evaluate_segments(self, i: np.ndarray, sl: np.ndarray, order: int = 0) -> np.ndarray:
+        """:meth:`evaluate` at local arc lengths ``sl`` (m) on segments ``i`` (indices)."""
+        if order not in (0, 1, 2, 3):
+            raise ValueError(f"order must be 0..3, not {order}")
         phi = self._phi0[i] + self._omega[i] * sl
         cos, sin = np.cos(phi)[:, None], np.sin(phi)[:, None]
         e1, e2 = self._e1[i], self._e2[i]
@@ -175,6 +180,16 @@ class SegmentPath(ToolPath):
     def breakpoints(self) -> np.ndarray:
         """All segment joins, including 0 and length (m)."""
         return np.unique(np.concatenate([self.s0, [self._length]]))
+
+    @classmethod
+    def stacked(cls, paths: Sequence[SegmentPath]) -> SegmentPath:
+        """One table of every segment of ``paths`` (for evaluation by segment index only: its s0
+        and length are those of the parts, not of a path)."""
+        out = cls.__new__(cls)
+        for name in ("kind", "seg_length", "s0", "_c", "_e1", "_e2", "_v", "_r", "_rr", "_phi0", "_omega"):
+            setattr(out, name, np.concatenate([getattr(p, name) for p in paths]))
+        out._length, out.name, out.description = 0.0, "segments", None
+        return out
 
     def source(self, s: float) -> PathSource:
         """The description given at construction, else the default."""

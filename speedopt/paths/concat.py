@@ -14,6 +14,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from .base import PathSource, ToolPath
+from .blend import SegmentPath
 
 SNAP = 1e-13  # m: positions this close to a part's breakpoint are that breakpoint (rounding of offsets)
 
@@ -47,6 +48,17 @@ class ConcatPath(ToolPath):
             owner.append(np.full(len(b), i))
         self._snap_s, self._snap_local = np.concatenate(where), np.concatenate(local)
         self._snap_part = np.concatenate(owner)
+        # Parts made of line/arc segments (G-code chains) are evaluated in one go from one table
+        # of all their segments: a part's segment k is row first[part] + k.
+        self._table = None
+        if all(isinstance(p, SegmentPath) for p in self.parts):
+            counts = [len(p.s0) for p in self.parts]
+            self._table = SegmentPath.stacked(self.parts)
+            self._first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+            self._count = np.array(counts)
+        self._lengths = np.array([p.length for p in self.parts], dtype=float)
+        self._keys: np.ndarray | None = None
+        self._span = 0.0
 
     @property
     def length(self) -> float:
@@ -70,12 +82,33 @@ class ConcatPath(ToolPath):
         snap = np.abs(g[j] - s) <= SNAP
         idx = np.where(snap, self._snap_part[j], idx)
         local = np.where(snap, self._snap_local[j], local)
+        if self._table is not None:
+            return self._evaluate_table(idx, local, order)
         out = np.empty((len(s), 4))
         for i in np.unique(idx):
             sel = idx == i
             part = self.parts[i]
             out[sel] = part.evaluate(np.clip(local[sel], 0.0, part.length), order)
         return out
+
+    def _evaluate_table(self, part: np.ndarray, local: np.ndarray, order: int) -> np.ndarray:
+        """Each part's own segment lookup (searchsorted on its s0, as SegmentPath.evaluate does),
+        done for all parts at once on the stacked table: local s shifted by part index keeps the
+        parts apart (every local s0 lies in [0, length] of its part)."""
+        t = self._table
+        lengths = self._lengths
+        local = np.clip(local, 0.0, lengths[part])
+        # Rows of part p hold s0 values in [0, len_p]; search part by part through a key that
+        # orders (part, s0) pairs: row r of part p gets p * SPAN + s0, SPAN above every length.
+        span = float(lengths.max()) * 4.0 + 1.0
+        if self._keys is None:
+            owner = np.repeat(np.arange(len(self.parts)), self._count)
+            self._keys = owner * span + t.s0
+            self._span = span
+        i = np.searchsorted(self._keys, part * self._span + local, side="right") - 1
+        i = np.clip(i, self._first[part], self._first[part] + self._count[part] - 1)
+        sl = np.minimum(local - t.s0[i], t.seg_length[i])
+        return t.evaluate_segments(i, sl, order)
 
     def breakpoints(self) -> np.ndarray:
         return self._bp
