@@ -209,29 +209,43 @@ def reversal_flags(k: np.ndarray) -> np.ndarray:
     return out.astype(float)
 
 
-class _RowsConstraint(toppra.constraint.LinearConstraint):
-    """toppra's canonical linear constraint F (a u + b x + c) <= g with F = I, g = 0.
+ROW_BLOCK = 8  # rows per toppra constraint (see _row_constraints)
+
+
+def _row_constraints(rows: RowSet, left: RowSet, xbound: np.ndarray, s: np.ndarray) -> list[_RowBlock]:
+    """The rows as toppra canonical linear constraints F (a u + b x + c) <= g, F = I, g = 0.
 
     Interpolation discretisation, written out here because each interval's end must use the
     path data just before the grid point (``left``), not the data of the next segment: interval
     i's (u_i, x_i) satisfies ``rows`` at s_i and ``left`` at s_{i+1}, where x = x_i + 2 ds_i u_i.
-    """
 
-    def __init__(self, rows: RowSet, left: RowSet, xbound: np.ndarray):
+    Handed over in blocks of ROW_BLOCK rows: toppra's seidel wrapper multiplies every
+    constraint's coefficients by its F once per grid point, which for one constraint of all r rows
+    is an (n, r) x (r, r) product (most of its set-up time); blocks make it (n, r) x (r, 8).
+    """
+    ds = np.diff(s)[:, None]
+    a = np.hstack([rows.a, np.vstack([left.a[1:] + 2 * ds * left.b[1:], rows.a[-1:]])])
+    b = np.hstack([rows.b, np.vstack([left.b[1:], rows.b[-1:]])])
+    c = np.hstack([rows.c, np.vstack([left.c[1:], rows.c[-1:]])])
+    xb = np.column_stack([np.zeros_like(xbound), xbound])
+    m = a.shape[1]
+    return [_RowBlock(a[:, k:k + ROW_BLOCK], b[:, k:k + ROW_BLOCK], c[:, k:k + ROW_BLOCK], xb if k == 0 else None)
+            for k in range(0, m, ROW_BLOCK)]
+
+
+class _RowBlock(toppra.constraint.LinearConstraint):
+    """A block of rows a u + b x + c <= 0 on toppra's grid (and the bound on x, for one block)."""
+
+    def __init__(self, a: np.ndarray, b: np.ndarray, c: np.ndarray, xbound: np.ndarray | None):
         super().__init__()
-        self.rows, self.left, self.xbound = rows, left, xbound
         self.identical = True
-        m = rows.a.shape[1]
-        self._F, self._g = np.eye(2 * m), np.zeros(2 * m)
+        self._params = (np.ascontiguousarray(a), np.ascontiguousarray(b), np.ascontiguousarray(c))
+        self._xbound = xbound
+        w = a.shape[1]
+        self._F, self._g = np.eye(w), np.zeros(w)
 
     def compute_constraint_params(self, path, gridpoints, *args, **kwargs):
-        r, lf = self.rows, self.left
-        ds = np.diff(gridpoints)[:, None]
-        a = np.hstack([r.a, np.vstack([lf.a[1:] + 2 * ds * lf.b[1:], r.a[-1:]])])
-        b = np.hstack([r.b, np.vstack([lf.b[1:], r.b[-1:]])])
-        c = np.hstack([r.c, np.vstack([lf.c[1:], r.c[-1:]])])
-        xb = np.column_stack([np.zeros_like(self.xbound), self.xbound])
-        return a, b, c, self._F, self._g, None, xb
+        return (*self._params, self._F, self._g, None, self._xbound)
 
 
 class _PathAdapter:
@@ -248,7 +262,7 @@ class _PathAdapter:
 def _solve(grid: PathGrid, rows: RowSet, left: RowSet, xbound: np.ndarray, sd_start: float, sd_end: float,
            path: ToolPath) -> np.ndarray:
     """One toppra run; returns x = sd^2 on the grid or raises InfeasibleError saying where."""
-    algo = toppra.algorithm.TOPPRA([_RowsConstraint(rows, left, xbound)], _PathAdapter(float(grid.s[-1])),
+    algo = toppra.algorithm.TOPPRA(_row_constraints(rows, left, xbound, grid.s), _PathAdapter(float(grid.s[-1])),
                                    gridpoints=grid.s, solver_wrapper="seidel")
     with np.errstate(invalid="ignore"):  # toppra's sqrt of a rounding below 0 at a forced stop
         _, sd, _, K = algo.compute_parameterization(sd_start, sd_end, return_data=True)
