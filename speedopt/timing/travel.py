@@ -31,7 +31,7 @@ from ..machine import Limits, Machine
 from ..paths.base import ToolPath
 from .check import LimitCheck, check_samples
 from .laws import TimeLaw
-from .trajectory import Samples, Trajectory, path_states
+from .trajectory import Samples, Trajectory
 
 SPEED_CAP = 5.0  # m/s along the path when no drive velocity limit applies
 ACCEL_CAP = 500.0  # m/s^2 likewise
@@ -236,9 +236,22 @@ class _ScaledProfile:
         return lo
 
 
-def _samples(traj: Trajectory, t: np.ndarray, out: dict) -> Samples:
-    s, sd, sdd = (np.asarray(x, dtype=float) for x in traj.law.state(t))
-    tip, p, pd, pdd = path_states(traj.machine, traj.path, s, sd, sdd)
+def _states_many(machine: Machine, paths: list[ToolPath], laws: list[TimeLaw], times: list[np.ndarray]) -> list:
+    """(s, sd, sdd, tip, p, pd, pdd) of each law at its times, with one pose conversion for all:
+    :func:`~speedopt.timing.trajectory.path_states` for many short lines at once."""
+    laws_states = [tuple(np.asarray(x, dtype=float) for x in law.state(t)) for law, t in zip(laws, times, strict=True)]
+    tips = [[path.evaluate(st[0], k) for k in range(3)] for path, st in zip(paths, laws_states, strict=True)]
+    p, dp, ddp = pose_from_tip(machine, [np.vstack([t[k] for t in tips]) for k in range(3)])
+    sd = np.concatenate([st[1] for st in laws_states])[:, None]
+    sdd = np.concatenate([st[2] for st in laws_states])[:, None]
+    pd, pdd = dp * sd, dp * sdd + ddp * sd**2
+    edges = np.concatenate([[0], np.cumsum([len(t) for t in times])])
+    return [(*st, tip[0], p[a:b], pd[a:b], pdd[a:b])
+            for st, tip, a, b in zip(laws_states, tips, edges[:-1], edges[1:], strict=True)]
+
+
+def _samples(t: np.ndarray, states: tuple, out: dict) -> Samples:
+    s, sd, sdd, tip, p, pd, pdd = states
     return Samples(t=t, s=s, sd=sd, sdd=sdd, tip=tip, pose=p, pd=pd, pdd=pdd, q=out["q"], qd=out["qd"],
                    qdd=out["qdd"], f=out["f"], f_rigid=out["f_rigid"], normal=out["normal"])
 
@@ -252,15 +265,12 @@ def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
     limits = travel_limits(machine, limits)
     check_limits = limits if limits.jerk is not None else replace(limits, jerk=None)
     triples = _base_triples(paths, machine, limits)
-    base_states, base_t = [], []
-    for path, (v0, a0, j0) in zip(paths, triples, strict=True):
-        law = ruckig_law(path.length, v0, a0, j0)
-        t = law.check_times(N_SAMPLES)
-        s, sd, sdd = law.state(t)
-        _, p, pd, pdd = path_states(machine, path, s, sd, sdd)
+    base_laws = [ruckig_law(path.length, v0, a0, j0) for path, (v0, a0, j0) in zip(paths, triples, strict=True)]
+    base_t = [law.check_times(N_SAMPLES) for law in base_laws]
+    base_states = []
+    for *_, p, pd, pdd in _states_many(machine, paths, base_laws, base_t):
         base_states += [(p, pd, pdd), (p, np.zeros_like(pd), np.zeros_like(pdd)),
                         (p, pd * math.sqrt(0.5), pdd * 0.5)]
-        base_t.append(t)
     outs = _full_batched(machine, base_states)
     lams = [_ScaledProfile(machine, t, *outs[3 * i:3 * i + 3]).largest_scale(limits, str(path.source(0.0)))
             for i, (path, t) in enumerate(zip(paths, base_t, strict=True))]
@@ -269,19 +279,18 @@ def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
     results: list[TravelResult | None] = [None] * len(paths)
     todo = list(range(len(paths)))
     for attempt in range(BACKOFFS):
-        trajs, times, states = {}, {}, []
+        trajs, times = {}, {}
         for i in todo:
             lam = lams[i] * BACKOFF**attempt
             v0, a0, j0 = triples[i]
             law = ruckig_law(paths[i].length, v0 * lam, a0 * lam**2, j0 * lam**3)
             trajs[i] = Trajectory(paths[i], machine, law, method="travel")
             times[i] = law.check_times(n_check)
-            s, sd, sdd = law.state(times[i])
-            states.append(path_states(machine, paths[i], s, sd, sdd)[1:])
-        outs = _full_batched(machine, states)
+        states = _states_many(machine, [paths[i] for i in todo], [trajs[i].law for i in todo], [times[i] for i in todo])
+        outs = _full_batched(machine, [st[4:] for st in states])
         failed = []
-        for i, out in zip(todo, outs, strict=True):
-            samples = _samples(trajs[i], times[i], out)
+        for i, st, out in zip(todo, states, outs, strict=True):
+            samples = _samples(times[i], st, out)
             check = check_samples(trajs[i], samples, check_limits,
                                   jerk_samples=samples if limits.jerk is not None else None)
             if check.ok:
