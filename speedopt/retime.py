@@ -441,12 +441,12 @@ class _Retimer:
     def _batch_chain(self, moves: list[Move]) -> bool:
         """Queue a whole short chain for :meth:`time_batch`; False if it must be timed alone."""
         st = self.settings
-        if self.csv is not None or not moves or sum(math.dist(m.start, m.end) for m in moves) > st.window:
+        if self.csv is not None or not moves or sum(math.dist(m.start, m.end) for m in moves) > st.batch_length:
             return False  # the CSV wants the time line in order; long chains take the windowed route
         path = blend_corners([self._shift(m) for m in moves], self.tolerance, file=self.file)
-        if not MIN_BATCH_LENGTH < path.length <= st.window:
+        if not MIN_BATCH_LENGTH < path.length <= st.batch_length:
             return False
-        if self._batch and self._batch_length + path.length > st.window + st.lookahead:
+        if self._batch and self._batch_length + path.length > st.batch_length + st.lookahead:
             self.time_batch()
         self._batch.append((moves, path))
         self._batch_length += path.length

@@ -33,6 +33,7 @@ from speedopt.retime import read_lines, retime_file, retime_gcode
 from speedopt.timing import default_limits, optimise_duration
 from speedopt.timing.check import check_trajectory
 from speedopt.timing.travel import travel_limits
+from speedopt.timing.windows import WindowSettings
 
 DATA = Path(__file__).parent / "data"
 MACHINE = reference_machine()
@@ -299,7 +300,7 @@ def _zigzag_layers(layers: int, moves: int = 30) -> list[str]:
     return out
 
 
-def _peak_buffered(monkeypatch, lines, part=None):
+def _peak_buffered(monkeypatch, lines, part=None, settings=None):
     peaks = {"buffered": 0, "timing": 0, "chain": 0}
     drain, time_part = retime_module._Stream._drain, retime_module._ChainTimer._time
 
@@ -316,7 +317,7 @@ def _peak_buffered(monkeypatch, lines, part=None):
     monkeypatch.setattr(retime_module._ChainTimer, "_time", timed)
     if part is not None:
         monkeypatch.setattr(retime_module, "CHAIN_PART_MOVES", part)
-    out, report = retime_gcode(lines, file="z", progress=False, keep_trajectories=True)
+    out, report = retime_gcode(lines, file="z", progress=False, keep_trajectories=True, settings=settings)
     return peaks, out, report
 
 
@@ -332,10 +333,11 @@ def test_a_long_chain_is_timed_in_parts_with_the_speed_carried_across(monkeypatc
     for i in range(1, 1201):
         a = 2 * math.pi * i / 96
         lines.append(f"G1 X{20 * math.cos(a):.3f} Y{20 * math.sin(a):.3f} Z{0.3 + 0.001 * i:.3f} E0.05")
-    whole, out_whole, rep_whole = _peak_buffered(monkeypatch, lines)
+    short = WindowSettings(window=0.2)  # windows of 0.2 m, so that a part is well short of the chain
+    whole, out_whole, rep_whole = _peak_buffered(monkeypatch, lines, settings=short)
     # Parts of 40 moves but at least 2 * (window + look-ahead) = 0.48 m long, plus what waits for
     # the carried window: about 0.7 m of moves (~540) held at most, whatever the chain length.
-    parts, out_parts, rep_parts = _peak_buffered(monkeypatch, lines, part=40)
+    parts, out_parts, rep_parts = _peak_buffered(monkeypatch, lines, part=40, settings=short)
     assert whole["chain"] == 1200 and parts["chain"] < 600  # memory: about a part, not the chain
     assert rep_parts.chains == rep_whole.chains == 1
     assert rep_parts.duration_s == pytest.approx(rep_whole.duration_s, rel=2e-3)

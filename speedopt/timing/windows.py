@@ -51,8 +51,9 @@ FALLBACK_SPEEDS = (0.9, 0.6)  # entry-speed reductions tried before a stop
 class WindowSettings:
     """Receding-horizon and grid settings (m unless stated)."""
 
-    window: float = 0.2  # kept length per window
+    window: float = 0.4  # kept length per window
     lookahead: float = 0.04  # extra length solved beyond the kept part, ending at rest
+    batch_length: float = 0.2  # short chains up to this long are timed together, up to this in all
     spacing: float = 2e-3  # grid spacing along the path
     min_points_per_move: int = 1  # evenly spaced grid points inside every move at least
     check_per_interval: int = 3  # re-check samples per grid interval (grid point + 2 inside)
