@@ -239,7 +239,7 @@ class _RowBlock(toppra.constraint.LinearConstraint):
     def __init__(self, a: np.ndarray, b: np.ndarray, c: np.ndarray, xbound: np.ndarray | None):
         super().__init__()
         self.identical = True
-        self._params = (np.ascontiguousarray(a), np.ascontiguousarray(b), np.ascontiguousarray(c))
+        self._params = (a, b, c)  # column views: toppra only multiplies them by F
         self._xbound = xbound
         w = a.shape[1]
         self._F, self._g = np.eye(w), np.zeros(w)
