@@ -134,6 +134,12 @@ class BatchEvaluator:
         if self.mode == "always":
             self._compile()
 
+    def compile_now(self) -> None:
+        """Compile before the next evaluation, whatever the mode (one attempt; no-op if done)."""
+        with self._lock:
+            if self.mode != "done":
+                self._compile()
+
     def _compile(self) -> None:
         self.mode = "done"  # one attempt only
         try:

@@ -48,6 +48,7 @@ import re
 import shutil
 import sys
 import tempfile
+import threading
 import warnings
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
@@ -62,6 +63,7 @@ from tqdm import tqdm
 
 from . import __version__
 from .blas import single_threaded_blas
+from .dynamics import dynamics_for
 from .errors import SpeedoptError
 from .kinematics import kinematics_for, pose_from_tip
 from .machine import Limits, Machine, reference_machine
@@ -796,11 +798,41 @@ def _worker_init(cfg: _Config) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     _WORKER_BLAS = single_threaded_blas()  # held for the worker's life, as the parent holds its own
     _WORKER_CONFIG = cfg
+    dynamics_for(cfg.machine).compile()  # a worker has a big file's work ahead: no VM warm-up
+
+
+def _start_context() -> Any:
+    """How worker processes start: forked (no start-up cost, and the parent's compiled dynamics
+    come along) when this process runs a single thread, where forking is safe; otherwise (a
+    progress bar's monitor thread, a host application's threads) from a fork server."""
+    import multiprocessing
+
+    methods = multiprocessing.get_all_start_methods()
+    if "fork" in methods and threading.active_count() == 1:
+        return multiprocessing.get_context("fork")
+    ctx = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
+    if ctx.get_start_method() == "forkserver":
+        ctx.set_forkserver_preload([__name__])
+    return ctx
+
+
+class _ProgressBar(tqdm):
+    """tqdm without its monitor thread (it only tunes redraw intervals): with no other thread
+    running, worker processes can be forked safely (:func:`_start_context`)."""
+
+    monitor_interval = 0
+
+
+class _NoBar:
+    """Progress is the parent's to show (a worker creates no tqdm, whose lock a fork may copy held)."""
+
+    def update(self, n: int = 1) -> None:
+        pass
 
 
 def _worker_time_segment(items: list[Item]) -> tuple[dict[int, list[tuple[float, float]]], RetimeReport]:
     assert _WORKER_CONFIG is not None
-    timing, part, _ = _time_segment(_WORKER_CONFIG, items, tqdm(disable=True))
+    timing, part, _ = _time_segment(_WORKER_CONFIG, items, _NoBar())
     return timing, part
 
 
@@ -873,14 +905,8 @@ class _Segmented:
 
     def _submit(self, items: list[Item]) -> None:
         if self.pool is None:
-            import multiprocessing
-
-            methods = multiprocessing.get_all_start_methods()
-            ctx = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
-            if ctx.get_start_method() == "forkserver":
-                ctx.set_forkserver_preload([__name__])
-            self.pool = ProcessPoolExecutor(max_workers=self.jobs, mp_context=ctx, initializer=_worker_init,
-                                            initargs=(self.cfg,))
+            self.pool = ProcessPoolExecutor(max_workers=self.jobs, mp_context=_start_context(),
+                                            initializer=_worker_init, initargs=(self.cfg,))
         try:
             future = self.pool.submit(_worker_time_segment, items)
         except BrokenProcessPool:
@@ -986,8 +1012,8 @@ def _retime_stream(lines: Iterable[str], emit: Callable[[str], None], machine: M
     source = _EstimateLines(lines)
     cfg = _Config(machine, base_limits, tolerance, name, tuple(float(v) for v in offset),
                   settings or WindowSettings(), split_fraction, min_piece_mm * 1e-3, max_pieces)
-    with single_threaded_blas(), tqdm(total=total, unit="move", desc="re-timing", file=sys.stderr,
-                                       disable=not show) as bar:
+    with single_threaded_blas(), _ProgressBar(total=total, unit="move", desc="re-timing", file=sys.stderr,
+                                               disable=not show) as bar:
         _Segmented(cfg, report, emit, sink, keep_trajectories, bar, jobs).run(parse_gcode(source, name))
     report.slicer_estimate_s = source.estimate()
     if sink is not None:

@@ -95,3 +95,13 @@ def test_missing_compiler_falls_back(machine, states, monkeypatch, tmp_path):
     ev = BatchEvaluator(fn, "always")
     assert not ev.compiled
     np.testing.assert_allclose(ev(*states)[0], _direct(fn, states)[0], rtol=0, atol=1e-12)
+
+
+def test_dynamics_compile_now(machine, tmp_path, monkeypatch):
+    from speedopt.dynamics import Dynamics
+
+    monkeypatch.setenv("SPEEDOPT_CACHE", str(tmp_path))
+    dyn = Dynamics(machine, jit="auto")
+    compiled = dyn.compile()
+    assert compiled == all(dyn.evaluator(f).compiled for f in (dyn.newton_euler, dyn.path_coefficients))
+    assert not Dynamics(machine, jit="never").compile()

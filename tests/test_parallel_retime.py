@@ -128,3 +128,18 @@ def test_long_chain_streamed_here_between_segments(monkeypatch):
     assert one == two and r1.as_json() == r2.as_json()
     whole, _ = retime_gcode(lines, file="vase.gcode")  # the default segmentation: same motion
     assert len(whole) == len(one)
+
+
+def test_workers_are_forked_only_from_a_single_threaded_process():
+    import threading
+
+    if threading.active_count() == 1 and "fork" in __import__("multiprocessing").get_all_start_methods():
+        assert retime._start_context().get_start_method() == "fork"
+    stop = threading.Event()
+    other = threading.Thread(target=stop.wait)
+    other.start()
+    try:
+        assert retime._start_context().get_start_method() != "fork"  # forking with threads may deadlock
+    finally:
+        stop.set()
+        other.join()

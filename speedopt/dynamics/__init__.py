@@ -54,6 +54,16 @@ class Dynamics:
             ev = self._evaluators[fn.name()] = BatchEvaluator(fn, self.jit)
         return ev
 
+    def compile(self) -> bool:
+        """Compile the numeric evaluation of every Function now (for work known to be long, e.g.
+        a worker process of a big re-timing); False if no compiler works (the VM is used)."""
+        if self.jit == "never":
+            return False
+        evs = [self.evaluator(fn) for fn in (self.newton_euler, self.inverse_dynamics, self.path_coefficients)]
+        for ev in evs:
+            ev.compile_now()
+        return all(ev.compiled for ev in evs)
+
     def evaluate(self, fn: ca.Function, *arrays: np.ndarray) -> list[np.ndarray]:
         """Evaluate ``fn`` on N states given as (N, n_i) arrays; returns (N, r) arrays, or
         (N, r, c) for matrix outputs."""
