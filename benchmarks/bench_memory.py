@@ -1,8 +1,10 @@
 """Peak memory of ``speedopt retime`` against G-code file size (issue 7): it must stay flat.
 
-The file route (``speedopt retime``, :func:`speedopt.retime.retime_file`) streams: one pass times
-print chains one by one (long chains in parts) and writes each chain's lines as soon as they are
-timed, so what it holds is bounded by a chain, not by the file.  Each measurement runs in a fresh
+The file route (``speedopt retime``, :func:`speedopt.retime.retime_file`, here with ``--jobs 2``)
+streams: one pass cuts the file into segments of about 1000 moves, times them in two processes
+(long chains in parts) and writes each segment's lines as soon as they are timed, so what it
+holds is bounded by the segments in flight, not by the file.  The peak is that of the largest
+process.  Each measurement runs in a fresh
 child process whose peak RSS is read with ``resource.getrusage(RUSAGE_CHILDREN)`` by a small
 wrapper process (so the number is that one child's).
 
@@ -111,7 +113,7 @@ def peak_rss(cmd: list[str]) -> dict:
 def _measure(kind: str, path: Path, route: str, out_dir: Path) -> dict:
     size = path.stat().st_size
     if route == "file":
-        cmd = [_speedopt(), "retime", str(path), "-o", str(out_dir / "out.gcode")]
+        cmd = [_speedopt(), "retime", str(path), "-o", str(out_dir / "out.gcode"), "--jobs", "2"]
     else:
         cmd = [sys.executable, "-c", LIST_API, str(path)]
     m = peak_rss(cmd)
@@ -153,8 +155,8 @@ def run(quick: bool = False) -> dict:
           "followed by ~100 kB of comments and retraction pairs; see the module docstring.\n\n"
           + table(["file", "size [MB]", "route", "peak RSS [MB]", "vs baseline [MB]", "wall [s]"], rows)
           + f"\n\nStreaming: peak RSS spread {spread:.0f} MB over {file_runs[0]['file_mb']:.0f}-"
-            f"{file_runs[-1]['file_mb']:.0f} MB files (flat: bounded by a chain and the I/O buffers). The list "
-            "API holds the input and output lines, so its peak grows with the file.")
+            f"{file_runs[-1]['file_mb']:.0f} MB files (flat: bounded by the segments in flight and the I/O "
+            "buffers). The list API holds the input and output lines, so its peak grows with the file.")
     return {"title": "Memory: peak RSS against G-code file size", "markdown": md,
             "data": {"runs": runs, "streaming_spread_mb": spread}}
 

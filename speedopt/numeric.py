@@ -67,7 +67,7 @@ def compile_function(fn: ca.Function) -> ca.Function:
     compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
     if compiler is None:
         raise CompileError("no C compiler found (set CC)")
-    with tempfile.TemporaryDirectory(prefix="speedopt-jit-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="speedopt-jit-", ignore_cleanup_errors=True) as tmp:
         name = f"{fn.name()}.c"
         gen = ca.CodeGenerator(name, {"with_header": False})
         gen.add(fn)

@@ -143,3 +143,19 @@ def test_workers_are_forked_only_from_a_single_threaded_process():
     finally:
         stop.set()
         other.join()
+
+
+def test_cli_jobs(serial, tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    exe = os.path.join(os.path.dirname(sys.executable), "speedopt")
+    src = tmp_path / "box.gcode"
+    src.write_text("\n".join(LINES) + "\n")
+    res = subprocess.run([exe, "retime", str(src), "-o", str(tmp_path / "out.gcode"), "--jobs", "2"],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    assert (tmp_path / "out.gcode").read_text().splitlines() == serial[0]
+    bad = subprocess.run([exe, "retime", str(src), "--jobs", "0"], capture_output=True, text=True, timeout=600)
+    assert bad.returncode == 2 and "--jobs" in bad.stderr
