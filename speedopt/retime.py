@@ -894,7 +894,7 @@ class _Segmented:
         self._write(items, timing, part)
 
     def _stream_here(self, items: Iterable[Item]) -> None:
-        """The rest of the file streamed in this process (writing as chains are timed)."""
+        """A stretch streamed in this process, written as its chains are timed."""
         part = self.cfg.report()
         rt = self.cfg.retimer(part, self.bar, self.csv, self.keep, self.t if self._on_time_line else 0.0)
         try:
