@@ -159,4 +159,3 @@ def test_cli_jobs(serial, tmp_path):
     assert (tmp_path / "out.gcode").read_text().splitlines() == serial[0]
     bad = subprocess.run([exe, "retime", str(src), "--jobs", "0"], capture_output=True, text=True, timeout=600)
     assert bad.returncode == 2 and "--jobs" in bad.stderr
-
