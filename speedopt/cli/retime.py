@@ -19,6 +19,8 @@ from ..report import rounded, write_json
 from ..retime import retime_file, retime_stream_to
 from .common import add_machine_option, available_cpus, jobs_count, machine_from, positive_float, print_json
 
+DEFAULT_MAX_JOBS = 8  # each worker holds its own ~150 MB (Python, CasADi, toppra): cap the default
+
 
 def offset_mm(text: str) -> tuple[float, float, float]:
     try:
@@ -50,8 +52,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="machine position of the G-code origin in mm (default 0,0,0)")
     p.add_argument("--jobs", type=jobs_count, default=None, metavar="N",
                    help="worker processes timing the file's segments (cut at travels) in parallel; the output is "
-                        "the same for any N (default: all cores; 1 = in this process; a file of one segment (under "
-                        "about 1000 moves), a spiral vase and --csv run in this process)")
+                        "the same for any N (default: all cores, at most 8, each process taking ~150 MB; 1 = in this "
+                        "process; a file of one segment (under about 1000 moves), a spiral vase and --csv run in "
+                        "this process)")
     add_machine_option(p)
     p.add_argument("--json", action="store_true", help="print the report as JSON on standard output")
     p.set_defaults(func=run)
@@ -60,7 +63,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     machine = machine_from(args)
     options = dict(machine=machine, tolerance=args.tolerance * 1e-3, file=args.input, offset=args.offset,
-                   csv=args.csv, jobs=args.jobs or available_cpus())
+                   csv=args.csv, jobs=args.jobs or min(available_cpus(), DEFAULT_MAX_JOBS))
     # Streaming, memory bounded by one print chain: in place / -o through a temporary file renamed
     # over the target when complete (input untouched on any error), '-' to standard output.
     if args.output == "-":
