@@ -980,9 +980,25 @@ class _Segmented:
             self._settle()
             self._stream_here(_replay(seg, error))  # raises the earliest error: theirs, else this one
             raise error
+        if self.pool is None:  # at most one segment before the last: no worker would pay
+            self._settle()
+            if seg:
+                self._here(seg)
+            return
+        # The workers are busy with earlier segments: time the last one here meanwhile.
+        result: Any = None
         if seg:
-            self._segment(seg)
-        self._settle()
+            try:
+                timing, part, _ = _time_segment(self.cfg, seg, self.bar)
+                result = (timing, part)
+            except SpeedoptError as exc:
+                result = exc
+        self._settle()  # the earlier segments are written first (and their errors raised first)
+        if isinstance(result, BaseException):
+            raise result
+        if result is not None:
+            self._write(seg, *result)
+            self.t += result[1].duration_s
 
     def _segment(self, items: list[Item]) -> None:
         if self.jobs == 1:

@@ -53,7 +53,7 @@ class WindowSettings:
 
     window: float = 0.4  # kept length per window
     lookahead: float = 0.04  # extra length solved beyond the kept part, ending at rest
-    batch_length: float = 0.2  # short chains up to this long are timed together, up to this in all
+    batch_length: float = 0.2  # retime: chains up to this long are timed together (in all this + look-ahead)
     spacing: float = 2e-3  # grid spacing along the path
     min_points_per_move: int = 1  # evenly spaced grid points inside every move at least
     check_per_interval: int = 3  # re-check samples per grid interval (grid point + 2 inside)
