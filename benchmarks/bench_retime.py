@@ -56,9 +56,9 @@ def run(quick: bool = False) -> dict:
     md = ("`retime_gcode` on the PrusaSlicer fixtures (reference machine, tolerance 0.02 mm), each fixture's body "
           "repeated 1x, 2x, 4x. Cost should grow linearly: the 'CPU growth' column is the CPU time relative to 1x. "
           "With two jobs the file's segments (about 1000 moves each, cut at travels and retractions) are timed "
-          "in two worker processes, forked when the file has a second segment (their start is included); the "
-          "output is identical. One spiral-vase chain cannot be split: the 1x vase is a short segment and one "
-          "long one, so two jobs do not pay there.\n\n"
+          "in two worker processes, forked once the file has a third segment (their start is included), and "
+          "the last segment in this process; the output is identical. A spiral-vase chain cannot be split: the "
+          "1x vase is one long segment and a short one, both timed in this process.\n\n"
           + table(["file", "length", "moves", "CPU [s]", "wall [s]", "moves per CPU s", "CPU growth",
                    "2 jobs: wall [s]", "2 jobs: moves per s", "2 jobs: speed-up", "estimated print time [s]"], rows)
           + "\n\nThe estimated print time is what the drive limits allow; it ignores the file's F (speedopt does "

@@ -854,9 +854,9 @@ class _Segmented:
 
     A segment holds about SEGMENT_MOVES moves and ends after a travel or retraction, where the
     machine is at rest and no print chain continues, so segments are independent: with ``jobs``
-    > 1 they are timed in worker processes (started once the file has a second segment) while
-    this process parses and writes, in file order, with one writer (the printer's modal F carries
-    across segments).  Every segment is timed the same way whichever process times it, so the
+    > 1 they are timed in worker processes (started once the file has a third segment; the last
+    segment is timed here meanwhile) while this process parses and writes, in file order, with
+    one writer (the printer's modal F carries across segments).  Every segment is timed the same way whichever process times it, so the
     output does not depend on ``jobs``.  Memory is bounded by the segments in flight.  A stretch
     with no rest point within MAX_SEGMENT_ITEMS items (a spiral vase is one chain) is streamed in
     this process up to the next rest point, its chain timed in parts.  The drive-trajectory CSV
