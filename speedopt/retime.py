@@ -79,7 +79,7 @@ from .timing.trajectory import CSV_COLUMNS, Trajectory
 from .timing.travel import plan_travels, rest_time
 from .timing.windows import Carry, Window, WindowedTiming, WindowSettings, time_at
 
-__all__ = ["RetimeReport", "UnreachableError", "retime_gcode", "retime_file"]
+__all__ = ["RetimeReport", "SpeedCaps", "UnreachableError", "retime_gcode", "retime_file"]
 
 SPLIT_FRACTION = 0.2  # a move is split where the optimal speed changes by more than this
 MIN_PIECE_MM = 0.5  # ... but no piece is shorter than this (mm)
@@ -89,6 +89,62 @@ CSV_DT0 = 1e-3  # s: initial CSV sample interval (doubled whenever the rows woul
 TRAVEL_CHECK_SPACING = 2e-3  # m: travel lines are checked for reachability this often
 TRAVEL_BATCH = 64  # travels planned together
 MIN_BATCH_LENGTH = 1e-6  # m: shorter chains are timed alone (a stop on both ends of a tiny stretch)
+
+
+@dataclass(frozen=True)
+class SpeedCaps:
+    """Caps on the path speed besides the drive limits, e.g. what the hot end can melt (SI).
+
+    ``max_speed`` (m/s) caps every move, travels included; ``max_flow`` (m^3/s) caps each
+    extruding move at the speed where its filament feed (its E per length, filament of
+    ``filament_diameter`` m) reaches that volume rate.  None: no cap.
+    """
+
+    max_speed: float | None = None
+    max_flow: float | None = None
+    filament_diameter: float = 1.75e-3
+
+    def __post_init__(self) -> None:
+        for name in ("max_speed", "max_flow", "filament_diameter"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+
+    @property
+    def active(self) -> bool:
+        return self.max_speed is not None or self.max_flow is not None
+
+    def move_cap(self, m: Move) -> float:
+        """The path-speed cap of one move (m/s); inf when none applies."""
+        cap = math.inf if self.max_speed is None else self.max_speed
+        if self.max_flow is not None and m.kind == "extrude" and m.e_delta > 0:
+            length = _move_length_mm(m) * 1e-3 if m.arc is not None or m.start != m.end else 0.0
+            if length > 0:
+                area = math.pi * self.filament_diameter**2 / 4
+                cap = min(cap, self.max_flow * length / (area * m.e_delta * 1e-3))
+        return cap
+
+    def for_moves(self, moves: list[Move], intervals: np.ndarray) -> np.ndarray | None:
+        """Caps (m/s) along a blended chain of ``moves`` occupying ``intervals`` (m).  A move's
+        feed is written for its original length, longer than its blended interval (corners are
+        cut), so the cap on the path is scaled by that ratio: the written F stays within it."""
+        if not self.active:
+            return None
+        caps = np.array([self.move_cap(m) for m in moves])
+        original = np.array([_move_length_mm(m) * 1e-3 for m in moves])
+        blended = intervals[:, 1] - intervals[:, 0]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(original > 0, np.minimum(blended / original, 1.0), 1.0)
+        return caps * ratio
+
+    def as_json(self) -> dict[str, float]:
+        out = {}
+        if self.max_speed is not None:
+            out["max_speed_mm_s"] = self.max_speed * 1e3
+        if self.max_flow is not None:
+            out["max_flow_mm3_s"] = self.max_flow * 1e9
+            out["filament_diameter_mm"] = self.filament_diameter * 1e3
+        return out
 
 
 @dataclass
@@ -112,6 +168,7 @@ class RetimeReport:
     grid_points: int = 0
     tolerance_mm: float = DEFAULT_TOLERANCE * 1e3
     limits: dict[str, float | None] = field(default_factory=dict)
+    speed_caps: dict[str, float] = field(default_factory=dict)  # SpeedCaps.as_json()
     trajectories: list[tuple[str, float, Trajectory]] = field(default_factory=list, repr=False)
 
     def as_json(self) -> dict[str, Any]:
@@ -134,6 +191,8 @@ class RetimeReport:
             "tolerance_mm": self.tolerance_mm,
             "limits": dict(self.limits),
         }
+        if self.speed_caps:
+            out["speed_caps"] = dict(self.speed_caps)
         if self.slicer_estimate_s is not None:
             out["slicer_estimate_s"] = self.slicer_estimate_s
         return out
@@ -312,7 +371,8 @@ class _ChainTimer:
             offset = self.anchor - float(ivl[0, 1])
             start, first = min(max(self.carry.s - offset, 0.0), path.length), 1
         self.iv[self.p0 + first:] = ivl[first:] + offset
-        wt = WindowedTiming(path, rt.machine, rt.limits, rt.settings, move_intervals=ivl)
+        wt = WindowedTiming(path, rt.machine, rt.limits, rt.settings, move_intervals=ivl,
+                            move_speed_caps=rt.caps.for_moves(moves, ivl))
         wt.offset = offset
         valid_end = float(ivl[-1, 0]) if more else None
         if self.carry is not None:
@@ -402,6 +462,7 @@ class _Retimer:
         self._batch: list[tuple[list[Move], BlendedPath]] = []  # short chains waiting to be timed together
         self._batch_length = 0.0  # m
         self.t = 0.0  # s: time since the start of the print
+        self.caps = SpeedCaps()
 
     def _shift(self, m: Move) -> Move:
         if not any(self.offset):
@@ -498,11 +559,13 @@ class _Retimer:
         ivl = np.vstack([p.intervals + o for p, o in zip(paths, off, strict=True)])
         cusps = [np.asarray(p.cusps, float) + o for p, o in zip(paths, off, strict=True)]
         rep.max_blend_deviation_mm = max(rep.max_blend_deviation_mm, max(p.max_deviation_m for p in paths) * 1e3)
-        wt = WindowedTiming(path, self.machine, self.limits, self.settings, move_intervals=ivl)
+        moves = [m for moves, _ in batch for m in moves]
+        wt = WindowedTiming(path, self.machine, self.limits, self.settings, move_intervals=ivl,
+                            move_speed_caps=self.caps.for_moves(moves, ivl))
         stops = np.unique(np.concatenate([path.joints, *cusps]))
         wt.joints = stops[(stops > 0) & (stops < path.length)]
         timer = _ChainTimer(self, None)
-        timer.moves = [m for moves, _ in batch for m in moves]
+        timer.moves = moves
         timer.iv = ivl
         end = path.length
         for index, win in wt.pieces(None):
@@ -577,8 +640,8 @@ class _Retimer:
         if not batch:
             return
         rep = self.report
-        for (m, path), res in zip(batch, plan_travels([p for _, p in batch], self.machine, self.limits),
-                                  strict=True):
+        planned = plan_travels([p for _, p in batch], self.machine, self.limits, max_speed=self.caps.max_speed)
+        for (m, path), res in zip(batch, planned, strict=True):
             law = res.law
             cuts = _travel_cuts(law, path.length, self.split, self.min_piece, self.max_pieces)
             times = np.array([0.0] + [law.time_at(c) for c in cuts[:-1]] + [law.duration])
@@ -753,17 +816,19 @@ class _Config:
     split_fraction: float
     min_piece: float  # m
     max_pieces: int
+    caps: SpeedCaps = SpeedCaps()
 
     def retimer(self, report: RetimeReport, bar: Any, csv: _CsvSink | None = None, keep: bool = False,
                 t0: float = 0.0) -> _Retimer:
         rt = _Retimer(self.machine, self.limits, self.tolerance, self.file, self.offset, self.settings,
                       self.split_fraction, self.min_piece, self.max_pieces, csv, keep, report, bar)
         rt.t = t0
+        rt.caps = self.caps
         return rt
 
     def report(self) -> RetimeReport:
         return RetimeReport(file=self.file, machine=self.machine.name, tolerance_mm=self.tolerance * 1e3,
-                            limits=self.limits.as_dict())
+                            limits=self.limits.as_dict(), speed_caps=self.caps.as_json())
 
 
 def _is_rest_point(item: Item) -> bool:
@@ -856,8 +921,9 @@ class _Segmented:
     machine is at rest and no print chain continues, so segments are independent: with ``jobs``
     > 1 they are timed in worker processes (started once the file has a third segment; the last
     segment is timed here meanwhile) while this process parses and writes, in file order, with
-    one writer (the printer's modal F carries across segments).  Every segment is timed the same way whichever process times it, so the
-    output does not depend on ``jobs``.  Memory is bounded by the segments in flight.  A stretch
+    one writer (the printer's modal F carries across segments).  Every segment is timed the same
+    way whichever process times it, so the output does not depend on ``jobs``.  Memory is
+    bounded by the segments in flight.  A stretch
     with no rest point within MAX_SEGMENT_ITEMS items (a spiral vase is one chain) is streamed in
     this process up to the next rest point, its chain timed in parts.  The drive-trajectory CSV
     and kept trajectories need the time line in order: they keep everything in this process.
@@ -1016,18 +1082,20 @@ def _retime_stream(lines: Iterable[str], emit: Callable[[str], None], machine: M
                    tolerance: float, file: str | None, *, limits: Limits | None,
                    offset: tuple[float, float, float], settings: WindowSettings | None, split_fraction: float,
                    min_piece_mm: float, max_pieces: int, csv: str | Path | TextIO | None, csv_rows: int,
-                   progress: bool | None, keep_trajectories: bool, total: int | None, jobs: int = 1) -> RetimeReport:
+                   progress: bool | None, keep_trajectories: bool, total: int | None, jobs: int = 1,
+                   caps: SpeedCaps | None = None) -> RetimeReport:
     """Re-time ``lines`` in one streaming pass, giving each output line (no header) to ``emit``."""
     machine = machine or reference_machine()
     base_limits = limits or default_limits(machine)
     name = file if file is not None else "<gcode>"
+    caps = caps or SpeedCaps()
     report = RetimeReport(file=file, machine=machine.name, tolerance_mm=tolerance * 1e3,
-                          limits=base_limits.as_dict())
+                          limits=base_limits.as_dict(), speed_caps=caps.as_json())
     sink = _CsvSink(csv_rows) if csv is not None else None
     show = sys.stderr.isatty() if progress is None else progress
     source = _EstimateLines(lines)
     cfg = _Config(machine, base_limits, tolerance, name, tuple(float(v) for v in offset),
-                  settings or WindowSettings(), split_fraction, min_piece_mm * 1e-3, max_pieces)
+                  settings or WindowSettings(), split_fraction, min_piece_mm * 1e-3, max_pieces, caps)
     with single_threaded_blas(), _ProgressBar(total=total, unit="move", desc="re-timing", file=sys.stderr,
                                                disable=not show) as bar:
         _Segmented(cfg, report, emit, sink, keep_trajectories, bar, jobs).run(parse_gcode(source, name))
@@ -1048,7 +1116,7 @@ def retime_gcode(lines: Iterable[str], machine: Machine | None = None, tolerance
                  split_fraction: float = SPLIT_FRACTION, min_piece_mm: float = MIN_PIECE_MM,
                  max_pieces: int = MAX_PIECES, csv: str | Path | TextIO | None = None, csv_rows: int = CSV_ROWS,
                  progress: bool | None = None, keep_trajectories: bool = False,
-                 jobs: int = 1) -> tuple[list[str], RetimeReport]:
+                 jobs: int = 1, caps: SpeedCaps | None = None) -> tuple[list[str], RetimeReport]:
     """Re-time G-code ``lines`` (str, with or without newlines) for ``machine`` (default: reference).
 
     ``tolerance`` (m) bounds the corner blends; ``offset`` (m) is added to G-code coordinates to
@@ -1060,7 +1128,8 @@ def retime_gcode(lines: Iterable[str], machine: Machine | None = None, tolerance
     with the file; for tests and studies).  The output list is as long as the file; for files,
     :func:`retime_file` streams with bounded memory and writes the same lines.  ``jobs`` > 1
     times the file's segments (cut at travels) in that many worker processes; the output is the
-    same whatever ``jobs`` is.
+    same whatever ``jobs`` is.  ``caps`` (:class:`SpeedCaps`) caps the path speed besides the
+    drive limits: a top speed, and a volumetric flow the hot end can melt.
 
     Raises :class:`speedopt.paths.gcode.GcodeError` / :class:`UnreachableError` /
     :class:`speedopt.errors.InfeasibleError` (all SpeedoptError) naming the file and line.
@@ -1070,7 +1139,8 @@ def retime_gcode(lines: Iterable[str], machine: Machine | None = None, tolerance
     report = _retime_stream(lines, body.append, machine, tolerance, file, limits=limits, offset=offset,
                             settings=settings, split_fraction=split_fraction, min_piece_mm=min_piece_mm,
                             max_pieces=max_pieces, csv=csv, csv_rows=csv_rows, progress=progress,
-                            keep_trajectories=keep_trajectories, total=_count_moves(lines), jobs=jobs)
+                            keep_trajectories=keep_trajectories, total=_count_moves(lines), jobs=jobs,
+                            caps=caps)
     return list(_with_header(iter(body), header_lines(report))), report
 
 
@@ -1160,7 +1230,7 @@ def retime_stream_to(path: str | Path, out: TextIO, **kwargs: Any) -> RetimeRepo
 def _stream_options(kwargs: dict[str, Any]) -> dict[str, Any]:
     opts = {"limits": None, "offset": (0.0, 0.0, 0.0), "settings": None, "split_fraction": SPLIT_FRACTION,
             "min_piece_mm": MIN_PIECE_MM, "max_pieces": MAX_PIECES, "csv": None, "csv_rows": CSV_ROWS,
-            "progress": None, "keep_trajectories": False, "jobs": 1}
+            "progress": None, "keep_trajectories": False, "jobs": 1, "caps": None}
     unknown = set(kwargs) - set(opts)
     if unknown:
         raise TypeError(f"unexpected arguments: {', '.join(sorted(unknown))}")

@@ -259,8 +259,12 @@ if given is not None:
         assert path.max_deviation_m <= TOL * (1 + 1e-9)
         iv = path.intervals
         assert iv[0, 0] == 0.0 and iv[-1, 1] == path.length and np.all(iv[1:, 0] == iv[:-1, 1])
-        # C1 except at cusps (exact reversals are left for the timing layer to stop at).
-        bp = path.breakpoints()[1:-1]
-        ok = np.min(np.abs(bp[:, None] - np.r_[path.cusps, -1.0][None, :]), axis=1) > 1e-12
-        t_l, t_r = path.evaluate(bp - 1e-11, 1), path.evaluate(bp + 1e-11, 1)
-        assert np.all(np.linalg.norm((t_l - t_r)[:, :3], axis=1)[ok] < 1e-3)
+        # C1 except at cusps (exact reversals are left for the timing layer to stop at): each
+        # segment's end tangent equals the next one's start tangent.  (Evaluated on the segments
+        # themselves: a blend arc of a near-reversal can be far shorter than any finite offset.)
+        n = len(path.seg_length)
+        joins = path.s0[1:]
+        ok = np.min(np.abs(joins[:, None] - np.r_[path.cusps, -1.0][None, :]), axis=1) > 1e-12
+        t_end = path.evaluate_segments(np.arange(n - 1), path.seg_length[:-1], 1)
+        t_start = path.evaluate_segments(np.arange(1, n), np.zeros(n - 1), 1)
+        assert np.all(np.linalg.norm((t_end - t_start)[:, :3], axis=1)[ok] < 1e-6)

@@ -159,3 +159,73 @@ def test_cli_jobs(serial, tmp_path):
     assert (tmp_path / "out.gcode").read_text().splitlines() == serial[0]
     bad = subprocess.run([exe, "retime", str(src), "--jobs", "0"], capture_output=True, text=True, timeout=600)
     assert bad.returncode == 2 and "--jobs" in bad.stderr
+    bad = subprocess.run([exe, "retime", str(src), "--max-flow", "-3"], capture_output=True, text=True, timeout=600)
+    assert bad.returncode == 2 and "--max-flow" in bad.stderr
+
+
+# --- speed caps (a top speed, a hot end's flow) -------------------------------------------------
+
+CAP_LINES = LINES[:1100]
+
+
+def _feeds(out: list[str]) -> list[Move]:
+    return [m for m in parse_gcode(out) if isinstance(m, Move) and not m.is_zero_length and m.kind != "retract"]
+
+
+def test_max_speed_caps_every_written_feed():
+    from speedopt.retime import SpeedCaps
+
+    _, free = retime_gcode(CAP_LINES, file="box.gcode")
+    out, report = retime_gcode(CAP_LINES, file="box.gcode", caps=SpeedCaps(max_speed=0.1))
+    feeds = [m.feed for m in _feeds(out)]
+    assert max(feeds) <= 0.1 * 60e3 + 0.05  # mm/min, written with one decimal
+    assert report.duration_s > free.duration_s
+    assert report.as_json()["speed_caps"] == {"max_speed_mm_s": 100.0}
+    assert max(report.peak_force_N) <= 20.0 * 1.005  # the drive limits still hold
+
+
+def test_max_flow_caps_each_extruding_move():
+    from speedopt.retime import SpeedCaps
+
+    flow, diameter = 4.0, 1.75  # mm^3/s, mm
+    out, _ = retime_gcode(CAP_LINES, file="box.gcode", caps=SpeedCaps(max_flow=flow * 1e-9,
+                                                                      filament_diameter=diameter * 1e-3))
+    area = 3.141592653589793 * diameter**2 / 4
+    rates = []
+    for m in _feeds(out):
+        if m.kind == "extrude":
+            length = ((m.end[0] - m.start[0]) ** 2 + (m.end[1] - m.start[1]) ** 2
+                      + (m.end[2] - m.start[2]) ** 2) ** 0.5 * 1e3
+            rates.append(m.feed / 60 * m.e_delta / length * area)
+    assert max(rates) <= flow * 1.002 and max(rates) > 0.8 * flow  # the cap binds, and holds
+
+
+def test_a_cap_above_every_speed_changes_nothing(serial):
+    from speedopt.retime import SpeedCaps
+
+    out, report = retime_gcode(LINES, file="box.gcode", caps=SpeedCaps(max_speed=50.0))
+    assert out == serial[0] and report.duration_s == serial[1].duration_s
+
+
+def test_bad_caps_are_refused():
+    from speedopt.retime import SpeedCaps
+
+    with pytest.raises(ValueError, match="max_flow"):
+        SpeedCaps(max_flow=0.0)
+
+
+def test_cli_caps_in_the_report(tmp_path):
+    import json
+    import os
+    import subprocess
+    import sys
+
+    exe = os.path.join(os.path.dirname(sys.executable), "speedopt")
+    src = tmp_path / "box.gcode"
+    src.write_text("\n".join(CAP_LINES[:400]) + "\n")
+    res = subprocess.run([exe, "retime", str(src), "-o", str(tmp_path / "o.gcode"), "--max-speed", "80",
+                          "--max-flow", "6", "--json"], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    caps = json.loads(res.stdout)["speed_caps"]
+    assert caps == {"max_speed_mm_s": 80.0, "max_flow_mm3_s": 6.0, "filament_diameter_mm": 1.75}
+    assert max(m.feed for m in _feeds((tmp_path / "o.gcode").read_text().splitlines())) <= 80 * 60 + 0.05

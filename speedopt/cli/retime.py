@@ -16,7 +16,7 @@ import os
 import sys
 
 from ..report import rounded, write_json
-from ..retime import retime_file, retime_stream_to
+from ..retime import SpeedCaps, retime_file, retime_stream_to
 from .common import add_machine_option, available_cpus, jobs_count, machine_from, positive_float, print_json
 
 DEFAULT_MAX_JOBS = 8  # each worker holds its own ~150 MB (Python, CasADi, toppra): cap the default
@@ -55,6 +55,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "the same for any N (default: all cores, at most 8, each process taking ~150 MB; 1 = in this "
                         "process; a file of one segment (under about 1000 moves), a spiral vase and --csv run in "
                         "this process)")
+    p.add_argument("--max-speed", type=positive_float, default=None, metavar="MM/S",
+                   help="cap the tool speed of every move, travels included (default: the drive limits only)")
+    p.add_argument("--max-flow", type=positive_float, default=None, metavar="MM3/S",
+                   help="cap each extruding move at the speed where it melts this much filament per second "
+                        "(what the hot end can melt; its E per length sets the speed)")
+    p.add_argument("--filament-diameter", type=positive_float, default=1.75, metavar="MM",
+                   help="filament diameter for --max-flow (default 1.75)")
     add_machine_option(p)
     p.add_argument("--json", action="store_true", help="print the report as JSON on standard output")
     p.set_defaults(func=run)
@@ -63,7 +70,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     machine = machine_from(args)
     options = dict(machine=machine, tolerance=args.tolerance * 1e-3, file=args.input, offset=args.offset,
-                   csv=args.csv, jobs=args.jobs or min(available_cpus(), DEFAULT_MAX_JOBS))
+                   csv=args.csv, jobs=args.jobs or min(available_cpus(), DEFAULT_MAX_JOBS),
+                   caps=SpeedCaps(max_speed=None if args.max_speed is None else args.max_speed * 1e-3,
+                                  max_flow=None if args.max_flow is None else args.max_flow * 1e-9,
+                                  filament_diameter=args.filament_diameter * 1e-3))
     # Streaming, memory bounded by one print chain: in place / -o through a temporary file renamed
     # over the target when complete (input untouched on any error), '-' to standard output.
     if args.output == "-":

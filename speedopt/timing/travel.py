@@ -145,7 +145,8 @@ def travel_limits(machine: Machine, limits: Limits) -> Limits:
     return limits if limits.jerk is not None else replace(limits, jerk=machine.limits.jerk)
 
 
-def _base_triples(paths: list[ToolPath], machine: Machine, limits: Limits) -> list[tuple[float, float, float]]:
+def _base_triples(paths: list[ToolPath], machine: Machine, limits: Limits,
+                  max_speed: float | None = None) -> list[tuple[float, float, float]]:
     """Path (v, a, j) per line at which the drive velocity/acceleration/jerk limits would just
     bind if dq/ds were constant: ``limit / max_i |dq_i/ds|`` along the line (dq/ds by differences
     of the inverse kinematics, one CasADi call for every line)."""
@@ -156,6 +157,8 @@ def _base_triples(paths: list[ToolPath], machine: Machine, limits: Limits) -> li
         k = np.abs(np.diff(qi, axis=0)).max() / max(path.length / (N_PROBE - 1), 1e-15)
         k = max(float(k), 1e-9) if np.isfinite(k) else 1.0
         v = SPEED_CAP if limits.velocity is None else min(SPEED_CAP, limits.velocity / k)
+        if max_speed is not None:
+            v = min(v, max_speed)
         a = ACCEL_CAP if limits.acceleration is None else min(ACCEL_CAP, limits.acceleration / k)
         j = JERK_CAP if limits.jerk is None else min(JERK_CAP, limits.jerk / k)
         out.append((v, a, j))
@@ -257,14 +260,15 @@ def _samples(t: np.ndarray, states: tuple, out: dict) -> Samples:
 
 
 def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
-                 n_check: int = N_CHECK) -> list[TravelResult]:
+                 n_check: int = N_CHECK, max_speed: float | None = None) -> list[TravelResult]:
     """:func:`plan_travel` for several lines, with the inverse dynamics of all of them evaluated
-    together (a few large CasADi calls instead of a few small ones per line)."""
+    together (a few large CasADi calls instead of a few small ones per line).  ``max_speed``
+    (m/s) caps the path speed on top of the drive limits."""
     if not paths:
         return []
     limits = travel_limits(machine, limits)
     check_limits = limits if limits.jerk is not None else replace(limits, jerk=None)
-    triples = _base_triples(paths, machine, limits)
+    triples = _base_triples(paths, machine, limits, max_speed)
     base_laws = [ruckig_law(path.length, v0, a0, j0) for path, (v0, a0, j0) in zip(paths, triples, strict=True)]
     base_t = [law.check_times(N_SAMPLES) for law in base_laws]
     base_states = []

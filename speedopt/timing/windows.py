@@ -37,7 +37,7 @@ from .check import LimitCheck, check_trajectory
 from .grid import make_grid
 from .laws import GridLaw, _time_to_reach
 from .statics import assert_reachable
-from .topp import topp_profile
+from .topp import SPEED_CAP, topp_profile
 from .trajectory import Trajectory
 
 MIN_LENGTH = 1e-9  # m: pieces shorter than this take no time
@@ -108,7 +108,8 @@ class WindowedTiming:
     """Windowed topp over one path; :meth:`pieces` yields kept :class:`Window` s in order."""
 
     def __init__(self, path: ToolPath, machine: Machine, limits: Limits, settings: WindowSettings | None = None,
-                 move_intervals: np.ndarray | None = None, check_reach: bool = True):
+                 move_intervals: np.ndarray | None = None, check_reach: bool = True,
+                 move_speed_caps: np.ndarray | None = None):
         self.path, self.machine = path, machine
         self.limits = replace(limits, jerk=None)  # topp does not model jerk
         m = (settings or WindowSettings()).margin
@@ -120,7 +121,17 @@ class WindowedTiming:
         if move_intervals is None:
             move_intervals = np.column_stack([self._bp[:-1], self._bp[1:]])
         iv = np.asarray(move_intervals, dtype=float).reshape(-1, 2)
-        self._iv = iv[iv[:, 1] > iv[:, 0]]
+        moving = iv[:, 1] > iv[:, 0]
+        self._iv = iv[moving]
+        # m/s: the largest path speed in each move (e.g. a hot end's flow), one per interval
+        self._caps = None
+        if move_speed_caps is not None:
+            caps = np.asarray(move_speed_caps, dtype=float).reshape(-1)
+            if len(caps) != len(iv):
+                raise ValueError("move_speed_caps needs one value per move interval")
+            # a cap no speed reaches is no cap (topp never exceeds SPEED_CAP): same grid, same timing
+            caps = np.where(np.isfinite(caps) & (caps > 0) & (caps < SPEED_CAP), caps, np.inf)[moving]
+            self._caps = caps if np.isfinite(caps).any() else None
         self.windows_solved = 0
         self.fallbacks = 0
         self.grid_points = 0
@@ -144,6 +155,11 @@ class WindowedTiming:
                 frac = np.arange(1, m + 1) / (m + 1)
                 pts = iv[:, :1] + (iv[:, 1:] - iv[:, :1]) * frac[None, :]
                 parts.append(pts.ravel() - s0)
+        if self._caps is not None:  # where the cap changes from one move to the next: a grid point
+            iv, caps = self._iv, self._caps
+            change = np.flatnonzero(caps[1:] != caps[:-1])
+            ends = iv[change, 1]
+            parts.append(ends[(ends > s0) & (ends < s1)] - s0)
         hint = np.concatenate(parts)
         return hint[(hint > 0) & (hint < s1 - s0)]
 
@@ -169,7 +185,8 @@ class WindowedTiming:
         try:
             grid, x, info = topp_profile(sub, self.machine, limits, n, sd_start, sd_end,
                                          max_rounds=self.settings.max_rounds, rel_tol=self.settings.rel_tol,
-                                         stops=stops, estimate_start=self.settings.estimate_start)
+                                         stops=stops, estimate_start=self.settings.estimate_start,
+                                         xcap=self._xcap(s0 + s))
         except InfeasibleError:
             if self.check_reach and s_keep is not None:
                 assert_reachable(sub, self.machine, s)  # an unreachable point is the better message
@@ -177,6 +194,20 @@ class WindowedTiming:
         self.windows_solved += 1
         self.grid_points += grid.n
         return grid.s, np.sqrt(np.maximum(x, 0.0)), info
+
+    def _xcap(self, s: np.ndarray) -> np.ndarray | None:
+        """Upper bound on sd^2 at path positions s (m): the cap of every move touching s (a point on
+        a move end gets the lower of the two); None without caps."""
+        if self._caps is None:
+            return None
+        iv, caps = self._iv, self._caps
+        i = np.clip(np.searchsorted(iv[:, 0], s, "right") - 1, 0, len(iv) - 1)
+        cap = np.where((s >= iv[i, 0] - MIN_GAP) & (s <= iv[i, 1] + MIN_GAP), caps[i], np.inf)
+        prev = np.clip(i - 1, 0, len(iv) - 1)
+        cap = np.where(np.abs(s - iv[prev, 1]) <= MIN_GAP, np.minimum(cap, caps[prev]), cap)
+        nxt = np.clip(i + 1, 0, len(iv) - 1)
+        cap = np.where(np.abs(s - iv[nxt, 0]) <= MIN_GAP, np.minimum(cap, caps[nxt]), cap)
+        return np.where(np.isfinite(cap), cap**2, np.inf)
 
     def _kept(self, s0: float, s_local: np.ndarray, sd: np.ndarray, k: int, t_start: float,
               info: dict) -> Window:
