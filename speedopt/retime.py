@@ -131,7 +131,9 @@ class SpeedCaps:
         if not self.active:
             return None
         caps = np.array([self.move_cap(m) for m in moves])
-        original = np.array([_move_length_mm(m) * 1e-3 for m in moves])
+        # (an A-only move's F is in degrees per minute: no length to compare, no scaling)
+        original = np.array([_move_length_mm(m) * 1e-3 if m.arc is not None or m.start != m.end else 0.0
+                             for m in moves])
         blended = intervals[:, 1] - intervals[:, 0]
         with np.errstate(divide="ignore", invalid="ignore"):
             ratio = np.where(original > 0, np.minimum(blended / original, 1.0), 1.0)
