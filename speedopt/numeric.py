@@ -131,6 +131,9 @@ class BatchEvaluator:
             idx = np.asarray(rows) * fn.size2_out(i) + np.asarray(cols)
             dense_vector = fn.size2_out(i) == 1 and sp.is_dense()
             self._scatter.append(None if dense_vector else idx)
+        # (N, r) for column outputs, (N, r, c) for matrices: the per-state shape of each output
+        self._shapes = [(fn.size1_out(i),) if fn.size2_out(i) == 1 else (fn.size1_out(i), fn.size2_out(i))
+                        for i in range(fn.n_out())]
         if self.mode == "always":
             self._compile()
 
@@ -165,8 +168,7 @@ class BatchEvaluator:
         fn = self.fn
         arrays = [np.asarray(a, dtype=float).reshape(len(a), fn.nnz_in(i)) for i, a in enumerate(arrays)]
         n = len(arrays[0])
-        shapes = [(fn.size1_out(i),) if fn.size2_out(i) == 1 else (fn.size1_out(i), fn.size2_out(i))
-                  for i in range(fn.n_out())]
+        shapes = self._shapes
         results = [np.zeros((n, int(np.prod(s)))) for s in shapes]
         if n == 0:
             return [r.reshape(0, *s) for r, s in zip(results, shapes)]

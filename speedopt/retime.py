@@ -118,7 +118,7 @@ class SpeedCaps:
         """The path-speed cap of one move (m/s); inf when none applies."""
         cap = math.inf if self.max_speed is None else self.max_speed
         if self.max_flow is not None and m.kind == "extrude" and m.e_delta > 0:
-            length = _move_length_mm(m) * 1e-3 if m.arc is not None or m.start != m.end else 0.0
+            length = _tip_length_m(m)
             if length > 0:
                 area = math.pi * self.filament_diameter**2 / 4
                 cap = min(cap, self.max_flow * length / (area * m.e_delta * 1e-3))
@@ -131,9 +131,7 @@ class SpeedCaps:
         if not self.active:
             return None
         caps = np.array([self.move_cap(m) for m in moves])
-        # (an A-only move's F is in degrees per minute: no length to compare, no scaling)
-        original = np.array([_move_length_mm(m) * 1e-3 if m.arc is not None or m.start != m.end else 0.0
-                             for m in moves])
+        original = np.array([_tip_length_m(m) for m in moves])  # 0 for A-only moves: no scaling
         blended = intervals[:, 1] - intervals[:, 0]
         with np.errstate(divide="ignore", invalid="ignore"):
             ratio = np.where(original > 0, np.minimum(blended / original, 1.0), 1.0)
@@ -269,6 +267,11 @@ class _CsvSink:
 
     def table(self) -> np.ndarray:
         return np.vstack(self.rows) if self.rows else np.zeros((0, len(CSV_COLUMNS)))
+
+
+def _tip_length_m(m: Move) -> float:
+    """The original move's XYZ length (m); 0 for an A-only move (its F is in degrees/min)."""
+    return _move_length_mm(m) * 1e-3 if m.arc is not None or m.start != m.end else 0.0
 
 
 def _move_length_mm(m: Move) -> float:
@@ -952,24 +955,30 @@ class _Segmented:
             self._write_item(item, None if isinstance(item, Passthrough) else timing.get(item.line))
         self.report.merge(part)
 
-    def _here(self, items: list[Item]) -> None:
+    @property
+    def _t0(self) -> float:
         # Times along a segment start at 0, as in a worker (durations are differences of them, so
         # their rounding would otherwise depend on where the segment was timed), except where the
         # CSV or kept trajectories need the time line of the whole print.
-        t0 = self.t if self._on_time_line else 0.0
-        timing, part, t = _time_segment(self.cfg, items, self.bar, self.csv, self.keep, t0)
-        self.t = t if self._on_time_line else self.t + part.duration_s
+        return self.t if self._on_time_line else 0.0
+
+    def _advance(self, t_end: float, part: RetimeReport) -> None:
+        self.t = t_end if self._on_time_line else self.t + part.duration_s
+
+    def _here(self, items: list[Item]) -> None:
+        timing, part, t = _time_segment(self.cfg, items, self.bar, self.csv, self.keep, self._t0)
+        self._advance(t, part)
         self._write(items, timing, part)
 
     def _stream_here(self, items: Iterable[Item]) -> None:
         """A stretch streamed in this process, written as its chains are timed."""
         part = self.cfg.report()
-        rt = self.cfg.retimer(part, self.bar, self.csv, self.keep, self.t if self._on_time_line else 0.0)
+        rt = self.cfg.retimer(part, self.bar, self.csv, self.keep, self._t0)
         try:
             _Stream(rt, self._write_item).run(items)
         finally:
             self.report.merge(part)
-        self.t = rt.t if self._on_time_line else self.t + part.duration_s
+        self._advance(rt.t, part)
 
     def _submit(self, items: list[Item]) -> None:
         if self.pool is None:

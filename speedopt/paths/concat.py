@@ -57,8 +57,11 @@ class ConcatPath(ToolPath):
             self._first = np.concatenate([[0], np.cumsum(counts)[:-1]])
             self._count = np.array(counts)
         self._lengths = np.array([p.length for p in self.parts], dtype=float)
-        self._keys: np.ndarray | None = None
-        self._span = 0.0
+        if self._table is not None:
+            # Row r of part p is keyed p * span + s0: sorted by part, then by s0 within the part
+            # (span exceeds every part length), so one searchsorted finds each part's segment.
+            self._span = float(self._lengths.max()) * 4.0 + 1.0
+            self._keys = np.repeat(np.arange(len(self.parts)), self._count) * self._span + self._table.s0
 
     @property
     def length(self) -> float:
@@ -96,15 +99,7 @@ class ConcatPath(ToolPath):
         done for all parts at once on the stacked table: local s shifted by part index keeps the
         parts apart (every local s0 lies in [0, length] of its part)."""
         t = self._table
-        lengths = self._lengths
-        local = np.clip(local, 0.0, lengths[part])
-        # Rows of part p hold s0 values in [0, len_p]; search part by part through a key that
-        # orders (part, s0) pairs: row r of part p gets p * SPAN + s0, SPAN above every length.
-        span = float(lengths.max()) * 4.0 + 1.0
-        if self._keys is None:
-            owner = np.repeat(np.arange(len(self.parts)), self._count)
-            self._keys = owner * span + t.s0
-            self._span = span
+        local = np.clip(local, 0.0, self._lengths[part])
         i = np.searchsorted(self._keys, part * self._span + local, side="right") - 1
         i = np.clip(i, self._first[part], self._first[part] + self._count[part] - 1)
         sl = np.minimum(local - t.s0[i], t.seg_length[i])

@@ -89,14 +89,10 @@ def make_grid(path: ToolPath, n: int) -> np.ndarray:
     return s
 
 
-def path_grid(path: ToolPath, machine: Machine, s: np.ndarray, side: str = "right") -> PathGrid:
-    """Evaluate the path and the dynamics coefficients at the grid ``s``.
-
-    ``side="left"`` evaluates just before each point (the segment ending there), which is what
-    the end of a grid interval must be constrained with; the first point has no left side.
-    """
-    at = s if side == "right" else np.concatenate([s[:1], np.maximum(s[1:] - LEFT_EPS, s[:-1])])
-    p, dp, ddp = pose_from_tip(machine, [path.evaluate(at, k) for k in range(3)])
+def path_grid(path: ToolPath, machine: Machine, s: np.ndarray) -> PathGrid:
+    """Evaluate the path and the dynamics coefficients at the grid ``s`` (the segment starting
+    at each point; :func:`path_grid_pair` adds the one ending there)."""
+    p, dp, ddp = pose_from_tip(machine, [path.evaluate(s, k) for k in range(3)])
     dyn = dynamics_for(machine)
     a, b, c, na, nb, nc, k, k2 = dyn.evaluate(dyn.path_coefficients, p, dp, ddp)
     n = len(s)
@@ -104,18 +100,18 @@ def path_grid(path: ToolPath, machine: Machine, s: np.ndarray, side: str = "righ
 
 
 def path_grid_pair(path: ToolPath, machine: Machine, s: np.ndarray) -> tuple[PathGrid, PathGrid, np.ndarray]:
-    """``path_grid(..., "right")`` and ``path_grid(..., "left")`` with the left side evaluated only
-    where it can differ: at interior grid points that are joins of the path (:meth:`ToolPath.joins`).
-    Elsewhere the path is smooth and the left data are the right data.  Also returns those indices.
+    """The path data at each grid point from the segment starting there (right) and from the one
+    ending there (left, evaluated LEFT_EPS before the point; the first point has no left side),
+    which is what the end of a grid interval must be constrained with.  The left side is
+    evaluated only where it can differ: at interior grid points that are joins of the path
+    (:meth:`ToolPath.joins`); elsewhere the path is smooth and the left data are the right data.
+    Also returns those indices.
     """
     grid = path_grid(path, machine, s)
-    joins = np.asarray(path.joins(), dtype=float)
-    k = np.clip(np.searchsorted(joins, s[1:]), 0, max(len(joins) - 1, 0))
-    near = np.abs(joins[k] - s[1:]) <= 1e-12 if len(joins) else np.zeros(len(s) - 1, bool)
-    if len(joins):
-        km = np.clip(k - 1, 0, len(joins) - 1)
-        near |= np.abs(joins[km] - s[1:]) <= 1e-12
-    jumps = 1 + np.flatnonzero(near)
+    joins = np.asarray(path.joins(), dtype=float)  # never empty: 0 and the length at least
+    k = np.searchsorted(joins, s[1:])
+    gap = np.minimum(np.abs(joins[np.minimum(k, len(joins) - 1)] - s[1:]), np.abs(joins[np.maximum(k - 1, 0)] - s[1:]))
+    jumps = 1 + np.flatnonzero(gap <= 1e-12)
     left = PathGrid(*(np.array(getattr(grid, f.name), copy=True) for f in fields(PathGrid)))
     if len(jumps):
         at = np.maximum(s[jumps] - LEFT_EPS, s[jumps - 1])

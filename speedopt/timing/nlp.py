@@ -32,7 +32,7 @@ from ..errors import InfeasibleError
 from ..machine import Limits, Machine
 from ..paths.base import ToolPath
 from .check import check_trajectory
-from .grid import PathGrid, make_grid, path_grid, velocity_bound_x
+from .grid import PathGrid, make_grid, path_grid, path_grid_pair, velocity_bound_x
 from .laws import GridLaw
 from .result import TimingResult, rechecked
 from .statics import assert_quasi_static_feasible
@@ -162,7 +162,7 @@ def optimise_nlp(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     if warm_start is None:
         warm_start = optimise_topp(path, machine, limits, grid_points, sd_start, sd_end)
     s = make_grid(path, grid_points)
-    grid, left = path_grid(path, machine, s), path_grid(path, machine, s, side="left")
+    grid, left, _ = path_grid_pair(path, machine, s)
     mid = path_grid(path, machine, 0.5 * (s[:-1] + s[1:]))
     topp_law = warm_start.trajectory.law
     x_warm = np.interp(grid.s, topp_law.s, topp_law.sd**2)

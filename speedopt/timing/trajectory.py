@@ -50,7 +50,12 @@ class Samples:
 
 def path_states(machine: Machine, path: ToolPath, s: np.ndarray, sd: np.ndarray, sdd: np.ndarray):
     """Poses and their time derivatives at path positions s with speeds sd and accelerations sdd."""
-    tip = [path.evaluate(s, k) for k in range(3)]
+    return states_from_tip(machine, [path.evaluate(s, k) for k in range(3)], sd, sdd)
+
+
+def states_from_tip(machine: Machine, tip: list[np.ndarray], sd: np.ndarray, sdd: np.ndarray):
+    """(tip, pose, pose rate, pose acceleration) from the tip and its first two s-derivatives
+    (each (N, 4)) at path speeds sd and accelerations sdd (N,)."""
     p, dp, ddp = pose_from_tip(machine, tip)
     sd, sdd = np.asarray(sd)[:, None], np.asarray(sdd)[:, None]
     return tip[0], p, dp * sd, dp * sdd + ddp * sd**2

@@ -31,7 +31,7 @@ from ..machine import Limits, Machine
 from ..paths.base import ToolPath
 from .check import LimitCheck, check_samples
 from .laws import TimeLaw
-from .trajectory import Samples, Trajectory
+from .trajectory import Samples, Trajectory, states_from_tip
 
 SPEED_CAP = 5.0  # m/s along the path when no drive velocity limit applies
 ACCEL_CAP = 500.0  # m/s^2 likewise
@@ -244,13 +244,12 @@ def _states_many(machine: Machine, paths: list[ToolPath], laws: list[TimeLaw], t
     :func:`~speedopt.timing.trajectory.path_states` for many short lines at once."""
     laws_states = [tuple(np.asarray(x, dtype=float) for x in law.state(t)) for law, t in zip(laws, times, strict=True)]
     tips = [[path.evaluate(st[0], k) for k in range(3)] for path, st in zip(paths, laws_states, strict=True)]
-    p, dp, ddp = pose_from_tip(machine, [np.vstack([t[k] for t in tips]) for k in range(3)])
-    sd = np.concatenate([st[1] for st in laws_states])[:, None]
-    sdd = np.concatenate([st[2] for st in laws_states])[:, None]
-    pd, pdd = dp * sd, dp * sdd + ddp * sd**2
+    tip, p, pd, pdd = states_from_tip(machine, [np.vstack([t[k] for t in tips]) for k in range(3)],
+                                      np.concatenate([st[1] for st in laws_states]),
+                                      np.concatenate([st[2] for st in laws_states]))
     edges = np.concatenate([[0], np.cumsum([len(t) for t in times])])
-    return [(*st, tip[0], p[a:b], pd[a:b], pdd[a:b])
-            for st, tip, a, b in zip(laws_states, tips, edges[:-1], edges[1:], strict=True)]
+    return [(*st, tip[a:b], p[a:b], pd[a:b], pdd[a:b])
+            for st, a, b in zip(laws_states, edges[:-1], edges[1:], strict=True)]
 
 
 def _samples(t: np.ndarray, states: tuple, out: dict) -> Samples:
