@@ -20,8 +20,10 @@ SLOW = settings(max_examples=8, deadline=None, suppress_health_check=[HealthChec
 def helix_in_region(draw):
     ws = MACHINE.workspace
     radius = draw(st.floats(0.005, 0.04))
-    cx = draw(st.floats(-0.04, 0.04))
-    cy = draw(st.floats(-0.04, 0.04))
+    # |centre| + radius <= sqrt(2) 0.03 + 0.04 = 82 mm: inside the 90 mm region (at +-0.04 a
+    # corner centre put the helix outside it)
+    cx = draw(st.floats(-0.03, 0.03))
+    cy = draw(st.floats(-0.03, 0.03))
     z0 = draw(st.floats(ws.z_min, ws.z_max - 0.02))
     return HelixPath(radius=radius, turns=draw(st.floats(0.3, 3.0)), height=draw(st.floats(0.0, 0.02)),
                      centre=(cx, cy), z0=z0, start_angle=draw(st.floats(0, 6.3)),

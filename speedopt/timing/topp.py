@@ -59,6 +59,8 @@ NORMAL_DIRECTIONS = 8  # polygon approximating |N| from above
 SPEED_CAP = 5.0  # m/s along the path when no velocity limit applies
 X_FLOOR = 1e-6  # (m/s)^2: tangent points never sit below this
 TINY_RATE = 1e-9
+CHECK_PER_INTERVAL = 10  # re-check samples per grid interval at least, for a whole-path timing
+ACCEPT_TOLERANCE = 0.004  # a whole-path timing is accepted within this (the public check allows 0.005)
 REPAIR_ATTEMPTS = 2  # |dq/ds| below this: the drive is at a reversal, friction sign unknown
 
 
@@ -391,12 +393,17 @@ def optimise_topp(path: ToolPath, machine: Machine, limits: Limits, grid_points:
         grid, x, info = topp_profile(path, machine, solve_limits, n, sd_start, sd_end)
         law = GridLaw(grid.s, np.sqrt(np.maximum(x, 0.0)), "topp")
         traj = Trajectory(path, machine, law, method="topp")
+        # The re-check samples every grid interval several times (a fixed count thins out on a
+        # refined grid, and a limit can peak inside an interval) and accepts a little inside the
+        # public tolerance: a peak between its samples then stays within a denser check's.
+        n_check = max(4000, CHECK_PER_INTERVAL * (grid.n - 1))
         try:
-            return rechecked("topp", traj, limits, time.perf_counter() - start, repairs=attempt, **info)
+            return rechecked("topp", traj, limits, time.perf_counter() - start, tolerance=ACCEPT_TOLERANCE,
+                             n_samples=n_check, repairs=attempt, **info)
         except InfeasibleError:
             if attempt == REPAIR_ATTEMPTS:
                 raise
-        check = check_trajectory(traj, limits)
+        check = check_trajectory(traj, limits, n_samples=n_check)
         if attempt == 0:
             n *= 2
         else:
