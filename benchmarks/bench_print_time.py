@@ -32,12 +32,12 @@ import numpy as np
 
 from speedopt.dynamics import dynamics_for
 from speedopt.errors import SpeedoptError
+from speedopt.gcode import chains, read_gcode
 from speedopt.kinematics import pose_from_tip
 from speedopt.machine import Limits, Machine, reference_machine
 from speedopt.paths import paper_helix
 from speedopt.paths.base import ToolPath
-from speedopt.paths.blend import BlendedPath, blend_corners, chains
-from speedopt.paths.gcode import read_gcode
+from speedopt.paths.blend import BlendedPath, blend_corners
 from speedopt.timing import default_limits, optimise_duration
 from speedopt.timing.laws import TimeLaw, make_law
 from speedopt.timing.trajectory import Trajectory

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from speedopt.gcode import Move, chains, parse_gcode, read_gcode
 from speedopt.paths.base import ROTATION_RADIUS
-from speedopt.paths.blend import BlendedPath, blend_corners, chains, line_path
-from speedopt.paths.gcode import Move, parse_gcode, read_gcode
+from speedopt.paths.blend import BlendedPath, blend_corners, line_path
 
 DATA = Path(__file__).parent / "data"
 TOL = 0.02e-3
@@ -127,7 +127,7 @@ def test_arc_corners_blended_and_c1():
 
 def distance_to_arcs(path: BlendedPath, s: np.ndarray) -> float:
     """Distance to the original moves, arcs sampled finely."""
-    from speedopt.paths.gcode_writer import _position
+    from speedopt.gcode.writer import _position
     pts = path.evaluate(s)[:, :3]
     poly = np.array([np.array(_position(m, f)[:3]) * 1e-3 for m in path.moves for f in np.linspace(0, 1, 4001)])
     a, b = poly[:-1], poly[1:]

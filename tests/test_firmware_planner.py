@@ -20,9 +20,9 @@ from benchmarks.planners.firmware import (
     moves_of_smooth,
     plan,
 )
+from speedopt.gcode import chains, parse_gcode, read_gcode
 from speedopt.paths import paper_helix
-from speedopt.paths.blend import blend_corners, chains
-from speedopt.paths.gcode import parse_gcode, read_gcode
+from speedopt.paths.blend import blend_corners
 
 BOX = Path(__file__).parent / "data" / "box-20mm.gcode"
 

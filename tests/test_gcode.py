@@ -9,12 +9,28 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from speedopt.paths.gcode import GcodeError, Move, Passthrough, parse_gcode, read_gcode, slicer_estimate_s
-from speedopt.paths.gcode_writer import atomic_write_lines, write_retimed
+from speedopt.gcode import (
+    GcodeError,
+    Move,
+    Passthrough,
+    RetimedWriter,
+    atomic_write_lines,
+    parse_gcode,
+    read_gcode,
+    slicer_estimate_s,
+)
 
 DATA = Path(__file__).parent / "data"
 FIXTURES = ["box-20mm.gcode", "paper-cylinder-solid.gcode", "paper-cylinder-vase.gcode"]
 
+
+
+def write_retimed(items, timing, header=()):
+    """The parsed stream re-emitted by one RetimedWriter, ``timing[line]`` = feed pieces."""
+    yield from header
+    writer = RetimedWriter()
+    for item in items:
+        yield from writer.lines(item, None if isinstance(item, Passthrough) else timing.get(item.line))
 
 def moves_of(text: str, file: str | None = "t.gcode") -> list[Move]:
     return [m for m in parse_gcode(text.splitlines(), file) if isinstance(m, Move)]
@@ -117,7 +133,7 @@ def test_zero_length_moves():
 
 
 def _arc_xy(m: Move, f: float) -> np.ndarray:
-    from speedopt.paths.gcode_writer import _position
+    from speedopt.gcode.writer import _position
     return np.array(_position(m, f)[:2])
 
 
@@ -137,12 +153,12 @@ def test_arcs(text, center, cw):
 
 
 def test_full_circle_and_helix():
-    from speedopt.paths.gcode import arc_sweep
+    from speedopt.gcode.reader import arc_sweep
     m = moves_of("G1 X10 Y0 Z1\nG2 X10 Y0 Z3 I-10 J0 E2")[1]
     assert arc_sweep(m.start, m.end, m.arc[0], m.arc[1]) == pytest.approx(-2 * math.pi)
     assert m.start[2] == pytest.approx(1e-3) and m.end[2] == pytest.approx(3e-3) and m.e_delta == 2
     half = moves_of("G1 X10 Y0 Z0\nG3 X-10 Y0 Z2 I-10 J0")[1]
-    from speedopt.paths.gcode_writer import _position
+    from speedopt.gcode.writer import _position
     x, y, z, _ = _position(half, 0.5)
     assert (x, y, z) == pytest.approx((0.0, 10.0, 1.0), abs=1e-9)
 

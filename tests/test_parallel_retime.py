@@ -6,13 +6,14 @@ The output must not depend on ``jobs``, and errors must come in file order as in
 from __future__ import annotations
 
 import warnings
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import pytest
 
-import speedopt.retime as retime
-from speedopt.paths.gcode import GcodeError, Move, parse_gcode
-from speedopt.retime import RetimeReport, UnreachableError, read_lines, retime_file, retime_gcode
+from speedopt.gcode import GcodeError, Move, parse_gcode
+from speedopt.retime import RetimeReport, StreamSettings, UnreachableError, read_lines, retime_file, retime_gcode
+from speedopt.retime.segments import start_context
 
 DATA = Path(__file__).parent / "data"
 LINES = read_lines(DATA / "box-20mm.gcode")[:3200]  # about 2500 moves: three segments
@@ -33,7 +34,7 @@ def _bad(lines: list[str], *numbers: int) -> list[str]:
 
 def test_file_has_several_segments():
     moves = sum(isinstance(i, Move) for i in parse_gcode(LINES))
-    assert moves > 2 * retime.SEGMENT_MOVES
+    assert moves > 2 * StreamSettings().segment_moves
 
 
 def test_worker_processes_give_the_same_output(serial):
@@ -73,21 +74,20 @@ def test_malformed_line_after_segments_comes_after_their_errors():
     assert parse.value.line == len(LINES) + 1
 
 
-def test_workers_that_cannot_start_fall_back_to_this_process(serial, monkeypatch):
+def test_workers_that_cannot_start_fall_back_to_this_process(serial):
     class Broken:
         def __init__(self, *args, **kwargs):
             pass
 
         def submit(self, *args, **kwargs):
-            raise retime.BrokenProcessPool("cannot start")
+            raise BrokenProcessPool("cannot start")
 
         def shutdown(self, **kwargs):
             pass
 
-    monkeypatch.setattr(retime, "ProcessPoolExecutor", Broken)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        out, report = retime_gcode(LINES, file="box.gcode", jobs=2)
+        out, report = retime_gcode(LINES, file="box.gcode", jobs=2, stream=StreamSettings(pool_factory=Broken))
     assert out == serial[0] and report.duration_s == serial[1].duration_s
     assert any("worker processes failed" in str(w.message) for w in caught)
 
@@ -103,28 +103,14 @@ def test_report_merge_adds_and_takes_maxima():
     assert a.by_feature == {"perimeter": 1.0, "travel": 2.5}
 
 
-def test_long_chain_streamed_here_between_segments(monkeypatch):
-    """A stretch with no rest point within MAX_SEGMENT_ITEMS items (the vase's spiral) is streamed
+def test_long_chain_streamed_here_between_segments():
+    """A stretch with no rest point within max_segment_items items (the vase's spiral) is streamed
     in this process up to the next rest point; segments resume after it; same output for any jobs."""
     lines = read_lines(DATA / "paper-cylinder-vase.gcode")[:1400]
-    monkeypatch.setattr(retime, "SEGMENT_MOVES", 5)
-    monkeypatch.setattr(retime, "MAX_SEGMENT_ITEMS", 300)
-    calls = {"stream": 0, "segment": 0}
-    stream, segment = retime._Segmented._stream_here, retime._Segmented._segment
-
-    def spy_stream(self, items):
-        calls["stream"] += 1
-        return stream(self, items)
-
-    def spy_segment(self, items):
-        calls["segment"] += 1
-        return segment(self, items)
-
-    monkeypatch.setattr(retime._Segmented, "_stream_here", spy_stream)
-    monkeypatch.setattr(retime._Segmented, "_segment", spy_segment)
-    one, r1 = retime_gcode(lines, file="vase.gcode", jobs=1)
-    assert calls["stream"] >= 1 and calls["segment"] >= 2
-    two, r2 = retime_gcode(lines, file="vase.gcode", jobs=2)
+    small = StreamSettings(segment_moves=5, max_segment_items=300)
+    one, r1 = retime_gcode(lines, file="vase.gcode", jobs=1, stream=small)
+    assert r1.stats.streamed >= 1 and r1.stats.segments >= 2
+    two, r2 = retime_gcode(lines, file="vase.gcode", jobs=2, stream=small)
     assert one == two and r1.as_json() == r2.as_json()
     whole, _ = retime_gcode(lines, file="vase.gcode")  # the default segmentation: same motion
     assert len(whole) == len(one)
@@ -134,12 +120,12 @@ def test_workers_are_forked_only_from_a_single_threaded_process():
     import threading
 
     if threading.active_count() == 1 and "fork" in __import__("multiprocessing").get_all_start_methods():
-        assert retime._start_context().get_start_method() == "fork"
+        assert start_context().get_start_method() == "fork"
     stop = threading.Event()
     other = threading.Thread(target=stop.wait)
     other.start()
     try:
-        assert retime._start_context().get_start_method() != "fork"  # forking with threads may deadlock
+        assert start_context().get_start_method() != "fork"  # forking with threads may deadlock
     finally:
         stop.set()
         other.join()

@@ -6,8 +6,8 @@ from hypothesis import strategies as st
 
 from speedopt import Limits, reference_machine
 from speedopt.errors import InfeasibleError
+from speedopt.gcode import GcodeError, parse_gcode
 from speedopt.paths import HelixPath, SplinePath
-from speedopt.paths.gcode import GcodeError, parse_gcode
 from speedopt.timing import optimise_duration
 from speedopt.timing.check import check_trajectory
 

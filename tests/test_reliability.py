@@ -22,14 +22,15 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import speedopt.retime as retime_module
+import speedopt.gcode.files as gcode_files
+import speedopt.retime.run as retime_run
 from speedopt import Limits, reference_machine
 from speedopt.cli import main as cli_main
 from speedopt.errors import InfeasibleError, SpeedoptError
+from speedopt.gcode import GcodeError, Move, parse_gcode, read_gcode
+from speedopt.gcode.files import OutputError, atomic_write_lines, clean_stale_temps
 from speedopt.paths import paper_helix
-from speedopt.paths.gcode import GcodeError, Move, parse_gcode, read_gcode
-from speedopt.paths.gcode_writer import OutputError, atomic_write_lines, clean_stale_temps
-from speedopt.retime import read_lines, retime_file, retime_gcode
+from speedopt.retime import StreamSettings, read_lines, retime_file, retime_gcode
 from speedopt.timing import default_limits, optimise_duration
 from speedopt.timing.check import check_trajectory
 from speedopt.timing.travel import travel_limits
@@ -149,7 +150,7 @@ def _speedopt() -> str:
 
 _SLOW_WRITER = """
 import os, sys, time
-import speedopt.paths.gcode_writer as w
+import speedopt.gcode.files as w
 orig = w._GuardedFile.write
 def slow(self, text):
     n = orig(self, text[: len(text) // 2])  # half of it reaches the disk, then we hang
@@ -220,7 +221,7 @@ def _enospc(*args, **kwargs):
 
 @pytest.mark.parametrize("where", ["write", "fsync", "replace", "body"])
 def test_full_disk_keeps_the_original(tmp_path, monkeypatch, capsys, where):
-    import speedopt.paths.gcode_writer as writer
+    writer = gcode_files
 
     lines = HEAD + ["G1 X10 E1", "G1 X10 Y10 E2", "G0 X0 Y0"]
     target = _write(tmp_path, lines)
@@ -257,7 +258,7 @@ def test_full_disk_keeps_the_original(tmp_path, monkeypatch, capsys, where):
             def __exit__(self, *exc):
                 self.f.close()
 
-        monkeypatch.setattr(retime_module.tempfile, "TemporaryFile", Full)
+        monkeypatch.setattr(retime_run.tempfile, "TemporaryFile", Full)
     with pytest.raises(OutputError, match="No space left on device"):
         retime_file(target, progress=False)
     assert target.read_bytes() == before and _stray(tmp_path) == []
@@ -268,7 +269,7 @@ def test_full_disk_keeps_the_original(tmp_path, monkeypatch, capsys, where):
 
 
 def test_atomic_write_lines_reports_a_full_disk(tmp_path, monkeypatch):
-    import speedopt.paths.gcode_writer as writer
+    writer = gcode_files
 
     target = tmp_path / "out.gcode"
     target.write_text("original\n")
@@ -300,44 +301,32 @@ def _zigzag_layers(layers: int, moves: int = 30) -> list[str]:
     return out
 
 
-def _peak_buffered(monkeypatch, lines, part=None, settings=None):
-    peaks = {"buffered": 0, "timing": 0, "chain": 0}
-    drain, time_part = retime_module._Stream._drain, retime_module._ChainTimer._time
-
-    def watched(self):
-        peaks["buffered"] = max(peaks["buffered"], len(self.buf))
-        peaks["timing"] = max(peaks["timing"], len(self.rt.timing))
-        drain(self)
-
-    def timed(self, more):
-        peaks["chain"] = max(peaks["chain"], len(self.moves))  # moves held to time a path
-        time_part(self, more)
-
-    monkeypatch.setattr(retime_module._Stream, "_drain", watched)
-    monkeypatch.setattr(retime_module._ChainTimer, "_time", timed)
-    if part is not None:
-        monkeypatch.setattr(retime_module, "CHAIN_PART_MOVES", part)
-    out, report = retime_gcode(lines, file="z", progress=False, keep_trajectories=True, settings=settings)
+def _peak_buffered(lines, part=None, window=None):
+    stream = StreamSettings() if part is None else StreamSettings(chain_part_moves=part)
+    out, report = retime_gcode(lines, file="z", progress=False, keep_trajectories=True, stream=stream,
+                               window=window or WindowSettings())
+    stats = report.stats
+    peaks = {"buffered": stats.peak_buffered, "timing": stats.peak_entries, "chain": stats.peak_chain_moves}
     return peaks, out, report
 
 
-def test_what_waits_for_output_does_not_grow_with_the_file(monkeypatch):
-    small, _, _ = _peak_buffered(monkeypatch, _zigzag_layers(2))
-    large, _, _ = _peak_buffered(monkeypatch, _zigzag_layers(6))
+def test_what_waits_for_output_does_not_grow_with_the_file():
+    small, _, _ = _peak_buffered(_zigzag_layers(2))
+    large, _, _ = _peak_buffered(_zigzag_layers(6))
     assert large == small and large["buffered"] < 80 and large["timing"] <= 31
 
 
-def test_a_long_chain_is_timed_in_parts_with_the_speed_carried_across(monkeypatch):
+def test_a_long_chain_is_timed_in_parts_with_the_speed_carried_across():
     # One continuous chain of 1200 moves of 1.3 mm (a vase-like spiral of a 96-gon, 1.56 m).
     lines = ["G21", "G90", "M83", "G1 Z0.3 F600", "G0 X20 Y0"]
     for i in range(1, 1201):
         a = 2 * math.pi * i / 96
         lines.append(f"G1 X{20 * math.cos(a):.3f} Y{20 * math.sin(a):.3f} Z{0.3 + 0.001 * i:.3f} E0.05")
     short = WindowSettings(window=0.2)  # windows of 0.2 m, so that a part is well short of the chain
-    whole, out_whole, rep_whole = _peak_buffered(monkeypatch, lines, settings=short)
+    whole, out_whole, rep_whole = _peak_buffered(lines, window=short)
     # Parts of 40 moves but at least 2 * (window + look-ahead) = 0.48 m long, plus what waits for
     # the carried window: about 0.7 m of moves (~540) held at most, whatever the chain length.
-    parts, out_parts, rep_parts = _peak_buffered(monkeypatch, lines, part=40, settings=short)
+    parts, out_parts, rep_parts = _peak_buffered(lines, part=40, window=short)
     assert whole["chain"] == 1200 and parts["chain"] < 600  # memory: about a part, not the chain
     assert rep_parts.chains == rep_whole.chains == 1
     assert rep_parts.duration_s == pytest.approx(rep_whole.duration_s, rel=2e-3)
@@ -474,7 +463,7 @@ def test_gcode_file_reader_raises_only_its_own_error_on_arbitrary_bytes(data):
     try:
         for _ in read_gcode(f.name):
             pass
-        for _ in parse_gcode(retime_module.iter_lines(f.name), f.name):
+        for _ in parse_gcode(gcode_files.iter_lines(f.name), f.name):
             pass
     except GcodeError as exc:
         assert exc.file == f.name and exc.line >= 1

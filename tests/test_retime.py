@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from speedopt import reference_machine
-from speedopt.paths.blend import blend_corners, chains, line_path
-from speedopt.paths.gcode import Move, Passthrough, parse_gcode, read_gcode
+from speedopt.gcode import Move, Passthrough, chains, parse_gcode, read_gcode
+from speedopt.paths.blend import blend_corners, line_path
 from speedopt.paths.subpath import SubPath
 from speedopt.retime import RetimeReport, UnreachableError, read_lines, retime_gcode
 from speedopt.timing import default_limits

@@ -16,7 +16,7 @@ import os
 import sys
 
 from ..report import rounded, write_json
-from ..retime import SpeedCaps, retime_file, retime_stream_to
+from ..retime import RetimeOptions, SpeedCaps, retime_file, retime_stream_to
 from .common import add_machine_option, available_cpus, jobs_count, machine_from, positive_float, print_json
 
 DEFAULT_MAX_JOBS = 8  # each worker holds its own ~150 MB (Python, CasADi, toppra): cap the default
@@ -69,17 +69,17 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     machine = machine_from(args)
-    options = dict(machine=machine, tolerance=args.tolerance * 1e-3, file=args.input, offset=args.offset,
-                   csv=args.csv, jobs=args.jobs or min(available_cpus(), DEFAULT_MAX_JOBS),
-                   caps=SpeedCaps(max_speed=None if args.max_speed is None else args.max_speed * 1e-3,
-                                  max_flow=None if args.max_flow is None else args.max_flow * 1e-9,
-                                  filament_diameter=args.filament_diameter * 1e-3))
+    options = RetimeOptions(machine=machine, tolerance=args.tolerance * 1e-3, file=args.input, offset=args.offset,
+                            jobs=args.jobs or min(available_cpus(), DEFAULT_MAX_JOBS),
+                            caps=SpeedCaps(max_speed=None if args.max_speed is None else args.max_speed * 1e-3,
+                                           max_flow=None if args.max_flow is None else args.max_flow * 1e-9,
+                                           filament_diameter=args.filament_diameter * 1e-3))
     # Streaming, memory bounded by one print chain: in place / -o through a temporary file renamed
     # over the target when complete (input untouched on any error), '-' to standard output.
     if args.output == "-":
-        report = retime_stream_to(args.input, sys.stdout, **options)
+        report = retime_stream_to(args.input, sys.stdout, options=options, csv=args.csv)
     else:
-        report = retime_file(args.input, args.output, **options)
+        report = retime_file(args.input, args.output, options=options, csv=args.csv)
     if args.report:
         write_json(args.report, rounded(report.as_json()))
     if args.json:

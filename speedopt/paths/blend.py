@@ -18,13 +18,13 @@ tolerates on I/J arcs, so that the path stays continuous.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
+from ..gcode.reader import Move, arc_sweep
 from .base import ROTATION_RADIUS, PathSource, ToolPath
-from .gcode import Item, Move, Passthrough, arc_sweep
 
 LINE, ARC = 0, 1
 DEFAULT_TOLERANCE = 0.02e-3  # m
@@ -32,13 +32,6 @@ COLLINEAR_ANGLE = 1e-6  # rad: line-line joins straighter than this need no blen
 ARC_JOIN_ANGLE = 1e-3  # rad: joins involving an arc straighter than this need no blend
 CUSP_ANGLE = math.pi - 1e-6  # rad: a reversal this sharp is left as a cusp (stop there)
 _CONTINUITY_TOL = 1e-9  # m
-
-# Commands that neither move nor stop the motion, so they do not split a print chain.
-CHAIN_SAFE_COMMANDS = frozenset({
-    "G20", "G21", "G90", "G91", "M82", "M83", "M73", "M104", "M106", "M107", "M117", "M118",
-    "M140", "M141", "M204", "M205", "M220", "M221", "M486",
-})
-
 
 @dataclass(slots=True)
 class _Seg:
@@ -438,56 +431,3 @@ def blend_corners(moves: Sequence[Move], tolerance: float = DEFAULT_TOLERANCE, *
                 cusps.append(s)
     origin = _q(moves[0].start, moves[0].theta_start) if moves else None
     return BlendedPath(out, moves, intervals, max_dev, np.array(cusps), tolerance, file, origin)
-
-
-def chain_parts(items: Iterable[Item], part: int | None = None) -> Iterator[tuple[str, list[Move] | Move, bool]]:
-    """Group a parsed stream into ``("print", [moves], more)``, ``("travel", move, False)`` and
-    ``("retract", move, False)``, streaming.
-
-    A print chain is a run of connected extrusion moves; travels, retractions and commands that
-    matter (G92, G4, M400, T0, ... anything not in CHAIN_SAFE_COMMANDS) end it; comments do not.
-    Zero-length travels (e.g. ``G1 F1800``) inside a chain join it with an empty interval.  With
-    ``part``, a chain is handed out every ``part`` moves, ``more`` True while the same chain goes
-    on (its last part may then be empty), so that memory is bounded by a part, not a chain.
-    """
-    chain: list[Move] = []  # moves of the current chain not handed out yet
-    last: Move | None = None  # the chain's last extrusion (None: no chain)
-    pending: list[Move] = []  # zero-length travels that join the chain if it goes on
-
-    def close() -> Iterator[tuple[str, list[Move] | Move, bool]]:
-        nonlocal chain, last, pending
-        if last is not None:
-            yield "print", chain, False
-        for m in pending:
-            yield "travel", m, False
-        chain, last, pending = [], None, []
-
-    for item in items:
-        if isinstance(item, Passthrough):
-            if item.command is not None and item.command not in CHAIN_SAFE_COMMANDS:
-                yield from close()
-            continue
-        if item.kind == "extrude":
-            if last is not None and item.start == last.end and item.theta_start == last.theta_end:
-                chain.extend(pending)
-                pending = []
-                chain.append(item)
-            else:
-                yield from close()
-                chain = [item]
-            last = item
-            if part is not None and len(chain) >= part:
-                yield "print", chain, True
-                chain = []
-        elif item.kind == "travel" and item.is_zero_length and last is not None:
-            pending.append(item)
-        else:
-            yield from close()
-            yield item.kind, item, False
-    yield from close()
-
-
-def chains(items: Iterable[Item]) -> Iterator[tuple[str, list[Move] | Move]]:
-    """Whole print chains and single travels/retractions: :func:`chain_parts` without parts."""
-    for kind, obj, _ in chain_parts(items):
-        yield kind, obj

@@ -11,8 +11,10 @@ from pathlib import Path as FilePath
 
 import numpy as np
 
-from .blend import DEFAULT_TOLERANCE, BlendedPath, blend_corners, chains
-from .gcode import GcodeError, read_gcode
+from ..gcode.chains import chains
+from ..gcode.files import read_gcode
+from ..gcode.reader import GcodeError
+from .blend import DEFAULT_TOLERANCE, BlendedPath, blend_corners
 
 
 def longest_chain_path(file: str | FilePath, tolerance: float = DEFAULT_TOLERANCE) -> BlendedPath:

@@ -44,27 +44,49 @@ class UnreachableError(WorkspaceError):
         super().__init__(f"{prefix}: {reason}")
 
 
+def _first_fault(machine: Machine, tips: np.ndarray) -> tuple[int, str | None] | None:
+    """The first tip (x, y, z, theta rows, m and rad) that cannot be reached: ``(index, None)`` if
+    it lies outside the printable region, ``(index, reason)`` if the kinematics reject its pose
+    (checked only when every tip is inside); None if all are fine."""
+    inside = machine.workspace.contains_tip(tips[:, :3], tips[:, 3])
+    bad = np.flatnonzero(~inside)
+    if len(bad):
+        return int(bad[0]), None
+    poses = pose_from_tip(machine, [tips])[0]
+    for i, msg in enumerate(kinematics_for(machine).check_workspace(poses)):
+        if msg is not None:
+            return i, msg
+    return None
+
+
 def assert_reachable(path: ToolPath, machine: Machine, s: np.ndarray, tips: np.ndarray | None = None) -> None:
     """Raise :class:`UnreachableError` for the first s (m) whose tip is outside the printable
     region (``machine.workspace.contains_tip``) or whose pose ``check_workspace`` rejects."""
     s = np.asarray(s, dtype=float)
     tips = path.evaluate(s) if tips is None else tips
-    inside = machine.workspace.contains_tip(tips[:, :3], tips[:, 3])
-    bad = np.flatnonzero(~inside)
-    if len(bad):
-        i = int(bad[0])
-        x, y, z = tips[i, :3] * 1e3
+    fault = _first_fault(machine, tips)
+    if fault is None:
+        return
+    i, reason = fault
+    x, y, z = tips[i, :3] * 1e3
+    if reason is None:
         ws = machine.workspace
         raise UnreachableError(
             f"point ({x:.3f}, {y:.3f}, {z:.3f}) mm, A {math.degrees(tips[i, 3]):.2f} deg is outside the printable "
             f"region (radius {ws.radius * 1e3:g} mm, z {ws.z_min * 1e3:g} to {ws.z_max * 1e3:g} mm, "
             f"|A| <= {ws.theta_max_deg:g} deg)", path.source(float(s[i])))
-    poses = pose_from_tip(machine, [tips])[0]
-    for i, msg in enumerate(kinematics_for(machine).check_workspace(poses)):
-        if msg is not None:
-            x, y, z = tips[i, :3] * 1e3
-            raise UnreachableError(f"pose at ({x:.3f}, {y:.3f}, {z:.3f}) mm is not usable: {msg}",
-                                   path.source(float(s[i])))
+    raise UnreachableError(f"pose at ({x:.3f}, {y:.3f}, {z:.3f}) mm is not usable: {reason}", path.source(float(s[i])))
+
+
+def first_unreachable(paths: list[ToolPath], machine: Machine, samples: list[np.ndarray]) -> int | None:
+    """Index of the first path with a sample s (m) that :func:`assert_reachable` would reject
+    (one set of CasADi calls for all of them), else None."""
+    tips = np.vstack([p.evaluate(s) for p, s in zip(paths, samples, strict=True)])
+    fault = _first_fault(machine, tips)
+    if fault is None:
+        return None
+    owner = np.repeat(np.arange(len(paths)), [len(s) for s in samples])
+    return int(owner[fault[0]])
 
 
 def assert_path_usable(path: ToolPath, machine: Machine, n: int = 2000) -> None:

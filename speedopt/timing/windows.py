@@ -109,7 +109,8 @@ class WindowedTiming:
 
     def __init__(self, path: ToolPath, machine: Machine, limits: Limits, settings: WindowSettings | None = None,
                  move_intervals: np.ndarray | None = None, check_reach: bool = True,
-                 move_speed_caps: np.ndarray | None = None):
+                 move_speed_caps: np.ndarray | None = None, offset: float = 0.0,
+                 joints: np.ndarray | None = None):
         self.path, self.machine = path, machine
         self.limits = replace(limits, jerk=None)  # topp does not model jerk
         m = (settings or WindowSettings()).margin
@@ -135,10 +136,11 @@ class WindowedTiming:
         self.windows_solved = 0
         self.fallbacks = 0
         self.grid_points = 0
-        self.offset = 0.0  # m: this path's start along a longer chain timed in parts (see Carry)
+        self.offset = offset  # m: this path's start along a longer chain timed in parts (see Carry)
         # m: interior points where the timing must stop (sd = 0) inside one window, e.g. the joints
         # of a ConcatPath of short chains (each must be a breakpoint, so that it is a grid point)
-        self.joints = np.zeros(0)
+        self.joints = np.zeros(0) if joints is None else np.asarray(joints, dtype=float)
+        self.carry: Carry | None = None  # after pieces(): where an open last piece stopped
 
     # --- grid ----------------------------------------------------------------------------
 
@@ -301,7 +303,8 @@ class WindowedTiming:
                valid_end: float | None = None) -> Generator[tuple[int, Window], None, Carry | None]:
         """The path from ``start``, rest to rest between ``stops`` (e.g. cusps, m): (piece index,
         window).  ``carry`` and ``valid_end`` (a long chain timed in parts) apply to the first and
-        the last piece, as in :meth:`piece`; the open last piece's :class:`Carry` is returned."""
+        the last piece, as in :meth:`piece`; the open last piece's :class:`Carry` is returned and
+        kept in ``carry``."""
         stops = np.asarray(stops if stops is not None else [], float)
         if valid_end is not None:
             stops = stops[stops < valid_end]  # beyond it this path is not the chain's
@@ -320,6 +323,7 @@ class WindowedTiming:
                     result = stop.value
                     break
                 yield i, win
+        self.carry = result
         return result
 
 

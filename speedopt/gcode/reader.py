@@ -29,7 +29,6 @@ import math
 import re
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
-from pathlib import Path
 
 from ..errors import SpeedoptError
 
@@ -399,21 +398,6 @@ def _arc_center(params: dict[str, float], start: tuple[float, ...], end: list[fl
     k = math.sqrt(max(r * r - half * half, 0.0))
     sign = 1.0 if (not clockwise) != (r < 0) else -1.0  # centre left of the chord for short G3 arcs
     return x0 + dx / 2 - sign * k * dy / chord, y0 + dy / 2 + sign * k * dx / chord
-
-
-def read_gcode(path: str | Path) -> Iterator[Item]:
-    """Parse a G-code file (strict UTF-8), streaming; a bad byte raises GcodeError with its line."""
-    name = str(path)
-
-    def lines() -> Iterator[str]:
-        with open(path, "rb") as f:
-            for number, raw in enumerate(f, 1):
-                try:
-                    yield raw.decode("utf-8", errors="strict")
-                except UnicodeDecodeError as exc:
-                    raise GcodeError(f"not valid UTF-8 ({exc.reason} at byte {exc.start})", number, name) from None
-
-    yield from parse_gcode(lines(), name)
 
 
 _DURATION = re.compile(r"(?:(\d+)d)?\s*(?:(\d+)h)?\s*(?:(\d+)m(?!s))?\s*(?:(\d+(?:\.\d+)?)s)?")

@@ -1,0 +1,143 @@
+"""Write re-timed G-code: the parsed stream re-emitted with new feeds on chosen moves.
+
+Output is in the file's own conventions (G20/G21, G90/G91, M82/M83 as in force at each move):
+X/Y/Z in mm with 3 decimals (4 in inches), A in degrees with 3 decimals, E with 5 decimals and
+F in mm/min with 1 decimal (in/min with 2).  A split G2/G3 arc becomes G1 pieces along the arc
+(chords through points on the arc); an arc that keeps one piece stays a G2/G3 with the new F.
+Lines are yielded without newlines.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator, Sequence
+
+from .reader import INCH_MM, Item, Move, Passthrough, arc_sweep, split_comment, tokenize
+
+
+def _fmt(value: float, decimals: int) -> str:
+    text = f"{value:.{decimals}f}"
+    return text[1:] if text.startswith("-") and float(text) == 0.0 else text
+
+
+def _fmt_feed(value: float, decimals: int) -> str:
+    """A feed with ``decimals`` decimals, or more when that would round a tiny positive feed to 0
+    (a printer ignores F0 and would keep the previous, faster feed)."""
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"feed must be finite and > 0, got {value!r}")
+    if value < 10.0 ** -decimals:
+        decimals = min(40, decimals + 2 - math.floor(math.log10(value)))
+    return f"{value:.{decimals}f}"
+
+
+def _words(move: Move) -> tuple[dict[str, str], str]:
+    code, comment = split_comment(move.text)
+    return {letter: value for letter, value in tokenize(code, move.line)}, comment
+
+
+def _with_feed(move: Move, feed: float) -> str:
+    """The move's own line with an F word added (its original modal F was displaced by ours)."""
+    code, comment = split_comment(move.text)
+    decimals = 2 if move.inches else 1
+    text = f"{code.rstrip()} F{_fmt_feed(feed / (INCH_MM if move.inches else 1.0), decimals)}"
+    return f"{text} {comment}" if comment else text
+
+
+def _position(move: Move, f: float) -> tuple[float, float, float, float]:
+    """Tip (mm) and A (deg) at fraction f of the original move."""
+    s, e = move.start, move.end
+    theta = math.degrees(move.theta_start + f * (move.theta_end - move.theta_start))
+    z = s[2] + f * (e[2] - s[2])
+    if move.arc is None:
+        x, y = s[0] + f * (e[0] - s[0]), s[1] + f * (e[1] - s[1])
+    else:
+        (cx, cy), cw = move.arc
+        sweep = arc_sweep(s, e, (cx, cy), cw)
+        r0 = math.hypot(s[0] - cx, s[1] - cy)
+        r1 = math.hypot(e[0] - cx, e[1] - cy)
+        phi = math.atan2(s[1] - cy, s[0] - cx) + f * sweep
+        r = r0 + f * (r1 - r0)
+        x, y = cx + r * math.cos(phi), cy + r * math.sin(phi)
+    return x * 1e3, y * 1e3, z * 1e3, theta
+
+
+def _pieces(move: Move, pieces: Sequence[tuple[float, float]]) -> Iterator[str]:
+    fractions = [float(f) for f, _ in pieces]
+    increasing = all(b > a for a, b in zip([0.0] + fractions[:-1], fractions, strict=True))
+    if not fractions or abs(fractions[-1] - 1.0) > 1e-12 or not increasing:
+        raise ValueError(f"line {move.line}: fractions must increase to 1.0, got {fractions}")
+    words, comment = _words(move)
+    unit = INCH_MM if move.inches else 1.0
+    pos_dec, feed_dec = (4, 2) if move.inches else (3, 1)
+    tail = f" {comment}" if comment else ""
+
+    if len(pieces) == 1:
+        command = move.command if move.arc is not None else "G1"
+        kept = " ".join(f"{k}{v}" for k, v in words.items() if k not in "GMTNF")
+        body = f"{command} {kept}".rstrip()
+        yield f"{body} F{_fmt_feed(pieces[0][1] / unit, feed_dec)}{tail}"
+        return
+
+    axes = [a for a in "XYZA" if a in words or (move.arc is not None and a in "XY")]
+    start = _position(move, 0.0)
+    emitted = {a: 0.0 for a in "XYZAE"}  # sum of relative values written so far
+    e_start = None
+    if "E" in words and not move.relative_e:
+        e_start = float(words["E"]) - move.e_delta / unit
+    for n, (f, feed) in enumerate(pieces):
+        last = n == len(pieces) - 1
+        here = _position(move, 1.0 if last else f)
+        parts = ["G1"]
+        for axis in axes:
+            i = "XYZA".index(axis)
+            scale = 1.0 if axis == "A" else unit
+            decimals = 3 if axis == "A" else pos_dec
+            if move.relative_xyz:
+                if last:
+                    value = _fmt(float(words.get(axis, "0")) - emitted[axis], decimals)
+                else:
+                    value = _fmt((here[i] - start[i]) / scale - emitted[axis], decimals)
+                    emitted[axis] += float(value)
+            elif last and axis in words:
+                value = words[axis]
+            else:
+                value = _fmt(here[i] / scale, decimals)
+            parts.append(f"{axis}{value}")
+        if "E" in words:
+            if e_start is not None:
+                value = words["E"] if last else _fmt(e_start + f * move.e_delta / unit, 5)
+            elif last:
+                value = _fmt(float(words["E"]) - emitted["E"], 5)
+            else:
+                value = _fmt(f * move.e_delta / unit - emitted["E"], 5)
+                emitted["E"] += float(value)
+            parts.append(f"E{value}")
+        parts.append(f"F{_fmt_feed(feed / unit, feed_dec)}")
+        yield " ".join(parts) + (tail if n == 0 else "")
+
+
+class RetimedWriter:
+    """Re-emit a parsed stream item by item, keeping the printer's modal F across calls.
+
+    ``lines(item, pieces)`` yields the output lines
+    of one item (``pieces`` as in a timing entry, or None for verbatim).
+    """
+
+    def __init__(self) -> None:
+        self.feed_now: float | None = None  # the F the printer has after what we wrote (mm/min)
+
+    def lines(self, item: Item, pieces: Sequence[tuple[float, float]] | None) -> Iterator[str]:
+        if isinstance(item, Passthrough):
+            yield item.text
+            return
+        if pieces is not None:
+            yield from _pieces(item, pieces)
+            self.feed_now = float(pieces[-1][1])
+            return
+        text = item.text
+        if item.feed is not None and self.feed_now is not None and self.feed_now != item.feed \
+                and "F" not in _words(item)[0]:
+            text = _with_feed(item, item.feed)
+        if item.feed is not None:
+            self.feed_now = item.feed
+        yield text

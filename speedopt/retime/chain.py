@@ -1,0 +1,145 @@
+"""Timing of one print chain: a corner-blended path, windowed topp, and its moves made final.
+
+A chain arrives whole or, when long (a spiral vase is one chain), in parts of a bounded number
+of moves.  Each part's path is blended from the first move the previous part did not finish
+with, so every corner is blended exactly as in the whole chain; a part's geometry is the
+chain's only up to its last move's start, so its timing stops there and hands its speed and
+last kept window on (:class:`~speedopt.timing.windows.Carry`): the speed is carried across the
+cut, not a stop.  Moves are made final as soon as their interval is timed and the profile is
+kept only from the first unfinished move on, so memory is bounded by a part plus a window.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+
+import numpy as np
+
+from ..gcode.reader import Move
+from ..paths.blend import blend_corners
+from ..timing.windows import Carry, Window, WindowedTiming
+from .feeds import shifted
+from .options import RetimeOptions
+from .timeline import Timeline
+
+JOIN_TOL = 1e-12  # m: two windows' end and start this close are the same point
+
+
+class ChainTimer:
+    """Times one chain (or, with ``intervals``, the moves of a path timed elsewhere) window by window.
+
+    Fed by :meth:`add` (a chain whole or in parts) or, for moves whose path and intervals (m)
+    along it are already known (a batch of short chains), by :meth:`take` with that path's windows.
+    """
+
+    def __init__(self, options: RetimeOptions, timeline: Timeline, feature: str | None,
+                 moves: list[Move] | None = None, intervals: np.ndarray | None = None):
+        self.options, self.timeline, self.feature = options, timeline, feature
+        self.moves: list[Move] = list(moves or [])  # unfinished moves, and those the next part starts with
+        self.iv = np.zeros((0, 2)) if intervals is None else intervals  # their intervals (m); NaN while unknown
+        self.j = 0  # index in moves of the next move to finish
+        self.p0 = 0  # index in moves where the next part's path starts
+        self.carry: Carry | None = None
+        self.anchor = 0.0  # chain position of the end of moves[p0]'s interval
+        self.S, self.T, self.V = np.zeros(0), np.zeros(0), np.zeros(0)  # profile: chain s, time, speed
+        self.stretch, self.stretch_t0, self.end_t = -1, timeline.t, timeline.t
+
+    @property
+    def open_line(self) -> float:
+        """The line of the first move whose timing is not final yet (inf: none)."""
+        return self.moves[self.j].line if self.j < len(self.moves) else math.inf
+
+    def add(self, moves: list[Move], more: bool) -> None:
+        """Moves of the chain, in order; ``more``: further parts of the same chain follow."""
+        self.moves.extend(moves)
+        self.iv = np.vstack([self.iv, np.full((len(moves), 2), np.nan)])
+        self.timeline.bar.update(len(moves))
+        if more:
+            st = self.options.window
+            waiting = self.moves[self.p0:]
+            if len(waiting) < self.options.stream.chain_part_moves or \
+                    sum(math.dist(m.start, m.end) for m in waiting) < 2 * (st.window + st.lookahead):
+                return  # too little new geometry for a part yet
+        self._time_part(more)
+
+    def take(self, windows: Iterable[tuple[int, Window]], end: float) -> None:
+        """Make the moves final from the kept windows of a timing of their whole path (length ``end``, m)."""
+        for index, win in windows:
+            self._window(index, win, last=win.s1 + win.offset >= end - JOIN_TOL)
+        self.timeline.t = self.end_t
+
+    def _time_part(self, more: bool) -> None:
+        opts, tl = self.options, self.timeline
+        moves = self.moves[self.p0:]
+        stats = tl.report.stats
+        stats.peak_chain_moves = max(stats.peak_chain_moves, len(self.moves))  # held to time this path
+        path = blend_corners([shifted(m, opts.offset) for m in moves], opts.tolerance, file=opts.source_name)
+        rep = tl.report
+        rep.max_blend_deviation_mm = max(rep.max_blend_deviation_mm, path.max_deviation_m * 1e3)
+        ivl = path.intervals
+        if self.carry is None:
+            offset, start, first = 0.0, 0.0, 0
+        else:  # the first move keeps the previous part's interval (that path saw its start corner)
+            offset = self.anchor - float(ivl[0, 1])
+            start, first = min(max(self.carry.s - offset, 0.0), path.length), 1
+        self.iv[self.p0 + first:] = ivl[first:] + offset
+        wt = WindowedTiming(path, opts.machine, opts.limits, opts.window, move_intervals=ivl,
+                            move_speed_caps=opts.caps.for_moves(moves, ivl), offset=offset)
+        valid_end = float(ivl[-1, 0]) if more else None
+        if self.carry is not None:
+            self.stretch = 0  # this part's first stretch continues the previous part's last one
+        end = offset + path.length
+        for index, win in wt.pieces(path.cusps, start, self.carry, valid_end):
+            self._window(index, win, last=not more and win.s1 + win.offset >= end - JOIN_TOL)
+        rep.add_solver_counts(wt.windows_solved, wt.fallbacks, wt.grid_points)
+        tl.t = self.end_t
+        if more:
+            self._hand_on(wt.carry)
+
+    def _hand_on(self, carry: Carry) -> None:
+        """Keep what the next part needs: it starts at the last move with length before the one
+        holding the carry point, so that the corners from that point on are blended as here."""
+        self.carry = carry
+        c = carry.s
+        iv = self.iv[self.p0:]
+        with np.errstate(invalid="ignore"):
+            moving = iv[:, 1] > iv[:, 0]
+            holding = np.flatnonzero(moving & (iv[:, 0] <= c) & (iv[:, 1] > c))
+            before = np.flatnonzero(moving)
+        p = self.p0
+        if len(holding):
+            i = self.p0 + int(holding[0])
+            prior = self.p0 + before[self.p0 + before < i]
+            if len(prior):
+                p = int(prior[-1])
+        self.p0 = p
+        self.anchor = float(self.iv[p, 1])
+        drop = min(self.j, self.p0)
+        if drop:
+            del self.moves[:drop]
+            self.iv = self.iv[drop:]
+            self.j -= drop
+            self.p0 -= drop
+
+    def _window(self, index: int, win: Window, last: bool) -> None:
+        tl = self.timeline
+        if index != self.stretch:  # a new rest-to-rest stretch starts where the last one ended
+            self.stretch, self.stretch_t0 = index, self.end_t
+        t_abs = self.stretch_t0 + win.t
+        self.end_t = float(t_abs[-1])
+        s = win.s + win.offset
+        S = self.S
+        skip = 1 if len(S) and abs(S[-1] - s[0]) <= JOIN_TOL else 0  # the join point is in both windows
+        self.S, self.T, self.V = (np.concatenate([old, new[skip:]])
+                                  for old, new in ((S, s), (self.T, t_abs), (self.V, win.sd)))
+        tl.trajectory("print", float(self.stretch_t0 + win.t_start), win.trajectory, win.check)
+        s1 = win.s1 + win.offset
+        moves, iv = self.moves, self.iv
+        while self.j < len(moves) and (iv[self.j, 1] <= s1 + JOIN_TOL or last):
+            tl.finish_move(moves[self.j], float(iv[self.j, 0]), float(iv[self.j, 1]), self.S, self.T, self.V,
+                           self.feature)
+            self.j += 1
+        if self.j < len(moves) and math.isfinite(iv[self.j, 0]):  # keep the profile from the next unfinished move
+            cut = max(0, int(np.searchsorted(self.S, iv[self.j, 0], "right")) - 1)
+            self.S, self.T, self.V = self.S[cut:], self.T[cut:], self.V[cut:]

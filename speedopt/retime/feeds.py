@@ -1,0 +1,96 @@
+"""Feed maths: move lengths as the printer measures them, and a timed move cut into F pieces.
+
+A timing entry of a move is ``[(fraction_of_move_end, F mm/min), ...]`` (the last fraction is
+1.0): the writer emits one G-code line per piece.  Positions along a timed path are SI (m); the
+feeds are mm/min, because they are written to G-code as they are.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ..gcode.reader import Move, arc_sweep
+
+if TYPE_CHECKING:
+    from .options import PieceRule
+
+FeedPieces = list[tuple[float, float]]  # [(fraction of the move at the piece's end, F mm/min)]
+FAST_FEED = 6e5  # mm/min written for a piece that takes no time (a rounding artefact)
+TRAVEL_PROFILE_SAMPLES = 33  # samples of a travel's ruckig profile for cutting it into pieces
+
+
+def move_length_mm(m: Move) -> float:
+    """Length of the original move as the printer measures it for F: XYZ in mm (A in degrees if
+    only A moves)."""
+    if m.arc is None:
+        d = math.dist(m.start, m.end)
+    else:
+        (cx, cy), cw = m.arc
+        sweep = abs(arc_sweep(m.start, m.end, (cx, cy), cw))
+        r0 = math.hypot(m.start[0] - cx, m.start[1] - cy)
+        r1 = math.hypot(m.end[0] - cx, m.end[1] - cy)
+        d = math.hypot(0.5 * (r0 + r1) * sweep, m.end[2] - m.start[2])
+    if d > 0:
+        return d * 1e3
+    return abs(math.degrees(m.theta_end - m.theta_start))
+
+
+def tip_length_m(m: Move) -> float:
+    """The original move's XYZ length (m); 0 for an A-only move (its F is in degrees/min)."""
+    return move_length_mm(m) * 1e-3 if m.arc is not None or m.start != m.end else 0.0
+
+
+def shifted(m: Move, offset: tuple[float, float, float]) -> Move:
+    """``m`` in machine coordinates: G-code coordinates plus ``offset`` (m)."""
+    if not any(offset):
+        return m
+    ox, oy, oz = offset
+    arc = None if m.arc is None else ((m.arc[0][0] + ox, m.arc[0][1] + oy), m.arc[1])
+    return replace(m, start=(m.start[0] + ox, m.start[1] + oy, m.start[2] + oz),
+                   end=(m.end[0] + ox, m.end[1] + oy, m.end[2] + oz), arc=arc)
+
+
+def piece_cuts(a: float, b: float, s: np.ndarray, sd: np.ndarray, rule: PieceRule) -> list[float]:
+    """Cut positions (m) of [a, b] on the profile ``sd(s)``: where sd changed by more than the
+    rule's fraction since the last cut; the last cut is ``b``."""
+    lo, hi = np.searchsorted(s, a, "right"), np.searchsorted(s, b, "left")
+    cuts: list[float] = []
+    if hi > lo and rule.max_pieces > 1:
+        ref = float(np.interp(a, s, sd))
+        last = a
+        for si, vi in zip(s[lo:hi].tolist(), sd[lo:hi].tolist(), strict=True):
+            if si - last >= rule.min_length and b - si >= rule.min_length and \
+                    abs(vi - ref) > rule.split_fraction * max(ref, vi):
+                cuts.append(si)
+                last, ref = si, vi
+                if len(cuts) == rule.max_pieces - 1:
+                    break
+    cuts.append(b)
+    return cuts
+
+
+def travel_cuts(law, length: float, rule: PieceRule) -> list[float]:
+    """Cut positions of a travel: its ruckig profile sampled densely, cut like a print move."""
+    t = np.linspace(0.0, law.duration, TRAVEL_PROFILE_SAMPLES)
+    s, sd, _ = law.state(t)
+    s = np.maximum.accumulate(np.clip(s, 0.0, length))
+    return piece_cuts(0.0, length, s, sd, rule)
+
+
+def feed_pieces(m: Move, a: float, b: float, cuts: list[float], times: np.ndarray) -> FeedPieces:
+    """The timing entry of a move occupying [a, b] (m) cut at ``cuts``, with ``times`` (s) at a
+    and at each cut: each piece's F is its share of the original move's length over its time."""
+    length_mm = move_length_mm(m)
+    out, prev_f = [], 0.0
+    for n, c in enumerate(cuts):
+        f = 1.0 if n == len(cuts) - 1 else (c - a) / (b - a)
+        dt = float(times[n + 1] - times[n])
+        piece_mm = (f - prev_f) * length_mm
+        feed = piece_mm / dt * 60.0 if dt > 0 else FAST_FEED
+        out.append((f, max(feed, 1e-9)))
+        prev_f = f
+    return out

@@ -1,0 +1,112 @@
+"""What a re-timing is asked to do: one frozen, picklable options object (SI units).
+
+:class:`RetimeOptions` is built once per run (by :func:`~speedopt.retime.retime_gcode`, the CLI or
+a slicer plug-in) and handed to every stage and to worker processes unchanged.  It holds the
+machine and its limits, the geometry settings (tolerance, offset), the window settings of the
+timing, the piece rule of the written feeds, the speed caps, and the streaming bounds that keep
+memory independent of the file's length.
+"""
+
+from __future__ import annotations
+
+import math
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+from ..machine import Limits, Machine, reference_machine
+from ..paths.blend import DEFAULT_TOLERANCE
+from ..timing import default_limits
+from ..timing.windows import WindowSettings
+from .caps import SpeedCaps
+
+
+@dataclass(frozen=True)
+class PieceRule:
+    """How a timed move is cut into pieces, each written with one F.
+
+    A move is cut where the optimal speed has changed by more than ``split_fraction`` since the
+    last cut, but no piece is shorter than ``min_length`` (m) and no move has more than
+    ``max_pieces`` pieces: more pieces follow the profile more closely and make the file longer.
+    """
+
+    split_fraction: float = 0.2
+    min_length: float = 0.5e-3  # m
+    max_pieces: int = 16
+
+
+@dataclass(frozen=True)
+class StreamSettings:
+    """Bounds of the streaming pass: they keep memory independent of the file's length.
+
+    ``segment_moves``: a segment (timed on its own, possibly in a worker process) ends at the
+    first rest point after this many moves.  ``max_segment_items``: a stretch with no rest point
+    by then (a spiral vase is one chain) is streamed in this process.  ``chain_part_moves``: a
+    long chain is timed in parts of about this many moves.  ``max_buffered``: items waiting for
+    pending travels before those are planned early.  ``travel_batch``: travels planned together
+    (one set of CasADi calls).  ``travel_check_spacing`` (m): travels are checked for
+    reachability this densely.  ``min_batch_length`` (m): shorter chains are timed alone (a stop
+    at both ends of a tiny stretch).  ``pool_factory`` makes the worker pool
+    (``ProcessPoolExecutor``'s signature).
+    """
+
+    segment_moves: int = 1000
+    max_segment_items: int = 20000
+    chain_part_moves: int = 2000
+    max_buffered: int = 20000
+    travel_batch: int = 64
+    travel_check_spacing: float = 2e-3  # m
+    min_batch_length: float = 1e-6  # m
+    pool_factory: Any = field(default=ProcessPoolExecutor, compare=False)
+
+
+@dataclass(frozen=True)
+class RetimeOptions:
+    """Everything a re-timing needs besides its G-code lines (SI units).
+
+    ``machine`` (default: the reference machine) and ``limits`` (default: the machine's own);
+    ``tolerance`` (m) bounds the corner blends; ``file`` names the input in messages and the
+    report; ``offset`` (m) is added to G-code coordinates to get machine coordinates; ``window``
+    sets the windowed timing; ``pieces`` the feed pieces; ``caps`` caps the path speed besides
+    the drive limits; ``jobs`` > 1 times segments in that many worker processes (the output is
+    the same for any value); ``progress`` None shows a bar only on a terminal; ``csv_rows``
+    bounds the drive-trajectory CSV; ``keep_trajectories`` keeps every timed trajectory in the
+    report (memory grows with the file; for tests and studies).
+    """
+
+    machine: Machine = field(default_factory=reference_machine)
+    limits: Limits | None = None
+    tolerance: float = DEFAULT_TOLERANCE
+    file: str | None = None
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    window: WindowSettings = WindowSettings()
+    pieces: PieceRule = PieceRule()
+    caps: SpeedCaps = SpeedCaps()
+    stream: StreamSettings = StreamSettings()
+    jobs: int = 1
+    progress: bool | None = None
+    csv_rows: int = 20000
+    keep_trajectories: bool = False
+
+    def __post_init__(self) -> None:
+        if self.machine is None:
+            object.__setattr__(self, "machine", reference_machine())
+        if self.limits is None:
+            object.__setattr__(self, "limits", default_limits(self.machine))
+        object.__setattr__(self, "offset", tuple(float(v) for v in self.offset))
+        if not (math.isfinite(self.tolerance) and self.tolerance > 0):
+            raise ValueError(f"tolerance must be a positive length in m, got {self.tolerance!r}")
+        if int(self.jobs) != self.jobs or self.jobs < 1:
+            raise ValueError(f"jobs must be a whole number >= 1, got {self.jobs!r}")
+
+    @property
+    def source_name(self) -> str:
+        """The input's name in messages."""
+        return self.file if self.file is not None else "<gcode>"
+
+    def updated(self, **changes: Any) -> RetimeOptions:
+        """A copy with ``changes`` (field names of this class; an unknown name is a TypeError)."""
+        unknown = set(changes) - {f.name for f in fields(self)}
+        if unknown:
+            raise TypeError(f"unexpected re-timing option(s): {', '.join(sorted(unknown))}")
+        return replace(self, **changes)

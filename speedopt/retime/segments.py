@@ -1,0 +1,295 @@
+"""Segments: the parsed file cut at rest points, each timed on its own, here or in worker processes.
+
+A segment holds about ``segment_moves`` moves and ends after a travel or retraction, where the
+machine is at rest and no print chain continues, so segments are independent: with ``jobs`` > 1
+they are timed in worker processes (started once the file has a third segment; the last segment
+is timed here meanwhile) while this process parses and writes, in file order, with one writer
+(the printer's modal F carries across segments).  Times along a segment start at 0 wherever it
+is timed, so the output does not depend on ``jobs``.  Memory is bounded by the segments in
+flight.  A stretch with no rest point within ``max_segment_items`` items (a spiral vase is one
+chain) is streamed in this process up to the next rest point, its chain timed in parts.  The
+drive-trajectory CSV and kept trajectories need one time line: everything stays in this process.
+Errors: the first segment (in file order) that fails raises, as in one sequential pass.
+"""
+
+from __future__ import annotations
+
+import itertools
+import threading
+import warnings
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any
+
+from tqdm import tqdm
+
+from ..blas import single_threaded_blas
+from ..dynamics import dynamics_for
+from ..errors import SpeedoptError
+from ..gcode.reader import Item, Move, Passthrough
+from ..gcode.writer import RetimedWriter
+from .feeds import FeedPieces
+from .options import RetimeOptions
+from .report import RetimeReport
+from .stream import Stream
+from .timeline import CsvSink, Timeline
+
+SegmentTiming = tuple[dict[int, FeedPieces], RetimeReport]
+
+
+def is_rest_point(item: Item) -> bool:
+    """After this item the machine is at rest between print chains: a travel with length or an
+    E-only move.  No chain spans it, so what follows can be timed independently."""
+    return isinstance(item, Move) and (item.kind == "retract" or (item.kind == "travel" and not item.is_zero_length))
+
+
+def time_segment(options: RetimeOptions, items: Iterable[Item], bar: Any, csv: CsvSink | None = None,
+                 t0: float = 0.0) -> tuple[dict[int, FeedPieces], RetimeReport, float]:
+    """Time a segment on its own: (feed pieces by line, its report, the time at its end)."""
+    timeline = Timeline(RetimeReport.empty(options), options.pieces, bar, csv, options.keep_trajectories, t0)
+    timing: dict[int, FeedPieces] = {}
+
+    def record(item: Item, pieces: FeedPieces | None) -> None:
+        if pieces is not None:
+            timing[item.line] = pieces
+
+    Stream(options, timeline, record).run(items)
+    return timing, timeline.report, timeline.t
+
+
+class ProgressBar(tqdm):
+    """tqdm without its monitor thread (it only tunes redraw intervals): with no other thread
+    running, worker processes can be forked safely (:func:`start_context`)."""
+
+    monitor_interval = 0
+
+
+class _NoBar:
+    """Progress is the parent's to show (a worker creates no tqdm, whose lock a fork may copy held)."""
+
+    def update(self, n: int = 1) -> None:
+        pass
+
+
+def start_context() -> Any:
+    """How worker processes start: forked (no start-up cost, and the parent's compiled dynamics
+    come along) when this process runs a single thread, where forking is safe; otherwise (a
+    progress bar's monitor thread, a host application's threads) from a fork server."""
+    import multiprocessing
+
+    methods = multiprocessing.get_all_start_methods()
+    if "fork" in methods and threading.active_count() == 1:
+        return multiprocessing.get_context("fork")
+    ctx = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
+    if ctx.get_start_method() == "forkserver":
+        ctx.set_forkserver_preload([__name__])
+    return ctx
+
+
+# A worker process's state, set once by its initializer.
+_WORKER_OPTIONS: RetimeOptions | None = None
+_WORKER_BLAS: Any = None
+
+
+def _worker_init(options: RetimeOptions) -> None:
+    global _WORKER_OPTIONS, _WORKER_BLAS
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    _WORKER_BLAS = single_threaded_blas()  # held for the worker's life, as the parent holds its own
+    _WORKER_OPTIONS = options
+    dynamics_for(options.machine).compile()  # a worker has a big file's work ahead: no VM warm-up
+
+
+def _worker_time_segment(items: list[Item]) -> SegmentTiming:
+    assert _WORKER_OPTIONS is not None
+    timing, part, _ = time_segment(_WORKER_OPTIONS, items, _NoBar())
+    return timing, part
+
+
+def _through_rest_point(items: Iterator[Item]) -> Iterator[Item]:
+    """Items up to and including the next rest point (consumed from ``items``)."""
+    for item in items:
+        yield item
+        if is_rest_point(item):
+            return
+
+
+def _then_raise(items: list[Item], error: BaseException) -> Iterator[Item]:
+    yield from items
+    raise error
+
+
+class Segmented:
+    """Cut the parsed stream into segments at rest points and time each on its own, in order.
+
+    ``emit`` receives the output lines in file order; ``report`` the merged segment reports.
+    """
+
+    def __init__(self, options: RetimeOptions, report: RetimeReport, emit: Callable[[str], None],
+                 csv: CsvSink | None, bar: tqdm):
+        self.options, self.report, self.emit, self.csv, self.bar = options, report, emit, csv, bar
+        self.on_time_line = csv is not None or options.keep_trajectories  # these need one time line
+        self.jobs = 1 if self.on_time_line else options.jobs
+        self.writer = RetimedWriter()
+        self.t = 0.0
+        self.pool: Any = None
+        self.inflight: deque[tuple[list[Item], Any]] = deque()
+        self.held: list[Item] | None = None  # the first segment, until a second one shows a pool pays
+
+    def run(self, items: Iterable[Item]) -> None:
+        try:
+            self._run(iter(items))
+        finally:
+            if self.pool is not None:  # on an error, segments not started are dropped
+                self.pool.shutdown(wait=True, cancel_futures=True)
+
+    # --- output, in file order ---------------------------------------------------------------
+
+    def _write_item(self, item: Item, pieces: FeedPieces | None) -> None:
+        for line in self.writer.lines(item, pieces):
+            self.emit(line)
+
+    def _write(self, items: list[Item], timing: dict[int, FeedPieces], part: RetimeReport) -> None:
+        for item in items:
+            self._write_item(item, None if isinstance(item, Passthrough) else timing.get(item.line))
+        self.report.merge(part)
+
+    @property
+    def _t0(self) -> float:
+        # Times along a segment start at 0, as in a worker (durations are differences of them, so
+        # their rounding would otherwise depend on where the segment was timed), except where the
+        # CSV or kept trajectories need the time line of the whole print.
+        return self.t if self.on_time_line else 0.0
+
+    def _advance(self, t_end: float, part: RetimeReport) -> None:
+        self.t = t_end if self.on_time_line else self.t + part.duration_s
+
+    # --- timing here ---------------------------------------------------------------------------
+
+    def _here(self, items: list[Item]) -> None:
+        timing, part, t = time_segment(self.options, items, self.bar, self.csv, self._t0)
+        self._advance(t, part)
+        self._write(items, timing, part)
+
+    def _stream_here(self, items: Iterable[Item]) -> None:
+        """A stretch streamed in this process, written as its chains are timed."""
+        self.report.stats.streamed += 1
+        timeline = Timeline(RetimeReport.empty(self.options), self.options.pieces, self.bar, self.csv,
+                            self.options.keep_trajectories, self._t0)
+        stream = Stream(self.options, timeline, self._write_item)
+        try:
+            stream.run(items)
+        finally:
+            self.report.merge(timeline.report)
+        self._advance(timeline.t, timeline.report)
+
+    # --- timing in worker processes ------------------------------------------------------------
+
+    def _submit(self, items: list[Item]) -> None:
+        if self.pool is None:
+            self.pool = self.options.stream.pool_factory(max_workers=self.jobs, mp_context=start_context(),
+                                                         initializer=_worker_init, initargs=(self.options,))
+        try:
+            future = self.pool.submit(_worker_time_segment, items)
+        except BrokenProcessPool:
+            self.inflight.append((items, None))
+            self._without_pool()
+            return
+        self.inflight.append((items, future))
+        while len(self.inflight) > 2 * self.jobs:
+            self._collect()
+
+    def _collect(self) -> None:
+        items, future = self.inflight[0]
+        try:
+            timing, part = future.result()  # a worker's SpeedoptError is raised here, in file order
+        except BrokenProcessPool:
+            self._without_pool()
+            return
+        self.inflight.popleft()
+        self._write(items, timing, part)
+        self.t += part.duration_s
+        self.bar.update(part.moves)
+
+    def _without_pool(self) -> None:
+        """Worker processes could not run (e.g. a main module they cannot import): time what was
+        sent to them, and the rest, in this process."""
+        warnings.warn("retime: worker processes failed to start; timing in this process", RuntimeWarning,
+                      stacklevel=2)
+        self.pool.shutdown(wait=False, cancel_futures=True)
+        self.pool, self.jobs = None, 1
+        pending, self.inflight = self.inflight, deque()
+        for items, _ in pending:
+            self._here(items)
+
+    def _settle(self) -> None:
+        """Everything held or in flight timed and written, in order."""
+        if self.held is not None:
+            held, self.held = self.held, None
+            self._here(held)
+        while self.inflight:
+            self._collect()
+
+    # --- cutting -------------------------------------------------------------------------------
+
+    def _run(self, items: Iterator[Item]) -> None:
+        bounds = self.options.stream
+        seg: list[Item] = []
+        moves = 0
+        while True:
+            try:
+                item = next(items, None)
+            except SpeedoptError as exc:  # malformed G-code: what comes before it is timed first
+                error = exc
+                break
+            if item is None:
+                error = None
+                break
+            seg.append(item)
+            moves += isinstance(item, Move)
+            if is_rest_point(item) and (moves >= bounds.segment_moves or len(seg) >= bounds.max_segment_items // 2):
+                self._segment(seg)
+                seg, moves = [], 0
+            elif len(seg) >= bounds.max_segment_items:  # no rest point: stream up to the next one here
+                self._settle()
+                self._stream_here(itertools.chain(seg, _through_rest_point(items)))
+                seg, moves = [], 0
+        if error is not None:
+            self._settle()
+            self._stream_here(_then_raise(seg, error))  # raises the earliest error: theirs, else this one
+            raise error
+        if seg:
+            self.report.stats.segments += 1
+        if self.pool is None:  # at most one segment before the last: no worker would pay
+            self._settle()
+            if seg:
+                self._here(seg)
+            return
+        # The workers are busy with earlier segments: time the last one here meanwhile.
+        result: Any = None
+        if seg:
+            try:
+                timing, part, _ = time_segment(self.options, seg, self.bar)
+                result = (timing, part)
+            except SpeedoptError as exc:
+                result = exc
+        self._settle()  # the earlier segments are written first (and their errors raised first)
+        if isinstance(result, BaseException):
+            raise result
+        if result is not None:
+            self._write(seg, *result)
+            self.t += result[1].duration_s
+
+    def _segment(self, items: list[Item]) -> None:
+        self.report.stats.segments += 1
+        if self.jobs == 1:
+            self._here(items)
+        elif self.pool is None and self.held is None:
+            self.held = items
+        else:
+            if self.held is not None:
+                held, self.held = self.held, None
+                self._submit(held)
+            self._submit(items)

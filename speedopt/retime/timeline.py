@@ -1,0 +1,121 @@
+"""The time line of a segment: what the timing stages hand on, in one place.
+
+Each stage (chains, short-chain batches, travels, retractions) adds to a :class:`Timeline`:
+the feed pieces of each finished move (by line), the elapsed time, the report, and the timed
+trajectories for the drive-trajectory CSV (:class:`CsvSink`) or the report.  The stream then
+releases moves whose entries are known to the writer.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from ..gcode.reader import GcodeError, Move
+from ..timing.check import LimitCheck
+from ..timing.trajectory import CSV_COLUMNS, Trajectory
+from ..timing.travel import rest_time
+from ..timing.windows import time_at
+from .feeds import FeedPieces, feed_pieces, piece_cuts, travel_cuts
+from .options import PieceRule
+from .report import RetimeReport
+
+CSV_DT0 = 1e-3  # s: initial CSV sample interval (doubled whenever the rows would exceed the bound)
+
+
+class CsvSink:
+    """Drive-trajectory rows on a global time grid k * dt, decimated to at most ``max_rows``."""
+
+    def __init__(self, max_rows: int):
+        self.max_rows, self.dt = max(2, max_rows), CSV_DT0
+        self.k: list[np.ndarray] = []
+        self.rows: list[np.ndarray] = []
+        self.count = 0
+
+    def add(self, traj: Trajectory, t_global0: float) -> None:
+        g0, g1 = t_global0, t_global0 + traj.duration
+        k = np.arange(math.ceil(g0 / self.dt - 1e-9), math.floor(g1 / self.dt - 1e-9) + 1)
+        if len(k) == 0:
+            return
+        table = traj.sample(k * self.dt - t_global0).table()
+        table[:, 0] = k * self.dt
+        self.k.append(k)
+        self.rows.append(table)
+        self.count += len(k)
+        while self.count > self.max_rows:
+            self.dt *= 2
+            keep = [kk % 2 == 0 for kk in self.k]
+            self.k = [kk[m] // 2 for kk, m in zip(self.k, keep, strict=True)]
+            self.rows = [r[m] for r, m in zip(self.rows, keep, strict=True)]
+            self.count = sum(len(kk) for kk in self.k)
+
+    def table(self) -> np.ndarray:
+        return np.vstack(self.rows) if self.rows else np.zeros((0, len(CSV_COLUMNS)))
+
+
+class Timeline:
+    """Feed pieces by line, the time ``t`` (s) since the segment's time origin, and the report.
+
+    ``csv`` (a :class:`CsvSink`) and ``keep`` (keep trajectories in the report) want every
+    trajectory at its place on the time line; ``bar`` counts timed moves.
+    """
+
+    def __init__(self, report: RetimeReport, rule: PieceRule, bar: Any, csv: CsvSink | None = None,
+                 keep: bool = False, t0: float = 0.0):
+        self.report, self.rule, self.bar, self.csv, self.keep = report, rule, bar, csv, keep
+        self.entries: dict[int, FeedPieces] = {}
+        self.t = t0
+
+    @property
+    def in_order(self) -> bool:
+        """Trajectories must arrive in time order (CSV, kept trajectories): no batching ahead."""
+        return self.csv is not None or self.keep
+
+    def trajectory(self, kind: str, t0: float, traj: Trajectory, check: LimitCheck) -> None:
+        """A re-checked trajectory starting at ``t0`` on the time line."""
+        self.report.add_check(check)
+        if self.csv is not None:
+            self.csv.add(traj, t0)
+        if self.keep:
+            self.report.trajectories.append((kind, t0, traj))
+
+    def finish_move(self, m: Move, a: float, b: float, S: np.ndarray, T: np.ndarray, V: np.ndarray,
+                    feature: str | None) -> None:
+        """The move occupying [a, b] (m) of a profile (positions S, times T, speeds V) is final."""
+        if b <= a or len(S) < 2:
+            return  # zero-length moves (F-only) keep their line and take no time
+        # An arc keeps one piece (and stays a G2/G3): split, it would become chords off the arc.
+        cuts = [b] if m.arc is not None else piece_cuts(a, b, S, V, self.rule)
+        times = time_at(S, T, V, np.array([a, *cuts]))
+        self.entries[m.line] = feed_pieces(m, a, b, cuts, times)
+        self.report.add_time(feature or m.feature or "unknown", float(times[-1] - times[0]))
+
+    def travel(self, m: Move, length: float, planned: Any) -> None:
+        """A planned rest-to-rest travel of ``length`` (m) starts now (``planned``: its plan)."""
+        law = planned.law
+        cuts = travel_cuts(law, length, self.rule)
+        times = np.array([0.0] + [law.time_at(c) for c in cuts[:-1]] + [law.duration])
+        self.entries[m.line] = feed_pieces(m, 0.0, length, cuts, times)
+        self.trajectory("travel", self.t, planned.trajectory, planned.check)
+        self.report.add_time("travel", planned.duration)
+        self.t += planned.duration
+
+    def retraction(self, m: Move, file: str) -> None:
+        """An E-only move: the time its own F implies, |E| / F; its line stays as it is."""
+        seconds = rest_time(m.e_delta, m.feed)
+        if not math.isfinite(seconds):  # a positive F so tiny that |E| / F overflows
+            raise GcodeError(f"F {m.feed:g} mm/min is too small: this E-only move would take forever", m.line, file)
+        self.report.retractions += 1
+        self.report.add_time("retract", seconds)
+        self.t += seconds
+        self.bar.update(1)
+
+    def snapshot(self) -> tuple[RetimeReport, float]:
+        """What :meth:`restore` goes back to (the entries are the caller's to drop)."""
+        return self.report.snapshot(), self.t
+
+    def restore(self, saved: tuple[RetimeReport, float]) -> None:
+        report, self.t = saved
+        self.report.restore(report)

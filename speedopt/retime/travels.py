@@ -1,0 +1,96 @@
+"""Travels: jerk-limited rest-to-rest motions (ruckig), checked for reachability and planned in batches.
+
+Travels are independent of each other, so they wait in :class:`TravelQueue` and are planned
+together (one set of CasADi calls per batch, :func:`~speedopt.timing.travel.plan_travels`),
+unless the time line must be known at once.  Before planning, every travel's line is checked
+against the printable region and the kinematics, all at once; the first bad one is reported
+with its line.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..gcode.reader import Move
+from ..paths.base import PathSource, ToolPath
+from ..paths.blend import line_path
+from ..timing.statics import assert_reachable, first_unreachable
+from ..timing.travel import plan_travels
+from .feeds import shifted
+from .options import RetimeOptions
+from .timeline import Timeline
+
+
+class MovePath(ToolPath):
+    """A path of one G-code move whose source is the move's file and line."""
+
+    def __init__(self, inner: ToolPath, file: str, line: int):
+        self.inner, self.file, self.line = inner, file, line
+        self.name = f"{file}, line {line}"
+
+    @property
+    def length(self) -> float:
+        return self.inner.length
+
+    def evaluate(self, s: np.ndarray, order: int = 0) -> np.ndarray:
+        return self.inner.evaluate(s, order)
+
+    def breakpoints(self) -> np.ndarray:
+        return self.inner.breakpoints()
+
+    def source(self, s: float) -> PathSource:
+        return PathSource(self.file, self.line)
+
+
+class TravelQueue:
+    """Straight travels waiting to be planned, in file order."""
+
+    def __init__(self, options: RetimeOptions, timeline: Timeline):
+        self.options, self.timeline = options, timeline
+        self.pending: list[tuple[Move, ToolPath]] = []
+
+    @property
+    def first_line(self) -> float:
+        return self.pending[0][0].line if self.pending else math.inf
+
+    def add(self, m: Move) -> bool:
+        """Queue a straight travel; True when the queue should be planned now."""
+        opts = self.options
+        sm = shifted(m, opts.offset)
+        path = MovePath(line_path(sm.start, sm.end, sm.theta_start, sm.theta_end), opts.source_name, m.line)
+        self.pending.append((m, path))
+        return len(self.pending) >= opts.stream.travel_batch or self.timeline.in_order
+
+    def drop_from(self, line: int) -> None:
+        """Forget the travels at or after ``line`` (an earlier error ends the segment there)."""
+        self.pending = [tr for tr in self.pending if tr[0].line < line]
+
+    def check(self) -> tuple[int | None, list[np.ndarray]]:
+        """The index of the first pending travel that is not reachable (None: all fine) and the
+        samples it was checked at."""
+        spacing = self.options.stream.travel_check_spacing
+        samples = [np.linspace(0.0, p.length, max(2, int(math.ceil(p.length / spacing)) + 1))
+                   for _, p in self.pending]
+        return first_unreachable([p for _, p in self.pending], self.options.machine, samples), samples
+
+    def take(self) -> list[tuple[Move, ToolPath]]:
+        """The pending travels; the queue is emptied."""
+        batch, self.pending = self.pending, []
+        return batch
+
+    def plan(self, batch: list[tuple[Move, ToolPath]]) -> None:
+        """Plan ``batch`` and put it on the time line, in order."""
+        if not batch:
+            return
+        planned = plan_travels([p for _, p in batch], self.options.machine, self.options.limits,
+                               max_speed=self.options.caps.max_speed)
+        for (m, path), res in zip(batch, planned, strict=True):
+            self.timeline.travel(m, path.length, res)
+        self.timeline.bar.update(len(batch))
+
+    def fail(self, batch: list[tuple[Move, ToolPath]], bad: int, samples: list[np.ndarray]) -> None:
+        """Plan the travels before the unreachable one, then raise its error (naming its line)."""
+        self.plan(batch[:bad])
+        assert_reachable(batch[bad][1], self.options.machine, samples[bad])
