@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator, Sequence
 
-from .reader import INCH_MM, Item, Move, Passthrough, arc_sweep, split_comment, tokenize
+from .reader import _CHECKSUM, INCH_MM, Item, Move, Passthrough, arc_sweep, split_comment, tokenize
 
 
 def _fmt(value: float, decimals: int) -> str:
@@ -36,8 +36,10 @@ def _words(move: Move) -> tuple[dict[str, str], str]:
 
 
 def _with_feed(move: Move, feed: float) -> str:
-    """The move's own line with an F word added (its original modal F was displaced by ours)."""
+    """The move's own line with an F word added (its original modal F was displaced by ours);
+    a ``*`` checksum is dropped, as it would no longer match the line."""
     code, comment = split_comment(move.text)
+    code = _CHECKSUM.sub("", code)
     decimals = 2 if move.inches else 1
     text = f"{code.rstrip()} F{_fmt_feed(feed / (INCH_MM if move.inches else 1.0), decimals)}"
     return f"{text} {comment}" if comment else text
