@@ -17,7 +17,7 @@ from speedopt.gcode import (
     atomic_write_lines,
     parse_gcode,
     read_gcode,
-    slicer_estimate_s,
+    slicer_estimate,
 )
 
 DATA = Path(__file__).parent / "data"
@@ -90,14 +90,14 @@ def test_box_spot_checks():
                                           ("paper-cylinder-solid.gcode", 3600 + 26 * 60 + 16)])
 def test_slicer_estimate(name, seconds):
     with open(DATA / name) as f:
-        assert slicer_estimate_s(f) == seconds
+        assert slicer_estimate(f) == seconds
 
 
 def test_slicer_estimate_other_slicers():
-    assert slicer_estimate_s([";FLAVOR:Marlin", ";TIME:1234", "G1 X1"]) == 1234
-    assert slicer_estimate_s(["; model printing time: 22m 27s; total estimated time: 28m 39s"]) == 28 * 60 + 39
-    assert slicer_estimate_s(["; estimated printing time (normal mode) = 1d 2h 3m 4s"]) == 93784
-    assert slicer_estimate_s(["G1 X1"]) is None
+    assert slicer_estimate([";FLAVOR:Marlin", ";TIME:1234", "G1 X1"]) == 1234
+    assert slicer_estimate(["; model printing time: 22m 27s; total estimated time: 28m 39s"]) == 28 * 60 + 39
+    assert slicer_estimate(["; estimated printing time (normal mode) = 1d 2h 3m 4s"]) == 93784
+    assert slicer_estimate(["G1 X1"]) is None
 
 
 def test_inches_and_modal_feed():

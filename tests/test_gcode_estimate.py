@@ -1,4 +1,4 @@
-"""The slicer's own time estimate, read from G-code comments (speedopt.paths.slicer_estimate)."""
+"""The slicer's own time estimate, read from G-code comments (speedopt.gcode.estimate)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from speedopt.paths.slicer_estimate import SlicerEstimate, is_estimate_line, slicer_estimate
+from speedopt.gcode.estimate import SlicerEstimate, is_estimate_line, slicer_estimate
 
 DATA = Path(__file__).parent / "data"
 
