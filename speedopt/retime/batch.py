@@ -4,8 +4,8 @@ A box's perimeters and infill lines are short chains.  Queued here and concatena
 (:class:`~speedopt.paths.concat.ConcatPath`), they are timed with a forced stop at every joint
 and cusp, so each chain still starts and ends at rest (the same timing model as alone) while
 one window serves many of them; the re-check runs on the real chains' geometry.  If the batch
-cannot be timed, its chains are timed one by one instead: the same result where that works,
-else the error of the first chain that fails, naming its line.
+cannot be timed, its chains are timed one by one instead (each with the safe profile if it must,
+see :mod:`speedopt.retime.safe`); an error of bad input names the line of the first chain.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from ..timing.windows import WindowedTiming
 from .chain import ChainTimer
 from .feeds import shifted
 from .options import RetimeOptions
+from .safe import is_timing_failure
 from .timeline import Timeline
 
 
@@ -68,7 +69,9 @@ class ShortChainBatch:
             try:
                 self._together(batch)
                 return
-            except SpeedoptError:
+            except Exception as exc:
+                if not is_timing_failure(exc):
+                    raise
                 tl.restore(saved)
                 for moves, _ in batch:
                     for m in moves:

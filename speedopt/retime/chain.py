@@ -21,6 +21,7 @@ from ..paths.blend import blend_corners
 from ..timing.windows import Carry, Window, WindowedTiming
 from .feeds import shifted
 from .options import RetimeOptions
+from .safe import failure_reason, is_timing_failure, time_safely
 from .timeline import Timeline
 
 JOIN_TOL = 1e-12  # m: two windows' end and start this close are the same point
@@ -61,7 +62,28 @@ class ChainTimer:
             if len(waiting) < self.options.stream.chain_part_moves or \
                     sum(math.dist(m.start, m.end) for m in waiting) < 2 * (st.window + st.lookahead):
                 return  # too little new geometry for a part yet
-        self._time_part(more)
+        if more or self.carry is not None:
+            self._time_part(more)  # a chain in parts: its parts carry speed, no fallback per part
+            return
+        saved = self.timeline.snapshot()
+        try:
+            self._time_part(more)
+        except Exception as exc:
+            if not is_timing_failure(exc):
+                raise
+            self._fall_back(saved, exc)
+
+    def _fall_back(self, saved: tuple, exc: BaseException) -> None:
+        """The whole chain with the safe profile instead, and a warning naming its lines."""
+        tl = self.timeline
+        tl.restore(saved)
+        for m in self.moves:
+            tl.entries.pop(m.line, None)
+        moves, self.moves, self.iv, self.j = self.moves, [], np.zeros((0, 2)), 0
+        time_safely(moves, self.options, tl, self.feature)
+        tl.report.safe_fallbacks += 1
+        tl.report.warn(f"lines {moves[0].line}-{moves[-1].line}: timed with the safe profile (a stop at every "
+                       f"vertex) because the time-optimal timing failed: {failure_reason(exc)}")
 
     def take(self, windows: Iterable[tuple[int, Window]], end: float) -> None:
         """Make the moves final from the kept windows of a timing of their whole path (length ``end``, m)."""

@@ -14,7 +14,8 @@ from ..timing.check import LimitCheck
 from ..timing.trajectory import Trajectory
 
 # Fields that add up when the reports of two parts of a file are merged.
-_ADDED = ("moves", "duration_s", "chains", "travels", "retractions", "windows", "fallbacks", "grid_points")
+_ADDED = ("moves", "duration_s", "chains", "travels", "retractions", "windows", "fallbacks", "grid_points",
+          "safe_fallbacks")
 
 
 @dataclass
@@ -56,6 +57,8 @@ class RetimeReport:
     windows: int = 0
     fallbacks: int = 0  # windows whose entry speed had to be lowered (see timing.windows)
     grid_points: int = 0
+    safe_fallbacks: int = 0  # chains timed with the safe profile (see speedopt.retime.safe)
+    warnings: list[str] = field(default_factory=list)
     tolerance_mm: float = DEFAULT_TOLERANCE * 1e3
     limits: dict[str, float | None] = field(default_factory=dict)
     speed_caps: dict[str, float] = field(default_factory=dict)  # SpeedCaps.as_json()
@@ -90,6 +93,10 @@ class RetimeReport:
         }
         if self.speed_caps:
             out["speed_caps"] = dict(self.speed_caps)
+        if self.safe_fallbacks:
+            out["safe_fallbacks"] = self.safe_fallbacks
+        if self.warnings:
+            out["warnings"] = list(self.warnings)
         if self.slicer_estimate_s is not None:
             out["slicer_estimate_s"] = self.slicer_estimate_s
         return out
@@ -102,6 +109,10 @@ class RetimeReport:
     def add_time(self, feature: str, seconds: float) -> None:
         self.by_feature[feature] = self.by_feature.get(feature, 0.0) + seconds
         self.duration_s += seconds
+
+    def warn(self, message: str) -> None:
+        """Something the user should know about the output (a fallback, with its lines)."""
+        self.warnings.append(message)
 
     def add_solver_counts(self, windows: int, fallbacks: int, grid_points: int) -> None:
         self.windows += windows
@@ -118,12 +129,14 @@ class RetimeReport:
         for feature, seconds in other.by_feature.items():
             self.by_feature[feature] = self.by_feature.get(feature, 0.0) + seconds
         self.trajectories.extend(other.trajectories)
+        self.warnings.extend(other.warnings)
         self.stats.merge(other.stats)
 
     def snapshot(self) -> RetimeReport:
         """A copy to :meth:`restore` if what follows must be undone."""
         return replace(self, peak_force_N=list(self.peak_force_N), peak_power_W=list(self.peak_power_W),
                        by_feature=dict(self.by_feature), trajectories=list(self.trajectories),
+                       warnings=list(self.warnings),
                        stats=replace(self.stats))
 
     def restore(self, saved: RetimeReport) -> None:

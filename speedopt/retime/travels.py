@@ -20,6 +20,7 @@ from ..timing.statics import assert_reachable, first_unreachable
 from ..timing.travel import plan_travels
 from .feeds import shifted
 from .options import RetimeOptions
+from .safe import failure_reason, is_timing_failure, time_safely
 from .timeline import Timeline
 
 
@@ -84,11 +85,38 @@ class TravelQueue:
         """Plan ``batch`` and put it on the time line, in order."""
         if not batch:
             return
-        planned = plan_travels([p for _, p in batch], self.options.machine, self.options.limits,
-                               max_speed=self.options.caps.max_speed)
-        for (m, path), res in zip(batch, planned, strict=True):
-            self.timeline.travel(m, path.length, res)
+        try:
+            planned = self._planned(batch)
+        except Exception as exc:
+            if not is_timing_failure(exc):
+                raise
+            planned = None  # one travel's failure: plan them one by one
+        if planned is None:
+            for one in batch:
+                self._plan_alone(one)
+        else:
+            for (m, path), res in zip(batch, planned, strict=True):
+                self.timeline.travel(m, path.length, res)
         self.timeline.bar.update(len(batch))
+
+    def _planned(self, batch: list[tuple[Move, ToolPath]]) -> list:
+        return plan_travels([p for _, p in batch], self.options.machine, self.options.limits,
+                            max_speed=self.options.caps.max_speed)
+
+    def _plan_alone(self, travel: tuple[Move, ToolPath]) -> None:
+        """One travel; if ruckig cannot plan it, the safe profile (see :mod:`speedopt.retime.safe`)."""
+        m, path = travel
+        try:
+            (res,) = self._planned([travel])
+        except Exception as exc:
+            if not is_timing_failure(exc):
+                raise
+            time_safely([m], self.options, self.timeline, "travel")
+            self.timeline.report.safe_fallbacks += 1
+            self.timeline.report.warn(f"line {m.line}: travel timed with the safe profile because its jerk-limited "
+                                      f"plan failed: {failure_reason(exc)}")
+            return
+        self.timeline.travel(m, path.length, res)
 
     def fail(self, batch: list[tuple[Move, ToolPath]], bad: int, samples: list[np.ndarray]) -> None:
         """Plan the travels before the unreachable one, then raise its error (naming its line)."""
