@@ -287,3 +287,70 @@ def test_full_circle_arc_is_a_move():
                              "circle.gcode"))
     circle = [i for i in items if isinstance(i, Move)][-1]
     assert circle.kind == "extrude" and not circle.is_zero_length
+
+
+# --- commands the reader does not interpret pass through byte for byte -------------------------
+
+UNPARSED = [
+    ("M204 P1000 R1000 T1500", "M204"),
+    ("M205 S0 T0", "M205"),
+    ("M104 S210 T1", "M104"),
+    ("M84 X Y E ;Disable all steppers but Z", "M84"),
+    ("G28 X Y", "G28"),
+    ("N3 M84 X Y E*99", "M84"),
+    ("G29.1 Z", "G29.1"),
+    ("PRINT_START BED=60 EXTRUDER=200", "PRINT_START"),
+    ("SET_PRESSURE_ADVANCE ADVANCE=0.04", "SET_PRESSURE_ADVANCE"),
+    ("EXCLUDE_OBJECT_DEFINE NAME='Shape Box id:0' CENTER=10,10 POLYGON=[[0,0],[20,0],[20,20]]",
+     "EXCLUDE_OBJECT_DEFINE"),
+    ("exclude_object_start NAME=box", "EXCLUDE_OBJECT_START"),
+    ('RESPOND MSG="hello world"', "RESPOND"),
+    ("PAUSE", "PAUSE"),
+]
+
+
+@pytest.mark.parametrize("line, command", UNPARSED)
+def test_unparsed_commands_pass_through(line, command):
+    """Not a motion command: no word of it is read, it keeps its bytes and names its command (so
+    that a chain ends at it unless the command is known to be harmless)."""
+    items = list(parse_gcode(["G1 X1 Y1 F600", line, "G1 X2 Y1"], "p.gcode"))
+    assert isinstance(items[1], Passthrough) and items[1].text == line and items[1].command == command
+    assert items[2].start == pytest.approx((1e-3, 1e-3, 0.0))  # the position is untouched
+    out = list(write_retimed(items, {1: [(0.5, 900.0), (1.0, 1200.0)], 3: [(1.0, 1500.0)]}))
+    assert out[2] == line
+
+
+def test_checksummed_moves_are_parsed_and_rewritten_without_a_stale_checksum():
+    items = list(parse_gcode(["N1 G1 X1 Y2 F600*71", "N2 G1 X3*40", "N3 G1 X4*41"]))
+    assert [m.end[0] for m in items] == pytest.approx([1e-3, 3e-3, 4e-3])
+    out = list(write_retimed(items, {2: [(1.0, 1200.0)]}))
+    assert out[0] == "N1 G1 X1 Y2 F600*71"  # verbatim
+    assert "*" not in out[1] and "*" not in out[2] and out[2].endswith("F600.0")  # F added: no stale checksum
+    assert [m.end[0] for m in parse_gcode(out)] == pytest.approx([1e-3, 3e-3, 4e-3])
+
+
+@pytest.mark.parametrize("text, fragment", [
+    ("hello world", "not a number"),  # not NAME KEY=VALUE: still junk
+    ("X10 Y10", "without a G, M or T command"),
+    ("G1 X", "no number"),
+    ("G1 G28 X1", "more than one command"),
+])
+def test_junk_is_still_an_error(text, fragment):
+    with pytest.raises(GcodeError, match=fragment):
+        list(parse_gcode([text], "bad.gcode"))
+
+
+@pytest.mark.parametrize("name", ["m204-travel-accel", "m84-bare-axes", "klipper-macro"])
+def test_pass_through_reproducers_retime(tmp_path, name):
+    """The issue-17 reproducers: re-timed (exit 0), every non-move line kept byte for byte."""
+    from speedopt.cli import main as cli_main
+
+    src = DATA / "repro" / f"{name}.gcode"
+    out = tmp_path / "out.gcode"
+    assert cli_main(["retime", str(src), "-o", str(out), "--jobs", "1"]) == 0
+    kept = [line for line in src.read_text().splitlines() if not line.startswith("G1 ")]
+    written = out.read_text().splitlines()
+    assert all(line in written for line in kept)
+    e_in = sum(m.e_delta for m in read_gcode(src) if isinstance(m, Move))
+    e_out = sum(m.e_delta for m in read_gcode(out) if isinstance(m, Move))
+    assert e_out == pytest.approx(e_in, abs=1e-9)

@@ -112,6 +112,15 @@ _CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f\ufffd]")
 # Commands whose argument is free text, not words.
 _STRING_COMMANDS = {"M23", "M28", "M30", "M32", "M117", "M118", "M0", "M1", "M16"}
 _MODE_COMMANDS = {"G20", "G21", "G90", "G91", "M82", "M83"}
+# The commands read word by word; every other command line is passed through verbatim.
+_PARSED_COMMANDS = _MODE_COMMANDS | {"G0", "G1", "G2", "G3", "G92", "G17", "G18", "G19"}
+_LINE_NUMBER = re.compile(r"[Nn]\d+(?:\s+|(?=[A-Za-z]))")
+# A G/M/T word that starts a line: the letter, the number and an optional sub-code (G29.1);
+# a "_" or digit right after would make it part of a Klipper command name (G1_FOO).
+_CLASSIC_HEAD = re.compile(r"([GgMmTt])\s*(\d+)(?:\.(\d+))?(?![0-9_])")
+# A Klipper extended command: NAME then KEY=VALUE parameters (a value may be quoted).
+_EXTENDED_COMMAND = re.compile(
+    r"([A-Za-z_][A-Za-z0-9_]*)((?:\s+[A-Za-z_][A-Za-z0-9_]*=(?:\"[^\"]*\"|'[^']*'|\S*))*)\s*")
 _MOVE_LETTERS = set("XYZAEFIJRNS")
 _MAGNITUDE_LETTERS = set("XYZAEFIJR")
 
@@ -241,10 +250,35 @@ def parse_gcode(lines: Iterable[str], file: str | None = None) -> Iterator[Item]
         if first in _STRING_COMMANDS:
             yield Passthrough(number, text, first)
             continue
+        other = _unparsed_command(code)
+        if other is not None:
+            yield Passthrough(number, text, other)
+            continue
         words = tokenize(code, number, file)
         item = _apply(state, words, number, text, file)
         if item is not None:
             yield item
+
+
+def _unparsed_command(code: str) -> str | None:
+    """The name of a command this reader does not interpret, or None when the line is to be parsed.
+
+    Only the commands in ``_PARSED_COMMANDS`` are read word by word; every other G/M/T command
+    (``M204 P1000 T1500``, ``M84 X Y E``, ``G28 X Y``, ``T1``) and every Klipper extended command
+    (``PRINT_START BED=60``, ``EXCLUDE_OBJECT_DEFINE NAME=...``: a name that is not a letter and a
+    number, then ``KEY=VALUE`` parameters) is passed through verbatim under its upper-case name.
+    A leading ``N`` line number is skipped; a trailing ``*`` checksum is ignored.
+    """
+    rest = _LINE_NUMBER.sub("", _PAREN_COMMENT.sub(" ", code).lstrip(), count=1)
+    classic = _CLASSIC_HEAD.match(rest)
+    if classic is not None:
+        letter, number, fraction = classic.groups()
+        name = f"{letter.upper()}{int(number)}" + (f".{fraction}" if fraction and int(fraction) else "")
+        return None if name in _PARSED_COMMANDS else name
+    extended = _EXTENDED_COMMAND.fullmatch(_CHECKSUM.sub("", rest))
+    if extended is not None and not _SINGLE_WORD.fullmatch(extended.group(1)):
+        return extended.group(1).upper()
+    return None  # parameters without a command, or junk: the word parser says what is wrong
 
 
 def _command_name(letter: str, value: str) -> str:

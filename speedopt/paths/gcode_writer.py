@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import TextIO
 
 from ..errors import SpeedoptError
-from .gcode import INCH_MM, Item, Move, Passthrough, arc_sweep, split_comment, tokenize
+from .gcode import _CHECKSUM, INCH_MM, Item, Move, Passthrough, arc_sweep, split_comment, tokenize
 
 Timing = Mapping[int, Sequence[tuple[float, float]]]
 
@@ -45,8 +45,10 @@ def _words(move: Move) -> tuple[dict[str, str], str]:
 
 
 def _with_feed(move: Move, feed: float) -> str:
-    """The move's own line with an F word added (its original modal F was displaced by ours)."""
+    """The move's own line with an F word added (its original modal F was displaced by ours);
+    a ``*`` checksum is dropped, as it would no longer match the line."""
     code, comment = split_comment(move.text)
+    code = _CHECKSUM.sub("", code)
     decimals = 2 if move.inches else 1
     text = f"{code.rstrip()} F{_fmt_feed(feed / (INCH_MM if move.inches else 1.0), decimals)}"
     return f"{text} {comment}" if comment else text
