@@ -28,6 +28,7 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
+from itertools import zip_longest
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -131,7 +132,10 @@ class Case:
 
 
 PRUSA_COMMON = ["--skirts", "1", "--skirt-distance", "3", "--first-layer-height", "0.3"]
+# PrusaSlicer 2.5 has no Klipper flavour: Klipper profiles use marlin2 with start G-code like this
+# (no POLYGON=[[...]]: PrusaSlicer reads [...] as a placeholder).
 KLIPPER_START = ("PRINT_START BED=60 EXTRUDER=200\\nSET_PRESSURE_ADVANCE ADVANCE=0.04\\n"
+                 "EXCLUDE_OBJECT_DEFINE NAME=box_0 CENTER=0,0\\nEXCLUDE_OBJECT_START NAME=box_0\\n"
                  "G1 Z5 F5000")
 CURA_START = "G28 ;Home\\nG92 E0\\nG1 Z2.0 F3000"
 # Cura's Creality end G-code, kept inside the printable region (the original parks at Y235).
@@ -168,8 +172,8 @@ def cases() -> list[Case]:
                                                          "emit_to_gcode"]),
         Case("prusa-box-marlin-limits", p, ["box15"], ["--gcode-flavor", "marlin", "--machine-limits-usage",
                                                         "emit_to_gcode"]),
-        Case("prusa-box-klipper", p, ["box15"], ["--gcode-flavor", "klipper", "--start-gcode", KLIPPER_START,
-                                                  "--end-gcode", "PRINT_END"]),
+        Case("prusa-box-klipper", p, ["box15"], ["--gcode-flavor", "marlin2", "--start-gcode", KLIPPER_START,
+                                                  "--end-gcode", "PRINT_END", "--gcode-label-objects"]),
         Case("prusa-box-reprapfirmware", p, ["box15"], ["--gcode-flavor", "reprapfirmware"]),
         Case("prusa-box-repetier", p, ["box15"], ["--gcode-flavor", "repetier"]),
         Case("prusa-box-smoothie", p, ["box15"], ["--gcode-flavor", "smoothie"]),
@@ -213,7 +217,9 @@ def cases() -> list[Case]:
         Case("slic3r-plate-duplicate", s, ["cylinder"], ["--duplicate", "3"], scale=0.6),
         Case("slic3r-overhang-sequential", s, ["overhang", "box15"], ["--complete-objects"], scale=0.6),
     ]
-    return out
+    # Interleave the slicers, so that a partial run covers all three.
+    by_slicer = [[c for c in out if c.slicer == name] for name in (p, c, s)]
+    return [case for group in zip_longest(*by_slicer) for case in group if case is not None]
 
 
 # --- slicing -----------------------------------------------------------------------------------------
@@ -277,8 +283,9 @@ def slice_case(case: Case, models: dict[str, Path], out: Path) -> tuple[bool, st
         for k, path in enumerate(paths):
             x = (k - (len(paths) - 1) / 2) * spacing
             m = case.scale
-            cmd += ["-e0", "-l", str(path), "-s", f"mesh_position_x={x:.3f}", "-s", "mesh_position_y=0",
-                    "-s", f"mesh_rotation_matrix=[[{m},0,0],[0,{m},0],[0,0,{m}]]"]
+            # CuraEngine applies the settings given before -l to the mesh it loads
+            cmd += ["-e0", "-s", f"mesh_position_x={x:.3f}", "-s", "mesh_position_y=0",
+                    "-s", f"mesh_rotation_matrix=[[{m},0,0],[0,{m},0],[0,0,{m}]]", "-l", str(path)]
         cmd += ["-o", str(out)]
     cmd = [c.replace("\\n", "\n") for c in cmd]
     env = {**os.environ, "CURA_ENGINE_SEARCH_PATH": f"{CURA_DEFS}:{CURA_EXTRUDERS}"}
@@ -442,8 +449,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{case.name:40s} {case.slicer:7s} {row.get('moves', ''):>7} {row.get('exit', ''):>4} "
               f"{row.get('checks', ''):8s} {row.get('fallbacks', ''):>5} {row.get('moves_per_s', ''):>8}  "
               f"{symptom(row)[:100]}", flush=True)
-    Path(args.json).write_text(json.dumps({"meta": meta, "rows": rows}, indent=1) + "\n")
-    Path(args.markdown).write_text(markdown(rows, meta))
+        # written after every file, so that an interrupted run keeps what it has
+        Path(args.json).write_text(json.dumps({"meta": meta, "rows": rows}, indent=1) + "\n")
+        Path(args.markdown).write_text(markdown(rows, meta))
     passed = sum(1 for r in rows if r.get("checks") == "pass")
     print(f"{passed}/{len(rows)} pass; wrote {args.json} and {args.markdown}")
     return 0

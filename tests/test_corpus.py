@@ -1,0 +1,48 @@
+"""The stored corpus subset: real files from PrusaSlicer 2.5, CuraEngine 4.13 and Slic3r 1.3
+(``tests/data/corpus/``, sliced by ``benchmarks/corpus.py`` with its generated shapes centred on
+the origin), re-timed end to end and checked independently of the timing code by
+``benchmarks/corpus_checks.py`` -- the same checks the full corpus runner applies."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from benchmarks.corpus_checks import check_retimed
+from speedopt.cli import main as cli_main
+
+CORPUS = Path(__file__).parent / "data" / "corpus"
+
+# Files that fail today because of timing bugs (issue 17, deliverables 2 and 3); the symptom is the
+# reason.  Remove an entry once its fix is merged.
+KNOWN_TIMING_FAILURES: dict[str, str] = {
+    "cura-creality-end-gcode.gcode": "ruckig.RuckigError traceback ('error in step 1') on the 10 mm relative Z "
+                                     "travel (G91 / G1 Z10) of Cura's Creality end G-code",
+}
+
+FILES = sorted(p.name for p in CORPUS.glob("*.gcode"))
+
+
+def _param(name: str):
+    reason = KNOWN_TIMING_FAILURES.get(name)
+    return pytest.param(name, marks=pytest.mark.xfail(reason=reason, strict=True)) if reason else name
+
+
+def test_the_subset_is_small_and_spans_the_slicers():
+    sizes = [(CORPUS / f).stat().st_size for f in FILES]
+    assert max(sizes) < 100_000 and sum(sizes) < 2_000_000
+    assert {f.split("-")[0] for f in FILES} == {"prusa", "cura", "slic3r"}
+
+
+@pytest.mark.parametrize("name", [_param(f) for f in FILES])
+def test_corpus_file_retimes_and_passes_every_check(tmp_path, capsys, name):
+    src = CORPUS / name
+    out, report, table = tmp_path / "out.gcode", tmp_path / "report.json", tmp_path / "trajectory.csv"
+    code = cli_main(["retime", str(src), "-o", str(out), "--jobs", "1", "--report", str(report),
+                     "--csv", str(table)])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    result = check_retimed(src, out, json.loads(report.read_text()), table, tolerance_mm=0.02)
+    assert result.ok, result.failures
