@@ -303,7 +303,7 @@ def slice_case(case: Case, models: dict[str, Path], out: Path) -> tuple[bool, st
 
 def print_centre_mm(path: Path) -> tuple[float, float, float]:
     """Centre (mm) of the bounding box of the extruding moves, and the largest tip radius (mm)."""
-    from speedopt.paths.gcode import Move, read_gcode
+    from speedopt.gcode import Move, read_gcode
 
     xs, ys, r = [], [], 0.0
     for m in read_gcode(path):

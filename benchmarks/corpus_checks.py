@@ -33,9 +33,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from speedopt.dynamics import dynamics_for
+from speedopt.gcode import Move, Passthrough, read_gcode
+from speedopt.gcode.reader import arc_sweep
 from speedopt.kinematics import kinematics_for, tip_from_pose
 from speedopt.machine import Machine, reference_machine
-from speedopt.paths.gcode import Move, Passthrough, arc_sweep, read_gcode
 
 LIMIT_SLACK = 0.005  # the public re-check's allowance above a limit
 E_TOL_MM = 2e-3  # E sums in and out: 5 decimals per written value, a few thousand values
