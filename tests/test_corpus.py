@@ -15,19 +15,7 @@ from speedopt.cli import main as cli_main
 
 CORPUS = Path(__file__).parent / "data" / "corpus"
 
-# Files that fail today because of timing bugs (issue 17, deliverables 2 and 3); the symptom is the
-# reason.  Remove an entry once its fix is merged.
-KNOWN_TIMING_FAILURES: dict[str, str] = {
-    "cura-creality-end-gcode.gcode": "ruckig.RuckigError traceback ('error in step 1') on the 10 mm relative Z "
-                                     "travel (G91 / G1 Z10) of Cura's Creality end G-code",
-}
-
 FILES = sorted(p.name for p in CORPUS.glob("*.gcode"))
-
-
-def _param(name: str):
-    reason = KNOWN_TIMING_FAILURES.get(name)
-    return pytest.param(name, marks=pytest.mark.xfail(reason=reason, strict=True)) if reason else name
 
 
 def test_the_subset_is_small_and_spans_the_slicers():
@@ -36,7 +24,7 @@ def test_the_subset_is_small_and_spans_the_slicers():
     assert {f.split("-")[0] for f in FILES} == {"prusa", "cura", "slic3r"}
 
 
-@pytest.mark.parametrize("name", [_param(f) for f in FILES])
+@pytest.mark.parametrize("name", FILES)
 def test_corpus_file_retimes_and_passes_every_check(tmp_path, capsys, name):
     src = CORPUS / name
     out, report, table = tmp_path / "out.gcode", tmp_path / "report.json", tmp_path / "trajectory.csv"
