@@ -111,17 +111,19 @@ def test_inches_and_modal_feed():
 def test_relative_absolute_switching():
     ms = moves_of("G92 X1 Y1 Z1 E0\nG91\nG1 X1 E1\nG1 X1 E1\nM82\nG1 X1 E5\nG90\nG1 X0 E6\nM83\nG1 X1 E0.5\n"
                   "G91\nG1 Y1 E2\n")
+    # G92 X1 Y1 Z1 at the machine origin: file coordinates are the machine's plus 1 mm
     ends = [tuple(round(v * 1e3, 9) for v in m.end) for m in ms]
-    assert ends == [(2, 1, 1), (3, 1, 1), (4, 1, 1), (0, 1, 1), (1, 1, 1), (1, 2, 1)]
+    assert ends == [(1, 0, 0), (2, 0, 0), (3, 0, 0), (-1, 0, 0), (0, 0, 0), (0, 1, 0)]
     assert [m.e_delta for m in ms] == pytest.approx([1, 1, 3, 1, 0.5, 2])
     assert [m.relative_e for m in ms] == [True, True, False, False, True, True]
-    assert ms[0].start == pytest.approx((1e-3, 1e-3, 1e-3))
+    assert ms[0].start == pytest.approx((0.0, 0.0, 0.0)) and ms[0].origin == pytest.approx((-1e-3, -1e-3, -1e-3))
 
 
 def test_origin_and_g92_and_a_axis():
     ms = moves_of("G1 X5 F600\nG92 X0 A0\nG1 X1 A90 E1\nG1 A180\n")
     assert ms[0].start == (0.0, 0.0, 0.0)
-    assert ms[1].start[0] == 0.0 and ms[1].end[0] == pytest.approx(1e-3)
+    # G92 X0 at x = 5 mm: the machine does not move, X1 is then 6 mm (Marlin and Klipper)
+    assert ms[1].start[0] == pytest.approx(5e-3) and ms[1].end[0] == pytest.approx(6e-3)
     assert ms[1].theta_end == pytest.approx(math.pi / 2) and ms[1].kind == "extrude"
     assert ms[2].kind == "travel" and not ms[2].is_zero_length and ms[2].theta_end == pytest.approx(math.pi)
 
@@ -370,3 +372,29 @@ def test_pass_through_reproducers_retime(tmp_path, name):
     e_in = sum(m.e_delta for m in read_gcode(src) if isinstance(m, Move))
     e_out = sum(m.e_delta for m in read_gcode(out) if isinstance(m, Move))
     assert e_out == pytest.approx(e_in, abs=1e-9)
+
+
+def test_g92_renames_the_position_without_moving_the_machine():
+    """Marlin/Klipper G92: the machine stays put and later coordinates count from the new origin,
+    so ``G1 X50; G92 X0; G1 X30`` ends at machine x = 80 mm; the writer writes file coordinates."""
+    lines = ["G21", "G90", "M83", "G1 X50 Y5 F3000", "G92 X0 Y0", "G1 X30 E1", "G1 X30 Y10 E1"]
+    moves = [m for m in parse_gcode(lines) if isinstance(m, Move)]
+    assert moves[1].start == pytest.approx((0.050, 0.005, 0.0)) and moves[1].end == pytest.approx((0.080, 0.005, 0.0))
+    assert moves[2].end == pytest.approx((0.080, 0.015, 0.0))
+    out = list(write_retimed(parse_gcode(lines), {6: [(0.5, 1000.0), (1.0, 2000.0)]}))
+    assert out[5].startswith("G1 X15.000 E0.50000") and out[6].startswith("G1 X30 E0.50000")
+    again = [m for m in parse_gcode(out) if isinstance(m, Move)]
+    assert again[2].end == pytest.approx(moves[1].end) and again[-1].end == pytest.approx(moves[2].end)
+
+
+def test_split_relative_moves_keep_every_digit():
+    """A G91 move written in pieces: the last piece is the exact remainder, so the end position
+    and the extrusion of a long relative file do not drift (here moves with 5 decimals)."""
+    lines = ["G21", "G91", "M83"] + [f"G1 X{2.00049 if k % 2 == 0 else -1.99951} Y0.00049 E0.123456"
+                                     for k in range(80)]
+    moves = [m for m in parse_gcode(lines) if isinstance(m, Move)]
+    timing = {m.line: [(0.3, 1000.0), (0.7, 1200.0), (1.0, 900.0)] for m in moves}
+    again = [m for m in parse_gcode(list(write_retimed(parse_gcode(lines), timing))) if isinstance(m, Move)]
+    assert len(again) == 3 * len(moves)
+    assert again[-1].end == pytest.approx(moves[-1].end, abs=1e-12)
+    assert sum(m.e_delta for m in again) == pytest.approx(sum(m.e_delta for m in moves), abs=1e-9)

@@ -20,7 +20,10 @@ Model of the machine state, following Marlin:
   the first F.
 * G2/G3 arcs are in the XY plane (G17); Z, A and E change linearly along the arc.  ``I``/``J``
   are always offsets from the start; ``R > 0`` picks the short arc and ``R < 0`` the long one.
-* ``G92`` with no axis sets every axis to zero (RepRap convention).
+* ``G92`` renames the current position (Marlin and Klipper): the machine stays where it is and
+  later coordinates are relative to the shifted origin, so a :class:`Move` is in machine
+  coordinates and keeps the shift in ``origin`` for writing.  ``G92`` with no axis sets every
+  axis to zero (RepRap convention).
 """
 
 from __future__ import annotations
@@ -80,6 +83,8 @@ class Move:
     relative_xyz: bool = False
     relative_e: bool = False
     inches: bool = False
+    origin: Vec3 = (0.0, 0.0, 0.0)  # m: machine position of the file's zero (G92 moves it)
+    theta_origin: float = 0.0  # rad, likewise for A
 
     @property
     def is_zero_length(self) -> bool:
@@ -188,11 +193,14 @@ def arc_sweep(start: Vec3, end: Vec3, center: tuple[float, float], clockwise: bo
 
 
 class _State:
-    __slots__ = ("pos", "a", "e", "feed", "relative", "e_mode", "inches", "feature", "layer", "layer_z")
+    __slots__ = ("pos", "a", "origin", "a_origin", "e", "feed", "relative", "e_mode", "inches", "feature", "layer",
+                 "layer_z")
 
     def __init__(self) -> None:
-        self.pos = [0.0, 0.0, 0.0]  # mm
-        self.a = 0.0  # degrees
+        self.pos = [0.0, 0.0, 0.0]  # mm, in the file's (G92-shifted) coordinates
+        self.a = 0.0  # degrees, likewise
+        self.origin = [0.0, 0.0, 0.0]  # mm: machine position of the file's zero (moved by G92)
+        self.a_origin = 0.0  # degrees, likewise
         self.e = 0.0  # mm, in the file's (G92-shifted) coordinate
         self.feed: float | None = None  # mm/min
         self.relative = False
@@ -320,10 +328,13 @@ def _apply(state: _State, words: list[tuple[str, str]], number: int, text: str, 
     if command == "G92":
         if not any(k in params for k in "XYZAE"):
             params = {"X": 0.0, "Y": 0.0, "Z": 0.0, "A": 0.0, "E": 0.0}
+        # G92 names the current position anew: the machine does not move, the file's origin does.
         for i, axis in enumerate("XYZ"):
             if axis in params:
+                state.origin[i] += state.pos[i] - params[axis] * unit
                 state.pos[i] = params[axis] * unit
         if "A" in params:
+            state.a_origin += state.a - params["A"]
             state.a = params["A"]
         if "E" in params:
             state.e = params["E"] * unit
@@ -360,17 +371,18 @@ def _apply(state: _State, words: list[tuple[str, str]], number: int, text: str, 
         kind = "extrude" if e_delta > 0 and command != "G0" else "travel"
     else:
         kind = "retract" if e_delta != 0 else "travel"
+    o, ao = state.origin, state.a_origin
     move = Move(
         line=number,
         kind=kind,
-        start=(start[0] * MM, start[1] * MM, start[2] * MM),
-        end=(end[0] * MM, end[1] * MM, end[2] * MM),
-        theta_start=math.radians(state.a),
-        theta_end=math.radians(a_end),
+        start=((start[0] + o[0]) * MM, (start[1] + o[1]) * MM, (start[2] + o[2]) * MM),
+        end=((end[0] + o[0]) * MM, (end[1] + o[1]) * MM, (end[2] + o[2]) * MM),
+        theta_start=math.radians(state.a + ao),
+        theta_end=math.radians(a_end + ao),
         e_delta=e_delta,
         feed=state.feed,
         feature=state.feature,
-        arc=None if arc is None else ((arc[0] * MM, arc[1] * MM), command == "G2"),
+        arc=None if arc is None else (((arc[0] + o[0]) * MM, (arc[1] + o[1]) * MM), command == "G2"),
         text=text,
         command=command,
         layer=state.layer,
@@ -378,6 +390,8 @@ def _apply(state: _State, words: list[tuple[str, str]], number: int, text: str, 
         relative_xyz=state.relative,
         relative_e=state.relative_e,
         inches=state.inches,
+        origin=(o[0] * MM, o[1] * MM, o[2] * MM),
+        theta_origin=math.radians(ao),
     )
     state.pos = end
     state.a = a_end

@@ -14,10 +14,22 @@ from collections.abc import Iterator, Sequence
 
 from .reader import _CHECKSUM, INCH_MM, Item, Move, Passthrough, arc_sweep, split_comment, tokenize
 
+MAX_DECIMALS = 9  # a relative remainder keeps the original's digits, up to this many
+
 
 def _fmt(value: float, decimals: int) -> str:
     text = f"{value:.{decimals}f}"
     return text[1:] if text.startswith("-") and float(text) == 0.0 else text
+
+
+def _decimals(word: str, at_least: int) -> int:
+    """Decimals to write a relative remainder of the G-code number ``word`` without losing any of
+    its digits (the pieces before it are rounded to ``at_least``)."""
+    mantissa, _, exponent = word.lower().partition("e")
+    digits = len(mantissa.partition(".")[2])
+    if exponent:
+        digits -= int(exponent) if exponent.lstrip("+-").isdigit() else 0
+    return min(MAX_DECIMALS, max(at_least, digits))
 
 
 def _fmt_feed(value: float, decimals: int) -> str:
@@ -82,6 +94,7 @@ def _pieces(move: Move, pieces: Sequence[tuple[float, float]]) -> Iterator[str]:
 
     axes = [a for a in "XYZA" if a in words or (move.arc is not None and a in "XY")]
     start = _position(move, 0.0)
+    origin = (*(v * 1e3 for v in move.origin), math.degrees(move.theta_origin))  # mm, mm, mm, deg
     emitted = {a: 0.0 for a in "XYZAE"}  # sum of relative values written so far
     e_start = None
     if "E" in words and not move.relative_e:
@@ -95,21 +108,22 @@ def _pieces(move: Move, pieces: Sequence[tuple[float, float]]) -> Iterator[str]:
             scale = 1.0 if axis == "A" else unit
             decimals = 3 if axis == "A" else pos_dec
             if move.relative_xyz:
-                if last:
-                    value = _fmt(float(words.get(axis, "0")) - emitted[axis], decimals)
+                if last:  # the remainder, with every digit of the original: no drift in G91
+                    word = words.get(axis, "0")
+                    value = _fmt(float(word) - emitted[axis], _decimals(word, decimals))
                 else:
                     value = _fmt((here[i] - start[i]) / scale - emitted[axis], decimals)
                     emitted[axis] += float(value)
             elif last and axis in words:
                 value = words[axis]
-            else:
-                value = _fmt(here[i] / scale, decimals)
+            else:  # in the file's coordinates: the machine position less the G92 origin
+                value = _fmt((here[i] - origin[i]) / scale, decimals)
             parts.append(f"{axis}{value}")
         if "E" in words:
             if e_start is not None:
                 value = words["E"] if last else _fmt(e_start + f * move.e_delta / unit, 5)
             elif last:
-                value = _fmt(float(words["E"]) - emitted["E"], 5)
+                value = _fmt(float(words["E"]) - emitted["E"], _decimals(words["E"], 5))
             else:
                 value = _fmt(f * move.e_delta / unit - emitted["E"], 5)
                 emitted["E"] += float(value)
