@@ -253,7 +253,7 @@ def test_windows_match_single_shot_topp_and_join_continuously():
                  and 0.3 < sum(math.dist(m.start, m.end) for m in obj) < 0.5), key=len)
     path = blend_corners(chain, TOL)
     settings = WindowSettings(window=0.05, lookahead=0.02)
-    wins = [w for _, w in WindowedTiming(path, machine, limits, settings, path.intervals).pieces(path.cusps)]
+    wins = [w for _, w in WindowedTiming(path, machine, limits, settings, path.intervals).spans(path.cusps)]
     assert len(wins) >= 4
     for a, b in zip(wins, wins[1:]):
         assert b.s0 == a.s1 and b.sd[0] == a.sd[-1] and b.t_start == pytest.approx(a.t_start + a.duration)
@@ -347,12 +347,12 @@ def test_short_chains_timed_together_stop_at_every_joint(machine):
     assert np.allclose(path.evaluate(path.joints - 1e-10), [p.evaluate(np.array([p.length]))[0] for p in parts[:-1]])
     wt = WindowedTiming(path, machine, default_limits(machine))
     wt.joints = path.joints
-    wins = [w for _, w in wt.pieces(None)]
+    wins = [w for _, w in wt.spans(None)]
     assert len(wins) == 1 and wins[0].check.ok and wt.windows_solved == 1
     w = wins[0]
     assert np.interp(path.joints, w.s, w.sd) == pytest.approx(0.0, abs=1e-9)
     assert w.sd.max() > 0.05
     # Timed together, the chains take about as long as timed one by one (same rest-to-rest model).
     alone = [WindowedTiming(p, machine, default_limits(machine)) for p in parts]
-    total = sum(x.duration for t in alone for _, x in t.pieces(None))
+    total = sum(x.duration for t in alone for _, x in t.spans(None))
     assert w.duration == pytest.approx(total, rel=0.05)

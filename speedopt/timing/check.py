@@ -10,12 +10,15 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from ..errors import InfeasibleError
 from ..machine import Limits
 from .grid import join_points, refine_by_turning
 from .trajectory import Samples, Trajectory
 
 LIMIT_NAMES = ("force", "power", "velocity", "acceleration", "jerk")
 CHECK_TURN = np.radians(3.0)  # the re-check samples a turn at least this finely
+TOLERANCE = 0.005  # a violation is beyond (1 + TOLERANCE) * limit: a timing's allowance between its solved points
+CHECK_SAMPLES = 4000  # samples spread over time by the law in a re-check (breakpoints and turns come on top)
 UNITS = {"force": "N", "power": "W", "velocity": "m/s", "acceleration": "m/s^2", "jerk": "m/s^3"}
 
 
@@ -56,20 +59,50 @@ class LimitCheck:
             return "none"
         return max(self.utilisation, key=self.utilisation.get)
 
+    def error(self, source: str, subject: str = "result") -> InfeasibleError:
+        """The error for a failed re-check: ``"<source>: <subject> fails its re-check: <first violation>"``,
+        naming the limit, drive and place of the first violation."""
+        v = self.violations[0]
+        return InfeasibleError(f"{source}: {subject} fails its re-check: {v}", v.limit, v.drive, v.place)
 
-def jerk_of(samples: Samples) -> np.ndarray:
-    """Drive jerk between consecutive samples (N-1, 4), by differences of qdd over time."""
-    dt = np.diff(samples.t)
+
+def tightened(limits: Limits, check: LimitCheck, factor: float) -> Limits:
+    """``limits`` with each limit that ``check`` found exceeded (utilisation u > 1) divided by u and
+    multiplied by ``factor`` (< 1): the limits for a re-solve after an overshoot between grid
+    points.  ``check.utilisation`` is measured against the true limits, ``limits`` may be the
+    (already tightened) ones solved with."""
+    return replace(limits, **{name: getattr(limits, name) / u * factor
+                              for name, u in check.utilisation.items() if u > 1.0})
+
+
+def jerk_by_differences(t: np.ndarray, qdd: np.ndarray) -> np.ndarray:
+    """Drive jerk between consecutive samples (N-1, 4): differences of qdd (N, 4) over those of t
+    (s); 0 where two samples share a time."""
+    dt = np.diff(t)
     with np.errstate(divide="ignore", invalid="ignore"):
-        j = np.diff(samples.qdd, axis=0) / dt[:, None]
+        j = np.diff(qdd, axis=0) / dt[:, None]
     return np.where(dt[:, None] > 0, j, 0.0)
 
 
-def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance: float = 0.005,
+def jerk_of(samples: Samples) -> np.ndarray:
+    """Drive jerk between consecutive samples (N-1, 4), by differences of qdd over time."""
+    return jerk_by_differences(samples.t, samples.qdd)
+
+
+def limit_magnitudes(f: np.ndarray, power: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> dict[str, np.ndarray]:
+    """What each limit bounds, per sample and drive: |f| (N), |f qd| (W), |qd| (m/s), |qdd| (m/s^2)."""
+    return {"force": np.abs(f), "power": np.abs(power), "velocity": np.abs(qd), "acceleration": np.abs(qdd)}
+
+
+def beyond(values: np.ndarray, bound: float, tolerance: float = TOLERANCE) -> np.ndarray:
+    """Where ``values`` violate ``bound``: beyond ``(1 + tolerance) * bound``."""
+    return values > bound * (1 + tolerance)
+
+
+def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance: float = TOLERANCE,
                   jerk_samples: Samples | None = None) -> LimitCheck:
     """Compare the samples with the limits; a violation is beyond ``(1 + tolerance) * limit``."""
-    values = {"force": np.abs(samples.f), "power": np.abs(samples.power), "velocity": np.abs(samples.qd),
-              "acceleration": np.abs(samples.qdd)}
+    values = limit_magnitudes(samples.f, samples.power, samples.qd, samples.qdd)
     times, positions = {k: samples.t for k in values}, {k: samples.s for k in values}
     js = jerk_samples if jerk_samples is not None else samples
     if len(js.t) > 1:
@@ -82,7 +115,7 @@ def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance:
         if bound is None:
             continue
         util[name] = float(peaks[name].max() / bound)
-        over = v > bound * (1 + tolerance)
+        over = beyond(v, bound, tolerance)
         for drive in np.flatnonzero(over.any(axis=0)):
             i = int(np.argmax(v[:, drive]))
             s = float(positions[name][i])
@@ -93,7 +126,7 @@ def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance:
     return LimitCheck(peaks, util, violations, energy, float(np.trapezoid(p, samples.t)))
 
 
-def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = 4000, tolerance: float = 0.005,
+def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = CHECK_SAMPLES, tolerance: float = TOLERANCE,
                      check_jerk: bool = False) -> LimitCheck:
     """Sample ``traj`` densely and check every limit (jerk only if ``check_jerk``).
 

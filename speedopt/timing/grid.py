@@ -39,6 +39,7 @@ class PathGrid:
         return len(self.s)
 
 
+SPEED_CAP = 5.0  # m/s along the path when no drive velocity limit applies (far above any print speed)
 LEFT_EPS = 1e-10  # m: "just before" a grid point, for the data of the segment that ends there
 CHECK_OFFSET = 1e-9  # m: the re-check samples this far either side of every join
 

@@ -12,6 +12,7 @@ import numpy as np
 
 LAWS = ("constant", "quintic")
 DEFAULT_RAMP_FRACTION = 0.05  # of the duration, for each of the start and stop ramps
+INVERSION_SAMPLES = 200001  # s(t) table inverted by interpolation where a law has no closed-form inverse
 
 
 class TimeLaw(ABC):
@@ -36,7 +37,7 @@ class TimeLaw(ABC):
 
         By interpolation in a dense table of s(t); exact where a law knows better.
         """
-        t = np.linspace(0.0, self.duration, 200001)
+        t = np.linspace(0.0, self.duration, INVERSION_SAMPLES)
         pos = np.maximum.accumulate(self.state(t)[0])
         return np.interp(s, pos, t)
 
@@ -139,8 +140,7 @@ class GridLaw(TimeLaw):
 
     def times_at(self, s: np.ndarray) -> np.ndarray:
         s = np.clip(np.asarray(s, dtype=float), self.s[0], self.s[-1])
-        k = np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self.dt) - 1)
-        return self.t[k] + _time_to_reach(self.sd[k], self.sdd[k], s - self.s[k])
+        return grid_times_at(self.s, self.t, self.sd, s, self.sdd)
 
     def check_times(self, n: int) -> np.ndarray:
         """Grid points plus evenly spaced points inside intervals, at least n in all."""
@@ -152,6 +152,25 @@ class GridLaw(TimeLaw):
         tau = _time_to_reach(self.sd[:-1, None], self.sdd[:, None], s_in - self.s[:-1, None])
         times = (self.t[:-1, None] + tau).ravel()
         return np.concatenate([times, [self.duration]])
+
+
+def grid_times_at(s_grid: np.ndarray, t_grid: np.ndarray, sd_grid: np.ndarray, s: np.ndarray,
+                  sdd: np.ndarray | None = None) -> np.ndarray:
+    """Times at positions ``s`` (m) of a grid profile (s_k m, t_k s, sd_k m/s) with constant sdd
+    on each interval: the :class:`GridLaw` model, also for profiles joined from several laws.
+
+    ``sdd`` (per interval, m/s^2) defaults to (sd_{k+1}^2 - sd_k^2) / (2 ds_k); positions outside
+    the grid take the time of its nearer end.
+    """
+    s = np.asarray(s, dtype=float)
+    k = np.clip(np.searchsorted(s_grid, s, side="right") - 1, 0, len(s_grid) - 2)
+    ds = s_grid[k + 1] - s_grid[k]
+    if sdd is None:
+        sdd_k = (sd_grid[k + 1] ** 2 - sd_grid[k] ** 2) / (2 * np.where(ds > 0, ds, 1.0))
+    else:
+        sdd_k = sdd[k]
+    d = np.clip(s - s_grid[k], 0.0, ds)
+    return t_grid[k] + _time_to_reach(sd_grid[k], sdd_k, d)
 
 
 def _time_to_reach(v0: np.ndarray, a: np.ndarray, d: np.ndarray) -> np.ndarray:

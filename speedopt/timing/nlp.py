@@ -31,17 +31,17 @@ from ..dynamics.friction import dry_friction_magnitude, friction_force
 from ..errors import InfeasibleError
 from ..machine import Limits, Machine
 from ..paths.base import ToolPath
-from .check import check_trajectory
-from .grid import PathGrid, make_grid, path_grid, path_grid_pair, velocity_bound_x
+from .check import check_trajectory, tightened
+from .grid import SPEED_CAP, PathGrid, make_grid, path_grid, path_grid_pair, velocity_bound_x
 from .laws import GridLaw
 from .result import TimingResult, rechecked
 from .statics import assert_quasi_static_feasible
-from .topp import SPEED_CAP, optimise_topp, reversal_flags
+from .topp import TIGHTENING, optimise_topp, reversal_flags
 from .trajectory import Trajectory
 
 POINT_DATA = 60  # a, b, c (4 each), normal a, b, c (12 each), k, k2, reversal flags (4 each)
-SQRT_EPS = 1e-10
-REPAIR_ATTEMPTS = 3  # (m/s)^2 added under square roots so their derivatives stay finite at rest
+SQRT_EPS = 1e-10  # (m/s)^2 added under square roots so their derivatives stay finite at rest
+REPAIR_ATTEMPTS = 3  # re-solves with tightened limits (topp's TIGHTENING) after a failed re-check
 IPOPT_OPTIONS = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.max_iter": 1000,
                  "ipopt.tol": 1e-8, "ipopt.acceptable_tol": 1e-6, "ipopt.mu_strategy": "adaptive"}
 
@@ -189,6 +189,5 @@ def optimise_nlp(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
         check = check_trajectory(traj, limits, check_jerk=check_jerk)
         if check.ok:
             return rechecked("nlp", traj, limits, time.perf_counter() - start, check_jerk=check_jerk, **info)
-        solve_limits = replace(solve_limits, **{
-            name: getattr(solve_limits, name) / u * 0.999 for name, u in check.utilisation.items() if u > 1.0})
+        solve_limits = tightened(solve_limits, check, TIGHTENING)
     return fallback(f"result fails its re-check: {check.violations[0]}")

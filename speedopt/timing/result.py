@@ -5,11 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
-from ..errors import InfeasibleError
 from ..machine import Limits
-from .check import LimitCheck, check_trajectory
+from .check import CHECK_SAMPLES, TOLERANCE, LimitCheck, check_trajectory
 from .trajectory import Trajectory
 
 
@@ -45,20 +42,10 @@ class TimingResult:
         }
 
 
-def rechecked(method: str, traj: Trajectory, limits: Limits, solve_time: float, tolerance: float = 0.005,
-              check_jerk: bool = False, n_samples: int = 4000, **info: Any) -> TimingResult:
+def rechecked(method: str, traj: Trajectory, limits: Limits, solve_time: float, tolerance: float = TOLERANCE,
+              check_jerk: bool = False, n_samples: int = CHECK_SAMPLES, **info: Any) -> TimingResult:
     """Re-check ``traj`` with the exact inverse dynamics; raise if any limit is exceeded."""
     check = check_trajectory(traj, limits, n_samples=n_samples, tolerance=tolerance, check_jerk=check_jerk)
     if not check.ok:
-        v = check.violations[0]
-        raise InfeasibleError(f"{method}: result fails its re-check: {v}", v.limit, v.drive, v.place)
+        raise check.error(method)
     return TimingResult(method, traj, limits, check, solve_time, dict(info))
-
-
-def worst_quasi_static(forces: np.ndarray, limit: float | None) -> tuple[int, int, float] | None:
-    """(grid index, drive, |f|) of the largest quasi-static force beyond ``limit``, or None."""
-    if limit is None:
-        return None
-    over = np.abs(forces) - limit
-    i, j = np.unravel_index(np.argmax(over), over.shape)
-    return (int(i), int(j), float(abs(forces[i, j]))) if over[i, j] > 0 else None

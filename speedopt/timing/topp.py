@@ -46,8 +46,8 @@ import toppra.constraint
 from ..errors import InfeasibleError
 from ..machine import Limits, Machine
 from ..paths.base import ToolPath
-from .check import check_trajectory
-from .grid import PathGrid, make_grid, path_grid_pair, velocity_bound_x
+from .check import CHECK_SAMPLES, check_trajectory, tightened
+from .grid import SPEED_CAP, PathGrid, make_grid, path_grid_pair, velocity_bound_x
 from .laws import GridLaw
 from .result import TimingResult, rechecked
 from .statics import assert_quasi_static_feasible
@@ -56,12 +56,13 @@ from .trajectory import Trajectory
 logging.getLogger("toppra").setLevel(logging.ERROR)
 
 NORMAL_DIRECTIONS = 8  # polygon approximating |N| from above
-SPEED_CAP = 5.0  # m/s along the path when no velocity limit applies
 X_FLOOR = 1e-6  # (m/s)^2: tangent points never sit below this
-TINY_RATE = 1e-9
+TINY_RATE = 1e-9  # |dq/ds| below this: the drive is at a reversal, friction sign unknown
 CHECK_PER_INTERVAL = 10  # re-check samples per grid interval at least, for a whole-path timing
 ACCEPT_TOLERANCE = 0.004  # a whole-path timing is accepted within this (the public check allows 0.005)
-REPAIR_ATTEMPTS = 2  # |dq/ds| below this: the drive is at a reversal, friction sign unknown
+REPAIR_ATTEMPTS = 2  # re-solves after a failed re-check: a refined grid, then tightened limits
+TIGHTENING = 0.999  # an exceeded limit is re-solved at 0.1 % below limit / overshoot: the overshoot
+# measured between grid points is not quite the largest one, and an exact division lands on it again
 
 
 @dataclass
@@ -369,7 +370,6 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
         x = _estimate(grid.s, rows, xbound, sd_start, sd_end)
     else:
         x = solve(None)
-    needs_rounds = limits.power is not None or not machine.friction.is_zero
     durations, rounds = [], 0
     while needs_rounds and rounds < max_rounds:
         rounds += 1
@@ -396,7 +396,7 @@ def optimise_topp(path: ToolPath, machine: Machine, limits: Limits, grid_points:
         # The re-check samples every grid interval several times (a fixed count thins out on a
         # refined grid, and a limit can peak inside an interval) and accepts a little inside the
         # public tolerance: a peak between its samples then stays within a denser check's.
-        n_check = max(4000, CHECK_PER_INTERVAL * (grid.n - 1))
+        n_check = max(CHECK_SAMPLES, CHECK_PER_INTERVAL * (grid.n - 1))
         try:
             return rechecked("topp", traj, limits, time.perf_counter() - start, tolerance=ACCEPT_TOLERANCE,
                              n_samples=n_check, repairs=attempt, **info)
@@ -407,7 +407,5 @@ def optimise_topp(path: ToolPath, machine: Machine, limits: Limits, grid_points:
         if attempt == 0:
             n *= 2
         else:
-            solve_limits = replace(solve_limits, **{
-                name: getattr(solve_limits, name) / max(1.0, u) * 0.999
-                for name, u in check.utilisation.items() if u > 1.0})
+            solve_limits = tightened(solve_limits, check, TIGHTENING)
     raise AssertionError("unreachable")

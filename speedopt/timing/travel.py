@@ -29,11 +29,11 @@ from ..errors import InfeasibleError
 from ..kinematics import kinematics_for, pose_from_tip
 from ..machine import Limits, Machine
 from ..paths.base import ToolPath
-from .check import LimitCheck, check_samples
+from .check import LimitCheck, check_samples, jerk_by_differences
+from .grid import SPEED_CAP
 from .laws import TimeLaw
 from .trajectory import Samples, Trajectory, states_from_tip
 
-SPEED_CAP = 5.0  # m/s along the path when no drive velocity limit applies
 ACCEL_CAP = 500.0  # m/s^2 likewise
 JERK_CAP = 1e6  # m/s^3 likewise
 N_PROBE = 9  # points along the line where dq/ds is probed for the starting triple
@@ -41,7 +41,7 @@ N_SAMPLES = 96  # time samples of the profile for the bisection (plus the phase 
 N_CHECK = 96  # time samples of the final exact re-check (plus the phase boundaries)
 BISECTION_TOL = 2e-3  # relative width of the final bracket on lam
 BACKOFF, BACKOFFS = 0.99, 6  # lam is reduced by this factor if the final re-check fails
-MIN_SCALE = 1e-4
+MIN_SCALE = 1e-4  # smallest lam tried: a travel slower than this fraction of the drive-limit profile is infeasible
 
 
 class RuckigLaw(TimeLaw):
@@ -78,10 +78,6 @@ class RuckigLaw(TimeLaw):
         j, a, v, p = self._j[k], self._a[k], self._v[k], self._p[k]
         s = p + d * (v + d * (a / 2 + d * j / 6))
         return np.clip(s, 0.0, self.length), v + d * (a + d * j / 2), a + d * j
-
-    def phase_times(self) -> np.ndarray:
-        """Times where the jerk switches (acceleration peaks sit there)."""
-        return self._t
 
     def check_times(self, n: int) -> np.ndarray:
         return np.union1d(np.linspace(0.0, self.duration, n), np.clip(self._t, 0.0, self.duration))
@@ -188,13 +184,11 @@ class _ScaledProfile:
         self.fr = machine.friction
         self.rigid1, self.rigid0 = moving["f_rigid"], rest["f_rigid"]
         # |N|^2 is exactly quadratic in mu = lam^2 (N is affine in mu): fit it through mu = 0, 1/2, 1.
-        # (The magnitudes are used, not the vectors, which Dynamics.full mis-orders; see the report.)
+        # (The magnitudes are fitted, not the vectors: the friction model needs only |N|.)
         y0, yh, y1 = rest["normal"] ** 2, half["normal"] ** 2, moving["normal"] ** 2
         self.n2 = (y0, (y1 - y0) - 2 * (y1 - 2 * yh + y0), 2 * (y1 - 2 * yh + y0))
         self.qd1, self.qdd1 = moving["qd"], moving["qdd"]
-        dt = np.diff(t)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            jerk = np.where(dt[:, None] > 0, np.diff(self.qdd1, axis=0) / dt[:, None], 0.0)
+        jerk = jerk_by_differences(t, self.qdd1)
         self.jerk1 = float(np.abs(jerk).max()) if len(jerk) else 0.0
 
     def ok(self, lam: float, limits: Limits) -> bool:
@@ -306,8 +300,7 @@ def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
         if not failed:
             return results  # type: ignore[return-value]
         todo = [i for i, _ in failed]
-    v = failed[0][1].violations[0]
-    raise InfeasibleError(f"travel: result fails its re-check: {v}", v.limit, v.drive, v.place)
+    raise failed[0][1].error("travel")
 
 
 def plan_travel(path: ToolPath, machine: Machine, limits: Limits, n_check: int = N_CHECK) -> TravelResult:

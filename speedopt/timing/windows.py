@@ -10,9 +10,9 @@ each window's own speed profile, so in rare cases a window cannot accept the ent
 previous kept part is then re-solved to end slower (half the speed, then at rest).
 
 Grid: about one point per ``spacing`` along the path, at least ``min_points_per_move`` per move
-(G-code moves of a :class:`~speedopt.paths.blend.BlendedPath`, else the segments between
+(G-code moves of a :class:`~speedopt.paths.blend.BlendedPath`, else the stretches between
 breakpoints), and every breakpoint (make_grid adds points inside tight turns, and topp
-constrains each interval's end with the segment ending there).  Limits are solved at
+constrains each interval's end with the geometry ending there).  Limits are solved at
 ``margin`` of their value; every kept window is re-checked with the exact inverse dynamics
 (:func:`~speedopt.timing.check.check_trajectory`), and a window whose re-check finds an
 overshoot between grid points is re-solved with the overshooting limits tightened by the
@@ -33,16 +33,20 @@ from ..errors import InfeasibleError
 from ..machine import Limits, Machine
 from ..paths.base import ToolPath
 from ..paths.subpath import SubPath
-from .check import LimitCheck, check_trajectory
-from .grid import make_grid
-from .laws import GridLaw, _time_to_reach
+from .check import LimitCheck, check_trajectory, tightened
+from .grid import SPEED_CAP, make_grid
+from .laws import GridLaw
+from .laws import grid_times_at as time_at  # noqa: F401 - re-exported for speedopt.retime
 from .statics import assert_reachable
-from .topp import SPEED_CAP, topp_profile
+from .topp import topp_profile
 from .trajectory import Trajectory
 
-MIN_LENGTH = 1e-9  # m: pieces shorter than this take no time
+MIN_LENGTH = 1e-9  # m: spans shorter than this take no time
 MIN_GAP = 2e-8  # m: grid hints closer than this to a breakpoint or another hint are dropped
-REPAIRS = 2
+REPAIRS = 2  # re-solves of a window with tightened limits after a failed re-check
+TIGHTENING = 0.995  # an exceeded limit is re-solved at 0.5 % below limit / overshoot (as ``margin``):
+# a window is re-checked with only ``check_per_interval`` samples per grid interval, so a denser
+# later check may find a little more than this one measured
 KEEP_SLACK = 0.3  # the kept part ends at the slowest grid point in its last 30 %
 FALLBACK_SPEEDS = (0.9, 0.6)  # entry-speed reductions tried before a stop
 
@@ -70,7 +74,7 @@ class Window:
     """One kept stretch ``[s0, s1]`` (m, on the parent path) of a windowed timing.
 
     ``s`` (parent arc length, m) and ``sd`` (m/s) are the grid and speeds; ``t_start`` the time
-    (s) at ``s0`` since the start of the piece; ``trajectory`` runs on a :class:`SubPath` from
+    (s) at ``s0`` since the start of the span; ``trajectory`` runs on a :class:`SubPath` from
     ``s0`` with a :class:`GridLaw`; ``check`` is its exact re-check.
     """
 
@@ -90,22 +94,12 @@ class Window:
 
     @property
     def t(self) -> np.ndarray:
-        """Times (s since the piece start) at the grid points."""
+        """Times (s since the span start) at the grid points."""
         return self.t_start + self.trajectory.law.t
 
 
-def time_at(s_grid: np.ndarray, t_grid: np.ndarray, sd_grid: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """Time at positions s of a grid profile with constant sdd per interval (the GridLaw model)."""
-    s = np.asarray(s, dtype=float)
-    k = np.clip(np.searchsorted(s_grid, s, side="right") - 1, 0, len(s_grid) - 2)
-    ds = s_grid[k + 1] - s_grid[k]
-    sdd = (sd_grid[k + 1] ** 2 - sd_grid[k] ** 2) / (2 * np.where(ds > 0, ds, 1.0))
-    d = np.clip(s - s_grid[k], 0.0, ds)
-    return t_grid[k] + _time_to_reach(sd_grid[k], sdd, d)
-
-
 class WindowedTiming:
-    """Windowed topp over one path; :meth:`pieces` yields kept :class:`Window` s in order."""
+    """Windowed topp over one path; :meth:`spans` yields kept :class:`Window` s in order."""
 
     def __init__(self, path: ToolPath, machine: Machine, limits: Limits, settings: WindowSettings | None = None,
                  move_intervals: np.ndarray | None = None, check_reach: bool = True,
@@ -241,20 +235,18 @@ class WindowedTiming:
             if win.check.ok:
                 return win
             if attempt == REPAIRS:
-                v = win.check.violations[0]
-                raise InfeasibleError(f"topp-windows: window fails its re-check: {v}", v.limit, v.drive, v.place)
-            limits = replace(limits, **{name: getattr(limits, name) / max(1.0, u) * 0.995
-                                        for name, u in win.check.utilisation.items() if u > 1.0})
+                raise win.check.error("topp-windows", "window")
+            limits = tightened(limits, win.check, TIGHTENING)
         raise AssertionError("unreachable")
 
-    def piece(self, a: float, b: float, carry: Carry | None = None,
+    def span(self, a: float, b: float, carry: Carry | None = None,
               valid_end: float | None = None) -> Generator[Window, None, Carry | None]:
         """Rest-to-rest timing of ``[a, b]`` (m) as kept windows; times start at 0 at ``a``.
 
-        Parts of a long chain: ``carry`` (returned by the previous part's last piece) gives the
+        Parts of a long chain: ``carry`` (returned by the previous part's last span) gives the
         entry speed and time at ``a`` and the previous part's last kept window, which is yielded
         first (re-solved to end slower if this part cannot accept its end speed).  With
-        ``valid_end`` the piece is open: this path's geometry is only the chain's up to
+        ``valid_end`` the span is open: this path's geometry is only the chain's up to
         ``valid_end``, so no window reaches beyond it; the timing stops before such a window and
         returns a :class:`Carry` for the next part (its last kept window is not yielded).
         """
@@ -297,11 +289,11 @@ class WindowedTiming:
         yield pending
         return None
 
-    def pieces(self, stops: np.ndarray | None = None, start: float = 0.0, carry: Carry | None = None,
+    def spans(self, stops: np.ndarray | None = None, start: float = 0.0, carry: Carry | None = None,
                valid_end: float | None = None) -> Generator[tuple[int, Window], None, Carry | None]:
-        """The path from ``start``, rest to rest between ``stops`` (e.g. cusps, m): (piece index,
+        """The path from ``start``, rest to rest between ``stops`` (e.g. cusps, m): (span index,
         window).  ``carry`` and ``valid_end`` (a long chain timed in parts) apply to the first and
-        the last piece, as in :meth:`piece`; the open last piece's :class:`Carry` is returned."""
+        the last span, as in :meth:`span`; the open last span's :class:`Carry` is returned."""
         stops = np.asarray(stops if stops is not None else [], float)
         if valid_end is not None:
             stops = stops[stops < valid_end]  # beyond it this path is not the chain's
@@ -312,7 +304,7 @@ class WindowedTiming:
         result = None
         n = len(cuts) - 1
         for i, (a, b) in enumerate(zip(cuts[:-1], cuts[1:], strict=True)):
-            gen = self.piece(float(a), float(b), carry if i == 0 else None, valid_end if i == n - 1 else None)
+            gen = self.span(float(a), float(b), carry if i == 0 else None, valid_end if i == n - 1 else None)
             while True:
                 try:
                     win = next(gen)
@@ -322,13 +314,18 @@ class WindowedTiming:
                 yield i, win
         return result
 
+    # Old names ("piece" now means a stretch of one move written with one F; see the naming note
+    # in speedopt.timing), kept until speedopt.retime calls span() and spans().
+    piece = span
+    pieces = spans
+
 
 @dataclass
 class Carry:
     """Where the timing of one part of a long chain stopped: the next part starts there.
 
     ``s`` is the position along the chain (m, including the part's ``offset``), ``v`` the speed
-    (m/s) and ``t`` the time (s since the piece start) there; ``pending`` is the last kept window
+    (m/s) and ``t`` the time (s since the span start) there; ``pending`` is the last kept window
     of ``timing`` (the previous part), not yet handed out, so that it can still be re-solved to end
     slower if the next part cannot accept ``v``.  The speed is carried across: no stop at the cut.
     """
@@ -365,9 +362,3 @@ class _FastSubPath(SubPath):
 
     def joins(self) -> np.ndarray:
         return self._joins
-
-
-def optimise_windows(path: ToolPath, machine: Machine, limits: Limits, settings: WindowSettings | None = None,
-                     stops: np.ndarray | None = None) -> list[Window]:
-    """All kept windows of a rest-to-rest windowed topp timing of ``path`` (convenience)."""
-    return [w for _, w in WindowedTiming(path, machine, limits, settings).pieces(stops)]
