@@ -18,7 +18,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import SpeedoptError
-from .machine import Machine, MachineError
+from .machine import Machine, MachineError, rotation_x
 from .machine import load_machine as _load_machine_file
 from .numeric import BatchEvaluator
 
@@ -31,8 +31,7 @@ class WorkspaceError(SpeedoptError):
 
 def rot_x(theta: ca.SX | float) -> ca.SX:
     """Rotation matrix about x (symbolic)."""
-    c, s = ca.cos(theta), ca.sin(theta)
-    return ca.vertcat(ca.horzcat(1, 0, 0), ca.horzcat(0, c, -s), ca.horzcat(0, s, c))
+    return ca.vertcat(*(ca.horzcat(*row) for row in rotation_x(ca.cos(theta), ca.sin(theta))))
 
 
 @dataclass(frozen=True)
@@ -190,11 +189,11 @@ def kinematics_for(machine: Machine) -> Kinematics:
 def _rot_yz(theta: np.ndarray, v: np.ndarray, quarter_turns: int) -> np.ndarray:
     """Rx(theta + k*pi/2) v for k = quarter_turns, zeroing x for k >= 1 (derivatives of Rx)."""
     ang = theta + quarter_turns * math.pi / 2
-    c, s = np.cos(ang), np.sin(ang)
+    _, (_, yy, yz), (_, zy, zz) = rotation_x(np.cos(ang), np.sin(ang))
     out = np.empty((len(theta), 3))
     out[:, 0] = v[0] if quarter_turns == 0 else 0.0
-    out[:, 1] = c * v[1] - s * v[2]
-    out[:, 2] = s * v[1] + c * v[2]
+    out[:, 1] = yy * v[1] + yz * v[2]
+    out[:, 2] = zy * v[1] + zz * v[2]
     return out
 
 

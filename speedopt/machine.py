@@ -305,6 +305,12 @@ def _check_consistency(machine: Machine, source: str) -> None:
     _check_reach(machine, source)
 
 
+def rotation_x(c: Any, s: Any) -> tuple[tuple[Any, Any, Any], ...]:
+    """Rows of Rx, the platform's rotation about x by the angle whose cosine and sine are ``c`` and
+    ``s`` (numbers, numpy arrays or CasADi symbols): the one form every layer builds it from."""
+    return (1, 0, 0), (0, c, -s), (0, s, c)
+
+
 def _check_reach(machine: Machine, source: str) -> None:
     """Every pod must reach every corner of the printable region (links longer than the distance)."""
     ws = machine.workspace
@@ -314,8 +320,7 @@ def _check_reach(machine: Machine, source: str) -> None:
         for z in (ws.z_min, ws.z_max):
             for theta in (-th, 0.0, th):
                 tip = np.array([ws.radius * math.cos(ang), ws.radius * math.sin(ang), z])
-                c, s = math.cos(theta), math.sin(theta)
-                rot = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+                rot = np.array(rotation_x(math.cos(theta), math.sin(theta)))
                 origin = tip - rot @ nozzle
                 for i, pod in enumerate(machine.pods, start=1):
                     att = np.array(pod.attachment)

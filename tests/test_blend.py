@@ -12,6 +12,7 @@ import pytest
 from speedopt.paths.base import ROTATION_RADIUS
 from speedopt.paths.blend import BlendedPath, blend_corners, chains, line_path
 from speedopt.paths.gcode import Move, parse_gcode, read_gcode
+from speedopt.paths.geometry import polyline_distance, segment_distance
 
 DATA = Path(__file__).parent / "data"
 TOL = 0.02e-3
@@ -41,10 +42,7 @@ def distance_to_moves(path: BlendedPath, s: np.ndarray) -> np.ndarray:
     best = np.full(len(s), np.inf)
     for shift in range(-2, 3):
         k = np.clip(owner + shift, 0, len(path.moves) - 1)
-        a, b = starts[k], ends[k]
-        ab = b - a
-        t = np.clip(np.sum((pts - a) * ab, axis=1) / np.maximum(np.sum(ab * ab, axis=1), 1e-300), 0, 1)
-        best = np.minimum(best, np.linalg.norm(pts - (a + t[:, None] * ab), axis=1))
+        best = np.minimum(best, segment_distance(pts, starts[k], ends[k]))
     return best
 
 
@@ -130,13 +128,9 @@ def distance_to_arcs(path: BlendedPath, s: np.ndarray) -> float:
     from speedopt.paths.gcode_writer import _position
     pts = path.evaluate(s)[:, :3]
     poly = np.array([np.array(_position(m, f)[:3]) * 1e-3 for m in path.moves for f in np.linspace(0, 1, 4001)])
-    a, b = poly[:-1], poly[1:]
     best = np.full(len(pts), np.inf)
-    for i in range(0, len(a), 4000):
-        aa, ab = a[i:i + 4000], b[i:i + 4000] - a[i:i + 4000]
-        t = np.clip(np.einsum("nkd,kd->nk", pts[:, None] - aa[None], ab) / np.maximum((ab * ab).sum(1), 1e-300), 0, 1)
-        d = np.linalg.norm(pts[:, None] - (aa[None] + t[..., None] * ab[None]), axis=2).min(axis=1)
-        best = np.minimum(best, d)
+    for i in range(0, len(poly) - 1, 4000):  # 4000 segments at a time
+        best = np.minimum(best, polyline_distance(pts, poly[i:i + 4001]))
     return float(best.max())
 
 

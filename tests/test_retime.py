@@ -16,6 +16,7 @@ import pytest
 from speedopt import reference_machine
 from speedopt.paths.blend import blend_corners, chains, line_path
 from speedopt.paths.gcode import Move, Passthrough, parse_gcode, read_gcode
+from speedopt.paths.geometry import segment_distance
 from speedopt.paths.subpath import SubPath
 from speedopt.retime import RetimeReport, UnreachableError, read_lines, retime_gcode
 from speedopt.timing import default_limits
@@ -67,12 +68,6 @@ def test_output_parses_and_keeps_extrusion(retimed):
     assert feeds.min() > 0 and np.isfinite(feeds).all()
 
 
-def _segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    ab = b - a
-    t = np.clip(np.sum((points - a) * ab, axis=-1) / np.maximum(np.sum(ab * ab, axis=-1), 1e-300), 0.0, 1.0)
-    return np.linalg.norm(points - (a + t[..., None] * ab), axis=-1)
-
-
 def test_output_points_on_original_moves(retimed):
     _, lines, out, _ = retimed
     original = {m.line: m for m in _moves(lines)}
@@ -83,7 +78,7 @@ def test_output_points_on_original_moves(retimed):
     src = iter(_moves(lines))
     cur = next(src)
     for m in _moves(out):
-        while _segment_distance(np.array(m.end), np.array(cur.start), np.array(cur.end)) > rounding:
+        while segment_distance(np.array(m.end), np.array(cur.start), np.array(cur.end)) > rounding:
             cur = next(src)  # StopIteration here = an output point off every remaining move
         if m.end == cur.end or np.allclose(m.end, cur.end, atol=1e-9):
             cur = next(src, cur)
@@ -107,7 +102,7 @@ def test_motion_within_blend_tolerance(retimed):
         best = np.full(len(tips), np.inf)
         for shift in (-2, -1, 0, 1, 2):
             k = np.clip(np.array(owner) + shift, 0, len(parent.moves) - 1)
-            best = np.minimum(best, _segment_distance(tips, starts[k], ends[k]))
+            best = np.minimum(best, segment_distance(tips, starts[k], ends[k]))
         worst = max(worst, best.max())
     assert worst <= TOL * (1 + 1e-3)
 

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import casadi as ca
 
-from ..kinematics import symbolic_kinematics, time_derivative
+from ..kinematics import rot_x, symbolic_kinematics, time_derivative
 from ..machine import Machine
 from .friction import friction_force
 
@@ -53,8 +53,7 @@ def build_newton_euler(machine: Machine) -> ca.Function:
     qd, qdd = rates(q)
     origin = p[:3]
     theta = p[3]
-    rot = ca.vertcat(ca.horzcat(1, 0, 0), ca.horzcat(0, ca.cos(theta), -ca.sin(theta)),
-                     ca.horzcat(0, ca.sin(theta), ca.cos(theta)))
+    rot = rot_x(theta)
     com = origin + rot @ ca.DM(machine.platform_com)
     _, a_com = rates(com)
     _, a_origin = rates(origin)

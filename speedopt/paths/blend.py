@@ -24,7 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .base import ROTATION_RADIUS, PathSource, ToolPath
-from .gcode import Item, Move, Passthrough, arc_sweep
+from .gcode import Item, Move, Passthrough
+from .geometry import arc_shape, polyline_distance
 
 LINE, ARC = 0, 1
 DEFAULT_TOLERANCE = 0.02e-3  # m
@@ -106,12 +107,10 @@ def _move_seg(m: Move) -> _Seg | None:
         seg = _line_seg(q0, q1)
         return seg if seg.length > 0 else None
     (cx, cy), cw = m.arc
-    sweep = abs(arc_sweep(m.start, m.end, (cx, cy), cw))
-    r0 = math.hypot(m.start[0] - cx, m.start[1] - cy)
-    r1 = math.hypot(m.end[0] - cx, m.end[1] - cy)
+    arc = arc_shape(m.start, m.end, (cx, cy), cw)
+    sweep, r0, r1, phi_s = abs(arc.sweep), arc.r_start, arc.r_end, arc.phi_start
     dz, dq = q1[2] - q0[2], q1[3] - q0[3]
-    length = math.sqrt((0.5 * (r0 + r1) * sweep) ** 2 + (r1 - r0) ** 2 + dz * dz + dq * dq)
-    phi_s = math.atan2(m.start[1] - cy, m.start[0] - cx)
+    length = math.sqrt(arc.xy_length ** 2 + (r1 - r0) ** 2 + dz * dz + dq * dq)
     sign = -1.0 if cw else 1.0
     return _Seg(ARC, length, np.array([cx, cy, q0[2], q0[3]]), np.array([1.0, 0, 0, 0]),
                 np.array([0, sign, 0, 0]), np.array([0, 0, dz / length, dq / length]),
@@ -244,20 +243,12 @@ def line_path(start: Sequence[float], end: Sequence[float], theta0: float = 0.0,
 
 def _tip_distance(points: np.ndarray, poly: np.ndarray) -> float:
     """Largest distance (xyz) from points (M, 4) to the polyline through poly (K, 4)."""
-    pts, a, b = points[:, None, :3], poly[None, :-1, :3], poly[None, 1:, :3]
-    ab = b - a
-    den = np.maximum(np.sum(ab * ab, axis=2), 1e-300)
-    t = np.clip(np.sum((pts - a) * ab, axis=2) / den, 0.0, 1.0)
-    d = np.linalg.norm(pts - (a + t[..., None] * ab), axis=2)
-    return float(d.min(axis=1).max())
+    return float(polyline_distance(points[:, :3], poly[:, :3]).max())
 
 
 def _q_distance(points: np.ndarray, poly: np.ndarray) -> float:
-    pts, a, b = points[:, None, :], poly[None, :-1, :], poly[None, 1:, :]
-    ab = b - a
-    den = np.maximum(np.sum(ab * ab, axis=2), 1e-300)
-    t = np.clip(np.sum((pts - a) * ab, axis=2) / den, 0.0, 1.0)
-    return float(np.linalg.norm(pts - (a + t[..., None] * ab), axis=2).min(axis=1).max())
+    """Largest distance in q-space from points (M, 4) to the polyline through poly (K, 4)."""
+    return float(polyline_distance(points, poly).max())
 
 
 def _sample(segs: Sequence[_Seg], n: int) -> np.ndarray:
@@ -370,12 +361,7 @@ def _line_joins(pairs: Sequence[tuple[_Seg, _Seg]], tolerance: float) -> list:
 
 def _tip_distance_many(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
     """:func:`_tip_distance` for J point sets (J, M, 4) against J polylines (J, K, 4)."""
-    pts, a, b = points[:, :, None, :3], poly[:, None, :-1, :3], poly[:, None, 1:, :3]
-    ab = b - a
-    den = np.maximum(np.sum(ab * ab, axis=3), 1e-300)
-    t = np.clip(np.sum((pts - a) * ab, axis=3) / den, 0.0, 1.0)
-    d = np.linalg.norm(pts - (a + t[..., None] * ab), axis=3)
-    return d.min(axis=2).max(axis=1)
+    return polyline_distance(points[..., :3], poly[..., :3]).max(axis=1)
 
 
 def blend_corners(moves: Sequence[Move], tolerance: float = DEFAULT_TOLERANCE, *,
