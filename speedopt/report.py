@@ -1,47 +1,17 @@
-"""Machine-readable outputs: CSV and JSON, written atomically (temporary file, then replace)."""
+"""Machine-readable outputs: CSV and JSON, written atomically (:func:`speedopt.fileio.atomic_output`)."""
 
 from __future__ import annotations
 
-import contextlib
 import io
 import json
 import os
 import sys
-import tempfile
-from collections.abc import Iterator, Sequence
-from pathlib import Path as FilePath
+from collections.abc import Sequence
 from typing import Any, TextIO
 
 import numpy as np
 
-
-@contextlib.contextmanager
-def atomic_open(path: str | os.PathLike) -> Iterator[TextIO]:
-    """Open ``path`` for writing so that it is either fully written or left untouched.
-
-    Writes go to a temporary file in the same directory, which is flushed, fsynced and renamed
-    over ``path`` only when the block finishes without an exception.
-    """
-    target = FilePath(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent or ".")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            yield fh
-            fh.flush()
-            os.fsync(fh.fileno())
-        with contextlib.suppress(OSError):  # keep the file's mode, or give a new one the usual mode
-            os.chmod(tmp, target.stat().st_mode & 0o7777 if target.exists() else 0o666 & ~_umask())
-        os.replace(tmp, target)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+from .fileio import atomic_output
 
 
 def format_csv(columns: Sequence[str], rows: np.ndarray, fh: TextIO) -> None:
@@ -56,12 +26,12 @@ def write_csv(path: str | os.PathLike | None, columns: Sequence[str], rows: np.n
         format_csv(columns, rows, buf)
         sys.stdout.write(buf.getvalue())
         return
-    with atomic_open(path) as fh:
+    with atomic_output(path) as fh:
         format_csv(columns, rows, fh)
 
 
 def write_json(path: str | os.PathLike, data: Any) -> None:
-    with atomic_open(path) as fh:
+    with atomic_output(path) as fh:
         json.dump(data, fh, indent=2)
         fh.write("\n")
 

@@ -13,8 +13,9 @@ import io
 import sys
 
 from ..errors import SpeedoptError
+from ..fileio import atomic_output
 from ..paths import load_path
-from ..report import atomic_open, rounded
+from ..report import rounded
 from ..studies.sweep import (
     LIMIT_METHODS,
     VARIABLE_FIELDS,
@@ -104,7 +105,7 @@ def build_tasks(args: argparse.Namespace) -> list:
 
 def write_rows_csv(path: str, rows: list[dict]) -> None:
     flat = [flat_row(r) for r in rows]
-    with atomic_open(path) as fh:
+    with atomic_output(path) as fh:
         w = csv.DictWriter(fh, fieldnames=row_fields(flat), lineterminator="\n")
         w.writeheader()
         for r in flat:

@@ -1,0 +1,173 @@
+"""File input and output shared by every command: strict UTF-8 line reading and atomic output.
+
+* :func:`strict_utf8_lines`: a text file's lines, read lazily; a byte that is not UTF-8 raises
+  the caller's error naming the file and line (G-code readers pass ``GcodeError``).
+* :func:`atomic_output`: a text file (UTF-8, "\\n" newlines) that replaces its target only when
+  fully written, so a failure or a kill leaves the target untouched; write errors (disk full,
+  permissions) become :class:`OutputError` naming the target.  G-code, reports, CSV and JSON
+  outputs all go through it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import stat
+import tempfile
+from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
+from typing import TextIO
+
+from .errors import SpeedoptError
+
+TEMP_MARK = ".speedopt-"  # temporary outputs are ".<name>.speedopt-<pid>-<random>.tmp" beside the target
+
+
+class OutputError(SpeedoptError):
+    """The output could not be written (disk full, permissions...); the target is untouched."""
+
+
+def strict_utf8_lines(path: str | Path, error: Callable[[str, int, str], Exception],
+                      strip_newlines: bool = False) -> Iterator[str]:
+    """The lines of ``path`` (strict UTF-8), read lazily, with their newlines unless
+    ``strip_newlines``; a bad byte raises ``error(message, line number, str(path))``."""
+    with open(path, "rb") as f:
+        for number, raw in enumerate(f, 1):
+            try:
+                text = raw.decode("utf-8", errors="strict")
+            except UnicodeDecodeError as exc:
+                raise error(f"not valid UTF-8 ({exc.reason} at byte {exc.start})", number, str(path)) from None
+            yield text.rstrip("\r\n") if strip_newlines else text
+
+
+def temp_prefix(path: Path) -> str:
+    """Prefix of this process's temporary files for ``path``."""
+    return f".{path.name}{TEMP_MARK}{os.getpid()}-"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True
+    return True
+
+
+def clean_stale_temps(path: str | Path) -> list[Path]:
+    """Remove temporary outputs for ``path`` left by a killed speedopt (their process is gone).
+
+    A process killed between creating its temporary file and renaming it over the target (SIGKILL,
+    power loss) leaves ``.<name>.speedopt-<pid>-<random>.tmp``; the next run for the same target
+    removes those whose process no longer exists.  Returns the removed paths.
+    """
+    path = Path(path)
+    removed = []
+    head = f".{path.name}{TEMP_MARK}"
+    with contextlib.suppress(OSError):
+        for entry in os.scandir(path.parent if str(path.parent) else "."):
+            name = entry.name
+            if not (name.startswith(head) and name.endswith(".tmp")):
+                continue
+            pid_text = name[len(head):].split("-", 1)[0]
+            if pid_text.isdigit() and not _pid_alive(int(pid_text)):
+                with contextlib.suppress(OSError):
+                    os.unlink(entry.path)
+                    removed.append(Path(entry.path))
+    return removed
+
+
+def _output_error(exc: OSError, path: Path) -> OutputError:
+    reason = exc.strerror or str(exc)
+    return OutputError(f"cannot write {path}: {reason} (errno {exc.errno}); {path} left untouched")
+
+
+class _GuardedFile:
+    """A text file whose write errors (disk full, ...) are :class:`OutputError` s naming the target."""
+
+    def __init__(self, f: TextIO, target: Path):
+        self._f, self._target = f, target
+
+    def write(self, text: str) -> int:
+        try:
+            return self._f.write(text)
+        except OSError as exc:
+            raise _output_error(exc, self._target) from None
+
+    def writelines(self, lines: Iterable[str]) -> None:
+        for line in lines:
+            self.write(line)
+
+    def flush(self) -> None:
+        try:
+            self._f.flush()
+        except OSError as exc:
+            raise _output_error(exc, self._target) from None
+
+    def fileno(self) -> int:
+        return self._f.fileno()
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+@contextlib.contextmanager
+def atomic_output(path: str | os.PathLike) -> Iterator[TextIO]:
+    """A text file (UTF-8, "\\n" newlines) that replaces ``path`` atomically when the block ends.
+
+    Writes go to ``.<name>.speedopt-<pid>-<random>.tmp`` in the same directory, which is flushed,
+    fsynced, given the target's mode (a new file the usual mode) and renamed over it
+    (``os.replace``).  On any exception the temporary file is removed and ``path`` is untouched;
+    an OSError (disk full, ...) becomes an :class:`OutputError` naming the target.  Stale
+    temporary files of killed runs are removed first (:func:`clean_stale_temps`).
+    """
+    path = Path(path)
+    clean_stale_temps(path)
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=temp_prefix(path), suffix=".tmp")
+    except OSError as exc:
+        raise _output_error(exc, path) from None
+    f = os.fdopen(fd, "w", encoding="utf-8", newline="\n")
+    try:
+        yield _GuardedFile(f, path)
+    except BaseException:  # the caller failed (bad input, a kill signal, a write error): keep the target
+        with contextlib.suppress(OSError):
+            f.close()
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    try:
+        f.flush()
+        os.fsync(f.fileno())
+        f.close()
+        mode = stat.S_IMODE(os.stat(path).st_mode) if path.exists() else 0o666 & ~_umask()
+        os.chmod(tmp, mode)  # mkstemp makes 0600 files
+        os.replace(tmp, path)
+    except BaseException as exc:
+        with contextlib.suppress(OSError):
+            f.close()
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        if isinstance(exc, OSError):
+            raise _output_error(exc, path) from None
+        raise
+    with contextlib.suppress(OSError):  # make the rename itself durable where the OS allows
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+
+
+def atomic_write_lines(path: str | Path, lines: Iterable[str]) -> None:
+    """Write lines (newline added) to ``path`` atomically (:func:`atomic_output`).
+
+    On any exception the temporary file is removed and an existing ``path`` is left untouched.
+    """
+    with atomic_output(path) as f:
+        for line in lines:
+            f.write(line if line.endswith("\n") else line + "\n")
