@@ -18,7 +18,7 @@ def test_strict_reader_names_the_bad_line(tmp_path):
     with pytest.raises(GcodeError) as info:
         next(lines)
     assert info.value.line == 3 and info.value.file == str(f)
-    assert list(strict_utf8_lines(tmp_path / "bad.gcode", GcodeError))[:1] == ["G1 X1\r\n"]
+    assert next(strict_utf8_lines(f, GcodeError)) == "G1 X1\r\n"  # newlines kept by default
 
 
 def test_atomic_output_keeps_target_on_failure_and_mode_on_success(tmp_path):
