@@ -3,9 +3,10 @@
 A sweep is a list of picklable *tasks* (frozen dataclasses holding a :class:`Machine`, a path
 spec and the point's parameters), each turned into one JSON-friendly *row* by a pure function,
 :func:`evaluate_point`.  Tasks run through an *executor*: in this process
-(:class:`SerialExecutor`), in a process pool (:class:`ProcessExecutor`, "forkserver" or "spawn"
-start: CasADi objects cannot be pickled, so every worker rebuilds its functions from the machine
-and keeps them through the cached :func:`speedopt.dynamics.dynamics_for`), or on a Dask cluster
+(:class:`SerialExecutor`), in a process pool (:class:`ProcessExecutor`, started as
+:func:`speedopt.parallel.start_context` decides; CasADi objects cannot be pickled, so a worker
+builds its functions from the machine, or inherits them when forked, and keeps them through the
+cached :func:`speedopt.dynamics.dynamics_for`), or on a Dask cluster
 (:class:`DaskExecutor`; dask is imported only there).  Rows come back in task order, so a sweep
 gives identical rows whatever runs it.
 
@@ -41,6 +42,7 @@ import numpy as np
 from ..blas import single_threaded_blas
 from ..errors import InfeasibleError, SpeedoptError
 from ..machine import Limits, Machine, MachineError, reference_machine
+from ..parallel import start_context
 from ..paths import ToolPath, load_path
 from .knee import knee_of
 
@@ -369,15 +371,28 @@ class SerialExecutor:
 
 
 class ProcessExecutor:
-    """A local process pool of ``jobs`` workers ("forkserver" where available, else "spawn")."""
+    """A local process pool of ``jobs`` workers, started as :func:`speedopt.parallel.start_context`
+    decides (forked while this process runs a single thread; from a fork server, or spawned,
+    when other threads run, since forking them may copy a lock another thread holds).
+
+    ``start_method`` "forkserver" or "spawn" forces that method; fork is never forced, because
+    whether it is safe depends on the threads running when the pool starts.
+    """
 
     def __init__(self, jobs: int | None = None, start_method: str | None = None):
         self.jobs = jobs or os.cpu_count() or 1
-        methods = multiprocessing.get_all_start_methods()
-        self.start_method = start_method or ("forkserver" if "forkserver" in methods else "spawn")
-        if self.start_method not in ("forkserver", "spawn"):
-            # fork would copy CasADi and thread state of the parent: not safe.
-            raise SpeedoptError(f"start method must be forkserver or spawn, got {self.start_method!r}")
+        self.start_method = start_method
+        if start_method not in (None, "forkserver", "spawn"):
+            raise SpeedoptError(f"start method must be forkserver or spawn (fork is chosen when it is safe), "
+                                f"got {start_method!r}")
+
+    def _context(self):
+        if self.start_method is None:
+            return start_context([__name__])
+        ctx = multiprocessing.get_context(self.start_method)
+        if self.start_method == "forkserver":
+            ctx.set_forkserver_preload([__name__])  # workers start with the heavy imports done
+        return ctx
 
     def run(self, fn, tasks):
         from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -385,10 +400,7 @@ class ProcessExecutor:
         if len(tasks) <= 1 or self.jobs == 1:  # a pool would only add its start-up
             yield from SerialExecutor().run(fn, tasks)
             return
-        ctx = multiprocessing.get_context(self.start_method)
-        if self.start_method == "forkserver":
-            ctx.set_forkserver_preload([__name__])  # workers start with the heavy imports done
-        with ProcessPoolExecutor(max_workers=min(self.jobs, len(tasks)), mp_context=ctx,
+        with ProcessPoolExecutor(max_workers=min(self.jobs, len(tasks)), mp_context=self._context(),
                                  initializer=_init_worker) as pool:
             futures = {pool.submit(fn, t): i for i, t in enumerate(tasks)}
             try:
