@@ -39,6 +39,7 @@ from speedopt.paths.base import ToolPath
 from speedopt.paths.blend import BlendedPath, blend_corners, chains
 from speedopt.paths.gcode import read_gcode
 from speedopt.timing import default_limits, optimise_duration
+from speedopt.timing.check import TOLERANCE, beyond, limit_magnitudes
 from speedopt.timing.laws import TimeLaw, make_law
 from speedopt.timing.trajectory import Trajectory
 from speedopt.timing.uniform import shortest_uniform_duration
@@ -52,7 +53,6 @@ BOX = ROOT / "tests" / "data" / "box-20mm.gcode"
 HELIX_CAP = 5.0  # m/s: the helix has no F; a cap that never binds (centripetal rule does)
 NLP_MAX_GRID = 6000  # above this nlp takes well over 60 s: skipped, and the table says so
 NLP_BUDGET_S = 120.0  # nlp stops starting new chains of a case after this
-OVER_TOLERANCE = 0.005  # "above the limit" means beyond it by more than speedopt's re-check tolerance
 BISECT_REL_TOL = 2e-3
 CHUNK = 50_000  # samples per inverse-dynamics call
 
@@ -116,14 +116,14 @@ class _Acc:
     n: int = 0
 
     def add_samples(self, t, f, p, qd, qdd, limits: Limits) -> None:
+        """Peaks, and the time and samples above the force and power limits ("above" as in
+        speedopt's re-check: beyond ``(1 + TOLERANCE) * limit``, :func:`speedopt.timing.check.beyond`)."""
         w = _weights(t)
-        af, ap = np.abs(f).max(axis=1), np.abs(p).max(axis=1)
-        self.peaks["f"] = max(self.peaks["f"], float(af.max()))
-        self.peaks["p"] = max(self.peaks["p"], float(ap.max()))
-        self.peaks["v"] = max(self.peaks["v"], float(np.abs(qd).max()))
-        self.peaks["a"] = max(self.peaks["a"], float(np.abs(qdd).max()))
-        over_f = af > limits.force * (1 + OVER_TOLERANCE)
-        over_p = ap > limits.power * (1 + OVER_TOLERANCE)
+        values = limit_magnitudes(f, p, qd, qdd)
+        for key, name in (("f", "force"), ("p", "power"), ("v", "velocity"), ("a", "acceleration")):
+            self.peaks[key] = max(self.peaks[key], float(values[name].max()))
+        over_f = beyond(values["force"], limits.force, TOLERANCE).any(axis=1)
+        over_p = beyond(values["power"], limits.power, TOLERANCE).any(axis=1)
         self.t_over_f += float(w[over_f].sum())
         self.t_over_p += float(w[over_p].sum())
         self.n_over_f += int(over_f.sum())
@@ -136,11 +136,11 @@ class _Acc:
                           self.t_over_f / d, self.n_over_f / max(self.n, 1), self.t_over_p / d, self.n, extra)
 
 
-def evaluate(pieces: list[tuple[ToolPath, TimeLaw]], machine: Machine, limits: Limits, per_phase: int = 3,
+def evaluate(timed_paths: list[tuple[ToolPath, TimeLaw]], machine: Machine, limits: Limits, per_phase: int = 3,
              **extra) -> Evaluation:
     """Exact inverse dynamics along each (path, law), densely sampled; durations add up."""
     acc = _Acc()
-    for path, law in pieces:
+    for path, law in timed_paths:
         traj = Trajectory(path, machine, law)
         t = sample_times(path, law, per_phase=per_phase)
         acc.duration += law.duration

@@ -28,7 +28,7 @@ fastest setting Klipper allows, so the baseline gets its best case.
 
 The plan is mapped onto the path parameter ``s`` of the speedopt path that the moves came from
 (a corner-blended :class:`~speedopt.paths.blend.BlendedPath`, whose ``intervals`` give each
-move's span of ``s``, or any smooth path cut into pieces): each move's trapezoid is laid over
+move's span of ``s``, or any smooth path cut into short moves): each move's trapezoid is laid over
 its interval, so the machine follows the blended geometry with the firmware's speed profile
 and the exact drive forces can be evaluated with ``Trajectory(...).sample``.  Planning on the
 interval lengths (not the unblended move lengths, which differ by at most a few tolerance
@@ -248,10 +248,10 @@ def moves_of_blended(path: BlendedPath, default_feed_mm_min: float | None = None
     return MoveList(iv[:, 1] - iv[:, 0], d, d.copy(), cap, iv[:, 0].copy())
 
 
-def moves_of_smooth(path: ToolPath, piece_length: float = 1e-3) -> MoveList:
-    """A smooth path (e.g. the paper helix) cut into equal pieces of about ``piece_length`` m,
+def moves_of_smooth(path: ToolPath, move_length: float = 1e-3) -> MoveList:
+    """A smooth path (e.g. the paper helix) cut into equal moves of about ``move_length`` m,
     as a slicer or Klipper's arc support (1 mm resolution) would: chord directions, no F cap."""
-    n = max(1, int(round(path.length / piece_length)))
+    n = max(1, int(round(path.length / move_length)))
     s = np.linspace(0.0, path.length, n + 1)
     pts = path.evaluate(s, 0)[:, :3]
     d = _unit(np.diff(pts, axis=0))
@@ -259,7 +259,7 @@ def moves_of_smooth(path: ToolPath, piece_length: float = 1e-3) -> MoveList:
 
 
 def firmware_law(path: ToolPath, settings: FirmwareSettings, moves: MoveList | None = None) -> FirmwareLaw:
-    """Plan ``path`` (its G-code moves if it is a BlendedPath, else 1 mm pieces) as firmware would."""
+    """Plan ``path`` (its G-code moves if it is a BlendedPath, else 1 mm moves) as firmware would."""
     if moves is None:
         moves = moves_of_blended(path) if isinstance(path, BlendedPath) else moves_of_smooth(path)
     return FirmwareLaw(plan(moves, settings), path)

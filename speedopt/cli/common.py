@@ -45,23 +45,14 @@ def int_at_least(minimum: int):
     return parse
 
 
-positive_int = int_at_least(2)
+sample_count = int_at_least(2)  # a sampling includes both ends
 grid_size = int_at_least(50)  # coarser grids cannot resolve a path's forces between their points
+jobs_count = int_at_least(1)
 
 
 def print_json(data: Any) -> None:
     json.dump(data, sys.stdout, indent=2)
     sys.stdout.write("\n")
-
-
-def jobs_count(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {text!r}")
-    return v
 
 
 def available_cpus() -> int:

@@ -28,7 +28,7 @@ from ..studies.sweep import (
     run_sweep,
 )
 from ..timing.laws import LAWS
-from .common import add_machine_option, jobs_count, machine_from, positive_int, print_json
+from .common import add_machine_option, int_at_least, jobs_count, machine_from, print_json, sample_count
 
 DEFAULT_DURATIONS = "4:40:2"
 
@@ -54,8 +54,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="time law of duration sweeps and of --method uniform (default constant)")
     p.add_argument("--path", default="paper-helix", help="paper-helix (default), FILE.csv or FILE.gcode")
     add_machine_option(p)
-    p.add_argument("--grid", type=positive_int, metavar="N", help="grid points for topp and nlp (default 2000)")
-    p.add_argument("--samples", type=positive_int, default=4000, metavar="N",
+    # >= 2, not optimise-duration's grid_size (>= 50): kept as it was (issue 13 notes the difference)
+    p.add_argument("--grid", type=int_at_least(2), metavar="N", help="grid points for topp and nlp (default 2000)")
+    p.add_argument("--samples", type=sample_count, default=4000, metavar="N",
                    help="time samples per trajectory for peaks and energies (default 4000)")
     p.add_argument("--objectives", metavar="A,B,...",
                    help="row columns minimised for the Pareto set (default: duration_s and peak_force_max_N; "

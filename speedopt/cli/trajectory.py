@@ -8,7 +8,7 @@ from ..paths import load_path
 from ..report import write_csv
 from ..timing.laws import LAWS, make_law
 from ..timing.trajectory import CSV_COLUMNS, Trajectory
-from .common import add_machine_option, machine_from, positive_float, positive_int
+from .common import add_machine_option, machine_from, positive_float, sample_count
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -22,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="constant nozzle speed with smooth start and stop, or quintic rest to rest (default constant)")
     p.add_argument("--path", default="paper-helix", help="paper-helix (default), FILE.csv or FILE.gcode")
     add_machine_option(p)
-    p.add_argument("--samples", type=positive_int, default=1001, help="number of samples evenly in time (default 1001)")
+    p.add_argument("--samples", type=sample_count, default=1001, help="number of samples evenly in time (default 1001)")
     p.add_argument("--csv", metavar="FILE", default=None, help="output file (default: standard output)")
     p.set_defaults(func=run)
 
