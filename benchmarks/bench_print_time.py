@@ -12,7 +12,7 @@ with the default tolerance.  Planners, all on the same blended path and the refe
 * pyGCodeDecode's replay of firmware planning (Marlin junction deviation) of the fixture files.
 
 Every trajectory is evaluated here with the same exact inverse dynamics on a dense time grid that
-includes samples inside every geometric segment (blend arcs are a few micrometres long; a grid
+includes samples inside every geometric element (blend arcs are a few micrometres long; a grid
 uniform in t steps over them).  Run: ``python -m benchmarks.bench_print_time [--quick]``.
 """
 
@@ -86,13 +86,13 @@ def _times_at(law: TimeLaw, s_query: np.ndarray, table_t: np.ndarray) -> np.ndar
     return np.interp(s_query, np.maximum.accumulate(s_tab), table_t)
 
 
-def sample_times(path: ToolPath, law: TimeLaw, per_segment: int = 3, n: int = 4000, per_phase: int = 3) -> np.ndarray:
+def sample_times(path: ToolPath, law: TimeLaw, per_element: int = 3, n: int = 4000, per_phase: int = 3) -> np.ndarray:
     """The law's own check times (for the firmware law: every phase boundary and ``per_phase``
-    points inside each phase), and ``per_segment`` times inside every geometric segment of the
+    points inside each phase), and ``per_element`` times inside every geometric element of the
     path (found by inverting s(t))."""
     base = law.check_times(n, per_phase=per_phase) if isinstance(law, FirmwareLaw) else law.check_times(n)
     bp = np.asarray(path.breakpoints(), dtype=float)
-    f = (np.arange(per_segment) + 0.5) / per_segment
+    f = (np.arange(per_element) + 0.5) / per_element
     s_in = (bp[:-1, None] + np.diff(bp)[:, None] * f).ravel()
     table_t = np.union1d(base, np.linspace(0.0, law.duration, 20 * n))
     return np.unique(np.concatenate([base, _times_at(law, s_in, table_t)]))

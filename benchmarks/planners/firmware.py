@@ -212,15 +212,15 @@ class FirmwareLaw(TimeLaw):
             tau = np.where(v0 + disc > 0, 2 * d / (v0 + disc), 0.0)
         return self.t0[k] + np.minimum(tau, self.dt[k])
 
-    def check_times(self, n: int, per_phase: int = 3, per_segment: int = 3) -> np.ndarray:
-        """Phase boundaries, ``per_phase`` points inside each phase, ``per_segment`` points in each
-        geometric segment of the path, and n evenly spaced times; sorted, unique."""
+    def check_times(self, n: int, per_phase: int = 3, per_element: int = 3) -> np.ndarray:
+        """Phase boundaries, ``per_phase`` points inside each phase, ``per_element`` points in each
+        geometric element of the path, and n evenly spaced times; sorted, unique."""
         frac = np.arange(per_phase + 1) / (per_phase + 1)
         parts = [(self.t0[:, None] + self.dt[:, None] * frac).ravel(), [self.duration],
                  np.linspace(0.0, self.duration, n)]
         if self.path is not None:
             bp = np.asarray(self.path.breakpoints(), dtype=float)
-            f = np.arange(per_segment + 1) / (per_segment + 1)
+            f = np.arange(per_element + 1) / (per_element + 1)
             parts.append(self.time_at((bp[:-1, None] + np.diff(bp)[:, None] * f).ravel()))
         return np.unique(np.concatenate(parts))
 

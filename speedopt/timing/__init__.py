@@ -2,6 +2,44 @@
 
 Every method returns a :class:`TimingResult` whose trajectory has been re-checked against the
 exact limits with the full inverse dynamics.
+
+Naming note (for the whole project).  Quantities are SI inside (m, s, rad, N, W, kg); mm, mm/min
+and degrees appear only at the G-code boundary, and a name says its unit with a suffix where it
+is not SI or leaves the program: ``_mm``, ``_mm_min`` (a feed), ``_deg``, ``_s``, ``_m``,
+``_m_s``, ``_m_s2``, ``_N``, ``_W``, ``_J`` (report and JSON keys: ``duration_s``,
+``peak_force_N``, ``max_blend_deviation_mm``).  Along a path:
+
+=========  ==============================================================================
+``s``      arc length along the path (m; in the scaled space of :mod:`speedopt.paths.blend`)
+``sd``     path speed ds/dt (m/s); ``sdd`` path acceleration d^2s/dt^2 (m/s^2)
+``x``      sd^2, and ``u`` = sdd: the variables of topp and the NLP (x_k on grid points, u_k
+           on the interval after them, x_{k+1} = x_k + 2 ds_k u_k)
+``p``      pose (x, y, z, theta) of the platform; ``pd``, ``pdd`` its time derivatives;
+           ``dp``, ``ddp`` its derivatives in s
+``tip``    nozzle tip (x, y, z, theta); ``theta`` the platform angle about x (rad)
+``q``      drive (slider) positions; ``qd``, ``qdd`` their velocities and accelerations
+``k``      dq/ds and ``k2`` d^2q/ds^2, so that qd = k sd and qdd = k sdd + k2 sd^2
+``f``      drive forces; ``a``, ``b``, ``c`` their coefficients f = a sdd + b sd^2 + c
+``lam``    a travel's time-scaling factor (velocity lam, acceleration lam^2, jerk lam^3)
+=========  ==============================================================================
+
+One meaning per word:
+
+* *move*: one G0/G1/G2/G3 line; a *travel* is a move that does not print.
+* *piece*: a stretch of one move written with one F (a move whose best speed varies is split
+  into several pieces).
+* *chain*: consecutive printing moves with no stop between them (one blended path).
+* *part*: a bounded portion of a long chain, timed in turn with the speed carried across the
+  cut (:class:`~speedopt.timing.windows.Carry`).
+* *window*: a stretch of a chain solved by one topp run (a kept length plus a look-ahead).
+* *span*: a rest-to-rest stretch of one path between stops (cusps, forced stops), timed as
+  consecutive windows (:meth:`~speedopt.timing.windows.WindowedTiming.spans`).
+* *segment*: a stretch of the file between rest points, timed independently (in this process
+  or a worker process).  The geometric line and arc elements of a path between breakpoints
+  are *elements* (their class is still :class:`~speedopt.paths.blend.SegmentPath`).
+* *breakpoint*/*join*: a place where the path is only C0/C1 (a *cusp* is a join the timing
+  passes at rest); a *rest point* is a travel with length or an E-only move, after which the
+  machine is at rest between chains.
 """
 
 from __future__ import annotations

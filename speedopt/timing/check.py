@@ -131,7 +131,7 @@ def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = CHECK_SA
     """Sample ``traj`` densely and check every limit (jerk only if ``check_jerk``).
 
     Samples: ``n_samples`` spread over time by the law, plus both sides of every geometric
-    breakpoint, the middle of every segment between breakpoints and a point every 3 degrees of
+    breakpoint, the middle of every element between breakpoints and a point every 3 degrees of
     turning, so that no corner blend, however short, is stepped over.
     """
     b = join_points(traj.path)

@@ -40,14 +40,14 @@ class PathGrid:
 
 
 SPEED_CAP = 5.0  # m/s along the path when no drive velocity limit applies (far above any print speed)
-LEFT_EPS = 1e-10  # m: "just before" a grid point, for the data of the segment that ends there
+LEFT_EPS = 1e-10  # m: "just before" a grid point, for the data of the element that ends there
 CHECK_OFFSET = 1e-9  # m: the re-check samples this far either side of every join
 
 
 def join_points(path: ToolPath) -> np.ndarray:
     """Every breakpoint and a point CHECK_OFFSET before each interior one (for the re-check).
 
-    At a join the path gives the segment that starts there; the point just before it shows the
+    At a join the path gives the element that starts there; the point just before it shows the
     one that ends there, whose curvature (and so drive forces) can differ a lot.
     """
     b = np.unique(np.clip(path.breakpoints(), 0.0, path.length))
@@ -91,7 +91,7 @@ def make_grid(path: ToolPath, n: int) -> np.ndarray:
 
 
 def path_grid(path: ToolPath, machine: Machine, s: np.ndarray) -> PathGrid:
-    """Evaluate the path and the dynamics coefficients at the grid ``s`` (the segment starting
+    """Evaluate the path and the dynamics coefficients at the grid ``s`` (the element starting
     at each point; :func:`path_grid_pair` adds the one ending there)."""
     p, dp, ddp = pose_from_tip(machine, [path.evaluate(s, k) for k in range(3)])
     dyn = dynamics_for(machine)
@@ -101,7 +101,7 @@ def path_grid(path: ToolPath, machine: Machine, s: np.ndarray) -> PathGrid:
 
 
 def path_grid_pair(path: ToolPath, machine: Machine, s: np.ndarray) -> tuple[PathGrid, PathGrid, np.ndarray]:
-    """The path data at each grid point from the segment starting there (right) and from the one
+    """The path data at each grid point from the element starting there (right) and from the one
     ending there (left, evaluated LEFT_EPS before the point; the first point has no left side),
     which is what the end of a grid interval must be constrained with.  The left side is
     evaluated only where it can differ: at interior grid points that are joins of the path

@@ -112,7 +112,7 @@ class NlpSolver:
     def solve(self, grid: PathGrid, mid: PathGrid, left: PathGrid, limits: Limits, x_start: np.ndarray,
               xmax: np.ndarray, sd_start: float, sd_end: float) -> tuple[np.ndarray, dict]:
         """Solve on ``grid``; ``mid`` holds the interval midpoints and ``left`` the data just before
-        each grid point (an interval's end belongs to the segment ending there).  Returns x on the
+        each grid point (an interval's end belongs to the element ending there).  Returns x on the
         grid and solver info."""
         n = self.n
         flags = reversal_flags(grid.k)

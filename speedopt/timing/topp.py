@@ -219,7 +219,7 @@ def _row_constraints(rows: RowSet, left: RowSet, xbound: np.ndarray, s: np.ndarr
     """The rows as toppra canonical linear constraints F (a u + b x + c) <= g, F = I, g = 0.
 
     Interpolation discretisation, written out here because each interval's end must use the
-    path data just before the grid point (``left``), not the data of the next segment: interval
+    path data just before the grid point (``left``), not the data of the next element: interval
     i's (u_i, x_i) satisfies ``rows`` at s_i and ``left`` at s_{i+1}, where x = x_i + 2 ds_i u_i.
 
     Handed over in blocks of ROW_BLOCK rows: toppra's seidel wrapper multiplies every
