@@ -15,7 +15,6 @@ from ..machine import Limits
 from .grid import join_points, refine_by_turning
 from .trajectory import Samples, Trajectory
 
-LIMIT_NAMES = ("force", "power", "velocity", "acceleration", "jerk")
 CHECK_TURN = np.radians(3.0)  # the re-check samples a turn at least this finely
 TOLERANCE = 0.005  # a violation is beyond (1 + TOLERANCE) * limit: a timing's allowance between its solved points
 CHECK_SAMPLES = 4000  # samples spread over time by the law in a re-check (breakpoints and turns come on top)

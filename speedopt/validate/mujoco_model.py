@@ -259,12 +259,6 @@ def connect_sites(model) -> list[tuple[int, int]]:
     return out
 
 
-def closure_violation(model, data, sites: list[tuple[int, int]] | None = None) -> float:
-    """Largest distance (m) between the two sites of any loop closure (after mj_kinematics)."""
-    sites = sites if sites is not None else connect_sites(model)
-    return max(float(np.linalg.norm(data.site_xpos[a] - data.site_xpos[b])) for a, b in sites)
-
-
 def closure_jacobian(model, data, sites: list[tuple[int, int]] | None = None) -> np.ndarray:
     """(3 n_closures, nv) Jacobian of site1 - site2 of every closure (needs mj_kinematics + mj_comPos)."""
     import mujoco
