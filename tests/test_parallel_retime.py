@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 
 from speedopt.gcode import GcodeError, Move, parse_gcode
+from speedopt.parallel import start_context
 from speedopt.retime import RetimeReport, StreamSettings, UnreachableError, read_lines, retime_file, retime_gcode
-from speedopt.retime.segments import start_context
 
 DATA = Path(__file__).parent / "data"
 LINES = read_lines(DATA / "box-20mm.gcode")[:3200]  # about 2500 moves: three segments

@@ -16,6 +16,7 @@ import pytest
 from speedopt import reference_machine
 from speedopt.gcode import Move, Passthrough, chains, parse_gcode, read_gcode
 from speedopt.paths.blend import blend_corners, line_path
+from speedopt.paths.geometry import segment_distance
 from speedopt.paths.subpath import SubPath
 from speedopt.retime import RetimeReport, UnreachableError, read_lines, retime_gcode
 from speedopt.timing import default_limits
@@ -67,12 +68,6 @@ def test_output_parses_and_keeps_extrusion(retimed):
     assert feeds.min() > 0 and np.isfinite(feeds).all()
 
 
-def _segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    ab = b - a
-    t = np.clip(np.sum((points - a) * ab, axis=-1) / np.maximum(np.sum(ab * ab, axis=-1), 1e-300), 0.0, 1.0)
-    return np.linalg.norm(points - (a + t[..., None] * ab), axis=-1)
-
-
 def test_output_points_on_original_moves(retimed):
     _, lines, out, _ = retimed
     original = {m.line: m for m in _moves(lines)}
@@ -83,7 +78,7 @@ def test_output_points_on_original_moves(retimed):
     src = iter(_moves(lines))
     cur = next(src)
     for m in _moves(out):
-        while _segment_distance(np.array(m.end), np.array(cur.start), np.array(cur.end)) > rounding:
+        while segment_distance(np.array(m.end), np.array(cur.start), np.array(cur.end)) > rounding:
             cur = next(src)  # StopIteration here = an output point off every remaining move
         if m.end == cur.end or np.allclose(m.end, cur.end, atol=1e-9):
             cur = next(src, cur)
@@ -107,7 +102,7 @@ def test_motion_within_blend_tolerance(retimed):
         best = np.full(len(tips), np.inf)
         for shift in (-2, -1, 0, 1, 2):
             k = np.clip(np.array(owner) + shift, 0, len(parent.moves) - 1)
-            best = np.minimum(best, _segment_distance(tips, starts[k], ends[k]))
+            best = np.minimum(best, segment_distance(tips, starts[k], ends[k]))
         worst = max(worst, best.max())
     assert worst <= TOL * (1 + 1e-3)
 
@@ -253,7 +248,7 @@ def test_windows_match_single_shot_topp_and_join_continuously():
                  and 0.3 < sum(math.dist(m.start, m.end) for m in obj) < 0.5), key=len)
     path = blend_corners(chain, TOL)
     settings = WindowSettings(window=0.05, lookahead=0.02)
-    wins = [w for _, w in WindowedTiming(path, machine, limits, settings, path.intervals).pieces(path.cusps)]
+    wins = [w for _, w in WindowedTiming(path, machine, limits, settings, path.intervals).spans(path.cusps)]
     assert len(wins) >= 4
     for a, b in zip(wins, wins[1:]):
         assert b.s0 == a.s1 and b.sd[0] == a.sd[-1] and b.t_start == pytest.approx(a.t_start + a.duration)
@@ -347,12 +342,12 @@ def test_short_chains_timed_together_stop_at_every_joint(machine):
     assert np.allclose(path.evaluate(path.joints - 1e-10), [p.evaluate(np.array([p.length]))[0] for p in parts[:-1]])
     wt = WindowedTiming(path, machine, default_limits(machine))
     wt.joints = path.joints
-    wins = [w for _, w in wt.pieces(None)]
+    wins = [w for _, w in wt.spans(None)]
     assert len(wins) == 1 and wins[0].check.ok and wt.windows_solved == 1
     w = wins[0]
     assert np.interp(path.joints, w.s, w.sd) == pytest.approx(0.0, abs=1e-9)
     assert w.sd.max() > 0.05
     # Timed together, the chains take about as long as timed one by one (same rest-to-rest model).
     alone = [WindowedTiming(p, machine, default_limits(machine)) for p in parts]
-    total = sum(x.duration for t in alone for _, x in t.pieces(None))
+    total = sum(x.duration for t in alone for _, x in t.spans(None))
     assert w.duration == pytest.approx(total, rel=0.05)

@@ -13,7 +13,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..gcode.reader import Move, arc_sweep
+from ..gcode.reader import Move
+from ..paths.geometry import arc_shape
 
 if TYPE_CHECKING:
     from .options import PieceRule
@@ -29,11 +30,7 @@ def move_length_mm(m: Move) -> float:
     if m.arc is None:
         d = math.dist(m.start, m.end)
     else:
-        (cx, cy), cw = m.arc
-        sweep = abs(arc_sweep(m.start, m.end, (cx, cy), cw))
-        r0 = math.hypot(m.start[0] - cx, m.start[1] - cy)
-        r1 = math.hypot(m.end[0] - cx, m.end[1] - cy)
-        d = math.hypot(0.5 * (r0 + r1) * sweep, m.end[2] - m.start[2])
+        d = math.hypot(arc_shape(m.start, m.end, *m.arc).xy_length, m.end[2] - m.start[2])
     if d > 0:
         return d * 1e3
     return abs(math.degrees(m.theta_end - m.theta_start))

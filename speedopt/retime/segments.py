@@ -15,7 +15,6 @@ Errors: the first segment (in file order) that fails raises, as in one sequentia
 from __future__ import annotations
 
 import itertools
-import threading
 import warnings
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
@@ -60,7 +59,7 @@ def time_segment(options: RetimeOptions, items: Iterable[Item], bar: Any, csv: C
 
 class ProgressBar(tqdm):
     """tqdm without its monitor thread (it only tunes redraw intervals): with no other thread
-    running, worker processes can be forked safely (:func:`start_context`)."""
+    running, worker processes can be forked safely (:func:`speedopt.parallel.start_context`)."""
 
     monitor_interval = 0
 
@@ -70,21 +69,6 @@ class _NoBar:
 
     def update(self, n: int = 1) -> None:
         pass
-
-
-def start_context() -> Any:
-    """How worker processes start: forked (no start-up cost, and the parent's compiled dynamics
-    come along) when this process runs a single thread, where forking is safe; otherwise (a
-    progress bar's monitor thread, a host application's threads) from a fork server."""
-    import multiprocessing
-
-    methods = multiprocessing.get_all_start_methods()
-    if "fork" in methods and threading.active_count() == 1:
-        return multiprocessing.get_context("fork")
-    ctx = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
-    if ctx.get_start_method() == "forkserver":
-        ctx.set_forkserver_preload([__name__])
-    return ctx
 
 
 # A worker process's state, set once by its initializer.
@@ -189,8 +173,8 @@ class Segmented:
 
     def _submit(self, items: list[Item]) -> None:
         if self.pool is None:
-            self.pool = self.options.stream.pool_factory(max_workers=self.jobs, mp_context=start_context(),
-                                                         initializer=_worker_init, initargs=(self.options,))
+            self.pool = self.options.stream.pool_factory(self.jobs, preload=[__name__], initializer=_worker_init,
+                                                         initargs=(self.options,))
         try:
             future = self.pool.submit(_worker_time_segment, items)
         except BrokenProcessPool:
