@@ -27,7 +27,7 @@ def test_static_forces_are_a_few_newtons(machine):
     kin, dyn = kinematics_for(machine), dynamics_for(machine)
     home = kin.home_pose()[None]
     f = dyn.forces(home, 0 * home, 0 * home)
-    assert np.all((f > 3) & (f < 5))  # REFERENCE_MACHINE.md: about 4 N each
+    assert np.all((f > 3) & (f < 5))  # docs/reference-machine.md: about 4 N each
 
 
 def test_newton_euler_matches_virtual_work(machine, random_poses):

@@ -99,8 +99,8 @@ def test_workspace_check_flags_near_singular(machine):
 def test_reference_region_well_conditioned(machine, theta_deg, bound):
     """Condition number of the scaled Jacobian over the printable region.
 
-    REFERENCE_MACHINE.md quotes "below 8" from a quick check; a denser scan measures 4.32 at
-    theta = 0 and 9.23 at |theta| = 30 deg (tip (-25, 85, 0) mm), so the bounds are 4.5 and 10.
+    docs/reference-machine.md: a scan of the region measures 4.32 at theta = 0 and 9.23 at
+    |theta| = 30 deg (tip (-25, 85, 0) mm), so the bounds are 4.5 and 10.
     """
     kin = kinematics_for(machine)
     ws = machine.workspace

@@ -1,5 +1,8 @@
+import math
+import re
 import tomllib
 from importlib import resources
+from pathlib import Path
 
 import pytest
 
@@ -136,3 +139,48 @@ def test_with_values_validates_fields():
         m.with_values(link_length=0.0)
     with pytest.raises(MachineError, match=r"\[links\] length: .* too short"):
         m.with_values(link_length=0.2)
+
+
+_DOC_NUMBER = re.compile(r"(?<![\w^.])[-+]?\d+(?:\.\d+)?(?:e[-+]?\d+)?")
+
+
+def _documented_values(text: str) -> dict[str, list[float]]:
+    """Numbers in the value column of docs/reference-machine.md's tables, by the `[section] key` they name."""
+    out: dict[str, list[float]] = {}
+    for row in text.splitlines():
+        cells = [c.strip() for c in re.split(r"(?<!\\)\|", row.strip().strip("|"))] if row.startswith("|") else []
+        keyed = [i for i, c in enumerate(cells) if re.match(r"`\[\[?\w+\]?\]", c)]
+        if not keyed or keyed[0] + 1 >= len(cells):
+            continue
+        i = keyed[0]
+        section = re.match(r"`(\[\[?\w+\]?\](?: #\d)?)", cells[i]).group(1)
+        numbers = [float(x) for x in _DOC_NUMBER.findall(cells[i + 1])]
+        for key in re.findall(r"(\w+)`", cells[i]):
+            out[f"{section} {key}"] = numbers
+    return out
+
+
+def test_reference_machine_document_matches_the_file():
+    """Every number of reference.toml's [section] key appears in docs/reference-machine.md's row for that key
+    (zeros of vectors may be left out, e.g. a rail's z), and no section or pod of the file is undocumented."""
+    doc = (Path(__file__).parent.parent / "docs" / "reference-machine.md").read_text("utf-8")
+    documented = _documented_values(doc)
+    checked = 0
+    for section, table in reference_dict().items():
+        if section == "machine":
+            continue
+        items = [(f"[[pods]] #{i}", pod) for i, pod in enumerate(table, 1)] if section == "pods" \
+            else [(f"[{section}]", table)]
+        for where, keys in items:
+            for key, value in keys.items():
+                numbers = value if isinstance(value, list) else [value]
+                if isinstance(value, str):
+                    assert f'body = "{value}"' in doc or value in documented.get(f"{where} {key}", []), key
+                    continue
+                row = documented.get(f"{where} {key}", documented.get(f"[[pods]] {key}"))
+                assert row is not None, f"{where} {key} is not documented"
+                for x in numbers:
+                    assert x == 0 or any(math.isclose(abs(x), abs(y), rel_tol=1e-12) for y in row), \
+                        f"{where} {key} = {value} but the document says {row}"
+                checked += 1
+    assert checked >= 35
