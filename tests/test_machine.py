@@ -23,12 +23,6 @@ def test_reference_machine_values():
     assert [p.body for p in m.pods] == ["connector", "platform", "connector", "platform"]
 
 
-def write(tmp_path, data_text):
-    f = tmp_path / "bad.toml"
-    f.write_text(data_text)
-    return f
-
-
 
 
 @pytest.mark.parametrize(
@@ -124,10 +118,39 @@ def _to_toml(d) -> str:
     return "\n".join(out) + "\n"
 
 
-def test_toml_writer_round_trips_reference(tmp_path):
+def _numeric_keys(d):
+    """(section, pod index or None, key, value) for every number, or vector with a non-zero entry, in d."""
+    for section, table in d.items():
+        for index, keys in (enumerate(table) if isinstance(table, list) else [(None, table)]):
+            for key, value in keys.items():
+                if isinstance(value, float | int) or (isinstance(value, list) and any(value)):
+                    yield section, index, key, value
+
+
+def test_every_key_of_a_machine_file_reaches_the_machine(tmp_path):
+    """A machine file is read key by key: the unchanged file gives the reference machine, and nudging any
+    single number (the largest entry of a vector; a rail direction is tilted) gives a different machine,
+    the same one the dict route builds, so no key is silently ignored or mixed up with another."""
     f = tmp_path / "ref.toml"
     f.write_text(_to_toml(reference_dict()))
     assert load_machine(f) == reference_machine()
+    nudged = 0
+    for section, index, key, value in _numeric_keys(reference_dict()):
+        d = reference_dict()
+        table = d[section][index] if index is not None else d[section]
+        if key == "rail_direction":  # read as a unit vector: tilt it (a longer one is the same direction)
+            table[key] = [value[0] + 0.01, *value[1:]]
+        elif isinstance(value, list):
+            i = max(range(len(value)), key=lambda j: abs(value[j]))
+            table[key] = [*value[:i], value[i] * 1.01, *value[i + 1:]]
+        else:
+            table[key] = value * 1.01 if value else 0.001  # a zero (z_min) moves by 1 mm
+        f.write_text(_to_toml(d))
+        m = load_machine(f)
+        assert m != reference_machine(), f"[{section}] {key} changed nothing"
+        assert m == machine_from_dict(d, str(f))
+        nudged += 1
+    assert nudged >= 35
 
 
 def test_with_values_validates_fields():
