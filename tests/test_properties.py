@@ -4,16 +4,66 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from speedopt import Limits, reference_machine
+from speedopt import Limits, dynamics_for, reference_machine
 from speedopt.errors import InfeasibleError
 from speedopt.paths import HelixPath, SplinePath
 from speedopt.paths.gcode import GcodeError, parse_gcode
 from speedopt.timing import optimise_duration
-from speedopt.timing.check import check_trajectory
+from speedopt.timing.trajectory import Trajectory
+from speedopt.timing.uniform import shortest_uniform_duration
 
 MACHINE = reference_machine()
 LIMITS = Limits(force=20.0, power=10.0, velocity=1.5, acceleration=50.0, jerk=None)
 SLOW = settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+TOLERANCE = 0.005  # the public tolerance of a limit (topp accepts its own result within 0.004)
+
+
+def _drive_rates(machine, pose, pd, pdd):
+    """q, qd, qdd of every drive from poses and their time derivatives (N, 4), written out from the
+    closed-form inverse kinematics q_i = A_z + sqrt(L^2 - dx^2 - dy^2) of a machine with vertical rails
+    (docs/reference-machine.md), independently of speedopt's CasADi kinematics."""
+    L = machine.link_length
+    c, s = np.cos(pose[:, 3]), np.sin(pose[:, 3])
+    th_d, th_dd = pd[:, 3], pdd[:, 3]
+    q, qd, qdd = (np.empty((len(pose), 4)) for _ in range(3))
+    for i, pod in enumerate(machine.pods):
+        assert pod.rail_direction == (0.0, 0.0, 1.0)
+        a = np.array(pod.attachment)
+        if pod.body == "platform":  # A = O + Rx(theta) a, differentiated twice in time
+            ra = np.column_stack([np.full_like(c, a[0]), c * a[1] - s * a[2], s * a[1] + c * a[2]])
+            dra = np.column_stack([np.zeros_like(c), -s * a[1] - c * a[2], c * a[1] - s * a[2]])
+            A = pose[:, :3] + ra
+            Ad = pd[:, :3] + th_d[:, None] * dra
+            Add = pdd[:, :3] + th_dd[:, None] * dra - th_d[:, None] ** 2 * (ra - [a[0], 0.0, 0.0])
+        else:  # the connector does not rotate
+            A, Ad, Add = pose[:, :3] + a, pd[:, :3], pdd[:, :3]
+        u = A[:, :2] - np.array(pod.rail_point[:2])
+        r = np.sqrt(L**2 - np.sum(u**2, axis=1))
+        n = np.sum(u * Ad[:, :2], axis=1)
+        q[:, i] = A[:, 2] + r
+        qd[:, i] = Ad[:, 2] - n / r
+        qdd[:, i] = Add[:, 2] - (np.sum(Ad[:, :2] ** 2 + u * Add[:, :2], axis=1)) / r - n**2 / r**3
+    return q, qd, qdd
+
+
+def assert_within_limits(traj: Trajectory, limits: Limits, n: int = 20000) -> None:
+    """An independent sampler (not the timing/check.py checker topp accepts its result with): the law
+    sampled at n times evenly spread in time plus every grid point of the law and the middle of every
+    grid interval; forces by the CasADi inverse dynamics, drive rates from the closed-form kinematics."""
+    law = traj.law
+    t = np.linspace(0.0, traj.duration, n)
+    if hasattr(law, "t"):
+        t = np.union1d(t, np.union1d(law.t, 0.5 * (law.t[1:] + law.t[:-1])))
+    smp = traj.sample(t)
+    q, qd, qdd = _drive_rates(traj.machine, smp.pose, smp.pd, smp.pdd)
+    assert np.allclose(q, smp.q, atol=1e-12)  # the same machine as the one timed
+    f = dynamics_for(traj.machine).forces(smp.pose, smp.pd, smp.pdd)
+    values = {"force": f, "power": f * qd, "velocity": qd, "acceleration": qdd}
+    for name, v in values.items():
+        bound = getattr(limits, name)
+        if bound is not None:
+            worst = np.abs(v).max()
+            assert worst <= bound * (1 + TOLERANCE), f"{name} peaks at {worst:.5g} > {bound:.5g}"
 
 
 @st.composite
@@ -49,9 +99,8 @@ def spline_in_region(draw):
 @given(helix_in_region())
 def test_topp_on_random_helices_respects_every_limit(path):
     res = optimise_duration(path, MACHINE, LIMITS, "topp", grid=400)
-    check = check_trajectory(res.trajectory, LIMITS, n_samples=6000)
-    assert check.ok, [str(v) for v in check.violations]
     assert res.duration > 0
+    assert_within_limits(res.trajectory, LIMITS)
 
 
 @SLOW
@@ -68,8 +117,20 @@ def test_topp_on_random_splines_respects_every_limit_or_says_why(points):
     except InfeasibleError as exc:  # allowed, but it must say where
         assert exc.place and exc.limit
         return
-    check = check_trajectory(res.trajectory, LIMITS, n_samples=6000)
-    assert check.ok, [str(v) for v in check.violations]
+    assert_within_limits(res.trajectory, LIMITS)
+
+
+@settings(max_examples=3, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(helix_in_region())
+def test_topp_is_never_slower_than_the_best_uniform_law(path):
+    """topp's time law is optimal over all laws; the paper's uniform laws (constant speed with smooth ends,
+    quintic) are two particular ones, each at its own shortest feasible duration. topp's linear bounds
+    are conservative (never looser than the true limits), so it may lose a little to an exact bound, but
+    never more than 0.1 %."""
+    topp = optimise_duration(path, MACHINE, LIMITS, "topp", grid=400)
+    best_uniform = min(shortest_uniform_duration(path, MACHINE, LIMITS, law).duration
+                       for law in ("constant", "quintic"))
+    assert topp.duration <= best_uniform * 1.001, (topp.duration, best_uniform)
 
 
 @settings(max_examples=300, deadline=None)
