@@ -7,6 +7,7 @@ import pytest
 
 from speedopt import Limits
 from speedopt.errors import InfeasibleError
+from speedopt.kinematics import pose_from_tip
 from speedopt.paths import HelixPath, paper_helix
 from speedopt.timing import optimise_duration, optimise_methods
 from speedopt.timing.check import check_trajectory, jerk_of
@@ -105,10 +106,83 @@ def test_nlp_jerk_limit_holds(machine, limits):
 
 
 def test_start_and_end_speeds(machine, limits):
+    """The realised tip really moves at the asked speeds at t = 0 and t = T (measured from the tip's
+    positions, not the law's own numbers), and the timing is optimal with respect to them: flying in
+    or out only saves time, and the drives are used to their limits."""
     path = HelixPath(radius=0.05, turns=1, height=0.0)
-    res = optimise_duration(path, machine, limits, "topp", grid=GRID, sd_start=0.3, sd_end=0.2)
-    law = res.trajectory.law
-    assert law.sd[0] == pytest.approx(0.3, rel=1e-6) and law.sd[-1] == pytest.approx(0.2, rel=1e-6)
+
+    def topp(sd_start, sd_end):
+        return optimise_duration(path, machine, limits, "topp", grid=GRID, sd_start=sd_start, sd_end=sd_end)
+
+    res = topp(0.3, 0.2)
+    traj, dt = res.trajectory, 1e-6
+    tip = traj.sample([0.0, dt, res.duration - dt, res.duration]).tip[:, :3]
+    assert np.linalg.norm(tip[1] - tip[0]) / dt == pytest.approx(0.3, rel=1e-3)
+    assert np.linalg.norm(tip[3] - tip[2]) / dt == pytest.approx(0.2, rel=1e-3)
+    assert np.allclose(tip[0], path.evaluate(np.array([0.0]))[0, :3]) and \
+        np.allclose(tip[3], path.evaluate(np.array([path.length]))[0, :3])
+    rest, fly_in, fly_out = topp(0.0, 0.0), topp(0.3, 0.0), topp(0.0, 0.2)
+    assert res.duration < fly_in.duration < rest.duration and res.duration < fly_out.duration < rest.duration
+    # The optimal profile is the lowest of the limit curve and the fastest acceleration from the start and
+    # deceleration to the end, so faster ends raise it near the ends and leave it unchanged elsewhere: the
+    # speed at every s is at least the rest-to-rest speed, and equal to it in the middle of the path.
+    s = np.linspace(0.0, path.length, 2001)
+    sd_fly, sd_rest = (np.interp(s, r.trajectory.law.s, r.trajectory.law.sd) for r in (res, rest))
+    assert np.all(sd_fly >= sd_rest - 1e-3 * sd_rest.max())
+    middle = (s > 0.4 * path.length) & (s < 0.6 * path.length)
+    assert np.allclose(sd_fly[middle], sd_rest[middle], rtol=1e-3)
+    check = check_trajectory(traj, limits, n_samples=6000)
+    assert check.ok and max(check.utilisation.values()) > 0.99
+
+
+VERTICAL_LINE = ((0.0, 0.0, 0.02), (0.0, 0.0, 0.12))  # tip path, m: 0.1 m straight up through the centre
+
+
+def test_topp_matches_the_closed_form_under_an_acceleration_limit(machine):
+    """Oracle: along a vertical line (theta = 0) every attachment point rises with the tip and the links
+    keep their angles, so each drive's dq/dz = 1 and qdd = z'' exactly (k = 1, checked on the Jacobian).
+    Under an acceleration limit alone the optimum is bang-bang: T = 2 sqrt(L k / a)."""
+    from speedopt import kinematics_for
+    from speedopt.paths.blend import line_path
+
+    path = line_path(*VERTICAL_LINE)
+    L, a = path.length, 50.0
+    tips = path.evaluate(np.linspace(0.0, L, 5))
+    poses = pose_from_tip(machine, [tips])[0]
+    qd, qdd = kinematics_for(machine).drive_rates(poses, np.tile([0, 0, 1.0, 0], (5, 1)), np.zeros((5, 4)))[1:]
+    assert np.allclose(qd, 1.0) and np.allclose(qdd, 0.0, atol=1e-12)  # k = 1 along the whole line
+    only_acceleration = Limits(force=None, power=None, velocity=None, acceleration=a, jerk=None)
+    res = optimise_duration(path, machine, only_acceleration, "topp", grid=400)
+    assert res.duration == pytest.approx(2 * np.sqrt(L * 1.0 / a), rel=1e-4)
+
+
+@pytest.mark.parametrize("force_limit", [8.0, 20.0])
+def test_topp_matches_the_closed_form_under_a_force_limit(machine, force_limit):
+    """Oracle with a force limit: on the vertical line every body translates with the tip, so without
+    friction each drive force is its static share scaled by the effective gravity, f_i = f0_i (1 + z''/g)
+    (checked on the dynamics). |f_i| <= F then bounds the path acceleration by a constant while rising,
+    a_up = g (F / f0 - 1), and while braking, a_down = g (F / f0 + 1), with f0 the largest static share;
+    the bang-bang optimum over a length L is T = sqrt(2 L (a_up + a_down) / (a_up a_down))."""
+    from speedopt import dynamics_for
+    from speedopt.paths.blend import line_path
+
+    frictionless = machine.without_friction()
+    path = line_path(*VERTICAL_LINE)
+    L, g = path.length, 9.81
+    poses = pose_from_tip(frictionless, [path.evaluate(np.linspace(0.0, L, 5))])[0]
+    rest = np.zeros_like(poses)
+    dyn = dynamics_for(frictionless)
+    f0 = dyn.forces(poses, rest, rest)
+    assert np.allclose(f0, f0[0])  # the static shares do not change along the line
+    for z_acc in (-15.0, 7.0):
+        pdd = np.tile([0.0, 0.0, z_acc, 0.0], (5, 1))
+        assert np.allclose(dyn.forces(poses, rest, pdd), f0 * (1 + z_acc / g), rtol=1e-12)
+    f0_max = f0[0].max()
+    a_up, a_down = g * (force_limit / f0_max - 1), g * (force_limit / f0_max + 1)
+    expected = np.sqrt(2 * L * (a_up + a_down) / (a_up * a_down))
+    only_force = Limits(force=force_limit, power=None, velocity=None, acceleration=None, jerk=None)
+    res = optimise_duration(path, frictionless, only_force, "topp", grid=400)
+    assert res.duration == pytest.approx(expected, rel=1e-4)
 
 
 def test_path_leaving_the_region_is_named(machine, limits, tmp_path):
