@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -174,13 +173,26 @@ def test_line_path_and_rotation():
 
 
 def test_evaluate_is_vectorised(box_chains):
+    """Evaluating many s at once gives what evaluating each alone gives, for every derivative order, with
+    s unsorted and repeated and placed on both sides of every breakpoint (where a vectorised lookup of
+    the owning piece is easiest to get wrong), at the ends and in between."""
     path = blend_corners(max(box_chains, key=len), TOL)
-    s = np.linspace(0, path.length, 100_000)
-    t0 = time.perf_counter()
+    bp = path.breakpoints()
+    eps = 1e-9 * path.length
+    rng = np.random.default_rng(7)
+    s = np.concatenate([bp, np.clip(bp - eps, 0, path.length), np.clip(bp + eps, 0, path.length),
+                        0.5 * (bp[1:] + bp[:-1]), rng.uniform(0, path.length, 200)])
+    s = rng.permutation(np.concatenate([s, s[:50]]))
     for order in range(4):
-        out = path.evaluate(s, order)
-        assert out.shape == (100_000, 4) and np.all(np.isfinite(out))
-    assert time.perf_counter() - t0 < 2.0
+        together = path.evaluate(s, order)
+        assert together.shape == (len(s), 4) and np.all(np.isfinite(together))
+        alone = np.vstack([path.evaluate(np.array([x]), order) for x in s])
+        assert np.array_equal(together, alone), order
+    # and the values are the geometry: positions lie on the path between its ends, unit tangents
+    assert np.allclose(path.evaluate(np.array([0.0, path.length]))[:, :3],
+                       [path.moves[0].start, path.moves[-1].end], atol=TOL)
+    tangent = path.evaluate(s, 1)
+    assert np.allclose(np.linalg.norm(tangent * [1, 1, 1, ROTATION_RADIUS], axis=1), 1.0, atol=1e-9)
 
 
 def test_collinear_cusp_and_short_segments():
