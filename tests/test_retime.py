@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -73,21 +74,49 @@ def _segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.nd
     return np.linalg.norm(points - (a + t[..., None] * ab), axis=-1)
 
 
+_WORD = re.compile(r"([A-Z])\s*([-+]?(?:\d+\.?\d*|\.\d+))")
+
+
+def _tip_points_mm(lines: list[str]) -> np.ndarray:
+    """The tip's position (mm) after every G0/G1 that moves it, read straight from the G-code text: a
+    deliberately small reader, independent of speedopt's, for the subset the fixtures use (absolute XYZ
+    from the origin, G92 on E only, no arcs, no inches), which it checks."""
+    pos, points = [0.0, 0.0, 0.0], []
+    for text in lines:
+        code = text.split(";", 1)[0].strip().upper()
+        if not code:
+            continue
+        command, words = code.split()[0], dict(_WORD.findall(code))
+        assert command not in ("G2", "G3", "G02", "G03", "G91", "G20"), text
+        assert not (command == "G92" and {"X", "Y", "Z"} & words.keys()), text
+        if command in ("G0", "G1", "G00", "G01"):
+            new = [float(words.get(axis, p)) for axis, p in zip("XYZ", pos, strict=True)]
+            if new != pos:
+                pos = new
+                points.append(pos)
+    return np.array(points)
+
+
 def test_output_points_on_original_moves(retimed):
+    """Every point the re-timed file moves the tip to lies on the original tool path, in the original
+    order, and every original corner is still visited: the output is the input polyline, subdivided. Both
+    are read from the G-code text by the small reader above; 'on' means within the writer's rounding of
+    each coordinate to 0.001 mm (<= 0.87 um), far inside the 0.02 mm blend tolerance."""
     _, lines, out, _ = retimed
-    original = {m.line: m for m in _moves(lines)}
-    # Output moves come in the input's order, and every output point lies on the original move it
-    # came from: the pieces follow the G-code polyline exactly (up to the writer's rounding to
-    # 0.001 mm per coordinate, <= 0.87 um), far inside the blend tolerance.
-    rounding = 0.5e-6 * math.sqrt(3)
-    src = iter(_moves(lines))
-    cur = next(src)
-    for m in _moves(out):
-        while _segment_distance(np.array(m.end), np.array(cur.start), np.array(cur.end)) > rounding:
-            cur = next(src)  # StopIteration here = an output point off every remaining move
-        if m.end == cur.end or np.allclose(m.end, cur.end, atol=1e-9):
-            cur = next(src, cur)
-    assert original
+    original, written = _tip_points_mm(lines), _tip_points_mm(out)
+    rounding = 0.5e-3 * math.sqrt(3) * (1 + 1e-9)
+    assert len(written) >= len(original) > 100
+    k = 0  # the original segment (original[k], original[k + 1]) the walk is on
+    for point in written:
+        while _segment_distance(point, original[k], original[k + 1]) > rounding:
+            k += 1
+            assert k + 1 < len(original), f"output point {point} mm is on no remaining original move"
+    assert k == len(original) - 2 and np.linalg.norm(written[-1] - original[-1]) <= rounding
+    j = 0  # every original corner is among the written points, in order
+    for corner in original:
+        while np.linalg.norm(written[j] - corner) > rounding:
+            j += 1
+            assert j < len(written), f"original point {corner} mm is never reached"
 
 
 def test_motion_within_blend_tolerance(retimed):
