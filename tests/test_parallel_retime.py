@@ -8,6 +8,7 @@ from __future__ import annotations
 import warnings
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import speedopt.retime as retime
@@ -31,9 +32,30 @@ def _bad(lines: list[str], *numbers: int) -> list[str]:
     return out
 
 
-def test_file_has_several_segments():
-    moves = sum(isinstance(i, Move) for i in parse_gcode(LINES))
-    assert moves > 2 * retime.SEGMENT_MOVES
+def test_segments_are_cut_only_where_the_tip_is_at_rest(serial):
+    """The file spans three segments; wherever they are cut, no print chain is broken: on the time line, two
+    consecutive print timings with nothing but comments between them in the G-code (one chain, timed in
+    windows, which may meet inside a move) join at the same non-zero speed, so the tip never stops inside
+    a chain. A cut inside a chain would time its two halves rest to rest. Rests between print timings come
+    only where the G-code has something between them (a travel, a retraction, another command)."""
+    assert sum(isinstance(i, Move) for i in parse_gcode(LINES)) > 2 * retime.SEGMENT_MOVES
+    out, report = retime_gcode(LINES, file="box.gcode", keep_trajectories=True)
+    assert out == serial[0]  # keeping the trajectories changes nothing written
+    timeline = sorted(report.trajectories, key=lambda item: item[1])
+    prints = [traj for kind, _, traj in timeline if kind == "print"]
+    joins = 0
+    for a, b in zip(prints, prints[1:]):
+        last, first = a.path.source(a.path.length).line, b.path.source(0.0).line
+        assert last <= first  # in file order (a window may end inside a move, the next one starting there)
+        if all(not line.split(";", 1)[0].strip() for line in LINES[last:first - 1]):
+            end_speed, start_speed = a.law.state([a.duration])[1][0], b.law.state([0.0])[1][0]
+            assert end_speed > 1e-3 and end_speed == pytest.approx(start_speed, rel=1e-9), (last, first)
+            joins += 1
+    assert joins >= 2 and len(prints) > 50
+    # and the segments' time lines follow one another without overlap (retractions take time between them)
+    starts = np.array([t0 for _, t0, _ in timeline])
+    ends = starts + np.array([traj.duration for _, _, traj in timeline])
+    assert np.all(starts[1:] >= ends[:-1] - 1e-6) and ends[-1] <= report.duration_s + 1e-6  # s
 
 
 def test_worker_processes_give_the_same_output(serial):
