@@ -95,6 +95,7 @@ def test_min_duration_satisfies_the_limits(study, machine):
         assert res.feasible == (d >= T)
 
 
+@pytest.mark.slow
 def test_cli_end_to_end(tmp_path):
     out = tmp_path / "paper"
     res = run("paper", "--out", str(out), "--law", "quintic", "--json")
@@ -119,6 +120,7 @@ def test_cli_end_to_end(tmp_path):
     assert full["peak_force_N"] == data["peak_force_N"]
 
 
+@pytest.mark.slow
 def test_cli_table_names_law_and_files(tmp_path):
     out = tmp_path / "new" / "dir"
     res = run("paper", "--out", str(out), "--durations", "10,40")

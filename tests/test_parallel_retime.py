@@ -32,6 +32,7 @@ def _bad(lines: list[str], *numbers: int) -> list[str]:
     return out
 
 
+@pytest.mark.slow
 def test_segments_are_cut_only_where_the_tip_is_at_rest(serial):
     """The file spans three segments; wherever they are cut, no print chain is broken: on the time line, two
     consecutive print timings with nothing but comments between them in the G-code (one chain, timed in
@@ -58,12 +59,14 @@ def test_segments_are_cut_only_where_the_tip_is_at_rest(serial):
     assert np.all(starts[1:] >= ends[:-1] - 1e-6) and ends[-1] <= report.duration_s + 1e-6  # s
 
 
+@pytest.mark.slow
 def test_worker_processes_give_the_same_output(serial):
     out, report = retime_gcode(LINES, file="box.gcode", jobs=2)
     assert out == serial[0]
     assert report.as_json() == serial[1].as_json()
 
 
+@pytest.mark.slow
 def test_file_route_with_workers(serial, tmp_path):
     src = tmp_path / "box.gcode"
     src.write_text("\n".join(LINES) + "\n")
@@ -72,6 +75,7 @@ def test_file_route_with_workers(serial, tmp_path):
     assert report.duration_s == serial[1].duration_s
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("jobs", [1, 2])
 def test_error_in_a_late_segment_names_its_line(jobs):
     with pytest.raises(UnreachableError) as info:
@@ -85,6 +89,7 @@ def test_the_earliest_error_wins_across_segments():
     assert info.value.line == 201
 
 
+@pytest.mark.slow
 def test_malformed_line_after_segments_comes_after_their_errors():
     tail = ["G1 X10 YNaN E1"]
     with pytest.raises(UnreachableError) as info:  # an earlier segment's error comes first
@@ -95,6 +100,7 @@ def test_malformed_line_after_segments_comes_after_their_errors():
     assert parse.value.line == len(LINES) + 1
 
 
+@pytest.mark.slow
 def test_workers_that_cannot_start_fall_back_to_this_process(serial, monkeypatch):
     class Broken:
         def __init__(self, *args, **kwargs):
@@ -125,6 +131,7 @@ def test_report_merge_adds_and_takes_maxima():
     assert a.by_feature == {"perimeter": 1.0, "travel": 2.5}
 
 
+@pytest.mark.slow
 def test_long_chain_streamed_here_between_segments(monkeypatch):
     """A stretch with no rest point within MAX_SEGMENT_ITEMS items (the vase's spiral) is streamed
     in this process up to the next rest point; segments resume after it; same output for any jobs."""
@@ -167,6 +174,7 @@ def test_workers_are_forked_only_from_a_single_threaded_process():
         other.join()
 
 
+@pytest.mark.slow
 def test_cli_jobs(serial, tmp_path):
     import os
     import subprocess
@@ -222,6 +230,7 @@ def test_max_flow_caps_each_extruding_move():
     assert max(rates) <= flow * 1.002 and max(rates) > 0.8 * flow  # the cap binds, and holds
 
 
+@pytest.mark.slow
 def test_a_cap_above_every_speed_changes_nothing(serial):
     from speedopt.retime import SpeedCaps
 

@@ -166,6 +166,7 @@ def _stray(tmp_path: Path) -> list[str]:
     return sorted(p.name for p in tmp_path.iterdir() if p.name != "in.gcode")
 
 
+@pytest.mark.slow
 def test_kill_in_the_middle_of_the_write_leaves_the_original(tmp_path):
     lines = read_lines(DATA / "box-20mm.gcode")[:120]
     target = _write(tmp_path, lines)

@@ -199,6 +199,7 @@ def _cli(*args: str, ok: bool = True) -> subprocess.CompletedProcess:
     return res
 
 
+@pytest.mark.slow
 def test_cli_in_place_like_a_slicer_and_same_as_library(tmp_path):
     lines = read_lines(DATA / "box-20mm.gcode")[:400]
     target = tmp_path / "box.gcode"

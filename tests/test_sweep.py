@@ -106,6 +106,7 @@ def test_force_limit_sweep(force_sweep):
     assert res.objectives == ["duration_s", "force_limit_N"]
 
 
+@pytest.mark.slow
 def test_jobs_give_identical_rows(force_sweep, machine):
     tasks, serial = force_sweep
     pooled = run_sweep(tasks, ProcessExecutor(2), progress=False)
@@ -114,6 +115,7 @@ def test_jobs_give_identical_rows(force_sweep, machine):
     assert run_sweep(dtasks, ProcessExecutor(2, "spawn"), progress=False).rows == run_sweep(dtasks).rows
 
 
+@pytest.mark.slow
 def test_dask_local_cluster_identical_rows(force_sweep):
     distributed = pytest.importorskip("distributed", reason="dask[distributed] is not installed")
     tasks, serial = force_sweep
@@ -142,6 +144,7 @@ def test_pareto_mask_properties(points):
             assert any(dominates(q, p) for q in front)
 
 
+@pytest.mark.slow
 def test_machine_sweep_pareto(machine):
     masses = [0.1, 0.3, 0.5]
     tasks = limit_tasks(machine, "paper-helix", [10.0, 16.0], grid=GRID, samples=1500,
@@ -181,6 +184,7 @@ def test_machine_variants_validate(machine):
         machine_variants(machine, [("platform_mass", [-0.1])])
 
 
+@pytest.mark.slow
 def test_cli_csv_png_json(tmp_path):
     csv_file, png = tmp_path / "d.csv", tmp_path / "d.png"
     res = run_cli("--durations", "6,10,20", "--samples", "800", "--jobs", "1", "--json", "--csv", str(csv_file),
@@ -200,6 +204,7 @@ def test_cli_csv_png_json(tmp_path):
     assert rows[1]["duration_s"] > 0 and (tmp_path / "l.png").stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_cli_bad_vary_is_one_line_error():
     for arg, text in (("platform_mas=0.1:0.5:0.1", "--vary platform_mas: not a machine parameter"),
                       ("link_length=0.1", "--vary link_length=0.1:")):

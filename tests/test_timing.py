@@ -47,6 +47,7 @@ def test_grid_law_is_consistent():
     assert pos[-1] == pytest.approx(1.0)
 
 
+@pytest.mark.slow
 def test_every_method_respects_every_limit(all_three, limits):
     for res in all_three.values():
         # An independent, denser re-check than the one each method ran.
@@ -56,11 +57,13 @@ def test_every_method_respects_every_limit(all_three, limits):
         assert max(check.utilisation.values()) > 0.99  # and the fastest timing uses the drives fully
 
 
+@pytest.mark.slow
 def test_topp_beats_the_paper_method(all_three):
     assert all_three["topp"].duration < all_three["uniform"].duration
     assert all_three["nlp"].duration < all_three["uniform"].duration
 
 
+@pytest.mark.slow
 def test_topp_and_nlp_agree_on_force_only_problem(machine):
     force_only = Limits(force=20.0, power=None, velocity=None, acceleration=None, jerk=None)
     topp = optimise_duration(paper_helix(), machine, force_only, "topp", grid=1000)
@@ -95,6 +98,7 @@ def test_impossible_force_limit_names_limit_drive_and_place(machine):
     assert f"drive {e.drive}" in str(e) and "3 N" in str(e)
 
 
+@pytest.mark.slow
 def test_nlp_jerk_limit_holds(machine, limits):
     path = HelixPath(radius=0.05, turns=2, height=0.005)
     jl = replace(limits, jerk=2000.0)

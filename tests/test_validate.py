@@ -49,6 +49,7 @@ def test_model_compiles_with_all_bodies():
     assert model.nv == 4 + 16 + 6 + 2
 
 
+@pytest.mark.slow
 def test_friction_off_relative_rms_below_one_percent(result):
     assert len(result.inverse.t) == N_COMPARE
     assert np.all(result.inverse.relative_rms < 0.01), result.inverse.relative_rms
@@ -56,6 +57,7 @@ def test_friction_off_relative_rms_below_one_percent(result):
     assert np.all(result.forward.relative_rms < 0.01), result.forward.relative_rms
 
 
+@pytest.mark.slow
 def test_inverse_problem_is_well_posed(result):
     assert result.inverse_residual_N < 1e-8
     assert result.null_space_f < 1e-9  # the drive forces are unique despite redundant closures
@@ -107,6 +109,7 @@ def test_inverse_with_rotation_and_any_machine(machine_kind):
     assert residual < 1e-8 and null_f < 1e-9 and gap < 1e-12
 
 
+@pytest.mark.slow
 def test_friction_on(result):
     comp = result.forward_friction
     assert np.all(comp.relative_rms < FRICTION_RELATIVE_RMS), comp.relative_rms
@@ -118,6 +121,7 @@ def test_friction_on(result):
     assert np.all(np.sqrt(np.mean((comp.speedopt - result.inverse.speedopt) ** 2, axis=0)) > 0.3)
 
 
+@pytest.mark.slow
 def test_constraint_violation_bound(result):
     assert result.violation_forward_m < VIOLATION_BOUND
     assert result.tracking_error_m < 1e-4
@@ -130,6 +134,7 @@ def _speedopt(*args):
     return subprocess.run([exe, *args], capture_output=True, text=True, timeout=300)
 
 
+@pytest.mark.slow
 def test_cli_json_and_plot(tmp_path):
     png = tmp_path / "fig14.png"
     # The quintic law reaches the machine's 20 N force limit at 10 s: the other law, peak forces 4x the
@@ -147,6 +152,7 @@ def test_cli_json_and_plot(tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_cli_table():
     res = _speedopt("validate", "--duration", "1")
     assert res.returncode == 0, res.stderr
