@@ -16,7 +16,7 @@ from .timing.trajectory import Samples, Trajectory
 __version__ = "0.1.0"
 
 # Outputs and studies import the stages above (and the version), so they come last.
-from .retime import RetimeReport, SpeedCaps, retime_file, retime_gcode  # noqa: E402
+from .retime import RetimeOptions, RetimeReport, SpeedCaps, retime_file, retime_gcode  # noqa: E402
 from .studies.paper import paper_study  # noqa: E402
 from .studies.sweep import run_sweep  # noqa: E402
 
@@ -24,6 +24,7 @@ __all__ = [
     "METHODS", "Dynamics", "HelixPath", "InfeasibleError", "Kinematics", "Limits", "Machine", "MachineError",
     "Samples", "SpeedCaps", "SpeedoptError", "SplinePath", "TimingResult", "ToolPath", "Trajectory", "WorkspaceError",
     "default_limits", "dynamics_for", "kinematics_for", "load_machine", "load_path", "make_law",
-    "optimise_duration", "optimise_methods", "paper_helix", "paper_study", "reference_machine", "RetimeReport",
+    "optimise_duration", "optimise_methods", "paper_helix", "paper_study", "reference_machine", "RetimeOptions",
+    "RetimeReport",
     "retime_file", "retime_gcode", "run_sweep",
 ]
