@@ -16,7 +16,7 @@ import os
 import sys
 
 from ..report import rounded, write_json
-from ..retime import RetimeOptions, SpeedCaps, retime_file, retime_stream_to
+from ..retime import RetimeOptions, RetimeReport, SpeedCaps, retime_file, retime_stream_to
 from .common import add_machine_option, available_cpus, jobs_count, machine_from, positive_float, print_json
 
 DEFAULT_MAX_JOBS = 8  # each worker holds its own ~150 MB (Python, CasADi, toppra): cap the default
@@ -75,15 +75,25 @@ def run(args: argparse.Namespace) -> int:
                                            max_flow=None if args.max_flow is None else args.max_flow * 1e-9,
                                            filament_diameter=args.filament_diameter * 1e-3))
     # Streaming, memory bounded by one print chain: in place / -o through a temporary file renamed
-    # over the target when complete (input untouched on any error), '-' to standard output.
+    # over the target when complete (input untouched on any error), '-' to standard output.  The
+    # JSON report is written before the G-code replaces its target: if it cannot be, nothing changes.
+    def write_report(report: RetimeReport) -> None:
+        if args.report:
+            write_json(args.report, rounded(report.as_json()))
+
     if args.output == "-":
         report = retime_stream_to(args.input, sys.stdout, options=options, csv=args.csv)
+        write_report(report)
     else:
-        report = retime_file(args.input, args.output, options=options, csv=args.csv)
-    if args.report:
-        write_json(args.report, rounded(report.as_json()))
+        report = retime_file(args.input, args.output, options=options, csv=args.csv, before_replace=write_report)
+    if report.warnings:
+        more = f" ({len(report.warnings) - 1} more in the report's warnings)" if len(report.warnings) > 1 else ""
+        print(f"speedopt retime: warning: {report.warnings[0]}{more}", file=sys.stderr)
     if args.json:
         print_json(rounded(report.as_json()))
+    elif report.already_retimed:
+        print(f"{os.path.basename(args.input)}: already re-timed by speedopt (estimated {report.duration_s:.1f} s); "
+              "left unchanged")
     elif args.output != "-":
         est = report.slicer_estimate_s
         slicer = f" (slicer estimate {est:.0f} s)" if est is not None else ""

@@ -13,12 +13,18 @@ import math
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
+from ..errors import SpeedoptError
 from ..machine import Limits, Machine, reference_machine
 from ..parallel import process_pool
 from ..paths.blend import DEFAULT_TOLERANCE
 from ..timing import default_limits
 from ..timing.windows import WindowSettings
 from .caps import SpeedCaps
+
+# The written file rounds positions to 0.001 mm (up to 0.87 um off the path): a blend tolerance
+# below that cannot be honoured; above 5 mm a "blend" is no longer the slicer's corner.
+MIN_TOLERANCE = 1e-6  # m
+MAX_TOLERANCE = 5e-3  # m
 
 
 @dataclass(frozen=True)
@@ -94,8 +100,10 @@ class RetimeOptions:
         if self.limits is None:
             object.__setattr__(self, "limits", default_limits(self.machine))
         object.__setattr__(self, "offset", tuple(float(v) for v in self.offset))
-        if not (math.isfinite(self.tolerance) and self.tolerance > 0):
-            raise ValueError(f"tolerance must be a positive length in m, got {self.tolerance!r}")
+        if not (math.isfinite(self.tolerance) and MIN_TOLERANCE <= self.tolerance <= MAX_TOLERANCE):
+            raise SpeedoptError(f"the blend tolerance must be between {MIN_TOLERANCE * 1e3:g} and "
+                                f"{MAX_TOLERANCE * 1e3:g} mm, got {self.tolerance * 1e3:g} mm: the written file "
+                                "rounds positions to 0.001 mm, so a smaller one cannot be honoured")
         if int(self.jobs) != self.jobs or self.jobs < 1:
             raise ValueError(f"jobs must be a whole number >= 1, got {self.jobs!r}")
 

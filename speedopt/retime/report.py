@@ -59,6 +59,7 @@ class RetimeReport:
     grid_points: int = 0
     safe_fallbacks: int = 0  # chains timed with the safe profile (see speedopt.retime.safe)
     warnings: list[str] = field(default_factory=list)
+    already_retimed: bool = False  # speedopt's own output: left unchanged
     tolerance_mm: float = DEFAULT_TOLERANCE * 1e3
     limits: dict[str, float | None] = field(default_factory=dict)
     speed_caps: dict[str, float] = field(default_factory=dict)  # SpeedCaps.as_json()
@@ -97,6 +98,8 @@ class RetimeReport:
             out["safe_fallbacks"] = self.safe_fallbacks
         if self.warnings:
             out["warnings"] = list(self.warnings)
+        if self.already_retimed:
+            out["already_retimed"] = True
         if self.slicer_estimate_s is not None:
             out["slicer_estimate_s"] = self.slicer_estimate_s
         return out
@@ -156,11 +159,14 @@ def format_duration(seconds: float) -> str:
     return (f"{d}d " if d else "") + (f"{h}h " if h or d else "") + f"{m}m {s}s"
 
 
+HEADER_MARK = "; re-timed by speedopt"  # the first header line starts so: speedopt's own output
+
+
 def header_lines(report: RetimeReport) -> list[str]:
     """The comment lines speedopt puts at the top of a re-timed file."""
     est = report.slicer_estimate_s
     slicer = f"; slicer estimate {format_duration(est)} ({est:.0f} s)" if est is not None else ""
-    return [f"; re-timed by speedopt {__version__} for machine {report.machine!r} "
+    return [f"{HEADER_MARK} {__version__} for machine {report.machine!r} "
             f"(blend tolerance {report.tolerance_mm:g} mm, every limit re-checked with the exact inverse dynamics)",
             f"; speedopt estimated printing time = {format_duration(report.duration_s)} "
             f"({report.duration_s:.1f} s){slicer}"]

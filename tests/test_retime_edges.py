@@ -1,0 +1,72 @@
+"""Re-timing at the edges: its own output, absurd feeds and tolerances, and the safe fallback."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from speedopt.errors import SpeedoptError
+from speedopt.gcode import GcodeError
+from speedopt.retime import retime_file, retime_gcode
+
+DATA = Path(__file__).parent / "data"
+SQUARE = ["G21", "G90", "M83", "G1 Z0.3 F3000", "G1 X-10 Y-10 F3000", "G1 X10 Y-10 E1", "G1 X10 Y10 E1",
+          "G1 X-10 Y10 E1", "G1 X-10 Y-10 E1"]
+
+
+def test_own_output_is_recognised_and_left_unchanged(tmp_path):
+    once, first = retime_gcode(SQUARE, file="sq.gcode")
+    twice, second = retime_gcode(once, file="sq.gcode")
+    assert twice == once and second.already_retimed and not first.already_retimed
+    assert second.duration_s == pytest.approx(first.duration_s, abs=0.05)  # read back from the header
+    assert "already re-timed" in second.warnings[0] and second.as_json()["already_retimed"] is True
+    src = tmp_path / "sq.gcode"
+    src.write_text("\n".join(once) + "\n")
+    before = src.read_bytes()
+    report = retime_file(src, progress=False)  # in place, as a post-processing script run twice
+    assert report.already_retimed and src.read_bytes() == before
+    retime_file(src, tmp_path / "copy.gcode", progress=False)
+    assert (tmp_path / "copy.gcode").read_bytes() == before
+
+
+def test_a_feed_too_small_to_be_one_is_refused_with_its_line():
+    with pytest.raises(GcodeError) as info:
+        retime_gcode(SQUARE + ["G1 E-1 F1e-300"], file="f.gcode")
+    assert info.value.line == len(SQUARE) + 1 and "too small" in str(info.value)
+
+
+@pytest.mark.parametrize("tolerance", [1e-20, 1e-9, 0.5e-6])
+def test_a_tolerance_the_written_file_cannot_honour_is_refused(tolerance):
+    with pytest.raises(SpeedoptError, match="blend tolerance must be between"):
+        retime_gcode(SQUARE, tolerance=tolerance)
+
+
+def test_a_chain_topp_cannot_time_gets_the_safe_profile_and_a_warning(monkeypatch):
+    """When the time-optimal route fails on a valid chain (here a numerical failure injected into
+    the windowed timing), the chain is timed with the safe profile: exit 0, geometry and E kept,
+    every move rest to rest within the limits, and the warning names the chain's lines."""
+    import speedopt.retime.chain as chain
+
+    optimal, fast = retime_gcode(SQUARE, file="sq.gcode", keep_trajectories=True)
+
+    def broken(self, *args, **kwargs):
+        raise FloatingPointError("injected numerical failure")
+        yield  # a generator, like the real one
+
+    monkeypatch.setattr(chain.WindowedTiming, "spans", broken)
+    out, report = retime_gcode(SQUARE, file="sq.gcode", keep_trajectories=True)
+    assert report.safe_fallbacks == 1 and report.warnings == [
+        "lines 6-9: timed with the safe profile (a stop at every vertex) because the time-optimal timing failed: "
+        "injected numerical failure"]
+    assert report.as_json()["safe_fallbacks"] == 1
+    prints = [traj for kind, _, traj in report.trajectories if kind == "print"]
+    assert len(prints) == 4  # one rest-to-rest motion per move
+    for traj in prints:
+        s, sd, _ = traj.law.state([0.0, traj.duration])
+        assert sd[0] == 0.0 and sd[1] == pytest.approx(0.0, abs=1e-12)
+    assert max(report.peak_force_N) <= 20.0 and fast.duration_s < report.duration_s < 10 * fast.duration_s
+    moves_in = [line for line in SQUARE if line.startswith("G1")]
+    assert sum(line.startswith("G1") for line in out) >= len(moves_in)
+    e_out = sum(float(w[1:]) for line in out if line.startswith("G1") for w in line.split() if w.startswith("E"))
+    assert e_out == pytest.approx(4.0, abs=1e-4)
