@@ -1,29 +1,50 @@
 """speedopt: print-time optimiser for parallel-kinematics 3D printers.
 
 The public API, in the order data flows: machine -> kinematics -> dynamics -> path -> timing -> outputs.
+
+Names are imported on first use (PEP 562), so ``import speedopt.cli`` (the console script) costs
+milliseconds, not the ~2 s of CasADi, toppra and matplotlib: the command line can then turn a
+Ctrl-C during those imports into one line (see :mod:`speedopt.cli`).
 """
 
-from .dynamics import Dynamics, dynamics_for
-from .errors import InfeasibleError, SpeedoptError
-from .kinematics import Kinematics, WorkspaceError, kinematics_for
-from .kinematics import load_checked_machine as load_machine
-from .machine import Limits, Machine, MachineError, reference_machine
-from .paths import HelixPath, SplinePath, ToolPath, load_path, paper_helix
-from .timing import METHODS, TimingResult, default_limits, optimise_duration, optimise_methods
-from .timing.laws import make_law
-from .timing.trajectory import Samples, Trajectory
+from __future__ import annotations
+
+import importlib
 
 __version__ = "0.1.0"
 
-# Outputs and studies import the stages above (and the version), so they come last.
-from .retime import RetimeReport, SpeedCaps, retime_file, retime_gcode  # noqa: E402
-from .studies.paper import paper_study  # noqa: E402
-from .studies.sweep import run_sweep  # noqa: E402
+# Public name -> the module that defines it (relative to this package), in data-flow order.
+_EXPORTS: dict[str, str] = {
+    "InfeasibleError": ".errors", "SpeedoptError": ".errors",
+    "Limits": ".machine", "Machine": ".machine", "MachineError": ".machine", "reference_machine": ".machine",
+    "Kinematics": ".kinematics", "WorkspaceError": ".kinematics", "kinematics_for": ".kinematics",
+    "Dynamics": ".dynamics", "dynamics_for": ".dynamics",
+    "HelixPath": ".paths", "SplinePath": ".paths", "ToolPath": ".paths", "load_path": ".paths",
+    "paper_helix": ".paths",
+    "METHODS": ".timing", "TimingResult": ".timing", "default_limits": ".timing", "optimise_duration": ".timing",
+    "optimise_methods": ".timing",
+    "make_law": ".timing.laws",
+    "Samples": ".timing.trajectory", "Trajectory": ".timing.trajectory",
+    "RetimeReport": ".retime", "SpeedCaps": ".retime", "retime_file": ".retime", "retime_gcode": ".retime",
+    "paper_study": ".studies.paper",
+    "run_sweep": ".studies.sweep",
+}
+_ALIASES = {"load_machine": (".kinematics", "load_checked_machine")}
 
-__all__ = [
-    "METHODS", "Dynamics", "HelixPath", "InfeasibleError", "Kinematics", "Limits", "Machine", "MachineError",
-    "Samples", "SpeedCaps", "SpeedoptError", "SplinePath", "TimingResult", "ToolPath", "Trajectory", "WorkspaceError",
-    "default_limits", "dynamics_for", "kinematics_for", "load_machine", "load_path", "make_law",
-    "optimise_duration", "optimise_methods", "paper_helix", "paper_study", "reference_machine", "RetimeReport",
-    "retime_file", "retime_gcode", "run_sweep",
-]
+__all__ = sorted([*_EXPORTS, *_ALIASES])
+
+
+def __getattr__(name: str) -> object:
+    if name in _EXPORTS:
+        module, attr = _EXPORTS[name], name
+    elif name in _ALIASES:
+        module, attr = _ALIASES[name]
+    else:
+        raise AttributeError(f"module 'speedopt' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module, __name__), attr)
+    globals()[name] = value  # later look-ups skip this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *__all__])

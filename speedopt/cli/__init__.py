@@ -1,24 +1,51 @@
-"""The ``speedopt`` command: a thin layer over the library, one module per subcommand."""
+"""The ``speedopt`` command: a thin layer over the library, one module per subcommand.
+
+One error path for every subcommand (:func:`main`):
+
+- bad input (a file and line, a machine key, an option value) -> one line on stderr, exit 2;
+- a bug (any other exception) -> one line ``internal error: ...`` with a hint to report it, exit 1;
+  the traceback only with ``--debug`` or ``SPEEDOPT_DEBUG=1``;
+- Ctrl-C -> one line, exit 130, also while the heavy modules (CasADi, toppra, matplotlib, ~2 s)
+  load: this module imports nothing heavy, the subcommands are imported inside :func:`main`.
+"""
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import signal
 import sys
 
 from .. import __version__
-from ..errors import SpeedoptError
 
 # Subcommand modules, each with register(subparsers) setting func=run(args) -> int.
 COMMANDS = ["optimise", "trajectory", "paper", "sweep", "retime", "validate"]
+DEBUG_ENV = "SPEEDOPT_DEBUG"
+REPORT_HINT = ("this is a bug in speedopt: please report it with the command line and input files; "
+               f"--debug or {DEBUG_ENV}=1 shows the traceback")
+
+
+def one_line(text: str) -> str:
+    """A message on one line (library messages may wrap)."""
+    return " ".join(str(text).split())
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (the option and what is wrong) instead of usage + error."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {one_line(message)} (see {self.prog} --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="speedopt",
         description="Time-optimal print timing for a 4-DOF parallel 3D printer, from its inverse dynamics. "
                     "SI units everywhere except G-code (mm, mm/min).")
     parser.add_argument("--version", action="version", version=f"speedopt {__version__}")
+    parser.add_argument("--debug", action="store_true",
+                        help=f"show the traceback of an internal error (or set {DEBUG_ENV}=1)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
         try:
@@ -28,28 +55,88 @@ def build_parser() -> argparse.ArgumentParser:
                 continue  # subcommand not part of this build
             raise
         module.register(sub)
+    parser.set_defaults(command_names=sorted(sub.choices))
+    seen: set[int] = set()
+    for subparser in sub.choices.values():  # aliases share one parser
+        if id(subparser) not in seen:
+            seen.add(id(subparser))
+            subparser.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                                   help=f"show the traceback of an internal error (or set {DEBUG_ENV}=1)")
     return parser
 
 
+def _exit_now(signum, frame) -> None:
+    # Ctrl-C while modules load: nothing has been written yet, and a KeyboardInterrupt raised
+    # inside the import machinery can be swallowed ("Exception ignored in ... _get_module_lock").
+    os.write(2, b"speedopt: interrupted\n")
+    os._exit(130)
+
+
+def _debug_wanted(argv: list[str], args: argparse.Namespace | None) -> bool:
+    if os.environ.get(DEBUG_ENV, "").strip().lower() not in ("", "0", "no", "false"):
+        return True
+    return bool(getattr(args, "debug", False)) if args is not None else "--debug" in argv
+
+
+def _command_of(argv: list[str]) -> str:
+    return next((a for a in argv if not a.startswith("-")), "")
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
-        parser.print_help()
-        return 2
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = None
+    name = "speedopt"
     try:
+        try:
+            previous = signal.signal(signal.SIGINT, _exit_now)
+        except ValueError:  # not the main thread (an embedding program): leave signals alone
+            previous = None
+        try:
+            parser = build_parser()
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
+        args = parser.parse_args(argv)
+        if not getattr(args, "func", None):
+            parser.error(f"choose a command: {', '.join(args.command_names)}")
+        name = f"speedopt {args.command}"
         return int(args.func(args) or 0)
-    except SpeedoptError as exc:
-        print(f"speedopt {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except BrokenPipeError:
-        return 0
+    except SystemExit:
+        raise
     except KeyboardInterrupt:
-        print(f"speedopt {args.command}: interrupted (no file was changed)", file=sys.stderr)
+        print(f"{name}: interrupted", file=sys.stderr)
         return 130
-    except OSError as exc:
-        print(f"speedopt {args.command}: error: {exc}", file=sys.stderr)
+    except BrokenPipeError:
+        # The reader went away (speedopt ... | head): not an error; stop writing to the closed pipe.
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        return 0
+    except Exception as exc:
+        return _report(exc, name if args is not None else f"speedopt {_command_of(argv)}".rstrip(),
+                       _debug_wanted(argv, args))
+
+
+def _report(exc: BaseException, name: str, debug: bool) -> int:
+    """One line for ``exc`` on stderr; the exit code (2 bad input, 1 a bug)."""
+    from ..errors import SpeedoptError
+
+    if isinstance(exc, SpeedoptError):
+        print(f"{name}: error: {one_line(exc)}", file=sys.stderr)
         return 2
+    if isinstance(exc, OSError):  # a file that cannot be read or written, a full disk
+        print(f"{name}: error: {one_line(exc)}", file=sys.stderr)
+        return 2
+    if isinstance(exc, MemoryError):
+        print(f"{name}: error: not enough memory for this input (try smaller --grid or --samples)", file=sys.stderr)
+        return 2
+    if debug:
+        import traceback
+
+        traceback.print_exception(exc)
+    print(f"{name}: internal error: {type(exc).__name__}: {one_line(exc)} ({REPORT_HINT})", file=sys.stderr)
+    return 1
 
 
 if __name__ == "__main__":
