@@ -46,4 +46,4 @@ def test_bad_input_is_one_line_error(tmp_path):
     assert res.returncode == 2
     assert "missing.toml" in res.stderr and "Traceback" not in res.stderr
     res = run("trajectory", "--duration", "-1", ok=False)
-    assert res.returncode == 2 and "must be a finite number > 0" in res.stderr
+    assert res.returncode == 2 and "--duration: must be a finite number >= 0.001" in res.stderr

@@ -12,7 +12,18 @@ from ..report import rounded, write_csv
 from ..timing import METHODS, default_limits, optimise_methods
 from ..timing.laws import LAWS
 from ..timing.trajectory import CSV_COLUMNS
-from .common import add_machine_option, grid_size, machine_from, positive_float, print_json
+from .common import (
+    acceleration_limit,
+    add_machine_option,
+    force_limit,
+    grid_size,
+    jerk_limit,
+    machine_from,
+    plot_file,
+    power_limit,
+    print_json,
+    velocity_limit,
+)
 
 
 def method_list(text: str) -> list[str]:
@@ -37,12 +48,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="paper-helix (default: Table 1's cylinder as a 20-turn helix), FILE.csv (columns x,y,z[,theta] "
                         "in m, rad) or FILE.gcode (its longest printing chain, corners blended)")
     add_machine_option(p)
-    p.add_argument("--force-limit", type=positive_float, metavar="N", help="|f_i| bound (default: the machine's)")
-    p.add_argument("--power-limit", type=positive_float, metavar="W", help="|f_i qd_i| bound (default: the machine's)")
-    p.add_argument("--velocity-limit", type=positive_float, metavar="M_S", help="|qd_i| bound (default: the machine's)")
-    p.add_argument("--acceleration-limit", type=positive_float, metavar="M_S2",
+    p.add_argument("--force-limit", type=force_limit, metavar="N", help="|f_i| bound (default: the machine's)")
+    p.add_argument("--power-limit", type=power_limit, metavar="W", help="|f_i qd_i| bound (default: the machine's)")
+    p.add_argument("--velocity-limit", type=velocity_limit, metavar="M_S", help="|qd_i| bound (default: the machine's)")
+    p.add_argument("--acceleration-limit", type=acceleration_limit, metavar="M_S2",
                    help="|qdd_i| bound (default: the machine's)")
-    p.add_argument("--jerk-limit", type=positive_float, metavar="M_S3",
+    p.add_argument("--jerk-limit", type=jerk_limit, metavar="M_S3",
                    help="|qddd_i| bound; only nlp and uniform model jerk (default: none)")
     p.add_argument("--method", type=method_list, default=list(METHODS),
                    help="comma-separated subset of uniform,topp,nlp (default: all three)")
@@ -50,7 +61,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--grid", type=grid_size, metavar="N", help="grid points for topp and nlp (default 2000)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--csv", metavar="FILE", help="write the fastest trajectory found (columns of speedopt trajectory)")
-    p.add_argument("--plot", metavar="FILE", help="PNG: speed along the path, drive forces and powers per method")
+    p.add_argument("--plot", type=plot_file, metavar="FILE",
+                   help="PNG: speed along the path, drive forces and powers per method")
     p.set_defaults(func=run)
 
 

@@ -12,18 +12,20 @@ from ..report import rounded, write_csv, write_json
 from ..studies.paper import KNEE_POINTS, PAPER_DURATIONS_S, PaperStudy, paper_study
 from ..timing.laws import LAWS
 from ..timing.trajectory import CSV_COLUMNS
-from .common import add_machine_option, machine_from, positive_float, print_json
+from .common import MAX_SWEEP_POINTS, add_machine_option, duration_s, machine_from, print_json
 
 FIGURE_STEPS = 7
 
 
 def duration_list(text: str) -> list[float]:
     try:
-        values = [positive_float(v.strip()) for v in text.split(",") if v.strip()]
+        values = [duration_s(v.strip()) for v in text.split(",") if v.strip()]
     except argparse.ArgumentTypeError as exc:
         raise argparse.ArgumentTypeError(f"durations: {exc}") from None
     if not values:
         raise argparse.ArgumentTypeError("expected comma-separated durations in s, e.g. 5,10,20,40")
+    if len(values) > MAX_SWEEP_POINTS:
+        raise argparse.ArgumentTypeError(f"at most {MAX_SWEEP_POINTS} durations, got {len(values)}")
     return sorted(set(values))
 
 

@@ -17,7 +17,17 @@ import sys
 
 from ..report import rounded, write_json
 from ..retime import SpeedCaps, retime_file, retime_stream_to
-from .common import add_machine_option, available_cpus, jobs_count, machine_from, positive_float, print_json
+from .common import (
+    add_machine_option,
+    available_cpus,
+    filament_diameter_mm,
+    flow_mm3_s,
+    jobs_count,
+    machine_from,
+    print_json,
+    speed_mm_s,
+    tolerance_mm,
+)
 
 DEFAULT_MAX_JOBS = 8  # each worker holds its own ~150 MB (Python, CasADi, toppra): cap the default
 
@@ -46,7 +56,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="write here instead of rewriting IN in place ('-' for standard output)")
     p.add_argument("--report", metavar="R.json", help="write the JSON report here")
     p.add_argument("--csv", metavar="FILE", help="write the drive trajectory as CSV (decimated, SI units)")
-    p.add_argument("--tolerance", type=positive_float, default=0.02, metavar="MM",
+    p.add_argument("--tolerance", type=tolerance_mm, default=0.02, metavar="MM",
                    help="corner-blend tolerance in mm (default 0.02)")
     p.add_argument("--offset", type=offset_mm, default=(0.0, 0.0, 0.0), metavar="X,Y,Z",
                    help="machine position of the G-code origin in mm (default 0,0,0)")
@@ -55,12 +65,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "the same for any N (default: all cores, at most 8, each process taking ~150 MB; 1 = in this "
                         "process; a file of one segment (under about 1000 moves), a spiral vase and --csv run in "
                         "this process)")
-    p.add_argument("--max-speed", type=positive_float, default=None, metavar="MM/S",
+    p.add_argument("--max-speed", type=speed_mm_s, default=None, metavar="MM/S",
                    help="cap the tool speed of every move, travels included (default: the drive limits only)")
-    p.add_argument("--max-flow", type=positive_float, default=None, metavar="MM3/S",
+    p.add_argument("--max-flow", type=flow_mm3_s, default=None, metavar="MM3/S",
                    help="cap each extruding move at the speed where it melts this much filament per second "
                         "(what the hot end can melt; its E per length sets the speed)")
-    p.add_argument("--filament-diameter", type=positive_float, default=1.75, metavar="MM",
+    p.add_argument("--filament-diameter", type=filament_diameter_mm, default=1.75, metavar="MM",
                    help="filament diameter for --max-flow (default 1.75)")
     add_machine_option(p)
     p.add_argument("--json", action="store_true", help="print the report as JSON on standard output")

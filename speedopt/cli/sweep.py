@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+import math
+import re
 import sys
 
 from ..errors import SpeedoptError
@@ -27,9 +29,50 @@ from ..studies.sweep import (
     run_sweep,
 )
 from ..timing.laws import LAWS
-from .common import add_machine_option, jobs_count, machine_from, positive_int, print_json
+from .common import (
+    MAX_SWEEP_POINTS,
+    add_machine_option,
+    duration_s,
+    force_limit,
+    grid_size,
+    jobs_count,
+    machine_from,
+    plot_file,
+    power_limit,
+    print_json,
+    sample_count,
+)
 
 DEFAULT_DURATIONS = "4:40:2"
+# A Dask scheduler address: [scheme://]host:port (tcp, tls, ws, wss, ucx) or inproc://...
+_ADDRESS = re.compile(r"((tcp|tls|ws|wss|ucx)://)?(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):\d{1,5}/?|inproc://\S+")
+
+
+def value_spec(check, allow_none: bool = False):
+    """An argparse type: a SPEC (start:stop:step or a comma list) whose every value passes ``check``."""
+    def parse(text: str) -> list[float | None]:
+        try:
+            values = parse_values(text, "SPEC", allow_none=allow_none)
+        except SpeedoptError as exc:
+            raise argparse.ArgumentTypeError(str(exc).removeprefix("SPEC: ")) from None
+        for v in values:
+            if v is not None:
+                try:
+                    check(repr(v))
+                except argparse.ArgumentTypeError:
+                    raise argparse.ArgumentTypeError(
+                        f"every value must be a finite number {check.allowed}, got {v:g}") from None
+        return values
+
+    return parse
+
+
+def scheduler_address(text: str) -> str:
+    """An argparse type: a Dask scheduler address such as tcp://host:8786."""
+    port = text.rstrip("/").rsplit(":", 1)[-1]
+    if not _ADDRESS.fullmatch(text.strip()) or (port.isdigit() and not 0 < int(port) < 65536):
+        raise argparse.ArgumentTypeError(f"expected a Dask scheduler address such as tcp://host:8786, got {text!r}")
+    return text.strip()
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -41,10 +84,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "marking the Pareto set of the objectives. SPEC is start:stop:step (stop included) or a comma "
                     "list. Points run in parallel (--jobs) or on a Dask cluster (--scheduler). SI units.")
     what = p.add_argument_group("what to sweep (durations by default)")
-    what.add_argument("--durations", metavar="SPEC", help=f"durations in s (default {DEFAULT_DURATIONS} when no "
-                                                          "limits are swept)")
-    what.add_argument("--force-limits", metavar="SPEC", help="drive force limits in N ('none' = unlimited)")
-    what.add_argument("--power-limits", metavar="SPEC", help="drive power limits in W ('none' = unlimited)")
+    what.add_argument("--durations", type=value_spec(duration_s), metavar="SPEC",
+                      help=f"durations in s (default {DEFAULT_DURATIONS} when no limits are swept)")
+    what.add_argument("--force-limits", type=value_spec(force_limit, allow_none=True), metavar="SPEC",
+                      help="drive force limits in N ('none' = unlimited)")
+    what.add_argument("--power-limits", type=value_spec(power_limit, allow_none=True), metavar="SPEC",
+                      help="drive power limits in W ('none' = unlimited)")
     what.add_argument("--vary", metavar="NAME=SPEC", action="append", default=[],
                       help="a machine parameter to vary (repeat for a grid): " + ", ".join(VARIABLE_FIELDS))
     p.add_argument("--method", choices=LIMIT_METHODS, default="topp",
@@ -53,18 +98,18 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="time law of duration sweeps and of --method uniform (default constant)")
     p.add_argument("--path", default="paper-helix", help="paper-helix (default), FILE.csv or FILE.gcode")
     add_machine_option(p)
-    p.add_argument("--grid", type=positive_int, metavar="N", help="grid points for topp and nlp (default 2000)")
-    p.add_argument("--samples", type=positive_int, default=4000, metavar="N",
+    p.add_argument("--grid", type=grid_size, metavar="N", help="grid points for topp and nlp (default 2000)")
+    p.add_argument("--samples", type=sample_count, default=4000, metavar="N",
                    help="time samples per trajectory for peaks and energies (default 4000)")
     p.add_argument("--objectives", metavar="A,B,...",
                    help="row columns minimised for the Pareto set (default: duration_s and peak_force_max_N; "
                         "for limit sweeps duration_s and the swept limits; with --vary also energy_J)")
     p.add_argument("--jobs", type=jobs_count, default=None, metavar="N",
                    help="worker processes (default: all cores; 1 = in this process)")
-    p.add_argument("--scheduler", metavar="ADDRESS",
+    p.add_argument("--scheduler", type=scheduler_address, metavar="ADDRESS",
                    help="run on an existing Dask cluster, e.g. tcp://host:8786 (needs speedopt[distributed])")
     p.add_argument("--csv", metavar="FILE", help="write the rows as CSV (per-drive values as columns _1.._4)")
-    p.add_argument("--plot", metavar="FILE", help="PNG of the curves")
+    p.add_argument("--plot", type=plot_file, metavar="FILE", help="PNG of the curves")
     p.add_argument("--json", action="store_true", help="print the rows as JSON")
     p.set_defaults(func=run)
 
@@ -93,13 +138,21 @@ def build_tasks(args: argparse.Namespace) -> list:
     limits_swept = args.force_limits is not None or args.power_limits is not None
     if limits_swept and args.durations is not None:
         raise SpeedoptError("sweep either durations or limits, not both")
+    variants = math.prod(len(values) for _, values in vary)
     if limits_swept or (vary and args.durations is None):
-        forces = parse_values(args.force_limits, "--force-limits", allow_none=True) if args.force_limits else None
-        powers = parse_values(args.power_limits, "--power-limits", allow_none=True) if args.power_limits else None
+        forces, powers = args.force_limits, args.power_limits
+        _check_points(variants * len(forces or [None]) * len(powers or [None]))
         return limit_tasks(machine, args.path, forces, powers, args.method, args.grid, args.law,
                            samples=args.samples, vary=vary)
-    durations = parse_values(args.durations or DEFAULT_DURATIONS, "--durations")
+    durations = args.durations if args.durations is not None else parse_values(DEFAULT_DURATIONS)
+    _check_points(variants * len(durations))
     return duration_tasks(machine, args.path, durations, args.law, samples=args.samples, vary=vary)
+
+
+def _check_points(points: int) -> None:
+    if points > MAX_SWEEP_POINTS:
+        raise SpeedoptError(f"{points} sweep points (the product of the swept values), more than {MAX_SWEEP_POINTS}; "
+                            "use fewer values")
 
 
 def write_rows_csv(path: str, rows: list[dict]) -> None:

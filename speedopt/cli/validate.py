@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from ..timing.laws import LAWS
-from .common import add_machine_option, machine_from, positive_float, print_json
+from .common import add_machine_option, duration_s, machine_from, plot_file, print_json
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -17,11 +17,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "speedopt's: by inverse dynamics on speedopt's exact state (friction off) and by forward "
                     "simulation with stiff slider servos (friction off, and Coulomb + viscous friction on). "
                     "Needs the optional extra: pip install 'speedopt[validate]'. SI units (s, m, N).")
-    p.add_argument("--duration", type=positive_float, default=10.0, help="traversal time in s (default 10)")
+    p.add_argument("--duration", type=duration_s, default=10.0, help="traversal time in s (default 10)")
     p.add_argument("--law", choices=LAWS, default="constant",
                    help="constant nozzle speed with smooth start and stop, or quintic rest to rest (default constant)")
     add_machine_option(p)
-    p.add_argument("--plot", metavar="FILE", default=None, help="write the force comparison (PNG) to FILE")
+    p.add_argument("--plot", type=plot_file, metavar="FILE", default=None,
+                   help="write the force comparison (PNG) to FILE")
     p.add_argument("--json", action="store_true", help="print the figures as JSON instead of a table")
     p.set_defaults(func=run)
 

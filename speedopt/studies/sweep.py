@@ -62,12 +62,21 @@ VARIABLE_FIELDS: dict[str, str] = {
 
 # --- values ----------------------------------------------------------------------------------
 
+MAX_POINTS = 10_000  # values of one start:stop:step; more is a typo (a step of 1e-9), not a study
+
+
 def frange(start: float, stop: float, step: float) -> list[float]:
-    """start, start + step, ... up to and including stop (within 1e-9 of a step)."""
+    """start, start + step, ... up to and including stop (within 1e-9 of a step); at most MAX_POINTS."""
+    if not all(math.isfinite(v) for v in (start, stop, step)):
+        raise SpeedoptError(f"start, stop and step must be finite, got {start:g}:{stop:g}:{step:g}")
     if not step > 0:
         raise SpeedoptError(f"step must be > 0, got {step:g}")
     if stop < start:
         raise SpeedoptError(f"stop {stop:g} is below start {start:g}")
+    count = (stop - start) / step + 1
+    if not count <= MAX_POINTS:
+        raise SpeedoptError(f"{start:g}:{stop:g}:{step:g} gives {count:.3g} values, more than {MAX_POINTS}; "
+                            "use a larger step")
     n = int(math.floor((stop - start) / step + 1e-9))
     # Rounded so that 0.1 + 2 * 0.05 prints (and compares) as 0.2.
     return [round(start + k * step, 12) for k in range(n + 1)]
@@ -81,7 +90,7 @@ def parse_values(text: str, what: str = "values", allow_none: bool = False) -> l
             parts = text.split(":")
             if len(parts) != 3:
                 raise ValueError
-            return list(frange(*(float(p) for p in parts)))
+            return frange(*(float(p) for p in parts))
         out: list[float | None] = []
         for item in text.split(","):
             item = item.strip()
@@ -89,12 +98,16 @@ def parse_values(text: str, what: str = "values", allow_none: bool = False) -> l
                 out.append(None)
             else:
                 out.append(float(item))
+    except SpeedoptError as exc:  # from frange: already says what is wrong
+        raise SpeedoptError(f"{what}: {exc}") from None
     except ValueError:
         none = " or 'none'" if allow_none else ""
         raise SpeedoptError(f"{what}: expected start:stop:step or a comma list of numbers{none}, got {text!r}") \
             from None
     if not out:
         raise SpeedoptError(f"{what}: no values in {text!r}")
+    if len(out) > MAX_POINTS:
+        raise SpeedoptError(f"{what}: {len(out)} values, more than {MAX_POINTS}")
     for v in out:
         if v is not None and not math.isfinite(v):
             raise SpeedoptError(f"{what}: values must be finite, got {text!r}")
