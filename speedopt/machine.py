@@ -156,7 +156,7 @@ class Machine:
         for name, value in changes.items():
             kind = _FIELD_KINDS.get(name)
             if kind is not None:
-                changes[name] = _value(f"{self.source} (changed)", name, kind, value)
+                changes[name] = _value(f"{self.source} (changed)", name, kind, value, _FIELD_KEYS.get(name))
         m = replace(self, **changes)
         _check_consistency(m, m.source)
         return m
@@ -185,20 +185,75 @@ _FIELD_KINDS = {"link_length": "pos", "link_spacing": "pos", "link_mass": "nonne
                 "platform_inertia": "vec3nonneg", "nozzle": "vec3", "gravity": "vec3"}
 _OPTIONAL = {("machine", "description"), ("limits", "jerk")}
 
+# Allowed ranges (SI): (smallest, largest, unit) of a number, or of each component's magnitude for a
+# vector. Far beyond any desktop printer, but every product the dynamics forms stays finite, so a
+# typo (1e300, 1e-300, 720 degrees) is one line naming the key instead of "inf"/"nan" downstream.
+_LENGTH_M, _MASS_KG = 10.0, 100.0
+_BOUNDS: dict[str, tuple[float | None, float, str]] = {
+    "[machine] gravity": (None, 100.0, "m/s^2"),
+    "[platform] mass": (None, _MASS_KG, "kg"), "[platform] centre_of_mass": (None, _LENGTH_M, "m"),
+    "[platform] inertia": (None, 100.0, "kg m^2"), "[platform] nozzle": (None, _LENGTH_M, "m"),
+    "[links] length": (None, _LENGTH_M, "m"), "[links] spacing": (None, _LENGTH_M, "m"),
+    "[links] mass": (None, _MASS_KG, "kg"), "[slider] mass": (None, _MASS_KG, "kg"),
+    "[connector] mass": (None, _MASS_KG, "kg"),
+    "[friction] coulomb": (None, 1e4, "N"), "[friction] normal_coefficient": (None, 10.0, ""),
+    "[friction] viscous": (None, 1e5, "N s/m"), "[friction] sign_velocity_scale": (1e-6, 1.0, "m/s"),
+    # The same ceilings as the command line's limit options.
+    "[limits] force": (None, 1e6, "N"), "[limits] power": (None, 1e7, "W"), "[limits] velocity": (None, 100.0, "m/s"),
+    "[limits] acceleration": (None, 1e6, "m/s^2"), "[limits] jerk": (None, 1e9, "m/s^3"),
+    "[workspace] radius": (None, _LENGTH_M, "m"), "[workspace] z_min": (None, _LENGTH_M, "m"),
+    "[workspace] z_max": (None, _LENGTH_M, "m"),
+    # theta is a tilt about x; the links cannot pass perpendicular to their rails.
+    "[workspace] theta_max_deg": (None, 90.0, "deg"), "[workspace] min_link_elevation_deg": (None, 89.0, "deg"),
+    "[workspace] max_condition": (1.0, 1e6, ""),  # a condition number is >= 1
+    "[workspace] theta_scale": (None, _LENGTH_M, "m/rad"),
+    "rail_point": (None, _LENGTH_M, "m"), "attachment": (None, _LENGTH_M, "m"),
+}
+# Machine fields that with_values validates -> the file key whose range applies.
+_FIELD_KEYS = {"link_length": "[links] length", "link_spacing": "[links] spacing", "link_mass": "[links] mass",
+               "slider_mass": "[slider] mass", "connector_mass": "[connector] mass", "platform_mass": "[platform] mass",
+               "platform_com": "[platform] centre_of_mass", "platform_inertia": "[platform] inertia",
+               "nozzle": "[platform] nozzle", "gravity": "[machine] gravity"}
+
+
+def _bounds_of(key: str) -> tuple[float | None, float, str] | None:
+    return _BOUNDS.get(key) or _BOUNDS.get(key.rsplit(" ", 1)[-1])  # pod keys: "[[pods]] #2 attachment"
+
 
 def _unknown(source: str, where: str, key: str, allowed: list[str]) -> MachineError:
+    key = str(key)
     hint = difflib.get_close_matches(key, allowed, n=1)
     extra = f" (did you mean '{hint[0]}'?)" if hint else f" (allowed: {', '.join(allowed)})"
     return MachineError(source, f"{where}{key}", "unknown key" + extra)
 
 
-def _value(source: str, key: str, kind: str, v: Any) -> Any:
+def _shown(v: Any) -> str:
+    text = repr(v)
+    return text if len(text) <= 40 else text[:37] + "..."  # a 400-digit integer need not be echoed
+
+
+def _value(source: str, key: str, kind: str, v: Any, range_key: str | None = None) -> Any:
+    bounds = _bounds_of(range_key or key)
+    allowed = ""
+    if bounds is not None:
+        lo, hi, unit = bounds
+        allowed = f"between {lo:g} and {hi:g}" if lo is not None else \
+            (f"at most {hi:g}" if kind in ("pos", "nonneg", "limit", "vec3nonneg") else f"within +-{hi:g}")
+        allowed = ("each component " if kind.startswith("vec3") else "") + "must be " + allowed + \
+            (f" {unit}" if unit else "")
+
     def number(x: Any) -> float:
         if isinstance(x, bool) or not isinstance(x, int | float):
-            raise MachineError(source, key, f"must be a number, got {x!r}")
+            raise MachineError(source, key, f"must be a number, got {_shown(x)}")
+        try:
+            x = float(x)
+        except OverflowError:  # an integer beyond a double
+            raise MachineError(source, key, f"{allowed or 'must be finite'}, got {_shown(v)}") from None
         if not math.isfinite(x):
-            raise MachineError(source, key, f"must be finite, got {x!r}")
-        return float(x)
+            raise MachineError(source, key, f"must be finite, got {_shown(x)}")
+        if bounds is not None and (abs(x) > bounds[1] or (bounds[0] is not None and x < bounds[0])):
+            raise MachineError(source, key, f"{allowed}, got {_shown(v)}")
+        return x
 
     if kind == "str":
         if not isinstance(v, str):
@@ -215,9 +270,11 @@ def _value(source: str, key: str, kind: str, v: Any) -> Any:
         if kind == "vec3nonneg" and min(vec) < 0:
             raise MachineError(source, key, f"must not be negative, got {v!r}")
         if kind == "unit3":
-            n = math.sqrt(sum(x * x for x in vec))
-            if n < 1e-12:
+            big = max(abs(x) for x in vec)  # scale first: the squares of 1e200 overflow
+            if big < 1e-12:
                 raise MachineError(source, key, "must not be the zero vector")
+            vec = tuple(x / big for x in vec)
+            n = math.sqrt(sum(x * x for x in vec))
             vec = tuple(x / n for x in vec)
         return vec
     if kind == "limit":
@@ -268,6 +325,9 @@ def machine_from_dict(data: dict[str, Any], source: str = "<dict>") -> Machine:
     pods = []
     for i, pod in enumerate(pods_data, start=1):
         where = f"[[pods]] #{i} "
+        if not isinstance(pod, dict):
+            raise MachineError(source, f"[[pods]] #{i}", f"must be a table (rail_point, rail_direction, attachment, "
+                                                         f"body), got {_shown(pod)}")
         for key in pod:
             if key not in _POD_SCHEMA:
                 raise _unknown(source, where, key, list(_POD_SCHEMA))
@@ -340,7 +400,7 @@ def load_machine(path: str | FilePath | None = None) -> Machine:
         fp = FilePath(path)
         source = str(fp)
         try:
-            text = fp.read_text("utf-8")
+            text = fp.read_text("utf-8-sig")  # a byte-order mark (Windows editors) is not TOML
         except FileNotFoundError:
             raise MachineError(source, "file", "not found") from None
         except (OSError, UnicodeDecodeError) as exc:
