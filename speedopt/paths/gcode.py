@@ -247,13 +247,20 @@ def parse_gcode(lines: Iterable[str], file: str | None = None) -> Iterator[Item]
             yield item
 
 
-def _command_name(letter: str, value: str) -> str:
+_COMMAND_NUMBER = re.compile(r"\d{1,6}(\.\d{0,6})?")
+
+
+def _command_name(letter: str, value: str, number: int, file: str | None) -> str:
+    # A command number is plain digits (G1, M600, G29.1): firmware reads 'G1e400' as G1 with
+    # E400, and int(float('1e400')) overflows.
+    if not _COMMAND_NUMBER.fullmatch(value.lstrip("+")):
+        raise _fail(f"{letter} command number {value!r} is not a plain number (such as {letter}1)", number, file)
     v = float(value)
     return f"{letter}{int(v)}" if v == int(v) else f"{letter}{value}"
 
 
 def _apply(state: _State, words: list[tuple[str, str]], number: int, text: str, file: str | None) -> Item | None:
-    commands = [_command_name(letter, v) for letter, v in words if letter in "GMT"]
+    commands = [_command_name(letter, v, number, file) for letter, v in words if letter in "GMT"]
     if not commands:
         if all(letter == "N" for letter, _ in words):
             return Passthrough(number, text, None)
