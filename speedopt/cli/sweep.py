@@ -191,6 +191,8 @@ def print_table(result, out=sys.stdout) -> None:
         if r.get("infeasible"):
             buf.write(f"  infeasible: {r.get('reason', '')}")
         buf.write("\n")
+    if all(r.get("infeasible") for r in result.rows):
+        buf.write(f"every one of the {len(result.rows)} points is infeasible (reasons above)\n")
     if result.knee is not None:
         unit = "s" if result.kind == "duration" else "N (force limit)"
         buf.write(f"knee: {result.knee:g} {unit}\n")

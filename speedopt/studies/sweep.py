@@ -542,7 +542,9 @@ def run_sweep(tasks: Sequence[Task], executor: Executor | None = None, objective
     done: list[dict[str, Any]] = [r for r in rows if r is not None]
     keys = {k for r in done for k in r}
     unknown = [k for k in objectives if k not in keys]
-    if unknown:
+    # Infeasible rows carry no peaks: with no feasible row an objective cannot be checked, and the
+    # rows (each with its reason) are the result.
+    if unknown and any(not r.get("infeasible") for r in done):
         raise SpeedoptError(f"unknown objective(s) {', '.join(unknown)}; row columns: {', '.join(sorted(keys))}")
     mark_pareto(done, objectives)
     varied = [k for k, _ in tasks[0].label]
