@@ -175,7 +175,8 @@ def _cell(v) -> str:
     return str(v)
 
 
-def print_table(result, out=sys.stdout) -> None:
+def print_table(result, out=None) -> None:
+    out = out or sys.stdout  # looked up now: sys.stdout may have been replaced since import
     if result.kind == "duration":
         cols = ["duration_s", "peak_force_max_N", "peak_power_max_W", "energy_J", "friction_loss_J",
                 "within_limits", "pareto"]
