@@ -198,9 +198,10 @@ _BOUNDS: dict[str, tuple[float | None, float, str]] = {
     "[connector] mass": (None, _MASS_KG, "kg"),
     "[friction] coulomb": (None, 1e4, "N"), "[friction] normal_coefficient": (None, 10.0, ""),
     "[friction] viscous": (None, 1e5, "N s/m"), "[friction] sign_velocity_scale": (1e-6, 1.0, "m/s"),
-    # The same ceilings as the command line's limit options.
-    "[limits] force": (None, 1e6, "N"), "[limits] power": (None, 1e7, "W"), "[limits] velocity": (None, 100.0, "m/s"),
-    "[limits] acceleration": (None, 1e6, "m/s^2"), "[limits] jerk": (None, 1e9, "m/s^3"),
+    # The same ranges as the command line's limit options: below the floors the planners divide
+    # by numbers that underflow (a limit of 1e-300 m/s gave a zero speed and numpy warnings).
+    "[limits] force": (1e-2, 1e6, "N"), "[limits] power": (1e-2, 1e7, "W"), "[limits] velocity": (1e-3, 100.0, "m/s"),
+    "[limits] acceleration": (1e-2, 1e6, "m/s^2"), "[limits] jerk": (1.0, 1e9, "m/s^3"),
     "[workspace] radius": (None, _LENGTH_M, "m"), "[workspace] z_min": (None, _LENGTH_M, "m"),
     "[workspace] z_max": (None, _LENGTH_M, "m"),
     # theta is a tilt about x; the links cannot pass perpendicular to their rails.
@@ -209,6 +210,8 @@ _BOUNDS: dict[str, tuple[float | None, float, str]] = {
     "[workspace] theta_scale": (None, _LENGTH_M, "m/rad"),
     "rail_point": (None, _LENGTH_M, "m"), "attachment": (None, _LENGTH_M, "m"),
 }
+# (smallest, largest) of each drive limit; the command line's limit options share them.
+LIMIT_RANGES = {k.split()[1]: v[:2] for k, v in _BOUNDS.items() if k.startswith("[limits]")}
 # Machine fields that with_values validates -> the file key whose range applies.
 _FIELD_KEYS = {"link_length": "[links] length", "link_spacing": "[links] spacing", "link_mass": "[links] mass",
                "slider_mass": "[slider] mass", "connector_mass": "[connector] mass", "platform_mass": "[platform] mass",

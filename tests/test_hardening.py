@@ -143,7 +143,7 @@ MACHINE_CASES = {
     "condition-below-1": ("max_condition = 50.0", "max_condition = 0.5",
                           "[workspace] max_condition: must be between 1"),
     "force-nan": ("force = 20.0", "force = nan", "[limits] force: must be finite"),
-    "power-1e300": ("power = 10.0", "power = 1e300", "[limits] power: must be at most 1e+07 W"),
+    "power-1e300": ("power = 10.0", "power = 1e300", "[limits] power: must be between 0.01 and 1e+07 W"),
     "mass-bool": ("mass = 0.30", "mass = true", "[slider] mass: must be a number"),
     "bad-toml": ("[links]", "[links", "TOML syntax"),
 }
@@ -190,11 +190,11 @@ def test_valid_power_3e5_machine_is_accepted(capsys, tmp_path):
 
 
 def test_sweep_with_every_point_infeasible_lists_the_rows(capsys):
-    code, out, lines = run_cli(capsys, ["sweep", "--force-limits", "0.001,0.002", "--grid", "50", "--jobs", "1"])
+    code, out, lines = run_cli(capsys, ["sweep", "--force-limits", "1,2", "--grid", "50", "--jobs", "1"])
     assert code == 0 and lines == []
-    assert out.count("infeasible: force limit 0.00") == 2
+    assert out.count("infeasible: force limit") == 2  # drive 3 needs 5.5 N to creep
     assert "every one of the 2 points is infeasible" in out
-    code, out, _ = run_cli(capsys, ["sweep", "--force-limits", "0.001", "--grid", "50", "--jobs", "1", "--json"])
+    code, out, _ = run_cli(capsys, ["sweep", "--force-limits", "1", "--grid", "50", "--jobs", "1", "--json"])
     rows = json.loads(out)["rows"]
     assert code == 0 and len(rows) == 1 and rows[0]["infeasible"] and "drive" in rows[0]["reason"]
 

@@ -10,7 +10,7 @@ import sys
 from typing import Any
 
 from ..kinematics import load_checked_machine
-from ..machine import Machine
+from ..machine import LIMIT_RANGES, Machine
 
 
 def add_machine_option(p: argparse.ArgumentParser) -> None:
@@ -76,13 +76,12 @@ def integer(minval: int | None = None, maxval: int | None = None):
 
 
 # One range per concept, shared by every command that has the option (docs/reliability.md lists them).
-# Drive limits (N, W, m/s, m/s^2, m/s^3): positive; the ceilings are far beyond any printer drive
-# but keep products of limits finite.
-force_limit = number(above=0, maxval=1e6)
-power_limit = number(above=0, maxval=1e7)
-velocity_limit = number(above=0, maxval=100.0)
-acceleration_limit = number(above=0, maxval=1e6)
-jerk_limit = number(above=0, maxval=1e9)
+# Drive limits (N, W, m/s, m/s^2, m/s^3), the same ranges as a machine file's [limits]: the ceilings
+# are far beyond any printer drive but keep products of limits finite; below the floors the
+# planners divide by numbers that underflow.
+force_limit, power_limit, velocity_limit, acceleration_limit, jerk_limit = (
+    number(minval=LIMIT_RANGES[name][0], maxval=LIMIT_RANGES[name][1])
+    for name in ("force", "power", "velocity", "acceleration", "jerk"))
 duration_s = number(minval=1e-3, maxval=1e6)  # a traversal time: 1 ms to 11.6 days
 # Coarser grids cannot resolve a path's forces between their points; finer ones only cost memory.
 grid_size = integer(minval=50, maxval=100_000)
