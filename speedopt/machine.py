@@ -157,6 +157,11 @@ class Machine:
             kind = _FIELD_KINDS.get(name)
             if kind is not None:
                 changes[name] = _value(f"{self.source} (changed)", name, kind, value, _FIELD_KEYS.get(name))
+        if isinstance(changes.get("friction"), Friction):
+            fr = changes["friction"]
+            changes["friction"] = Friction(**{
+                f.name: _value(f"{self.source} (changed)", f"friction.{f.name}", _SCHEMA["friction"][f.name],
+                               getattr(fr, f.name), f"[friction] {f.name}") for f in fields(Friction)})
         m = replace(self, **changes)
         _check_consistency(m, m.source)
         return m

@@ -108,6 +108,8 @@ CASES = {
     "force-limits-zero": (["sweep", "--force-limits", "0,10"], 2, "argument --force-limits: every value must be"),
     "vary-product": (["sweep", "--vary", "platform_mass=0.1:0.5:0.0001", "--vary", "link_mass=0:1:0.1"], 2,
                      "44011 sweep points"),
+    "vary-friction-1e-300": (["sweep", "--vary", "friction.sign_velocity_scale=1e-300", "--durations", "4"], 2,
+                             "friction.sign_velocity_scale: must be between 1e-06 and 1 m/s"),
     "sweep-grid-2": (["sweep", "--grid", "2"], 2, "argument --grid: must be an integer >= 50"),
     "optimise-grid-2": (["optimise-duration", "--grid", "2"], 2, "argument --grid: must be an integer >= 50"),
     "scheduler": (["sweep", "--scheduler", "notanaddress"], 2, "argument --scheduler: expected a Dask scheduler"),

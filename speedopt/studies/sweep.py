@@ -126,7 +126,7 @@ def _vary_one(machine: Machine, name: str, value: float) -> Machine:
         raise SpeedoptError(f"--vary {name}={value:g}: must be {bound}")
     try:
         if name.startswith("friction."):
-            return replace(machine, friction=replace(machine.friction, **{name.split(".", 1)[1]: float(value)}))
+            return machine.with_values(friction=replace(machine.friction, **{name.split(".", 1)[1]: float(value)}))
         return machine.with_values(**{name: float(value)})
     except MachineError as exc:
         raise SpeedoptError(f"--vary {name}={value:g}: {exc}") from None
