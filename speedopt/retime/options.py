@@ -22,9 +22,9 @@ from ..timing.windows import WindowSettings
 from .caps import SpeedCaps
 
 # The written file rounds positions to 0.001 mm (up to 0.87 um off the path): a blend tolerance
-# below that cannot be honoured; above 5 mm a "blend" is no longer the slicer's corner.
+# below that cannot be honoured; above 10 mm a "blend" is no longer the slicer's corner.
 MIN_TOLERANCE = 1e-6  # m
-MAX_TOLERANCE = 5e-3  # m
+MAX_TOLERANCE = 10e-3  # m
 
 
 @dataclass(frozen=True)
