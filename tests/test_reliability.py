@@ -22,6 +22,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+import speedopt.fileio as fileio
 import speedopt.gcode.files as gcode_files
 import speedopt.retime.run as retime_run
 from speedopt import Limits, reference_machine
@@ -65,7 +66,8 @@ BAD = [
     ("outside radius", HEAD + ["G1 X10 E1", "G1 X200 E2"], 8, "printable region"),
     ("below the bed", HEAD + ["G1 Z-50 E1"], 7, "printable region"),
     ("A too far", HEAD + ["G1 X10 E1", "G1 A60 E2"], 8, "printable region"),
-    ("far after G92", HEAD + ["G92 X1000", "G1 X1010 E1"], 8, "printable region"),
+    # G92 renames the position: after "G92 X-1000" at x = 0, X0 is 1000 mm away
+    ("far after G92", HEAD + ["G92 X-1000", "G1 X0 E1"], 8, "printable region"),
     ("control char", HEAD + ["G1 X1\x01 E1"], 7, "binary junk"),
     ("NUL", HEAD + ["G1 X1\x00"], 7, "NUL byte"),
     ("two commands", HEAD + ["G1 G28 X1"], 7, "more than one command"),
@@ -150,7 +152,7 @@ def _speedopt() -> str:
 
 _SLOW_WRITER = """
 import os, sys, time
-import speedopt.gcode.files as w
+import speedopt.fileio as w
 orig = w._GuardedFile.write
 def slow(self, text):
     n = orig(self, text[: len(text) // 2])  # half of it reaches the disk, then we hang
@@ -222,7 +224,7 @@ def _enospc(*args, **kwargs):
 
 @pytest.mark.parametrize("where", ["write", "fsync", "replace", "body"])
 def test_full_disk_keeps_the_original(tmp_path, monkeypatch, capsys, where):
-    writer = gcode_files
+    writer = fileio
 
     lines = HEAD + ["G1 X10 E1", "G1 X10 Y10 E2", "G0 X0 Y0"]
     target = _write(tmp_path, lines)
@@ -270,7 +272,7 @@ def test_full_disk_keeps_the_original(tmp_path, monkeypatch, capsys, where):
 
 
 def test_atomic_write_lines_reports_a_full_disk(tmp_path, monkeypatch):
-    writer = gcode_files
+    writer = fileio
 
     target = tmp_path / "out.gcode"
     target.write_text("original\n")

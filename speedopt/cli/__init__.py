@@ -18,6 +18,7 @@ import signal
 import sys
 
 from .. import __version__
+from .common import Terminated, terminate_cleanly
 
 # Subcommand modules, each with register(subparsers) setting func=run(args) -> int.
 COMMANDS = ["optimise", "trajectory", "paper", "sweep", "retime", "validate"]
@@ -100,7 +101,11 @@ def main(argv: list[str] | None = None) -> int:
         if not getattr(args, "func", None):
             parser.error(f"choose a command: {', '.join(args.command_names)}")
         name = f"speedopt {args.command}"
-        return int(args.func(args) or 0)
+        with terminate_cleanly():
+            return int(args.func(args) or 0)
+    except Terminated as stop:
+        print(f"{name}: stopped by {signal.Signals(stop.signum).name}", file=sys.stderr)
+        return 128 + stop.signum
     except SystemExit:
         raise
     except KeyboardInterrupt:

@@ -25,6 +25,7 @@ from .common import (
     jobs_count,
     machine_from,
     print_json,
+    raise_if_terminated,
     speed_mm_s,
     tolerance_mm,
 )
@@ -88,6 +89,7 @@ def run(args: argparse.Namespace) -> int:
     # over the target when complete (input untouched on any error), '-' to standard output.  The
     # JSON report is written before the G-code replaces its target: if it cannot be, nothing changes.
     def write_report(report: RetimeReport) -> None:
+        raise_if_terminated()  # a SIGTERM or SIGHUP must never be followed by replacing the file
         if args.report:
             write_json(args.report, rounded(report.as_json()))
 

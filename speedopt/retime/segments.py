@@ -14,7 +14,13 @@ Errors: the first segment (in file order) that fails raises, as in one sequentia
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import itertools
+import os
+import signal
+import threading
+import time
 import warnings
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
@@ -35,6 +41,7 @@ from .stream import Stream
 from .timeline import CsvSink, Timeline
 
 SegmentTiming = tuple[dict[int, FeedPieces], RetimeReport]
+PR_SET_PDEATHSIG = 1  # prctl(2): the signal this process gets when its parent dies
 
 
 def is_rest_point(item: Item) -> bool:
@@ -76,11 +83,35 @@ _WORKER_OPTIONS: RetimeOptions | None = None
 _WORKER_BLAS: Any = None
 
 
+WATCHDOG_PERIOD = 0.5  # s: how often a worker checks that the process that started it is alive
+
+
+def _die_with_parent() -> None:
+    """End this worker when the process that started it is gone (killed, even by SIGKILL), so that
+    no worker outlives a re-timing, blocked on its result pipe and holding the parent's stdout
+    (a slicer waiting for its post-processing script would hang).  On Linux the kernel sends
+    SIGKILL when the parent dies (PR_SET_PDEATHSIG); everywhere, a thread watches the parent id."""
+    parent = os.getppid()
+    with contextlib.suppress(Exception):  # not Linux, or no libc: the watchdog alone
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    if os.getppid() != parent:  # the parent died before the request above took effect
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(WATCHDOG_PERIOD)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="speedopt-parent-watchdog", daemon=True).start()
+
+
 def _worker_init(options: RetimeOptions) -> None:
     global _WORKER_OPTIONS, _WORKER_BLAS
-    import signal
-
+    _die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    for name in ("SIGTERM", "SIGHUP"):  # a forked worker inherits the parent's handlers: it just ends
+        if hasattr(signal, name):
+            signal.signal(getattr(signal, name), signal.SIG_DFL)
     _WORKER_BLAS = single_threaded_blas()  # held for the worker's life, as the parent holds its own
     _WORKER_OPTIONS = options
     dynamics_for(options.machine).compile()  # a worker has a big file's work ahead: no VM warm-up
@@ -125,9 +156,25 @@ class Segmented:
     def run(self, items: Iterable[Item]) -> None:
         try:
             self._run(iter(items))
-        finally:
-            if self.pool is not None:  # on an error, segments not started are dropped
-                self.pool.shutdown(wait=True, cancel_futures=True)
+        except Exception:
+            self._close_pool(wait=True)  # on an error, segments not started are dropped
+            raise
+        except BaseException:  # a signal (SIGTERM, SIGHUP as SystemExit) or Ctrl-C: stop the workers now
+            self._close_pool(wait=False)
+            raise
+        self._close_pool(wait=True)
+
+    def _close_pool(self, wait: bool) -> None:
+        if self.pool is None:
+            return
+        pool, self.pool = self.pool, None
+        if not wait:
+            # The executor has no public way to stop a running task; its processes are ours.
+            processes = getattr(pool, "_processes", None) or {}
+            for process in list(processes.values()):
+                with contextlib.suppress(Exception):
+                    process.kill()  # SIGKILL: a worker has nothing to save, and no handler of ours runs
+        pool.shutdown(wait=wait, cancel_futures=True)
 
     # --- output, in file order ---------------------------------------------------------------
 

@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 
+from ..errors import InfeasibleError
 from ..gcode.reader import Move
 from ..paths.base import PathSource, ToolPath
 from ..paths.blend import line_path
@@ -111,7 +112,10 @@ class TravelQueue:
         except Exception as exc:
             if not is_timing_failure(exc):
                 raise
-            time_safely([m], self.options, self.timeline, "travel")
+            try:
+                time_safely([m], self.options, self.timeline, "travel")
+            except InfeasibleError as safe:  # no motion at all meets the limits: say it is the travel
+                raise InfeasibleError(f"travel: {safe}", safe.limit, safe.drive, safe.place) from None
             self.timeline.report.safe_fallbacks += 1
             self.timeline.report.warn(f"line {m.line}: travel timed with the safe profile because its jerk-limited "
                                       f"plan failed: {failure_reason(exc)}")

@@ -1,0 +1,82 @@
+"""Signals and worker processes: a killed or terminated re-timing leaves no process and no file behind.
+
+Each test runs ``speedopt retime --jobs 2`` on a file of several segments in a temporary directory,
+waits until its worker processes exist, signals the parent, and checks that every worker is gone
+within a few seconds, that the input is byte-identical and that no temporary file is left (for
+SIGTERM and SIGHUP; SIGKILL cannot be caught, so its temporary file is removed by the next run).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+DATA = Path(__file__).parent / "data"
+SPEEDOPT = os.path.join(os.path.dirname(sys.executable), "speedopt")
+
+
+def _children(pid: int) -> list[int]:
+    """Every descendant of ``pid`` (Linux /proc)."""
+    found, frontier = [], [pid]
+    while frontier:
+        parent = frontier.pop()
+        try:
+            kids = Path(f"/proc/{parent}/task/{parent}/children").read_text().split()
+        except OSError:
+            continue
+        found += [int(k) for k in kids]
+        frontier += [int(k) for k in kids]
+    return found
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()[:80]
+    except OSError:
+        return "?"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs Linux /proc to find the workers")
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM, signal.SIGHUP])
+def test_workers_die_with_their_parent_and_nothing_is_left(tmp_path, sig):
+    src = tmp_path / "in.gcode"
+    src.write_bytes((DATA / "box-20mm.gcode").read_bytes())
+    before = src.read_bytes()
+    proc = subprocess.Popen([SPEEDOPT, "retime", str(src), "--jobs", "2"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, start_new_session=True)
+    workers: list[int] = []
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        workers = [pid for pid in _children(proc.pid) if _alive(pid)]
+        if len(workers) >= 2:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None and len(workers) >= 2, "the workers never started"
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    gone_by = time.monotonic() + 10
+    while any(_alive(pid) for pid in workers) and time.monotonic() < gone_by:
+        time.sleep(0.05)
+    left = [pid for pid in workers if _alive(pid)]
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)
+    assert not left, f"worker processes outlived their parent: {left}"
+    assert src.read_bytes() == before, (proc.returncode, err.decode()[-2000:], [_cmdline(p) for p in workers])
+    if sig != signal.SIGKILL:
+        assert proc.returncode == 128 + sig and len(err.decode().strip().splitlines()) == 1, err
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["in.gcode"]
