@@ -28,9 +28,21 @@ from .gcode import Item, Move, Passthrough, arc_sweep
 
 LINE, ARC = 0, 1
 DEFAULT_TOLERANCE = 0.02e-3  # m
+# The join rule.  A join between two moves is
+#   straight  when it turns less than COLLINEAR_ANGLE (ARC_JOIN_ANGLE if an arc is involved): no blend;
+#   a blend   when an arc (a biarc next to an arc move) within the tolerance, setting back at most half
+#             of each move, has a radius of MIN_RADIUS at least;
+#   a cusp    otherwise: the path keeps the corner and the timing stops there (sd = 0).
+# The radius of the tightest blend shrinks continuously to 0 as a join approaches a reversal (or
+# as its moves get shorter), and the speed through a blend of radius r is at most sqrt(A r) for a
+# path acceleration A: near MIN_RADIUS a blend is a stop in all but name (sqrt(A r) < 5 mm/s at
+# A = 20 m/s^2), so switching to a cusp there changes the time by well under a millisecond, and
+# no blend that the timing cannot resolve (a nanometre U-turn at 179.99 degrees) is ever made.
+# A move arc of radius below MIN_RADIUS is its chord (it lies within 2 MIN_RADIUS of it).
 COLLINEAR_ANGLE = 1e-6  # rad: line-line joins straighter than this need no blend
 ARC_JOIN_ANGLE = 1e-3  # rad: joins involving an arc straighter than this need no blend
-CUSP_ANGLE = math.pi - 1e-6  # rad: a reversal this sharp is left as a cusp (stop there)
+MIN_RADIUS = 1e-6  # m: no arc on a blended path is tighter (the G-code's own resolution, 0.001 mm)
+CUSP_ANGLE = math.pi - 1e-6  # rad: a reversal this sharp is a cusp whatever the radius rule says
 _CONTINUITY_TOL = 1e-9  # m
 
 # Commands that neither move nor stop the motion, so they do not split a print chain.
@@ -109,6 +121,9 @@ def _move_seg(m: Move) -> _Seg | None:
     sweep = abs(arc_sweep(m.start, m.end, (cx, cy), cw))
     r0 = math.hypot(m.start[0] - cx, m.start[1] - cy)
     r1 = math.hypot(m.end[0] - cx, m.end[1] - cy)
+    if max(r0, r1) < MIN_RADIUS:  # the join rule: no arc tighter than MIN_RADIUS; this one is its chord
+        seg = _line_seg(q0, q1)
+        return seg if seg.length > 0 else None
     dz, dq = q1[2] - q0[2], q1[3] - q0[3]
     length = math.sqrt((0.5 * (r0 + r1) * sweep) ** 2 + (r1 - r0) ** 2 + dz * dz + dq * dq)
     phi_s = math.atan2(m.start[1] - cy, m.start[0] - cx)
@@ -203,7 +218,8 @@ class BlendedPath(SegmentPath):
 
     ``moves[k]`` occupies ``intervals[k] = (s_start, s_end)`` (m); zero-length moves get empty
     intervals.  ``max_deviation_m`` is the largest measured tip distance from the original
-    moves; ``cusps`` lists the s of reversals left unblended (the tangent flips there).
+    moves; ``cusps`` lists the s of joins left unblended by the join rule (reversals and joins
+    too tight to blend: the tangent jumps there and the timing stops).
     """
 
     def __init__(self, segments: Sequence[_Seg], moves: Sequence[Move], intervals: np.ndarray,
@@ -281,7 +297,12 @@ def _biarc(p1: np.ndarray, t1: np.ndarray, p2: np.ndarray, t2: np.ndarray) -> li
     t = t1 + t2
     c = 1.0 - float(t1 @ t2)
     vt = float(v @ t)
-    a = (-vt + math.sqrt(vt * vt + 2 * c * float(v @ v))) / (2 * c)
+    # a solves 2 c a^2 + 2 vt a - v.v = 0; this form of its positive root also holds for parallel
+    # tangents (c = 0: a = v.v / (2 vt)).
+    root = vt + math.sqrt(vt * vt + 2 * c * float(v @ v))
+    if not root > 0:
+        return []  # tangents parallel and pointing apart: no biarc
+    a = float(v @ v) / root
     q1, q2 = p1 + a * t1, p2 - a * t2
     mid = 0.5 * (q1 + q2)
     tm = q2 - q1
@@ -305,17 +326,26 @@ def _blend_join(a: _Seg, b: _Seg, tolerance: float) -> tuple[float, list[_Seg], 
     if lines:
         corner = a.point(a.length)
         segs = [_arc_through(corner - d * t1, t1, corner + d * t2)]
+        if _tightest(segs) < MIN_RADIUS:
+            return "cusp"
         dev = _tip_distance(_sample(segs, 17), _original_near(a, b, d, 2))
         return d, segs, dev
     for _ in range(40):
         p1, p2 = a.point(a.length - d), b.point(d)
         segs = _biarc(p1, a.tangent(a.length - d), p2, b.tangent(d))
+        if not segs or _tightest(segs) < MIN_RADIUS:
+            return "cusp"  # a smaller set-back only makes it tighter
         pts = _sample(segs, 33)
         orig = _original_near(a, b, d, 129)
         if _q_distance(pts, orig) <= tolerance:
             return d, segs, _tip_distance(pts, orig)
         d *= 0.5
     return "cusp"
+
+
+def _tightest(segs: Sequence[_Seg]) -> float:
+    """The smallest radius (m) among blend segments (a line counts as infinite)."""
+    return min((sg.r for sg in segs if sg.kind == ARC), default=math.inf)
 
 
 _SCALAR = object()  # _line_joins: this join goes through _blend_join
@@ -357,7 +387,7 @@ def _line_joins(pairs: Sequence[tuple[_Seg, _Seg]], tolerance: float) -> list:
     for j, i in enumerate(idx):
         if angle[j] < COLLINEAR_ANGLE:
             out[i] = None
-        elif angle[j] > CUSP_ANGLE:
+        elif angle[j] > CUSP_ANGLE or (np.isfinite(r[j]) and r[j] < MIN_RADIUS):
             out[i] = "cusp"
         elif not (blend[j] and h[j] > 1e-12 * math.sqrt(c2[j]) and np.isfinite(dev[j])):
             continue  # degenerate arc: the scalar route handles it
@@ -394,7 +424,10 @@ def blend_corners(moves: Sequence[Move], tolerance: float = DEFAULT_TOLERANCE, *
     prims = [k for k, sg in enumerate(segs) if sg is not None]
     blends: dict[int, tuple[float, list[_Seg]]] = {}  # keyed by the move before the join
     cusp_after: set[int] = set()
-    max_dev = 0.0
+    # arcs tighter than MIN_RADIUS became their chords: each is within its diameter of the chord
+    max_dev = max((2 * math.hypot(m.start[0] - m.arc[0][0], m.start[1] - m.arc[0][1])
+                   for m, sg in zip(moves, segs, strict=True) if m.arc is not None and (sg is None or sg.kind == LINE)),
+                  default=0.0)
     pairs = list(zip(prims, prims[1:], strict=False))
     line_joins = _line_joins([(segs[ka], segs[kb]) for ka, kb in pairs], tolerance)
     for (ka, kb), quick in zip(pairs, line_joins, strict=True):

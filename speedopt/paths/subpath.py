@@ -11,6 +11,8 @@ import numpy as np
 
 from .base import PathSource, ToolPath
 
+END_SIDE = 1e-12  # m: a view's end derivatives are evaluated this far inside it
+
 
 class SubPath(ToolPath):
     """``parent`` restricted to ``[s0, s1]`` (m), with local arc length ``s - s0``.
@@ -34,9 +36,17 @@ class SubPath(ToolPath):
         return self.s1 - self.s0
 
     def evaluate(self, s: np.ndarray, order: int = 0) -> np.ndarray:
-        """The parent's tip pose or s-derivative at ``s0 + s`` (s clipped to the view)."""
+        """The parent's tip pose or s-derivative at ``s0 + s`` (s clipped to the view).
+
+        The view's end is its own: a parent is right-continuous (at a join it gives the segment
+        starting there), so the derivatives at ``length`` are taken END_SIDE inside the view, from
+        the segment that ends there (at a cusp the next one points the other way).
+        """
         s = np.clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self.length)
-        return self.parent.evaluate(self.s0 + s, order)
+        at = self.s0 + s
+        if order > 0 and self.length > 0:
+            at = np.where(s >= self.length, self.s1 - min(END_SIDE, 0.5 * self.length), at)
+        return self.parent.evaluate(at, order)
 
     def source(self, s: float) -> PathSource:
         """The parent's source at ``s0 + s`` (e.g. the G-code line)."""
