@@ -26,3 +26,9 @@ class InfeasibleError(SpeedoptError):
     def __init__(self, message: str, limit: str | None = None, drive: int | None = None, place: str | None = None):
         self.limit, self.drive, self.place = limit, drive, place
         super().__init__(message)
+
+
+class TimingError(InfeasibleError):
+    """A timing method failed numerically (e.g. toppra's passes returned NaN or an empty set) where a
+    timing may well exist: not proof of infeasibility, so a caller should fall back to a safer method
+    (a smaller problem, a slower profile) before reporting it.  ``place`` says where along the path."""

@@ -67,6 +67,7 @@ def refine_by_turning(path: ToolPath, s: np.ndarray, max_turn: float) -> np.ndar
     norm = np.linalg.norm(d, axis=1, keepdims=True)
     u = np.divide(d, norm, out=np.zeros_like(d), where=norm > 0)
     turn = np.arccos(np.clip((u[1:] * u[:-1]).sum(axis=1), -1.0, 1.0))
+    turn[(norm[1:, 0] == 0) | (norm[:-1, 0] == 0)] = 0.0  # an A-only stretch: the tip does not turn
     extra = np.maximum(np.ceil(turn / max_turn).astype(int) - 1, 0)
     if not extra.any():
         return s
@@ -78,15 +79,39 @@ def refine_by_turning(path: ToolPath, s: np.ndarray, max_turn: float) -> np.ndar
     return np.union1d(s, new)
 
 
+# The grid resolution rule: grid points closer than GRID_RESOLUTION merge (geometry finer than that
+# is not resolved by the constraints, only by the re-check); a grid always has both ends and at least
+# one point between them (its midpoint, however short the path), so that a rest-to-rest stretch
+# moves; rest-to-rest stretches shorter than GRID_RESOLUTION take no time
+# (:data:`speedopt.timing.windows.MIN_LENGTH`), about 2 sqrt(1e-9 m / A) = 14 us at A = 20 m/s^2.
+GRID_RESOLUTION = 1e-9  # m
+
+
 def make_grid(path: ToolPath, n: int) -> np.ndarray:
     """About n points evenly over the path, plus every geometric breakpoint and points inside
-    tight turns (:func:`refine_by_turning`)."""
-    s = np.linspace(0.0, path.length, max(2, n))
-    s = refine_by_turning(path, np.union1d(s, np.clip(path.breakpoints(), 0.0, path.length)), GRID_TURN)
-    keep = np.concatenate([[True], np.diff(s) > 1e-9])
+    tight turns (:func:`refine_by_turning`), merged to GRID_RESOLUTION (see the rule above)."""
+    length = path.length
+    if not length > 0:
+        return np.zeros(1)
+    s = np.linspace(0.0, length, max(2, n))
+    s = refine_by_turning(path, np.union1d(s, np.clip(path.breakpoints(), 0.0, length)), GRID_TURN)
+    keep = np.concatenate([[True], np.diff(s) > GRID_RESOLUTION])
     s = s[keep]
-    s[-1] = path.length
+    s = s[s < length - GRID_RESOLUTION]  # the end is the last point, whatever came close to it
+    s = np.append(s, length) if len(s) else np.array([0.0, length])
+    if len(s) == 2:
+        s = np.array([0.0, 0.5 * length, length])
     return s
+
+
+def rest_midpoints(s: np.ndarray, rest: np.ndarray) -> np.ndarray:
+    """``s`` with the midpoint of every interval whose two ends are both rest points (indices
+    ``rest``, where sd = 0): the speed must be positive somewhere on each interval."""
+    if len(rest) < 2:
+        return s
+    rest = np.unique(rest)
+    both = rest[:-1][np.diff(rest) == 1]
+    return np.union1d(s, 0.5 * (s[both] + s[both + 1])) if len(both) else s
 
 
 def path_grid(path: ToolPath, machine: Machine, s: np.ndarray) -> PathGrid:

@@ -43,11 +43,11 @@ import toppra
 import toppra.algorithm
 import toppra.constraint
 
-from ..errors import InfeasibleError
+from ..errors import InfeasibleError, TimingError
 from ..machine import Limits, Machine
 from ..paths.base import ToolPath
 from .check import check_trajectory
-from .grid import PathGrid, make_grid, path_grid_pair, velocity_bound_x
+from .grid import PathGrid, make_grid, path_grid_pair, rest_midpoints, velocity_bound_x
 from .laws import GridLaw
 from .result import TimingResult, rechecked
 from .statics import assert_quasi_static_feasible
@@ -58,6 +58,7 @@ logging.getLogger("toppra").setLevel(logging.ERROR)
 NORMAL_DIRECTIONS = 8  # polygon approximating |N| from above
 SPEED_CAP = 5.0  # m/s along the path when no velocity limit applies
 X_FLOOR = 1e-6  # (m/s)^2: tangent points never sit below this
+X_STOP = 1e-12  # (m/s)^2: bound on x at a forced stop handed to toppra (set to 0 after the solve)
 TINY_RATE = 1e-9
 CHECK_PER_INTERVAL = 10  # re-check samples per grid interval at least, for a whole-path timing
 ACCEPT_TOLERANCE = 0.004  # a whole-path timing is accepted within this (the public check allows 0.005)
@@ -320,6 +321,25 @@ def _estimate(s: np.ndarray, rows: RowSet, xbound: np.ndarray, sd_start: float, 
     return np.minimum(fwd, bwd)
 
 
+def _stop_indices(s: np.ndarray, stops: np.ndarray | None) -> np.ndarray:
+    """Grid indices of the forced stops (each must be a grid point)."""
+    if stops is None or not len(stops):
+        return np.array([], dtype=int)
+    at = np.clip(np.searchsorted(s, np.asarray(stops) - 1e-12), 0, len(s) - 1)
+    if np.any(np.abs(s[at] - stops) > 1e-9):
+        raise AssertionError("a forced stop is not a grid point")
+    return at
+
+
+def _check_moves(s: np.ndarray, x: np.ndarray, path: ToolPath) -> None:
+    """Raise TimingError where a grid interval has zero speed at both ends (it would take forever)."""
+    still = np.flatnonzero((x[:-1] <= 0.0) & (x[1:] <= 0.0) & (np.diff(s) > 0))
+    if len(still):
+        place = str(path.source(float(s[still[0]])))
+        raise TimingError(f"topp: the speed profile is zero on both ends of a grid interval at {place} "
+                          "(a numerical failure, not a limit)", None, None, place)
+
+
 def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: int = 2000,
                  sd_start: float = 0.0, sd_end: float = 0.0, max_rounds: int = 8,
                  rel_tol: float = 1e-4, stops: np.ndarray | None = None,
@@ -334,17 +354,29 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     upper bound on x = sd^2 at each point of ``make_grid(path, grid_points)`` (a path-speed cap).
     """
     s = make_grid(path, grid_points)
+    at = _stop_indices(s, stops)
+    ends = [i for i, sd in ((0, sd_start), (len(s) - 1, sd_end)) if sd == 0.0]
+    s2 = rest_midpoints(s, np.concatenate([at, ends]).astype(int))
+    if len(s2) > len(s):  # two rest points next to each other: the speed must rise between them
+        if xcap is not None:  # a midpoint's cap: the lower of its neighbours'
+            new = np.setdiff1d(s2, s)
+            j = np.searchsorted(s, new)
+            cap2 = np.empty(len(s2))
+            cap2[np.searchsorted(s2, s)] = xcap
+            cap2[np.searchsorted(s2, new)] = np.minimum(xcap[j - 1], xcap[j])
+            xcap = cap2
+        s = s2
+        at = _stop_indices(s, stops)
+        ends = [i for i, sd in ((0, sd_start), (len(s) - 1, sd_end)) if sd == 0.0]
     grid, left, jumps = path_grid_pair(path, machine, s)
     xbound = np.minimum(velocity_bound_x(grid, limits.velocity, SPEED_CAP**2),
                         velocity_bound_x(left, limits.velocity, SPEED_CAP**2))
     if xcap is not None:
         xbound = np.minimum(xbound, xcap)
-    at = np.array([], dtype=int)
-    if stops is not None and len(stops):
-        at = np.clip(np.searchsorted(s, np.asarray(stops) - 1e-12), 0, len(s) - 1)
-        if np.any(np.abs(s[at] - stops) > 1e-9):
-            raise AssertionError("a forced stop is not a grid point")
-        xbound[at] = 0.0
+    # A forced stop gets a bound a rounding above 0: with exactly 0, toppra's backward pass can
+    # return the empty controllable set [2e-16, 0] there and its forward pass NaN from there on.
+    xbound[at] = np.minimum(xbound[at], X_STOP)
+    rest = np.union1d(at, ends).astype(int)
     # The left rows equal the right ones except at joins and where the reversal flags differ.
     rev_right, rev_left = (reversal_flags(g.k).astype(bool) for g in (grid, left))
     redo = np.union1d(jumps, np.flatnonzero((rev_right != rev_left).any(axis=1)))
@@ -357,10 +389,17 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
             sub = constraint_rows(left_sub, machine, limits, None if x0 is None else x0[redo], xbound[redo],
                                   rev_left[redo])
             lrows.a[redo], lrows.b[redo], lrows.c[redo] = sub.a, sub.b, sub.c
-        x = _solve(grid, rows, lrows, xbound, sd_start, sd_end, path)
-        if len(at):  # toppra takes sqrt of x at the stops, which can come out a rounding below 0 (NaN)
-            x = np.clip(np.nan_to_num(np.asarray(x, float), nan=0.0), 0.0, None)
-            x[at] = 0.0
+        x = np.array(_solve(grid, rows, lrows, xbound, sd_start, sd_end, path), dtype=float)
+        # toppra takes sqrt of x, which at a rest point can come out a rounding below 0 (NaN);
+        # anywhere else NaN means its passes failed numerically: say so, never time it as a stop.
+        x[rest] = 0.0
+        bad = np.flatnonzero(~np.isfinite(x))
+        if len(bad):
+            place = str(path.source(float(grid.s[bad[0]])))
+            raise TimingError(f"topp: toppra returned no speed (NaN) from {place} on (a numerical failure, "
+                              "not a limit)", None, None, place)
+        x = np.maximum(x, 0.0)
+        _check_moves(grid.s, x, path)
         return x
 
     needs_rounds = limits.power is not None or not machine.friction.is_zero

@@ -29,18 +29,18 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..errors import InfeasibleError
+from ..errors import InfeasibleError, TimingError
 from ..machine import Limits, Machine
 from ..paths.base import ToolPath
 from ..paths.subpath import SubPath
 from .check import LimitCheck, check_trajectory
-from .grid import make_grid
+from .grid import GRID_RESOLUTION, make_grid
 from .laws import GridLaw, _time_to_reach
 from .statics import assert_reachable
 from .topp import SPEED_CAP, topp_profile
 from .trajectory import Trajectory
 
-MIN_LENGTH = 1e-9  # m: pieces shorter than this take no time
+MIN_LENGTH = GRID_RESOLUTION  # m: rest-to-rest pieces shorter than this take no time (grid.py's rule)
 MIN_GAP = 2e-8  # m: grid hints closer than this to a breakpoint or another hint are dropped
 REPAIRS = 2
 KEEP_SLACK = 0.3  # the kept part ends at the slowest grid point in its last 30 %
@@ -217,7 +217,7 @@ class WindowedTiming:
             law = GridLaw(s_local, sd, "topp")
         except ValueError as exc:
             place = str(self.path.source(s0))
-            raise InfeasibleError(f"topp: no motion possible near {place} ({exc})", None, None, place) from None
+            raise TimingError(f"topp: no motion possible near {place} ({exc})", None, None, place) from None
         traj = Trajectory(sub, self.machine, law, method="topp-windows")
         n = max(2, self.settings.check_per_interval * (len(s_local) - 1))
         check = check_trajectory(traj, self.limits, n_samples=n)
