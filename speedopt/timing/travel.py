@@ -25,7 +25,7 @@ import ruckig
 
 from ..dynamics import dynamics_for
 from ..dynamics.friction import NORMAL_EPS
-from ..errors import InfeasibleError
+from ..errors import InfeasibleError, TimingError
 from ..kinematics import kinematics_for, pose_from_tip
 from ..machine import Limits, Machine
 from ..paths.base import ToolPath
@@ -101,18 +101,37 @@ class RuckigLaw(TimeLaw):
         return float(t)
 
 
-def ruckig_law(length: float, v: float, a: float, j: float) -> RuckigLaw:
-    """Time-optimal rest-to-rest law over ``length`` (m) under path limits v, a, j."""
+# ruckig (0.19) fails ("error in step 1") exactly on the border between two profile shapes, e.g.
+# a rest-to-rest length of exactly 2 a^3 / j^2, where the profile just touches the acceleration
+# limit (10.000 mm at 50 m/s^2 and 5000 m/s^3).  That border is the same for every time scaling
+# (lam v, lam^2 a, lam^3 j), so the bisection cannot step off it; a jerk limit lower by a relative
+# 1e-9 moves the border off the length and changes the duration by about 1e-9 of it (and a lower
+# limit is always within the limits).
+RUCKIG_NUDGES = (0.0, 1e-9, 1e-6)
+
+
+def ruckig_law(length: float, v: float, a: float, j: float, place: str | None = None) -> RuckigLaw:
+    """Time-optimal rest-to-rest law over ``length`` (m) under path limits v, a, j (see RUCKIG_NUDGES).
+
+    Raises TimingError (naming ``place``) if ruckig cannot plan it at all."""
     otg = ruckig.Ruckig(1)
     inp = ruckig.InputParameter(1)
     inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [0.0], [0.0]
     inp.target_position, inp.target_velocity, inp.target_acceleration = [float(length)], [0.0], [0.0]
-    inp.max_velocity, inp.max_acceleration, inp.max_jerk = [float(v)], [float(a)], [float(j)]
-    traj = ruckig.Trajectory(1)
-    result = otg.calculate(inp, traj)
-    if result not in (ruckig.Result.Working, ruckig.Result.Finished):
-        raise InfeasibleError(f"ruckig could not plan a {length * 1e3:.3f} mm travel ({result})")
-    return RuckigLaw(traj, length)
+    inp.max_velocity, inp.max_acceleration = [float(v)], [float(a)]
+    result: object = None
+    for nudge in RUCKIG_NUDGES:
+        inp.max_jerk = [float(j) * (1.0 - nudge)]
+        traj = ruckig.Trajectory(1)
+        try:
+            result = otg.calculate(inp, traj)
+        except ruckig.RuckigError as exc:
+            result = str(exc).strip().splitlines()[0]
+            continue
+        if result in (ruckig.Result.Working, ruckig.Result.Finished):
+            return RuckigLaw(traj, length)
+    where = f" at {place}" if place else ""
+    raise TimingError(f"ruckig could not plan a {length * 1e3:.3f} mm travel{where} ({result})", None, None, place)
 
 
 @dataclass
@@ -268,7 +287,8 @@ def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
     limits = travel_limits(machine, limits)
     check_limits = limits if limits.jerk is not None else replace(limits, jerk=None)
     triples = _base_triples(paths, machine, limits, max_speed)
-    base_laws = [ruckig_law(path.length, v0, a0, j0) for path, (v0, a0, j0) in zip(paths, triples, strict=True)]
+    base_laws = [ruckig_law(path.length, v0, a0, j0, str(path.source(0.0)))
+                 for path, (v0, a0, j0) in zip(paths, triples, strict=True)]
     base_t = [law.check_times(N_SAMPLES) for law in base_laws]
     base_states = []
     for *_, p, pd, pdd in _states_many(machine, paths, base_laws, base_t):
@@ -286,7 +306,7 @@ def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
         for i in todo:
             lam = lams[i] * BACKOFF**attempt
             v0, a0, j0 = triples[i]
-            law = ruckig_law(paths[i].length, v0 * lam, a0 * lam**2, j0 * lam**3)
+            law = ruckig_law(paths[i].length, v0 * lam, a0 * lam**2, j0 * lam**3, str(paths[i].source(0.0)))
             trajs[i] = Trajectory(paths[i], machine, law, method="travel")
             times[i] = law.check_times(n_check)
         states = _states_many(machine, [paths[i] for i in todo], [trajs[i].law for i in todo], [times[i] for i in todo])
