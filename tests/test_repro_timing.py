@@ -1,0 +1,161 @@
+"""The reproducers of issue 17 in tests/data/repro/ (near-reversals, tiny moves, forced stops, a
+ruckig border case): each re-times, keeps its geometry and extrusion, and holds every limit on a
+dense exact re-check; and the join and grid rules are continuous (no band of angles or lengths
+where the timing fails or jumps)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from speedopt import reference_machine
+from speedopt.errors import TimingError
+from speedopt.paths.blend import MIN_RADIUS, blend_corners, chains
+from speedopt.paths.gcode import Move, parse_gcode
+from speedopt.paths.subpath import SubPath
+from speedopt.retime import read_lines, retime_gcode
+from speedopt.timing import default_limits
+from speedopt.timing.check import check_trajectory
+from speedopt.timing.travel import travel_limits
+
+REPRO = Path(__file__).parent / "data" / "repro"
+GCODE = sorted(p.name for p in REPRO.glob("*.gcode"))
+
+
+def _moves(lines) -> list[Move]:
+    return [m for m in parse_gcode(lines) if isinstance(m, Move)]
+
+
+def _retime(lines: list[str], name: str = "test.gcode"):
+    return retime_gcode(lines, file=name, keep_trajectories=True)
+
+
+@pytest.mark.parametrize("name", GCODE)
+def test_reproducer_retimes_within_the_limits(name):
+    lines = read_lines(REPRO / name)
+    out, report = _retime(lines, name)
+    before, after = _moves(lines), _moves(out)
+    assert after[-1].end == pytest.approx(before[-1].end, abs=1e-9)
+    extruded = [sum(m.e_delta for m in ms if m.e_delta > 0) for ms in (before, after)]
+    assert extruded[1] == pytest.approx(extruded[0], abs=1e-5)
+    assert math.isfinite(report.duration_s) and report.duration_s > 0
+    machine = reference_machine()
+    limits = default_limits(machine)
+    for kind, t0, traj in report.trajectories:
+        if kind == "print":
+            check = check_trajectory(traj, limits, n_samples=8 * len(traj.law.s))
+        else:
+            check = check_trajectory(traj, travel_limits(machine, limits), n_samples=400, check_jerk=True)
+        assert check.ok, f"{name}: {kind} at t = {t0:.3f} s: {check.violations[0]}"
+    feeds = [m.feed for m in after if m.feed is not None]
+    assert min(feeds) > 0
+
+
+def _out_and_back(dy_mm: float, x_mm: float = 20.0) -> list[str]:
+    return ["G90", "M82", "G92 E0", "G1 Z0.3 F3000", "G1 X10 Y10 F3000", f"G1 X{x_mm:.6f} Y10 E1",
+            f"G1 X10 Y{10 + dy_mm:.9f} E2"]
+
+
+def test_near_reversal_durations_are_continuous_down_to_the_exact_reversal():
+    """179.94 to 180 degrees (0.01 mm to 0 mm sideways over 10 mm): all re-time, each within 1 %
+    of the exact reversal (they were 100x slower or falsely infeasible), and a wider turn is never
+    much slower than a tighter one."""
+    exact = _retime(_out_and_back(0.0))[1].duration_s
+    durations = []
+    for dy in (1e-9, 1e-7, 1e-5, 1e-4, 1e-3, 3e-3, 1e-2):
+        durations.append(_retime(_out_and_back(dy))[1].duration_s)
+        assert durations[-1] == pytest.approx(exact, rel=0.01), dy
+    wide = _retime(_out_and_back(1.0))[1].duration_s
+    assert wide <= 1.005 * max(durations)
+
+
+def test_tiny_moves_take_about_no_time():
+    """A move of 1e-9 to 1e-3 mm at the end of a chain costs at most what stopping and starting
+    over it can cost (a few ms), and nothing fails along the way."""
+    base = ["G90", "M82", "G92 E0", "G1 Z0.3 F3000", "G1 X10 Y0 F3000", "G1 X12 Y0 E1"]
+    t0 = _retime(base)[1].duration_s
+    for length_mm in (1e-9, 1e-7, 1e-5, 1e-3):
+        t = _retime(base + [f"G1 X{12 + length_mm:.10f} Y0 E1.1"])[1].duration_s
+        assert t0 - 1e-4 <= t <= t0 + 5e-3, length_mm
+    for a_deg in (1e-7, 1e-5, 1e-3):  # an A-only move
+        t = _retime(base + [f"G1 A{a_deg:g} E1.1"])[1].duration_s
+        assert t0 - 1e-4 <= t <= t0 + 5e-3, a_deg
+
+
+def test_ruckig_border_length_is_timed_like_its_neighbours():
+    def travel(dz_mm):
+        lines = ["G90", "M82", "G1 X1 Y0 Z0.3 F1200", "G1 X10 Y0 E1", f"G1 Z{0.3 + dz_mm:.4f}"]
+        return _retime(lines)[1].by_feature["travel"]
+
+    lo, mid, hi = travel(9.99), travel(10.0), travel(10.01)
+    assert lo < mid < hi
+
+
+def _line_moves(points, file="t.gcode"):
+    text = ["G90", "M82", "G92 E0", f"G1 X{points[0][0]} Y{points[0][1]} Z0.3 F3000"]
+    text += [f"G1 X{x} Y{y} E{k + 1}" for k, (x, y) in enumerate(points[1:])]
+    return [m for kind, obj in chains(parse_gcode(text, file)) if kind == "print" for m in obj]
+
+
+@pytest.mark.parametrize("turn_deg", [90.0, 170.0, 175.0, 179.0, 179.9, 179.94, 179.99, 179.9999, 180.0])
+def test_join_rule_blends_no_tighter_than_min_radius_else_cusp(turn_deg):
+    a = math.radians(turn_deg)
+    pts = [(10.0, 0.0), (20.0, 0.0), (20.0 + 10 * math.cos(a), 10 * math.sin(a))]
+    path = blend_corners(_line_moves(pts), 0.02e-3)
+    arcs = path.kind == 1
+    if len(path.cusps):
+        assert not arcs.any()
+        assert path.cusps == pytest.approx([0.01], abs=1e-12)  # the corner itself: length kept
+    else:
+        assert arcs.any() and path._r[arcs].min() >= MIN_RADIUS
+    assert path.max_deviation_m <= 0.02e-3 * (1 + 1e-9)
+
+
+def test_small_arc_between_lines_is_blended_c1():
+    lines = ["G90", "G1 Z0.3 F3000", "G1 X10 Y0 F3000", "G1 X20 Y0 E1", "G2 X20.02 Y0 I1e-2 J0 E2", "G1 X30 Y5 E3"]
+    moves = [m for kind, obj in chains(parse_gcode(lines)) if kind == "print" for m in obj]
+    path = blend_corners(moves, 0.02e-3)
+    assert len(path.cusps) == 0 and path.max_deviation_m <= 0.02e-3
+    joins = path.breakpoints()[1:-1]
+    left = path.evaluate(joins - 1e-12, 1)[:, :3]
+    right = path.evaluate(joins, 1)[:, :3]
+    assert np.abs(left - right).max() < 1e-3  # tangent continuous at every join
+
+
+def test_subpath_ending_at_a_cusp_keeps_the_incoming_tangent():
+    moves = _line_moves([(10.0, 0.0), (20.0, 0.0), (10.0, 0.0)])
+    path = blend_corners(moves, 0.02e-3)
+    (cusp,) = path.cusps
+    sub = SubPath(path, 0.0, float(cusp))
+    assert sub.evaluate(np.array([sub.length]), 1)[0, :3] == pytest.approx([1.0, 0.0, 0.0])
+    assert sub.evaluate(np.array([sub.length]))[0, :3] == pytest.approx([0.02, 0.0, 0.3e-3], abs=1e-12)
+    after = SubPath(path, float(cusp), path.length)
+    assert after.evaluate(np.array([0.0]), 1)[0, :3] == pytest.approx([-1.0, 0.0, 0.0])
+
+
+def test_toppra_failure_at_a_forced_stop_is_reported_not_timed_as_zeros(monkeypatch):
+    """With a stop bounded by exactly 0 (as before), toppra's backward pass returns the empty set
+    [2e-16, 0] at a stop of this batch and NaN from there on: topp_profile raises TimingError
+    (which the retimer falls back from) instead of turning NaN into a standstill."""
+    import speedopt.timing.topp as topp
+    import speedopt.timing.windows as windows
+
+    monkeypatch.setattr(topp, "X_STOP", 0.0)
+    raised = []
+    real = windows.topp_profile
+
+    def spy(*args, **kwargs):
+        try:
+            return real(*args, **kwargs)
+        except TimingError as exc:
+            raised.append(exc)
+            raise
+
+    monkeypatch.setattr(windows, "topp_profile", spy)
+    lines = read_lines(REPRO / "zero-speed.gcode")
+    _, report = _retime(lines, "zero-speed.gcode")
+    assert raised and "NaN" in str(raised[0]) and raised[0].place
+    assert math.isfinite(report.duration_s)
