@@ -116,7 +116,35 @@ def _vary_one(machine: Machine, name: str, value: float) -> Machine:
             return replace(machine, friction=replace(machine.friction, **{name.split(".", 1)[1]: float(value)}))
         return machine.with_values(**{name: float(value)})
     except MachineError as exc:
-        raise SpeedoptError(f"--vary {name}={value:g}: {exc}") from None
+        raise UnreachableVariant(f"--vary {name}={value:g}: {exc}") from None
+
+
+class UnreachableVariant(SpeedoptError):
+    """A machine variant with valid values that is not a working machine (e.g. links too short
+    to reach the printable region): a sweep marks its rows infeasible instead of stopping."""
+
+
+def _variants(machine: Machine, vary: Sequence[tuple[str, Sequence[float]]]
+              ) -> list[tuple[dict[str, float], Machine | UnreachableVariant]]:
+    """:func:`machine_variants`, with an unreachable variant's error in place of its machine."""
+    if not vary:
+        return [({}, machine)]
+    names = [n for n, _ in vary]
+    if len(set(names)) != len(names):
+        raise SpeedoptError(f"--vary: a parameter is given twice ({', '.join(names)})")
+    out: list[tuple[dict[str, float], Machine | UnreachableVariant]] = []
+    for combo in itertools.product(*(vals for _, vals in vary)):
+        m: Machine | UnreachableVariant = machine
+        for name, value in zip(names, combo):
+            if isinstance(m, Machine):
+                try:
+                    m = _vary_one(m, name, value)
+                except UnreachableVariant as exc:
+                    m = exc
+            else:
+                _vary_one(machine, name, value)  # a bad value is still bad input
+        out.append((dict(zip(names, (float(v) for v in combo))), m))
+    return out
 
 
 def machine_variants(machine: Machine, vary: Sequence[tuple[str, Sequence[float]]]
@@ -126,17 +154,11 @@ def machine_variants(machine: Machine, vary: Sequence[tuple[str, Sequence[float]
     Raises :class:`SpeedoptError` naming the parameter and value if one is not a machine
     parameter or makes an invalid machine.
     """
-    if not vary:
-        return [({}, machine)]
-    names = [n for n, _ in vary]
-    if len(set(names)) != len(names):
-        raise SpeedoptError(f"--vary: a parameter is given twice ({', '.join(names)})")
     out = []
-    for combo in itertools.product(*(vals for _, vals in vary)):
-        m = machine
-        for name, value in zip(names, combo):
-            m = _vary_one(m, name, value)
-        out.append((dict(zip(names, (float(v) for v in combo))), m))
+    for values, m in _variants(machine, vary):
+        if isinstance(m, UnreachableVariant):
+            raise m
+        out.append((values, m))
     return out
 
 
@@ -169,7 +191,18 @@ class LimitTask:
     label: tuple[tuple[str, float], ...] = ()
 
 
-Task = DurationTask | LimitTask
+@dataclass(frozen=True)
+class VariantErrorTask:
+    """A point on an unreachable machine variant: its row is ``row`` marked infeasible with ``reason``."""
+
+    kind: str  # "duration" or "limits": the kind of sweep it stands in
+    row: tuple[tuple[str, Any], ...]
+    reason: str
+    label: tuple[tuple[str, float], ...] = ()
+    limits: Limits | None = None
+
+
+Task = DurationTask | LimitTask | VariantErrorTask
 
 _PATHS: dict[str, ToolPath] = {}
 
@@ -185,11 +218,13 @@ def _path(spec: str | ToolPath) -> ToolPath:
 
 def _trajectory_figures(traj, limits: Limits | None, samples: int) -> dict[str, Any]:
     """Peaks, energy and friction loss of a trajectory from one dense sampling."""
-    from ..timing.check import check_samples
+    from ..timing.check import LIMIT_TOLERANCE, check_samples
 
     smp = traj.sample(traj.law.check_times(samples))
+    # within_limits is the re-check's verdict, with its tolerance (a timing the re-check accepted
+    # is within the limits here too)
     check = check_samples(traj, smp, replace(limits or Limits(None, None, None, None, None), jerk=None),
-                          tolerance=0.0)
+                          tolerance=LIMIT_TOLERANCE)
     friction_power = ((smp.f - smp.f_rigid) * smp.qd).sum(axis=1)
     out = {
         "peak_force_N": check.peaks["force"].tolist(),
@@ -222,6 +257,8 @@ def evaluate_point(task: Task) -> dict[str, Any]:
     from ..timing.laws import make_law
     from ..timing.trajectory import Trajectory
 
+    if isinstance(task, VariantErrorTask):
+        return {**dict(task.row), "infeasible": True, "reason": task.reason}
     row: dict[str, Any] = dict(task.label)
     path = _path(task.path)
     if isinstance(task, DurationTask):
@@ -262,8 +299,12 @@ def duration_tasks(machine: Machine, path: str | ToolPath, durations: Iterable[f
     bad = [d for d in durations if not d > 0]
     if bad or not durations:
         raise SpeedoptError(f"durations must be > 0 s, got {bad[0] if bad else 'none'}")
-    out = []
-    for values, m in machine_variants(machine, vary):
+    out: list = []
+    for values, m in _variants(machine, vary):
+        if isinstance(m, UnreachableVariant):
+            out += [VariantErrorTask("duration", (*values.items(), ("duration_s", d), ("law", law)), str(m),
+                                     tuple(values.items()), limits) for d in durations]
+            continue
         lim = limits or default_limits(m)
         out += [DurationTask(m, path, d, law, lim, samples, tuple(values.items())) for d in durations]
     return out
@@ -287,8 +328,15 @@ def limit_tasks(machine: Machine, path: str | ToolPath, force_limits: Sequence[f
         for v in vals or ():
             if v is not None and not v > 0:
                 raise SpeedoptError(f"{name} must be > 0, got {v:g}")
-    out = []
-    for values, m in machine_variants(machine, vary):
+    out: list = []
+    for values, m in _variants(machine, vary):
+        if isinstance(m, UnreachableVariant):
+            b = base or default_limits(machine)
+            for f, p in itertools.product(force_limits or [b.force], power_limits or [b.power]):
+                out.append(VariantErrorTask("limits", (*values.items(), ("force_limit_N", f), ("power_limit_W", p),
+                                                       ("method", method), ("duration_s", None)), str(m),
+                                            tuple(values.items()), replace(b, force=f, power=p)))
+            continue
         b = base or default_limits(m)
         for f, p in itertools.product(force_limits or [b.force], power_limits or [b.power]):
             out.append(LimitTask(m, path, replace(b, force=f, power=p), method, grid, law, samples,
@@ -327,7 +375,8 @@ def _objective_value(row: dict[str, Any], key: str) -> float | None:
 
 
 def mark_pareto(rows: list[dict[str, Any]], objectives: Sequence[str]) -> list[dict[str, Any]]:
-    """Set ``row["pareto"]`` on every row: True for the non-dominated feasible rows (all minimised).
+    """Set ``row["pareto"]`` on every row: True for the non-dominated feasible rows (all minimised);
+    a row beyond its limits (``within_limits`` false) is never in the set.
 
     An unlimited limit (None in a ``*_limit_N``/``*_limit_W`` column) counts as infinitely large.
     """
@@ -335,7 +384,7 @@ def mark_pareto(rows: list[dict[str, Any]], objectives: Sequence[str]) -> list[d
     for i, r in enumerate(rows):
         r["pareto"] = False
         vals = [_objective_value(r, k) for k in objectives]
-        if not r.get("infeasible") and all(v is not None for v in vals):
+        if not r.get("infeasible") and r.get("within_limits", True) is not False and all(v is not None for v in vals):
             usable.append(i)
             pts.append(vals)
     if usable:
@@ -509,10 +558,11 @@ def run_sweep(tasks: Sequence[Task], executor: Executor | None = None, objective
 
     if not tasks:
         raise SpeedoptError("nothing to sweep")
-    kinds = {type(t) for t in tasks}
+    kinds = {t.kind if isinstance(t, VariantErrorTask) else "duration" if isinstance(t, DurationTask) else "limits"
+             for t in tasks}
     if len(kinds) != 1:
         raise SpeedoptError("a sweep is either over durations or over limits, not both")
-    kind = "duration" if kinds == {DurationTask} else "limits"
+    (kind,) = kinds
     objectives = list(objectives or default_objectives(kind, tasks))
     executor = executor or SerialExecutor()
     start = time.perf_counter()

@@ -16,6 +16,9 @@ from .trajectory import Samples, Trajectory
 
 LIMIT_NAMES = ("force", "power", "velocity", "acceleration", "jerk")
 CHECK_TURN = np.radians(3.0)  # the re-check samples a turn at least this finely
+# "Within the limits" means within (1 + LIMIT_TOLERANCE) times each limit, for every verdict: the
+# re-check of every timing method, the sweeps' within_limits column and the reports.
+LIMIT_TOLERANCE = 0.005
 UNITS = {"force": "N", "power": "W", "velocity": "m/s", "acceleration": "m/s^2", "jerk": "m/s^3"}
 
 
@@ -65,7 +68,7 @@ def jerk_of(samples: Samples) -> np.ndarray:
     return np.where(dt[:, None] > 0, j, 0.0)
 
 
-def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance: float = 0.005,
+def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance: float = LIMIT_TOLERANCE,
                   jerk_samples: Samples | None = None) -> LimitCheck:
     """Compare the samples with the limits; a violation is beyond ``(1 + tolerance) * limit``."""
     values = {"force": np.abs(samples.f), "power": np.abs(samples.power), "velocity": np.abs(samples.qd),
@@ -93,7 +96,7 @@ def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance:
     return LimitCheck(peaks, util, violations, energy, float(np.trapezoid(p, samples.t)))
 
 
-def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = 4000, tolerance: float = 0.005,
+def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = 4000, tolerance: float = LIMIT_TOLERANCE,
                      check_jerk: bool = False) -> LimitCheck:
     """Sample ``traj`` densely and check every limit (jerk only if ``check_jerk``).
 

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..errors import InfeasibleError
 from ..machine import Limits
-from .check import LimitCheck, check_trajectory
+from .check import LIMIT_TOLERANCE, LimitCheck, check_trajectory
 from .trajectory import Trajectory
 
 
@@ -45,7 +45,7 @@ class TimingResult:
         }
 
 
-def rechecked(method: str, traj: Trajectory, limits: Limits, solve_time: float, tolerance: float = 0.005,
+def rechecked(method: str, traj: Trajectory, limits: Limits, solve_time: float, tolerance: float = LIMIT_TOLERANCE,
               check_jerk: bool = False, n_samples: int = 4000, **info: Any) -> TimingResult:
     """Re-check ``traj`` with the exact inverse dynamics; raise if any limit is exceeded."""
     check = check_trajectory(traj, limits, n_samples=n_samples, tolerance=tolerance, check_jerk=check_jerk)

@@ -46,7 +46,7 @@ import toppra.constraint
 from ..errors import InfeasibleError, TimingError
 from ..machine import Limits, Machine
 from ..paths.base import ToolPath
-from .check import check_trajectory
+from .check import LIMIT_TOLERANCE, check_trajectory
 from .grid import PathGrid, make_grid, path_grid_pair, rest_midpoints, velocity_bound_x
 from .laws import GridLaw
 from .result import TimingResult, rechecked
@@ -61,7 +61,7 @@ X_FLOOR = 1e-6  # (m/s)^2: tangent points never sit below this
 X_STOP = 1e-12  # (m/s)^2: bound on x at a forced stop handed to toppra (set to 0 after the solve)
 TINY_RATE = 1e-9
 CHECK_PER_INTERVAL = 10  # re-check samples per grid interval at least, for a whole-path timing
-ACCEPT_TOLERANCE = 0.004  # a whole-path timing is accepted within this (the public check allows 0.005)
+ACCEPT_TOLERANCE = 0.8 * LIMIT_TOLERANCE  # a whole-path timing is accepted within this (inside the shared one)
 REPAIR_ATTEMPTS = 2  # |dq/ds| below this: the drive is at a reversal, friction sign unknown
 
 
