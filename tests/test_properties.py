@@ -1,5 +1,7 @@
 """Property-based tests (hypothesis): random inputs, invariants that must always hold."""
 
+from dataclasses import replace
+
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -104,3 +106,31 @@ def test_gcode_reader_on_gcode_like_noise(lines):
                     assert np.all(np.isfinite(v))
     except GcodeError as exc:
         assert 1 <= exc.line <= len(lines)
+
+
+LIMIT_NAMES = ("force", "power", "velocity", "acceleration")
+
+
+@st.composite
+def limits_and_a_raise(draw):
+    base = Limits(force=draw(st.floats(7.0, 40.0)), power=draw(st.one_of(st.none(), st.floats(2.0, 40.0))),
+                  velocity=draw(st.floats(0.2, 2.0)), acceleration=draw(st.floats(5.0, 100.0)), jerk=None)
+    name = draw(st.sampled_from([n for n in LIMIT_NAMES if getattr(base, n) is not None]))
+    factor = draw(st.one_of(st.none(), st.sampled_from([1.001, 1.1, 2.0, 1e3, 1e9])))
+    raised = replace(base, **{name: None if factor is None else getattr(base, name) * factor})
+    return base, raised
+
+
+@SLOW
+@given(helix_in_region(), limits_and_a_raise())
+def test_shortest_time_is_monotone_in_every_limit(path, limits):
+    """Raising a limit (up to switching it off) never makes a path infeasible or slower: a
+    relaxed problem admits every timing of the tighter one.  topp stops refining its power and
+    friction tangent points when a round changes the duration by less than 1e-4, hence that slack."""
+    base, raised = limits
+    try:
+        slow = optimise_duration(path, MACHINE, base, "topp", grid=300).duration
+    except InfeasibleError:
+        return
+    fast = optimise_duration(path, MACHINE, raised, "topp", grid=300).duration
+    assert fast <= slow * (1 + 1e-4)

@@ -159,3 +159,36 @@ def test_toppra_failure_at_a_forced_stop_is_reported_not_timed_as_zeros(monkeypa
     _, report = _retime(lines, "zero-speed.gcode")
     assert raised and "NaN" in str(raised[0]) and raised[0].place
     assert math.isfinite(report.duration_s)
+
+
+def _cli_json(*args: str) -> dict:
+    import json
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-m", "speedopt", *args], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    return json.loads(res.stdout)
+
+
+def test_a_limit_can_be_switched_off_and_a_huge_one_is_no_limit():
+    """--power-limit none switches the limit off; 1e9 W gives the same timing (it was falsely
+    infeasible: power rows ~ P / x0^1.5 broke the LP's conditioning); so do 1e9 N and 'none'."""
+    common = ("optimise-duration", "--method", "topp", "--grid", "1000", "--json")
+    off = _cli_json(*common, "--power-limit", "none")
+    huge = _cli_json(*common, "--power-limit", "1e9")
+    assert off["limits"]["power"] is None and huge["limits"]["power"] == 1e9
+    assert huge["results"]["topp"]["duration_s"] == pytest.approx(off["results"]["topp"]["duration_s"], rel=1e-9)
+    both_off = _cli_json(*common, "--power-limit", "none", "--force-limit", "NONE")
+    both_huge = _cli_json(*common, "--power-limit", "1e9", "--force-limit", "1e9")
+    assert both_huge["results"]["topp"]["duration_s"] == pytest.approx(both_off["results"]["topp"]["duration_s"],
+                                                                       rel=1e-9)
+    assert both_off["results"]["topp"]["duration_s"] < off["results"]["topp"]["duration_s"]
+
+
+def test_limit_option_rejects_what_is_neither_a_number_nor_none(capsys):
+    from speedopt.cli import main as cli_main
+
+    with pytest.raises(SystemExit) as exc:
+        cli_main(["optimise-duration", "--power-limit", "off"])
+    assert exc.value.code == 2 and "--power-limit" in capsys.readouterr().err

@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import math
 import os
 import sys
 from typing import Any
 
 from ..kinematics import load_checked_machine
-from ..machine import Machine
+from ..machine import Limits, Machine
 
 
 def add_machine_option(p: argparse.ArgumentParser) -> None:
@@ -29,6 +31,22 @@ def positive_float(text: str) -> float:
     if not v > 0 or v == float("inf"):
         raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
     return v
+
+
+NO_LIMIT = math.inf  # what limit_value returns for 'none': the limit is switched off
+
+
+def limit_value(text: str) -> float:
+    """An argparse type for a limit: a finite number > 0, or 'none' (NO_LIMIT: no limit at all)."""
+    if text.strip().lower() == "none":
+        return NO_LIMIT
+    return positive_float(text)
+
+
+def limits_with_overrides(limits: Limits, **values: float | None) -> Limits:
+    """``limits`` with each given value (None: keep; NO_LIMIT: switch that limit off)."""
+    return dataclasses.replace(limits, **{k: (None if v == NO_LIMIT else v) for k, v in values.items()
+                                          if v is not None})
 
 
 def int_at_least(minimum: int):

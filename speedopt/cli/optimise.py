@@ -12,7 +12,7 @@ from ..report import rounded, write_csv
 from ..timing import METHODS, default_limits, optimise_methods
 from ..timing.laws import LAWS
 from ..timing.trajectory import CSV_COLUMNS
-from .common import add_machine_option, grid_size, machine_from, positive_float, print_json
+from .common import add_machine_option, grid_size, limit_value, limits_with_overrides, machine_from, print_json
 
 
 def method_list(text: str) -> list[str]:
@@ -37,12 +37,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="paper-helix (default: Table 1's cylinder as a 20-turn helix), FILE.csv (columns x,y,z[,theta] "
                         "in m, rad) or FILE.gcode (its longest printing chain, corners blended)")
     add_machine_option(p)
-    p.add_argument("--force-limit", type=positive_float, metavar="N", help="|f_i| bound (default: the machine's)")
-    p.add_argument("--power-limit", type=positive_float, metavar="W", help="|f_i qd_i| bound (default: the machine's)")
-    p.add_argument("--velocity-limit", type=positive_float, metavar="M_S", help="|qd_i| bound (default: the machine's)")
-    p.add_argument("--acceleration-limit", type=positive_float, metavar="M_S2",
-                   help="|qdd_i| bound (default: the machine's)")
-    p.add_argument("--jerk-limit", type=positive_float, metavar="M_S3",
+    p.add_argument("--force-limit", type=limit_value, metavar="N",
+                   help="|f_i| bound, or 'none' for no limit (default: the machine's)")
+    p.add_argument("--power-limit", type=limit_value, metavar="W",
+                   help="|f_i qd_i| bound, or 'none' for no limit (default: the machine's)")
+    p.add_argument("--velocity-limit", type=limit_value, metavar="M_S",
+                   help="|qd_i| bound, or 'none' for no limit (default: the machine's)")
+    p.add_argument("--acceleration-limit", type=limit_value, metavar="M_S2",
+                   help="|qdd_i| bound, or 'none' for no limit (default: the machine's)")
+    p.add_argument("--jerk-limit", type=limit_value, metavar="M_S3",
                    help="|qddd_i| bound; only nlp and uniform model jerk (default: none)")
     p.add_argument("--method", type=method_list, default=list(METHODS),
                    help="comma-separated subset of uniform,topp,nlp (default: all three)")
@@ -57,8 +60,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     machine = machine_from(args)
     path = load_path(args.path)
-    limits = default_limits(machine, force=args.force_limit, power=args.power_limit, velocity=args.velocity_limit,
-                            acceleration=args.acceleration_limit, jerk=args.jerk_limit)
+    limits = limits_with_overrides(default_limits(machine), force=args.force_limit, power=args.power_limit,
+                                   velocity=args.velocity_limit, acceleration=args.acceleration_limit,
+                                   jerk=args.jerk_limit)
     results = []
     bar = tqdm(total=len(args.method), desc="optimising", unit="method", file=sys.stderr,
                disable=not sys.stderr.isatty())

@@ -89,11 +89,14 @@ def _rail_basis(machine: Machine) -> np.ndarray:
 
 
 def constraint_rows(grid: PathGrid, machine: Machine, limits: Limits, x0: np.ndarray | None,
-                    xbound_x: np.ndarray, reversals: np.ndarray | None = None) -> RowSet:
+                    xbound_x: np.ndarray, reversals: np.ndarray | None = None,
+                    power_rows: bool | None = None) -> RowSet:
     """All rows for force, power and acceleration limits; ``x0`` None means rigid-body + Coulomb only.
 
     Built as whole (n, rows) blocks per drive and side, stacked once.  ``reversals`` (n, 4), bool:
     where a drive may reverse (default :func:`reversal_flags` of the grid's own neighbours).
+    ``power_rows``: whether the power rows are there at all (default: where the power limit can
+    bind, :func:`power_can_bind`; give it to get the same rows for parts of one grid).
     """
     fr = machine.friction
     n = grid.n
@@ -113,6 +116,9 @@ def constraint_rows(grid: PathGrid, machine: Machine, limits: Limits, x0: np.nda
     if reversals is None:
         reversals = reversal_flags(grid.k).astype(bool)
     power = x0 is not None and limits.power is not None
+    live = power_can_bind(grid, limits, xbound_x)
+    if power:
+        power = bool(live.any()) if power_rows is None else power_rows
     if power:
         # The tangent of P/sqrt(x) at x0 bounds it from below everywhere but is poor far below x0;
         # never place it above the speed at which creeping forces alone reach the power limit, so
@@ -136,7 +142,9 @@ def constraint_rows(grid: PathGrid, machine: Machine, limits: Limits, x0: np.nda
                 add(fa, fb, fc - limits.force, i + 1, "force")
             if power:
                 # (side f) |k| <= P / sqrt(x) >= g0 + g1 x; one side is motoring, the other braking.
-                add(ak * fa, ak * fb - g1, ak * fc - g0, i + 1, "power")
+                on = live[:, i:i + 1]
+                add(np.where(on, ak * fa, 0.0), np.where(on, ak * fb - g1, 0.0), np.where(on, ak * fc - g0, -1.0),
+                    i + 1, "power")
         if limits.acceleration is not None:
             kk, k2 = grid.k[:, i:i + 1], grid.k2[:, i:i + 1]
             add(np.hstack([kk, -kk]), np.hstack([k2, -k2]), np.full((n, 2), -limits.acceleration), i + 1,
@@ -145,6 +153,19 @@ def constraint_rows(grid: PathGrid, machine: Machine, limits: Limits, x0: np.nda
         zeros = np.zeros((n, 1))
         return RowSet(zeros, zeros, zeros - 1.0, np.array([0]), ["none"])  # 0 <= 1: no limit at all
     return RowSet(np.hstack(blocks_a), np.hstack(blocks_b), np.hstack(blocks_c), np.array(drives), names)
+
+
+def power_can_bind(grid: PathGrid, limits: Limits, xbound_x: np.ndarray) -> np.ndarray:
+    """(n, 4) bool: where drive i's power row can bind.  With the force rows holding |f| <= F and
+    sd <= sqrt(xbound), |f qd| <= F |k| sqrt(xbound): where that is within P the power row is
+    implied and is left out (a huge P would put coefficients ~ P / x0^1.5 into the LP and break its
+    conditioning: a limit of 1e9 W made paths falsely infeasible that 1e6 W and no limit time fine),
+    so that a limit too large to bind gives exactly the timing without it."""
+    if limits.power is None:
+        return np.zeros((grid.n, 4), dtype=bool)
+    if limits.force is None:
+        return np.ones((grid.n, 4), dtype=bool)
+    return limits.force * np.abs(grid.k) * np.sqrt(np.maximum(xbound_x, 0.0))[:, None] > limits.power
 
 
 def power_speed_bound(grid: PathGrid, machine: Machine, power: float) -> np.ndarray:
@@ -382,12 +403,14 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     redo = np.union1d(jumps, np.flatnonzero((rev_right != rev_left).any(axis=1)))
     left_sub = PathGrid(*(getattr(left, f.name)[redo] for f in fields(PathGrid)))
 
+    power_rows = bool(power_can_bind(grid, limits, xbound).any() or power_can_bind(left, limits, xbound).any())
+
     def solve(x0):
-        rows = constraint_rows(grid, machine, limits, x0, xbound, rev_right)
+        rows = constraint_rows(grid, machine, limits, x0, xbound, rev_right, power_rows)
         lrows = RowSet(rows.a.copy(), rows.b.copy(), rows.c.copy(), rows.drive, rows.limit)
         if len(redo):
             sub = constraint_rows(left_sub, machine, limits, None if x0 is None else x0[redo], xbound[redo],
-                                  rev_left[redo])
+                                  rev_left[redo], power_rows)
             lrows.a[redo], lrows.b[redo], lrows.c[redo] = sub.a, sub.b, sub.c
         x = np.array(_solve(grid, rows, lrows, xbound, sd_start, sd_end, path), dtype=float)
         # toppra takes sqrt of x, which at a rest point can come out a rounding below 0 (NaN);
