@@ -192,3 +192,15 @@ def test_limit_option_rejects_what_is_neither_a_number_nor_none(capsys):
     with pytest.raises(SystemExit) as exc:
         cli_main(["optimise-duration", "--power-limit", "off"])
     assert exc.value.code == 2 and "--power-limit" in capsys.readouterr().err
+
+
+def test_unlimited_power_in_the_machine_file_is_no_power_limit():
+    from dataclasses import replace
+
+    from speedopt.kinematics import load_checked_machine
+
+    machine = load_checked_machine(REPRO / "machine-power-3e5.toml")
+    lines = read_lines(REPRO / "box-excerpt-power-3e5.gcode")
+    _, huge = retime_gcode(lines, machine, file="excerpt.gcode")
+    _, off = retime_gcode(lines, machine, file="excerpt.gcode", limits=replace(default_limits(machine), power=None))
+    assert huge.duration_s == pytest.approx(off.duration_s, rel=1e-9)
