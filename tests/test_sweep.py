@@ -85,7 +85,8 @@ def test_duration_sweep_physics(machine):
     assert np.all(np.diff([r["friction_loss_J"] for r in rows]) < 0)
     assert res.knee is not None and durations[0] < res.knee < durations[-1]
     assert rows[0]["within_limits"] is False and rows[-1]["within_limits"] is True
-    assert all(r["pareto"] for r in rows)  # a strictly falling curve has no dominated point
+    # a strictly falling curve has no dominated point, but a row beyond the limits is not a choice
+    assert all(r["pareto"] == r["within_limits"] for r in rows)
 
 
 def test_force_limit_sweep(force_sweep):
@@ -211,3 +212,28 @@ def test_cli_bad_vary_is_one_line_error():
                       ("platform_mass=a:b", "--vary platform_mass: expected start:stop:step")):
         with pytest.raises(SpeedoptError, match=text):
             parse_vary([arg])
+
+
+def test_a_sweep_marks_an_unreachable_variant_and_goes_on(machine):
+    tasks = limit_tasks(machine, "paper-helix", grid=GRID, samples=400, vary=[("link_length", [0.1, 0.4])])
+    rows = run_sweep(tasks, progress=False).rows
+    assert [r["link_length"] for r in rows] == [0.1, 0.4]
+    assert rows[0]["infeasible"] and "too short" in rows[0]["reason"] and not rows[0]["pareto"]
+    assert not rows[1]["infeasible"] and rows[1]["duration_s"] > 0 and rows[1]["pareto"]
+
+
+def test_within_limits_is_the_recheck_verdict(machine):
+    """One tolerance: a row is within its limits exactly when the re-check accepts its trajectory
+    (an overshoot of 0.3 % is inside, 1 % is not)."""
+    from dataclasses import replace
+
+    from speedopt.studies.sweep import _trajectory_figures
+    from speedopt.timing import default_limits, optimise_duration
+    from speedopt.timing.check import check_trajectory
+
+    res = optimise_duration("paper-helix", machine, default_limits(machine), "topp", grid=GRID)
+    peak = float(check_trajectory(res.trajectory, res.limits, n_samples=4000).peaks["force"].max())
+    for over, inside in ((1.003, True), (1.01, False)):
+        limits = replace(res.limits, force=peak / over)
+        assert check_trajectory(res.trajectory, limits, n_samples=4000).ok is inside
+        assert _trajectory_figures(res.trajectory, limits, 4000)["within_limits"] is inside

@@ -126,7 +126,8 @@ class UnreachableVariant(SpeedoptError):
 
 def _variants(machine: Machine, vary: Sequence[tuple[str, Sequence[float]]]
               ) -> list[tuple[dict[str, float], Machine | UnreachableVariant]]:
-    """:func:`machine_variants`, with an unreachable variant's error in place of its machine."""
+    """:func:`machine_variants`, with an unreachable variant's error in place of its machine
+    (raised if every variant is unreachable)."""
     if not vary:
         return [({}, machine)]
     names = [n for n, _ in vary]
@@ -144,6 +145,8 @@ def _variants(machine: Machine, vary: Sequence[tuple[str, Sequence[float]]]
             else:
                 _vary_one(machine, name, value)  # a bad value is still bad input
         out.append((dict(zip(names, (float(v) for v in combo))), m))
+    if all(isinstance(m, UnreachableVariant) for _, m in out):
+        raise out[0][1]  # no variant works: the values are not a sweep but a mistake
     return out
 
 
