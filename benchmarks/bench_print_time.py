@@ -39,7 +39,7 @@ from speedopt.paths import paper_helix
 from speedopt.paths.base import ToolPath
 from speedopt.paths.blend import BlendedPath, blend_corners
 from speedopt.timing import default_limits, optimise_duration
-from speedopt.timing.check import TOLERANCE, beyond, limit_magnitudes
+from speedopt.timing.check import LIMIT_TOLERANCE, beyond, limit_magnitudes
 from speedopt.timing.laws import TimeLaw, make_law
 from speedopt.timing.trajectory import Trajectory
 from speedopt.timing.uniform import shortest_uniform_duration
@@ -117,13 +117,13 @@ class _Acc:
 
     def add_samples(self, t, f, p, qd, qdd, limits: Limits) -> None:
         """Peaks, and the time and samples above the force and power limits ("above" as in
-        speedopt's re-check: beyond ``(1 + TOLERANCE) * limit``, :func:`speedopt.timing.check.beyond`)."""
+        speedopt's re-check: beyond ``(1 + LIMIT_TOLERANCE) * limit``, :func:`speedopt.timing.check.beyond`)."""
         w = _weights(t)
         values = limit_magnitudes(f, p, qd, qdd)
         for key, name in (("f", "force"), ("p", "power"), ("v", "velocity"), ("a", "acceleration")):
             self.peaks[key] = max(self.peaks[key], float(values[name].max()))
-        over_f = beyond(values["force"], limits.force, TOLERANCE).any(axis=1)
-        over_p = beyond(values["power"], limits.power, TOLERANCE).any(axis=1)
+        over_f = beyond(values["force"], limits.force, LIMIT_TOLERANCE).any(axis=1)
+        over_p = beyond(values["power"], limits.power, LIMIT_TOLERANCE).any(axis=1)
         self.t_over_f += float(w[over_f].sum())
         self.t_over_p += float(w[over_p].sum())
         self.n_over_f += int(over_f.sum())

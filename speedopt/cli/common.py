@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -13,7 +14,7 @@ from collections.abc import Iterator
 from typing import Any
 
 from ..kinematics import load_checked_machine
-from ..machine import LIMIT_RANGES, Machine
+from ..machine import LIMIT_RANGES, Limits, Machine
 
 
 def add_machine_option(p: argparse.ArgumentParser) -> None:
@@ -85,6 +86,24 @@ def integer(minval: int | None = None, maxval: int | None = None):
 force_limit, power_limit, velocity_limit, acceleration_limit, jerk_limit = (
     number(minval=LIMIT_RANGES[name][0], maxval=LIMIT_RANGES[name][1])
     for name in ("force", "power", "velocity", "acceleration", "jerk"))
+NO_LIMIT = math.inf  # what an "or none" limit type returns for 'none': the limit is switched off
+
+
+def or_none(parse):
+    """An argparse type: ``parse``'s value, or 'none' (NO_LIMIT: that limit is switched off)."""
+    def parse_or_none(text: str) -> float:
+        return NO_LIMIT if text.strip().lower() == "none" else parse(text)
+
+    parse_or_none.allowed = f"{getattr(parse, 'allowed', '')} or none"
+    return parse_or_none
+
+
+def limits_with_overrides(limits: Limits, **values: float | None) -> Limits:
+    """``limits`` with each given value (None: keep; NO_LIMIT: switch that limit off)."""
+    return dataclasses.replace(limits, **{k: (None if v == NO_LIMIT else v) for k, v in values.items()
+                                          if v is not None})
+
+
 duration_s = number(minval=1e-3, maxval=1e6)  # a traversal time: 1 ms to 11.6 days
 # Coarser grids cannot resolve a path's forces between their points; finer ones only cost memory.
 grid_size = integer(minval=50, maxval=100_000)

@@ -18,7 +18,9 @@ from .common import (
     force_limit,
     grid_size,
     jerk_limit,
+    limits_with_overrides,
     machine_from,
+    or_none,
     plot_file,
     power_limit,
     print_json,
@@ -48,12 +50,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="paper-helix (default: Table 1's cylinder as a 20-turn helix), FILE.csv (columns x,y,z[,theta] "
                         "in m, rad) or FILE.gcode (its longest printing chain, corners blended)")
     add_machine_option(p)
-    p.add_argument("--force-limit", type=force_limit, metavar="N", help="|f_i| bound (default: the machine's)")
-    p.add_argument("--power-limit", type=power_limit, metavar="W", help="|f_i qd_i| bound (default: the machine's)")
-    p.add_argument("--velocity-limit", type=velocity_limit, metavar="M_S", help="|qd_i| bound (default: the machine's)")
-    p.add_argument("--acceleration-limit", type=acceleration_limit, metavar="M_S2",
-                   help="|qdd_i| bound (default: the machine's)")
-    p.add_argument("--jerk-limit", type=jerk_limit, metavar="M_S3",
+    p.add_argument("--force-limit", type=or_none(force_limit), metavar="N",
+                   help="|f_i| bound, or 'none' for no limit (default: the machine's)")
+    p.add_argument("--power-limit", type=or_none(power_limit), metavar="W",
+                   help="|f_i qd_i| bound, or 'none' for no limit (default: the machine's)")
+    p.add_argument("--velocity-limit", type=or_none(velocity_limit), metavar="M_S",
+                   help="|qd_i| bound, or 'none' for no limit (default: the machine's)")
+    p.add_argument("--acceleration-limit", type=or_none(acceleration_limit), metavar="M_S2",
+                   help="|qdd_i| bound, or 'none' for no limit (default: the machine's)")
+    p.add_argument("--jerk-limit", type=or_none(jerk_limit), metavar="M_S3",
                    help="|qddd_i| bound; only nlp and uniform model jerk (default: none)")
     p.add_argument("--method", type=method_list, default=list(METHODS),
                    help="comma-separated subset of uniform,topp,nlp (default: all three)")
@@ -69,8 +74,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     machine = machine_from(args)
     path = load_path(args.path)
-    limits = default_limits(machine, force=args.force_limit, power=args.power_limit, velocity=args.velocity_limit,
-                            acceleration=args.acceleration_limit, jerk=args.jerk_limit)
+    limits = limits_with_overrides(default_limits(machine), force=args.force_limit, power=args.power_limit,
+                                   velocity=args.velocity_limit, acceleration=args.acceleration_limit,
+                                   jerk=args.jerk_limit)
     results = []
     bar = tqdm(total=len(args.method), desc="optimising", unit="method", file=sys.stderr,
                disable=not sys.stderr.isatty())

@@ -16,7 +16,10 @@ from .grid import join_points, refine_by_turning
 from .trajectory import Samples, Trajectory
 
 CHECK_TURN = np.radians(3.0)  # the re-check samples a turn at least this finely
-TOLERANCE = 0.005  # a violation is beyond (1 + TOLERANCE) * limit: a timing's allowance between its solved points
+# "Within the limits" means within (1 + LIMIT_TOLERANCE) times each limit, for every verdict: the
+# re-check of every timing method, the sweeps' within_limits column and the reports (a timing's
+# allowance between its solved points).
+LIMIT_TOLERANCE = 0.005
 CHECK_SAMPLES = 4000  # samples spread over time by the law in a re-check (breakpoints and turns come on top)
 UNITS = {"force": "N", "power": "W", "velocity": "m/s", "acceleration": "m/s^2", "jerk": "m/s^3"}
 
@@ -93,12 +96,12 @@ def limit_magnitudes(f: np.ndarray, power: np.ndarray, qd: np.ndarray, qdd: np.n
     return {"force": np.abs(f), "power": np.abs(power), "velocity": np.abs(qd), "acceleration": np.abs(qdd)}
 
 
-def beyond(values: np.ndarray, bound: float, tolerance: float = TOLERANCE) -> np.ndarray:
+def beyond(values: np.ndarray, bound: float, tolerance: float = LIMIT_TOLERANCE) -> np.ndarray:
     """Where ``values`` violate ``bound``: beyond ``(1 + tolerance) * bound``."""
     return values > bound * (1 + tolerance)
 
 
-def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance: float = TOLERANCE,
+def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance: float = LIMIT_TOLERANCE,
                   jerk_samples: Samples | None = None) -> LimitCheck:
     """Compare the samples with the limits; a violation is beyond ``(1 + tolerance) * limit``."""
     values = limit_magnitudes(samples.f, samples.power, samples.qd, samples.qdd)
@@ -125,8 +128,8 @@ def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance:
     return LimitCheck(peaks, util, violations, energy, float(np.trapezoid(p, samples.t)))
 
 
-def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = CHECK_SAMPLES, tolerance: float = TOLERANCE,
-                     check_jerk: bool = False) -> LimitCheck:
+def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = CHECK_SAMPLES,
+                     tolerance: float = LIMIT_TOLERANCE, check_jerk: bool = False) -> LimitCheck:
     """Sample ``traj`` densely and check every limit (jerk only if ``check_jerk``).
 
     Samples: ``n_samples`` spread over time by the law, plus both sides of every geometric

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ..machine import Limits
-from .check import CHECK_SAMPLES, TOLERANCE, LimitCheck, check_trajectory
+from .check import CHECK_SAMPLES, LIMIT_TOLERANCE, LimitCheck, check_trajectory
 from .trajectory import Trajectory
 
 
@@ -42,7 +42,7 @@ class TimingResult:
         }
 
 
-def rechecked(method: str, traj: Trajectory, limits: Limits, solve_time: float, tolerance: float = TOLERANCE,
+def rechecked(method: str, traj: Trajectory, limits: Limits, solve_time: float, tolerance: float = LIMIT_TOLERANCE,
               check_jerk: bool = False, n_samples: int = CHECK_SAMPLES, **info: Any) -> TimingResult:
     """Re-check ``traj`` with the exact inverse dynamics; raise if any limit is exceeded."""
     check = check_trajectory(traj, limits, n_samples=n_samples, tolerance=tolerance, check_jerk=check_jerk)

@@ -43,11 +43,11 @@ import toppra
 import toppra.algorithm
 import toppra.constraint
 
-from ..errors import InfeasibleError
+from ..errors import InfeasibleError, TimingError
 from ..machine import Limits, Machine
 from ..paths.base import ToolPath
-from .check import CHECK_SAMPLES, check_trajectory, tightened
-from .grid import SPEED_CAP, PathGrid, make_grid, path_grid_pair, velocity_bound_x
+from .check import CHECK_SAMPLES, LIMIT_TOLERANCE, check_trajectory, tightened
+from .grid import SPEED_CAP, PathGrid, make_grid, path_grid_pair, rest_midpoints, velocity_bound_x
 from .laws import GridLaw
 from .result import TimingResult, rechecked
 from .statics import assert_quasi_static_feasible
@@ -57,9 +57,10 @@ logging.getLogger("toppra").setLevel(logging.ERROR)
 
 NORMAL_DIRECTIONS = 8  # polygon approximating |N| from above
 X_FLOOR = 1e-6  # (m/s)^2: tangent points never sit below this
+X_STOP = 1e-12  # (m/s)^2: bound on x at a forced stop handed to toppra (set to 0 after the solve)
 TINY_RATE = 1e-9  # |dq/ds| below this: the drive is at a reversal, friction sign unknown
 CHECK_PER_INTERVAL = 10  # re-check samples per grid interval at least, for a whole-path timing
-ACCEPT_TOLERANCE = 0.004  # a whole-path timing is accepted within this (the public check allows 0.005)
+ACCEPT_TOLERANCE = 0.8 * LIMIT_TOLERANCE  # a whole-path timing is accepted within this (inside the shared one)
 REPAIR_ATTEMPTS = 2  # re-solves after a failed re-check: a refined grid, then tightened limits
 TIGHTENING = 0.999  # an exceeded limit is re-solved at 0.1 % below limit / overshoot: the overshoot
 # measured between grid points is not quite the largest one, and an exact division lands on it again
@@ -89,11 +90,14 @@ def _rail_basis(machine: Machine) -> np.ndarray:
 
 
 def constraint_rows(grid: PathGrid, machine: Machine, limits: Limits, x0: np.ndarray | None,
-                    xbound_x: np.ndarray, reversals: np.ndarray | None = None) -> RowSet:
+                    xbound_x: np.ndarray, reversals: np.ndarray | None = None,
+                    power_rows: bool | None = None) -> RowSet:
     """All rows for force, power and acceleration limits; ``x0`` None means rigid-body + Coulomb only.
 
     Built as whole (n, rows) blocks per drive and side, stacked once.  ``reversals`` (n, 4), bool:
     where a drive may reverse (default :func:`reversal_flags` of the grid's own neighbours).
+    ``power_rows``: whether the power rows are there at all (default: where the power limit can
+    bind, :func:`power_can_bind`; give it to get the same rows for parts of one grid).
     """
     fr = machine.friction
     n = grid.n
@@ -113,6 +117,9 @@ def constraint_rows(grid: PathGrid, machine: Machine, limits: Limits, x0: np.nda
     if reversals is None:
         reversals = reversal_flags(grid.k).astype(bool)
     power = x0 is not None and limits.power is not None
+    live = power_can_bind(grid, limits, xbound_x)
+    if power:
+        power = bool(live.any()) if power_rows is None else power_rows
     if power:
         # The tangent of P/sqrt(x) at x0 bounds it from below everywhere but is poor far below x0;
         # never place it above the speed at which creeping forces alone reach the power limit, so
@@ -136,7 +143,9 @@ def constraint_rows(grid: PathGrid, machine: Machine, limits: Limits, x0: np.nda
                 add(fa, fb, fc - limits.force, i + 1, "force")
             if power:
                 # (side f) |k| <= P / sqrt(x) >= g0 + g1 x; one side is motoring, the other braking.
-                add(ak * fa, ak * fb - g1, ak * fc - g0, i + 1, "power")
+                on = live[:, i:i + 1]
+                add(np.where(on, ak * fa, 0.0), np.where(on, ak * fb - g1, 0.0), np.where(on, ak * fc - g0, -1.0),
+                    i + 1, "power")
         if limits.acceleration is not None:
             kk, k2 = grid.k[:, i:i + 1], grid.k2[:, i:i + 1]
             add(np.hstack([kk, -kk]), np.hstack([k2, -k2]), np.full((n, 2), -limits.acceleration), i + 1,
@@ -145,6 +154,19 @@ def constraint_rows(grid: PathGrid, machine: Machine, limits: Limits, x0: np.nda
         zeros = np.zeros((n, 1))
         return RowSet(zeros, zeros, zeros - 1.0, np.array([0]), ["none"])  # 0 <= 1: no limit at all
     return RowSet(np.hstack(blocks_a), np.hstack(blocks_b), np.hstack(blocks_c), np.array(drives), names)
+
+
+def power_can_bind(grid: PathGrid, limits: Limits, xbound_x: np.ndarray) -> np.ndarray:
+    """(n, 4) bool: where drive i's power row can bind.  With the force rows holding |f| <= F and
+    sd <= sqrt(xbound), |f qd| <= F |k| sqrt(xbound): where that is within P the power row is
+    implied and is left out (a huge P would put coefficients ~ P / x0^1.5 into the LP and break its
+    conditioning: a limit of 1e9 W made paths falsely infeasible that 1e6 W and no limit time fine),
+    so that a limit too large to bind gives exactly the timing without it."""
+    if limits.power is None:
+        return np.zeros((grid.n, 4), dtype=bool)
+    if limits.force is None:
+        return np.ones((grid.n, 4), dtype=bool)
+    return limits.force * np.abs(grid.k) * np.sqrt(np.maximum(xbound_x, 0.0))[:, None] > limits.power
 
 
 def power_speed_bound(grid: PathGrid, machine: Machine, power: float) -> np.ndarray:
@@ -321,6 +343,25 @@ def _estimate(s: np.ndarray, rows: RowSet, xbound: np.ndarray, sd_start: float, 
     return np.minimum(fwd, bwd)
 
 
+def _stop_indices(s: np.ndarray, stops: np.ndarray | None) -> np.ndarray:
+    """Grid indices of the forced stops (each must be a grid point)."""
+    if stops is None or not len(stops):
+        return np.array([], dtype=int)
+    at = np.clip(np.searchsorted(s, np.asarray(stops) - 1e-12), 0, len(s) - 1)
+    if np.any(np.abs(s[at] - stops) > 1e-9):
+        raise AssertionError("a forced stop is not a grid point")
+    return at
+
+
+def _check_moves(s: np.ndarray, x: np.ndarray, path: ToolPath) -> None:
+    """Raise TimingError where a grid interval has zero speed at both ends (it would take forever)."""
+    still = np.flatnonzero((x[:-1] <= 0.0) & (x[1:] <= 0.0) & (np.diff(s) > 0))
+    if len(still):
+        place = str(path.source(float(s[still[0]])))
+        raise TimingError(f"topp: the speed profile is zero on both ends of a grid interval at {place} "
+                          "(a numerical failure, not a limit)", None, None, place)
+
+
 def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: int = 2000,
                  sd_start: float = 0.0, sd_end: float = 0.0, max_rounds: int = 8,
                  rel_tol: float = 1e-4, stops: np.ndarray | None = None,
@@ -335,33 +376,54 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     upper bound on x = sd^2 at each point of ``make_grid(path, grid_points)`` (a path-speed cap).
     """
     s = make_grid(path, grid_points)
+    at = _stop_indices(s, stops)
+    ends = [i for i, sd in ((0, sd_start), (len(s) - 1, sd_end)) if sd == 0.0]
+    s2 = rest_midpoints(s, np.concatenate([at, ends]).astype(int))
+    if len(s2) > len(s):  # two rest points next to each other: the speed must rise between them
+        if xcap is not None:  # a midpoint's cap: the lower of its neighbours'
+            new = np.setdiff1d(s2, s)
+            j = np.searchsorted(s, new)
+            cap2 = np.empty(len(s2))
+            cap2[np.searchsorted(s2, s)] = xcap
+            cap2[np.searchsorted(s2, new)] = np.minimum(xcap[j - 1], xcap[j])
+            xcap = cap2
+        s = s2
+        at = _stop_indices(s, stops)
+        ends = [i for i, sd in ((0, sd_start), (len(s) - 1, sd_end)) if sd == 0.0]
     grid, left, jumps = path_grid_pair(path, machine, s)
     xbound = np.minimum(velocity_bound_x(grid, limits.velocity, SPEED_CAP**2),
                         velocity_bound_x(left, limits.velocity, SPEED_CAP**2))
     if xcap is not None:
         xbound = np.minimum(xbound, xcap)
-    at = np.array([], dtype=int)
-    if stops is not None and len(stops):
-        at = np.clip(np.searchsorted(s, np.asarray(stops) - 1e-12), 0, len(s) - 1)
-        if np.any(np.abs(s[at] - stops) > 1e-9):
-            raise AssertionError("a forced stop is not a grid point")
-        xbound[at] = 0.0
+    # A forced stop gets a bound a rounding above 0: with exactly 0, toppra's backward pass can
+    # return the empty controllable set [2e-16, 0] there and its forward pass NaN from there on.
+    xbound[at] = np.minimum(xbound[at], X_STOP)
+    rest = np.union1d(at, ends).astype(int)
     # The left rows equal the right ones except at joins and where the reversal flags differ.
     rev_right, rev_left = (reversal_flags(g.k).astype(bool) for g in (grid, left))
     redo = np.union1d(jumps, np.flatnonzero((rev_right != rev_left).any(axis=1)))
     left_sub = PathGrid(*(getattr(left, f.name)[redo] for f in fields(PathGrid)))
 
+    power_rows = bool(power_can_bind(grid, limits, xbound).any() or power_can_bind(left, limits, xbound).any())
+
     def solve(x0):
-        rows = constraint_rows(grid, machine, limits, x0, xbound, rev_right)
+        rows = constraint_rows(grid, machine, limits, x0, xbound, rev_right, power_rows)
         lrows = RowSet(rows.a.copy(), rows.b.copy(), rows.c.copy(), rows.drive, rows.limit)
         if len(redo):
             sub = constraint_rows(left_sub, machine, limits, None if x0 is None else x0[redo], xbound[redo],
-                                  rev_left[redo])
+                                  rev_left[redo], power_rows)
             lrows.a[redo], lrows.b[redo], lrows.c[redo] = sub.a, sub.b, sub.c
-        x = _solve(grid, rows, lrows, xbound, sd_start, sd_end, path)
-        if len(at):  # toppra takes sqrt of x at the stops, which can come out a rounding below 0 (NaN)
-            x = np.clip(np.nan_to_num(np.asarray(x, float), nan=0.0), 0.0, None)
-            x[at] = 0.0
+        x = np.array(_solve(grid, rows, lrows, xbound, sd_start, sd_end, path), dtype=float)
+        # toppra takes sqrt of x, which at a rest point can come out a rounding below 0 (NaN);
+        # anywhere else NaN means its passes failed numerically: say so, never time it as a stop.
+        x[rest] = 0.0
+        bad = np.flatnonzero(~np.isfinite(x))
+        if len(bad):
+            place = str(path.source(float(grid.s[bad[0]])))
+            raise TimingError(f"topp: toppra returned no speed (NaN) from {place} on (a numerical failure, "
+                              "not a limit)", None, None, place)
+        x = np.maximum(x, 0.0)
+        _check_moves(grid.s, x, path)
         return x
 
     needs_rounds = limits.power is not None or not machine.friction.is_zero

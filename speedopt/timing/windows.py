@@ -29,18 +29,18 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..errors import InfeasibleError
+from ..errors import InfeasibleError, TimingError
 from ..machine import Limits, Machine
 from ..paths.base import ToolPath
 from ..paths.subpath import SubPath
 from .check import LimitCheck, check_trajectory, tightened
-from .grid import SPEED_CAP, make_grid
+from .grid import GRID_RESOLUTION, SPEED_CAP, make_grid
 from .laws import GridLaw
 from .statics import assert_reachable
 from .topp import topp_profile
 from .trajectory import Trajectory
 
-MIN_LENGTH = 1e-9  # m: spans shorter than this take no time
+MIN_LENGTH = GRID_RESOLUTION  # m: rest-to-rest spans shorter than this take no time (grid.py's rule)
 MIN_GAP = 2e-8  # m: grid hints closer than this to a breakpoint or another hint are dropped
 REPAIRS = 2  # re-solves of a window with tightened limits after a failed re-check
 TIGHTENING = 0.995  # an exceeded limit is re-solved at 0.5 % below limit / overshoot (as ``margin``):
@@ -212,7 +212,7 @@ class WindowedTiming:
             law = GridLaw(s_local, sd, "topp")
         except ValueError as exc:
             place = str(self.path.source(s0))
-            raise InfeasibleError(f"topp: no motion possible near {place} ({exc})", None, None, place) from None
+            raise TimingError(f"topp: no motion possible near {place} ({exc})", None, None, place) from None
         traj = Trajectory(sub, self.machine, law, method="topp-windows")
         n = max(2, self.settings.check_per_interval * (len(s_local) - 1))
         check = check_trajectory(traj, self.limits, n_samples=n)
