@@ -205,7 +205,8 @@ _BOUNDS: dict[str, tuple[float | None, float, str]] = {
     "[friction] viscous": (None, 1e5, "N s/m"), "[friction] sign_velocity_scale": (1e-6, 1.0, "m/s"),
     # The same ranges as the command line's limit options: below the floors the planners divide
     # by numbers that underflow (a limit of 1e-300 m/s gave a zero speed and numpy warnings).
-    "[limits] force": (1e-2, 1e6, "N"), "[limits] power": (1e-2, 1e7, "W"), "[limits] velocity": (1e-3, 100.0, "m/s"),
+    # Ceilings far beyond any drive, so that a "no limit to speak of" (1e9) means the same as none.
+    "[limits] force": (1e-2, 1e9, "N"), "[limits] power": (1e-2, 1e12, "W"), "[limits] velocity": (1e-3, 100.0, "m/s"),
     "[limits] acceleration": (1e-2, 1e6, "m/s^2"), "[limits] jerk": (1.0, 1e9, "m/s^3"),
     "[workspace] radius": (None, _LENGTH_M, "m"), "[workspace] z_min": (None, _LENGTH_M, "m"),
     "[workspace] z_max": (None, _LENGTH_M, "m"),

@@ -145,7 +145,7 @@ MACHINE_CASES = {
     "condition-below-1": ("max_condition = 50.0", "max_condition = 0.5",
                           "[workspace] max_condition: must be between 1"),
     "force-nan": ("force = 20.0", "force = nan", "[limits] force: must be finite"),
-    "power-1e300": ("power = 10.0", "power = 1e300", "[limits] power: must be between 0.01 and 1e+07 W"),
+    "power-1e300": ("power = 10.0", "power = 1e300", "[limits] power: must be between 0.01 and 1e+12 W"),
     "mass-bool": ("mass = 0.30", "mass = true", "[slider] mass: must be a number"),
     "bad-toml": ("[links]", "[links", "TOML syntax"),
 }

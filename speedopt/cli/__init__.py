@@ -18,7 +18,7 @@ import signal
 import sys
 
 from .. import __version__
-from .common import Terminated, terminate_cleanly
+from .signals import Terminated, terminate_cleanly
 
 # Subcommand modules, each with register(subparsers) setting func=run(args) -> int.
 COMMANDS = ["optimise", "trajectory", "paper", "sweep", "retime", "validate"]

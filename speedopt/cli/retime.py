@@ -25,10 +25,10 @@ from .common import (
     jobs_count,
     machine_from,
     print_json,
-    raise_if_terminated,
     speed_mm_s,
     tolerance_mm,
 )
+from .signals import raise_if_terminated
 
 DEFAULT_MAX_JOBS = 8  # each worker holds its own ~150 MB (Python, CasADi, toppra): cap the default
 
