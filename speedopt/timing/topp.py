@@ -39,15 +39,13 @@ from dataclasses import dataclass, fields, replace
 from functools import lru_cache
 
 import numpy as np
-import toppra
-import toppra.algorithm
-import toppra.constraint
 
 from ..errors import InfeasibleError
 from ..machine import Limits, Machine
 from ..paths.base import ToolPath
 from .check import check_trajectory
 from .grid import PathGrid, make_grid, path_grid_pair, velocity_bound_x
+from .kernel import DONE, load_kernel, topp_passes
 from .laws import GridLaw
 from .result import TimingResult, rechecked
 from .statics import assert_quasi_static_feasible
@@ -214,7 +212,7 @@ def reversal_flags(k: np.ndarray) -> np.ndarray:
 ROW_BLOCK = 8  # rows per toppra constraint (see _row_constraints)
 
 
-def _row_constraints(rows: RowSet, left: RowSet, xbound: np.ndarray, s: np.ndarray) -> list[_RowBlock]:
+def _row_constraints(rows: RowSet, left: RowSet, xbound: np.ndarray, s: np.ndarray) -> list:
     """The rows as toppra canonical linear constraints F (a u + b x + c) <= g, F = I, g = 0.
 
     Interpolation discretisation, written out here because each interval's end must use the
@@ -231,45 +229,75 @@ def _row_constraints(rows: RowSet, left: RowSet, xbound: np.ndarray, s: np.ndarr
     c = np.hstack([rows.c, np.vstack([left.c[1:], rows.c[-1:]])])
     xb = np.column_stack([np.zeros_like(xbound), xbound])
     m = a.shape[1]
-    return [_RowBlock(a[:, k:k + ROW_BLOCK], b[:, k:k + ROW_BLOCK], c[:, k:k + ROW_BLOCK], xb if k == 0 else None)
+    row_block = _toppra_types()[1]
+    return [row_block(a[:, k:k + ROW_BLOCK], b[:, k:k + ROW_BLOCK], c[:, k:k + ROW_BLOCK], xb if k == 0 else None)
             for k in range(0, m, ROW_BLOCK)]
 
 
-class _RowBlock(toppra.constraint.LinearConstraint):
-    """A block of rows a u + b x + c <= 0 on toppra's grid (and the bound on x, for one block)."""
+@lru_cache(maxsize=1)
+def _toppra_types():
+    """toppra's algorithm module and our two adapter classes, imported and defined on first use:
+    ``import toppra`` pulls in matplotlib and scipy, which only this fallback needs."""
+    import toppra.algorithm
+    import toppra.constraint
 
-    def __init__(self, a: np.ndarray, b: np.ndarray, c: np.ndarray, xbound: np.ndarray | None):
-        super().__init__()
-        self.identical = True
-        self._params = (a, b, c)  # column views: toppra only multiplies them by F
-        self._xbound = xbound
-        w = a.shape[1]
-        self._F, self._g = np.eye(w), np.zeros(w)
+    class _RowBlock(toppra.constraint.LinearConstraint):
+        """A block of rows a u + b x + c <= 0 on toppra's grid (and the bound on x, for one block)."""
 
-    def compute_constraint_params(self, path, gridpoints, *args, **kwargs):
-        return (*self._params, self._F, self._g, None, self._xbound)
+        def __init__(self, a: np.ndarray, b: np.ndarray, c: np.ndarray, xbound: np.ndarray | None):
+            super().__init__()
+            self.identical = True
+            self._params = (a, b, c)  # column views: toppra only multiplies them by F
+            self._xbound = xbound
+            w = a.shape[1]
+            self._F, self._g = np.eye(w), np.zeros(w)
+
+        def compute_constraint_params(self, path, gridpoints, *args, **kwargs):
+            return (*self._params, self._F, self._g, None, self._xbound)
+
+    class _PathAdapter:
+        """The minimal geometric-path interface toppra asks of a path (it never evaluates it here)."""
+
+        def __init__(self, length: float):
+            self.path_interval = np.array([0.0, length])
+            self.dof = 4
+
+        def __call__(self, s, order=0):  # pragma: no cover - toppra does not call it for our constraint
+            raise NotImplementedError
+
+    return toppra.algorithm, _RowBlock, _PathAdapter
 
 
-class _PathAdapter:
-    """The minimal geometric-path interface toppra asks of a path (it never evaluates it here)."""
-
-    def __init__(self, length: float):
-        self.path_interval = np.array([0.0, length])
-        self.dof = 4
-
-    def __call__(self, s, order=0):  # pragma: no cover - toppra does not call it for our constraint
-        raise NotImplementedError
-
-
-def _solve(grid: PathGrid, rows: RowSet, left: RowSet, xbound: np.ndarray, sd_start: float, sd_end: float,
-           path: ToolPath) -> np.ndarray:
-    """One toppra run; returns x = sd^2 on the grid or raises InfeasibleError saying where."""
-    algo = toppra.algorithm.TOPPRA(_row_constraints(rows, left, xbound, grid.s), _PathAdapter(float(grid.s[-1])),
-                                   gridpoints=grid.s, solver_wrapper="seidel")
+def passes(s: np.ndarray, rows: RowSet, redo: np.ndarray, left_sub: RowSet, xbound: np.ndarray, sd_start: float,
+           sd_end: float) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """TOPP-RA's backward and forward passes on the rows: sd on the grid ``s`` (None where no
+    profile exists) and the controllable sets K (n, 2).  ``left_sub``: the rows just before the
+    grid points ``redo`` (elsewhere the left rows are ``rows``).  Two implementations with the same
+    result bit for bit: the compiled kernel (:mod:`speedopt.timing.kernel`), and toppra where no C
+    compiler is found."""
+    lib = load_kernel()
+    if lib is not None:
+        status, x, K = topp_passes(lib, s, rows.a, rows.b, rows.c, redo, left_sub.a, left_sub.b, left_sub.c,
+                                   xbound, sd_start**2, sd_end**2)
+        with np.errstate(invalid="ignore"):  # sqrt of a rounding below 0 at a forced stop, as toppra's
+            return (np.sqrt(x) if status == DONE else None), K
+    left = RowSet(rows.a.copy(), rows.b.copy(), rows.c.copy(), rows.drive, rows.limit)
+    if len(redo):
+        left.a[redo], left.b[redo], left.c[redo] = left_sub.a, left_sub.b, left_sub.c
+    algorithm, _, path_adapter = _toppra_types()
+    algo = algorithm.TOPPRA(_row_constraints(rows, left, xbound, s), path_adapter(float(s[-1])), gridpoints=s,
+                            solver_wrapper="seidel")
     with np.errstate(invalid="ignore"):  # toppra's sqrt of a rounding below 0 at a forced stop
         _, sd, _, K = algo.compute_parameterization(sd_start, sd_end, return_data=True)
+    return (None if sd is None else np.asarray(sd)), K
+
+
+def _solve(grid: PathGrid, rows: RowSet, redo: np.ndarray, left_sub: RowSet, xbound: np.ndarray, sd_start: float,
+           sd_end: float, path: ToolPath) -> np.ndarray:
+    """One TOPP-RA run; returns x = sd^2 on the grid or raises InfeasibleError saying where."""
+    sd, K = passes(grid.s, rows, redo, left_sub, xbound, sd_start, sd_end)
     if sd is not None:
-        return np.asarray(sd) ** 2
+        return sd**2
     raise _diagnose(grid, rows, xbound, K, path, sd_start, sd_end)
 
 
@@ -352,12 +380,11 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
 
     def solve(x0):
         rows = constraint_rows(grid, machine, limits, x0, xbound, rev_right)
-        lrows = RowSet(rows.a.copy(), rows.b.copy(), rows.c.copy(), rows.drive, rows.limit)
+        sub = rows
         if len(redo):
             sub = constraint_rows(left_sub, machine, limits, None if x0 is None else x0[redo], xbound[redo],
                                   rev_left[redo])
-            lrows.a[redo], lrows.b[redo], lrows.c[redo] = sub.a, sub.b, sub.c
-        x = _solve(grid, rows, lrows, xbound, sd_start, sd_end, path)
+        x = _solve(grid, rows, redo, sub, xbound, sd_start, sd_end, path)
         if len(at):  # toppra takes sqrt of x at the stops, which can come out a rounding below 0 (NaN)
             x = np.clip(np.nan_to_num(np.asarray(x, float), nan=0.0), 0.0, None)
             x[at] = 0.0

@@ -1,0 +1,122 @@
+"""The compiled TOPP-RA passes (``toppra_kernel.c``), loaded with ctypes; toppra is the reference.
+
+:func:`topp_passes` runs TOPP-RA's backward pass (controllable sets, two 2-variable LPs per grid
+point) and forward pass (greedy, one 1-variable LP per grid point) on rows ``a u + b x + c <= 0``
+with the same floating-point operations in the same order as toppra 0.6 with its Seidel solver
+wrapper, so the profile is bit-identical to toppra's on the same rows (tests/test_kernel.py checks
+it), at about a tenth of toppra's cost per grid point (its Python loop and set-up copies go).
+
+The source is compiled once with the system C compiler (no fast-math, no fused multiply-adds) and
+the shared library cached on disk under the source's hash, next to the compiled CasADi Functions
+(:func:`speedopt.numeric.cache_dir`), so a warm cache costs one dlopen.  Without a compiler, or
+with ``SPEEDOPT_TOPP_KERNEL=0``, :func:`load_kernel` returns None and the caller uses toppra.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import logging
+import os
+import shutil
+import subprocess
+import tempfile
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from ..numeric import cache_dir
+
+log = logging.getLogger(__name__)
+
+SOURCE = Path(__file__).with_name("toppra_kernel.c")
+FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")  # no fast-math, no FMA: toppra's exact arithmetic
+
+# topp_passes status codes (see the C source)
+DONE, UNCONTROLLABLE, START_NOT_CONTROLLABLE = 0, 1, 2
+
+_lock = threading.Lock()
+_loaded: list = []  # [library or None] once tried
+
+
+def kernel_enabled() -> bool:
+    """False when SPEEDOPT_TOPP_KERNEL says 0/no/off/never (toppra is used instead)."""
+    return os.environ.get("SPEEDOPT_TOPP_KERNEL", "1").strip().lower() not in ("0", "false", "no", "off", "never")
+
+
+def _compile(source: bytes) -> Path:
+    """The cached shared library for ``source`` (compiled now if missing); raises OSError."""
+    digest = hashlib.sha256(source + " ".join(FLAGS).encode()).hexdigest()[:20]
+    target = cache_dir() / f"toppra_kernel-{digest}.so"
+    if target.exists():
+        return target
+    compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
+    if compiler is None:
+        raise OSError("no C compiler found (set CC)")
+    tmp = tempfile.mkdtemp(prefix="speedopt-kernel-")
+    src, so = Path(tmp, "toppra_kernel.c"), Path(tmp, "toppra_kernel.so")
+    src.write_bytes(source)
+    try:
+        subprocess.run([compiler, *FLAGS, str(src), "-o", str(so), "-lm"], check=True, capture_output=True,
+                       timeout=120)
+    except subprocess.SubprocessError as exc:
+        detail = getattr(exc, "stderr", b"") or b""
+        raise OSError(f"{compiler} failed: {exc} {detail.decode(errors='replace')[:300]}") from None
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        staged = target.with_suffix(f".{os.getpid()}.tmp")
+        shutil.copyfile(so, staged)
+        os.replace(staged, target)  # atomic: concurrent processes see all or nothing
+    except OSError:
+        return so  # no writable cache: load from the temporary directory
+    shutil.rmtree(tmp, ignore_errors=True)
+    return target
+
+
+def load_kernel():
+    """The loaded kernel library, or None (no compiler, failed build, or disabled); tried once."""
+    if not kernel_enabled():
+        return None
+    with _lock:
+        if not _loaded:
+            lib = None
+            try:
+                lib = ctypes.CDLL(str(_compile(SOURCE.read_bytes())))
+                dp = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
+                lp = np.ctypeslib.ndpointer(dtype=np.int64, flags="C_CONTIGUOUS")
+                lib.topp_passes.restype = ctypes.c_int
+                lib.topp_passes.argtypes = [ctypes.c_long, ctypes.c_long, dp, dp, dp, dp, lp, dp, dp, dp, dp,
+                                            ctypes.c_double, ctypes.c_double, dp, dp]
+            except OSError as exc:
+                log.info("TOPP-RA kernel unavailable, toppra is used: %s", exc)
+                lib = None
+            _loaded.append(lib)
+        return _loaded[0]
+
+
+def _rows(x: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(x, dtype=np.float64)
+
+
+def topp_passes(lib, s: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray, redo: np.ndarray,
+                la: np.ndarray, lb: np.ndarray, lc: np.ndarray, xbound: np.ndarray, x_start: float,
+                x_end: float) -> tuple[int, np.ndarray, np.ndarray]:
+    """Status, x = sd^2 (n,) and the controllable sets K (n, 2) on the grid ``s`` (m).
+
+    ``a, b, c`` (n, r): the rows at each grid point; ``la, lb, lc`` (len(redo), r): the rows just
+    before the grid points ``redo`` where they differ (elsewhere the left rows are the rows);
+    ``xbound`` (n,): upper bounds on x; ``x_start``, ``x_end``: x at the ends.
+    """
+    n, r = a.shape
+    left_index = np.full(n, -1, dtype=np.int64)
+    left_index[np.asarray(redo, dtype=np.int64)] = np.arange(len(redo), dtype=np.int64)
+    if len(redo) == 0:
+        la = lb = lc = np.zeros((1, r))
+    K = np.zeros((n, 2))
+    x = np.zeros(n)
+    status = lib.topp_passes(n, r, _rows(s), _rows(a), _rows(b), _rows(c), left_index, _rows(la), _rows(lb),
+                             _rows(lc), _rows(xbound), float(x_start), float(x_end), K, x)
+    if status < 0:
+        raise MemoryError("TOPP-RA kernel: out of memory")
+    return status, x, K

@@ -1,0 +1,226 @@
+/* TOPP-RA backward and forward passes on linear rows a u + b x + c <= 0 (speedopt).
+
+   The same algorithm and the same floating-point operations, in the same order, as toppra 0.6's
+   reachability algorithm with its Seidel solver wrapper (solve_lp1d on), so that the profile is
+   bit-identical to toppra's on the same rows.  Build without -ffast-math and with
+   -ffp-contract=off (no fused multiply-adds).
+
+   Stage i (0 <= i < n-1) has 2 + 2r rows, in this order:
+     0, 1      x_{i+1} within [kmin, kmax] of the next controllable set (x + 2 ds u);
+     2 .. r+1  the rows at s_i;
+     r+2 ..    the rows just before s_{i+1} (the left rows), moved to stage i's variables:
+               (la + 2 ds lb, lb, lc), the interpolation discretisation;
+   with the box -VAR_MAX <= u <= VAR_MAX, 0 <= x <= min(xbound_i, VAR_MAX).
+*/
+
+#include <math.h>
+#include <stdlib.h>
+
+#define TINY 1e-10    /* the solver's tolerances */
+#define SMALL 1e-8
+#define VAR_MAX 1e8   /* box on u and x */
+#define BIG 1e10      /* bounds of the projected 1-variable problems */
+#define RA_TINY 1e-8  /* the algorithm's: forward-pass shrink */
+#define RA_SMALL 1e-5 /* the algorithm's: start-speed slack */
+#define MAX_TRIES 10
+/* Python's max(p, q) and min(p, q): the first argument unless the second is strictly beyond it
+   (which decides what a NaN gives) */
+#define PY_MAX(p, q) ((q) > (p) ? (q) : (p))
+#define PY_MIN(p, q) ((q) < (p) ? (q) : (p))
+
+typedef struct {
+    int ok;
+    double x[2];
+    long active[2];
+} lp_sol;
+
+/* max v0 t subject to a t + b <= 0, low <= t <= high (v0 <= 0 or about 0: the smallest t). */
+static lp_sol lp1(double v0, long m, const double *a, const double *b, double low, double high) {
+    lp_sol s;
+    double lo = low, hi = high, t;
+    long alo = -1, ahi = -2, i;
+    for (i = 0; i < m; i++) {
+        if (a[i] > TINY) {
+            t = -b[i] / a[i];
+            if (t < hi) { hi = t; ahi = i; }
+        } else if (a[i] < -TINY) {
+            t = -b[i] / a[i];
+            if (t > lo) { lo = t; alo = i; }
+        }
+    }
+    s.ok = !(lo > hi);
+    if (fabs(v0) < TINY || v0 < 0) { s.x[0] = lo; s.active[0] = alo; }
+    else { s.x[0] = hi; s.active[0] = ahi; }
+    return s;
+}
+
+/* max v . (u, x) subject to a u + b x + c <= 0 (m rows) and low <= (u, x) <= high; Seidel's
+   incremental algorithm, rows taken in the order of the warm start hint `warm` first. */
+static lp_sol lp2(const double *v, long m, const double *a, const double *b, const double *c,
+                  const double *low, const double *high, const long *warm,
+                  long *order, double *a1, double *b1) {
+    lp_sol s, s1;
+    double cur[2], zp[2], dt[2], v1, aj, bj, cj, den, t, d2;
+    long i, j, k, m1, row = 2;
+    s.ok = 0;
+    for (i = 0; i < 2; i++) {
+        if (low[i] > high[i]) return s;
+        if (v[i] > TINY) { cur[i] = high[i]; s.active[i] = i == 0 ? -2 : -4; }
+        else { cur[i] = low[i]; s.active[i] = i == 0 ? -1 : -3; }
+    }
+    if (warm[0] >= 0 && warm[0] < m && warm[1] >= 0 && warm[1] < m && warm[0] != warm[1]) {
+        order[0] = warm[1];
+        order[1] = warm[0];
+        for (i = 0; i < m; i++)
+            if (i != warm[0] && i != warm[1]) order[row++] = i;
+    } else {
+        for (i = 0; i < m; i++) order[i] = i;
+    }
+    for (k = 0; k < m; k++) {
+        i = order[k];
+        if (a[i] * cur[0] + b[i] * cur[1] + c[i] < TINY) continue;
+        s.active[0] = i;
+        d2 = a[i] * a[i] + b[i] * b[i];
+        zp[0] = -a[i] * c[i] / d2;
+        zp[1] = -b[i] * c[i] / d2;
+        dt[0] = -b[i];
+        dt[1] = a[i];
+        v1 = dt[0] * v[0] + dt[1] * v[1];
+        m1 = 4 + k;
+        for (j = 0; j < m1; j++) {
+            if (j == k) { aj = -1; bj = 0; cj = low[0]; }
+            else if (j == k + 1) { aj = 1; bj = 0; cj = -high[0]; }
+            else if (j == k + 2) { aj = 0; bj = -1; cj = low[1]; }
+            else if (j == k + 3) { aj = 0; bj = 1; cj = -high[1]; }
+            else { aj = a[order[j]]; bj = b[order[j]]; cj = c[order[j]]; }
+            den = dt[0] * aj + dt[1] * bj;
+            if (den > TINY) {
+                t = -(cj + zp[1] * bj + zp[0] * aj) / den;
+                a1[j] = 1.0;
+                b1[j] = -t;
+            } else if (den < -TINY) {
+                t = -(cj + zp[1] * bj + zp[0] * aj) / den;
+                a1[j] = -1.0;
+                b1[j] = t;
+            } else {
+                if (cj + zp[1] * bj + zp[0] * aj > SMALL) return s; /* parallel and infeasible */
+                a1[j] = 0;
+                b1[j] = -1.0;
+            }
+        }
+        s1 = lp1(v1, m1, a1, b1, -BIG, BIG);
+        if (!s1.ok) return s;
+        cur[0] = zp[0] + s1.x[0] * dt[0];
+        cur[1] = zp[1] + s1.x[0] * dt[1];
+        /* a bound of the projected problem itself (negative index) counts as a failure */
+        if (s1.active[0] >= 0 && s1.active[0] < k) s.active[1] = order[s1.active[0]];
+        else if (s1.active[0] >= k && s1.active[0] <= k + 3) s.active[1] = -1 - (s1.active[0] - k);
+        else return s;
+    }
+    s.ok = 1;
+    s.x[0] = cur[0];
+    s.x[1] = cur[1];
+    return s;
+}
+
+/* Stage i's rows 2.. into (A, B, C): the rows at i, then the left rows at i+1 (see the top). */
+static void stage_rows(long i, long r, double two_ds, const double *a, const double *b, const double *c,
+                       const long *left_index, const double *la, const double *lb, const double *lc,
+                       double *A, double *B, double *C) {
+    const double *pa = a + i * r, *pb = b + i * r, *pc = c + i * r, *qa, *qb, *qc;
+    long j, li = left_index[i + 1];
+    if (li < 0) { qa = a + (i + 1) * r; qb = b + (i + 1) * r; qc = c + (i + 1) * r; }
+    else { qa = la + li * r; qb = lb + li * r; qc = lc + li * r; }
+    /* + 0.0: toppra multiplies the rows by an identity matrix first, which turns -0 into +0 */
+    for (j = 0; j < r; j++) {
+        A[j] = pa[j] + 0.0;
+        B[j] = pb[j] + 0.0;
+        C[j] = pc[j] + 0.0;
+        A[r + j] = (qa[j] + two_ds * qb[j]) + 0.0;
+        B[r + j] = qb[j] + 0.0;
+        C[r + j] = qc[j] + 0.0;
+    }
+}
+
+/* Backward pass (controllable sets K, (n, 2)) then forward pass (x = sd^2, (n,)).
+   Returns 0: done (x may hold NaN where the forward pass gave up after MAX_TRIES),
+   1: a controllable set is empty or not a number (K up to there, zeros before it),
+   2: the start speed is not controllable, -1: out of memory. */
+int topp_passes(long n, long r, const double *s, const double *a, const double *b, const double *c,
+                const long *left_index, const double *la, const double *lb, const double *lc,
+                const double *xbound, double x_start, double x_end, double *K, double *xs) {
+    long m = 2 + 2 * r, i, j, tries = 0;
+    long warm_upper[2] = {0, 0}, warm_lower[2] = {0, 0};
+    double *A, *B, *C, *a1, *b1, *bx, low[2], high[2], v[2], ds, x_next, u;
+    long *order;
+    lp_sol hi, lo, fw;
+    int status = 0;
+
+    A = malloc(sizeof(double) * (size_t)(5 * m + 8));
+    order = malloc(sizeof(long) * (size_t)m);
+    if (A == NULL || order == NULL) { free(A); free(order); return -1; }
+    B = A + m;
+    C = B + m;
+    a1 = C + m;
+    b1 = a1 + m + 4;
+    bx = a1;  /* the forward pass's 1-variable rows: it projects nothing, so a1's space is free */
+
+    for (i = 0; i < n; i++) { K[2 * i] = 0.0; K[2 * i + 1] = 0.0; }
+    K[2 * (n - 1)] = x_end;
+    K[2 * (n - 1) + 1] = x_end;
+    for (i = n - 2; i >= 0; i--) {
+        ds = s[i + 1] - s[i];
+        stage_rows(i, r, 2 * ds, a, b, c, left_index, la, lb, lc, A + 2, B + 2, C + 2);
+        A[0] = -2 * ds; B[0] = -1.0; C[0] = K[2 * (i + 1)];
+        A[1] = 2 * ds;  B[1] = 1.0;  C[1] = -K[2 * (i + 1) + 1];
+        low[0] = -VAR_MAX;
+        high[0] = VAR_MAX;
+        low[1] = 0.0 > -VAR_MAX ? 0.0 : -VAR_MAX;
+        high[1] = VAR_MAX < xbound[i] ? VAR_MAX : xbound[i];
+        v[0] = -1e-9; v[1] = 1.0;   /* largest x */
+        /* toppra keeps one warm start for objectives minimising x (its "upper" solver) and one
+           for those maximising it (the "lower" one) */
+        hi = lp2(v, m, A, B, C, low, high, warm_lower, order, a1, b1);
+        if (hi.ok) { warm_lower[0] = hi.active[0]; warm_lower[1] = hi.active[1]; }
+        v[0] = 1e-9; v[1] = -1.0;   /* smallest x */
+        lo = lp2(v, m, A, B, C, low, high, warm_upper, order, a1, b1);
+        if (lo.ok) { warm_upper[0] = lo.active[0]; warm_upper[1] = lo.active[1]; }
+        K[2 * i] = lo.ok ? lo.x[1] : NAN;
+        K[2 * i + 1] = hi.ok ? hi.x[1] : NAN;
+        if (K[2 * i] < 0) K[2 * i] = 0;
+        if (isnan(K[2 * i]) || isnan(K[2 * i + 1])) { status = 1; goto done; }
+    }
+    if (x_start + RA_SMALL < K[0] || K[1] + RA_SMALL < x_start) { status = 2; goto done; }
+
+    xs[0] = x_start;
+    for (i = 0; i < n - 1;) {
+        ds = s[i + 1] - s[i];
+        stage_rows(i, r, 2 * ds, a, b, c, left_index, la, lb, lc, A + 2, B + 2, C + 2);
+        A[0] = -2 * ds; B[0] = -1.0; C[0] = K[2 * (i + 1)];
+        A[1] = 2 * ds;  B[1] = 1.0;  C[1] = -K[2 * (i + 1) + 1];
+        if (isnan(xs[i])) { fw.ok = 0; }
+        else {
+            for (j = 0; j < m; j++) bx[j] = B[j] * xs[i] + C[j];
+            fw = lp1(2 * ds, m, A, bx, -VAR_MAX, VAR_MAX);  /* largest u at this x */
+        }
+        if (!fw.ok) {
+            if (tries < MAX_TRIES) {
+                xs[i] = PY_MAX(xs[i] - RA_TINY, 0.999 * xs[i]);
+                tries++;
+                continue;
+            }
+            for (j = i + 1; j < n; j++) xs[j] = NAN;
+            break;
+        }
+        tries = 0;
+        u = fw.x[0];
+        x_next = xs[i] + 2 * ds * u;
+        x_next = PY_MAX(x_next - RA_TINY, 0.9999 * x_next);
+        xs[i + 1] = PY_MIN(K[2 * (i + 1) + 1], PY_MAX(K[2 * (i + 1)], x_next));
+        i++;
+    }
+done:
+    free(A);
+    free(order);
+    return status;
+}
