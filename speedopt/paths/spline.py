@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path as FilePath
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 
 from ..errors import SpeedoptError
 from .base import ROTATION_RADIUS, PathSource, ToolPath
@@ -35,6 +34,8 @@ class SplinePath(ToolPath):
             raise ValueError("all points coincide")
         self._s = np.concatenate([[0.0], np.cumsum(seg)])
         self._lines = None if lines is None else np.asarray(lines)[keep]
+        from scipy.interpolate import CubicSpline  # here: importing scipy costs G-code re-timing 0.4 s for nothing
+
         self._spline = CubicSpline(self._s, pts, bc_type="natural")
         self.name = name
 
