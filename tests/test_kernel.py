@@ -1,0 +1,110 @@
+"""The compiled TOPP-RA kernel against toppra, its reference, on the same rows."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from speedopt import reference_machine
+from speedopt.errors import InfeasibleError
+from speedopt.gcode import Move, parse_gcode
+from speedopt.machine import Limits
+from speedopt.paths import paper_helix
+from speedopt.paths.blend import blend_corners
+from speedopt.retime import read_lines, retime_gcode
+from speedopt.timing import default_limits, kernel, topp
+from speedopt.timing.topp import topp_profile
+
+DATA = Path(__file__).parent / "data"
+PREFIX = {"box-20mm.gcode": 500, "paper-cylinder-solid.gcode": 800, "paper-cylinder-vase.gcode": 700}
+
+pytestmark = pytest.mark.skipif(kernel.load_kernel() is None, reason="no C compiler: toppra is used anyway")
+
+
+def _recorded(run) -> list[tuple]:
+    """The arguments of every TOPP-RA pass ``run()`` asks for."""
+    calls, passes = [], topp.passes
+
+    def record(*args):
+        calls.append(args)
+        return passes(*args)
+
+    topp.passes = record
+    try:
+        run()
+    finally:
+        topp.passes = passes
+    return calls
+
+
+def _both(args) -> tuple:
+    """(sd, K) from the kernel and from toppra on the same problem."""
+    lib = kernel.load_kernel()
+    compiled = topp.passes(*args)
+    kernel._loaded[:] = [None]  # what load_kernel returns without a compiler
+    try:
+        reference = topp.passes(*args)
+    finally:
+        kernel._loaded[:] = [lib]
+    return compiled, reference
+
+
+def _assert_same(problems) -> None:
+    assert problems
+    for args in problems:
+        (sd, K), (sd_ref, K_ref) = _both(args)
+        assert (sd is None) == (sd_ref is None)
+        if sd is not None:
+            np.testing.assert_allclose(sd, sd_ref, rtol=1e-9, atol=0.0)
+        np.testing.assert_allclose(K, K_ref, rtol=1e-9, atol=0.0, equal_nan=True)
+
+
+@pytest.mark.parametrize("name", sorted(PREFIX))
+def test_kernel_matches_toppra_on_the_fixtures_chains(name):
+    lines = read_lines(DATA / name)[:PREFIX[name]]
+    problems = _recorded(lambda: retime_gcode(lines, file=name))
+    assert len(problems) >= 3
+    _assert_same(problems)
+
+
+def test_kernel_matches_toppra_on_random_paths(machine):
+    rng = np.random.default_rng(7)
+    limits = default_limits(machine)
+    problems = []
+    for trial in range(6):
+        # a zig-zag of short moves with sharp corners near the middle of the region
+        pts = np.cumsum(rng.uniform(-0.01, 0.01, (6, 3)), axis=0) + [0.0, 0.0, 0.05]
+        text = [f"G1 X{p[0] * 1e3:.3f} Y{p[1] * 1e3:.3f} Z{p[2] * 1e3:.3f} F{rng.uniform(1500, 9000):.0f}"
+                for p in pts]
+        moves = [m for m in parse_gcode(["G90", "G21", *text]) if isinstance(m, Move)][1:]
+        path = blend_corners(moves, 0.02e-3)
+        sd = (0.0, 0.0) if trial % 2 else (0.0, float(rng.uniform(0.0, 0.05)))
+        problems += _recorded(lambda p=path, v=sd: topp_profile(p, machine, limits, 300, *v))
+    _assert_same(problems)
+
+
+def test_kernel_matches_toppra_on_the_paper_helix(machine):
+    limits = default_limits(machine)
+    problems = _recorded(lambda: topp_profile(paper_helix(), machine, limits, 1500))
+    _assert_same(problems)
+
+
+def test_kernel_reports_the_limit_drive_and_place(machine):
+    with pytest.raises(InfeasibleError) as e:
+        topp_profile(paper_helix(), machine, Limits(force=3.0), 400)
+    assert e.value.limit == "force" and e.value.drive in (1, 2, 3, 4) and "paper-helix at s =" in e.value.place
+
+
+def test_without_a_compiler_toppra_is_used(monkeypatch, tmp_path):
+    path, machine = paper_helix(), reference_machine()
+    limits = default_limits(machine)
+    _, x, _ = topp_profile(path, machine, limits, 300)
+    monkeypatch.setattr(kernel, "_loaded", [])
+    monkeypatch.setenv("SPEEDOPT_CACHE", str(tmp_path))
+    monkeypatch.setenv("CC", "no-such-compiler")
+    monkeypatch.setenv("PATH", str(tmp_path))  # no gcc either
+    assert kernel.load_kernel() is None
+    _, x_ref, _ = topp_profile(path, machine, limits, 300)
+    np.testing.assert_allclose(x, x_ref, rtol=1e-9, atol=0.0)
