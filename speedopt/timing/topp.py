@@ -351,7 +351,8 @@ def _estimate(s: np.ndarray, rows: RowSet, xbound: np.ndarray, sd_start: float, 
 def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: int = 2000,
                  sd_start: float = 0.0, sd_end: float = 0.0, max_rounds: int = 8,
                  rel_tol: float = 1e-4, stops: np.ndarray | None = None,
-                 estimate_start: bool = False, xcap: np.ndarray | None = None) -> tuple[PathGrid, np.ndarray, dict]:
+                 estimate_start: bool = False, xcap: np.ndarray | None = None,
+                 s: np.ndarray | None = None) -> tuple[PathGrid, np.ndarray, dict]:
     """Grid and optimal x = sd^2 on it, with the round count; see the module docstring.
 
     ``estimate_start``: place the first tangent points at :func:`_estimate`'s profile instead of
@@ -360,8 +361,9 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     ``stops``: path positions (m, breakpoints of ``path``, hence grid points) where the speed
     must be zero, so that one solve times several rest-to-rest stretches.  ``xcap``: a further
     upper bound on x = sd^2 at each point of ``make_grid(path, grid_points)`` (a path-speed cap).
+    ``s``: that grid, when the caller has made it already (it is not made twice).
     """
-    s = make_grid(path, grid_points)
+    s = make_grid(path, grid_points) if s is None else s
     grid, left, jumps = path_grid_pair(path, machine, s)
     xbound = np.minimum(velocity_bound_x(grid, limits.velocity, SPEED_CAP**2),
                         velocity_bound_x(left, limits.velocity, SPEED_CAP**2))

@@ -196,8 +196,20 @@ class _ScaledProfile:
         with np.errstate(divide="ignore", invalid="ignore"):
             jerk = np.where(dt[:, None] > 0, np.diff(self.qdd1, axis=0) / dt[:, None], 0.0)
         self.jerk1 = float(np.abs(jerk).max()) if len(jerk) else 0.0
+        # max |lam x| = lam max |x| exactly for lam >= 0 (rounding is monotone): the velocity and
+        # acceleration checks of every candidate are scalar comparisons
+        self.qd_peak = float(np.abs(self.qd1).max()) if self.qd1.size else 0.0
+        self.qdd_peak = float(np.abs(self.qdd1).max()) if self.qdd1.size else 0.0
 
     def ok(self, lam: float, limits: Limits) -> bool:
+        """:meth:`failing` is None, with the scalar checks first (most candidates fail one of them)."""
+        l2 = lam * lam
+        if limits.velocity is not None and lam * self.qd_peak > limits.velocity:
+            return False
+        if limits.acceleration is not None and l2 * self.qdd_peak > limits.acceleration:
+            return False
+        if limits.jerk is not None and self.jerk1 * lam**3 > limits.jerk:
+            return False
         return self.failing(lam, limits) is None
 
     def failing(self, lam: float, limits: Limits) -> tuple[str, int | None] | None:

@@ -188,7 +188,7 @@ class WindowedTiming:
             grid, x, info = topp_profile(sub, self.machine, limits, n, sd_start, sd_end,
                                          max_rounds=self.settings.max_rounds, rel_tol=self.settings.rel_tol,
                                          stops=stops, estimate_start=self.settings.estimate_start,
-                                         xcap=self._xcap(s0 + s))
+                                         xcap=self._xcap(s0 + s), s=s)
         except InfeasibleError:
             if self.check_reach and s_keep is not None:
                 assert_reachable(sub, self.machine, s)  # an unreachable point is the better message
