@@ -1,66 +1,102 @@
-"""Re-timing G-code: moves per second, with one and two processes, and how the cost grows (issue 9).
+"""Re-timing G-code against slicing it, and moves per CPU second (issues 9 and 16).
 
-Each measurement re-times a fixture repeated 1x, 2x and 4x (its print body, in order).  One
-process (``jobs=1``): CPU time next to wall time, since these machines are shared.  Two processes
-(``jobs=2``, segments timed in worker processes): wall time, measured in the same run, and the
-ratio to one process.  The output is identical either way (tested).
+1. PrusaSlicer slices a model (a cylinder written here as STL, centred on the machine origin) and
+   ``speedopt retime --jobs 1`` re-times the G-code it wrote, one after the other in the same run;
+   each is a child process and its CPU time (user + system) comes from ``getrusage`` of the
+   children, so other load on the shared machine does not count.  Reported: both CPU times and
+   their ratio (issue 16's target: re-timing at most 3x the slicing).  Without ``prusa-slicer``
+   (``apt-get install prusa-slicer``) the benchmark says so and measures only part 2.
+2. Every fixture re-timed by ``speedopt retime`` in a child process, with one process
+   (``--jobs 1``) and with all cores (``--jobs`` = the core count): moves per CPU second (CPU of
+   the whole process tree) and per wall second.  The output is identical either way (tested).
 """
 
 from __future__ import annotations
 
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
-from speedopt.retime import read_lines, retime_gcode
-
 from .common import table
 
-DATA = Path(__file__).resolve().parent.parent / "tests" / "data"
+ROOT = Path(__file__).resolve().parent.parent
+DATA = ROOT / "tests" / "data"
 FIXTURES = ("paper-cylinder-vase.gcode", "box-20mm.gcode", "paper-cylinder-solid.gcode")
+CYLINDER = {"radius_mm": 15.0, "height_mm": 15.0}  # about 27 000 moves with PrusaSlicer's defaults
+QUICK_CYLINDER = {"radius_mm": 10.0, "height_mm": 4.0}
+SLICER_OPTIONS = ["--layer-height", "0.2"]
 
 
-def _repeated(lines: list[str], reps: int) -> list[str]:
-    estimate = [ln for ln in lines if "estimated printing time" in ln]
-    body = [ln for ln in lines if "estimated printing time" not in ln]
-    return body * reps + estimate
+def _child(cmd: list[str]) -> dict:
+    """Run ``cmd`` to completion; its CPU time (user + system, s, its own children included) and wall time."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    wall = time.perf_counter()
+    r = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    wall = time.perf_counter() - wall
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    if r.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd[:4])} ... exit {r.returncode}: {r.stderr.strip()[-300:]}")
+    return {"cpu_s": cpu, "wall_s": wall}
 
 
-def _measure(name: str, reps: int, jobs: int) -> dict:
-    lines = _repeated(read_lines(DATA / name), reps)
-    wall, cpu = time.perf_counter(), time.process_time()
-    _, report = retime_gcode(lines, file=name, progress=False, jobs=jobs)
-    wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-    return {"file": name, "reps": reps, "jobs": jobs, "moves": report.moves, "cpu_s": cpu, "wall_s": wall,
-            "moves_per_cpu_s": report.moves / cpu, "moves_per_wall_s": report.moves / wall,
-            "duration_s": report.duration_s, "slicer_estimate_s": report.slicer_estimate_s}
+def _retime(gcode: Path, out_dir: Path, jobs: int) -> dict:
+    out, report = out_dir / f"{gcode.stem}.j{jobs}.gcode", out_dir / f"{gcode.stem}.j{jobs}.json"
+    res = _child([sys.executable, "-m", "speedopt", "retime", str(gcode), "-o", str(out), "--report", str(report),
+                  "--jobs", str(jobs)])
+    moves = json.loads(report.read_text())["moves"]
+    return {**res, "file": gcode.name, "jobs": jobs, "moves": moves, "moves_per_cpu_s": moves / res["cpu_s"],
+            "moves_per_wall_s": moves / res["wall_s"]}
+
+
+def _slice(work: Path, quick: bool) -> tuple[Path | None, dict]:
+    """The sliced cylinder's G-code and the slicer's figures, or (None, why not)."""
+    if shutil.which("prusa-slicer") is None:
+        return None, {"skipped": "prusa-slicer not found (apt-get install -y prusa-slicer)"}
+    from .corpus import BED, PRUSA_COMMON, _circle, _facets_prism, _write_stl
+
+    shape = QUICK_CYLINDER if quick else CYLINDER
+    stl = _write_stl(work / "cylinder.stl", _facets_prism(_circle(shape["radius_mm"], 96), 0.0, shape["height_mm"]))
+    gcode = work / "cylinder.gcode"
+    res = _child(["prusa-slicer", "--export-gcode", "--center", "0,0", f"--bed-shape={BED}", *PRUSA_COMMON,
+                  *SLICER_OPTIONS, "-o", str(gcode), str(stl)])
+    return gcode, {**res, **shape}
 
 
 def run(quick: bool = False) -> dict:
-    fixtures = FIXTURES[:2] if quick else FIXTURES
-    scales = (1, 2) if quick else (1, 2, 4)
-    _measure("box-20mm.gcode", 1, 1)  # warm the CasADi and solver caches (and compile the dynamics)
-    rows, data = [], []
-    for name in fixtures:
-        base = None
-        for reps in scales:
-            one = _measure(name, reps, 1)
-            two = _measure(name, reps, 2)
-            data += [one, two]
-            base = base or one
-            growth = one["cpu_s"] / base["cpu_s"]
-            est = one["slicer_estimate_s"]
-            rows.append([name, f"{reps}x", f"{one['moves']:,}", f"{one['cpu_s']:.1f}", f"{one['wall_s']:.1f}",
-                         f"{one['moves_per_cpu_s']:,.0f}", f"{growth:.2f}x for {reps}x", f"{two['wall_s']:.1f}",
-                         f"{two['moves_per_wall_s']:,.0f}", f"{one['wall_s'] / two['wall_s']:.2f}x",
-                         f"{one['duration_s']:.1f}" + (f" (slicer: {est * reps:.0f})" if est and reps == 1 else "")])
-    md = ("`retime_gcode` on the PrusaSlicer fixtures (reference machine, tolerance 0.02 mm), each fixture's body "
-          "repeated 1x, 2x, 4x. Cost should grow linearly: the 'CPU growth' column is the CPU time relative to 1x. "
-          "With two jobs the file's segments (about 1000 moves each, cut at travels and retractions) are timed "
-          "in two worker processes, forked once the file has a third segment (their start is included), and "
-          "the last segment in this process; the output is identical. A spiral-vase chain cannot be split: the "
-          "1x vase is one long segment and a short one, both timed in this process.\n\n"
-          + table(["file", "length", "moves", "CPU [s]", "wall [s]", "moves per CPU s", "CPU growth",
-                   "2 jobs: wall [s]", "2 jobs: moves per s", "2 jobs: speed-up", "estimated print time [s]"], rows)
-          + "\n\nThe estimated print time is what the drive limits allow; it ignores the file's F (speedopt does "
-            "not cap speed by the slicer's feed rates), hence far below the slicer's estimate.")
-    return {"title": "Re-timing G-code: throughput and scaling", "markdown": md, "data": {"runs": data}}
+    jobs_all = os.cpu_count() or 1
+    with tempfile.TemporaryDirectory(prefix="speedopt-bench-retime-") as tmp:
+        work = Path(tmp)
+        _retime(DATA / "box-20mm.gcode", work, 1)  # warm the on-disk caches (compiled dynamics and kernel)
+        gcode, sliced = _slice(work, quick)
+        retimed = _retime(gcode, work, 1) if gcode is not None else None
+        fixtures = [_retime(DATA / name, work, jobs) for name in (FIXTURES[:2] if quick else FIXTURES)
+                    for jobs in (1, jobs_all)]
+    if retimed is not None:
+        ratio = retimed["cpu_s"] / sliced["cpu_s"]
+        md = (f"PrusaSlicer slices a cylinder (radius {sliced['radius_mm']:g} mm, {sliced['height_mm']:g} mm high, "
+              f"`{' '.join(SLICER_OPTIONS)}`, otherwise its defaults) in **{sliced['cpu_s']:.2f} CPU s**; "
+              f"`speedopt retime --jobs 1` re-times its {retimed['moves']:,} moves in **{retimed['cpu_s']:.2f} CPU s**"
+              f" ({retimed['moves_per_cpu_s']:,.0f} moves per CPU s): **{ratio:.1f}x the slicing** (target of "
+              "issue 16: at most 3x; then no slower than slicing). Both are child processes measured by "
+              "getrusage in the same run.\n\n")
+    else:
+        ratio = None
+        md = f"Slicing comparison skipped: {sliced['skipped']}.\n\n"
+    rows = [[r["file"], f"{r['jobs']}", f"{r['moves']:,}", f"{r['cpu_s']:.2f}", f"{r['wall_s']:.2f}",
+             f"{r['moves_per_cpu_s']:,.0f}", f"{r['moves_per_wall_s']:,.0f}"] for r in fixtures]
+    md += ("`speedopt retime` on the PrusaSlicer fixtures (reference machine, tolerance 0.02 mm) in a child process, "
+           f"one process (`--jobs 1`) and all {jobs_all} cores (`--jobs {jobs_all}`: segments of about 1000 moves "
+           "cut at travels and retractions timed in worker processes; CPU time of the whole process tree). "
+           "Start-up (imports, loading the cached compiled code) is included. Target of issue 16: at least "
+           "5000 moves per CPU s on every fixture in one process.\n\n"
+           + table(["file", "jobs", "moves", "CPU [s]", "wall [s]", "moves per CPU s", "moves per wall s"], rows))
+    return {"title": "Re-timing G-code against slicing it; moves per CPU second", "markdown": md,
+            "data": {"slice": sliced, "retime_sliced": retimed, "ratio_retime_to_slice_cpu": ratio,
+                     "fixtures": fixtures}}
