@@ -70,7 +70,9 @@ class ShortChainBatch:
                 self._together(batch)
                 return
             except Exception as exc:
-                if not is_timing_failure(exc):
+                # One by one instead: a timing failure gets each chain's own fallback, and an
+                # error of bad input is then raised for the first chain that has it.
+                if not (isinstance(exc, SpeedoptError) or is_timing_failure(exc)):
                     raise
                 tl.restore(saved)
                 for moves, _ in batch:
@@ -98,5 +100,5 @@ class ShortChainBatch:
         wt = WindowedTiming(path, opts.machine, opts.limits, opts.window, move_intervals=ivl,
                             move_speed_caps=opts.caps.for_moves(moves, ivl),
                             joints=stops[(stops > 0) & (stops < path.length)])
-        ChainTimer(opts, tl, None, moves, ivl).take(wt.pieces(None), path.length)
+        ChainTimer(opts, tl, None, moves, ivl).take(wt.spans(None), path.length)
         rep.add_solver_counts(wt.windows_solved, wt.fallbacks, wt.grid_points)
