@@ -33,11 +33,11 @@ QUICK_CYLINDER = {"radius_mm": 10.0, "height_mm": 4.0}
 SLICER_OPTIONS = ["--layer-height", "0.2"]
 
 
-def _child(cmd: list[str]) -> dict:
+def _child(cmd: list[str], env: dict | None = None) -> dict:
     """Run ``cmd`` to completion; its CPU time (user + system, s, its own children included) and wall time."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     wall = time.perf_counter()
-    r = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    r = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT), **(env or {})})
     wall = time.perf_counter() - wall
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
@@ -46,10 +46,10 @@ def _child(cmd: list[str]) -> dict:
     return {"cpu_s": cpu, "wall_s": wall}
 
 
-def _retime(gcode: Path, out_dir: Path, jobs: int) -> dict:
+def _retime(gcode: Path, out_dir: Path, jobs: int, env: dict | None = None) -> dict:
     out, report = out_dir / f"{gcode.stem}.j{jobs}.gcode", out_dir / f"{gcode.stem}.j{jobs}.json"
     res = _child([sys.executable, "-m", "speedopt", "retime", str(gcode), "-o", str(out), "--report", str(report),
-                  "--jobs", str(jobs)])
+                  "--jobs", str(jobs)], env)
     moves = json.loads(report.read_text())["moves"]
     return {**res, "file": gcode.name, "jobs": jobs, "moves": moves, "moves_per_cpu_s": moves / res["cpu_s"],
             "moves_per_wall_s": moves / res["wall_s"]}
@@ -76,6 +76,8 @@ def run(quick: bool = False) -> dict:
         _retime(DATA / "box-20mm.gcode", work, 1)  # warm the on-disk caches (compiled dynamics and kernel)
         gcode, sliced = _slice(work, quick)
         retimed = _retime(gcode, work, 1) if gcode is not None else None
+        # the same with toppra instead of the compiled TOPP-RA kernel (same output)
+        with_toppra = _retime(gcode, work, 1, {"SPEEDOPT_TOPP_KERNEL": "0"}) if gcode is not None else None
         fixtures = [_retime(DATA / name, work, jobs) for name in (FIXTURES[:2] if quick else FIXTURES)
                     for jobs in (1, jobs_all)]
     if retimed is not None:
@@ -84,7 +86,9 @@ def run(quick: bool = False) -> dict:
               f"`{' '.join(SLICER_OPTIONS)}`, otherwise its defaults) in **{sliced['cpu_s']:.2f} CPU s**; "
               f"`speedopt retime --jobs 1` re-times its {retimed['moves']:,} moves in **{retimed['cpu_s']:.2f} CPU s**"
               f" ({retimed['moves_per_cpu_s']:,.0f} moves per CPU s): **{ratio:.1f}x the slicing** (target of "
-              "issue 16: at most 3x; then no slower than slicing). Both are child processes measured by "
+              "issue 16: at most 3x; then no slower than slicing). With toppra in place of the compiled TOPP-RA "
+              f"kernel (`SPEEDOPT_TOPP_KERNEL=0`) the re-timing takes {with_toppra['cpu_s']:.2f} CPU s "
+              f"({with_toppra['cpu_s'] / sliced['cpu_s']:.1f}x the slicing). All are child processes measured by "
               "getrusage in the same run.\n\n")
     else:
         ratio = None
@@ -98,5 +102,6 @@ def run(quick: bool = False) -> dict:
            "5000 moves per CPU s on every fixture in one process.\n\n"
            + table(["file", "jobs", "moves", "CPU [s]", "wall [s]", "moves per CPU s", "moves per wall s"], rows))
     return {"title": "Re-timing G-code against slicing it; moves per CPU second", "markdown": md,
-            "data": {"slice": sliced, "retime_sliced": retimed, "ratio_retime_to_slice_cpu": ratio,
+            "data": {"slice": sliced, "retime_sliced": retimed, "retime_sliced_toppra": with_toppra,
+                     "ratio_retime_to_slice_cpu": ratio,
                      "fixtures": fixtures}}
