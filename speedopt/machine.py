@@ -112,6 +112,16 @@ class Workspace:
 
 
 @dataclass(frozen=True)
+class Hotend:
+    """What the hot end can melt: ``max_flow`` (m^3/s of molten filament) and the
+    ``filament_diameter`` (m) its E words are measured in.  In the file: ``[hotend]``
+    ``max_flow_mm3_s`` and ``filament_diameter_mm`` (mm^3/s and mm, as hot ends are rated)."""
+
+    max_flow: float
+    filament_diameter: float
+
+
+@dataclass(frozen=True)
 class Machine:
     """A complete 3T1R four-pod machine (see the module docstring for units)."""
 
@@ -131,6 +141,7 @@ class Machine:
     friction: Friction
     limits: Limits
     workspace: Workspace
+    hotend: Hotend | None = None  # None: the file has no [hotend], no flow cap of its own
     source: str = field(default="<built-in>", compare=False)
 
     @property
@@ -178,6 +189,8 @@ _SCHEMA: dict[str, dict[str, str]] = {
     "workspace": {"radius": "pos", "z_min": "float", "z_max": "float", "theta_max_deg": "nonneg",
                   "min_link_elevation_deg": "nonneg", "max_condition": "pos", "theta_scale": "pos"},
 }
+# Optional: a machine without it has no hot-end flow cap of its own.
+_HOTEND_SCHEMA = {"max_flow_mm3_s": "pos", "filament_diameter_mm": "pos"}
 _POD_SCHEMA = {"rail_point": "vec3", "rail_direction": "unit3", "attachment": "vec3", "body": "body"}
 # Machine fields that with_values validates, by the kinds of their file keys.
 _FIELD_KINDS = {"link_length": "pos", "link_spacing": "pos", "link_mass": "nonneg", "slider_mass": "nonneg",
@@ -237,7 +250,7 @@ def _value(source: str, key: str, kind: str, v: Any) -> Any:
 
 def machine_from_dict(data: dict[str, Any], source: str = "<dict>") -> Machine:
     """Validate a parsed TOML document and build a :class:`Machine`."""
-    allowed = [*_SCHEMA, "pods"]
+    allowed = [*_SCHEMA, "hotend", "pods"]
     for section in data:
         if section not in allowed:
             raise _unknown(source, "", f"[{section}]", [f"[{s}]" for s in allowed])
@@ -276,6 +289,7 @@ def machine_from_dict(data: dict[str, Any], source: str = "<dict>") -> Machine:
                 raise MachineError(source, f"{where}{key}", "missing key")
         pods.append(Pod(**{k: _value(source, f"{where}{k}", kind, pod[k]) for k, kind in _POD_SCHEMA.items()}))
 
+    hotend = _hotend(data.get("hotend"), source)
     m, p, w = vals["machine"], vals["platform"], vals["workspace"]
     machine = Machine(
         name=m["name"], description=m["description"] or "", gravity=m["gravity"], pods=tuple(pods),
@@ -284,10 +298,27 @@ def machine_from_dict(data: dict[str, Any], source: str = "<dict>") -> Machine:
         connector_mass=vals["connector"]["mass"], platform_mass=p["mass"],
         platform_com=p["centre_of_mass"], platform_inertia=p["inertia"], nozzle=p["nozzle"],
         friction=Friction(**vals["friction"]), limits=Limits(**vals["limits"]),
-        workspace=Workspace(**w), source=source,
+        workspace=Workspace(**w), hotend=hotend, source=source,
     )
     _check_consistency(machine, source)
     return machine
+
+
+def _hotend(table: Any, source: str) -> Hotend | None:
+    """The optional ``[hotend]`` section (mm^3/s and mm in the file), in SI."""
+    if table is None:
+        return None
+    if not isinstance(table, dict):
+        raise MachineError(source, "[hotend]", "must be a table")
+    for key in table:
+        if key not in _HOTEND_SCHEMA:
+            raise _unknown(source, "[hotend] ", key, list(_HOTEND_SCHEMA))
+    for key in _HOTEND_SCHEMA:
+        if key not in table:
+            raise MachineError(source, f"[hotend] {key}", "missing key")
+    flow = _value(source, "[hotend] max_flow_mm3_s", "pos", table["max_flow_mm3_s"])
+    diameter = _value(source, "[hotend] filament_diameter_mm", "pos", table["filament_diameter_mm"])
+    return Hotend(max_flow=flow * 1e-9, filament_diameter=diameter * 1e-3)
 
 
 def _check_consistency(machine: Machine, source: str) -> None:
