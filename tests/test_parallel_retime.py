@@ -161,8 +161,9 @@ def _feeds(out: list[str]) -> list[Move]:
 def test_max_speed_caps_every_written_feed():
     from speedopt.retime import SpeedCaps
 
-    _, free = retime_gcode(CAP_LINES, file="box.gcode")
-    out, report = retime_gcode(CAP_LINES, file="box.gcode", caps=SpeedCaps(max_speed=0.1))
+    # About the speed cap alone: drive-only timing (no hot-end or slicer flow limit) against it.
+    _, free = retime_gcode(CAP_LINES, file="box.gcode", flow_limit=False)
+    out, report = retime_gcode(CAP_LINES, file="box.gcode", caps=SpeedCaps(max_speed=0.1), flow_limit=False)
     feeds = [m.feed for m in _feeds(out)]
     assert max(feeds) <= 0.1 * 60e3 + 0.05  # mm/min, written with one decimal
     assert report.duration_s > free.duration_s
@@ -213,5 +214,8 @@ def test_cli_caps_in_the_report(tmp_path):
                           "--max-flow", "6", "--json"], capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr
     caps = json.loads(res.stdout)["speed_caps"]
-    assert caps == {"max_speed_mm_s": 80.0, "max_flow_mm3_s": 6.0, "filament_diameter_mm": 1.75}
+    # The command line's flow limit is stricter than the machine's hot end (15 mm^3/s): it applies.
+    assert caps["max_speed_mm_s"] == 80.0 and caps["max_flow_mm3_s"] == 6.0 and caps["max_flow_from"] == "command line"
+    assert caps["filament_diameter_mm"] == 1.75 and caps["filament_diameter_from"] == "machine file"
+    assert {(f["from"], f["mm3_s"]) for f in caps["flow_limits"]} == {("command line", 6.0), ("machine file", 15.0)}
     assert max(m.feed for m in _feeds((tmp_path / "o.gcode").read_text().splitlines())) <= 80 * 60 + 0.05

@@ -3,14 +3,16 @@ printer displays (M73, the estimate comment) follow the re-timed moves."""
 
 from __future__ import annotations
 
+import math
 import tomllib
 from importlib import resources
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from speedopt import MachineError, reference_machine
-from speedopt.gcode import read_lines, slicer_config
+from speedopt.gcode import Move, Passthrough, parse_gcode, read_lines, slicer_config, slicer_estimate
 from speedopt.gcode.slicer_config import (
     SETTING_KEYS,
     config_line,
@@ -19,6 +21,7 @@ from speedopt.gcode.slicer_config import (
     settings_from_lines,
 )
 from speedopt.machine import machine_from_dict
+from speedopt.retime import SpeedCaps, retime_file, retime_gcode
 
 
 def _reference_dict() -> dict:
@@ -118,3 +121,177 @@ def test_settings_from_the_environment():
     assert env.origin == "environment"
     assert env.flow_limits() == [("filament_max_volumetric_speed", pytest.approx(8e-9))]
     assert env.filament_diameter == pytest.approx(1.75e-3)
+
+
+# --- re-timed prints: the flow caps hold, and the printer's times follow ----------------------------
+
+HOTEND_FLOW = 15.0  # mm^3/s, the reference machine's [hotend]
+
+
+def _tail(lines: list[str]) -> list[str]:
+    """The end of a fixture: the slicer's estimate comment and its configuration block."""
+    return lines[next(i for i, line in enumerate(lines) if line.startswith("; filament used [mm]")):]
+
+
+def _with_m73(lines: list[str]) -> list[str]:
+    """``lines`` with PrusaSlicer-style remaining-time lines: ``M73 P.. R..`` (whole numbers, as
+    PrusaSlicer writes them) and the silent mode's ``M73 Q.. S..`` (here with decimals, so that
+    the rewritten values can be compared within 1 %) at the start, at every layer change and
+    every 60 moves (PrusaSlicer adds one each minute, inside the layers), and at the end."""
+    out, moves = ["M73 P0 R19", "M73 Q0.00 S19.00"], 0
+    for line in lines:
+        out.append(line)
+        moves += line.startswith("G1 ")
+        if line == ";LAYER_CHANGE" or (line.startswith("G1 ") and moves % 60 == 0):
+            out += ["M73 P50 R9", "M73 Q50.00 S9.00"]
+    return out + ["M73 P100 R0", "M73 Q100.00 S0.00"]
+
+
+def _fixture(name: str, lines: int, *, m73: bool = False, config: dict[str, str] | None = None) -> list[str]:
+    full = read_lines(DATA / name)
+    body = _with_m73(full[:lines]) if m73 else full[:lines]
+    tail = [f"; {p[0]} = {config[p[0]]}" if config and (p := config_line(t)) and p[0] in config else t
+            for t in _tail(full)]
+    return body + tail
+
+
+def _written_moves(out: list[str]) -> list[Move]:
+    return [m for m in parse_gcode(out) if isinstance(m, Move)]
+
+
+def _flows(out: list[str], diameter_mm: float = 1.75) -> np.ndarray:
+    """mm^3/s of every written extruding move, from its E, length and F alone."""
+    area = math.pi * diameter_mm**2 / 4
+    rates = []
+    for m in _written_moves(out):
+        if m.kind == "extrude":
+            assert m.arc is None  # the fixtures have no arcs: the length is the chord
+            length_mm = math.dist(m.start, m.end) * 1e3
+            rates.append(m.feed / 60.0 * m.e_delta / length_mm * area)
+    return np.array(rates)
+
+
+def _timeline(out: list[str]) -> tuple[list[float], list[str], float]:
+    """The printer's time line of written G-code: the elapsed time at each M73 line (from the
+    written moves' length / F, E-only moves |E| / F), those lines, and the total."""
+    t, at, texts = 0.0, [], []
+    for item in parse_gcode(out):
+        if isinstance(item, Passthrough):
+            if item.command == "M73":
+                at.append(t)
+                texts.append(item.text)
+        elif item.kind == "retract":
+            t += abs(item.e_delta) / item.feed * 60.0
+        elif not item.is_zero_length:
+            t += math.dist(item.start, item.end) * 1e3 / item.feed * 60.0
+    return at, texts, t
+
+
+@pytest.fixture(scope="module")
+def box_m73(tmp_path_factory):
+    """A 41-layer stretch of the box (about 2500 moves, three segments) with M73 lines and the
+    slicer's estimate, re-timed by default through the file route, as a post-processing script."""
+    src = tmp_path_factory.mktemp("m73") / "box.gcode"
+    src.write_text("\n".join(_fixture("box-20mm.gcode", 3200, m73=True)) + "\n")
+    out = src.with_name("out.gcode")
+    report = retime_file(src, out, jobs=2)
+    return src, out.read_text().splitlines(), report
+
+
+@pytest.mark.parametrize("name, lines", [("paper-cylinder-vase.gcode", 1400), ("paper-cylinder-solid.gcode", 2000)])
+def test_default_keeps_every_extruding_move_within_the_hot_end(name, lines):
+    out, report = retime_gcode(_fixture(name, lines), file=name)
+    flows = _flows(out)
+    assert flows.max() <= HOTEND_FLOW * 1.005  # written E, length and F: rounded to 5, 3 and 1 decimals
+    assert flows.max() > 0.9 * HOTEND_FLOW  # the cap binds somewhere
+    caps = report.as_json()["speed_caps"]
+    assert caps["max_flow_from"] == "machine file" and caps["filament_diameter_from"] == "slicer file"
+    assert report.capped_moves["flow"] > 0
+
+
+def test_box_default_within_the_hot_end_and_drive_only_is_not(box_m73):
+    _, out, report = box_m73
+    flows = _flows(out)
+    assert flows.max() <= HOTEND_FLOW * 1.005 and flows.max() > 0.9 * HOTEND_FLOW
+    free, free_report = retime_gcode(read_lines(DATA / "box-20mm.gcode")[:1100], flow_limit=False)
+    assert _flows(free).max() > 2 * HOTEND_FLOW  # what the default prevents
+    assert "speed_caps" not in free_report.as_json()
+
+
+def test_the_slicer_limit_applies_when_stricter():
+    lines = _fixture("box-20mm.gcode", 1100, m73=True, config={"filament_max_volumetric_speed": "6"})
+    out, report = retime_gcode(lines, file="box.gcode")
+    flows = _flows(out)
+    assert flows.max() <= 6.0 * 1.005 and flows.max() > 0.9 * 6.0
+    caps = report.as_json()["speed_caps"]
+    assert caps["max_flow_mm3_s"] == pytest.approx(6.0) and caps["max_flow_from"] == "slicer file"
+    assert {(f["from"], f["key"]) for f in caps["flow_limits"]} == {
+        ("machine file", "[hotend] max_flow_mm3_s"), ("slicer file", "filament_max_volumetric_speed")}
+    # The list route rewrites M73 as the file route does.
+    at, texts, total = _timeline(out)
+    for t, text in zip(at, texts, strict=True):
+        if text.startswith("M73 Q"):
+            assert float(text.split("S")[1]) * 60 == pytest.approx(total - t, rel=0.01, abs=0.3)
+    # Without the flow limits neither the slicer's nor the hot end's limit applies.
+    free, _ = retime_gcode(lines, file="box.gcode", flow_limit=False)
+    assert _flows(free).max() > 2 * HOTEND_FLOW
+
+
+def test_m73_follows_the_retimed_timeline(box_m73):
+    src, out, report = box_m73
+    at, texts, total = _timeline(out)
+    assert total == pytest.approx(report.duration_s, rel=2e-3)  # F written with one decimal
+    assert len(texts) == sum(line.startswith("M73") for line in read_lines(src)) > 80
+    assert report.time_lines["m73"] == len(texts)
+    progress, remaining = {"P": [], "Q": []}, {"P": [], "Q": []}
+    for t, text in zip(at, texts, strict=True):
+        words = dict((w[0], float(w[1:])) for w in text.split()[1:])
+        mode, rest = ("P", "R") if "P" in words else ("Q", "S")
+        progress[mode].append(words[mode])
+        remaining[mode].append(words[rest])
+        if mode == "Q":  # written with the file's two decimals: within 1 % of the re-timed time line
+            assert words["S"] * 60 == pytest.approx(total - t, rel=0.01, abs=0.3)
+            assert words["Q"] == pytest.approx(100 * t / total, abs=0.3)
+        else:  # whole numbers, as PrusaSlicer writes them (and firmware reads them)
+            assert abs(words["R"] - (total - t) / 60) <= 0.5 + 1e-9
+            assert abs(words["P"] - 100 * t / total) <= 0.5 + 1e-9
+    for mode in "PQ":
+        assert np.all(np.diff(progress[mode]) >= 0) and np.all(np.diff(remaining[mode]) <= 0)
+        assert progress[mode][0] == 0 and progress[mode][-1] == 100 and remaining[mode][-1] == 0
+    # The slicer's own timeline said 19 minutes at the start; the re-timed print is shorter.
+    assert remaining["P"][0] == round(total / 60) < 19
+
+
+def test_estimate_comment_is_read_back_as_the_new_time(box_m73):
+    _, out, report = box_m73
+    assert report.slicer_estimate_s == 19 * 60 + 8
+    assert slicer_estimate(out) == pytest.approx(report.duration_s, abs=0.5)
+    assert "; speedopt: the slicer estimated (normal mode) = 19m 8s" in out
+    new = out.index("; speedopt: the slicer estimated (normal mode) = 19m 8s") - 1
+    assert out[new].startswith("; estimated printing time (normal mode) = ")
+    assert report.time_lines["time_comments"] == 1
+
+
+def test_keep_slicer_speeds_caps_the_feature_at_its_own_feed():
+    lines = read_lines(DATA / "box-20mm.gcode")[:1100]
+    out, report = retime_gcode(lines, file="box.gcode", caps=SpeedCaps(keep_slicer_speeds=("ExternalPerimeter",)))
+    kept = "External perimeter"
+    # Walk the written pieces along the original moves: each piece of a kept move is at most its F.
+    original = iter([m for m in parse_gcode(lines) if isinstance(m, Move) and m.kind == "extrude"])
+    cur = next(original)
+    checked = 0
+    for m in _written_moves(out):
+        if m.kind != "extrude":
+            continue
+        if m.feature == kept:
+            assert m.feed <= cur.feed + 0.05
+            checked += 1
+        if np.allclose(m.end, cur.end, atol=1e-6):
+            cur = next(original, cur)
+    assert checked > 30
+    # At the slicer's feed, with acceleration, the feature cannot take less than the slicer's length / F.
+    assert report.by_feature[kept] >= report.slicer_by_feature[kept] * (1 - 1e-3)
+    assert report.capped_by_feature[kept]["slicer_speed"] > 0
+    assert report.as_json()["speed_caps"]["keep_slicer_speeds"] == ["ExternalPerimeter"]
+    # Other features are not held to the slicer's speeds.
+    assert report.by_feature["Perimeter"] < report.slicer_by_feature["Perimeter"]

@@ -15,8 +15,10 @@ import argparse
 import os
 import sys
 
+from ..gcode.slicer_config import settings_from_environment
 from ..report import rounded, write_json
 from ..retime import RetimeOptions, SpeedCaps, retime_file, retime_stream_to
+from ..retime.caps import FlowLimit, feature_key
 from .common import add_machine_option, available_cpus, jobs_count, machine_from, positive_float, print_json
 
 DEFAULT_MAX_JOBS = 8  # each worker holds its own ~150 MB (Python, CasADi, toppra): cap the default
@@ -30,6 +32,13 @@ def offset_mm(text: str) -> tuple[float, float, float]:
     if len(parts) != 3 or not all(abs(v) < 1e6 for v in parts):
         raise argparse.ArgumentTypeError(f"expected three finite numbers X,Y,Z in mm, got {text!r}")
     return parts[0] * 1e-3, parts[1] * 1e-3, parts[2] * 1e-3
+
+
+def feature_list(text: str) -> tuple[str, ...]:
+    names = tuple(name.strip() for name in text.split(",") if name.strip())
+    if not names:
+        raise argparse.ArgumentTypeError(f"expected feature names separated by commas, got {text!r}")
+    return names
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -59,9 +68,19 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="cap the tool speed of every move, travels included (default: the drive limits only)")
     p.add_argument("--max-flow", type=positive_float, default=None, metavar="MM3/S",
                    help="cap each extruding move at the speed where it melts this much filament per second "
-                        "(what the hot end can melt; its E per length sets the speed)")
-    p.add_argument("--filament-diameter", type=positive_float, default=1.75, metavar="MM",
-                   help="filament diameter for --max-flow (default 1.75)")
+                        "(its E per length sets the speed); by default the hot end's flow ([hotend] of the machine "
+                        "file) and the slicer's own limits (filament_max_volumetric_speed, max_volumetric_speed, "
+                        "from the file's configuration or SLIC3R_* variables) cap it already: the strictest applies")
+    p.add_argument("--no-flow-limit", action="store_true",
+                   help="drive-only timing: ignore the hot end's and the slicer's flow limits (--max-flow and "
+                        "--max-speed still apply)")
+    p.add_argument("--filament-diameter", type=positive_float, default=None, metavar="MM",
+                   help="filament diameter for the flow caps (default: the slicer's filament_diameter, else the "
+                        "machine file's [hotend], else 1.75)")
+    p.add_argument("--keep-slicer-speeds", type=feature_list, default=(), metavar="FEATURES",
+                   help="comma-separated features (as in the file's ;TYPE: comments, case and spaces ignored, e.g. "
+                        "ExternalPerimeter,OverhangPerimeter,BridgeInfill) whose extruding moves keep the slicer's "
+                        "F as a cap")
     add_machine_option(p)
     p.add_argument("--json", action="store_true", help="print the report as JSON on standard output")
     p.set_defaults(func=run)
@@ -69,17 +88,27 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     machine = machine_from(args)
+    caps = SpeedCaps(max_speed=None if args.max_speed is None else args.max_speed * 1e-3,
+                     flow_limits=() if args.max_flow is None else (FlowLimit(args.max_flow * 1e-9, "command line",
+                                                                             "--max-flow"),),
+                     filament_diameter=None if args.filament_diameter is None else args.filament_diameter * 1e-3,
+                     diameter_from="command line", keep_slicer_speeds=args.keep_slicer_speeds)
+    # Run as a PrusaSlicer/OrcaSlicer post-processing script, the settings are in SLIC3R_* too.
+    environment = settings_from_environment()
     options = RetimeOptions(machine=machine, tolerance=args.tolerance * 1e-3, file=args.input, offset=args.offset,
-                            jobs=args.jobs or min(available_cpus(), DEFAULT_MAX_JOBS),
-                            caps=SpeedCaps(max_speed=None if args.max_speed is None else args.max_speed * 1e-3,
-                                           max_flow=None if args.max_flow is None else args.max_flow * 1e-9,
-                                           filament_diameter=args.filament_diameter * 1e-3))
+                            jobs=args.jobs or min(available_cpus(), DEFAULT_MAX_JOBS), caps=caps,
+                            flow_limit=not args.no_flow_limit, slicer=() if environment is None else (environment,))
     # Streaming, memory bounded by one print chain: in place / -o through a temporary file renamed
     # over the target when complete (input untouched on any error), '-' to standard output.
     if args.output == "-":
         report = retime_stream_to(args.input, sys.stdout, options=options, csv=args.csv)
     else:
         report = retime_file(args.input, args.output, options=options, csv=args.csv)
+    unmatched = [f for f in args.keep_slicer_speeds if not any(
+        feature_key(f) == feature_key(name) for name in report.slicer_by_feature)]
+    if unmatched:
+        print(f"speedopt retime: warning: --keep-slicer-speeds: no move of feature {', '.join(unmatched)} in "
+              f"{args.input} (its features: {', '.join(sorted(report.slicer_by_feature))})", file=sys.stderr)
     if args.report:
         write_json(args.report, rounded(report.as_json()))
     if args.json:
@@ -87,8 +116,11 @@ def run(args: argparse.Namespace) -> int:
     elif args.output != "-":
         est = report.slicer_estimate_s
         slicer = f" (slicer estimate {est:.0f} s)" if est is not None else ""
+        flow = report.speed_caps.get("max_flow_mm3_s")
+        capped = (f"; flow capped at {flow:g} mm^3/s ({report.speed_caps['max_flow_from']})" if flow is not None
+                  else "; no flow cap")
         target = args.output or f"{args.input} (in place)"
         print(f"{os.path.basename(args.input)}: {report.moves} moves re-timed, estimated {report.duration_s:.1f} s"
-              f"{slicer}; peak |f| {max(report.peak_force_N):.2f} N, peak |P| {max(report.peak_power_W):.2f} W; "
-              f"written to {target}")
+              f"{slicer}{capped}; peak |f| {max(report.peak_force_N):.2f} N, "
+              f"peak |P| {max(report.peak_power_W):.2f} W; written to {target}")
     return 0

@@ -14,6 +14,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
+from ..gcode.slicer_config import SlicerSettings
 from ..machine import Limits, Machine, reference_machine
 from ..paths.blend import DEFAULT_TOLERANCE
 from ..timing import default_limits
@@ -68,10 +69,14 @@ class RetimeOptions:
     ``tolerance`` (m) bounds the corner blends; ``file`` names the input in messages and the
     report; ``offset`` (m) is added to G-code coordinates to get machine coordinates; ``window``
     sets the windowed timing; ``pieces`` the feed pieces; ``caps`` caps the path speed besides
-    the drive limits; ``jobs`` > 1 times segments in that many worker processes (the output is
-    the same for any value); ``progress`` None shows a bar only on a terminal; ``csv_rows``
-    bounds the drive-trajectory CSV; ``keep_trajectories`` keeps every timed trajectory in the
-    report (memory grows with the file; for tests and studies).
+    the drive limits; ``flow_limit`` (default True) adds to them the flow the hot end can melt
+    (the machine's ``[hotend]``) and the slicer's own flow limits (its settings in the file, and
+    ``slicer``: settings known from elsewhere, e.g. a post-processing script's environment), the
+    strictest applying (False: drive limits and ``caps`` only); ``jobs`` > 1 times segments in
+    that many worker processes (the output is the same for any value); ``progress`` None shows
+    a bar only on a terminal; ``csv_rows`` bounds the drive-trajectory CSV;
+    ``keep_trajectories`` keeps every timed trajectory in the report (memory grows with the
+    file; for tests and studies).
     """
 
     machine: Machine = field(default_factory=reference_machine)
@@ -82,6 +87,8 @@ class RetimeOptions:
     window: WindowSettings = WindowSettings()
     pieces: PieceRule = PieceRule()
     caps: SpeedCaps = SpeedCaps()
+    flow_limit: bool = True
+    slicer: tuple[SlicerSettings, ...] = ()
     stream: StreamSettings = StreamSettings()
     jobs: int = 1
     progress: bool | None = None
@@ -94,6 +101,7 @@ class RetimeOptions:
         if self.limits is None:
             object.__setattr__(self, "limits", default_limits(self.machine))
         object.__setattr__(self, "offset", tuple(float(v) for v in self.offset))
+        object.__setattr__(self, "slicer", tuple(self.slicer))
         if not (math.isfinite(self.tolerance) and self.tolerance > 0):
             raise ValueError(f"tolerance must be a positive length in m, got {self.tolerance!r}")
         if int(self.jobs) != self.jobs or self.jobs < 1:
@@ -103,6 +111,13 @@ class RetimeOptions:
     def source_name(self) -> str:
         """The input's name in messages."""
         return self.file if self.file is not None else "<gcode>"
+
+    def printable(self, file_settings: SlicerSettings | None) -> RetimeOptions:
+        """The options a run times with: ``caps`` completed by :meth:`SpeedCaps.printable` from the
+        machine's hot end and the slicer's settings (``file_settings``, read from the G-code
+        file, then ``slicer``)."""
+        caps = self.caps.printable(self.machine.hotend, (file_settings, *self.slicer), self.flow_limit)
+        return replace(self, caps=caps)
 
     def updated(self, **changes: Any) -> RetimeOptions:
         """A copy with ``changes`` (field names of this class; an unknown name is a TypeError)."""

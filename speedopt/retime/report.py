@@ -58,7 +58,13 @@ class RetimeReport:
     grid_points: int = 0
     tolerance_mm: float = DEFAULT_TOLERANCE * 1e3
     limits: dict[str, float | None] = field(default_factory=dict)
-    speed_caps: dict[str, float] = field(default_factory=dict)  # SpeedCaps.as_json()
+    speed_caps: dict[str, Any] = field(default_factory=dict)  # SpeedCaps.as_json()
+    # Set once for the whole file (by the entry points, not merged from segments):
+    slicer_by_feature: dict[str, float] = field(default_factory=dict)  # the slicer's length / F per feature
+    capped_moves: dict[str, int] = field(default_factory=dict)  # extruding moves at each kind of cap
+    capped_by_feature: dict[str, dict[str, int]] = field(default_factory=dict)
+    slicer_settings: list[dict[str, Any]] = field(default_factory=list)  # SlicerSettings.as_json()
+    time_lines: dict[str, int] = field(default_factory=dict)  # M73 and time comments rewritten
     trajectories: list[tuple[str, float, Trajectory]] = field(default_factory=list, repr=False)
     stats: StreamStats = field(default_factory=StreamStats, repr=False)
 
@@ -90,6 +96,10 @@ class RetimeReport:
         }
         if self.speed_caps:
             out["speed_caps"] = dict(self.speed_caps)
+        for name in ("slicer_by_feature", "capped_moves", "capped_by_feature", "slicer_settings", "time_lines"):
+            value = getattr(self, name)
+            if value or (name == "capped_moves" and self.speed_caps):
+                out[name] = value.copy()
         if self.slicer_estimate_s is not None:
             out["slicer_estimate_s"] = self.slicer_estimate_s
         return out

@@ -124,12 +124,14 @@ def _then_raise(items: list[Item], error: BaseException) -> Iterator[Item]:
 class Segmented:
     """Cut the parsed stream into segments at rest points and time each on its own, in order.
 
-    ``emit`` receives the output lines in file order; ``report`` the merged segment reports.
+    ``emit`` receives the output lines in file order; ``report`` the merged segment reports;
+    ``watch(item, pieces)``, if given, sees each item just before its lines are emitted.
     """
 
     def __init__(self, options: RetimeOptions, report: RetimeReport, emit: Callable[[str], None],
-                 csv: CsvSink | None, bar: tqdm):
+                 csv: CsvSink | None, bar: tqdm, watch: Callable[[Item, FeedPieces | None], None] | None = None):
         self.options, self.report, self.emit, self.csv, self.bar = options, report, emit, csv, bar
+        self.watch = watch
         self.on_time_line = csv is not None or options.keep_trajectories  # these need one time line
         self.jobs = 1 if self.on_time_line else options.jobs
         self.writer = RetimedWriter()
@@ -148,6 +150,8 @@ class Segmented:
     # --- output, in file order ---------------------------------------------------------------
 
     def _write_item(self, item: Item, pieces: FeedPieces | None) -> None:
+        if self.watch is not None:
+            self.watch(item, pieces)
         for line in self.writer.lines(item, pieces):
             self.emit(line)
 

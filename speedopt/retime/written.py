@@ -1,0 +1,114 @@
+"""The re-timed file as the printer will run it: the time at each output line, from the written feeds.
+
+:class:`WrittenTimes` watches every item as the writer emits it, in file order, with the feed
+pieces it is written with.  From them it keeps
+
+* the elapsed time (s) of the written moves: each piece takes its length over its F, an E-only
+  move ``|E| / F``, exactly the times the pieces were made from, so the sum is the report's
+  estimate;
+* the output lines that state times (M73, the slicer's estimate and elapsed-time comments) with
+  the elapsed time at them: the total is known only at the end, so they are rewritten when the
+  body is copied out (:meth:`fixed`);
+* the slicer's own time line per feature (length / F of each original move, no acceleration:
+  how the slicer's feeds add up) for the report's ``slicer_by_feature``;
+* which cap bound each extruding move (its fastest written piece reached the cap), counted per
+  cap and per feature.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Iterator, Sequence
+
+from ..gcode.printer_times import is_time_line, retimed_lines
+from ..gcode.reader import Item, Move, Passthrough
+from ..timing.travel import rest_time
+from .caps import SpeedCaps
+from .feeds import move_length_mm
+from .report import RetimeReport
+
+CAP_REACHED = 0.99  # a move is "capped" when its fastest written piece is within 1 % of its cap
+
+
+def feature_of(m: Move) -> str:
+    """The report's feature name of a move (as the timing stages name it)."""
+    if m.kind in ("travel", "retract"):
+        return m.kind
+    return m.feature or "unknown"
+
+
+def slicer_time(m: Move) -> float:
+    """The time (s) the slicer's own feed gives a move: its length over F (E-only: |E| / F)."""
+    if m.kind == "retract":
+        return rest_time(m.e_delta, m.feed)
+    if m.is_zero_length or not m.feed:
+        return 0.0
+    return move_length_mm(m) / m.feed * 60.0
+
+
+class WrittenTimes:
+    """Elapsed time, time lines, the slicer's time per feature and the caps met, by output line."""
+
+    def __init__(self, caps: SpeedCaps | None = None):
+        self.caps = SpeedCaps() if caps is None else caps
+        self.t = 0.0  # s of the written moves so far
+        self.lines = 0  # output lines emitted so far
+        self.time_lines: list[tuple[int, float, str]] = []  # (output line index, elapsed s, text)
+        self.slicer_by_feature: dict[str, float] = {}
+        self.capped: dict[str, int] = {}
+        self.capped_by_feature: dict[str, dict[str, int]] = {}
+
+    def counting(self, emit: Callable[[str], None]) -> Callable[[str], None]:
+        """``emit`` that also counts the lines it is given (to index the time lines)."""
+        def counted(line: str) -> None:
+            emit(line)
+            self.lines += 1
+        return counted
+
+    def item(self, item: Item, pieces: Sequence[tuple[float, float]] | None) -> None:
+        """``item`` is about to be written (with ``pieces``, or verbatim)."""
+        if isinstance(item, Passthrough):
+            if is_time_line(item.text):
+                self.time_lines.append((self.lines, self.t, item.text))
+            return
+        feature = feature_of(item)
+        self.slicer_by_feature[feature] = self.slicer_by_feature.get(feature, 0.0) + slicer_time(item)
+        if pieces is None:
+            if item.kind == "retract":
+                self.t += rest_time(item.e_delta, item.feed)
+            return
+        length, done, fastest = move_length_mm(item), 0.0, 0.0
+        for f, feed in pieces:
+            self.t += (f - done) * length / feed * 60.0
+            done, fastest = f, max(fastest, feed)
+        if item.kind == "extrude" and self.caps.active:
+            cap, which = self.caps.binding(item)
+            if which is not None and fastest / 60.0 * 1e-3 >= CAP_REACHED * cap:
+                self.capped[which] = self.capped.get(which, 0) + 1
+                per = self.capped_by_feature.setdefault(feature, {})
+                per[which] = per.get(which, 0) + 1
+
+    def fixed(self, lines: Iterable[str], total: float) -> Iterator[str]:
+        """``lines`` (the output, without header) with the time lines rewritten for ``total`` s."""
+        pending = iter(self.time_lines)
+        nxt = next(pending, None)
+        for index, line in enumerate(lines):
+            if nxt is not None and index == nxt[0]:
+                yield from retimed_lines(nxt[2], nxt[1], total)
+                nxt = next(pending, None)
+            else:
+                yield line
+
+    def fill(self, report: RetimeReport) -> None:
+        """Put what was watched into the file's report."""
+        report.slicer_by_feature = dict(self.slicer_by_feature)
+        report.capped_moves = dict(self.capped)
+        report.capped_by_feature = {k: dict(v) for k, v in self.capped_by_feature.items()}
+        report.time_lines = self.counts()
+
+    def counts(self) -> dict[str, int]:
+        """How many time lines of each kind there are (for the report)."""
+        out: dict[str, int] = {}
+        for _, _, text in self.time_lines:
+            kind = "m73" if text.lstrip()[:3].upper() == "M73" else "time_comments"
+            out[kind] = out.get(kind, 0) + 1
+        return out
