@@ -13,6 +13,7 @@ import pytest
 
 from speedopt import MachineError, reference_machine
 from speedopt.gcode import Move, Passthrough, parse_gcode, read_lines, slicer_config, slicer_estimate
+from speedopt.gcode.printer_times import is_time_line, retimed_lines
 from speedopt.gcode.slicer_config import (
     SETTING_KEYS,
     config_line,
@@ -295,3 +296,57 @@ def test_keep_slicer_speeds_caps_the_feature_at_its_own_feed():
     assert report.as_json()["speed_caps"]["keep_slicer_speeds"] == ["ExternalPerimeter"]
     # Other features are not held to the slicer's speeds.
     assert report.by_feature["Perimeter"] < report.slicer_by_feature["Perimeter"]
+
+
+# --- the time lines, rewritten (pure) --------------------------------------------------------------
+
+@pytest.mark.parametrize("line, new, kept", [
+    ("; estimated printing time (normal mode) = 19m 8s", "; estimated printing time (normal mode) = 7m 16s",
+     "; speedopt: the slicer estimated (normal mode) = 19m 8s"),
+    ("; estimated printing time (silent mode) = 1d 2h 3m 4s", "; estimated printing time (silent mode) = 7m 16s",
+     "; speedopt: the slicer estimated (silent mode) = 1d 2h 3m 4s"),
+    ("; model printing time: 32m 1s; total estimated time: 38m 27s",
+     "; model printing time: 32m 1s; total estimated time: 7m 16s", "; speedopt: the slicer estimated total = 38m 27s"),
+    (";TIME:1234", ";TIME:436", ";speedopt: the slicer estimated TIME 1234"),
+])
+def test_estimate_comments_in_the_slicers_format(line, new, kept):
+    out = retimed_lines(line, 100.0, 436.4)
+    assert out == [new, kept]
+    assert slicer_estimate([line]) != 436 and slicer_estimate(out) == 436  # the kept value is not read
+    assert not is_time_line(kept)
+
+
+def test_m73_and_elapsed_lines():
+    assert retimed_lines("M73 P0 R20", 100.0, 436.4) == ["M73 P23 R6"]
+    assert retimed_lines("M73 Q12.5 S3.25 ; silent", 100.0, 436.4) == ["M73 Q22.9 S5.61 ; silent"]
+    assert retimed_lines("M73 P100 R0", 436.4, 436.4) == ["M73 P100 R0"]
+    assert retimed_lines(";TIME_ELAPSED:12.5", 100.0, 436.4) == [";TIME_ELAPSED:100.000000"]
+    assert is_time_line("M73 P1 R2") and not is_time_line("M730") and not is_time_line("G1 X1")
+
+
+def test_cli_flow_sources_and_no_flow_limit(tmp_path):
+    import json
+    import os
+    import subprocess
+    import sys
+
+    exe = os.path.join(os.path.dirname(sys.executable), "speedopt")
+    src = tmp_path / "box.gcode"
+    src.write_text("\n".join(read_lines(DATA / "box-20mm.gcode")[:400]) + "\n")
+    env = {**os.environ, "SLIC3R_FILAMENT_MAX_VOLUMETRIC_SPEED": "5", "SLIC3R_FILAMENT_DIAMETER": "1.75"}
+    res = subprocess.run([exe, "retime", str(src), "-o", str(tmp_path / "a.gcode"), "--json",
+                          "--keep-slicer-speeds", "ExternalPerimeter,Ironing"],
+                         capture_output=True, text=True, timeout=600, env=env)
+    assert res.returncode == 0, res.stderr
+    report = json.loads(res.stdout)
+    caps = report["speed_caps"]
+    assert caps["max_flow_mm3_s"] == 5.0 and caps["max_flow_from"] == "environment"
+    assert caps["filament_diameter_from"] == "environment"
+    assert report["slicer_settings"][0]["from"] == "environment"
+    assert _flows((tmp_path / "a.gcode").read_text().splitlines()).max() <= 5.0 * 1.005
+    assert "no move of feature Ironing" in res.stderr and "ExternalPerimeter" not in res.stderr
+    res = subprocess.run([exe, "retime", str(src), "-o", str(tmp_path / "b.gcode"), "--json", "--no-flow-limit"],
+                         capture_output=True, text=True, timeout=600, env=env)
+    assert res.returncode == 0, res.stderr
+    assert "speed_caps" not in json.loads(res.stdout)
+    assert _flows((tmp_path / "b.gcode").read_text().splitlines()).max() > 2 * HOTEND_FLOW
