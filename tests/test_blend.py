@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +11,7 @@ import pytest
 from speedopt.gcode import Move, chains, parse_gcode, read_gcode
 from speedopt.paths.base import ROTATION_RADIUS
 from speedopt.paths.blend import BlendedPath, blend_corners, line_path
+from speedopt.paths.geometry import polyline_distance, segment_distance
 
 DATA = Path(__file__).parent / "data"
 TOL = 0.02e-3
@@ -41,10 +41,7 @@ def distance_to_moves(path: BlendedPath, s: np.ndarray) -> np.ndarray:
     best = np.full(len(s), np.inf)
     for shift in range(-2, 3):
         k = np.clip(owner + shift, 0, len(path.moves) - 1)
-        a, b = starts[k], ends[k]
-        ab = b - a
-        t = np.clip(np.sum((pts - a) * ab, axis=1) / np.maximum(np.sum(ab * ab, axis=1), 1e-300), 0, 1)
-        best = np.minimum(best, np.linalg.norm(pts - (a + t[:, None] * ab), axis=1))
+        best = np.minimum(best, segment_distance(pts, starts[k], ends[k]))
     return best
 
 
@@ -130,13 +127,9 @@ def distance_to_arcs(path: BlendedPath, s: np.ndarray) -> float:
     from speedopt.gcode.writer import _position
     pts = path.evaluate(s)[:, :3]
     poly = np.array([np.array(_position(m, f)[:3]) * 1e-3 for m in path.moves for f in np.linspace(0, 1, 4001)])
-    a, b = poly[:-1], poly[1:]
     best = np.full(len(pts), np.inf)
-    for i in range(0, len(a), 4000):
-        aa, ab = a[i:i + 4000], b[i:i + 4000] - a[i:i + 4000]
-        t = np.clip(np.einsum("nkd,kd->nk", pts[:, None] - aa[None], ab) / np.maximum((ab * ab).sum(1), 1e-300), 0, 1)
-        d = np.linalg.norm(pts[:, None] - (aa[None] + t[..., None] * ab[None]), axis=2).min(axis=1)
-        best = np.minimum(best, d)
+    for i in range(0, len(poly) - 1, 4000):  # 4000 segments at a time
+        best = np.minimum(best, polyline_distance(pts, poly[i:i + 4001]))
     return float(best.max())
 
 
@@ -174,13 +167,26 @@ def test_line_path_and_rotation():
 
 
 def test_evaluate_is_vectorised(box_chains):
+    """Evaluating many s at once gives what evaluating each alone gives, for every derivative order, with
+    s unsorted and repeated and placed on both sides of every breakpoint (where a vectorised lookup of
+    the owning piece is easiest to get wrong), at the ends and in between."""
     path = blend_corners(max(box_chains, key=len), TOL)
-    s = np.linspace(0, path.length, 100_000)
-    t0 = time.perf_counter()
+    bp = path.breakpoints()
+    eps = 1e-9 * path.length
+    rng = np.random.default_rng(7)
+    s = np.concatenate([bp, np.clip(bp - eps, 0, path.length), np.clip(bp + eps, 0, path.length),
+                        0.5 * (bp[1:] + bp[:-1]), rng.uniform(0, path.length, 200)])
+    s = rng.permutation(np.concatenate([s, s[:50]]))
     for order in range(4):
-        out = path.evaluate(s, order)
-        assert out.shape == (100_000, 4) and np.all(np.isfinite(out))
-    assert time.perf_counter() - t0 < 2.0
+        together = path.evaluate(s, order)
+        assert together.shape == (len(s), 4) and np.all(np.isfinite(together))
+        alone = np.vstack([path.evaluate(np.array([x]), order) for x in s])
+        assert np.array_equal(together, alone), order
+    # and the values are the geometry: positions lie on the path between its ends, unit tangents
+    assert np.allclose(path.evaluate(np.array([0.0, path.length]))[:, :3],
+                       [path.moves[0].start, path.moves[-1].end], atol=TOL)
+    tangent = path.evaluate(s, 1)
+    assert np.allclose(np.linalg.norm(tangent * [1, 1, 1, ROTATION_RADIUS], axis=1), 1.0, atol=1e-9)
 
 
 def test_collinear_cusp_and_short_segments():

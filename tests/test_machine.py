@@ -1,5 +1,8 @@
+import math
+import re
 import tomllib
 from importlib import resources
+from pathlib import Path
 
 import pytest
 
@@ -18,12 +21,6 @@ def test_reference_machine_values():
     assert m.moving_mass == pytest.approx(4 * 0.30 + 8 * 0.020 + 2 * 0.015 + 0.25)
     assert m.limits.force == 20.0 and m.limits.power == 10.0
     assert [p.body for p in m.pods] == ["connector", "platform", "connector", "platform"]
-
-
-def write(tmp_path, data_text):
-    f = tmp_path / "bad.toml"
-    f.write_text(data_text)
-    return f
 
 
 
@@ -121,10 +118,39 @@ def _to_toml(d) -> str:
     return "\n".join(out) + "\n"
 
 
-def test_toml_writer_round_trips_reference(tmp_path):
+def _numeric_keys(d):
+    """(section, pod index or None, key, value) for every number, or vector with a non-zero entry, in d."""
+    for section, table in d.items():
+        for index, keys in (enumerate(table) if isinstance(table, list) else [(None, table)]):
+            for key, value in keys.items():
+                if isinstance(value, float | int) or (isinstance(value, list) and any(value)):
+                    yield section, index, key, value
+
+
+def test_every_key_of_a_machine_file_reaches_the_machine(tmp_path):
+    """A machine file is read key by key: the unchanged file gives the reference machine, and nudging any
+    single number (the largest entry of a vector; a rail direction is tilted) gives a different machine,
+    the same one the dict route builds, so no key is silently ignored or mixed up with another."""
     f = tmp_path / "ref.toml"
     f.write_text(_to_toml(reference_dict()))
     assert load_machine(f) == reference_machine()
+    nudged = 0
+    for section, index, key, value in _numeric_keys(reference_dict()):
+        d = reference_dict()
+        table = d[section][index] if index is not None else d[section]
+        if key == "rail_direction":  # read as a unit vector: tilt it (a longer one is the same direction)
+            table[key] = [value[0] + 0.01, *value[1:]]
+        elif isinstance(value, list):
+            i = max(range(len(value)), key=lambda j: abs(value[j]))
+            table[key] = [*value[:i], value[i] * 1.01, *value[i + 1:]]
+        else:
+            table[key] = value * 1.01 if value else 0.001  # a zero (z_min) moves by 1 mm
+        f.write_text(_to_toml(d))
+        m = load_machine(f)
+        assert m != reference_machine(), f"[{section}] {key} changed nothing"
+        assert m == machine_from_dict(d, str(f))
+        nudged += 1
+    assert nudged >= 35
 
 
 def test_with_values_validates_fields():
@@ -136,3 +162,48 @@ def test_with_values_validates_fields():
         m.with_values(link_length=0.0)
     with pytest.raises(MachineError, match=r"\[links\] length: .* too short"):
         m.with_values(link_length=0.2)
+
+
+_DOC_NUMBER = re.compile(r"(?<![\w^.])[-+]?\d+(?:\.\d+)?(?:e[-+]?\d+)?")
+
+
+def _documented_values(text: str) -> dict[str, list[float]]:
+    """Numbers in the value column of docs/reference-machine.md's tables, by the `[section] key` they name."""
+    out: dict[str, list[float]] = {}
+    for row in text.splitlines():
+        cells = [c.strip() for c in re.split(r"(?<!\\)\|", row.strip().strip("|"))] if row.startswith("|") else []
+        keyed = [i for i, c in enumerate(cells) if re.match(r"`\[\[?\w+\]?\]", c)]
+        if not keyed or keyed[0] + 1 >= len(cells):
+            continue
+        i = keyed[0]
+        section = re.match(r"`(\[\[?\w+\]?\](?: #\d)?)", cells[i]).group(1)
+        numbers = [float(x) for x in _DOC_NUMBER.findall(cells[i + 1])]
+        for key in re.findall(r"(\w+)`", cells[i]):
+            out[f"{section} {key}"] = numbers
+    return out
+
+
+def test_reference_machine_document_matches_the_file():
+    """Every number of reference.toml's [section] key appears in docs/reference-machine.md's row for that key
+    (zeros of vectors may be left out, e.g. a rail's z), and no section or pod of the file is undocumented."""
+    doc = (Path(__file__).parent.parent / "docs" / "reference-machine.md").read_text("utf-8")
+    documented = _documented_values(doc)
+    checked = 0
+    for section, table in reference_dict().items():
+        if section == "machine":
+            continue
+        items = [(f"[[pods]] #{i}", pod) for i, pod in enumerate(table, 1)] if section == "pods" \
+            else [(f"[{section}]", table)]
+        for where, keys in items:
+            for key, value in keys.items():
+                numbers = value if isinstance(value, list) else [value]
+                if isinstance(value, str):
+                    assert f'body = "{value}"' in doc or value in documented.get(f"{where} {key}", []), key
+                    continue
+                row = documented.get(f"{where} {key}", documented.get(f"[[pods]] {key}"))
+                assert row is not None, f"{where} {key} is not documented"
+                for x in numbers:
+                    assert x == 0 or any(math.isclose(abs(x), abs(y), rel_tol=1e-12) for y in row), \
+                        f"{where} {key} = {value} but the document says {row}"
+                checked += 1
+    assert checked >= 35

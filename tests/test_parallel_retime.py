@@ -9,11 +9,12 @@ import warnings
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from speedopt.gcode import GcodeError, Move, parse_gcode
+from speedopt.parallel import start_context
 from speedopt.retime import RetimeReport, StreamSettings, UnreachableError, read_lines, retime_file, retime_gcode
-from speedopt.retime.segments import start_context
 
 DATA = Path(__file__).parent / "data"
 LINES = read_lines(DATA / "box-20mm.gcode")[:3200]  # about 2500 moves: three segments
@@ -32,17 +33,42 @@ def _bad(lines: list[str], *numbers: int) -> list[str]:
     return out
 
 
-def test_file_has_several_segments():
-    moves = sum(isinstance(i, Move) for i in parse_gcode(LINES))
-    assert moves > 2 * StreamSettings().segment_moves
+@pytest.mark.slow
+def test_segments_are_cut_only_where_the_tip_is_at_rest(serial):
+    """The file spans three segments; wherever they are cut, no print chain is broken: on the time line, two
+    consecutive print timings with nothing but comments between them in the G-code (one chain, timed in
+    windows, which may meet inside a move) join at the same non-zero speed, so the tip never stops inside
+    a chain. A cut inside a chain would time its two halves rest to rest. Rests between print timings come
+    only where the G-code has something between them (a travel, a retraction, another command)."""
+    assert sum(isinstance(i, Move) for i in parse_gcode(LINES)) > 2 * StreamSettings().segment_moves
+    out, report = retime_gcode(LINES, file="box.gcode", keep_trajectories=True)
+    assert report.stats.segments >= 3
+    assert out == serial[0]  # keeping the trajectories changes nothing written
+    timeline = sorted(report.trajectories, key=lambda item: item[1])
+    prints = [traj for kind, _, traj in timeline if kind == "print"]
+    joins = 0
+    for a, b in zip(prints, prints[1:]):
+        last, first = a.path.source(a.path.length).line, b.path.source(0.0).line
+        assert last <= first  # in file order (a window may end inside a move, the next one starting there)
+        if all(not line.split(";", 1)[0].strip() for line in LINES[last:first - 1]):
+            end_speed, start_speed = a.law.state([a.duration])[1][0], b.law.state([0.0])[1][0]
+            assert end_speed > 1e-3 and end_speed == pytest.approx(start_speed, rel=1e-9), (last, first)
+            joins += 1
+    assert joins >= 2 and len(prints) > 50
+    # and the segments' time lines follow one another without overlap (retractions take time between them)
+    starts = np.array([t0 for _, t0, _ in timeline])
+    ends = starts + np.array([traj.duration for _, _, traj in timeline])
+    assert np.all(starts[1:] >= ends[:-1] - 1e-6) and ends[-1] <= report.duration_s + 1e-6  # s
 
 
+@pytest.mark.slow
 def test_worker_processes_give_the_same_output(serial):
     out, report = retime_gcode(LINES, file="box.gcode", jobs=2)
     assert out == serial[0]
     assert report.as_json() == serial[1].as_json()
 
 
+@pytest.mark.slow
 def test_file_route_with_workers(serial, tmp_path):
     src = tmp_path / "box.gcode"
     src.write_text("\n".join(LINES) + "\n")
@@ -51,6 +77,7 @@ def test_file_route_with_workers(serial, tmp_path):
     assert report.duration_s == serial[1].duration_s
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("jobs", [1, 2])
 def test_error_in_a_late_segment_names_its_line(jobs):
     with pytest.raises(UnreachableError) as info:
@@ -64,6 +91,7 @@ def test_the_earliest_error_wins_across_segments():
     assert info.value.line == 201
 
 
+@pytest.mark.slow
 def test_malformed_line_after_segments_comes_after_their_errors():
     tail = ["G1 X10 YNaN E1"]
     with pytest.raises(UnreachableError) as info:  # an earlier segment's error comes first
@@ -74,6 +102,7 @@ def test_malformed_line_after_segments_comes_after_their_errors():
     assert parse.value.line == len(LINES) + 1
 
 
+@pytest.mark.slow
 def test_workers_that_cannot_start_fall_back_to_this_process(serial):
     class Broken:
         def __init__(self, *args, **kwargs):
@@ -103,6 +132,7 @@ def test_report_merge_adds_and_takes_maxima():
     assert a.by_feature == {"perimeter": 1.0, "travel": 2.5}
 
 
+@pytest.mark.slow
 def test_long_chain_streamed_here_between_segments():
     """A stretch with no rest point within max_segment_items items (the vase's spiral) is streamed
     in this process up to the next rest point; segments resume after it; same output for any jobs."""
@@ -131,6 +161,7 @@ def test_workers_are_forked_only_from_a_single_threaded_process():
         other.join()
 
 
+@pytest.mark.slow
 def test_cli_jobs(serial, tmp_path):
     import os
     import subprocess
@@ -187,6 +218,7 @@ def test_max_flow_caps_each_extruding_move():
     assert max(rates) <= flow * 1.002 and max(rates) > 0.8 * flow  # the cap binds, and holds
 
 
+@pytest.mark.slow
 def test_a_cap_above_every_speed_changes_nothing(serial):
     from speedopt.retime import SpeedCaps
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -16,6 +17,7 @@ import pytest
 from speedopt import reference_machine
 from speedopt.gcode import Move, Passthrough, chains, parse_gcode, read_gcode
 from speedopt.paths.blend import blend_corners, line_path
+from speedopt.paths.geometry import segment_distance
 from speedopt.paths.subpath import SubPath
 from speedopt.retime import RetimeReport, UnreachableError, read_lines, retime_gcode
 from speedopt.timing import default_limits
@@ -67,27 +69,49 @@ def test_output_parses_and_keeps_extrusion(retimed):
     assert feeds.min() > 0 and np.isfinite(feeds).all()
 
 
-def _segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    ab = b - a
-    t = np.clip(np.sum((points - a) * ab, axis=-1) / np.maximum(np.sum(ab * ab, axis=-1), 1e-300), 0.0, 1.0)
-    return np.linalg.norm(points - (a + t[..., None] * ab), axis=-1)
+_WORD = re.compile(r"([A-Z])\s*([-+]?(?:\d+\.?\d*|\.\d+))")
+
+
+def _tip_points_mm(lines: list[str]) -> np.ndarray:
+    """The tip's position (mm) after every G0/G1 that moves it, read straight from the G-code text: a
+    deliberately small reader, independent of speedopt's, for the subset the fixtures use (absolute XYZ
+    from the origin, G92 on E only, no arcs, no inches), which it checks."""
+    pos, points = [0.0, 0.0, 0.0], []
+    for text in lines:
+        code = text.split(";", 1)[0].strip().upper()
+        if not code:
+            continue
+        command, words = code.split()[0], dict(_WORD.findall(code))
+        assert command not in ("G2", "G3", "G02", "G03", "G91", "G20"), text
+        assert not (command == "G92" and {"X", "Y", "Z"} & words.keys()), text
+        if command in ("G0", "G1", "G00", "G01"):
+            new = [float(words.get(axis, p)) for axis, p in zip("XYZ", pos, strict=True)]
+            if new != pos:
+                pos = new
+                points.append(pos)
+    return np.array(points)
 
 
 def test_output_points_on_original_moves(retimed):
+    """Every point the re-timed file moves the tip to lies on the original tool path, in the original
+    order, and every original corner is still visited: the output is the input polyline, subdivided. Both
+    are read from the G-code text by the small reader above; 'on' means within the writer's rounding of
+    each coordinate to 0.001 mm (<= 0.87 um), far inside the 0.02 mm blend tolerance."""
     _, lines, out, _ = retimed
-    original = {m.line: m for m in _moves(lines)}
-    # Output moves come in the input's order, and every output point lies on the original move it
-    # came from: the pieces follow the G-code polyline exactly (up to the writer's rounding to
-    # 0.001 mm per coordinate, <= 0.87 um), far inside the blend tolerance.
-    rounding = 0.5e-6 * math.sqrt(3)
-    src = iter(_moves(lines))
-    cur = next(src)
-    for m in _moves(out):
-        while _segment_distance(np.array(m.end), np.array(cur.start), np.array(cur.end)) > rounding:
-            cur = next(src)  # StopIteration here = an output point off every remaining move
-        if m.end == cur.end or np.allclose(m.end, cur.end, atol=1e-9):
-            cur = next(src, cur)
-    assert original
+    original, written = _tip_points_mm(lines), _tip_points_mm(out)
+    rounding = 0.5e-3 * math.sqrt(3) * (1 + 1e-9)
+    assert len(written) >= len(original) > 100
+    k = 0  # the original segment (original[k], original[k + 1]) the walk is on
+    for point in written:
+        while segment_distance(point, original[k], original[k + 1]) > rounding:
+            k += 1
+            assert k + 1 < len(original), f"output point {point} mm is on no remaining original move"
+    assert k == len(original) - 2 and np.linalg.norm(written[-1] - original[-1]) <= rounding
+    j = 0  # every original corner is among the written points, in order
+    for corner in original:
+        while np.linalg.norm(written[j] - corner) > rounding:
+            j += 1
+            assert j < len(written), f"original point {corner} mm is never reached"
 
 
 def test_motion_within_blend_tolerance(retimed):
@@ -107,7 +131,7 @@ def test_motion_within_blend_tolerance(retimed):
         best = np.full(len(tips), np.inf)
         for shift in (-2, -1, 0, 1, 2):
             k = np.clip(np.array(owner) + shift, 0, len(parent.moves) - 1)
-            best = np.minimum(best, _segment_distance(tips, starts[k], ends[k]))
+            best = np.minimum(best, segment_distance(tips, starts[k], ends[k]))
         worst = max(worst, best.max())
     assert worst <= TOL * (1 + 1e-3)
 
@@ -170,6 +194,7 @@ def _cli(*args: str, ok: bool = True) -> subprocess.CompletedProcess:
     return res
 
 
+@pytest.mark.slow
 def test_cli_in_place_like_a_slicer_and_same_as_library(tmp_path):
     lines = read_lines(DATA / "box-20mm.gcode")[:400]
     target = tmp_path / "box.gcode"
@@ -253,7 +278,7 @@ def test_windows_match_single_shot_topp_and_join_continuously():
                  and 0.3 < sum(math.dist(m.start, m.end) for m in obj) < 0.5), key=len)
     path = blend_corners(chain, TOL)
     settings = WindowSettings(window=0.05, lookahead=0.02)
-    wins = [w for _, w in WindowedTiming(path, machine, limits, settings, path.intervals).pieces(path.cusps)]
+    wins = [w for _, w in WindowedTiming(path, machine, limits, settings, path.intervals).spans(path.cusps)]
     assert len(wins) >= 4
     for a, b in zip(wins, wins[1:]):
         assert b.s0 == a.s1 and b.sd[0] == a.sd[-1] and b.t_start == pytest.approx(a.t_start + a.duration)
@@ -347,12 +372,12 @@ def test_short_chains_timed_together_stop_at_every_joint(machine):
     assert np.allclose(path.evaluate(path.joints - 1e-10), [p.evaluate(np.array([p.length]))[0] for p in parts[:-1]])
     wt = WindowedTiming(path, machine, default_limits(machine))
     wt.joints = path.joints
-    wins = [w for _, w in wt.pieces(None)]
+    wins = [w for _, w in wt.spans(None)]
     assert len(wins) == 1 and wins[0].check.ok and wt.windows_solved == 1
     w = wins[0]
     assert np.interp(path.joints, w.s, w.sd) == pytest.approx(0.0, abs=1e-9)
     assert w.sd.max() > 0.05
     # Timed together, the chains take about as long as timed one by one (same rest-to-rest model).
     alone = [WindowedTiming(p, machine, default_limits(machine)) for p in parts]
-    total = sum(x.duration for t in alone for _, x in t.pieces(None))
+    total = sum(x.duration for t in alone for _, x in t.spans(None))
     assert w.duration == pytest.approx(total, rel=0.05)

@@ -12,7 +12,8 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator, Sequence
 
-from .reader import _CHECKSUM, INCH_MM, Item, Move, Passthrough, arc_sweep, split_comment, tokenize
+from ..paths.geometry import arc_shape
+from .reader import _CHECKSUM, INCH_MM, Item, Move, Passthrough, split_comment, tokenize
 
 MAX_DECIMALS = 9  # a relative remainder keeps the original's digits, up to this many
 
@@ -65,12 +66,10 @@ def _position(move: Move, f: float) -> tuple[float, float, float, float]:
     if move.arc is None:
         x, y = s[0] + f * (e[0] - s[0]), s[1] + f * (e[1] - s[1])
     else:
-        (cx, cy), cw = move.arc
-        sweep = arc_sweep(s, e, (cx, cy), cw)
-        r0 = math.hypot(s[0] - cx, s[1] - cy)
-        r1 = math.hypot(e[0] - cx, e[1] - cy)
-        phi = math.atan2(s[1] - cy, s[0] - cx) + f * sweep
-        r = r0 + f * (r1 - r0)
+        arc = arc_shape(s, e, *move.arc)
+        (cx, cy) = arc.centre
+        phi = arc.phi_start + f * arc.sweep
+        r = arc.r_start + f * (arc.r_end - arc.r_start)
         x, y = cx + r * math.cos(phi), cy + r * math.sin(phi)
     return x * 1e3, y * 1e3, z * 1e3, theta
 

@@ -44,7 +44,7 @@ class ChainTimer:
         self.carry: Carry | None = None
         self.anchor = 0.0  # chain position of the end of moves[p0]'s interval
         self.S, self.T, self.V = np.zeros(0), np.zeros(0), np.zeros(0)  # profile: chain s, time, speed
-        self.stretch, self.stretch_t0, self.end_t = -1, timeline.t, timeline.t
+        self.span, self.span_t0, self.end_t = -1, timeline.t, timeline.t
 
     @property
     def open_line(self) -> float:
@@ -110,9 +110,9 @@ class ChainTimer:
                             move_speed_caps=opts.caps.for_moves(moves, ivl), offset=offset)
         valid_end = float(ivl[-1, 0]) if more else None
         if self.carry is not None:
-            self.stretch = 0  # this part's first stretch continues the previous part's last one
+            self.span = 0  # this part's first span continues the previous part's last one
         end = offset + path.length
-        for index, win in wt.pieces(path.cusps, start, self.carry, valid_end):
+        for index, win in wt.spans(path.cusps, start, self.carry, valid_end):
             self._window(index, win, last=not more and win.s1 + win.offset >= end - JOIN_TOL)
         rep.add_solver_counts(wt.windows_solved, wt.fallbacks, wt.grid_points)
         tl.t = self.end_t
@@ -146,16 +146,16 @@ class ChainTimer:
 
     def _window(self, index: int, win: Window, last: bool) -> None:
         tl = self.timeline
-        if index != self.stretch:  # a new rest-to-rest stretch starts where the last one ended
-            self.stretch, self.stretch_t0 = index, self.end_t
-        t_abs = self.stretch_t0 + win.t
+        if index != self.span:  # a new rest-to-rest span starts where the last one ended
+            self.span, self.span_t0 = index, self.end_t
+        t_abs = self.span_t0 + win.t
         self.end_t = float(t_abs[-1])
         s = win.s + win.offset
         S = self.S
         skip = 1 if len(S) and abs(S[-1] - s[0]) <= JOIN_TOL else 0  # the join point is in both windows
         self.S, self.T, self.V = (np.concatenate([old, new[skip:]])
                                   for old, new in ((S, s), (self.T, t_abs), (self.V, win.sd)))
-        tl.trajectory("print", float(self.stretch_t0 + win.t_start), win.trajectory, win.check)
+        tl.trajectory("print", float(self.span_t0 + win.t_start), win.trajectory, win.check)
         s1 = win.s1 + win.offset
         moves, iv = self.moves, self.iv
         while self.j < len(moves) and (iv[self.j, 1] <= s1 + JOIN_TOL or last):

@@ -10,12 +10,12 @@ memory independent of the file's length.
 from __future__ import annotations
 
 import math
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 from ..gcode.slicer_config import SlicerSettings
 from ..machine import Limits, Machine, reference_machine
+from ..parallel import process_pool
 from ..paths.blend import DEFAULT_TOLERANCE
 from ..timing import default_limits
 from ..timing.windows import WindowSettings
@@ -48,7 +48,7 @@ class StreamSettings:
     (one set of CasADi calls).  ``travel_check_spacing`` (m): travels are checked for
     reachability this densely.  ``min_batch_length`` (m): shorter chains are timed alone (a stop
     at both ends of a tiny stretch).  ``pool_factory`` makes the worker pool
-    (``ProcessPoolExecutor``'s signature).
+    (:func:`speedopt.parallel.process_pool`'s signature).
     """
 
     segment_moves: int = 1000
@@ -58,7 +58,7 @@ class StreamSettings:
     travel_batch: int = 64
     travel_check_spacing: float = 2e-3  # m
     min_batch_length: float = 1e-6  # m
-    pool_factory: Any = field(default=ProcessPoolExecutor, compare=False)
+    pool_factory: Any = field(default=process_pool, compare=False)
 
 
 @dataclass(frozen=True)
