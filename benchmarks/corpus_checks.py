@@ -34,6 +34,7 @@ from scipy.spatial import cKDTree
 
 from speedopt.dynamics import dynamics_for
 from speedopt.gcode import Move, Passthrough, read_gcode
+from speedopt.gcode.printer_times import is_time_line
 from speedopt.gcode.reader import arc_sweep
 from speedopt.kinematics import kinematics_for, tip_from_pose
 from speedopt.machine import Machine, reference_machine
@@ -159,9 +160,21 @@ def check_extrusion(res: CheckResult, moves_in: list[Move], moves_out: list[Move
 
 
 def check_passthrough(res: CheckResult, items_in: list, items_out: list) -> None:
-    """Every non-move line of the input, in order, byte for byte; added lines are comments only."""
-    want = [p.text for p in items_in if isinstance(p, Passthrough)]
-    got = [p.text for p in items_out if isinstance(p, Passthrough)]
+    """Every non-move line of the input, in order, byte for byte; added lines are comments only.
+    The lines that state times (M73, the slicer's estimate comments) follow the new time line:
+    the same number of M73 lines, with progress that never goes back."""
+    want = [p.text for p in items_in if isinstance(p, Passthrough) and not is_time_line(p.text)]
+    got = [p.text for p in items_out if isinstance(p, Passthrough) and not is_time_line(p.text)]
+    m73_in = [p.text for p in items_in if isinstance(p, Passthrough) and p.command == "M73"]
+    m73_out = [p.text for p in items_out if isinstance(p, Passthrough) and p.command == "M73"]
+    if len(m73_in) != len(m73_out):
+        res.fail("passthrough", f"{len(m73_in)} M73 lines in the input, {len(m73_out)} in the output")
+        return
+    for letter in "PQ":
+        values = [float(w[1:]) for t in m73_out for w in t.split(";")[0].split()[1:] if w[:1].upper() == letter]
+        if any(b < a for a, b in zip(values, values[1:])):
+            res.fail("passthrough", f"M73 {letter} (progress) goes back in the output")
+            return
     i = 0
     for text in got:
         if i < len(want) and text == want[i]:
