@@ -350,3 +350,23 @@ def test_cli_flow_sources_and_no_flow_limit(tmp_path):
     assert res.returncode == 0, res.stderr
     assert "speed_caps" not in json.loads(res.stdout)
     assert _flows((tmp_path / "b.gcode").read_text().splitlines()).max() > 2 * HOTEND_FLOW
+
+
+def test_the_safe_profile_keeps_the_flow_cap():
+    from speedopt.retime import RetimeOptions
+    from speedopt.retime.report import RetimeReport
+    from speedopt.retime.safe import time_safely
+    from speedopt.retime.segments import _NoBar
+    from speedopt.retime.timeline import Timeline
+
+    options = RetimeOptions(progress=False).printable(None)  # the reference hot end: 15 mm^3/s
+    lines = ["G21", "G90", "M82", "G92 E0", "G1 Z0.3 F600", "G1 X20 Y0 E2 F30000"]  # 0.1 mm of E per mm
+    move = [m for m in parse_gcode(lines) if isinstance(m, Move)][-1]
+    timeline = Timeline(RetimeReport.empty(options), options.pieces, _NoBar())
+    time_safely([move], options, timeline, None)
+    cap = options.caps.move_cap(move) * 60e3  # mm/min
+    feeds = [f for _, f in timeline.entries[move.line]]
+    assert max(feeds) <= cap * (1 + 1e-9) and max(feeds) > 0.5 * cap
+    free = Timeline(RetimeReport.empty(options), options.pieces, _NoBar())
+    time_safely([move], options.updated(caps=SpeedCaps()), free, None)
+    assert max(f for _, f in free.entries[move.line]) > 2 * cap  # the drives alone go faster
