@@ -17,6 +17,9 @@ from ..errors import InfeasibleError, SpeedoptError
 from ..gcode.reader import Move
 from ..kinematics import WorkspaceError
 from ..paths.blend import blend_corners
+from ..timing.laws import make_law
+from ..timing.result import rechecked
+from ..timing.trajectory import Trajectory
 from ..timing.uniform import shortest_uniform_duration
 from .feeds import shifted
 from .options import RetimeOptions
@@ -46,6 +49,23 @@ def failure_reason(exc: BaseException) -> str:
     return lines[0] if lines else type(exc).__name__
 
 
+def _within_cap(result, path, m: Move, options: RetimeOptions):
+    """``result`` slowed down, if need be, so that its peak speed keeps the move's speed cap (the
+    hot end's flow, ...; the law's speed scales as 1 / duration), re-checked."""
+    cap = options.caps.move_cap(m)
+    law = result.trajectory.law
+    peak = float(np.max(law.state(np.linspace(0.0, law.duration, SAFE_PROFILE_SAMPLES))[1]))
+    if not (np.isfinite(cap) and peak > cap):
+        return result
+    duration = law.duration * peak / cap
+    traj = Trajectory(path, options.machine, make_law("quintic", path.length, duration), method="uniform")
+    try:
+        return rechecked("uniform", traj, options.limits, 0.0, tolerance=0.0,
+                         check_jerk=options.limits.jerk is not None, n_samples=SAFE_CHECK_SAMPLES)
+    except InfeasibleError:  # slower is not always feasible (friction, gravity): keep the checked one
+        return result
+
+
 def time_safely(moves: list[Move], options: RetimeOptions, timeline: Timeline, feature: str | None) -> None:
     """Put ``moves`` on the time line, each rest to rest with the quintic law."""
     for m in moves:
@@ -54,6 +74,7 @@ def time_safely(moves: list[Move], options: RetimeOptions, timeline: Timeline, f
             continue  # F-only moves take no time
         result = shortest_uniform_duration(path, options.machine, options.limits, law="quintic",
                                            n_check=SAFE_CHECK_SAMPLES)
+        result = _within_cap(result, path, m, options)
         law = result.trajectory.law
         t = np.linspace(0.0, law.duration, SAFE_PROFILE_SAMPLES)
         s, sd, _ = law.state(t)
