@@ -1,0 +1,177 @@
+"""Replay a G-code file through a firmware's planner and load the machine with the motion it makes.
+
+:func:`replay_items` plans the moves (:mod:`speedopt.firmware.klipper`), samples every
+acceleration, cruise and deceleration phase densely (at both ends and at midpoints of sub-steps of
+at most ``max_step`` s), maps the tip motion to the machine's poses
+(:func:`speedopt.kinematics.pose_from_tip`) and evaluates the exact inverse dynamics
+(:func:`speedopt.dynamics.dynamics_for`): drive forces, powers, rates and accelerations.  It
+reports the time, the peak of each per drive, the share of the motion time during which any drive
+is above each limit (each midpoint stands for its sub-step), and the velocity jumps at corners
+(Klipper changes direction instantly at a junction; the jump is |v_out - v_in|, mm/s).
+
+The firmware plans in mm; the machine is SI: positions are converted at the boundary here, and
+``offset`` (m) is added to G-code coordinates to get machine coordinates.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..dynamics import dynamics_for
+from ..gcode.reader import Item, parse_gcode
+from ..kinematics import pose_from_tip
+from ..machine import Limits, Machine, reference_machine
+from .klipper import KlipperSettings, Plan, moves_from_items, plan
+
+MAX_STEP = 2e-3  # s: longest sub-step of a phase between force samples
+MAX_SAMPLES_PER_PHASE = 64
+CHUNK = 200_000  # samples evaluated at once (bounds memory)
+LIMIT_NAMES = ("force", "power", "velocity", "acceleration")
+
+
+@dataclass
+class ReplayReport:
+    """What the firmware makes of a file: times (s), peaks per drive (SI), time shares (0..1)."""
+
+    file: str | None
+    firmware: str
+    settings: dict[str, Any]
+    moves: int
+    extrude_only_moves: int
+    stops: int
+    duration_s: float
+    motion_time_s: float
+    extrude_only_time_s: float
+    peak_force_N: list[float]
+    peak_power_W: list[float]
+    peak_drive_velocity: list[float]
+    peak_drive_acceleration: list[float]
+    limits: dict[str, float | None]
+    time_above: dict[str, float] = field(default_factory=dict)  # share of motion time, any drive
+    peak_ratio: dict[str, float] = field(default_factory=dict)  # peak / limit
+    max_corner_jump_mm_s: float = 0.0
+    mean_corner_jump_mm_s: float = 0.0
+    samples: int = 0
+
+    def as_json(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+def phase_samples(p: Plan, max_step: float = MAX_STEP) -> dict[str, np.ndarray]:
+    """Sample points of every kinematic phase: move index, distance into the move (mm), speed (mm/s),
+    acceleration (mm/s^2) and the time each stands for (s; 0 at the phase ends)."""
+    k = np.flatnonzero(p.kinematic)
+    accel_d = (p.cruise_v[k] ** 2 - p.start_v[k] ** 2) * (0.5 / p.accel[k])
+    cruise_d = p.cruise_v[k] * p.cruise_t[k]
+    dt = np.stack([p.accel_t[k], p.cruise_t[k], p.decel_t[k]], axis=1).ravel()
+    v0 = np.stack([p.start_v[k], p.cruise_v[k], p.cruise_v[k]], axis=1).ravel()
+    acc = np.stack([p.accel[k], 0.0 * p.accel[k], -p.accel[k]], axis=1).ravel()
+    d0 = np.stack([0.0 * accel_d, accel_d, accel_d + cruise_d], axis=1).ravel()
+    mv = np.repeat(k, 3)
+    keep = dt > 0
+    dt, v0, acc, d0, mv = dt[keep], v0[keep], acc[keep], d0[keep], mv[keep]
+    n = np.clip(np.ceil(dt / max_step), 1, MAX_SAMPLES_PER_PHASE).astype(int)
+    counts = n + 2  # both ends plus n midpoints
+    ph = np.repeat(np.arange(len(dt)), counts)
+    j = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    nn = n[ph]
+    frac = np.where(j == 0, 0.0, np.where(j == nn + 1, 1.0, (j - 0.5) / nn))
+    weight = np.where((j == 0) | (j == nn + 1), 0.0, dt[ph] / nn)
+    tau = frac * dt[ph]
+    dist = d0[ph] + v0[ph] * tau + 0.5 * acc[ph] * tau**2
+    return dict(move=mv[ph], dist=dist, speed=v0[ph] + acc[ph] * tau, accel=acc[ph], weight=weight)
+
+
+def _tip_states(p: Plan, smp: dict[str, np.ndarray], offset: tuple[float, float, float]) -> list[np.ndarray]:
+    """Tip position, velocity, acceleration (x, y, z m, theta rad) and their rates, (N, 4) each."""
+    t = p.moves
+    k = smp["move"]
+    r = p.axes_r[k, :3]
+    pos = (t.start[k, :3] + r * smp["dist"][:, None]) * 1e-3 + np.asarray(offset)
+    dth = (t.theta[k, 1] - t.theta[k, 0]) / p.move_d[k]  # rad per mm
+    th = t.theta[k, 0] + dth * smp["dist"]
+    vel = r * smp["speed"][:, None] * 1e-3
+    acc = r * smp["accel"][:, None] * 1e-3
+    return [np.column_stack([pos, th]), np.column_stack([vel, dth * smp["speed"]]),
+            np.column_stack([acc, dth * smp["accel"]])]
+
+
+def corner_jumps(p: Plan) -> np.ndarray:
+    """|v_in - v_out| (mm/s) at every junction of two kinematic moves that the firmware does not stop at."""
+    kin = p.kinematic
+    joined = kin[1:] & kin[:-1] & ~p.moves.stop_before[1:]
+    v_out = p.axes_r[:-1, :3] * p.end_v[:-1, None]
+    v_in = p.axes_r[1:, :3] * p.start_v[1:, None]
+    return np.linalg.norm(v_in - v_out, axis=1)[joined]
+
+
+def replay_plan(p: Plan, machine: Machine | None = None, limits: Limits | None = None,
+                offset: tuple[float, float, float] = (0.0, 0.0, 0.0), max_step: float = MAX_STEP,
+                file: str | None = None) -> ReplayReport:
+    """Drive loads of a planned motion (see the module docstring)."""
+    machine = machine or reference_machine()
+    limits = limits or machine.limits
+    dyn = dynamics_for(machine)
+    smp = phase_samples(p, max_step)
+    n = len(smp["move"])
+    peaks = {name: np.zeros(4) for name in LIMIT_NAMES}
+    above = {name: 0.0 for name in LIMIT_NAMES}
+    tol = 1e-9
+    for a in range(0, n, CHUNK):
+        part = {key: v[a:a + CHUNK] for key, v in smp.items()}
+        pose = pose_from_tip(machine, _tip_states(p, part, offset))
+        out = dyn.full(*pose)
+        vals = {"force": np.abs(out["f"]), "power": np.abs(out["f"] * out["qd"]), "velocity": np.abs(out["qd"]),
+                "acceleration": np.abs(out["qdd"])}
+        if not all(np.all(np.isfinite(v)) for v in vals.values()):
+            raise ValueError("the replayed motion leaves the machine's reach (non-finite drive states)")
+        for name, v in vals.items():
+            peaks[name] = np.maximum(peaks[name], v.max(axis=0))
+            lim = getattr(limits, name)
+            if lim is not None:
+                over = (v > lim * (1 + tol)).any(axis=1)
+                above[name] += float(part["weight"][over].sum())
+    motion = p.motion_time
+    jumps = corner_jumps(p)
+    lim = {name: getattr(limits, name) for name in LIMIT_NAMES}
+    t = p.moves
+    s = t.settings
+    return ReplayReport(
+        file=file, firmware=f"klipper ({s.lookahead} look-ahead)",
+        settings={"max_accel": s.max_accel, "max_velocity": s.max_velocity, "square_corner_velocity":
+                  s.square_corner_velocity, "minimum_cruise_ratio": s.minimum_cruise_ratio,
+                  "max_accel_to_decel": s.max_accel_to_decel, "instant_corner_velocity": s.instant_corner_velocity,
+                  "max_extrude_only_velocity": s.extrude_only_velocity,
+                  "max_extrude_only_accel": s.extrude_only_accel},
+        moves=len(t), extrude_only_moves=int((~p.kinematic).sum()), stops=int(t.stop_before.sum()),
+        duration_s=p.duration, motion_time_s=motion, extrude_only_time_s=p.duration - motion,
+        peak_force_N=peaks["force"].tolist(), peak_power_W=peaks["power"].tolist(),
+        peak_drive_velocity=peaks["velocity"].tolist(), peak_drive_acceleration=peaks["acceleration"].tolist(),
+        limits=lim, time_above={k: (v / motion if motion > 0 else 0.0) for k, v in above.items()},
+        peak_ratio={k: float(peaks[k].max() / lim[k]) for k in LIMIT_NAMES if lim[k]},
+        max_corner_jump_mm_s=float(jumps.max()) if len(jumps) else 0.0,
+        mean_corner_jump_mm_s=float(jumps.mean()) if len(jumps) else 0.0, samples=n)
+
+
+def replay_items(items: Iterable[Item], settings: KlipperSettings | None = None, machine: Machine | None = None,
+                 limits: Limits | None = None, offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                 file: str | None = None, ignore_feed: bool = False) -> ReplayReport:
+    """Plan parsed G-code items with Klipper's rules and replay the motion on the machine.
+
+    ``ignore_feed``: every move cruises up to ``settings.max_velocity`` (the file's F ignored).
+    """
+    table = moves_from_items(items, settings)
+    if ignore_feed:
+        table.speed[:] = math.inf
+    return replay_plan(plan(table), machine, limits, offset, file=file)
+
+
+def replay_lines(lines: Iterable[str], settings: KlipperSettings | None = None, machine: Machine | None = None,
+                 file: str | None = None, **kw: Any) -> ReplayReport:
+    """:func:`replay_items` on G-code lines."""
+    return replay_items(parse_gcode(lines, file), settings, machine, file=file, **kw)
