@@ -10,7 +10,7 @@ from .. import __version__
 from ..errors import SpeedoptError
 
 # Subcommand modules, each with register(subparsers) setting func=run(args) -> int.
-COMMANDS = ["optimise", "trajectory", "paper", "sweep", "retime", "validate"]
+COMMANDS = ["optimise", "trajectory", "paper", "sweep", "retime", "validate", "replay"]
 
 
 def build_parser() -> argparse.ArgumentParser:

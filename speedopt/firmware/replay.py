@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from ..dynamics import dynamics_for
+from ..errors import SpeedoptError
 from ..gcode.reader import Item, parse_gcode
 from ..kinematics import pose_from_tip
 from ..machine import Limits, Machine, reference_machine
@@ -129,7 +130,8 @@ def replay_plan(p: Plan, machine: Machine | None = None, limits: Limits | None =
         vals = {"force": np.abs(out["f"]), "power": np.abs(out["f"] * out["qd"]), "velocity": np.abs(out["qd"]),
                 "acceleration": np.abs(out["qdd"])}
         if not all(np.all(np.isfinite(v)) for v in vals.values()):
-            raise ValueError("the replayed motion leaves the machine's reach (non-finite drive states)")
+            raise SpeedoptError(f"{file or '<gcode>'}: the replayed motion leaves the machine's reach "
+                                    "(non-finite drive states; check --offset)")
         for name, v in vals.items():
             peaks[name] = np.maximum(peaks[name], v.max(axis=0))
             lim = getattr(limits, name)

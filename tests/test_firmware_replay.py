@@ -1,0 +1,85 @@
+"""The Klipper planner's rules on small cases, and the replay's drive loads and command line."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from speedopt.cli import main
+from speedopt.firmware import KlipperSettings, moves_from_items, plan, replay_lines
+from speedopt.gcode import parse_gcode
+
+
+def _plan(text: str, **kw):
+    return plan(moves_from_items(parse_gcode(text.splitlines()), KlipperSettings(**kw)))
+
+
+def test_single_move_is_the_analytic_trapezoid():
+    # 20 mm at 100 mm/s with 2000 mm/s^2 from rest to rest: t = L / v + v / a.
+    p = _plan("G92 X0 Y0 Z1\nG1 X20 Y0 F6000", max_accel=2000, minimum_cruise_ratio=0)
+    assert len(p.move_d) == 1 and p.cruise_v[0] == pytest.approx(100.0, rel=1e-12)
+    assert p.duration == pytest.approx(20 / 100 + 100 / 2000, rel=1e-12)
+    assert p.accel_t[0] == pytest.approx(0.05, rel=1e-12) and p.decel_t[0] == pytest.approx(0.05, rel=1e-12)
+
+
+def test_square_corner_and_commands_per_move():
+    text = "\n".join(["G1 X0 Y0 Z1 F6000", "G1 X20 Y0", "G1 X20 Y20", "M204 S1000", "G1 X0 Y20",
+                      "SET_VELOCITY_LIMIT SQUARE_CORNER_VELOCITY=8 ACCEL=4000", "G1 X0 Y0", "G1 X0 Y-20"])
+    p = _plan(text, max_accel=3000, square_corner_velocity=5, minimum_cruise_ratio=0)
+    # A 90-degree corner between moves of the same accel and scv is taken at exactly scv.
+    assert p.end_v[1] == pytest.approx(5.0, rel=1e-9)
+    np.testing.assert_array_equal(p.accel[1:], [3000, 3000, 1000, 4000, 4000])
+    # The corner between the M204 S1000 move and the next: both moves' junction deviations bind,
+    # the smaller (jd * accel = scv^2 (sqrt2 - 1)) is the old scv's; straight on is not limited.
+    assert p.end_v[3] == pytest.approx(5.0, rel=1e-9)
+    assert p.end_v[4] > 8.0
+
+
+def test_retraction_stops_and_uses_the_extruder_limits():
+    text = "M83\nG1 X0 Y0 Z1 F6000\nG1 X20 Y0 E1\nG1 E-1 F6000\nG1 X40 Y0\n"
+    p = _plan(text, max_extrude_only_velocity=40, max_extrude_only_accel=500, minimum_cruise_ratio=0)
+    assert not p.kinematic[2] and p.end_v[1] == 0 and p.start_v[3] == 0
+    assert p.cruise_v[2] == pytest.approx(math.sqrt(500 * 1.0), rel=1e-12)  # triangle: 1 mm at 500 mm/s^2
+    assert p.accel[2] == 500
+
+
+def test_minimum_cruise_ratio_slows_zig_zags():
+    zig = "G1 X0 Y0 Z1 F30000\n" + "\n".join(f"G1 X{2 * (k % 2)} Y{k * 0.2:.1f}" for k in range(1, 40))
+    fast = _plan(zig, minimum_cruise_ratio=0).duration
+    slow = _plan(zig, minimum_cruise_ratio=0.5).duration
+    assert slow > 1.05 * fast
+
+
+ZIGZAG = "\n".join(["G21", "G90", "M83", "G1 X-10 Y-10 Z0.3 F6000"] +
+                   [f"G1 X{10 if k % 2 else -10} Y{-10 + 2 * k} E0.8" for k in range(1, 10)])
+
+
+def test_replay_loads_grow_with_acceleration_and_cross_the_limit():
+    gentle = replay_lines(ZIGZAG.splitlines(), KlipperSettings(max_accel=1000, minimum_cruise_ratio=0))
+    hard = replay_lines(ZIGZAG.splitlines(), KlipperSettings(max_accel=200000, max_velocity=2000,
+                                                             minimum_cruise_ratio=0), ignore_feed=True)
+    # Quasi-static at 1000 mm/s^2: a few newtons, nothing above any limit.
+    assert max(gentle.peak_force_N) < 10 and all(v == 0 for v in gentle.time_above.values())
+    # 200 m/s^2 asks far more than the 20 N drives have, for a real share of the time.
+    assert max(hard.peak_force_N) > 20 and hard.time_above["force"] > 0.05
+    assert hard.motion_time_s < gentle.motion_time_s
+    assert gentle.max_corner_jump_mm_s > 0
+
+
+def test_replay_command_line(tmp_path, capsys):
+    f = tmp_path / "zig.gcode"
+    f.write_text(ZIGZAG + "\n")
+    assert main(["replay", str(f), "--accel", "5000", "--square-corner-velocity", "8", "--minimum-cruise-ratio",
+                 "0", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["settings"]["max_accel"] == 5000 and out["moves"] == 10
+    assert out["duration_s"] > 0 and len(out["peak_force_N"]) == 4
+    assert main(["replay", str(f)]) == 0
+    assert "corner velocity jump" in capsys.readouterr().out
+    assert main(["replay", str(tmp_path / "missing.gcode")]) == 2
+    with pytest.raises(SystemExit) as exc:
+        main(["replay", str(f), "--square-corner-velocity", "-1"])
+    assert exc.value.code == 2
