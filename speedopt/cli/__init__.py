@@ -21,7 +21,7 @@ from .. import __version__
 from .signals import Terminated, terminate_cleanly
 
 # Subcommand modules, each with register(subparsers) setting func=run(args) -> int.
-COMMANDS = ["optimise", "trajectory", "paper", "sweep", "retime", "validate"]
+COMMANDS = ["optimise", "trajectory", "paper", "sweep", "retime", "validate", "replay"]
 DEBUG_ENV = "SPEEDOPT_DEBUG"
 REPORT_HINT = ("this is a bug in speedopt: please report it with the command line and input files; "
                f"--debug or {DEBUG_ENV}=1 shows the traceback")
