@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import stat
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
@@ -120,12 +121,28 @@ def atomic_output(path: str | os.PathLike) -> Iterator[TextIO]:
     """A text file (UTF-8, "\\n" newlines) that replaces ``path`` atomically when the block ends.
 
     Writes go to ``.<name>.speedopt-<pid>-<random>.tmp`` in the same directory, which is flushed,
-    fsynced, given the target's mode (a new file the usual mode) and renamed over it
-    (``os.replace``).  On any exception the temporary file is removed and ``path`` is untouched;
-    an OSError (disk full, ...) becomes an :class:`OutputError` naming the target.  Stale
-    temporary files of killed runs are removed first (:func:`clean_stale_temps`).
+    fsynced, given the target's mode and, where allowed, its owner (a new file the usual mode)
+    and renamed over it (``os.replace``).  On any exception the temporary file is removed and
+    ``path`` is untouched; an OSError (disk full, ...) becomes an :class:`OutputError` naming the
+    target.  Stale temporary files of killed runs are removed first (:func:`clean_stale_temps`).
+
+    What is not a regular file is never replaced: a device, a FIFO or a socket (``/dev/null``,
+    ``/dev/stdout``) is written directly; a symbolic link is followed, so the file it points to
+    is the one replaced and the link stays; a file with several hard links is rewritten in place
+    from the complete temporary copy, so that every link sees the result (if that rewrite fails,
+    the complete result stays beside it under its temporary name, and the error says so).
     """
     path = Path(path)
+    try:
+        st = os.stat(path)  # follows a symbolic link
+    except OSError:
+        st = None
+    if st is not None and not stat.S_ISREG(st.st_mode):
+        with _direct_output(path) as f:
+            yield f
+        return
+    if path.is_symlink():
+        path = Path(os.path.realpath(path))
     clean_stale_temps(path)
     try:
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=temp_prefix(path), suffix=".tmp")
@@ -144,9 +161,13 @@ def atomic_output(path: str | os.PathLike) -> Iterator[TextIO]:
         f.flush()
         os.fsync(f.fileno())
         f.close()
-        mode = stat.S_IMODE(os.stat(path).st_mode) if path.exists() else 0o666 & ~_umask()
-        os.chmod(tmp, mode)  # mkstemp makes 0600 files
-        os.replace(tmp, path)
+        os.chmod(tmp, stat.S_IMODE(st.st_mode) if st is not None else 0o666 & ~_umask())  # mkstemp: 0600
+        if st is not None and (st.st_uid, st.st_gid) != (os.getuid(), os.getgid()):
+            with contextlib.suppress(OSError):  # allowed for root, or a group of ours: keep the owner
+                os.chown(tmp, st.st_uid, st.st_gid)
+        in_place = st is not None and st.st_nlink > 1
+        if not in_place:
+            os.replace(tmp, path)
     except BaseException as exc:
         with contextlib.suppress(OSError):
             f.close()
@@ -155,12 +176,43 @@ def atomic_output(path: str | os.PathLike) -> Iterator[TextIO]:
         if isinstance(exc, OSError):
             raise _output_error(exc, path) from None
         raise
+    if in_place:
+        _rewrite_in_place(tmp, path)  # keeps the complete temporary copy if it fails
+        return
     with contextlib.suppress(OSError):  # make the rename itself durable where the OS allows
         dir_fd = os.open(path.parent, os.O_RDONLY)
         try:
             os.fsync(dir_fd)
         finally:
             os.close(dir_fd)
+
+
+@contextlib.contextmanager
+def _direct_output(path: Path) -> Iterator[TextIO]:
+    """A device, FIFO or socket, written as it is: there is nothing to replace."""
+    try:
+        f = open(path, "w", encoding="utf-8", newline="\n")  # noqa: SIM115 - closed below
+    except OSError as exc:
+        raise _output_error(exc, path) from None
+    try:
+        yield _GuardedFile(f, path)
+    finally:
+        with contextlib.suppress(OSError):
+            f.close()
+
+
+def _rewrite_in_place(tmp: str, path: Path) -> None:
+    """Copy the complete ``tmp`` into ``path`` itself (its hard links see it), then remove ``tmp``."""
+    try:
+        with open(tmp, "rb") as src, open(path, "r+b") as dst:
+            shutil.copyfileobj(src, dst, 1 << 20)
+            dst.truncate()
+            dst.flush()
+            os.fsync(dst.fileno())
+    except OSError as exc:
+        raise OutputError(f"cannot rewrite {path} in place (it has several hard links): {exc.strerror or exc}; "
+                          f"the complete result is in {tmp}") from None
+    os.unlink(tmp)
 
 
 def atomic_write_lines(path: str | Path, lines: Iterable[str]) -> None:

@@ -37,3 +37,61 @@ def test_atomic_output_keeps_target_on_failure_and_mode_on_success(tmp_path):
 def test_atomic_output_in_a_missing_directory_is_an_output_error(tmp_path):
     with pytest.raises(OutputError, match="missing"), atomic_output(tmp_path / "missing" / "out.csv"):
         pass
+
+
+# --- targets that are not plain files: never replaced ----------------------------------------
+
+def test_a_fifo_is_written_directly_not_replaced(tmp_path):
+    """A FIFO stands in for a device (/dev/null, /dev/stdout): it is written, never renamed over."""
+    import os
+    import threading
+
+    from speedopt.fileio import atomic_write_lines
+
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    got: list[bytes] = []
+    reader = threading.Thread(target=lambda: got.append(open(fifo, "rb").read()))  # noqa: SIM115
+    reader.start()
+    atomic_write_lines(fifo, ["a", "b"])
+    reader.join(10)
+    assert got == [b"a\nb\n"] and os.path.exists(fifo) and not os.path.isfile(fifo)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pipe"]
+
+
+def test_a_symlink_is_followed_and_kept(tmp_path):
+    from speedopt.fileio import atomic_write_lines
+
+    real = tmp_path / "real.gcode"
+    real.write_text("old\n")
+    link = tmp_path / "link.gcode"
+    link.symlink_to(real)
+    atomic_write_lines(link, ["new"])
+    assert link.is_symlink() and real.read_text() == "new\n"
+
+
+def test_hard_links_and_mode_are_kept(tmp_path):
+    import os
+
+    from speedopt.fileio import atomic_write_lines
+
+    a = tmp_path / "a.gcode"
+    a.write_text("old\n")
+    os.chmod(a, 0o640)
+    b = tmp_path / "b.gcode"
+    os.link(a, b)
+    atomic_write_lines(a, ["new"])
+    assert b.read_text() == "new\n" and os.stat(a).st_ino == os.stat(b).st_ino
+    assert oct(os.stat(a).st_mode & 0o777) == oct(0o640)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.gcode", "b.gcode"]
+
+
+def test_retime_in_place_through_a_symlink_retimes_the_real_file(tmp_path):
+    from speedopt.retime import retime_file
+
+    real = tmp_path / "real.gcode"
+    real.write_text("\n".join(["G21", "G90", "M83", "G1 Z0.3 F3000", "G1 X10 F3000", "G1 X20 E1"]) + "\n")
+    link = tmp_path / "part.gcode"
+    link.symlink_to(real)
+    retime_file(link, progress=False)
+    assert link.is_symlink() and real.read_text().startswith("; re-timed by speedopt")
