@@ -9,27 +9,15 @@ from ..firmware import KlipperSettings, replay_items
 from ..gcode import parse_gcode
 from ..gcode.files import iter_lines
 from ..report import rounded
-from .common import add_machine_option, machine_from, positive_float, print_json
+from .common import add_machine_option, machine_from, number, print_json
+
+# printer.cfg-like values (mm/s^2, mm/s): from a crawl to far beyond any printer
+accel_mm_s2 = number(minval=1.0, maxval=1e7)
+velocity_mm_s = number(minval=0.1, maxval=1e5)
 
 
-def ratio(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not 0 <= v < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 0 and below 1, got {text!r}")
-    return v
-
-
-def non_negative(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not 0 <= v < float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
-    return v
+ratio = number(minval=0.0, below=1.0)  # minimum_cruise_ratio
+non_negative = number(minval=0.0, maxval=1e5)  # square_corner_velocity, mm/s
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -43,15 +31,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "limit and the corner velocity jumps.")
     p.add_argument("input", metavar="FILE.gcode", help="G-code file to replay")
     p.add_argument("--firmware", choices=["klipper"], default="klipper", help="planner to replay (default klipper)")
-    p.add_argument("--accel", type=positive_float, default=3000.0, metavar="MM/S2",
+    p.add_argument("--accel", type=accel_mm_s2, default=3000.0, metavar="MM/S2",
                    help="printer.cfg max_accel, until the file sets its own (default 3000)")
-    p.add_argument("--max-velocity", type=positive_float, default=500.0, metavar="MM/S",
+    p.add_argument("--max-velocity", type=velocity_mm_s, default=500.0, metavar="MM/S",
                    help="printer.cfg max_velocity (default 500)")
     p.add_argument("--square-corner-velocity", type=non_negative, default=5.0, metavar="MM/S",
                    help="printer.cfg square_corner_velocity (default 5)")
     p.add_argument("--minimum-cruise-ratio", type=ratio, default=0.5, metavar="R",
                    help="printer.cfg minimum_cruise_ratio (default 0.5)")
-    p.add_argument("--accel-to-decel", type=positive_float, default=None, metavar="MM/S2",
+    p.add_argument("--accel-to-decel", type=accel_mm_s2, default=None, metavar="MM/S2",
                    help="replay an older Klipper (max_accel_to_decel, before minimum_cruise_ratio) with this value")
     p.add_argument("--ignore-feed", action="store_true", help="ignore the file's F (every move may reach "
                                                               "max_velocity)")
