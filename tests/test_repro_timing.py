@@ -30,7 +30,9 @@ def _moves(lines) -> list[Move]:
 
 
 def _retime(lines: list[str], name: str = "test.gcode"):
-    return retime_gcode(lines, file=name, keep_trajectories=True)
+    # The drive timing is under test: without the hot end's flow cap (a tiny move with E would
+    # otherwise be slowed by its flow, not by the geometry).
+    return retime_gcode(lines, file=name, keep_trajectories=True, flow_limit=False)
 
 
 @pytest.mark.parametrize("name", GCODE)

@@ -34,6 +34,8 @@ def test_a_feed_too_small_to_be_one_is_refused_with_its_line():
     with pytest.raises(GcodeError) as info:
         retime_gcode(SQUARE + ["G1 E-1 F1e-300"], file="f.gcode")
     assert info.value.line == len(SQUARE) + 1 and "too small" in str(info.value)
+    # a tiny F on a tiny move is fine (speedopt writes such feeds itself for short pieces)
+    retime_gcode(SQUARE + ["G1 X-9.99999 Y-10 E0.00001 F0.0001"], file="f.gcode")
 
 
 @pytest.mark.parametrize("tolerance", [1e-20, 1e-9, 0.5e-6])

@@ -38,7 +38,6 @@ from ..errors import SpeedoptError
 MM = 1e-3  # m per mm
 INCH_MM = 25.4
 MAX_MAGNITUDE_MM = 1e6
-MIN_FEED_MM_MIN = 1e-2  # a positive F below this is no feed rate (1 mm would take 100 min)
 # An I/J arc whose end radius differs from its start radius by more than this is rejected.
 ARC_RADIUS_ABS_TOL_MM = 1e-3
 ARC_RADIUS_REL_TOL = 1e-4
@@ -351,9 +350,6 @@ def _apply(state: _State, words: list[tuple[str, str]], number: int, text: str, 
     if "F" in params:
         if params["F"] < 0:
             raise _fail(f"F value {params['F']:g} is negative", number, file)
-        if 0 < params["F"] * unit < MIN_FEED_MM_MIN:
-            raise _fail(f"F value {params['F']:g} is too small to be a feed rate (below {MIN_FEED_MM_MIN:g} mm/min)",
-                        number, file)
         if params["F"] > 0:
             state.feed = params["F"] * unit
     start = tuple(state.pos)

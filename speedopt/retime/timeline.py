@@ -22,6 +22,7 @@ from .feeds import FeedPieces, feed_pieces, piece_cuts, travel_cuts
 from .options import PieceRule
 from .report import RetimeReport
 
+MAX_RETRACTION_S = 86400.0  # an E-only move that its F makes last longer than a day is a broken F
 CSV_DT0 = 1e-3  # s: initial CSV sample interval (doubled whenever the rows would exceed the bound)
 
 
@@ -105,8 +106,9 @@ class Timeline:
     def retraction(self, m: Move, file: str) -> None:
         """An E-only move: the time its own F implies, |E| / F; its line stays as it is."""
         seconds = rest_time(m.e_delta, m.feed)
-        if not math.isfinite(seconds):  # a positive F so tiny that |E| / F overflows
-            raise GcodeError(f"F {m.feed:g} mm/min is too small: this E-only move would take forever", m.line, file)
+        if not seconds <= MAX_RETRACTION_S:  # a positive F so tiny that |E| / F is absurd (or overflows)
+            raise GcodeError(f"F {m.feed:g} mm/min is too small: this E-only move would take {seconds:.3g} s",
+                             m.line, file)
         self.report.retractions += 1
         self.report.add_time("retract", seconds)
         self.t += seconds
