@@ -21,7 +21,7 @@ from speedopt.timing import default_limits
 from speedopt.timing.check import check_trajectory
 from speedopt.timing.travel import travel_limits
 
-REPRO = Path(__file__).parent / "data" / "repro"
+REPRO = Path(__file__).parents[1] / "data" / "repro"
 GCODE = sorted(p.name for p in REPRO.glob("*.gcode"))
 
 

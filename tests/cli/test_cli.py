@@ -2,26 +2,11 @@
 
 import csv
 import io
-import os
-import shutil
-import subprocess
-import sys
 
 import pytest
+from console import run
 
 from speedopt.timing.trajectory import CSV_COLUMNS
-
-
-def run(*args, ok=True):
-    # The console script installed beside this interpreter, as a user would run it.
-    exe = os.path.join(os.path.dirname(sys.executable), "speedopt")
-    exe = exe if os.path.exists(exe) else shutil.which("speedopt")
-    assert exe, "the speedopt console script is not installed"
-    cmd = [exe, *args]
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-    if ok:
-        assert res.returncode == 0, res.stderr
-    return res
 
 
 def test_trajectory_csv_to_stdout():

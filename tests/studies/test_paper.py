@@ -5,7 +5,7 @@ import json
 
 import numpy as np
 import pytest
-from test_cli import run
+from console import run
 
 from speedopt.paths import paper_helix
 from speedopt.studies.knee import knee_of

@@ -26,7 +26,7 @@ from speedopt.timing.topp import topp_profile
 from speedopt.timing.travel import RuckigLaw, plan_travel, rest_time, travel_limits
 from speedopt.timing.windows import WindowedTiming, WindowSettings
 
-DATA = Path(__file__).parent / "data"
+DATA = Path(__file__).parents[1] / "data"
 TOL = 0.02e-3
 # Prefixes keep the test fast and still cover every kind of move: skirt, perimeters, solid and
 # sparse infill, the vase's first spiral turns, travels, Z hops and retractions.
@@ -312,7 +312,7 @@ def test_cura_script_keeps_the_chunk_structure():
     import importlib.util
 
     spec = importlib.util.spec_from_file_location(
-        "cura_speedopt", Path(__file__).parent.parent / "docs" / "examples" / "cura_speedopt.py")
+        "cura_speedopt", Path(__file__).parents[2] / "docs" / "examples" / "cura_speedopt.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     script = module.cura_speedopt()

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-DATA = Path(__file__).parent / "data"
+DATA = Path(__file__).parents[1] / "data"
 SPEEDOPT = os.path.join(os.path.dirname(sys.executable), "speedopt")
 
 

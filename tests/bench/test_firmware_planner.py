@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/ is not installed with the package
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # benchmarks/ is not installed with the package
 
 from benchmarks.planners.firmware import (
     FirmwareSettings,
@@ -24,7 +24,7 @@ from speedopt.gcode import chains, parse_gcode, read_gcode
 from speedopt.paths import paper_helix
 from speedopt.paths.blend import blend_corners
 
-BOX = Path(__file__).parent / "data" / "box-20mm.gcode"
+BOX = Path(__file__).parents[1] / "data" / "box-20mm.gcode"
 
 
 def _square(side_mm: float = 20.0, feed: float = 6000.0) -> str:

@@ -53,7 +53,7 @@ def test_hotend_section_is_optional_and_checked():
 
 # --- the slicer's own settings ----------------------------------------------------------------------
 
-DATA = Path(__file__).parent / "data"
+DATA = Path(__file__).parents[1] / "data"
 FIXTURES = ("box-20mm.gcode", "paper-cylinder-solid.gcode", "paper-cylinder-vase.gcode")
 
 

@@ -16,7 +16,7 @@ from speedopt.gcode import GcodeError, Move, parse_gcode
 from speedopt.parallel import start_context
 from speedopt.retime import RetimeReport, StreamSettings, UnreachableError, read_lines, retime_file, retime_gcode
 
-DATA = Path(__file__).parent / "data"
+DATA = Path(__file__).parents[1] / "data"
 LINES = read_lines(DATA / "box-20mm.gcode")[:3200]  # about 2500 moves: three segments
 
 

@@ -17,7 +17,7 @@ from speedopt.retime import read_lines, retime_gcode
 from speedopt.timing import default_limits, kernel, topp
 from speedopt.timing.topp import topp_profile
 
-DATA = Path(__file__).parent / "data"
+DATA = Path(__file__).parents[1] / "data"
 PREFIX = {"box-20mm.gcode": 500, "paper-cylinder-solid.gcode": 800, "paper-cylinder-vase.gcode": 700}
 
 pytestmark = pytest.mark.skipif(kernel.load_kernel() is None, reason="no C compiler: toppra is used anyway")

@@ -13,7 +13,7 @@ import pytest
 from benchmarks.corpus_checks import check_retimed
 from speedopt.cli import main as cli_main
 
-CORPUS = Path(__file__).parent / "data" / "corpus"
+CORPUS = Path(__file__).parents[1] / "data" / "corpus"
 
 FILES = sorted(p.name for p in CORPUS.glob("*.gcode"))
 

@@ -208,7 +208,7 @@ def test_gcode_chain_with_sharp_corners(machine, limits):
 
     from speedopt.paths import load_path
 
-    path = load_path(str(Path(__file__).parent / "data" / "box-20mm.gcode"))
+    path = load_path(str(Path(__file__).parents[1] / "data" / "box-20mm.gcode"))
     topp = optimise_duration(path, machine, limits, "topp", grid=1000)
     uniform = optimise_duration(path, machine, limits, "uniform")
     for res in (topp, uniform):

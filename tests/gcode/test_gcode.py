@@ -20,7 +20,7 @@ from speedopt.gcode import (
     slicer_estimate,
 )
 
-DATA = Path(__file__).parent / "data"
+DATA = Path(__file__).parents[1] / "data"
 FIXTURES = ["box-20mm.gcode", "paper-cylinder-solid.gcode", "paper-cylinder-vase.gcode"]
 
 

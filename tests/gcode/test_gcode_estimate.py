@@ -8,7 +8,7 @@ import pytest
 
 from speedopt.gcode.estimate import SlicerEstimate, is_estimate_line, slicer_estimate
 
-DATA = Path(__file__).parent / "data"
+DATA = Path(__file__).parents[1] / "data"
 
 
 def test_cura_placeholder_gives_the_last_time_elapsed():

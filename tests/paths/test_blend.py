@@ -13,7 +13,7 @@ from speedopt.paths.base import ROTATION_RADIUS
 from speedopt.paths.blend import BlendedPath, blend_corners, line_path
 from speedopt.paths.geometry import polyline_distance, segment_distance
 
-DATA = Path(__file__).parent / "data"
+DATA = Path(__file__).parents[1] / "data"
 TOL = 0.02e-3
 
 

@@ -25,9 +25,9 @@ from hypothesis import strategies as st
 import speedopt.cli as cli
 from speedopt.machine import _POD_SCHEMA, _SCHEMA
 
-DATA = Path(__file__).parent / "data" / "hardening"
+DATA = Path(__file__).parents[1] / "data" / "hardening"
 REFERENCE_TOML = (Path(cli.__file__).parent.parent / "machines" / "reference.toml").read_text()
-REPO = Path(__file__).parent.parent
+REPO = Path(__file__).parents[2]
 
 
 def run_cli(capsys, argv: list[str]) -> tuple[int, str, list[str]]:

@@ -10,7 +10,7 @@ from speedopt.errors import SpeedoptError
 from speedopt.gcode import GcodeError
 from speedopt.retime import retime_file, retime_gcode
 
-DATA = Path(__file__).parent / "data"
+DATA = Path(__file__).parents[1] / "data"
 SQUARE = ["G21", "G90", "M83", "G1 Z0.3 F3000", "G1 X-10 Y-10 F3000", "G1 X10 Y-10 E1", "G1 X10 Y10 E1",
           "G1 X-10 Y10 E1", "G1 X-10 Y-10 E1"]
 

@@ -30,7 +30,7 @@ except ImportError:  # pragma: no cover - depends on the environment
         raise  # CI installs the firmware extra: never skip there
     pytest.skip("klippy (pip install '.[firmware]') is not installed", allow_module_level=True)
 
-DATA = Path(__file__).parent / "data"
+DATA = Path(__file__).parents[1] / "data"
 FIXTURES = ["box-20mm.gcode", "paper-cylinder-solid.gcode", "paper-cylinder-vase.gcode"]
 
 SYNTHETIC = """G21
