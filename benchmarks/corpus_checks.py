@@ -1,7 +1,7 @@
 """Checks of one re-timed G-code file, independent of the timing code.
 
 Shared by the corpus runner (``python -m benchmarks.corpus``) and the CI test on the stored
-subset (``tests/test_corpus.py``).  Inputs are what a user has: the original G-code, the
+subset (``tests/retime/test_corpus.py``).  Inputs are what a user has: the original G-code, the
 re-timed G-code, the JSON report (``--report``) and the drive-trajectory CSV (``--csv``).  Only
 the G-code reader, the machine description, its kinematics and its exact inverse dynamics are
 used -- nothing from ``speedopt.timing`` or ``speedopt.retime``:

@@ -3,7 +3,7 @@
 :func:`topp_passes` runs TOPP-RA's backward pass (controllable sets, two 2-variable LPs per grid
 point) and forward pass (greedy, one 1-variable LP per grid point) on rows ``a u + b x + c <= 0``
 with the same floating-point operations in the same order as toppra 0.6 with its Seidel solver
-wrapper, so the profile is bit-identical to toppra's on the same rows (tests/test_kernel.py checks
+wrapper, so the profile is bit-identical to toppra's on the same rows (tests/timing/test_kernel.py checks
 it), at about a tenth of toppra's cost per grid point (its Python loop and set-up copies go).
 
 The source is compiled once with the system C compiler (no fast-math, no fused multiply-adds) and
