@@ -5,6 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from speedopt.errors import SpeedoptError
 from speedopt.gcode import GcodeError
@@ -72,3 +74,47 @@ def test_a_chain_topp_cannot_time_gets_the_safe_profile_and_a_warning(monkeypatc
     assert sum(line.startswith("G1") for line in out) >= len(moves_in)
     e_out = sum(float(w[1:]) for line in out if line.startswith("G1") for w in line.split() if w.startswith("E"))
     assert e_out == pytest.approx(4.0, abs=1e-4)
+
+
+# --- random input to the command: exit 0 or 2, at most one line on stderr -------------------
+
+_WORDS = st.sampled_from(["G0", "G1", "G2", "G3", "G4", "G28", "G90", "G91", "G92", "M82", "M83", "M84", "M104",
+                          "M204", "T0", "T1e400", "G1e400", "PRINT_START", "SET_VELOCITY_LIMIT", ";", "(", "*",
+                          "N10", "X", "Y", "Z", "E", "F", "I", "J", "R", "A", "S", "P", "ACCEL=", "=", "\t"])
+_NUMBERS = st.one_of(st.floats(min_value=-200, max_value=200, allow_nan=False), st.sampled_from(
+    [0.0, 1e-9, 1e-6, 1e6, 1e300, float("nan"), float("inf")]))
+
+
+@st.composite
+def _gcode_like(draw) -> bytes:
+    lines = []
+    for _ in range(draw(st.integers(0, 12))):
+        parts = []
+        for _ in range(draw(st.integers(1, 5))):
+            word = draw(_WORDS)
+            parts.append(word + (f"{draw(_NUMBERS):g}" if word.isalpha() and len(word) == 1 else ""))
+        lines.append(" ".join(parts))
+    return ("\n".join(lines) + "\n").encode()
+
+
+def _run_retime(tmp_path: Path, data: bytes) -> tuple[int, list[str]]:
+    import contextlib
+    import io
+    import warnings
+
+    from speedopt.cli import main as cli_main
+
+    src = tmp_path / "in.gcode"
+    src.write_bytes(data)
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
+        warnings.simplefilter("error")  # a Python warning would be a second line on a user's terminal
+        code = cli_main(["retime", str(src), "-o", str(tmp_path / "out.gcode"), "--jobs", "1"])
+    return code, [line for line in err.getvalue().splitlines() if line.strip()]
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.one_of(st.binary(max_size=300), _gcode_like()))
+def test_random_input_exits_0_or_2_with_at_most_one_line(tmp_path, data):
+    code, err = _run_retime(tmp_path, data)
+    assert code in (0, 2) and len(err) <= 1 and not any("Traceback" in line for line in err), (data, code, err)
