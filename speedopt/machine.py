@@ -5,6 +5,9 @@ into frozen dataclasses.  Every value is validated; an error names the file and 
 ``reference.toml: [links] length: must be > 0, got -0.4``.  SI units throughout.
 
 This module knows nothing of CasADi or paths.
+
+Why one file of this length: every dataclass of the machine description and the table of valid
+ranges that checks them live together, so that a key and its range cannot drift apart.
 """
 
 from __future__ import annotations

@@ -32,6 +32,9 @@ the same trapezoids.  A stop is forced where the toolhead waits for its queue (`
 Units: **mm, mm/s, mm/s^2** throughout, as in the firmware (so that every rounding matches it);
 :mod:`speedopt.firmware.replay` converts to SI.  The junction-limit and phase computations are
 numpy arrays; the two look-ahead passes are scalar loops, because each step depends on the last.
+
+Why one file of this length: it mirrors one piece of firmware (Klipper's toolhead look-ahead, both
+its current and its legacy variant), so that it can be read side by side with the original.
 """
 
 from __future__ import annotations

@@ -24,6 +24,10 @@ Model of the machine state, following Marlin:
   later coordinates are relative to the shifted origin, so a :class:`Move` is in machine
   coordinates and keeps the shift in ``origin`` for writing.  ``G92`` with no axis sets every
   axis to zero (RepRap convention).
+
+Why one file of this length: the reader is one state machine (modes, units, G92 origin, arcs):
+splitting its word handling from its state would spread one set of Marlin/Klipper rules over
+modules that must change together.
 """
 
 from __future__ import annotations

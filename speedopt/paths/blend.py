@@ -13,6 +13,9 @@ with ``s`` local to the segment.  A line has ``r = 0`` and ``v`` its unit direct
 arc has ``e1, e2`` the (signed) XY axes and ``v`` its Z/theta slope (a helix); a blend arc is a
 planar circle in q-space.  ``rr`` absorbs the small start/end radius mismatch the reader
 tolerates on I/J arcs, so that the path stays continuous.
+
+Why one file of this length: the segment table, its evaluation and the corner blends share one
+flat representation (``_Seg``) and one join rule; split, each half would need the other's internals.
 """
 
 from __future__ import annotations

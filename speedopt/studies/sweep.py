@@ -22,28 +22,29 @@ Kinds of point:
 A machine sweep is either kind over machine variants (:func:`machine_variants`).  Rows can be
 marked with the non-dominated (Pareto) set of chosen objectives (:func:`mark_pareto`).
 SI units throughout.
+
+Why one file of this length: values, tasks, rows and the Pareto set share one row format; the
+executors that run the tasks are in :mod:`speedopt.studies.executors`.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
-import multiprocessing
-import os
 import sys
-import threading
 import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
 from ..blas import single_threaded_blas
 from ..errors import InfeasibleError, SpeedoptError
 from ..machine import Limits, Machine, MachineError, reference_machine
-from ..parallel import start_context
-from ..paths import ToolPath, load_path
+from ..paths import ToolPath
+from .executors import DaskExecutor, Executor, ProcessExecutor, SerialExecutor, make_executor
+from .executors import cached_path as _path
 from .knee import knee_of
 
 __all__ = [
@@ -222,18 +223,6 @@ class VariantErrorTask:
 
 Task = DurationTask | LimitTask | VariantErrorTask
 
-_PATHS: dict[str, ToolPath] = {}
-
-
-def _path(spec: str | ToolPath) -> ToolPath:
-    """Paths by spec, loaded once per process (G-code parsing is not free)."""
-    if not isinstance(spec, str):
-        return spec
-    if spec not in _PATHS:
-        _PATHS[spec] = load_path(spec)
-    return _PATHS[spec]
-
-
 def _trajectory_figures(traj, limits: Limits | None, samples: int) -> dict[str, Any]:
     """Peaks, energy and friction loss of a trajectory from one dense sampling."""
     from ..timing.check import LIMIT_TOLERANCE, check_samples
@@ -409,124 +398,6 @@ def mark_pareto(rows: list[dict[str, Any]], objectives: Sequence[str]) -> list[d
         for i, keep in zip(usable, pareto_mask(np.array(pts))):
             rows[i]["pareto"] = bool(keep)
     return rows
-
-
-# --- executors -------------------------------------------------------------------------------
-
-_WORKER_LIMITS: list[Any] = []
-
-
-def _init_worker() -> None:
-    # Kept referenced for the worker's lifetime so the limit stays in force.
-    _WORKER_LIMITS.append(single_threaded_blas().__enter__())
-
-
-class Executor(Protocol):
-    """Runs ``fn`` over tasks and yields (index, result) as results arrive, in any order."""
-
-    def run(self, fn: Callable[[Any], Any], tasks: Sequence[Any]) -> Iterator[tuple[int, Any]]: ...
-
-
-class SerialExecutor:
-    """In this process, one task after the other."""
-
-    def run(self, fn, tasks):
-        for i, t in enumerate(tasks):
-            yield i, fn(t)
-
-
-class ProcessExecutor:
-    """A local process pool of ``jobs`` workers, started as :func:`speedopt.parallel.start_context`
-    decides (forked while this process runs a single thread; from a fork server, or spawned,
-    when other threads run, since forking them may copy a lock another thread holds).
-
-    ``start_method`` "forkserver" or "spawn" forces that method; fork is never forced, because
-    whether it is safe depends on the threads running when the pool starts.
-    """
-
-    def __init__(self, jobs: int | None = None, start_method: str | None = None):
-        self.jobs = jobs or os.cpu_count() or 1
-        self.start_method = start_method
-        if start_method not in (None, "forkserver", "spawn"):
-            raise SpeedoptError(f"start method must be forkserver or spawn (fork is chosen when it is safe), "
-                                f"got {start_method!r}")
-
-    def _context(self):
-        if self.start_method is None:
-            return start_context([__name__])
-        ctx = multiprocessing.get_context(self.start_method)
-        if self.start_method == "forkserver":
-            ctx.set_forkserver_preload([__name__])  # workers start with the heavy imports done
-        return ctx
-
-    def run(self, fn, tasks):
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-
-        if len(tasks) <= 1 or self.jobs == 1:  # a pool would only add its start-up
-            yield from SerialExecutor().run(fn, tasks)
-            return
-        with ProcessPoolExecutor(max_workers=min(self.jobs, len(tasks)), mp_context=self._context(),
-                                 initializer=_init_worker) as pool:
-            futures = {pool.submit(fn, t): i for i, t in enumerate(tasks)}
-            try:
-                for fut in as_completed(futures):
-                    yield futures[fut], fut.result()
-            finally:
-                for fut in futures:
-                    fut.cancel()
-
-
-_DASK_LOCK = threading.Lock()
-
-
-def _locked_call(fn: Callable[[Any], Any], task: Any, path: ToolPath | None = None) -> Any:
-    # A Dask worker may run several threads; one point at a time per process keeps CasADi's
-    # per-machine caches and toppra free of concurrent use.
-    if path is not None:
-        task = replace(task, path=path)
-    with _DASK_LOCK, single_threaded_blas():
-        return fn(task)
-
-
-class DaskExecutor:
-    """An existing Dask cluster at ``address`` (or a ``distributed.Client``); needs dask[distributed].
-
-    Path files (CSV, G-code) are read here and sent to the workers once, so the workers need not
-    see this machine's files.
-    """
-
-    def __init__(self, address: Any):
-        self.address = address
-
-    def run(self, fn, tasks):
-        try:
-            from distributed import Client, as_completed
-        except ImportError:
-            raise SpeedoptError("--scheduler needs dask: pip install 'speedopt[distributed]'") from None
-        own = not isinstance(self.address, Client)
-        try:
-            client = Client(self.address, timeout="20s") if own else self.address
-        except OSError as exc:
-            raise SpeedoptError(f"cannot reach the Dask scheduler at {self.address}: {exc}") from None
-        try:
-            files = {t.path for t in tasks if isinstance(getattr(t, "path", None), str) and t.path != "paper-helix"}
-            scattered = {spec: client.scatter(_path(spec), broadcast=True) for spec in sorted(files)}
-            futures = [client.submit(_locked_call, fn, t, scattered.get(getattr(t, "path", None)), pure=False)
-                       for t in tasks]
-            index = {f.key: i for i, f in enumerate(futures)}
-            for fut, res in as_completed(futures, with_results=True):
-                yield index[fut.key], res
-        finally:
-            if own:
-                client.close()
-
-
-def make_executor(jobs: int | None = None, scheduler: Any = None) -> Executor:
-    """Dask if ``scheduler`` is given, else serial for one job, else a process pool (None = all cores)."""
-    if scheduler is not None:
-        return DaskExecutor(scheduler)
-    jobs = jobs or os.cpu_count() or 1
-    return SerialExecutor() if jobs == 1 else ProcessExecutor(jobs)
 
 
 # --- sweeps ----------------------------------------------------------------------------------

@@ -28,6 +28,9 @@ forward/backward passes at the acceleration allowed at rest, which saves that so
 moved to each new solution; every solution is feasible, whatever the tangent points, and a few
 rounds converge.  toppra's interpolation discretisation is used, and the result is re-checked with the
 full inverse dynamics between grid points like every other method's.
+
+Why one file of this length: the constraint rows, their conservative bounds and the rounds that
+move the tangent points are one algorithm; the passes themselves are in ``kernel.py``.
 """
 
 from __future__ import annotations
