@@ -27,6 +27,7 @@ import shutil
 import subprocess
 import tempfile
 import threading
+from collections.abc import Sequence
 from pathlib import Path
 
 import casadi as ca
@@ -62,38 +63,50 @@ class CompileError(RuntimeError):
     """The system C compiler is missing or failed; the virtual machine is used instead."""
 
 
-def compile_function(fn: ca.Function) -> ca.Function:
-    """``fn`` generated as C, compiled (or found in the cache) and loaded; raises CompileError."""
+def cached_library(source: bytes, name: str, flags: Sequence[str], key: bytes = b"") -> Path:
+    """The shared library built from the C ``source`` with ``flags``, cached on disk under a hash of
+    the source, the flags and ``key`` (compiled now if missing; a warm cache costs one stat).
+    Raises CompileError."""
+    digest = hashlib.sha256(source + " ".join(flags).encode() + key).hexdigest()[:20]
+    target = cache_dir() / f"{name}-{digest}.so"
+    if target.exists():
+        return target
     compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
     if compiler is None:
         raise CompileError("no C compiler found (set CC)")
+    tmp = tempfile.mkdtemp(prefix=f"speedopt-{name}-")
+    src, so = Path(tmp, f"{name}.c"), Path(tmp, f"{name}.so")
+    src.write_bytes(source)
+    try:
+        subprocess.run([compiler, *flags, str(src), "-o", str(so), "-lm"], check=True, capture_output=True,
+                       timeout=300)
+    except (OSError, subprocess.SubprocessError) as exc:
+        detail = getattr(exc, "stderr", b"") or b""
+        raise CompileError(f"{compiler} failed: {exc} {detail.decode(errors='replace')[:300]}") from None
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        staged = target.with_suffix(f".{os.getpid()}.tmp")
+        shutil.copyfile(so, staged)
+        os.replace(staged, target)  # atomic: concurrent processes see all or nothing
+    except OSError:
+        return so  # no writable cache: load from the temporary directory (kept for that)
+    shutil.rmtree(tmp, ignore_errors=True)
+    return target
+
+
+def compile_function(fn: ca.Function) -> ca.Function:
+    """``fn`` generated as C, compiled (or found in the cache) and loaded; raises CompileError."""
     with tempfile.TemporaryDirectory(prefix="speedopt-jit-", ignore_cleanup_errors=True) as tmp:
         name = f"{fn.name()}.c"
         gen = ca.CodeGenerator(name, {"with_header": False})
         gen.add(fn)
         gen.generate(tmp + os.sep)
         source = Path(tmp, name).read_bytes()
-        digest = hashlib.sha256(source + " ".join(COMPILE_FLAGS).encode() + ca.__version__.encode()).hexdigest()[:20]
-        target = cache_dir() / f"{fn.name()}-{digest}.so"
-        if not target.exists():
-            so = Path(tmp, "out.so")
-            try:
-                subprocess.run([compiler, *COMPILE_FLAGS, str(Path(tmp, name)), "-o", str(so), "-lm"],
-                               check=True, capture_output=True, timeout=300)
-            except (OSError, subprocess.SubprocessError) as exc:
-                detail = getattr(exc, "stderr", b"") or b""
-                raise CompileError(f"{compiler} failed: {exc} {detail.decode(errors='replace')[:300]}") from None
-            try:
-                target.parent.mkdir(parents=True, exist_ok=True)
-                staged = target.with_suffix(f".{os.getpid()}.tmp")
-                shutil.copyfile(so, staged)
-                os.replace(staged, target)  # atomic: concurrent processes see all or nothing
-            except OSError:
-                target = so  # no writable cache: load from the temporary directory (dlopen keeps it)
-        try:
-            return ca.external(fn.name(), str(target))
-        except RuntimeError as exc:
-            raise CompileError(f"loading {target} failed: {exc}") from None
+    target = cached_library(source, fn.name(), COMPILE_FLAGS, ca.__version__.encode())
+    try:
+        return ca.external(fn.name(), str(target))
+    except RuntimeError as exc:
+        raise CompileError(f"loading {target} failed: {exc}") from None
 
 
 class _Bound:

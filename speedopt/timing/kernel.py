@@ -15,18 +15,14 @@ with ``SPEEDOPT_TOPP_KERNEL=0``, :func:`load_kernel` returns None and the caller
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import logging
 import os
-import shutil
-import subprocess
-import tempfile
 import threading
 from pathlib import Path
 
 import numpy as np
 
-from ..numeric import cache_dir
+from ..numeric import CompileError, cached_library
 
 log = logging.getLogger(__name__)
 
@@ -45,35 +41,6 @@ def kernel_enabled() -> bool:
     return os.environ.get("SPEEDOPT_TOPP_KERNEL", "1").strip().lower() not in ("0", "false", "no", "off", "never")
 
 
-def _compile(source: bytes) -> Path:
-    """The cached shared library for ``source`` (compiled now if missing); raises OSError."""
-    digest = hashlib.sha256(source + " ".join(FLAGS).encode()).hexdigest()[:20]
-    target = cache_dir() / f"toppra_kernel-{digest}.so"
-    if target.exists():
-        return target
-    compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
-    if compiler is None:
-        raise OSError("no C compiler found (set CC)")
-    tmp = tempfile.mkdtemp(prefix="speedopt-kernel-")
-    src, so = Path(tmp, "toppra_kernel.c"), Path(tmp, "toppra_kernel.so")
-    src.write_bytes(source)
-    try:
-        subprocess.run([compiler, *FLAGS, str(src), "-o", str(so), "-lm"], check=True, capture_output=True,
-                       timeout=120)
-    except subprocess.SubprocessError as exc:
-        detail = getattr(exc, "stderr", b"") or b""
-        raise OSError(f"{compiler} failed: {exc} {detail.decode(errors='replace')[:300]}") from None
-    try:
-        target.parent.mkdir(parents=True, exist_ok=True)
-        staged = target.with_suffix(f".{os.getpid()}.tmp")
-        shutil.copyfile(so, staged)
-        os.replace(staged, target)  # atomic: concurrent processes see all or nothing
-    except OSError:
-        return so  # no writable cache: load from the temporary directory
-    shutil.rmtree(tmp, ignore_errors=True)
-    return target
-
-
 def load_kernel():
     """The loaded kernel library, or None (no compiler, failed build, or disabled); tried once."""
     if not kernel_enabled():
@@ -82,13 +49,13 @@ def load_kernel():
         if not _loaded:
             lib = None
             try:
-                lib = ctypes.CDLL(str(_compile(SOURCE.read_bytes())))
+                lib = ctypes.CDLL(str(cached_library(SOURCE.read_bytes(), "toppra_kernel", FLAGS)))
                 dp = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
                 lp = np.ctypeslib.ndpointer(dtype=np.int64, flags="C_CONTIGUOUS")
                 lib.topp_passes.restype = ctypes.c_int
                 lib.topp_passes.argtypes = [ctypes.c_long, ctypes.c_long, dp, dp, dp, dp, lp, dp, dp, dp, dp,
                                             ctypes.c_double, ctypes.c_double, dp, dp]
-            except OSError as exc:
+            except (OSError, CompileError) as exc:
                 log.info("TOPP-RA kernel unavailable, toppra is used: %s", exc)
                 lib = None
             _loaded.append(lib)

@@ -91,6 +91,7 @@ def test_auto_compiles_after_enough_states(machine, states, tmp_path, monkeypatc
 def test_missing_compiler_falls_back(machine, states, monkeypatch, tmp_path):
     monkeypatch.setenv("CC", "/nonexistent/cc")
     monkeypatch.setenv("PATH", str(tmp_path))  # no gcc either
+    monkeypatch.setenv("SPEEDOPT_CACHE", str(tmp_path / "cache"))  # and nothing compiled before (a warm cache serves)
     fn = dynamics_for(machine, jit=False).inverse_dynamics
     ev = BatchEvaluator(fn, "always")
     assert not ev.compiled
