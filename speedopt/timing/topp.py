@@ -47,7 +47,7 @@ from ..errors import InfeasibleError, TimingError
 from ..machine import Limits, Machine
 from ..paths.base import ToolPath
 from .check import CHECK_SAMPLES, LIMIT_TOLERANCE, check_trajectory, tightened
-from .grid import SPEED_CAP, PathGrid, make_grid, path_grid_pair, rest_midpoints, velocity_bound_x
+from .grid import GRID_RESOLUTION, SPEED_CAP, PathGrid, make_grid, path_grid_pair, rest_midpoints, velocity_bound_x
 from .kernel import DONE, load_kernel, topp_passes
 from .laws import GridLaw
 from .result import TimingResult, rechecked
@@ -375,12 +375,19 @@ def _estimate(s: np.ndarray, rows: RowSet, xbound: np.ndarray, sd_start: float, 
 
 
 def _stop_indices(s: np.ndarray, stops: np.ndarray | None) -> np.ndarray:
-    """Grid indices of the forced stops (each must be a grid point)."""
+    """Grid indices of the forced stops: each is a breakpoint, hence a grid point, or within the
+    grid resolution of one (the grid merges points closer than that, and may keep the other)."""
     if stops is None or not len(stops):
         return np.array([], dtype=int)
-    at = np.clip(np.searchsorted(s, np.asarray(stops) - 1e-12), 0, len(s) - 1)
-    if np.any(np.abs(s[at] - stops) > 1e-9):
-        raise AssertionError("a forced stop is not a grid point")
+    stops = np.asarray(stops, dtype=float)
+    hi = np.clip(np.searchsorted(s, stops), 0, len(s) - 1)
+    lo = np.clip(hi - 1, 0, len(s) - 1)
+    at = np.where(np.abs(s[lo] - stops) <= np.abs(s[hi] - stops), lo, hi)
+    off = np.abs(s[at] - stops)
+    if np.any(off > 2 * GRID_RESOLUTION):
+        i = int(np.argmax(off))
+        raise TimingError(f"topp: a forced stop at s = {stops[i]:.6g} m is {off[i]:.2g} m from every grid point",
+                          None, None, None)
     return at
 
 

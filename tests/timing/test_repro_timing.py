@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from speedopt import reference_machine
 from speedopt.errors import TimingError
@@ -206,3 +208,49 @@ def test_unlimited_power_in_the_machine_file_is_no_power_limit():
     _, huge = retime_gcode(lines, machine, file="excerpt.gcode")
     _, off = retime_gcode(lines, machine, file="excerpt.gcode", limits=replace(default_limits(machine), power=None))
     assert huge.duration_s == pytest.approx(off.duration_s, rel=1e-9)
+
+
+# --- random valid streams: the geometry classes that broke the re-timing -----------------------
+
+@st.composite
+def _awkward_stream(draw) -> list[str]:
+    """A valid print inside the region made of what broke the re-timing: corners of every angle
+    (with a share of 179.9-180 degrees), segments from 1e-6 mm to 100 mm, arcs, A moves, a G91 block."""
+    lines = ["G21", "G90", "M83", "G1 Z0.3 F3000", "G1 X0 Y0 F3000"]
+    x, y, heading = 0.0, 0.0, draw(st.floats(0, 2 * math.pi))
+    for _ in range(draw(st.integers(2, 9))):
+        kind = draw(st.sampled_from(["line", "line", "line", "reverse", "arc", "a", "relative"]))
+        if kind == "reverse":  # a near or exact reversal
+            heading += math.pi - math.radians(draw(st.floats(0.0, 0.1)))
+        else:
+            heading += draw(st.floats(-math.pi, math.pi))
+        length = 10 ** draw(st.floats(-6, 2))  # mm
+        nx, ny = x + length * math.cos(heading), y + length * math.sin(heading)
+        if math.hypot(nx, ny) > 60:  # stay well inside the 90 mm region: turn back to the centre
+            heading = math.atan2(-y, -x)
+            nx, ny = x + min(length, 30) * math.cos(heading), y + min(length, 30) * math.sin(heading)
+        e = 0.05 * math.hypot(nx - x, ny - y) + 1e-5
+        if kind == "arc" and length > 1e-3:
+            # a half circle on the chord to the new point (centre at the chord's middle)
+            lines.append(f"G2 X{nx:.6f} Y{ny:.6f} I{(nx - x) / 2:.6f} J{(ny - y) / 2:.6f} E{e:.6f}")
+        elif kind == "a":
+            lines.append(f"G1 X{nx:.6f} Y{ny:.6f} A{draw(st.floats(-5, 5)):.6f} E{e:.6f}")
+        elif kind == "relative":
+            lines += ["G91", f"G1 X{nx - x:.6f} Y{ny - y:.6f} E{e:.6f}", "G90"]
+        else:
+            lines.append(f"G1 X{nx:.6f} Y{ny:.6f} E{e:.6f}")
+        x, y = nx, ny
+    return lines
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(_awkward_stream())
+def test_random_awkward_streams_retime(lines):
+    """Every such valid stream re-times (no exception, so exit 0 on the command line), keeps its
+    extrusion and ends where it ends."""
+    out, report = retime_gcode(lines, file="awkward.gcode", flow_limit=False)
+    assert report.duration_s > 0 and math.isfinite(report.duration_s)
+    before = [m for m in parse_gcode(lines) if isinstance(m, Move)]
+    after = [m for m in parse_gcode(out) if isinstance(m, Move)]
+    assert sum(m.e_delta for m in after) == pytest.approx(sum(m.e_delta for m in before), abs=1e-4)
+    assert after[-1].end == pytest.approx(before[-1].end, abs=2e-6)
