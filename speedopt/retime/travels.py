@@ -100,9 +100,25 @@ class TravelQueue:
                 self.timeline.travel(m, path.length, res)
         self.timeline.bar.update(len(batch))
 
+    def _speed_cap(self, m: Move) -> float | None:
+        """The path-speed cap of a travel (m/s): the caps' top speed, and for a travel that moves
+        the filament too (a wipe while retracting) its own F, so that the extruder's rate stays
+        at most what the slicer asked for (|E| over the time at F)."""
+        cap = self.options.caps.max_speed
+        if m.e_delta != 0 and m.feed is not None and m.feed > 0:
+            cap = min(cap if cap is not None else math.inf, m.feed / 60_000.0)  # mm/min -> m/s
+        return cap
+
     def _planned(self, batch: list[tuple[Move, ToolPath]]) -> list:
-        return plan_travels([p for _, p in batch], self.options.machine, self.options.limits,
-                            max_speed=self.options.caps.max_speed)
+        """Plans in file order; travels with the same speed cap are planned together."""
+        caps = [self._speed_cap(m) for m, _ in batch]
+        planned: list = [None] * len(batch)
+        for cap in dict.fromkeys(caps):  # each distinct cap once, in order of appearance
+            group = [i for i, c in enumerate(caps) if c == cap]
+            for i, res in zip(group, plan_travels([batch[i][1] for i in group], self.options.machine,
+                                                  self.options.limits, max_speed=cap), strict=True):
+                planned[i] = res
+        return planned
 
     def _plan_alone(self, travel: tuple[Move, ToolPath]) -> None:
         """One travel; if ruckig cannot plan it, the safe profile (see :mod:`speedopt.retime.safe`)."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import pytest
@@ -118,3 +119,21 @@ def _run_retime(tmp_path: Path, data: bytes) -> tuple[int, list[str]]:
 def test_random_input_exits_0_or_2_with_at_most_one_line(tmp_path, data):
     code, err = _run_retime(tmp_path, data)
     assert code in (0, 2) and len(err) <= 1 and not any("Traceback" in line for line in err), (data, code, err)
+
+
+def test_a_wipe_while_retracting_keeps_the_slicers_filament_rate():
+    """PrusaSlicer's wipe: a travel that also retracts (G1 X Y E-). Re-timed as a fast travel, its
+    retraction would run far faster than the slicer's retraction speed; its F caps its speed, so
+    the filament rate written (|E| over the piece's time) never exceeds the slicer's."""
+    lines = SQUARE + ["G1 X0 Y-10 E-0.8 F2400", "G1 Z1 F3000"]
+    out, _ = retime_gcode(lines, file="wipe.gcode", flow_limit=False)
+    wipe = [line for line in out if line.startswith("G1") and "E-" in line]
+    assert wipe, out
+    slicer_rate = 0.8 / (10.0 / 2400 * 60)  # mm of filament per s at the slicer's F over 10 mm
+    x0, y0 = -10.0, -10.0
+    for line in wipe:
+        words = {w[0]: float(w[1:]) for w in line.split() if w[0] in "XYEF"}
+        x1, y1 = words.get("X", x0), words.get("Y", y0)
+        seconds = math.hypot(x1 - x0, y1 - y0) / (words["F"] / 60)
+        assert words["F"] <= 2400 + 1e-6 and abs(words["E"]) / seconds <= slicer_rate * (1 + 1e-3)
+        x0, y0 = x1, y1
