@@ -273,11 +273,16 @@ def check_report(res: CheckResult, report: dict[str, Any], moves_in: list[Move],
     if t_end is not None and t_end > duration * (1 + 1e-5) + 1e-6:
         res.fail("report", f"the trajectory runs to {t_end:.6g} s, after duration_s {duration:.6g} s")
     for name, key in (("force", "peak_force_N"), ("power", "peak_power_W")):
-        if f"peak_{name}" in res.figures:  # the CSV is a subsample: its peak is at most the report's
+        # The report's peaks are the re-check's samples and the CSV samples other times, so the CSV
+        # may see a higher value between them -- but never one the re-check's verdict could not
+        # cover: beyond both the report's peak and the limit (with the shared tolerance).
+        if f"peak_{name}" in res.figures:
             csv_peak = max(res.figures[f"peak_{name}"])
-            if csv_peak > max(report[key]) * (1 + 1e-3) + 1e-3:
-                res.fail("report", f"the trajectory's peak {name} {csv_peak:.4g} is above the report's "
-                                   f"{key} {max(report[key]):.4g}")
+            bound = limits.get(name)
+            allowed = max(max(report[key]), bound if bound is not None else 0.0) * (1 + LIMIT_SLACK) + 1e-3
+            if csv_peak > allowed:
+                res.fail("report", f"the trajectory's peak {name} {csv_peak:.4g} is above both the report's "
+                                   f"{key} {max(report[key]):.4g} and the limit")
 
 
 def check_retimed(original: str | Path, output: str | Path, report: str | Path | dict,
