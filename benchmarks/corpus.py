@@ -325,7 +325,14 @@ def retime_case(gcode: Path, work: Path, extra: list[str], tolerance_mm: float) 
         work / f"{gcode.stem}.csv"
     for p in (out, report, table):
         p.unlink(missing_ok=True)
-    cx, cy, radius = print_centre_mm(gcode)
+    from speedopt.errors import SpeedoptError
+
+    invalid = None
+    try:
+        cx, cy, radius = print_centre_mm(gcode)
+    except SpeedoptError as exc:  # the slicer wrote invalid G-code: speedopt must refuse it in one line
+        cx = cy = radius = 0.0
+        invalid = " ".join(str(exc).split())
     offset = [0.0, 0.0, 0.0]
     if math.hypot(cx, cy) > 1.0:  # the slicer did not centre it: move the G-code origin instead
         offset = [-cx, -cy, 0.0]
@@ -347,10 +354,18 @@ def retime_case(gcode: Path, work: Path, extra: list[str], tolerance_mm: float) 
         row["error"] = (lines[-1] if lines else "")[:400]
         row["traceback"] = "Traceback" in err
         row["checks"] = "not run"
+        if invalid is not None:  # refused as it must be: exit 2, one line, no traceback
+            row["invalid_input"] = invalid[:400]
+            row["checks"] = "pass" if code == 2 and len(lines) == 1 and not row["traceback"] else "fail"
+        return row
+    if invalid is not None:
+        row["invalid_input"] = invalid[:400]
+        row["checks"] = "fail"  # invalid input accepted
         return row
     data = json.loads(report.read_text())
     row.update(moves=data["moves"], duration_s=data["duration_s"], slicer_estimate_s=data.get("slicer_estimate_s"),
-               fallbacks=data.get("fallbacks", 0), chains=data.get("chains", 0), windows=data.get("windows", 0),
+               fallbacks=data.get("safe_fallbacks", 0), window_fallbacks=data.get("fallbacks", 0),
+               chains=data.get("chains", 0), windows=data.get("windows", 0),
                warnings=len(data.get("warnings", [])), moves_per_s=round(data["moves"] / wall, 1))
     res = check_retimed(gcode, out, data, table, tolerance_mm, offset_mm=offset)
     row["checks"] = "pass" if res.ok else "fail"
@@ -362,6 +377,8 @@ def retime_case(gcode: Path, work: Path, extra: list[str], tolerance_mm: float) 
 def symptom(row: dict) -> str:
     if row.get("slice_error"):
         return "slice failed"
+    if row.get("invalid_input"):
+        return f"the slicer wrote invalid G-code, refused in one line: {row.get('error', '')[:70]}"
     if row.get("exit") != 0:
         err = row.get("error", "")
         return f"exit {row.get('exit')}: {err[:90]}"
