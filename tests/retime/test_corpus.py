@@ -24,12 +24,18 @@ def test_the_subset_is_small_and_spans_the_slicers():
     assert {f.split("-")[0] for f in FILES} == {"prusa", "cura", "slic3r"}
 
 
+# Each file with the default caps, and drive-only (the other cap options are in the full corpus).
+OPTIONS = [pytest.param((), id="default"),
+           pytest.param(("--no-flow-limit",), id="drive-only", marks=pytest.mark.slow)]
+
+
+@pytest.mark.parametrize("options", OPTIONS)
 @pytest.mark.parametrize("name", FILES)
-def test_corpus_file_retimes_and_passes_every_check(tmp_path, capsys, name):
+def test_corpus_file_retimes_and_passes_every_check(tmp_path, capsys, name, options):
     src = CORPUS / name
     out, report, table = tmp_path / "out.gcode", tmp_path / "report.json", tmp_path / "trajectory.csv"
     code = cli_main(["retime", str(src), "-o", str(out), "--jobs", "1", "--report", str(report),
-                     "--csv", str(table)])
+                     "--csv", str(table), *options])
     err = capsys.readouterr().err
     assert code == 0, err
     result = check_retimed(src, out, json.loads(report.read_text()), table, tolerance_mm=0.02)
