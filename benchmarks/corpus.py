@@ -338,7 +338,7 @@ def retime_case(gcode: Path, work: Path, extra: list[str], tolerance_mm: float) 
         offset = [-cx, -cy, 0.0]
     cmd = [sys.executable, "-m", "speedopt", "retime", str(gcode), "-o", str(out), "--jobs", "1",
            "--report", str(report), "--csv", str(table), "--tolerance", str(tolerance_mm),
-           "--offset", ",".join(f"{v:.3f}" for v in offset), *extra]
+           "--offset=" + ",".join(f"{v:.3f}" for v in offset), *extra]  # "=": a value may start with "-"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     t0 = time.perf_counter()
     try:

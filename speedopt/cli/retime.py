@@ -69,7 +69,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tolerance", type=tolerance_mm, default=0.02, metavar="MM",
                    help="corner-blend tolerance in mm (default 0.02)")
     p.add_argument("--offset", type=offset_mm, default=(0.0, 0.0, 0.0), metavar="X,Y,Z",
-                   help="machine position of the G-code origin in mm (default 0,0,0)")
+                   help="machine position of the G-code origin in mm (default 0,0,0; a negative first value needs "
+                        "the = form, --offset=-10,0,0, as for any option value starting with '-')")
     p.add_argument("--jobs", type=jobs_count, default=None, metavar="N",
                    help="worker processes timing the file's segments (cut at travels) in parallel; the output is "
                         "the same for any N (default: all cores, at most 8, each process taking ~150 MB; 1 = in this "
