@@ -317,6 +317,17 @@ def print_centre_mm(path: Path) -> tuple[float, float, float]:
     return cx, cy, r
 
 
+def max_reach_mm(path: Path, offset_mm: list[float]) -> float:
+    """The largest distance (mm) from the machine's axis that any move of the file reaches."""
+    from speedopt.gcode import Move, read_gcode
+
+    reach = 0.0
+    for m in read_gcode(path):
+        if isinstance(m, Move):
+            reach = max(reach, math.hypot(m.end[0] * 1e3 + offset_mm[0], m.end[1] * 1e3 + offset_mm[1]))
+    return reach
+
+
 def retime_case(gcode: Path, work: Path, extra: list[str], tolerance_mm: float) -> dict:
     """Run `speedopt retime` in a subprocess and check its outputs."""
     from benchmarks.corpus_checks import check_retimed
@@ -335,7 +346,7 @@ def retime_case(gcode: Path, work: Path, extra: list[str], tolerance_mm: float) 
         invalid = " ".join(str(exc).split())
     offset = [0.0, 0.0, 0.0]
     if math.hypot(cx, cy) > 1.0:  # the slicer did not centre it: move the G-code origin instead
-        offset = [-cx, -cy, 0.0]
+        offset = [round(-cx, 3), round(-cy, 3), 0.0]  # as written on the command line (3 decimals)
     cmd = [sys.executable, "-m", "speedopt", "retime", str(gcode), "-o", str(out), "--jobs", "1",
            "--report", str(report), "--csv", str(table), "--tolerance", str(tolerance_mm),
            "--offset=" + ",".join(f"{v:.3f}" for v in offset), *extra]  # "=": a value may start with "-"
@@ -349,6 +360,13 @@ def retime_case(gcode: Path, work: Path, extra: list[str], tolerance_mm: float) 
     wall = time.perf_counter() - t0
     row = {"exit": code, "wall_s": round(wall, 2), "offset_mm": offset, "print_radius_mm": round(radius, 2),
            "retime_options": extra}
+    if code != 0 and invalid is None:
+        from speedopt.machine import reference_machine
+
+        reach = max_reach_mm(gcode, offset)
+        radius_mm = reference_machine().workspace.radius * 1e3
+        if reach > radius_mm:  # checked from the G-code alone: the file leaves this machine's region
+            invalid = f"a move reaches {reach:.1f} mm from the axis, beyond the printable radius {radius_mm:g} mm"
     if code != 0:
         lines = [line for line in err.strip().splitlines() if line.strip()]
         row["error"] = (lines[-1] if lines else "")[:400]
