@@ -110,15 +110,8 @@ class TravelQueue:
         return cap
 
     def _planned(self, batch: list[tuple[Move, ToolPath]]) -> list:
-        """Plans in file order; travels with the same speed cap are planned together."""
-        caps = [self._speed_cap(m) for m, _ in batch]
-        planned: list = [None] * len(batch)
-        for cap in dict.fromkeys(caps):  # each distinct cap once, in order of appearance
-            group = [i for i, c in enumerate(caps) if c == cap]
-            for i, res in zip(group, plan_travels([batch[i][1] for i in group], self.options.machine,
-                                                  self.options.limits, max_speed=cap), strict=True):
-                planned[i] = res
-        return planned
+        return plan_travels([p for _, p in batch], self.options.machine, self.options.limits,
+                            max_speed=[self._speed_cap(m) for m, _ in batch])
 
     def _plan_alone(self, travel: tuple[Move, ToolPath]) -> None:
         """One travel; if ruckig cannot plan it, the safe profile (see :mod:`speedopt.retime.safe`)."""

@@ -18,6 +18,7 @@ Units SI: m, s, m/s, m/s^2, m/s^3.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -161,14 +162,14 @@ def travel_limits(machine: Machine, limits: Limits) -> Limits:
 
 
 def _base_triples(paths: list[ToolPath], machine: Machine, limits: Limits,
-                  max_speed: float | None = None) -> list[tuple[float, float, float]]:
+                  max_speeds: Sequence[float | None]) -> list[tuple[float, float, float]]:
     """Path (v, a, j) per line at which the drive velocity/acceleration/jerk limits would just
     bind if dq/ds were constant: ``limit / max_i |dq_i/ds|`` along the line (dq/ds by differences
     of the inverse kinematics, one CasADi call for every line)."""
     tips = np.vstack([p.evaluate(np.linspace(0.0, p.length, N_PROBE)) for p in paths])
     q = kinematics_for(machine).drive_positions(pose_from_tip(machine, [tips])[0]).reshape(len(paths), N_PROBE, 4)
     out = []
-    for path, qi in zip(paths, q, strict=True):
+    for path, qi, max_speed in zip(paths, q, max_speeds, strict=True):
         k = np.abs(np.diff(qi, axis=0)).max() / max(path.length / (N_PROBE - 1), 1e-15)
         k = max(float(k), 1e-9) if np.isfinite(k) else 1.0
         v = SPEED_CAP if limits.velocity is None else min(SPEED_CAP, limits.velocity / k)
@@ -284,15 +285,18 @@ def _samples(t: np.ndarray, states: tuple, out: dict) -> Samples:
 
 
 def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
-                 n_check: int = N_CHECK, max_speed: float | None = None) -> list[TravelResult]:
+                 n_check: int = N_CHECK,
+                 max_speed: float | Sequence[float | None] | None = None) -> list[TravelResult]:
     """:func:`plan_travel` for several lines, with the inverse dynamics of all of them evaluated
     together (a few large CasADi calls instead of a few small ones per line).  ``max_speed``
-    (m/s) caps the path speed on top of the drive limits."""
+    (m/s) caps the path speed on top of the drive limits: one cap for every line, or one per line
+    (None: no cap)."""
     if not paths:
         return []
     limits = travel_limits(machine, limits)
     check_limits = limits if limits.jerk is not None else replace(limits, jerk=None)
-    triples = _base_triples(paths, machine, limits, max_speed)
+    caps = list(max_speed) if isinstance(max_speed, Sequence) else [max_speed] * len(paths)
+    triples = _base_triples(paths, machine, limits, caps)
     base_laws = [ruckig_law(path.length, v0, a0, j0, str(path.source(0.0)))
                  for path, (v0, a0, j0) in zip(paths, triples, strict=True)]
     base_t = [law.check_times(N_SAMPLES) for law in base_laws]
