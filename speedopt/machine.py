@@ -66,8 +66,9 @@ class Limits:
     jerk: float | None = 5000.0
 
     def replace(self, **changes: float | None) -> Limits:
-        """A copy with the given limits changed (None values in ``changes`` are ignored)."""
-        return replace(self, **{k: v for k, v in changes.items() if v is not None})
+        """A copy with the given limits changed: None leaves a limit as it is, ``math.inf``
+        switches it off (no limit at all, as None in a field)."""
+        return replace(self, **{k: (None if v == math.inf else v) for k, v in changes.items() if v is not None})
 
     def as_dict(self) -> dict[str, float | None]:
         return {f.name: getattr(self, f.name) for f in fields(self)}

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import os
@@ -11,7 +10,7 @@ import sys
 from typing import Any
 
 from ..kinematics import load_checked_machine
-from ..machine import LIMIT_RANGES, Limits, Machine
+from ..machine import LIMIT_RANGES, Machine
 
 
 def add_machine_option(p: argparse.ArgumentParser) -> None:
@@ -83,7 +82,7 @@ def integer(minval: int | None = None, maxval: int | None = None):
 force_limit, power_limit, velocity_limit, acceleration_limit, jerk_limit = (
     number(minval=LIMIT_RANGES[name][0], maxval=LIMIT_RANGES[name][1])
     for name in ("force", "power", "velocity", "acceleration", "jerk"))
-NO_LIMIT = math.inf  # what an "or none" limit type returns for 'none': the limit is switched off
+NO_LIMIT = math.inf  # what an "or none" limit type returns for 'none': Limits.replace switches it off
 
 
 def or_none(parse):
@@ -93,12 +92,6 @@ def or_none(parse):
 
     parse_or_none.allowed = f"{getattr(parse, 'allowed', '')} or none"
     return parse_or_none
-
-
-def limits_with_overrides(limits: Limits, **values: float | None) -> Limits:
-    """``limits`` with each given value (None: keep; NO_LIMIT: switch that limit off)."""
-    return dataclasses.replace(limits, **{k: (None if v == NO_LIMIT else v) for k, v in values.items()
-                                          if v is not None})
 
 
 duration_s = number(minval=1e-3, maxval=1e6)  # a traversal time: 1 ms to 11.6 days

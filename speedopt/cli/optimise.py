@@ -18,7 +18,6 @@ from .common import (
     force_limit,
     grid_size,
     jerk_limit,
-    limits_with_overrides,
     machine_from,
     or_none,
     plot_file,
@@ -74,9 +73,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     machine = machine_from(args)
     path = load_path(args.path)
-    limits = limits_with_overrides(default_limits(machine), force=args.force_limit, power=args.power_limit,
-                                   velocity=args.velocity_limit, acceleration=args.acceleration_limit,
-                                   jerk=args.jerk_limit)
+    limits = default_limits(machine, force=args.force_limit, power=args.power_limit, velocity=args.velocity_limit,
+                            acceleration=args.acceleration_limit, jerk=args.jerk_limit)  # 'none' (inf): off
     results = []
     bar = tqdm(total=len(args.method), desc="optimising", unit="method", file=sys.stderr,
                disable=not sys.stderr.isatty())
