@@ -62,6 +62,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "(what the hot end can melt; its E per length sets the speed)")
     p.add_argument("--filament-diameter", type=positive_float, default=1.75, metavar="MM",
                    help="filament diameter for --max-flow (default 1.75)")
+    p.add_argument("--firmware", choices=["generic", "klipper"], default="generic",
+                   help="encoding of the output: generic = one F per piece (its average speed); klipper = what "
+                        "Klipper's planner follows (blends as chords, F = peak speed, M204 S per line; experimental, "
+                        "see speedopt replay) (default generic)")
     add_machine_option(p)
     p.add_argument("--json", action="store_true", help="print the report as JSON on standard output")
     p.set_defaults(func=run)
@@ -70,7 +74,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     machine = machine_from(args)
     options = RetimeOptions(machine=machine, tolerance=args.tolerance * 1e-3, file=args.input, offset=args.offset,
-                            jobs=args.jobs or min(available_cpus(), DEFAULT_MAX_JOBS),
+                            jobs=args.jobs or min(available_cpus(), DEFAULT_MAX_JOBS), firmware=args.firmware,
                             caps=SpeedCaps(max_speed=None if args.max_speed is None else args.max_speed * 1e-3,
                                            max_flow=None if args.max_flow is None else args.max_flow * 1e-9,
                                            filament_diameter=args.filament_diameter * 1e-3))

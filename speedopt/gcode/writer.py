@@ -122,16 +122,36 @@ class RetimedWriter:
     """Re-emit a parsed stream item by item, keeping the printer's modal F across calls.
 
     ``lines(item, pieces)`` yields the output lines
-    of one item (``pieces`` as in a timing entry, or None for verbatim).
+    of one item (``pieces`` as in a timing entry, a polyline entry, or None for verbatim).
+    ``prologue`` lines are written before the first move, ``finish()`` gives the ``epilogue``.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, prologue: Sequence[str] = (), epilogue: Sequence[str] = (),
+                 default_accel: float | None = None) -> None:
         self.feed_now: float | None = None  # the F the printer has after what we wrote (mm/min)
+        self.accel_now: float | None = None  # the M204 S we wrote last (mm/s^2)
+        self.prologue, self.epilogue = list(prologue), list(epilogue)
+        self.pos: list[str | None] = [None, None, None, None]  # X Y Z A as last written by a polyline
+        self.e_carry = 0.0  # relative E not written yet (a polyline move ending before its end point)
+        self.default_accel = default_accel  # M204 S restored before moves that are not polylines
 
-    def lines(self, item: Item, pieces: Sequence[tuple[float, float]] | None) -> Iterator[str]:
+    def finish(self) -> Iterator[str]:
+        yield from self.epilogue
+
+    def lines(self, item: Item, pieces) -> Iterator[str]:
         if isinstance(item, Passthrough):
             yield item.text
             return
+        if self.prologue:
+            yield from self.prologue
+            self.prologue = []
+        if pieces is not None and hasattr(pieces, "points"):
+            yield from self._polyline(item, pieces.points)
+            return
+        self.pos = [None, None, None, None]
+        if self.default_accel is not None and self.accel_now not in (None, self.default_accel):
+            yield f"M204 S{self.default_accel:.0f}"
+            self.accel_now = self.default_accel
         if pieces is not None:
             yield from _pieces(item, pieces)
             self.feed_now = float(pieces[-1][1])
@@ -143,3 +163,52 @@ class RetimedWriter:
         if item.feed is not None:
             self.feed_now = item.feed
         yield text
+
+    def _polyline(self, move: Move, points) -> Iterator[str]:
+        """A move as polyline lines: M204 S when the acceleration changes, F when it changes,
+        axes only when their written value changes (absolute XYZ, mm)."""
+        words, comment = _words(move)
+        tail = f" {comment}" if comment else ""
+        if not points:
+            if comment:
+                yield comment
+            if move.relative_e:
+                self.e_carry += move.e_delta
+            return
+        has_e = "E" in words or (move.relative_e and self.e_carry != 0.0)
+        e_start = None if move.relative_e else float(words.get("E", "0")) - move.e_delta
+        emitted = 0.0
+        with_a = "A" in words
+        for n, (f, x, y, z, a_deg, feed, accel) in enumerate(points):
+            last = n == len(points) - 1
+            parts = ["G1"]
+            for i, (axis, value) in enumerate(zip("XYZA", (x, y, z, a_deg), strict=True)):
+                if axis == "A" and not with_a:
+                    continue
+                text = _fmt(value, 3)
+                if text != self.pos[i]:
+                    parts.append(f"{axis}{text}")
+                    self.pos[i] = text
+            if len(parts) == 1:
+                continue  # nowhere to go at 3 decimals: an E-only line would stop the firmware; E carries on
+            if accel != self.accel_now:
+                yield f"M204 S{accel:.0f}"
+                self.accel_now = accel
+            if has_e:
+                if e_start is not None:
+                    value = words["E"] if last and f >= 1.0 else _fmt(e_start + f * move.e_delta, 5)
+                else:
+                    value = _fmt(self.e_carry + f * move.e_delta - emitted, 5)
+                    emitted += float(value) - self.e_carry
+                    self.e_carry = 0.0
+                parts.append(f"E{value}")
+            ftext = _fmt_feed(feed, 1)
+            if float(ftext) != self.feed_now:
+                parts.append(f"F{ftext}")
+                self.feed_now = float(ftext)
+            yield " ".join(parts) + tail
+            tail = ""
+        if tail:
+            yield tail.lstrip()
+        if move.relative_e:
+            self.e_carry += move.e_delta - emitted

@@ -95,5 +95,8 @@ class ShortChainBatch:
         wt = WindowedTiming(path, opts.machine, opts.limits, opts.window, move_intervals=ivl,
                             move_speed_caps=opts.caps.for_moves(moves, ivl),
                             joints=stops[(stops > 0) & (stops < path.length)])
-        ChainTimer(opts, tl, None, moves, ivl).take(wt.pieces(None), path.length)
+        timer = ChainTimer(opts, tl, None, moves, ivl)
+        if timer.encoder is not None:
+            timer.encoder.set_path(path, 0.0, any(m.arc is not None for m in moves))
+        timer.take(wt.pieces(None), path.length)
         rep.add_solver_counts(wt.windows_solved, wt.fallbacks, wt.grid_points)

@@ -16,6 +16,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
+from ..firmware.encode import ChainEncoder
 from ..gcode.reader import Move
 from ..paths.blend import blend_corners
 from ..timing.windows import Carry, Window, WindowedTiming
@@ -24,6 +25,14 @@ from .options import RetimeOptions
 from .timeline import Timeline
 
 JOIN_TOL = 1e-12  # m: two windows' end and start this close are the same point
+
+
+def encoder_for(options: RetimeOptions) -> ChainEncoder | None:
+    """The firmware encoder of a chain's moves (None: F pieces)."""
+    if options.firmware != "klipper":
+        return None
+    return ChainEncoder(options.machine, options.limits, options.tolerance, math.radians(options.chord_angle_deg),
+                        options.offset)
 
 
 class ChainTimer:
@@ -44,6 +53,7 @@ class ChainTimer:
         self.anchor = 0.0  # chain position of the end of moves[p0]'s interval
         self.S, self.T, self.V = np.zeros(0), np.zeros(0), np.zeros(0)  # profile: chain s, time, speed
         self.stretch, self.stretch_t0, self.end_t = -1, timeline.t, timeline.t
+        self.encoder = encoder_for(options)
 
     @property
     def open_line(self) -> float:
@@ -78,6 +88,9 @@ class ChainTimer:
         rep = tl.report
         rep.max_blend_deviation_mm = max(rep.max_blend_deviation_mm, path.max_deviation_m * 1e3)
         ivl = path.intervals
+        if self.encoder is not None:
+            self.encoder.set_path(path, self.anchor - float(ivl[0, 1]) if self.carry is not None else 0.0,
+                                  any(m.arc is not None for m in moves))
         if self.carry is None:
             offset, start, first = 0.0, 0.0, 0
         else:  # the first move keeps the previous part's interval (that path saw its start corner)
@@ -138,7 +151,7 @@ class ChainTimer:
         moves, iv = self.moves, self.iv
         while self.j < len(moves) and (iv[self.j, 1] <= s1 + JOIN_TOL or last):
             tl.finish_move(moves[self.j], float(iv[self.j, 0]), float(iv[self.j, 1]), self.S, self.T, self.V,
-                           self.feature)
+                           self.feature, self.encoder)
             self.j += 1
         if self.j < len(moves) and math.isfinite(iv[self.j, 0]):  # keep the profile from the next unfinished move
             cut = max(0, int(np.searchsorted(self.S, iv[self.j, 0], "right")) - 1)

@@ -14,11 +14,14 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
+from ..firmware.klipper import KlipperSettings
 from ..machine import Limits, Machine, reference_machine
 from ..paths.blend import DEFAULT_TOLERANCE
 from ..timing import default_limits
 from ..timing.windows import WindowSettings
 from .caps import SpeedCaps
+
+FIRMWARES = ("generic", "klipper")
 
 
 @dataclass(frozen=True)
@@ -71,7 +74,11 @@ class RetimeOptions:
     the drive limits; ``jobs`` > 1 times segments in that many worker processes (the output is
     the same for any value); ``progress`` None shows a bar only on a terminal; ``csv_rows``
     bounds the drive-trajectory CSV; ``keep_trajectories`` keeps every timed trajectory in the
-    report (memory grows with the file; for tests and studies).
+    report (memory grows with the file; for tests and studies).  ``firmware``: ``generic`` writes
+    one F per piece (the piece's average speed); ``klipper`` writes what Klipper's planner follows
+    (:mod:`speedopt.firmware.encode`: chords of ``chord_angle_deg`` on the blends, F = peak speed,
+    an acceleration per line) with a prologue for, and an epilogue restoring, ``printer`` (the
+    printer.cfg values).
     """
 
     machine: Machine = field(default_factory=reference_machine)
@@ -87,6 +94,9 @@ class RetimeOptions:
     progress: bool | None = None
     csv_rows: int = 20000
     keep_trajectories: bool = False
+    firmware: str = "generic"
+    printer: KlipperSettings = KlipperSettings()
+    chord_angle_deg: float = 10.0
 
     def __post_init__(self) -> None:
         if self.machine is None:
@@ -96,6 +106,10 @@ class RetimeOptions:
         object.__setattr__(self, "offset", tuple(float(v) for v in self.offset))
         if not (math.isfinite(self.tolerance) and self.tolerance > 0):
             raise ValueError(f"tolerance must be a positive length in m, got {self.tolerance!r}")
+        if self.firmware not in FIRMWARES:
+            raise ValueError(f"firmware must be one of {', '.join(FIRMWARES)}, got {self.firmware!r}")
+        if not 0 < self.chord_angle_deg <= 45:
+            raise ValueError(f"chord_angle_deg must be in (0, 45], got {self.chord_angle_deg!r}")
         if int(self.jobs) != self.jobs or self.jobs < 1:
             raise ValueError(f"jobs must be a whole number >= 1, got {self.jobs!r}")
 

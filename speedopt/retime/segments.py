@@ -15,6 +15,7 @@ Errors: the first segment (in file order) that fails raises, as in one sequentia
 from __future__ import annotations
 
 import itertools
+import math
 import threading
 import warnings
 from collections import deque
@@ -27,6 +28,7 @@ from tqdm import tqdm
 from ..blas import single_threaded_blas
 from ..dynamics import dynamics_for
 from ..errors import SpeedoptError
+from ..firmware.encode import klipper_epilogue, klipper_prologue
 from ..gcode.reader import Item, Move, Passthrough
 from ..gcode.writer import RetimedWriter
 from .feeds import FeedPieces
@@ -121,6 +123,15 @@ def _then_raise(items: list[Item], error: BaseException) -> Iterator[Item]:
     raise error
 
 
+def writer_for(options: RetimeOptions) -> RetimedWriter:
+    """The writer of ``options.firmware``'s encoding (with its prologue and epilogue)."""
+    if options.firmware != "klipper":
+        return RetimedWriter()
+    angle = math.radians(options.chord_angle_deg)
+    return RetimedWriter(klipper_prologue(options.printer, angle), klipper_epilogue(options.printer),
+                         default_accel=options.printer.max_accel)
+
+
 class Segmented:
     """Cut the parsed stream into segments at rest points and time each on its own, in order.
 
@@ -132,7 +143,7 @@ class Segmented:
         self.options, self.report, self.emit, self.csv, self.bar = options, report, emit, csv, bar
         self.on_time_line = csv is not None or options.keep_trajectories  # these need one time line
         self.jobs = 1 if self.on_time_line else options.jobs
-        self.writer = RetimedWriter()
+        self.writer = writer_for(options)
         self.t = 0.0
         self.pool: Any = None
         self.inflight: deque[tuple[list[Item], Any]] = deque()
@@ -141,6 +152,8 @@ class Segmented:
     def run(self, items: Iterable[Item]) -> None:
         try:
             self._run(iter(items))
+            for line in self.writer.finish():
+                self.emit(line)
         finally:
             if self.pool is not None:  # on an error, segments not started are dropped
                 self.pool.shutdown(wait=True, cancel_futures=True)

@@ -82,14 +82,20 @@ class Timeline:
             self.report.trajectories.append((kind, t0, traj))
 
     def finish_move(self, m: Move, a: float, b: float, S: np.ndarray, T: np.ndarray, V: np.ndarray,
-                    feature: str | None) -> None:
-        """The move occupying [a, b] (m) of a profile (positions S, times T, speeds V) is final."""
+                    feature: str | None, encoder: Any = None) -> None:
+        """The move occupying [a, b] (m) of a profile (positions S, times T, speeds V) is final.
+
+        ``encoder`` (a :class:`~speedopt.firmware.encode.ChainEncoder`) writes the move for a firmware
+        instead of as F pieces (moves in relative XYZ or inches keep F pieces)."""
         if b <= a or len(S) < 2:
             return  # zero-length moves (F-only) keep their line and take no time
         # An arc keeps one piece (and stays a G2/G3): split, it would become chords off the arc.
         cuts = [b] if m.arc is not None else piece_cuts(a, b, S, V, self.rule)
         times = time_at(S, T, V, np.array([a, *cuts]))
-        self.entries[m.line] = feed_pieces(m, a, b, cuts, times)
+        if encoder is not None and not (m.relative_xyz or m.inches):
+            self.entries[m.line] = encoder.entry(a, b, S, V)
+        else:
+            self.entries[m.line] = feed_pieces(m, a, b, cuts, times)
         self.report.add_time(feature or m.feature or "unknown", float(times[-1] - times[0]))
 
     def travel(self, m: Move, length: float, planned: Any) -> None:

@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 
+from ..firmware.encode import travel_entry
 from ..gcode.reader import Move
 from ..paths.base import PathSource, ToolPath
 from ..paths.blend import line_path
@@ -88,6 +89,11 @@ class TravelQueue:
                                max_speed=self.options.caps.max_speed)
         for (m, path), res in zip(batch, planned, strict=True):
             self.timeline.travel(m, path.length, res)
+            if self.options.firmware == "klipper" and not (m.relative_xyz or m.inches) and m.arc is None:
+                sm = shifted(m, self.options.offset)
+                self.timeline.entries[m.line] = travel_entry(
+                    self.options.machine, self.options.limits, np.array([*sm.start, sm.theta_start]),
+                    np.array([*sm.end, sm.theta_end]), res.law, self.options.offset)
         self.timeline.bar.update(len(batch))
 
     def fail(self, batch: list[tuple[Move, ToolPath]], bad: int, samples: list[np.ndarray]) -> None:

@@ -1,0 +1,41 @@
+"""The Klipper encoding of a re-timed file: geometry within the tolerance, extrusion kept, settings."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from speedopt.firmware import KlipperSettings, replay_lines
+from speedopt.gcode import parse_gcode
+from speedopt.gcode.reader import Move
+from speedopt.retime import RetimeOptions, retime_gcode
+
+SQUARE = ["G21", "G90", "M82", "G92 E0", "G1 X-10 Y-10 Z0.3 F6000", "G1 X10 Y-10 E1 F1800", "G1 X10 Y10 E2",
+          "G1 X-10 Y10 E3", "G1 X-10 Y-9 E3.05", "G1 X0 Y0 F6000"]
+
+
+def _dist_to_polyline(p: np.ndarray, poly: np.ndarray) -> float:
+    a, b = poly[:-1], poly[1:]
+    ab = b - a
+    t = np.clip(np.sum((p - a) * ab, axis=1) / np.maximum(np.sum(ab * ab, axis=1), 1e-30), 0, 1)
+    return float(np.min(np.linalg.norm(a + t[:, None] * ab - p, axis=1)))
+
+
+def test_klipper_encoding_follows_the_path_and_keeps_extrusion():
+    tol = 0.05e-3
+    out, rep = retime_gcode(SQUARE, options=RetimeOptions(firmware="klipper", tolerance=tol, jobs=1))
+    assert out[0].startswith("; speedopt --firmware klipper") or any("MINIMUM_CRUISE_RATIO=0" in x for x in out[:8])
+    assert any(x.startswith("M204 S") for x in out) and "MINIMUM_CRUISE_RATIO=0.5" in out[-1]
+    moves = [m for m in parse_gcode(out) if isinstance(m, Move)]
+    orig = [m for m in parse_gcode(SQUARE) if isinstance(m, Move)]
+    assert len(moves) > len(orig) + 8  # the corners are written as chords
+    poly = np.array([orig[0].start] + [m.end for m in orig[:5]])[:, :2]
+    for m in moves[:-1]:
+        if m.e_delta > 0:
+            assert _dist_to_polyline(np.array(m.end[:2]), poly) <= tol + 1e-6  # 3-decimal rounding
+    assert math.isclose(sum(m.e_delta for m in moves), sum(m.e_delta for m in orig), abs_tol=1e-9)
+    # Klipper plans the written lines without stopping on the chords and within the drive limits.
+    r = replay_lines(out, KlipperSettings(max_accel=3000, square_corner_velocity=5, minimum_cruise_ratio=0.5))
+    assert max(r.peak_force_N) <= 1.05 * 20.0
+    assert r.motion_time_s < 1.5 * rep.duration_s
