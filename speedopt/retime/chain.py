@@ -22,6 +22,7 @@ from ..paths.blend import blend_corners
 from ..timing.windows import Carry, Window, WindowedTiming
 from .feeds import shifted
 from .options import RetimeOptions
+from .safe import failure_reason, is_timing_failure, time_safely
 from .timeline import Timeline
 
 JOIN_TOL = 1e-12  # m: two windows' end and start this close are the same point
@@ -52,7 +53,7 @@ class ChainTimer:
         self.carry: Carry | None = None
         self.anchor = 0.0  # chain position of the end of moves[p0]'s interval
         self.S, self.T, self.V = np.zeros(0), np.zeros(0), np.zeros(0)  # profile: chain s, time, speed
-        self.stretch, self.stretch_t0, self.end_t = -1, timeline.t, timeline.t
+        self.span, self.span_t0, self.end_t = -1, timeline.t, timeline.t
         self.encoder = encoder_for(options)
 
     @property
@@ -71,7 +72,28 @@ class ChainTimer:
             if len(waiting) < self.options.stream.chain_part_moves or \
                     sum(math.dist(m.start, m.end) for m in waiting) < 2 * (st.window + st.lookahead):
                 return  # too little new geometry for a part yet
-        self._time_part(more)
+        if more or self.carry is not None:
+            self._time_part(more)  # a chain in parts: its parts carry speed, no fallback per part
+            return
+        saved = self.timeline.snapshot()
+        try:
+            self._time_part(more)
+        except Exception as exc:
+            if not is_timing_failure(exc):
+                raise
+            self._fall_back(saved, exc)
+
+    def _fall_back(self, saved: tuple, exc: BaseException) -> None:
+        """The whole chain with the safe profile instead, and a warning naming its lines."""
+        tl = self.timeline
+        tl.restore(saved)
+        for m in self.moves:
+            tl.entries.pop(m.line, None)
+        moves, self.moves, self.iv, self.j = self.moves, [], np.zeros((0, 2)), 0
+        time_safely(moves, self.options, tl, self.feature)
+        tl.report.safe_fallbacks += 1
+        tl.report.warn(f"lines {moves[0].line}-{moves[-1].line}: timed with the safe profile (a stop at every "
+                       f"vertex) because the time-optimal timing failed: {failure_reason(exc)}")
 
     def take(self, windows: Iterable[tuple[int, Window]], end: float) -> None:
         """Make the moves final from the kept windows of a timing of their whole path (length ``end``, m)."""
@@ -101,9 +123,9 @@ class ChainTimer:
                             move_speed_caps=opts.caps.for_moves(moves, ivl), offset=offset)
         valid_end = float(ivl[-1, 0]) if more else None
         if self.carry is not None:
-            self.stretch = 0  # this part's first stretch continues the previous part's last one
+            self.span = 0  # this part's first span continues the previous part's last one
         end = offset + path.length
-        for index, win in wt.pieces(path.cusps, start, self.carry, valid_end):
+        for index, win in wt.spans(path.cusps, start, self.carry, valid_end):
             self._window(index, win, last=not more and win.s1 + win.offset >= end - JOIN_TOL)
         rep.add_solver_counts(wt.windows_solved, wt.fallbacks, wt.grid_points)
         tl.t = self.end_t
@@ -137,16 +159,16 @@ class ChainTimer:
 
     def _window(self, index: int, win: Window, last: bool) -> None:
         tl = self.timeline
-        if index != self.stretch:  # a new rest-to-rest stretch starts where the last one ended
-            self.stretch, self.stretch_t0 = index, self.end_t
-        t_abs = self.stretch_t0 + win.t
+        if index != self.span:  # a new rest-to-rest span starts where the last one ended
+            self.span, self.span_t0 = index, self.end_t
+        t_abs = self.span_t0 + win.t
         self.end_t = float(t_abs[-1])
         s = win.s + win.offset
         S = self.S
         skip = 1 if len(S) and abs(S[-1] - s[0]) <= JOIN_TOL else 0  # the join point is in both windows
         self.S, self.T, self.V = (np.concatenate([old, new[skip:]])
                                   for old, new in ((S, s), (self.T, t_abs), (self.V, win.sd)))
-        tl.trajectory("print", float(self.stretch_t0 + win.t_start), win.trajectory, win.check)
+        tl.trajectory("print", float(self.span_t0 + win.t_start), win.trajectory, win.check)
         s1 = win.s1 + win.offset
         moves, iv = self.moves, self.iv
         while self.j < len(moves) and (iv[self.j, 1] <= s1 + JOIN_TOL or last):

@@ -15,9 +15,9 @@ import numpy as np
 
 from ..gcode.reader import GcodeError, Move
 from ..timing.check import LimitCheck
+from ..timing.laws import grid_times_at
 from ..timing.trajectory import CSV_COLUMNS, Trajectory
 from ..timing.travel import rest_time
-from ..timing.windows import time_at
 from .feeds import FeedPieces, feed_pieces, piece_cuts, travel_cuts
 from .options import PieceRule
 from .report import RetimeReport
@@ -91,7 +91,7 @@ class Timeline:
             return  # zero-length moves (F-only) keep their line and take no time
         # An arc keeps one piece (and stays a G2/G3): split, it would become chords off the arc.
         cuts = [b] if m.arc is not None else piece_cuts(a, b, S, V, self.rule)
-        times = time_at(S, T, V, np.array([a, *cuts]))
+        times = grid_times_at(S, T, V, np.array([a, *cuts]))
         if encoder is not None and not (m.relative_xyz or m.inches):
             self.entries[m.line] = encoder.entry(a, b, S, V)
         else:
