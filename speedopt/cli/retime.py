@@ -93,6 +93,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="comma-separated features (as in the file's ;TYPE: comments, case and spaces ignored, e.g. "
                         "ExternalPerimeter,OverhangPerimeter,BridgeInfill) whose extruding moves keep the slicer's "
                         "F as a cap")
+    p.add_argument("--firmware", choices=["generic", "klipper"], default="generic",
+                   help="encoding of the output: generic = one F per piece (its average speed); klipper = what "
+                        "Klipper's planner follows (blends as chords, F = peak speed, M204 S per line; experimental, "
+                        "see speedopt replay) (default generic)")
     add_machine_option(p)
     p.add_argument("--json", action="store_true", help="print the report as JSON on standard output")
     p.set_defaults(func=run)
@@ -109,7 +113,8 @@ def run(args: argparse.Namespace) -> int:
     environment = settings_from_environment()
     options = RetimeOptions(machine=machine, tolerance=args.tolerance * 1e-3, file=args.input, offset=args.offset,
                             jobs=args.jobs or min(available_cpus(), DEFAULT_MAX_JOBS), caps=caps,
-                            flow_limit=not args.no_flow_limit, slicer=() if environment is None else (environment,))
+                            flow_limit=not args.no_flow_limit, firmware=args.firmware,
+                            slicer=() if environment is None else (environment,))
     # Streaming, memory bounded by one print chain: in place / -o through a temporary file renamed
     # over the target when complete (input untouched on any error), '-' to standard output.  The
     # JSON report is written before the G-code replaces its target: if it cannot be, nothing changes.

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 from ..errors import SpeedoptError
+from ..firmware.klipper import KlipperSettings
 from ..gcode.slicer_config import SlicerSettings
 from ..machine import Limits, Machine, reference_machine
 from ..parallel import process_pool
@@ -26,6 +27,7 @@ from .caps import SpeedCaps
 # below that cannot be honoured; above 10 mm a "blend" is no longer the slicer's corner.
 MIN_TOLERANCE = 1e-6  # m
 MAX_TOLERANCE = 10e-3  # m
+FIRMWARES = ("generic", "klipper")
 
 
 @dataclass(frozen=True)
@@ -82,7 +84,10 @@ class RetimeOptions:
     that many worker processes (the output is the same for any value); ``progress`` None shows
     a bar only on a terminal; ``csv_rows`` bounds the drive-trajectory CSV;
     ``keep_trajectories`` keeps every timed trajectory in the report (memory grows with the
-    file; for tests and studies).
+    file; for tests and studies).  ``firmware``: ``generic`` writes
+    one F per piece (the piece's average speed); ``klipper`` writes what Klipper's planner follows
+    (:mod:`speedopt.firmware.encode`: chords on the blends, F = peak speed, an acceleration per
+    line) with a prologue for, and an epilogue restoring, ``printer`` (the printer.cfg values).
     """
 
     machine: Machine = field(default_factory=reference_machine)
@@ -100,6 +105,9 @@ class RetimeOptions:
     progress: bool | None = None
     csv_rows: int = 20000
     keep_trajectories: bool = False
+    firmware: str = "generic"
+    printer: KlipperSettings = KlipperSettings()
+    chord_angle_deg: float = 10.0
 
     def __post_init__(self) -> None:
         if self.machine is None:
@@ -112,6 +120,10 @@ class RetimeOptions:
             raise SpeedoptError(f"the blend tolerance must be between {MIN_TOLERANCE * 1e3:g} and "
                                 f"{MAX_TOLERANCE * 1e3:g} mm, got {self.tolerance * 1e3:g} mm: the written file "
                                 "rounds positions to 0.001 mm, so a smaller one cannot be honoured")
+        if self.firmware not in FIRMWARES:
+            raise ValueError(f"firmware must be one of {', '.join(FIRMWARES)}, got {self.firmware!r}")
+        if not 0 < self.chord_angle_deg <= 45:
+            raise ValueError(f"chord_angle_deg must be in (0, 45], got {self.chord_angle_deg!r}")
         if int(self.jobs) != self.jobs or self.jobs < 1:
             raise ValueError(f"jobs must be a whole number >= 1, got {self.jobs!r}")
 

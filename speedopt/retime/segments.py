@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import itertools
+import math
 import os
 import signal
 import threading
@@ -32,6 +33,7 @@ from tqdm import tqdm
 from ..blas import single_threaded_blas
 from ..dynamics import dynamics_for
 from ..errors import SpeedoptError
+from ..firmware.encode import klipper_epilogue, klipper_prologue
 from ..gcode.reader import Item, Move, Passthrough
 from ..gcode.writer import RetimedWriter
 from .feeds import FeedPieces
@@ -136,6 +138,15 @@ def _then_raise(items: list[Item], error: BaseException) -> Iterator[Item]:
     raise error
 
 
+def writer_for(options: RetimeOptions) -> RetimedWriter:
+    """The writer of ``options.firmware``'s encoding (with its prologue and epilogue)."""
+    if options.firmware != "klipper":
+        return RetimedWriter()
+    angle = math.radians(options.chord_angle_deg)
+    return RetimedWriter(klipper_prologue(options.printer, angle), klipper_epilogue(options.printer),
+                         default_accel=options.printer.max_accel)
+
+
 class Segmented:
     """Cut the parsed stream into segments at rest points and time each on its own, in order.
 
@@ -149,7 +160,7 @@ class Segmented:
         self.watch = watch
         self.on_time_line = csv is not None or options.keep_trajectories  # these need one time line
         self.jobs = 1 if self.on_time_line else options.jobs
-        self.writer = RetimedWriter()
+        self.writer = writer_for(options)
         self.t = 0.0
         self.pool: Any = None
         self.inflight: deque[tuple[list[Item], Any]] = deque()
@@ -165,6 +176,8 @@ class Segmented:
             self._close_pool(wait=False)
             raise
         self._close_pool(wait=True)
+        for line in self.writer.finish():
+            self.emit(line)
 
     def _close_pool(self, wait: bool) -> None:
         if self.pool is None:

@@ -14,6 +14,7 @@ import math
 import numpy as np
 
 from ..errors import InfeasibleError
+from ..firmware.encode import travel_entry
 from ..gcode.reader import Move
 from ..paths.base import PathSource, ToolPath
 from ..paths.blend import line_path
@@ -97,7 +98,7 @@ class TravelQueue:
                 self._plan_alone(one)
         else:
             for (m, path), res in zip(batch, planned, strict=True):
-                self.timeline.travel(m, path.length, res)
+                self._put(m, path, res)
         self.timeline.bar.update(len(batch))
 
     def _speed_cap(self, m: Move) -> float | None:
@@ -129,7 +130,16 @@ class TravelQueue:
             self.timeline.report.warn(f"line {m.line}: travel timed with the safe profile because its jerk-limited "
                                       f"plan failed: {failure_reason(exc)}")
             return
+        self._put(m, path, res)
+
+    def _put(self, m: Move, path: ToolPath, res) -> None:
+        """A planned travel on the time line (for Klipper: one line at its peak speed and drive cap)."""
         self.timeline.travel(m, path.length, res)
+        if self.options.firmware == "klipper" and not (m.relative_xyz or m.inches) and m.arc is None:
+            sm = shifted(m, self.options.offset)
+            self.timeline.entries[m.line] = travel_entry(
+                self.options.machine, self.options.limits, np.array([*sm.start, sm.theta_start]),
+                np.array([*sm.end, sm.theta_end]), res.law, self.options.offset)
 
     def fail(self, batch: list[tuple[Move, ToolPath]], bad: int, samples: list[np.ndarray]) -> None:
         """Plan the travels before the unreachable one, then raise its error (naming its line)."""

@@ -76,10 +76,14 @@ class WrittenTimes:
             if item.kind == "retract":
                 self.t += rest_time(item.e_delta, item.feed)
             return
-        length, done, fastest = move_length_mm(item), 0.0, 0.0
-        for f, feed in pieces:
-            self.t += (f - done) * length / feed * 60.0
-            done, fastest = f, max(fastest, feed)
+        if hasattr(pieces, "points"):  # a firmware encoding: F is a cap; the time is speedopt's
+            self.t += pieces.duration
+            fastest = pieces.peak_feed
+        else:
+            length, done, fastest = move_length_mm(item), 0.0, 0.0
+            for f, feed in pieces:
+                self.t += (f - done) * length / feed * 60.0
+                done, fastest = f, max(fastest, feed)
         if item.kind == "extrude" and self.caps.active:
             cap, which = self.caps.binding(item)
             if which is not None and fastest / 60.0 * 1e-3 >= CAP_REACHED * cap:
