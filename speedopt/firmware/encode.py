@@ -50,7 +50,8 @@ FEASIBLE = 0.9  # share of a middle piece's cap its planned speed change may use
 BAND = 1.3  # a long line is cut (collinearly) where the profile's speed moves by this ratio ...
 BAND_PIECE = 1.0e-3  # m: ... into pieces no shorter than this, each with its own cap
 JOINT_STEP = 1e-12  # m: how far inside a move its ends are evaluated
-JOINT_GAP = 10e-6  # m: a move starting this far from the last written point starts a new chain
+JOINT_GAP = 10e-6  # m: beyond the blend tolerance (a move's start on its blend vs the polygon vertex
+#   written before it), a move starting this far from the last written point starts a new chain
 MIN_PIECE = 0.01e-3  # m: a polygon side is not cut at a move's end closer than this to its ends
 MIN_CHORD = 0.05e-3  # m: shortest full chord of a blend polygon (3-decimal coordinates)
 
@@ -137,10 +138,13 @@ def inside_arc(path, s: float, eps: float = 1e-12) -> bool:
     return False
 
 
-def accel_caps(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray, v: np.ndarray) -> np.ndarray:
+def accel_caps(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray, v: np.ndarray,
+               v_low: np.ndarray | None = None, sign: np.ndarray | None = None) -> np.ndarray:
     """Largest acceleration (m/s^2) along each straight line p0 -> p1 (tip x, y, z m, theta rad;
     (n, 4) each) that every drive allows with either sign, at both ends and its middle, at rest
-    and at speed v (m/s): a Klipper trapezoid on the line stays within every limit."""
+    and at speed v (m/s): a Klipper trapezoid on the line stays within every limit.  ``v_low``
+    (m/s) replaces rest as the lower speed and ``sign`` (+1 speeding up, -1 slowing down, 0
+    either) restricts the sign, for a piece whose speed only moves one way between the two."""
     n = len(p0)
     if n == 0:
         return np.zeros(0)
@@ -155,24 +159,29 @@ def accel_caps(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray,
     fr = machine.friction
     vv = np.concatenate([v, v, v])
     m = 3 * n
+    low = np.zeros((m, 1)) if v_low is None else np.concatenate([v_low, v_low, v_low])[:, None]
+    sg = np.zeros(m) if sign is None else np.concatenate([sign, sign, sign]).astype(float)
 
     def ok(acc: np.ndarray) -> np.ndarray:
         good = np.ones(m, bool)
-        for sign in (1.0, -1.0):
-            for sd in (np.zeros((m, 1)), vv[:, None]):
-                sdd = sign * acc[:, None]
+        for direction in (1.0, -1.0):
+            use = sg * direction >= 0  # this sign matters for the line
+            for sd in (low, vv[:, None]):
+                sdd = direction * acc[:, None]
                 f = a * sdd + b * sd**2 + c
                 nv = (na * sdd + nb * sd**2 + nc).reshape(-1, 4, 3)
                 qd = k * sd
                 f = f + (fr.coulomb + fr.normal_coefficient * np.linalg.norm(nv, axis=2)) * \
                     np.tanh(qd / fr.sign_velocity_scale) + fr.viscous * qd
                 qdd = k * sdd + k2 * sd**2
+                fine = np.ones(m, bool)
                 if limits.force is not None:
-                    good &= np.all(np.abs(f) <= limits.force, axis=1)
+                    fine &= np.all(np.abs(f) <= limits.force, axis=1)
                 if limits.power is not None:
-                    good &= np.all(np.abs(f * qd) <= limits.power, axis=1)
+                    fine &= np.all(np.abs(f * qd) <= limits.power, axis=1)
                 if limits.acceleration is not None:
-                    good &= np.all(np.abs(qdd) <= limits.acceleration, axis=1)
+                    fine &= np.all(np.abs(qdd) <= limits.acceleration, axis=1)
+                good &= fine | ~use
         return good
 
     # Bisection on a log scale: the written value is rounded down to a 5 % grid anyway.
@@ -260,6 +269,7 @@ class ChainEncoder:
                  chord_angle: float = math.radians(DEFAULT_CHORD_ANGLE_DEG),
                  gcode_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)):
         self.machine, self.limits, self.tolerance, self.chord_angle = machine, limits, tolerance, chord_angle
+        self.square_corner_velocity = chord_scv(chord_angle)  # mm/s, as the prologue sets it
         self.gcode_offset = np.array([*gcode_offset, 0.0])  # machine minus G-code coordinates (m)
         self.path, self.offset = None, 0.0
         self.vs, self.vp, self.vd = np.zeros(0), np.zeros((0, 4)), np.zeros(0)
@@ -288,7 +298,7 @@ class ChainEncoder:
         # is at P(a), at rest.  At a joint a concatenated path evaluates to the next part's start,
         # so a move's end is taken just before it.
         start = self._written(self.path.evaluate(np.array([a - self.offset + JOINT_STEP]), 0)[None, 0])[0]
-        if self.last_s is None or float(np.linalg.norm((start - self.last_p)[:3])) > JOINT_GAP:
+        if self.last_s is None or float(np.linalg.norm((start - self.last_p)[:3])) > JOINT_GAP + 2.0 * self.tolerance:
             self.last_s, self.last_p, self.last_turn, self.last_level = a, start, 0.0, 0.0
         if not inside_arc(self.path, b - self.offset):
             s_pts.append(b)
@@ -324,9 +334,16 @@ class ChainEncoder:
         with np.errstate(divide="ignore", invalid="ignore"):
             need0 = np.where(length > 0, 2.0 * v0**2 * np.tan(0.5 * d0) / length, 0.0)
             need1 = np.where(length > 0, 2.0 * v1**2 * np.tan(0.5 * d1) / length, 0.0)
+        # The rule applies to the piece next to each vertex: cutting an end piece off shortens the
+        # piece at the other end, so the test is repeated with the lengths after the cut.
         cut = length >= MIN_CUT
-        bound0 = (need0 * CORNER_MARGIN > cap) & (d0 > 0) & cut
-        bound1 = (need1 * CORNER_MARGIN > cap) & (d1 > 0) & cut
+        eps = np.minimum(END_PIECE, 0.25 * length)
+        bound0 = bound1 = np.zeros(len(length), bool)
+        for _ in range(2):
+            first = length - eps * bound1
+            last = length - eps * bound0
+            bound0 = (need0 * length / np.maximum(first, 1e-12) * CORNER_MARGIN > cap) & (d0 > 0) & cut
+            bound1 = (need1 * length / np.maximum(last, 1e-12) * CORNER_MARGIN > cap) & (d1 > 0) & cut
         # E in proportion to the written length (Klipper limits a junction where E per mm changes).
         written = np.cumsum(length)
         if written[-1] > 0:
@@ -339,12 +356,18 @@ class ChainEncoder:
         # at its cap (Klipper would otherwise change speed on an end piece, at its corner
         # acceleration): forward, then backward within the move.
         n = len(s1)
-        eps = np.minimum(END_PIECE, 0.25 * length)
         mid = length - eps * (bound0.astype(float) + bound1)
+        # Klipper's speed at a start vertex without an end piece: at most the corner rule of the
+        # piece after it (at its cap) and the junction deviation of the file's square corner velocity.
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cot = np.where(d0 > 0, 1.0 / np.tan(0.5 * np.maximum(d0, 1e-9)), np.inf)
+            r_jd = np.where(d0 > 0, np.cos(0.5 * d0) / np.maximum(1.0 - np.cos(0.5 * d0), 1e-300), np.inf)
+        corner_in = np.sqrt(np.minimum(0.5 * (length - eps * bound1) * cap * cot,
+                                       r_jd * (self.square_corner_velocity * 1e-3) ** 2 * (math.sqrt(2) - 1)))
         level = np.where(bound1, grid_speed(v1), 0.0)
         start = np.concatenate([[self.last_level], level[:-1]])
         for j in range(n):
-            v_in = start[j] if bound0[j] and start[j] > 0 else v0[j]
+            v_in = start[j] if bound0[j] and start[j] > 0 else min(v0[j], corner_in[j])
             if level[j] > 0:
                 level[j] = min(level[j], float(grid_speed(math.sqrt(v_in**2 + 2 * FEASIBLE * cap[j] * mid[j]))))
                 if j + 1 < n:
@@ -355,6 +378,30 @@ class ChainEncoder:
                 top = math.sqrt(v_out**2 + 2 * FEASIBLE * cap[j] * mid[j])
                 if start[j] > top:
                     level[j - 1] = start[j] = float(grid_speed(top))
+        # The first line's start level was written with the move before: if its middle piece
+        # cannot slow down from it, its end level rises instead (the speed then falls over the
+        # next lines, each at its cap).
+        for j in range(n):
+            if not (bound0[j] and start[j] > 0 and level[j] > 0):
+                break
+            low = math.sqrt(max(start[j] ** 2 - 2 * FEASIBLE * cap[j] * mid[j], 0.0))
+            if level[j] >= low:
+                break
+            level[j] = float(grid_speed(low) * SPEED_GRID)
+            if j + 1 < n:
+                start[j + 1] = level[j]
+        # A middle piece between two cruise levels only speeds up or only slows down: its cap for
+        # that sign between the two speeds is written (F the higher level, so no bump), usually
+        # well above the two-sided cap at rest and at the peak.
+        mono = bound0 & bound1 & (start > 0) & (level > 0)
+        if mono.any():
+            hi_v, lo_v = np.maximum(start, level), np.minimum(start, level)
+            one_way = accel_caps(self.machine, self.limits, p0[mono], p1[mono], hi_v[mono], lo_v[mono],
+                                 np.sign(level - start)[mono])
+            cap = cap.copy()
+            cap[mono] = np.maximum(cap[mono], one_way)
+            peak = peak.copy()
+            peak[mono] = hi_v[mono]
         out = []
         for j in range(n):
             pieces = []  # (fraction along the line, F m/s, accel m/s^2)

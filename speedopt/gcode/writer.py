@@ -10,16 +10,12 @@ Lines are yielded without newlines.
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Iterator, Sequence
 
 from ..paths.geometry import arc_shape
 from .reader import _CHECKSUM, INCH_MM, Item, Move, Passthrough, split_comment, tokenize
 
 MAX_DECIMALS = 9  # a relative remainder keeps the original's digits, up to this many
-
-
-_DEBUG = bool(os.environ.get('SPEEDOPT_ENCODE_DEBUG'))
 
 
 def _fmt(value: float, decimals: int) -> str:
@@ -164,8 +160,6 @@ class RetimedWriter:
             self.prologue = []
         if pieces is not None and hasattr(pieces, "points"):
             yield from self._polyline(item, pieces.points)
-            if _DEBUG:
-                yield f"; DBG T={pieces.duration:.6f} K={item.kind} L={item.line}"
             return
         self.pos = [None, None, None, None]
         if self.default_accel is not None and self.accel_now not in (None, self.default_accel):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 
@@ -10,6 +11,8 @@ from speedopt.firmware import KlipperSettings, replay_lines
 from speedopt.gcode import parse_gcode
 from speedopt.gcode.reader import Move
 from speedopt.retime import RetimeOptions, retime_gcode
+
+DATA = Path(__file__).parents[1] / "data"
 
 SQUARE = ["G21", "G90", "M82", "G92 E0", "G1 X-10 Y-10 Z0.3 F6000", "G1 X10 Y-10 E1 F1800", "G1 X10 Y10 E2",
           "G1 X-10 Y10 E3", "G1 X-10 Y-9 E3.05", "G1 X0 Y0 F6000"]
@@ -39,3 +42,19 @@ def test_klipper_encoding_follows_the_path_and_keeps_extrusion():
     r = replay_lines(out, KlipperSettings(max_accel=3000, square_corner_velocity=5, minimum_cruise_ratio=0.5))
     assert max(r.peak_force_N) <= 1.05 * 20.0
     assert r.motion_time_s < 1.5 * rep.duration_s
+
+
+def test_klipper_encoding_of_real_layers_runs_as_estimated_within_the_limits():
+    """The first layers of the box fixture (PrusaSlicer), drive-only, re-timed for Klipper and
+    replayed through Klipper's look-ahead (the file's own M204 and SET_VELOCITY_LIMIT, printer.cfg
+    max_velocity above the machine's top speed): the realised motion time is within 5 % of
+    speedopt's estimate, and no drive goes above its limits at any sampled instant."""
+    lines = (DATA / "box-20mm.gcode").read_text().splitlines()[:1500]
+    out, rep = retime_gcode(lines, options=RetimeOptions(firmware="klipper", jobs=1, flow_limit=False))
+    r = replay_lines(out, KlipperSettings(max_velocity=5000))
+    estimate_motion = rep.duration_s - rep.by_feature.get("retract", 0.0)
+    assert r.motion_time_s <= 1.05 * estimate_motion
+    assert r.motion_time_s >= 0.9 * estimate_motion  # not faster than physics allows: the estimate is tight
+    assert r.peak_ratio["force"] <= 1.005
+    assert all(share == 0.0 for share in r.time_above.values()), r.time_above
+    assert len("\n".join(out)) <= 10 * len("\n".join(lines))
