@@ -126,6 +126,17 @@ class Hotend:
 
 
 @dataclass(frozen=True)
+class Extruder:
+    """What the extruder does with an extrude-only move (a retraction or unretraction), as Klipper's
+    ``[extruder]`` does: it cruises at no more than ``max_velocity`` (m/s of filament) and speeds up
+    and slows down at ``max_accel`` (m/s^2).  In the file: ``[extruder]``
+    ``max_extrude_only_velocity`` and ``max_extrude_only_accel`` (mm/s and mm/s^2, as in printer.cfg)."""
+
+    max_velocity: float
+    max_accel: float
+
+
+@dataclass(frozen=True)
 class Machine:
     """A complete 3T1R four-pod machine (see the module docstring for units)."""
 
@@ -146,6 +157,7 @@ class Machine:
     limits: Limits
     workspace: Workspace
     hotend: Hotend | None = None  # None: the file has no [hotend], no flow cap of its own
+    extruder: Extruder | None = None  # None: no [extruder], an E-only move takes |E| / F
     source: str = field(default="<built-in>", compare=False)
 
     @property
@@ -200,6 +212,8 @@ _SCHEMA: dict[str, dict[str, str]] = {
 }
 # Optional: a machine without it has no hot-end flow cap of its own.
 _HOTEND_SCHEMA = {"max_flow_mm3_s": "pos", "filament_diameter_mm": "pos"}
+# Optional: a machine without it times an E-only move as |E| / F.
+_EXTRUDER_SCHEMA = {"max_extrude_only_velocity": "pos", "max_extrude_only_accel": "pos"}
 _POD_SCHEMA = {"rail_point": "vec3", "rail_direction": "unit3", "attachment": "vec3", "body": "body"}
 # Machine fields that with_values validates, by the kinds of their file keys.
 _FIELD_KINDS = {"link_length": "pos", "link_spacing": "pos", "link_mass": "nonneg", "slider_mass": "nonneg",
@@ -232,6 +246,9 @@ _BOUNDS: dict[str, tuple[float | None, float, str]] = {
     "[workspace] max_condition": (1.0, 1e6, ""),  # a condition number is >= 1
     "[workspace] theta_scale": (None, _LENGTH_M, "m/rad"),
     "rail_point": (None, _LENGTH_M, "m"), "attachment": (None, _LENGTH_M, "m"),
+    # printer.cfg units (mm of filament); the floors keep a retraction's time finite and sane.
+    "[extruder] max_extrude_only_velocity": (1e-3, 1e5, "mm/s"),
+    "[extruder] max_extrude_only_accel": (1e-2, 1e8, "mm/s^2"),
 }
 # (smallest, largest) of each drive limit; the command line's limit options share them.
 LIMIT_RANGES = {k.split()[1]: v[:2] for k, v in _BOUNDS.items() if k.startswith("[limits]")}
@@ -320,7 +337,7 @@ def _value(source: str, key: str, kind: str, v: Any, range_key: str | None = Non
 
 def machine_from_dict(data: dict[str, Any], source: str = "<dict>") -> Machine:
     """Validate a parsed TOML document and build a :class:`Machine`."""
-    allowed = [*_SCHEMA, "hotend", "pods"]
+    allowed = [*_SCHEMA, "hotend", "extruder", "pods"]
     for section in data:
         if section not in allowed:
             raise _unknown(source, "", f"[{section}]", [f"[{s}]" for s in allowed])
@@ -363,6 +380,7 @@ def machine_from_dict(data: dict[str, Any], source: str = "<dict>") -> Machine:
         pods.append(Pod(**{k: _value(source, f"{where}{k}", kind, pod[k]) for k, kind in _POD_SCHEMA.items()}))
 
     hotend = _hotend(data.get("hotend"), source)
+    extruder = _extruder(data.get("extruder"), source)
     m, p, w = vals["machine"], vals["platform"], vals["workspace"]
     machine = Machine(
         name=m["name"], description=m["description"] or "", gravity=m["gravity"], pods=tuple(pods),
@@ -371,27 +389,42 @@ def machine_from_dict(data: dict[str, Any], source: str = "<dict>") -> Machine:
         connector_mass=vals["connector"]["mass"], platform_mass=p["mass"],
         platform_com=p["centre_of_mass"], platform_inertia=p["inertia"], nozzle=p["nozzle"],
         friction=Friction(**vals["friction"]), limits=Limits(**vals["limits"]),
-        workspace=Workspace(**w), hotend=hotend, source=source,
+        workspace=Workspace(**w), hotend=hotend, extruder=extruder, source=source,
     )
     _check_consistency(machine, source)
     return machine
 
 
-def _hotend(table: Any, source: str) -> Hotend | None:
-    """The optional ``[hotend]`` section (mm^3/s and mm in the file), in SI."""
+def _optional_section(table: Any, source: str, section: str, schema: dict[str, str]) -> dict[str, Any] | None:
+    """The checked values of an optional section with every key required, or None without it."""
     if table is None:
         return None
     if not isinstance(table, dict):
-        raise MachineError(source, "[hotend]", "must be a table")
+        raise MachineError(source, f"[{section}]", "must be a table")
     for key in table:
-        if key not in _HOTEND_SCHEMA:
-            raise _unknown(source, "[hotend] ", key, list(_HOTEND_SCHEMA))
-    for key in _HOTEND_SCHEMA:
+        if key not in schema:
+            raise _unknown(source, f"[{section}] ", key, list(schema))
+    for key in schema:
         if key not in table:
-            raise MachineError(source, f"[hotend] {key}", "missing key")
-    flow = _value(source, "[hotend] max_flow_mm3_s", "pos", table["max_flow_mm3_s"])
-    diameter = _value(source, "[hotend] filament_diameter_mm", "pos", table["filament_diameter_mm"])
-    return Hotend(max_flow=flow * 1e-9, filament_diameter=diameter * 1e-3)
+            raise MachineError(source, f"[{section}] {key}", "missing key")
+    return {key: _value(source, f"[{section}] {key}", kind, table[key]) for key, kind in schema.items()}
+
+
+def _hotend(table: Any, source: str) -> Hotend | None:
+    """The optional ``[hotend]`` section (mm^3/s and mm in the file), in SI."""
+    v = _optional_section(table, source, "hotend", _HOTEND_SCHEMA)
+    if v is None:
+        return None
+    return Hotend(max_flow=v["max_flow_mm3_s"] * 1e-9, filament_diameter=v["filament_diameter_mm"] * 1e-3)
+
+
+def _extruder(table: Any, source: str) -> Extruder | None:
+    """The optional ``[extruder]`` section (mm/s and mm/s^2 in the file), in SI."""
+    v = _optional_section(table, source, "extruder", _EXTRUDER_SCHEMA)
+    if v is None:
+        return None
+    return Extruder(max_velocity=v["max_extrude_only_velocity"] * 1e-3,
+                    max_accel=v["max_extrude_only_accel"] * 1e-3)
 
 
 def _check_consistency(machine: Machine, source: str) -> None:
