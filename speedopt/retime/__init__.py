@@ -10,7 +10,7 @@ The stages, one module each, in the order the data flows::
            -> chain.ChainTimer               a print chain: blended path, windowed topp
            -> batch.ShortChainBatch          short chains timed together, stops at the joints
            -> travels.TravelQueue            travels: reachability, ruckig, in batches
-           -> Timeline.retraction            E-only moves: |E| / F
+           -> Timeline.retraction            E-only moves: rest to rest, the [extruder]'s limits
       -> timeline.Timeline                   feed pieces by line, time, report, CSV rows
            (feeds: lengths and F pieces; caps: speed caps; report: totals and header)
       -> gcode.writer.RetimedWriter          the lines with new F per piece
@@ -25,8 +25,10 @@ Timing model of the output:
   ``F = piece length / piece time`` (mm/min) along the *original* G-code move, so the sum of the
   pieces' times is the optimised time of that move (blends included); G2/G3 arcs keep one piece
   (cut, they would become chords off the arc);
-* retractions and other E-only moves take the time their own F implies, ``|E| / F``, and leave
-  their line untouched; F-only moves take no time; dwell (G4) and heating waits are not counted.
+* retractions and other E-only moves run from rest to rest at their F, within the machine's
+  ``[extruder]`` limits as Klipper plans them (``timing.travel.extrude_only_time``; without an
+  ``[extruder]``, the time their F implies, ``|E| / F``), and leave their line untouched;
+  F-only moves take no time; dwell (G4) and heating waits are not counted.
 
 The estimate in the header and the report is the sum of these times.  Every timing is re-checked
 with the exact inverse dynamics.  Everything inside is SI; mm and mm/min appear only at the

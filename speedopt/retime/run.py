@@ -62,7 +62,7 @@ def retime_lines(lines: Iterable[str], emit: Callable[[str], None], options: Ret
     report = RetimeReport.empty(options)
     report.slicer_settings = [s.as_json() for s in (settings, *options.slicer) if s is not None and s.values]
     written = WrittenTimes() if written is None else written
-    written.caps = options.caps
+    written.caps, written.extruder = options.caps, options.machine.extruder
     sink = CsvSink(options.csv_rows) if csv is not None else None
     show = sys.stderr.isatty() if options.progress is None else options.progress
     source = _EstimateLines(lines)

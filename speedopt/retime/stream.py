@@ -76,7 +76,7 @@ class TimingRouter:
             self.plan_travels()
 
     def retract(self, m: Move) -> None:
-        self.timeline.retraction(m, self.options.source_name)
+        self.timeline.retraction(m, self.options.source_name, self.options.machine.extruder)
 
     def plan_travels(self) -> None:
         """Plan the pending travels (first checked for reachability, in order)."""

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from ..gcode.reader import GcodeError, Move
+from ..machine import Extruder
 from ..timing.check import LimitCheck
 from ..timing.laws import grid_times_at
 from ..timing.trajectory import CSV_COLUMNS, Trajectory
@@ -103,9 +104,10 @@ class Timeline:
         self.report.add_time("travel", planned.duration)
         self.t += planned.duration
 
-    def retraction(self, m: Move, file: str) -> None:
-        """An E-only move: the time its own F implies, |E| / F; its line stays as it is."""
-        seconds = rest_time(m.e_delta, m.feed)
+    def retraction(self, m: Move, file: str, extruder: Extruder | None = None) -> None:
+        """An E-only move: rest to rest within its F and the ``extruder``'s limits (without one,
+        |E| / F; :func:`~speedopt.timing.travel.extrude_only_time`); its line stays as it is."""
+        seconds = rest_time(m.e_delta, m.feed, extruder)
         if not seconds <= MAX_RETRACTION_S:  # a positive F so tiny that |E| / F is absurd (or overflows)
             raise GcodeError(f"F {m.feed:g} mm/min is too small: this E-only move would take {seconds:.3g} s",
                              m.line, file)

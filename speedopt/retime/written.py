@@ -4,8 +4,8 @@
 pieces it is written with.  From them it keeps
 
 * the elapsed time (s) of the written moves: each piece takes its length over its F, an E-only
-  move ``|E| / F``, exactly the times the pieces were made from, so the sum is the report's
-  estimate;
+  move what the machine's ``[extruder]`` makes of it (``rest_time``; ``|E| / F`` without one),
+  exactly the times the pieces were made from, so the sum is the report's estimate;
 * the output lines that state times (M73, the slicer's estimate and elapsed-time comments) with
   the elapsed time at them: the total is known only at the end, so they are rewritten when the
   body is copied out (:meth:`fixed`);
@@ -21,6 +21,7 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 
 from ..gcode.printer_times import is_time_line, retimed_lines
 from ..gcode.reader import Item, Move, Passthrough
+from ..machine import Extruder
 from ..timing.travel import rest_time
 from .caps import SpeedCaps
 from .feeds import move_length_mm
@@ -48,8 +49,9 @@ def slicer_time(m: Move) -> float:
 class WrittenTimes:
     """Elapsed time, time lines, the slicer's time per feature and the caps met, by output line."""
 
-    def __init__(self, caps: SpeedCaps | None = None):
+    def __init__(self, caps: SpeedCaps | None = None, extruder: Extruder | None = None):
         self.caps = SpeedCaps() if caps is None else caps
+        self.extruder = extruder  # the machine's [extruder]: how long its E-only moves take
         self.t = 0.0  # s of the written moves so far
         self.lines = 0  # output lines emitted so far
         self.time_lines: list[tuple[int, float, str]] = []  # (output line index, elapsed s, text)
@@ -74,7 +76,7 @@ class WrittenTimes:
         self.slicer_by_feature[feature] = self.slicer_by_feature.get(feature, 0.0) + slicer_time(item)
         if pieces is None:
             if item.kind == "retract":
-                self.t += rest_time(item.e_delta, item.feed)
+                self.t += rest_time(item.e_delta, item.feed, self.extruder)
             return
         length, done, fastest = move_length_mm(item), 0.0, 0.0
         for f, feed in pieces:

@@ -28,7 +28,7 @@ from ..dynamics import dynamics_for
 from ..dynamics.friction import NORMAL_EPS
 from ..errors import InfeasibleError, TimingError
 from ..kinematics import kinematics_for, pose_from_tip
-from ..machine import Limits, Machine
+from ..machine import Extruder, Limits, Machine
 from ..paths.base import ToolPath
 from .check import LimitCheck, check_samples, jerk_by_differences
 from .grid import SPEED_CAP
@@ -348,10 +348,32 @@ def plan_travel(path: ToolPath, machine: Machine, limits: Limits, n_check: int =
     return plan_travels([path], machine, limits, n_check)[0]
 
 
-def rest_time(e_delta_mm: float, feed_mm_min: float | None, default_feed_mm_min: float = 2400.0) -> float:
-    """Time (s) of an E-only move (retraction/unretraction): |E| / F, the time its F implies.
+def extrude_only_time(e_delta: float, speed: float, extruder: Extruder | None) -> float:
+    """Time (s) of an E-only move (retraction/unretraction) of ``e_delta`` m of filament at the
+    commanded speed ``speed`` (m/s), SI throughout.
 
-    G-code units: E in mm of filament, F in mm/min; with no F yet, ``default_feed_mm_min``.
+    With an ``extruder`` (the machine's ``[extruder]``) the move is what Klipper plans for it: a
+    symmetric trapezoid from rest to rest, cruising at ``min(speed, extruder.max_velocity)`` and
+    accelerating at ``extruder.max_accel`` (a triangle when it is too short to reach the cruise).
+    Without one it is ``|E| / speed``, the time the slicer's F implies.
+    """
+    d = abs(e_delta)
+    if not math.isfinite(d) or d == 0.0:
+        return 0.0
+    if extruder is None:
+        return d / speed
+    v, a = min(speed, extruder.max_velocity), extruder.max_accel
+    if d * a >= v * v:  # reaches the cruise: accelerating and decelerating take v / a each, cover v^2 / a
+        return d / v + v / a
+    return 2.0 * math.sqrt(d / a)
+
+
+def rest_time(e_delta_mm: float, feed_mm_min: float | None, extruder: Extruder | None = None,
+              default_feed_mm_min: float = 2400.0) -> float:
+    """Time (s) of an E-only move (retraction/unretraction) as read from G-code: E in mm of
+    filament, F in mm/min (with no F yet, ``default_feed_mm_min``); :func:`extrude_only_time`'s rule.
     """
     feed = feed_mm_min if feed_mm_min and feed_mm_min > 0 else default_feed_mm_min
-    return abs(e_delta_mm) / feed * 60.0 if math.isfinite(e_delta_mm) else 0.0
+    if not math.isfinite(e_delta_mm):
+        return 0.0
+    return extrude_only_time(e_delta_mm * 1e-3, feed / 60.0 * 1e-3, extruder)

@@ -23,6 +23,7 @@ from speedopt.gcode.slicer_config import (
 )
 from speedopt.machine import machine_from_dict
 from speedopt.retime import SpeedCaps, retime_file, retime_gcode
+from speedopt.timing.travel import rest_time
 
 
 def _reference_dict() -> dict:
@@ -174,7 +175,9 @@ def _flows(out: list[str], diameter_mm: float = 1.75) -> np.ndarray:
 
 def _timeline(out: list[str]) -> tuple[list[float], list[str], float]:
     """The printer's time line of written G-code: the elapsed time at each M73 line (from the
-    written moves' length / F, E-only moves |E| / F), those lines, and the total."""
+    written moves' length / F, E-only moves rest to rest within the reference machine's [extruder]
+    limits, tests/retime/test_extruder.py's rule), those lines, and the total."""
+    extruder = reference_machine().extruder
     t, at, texts = 0.0, [], []
     for item in parse_gcode(out):
         if isinstance(item, Passthrough):
@@ -182,7 +185,7 @@ def _timeline(out: list[str]) -> tuple[list[float], list[str], float]:
                 at.append(t)
                 texts.append(item.text)
         elif item.kind == "retract":
-            t += abs(item.e_delta) / item.feed * 60.0
+            t += rest_time(item.e_delta, item.feed, extruder)
         elif not item.is_zero_length:
             t += math.dist(item.start, item.end) * 1e3 / item.feed * 60.0
     return at, texts, t

@@ -173,7 +173,8 @@ def test_report_and_durations(retimed):
     # The output's own feeds reproduce the estimate (F per piece = piece length / piece time).
     after = _moves(out)
     again = sum(math.dist(m.start, m.end) * 1e3 / m.feed * 60 for m in after if m.feed and not m.is_zero_length)
-    again += sum(abs(m.e_delta) / m.feed * 60 for m in after if m.kind == "retract" and m.feed)
+    # E-only moves take the reference machine's [extruder] trapezoid (tests/retime/test_extruder.py)
+    again += sum(rest_time(m.e_delta, m.feed, reference_machine().extruder) for m in after if m.kind == "retract")
     assert again == pytest.approx(report.duration_s, rel=2e-3)
 
 
