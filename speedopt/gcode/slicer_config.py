@@ -27,6 +27,10 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+# The firmware encodings of the re-timed output (``retime --firmware``): only Klipper's cares
+# which firmware the file was sliced for.
+FIRMWARES = ("klipper", "generic")
+
 # The settings speedopt uses: the volumetric flow limits of the filament and of the print
 # settings (mm^3/s, 0 = not set), the filament and nozzle diameters (mm), the G-code flavour.
 FLOW_KEYS = ("filament_max_volumetric_speed", "max_volumetric_speed")
@@ -239,3 +243,32 @@ def settings_from_environment(env: Mapping[str, str] | None = None) -> SlicerSet
         return None
     return SlicerSettings(tuple(found), "environment", None)
 
+
+
+def gcode_flavour(source: SlicerSettings | Sequence[str] | None) -> str | None:
+    """The firmware the file was sliced for, in lower case: PrusaSlicer's / OrcaSlicer's
+    ``; gcode_flavor = klipper`` (``marlin2``, ``reprapfirmware``, ...) or Cura's ``;FLAVOR:Marlin``
+    (``griffin``, ``reprap``, ...); None when the file does not say.
+
+    ``source``: settings already read (:func:`read_file_settings`, :func:`settings_from_lines`,
+    :func:`settings_from_environment`), so the file is not read again, or the G-code lines themselves.
+    """
+    if source is None:
+        return None
+    settings = source if isinstance(source, SlicerSettings) else settings_from_lines(source)
+    flavour = (settings.gcode_flavor or "").strip().lower()
+    return flavour or None
+
+
+def flavour_warning(flavour: str | None, firmware: str) -> str | None:
+    """A one-line warning when a file sliced for ``flavour`` (:func:`gcode_flavour`) is re-timed
+    for ``firmware`` (one of :data:`FIRMWARES`) and the two disagree, else None.
+
+    Only ``"klipper"`` output depends on the firmware (its velocity-limit commands); ``"generic"``
+    (F words only) runs anywhere, and an unknown flavour gives no warning."""
+    if firmware not in FIRMWARES:
+        raise ValueError(f"firmware must be one of {', '.join(FIRMWARES)}, got {firmware!r}")
+    if firmware != "klipper" or flavour is None or flavour == "klipper":
+        return None
+    return (f"the slicer's G-code flavour is '{flavour}', not klipper, but the output is encoded for Klipper "
+            f"(SET_VELOCITY_LIMIT): if the printer does not run Klipper, re-time with --firmware generic")
