@@ -22,7 +22,13 @@ from ..blas import single_threaded_blas
 from ..gcode.estimate import SlicerEstimate
 from ..gcode.files import OutputError, atomic_output, iter_lines
 from ..gcode.reader import parse_gcode
-from ..gcode.slicer_config import SlicerSettings, read_file_settings, settings_from_lines
+from ..gcode.slicer_config import (
+    SlicerSettings,
+    flavour_warning,
+    gcode_flavour,
+    read_file_settings,
+    settings_from_lines,
+)
 from ..machine import Machine
 from ..paths.blend import DEFAULT_TOLERANCE
 from ..timing.trajectory import CSV_COLUMNS
@@ -61,6 +67,10 @@ def retime_lines(lines: Iterable[str], emit: Callable[[str], None], options: Ret
     options = options.printable(settings)
     report = RetimeReport.empty(options)
     report.slicer_settings = [s.as_json() for s in (settings, *options.slicer) if s is not None and s.values]
+    flavour = next((f for f in (gcode_flavour(s) for s in (settings, *options.slicer)) if f is not None), None)
+    mismatch = flavour_warning(flavour, options.firmware)
+    if mismatch is not None:
+        report.warn(mismatch)
     written = WrittenTimes() if written is None else written
     written.caps, written.extruder = options.caps, options.machine.extruder
     sink = CsvSink(options.csv_rows) if csv is not None else None
