@@ -162,18 +162,23 @@ def accel_caps(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray,
     low = np.zeros((m, 1)) if v_low is None else np.concatenate([v_low, v_low, v_low])[:, None]
     sg = np.zeros(m) if sign is None else np.concatenate([sign, sign, sign]).astype(float)
 
+    # The speed terms do not depend on the acceleration searched for: computed once per speed.
+    by_speed = []
+    for sd in (low, vv[:, None]):
+        qd = k * sd
+        by_speed.append((b * sd**2, nb * sd**2, qd, np.tanh(qd / fr.sign_velocity_scale), fr.viscous * qd,
+                         k2 * sd**2))
+
     def ok(acc: np.ndarray) -> np.ndarray:
         good = np.ones(m, bool)
         for direction in (1.0, -1.0):
             use = sg * direction >= 0  # this sign matters for the line
-            for sd in (low, vv[:, None]):
-                sdd = direction * acc[:, None]
-                f = a * sdd + b * sd**2 + c
-                nv = (na * sdd + nb * sd**2 + nc).reshape(-1, 4, 3)
-                qd = k * sd
-                f = f + (fr.coulomb + fr.normal_coefficient * np.linalg.norm(nv, axis=2)) * \
-                    np.tanh(qd / fr.sign_velocity_scale) + fr.viscous * qd
-                qdd = k * sdd + k2 * sd**2
+            sdd = direction * acc[:, None]
+            for b_sd2, nb_sd2, qd, sign_qd, viscous_qd, k2_sd2 in by_speed:
+                nv = (na * sdd + nb_sd2 + nc).reshape(-1, 4, 3)
+                f = a * sdd + b_sd2 + c + (fr.coulomb + fr.normal_coefficient * np.linalg.norm(nv, axis=2)) * \
+                    sign_qd + viscous_qd
+                qdd = k * sdd + k2_sd2
                 fine = np.ones(m, bool)
                 if limits.force is not None:
                     fine &= np.all(np.abs(f) <= limits.force, axis=1)
@@ -195,18 +200,20 @@ def accel_caps(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray,
     return np.where(ln > 0, cap, cap[ln > 0].min() if (ln > 0).any() else MIN_ACCEL)
 
 
+def _floor_to_grid(x: np.ndarray, ratio: float) -> np.ndarray:
+    """``x`` (> 0) rounded down to a power of ``ratio``."""
+    return ratio ** np.floor(np.log(x) / math.log(ratio) + 1e-9)
+
+
 def grid_accel(accel_m_s2: np.ndarray) -> np.ndarray:
     """Accelerations rounded down to the geometric grid, in mm/s^2 (whole numbers)."""
-    a = np.maximum(np.asarray(accel_m_s2) * 1e3, MIN_ACCEL * 1e3)
-    g = ACCEL_GRID ** np.floor(np.log(a) / math.log(ACCEL_GRID) + 1e-9)
-    return np.floor(g)
+    return np.floor(_floor_to_grid(np.maximum(np.asarray(accel_m_s2) * 1e3, MIN_ACCEL * 1e3), ACCEL_GRID))
 
 
 def grid_speed(v: np.ndarray) -> np.ndarray:
     """Speeds (m/s) rounded down to the geometric grid of :data:`SPEED_GRID`: the cruise speed of
     a run of lines that Klipper must not change (see :class:`ChainEncoder`)."""
-    v = np.maximum(np.asarray(v, dtype=float), 1e-6)
-    return SPEED_GRID ** np.floor(np.log(v) / math.log(SPEED_GRID) + 1e-9)
+    return _floor_to_grid(np.maximum(np.asarray(v, dtype=float), 1e-6), SPEED_GRID)
 
 
 def peak_speeds(S: np.ndarray, V: np.ndarray, s0: np.ndarray, s1: np.ndarray) -> np.ndarray:
@@ -297,7 +304,7 @@ class ChainEncoder:
         # A chain's start, or the next chain of a batch (its path jumps at the joint): the toolhead
         # is at P(a), at rest.  At a joint a concatenated path evaluates to the next part's start,
         # so a move's end is taken just before it.
-        start = self._written(self.path.evaluate(np.array([a - self.offset + JOINT_STEP]), 0)[None, 0])[0]
+        start = self._written(self.path.evaluate(np.array([a - self.offset + JOINT_STEP]), 0))[0]
         if self.last_s is None or float(np.linalg.norm((start - self.last_p)[:3])) > JOINT_GAP + 2.0 * self.tolerance:
             self.last_s, self.last_p, self.last_turn, self.last_level = a, start, 0.0, 0.0
         if not inside_arc(self.path, b - self.offset):
@@ -324,7 +331,7 @@ class ChainEncoder:
         d1 = np.array(turns)
         d0 = np.concatenate([[self.last_turn], d1[:-1]])
         s0, s1, p0, p1, d0, d1 = band_split(S, V, s0, s1, p0, p1, d0, d1)
-        p1 = self._written(p1)
+        p1 = self._written(p1)  # the cut points as written (the vertices were already)
         p0 = np.vstack([self.last_p[None, :], p1[:-1]])
         peak = peak_speeds(S, V, s0, s1)
         cap = accel_caps(self.machine, self.limits, p0, p1, peak)
