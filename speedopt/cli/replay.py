@@ -6,6 +6,7 @@ import argparse
 import os
 
 from ..firmware import KlipperSettings, replay_items
+from ..firmware.printer_cfg import read_printer_cfg
 from ..gcode import parse_gcode
 from ..gcode.files import iter_lines
 from ..report import rounded
@@ -31,16 +32,19 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "limit and the corner velocity jumps.")
     p.add_argument("input", metavar="FILE.gcode", help="G-code file to replay")
     p.add_argument("--firmware", choices=["klipper"], default="klipper", help="planner to replay (default klipper)")
-    p.add_argument("--accel", type=accel_mm_s2, default=3000.0, metavar="MM/S2",
-                   help="printer.cfg max_accel, until the file sets its own (default 3000)")
-    p.add_argument("--max-velocity", type=velocity_mm_s, default=500.0, metavar="MM/S",
-                   help="printer.cfg max_velocity (default 500)")
-    p.add_argument("--square-corner-velocity", type=non_negative, default=5.0, metavar="MM/S",
-                   help="printer.cfg square_corner_velocity (default 5)")
-    p.add_argument("--minimum-cruise-ratio", type=ratio, default=0.5, metavar="R",
-                   help="printer.cfg minimum_cruise_ratio (default 0.5)")
+    p.add_argument("--accel", type=accel_mm_s2, default=None, metavar="MM/S2",
+                   help="printer.cfg max_accel, until the file sets its own (default: --printer-cfg's, else 3000)")
+    p.add_argument("--max-velocity", type=velocity_mm_s, default=None, metavar="MM/S",
+                   help="printer.cfg max_velocity (default: --printer-cfg's, else 500)")
+    p.add_argument("--square-corner-velocity", type=non_negative, default=None, metavar="MM/S",
+                   help="printer.cfg square_corner_velocity (default: --printer-cfg's, else 5)")
+    p.add_argument("--minimum-cruise-ratio", type=ratio, default=None, metavar="R",
+                   help="printer.cfg minimum_cruise_ratio (default: --printer-cfg's, else 0.5)")
     p.add_argument("--accel-to-decel", type=accel_mm_s2, default=None, metavar="MM/S2",
                    help="replay an older Klipper (max_accel_to_decel, before minimum_cruise_ratio) with this value")
+    p.add_argument("--printer-cfg", metavar="printer.cfg", default=None,
+                   help="read the settings from the printer's Klipper config ([printer], [extruder]); the options "
+                        "above override it")
     p.add_argument("--ignore-feed", action="store_true", help="ignore the file's F (every move may reach "
                                                               "max_velocity)")
     add_machine_option(p)
@@ -49,11 +53,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def settings_from(args: argparse.Namespace) -> KlipperSettings:
-    legacy = args.accel_to_decel is not None
-    return KlipperSettings(max_velocity=args.max_velocity, max_accel=args.accel,
-                           square_corner_velocity=args.square_corner_velocity,
-                           minimum_cruise_ratio=args.minimum_cruise_ratio, max_accel_to_decel=args.accel_to_decel,
-                           lookahead="legacy" if legacy else "current")
+    base = KlipperSettings() if args.printer_cfg is None else read_printer_cfg(args.printer_cfg)
+    given = {key: value for key, value in (("max_velocity", args.max_velocity), ("max_accel", args.accel),
+                                           ("square_corner_velocity", args.square_corner_velocity),
+                                           ("minimum_cruise_ratio", args.minimum_cruise_ratio),
+                                           ("max_accel_to_decel", args.accel_to_decel)) if value is not None}
+    if args.accel_to_decel is not None:
+        given["lookahead"] = "legacy"
+    return base.updated(**given)
 
 
 def run(args: argparse.Namespace) -> int:

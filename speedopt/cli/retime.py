@@ -15,6 +15,8 @@ import argparse
 import os
 import sys
 
+from ..firmware.klipper import KlipperSettings
+from ..firmware.printer_cfg import read_printer_cfg
 from ..gcode.slicer_config import settings_from_environment
 from ..report import rounded, write_json
 from ..retime import RetimeOptions, RetimeReport, SpeedCaps, retime_file, retime_stream_to
@@ -97,6 +99,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="encoding of the output: generic = one F per piece (its average speed); klipper = what "
                         "Klipper's planner follows (blends as chords, F = peak speed, M204 S per line; experimental, "
                         "see speedopt replay) (default generic)")
+    p.add_argument("--printer-cfg", metavar="printer.cfg", default=None,
+                   help="the printer's Klipper config: its [printer] max_velocity caps the speed the output plans "
+                        "for (and the estimate), its square_corner_velocity, max_accel and minimum_cruise_ratio are "
+                        "restored at the end of the file, its [extruder] instant_corner_velocity limits junctions "
+                        "(default: Klipper's defaults, max_velocity 500 mm/s)")
     add_machine_option(p)
     p.add_argument("--json", action="store_true", help="print the report as JSON on standard output")
     p.set_defaults(func=run)
@@ -114,6 +121,8 @@ def run(args: argparse.Namespace) -> int:
     options = RetimeOptions(machine=machine, tolerance=args.tolerance * 1e-3, file=args.input, offset=args.offset,
                             jobs=args.jobs or min(available_cpus(), DEFAULT_MAX_JOBS), caps=caps,
                             flow_limit=not args.no_flow_limit, firmware=args.firmware,
+                            printer=KlipperSettings() if args.printer_cfg is None
+                            else read_printer_cfg(args.printer_cfg),
                             slicer=() if environment is None else (environment,))
     # Streaming, memory bounded by one print chain: in place / -o through a temporary file renamed
     # over the target when complete (input untouched on any error), '-' to standard output.  The

@@ -36,6 +36,7 @@ from ..machine import Limits, Machine
 from ..paths.base import ROTATION_RADIUS
 from ..paths.blend import ARC, SegmentPath
 from ..paths.concat import ConcatPath
+from .klipper import SQRT2_MINUS_1, KlipperSettings, MoveTable, _junction_caps, _move_setup
 
 DEFAULT_CHORD_ANGLE_DEG = 10.0
 ACCEL_GRID = 1.05  # accelerations are rounded down to powers of this ratio
@@ -46,12 +47,10 @@ SPEED_GRID = 1.005  # cruise speeds of cut lines are rounded down to powers of t
 CORNER_MARGIN = 1.5  # an end piece's acceleration is this much above what the corner rule needs
 END_PIECE = 0.5e-3  # m: longest cruising end piece of a cut line (a quarter of the line at most)
 MIN_CUT = 0.2e-3  # m: shorter lines are not cut (their rounded pieces would turn)
-FEASIBLE = 0.9  # share of a middle piece's cap its planned speed change may use
 BAND = 1.3  # a long line is cut (collinearly) where the profile's speed moves by this ratio ...
 BAND_PIECE = 1.0e-3  # m: ... into pieces no shorter than this, each with its own cap
 JOINT_STEP = 1e-12  # m: how far inside a move its ends are evaluated
-JOINT_GAP = 10e-6  # m: beyond the blend tolerance (a move's start on its blend vs the polygon vertex
-#   written before it), a move starting this far from the last written point starts a new chain
+VERTEX_EPS = 1e-9  # m of s: a vertex or joint this close to a move's end is at its end
 MIN_PIECE = 0.01e-3  # m: a polygon side is not cut at a move's end closer than this to its ends
 MIN_CHORD = 0.05e-3  # m: shortest full chord of a blend polygon (3-decimal coordinates)
 
@@ -258,37 +257,98 @@ def band_split(S: np.ndarray, V: np.ndarray, s0: np.ndarray, s1: np.ndarray, p0:
             np.array(out[5]))
 
 
-class ChainEncoder:
-    """Builds the :class:`PolylineEntry` of each move of one chain's (or batch's) timed path, in order.
+END, MONO = 1, 2  # piece kinds: a cruising end piece at a vertex; a middle piece between two of them
+PLAN_SHARE = 0.98  # share of a piece's acceleration the level plan uses (slack for F written rounded down)
+TAIL = 0.05  # m: the last moves of this length wait for the next release (their levels need what follows)
+FEED_STEP = 0.1  # mm/min: the resolution of a written F
 
-    ``set_path(path, offset)``: the blended path of the moves to come (chain s = path s + offset).
+
+@dataclass
+class _MoveLines:
+    """A move's written lines (chain s m; written tip points, machine frame m and rad), and the
+    pieces they are cut into (filled when the move is first planned)."""
+
+    line: int
+    duration: float
+    e_delta: float  # mm
+    restart: bool  # the toolhead starts this move from rest (a chain's start)
+    s0: np.ndarray
+    s1: np.ndarray
+    p0: np.ndarray
+    p1: np.ndarray
+    d0: np.ndarray
+    d1: np.ndarray
+    peak: np.ndarray
+    v0: np.ndarray
+    v1: np.ndarray
+    length: float = 0.0  # m, written
+    pieces: dict[str, np.ndarray] | None = None
+
+
+class ChainEncoder:
+    """Builds the :class:`PolylineEntry` of each move of one chain's (or batch's) timed path.
+
+    ``set_path(path, offset, has_arcs, valid_end)``: the blended path of the moves to come;
+    ``add(line, a, b, e_delta, S, T, V)``: a move is timed; ``release(final)``: the
+    entries of the moves whose lines are final.
 
     Each written line gets F = the peak of the profile along it and the drive cap of its
     acceleration (:func:`accel_caps`, on the coordinates as written).  Klipper's corner rule
     ``v^2 <= 0.5 d accel cot(turn / 2)`` makes a line's acceleration its centripetal limit too: at
-    a vertex the profile passes faster than the cap allows, the line is cut in three collinear
-    pieces: short end pieces that only cruise (at the vertex speed rounded down to a 0.5 % grid,
-    the same on both sides of the vertex, with the acceleration the corner rule needs) and a
-    middle piece at the drive cap, where the speed changes.  Collinear joins cost Klipper nothing.
+    a vertex the profile passes faster than the cap allows, the line is cut in collinear pieces:
+    short end pieces with the acceleration the corner rule needs, which must only cruise, and a
+    middle piece at the drive cap, where the speed changes (collinear joins cost Klipper nothing).
+
+    The end pieces' cruise speeds (their F) are planned the way Klipper plans, on the lines as
+    written (its junction rules, the extruder's among them), with the end pieces unable to change
+    speed: a profile P that Klipper's look-ahead can follow, constant on every end piece.
+    Klipper's profile is the largest it can follow, so it is at least P everywhere, and at most F
+    on an end piece: it cruises there, and changes speed only where the acceleration written is
+    the drive cap.  A move's levels depend on the moves after it, so the last :data:`TAIL` of
+    moves wait for the next release.
     """
 
     def __init__(self, machine: Machine, limits: Limits, tolerance: float,
                  chord_angle: float = math.radians(DEFAULT_CHORD_ANGLE_DEG),
-                 gcode_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)):
+                 gcode_offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                 printer: KlipperSettings | None = None):
         self.machine, self.limits, self.tolerance, self.chord_angle = machine, limits, tolerance, chord_angle
+        self.printer = (printer or KlipperSettings()).updated(lookahead="current")
         self.square_corner_velocity = chord_scv(chord_angle)  # mm/s, as the prologue sets it
         self.gcode_offset = np.array([*gcode_offset, 0.0])  # machine minus G-code coordinates (m)
         self.path, self.offset = None, 0.0
         self.vs, self.vp, self.vd = np.zeros(0), np.zeros((0, 4)), np.zeros(0)
+        self.paths: list[tuple] = []  # (path, offset, vertex s, points, turns, valid end), oldest first
         self.last_s: float | None = None
         self.last_p: np.ndarray | None = None  # as written
         self.last_turn = 0.0  # turn (rad) at the last written vertex
-        self.last_level = 0.0  # cruise speed (m/s) of the end piece before it, 0 if none
+        self.pending: list[_MoveLines] = []
+        self.carry: tuple[dict[str, np.ndarray], float] | None = None  # last written piece, its end speed^2
+        self.e_written = 0.0  # mm of E of the released moves (the planner sees differences only)
+        self.boundary_drops = 0  # releases whose plan could not keep the speed left by the last one
 
-    def set_path(self, path, offset: float, has_arcs: bool) -> None:
-        self.path, self.offset = path, offset
+    @property
+    def first_pending_line(self) -> float:
+        """The line of the first move whose entry is not released yet (inf: none)."""
+        return self.pending[0].line if self.pending else math.inf
+
+    def reset(self) -> None:
+        """Forget the moves not released (their chain is timed again another way)."""
+        self.pending.clear()
+        self.carry, self.last_s, self.last_p, self.last_turn = None, None, None, 0.0
+
+    def set_path(self, path, offset: float, has_arcs: bool, valid_end: float = math.inf) -> None:
+        """The blended path of the moves to come (chain s = path s + ``offset``); its geometry is
+        the chain's up to ``valid_end`` (chain s: a long chain's part ends at its last move's
+        start), and the moves before that are still read from the path before it."""
         s, p, d = polygon_vertices(path, self.chord_angle, self.tolerance, has_arcs, MIN_CHORD)
-        self.vs, self.vp, self.vd = s + offset, p, d
+        self.paths.append((path, offset, s + offset, p, d, valid_end))
+
+    def _use_path(self, b: float) -> None:
+        """The oldest path whose geometry holds up to ``b`` (chain s) is the one to read."""
+        while len(self.paths) > 1 and b > self.paths[0][5] + JOINT_STEP:
+            self.paths.pop(0)
+        self.path, self.offset, self.vs, self.vp, self.vd, _ = self.paths[0]
 
     def _written(self, p: np.ndarray) -> np.ndarray:
         """Tip points (machine frame, m and rad) as the file writes them (0.001 mm, 0.001 deg)."""
@@ -296,17 +356,23 @@ class ChainEncoder:
         g = np.column_stack([np.round(g[:, :3] * 1e3, 3) * 1e-3, np.radians(np.round(np.degrees(g[:, 3]), 3))])
         return g + self.gcode_offset
 
-    def entry(self, a: float, b: float, S: np.ndarray, T: np.ndarray, V: np.ndarray) -> PolylineEntry:
-        """The lines of the move occupying [a, b] (chain s, m) on the profile V(S), T(S) (m/s, s)."""
+    def add(self, line: int, a: float, b: float, e_delta: float, S: np.ndarray, T: np.ndarray,
+            V: np.ndarray) -> None:
+        """The move of G-code ``line`` occupying [a, b] (chain s, m) of the profile V(S), T(S)
+        (m/s, s) is timed; ``e_delta``: its E (mm)."""
         duration = float(np.interp(b, S, T) - np.interp(a, S, T))
-        lo, hi = np.searchsorted(self.vs, a, "right"), np.searchsorted(self.vs, b, "right")
+        self._use_path(b)
+        # A vertex at a move's end (within rounding of s) is the move's own, not the next one's.
+        lo, hi = np.searchsorted(self.vs, a + VERTEX_EPS, "right"), np.searchsorted(self.vs, b + VERTEX_EPS, "right")
         s_pts, p_pts, turns = list(self.vs[lo:hi]), list(self.vp[lo:hi]), list(self.vd[lo:hi])
-        # A chain's start, or the next chain of a batch (its path jumps at the joint): the toolhead
-        # is at P(a), at rest.  At a joint a concatenated path evaluates to the next part's start,
+        # A chain's start, or the next chain of a batch (at a joint of its path): the toolhead is
+        # at P(a), at rest.  At a joint a concatenated path evaluates to the next part's start,
         # so a move's end is taken just before it.
-        start = self._written(self.path.evaluate(np.array([a - self.offset + JOINT_STEP]), 0))[0]
-        if self.last_s is None or float(np.linalg.norm((start - self.last_p)[:3])) > JOINT_GAP + 2.0 * self.tolerance:
-            self.last_s, self.last_p, self.last_turn, self.last_level = a, start, 0.0, 0.0
+        joints = getattr(self.path, "joints", np.zeros(0))
+        restart = self.last_s is None or bool(np.any(np.abs(joints - (a - self.offset)) <= VERTEX_EPS))
+        if restart:
+            start = self._written(self.path.evaluate(np.array([a - self.offset + JOINT_STEP]), 0))[0]
+            self.last_s, self.last_p, self.last_turn = a, start, 0.0
         if not inside_arc(self.path, b - self.offset):
             s_pts.append(b)
             p_pts.append(self.path.evaluate(np.array([b - self.offset - JOINT_STEP]), 0)[0])
@@ -323,7 +389,10 @@ class ChainEncoder:
                 p_pts.append(p_u + lam * (p_w - p_u))
                 turns.append(0.0)
         if not s_pts:
-            return PolylineEntry((), duration)
+            z = np.zeros(0)
+            self.pending.append(_MoveLines(line, duration, e_delta, restart, z, z, np.zeros((0, 4)),
+                                           np.zeros((0, 4)), z, z, z, z, z))
+            return
         s1 = np.array(s_pts)
         s0 = np.concatenate([[self.last_s], s1[:-1]])
         p1 = self._written(np.array(p_pts))
@@ -333,10 +402,20 @@ class ChainEncoder:
         s0, s1, p0, p1, d0, d1 = band_split(S, V, s0, s1, p0, p1, d0, d1)
         p1 = self._written(p1)  # the cut points as written (the vertices were already)
         p0 = np.vstack([self.last_p[None, :], p1[:-1]])
-        peak = peak_speeds(S, V, s0, s1)
+        self.pending.append(_MoveLines(line, duration, e_delta, restart, s0, s1, p0, p1, d0, d1,
+                                       peak_speeds(S, V, s0, s1), np.interp(s0, S, V), np.interp(s1, S, V),
+                                       float(np.linalg.norm((p1 - p0)[:, :3], axis=1).sum())))
+        self.last_s, self.last_p, self.last_turn = float(s1[-1]), p1[-1], float(d1[-1])
+
+    def _cut(self, moves: list[_MoveLines]) -> None:
+        """Cut the lines of ``moves`` into pieces (see the class docstring), caps for all at once."""
+        cat = {k: np.concatenate([getattr(m, k) for m in moves]) for k in ("s0", "s1", "d0", "d1", "peak", "v0",
+                                                                          "v1")}
+        p0 = np.vstack([m.p0 for m in moves])
+        p1 = np.vstack([m.p1 for m in moves])
+        d0, d1, peak, v0, v1 = cat["d0"], cat["d1"], cat["peak"], cat["v0"], cat["v1"]
         cap = accel_caps(self.machine, self.limits, p0, p1, peak)
         length = np.linalg.norm((p1 - p0)[:, :3], axis=1)
-        v0, v1 = np.interp(s0, S, V), np.interp(s1, S, V)
         # What Klipper's corner rule needs of each line at its start and end vertex (m/s^2).
         with np.errstate(divide="ignore", invalid="ignore"):
             need0 = np.where(length > 0, 2.0 * v0**2 * np.tan(0.5 * d0) / length, 0.0)
@@ -351,87 +430,181 @@ class ChainEncoder:
             last = length - eps * bound0
             bound0 = (need0 * length / np.maximum(first, 1e-12) * CORNER_MARGIN > cap) & (d0 > 0) & cut
             bound1 = (need1 * length / np.maximum(last, 1e-12) * CORNER_MARGIN > cap) & (d1 > 0) & cut
-        # E in proportion to the written length (Klipper limits a junction where E per mm changes).
-        written = np.cumsum(length)
+        # A middle piece between two end pieces only speeds up or only slows down (its F is the
+        # higher level): its cap for that sign (the profile's) is written, usually well above the
+        # two-sided one; if the planned levels turn the other way, the two-sided cap replaces it.
+        mono = bound0 & bound1
+        sign = np.sign(v1 - v0)
+        one_way = cap.copy()
+        if mono.any():
+            one_way[mono] = np.maximum(cap[mono], accel_caps(self.machine, self.limits, p0[mono], p1[mono],
+                                                             peak[mono], None, sign[mono]))
+        level0, level1 = grid_speed(v0), grid_speed(v1)
+        k = 0
+        for m in moves:
+            n = len(m.s0)
+            rows = []  # (fraction along the line, kind, F m/s, accel m/s^2, two-sided accel, sign, line)
+            for j in range(k, k + n):
+                e, ln = float(eps[j]), float(length[j])
+                if bound0[j]:
+                    acc = CORNER_MARGIN * 2.0 * level0[j] ** 2 * math.tan(0.5 * d0[j]) / e
+                    rows.append((e / ln, END, level0[j], acc, acc, 0.0, j - k))
+                if bound1[j]:
+                    kind = MONO if bound0[j] else 0
+                    rows.append((1.0 - e / ln, kind, peak[j], one_way[j] if kind else cap[j], cap[j], sign[j], j - k))
+                    acc = CORNER_MARGIN * 2.0 * level1[j] ** 2 * math.tan(0.5 * d1[j]) / e
+                    rows.append((1.0, END, level1[j], acc, acc, 0.0, j - k))
+                else:
+                    rows.append((1.0, 0, peak[j], cap[j], cap[j], 0.0, j - k))
+            k += n
+            m.pieces = self._pieces(m, rows)
+
+    def _pieces(self, m: _MoveLines, rows: list[tuple]) -> dict[str, np.ndarray]:
+        """The pieces of a move as written: end points (G-code mm, deg), E fractions, F and
+        acceleration as the file writes them (mm/min, mm/s^2)."""
+        if not rows:
+            return {"xyz": np.zeros((0, 3)), "a_deg": np.zeros(0), "frac": np.zeros(0), "feed": np.zeros(0),
+                    "accel": np.zeros(0), "accel_two": np.zeros(0), "kind": np.zeros(0, int), "sign": np.zeros(0)}
+        u = np.array([r[0] for r in rows])
+        j = np.array([r[6] for r in rows])
+        q = m.p0[j] + u[:, None] * (m.p1[j] - m.p0[j])
+        q = np.where((u >= 1.0)[:, None], m.p1[j], self._written(q))
+        seg = np.linalg.norm((m.p1 - m.p0)[:, :3], axis=1)
+        written = np.cumsum(seg)
         if written[-1] > 0:
             frac_end = written / written[-1]
         else:
-            frac_end = np.clip((s1 - a) / (b - a), 0.0, 1.0) if b > a else np.ones(len(s1))
+            frac_end = np.clip((m.s1 - m.s0[0]) / (m.s1[-1] - m.s0[0]), 0.0, 1.0) if m.s1[-1] > m.s0[0] \
+                else np.ones(len(seg))
         frac_end[-1] = 1.0
         frac_start = np.concatenate([[0.0], frac_end[:-1]])
-        # Cruise levels of the end pieces, checked so that every middle piece can make its change
-        # at its cap (Klipper would otherwise change speed on an end piece, at its corner
-        # acceleration): forward, then backward within the move.
-        n = len(s1)
-        mid = length - eps * (bound0.astype(float) + bound1)
-        # Klipper's speed at a start vertex without an end piece: at most the corner rule of the
-        # piece after it (at its cap) and the junction deviation of the file's square corner velocity.
-        with np.errstate(divide="ignore", invalid="ignore"):
-            cot = np.where(d0 > 0, 1.0 / np.tan(0.5 * np.maximum(d0, 1e-9)), np.inf)
-            r_jd = np.where(d0 > 0, np.cos(0.5 * d0) / np.maximum(1.0 - np.cos(0.5 * d0), 1e-300), np.inf)
-        corner_in = np.sqrt(np.minimum(0.5 * (length - eps * bound1) * cap * cot,
-                                       r_jd * (self.square_corner_velocity * 1e-3) ** 2 * (math.sqrt(2) - 1)))
-        level = np.where(bound1, grid_speed(v1), 0.0)
-        start = np.concatenate([[self.last_level], level[:-1]])
-        for j in range(n):
-            v_in = start[j] if bound0[j] and start[j] > 0 else min(v0[j], corner_in[j])
-            if level[j] > 0:
-                level[j] = min(level[j], float(grid_speed(math.sqrt(v_in**2 + 2 * FEASIBLE * cap[j] * mid[j]))))
-                if j + 1 < n:
-                    start[j + 1] = level[j]
-        for j in range(n - 1, 0, -1):
-            if bound0[j] and start[j] > 0:
-                v_out = level[j] if level[j] > 0 else v1[j]
-                top = math.sqrt(v_out**2 + 2 * FEASIBLE * cap[j] * mid[j])
-                if start[j] > top:
-                    level[j - 1] = start[j] = float(grid_speed(top))
-        # The first line's start level was written with the move before: if its middle piece
-        # cannot slow down from it, its end level rises instead (the speed then falls over the
-        # next lines, each at its cap).
-        for j in range(n):
-            if not (bound0[j] and start[j] > 0 and level[j] > 0):
+        g = q - self.gcode_offset
+        return {"xyz": np.round(g[:, :3] * 1e3, 3), "a_deg": np.degrees(g[:, 3]),
+                "frac": frac_start[j] + u * (frac_end[j] - frac_start[j]),
+                "feed": np.maximum(np.round(np.array([r[2] for r in rows]) * 6e4 / FEED_STEP) * FEED_STEP, FEED_STEP),
+                "accel": grid_accel(np.array([r[3] for r in rows])),
+                "accel_two": grid_accel(np.array([r[4] for r in rows])),
+                "kind": np.array([r[1] for r in rows], int), "sign": np.array([r[5] for r in rows])}
+
+    def _plan(self, moves: list[_MoveLines], final: bool) -> tuple[dict[str, np.ndarray], np.ndarray, int]:
+        """Klipper's junction caps on the pieces of ``moves`` (after the last written piece) and the
+        largest profile through them with the end pieces at constant speed: speed^2 at every
+        piece's start and end ((mm/s)^2), and the number of rows before the first pending one."""
+        parts = [m.pieces for m in moves]
+        if self.carry is not None:
+            parts = [self.carry[0], *parts]
+        rows = {k: np.concatenate([p[k] for p in parts]) for k in parts[-1]}
+        base = 1 if self.carry is not None else 0
+        restart, e_end, first = [np.zeros(base, bool)], [self.carry[0]["e_end"] if base else np.zeros(0)], []
+        e0, row = self.e_written, base
+        for m in moves:
+            k = len(m.pieces["kind"])
+            r = np.zeros(k, bool)
+            if k and m.restart:
+                r[0] = True
+                first.append((row, np.round((m.p0[0, :3] - self.gcode_offset[:3]) * 1e3, 3)))
+            restart.append(r)
+            e_end.append(e0 + m.pieces["frac"] * m.e_delta)
+            e0 += m.e_delta
+            row += k
+        restart, e_end = np.concatenate(restart), np.concatenate(e_end)
+        xyz_start = np.vstack([self.carry[0]["xyz_start"] if base else rows["xyz"][:1], rows["xyz"][:-1]])
+        e_start = np.concatenate([self.carry[0]["e_start"] if base else e_end[:1], e_end[:-1]])
+        for r, xyz in first:  # a chain's start: from its own first point, at rest
+            xyz_start[r] = xyz
+        rows["xyz_start"], rows["e_start"], rows["e_end"] = xyz_start, e_start, e_end
+        start, end = np.column_stack([xyz_start, e_start]), np.column_stack([rows["xyz"], e_end])
+        # Lines that round to no motion are not written (see the writer): left out of the plan.
+        moving = np.any(start[:, :3] != end[:, :3], axis=1)
+        moving[:base] = True
+        for j in np.flatnonzero(restart & ~moving):
+            nxt = np.flatnonzero(moving[j:])
+            if len(nxt):
+                restart[j + nxt[0]] = True
+        idx = np.flatnonzero(moving)
+        before = np.concatenate([[0], np.cumsum(moving)])  # kept rows before each junction
+        nc = len(idx)
+        accel, kind, sign = rows["accel"][idx], rows["kind"][idx], rows["sign"][idx]
+        start, end, restart, feed = start[idx], end[idx], restart[idx], rows["feed"][idx]
+        pr = self.printer
+        while nc > base:
+            table = MoveTable(start, end, np.zeros((nc, 2)), feed / 60.0, np.full(nc, pr.max_velocity), accel,
+                              self.square_corner_velocity**2 * SQRT2_MINUS_1 / accel, accel, restart,
+                              np.zeros(nc, int), pr)
+            setup = _move_setup(table)
+            cap = np.nan_to_num(_junction_caps(table, setup), nan=0.0).tolist()
+            delta = (setup["delta_v2"] * np.where(kind == END, 0.0, PLAN_SHARE)).tolist()
+            top = setup["max_cruise_v2"].tolist()
+            f = [0.0] * (nc + 1)
+            f[base] = min(cap[base], self.carry[1]) if base and not restart[base] else 0.0
+            for j in range(base + 1, nc):
+                f[j] = 0.0 if restart[j] else min(cap[j], f[j - 1] + delta[j - 1])
+            f[nc] = 0.0 if final else min(top[nc - 1], f[nc - 1] + delta[nc - 1])
+            for j in range(nc - 1, base - 1, -1):
+                f[j] = min(f[j], f[j + 1] + delta[j])
+            v2c = np.array(f)
+            # A one-way middle piece whose planned levels turn the other way gets its two-sided cap.
+            wrong = (kind == MONO) & (sign * (v2c[1:] - v2c[:-1]) < -1e-9 * (v2c[1:] + v2c[:-1]))
+            wrong[:base] = False
+            if not wrong.any():
                 break
-            low = math.sqrt(max(start[j] ** 2 - 2 * FEASIBLE * cap[j] * mid[j], 0.0))
-            if level[j] >= low:
-                break
-            level[j] = float(grid_speed(low) * SPEED_GRID)
-            if j + 1 < n:
-                start[j + 1] = level[j]
-        # A middle piece between two cruise levels only speeds up or only slows down: its cap for
-        # that sign between the two speeds is written (F the higher level, so no bump), usually
-        # well above the two-sided cap at rest and at the peak.
-        mono = bound0 & bound1 & (start > 0) & (level > 0)
-        if mono.any():
-            hi_v, lo_v = np.maximum(start, level), np.minimum(start, level)
-            one_way = accel_caps(self.machine, self.limits, p0[mono], p1[mono], hi_v[mono], lo_v[mono],
-                                 np.sign(level - start)[mono])
-            cap = cap.copy()
-            cap[mono] = np.maximum(cap[mono], one_way)
-            peak = peak.copy()
-            peak[mono] = hi_v[mono]
-        out = []
-        for j in range(n):
-            pieces = []  # (fraction along the line, F m/s, accel m/s^2)
-            start_level = float(start[j]) if bound0[j] and start[j] > 0 else 0.0
-            end_level = float(level[j])
-            e = float(eps[j])
-            if start_level and e > 0:
-                pieces.append((e / length[j], start_level, CORNER_MARGIN * 2.0 * start_level**2 *
-                               math.tan(0.5 * d0[j]) / e))
-            if end_level and e > 0:
-                pieces.append((1.0 - e / length[j], float(peak[j]), float(cap[j])))
-                pieces.append((1.0, end_level, CORNER_MARGIN * 2.0 * end_level**2 * math.tan(0.5 * d1[j]) / e))
-            else:
-                pieces.append((1.0, float(peak[j]), float(cap[j])))
-            for u, speed, acc in pieces:
-                q = self._written(p0[j][None, :] + u * (p1[j] - p0[j])[None, :])[0] if u < 1.0 else p1[j]
-                f = frac_start[j] + u * (frac_end[j] - frac_start[j])
-                g = q - self.gcode_offset
-                out.append((float(f), float(g[0] * 1e3), float(g[1] * 1e3), float(g[2] * 1e3), math.degrees(g[3]),
-                            float(max(speed * 6e4, 1e-3)), float(grid_accel(np.array([acc]))[0])))
-        self.last_s, self.last_p, self.last_turn, self.last_level = float(s1[-1]), p1[-1], float(d1[-1]), \
-            float(level[-1])
-        return PolylineEntry(tuple(out), duration)
+            accel = np.where(wrong, rows["accel_two"][idx], accel)
+            kind = np.where(wrong, 0, kind)
+        else:
+            v2c = np.full(nc + 1, self.carry[1] if base else 0.0)
+        if base and v2c[base] < self.carry[1] * (1 - 1e-9):
+            self.boundary_drops += 1
+        rows["accel"], rows["kind"], rows["moving"] = rows["accel"].copy(), rows["kind"].copy(), moving
+        rows["accel"][idx], rows["kind"][idx] = accel, kind
+        return rows, v2c[before], base
+
+    def release(self, final: bool) -> dict[int, PolylineEntry]:
+        """The entries of the moves whose levels are final (all of them with ``final``: the chain ends)."""
+        total = sum(m.length for m in self.pending)
+        if not self.pending or (not final and total < 2 * TAIL):
+            return {}
+        new = [m for m in self.pending if m.pieces is None and len(m.s0)]
+        if new:
+            self._cut(new)
+        for m in self.pending:
+            if m.pieces is None:
+                m.pieces = self._pieces(m, [])
+        count, tail = len(self.pending), 0.0
+        while not final and count > 0 and tail < TAIL:
+            count -= 1
+            tail += self.pending[count].length
+        if count == 0:
+            return {}
+        rows, v2, base = self._plan(self.pending, final)
+        level = np.sqrt(v2)
+        feed = rows["feed"].copy()
+        kind = rows["kind"]
+        # F of an end piece: its planned speed, rounded down as written; of a one-way middle: the higher level.
+        is_end = kind == END
+        # (1e-9 relative: the level can be a written F read back, squared and rooted)
+        feed[is_end] = np.maximum(np.floor(level[:-1][is_end] * (60.0 / FEED_STEP) * (1 + 1e-9)) * FEED_STEP,
+                                  FEED_STEP)
+        mono = np.flatnonzero(kind == MONO)
+        feed[mono] = np.maximum(feed[mono - 1], feed[mono + 1])
+        out: dict[int, PolylineEntry] = {}
+        j = base
+        for m in self.pending[:count]:
+            p = m.pieces
+            k = len(p["kind"])
+            pts = tuple((float(p["frac"][i]), float(p["xyz"][i, 0]), float(p["xyz"][i, 1]), float(p["xyz"][i, 2]),
+                         float(p["a_deg"][i]), float(feed[j + i]), float(rows["accel"][j + i])) for i in range(k))
+            out[m.line] = PolylineEntry(pts, m.duration)
+            j += k
+            self.e_written += m.e_delta
+        moved = np.flatnonzero(rows["moving"][base:j]) + base
+        if len(moved):  # the last written line that moves carries the plan on
+            last = int(moved[-1])
+            row = {key: rows[key][last:last + 1] for key in ("xyz", "a_deg", "frac", "accel", "accel_two", "sign",
+                                                             "xyz_start", "e_start", "e_end")}
+            row["feed"], row["kind"] = feed[last:last + 1], np.zeros(1, int)
+            self.carry = (row, float(v2[last + 1]))
+        del self.pending[:count]
+        return out
 
 
 DESIGN_SPEED = 0.5  # m/s: chord junctions up to this speed are not limited by the square corner velocity

@@ -33,7 +33,7 @@ def encoder_for(options: RetimeOptions) -> ChainEncoder | None:
     if options.firmware != "klipper":
         return None
     return ChainEncoder(options.machine, options.limits, options.tolerance, math.radians(options.chord_angle_deg),
-                        options.offset)
+                        options.offset, options.printer)
 
 
 class ChainTimer:
@@ -59,7 +59,8 @@ class ChainTimer:
     @property
     def open_line(self) -> float:
         """The line of the first move whose timing is not final yet (inf: none)."""
-        return self.moves[self.j].line if self.j < len(self.moves) else math.inf
+        line = self.moves[self.j].line if self.j < len(self.moves) else math.inf
+        return min(line, self.encoder.first_pending_line) if self.encoder is not None else line
 
     def add(self, moves: list[Move], more: bool) -> None:
         """Moves of the chain, in order; ``more``: further parts of the same chain follow."""
@@ -87,6 +88,8 @@ class ChainTimer:
         """The whole chain with the safe profile instead, and a warning naming its lines."""
         tl = self.timeline
         tl.restore(saved)
+        if self.encoder is not None:
+            self.encoder.reset()
         for m in self.moves:
             tl.entries.pop(m.line, None)
         moves, self.moves, self.iv, self.j = self.moves, [], np.zeros((0, 2)), 0
@@ -110,9 +113,6 @@ class ChainTimer:
         rep = tl.report
         rep.max_blend_deviation_mm = max(rep.max_blend_deviation_mm, path.max_deviation_m * 1e3)
         ivl = path.intervals
-        if self.encoder is not None:
-            self.encoder.set_path(path, self.anchor - float(ivl[0, 1]) if self.carry is not None else 0.0,
-                                  any(m.arc is not None for m in moves))
         if self.carry is None:
             offset, start, first = 0.0, 0.0, 0
         else:  # the first move keeps the previous part's interval (that path saw its start corner)
@@ -122,6 +122,9 @@ class ChainTimer:
         wt = WindowedTiming(path, opts.machine, opts.limits, opts.window, move_intervals=ivl,
                             move_speed_caps=opts.caps.for_moves(moves, ivl), offset=offset)
         valid_end = float(ivl[-1, 0]) if more else None
+        if self.encoder is not None:
+            self.encoder.set_path(path, offset, any(m.arc is not None for m in moves),
+                                  math.inf if valid_end is None else valid_end + offset)
         if self.carry is not None:
             self.span = 0  # this part's first span continues the previous part's last one
         end = offset + path.length
@@ -175,6 +178,7 @@ class ChainTimer:
             tl.finish_move(moves[self.j], float(iv[self.j, 0]), float(iv[self.j, 1]), self.S, self.T, self.V,
                            self.feature, self.encoder)
             self.j += 1
+        tl.release(self.encoder, last)
         if self.j < len(moves) and math.isfinite(iv[self.j, 0]):  # keep the profile from the next unfinished move
             cut = max(0, int(np.searchsorted(self.S, iv[self.j, 0], "right")) - 1)
             self.S, self.T, self.V = self.S[cut:], self.T[cut:], self.V[cut:]

@@ -135,8 +135,13 @@ class RetimeOptions:
     def printable(self, file_settings: SlicerSettings | None) -> RetimeOptions:
         """The options a run times with: ``caps`` completed by :meth:`SpeedCaps.printable` from the
         machine's hot end and the slicer's settings (``file_settings``, read from the G-code
-        file, then ``slicer``)."""
-        caps = self.caps.printable(self.machine.hotend, (file_settings, *self.slicer), self.flow_limit)
+        file, then ``slicer``).  For Klipper, the printer's ``max_velocity`` caps every move too:
+        the firmware would."""
+        caps = self.caps
+        if self.firmware == "klipper":
+            top = self.printer.max_velocity * 1e-3
+            caps = replace(caps, max_speed=top if caps.max_speed is None else min(caps.max_speed, top))
+        caps = caps.printable(self.machine.hotend, (file_settings, *self.slicer), self.flow_limit)
         return replace(self, caps=caps)
 
     def updated(self, **changes: Any) -> RetimeOptions:

@@ -88,17 +88,23 @@ class Timeline:
         """The move occupying [a, b] (m) of a profile (positions S, times T, speeds V) is final.
 
         ``encoder`` (a :class:`~speedopt.firmware.encode.ChainEncoder`) writes the move for a firmware
-        instead of as F pieces (moves in relative XYZ or inches keep F pieces)."""
+        instead of as F pieces (moves in relative XYZ or inches keep F pieces): it gets the move
+        here, and its entry comes with :meth:`release`."""
         if b <= a or len(S) < 2:
             return  # zero-length moves (F-only) keep their line and take no time
         # An arc keeps one piece (and stays a G2/G3): split, it would become chords off the arc.
         cuts = [b] if m.arc is not None else piece_cuts(a, b, S, V, self.rule)
         times = grid_times_at(S, T, V, np.array([a, *cuts]))
         if encoder is not None and not (m.relative_xyz or m.inches):
-            self.entries[m.line] = encoder.entry(a, b, S, T, V)
+            encoder.add(m.line, a, b, m.e_delta, S, T, V)
         else:
             self.entries[m.line] = feed_pieces(m, a, b, cuts, times)
         self.report.add_time(feature or m.feature or "unknown", float(times[-1] - times[0]))
+
+    def release(self, encoder: Any, final: bool) -> None:
+        """The entries of the moves ``encoder`` has made final (all of them with ``final``)."""
+        if encoder is not None:
+            self.entries.update(encoder.release(final))
 
     def travel(self, m: Move, length: float, planned: Any) -> None:
         """A planned rest-to-rest travel of ``length`` (m) starts now (``planned``: its plan)."""
