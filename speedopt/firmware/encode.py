@@ -36,7 +36,7 @@ from ..machine import Limits, Machine
 from ..paths.base import ROTATION_RADIUS
 from ..paths.blend import ARC, SegmentPath
 from ..paths.concat import ConcatPath
-from .klipper import SQRT2_MINUS_1, KlipperSettings, MoveTable, _junction_caps, _move_setup
+from .klipper import SQRT2_MINUS_1, KlipperSettings, MoveTable, _flush_current, _junction_caps, _move_setup
 
 DEFAULT_CHORD_ANGLE_DEG = 10.0
 ACCEL_GRID = 1.05  # accelerations are rounded down to powers of this ratio
@@ -137,16 +137,12 @@ def inside_arc(path, s: float, eps: float = 1e-12) -> bool:
     return False
 
 
-def accel_caps(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray, v: np.ndarray,
-               v_low: np.ndarray | None = None, sign: np.ndarray | None = None) -> np.ndarray:
-    """Largest acceleration (m/s^2) along each straight line p0 -> p1 (tip x, y, z m, theta rad;
-    (n, 4) each) that every drive allows with either sign, at both ends and its middle, at rest
-    and at speed v (m/s): a Klipper trapezoid on the line stays within every limit.  ``v_low``
-    (m/s) replaces rest as the lower speed and ``sign`` (+1 speeding up, -1 slowing down, 0
-    either) restricts the sign, for a piece whose speed only moves one way between the two."""
+def _line_check(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray, v: np.ndarray,
+                v_low: np.ndarray | None, sign: np.ndarray | None):
+    """``ok(acc)``: for each of the 3n points (both ends and the middle of each line p0 -> p1),
+    whether an acceleration ``acc`` (m/s^2, (3n,)) along the line keeps every drive within its
+    limits at the speeds ``v_low`` (None: rest) and ``v`` (m/s), for the ``sign`` (+1, -1, 0: both)."""
     n = len(p0)
-    if n == 0:
-        return np.zeros(0)
     d = p1 - p0
     ln = np.linalg.norm(d[:, :3], axis=1)
     dp = np.divide(d, ln[:, None], out=np.zeros_like(d), where=ln[:, None] > 0)
@@ -188,6 +184,21 @@ def accel_caps(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray,
                 good &= fine | ~use
         return good
 
+    return ok, ln
+
+
+def accel_caps(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray, v: np.ndarray,
+               v_low: np.ndarray | None = None, sign: np.ndarray | None = None) -> np.ndarray:
+    """Largest acceleration (m/s^2) along each straight line p0 -> p1 (tip x, y, z m, theta rad;
+    (n, 4) each) that every drive allows with either sign, at both ends and its middle, at rest
+    and at speed v (m/s): a Klipper trapezoid on the line stays within every limit.  ``v_low``
+    (m/s) replaces rest as the lower speed and ``sign`` (+1 speeding up, -1 slowing down, 0
+    either) restricts the sign, for a piece whose speed only moves one way between the two."""
+    n = len(p0)
+    if n == 0:
+        return np.zeros(0)
+    ok, ln = _line_check(machine, limits, p0, p1, v, v_low, sign)
+    m = 3 * n
     # Bisection on a log scale: the written value is rounded down to a 5 % grid anyway.
     lo, hi = np.full(m, math.log(MIN_ACCEL)), np.full(m, math.log(MAX_ACCEL))
     for _ in range(BISECT_STEPS):
@@ -197,6 +208,18 @@ def accel_caps(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray,
     cap = np.exp(np.minimum(np.minimum(lo[:n], lo[n:2 * n]), lo[2 * n:]))
     # A line too short to have a direction gets the smallest cap of the others (it moves nowhere).
     return np.where(ln > 0, cap, cap[ln > 0].min() if (ln > 0).any() else MIN_ACCEL)
+
+
+def accel_ok(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray, accel: np.ndarray,
+             v: np.ndarray, v_low: np.ndarray, sign: np.ndarray) -> np.ndarray:
+    """Whether ``accel`` (m/s^2) along each line p0 -> p1 keeps every drive within its limits at
+    its ends and middle, at the speeds ``v_low`` and ``v`` (m/s), with the ``sign`` given."""
+    if len(p0) == 0:
+        return np.ones(0, bool)
+    ok, ln = _line_check(machine, limits, p0, p1, v, v_low, sign)
+    n = len(p0)
+    g = ok(np.concatenate([accel, accel, accel]))
+    return (g[:n] & g[n:2 * n] & g[2 * n:]) | (ln == 0)
 
 
 def _floor_to_grid(x: np.ndarray, ratio: float) -> np.ndarray:
@@ -261,6 +284,7 @@ END, MONO = 1, 2  # piece kinds: a cruising end piece at a vertex; a middle piec
 PLAN_SHARE = 0.98  # share of a piece's acceleration the level plan uses (slack for F written rounded down)
 TAIL = 0.05  # m: the last moves of this length wait for the next release (their levels need what follows)
 FEED_STEP = 0.1  # mm/min: the resolution of a written F
+MAX_ROUNDS = 6  # plans of a release checked against Klipper's look-ahead (the last with two-sided caps)
 
 
 @dataclass
@@ -279,6 +303,7 @@ class _MoveLines:
     d0: np.ndarray
     d1: np.ndarray
     peak: np.ndarray
+    low: np.ndarray
     v0: np.ndarray
     v1: np.ndarray
     length: float = 0.0  # m, written
@@ -323,9 +348,11 @@ class ChainEncoder:
         self.last_p: np.ndarray | None = None  # as written
         self.last_turn = 0.0  # turn (rad) at the last written vertex
         self.pending: list[_MoveLines] = []
-        self.carry: tuple[dict[str, np.ndarray], float] | None = None  # last written piece, its end speed^2
+        # The last written piece (a row), and its end speed^2 in the level plan and in Klipper's plan.
+        self.carry: tuple[dict[str, np.ndarray], float, float] | None = None
         self.e_written = 0.0  # mm of E of the released moves (the planner sees differences only)
-        self.boundary_drops = 0  # releases whose plan could not keep the speed left by the last one
+        self.rounds = 0  # plans made (more than one per release where Klipper's check failed)
+        self.unverified = 0  # releases still failing the check after the last round
 
     @property
     def first_pending_line(self) -> float:
@@ -391,7 +418,7 @@ class ChainEncoder:
         if not s_pts:
             z = np.zeros(0)
             self.pending.append(_MoveLines(line, duration, e_delta, restart, z, z, np.zeros((0, 4)),
-                                           np.zeros((0, 4)), z, z, z, z, z))
+                                           np.zeros((0, 4)), z, z, z, z, z, z))
             return
         s1 = np.array(s_pts)
         s0 = np.concatenate([[self.last_s], s1[:-1]])
@@ -403,14 +430,15 @@ class ChainEncoder:
         p1 = self._written(p1)  # the cut points as written (the vertices were already)
         p0 = np.vstack([self.last_p[None, :], p1[:-1]])
         self.pending.append(_MoveLines(line, duration, e_delta, restart, s0, s1, p0, p1, d0, d1,
-                                       peak_speeds(S, V, s0, s1), np.interp(s0, S, V), np.interp(s1, S, V),
+                                       peak_speeds(S, V, s0, s1), -peak_speeds(S, -V, s0, s1), np.interp(s0, S, V),
+                                       np.interp(s1, S, V),
                                        float(np.linalg.norm((p1 - p0)[:, :3], axis=1).sum())))
         self.last_s, self.last_p, self.last_turn = float(s1[-1]), p1[-1], float(d1[-1])
 
     def _cut(self, moves: list[_MoveLines]) -> None:
         """Cut the lines of ``moves`` into pieces (see the class docstring), caps for all at once."""
-        cat = {k: np.concatenate([getattr(m, k) for m in moves]) for k in ("s0", "s1", "d0", "d1", "peak", "v0",
-                                                                          "v1")}
+        cat = {k: np.concatenate([getattr(m, k) for m in moves]) for k in ("s0", "s1", "d0", "d1", "peak", "low",
+                                                                          "v0", "v1")}
         p0 = np.vstack([m.p0 for m in moves])
         p1 = np.vstack([m.p1 for m in moves])
         d0, d1, peak, v0, v1 = cat["d0"], cat["d1"], cat["peak"], cat["v0"], cat["v1"]
@@ -430,15 +458,16 @@ class ChainEncoder:
             last = length - eps * bound0
             bound0 = (need0 * length / np.maximum(first, 1e-12) * CORNER_MARGIN > cap) & (d0 > 0) & cut
             bound1 = (need1 * length / np.maximum(last, 1e-12) * CORNER_MARGIN > cap) & (d1 > 0) & cut
-        # A middle piece between two end pieces only speeds up or only slows down (its F is the
-        # higher level): its cap for that sign (the profile's) is written, usually well above the
-        # two-sided one; if the planned levels turn the other way, the two-sided cap replaces it.
-        mono = bound0 & bound1
-        sign = np.sign(v1 - v0)
-        one_way = cap.copy()
-        if mono.any():
-            one_way[mono] = np.maximum(cap[mono], accel_caps(self.machine, self.limits, p0[mono], p1[mono],
-                                                             peak[mono], None, sign[mono]))
+        # Where the profile only speeds up (or only slows down) along a line, the cap for that sign
+        # between its lowest and highest speed is written, usually well above the two-sided one at
+        # rest and at the peak; :meth:`release` checks it against what Klipper's plan does there
+        # and writes the two-sided cap where that plan differs.
+        low = cat["low"]
+        tol = 1e-9
+        rising = (v1 > v0) & (peak <= v1 * (1 + tol)) & (low >= v0 * (1 - tol))
+        falling = (v0 > v1) & (peak <= v0 * (1 + tol)) & (low >= v1 * (1 - tol))
+        sign = rising.astype(float) - falling
+        one_way = np.maximum(cap, accel_caps(self.machine, self.limits, p0, p1, peak, low, sign))
         level0, level1 = grid_speed(v0), grid_speed(v1)
         k = 0
         for m in moves:
@@ -450,12 +479,11 @@ class ChainEncoder:
                     acc = CORNER_MARGIN * 2.0 * level0[j] ** 2 * math.tan(0.5 * d0[j]) / e
                     rows.append((e / ln, END, level0[j], acc, acc, 0.0, j - k))
                 if bound1[j]:
-                    kind = MONO if bound0[j] else 0
-                    rows.append((1.0 - e / ln, kind, peak[j], one_way[j] if kind else cap[j], cap[j], sign[j], j - k))
+                    rows.append((1.0 - e / ln, MONO if bound0[j] else 0, peak[j], one_way[j], cap[j], sign[j], j - k))
                     acc = CORNER_MARGIN * 2.0 * level1[j] ** 2 * math.tan(0.5 * d1[j]) / e
                     rows.append((1.0, END, level1[j], acc, acc, 0.0, j - k))
                 else:
-                    rows.append((1.0, 0, peak[j], cap[j], cap[j], 0.0, j - k))
+                    rows.append((1.0, 0, peak[j], one_way[j], cap[j], sign[j], j - k))
             k += n
             m.pieces = self._pieces(m, rows)
 
@@ -464,7 +492,8 @@ class ChainEncoder:
         acceleration as the file writes them (mm/min, mm/s^2)."""
         if not rows:
             return {"xyz": np.zeros((0, 3)), "a_deg": np.zeros(0), "frac": np.zeros(0), "feed": np.zeros(0),
-                    "accel": np.zeros(0), "accel_two": np.zeros(0), "kind": np.zeros(0, int), "sign": np.zeros(0)}
+                    "accel": np.zeros(0), "accel_two": np.zeros(0), "kind": np.zeros(0, int), "sign": np.zeros(0),
+                    "tip": np.zeros((0, 4))}
         u = np.array([r[0] for r in rows])
         j = np.array([r[6] for r in rows])
         q = m.p0[j] + u[:, None] * (m.p1[j] - m.p0[j])
@@ -484,16 +513,17 @@ class ChainEncoder:
                 "feed": np.maximum(np.round(np.array([r[2] for r in rows]) * 6e4 / FEED_STEP) * FEED_STEP, FEED_STEP),
                 "accel": grid_accel(np.array([r[3] for r in rows])),
                 "accel_two": grid_accel(np.array([r[4] for r in rows])),
-                "kind": np.array([r[1] for r in rows], int), "sign": np.array([r[5] for r in rows])}
+                "kind": np.array([r[1] for r in rows], int), "sign": np.array([r[5] for r in rows]), "tip": q}
 
-    def _plan(self, moves: list[_MoveLines], final: bool) -> tuple[dict[str, np.ndarray], np.ndarray, int]:
-        """Klipper's junction caps on the pieces of ``moves`` (after the last written piece) and the
-        largest profile through them with the end pieces at constant speed: speed^2 at every
-        piece's start and end ((mm/s)^2), and the number of rows before the first pending one."""
+    def _rows(self, moves: list[_MoveLines]) -> tuple[dict[str, np.ndarray], int]:
+        """The pieces of ``moves`` as rows of Klipper's move queue, after the last written piece
+        (row 0 when there is one, ``base`` 1), with the lines that round to no motion left out
+        (the writer skips them): positions (mm), E (mm), restarts, tip points (machine frame)."""
         parts = [m.pieces for m in moves]
         if self.carry is not None:
             parts = [self.carry[0], *parts]
-        rows = {k: np.concatenate([p[k] for p in parts]) for k in parts[-1]}
+        keys = ("xyz", "a_deg", "frac", "feed", "accel", "accel_two", "kind", "sign", "tip")
+        rows = {k: np.concatenate([p[k] for p in parts]) for k in keys}
         base = 1 if self.carry is not None else 0
         restart, e_end, first = [np.zeros(base, bool)], [self.carry[0]["e_end"] if base else np.zeros(0)], []
         e0, row = self.e_written, base
@@ -502,64 +532,97 @@ class ChainEncoder:
             r = np.zeros(k, bool)
             if k and m.restart:
                 r[0] = True
-                first.append((row, np.round((m.p0[0, :3] - self.gcode_offset[:3]) * 1e3, 3)))
+                first.append((row, m.p0[0]))
             restart.append(r)
             e_end.append(e0 + m.pieces["frac"] * m.e_delta)
             e0 += m.e_delta
             row += k
         restart, e_end = np.concatenate(restart), np.concatenate(e_end)
-        xyz_start = np.vstack([self.carry[0]["xyz_start"] if base else rows["xyz"][:1], rows["xyz"][:-1]])
+        tip_start = np.vstack([self.carry[0]["tip_start"] if base else rows["tip"][:1], rows["tip"][:-1]])
         e_start = np.concatenate([self.carry[0]["e_start"] if base else e_end[:1], e_end[:-1]])
-        for r, xyz in first:  # a chain's start: from its own first point, at rest
-            xyz_start[r] = xyz
-        rows["xyz_start"], rows["e_start"], rows["e_end"] = xyz_start, e_start, e_end
-        start, end = np.column_stack([xyz_start, e_start]), np.column_stack([rows["xyz"], e_end])
-        # Lines that round to no motion are not written (see the writer): left out of the plan.
-        moving = np.any(start[:, :3] != end[:, :3], axis=1)
+        for r, tip in first:  # a chain's start: from its own first point, at rest
+            tip_start[r] = tip
+        xyz_start = np.round((tip_start[:, :3] - self.gcode_offset[:3]) * 1e3, 3)
+        rows.update(tip_start=tip_start, xyz_start=xyz_start, e_start=e_start, e_end=e_end, restart=restart)
+        moving = np.any(xyz_start != rows["xyz"], axis=1)
         moving[:base] = True
         for j in np.flatnonzero(restart & ~moving):
             nxt = np.flatnonzero(moving[j:])
             if len(nxt):
                 restart[j + nxt[0]] = True
-        idx = np.flatnonzero(moving)
-        before = np.concatenate([[0], np.cumsum(moving)])  # kept rows before each junction
-        nc = len(idx)
-        accel, kind, sign = rows["accel"][idx], rows["kind"][idx], rows["sign"][idx]
-        start, end, restart, feed = start[idx], end[idx], restart[idx], rows["feed"][idx]
+        rows["moving"] = moving
+        return rows, base
+
+    def _junctions(self, r: dict[str, np.ndarray], feed: np.ndarray, accel: np.ndarray):
+        """Klipper's junction caps ((mm/s)^2, at each row's start), the rows' 2 d accel and their
+        squared cruise caps, for the rows ``r`` written with ``feed`` (mm/min) and ``accel`` (mm/s^2)."""
+        n = len(feed)
         pr = self.printer
-        while nc > base:
-            table = MoveTable(start, end, np.zeros((nc, 2)), feed / 60.0, np.full(nc, pr.max_velocity), accel,
-                              self.square_corner_velocity**2 * SQRT2_MINUS_1 / accel, accel, restart,
-                              np.zeros(nc, int), pr)
-            setup = _move_setup(table)
-            cap = np.nan_to_num(_junction_caps(table, setup), nan=0.0).tolist()
-            delta = (setup["delta_v2"] * np.where(kind == END, 0.0, PLAN_SHARE)).tolist()
-            top = setup["max_cruise_v2"].tolist()
-            f = [0.0] * (nc + 1)
-            f[base] = min(cap[base], self.carry[1]) if base and not restart[base] else 0.0
-            for j in range(base + 1, nc):
-                f[j] = 0.0 if restart[j] else min(cap[j], f[j - 1] + delta[j - 1])
-            f[nc] = 0.0 if final else min(top[nc - 1], f[nc - 1] + delta[nc - 1])
-            for j in range(nc - 1, base - 1, -1):
-                f[j] = min(f[j], f[j + 1] + delta[j])
-            v2c = np.array(f)
-            # A one-way middle piece whose planned levels turn the other way gets its two-sided cap.
-            wrong = (kind == MONO) & (sign * (v2c[1:] - v2c[:-1]) < -1e-9 * (v2c[1:] + v2c[:-1]))
-            wrong[:base] = False
-            if not wrong.any():
-                break
-            accel = np.where(wrong, rows["accel_two"][idx], accel)
-            kind = np.where(wrong, 0, kind)
-        else:
-            v2c = np.full(nc + 1, self.carry[1] if base else 0.0)
-        if base and v2c[base] < self.carry[1] * (1 - 1e-9):
-            self.boundary_drops += 1
-        rows["accel"], rows["kind"], rows["moving"] = rows["accel"].copy(), rows["kind"].copy(), moving
-        rows["accel"][idx], rows["kind"][idx] = accel, kind
-        return rows, v2c[before], base
+        table = MoveTable(np.column_stack([r["xyz_start"], r["e_start"]]), np.column_stack([r["xyz"], r["e_end"]]),
+                          np.zeros((n, 2)), feed / 60.0, np.full(n, pr.max_velocity), accel,
+                          self.square_corner_velocity**2 * SQRT2_MINUS_1 / accel, accel, r["restart"],
+                          np.zeros(n, int), pr)
+        setup = _move_setup(table)
+        return np.nan_to_num(_junction_caps(table, setup), nan=0.0), setup["delta_v2"], setup["max_cruise_v2"]
+
+    @staticmethod
+    def _level_plan(cap, delta, top, restart, base: int, carry: float, final: bool) -> np.ndarray:
+        """The largest profile through the junction caps with the rows' speed changes ``delta``
+        ((mm/s)^2 per row; 0 for a row that must cruise): speed^2 at every row's start and at the end."""
+        n = len(cap)
+        cap, delta, top = cap.tolist(), delta.tolist(), top.tolist()
+        f = [0.0] * (n + 1)
+        f[base] = min(cap[base], carry) if base and not restart[base] else 0.0
+        for j in range(base + 1, n):
+            f[j] = 0.0 if restart[j] else min(cap[j], f[j - 1] + delta[j - 1])
+        f[n] = 0.0 if final else min(top[n - 1], f[n - 1] + delta[n - 1])
+        for j in range(n - 1, base - 1, -1):
+            f[j] = min(f[j], f[j + 1] + delta[j])
+        return np.array(f)
+
+    @staticmethod
+    def _klipper_profile(cap, delta, top, restart, base: int, carry: float, final: bool):
+        """Klipper's look-ahead over the rows (from row ``base``, which starts at most at ``carry``;
+        at rest at the end if ``final``, else free): squared start, cruise and end speeds."""
+        n = len(cap)
+        cap, delta, top = cap.tolist(), delta.tolist(), top.tolist()
+        ms = [0.0] * n
+        ms[base] = min(cap[base], carry) if base and not restart[base] else 0.0
+        for j in range(base + 1, n):
+            ms[j] = 0.0 if restart[j] else min(cap[j], ms[j - 1] + delta[j - 1])
+        if not final:  # a row that can stop from any speed stands for what follows
+            ms.append(min(top[n - 1], ms[n - 1] + delta[n - 1]))
+            delta, top = [*delta, 1e30], [*top, 1e30]
+        m = len(ms)
+        s2, c2, e2 = [0.0] * m, [0.0] * m, [0.0] * m
+        _flush_current(range(base, m), delta, delta, ms, ms, top, s2, c2, e2)
+        return np.array(s2[:n]), np.array(c2[:n]), np.array(e2[:n])
+
+    def _violations(self, r: dict[str, np.ndarray], kind, accel, s2, c2, e2, base: int) -> tuple:
+        """Rows where Klipper's plan breaks the encoding: end pieces that change speed, and lines
+        whose acceleration above their two-sided cap breaks a limit at the speeds and sign Klipper
+        gives them there."""
+        end_bad = (kind == END) & ((c2 > s2) | (c2 > e2))
+        end_bad[:base] = False
+        line_bad = np.zeros(len(kind), bool)
+        check = (kind != END) & (accel > r["accel_two"])
+        check[:base] = False
+        for rise, lo2 in ((True, s2), (False, e2)):
+            j = np.flatnonzero(check & (c2 > lo2))
+            if len(j):
+                good = accel_ok(self.machine, self.limits, r["tip_start"][j], r["tip"][j], accel[j] * 1e-3,
+                                np.sqrt(c2[j]) * 1e-3, np.sqrt(lo2[j]) * 1e-3, np.full(len(j), 1.0 if rise else -1.0))
+                line_bad[j[~good]] = True
+        return end_bad, line_bad
 
     def release(self, final: bool) -> dict[int, PolylineEntry]:
-        """The entries of the moves whose levels are final (all of them with ``final``: the chain ends)."""
+        """The entries of the moves whose levels are final (all of them with ``final``: the chain ends).
+
+        The end pieces' F is planned (:meth:`_level_plan`), then Klipper's look-ahead is run on
+        the lines as they will be written (:meth:`_klipper_profile`) and checked
+        (:meth:`_violations`): an end piece that would change speed gets a lower F, a line whose
+        one-way cap does not hold for what Klipper does there gets its two-sided cap, and the
+        plan is made again, until no row breaks the encoding."""
         total = sum(m.length for m in self.pending)
         if not self.pending or (not final and total < 2 * TAIL):
             return {}
@@ -575,34 +638,61 @@ class ChainEncoder:
             tail += self.pending[count].length
         if count == 0:
             return {}
-        rows, v2, base = self._plan(self.pending, final)
-        level = np.sqrt(v2)
-        feed = rows["feed"].copy()
-        kind = rows["kind"]
-        # F of an end piece: its planned speed, rounded down as written; of a one-way middle: the higher level.
-        is_end = kind == END
-        # (1e-9 relative: the level can be a written F read back, squared and rooted)
-        feed[is_end] = np.maximum(np.floor(level[:-1][is_end] * (60.0 / FEED_STEP) * (1 + 1e-9)) * FEED_STEP,
-                                  FEED_STEP)
-        mono = np.flatnonzero(kind == MONO)
-        feed[mono] = np.maximum(feed[mono - 1], feed[mono + 1])
+        rows, base = self._rows(self.pending)
+        idx = np.flatnonzero(rows["moving"])
+        r = {k: v[idx] for k, v in rows.items()}
+        kind, accel = r["kind"].copy(), r["accel"].copy()
+        feed = r["feed"].copy()
+        if len(idx) > base:
+            carry_p, carry_k = (self.carry[1], self.carry[2]) if base else (0.0, 0.0)
+            end_cap = np.full(len(idx), np.inf)
+            is_end = kind == END
+            mono = np.flatnonzero(kind == MONO)
+            for attempt in range(MAX_ROUNDS):
+                if attempt == MAX_ROUNDS - 1:  # the last attempt: every line at its two-sided cap
+                    accel = np.where(kind == END, accel, r["accel_two"])
+                cap, delta, top = self._junctions(r, np.minimum(r["feed"], end_cap), accel)
+                v2 = self._level_plan(cap, delta * np.where(is_end, 0.0, PLAN_SHARE), top, r["restart"], base,
+                                      carry_p, final)
+                # F of an end piece: its planned speed, rounded down as written (1e-9 relative: the
+                # level can be a written F read back, squared and rooted); of a one-way middle
+                # piece: the higher of its two levels.
+                feed = r["feed"].copy()
+                level = np.floor(np.sqrt(v2[:-1]) * (60.0 / FEED_STEP) * (1 + 1e-9)) * FEED_STEP
+                feed[is_end] = np.maximum(np.minimum(level[is_end], end_cap[is_end]), FEED_STEP)
+                feed[mono] = np.maximum(feed[mono - 1], feed[mono + 1])
+                cap, delta, top = self._junctions(r, feed, accel)
+                s2, c2, e2 = self._klipper_profile(cap, delta, top, r["restart"], base, carry_k, final)
+                end_bad, line_bad = self._violations(r, kind, accel, s2, c2, e2, base)
+                if not (end_bad.any() or line_bad.any()):
+                    break
+                low = np.sqrt(np.minimum(s2, e2)[end_bad]) * (60.0 / FEED_STEP)
+                end_cap[end_bad] = np.maximum(np.floor(low) * FEED_STEP - FEED_STEP, FEED_STEP)
+                accel = np.where(line_bad, r["accel_two"], accel)
+            else:
+                self.unverified += 1
+            self.rounds += attempt + 1
         out: dict[int, PolylineEntry] = {}
+        full_feed, full_accel = rows["feed"].copy(), rows["accel"].copy()
+        full_feed[idx], full_accel[idx] = feed, accel
         j = base
         for m in self.pending[:count]:
             p = m.pieces
             k = len(p["kind"])
             pts = tuple((float(p["frac"][i]), float(p["xyz"][i, 0]), float(p["xyz"][i, 1]), float(p["xyz"][i, 2]),
-                         float(p["a_deg"][i]), float(feed[j + i]), float(rows["accel"][j + i])) for i in range(k))
+                         float(p["a_deg"][i]), float(full_feed[j + i]), float(full_accel[j + i])) for i in range(k))
             out[m.line] = PolylineEntry(pts, m.duration)
             j += k
             self.e_written += m.e_delta
-        moved = np.flatnonzero(rows["moving"][base:j]) + base
-        if len(moved):  # the last written line that moves carries the plan on
-            last = int(moved[-1])
-            row = {key: rows[key][last:last + 1] for key in ("xyz", "a_deg", "frac", "accel", "accel_two", "sign",
-                                                             "xyz_start", "e_start", "e_end")}
-            row["feed"], row["kind"] = feed[last:last + 1], np.zeros(1, int)
-            self.carry = (row, float(v2[last + 1]))
+        written = idx[(idx >= base) & (idx < j)]
+        if len(written):  # the last written line that moves carries the plans on
+            last = int(written[-1])
+            c = int(np.searchsorted(idx, last))
+            row = {key: rows[key][last:last + 1] for key in ("xyz", "a_deg", "frac", "sign", "tip", "tip_start",
+                                                             "e_start", "e_end")}
+            row.update(feed=full_feed[last:last + 1], accel=full_accel[last:last + 1],
+                       accel_two=full_accel[last:last + 1], kind=np.zeros(1, int))
+            self.carry = (row, float(v2[c + 1]), float(e2[c]))
         del self.pending[:count]
         return out
 

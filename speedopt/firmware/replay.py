@@ -31,6 +31,12 @@ from .klipper import KlipperSettings, Plan, moves_from_items, plan
 
 MAX_STEP = 2e-3  # s: longest sub-step of a phase between force samples
 MAX_SAMPLES_PER_PHASE = 64
+# s: a phase shorter than this is not sampled.  Klipper's arithmetic leaves phases of a few
+# 1e-16 s where a move accelerates over its whole length (its cruise speed, (start^2 + reach^2) / 2,
+# exceeds its end speed by one rounding); shorter than one tick of the fastest MCU clock (a few
+# ns), they are no motion a stepper makes, yet sampled at the move's acceleration they would
+# count as a peak load.
+MIN_PHASE_S = 1e-9
 CHUNK = 200_000  # samples evaluated at once (bounds memory)
 LIMIT_NAMES = ("force", "power", "velocity", "acceleration")
 
@@ -74,7 +80,7 @@ def phase_samples(p: Plan, max_step: float = MAX_STEP) -> dict[str, np.ndarray]:
     acc = np.stack([p.accel[k], 0.0 * p.accel[k], -p.accel[k]], axis=1).ravel()
     d0 = np.stack([0.0 * accel_d, accel_d, accel_d + cruise_d], axis=1).ravel()
     mv = np.repeat(k, 3)
-    keep = dt > 0
+    keep = dt > MIN_PHASE_S
     dt, v0, acc, d0, mv = dt[keep], v0[keep], acc[keep], d0[keep], mv[keep]
     n = np.clip(np.ceil(dt / max_step), 1, MAX_SAMPLES_PER_PHASE).astype(int)
     counts = n + 2  # both ends plus n midpoints
