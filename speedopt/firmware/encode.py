@@ -121,20 +121,24 @@ def polygon_vertices(path, chord_angle: float, tolerance: float, original_arcs: 
     return s[order], p[order], d[order]
 
 
-def inside_arc(path, s: float, eps: float = 1e-12) -> bool:
-    """True if ``s`` lies inside a circular segment or at a join between two of them."""
-    for sp, off in _segment_tables(path):
-        local = s - off
-        if local < -eps or local > sp.length + eps:
-            continue
-        i = int(np.clip(np.searchsorted(sp.s0, local, side="right") - 1, 0, len(sp.s0) - 1))
-        if sp.kind[i] == ARC and sp.s0[i] + eps < local < sp.s0[i] + sp.seg_length[i] - eps:
-            return True
-        at_start = abs(local - sp.s0[i]) <= eps
-        if at_start and i > 0 and sp.kind[i] == ARC and sp.kind[i - 1] == ARC:
-            return True
-        return False
-    return False
+def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
+    """For each ``s``: True if it lies inside a circular segment of ``path`` or at a join between
+    two of them (a point at a joint of a concatenation belongs to the part before it)."""
+    s = np.asarray(s, float)
+    out = np.zeros(len(s), bool)
+    tables = _segment_tables(path)
+    offsets = np.array([o for _, o in tables])
+    part = np.clip(np.searchsorted(offsets, s - eps, "left") - 1, 0, len(tables) - 1)
+    for k in np.unique(part):
+        sp, off = tables[k]
+        sel = np.flatnonzero(part == k)
+        local = s[sel] - off
+        i = np.clip(np.searchsorted(sp.s0, local, side="right") - 1, 0, len(sp.s0) - 1)
+        is_arc = sp.kind[i] == ARC
+        inside = is_arc & (sp.s0[i] + eps < local) & (local < sp.s0[i] + sp.seg_length[i] - eps)
+        at_join = (np.abs(local - sp.s0[i]) <= eps) & (i > 0) & is_arc & (sp.kind[np.maximum(i - 1, 0)] == ARC)
+        out[sel] = (inside | at_join) & (local >= -eps) & (local <= sp.length + eps)
+    return out
 
 
 def _line_check(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray, v: np.ndarray,
@@ -171,8 +175,8 @@ def _line_check(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray
             sdd = direction * acc[:, None]
             for b_sd2, nb_sd2, qd, sign_qd, viscous_qd, k2_sd2 in by_speed:
                 nv = (na * sdd + nb_sd2 + nc).reshape(-1, 4, 3)
-                f = a * sdd + b_sd2 + c + (fr.coulomb + fr.normal_coefficient * np.linalg.norm(nv, axis=2)) * \
-                    sign_qd + viscous_qd
+                normal = np.sqrt(np.einsum("ijk,ijk->ij", nv, nv))
+                f = a * sdd + b_sd2 + c + (fr.coulomb + fr.normal_coefficient * normal) * sign_qd + viscous_qd
                 qdd = k * sdd + k2_sd2
                 fine = np.ones(m, bool)
                 if limits.force is not None:
@@ -240,44 +244,56 @@ def grid_speed(v: np.ndarray) -> np.ndarray:
 
 def peak_speeds(S: np.ndarray, V: np.ndarray, s0: np.ndarray, s1: np.ndarray) -> np.ndarray:
     """The peak of the profile V(S) over each [s0, s1] (m/s), ends interpolated."""
-    v0, v1 = np.interp(s0, S, V), np.interp(s1, S, V)
-    out = np.maximum(v0, v1)
+    out = np.maximum(np.interp(s0, S, V), np.interp(s1, S, V))
     i0, i1 = np.searchsorted(S, s0, "right"), np.searchsorted(S, s1, "left")
-    for j in np.flatnonzero(i1 > i0):
-        out[j] = max(out[j], float(V[i0[j]:i1[j]].max()))
+    inner = np.flatnonzero(i1 > i0)
+    if len(inner):
+        # The profile's own samples inside each interval: one reduction over (start, end) pairs.
+        padded = np.append(V, V[-1])
+        pairs = np.ravel(np.column_stack([i0[inner], i1[inner]]))
+        out[inner] = np.maximum(out[inner], np.maximum.reduceat(padded, pairs)[::2])
     return out
 
 
 def band_split(S: np.ndarray, V: np.ndarray, s0: np.ndarray, s1: np.ndarray, p0: np.ndarray, p1: np.ndarray,
-               d0: np.ndarray, d1: np.ndarray):
+               d0: np.ndarray, d1: np.ndarray, owner: np.ndarray, first: np.ndarray):
     """Lines longer than two :data:`BAND_PIECE` cut collinearly where the profile V(S) crosses a
     power of :data:`BAND` (pieces no shorter than ``BAND_PIECE``): each piece then gets the cap of
-    its own speed range (the power limit makes the cap fall with speed).  Interior joins turn 0."""
-    out = ([], [], [], [], [], [])
-    for j in range(len(s0)):
-        cuts = []
-        if s1[j] - s0[j] > 2 * BAND_PIECE:
-            i0, i1 = np.searchsorted(S, s0[j], "right"), np.searchsorted(S, s1[j], "left")
-            if i1 > i0 + 1:
-                lv = np.floor(np.log(np.maximum(V[i0:i1], 1e-4)) / math.log(BAND))
-                last = s0[j]
-                for k in np.flatnonzero(np.diff(lv) != 0) + 1:
-                    c = float(S[i0 + k])
-                    if c - last >= BAND_PIECE and s1[j] - c >= BAND_PIECE:
-                        cuts.append(c)
-                        last = c
-        ends = [*cuts, float(s1[j])]
-        starts = [float(s0[j]), *cuts]
-        for k, (a, b) in enumerate(zip(starts, ends, strict=True)):
-            u0, u1 = (a - s0[j]) / (s1[j] - s0[j]), (b - s0[j]) / (s1[j] - s0[j])
-            out[0].append(a)
-            out[1].append(b)
-            out[2].append(p0[j] + u0 * (p1[j] - p0[j]))
-            out[3].append(p0[j] + u1 * (p1[j] - p0[j]) if k < len(cuts) else p1[j])
-            out[4].append(d0[j] if k == 0 else 0.0)
-            out[5].append(d1[j] if k == len(cuts) else 0.0)
-    return (np.array(out[0]), np.array(out[1]), np.array(out[2]), np.array(out[3]), np.array(out[4]),
-            np.array(out[5]))
+    its own speed range (the power limit makes the cap fall with speed).  Interior joins turn 0;
+    ``owner`` (the move of each line) is kept for every piece, ``first`` for the first only."""
+    i0, i1 = np.searchsorted(S, s0, "right"), np.searchsorted(S, s1, "left")
+    long = np.flatnonzero((s1 - s0 > 2 * BAND_PIECE) & (i1 > i0 + 1))
+    cuts: dict[int, list[float]] = {}
+    for j in long:
+        lv = np.floor(np.log(np.maximum(V[i0[j]:i1[j]], 1e-4)) / math.log(BAND))
+        last, here = s0[j], []
+        for k in np.flatnonzero(np.diff(lv) != 0) + 1:
+            c = float(S[i0[j] + k])
+            if c - last >= BAND_PIECE and s1[j] - c >= BAND_PIECE:
+                here.append(c)
+                last = c
+        if here:
+            cuts[int(j)] = here
+    if not cuts:
+        return s0, s1, p0, p1, d0, d1, owner, first
+    count = np.ones(len(s0), int)
+    for j, c in cuts.items():
+        count[j] += len(c)
+    line = np.repeat(np.arange(len(s0)), count)
+    piece = np.arange(len(line)) - np.repeat(np.cumsum(count) - count, count)
+    a, b = s0[line].copy(), s1[line].copy()
+    for j, c in cuts.items():
+        at = int(np.flatnonzero(line == j)[0])
+        a[at + 1:at + 1 + len(c)] = c
+        b[at:at + len(c)] = c
+    last = piece == count[line] - 1
+    span = s1[line] - s0[line]
+    u0, u1 = (a - s0[line]) / span, (b - s0[line]) / span
+    q0 = p0[line] + u0[:, None] * (p1[line] - p0[line])
+    q1 = np.where(last[:, None], p1[line], p0[line] + u1[:, None] * (p1[line] - p0[line]))
+    return (a, b, q0, q1, np.where(piece == 0, d0[line], 0.0), np.where(last, d1[line], 0.0), owner[line],
+            first[line] & (piece == 0))
+
 
 
 END, MONO = 1, 2  # piece kinds: a cruising end piece at a vertex; a middle piece between two of them
@@ -347,6 +363,7 @@ class ChainEncoder:
         self.last_s: float | None = None
         self.last_p: np.ndarray | None = None  # as written
         self.last_turn = 0.0  # turn (rad) at the last written vertex
+        self.timed: list[tuple] = []  # moves timed since the last release (see add)
         self.pending: list[_MoveLines] = []
         # The last written piece (a row), and its end speed^2 in the level plan and in Klipper's plan.
         self.carry: tuple[dict[str, np.ndarray], float, float] | None = None
@@ -357,11 +374,12 @@ class ChainEncoder:
     @property
     def first_pending_line(self) -> float:
         """The line of the first move whose entry is not released yet (inf: none)."""
-        return self.pending[0].line if self.pending else math.inf
+        return self.pending[0].line if self.pending else self.timed[0][0] if self.timed else math.inf
 
     def reset(self) -> None:
         """Forget the moves not released (their chain is timed again another way)."""
         self.pending.clear()
+        self.timed.clear()
         self.carry, self.last_s, self.last_p, self.last_turn = None, None, None, 0.0
 
     def set_path(self, path, offset: float, has_arcs: bool, valid_end: float = math.inf) -> None:
@@ -386,54 +404,120 @@ class ChainEncoder:
     def add(self, line: int, a: float, b: float, e_delta: float, S: np.ndarray, T: np.ndarray,
             V: np.ndarray) -> None:
         """The move of G-code ``line`` occupying [a, b] (chain s, m) of the profile V(S), T(S)
-        (m/s, s) is timed; ``e_delta``: its E (mm)."""
-        duration = float(np.interp(b, S, T) - np.interp(a, S, T))
+        (m/s, s) is timed; ``e_delta``: its E (mm).  Its lines are made at the next release, with
+        the other moves timed on the same path and profile (the arrays are not changed later)."""
         self._use_path(b)
+        self.timed.append((line, a, b, e_delta, float(np.interp(b, S, T) - np.interp(a, S, T)), self.paths[0],
+                           S, V))
+
+    def _geometry(self) -> None:
+        """The written lines of the moves timed since the last release (see :meth:`add`)."""
+        timed, self.timed = self.timed, []
+        k = 0
+        while k < len(timed):
+            e = k + 1
+            while e < len(timed) and timed[e][5] is timed[k][5] and timed[e][6] is timed[k][6]:
+                e += 1
+            self._group(timed[k:e])
+            k = e
+
+    def _group(self, group: list[tuple]) -> None:
+        """:meth:`_geometry` for consecutive moves on one path and one profile."""
+        path, offset, vs, vp, vd, _ = group[0][5]
+        S, V = group[0][6], group[0][7]
+        a = np.array([g[1] for g in group])
+        b = np.array([g[2] for g in group])
+        n = len(group)
         # A vertex at a move's end (within rounding of s) is the move's own, not the next one's.
-        lo, hi = np.searchsorted(self.vs, a + VERTEX_EPS, "right"), np.searchsorted(self.vs, b + VERTEX_EPS, "right")
-        s_pts, p_pts, turns = list(self.vs[lo:hi]), list(self.vp[lo:hi]), list(self.vd[lo:hi])
+        lo = np.searchsorted(vs, a + VERTEX_EPS, "right")
+        hi = np.searchsorted(vs, b + VERTEX_EPS, "right")
         # A chain's start, or the next chain of a batch (at a joint of its path): the toolhead is
         # at P(a), at rest.  At a joint a concatenated path evaluates to the next part's start,
         # so a move's end is taken just before it.
-        joints = getattr(self.path, "joints", np.zeros(0))
-        restart = self.last_s is None or bool(np.any(np.abs(joints - (a - self.offset)) <= VERTEX_EPS))
-        if restart:
-            start = self._written(self.path.evaluate(np.array([a - self.offset + JOINT_STEP]), 0))[0]
-            self.last_s, self.last_p, self.last_turn = a, start, 0.0
-        if not inside_arc(self.path, b - self.offset):
-            s_pts.append(b)
-            p_pts.append(self.path.evaluate(np.array([b - self.offset - JOINT_STEP]), 0)[0])
-            turns.append(0.0)
-        elif hi < len(self.vs):
-            # The move ends on a polygon side: cut the side there (a collinear join, free for
-            # Klipper), so that each move's E lies on its own lines, in proportion to length.
-            s_u, p_u = (s_pts[-1], p_pts[-1]) if s_pts else (self.last_s, self.last_p)
-            s_w, p_w = float(self.vs[hi]), self.vp[hi]
-            lam = (b - s_u) / (s_w - s_u) if s_w > s_u else 0.0
-            side = float(np.linalg.norm((p_w - p_u)[:3]))
-            if min(lam, 1.0 - lam) * side >= MIN_PIECE:
-                s_pts.append(b)
-                p_pts.append(p_u + lam * (p_w - p_u))
+        joints = np.asarray(getattr(path, "joints", np.zeros(0)), float)
+        restart = np.zeros(n, bool)
+        if len(joints):
+            j = np.clip(np.searchsorted(joints, a - offset), 1, len(joints)) - 1
+            near = np.minimum(np.abs(joints[j] - (a - offset)),
+                              np.abs(joints[np.minimum(j + 1, len(joints) - 1)] - (a - offset)))
+            restart = near <= VERTEX_EPS
+        if self.last_s is None:
+            restart[0] = True
+        starts = np.zeros((n, 4))
+        if restart.any():
+            starts[restart] = self._written(path.evaluate(a[restart] - offset + JOINT_STEP, 0))
+        arc = inside_arcs(path, b - offset)
+        ends = np.zeros((n, 4))
+        if (~arc).any():
+            ends[~arc] = path.evaluate(b[~arc] - offset - JOINT_STEP, 0)
+        # The points of each move, in order (lists of arrays; small per move).
+        s_all, p_all, d_all, first, owner = [], [], [], [], []
+        last_s, last_p, last_turn = self.last_s, self.last_p, self.last_turn
+        for i in range(n):
+            if restart[i]:
+                last_s, last_p, last_turn = float(a[i]), starts[i], 0.0
+            s_pts, p_pts, turns = list(vs[lo[i]:hi[i]]), list(vp[lo[i]:hi[i]]), list(vd[lo[i]:hi[i]])
+            if not arc[i]:
+                s_pts.append(float(b[i]))
+                p_pts.append(ends[i])
                 turns.append(0.0)
-        if not s_pts:
-            z = np.zeros(0)
-            self.pending.append(_MoveLines(line, duration, e_delta, restart, z, z, np.zeros((0, 4)),
-                                           np.zeros((0, 4)), z, z, z, z, z, z))
+            elif hi[i] < len(vs):
+                # The move ends on a polygon side: cut the side there (a collinear join, free for
+                # Klipper), so that each move's E lies on its own lines, in proportion to length.
+                s_u, p_u = (s_pts[-1], p_pts[-1]) if s_pts else (last_s, last_p)
+                s_w, p_w = float(vs[hi[i]]), vp[hi[i]]
+                lam = (b[i] - s_u) / (s_w - s_u) if s_w > s_u else 0.0
+                side = float(np.linalg.norm((p_w - p_u)[:3]))
+                if min(lam, 1.0 - lam) * side >= MIN_PIECE:
+                    s_pts.append(float(b[i]))
+                    p_pts.append(p_u + lam * (p_w - p_u))
+                    turns.append(0.0)
+            if s_pts:
+                s_all.extend(s_pts)
+                p_all.extend(p_pts)
+                d_all.extend(turns)
+                first.extend([restart[i]] + [False] * (len(s_pts) - 1))
+                owner.extend([i] * len(s_pts))
+                last_s, last_p, last_turn = s_pts[-1], self._written(np.array(p_pts[-1:]))[0], turns[-1]
+        if not s_all:
+            self._append_empty(group, restart)
+            self.last_s, self.last_p, self.last_turn = last_s, last_p, last_turn
             return
-        s1 = np.array(s_pts)
-        s0 = np.concatenate([[self.last_s], s1[:-1]])
-        p1 = self._written(np.array(p_pts))
-        p0 = np.vstack([self.last_p[None, :], p1[:-1]])
-        d1 = np.array(turns)
+        s1, d1 = np.array(s_all), np.array(d_all)
+        p1 = self._written(np.array(p_all))
+        first, owner = np.array(first), np.array(owner)
+        # Each line starts where the one before it ends, a restarted move's first at its start.
+        init_s = self.last_s if self.last_s is not None else float(a[0])
+        init_p = self.last_p if self.last_p is not None else starts[0]
+        s0 = np.concatenate([[init_s], s1[:-1]])
+        p0 = np.vstack([init_p[None, :], p1[:-1]])
         d0 = np.concatenate([[self.last_turn], d1[:-1]])
-        s0, s1, p0, p1, d0, d1 = band_split(S, V, s0, s1, p0, p1, d0, d1)
+        s0[first], p0[first], d0[first] = a[owner[first]], starts[owner[first]], 0.0
+        s0, s1, p0, p1, d0, d1, owner, first = band_split(S, V, s0, s1, p0, p1, d0, d1, owner, first)
         p1 = self._written(p1)  # the cut points as written (the vertices were already)
-        p0 = np.vstack([self.last_p[None, :], p1[:-1]])
-        self.pending.append(_MoveLines(line, duration, e_delta, restart, s0, s1, p0, p1, d0, d1,
-                                       peak_speeds(S, V, s0, s1), -peak_speeds(S, -V, s0, s1), np.interp(s0, S, V),
-                                       np.interp(s1, S, V),
-                                       float(np.linalg.norm((p1 - p0)[:, :3], axis=1).sum())))
-        self.last_s, self.last_p, self.last_turn = float(s1[-1]), p1[-1], float(d1[-1])
+        p0 = np.vstack([init_p[None, :], p1[:-1]])
+        p0[first] = starts[owner[first]]
+        peak, low = peak_speeds(S, V, s0, s1), -peak_speeds(S, -V, s0, s1)
+        v0, v1 = np.interp(s0, S, V), np.interp(s1, S, V)
+        seg = np.linalg.norm((p1 - p0)[:, :3], axis=1)
+        bounds = np.searchsorted(owner, np.arange(n + 1))
+        for i, g in enumerate(group):
+            x, y = bounds[i], bounds[i + 1]
+            if x == y:
+                z = np.zeros(0)
+                self.pending.append(_MoveLines(g[0], g[4], g[3], bool(restart[i]), z, z, np.zeros((0, 4)),
+                                               np.zeros((0, 4)), z, z, z, z, z, z))
+                continue
+            self.pending.append(_MoveLines(g[0], g[4], g[3], bool(restart[i]), s0[x:y], s1[x:y], p0[x:y], p1[x:y],
+                                           d0[x:y], d1[x:y], peak[x:y], low[x:y], v0[x:y], v1[x:y],
+                                           float(seg[x:y].sum())))
+        self.last_s, self.last_p, self.last_turn = last_s, last_p, last_turn
+
+    def _append_empty(self, group: list[tuple], restart: np.ndarray) -> None:
+        z = np.zeros(0)
+        for i, g in enumerate(group):
+            self.pending.append(_MoveLines(g[0], g[4], g[3], bool(restart[i]), z, z, np.zeros((0, 4)),
+                                           np.zeros((0, 4)), z, z, z, z, z, z))
 
     def _cut(self, moves: list[_MoveLines]) -> None:
         """Cut the lines of ``moves`` into pieces (see the class docstring), caps for all at once."""
@@ -442,7 +526,17 @@ class ChainEncoder:
         p0 = np.vstack([m.p0 for m in moves])
         p1 = np.vstack([m.p1 for m in moves])
         d0, d1, peak, v0, v1 = cat["d0"], cat["d1"], cat["peak"], cat["v0"], cat["v1"]
-        cap = accel_caps(self.machine, self.limits, p0, p1, peak)
+        # Both caps in one evaluation: two-sided at rest and at the peak, and one-way (see below).
+        low = cat["low"]
+        tol = 1e-9
+        rising = (v1 > v0) & (peak <= v1 * (1 + tol)) & (low >= v0 * (1 - tol))
+        falling = (v0 > v1) & (peak <= v0 * (1 + tol)) & (low >= v1 * (1 - tol))
+        sign = rising.astype(float) - falling
+        n_lines = len(p0)
+        both = accel_caps(self.machine, self.limits, np.vstack([p0, p0]), np.vstack([p1, p1]),
+                          np.concatenate([peak, peak]), np.concatenate([np.zeros(n_lines), low]),
+                          np.concatenate([np.zeros(n_lines), sign]))
+        cap = both[:n_lines]
         length = np.linalg.norm((p1 - p0)[:, :3], axis=1)
         # What Klipper's corner rule needs of each line at its start and end vertex (m/s^2).
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -462,12 +556,7 @@ class ChainEncoder:
         # between its lowest and highest speed is written, usually well above the two-sided one at
         # rest and at the peak; :meth:`release` checks it against what Klipper's plan does there
         # and writes the two-sided cap where that plan differs.
-        low = cat["low"]
-        tol = 1e-9
-        rising = (v1 > v0) & (peak <= v1 * (1 + tol)) & (low >= v0 * (1 - tol))
-        falling = (v0 > v1) & (peak <= v0 * (1 + tol)) & (low >= v1 * (1 - tol))
-        sign = rising.astype(float) - falling
-        one_way = np.maximum(cap, accel_caps(self.machine, self.limits, p0, p1, peak, low, sign))
+        one_way = np.maximum(cap, both[n_lines:])
         level0, level1 = grid_speed(v0), grid_speed(v1)
         k = 0
         for m in moves:
@@ -623,6 +712,7 @@ class ChainEncoder:
         (:meth:`_violations`): an end piece that would change speed gets a lower F, a line whose
         one-way cap does not hold for what Klipper does there gets its two-sided cap, and the
         plan is made again, until no row breaks the encoding."""
+        self._geometry()
         total = sum(m.length for m in self.pending)
         if not self.pending or (not final and total < 2 * TAIL):
             return {}
@@ -726,18 +816,21 @@ def klipper_epilogue(printer) -> list[str]:
             f"MINIMUM_CRUISE_RATIO={printer.minimum_cruise_ratio:g}"]
 
 
-def travel_entry(machine: Machine, limits: Limits, start: np.ndarray, end: np.ndarray, law,
-                 offset: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> PolylineEntry:
-    """A straight travel (tip start/end (4,) in machine coordinates, m and rad) written as one line
-    (G-code coordinates: minus ``offset``): F = the peak speed of its planned law, the acceleration
-    the lower of the law's own peak (checked along the whole line) and the drives' cap at its ends
-    and middle."""
-    t = np.linspace(0.0, law.duration, 65)
-    state = law.state(t)
-    v = float(np.max(state[1]))
-    law_accel = float(np.max(np.abs(state[2])))
-    cap = float(accel_caps(machine, limits, start[None, :], end[None, :], np.array([v]))[0])
-    acc = grid_accel(np.array([min(cap, law_accel) if law_accel > 0 else cap]))[0]
-    x, y, z = (end[i] - offset[i] for i in range(3))
-    return PolylineEntry(((1.0, x * 1e3, y * 1e3, z * 1e3, math.degrees(end[3]),
-                           max(v * 6e4, 1e-3), float(acc)),), float(law.duration))
+def travel_entries(machine: Machine, limits: Limits, start: np.ndarray, end: np.ndarray, laws,
+                   offset: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> list[PolylineEntry]:
+    """Straight travels (tip start/end (n, 4) in machine coordinates, m and rad), each written as
+    one line (G-code coordinates: minus ``offset``): F = the peak speed of its planned law, the
+    acceleration the lower of the law's own peak (checked along the whole line) and the drives'
+    cap at its ends and middle (one evaluation for all of them)."""
+    if len(laws) == 0:
+        return []
+    peak_v, peak_a = np.zeros(len(laws)), np.zeros(len(laws))
+    for i, law in enumerate(laws):
+        state = law.state(np.linspace(0.0, law.duration, 65))
+        peak_v[i], peak_a[i] = float(np.max(state[1])), float(np.max(np.abs(state[2])))
+    cap = accel_caps(machine, limits, start, end, peak_v)
+    acc = grid_accel(np.where(peak_a > 0, np.minimum(cap, peak_a), cap))
+    g = end[:, :3] - np.asarray(offset)[None, :]
+    return [PolylineEntry(((1.0, float(x * 1e3), float(y * 1e3), float(z * 1e3), math.degrees(th),
+                            max(float(v) * 6e4, 1e-3), float(a)),), float(law.duration))
+            for (x, y, z), th, v, a, law in zip(g, end[:, 3], peak_v, acc, laws, strict=True)]

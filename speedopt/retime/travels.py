@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from ..errors import InfeasibleError
-from ..firmware.encode import travel_entry
+from ..firmware.encode import travel_entries
 from ..gcode.reader import Move
 from ..paths.base import PathSource, ToolPath
 from ..paths.blend import line_path
@@ -97,9 +97,25 @@ class TravelQueue:
             for one in batch:
                 self._plan_alone(one)
         else:
-            for (m, path), res in zip(batch, planned, strict=True):
-                self._put(m, path, res)
+            entries = self._entries(batch, planned)
+            for (m, path), res, entry in zip(batch, planned, entries, strict=True):
+                self._put(m, path, res, entry)
         self.timeline.bar.update(len(batch))
+
+    def _entries(self, batch: list[tuple[Move, ToolPath]], planned: list) -> list:
+        """For Klipper, each travel's line (its peak speed, its drive cap), all at once; else None."""
+        if self.options.firmware != "klipper":
+            return [None] * len(batch)
+        use = [i for i, (m, _) in enumerate(batch) if not (m.relative_xyz or m.inches) and m.arc is None]
+        moves = [shifted(batch[i][0], self.options.offset) for i in use]
+        made = travel_entries(self.options.machine, self.options.limits,
+                              np.array([[*m.start, m.theta_start] for m in moves]).reshape(-1, 4),
+                              np.array([[*m.end, m.theta_end] for m in moves]).reshape(-1, 4),
+                              [planned[i].law for i in use], self.options.offset)
+        out = [None] * len(batch)
+        for i, e in zip(use, made, strict=True):
+            out[i] = e
+        return out
 
     def _speed_cap(self, m: Move) -> float | None:
         """The path-speed cap of a travel (m/s): the caps' top speed, and for a travel that moves
@@ -130,16 +146,13 @@ class TravelQueue:
             self.timeline.report.warn(f"line {m.line}: travel timed with the safe profile because its jerk-limited "
                                       f"plan failed: {failure_reason(exc)}")
             return
-        self._put(m, path, res)
+        self._put(m, path, res, self._entries([travel], [res])[0])
 
-    def _put(self, m: Move, path: ToolPath, res) -> None:
-        """A planned travel on the time line (for Klipper: one line at its peak speed and drive cap)."""
+    def _put(self, m: Move, path: ToolPath, res, entry=None) -> None:
+        """A planned travel on the time line; ``entry``: its line for Klipper (None: F pieces)."""
         self.timeline.travel(m, path.length, res)
-        if self.options.firmware == "klipper" and not (m.relative_xyz or m.inches) and m.arc is None:
-            sm = shifted(m, self.options.offset)
-            self.timeline.entries[m.line] = travel_entry(
-                self.options.machine, self.options.limits, np.array([*sm.start, sm.theta_start]),
-                np.array([*sm.end, sm.theta_end]), res.law, self.options.offset)
+        if entry is not None:
+            self.timeline.entries[m.line] = entry
 
     def fail(self, batch: list[tuple[Move, ToolPath]], bad: int, samples: list[np.ndarray]) -> None:
         """Plan the travels before the unreachable one, then raise its error (naming its line)."""
