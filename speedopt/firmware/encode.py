@@ -76,17 +76,19 @@ def _segment_tables(path) -> list[tuple[SegmentPath, float]]:
     return [(path, 0.0)]
 
 
-def chord_count(turn: float, radius: float, chord_angle: float, min_chord: float) -> int:
-    """Vertices of the circumscribed polygon of an arc turning ``turn`` (rad) at ``radius`` (m).
+def chord_counts(turn: np.ndarray, radius: np.ndarray, chord_angle: np.ndarray, min_chord: float) -> np.ndarray:
+    """Vertices of the circumscribed polygon of arcs turning ``turn`` (rad) at ``radius`` (m).
 
     Each vertex turns at most ``chord_angle``, unless the full chords (``2 r tan(d/2)``) would be
     shorter than ``min_chord``: 3-decimal coordinates would turn such a chord's direction.  A
     turn of more than one chord angle keeps at least two vertices, so that Klipper's
     "approximated centripetal" rule on the short sides gives the blend's own speed ``v^2 = a r``
     (one vertex is the slicer's sharp corner, taken at the square corner velocity)."""
-    d_max = max(chord_angle, 2.0 * math.atan(min_chord / (2.0 * radius)) if radius > 0 else math.pi)
-    n = max(1, math.ceil(turn / d_max - 1e-9))
-    return max(n, 2) if turn > chord_angle else n
+    turn, radius = np.asarray(turn, float), np.asarray(radius, float)
+    with np.errstate(divide="ignore"):
+        widest = np.where(radius > 0, 2.0 * np.arctan(min_chord / (2.0 * np.where(radius > 0, radius, 1.0))), math.pi)
+    n = np.maximum(1, np.ceil(turn / np.maximum(chord_angle, widest) - 1e-9)).astype(int)
+    return np.where(turn > chord_angle, np.maximum(n, 2), n)
 
 
 def polygon_vertices(path, chord_angle: float, tolerance: float, original_arcs: bool = True,
@@ -96,24 +98,29 @@ def polygon_vertices(path, chord_angle: float, tolerance: float, original_arcs: 
     piece each vertex stands for), (n, 4) tip x, y, z m and theta rad, and the turn (rad) at each."""
     out_s, out_p, out_d = [], [], []
     for sp, off in _segment_tables(path):
-        arcs = np.flatnonzero((sp.kind == ARC) & (sp.seg_length > 0) & (np.abs(sp._omega) > 0))
-        for i in arcs:
-            length, w, r = float(sp.seg_length[i]), float(sp._omega[i]), float(sp._r[i])
-            turn = abs(w) * length
-            d_max = chord_angle
-            if r > 0 and original_arcs and r * (1 / math.cos(d_max / 2) - 1) > 0.5 * tolerance:
-                d_max = 2 * math.acos(1 / (1 + 0.5 * tolerance / r))
-            n = chord_count(turn, r, d_max, min_chord)
-            d = turn / n
-            sl = (np.arange(n) + 0.5) * (length / n)
-            phi = sp._phi0[i] + w * sl
-            rad = (sp._r[i] + sp._rr[i] * sl) / math.cos(d / 2)
-            q = sp._c[i] + rad[:, None] * (np.cos(phi)[:, None] * sp._e1[i] + np.sin(phi)[:, None] * sp._e2[i]) \
-                + sp._v[i] * sl[:, None]
-            q[:, 3] /= ROTATION_RADIUS
-            out_s.append(off + sp.s0[i] + sl)
-            out_p.append(q)
-            out_d.append(np.full(n, d))
+        i = np.flatnonzero((sp.kind == ARC) & (sp.seg_length > 0) & (np.abs(sp._omega) > 0))
+        if not len(i):
+            continue
+        length, w, r = sp.seg_length[i], sp._omega[i], sp._r[i]
+        turn = np.abs(w) * length
+        d_max = np.full(len(i), chord_angle)
+        if original_arcs:  # a G2/G3 arc: the polygon outside it stays within half the tolerance
+            wide = (r > 0) & (r * (1 / math.cos(chord_angle / 2) - 1) > 0.5 * tolerance)
+            d_max = np.where(wide, 2 * np.arccos(1 / (1 + 0.5 * tolerance / np.where(r > 0, r, 1.0))), d_max)
+        n = chord_counts(turn, r, d_max, min_chord)
+        d = turn / n
+        arc = np.repeat(np.arange(len(i)), n)
+        k = np.arange(len(arc)) - np.repeat(np.cumsum(n) - n, n)
+        sl = (k + 0.5) * (length / n)[arc]
+        j = i[arc]
+        phi = sp._phi0[j] + w[arc] * sl
+        rad = (sp._r[j] + sp._rr[j] * sl) / np.cos(d[arc] / 2)
+        q = sp._c[j] + rad[:, None] * (np.cos(phi)[:, None] * sp._e1[j] + np.sin(phi)[:, None] * sp._e2[j]) \
+            + sp._v[j] * sl[:, None]
+        q[:, 3] /= ROTATION_RADIUS
+        out_s.append(off + sp.s0[j] + sl)
+        out_p.append(q)
+        out_d.append(d[arc])
     if not out_s:
         return np.zeros(0), np.zeros((0, 4)), np.zeros(0)
     s, p, d = np.concatenate(out_s), np.vstack(out_p), np.concatenate(out_d)
@@ -558,51 +565,56 @@ class ChainEncoder:
         # and writes the two-sided cap where that plan differs.
         one_way = np.maximum(cap, both[n_lines:])
         level0, level1 = grid_speed(v0), grid_speed(v1)
-        k = 0
-        for m in moves:
-            n = len(m.s0)
-            rows = []  # (fraction along the line, kind, F m/s, accel m/s^2, two-sided accel, sign, line)
-            for j in range(k, k + n):
-                e, ln = float(eps[j]), float(length[j])
-                if bound0[j]:
-                    acc = CORNER_MARGIN * 2.0 * level0[j] ** 2 * math.tan(0.5 * d0[j]) / e
-                    rows.append((e / ln, END, level0[j], acc, acc, 0.0, j - k))
-                if bound1[j]:
-                    rows.append((1.0 - e / ln, MONO if bound0[j] else 0, peak[j], one_way[j], cap[j], sign[j], j - k))
-                    acc = CORNER_MARGIN * 2.0 * level1[j] ** 2 * math.tan(0.5 * d1[j]) / e
-                    rows.append((1.0, END, level1[j], acc, acc, 0.0, j - k))
-                else:
-                    rows.append((1.0, 0, peak[j], one_way[j], cap[j], sign[j], j - k))
-            k += n
-            m.pieces = self._pieces(m, rows)
-
-    def _pieces(self, m: _MoveLines, rows: list[tuple]) -> dict[str, np.ndarray]:
-        """The pieces of a move as written: end points (G-code mm, deg), E fractions, F and
-        acceleration as the file writes them (mm/min, mm/s^2)."""
-        if not rows:
-            return {"xyz": np.zeros((0, 3)), "a_deg": np.zeros(0), "frac": np.zeros(0), "feed": np.zeros(0),
-                    "accel": np.zeros(0), "accel_two": np.zeros(0), "kind": np.zeros(0, int), "sign": np.zeros(0),
-                    "tip": np.zeros((0, 4))}
-        u = np.array([r[0] for r in rows])
-        j = np.array([r[6] for r in rows])
-        q = m.p0[j] + u[:, None] * (m.p1[j] - m.p0[j])
-        q = np.where((u >= 1.0)[:, None], m.p1[j], self._written(q))
-        seg = np.linalg.norm((m.p1 - m.p0)[:, :3], axis=1)
-        written = np.cumsum(seg)
-        if written[-1] > 0:
-            frac_end = written / written[-1]
-        else:
-            frac_end = np.clip((m.s1 - m.s0[0]) / (m.s1[-1] - m.s0[0]), 0.0, 1.0) if m.s1[-1] > m.s0[0] \
-                else np.ones(len(seg))
-        frac_end[-1] = 1.0
-        frac_start = np.concatenate([[0.0], frac_end[:-1]])
+        # The pieces of every line at once: [end piece at its start], middle, [end piece at its end].
+        count = 1 + bound0.astype(int) + bound1
+        line = np.repeat(np.arange(len(length)), count)
+        pos = np.arange(len(line)) - np.repeat(np.cumsum(count) - count, count)
+        end0 = bound0[line] & (pos == 0)
+        end1 = bound1[line] & (pos == count[line] - 1)
+        is_end = end0 | end1
+        e, ln = eps[line], length[line]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.where(end0, e / ln, np.where(end1 | ~bound1[line], 1.0, 1.0 - e / ln))
+            acc0 = CORNER_MARGIN * 2.0 * level0**2 * np.tan(0.5 * d0) / eps
+            acc1 = CORNER_MARGIN * 2.0 * level1**2 * np.tan(0.5 * d1) / eps
+        kind = np.where(is_end, END, np.where((bound0 & bound1)[line], MONO, 0))
+        speed = np.where(end0, level0[line], np.where(end1, level1[line], peak[line]))
+        accel = np.where(end0, acc0[line], np.where(end1, acc1[line], one_way[line]))
+        accel_two = np.where(is_end, accel, cap[line])
+        # E in proportion to the written length along each move.
+        move_of_line = np.repeat(np.arange(len(moves)), [len(m.s0) for m in moves])
+        first_line = np.searchsorted(move_of_line, np.arange(len(moves)))
+        cum = np.cumsum(length)
+        before = np.where(first_line > 0, cum[np.maximum(first_line - 1, 0)], 0.0)
+        total = cum[np.append(first_line[1:], len(length)) - 1] - before
+        with np.errstate(divide="ignore", invalid="ignore"):
+            frac_end = (cum - before[move_of_line]) / total[move_of_line]
+        for i in np.flatnonzero(total <= 0):  # no written length: by s instead
+            x, y = first_line[i], first_line[i] + len(moves[i].s0)
+            m = moves[i]
+            frac_end[x:y] = np.clip((m.s1 - m.s0[0]) / (m.s1[-1] - m.s0[0]), 0.0, 1.0) if m.s1[-1] > m.s0[0] \
+                else 1.0
+        last_line = np.append(first_line[1:], len(length)) - 1
+        frac_end[last_line] = 1.0
+        frac_start = np.where(np.isin(np.arange(len(length)), first_line), 0.0, np.concatenate([[0.0], frac_end[:-1]]))
+        q = p0[line] + u[:, None] * (p1[line] - p0[line])
+        q = np.where((u >= 1.0)[:, None], p1[line], self._written(q))
         g = q - self.gcode_offset
-        return {"xyz": np.round(g[:, :3] * 1e3, 3), "a_deg": np.degrees(g[:, 3]),
-                "frac": frac_start[j] + u * (frac_end[j] - frac_start[j]),
-                "feed": np.maximum(np.round(np.array([r[2] for r in rows]) * 6e4 / FEED_STEP) * FEED_STEP, FEED_STEP),
-                "accel": grid_accel(np.array([r[3] for r in rows])),
-                "accel_two": grid_accel(np.array([r[4] for r in rows])),
-                "kind": np.array([r[1] for r in rows], int), "sign": np.array([r[5] for r in rows]), "tip": q}
+        table = {"xyz": np.round(g[:, :3] * 1e3, 3), "a_deg": np.degrees(g[:, 3]),
+                 "frac": frac_start[line] + u * (frac_end[line] - frac_start[line]),
+                 "feed": np.maximum(np.round(speed * 6e4 / FEED_STEP) * FEED_STEP, FEED_STEP),
+                 "accel": grid_accel(accel), "accel_two": grid_accel(accel_two), "kind": kind,
+                 "sign": np.where(is_end, 0.0, sign[line]), "tip": q}
+        bounds = np.searchsorted(move_of_line[line], np.arange(len(moves) + 1))
+        for i, m in enumerate(moves):
+            m.pieces = {k: v[bounds[i]:bounds[i + 1]] for k, v in table.items()}
+
+    @staticmethod
+    def _no_pieces() -> dict[str, np.ndarray]:
+        """The pieces of a move without lines."""
+        return {"xyz": np.zeros((0, 3)), "a_deg": np.zeros(0), "frac": np.zeros(0), "feed": np.zeros(0),
+                "accel": np.zeros(0), "accel_two": np.zeros(0), "kind": np.zeros(0, int), "sign": np.zeros(0),
+                "tip": np.zeros((0, 4))}
 
     def _rows(self, moves: list[_MoveLines]) -> tuple[dict[str, np.ndarray], int]:
         """The pieces of ``moves`` as rows of Klipper's move queue, after the last written piece
@@ -696,12 +708,13 @@ class ChainEncoder:
         line_bad = np.zeros(len(kind), bool)
         check = (kind != END) & (accel > r["accel_two"])
         check[:base] = False
-        for rise, lo2 in ((True, s2), (False, e2)):
-            j = np.flatnonzero(check & (c2 > lo2))
-            if len(j):
-                good = accel_ok(self.machine, self.limits, r["tip_start"][j], r["tip"][j], accel[j] * 1e-3,
-                                np.sqrt(c2[j]) * 1e-3, np.sqrt(lo2[j]) * 1e-3, np.full(len(j), 1.0 if rise else -1.0))
-                line_bad[j[~good]] = True
+        up, down = np.flatnonzero(check & (c2 > s2)), np.flatnonzero(check & (c2 > e2))
+        j = np.concatenate([up, down])  # speeding up from the start, slowing down to the end: one evaluation
+        if len(j):
+            good = accel_ok(self.machine, self.limits, r["tip_start"][j], r["tip"][j], accel[j] * 1e-3,
+                            np.sqrt(c2[j]) * 1e-3, np.sqrt(np.concatenate([s2[up], e2[down]])) * 1e-3,
+                            np.concatenate([np.ones(len(up)), -np.ones(len(down))]))
+            line_bad[j[~good]] = True
         return end_bad, line_bad
 
     def release(self, final: bool) -> dict[int, PolylineEntry]:
@@ -721,7 +734,7 @@ class ChainEncoder:
             self._cut(new)
         for m in self.pending:
             if m.pieces is None:
-                m.pieces = self._pieces(m, [])
+                m.pieces = self._no_pieces()
         count, tail = len(self.pending), 0.0
         while not final and count > 0 and tail < TAIL:
             count -= 1
