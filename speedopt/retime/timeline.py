@@ -92,12 +92,13 @@ class Timeline:
         here, and its entry comes with :meth:`release`."""
         if b <= a or len(S) < 2:
             return  # zero-length moves (F-only) keep their line and take no time
-        # An arc keeps one piece (and stays a G2/G3): split, it would become chords off the arc.
-        cuts = [b] if m.arc is not None else piece_cuts(a, b, S, V, self.rule)
-        times = grid_times_at(S, T, V, np.array([a, *cuts]))
         if encoder is not None and not (m.relative_xyz or m.inches):
+            times = grid_times_at(S, T, V, np.array([a, b]))
             encoder.add(m.line, a, b, m.e_delta, S, T, V)
         else:
+            # An arc keeps one piece (and stays a G2/G3): split, it would become chords off the arc.
+            cuts = [b] if m.arc is not None else piece_cuts(a, b, S, V, self.rule)
+            times = grid_times_at(S, T, V, np.array([a, *cuts]))
             self.entries[m.line] = feed_pieces(m, a, b, cuts, times)
         self.report.add_time(feature or m.feature or "unknown", float(times[-1] - times[0]))
 
