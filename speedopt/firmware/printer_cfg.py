@@ -45,7 +45,7 @@ def _sections(path: str, seen: set[str]) -> list[tuple[str, str, dict[str, str]]
     for line in text.splitlines():
         if not line.startswith("#*#"):
             body.append(line)
-        elif not line[3:].lstrip().startswith("<"):  # the "<--- SAVE_CONFIG --->" marker
+        elif saved or line[3:].lstrip().startswith("["):  # the block's header lines come before its first section
             saved.append(line[3:].lstrip())
     parser = configparser.RawConfigParser(inline_comment_prefixes=("#", ";"), comment_prefixes=("#", ";"),
                                           strict=False, delimiters=(":", "="), interpolation=None)

@@ -11,6 +11,7 @@ from speedopt.firmware import KlipperSettings, replay_lines
 from speedopt.gcode import parse_gcode
 from speedopt.gcode.reader import Move
 from speedopt.retime import RetimeOptions, retime_gcode
+from speedopt.retime.options import StreamSettings
 
 DATA = Path(__file__).parents[1] / "data"
 
@@ -50,11 +51,42 @@ def test_klipper_encoding_of_real_layers_runs_as_estimated_within_the_limits():
     max_velocity above the machine's top speed): the realised motion time is within 5 % of
     speedopt's estimate, and no drive goes above its limits at any sampled instant."""
     lines = (DATA / "box-20mm.gcode").read_text().splitlines()[:1500]
-    out, rep = retime_gcode(lines, options=RetimeOptions(firmware="klipper", jobs=1, flow_limit=False))
-    r = replay_lines(out, KlipperSettings(max_velocity=5000))
+    printer = KlipperSettings(max_velocity=5000)
+    out, rep = retime_gcode(lines, options=RetimeOptions(firmware="klipper", jobs=1, flow_limit=False, printer=printer))
+    r = replay_lines(out, printer)
     estimate_motion = rep.duration_s - rep.by_feature.get("retract", 0.0)
     assert r.motion_time_s <= 1.05 * estimate_motion
     assert r.motion_time_s >= 0.9 * estimate_motion  # not faster than physics allows: the estimate is tight
     assert r.peak_ratio["force"] <= 1.005
     assert all(share == 0.0 for share in r.time_above.values()), r.time_above
     assert len("\n".join(out)) <= 10 * len("\n".join(lines))
+
+
+def test_klipper_encoding_of_a_spiral_vase_in_parts():
+    """A spiral vase is one long chain, timed in parts: every written point stays within the
+    tolerance of the slicer's path (moves finished after the next part's path is set are read on
+    the path they lie on), E is kept, and Klipper runs it as estimated within the limits."""
+    lines = (DATA / "paper-cylinder-vase.gcode").read_text().splitlines()[:1300]
+    tol = 0.02e-3
+    printer = KlipperSettings(max_velocity=5000)
+    opts = RetimeOptions(firmware="klipper", jobs=1, flow_limit=False, tolerance=tol, printer=printer,
+                         stream=StreamSettings(chain_part_moves=150))
+    out, rep = retime_gcode(lines, options=opts)
+    orig = [m for m in parse_gcode(lines) if isinstance(m, Move)]
+    moves = [m for m in parse_gcode(out) if isinstance(m, Move)]
+    printed = [m for m in orig if m.e_delta > 0 and m.start != m.end]
+    a, b = np.array([m.start for m in printed]), np.array([m.end for m in printed])
+    ab = b - a
+
+    def distance(p: np.ndarray) -> float:  # to the nearest printed move's segment
+        t = np.clip(np.sum((p - a) * ab, axis=1) / np.maximum(np.sum(ab * ab, axis=1), 1e-30), 0, 1)
+        return float(np.min(np.linalg.norm(a + t[:, None] * ab - p, axis=1)))
+
+    worst = max(distance(np.array(m.end)) for m in moves if m.e_delta > 0 and m.start != m.end)
+    assert worst <= tol + 1e-6  # 3-decimal rounding
+    assert math.isclose(sum(m.e_delta for m in moves), sum(m.e_delta for m in orig), rel_tol=1e-9, abs_tol=1e-4)
+    r = replay_lines(out, printer)
+    estimate_motion = rep.duration_s - rep.by_feature.get("retract", 0.0)
+    assert 0.9 * estimate_motion <= r.motion_time_s <= 1.05 * estimate_motion
+    assert r.peak_ratio["force"] <= 1.005
+    assert all(share == 0.0 for share in r.time_above.values()), r.time_above
