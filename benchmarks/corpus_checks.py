@@ -175,11 +175,15 @@ def check_passthrough(res: CheckResult, items_in: list, items_out: list) -> None
         if any(b < a for a, b in zip(values, values[1:])):
             res.fail("passthrough", f"M73 {letter} (progress) goes back in the output")
             return
+    # The Klipper encoding adds its settings: an acceleration per line, and the look-ahead's
+    # settings at the start and restored at the end.
+    klipper = any(p.text.startswith("; speedopt --firmware klipper") for p in items_out if isinstance(p, Passthrough))
+    added = ("M204 S", "SET_VELOCITY_LIMIT ") if klipper else ()
     i = 0
     for text in got:
         if i < len(want) and text == want[i]:
             i += 1
-        elif text.strip() and not text.lstrip().startswith(";"):
+        elif text.strip() and not text.lstrip().startswith(";") and not text.startswith(added or ("\0",)):
             res.fail("passthrough", f"output line {text!r} is not in the input")
             return
     if i < len(want):

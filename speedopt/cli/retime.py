@@ -95,10 +95,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="comma-separated features (as in the file's ;TYPE: comments, case and spaces ignored, e.g. "
                         "ExternalPerimeter,OverhangPerimeter,BridgeInfill) whose extruding moves keep the slicer's "
                         "F as a cap")
-    p.add_argument("--firmware", choices=["generic", "klipper"], default="generic",
-                   help="encoding of the output: generic = one F per piece (its average speed); klipper = what "
-                        "Klipper's planner follows (blends as chords, F = peak speed, M204 S per line; experimental, "
-                        "see speedopt replay) (default generic)")
+    p.add_argument("--firmware", choices=["klipper", "generic"], default="klipper",
+                   help="encoding of the output: klipper = what Klipper's look-ahead follows as planned (blends as "
+                        "chords, F = peak speed, M204 S per line, checked against Klipper's planner; see speedopt "
+                        "replay); generic = one F per piece (its average speed), for firmwares that take F as the "
+                        "speed to keep (default klipper)")
     p.add_argument("--printer-cfg", metavar="printer.cfg", default=None,
                    help="the printer's Klipper config: its [printer] max_velocity caps the speed the output plans "
                         "for (and the estimate), its square_corner_velocity, max_accel and minimum_cruise_ratio are "

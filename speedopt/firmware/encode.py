@@ -26,11 +26,13 @@ SI inside; the entry handed to the writer (:class:`PolylineEntry`) is in G-code 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..dynamics import dynamics_for
+from ..gcode.reader import Move
 from ..kinematics import pose_from_tip
 from ..machine import Limits, Machine
 from ..paths.base import ROTATION_RADIUS
@@ -330,6 +332,7 @@ class _MoveLines:
     v0: np.ndarray
     v1: np.ndarray
     length: float = 0.0  # m, written
+    top: float = math.inf  # m/s: highest F of its lines (its speed cap, see ChainEncoder.speed_cap)
     pieces: dict[str, np.ndarray] | None = None
 
 
@@ -359,9 +362,14 @@ class ChainEncoder:
     def __init__(self, machine: Machine, limits: Limits, tolerance: float,
                  chord_angle: float = math.radians(DEFAULT_CHORD_ANGLE_DEG),
                  gcode_offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
-                 printer: KlipperSettings | None = None):
+                 printer: KlipperSettings | None = None,
+                 speed_cap: Callable[[Move], tuple[float, float]] | None = None):
         self.machine, self.limits, self.tolerance, self.chord_angle = machine, limits, tolerance, chord_angle
         self.printer = (printer or KlipperSettings()).updated(lookahead="current")
+        # A move's speed cap (m/s) and, for a flow cap, the length (m) its E was written for: F of
+        # its lines is capped at cap * (written length / that length), their E per length being
+        # the move's E over its written length.  0: a plain speed cap.
+        self.speed_cap = speed_cap
         self.square_corner_velocity = chord_scv(chord_angle)  # mm/s, as the prologue sets it
         self.gcode_offset = np.array([*gcode_offset, 0.0])  # machine minus G-code coordinates (m)
         self.path, self.offset = None, 0.0
@@ -408,14 +416,14 @@ class ChainEncoder:
         g = np.column_stack([np.round(g[:, :3] * 1e3, 3) * 1e-3, np.radians(np.round(np.degrees(g[:, 3]), 3))])
         return g + self.gcode_offset
 
-    def add(self, line: int, a: float, b: float, e_delta: float, S: np.ndarray, T: np.ndarray,
-            V: np.ndarray) -> None:
-        """The move of G-code ``line`` occupying [a, b] (chain s, m) of the profile V(S), T(S)
-        (m/s, s) is timed; ``e_delta``: its E (mm).  Its lines are made at the next release, with
-        the other moves timed on the same path and profile (the arrays are not changed later)."""
+    def add(self, m: Move, a: float, b: float, S: np.ndarray, T: np.ndarray, V: np.ndarray) -> None:
+        """The move ``m`` occupying [a, b] (chain s, m) of the profile V(S), T(S) (m/s, s) is
+        timed.  Its lines are made at the next release, with the other moves timed on the same
+        path and profile (the arrays are not changed later)."""
         self._use_path(b)
-        self.timed.append((line, a, b, e_delta, float(np.interp(b, S, T) - np.interp(a, S, T)), self.paths[0],
-                           S, V))
+        cap, per_length = self.speed_cap(m) if self.speed_cap is not None else (math.inf, 0.0)
+        self.timed.append((m.line, a, b, m.e_delta, float(np.interp(b, S, T) - np.interp(a, S, T)), self.paths[0],
+                           S, V, cap, per_length))
 
     def _geometry(self) -> None:
         """The written lines of the moves timed since the last release (see :meth:`add`)."""
@@ -515,9 +523,10 @@ class ChainEncoder:
                 self.pending.append(_MoveLines(g[0], g[4], g[3], bool(restart[i]), z, z, np.zeros((0, 4)),
                                                np.zeros((0, 4)), z, z, z, z, z, z))
                 continue
+            written = float(seg[x:y].sum())
+            top = g[8] * written / g[9] if g[9] > 0 else g[8]
             self.pending.append(_MoveLines(g[0], g[4], g[3], bool(restart[i]), s0[x:y], s1[x:y], p0[x:y], p1[x:y],
-                                           d0[x:y], d1[x:y], peak[x:y], low[x:y], v0[x:y], v1[x:y],
-                                           float(seg[x:y].sum())))
+                                           d0[x:y], d1[x:y], peak[x:y], low[x:y], v0[x:y], v1[x:y], written, top))
         self.last_s, self.last_p, self.last_turn = last_s, last_p, last_turn
 
     def _append_empty(self, group: list[tuple], restart: np.ndarray) -> None:
@@ -532,9 +541,12 @@ class ChainEncoder:
                                                                           "v0", "v1")}
         p0 = np.vstack([m.p0 for m in moves])
         p1 = np.vstack([m.p1 for m in moves])
-        d0, d1, peak, v0, v1 = cat["d0"], cat["d1"], cat["peak"], cat["v0"], cat["v1"]
+        top = np.repeat([m.top for m in moves], [len(m.s0) for m in moves])
+        # F of a line is at most its move's cap (a line can reach into the next move's interval).
+        d0, d1, peak = cat["d0"], cat["d1"], np.minimum(cat["peak"], top)
+        v0, v1 = np.minimum(cat["v0"], top), np.minimum(cat["v1"], top)
         # Both caps in one evaluation: two-sided at rest and at the peak, and one-way (see below).
-        low = cat["low"]
+        low = np.minimum(cat["low"], top)
         tol = 1e-9
         rising = (v1 > v0) & (peak <= v1 * (1 + tol)) & (low >= v0 * (1 - tol))
         falling = (v0 > v1) & (peak <= v0 * (1 + tol)) & (low >= v1 * (1 - tol))

@@ -74,7 +74,11 @@ def _position(move: Move, f: float) -> tuple[float, float, float, float]:
     return x * 1e3, y * 1e3, z * 1e3, theta
 
 
-def _pieces(move: Move, pieces: Sequence[tuple[float, float]]) -> Iterator[str]:
+def _pieces(move: Move, pieces: Sequence[tuple[float, float]],
+            drift: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)) -> Iterator[str]:
+    """``drift`` (G-code units, deg for A): where a relative move starts, less where the file's
+    last line left the toolhead (a polyline before it ends on its blend, not on the corner); the
+    move's lines take it up so that it ends where the original does."""
     fractions = [float(f) for f, _ in pieces]
     increasing = all(b > a for a, b in zip([0.0] + fractions[:-1], fractions, strict=True))
     if not fractions or abs(fractions[-1] - 1.0) > 1e-12 or not increasing:
@@ -84,6 +88,12 @@ def _pieces(move: Move, pieces: Sequence[tuple[float, float]]) -> Iterator[str]:
     pos_dec, feed_dec = (4, 2) if move.inches else (3, 1)
     tail = f" {comment}" if comment else ""
 
+    if move.relative_xyz and any(drift):
+        words = dict(words)
+        for axis, d in zip("XYZA", drift, strict=True):
+            if d:
+                word = words.get(axis, "0")
+                words[axis] = _fmt(float(word) + d, max(_decimals(word, 3), 4))
     if len(pieces) == 1:
         command = move.command if move.arc is not None else "G1"
         kept = " ".join(f"{k}{v}" for k, v in words.items() if k not in "GMTNF")
@@ -149,10 +159,13 @@ class RetimedWriter:
         self.default_accel = default_accel  # M204 S restored before moves that are not polylines
 
     def finish(self) -> Iterator[str]:
-        yield from self.epilogue
+        if not self.prologue:  # the prologue was written (a file without moves gets neither)
+            yield from self.epilogue
 
     def lines(self, item: Item, pieces) -> Iterator[str]:
         if isinstance(item, Passthrough):
+            if (item.command or "").upper() == "G92":
+                self.pos = [None, None, None, None]  # the same place has other coordinates now
             yield item.text
             return
         if self.prologue:
@@ -161,12 +174,13 @@ class RetimedWriter:
         if pieces is not None and hasattr(pieces, "points"):
             yield from self._polyline(item, pieces.points)
             return
+        drift = self._drift(item)
         self.pos = [None, None, None, None]
         if self.default_accel is not None and self.accel_now not in (None, self.default_accel):
             yield f"M204 S{self.default_accel:.0f}"
             self.accel_now = self.default_accel
         if pieces is not None:
-            yield from _pieces(item, pieces)
+            yield from _pieces(item, pieces, drift)
             self.feed_now = float(pieces[-1][1])
             return
         text = item.text
@@ -177,10 +191,22 @@ class RetimedWriter:
             self.feed_now = item.feed
         yield text
 
+    def _drift(self, move: Move) -> tuple[float, float, float, float]:
+        """For a relative move after a polyline: its start less the polyline's last point (mm, deg)."""
+        if not move.relative_xyz or move.inches or all(p is None for p in self.pos):
+            return (0.0, 0.0, 0.0, 0.0)
+        start = (*(v * 1e3 for v in move.start), math.degrees(move.theta_start))
+        origin = (*(v * 1e3 for v in move.origin), math.degrees(move.theta_origin))
+        return tuple(0.0 if p is None else round(start[i] - origin[i] - float(p), 9)
+                     for i, p in enumerate(self.pos))
+
     def _polyline(self, move: Move, points) -> Iterator[str]:
         """A move as polyline lines: M204 S when the acceleration changes, F when it changes,
-        axes only when their written value changes (absolute XYZ, mm)."""
+        axes only when their written value changes (absolute XYZ, mm; the points are machine
+        positions, written from the file's G92 origin).  The last point, where it is the move's
+        own end, keeps the slicer's digits."""
         words, comment = _words(move)
+        origin = (*(v * 1e3 for v in move.origin), math.degrees(move.theta_origin))
         tail = f" {comment}" if comment else ""
         if not points:
             if comment:
@@ -198,7 +224,9 @@ class RetimedWriter:
             for i, (axis, value) in enumerate(zip("XYZA", (x, y, z, a_deg), strict=True)):
                 if axis == "A" and not with_a:
                     continue
-                text = _fmt(value, 3)
+                text = _fmt(value - origin[i], 3)
+                if last and axis in words and _fmt(float(words[axis]), 3) == text:
+                    text = words[axis]
                 if text != self.pos[i]:
                     parts.append(f"{axis}{text}")
                     self.pos[i] = text

@@ -20,7 +20,8 @@ from ..firmware.encode import ChainEncoder
 from ..gcode.reader import Move
 from ..paths.blend import blend_corners
 from ..timing.windows import Carry, Window, WindowedTiming
-from .feeds import shifted
+from .caps import FLOW
+from .feeds import shifted, tip_length_m
 from .options import RetimeOptions
 from .safe import failure_reason, is_timing_failure, time_safely
 from .timeline import Timeline
@@ -32,8 +33,14 @@ def encoder_for(options: RetimeOptions) -> ChainEncoder | None:
     """The firmware encoder of a chain's moves (None: F pieces)."""
     if options.firmware != "klipper":
         return None
+    caps = options.caps
+
+    def speed_cap(m: Move) -> tuple[float, float]:
+        cap, which = caps.binding(m)
+        return cap, (tip_length_m(m) if which == FLOW else 0.0)
+
     return ChainEncoder(options.machine, options.limits, options.tolerance, math.radians(options.chord_angle_deg),
-                        options.offset, options.printer)
+                        options.offset, options.printer, speed_cap if caps.active else None)
 
 
 class ChainTimer:

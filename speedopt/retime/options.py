@@ -105,7 +105,7 @@ class RetimeOptions:
     progress: bool | None = None
     csv_rows: int = 20000
     keep_trajectories: bool = False
-    firmware: str = "generic"
+    firmware: str = "klipper"
     printer: KlipperSettings = KlipperSettings()
     chord_angle_deg: float = 10.0
 

@@ -94,7 +94,7 @@ class Timeline:
             return  # zero-length moves (F-only) keep their line and take no time
         if encoder is not None and not (m.relative_xyz or m.inches):
             times = grid_times_at(S, T, V, np.array([a, b]))
-            encoder.add(m.line, a, b, m.e_delta, S, T, V)
+            encoder.add(m, a, b, S, T, V)
         else:
             # An arc keeps one piece (and stays a G2/G3): split, it would become chords off the arc.
             cuts = [b] if m.arc is not None else piece_cuts(a, b, S, V, self.rule)
