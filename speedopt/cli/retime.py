@@ -19,6 +19,7 @@ from ..gcode.slicer_config import settings_from_environment
 from ..report import rounded, write_json
 from ..retime import RetimeOptions, RetimeReport, SpeedCaps, retime_file, retime_stream_to
 from ..retime.caps import FlowLimit, feature_key
+from ..retime.realised import wants_realised
 from .common import (
     add_machine_option,
     available_cpus,
@@ -97,6 +98,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="encoding of the output: generic = one F per piece (its average speed); klipper = what "
                         "Klipper's planner follows (blends as chords, F = peak speed, M204 S per line; experimental, "
                         "see speedopt replay) (default generic)")
+    p.add_argument("--no-realised", action="store_true",
+                   help="skip the replay of the written file through Klipper's look-ahead (the report's 'realised' "
+                        "block: what the printer will do with the file, with the printer.cfg values the output is "
+                        "written for; done for --firmware klipper output written to a file, a few seconds per "
+                        "10 000 lines)")
     add_machine_option(p)
     p.add_argument("--json", action="store_true", help="print the report as JSON on standard output")
     p.set_defaults(func=run)
@@ -132,7 +138,12 @@ def run(args: argparse.Namespace) -> int:
         report = retime_stream_to(args.input, sys.stdout, options=options, csv=args.csv)
         write_report(report)
     else:
-        report = retime_file(args.input, args.output, options=options, csv=args.csv, before_replace=write_report)
+        report = retime_file(args.input, args.output, options=options, csv=args.csv, before_replace=write_report,
+                             realised=False if args.no_realised else None)
+        if args.report and wants_realised(options, report, False if args.no_realised else None):
+            # the replay reads the file after it has replaced its target: the report written before
+            # the replace (so that an unwritable report changes nothing) gets the block now
+            write_json(args.report, rounded(report.as_json()))
     if report.warnings:
         more = f" ({len(report.warnings) - 1} more in the report's warnings)" if len(report.warnings) > 1 else ""
         print(f"speedopt retime: warning: {report.warnings[0]}{more}", file=sys.stderr)
@@ -151,4 +162,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"{os.path.basename(args.input)}: {report.moves} moves re-timed, estimated {report.duration_s:.1f} s"
               f"{slicer}{capped}; peak |f| {max(report.peak_force_N):.2f} N, "
               f"peak |P| {max(report.peak_power_W):.2f} W; written to {target}")
+        real = report.realised
+        if real is not None and real["ratio_to_estimate"] is not None:
+            print(f"Klipper's look-ahead realises {real['motion_time_s']:.1f} s of motion "
+                  f"({real['ratio_to_estimate']:.3f}x speedopt's {real['estimate_motion_s']:.1f} s), peak |f| "
+                  f"{real['peak_ratio'].get('force', float('nan')):.3f}x its limit, "
+                  f"{100 * max(real['time_above_share'].values(), default=0.0):.2f} % of the time above a limit")
     return 0

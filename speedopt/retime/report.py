@@ -69,6 +69,7 @@ class RetimeReport:
     capped_by_feature: dict[str, dict[str, int]] = field(default_factory=dict)
     slicer_settings: list[dict[str, Any]] = field(default_factory=list)  # SlicerSettings.as_json()
     time_lines: dict[str, int] = field(default_factory=dict)  # M73 and time comments rewritten
+    realised: dict[str, Any] | None = None  # the written file replayed by the firmware (retime.realised)
     trajectories: list[tuple[str, float, Trajectory]] = field(default_factory=list, repr=False)
     stats: StreamStats = field(default_factory=StreamStats, repr=False)
 
@@ -112,6 +113,8 @@ class RetimeReport:
                 out[name] = value.copy()
         if self.slicer_estimate_s is not None:
             out["slicer_estimate_s"] = self.slicer_estimate_s
+        if self.realised is not None:
+            out["realised"] = dict(self.realised)
         return out
 
     def add_check(self, check: LimitCheck) -> None:

@@ -33,6 +33,7 @@ from ..machine import Machine
 from ..paths.blend import DEFAULT_TOLERANCE
 from ..timing.trajectory import CSV_COLUMNS
 from .options import RetimeOptions
+from .realised import add_realised, wants_realised
 from .report import HEADER_MARK, RetimeReport, header_lines
 from .segments import ProgressBar, Segmented
 from .timeline import CsvSink
@@ -263,7 +264,8 @@ def retime_stream_to(path: str | Path, out: TextIO, machine: Machine | None = No
 def retime_file(path: str | Path, output: str | Path | None = None, machine: Machine | None = None,
                 tolerance: float = DEFAULT_TOLERANCE, file: str | None = None, *,
                 options: RetimeOptions | None = None, csv: Csv = None,
-                before_replace: Callable[[RetimeReport], None] | None = None, **changes: Any) -> RetimeReport:
+                before_replace: Callable[[RetimeReport], None] | None = None, realised: bool | None = None,
+                **changes: Any) -> RetimeReport:
     """Re-time the G-code file ``path`` into ``output`` (default: in place), atomically, streaming.
 
     The result is written to a temporary file beside the target (``.<name>.speedopt-<pid>-*.tmp``)
@@ -271,8 +273,10 @@ def retime_file(path: str | Path, output: str | Path | None = None, machine: Mac
     symlinks, devices, owners and hard links): on any error, a full disk or a kill the target is
     untouched (a temporary file left by a kill is removed by the next run for that target).
     ``before_replace(report)`` runs when the result is complete, before it replaces the target
-    (write a report there: if it raises, the target stays as it was).  The other arguments are
-    :func:`retime_gcode`'s.
+    (write a report there: if it raises, the target stays as it was).  ``realised``: replay the
+    written file through Klipper's look-ahead once it has replaced the target and put the result in
+    ``report.realised`` (:mod:`speedopt.retime.realised`; None, the default: for ``firmware="klipper"``
+    only; a failed replay is a warning).  The other arguments are :func:`retime_gcode`'s.
     """
     path = Path(path)
     target = Path(output) if output is not None else path
@@ -288,4 +292,6 @@ def retime_file(path: str | Path, output: str | Path | None = None, machine: Mac
         report = _stream_file_to(path, out, opts, csv, target.parent)
         if before_replace is not None:
             before_replace(report)
+    if wants_realised(opts, report, realised):
+        add_realised(report, target, opts)
     return report
