@@ -1,26 +1,21 @@
-"""A firmware-style kinematic planner (Klipper's model) as a time law on a speedopt path.
+"""A firmware's kinematic planner (Klipper's) as a time law on a speedopt path.
 
-What a 3D-printer firmware does with a list of straight moves, following Klipper's
-``toolhead.py``:
+What a 3D-printer firmware does with a list of straight moves: the trapezoids of Klipper's
+look-ahead, computed by speedopt's own reimplementation of it
+(:func:`speedopt.firmware.klipper.plan`, checked against Klipper's code); this module only adapts
+a speedopt path to it and back:
 
 * every move gets a trapezoidal speed profile with one Cartesian acceleration limit ``accel``
   (accelerate, cruise, decelerate; a triangle when the move is too short to reach cruise);
 * the cruise speed is capped by the move's G-code F (and a global ``max_velocity``);
-* the speed at the junction of two moves is limited by the junction-deviation model::
-
-      junction_deviation = scv^2 (sqrt(2) - 1) / accel
-      R = junction_deviation * sin(theta/2) / (1 - sin(theta/2)),    v^2 <= accel * R
-
-  where ``scv`` is the square-corner velocity and ``theta`` is Klipper's junction angle, the
-  angle between the *reversed* incoming direction and the outgoing direction
-  (``cos theta = -d_in . d_out``: theta = pi for a straight join, which is not limited; theta =
-  0 for a full reversal, which stops).  A 90-degree corner gives exactly v = scv.  Klipper
-  also caps each junction by the "approximated centripetal velocity"
-  ``v^2 <= 0.5 * move_length * accel * tan(theta/2)`` of both moves, so that the virtual arc
-  touches the moves no further than mid-move; on a finely segmented arc of radius r this
-  makes v^2 -> accel * r;
-* look-ahead: a backward pass (every junction speed reachable by decelerating to the next one)
-  and a forward pass (reachable by accelerating from the previous one); rest at both ends.
+* the speed at a junction is limited by Klipper's junction-deviation rule
+  (``junction_deviation = scv^2 (sqrt(2) - 1) / accel``, ``R = jd sin(theta/2) / (1 - sin(theta/2))``,
+  ``v^2 <= accel R``, theta the angle between the reversed incoming and the outgoing direction:
+  a 90-degree corner gives exactly v = scv, straight on is not limited, a reversal stops) and by
+  its "approximated centripetal velocity" ``v^2 <= 0.5 move_length accel tan(theta/2)`` of both
+  moves (on a finely segmented arc of radius r, v^2 -> accel r);
+* the look-ahead: rest at both ends, every junction speed reachable from the previous one and
+  able to slow down to the next.
 
 Klipper's ``minimum_cruise_ratio`` (formerly ``max_accel_to_decel``, default 0.5) slows
 short zig-zag moves further; it is *off* here (ratio 0, pure trapezoids), which is the
@@ -34,25 +29,33 @@ and the exact drive forces can be evaluated with ``Trajectory(...).sample``.  Pl
 interval lengths (not the unblended move lengths, which differ by at most a few tolerance
 widths per corner) keeps the path speed continuous at the junctions.
 
-Units: SI (m, s, m/s, m/s^2) everywhere; G-code F (mm/min) is converted where it is read.
+Units: SI (m, s, m/s, m/s^2) everywhere here; the firmware planner works in mm (converted where
+it is called), G-code F (mm/min) is converted where it is read.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from speedopt.firmware.klipper import (
+    MIN_MOVE_MM,
+    NO_JUNCTION_LIMIT,
+    SQRT2_MINUS_1,
+    KlipperSettings,
+    MoveTable,
+    junction_limits,
+)
+from speedopt.firmware.klipper import plan as klipper_plan
 from speedopt.paths.base import ToolPath
 from speedopt.paths.blend import BlendedPath
 from speedopt.timing.laws import TimeLaw
 
-SQRT2_MINUS_1 = math.sqrt(2.0) - 1.0
 KLIPPER_SCV = 5e-3  # m/s, Klipper's default square_corner_velocity
 KLIPPER_ACCEL = 3.0  # m/s^2, the 3000 mm/s^2 common default
 MM_PER_MIN = 1e-3 / 60.0  # m/s per mm/min
-_STRAIGHT = 1e-12
+UNCAPPED = 1e9  # m/s: max_velocity for junction_v2, so that no cruise cap binds there
 
 
 @dataclass(frozen=True)
@@ -90,26 +93,40 @@ class MoveList:
         return len(self.length)
 
 
+def _settings_mm(settings: FirmwareSettings, max_velocity: float) -> KlipperSettings:
+    """The planner's settings in printer.cfg units (mm/s, mm/s^2), minimum cruise ratio 0."""
+    return KlipperSettings(max_velocity=max_velocity * 1e3, max_accel=settings.accel * 1e3,
+                           square_corner_velocity=settings.scv * 1e3, minimum_cruise_ratio=0.0)
+
+
+def _table(length: np.ndarray, direction: np.ndarray, cap: np.ndarray, ks: KlipperSettings,
+           stop_before: np.ndarray) -> MoveTable:
+    """Straight moves (lengths m, unit directions (n, 3), cruise caps m/s) as the firmware's moves
+    (mm; each from the origin: the planner uses only their displacement)."""
+    n = len(length)
+    end = np.zeros((n, 4))
+    end[:, :3] = direction * (length * 1e3)[:, None]
+    accel = np.full(n, ks.max_accel)
+    jd = ks.square_corner_velocity**2 * SQRT2_MINUS_1 / ks.max_accel
+    return MoveTable(np.zeros((n, 4)), end, np.zeros((n, 2)), cap * 1e3, np.full(n, ks.max_velocity), accel,
+                     np.full(n, jd), accel.copy(), stop_before, np.arange(n), ks)
+
+
 def junction_v2(d_prev: np.ndarray, d_next: np.ndarray, len_prev: np.ndarray, len_next: np.ndarray,
                 settings: FirmwareSettings) -> np.ndarray:
-    """Largest squared junction speed (m^2/s^2) by Klipper's junction-deviation and centripetal rules.
+    """Largest squared junction speed (m^2/s^2) by Klipper's junction-deviation and centripetal rules
+    (:func:`speedopt.firmware.klipper.junction_limits` on each pair of moves).
 
     ``d_prev``: unit direction at the end of the incoming moves, ``d_next`` at the start of the
     outgoing ones, both (n, 3); lengths (n,) in m.  Straight joins are unlimited (inf).
     """
-    cos_theta = -np.sum(d_prev * d_next, axis=1)
-    sin_half = np.sqrt(np.maximum(0.5 * (1.0 - cos_theta), 0.0))
-    cos_half = np.sqrt(np.maximum(0.5 * (1.0 + cos_theta), 0.0))
-    one_minus = 1.0 - sin_half
-    limited = (one_minus > _STRAIGHT) & (cos_half > _STRAIGHT)
-    out = np.full(len(cos_theta), np.inf)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        r_jd = sin_half / one_minus
-        jd_v2 = r_jd * settings.junction_deviation * settings.accel
-        tan_half = sin_half / cos_half
-        centripetal = 0.5 * settings.accel * tan_half * np.minimum(len_prev, len_next)
-    out[limited] = np.minimum(jd_v2, centripetal)[limited]
-    return out
+    n = len(d_prev)
+    ks = _settings_mm(settings, UNCAPPED)
+    length = np.ravel(np.column_stack([len_prev, len_next]))
+    direction = np.stack([d_prev, d_next], axis=1).reshape(-1, 3)
+    t = _table(length, direction, np.full(2 * n, np.inf), ks, np.arange(2 * n) % 2 == 0)
+    v2 = junction_limits(t)[1::2]
+    return np.where(v2 >= NO_JUNCTION_LIMIT, np.inf, v2 * 1e-6)
 
 
 @dataclass
@@ -121,7 +138,7 @@ class FirmwarePlan:
     v_entry: np.ndarray
     v_cruise: np.ndarray
     v_exit: np.ndarray
-    junction_limit_v2: np.ndarray  # (n + 1,) the junction rule's bound, before look-ahead
+    junction_limit_v2: np.ndarray  # (n + 1,) the junction rules' bound (and cruise caps), before look-ahead
     t_accel: np.ndarray
     t_cruise: np.ndarray
     t_decel: np.ndarray
@@ -137,33 +154,27 @@ class FirmwarePlan:
 
 
 def plan(moves: MoveList, settings: FirmwareSettings) -> FirmwarePlan:
-    """Klipper-style look-ahead plan of ``moves``, rest to rest."""
+    """Klipper's look-ahead plan of ``moves``, rest to rest (:func:`speedopt.firmware.klipper.plan`).
+
+    The moves are straight lines (``dir_in`` = ``dir_out``, as :func:`moves_of_blended` and
+    :func:`moves_of_smooth` make them).
+    """
     n = len(moves)
-    a = settings.accel
-    length = moves.length
+    if not np.array_equal(moves.dir_in, moves.dir_out):
+        raise ValueError("the firmware plans straight moves: dir_in and dir_out must be equal")
     cap = np.minimum(moves.cap, settings.max_velocity if settings.max_velocity is not None else np.inf)
     if not np.all(np.isfinite(cap)):
         raise ValueError("every move needs a finite cruise cap (F or max_velocity)")
-    cap2 = cap**2
+    if np.any(moves.length * 1e3 < MIN_MOVE_MM):
+        raise ValueError(f"every move must be at least {MIN_MOVE_MM:g} mm long (shorter ones carry no motion "
+                         "for the firmware)")
+    ks = _settings_mm(settings, float(cap.max()))
+    t = _table(moves.length, moves.dir_in, cap, ks, np.arange(n) == 0)
+    p = klipper_plan(t)
     jl = np.zeros(n + 1)  # junction k sits before move k; 0 and n are the rest ends
-    jl[1:n] = junction_v2(moves.dir_out[:-1], moves.dir_in[1:], length[:-1], length[1:], settings)
-    v2 = jl.copy()
-    v2[1:n] = np.minimum(v2[1:n], np.minimum(cap2[:-1], cap2[1:]))
-    reach = 2.0 * a * length
-    for k in range(n - 1, -1, -1):  # backward: able to slow down to the next junction
-        v2[k] = min(v2[k], v2[k + 1] + reach[k])
-    for k in range(n):  # forward: able to speed up from the previous junction
-        v2[k + 1] = min(v2[k + 1], v2[k] + reach[k])
-    v0, v1 = v2[:-1], v2[1:]
-    peak2 = np.minimum(cap2, 0.5 * (reach + v0 + v1))
-    peak2 = np.maximum(peak2, np.maximum(v0, v1))  # guards round-off
-    ve, vc, vx = np.sqrt(v0), np.sqrt(peak2), np.sqrt(v1)
-    d_acc = (peak2 - v0) / (2 * a)
-    d_dec = (peak2 - v1) / (2 * a)
-    d_cruise = np.maximum(length - d_acc - d_dec, 0.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t_cruise = np.where(vc > 0, d_cruise / vc, 0.0)
-    return FirmwarePlan(moves, settings, ve, vc, vx, jl, (vc - ve) / a, t_cruise, (vc - vx) / a)
+    jl[1:n] = np.where(junction_limits(t)[1:] >= NO_JUNCTION_LIMIT, np.inf, junction_limits(t)[1:] * 1e-6)
+    return FirmwarePlan(moves, settings, p.start_v * 1e-3, p.cruise_v * 1e-3, p.end_v * 1e-3, jl, p.accel_t,
+                        np.maximum(p.cruise_t, 0.0), p.decel_t)
 
 
 class FirmwareLaw(TimeLaw):

@@ -377,6 +377,12 @@ def _junction_caps(t: MoveTable, m: dict[str, np.ndarray]) -> np.ndarray:
     return cap
 
 
+def junction_limits(t: MoveTable) -> np.ndarray:
+    """Each move's largest squared start speed (mm^2/s^2) by the junction rules alone, before the
+    look-ahead (both moves' cruise caps included; NaN at the first move and where a junction
+    involves an extrude-only move)."""
+    return _junction_caps(t, _move_setup(t))
+
 def plan(t: MoveTable) -> Plan:
     """Klipper's look-ahead over ``t``: rest at the start, at every forced stop and at the end."""
     n = len(t)
