@@ -3,10 +3,11 @@
 :func:`realised_block` reads a re-timed file back from disk (after it has replaced its target, so
 what is replayed is what the printer gets) and replays it through Klipper's look-ahead
 (:mod:`speedopt.firmware`) with the printer.cfg values the output was written for
-(``RetimeOptions.printer``); the file's own prologue (``SET_VELOCITY_LIMIT``, ``M204``) applies
-from where it stands, as on the printer.  The block compares the realised motion time with
-speedopt's estimate of the same motion (the estimate without retractions, which the firmware
-plans as extrude-only moves: ``extrude_only_time_s``).
+(``RetimeOptions.printer``: Klipper's defaults unless set; ``moves_capped_by_max_velocity`` says
+how many written moves its ``max_velocity`` slows); the file's own prologue
+(``SET_VELOCITY_LIMIT``, ``M204``) applies from where it stands, as on the printer.  The block
+compares the realised motion time with speedopt's estimate of the same motion (the estimate
+without retractions, which the firmware plans as extrude-only moves: ``extrude_only_time_s``).
 
 Only Klipper output gets the block by default (:func:`wants_realised`): generic output is meant
 for firmwares whose planners this replay does not model, so a Klipper replay of it would claim
@@ -21,7 +22,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ..firmware import replay_lines
+import numpy as np
+
+from ..firmware import moves_from_items, plan, replay_plan
+from ..gcode import parse_gcode
 from ..gcode.files import iter_lines
 from .options import RetimeOptions
 from .report import RetimeReport
@@ -49,8 +53,12 @@ def realised_block(path: str | Path, options: RetimeOptions, report: RetimeRepor
     """
     start = time.process_time()
     printer = options.printer
-    r = replay_lines(iter_lines(path), printer, options.machine, file=str(path), limits=options.limits,
-                     offset=options.offset)
+    # speedopt.firmware.replay_lines, with the planned moves kept to see where max_velocity binds
+    table = moves_from_items(parse_gcode(iter_lines(path), str(path)), printer)
+    planned = plan(table)
+    r = replay_plan(planned, options.machine, options.limits, options.offset, file=str(path))
+    kinematic = planned.kinematic
+    feeds = table.speed[kinematic]
     estimate = estimate_motion_s(report)
     return {
         "firmware": r.firmware,
@@ -70,6 +78,9 @@ def realised_block(path: str | Path, options: RetimeOptions, report: RetimeRepor
         "time_above_s": {k: share * r.motion_time_s for k, share in r.time_above.items() if r.limits.get(k)},
         "time_above_share": {k: share for k, share in r.time_above.items() if r.limits.get(k)},
         "max_corner_jump_m_s": r.max_corner_jump_mm_s * 1e-3,
+        # F above printer.cfg's max_velocity is cut to it: the print is slower than written
+        "peak_feed_m_s": float(feeds.max()) * 1e-3 if len(feeds) else 0.0,
+        "moves_capped_by_max_velocity": int(np.count_nonzero(feeds > table.max_velocity[kinematic])),
         "replay_cpu_s": time.process_time() - start,
     }
 

@@ -45,6 +45,9 @@ def test_retime_report_has_the_replay_of_the_written_file(box_head, tmp_path, ca
     assert set(real["time_above_s"]) == {"force", "power", "velocity", "acceleration"}
     assert all(v == 0.0 for v in real["time_above_s"].values())
     assert 0 < real["max_corner_jump_m_s"] < 1.0
+    # printer.cfg's default max_velocity (500 mm/s) against the written F: counted, not hidden
+    assert real["peak_feed_m_s"] > 0
+    assert (real["moves_capped_by_max_velocity"] > 0) == (real["peak_feed_m_s"] > 0.5)
     # Skipped on request; generic output gets no block by default.
     assert main(["retime", str(box_head), "--firmware", "klipper", "-o", str(out), "--report", str(rep),
                  "--jobs", "1", "--no-realised"]) == 0
