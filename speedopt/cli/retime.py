@@ -108,8 +108,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-realised", action="store_true",
                    help="skip the replay of the written file through Klipper's look-ahead (the report's 'realised' "
                         "block: what the printer will do with the file, with the printer.cfg values the output is "
-                        "written for; done for --firmware klipper output written to a file, a few seconds per "
-                        "10 000 lines)")
+                        "written for (--printer-cfg); done for --firmware klipper output written to a file, a few "
+                        "seconds per 10 000 lines)")
     add_machine_option(p)
     p.add_argument("--json", action="store_true", help="print the report as JSON on standard output")
     p.set_defaults(func=run)

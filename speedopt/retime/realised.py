@@ -3,7 +3,7 @@
 :func:`realised_block` reads a re-timed file back from disk (after it has replaced its target, so
 what is replayed is what the printer gets) and replays it through Klipper's look-ahead
 (:mod:`speedopt.firmware`) with the printer.cfg values the output was written for
-(``RetimeOptions.printer``: Klipper's defaults unless set; ``moves_capped_by_max_velocity`` says
+(``RetimeOptions.printer``, e.g. ``--printer-cfg``; ``moves_capped_by_max_velocity`` says
 how many written moves its ``max_velocity`` slows); the file's own prologue
 (``SET_VELOCITY_LIMIT``, ``M204``) applies from where it stands, as on the printer.  The block
 compares the realised motion time with speedopt's estimate of the same motion (the estimate

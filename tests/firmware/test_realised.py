@@ -10,6 +10,7 @@ import pytest
 
 from speedopt.cli import main
 from speedopt.firmware import replay_lines
+from speedopt.firmware.printer_cfg import read_printer_cfg
 from speedopt.gcode.files import iter_lines
 from speedopt.machine import reference_machine
 from speedopt.retime import RetimeOptions, RetimeReport, retime_file
@@ -48,6 +49,16 @@ def test_retime_report_has_the_replay_of_the_written_file(box_head, tmp_path, ca
     # printer.cfg's default max_velocity (500 mm/s) against the written F: counted, not hidden
     assert real["peak_feed_m_s"] > 0
     assert (real["moves_capped_by_max_velocity"] > 0) == (real["peak_feed_m_s"] > 0.5)
+    # The printer the output is written for (--printer-cfg) is the printer replayed.
+    cfg = tmp_path / "printer.cfg"
+    cfg.write_text("[printer]\nkinematics: cartesian\nmax_velocity: 1500\nmax_accel: 4000\n")
+    assert main(["retime", str(box_head), "--firmware", "klipper", "-o", str(out), "--report", str(rep),
+                 "--jobs", "1", "--printer-cfg", str(cfg)]) == 0
+    real = json.loads(rep.read_text())["realised"]
+    direct = replay_lines(iter_lines(out), read_printer_cfg(cfg), reference_machine(), file=str(out))
+    assert real["printer"]["max_velocity_m_s"] == 1.5 and real["printer"]["max_accel_m_s2"] == 4.0
+    assert real["motion_time_s"] == pytest.approx(direct.motion_time_s, rel=2e-6)
+    assert real["moves_capped_by_max_velocity"] == 0
     # Skipped on request; generic output gets no block by default.
     assert main(["retime", str(box_head), "--firmware", "klipper", "-o", str(out), "--report", str(rep),
                  "--jobs", "1", "--no-realised"]) == 0
