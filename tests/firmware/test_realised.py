@@ -35,12 +35,13 @@ def test_retime_report_has_the_replay_of_the_written_file(box_head, tmp_path, ca
     report = json.loads(rep.read_text())
     real = report["realised"]
     # The same replay of the file on disk, done separately (the printer.cfg defaults the output was
-    # written for, its own prologue honoured): the block is that replay (the JSON rounds to 6 digits).
+    # written for, its own prologue honoured): the block is that replay (the JSON rounds to 6
+    # significant digits: up to 5e-6 relative; the library test below compares to 1e-9).
     direct = replay_lines(iter_lines(out), RetimeOptions().printer, reference_machine(), file=str(out))
-    assert real["motion_time_s"] == pytest.approx(direct.motion_time_s, rel=2e-6)
-    assert real["duration_s"] == pytest.approx(direct.duration_s, rel=2e-6)
+    assert real["motion_time_s"] == pytest.approx(direct.motion_time_s, rel=6e-6)
+    assert real["duration_s"] == pytest.approx(direct.duration_s, rel=6e-6)
     estimate = report["duration_s"] - report["by_feature"].get("retract", 0.0)
-    assert real["estimate_motion_s"] == pytest.approx(estimate, rel=2e-6)
+    assert real["estimate_motion_s"] == pytest.approx(estimate, rel=6e-6)
     assert 0.9 <= real["ratio_to_estimate"] <= 1.1
     assert real["peak_ratio"]["force"] <= 1.005
     assert set(real["time_above_s"]) == {"force", "power", "velocity", "acceleration"}
@@ -57,7 +58,7 @@ def test_retime_report_has_the_replay_of_the_written_file(box_head, tmp_path, ca
     real = json.loads(rep.read_text())["realised"]
     direct = replay_lines(iter_lines(out), read_printer_cfg(cfg), reference_machine(), file=str(out))
     assert real["printer"]["max_velocity_m_s"] == 1.5 and real["printer"]["max_accel_m_s2"] == 4.0
-    assert real["motion_time_s"] == pytest.approx(direct.motion_time_s, rel=2e-6)
+    assert real["motion_time_s"] == pytest.approx(direct.motion_time_s, rel=6e-6)
     assert real["moves_capped_by_max_velocity"] == 0
     # Skipped on request; generic output gets no block by default.
     assert main(["retime", str(box_head), "--firmware", "klipper", "-o", str(out), "--report", str(rep),
