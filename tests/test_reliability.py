@@ -125,17 +125,34 @@ ODD = {
 }
 
 
+def _off_path(points: np.ndarray, moves: list[Move]) -> float:
+    """The largest distance (m) of ``points`` from the segments of ``moves``."""
+    a, b = np.array([m.start for m in moves]), np.array([m.end for m in moves])
+    ab = b - a
+    worst = 0.0
+    for p in points:
+        t = np.clip(np.sum((p - a) * ab, axis=1) / np.maximum(np.sum(ab * ab, axis=1), 1e-30), 0, 1)
+        worst = max(worst, float(np.min(np.linalg.norm(a + t[:, None] * ab - p, axis=1))))
+    return worst
+
+
+@pytest.mark.parametrize("firmware", ["klipper", "generic"])
 @pytest.mark.parametrize("name", sorted(ODD))
-def test_odd_but_valid_gcode_is_retimed(tmp_path, name):
+def test_odd_but_valid_gcode_is_retimed(tmp_path, name, firmware):
     lines = ODD[name]
     target = _write(tmp_path, lines)
-    report = retime_file(target, progress=False)
+    report = retime_file(target, progress=False, firmware=firmware)
     out = target.read_text().splitlines()
-    assert out == retime_gcode(lines, file=str(target), progress=False)[0]  # file route = list route
+    assert out == retime_gcode(lines, file=str(target), progress=False, firmware=firmware)[0]  # file = list route
     before, after = _moves(lines), _moves(out)
-    # Every original move ends where it did (pieces end on the original), E is kept, no F0.
-    ends_after = {tuple(np.round(m.end, 9)) for m in after}
-    assert all(tuple(np.round(m.end, 9)) in ends_after for m in before)
+    if firmware == "generic":  # every original move ends where it did (pieces end on the original)
+        ends_after = {tuple(np.round(m.end, 9)) for m in after}
+        assert all(tuple(np.round(m.end, 9)) in ends_after for m in before)
+    elif before:  # the blends as chords: within the tolerance (and 3-decimal rounding), the end kept
+        if all(m.arc is None for m in before):
+            assert _off_path(np.array([m.end for m in after]), before) <= 0.02e-3 + 1e-6
+        assert np.allclose(after[-1].end, before[-1].end, rtol=0, atol=1e-12)
+    # E is kept, no F0.
     assert sum(m.e_delta for m in after) == pytest.approx(sum(m.e_delta for m in before), abs=1e-4)
     assert all(m.feed is None or m.feed > 0 for m in after)
     assert not any(" F0 " in f"{line} " or " F0.0 " in f"{line} " for line in out[2:] if line not in lines)

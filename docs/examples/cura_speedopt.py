@@ -89,7 +89,9 @@ class cura_speedopt(Script):  # noqa: N801 - Cura requires the class to be named
         if len(chunks) != len(data):  # cannot happen (markers are kept verbatim); be safe
             _log("speedopt: chunk structure changed; G-code not re-timed")
             return data
-        return ["\n".join(c) for c in chunks]
+        # Each chunk ends as Cura's did (the Klipper settings restored at the end follow its last newline).
+        return [text if text.endswith("\n") or not before.endswith("\n") else text + "\n"
+                for text, before in zip(("\n".join(c) for c in chunks), data, strict=True)]
 
     def _retime(self, lines: list[str], tolerance_mm: float, machine_file: str) -> list[str]:
         extra = str(self.getSettingValueByKey("site_packages") or "")

@@ -90,3 +90,23 @@ def test_klipper_encoding_of_a_spiral_vase_in_parts():
     assert 0.9 * estimate_motion <= r.motion_time_s <= 1.05 * estimate_motion
     assert r.peak_ratio["force"] <= 1.005
     assert all(share == 0.0 for share in r.time_above.values()), r.time_above
+
+
+def test_klipper_encoding_keeps_the_hot_end_flow_cap():
+    """The box's first layers with the reference hot end's flow cap (15 mm^3/s): the flow of every
+    written line (its F times its E per length) is within the cap, E being spread over the
+    written length (shorter than the slicer's where corners are blended), up to the rounding of
+    E to 5 decimals on the shortest lines."""
+    lines = (DATA / "box-20mm.gcode").read_text().splitlines()[:1200]
+    out, rep = retime_gcode(lines, options=RetimeOptions(firmware="klipper", jobs=1))
+    area = math.pi * 1.75**2 / 4
+    flows, lengths = [], []
+    for m in parse_gcode(out):
+        if isinstance(m, Move) and m.kind == "extrude" and m.e_delta > 0 and m.start != m.end:
+            length = math.dist(m.start, m.end) * 1e3
+            flows.append(m.feed / 60 * m.e_delta / length * area)
+            lengths.append(length)
+    flows, lengths = np.array(flows), np.array(lengths)
+    assert flows.max() > 0.8 * 15.0  # the cap binds
+    assert flows[lengths > 0.5].max() <= 15.0 * 1.002
+    assert flows.max() <= 15.0 * 1.01

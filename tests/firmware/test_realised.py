@@ -64,7 +64,8 @@ def test_retime_report_has_the_replay_of_the_written_file(box_head, tmp_path, ca
     assert main(["retime", str(box_head), "--firmware", "klipper", "-o", str(out), "--report", str(rep),
                  "--jobs", "1", "--no-realised"]) == 0
     assert "realised" not in json.loads(rep.read_text())
-    assert main(["retime", str(box_head), "-o", str(out), "--report", str(rep), "--jobs", "1"]) == 0
+    assert main(["retime", str(box_head), "--firmware", "generic", "-o", str(out), "--report", str(rep),
+                 "--jobs", "1"]) == 0
     assert "realised" not in json.loads(rep.read_text())
 
 

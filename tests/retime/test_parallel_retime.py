@@ -12,9 +12,27 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from speedopt import retime as _retime
 from speedopt.gcode import GcodeError, Move, parse_gcode
 from speedopt.parallel import start_context
-from speedopt.retime import RetimeReport, StreamSettings, UnreachableError, read_lines, retime_file, retime_gcode
+from speedopt.retime import RetimeReport, StreamSettings, UnreachableError, read_lines
+
+# These tests check the generic output (F pieces on the slicer's moves); the Klipper encoding,
+# the default, has its own in tests/firmware.
+GEN = ("--firmware", "generic")
+
+
+def _generic(function):
+    def call(*args, **kw):
+        if kw.get("options") is None:
+            kw.setdefault("firmware", "generic")
+        return function(*args, **kw)
+    return call
+
+
+retime_file = _generic(_retime.retime_file)
+retime_gcode = _generic(_retime.retime_gcode)
+
 
 DATA = Path(__file__).parents[1] / "data"
 LINES = read_lines(DATA / "box-20mm.gcode")[:3200]  # about 2500 moves: three segments
@@ -170,11 +188,11 @@ def test_cli_jobs(serial, tmp_path):
     exe = os.path.join(os.path.dirname(sys.executable), "speedopt")
     src = tmp_path / "box.gcode"
     src.write_text("\n".join(LINES) + "\n")
-    res = subprocess.run([exe, "retime", str(src), "-o", str(tmp_path / "out.gcode"), "--jobs", "2"],
+    res = subprocess.run([exe, "retime", *GEN, str(src), "-o", str(tmp_path / "out.gcode"), "--jobs", "2"],
                          capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr
     assert (tmp_path / "out.gcode").read_text().splitlines() == serial[0]
-    bad = subprocess.run([exe, "retime", str(src), "--jobs", "0"], capture_output=True, text=True, timeout=600)
+    bad = subprocess.run([exe, "retime", *GEN, str(src), "--jobs", "0"], capture_output=True, text=True, timeout=600)
     assert bad.returncode == 2 and "--jobs" in bad.stderr
     bad = subprocess.run([exe, "retime", str(src), "--max-flow", "-3"], capture_output=True, text=True, timeout=600)
     assert bad.returncode == 2 and "--max-flow" in bad.stderr
@@ -242,7 +260,7 @@ def test_cli_caps_in_the_report(tmp_path):
     exe = os.path.join(os.path.dirname(sys.executable), "speedopt")
     src = tmp_path / "box.gcode"
     src.write_text("\n".join(CAP_LINES[:400]) + "\n")
-    res = subprocess.run([exe, "retime", str(src), "-o", str(tmp_path / "o.gcode"), "--max-speed", "80",
+    res = subprocess.run([exe, "retime", *GEN, str(src), "-o", str(tmp_path / "o.gcode"), "--max-speed", "80",
                           "--max-flow", "6", "--json"], capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr
     caps = json.loads(res.stdout)["speed_caps"]

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from speedopt import MachineError, reference_machine
+from speedopt import retime as _retime
 from speedopt.gcode import Move, Passthrough, parse_gcode, read_lines, slicer_config, slicer_estimate
 from speedopt.gcode.printer_times import is_time_line, retimed_lines
 from speedopt.gcode.slicer_config import (
@@ -22,8 +23,25 @@ from speedopt.gcode.slicer_config import (
     settings_from_lines,
 )
 from speedopt.machine import machine_from_dict
-from speedopt.retime import SpeedCaps, retime_file, retime_gcode
+from speedopt.retime import SpeedCaps
 from speedopt.timing.travel import rest_time
+
+# These tests check the generic output (F pieces on the slicer's moves); the Klipper encoding,
+# the default, has its own in tests/firmware.
+GEN = ("--firmware", "generic")
+
+
+def _generic(function):
+    def call(*args, **kw):
+        if kw.get("options") is None:
+            kw.setdefault("firmware", "generic")
+        return function(*args, **kw)
+    return call
+
+
+retime_file = _generic(_retime.retime_file)
+retime_gcode = _generic(_retime.retime_gcode)
+
 
 
 def _reference_dict() -> dict:
@@ -337,7 +355,7 @@ def test_cli_flow_sources_and_no_flow_limit(tmp_path):
     src = tmp_path / "box.gcode"
     src.write_text("\n".join(read_lines(DATA / "box-20mm.gcode")[:400]) + "\n")
     env = {**os.environ, "SLIC3R_FILAMENT_MAX_VOLUMETRIC_SPEED": "5", "SLIC3R_FILAMENT_DIAMETER": "1.75"}
-    res = subprocess.run([exe, "retime", str(src), "-o", str(tmp_path / "a.gcode"), "--json",
+    res = subprocess.run([exe, "retime", *GEN, str(src), "-o", str(tmp_path / "a.gcode"), "--json",
                           "--keep-slicer-speeds", "ExternalPerimeter,Ironing"],
                          capture_output=True, text=True, timeout=600, env=env)
     assert res.returncode == 0, res.stderr
@@ -348,7 +366,7 @@ def test_cli_flow_sources_and_no_flow_limit(tmp_path):
     assert report["slicer_settings"][0]["from"] == "environment"
     assert _flows((tmp_path / "a.gcode").read_text().splitlines()).max() <= 5.0 * 1.005
     assert "no move of feature Ironing" in res.stderr and "ExternalPerimeter" not in res.stderr
-    res = subprocess.run([exe, "retime", str(src), "-o", str(tmp_path / "b.gcode"), "--json", "--no-flow-limit"],
+    res = subprocess.run([exe, "retime", *GEN, str(src), "-o", str(tmp_path / "b.gcode"), "--json", "--no-flow-limit"],
                          capture_output=True, text=True, timeout=600, env=env)
     assert res.returncode == 0, res.stderr
     assert "speed_caps" not in json.loads(res.stdout)

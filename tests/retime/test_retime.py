@@ -15,16 +15,33 @@ import numpy as np
 import pytest
 
 from speedopt import reference_machine
+from speedopt import retime as _retime
 from speedopt.gcode import Move, Passthrough, chains, parse_gcode, read_gcode
 from speedopt.paths.blend import blend_corners, line_path
 from speedopt.paths.geometry import segment_distance
 from speedopt.paths.subpath import SubPath
-from speedopt.retime import RetimeReport, UnreachableError, read_lines, retime_gcode
+from speedopt.retime import RetimeReport, UnreachableError, read_lines
 from speedopt.timing import default_limits
 from speedopt.timing.check import check_trajectory
 from speedopt.timing.topp import topp_profile
 from speedopt.timing.travel import RuckigLaw, plan_travel, rest_time, travel_limits
 from speedopt.timing.windows import WindowedTiming, WindowSettings
+
+# These tests check the generic output (F pieces on the slicer's moves); the Klipper encoding,
+# the default, has its own in tests/firmware.
+GEN = ("--firmware", "generic")
+
+
+def _generic(function):
+    def call(*args, **kw):
+        if kw.get("options") is None:
+            kw.setdefault("firmware", "generic")
+        return function(*args, **kw)
+    return call
+
+
+retime_gcode = _generic(_retime.retime_gcode)
+
 
 DATA = Path(__file__).parents[1] / "data"
 TOL = 0.02e-3
@@ -202,7 +219,7 @@ def test_cli_in_place_like_a_slicer_and_same_as_library(tmp_path):
     target.write_text("\n".join(lines) + "\n")
     report = tmp_path / "r.json"
     # PrusaSlicer runs "<command> <path>" with SLIC3R_* settings in the environment.
-    env_res = subprocess.run([os.path.join(os.path.dirname(sys.executable), "speedopt"), "retime", "--report",
+    env_res = subprocess.run([os.path.join(os.path.dirname(sys.executable), "speedopt"), "retime", *GEN, "--report",
                               str(report), str(target)], capture_output=True, text=True, timeout=600,
                              env={**os.environ, "SLIC3R_PP_OUTPUT_NAME": str(tmp_path / "final.gcode")})
     assert env_res.returncode == 0, env_res.stderr
@@ -324,8 +341,8 @@ def test_cura_script_keeps_the_chunk_structure():
     data = ["\n".join(lines[a:b]) + "\n" for a, b in zip(cuts, cuts[1:]) if b > a]
     out = script.execute(data)
     assert len(out) == len(data) and all(chunk.endswith("\n") for chunk in out)
-    expected, _ = retime_gcode("".join(data).split("\n"), file="Cura G-code", progress=False)
-    assert "".join(out).split("\n") == expected
+    expected, _ = _retime.retime_gcode("".join(data).split("\n"), file="Cura G-code", progress=False)  # Klipper's
+    assert "".join(out).rstrip("\n").split("\n") == expected
     for before, after in zip(data, out):  # each layer's comments stay in their chunk
         assert [x for x in before.split("\n") if x.startswith(";")] == \
             [x for x in after.split("\n") if x.startswith(";") and "speedopt" not in x]
