@@ -11,28 +11,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from generic import GEN, retime_file, retime_gcode
 
-from speedopt import retime as _retime
 from speedopt.gcode import GcodeError, Move, parse_gcode
 from speedopt.parallel import start_context
 from speedopt.retime import RetimeReport, StreamSettings, UnreachableError, read_lines
-
-# These tests check the generic output (F pieces on the slicer's moves); the Klipper encoding,
-# the default, has its own in tests/firmware.
-GEN = ("--firmware", "generic")
-
-
-def _generic(function):
-    def call(*args, **kw):
-        if kw.get("options") is None:
-            kw.setdefault("firmware", "generic")
-        return function(*args, **kw)
-    return call
-
-
-retime_file = _generic(_retime.retime_file)
-retime_gcode = _generic(_retime.retime_gcode)
-
 
 DATA = Path(__file__).parents[1] / "data"
 LINES = read_lines(DATA / "box-20mm.gcode")[:3200]  # about 2500 moves: three segments

@@ -10,9 +10,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from generic import GEN, retime_file, retime_gcode
 
 from speedopt import MachineError, reference_machine
-from speedopt import retime as _retime
 from speedopt.gcode import Move, Passthrough, parse_gcode, read_lines, slicer_config, slicer_estimate
 from speedopt.gcode.printer_times import is_time_line, retimed_lines
 from speedopt.gcode.slicer_config import (
@@ -25,23 +25,6 @@ from speedopt.gcode.slicer_config import (
 from speedopt.machine import machine_from_dict
 from speedopt.retime import SpeedCaps
 from speedopt.timing.travel import rest_time
-
-# These tests check the generic output (F pieces on the slicer's moves); the Klipper encoding,
-# the default, has its own in tests/firmware.
-GEN = ("--firmware", "generic")
-
-
-def _generic(function):
-    def call(*args, **kw):
-        if kw.get("options") is None:
-            kw.setdefault("firmware", "generic")
-        return function(*args, **kw)
-    return call
-
-
-retime_file = _generic(_retime.retime_file)
-retime_gcode = _generic(_retime.retime_gcode)
-
 
 
 def _reference_dict() -> dict:

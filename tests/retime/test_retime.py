@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from generic import GEN, retime_gcode
 
 from speedopt import reference_machine
 from speedopt import retime as _retime
@@ -26,22 +27,6 @@ from speedopt.timing.check import check_trajectory
 from speedopt.timing.topp import topp_profile
 from speedopt.timing.travel import RuckigLaw, plan_travel, rest_time, travel_limits
 from speedopt.timing.windows import WindowedTiming, WindowSettings
-
-# These tests check the generic output (F pieces on the slicer's moves); the Klipper encoding,
-# the default, has its own in tests/firmware.
-GEN = ("--firmware", "generic")
-
-
-def _generic(function):
-    def call(*args, **kw):
-        if kw.get("options") is None:
-            kw.setdefault("firmware", "generic")
-        return function(*args, **kw)
-    return call
-
-
-retime_gcode = _generic(_retime.retime_gcode)
-
 
 DATA = Path(__file__).parents[1] / "data"
 TOL = 0.02e-3
