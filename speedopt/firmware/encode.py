@@ -55,6 +55,7 @@ JOINT_STEP = 1e-12  # m: how far inside a move its ends are evaluated
 VERTEX_EPS = 1e-9  # m of s: a vertex or joint this close to a move's end is at its end
 MIN_PIECE = 0.01e-3  # m: a polygon side is not cut at a move's end closer than this to its ends
 MIN_CHORD = 0.05e-3  # m: shortest full chord of a blend polygon (3-decimal coordinates)
+SAMPLE_STEP = 5e-3  # m: a line's caps are checked at points this far apart at most (and its ends, middle)
 
 
 @dataclass(frozen=True)
@@ -152,23 +153,33 @@ def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
 
 def _line_check(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray, v: np.ndarray,
                 v_low: np.ndarray | None, sign: np.ndarray | None):
-    """``ok(acc)``: for each of the 3n points (both ends and the middle of each line p0 -> p1),
-    whether an acceleration ``acc`` (m/s^2, (3n,)) along the line keeps every drive within its
-    limits at the speeds ``v_low`` (None: rest) and ``v`` (m/s), for the ``sign`` (+1, -1, 0: both)."""
+    """``ok(acc)``: for each point of each line p0 -> p1 (its ends, its middle, and on a line
+    longer than 2 :data:`SAMPLE_STEP` points at most that far apart, returned as ``extra``: their
+    lines), whether an acceleration ``acc`` (m/s^2, one per point) along the line keeps every
+    drive within its limits at the speeds ``v_low`` (None: rest) and ``v`` (m/s), for the
+    ``sign`` (+1, -1, 0: both).  Also returns the lines' lengths."""
     n = len(p0)
     d = p1 - p0
     ln = np.linalg.norm(d[:, :3], axis=1)
     dp = np.divide(d, ln[:, None], out=np.zeros_like(d), where=ln[:, None] > 0)
-    tip = np.vstack([p0, p1, 0.5 * (p0 + p1)])
-    dtip = np.vstack([dp, dp, dp])
+    # A long line is sampled every SAMPLE_STEP at most too (the loads change with the position):
+    # these points come after the ends and middles, ``extra`` naming their lines.
+    half = np.ceil(ln / (2.0 * SAMPLE_STEP)).astype(int)  # 2 half + 1 points along the line
+    more = np.flatnonzero(half > 1)
+    extra = np.repeat(more, 2 * half[more] - 2)
+    step = np.arange(len(extra)) - np.repeat(np.cumsum(2 * half[more] - 2) - (2 * half[more] - 2), 2 * half[more] - 2)
+    step = step + 1 + (step >= half[extra] - 1)  # 1 .. 2 half - 1, the middle left out
+    u = step / (2.0 * half[extra])
+    tip = np.vstack([p0, p1, 0.5 * (p0 + p1), p0[extra] + u[:, None] * d[extra]])
+    dtip = np.vstack([dp, dp, dp, dp[extra]])
     pose, pose_d, pose_dd = pose_from_tip(machine, [tip, dtip, np.zeros_like(tip)])
     dyn = dynamics_for(machine)
     a, b, c, na, nb, nc, k, k2 = dyn.evaluate(dyn.path_coefficients, pose, pose_d, pose_dd)
     fr = machine.friction
-    vv = np.concatenate([v, v, v])
-    m = 3 * n
-    low = np.zeros((m, 1)) if v_low is None else np.concatenate([v_low, v_low, v_low])[:, None]
-    sg = np.zeros(m) if sign is None else np.concatenate([sign, sign, sign]).astype(float)
+    vv = np.concatenate([v, v, v, v[extra]])
+    m = 3 * n + len(extra)
+    low = np.zeros((m, 1)) if v_low is None else np.concatenate([v_low, v_low, v_low, v_low[extra]])[:, None]
+    sg = np.zeros(m) if sign is None else np.concatenate([sign, sign, sign, sign[extra]]).astype(float)
 
     # The speed terms do not depend on the acceleration searched for: computed once per speed.
     by_speed = []
@@ -197,7 +208,7 @@ def _line_check(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray
                 good &= fine | ~use
         return good
 
-    return ok, ln
+    return ok, ln, extra
 
 
 def accel_caps(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray, v: np.ndarray,
@@ -210,15 +221,17 @@ def accel_caps(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray,
     n = len(p0)
     if n == 0:
         return np.zeros(0)
-    ok, ln = _line_check(machine, limits, p0, p1, v, v_low, sign)
-    m = 3 * n
+    ok, ln, extra = _line_check(machine, limits, p0, p1, v, v_low, sign)
+    m = 3 * n + len(extra)
     # Bisection on a log scale: the written value is rounded down to a 5 % grid anyway.
     lo, hi = np.full(m, math.log(MIN_ACCEL)), np.full(m, math.log(MAX_ACCEL))
     for _ in range(BISECT_STEPS):
         mid = 0.5 * (lo + hi)
         g = ok(np.exp(mid))
         lo, hi = np.where(g, mid, lo), np.where(g, hi, mid)
-    cap = np.exp(np.minimum(np.minimum(lo[:n], lo[n:2 * n]), lo[2 * n:]))
+    low = np.minimum(np.minimum(lo[:n], lo[n:2 * n]), lo[2 * n:3 * n])
+    np.minimum.at(low, extra, lo[3 * n:])
+    cap = np.exp(low)
     # A line too short to have a direction gets the smallest cap of the others (it moves nowhere).
     return np.where(ln > 0, cap, cap[ln > 0].min() if (ln > 0).any() else MIN_ACCEL)
 
@@ -229,10 +242,12 @@ def accel_ok(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray, a
     its ends and middle, at the speeds ``v_low`` and ``v`` (m/s), with the ``sign`` given."""
     if len(p0) == 0:
         return np.ones(0, bool)
-    ok, ln = _line_check(machine, limits, p0, p1, v, v_low, sign)
+    ok, ln, extra = _line_check(machine, limits, p0, p1, v, v_low, sign)
     n = len(p0)
-    g = ok(np.concatenate([accel, accel, accel]))
-    return (g[:n] & g[n:2 * n] & g[2 * n:]) | (ln == 0)
+    g = ok(np.concatenate([accel, accel, accel, accel[extra]]))
+    good = g[:n] & g[n:2 * n] & g[2 * n:3 * n]
+    np.logical_and.at(good, extra, g[3 * n:])
+    return good | (ln == 0)
 
 
 def _floor_to_grid(x: np.ndarray, ratio: float) -> np.ndarray:
@@ -460,7 +475,8 @@ class ChainEncoder:
             restart[0] = True
         starts = np.zeros((n, 4))
         if restart.any():
-            starts[restart] = self._written(path.evaluate(a[restart] - offset + JOINT_STEP, 0))
+            # (as the file has it: the line before ends there with the slicer's digits)
+            starts[restart] = path.evaluate(a[restart] - offset + JOINT_STEP, 0)
         arc = inside_arcs(path, b - offset)
         ends = np.zeros((n, 4))
         if (~arc).any():
@@ -493,7 +509,8 @@ class ChainEncoder:
                 d_all.extend(turns)
                 first.extend([restart[i]] + [False] * (len(s_pts) - 1))
                 owner.extend([i] * len(s_pts))
-                last_s, last_p, last_turn = s_pts[-1], self._written(np.array(p_pts[-1:]))[0], turns[-1]
+                last_p = ends[i] if not arc[i] else self._written(np.array(p_pts[-1:]))[0]
+                last_s, last_turn = s_pts[-1], turns[-1]
         if not s_all:
             self._append_empty(group, restart)
             self.last_s, self.last_p, self.last_turn = last_s, last_p, last_turn
@@ -510,6 +527,9 @@ class ChainEncoder:
         s0[first], p0[first], d0[first] = a[owner[first]], starts[owner[first]], 0.0
         s0, s1, p0, p1, d0, d1, owner, first = band_split(S, V, s0, s1, p0, p1, d0, d1, owner, first)
         p1 = self._written(p1)  # the cut points as written (the vertices were already)
+        # A move's own end (not on a blend) is written with the slicer's digits (see the writer).
+        own_end = ~arc[owner] & (s1 == b[owner])
+        p1[own_end] = ends[owner[own_end]]
         p0 = np.vstack([init_p[None, :], p1[:-1]])
         p0[first] = starts[owner[first]]
         peak, low = peak_speeds(S, V, s0, s1), -peak_speeds(S, -V, s0, s1)

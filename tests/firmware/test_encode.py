@@ -6,6 +6,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from speedopt.firmware import KlipperSettings, replay_lines
 from speedopt.gcode import parse_gcode
@@ -110,3 +111,19 @@ def test_klipper_encoding_keeps_the_hot_end_flow_cap():
     assert flows.max() > 0.8 * 15.0  # the cap binds
     assert flows[lengths > 0.5].max() <= 15.0 * 1.002
     assert flows.max() <= 15.0 * 1.01
+
+
+REPRO = DATA / "repro"
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in REPRO.glob("*.gcode")))
+def test_reproducers_run_on_klipper_within_the_limits(name):
+    """The odd files (near-reversals, tiny moves and arcs, a 1-um move after a travel), re-timed for
+    Klipper and replayed through its look-ahead: no drive above its limits at any sampled
+    instant (the caps are computed on the line as the file writes it, the slicer's digits
+    included)."""
+    lines = (REPRO / name).read_text().splitlines()
+    out, _ = retime_gcode(lines, options=RetimeOptions(firmware="klipper", jobs=1, flow_limit=False, file=name))
+    r = replay_lines(out, KlipperSettings())
+    assert r.peak_ratio["force"] <= 1.005, r.peak_ratio
+    assert all(share == 0.0 for share in r.time_above.values()), r.time_above
