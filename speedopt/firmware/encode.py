@@ -672,7 +672,9 @@ class ChainEncoder:
             row += k
         restart, e_end = np.concatenate(restart), np.concatenate(e_end)
         tip_start = np.vstack([self.carry[0]["tip_start"] if base else rows["tip"][:1], rows["tip"][:-1]])
-        e_start = np.concatenate([self.carry[0]["e_start"] if base else e_end[:1], e_end[:-1]])
+        e_start = np.concatenate([[self.e_written], e_end[:-1]])  # (the carry row starts at its own, below)
+        if base:
+            e_start[0] = self.carry[0]["e_start"][0]
         for r, tip in first:  # a chain's start: from its own first point, at rest
             tip_start[r] = tip
         xyz_start = np.round((tip_start[:, :3] - self.gcode_offset[:3]) * 1e3, 3)
@@ -714,27 +716,53 @@ class ChainEncoder:
         return np.array(f)
 
     @staticmethod
-    def _klipper_profile(cap, delta, top, restart, base: int, carry: float, final: bool):
+    def _klipper_profile(cap, delta, top, restart, base: int, carry: float, final: bool, free: bool = False):
         """Klipper's look-ahead over the rows (from row ``base``, which starts at most at ``carry``;
-        at rest at the end if ``final``, else free): squared start, cruise and end speeds."""
+        at rest at the end if ``final``, else free): squared start, cruise and end speeds.  At a
+        restart (a chain's start) the toolhead is at rest; with ``free`` the row before it may end
+        and the chain start at any speed instead (the file goes on through a travel there, which
+        Klipper need not stop at)."""
         n = len(cap)
         cap, delta, top = cap.tolist(), delta.tolist(), top.tolist()
-        ms = [0.0] * n
-        ms[base] = min(cap[base], carry) if base and not restart[base] else 0.0
-        for j in range(base + 1, n):
-            ms[j] = 0.0 if restart[j] else min(cap[j], ms[j - 1] + delta[j - 1])
-        if not final:  # a row that can stop from any speed stands for what follows
-            ms.append(min(top[n - 1], ms[n - 1] + delta[n - 1]))
-            delta, top = [*delta, 1e30], [*top, 1e30]
-        m = len(ms)
+        # Rows that can stop from any speed at once stand for what is not in the plan: the file
+        # after the last row, and with ``free`` the travel before each restart.
+        rows = []
+        for j in range(base, n):
+            if free and restart[j] and j > base:
+                rows.append(-1)
+            rows.append(j)
+        if not final:
+            rows.append(-1)
+        ms, dl, tp = [], [], []
+        for i, j in enumerate(rows):
+            if j < 0:
+                ms.append(min(tp[-1], ms[-1] + dl[-1]))
+                dl.append(1e30)
+                tp.append(1e30)
+                continue
+            if restart[j] or (i == 0 and not base):
+                v2 = top[j] if free else 0.0  # free: the travel before it may run into it
+            elif i == 0:
+                v2 = min(cap[j], carry)
+            else:
+                v2 = min(cap[j], ms[-1] + dl[-1])
+            ms.append(v2)
+            dl.append(delta[j])
+            tp.append(top[j])
+        m = len(rows)
         s2, c2, e2 = [0.0] * m, [0.0] * m, [0.0] * m
-        _flush_current(range(base, m), delta, delta, ms, ms, top, s2, c2, e2)
-        return np.array(s2[:n]), np.array(c2[:n]), np.array(e2[:n])
+        _flush_current(range(m), dl, dl, ms, ms, tp, s2, c2, e2)
+        out = [np.zeros(n) for _ in range(3)]
+        for i, j in enumerate(rows):
+            if j >= 0:
+                out[0][j], out[1][j], out[2][j] = s2[i], c2[i], e2[i]
+        return out[0], out[1], out[2]
 
     def _violations(self, r: dict[str, np.ndarray], kind, accel, s2, c2, e2, base: int) -> tuple:
         """Rows where Klipper's plan breaks the encoding: end pieces that change speed, and lines
         whose acceleration above their two-sided cap breaks a limit at the speeds and sign Klipper
-        gives them there."""
+        gives them there (``s2``, ``c2``, ``e2``: the lowest start, highest cruise and lowest end
+        speed^2 of each row over the plans that may happen)."""
         end_bad = (kind == END) & ((c2 > s2) | (c2 > e2))
         end_bad[:base] = False
         line_bad = np.zeros(len(kind), bool)
@@ -797,7 +825,12 @@ class ChainEncoder:
                 feed[is_end] = np.maximum(np.minimum(level[is_end], end_cap[is_end]), FEED_STEP)
                 feed[mono] = np.maximum(feed[mono - 1], feed[mono + 1])
                 cap, delta, top = self._junctions(r, feed, accel)
-                s2, c2, e2 = self._klipper_profile(cap, delta, top, r["restart"], base, carry_k, final)
+                # Klipper's plan, with a stop at every chain's start and end, and with the travels
+                # there (not in the plan) free: the realised plan lies between the two, and both
+                # bound what is checked.
+                stop = self._klipper_profile(cap, delta, top, r["restart"], base, carry_k, final)
+                s2, c2, e2 = self._klipper_profile(cap, delta, top, r["restart"], base, carry_k, False, free=True)
+                s2, c2, e2 = np.minimum(s2, stop[0]), np.maximum(c2, stop[1]), np.minimum(e2, stop[2])
                 end_bad, line_bad = self._violations(r, kind, accel, s2, c2, e2, base)
                 if not (end_bad.any() or line_bad.any()):
                     break

@@ -88,6 +88,12 @@ def _pieces(move: Move, pieces: Sequence[tuple[float, float]],
     pos_dec, feed_dec = (4, 2) if move.inches else (3, 1)
     tail = f" {comment}" if comment else ""
 
+    if move.relative_xyz and any(drift) and move.arc is not None:
+        # An arc's centre is relative to where it starts: the toolhead goes there first (a line
+        # no longer than the blend tolerance, without E).
+        yield "G1 " + " ".join(f"{a}{_fmt(d, max(_decimals(words.get(a, '0'), 3), 4))}"
+                               for a, d in zip("XYZA", drift, strict=True) if d)
+        drift = (0.0, 0.0, 0.0, 0.0)
     if move.relative_xyz and any(drift):
         words = dict(words)
         for axis, d in zip("XYZA", drift, strict=True):

@@ -38,5 +38,11 @@ def test_corpus_file_retimes_and_passes_every_check(tmp_path, capsys, name, opti
                      "--csv", str(table), *options])
     err = capsys.readouterr().err
     assert code == 0, err
-    result = check_retimed(src, out, json.loads(report.read_text()), table, tolerance_mm=0.02)
+    data = json.loads(report.read_text())
+    result = check_retimed(src, out, data, table, tolerance_mm=0.02)
     assert result.ok, result.failures
+    # The output (written for Klipper, the default) replayed through Klipper's look-ahead: every
+    # drive within its limits at every sampled instant.
+    realised = data["realised"]
+    assert realised["peak_ratio"]["force"] <= 1.005, realised["peak_ratio"]
+    assert all(v == 0.0 for v in realised["time_above_s"].values()), realised["time_above_s"]
