@@ -15,10 +15,13 @@ from the neighbouring moves.  To make it run speedopt's profile:
   ``r (1 / cos(d/2) - 1)``: the turn per chord is reduced there to keep that within the tolerance;
 * **speed**: F of a line is the peak of speedopt's profile along it;
 * **acceleration**: a line's acceleration (written as ``M204 S`` when it changes) is the largest
-  that every drive allows, with either sign along the line's direction, at both of its ends, at
-  rest and at F: force, power and drive acceleration, from the exact path coefficients of the
-  inverse dynamics (``Dynamics.path_coefficients``) and the friction model, rounded down to a
-  geometric grid so that the value changes rarely.
+  that every drive allows along the line's direction, at its ends and middle (and every
+  :data:`SAMPLE_STEP` on a long line): force, power and drive acceleration, from the exact path
+  coefficients of the inverse dynamics (``Dynamics.path_coefficients``) and the friction model,
+  rounded down to a geometric grid so that the value changes rarely.  It is taken for either
+  sign at rest and at F, or, where the profile only speeds up (or slows down) along the line,
+  for that sign over its speed range -- kept only where Klipper's own plan of the written lines
+  does the same there (see :class:`ChainEncoder`).
 
 SI inside; the entry handed to the writer (:class:`PolylineEntry`) is in G-code units.
 """
@@ -45,7 +48,7 @@ ACCEL_GRID = 1.05  # accelerations are rounded down to powers of this ratio
 MIN_ACCEL = 0.05  # m/s^2: floor of a written acceleration (Klipper needs > 0)
 BISECT_STEPS = 9  # on a log scale from MIN_ACCEL to MAX_ACCEL: 1.7 % steps, finer than ACCEL_GRID
 MAX_ACCEL = 500.0  # m/s^2: upper end of the search
-SPEED_GRID = 1.005  # cruise speeds of cut lines are rounded down to powers of this ratio
+SPEED_GRID = 1.005  # end pieces' highest speeds are rounded down to powers of this ratio
 CORNER_MARGIN = 1.5  # an end piece's acceleration is this much above what the corner rule needs
 END_PIECE = 0.5e-3  # m: longest cruising end piece of a cut line (a quarter of the line at most)
 MIN_CUT = 0.2e-3  # m: shorter lines are not cut (their rounded pieces would turn)
@@ -261,8 +264,8 @@ def grid_accel(accel_m_s2: np.ndarray) -> np.ndarray:
 
 
 def grid_speed(v: np.ndarray) -> np.ndarray:
-    """Speeds (m/s) rounded down to the geometric grid of :data:`SPEED_GRID`: the cruise speed of
-    a run of lines that Klipper must not change (see :class:`ChainEncoder`)."""
+    """Speeds (m/s) rounded down to the geometric grid of :data:`SPEED_GRID`: the highest speed an
+    end piece is planned for, which sets its corner acceleration (see :class:`ChainEncoder`)."""
     return _floor_to_grid(np.maximum(np.asarray(v, dtype=float), 1e-6), SPEED_GRID)
 
 
@@ -355,8 +358,8 @@ class ChainEncoder:
     """Builds the :class:`PolylineEntry` of each move of one chain's (or batch's) timed path.
 
     ``set_path(path, offset, has_arcs, valid_end)``: the blended path of the moves to come;
-    ``add(line, a, b, e_delta, S, T, V)``: a move is timed; ``release(final)``: the
-    entries of the moves whose lines are final.
+    ``add(move, a, b, S, T, V)``: a move is timed; ``release(final)``: the entries of the moves
+    whose lines are final.
 
     Each written line gets F = the peak of the profile along it and the drive cap of its
     acceleration (:func:`accel_caps`, on the coordinates as written).  Klipper's corner rule
@@ -387,8 +390,6 @@ class ChainEncoder:
         self.speed_cap = speed_cap
         self.square_corner_velocity = chord_scv(chord_angle)  # mm/s, as the prologue sets it
         self.gcode_offset = np.array([*gcode_offset, 0.0])  # machine minus G-code coordinates (m)
-        self.path, self.offset = None, 0.0
-        self.vs, self.vp, self.vd = np.zeros(0), np.zeros((0, 4)), np.zeros(0)
         self.paths: list[tuple] = []  # (path, offset, vertex s, points, turns, valid end), oldest first
         self.last_s: float | None = None
         self.last_p: np.ndarray | None = None  # as written
@@ -398,8 +399,6 @@ class ChainEncoder:
         # The last written piece (a row), and its end speed^2 in the level plan and in Klipper's plan.
         self.carry: tuple[dict[str, np.ndarray], float, float] | None = None
         self.e_written = 0.0  # mm of E of the released moves (the planner sees differences only)
-        self.rounds = 0  # plans made (more than one per release where Klipper's check failed)
-        self.unverified = 0  # releases still failing the check after the last round
 
     @property
     def first_pending_line(self) -> float:
@@ -419,11 +418,11 @@ class ChainEncoder:
         s, p, d = polygon_vertices(path, self.chord_angle, self.tolerance, has_arcs, MIN_CHORD)
         self.paths.append((path, offset, s + offset, p, d, valid_end))
 
-    def _use_path(self, b: float) -> None:
-        """The oldest path whose geometry holds up to ``b`` (chain s) is the one to read."""
+    def _use_path(self, b: float) -> tuple:
+        """The oldest path whose geometry holds up to ``b`` (chain s): the one to read."""
         while len(self.paths) > 1 and b > self.paths[0][5] + JOINT_STEP:
             self.paths.pop(0)
-        self.path, self.offset, self.vs, self.vp, self.vd, _ = self.paths[0]
+        return self.paths[0]
 
     def _written(self, p: np.ndarray) -> np.ndarray:
         """Tip points (machine frame, m and rad) as the file writes them (0.001 mm, 0.001 deg)."""
@@ -435,10 +434,9 @@ class ChainEncoder:
         """The move ``m`` occupying [a, b] (chain s, m) of the profile V(S), T(S) (m/s, s) is
         timed.  Its lines are made at the next release, with the other moves timed on the same
         path and profile (the arrays are not changed later)."""
-        self._use_path(b)
         cap, per_length = self.speed_cap(m) if self.speed_cap is not None else (math.inf, 0.0)
-        self.timed.append((m.line, a, b, m.e_delta, float(np.interp(b, S, T) - np.interp(a, S, T)), self.paths[0],
-                           S, V, cap, per_length))
+        self.timed.append((m.line, a, b, m.e_delta, float(np.interp(b, S, T) - np.interp(a, S, T)),
+                           self._use_path(b), S, V, cap, per_length))
 
     def _geometry(self) -> None:
         """The written lines of the moves timed since the last release (see :meth:`add`)."""
@@ -512,7 +510,7 @@ class ChainEncoder:
                 last_p = ends[i] if not arc[i] else self._written(np.array(p_pts[-1:]))[0]
                 last_s, last_turn = s_pts[-1], turns[-1]
         if not s_all:
-            self._append_empty(group, restart)
+            self.pending.extend(self._no_lines(g, restart[i]) for i, g in enumerate(group))
             self.last_s, self.last_p, self.last_turn = last_s, last_p, last_turn
             return
         s1, d1 = np.array(s_all), np.array(d_all)
@@ -539,9 +537,7 @@ class ChainEncoder:
         for i, g in enumerate(group):
             x, y = bounds[i], bounds[i + 1]
             if x == y:
-                z = np.zeros(0)
-                self.pending.append(_MoveLines(g[0], g[4], g[3], bool(restart[i]), z, z, np.zeros((0, 4)),
-                                               np.zeros((0, 4)), z, z, z, z, z, z))
+                self.pending.append(self._no_lines(g, restart[i]))
                 continue
             written = float(seg[x:y].sum())
             top = g[8] * written / g[9] if g[9] > 0 else g[8]
@@ -549,11 +545,11 @@ class ChainEncoder:
                                            d0[x:y], d1[x:y], peak[x:y], low[x:y], v0[x:y], v1[x:y], written, top))
         self.last_s, self.last_p, self.last_turn = last_s, last_p, last_turn
 
-    def _append_empty(self, group: list[tuple], restart: np.ndarray) -> None:
-        z = np.zeros(0)
-        for i, g in enumerate(group):
-            self.pending.append(_MoveLines(g[0], g[4], g[3], bool(restart[i]), z, z, np.zeros((0, 4)),
-                                           np.zeros((0, 4)), z, z, z, z, z, z))
+    @staticmethod
+    def _no_lines(g: tuple, restart: bool) -> _MoveLines:
+        """A timed move (an :meth:`add` record) that writes no line (nothing to go at 3 decimals)."""
+        z, z4 = np.zeros(0), np.zeros((0, 4))
+        return _MoveLines(g[0], g[4], g[3], bool(restart), z, z, z4, z4, z, z, z, z, z, z)
 
     def _cut(self, moves: list[_MoveLines]) -> None:
         """Cut the lines of ``moves`` into pieces (see the class docstring), caps for all at once."""
@@ -837,9 +833,6 @@ class ChainEncoder:
                 low = np.sqrt(np.minimum(s2, e2)[end_bad]) * (60.0 / FEED_STEP)
                 end_cap[end_bad] = np.maximum(np.floor(low) * FEED_STEP - FEED_STEP, FEED_STEP)
                 accel = np.where(line_bad, r["accel_two"], accel)
-            else:
-                self.unverified += 1
-            self.rounds += attempt + 1
         out: dict[int, PolylineEntry] = {}
         full_feed, full_accel = rows["feed"].copy(), rows["accel"].copy()
         full_feed[idx], full_accel[idx] = feed, accel

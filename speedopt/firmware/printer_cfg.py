@@ -16,13 +16,15 @@ import os
 from ..errors import SpeedoptError
 from .klipper import KlipperSettings
 
-PRINTER_KEYS = {"max_velocity": "max_velocity", "max_accel": "max_accel",
-                "minimum_cruise_ratio": "minimum_cruise_ratio", "max_accel_to_decel": "max_accel_to_decel",
-                "square_corner_velocity": "square_corner_velocity"}
-EXTRUDER_KEYS = {"instant_corner_velocity": "instant_corner_velocity",
-                 "max_extrude_only_velocity": "max_extrude_only_velocity",
-                 "max_extrude_only_accel": "max_extrude_only_accel", "nozzle_diameter": "nozzle_diameter",
-                 "filament_diameter": "filament_diameter"}
+# The keys read, each a KlipperSettings field of the same name.
+PRINTER_KEYS = ("max_velocity", "max_accel", "minimum_cruise_ratio", "max_accel_to_decel", "square_corner_velocity")
+EXTRUDER_KEYS = ("instant_corner_velocity", "max_extrude_only_velocity", "max_extrude_only_accel",
+                 "nozzle_diameter", "filament_diameter")
+
+
+def _parser() -> configparser.RawConfigParser:
+    return configparser.RawConfigParser(inline_comment_prefixes=("#", ";"), comment_prefixes=("#", ";"),
+                                        strict=False, delimiters=(":", "="), interpolation=None)
 
 
 class PrinterConfigError(SpeedoptError):
@@ -47,10 +49,9 @@ def _sections(path: str, seen: set[str]) -> list[tuple[str, str, dict[str, str]]
             body.append(line)
         elif saved or line[3:].lstrip().startswith("["):  # the block's header lines come before its first section
             saved.append(line[3:].lstrip())
-    parser = configparser.RawConfigParser(inline_comment_prefixes=("#", ";"), comment_prefixes=("#", ";"),
-                                          strict=False, delimiters=(":", "="), interpolation=None)
     out = []
     for chunk in ("\n".join(body), "\n".join(saved)):
+        parser = _parser()
         try:
             parser.read_string(chunk, source=path)
         except configparser.Error as exc:
@@ -65,8 +66,6 @@ def _sections(path: str, seen: set[str]) -> list[tuple[str, str, dict[str, str]]
                     out.extend(_sections(inc, seen))
             else:
                 out.append((path, name, dict(parser.items(name))))
-        parser = configparser.RawConfigParser(inline_comment_prefixes=("#", ";"), comment_prefixes=("#", ";"),
-                                              strict=False, delimiters=(":", "="), interpolation=None)
     return out
 
 
@@ -75,7 +74,6 @@ def read_printer_cfg(path: str, base: KlipperSettings | None = None) -> KlipperS
     :class:`KlipperSettings`'); an old config with ``max_accel_to_decel`` and no
     ``minimum_cruise_ratio`` is planned the way current Klipper converts it."""
     values: dict[str, float] = {}
-    where: dict[str, str] = {}
     for file, section, items in _sections(path, set()):
         keys = PRINTER_KEYS if section == "printer" else EXTRUDER_KEYS if section == "extruder" else None
         if keys is None:
@@ -90,8 +88,7 @@ def read_printer_cfg(path: str, base: KlipperSettings | None = None) -> KlipperS
             if not (math.isfinite(number) and number >= 0) or (number == 0 and key not in (
                     "minimum_cruise_ratio", "square_corner_velocity")):
                 raise PrinterConfigError(f"{file}: [{section}] {key}: {value!r} must be a positive number")
-            values[keys[key]] = number
-            where[keys[key]] = f"{file}: [{section}] {key}"
+            values[key] = number
     settings = base or KlipperSettings()
     if "max_accel_to_decel" in values and "minimum_cruise_ratio" not in values:
         # Current Klipper's conversion of the deprecated key.
