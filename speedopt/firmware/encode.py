@@ -18,10 +18,12 @@ from the neighbouring moves.  To make it run speedopt's profile:
   that every drive allows along the line's direction, at its ends and middle (and every
   :data:`SAMPLE_STEP` on a long line): force, power and drive acceleration, from the exact path
   coefficients of the inverse dynamics (``Dynamics.path_coefficients``) and the friction model,
-  rounded down to a geometric grid so that the value changes rarely.  It is taken for either
-  sign at rest and at F, or, where the profile only speeds up (or slows down) along the line,
-  for that sign over its speed range -- kept only where Klipper's own plan of the written lines
-  does the same there (see :class:`ChainEncoder`).
+  solved for directly (:class:`_LineLoads`), within :data:`LOAD_MARGIN` of each limit, and
+  rounded down to a geometric grid so that the value changes rarely.  It holds for either sign
+  over the speeds from rest to F (both ends, just off rest with full friction, and where a
+  drive's speed terms peak in between), or, where the profile only speeds up (or slows down)
+  along the line, for that sign over its speed range -- kept only where Klipper's own plan of
+  the written lines does the same there (see :class:`ChainEncoder`).
 
 SI inside; the entry handed to the writer (:class:`PolylineEntry`) is in G-code units.
 """
@@ -46,8 +48,8 @@ from .klipper import SQRT2_MINUS_1, KlipperSettings, MoveTable, _flush_current, 
 DEFAULT_CHORD_ANGLE_DEG = 10.0
 ACCEL_GRID = 1.05  # accelerations are rounded down to powers of this ratio
 MIN_ACCEL = 0.05  # m/s^2: floor of a written acceleration (Klipper needs > 0)
-BISECT_STEPS = 9  # on a log scale from MIN_ACCEL to MAX_ACCEL: 1.7 % steps, finer than ACCEL_GRID
-MAX_ACCEL = 500.0  # m/s^2: upper end of the search
+BISECT_STEPS = 9  # where a cap is searched for, on a log scale from MIN_ACCEL to MAX_ACCEL: 1.8 % steps
+MAX_ACCEL = 500.0  # m/s^2: highest acceleration written
 SPEED_GRID = 1.005  # end pieces' highest speeds are rounded down to powers of this ratio
 CORNER_MARGIN = 1.5  # an end piece's acceleration is this much above what the corner rule needs
 END_PIECE = 0.5e-3  # m: longest cruising end piece of a cut line (a quarter of the line at most)
@@ -59,6 +61,8 @@ VERTEX_EPS = 1e-9  # m of s: a vertex or joint this close to a move's end is at 
 MIN_PIECE = 0.01e-3  # m: a polygon side is not cut at a move's end closer than this to its ends
 MIN_CHORD = 0.05e-3  # m: shortest full chord of a blend polygon (3-decimal coordinates)
 SAMPLE_STEP = 5e-3  # m: a line's caps are checked at points this far apart at most (and its ends, middle)
+LOAD_MARGIN = 0.995  # caps hold each limit times this at the points sampled: between them (and between the
+# two speeds) the loads measured up to 0.3 % higher (the windows solve within the same margin)
 
 
 @dataclass(frozen=True)
@@ -154,87 +158,192 @@ def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
     return out
 
 
-def _line_check(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray, v: np.ndarray,
-                v_low: np.ndarray | None, sign: np.ndarray | None):
-    """``ok(acc)``: for each point of each line p0 -> p1 (its ends, its middle, and on a line
-    longer than 2 :data:`SAMPLE_STEP` points at most that far apart, returned as ``extra``: their
-    lines), whether an acceleration ``acc`` (m/s^2, one per point) along the line keeps every
-    drive within its limits at the speeds ``v_low`` (None: rest) and ``v`` (m/s), for the
-    ``sign`` (+1, -1, 0: both).  Also returns the lines' lengths."""
-    n = len(p0)
-    d = p1 - p0
-    ln = np.linalg.norm(d[:, :3], axis=1)
-    dp = np.divide(d, ln[:, None], out=np.zeros_like(d), where=ln[:, None] > 0)
-    # A long line is sampled every SAMPLE_STEP at most too (the loads change with the position):
-    # these points come after the ends and middles, ``extra`` naming their lines.
-    half = np.ceil(ln / (2.0 * SAMPLE_STEP)).astype(int)  # 2 half + 1 points along the line
-    more = np.flatnonzero(half > 1)
-    extra = np.repeat(more, 2 * half[more] - 2)
-    step = np.arange(len(extra)) - np.repeat(np.cumsum(2 * half[more] - 2) - (2 * half[more] - 2), 2 * half[more] - 2)
-    step = step + 1 + (step >= half[extra] - 1)  # 1 .. 2 half - 1, the middle left out
-    u = step / (2.0 * half[extra])
-    tip = np.vstack([p0, p1, 0.5 * (p0 + p1), p0[extra] + u[:, None] * d[extra]])
-    dtip = np.vstack([dp, dp, dp, dp[extra]])
-    pose, pose_d, pose_dd = pose_from_tip(machine, [tip, dtip, np.zeros_like(tip)])
-    dyn = dynamics_for(machine)
-    a, b, c, na, nb, nc, k, k2 = dyn.evaluate(dyn.path_coefficients, pose, pose_d, pose_dd)
-    fr = machine.friction
-    vv = np.concatenate([v, v, v, v[extra]])
-    m = 3 * n + len(extra)
-    low = np.zeros((m, 1)) if v_low is None else np.concatenate([v_low, v_low, v_low, v_low[extra]])[:, None]
-    sg = np.zeros(m) if sign is None else np.concatenate([sign, sign, sign, sign[extra]]).astype(float)
+class _LineLoads:
+    """The drive loads along straight lines as functions of the acceleration along them.
 
-    # The speed terms do not depend on the acceleration searched for: computed once per speed.
-    by_speed = []
-    for sd in (low, vv[:, None]):
-        qd = k * sd
-        by_speed.append((b * sd**2, nb * sd**2, qd, np.tanh(qd / fr.sign_velocity_scale), fr.viscous * qd,
-                         k2 * sd**2))
+    Built for each point of each line p0 -> p1 (its ends, its middle, and on a line longer than 2
+    :data:`SAMPLE_STEP` points at most that far apart, ``extra`` naming their lines) at the speeds
+    speeds from ``v_low`` (None: rest) to ``v`` (m/s), for the ``sign`` (+1, -1, 0: both) of the
+    acceleration that matters there.  Along a straight line at path speed sd and acceleration x,
+    drive i's force is ``f = a x + beta + m |N1 x + N0|`` (``beta``: the speed terms, Coulomb and
+    viscous friction; ``m = mu tanh(qd / scale)``; N the rail's normal reaction, affine in x) and
+    its acceleration ``k x + k2 sd^2``: :meth:`ok` tests accelerations, :meth:`largest` solves for
+    the largest directly (``f = +-L`` is a quadratic in x once the norm is squared away)."""
 
-    def ok(acc: np.ndarray) -> np.ndarray:
-        good = np.ones(m, bool)
+    def __init__(self, machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray, v: np.ndarray,
+                 v_low: np.ndarray | None, sign: np.ndarray | None):
+        n = len(p0)
+        d = p1 - p0
+        self.length = ln = np.linalg.norm(d[:, :3], axis=1)
+        dp = np.divide(d, ln[:, None], out=np.zeros_like(d), where=ln[:, None] > 0)
+        # A long line is sampled every SAMPLE_STEP at most too (the loads change with the position):
+        # these points come after the ends and middles.
+        half = np.ceil(ln / (2.0 * SAMPLE_STEP)).astype(int)  # 2 half + 1 points along the line
+        more = np.flatnonzero(half > 1)
+        per = 2 * half[more] - 2
+        self.extra = extra = np.repeat(more, per)
+        step = np.arange(len(extra)) - np.repeat(np.cumsum(per) - per, per)
+        step = step + 1 + (step >= half[extra] - 1)  # 1 .. 2 half - 1, the middle left out
+        u = step / (2.0 * half[extra])
+        tip = np.vstack([p0, p1, 0.5 * (p0 + p1), p0[extra] + u[:, None] * d[extra]])
+        dtip = np.vstack([dp, dp, dp, dp[extra]])
+        pose, pose_d, pose_dd = pose_from_tip(machine, [tip, dtip, np.zeros_like(tip)])
+        dyn = dynamics_for(machine)
+        self.coef = dyn.evaluate(dyn.path_coefficients, pose, pose_d, pose_dd)  # a, b, c, na, nb, nc, k, k2
+        self.n, self.m = n, 3 * n + len(extra)
+        self.limits = limits.replace(**{name: None if value is None else LOAD_MARGIN * value for name, value in
+                                        (("force", limits.force), ("power", limits.power),
+                                         ("acceleration", limits.acceleration))})
+        points = lambda x: np.concatenate([x, x, x, x[extra]])  # noqa: E731  (a value per line, per point)
+        self.sign = np.zeros(self.m) if sign is None else points(sign).astype(float)
+        a, b, c, na, nb, nc, k, k2 = self.coef
+        fr = machine.friction
+        # The terms that do not depend on the acceleration, once per speed: the lowest (rest or
+        # v_low), the highest, and per drive where its speed terms b sd^2 + viscous qd peak in
+        # between (an extremum of f inside the range: at a drive with b < 0 the force can be 1 %
+        # above both ends).  Starting from rest, friction rises from 0 to its full value in the
+        # direction of motion within a few mm/s: both states are checked there.
+        low = np.zeros(self.m) if v_low is None else points(v_low)
+        high = points(v)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            turn = np.where(b != 0, -fr.viscous * k / (2.0 * b), 0.0)
+        inner = np.clip(turn, low[:, None], high[:, None])
+        self.by_speed = []
+        speeds = [(low[:, None], False), (high[:, None], False), (inner, False)]
+        if (low == 0).any():
+            speeds.append((low[:, None], True))
+        for sd, moving_off in speeds:
+            qd = k * sd
+            sign_qd = np.tanh(qd / fr.sign_velocity_scale)
+            if moving_off:
+                sign_qd = np.where(sd > 0, sign_qd, np.sign(k))
+            beta = b * sd**2 + c + fr.coulomb * sign_qd + fr.viscous * qd
+            sd2 = sd**2 if sd.shape[1] == 1 else np.repeat(sd**2, 3, axis=1)
+            self.by_speed.append((qd, beta, fr.normal_coefficient * sign_qd, nb * sd2 + nc, k2 * sd**2))
+
+    def per_line(self, values: np.ndarray, reduce: np.ufunc) -> np.ndarray:
+        """One value per line from one per point, ``reduce`` (np.minimum, np.logical_and) over its points."""
+        n = self.n
+        out = reduce(reduce(values[:n], values[n:2 * n]), values[2 * n:3 * n])
+        reduce.at(out, self.extra, values[3 * n:])
+        return out
+
+    def _force(self, x: np.ndarray, beta: np.ndarray, m_coef: np.ndarray, n0: np.ndarray) -> np.ndarray:
+        """Drive forces (m, 4) at the accelerations x along the line: (m, 1), or (m, 4) one per drive."""
+        a, na = self.coef[0], self.coef[3]
+        nv = (na * (np.repeat(x, 3, axis=1) if x.shape[1] > 1 else x) + n0).reshape(-1, 4, 3)
+        return a * x + beta + m_coef * np.sqrt(np.einsum("ijk,ijk->ij", nv, nv))
+
+    def _bound(self, qd: np.ndarray) -> np.ndarray | None:
+        """The bound on |f| (m, 4) from the force and power limits at drive velocities qd (None: none)."""
+        lim = self.limits
+        bound = np.full(qd.shape, np.inf if lim.force is None else float(lim.force))
+        if lim.power is not None:
+            with np.errstate(divide="ignore"):
+                bound = np.minimum(bound, np.where(qd != 0, lim.power / np.abs(qd), np.inf))
+        return None if np.isinf(bound).all() else bound
+
+    def ok(self, acc: np.ndarray) -> np.ndarray:
+        """Whether the acceleration ``acc`` (m/s^2, one per point) keeps every drive within its limits."""
+        lim = self.limits
+        k = self.coef[6]
+        good = np.ones(self.m, bool)
         for direction in (1.0, -1.0):
-            use = sg * direction >= 0  # this sign matters for the line
-            sdd = direction * acc[:, None]
-            for b_sd2, nb_sd2, qd, sign_qd, viscous_qd, k2_sd2 in by_speed:
-                nv = (na * sdd + nb_sd2 + nc).reshape(-1, 4, 3)
-                normal = np.sqrt(np.einsum("ijk,ijk->ij", nv, nv))
-                f = a * sdd + b_sd2 + c + (fr.coulomb + fr.normal_coefficient * normal) * sign_qd + viscous_qd
-                qdd = k * sdd + k2_sd2
-                fine = np.ones(m, bool)
-                if limits.force is not None:
-                    fine &= np.all(np.abs(f) <= limits.force, axis=1)
-                if limits.power is not None:
-                    fine &= np.all(np.abs(f * qd) <= limits.power, axis=1)
-                if limits.acceleration is not None:
-                    fine &= np.all(np.abs(qdd) <= limits.acceleration, axis=1)
+            use = self.sign * direction >= 0  # this sign matters for the line
+            x = direction * acc[:, None]
+            for qd, beta, m_coef, n0, k2_sd2 in self.by_speed:
+                fine = np.ones(self.m, bool)
+                bound = self._bound(qd)
+                if bound is not None:
+                    fine &= np.all(np.abs(self._force(x, beta, m_coef, n0)) <= bound, axis=1)
+                if lim.acceleration is not None:
+                    fine &= np.all(np.abs(k * x + k2_sd2) <= lim.acceleration, axis=1)
                 good &= fine | ~use
         return good
 
-    return ok, ln, extra
+    def largest(self) -> np.ndarray:
+        """The largest acceleration (m/s^2) per point, of the signs that matter, that keeps every drive
+        within its limits at both speeds (at most MAX_ACCEL).
+
+        Where f crosses +-L, ``(a x + beta -+ L)^2 = m^2 |N1 x + N0|^2``: of the roots of that
+        quadratic, those where |f| is at the bound are kept (the other branch's roots are not, but
+        for a touch within rounding, which can only lower the cap); the nearest of each sign
+        bounds the cap.  Where cruising already breaks a limit, see :meth:`bisected`."""
+        lim = self.limits
+        a, na, k = self.coef[0], self.coef[3], self.coef[6]
+        m = self.m
+        up, down = np.full(m, MAX_ACCEL), np.full(m, MAX_ACCEL)  # the caps for speeding up and slowing down
+        broken = np.zeros(m, bool)  # a limit broken while cruising
+        n1 = na.reshape(-1, 4, 3)
+        q2 = np.einsum("ijk,ijk->ij", n1, n1)
+        sides = np.array([1.0, -1.0])[:, None, None]
+        for qd, beta, m_coef, n0, k2_sd2 in self.by_speed:
+            bound = self._bound(qd)
+            if bound is not None:
+                n0v = n0.reshape(-1, 4, 3)
+                q1, q0 = np.einsum("ijk,ijk->ij", n1, n0v), np.einsum("ijk,ijk->ij", n0v, n0v)
+                broken |= np.any(np.abs(beta + m_coef * np.sqrt(q0)) > bound, axis=1)
+                finite = np.isfinite(bound)
+                mm = m_coef**2
+                quad = a * a - mm * q2
+                shift = np.where(finite, beta - sides * bound, 0.0)  # (2, m, 4): f = +L and f = -L
+                half_b = a * shift - mm * q1
+                const = shift * shift - mm * q0
+                root = np.sqrt(np.maximum(half_b * half_b - quad * const, 0.0))
+                qq = -(half_b + np.where(half_b >= 0, root, -root))  # stable: x = qq / A and C / qq
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    x = np.stack([qq / quad, const / qq])
+                x = np.where(np.isfinite(x) & finite, x, 0.0)
+                f = a * x + beta + m_coef * np.sqrt(np.maximum((q2 * x + 2.0 * q1) * x + q0, 0.0))
+                at_bound = (np.abs(f) >= bound * (1.0 - 1e-6)) & (x != 0.0)
+                up = np.minimum(up, np.where(at_bound & (x > 0), x, np.inf).min(axis=(0, 1, 3)))
+                down = np.minimum(down, np.where(at_bound & (x < 0), -x, np.inf).min(axis=(0, 1, 3)))
+            if lim.acceleration is not None:
+                broken |= np.any(np.abs(k2_sd2) > lim.acceleration, axis=1)
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    hi, lo = (lim.acceleration - k2_sd2) / k, (-lim.acceleration - k2_sd2) / k
+                top, bottom = np.where(k > 0, hi, lo), np.where(k > 0, lo, hi)  # k x + k2 sd^2 within +-A
+                up = np.minimum(up, np.where(k != 0, top, np.inf).min(axis=1))
+                down = np.minimum(down, np.where(k != 0, -bottom, np.inf).min(axis=1))
+        cap = np.clip(np.minimum(np.where(self.sign >= 0, up, np.inf), np.where(self.sign <= 0, down, np.inf)),
+                      MIN_ACCEL, MAX_ACCEL)
+        at = np.flatnonzero(broken)
+        if len(at):
+            # Cruising breaks a limit there, which the one sign that matters may still mend (slowing
+            # down sheds a power excess): those few points are searched for by bisection.
+            cap[at] = self._take(at).bisected()
+        return cap
+
+    def _take(self, at: np.ndarray) -> _LineLoads:
+        """The loads at the points ``at`` only (for :meth:`ok` and :meth:`bisected`)."""
+        out = object.__new__(_LineLoads)
+        out.limits, out.m, out.sign = self.limits, len(at), self.sign[at]
+        out.coef = [c[at] for c in self.coef]
+        out.by_speed = [tuple(t[at] for t in terms) for terms in self.by_speed]
+        return out
+
+    def bisected(self) -> np.ndarray:
+        """The largest acceleration passing :meth:`ok`, by bisection on a log scale from MIN_ACCEL to
+        MAX_ACCEL (1.8 % steps, finer than the written grid; MIN_ACCEL where none passes)."""
+        lo, hi = np.full(self.m, math.log(MIN_ACCEL)), np.full(self.m, math.log(MAX_ACCEL))
+        for _ in range(BISECT_STEPS):
+            mid = 0.5 * (lo + hi)
+            good = self.ok(np.exp(mid))
+            lo, hi = np.where(good, mid, lo), np.where(good, hi, mid)
+        return np.exp(lo)
 
 
 def accel_caps(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray, v: np.ndarray,
                v_low: np.ndarray | None = None, sign: np.ndarray | None = None) -> np.ndarray:
     """Largest acceleration (m/s^2) along each straight line p0 -> p1 (tip x, y, z m, theta rad;
-    (n, 4) each) that every drive allows with either sign, at both ends and its middle, at rest
-    and at speed v (m/s): a Klipper trapezoid on the line stays within every limit.  ``v_low``
+    (n, 4) each) that every drive allows with either sign, at both ends and its middle, over the
+    speeds from rest to v (m/s): a Klipper trapezoid on the line stays within every limit.  ``v_low``
     (m/s) replaces rest as the lower speed and ``sign`` (+1 speeding up, -1 slowing down, 0
     either) restricts the sign, for a piece whose speed only moves one way between the two."""
-    n = len(p0)
-    if n == 0:
+    if len(p0) == 0:
         return np.zeros(0)
-    ok, ln, extra = _line_check(machine, limits, p0, p1, v, v_low, sign)
-    m = 3 * n + len(extra)
-    # Bisection on a log scale: the written value is rounded down to a 5 % grid anyway.
-    lo, hi = np.full(m, math.log(MIN_ACCEL)), np.full(m, math.log(MAX_ACCEL))
-    for _ in range(BISECT_STEPS):
-        mid = 0.5 * (lo + hi)
-        g = ok(np.exp(mid))
-        lo, hi = np.where(g, mid, lo), np.where(g, hi, mid)
-    low = np.minimum(np.minimum(lo[:n], lo[n:2 * n]), lo[2 * n:3 * n])
-    np.minimum.at(low, extra, lo[3 * n:])
-    cap = np.exp(low)
+    loads = _LineLoads(machine, limits, p0, p1, v, v_low, sign)
+    cap, ln = loads.per_line(loads.largest(), np.minimum), loads.length
     # A line too short to have a direction gets the smallest cap of the others (it moves nowhere).
     return np.where(ln > 0, cap, cap[ln > 0].min() if (ln > 0).any() else MIN_ACCEL)
 
@@ -242,15 +351,13 @@ def accel_caps(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray,
 def accel_ok(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray, accel: np.ndarray,
              v: np.ndarray, v_low: np.ndarray, sign: np.ndarray) -> np.ndarray:
     """Whether ``accel`` (m/s^2) along each line p0 -> p1 keeps every drive within its limits at
-    its ends and middle, at the speeds ``v_low`` and ``v`` (m/s), with the ``sign`` given."""
+    its ends and middle, over the speeds from ``v_low`` to ``v`` (m/s), with the ``sign`` given."""
     if len(p0) == 0:
         return np.ones(0, bool)
-    ok, ln, extra = _line_check(machine, limits, p0, p1, v, v_low, sign)
-    n = len(p0)
-    g = ok(np.concatenate([accel, accel, accel, accel[extra]]))
-    good = g[:n] & g[n:2 * n] & g[2 * n:3 * n]
-    np.logical_and.at(good, extra, g[3 * n:])
-    return good | (ln == 0)
+    loads = _LineLoads(machine, limits, p0, p1, v, v_low, sign)
+    x = accel
+    good = loads.per_line(loads.ok(np.concatenate([x, x, x, x[loads.extra]])), np.logical_and)
+    return good | (loads.length == 0)
 
 
 def _floor_to_grid(x: np.ndarray, ratio: float) -> np.ndarray:

@@ -1,0 +1,62 @@
+"""The acceleration caps of written lines: the direct solve against a bisection and a dense sweep."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from speedopt.dynamics import dynamics_for
+from speedopt.firmware import encode
+from speedopt.kinematics import pose_from_tip
+from speedopt.machine import load_machine
+
+
+@pytest.fixture(scope="module")
+def lines():
+    """Random lines in the printable region: 0.1-20 mm long, speeds up to 1.5 m/s, all signs."""
+    rng = np.random.default_rng(7)
+    n = 400
+    p0 = np.array([0.0, 0.0, 0.05, 0.0]) + rng.uniform(-0.04, 0.04, (n, 4)) * [1, 1, 0.5, 0]
+    d = rng.normal(size=(n, 4)) * [1, 1, 0.3, 0]
+    d /= np.linalg.norm(d[:, :3], axis=1)[:, None]
+    p1 = p0 + d * rng.choice([1e-4, 1e-3, 5e-3, 2e-2], n)[:, None]
+    v = rng.uniform(0.0, 1.5, n)
+    return p0, p1, v, v * rng.uniform(0, 1, n), rng.choice([-1.0, 0.0, 1.0], n)
+
+
+def test_direct_caps_are_the_bisection_limit(lines):
+    """Solved directly, each point's cap is where its check flips: passing just below, failing just
+    above, and at or above a 9-step bisection of the same check (within its 1.8 % step)."""
+    machine = load_machine()
+    p0, p1, v, low, sign = lines
+    loads = encode._LineLoads(machine, machine.limits, p0, p1, v, low, sign)
+    cap = loads.largest()
+    inner = (cap > encode.MIN_ACCEL) & (cap < encode.MAX_ACCEL)
+    assert inner.mean() > 0.9
+    assert loads.ok(cap * (1 - 1e-7))[inner].mean() > 0.98  # the rest: cruising breaks a limit (bisected)
+    assert not loads.ok(cap * (1 + 1e-6))[inner].any() or loads.ok(cap * (1 + 1e-6))[inner].mean() < 0.01
+    bisected = loads.bisected()
+    ratio = cap / bisected
+    assert ratio.min() >= 1 - 1e-9 and ratio.max() <= np.exp(np.log(encode.MAX_ACCEL / encode.MIN_ACCEL) / 2**9) + 1e-9
+
+
+def test_caps_hold_over_the_whole_speed_range():
+    """A Klipper trapezoid on a line passes every speed from rest to its peak: at the cap, every
+    drive's force stays within the margin at every speed of a dense sweep, also where it peaks
+    between the two ends (a drive with b < 0: the old rest-and-peak check missed it by 1 %)."""
+    machine = load_machine()
+    lim = machine.limits
+    p0 = np.array([[9.775e-3, -4.860e-3, 19.95e-3, 0.0], [0.02, 0.01, 0.04, 0.0], [-0.03, 0.0, 0.1, 0.0]])
+    p1 = p0 + np.array([[0.0, 3.973e-3, 0.0, 0.0], [4e-3, -2e-3, 0.0, 0.0], [0.0, 0.0, -2e-3, 0.0]])
+    v = np.array([0.807, 1.2, 0.6])
+    cap = encode.accel_caps(machine, lim, p0, p1, v)
+    dyn = dynamics_for(machine)
+    for i in range(len(p0)):
+        u = (p1[i] - p0[i]) / np.linalg.norm((p1[i] - p0[i])[:3])
+        sd = np.concatenate([[0.0, 1e-4, 1e-3], np.linspace(0.0, v[i], 200)])
+        for pt in (p0[i], p1[i], 0.5 * (p0[i] + p1[i])):
+            for sign in (1.0, -1.0):
+                tip = np.repeat(pt[None], len(sd), axis=0)
+                pose = pose_from_tip(machine, [tip, sd[:, None] * u, np.repeat(sign * cap[i] * u[None], len(sd), 0)])
+                f = dyn.full(*pose)["f"]
+                assert np.abs(f).max() <= lim.force * encode.LOAD_MARGIN * (1 + 1e-6)
