@@ -30,6 +30,7 @@ SI inside; the entry handed to the writer (:class:`PolylineEntry`) is in G-code 
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -161,17 +162,16 @@ def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
 class _LineLoads:
     """The drive loads along straight lines as functions of the acceleration along them.
 
-    Built for each point of each line p0 -> p1 (its ends, its middle, and on a line longer than 2
-    :data:`SAMPLE_STEP` points at most that far apart, ``extra`` naming their lines) at the speeds
-    speeds from ``v_low`` (None: rest) to ``v`` (m/s), for the ``sign`` (+1, -1, 0: both) of the
-    acceleration that matters there.  Along a straight line at path speed sd and acceleration x,
-    drive i's force is ``f = a x + beta + m |N1 x + N0|`` (``beta``: the speed terms, Coulomb and
-    viscous friction; ``m = mu tanh(qd / scale)``; N the rail's normal reaction, affine in x) and
-    its acceleration ``k x + k2 sd^2``: :meth:`ok` tests accelerations, :meth:`largest` solves for
+    The path coefficients are evaluated once for each point of each line p0 -> p1 (its ends, its
+    middle, and on a line longer than 2 :data:`SAMPLE_STEP` points at most that far apart,
+    ``extra`` naming their lines); :meth:`at` gives the speeds and signs to check.  Along a
+    straight line at path speed sd and acceleration x, drive i's force is
+    ``f = a x + beta + m |N1 x + N0|`` (``beta``: the speed terms, Coulomb and viscous friction;
+    ``m = mu tanh(qd / scale)``; N the rail's normal reaction, affine in x) and its acceleration
+    ``k x + k2 sd^2``: :meth:`ok` tests accelerations, :meth:`largest` solves for
     the largest directly (``f = +-L`` is a quadratic in x once the norm is squared away)."""
 
-    def __init__(self, machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray, v: np.ndarray,
-                 v_low: np.ndarray | None, sign: np.ndarray | None):
+    def __init__(self, machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray):
         n = len(p0)
         d = p1 - p0
         self.length = ln = np.linalg.norm(d[:, :3], axis=1)
@@ -191,27 +191,36 @@ class _LineLoads:
         dyn = dynamics_for(machine)
         self.coef = dyn.evaluate(dyn.path_coefficients, pose, pose_d, pose_dd)  # a, b, c, na, nb, nc, k, k2
         self.n, self.m = n, 3 * n + len(extra)
+        self.friction = machine.friction
         self.limits = limits.replace(**{name: None if value is None else LOAD_MARGIN * value for name, value in
                                         (("force", limits.force), ("power", limits.power),
                                          ("acceleration", limits.acceleration))})
+        self.sign, self.by_speed = np.zeros(self.m), []
+
+    def at(self, v: np.ndarray, v_low: np.ndarray | None = None, sign: np.ndarray | None = None) -> _LineLoads:
+        """These lines run at speeds from ``v_low`` (None: rest) to ``v`` (m/s, one per line) with
+        an acceleration of the ``sign`` (+1, -1, 0: both; None: both) on each: a copy with the
+        terms that do not depend on the acceleration."""
+        out = copy.copy(self)
+        extra = self.extra
         points = lambda x: np.concatenate([x, x, x, x[extra]])  # noqa: E731  (a value per line, per point)
-        self.sign = np.zeros(self.m) if sign is None else points(sign).astype(float)
+        out.sign = np.zeros(self.m) if sign is None else points(sign).astype(float)
         a, b, c, na, nb, nc, k, k2 = self.coef
-        fr = machine.friction
-        # The terms that do not depend on the acceleration, once per speed: the lowest (rest or
-        # v_low), the highest, and per drive where its speed terms b sd^2 + viscous qd peak in
-        # between (an extremum of f inside the range: at a drive with b < 0 the force can be 1 %
-        # above both ends).  Starting from rest, friction rises from 0 to its full value in the
-        # direction of motion within a few mm/s: both states are checked there.
+        fr = self.friction
+        # Once per speed: the lowest (rest or v_low), the highest, and per drive where its speed
+        # terms b sd^2 + viscous qd peak in between (an extremum of f inside the range: at a drive
+        # with b < 0 the force can be 1 % above both ends).  Starting from rest, friction rises
+        # from 0 to its full value in the direction of motion within a few mm/s: both states are
+        # checked there.
         low = np.zeros(self.m) if v_low is None else points(v_low)
         high = points(v)
         with np.errstate(divide="ignore", invalid="ignore"):
             turn = np.where(b != 0, -fr.viscous * k / (2.0 * b), 0.0)
         inner = np.clip(turn, low[:, None], high[:, None])
-        self.by_speed = []
         speeds = [(low[:, None], False), (high[:, None], False), (inner, False)]
         if (low == 0).any():
             speeds.append((low[:, None], True))
+        out.by_speed = []
         for sd, moving_off in speeds:
             qd = k * sd
             sign_qd = np.tanh(qd / fr.sign_velocity_scale)
@@ -219,7 +228,14 @@ class _LineLoads:
                 sign_qd = np.where(sd > 0, sign_qd, np.sign(k))
             beta = b * sd**2 + c + fr.coulomb * sign_qd + fr.viscous * qd
             sd2 = sd**2 if sd.shape[1] == 1 else np.repeat(sd**2, 3, axis=1)
-            self.by_speed.append((qd, beta, fr.normal_coefficient * sign_qd, nb * sd2 + nc, k2 * sd**2))
+            out.by_speed.append((qd, beta, fr.normal_coefficient * sign_qd, nb * sd2 + nc, k2 * sd**2))
+        return out
+
+    def caps(self) -> np.ndarray:
+        """The largest acceleration (m/s^2) per line (see :func:`accel_caps`)."""
+        cap, ln = self.per_line(self.largest(), np.minimum), self.length
+        # A line too short to have a direction gets the smallest cap of the others (it moves nowhere).
+        return np.where(ln > 0, cap, cap[ln > 0].min() if (ln > 0).any() else MIN_ACCEL)
 
     def per_line(self, values: np.ndarray, reduce: np.ufunc) -> np.ndarray:
         """One value per line from one per point, ``reduce`` (np.minimum, np.logical_and) over its points."""
@@ -316,8 +332,8 @@ class _LineLoads:
 
     def _take(self, at: np.ndarray) -> _LineLoads:
         """The loads at the points ``at`` only (for :meth:`ok` and :meth:`bisected`)."""
-        out = object.__new__(_LineLoads)
-        out.limits, out.m, out.sign = self.limits, len(at), self.sign[at]
+        out = copy.copy(self)
+        out.m, out.sign = len(at), self.sign[at]
         out.coef = [c[at] for c in self.coef]
         out.by_speed = [tuple(t[at] for t in terms) for terms in self.by_speed]
         return out
@@ -342,10 +358,7 @@ def accel_caps(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray,
     either) restricts the sign, for a piece whose speed only moves one way between the two."""
     if len(p0) == 0:
         return np.zeros(0)
-    loads = _LineLoads(machine, limits, p0, p1, v, v_low, sign)
-    cap, ln = loads.per_line(loads.largest(), np.minimum), loads.length
-    # A line too short to have a direction gets the smallest cap of the others (it moves nowhere).
-    return np.where(ln > 0, cap, cap[ln > 0].min() if (ln > 0).any() else MIN_ACCEL)
+    return _LineLoads(machine, limits, p0, p1).at(v, v_low, sign).caps()
 
 
 def accel_ok(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray, accel: np.ndarray,
@@ -354,7 +367,7 @@ def accel_ok(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray, a
     its ends and middle, over the speeds from ``v_low`` to ``v`` (m/s), with the ``sign`` given."""
     if len(p0) == 0:
         return np.ones(0, bool)
-    loads = _LineLoads(machine, limits, p0, p1, v, v_low, sign)
+    loads = _LineLoads(machine, limits, p0, p1).at(v, v_low, sign)
     x = accel
     good = loads.per_line(loads.ok(np.concatenate([x, x, x, x[loads.extra]])), np.logical_and)
     return good | (loads.length == 0)
@@ -674,11 +687,8 @@ class ChainEncoder:
         rising = (v1 > v0) & (peak <= v1 * (1 + tol)) & (low >= v0 * (1 - tol))
         falling = (v0 > v1) & (peak <= v0 * (1 + tol)) & (low >= v1 * (1 - tol))
         sign = rising.astype(float) - falling
-        n_lines = len(p0)
-        both = accel_caps(self.machine, self.limits, np.vstack([p0, p0]), np.vstack([p1, p1]),
-                          np.concatenate([peak, peak]), np.concatenate([np.zeros(n_lines), low]),
-                          np.concatenate([np.zeros(n_lines), sign]))
-        cap = both[:n_lines]
+        loads = _LineLoads(self.machine, self.limits, p0, p1)  # the path coefficients once for both caps
+        cap, one_way = loads.at(peak).caps(), loads.at(peak, low, sign).caps()
         length = np.linalg.norm((p1 - p0)[:, :3], axis=1)
         # What Klipper's corner rule needs of each line at its start and end vertex (m/s^2).
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -698,7 +708,7 @@ class ChainEncoder:
         # between its lowest and highest speed is written, usually well above the two-sided one at
         # rest and at the peak; :meth:`release` checks it against what Klipper's plan does there
         # and writes the two-sided cap where that plan differs.
-        one_way = np.maximum(cap, both[n_lines:])
+        one_way = np.maximum(cap, one_way)
         level0, level1 = grid_speed(v0), grid_speed(v1)
         # The pieces of every line at once: [end piece at its start], middle, [end piece at its end].
         count = 1 + bound0.astype(int) + bound1

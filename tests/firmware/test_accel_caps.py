@@ -29,7 +29,7 @@ def test_direct_caps_are_the_bisection_limit(lines):
     above, and at or above a 9-step bisection of the same check (within its 1.8 % step)."""
     machine = load_machine()
     p0, p1, v, low, sign = lines
-    loads = encode._LineLoads(machine, machine.limits, p0, p1, v, low, sign)
+    loads = encode._LineLoads(machine, machine.limits, p0, p1).at(v, low, sign)
     cap = loads.largest()
     inner = (cap > encode.MIN_ACCEL) & (cap < encode.MAX_ACCEL)
     assert inner.mean() > 0.9
