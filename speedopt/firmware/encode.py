@@ -190,6 +190,11 @@ class _LineLoads:
         pose, pose_d, pose_dd = pose_from_tip(machine, [tip, dtip, np.zeros_like(tip)])
         dyn = dynamics_for(machine)
         self.coef = dyn.evaluate(dyn.path_coefficients, pose, pose_d, pose_dd)  # a, b, c, na, nb, nc, k, k2
+        # |N|^2 = |N1 x + N0|^2 with N0 = nb sd^2 + nc, from the dot products of each drive's three
+        # normal vectors (4 values per point instead of 12 for every speed and acceleration tried).
+        na, nb, nc = (v.reshape(-1, 4, 3) for v in self.coef[3:6])
+        self.dots = {key: np.einsum("ijk,ijk->ij", u, w) for key, u, w in
+                     (("aa", na, na), ("ab", na, nb), ("ac", na, nc), ("bb", nb, nb), ("bc", nb, nc), ("cc", nc, nc))}
         self.n, self.m = n, 3 * n + len(extra)
         self.friction = machine.friction
         self.limits = limits.replace(**{name: None if value is None else LOAD_MARGIN * value for name, value in
@@ -205,7 +210,8 @@ class _LineLoads:
         extra = self.extra
         points = lambda x: np.concatenate([x, x, x, x[extra]])  # noqa: E731  (a value per line, per point)
         out.sign = np.zeros(self.m) if sign is None else points(sign).astype(float)
-        a, b, c, na, nb, nc, k, k2 = self.coef
+        a, b, c, _, _, _, k, k2 = self.coef
+        dots = self.dots
         fr = self.friction
         # Once per speed: the lowest (rest or v_low), the highest, and per drive where its speed
         # terms b sd^2 + viscous qd peak in between (an extremum of f inside the range: at a drive
@@ -226,9 +232,11 @@ class _LineLoads:
             sign_qd = np.tanh(qd / fr.sign_velocity_scale)
             if moving_off:
                 sign_qd = np.where(sd > 0, sign_qd, np.sign(k))
-            beta = b * sd**2 + c + fr.coulomb * sign_qd + fr.viscous * qd
-            sd2 = sd**2 if sd.shape[1] == 1 else np.repeat(sd**2, 3, axis=1)
-            out.by_speed.append((qd, beta, fr.normal_coefficient * sign_qd, nb * sd2 + nc, k2 * sd**2))
+            sd2 = sd**2
+            beta = b * sd2 + c + fr.coulomb * sign_qd + fr.viscous * qd
+            q1 = dots["ab"] * sd2 + dots["ac"]  # N1 . N0
+            q0 = (dots["bb"] * sd2 + 2.0 * dots["bc"]) * sd2 + dots["cc"]  # |N0|^2
+            out.by_speed.append((qd, beta, fr.normal_coefficient * sign_qd, q1, q0, k2 * sd2, self._bound(qd)))
         return out
 
     def caps(self) -> np.ndarray:
@@ -244,11 +252,12 @@ class _LineLoads:
         reduce.at(out, self.extra, values[3 * n:])
         return out
 
-    def _force(self, x: np.ndarray, beta: np.ndarray, m_coef: np.ndarray, n0: np.ndarray) -> np.ndarray:
-        """Drive forces (m, 4) at the accelerations x along the line: (m, 1), or (m, 4) one per drive."""
-        a, na = self.coef[0], self.coef[3]
-        nv = (na * (np.repeat(x, 3, axis=1) if x.shape[1] > 1 else x) + n0).reshape(-1, 4, 3)
-        return a * x + beta + m_coef * np.sqrt(np.einsum("ijk,ijk->ij", nv, nv))
+    def _force(self, x: np.ndarray, beta: np.ndarray, m_coef: np.ndarray, q1: np.ndarray,
+               q0: np.ndarray) -> np.ndarray:
+        """Drive forces at the accelerations x along the line ((m, 1), or one per drive), with
+        the terms of one speed (see :meth:`at`)."""
+        normal2 = (self.dots["aa"] * x + 2.0 * q1) * x + q0
+        return self.coef[0] * x + beta + m_coef * np.sqrt(np.maximum(normal2, 0.0))
 
     def _bound(self, qd: np.ndarray) -> np.ndarray | None:
         """The bound on |f| (m, 4) from the force and power limits at drive velocities qd (None: none)."""
@@ -267,11 +276,10 @@ class _LineLoads:
         for direction in (1.0, -1.0):
             use = self.sign * direction >= 0  # this sign matters for the line
             x = direction * acc[:, None]
-            for qd, beta, m_coef, n0, k2_sd2 in self.by_speed:
+            for _, beta, m_coef, q1, q0, k2_sd2, bound in self.by_speed:
                 fine = np.ones(self.m, bool)
-                bound = self._bound(qd)
                 if bound is not None:
-                    fine &= np.all(np.abs(self._force(x, beta, m_coef, n0)) <= bound, axis=1)
+                    fine &= np.all(np.abs(self._force(x, beta, m_coef, q1, q0)) <= bound, axis=1)
                 if lim.acceleration is not None:
                     fine &= np.all(np.abs(k * x + k2_sd2) <= lim.acceleration, axis=1)
                 good &= fine | ~use
@@ -286,18 +294,13 @@ class _LineLoads:
         for a touch within rounding, which can only lower the cap); the nearest of each sign
         bounds the cap.  Where cruising already breaks a limit, see :meth:`bisected`."""
         lim = self.limits
-        a, na, k = self.coef[0], self.coef[3], self.coef[6]
+        a, k, q2 = self.coef[0], self.coef[6], self.dots["aa"]
         m = self.m
         up, down = np.full(m, MAX_ACCEL), np.full(m, MAX_ACCEL)  # the caps for speeding up and slowing down
         broken = np.zeros(m, bool)  # a limit broken while cruising
-        n1 = na.reshape(-1, 4, 3)
-        q2 = np.einsum("ijk,ijk->ij", n1, n1)
         sides = np.array([1.0, -1.0])[:, None, None]
-        for qd, beta, m_coef, n0, k2_sd2 in self.by_speed:
-            bound = self._bound(qd)
+        for _, beta, m_coef, q1, q0, k2_sd2, bound in self.by_speed:
             if bound is not None:
-                n0v = n0.reshape(-1, 4, 3)
-                q1, q0 = np.einsum("ijk,ijk->ij", n1, n0v), np.einsum("ijk,ijk->ij", n0v, n0v)
                 broken |= np.any(np.abs(beta + m_coef * np.sqrt(q0)) > bound, axis=1)
                 finite = np.isfinite(bound)
                 mm = m_coef**2
@@ -335,7 +338,8 @@ class _LineLoads:
         out = copy.copy(self)
         out.m, out.sign = len(at), self.sign[at]
         out.coef = [c[at] for c in self.coef]
-        out.by_speed = [tuple(t[at] for t in terms) for terms in self.by_speed]
+        out.dots = {key: v[at] for key, v in self.dots.items()}
+        out.by_speed = [tuple(None if t is None else t[at] for t in terms) for terms in self.by_speed]
         return out
 
     def bisected(self) -> np.ndarray:
