@@ -239,6 +239,28 @@ class _LineLoads:
             out.by_speed.append((qd, beta, fr.normal_coefficient * sign_qd, q1, q0, k2 * sd2, self._bound(qd)))
         return out
 
+    def lines(self, idx: np.ndarray) -> _LineLoads:
+        """The loads of the lines ``idx`` only (in that order, repeats allowed), without their speeds."""
+        n = self.n
+        first = np.searchsorted(self.extra, np.arange(n + 1))  # each line's extra points (sorted by line)
+        count = np.diff(first)[idx]
+        start = np.repeat(first[idx] - np.cumsum(count) + count, count)
+        extra_points = 3 * n + start + np.arange(count.sum())
+        points = np.concatenate([idx, n + idx, 2 * n + idx, extra_points]).astype(int)
+        out = copy.copy(self)
+        out.n, out.m, out.length = len(idx), len(points), self.length[idx]
+        out.extra = np.repeat(np.arange(len(idx)), count)
+        out.coef = [c[points] for c in self.coef]
+        out.dots = {key: v[points] for key, v in self.dots.items()}
+        out.sign, out.by_speed = np.zeros(out.m), []
+        return out
+
+    def holds(self, accel: np.ndarray) -> np.ndarray:
+        """Whether the acceleration ``accel`` (m/s^2, one per line) keeps every drive within its
+        limits at all the line's points (a line without length always holds)."""
+        x = np.concatenate([accel, accel, accel, accel[self.extra]])
+        return self.per_line(self.ok(x), np.logical_and) | (self.length == 0)
+
     def caps(self) -> np.ndarray:
         """The largest acceleration (m/s^2) per line (see :func:`accel_caps`)."""
         cap, ln = self.per_line(self.largest(), np.minimum), self.length
@@ -371,10 +393,7 @@ def accel_ok(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray, a
     its ends and middle, over the speeds from ``v_low`` to ``v`` (m/s), with the ``sign`` given."""
     if len(p0) == 0:
         return np.ones(0, bool)
-    loads = _LineLoads(machine, limits, p0, p1).at(v, v_low, sign)
-    x = accel
-    good = loads.per_line(loads.ok(np.concatenate([x, x, x, x[loads.extra]])), np.logical_and)
-    return good | (loads.length == 0)
+    return _LineLoads(machine, limits, p0, p1).at(v, v_low, sign).holds(accel)
 
 
 def _floor_to_grid(x: np.ndarray, ratio: float) -> np.ndarray:
@@ -875,11 +894,13 @@ class ChainEncoder:
                 out[0][j], out[1][j], out[2][j] = s2[i], c2[i], e2[i]
         return out[0], out[1], out[2]
 
-    def _violations(self, r: dict[str, np.ndarray], kind, accel, s2, c2, e2, base: int) -> tuple:
+    def _violations(self, r: dict[str, np.ndarray], kind, accel, s2, c2, e2, base: int,
+                    loads: tuple[_LineLoads | None, np.ndarray]) -> tuple:
         """Rows where Klipper's plan breaks the encoding: end pieces that change speed, and lines
         whose acceleration above their two-sided cap breaks a limit at the speeds and sign Klipper
         gives them there (``s2``, ``c2``, ``e2``: the lowest start, highest cruise and lowest end
-        speed^2 of each row over the plans that may happen)."""
+        speed^2 of each row over the plans that may happen).  ``loads``: the loads of the rows
+        that may be checked, and each row's place among them."""
         end_bad = (kind == END) & ((c2 > s2) | (c2 > e2))
         end_bad[:base] = False
         line_bad = np.zeros(len(kind), bool)
@@ -888,9 +909,10 @@ class ChainEncoder:
         up, down = np.flatnonzero(check & (c2 > s2)), np.flatnonzero(check & (c2 > e2))
         j = np.concatenate([up, down])  # speeding up from the start, slowing down to the end: one evaluation
         if len(j):
-            good = accel_ok(self.machine, self.limits, r["tip_start"][j], r["tip"][j], accel[j] * 1e-3,
-                            np.sqrt(c2[j]) * 1e-3, np.sqrt(np.concatenate([s2[up], e2[down]])) * 1e-3,
-                            np.concatenate([np.ones(len(up)), -np.ones(len(down))]))
+            rows, slot = loads
+            low = np.sqrt(np.concatenate([s2[up], e2[down]])) * 1e-3
+            sign = np.concatenate([np.ones(len(up)), -np.ones(len(down))])
+            good = rows.lines(slot[j]).at(np.sqrt(c2[j]) * 1e-3, low, sign).holds(accel[j] * 1e-3)
             line_bad[j[~good]] = True
         return end_bad, line_bad
 
@@ -928,6 +950,12 @@ class ChainEncoder:
             end_cap = np.full(len(idx), np.inf)
             is_end = kind == END
             mono = np.flatnonzero(kind == MONO)
+            # The rows :meth:`_violations` may check (their accelerations only fall to the two-sided
+            # caps, which are not checked): their path coefficients once for every round.
+            maybe = np.flatnonzero((kind != END) & (accel > r["accel_two"]) & (np.arange(len(kind)) >= base))
+            slot = np.full(len(kind), -1)
+            slot[maybe] = np.arange(len(maybe))
+            loads = (_LineLoads(self.machine, self.limits, r["tip_start"][maybe], r["tip"][maybe]), slot)
             for attempt in range(MAX_ROUNDS):
                 if attempt == MAX_ROUNDS - 1:  # the last attempt: every line at its two-sided cap
                     accel = np.where(kind == END, accel, r["accel_two"])
@@ -948,7 +976,7 @@ class ChainEncoder:
                 stop = self._klipper_profile(cap, delta, top, r["restart"], base, carry_k, final)
                 s2, c2, e2 = self._klipper_profile(cap, delta, top, r["restart"], base, carry_k, False, free=True)
                 s2, c2, e2 = np.minimum(s2, stop[0]), np.maximum(c2, stop[1]), np.minimum(e2, stop[2])
-                end_bad, line_bad = self._violations(r, kind, accel, s2, c2, e2, base)
+                end_bad, line_bad = self._violations(r, kind, accel, s2, c2, e2, base, loads)
                 if not (end_bad.any() or line_bad.any()):
                     break
                 low = np.sqrt(np.minimum(s2, e2)[end_bad]) * (60.0 / FEED_STEP)
