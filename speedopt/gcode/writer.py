@@ -33,6 +33,15 @@ def _decimals(word: str, at_least: int) -> int:
     return min(MAX_DECIMALS, max(at_least, digits))
 
 
+def _fmt_exact(value: float, at_least: int = 3) -> str:
+    """``value`` with ``at_least`` decimals, or as many more (up to MAX_DECIMALS) as it has: a
+    relative step between positions that carry the slicer's digits loses none of them."""
+    text = _fmt(value, MAX_DECIMALS)
+    whole, _, frac = text.partition(".")
+    frac = frac.rstrip("0").ljust(at_least, "0")
+    return _fmt(float(f"{whole}.{frac}"), len(frac))
+
+
 def _fmt_feed(value: float, decimals: int) -> str:
     """A feed with ``decimals`` decimals, or more when that would round a tiny positive feed to 0
     (a printer ignores F0 and would keep the previous, faster feed)."""
@@ -208,12 +217,19 @@ class RetimedWriter:
 
     def _polyline(self, move: Move, points) -> Iterator[str]:
         """A move as polyline lines: M204 S when the acceleration changes, F when it changes,
-        axes only when their written value changes (absolute XYZ, mm; the points are machine
-        positions, written from the file's G92 origin).  The last point, where it is the move's
-        own end, keeps the slicer's digits."""
+        axes only when their written value changes (mm; the points are machine positions, written
+        from the file's G92 origin, rounded to 3 decimals).  The last point, where it is the
+        move's own end, keeps the slicer's digits.  In relative XYZ (G91) each line is the step
+        from where the one before it ends (the first from wherever the printer is), so the points
+        land where they would in absolute coordinates and the move ends where the original does."""
         words, comment = _words(move)
         origin = (*(v * 1e3 for v in move.origin), math.degrees(move.theta_origin))
         tail = f" {comment}" if comment else ""
+        relative = move.relative_xyz
+        if relative:  # where the printer is (G-code coordinates): the last polyline's point, else the move's start
+            start = (*(v * 1e3 for v in move.start), math.degrees(move.theta_start))
+            here = [float(p) if p is not None else round(start[i] - origin[i], MAX_DECIMALS)
+                    for i, p in enumerate(self.pos)]
         if not points:
             if comment:
                 yield comment
@@ -231,6 +247,16 @@ class RetimedWriter:
                 if axis == "A" and not with_a:
                     continue
                 text = _fmt(value - origin[i], 3)
+                if relative:
+                    if last:  # the original's end, every digit kept (an axis without a word stays)
+                        end = round(start[i] - origin[i] + float(words.get(axis, "0")), MAX_DECIMALS)
+                        if _fmt(end, 3) == text:
+                            text = _fmt_exact(end)
+                    if text != self.pos[i] and float(text) != here[i]:
+                        parts.append(f"{axis}{_fmt_exact(float(text) - here[i])}")
+                        here[i] = float(text)
+                        self.pos[i] = text
+                    continue
                 if last and axis in words and _fmt(float(words[axis]), 3) == text:
                     text = words[axis]
                 if text != self.pos[i]:
@@ -257,5 +283,7 @@ class RetimedWriter:
             tail = ""
         if tail:
             yield tail.lstrip()
+        if relative:  # every axis is known now (a relative move after it takes up any difference)
+            self.pos = [p if p is not None and float(p) == h else _fmt_exact(h) for p, h in zip(self.pos, here)]
         if move.relative_e:
             self.e_carry += move.e_delta - emitted

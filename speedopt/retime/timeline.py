@@ -88,11 +88,11 @@ class Timeline:
         """The move occupying [a, b] (m) of a profile (positions S, times T, speeds V) is final.
 
         ``encoder`` (a :class:`~speedopt.firmware.encode.ChainEncoder`) writes the move for a firmware
-        instead of as F pieces (moves in relative XYZ or inches keep F pieces): it gets the move
-        here, and its entry comes with :meth:`release`."""
+        instead of as F pieces (moves in inches keep F pieces): it gets the move here, and its
+        entry comes with :meth:`release`."""
         if b <= a or len(S) < 2:
             return  # zero-length moves (F-only) keep their line and take no time
-        if encoder is not None and not (m.relative_xyz or m.inches):
+        if encoder is not None and not m.inches:
             times = grid_times_at(S, T, V, np.array([a, b]))
             encoder.add(m, a, b, S, T, V)
         else:

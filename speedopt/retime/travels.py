@@ -106,7 +106,7 @@ class TravelQueue:
         """For Klipper, each travel's line (its peak speed, its drive cap), all at once; else None."""
         if self.options.firmware != "klipper":
             return [None] * len(batch)
-        use = [i for i, (m, _) in enumerate(batch) if not (m.relative_xyz or m.inches) and m.arc is None]
+        use = [i for i, (m, _) in enumerate(batch) if not m.inches and m.arc is None]
         moves = [shifted(batch[i][0], self.options.offset) for i in use]
         made = travel_entries(self.options.machine, self.options.limits,
                               np.array([[*m.start, m.theta_start] for m in moves]).reshape(-1, 4),

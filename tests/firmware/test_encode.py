@@ -127,3 +127,25 @@ def test_reproducers_run_on_klipper_within_the_limits(name):
     r = replay_lines(out, KlipperSettings())
     assert r.peak_ratio["force"] <= 1.005, r.peak_ratio
     assert all(share == 0.0 for share in r.time_above.values()), r.time_above
+
+
+def test_relative_moves_are_encoded_and_end_where_the_original_does():
+    """G91 moves with 5 decimals (a zig-zag whose points drift off the 3-decimal grid): written as
+    polylines of relative steps, they follow the path within the tolerance, end exactly where
+    the original does with all its extrusion, and Klipper runs them at speedopt's estimate
+    within the limits (as F pieces they realised 1.3x the estimate)."""
+    lines = (REPRO / "relative-mode-position-drift.gcode").read_text().splitlines()
+    tol = 0.02e-3
+    out, rep = retime_gcode(lines, options=RetimeOptions(firmware="klipper", jobs=1, flow_limit=False,
+                                                         tolerance=tol))
+    assert "G91" in out and any(x.startswith("M204 S") for x in out)
+    before = [m for m in parse_gcode(lines) if isinstance(m, Move)]
+    after = [m for m in parse_gcode(out) if isinstance(m, Move)]
+    assert len(after) > 2 * len(before)  # the corners are written as chords
+    assert after[-1].end == pytest.approx(before[-1].end, abs=1e-12)
+    assert sum(m.e_delta for m in after) == pytest.approx(sum(m.e_delta for m in before), abs=1e-9)
+    poly = np.array([before[0].start] + [m.end for m in before])
+    assert max(_dist_to_polyline(np.array(m.end), poly) for m in after) <= tol
+    r = replay_lines(out, KlipperSettings(max_velocity=5000))
+    assert r.peak_ratio["force"] <= 1.005 and all(share == 0.0 for share in r.time_above.values())
+    assert r.motion_time_s <= 1.05 * rep.duration_s
