@@ -20,7 +20,7 @@ MAX_DECIMALS = 9  # a relative remainder keeps the original's digits, up to this
 
 def _fmt(value: float, decimals: int) -> str:
     text = f"{value:.{decimals}f}"
-    return text[1:] if text.startswith("-") and float(text) == 0.0 else text
+    return text[1:] if text[0] == "-" and not text.strip("-0.") else text  # no "-0.000"
 
 
 def _decimals(word: str, at_least: int) -> int:
@@ -239,31 +239,32 @@ class RetimedWriter:
         has_e = "E" in words or (move.relative_e and self.e_carry != 0.0)
         e_start = None if move.relative_e else float(words.get("E", "0")) - move.e_delta
         emitted = 0.0
-        with_a = "A" in words
-        for n, (f, x, y, z, a_deg, feed, accel) in enumerate(points):
-            last = n == len(points) - 1
+        axes = "XYZA" if "A" in words else "XYZ"
+        pos = self.pos
+        n_last = len(points) - 1
+        for n, point in enumerate(points):
+            last = n == n_last
             parts = ["G1"]
-            for i, (axis, value) in enumerate(zip("XYZA", (x, y, z, a_deg), strict=True)):
-                if axis == "A" and not with_a:
-                    continue
-                text = _fmt(value - origin[i], 3)
+            for i, axis in enumerate(axes):
+                text = _fmt(point[i + 1] - origin[i], 3)
                 if relative:
                     if last:  # the original's end, every digit kept (an axis without a word stays)
                         end = round(start[i] - origin[i] + float(words.get(axis, "0")), MAX_DECIMALS)
                         if _fmt(end, 3) == text:
                             text = _fmt_exact(end)
-                    if text != self.pos[i] and float(text) != here[i]:
+                    if text != pos[i] and float(text) != here[i]:
                         parts.append(f"{axis}{_fmt_exact(float(text) - here[i])}")
                         here[i] = float(text)
-                        self.pos[i] = text
+                        pos[i] = text
                     continue
                 if last and axis in words and _fmt(float(words[axis]), 3) == text:
                     text = words[axis]
-                if text != self.pos[i]:
-                    parts.append(f"{axis}{text}")
-                    self.pos[i] = text
+                if text != pos[i]:
+                    parts.append(axis + text)
+                    pos[i] = text
             if len(parts) == 1:
                 continue  # nowhere to go at 3 decimals: an E-only line would stop the firmware; E carries on
+            f, feed, accel = point[0], point[5], point[6]
             if accel != self.accel_now:
                 yield f"M204 S{accel:.0f}"
                 self.accel_now = accel
@@ -274,11 +275,12 @@ class RetimedWriter:
                     value = _fmt(self.e_carry + f * move.e_delta - emitted, 5)
                     emitted += float(value) - self.e_carry
                     self.e_carry = 0.0
-                parts.append(f"E{value}")
-            ftext = _fmt_feed(feed, 1)
-            if float(ftext) != self.feed_now:
-                parts.append(f"F{ftext}")
-                self.feed_now = float(ftext)
+                parts.append("E" + value)
+            if feed != self.feed_now:  # (F written with 1 decimal, the encoder's step)
+                ftext = _fmt_feed(feed, 1)
+                if float(ftext) != self.feed_now:
+                    parts.append("F" + ftext)
+                    self.feed_now = float(ftext)
             yield " ".join(parts) + tail
             tail = ""
         if tail:
