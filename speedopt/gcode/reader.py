@@ -129,6 +129,10 @@ _CLASSIC_HEAD = re.compile(r"([GgMmTt])\s*(\d+)(?:\.(\d+))?(?![0-9_])")
 # A Klipper extended command: NAME then KEY=VALUE parameters (a value may be quoted).
 _EXTENDED_COMMAND = re.compile(
     r"([A-Za-z_][A-Za-z0-9_]*)((?:\s+[A-Za-z_][A-Za-z0-9_]*=(?:\"[^\"]*\"|'[^']*'|\S*))*)\s*")
+# The common line, "G1 X10.5 Y-3 E0.12345 F1800" (upper case, words apart, plain numbers): read
+# without the general word parser (the same words come out of it; anything else takes that path).
+_PLAIN_MOVE = re.compile(r"\s*G([0-3])((?:\s+[XYZAEFIJR][-+]?(?:\d+\.?\d*|\.\d+))*)\s*")
+_PLAIN_WORD = re.compile(r"([XYZAEFIJR])(\S+)")
 _MOVE_LETTERS = set("XYZAEFIJRNS")
 _MAGNITUDE_LETTERS = set("XYZAEFIJR")
 
@@ -254,6 +258,15 @@ def parse_gcode(lines: Iterable[str], file: str | None = None) -> Iterator[Item]
             continue
         if _CONTROL.search(code):
             raise _fail("control or undecodable character in a command (binary junk?)", number, file)
+        plain = _PLAIN_MOVE.fullmatch(code)
+        if plain is not None:
+            params: dict[str, float] = {}
+            for letter, value in _PLAIN_WORD.findall(plain.group(2)):
+                if letter in params:
+                    raise _fail(f"word {letter} given twice", number, file)
+                params[letter] = _number(letter, value, number, file)
+            yield _motion(state, f"G{plain.group(1)}", params, number, text, file)
+            continue
         head = code.split(None, 1)
         first = head[0].upper()
         if first.startswith("N") and len(head) > 1:
@@ -280,7 +293,9 @@ def _unparsed_command(code: str) -> str | None:
     number, then ``KEY=VALUE`` parameters) is passed through verbatim under its upper-case name.
     A leading ``N`` line number is skipped; a trailing ``*`` checksum is ignored.
     """
-    rest = _LINE_NUMBER.sub("", _PAREN_COMMENT.sub(" ", code).lstrip(), count=1)
+    rest = code.lstrip()
+    if "(" in rest or rest[:1] in ("N", "n"):
+        rest = _LINE_NUMBER.sub("", _PAREN_COMMENT.sub(" ", code).lstrip(), count=1)
     classic = _CLASSIC_HEAD.match(rest)
     if classic is not None:
         letter, number, fraction = classic.groups()
@@ -334,23 +349,32 @@ def _apply(state: _State, words: list[tuple[str, str]], number: int, text: str, 
         if letter not in _MOVE_LETTERS:
             raise _fail(f"unsupported word {letter} on {command}", number, file)
         params[letter] = _number(letter, value, number, file)
-    unit = INCH_MM if state.inches else 1.0
-
     if command == "G92":
-        if not any(k in params for k in "XYZAE"):
-            params = {"X": 0.0, "Y": 0.0, "Z": 0.0, "A": 0.0, "E": 0.0}
-        # G92 names the current position anew: the machine does not move, the file's origin does.
-        for i, axis in enumerate("XYZ"):
-            if axis in params:
-                state.origin[i] += state.pos[i] - params[axis] * unit
-                state.pos[i] = params[axis] * unit
-        if "A" in params:
-            state.a_origin += state.a - params["A"]
-            state.a = params["A"]
-        if "E" in params:
-            state.e = params["E"] * unit
-        return Passthrough(number, text, command)
+        return _set_position(state, params, number, text)
+    return _motion(state, command, params, number, text, file)
 
+
+def _set_position(state: _State, params: dict[str, float], number: int, text: str) -> Passthrough:
+    """G92 names the current position anew: the machine does not move, the file's origin does."""
+    unit = INCH_MM if state.inches else 1.0
+    if not any(k in params for k in "XYZAE"):
+        params = {"X": 0.0, "Y": 0.0, "Z": 0.0, "A": 0.0, "E": 0.0}
+    for i, axis in enumerate("XYZ"):
+        if axis in params:
+            state.origin[i] += state.pos[i] - params[axis] * unit
+            state.pos[i] = params[axis] * unit
+    if "A" in params:
+        state.a_origin += state.a - params["A"]
+        state.a = params["A"]
+    if "E" in params:
+        state.e = params["E"] * unit
+    return Passthrough(number, text, "G92")
+
+
+def _motion(state: _State, command: str, params: dict[str, float], number: int, text: str,
+            file: str | None) -> Move:
+    """The move a G0-G3 ``command`` with the numbers ``params`` makes from ``state`` (updated)."""
+    unit = INCH_MM if state.inches else 1.0
     if "F" in params:
         if params["F"] < 0:
             raise _fail(f"F value {params['F']:g} is negative", number, file)
