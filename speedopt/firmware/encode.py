@@ -15,15 +15,16 @@ from the neighbouring moves.  To make it run speedopt's profile:
   ``r (1 / cos(d/2) - 1)``: the turn per chord is reduced there to keep that within the tolerance;
 * **speed**: F of a line is the peak of speedopt's profile along it;
 * **acceleration**: a line's acceleration (written as ``M204 S`` when it changes) is the largest
-  that every drive allows along the line's direction, at its ends and middle (and every
-  :data:`SAMPLE_STEP` on a long line): force, power and drive acceleration, from the exact path
-  coefficients of the inverse dynamics (``Dynamics.path_coefficients``) and the friction model,
-  solved for directly (:class:`_LineLoads`), within :data:`LOAD_MARGIN` of each limit, and
-  rounded down to a geometric grid so that the value changes rarely.  It holds for either sign
-  over the speeds from rest to F (both ends, just off rest with full friction, and where a
-  drive's speed terms peak in between), or, where the profile only speeds up (or slows down)
-  along the line, for that sign over its speed range -- kept only where Klipper's own plan of
-  the written lines does the same there (see :class:`ChainEncoder`).
+  that every drive allows along the line's direction, at its ends (and its middle and every
+  :data:`SAMPLE_STEP` on a line longer than :data:`MIDDLE_FROM`): force, power and drive
+  acceleration, from the exact path coefficients of the inverse dynamics
+  (``Dynamics.path_coefficients``) and the friction model, solved for directly
+  (:class:`_LineLoads`), within :data:`LOAD_MARGIN` of each limit, and rounded down to a
+  geometric grid so that the value changes rarely.  It holds for either sign over the speeds
+  from rest to F (both ends, just off rest with full friction, and where a drive's speed terms
+  peak in between), or, where the profile only speeds up (or slows down) along the line, for
+  that sign over its speed range -- kept only where Klipper's own plan of the written lines does
+  the same there (see :class:`ChainEncoder`).
 
 SI inside; the entry handed to the writer (:class:`PolylineEntry`) is in G-code units.
 """
@@ -61,7 +62,9 @@ JOINT_STEP = 1e-12  # m: how far inside a move its ends are evaluated
 VERTEX_EPS = 1e-9  # m of s: a vertex or joint this close to a move's end is at its end
 MIN_PIECE = 0.01e-3  # m: a polygon side is not cut at a move's end closer than this to its ends
 MIN_CHORD = 0.05e-3  # m: shortest full chord of a blend polygon (3-decimal coordinates)
-SAMPLE_STEP = 5e-3  # m: a line's caps are checked at points this far apart at most (and its ends, middle)
+SAMPLE_STEP = 5e-3  # m: a line's caps are checked at points this far apart at most (and its ends)
+MIDDLE_FROM = 1e-3  # m: shorter lines are checked at their ends only (over 1e5 random lines below 1 mm the
+# middle never bound; at 5 mm it bound 0.2 % of the lines, by 4e-5 at most)
 LOAD_MARGIN = 0.995  # caps hold each limit times this at the points sampled: between them (and between the
 # two speeds) the loads measured up to 0.3 % higher (the windows solve within the same margin)
 
@@ -162,9 +165,9 @@ def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
 class _LineLoads:
     """The drive loads along straight lines as functions of the acceleration along them.
 
-    The path coefficients are evaluated once for each point of each line p0 -> p1 (its ends, its
-    middle, and on a line longer than 2 :data:`SAMPLE_STEP` points at most that far apart,
-    ``extra`` naming their lines); :meth:`at` gives the speeds and signs to check.  Along a
+    The path coefficients are evaluated once for each point of each line p0 -> p1 (its ends, and
+    on a line longer than :data:`MIDDLE_FROM` points at most :data:`SAMPLE_STEP` apart, its middle
+    among them, ``extra`` naming their lines); :meth:`at` gives the speeds and signs to check.  Along a
     straight line at path speed sd and acceleration x, drive i's force is
     ``f = a x + beta + m |N1 x + N0|`` (``beta``: the speed terms, Coulomb and viscous friction;
     ``m = mu tanh(qd / scale)``; N the rail's normal reaction, affine in x) and its acceleration
@@ -176,17 +179,16 @@ class _LineLoads:
         d = p1 - p0
         self.length = ln = np.linalg.norm(d[:, :3], axis=1)
         dp = np.divide(d, ln[:, None], out=np.zeros_like(d), where=ln[:, None] > 0)
-        # A long line is sampled every SAMPLE_STEP at most too (the loads change with the position):
-        # these points come after the ends and middles.
-        half = np.ceil(ln / (2.0 * SAMPLE_STEP)).astype(int)  # 2 half + 1 points along the line
-        more = np.flatnonzero(half > 1)
-        per = 2 * half[more] - 2
+        # A longer line is sampled inside too (the loads change with the position): its middle and
+        # every SAMPLE_STEP at most, these points coming after the ends.
+        half = np.maximum(np.ceil(ln / (2.0 * SAMPLE_STEP)), 1).astype(int)  # 2 half + 1 points along the line
+        more = np.flatnonzero(ln >= MIDDLE_FROM)
+        per = 2 * half[more] - 1
         self.extra = extra = np.repeat(more, per)
-        step = np.arange(len(extra)) - np.repeat(np.cumsum(per) - per, per)
-        step = step + 1 + (step >= half[extra] - 1)  # 1 .. 2 half - 1, the middle left out
+        step = np.arange(len(extra)) - np.repeat(np.cumsum(per) - per, per) + 1  # 1 .. 2 half - 1
         u = step / (2.0 * half[extra])
-        tip = np.vstack([p0, p1, 0.5 * (p0 + p1), p0[extra] + u[:, None] * d[extra]])
-        dtip = np.vstack([dp, dp, dp, dp[extra]])
+        tip = np.vstack([p0, p1, p0[extra] + u[:, None] * d[extra]])
+        dtip = np.vstack([dp, dp, dp[extra]])
         pose, pose_d, pose_dd = pose_from_tip(machine, [tip, dtip, np.zeros_like(tip)])
         dyn = dynamics_for(machine)
         self.coef = dyn.evaluate(dyn.path_coefficients, pose, pose_d, pose_dd)  # a, b, c, na, nb, nc, k, k2
@@ -195,7 +197,7 @@ class _LineLoads:
         na, nb, nc = (v.reshape(-1, 4, 3) for v in self.coef[3:6])
         self.dots = {key: np.einsum("ijk,ijk->ij", u, w) for key, u, w in
                      (("aa", na, na), ("ab", na, nb), ("ac", na, nc), ("bb", nb, nb), ("bc", nb, nc), ("cc", nc, nc))}
-        self.n, self.m = n, 3 * n + len(extra)
+        self.n, self.m = n, 2 * n + len(extra)
         self.friction = machine.friction
         self.limits = limits.replace(**{name: None if value is None else LOAD_MARGIN * value for name, value in
                                         (("force", limits.force), ("power", limits.power),
@@ -208,7 +210,7 @@ class _LineLoads:
         terms that do not depend on the acceleration."""
         out = copy.copy(self)
         extra = self.extra
-        points = lambda x: np.concatenate([x, x, x, x[extra]])  # noqa: E731  (a value per line, per point)
+        points = lambda x: np.concatenate([x, x, x[extra]])  # noqa: E731  (a value per line, per point)
         out.sign = np.zeros(self.m) if sign is None else points(sign).astype(float)
         a, b, c, _, _, _, k, k2 = self.coef
         dots = self.dots
@@ -245,8 +247,8 @@ class _LineLoads:
         first = np.searchsorted(self.extra, np.arange(n + 1))  # each line's extra points (sorted by line)
         count = np.diff(first)[idx]
         start = np.repeat(first[idx] - np.cumsum(count) + count, count)
-        extra_points = 3 * n + start + np.arange(count.sum())
-        points = np.concatenate([idx, n + idx, 2 * n + idx, extra_points]).astype(int)
+        extra_points = 2 * n + start + np.arange(count.sum())
+        points = np.concatenate([idx, n + idx, extra_points]).astype(int)
         out = copy.copy(self)
         out.n, out.m, out.length = len(idx), len(points), self.length[idx]
         out.extra = np.repeat(np.arange(len(idx)), count)
@@ -258,7 +260,7 @@ class _LineLoads:
     def holds(self, accel: np.ndarray) -> np.ndarray:
         """Whether the acceleration ``accel`` (m/s^2, one per line) keeps every drive within its
         limits at all the line's points (a line without length always holds)."""
-        x = np.concatenate([accel, accel, accel, accel[self.extra]])
+        x = np.concatenate([accel, accel, accel[self.extra]])
         return self.per_line(self.ok(x), np.logical_and) | (self.length == 0)
 
     def caps(self) -> np.ndarray:
@@ -270,8 +272,8 @@ class _LineLoads:
     def per_line(self, values: np.ndarray, reduce: np.ufunc) -> np.ndarray:
         """One value per line from one per point, ``reduce`` (np.minimum, np.logical_and) over its points."""
         n = self.n
-        out = reduce(reduce(values[:n], values[n:2 * n]), values[2 * n:3 * n])
-        reduce.at(out, self.extra, values[3 * n:])
+        out = reduce(values[:n], values[n:2 * n])
+        reduce.at(out, self.extra, values[2 * n:])
         return out
 
     def _force(self, x: np.ndarray, beta: np.ndarray, m_coef: np.ndarray, q1: np.ndarray,
@@ -378,10 +380,11 @@ class _LineLoads:
 def accel_caps(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray, v: np.ndarray,
                v_low: np.ndarray | None = None, sign: np.ndarray | None = None) -> np.ndarray:
     """Largest acceleration (m/s^2) along each straight line p0 -> p1 (tip x, y, z m, theta rad;
-    (n, 4) each) that every drive allows with either sign, at both ends and its middle, over the
-    speeds from rest to v (m/s): a Klipper trapezoid on the line stays within every limit.  ``v_low``
-    (m/s) replaces rest as the lower speed and ``sign`` (+1 speeding up, -1 slowing down, 0
-    either) restricts the sign, for a piece whose speed only moves one way between the two."""
+    (n, 4) each) that every drive allows with either sign, at both ends (and inside, see
+    :class:`_LineLoads`), over the speeds from rest to v (m/s): a Klipper trapezoid on the line
+    stays within every limit.  ``v_low`` (m/s) replaces rest as the lower speed and ``sign`` (+1
+    speeding up, -1 slowing down, 0 either) restricts the sign, for a piece whose speed only
+    moves one way between the two."""
     if len(p0) == 0:
         return np.zeros(0)
     return _LineLoads(machine, limits, p0, p1).at(v, v_low, sign).caps()
@@ -390,7 +393,8 @@ def accel_caps(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray,
 def accel_ok(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray, accel: np.ndarray,
              v: np.ndarray, v_low: np.ndarray, sign: np.ndarray) -> np.ndarray:
     """Whether ``accel`` (m/s^2) along each line p0 -> p1 keeps every drive within its limits at
-    its ends and middle, over the speeds from ``v_low`` to ``v`` (m/s), with the ``sign`` given."""
+    its points (see :class:`_LineLoads`), over the speeds from ``v_low`` to ``v`` (m/s), with the
+    ``sign`` given."""
     if len(p0) == 0:
         return np.ones(0, bool)
     return _LineLoads(machine, limits, p0, p1).at(v, v_low, sign).holds(accel)
@@ -1041,7 +1045,7 @@ def travel_entries(machine: Machine, limits: Limits, start: np.ndarray, end: np.
     """Straight travels (tip start/end (n, 4) in machine coordinates, m and rad), each written as
     one line (G-code coordinates: minus ``offset``): F = the peak speed of its planned law, the
     acceleration the lower of the law's own peak (checked along the whole line) and the drives'
-    cap at its ends and middle (one evaluation for all of them)."""
+    cap along it (one evaluation for all of them)."""
     if len(laws) == 0:
         return []
     peak_v, peak_a = np.zeros(len(laws)), np.zeros(len(laws))
