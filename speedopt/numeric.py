@@ -147,6 +147,8 @@ class BatchEvaluator:
         # (N, r) for column outputs, (N, r, c) for matrices: the per-state shape of each output
         self._shapes = [(fn.size1_out(i),) if fn.size2_out(i) == 1 else (fn.size1_out(i), fn.size2_out(i))
                         for i in range(fn.n_out())]
+        self._widths = [fn.size1_out(i) * fn.size2_out(i) for i in range(fn.n_out())]
+        self._nnz_in = [fn.nnz_in(i) for i in range(fn.n_in())]
         if self.mode == "always":
             self._compile()
 
@@ -179,10 +181,10 @@ class BatchEvaluator:
 
     def __call__(self, *arrays: np.ndarray) -> list[np.ndarray]:
         fn = self.fn
-        arrays = [np.asarray(a, dtype=float).reshape(len(a), fn.nnz_in(i)) for i, a in enumerate(arrays)]
+        arrays = [np.asarray(a, dtype=float).reshape(len(a), k) for a, k in zip(arrays, self._nnz_in)]
         n = len(arrays[0])
         shapes = self._shapes
-        results = [np.zeros((n, int(np.prod(s)))) for s in shapes]
+        results = [np.zeros((n, w)) for w in self._widths]
         if n == 0:
             return [r.reshape(0, *s) for r, s in zip(results, shapes)]
         with self._lock:
