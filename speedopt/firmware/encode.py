@@ -32,9 +32,14 @@ SI inside; the entry handed to the writer (:class:`PolylineEntry`) is in G-code 
 from __future__ import annotations
 
 import copy
+import ctypes
+import logging
 import math
+import os
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -42,11 +47,15 @@ from ..dynamics import dynamics_for
 from ..gcode.reader import Move
 from ..kinematics import pose_from_tip
 from ..machine import Limits, Machine
+from ..numeric import CompileError, cached_library
 from ..paths.base import ROTATION_RADIUS
 from ..paths.blend import ARC, SegmentPath
 from ..paths.concat import ConcatPath
 from .klipper import SQRT2_MINUS_1, KlipperSettings, MoveTable, _flush_current, _junction_caps, _move_setup
 
+log = logging.getLogger(__name__)
+
+KERNEL_FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")  # no fast-math, no FMA: numpy's arithmetic
 DEFAULT_CHORD_ANGLE_DEG = 10.0
 ACCEL_GRID = 1.05  # accelerations are rounded down to powers of this ratio
 MIN_ACCEL = 0.05  # m/s^2: floor of a written acceleration (Klipper needs > 0)
@@ -162,6 +171,32 @@ def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
     return out
 
 
+CAPS_SOURCE = Path(__file__).with_name("caps_kernel.c")
+_caps_lock = threading.Lock()
+_caps_loaded: list = []  # [library or None] once tried
+
+
+def _caps_kernel():
+    """The compiled cap loop (``caps_kernel.c``, built once with the system C compiler and cached
+    like the TOPP-RA kernel), or None: no compiler, or ``SPEEDOPT_CAPS_KERNEL=0`` (numpy is used)."""
+    if os.environ.get("SPEEDOPT_CAPS_KERNEL", "1").strip().lower() in ("0", "false", "no", "off", "never"):
+        return None
+    with _caps_lock:
+        if not _caps_loaded:
+            lib = None
+            try:
+                lib = ctypes.CDLL(str(cached_library(CAPS_SOURCE.read_bytes(), "caps_kernel", KERNEL_FLAGS)))
+                dp = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
+                bp = np.ctypeslib.ndpointer(dtype=np.uint8, flags="C_CONTIGUOUS")
+                lib.line_caps.restype = None
+                lib.line_caps.argtypes = [ctypes.c_long, *[dp] * 14, *[ctypes.c_double] * 9, dp, bp]
+            except (OSError, CompileError) as exc:
+                log.info("caps kernel unavailable, numpy is used: %s", exc)
+                lib = None
+            _caps_loaded.append(lib)
+        return _caps_loaded[0]
+
+
 class _LineLoads:
     """The drive loads along straight lines as functions of the acceleration along them.
 
@@ -202,7 +237,7 @@ class _LineLoads:
         self.limits = limits.replace(**{name: None if value is None else LOAD_MARGIN * value for name, value in
                                         (("force", limits.force), ("power", limits.power),
                                          ("acceleration", limits.acceleration))})
-        self.sign, self.by_speed = np.zeros(self.m), []
+        self.sign, self.low, self.high, self._by_speed = np.zeros(self.m), np.zeros(self.m), np.zeros(self.m), None
 
     def at(self, v: np.ndarray, v_low: np.ndarray | None = None, sign: np.ndarray | None = None) -> _LineLoads:
         """These lines run at speeds from ``v_low`` (None: rest) to ``v`` (m/s, one per line) with
@@ -212,6 +247,19 @@ class _LineLoads:
         extra = self.extra
         points = lambda x: np.concatenate([x, x, x[extra]])  # noqa: E731  (a value per line, per point)
         out.sign = np.zeros(self.m) if sign is None else points(sign).astype(float)
+        out.low = np.zeros(self.m) if v_low is None else points(np.asarray(v_low, dtype=float))
+        out.high = points(np.asarray(v, dtype=float))
+        out._by_speed = None
+        return out
+
+    @property
+    def by_speed(self) -> list[tuple]:
+        """The terms that do not depend on the acceleration, per speed checked (made on first use)."""
+        if self._by_speed is None:
+            self._by_speed = self._speed_terms()
+        return self._by_speed
+
+    def _speed_terms(self) -> list[tuple]:
         a, b, c, _, _, _, k, k2 = self.coef
         dots = self.dots
         fr = self.friction
@@ -220,15 +268,14 @@ class _LineLoads:
         # with b < 0 the force can be 1 % above both ends).  Starting from rest, friction rises
         # from 0 to its full value in the direction of motion within a few mm/s: both states are
         # checked there.
-        low = np.zeros(self.m) if v_low is None else points(v_low)
-        high = points(v)
+        low, high = self.low, self.high
         with np.errstate(divide="ignore", invalid="ignore"):
             turn = np.where(b != 0, -fr.viscous * k / (2.0 * b), 0.0)
         inner = np.clip(turn, low[:, None], high[:, None])
         speeds = [(low[:, None], False), (high[:, None], False), (inner, False)]
         if (low == 0).any():
             speeds.append((low[:, None], True))
-        out.by_speed = []
+        terms = []
         for sd, moving_off in speeds:
             qd = k * sd
             sign_qd = np.tanh(qd / fr.sign_velocity_scale)
@@ -238,8 +285,8 @@ class _LineLoads:
             beta = b * sd2 + c + fr.coulomb * sign_qd + fr.viscous * qd
             q1 = dots["ab"] * sd2 + dots["ac"]  # N1 . N0
             q0 = (dots["bb"] * sd2 + 2.0 * dots["bc"]) * sd2 + dots["cc"]  # |N0|^2
-            out.by_speed.append((qd, beta, fr.normal_coefficient * sign_qd, q1, q0, k2 * sd2, self._bound(qd)))
-        return out
+            terms.append((qd, beta, fr.normal_coefficient * sign_qd, q1, q0, k2 * sd2, self._bound(qd)))
+        return terms
 
     def lines(self, idx: np.ndarray) -> _LineLoads:
         """The loads of the lines ``idx`` only (in that order, repeats allowed), without their speeds."""
@@ -254,7 +301,7 @@ class _LineLoads:
         out.extra = np.repeat(np.arange(len(idx)), count)
         out.coef = [c[points] for c in self.coef]
         out.dots = {key: v[points] for key, v in self.dots.items()}
-        out.sign, out.by_speed = np.zeros(out.m), []
+        out.sign, out.low, out.high, out._by_speed = np.zeros(out.m), np.zeros(out.m), np.zeros(out.m), None
         return out
 
     def holds(self, accel: np.ndarray) -> np.ndarray:
@@ -309,14 +356,39 @@ class _LineLoads:
                 good &= fine | ~use
         return good
 
-    def largest(self) -> np.ndarray:
+    def largest(self, kernel: bool = True) -> np.ndarray:
         """The largest acceleration (m/s^2) per point, of the signs that matter, that keeps every drive
-        within its limits at both speeds (at most MAX_ACCEL).
+        within its limits at every speed checked (at most MAX_ACCEL).
 
         Where f crosses +-L, ``(a x + beta -+ L)^2 = m^2 |N1 x + N0|^2``: of the roots of that
         quadratic, those where |f| is at the bound are kept (the other branch's roots are not, but
         for a touch within rounding, which can only lower the cap); the nearest of each sign
-        bounds the cap.  Where cruising already breaks a limit, see :meth:`bisected`."""
+        bounds the cap.  Where cruising already breaks a limit, see :meth:`bisected`.  Computed
+        by the compiled loop (``caps_kernel.c``) where there is one and ``kernel``, else in numpy."""
+        lib = _caps_kernel() if kernel else None
+        cap, broken = self._largest_numpy() if lib is None else self._largest_compiled(lib)
+        at = np.flatnonzero(broken)
+        if len(at):
+            # Cruising breaks a limit there, which the one sign that matters may still mend (slowing
+            # down sheds a power excess): those few points are searched for by bisection.
+            cap[at] = self._take(at).bisected()
+        return cap
+
+    def _largest_compiled(self, lib) -> tuple[np.ndarray, np.ndarray]:
+        lim, fr = self.limits, self.friction
+        a, b, c, _, _, _, k, k2 = (np.ascontiguousarray(x, dtype=float) for x in self.coef)
+        d = {key: np.ascontiguousarray(v, dtype=float) for key, v in self.dots.items()}
+        cap, broken = np.zeros(self.m), np.zeros(self.m, np.uint8)
+        none = -1.0
+        lib.line_caps(self.m, a, b, c, k, k2, d["aa"], d["ab"], d["ac"], d["bb"], d["bc"], d["cc"],
+                      np.ascontiguousarray(self.low, dtype=float), np.ascontiguousarray(self.high, dtype=float),
+                      np.ascontiguousarray(self.sign, dtype=float),
+                      none if lim.force is None else lim.force, none if lim.power is None else lim.power,
+                      none if lim.acceleration is None else lim.acceleration, fr.coulomb, fr.normal_coefficient,
+                      fr.viscous, fr.sign_velocity_scale, MIN_ACCEL, MAX_ACCEL, cap, broken)
+        return cap, broken.astype(bool)
+
+    def _largest_numpy(self) -> tuple[np.ndarray, np.ndarray]:
         lim = self.limits
         a, k, q2 = self.coef[0], self.coef[6], self.dots["aa"]
         m = self.m
@@ -350,20 +422,16 @@ class _LineLoads:
                 down = np.minimum(down, np.where(k != 0, -bottom, np.inf).min(axis=1))
         cap = np.clip(np.minimum(np.where(self.sign >= 0, up, np.inf), np.where(self.sign <= 0, down, np.inf)),
                       MIN_ACCEL, MAX_ACCEL)
-        at = np.flatnonzero(broken)
-        if len(at):
-            # Cruising breaks a limit there, which the one sign that matters may still mend (slowing
-            # down sheds a power excess): those few points are searched for by bisection.
-            cap[at] = self._take(at).bisected()
-        return cap
+        return cap, broken
 
     def _take(self, at: np.ndarray) -> _LineLoads:
         """The loads at the points ``at`` only (for :meth:`ok` and :meth:`bisected`)."""
         out = copy.copy(self)
-        out.m, out.sign = len(at), self.sign[at]
+        out.m, out.sign, out.low, out.high = len(at), self.sign[at], self.low[at], self.high[at]
         out.coef = [c[at] for c in self.coef]
         out.dots = {key: v[at] for key, v in self.dots.items()}
-        out.by_speed = [tuple(None if t is None else t[at] for t in terms) for terms in self.by_speed]
+        out._by_speed = None if self._by_speed is None else \
+            [tuple(None if t is None else t[at] for t in terms) for terms in self._by_speed]
         return out
 
     def bisected(self) -> np.ndarray:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -60,3 +62,21 @@ def test_caps_hold_over_the_whole_speed_range():
                 pose = pose_from_tip(machine, [tip, sd[:, None] * u, np.repeat(sign * cap[i] * u[None], len(sd), 0)])
                 f = dyn.full(*pose)["f"]
                 assert np.abs(f).max() <= lim.force * encode.LOAD_MARGIN * (1 + 1e-6)
+
+
+@pytest.mark.parametrize("limits", [{}, {"power": math.inf}, {"force": math.inf}, {"acceleration": math.inf},
+                                    {"force": 5.0, "power": 2.0}])
+def test_compiled_caps_agree_with_numpy(lines, limits):
+    """The compiled cap loop against the numpy arrays it mirrors, for limits with and without
+    force, power and drive acceleration: the same caps to rounding."""
+    machine = load_machine()
+    lim = machine.limits.replace(**limits)
+    if encode._caps_kernel() is None:
+        pytest.skip("no C compiler: the numpy caps are the only ones")
+    p0, p1, v, low, sign = lines
+    low = np.where(np.arange(len(low)) % 3 == 0, 0.0, low)  # rest and moving speeds both
+    base = encode._LineLoads(machine, lim, p0, p1)
+    for loads in (base.at(v), base.at(v, low, sign)):
+        compiled, reference = loads.largest(), loads.largest(kernel=False)
+        np.testing.assert_allclose(compiled, reference, rtol=1e-12)
+        assert (compiled == reference).mean() > 0.99
