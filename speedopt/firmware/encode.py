@@ -304,11 +304,21 @@ class _LineLoads:
         out.sign, out.low, out.high, out._by_speed = np.zeros(out.m), np.zeros(out.m), np.zeros(out.m), None
         return out
 
-    def holds(self, accel: np.ndarray) -> np.ndarray:
+    def holds(self, accel: np.ndarray, kernel: bool = True) -> np.ndarray:
         """Whether the acceleration ``accel`` (m/s^2, one per line) keeps every drive within its
-        limits at all the line's points (a line without length always holds)."""
+        limits at all the line's points (a line without length always holds); ``kernel``: by the
+        compiled caps where there are some, else by :meth:`ok`."""
         x = np.concatenate([accel, accel, accel[self.extra]])
-        return self.per_line(self.ok(x), np.logical_and) | (self.length == 0)
+        lib = _caps_kernel() if kernel else None
+        if lib is None:
+            good = self.ok(x)
+        else:  # within the cap, which is the first limit crossing from cruise (ok() where that is not so)
+            cap, broken = self._largest_compiled(lib)
+            good = x <= cap
+            odd = np.flatnonzero(broken | (cap <= MIN_ACCEL) | (x > MAX_ACCEL))
+            if len(odd):
+                good[odd] = self._take(odd).ok(x[odd])
+        return self.per_line(good, np.logical_and) | (self.length == 0)
 
     def caps(self) -> np.ndarray:
         """The largest acceleration (m/s^2) per line (see :func:`accel_caps`)."""

@@ -80,3 +80,18 @@ def test_compiled_caps_agree_with_numpy(lines, limits):
         compiled, reference = loads.largest(), loads.largest(kernel=False)
         np.testing.assert_allclose(compiled, reference, rtol=1e-12)
         assert (compiled == reference).mean() > 0.99
+
+
+def test_compiled_check_agrees_with_numpy(lines):
+    """Whether an acceleration holds, by the compiled caps and by testing it (numpy): the same
+    answer on random lines and accelerations around their caps (the caps' answer can only be
+    the stricter one: they stop at the first limit crossing)."""
+    machine = load_machine()
+    if encode._caps_kernel() is None:
+        pytest.skip("no C compiler: the numpy check is the only one")
+    p0, p1, v, low, sign = lines
+    loads = encode._LineLoads(machine, machine.limits, p0, p1).at(v, low, sign)
+    accel = loads.caps() * np.random.default_rng(2).uniform(0.9, 1.1, len(p0))
+    compiled, reference = loads.holds(accel), loads.holds(accel, kernel=False)
+    assert not (compiled & ~reference).any()
+    assert (compiled == reference).mean() > 0.99 and 0.2 < compiled.mean() < 0.8
