@@ -1056,8 +1056,11 @@ class ChainEncoder:
                 # there (not in the plan) free: the realised plan lies between the two, and both
                 # bound what is checked.
                 stop = self._klipper_profile(cap, delta, top, r["restart"], base, carry_k, final)
-                s2, c2, e2 = self._klipper_profile(cap, delta, top, r["restart"], base, carry_k, False, free=True)
-                s2, c2, e2 = np.minimum(s2, stop[0]), np.maximum(c2, stop[1]), np.minimum(e2, stop[2])
+                if final or not base or r["restart"].any():
+                    s2, c2, e2 = self._klipper_profile(cap, delta, top, r["restart"], base, carry_k, False, free=True)
+                    s2, c2, e2 = np.minimum(s2, stop[0]), np.maximum(c2, stop[1]), np.minimum(e2, stop[2])
+                else:  # no chain starts or ends here: the two plans are one
+                    s2, c2, e2 = stop
                 end_bad, line_bad = self._violations(r, kind, accel, s2, c2, e2, base, loads)
                 if not (end_bad.any() or line_bad.any()):
                     break
