@@ -655,13 +655,16 @@ class ChainEncoder:
         g = np.column_stack([np.round(g[:, :3] * 1e3, 3) * 1e-3, np.radians(np.round(np.degrees(g[:, 3]), 3))])
         return g + self.gcode_offset
 
-    def add(self, m: Move, a: float, b: float, S: np.ndarray, T: np.ndarray, V: np.ndarray) -> None:
+    def add(self, m: Move, a: float, b: float, S: np.ndarray, T: np.ndarray, V: np.ndarray,
+            duration: float | None = None) -> None:
         """The move ``m`` occupying [a, b] (chain s, m) of the profile V(S), T(S) (m/s, s) is
-        timed.  Its lines are made at the next release, with the other moves timed on the same
-        path and profile (the arrays are not changed later)."""
+        timed (``duration``: T(b) - T(a) interpolated, when the caller has it).  Its lines are made
+        at the next release, with the other moves timed on the same path and profile (the arrays
+        are not changed later)."""
         cap, per_length = self.speed_cap(m) if self.speed_cap is not None else (math.inf, 0.0)
-        self.timed.append((m.line, a, b, m.e_delta, float(np.interp(b, S, T) - np.interp(a, S, T)),
-                           self._use_path(b), S, V, cap, per_length))
+        if duration is None:
+            duration = float(np.interp(b, S, T) - np.interp(a, S, T))
+        self.timed.append((m.line, a, b, m.e_delta, duration, self._use_path(b), S, V, cap, per_length))
 
     def _geometry(self) -> None:
         """The written lines of the moves timed since the last release (see :meth:`add`)."""

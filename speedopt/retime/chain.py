@@ -181,10 +181,12 @@ class ChainTimer:
         tl.trajectory("print", float(self.span_t0 + win.t_start), win.trajectory, win.check)
         s1 = win.s1 + win.offset
         moves, iv = self.moves, self.iv
-        while self.j < len(moves) and (iv[self.j, 1] <= s1 + JOIN_TOL or last):
-            tl.finish_move(moves[self.j], float(iv[self.j, 0]), float(iv[self.j, 1]), self.S, self.T, self.V,
-                           self.feature, self.encoder)
-            self.j += 1
+        beyond = np.flatnonzero(~(iv[self.j:, 1] <= s1 + JOIN_TOL))  # the first move ending past the kept part
+        done = len(moves) if last or not len(beyond) else self.j + int(beyond[0])
+        if done > self.j:
+            tl.finish_moves(moves[self.j:done], iv[self.j:done, 0], iv[self.j:done, 1], self.S, self.T, self.V,
+                            self.feature, self.encoder)
+            self.j = done
         tl.release(self.encoder, last)
         if self.j < len(moves) and math.isfinite(iv[self.j, 0]):  # keep the profile from the next unfinished move
             cut = max(0, int(np.searchsorted(self.S, iv[self.j, 0], "right")) - 1)

@@ -102,6 +102,24 @@ class Timeline:
             self.entries[m.line] = feed_pieces(m, a, b, cuts, times)
         self.report.add_time(feature or m.feature or "unknown", float(times[-1] - times[0]))
 
+    def finish_moves(self, moves: list[Move], a: np.ndarray, b: np.ndarray, S: np.ndarray, T: np.ndarray,
+                     V: np.ndarray, feature: str | None, encoder: Any = None) -> None:
+        """:meth:`finish_move` for several moves of one profile, the encoded ones' times at once."""
+        if encoder is None or len(S) < 2:
+            for m, lo, hi in zip(moves, a.tolist(), b.tolist(), strict=True):
+                self.finish_move(m, lo, hi, S, T, V, feature, encoder)
+            return
+        times = grid_times_at(S, T, V, np.column_stack([a, b]).ravel()).reshape(-1, 2).tolist()
+        at = np.interp(np.column_stack([a, b]).ravel(), S, T).reshape(-1, 2).tolist()
+        for m, lo, hi, (t0, t1), (u0, u1) in zip(moves, a.tolist(), b.tolist(), times, at, strict=True):
+            if hi <= lo:
+                continue  # zero-length moves (F-only) keep their line and take no time
+            if m.inches:
+                self.finish_move(m, lo, hi, S, T, V, feature, encoder)
+                continue
+            encoder.add(m, lo, hi, S, T, V, u1 - u0)
+            self.report.add_time(feature or m.feature or "unknown", t1 - t0)
+
     def release(self, encoder: Any, final: bool) -> None:
         """The entries of the moves ``encoder`` has made final (all of them with ``final``)."""
         if encoder is not None:
