@@ -304,6 +304,31 @@ class _LineLoads:
         out.sign, out.low, out.high, out._by_speed = np.zeros(out.m), np.zeros(out.m), np.zeros(out.m), None
         return out
 
+    @staticmethod
+    def joined(parts: list[_LineLoads], machine: Machine, limits: Limits) -> _LineLoads:
+        """The lines of ``parts`` in that order, as one (without their speeds)."""
+        if not parts:
+            return _LineLoads(machine, limits, np.zeros((0, 4)), np.zeros((0, 4)))
+        if len(parts) == 1:
+            return parts[0]
+        sizes = [p.n for p in parts]
+        start = np.cumsum([0, *sizes])
+
+        def order(values: list[np.ndarray]) -> np.ndarray:  # ends p0 of every part, then ends p1, then the rest
+            pairs = list(zip(values, parts, strict=True))
+            return np.concatenate([v[:p.n] for v, p in pairs] + [v[p.n:2 * p.n] for v, p in pairs]
+                                  + [v[2 * p.n:] for v, p in pairs])
+
+        out = copy.copy(parts[0])
+        out.n = int(start[-1])
+        out.coef = [order([p.coef[i] for p in parts]) for i in range(len(parts[0].coef))]
+        out.dots = {key: order([p.dots[key] for p in parts]) for key in parts[0].dots}
+        out.extra = np.concatenate([p.extra + s for p, s in zip(parts, start[:-1], strict=True)])
+        out.length = np.concatenate([p.length for p in parts])
+        out.m = 2 * out.n + len(out.extra)
+        out.sign, out.low, out.high, out._by_speed = np.zeros(out.m), np.zeros(out.m), np.zeros(out.m), None
+        return out
+
     def holds(self, accel: np.ndarray, kernel: bool = True) -> np.ndarray:
         """Whether the acceleration ``accel`` (m/s^2, one per line) keeps every drive within its
         limits at all the line's points (a line without length always holds); ``kernel``: by the
@@ -577,6 +602,7 @@ class _MoveLines:
     length: float = 0.0  # m, written
     top: float = math.inf  # m/s: highest F of its lines (its speed cap, see ChainEncoder.speed_cap)
     pieces: dict[str, np.ndarray] | None = None
+    loads: _LineLoads | None = None  # the loads of the lines cut with it (for pieces that are whole lines)
 
 
 class ChainEncoder:
@@ -857,17 +883,19 @@ class ChainEncoder:
                  "frac": frac_start[line] + u * (frac_end[line] - frac_start[line]),
                  "feed": np.maximum(np.round(speed * 6e4 / FEED_STEP) * FEED_STEP, FEED_STEP),
                  "accel": grid_accel(accel), "accel_two": grid_accel(accel_two), "kind": kind,
-                 "sign": np.where(is_end, 0.0, sign[line]), "tip": q}
+                 "sign": np.where(is_end, 0.0, sign[line]), "tip": q,
+                 "whole_line": np.where(count[line] == 1, line, -1)}  # its line in ``loads``, if it is one
         bounds = np.searchsorted(move_of_line[line], np.arange(len(moves) + 1))
         for i, m in enumerate(moves):
             m.pieces = {k: v[bounds[i]:bounds[i + 1]] for k, v in table.items()}
+            m.loads = loads
 
     @staticmethod
     def _no_pieces() -> dict[str, np.ndarray]:
         """The pieces of a move without lines."""
         return {"xyz": np.zeros((0, 3)), "a_deg": np.zeros(0), "frac": np.zeros(0), "feed": np.zeros(0),
                 "accel": np.zeros(0), "accel_two": np.zeros(0), "kind": np.zeros(0, int), "sign": np.zeros(0),
-                "tip": np.zeros((0, 4))}
+                "tip": np.zeros((0, 4)), "whole_line": np.zeros(0, int)}
 
     def _rows(self, moves: list[_MoveLines]) -> tuple[dict[str, np.ndarray], int]:
         """The pieces of ``moves`` as rows of Klipper's move queue, after the last written piece
@@ -979,6 +1007,36 @@ class ChainEncoder:
                 out[0][j], out[1][j], out[2][j] = s2[i], c2[i], e2[i]
         return out[0], out[1], out[2]
 
+    def _row_loads(self, r: dict[str, np.ndarray], idx: np.ndarray, maybe: np.ndarray,
+                   base: int) -> tuple[_LineLoads, np.ndarray]:
+        """The loads of the rows ``maybe`` (of ``r``, the moving rows ``idx`` of the pending
+        pieces after ``base`` carried ones), and each row's place among them: a piece that is a
+        whole line reuses the loads its line was cut with, the others are evaluated here."""
+        batch, line, seen = [np.full(base, -1)], [np.full(base, -1)], []
+        for m in self.pending:
+            k = len(m.pieces["kind"])
+            known = m.loads is not None
+            if known and not any(m.loads is s for s in seen):
+                seen.append(m.loads)
+            batch.append(np.full(k, next(i for i, s in enumerate(seen) if s is m.loads) if known else -1))
+            line.append(m.pieces["whole_line"] if known else np.full(k, -1))
+        batch, line = np.concatenate(batch)[idx[maybe]], np.concatenate(line)[idx[maybe]]
+        batch[line < 0] = -1
+        parts, order = [], []
+        for i, s in enumerate(seen):
+            use = np.flatnonzero(batch == i)
+            if len(use):
+                parts.append(s.lines(line[use]))
+                order.append(use)
+        fresh = np.flatnonzero(batch < 0)
+        if len(fresh):
+            parts.append(_LineLoads(self.machine, self.limits, r["tip_start"][maybe[fresh]], r["tip"][maybe[fresh]]))
+            order.append(fresh)
+        slot = np.full(len(r["kind"]), -1)
+        if parts:
+            slot[maybe[np.concatenate(order)]] = np.arange(len(maybe))
+        return _LineLoads.joined(parts, self.machine, self.limits), slot
+
     def _violations(self, r: dict[str, np.ndarray], kind, accel, s2, c2, e2, base: int,
                     loads: tuple[_LineLoads | None, np.ndarray]) -> tuple:
         """Rows where Klipper's plan breaks the encoding: end pieces that change speed, and lines
@@ -1038,9 +1096,7 @@ class ChainEncoder:
             # The rows :meth:`_violations` may check (their accelerations only fall to the two-sided
             # caps, which are not checked): their path coefficients once for every round.
             maybe = np.flatnonzero((kind != END) & (accel > r["accel_two"]) & (np.arange(len(kind)) >= base))
-            slot = np.full(len(kind), -1)
-            slot[maybe] = np.arange(len(maybe))
-            loads = (_LineLoads(self.machine, self.limits, r["tip_start"][maybe], r["tip"][maybe]), slot)
+            loads = self._row_loads(r, idx, maybe, base)
             for attempt in range(MAX_ROUNDS):
                 if attempt == MAX_ROUNDS - 1:  # the last attempt: every line at its two-sided cap
                     accel = np.where(kind == END, accel, r["accel_two"])
