@@ -675,6 +675,14 @@ class ChainEncoder:
             self.paths.pop(0)
         return self.paths[0]
 
+    def _written_point(self, p: np.ndarray) -> np.ndarray:
+        """:meth:`_written` of one point, in plain floats (the same operations as numpy's round)."""
+        (ox, oy, oz, oa), (x, y, z, a) = self.gcode_offset.tolist(), p.tolist()
+        return np.array([round((x - ox) * 1e3 * 1000.0) / 1000.0 * 1e-3 + ox,
+                         round((y - oy) * 1e3 * 1000.0) / 1000.0 * 1e-3 + oy,
+                         round((z - oz) * 1e3 * 1000.0) / 1000.0 * 1e-3 + oz,
+                         math.radians(round(math.degrees(a - oa) * 1000.0) / 1000.0) + oa])
+
     def _written(self, p: np.ndarray) -> np.ndarray:
         """Tip points (machine frame, m and rad) as the file writes them (0.001 mm, 0.001 deg)."""
         g = p - self.gcode_offset
@@ -761,7 +769,7 @@ class ChainEncoder:
                 d_all.extend(turns)
                 first.extend([restart[i]] + [False] * (len(s_pts) - 1))
                 owner.extend([i] * len(s_pts))
-                last_p = ends[i] if not arc[i] else self._written(np.array(p_pts[-1:]))[0]
+                last_p = ends[i] if not arc[i] else self._written_point(p_pts[-1])
                 last_s, last_turn = s_pts[-1], turns[-1]
         if not s_all:
             self.pending.extend(self._no_lines(g, restart[i]) for i, g in enumerate(group))
