@@ -1137,13 +1137,12 @@ class ChainEncoder:
         out: dict[int, PolylineEntry] = {}
         full_feed, full_accel = rows["feed"].copy(), rows["accel"].copy()
         full_feed[idx], full_accel[idx] = feed, accel
+        # Every released point as a row of plain floats at once (frac, x, y, z, A, F, accel).
+        points = np.column_stack([rows["frac"], rows["xyz"], rows["a_deg"], full_feed, full_accel]).tolist()
         j = base
         for m in self.pending[:count]:
-            p = m.pieces
-            k = len(p["kind"])
-            pts = tuple((float(p["frac"][i]), float(p["xyz"][i, 0]), float(p["xyz"][i, 1]), float(p["xyz"][i, 2]),
-                         float(p["a_deg"][i]), float(full_feed[j + i]), float(full_accel[j + i])) for i in range(k))
-            out[m.line] = PolylineEntry(pts, m.duration)
+            k = len(m.pieces["kind"])
+            out[m.line] = PolylineEntry(tuple(map(tuple, points[j:j + k])), m.duration)
             j += k
             self.e_written += m.e_delta
         written = idx[(idx >= base) & (idx < j)]
