@@ -32,14 +32,9 @@ SI inside; the entry handed to the writer (:class:`PolylineEntry`) is in G-code 
 from __future__ import annotations
 
 import copy
-import ctypes
-import logging
 import math
-import os
-import threading
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -47,15 +42,12 @@ from ..dynamics import dynamics_for
 from ..gcode.reader import Move
 from ..kinematics import pose_from_tip
 from ..machine import Limits, Machine
-from ..numeric import CompileError, cached_library
 from ..paths.base import ROTATION_RADIUS
 from ..paths.blend import ARC, SegmentPath
 from ..paths.concat import ConcatPath
+from .kernel import load_kernel
 from .klipper import SQRT2_MINUS_1, KlipperSettings, MoveTable, _flush_current, _junction_caps, _move_setup
 
-log = logging.getLogger(__name__)
-
-KERNEL_FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")  # no fast-math, no FMA: numpy's arithmetic
 DEFAULT_CHORD_ANGLE_DEG = 10.0
 ACCEL_GRID = 1.05  # accelerations are rounded down to powers of this ratio
 MIN_ACCEL = 0.05  # m/s^2: floor of a written acceleration (Klipper needs > 0)
@@ -169,32 +161,6 @@ def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
         at_join = (np.abs(local - sp.s0[i]) <= eps) & (i > 0) & is_arc & (sp.kind[np.maximum(i - 1, 0)] == ARC)
         out[sel] = (inside | at_join) & (local >= -eps) & (local <= sp.length + eps)
     return out
-
-
-CAPS_SOURCE = Path(__file__).with_name("caps_kernel.c")
-_caps_lock = threading.Lock()
-_caps_loaded: list = []  # [library or None] once tried
-
-
-def _caps_kernel():
-    """The compiled cap loop (``caps_kernel.c``, built once with the system C compiler and cached
-    like the TOPP-RA kernel), or None: no compiler, or ``SPEEDOPT_CAPS_KERNEL=0`` (numpy is used)."""
-    if os.environ.get("SPEEDOPT_CAPS_KERNEL", "1").strip().lower() in ("0", "false", "no", "off", "never"):
-        return None
-    with _caps_lock:
-        if not _caps_loaded:
-            lib = None
-            try:
-                lib = ctypes.CDLL(str(cached_library(CAPS_SOURCE.read_bytes(), "caps_kernel", KERNEL_FLAGS)))
-                dp = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
-                bp = np.ctypeslib.ndpointer(dtype=np.uint8, flags="C_CONTIGUOUS")
-                lib.line_caps.restype = None
-                lib.line_caps.argtypes = [ctypes.c_long, *[dp] * 14, *[ctypes.c_double] * 9, dp, bp]
-            except (OSError, CompileError) as exc:
-                log.info("caps kernel unavailable, numpy is used: %s", exc)
-                lib = None
-            _caps_loaded.append(lib)
-        return _caps_loaded[0]
 
 
 class _LineLoads:
@@ -334,7 +300,7 @@ class _LineLoads:
         limits at all the line's points (a line without length always holds); ``kernel``: by the
         compiled caps where there are some, else by :meth:`ok`."""
         x = np.concatenate([accel, accel, accel[self.extra]])
-        lib = _caps_kernel() if kernel else None
+        lib = load_kernel() if kernel else None
         if lib is None:
             good = self.ok(x)
         else:  # within the cap, which is the first limit crossing from cruise (ok() where that is not so)
@@ -399,8 +365,8 @@ class _LineLoads:
         quadratic, those where |f| is at the bound are kept (the other branch's roots are not, but
         for a touch within rounding, which can only lower the cap); the nearest of each sign
         bounds the cap.  Where cruising already breaks a limit, see :meth:`bisected`.  Computed
-        by the compiled loop (``caps_kernel.c``) where there is one and ``kernel``, else in numpy."""
-        lib = _caps_kernel() if kernel else None
+        by the compiled loop (:mod:`speedopt.firmware.kernel`) where there is one and ``kernel``, else in numpy."""
+        lib = load_kernel() if kernel else None
         cap, broken = self._largest_numpy() if lib is None else self._largest_compiled(lib)
         at = np.flatnonzero(broken)
         if len(at):
@@ -973,13 +939,22 @@ class ChainEncoder:
         return np.array(f)
 
     @staticmethod
-    def _klipper_profile(cap, delta, top, restart, base: int, carry: float, final: bool, free: bool = False):
+    def _klipper_profile(cap, delta, top, restart, base: int, carry: float, final: bool, free: bool = False,
+                         kernel: bool = True):
         """Klipper's look-ahead over the rows (from row ``base``, which starts at most at ``carry``;
         at rest at the end if ``final``, else free): squared start, cruise and end speeds.  At a
         restart (a chain's start) the toolhead is at rest; with ``free`` the row before it may end
         and the chain start at any speed instead (the file goes on through a travel there, which
-        Klipper need not stop at)."""
+        Klipper need not stop at).  By the compiled loop where there is one and ``kernel``."""
         n = len(cap)
+        lib = load_kernel() if kernel else None
+        if lib is not None:
+            out = [np.zeros(n) for _ in range(3)]
+            f64 = [np.ascontiguousarray(x, dtype=float) for x in (cap, delta, top)]
+            if lib.klipper_profile(n, *f64, np.ascontiguousarray(restart, dtype=np.uint8), base, float(carry),
+                                   int(final), int(free), *out) != 0:
+                raise MemoryError("firmware kernel: out of memory")
+            return out[0], out[1], out[2]
         cap, delta, top = cap.tolist(), delta.tolist(), top.tolist()
         # Rows that can stop from any speed at once stand for what is not in the plan: the file
         # after the last row, and with ``free`` the travel before each restart.

@@ -47,6 +47,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ..gcode.reader import Item, Move, Passthrough, arc_sweep, split_comment
+from .kernel import load_kernel
 
 SQRT2_MINUS_1 = math.sqrt(2.0) - 1.0
 EXTRUDE_ONLY_ACCEL = 99999999.9  # Klipper's accel of an extrude-only move
@@ -406,12 +407,20 @@ def plan(t: MoveTable) -> Plan:
         v2 = min(capl[k], max_start[k - 1] + delta[k - 1])
         max_start[k] = v2
         max_smooth[k] = min(v2, max_smooth[k - 1] + smooth[k - 1])
-    start2, cruise2, end2 = [0.0] * n, [0.0] * n, [0.0] * n
-    flush = _flush_legacy if legacy else _flush_current
-    for a, b in zip(bounds[:-1], bounds[1:]):
-        if b > a:
-            flush(range(a, b), delta, smooth, max_start, max_smooth, max_cruise, start2, cruise2, end2)
-    s2, c2, e2 = np.array(start2), np.array(cruise2), np.array(end2)
+    lib = None if legacy else load_kernel()
+    if lib is not None:  # the compiled flush (the same operations as _flush_current)
+        rows = [np.ascontiguousarray(x, dtype=float) for x in (delta, smooth, max_start, max_smooth, max_cruise)]
+        s2, c2, e2, decided = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, np.uint8)
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            if b > a:
+                lib.flush_current(b - a, *(x[a:b] for x in rows), s2[a:b], c2[a:b], e2[a:b], decided[a:b])
+    else:
+        start2, cruise2, end2 = [0.0] * n, [0.0] * n, [0.0] * n
+        flush = _flush_legacy if legacy else _flush_current
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            if b > a:
+                flush(range(a, b), delta, smooth, max_start, max_smooth, max_cruise, start2, cruise2, end2)
+        s2, c2, e2 = np.array(start2), np.array(cruise2), np.array(end2)
     accel = m["accel"]
     half_inv = 0.5 / accel
     accel_d = (c2 - s2) * half_inv

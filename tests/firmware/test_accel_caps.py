@@ -9,6 +9,7 @@ import pytest
 
 from speedopt.dynamics import dynamics_for
 from speedopt.firmware import encode
+from speedopt.firmware.kernel import load_kernel
 from speedopt.kinematics import pose_from_tip
 from speedopt.machine import load_machine
 
@@ -71,7 +72,7 @@ def test_compiled_caps_agree_with_numpy(lines, limits):
     force, power and drive acceleration: the same caps to rounding."""
     machine = load_machine()
     lim = machine.limits.replace(**limits)
-    if encode._caps_kernel() is None:
+    if load_kernel() is None:
         pytest.skip("no C compiler: the numpy caps are the only ones")
     p0, p1, v, low, sign = lines
     low = np.where(np.arange(len(low)) % 3 == 0, 0.0, low)  # rest and moving speeds both
@@ -87,7 +88,7 @@ def test_compiled_check_agrees_with_numpy(lines):
     answer on random lines and accelerations around their caps (the caps' answer can only be
     the stricter one: they stop at the first limit crossing)."""
     machine = load_machine()
-    if encode._caps_kernel() is None:
+    if load_kernel() is None:
         pytest.skip("no C compiler: the numpy check is the only one")
     p0, p1, v, low, sign = lines
     loads = encode._LineLoads(machine, machine.limits, p0, p1).at(v, low, sign)

@@ -1,4 +1,7 @@
-/* The largest acceleration along straight lines that keeps every drive within its limits (speedopt).
+/* Compiled loops of speedopt.firmware (speedopt): the acceleration caps of written lines and Klipper's
+   look-ahead flush.
+
+   line_caps: the largest acceleration along straight lines that keeps every drive within its limits.
 
    The loop form of speedopt.firmware.encode._LineLoads.largest (numpy), which stays the reference
    and the fallback: the same formulas, evaluated per point, drive and speed instead of as whole
@@ -107,4 +110,107 @@ void line_caps(long m, const double *a, const double *b, const double *c, const 
         cap[i] = out < min_accel ? min_accel : (out > max_accel ? max_accel : out);
         broken[i] = (unsigned char)brk;
     }
+}
+
+/* Klipper's current look-ahead flush of one stretch (rest after its last move): the loop form of
+   speedopt.firmware.klipper._flush_current, the same operations in the same order (Python's
+   min(p, q) is q only where q < p). */
+#define PY_MIN(p, q) ((q) < (p) ? (q) : (p))
+
+void flush_current(long n, const double *delta, const double *smooth, const double *max_start,
+                   const double *max_smooth, const double *max_cruise, double *start2, double *cruise2,
+                   double *end2, unsigned char *has_cruise)
+{
+    /* backward pass: start2 holds s_v2, end2 the next start, cruise2 the cruise where decided */
+    double next_start = 0.0, next_smooth = 0.0, peak = 0.0;
+    long pending = 0;
+    for (long i = n - 1; i >= 0; i--) {
+        double reachable = next_start + delta[i];
+        double s_v2 = PY_MIN(max_start[i], reachable);
+        pending += 1;
+        double reach_smooth = next_smooth + smooth[i];
+        double sm_v2 = PY_MIN(max_smooth[i], reach_smooth);
+        has_cruise[i] = 0;
+        if (sm_v2 < reach_smooth) {
+            if (sm_v2 + smooth[i] > next_smooth || pending > 1)
+                peak = (sm_v2 + reach_smooth) * 0.5;
+            cruise2[i] = PY_MIN(PY_MIN((s_v2 + reachable) * 0.5, max_cruise[i]), peak);
+            has_cruise[i] = 1;
+            pending = 0;
+        }
+        start2[i] = s_v2;
+        end2[i] = next_start;
+        next_start = s_v2;
+        next_smooth = sm_v2;
+    }
+    double prev_cruise = 0.0;
+    for (long i = 0; i < n; i++) {
+        double s_v2 = start2[i], c_v2 = has_cruise[i] ? cruise2[i] : PY_MIN(prev_cruise, s_v2);
+        start2[i] = PY_MIN(s_v2, c_v2);
+        cruise2[i] = c_v2;
+        end2[i] = PY_MIN(end2[i], c_v2);
+        prev_cruise = c_v2;
+    }
+}
+
+/* speedopt.firmware.encode.ChainEncoder._klipper_profile: Klipper's look-ahead over the rows
+   base .. n-1 (the first starting at most at carry), at rest at the end if final, else free; with
+   free_, a chain's start (restart) may begin at its top speed after a virtual row that can stop
+   from any speed.  Squared start, cruise and end speeds into s2, c2, e2 (rows below base untouched).
+   Returns 0, or -1 when out of memory. */
+#include <stdlib.h>
+
+int klipper_profile(long n, const double *cap, const double *delta, const double *top, const unsigned char *restart,
+                    long base, double carry, int final, int free_, double *s2, double *c2, double *e2)
+{
+    long size = 2 * n + 2, m = 0;
+    double *work = malloc(sizeof(double) * 6 * size);
+    long *row = malloc(sizeof(long) * size);
+    unsigned char *hc = malloc(size);
+    if (!work || !row || !hc) {
+        free(work);
+        free(row);
+        free(hc);
+        return -1;
+    }
+    double *ms = work, *dl = work + size, *tp = work + 2 * size, *ws = work + 3 * size, *wc = work + 4 * size,
+           *we = work + 5 * size;
+    for (long j = base; j < n; j++) {
+        if (free_ && restart[j] && j > base)
+            row[m++] = -1;
+        row[m++] = j;
+    }
+    if (!final)
+        row[m++] = -1;
+    for (long i = 0; i < m; i++) {
+        long j = row[i];
+        if (j < 0) { /* stands for what is not planned: it can stop from any speed at once */
+            ms[i] = PY_MIN(tp[i - 1], ms[i - 1] + dl[i - 1]);
+            dl[i] = 1e30;
+            tp[i] = 1e30;
+            continue;
+        }
+        double v2;
+        if (restart[j] || (i == 0 && !base))
+            v2 = free_ ? top[j] : 0.0;
+        else if (i == 0)
+            v2 = PY_MIN(cap[j], carry);
+        else
+            v2 = PY_MIN(cap[j], ms[i - 1] + dl[i - 1]);
+        ms[i] = v2;
+        dl[i] = delta[j];
+        tp[i] = top[j];
+    }
+    flush_current(m, dl, dl, ms, ms, tp, ws, wc, we, hc);
+    for (long i = 0; i < m; i++) {
+        if (row[i] >= 0) {
+            s2[row[i]] = ws[i];
+            c2[row[i]] = wc[i];
+            e2[row[i]] = we[i];
+        }
+    }
+    free(work);
+    free(row);
+    free(hc);
+    return 0;
 }

@@ -1,0 +1,55 @@
+"""The compiled look-ahead loops against the Python they mirror (bit for bit)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from speedopt.firmware.encode import ChainEncoder
+from speedopt.firmware.kernel import load_kernel
+from speedopt.firmware.klipper import KlipperSettings, moves_from_items, plan
+from speedopt.gcode import parse_gcode
+
+DATA = Path(__file__).parents[1] / "data"
+
+pytestmark = pytest.mark.skipif(load_kernel() is None, reason="no C compiler: the Python loops are the only ones")
+
+
+def test_compiled_profile_is_the_python_one():
+    """The encoder's plan of Klipper's look-ahead (carried rows, chain starts, free or stopping
+    ends, rows that cannot change speed) on random rows: the same floats."""
+    rng = np.random.default_rng(0)
+    cases = 0
+    for _ in range(1500):
+        n = int(rng.integers(1, 60))
+        cap = rng.uniform(0, 1e6, n) * (rng.random(n) > 0.1)
+        delta = rng.uniform(0, 2e5, n) * (rng.random(n) > 0.2)
+        top = rng.uniform(1e3, 2e6, n)
+        restart = rng.random(n) < 0.1
+        base = int(rng.integers(0, min(2, n)))
+        if n <= base:
+            continue
+        carry = float(rng.uniform(0, 1e6))
+        for final in (False, True):
+            for free in (False, True):
+                compiled = ChainEncoder._klipper_profile(cap, delta, top, restart, base, carry, final, free)
+                python = ChainEncoder._klipper_profile(cap, delta, top, restart, base, carry, final, free,
+                                                       kernel=False)
+                for a, b in zip(compiled, python, strict=True):
+                    np.testing.assert_array_equal(a, b)
+                cases += 1
+    assert cases > 4000
+
+
+@pytest.mark.parametrize("name", ["box-20mm.gcode", "repro/relative-mode-position-drift.gcode"])
+def test_compiled_flush_plans_as_python(monkeypatch, name):
+    """Klipper's plan of a slicer file with the compiled flush and with the Python one: identical."""
+    lines = (DATA / name).read_text().splitlines()
+    table = moves_from_items(parse_gcode(lines, name), KlipperSettings(max_velocity=5000))
+    compiled = plan(table)
+    monkeypatch.setenv("SPEEDOPT_FIRMWARE_KERNEL", "0")
+    python = plan(table)
+    for key in ("start_v", "cruise_v", "end_v", "accel_t", "cruise_t", "decel_t"):
+        np.testing.assert_array_equal(getattr(compiled, key), getattr(python, key))
