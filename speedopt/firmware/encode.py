@@ -163,6 +163,9 @@ def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
     return out
 
 
+TABLE = 11  # values per point and drive in _LineLoads.table
+
+
 class _LineLoads:
     """The drive loads along straight lines as functions of the acceleration along them.
 
@@ -192,12 +195,12 @@ class _LineLoads:
         dtip = np.vstack([dp, dp, dp[extra]])
         pose, pose_d, pose_dd = pose_from_tip(machine, [tip, dtip, np.zeros_like(tip)])
         dyn = dynamics_for(machine)
-        self.coef = dyn.evaluate(dyn.path_coefficients, pose, pose_d, pose_dd)  # a, b, c, na, nb, nc, k, k2
+        a, b, c, na, nb, nc, k, k2 = dyn.evaluate(dyn.path_coefficients, pose, pose_d, pose_dd)
         # |N|^2 = |N1 x + N0|^2 with N0 = nb sd^2 + nc, from the dot products of each drive's three
         # normal vectors (4 values per point instead of 12 for every speed and acceleration tried).
-        na, nb, nc = (v.reshape(-1, 4, 3) for v in self.coef[3:6])
-        self.dots = {key: np.einsum("ijk,ijk->ij", u, w) for key, u, w in
-                     (("aa", na, na), ("ab", na, nb), ("ac", na, nc), ("bb", nb, nb), ("bc", nb, nc), ("cc", nc, nc))}
+        na, nb, nc = (v.reshape(-1, 4, 3) for v in (na, nb, nc))
+        dots = [np.einsum("ijk,ijk->ij", u, w) for u, w in ((na, na), (na, nb), (na, nc), (nb, nb), (nb, nc), (nc, nc))]
+        self.table = np.ascontiguousarray(np.stack([a, b, c, k, k2, *dots], axis=1))  # (m, TABLE, 4)
         self.n, self.m = n, 2 * n + len(extra)
         self.friction = machine.friction
         self.limits = limits.replace(**{name: None if value is None else LOAD_MARGIN * value for name, value in
@@ -225,9 +228,12 @@ class _LineLoads:
             self._by_speed = self._speed_terms()
         return self._by_speed
 
+    def _columns(self) -> list[np.ndarray]:
+        """(m, 4) each: a, b, c, k, k2, then the normal vectors' dot products aa, ab, ac, bb, bc, cc."""
+        return [self.table[:, q] for q in range(TABLE)]
+
     def _speed_terms(self) -> list[tuple]:
-        a, b, c, _, _, _, k, k2 = self.coef
-        dots = self.dots
+        a, b, c, k, k2, _, ab, ac, bb, bc, cc = self._columns()
         fr = self.friction
         # Once per speed: the lowest (rest or v_low), the highest, and per drive where its speed
         # terms b sd^2 + viscous qd peak in between (an extremum of f inside the range: at a drive
@@ -249,8 +255,8 @@ class _LineLoads:
                 sign_qd = np.where(sd > 0, sign_qd, np.sign(k))
             sd2 = sd**2
             beta = b * sd2 + c + fr.coulomb * sign_qd + fr.viscous * qd
-            q1 = dots["ab"] * sd2 + dots["ac"]  # N1 . N0
-            q0 = (dots["bb"] * sd2 + 2.0 * dots["bc"]) * sd2 + dots["cc"]  # |N0|^2
+            q1 = ab * sd2 + ac  # N1 . N0
+            q0 = (bb * sd2 + 2.0 * bc) * sd2 + cc  # |N0|^2
             terms.append((qd, beta, fr.normal_coefficient * sign_qd, q1, q0, k2 * sd2, self._bound(qd)))
         return terms
 
@@ -265,8 +271,7 @@ class _LineLoads:
         out = copy.copy(self)
         out.n, out.m, out.length = len(idx), len(points), self.length[idx]
         out.extra = np.repeat(np.arange(len(idx)), count)
-        out.coef = [c[points] for c in self.coef]
-        out.dots = {key: v[points] for key, v in self.dots.items()}
+        out.table = self.table[points]
         out.sign, out.low, out.high, out._by_speed = np.zeros(out.m), np.zeros(out.m), np.zeros(out.m), None
         return out
 
@@ -287,8 +292,7 @@ class _LineLoads:
 
         out = copy.copy(parts[0])
         out.n = int(start[-1])
-        out.coef = [order([p.coef[i] for p in parts]) for i in range(len(parts[0].coef))]
-        out.dots = {key: order([p.dots[key] for p in parts]) for key in parts[0].dots}
+        out.table = order([p.table for p in parts])
         out.extra = np.concatenate([p.extra + s for p, s in zip(parts, start[:-1], strict=True)])
         out.length = np.concatenate([p.length for p in parts])
         out.m = 2 * out.n + len(out.extra)
@@ -328,8 +332,8 @@ class _LineLoads:
                q0: np.ndarray) -> np.ndarray:
         """Drive forces at the accelerations x along the line ((m, 1), or one per drive), with
         the terms of one speed (see :meth:`at`)."""
-        normal2 = (self.dots["aa"] * x + 2.0 * q1) * x + q0
-        return self.coef[0] * x + beta + m_coef * np.sqrt(np.maximum(normal2, 0.0))
+        normal2 = (self.table[:, 5] * x + 2.0 * q1) * x + q0
+        return self.table[:, 0] * x + beta + m_coef * np.sqrt(np.maximum(normal2, 0.0))
 
     def _bound(self, qd: np.ndarray) -> np.ndarray | None:
         """The bound on |f| (m, 4) from the force and power limits at drive velocities qd (None: none)."""
@@ -343,7 +347,7 @@ class _LineLoads:
     def ok(self, acc: np.ndarray) -> np.ndarray:
         """Whether the acceleration ``acc`` (m/s^2, one per point) keeps every drive within its limits."""
         lim = self.limits
-        k = self.coef[6]
+        k = self.table[:, 3]
         good = np.ones(self.m, bool)
         for direction in (1.0, -1.0):
             use = self.sign * direction >= 0  # this sign matters for the line
@@ -377,13 +381,9 @@ class _LineLoads:
 
     def _largest_compiled(self, lib) -> tuple[np.ndarray, np.ndarray]:
         lim, fr = self.limits, self.friction
-        a, b, c, _, _, _, k, k2 = (np.ascontiguousarray(x, dtype=float) for x in self.coef)
-        d = {key: np.ascontiguousarray(v, dtype=float) for key, v in self.dots.items()}
         cap, broken = np.zeros(self.m), np.zeros(self.m, np.uint8)
         none = -1.0
-        lib.line_caps(self.m, a, b, c, k, k2, d["aa"], d["ab"], d["ac"], d["bb"], d["bc"], d["cc"],
-                      np.ascontiguousarray(self.low, dtype=float), np.ascontiguousarray(self.high, dtype=float),
-                      np.ascontiguousarray(self.sign, dtype=float),
+        lib.line_caps(self.m, self.table, self.low, self.high, self.sign,
                       none if lim.force is None else lim.force, none if lim.power is None else lim.power,
                       none if lim.acceleration is None else lim.acceleration, fr.coulomb, fr.normal_coefficient,
                       fr.viscous, fr.sign_velocity_scale, MIN_ACCEL, MAX_ACCEL, cap, broken)
@@ -391,7 +391,7 @@ class _LineLoads:
 
     def _largest_numpy(self) -> tuple[np.ndarray, np.ndarray]:
         lim = self.limits
-        a, k, q2 = self.coef[0], self.coef[6], self.dots["aa"]
+        a, k, q2 = self.table[:, 0], self.table[:, 3], self.table[:, 5]
         m = self.m
         up, down = np.full(m, MAX_ACCEL), np.full(m, MAX_ACCEL)  # the caps for speeding up and slowing down
         broken = np.zeros(m, bool)  # a limit broken while cruising
@@ -429,8 +429,7 @@ class _LineLoads:
         """The loads at the points ``at`` only (for :meth:`ok` and :meth:`bisected`)."""
         out = copy.copy(self)
         out.m, out.sign, out.low, out.high = len(at), self.sign[at], self.low[at], self.high[at]
-        out.coef = [c[at] for c in self.coef]
-        out.dots = {key: v[at] for key, v in self.dots.items()}
+        out.table = self.table[at]
         out._by_speed = None if self._by_speed is None else \
             [tuple(None if t is None else t[at] for t in terms) for terms in self._by_speed]
         return out

@@ -7,9 +7,9 @@
    and the fallback: the same formulas, evaluated per point, drive and speed instead of as whole
    arrays.  Build without -ffast-math and with -ffp-contract=off.
 
-   Per point i and drive j (arrays m x 4, C order): path coefficients a, b, c, k, k2 and the dot
-   products aa, ab, ac, bb, bc, cc of the drive's normal-reaction vectors N = N1 x + nb sd^2 + nc
-   (N1 = na).  Along the line at path speed sd and acceleration x:
+   Per point i and drive j, table[i][q][j] (m x 11 x 4, C order) holds for q = 0 .. 10 the path
+   coefficients a, b, c, k, k2 and the dot products aa, ab, ac, bb, bc, cc of the drive's
+   normal-reaction vectors N = N1 x + nb sd^2 + nc (N1 = na).  Along the line at path speed sd and acceleration x:
      f = a x + beta + mu tanh(k sd / scale) |N|,   beta = b sd^2 + c + coulomb tanh(.) + viscous k sd,
      drive acceleration k x + k2 sd^2.
    Speeds checked: low, high, where b sd^2 + viscous k sd peaks (clipped into [low, high]), and at
@@ -52,17 +52,17 @@ static void bound_roots(double a, double beta, double mc, double aa, double q1, 
    <= 0: slowing down), within [min_accel, max_accel]; broken[i] = 1 where cruising at one of the
    speeds already breaks a limit (the caller searches those by bisection).  force, power, accel:
    the limits, < 0 for none. */
-void line_caps(long m, const double *a, const double *b, const double *c, const double *k, const double *k2,
-               const double *aa, const double *ab, const double *ac, const double *bb, const double *bc,
-               const double *cc, const double *low, const double *high, const double *sign,
+void line_caps(long m, const double *table, const double *low, const double *high, const double *sign,
                double force, double power, double accel, double coulomb, double mu, double viscous,
                double scale, double min_accel, double max_accel, double *cap, unsigned char *broken)
 {
     for (long i = 0; i < m; i++) {
         double up = max_accel, down = max_accel;
         int brk = 0;
+        const double *a = table + 44 * i, *b = a + 4, *c = a + 8, *k = a + 12, *k2 = a + 16, *aa = a + 20,
+                     *ab = a + 24, *ac = a + 28, *bb = a + 32, *bc = a + 36, *cc = a + 40;
         for (int j = 0; j < 4; j++) {
-            long e = 4 * i + j;
+            int e = j;
             double turn = b[e] != 0 ? -viscous * k[e] / (2.0 * b[e]) : 0.0;
             double inner = turn < low[i] ? low[i] : (turn > high[i] ? high[i] : turn);
             double speeds[4] = {low[i], high[i], inner, low[i]};

@@ -47,7 +47,7 @@ def load_kernel():
                 dp = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
                 bp = np.ctypeslib.ndpointer(dtype=np.uint8, flags="C_CONTIGUOUS")
                 lib.line_caps.restype = None
-                lib.line_caps.argtypes = [ctypes.c_long, *[dp] * 14, *[ctypes.c_double] * 9, dp, bp]
+                lib.line_caps.argtypes = [ctypes.c_long, *[dp] * 4, *[ctypes.c_double] * 9, dp, bp]
                 lib.flush_current.restype = None
                 lib.flush_current.argtypes = [ctypes.c_long, *[dp] * 8, bp]
                 lib.klipper_profile.restype = ctypes.c_int
