@@ -131,8 +131,9 @@ _EXTENDED_COMMAND = re.compile(
     r"([A-Za-z_][A-Za-z0-9_]*)((?:\s+[A-Za-z_][A-Za-z0-9_]*=(?:\"[^\"]*\"|'[^']*'|\S*))*)\s*")
 # The common line, "G1 X10.5 Y-3 E0.12345 F1800" (upper case, words apart, plain numbers): read
 # without the general word parser (the same words come out of it; anything else takes that path).
-_PLAIN_MOVE = re.compile(r"\s*G([0-3])((?:\s+[XYZAEFIJR][-+]?(?:\d+\.?\d*|\.\d+))*)\s*")
+_PLAIN_MOVE = re.compile(r"[ \t]*G([0-3])((?:[ \t]+[XYZAEFIJR][-+]?(?:\d+\.?\d*|\.\d+))*)[ \t]*")
 _PLAIN_WORD = re.compile(r"([XYZAEFIJR])(\S+)")
+_PLAIN_COMMANDS = {"0": "G0", "1": "G1", "2": "G2", "3": "G3"}
 _MOVE_LETTERS = set("XYZAEFIJRNS")
 _MAGNITUDE_LETTERS = set("XYZAEFIJR")
 
@@ -250,23 +251,27 @@ def parse_gcode(lines: Iterable[str], file: str | None = None) -> Iterator[Item]
             text = text[1:]
         if "\x00" in text:
             raise _fail("NUL byte in line (binary junk?)", number, file)
-        code, comment = split_comment(text)
+        i = text.find(";")
+        code, comment = (text, "") if i < 0 else (text[:i], text[i:])
         if comment:
             _comment_hints(state, comment)
-        if not code.strip():
-            yield Passthrough(number, text, None)
-            continue
-        if _CONTROL.search(code):
-            raise _fail("control or undecodable character in a command (binary junk?)", number, file)
-        plain = _PLAIN_MOVE.fullmatch(code)
+        plain = _PLAIN_MOVE.fullmatch(code)  # (no control character can be in it)
         if plain is not None:
             params: dict[str, float] = {}
             for letter, value in _PLAIN_WORD.findall(plain.group(2)):
                 if letter in params:
                     raise _fail(f"word {letter} given twice", number, file)
-                params[letter] = _number(letter, value, number, file)
-            yield _motion(state, f"G{plain.group(1)}", params, number, text, file)
+                v = float(value)  # plain digits: finite
+                if letter in _MAGNITUDE_LETTERS and abs(v) > MAX_MAGNITUDE_MM:
+                    v = _number(letter, value, number, file)  # (raises, naming the line)
+                params[letter] = v
+            yield _motion(state, _PLAIN_COMMANDS[plain.group(1)], params, number, text, file)
             continue
+        if not code.strip():
+            yield Passthrough(number, text, None)
+            continue
+        if _CONTROL.search(code):
+            raise _fail("control or undecodable character in a command (binary junk?)", number, file)
         head = code.split(None, 1)
         first = head[0].upper()
         if first.startswith("N") and len(head) > 1:
@@ -407,26 +412,14 @@ def _motion(state: _State, command: str, params: dict[str, float], number: int, 
     else:
         kind = "retract" if e_delta != 0 else "travel"
     o, ao = state.origin, state.a_origin
-    move = Move(
-        line=number,
-        kind=kind,
-        start=((start[0] + o[0]) * MM, (start[1] + o[1]) * MM, (start[2] + o[2]) * MM),
-        end=((end[0] + o[0]) * MM, (end[1] + o[1]) * MM, (end[2] + o[2]) * MM),
-        theta_start=math.radians(state.a + ao),
-        theta_end=math.radians(a_end + ao),
-        e_delta=e_delta,
-        feed=state.feed,
-        feature=state.feature,
-        arc=None if arc is None else (((arc[0] + o[0]) * MM, (arc[1] + o[1]) * MM), command == "G2"),
-        text=text,
-        command=command,
-        layer=state.layer,
-        layer_z=state.layer_z,
-        relative_xyz=state.relative,
-        relative_e=state.relative_e,
-        inches=state.inches,
-        origin=(o[0] * MM, o[1] * MM, o[2] * MM),
-        theta_origin=math.radians(ao),
+    move = Move(  # (positional, in the fields' order: a keyword call costs a third more per move)
+        number, kind,
+        ((start[0] + o[0]) * MM, (start[1] + o[1]) * MM, (start[2] + o[2]) * MM),
+        ((end[0] + o[0]) * MM, (end[1] + o[1]) * MM, (end[2] + o[2]) * MM),
+        math.radians(state.a + ao), math.radians(a_end + ao), e_delta, state.feed, state.feature,
+        None if arc is None else (((arc[0] + o[0]) * MM, (arc[1] + o[1]) * MM), command == "G2"),
+        text, command, state.layer, state.layer_z, state.relative, state.relative_e, state.inches,
+        (o[0] * MM, o[1] * MM, o[2] * MM), math.radians(ao),
     )
     state.pos = end
     state.a = a_end
