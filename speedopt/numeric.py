@@ -12,7 +12,9 @@
   compiled code performs the same floating-point operations in the same order (no fast-math), so
   results do not change; only the speed does (about 10x).  The shared library is cached on disk
   under its source's hash (``$SPEEDOPT_CACHE`` or ``$XDG_CACHE_HOME/speedopt``), so a machine is
-  compiled once, ever.  Without a working compiler the virtual machine is used.
+  compiled once, ever, and a Function whose library is in the cache uses it from its first
+  evaluation (generating the source to find it costs a few hundredths of a second).  Without a
+  working compiler the virtual machine is used.
 
 ``SPEEDOPT_JIT``: ``auto`` (default, as above), ``1`` (compile before the first evaluation) or
 ``0`` (never compile).  Symbolic code stays in the modules that build the Functions.
@@ -63,14 +65,17 @@ class CompileError(RuntimeError):
     """The system C compiler is missing or failed; the virtual machine is used instead."""
 
 
-def cached_library(source: bytes, name: str, flags: Sequence[str], key: bytes = b"") -> Path:
+def cached_library(source: bytes, name: str, flags: Sequence[str], key: bytes = b"",
+                   build: bool = True) -> Path | None:
     """The shared library built from the C ``source`` with ``flags``, cached on disk under a hash of
-    the source, the flags and ``key`` (compiled now if missing; a warm cache costs one stat).
-    Raises CompileError."""
+    the source, the flags and ``key`` (compiled now if missing, unless not ``build``: then None;
+    a warm cache costs one stat).  Raises CompileError."""
     digest = hashlib.sha256(source + " ".join(flags).encode() + key).hexdigest()[:20]
     target = cache_dir() / f"{name}-{digest}.so"
     if target.exists():
         return target
+    if not build:
+        return None
     compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
     if compiler is None:
         raise CompileError("no C compiler found (set CC)")
@@ -94,15 +99,18 @@ def cached_library(source: bytes, name: str, flags: Sequence[str], key: bytes = 
     return target
 
 
-def compile_function(fn: ca.Function) -> ca.Function:
-    """``fn`` generated as C, compiled (or found in the cache) and loaded; raises CompileError."""
+def compile_function(fn: ca.Function, build: bool = True) -> ca.Function | None:
+    """``fn`` generated as C, compiled (or found in the cache) and loaded; None if it is not in
+    the cache and not ``build``.  Raises CompileError."""
     with tempfile.TemporaryDirectory(prefix="speedopt-jit-", ignore_cleanup_errors=True) as tmp:
         name = f"{fn.name()}.c"
         gen = ca.CodeGenerator(name, {"with_header": False})
         gen.add(fn)
         gen.generate(tmp + os.sep)
         source = Path(tmp, name).read_bytes()
-    target = cached_library(source, fn.name(), COMPILE_FLAGS, ca.__version__.encode())
+    target = cached_library(source, fn.name(), COMPILE_FLAGS, ca.__version__.encode(), build)
+    if target is None:
+        return None
     try:
         return ca.external(fn.name(), str(target))
     except RuntimeError as exc:
@@ -158,14 +166,18 @@ class BatchEvaluator:
             if self.mode != "done":
                 self._compile()
 
-    def _compile(self) -> None:
-        self.mode = "done"  # one attempt only
+    def _compile(self, build: bool = True) -> None:
+        """Compile (or load from the cache); with ``build`` False only load, and try once more later."""
+        self.mode = "done" if build else "auto-tried"  # one attempt to build only
         try:
-            self.fn = compile_function(self.fn)
+            fn = compile_function(self.fn, build)
         except CompileError as exc:
+            self.mode = "done"
             log.info("%s stays on the CasADi virtual machine: %s", self.fn.name(), exc)
             return
-        self.compiled = True
+        if fn is None:
+            return
+        self.fn, self.mode, self.compiled = fn, "done", True
         self._bound.clear()
 
     def _chunks(self, n: int) -> list[tuple[int, int, int]]:
@@ -189,7 +201,9 @@ class BatchEvaluator:
             return [r.reshape(0, *s) for r, s in zip(results, shapes)]
         with self._lock:
             self.states += n
-            if self.mode == "auto" and self.states > JIT_AFTER:
+            if self.mode == "auto":  # first evaluation: the compiled Function if the cache has it
+                self._compile(build=False)
+            if self.mode == "auto-tried" and self.states > JIT_AFTER:
                 self._compile()
             for start, count, size in self._chunks(n):
                 b = self._bound.get(size)

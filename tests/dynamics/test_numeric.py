@@ -106,3 +106,18 @@ def test_dynamics_compile_now(machine, tmp_path, monkeypatch):
     compiled = dyn.compile()
     assert compiled == all(dyn.evaluator(f).compiled for f in (dyn.newton_euler, dyn.path_coefficients))
     assert not Dynamics(machine, jit="never").compile()
+
+
+def test_auto_uses_a_cached_library_from_the_first_evaluation(machine, states, tmp_path, monkeypatch):
+    """A Function compiled by an earlier process is used compiled at once (not after JIT_AFTER
+    states on the virtual machine); a cold cache builds nothing for a few states."""
+    monkeypatch.setenv("SPEEDOPT_CACHE", str(tmp_path))
+    fn = dynamics_for(machine, jit=False).inverse_dynamics
+    cold = BatchEvaluator(fn, "auto")
+    reference = cold(*states)[0]
+    assert not cold.compiled and not list(tmp_path.glob("*.so"))
+    if not BatchEvaluator(fn, "always").compiled:  # builds the library: "an earlier process"
+        pytest.skip("no working C compiler")
+    warm = BatchEvaluator(fn, "auto")
+    assert np.array_equal(warm(*states)[0], reference)
+    assert warm.compiled and warm.states == len(states[0])
