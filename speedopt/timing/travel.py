@@ -29,8 +29,9 @@ from ..dynamics.friction import NORMAL_EPS
 from ..errors import InfeasibleError, TimingError
 from ..kinematics import kinematics_for, pose_from_tip
 from ..machine import Extruder, Limits, Machine
-from ..paths.base import ToolPath
-from .check import LimitCheck, check_samples, jerk_by_differences
+from ..paths.base import ROTATION_RADIUS, ToolPath
+from ..paths.blend import LINE, SegmentPath
+from .check import LimitCheck, beyond, check_samples, jerk_by_differences, limit_magnitudes
 from .grid import SPEED_CAP
 from .laws import TimeLaw
 from .trajectory import Samples, Trajectory, states_from_tip
@@ -166,12 +167,17 @@ def _base_triples(paths: list[ToolPath], machine: Machine, limits: Limits,
     """Path (v, a, j) per line at which the drive velocity/acceleration/jerk limits would just
     bind if dq/ds were constant: ``limit / max_i |dq_i/ds|`` along the line (dq/ds by differences
     of the inverse kinematics, one CasADi call for every line)."""
-    tips = np.vstack([p.evaluate(np.linspace(0.0, p.length, N_PROBE)) for p in paths])
+    lines = _Lines.of(paths)
+    if lines is None:
+        tips = np.vstack([p.evaluate(np.linspace(0.0, p.length, N_PROBE)) for p in paths])
+    else:
+        tips = lines.evaluate(np.repeat(np.arange(len(paths)), N_PROBE), _linspaces(lines.length, N_PROBE).ravel())
     q = kinematics_for(machine).drive_positions(pose_from_tip(machine, [tips])[0]).reshape(len(paths), N_PROBE, 4)
+    length = np.array([path.length for path in paths])
+    slopes = np.abs(np.diff(q, axis=1)).max(axis=(1, 2)) / np.maximum(length / (N_PROBE - 1), 1e-15)
     out = []
-    for path, qi, max_speed in zip(paths, q, max_speeds, strict=True):
-        k = np.abs(np.diff(qi, axis=0)).max() / max(path.length / (N_PROBE - 1), 1e-15)
-        k = max(float(k), 1e-9) if np.isfinite(k) else 1.0
+    for k, max_speed in zip(slopes.tolist(), max_speeds, strict=True):
+        k = max(k, 1e-9) if math.isfinite(k) else 1.0
         v = SPEED_CAP if limits.velocity is None else min(SPEED_CAP, limits.velocity / k)
         if max_speed is not None:
             v = min(v, max_speed)
@@ -284,53 +290,306 @@ def _samples(t: np.ndarray, states: tuple, out: dict) -> Samples:
                    qdd=out["qdd"], f=out["f"], f_rigid=out["f_rigid"], normal=out["normal"])
 
 
+# --- Many travels at once -------------------------------------------------------------------
+# The functions below do for every travel of a batch, in flat arrays (the travels' samples one
+# after another, ``edges`` their boundaries), what the per-travel code above does for one, with
+# the same floating-point operations element by element, so that their results are identical
+# (tests/timing/test_travel_batch.py compares them).
+
+
+def _linspaces(stop: np.ndarray, n: int) -> np.ndarray:
+    """``np.linspace(0, stop[i], n)`` for every i, as rows (n, the same arithmetic)."""
+    stop = np.asarray(stop, dtype=float)
+    step = stop / (n - 1)
+    y = np.arange(n, dtype=float)[None, :] * step[:, None]
+    zero = step == 0  # linspace's denormal guard: (k / div) * delta
+    if zero.any():
+        y[zero] = (np.arange(n, dtype=float) / (n - 1))[None, :] * stop[zero, None]
+    y[:, -1] = stop
+    return y
+
+
+def _segment_line(path: ToolPath) -> SegmentPath | None:
+    """The one-segment straight :class:`SegmentPath` that evaluates ``path`` (the path itself, or
+    the one a wrapper such as the re-timing's per-move path delegates to), else None."""
+    inner = path if isinstance(path, SegmentPath) else getattr(path, "inner", None)
+    if not (isinstance(inner, SegmentPath) and len(inner.kind) == 1 and inner.kind[0] == LINE):
+        return None
+    arc_terms = (inner._e1, inner._e2, inner._r, inner._rr, inner._phi0, inner._omega)
+    return inner if not any(np.any(x) for x in arc_terms) else None
+
+
+class _Lines:
+    """Many straight lines evaluated at once: ``evaluate(g, s, order)`` is ``paths[g].evaluate(s,
+    order)`` for every sample, one numpy pass for all lines (None from :meth:`of` unless every
+    path is a one-segment line)."""
+
+    def __init__(self, lines: list[SegmentPath]):
+        self.table = SegmentPath.stacked(lines)
+        self.length = np.array([line.length for line in lines])
+
+    @classmethod
+    def of(cls, paths: Sequence[ToolPath]) -> _Lines | None:
+        lines = [_segment_line(p) for p in paths]
+        return None if any(line is None for line in lines) else cls(lines)  # type: ignore[arg-type]
+
+    def evaluate(self, g: np.ndarray, s: np.ndarray, order: int = 0) -> np.ndarray:
+        tb = self.table
+        s = np.clip(s, 0.0, self.length[g])
+        sl = np.minimum(s - tb.s0[g], tb.seg_length[g])
+        # SegmentPath.evaluate_segments of a line, whose arc terms are exact zeros (phi = 0:
+        # cos 1, sin 0; r, rr, omega, e1, e2 zero): only the signs of zeros need their "+ 0.0".
+        if order == 0:
+            out = (tb._c[g] + 0.0) + tb._v[g] * sl[:, None]
+        elif order == 1:
+            out = tb._v[g] + 0.0
+        else:
+            out = np.zeros((len(g), 4))
+        out[:, 3] /= ROTATION_RADIUS
+        return out
+
+
+class _Laws:
+    """Many :class:`RuckigLaw` s stacked: their check times and states in one numpy pass each
+    (None from :meth:`of` unless every law has the vectorised seven-phase form)."""
+
+    def __init__(self, laws: list[RuckigLaw]):
+        self.laws = laws
+        self.t0 = np.array([law._t for law in laws])  # (n, 8) phase start times
+        self.p, self.v = np.array([law._p for law in laws]), np.array([law._v for law in laws])
+        self.a, self.j = np.array([law._a for law in laws]), np.array([law._j for law in laws])
+        self.duration = np.array([law.duration for law in laws])
+        self.length = np.array([law.length for law in laws])
+
+    @classmethod
+    def of(cls, laws: list[TimeLaw]) -> _Laws | None:
+        ok = all(isinstance(law, RuckigLaw) and law._vectorised and len(law._t) == 8 for law in laws)
+        return cls(laws) if ok and laws else None  # type: ignore[arg-type]
+
+    def check_times(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Every law's :meth:`RuckigLaw.check_times` one after another, and the edges (n + 1,)
+        between them."""
+        rows = np.concatenate([_linspaces(self.duration, n), np.clip(self.t0, 0.0, self.duration[:, None])], axis=1)
+        rows.sort(axis=1)
+        keep = np.ones(rows.shape, dtype=bool)
+        keep[:, 1:] = rows[:, 1:] != rows[:, :-1]
+        return rows[keep], np.concatenate([[0], np.cumsum(keep.sum(axis=1))])
+
+    def state(self, g: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(s, sd, sdd) of law ``g[i]`` at time ``t[i]``, for every i."""
+        t = np.clip(t, 0.0, self.duration[g])
+        t0 = self.t0[g]
+        k = np.clip((t0 <= t[:, None]).sum(axis=1) - 1, 0, 6)  # searchsorted(side="right") - 1
+        d = t - t0[np.arange(len(t)), k]
+        j, a, v, p = self.j[g, k], self.a[g, k], self.v[g, k], self.p[g, k]
+        s = p + d * (v + d * (a / 2 + d * j / 6))
+        return np.clip(s, 0.0, self.length[g]), v + d * (a + d * j / 2), a + d * j
+
+
+def _groups(edges: np.ndarray) -> np.ndarray:
+    """The group of every element of a flat array cut at ``edges``."""
+    return np.repeat(np.arange(len(edges) - 1), np.diff(edges))
+
+
+def _peaks(values: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """max over each group's rows of ``values`` (N, 4) -> (groups, 4); no group is empty."""
+    return np.maximum.reduceat(values, edges[:-1], axis=0)
+
+
+def _group_jerk(t: np.ndarray, qdd: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """|:func:`~speedopt.timing.check.jerk_by_differences`| of every group, flat (N - 1, 4): the
+    rows between two groups are 0 (every group has at least two samples)."""
+    j = np.abs(jerk_by_differences(t, qdd))
+    j[edges[1:-1] - 1] = 0.0
+    return j
+
+
+def _powers3(x: np.ndarray) -> np.ndarray:
+    """x**3 per element with Python's float power, as the one-travel code computes lam**3."""
+    return np.array([v**3 for v in x.tolist()])
+
+
+class _ScaledProfiles:
+    """:class:`_ScaledProfile` of many travels at once (flat arrays cut at ``edges``): the
+    bisection runs for all of them together, one numpy pass over every travel's samples per
+    step, with exactly the one-travel arithmetic (the same lam results)."""
+
+    def __init__(self, machine: Machine, t: np.ndarray, edges: np.ndarray, moving: dict, rest: dict, half: dict):
+        self.machine, self.t, self.edges, self.g = machine, t, edges, _groups(edges)
+        self.moving, self.rest, self.half = moving, rest, half
+        self.fr = machine.friction
+        self.rigid1, self.rigid0 = moving["f_rigid"], rest["f_rigid"]
+        y0, yh, y1 = rest["normal"] ** 2, half["normal"] ** 2, moving["normal"] ** 2
+        self.n2 = (y0, (y1 - y0) - 2 * (y1 - 2 * yh + y0), 2 * (y1 - 2 * yh + y0))
+        self.qd1 = moving["qd"]
+        self.jerk1 = _peaks(_group_jerk(t, moving["qdd"], edges), edges).max(axis=1)
+        self.qd_peak = _peaks(np.abs(self.qd1), edges).max(axis=1)
+        self.qdd_peak = _peaks(np.abs(moving["qdd"]), edges).max(axis=1)
+
+    def one(self, i: int) -> _ScaledProfile:
+        """The one-travel profile of travel i."""
+        a, b = self.edges[i], self.edges[i + 1]
+        part = [{k: v[a:b] for k, v in d.items()} for d in (self.moving, self.rest, self.half)]
+        return _ScaledProfile(self.machine, self.t[a:b], *part)
+
+    def ok(self, lam: np.ndarray, limits: Limits) -> np.ndarray:
+        """:meth:`_ScaledProfile.ok` of every travel at its own ``lam``."""
+        l2 = lam * lam
+        bad = np.zeros(len(lam), dtype=bool)
+        if limits.velocity is not None:
+            bad |= lam * self.qd_peak > limits.velocity
+        if limits.acceleration is not None:
+            bad |= l2 * self.qdd_peak > limits.acceleration
+        if limits.jerk is not None:
+            bad |= self.jerk1 * _powers3(lam) > limits.jerk
+        if limits.force is None and limits.power is None:
+            return ~bad
+        # The force and power terms of every sample (velocity and acceleration are the scalar
+        # checks above exactly: max |lam x| = lam max |x|).
+        lr, l2r = lam[self.g][:, None], l2[self.g][:, None]
+        rigid = self.rigid0 + l2r * (self.rigid1 - self.rigid0)
+        a, b, c = self.n2
+        normal2 = np.maximum(a + l2r * (b + l2r * c), 0.0)
+        qd = lr * self.qd1
+        fr = self.fr
+        mag = fr.coulomb + fr.normal_coefficient * np.sqrt(normal2 + NORMAL_EPS**2)
+        f = rigid + mag * np.tanh(qd / fr.sign_velocity_scale) + fr.viscous * qd
+        if limits.force is not None:
+            bad |= _peaks(np.abs(f), self.edges).max(axis=1) > limits.force
+        if limits.power is not None:
+            bad |= _peaks(np.abs(f * qd), self.edges).max(axis=1) > limits.power
+        return ~bad
+
+    def largest_scales(self, limits: Limits, places: list[str]) -> np.ndarray:
+        """:meth:`_ScaledProfile.largest_scale` of every travel, the bisections stepped together
+        (a travel done early keeps its result; the error is the first infeasible travel's)."""
+        n = len(self.edges) - 1
+        lo, hi = np.zeros(n), np.ones(n)
+        stage = np.where(self.ok(np.ones(n), limits), 3, 1)  # 1: halving hi, 2: bisecting, 3: done
+        lo[stage == 3] = 1.0
+        failed: dict[int, float] = {}
+        while (stage < 3).any():
+            halving = stage == 1
+            hi[halving] *= 0.5
+            small = halving & (hi < MIN_SCALE)
+            for i in np.flatnonzero(small):
+                failed[int(i)] = float(hi[i])
+            stage[small] = 4  # infeasible
+            bisect = stage == 2
+            converged = bisect & ~(hi - lo > BISECTION_TOL * hi)
+            stage[converged] = 3
+            bisect &= ~converged
+            halving &= ~small
+            lam = np.where(bisect, 0.5 * (lo + hi), hi)
+            todo = halving | bisect
+            if not todo.any():
+                break
+            good = self.ok(np.where(todo, lam, 0.0), limits)
+            found = halving & good  # the halving found a feasible hi: bracket [hi, 2 hi]
+            lo[found], hi[found] = hi[found], np.minimum(1.0, 2 * hi[found])
+            stage[found] = 2
+            up, down = bisect & good, bisect & ~good
+            lo[up], hi[down] = lam[up], lam[down]
+        if failed:
+            i = min(failed)
+            limit, drive = self.one(i).failing(failed[i], limits) or (None, None)
+            which = f"the {limit} limit" + (f" of drive {drive}" if drive else "") if limit else "the limits"
+            raise InfeasibleError(f"travel: {which} cannot be met at any speed at {places[i]} (even {MIN_SCALE:g} of "
+                                  "the drive-limit profile fails)", limit, drive, places[i])
+        return lo
+
+
+def _law_states(machine: Machine, paths: list[ToolPath], laws: list[TimeLaw],
+                n: int) -> tuple[np.ndarray, np.ndarray, tuple]:
+    """Check times (``law.check_times(n)`` of every law, flat), their edges and the states
+    (s, sd, sdd, tip, p, pd, pdd) of every travel there (flat): :func:`_states_many`, in one
+    numpy pass for straight lines under seven-phase ruckig laws."""
+    lines, table = _Lines.of(paths), _Laws.of(laws)
+    if lines is None or table is None:
+        times = [law.check_times(n) for law in laws]
+        edges = np.concatenate([[0], np.cumsum([len(t) for t in times])])
+        states = _states_many(machine, paths, laws, times)
+        return np.concatenate(times), edges, tuple(np.concatenate([st[k] for st in states]) for k in range(7))
+    t, edges = table.check_times(n)
+    g = _groups(edges)
+    s, sd, sdd = table.state(g, t)
+    tip, p, pd, pdd = states_from_tip(machine, [lines.evaluate(g, s, k) for k in range(3)], sd, sdd)
+    return t, edges, (s, sd, sdd, tip, p, pd, pdd)
+
+
+def _checks(trajs: list[Trajectory], t: np.ndarray, edges: np.ndarray, states: tuple, out: dict,
+            limits: Limits) -> list[LimitCheck]:
+    """:func:`~speedopt.timing.check.check_samples` of every travel (its samples the rows
+    ``edges[i]:edges[i + 1]`` of the flat ``states`` and ``out``, jerk from the same samples),
+    the peaks of all of them in one pass; a travel with a violation is checked alone."""
+    f, qd, qdd = out["f"], out["qd"], out["qdd"]
+    power = f * qd
+    values = limit_magnitudes(f, power, qd, qdd)
+    peaks = {k: _peaks(v, edges) for k, v in values.items()}
+    peaks["jerk"] = _peaks(_group_jerk(t, qdd, edges), edges)
+    dt = np.diff(t)
+    energy = dt * (np.clip(power, 0, None).sum(axis=1)[1:] + np.clip(power, 0, None).sum(axis=1)[:-1]) / 2.0
+    work = dt * (power.sum(axis=1)[1:] + power.sum(axis=1)[:-1]) / 2.0
+    bounds = {name: getattr(limits, name) for name in peaks if getattr(limits, name) is not None}
+    over = np.zeros(len(trajs), dtype=bool)
+    for name, bound in bounds.items():
+        over |= beyond(peaks[name], bound).any(axis=1)
+    checks = []
+    for i, traj in enumerate(trajs):
+        a, b = int(edges[i]), int(edges[i + 1])
+        if over[i]:
+            st = tuple(x[a:b] for x in states)
+            samples = _samples(t[a:b], st, {k: v[a:b] for k, v in out.items()})
+            checks.append(check_samples(traj, samples, limits, jerk_samples=samples))
+            continue
+        pk = {k: v[i] for k, v in peaks.items()}
+        util = {name: float(pk[name].max() / bound) for name, bound in bounds.items()}
+        checks.append(LimitCheck(pk, util, [], float(energy[a:b - 1].sum()), float(work[a:b - 1].sum())))
+    return checks
+
+
 def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
                  n_check: int = N_CHECK,
                  max_speed: float | Sequence[float | None] | None = None) -> list[TravelResult]:
-    """:func:`plan_travel` for several lines, with the inverse dynamics of all of them evaluated
-    together (a few large CasADi calls instead of a few small ones per line).  ``max_speed``
-    (m/s) caps the path speed on top of the drive limits: one cap for every line, or one per line
-    (None: no cap)."""
+    """:func:`plan_travel` for several lines, all at once: the inverse dynamics of all of them in
+    a few large CasADi calls, the bisections on lam stepped together and the re-checks in one
+    pass (the same results as one line at a time).  ``max_speed`` (m/s) caps the path speed on
+    top of the drive limits: one cap for every line, or one per line (None: no cap)."""
     if not paths:
         return []
     limits = travel_limits(machine, limits)
     check_limits = limits if limits.jerk is not None else replace(limits, jerk=None)
     caps = list(max_speed) if isinstance(max_speed, Sequence) else [max_speed] * len(paths)
+    places = [str(path.source(0.0)) for path in paths]
     triples = _base_triples(paths, machine, limits, caps)
-    base_laws = [ruckig_law(path.length, v0, a0, j0, str(path.source(0.0)))
-                 for path, (v0, a0, j0) in zip(paths, triples, strict=True)]
-    base_t = [law.check_times(N_SAMPLES) for law in base_laws]
-    base_states = []
-    for *_, p, pd, pdd in _states_many(machine, paths, base_laws, base_t):
-        base_states += [(p, pd, pdd), (p, np.zeros_like(pd), np.zeros_like(pdd)),
-                        (p, pd * math.sqrt(0.5), pdd * 0.5)]
-    outs = _full_batched(machine, base_states)
-    lams = [_ScaledProfile(machine, t, *outs[3 * i:3 * i + 3]).largest_scale(limits, str(path.source(0.0)))
-            for i, (path, t) in enumerate(zip(paths, base_t, strict=True))]
+    base_laws = [ruckig_law(path.length, v0, a0, j0, place)
+                 for path, (v0, a0, j0), place in zip(paths, triples, places, strict=True)]
+    t, edges, (*_, p, pd, pdd) = _law_states(machine, paths, base_laws, N_SAMPLES)
+    # Each profile at lam^2 = 1, 0 and 1/2 (see _ScaledProfile), in one evaluation.
+    zero, n = np.zeros_like(pd), len(t)
+    out = dynamics_for(machine).full(np.vstack([p, p, p]), np.vstack([pd, zero, pd * math.sqrt(0.5)]),
+                                     np.vstack([pdd, zero, pdd * 0.5]))
+    moving, rest, half = ({k: v[a:a + n] for k, v in out.items()} for a in (0, n, 2 * n))
+    lams = _ScaledProfiles(machine, t, edges, moving, rest, half).largest_scales(limits, places).tolist()
     # Re-check every chosen law with the exact inverse dynamics (one sampling serves every limit,
     # jerk included); a line whose samples between the bisection's find an overshoot backs off.
     results: list[TravelResult | None] = [None] * len(paths)
     todo = list(range(len(paths)))
     for attempt in range(BACKOFFS):
-        trajs, times = {}, {}
+        trajs = []
         for i in todo:
             lam = lams[i] * BACKOFF**attempt
             v0, a0, j0 = triples[i]
-            law = ruckig_law(paths[i].length, v0 * lam, a0 * lam**2, j0 * lam**3, str(paths[i].source(0.0)))
-            trajs[i] = Trajectory(paths[i], machine, law, method="travel")
-            times[i] = law.check_times(n_check)
-        states = _states_many(machine, [paths[i] for i in todo], [trajs[i].law for i in todo], [times[i] for i in todo])
-        outs = _full_batched(machine, [st[4:] for st in states])
+            law = ruckig_law(paths[i].length, v0 * lam, a0 * lam**2, j0 * lam**3, places[i])
+            trajs.append(Trajectory(paths[i], machine, law, method="travel"))
+        t, edges, states = _law_states(machine, [paths[i] for i in todo], [tr.law for tr in trajs], n_check)
+        out = dynamics_for(machine).full(*states[4:])
         failed = []
-        for i, st, out in zip(todo, states, outs, strict=True):
-            samples = _samples(times[i], st, out)
-            check = check_samples(trajs[i], samples, check_limits,
-                                  jerk_samples=samples if limits.jerk is not None else None)
+        for i, traj, check in zip(todo, trajs, _checks(trajs, t, edges, states, out, check_limits), strict=True):
             if check.ok:
                 lam = lams[i] * BACKOFF**attempt
                 v0, a0, j0 = triples[i]
-                results[i] = TravelResult(trajs[i], check, v0 * lam, a0 * lam**2, j0 * lam**3, lam,
-                                          {"backoffs": attempt})
+                results[i] = TravelResult(traj, check, v0 * lam, a0 * lam**2, j0 * lam**3, lam, {"backoffs": attempt})
             else:
                 failed.append((i, check))
         if not failed:

@@ -1,0 +1,201 @@
+"""Travels planned in batches (vectorised over the lines of a batch) against one travel at a time.
+
+The batched planner promises the same floating-point results as planning each line alone with
+the one-travel building blocks (path.evaluate, law.state / check_times, one inverse-dynamics
+call per travel, _ScaledProfile's bisection, check_samples): the same lam, the same ruckig
+laws and times, the same re-check peaks.  The reference below is that one-at-a-time planner.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from conftest import random_tips
+
+from speedopt.dynamics import dynamics_for
+from speedopt.errors import InfeasibleError
+from speedopt.kinematics import kinematics_for, pose_from_tip
+from speedopt.paths.blend import line_path
+from speedopt.timing import default_limits
+from speedopt.timing.check import check_samples
+from speedopt.timing.grid import SPEED_CAP
+from speedopt.timing.trajectory import Trajectory, path_states
+from speedopt.timing.travel import (
+    ACCEL_CAP,
+    BACKOFF,
+    BACKOFFS,
+    JERK_CAP,
+    N_CHECK,
+    N_PROBE,
+    N_SAMPLES,
+    _checks,
+    _law_states,
+    _Laws,
+    _Lines,
+    _samples,
+    _ScaledProfile,
+    _ScaledProfiles,
+    plan_travel,
+    plan_travels,
+    ruckig_law,
+    travel_limits,
+)
+
+
+def _triple(path, machine, limits, cap):
+    tips = path.evaluate(np.linspace(0.0, path.length, N_PROBE))
+    q = kinematics_for(machine).drive_positions(pose_from_tip(machine, [tips])[0])
+    k = np.abs(np.diff(q, axis=0)).max() / max(path.length / (N_PROBE - 1), 1e-15)
+    k = max(float(k), 1e-9) if np.isfinite(k) else 1.0
+    v = SPEED_CAP if limits.velocity is None else min(SPEED_CAP, limits.velocity / k)
+    if cap is not None:
+        v = min(v, cap)
+    a = ACCEL_CAP if limits.acceleration is None else min(ACCEL_CAP, limits.acceleration / k)
+    j = JERK_CAP if limits.jerk is None else min(JERK_CAP, limits.jerk / k)
+    return v, a, j
+
+
+def _sample(path, machine, law, t):
+    s, sd, sdd = law.state(t)
+    tip, p, pd, pdd = path_states(machine, path, s, sd, sdd)
+    return (s, sd, sdd, tip, p, pd, pdd), dynamics_for(machine).full(p, pd, pdd)
+
+
+def _one_at_a_time(path, machine, limits, cap=None):
+    """(lam, law, check) of one line, planned alone with the one-travel building blocks."""
+    limits = travel_limits(machine, limits)
+    check_limits = limits if limits.jerk is not None else replace(limits, jerk=None)
+    v0, a0, j0 = _triple(path, machine, limits, cap)
+    base = ruckig_law(path.length, v0, a0, j0)
+    t = base.check_times(N_SAMPLES)
+    (*_, p, pd, pdd), _ = _sample(path, machine, base, t)
+    dyn = dynamics_for(machine)
+    outs = [dyn.full(p, pd, pdd), dyn.full(p, 0 * pd, 0 * pdd), dyn.full(p, pd * math.sqrt(0.5), pdd * 0.5)]
+    lam0 = _ScaledProfile(machine, t, *outs).largest_scale(limits, str(path.source(0.0)))
+    for attempt in range(BACKOFFS):
+        lam = lam0 * BACKOFF**attempt
+        law = ruckig_law(path.length, v0 * lam, a0 * lam**2, j0 * lam**3)
+        traj = Trajectory(path, machine, law, method="travel")
+        tc = law.check_times(N_CHECK)
+        st, out = _sample(path, machine, law, tc)
+        samples = _samples(tc, st, out)
+        check = check_samples(traj, samples, check_limits, jerk_samples=samples if limits.jerk is not None else None)
+        if check.ok:
+            return lam, law, check
+    raise check.error("travel")
+
+
+def _lines(machine, rng):
+    """Random lines in the printable region, and the awkward ones: near-vertical, very short,
+    across the whole region, pure tilts and a zero-length one."""
+    a, b = random_tips(machine, 24, rng), random_tips(machine, 24, rng)
+    out = [line_path(p[:3], q[:3], p[3], q[3]) for p, q in zip(a, b, strict=True)]
+    ws = machine.workspace
+    zm = 0.5 * (ws.z_min + ws.z_max)
+    out += [line_path((0.01, 0.0, ws.z_min + 1e-3), (0.01 + 1e-6, 0.0, ws.z_max - 1e-3)),  # near-vertical
+            line_path((0.0, 0.01, zm), (0.0, 0.01, zm + 0.2e-3)),  # a short Z hop
+            line_path((0.0, 0.0, zm), (1e-4, 0.0, zm)),  # 0.1 mm
+            line_path((0.0, 0.0, zm), (2e-6, 1e-6, zm)),  # a couple of microns
+            line_path((-0.9 * ws.radius, 0.0, zm), (0.9 * ws.radius, 0.0, zm)),  # across the region
+            line_path((0.0, -0.9 * ws.radius, zm), (0.0, 0.9 * ws.radius, zm)),
+            line_path((0.01, 0.01, zm), (0.01, 0.01, zm), 0.0, 0.05)]  # a tilt alone
+    return out
+
+
+@pytest.fixture(scope="module")
+def lines(machine):
+    return _lines(machine, np.random.default_rng(16))
+
+
+@pytest.mark.parametrize("jerk,caps", [(None, None), (2000.0, "some")])
+def test_batched_travels_equal_one_at_a_time(machine, lines, jerk, caps):
+    limits = default_limits(machine, jerk=jerk)
+    cap = [0.05 if i % 3 == 0 else None for i in range(len(lines))] if caps else [None] * len(lines)
+    batch = plan_travels(lines, machine, limits, max_speed=cap)
+    for path, res, c in zip(lines, batch, cap, strict=True):
+        lam, law, check = _one_at_a_time(path, machine, limits, c)
+        assert res.scale == lam
+        assert res.duration == law.duration
+        assert np.array_equal(res.law._t, law._t) and np.array_equal(res.law._p, law._p)
+        for name, peak in check.peaks.items():
+            assert np.array_equal(res.check.peaks[name], peak), name
+        assert res.check.utilisation == check.utilisation
+        assert res.check.energy_j == check.energy_j and res.check.net_work_j == check.net_work_j
+    # and the single-line entry point is the batch of one (line 1 has no speed cap)
+    one = plan_travel(lines[1], machine, limits)
+    assert one.scale == batch[1].scale and one.duration == batch[1].duration
+
+
+def test_force_limited_travels_bisect_like_one_at_a_time(machine, lines):
+    # Tight force and power limits: most lines stop at a lam below 1, found by the bisection.
+    limits = default_limits(machine, force=0.6 * machine.limits.force, power=0.3 * machine.limits.power)
+    batch = plan_travels(lines, machine, limits)
+    scales = [res.scale for res in batch]
+    assert sum(s < 1.0 for s in scales) >= len(lines) // 2
+    for path, res in zip(lines, batch, strict=True):
+        lam, law, _ = _one_at_a_time(path, machine, limits)
+        assert res.scale == lam and res.duration == law.duration
+        assert res.check.ok and res.check.utilisation["force"] <= 1.005
+
+
+def test_vectorised_states_and_lines_are_the_one_travel_values(machine, lines):
+    laws = [ruckig_law(p.length, *_triple(p, machine, default_limits(machine), None)) for p in lines]
+    table = _Laws.of(laws)
+    assert table is not None
+    t, edges = table.check_times(37)
+    g = np.repeat(np.arange(len(laws)), np.diff(edges))
+    s, sd, sdd = table.state(g, t)
+    for i, (law, path) in enumerate(zip(laws, lines, strict=True)):
+        a, b = edges[i], edges[i + 1]
+        assert np.array_equal(t[a:b], law.check_times(37))
+        for mine, theirs in zip((s[a:b], sd[a:b], sdd[a:b]), law.state(law.check_times(37)), strict=True):
+            assert np.array_equal(mine, theirs)
+        for order in range(3):
+            mine, theirs = _Lines.of(lines).evaluate(g[a:b], s[a:b], order), path.evaluate(s[a:b], order)
+            assert np.array_equal(mine, theirs) and np.array_equal(np.signbit(mine), np.signbit(theirs))
+
+
+def test_batched_recheck_matches_check_samples_also_when_it_fails(machine, lines):
+    # Laws at the full drive-limit triple under limits they overshoot: violations (checked alone)
+    # next to lines within the limits (checked in the batch), each equal to check_samples.
+    limits = travel_limits(machine, default_limits(machine, force=0.5 * machine.limits.force))
+    laws = [ruckig_law(p.length, *_triple(p, machine, limits, None)) for p in lines]
+    trajs = [Trajectory(p, machine, law, method="travel") for p, law in zip(lines, laws, strict=True)]
+    t, edges, states = _law_states(machine, lines, laws, N_CHECK)
+    checks = _checks(trajs, t, edges, states, dynamics_for(machine).full(*states[4:]), limits)
+    assert any(not c.ok for c in checks) and any(c.ok for c in checks)
+    for i, (traj, c) in enumerate(zip(trajs, checks, strict=True)):
+        tc = traj.law.check_times(N_CHECK)
+        st, out = _sample(traj.path, machine, traj.law, tc)
+        samples = _samples(tc, st, out)
+        ref = check_samples(traj, samples, limits, jerk_samples=samples)
+        assert [str(v) for v in c.violations] == [str(v) for v in ref.violations], i
+        assert c.utilisation == ref.utilisation and c.energy_j == ref.energy_j
+        assert all(np.array_equal(c.peaks[k], ref.peaks[k]) for k in ref.peaks)
+
+
+def test_infeasible_batch_names_the_first_bad_travel_like_one_at_a_time(machine, lines):
+    # A force limit below what holding the platform against gravity needs: no speed meets it.
+    limits = default_limits(machine, force=1e-3)
+    with pytest.raises(InfeasibleError) as batch:
+        plan_travels(lines[:3], machine, limits)
+    with pytest.raises(InfeasibleError) as one:
+        _one_at_a_time(lines[0], machine, limits)
+    assert str(batch.value) == str(one.value)
+    assert batch.value.limit == "force" and batch.value.drive is not None
+    assert batch.value.place == str(lines[0].source(0.0))
+
+
+def test_scaled_profiles_equal_scaled_profile(machine, lines):
+    limits = travel_limits(machine, default_limits(machine, force=0.7 * machine.limits.force))
+    laws = [ruckig_law(p.length, *_triple(p, machine, limits, None)) for p in lines]
+    t, edges, (*_, p, pd, pdd) = _law_states(machine, lines, laws, N_SAMPLES)
+    dyn = dynamics_for(machine)
+    outs = [dyn.full(p, pd, pdd), dyn.full(p, 0 * pd, 0 * pdd), dyn.full(p, pd * math.sqrt(0.5), pdd * 0.5)]
+    many = _ScaledProfiles(machine, t, edges, *outs)
+    lams = many.largest_scales(limits, [str(p.source(0.0)) for p in lines])
+    for i in range(len(lines)):
+        assert lams[i] == many.one(i).largest_scale(limits, "here")
