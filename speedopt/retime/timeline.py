@@ -107,12 +107,15 @@ class Timeline:
         if encoder is not None:
             self.entries.update(encoder.release(final))
 
-    def travel(self, m: Move, length: float, planned: Any) -> None:
-        """A planned rest-to-rest travel of ``length`` (m) starts now (``planned``: its plan)."""
-        law = planned.law
-        cuts = travel_cuts(law, length, self.rule)
-        times = np.array([0.0] + [law.time_at(c) for c in cuts[:-1]] + [law.duration])
-        self.entries[m.line] = feed_pieces(m, 0.0, length, cuts, times)
+    def travel(self, m: Move, length: float, planned: Any, entry: Any = None) -> None:
+        """A planned rest-to-rest travel of ``length`` (m) starts now (``planned``: its plan;
+        ``entry``: its line as a firmware encoder wrote it, None: F pieces cut from the profile)."""
+        if entry is None:
+            law = planned.law
+            cuts = travel_cuts(law, length, self.rule)
+            times = np.array([0.0] + [law.time_at(c) for c in cuts[:-1]] + [law.duration])
+            entry = feed_pieces(m, 0.0, length, cuts, times)
+        self.entries[m.line] = entry
         self.trajectory("travel", self.t, planned.trajectory, planned.check)
         self.report.add_time("travel", planned.duration)
         self.t += planned.duration

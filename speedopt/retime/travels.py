@@ -150,9 +150,7 @@ class TravelQueue:
 
     def _put(self, m: Move, path: ToolPath, res, entry=None) -> None:
         """A planned travel on the time line; ``entry``: its line for Klipper (None: F pieces)."""
-        self.timeline.travel(m, path.length, res)
-        if entry is not None:
-            self.timeline.entries[m.line] = entry
+        self.timeline.travel(m, path.length, res, entry)
 
     def fail(self, batch: list[tuple[Move, ToolPath]], bad: int, samples: list[np.ndarray]) -> None:
         """Plan the travels before the unreachable one, then raise its error (naming its line)."""

@@ -162,12 +162,11 @@ def travel_limits(machine: Machine, limits: Limits) -> Limits:
     return limits if limits.jerk is not None else replace(limits, jerk=machine.limits.jerk)
 
 
-def _base_triples(paths: list[ToolPath], machine: Machine, limits: Limits,
-                  max_speeds: Sequence[float | None]) -> list[tuple[float, float, float]]:
+def _base_triples(paths: list[ToolPath], machine: Machine, limits: Limits, max_speeds: Sequence[float | None],
+                  lines: _Lines | None = None) -> list[tuple[float, float, float]]:
     """Path (v, a, j) per line at which the drive velocity/acceleration/jerk limits would just
     bind if dq/ds were constant: ``limit / max_i |dq_i/ds|`` along the line (dq/ds by differences
-    of the inverse kinematics, one CasADi call for every line)."""
-    lines = _Lines.of(paths)
+    of the inverse kinematics, one CasADi call for every line; ``lines``: the paths' table)."""
     if lines is None:
         tips = np.vstack([p.evaluate(np.linspace(0.0, p.length, N_PROBE)) for p in paths])
     else:
@@ -310,39 +309,50 @@ def _linspaces(stop: np.ndarray, n: int) -> np.ndarray:
 
 
 def _segment_line(path: ToolPath) -> SegmentPath | None:
-    """The one-segment straight :class:`SegmentPath` that evaluates ``path`` (the path itself, or
-    the one a wrapper such as the re-timing's per-move path delegates to), else None."""
+    """The one-segment :class:`SegmentPath` that evaluates ``path`` (the path itself, or the one
+    a wrapper such as the re-timing's per-move path delegates to), else None."""
     inner = path if isinstance(path, SegmentPath) else getattr(path, "inner", None)
-    if not (isinstance(inner, SegmentPath) and len(inner.kind) == 1 and inner.kind[0] == LINE):
-        return None
-    arc_terms = (inner._e1, inner._e2, inner._r, inner._rr, inner._phi0, inner._omega)
-    return inner if not any(np.any(x) for x in arc_terms) else None
+    return inner if isinstance(inner, SegmentPath) and len(inner.kind) == 1 else None
 
 
 class _Lines:
     """Many straight lines evaluated at once: ``evaluate(g, s, order)`` is ``paths[g].evaluate(s,
     order)`` for every sample, one numpy pass for all lines (None from :meth:`of` unless every
-    path is a one-segment line)."""
+    path is a one-segment straight :class:`SegmentPath`)."""
 
-    def __init__(self, lines: list[SegmentPath]):
-        self.table = SegmentPath.stacked(lines)
-        self.length = np.array([line.length for line in lines])
+    def __init__(self, c: np.ndarray, v: np.ndarray, s0: np.ndarray, seg_length: np.ndarray, length: np.ndarray):
+        self.c, self.v, self.s0, self.seg_length, self.length = c, v, s0, seg_length, length
 
     @classmethod
     def of(cls, paths: Sequence[ToolPath]) -> _Lines | None:
-        lines = [_segment_line(p) for p in paths]
-        return None if any(line is None for line in lines) else cls(lines)  # type: ignore[arg-type]
+        segs = [_segment_line(p) for p in paths]
+        if not segs or any(sg is None for sg in segs):
+            return None
+
+        def column(name: str) -> np.ndarray:
+            return np.concatenate([getattr(sg, name) for sg in segs])
+
+        # only lines: their arc terms are exact zeros
+        if (column("kind") != LINE).any() or any(column(k).any() for k in ("_e1", "_e2", "_r", "_rr", "_phi0",
+                                                                             "_omega")):
+            return None
+        return cls(column("_c"), column("_v"), column("s0"), column("seg_length"),
+                   np.array([sg.length for sg in segs]))  # type: ignore[union-attr]
+
+    def take(self, rows: Sequence[int]) -> _Lines:
+        """The lines ``rows`` (indices)."""
+        rows = np.asarray(rows, dtype=int)
+        return _Lines(self.c[rows], self.v[rows], self.s0[rows], self.seg_length[rows], self.length[rows])
 
     def evaluate(self, g: np.ndarray, s: np.ndarray, order: int = 0) -> np.ndarray:
-        tb = self.table
         s = np.clip(s, 0.0, self.length[g])
-        sl = np.minimum(s - tb.s0[g], tb.seg_length[g])
+        sl = np.minimum(s - self.s0[g], self.seg_length[g])
         # SegmentPath.evaluate_segments of a line, whose arc terms are exact zeros (phi = 0:
         # cos 1, sin 0; r, rr, omega, e1, e2 zero): only the signs of zeros need their "+ 0.0".
         if order == 0:
-            out = (tb._c[g] + 0.0) + tb._v[g] * sl[:, None]
+            out = (self.c[g] + 0.0) + self.v[g] * sl[:, None]
         elif order == 1:
-            out = tb._v[g] + 0.0
+            out = self.v[g] + 0.0
         else:
             out = np.zeros((len(g), 4))
         out[:, 3] /= ROTATION_RADIUS
@@ -499,12 +509,13 @@ class _ScaledProfiles:
         return lo
 
 
-def _law_states(machine: Machine, paths: list[ToolPath], laws: list[TimeLaw],
-                n: int) -> tuple[np.ndarray, np.ndarray, tuple]:
+def _law_states(machine: Machine, paths: list[ToolPath], laws: list[TimeLaw], n: int,
+                lines: _Lines | None = None) -> tuple[np.ndarray, np.ndarray, tuple]:
     """Check times (``law.check_times(n)`` of every law, flat), their edges and the states
     (s, sd, sdd, tip, p, pd, pdd) of every travel there (flat): :func:`_states_many`, in one
-    numpy pass for straight lines under seven-phase ruckig laws."""
-    lines, table = _Lines.of(paths), _Laws.of(laws)
+    numpy pass for straight lines under seven-phase ruckig laws (``lines``: the paths' table if
+    known)."""
+    lines, table = lines or _Lines.of(paths), _Laws.of(laws)
     if lines is None or table is None:
         times = [law.check_times(n) for law in laws]
         edges = np.concatenate([[0], np.cumsum([len(t) for t in times])])
@@ -561,10 +572,11 @@ def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
     check_limits = limits if limits.jerk is not None else replace(limits, jerk=None)
     caps = list(max_speed) if isinstance(max_speed, Sequence) else [max_speed] * len(paths)
     places = [str(path.source(0.0)) for path in paths]
-    triples = _base_triples(paths, machine, limits, caps)
+    lines = _Lines.of(paths)
+    triples = _base_triples(paths, machine, limits, caps, lines)
     base_laws = [ruckig_law(path.length, v0, a0, j0, place)
                  for path, (v0, a0, j0), place in zip(paths, triples, places, strict=True)]
-    t, edges, (*_, p, pd, pdd) = _law_states(machine, paths, base_laws, N_SAMPLES)
+    t, edges, (*_, p, pd, pdd) = _law_states(machine, paths, base_laws, N_SAMPLES, lines)
     # Each profile at lam^2 = 1, 0 and 1/2 (see _ScaledProfile), in one evaluation.
     zero, n = np.zeros_like(pd), len(t)
     out = dynamics_for(machine).full(np.vstack([p, p, p]), np.vstack([pd, zero, pd * math.sqrt(0.5)]),
@@ -582,7 +594,8 @@ def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
             v0, a0, j0 = triples[i]
             law = ruckig_law(paths[i].length, v0 * lam, a0 * lam**2, j0 * lam**3, places[i])
             trajs.append(Trajectory(paths[i], machine, law, method="travel"))
-        t, edges, states = _law_states(machine, [paths[i] for i in todo], [tr.law for tr in trajs], n_check)
+        t, edges, states = _law_states(machine, [paths[i] for i in todo], [tr.law for tr in trajs], n_check,
+                                       lines.take(todo) if lines is not None else None)
         out = dynamics_for(machine).full(*states[4:])
         failed = []
         for i, traj, check in zip(todo, trajs, _checks(trajs, t, edges, states, out, check_limits), strict=True):
