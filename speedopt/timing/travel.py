@@ -407,10 +407,11 @@ def _peaks(values: np.ndarray, edges: np.ndarray) -> np.ndarray:
 
 
 def _group_jerk(t: np.ndarray, qdd: np.ndarray, edges: np.ndarray) -> np.ndarray:
-    """|:func:`~speedopt.timing.check.jerk_by_differences`| of every group, flat (N - 1, 4): the
-    rows between two groups are 0 (every group has at least two samples)."""
-    j = np.abs(jerk_by_differences(t, qdd))
-    j[edges[1:-1] - 1] = 0.0
+    """|:func:`~speedopt.timing.check.jerk_by_differences`| of every group, flat (N, 4): row i
+    from sample i to i + 1, 0 at each group's last sample (so a group of one sample has jerk 0)."""
+    j = np.zeros_like(qdd)
+    j[:-1] = np.abs(jerk_by_differences(t, qdd))
+    j[edges[1:] - 1] = 0.0
     return j
 
 
@@ -532,7 +533,8 @@ def _checks(trajs: list[Trajectory], t: np.ndarray, edges: np.ndarray, states: t
             limits: Limits) -> list[LimitCheck]:
     """:func:`~speedopt.timing.check.check_samples` of every travel (its samples the rows
     ``edges[i]:edges[i + 1]`` of the flat ``states`` and ``out``, jerk from the same samples),
-    the peaks of all of them in one pass; a travel with a violation is checked alone."""
+    the peaks of all of them in one pass; a travel with a violation (or a single sample) is
+    checked alone."""
     f, qd, qdd = out["f"], out["qd"], out["qdd"]
     power = f * qd
     values = limit_magnitudes(f, power, qd, qdd)
@@ -542,7 +544,7 @@ def _checks(trajs: list[Trajectory], t: np.ndarray, edges: np.ndarray, states: t
     energy = dt * (np.clip(power, 0, None).sum(axis=1)[1:] + np.clip(power, 0, None).sum(axis=1)[:-1]) / 2.0
     work = dt * (power.sum(axis=1)[1:] + power.sum(axis=1)[:-1]) / 2.0
     bounds = {name: getattr(limits, name) for name in peaks if getattr(limits, name) is not None}
-    over = np.zeros(len(trajs), dtype=bool)
+    over = np.diff(edges) < 2  # check_samples has no jerk for one sample: let it check those alone
     for name, bound in bounds.items():
         over |= beyond(peaks[name], bound).any(axis=1)
     checks = []

@@ -18,7 +18,9 @@ from conftest import random_tips
 from speedopt.dynamics import dynamics_for
 from speedopt.errors import InfeasibleError
 from speedopt.kinematics import kinematics_for, pose_from_tip
+from speedopt.paths.base import ToolPath
 from speedopt.paths.blend import line_path
+from speedopt.retime.travels import MovePath
 from speedopt.timing import default_limits
 from speedopt.timing.check import check_samples
 from speedopt.timing.grid import SPEED_CAP
@@ -101,8 +103,28 @@ def _lines(machine, rng):
             line_path((0.0, 0.0, zm), (2e-6, 1e-6, zm)),  # a couple of microns
             line_path((-0.9 * ws.radius, 0.0, zm), (0.9 * ws.radius, 0.0, zm)),  # across the region
             line_path((0.0, -0.9 * ws.radius, zm), (0.0, 0.9 * ws.radius, zm)),
-            line_path((0.01, 0.01, zm), (0.01, 0.01, zm), 0.0, 0.05)]  # a tilt alone
+            line_path((0.01, 0.01, zm), (0.01, 0.01, zm), 0.0, 0.05),  # a tilt alone
+            line_path((0.02, 0.0, zm), (0.02, 0.0, zm))]  # no motion at all (one check sample), last
     return out
+
+
+class _PlainLine(ToolPath):
+    """A straight line that is no SegmentPath: a batch holding it evaluates its paths one by one."""
+
+    def __init__(self, start, end):
+        self.start, self.end = np.asarray(start, dtype=float), np.asarray(end, dtype=float)
+        self._length = float(np.linalg.norm(self.end[:3] - self.start[:3]))
+
+    @property
+    def length(self) -> float:
+        return self._length
+
+    def evaluate(self, s, order=0):
+        s = np.clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self._length)[:, None]
+        step = (self.end - self.start) / self._length
+        if order == 0:
+            return self.start + s * step
+        return np.broadcast_to(step if order == 1 else 0.0 * step, (len(s), 4)).copy()
 
 
 @pytest.fixture(scope="module")
@@ -199,3 +221,18 @@ def test_scaled_profiles_equal_scaled_profile(machine, lines):
     lams = many.largest_scales(limits, [str(p.source(0.0)) for p in lines])
     for i in range(len(lines)):
         assert lams[i] == many.one(i).largest_scale(limits, "here")
+
+
+def test_batches_with_other_paths_and_retime_paths(machine, lines):
+    limits = default_limits(machine)
+    # The re-timing's per-move wrapper is a line too; a path of another kind sends the batch
+    # down the path-by-path evaluation, with the same results as one at a time.
+    wrapped = [MovePath(p, "f.gcode", 10 + i) for i, p in enumerate(lines[:3])]
+    plain = _PlainLine((0.0, 0.0, 0.1, 0.0), (0.02, 0.01, 0.1, 0.0))
+    assert _Lines.of(wrapped) is not None and _Lines.of([*lines[:2], plain]) is None
+    mixed = [*wrapped, plain]
+    for path, res in zip(mixed, plan_travels(mixed, machine, limits), strict=True):
+        lam, law, check = _one_at_a_time(path, machine, limits)
+        assert res.scale == lam and res.duration == law.duration
+        assert res.check.utilisation == check.utilisation
+    assert plan_travels(wrapped, machine, limits)[2].scale == plan_travels(lines[2:3], machine, limits)[0].scale
