@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 import numpy as np
 import ruckig
@@ -59,11 +60,31 @@ class RuckigLaw(TimeLaw):
         self.length = float(length)
         self.duration = float(trajectory.duration)
         prof = trajectory.profiles[0][0]
-        self._t = np.concatenate([[0.0], np.cumsum(prof.t)])  # phase start times
-        self._p, self._v, self._a = np.array(prof.p), np.array(prof.v), np.array(prof.a)
-        self._j = np.array(prof.j)
+        # The constant-jerk phases: durations, start position, velocity, acceleration, and jerk
+        # (lists; the arrays below are made on first use, many laws' at once by _Laws).
+        self.phases = (prof.t, prof.p, prof.v, prof.a, prof.j)
         # A rest start has no braking pre-phase; keep the slow exact path otherwise.
-        self._vectorised = prof.brake.duration == 0.0 and len(self._j) == 7
+        self._vectorised = prof.brake.duration == 0.0 and len(prof.j) == 7
+
+    @cached_property
+    def _t(self) -> np.ndarray:
+        return np.concatenate([[0.0], np.cumsum(self.phases[0])])  # phase start times
+
+    @cached_property
+    def _p(self) -> np.ndarray:
+        return np.array(self.phases[1])
+
+    @cached_property
+    def _v(self) -> np.ndarray:
+        return np.array(self.phases[2])
+
+    @cached_property
+    def _a(self) -> np.ndarray:
+        return np.array(self.phases[3])
+
+    @cached_property
+    def _j(self) -> np.ndarray:
+        return np.array(self.phases[4])
 
     def at_time(self, t: float) -> tuple[float, float, float]:
         """ruckig's own (s, sd, sdd) at time t (s)."""
@@ -365,15 +386,14 @@ class _Laws:
 
     def __init__(self, laws: list[RuckigLaw]):
         self.laws = laws
-        self.t0 = np.array([law._t for law in laws])  # (n, 8) phase start times
-        self.p, self.v = np.array([law._p for law in laws]), np.array([law._v for law in laws])
-        self.a, self.j = np.array([law._a for law in laws]), np.array([law._j for law in laws])
+        dt, self.p, self.v, self.a, self.j = (np.array([law.phases[k] for law in laws]) for k in range(5))
+        self.t0 = np.concatenate([np.zeros((len(laws), 1)), np.cumsum(dt, axis=1)], axis=1)  # RuckigLaw._t
         self.duration = np.array([law.duration for law in laws])
         self.length = np.array([law.length for law in laws])
 
     @classmethod
     def of(cls, laws: list[TimeLaw]) -> _Laws | None:
-        ok = all(isinstance(law, RuckigLaw) and law._vectorised and len(law._t) == 8 for law in laws)
+        ok = all(isinstance(law, RuckigLaw) and law._vectorised and len(law.phases[0]) == 7 for law in laws)
         return cls(laws) if ok and laws else None  # type: ignore[arg-type]
 
     def check_times(self, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -415,6 +435,24 @@ def _group_jerk(t: np.ndarray, qdd: np.ndarray, edges: np.ndarray) -> np.ndarray
     return j
 
 
+# numpy's tanh is exactly +-1 from |x| = 20 on (in doubles 1 - tanh|x| < 2^-54 beyond 19.06); checked
+# here for the numpy in use, the rest of the range is left to np.tanh.
+TANH_ONE = 20.0
+_TANH_SATURATES = bool((np.tanh(np.array([TANH_ONE, 25.0, 1e3, 1e300, np.inf])) == 1.0).all()
+                       and (np.tanh(-np.array([TANH_ONE, 25.0, 1e3, 1e300, np.inf])) == -1.0).all())
+
+
+def _tanh(x: np.ndarray) -> np.ndarray:
+    """``np.tanh(x)``, the same values, evaluated only where it is not +-1 (most samples of a
+    travel move much faster than the friction model's sign-velocity scale)."""
+    if not _TANH_SATURATES:
+        return np.tanh(x)
+    out = np.copysign(1.0, x)
+    near = ~(np.abs(x) >= TANH_ONE)  # NaN too
+    out[near] = np.tanh(x[near])
+    return out
+
+
 def _powers3(x: np.ndarray) -> np.ndarray:
     """x**3 per element with Python's float power, as the one-travel code computes lam**3."""
     return np.array([v**3 for v in x.tolist()])
@@ -429,7 +467,7 @@ class _ScaledProfiles:
         self.machine, self.t, self.edges, self.g = machine, t, edges, _groups(edges)
         self.moving, self.rest, self.half = moving, rest, half
         self.fr = machine.friction
-        self.rigid1, self.rigid0 = moving["f_rigid"], rest["f_rigid"]
+        self.rigid0, self.rigid_step = rest["f_rigid"], moving["f_rigid"] - rest["f_rigid"]
         y0, yh, y1 = rest["normal"] ** 2, half["normal"] ** 2, moving["normal"] ** 2
         self.n2 = (y0, (y1 - y0) - 2 * (y1 - 2 * yh + y0), 2 * (y1 - 2 * yh + y0))
         self.qd1 = moving["qd"]
@@ -457,14 +495,26 @@ class _ScaledProfiles:
             return ~bad
         # The force and power terms of every sample (velocity and acceleration are the scalar
         # checks above exactly: max |lam x| = lam max |x|).
+        # (In place, in the one-travel order of operations: the same values.)
         lr, l2r = lam[self.g][:, None], l2[self.g][:, None]
-        rigid = self.rigid0 + l2r * (self.rigid1 - self.rigid0)
+        f = l2r * self.rigid_step
+        f += self.rigid0  # the rigid forces
         a, b, c = self.n2
-        normal2 = np.maximum(a + l2r * (b + l2r * c), 0.0)
-        qd = lr * self.qd1
+        mag = l2r * c
+        mag += b
+        mag *= l2r
+        mag += a
+        np.maximum(mag, 0.0, out=mag)  # |N|^2
+        mag += NORMAL_EPS**2
+        np.sqrt(mag, out=mag)
         fr = self.fr
-        mag = fr.coulomb + fr.normal_coefficient * np.sqrt(normal2 + NORMAL_EPS**2)
-        f = rigid + mag * np.tanh(qd / fr.sign_velocity_scale) + fr.viscous * qd
+        mag *= fr.normal_coefficient
+        mag += fr.coulomb
+        qd = lr * self.qd1
+        sign = _tanh(qd / fr.sign_velocity_scale)
+        sign *= mag
+        f += sign
+        f += fr.viscous * qd
         if limits.force is not None:
             bad |= _peaks(np.abs(f), self.edges).max(axis=1) > limits.force
         if limits.power is not None:

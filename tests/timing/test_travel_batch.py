@@ -236,3 +236,10 @@ def test_batches_with_other_paths_and_retime_paths(machine, lines):
         assert res.scale == lam and res.duration == law.duration
         assert res.check.utilisation == check.utilisation
     assert plan_travels(wrapped, machine, limits)[2].scale == plan_travels(lines[2:3], machine, limits)[0].scale
+
+
+def test_tanh_shortcut_is_numpys_tanh():
+    from speedopt.timing.travel import _tanh
+    x = np.concatenate([np.linspace(-40.0, 40.0, 400_001), [0.0, -0.0, 1e300, -np.inf, np.inf, np.nan]])
+    mine, theirs = _tanh(x), np.tanh(x)
+    assert np.array_equal(mine, theirs, equal_nan=True) and np.array_equal(np.signbit(mine), np.signbit(theirs))
