@@ -15,15 +15,16 @@ from the neighbouring moves.  To make it run speedopt's profile:
   ``r (1 / cos(d/2) - 1)``: the turn per chord is reduced there to keep that within the tolerance;
 * **speed**: F of a line is the peak of speedopt's profile along it;
 * **acceleration**: a line's acceleration (written as ``M204 S`` when it changes) is the largest
-  that every drive allows along the line's direction, at its ends and middle (and every
-  :data:`SAMPLE_STEP` on a long line): force, power and drive acceleration, from the exact path
-  coefficients of the inverse dynamics (``Dynamics.path_coefficients``) and the friction model,
-  solved for directly (:class:`_LineLoads`), within :data:`LOAD_MARGIN` of each limit, and
-  rounded down to a geometric grid so that the value changes rarely.  It holds for either sign
-  over the speeds from rest to F (both ends, just off rest with full friction, and where a
-  drive's speed terms peak in between), or, where the profile only speeds up (or slows down)
-  along the line, for that sign over its speed range -- kept only where Klipper's own plan of
-  the written lines does the same there (see :class:`ChainEncoder`).
+  that every drive allows along the line's direction, at its ends (and its middle and every
+  :data:`SAMPLE_STEP` on a line longer than :data:`MIDDLE_FROM`): force, power and drive
+  acceleration, from the exact path coefficients of the inverse dynamics
+  (``Dynamics.path_coefficients``) and the friction model, solved for directly
+  (:class:`_LineLoads`), within :data:`LOAD_MARGIN` of each limit, and rounded down to a
+  geometric grid so that the value changes rarely.  It holds for either sign over the speeds
+  from rest to F (both ends, just off rest with full friction, and where a drive's speed terms
+  peak in between), or, where the profile only speeds up (or slows down) along the line, for
+  that sign over its speed range -- kept only where Klipper's own plan of the written lines does
+  the same there (see :class:`ChainEncoder`).
 
 SI inside; the entry handed to the writer (:class:`PolylineEntry`) is in G-code units.
 """
@@ -31,9 +32,14 @@ SI inside; the entry handed to the writer (:class:`PolylineEntry`) is in G-code 
 from __future__ import annotations
 
 import copy
+import ctypes
+import logging
 import math
+import os
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -41,11 +47,15 @@ from ..dynamics import dynamics_for
 from ..gcode.reader import Move
 from ..kinematics import pose_from_tip
 from ..machine import Limits, Machine
+from ..numeric import CompileError, cached_library
 from ..paths.base import ROTATION_RADIUS
 from ..paths.blend import ARC, SegmentPath
 from ..paths.concat import ConcatPath
 from .klipper import SQRT2_MINUS_1, KlipperSettings, MoveTable, _flush_current, _junction_caps, _move_setup
 
+log = logging.getLogger(__name__)
+
+KERNEL_FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")  # no fast-math, no FMA: numpy's arithmetic
 DEFAULT_CHORD_ANGLE_DEG = 10.0
 ACCEL_GRID = 1.05  # accelerations are rounded down to powers of this ratio
 MIN_ACCEL = 0.05  # m/s^2: floor of a written acceleration (Klipper needs > 0)
@@ -61,7 +71,9 @@ JOINT_STEP = 1e-12  # m: how far inside a move its ends are evaluated
 VERTEX_EPS = 1e-9  # m of s: a vertex or joint this close to a move's end is at its end
 MIN_PIECE = 0.01e-3  # m: a polygon side is not cut at a move's end closer than this to its ends
 MIN_CHORD = 0.05e-3  # m: shortest full chord of a blend polygon (3-decimal coordinates)
-SAMPLE_STEP = 5e-3  # m: a line's caps are checked at points this far apart at most (and its ends, middle)
+SAMPLE_STEP = 5e-3  # m: a line's caps are checked at points this far apart at most (and its ends)
+MIDDLE_FROM = 1e-3  # m: shorter lines are checked at their ends only (over 1e5 random lines below 1 mm the
+# middle never bound; at 5 mm it bound 0.2 % of the lines, by 4e-5 at most)
 LOAD_MARGIN = 0.995  # caps hold each limit times this at the points sampled: between them (and between the
 # two speeds) the loads measured up to 0.3 % higher (the windows solve within the same margin)
 
@@ -159,12 +171,38 @@ def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
     return out
 
 
+CAPS_SOURCE = Path(__file__).with_name("caps_kernel.c")
+_caps_lock = threading.Lock()
+_caps_loaded: list = []  # [library or None] once tried
+
+
+def _caps_kernel():
+    """The compiled cap loop (``caps_kernel.c``, built once with the system C compiler and cached
+    like the TOPP-RA kernel), or None: no compiler, or ``SPEEDOPT_CAPS_KERNEL=0`` (numpy is used)."""
+    if os.environ.get("SPEEDOPT_CAPS_KERNEL", "1").strip().lower() in ("0", "false", "no", "off", "never"):
+        return None
+    with _caps_lock:
+        if not _caps_loaded:
+            lib = None
+            try:
+                lib = ctypes.CDLL(str(cached_library(CAPS_SOURCE.read_bytes(), "caps_kernel", KERNEL_FLAGS)))
+                dp = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
+                bp = np.ctypeslib.ndpointer(dtype=np.uint8, flags="C_CONTIGUOUS")
+                lib.line_caps.restype = None
+                lib.line_caps.argtypes = [ctypes.c_long, *[dp] * 14, *[ctypes.c_double] * 9, dp, bp]
+            except (OSError, CompileError) as exc:
+                log.info("caps kernel unavailable, numpy is used: %s", exc)
+                lib = None
+            _caps_loaded.append(lib)
+        return _caps_loaded[0]
+
+
 class _LineLoads:
     """The drive loads along straight lines as functions of the acceleration along them.
 
-    The path coefficients are evaluated once for each point of each line p0 -> p1 (its ends, its
-    middle, and on a line longer than 2 :data:`SAMPLE_STEP` points at most that far apart,
-    ``extra`` naming their lines); :meth:`at` gives the speeds and signs to check.  Along a
+    The path coefficients are evaluated once for each point of each line p0 -> p1 (its ends, and
+    on a line longer than :data:`MIDDLE_FROM` points at most :data:`SAMPLE_STEP` apart, its middle
+    among them, ``extra`` naming their lines); :meth:`at` gives the speeds and signs to check.  Along a
     straight line at path speed sd and acceleration x, drive i's force is
     ``f = a x + beta + m |N1 x + N0|`` (``beta``: the speed terms, Coulomb and viscous friction;
     ``m = mu tanh(qd / scale)``; N the rail's normal reaction, affine in x) and its acceleration
@@ -176,17 +214,16 @@ class _LineLoads:
         d = p1 - p0
         self.length = ln = np.linalg.norm(d[:, :3], axis=1)
         dp = np.divide(d, ln[:, None], out=np.zeros_like(d), where=ln[:, None] > 0)
-        # A long line is sampled every SAMPLE_STEP at most too (the loads change with the position):
-        # these points come after the ends and middles.
-        half = np.ceil(ln / (2.0 * SAMPLE_STEP)).astype(int)  # 2 half + 1 points along the line
-        more = np.flatnonzero(half > 1)
-        per = 2 * half[more] - 2
+        # A longer line is sampled inside too (the loads change with the position): its middle and
+        # every SAMPLE_STEP at most, these points coming after the ends.
+        half = np.maximum(np.ceil(ln / (2.0 * SAMPLE_STEP)), 1).astype(int)  # 2 half + 1 points along the line
+        more = np.flatnonzero(ln >= MIDDLE_FROM)
+        per = 2 * half[more] - 1
         self.extra = extra = np.repeat(more, per)
-        step = np.arange(len(extra)) - np.repeat(np.cumsum(per) - per, per)
-        step = step + 1 + (step >= half[extra] - 1)  # 1 .. 2 half - 1, the middle left out
+        step = np.arange(len(extra)) - np.repeat(np.cumsum(per) - per, per) + 1  # 1 .. 2 half - 1
         u = step / (2.0 * half[extra])
-        tip = np.vstack([p0, p1, 0.5 * (p0 + p1), p0[extra] + u[:, None] * d[extra]])
-        dtip = np.vstack([dp, dp, dp, dp[extra]])
+        tip = np.vstack([p0, p1, p0[extra] + u[:, None] * d[extra]])
+        dtip = np.vstack([dp, dp, dp[extra]])
         pose, pose_d, pose_dd = pose_from_tip(machine, [tip, dtip, np.zeros_like(tip)])
         dyn = dynamics_for(machine)
         self.coef = dyn.evaluate(dyn.path_coefficients, pose, pose_d, pose_dd)  # a, b, c, na, nb, nc, k, k2
@@ -195,12 +232,12 @@ class _LineLoads:
         na, nb, nc = (v.reshape(-1, 4, 3) for v in self.coef[3:6])
         self.dots = {key: np.einsum("ijk,ijk->ij", u, w) for key, u, w in
                      (("aa", na, na), ("ab", na, nb), ("ac", na, nc), ("bb", nb, nb), ("bc", nb, nc), ("cc", nc, nc))}
-        self.n, self.m = n, 3 * n + len(extra)
+        self.n, self.m = n, 2 * n + len(extra)
         self.friction = machine.friction
         self.limits = limits.replace(**{name: None if value is None else LOAD_MARGIN * value for name, value in
                                         (("force", limits.force), ("power", limits.power),
                                          ("acceleration", limits.acceleration))})
-        self.sign, self.by_speed = np.zeros(self.m), []
+        self.sign, self.low, self.high, self._by_speed = np.zeros(self.m), np.zeros(self.m), np.zeros(self.m), None
 
     def at(self, v: np.ndarray, v_low: np.ndarray | None = None, sign: np.ndarray | None = None) -> _LineLoads:
         """These lines run at speeds from ``v_low`` (None: rest) to ``v`` (m/s, one per line) with
@@ -208,8 +245,21 @@ class _LineLoads:
         terms that do not depend on the acceleration."""
         out = copy.copy(self)
         extra = self.extra
-        points = lambda x: np.concatenate([x, x, x, x[extra]])  # noqa: E731  (a value per line, per point)
+        points = lambda x: np.concatenate([x, x, x[extra]])  # noqa: E731  (a value per line, per point)
         out.sign = np.zeros(self.m) if sign is None else points(sign).astype(float)
+        out.low = np.zeros(self.m) if v_low is None else points(np.asarray(v_low, dtype=float))
+        out.high = points(np.asarray(v, dtype=float))
+        out._by_speed = None
+        return out
+
+    @property
+    def by_speed(self) -> list[tuple]:
+        """The terms that do not depend on the acceleration, per speed checked (made on first use)."""
+        if self._by_speed is None:
+            self._by_speed = self._speed_terms()
+        return self._by_speed
+
+    def _speed_terms(self) -> list[tuple]:
         a, b, c, _, _, _, k, k2 = self.coef
         dots = self.dots
         fr = self.friction
@@ -218,15 +268,14 @@ class _LineLoads:
         # with b < 0 the force can be 1 % above both ends).  Starting from rest, friction rises
         # from 0 to its full value in the direction of motion within a few mm/s: both states are
         # checked there.
-        low = np.zeros(self.m) if v_low is None else points(v_low)
-        high = points(v)
+        low, high = self.low, self.high
         with np.errstate(divide="ignore", invalid="ignore"):
             turn = np.where(b != 0, -fr.viscous * k / (2.0 * b), 0.0)
         inner = np.clip(turn, low[:, None], high[:, None])
         speeds = [(low[:, None], False), (high[:, None], False), (inner, False)]
         if (low == 0).any():
             speeds.append((low[:, None], True))
-        out.by_speed = []
+        terms = []
         for sd, moving_off in speeds:
             qd = k * sd
             sign_qd = np.tanh(qd / fr.sign_velocity_scale)
@@ -236,8 +285,8 @@ class _LineLoads:
             beta = b * sd2 + c + fr.coulomb * sign_qd + fr.viscous * qd
             q1 = dots["ab"] * sd2 + dots["ac"]  # N1 . N0
             q0 = (dots["bb"] * sd2 + 2.0 * dots["bc"]) * sd2 + dots["cc"]  # |N0|^2
-            out.by_speed.append((qd, beta, fr.normal_coefficient * sign_qd, q1, q0, k2 * sd2, self._bound(qd)))
-        return out
+            terms.append((qd, beta, fr.normal_coefficient * sign_qd, q1, q0, k2 * sd2, self._bound(qd)))
+        return terms
 
     def lines(self, idx: np.ndarray) -> _LineLoads:
         """The loads of the lines ``idx`` only (in that order, repeats allowed), without their speeds."""
@@ -245,21 +294,31 @@ class _LineLoads:
         first = np.searchsorted(self.extra, np.arange(n + 1))  # each line's extra points (sorted by line)
         count = np.diff(first)[idx]
         start = np.repeat(first[idx] - np.cumsum(count) + count, count)
-        extra_points = 3 * n + start + np.arange(count.sum())
-        points = np.concatenate([idx, n + idx, 2 * n + idx, extra_points]).astype(int)
+        extra_points = 2 * n + start + np.arange(count.sum())
+        points = np.concatenate([idx, n + idx, extra_points]).astype(int)
         out = copy.copy(self)
         out.n, out.m, out.length = len(idx), len(points), self.length[idx]
         out.extra = np.repeat(np.arange(len(idx)), count)
         out.coef = [c[points] for c in self.coef]
         out.dots = {key: v[points] for key, v in self.dots.items()}
-        out.sign, out.by_speed = np.zeros(out.m), []
+        out.sign, out.low, out.high, out._by_speed = np.zeros(out.m), np.zeros(out.m), np.zeros(out.m), None
         return out
 
-    def holds(self, accel: np.ndarray) -> np.ndarray:
+    def holds(self, accel: np.ndarray, kernel: bool = True) -> np.ndarray:
         """Whether the acceleration ``accel`` (m/s^2, one per line) keeps every drive within its
-        limits at all the line's points (a line without length always holds)."""
-        x = np.concatenate([accel, accel, accel, accel[self.extra]])
-        return self.per_line(self.ok(x), np.logical_and) | (self.length == 0)
+        limits at all the line's points (a line without length always holds); ``kernel``: by the
+        compiled caps where there are some, else by :meth:`ok`."""
+        x = np.concatenate([accel, accel, accel[self.extra]])
+        lib = _caps_kernel() if kernel else None
+        if lib is None:
+            good = self.ok(x)
+        else:  # within the cap, which is the first limit crossing from cruise (ok() where that is not so)
+            cap, broken = self._largest_compiled(lib)
+            good = x <= cap
+            odd = np.flatnonzero(broken | (cap <= MIN_ACCEL) | (x > MAX_ACCEL))
+            if len(odd):
+                good[odd] = self._take(odd).ok(x[odd])
+        return self.per_line(good, np.logical_and) | (self.length == 0)
 
     def caps(self) -> np.ndarray:
         """The largest acceleration (m/s^2) per line (see :func:`accel_caps`)."""
@@ -270,8 +329,8 @@ class _LineLoads:
     def per_line(self, values: np.ndarray, reduce: np.ufunc) -> np.ndarray:
         """One value per line from one per point, ``reduce`` (np.minimum, np.logical_and) over its points."""
         n = self.n
-        out = reduce(reduce(values[:n], values[n:2 * n]), values[2 * n:3 * n])
-        reduce.at(out, self.extra, values[3 * n:])
+        out = reduce(values[:n], values[n:2 * n])
+        reduce.at(out, self.extra, values[2 * n:])
         return out
 
     def _force(self, x: np.ndarray, beta: np.ndarray, m_coef: np.ndarray, q1: np.ndarray,
@@ -307,14 +366,39 @@ class _LineLoads:
                 good &= fine | ~use
         return good
 
-    def largest(self) -> np.ndarray:
+    def largest(self, kernel: bool = True) -> np.ndarray:
         """The largest acceleration (m/s^2) per point, of the signs that matter, that keeps every drive
-        within its limits at both speeds (at most MAX_ACCEL).
+        within its limits at every speed checked (at most MAX_ACCEL).
 
         Where f crosses +-L, ``(a x + beta -+ L)^2 = m^2 |N1 x + N0|^2``: of the roots of that
         quadratic, those where |f| is at the bound are kept (the other branch's roots are not, but
         for a touch within rounding, which can only lower the cap); the nearest of each sign
-        bounds the cap.  Where cruising already breaks a limit, see :meth:`bisected`."""
+        bounds the cap.  Where cruising already breaks a limit, see :meth:`bisected`.  Computed
+        by the compiled loop (``caps_kernel.c``) where there is one and ``kernel``, else in numpy."""
+        lib = _caps_kernel() if kernel else None
+        cap, broken = self._largest_numpy() if lib is None else self._largest_compiled(lib)
+        at = np.flatnonzero(broken)
+        if len(at):
+            # Cruising breaks a limit there, which the one sign that matters may still mend (slowing
+            # down sheds a power excess): those few points are searched for by bisection.
+            cap[at] = self._take(at).bisected()
+        return cap
+
+    def _largest_compiled(self, lib) -> tuple[np.ndarray, np.ndarray]:
+        lim, fr = self.limits, self.friction
+        a, b, c, _, _, _, k, k2 = (np.ascontiguousarray(x, dtype=float) for x in self.coef)
+        d = {key: np.ascontiguousarray(v, dtype=float) for key, v in self.dots.items()}
+        cap, broken = np.zeros(self.m), np.zeros(self.m, np.uint8)
+        none = -1.0
+        lib.line_caps(self.m, a, b, c, k, k2, d["aa"], d["ab"], d["ac"], d["bb"], d["bc"], d["cc"],
+                      np.ascontiguousarray(self.low, dtype=float), np.ascontiguousarray(self.high, dtype=float),
+                      np.ascontiguousarray(self.sign, dtype=float),
+                      none if lim.force is None else lim.force, none if lim.power is None else lim.power,
+                      none if lim.acceleration is None else lim.acceleration, fr.coulomb, fr.normal_coefficient,
+                      fr.viscous, fr.sign_velocity_scale, MIN_ACCEL, MAX_ACCEL, cap, broken)
+        return cap, broken.astype(bool)
+
+    def _largest_numpy(self) -> tuple[np.ndarray, np.ndarray]:
         lim = self.limits
         a, k, q2 = self.coef[0], self.coef[6], self.dots["aa"]
         m = self.m
@@ -348,20 +432,16 @@ class _LineLoads:
                 down = np.minimum(down, np.where(k != 0, -bottom, np.inf).min(axis=1))
         cap = np.clip(np.minimum(np.where(self.sign >= 0, up, np.inf), np.where(self.sign <= 0, down, np.inf)),
                       MIN_ACCEL, MAX_ACCEL)
-        at = np.flatnonzero(broken)
-        if len(at):
-            # Cruising breaks a limit there, which the one sign that matters may still mend (slowing
-            # down sheds a power excess): those few points are searched for by bisection.
-            cap[at] = self._take(at).bisected()
-        return cap
+        return cap, broken
 
     def _take(self, at: np.ndarray) -> _LineLoads:
         """The loads at the points ``at`` only (for :meth:`ok` and :meth:`bisected`)."""
         out = copy.copy(self)
-        out.m, out.sign = len(at), self.sign[at]
+        out.m, out.sign, out.low, out.high = len(at), self.sign[at], self.low[at], self.high[at]
         out.coef = [c[at] for c in self.coef]
         out.dots = {key: v[at] for key, v in self.dots.items()}
-        out.by_speed = [tuple(None if t is None else t[at] for t in terms) for terms in self.by_speed]
+        out._by_speed = None if self._by_speed is None else \
+            [tuple(None if t is None else t[at] for t in terms) for terms in self._by_speed]
         return out
 
     def bisected(self) -> np.ndarray:
@@ -378,10 +458,11 @@ class _LineLoads:
 def accel_caps(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray, v: np.ndarray,
                v_low: np.ndarray | None = None, sign: np.ndarray | None = None) -> np.ndarray:
     """Largest acceleration (m/s^2) along each straight line p0 -> p1 (tip x, y, z m, theta rad;
-    (n, 4) each) that every drive allows with either sign, at both ends and its middle, over the
-    speeds from rest to v (m/s): a Klipper trapezoid on the line stays within every limit.  ``v_low``
-    (m/s) replaces rest as the lower speed and ``sign`` (+1 speeding up, -1 slowing down, 0
-    either) restricts the sign, for a piece whose speed only moves one way between the two."""
+    (n, 4) each) that every drive allows with either sign, at both ends (and inside, see
+    :class:`_LineLoads`), over the speeds from rest to v (m/s): a Klipper trapezoid on the line
+    stays within every limit.  ``v_low`` (m/s) replaces rest as the lower speed and ``sign`` (+1
+    speeding up, -1 slowing down, 0 either) restricts the sign, for a piece whose speed only
+    moves one way between the two."""
     if len(p0) == 0:
         return np.zeros(0)
     return _LineLoads(machine, limits, p0, p1).at(v, v_low, sign).caps()
@@ -390,7 +471,8 @@ def accel_caps(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray,
 def accel_ok(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray, accel: np.ndarray,
              v: np.ndarray, v_low: np.ndarray, sign: np.ndarray) -> np.ndarray:
     """Whether ``accel`` (m/s^2) along each line p0 -> p1 keeps every drive within its limits at
-    its ends and middle, over the speeds from ``v_low`` to ``v`` (m/s), with the ``sign`` given."""
+    its points (see :class:`_LineLoads`), over the speeds from ``v_low`` to ``v`` (m/s), with the
+    ``sign`` given."""
     if len(p0) == 0:
         return np.ones(0, bool)
     return _LineLoads(machine, limits, p0, p1).at(v, v_low, sign).holds(accel)
@@ -573,13 +655,16 @@ class ChainEncoder:
         g = np.column_stack([np.round(g[:, :3] * 1e3, 3) * 1e-3, np.radians(np.round(np.degrees(g[:, 3]), 3))])
         return g + self.gcode_offset
 
-    def add(self, m: Move, a: float, b: float, S: np.ndarray, T: np.ndarray, V: np.ndarray) -> None:
+    def add(self, m: Move, a: float, b: float, S: np.ndarray, T: np.ndarray, V: np.ndarray,
+            duration: float | None = None) -> None:
         """The move ``m`` occupying [a, b] (chain s, m) of the profile V(S), T(S) (m/s, s) is
-        timed.  Its lines are made at the next release, with the other moves timed on the same
-        path and profile (the arrays are not changed later)."""
+        timed (``duration``: T(b) - T(a) interpolated, when the caller has it).  Its lines are made
+        at the next release, with the other moves timed on the same path and profile (the arrays
+        are not changed later)."""
         cap, per_length = self.speed_cap(m) if self.speed_cap is not None else (math.inf, 0.0)
-        self.timed.append((m.line, a, b, m.e_delta, float(np.interp(b, S, T) - np.interp(a, S, T)),
-                           self._use_path(b), S, V, cap, per_length))
+        if duration is None:
+            duration = float(np.interp(b, S, T) - np.interp(a, S, T))
+        self.timed.append((m.line, a, b, m.e_delta, duration, self._use_path(b), S, V, cap, per_length))
 
     def _geometry(self) -> None:
         """The written lines of the moves timed since the last release (see :meth:`add`)."""
@@ -974,8 +1059,11 @@ class ChainEncoder:
                 # there (not in the plan) free: the realised plan lies between the two, and both
                 # bound what is checked.
                 stop = self._klipper_profile(cap, delta, top, r["restart"], base, carry_k, final)
-                s2, c2, e2 = self._klipper_profile(cap, delta, top, r["restart"], base, carry_k, False, free=True)
-                s2, c2, e2 = np.minimum(s2, stop[0]), np.maximum(c2, stop[1]), np.minimum(e2, stop[2])
+                if final or not base or r["restart"].any():
+                    s2, c2, e2 = self._klipper_profile(cap, delta, top, r["restart"], base, carry_k, False, free=True)
+                    s2, c2, e2 = np.minimum(s2, stop[0]), np.maximum(c2, stop[1]), np.minimum(e2, stop[2])
+                else:  # no chain starts or ends here: the two plans are one
+                    s2, c2, e2 = stop
                 end_bad, line_bad = self._violations(r, kind, accel, s2, c2, e2, base, loads)
                 if not (end_bad.any() or line_bad.any()):
                     break
@@ -1041,7 +1129,7 @@ def travel_entries(machine: Machine, limits: Limits, start: np.ndarray, end: np.
     """Straight travels (tip start/end (n, 4) in machine coordinates, m and rad), each written as
     one line (G-code coordinates: minus ``offset``): F = the peak speed of its planned law, the
     acceleration the lower of the law's own peak (checked along the whole line) and the drives'
-    cap at its ends and middle (one evaluation for all of them)."""
+    cap along it (one evaluation for all of them)."""
     if len(laws) == 0:
         return []
     peak_v, peak_a = np.zeros(len(laws)), np.zeros(len(laws))
