@@ -32,14 +32,9 @@ SI inside; the entry handed to the writer (:class:`PolylineEntry`) is in G-code 
 from __future__ import annotations
 
 import copy
-import ctypes
-import logging
 import math
-import os
-import threading
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -47,15 +42,12 @@ from ..dynamics import dynamics_for
 from ..gcode.reader import Move
 from ..kinematics import pose_from_tip
 from ..machine import Limits, Machine
-from ..numeric import CompileError, cached_library
 from ..paths.base import ROTATION_RADIUS
 from ..paths.blend import ARC, SegmentPath
 from ..paths.concat import ConcatPath
+from .kernel import load_kernel
 from .klipper import SQRT2_MINUS_1, KlipperSettings, MoveTable, _flush_current, _junction_caps, _move_setup
 
-log = logging.getLogger(__name__)
-
-KERNEL_FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")  # no fast-math, no FMA: numpy's arithmetic
 DEFAULT_CHORD_ANGLE_DEG = 10.0
 ACCEL_GRID = 1.05  # accelerations are rounded down to powers of this ratio
 MIN_ACCEL = 0.05  # m/s^2: floor of a written acceleration (Klipper needs > 0)
@@ -171,30 +163,7 @@ def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
     return out
 
 
-CAPS_SOURCE = Path(__file__).with_name("caps_kernel.c")
-_caps_lock = threading.Lock()
-_caps_loaded: list = []  # [library or None] once tried
-
-
-def _caps_kernel():
-    """The compiled cap loop (``caps_kernel.c``, built once with the system C compiler and cached
-    like the TOPP-RA kernel), or None: no compiler, or ``SPEEDOPT_CAPS_KERNEL=0`` (numpy is used)."""
-    if os.environ.get("SPEEDOPT_CAPS_KERNEL", "1").strip().lower() in ("0", "false", "no", "off", "never"):
-        return None
-    with _caps_lock:
-        if not _caps_loaded:
-            lib = None
-            try:
-                lib = ctypes.CDLL(str(cached_library(CAPS_SOURCE.read_bytes(), "caps_kernel", KERNEL_FLAGS)))
-                dp = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
-                bp = np.ctypeslib.ndpointer(dtype=np.uint8, flags="C_CONTIGUOUS")
-                lib.line_caps.restype = None
-                lib.line_caps.argtypes = [ctypes.c_long, *[dp] * 14, *[ctypes.c_double] * 9, dp, bp]
-            except (OSError, CompileError) as exc:
-                log.info("caps kernel unavailable, numpy is used: %s", exc)
-                lib = None
-            _caps_loaded.append(lib)
-        return _caps_loaded[0]
+TABLE = 11  # values per point and drive in _LineLoads.table
 
 
 class _LineLoads:
@@ -226,12 +195,12 @@ class _LineLoads:
         dtip = np.vstack([dp, dp, dp[extra]])
         pose, pose_d, pose_dd = pose_from_tip(machine, [tip, dtip, np.zeros_like(tip)])
         dyn = dynamics_for(machine)
-        self.coef = dyn.evaluate(dyn.path_coefficients, pose, pose_d, pose_dd)  # a, b, c, na, nb, nc, k, k2
+        a, b, c, na, nb, nc, k, k2 = dyn.evaluate(dyn.path_coefficients, pose, pose_d, pose_dd)
         # |N|^2 = |N1 x + N0|^2 with N0 = nb sd^2 + nc, from the dot products of each drive's three
         # normal vectors (4 values per point instead of 12 for every speed and acceleration tried).
-        na, nb, nc = (v.reshape(-1, 4, 3) for v in self.coef[3:6])
-        self.dots = {key: np.einsum("ijk,ijk->ij", u, w) for key, u, w in
-                     (("aa", na, na), ("ab", na, nb), ("ac", na, nc), ("bb", nb, nb), ("bc", nb, nc), ("cc", nc, nc))}
+        na, nb, nc = (v.reshape(-1, 4, 3) for v in (na, nb, nc))
+        dots = [np.einsum("ijk,ijk->ij", u, w) for u, w in ((na, na), (na, nb), (na, nc), (nb, nb), (nb, nc), (nc, nc))]
+        self.table = np.ascontiguousarray(np.stack([a, b, c, k, k2, *dots], axis=1))  # (m, TABLE, 4)
         self.n, self.m = n, 2 * n + len(extra)
         self.friction = machine.friction
         self.limits = limits.replace(**{name: None if value is None else LOAD_MARGIN * value for name, value in
@@ -259,9 +228,12 @@ class _LineLoads:
             self._by_speed = self._speed_terms()
         return self._by_speed
 
+    def _columns(self) -> list[np.ndarray]:
+        """(m, 4) each: a, b, c, k, k2, then the normal vectors' dot products aa, ab, ac, bb, bc, cc."""
+        return [self.table[:, q] for q in range(TABLE)]
+
     def _speed_terms(self) -> list[tuple]:
-        a, b, c, _, _, _, k, k2 = self.coef
-        dots = self.dots
+        a, b, c, k, k2, _, ab, ac, bb, bc, cc = self._columns()
         fr = self.friction
         # Once per speed: the lowest (rest or v_low), the highest, and per drive where its speed
         # terms b sd^2 + viscous qd peak in between (an extremum of f inside the range: at a drive
@@ -283,8 +255,8 @@ class _LineLoads:
                 sign_qd = np.where(sd > 0, sign_qd, np.sign(k))
             sd2 = sd**2
             beta = b * sd2 + c + fr.coulomb * sign_qd + fr.viscous * qd
-            q1 = dots["ab"] * sd2 + dots["ac"]  # N1 . N0
-            q0 = (dots["bb"] * sd2 + 2.0 * dots["bc"]) * sd2 + dots["cc"]  # |N0|^2
+            q1 = ab * sd2 + ac  # N1 . N0
+            q0 = (bb * sd2 + 2.0 * bc) * sd2 + cc  # |N0|^2
             terms.append((qd, beta, fr.normal_coefficient * sign_qd, q1, q0, k2 * sd2, self._bound(qd)))
         return terms
 
@@ -299,8 +271,31 @@ class _LineLoads:
         out = copy.copy(self)
         out.n, out.m, out.length = len(idx), len(points), self.length[idx]
         out.extra = np.repeat(np.arange(len(idx)), count)
-        out.coef = [c[points] for c in self.coef]
-        out.dots = {key: v[points] for key, v in self.dots.items()}
+        out.table = self.table[points]
+        out.sign, out.low, out.high, out._by_speed = np.zeros(out.m), np.zeros(out.m), np.zeros(out.m), None
+        return out
+
+    @staticmethod
+    def joined(parts: list[_LineLoads], machine: Machine, limits: Limits) -> _LineLoads:
+        """The lines of ``parts`` in that order, as one (without their speeds)."""
+        if not parts:
+            return _LineLoads(machine, limits, np.zeros((0, 4)), np.zeros((0, 4)))
+        if len(parts) == 1:
+            return parts[0]
+        sizes = [p.n for p in parts]
+        start = np.cumsum([0, *sizes])
+
+        def order(values: list[np.ndarray]) -> np.ndarray:  # ends p0 of every part, then ends p1, then the rest
+            pairs = list(zip(values, parts, strict=True))
+            return np.concatenate([v[:p.n] for v, p in pairs] + [v[p.n:2 * p.n] for v, p in pairs]
+                                  + [v[2 * p.n:] for v, p in pairs])
+
+        out = copy.copy(parts[0])
+        out.n = int(start[-1])
+        out.table = order([p.table for p in parts])
+        out.extra = np.concatenate([p.extra + s for p, s in zip(parts, start[:-1], strict=True)])
+        out.length = np.concatenate([p.length for p in parts])
+        out.m = 2 * out.n + len(out.extra)
         out.sign, out.low, out.high, out._by_speed = np.zeros(out.m), np.zeros(out.m), np.zeros(out.m), None
         return out
 
@@ -309,7 +304,7 @@ class _LineLoads:
         limits at all the line's points (a line without length always holds); ``kernel``: by the
         compiled caps where there are some, else by :meth:`ok`."""
         x = np.concatenate([accel, accel, accel[self.extra]])
-        lib = _caps_kernel() if kernel else None
+        lib = load_kernel() if kernel else None
         if lib is None:
             good = self.ok(x)
         else:  # within the cap, which is the first limit crossing from cruise (ok() where that is not so)
@@ -337,8 +332,8 @@ class _LineLoads:
                q0: np.ndarray) -> np.ndarray:
         """Drive forces at the accelerations x along the line ((m, 1), or one per drive), with
         the terms of one speed (see :meth:`at`)."""
-        normal2 = (self.dots["aa"] * x + 2.0 * q1) * x + q0
-        return self.coef[0] * x + beta + m_coef * np.sqrt(np.maximum(normal2, 0.0))
+        normal2 = (self.table[:, 5] * x + 2.0 * q1) * x + q0
+        return self.table[:, 0] * x + beta + m_coef * np.sqrt(np.maximum(normal2, 0.0))
 
     def _bound(self, qd: np.ndarray) -> np.ndarray | None:
         """The bound on |f| (m, 4) from the force and power limits at drive velocities qd (None: none)."""
@@ -352,7 +347,7 @@ class _LineLoads:
     def ok(self, acc: np.ndarray) -> np.ndarray:
         """Whether the acceleration ``acc`` (m/s^2, one per point) keeps every drive within its limits."""
         lim = self.limits
-        k = self.coef[6]
+        k = self.table[:, 3]
         good = np.ones(self.m, bool)
         for direction in (1.0, -1.0):
             use = self.sign * direction >= 0  # this sign matters for the line
@@ -374,8 +369,8 @@ class _LineLoads:
         quadratic, those where |f| is at the bound are kept (the other branch's roots are not, but
         for a touch within rounding, which can only lower the cap); the nearest of each sign
         bounds the cap.  Where cruising already breaks a limit, see :meth:`bisected`.  Computed
-        by the compiled loop (``caps_kernel.c``) where there is one and ``kernel``, else in numpy."""
-        lib = _caps_kernel() if kernel else None
+        by the compiled loop (:mod:`speedopt.firmware.kernel`) where there is one and ``kernel``, else in numpy."""
+        lib = load_kernel() if kernel else None
         cap, broken = self._largest_numpy() if lib is None else self._largest_compiled(lib)
         at = np.flatnonzero(broken)
         if len(at):
@@ -386,13 +381,9 @@ class _LineLoads:
 
     def _largest_compiled(self, lib) -> tuple[np.ndarray, np.ndarray]:
         lim, fr = self.limits, self.friction
-        a, b, c, _, _, _, k, k2 = (np.ascontiguousarray(x, dtype=float) for x in self.coef)
-        d = {key: np.ascontiguousarray(v, dtype=float) for key, v in self.dots.items()}
         cap, broken = np.zeros(self.m), np.zeros(self.m, np.uint8)
         none = -1.0
-        lib.line_caps(self.m, a, b, c, k, k2, d["aa"], d["ab"], d["ac"], d["bb"], d["bc"], d["cc"],
-                      np.ascontiguousarray(self.low, dtype=float), np.ascontiguousarray(self.high, dtype=float),
-                      np.ascontiguousarray(self.sign, dtype=float),
+        lib.line_caps(self.m, self.table, self.low, self.high, self.sign,
                       none if lim.force is None else lim.force, none if lim.power is None else lim.power,
                       none if lim.acceleration is None else lim.acceleration, fr.coulomb, fr.normal_coefficient,
                       fr.viscous, fr.sign_velocity_scale, MIN_ACCEL, MAX_ACCEL, cap, broken)
@@ -400,7 +391,7 @@ class _LineLoads:
 
     def _largest_numpy(self) -> tuple[np.ndarray, np.ndarray]:
         lim = self.limits
-        a, k, q2 = self.coef[0], self.coef[6], self.dots["aa"]
+        a, k, q2 = self.table[:, 0], self.table[:, 3], self.table[:, 5]
         m = self.m
         up, down = np.full(m, MAX_ACCEL), np.full(m, MAX_ACCEL)  # the caps for speeding up and slowing down
         broken = np.zeros(m, bool)  # a limit broken while cruising
@@ -438,8 +429,7 @@ class _LineLoads:
         """The loads at the points ``at`` only (for :meth:`ok` and :meth:`bisected`)."""
         out = copy.copy(self)
         out.m, out.sign, out.low, out.high = len(at), self.sign[at], self.low[at], self.high[at]
-        out.coef = [c[at] for c in self.coef]
-        out.dots = {key: v[at] for key, v in self.dots.items()}
+        out.table = self.table[at]
         out._by_speed = None if self._by_speed is None else \
             [tuple(None if t is None else t[at] for t in terms) for terms in self._by_speed]
         return out
@@ -577,6 +567,7 @@ class _MoveLines:
     length: float = 0.0  # m, written
     top: float = math.inf  # m/s: highest F of its lines (its speed cap, see ChainEncoder.speed_cap)
     pieces: dict[str, np.ndarray] | None = None
+    loads: _LineLoads | None = None  # the loads of the lines cut with it (for pieces that are whole lines)
 
 
 class ChainEncoder:
@@ -648,6 +639,14 @@ class ChainEncoder:
         while len(self.paths) > 1 and b > self.paths[0][5] + JOINT_STEP:
             self.paths.pop(0)
         return self.paths[0]
+
+    def _written_point(self, p: np.ndarray) -> np.ndarray:
+        """:meth:`_written` of one point, in plain floats (the same operations as numpy's round)."""
+        (ox, oy, oz, oa), (x, y, z, a) = self.gcode_offset.tolist(), p.tolist()
+        return np.array([round((x - ox) * 1e3 * 1000.0) / 1000.0 * 1e-3 + ox,
+                         round((y - oy) * 1e3 * 1000.0) / 1000.0 * 1e-3 + oy,
+                         round((z - oz) * 1e3 * 1000.0) / 1000.0 * 1e-3 + oz,
+                         math.radians(round(math.degrees(a - oa) * 1000.0) / 1000.0) + oa])
 
     def _written(self, p: np.ndarray) -> np.ndarray:
         """Tip points (machine frame, m and rad) as the file writes them (0.001 mm, 0.001 deg)."""
@@ -735,7 +734,7 @@ class ChainEncoder:
                 d_all.extend(turns)
                 first.extend([restart[i]] + [False] * (len(s_pts) - 1))
                 owner.extend([i] * len(s_pts))
-                last_p = ends[i] if not arc[i] else self._written(np.array(p_pts[-1:]))[0]
+                last_p = ends[i] if not arc[i] else self._written_point(p_pts[-1])
                 last_s, last_turn = s_pts[-1], turns[-1]
         if not s_all:
             self.pending.extend(self._no_lines(g, restart[i]) for i, g in enumerate(group))
@@ -857,17 +856,19 @@ class ChainEncoder:
                  "frac": frac_start[line] + u * (frac_end[line] - frac_start[line]),
                  "feed": np.maximum(np.round(speed * 6e4 / FEED_STEP) * FEED_STEP, FEED_STEP),
                  "accel": grid_accel(accel), "accel_two": grid_accel(accel_two), "kind": kind,
-                 "sign": np.where(is_end, 0.0, sign[line]), "tip": q}
+                 "sign": np.where(is_end, 0.0, sign[line]), "tip": q,
+                 "whole_line": np.where(count[line] == 1, line, -1)}  # its line in ``loads``, if it is one
         bounds = np.searchsorted(move_of_line[line], np.arange(len(moves) + 1))
         for i, m in enumerate(moves):
             m.pieces = {k: v[bounds[i]:bounds[i + 1]] for k, v in table.items()}
+            m.loads = loads
 
     @staticmethod
     def _no_pieces() -> dict[str, np.ndarray]:
         """The pieces of a move without lines."""
         return {"xyz": np.zeros((0, 3)), "a_deg": np.zeros(0), "frac": np.zeros(0), "feed": np.zeros(0),
                 "accel": np.zeros(0), "accel_two": np.zeros(0), "kind": np.zeros(0, int), "sign": np.zeros(0),
-                "tip": np.zeros((0, 4))}
+                "tip": np.zeros((0, 4)), "whole_line": np.zeros(0, int)}
 
     def _rows(self, moves: list[_MoveLines]) -> tuple[dict[str, np.ndarray], int]:
         """The pieces of ``moves`` as rows of Klipper's move queue, after the last written piece
@@ -937,13 +938,22 @@ class ChainEncoder:
         return np.array(f)
 
     @staticmethod
-    def _klipper_profile(cap, delta, top, restart, base: int, carry: float, final: bool, free: bool = False):
+    def _klipper_profile(cap, delta, top, restart, base: int, carry: float, final: bool, free: bool = False,
+                         kernel: bool = True):
         """Klipper's look-ahead over the rows (from row ``base``, which starts at most at ``carry``;
         at rest at the end if ``final``, else free): squared start, cruise and end speeds.  At a
         restart (a chain's start) the toolhead is at rest; with ``free`` the row before it may end
         and the chain start at any speed instead (the file goes on through a travel there, which
-        Klipper need not stop at)."""
+        Klipper need not stop at).  By the compiled loop where there is one and ``kernel``."""
         n = len(cap)
+        lib = load_kernel() if kernel else None
+        if lib is not None:
+            out = [np.zeros(n) for _ in range(3)]
+            f64 = [np.ascontiguousarray(x, dtype=float) for x in (cap, delta, top)]
+            if lib.klipper_profile(n, *f64, np.ascontiguousarray(restart, dtype=np.uint8), base, float(carry),
+                                   int(final), int(free), *out) != 0:
+                raise MemoryError("firmware kernel: out of memory")
+            return out[0], out[1], out[2]
         cap, delta, top = cap.tolist(), delta.tolist(), top.tolist()
         # Rows that can stop from any speed at once stand for what is not in the plan: the file
         # after the last row, and with ``free`` the travel before each restart.
@@ -978,6 +988,36 @@ class ChainEncoder:
             if j >= 0:
                 out[0][j], out[1][j], out[2][j] = s2[i], c2[i], e2[i]
         return out[0], out[1], out[2]
+
+    def _row_loads(self, r: dict[str, np.ndarray], idx: np.ndarray, maybe: np.ndarray,
+                   base: int) -> tuple[_LineLoads, np.ndarray]:
+        """The loads of the rows ``maybe`` (of ``r``, the moving rows ``idx`` of the pending
+        pieces after ``base`` carried ones), and each row's place among them: a piece that is a
+        whole line reuses the loads its line was cut with, the others are evaluated here."""
+        batch, line, seen = [np.full(base, -1)], [np.full(base, -1)], []
+        for m in self.pending:
+            k = len(m.pieces["kind"])
+            known = m.loads is not None
+            if known and not any(m.loads is s for s in seen):
+                seen.append(m.loads)
+            batch.append(np.full(k, next(i for i, s in enumerate(seen) if s is m.loads) if known else -1))
+            line.append(m.pieces["whole_line"] if known else np.full(k, -1))
+        batch, line = np.concatenate(batch)[idx[maybe]], np.concatenate(line)[idx[maybe]]
+        batch[line < 0] = -1
+        parts, order = [], []
+        for i, s in enumerate(seen):
+            use = np.flatnonzero(batch == i)
+            if len(use):
+                parts.append(s.lines(line[use]))
+                order.append(use)
+        fresh = np.flatnonzero(batch < 0)
+        if len(fresh):
+            parts.append(_LineLoads(self.machine, self.limits, r["tip_start"][maybe[fresh]], r["tip"][maybe[fresh]]))
+            order.append(fresh)
+        slot = np.full(len(r["kind"]), -1)
+        if parts:
+            slot[maybe[np.concatenate(order)]] = np.arange(len(maybe))
+        return _LineLoads.joined(parts, self.machine, self.limits), slot
 
     def _violations(self, r: dict[str, np.ndarray], kind, accel, s2, c2, e2, base: int,
                     loads: tuple[_LineLoads | None, np.ndarray]) -> tuple:
@@ -1038,9 +1078,7 @@ class ChainEncoder:
             # The rows :meth:`_violations` may check (their accelerations only fall to the two-sided
             # caps, which are not checked): their path coefficients once for every round.
             maybe = np.flatnonzero((kind != END) & (accel > r["accel_two"]) & (np.arange(len(kind)) >= base))
-            slot = np.full(len(kind), -1)
-            slot[maybe] = np.arange(len(maybe))
-            loads = (_LineLoads(self.machine, self.limits, r["tip_start"][maybe], r["tip"][maybe]), slot)
+            loads = self._row_loads(r, idx, maybe, base)
             for attempt in range(MAX_ROUNDS):
                 if attempt == MAX_ROUNDS - 1:  # the last attempt: every line at its two-sided cap
                     accel = np.where(kind == END, accel, r["accel_two"])
@@ -1073,13 +1111,12 @@ class ChainEncoder:
         out: dict[int, PolylineEntry] = {}
         full_feed, full_accel = rows["feed"].copy(), rows["accel"].copy()
         full_feed[idx], full_accel[idx] = feed, accel
+        # Every released point as a row of plain floats at once (frac, x, y, z, A, F, accel).
+        points = np.column_stack([rows["frac"], rows["xyz"], rows["a_deg"], full_feed, full_accel]).tolist()
         j = base
         for m in self.pending[:count]:
-            p = m.pieces
-            k = len(p["kind"])
-            pts = tuple((float(p["frac"][i]), float(p["xyz"][i, 0]), float(p["xyz"][i, 1]), float(p["xyz"][i, 2]),
-                         float(p["a_deg"][i]), float(full_feed[j + i]), float(full_accel[j + i])) for i in range(k))
-            out[m.line] = PolylineEntry(pts, m.duration)
+            k = len(m.pieces["kind"])
+            out[m.line] = PolylineEntry(tuple(map(tuple, points[j:j + k])), m.duration)
             j += k
             self.e_written += m.e_delta
         written = idx[(idx >= base) & (idx < j)]
