@@ -45,6 +45,7 @@ from ..machine import Limits, Machine
 from ..paths.base import ROTATION_RADIUS
 from ..paths.blend import ARC, SegmentPath
 from ..paths.concat import ConcatPath
+from ..timing.travel import StackedLaws, linspaces
 from .kernel import load_kernel
 from .klipper import SQRT2_MINUS_1, KlipperSettings, MoveTable, _flush_current, _junction_caps, _move_setup
 
@@ -1169,10 +1170,16 @@ def travel_entries(machine: Machine, limits: Limits, start: np.ndarray, end: np.
     cap along it (one evaluation for all of them)."""
     if len(laws) == 0:
         return []
-    peak_v, peak_a = np.zeros(len(laws)), np.zeros(len(laws))
-    for i, law in enumerate(laws):
-        state = law.state(np.linspace(0.0, law.duration, 65))
-        peak_v[i], peak_a[i] = float(np.max(state[1])), float(np.max(np.abs(state[2])))
+    stacked = StackedLaws.of(list(laws))
+    if stacked is not None:  # every law's 65 samples in one pass (the same arithmetic as law.state)
+        n = len(laws)
+        _, sd, sdd = stacked.state(np.repeat(np.arange(n), 65), linspaces(stacked.duration, 65).ravel())
+        peak_v, peak_a = sd.reshape(n, 65).max(axis=1), np.abs(sdd).reshape(n, 65).max(axis=1)
+    else:
+        peak_v, peak_a = np.zeros(len(laws)), np.zeros(len(laws))
+        for i, law in enumerate(laws):
+            state = law.state(np.linspace(0.0, law.duration, 65))
+            peak_v[i], peak_a[i] = float(np.max(state[1])), float(np.max(np.abs(state[2])))
     cap = accel_caps(machine, limits, start, end, peak_v)
     acc = grid_accel(np.where(peak_a > 0, np.minimum(cap, peak_a), cap))
     g = end[:, :3] - np.asarray(offset)[None, :]

@@ -61,7 +61,7 @@ class RuckigLaw(TimeLaw):
         self.duration = float(trajectory.duration)
         prof = trajectory.profiles[0][0]
         # The constant-jerk phases: durations, start position, velocity, acceleration, and jerk
-        # (lists; the arrays below are made on first use, many laws' at once by _Laws).
+        # (lists; the arrays below are made on first use, many laws' at once by StackedLaws).
         self.phases = (prof.t, prof.p, prof.v, prof.a, prof.j)
         # A rest start has no braking pre-phase; keep the slow exact path otherwise.
         self._vectorised = prof.brake.duration == 0.0 and len(prof.j) == 7
@@ -191,7 +191,7 @@ def _base_triples(paths: list[ToolPath], machine: Machine, limits: Limits, max_s
     if lines is None:
         tips = np.vstack([p.evaluate(np.linspace(0.0, p.length, N_PROBE)) for p in paths])
     else:
-        tips = lines.evaluate(np.repeat(np.arange(len(paths)), N_PROBE), _linspaces(lines.length, N_PROBE).ravel())
+        tips = lines.evaluate(np.repeat(np.arange(len(paths)), N_PROBE), linspaces(lines.length, N_PROBE).ravel())
     q = kinematics_for(machine).drive_positions(pose_from_tip(machine, [tips])[0]).reshape(len(paths), N_PROBE, 4)
     length = np.array([path.length for path in paths])
     slopes = np.abs(np.diff(q, axis=1)).max(axis=(1, 2)) / np.maximum(length / (N_PROBE - 1), 1e-15)
@@ -317,7 +317,7 @@ def _samples(t: np.ndarray, states: tuple, out: dict) -> Samples:
 # (tests/timing/test_travel_batch.py compares them).
 
 
-def _linspaces(stop: np.ndarray, n: int) -> np.ndarray:
+def linspaces(stop: np.ndarray, n: int) -> np.ndarray:
     """``np.linspace(0, stop[i], n)`` for every i, as rows (n, the same arithmetic)."""
     stop = np.asarray(stop, dtype=float)
     step = stop / (n - 1)
@@ -380,7 +380,7 @@ class _Lines:
         return out
 
 
-class _Laws:
+class StackedLaws:
     """Many :class:`RuckigLaw` s stacked: their check times and states in one numpy pass each
     (None from :meth:`of` unless every law has the vectorised seven-phase form)."""
 
@@ -392,14 +392,14 @@ class _Laws:
         self.length = np.array([law.length for law in laws])
 
     @classmethod
-    def of(cls, laws: list[TimeLaw]) -> _Laws | None:
+    def of(cls, laws: list[TimeLaw]) -> StackedLaws | None:
         ok = all(isinstance(law, RuckigLaw) and law._vectorised and len(law.phases[0]) == 7 for law in laws)
         return cls(laws) if ok and laws else None  # type: ignore[arg-type]
 
     def check_times(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Every law's :meth:`RuckigLaw.check_times` one after another, and the edges (n + 1,)
         between them."""
-        rows = np.concatenate([_linspaces(self.duration, n), np.clip(self.t0, 0.0, self.duration[:, None])], axis=1)
+        rows = np.concatenate([linspaces(self.duration, n), np.clip(self.t0, 0.0, self.duration[:, None])], axis=1)
         rows.sort(axis=1)
         keep = np.ones(rows.shape, dtype=bool)
         keep[:, 1:] = rows[:, 1:] != rows[:, :-1]
@@ -566,7 +566,7 @@ def _law_states(machine: Machine, paths: list[ToolPath], laws: list[TimeLaw], n:
     (s, sd, sdd, tip, p, pd, pdd) of every travel there (flat): :func:`_states_many`, in one
     numpy pass for straight lines under seven-phase ruckig laws (``lines``: the paths' table if
     known)."""
-    lines, table = lines or _Lines.of(paths), _Laws.of(laws)
+    lines, table = lines or _Lines.of(paths), StackedLaws.of(laws)
     if lines is None or table is None:
         times = [law.check_times(n) for law in laws]
         edges = np.concatenate([[0], np.cumsum([len(t) for t in times])])

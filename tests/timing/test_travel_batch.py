@@ -33,9 +33,9 @@ from speedopt.timing.travel import (
     N_CHECK,
     N_PROBE,
     N_SAMPLES,
+    StackedLaws,
     _checks,
     _law_states,
-    _Laws,
     _Lines,
     _samples,
     _ScaledProfile,
@@ -165,7 +165,7 @@ def test_force_limited_travels_bisect_like_one_at_a_time(machine, lines):
 
 def test_vectorised_states_and_lines_are_the_one_travel_values(machine, lines):
     laws = [ruckig_law(p.length, *_triple(p, machine, default_limits(machine), None)) for p in lines]
-    table = _Laws.of(laws)
+    table = StackedLaws.of(laws)
     assert table is not None
     t, edges = table.check_times(37)
     g = np.repeat(np.arange(len(laws)), np.diff(edges))
