@@ -6,6 +6,10 @@ with the same floating-point operations in the same order as toppra 0.6 with its
 wrapper, so the profile is bit-identical to toppra's on the same rows (tests/timing/test_kernel.py checks
 it), at about a tenth of toppra's cost per grid point (its Python loop and set-up copies go).
 
+:func:`topp_rows_passes` builds the rows in C first, from the grid's coefficients (the same
+operations in the same order as :func:`speedopt.timing.topp.constraint_rows`, so the rows are
+bit-identical to it), so that the kernel path builds no (n, r) row matrices in Python.
+
 The source is compiled once with the system C compiler (no fast-math, no fused multiply-adds) and
 the shared library cached on disk under the source's hash, next to the compiled CasADi Functions
 (:func:`speedopt.numeric.cache_dir`), so a warm cache costs one dlopen.  Without a compiler, or
@@ -55,6 +59,13 @@ def load_kernel():
                 lib.topp_passes.restype = ctypes.c_int
                 lib.topp_passes.argtypes = [ctypes.c_long, ctypes.c_long, dp, dp, dp, dp, lp, dp, dp, dp, dp,
                                             ctypes.c_double, ctypes.c_double, dp, dp]
+                pp, gp = ctypes.POINTER(RowParams), ctypes.POINTER(RowPoints)
+                lib.topp_rows_passes.restype = ctypes.c_int
+                lib.topp_rows_passes.argtypes = [pp, gp, gp, dp, lp, dp, ctypes.c_double, ctypes.c_double, dp, dp]
+                lib.build_rows.restype = None
+                lib.build_rows.argtypes = [pp, gp, dp, dp, dp]
+                lib.row_bounds.restype = ctypes.c_int
+                lib.row_bounds.argtypes = [pp, gp, dp, dp, dp]
             except (OSError, CompileError) as exc:
                 log.info("TOPP-RA kernel unavailable, toppra is used: %s", exc)
                 lib = None
@@ -87,3 +98,67 @@ def topp_passes(lib, s: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray,
     if status < 0:
         raise MemoryError("TOPP-RA kernel: out of memory")
     return status, x, K
+
+
+class RowParams(ctypes.Structure):
+    """What every point's rows share (``row_params`` in the C source)."""
+
+    _fields_ = [(name, ctypes.c_double) for name in
+                ("force", "acceleration", "coulomb", "viscous", "sat_coulomb", "sign_rate3")] + \
+               [(name, ctypes.c_long) for name in
+                ("has_force", "has_power", "has_acceleration", "has_x0", "m_dirs", "n_rows", "r")]
+
+
+class RowPoints(ctypes.Structure):
+    """The coefficients of n points the rows are built from (``row_points`` in the C source)."""
+
+    _fields_ = [("n", ctypes.c_long)] + [(name, ctypes.c_void_p) for name in
+                                         ("a", "b", "c", "k", "k2", "na", "nb", "nc", "reversal", "live", "x0",
+                                          "xmax", "g0", "g1")]
+
+
+def row_points(n: int, arrays: dict[str, np.ndarray | None]) -> RowPoints:
+    """A :class:`RowPoints` over ``arrays`` (name -> array or None; made contiguous float64 here,
+    bool arrays bytes), which keeps the arrays it points into alive as long as itself."""
+    keep, pointers = [], {}
+    for name, value in arrays.items():
+        if value is None:
+            pointers[name] = None
+            continue
+        arr = np.ascontiguousarray(value, dtype=np.uint8 if value.dtype == bool else np.float64)
+        keep.append(arr)
+        pointers[name] = arr.ctypes.data
+    points = RowPoints(n, **pointers)
+    points.arrays = keep
+    return points
+
+
+def topp_rows_passes(lib, params: RowParams, right: RowPoints, left: RowPoints, s: np.ndarray, redo: np.ndarray,
+                     xbound: np.ndarray, x_start: float, x_end: float) -> tuple[int, np.ndarray, np.ndarray]:
+    """:func:`topp_passes` on the rows the C code builds from ``right`` (every grid point) and
+    ``left`` (the left side at the grid points ``redo``)."""
+    n = right.n
+    left_index = np.full(n, -1, dtype=np.int64)
+    left_index[np.asarray(redo, dtype=np.int64)] = np.arange(len(redo), dtype=np.int64)
+    K = np.zeros((n, 2))
+    x = np.zeros(n)
+    status = lib.topp_rows_passes(ctypes.byref(params), ctypes.byref(right), ctypes.byref(left), _rows(s),
+                                  left_index, _rows(xbound), float(x_start), float(x_end), K, x)
+    if status < 0:
+        raise MemoryError("TOPP-RA kernel: out of memory")
+    return status, x, K
+
+
+def build_rows(lib, params: RowParams, points: RowPoints) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rows (a, b, c), each (n, r), as the C code builds them."""
+    a, b, c = (np.zeros((points.n, params.r)) for _ in range(3))
+    lib.build_rows(ctypes.byref(params), ctypes.byref(points), a, b, c)
+    return a, b, c
+
+
+def row_bounds(lib, params: RowParams, points: RowPoints) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per point, the smallest -c/b over b > 0, -c/a over a > 0 and c/a over a < 0 of its rows."""
+    cap, u_up, u_dn = (np.zeros(points.n) for _ in range(3))
+    if lib.row_bounds(ctypes.byref(params), ctypes.byref(points), cap, u_up, u_dn) < 0:
+        raise MemoryError("TOPP-RA kernel: out of memory")
+    return cap, u_up, u_dn

@@ -30,7 +30,9 @@ rounds converge.  toppra's interpolation discretisation is used, and the result 
 full inverse dynamics between grid points like every other method's.
 
 Why one file of this length: the constraint rows, their conservative bounds and the rounds that
-move the tangent points are one algorithm; the passes themselves are in ``kernel.py``.
+move the tangent points are one algorithm; the passes themselves are in ``kernel.py``.  With the
+compiled kernel the rows are built in C from the same coefficients (:class:`RowSource`), bit-identical
+to :func:`constraint_rows`, which builds them for toppra and for the messages on infeasibility.
 """
 
 from __future__ import annotations
@@ -46,6 +48,7 @@ import numpy as np
 from ..errors import InfeasibleError, TimingError
 from ..machine import Limits, Machine
 from ..paths.base import ToolPath
+from . import kernel
 from .check import CHECK_SAMPLES, LIMIT_TOLERANCE, check_trajectory, tightened
 from .grid import GRID_RESOLUTION, SPEED_CAP, PathGrid, make_grid, path_grid_pair, rest_midpoints, velocity_bound_x
 from .kernel import DONE, load_kernel, topp_passes
@@ -122,11 +125,7 @@ def constraint_rows(grid: PathGrid, machine: Machine, limits: Limits, x0: np.nda
     if power:
         power = bool(live.any()) if power_rows is None else power_rows
     if power:
-        # The tangent of P/sqrt(x) at x0 bounds it from below everywhere but is poor far below x0;
-        # never place it above the speed at which creeping forces alone reach the power limit, so
-        # that standing still always stays admissible.
-        r0 = np.sqrt(np.clip(x0, X_FLOOR, power_speed_bound(grid, machine, limits.power) ** 2))
-        g0, g1 = (1.5 * limits.power / r0)[:, None], (-0.5 * limits.power / r0**3)[:, None]  # P/sqrt(x) >= g0 + g1 x
+        g0, g1 = (g[:, None] for g in _power_tangent(grid, machine, limits.power, x0))
     for i in range(4):
         k = grid.k[:, i]
         ak = np.abs(k)[:, None]
@@ -157,6 +156,57 @@ def constraint_rows(grid: PathGrid, machine: Machine, limits: Limits, x0: np.nda
     return RowSet(np.hstack(blocks_a), np.hstack(blocks_b), np.hstack(blocks_c), np.array(drives), names)
 
 
+class RowSource:
+    """What the constraint rows of a set of grid points are built from (:func:`constraint_rows`'s
+    arguments but ``x0``), with what does not depend on ``x0`` worked out once: the rows in numpy
+    (:meth:`rows`) or in the compiled kernel (:meth:`kernel_args`), bit-identical either way."""
+
+    def __init__(self, grid: PathGrid, machine: Machine, limits: Limits, xbound_x: np.ndarray,
+                 reversals: np.ndarray, power_rows: bool | None = None):
+        self.grid, self.machine, self.limits = grid, machine, limits
+        self.xbound_x, self.reversals, self.power_rows = xbound_x, np.asarray(reversals, dtype=bool), power_rows
+        self._normals = None
+        self._live = None
+
+    def rows(self, x0: np.ndarray | None) -> RowSet:
+        return constraint_rows(self.grid, self.machine, self.limits, x0, self.xbound_x, self.reversals,
+                               self.power_rows)
+
+    def _power(self, x0) -> bool:
+        if x0 is None or self.limits.power is None:
+            return False
+        if self._live is None:
+            self._live = power_can_bind(self.grid, self.limits, self.xbound_x)
+        return bool(self._live.any()) if self.power_rows is None else bool(self.power_rows)
+
+    def kernel_args(self, x0: np.ndarray | None) -> tuple[kernel.RowParams, kernel.RowPoints]:
+        """The kernel's row parameters and points for tangent points ``x0``."""
+        grid, fr, limits = self.grid, self.machine.friction, self.limits
+        m_dirs = NORMAL_DIRECTIONS if fr.normal_coefficient > 0 else 1
+        n_rows = max(m_dirs, 4 if x0 is not None else 2)
+        power = self._power(x0)
+        if self._normals is None:  # (n, 4, m_dirs) each, computed as constraint_rows does
+            basis = _rail_basis(self.machine)
+            per_drive = [_normal_rows(grid, i, basis[i], fr, m_dirs) for i in range(4)]
+            self._normals = [np.stack([d[j] for d in per_drive], axis=1) for j in range(3)]
+        g0 = g1 = None
+        if power:
+            g0, g1 = _power_tangent(grid, self.machine, limits.power, x0)
+        per_side = n_rows * ((limits.force is not None) + power)
+        r = 4 * (2 * per_side + 2 * (limits.acceleration is not None))
+        params = kernel.RowParams(
+            force=limits.force or 0.0, acceleration=limits.acceleration or 0.0, coulomb=fr.coulomb,
+            viscous=fr.viscous, sat_coulomb=math.tanh(3.0) * fr.coulomb, sign_rate3=3 * fr.sign_velocity_scale,
+            has_force=limits.force is not None, has_power=power, has_acceleration=limits.acceleration is not None,
+            has_x0=x0 is not None, m_dirs=m_dirs, n_rows=n_rows, r=max(r, 1))
+        na, nb, nc = self._normals
+        points = kernel.row_points(grid.n, {
+            "a": grid.a, "b": grid.b, "c": grid.c, "k": grid.k, "k2": grid.k2, "na": na, "nb": nb, "nc": nc,
+            "reversal": self.reversals, "live": self._live if power else None, "x0": x0, "xmax": self.xbound_x,
+            "g0": g0, "g1": g1})
+        return params, points
+
+
 def power_can_bind(grid: PathGrid, limits: Limits, xbound_x: np.ndarray) -> np.ndarray:
     """(n, 4) bool: where drive i's power row can bind.  With the force rows holding |f| <= F and
     sd <= sqrt(xbound), |f qd| <= F |k| sqrt(xbound): where that is within P the power row is
@@ -181,11 +231,7 @@ def power_speed_bound(grid: PathGrid, machine: Machine, power: float) -> np.ndar
 def _opposing_friction(grid: PathGrid, i: int, basis: np.ndarray, fr, m_dirs: int, x0):
     """Upper bounds on drive i's friction as rows (n, m_dirs) of (a, b, c): Coulomb, mu |N| by a
     polygon of m_dirs directions, viscous by the tangent of sqrt at x0 (omitted when x0 is None)."""
-    angles = 2 * math.pi * np.arange(m_dirs) / m_dirs
-    sec = 1.0 / math.cos(math.pi / m_dirs) if m_dirs > 2 else 1.0
-    d = np.cos(angles)[:, None] * basis[0] + np.sin(angles)[:, None] * basis[1]  # (m, 3)
-    mu = fr.normal_coefficient * sec
-    ra, rb, rc = (mu * (coef[:, i] @ d.T) for coef in (grid.normal_a, grid.normal_b, grid.normal_c))
+    ra, rb, rc = _normal_rows(grid, i, basis, fr, m_dirs)
     rc = rc + fr.coulomb
     if x0 is not None:
         r0 = np.sqrt(np.maximum(x0, X_FLOOR))[:, None]
@@ -193,6 +239,26 @@ def _opposing_friction(grid: PathGrid, i: int, basis: np.ndarray, fr, m_dirs: in
         rb = rb + fr.viscous * ak * 0.5 / r0
         rc = rc + fr.viscous * ak * 0.5 * r0
     return ra, rb, rc
+
+
+def _normal_rows(grid: PathGrid, i: int, basis: np.ndarray, fr, m_dirs: int) -> tuple[np.ndarray, ...]:
+    """mu sec(pi/M) d_m . (normal_a, normal_b, normal_c) of drive i, each (n, m_dirs): the polygon's rows
+    of mu |N| before Coulomb and viscous friction are added."""
+    angles = 2 * math.pi * np.arange(m_dirs) / m_dirs
+    sec = 1.0 / math.cos(math.pi / m_dirs) if m_dirs > 2 else 1.0
+    d = np.cos(angles)[:, None] * basis[0] + np.sin(angles)[:, None] * basis[1]  # (m, 3)
+    mu = fr.normal_coefficient * sec
+    return tuple(mu * (coef[:, i] @ d.T) for coef in (grid.normal_a, grid.normal_b, grid.normal_c))
+
+
+def _power_tangent(grid: PathGrid, machine: Machine, power: float, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(g0, g1), each (n,): P / sqrt(x) >= g0 + g1 x, the tangent at x0.
+
+    The tangent bounds it from below everywhere but is poor far below x0; it is never placed above
+    the speed at which creeping forces alone reach the power limit, so that standing still always
+    stays admissible."""
+    r0 = np.sqrt(np.clip(x0, X_FLOOR, power_speed_bound(grid, machine, power) ** 2))
+    return 1.5 * power / r0, -0.5 * power / r0**3
 
 
 def _helping_friction(k: np.ndarray, fr, x0, xmax: np.ndarray, n_rows: int):
@@ -318,13 +384,30 @@ def passes(s: np.ndarray, rows: RowSet, redo: np.ndarray, left_sub: RowSet, xbou
     return (None if sd is None else np.asarray(sd)), K
 
 
-def _solve(grid: PathGrid, rows: RowSet, redo: np.ndarray, left_sub: RowSet, xbound: np.ndarray, sd_start: float,
-           sd_end: float, path: ToolPath) -> np.ndarray:
+def source_passes(s: np.ndarray, right: RowSource, left: RowSource, redo: np.ndarray, x0: np.ndarray | None,
+                  xbound: np.ndarray, sd_start: float, sd_end: float) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """:func:`passes` on the rows of ``right`` (the grid) and ``left`` (the left side at ``redo``)
+    for tangent points ``x0``: the compiled kernel builds the rows itself; toppra gets them from
+    :func:`constraint_rows`."""
+    lib = load_kernel()
+    if lib is None:
+        rows = right.rows(x0)
+        sub = left.rows(None if x0 is None else x0[redo]) if len(redo) else rows
+        return passes(s, rows, redo, sub, xbound, sd_start, sd_end)
+    params, points = right.kernel_args(x0)
+    left_points = left.kernel_args(None if x0 is None else x0[redo])[1] if len(redo) else kernel.RowPoints(0)
+    status, x, K = kernel.topp_rows_passes(lib, params, points, left_points, s, redo, xbound, sd_start**2, sd_end**2)
+    with np.errstate(invalid="ignore"):  # sqrt of a rounding below 0 at a forced stop, as toppra's
+        return (np.sqrt(x) if status == DONE else None), K
+
+
+def _solve(grid: PathGrid, right: RowSource, left: RowSource, redo: np.ndarray, x0: np.ndarray | None,
+           xbound: np.ndarray, sd_start: float, sd_end: float, path: ToolPath) -> np.ndarray:
     """One TOPP-RA run; returns x = sd^2 on the grid or raises InfeasibleError saying where."""
-    sd, K = passes(grid.s, rows, redo, left_sub, xbound, sd_start, sd_end)
+    sd, K = source_passes(grid.s, right, left, redo, x0, xbound, sd_start, sd_end)
     if sd is not None:
         return sd**2
-    raise _diagnose(grid, rows, xbound, K, path, sd_start, sd_end)
+    raise _diagnose(grid, right.rows(x0), xbound, K, path, sd_start, sd_end)
 
 
 def _diagnose(grid, rows, xbound, K, path, sd_start, sd_end) -> InfeasibleError:
@@ -355,12 +438,33 @@ def _estimate(s: np.ndarray, rows: RowSet, xbound: np.ndarray, sd_start: float, 
     """A quick x = sd^2 profile for placing the first tangent points: the speed cap where the rows
     hold at zero path acceleration, and forward/backward passes at the path acceleration the rows
     allow at rest, each pass in closed form (x_i = min_j (cap_j + sum_{k=j}^{i-1} 2 ds_k u_k))."""
+    return _estimate_from(s, *_row_bounds(rows), xbound, sd_start, sd_end)
+
+
+def _row_bounds(rows: RowSet) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per point, the smallest -c/b over b > 0 (the speed cap at zero path acceleration), -c/a over
+    a > 0 and c/a over a < 0 (the path accelerations the rows allow at rest); inf where none."""
     a, b, c = rows.a, rows.b, rows.c
     with np.errstate(divide="ignore", invalid="ignore"):
-        cap = np.where(b > 0, -c / b, np.inf).min(axis=1)
-        cap = np.minimum(np.maximum(cap, 0.0), xbound)
-        u_up = np.where(a > 0, -c / a, np.inf).min(axis=1)
-        u_dn = np.where(a < 0, c / a, np.inf).min(axis=1)
+        return (np.where(b > 0, -c / b, np.inf).min(axis=1), np.where(a > 0, -c / a, np.inf).min(axis=1),
+                np.where(a < 0, c / a, np.inf).min(axis=1))
+
+
+def _source_estimate(right: RowSource, xbound: np.ndarray, sd_start: float, sd_end: float) -> np.ndarray:
+    """:func:`_estimate` on the rows of ``right`` without tangent points (built in the kernel when
+    there is one)."""
+    lib = load_kernel()
+    if lib is None:
+        bounds = _row_bounds(right.rows(None))
+    else:
+        bounds = kernel.row_bounds(lib, *right.kernel_args(None))
+    return _estimate_from(right.grid.s, *bounds, xbound, sd_start, sd_end)
+
+
+def _estimate_from(s: np.ndarray, cap: np.ndarray, u_up: np.ndarray, u_dn: np.ndarray, xbound: np.ndarray,
+                   sd_start: float, sd_end: float) -> np.ndarray:
+    """:func:`_estimate` from the rows' bounds per point (:func:`_row_bounds`)."""
+    cap = np.minimum(np.maximum(cap, 0.0), xbound)
     u_up, u_dn = np.clip(u_up, 0.0, 1e4), np.clip(u_dn, 0.0, 1e4)
     ds = np.diff(s)
     gain = np.concatenate([[0.0], np.cumsum(2 * ds * u_up[:-1])])
@@ -446,13 +550,11 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
 
     power_rows = bool(power_can_bind(grid, limits, xbound).any() or power_can_bind(left, limits, xbound).any())
 
+    right = RowSource(grid, machine, limits, xbound, rev_right, power_rows)
+    left_source = RowSource(left_sub, machine, limits, xbound[redo], rev_left[redo], power_rows)
+
     def solve(x0):
-        rows = constraint_rows(grid, machine, limits, x0, xbound, rev_right, power_rows)
-        sub = rows
-        if len(redo):
-            sub = constraint_rows(left_sub, machine, limits, None if x0 is None else x0[redo], xbound[redo],
-                                  rev_left[redo], power_rows)
-        x = np.array(_solve(grid, rows, redo, sub, xbound, sd_start, sd_end, path), dtype=float)
+        x = np.array(_solve(grid, right, left_source, redo, x0, xbound, sd_start, sd_end, path), dtype=float)
         # toppra takes sqrt of x, which at a rest point can come out a rounding below 0 (NaN);
         # anywhere else NaN means its passes failed numerically: say so, never time it as a stop.
         x[rest] = 0.0
@@ -467,8 +569,7 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
 
     needs_rounds = limits.power is not None or not machine.friction.is_zero
     if estimate_start and needs_rounds and max_rounds > 0:
-        rows = constraint_rows(grid, machine, limits, None, xbound, rev_right)
-        x = _estimate(grid.s, rows, xbound, sd_start, sd_end)
+        x = _source_estimate(right, xbound, sd_start, sd_end)  # x0 None: no power rows whatever power_rows says
     else:
         x = solve(None)
     durations, rounds = [], 0

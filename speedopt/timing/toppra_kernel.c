@@ -11,6 +11,10 @@
      r+2 ..    the rows just before s_{i+1} (the left rows), moved to stage i's variables:
                (la + 2 ds lb, lb, lc), the interpolation discretisation;
    with the box -VAR_MAX <= u <= VAR_MAX, 0 <= x <= min(xbound_i, VAR_MAX).
+
+   topp_rows_passes builds those rows itself from the grid's coefficients first (point_rows: the
+   same operations, in the same order, as speedopt.timing.topp.constraint_rows, so the rows are
+   bit-identical to it), so that no (n, r) row matrices are built in Python.
 */
 
 #include <math.h>
@@ -222,5 +226,163 @@ int topp_passes(long n, long r, const double *s, const double *a, const double *
 done:
     free(A);
     free(order);
+    return status;
+}
+
+
+/* ---- constraint rows from the grid's coefficients (speedopt.timing.topp.constraint_rows) ---- */
+
+#define X_FLOOR 1e-6    /* topp.X_FLOOR */
+#define TINY_RATE 1e-9  /* topp.TINY_RATE */
+#define MAX_DIRS 16     /* rows per drive and side at most (topp.NORMAL_DIRECTIONS and 4) */
+
+/* numpy's maximum and sign (NaN in, NaN out) */
+static double np_max(double p, double q) { return (isnan(p) || isnan(q)) ? NAN : (p >= q ? p : q); }
+static double np_sign(double p) { return p > 0 ? 1.0 : (p < 0 ? -1.0 : (p == 0 ? 0.0 : p)); }
+
+typedef struct {
+    double force, acceleration;        /* the limits (N, m/s^2), where has_force / has_acceleration */
+    double coulomb, viscous;           /* friction: N, N s/m */
+    double sat_coulomb, sign_rate3;    /* tanh(3) * coulomb, 3 * sign velocity scale */
+    long has_force, has_power, has_acceleration, has_x0;
+    long m_dirs, n_rows, r;            /* normal directions, rows per drive and side, rows per point */
+} row_params;
+
+typedef struct {
+    long n;
+    const double *a, *b, *c, *k, *k2;  /* (n, 4) */
+    const double *na, *nb, *nc;        /* (n, 4, m_dirs): mu sec(pi/M) (d_m . normal coefficients) */
+    const unsigned char *reversal;     /* (n, 4): friction may point either way */
+    const unsigned char *live;         /* (n, 4): the power row can bind (has_power) */
+    const double *x0, *xmax;           /* (n,): tangent points (has_x0), bound on x */
+    const double *g0, *g1;             /* (n,): P / sqrt(x) >= g0 + g1 x (has_power) */
+} row_points;
+
+/* The r rows of point p, in constraint_rows' order: per drive, per side (+, -) its force then its
+   power block of n_rows rows each, then the drive's two acceleration rows. */
+static void point_rows(const row_params *P, const row_points *G, long p, double *A, double *B, double *C) {
+    long i, j, q = 0, nr = P->n_rows, md = P->m_dirs, nchord = P->has_x0 ? 2 : 1, ncombo = 2 * nchord;
+    double ua[MAX_DIRS], ub[MAX_DIRS], uc[MAX_DIRS], lb[MAX_DIRS], lc[MAX_DIRS];
+    double fa[MAX_DIRS], fb[MAX_DIRS], fc[MAX_DIRS], opa[MAX_DIRS], opb[MAX_DIRS], opc[MAX_DIRS];
+    double cb[2], cc[2], vb[2], vc[2];
+    double k, ak, akc, a, b, c, r0 = 0, xf = 0, t, x1, top, slope, side, w, g0 = 0, g1 = 0;
+    int s_i;
+    if (P->has_x0) {
+        xf = np_max(G->x0[p], X_FLOOR);
+        r0 = sqrt(xf);
+    }
+    if (P->has_power) { g0 = G->g0[p]; g1 = G->g1[p]; }
+    for (i = 0; i < 4; i++) {
+        k = G->k[4 * p + i];
+        ak = fabs(k);
+        a = G->a[4 * p + i];
+        b = G->b[4 * p + i];
+        c = G->c[4 * p + i];
+        /* friction against the limit: Coulomb, mu |N| by the polygon, viscous by sqrt's tangent */
+        for (j = 0; j < md; j++) {
+            opa[j] = G->na[(4 * p + i) * md + j];
+            opb[j] = G->nb[(4 * p + i) * md + j];
+            opc[j] = G->nc[(4 * p + i) * md + j] + P->coulomb;
+            if (P->has_x0) {
+                opb[j] = opb[j] + P->viscous * ak * 0.5 / r0;
+                opc[j] = opc[j] + P->viscous * ak * 0.5 * r0;
+            }
+        }
+        for (j = 0; j < nr; j++) { ua[j] = opa[j % md]; ub[j] = opb[j % md]; uc[j] = opc[j % md]; }
+        /* friction helping: the Coulomb ramp and the chords of sqrt, every combination a row */
+        akc = np_max(ak, TINY_RATE);
+        t = P->sign_rate3 / akc;
+        x1 = t * t;
+        cb[0] = P->sat_coulomb / x1; cc[0] = 0.0 * x1;
+        cb[1] = 0.0 * x1;            cc[1] = P->sat_coulomb + 0.0 * x1;
+        if (P->has_x0) {
+            top = np_max(G->xmax[p], 1.01 * xf);
+            slope = (sqrt(top) - r0) / (top - xf);
+            vb[0] = 1.0 / r0; vc[0] = 0.0 * r0;
+            vb[1] = slope;    vc[1] = r0 - slope * xf;
+        } else {
+            vb[0] = 0.0 * akc; vc[0] = 0.0 * akc;
+        }
+        for (j = 0; j < nr; j++) {
+            long combo = j % ncombo;
+            lb[j] = cb[combo / nchord] + P->viscous * akc * vb[combo % nchord];
+            lc[j] = cc[combo / nchord] + P->viscous * akc * vc[combo % nchord];
+        }
+        for (s_i = 0; s_i < 2; s_i++) {
+            side = s_i == 0 ? 1.0 : -1.0;
+            w = (np_sign(k) * side > 0 || G->reversal[4 * p + i]) ? 1.0 : 0.0;
+            for (j = 0; j < nr; j++) {
+                fa[j] = side * a + w * ua[j] - (1 - w) * 0.0;
+                fb[j] = side * b + w * ub[j] - (1 - w) * lb[j];
+                fc[j] = side * c + w * uc[j] - (1 - w) * lc[j];
+            }
+            if (P->has_force)
+                for (j = 0; j < nr; j++, q++) { A[q] = fa[j]; B[q] = fb[j]; C[q] = fc[j] - P->force; }
+            if (P->has_power) {
+                int on = G->live[4 * p + i] != 0;
+                for (j = 0; j < nr; j++, q++) {
+                    A[q] = on ? ak * fa[j] : 0.0;
+                    B[q] = on ? ak * fb[j] - g1 : 0.0;
+                    C[q] = on ? ak * fc[j] - g0 : -1.0;
+                }
+            }
+        }
+        if (P->has_acceleration) {
+            double k2 = G->k2[4 * p + i];
+            A[q] = k;  B[q] = k2;  C[q] = -P->acceleration; q++;
+            A[q] = -k; B[q] = -k2; C[q] = -P->acceleration; q++;
+        }
+    }
+    if (q == 0) { A[0] = 0.0; B[0] = 0.0; C[0] = -1.0; }  /* 0 <= 1: no limit at all */
+}
+
+/* All rows of G's points into (n, r) arrays. */
+void build_rows(const row_params *P, const row_points *G, double *A, double *B, double *C) {
+    long p, r = P->r;
+    for (p = 0; p < G->n; p++) point_rows(P, G, p, A + p * r, B + p * r, C + p * r);
+}
+
+/* Per point, what topp._estimate reads of the rows: the smallest -c/b over b > 0 (cap), -c/a over
+   a > 0 (u_up) and c/a over a < 0 (u_dn); inf where there is none, NaN as numpy's min gives it.
+   Returns -1 when out of memory. */
+int row_bounds(const row_params *P, const row_points *G, double *cap, double *u_up, double *u_dn) {
+    long p, j, r = P->r;
+    double *A = malloc(sizeof(double) * (size_t)(3 * r)), *B, *C, t;
+    if (A == NULL) return -1;
+    B = A + r;
+    C = B + r;
+    for (p = 0; p < G->n; p++) {
+        double m0 = INFINITY, m1 = INFINITY, m2 = INFINITY;
+        point_rows(P, G, p, A, B, C);
+        for (j = 0; j < r; j++) {
+            t = B[j] > 0 ? -C[j] / B[j] : INFINITY;
+            if (!isnan(m0) && (isnan(t) || t < m0)) m0 = t;
+            t = A[j] > 0 ? -C[j] / A[j] : INFINITY;
+            if (!isnan(m1) && (isnan(t) || t < m1)) m1 = t;
+            t = A[j] < 0 ? C[j] / A[j] : INFINITY;
+            if (!isnan(m2) && (isnan(t) || t < m2)) m2 = t;
+        }
+        cap[p] = m0;
+        u_up[p] = m1;
+        u_dn[p] = m2;
+    }
+    free(A);
+    return 0;
+}
+
+/* The rows of the grid (right) and of the left side at the points left_index names (see
+   topp_passes), built here, then the passes; the same status codes as topp_passes. */
+int topp_rows_passes(const row_params *P, const row_points *right, const row_points *left, const double *s,
+                     const long *left_index, const double *xbound, double x_start, double x_end,
+                     double *K, double *xs) {
+    long n = right->n, nl = left->n > 0 ? left->n : 1, r = P->r;
+    double *rows = malloc(sizeof(double) * (size_t)(3 * (n + nl) * r));
+    int status;
+    if (rows == NULL) return -1;
+    build_rows(P, right, rows, rows + n * r, rows + 2 * n * r);
+    if (left->n > 0) build_rows(P, left, rows + 3 * n * r, rows + 3 * n * r + nl * r, rows + 3 * n * r + 2 * nl * r);
+    status = topp_passes(n, r, s, rows, rows + n * r, rows + 2 * n * r, left_index, rows + 3 * n * r,
+                         rows + 3 * n * r + nl * r, rows + 3 * n * r + 2 * nl * r, xbound, x_start, x_end, K, xs);
+    free(rows);
     return status;
 }

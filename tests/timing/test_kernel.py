@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,7 @@ from speedopt.paths import paper_helix
 from speedopt.paths.blend import blend_corners
 from speedopt.retime import read_lines, retime_gcode
 from speedopt.timing import default_limits, kernel, topp
+from speedopt.timing.grid import SPEED_CAP, make_grid, path_grid_pair, velocity_bound_x
 from speedopt.timing.topp import topp_profile
 
 DATA = Path(__file__).parents[1] / "data"
@@ -24,36 +26,52 @@ pytestmark = pytest.mark.skipif(kernel.load_kernel() is None, reason="no C compi
 
 
 def _recorded(run) -> list[tuple]:
-    """The arguments of every TOPP-RA pass ``run()`` asks for."""
-    calls, passes = [], topp.passes
+    """The arguments of every TOPP-RA pass ``run()`` asks for (``topp.source_passes``: the rows'
+    sources, tangent points and bounds)."""
+    calls, passes = [], topp.source_passes
 
     def record(*args):
         calls.append(args)
         return passes(*args)
 
-    topp.passes = record
+    topp.source_passes = record
     try:
         run()
     finally:
-        topp.passes = passes
+        topp.source_passes = passes
     return calls
 
 
 def _both(args) -> tuple:
-    """(sd, K) from the kernel and from toppra on the same problem."""
+    """(sd, K) from the kernel (rows built in C) and from toppra (rows from constraint_rows) on
+    the same problem."""
     lib = kernel.load_kernel()
-    compiled = topp.passes(*args)
+    compiled = topp.source_passes(*args)
     kernel._loaded[:] = [None]  # what load_kernel returns without a compiler
     try:
-        reference = topp.passes(*args)
+        reference = topp.source_passes(*args)
     finally:
         kernel._loaded[:] = [lib]
     return compiled, reference
 
 
+def _assert_same_rows(source: topp.RowSource, x0) -> None:
+    """The rows the C code builds are constraint_rows' bit for bit."""
+    rows = source.rows(x0)
+    built = kernel.build_rows(kernel.load_kernel(), *source.kernel_args(x0))
+    for name, ours in zip("abc", built, strict=True):
+        theirs = getattr(rows, name)
+        assert ours.shape == theirs.shape
+        assert np.array_equal(ours.view(np.int64), theirs.view(np.int64)), name
+
+
 def _assert_same(problems) -> None:
     assert problems
     for args in problems:
+        s, right, left, redo, x0 = args[:5]
+        _assert_same_rows(right, x0)
+        if len(redo):
+            _assert_same_rows(left, None if x0 is None else x0[redo])
         (sd, K), (sd_ref, K_ref) = _both(args)
         assert (sd is None) == (sd_ref is None)
         if sd is not None:
@@ -108,3 +126,39 @@ def test_without_a_compiler_toppra_is_used(monkeypatch, tmp_path):
     assert kernel.load_kernel() is None
     _, x_ref, _ = topp_profile(path, machine, limits, 300)
     np.testing.assert_allclose(x, x_ref, rtol=1e-9, atol=0.0)
+
+
+@pytest.mark.parametrize("friction", ["reference", "coulomb only", "no normal term", "none"])
+@pytest.mark.parametrize("limits", ["default", "binding power", "force only", "no force", "acceleration only"])
+def test_rows_built_in_c_are_constraint_rows(machine, friction, limits):
+    """On the paper helix, with and without tangent points, power rows, reversal flags and each
+    friction term: the same rows bit for bit, the same estimate bounds, the same profile."""
+    fr = machine.friction
+    machine = replace(machine, friction={
+        "reference": fr, "coulomb only": replace(fr, normal_coefficient=0.0, viscous=0.0),
+        "no normal term": replace(fr, normal_coefficient=0.0), "none": replace(fr, coulomb=0.0, normal_coefficient=0.0,
+                                                                                viscous=0.0)}[friction])
+    base = default_limits(machine)
+    limits = {"default": base, "binding power": replace(base, power=2.0), "force only": Limits(force=base.force),
+              "no force": replace(base, force=None),
+              "acceleration only": Limits(acceleration=base.acceleration)}[limits]
+    path = paper_helix()
+    s = make_grid(path, 300)
+    grid, left, _ = path_grid_pair(path, machine, s)
+    xbound = velocity_bound_x(grid, limits.velocity, SPEED_CAP**2)
+    rng = np.random.default_rng(3)
+    x0 = rng.uniform(0.0, 0.04, grid.n)
+    x0[::7] = 0.0  # below the floor of the tangent points
+    flags = topp.reversal_flags(grid.k).astype(bool)
+    lib = kernel.load_kernel()
+    for reversals in (flags, rng.random(flags.shape) < 0.3):
+        for power_rows in (None, True, False):
+            source = topp.RowSource(grid, machine, limits, xbound, reversals, power_rows)
+            for x in (None, x0):
+                _assert_same_rows(source, x)
+            for ours, theirs in zip(kernel.row_bounds(lib, *source.kernel_args(None)),
+                                    topp._row_bounds(source.rows(None)), strict=True):
+                assert np.array_equal(ours, theirs)
+    source = topp.RowSource(grid, machine, limits, xbound, flags, None)
+    empty = topp.RowSource(left, machine, limits, xbound, flags, None)
+    _assert_same([(grid.s, source, empty, np.zeros(0, dtype=int), x, xbound, 0.0, 0.0) for x in (None, x0)])
