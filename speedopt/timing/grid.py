@@ -33,6 +33,7 @@ class PathGrid:
     normal_c: np.ndarray
     k: np.ndarray  # (n, 4) dq/ds
     k2: np.ndarray  # (n, 4) d^2q/ds^2
+    tip: np.ndarray | None = None  # (n, 4) the tip (x, y, z, theta) at s, for the reachability check
 
     @property
     def n(self) -> int:
@@ -118,11 +119,13 @@ def rest_midpoints(s: np.ndarray, rest: np.ndarray) -> np.ndarray:
 def path_grid(path: ToolPath, machine: Machine, s: np.ndarray) -> PathGrid:
     """Evaluate the path and the dynamics coefficients at the grid ``s`` (the element starting
     at each point; :func:`path_grid_pair` adds the one ending there)."""
-    p, dp, ddp = pose_from_tip(machine, [path.evaluate(s, k) for k in range(3)])
+    tip = [path.evaluate(s, k) for k in range(3)]
+    p, dp, ddp = pose_from_tip(machine, tip)
     dyn = dynamics_for(machine)
     a, b, c, na, nb, nc, k, k2 = dyn.evaluate(dyn.path_coefficients, p, dp, ddp)
     n = len(s)
-    return PathGrid(s, p, dp, ddp, a, b, c, na.reshape(n, 4, 3), nb.reshape(n, 4, 3), nc.reshape(n, 4, 3), k, k2)
+    return PathGrid(s, p, dp, ddp, a, b, c, na.reshape(n, 4, 3), nb.reshape(n, 4, 3), nc.reshape(n, 4, 3), k, k2,
+                    tip[0])
 
 
 def path_grid_pair(path: ToolPath, machine: Machine, s: np.ndarray) -> tuple[PathGrid, PathGrid, np.ndarray]:
@@ -131,20 +134,22 @@ def path_grid_pair(path: ToolPath, machine: Machine, s: np.ndarray) -> tuple[Pat
     which is what the end of a grid interval must be constrained with.  The left side is
     evaluated only where it can differ: at interior grid points that are joins of the path
     (:meth:`ToolPath.joins`); elsewhere the path is smooth and the left data are the right data.
-    Also returns those indices.
+    Also returns those indices.  Both sides are evaluated in one pass over the path and one
+    dynamics call (each point's data are the same as evaluated alone).
     """
-    grid = path_grid(path, machine, s)
+    s = np.asarray(s, dtype=float)
     joins = np.asarray(path.joins(), dtype=float)  # never empty: 0 and the length at least
     k = np.searchsorted(joins, s[1:])
     gap = np.minimum(np.abs(joins[np.minimum(k, len(joins) - 1)] - s[1:]), np.abs(joins[np.maximum(k - 1, 0)] - s[1:]))
     jumps = 1 + np.flatnonzero(gap <= 1e-12)
+    n = len(s)
+    both = path_grid(path, machine, np.concatenate([s, np.maximum(s[jumps] - LEFT_EPS, s[jumps - 1])]))
+    grid = PathGrid(*(getattr(both, f.name)[:n] for f in fields(PathGrid)))
     left = PathGrid(*(np.array(getattr(grid, f.name), copy=True) for f in fields(PathGrid)))
     if len(jumps):
-        at = np.maximum(s[jumps] - LEFT_EPS, s[jumps - 1])
-        sub = path_grid(path, machine, at)
         for f in fields(PathGrid):
             if f.name != "s":
-                getattr(left, f.name)[jumps] = getattr(sub, f.name)
+                getattr(left, f.name)[jumps] = getattr(both, f.name)[n:]
     return grid, left, jumps
 
 

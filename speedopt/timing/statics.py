@@ -44,27 +44,32 @@ class UnreachableError(WorkspaceError):
         super().__init__(f"{prefix}: {reason}")
 
 
-def _first_fault(machine: Machine, tips: np.ndarray) -> tuple[int, str | None] | None:
+def _first_fault(machine: Machine, tips: np.ndarray, poses: np.ndarray | None = None) -> tuple[int, str | None] | None:
     """The first tip (x, y, z, theta rows, m and rad) that cannot be reached: ``(index, None)`` if
     it lies outside the printable region, ``(index, reason)`` if the kinematics reject its pose
-    (checked only when every tip is inside); None if all are fine."""
+    (checked only when every tip is inside); None if all are fine.  ``poses``: the tips' poses,
+    when the caller has them already."""
     inside = machine.workspace.contains_tip(tips[:, :3], tips[:, 3])
     bad = np.flatnonzero(~inside)
     if len(bad):
         return int(bad[0]), None
-    poses = pose_from_tip(machine, [tips])[0]
+    if poses is None:
+        poses = pose_from_tip(machine, [tips])[0]
     for i, msg in enumerate(kinematics_for(machine).check_workspace(poses)):
         if msg is not None:
             return i, msg
     return None
 
 
-def assert_reachable(path: ToolPath, machine: Machine, s: np.ndarray, tips: np.ndarray | None = None) -> None:
+def assert_reachable(path: ToolPath, machine: Machine, s: np.ndarray, tips: np.ndarray | None = None,
+                     poses: np.ndarray | None = None) -> None:
     """Raise :class:`UnreachableError` for the first s (m) whose tip is outside the printable
-    region (``machine.workspace.contains_tip``) or whose pose ``check_workspace`` rejects."""
+    region (``machine.workspace.contains_tip``) or whose pose ``check_workspace`` rejects.
+    ``tips`` and ``poses`` (each (n, 4)): the path's tips at s and their poses, when the caller
+    has evaluated them already (e.g. on a timing grid)."""
     s = np.asarray(s, dtype=float)
     tips = path.evaluate(s) if tips is None else tips
-    fault = _first_fault(machine, tips)
+    fault = _first_fault(machine, tips, poses)
     if fault is None:
         return
     i, reason = fault

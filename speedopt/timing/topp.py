@@ -40,6 +40,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, fields, replace
 from functools import lru_cache
 
@@ -508,7 +509,8 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
                  sd_start: float = 0.0, sd_end: float = 0.0, max_rounds: int = 8,
                  rel_tol: float = 1e-4, stops: np.ndarray | None = None,
                  estimate_start: bool = False, xcap: np.ndarray | None = None,
-                 s: np.ndarray | None = None) -> tuple[PathGrid, np.ndarray, dict]:
+                 s: np.ndarray | None = None,
+                 on_grid: Callable[[PathGrid], None] | None = None) -> tuple[PathGrid, np.ndarray, dict]:
     """Grid and optimal x = sd^2 on it, with the round count; see the module docstring.
 
     ``estimate_start``: place the first tangent points at :func:`_estimate`'s profile instead of
@@ -517,7 +519,9 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     ``stops``: path positions (m, breakpoints of ``path``, hence grid points) where the speed
     must be zero, so that one solve times several rest-to-rest stretches.  ``xcap``: a further
     upper bound on x = sd^2 at each point of ``make_grid(path, grid_points)`` (a path-speed cap).
-    ``s``: that grid, when the caller has made it already (it is not made twice).
+    ``s``: that grid, when the caller has made it already (it is not made twice).  ``on_grid``:
+    called with the evaluated grid before any solve (the windows check reachability on it: the
+    path is evaluated once for both).
     """
     s = make_grid(path, grid_points) if s is None else s
     at = _stop_indices(s, stops)
@@ -535,6 +539,8 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
         at = _stop_indices(s, stops)
         ends = [i for i, sd in ((0, sd_start), (len(s) - 1, sd_end)) if sd == 0.0]
     grid, left, jumps = path_grid_pair(path, machine, s)
+    if on_grid is not None:
+        on_grid(grid)
     xbound = np.minimum(velocity_bound_x(grid, limits.velocity, SPEED_CAP**2),
                         velocity_bound_x(left, limits.velocity, SPEED_CAP**2))
     if xcap is not None:

@@ -170,18 +170,23 @@ class WindowedTiming:
         sub = self._sub(s0, s1)
         n = max(2, int(math.ceil(sub.length / self.settings.spacing)) + 1)
         s = make_grid(sub, n)  # the grid topp_profile builds from the same arguments
+        on_grid = None
         if self.check_reach:
             # The look-ahead beyond s_keep is checked when a later window keeps it (or below, if
-            # topp fails there first).
+            # topp fails there first).  On topp's own evaluation of the grid (which may hold
+            # midpoints between rest points on top of s: those are not checked).
             reach = s if s_keep is None else s[s <= s_keep - s0]
-            assert_reachable(sub, self.machine, reach)
+
+            def on_grid(grid):
+                at = np.isin(grid.s, reach)
+                assert_reachable(sub, self.machine, grid.s[at], grid.tip[at], grid.p[at])
         j = self.joints
         stops = j[(j > s0 + MIN_GAP) & (j < s1 - MIN_GAP)] - s0
         try:
             grid, x, info = topp_profile(sub, self.machine, limits, n, sd_start, sd_end,
                                          max_rounds=self.settings.max_rounds, rel_tol=self.settings.rel_tol,
                                          stops=stops, estimate_start=self.settings.estimate_start,
-                                         xcap=self._xcap(s0 + s), s=s)
+                                         xcap=self._xcap(s0 + s), s=s, on_grid=on_grid)
         except InfeasibleError:
             if self.check_reach and s_keep is not None:
                 assert_reachable(sub, self.machine, s)  # an unreachable point is the better message
