@@ -20,7 +20,7 @@ MAX_DECIMALS = 9  # a relative remainder keeps the original's digits, up to this
 
 def _fmt(value: float, decimals: int) -> str:
     text = f"{value:.{decimals}f}"
-    return text[1:] if text.startswith("-") and float(text) == 0.0 else text
+    return text[1:] if text[0] == "-" and not text.strip("-0.") else text  # no "-0.000"
 
 
 def _decimals(word: str, at_least: int) -> int:
@@ -31,6 +31,15 @@ def _decimals(word: str, at_least: int) -> int:
     if exponent:
         digits -= int(exponent) if exponent.lstrip("+-").isdigit() else 0
     return min(MAX_DECIMALS, max(at_least, digits))
+
+
+def _fmt_exact(value: float, at_least: int = 3) -> str:
+    """``value`` with ``at_least`` decimals, or as many more (up to MAX_DECIMALS) as it has: a
+    relative step between positions that carry the slicer's digits loses none of them."""
+    text = _fmt(value, MAX_DECIMALS)
+    whole, _, frac = text.partition(".")
+    frac = frac.rstrip("0").ljust(at_least, "0")
+    return _fmt(float(f"{whole}.{frac}"), len(frac))
 
 
 def _fmt_feed(value: float, decimals: int) -> str:
@@ -208,12 +217,19 @@ class RetimedWriter:
 
     def _polyline(self, move: Move, points) -> Iterator[str]:
         """A move as polyline lines: M204 S when the acceleration changes, F when it changes,
-        axes only when their written value changes (absolute XYZ, mm; the points are machine
-        positions, written from the file's G92 origin).  The last point, where it is the move's
-        own end, keeps the slicer's digits."""
+        axes only when their written value changes (mm; the points are machine positions, written
+        from the file's G92 origin, rounded to 3 decimals).  The last point, where it is the
+        move's own end, keeps the slicer's digits.  In relative XYZ (G91) each line is the step
+        from where the one before it ends (the first from wherever the printer is), so the points
+        land where they would in absolute coordinates and the move ends where the original does."""
         words, comment = _words(move)
         origin = (*(v * 1e3 for v in move.origin), math.degrees(move.theta_origin))
         tail = f" {comment}" if comment else ""
+        relative = move.relative_xyz
+        if relative:  # where the printer is (G-code coordinates): the last polyline's point, else the move's start
+            start = (*(v * 1e3 for v in move.start), math.degrees(move.theta_start))
+            here = [float(p) if p is not None else round(start[i] - origin[i], MAX_DECIMALS)
+                    for i, p in enumerate(self.pos)]
         if not points:
             if comment:
                 yield comment
@@ -223,21 +239,32 @@ class RetimedWriter:
         has_e = "E" in words or (move.relative_e and self.e_carry != 0.0)
         e_start = None if move.relative_e else float(words.get("E", "0")) - move.e_delta
         emitted = 0.0
-        with_a = "A" in words
-        for n, (f, x, y, z, a_deg, feed, accel) in enumerate(points):
-            last = n == len(points) - 1
+        axes = "XYZA" if "A" in words else "XYZ"
+        pos = self.pos
+        n_last = len(points) - 1
+        for n, point in enumerate(points):
+            last = n == n_last
             parts = ["G1"]
-            for i, (axis, value) in enumerate(zip("XYZA", (x, y, z, a_deg), strict=True)):
-                if axis == "A" and not with_a:
+            for i, axis in enumerate(axes):
+                text = _fmt(point[i + 1] - origin[i], 3)
+                if relative:
+                    if last:  # the original's end, every digit kept (an axis without a word stays)
+                        end = round(start[i] - origin[i] + float(words.get(axis, "0")), MAX_DECIMALS)
+                        if _fmt(end, 3) == text:
+                            text = _fmt_exact(end)
+                    if text != pos[i] and float(text) != here[i]:
+                        parts.append(f"{axis}{_fmt_exact(float(text) - here[i])}")
+                        here[i] = float(text)
+                        pos[i] = text
                     continue
-                text = _fmt(value - origin[i], 3)
                 if last and axis in words and _fmt(float(words[axis]), 3) == text:
                     text = words[axis]
-                if text != self.pos[i]:
-                    parts.append(f"{axis}{text}")
-                    self.pos[i] = text
+                if text != pos[i]:
+                    parts.append(axis + text)
+                    pos[i] = text
             if len(parts) == 1:
                 continue  # nowhere to go at 3 decimals: an E-only line would stop the firmware; E carries on
+            f, feed, accel = point[0], point[5], point[6]
             if accel != self.accel_now:
                 yield f"M204 S{accel:.0f}"
                 self.accel_now = accel
@@ -248,14 +275,17 @@ class RetimedWriter:
                     value = _fmt(self.e_carry + f * move.e_delta - emitted, 5)
                     emitted += float(value) - self.e_carry
                     self.e_carry = 0.0
-                parts.append(f"E{value}")
-            ftext = _fmt_feed(feed, 1)
-            if float(ftext) != self.feed_now:
-                parts.append(f"F{ftext}")
-                self.feed_now = float(ftext)
+                parts.append("E" + value)
+            if feed != self.feed_now:  # (F written with 1 decimal, the encoder's step)
+                ftext = _fmt_feed(feed, 1)
+                if float(ftext) != self.feed_now:
+                    parts.append("F" + ftext)
+                    self.feed_now = float(ftext)
             yield " ".join(parts) + tail
             tail = ""
         if tail:
             yield tail.lstrip()
+        if relative:  # every axis is known now (a relative move after it takes up any difference)
+            self.pos = [p if p is not None and float(p) == h else _fmt_exact(h) for p, h in zip(self.pos, here)]
         if move.relative_e:
             self.e_carry += move.e_delta - emitted
