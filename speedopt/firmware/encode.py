@@ -15,15 +15,16 @@ from the neighbouring moves.  To make it run speedopt's profile:
   ``r (1 / cos(d/2) - 1)``: the turn per chord is reduced there to keep that within the tolerance;
 * **speed**: F of a line is the peak of speedopt's profile along it;
 * **acceleration**: a line's acceleration (written as ``M204 S`` when it changes) is the largest
-  that every drive allows along the line's direction, at its ends and middle (and every
-  :data:`SAMPLE_STEP` on a long line): force, power and drive acceleration, from the exact path
-  coefficients of the inverse dynamics (``Dynamics.path_coefficients``) and the friction model,
-  solved for directly (:class:`_LineLoads`), within :data:`LOAD_MARGIN` of each limit, and
-  rounded down to a geometric grid so that the value changes rarely.  It holds for either sign
-  over the speeds from rest to F (both ends, just off rest with full friction, and where a
-  drive's speed terms peak in between), or, where the profile only speeds up (or slows down)
-  along the line, for that sign over its speed range -- kept only where Klipper's own plan of
-  the written lines does the same there (see :class:`ChainEncoder`).
+  that every drive allows along the line's direction, at its ends (and its middle and every
+  :data:`SAMPLE_STEP` on a line longer than :data:`MIDDLE_FROM`): force, power and drive
+  acceleration, from the exact path coefficients of the inverse dynamics
+  (``Dynamics.path_coefficients``) and the friction model, solved for directly
+  (:class:`_LineLoads`), within :data:`LOAD_MARGIN` of each limit, and rounded down to a
+  geometric grid so that the value changes rarely.  It holds for either sign over the speeds
+  from rest to F (both ends, just off rest with full friction, and where a drive's speed terms
+  peak in between), or, where the profile only speeds up (or slows down) along the line, for
+  that sign over its speed range -- kept only where Klipper's own plan of the written lines does
+  the same there (see :class:`ChainEncoder`).
 
 SI inside; the entry handed to the writer (:class:`PolylineEntry`) is in G-code units.
 """
@@ -44,6 +45,7 @@ from ..machine import Limits, Machine
 from ..paths.base import ROTATION_RADIUS
 from ..paths.blend import ARC, SegmentPath
 from ..paths.concat import ConcatPath
+from .kernel import load_kernel
 from .klipper import SQRT2_MINUS_1, KlipperSettings, MoveTable, _flush_current, _junction_caps, _move_setup
 
 DEFAULT_CHORD_ANGLE_DEG = 10.0
@@ -61,7 +63,9 @@ JOINT_STEP = 1e-12  # m: how far inside a move its ends are evaluated
 VERTEX_EPS = 1e-9  # m of s: a vertex or joint this close to a move's end is at its end
 MIN_PIECE = 0.01e-3  # m: a polygon side is not cut at a move's end closer than this to its ends
 MIN_CHORD = 0.05e-3  # m: shortest full chord of a blend polygon (3-decimal coordinates)
-SAMPLE_STEP = 5e-3  # m: a line's caps are checked at points this far apart at most (and its ends, middle)
+SAMPLE_STEP = 5e-3  # m: a line's caps are checked at points this far apart at most (and its ends)
+MIDDLE_FROM = 1e-3  # m: shorter lines are checked at their ends only (over 1e5 random lines below 1 mm the
+# middle never bound; at 5 mm it bound 0.2 % of the lines, by 4e-5 at most)
 LOAD_MARGIN = 0.995  # caps hold each limit times this at the points sampled: between them (and between the
 # two speeds) the loads measured up to 0.3 % higher (the windows solve within the same margin)
 
@@ -159,12 +163,15 @@ def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
     return out
 
 
+TABLE = 11  # values per point and drive in _LineLoads.table
+
+
 class _LineLoads:
     """The drive loads along straight lines as functions of the acceleration along them.
 
-    The path coefficients are evaluated once for each point of each line p0 -> p1 (its ends, its
-    middle, and on a line longer than 2 :data:`SAMPLE_STEP` points at most that far apart,
-    ``extra`` naming their lines); :meth:`at` gives the speeds and signs to check.  Along a
+    The path coefficients are evaluated once for each point of each line p0 -> p1 (its ends, and
+    on a line longer than :data:`MIDDLE_FROM` points at most :data:`SAMPLE_STEP` apart, its middle
+    among them, ``extra`` naming their lines); :meth:`at` gives the speeds and signs to check.  Along a
     straight line at path speed sd and acceleration x, drive i's force is
     ``f = a x + beta + m |N1 x + N0|`` (``beta``: the speed terms, Coulomb and viscous friction;
     ``m = mu tanh(qd / scale)``; N the rail's normal reaction, affine in x) and its acceleration
@@ -176,31 +183,30 @@ class _LineLoads:
         d = p1 - p0
         self.length = ln = np.linalg.norm(d[:, :3], axis=1)
         dp = np.divide(d, ln[:, None], out=np.zeros_like(d), where=ln[:, None] > 0)
-        # A long line is sampled every SAMPLE_STEP at most too (the loads change with the position):
-        # these points come after the ends and middles.
-        half = np.ceil(ln / (2.0 * SAMPLE_STEP)).astype(int)  # 2 half + 1 points along the line
-        more = np.flatnonzero(half > 1)
-        per = 2 * half[more] - 2
+        # A longer line is sampled inside too (the loads change with the position): its middle and
+        # every SAMPLE_STEP at most, these points coming after the ends.
+        half = np.maximum(np.ceil(ln / (2.0 * SAMPLE_STEP)), 1).astype(int)  # 2 half + 1 points along the line
+        more = np.flatnonzero(ln >= MIDDLE_FROM)
+        per = 2 * half[more] - 1
         self.extra = extra = np.repeat(more, per)
-        step = np.arange(len(extra)) - np.repeat(np.cumsum(per) - per, per)
-        step = step + 1 + (step >= half[extra] - 1)  # 1 .. 2 half - 1, the middle left out
+        step = np.arange(len(extra)) - np.repeat(np.cumsum(per) - per, per) + 1  # 1 .. 2 half - 1
         u = step / (2.0 * half[extra])
-        tip = np.vstack([p0, p1, 0.5 * (p0 + p1), p0[extra] + u[:, None] * d[extra]])
-        dtip = np.vstack([dp, dp, dp, dp[extra]])
+        tip = np.vstack([p0, p1, p0[extra] + u[:, None] * d[extra]])
+        dtip = np.vstack([dp, dp, dp[extra]])
         pose, pose_d, pose_dd = pose_from_tip(machine, [tip, dtip, np.zeros_like(tip)])
         dyn = dynamics_for(machine)
-        self.coef = dyn.evaluate(dyn.path_coefficients, pose, pose_d, pose_dd)  # a, b, c, na, nb, nc, k, k2
+        a, b, c, na, nb, nc, k, k2 = dyn.evaluate(dyn.path_coefficients, pose, pose_d, pose_dd)
         # |N|^2 = |N1 x + N0|^2 with N0 = nb sd^2 + nc, from the dot products of each drive's three
         # normal vectors (4 values per point instead of 12 for every speed and acceleration tried).
-        na, nb, nc = (v.reshape(-1, 4, 3) for v in self.coef[3:6])
-        self.dots = {key: np.einsum("ijk,ijk->ij", u, w) for key, u, w in
-                     (("aa", na, na), ("ab", na, nb), ("ac", na, nc), ("bb", nb, nb), ("bc", nb, nc), ("cc", nc, nc))}
-        self.n, self.m = n, 3 * n + len(extra)
+        na, nb, nc = (v.reshape(-1, 4, 3) for v in (na, nb, nc))
+        dots = [np.einsum("ijk,ijk->ij", u, w) for u, w in ((na, na), (na, nb), (na, nc), (nb, nb), (nb, nc), (nc, nc))]
+        self.table = np.ascontiguousarray(np.stack([a, b, c, k, k2, *dots], axis=1))  # (m, TABLE, 4)
+        self.n, self.m = n, 2 * n + len(extra)
         self.friction = machine.friction
         self.limits = limits.replace(**{name: None if value is None else LOAD_MARGIN * value for name, value in
                                         (("force", limits.force), ("power", limits.power),
                                          ("acceleration", limits.acceleration))})
-        self.sign, self.by_speed = np.zeros(self.m), []
+        self.sign, self.low, self.high, self._by_speed = np.zeros(self.m), np.zeros(self.m), np.zeros(self.m), None
 
     def at(self, v: np.ndarray, v_low: np.ndarray | None = None, sign: np.ndarray | None = None) -> _LineLoads:
         """These lines run at speeds from ``v_low`` (None: rest) to ``v`` (m/s, one per line) with
@@ -208,25 +214,40 @@ class _LineLoads:
         terms that do not depend on the acceleration."""
         out = copy.copy(self)
         extra = self.extra
-        points = lambda x: np.concatenate([x, x, x, x[extra]])  # noqa: E731  (a value per line, per point)
+        points = lambda x: np.concatenate([x, x, x[extra]])  # noqa: E731  (a value per line, per point)
         out.sign = np.zeros(self.m) if sign is None else points(sign).astype(float)
-        a, b, c, _, _, _, k, k2 = self.coef
-        dots = self.dots
+        out.low = np.zeros(self.m) if v_low is None else points(np.asarray(v_low, dtype=float))
+        out.high = points(np.asarray(v, dtype=float))
+        out._by_speed = None
+        return out
+
+    @property
+    def by_speed(self) -> list[tuple]:
+        """The terms that do not depend on the acceleration, per speed checked (made on first use)."""
+        if self._by_speed is None:
+            self._by_speed = self._speed_terms()
+        return self._by_speed
+
+    def _columns(self) -> list[np.ndarray]:
+        """(m, 4) each: a, b, c, k, k2, then the normal vectors' dot products aa, ab, ac, bb, bc, cc."""
+        return [self.table[:, q] for q in range(TABLE)]
+
+    def _speed_terms(self) -> list[tuple]:
+        a, b, c, k, k2, _, ab, ac, bb, bc, cc = self._columns()
         fr = self.friction
         # Once per speed: the lowest (rest or v_low), the highest, and per drive where its speed
         # terms b sd^2 + viscous qd peak in between (an extremum of f inside the range: at a drive
         # with b < 0 the force can be 1 % above both ends).  Starting from rest, friction rises
         # from 0 to its full value in the direction of motion within a few mm/s: both states are
         # checked there.
-        low = np.zeros(self.m) if v_low is None else points(v_low)
-        high = points(v)
+        low, high = self.low, self.high
         with np.errstate(divide="ignore", invalid="ignore"):
             turn = np.where(b != 0, -fr.viscous * k / (2.0 * b), 0.0)
         inner = np.clip(turn, low[:, None], high[:, None])
         speeds = [(low[:, None], False), (high[:, None], False), (inner, False)]
         if (low == 0).any():
             speeds.append((low[:, None], True))
-        out.by_speed = []
+        terms = []
         for sd, moving_off in speeds:
             qd = k * sd
             sign_qd = np.tanh(qd / fr.sign_velocity_scale)
@@ -234,10 +255,10 @@ class _LineLoads:
                 sign_qd = np.where(sd > 0, sign_qd, np.sign(k))
             sd2 = sd**2
             beta = b * sd2 + c + fr.coulomb * sign_qd + fr.viscous * qd
-            q1 = dots["ab"] * sd2 + dots["ac"]  # N1 . N0
-            q0 = (dots["bb"] * sd2 + 2.0 * dots["bc"]) * sd2 + dots["cc"]  # |N0|^2
-            out.by_speed.append((qd, beta, fr.normal_coefficient * sign_qd, q1, q0, k2 * sd2, self._bound(qd)))
-        return out
+            q1 = ab * sd2 + ac  # N1 . N0
+            q0 = (bb * sd2 + 2.0 * bc) * sd2 + cc  # |N0|^2
+            terms.append((qd, beta, fr.normal_coefficient * sign_qd, q1, q0, k2 * sd2, self._bound(qd)))
+        return terms
 
     def lines(self, idx: np.ndarray) -> _LineLoads:
         """The loads of the lines ``idx`` only (in that order, repeats allowed), without their speeds."""
@@ -245,21 +266,54 @@ class _LineLoads:
         first = np.searchsorted(self.extra, np.arange(n + 1))  # each line's extra points (sorted by line)
         count = np.diff(first)[idx]
         start = np.repeat(first[idx] - np.cumsum(count) + count, count)
-        extra_points = 3 * n + start + np.arange(count.sum())
-        points = np.concatenate([idx, n + idx, 2 * n + idx, extra_points]).astype(int)
+        extra_points = 2 * n + start + np.arange(count.sum())
+        points = np.concatenate([idx, n + idx, extra_points]).astype(int)
         out = copy.copy(self)
         out.n, out.m, out.length = len(idx), len(points), self.length[idx]
         out.extra = np.repeat(np.arange(len(idx)), count)
-        out.coef = [c[points] for c in self.coef]
-        out.dots = {key: v[points] for key, v in self.dots.items()}
-        out.sign, out.by_speed = np.zeros(out.m), []
+        out.table = self.table[points]
+        out.sign, out.low, out.high, out._by_speed = np.zeros(out.m), np.zeros(out.m), np.zeros(out.m), None
         return out
 
-    def holds(self, accel: np.ndarray) -> np.ndarray:
+    @staticmethod
+    def joined(parts: list[_LineLoads], machine: Machine, limits: Limits) -> _LineLoads:
+        """The lines of ``parts`` in that order, as one (without their speeds)."""
+        if not parts:
+            return _LineLoads(machine, limits, np.zeros((0, 4)), np.zeros((0, 4)))
+        if len(parts) == 1:
+            return parts[0]
+        sizes = [p.n for p in parts]
+        start = np.cumsum([0, *sizes])
+
+        def order(values: list[np.ndarray]) -> np.ndarray:  # ends p0 of every part, then ends p1, then the rest
+            pairs = list(zip(values, parts, strict=True))
+            return np.concatenate([v[:p.n] for v, p in pairs] + [v[p.n:2 * p.n] for v, p in pairs]
+                                  + [v[2 * p.n:] for v, p in pairs])
+
+        out = copy.copy(parts[0])
+        out.n = int(start[-1])
+        out.table = order([p.table for p in parts])
+        out.extra = np.concatenate([p.extra + s for p, s in zip(parts, start[:-1], strict=True)])
+        out.length = np.concatenate([p.length for p in parts])
+        out.m = 2 * out.n + len(out.extra)
+        out.sign, out.low, out.high, out._by_speed = np.zeros(out.m), np.zeros(out.m), np.zeros(out.m), None
+        return out
+
+    def holds(self, accel: np.ndarray, kernel: bool = True) -> np.ndarray:
         """Whether the acceleration ``accel`` (m/s^2, one per line) keeps every drive within its
-        limits at all the line's points (a line without length always holds)."""
-        x = np.concatenate([accel, accel, accel, accel[self.extra]])
-        return self.per_line(self.ok(x), np.logical_and) | (self.length == 0)
+        limits at all the line's points (a line without length always holds); ``kernel``: by the
+        compiled caps where there are some, else by :meth:`ok`."""
+        x = np.concatenate([accel, accel, accel[self.extra]])
+        lib = load_kernel() if kernel else None
+        if lib is None:
+            good = self.ok(x)
+        else:  # within the cap, which is the first limit crossing from cruise (ok() where that is not so)
+            cap, broken = self._largest_compiled(lib)
+            good = x <= cap
+            odd = np.flatnonzero(broken | (cap <= MIN_ACCEL) | (x > MAX_ACCEL))
+            if len(odd):
+                good[odd] = self._take(odd).ok(x[odd])
+        return self.per_line(good, np.logical_and) | (self.length == 0)
 
     def caps(self) -> np.ndarray:
         """The largest acceleration (m/s^2) per line (see :func:`accel_caps`)."""
@@ -270,16 +324,16 @@ class _LineLoads:
     def per_line(self, values: np.ndarray, reduce: np.ufunc) -> np.ndarray:
         """One value per line from one per point, ``reduce`` (np.minimum, np.logical_and) over its points."""
         n = self.n
-        out = reduce(reduce(values[:n], values[n:2 * n]), values[2 * n:3 * n])
-        reduce.at(out, self.extra, values[3 * n:])
+        out = reduce(values[:n], values[n:2 * n])
+        reduce.at(out, self.extra, values[2 * n:])
         return out
 
     def _force(self, x: np.ndarray, beta: np.ndarray, m_coef: np.ndarray, q1: np.ndarray,
                q0: np.ndarray) -> np.ndarray:
         """Drive forces at the accelerations x along the line ((m, 1), or one per drive), with
         the terms of one speed (see :meth:`at`)."""
-        normal2 = (self.dots["aa"] * x + 2.0 * q1) * x + q0
-        return self.coef[0] * x + beta + m_coef * np.sqrt(np.maximum(normal2, 0.0))
+        normal2 = (self.table[:, 5] * x + 2.0 * q1) * x + q0
+        return self.table[:, 0] * x + beta + m_coef * np.sqrt(np.maximum(normal2, 0.0))
 
     def _bound(self, qd: np.ndarray) -> np.ndarray | None:
         """The bound on |f| (m, 4) from the force and power limits at drive velocities qd (None: none)."""
@@ -293,7 +347,7 @@ class _LineLoads:
     def ok(self, acc: np.ndarray) -> np.ndarray:
         """Whether the acceleration ``acc`` (m/s^2, one per point) keeps every drive within its limits."""
         lim = self.limits
-        k = self.coef[6]
+        k = self.table[:, 3]
         good = np.ones(self.m, bool)
         for direction in (1.0, -1.0):
             use = self.sign * direction >= 0  # this sign matters for the line
@@ -307,16 +361,37 @@ class _LineLoads:
                 good &= fine | ~use
         return good
 
-    def largest(self) -> np.ndarray:
+    def largest(self, kernel: bool = True) -> np.ndarray:
         """The largest acceleration (m/s^2) per point, of the signs that matter, that keeps every drive
-        within its limits at both speeds (at most MAX_ACCEL).
+        within its limits at every speed checked (at most MAX_ACCEL).
 
         Where f crosses +-L, ``(a x + beta -+ L)^2 = m^2 |N1 x + N0|^2``: of the roots of that
         quadratic, those where |f| is at the bound are kept (the other branch's roots are not, but
         for a touch within rounding, which can only lower the cap); the nearest of each sign
-        bounds the cap.  Where cruising already breaks a limit, see :meth:`bisected`."""
+        bounds the cap.  Where cruising already breaks a limit, see :meth:`bisected`.  Computed
+        by the compiled loop (:mod:`speedopt.firmware.kernel`) where there is one and ``kernel``, else in numpy."""
+        lib = load_kernel() if kernel else None
+        cap, broken = self._largest_numpy() if lib is None else self._largest_compiled(lib)
+        at = np.flatnonzero(broken)
+        if len(at):
+            # Cruising breaks a limit there, which the one sign that matters may still mend (slowing
+            # down sheds a power excess): those few points are searched for by bisection.
+            cap[at] = self._take(at).bisected()
+        return cap
+
+    def _largest_compiled(self, lib) -> tuple[np.ndarray, np.ndarray]:
+        lim, fr = self.limits, self.friction
+        cap, broken = np.zeros(self.m), np.zeros(self.m, np.uint8)
+        none = -1.0
+        lib.line_caps(self.m, self.table, self.low, self.high, self.sign,
+                      none if lim.force is None else lim.force, none if lim.power is None else lim.power,
+                      none if lim.acceleration is None else lim.acceleration, fr.coulomb, fr.normal_coefficient,
+                      fr.viscous, fr.sign_velocity_scale, MIN_ACCEL, MAX_ACCEL, cap, broken)
+        return cap, broken.astype(bool)
+
+    def _largest_numpy(self) -> tuple[np.ndarray, np.ndarray]:
         lim = self.limits
-        a, k, q2 = self.coef[0], self.coef[6], self.dots["aa"]
+        a, k, q2 = self.table[:, 0], self.table[:, 3], self.table[:, 5]
         m = self.m
         up, down = np.full(m, MAX_ACCEL), np.full(m, MAX_ACCEL)  # the caps for speeding up and slowing down
         broken = np.zeros(m, bool)  # a limit broken while cruising
@@ -348,20 +423,15 @@ class _LineLoads:
                 down = np.minimum(down, np.where(k != 0, -bottom, np.inf).min(axis=1))
         cap = np.clip(np.minimum(np.where(self.sign >= 0, up, np.inf), np.where(self.sign <= 0, down, np.inf)),
                       MIN_ACCEL, MAX_ACCEL)
-        at = np.flatnonzero(broken)
-        if len(at):
-            # Cruising breaks a limit there, which the one sign that matters may still mend (slowing
-            # down sheds a power excess): those few points are searched for by bisection.
-            cap[at] = self._take(at).bisected()
-        return cap
+        return cap, broken
 
     def _take(self, at: np.ndarray) -> _LineLoads:
         """The loads at the points ``at`` only (for :meth:`ok` and :meth:`bisected`)."""
         out = copy.copy(self)
-        out.m, out.sign = len(at), self.sign[at]
-        out.coef = [c[at] for c in self.coef]
-        out.dots = {key: v[at] for key, v in self.dots.items()}
-        out.by_speed = [tuple(None if t is None else t[at] for t in terms) for terms in self.by_speed]
+        out.m, out.sign, out.low, out.high = len(at), self.sign[at], self.low[at], self.high[at]
+        out.table = self.table[at]
+        out._by_speed = None if self._by_speed is None else \
+            [tuple(None if t is None else t[at] for t in terms) for terms in self._by_speed]
         return out
 
     def bisected(self) -> np.ndarray:
@@ -378,10 +448,11 @@ class _LineLoads:
 def accel_caps(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray, v: np.ndarray,
                v_low: np.ndarray | None = None, sign: np.ndarray | None = None) -> np.ndarray:
     """Largest acceleration (m/s^2) along each straight line p0 -> p1 (tip x, y, z m, theta rad;
-    (n, 4) each) that every drive allows with either sign, at both ends and its middle, over the
-    speeds from rest to v (m/s): a Klipper trapezoid on the line stays within every limit.  ``v_low``
-    (m/s) replaces rest as the lower speed and ``sign`` (+1 speeding up, -1 slowing down, 0
-    either) restricts the sign, for a piece whose speed only moves one way between the two."""
+    (n, 4) each) that every drive allows with either sign, at both ends (and inside, see
+    :class:`_LineLoads`), over the speeds from rest to v (m/s): a Klipper trapezoid on the line
+    stays within every limit.  ``v_low`` (m/s) replaces rest as the lower speed and ``sign`` (+1
+    speeding up, -1 slowing down, 0 either) restricts the sign, for a piece whose speed only
+    moves one way between the two."""
     if len(p0) == 0:
         return np.zeros(0)
     return _LineLoads(machine, limits, p0, p1).at(v, v_low, sign).caps()
@@ -390,7 +461,8 @@ def accel_caps(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray,
 def accel_ok(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray, accel: np.ndarray,
              v: np.ndarray, v_low: np.ndarray, sign: np.ndarray) -> np.ndarray:
     """Whether ``accel`` (m/s^2) along each line p0 -> p1 keeps every drive within its limits at
-    its ends and middle, over the speeds from ``v_low`` to ``v`` (m/s), with the ``sign`` given."""
+    its points (see :class:`_LineLoads`), over the speeds from ``v_low`` to ``v`` (m/s), with the
+    ``sign`` given."""
     if len(p0) == 0:
         return np.ones(0, bool)
     return _LineLoads(machine, limits, p0, p1).at(v, v_low, sign).holds(accel)
@@ -495,6 +567,7 @@ class _MoveLines:
     length: float = 0.0  # m, written
     top: float = math.inf  # m/s: highest F of its lines (its speed cap, see ChainEncoder.speed_cap)
     pieces: dict[str, np.ndarray] | None = None
+    loads: _LineLoads | None = None  # the loads of the lines cut with it (for pieces that are whole lines)
 
 
 class ChainEncoder:
@@ -567,19 +640,30 @@ class ChainEncoder:
             self.paths.pop(0)
         return self.paths[0]
 
+    def _written_point(self, p: np.ndarray) -> np.ndarray:
+        """:meth:`_written` of one point, in plain floats (the same operations as numpy's round)."""
+        (ox, oy, oz, oa), (x, y, z, a) = self.gcode_offset.tolist(), p.tolist()
+        return np.array([round((x - ox) * 1e3 * 1000.0) / 1000.0 * 1e-3 + ox,
+                         round((y - oy) * 1e3 * 1000.0) / 1000.0 * 1e-3 + oy,
+                         round((z - oz) * 1e3 * 1000.0) / 1000.0 * 1e-3 + oz,
+                         math.radians(round(math.degrees(a - oa) * 1000.0) / 1000.0) + oa])
+
     def _written(self, p: np.ndarray) -> np.ndarray:
         """Tip points (machine frame, m and rad) as the file writes them (0.001 mm, 0.001 deg)."""
         g = p - self.gcode_offset
         g = np.column_stack([np.round(g[:, :3] * 1e3, 3) * 1e-3, np.radians(np.round(np.degrees(g[:, 3]), 3))])
         return g + self.gcode_offset
 
-    def add(self, m: Move, a: float, b: float, S: np.ndarray, T: np.ndarray, V: np.ndarray) -> None:
+    def add(self, m: Move, a: float, b: float, S: np.ndarray, T: np.ndarray, V: np.ndarray,
+            duration: float | None = None) -> None:
         """The move ``m`` occupying [a, b] (chain s, m) of the profile V(S), T(S) (m/s, s) is
-        timed.  Its lines are made at the next release, with the other moves timed on the same
-        path and profile (the arrays are not changed later)."""
+        timed (``duration``: T(b) - T(a) interpolated, when the caller has it).  Its lines are made
+        at the next release, with the other moves timed on the same path and profile (the arrays
+        are not changed later)."""
         cap, per_length = self.speed_cap(m) if self.speed_cap is not None else (math.inf, 0.0)
-        self.timed.append((m.line, a, b, m.e_delta, float(np.interp(b, S, T) - np.interp(a, S, T)),
-                           self._use_path(b), S, V, cap, per_length))
+        if duration is None:
+            duration = float(np.interp(b, S, T) - np.interp(a, S, T))
+        self.timed.append((m.line, a, b, m.e_delta, duration, self._use_path(b), S, V, cap, per_length))
 
     def _geometry(self) -> None:
         """The written lines of the moves timed since the last release (see :meth:`add`)."""
@@ -650,7 +734,7 @@ class ChainEncoder:
                 d_all.extend(turns)
                 first.extend([restart[i]] + [False] * (len(s_pts) - 1))
                 owner.extend([i] * len(s_pts))
-                last_p = ends[i] if not arc[i] else self._written(np.array(p_pts[-1:]))[0]
+                last_p = ends[i] if not arc[i] else self._written_point(p_pts[-1])
                 last_s, last_turn = s_pts[-1], turns[-1]
         if not s_all:
             self.pending.extend(self._no_lines(g, restart[i]) for i, g in enumerate(group))
@@ -772,17 +856,19 @@ class ChainEncoder:
                  "frac": frac_start[line] + u * (frac_end[line] - frac_start[line]),
                  "feed": np.maximum(np.round(speed * 6e4 / FEED_STEP) * FEED_STEP, FEED_STEP),
                  "accel": grid_accel(accel), "accel_two": grid_accel(accel_two), "kind": kind,
-                 "sign": np.where(is_end, 0.0, sign[line]), "tip": q}
+                 "sign": np.where(is_end, 0.0, sign[line]), "tip": q,
+                 "whole_line": np.where(count[line] == 1, line, -1)}  # its line in ``loads``, if it is one
         bounds = np.searchsorted(move_of_line[line], np.arange(len(moves) + 1))
         for i, m in enumerate(moves):
             m.pieces = {k: v[bounds[i]:bounds[i + 1]] for k, v in table.items()}
+            m.loads = loads
 
     @staticmethod
     def _no_pieces() -> dict[str, np.ndarray]:
         """The pieces of a move without lines."""
         return {"xyz": np.zeros((0, 3)), "a_deg": np.zeros(0), "frac": np.zeros(0), "feed": np.zeros(0),
                 "accel": np.zeros(0), "accel_two": np.zeros(0), "kind": np.zeros(0, int), "sign": np.zeros(0),
-                "tip": np.zeros((0, 4))}
+                "tip": np.zeros((0, 4)), "whole_line": np.zeros(0, int)}
 
     def _rows(self, moves: list[_MoveLines]) -> tuple[dict[str, np.ndarray], int]:
         """The pieces of ``moves`` as rows of Klipper's move queue, after the last written piece
@@ -852,13 +938,22 @@ class ChainEncoder:
         return np.array(f)
 
     @staticmethod
-    def _klipper_profile(cap, delta, top, restart, base: int, carry: float, final: bool, free: bool = False):
+    def _klipper_profile(cap, delta, top, restart, base: int, carry: float, final: bool, free: bool = False,
+                         kernel: bool = True):
         """Klipper's look-ahead over the rows (from row ``base``, which starts at most at ``carry``;
         at rest at the end if ``final``, else free): squared start, cruise and end speeds.  At a
         restart (a chain's start) the toolhead is at rest; with ``free`` the row before it may end
         and the chain start at any speed instead (the file goes on through a travel there, which
-        Klipper need not stop at)."""
+        Klipper need not stop at).  By the compiled loop where there is one and ``kernel``."""
         n = len(cap)
+        lib = load_kernel() if kernel else None
+        if lib is not None:
+            out = [np.zeros(n) for _ in range(3)]
+            f64 = [np.ascontiguousarray(x, dtype=float) for x in (cap, delta, top)]
+            if lib.klipper_profile(n, *f64, np.ascontiguousarray(restart, dtype=np.uint8), base, float(carry),
+                                   int(final), int(free), *out) != 0:
+                raise MemoryError("firmware kernel: out of memory")
+            return out[0], out[1], out[2]
         cap, delta, top = cap.tolist(), delta.tolist(), top.tolist()
         # Rows that can stop from any speed at once stand for what is not in the plan: the file
         # after the last row, and with ``free`` the travel before each restart.
@@ -893,6 +988,36 @@ class ChainEncoder:
             if j >= 0:
                 out[0][j], out[1][j], out[2][j] = s2[i], c2[i], e2[i]
         return out[0], out[1], out[2]
+
+    def _row_loads(self, r: dict[str, np.ndarray], idx: np.ndarray, maybe: np.ndarray,
+                   base: int) -> tuple[_LineLoads, np.ndarray]:
+        """The loads of the rows ``maybe`` (of ``r``, the moving rows ``idx`` of the pending
+        pieces after ``base`` carried ones), and each row's place among them: a piece that is a
+        whole line reuses the loads its line was cut with, the others are evaluated here."""
+        batch, line, seen = [np.full(base, -1)], [np.full(base, -1)], []
+        for m in self.pending:
+            k = len(m.pieces["kind"])
+            known = m.loads is not None
+            if known and not any(m.loads is s for s in seen):
+                seen.append(m.loads)
+            batch.append(np.full(k, next(i for i, s in enumerate(seen) if s is m.loads) if known else -1))
+            line.append(m.pieces["whole_line"] if known else np.full(k, -1))
+        batch, line = np.concatenate(batch)[idx[maybe]], np.concatenate(line)[idx[maybe]]
+        batch[line < 0] = -1
+        parts, order = [], []
+        for i, s in enumerate(seen):
+            use = np.flatnonzero(batch == i)
+            if len(use):
+                parts.append(s.lines(line[use]))
+                order.append(use)
+        fresh = np.flatnonzero(batch < 0)
+        if len(fresh):
+            parts.append(_LineLoads(self.machine, self.limits, r["tip_start"][maybe[fresh]], r["tip"][maybe[fresh]]))
+            order.append(fresh)
+        slot = np.full(len(r["kind"]), -1)
+        if parts:
+            slot[maybe[np.concatenate(order)]] = np.arange(len(maybe))
+        return _LineLoads.joined(parts, self.machine, self.limits), slot
 
     def _violations(self, r: dict[str, np.ndarray], kind, accel, s2, c2, e2, base: int,
                     loads: tuple[_LineLoads | None, np.ndarray]) -> tuple:
@@ -953,9 +1078,7 @@ class ChainEncoder:
             # The rows :meth:`_violations` may check (their accelerations only fall to the two-sided
             # caps, which are not checked): their path coefficients once for every round.
             maybe = np.flatnonzero((kind != END) & (accel > r["accel_two"]) & (np.arange(len(kind)) >= base))
-            slot = np.full(len(kind), -1)
-            slot[maybe] = np.arange(len(maybe))
-            loads = (_LineLoads(self.machine, self.limits, r["tip_start"][maybe], r["tip"][maybe]), slot)
+            loads = self._row_loads(r, idx, maybe, base)
             for attempt in range(MAX_ROUNDS):
                 if attempt == MAX_ROUNDS - 1:  # the last attempt: every line at its two-sided cap
                     accel = np.where(kind == END, accel, r["accel_two"])
@@ -974,8 +1097,11 @@ class ChainEncoder:
                 # there (not in the plan) free: the realised plan lies between the two, and both
                 # bound what is checked.
                 stop = self._klipper_profile(cap, delta, top, r["restart"], base, carry_k, final)
-                s2, c2, e2 = self._klipper_profile(cap, delta, top, r["restart"], base, carry_k, False, free=True)
-                s2, c2, e2 = np.minimum(s2, stop[0]), np.maximum(c2, stop[1]), np.minimum(e2, stop[2])
+                if final or not base or r["restart"].any():
+                    s2, c2, e2 = self._klipper_profile(cap, delta, top, r["restart"], base, carry_k, False, free=True)
+                    s2, c2, e2 = np.minimum(s2, stop[0]), np.maximum(c2, stop[1]), np.minimum(e2, stop[2])
+                else:  # no chain starts or ends here: the two plans are one
+                    s2, c2, e2 = stop
                 end_bad, line_bad = self._violations(r, kind, accel, s2, c2, e2, base, loads)
                 if not (end_bad.any() or line_bad.any()):
                     break
@@ -985,13 +1111,12 @@ class ChainEncoder:
         out: dict[int, PolylineEntry] = {}
         full_feed, full_accel = rows["feed"].copy(), rows["accel"].copy()
         full_feed[idx], full_accel[idx] = feed, accel
+        # Every released point as a row of plain floats at once (frac, x, y, z, A, F, accel).
+        points = np.column_stack([rows["frac"], rows["xyz"], rows["a_deg"], full_feed, full_accel]).tolist()
         j = base
         for m in self.pending[:count]:
-            p = m.pieces
-            k = len(p["kind"])
-            pts = tuple((float(p["frac"][i]), float(p["xyz"][i, 0]), float(p["xyz"][i, 1]), float(p["xyz"][i, 2]),
-                         float(p["a_deg"][i]), float(full_feed[j + i]), float(full_accel[j + i])) for i in range(k))
-            out[m.line] = PolylineEntry(pts, m.duration)
+            k = len(m.pieces["kind"])
+            out[m.line] = PolylineEntry(tuple(map(tuple, points[j:j + k])), m.duration)
             j += k
             self.e_written += m.e_delta
         written = idx[(idx >= base) & (idx < j)]
@@ -1041,7 +1166,7 @@ def travel_entries(machine: Machine, limits: Limits, start: np.ndarray, end: np.
     """Straight travels (tip start/end (n, 4) in machine coordinates, m and rad), each written as
     one line (G-code coordinates: minus ``offset``): F = the peak speed of its planned law, the
     acceleration the lower of the law's own peak (checked along the whole line) and the drives'
-    cap at its ends and middle (one evaluation for all of them)."""
+    cap along it (one evaluation for all of them)."""
     if len(laws) == 0:
         return []
     peak_v, peak_a = np.zeros(len(laws)), np.zeros(len(laws))

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
 from speedopt.dynamics import dynamics_for
 from speedopt.firmware import encode
+from speedopt.firmware.kernel import load_kernel
 from speedopt.kinematics import pose_from_tip
 from speedopt.machine import load_machine
 
@@ -60,3 +63,36 @@ def test_caps_hold_over_the_whole_speed_range():
                 pose = pose_from_tip(machine, [tip, sd[:, None] * u, np.repeat(sign * cap[i] * u[None], len(sd), 0)])
                 f = dyn.full(*pose)["f"]
                 assert np.abs(f).max() <= lim.force * encode.LOAD_MARGIN * (1 + 1e-6)
+
+
+@pytest.mark.parametrize("limits", [{}, {"power": math.inf}, {"force": math.inf}, {"acceleration": math.inf},
+                                    {"force": 5.0, "power": 2.0}])
+def test_compiled_caps_agree_with_numpy(lines, limits):
+    """The compiled cap loop against the numpy arrays it mirrors, for limits with and without
+    force, power and drive acceleration: the same caps to rounding."""
+    machine = load_machine()
+    lim = machine.limits.replace(**limits)
+    if load_kernel() is None:
+        pytest.skip("no C compiler: the numpy caps are the only ones")
+    p0, p1, v, low, sign = lines
+    low = np.where(np.arange(len(low)) % 3 == 0, 0.0, low)  # rest and moving speeds both
+    base = encode._LineLoads(machine, lim, p0, p1)
+    for loads in (base.at(v), base.at(v, low, sign)):
+        compiled, reference = loads.largest(), loads.largest(kernel=False)
+        np.testing.assert_allclose(compiled, reference, rtol=1e-12)
+        assert (compiled == reference).mean() > 0.99
+
+
+def test_compiled_check_agrees_with_numpy(lines):
+    """Whether an acceleration holds, by the compiled caps and by testing it (numpy): the same
+    answer on random lines and accelerations around their caps (the caps' answer can only be
+    the stricter one: they stop at the first limit crossing)."""
+    machine = load_machine()
+    if load_kernel() is None:
+        pytest.skip("no C compiler: the numpy check is the only one")
+    p0, p1, v, low, sign = lines
+    loads = encode._LineLoads(machine, machine.limits, p0, p1).at(v, low, sign)
+    accel = loads.caps() * np.random.default_rng(2).uniform(0.9, 1.1, len(p0))
+    compiled, reference = loads.holds(accel), loads.holds(accel, kernel=False)
+    assert not (compiled & ~reference).any()
+    assert (compiled == reference).mean() > 0.99 and 0.2 < compiled.mean() < 0.8

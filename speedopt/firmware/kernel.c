@@ -1,0 +1,216 @@
+/* Compiled loops of speedopt.firmware (speedopt): the acceleration caps of written lines and Klipper's
+   look-ahead flush.
+
+   line_caps: the largest acceleration along straight lines that keeps every drive within its limits.
+
+   The loop form of speedopt.firmware.encode._LineLoads.largest (numpy), which stays the reference
+   and the fallback: the same formulas, evaluated per point, drive and speed instead of as whole
+   arrays.  Build without -ffast-math and with -ffp-contract=off.
+
+   Per point i and drive j, table[i][q][j] (m x 11 x 4, C order) holds for q = 0 .. 10 the path
+   coefficients a, b, c, k, k2 and the dot products aa, ab, ac, bb, bc, cc of the drive's
+   normal-reaction vectors N = N1 x + nb sd^2 + nc (N1 = na).  Along the line at path speed sd and acceleration x:
+     f = a x + beta + mu tanh(k sd / scale) |N|,   beta = b sd^2 + c + coulomb tanh(.) + viscous k sd,
+     drive acceleration k x + k2 sd^2.
+   Speeds checked: low, high, where b sd^2 + viscous k sd peaks (clipped into [low, high]), and at
+   rest (low == 0) also just off it (friction full, in the direction of motion).
+   |f| <= L, L = force or power / |k sd| (the lower; none: inf), has its boundary at the roots of
+   (a x + beta -+ L)^2 = mu'^2 |N|^2; a root is kept where |f| is at the bound (1e-6 relative).
+*/
+
+#include <math.h>
+
+static void bound_roots(double a, double beta, double mc, double aa, double q1, double q0, double bound,
+                        double *up, double *down)
+{
+    double mm = mc * mc, quad = a * a - mm * aa;
+    for (int side = 0; side < 2; side++) {
+        double shift = beta - (side == 0 ? 1.0 : -1.0) * bound;
+        double half_b = a * shift - mm * q1;
+        double cst = shift * shift - mm * q0;
+        double disc = half_b * half_b - quad * cst;
+        double root = sqrt(disc > 0.0 ? disc : 0.0);
+        double qq = -(half_b + (half_b >= 0 ? root : -root));
+        double xs[2] = {qq / quad, cst / qq};
+        for (int r = 0; r < 2; r++) {
+            double x = xs[r];
+            if (!isfinite(x) || x == 0.0)
+                continue;
+            double n2 = (aa * x + 2.0 * q1) * x + q0;
+            double f = a * x + beta + mc * sqrt(n2 > 0.0 ? n2 : 0.0);
+            if (fabs(f) >= bound * (1.0 - 1e-6)) {
+                if (x > 0 && x < *up)
+                    *up = x;
+                if (x < 0 && -x < *down)
+                    *down = -x;
+            }
+        }
+    }
+}
+
+/* cap[i]: the largest acceleration of the signs that matter (sign[i] >= 0: speeding up,
+   <= 0: slowing down), within [min_accel, max_accel]; broken[i] = 1 where cruising at one of the
+   speeds already breaks a limit (the caller searches those by bisection).  force, power, accel:
+   the limits, < 0 for none. */
+void line_caps(long m, const double *table, const double *low, const double *high, const double *sign,
+               double force, double power, double accel, double coulomb, double mu, double viscous,
+               double scale, double min_accel, double max_accel, double *cap, unsigned char *broken)
+{
+    for (long i = 0; i < m; i++) {
+        double up = max_accel, down = max_accel;
+        int brk = 0;
+        const double *a = table + 44 * i, *b = a + 4, *c = a + 8, *k = a + 12, *k2 = a + 16, *aa = a + 20,
+                     *ab = a + 24, *ac = a + 28, *bb = a + 32, *bc = a + 36, *cc = a + 40;
+        for (int j = 0; j < 4; j++) {
+            int e = j;
+            double turn = b[e] != 0 ? -viscous * k[e] / (2.0 * b[e]) : 0.0;
+            double inner = turn < low[i] ? low[i] : (turn > high[i] ? high[i] : turn);
+            double speeds[4] = {low[i], high[i], inner, low[i]};
+            int n_speeds = low[i] == 0.0 ? 4 : 3;
+            for (int s = 0; s < n_speeds; s++) {
+                double sd = speeds[s], qd = k[e] * sd, sd2 = sd * sd;
+                double sgn = tanh(qd / scale);
+                if (s == 3 && !(sd > 0))
+                    sgn = k[e] > 0 ? 1.0 : (k[e] < 0 ? -1.0 : 0.0);
+                double bound = force >= 0 ? force : INFINITY;
+                if (power >= 0 && qd != 0) {
+                    double p = power / fabs(qd);
+                    if (p < bound)
+                        bound = p;
+                }
+                if (isfinite(bound)) {
+                    double beta = b[e] * sd2 + c[e] + coulomb * sgn + viscous * qd;
+                    double mc = mu * sgn;
+                    double q1 = ab[e] * sd2 + ac[e];
+                    double q0 = (bb[e] * sd2 + 2.0 * bc[e]) * sd2 + cc[e];
+                    if (fabs(beta + mc * sqrt(q0)) > bound)
+                        brk = 1;
+                    bound_roots(a[e], beta, mc, aa[e], q1, q0, bound, &up, &down);
+                }
+                if (accel >= 0) {
+                    double k2sd2 = k2[e] * sd2;
+                    if (fabs(k2sd2) > accel)
+                        brk = 1;
+                    if (k[e] != 0) {
+                        double hi = (accel - k2sd2) / k[e], lo = (-accel - k2sd2) / k[e];
+                        double top = k[e] > 0 ? hi : lo, bottom = k[e] > 0 ? lo : hi;
+                        if (top < up)
+                            up = top;
+                        if (-bottom < down)
+                            down = -bottom;
+                    }
+                }
+            }
+        }
+        double out = INFINITY;
+        if (sign[i] >= 0 && up < out)
+            out = up;
+        if (sign[i] <= 0 && down < out)
+            out = down;
+        cap[i] = out < min_accel ? min_accel : (out > max_accel ? max_accel : out);
+        broken[i] = (unsigned char)brk;
+    }
+}
+
+/* Klipper's current look-ahead flush of one stretch (rest after its last move): the loop form of
+   speedopt.firmware.klipper._flush_current, the same operations in the same order (Python's
+   min(p, q) is q only where q < p). */
+#define PY_MIN(p, q) ((q) < (p) ? (q) : (p))
+
+void flush_current(long n, const double *delta, const double *smooth, const double *max_start,
+                   const double *max_smooth, const double *max_cruise, double *start2, double *cruise2,
+                   double *end2, unsigned char *has_cruise)
+{
+    /* backward pass: start2 holds s_v2, end2 the next start, cruise2 the cruise where decided */
+    double next_start = 0.0, next_smooth = 0.0, peak = 0.0;
+    long pending = 0;
+    for (long i = n - 1; i >= 0; i--) {
+        double reachable = next_start + delta[i];
+        double s_v2 = PY_MIN(max_start[i], reachable);
+        pending += 1;
+        double reach_smooth = next_smooth + smooth[i];
+        double sm_v2 = PY_MIN(max_smooth[i], reach_smooth);
+        has_cruise[i] = 0;
+        if (sm_v2 < reach_smooth) {
+            if (sm_v2 + smooth[i] > next_smooth || pending > 1)
+                peak = (sm_v2 + reach_smooth) * 0.5;
+            cruise2[i] = PY_MIN(PY_MIN((s_v2 + reachable) * 0.5, max_cruise[i]), peak);
+            has_cruise[i] = 1;
+            pending = 0;
+        }
+        start2[i] = s_v2;
+        end2[i] = next_start;
+        next_start = s_v2;
+        next_smooth = sm_v2;
+    }
+    double prev_cruise = 0.0;
+    for (long i = 0; i < n; i++) {
+        double s_v2 = start2[i], c_v2 = has_cruise[i] ? cruise2[i] : PY_MIN(prev_cruise, s_v2);
+        start2[i] = PY_MIN(s_v2, c_v2);
+        cruise2[i] = c_v2;
+        end2[i] = PY_MIN(end2[i], c_v2);
+        prev_cruise = c_v2;
+    }
+}
+
+/* speedopt.firmware.encode.ChainEncoder._klipper_profile: Klipper's look-ahead over the rows
+   base .. n-1 (the first starting at most at carry), at rest at the end if final, else free; with
+   free_, a chain's start (restart) may begin at its top speed after a virtual row that can stop
+   from any speed.  Squared start, cruise and end speeds into s2, c2, e2 (rows below base untouched).
+   Returns 0, or -1 when out of memory. */
+#include <stdlib.h>
+
+int klipper_profile(long n, const double *cap, const double *delta, const double *top, const unsigned char *restart,
+                    long base, double carry, int final, int free_, double *s2, double *c2, double *e2)
+{
+    long size = 2 * n + 2, m = 0;
+    double *work = malloc(sizeof(double) * 6 * size);
+    long *row = malloc(sizeof(long) * size);
+    unsigned char *hc = malloc(size);
+    if (!work || !row || !hc) {
+        free(work);
+        free(row);
+        free(hc);
+        return -1;
+    }
+    double *ms = work, *dl = work + size, *tp = work + 2 * size, *ws = work + 3 * size, *wc = work + 4 * size,
+           *we = work + 5 * size;
+    for (long j = base; j < n; j++) {
+        if (free_ && restart[j] && j > base)
+            row[m++] = -1;
+        row[m++] = j;
+    }
+    if (!final)
+        row[m++] = -1;
+    for (long i = 0; i < m; i++) {
+        long j = row[i];
+        if (j < 0) { /* stands for what is not planned: it can stop from any speed at once */
+            ms[i] = PY_MIN(tp[i - 1], ms[i - 1] + dl[i - 1]);
+            dl[i] = 1e30;
+            tp[i] = 1e30;
+            continue;
+        }
+        double v2;
+        if (restart[j] || (i == 0 && !base))
+            v2 = free_ ? top[j] : 0.0;
+        else if (i == 0)
+            v2 = PY_MIN(cap[j], carry);
+        else
+            v2 = PY_MIN(cap[j], ms[i - 1] + dl[i - 1]);
+        ms[i] = v2;
+        dl[i] = delta[j];
+        tp[i] = top[j];
+    }
+    flush_current(m, dl, dl, ms, ms, tp, ws, wc, we, hc);
+    for (long i = 0; i < m; i++) {
+        if (row[i] >= 0) {
+            s2[row[i]] = ws[i];
+            c2[row[i]] = wc[i];
+            e2[row[i]] = we[i];
+        }
+    }
+    free(work);
+    free(row);
+    free(hc);
+    return 0;
+}
