@@ -924,10 +924,17 @@ class ChainEncoder:
         return np.nan_to_num(_junction_caps(table, setup), nan=0.0), setup["delta_v2"], setup["max_cruise_v2"]
 
     @staticmethod
-    def _level_plan(cap, delta, top, restart, base: int, carry: float, final: bool) -> np.ndarray:
+    def _level_plan(cap, delta, top, restart, base: int, carry: float, final: bool, kernel: bool = True) -> np.ndarray:
         """The largest profile through the junction caps with the rows' speed changes ``delta``
-        ((mm/s)^2 per row; 0 for a row that must cruise): speed^2 at every row's start and at the end."""
+        ((mm/s)^2 per row; 0 for a row that must cruise): speed^2 at every row's start and at the end.
+        By the compiled loop where there is one and ``kernel``."""
         n = len(cap)
+        lib = load_kernel() if kernel else None
+        if lib is not None:
+            out = np.zeros(n + 1)
+            lib.level_plan(n, *(np.ascontiguousarray(x, dtype=float) for x in (cap, delta, top)),
+                           np.ascontiguousarray(restart, dtype=np.uint8), base, float(carry), int(final), out)
+            return out
         cap, delta, top = cap.tolist(), delta.tolist(), top.tolist()
         f = [0.0] * (n + 1)
         f[base] = min(cap[base], carry) if base and not restart[base] else 0.0

@@ -214,3 +214,19 @@ int klipper_profile(long n, const double *cap, const double *delta, const double
     free(hc);
     return 0;
 }
+
+/* speedopt.firmware.encode.ChainEncoder._level_plan: the largest profile through the junction
+   caps with the rows' speed changes delta, speed^2 at every row's start and at the end (f, n + 1
+   values; f[0 .. base-1] left 0). */
+void level_plan(long n, const double *cap, const double *delta, const double *top, const unsigned char *restart,
+                long base, double carry, int final, double *f)
+{
+    for (long j = 0; j <= n; j++)
+        f[j] = 0.0;
+    f[base] = (base && !restart[base]) ? PY_MIN(cap[base], carry) : 0.0;
+    for (long j = base + 1; j < n; j++)
+        f[j] = restart[j] ? 0.0 : PY_MIN(cap[j], f[j - 1] + delta[j - 1]);
+    f[n] = final ? 0.0 : PY_MIN(top[n - 1], f[n - 1] + delta[n - 1]);
+    for (long j = n - 1; j >= base; j--)
+        f[j] = PY_MIN(f[j], f[j + 1] + delta[j]);
+}

@@ -1,7 +1,8 @@
 """The compiled loops of :mod:`speedopt.firmware` (``kernel.c``), loaded with ctypes.
 
 ``line_caps`` (the acceleration caps of written lines, :class:`~speedopt.firmware.encode._LineLoads`),
-``flush_current`` and ``klipper_profile`` (Klipper's look-ahead, :mod:`speedopt.firmware.klipper`):
+``flush_current`` and ``klipper_profile`` (Klipper's look-ahead, :mod:`speedopt.firmware.klipper`),
+``level_plan`` (the end pieces' levels, :class:`~speedopt.firmware.encode.ChainEncoder`):
 the loop forms of numpy and Python code that stays the reference and the fallback, with the same
 operations in the same order (built without fast-math and without fused multiply-adds).  The
 source is compiled once with the system C compiler and cached on disk like the TOPP-RA kernel
@@ -50,6 +51,9 @@ def load_kernel():
                 lib.line_caps.argtypes = [ctypes.c_long, *[dp] * 4, *[ctypes.c_double] * 9, dp, bp]
                 lib.flush_current.restype = None
                 lib.flush_current.argtypes = [ctypes.c_long, *[dp] * 8, bp]
+                lib.level_plan.restype = None
+                lib.level_plan.argtypes = [ctypes.c_long, dp, dp, dp, bp, ctypes.c_long, ctypes.c_double, ctypes.c_int,
+                                           dp]
                 lib.klipper_profile.restype = ctypes.c_int
                 lib.klipper_profile.argtypes = [ctypes.c_long, dp, dp, dp, bp, ctypes.c_long, ctypes.c_double,
                                                 ctypes.c_int, ctypes.c_int, dp, dp, dp]

@@ -53,3 +53,21 @@ def test_compiled_flush_plans_as_python(monkeypatch, name):
     python = plan(table)
     for key in ("start_v", "cruise_v", "end_v", "accel_t", "cruise_t", "decel_t"):
         np.testing.assert_array_equal(getattr(compiled, key), getattr(python, key))
+
+
+def test_compiled_level_plan_is_the_python_one():
+    """The end pieces' level plan on random rows (carried rows, chain starts, rows that must
+    cruise, free or stopping ends): the same floats."""
+    rng = np.random.default_rng(1)
+    for _ in range(1500):
+        n = int(rng.integers(1, 50))
+        base = int(rng.integers(0, min(2, n)))
+        if n <= base:
+            continue
+        cap, top = rng.uniform(0, 1e6, n), rng.uniform(1e3, 2e6, n)
+        delta = rng.uniform(0, 2e5, n) * (rng.random(n) > 0.3)
+        restart, carry = rng.random(n) < 0.1, float(rng.uniform(0, 1e6))
+        for final in (False, True):
+            np.testing.assert_array_equal(
+                ChainEncoder._level_plan(cap, delta, top, restart, base, carry, final),
+                ChainEncoder._level_plan(cap, delta, top, restart, base, carry, final, kernel=False))
