@@ -160,7 +160,10 @@ class Kinematics:
         J = J * np.array([1.0, 1.0, 1.0, 1.0 / ws.theta_scale])
         finite = np.isfinite(J).all(axis=(1, 2))
         cond = np.full(n, np.inf)
-        cond[finite] = np.linalg.cond(J[finite])
+        s = np.linalg.svd(J[finite], compute_uv=False)  # np.linalg.cond's arithmetic, without its extra passes
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = s[:, 0] / s[:, -1]
+        cond[finite] = np.where(np.isnan(ratio), np.inf, ratio)
         for i in np.flatnonzero(~(reach_ok.all(axis=1) & elev_ok.all(axis=1) & (cond <= ws.max_condition))):
             if not reach_ok[i].all():
                 j = int(np.argmax(perp[i]))
