@@ -131,7 +131,9 @@ _EXTENDED_COMMAND = re.compile(
     r"([A-Za-z_][A-Za-z0-9_]*)((?:\s+[A-Za-z_][A-Za-z0-9_]*=(?:\"[^\"]*\"|'[^']*'|\S*))*)\s*")
 # The common line, "G1 X10.5 Y-3 E0.12345 F1800" (upper case, words apart, plain numbers): read
 # without the general word parser (the same words come out of it; anything else takes that path).
-_PLAIN_MOVE = re.compile(r"[ \t]*G([0-3])((?:[ \t]+[XYZAEFIJR][-+]?(?:\d+\.?\d*|\.\d+))*)[ \t]*")
+_PLAIN_MOVE = re.compile(r"[ \t]*+G([0-3])((?:[ \t]++[XYZAEFIJR][-+]?+(?:\d++(?:\.\d*+)?+|\.\d++))*+)[ \t]*+")
+# (possessive throughout: a line that is nearly a plain move but not quite, with long numbers,
+# would otherwise take exponential time to be rejected)
 _PLAIN_WORD = re.compile(r"([XYZAEFIJR])(\S+)")
 _PLAIN_COMMANDS = {"0": "G0", "1": "G1", "2": "G2", "3": "G3"}
 _MOVE_LETTERS = set("XYZAEFIJRNS")

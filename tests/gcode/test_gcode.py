@@ -398,3 +398,16 @@ def test_split_relative_moves_keep_every_digit():
     assert len(again) == 3 * len(moves)
     assert again[-1].end == pytest.approx(moves[-1].end, abs=1e-12)
     assert sum(m.e_delta for m in again) == pytest.approx(sum(m.e_delta for m in moves), abs=1e-9)
+
+
+@pytest.mark.parametrize("line, fragment", [
+    ("G1 X" + "1" * 30 + " Q1", "unsupported word Q"),
+    ("G1 X" + "1" * 3000 + " Q1", "out of range|not a finite number"),
+    ("G1" + " X1.5" * 500 + " X", "word X has no number"),
+    ("G1 X" + "9" * 400 + ".5", "out of range|not a finite number"),
+])
+def test_nearly_plain_moves_take_the_general_parser(line, fragment):
+    """A line that starts like a plain move but is not one (a bad last word, a huge number) gets
+    the general parser's error (the plain-move pattern rejects it at once, long numbers and all)."""
+    with pytest.raises(GcodeError, match=fragment):
+        list(parse_gcode([line], "near.gcode"))
