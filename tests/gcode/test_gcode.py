@@ -401,7 +401,7 @@ def test_split_relative_moves_keep_every_digit():
 
 
 @pytest.mark.parametrize("line, fragment", [
-    ("G1 X" + "1" * 30 + " Q1", "unsupported word Q"),
+    ("G1 X" + "0" * 3000 + "1.5 Q1", "unsupported word Q"),
     ("G1 X" + "1" * 3000 + " Q1", "out of range|not a finite number"),
     ("G1" + " X1.5" * 500 + " X", "word X has no number"),
     ("G1 X" + "9" * 400 + ".5", "out of range|not a finite number"),
