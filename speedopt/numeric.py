@@ -22,6 +22,7 @@
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import logging
 import os
@@ -29,7 +30,7 @@ import shutil
 import subprocess
 import tempfile
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import casadi as ca
@@ -97,6 +98,33 @@ def cached_library(source: bytes, name: str, flags: Sequence[str], key: bytes = 
         return so  # no writable cache: load from the temporary directory (kept for that)
     shutil.rmtree(tmp, ignore_errors=True)
     return target
+
+
+KERNEL_FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")  # hand-written kernels: no FMA either
+
+
+def kernel_switched_on(variable: str) -> bool:
+    """False when the environment ``variable`` says 0/no/off/never (the reference code is used)."""
+    return os.environ.get(variable, "1").strip().lower() not in ("0", "false", "no", "off", "never")
+
+
+def load_c_kernel(source: Path, name: str, loaded: list, lock: threading.Lock,
+                  declare: Callable[[ctypes.CDLL], None], instead: str) -> ctypes.CDLL | None:
+    """A hand-written C ``source`` compiled with :data:`KERNEL_FLAGS` (cached like the Functions),
+    loaded with ctypes and its functions typed by ``declare``; tried once, the outcome kept in
+    ``loaded`` ([library or None]).  None (logged, saying ``instead`` what is used) where no
+    compiler works."""
+    with lock:
+        if not loaded:
+            lib = None
+            try:
+                lib = ctypes.CDLL(str(cached_library(source.read_bytes(), name, KERNEL_FLAGS)))
+                declare(lib)
+            except (OSError, CompileError) as exc:
+                log.info("%s unavailable, %s: %s", name, instead, exc)
+                lib = None
+            loaded.append(lib)
+        return loaded[0]
 
 
 def compile_function(fn: ca.Function, build: bool = True) -> ca.Function | None:

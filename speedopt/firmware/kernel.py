@@ -13,19 +13,14 @@ source is compiled once with the system C compiler and cached on disk like the T
 from __future__ import annotations
 
 import ctypes
-import logging
-import os
 import threading
 from pathlib import Path
 
 import numpy as np
 
-from ..numeric import CompileError, cached_library
-
-log = logging.getLogger(__name__)
+from ..numeric import kernel_switched_on, load_c_kernel
 
 SOURCE = Path(__file__).with_name("kernel.c")
-FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")  # no fast-math, no FMA: the reference's arithmetic
 
 _lock = threading.Lock()
 _loaded: list = []  # [library or None] once tried
@@ -33,32 +28,25 @@ _loaded: list = []  # [library or None] once tried
 
 def kernel_enabled() -> bool:
     """False when SPEEDOPT_FIRMWARE_KERNEL says 0/no/off/never (the reference code is used)."""
-    return os.environ.get("SPEEDOPT_FIRMWARE_KERNEL", "1").strip().lower() not in ("0", "false", "no", "off", "never")
+    return kernel_switched_on("SPEEDOPT_FIRMWARE_KERNEL")
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    dp = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
+    bp = np.ctypeslib.ndpointer(dtype=np.uint8, flags="C_CONTIGUOUS")
+    lib.line_caps.restype = None
+    lib.line_caps.argtypes = [ctypes.c_long, *[dp] * 4, *[ctypes.c_double] * 9, dp, bp]
+    lib.flush_current.restype = None
+    lib.flush_current.argtypes = [ctypes.c_long, *[dp] * 8, bp]
+    lib.level_plan.restype = None
+    lib.level_plan.argtypes = [ctypes.c_long, dp, dp, dp, bp, ctypes.c_long, ctypes.c_double, ctypes.c_int, dp]
+    lib.klipper_profile.restype = ctypes.c_int
+    lib.klipper_profile.argtypes = [ctypes.c_long, dp, dp, dp, bp, ctypes.c_long, ctypes.c_double, ctypes.c_int,
+                                    ctypes.c_int, dp, dp, dp]
 
 
 def load_kernel():
     """The loaded library, or None (no compiler, failed build, or disabled); tried once."""
     if not kernel_enabled():
         return None
-    with _lock:
-        if not _loaded:
-            lib = None
-            try:
-                lib = ctypes.CDLL(str(cached_library(SOURCE.read_bytes(), "firmware_kernel", FLAGS)))
-                dp = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
-                bp = np.ctypeslib.ndpointer(dtype=np.uint8, flags="C_CONTIGUOUS")
-                lib.line_caps.restype = None
-                lib.line_caps.argtypes = [ctypes.c_long, *[dp] * 4, *[ctypes.c_double] * 9, dp, bp]
-                lib.flush_current.restype = None
-                lib.flush_current.argtypes = [ctypes.c_long, *[dp] * 8, bp]
-                lib.level_plan.restype = None
-                lib.level_plan.argtypes = [ctypes.c_long, dp, dp, dp, bp, ctypes.c_long, ctypes.c_double, ctypes.c_int,
-                                           dp]
-                lib.klipper_profile.restype = ctypes.c_int
-                lib.klipper_profile.argtypes = [ctypes.c_long, dp, dp, dp, bp, ctypes.c_long, ctypes.c_double,
-                                                ctypes.c_int, ctypes.c_int, dp, dp, dp]
-            except (OSError, CompileError) as exc:
-                log.info("firmware kernel unavailable, the reference code is used: %s", exc)
-                lib = None
-            _loaded.append(lib)
-        return _loaded[0]
+    return load_c_kernel(SOURCE, "firmware_kernel", _loaded, _lock, _declare, "the reference code is used")

@@ -19,19 +19,14 @@ with ``SPEEDOPT_TOPP_KERNEL=0``, :func:`load_kernel` returns None and the caller
 from __future__ import annotations
 
 import ctypes
-import logging
-import os
 import threading
 from pathlib import Path
 
 import numpy as np
 
-from ..numeric import CompileError, cached_library
-
-log = logging.getLogger(__name__)
+from ..numeric import kernel_switched_on, load_c_kernel
 
 SOURCE = Path(__file__).with_name("toppra_kernel.c")
-FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")  # no fast-math, no FMA: toppra's exact arithmetic
 
 # topp_passes status codes (see the C source)
 DONE, UNCONTROLLABLE, START_NOT_CONTROLLABLE = 0, 1, 2
@@ -42,35 +37,29 @@ _loaded: list = []  # [library or None] once tried
 
 def kernel_enabled() -> bool:
     """False when SPEEDOPT_TOPP_KERNEL says 0/no/off/never (toppra is used instead)."""
-    return os.environ.get("SPEEDOPT_TOPP_KERNEL", "1").strip().lower() not in ("0", "false", "no", "off", "never")
+    return kernel_switched_on("SPEEDOPT_TOPP_KERNEL")
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    dp = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
+    lp = np.ctypeslib.ndpointer(dtype=np.int64, flags="C_CONTIGUOUS")
+    lib.topp_passes.restype = ctypes.c_int
+    lib.topp_passes.argtypes = [ctypes.c_long, ctypes.c_long, dp, dp, dp, dp, lp, dp, dp, dp, dp,
+                                ctypes.c_double, ctypes.c_double, dp, dp]
+    pp, gp = ctypes.POINTER(RowParams), ctypes.POINTER(RowPoints)
+    lib.topp_rows_passes.restype = ctypes.c_int
+    lib.topp_rows_passes.argtypes = [pp, gp, gp, dp, lp, dp, ctypes.c_double, ctypes.c_double, dp, dp]
+    lib.build_rows.restype = None
+    lib.build_rows.argtypes = [pp, gp, dp, dp, dp]
+    lib.row_bounds.restype = ctypes.c_int
+    lib.row_bounds.argtypes = [pp, gp, dp, dp, dp]
 
 
 def load_kernel():
     """The loaded kernel library, or None (no compiler, failed build, or disabled); tried once."""
     if not kernel_enabled():
         return None
-    with _lock:
-        if not _loaded:
-            lib = None
-            try:
-                lib = ctypes.CDLL(str(cached_library(SOURCE.read_bytes(), "toppra_kernel", FLAGS)))
-                dp = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
-                lp = np.ctypeslib.ndpointer(dtype=np.int64, flags="C_CONTIGUOUS")
-                lib.topp_passes.restype = ctypes.c_int
-                lib.topp_passes.argtypes = [ctypes.c_long, ctypes.c_long, dp, dp, dp, dp, lp, dp, dp, dp, dp,
-                                            ctypes.c_double, ctypes.c_double, dp, dp]
-                pp, gp = ctypes.POINTER(RowParams), ctypes.POINTER(RowPoints)
-                lib.topp_rows_passes.restype = ctypes.c_int
-                lib.topp_rows_passes.argtypes = [pp, gp, gp, dp, lp, dp, ctypes.c_double, ctypes.c_double, dp, dp]
-                lib.build_rows.restype = None
-                lib.build_rows.argtypes = [pp, gp, dp, dp, dp]
-                lib.row_bounds.restype = ctypes.c_int
-                lib.row_bounds.argtypes = [pp, gp, dp, dp, dp]
-            except (OSError, CompileError) as exc:
-                log.info("TOPP-RA kernel unavailable, toppra is used: %s", exc)
-                lib = None
-            _loaded.append(lib)
-        return _loaded[0]
+    return load_c_kernel(SOURCE, "toppra_kernel", _loaded, _lock, _declare, "toppra is used")
 
 
 def _rows(x: np.ndarray) -> np.ndarray:
