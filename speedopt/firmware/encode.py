@@ -459,16 +459,6 @@ def accel_caps(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray,
     return _LineLoads(machine, limits, p0, p1).at(v, v_low, sign).caps()
 
 
-def accel_ok(machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray, accel: np.ndarray,
-             v: np.ndarray, v_low: np.ndarray, sign: np.ndarray) -> np.ndarray:
-    """Whether ``accel`` (m/s^2) along each line p0 -> p1 keeps every drive within its limits at
-    its points (see :class:`_LineLoads`), over the speeds from ``v_low`` to ``v`` (m/s), with the
-    ``sign`` given."""
-    if len(p0) == 0:
-        return np.ones(0, bool)
-    return _LineLoads(machine, limits, p0, p1).at(v, v_low, sign).holds(accel)
-
-
 def _floor_to_grid(x: np.ndarray, ratio: float) -> np.ndarray:
     """``x`` (> 0) rounded down to a power of ``ratio``."""
     return ratio ** np.floor(np.log(x) / math.log(ratio) + 1e-9)
