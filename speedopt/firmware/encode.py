@@ -211,8 +211,8 @@ class _LineLoads:
 
     def at(self, v: np.ndarray, v_low: np.ndarray | None = None, sign: np.ndarray | None = None) -> _LineLoads:
         """These lines run at speeds from ``v_low`` (None: rest) to ``v`` (m/s, one per line) with
-        an acceleration of the ``sign`` (+1, -1, 0: both; None: both) on each: a copy with the
-        terms that do not depend on the acceleration."""
+        an acceleration of the ``sign`` (+1, -1, 0: both; None: both) on each: a copy that checks
+        those (the terms that do not depend on the acceleration are made where numpy needs them)."""
         out = copy.copy(self)
         extra = self.extra
         points = lambda x: np.concatenate([x, x, x[extra]])  # noqa: E731  (a value per line, per point)
