@@ -60,15 +60,20 @@ def test_workers_die_with_their_parent_and_nothing_is_left(tmp_path, sig):
     proc = subprocess.Popen([SPEEDOPT, "retime", str(src), "--jobs", "2"], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, start_new_session=True)
     workers: list[int] = []
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None:
-        workers = [pid for pid in _children(proc.pid) if _alive(pid)]
-        if len(workers) >= 2:
-            break
-        time.sleep(0.05)
-    assert proc.poll() is None and len(workers) >= 2, "the workers never started"
-    proc.send_signal(sig)
-    _, err = proc.communicate(timeout=60)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            workers = [pid for pid in _children(proc.pid) if _alive(pid)]
+            if len(workers) >= 2:
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None and len(workers) >= 2, "the workers never started"
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=60)
+    finally:  # a failed wait must not leave the re-timing behind (its own session, blocked on its pipes)
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
     gone_by = time.monotonic() + 10
     while any(_alive(pid) for pid in workers) and time.monotonic() < gone_by:
         time.sleep(0.05)
