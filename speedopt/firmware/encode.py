@@ -207,6 +207,10 @@ class _LineLoads:
         self.limits = limits.replace(**{name: None if value is None else LOAD_MARGIN * value for name, value in
                                         (("force", limits.force), ("power", limits.power),
                                          ("acceleration", limits.acceleration))})
+        self._no_speeds()
+
+    def _no_speeds(self) -> None:
+        """Rest, either sign, no speed terms yet: what :meth:`at` replaces."""
         self.sign, self.low, self.high, self._by_speed = np.zeros(self.m), np.zeros(self.m), np.zeros(self.m), None
 
     def at(self, v: np.ndarray, v_low: np.ndarray | None = None, sign: np.ndarray | None = None) -> _LineLoads:
@@ -273,7 +277,7 @@ class _LineLoads:
         out.n, out.m, out.length = len(idx), len(points), self.length[idx]
         out.extra = np.repeat(np.arange(len(idx)), count)
         out.table = self.table[points]
-        out.sign, out.low, out.high, out._by_speed = np.zeros(out.m), np.zeros(out.m), np.zeros(out.m), None
+        out._no_speeds()
         return out
 
     @staticmethod
@@ -297,7 +301,7 @@ class _LineLoads:
         out.extra = np.concatenate([p.extra + s for p, s in zip(parts, start[:-1], strict=True)])
         out.length = np.concatenate([p.length for p in parts])
         out.m = 2 * out.n + len(out.extra)
-        out.sign, out.low, out.high, out._by_speed = np.zeros(out.m), np.zeros(out.m), np.zeros(out.m), None
+        out._no_speeds()
         return out
 
     def holds(self, accel: np.ndarray, kernel: bool = True) -> np.ndarray:
@@ -565,7 +569,7 @@ class ChainEncoder:
     """Builds the :class:`PolylineEntry` of each move of one chain's (or batch's) timed path.
 
     ``set_path(path, offset, has_arcs, valid_end)``: the blended path of the moves to come;
-    ``add(move, a, b, S, T, V)``: a move is timed; ``release(final)``: the entries of the moves
+    ``add(move, a, b, S, V, duration)``: a move is timed; ``release(final)``: the entries of the moves
     whose lines are final.
 
     Each written line gets F = the peak of the profile along it and the drive cap of its
@@ -645,15 +649,11 @@ class ChainEncoder:
         g = np.column_stack([np.round(g[:, :3] * 1e3, 3) * 1e-3, np.radians(np.round(np.degrees(g[:, 3]), 3))])
         return g + self.gcode_offset
 
-    def add(self, m: Move, a: float, b: float, S: np.ndarray, T: np.ndarray, V: np.ndarray,
-            duration: float | None = None) -> None:
-        """The move ``m`` occupying [a, b] (chain s, m) of the profile V(S), T(S) (m/s, s) is
-        timed (``duration``: T(b) - T(a) interpolated, when the caller has it).  Its lines are made
-        at the next release, with the other moves timed on the same path and profile (the arrays
-        are not changed later)."""
+    def add(self, m: Move, a: float, b: float, S: np.ndarray, V: np.ndarray, duration: float) -> None:
+        """The move ``m`` occupying [a, b] (chain s, m) of the profile V(S) (m/s) is timed, taking
+        ``duration`` (s).  Its lines are made at the next release, with the other moves timed on
+        the same path and profile (the arrays are not changed later)."""
         cap, per_length = self.speed_cap(m) if self.speed_cap is not None else (math.inf, 0.0)
-        if duration is None:
-            duration = float(np.interp(b, S, T) - np.interp(a, S, T))
         self.timed.append((m.line, a, b, m.e_delta, duration, self._use_path(b), S, V, cap, per_length))
 
     def _geometry(self) -> None:
@@ -992,18 +992,24 @@ class ChainEncoder:
         """The loads of the rows ``maybe`` (of ``r``, the moving rows ``idx`` of the pending
         pieces after ``base`` carried ones), and each row's place among them: a piece that is a
         whole line reuses the loads its line was cut with, the others are evaluated here."""
-        batch, line, seen = [np.full(base, -1)], [np.full(base, -1)], []
+        seen: dict[int, int] = {}  # id of a cut batch's loads -> its number in ``sources``
+        sources: list[_LineLoads] = []
+        batch, line = [np.full(base, -1)], [np.full(base, -1)]
         for m in self.pending:
             k = len(m.pieces["kind"])
-            known = m.loads is not None
-            if known and not any(m.loads is s for s in seen):
-                seen.append(m.loads)
-            batch.append(np.full(k, next(i for i, s in enumerate(seen) if s is m.loads) if known else -1))
-            line.append(m.pieces["whole_line"] if known else np.full(k, -1))
+            if m.loads is None:
+                batch.append(np.full(k, -1))
+                line.append(np.full(k, -1))
+                continue
+            if id(m.loads) not in seen:
+                seen[id(m.loads)] = len(sources)
+                sources.append(m.loads)
+            batch.append(np.full(k, seen[id(m.loads)]))
+            line.append(m.pieces["whole_line"])
         batch, line = np.concatenate(batch)[idx[maybe]], np.concatenate(line)[idx[maybe]]
         batch[line < 0] = -1
         parts, order = [], []
-        for i, s in enumerate(seen):
+        for i, s in enumerate(sources):
             use = np.flatnonzero(batch == i)
             if len(use):
                 parts.append(s.lines(line[use]))

@@ -19,6 +19,7 @@
 */
 
 #include <math.h>
+#include <stdlib.h>
 
 static void bound_roots(double a, double beta, double mc, double aa, double q1, double q0, double bound,
                         double *up, double *down)
@@ -158,7 +159,6 @@ void flush_current(long n, const double *delta, const double *smooth, const doub
    free_, a chain's start (restart) may begin at its top speed after a virtual row that can stop
    from any speed.  Squared start, cruise and end speeds into s2, c2, e2 (rows below base untouched).
    Returns 0, or -1 when out of memory. */
-#include <stdlib.h>
 
 int klipper_profile(long n, const double *cap, const double *delta, const double *top, const unsigned char *restart,
                     long base, double carry, int final, int free_, double *s2, double *c2, double *e2)

@@ -84,40 +84,37 @@ class Timeline:
             self.report.trajectories.append((kind, t0, traj))
 
     def finish_move(self, m: Move, a: float, b: float, S: np.ndarray, T: np.ndarray, V: np.ndarray,
-                    feature: str | None, encoder: Any = None) -> None:
-        """The move occupying [a, b] (m) of a profile (positions S, times T, speeds V) is final.
-
-        ``encoder`` (a :class:`~speedopt.firmware.encode.ChainEncoder`) writes the move for a firmware
-        instead of as F pieces (moves in inches keep F pieces): it gets the move here, and its
-        entry comes with :meth:`release`."""
+                    feature: str | None) -> None:
+        """The move occupying [a, b] (m) of a profile (positions S, times T, speeds V) is final:
+        its F pieces (:meth:`finish_moves` hands moves to a firmware encoder instead)."""
         if b <= a or len(S) < 2:
             return  # zero-length moves (F-only) keep their line and take no time
-        if encoder is not None and not m.inches:
-            times = grid_times_at(S, T, V, np.array([a, b]))
-            encoder.add(m, a, b, S, T, V)
-        else:
-            # An arc keeps one piece (and stays a G2/G3): split, it would become chords off the arc.
-            cuts = [b] if m.arc is not None else piece_cuts(a, b, S, V, self.rule)
-            times = grid_times_at(S, T, V, np.array([a, *cuts]))
-            self.entries[m.line] = feed_pieces(m, a, b, cuts, times)
+        # An arc keeps one piece (and stays a G2/G3): split, it would become chords off the arc.
+        cuts = [b] if m.arc is not None else piece_cuts(a, b, S, V, self.rule)
+        times = grid_times_at(S, T, V, np.array([a, *cuts]))
+        self.entries[m.line] = feed_pieces(m, a, b, cuts, times)
         self.report.add_time(feature or m.feature or "unknown", float(times[-1] - times[0]))
 
     def finish_moves(self, moves: list[Move], a: np.ndarray, b: np.ndarray, S: np.ndarray, T: np.ndarray,
                      V: np.ndarray, feature: str | None, encoder: Any = None) -> None:
-        """:meth:`finish_move` for several moves of one profile, the encoded ones' times at once."""
+        """Several moves of one profile are final (see :meth:`finish_move`).  ``encoder`` (a
+        :class:`~speedopt.firmware.encode.ChainEncoder`) writes them for a firmware instead of as F
+        pieces (moves in inches keep F pieces): it gets them here, with their times at both ends
+        evaluated at once, and their entries come with :meth:`release`."""
         if encoder is None or len(S) < 2:
             for m, lo, hi in zip(moves, a.tolist(), b.tolist(), strict=True):
-                self.finish_move(m, lo, hi, S, T, V, feature, encoder)
+                self.finish_move(m, lo, hi, S, T, V, feature)
             return
-        times = grid_times_at(S, T, V, np.column_stack([a, b]).ravel()).reshape(-1, 2).tolist()
-        at = np.interp(np.column_stack([a, b]).ravel(), S, T).reshape(-1, 2).tolist()
+        ends = np.column_stack([a, b]).ravel()
+        times = grid_times_at(S, T, V, ends).reshape(-1, 2).tolist()
+        at = np.interp(ends, S, T).reshape(-1, 2).tolist()
         for m, lo, hi, (t0, t1), (u0, u1) in zip(moves, a.tolist(), b.tolist(), times, at, strict=True):
             if hi <= lo:
                 continue  # zero-length moves (F-only) keep their line and take no time
             if m.inches:
-                self.finish_move(m, lo, hi, S, T, V, feature, encoder)
+                self.finish_move(m, lo, hi, S, T, V, feature)
                 continue
-            encoder.add(m, lo, hi, S, T, V, u1 - u0)
+            encoder.add(m, lo, hi, S, V, u1 - u0)
             self.report.add_time(feature or m.feature or "unknown", t1 - t0)
 
     def release(self, encoder: Any, final: bool) -> None:

@@ -71,20 +71,8 @@ class RuckigLaw(TimeLaw):
         return np.concatenate([[0.0], np.cumsum(self.phases[0])])  # phase start times
 
     @cached_property
-    def _p(self) -> np.ndarray:
-        return np.array(self.phases[1])
-
-    @cached_property
-    def _v(self) -> np.ndarray:
-        return np.array(self.phases[2])
-
-    @cached_property
-    def _a(self) -> np.ndarray:
-        return np.array(self.phases[3])
-
-    @cached_property
-    def _j(self) -> np.ndarray:
-        return np.array(self.phases[4])
+    def _pvaj(self) -> tuple[np.ndarray, ...]:
+        return tuple(np.array(x) for x in self.phases[1:])  # each phase's start p, v, a and its jerk
 
     def at_time(self, t: float) -> tuple[float, float, float]:
         """ruckig's own (s, sd, sdd) at time t (s)."""
@@ -98,7 +86,7 @@ class RuckigLaw(TimeLaw):
             return out[..., 0], out[..., 1], out[..., 2]
         k = np.clip(np.searchsorted(self._t, t, side="right") - 1, 0, 6)
         d = t - self._t[k]
-        j, a, v, p = self._j[k], self._a[k], self._v[k], self._p[k]
+        p, v, a, j = (x[k] for x in self._pvaj)
         s = p + d * (v + d * (a / 2 + d * j / 6))
         return np.clip(s, 0.0, self.length), v + d * (a + d * j / 2), a + d * j
 

@@ -141,7 +141,7 @@ def test_batched_travels_equal_one_at_a_time(machine, lines, jerk, caps):
         lam, law, check = _one_at_a_time(path, machine, limits, c)
         assert res.scale == lam
         assert res.duration == law.duration
-        assert np.array_equal(res.law._t, law._t) and np.array_equal(res.law._p, law._p)
+        assert np.array_equal(res.law._t, law._t) and np.array_equal(res.law._pvaj[0], law._pvaj[0])
         for name, peak in check.peaks.items():
             assert np.array_equal(res.check.peaks[name], peak), name
         assert res.check.utilisation == check.utilisation
