@@ -170,26 +170,30 @@ class Segmented:
         try:
             self._run(iter(items))
         except Exception:
-            self._close_pool(wait=True)  # on an error, segments not started are dropped
+            self._close_pool(kill=False)  # on an error, segments not started are dropped
             raise
         except BaseException:  # a signal (SIGTERM, SIGHUP as SystemExit) or Ctrl-C: stop the workers now
-            self._close_pool(wait=False)
+            self._close_pool(kill=True)
             raise
-        self._close_pool(wait=True)
+        self._close_pool(kill=False)
         for line in self.writer.finish():
             self.emit(line)
 
-    def _close_pool(self, wait: bool) -> None:
+    def _close_pool(self, kill: bool) -> None:
+        """Shut the worker pool down, its processes killed first with ``kill`` (an interrupt)."""
         if self.pool is None:
             return
         pool, self.pool = self.pool, None
-        if not wait:
+        if kill:
             # The executor has no public way to stop a running task; its processes are ours.
             processes = getattr(pool, "_processes", None) or {}
             for process in list(processes.values()):
                 with contextlib.suppress(Exception):
                     process.kill()  # SIGKILL: a worker has nothing to save, and no handler of ours runs
-        pool.shutdown(wait=wait, cancel_futures=True)
+        # Waiting costs nothing once the workers are dead, and lets the executor's manager thread
+        # close its wake-up pipe before the interpreter's exit hook writes to it (a race that
+        # printed "OSError: Bad file descriptor" after "stopped by SIGTERM").
+        pool.shutdown(wait=True, cancel_futures=True)
 
     # --- output, in file order ---------------------------------------------------------------
 
