@@ -12,6 +12,7 @@ tip paths into platform poses (see :func:`speedopt.kinematics.pose_derivatives`)
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,6 +45,11 @@ class ToolPath(ABC):
     @abstractmethod
     def evaluate(self, s: np.ndarray, order: int = 0) -> np.ndarray:
         """Tip pose (order 0) or its ``order``-th derivative with respect to s, shape ``(len(s), 4)``."""
+
+    def evaluate_orders(self, s: np.ndarray, orders: Sequence[int] = (0, 1, 2)) -> list[np.ndarray]:
+        """:meth:`evaluate` at ``s`` for each of ``orders``, the same values; paths override it
+        where the orders share work (finding the segment of each s, its angles)."""
+        return [self.evaluate(s, k) for k in orders]
 
     def source(self, s: float) -> PathSource:
         """Human-readable place on the path, e.g. a G-code line; override where known."""

@@ -165,10 +165,21 @@ class SegmentPath(ToolPath):
         i = np.clip(np.searchsorted(self.s0, s, side="right") - 1, 0, len(self.s0) - 1)
         return self.evaluate_segments(i, np.minimum(s - self.s0[i], self.seg_length[i]), order)
 
+    def evaluate_orders(self, s: np.ndarray, orders: Sequence[int] = (0, 1, 2)) -> list[np.ndarray]:
+        """:meth:`evaluate` for each of ``orders``, each s's segment found once."""
+        s = np.clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self._length)
+        i = np.clip(np.searchsorted(self.s0, s, side="right") - 1, 0, len(self.s0) - 1)
+        return self.evaluate_segments_orders(i, np.minimum(s - self.s0[i], self.seg_length[i]), orders)
+
     def evaluate_segments(self, i: np.ndarray, sl: np.ndarray, order: int = 0) -> np.ndarray:
         """:meth:`evaluate` at local arc lengths ``sl`` (m) on segments ``i`` (indices)."""
-        if order not in (0, 1, 2, 3):
-            raise ValueError(f"order must be 0..3, not {order}")
+        return self.evaluate_segments_orders(i, sl, (order,))[0]
+
+    def evaluate_segments_orders(self, i: np.ndarray, sl: np.ndarray, orders: Sequence[int]) -> list[np.ndarray]:
+        """:meth:`evaluate_segments` for each of ``orders``: the angles and radii once for all."""
+        for order in orders:
+            if order not in (0, 1, 2, 3):
+                raise ValueError(f"order must be 0..3, not {order}")
         phi = self._phi0[i] + self._omega[i] * sl
         cos, sin = np.cos(phi)[:, None], np.sin(phi)[:, None]
         e1, e2 = self._e1[i], self._e2[i]
@@ -176,16 +187,19 @@ class SegmentPath(ToolPath):
         p = cos * e2 - sin * e1  # its derivative with respect to phi
         rr, w = self._rr[i][:, None], self._omega[i][:, None]
         r = self._r[i][:, None] + rr * sl[:, None]
-        if order == 0:
-            out = self._c[i] + r * c + self._v[i] * sl[:, None]
-        elif order == 1:
-            out = rr * c + r * w * p + self._v[i]
-        elif order == 2:
-            out = 2 * rr * w * p - r * w * w * c
-        else:
-            out = -3 * rr * w * w * c - r * w ** 3 * p
-        out[:, 3] /= ROTATION_RADIUS
-        return out
+        outs = []
+        for order in orders:
+            if order == 0:
+                out = self._c[i] + r * c + self._v[i] * sl[:, None]
+            elif order == 1:
+                out = rr * c + r * w * p + self._v[i]
+            elif order == 2:
+                out = 2 * rr * w * p - r * w * w * c
+            else:
+                out = -3 * rr * w * w * c - r * w ** 3 * p
+            out[:, 3] /= ROTATION_RADIUS
+            outs.append(out)
+        return outs
 
     def breakpoints(self) -> np.ndarray:
         """All segment joins, including 0 and length (m)."""

@@ -76,6 +76,10 @@ class ConcatPath(ToolPath):
         return np.clip(np.searchsorted(self.offsets, s, side="right") - 1, 0, len(self.parts) - 1)
 
     def evaluate(self, s: np.ndarray, order: int = 0) -> np.ndarray:
+        return self.evaluate_orders(s, (order,))[0]
+
+    def evaluate_orders(self, s: np.ndarray, orders: Sequence[int] = (0, 1, 2)) -> list[np.ndarray]:
+        """:meth:`evaluate` for each of ``orders``, each s's part and segment found once."""
         s = np.clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self.length)
         idx = self._index(s)
         local = s - self.offsets[idx]
@@ -86,15 +90,17 @@ class ConcatPath(ToolPath):
         idx = np.where(snap, self._snap_part[j], idx)
         local = np.where(snap, self._snap_local[j], local)
         if self._table is not None:
-            return self._evaluate_table(idx, local, order)
-        out = np.empty((len(s), 4))
+            return self._evaluate_table(idx, local, orders)
+        outs = [np.empty((len(s), 4)) for _ in orders]
         for i in np.unique(idx):
             sel = idx == i
             part = self.parts[i]
-            out[sel] = part.evaluate(np.clip(local[sel], 0.0, part.length), order)
-        return out
+            for out, value in zip(outs, part.evaluate_orders(np.clip(local[sel], 0.0, part.length), orders),
+                                  strict=True):
+                out[sel] = value
+        return outs
 
-    def _evaluate_table(self, part: np.ndarray, local: np.ndarray, order: int) -> np.ndarray:
+    def _evaluate_table(self, part: np.ndarray, local: np.ndarray, orders: Sequence[int]) -> list[np.ndarray]:
         """Each part's own segment lookup (searchsorted on its s0, as SegmentPath.evaluate does),
         done for all parts at once on the stacked table: local s shifted by part index keeps the
         parts apart (every local s0 lies in [0, length] of its part)."""
@@ -103,7 +109,7 @@ class ConcatPath(ToolPath):
         i = np.searchsorted(self._keys, part * self._span + local, side="right") - 1
         i = np.clip(i, self._first[part], self._first[part] + self._count[part] - 1)
         sl = np.minimum(local - t.s0[i], t.seg_length[i])
-        return t.evaluate_segments(i, sl, order)
+        return t.evaluate_segments_orders(i, sl, orders)
 
     def breakpoints(self) -> np.ndarray:
         return self._bp

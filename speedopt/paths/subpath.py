@@ -7,6 +7,8 @@ still name the parent's source (the G-code file and line).  Everything is SI (m,
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from .base import PathSource, ToolPath
@@ -42,11 +44,17 @@ class SubPath(ToolPath):
         starting there), so the derivatives at ``length`` are taken END_SIDE inside the view, from
         the segment that ends there (at a cusp the next one points the other way).
         """
+        return self.evaluate_orders(s, (order,))[0]
+
+    def evaluate_orders(self, s: np.ndarray, orders: Sequence[int] = (0, 1, 2)) -> list[np.ndarray]:
+        """:meth:`evaluate` for each of ``orders``, in one call to the parent where the derivatives
+        are taken at the same places as the pose (everywhere but at the view's end)."""
         s = np.clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self.length)
         at = self.s0 + s
-        if order > 0 and self.length > 0:
-            at = np.where(s >= self.length, self.s1 - min(END_SIDE, 0.5 * self.length), at)
-        return self.parent.evaluate(at, order)
+        if self.length > 0 and any(k > 0 for k in orders) and (s >= self.length).any():
+            inside = np.where(s >= self.length, self.s1 - min(END_SIDE, 0.5 * self.length), at)
+            return [self.parent.evaluate_orders(inside if k > 0 else at, (k,))[0] for k in orders]
+        return self.parent.evaluate_orders(at, orders)
 
     def source(self, s: float) -> PathSource:
         """The parent's source at ``s0 + s`` (e.g. the G-code line)."""

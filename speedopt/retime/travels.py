@@ -10,6 +10,7 @@ with its line.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -39,6 +40,9 @@ class MovePath(ToolPath):
 
     def evaluate(self, s: np.ndarray, order: int = 0) -> np.ndarray:
         return self.inner.evaluate(s, order)
+
+    def evaluate_orders(self, s: np.ndarray, orders: Sequence[int] = (0, 1, 2)) -> list[np.ndarray]:
+        return self.inner.evaluate_orders(s, orders)
 
     def breakpoints(self) -> np.ndarray:
         return self.inner.breakpoints()

@@ -119,7 +119,7 @@ def rest_midpoints(s: np.ndarray, rest: np.ndarray) -> np.ndarray:
 def path_grid(path: ToolPath, machine: Machine, s: np.ndarray) -> PathGrid:
     """Evaluate the path and the dynamics coefficients at the grid ``s`` (the element starting
     at each point; :func:`path_grid_pair` adds the one ending there)."""
-    tip = [path.evaluate(s, k) for k in range(3)]
+    tip = path.evaluate_orders(s, (0, 1, 2))
     p, dp, ddp = pose_from_tip(machine, tip)
     dyn = dynamics_for(machine)
     a, b, c, na, nb, nc, k, k2 = dyn.evaluate(dyn.path_coefficients, p, dp, ddp)

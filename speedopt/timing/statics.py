@@ -27,7 +27,7 @@ def quasi_static_forces(path: ToolPath, machine: Machine, n: int = 2000) -> tupl
     on a tight corner blend it is not small at any fixed creep speed.
     """
     s = np.union1d(np.linspace(0.0, path.length, n), path.breakpoints())
-    p, dp = pose_from_tip(machine, [path.evaluate(s, k) for k in range(2)])
+    p, dp = pose_from_tip(machine, path.evaluate_orders(s, (0, 1)))
     return s, dynamics_for(machine).forces(p, dp * creep_speed(machine), np.zeros_like(p))
 
 

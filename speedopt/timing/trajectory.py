@@ -50,7 +50,7 @@ class Samples:
 
 def path_states(machine: Machine, path: ToolPath, s: np.ndarray, sd: np.ndarray, sdd: np.ndarray):
     """Poses and their time derivatives at path positions s with speeds sd and accelerations sdd."""
-    return states_from_tip(machine, [path.evaluate(s, k) for k in range(3)], sd, sdd)
+    return states_from_tip(machine, path.evaluate_orders(s, (0, 1, 2)), sd, sdd)
 
 
 def states_from_tip(machine: Machine, tip: list[np.ndarray], sd: np.ndarray, sdd: np.ndarray):

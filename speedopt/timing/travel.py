@@ -283,7 +283,7 @@ def _states_many(machine: Machine, paths: list[ToolPath], laws: list[TimeLaw], t
     """(s, sd, sdd, tip, p, pd, pdd) of each law at its times, with one pose conversion for all:
     :func:`~speedopt.timing.trajectory.path_states` for many short lines at once."""
     laws_states = [tuple(np.asarray(x, dtype=float) for x in law.state(t)) for law, t in zip(laws, times, strict=True)]
-    tips = [[path.evaluate(st[0], k) for k in range(3)] for path, st in zip(paths, laws_states, strict=True)]
+    tips = [path.evaluate_orders(st[0], (0, 1, 2)) for path, st in zip(paths, laws_states, strict=True)]
     tip, p, pd, pdd = states_from_tip(machine, [np.vstack([t[k] for t in tips]) for k in range(3)],
                                       np.concatenate([st[1] for st in laws_states]),
                                       np.concatenate([st[2] for st in laws_states]))

@@ -274,3 +274,24 @@ if given is not None:
         t_end = path.evaluate_segments(np.arange(n - 1), path.seg_length[:-1], 1)
         t_start = path.evaluate_segments(np.arange(1, n), np.zeros(n - 1), 1)
         assert np.all(np.linalg.norm((t_end - t_start)[:, :3], axis=1)[ok] < 1e-6)
+
+
+def test_evaluate_orders_equals_evaluate_per_order(box_chains):
+    """One call for several orders (the segment and its angles found once) gives each order's
+    values bit for bit, on a chain, on chains laid end to end (joints, snapped breakpoints) and on
+    a view of them whose end takes the derivatives from inside (and on a path with the default)."""
+    from speedopt.paths import HelixPath
+    from speedopt.paths.concat import ConcatPath
+    from speedopt.paths.subpath import SubPath
+
+    parts = [blend_corners(c, TOL) for c in box_chains[:6]]
+    concat = ConcatPath(parts)
+    view = SubPath(concat, 0.3 * concat.length, concat.joints[2])
+    rng = np.random.default_rng(7)
+    for path in (parts[0], concat, view, HelixPath()):
+        s = np.concatenate([rng.uniform(0.0, path.length, 200), path.breakpoints(), [0.0, path.length]])
+        for orders in ((0, 1, 2), (2, 0), (1,), (0, 1, 2, 3)):
+            together = path.evaluate_orders(s, orders)
+            assert len(together) == len(orders)
+            for k, values in zip(orders, together, strict=True):
+                np.testing.assert_array_equal(values, path.evaluate(s, k))
