@@ -51,10 +51,18 @@ class SubPath(ToolPath):
         are taken at the same places as the pose (everywhere but at the view's end)."""
         s = np.clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self.length)
         at = self.s0 + s
-        if self.length > 0 and any(k > 0 for k in orders) and (s >= self.length).any():
-            inside = np.where(s >= self.length, self.s1 - min(END_SIDE, 0.5 * self.length), at)
-            return [self.parent.evaluate_orders(inside if k > 0 else at, (k,))[0] for k in orders]
-        return self.parent.evaluate_orders(at, orders)
+        end = np.flatnonzero(s >= self.length) if self.length > 0 and any(k > 0 for k in orders) else []
+        if len(end) == 0:
+            return self.parent.evaluate_orders(at, orders)
+        inside = at.copy()
+        inside[end] = self.s1 - min(END_SIDE, 0.5 * self.length)
+        outs = self.parent.evaluate_orders(inside, orders)
+        if 0 in orders:  # the pose at the end itself (each point is evaluated on its own)
+            pose = self.parent.evaluate_orders(at[end], (0,))[0]
+            for k, out in zip(orders, outs, strict=True):
+                if k == 0:
+                    out[end] = pose
+        return outs
 
     def source(self, s: float) -> PathSource:
         """The parent's source at ``s0 + s`` (e.g. the G-code line)."""
