@@ -158,13 +158,8 @@ class Kinematics:
         elev_ok = along >= min_along
         J = self.batch("jacobian")(poses)[0]
         J = J * np.array([1.0, 1.0, 1.0, 1.0 / ws.theta_scale])
-        finite = np.isfinite(J).all(axis=(1, 2))
-        cond = np.full(n, np.inf)
-        s = np.linalg.svd(J[finite], compute_uv=False)  # np.linalg.cond's arithmetic, without its extra passes
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = s[:, 0] / s[:, -1]
-        cond[finite] = np.where(np.isnan(ratio), np.inf, ratio)
-        for i in np.flatnonzero(~(reach_ok.all(axis=1) & elev_ok.all(axis=1) & (cond <= ws.max_condition))):
+        cond_ok = condition_within(J, ws.max_condition)
+        for i in np.flatnonzero(~(reach_ok.all(axis=1) & elev_ok.all(axis=1) & cond_ok)):
             if not reach_ok[i].all():
                 j = int(np.argmax(perp[i]))
                 out[i] = (f"pod {j + 1} cannot reach: distance to its rail {perp[i, j]:.4f} m "
@@ -175,12 +170,54 @@ class Kinematics:
                 out[i] = (f"pod {j + 1} links are {ang:.2f} deg from perpendicular to the rail "
                           f"(minimum {ws.min_link_elevation_deg} deg): near-singular")
             else:
+                cond = float(condition_numbers(J[i:i + 1])[0])
                 u, _, _ = np.linalg.svd(J[i])
                 j = int(np.argmax(np.abs(u[:, -1])))
-                what = "singular" if not np.isfinite(cond[i]) or cond[i] > 1e12 else "near-singular"
-                out[i] = (f"Jacobian condition number {cond[i]:.3g} > {ws.max_condition:g} "
+                what = "singular" if not np.isfinite(cond) or cond > 1e12 else "near-singular"
+                out[i] = (f"Jacobian condition number {cond:.3g} > {ws.max_condition:g} "
                           f"(pod {j + 1} contributes most to the weak direction): {what} pose")
         return out
+
+
+def condition_within(J: np.ndarray, max_condition: float) -> np.ndarray:
+    """Whether each matrix of J (n, 4, 4) has a 2-norm condition number of at most
+    ``max_condition`` (False where J is not finite or is singular).
+
+    ``||J||_F ||J^-1||_F`` bounds the condition number from above (by at most a factor 4 for
+    4x4) and needs an inverse, about five times cheaper than singular values: where the bound is
+    within the limit (every usable pose of the reference machine: 3-9 against 50) that settles it;
+    elsewhere :func:`condition_numbers` does."""
+    within = np.zeros(len(J), bool)
+    finite = np.flatnonzero(np.isfinite(J).all(axis=(1, 2)))
+    exact = finite
+    if len(finite):
+        Jf = J[finite]
+        with np.errstate(all="ignore"):
+            try:
+                inv = np.linalg.inv(Jf)
+            except np.linalg.LinAlgError:  # a singular one among them: all by their singular values
+                inv = None
+            if inv is not None:
+                bound = np.sqrt((Jf * Jf).sum(axis=(1, 2)) * (inv * inv).sum(axis=(1, 2)))
+                sure = np.isfinite(bound) & (bound * (1.0 + 1e-9) <= max_condition)
+                within[finite[sure]] = True
+                exact = finite[~sure]
+    if len(exact):
+        within[exact] = condition_numbers(J[exact]) <= max_condition
+    return within
+
+
+def condition_numbers(J: np.ndarray) -> np.ndarray:
+    """2-norm condition numbers of the matrices J (n, 4, 4), inf where not finite or singular
+    (np.linalg.cond's arithmetic, without its extra passes)."""
+    cond = np.full(len(J), np.inf)
+    finite = np.isfinite(J).all(axis=(1, 2))
+    if finite.any():
+        sv = np.linalg.svd(J[finite], compute_uv=False)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = sv[:, 0] / sv[:, -1]
+        cond[finite] = np.where(np.isnan(ratio), np.inf, ratio)
+    return cond
 
 
 @lru_cache(maxsize=16)

@@ -112,3 +112,28 @@ def test_reference_region_well_conditioned(machine, theta_deg, bound):
     J = kin.batch("jacobian")(poses)[0]
     J = J * np.array([1, 1, 1, 1 / ws.theta_scale])
     assert np.linalg.cond(J).max() < bound
+
+
+def test_condition_verdicts_match_the_singular_values():
+    """The cheap Frobenius bound settles the condition test only where it is sure: the verdicts
+    equal those of the exact singular values on matrices from well conditioned to singular,
+    scaled, with a non-finite one, in one batch and alone."""
+    from speedopt.kinematics import condition_numbers, condition_within
+
+    rng = np.random.default_rng(3)
+    u, _ = np.linalg.qr(rng.normal(size=(400, 4, 4)))
+    v, _ = np.linalg.qr(rng.normal(size=(400, 4, 4)))
+    cond = np.exp(rng.uniform(0.0, np.log(1e4), 400))  # 1 .. 1e4 around the limit 50
+    sv = np.stack([np.ones(400), cond ** (1 / 3), cond ** (2 / 3), cond], axis=1)[:, ::-1] ** -1 * 1e3
+    J = u @ (sv[:, :, None] * v)
+    J[0] = 0.0  # singular
+    J[1, 2, 3] = np.nan
+    J[2] = np.outer([1.0, 2, 3, 4], [1.0, 0, 1, 0])  # rank one
+    exact = condition_numbers(J)
+    assert np.isinf(exact[:3]).all()
+    np.testing.assert_allclose(exact[3:], cond[3:], rtol=1e-6)
+    for limit in (5.0, 50.0, 1e3):
+        want = exact <= limit
+        assert want.any() and not want.all()
+        np.testing.assert_array_equal(condition_within(J, limit), want)
+        np.testing.assert_array_equal(condition_within(J[3:], limit), want[3:])  # no singular one: the bound path
