@@ -98,7 +98,9 @@ def run(quick: bool = False) -> dict:
     md += ("`speedopt retime` on the PrusaSlicer fixtures (reference machine, tolerance 0.02 mm) in a child process, "
            f"one process (`--jobs 1`) and all {jobs_all} cores (`--jobs {jobs_all}`: segments of about 1000 moves "
            "cut at travels and retractions timed in worker processes; CPU time of the whole process tree). "
-           "Start-up (imports, loading the cached compiled code) is included. Target of issue 16: at least "
+           "Start-up (imports, loading the cached compiled code) is included, and so is the default run's replay of "
+           "the written Klipper output through Klipper's look-ahead (the report's `realised` block; "
+           "`--no-realised` skips it). Target of issue 16: at least "
            "5000 moves per CPU s on every fixture in one process.\n\n"
            + table(["file", "jobs", "moves", "CPU [s]", "wall [s]", "moves per CPU s", "moves per wall s"], rows))
     return {"title": "Re-timing G-code against slicing it; moves per CPU second", "markdown": md,
