@@ -51,7 +51,8 @@ class SubPath(ToolPath):
         are taken at the same places as the pose (everywhere but at the view's end)."""
         s = np.clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self.length)
         at = self.s0 + s
-        end = np.flatnonzero(s >= self.length) if self.length > 0 and any(k > 0 for k in orders) else []
+        derivatives = self.length > 0 and any(k > 0 for k in orders)
+        end = np.flatnonzero(s >= self.length) if derivatives else np.zeros(0, int)
         if len(end) == 0:
             return self.parent.evaluate_orders(at, orders)
         inside = at.copy()
