@@ -7,7 +7,7 @@ so that a pure rotation still advances ``s``.  Everything is SI: metres and radi
 ``evaluate(s, order)`` returns an ``(N, 4)`` array of ``(x, y, z, theta)`` of the *tip*, or of
 its ``order``-th derivative with respect to ``s`` (orders 0 to 3); ``evaluate_orders(s, orders)``
 gives several orders from one call.  The kinematics stage turns tip paths into platform poses
-(see :func:`speedopt.kinematics.pose_derivatives`).
+(see :func:`speedopt.kinematics.pose_from_tip`).
 """
 
 from __future__ import annotations
