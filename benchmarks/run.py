@@ -2,7 +2,7 @@
 
     python -m benchmarks.run            # everything
     python -m benchmarks.run --quick    # smaller sizes, a few minutes
-    python -m benchmarks.run dynamics timing   # some of them
+    python -m benchmarks.run dynamics timing   # some of them: their sections replaced, the others kept
 
 Each benchmark is a module ``benchmarks/bench_NAME.py`` with ``run(quick) -> {"title", "markdown", "data"}``.
 """
@@ -33,14 +33,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="smaller problem sizes")
     ap.add_argument("--out", default=str(HERE), help="directory for RESULTS.md and results.json")
     ap.add_argument("--update", action="store_true",
-                    help="keep the other benchmarks' sections of an existing results.json, replace only these")
+                    help="keep the other benchmarks' sections of an existing results.json, replace only these "
+                         "(the default when benchmarks are named)")
+    ap.add_argument("--fresh", action="store_true",
+                    help="write only the benchmarks run now, dropping the other sections")
     args = ap.parse_args(argv)
     names = args.names or available()
+    # Naming some benchmarks re-measures those: the others' sections must not vanish with it.
+    keep_others = (args.update or bool(args.names)) and not args.fresh
     desc = machine_description()
     out = Path(args.out)
     data = {"machine": desc, "quick": args.quick, "sections": {},
             "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
-    if args.update and (out / "results.json").exists():
+    if keep_others and (out / "results.json").exists():
         old = json.loads((out / "results.json").read_text())
         data["sections"] = old.get("sections", {})
         data.update({k: v for k, v in old.items() if k not in data})
