@@ -215,6 +215,9 @@ def _arc_points(m: Move) -> list[tuple[float, float, float, float, float]]:
     return pts
 
 
+ROW_BLOCK = 4096  # planner rows gathered as tuples before they become arrays (bounds that memory)
+
+
 def moves_from_items(items: Iterable[Item], settings: KlipperSettings | None = None,
                      default_feed: float = 1500.0) -> MoveTable:
     """The planner's moves of a parsed G-code stream (``speedopt.gcode.parse_gcode`` items).
@@ -230,6 +233,13 @@ def moves_from_items(items: Iterable[Item], settings: KlipperSettings | None = N
                         else 0.5 * settings.max_accel)
     legacy = settings.lookahead == "legacy"
     rows: list[tuple] = []
+    blocks: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # rows as arrays, ROW_BLOCK at a time
+
+    def close_block() -> None:  # (a row tuple holds 20 Python objects: ~10x its floats as an array)
+        blocks.append((np.array([r[:-2] for r in rows], dtype=float), np.array([r[-2] for r in rows], dtype=bool),
+                       np.array([r[-1] for r in rows], dtype=int)))
+        rows.clear()
+
     e = 0.0
     pos = None
     stop = True
@@ -249,6 +259,8 @@ def moves_from_items(items: Iterable[Item], settings: KlipperSettings | None = N
                 e1 = e0 + f * item.e_delta
                 rows.append((*pos, e, x, y, z, e1, th0, th, *common, stop, item.line))
                 pos, e, th0, stop = (x, y, z), e1, th, False
+            if len(rows) >= ROW_BLOCK:
+                close_block()
             continue
         end = (item.end[0] * 1e3, item.end[1] * 1e3, item.end[2] * 1e3)
         e1 = e + item.e_delta
@@ -256,14 +268,18 @@ def moves_from_items(items: Iterable[Item], settings: KlipperSettings | None = N
             continue  # F-only or A-only: no motion Klipper would queue
         rows.append((*pos, e, *end, e1, item.theta_start, item.theta_end, *common, stop, item.line))
         pos, e, stop = end, e1, False
-    if not rows:
+        if len(rows) >= ROW_BLOCK:
+            close_block()
+    if rows:
+        close_block()
+    if not blocks:
         z = np.zeros((0, 4))
         return MoveTable(z, z.copy(), np.zeros((0, 2)), *(np.zeros(0) for _ in range(5)),
                          np.zeros(0, bool), np.zeros(0, int), settings)
-    a = np.array([r[:-2] for r in rows], dtype=float)
+    a = blocks[0][0] if len(blocks) == 1 else np.concatenate([b[0] for b in blocks])
+    stops, lines = (np.concatenate([b[k] for b in blocks]) for k in (1, 2))
     return MoveTable(a[:, 0:4], a[:, 4:8], a[:, 8:10], a[:, 10], a[:, 11], a[:, 12], a[:, 13], a[:, 14],
-                     np.array([r[-2] for r in rows], dtype=bool), np.array([r[-1] for r in rows], dtype=int),
-                     settings)
+                     stops, lines, settings)
 
 
 @dataclass

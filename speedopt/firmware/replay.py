@@ -16,7 +16,7 @@ The firmware plans in mm; the machine is SI: positions are converted at the boun
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -37,7 +37,7 @@ MAX_SAMPLES_PER_PHASE = 64
 # ns), they are no motion a stepper makes, yet sampled at the move's acceleration they would
 # count as a peak load.
 MIN_PHASE_S = 1e-9
-CHUNK = 200_000  # samples evaluated at once (bounds memory)
+CHUNK = 20_000  # samples evaluated at once (about 25 MB: bounds memory)
 LIMIT_NAMES = ("force", "power", "velocity", "acceleration")
 
 
@@ -69,9 +69,10 @@ class ReplayReport:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
 
-def phase_samples(p: Plan, max_step: float = MAX_STEP) -> dict[str, np.ndarray]:
-    """Sample points of every kinematic phase: move index, distance into the move (mm), speed (mm/s),
-    acceleration (mm/s^2) and the time each stands for (s; 0 at the phase ends)."""
+def _phases(p: Plan, max_step: float = MAX_STEP) -> dict[str, np.ndarray]:
+    """Every kinematic phase (accelerating, cruising, decelerating) longer than MIN_PHASE_S: its
+    move, duration (s), start speed (mm/s), acceleration (mm/s^2), start distance into the move
+    (mm) and its number of midpoint samples."""
     k = np.flatnonzero(p.kinematic)
     accel_d = (p.cruise_v[k] ** 2 - p.start_v[k] ** 2) * (0.5 / p.accel[k])
     cruise_d = p.cruise_v[k] * p.cruise_t[k]
@@ -81,17 +82,42 @@ def phase_samples(p: Plan, max_step: float = MAX_STEP) -> dict[str, np.ndarray]:
     d0 = np.stack([0.0 * accel_d, accel_d, accel_d + cruise_d], axis=1).ravel()
     mv = np.repeat(k, 3)
     keep = dt > MIN_PHASE_S
-    dt, v0, acc, d0, mv = dt[keep], v0[keep], acc[keep], d0[keep], mv[keep]
+    dt = dt[keep]
     n = np.clip(np.ceil(dt / max_step), 1, MAX_SAMPLES_PER_PHASE).astype(int)
+    return dict(dt=dt, v0=v0[keep], acc=acc[keep], d0=d0[keep], move=mv[keep], n=n)
+
+
+def _samples(ph: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The sample points of the phases ``ph`` (see :func:`phase_samples`)."""
+    dt, v0, acc, d0, mv, n = (ph[key] for key in ("dt", "v0", "acc", "d0", "move", "n"))
     counts = n + 2  # both ends plus n midpoints
-    ph = np.repeat(np.arange(len(dt)), counts)
+    at = np.repeat(np.arange(len(dt)), counts)
     j = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-    nn = n[ph]
+    nn = n[at]
     frac = np.where(j == 0, 0.0, np.where(j == nn + 1, 1.0, (j - 0.5) / nn))
-    weight = np.where((j == 0) | (j == nn + 1), 0.0, dt[ph] / nn)
-    tau = frac * dt[ph]
-    dist = d0[ph] + v0[ph] * tau + 0.5 * acc[ph] * tau**2
-    return dict(move=mv[ph], dist=dist, speed=v0[ph] + acc[ph] * tau, accel=acc[ph], weight=weight)
+    weight = np.where((j == 0) | (j == nn + 1), 0.0, dt[at] / nn)
+    tau = frac * dt[at]
+    dist = d0[at] + v0[at] * tau + 0.5 * acc[at] * tau**2
+    return dict(move=mv[at], dist=dist, speed=v0[at] + acc[at] * tau, accel=acc[at], weight=weight)
+
+
+def phase_samples(p: Plan, max_step: float = MAX_STEP) -> dict[str, np.ndarray]:
+    """Sample points of every kinematic phase: move index, distance into the move (mm), speed (mm/s),
+    acceleration (mm/s^2) and the time each stands for (s; 0 at the phase ends)."""
+    return _samples(_phases(p, max_step))
+
+
+def _sample_chunks(p: Plan, max_step: float, chunk: int) -> Iterator[dict[str, np.ndarray]]:
+    """:func:`phase_samples` in pieces of whole phases, about ``chunk`` samples each (the samples
+    of a long print are never all in memory)."""
+    ph = _phases(p, max_step)
+    ends = np.cumsum(ph["n"] + 2)
+    lo = 0
+    while lo < len(ends):
+        before = ends[lo - 1] if lo else 0
+        hi = max(lo + 1, int(np.searchsorted(ends, before + chunk, side="right")))
+        yield _samples({key: v[lo:hi] for key, v in ph.items()})
+        lo = hi
 
 
 def _tip_states(p: Plan, smp: dict[str, np.ndarray], offset: tuple[float, float, float]) -> list[np.ndarray]:
@@ -124,13 +150,12 @@ def replay_plan(p: Plan, machine: Machine | None = None, limits: Limits | None =
     machine = machine or reference_machine()
     limits = limits or machine.limits
     dyn = dynamics_for(machine)
-    smp = phase_samples(p, max_step)
-    n = len(smp["move"])
+    n = 0
     peaks = {name: np.zeros(4) for name in LIMIT_NAMES}
     above = {name: 0.0 for name in LIMIT_NAMES}
     tol = 1e-9
-    for a in range(0, n, CHUNK):
-        part = {key: v[a:a + CHUNK] for key, v in smp.items()}
+    for part in _sample_chunks(p, max_step, CHUNK):
+        n += len(part["move"])
         pose = pose_from_tip(machine, _tip_states(p, part, offset))
         out = dyn.full(*pose)
         vals = {"force": np.abs(out["f"]), "power": np.abs(out["f"] * out["qd"]), "velocity": np.abs(out["qd"]),

@@ -76,7 +76,8 @@ def refine_by_turning(path: ToolPath, s: np.ndarray, max_turn: float) -> np.ndar
     idx = np.flatnonzero(extra > 0)
     reps = extra[idx]
     base = np.repeat(idx, reps)
-    frac = np.concatenate([np.arange(1, k + 1) / (k + 1) for k in reps])
+    step = np.arange(len(base)) - np.repeat(np.cumsum(reps) - reps, reps) + 1  # 1 .. k in each interval
+    frac = step / np.repeat(reps + 1, reps)
     new = s[base] + frac * (s[base + 1] - s[base])
     return np.union1d(s, new)
 

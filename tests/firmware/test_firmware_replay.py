@@ -83,3 +83,35 @@ def test_replay_command_line(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["replay", str(f), "--square-corner-velocity", "-1"])
     assert exc.value.code == 2
+
+
+def test_replay_in_pieces_is_the_replay_in_one(monkeypatch):
+    """The planner rows gathered in small blocks and the samples evaluated a few phases at a time
+    (what bounds the replay's memory on a long print) give the same table, samples, peaks and
+    shares as one block and one piece."""
+    import speedopt.firmware.klipper as klipper
+    import speedopt.firmware.replay as replay
+    from speedopt.retime import RetimeOptions
+
+    text = ZIGZAG.replace("F6000", "F30000")
+    lines = text.splitlines() + [f"G1 X{10 - i % 2 * 20} Y{-10 + i} E0.5" for i in range(40)]
+    opts = RetimeOptions()
+    hard = KlipperSettings(max_accel=60000.0, max_velocity=5000.0)  # loads past the limits somewhere
+    whole_table = moves_from_items(parse_gcode(lines, "z.gcode"), hard)
+    whole = replay.replay_plan(plan(whole_table), opts.machine, opts.limits)
+    monkeypatch.setattr(klipper, "ROW_BLOCK", 3)
+    monkeypatch.setattr(replay, "CHUNK", 50)
+    table = moves_from_items(parse_gcode(lines, "z.gcode"), hard)
+    for name in ("start", "end", "theta", "speed", "accel", "stop_before", "line"):
+        np.testing.assert_array_equal(getattr(table, name), getattr(whole_table, name))
+    pieces = list(replay._sample_chunks(plan(table), replay.MAX_STEP, replay.CHUNK))
+    assert len(pieces) > 5
+    one = replay.phase_samples(plan(table))
+    for key, values in one.items():
+        np.testing.assert_array_equal(np.concatenate([p[key] for p in pieces]), values)
+    parts = replay.replay_plan(plan(table), opts.machine, opts.limits)
+    assert parts.samples == whole.samples and parts.peak_force_N == whole.peak_force_N
+    assert parts.peak_ratio == whole.peak_ratio
+    assert whole.time_above["force"] > 0  # the shares are summed piece by piece: equal to rounding
+    for name, share in whole.time_above.items():
+        assert parts.time_above[name] == pytest.approx(share, rel=1e-12, abs=1e-15)
