@@ -3,7 +3,10 @@
 The file route (``speedopt retime``, :func:`speedopt.retime.retime_file`, here with ``--jobs 2``)
 streams: one pass cuts the file into segments of about 1000 moves, times them in two processes
 (long chains in parts) and writes each segment's lines as soon as they are timed, so what it
-holds is bounded by the segments in flight, not by the file.  The peak is that of the largest
+holds is bounded by the segments in flight, not by the file (measured with ``--no-realised``).
+The default run then replays the written file for the report's ``realised`` block: Klipper's
+look-ahead is planned over all of the file's moves at once, so that part grows with the number of
+moves (the samples are evaluated in bounded pieces).  The peak is that of the largest
 process.  Each measurement runs in a fresh
 child process whose peak RSS is read with ``resource.getrusage(RUSAGE_CHILDREN)`` by a small
 wrapper process (so the number is that one child's).
@@ -112,8 +115,9 @@ def peak_rss(cmd: list[str]) -> dict:
 
 def _measure(kind: str, path: Path, route: str, out_dir: Path) -> dict:
     size = path.stat().st_size
-    if route == "file":
+    if route in ("file", "file-no-realised"):
         cmd = [_speedopt(), "retime", str(path), "-o", str(out_dir / "out.gcode"), "--jobs", "2"]
+        cmd += ["--no-realised"] if route == "file-no-realised" else []
     else:
         cmd = [sys.executable, "-c", LIST_API, str(path)]
     m = peak_rss(cmd)
@@ -136,6 +140,7 @@ def run(quick: bool = False) -> dict:
             f = tmp / f"padded-{mb}.gcode"
             generate_padded(f, mb)
             runs.append(_measure("padded", f, "file", tmp))
+            runs.append(_measure("padded", f, "file-no-realised", tmp))
             if mb in list_sizes:
                 runs.append(_measure("padded", f, "list", tmp))
             f.unlink()
@@ -145,20 +150,30 @@ def run(quick: bool = False) -> dict:
                 generate_box(f, reps)
                 runs.append(_measure(f"box fixture {reps}x", f, "file", tmp))
                 f.unlink()
-    rows = [[r["kind"], f"{r['file_mb']:.1f}", "speedopt retime (streaming)" if r["route"] == "file"
-             else "retime_gcode(read_lines(...)) (list API)", f"{r['peak_rss_mb']:.0f}",
+    routes = {"file": "speedopt retime (streaming; the default realised replay)",
+              "file-no-realised": "speedopt retime --no-realised (streaming)",
+              "list": "retime_gcode(read_lines(...)) (list API)"}
+    rows = [[r["kind"], f"{r['file_mb']:.1f}", routes[r["route"]], f"{r['peak_rss_mb']:.0f}",
              f"{r['peak_rss_mb'] - base['peak_rss_mb']:+.0f}", f"{r['wall_s']:.1f}"] for r in runs]
-    file_runs = [r for r in runs if r["route"] == "file" and r["kind"] == "padded"]
-    spread = max(r["peak_rss_mb"] for r in file_runs) - min(r["peak_rss_mb"] for r in file_runs)
+
+    def spread(route: str) -> float:
+        peaks = [r["peak_rss_mb"] for r in runs if r["route"] == route and r["kind"] == "padded"]
+        return max(peaks) - min(peaks)
+
+    sized = [r["file_mb"] for r in runs if r["kind"] == "padded"]
     md = ("Peak resident memory of one re-timing process against the G-code file size (reference machine). "
           "The padded files are real print blocks (a 10-move chain, a travel, a retraction, G92 E0) each "
           "followed by ~100 kB of comments and retraction pairs; see the module docstring.\n\n"
           + table(["file", "size [MB]", "route", "peak RSS [MB]", "vs baseline [MB]", "wall [s]"], rows)
-          + f"\n\nStreaming: peak RSS spread {spread:.0f} MB over {file_runs[0]['file_mb']:.0f}-"
-            f"{file_runs[-1]['file_mb']:.0f} MB files (flat: bounded by the segments in flight and the I/O "
-            "buffers). The list API holds the input and output lines, so its peak grows with the file.")
+          + f"\n\nThe re-timing streams: with `--no-realised` the peak RSS spreads {spread('file-no-realised'):.0f} MB "
+            f"over {min(sized):.0f}-{max(sized):.0f} MB files (flat: bounded by the segments in flight and the I/O "
+            "buffers). The default run then replays the written file through Klipper's look-ahead for the "
+            "report's realised block, which plans every move of the file at once: its peak grows with the "
+            f"number of moves ({spread('file'):.0f} MB over the same files). The list API holds the input and output "
+            "lines, so its peak grows with the file.")
     return {"title": "Memory: peak RSS against G-code file size", "markdown": md,
-            "data": {"runs": runs, "streaming_spread_mb": spread}}
+            "data": {"runs": runs, "streaming_spread_mb": spread("file-no-realised"),
+                     "default_spread_mb": spread("file")}}
 
 
 if __name__ == "__main__":
