@@ -500,29 +500,41 @@ def band_split(S: np.ndarray, V: np.ndarray, s0: np.ndarray, s1: np.ndarray, p0:
     ``owner`` (the move of each line) is kept for every piece, ``first`` for the first only."""
     i0, i1 = np.searchsorted(S, s0, "right"), np.searchsorted(S, s1, "left")
     long = np.flatnonzero((s1 - s0 > 2 * BAND_PIECE) & (i1 > i0 + 1))
-    cuts: dict[int, list[float]] = {}
-    for j in long:
-        lv = np.floor(np.log(np.maximum(V[i0[j]:i1[j]], 1e-4)) / math.log(BAND))
-        last, here = s0[j], []
-        for k in np.flatnonzero(np.diff(lv) != 0) + 1:
-            c = float(S[i0[j] + k])
-            if c - last >= BAND_PIECE and s1[j] - c >= BAND_PIECE:
-                here.append(c)
-                last = c
-        if here:
-            cuts[int(j)] = here
-    if not cuts:
+    if not len(long):
+        return s0, s1, p0, p1, d0, d1, owner, first
+    # The samples where the profile's band changes, once for all the long lines' samples: a line's
+    # crossings are those strictly inside its samples i0 .. i1 - 1.
+    start = int(i0[long].min())
+    band = np.floor(np.log(np.maximum(V[start:int(i1[long].max())], 1e-4)) / math.log(BAND))
+    change = np.flatnonzero(np.diff(band) != 0) + 1 + start
+    left, right = np.searchsorted(change, i0[long], "right"), np.searchsorted(change, i1[long], "left")
+    per = right - left
+    at = np.repeat(left - np.cumsum(per) + per, per) + np.arange(per.sum())
+    line = np.repeat(long, per)
+    c = S[change[at]]
+    keep = s1[line] - c >= BAND_PIECE
+    # A crossing is cut where it is BAND_PIECE past the line's last cut (or its start): in order.
+    cut_line, cut_at = [], []
+    prev, since = -1, 0.0
+    for j, x, line_start in zip(line[keep].tolist(), c[keep].tolist(), s0[line[keep]].tolist(), strict=True):
+        if j != prev:
+            prev, since = j, line_start
+        if x - since >= BAND_PIECE:
+            cut_line.append(j)
+            cut_at.append(x)
+            since = x
+    if not cut_line:
         return s0, s1, p0, p1, d0, d1, owner, first
     count = np.ones(len(s0), int)
-    for j, c in cuts.items():
-        count[j] += len(c)
+    np.add.at(count, cut_line, 1)
     line = np.repeat(np.arange(len(s0)), count)
-    piece = np.arange(len(line)) - np.repeat(np.cumsum(count) - count, count)
+    begin = np.cumsum(count) - count
+    piece = np.arange(len(line)) - np.repeat(begin, count)
     a, b = s0[line].copy(), s1[line].copy()
-    for j, c in cuts.items():
-        at = int(np.flatnonzero(line == j)[0])
-        a[at + 1:at + 1 + len(c)] = c
-        b[at:at + len(c)] = c
+    cut_line = np.array(cut_line)
+    rank = np.arange(len(cut_line)) - np.searchsorted(cut_line, cut_line)  # 0 for a line's first cut
+    a[begin[cut_line] + rank + 1] = cut_at
+    b[begin[cut_line] + rank] = cut_at
     last = piece == count[line] - 1
     span = s1[line] - s0[line]
     u0, u1 = (a - s0[line]) / span, (b - s0[line]) / span
@@ -667,6 +679,16 @@ class ChainEncoder:
             self._group(timed[k:e])
             k = e
 
+    @staticmethod
+    def _side_cut(b: np.ndarray, s_u: np.ndarray, p_u: np.ndarray, s_w: np.ndarray,
+                  p_w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Moves ending at ``b`` (chain s) on polygon sides from (s_u, p_u) to (s_w, p_w): whether each
+        side is cut there (neither piece shorter than :data:`MIN_PIECE`) and the point."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lam = np.where(s_w > s_u, (b - s_u) / (s_w - s_u), 0.0)
+        side = np.linalg.norm((p_w - p_u)[:, :3], axis=1)
+        return np.minimum(lam, 1.0 - lam) * side >= MIN_PIECE, p_u + lam[:, None] * (p_w - p_u)
+
     def _group(self, group: list[tuple]) -> None:
         """:meth:`_geometry` for consecutive moves on one path and one profile."""
         path, offset, vs, vp, vd, _ = group[0][5]
@@ -697,43 +719,57 @@ class ChainEncoder:
         ends = np.zeros((n, 4))
         if (~arc).any():
             ends[~arc] = path.evaluate(b[~arc] - offset - JOINT_STEP, 0)
-        # The points of each move, in order (lists of arrays; small per move).
-        s_all, p_all, d_all, first, owner = [], [], [], [], []
-        last_s, last_p, last_turn = self.last_s, self.last_p, self.last_turn
-        for i in range(n):
-            if restart[i]:
-                last_s, last_p, last_turn = float(a[i]), starts[i], 0.0
-            s_pts, p_pts, turns = list(vs[lo[i]:hi[i]]), list(vp[lo[i]:hi[i]]), list(vd[lo[i]:hi[i]])
-            if not arc[i]:
-                s_pts.append(float(b[i]))
-                p_pts.append(ends[i])
-                turns.append(0.0)
-            elif hi[i] < len(vs):
-                # The move ends on a polygon side: cut the side there (a collinear join, free for
-                # Klipper), so that each move's E lies on its own lines, in proportion to length.
-                s_u, p_u = (s_pts[-1], p_pts[-1]) if s_pts else (last_s, last_p)
-                s_w, p_w = float(vs[hi[i]]), vp[hi[i]]
-                lam = (b[i] - s_u) / (s_w - s_u) if s_w > s_u else 0.0
-                side = float(np.linalg.norm((p_w - p_u)[:3]))
-                if min(lam, 1.0 - lam) * side >= MIN_PIECE:
-                    s_pts.append(float(b[i]))
-                    p_pts.append(p_u + lam * (p_w - p_u))
-                    turns.append(0.0)
-            if s_pts:
-                s_all.extend(s_pts)
-                p_all.extend(p_pts)
-                d_all.extend(turns)
-                first.extend([restart[i]] + [False] * (len(s_pts) - 1))
-                owner.extend([i] * len(s_pts))
-                last_p = ends[i] if not arc[i] else self._written_point(p_pts[-1])
-                last_s, last_turn = s_pts[-1], turns[-1]
-        if not s_all:
+        # The points of each move, in order: its vertices, then off the blends its own end, or where
+        # it ends on a polygon side a cut of the side there (a collinear join, free for Klipper), so
+        # that each move's E lies on its own lines, in proportion to length.
+        nv = hi - lo
+        extra, extra_p = ~arc, ends.copy()  # a point after the vertices (at s = b), and where it is
+        on_side = arc & (hi < len(vs))
+        own = np.flatnonzero(on_side & (nv > 0))  # the side from the move's last vertex
+        if len(own):
+            w = hi[own]
+            extra[own], point = self._side_cut(b[own], vs[w - 1], vp[w - 1], vs[w], vp[w])
+            extra_p[own] = point
+        # The last point of each move with points (s, point, turn there): where it leaves the toolhead.
+        out_s, out_p, out_d = b.copy(), extra_p.copy(), np.zeros(n)
+        at_vertex = np.flatnonzero(~extra & (nv > 0))
+        out_s[at_vertex], out_p[at_vertex], out_d[at_vertex] = (x[hi[at_vertex] - 1] for x in (vs, vp, vd))
+        has_points = extra | (nv > 0)
+
+        def before(i: int) -> tuple:
+            """Where the toolhead is before move ``i``'s points (after a restart there: its start): the
+            point rounded as written, but a move's own end off the blends as evaluated."""
+            moved, rest = np.flatnonzero(has_points[:i]), np.flatnonzero(restart[:i + 1])
+            j, k = moved[-1] if len(moved) else -1, rest[-1] if len(rest) else -1
+            if k > j:
+                return float(a[k]), starts[k], 0.0
+            if j < 0:
+                return self.last_s, self.last_p, self.last_turn
+            return out_s[j], self._written_point(out_p[j]) if arc[j] else out_p[j], out_d[j]
+
+        # A move with no vertex of its own ends on the side from the point before it: in order, as
+        # that point may be such a cut too (rare: the fixtures have none).
+        for i in np.flatnonzero(on_side & (nv == 0)):
+            s_u, p_u, _ = before(i)
+            cut, point = self._side_cut(b[i:i + 1], np.array([s_u]), p_u[None, :], vs[hi[i]:hi[i] + 1],
+                                        vp[hi[i]:hi[i] + 1])
+            if cut[0]:
+                extra[i] = has_points[i] = True
+                extra_p[i] = out_p[i] = point[0]
+        last_s, last_p, last_turn = before(n)
+        count = nv + extra
+        owner = np.repeat(np.arange(n), count)
+        if not len(owner):
             self.pending.extend(self._no_lines(g, restart[i]) for i, g in enumerate(group))
             self.last_s, self.last_p, self.last_turn = last_s, last_p, last_turn
             return
-        s1, d1 = np.array(s_all), np.array(d_all)
-        p1 = self._written(np.array(p_all))
-        first, owner = np.array(first), np.array(owner)
+        pos = np.arange(len(owner)) - np.repeat(np.cumsum(count) - count, count)
+        s1, p1, d1 = b[owner], extra_p[owner], np.zeros(len(owner))
+        vertex = np.flatnonzero(pos < nv[owner])
+        v = lo[owner[vertex]] + pos[vertex]
+        s1[vertex], p1[vertex], d1[vertex] = vs[v], vp[v], vd[v]
+        p1 = self._written(p1)
+        first = restart[owner] & (pos == 0)
         # Each line starts where the one before it ends, a restarted move's first at its start.
         init_s = self.last_s if self.last_s is not None else float(a[0])
         init_p = self.last_p if self.last_p is not None else starts[0]
