@@ -1,0 +1,76 @@
+"""The written lines of the Klipper encoding (ChainEncoder's geometry step) for moves that end inside
+a blend: the polygon is the same however the path is cut into moves."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from speedopt.firmware.encode import ChainEncoder, inside_arcs
+from speedopt.gcode import parse_gcode
+from speedopt.gcode.reader import Move
+from speedopt.machine import load_machine
+from speedopt.paths.blend import blend_corners
+from speedopt.paths.geometry import polyline_distance
+
+# A zig-zag turning 33 deg at each corner: blended within 0.1 mm, each corner's polygon has four
+# vertices 0.33 mm apart, the corner (a move's end) halfway between the second and the third.
+ZIGZAG = ["G21", "G90", "M82", "G92 E0", "G1 X-10 Y-5 Z0.3 F6000", "G1 X0 Y-2 E1 F1800", "G1 X10 Y-5 E2",
+          "G1 X20 Y-2 E3", "G1 X30 Y-5 E4"]
+TOLERANCE = 0.1e-3
+
+
+def _lines(path, pieces: list[tuple[Move, float, float]]) -> list:
+    """The written lines of the moves ``pieces`` (a move, its interval on ``path``) in one group."""
+    machine = load_machine()
+    enc = ChainEncoder(machine, machine.limits, TOLERANCE)
+    enc.set_path(path, 0.0, False)
+    S = np.linspace(0.0, path.length, 400)
+    V = np.full(len(S), 0.05)
+    for m, a, b in pieces:
+        enc.add(m, a, b, S, V, 0.01)
+    enc._geometry()
+    return enc.pending
+
+
+def test_moves_ending_inside_blends_write_the_same_polygon():
+    """Each move that ends in a blend cut in three along the polygon side its end lies on (at 20 %
+    and 35 % of the side, the end being near 50 %): the later two parts have no polygon vertex of
+    their own, each is cut from the point the part before it ends at.  The lines join up end to
+    start, every part's lines run from its own start to its own end, and the polygon is the one of the whole moves:
+    the same vertices, every written point on it (within the 3-decimal rounding)."""
+    moves = [m for m in parse_gcode(ZIGZAG) if isinstance(m, Move) and m.e_delta > 0]
+    path = blend_corners(moves, TOLERANCE)
+    whole = _lines(path, [(m, float(a), float(b)) for m, (a, b) in zip(moves, path.intervals, strict=True)])
+    polygon = np.vstack([whole[0].p0[:1]] + [m.p1 for m in whole])
+    vertex_s = np.concatenate([m.s1[m.d1 > 0] for m in whole])
+    vertices = np.vstack([m.p1[m.d1 > 0] for m in whole])
+    assert len(vertices) == 4 * (len(moves) - 1)
+
+    parts = []
+    for m, (a, b) in zip(moves, path.intervals, strict=True):
+        k = np.searchsorted(vertex_s, b)
+        if 0 < k < len(vertex_s):
+            u, w = vertex_s[k - 1], vertex_s[k]
+            assert a < u < b < w and 0.4 < (b - u) / (w - u) < 0.6
+            c1, c2 = u + 0.2 * (w - u), u + 0.35 * (w - u)
+            parts += [(m, float(a), float(c1)), (m, float(c1), float(c2)), (m, float(c2), float(b))]
+        else:
+            parts.append((m, float(a), float(b)))
+    assert len(parts) == len(moves) + 2 * (len(moves) - 1)
+    split = _lines(path, parts)
+    assert len(split) == len(parts)
+    assert inside_arcs(path, np.array([b for _, _, b in parts])).sum() == 3 * (len(moves) - 1)
+    assert sum(not (m.d1 > 0).any() for m in split) >= 2 * (len(moves) - 1)  # the case this test is about
+
+    lines = [(m.p0[k], m.p1[k]) for m in split for k in range(len(m.s0))]
+    for (_, end), (start, _) in zip(lines[:-1], lines[1:]):
+        assert np.array_equal(end, start)
+    points = np.vstack([m.p1 for m in split])
+    assert polyline_distance(points[:, :3], polygon[:, :3]).max() <= 1e-6
+    for v in vertices:
+        assert np.min(np.linalg.norm(points - v, axis=1)) == 0.0
+    for m, (_, a, b) in zip(split, parts, strict=True):
+        assert len(m.s1) and m.s0[0] == a and m.s1[-1] == b  # every part writes lines, from its start to its end
+        assert math.isclose(m.length, float(np.linalg.norm((m.p1 - m.p0)[:, :3], axis=1).sum()))
