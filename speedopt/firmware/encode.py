@@ -787,15 +787,16 @@ class ChainEncoder:
         peak, low = peak_speeds(S, V, s0, s1), -peak_speeds(S, -V, s0, s1)
         v0, v1 = np.interp(s0, S, V), np.interp(s1, S, V)
         seg = np.linalg.norm((p1 - p0)[:, :3], axis=1)
-        bounds = np.searchsorted(owner, np.arange(n + 1))
+        # (plain ints and floats: slicing by them is faster; a move's one line is its own sum)
+        bounds, seg_length, restart = np.searchsorted(owner, np.arange(n + 1)).tolist(), seg.tolist(), restart.tolist()
         for i, g in enumerate(group):
             x, y = bounds[i], bounds[i + 1]
             if x == y:
                 self.pending.append(self._no_lines(g, restart[i]))
                 continue
-            written = float(seg[x:y].sum())
+            written = seg_length[x] if y == x + 1 else float(seg[x:y].sum())
             top = g[8] * written / g[9] if g[9] > 0 else g[8]
-            self.pending.append(_MoveLines(g[0], g[4], g[3], bool(restart[i]), s0[x:y], s1[x:y], p0[x:y], p1[x:y],
+            self.pending.append(_MoveLines(g[0], g[4], g[3], restart[i], s0[x:y], s1[x:y], p0[x:y], p1[x:y],
                                            d0[x:y], d1[x:y], peak[x:y], low[x:y], v0[x:y], v1[x:y], written, top))
         self.last_s, self.last_p, self.last_turn = last_s, last_p, last_turn
 
@@ -875,7 +876,8 @@ class ChainEncoder:
                 else 1.0
         last_line = np.append(first_line[1:], len(length)) - 1
         frac_end[last_line] = 1.0
-        frac_start = np.where(np.isin(np.arange(len(length)), first_line), 0.0, np.concatenate([[0.0], frac_end[:-1]]))
+        frac_start = np.concatenate([[0.0], frac_end[:-1]])
+        frac_start[first_line] = 0.0
         q = p0[line] + u[:, None] * (p1[line] - p0[line])
         q = np.where((u >= 1.0)[:, None], p1[line], self._written(q))
         g = q - self.gcode_offset
@@ -885,9 +887,10 @@ class ChainEncoder:
                  "accel": grid_accel(accel), "accel_two": grid_accel(accel_two), "kind": kind,
                  "sign": np.where(is_end, 0.0, sign[line]), "tip": q,
                  "whole_line": np.where(count[line] == 1, line, -1)}  # its line in ``loads``, if it is one
-        bounds = np.searchsorted(move_of_line[line], np.arange(len(moves) + 1))
+        bounds, columns = np.searchsorted(move_of_line[line], np.arange(len(moves) + 1)).tolist(), list(table.items())
         for i, m in enumerate(moves):
-            m.pieces = {k: v[bounds[i]:bounds[i + 1]] for k, v in table.items()}
+            x, y = bounds[i], bounds[i + 1]
+            m.pieces = {k: v[x:y] for k, v in columns}
             m.loads = loads
 
     @staticmethod
