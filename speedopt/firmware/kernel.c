@@ -154,6 +154,23 @@ void flush_current(long n, const double *delta, const double *smooth, const doub
     }
 }
 
+/* calc_junction's forward recurrence of speedopt.firmware.klipper.plan: each move's largest start
+   (max_start) and smoothed start (max_smooth), squared; 0 at the first move, after a forced stop
+   and where the junction cap is NaN (a junction with an extrude-only move). */
+void junction_forward(long n, const double *cap, const double *delta, const double *smooth,
+                      const unsigned char *stop, double *max_start, double *max_smooth)
+{
+    for (long k = 0; k < n; k++) {
+        max_start[k] = 0.0;
+        max_smooth[k] = 0.0;
+        if (stop[k] || k == 0 || cap[k] != cap[k])
+            continue;
+        double v2 = PY_MIN(cap[k], max_start[k - 1] + delta[k - 1]);
+        max_start[k] = v2;
+        max_smooth[k] = PY_MIN(v2, max_smooth[k - 1] + smooth[k - 1]);
+    }
+}
+
 /* speedopt.firmware.encode.ChainEncoder._klipper_profile: Klipper's look-ahead over the rows
    base .. n-1 (the first starting at most at carry), at rest at the end if final, else free; with
    free_, a chain's start (restart) may begin at its top speed after a virtual row that can stop

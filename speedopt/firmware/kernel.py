@@ -1,7 +1,8 @@
 """The compiled loops of :mod:`speedopt.firmware` (``kernel.c``), loaded with ctypes.
 
 ``line_caps`` (the acceleration caps of written lines, :class:`~speedopt.firmware.encode._LineLoads`),
-``flush_current`` and ``klipper_profile`` (Klipper's look-ahead, :mod:`speedopt.firmware.klipper`),
+``junction_forward``, ``flush_current`` and ``klipper_profile`` (Klipper's look-ahead,
+:mod:`speedopt.firmware.klipper`),
 ``level_plan`` (the end pieces' levels, :class:`~speedopt.firmware.encode.ChainEncoder`):
 the loop forms of numpy and Python code that stays the reference and the fallback, with the same
 operations in the same order (built without fast-math and without fused multiply-adds).  The
@@ -38,6 +39,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.line_caps.argtypes = [ctypes.c_long, *[dp] * 4, *[ctypes.c_double] * 9, dp, bp]
     lib.flush_current.restype = None
     lib.flush_current.argtypes = [ctypes.c_long, *[dp] * 8, bp]
+    lib.junction_forward.restype = None
+    lib.junction_forward.argtypes = [ctypes.c_long, dp, dp, dp, bp, dp, dp]
     lib.level_plan.restype = None
     lib.level_plan.argtypes = [ctypes.c_long, dp, dp, dp, bp, ctypes.c_long, ctypes.c_double, ctypes.c_int, dp]
     lib.klipper_profile.restype = ctypes.c_int

@@ -406,24 +406,21 @@ def plan(t: MoveTable) -> Plan:
     m = _move_setup(t)
     legacy = t.settings.lookahead == "legacy"
     cap = _junction_caps(t, m)
-    delta = m["delta_v2"].tolist()
-    smooth = m["smooth_delta"].tolist()
-    max_cruise = m["max_cruise_v2"].tolist()
     stops = np.flatnonzero(t.stop_before).tolist()
     if not stops or stops[0] != 0:
         stops = [0, *stops]
     bounds = stops + [n]
-    # calc_junction's forward recurrence: max_start_v2 and the smoothed (mcr) start.
-    max_start = [0.0] * n
-    max_smooth = [0.0] * n
-    capl = cap.tolist()
-    for k in range(n):
-        if t.stop_before[k] or k == 0 or capl[k] != capl[k]:  # NaN: junction with an extrude-only move
-            continue
-        v2 = min(capl[k], max_start[k - 1] + delta[k - 1])
-        max_start[k] = v2
-        max_smooth[k] = min(v2, max_smooth[k - 1] + smooth[k - 1])
-    lib = None if legacy else load_kernel()
+    kern = load_kernel()
+    lib = None if legacy else kern
+    if kern is not None:  # (arrays only: a long file's lists of floats would take ~5x their memory)
+        delta, smooth, max_cruise = (np.ascontiguousarray(m[k], dtype=float)
+                                     for k in ("delta_v2", "smooth_delta", "max_cruise_v2"))
+        max_start, max_smooth = np.zeros(n), np.zeros(n)
+        kern.junction_forward(n, np.ascontiguousarray(cap, dtype=float), delta, smooth,
+                              np.ascontiguousarray(t.stop_before, dtype=np.uint8), max_start, max_smooth)
+    else:
+        delta, smooth, max_cruise = (m[k].tolist() for k in ("delta_v2", "smooth_delta", "max_cruise_v2"))
+        max_start, max_smooth = _junction_forward(cap.tolist(), delta, smooth, t.stop_before)
     if lib is not None:  # the compiled flush (the same operations as _flush_current)
         rows = [np.ascontiguousarray(x, dtype=float) for x in (delta, smooth, max_start, max_smooth, max_cruise)]
         s2, c2, e2, decided = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, np.uint8)
@@ -431,6 +428,8 @@ def plan(t: MoveTable) -> Plan:
             if b > a:
                 lib.flush_current(b - a, *(x[a:b] for x in rows), s2[a:b], c2[a:b], e2[a:b], decided[a:b])
     else:
+        delta, smooth, max_cruise, max_start, max_smooth = (
+            x.tolist() if isinstance(x, np.ndarray) else x for x in (delta, smooth, max_cruise, max_start, max_smooth))
         start2, cruise2, end2 = [0.0] * n, [0.0] * n, [0.0] * n
         flush = _flush_legacy if legacy else _flush_current
         for a, b in zip(bounds[:-1], bounds[1:]):
@@ -449,6 +448,20 @@ def plan(t: MoveTable) -> Plan:
         decel_t = decel_d / ((ev + cv) * 0.5)
     return Plan(t, m["move_d"], m["axes_r"], accel, m["kinematic"], m["max_cruise_v2"], np.array(max_start),
                 sv, cv, ev, accel_t, cruise_t, decel_t)
+
+
+def _junction_forward(cap: list, delta: list, smooth: list, stop_before) -> tuple[list, list]:
+    """calc_junction's forward recurrence: each move's max_start_v2 and smoothed (mcr) start."""
+    n = len(cap)
+    max_start = [0.0] * n
+    max_smooth = [0.0] * n
+    for k in range(n):
+        if stop_before[k] or k == 0 or cap[k] != cap[k]:  # NaN: junction with an extrude-only move
+            continue
+        v2 = min(cap[k], max_start[k - 1] + delta[k - 1])
+        max_start[k] = v2
+        max_smooth[k] = min(v2, max_smooth[k - 1] + smooth[k - 1])
+    return max_start, max_smooth
 
 
 def _flush_current(idx: range, delta, smooth, max_start, max_smooth, max_cruise, start2, cruise2, end2) -> None:

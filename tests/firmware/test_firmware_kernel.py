@@ -43,15 +43,19 @@ def test_compiled_profile_is_the_python_one():
     assert cases > 4000
 
 
+@pytest.mark.parametrize("lookahead", ["current", "legacy"])
 @pytest.mark.parametrize("name", ["box-20mm.gcode", "repro/relative-mode-position-drift.gcode"])
-def test_compiled_flush_plans_as_python(monkeypatch, name):
-    """Klipper's plan of a slicer file with the compiled flush and with the Python one: identical."""
+def test_compiled_flush_plans_as_python(monkeypatch, name, lookahead):
+    """Klipper's plan of a slicer file with the compiled junction recurrence and flush and with the
+    Python ones: identical (the legacy look-ahead has only the recurrence compiled)."""
     lines = (DATA / name).read_text().splitlines()
-    table = moves_from_items(parse_gcode(lines, name), KlipperSettings(max_velocity=5000))
+    table = moves_from_items(parse_gcode(lines, name), KlipperSettings(max_velocity=5000, lookahead=lookahead))
+    if name == "box-20mm.gcode":  # junctions with extrude-only moves (NaN caps) among them
+        assert (~plan(table).kinematic).any()
     compiled = plan(table)
     monkeypatch.setenv("SPEEDOPT_FIRMWARE_KERNEL", "0")
     python = plan(table)
-    for key in ("start_v", "cruise_v", "end_v", "accel_t", "cruise_t", "decel_t"):
+    for key in ("max_start_v2", "start_v", "cruise_v", "end_v", "accel_t", "cruise_t", "decel_t"):
         np.testing.assert_array_equal(getattr(compiled, key), getattr(python, key))
 
 
