@@ -108,23 +108,37 @@ def kernel_switched_on(variable: str) -> bool:
     return os.environ.get(variable, "1").strip().lower() not in ("0", "false", "no", "off", "never")
 
 
-def load_c_kernel(source: Path, name: str, loaded: list, lock: threading.Lock,
-                  declare: Callable[[ctypes.CDLL], None], instead: str) -> ctypes.CDLL | None:
-    """A hand-written C ``source`` compiled with :data:`KERNEL_FLAGS` (cached like the Functions),
-    loaded with ctypes and its functions typed by ``declare``; tried once, the outcome kept in
-    ``loaded`` ([library or None]).  None (logged, saying ``instead`` what is used) where no
-    compiler works."""
-    with lock:
-        if not loaded:
-            lib = None
-            try:
-                lib = ctypes.CDLL(str(cached_library(source.read_bytes(), name, KERNEL_FLAGS)))
-                declare(lib)
-            except (OSError, CompileError) as exc:
-                log.info("%s unavailable, %s: %s", name, instead, exc)
+class CKernel:
+    """A hand-written C ``source`` compiled with :data:`KERNEL_FLAGS` (cached like the Functions)
+    and loaded with ctypes, its functions typed by ``declare``: tried once per process, the outcome
+    kept.  :meth:`load` gives None where the environment ``variable`` switches it off (see
+    :func:`kernel_switched_on`) or no compiler works (logged, saying ``instead`` what is used)."""
+
+    def __init__(self, source: Path, name: str, variable: str, declare: Callable[[ctypes.CDLL], None],
+                 instead: str):
+        self.source, self.name, self.variable, self.declare, self.instead = source, name, variable, declare, instead
+        self.loaded: list = []  # [library or None] once tried
+        self._lock = threading.Lock()
+
+    def enabled(self) -> bool:
+        """False when the environment variable says 0/no/off/never (the reference code is used)."""
+        return kernel_switched_on(self.variable)
+
+    def load(self) -> ctypes.CDLL | None:
+        """The loaded library, or None (switched off, no compiler, or a failed build)."""
+        if not self.enabled():
+            return None
+        with self._lock:
+            if not self.loaded:
                 lib = None
-            loaded.append(lib)
-        return loaded[0]
+                try:
+                    lib = ctypes.CDLL(str(cached_library(self.source.read_bytes(), self.name, KERNEL_FLAGS)))
+                    self.declare(lib)
+                except (OSError, CompileError) as exc:
+                    log.info("%s unavailable, %s: %s", self.name, self.instead, exc)
+                    lib = None
+                self.loaded.append(lib)
+            return self.loaded[0]
 
 
 def compile_function(fn: ca.Function, build: bool = True) -> ca.Function | None:

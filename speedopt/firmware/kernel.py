@@ -14,22 +14,13 @@ source is compiled once with the system C compiler and cached on disk like the T
 from __future__ import annotations
 
 import ctypes
-import threading
 from pathlib import Path
 
 import numpy as np
 
-from ..numeric import kernel_switched_on, load_c_kernel
+from ..numeric import CKernel
 
 SOURCE = Path(__file__).with_name("kernel.c")
-
-_lock = threading.Lock()
-_loaded: list = []  # [library or None] once tried
-
-
-def kernel_enabled() -> bool:
-    """False when SPEEDOPT_FIRMWARE_KERNEL says 0/no/off/never (the reference code is used)."""
-    return kernel_switched_on("SPEEDOPT_FIRMWARE_KERNEL")
 
 
 def _declare(lib: ctypes.CDLL) -> None:
@@ -48,8 +39,9 @@ def _declare(lib: ctypes.CDLL) -> None:
                                     ctypes.c_int, dp, dp, dp]
 
 
+KERNEL = CKernel(SOURCE, "firmware_kernel", "SPEEDOPT_FIRMWARE_KERNEL", _declare, "the reference code is used")
+
+
 def load_kernel():
     """The loaded library, or None (no compiler, failed build, or disabled); tried once."""
-    if not kernel_enabled():
-        return None
-    return load_c_kernel(SOURCE, "firmware_kernel", _loaded, _lock, _declare, "the reference code is used")
+    return KERNEL.load()

@@ -19,26 +19,16 @@ with ``SPEEDOPT_TOPP_KERNEL=0``, :func:`load_kernel` returns None and the caller
 from __future__ import annotations
 
 import ctypes
-import threading
 from pathlib import Path
 
 import numpy as np
 
-from ..numeric import kernel_switched_on, load_c_kernel
+from ..numeric import CKernel
 
 SOURCE = Path(__file__).with_name("toppra_kernel.c")
 
 # topp_passes status codes (see the C source)
 DONE, UNCONTROLLABLE, START_NOT_CONTROLLABLE = 0, 1, 2
-
-_lock = threading.Lock()
-_loaded: list = []  # [library or None] once tried
-
-
-def kernel_enabled() -> bool:
-    """False when SPEEDOPT_TOPP_KERNEL says 0/no/off/never (toppra is used instead)."""
-    return kernel_switched_on("SPEEDOPT_TOPP_KERNEL")
-
 
 def _declare(lib: ctypes.CDLL) -> None:
     dp = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
@@ -55,11 +45,12 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.row_bounds.argtypes = [pp, gp, dp, dp, dp]
 
 
+KERNEL = CKernel(SOURCE, "toppra_kernel", "SPEEDOPT_TOPP_KERNEL", _declare, "toppra is used")
+
+
 def load_kernel():
     """The loaded kernel library, or None (no compiler, failed build, or disabled); tried once."""
-    if not kernel_enabled():
-        return None
-    return load_c_kernel(SOURCE, "toppra_kernel", _loaded, _lock, _declare, "toppra is used")
+    return KERNEL.load()
 
 
 def _rows(x: np.ndarray) -> np.ndarray:

@@ -47,11 +47,11 @@ def _both(args) -> tuple:
     the same problem."""
     lib = kernel.load_kernel()
     compiled = topp.source_passes(*args)
-    kernel._loaded[:] = [None]  # what load_kernel returns without a compiler
+    kernel.KERNEL.loaded[:] = [None]  # what load_kernel returns without a compiler
     try:
         reference = topp.source_passes(*args)
     finally:
-        kernel._loaded[:] = [lib]
+        kernel.KERNEL.loaded[:] = [lib]
     return compiled, reference
 
 
@@ -119,7 +119,7 @@ def test_without_a_compiler_toppra_is_used(monkeypatch, tmp_path):
     path, machine = paper_helix(), reference_machine()
     limits = default_limits(machine)
     _, x, _ = topp_profile(path, machine, limits, 300)
-    monkeypatch.setattr(kernel, "_loaded", [])
+    monkeypatch.setattr(kernel.KERNEL, "loaded", [])
     monkeypatch.setenv("SPEEDOPT_CACHE", str(tmp_path))
     monkeypatch.setenv("CC", "no-such-compiler")
     monkeypatch.setenv("PATH", str(tmp_path))  # no gcc either
