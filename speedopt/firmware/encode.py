@@ -647,14 +647,6 @@ class ChainEncoder:
             self.paths.pop(0)
         return self.paths[0]
 
-    def _written_point(self, p: np.ndarray) -> np.ndarray:
-        """:meth:`_written` of one point, in plain floats (the same operations as numpy's round)."""
-        (ox, oy, oz, oa), (x, y, z, a) = self.gcode_offset.tolist(), p.tolist()
-        return np.array([round((x - ox) * 1e3 * 1000.0) / 1000.0 * 1e-3 + ox,
-                         round((y - oy) * 1e3 * 1000.0) / 1000.0 * 1e-3 + oy,
-                         round((z - oz) * 1e3 * 1000.0) / 1000.0 * 1e-3 + oz,
-                         math.radians(round(math.degrees(a - oa) * 1000.0) / 1000.0) + oa])
-
     def _written(self, p: np.ndarray) -> np.ndarray:
         """Tip points (machine frame, m and rad) as the file writes them (0.001 mm, 0.001 deg)."""
         g = p - self.gcode_offset
@@ -745,7 +737,7 @@ class ChainEncoder:
                 return float(a[k]), starts[k], 0.0
             if j < 0:
                 return self.last_s, self.last_p, self.last_turn
-            return out_s[j], self._written_point(out_p[j]) if arc[j] else out_p[j], out_d[j]
+            return out_s[j], self._written(out_p[j:j + 1])[0] if arc[j] else out_p[j], out_d[j]
 
         # A move with no vertex of its own ends on the side from the point before it: in order, as
         # that point may be such a cut too (rare: the fixtures have none).
