@@ -4,6 +4,9 @@
 
 * ``inverse_dynamics``: Function (p, pd, pdd) -> f, the four drive forces (N), friction included;
 * ``newton_euler``: the same with every output (rigid-body forces, rail normal reactions, q, qd, qdd);
+* ``drive_states``: the outputs a limit check reads (f, q, qd, qdd), the same expressions as
+  ``newton_euler``'s, so bit-identical values, at about three quarters of its cost per state
+  (fewer outputs to write and scatter);
 * ``path_coefficients``: Function (p, dp, ddp) -> the coefficients of the drive forces along a
   path, f_rigid(s) = a sdd + b sd^2 + c, the normal reactions likewise, and the drive rates
   qd = k sd, qdd = k sdd + k2 sd^2.  Derived symbolically from the Newton-Euler expressions;
@@ -26,6 +29,8 @@ from ..numeric import BatchEvaluator, jit_mode
 from .newton_euler import build_newton_euler
 from .virtual_work import build_virtual_work
 
+DRIVE_STATES = ("f", "q", "qd", "qdd")  # what a limit check reads: forces, drive positions and rates
+
 __all__ = ["Dynamics", "dynamics_for", "build_newton_euler", "build_virtual_work"]
 
 
@@ -43,6 +48,9 @@ class Dynamics:
         self.newton_euler = ne
         self.inverse_dynamics = ca.Function("inverse_dynamics", [p, pd, pdd], [ne(p, pd, pdd)[0]],
                                             ["p", "pd", "pdd"], ["f"])
+        out = dict(zip(ne.name_out(), ne(p, pd, pdd)))
+        self.drive_states = ca.Function("drive_states", [p, pd, pdd], [out[k] for k in DRIVE_STATES],
+                                        ["p", "pd", "pdd"], list(DRIVE_STATES))
         self.path_coefficients = _build_path_coefficients(ne)
         self.jit = jit
         self._evaluators: dict[str, BatchEvaluator] = {}
@@ -59,7 +67,8 @@ class Dynamics:
         a worker process of a big re-timing); False if no compiler works (the VM is used)."""
         if self.jit == "never":
             return False
-        evs = [self.evaluator(fn) for fn in (self.newton_euler, self.inverse_dynamics, self.path_coefficients)]
+        evs = [self.evaluator(fn) for fn in (self.newton_euler, self.drive_states, self.inverse_dynamics,
+                                             self.path_coefficients)]
         for ev in evs:
             ev.compile_now()
         return all(ev.compiled for ev in evs)
@@ -72,6 +81,11 @@ class Dynamics:
     def forces(self, p: np.ndarray, pd: np.ndarray, pdd: np.ndarray) -> np.ndarray:
         """Drive forces (N, 4) for N states (each (N, 4))."""
         return self.evaluate(self.inverse_dynamics, p, pd, pdd)[0]
+
+    def drives(self, p: np.ndarray, pd: np.ndarray, pdd: np.ndarray) -> dict[str, np.ndarray]:
+        """Drive forces, positions, velocities and accelerations (f, q, qd, qdd) for N states, by
+        name: the values of :meth:`full` without the rigid-body forces and normal reactions."""
+        return dict(zip(DRIVE_STATES, self.evaluate(self.drive_states, p, pd, pdd)))
 
     def full(self, p: np.ndarray, pd: np.ndarray, pdd: np.ndarray) -> dict[str, np.ndarray]:
         """All Newton-Euler outputs for N states, by name."""

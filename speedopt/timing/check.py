@@ -140,8 +140,8 @@ def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = CHECK_SA
     at_s = np.union1d(b, 0.5 * (b[1:] + b[:-1])) if len(b) > 2 else b
     at_s = refine_by_turning(traj.path, at_s, CHECK_TURN)
     times = np.union1d(traj.law.check_times(n_samples), traj.law.times_at(at_s))
-    samples = traj.sample(times)
-    jerk_samples = traj.sample(traj.law.jerk_times(n_samples)) if check_jerk else None
+    samples = traj.sample_drives(times)
+    jerk_samples = traj.sample_drives(traj.law.jerk_times(n_samples)) if check_jerk else None
     if not check_jerk:
         limits = replace(limits, jerk=None)
     return check_samples(traj, samples, limits, tolerance, jerk_samples)

@@ -21,7 +21,8 @@ class Samples:
     """States at times t (N,); each other array is (N, 4). SI units.
 
     pose = (x, y, z, theta) of the axis point O; tip = nozzle tip (x, y, z, theta);
-    power = f * qd per drive.
+    power = f * qd per drive.  ``f_rigid`` and ``normal`` are None in samples taken for a limit
+    check (:meth:`Trajectory.sample_drives`), which reads the drives only.
     """
 
     t: np.ndarray
@@ -36,8 +37,8 @@ class Samples:
     qd: np.ndarray
     qdd: np.ndarray
     f: np.ndarray
-    f_rigid: np.ndarray
-    normal: np.ndarray
+    f_rigid: np.ndarray | None = None
+    normal: np.ndarray | None = None
 
     @property
     def power(self) -> np.ndarray:
@@ -79,6 +80,16 @@ class Trajectory:
         out = dynamics_for(self.machine).full(p, pd, pdd)
         return Samples(t=t, s=s, sd=sd, sdd=sdd, tip=tip, pose=p, pd=pd, pdd=pdd, q=out["q"],
                        qd=out["qd"], qdd=out["qdd"], f=out["f"], f_rigid=out["f_rigid"], normal=out["normal"])
+
+    def sample_drives(self, t: np.ndarray) -> Samples:
+        """:meth:`sample` without the rigid-body forces and normal reactions (None): what a limit
+        check reads, by a leaner compiled Function with the same values."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        s, sd, sdd = (np.broadcast_to(x, t.shape).astype(float) for x in self.law.state(t))
+        tip, p, pd, pdd = path_states(self.machine, self.path, s, sd, sdd)
+        out = dynamics_for(self.machine).drives(p, pd, pdd)
+        return Samples(t=t, s=s, sd=sd, sdd=sdd, tip=tip, pose=p, pd=pd, pdd=pdd, q=out["q"],
+                       qd=out["qd"], qdd=out["qdd"], f=out["f"])
 
     def sample_uniform(self, n: int) -> Samples:
         return self.sample(np.linspace(0.0, self.duration, n))

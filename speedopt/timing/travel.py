@@ -295,7 +295,7 @@ def _states_many(machine: Machine, paths: list[ToolPath], laws: list[TimeLaw], t
 def _samples(t: np.ndarray, states: tuple, out: dict) -> Samples:
     s, sd, sdd, tip, p, pd, pdd = states
     return Samples(t=t, s=s, sd=sd, sdd=sdd, tip=tip, pose=p, pd=pd, pdd=pdd, q=out["q"], qd=out["qd"],
-                   qdd=out["qdd"], f=out["f"], f_rigid=out["f_rigid"], normal=out["normal"])
+                   qdd=out["qdd"], f=out["f"], f_rigid=out.get("f_rigid"), normal=out.get("normal"))
 
 
 # --- Many travels at once -------------------------------------------------------------------
@@ -636,7 +636,7 @@ def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
             trajs.append(Trajectory(paths[i], machine, law, method="travel"))
         t, edges, states = _law_states(machine, [paths[i] for i in todo], [tr.law for tr in trajs], n_check,
                                        lines.take(todo) if lines is not None else None)
-        out = dynamics_for(machine).full(*states[4:])
+        out = dynamics_for(machine).drives(*states[4:])
         failed = []
         for i, traj, check in zip(todo, trajs, _checks(trajs, t, edges, states, out, check_limits), strict=True):
             if check.ok:

@@ -98,13 +98,28 @@ def test_missing_compiler_falls_back(machine, states, monkeypatch, tmp_path):
     np.testing.assert_allclose(ev(*states)[0], _direct(fn, states)[0], rtol=0, atol=1e-12)
 
 
+@pytest.mark.parametrize("jit", ["never", "always"])
+def test_drive_states_are_the_full_outputs_bit_for_bit(machine, states, jit):
+    """The limit check's lean Function (f, q, qd, qdd) is the same expressions as the Newton-Euler
+    one: the same values to the last bit, on the VM and compiled."""
+    from speedopt.dynamics import Dynamics
+
+    dyn = Dynamics(machine, jit=jit)
+    full, drives = dyn.full(*states), dyn.drives(*states)
+    assert set(drives) == {"f", "q", "qd", "qdd"}
+    for name, value in drives.items():
+        assert np.array_equal(value, full[name]), name
+    assert np.abs(drives["f"]).max() > 0.1  # moving states with real forces, not a trivial match
+
+
 def test_dynamics_compile_now(machine, tmp_path, monkeypatch):
     from speedopt.dynamics import Dynamics
 
     monkeypatch.setenv("SPEEDOPT_CACHE", str(tmp_path))
     dyn = Dynamics(machine, jit="auto")
     compiled = dyn.compile()
-    assert compiled == all(dyn.evaluator(f).compiled for f in (dyn.newton_euler, dyn.path_coefficients))
+    assert compiled == all(dyn.evaluator(f).compiled for f in (dyn.newton_euler, dyn.drive_states,
+                                                              dyn.path_coefficients))
     assert not Dynamics(machine, jit="never").compile()
 
 
