@@ -2,6 +2,21 @@
 
 Every timing method's result goes through :func:`check_trajectory` before it is returned: a
 method never marks its own homework.
+
+Between samples.  A grid law (TOPP, the windows) holds sdd constant on each grid interval, so
+there every limited quantity (drive force, power, velocity, acceleration) is a smooth function of
+s wherever the path is smooth and no drive is near rest (where the friction's smoothed sign
+turns).  The windows' re-check samples each interval at 0, 1/3 and 2/3 of its length (and at
+every breakpoint and every 3 degrees of turn).  On such an interval it also takes the peak over
+the whole interval, its end included, of models through three of its samples
+(:func:`interval_peaks`): the path speed is exact (sd^2 is linear in s), and the smooth factors
+(drive rate per path speed, drive acceleration, force less its viscous part) are quadratics in s.
+That is the interval's peak up to the models' interpolation remainder, third order in the
+interval's length h: at most h^3 max|g3| / 27 for the third s-derivative g3 of a factor (largest
+at the interval's end).  The samples alone would leave a first-order gap: the last third of each
+interval runs to the next interval's first sample, which has the next sdd.
+``LimitCheck.between`` gives how much this raised each limit's peak, as a share of the limit.
+Intervals with a breakpoint inside or a drive near rest are judged by their samples alone.
 """
 
 from __future__ import annotations
@@ -13,6 +28,7 @@ import numpy as np
 from ..errors import InfeasibleError
 from ..machine import Limits
 from .grid import join_points, refine_by_turning
+from .laws import GridLaw
 from .trajectory import Samples, Trajectory
 
 CHECK_TURN = np.radians(3.0)  # the re-check samples a turn at least this finely
@@ -21,6 +37,7 @@ CHECK_TURN = np.radians(3.0)  # the re-check samples a turn at least this finely
 # allowance between its solved points).
 LIMIT_TOLERANCE = 0.005
 CHECK_SAMPLES = 4000  # samples spread over time by the law in a re-check (breakpoints and turns come on top)
+NEAR_REST = 3.0  # drive speeds within this many friction sign scales of 0: the sign is turning (tanh 3 = 0.995)
 UNITS = {"force": "N", "power": "W", "velocity": "m/s", "acceleration": "m/s^2", "jerk": "m/s^3"}
 
 
@@ -49,6 +66,9 @@ class LimitCheck:
     violations: list[Violation] = field(default_factory=list)
     energy_j: float = 0.0  # work delivered by the drives (positive power only)
     net_work_j: float = 0.0  # integral of sum f qd over time
+    # per limit: how far the peaks between samples (interval_peaks) raised the sampled peak, as a
+    # share of the limit (absent where the check had none)
+    between: dict[str, float] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -101,9 +121,85 @@ def beyond(values: np.ndarray, bound: float, tolerance: float = LIMIT_TOLERANCE)
     return values > bound * (1 + tolerance)
 
 
+@dataclass
+class IntervalPeaks:
+    """Per limit, the largest magnitude between samples on each grid interval and drive (m, 4),
+    0 where the interval is judged by its samples alone; ``s`` (m) and ``t`` (s): where the
+    force's lies (for the messages)."""
+
+    values: dict[str, np.ndarray]
+    s: np.ndarray
+    t: np.ndarray
+
+
+PEAK_POINTS = 17  # where the models of an interval are evaluated for its peak (fractions of its length)
+
+
+def _quadratic(y: np.ndarray, x: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """The quadratics through (x_i, y[:, i]) (y (m, 3, 4), x (3,)) at fractions ``at``: (m, len(at), 4)."""
+    y0, y1, y2 = y[:, 0], y[:, 1], y[:, 2]
+    d01, d12 = (y1 - y0) / (x[1] - x[0]), (y2 - y1) / (x[2] - x[1])
+    c2 = (d12 - d01) / (x[2] - x[0])
+    a = at[None, :, None]
+    return y0[:, None] + (d01[:, None] + c2[:, None] * (a - x[1])) * (a - x[0])
+
+
+def interval_peaks(traj: Trajectory, samples: Samples, regular: np.ndarray,
+                   fractions: np.ndarray) -> IntervalPeaks | None:
+    """The peak of each limited quantity on each grid interval of ``traj``'s :class:`GridLaw`
+    between its samples, from models through three of them (fractions 0, about 1/2 and the last
+    of ``fractions``) evaluated at PEAK_POINTS fractions from 0 to 1.  The samples are taken at
+    the interval's own sdd, so the interval's end is included (the next interval's first sample
+    has the next sdd).
+
+    The path speed is exact everywhere (sd^2 is linear in s on an interval), so only smooth
+    factors are modelled by quadratics in s: the drive rate per path speed k = qd / sd, the drive
+    acceleration, and the force less its viscous part (which is viscous * k sd).  Power is force
+    times drive speed.
+
+    ``regular``: the indices in ``samples`` of the law's check times (``len(fractions)`` per
+    interval, in order, then the end).  Only where the quantities are smooth: no breakpoint of
+    the path strictly inside the interval, and every drive moving one way on it at more than
+    NEAR_REST friction sign scales (where there is dry friction); 0 elsewhere.  None for fewer
+    than 3 samples per interval.
+    """
+    law, per = traj.law, len(fractions)
+    if per < 3:
+        return None
+    m = len(law.dt)
+    rows = regular[:-1].reshape(m, per)
+    ends = np.append(rows[1:, 0], regular[-1])  # the drive speed at an interval's end (qd = k sd: no sdd in it)
+    qd = samples.qd[np.column_stack([rows, ends])]  # (m, per + 1, 4)
+    fr = traj.machine.friction
+    rest = NEAR_REST * fr.sign_velocity_scale if fr.coulomb or fr.normal_coefficient else 0.0
+    smooth = (np.abs(qd).min(axis=1) > rest) & (np.sign(qd) == np.sign(qd[:, :1])).all(axis=1)
+    b = np.asarray(traj.path.breakpoints(), dtype=float)
+    s0, s1 = law.s[:-1] - law.s[0], law.s[1:] - law.s[0]
+    eps = 1e-12 + 1e-9 * (s1 - s0)
+    smooth &= (np.searchsorted(b, s1 - eps, "left") <= np.searchsorted(b, s0 + eps, "right"))[:, None]
+    cols = rows[:, [0, per // 2, per - 1]]
+    x = fractions[[0, per // 2, per - 1]]
+    at = np.linspace(0.0, 1.0, PEAK_POINTS)
+    x2 = law.sd**2
+    sd = np.sqrt(np.maximum(x2[:-1, None] + (x2[1:] - x2[:-1])[:, None] * at[None, :], 0.0))[:, :, None]
+    with np.errstate(divide="ignore", invalid="ignore"):  # (sd = 0 only where qd = 0: not smooth)
+        rate = np.where(samples.sd[:, None] > 0, samples.qd / samples.sd[:, None], 0.0)
+    qd_m = _quadratic(rate[cols], x, at) * sd
+    visc = fr.viscous
+    f_m = _quadratic((samples.f - visc * samples.qd)[cols], x, at) + visc * qd_m
+    models = {"force": f_m, "power": f_m * qd_m, "velocity": qd_m, "acceleration": _quadratic(samples.qdd[cols], x, at)}
+    values = {}
+    for name, v in models.items():
+        values[name] = np.where(smooth, np.abs(v).max(axis=1), 0.0)
+    where = at[np.argmax(np.abs(f_m), axis=1)]
+    s = law.s[:-1, None] + (law.s[1:] - law.s[:-1])[:, None] * where
+    return IntervalPeaks(values, s, law.times_at(s.ravel()).reshape(s.shape))
+
+
 def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance: float = LIMIT_TOLERANCE,
-                  jerk_samples: Samples | None = None) -> LimitCheck:
-    """Compare the samples with the limits; a violation is beyond ``(1 + tolerance) * limit``."""
+                  jerk_samples: Samples | None = None, between: IntervalPeaks | None = None) -> LimitCheck:
+    """Compare the samples, and the peaks ``between`` them where given, with the limits; a
+    violation is beyond ``(1 + tolerance) * limit``."""
     values = limit_magnitudes(samples.f, samples.power, samples.qd, samples.qdd)
     times, positions = {k: samples.t for k in values}, {k: samples.s for k in values}
     js = jerk_samples if jerk_samples is not None else samples
@@ -111,21 +207,29 @@ def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance:
         values["jerk"] = np.abs(jerk_of(js))
         times["jerk"], positions["jerk"] = js.t[1:], js.s[1:]
     peaks = {k: v.max(axis=0) for k, v in values.items()}
-    util, violations = {}, []
+    model = between.values if between is not None else {}
+    util, violations, added = {}, [], {}
     for name, v in values.items():
         bound = getattr(limits, name)
+        if name in model and len(model[name]):
+            sampled = peaks[name]
+            peaks[name] = np.maximum(sampled, model[name].max(axis=0))
+            if bound is not None:
+                added[name] = float((peaks[name] - sampled).max() / bound)
         if bound is None:
             continue
         util[name] = float(peaks[name].max() / bound)
-        over = beyond(v, bound, tolerance)
-        for drive in np.flatnonzero(over.any(axis=0)):
+        for drive in np.flatnonzero(beyond(peaks[name], bound, tolerance)):
             i = int(np.argmax(v[:, drive]))
-            s = float(positions[name][i])
-            violations.append(Violation(name, int(drive) + 1, float(v[i, drive]), bound,
-                                        float(times[name][i]), s, str(traj.path.source(s))))
+            value, t, s = float(v[i, drive]), float(times[name][i]), float(positions[name][i])
+            if name in model and len(model[name]):
+                j = int(np.argmax(model[name][:, drive]))
+                if model[name][j, drive] > value:  # (the place is the force peak's interval)
+                    value, t, s = float(model[name][j, drive]), float(between.t[j, drive]), float(between.s[j, drive])
+            violations.append(Violation(name, int(drive) + 1, value, bound, t, s, str(traj.path.source(s))))
     p = samples.power.sum(axis=1)
     energy = float(np.trapezoid(np.clip(samples.power, 0, None).sum(axis=1), samples.t))
-    return LimitCheck(peaks, util, violations, energy, float(np.trapezoid(p, samples.t)))
+    return LimitCheck(peaks, util, violations, energy, float(np.trapezoid(p, samples.t)), added)
 
 
 def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = CHECK_SAMPLES,
@@ -134,14 +238,20 @@ def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = CHECK_SA
 
     Samples: ``n_samples`` spread over time by the law, plus both sides of every geometric
     breakpoint, the middle of every element between breakpoints and a point every 3 degrees of
-    turning, so that no corner blend, however short, is stepped over.
+    turning, so that no corner blend, however short, is stepped over.  On a grid law, also the
+    peaks between samples (:func:`interval_peaks`; see the module docstring).
     """
     b = join_points(traj.path)
     at_s = np.union1d(b, 0.5 * (b[1:] + b[:-1])) if len(b) > 2 else b
     at_s = refine_by_turning(traj.path, at_s, CHECK_TURN)
-    times = np.union1d(traj.law.check_times(n_samples), traj.law.times_at(at_s))
+    law = traj.law
+    regular = law.check_times(n_samples)
+    times = np.union1d(regular, law.times_at(at_s))
     samples = traj.sample_drives(times)
-    jerk_samples = traj.sample_drives(traj.law.jerk_times(n_samples)) if check_jerk else None
+    jerk_samples = traj.sample_drives(law.jerk_times(n_samples)) if check_jerk else None
     if not check_jerk:
         limits = replace(limits, jerk=None)
-    return check_samples(traj, samples, limits, tolerance, jerk_samples)
+    between = None
+    if isinstance(law, GridLaw):
+        between = interval_peaks(traj, samples, np.searchsorted(times, regular), law.check_fractions(n_samples))
+    return check_samples(traj, samples, limits, tolerance, jerk_samples, between)

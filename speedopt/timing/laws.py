@@ -142,10 +142,16 @@ class GridLaw(TimeLaw):
         s = np.clip(np.asarray(s, dtype=float), self.s[0], self.s[-1])
         return grid_times_at(self.s, self.t, self.sd, s, self.sdd)
 
-    def check_times(self, n: int) -> np.ndarray:
-        """Grid points plus evenly spaced points inside intervals, at least n in all."""
+    def check_fractions(self, n: int) -> np.ndarray:
+        """Where :meth:`check_times` samples each interval, as fractions of its length in s: the
+        grid point (0) and evenly spaced points inside, enough for at least n samples in all."""
         per = max(1, int(np.ceil(n / len(self.dt))))
-        frac = np.arange(per) / per
+        return np.arange(per) / per
+
+    def check_times(self, n: int) -> np.ndarray:
+        """Grid points plus evenly spaced points inside intervals, at least n in all: the
+        intervals' samples in order (:meth:`check_fractions` each), then the end."""
+        frac = self.check_fractions(n)
         # Split each interval evenly in s; invert s(t) on the interval for the times.
         ds = np.diff(self.s)
         s_in = self.s[:-1, None] + ds[:, None] * frac[None, :]

@@ -1,0 +1,72 @@
+"""The re-check's peaks between samples (speedopt.timing.check.interval_peaks) against dense sampling."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from speedopt import Limits
+from speedopt.paths import HelixPath
+from speedopt.timing.check import check_samples, check_trajectory, interval_peaks
+from speedopt.timing.laws import GridLaw
+from speedopt.timing.trajectory import Trajectory
+
+
+@pytest.fixture(scope="module")
+def coarse(machine):
+    """A grid law on one helix turn with 100 intervals (3.6 degrees each) whose speed rises and
+    falls, so forces change along every interval and between one interval's sdd and the next's."""
+    path = HelixPath(radius=0.05, turns=1, height=0.001, name="test-helix")
+    n = 100
+    sd = 0.15 + 0.1 * np.sin(np.linspace(0.0, 3 * np.pi, n + 1))
+    sd[0] = sd[-1] = 0.02
+    law = GridLaw(np.linspace(0.0, path.length, n + 1), sd, "test")
+    return Trajectory(path, machine, law), n
+
+
+def _per_interval_max(values: np.ndarray, n: int, per: int) -> np.ndarray:
+    return np.abs(values[:-1]).reshape(n, per, 4).max(axis=1)
+
+
+def test_interval_peaks_find_what_the_samples_miss(coarse):
+    traj, n = coarse
+    law = traj.law
+    times = law.check_times(3 * n)
+    samples = traj.sample_drives(times)
+    between = interval_peaks(traj, samples, np.arange(len(times)), law.check_fractions(3 * n))
+    dense = traj.sample_drives(law.check_times(400 * n))  # 400 per interval, each at its own sdd
+    for name, values, dense_values in (("force", samples.f, dense.f), ("power", samples.power, dense.power),
+                                       ("velocity", samples.qd, dense.qd)):
+        truth = _per_interval_max(dense_values, n, 400)
+        sampled = _per_interval_max(values, n, 3)
+        model = between.values[name]
+        smooth = model > 0
+        assert smooth.mean() > 0.9  # only intervals where a drive is near rest are left to the samples
+        scale = np.abs(dense_values).max()
+        miss_samples = (truth - sampled)[smooth].max() / scale
+        miss_model = np.abs(truth - model)[smooth].max() / scale
+        assert miss_samples > 3e-3, name  # the samples alone miss a visible share here
+        assert miss_model < 0.1 * miss_samples, name
+        assert miss_model < 1e-3, name
+
+
+def test_a_peak_between_samples_is_a_violation(coarse):
+    """A force limit between the sampled peak and the true one: the samples alone pass, the
+    re-check names the limit and the drive."""
+    traj, n = coarse
+    law = traj.law
+    dense = traj.sample_drives(law.check_times(400 * n))
+    times = law.check_times(3 * n)
+    sampled = np.abs(traj.sample_drives(times).f).max(axis=0)
+    true = np.abs(dense.f).max(axis=0)
+    drive = int(np.argmax(true / sampled))
+    assert true[drive] > 1.01 * sampled[drive]  # the case is what it claims to be
+    force = float(0.5 * (true[drive] + sampled[drive]))
+    limits = Limits(force=force, power=None, velocity=None, acceleration=None, jerk=None)
+    alone = check_samples(traj, traj.sample_drives(times), limits, tolerance=0.0)
+    assert all(v.drive != drive + 1 for v in alone.violations)
+    check = check_trajectory(traj, limits, n_samples=3 * n, tolerance=0.0)
+    hit = [v for v in check.violations if v.drive == drive + 1]
+    assert hit and hit[0].limit == "force" and hit[0].value > force
+    assert check.between["force"] > 0
+    assert check.peaks["force"][drive] == pytest.approx(true[drive], rel=1e-3)
