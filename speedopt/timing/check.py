@@ -121,41 +121,56 @@ def beyond(values: np.ndarray, bound: float, tolerance: float = LIMIT_TOLERANCE)
     return values > bound * (1 + tolerance)
 
 
+def _newton(y: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Coefficients (y0, d01, c2) of the quadratics y0 + (d01 + c2 (u - x1)) u through
+    (x_i, y[:, i]), for y (m, 3, k) and nodes x = (0, x1, x2)."""
+    y0, y1, y2 = y[:, 0], y[:, 1], y[:, 2]
+    d01 = (y1 - y0) / x[1]
+    return y0, d01, ((y2 - y1) / (x[2] - x[1]) - d01) / x[2]
+
+
+def _at(coef: tuple[np.ndarray, np.ndarray, np.ndarray], x1: float, u: np.ndarray | float) -> np.ndarray:
+    y0, d01, c2 = coef
+    return y0 + (d01 + c2 * (u - x1)) * u
+
+
+def _vertex(coef: tuple[np.ndarray, np.ndarray, np.ndarray], x1: float) -> np.ndarray:
+    """Where each quadratic turns, clipped to [0, 1] (1 for a straight line)."""
+    _, d01, c2 = coef
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.where(c2 != 0.0, 0.5 * x1 - d01 / (2.0 * c2), 1.0)
+    return np.clip(u, 0.0, 1.0)
+
+
 @dataclass
 class IntervalPeaks:
     """Per limit, the largest magnitude between samples on each grid interval and drive (m, 4),
-    0 where the interval is judged by its samples alone; ``s`` (m) and ``t`` (s): where the
-    force's lies (for the messages)."""
+    0 where the interval is judged by its samples alone, and where it lies (``fraction`` of the
+    interval, (m, 4))."""
 
+    law: GridLaw
     values: dict[str, np.ndarray]
-    s: np.ndarray
-    t: np.ndarray
+    fraction: dict[str, np.ndarray]
 
-
-PEAK_POINTS = 17  # where the models of an interval are evaluated for its peak (fractions of its length)
-
-
-def _quadratic(y: np.ndarray, x: np.ndarray, at: np.ndarray) -> np.ndarray:
-    """The quadratics through (x_i, y[:, i]) (y (m, 3, 4), x (3,)) at fractions ``at``: (m, len(at), 4)."""
-    y0, y1, y2 = y[:, 0], y[:, 1], y[:, 2]
-    d01, d12 = (y1 - y0) / (x[1] - x[0]), (y2 - y1) / (x[2] - x[1])
-    c2 = (d12 - d01) / (x[2] - x[0])
-    a = at[None, :, None]
-    return y0[:, None] + (d01[:, None] + c2[:, None] * (a - x[1])) * (a - x[0])
+    def place(self, name: str, interval: int, drive: int) -> tuple[float, float]:
+        """Path position (m) and time (s) of a limit's peak on one interval and drive."""
+        law = self.law
+        s = float(law.s[interval] + (law.s[interval + 1] - law.s[interval]) * self.fraction[name][interval, drive])
+        return s, float(law.times_at(np.array([s]))[0])
 
 
 def interval_peaks(traj: Trajectory, samples: Samples, regular: np.ndarray,
                    fractions: np.ndarray) -> IntervalPeaks | None:
     """The peak of each limited quantity on each grid interval of ``traj``'s :class:`GridLaw`
     between its samples, from models through three of them (fractions 0, about 1/2 and the last
-    of ``fractions``) evaluated at PEAK_POINTS fractions from 0 to 1.  The samples are taken at
-    the interval's own sdd, so the interval's end is included (the next interval's first sample
-    has the next sdd).
+    of ``fractions``).  The samples are taken at the interval's own sdd, so the interval's end is
+    included (the next interval's first sample has the next sdd).
 
     The path speed is exact everywhere (sd^2 is linear in s on an interval), so only smooth
     factors are modelled by quadratics in s: the drive rate per path speed k = qd / sd, the drive
-    acceleration, and the force less its viscous part (which is viscous * k sd).  Power is force
-    times drive speed.
+    acceleration, and the force less its viscous part (which is viscous * k sd); power is force
+    times drive speed.  Each model is taken at the interval's end and where the quadratic through
+    the quantity's own samples turns (its peak inside the interval).
 
     ``regular``: the indices in ``samples`` of the law's check times (``len(fractions)`` per
     interval, in order, then the end).  Only where the quantities are smooth: no breakpoint of
@@ -169,31 +184,45 @@ def interval_peaks(traj: Trajectory, samples: Samples, regular: np.ndarray,
     m = len(law.dt)
     rows = regular[:-1].reshape(m, per)
     ends = np.append(rows[1:, 0], regular[-1])  # the drive speed at an interval's end (qd = k sd: no sdd in it)
-    qd = samples.qd[np.column_stack([rows, ends])]  # (m, per + 1, 4)
     fr = traj.machine.friction
     rest = NEAR_REST * fr.sign_velocity_scale if fr.coulomb or fr.normal_coefficient else 0.0
-    smooth = (np.abs(qd).min(axis=1) > rest) & (np.sign(qd) == np.sign(qd[:, :1])).all(axis=1)
+    qd = samples.qd
+    way = np.sign(qd[rows[:, 0]])
+    slowest = way * qd[ends]  # each drive's speed the way it moves at the interval's start
+    for j in range(per):
+        slowest = np.minimum(slowest, way * qd[rows[:, j]])
+    smooth = slowest > rest
     b = np.asarray(traj.path.breakpoints(), dtype=float)
     s0, s1 = law.s[:-1] - law.s[0], law.s[1:] - law.s[0]
     eps = 1e-12 + 1e-9 * (s1 - s0)
     smooth &= (np.searchsorted(b, s1 - eps, "left") <= np.searchsorted(b, s0 + eps, "right"))[:, None]
-    cols = rows[:, [0, per // 2, per - 1]]
-    x = fractions[[0, per // 2, per - 1]]
-    at = np.linspace(0.0, 1.0, PEAK_POINTS)
-    x2 = law.sd**2
-    sd = np.sqrt(np.maximum(x2[:-1, None] + (x2[1:] - x2[:-1])[:, None] * at[None, :], 0.0))[:, :, None]
-    with np.errstate(divide="ignore", invalid="ignore"):  # (sd = 0 only where qd = 0: not smooth)
-        rate = np.where(samples.sd[:, None] > 0, samples.qd / samples.sd[:, None], 0.0)
-    qd_m = _quadratic(rate[cols], x, at) * sd
+    pick = [0, per // 2, per - 1]
+    x, x1 = fractions[pick], float(fractions[pick[1]])
     visc = fr.viscous
-    f_m = _quadratic((samples.f - visc * samples.qd)[cols], x, at) + visc * qd_m
-    models = {"force": f_m, "power": f_m * qd_m, "velocity": qd_m, "acceleration": _quadratic(samples.qdd[cols], x, at)}
-    values = {}
-    for name, v in models.items():
-        values[name] = np.where(smooth, np.abs(v).max(axis=1), 0.0)
-    where = at[np.argmax(np.abs(f_m), axis=1)]
-    s = law.s[:-1, None] + (law.s[1:] - law.s[:-1])[:, None] * where
-    return IntervalPeaks(values, s, law.times_at(s.ravel()).reshape(s.shape))
+    cols = rows[:, pick]
+    f3, qd3, sd3 = samples.f[cols], samples.qd[cols], samples.sd[cols][:, :, None]  # (m, 3, 4), (m, 3, 1)
+    with np.errstate(divide="ignore", invalid="ignore"):  # (sd = 0 only where qd = 0: not smooth)
+        rate = np.where(sd3 > 0, qd3 / sd3, 0.0)
+    stacked = np.concatenate([rate, f3 - visc * qd3, samples.qdd[cols], f3, f3 * qd3, qd3], axis=2)  # (m, 3, 24)
+    coef = _newton(stacked, x)  # blocks of 4 columns: rate, force less viscous, acceleration, force, power, speed
+    rate_c, rest_c, acc_c = (tuple(c[:, None, i:i + 4] for c in coef) for i in (0, 4, 8))  # (m, 1, 4)
+    # The models where force, power and speed turn, and at the end: (m, 4, 4), [place, drive].
+    u = np.ones((m, 4, 4))
+    u[:, :3] = _vertex(tuple(c[:, 12:24].reshape(m, 3, 4) for c in coef), x1)
+    x2 = law.sd**2
+    speed = _at(rate_c, x1, u) * np.sqrt(np.maximum(x2[:-1, None, None] + (x2[1:] - x2[:-1])[:, None, None] * u, 0.0))
+    force = _at(rest_c, x1, u) + fr.viscous * speed
+    u_acc = _vertex(acc_c, x1)  # (m, 1, 4)
+    inside = np.abs(np.concatenate([force[:, :1], force[:, 1:2] * speed[:, 1:2], speed[:, 2:3],
+                                    _at(acc_c, x1, u_acc)], axis=1))
+    at_end = np.abs(np.concatenate([force[:, 3:], force[:, 3:] * speed[:, 3:], speed[:, 3:],
+                                    _at(acc_c, x1, 1.0)], axis=1))
+    peak = np.where(smooth[:, None], np.maximum(inside, at_end), 0.0)  # (m, 4 limits, 4 drives)
+    frac = np.where(inside > at_end, np.concatenate([u[:, :3], u_acc], axis=1), 1.0)
+    names = ("force", "power", "velocity", "acceleration")
+    values = {name: peak[:, i] for i, name in enumerate(names)}
+    where = {name: frac[:, i] for i, name in enumerate(names)}
+    return IntervalPeaks(law, values, where)
 
 
 def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance: float = LIMIT_TOLERANCE,
@@ -224,8 +253,9 @@ def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance:
             value, t, s = float(v[i, drive]), float(times[name][i]), float(positions[name][i])
             if name in model and len(model[name]):
                 j = int(np.argmax(model[name][:, drive]))
-                if model[name][j, drive] > value:  # (the place is the force peak's interval)
-                    value, t, s = float(model[name][j, drive]), float(between.t[j, drive]), float(between.s[j, drive])
+                if model[name][j, drive] > value:
+                    value = float(model[name][j, drive])
+                    s, t = between.place(name, j, int(drive))
             violations.append(Violation(name, int(drive) + 1, value, bound, t, s, str(traj.path.source(s))))
     p = samples.power.sum(axis=1)
     energy = float(np.trapezoid(np.clip(samples.power, 0, None).sum(axis=1), samples.t))

@@ -36,7 +36,7 @@ def test_interval_peaks_find_what_the_samples_miss(coarse):
     between = interval_peaks(traj, samples, np.arange(len(times)), law.check_fractions(3 * n))
     dense = traj.sample_drives(law.check_times(400 * n))  # 400 per interval, each at its own sdd
     for name, values, dense_values in (("force", samples.f, dense.f), ("power", samples.power, dense.power),
-                                       ("velocity", samples.qd, dense.qd)):
+                                       ("velocity", samples.qd, dense.qd), ("acceleration", samples.qdd, dense.qdd)):
         truth = _per_interval_max(dense_values, n, 400)
         sampled = _per_interval_max(values, n, 3)
         model = between.values[name]
@@ -44,7 +44,7 @@ def test_interval_peaks_find_what_the_samples_miss(coarse):
         assert smooth.mean() > 0.9  # only intervals where a drive is near rest are left to the samples
         scale = np.abs(dense_values).max()
         miss_samples = (truth - sampled)[smooth].max() / scale
-        miss_model = np.abs(truth - model)[smooth].max() / scale
+        miss_model = np.abs(truth - np.maximum(sampled, model))[smooth].max() / scale
         assert miss_samples > 3e-3, name  # the samples alone miss a visible share here
         assert miss_model < 0.1 * miss_samples, name
         assert miss_model < 1e-3, name
