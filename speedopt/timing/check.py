@@ -27,7 +27,7 @@ import numpy as np
 
 from ..errors import InfeasibleError
 from ..machine import Limits
-from .grid import join_points, refine_by_turning
+from .grid import PathGrid, join_points, refine_by_turning
 from .laws import GridLaw
 from .trajectory import Samples, Trajectory
 
@@ -262,14 +262,30 @@ def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance:
     return LimitCheck(peaks, util, violations, energy, float(np.trapezoid(p, samples.t)), added)
 
 
+def _grid_states(grid: PathGrid, law: GridLaw, times: np.ndarray, regular: np.ndarray,
+                 fractions: np.ndarray) -> tuple | None:
+    """(sample indices, tip, pose, dpose/ds, d2pose/ds2) of the samples at the law's grid points
+    that ``grid`` has evaluated (each interval's first: the law is at exactly its grid s there);
+    None if ``grid`` is not this law's grid."""
+    m, per = len(law.dt), len(fractions)
+    if grid.tip is None or grid.n < m or not np.array_equal(grid.s[:m], law.s[:m]):
+        return None
+    rows = np.searchsorted(times, regular[:m * per:per])
+    return rows, grid.tip[:m], grid.p[:m], grid.dp[:m], grid.ddp[:m]
+
+
 def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = CHECK_SAMPLES,
-                     tolerance: float = LIMIT_TOLERANCE, check_jerk: bool = False) -> LimitCheck:
+                     tolerance: float = LIMIT_TOLERANCE, check_jerk: bool = False,
+                     grid: PathGrid | None = None) -> LimitCheck:
     """Sample ``traj`` densely and check every limit (jerk only if ``check_jerk``).
 
     Samples: ``n_samples`` spread over time by the law, plus both sides of every geometric
     breakpoint, the middle of every element between breakpoints and a point every 3 degrees of
     turning, so that no corner blend, however short, is stepped over.  On a grid law, also the
-    peaks between samples (:func:`interval_peaks`; see the module docstring).
+    peaks between samples (:func:`interval_peaks`; see the module docstring).  ``grid``: the
+    path and poses already evaluated at a grid law's points (the solve's own grid, e.g. a
+    window's, from its first point on): the samples there take them instead of evaluating the
+    path again.
     """
     b = join_points(traj.path)
     at_s = np.union1d(b, 0.5 * (b[1:] + b[:-1])) if len(b) > 2 else b
@@ -277,7 +293,10 @@ def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = CHECK_SA
     law = traj.law
     regular = law.check_times(n_samples)
     times = np.union1d(regular, law.times_at(at_s))
-    samples = traj.sample_drives(times)
+    known = None
+    if grid is not None and isinstance(law, GridLaw):
+        known = _grid_states(grid, law, times, regular, law.check_fractions(n_samples))
+    samples = traj.sample_drives(times, known)
     jerk_samples = traj.sample_drives(law.jerk_times(n_samples)) if check_jerk else None
     if not check_jerk:
         limits = replace(limits, jerk=None)

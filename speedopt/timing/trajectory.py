@@ -81,12 +81,28 @@ class Trajectory:
         return Samples(t=t, s=s, sd=sd, sdd=sdd, tip=tip, pose=p, pd=pd, pdd=pdd, q=out["q"],
                        qd=out["qd"], qdd=out["qdd"], f=out["f"], f_rigid=out["f_rigid"], normal=out["normal"])
 
-    def sample_drives(self, t: np.ndarray) -> Samples:
+    def sample_drives(self, t: np.ndarray, known: tuple | None = None) -> Samples:
         """:meth:`sample` without the rigid-body forces and normal reactions (None): what a limit
-        check reads, by a leaner compiled Function with the same values."""
+        check reads, by a leaner compiled Function with the same values.
+
+        ``known``: (indices into t, tip, pose, dpose/ds, d2pose/ds2) where the path and poses are
+        already evaluated at the law's s (e.g. a solve's grid), so only the other samples
+        evaluate the path."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
         s, sd, sdd = (np.broadcast_to(x, t.shape).astype(float) for x in self.law.state(t))
-        tip, p, pd, pdd = path_states(self.machine, self.path, s, sd, sdd)
+        if known is None:
+            tip, p, pd, pdd = path_states(self.machine, self.path, s, sd, sdd)
+        else:
+            rows, *given = known
+            rest = np.ones(len(t), bool)
+            rest[rows] = False
+            evaluated = self.path.evaluate_orders(s[rest], (0, 1, 2))
+            tip, p, dp, ddp = (np.empty((len(t), 4)) for _ in range(4))
+            for whole, part, value in zip((tip, p, dp, ddp), (evaluated[0], *pose_from_tip(self.machine, evaluated)),
+                                          given, strict=True):
+                whole[rest], whole[rows] = part, value
+            sd_, sdd_ = sd[:, None], sdd[:, None]
+            pd, pdd = dp * sd_, dp * sdd_ + ddp * sd_**2  # (states_from_tip's rule)
         out = dynamics_for(self.machine).drives(p, pd, pdd)
         return Samples(t=t, s=s, sd=sd, sdd=sdd, tip=tip, pose=p, pd=pd, pdd=pdd, q=out["q"],
                        qd=out["qd"], qdd=out["qdd"], f=out["f"])

@@ -34,7 +34,7 @@ from ..machine import Limits, Machine
 from ..paths.base import ToolPath
 from ..paths.subpath import SubPath
 from .check import LimitCheck, check_trajectory, tightened
-from .grid import GRID_RESOLUTION, SPEED_CAP, make_grid
+from .grid import GRID_RESOLUTION, SPEED_CAP, PathGrid, make_grid
 from .laws import GridLaw
 from .statics import assert_reachable
 from .topp import topp_profile
@@ -193,7 +193,7 @@ class WindowedTiming:
             raise
         self.windows_solved += 1
         self.grid_points += grid.n
-        return grid.s, np.sqrt(np.maximum(x, 0.0)), info
+        return grid.s, np.sqrt(np.maximum(x, 0.0)), info, grid
 
     def _xcap(self, s: np.ndarray) -> np.ndarray | None:
         """Upper bound on sd^2 at path positions s (m): the cap of every move touching s (a point on
@@ -210,7 +210,9 @@ class WindowedTiming:
         return np.where(np.isfinite(cap), cap**2, np.inf)
 
     def _kept(self, s0: float, s_local: np.ndarray, sd: np.ndarray, k: int, t_start: float,
-              info: dict) -> Window:
+              info: dict, grid: PathGrid | None = None) -> Window:
+        """The solved grid's first k intervals as a window, re-checked (at the grid points on the
+        path and poses ``grid``, the solve's own evaluation of them, where given)."""
         s_local, sd = s_local[:k + 1], sd[:k + 1]
         sub = SubPath(self.path, s0, s0 + float(s_local[-1]))
         try:
@@ -220,7 +222,7 @@ class WindowedTiming:
             raise TimingError(f"topp: no motion possible near {place} ({exc})", None, None, place) from None
         traj = Trajectory(sub, self.machine, law, method="topp-windows")
         n = max(2, self.settings.check_per_interval * (len(s_local) - 1))
-        check = check_trajectory(traj, self.limits, n_samples=n)
+        check = check_trajectory(traj, self.limits, n_samples=n, grid=grid)
         return Window(s0, s0 + float(s_local[-1]), s0 + s_local, sd, t_start, traj, check, dict(info), self.offset)
 
     def _window(self, s0: float, s_far: float, s_keep: float | None, sd_start: float, sd_end: float,
@@ -230,14 +232,14 @@ class WindowedTiming:
         before s_keep (a corner, where the next window's entry is least sensitive)."""
         limits = self.solve_limits
         for attempt in range(REPAIRS + 1):
-            s, sd, sinfo = self._solve(s0, s_far, sd_start, sd_end, limits, s_keep)
+            s, sd, sinfo, grid = self._solve(s0, s_far, sd_start, sd_end, limits, s_keep)
             if s_keep is None:
                 k = len(s) - 1
             else:
                 hi = int(np.clip(np.searchsorted(s, s_keep - s0), 1, len(s) - 2))
                 lo = int(np.clip(np.searchsorted(s, (s_keep - s0) * (1 - KEEP_SLACK)), 1, hi))
                 k = lo + int(np.argmin(sd[lo:hi + 1]))
-            win = self._kept(s0, s, sd, k, t_start, {**sinfo, **info, "repairs": attempt})
+            win = self._kept(s0, s, sd, k, t_start, {**sinfo, **info, "repairs": attempt}, grid)
             if win.check.ok:
                 return win
             if attempt == REPAIRS:

@@ -70,3 +70,27 @@ def test_a_peak_between_samples_is_a_violation(coarse):
     assert hit and hit[0].limit == "force" and hit[0].value > force
     assert check.between["force"] > 0
     assert check.peaks["force"][drive] == pytest.approx(true[drive], rel=1e-3)
+
+
+def test_the_solve_grid_serves_the_recheck_bit_for_bit(machine):
+    """A re-check given the solve's own evaluation of the grid (the windows do) takes its poses
+    at the grid points and evaluates the path only between them: the same check to the last bit;
+    a grid of other points is not used."""
+    from speedopt.paths import paper_helix
+    from speedopt.timing.check import _grid_states
+    from speedopt.timing.topp import topp_profile
+
+    path = paper_helix()
+    limits = Limits(force=20.0, power=10.0, velocity=1.5, acceleration=50.0, jerk=None)
+    grid, x, _ = topp_profile(path, machine, limits, 400, max_rounds=1)
+    law = GridLaw(grid.s, np.sqrt(np.maximum(x, 0.0)), "topp")
+    traj = Trajectory(path, machine, law)
+    n = 3 * (grid.n - 1)
+    plain, reused = check_trajectory(traj, limits, n), check_trajectory(traj, limits, n, grid=grid)
+    for name in plain.peaks:
+        assert np.array_equal(plain.peaks[name], reused.peaks[name]), name
+    assert plain.between == reused.between and plain.energy_j == reused.energy_j
+    regular = law.check_times(n)
+    assert _grid_states(grid, law, regular, regular, law.check_fractions(n)) is not None
+    other = GridLaw(grid.s * 0.999, law.sd, "other")
+    assert _grid_states(grid, other, regular, regular, other.check_fractions(n)) is None
