@@ -128,29 +128,49 @@ def _move_seg(m: Move) -> _Seg | None:
                 r0, (r1 - r0) / length, sign * phi_s, sweep / length)
 
 
+@dataclass
+class SegmentTable:
+    """Segments as the flat arrays a :class:`SegmentPath` keeps (one row per segment; the fields
+    of :class:`_Seg`), so that a whole chain can be built without a ``_Seg`` per segment."""
+
+    kind: np.ndarray  # (n,) int8
+    length: np.ndarray
+    c: np.ndarray  # (n, 4)
+    e1: np.ndarray
+    e2: np.ndarray
+    v: np.ndarray
+    r: np.ndarray  # (n,)
+    rr: np.ndarray
+    phi0: np.ndarray
+    omega: np.ndarray
+
+    @classmethod
+    def of(cls, segments: Sequence[_Seg]) -> SegmentTable:
+        return cls(np.array([sg.kind for sg in segments], dtype=np.int8), np.array([sg.length for sg in segments]),
+                   *(np.array([getattr(sg, k) for sg in segments]) for k in ("c", "e1", "e2", "v", "r", "rr", "phi0",
+                                                                              "omega")))
+
+
 class SegmentPath(ToolPath):
     """A ToolPath made of line and arc segments held in flat arrays (vectorised evaluate)."""
 
-    def __init__(self, segments: Sequence[_Seg], name: str = "path", origin: np.ndarray | None = None,
+    def __init__(self, segments: Sequence[_Seg] | SegmentTable, name: str = "path", origin: np.ndarray | None = None,
                  description: str | None = None):
         self.name = name
         self.description = description
-        if not segments:
-            p = origin if origin is not None else np.zeros(4)
-            segments = [_Seg(LINE, 0.0, p, _ZERO4, _ZERO4, _ZERO4)]
-        self.kind = np.array([sg.kind for sg in segments], dtype=np.int8)
-        self.seg_length = np.array([sg.length for sg in segments])
+        if not isinstance(segments, SegmentTable):
+            if not segments:
+                p = origin if origin is not None else np.zeros(4)
+                segments = [_Seg(LINE, 0.0, p, _ZERO4, _ZERO4, _ZERO4)]
+            segments = SegmentTable.of(segments)
+        t = segments
+        self.kind = t.kind
+        self.seg_length = t.length
         ends = np.cumsum(self.seg_length)  # sequential sums, as blend_corners accumulates s
         self.s0 = np.concatenate([[0.0], ends[:-1]])
         self._length = float(ends[-1])
-        self._c = np.array([sg.c for sg in segments])
-        self._e1 = np.array([sg.e1 for sg in segments])
-        self._e2 = np.array([sg.e2 for sg in segments])
-        self._v = np.array([sg.v for sg in segments])
-        self._r = np.array([sg.r for sg in segments])
-        self._rr = np.array([sg.rr for sg in segments])
-        self._phi0 = np.array([sg.phi0 for sg in segments])
-        self._omega = np.array([sg.omega for sg in segments])
+        self._c, self._e1, self._e2, self._v = t.c, t.e1, t.e2, t.v
+        self._r, self._rr, self._phi0, self._omega = t.r, t.rr, t.phi0, t.omega
 
     @property
     def length(self) -> float:
@@ -231,7 +251,7 @@ class BlendedPath(SegmentPath):
     too tight to blend: the tangent jumps there and the timing stops).
     """
 
-    def __init__(self, segments: Sequence[_Seg], moves: Sequence[Move], intervals: np.ndarray,
+    def __init__(self, segments: Sequence[_Seg] | SegmentTable, moves: Sequence[Move], intervals: np.ndarray,
                  max_deviation_m: float, cusps: np.ndarray, tolerance: float, file: str | None,
                  origin: np.ndarray | None = None):
         super().__init__(segments, name=file or "G-code", origin=origin)
@@ -350,21 +370,22 @@ def _tightest(segs: Sequence[_Seg]) -> float:
 
 
 _SCALAR = object()  # _line_joins: this join goes through _blend_join
+STRAIGHT, CUSP, BLEND, SCALAR = 0, 1, 2, 3  # _line_join_table's verdicts
 
 
-def _line_joins(pairs: Sequence[tuple[_Seg, _Seg]], tolerance: float) -> list:
-    """:func:`_blend_join`'s result for every line-line join, all at once (numpy over the joins);
-    ``_SCALAR`` for the others.  Same formulas: one arc tangent to both lines, its tip deviation
-    measured on 17 points against the two lines."""
-    out: list = [_SCALAR] * len(pairs)
-    idx = [i for i, (a, b) in enumerate(pairs) if a.kind == LINE and b.kind == LINE]
-    if not idx:
-        return out
-    t1 = np.array([pairs[i][0].v for i in idx])
-    t2 = np.array([pairs[i][1].v for i in idx])
-    la = np.array([pairs[i][0].length for i in idx])
-    lb = np.array([pairs[i][1].length for i in idx])
-    corner = np.array([pairs[i][0].c for i in idx]) + t1 * la[:, None]
+def _line_join_table(t1: np.ndarray, t2: np.ndarray, la: np.ndarray, lb: np.ndarray, corner: np.ndarray,
+                     tolerance: float, every_dev: bool = True) -> dict[str, np.ndarray]:
+    """:func:`_blend_join` for J line-line joins at once: unit directions t1, t2 (J, 4) of the
+    lines before and after, their lengths la, lb (J,) and the corners (J, 4).  Same formulas: one
+    arc tangent to both lines, its tip deviation measured on 17 points against the two lines.
+    ``verdict`` is STRAIGHT (no blend), CUSP, BLEND (``d``, the arc's ``centre``, ``n``, ``r``,
+    ``sweep`` and ``dev``), or SCALAR (a degenerate arc: for :func:`_blend_join`).
+
+    Without ``every_dev`` only the largest deviation over the blends is measured (``max_dev``),
+    and ``dev`` is a bound on each: r (1 - cos(sweep / 2)), the distance of the arc's middle from
+    the lines in q-space, which no tip point of the arc exceeds (a projection to xyz shortens
+    distances).  The joins measured are those whose bound reaches what the join of the largest
+    bound measures: none of the others can deviate more."""
     cosang = np.clip(np.einsum("ij,ij->i", t1, t2), -1.0, 1.0)
     angle = np.arctan2(np.linalg.norm(t2 - cosang[:, None] * t1, axis=1), cosang)
     blend = (angle >= COLLINEAR_ANGLE) & (angle <= CUSP_ANGLE)
@@ -380,19 +401,47 @@ def _line_joins(pairs: Sequence[tuple[_Seg, _Seg]], tolerance: float) -> list:
         r = c2 / (2 * h)
         sweep = 2 * np.arctan2(h, along)
         centre = p0 + r[:, None] * n
-        # 17 points along each arc, as _sample(segs, 17) takes them
-        phi = (r * sweep)[:, None] * (np.arange(17) / 16.0)[None, :] * (1.0 / r)[:, None]
-        pts = centre[:, None, :] + r[:, None, None] * (np.cos(phi)[..., None] * -n[:, None, :]
-                                                       + np.sin(phi)[..., None] * t1[:, None, :])
-    dev = _tip_distance_many(pts, np.stack([p0, corner, p1], axis=1))
+
+
+        def measured(j):  # 17 points along each arc, as _sample(segs, 17) takes them
+            phi = (r[j] * sweep[j])[:, None] * (np.arange(17) / 16.0)[None, :] * (1.0 / r[j])[:, None]
+            pts = centre[j, None, :] + r[j, None, None] * (np.cos(phi)[..., None] * -n[j, None, :]
+                                                           + np.sin(phi)[..., None] * t1[j, None, :])
+            return _tip_distance_many(pts, np.stack([p0[j], corner[j], p1[j]], axis=1))
+
+        dev = measured(slice(None)) if every_dev else r * (1.0 - np.cos(0.5 * sweep))
+        sound = blend & (h > 1e-12 * np.sqrt(c2)) & np.isfinite(dev) & np.isfinite(centre).all(axis=1)
+    verdict = np.where(sound, BLEND, SCALAR)
+    verdict = np.where((angle > CUSP_ANGLE) | (np.isfinite(r) & (r < MIN_RADIUS)), CUSP, verdict)
+    verdict = np.where(angle < COLLINEAR_ANGLE, STRAIGHT, verdict)
+    out = {"verdict": verdict, "d": d, "centre": centre, "n": n, "r": r, "sweep": sweep, "dev": dev}
+    blends = np.flatnonzero(verdict == BLEND)
+    if not every_dev and len(blends):
+        bound = dev[blends]
+        reached = float(measured(blends[[int(np.argmax(bound))]])[0])
+        out["max_dev"] = float(measured(blends[bound * (1.0 + 1e-9) >= reached]).max())
+    return out
+
+
+def _line_joins(pairs: Sequence[tuple[_Seg, _Seg]], tolerance: float) -> list:
+    """:func:`_blend_join`'s result for every line-line join (:func:`_line_join_table`);
+    ``_SCALAR`` for the others."""
+    out: list = [_SCALAR] * len(pairs)
+    idx = [i for i, (a, b) in enumerate(pairs) if a.kind == LINE and b.kind == LINE]
+    if not idx:
+        return out
+    t1 = np.array([pairs[i][0].v for i in idx])
+    la = np.array([pairs[i][0].length for i in idx])
+    table = _line_join_table(t1, np.array([pairs[i][1].v for i in idx]), la,
+                             np.array([pairs[i][1].length for i in idx]),
+                             np.array([pairs[i][0].c for i in idx]) + t1 * la[:, None], tolerance)
+    verdict, d, centre, n, r, sweep, dev = (table[k] for k in ("verdict", "d", "centre", "n", "r", "sweep", "dev"))
     for j, i in enumerate(idx):
-        if angle[j] < COLLINEAR_ANGLE:
+        if verdict[j] == STRAIGHT:
             out[i] = None
-        elif angle[j] > CUSP_ANGLE or (np.isfinite(r[j]) and r[j] < MIN_RADIUS):
+        elif verdict[j] == CUSP:
             out[i] = "cusp"
-        elif not (blend[j] and h[j] > 1e-12 * math.sqrt(c2[j]) and np.isfinite(dev[j])):
-            continue  # degenerate arc: the scalar route handles it
-        else:
+        elif verdict[j] == BLEND:
             seg = _Seg(ARC, float(r[j] * sweep[j]), centre[j], -n[j], t1[j].copy(), _ZERO4, float(r[j]), 0.0,
                        0.0, float(1.0 / r[j]))
             out[i] = (float(d[j]), [seg], float(dev[j]))
@@ -404,6 +453,69 @@ def _tip_distance_many(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
     return polyline_distance(points[..., :3], poly[..., :3]).max(axis=1)
 
 
+def _line_chain(moves: Sequence[Move], starts: np.ndarray, ends: np.ndarray, tolerance: float,
+                file: str | None) -> BlendedPath | None:
+    """:func:`blend_corners` of a chain of straight moves in arrays (``starts``, ``ends``: the
+    moves' q-space points, (n, 4)), to the last bit the path of the move-by-move route; None when
+    a move is an arc, no move has a length, or a join needs :func:`_blend_join` (a degenerate arc)."""
+    if any(m.arc is not None for m in moves):
+        return None
+    delta = ends - starts
+    length = np.linalg.norm(delta, axis=1)
+    prims = np.flatnonzero(length > 0)  # the moves with a segment (_move_seg gives None for the others)
+    if not len(prims):
+        return None
+    ln, c = length[prims], starts[prims]
+    v = delta[prims] / ln[:, None]
+    table = _line_join_table(v[:-1], v[1:], ln[:-1], ln[1:], c[:-1] + v[:-1] * ln[:-1, None], tolerance,
+                             every_dev=False)
+    verdict = np.append(table["verdict"], STRAIGHT)  # per prim: the join after it
+    if (verdict == SCALAR).any():
+        return None
+    blended = verdict == BLEND
+    d, r, sweep, centre, normal = (np.concatenate([table[k], np.zeros((1, *table[k].shape[1:]))])
+                                   for k in ("d", "r", "sweep", "centre", "n"))
+    d = np.where(blended, d, 0.0)  # set-back at the prim's end
+    trim_start = np.concatenate([[0.0], d[:-1]])
+    trimmed = (trim_start != 0.0) | (d != 0.0)
+    body_length = np.where(trimmed, (ln - d) - trim_start, ln)
+    body = body_length > 0
+    arc_length = np.zeros(len(prims))
+    arc_length[blended] = r[blended] * sweep[blended]
+    # Elements in order: each prim's body (if longer than 0), then its blend arc; s after each
+    # slot by one sequential sum, as the move-by-move route accumulates it.
+    present = np.column_stack([body, blended])
+    s_slot = np.concatenate([[0.0], np.cumsum(np.column_stack([body_length, arc_length])[present])])
+    s_slot = s_slot[np.cumsum(present.ravel())].reshape(-1, 2)
+    after_body = s_slot[:, 0]
+    prim_end = np.where(blended, after_body + 0.5 * arc_length, after_body)
+    last = np.searchsorted(prims, np.arange(len(moves)), "right") - 1  # the last prim up to each move
+    end = np.where(last >= 0, prim_end[np.maximum(last, 0)], 0.0)  # a move without a segment: where the last ended
+    intervals = np.column_stack([np.concatenate([[0.0], end[:-1]]), end])
+    kind = np.zeros((len(prims), 2), np.int8)
+    kind[:, 1] = ARC
+    zeros4 = np.zeros((len(prims), 4))
+    omega = np.zeros(len(prims))
+    omega[blended] = 1.0 / r[blended]
+    cols = {
+        "kind": kind,
+        "length": np.column_stack([body_length, arc_length]),
+        "c": np.stack([np.where(trimmed[:, None], c + v * trim_start[:, None], c), centre], axis=1),
+        "e1": np.stack([zeros4, -normal], axis=1),
+        "e2": np.stack([zeros4, v], axis=1),
+        "v": np.stack([v, zeros4], axis=1),
+        "r": np.column_stack([np.zeros(len(prims)), r]),
+        "rr": np.zeros((len(prims), 2)),
+        "phi0": np.zeros((len(prims), 2)),
+        "omega": np.column_stack([np.zeros(len(prims)), omega]),
+    }
+    columns = {k: val[present] for k, val in cols.items()}
+    cusps = after_body[verdict == CUSP]
+    max_dev = max(0.0, table.get("max_dev", 0.0))
+    return BlendedPath(SegmentTable(**columns), moves, intervals, max_dev, cusps, tolerance, file,
+                       starts[0].copy())
+
+
 def blend_corners(moves: Sequence[Move], tolerance: float = DEFAULT_TOLERANCE, *,
                   file: str | None = None) -> BlendedPath:
     """Blend the corners of a continuous chain of moves into a C1 path (tolerance in m).
@@ -412,10 +524,18 @@ def blend_corners(moves: Sequence[Move], tolerance: float = DEFAULT_TOLERANCE, *
     ``tolerance`` of the corner and sets back at most half of each adjacent segment.  ``file``
     names the G-code for :meth:`BlendedPath.source`.
     """
-    for prev, cur in zip(moves, moves[1:], strict=False):
-        if max(abs(x - y) for x, y in zip(prev.end, cur.start, strict=True)) > _CONTINUITY_TOL \
-                or abs(prev.theta_end - cur.theta_start) > _CONTINUITY_TOL:
-            raise ValueError(f"moves at lines {prev.line} and {cur.line} do not connect")
+    start = np.array([(*m.start, m.theta_start) for m in moves], dtype=float).reshape(-1, 4)
+    end = np.array([(*m.end, m.theta_end) for m in moves], dtype=float).reshape(-1, 4)
+    gap = np.flatnonzero((np.abs(end[:-1] - start[1:]) > _CONTINUITY_TOL).any(axis=1))
+    if len(gap):
+        prev, cur = moves[gap[0]], moves[gap[0] + 1]
+        raise ValueError(f"moves at lines {prev.line} and {cur.line} do not connect")
+    if len(moves):
+        start[:, 3] *= ROTATION_RADIUS  # q-space, as _q
+        end[:, 3] *= ROTATION_RADIUS
+        path = _line_chain(moves, start, end, tolerance, file)
+        if path is not None:
+            return path
     segs = [_move_seg(m) for m in moves]
     prims = [k for k, sg in enumerate(segs) if sg is not None]
     blends: dict[int, tuple[float, list[_Seg]]] = {}  # keyed by the move before the join

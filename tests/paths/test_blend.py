@@ -295,3 +295,50 @@ def test_evaluate_orders_equals_evaluate_per_order(box_chains):
             assert len(together) == len(orders)
             for k, values in zip(orders, together, strict=True):
                 np.testing.assert_array_equal(values, path.evaluate(s, k))
+
+
+_TABLE = ("kind", "seg_length", "s0", "_c", "_e1", "_e2", "_v", "_r", "_rr", "_phi0", "_omega", "intervals", "cusps")
+
+
+def _random_line_program(rng: np.random.Generator, n: int) -> str:
+    """Straight moves of every kind of join: zig-zags, reversals, collinear runs, repeats (zero
+    length), micron steps, A rotations and Z changes."""
+    lines, x, y, z, a, e = ["G1 X0 Y0 Z0.2 A0"], 0.0, 0.0, 0.2, 0.0, 0.0
+    for _ in range(n):
+        kind = rng.integers(6)
+        if kind == 0:
+            pass  # the same point again
+        elif kind == 1:
+            x, y = x + rng.uniform(-1e-3, 1e-3), y + rng.uniform(-1e-3, 1e-3)
+        elif kind == 2:
+            x, y = -x, -y  # back through the origin: a reversal or nearly
+        elif kind == 3:
+            x = x + 2.0  # collinear with nothing in particular
+        else:
+            x, y = rng.uniform(-20, 20), rng.uniform(-20, 20)
+        if rng.random() < 0.1:
+            z += 0.2
+        if rng.random() < 0.05:
+            a += rng.uniform(-5, 5)
+        e += 0.1
+        lines.append(f"G1 X{x:.3f} Y{y:.3f} Z{z:.3f} A{a:.3f} E{e:.5f}")
+    return "\n".join(lines)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_line_chains_in_arrays_are_the_move_by_move_path(seed, box_chains, monkeypatch):
+    """blend_corners builds a chain of straight moves in arrays: the same path to the last bit
+    as the move-by-move route (segment table, intervals, cusps, deviation)."""
+    import speedopt.paths.blend as blend
+
+    rng = np.random.default_rng(seed)
+    chains_ = [moves_of(_random_line_program(rng, 60))[1:] for _ in range(5)] + box_chains[seed::6][:20]
+    fast = [blend_corners(ch, TOL) for ch in chains_]
+    monkeypatch.setattr(blend, "_line_chain", lambda *args: None)
+    slow = [blend_corners(ch, TOL) for ch in chains_]
+    for a, b in zip(fast, slow, strict=True):
+        for name in _TABLE:
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
+            assert getattr(a, name).dtype == getattr(b, name).dtype, name
+        assert a.max_deviation_m == b.max_deviation_m and a.length == b.length
+    assert sum(len(p.cusps) for p in fast) > 0 and sum(p.max_deviation_m > 0 for p in fast) > 0
