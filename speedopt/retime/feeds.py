@@ -70,6 +70,72 @@ def piece_cuts(a: float, b: float, s: np.ndarray, sd: np.ndarray, rule: PieceRul
     return cuts
 
 
+def piece_cuts_many(a: np.ndarray, b: np.ndarray, s: np.ndarray, sd: np.ndarray, rule: PieceRule,
+                    whole: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`piece_cuts` of several moves [a_i, b_i] (m) of one profile at once, the same cuts:
+    (cut positions, the move of each), flat, in each move's order, its ``b`` last.  ``whole``
+    (bool per move): moves that keep one piece (cut at ``b`` only).
+
+    The rule is sequential (each cut moves the reference), so it runs in rounds: each finds the
+    next cut of every move still cutting, over the profile points after its last cut."""
+    n = len(a)
+    lo, hi = np.searchsorted(s, a, "right"), np.searchsorted(s, b, "left")
+    cutting = (hi > lo) & (rule.max_pieces > 1)
+    if whole is not None:
+        cutting &= ~whole
+    ref, last, pos, count = np.interp(a, s, sd), a.astype(float), lo.copy(), np.zeros(n, int)
+    found_at, found_move = [], []
+    while True:
+        move = np.flatnonzero(cutting & (pos < hi))
+        if not len(move):
+            break
+        span = hi[move] - pos[move]
+        owner = np.repeat(np.arange(len(move)), span)
+        j = pos[move][owner] + np.arange(len(owner)) - np.repeat(np.cumsum(span) - span, span)
+        si, vi = s[j], sd[j]
+        r, mv = ref[move][owner], move[owner]
+        hit = np.flatnonzero((si - last[mv] >= rule.min_length) & (b[mv] - si >= rule.min_length)
+                             & (np.abs(vi - r) > rule.split_fraction * np.maximum(r, vi)))
+        first = hit[np.unique(owner[hit], return_index=True)[1]]  # each move's first point that cuts
+        done = np.ones(len(move), bool)
+        done[owner[first]] = False
+        cutting[move[done]] = False
+        at, who = j[first], mv[first]
+        found_at.append(s[at])
+        found_move.append(who)
+        last[who], ref[who], pos[who] = s[at], sd[at], at + 1
+        count[who] += 1
+        cutting[who[count[who] >= rule.max_pieces - 1]] = False
+    where = np.concatenate([*found_at, b])
+    owner = np.concatenate([*found_move, np.arange(n)])
+    order = np.argsort(owner, kind="stable")  # per move: its cuts in the order found, then b
+    return where[order], owner[order]
+
+
+def feed_pieces_many(moves: list[Move], a: np.ndarray, b: np.ndarray, cuts: np.ndarray, owner: np.ndarray,
+                     times: np.ndarray) -> list[FeedPieces]:
+    """:func:`feed_pieces` of several moves at once, the same entries: ``cuts`` and ``owner`` as
+    :func:`piece_cuts_many` gives them, ``times`` (s) at each move's ``a`` then at its cuts, flat
+    in the same order (one more per move than ``cuts``)."""
+    n = len(moves)
+    count = np.bincount(owner, minlength=n)
+    start = np.cumsum(count) - count  # each move's first cut in the flat arrays
+    last = start + count - 1
+    length_mm = np.array([move_length_mm(m) for m in moves])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = (cuts - a[owner]) / (b[owner] - a[owner])
+    f[last] = 1.0
+    prev = np.concatenate([[0.0], f[:-1]])
+    prev[start] = 0.0
+    t_index = np.arange(len(cuts)) + owner  # the time at each cut: a move's times have its a first
+    dt = times[t_index + 1] - times[t_index]
+    piece_mm = (f - prev) * length_mm[owner]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        feed = np.where(dt > 0, piece_mm / dt * 60.0, FAST_FEED)
+    pairs = list(zip(f.tolist(), np.maximum(feed, 1e-9).tolist(), strict=True))
+    return [pairs[x:x + k] for x, k in zip(start.tolist(), count.tolist(), strict=True)]
+
+
 def travel_cuts(law, length: float, rule: PieceRule) -> list[float]:
     """Cut positions of a travel: its ruckig profile sampled densely, cut like a print move."""
     t = np.linspace(0.0, law.duration, TRAVEL_PROFILE_SAMPLES)

@@ -19,7 +19,7 @@ from ..timing.check import LimitCheck
 from ..timing.laws import grid_times_at
 from ..timing.trajectory import CSV_COLUMNS, Trajectory
 from ..timing.travel import rest_time
-from .feeds import FeedPieces, feed_pieces, piece_cuts, travel_cuts
+from .feeds import FeedPieces, feed_pieces, feed_pieces_many, piece_cuts, piece_cuts_many, travel_cuts
 from .options import PieceRule
 from .report import RetimeReport
 
@@ -102,8 +102,7 @@ class Timeline:
         pieces (moves in inches keep F pieces): it gets them here, with their times at both ends
         evaluated at once, and their entries come with :meth:`release`."""
         if encoder is None or len(S) < 2:
-            for m, lo, hi in zip(moves, a.tolist(), b.tolist(), strict=True):
-                self.finish_move(m, lo, hi, S, T, V, feature)
+            self._finish_feeds(moves, a, b, S, T, V, feature)
             return
         ends = np.column_stack([a, b]).ravel()
         times = grid_times_at(S, T, V, ends).reshape(-1, 2).tolist()
@@ -116,6 +115,31 @@ class Timeline:
                 continue
             encoder.add(m, lo, hi, S, V, u1 - u0)
             self.report.add_time(feature or m.feature or "unknown", t1 - t0)
+
+    def _finish_feeds(self, moves: list[Move], a: np.ndarray, b: np.ndarray, S: np.ndarray, T: np.ndarray,
+                      V: np.ndarray, feature: str | None) -> None:
+        """:meth:`finish_move` of every move, the cuts, times and F pieces of all at once."""
+        if len(S) < 2:
+            return
+        a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+        timed = np.flatnonzero(b > a)  # zero-length moves (F-only) keep their line and take no time
+        if not len(timed):
+            return
+        moves, a, b = [moves[i] for i in timed], a[timed], b[timed]
+        arcs = np.array([m.arc is not None for m in moves])
+        cuts, owner = piece_cuts_many(a, b, S, V, self.rule, whole=arcs)
+        # each move's a, then its cuts (owner is sorted: a move's a goes before its first cut)
+        at = np.concatenate([a, cuts])
+        order = np.argsort(np.concatenate([np.arange(len(a)), owner]), kind="stable")
+        times = grid_times_at(S, T, V, at[order])
+        entries = feed_pieces_many(moves, a, b, cuts, owner, times)
+        count = np.bincount(owner, minlength=len(a))
+        ends = (np.cumsum(count + 1) - 1).tolist()
+        first = (np.cumsum(count + 1) - count - 1).tolist()
+        times = times.tolist()
+        for m, entry, x, y in zip(moves, entries, first, ends, strict=True):
+            self.entries[m.line] = entry
+            self.report.add_time(feature or m.feature or "unknown", float(times[y] - times[x]))
 
     def release(self, encoder: Any, final: bool) -> None:
         """The entries of the moves ``encoder`` has made final (all of them with ``final``)."""
