@@ -552,6 +552,37 @@ FEED_STEP = 0.1  # mm/min: the resolution of a written F
 MAX_ROUNDS = 6  # plans of a release checked against Klipper's look-ahead (the last with two-sided caps)
 
 
+class _Pieces:
+    """A move's pieces: rows ``x`` to ``y`` of the table of the batch it was cut with (a view, so
+    that a window's moves share one table instead of a dictionary of slices each)."""
+
+    __slots__ = ("table", "x", "y")
+
+    def __init__(self, table: dict[str, np.ndarray], x: int, y: int):
+        self.table, self.x, self.y = table, x, y
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        return self.table[key][self.x:self.y]
+
+    def __len__(self) -> int:
+        return self.y - self.x
+
+
+def _gathered(parts: list, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """The rows of ``parts`` (:class:`_Pieces`, or dictionaries of whole rows) one after another,
+    per key; neighbouring views of one table are taken as one slice."""
+    runs: list[list] = []  # [table, x, y]
+    for part in parts:
+        if isinstance(part, _Pieces):
+            if runs and runs[-1][0] is part.table and runs[-1][2] == part.x:
+                runs[-1][2] = part.y
+            else:
+                runs.append([part.table, part.x, part.y])
+        else:
+            runs.append([part, 0, len(part["kind"])])
+    return {k: np.concatenate([table[k][x:y] for table, x, y in runs]) for k in keys}
+
+
 @dataclass
 class _MoveLines:
     """A move's written lines (chain s m; written tip points, machine frame m and rad), and the
@@ -573,7 +604,7 @@ class _MoveLines:
     v1: np.ndarray
     length: float = 0.0  # m, written
     top: float = math.inf  # m/s: highest F of its lines (its speed cap, see ChainEncoder.speed_cap)
-    pieces: dict[str, np.ndarray] | None = None
+    pieces: _Pieces | None = None
     loads: _LineLoads | None = None  # the loads of the lines cut with it (for pieces that are whole lines)
 
 
@@ -879,18 +910,17 @@ class ChainEncoder:
                  "accel": grid_accel(accel), "accel_two": grid_accel(accel_two), "kind": kind,
                  "sign": np.where(is_end, 0.0, sign[line]), "tip": q,
                  "whole_line": np.where(count[line] == 1, line, -1)}  # its line in ``loads``, if it is one
-        bounds, columns = np.searchsorted(move_of_line[line], np.arange(len(moves) + 1)).tolist(), list(table.items())
+        bounds = np.searchsorted(move_of_line[line], np.arange(len(moves) + 1)).tolist()
         for i, m in enumerate(moves):
-            x, y = bounds[i], bounds[i + 1]
-            m.pieces = {k: v[x:y] for k, v in columns}
+            m.pieces = _Pieces(table, bounds[i], bounds[i + 1])
             m.loads = loads
 
     @staticmethod
-    def _no_pieces() -> dict[str, np.ndarray]:
+    def _no_pieces() -> _Pieces:
         """The pieces of a move without lines."""
-        return {"xyz": np.zeros((0, 3)), "a_deg": np.zeros(0), "frac": np.zeros(0), "feed": np.zeros(0),
-                "accel": np.zeros(0), "accel_two": np.zeros(0), "kind": np.zeros(0, int), "sign": np.zeros(0),
-                "tip": np.zeros((0, 4)), "whole_line": np.zeros(0, int)}
+        return _Pieces({"xyz": np.zeros((0, 3)), "a_deg": np.zeros(0), "frac": np.zeros(0), "feed": np.zeros(0),
+                        "accel": np.zeros(0), "accel_two": np.zeros(0), "kind": np.zeros(0, int),
+                        "sign": np.zeros(0), "tip": np.zeros((0, 4)), "whole_line": np.zeros(0, int)}, 0, 0)
 
     def _rows(self, moves: list[_MoveLines]) -> tuple[dict[str, np.ndarray], int]:
         """The pieces of ``moves`` as rows of Klipper's move queue, after the last written piece
@@ -900,21 +930,19 @@ class ChainEncoder:
         if self.carry is not None:
             parts = [self.carry[0], *parts]
         keys = ("xyz", "a_deg", "frac", "feed", "accel", "accel_two", "kind", "sign", "tip")
-        rows = {k: np.concatenate([p[k] for p in parts]) for k in keys}
+        rows = _gathered(parts, keys)
         base = 1 if self.carry is not None else 0
-        restart, e_end, first = [np.zeros(base, bool)], [self.carry[0]["e_end"] if base else np.zeros(0)], []
-        e0, row = self.e_written, base
-        for m in moves:
-            k = len(m.pieces["kind"])
-            r = np.zeros(k, bool)
-            if k and m.restart:
-                r[0] = True
-                first.append((row, m.p0[0]))
-            restart.append(r)
-            e_end.append(e0 + m.pieces["frac"] * m.e_delta)
-            e0 += m.e_delta
-            row += k
-        restart, e_end = np.concatenate(restart), np.concatenate(e_end)
+        count = np.array([len(m.pieces) for m in moves], dtype=int)
+        e_delta = np.array([m.e_delta for m in moves], dtype=float)
+        e0 = np.cumsum(np.concatenate([[self.e_written], e_delta]))[:-1]  # E written before each move (sequential)
+        owner = np.repeat(np.arange(len(moves)), count)
+        e_end = np.concatenate([self.carry[0]["e_end"] if base else np.zeros(0),
+                                e0[owner] + rows["frac"][base:] * e_delta[owner]])
+        start_row = base + np.cumsum(count) - count
+        opens = np.flatnonzero((count > 0) & np.array([m.restart for m in moves], dtype=bool))
+        restart = np.zeros(base + int(count.sum()), bool)
+        restart[start_row[opens]] = True
+        first = [(int(start_row[i]), moves[i].p0[0]) for i in opens]
         tip_start = np.vstack([self.carry[0]["tip_start"] if base else rows["tip"][:1], rows["tip"][:-1]])
         e_start = np.concatenate([[self.e_written], e_end[:-1]])  # (the carry row starts at its own, below)
         if base:
@@ -1025,19 +1053,23 @@ class ChainEncoder:
         whole line reuses the loads its line was cut with, the others are evaluated here."""
         seen: dict[int, int] = {}  # id of a cut batch's loads -> its number in ``sources``
         sources: list[_LineLoads] = []
-        batch, line = [np.full(base, -1)], [np.full(base, -1)]
+        source = []  # per pending move: its loads' number, -1 for none
         for m in self.pending:
-            k = len(m.pieces["kind"])
             if m.loads is None:
-                batch.append(np.full(k, -1))
-                line.append(np.full(k, -1))
+                source.append(-1)
                 continue
             if id(m.loads) not in seen:
                 seen[id(m.loads)] = len(sources)
                 sources.append(m.loads)
-            batch.append(np.full(k, seen[id(m.loads)]))
-            line.append(m.pieces["whole_line"])
-        batch, line = np.concatenate(batch)[idx[maybe]], np.concatenate(line)[idx[maybe]]
+            source.append(seen[id(m.loads)])
+        count = [len(m.pieces) for m in self.pending]
+        source = np.array(source, dtype=int)
+        batch = np.concatenate([np.full(base, -1), np.repeat(source, count)])
+        whole = _gathered([m.pieces for m in self.pending], ("whole_line",))["whole_line"] if self.pending \
+            else np.zeros(0, int)
+        line = np.concatenate([np.full(base, -1), whole])
+        line = np.where(batch < 0, -1, line)  # (a move without loads has no lines of its own)
+        batch, line = batch[idx[maybe]], line[idx[maybe]]
         batch[line < 0] = -1
         parts, order = [], []
         for i, s in enumerate(sources):
@@ -1150,7 +1182,7 @@ class ChainEncoder:
         points = np.column_stack([rows["frac"], rows["xyz"], rows["a_deg"], full_feed, full_accel]).tolist()
         j = base
         for m in self.pending[:count]:
-            k = len(m.pieces["kind"])
+            k = len(m.pieces)
             out[m.line] = PolylineEntry(tuple(map(tuple, points[j:j + k])), m.duration)
             j += k
             self.e_written += m.e_delta

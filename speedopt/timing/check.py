@@ -211,7 +211,7 @@ def interval_peaks(traj: Trajectory, samples: Samples, regular: np.ndarray,
     u[:, :3] = _vertex(tuple(c[:, 12:24].reshape(m, 3, 4) for c in coef), x1)
     x2 = law.sd**2
     speed = _at(rate_c, x1, u) * np.sqrt(np.maximum(x2[:-1, None, None] + (x2[1:] - x2[:-1])[:, None, None] * u, 0.0))
-    force = _at(rest_c, x1, u) + fr.viscous * speed
+    force = _at(rest_c, x1, u) + visc * speed
     u_acc = _vertex(acc_c, x1)  # (m, 1, 4)
     inside = np.abs(np.concatenate([force[:, :1], force[:, 1:2] * speed[:, 1:2], speed[:, 2:3],
                                     _at(acc_c, x1, u_acc)], axis=1))
