@@ -583,29 +583,41 @@ def _gathered(parts: list, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
     return {k: np.concatenate([table[k][x:y] for table, x, y in runs]) for k in keys}
 
 
+_LINE_COLUMNS = ("s0", "s1", "p0", "p1", "d0", "d1", "peak", "low", "v0", "v1")
+_NO_LINES = {k: np.zeros((0, 4)) if k in ("p0", "p1") else np.zeros(0) for k in _LINE_COLUMNS}
+
+
+def _column(name: str) -> property:
+    return property(lambda self: self.source[0][name][self.source[1]:self.source[2]],
+                    doc=f"The move's lines' {name} (a view of its group's table).")
+
+
 @dataclass
 class _MoveLines:
     """A move's written lines (chain s m; written tip points, machine frame m and rad), and the
-    pieces they are cut into (filled when the move is first planned)."""
+    pieces they are cut into (filled when the move is first planned).  The lines are rows x..y of
+    the table of the group they were made in (``source``: table, x, y), with the columns
+    ``_LINE_COLUMNS``: start and end s, start and end points, turns at both ends, the profile's
+    peak and lowest speed along each line and its speeds at both ends."""
 
     line: int
     duration: float
     e_delta: float  # mm
     restart: bool  # the toolhead starts this move from rest (a chain's start)
-    s0: np.ndarray
-    s1: np.ndarray
-    p0: np.ndarray
-    p1: np.ndarray
-    d0: np.ndarray
-    d1: np.ndarray
-    peak: np.ndarray
-    low: np.ndarray
-    v0: np.ndarray
-    v1: np.ndarray
+    source: tuple[dict[str, np.ndarray], int, int]
     length: float = 0.0  # m, written
     top: float = math.inf  # m/s: highest F of its lines (its speed cap, see ChainEncoder.speed_cap)
     pieces: _Pieces | None = None
     loads: _LineLoads | None = None  # the loads of the lines cut with it (for pieces that are whole lines)
+
+    @property
+    def count(self) -> int:
+        """How many lines the move writes."""
+        return self.source[2] - self.source[1]
+
+
+for _name in _LINE_COLUMNS:
+    setattr(_MoveLines, _name, _column(_name))
 
 
 class ChainEncoder:
@@ -812,6 +824,8 @@ class ChainEncoder:
         seg = np.linalg.norm((p1 - p0)[:, :3], axis=1)
         # (plain ints and floats: slicing by them is faster; a move's one line is its own sum)
         bounds, seg_length, restart = np.searchsorted(owner, np.arange(n + 1)).tolist(), seg.tolist(), restart.tolist()
+        table = {"s0": s0, "s1": s1, "p0": p0, "p1": p1, "d0": d0, "d1": d1, "peak": peak, "low": low, "v0": v0,
+                 "v1": v1}
         for i, g in enumerate(group):
             x, y = bounds[i], bounds[i + 1]
             if x == y:
@@ -819,23 +833,20 @@ class ChainEncoder:
                 continue
             written = seg_length[x] if y == x + 1 else float(seg[x:y].sum())
             top = g[8] * written / g[9] if g[9] > 0 else g[8]
-            self.pending.append(_MoveLines(g[0], g[4], g[3], restart[i], s0[x:y], s1[x:y], p0[x:y], p1[x:y],
-                                           d0[x:y], d1[x:y], peak[x:y], low[x:y], v0[x:y], v1[x:y], written, top))
+            self.pending.append(_MoveLines(g[0], g[4], g[3], restart[i], (table, x, y), written, top))
         self.last_s, self.last_p, self.last_turn = last_s, last_p, last_turn
 
     @staticmethod
     def _no_lines(g: tuple, restart: bool) -> _MoveLines:
         """A timed move (an :meth:`add` record) that writes no line (nothing to go at 3 decimals)."""
-        z, z4 = np.zeros(0), np.zeros((0, 4))
-        return _MoveLines(g[0], g[4], g[3], bool(restart), z, z, z4, z4, z, z, z, z, z, z)
+        return _MoveLines(g[0], g[4], g[3], bool(restart), (_NO_LINES, 0, 0))
 
     def _cut(self, moves: list[_MoveLines]) -> None:
         """Cut the lines of ``moves`` into pieces (see the class docstring), caps for all at once."""
-        cat = {k: np.concatenate([getattr(m, k) for m in moves]) for k in ("s0", "s1", "d0", "d1", "peak", "low",
-                                                                          "v0", "v1")}
-        p0 = np.vstack([m.p0 for m in moves])
-        p1 = np.vstack([m.p1 for m in moves])
-        top = np.repeat([m.top for m in moves], [len(m.s0) for m in moves])
+        lines_of = [m.count for m in moves]
+        cat = _gathered([_Pieces(*m.source) for m in moves], _LINE_COLUMNS)
+        p0, p1 = cat["p0"], cat["p1"]
+        top = np.repeat([m.top for m in moves], lines_of)
         # F of a line is at most its move's cap (a line can reach into the next move's interval).
         d0, d1, peak = cat["d0"], cat["d1"], np.minimum(cat["peak"], top)
         v0, v1 = np.minimum(cat["v0"], top), np.minimum(cat["v1"], top)
@@ -885,7 +896,7 @@ class ChainEncoder:
         accel = np.where(end0, acc0[line], np.where(end1, acc1[line], one_way[line]))
         accel_two = np.where(is_end, accel, cap[line])
         # E in proportion to the written length along each move.
-        move_of_line = np.repeat(np.arange(len(moves)), [len(m.s0) for m in moves])
+        move_of_line = np.repeat(np.arange(len(moves)), lines_of)
         first_line = np.searchsorted(move_of_line, np.arange(len(moves)))
         cum = np.cumsum(length)
         before = np.where(first_line > 0, cum[np.maximum(first_line - 1, 0)], 0.0)
@@ -893,7 +904,7 @@ class ChainEncoder:
         with np.errstate(divide="ignore", invalid="ignore"):
             frac_end = (cum - before[move_of_line]) / total[move_of_line]
         for i in np.flatnonzero(total <= 0):  # no written length: by s instead
-            x, y = first_line[i], first_line[i] + len(moves[i].s0)
+            x, y = first_line[i], first_line[i] + lines_of[i]
             m = moves[i]
             frac_end[x:y] = np.clip((m.s1 - m.s0[0]) / (m.s1[-1] - m.s0[0]), 0.0, 1.0) if m.s1[-1] > m.s0[0] \
                 else 1.0
@@ -1120,7 +1131,7 @@ class ChainEncoder:
         total = sum(m.length for m in self.pending)
         if not self.pending or (not final and total < 2 * TAIL):
             return {}
-        new = [m for m in self.pending if m.pieces is None and len(m.s0)]
+        new = [m for m in self.pending if m.pieces is None and m.count]
         if new:
             self._cut(new)
         for m in self.pending:
