@@ -384,8 +384,8 @@ def _line_join_table(t1: np.ndarray, t2: np.ndarray, la: np.ndarray, lb: np.ndar
     Without ``every_dev`` only the largest deviation over the blends is measured (``max_dev``),
     and ``dev`` is a bound on each: r (1 - cos(sweep / 2)), the distance of the arc's middle from
     the lines in q-space, which no tip point of the arc exceeds (a projection to xyz shortens
-    distances).  The joins measured are those whose bound reaches what the join of the largest
-    bound measures: none of the others can deviate more."""
+    distances).  The joins measured are those whose bound reaches (within a picometre of
+    rounding) what the join of the largest bound measures: none of the others can deviate more."""
     cosang = np.clip(np.einsum("ij,ij->i", t1, t2), -1.0, 1.0)
     angle = np.arctan2(np.linalg.norm(t2 - cosang[:, None] * t1, axis=1), cosang)
     blend = (angle >= COLLINEAR_ANGLE) & (angle <= CUSP_ANGLE)
@@ -409,7 +409,7 @@ def _line_join_table(t1: np.ndarray, t2: np.ndarray, la: np.ndarray, lb: np.ndar
                                                            + np.sin(phi)[..., None] * t1[j, None, :])
             return _tip_distance_many(pts, np.stack([p0[j], corner[j], p1[j]], axis=1))
 
-        dev = measured(slice(None)) if every_dev else r * (1.0 - np.cos(0.5 * sweep))
+        dev = measured(slice(None)) if every_dev else 2.0 * r * np.sin(0.25 * sweep) ** 2  # r (1 - cos(sweep / 2))
         sound = blend & (h > 1e-12 * np.sqrt(c2)) & np.isfinite(dev) & np.isfinite(centre).all(axis=1)
     verdict = np.where(sound, BLEND, SCALAR)
     verdict = np.where((angle > CUSP_ANGLE) | (np.isfinite(r) & (r < MIN_RADIUS)), CUSP, verdict)
@@ -418,8 +418,12 @@ def _line_join_table(t1: np.ndarray, t2: np.ndarray, la: np.ndarray, lb: np.ndar
     blends = np.flatnonzero(verdict == BLEND)
     if not every_dev and len(blends):
         bound = dev[blends]
-        reached = float(measured(blends[[int(np.argmax(bound))]])[0])
-        out["max_dev"] = float(measured(blends[bound * (1.0 + 1e-9) >= reached]).max())
+        top = int(np.argmax(bound))
+        reached = float(measured(blends[[top]])[0])
+        # (the slack covers the roundings of the bound and of the measurement: a picometre)
+        near = bound * (1.0 + 1e-9) + 1e-12 >= reached
+        near[top] = True
+        out["max_dev"] = float(measured(blends[near]).max())
     return out
 
 

@@ -304,8 +304,10 @@ def _random_line_program(rng: np.random.Generator, n: int) -> str:
     """Straight moves of every kind of join: zig-zags, reversals, collinear runs, repeats (zero
     length), micron steps, A rotations and Z changes."""
     lines, x, y, z, a, e = ["G1 X0 Y0 Z0.2 A0"], 0.0, 0.0, 0.2, 0.0, 0.0
+    lx, ly = -1.0, 0.0
     for _ in range(n):
-        kind = rng.integers(6)
+        kind = rng.integers(7)
+        px, py = x, y
         if kind == 0:
             pass  # the same point again
         elif kind == 1:
@@ -314,6 +316,8 @@ def _random_line_program(rng: np.random.Generator, n: int) -> str:
             x, y = -x, -y  # back through the origin: a reversal or nearly
         elif kind == 3:
             x = x + 2.0  # collinear with nothing in particular
+        elif kind == 4:  # nearly straight on, at the slicer's resolution
+            x, y = 2 * x - lx + rng.uniform(-1e-3, 1e-3), 2 * y - ly + rng.uniform(-1e-3, 1e-3)
         else:
             x, y = rng.uniform(-20, 20), rng.uniform(-20, 20)
         if rng.random() < 0.1:
@@ -321,6 +325,7 @@ def _random_line_program(rng: np.random.Generator, n: int) -> str:
         if rng.random() < 0.05:
             a += rng.uniform(-5, 5)
         e += 0.1
+        lx, ly = px, py
         lines.append(f"G1 X{x:.3f} Y{y:.3f} Z{z:.3f} A{a:.3f} E{e:.5f}")
     return "\n".join(lines)
 
@@ -333,6 +338,9 @@ def test_line_chains_in_arrays_are_the_move_by_move_path(seed, box_chains, monke
 
     rng = np.random.default_rng(seed)
     chains_ = [moves_of(_random_line_program(rng, 60))[1:] for _ in range(5)] + box_chains[seed::6][:20]
+    # a join a few microradians from straight (found by the stream fuzzing): its bound needs no cancellation
+    chains_.append(moves_of("G21\nG90\nM83\nG1 Z0.3 F3000\nG1 X0 Y0 F3000\nG1 X0.796242 Y0.604978 E0.050010\n"
+                            "G1 X1.592485 Y1.209955 E0.050010")[-2:])
     fast = [blend_corners(ch, TOL) for ch in chains_]
     monkeypatch.setattr(blend, "_line_chain", lambda *args: None)
     slow = [blend_corners(ch, TOL) for ch in chains_]
