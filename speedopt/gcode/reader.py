@@ -136,6 +136,15 @@ _PLAIN_MOVE = re.compile(r"[ \t]*+G([0-3])((?:[ \t]++[XYZAEFIJR][-+]?+(?:\d++(?:
 # would otherwise take exponential time to be rejected)
 _PLAIN_WORD = re.compile(r"([XYZAEFIJR])(\S+)")
 _PLAIN_COMMANDS = {"0": "G0", "1": "G1", "2": "G2", "3": "G3"}
+# The commonest line of all, a G0/G1 with X Y Z E F in this order, each at most once and of at most
+# six integer digits (so within MAX_MAGNITUDE_MM): read into its five numbers at once.  Whatever it
+# matches, _PLAIN_MOVE matches with the same words; anything else takes that path.
+_NUMBER_6 = r"[-+]?+(?:\d{1,6}+(?:\.\d*+)?+|\.\d++)"
+_LINEAR_MOVE = re.compile(r"[ \t]*+G([01])" + "".join(rf"(?:[ \t]++{a}({_NUMBER_6}))?+" for a in "XYZEF")
+                          + r"[ \t]*+")
+# A classic command such as "M204 S3000" at the start of the line, its number without leading
+# zeros (so that it is the command's name as _unparsed_command gives it).
+_CLASSIC_NAME = re.compile(r"[GMT](?:0|[1-9]\d*+)(?=[ \t]|\Z)")
 _MOVE_LETTERS = set("XYZAEFIJRNS")
 _MAGNITUDE_LETTERS = set("XYZAEFIJR")
 
@@ -205,7 +214,7 @@ def arc_sweep(start: Vec3, end: Vec3, center: tuple[float, float], clockwise: bo
 
 class _State:
     __slots__ = ("pos", "a", "origin", "a_origin", "e", "feed", "relative", "e_mode", "inches", "feature", "layer",
-                 "layer_z")
+                 "layer_z", "pos_m", "origin_m", "a_origin_rad")
 
     def __init__(self) -> None:
         self.pos = [0.0, 0.0, 0.0]  # mm, in the file's (G92-shifted) coordinates
@@ -220,6 +229,11 @@ class _State:
         self.feature: str | None = None
         self.layer = 0
         self.layer_z: float | None = None
+        # Machine-coordinate (m, rad) forms of pos, origin and a_origin as a Move carries them, kept
+        # with them (pos_m is the last move's end, None after a G92: the next move recomputes it).
+        self.pos_m: Vec3 | None = (0.0, 0.0, 0.0)
+        self.origin_m: Vec3 = (0.0, 0.0, 0.0)
+        self.a_origin_rad = 0.0
 
     @property
     def relative_e(self) -> bool:
@@ -257,6 +271,21 @@ def parse_gcode(lines: Iterable[str], file: str | None = None) -> Iterator[Item]
         code, comment = (text, "") if i < 0 else (text[:i], text[i:])
         if comment:
             _comment_hints(state, comment)
+            if not code:
+                yield Passthrough(number, text, None)
+                continue
+        linear = _LINEAR_MOVE.fullmatch(code)
+        if linear is not None:
+            yield _linear(state, linear.groups(), number, text, file)
+            continue
+        classic = _CLASSIC_NAME.match(code)
+        if classic is not None:
+            name = classic.group()
+            if name not in _PARSED_COMMANDS:  # (the path below, without its steps that cannot apply)
+                if _CONTROL.search(code):
+                    raise _fail("control or undecodable character in a command (binary junk?)", number, file)
+                yield Passthrough(number, text, name)
+                continue
         plain = _PLAIN_MOVE.fullmatch(code)  # (no control character can be in it)
         if plain is not None:
             params: dict[str, float] = {}
@@ -375,7 +404,57 @@ def _set_position(state: _State, params: dict[str, float], number: int, text: st
         state.a = params["A"]
     if "E" in params:
         state.e = params["E"] * unit
+    o = state.origin
+    state.pos_m = None
+    state.origin_m = (o[0] * MM, o[1] * MM, o[2] * MM)
+    state.a_origin_rad = math.radians(state.a_origin)
     return Passthrough(number, text, "G92")
+
+
+def _linear(state: _State, words: tuple[str | None, ...], number: int, text: str, file: str | None) -> Move:
+    """:func:`_motion` of a ``_LINEAR_MOVE`` line (``words``: G's 0 or 1, then the text of X Y Z E F
+    or None), the same arithmetic without the general case's dictionary and arc steps."""
+    g, x, y, z, e, f = words
+    unit = INCH_MM if state.inches else 1.0
+    if f is not None:
+        fv = float(f)
+        if fv < 0:
+            raise _fail(f"F value {fv:g} is negative", number, file)
+        if fv > 0:
+            state.feed = fv * unit
+    pos = state.pos
+    x0, y0, z0 = pos
+    relative = state.relative
+    x1 = x0 if x is None else (x0 if relative else 0.0) + float(x) * unit
+    y1 = y0 if y is None else (y0 if relative else 0.0) + float(y) * unit
+    z1 = z0 if z is None else (z0 if relative else 0.0) + float(z) * unit
+    e_mode = state.e_mode
+    relative_e = e_mode == "rel" or (e_mode is None and relative)
+    e_delta = 0.0
+    if e is not None:
+        e_value = float(e) * unit
+        if relative_e:
+            e_delta = e_value
+            state.e = state.e + e_value
+        else:
+            e_delta = e_value - state.e
+            state.e = e_value
+    if x1 != x0 or y1 != y0 or z1 != z0:
+        kind = "extrude" if e_delta > 0 and g == "1" else "travel"
+    else:
+        kind = "retract" if e_delta != 0 else "travel"
+    o = state.origin
+    start = state.pos_m
+    if start is None:
+        start = ((x0 + o[0]) * MM, (y0 + o[1]) * MM, (z0 + o[2]) * MM)
+    end = ((x1 + o[0]) * MM, (y1 + o[1]) * MM, (z1 + o[2]) * MM)
+    theta = math.radians(state.a + state.a_origin)
+    move = Move(number, kind, start, end, theta, theta, e_delta, state.feed, state.feature, None, text,
+                "G1" if g == "1" else "G0", state.layer, state.layer_z, relative, relative_e, state.inches,
+                state.origin_m, state.a_origin_rad)
+    state.pos = [x1, y1, z1]
+    state.pos_m = end
+    return move
 
 
 def _motion(state: _State, command: str, params: dict[str, float], number: int, text: str,
@@ -414,16 +493,19 @@ def _motion(state: _State, command: str, params: dict[str, float], number: int, 
     else:
         kind = "retract" if e_delta != 0 else "travel"
     o, ao = state.origin, state.a_origin
+    start_m = state.pos_m
+    if start_m is None:
+        start_m = ((start[0] + o[0]) * MM, (start[1] + o[1]) * MM, (start[2] + o[2]) * MM)
+    end_m = ((end[0] + o[0]) * MM, (end[1] + o[1]) * MM, (end[2] + o[2]) * MM)
     move = Move(  # (positional, in the fields' order: a keyword call costs a third more per move)
-        number, kind,
-        ((start[0] + o[0]) * MM, (start[1] + o[1]) * MM, (start[2] + o[2]) * MM),
-        ((end[0] + o[0]) * MM, (end[1] + o[1]) * MM, (end[2] + o[2]) * MM),
+        number, kind, start_m, end_m,
         math.radians(state.a + ao), math.radians(a_end + ao), e_delta, state.feed, state.feature,
         None if arc is None else (((arc[0] + o[0]) * MM, (arc[1] + o[1]) * MM), command == "G2"),
         text, command, state.layer, state.layer_z, state.relative, state.relative_e, state.inches,
-        (o[0] * MM, o[1] * MM, o[2] * MM), math.radians(ao),
+        state.origin_m, state.a_origin_rad,
     )
     state.pos = end
+    state.pos_m = end_m
     state.a = a_end
     return move
 
