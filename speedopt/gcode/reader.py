@@ -146,6 +146,7 @@ _LINEAR_MOVE = re.compile(r"[ \t]*+G([01])" + "".join(rf"(?:[ \t]++{a}({_NUMBER_
 # zeros (so that it is the command's name as _unparsed_command gives it).
 _CLASSIC_NAME = re.compile(r"[GMT](?:0|[1-9]\d*+)(?=[ \t]|\Z)")
 _MOVE_LETTERS = set("XYZAEFIJRNS")
+_LINEAR_LETTERS = set("XYZEF")
 _MAGNITUDE_LETTERS = set("XYZAEFIJR")
 
 
@@ -276,7 +277,9 @@ def parse_gcode(lines: Iterable[str], file: str | None = None) -> Iterator[Item]
                 continue
         linear = _LINEAR_MOVE.fullmatch(code)
         if linear is not None:
-            yield _linear(state, linear.groups(), number, text, file)
+            g, x, y, z, e, f = linear.groups()
+            yield _linear(state, "G1" if g == "1" else "G0", x and float(x), y and float(y), z and float(z),
+                          e and float(e), f and float(f), number, text, file)
             continue
         classic = _CLASSIC_NAME.match(code)
         if classic is not None:
@@ -296,7 +299,12 @@ def parse_gcode(lines: Iterable[str], file: str | None = None) -> Iterator[Item]
                 if letter in _MAGNITUDE_LETTERS and abs(v) > MAX_MAGNITUDE_MM:
                     v = _number(letter, value, number, file)  # (raises, naming the line)
                 params[letter] = v
-            yield _motion(state, _PLAIN_COMMANDS[plain.group(1)], params, number, text, file)
+            command = _PLAIN_COMMANDS[plain.group(1)]
+            if command in ("G0", "G1") and params.keys() <= _LINEAR_LETTERS:
+                g = params.get
+                yield _linear(state, command, g("X"), g("Y"), g("Z"), g("E"), g("F"), number, text, file)
+            else:
+                yield _motion(state, command, params, number, text, file)
             continue
         if not code.strip():
             yield Passthrough(number, text, None)
@@ -411,28 +419,26 @@ def _set_position(state: _State, params: dict[str, float], number: int, text: st
     return Passthrough(number, text, "G92")
 
 
-def _linear(state: _State, words: tuple[str | None, ...], number: int, text: str, file: str | None) -> Move:
-    """:func:`_motion` of a ``_LINEAR_MOVE`` line (``words``: G's 0 or 1, then the text of X Y Z E F
-    or None), the same arithmetic without the general case's dictionary and arc steps."""
-    g, x, y, z, e, f = words
+def _linear(state: _State, command: str, x: float | None, y: float | None, z: float | None, e: float | None,
+            f: float | None, number: int, text: str, file: str | None) -> Move:
+    """:func:`_motion` of a G0/G1 with no words but X Y Z E F (each None where absent): the same
+    arithmetic without the general case's dictionary and arc steps."""
     unit = INCH_MM if state.inches else 1.0
     if f is not None:
-        fv = float(f)
-        if fv < 0:
-            raise _fail(f"F value {fv:g} is negative", number, file)
-        if fv > 0:
-            state.feed = fv * unit
-    pos = state.pos
-    x0, y0, z0 = pos
+        if f < 0:
+            raise _fail(f"F value {f:g} is negative", number, file)
+        if f > 0:
+            state.feed = f * unit
+    x0, y0, z0 = state.pos
     relative = state.relative
-    x1 = x0 if x is None else (x0 if relative else 0.0) + float(x) * unit
-    y1 = y0 if y is None else (y0 if relative else 0.0) + float(y) * unit
-    z1 = z0 if z is None else (z0 if relative else 0.0) + float(z) * unit
+    x1 = x0 if x is None else (x0 if relative else 0.0) + x * unit
+    y1 = y0 if y is None else (y0 if relative else 0.0) + y * unit
+    z1 = z0 if z is None else (z0 if relative else 0.0) + z * unit
     e_mode = state.e_mode
     relative_e = e_mode == "rel" or (e_mode is None and relative)
     e_delta = 0.0
     if e is not None:
-        e_value = float(e) * unit
+        e_value = e * unit
         if relative_e:
             e_delta = e_value
             state.e = state.e + e_value
@@ -440,7 +446,7 @@ def _linear(state: _State, words: tuple[str | None, ...], number: int, text: str
             e_delta = e_value - state.e
             state.e = e_value
     if x1 != x0 or y1 != y0 or z1 != z0:
-        kind = "extrude" if e_delta > 0 and g == "1" else "travel"
+        kind = "extrude" if e_delta > 0 and command == "G1" else "travel"
     else:
         kind = "retract" if e_delta != 0 else "travel"
     o = state.origin
@@ -450,7 +456,7 @@ def _linear(state: _State, words: tuple[str | None, ...], number: int, text: str
     end = ((x1 + o[0]) * MM, (y1 + o[1]) * MM, (z1 + o[2]) * MM)
     theta = math.radians(state.a + state.a_origin)
     move = Move(number, kind, start, end, theta, theta, e_delta, state.feed, state.feature, None, text,
-                "G1" if g == "1" else "G0", state.layer, state.layer_z, relative, relative_e, state.inches,
+                command, state.layer, state.layer_z, relative, relative_e, state.inches,
                 state.origin_m, state.a_origin_rad)
     state.pos = [x1, y1, z1]
     state.pos_m = end
