@@ -39,6 +39,7 @@ its current and its legacy variant), so that it can be read side by side with th
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 from collections.abc import Iterable
@@ -166,12 +167,19 @@ def _extended_params(code: str) -> dict[str, float]:
     return out
 
 
+@functools.lru_cache(maxsize=1024)
+def _m204_words(code: str) -> dict[str, float]:
+    """The words of an M204 line's code (a file has few distinct ones, written thousands of times;
+    the dictionary is shared: read it, never change it)."""
+    return {k.upper(): float(v) for k, v in _WORD.findall(code.split(None, 1)[1] if " " in code.strip() else "")}
+
+
 def apply_command(state: _ToolheadState, item: Passthrough) -> bool:
     """Apply a pass-through command to the toolhead state; True if it flushes the queue."""
     name = (item.command or "").upper()
     code, _ = split_comment(item.text)
     if name == "M204":
-        words = {k.upper(): float(v) for k, v in _WORD.findall(code.split(None, 1)[1] if " " in code.strip() else "")}
+        words = _m204_words(code)
         if words.get("S", 0) > 0:
             state.max_accel = words["S"]
         elif words.get("P", 0) > 0 and words.get("T", 0) > 0:
@@ -232,42 +240,66 @@ def moves_from_items(items: Iterable[Item], settings: KlipperSettings | None = N
                         settings.max_accel_to_decel if settings.max_accel_to_decel is not None
                         else 0.5 * settings.max_accel)
     legacy = settings.lookahead == "legacy"
+    # Per row: X Y Z E at both ends, A at both ends and F / 60 (11 floats); the toolhead's values
+    # when it was queued (one tuple shared by the rows between two commands); stop; G-code line.
     rows: list[tuple] = []
+    toolhead: list[tuple[float, float, float, float]] = []
+    stops: list[bool] = []
+    lines: list[int] = []
     blocks: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # rows as arrays, ROW_BLOCK at a time
 
-    def close_block() -> None:  # (a row tuple holds 20 Python objects: ~10x its floats as an array)
-        blocks.append((np.array([r[:-2] for r in rows], dtype=float), np.array([r[-2] for r in rows], dtype=bool),
-                       np.array([r[-1] for r in rows], dtype=int)))
+    def close_block() -> None:  # (a row as tuples holds ~20 Python objects: ~10x its floats as an array)
+        blocks.append((np.hstack([np.array(rows, dtype=float), np.array(toolhead, dtype=float)]),
+                       np.array(stops, dtype=bool), np.array(lines, dtype=int)))
         rows.clear()
+        toolhead.clear()
+        stops.clear()
+        lines.clear()
 
     e = 0.0
-    pos = None
+    px = py = pz = 0.0
+    known = False  # where the toolhead is (px, py, pz mm): not before the first move
+    last_end = None  # the last move's end, which the reader hands on as the next move's start
     stop = True
+    now = None  # the toolhead's values for the next move; None after a command that may change them
     for item in items:
         if isinstance(item, Passthrough):
             if item.command:
                 stop = apply_command(st, item) or stop
+                now = None
             continue
-        start = (item.start[0] * 1e3, item.start[1] * 1e3, item.start[2] * 1e3)
-        if pos is None or any(abs(a - b) > 1e-9 for a, b in zip(pos, start)):
-            pos = start  # a G92 or the first move: the reader's start is where the toolhead is
-        feed = item.feed if item.feed is not None else default_feed
-        common = (feed / 60.0, st.max_velocity, st.max_accel, st.junction_deviation(), st.smoothing_accel(legacy))
+        start = item.start
+        if start is not last_end or not known:  # (the same tuple is the same place: nothing to test)
+            sx, sy, sz = start[0] * 1e3, start[1] * 1e3, start[2] * 1e3
+            if not known or abs(px - sx) > 1e-9 or abs(py - sy) > 1e-9 or abs(pz - sz) > 1e-9:
+                px, py, pz = sx, sy, sz  # a G92 or the first move: the reader's start is where the toolhead is
+                known = True
+        end = last_end = item.end
+        if now is None:
+            now = (st.max_velocity, st.max_accel, st.junction_deviation(), st.smoothing_accel(legacy))
+        feed = item.feed
+        speed = (feed if feed is not None else default_feed) / 60.0
         if item.arc is not None:
             e0, th0 = e, item.theta_start
             for x, y, z, f, th in _arc_points(item):
                 e1 = e0 + f * item.e_delta
-                rows.append((*pos, e, x, y, z, e1, th0, th, *common, stop, item.line))
-                pos, e, th0, stop = (x, y, z), e1, th, False
+                rows.append((px, py, pz, e, x, y, z, e1, th0, th, speed))
+                toolhead.append(now)
+                stops.append(stop)
+                lines.append(item.line)
+                px, py, pz, e, th0, stop = x, y, z, e1, th, False
             if len(rows) >= ROW_BLOCK:
                 close_block()
             continue
-        end = (item.end[0] * 1e3, item.end[1] * 1e3, item.end[2] * 1e3)
+        ex, ey, ez = end[0] * 1e3, end[1] * 1e3, end[2] * 1e3
         e1 = e + item.e_delta
-        if end == pos and e1 == e:
+        if ex == px and ey == py and ez == pz and e1 == e:
             continue  # F-only or A-only: no motion Klipper would queue
-        rows.append((*pos, e, *end, e1, item.theta_start, item.theta_end, *common, stop, item.line))
-        pos, e, stop = end, e1, False
+        rows.append((px, py, pz, e, ex, ey, ez, e1, item.theta_start, item.theta_end, speed))
+        toolhead.append(now)
+        stops.append(stop)
+        lines.append(item.line)
+        px, py, pz, e, stop = ex, ey, ez, e1, False
         if len(rows) >= ROW_BLOCK:
             close_block()
     if rows:
@@ -277,9 +309,9 @@ def moves_from_items(items: Iterable[Item], settings: KlipperSettings | None = N
         return MoveTable(z, z.copy(), np.zeros((0, 2)), *(np.zeros(0) for _ in range(5)),
                          np.zeros(0, bool), np.zeros(0, int), settings)
     a = blocks[0][0] if len(blocks) == 1 else np.concatenate([b[0] for b in blocks])
-    stops, lines = (np.concatenate([b[k] for b in blocks]) for k in (1, 2))
+    stop_before, line = (np.concatenate([b[k] for b in blocks]) for k in (1, 2))
     return MoveTable(a[:, 0:4], a[:, 4:8], a[:, 8:10], a[:, 10], a[:, 11], a[:, 12], a[:, 13], a[:, 14],
-                     stops, lines, settings)
+                     stop_before, line, settings)
 
 
 @dataclass
