@@ -13,7 +13,7 @@ import math
 from collections.abc import Iterator, Sequence
 
 from ..paths.geometry import arc_shape
-from .reader import _CHECKSUM, INCH_MM, Item, Move, Passthrough, split_comment, tokenize
+from .reader import _CHECKSUM, _PLAIN_MOVE, _PLAIN_WORD, INCH_MM, Item, Move, Passthrough, split_comment, tokenize
 
 MAX_DECIMALS = 9  # a relative remainder keeps the original's digits, up to this many
 
@@ -54,6 +54,11 @@ def _fmt_feed(value: float, decimals: int) -> str:
 
 def _words(move: Move) -> tuple[dict[str, str], str]:
     code, comment = split_comment(move.text)
+    plain = _PLAIN_MOVE.fullmatch(code)
+    if plain is not None:  # the words tokenize gives, without its general steps (G, then the rest as written)
+        words = {"G": plain.group(1)}
+        words.update(_PLAIN_WORD.findall(plain.group(2)))
+        return words, comment
     return {letter: value for letter, value in tokenize(code, move.line)}, comment
 
 
@@ -88,8 +93,12 @@ def _pieces(move: Move, pieces: Sequence[tuple[float, float]],
     """``drift`` (G-code units, deg for A): where a relative move starts, less where the file's
     last line left the toolhead (a polyline before it ends on its blend, not on the corner); the
     move's lines take it up so that it ends where the original does."""
-    fractions = [float(f) for f, _ in pieces]
-    increasing = all(b > a for a, b in zip([0.0] + fractions[:-1], fractions, strict=True))
+    if len(pieces) == 1:  # (the commonest case of the test below)
+        fractions = [float(pieces[0][0])]
+        increasing = fractions[0] > 0.0
+    else:
+        fractions = [float(f) for f, _ in pieces]
+        increasing = all(b > a for a, b in zip([0.0] + fractions[:-1], fractions, strict=True))
     if not fractions or abs(fractions[-1] - 1.0) > 1e-12 or not increasing:
         raise ValueError(f"line {move.line}: fractions must increase to 1.0, got {fractions}")
     words, comment = _words(move)
@@ -111,7 +120,7 @@ def _pieces(move: Move, pieces: Sequence[tuple[float, float]],
                 words[axis] = _fmt(float(word) + d, max(_decimals(word, 3), 4))
     if len(pieces) == 1:
         command = move.command if move.arc is not None else "G1"
-        kept = " ".join(f"{k}{v}" for k, v in words.items() if k not in "GMTNF")
+        kept = " ".join([k + v for k, v in words.items() if k not in "GMTNF"])
         body = f"{command} {kept}".rstrip()
         yield f"{body} F{_fmt_feed(pieces[0][1] / unit, feed_dec)}{tail}"
         return
@@ -223,7 +232,8 @@ class RetimedWriter:
         from where the one before it ends (the first from wherever the printer is), so the points
         land where they would in absolute coordinates and the move ends where the original does."""
         words, comment = _words(move)
-        origin = (*(v * 1e3 for v in move.origin), math.degrees(move.theta_origin))
+        o = move.origin
+        origin = (o[0] * 1e3, o[1] * 1e3, o[2] * 1e3, math.degrees(move.theta_origin))
         tail = f" {comment}" if comment else ""
         relative = move.relative_xyz
         if relative:  # where the printer is (G-code coordinates): the last polyline's point, else the move's start
@@ -238,6 +248,7 @@ class RetimedWriter:
             return
         has_e = "E" in words or (move.relative_e and self.e_carry != 0.0)
         e_start = None if move.relative_e else float(words.get("E", "0")) - move.e_delta
+        e_delta = move.e_delta
         emitted = 0.0
         axes = "XYZA" if "A" in words else "XYZ"
         pos = self.pos
@@ -246,7 +257,9 @@ class RetimedWriter:
             last = n == n_last
             parts = ["G1"]
             for i, axis in enumerate(axes):
-                text = _fmt(point[i + 1] - origin[i], 3)
+                text = f"{point[i + 1] - origin[i]:.3f}"  # (_fmt, inline: the commonest call of all)
+                if text[0] == "-" and not text.strip("-0."):
+                    text = text[1:]
                 if relative:
                     if last:  # the original's end, every digit kept (an axis without a word stays)
                         end = round(start[i] - origin[i] + float(words.get(axis, "0")), MAX_DECIMALS)
@@ -270,14 +283,20 @@ class RetimedWriter:
                 self.accel_now = accel
             if has_e:
                 if e_start is not None:
-                    value = words["E"] if last and f >= 1.0 else _fmt(e_start + f * move.e_delta, 5)
+                    if last and f >= 1.0:
+                        value = words["E"]
+                    else:
+                        value = f"{e_start + f * e_delta:.5f}"
+                        if value[0] == "-" and not value.strip("-0."):
+                            value = value[1:]
                 else:
-                    value = _fmt(self.e_carry + f * move.e_delta - emitted, 5)
+                    value = _fmt(self.e_carry + f * e_delta - emitted, 5)
                     emitted += float(value) - self.e_carry
                     self.e_carry = 0.0
                 parts.append("E" + value)
             if feed != self.feed_now:  # (F written with 1 decimal, the encoder's step)
-                ftext = _fmt_feed(feed, 1)
+                # (_fmt_feed's common case inline: finite and at least 0.1, so one decimal)
+                ftext = f"{feed:.1f}" if 0.1 <= feed < math.inf else _fmt_feed(feed, 1)
                 if float(ftext) != self.feed_now:
                     parts.append("F" + ftext)
                     self.feed_now = float(ftext)
