@@ -158,17 +158,26 @@ def replay_plan(p: Plan, machine: Machine | None = None, limits: Limits | None =
         n += len(part["move"])
         pose = pose_from_tip(machine, _tip_states(p, part, offset))
         out = dyn.full(*pose)
-        vals = {"force": np.abs(out["f"]), "power": np.abs(out["f"] * out["qd"]), "velocity": np.abs(out["qd"]),
+        force, velocity = np.abs(out["f"]), np.abs(out["qd"])
+        vals = {"force": force, "power": force * velocity, "velocity": velocity,  # (|f qd| = |f| |qd| exactly)
                 "acceleration": np.abs(out["qdd"])}
-        if not all(np.all(np.isfinite(v)) for v in vals.values()):
+        # Per drive, column by column: numpy reduces an (n, 4) array over its long axis, or over its
+        # four columns at once, some ten times slower.  A column's max is NaN or inf where any of
+        # its values is, so the maxima say whether every state is finite.
+        maxima = {name: np.array([v[:, j].max() for j in range(v.shape[1])]) for name, v in vals.items()}
+        if not all(np.isfinite(m).all() for m in maxima.values()):
             raise SpeedoptError(f"{file or '<gcode>'}: the replayed motion leaves the machine's reach "
                                     "(non-finite drive states; check --offset)")
         for name, v in vals.items():
-            peaks[name] = np.maximum(peaks[name], v.max(axis=0))
+            peaks[name] = np.maximum(peaks[name], maxima[name])
             lim = getattr(limits, name)
             if lim is not None:
-                over = (v > lim * (1 + tol)).any(axis=1)
-                above[name] += float(part["weight"][over].sum())
+                bound = lim * (1 + tol)
+                over = v[:, 0] > bound
+                for j in range(1, v.shape[1]):
+                    over |= v[:, j] > bound
+                if over.any():
+                    above[name] += float(part["weight"][over].sum())
     motion = p.motion_time
     jumps = corner_jumps(p)
     lim = {name: getattr(limits, name) for name in LIMIT_NAMES}
