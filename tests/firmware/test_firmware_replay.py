@@ -115,3 +115,27 @@ def test_replay_in_pieces_is_the_replay_in_one(monkeypatch):
     assert whole.time_above["force"] > 0  # the shares are summed piece by piece: equal to rounding
     for name, share in whole.time_above.items():
         assert parts.time_above[name] == pytest.approx(share, rel=1e-12, abs=1e-15)
+
+
+def test_table_is_the_same_without_the_readers_shared_positions():
+    """The reader hands a move's end on as the next move's start (one tuple) and moves_from_items
+    then skips its position test; moves built apart (fresh tuples, as another reader or a test
+    makes them) give the same table, across G92 shifts, arcs, F-only, A-only and E-only moves and
+    toolhead commands."""
+    import dataclasses
+
+    from speedopt.gcode import Move
+
+    text = ("G1 X10 Y0 Z0.2 F3000\nG1 X20 E1\nG1 F1200\nM204 S2500\nG2 X30 Y10 I0 J10 E2\nG92 X0 Y0 E0\n"
+            "G1 X5 Y5 E.5\nG1 A20\nG1 E-.8 F2100\nSET_VELOCITY_LIMIT ACCEL=7000 SQUARE_CORNER_VELOCITY=8\n"
+            "G1 E0 F2100\nG1 X0 Y0.0000000001\nG91\nG1 X1 Y1 E.1\nG90\nG1 X-3 Y-4 Z1 F9000")
+    items = list(parse_gcode(text.splitlines()))
+    apart = [dataclasses.replace(m, start=tuple(list(m.start)), end=tuple(list(m.end))) if isinstance(m, Move)
+             else m for m in items]
+    assert any(b.start is a.end for a, b in zip(items, items[1:]) if isinstance(a, Move) and isinstance(b, Move))
+    for settings in (KlipperSettings(), KlipperSettings(lookahead="legacy", max_accel=5000)):
+        shared, fresh = moves_from_items(items, settings), moves_from_items(apart, settings)
+        assert len(shared) > 8
+        for name in ("start", "end", "theta", "speed", "max_velocity", "accel", "junction_deviation",
+                     "smoothing_accel", "stop_before", "line"):
+            np.testing.assert_array_equal(getattr(shared, name), getattr(fresh, name))

@@ -411,3 +411,58 @@ def test_nearly_plain_moves_take_the_general_parser(line, fragment):
     the general parser's error (the plain-move pattern rejects it at once, long numbers and all)."""
     with pytest.raises(GcodeError, match=fragment):
         list(parse_gcode([line], "near.gcode"))
+
+
+def _general_form(line: str) -> str:
+    """The same line in lower case: the fast paths (plain G0/G1, passed-through M/G/T) take only
+    upper case, so this form goes through the word tokenizer and the general move arithmetic."""
+    code, comment = line.split(";", 1) if ";" in line else (line, None)
+    return code.lower() + ("" if comment is None else ";" + comment)
+
+
+@pytest.mark.parametrize("text", [
+    "G21\nG90\nM82\nG1 X10 Y-3.5 Z.3 E1.25 F1800\nG1 X12.125 E1.5\nG0 Z5 F9000\nG1 E0.5 F2100\nG1 F600\n"
+    "G92 E0\nG1 X-0.000 Y0 E.02\nG92 X5 Y5 Z1\nG1 X6 Y7 E1 ; comment\nG1 X6 Y7\nM204 S3000\nT0\nG1 X999999.5",
+    "G91\nG1 X1 Y1 E.1 F1200\nM83\nG1 Z.2 X-1 Y2 E.05\nG90\nM82\nG1 Y3 X4 F1500 E2\nG92 E0 X0\nG1 E-1\nG1 X1",
+    "G20\nG1 X1 Y.5 E.01 F60\nG91\nG1 X.1 E.002\nG90\nG21\nG1 X10 Y10 E1 F1200\nG1 X123456.75 Y0001234\nG1 A10 X1",
+    "G1 X10 Y0 F3000\nG2 X0 Y10 I-10 J0 E1\nG1 X5 Y5 E2\nG3 X0 Y10 R7.5 E3\nG92 X0 Y0\nG1 X1 Y1 E4",
+])
+def test_fast_paths_read_what_the_general_parser_reads(text):
+    """Plain G0/G1 lines (any word order, each number and mode) and passed-through commands read
+    by the fast paths give exactly the items the general parser gives for the same lines."""
+    lines = text.splitlines()
+    fast = list(parse_gcode(lines, "f.gcode"))
+    general = list(parse_gcode([_general_form(x) for x in lines], "f.gcode"))
+    assert len(fast) == len(general)
+    for a, b in zip(fast, general, strict=True):
+        assert type(a) is type(b)
+        if isinstance(a, Move):
+            assert {k: getattr(a, k) for k in a.__dataclass_fields__ if k != "text"} == \
+                {k: getattr(b, k) for k in b.__dataclass_fields__ if k != "text"}
+        else:
+            assert (a.line, a.command) == (b.line, b.command)
+
+
+@pytest.mark.parametrize("line, fragment", [
+    ("G1 X1 F-5", "F value -5 is negative"),
+    ("G1 X1000001", "out of range"),
+    ("M204\x01 S1", "control or undecodable"),
+    ("G1 X1 X2", "word X given twice"),
+])
+def test_fast_paths_keep_the_general_errors(line, fragment):
+    for form in (line, _general_form(line)):
+        with pytest.raises(GcodeError, match=fragment):
+            list(parse_gcode([form], "e.gcode"))
+
+
+def test_writer_reads_plain_moves_as_the_tokenizer_does():
+    """The writer's words of a plain move (read by the plain-move pattern) are the tokenizer's, in order."""
+    from speedopt.gcode.reader import tokenize
+    from speedopt.gcode.writer import _words
+
+    text = "G1 Z.3 X10 Y-3.5 E1.25 F1800 ; c\nG0 X1\nG1 E-.8\nG1 X1 Y2*57\nG1 A5 X1\ng1 x2\nG1 X1e2"
+    for move in moves_of(text):
+        code, comment = move.text.split(";", 1) if ";" in move.text else (move.text, "")
+        words, tail = _words(move)
+        assert list(words.items()) == list(dict(tokenize(code)).items())
+        assert tail == (";" + comment if comment else "")
