@@ -13,7 +13,18 @@ import math
 from collections.abc import Iterator, Sequence
 
 from ..paths.geometry import arc_shape
-from .reader import _CHECKSUM, _PLAIN_MOVE, _PLAIN_WORD, INCH_MM, Item, Move, Passthrough, split_comment, tokenize
+from .reader import (
+    _CHECKSUM,
+    _LINEAR_MOVE,
+    _PLAIN_MOVE,
+    _PLAIN_WORD,
+    INCH_MM,
+    Item,
+    Move,
+    Passthrough,
+    split_comment,
+    tokenize,
+)
 
 MAX_DECIMALS = 9  # a relative remainder keeps the original's digits, up to this many
 
@@ -54,8 +65,24 @@ def _fmt_feed(value: float, decimals: int) -> str:
 
 def _words(move: Move) -> tuple[dict[str, str], str]:
     code, comment = split_comment(move.text)
+    # The words tokenize gives (G, then the rest as written), without its general steps.
+    linear = _LINEAR_MOVE.fullmatch(code)
+    if linear is not None:  # (the commonest line, X Y Z E F in this order: fewer steps again)
+        g, x, y, z, e, f = linear.groups()
+        words = {"G": g}
+        if x is not None:
+            words["X"] = x
+        if y is not None:
+            words["Y"] = y
+        if z is not None:
+            words["Z"] = z
+        if e is not None:
+            words["E"] = e
+        if f is not None:
+            words["F"] = f
+        return words, comment
     plain = _PLAIN_MOVE.fullmatch(code)
-    if plain is not None:  # the words tokenize gives, without its general steps (G, then the rest as written)
+    if plain is not None:
         words = {"G": plain.group(1)}
         words.update(_PLAIN_WORD.findall(plain.group(2)))
         return words, comment
@@ -270,8 +297,10 @@ class RetimedWriter:
                         here[i] = float(text)
                         pos[i] = text
                     continue
-                if last and axis in words and _fmt(float(words[axis]), 3) == text:
-                    text = words[axis]
+                if last and axis in words:
+                    word = words[axis]
+                    if word != text and _fmt(float(word), 3) == text:  # (equal text: nothing to change)
+                        text = word
                 if text != pos[i]:
                     parts.append(axis + text)
                     pos[i] = text
