@@ -2,6 +2,21 @@
 
 Every timing method's result goes through :func:`check_trajectory` before it is returned: a
 method never marks its own homework.
+
+Between samples.  A grid law (TOPP, the windows) holds sdd constant on each grid interval, so
+there every limited quantity (drive force, power, velocity, acceleration) is a smooth function of
+s wherever the path is smooth and no drive is near rest (where the friction's smoothed sign
+turns).  The windows' re-check samples each interval at 0, 1/3 and 2/3 of its length (and at
+every breakpoint and every 3 degrees of turn).  On such an interval it also takes the peak over
+the whole interval, its end included, of models through three of its samples
+(:func:`interval_peaks`): the path speed is exact (sd^2 is linear in s), and the smooth factors
+(drive rate per path speed, drive acceleration, force less its viscous part) are quadratics in s.
+That is the interval's peak up to the models' interpolation remainder, third order in the
+interval's length h: at most h^3 max|g3| / 27 for the third s-derivative g3 of a factor (largest
+at the interval's end).  The samples alone would leave a first-order gap: the last third of each
+interval runs to the next interval's first sample, which has the next sdd.
+``LimitCheck.between`` gives how much this raised each limit's peak, as a share of the limit.
+Intervals with a breakpoint inside or a drive near rest are judged by their samples alone.
 """
 
 from __future__ import annotations
@@ -12,7 +27,8 @@ import numpy as np
 
 from ..errors import InfeasibleError
 from ..machine import Limits
-from .grid import join_points, refine_by_turning
+from .grid import PathGrid, join_points, refine_by_turning
+from .laws import GridLaw
 from .trajectory import Samples, Trajectory
 
 CHECK_TURN = np.radians(3.0)  # the re-check samples a turn at least this finely
@@ -21,6 +37,7 @@ CHECK_TURN = np.radians(3.0)  # the re-check samples a turn at least this finely
 # allowance between its solved points).
 LIMIT_TOLERANCE = 0.005
 CHECK_SAMPLES = 4000  # samples spread over time by the law in a re-check (breakpoints and turns come on top)
+NEAR_REST = 3.0  # drive speeds within this many friction sign scales of 0: the sign is turning (tanh 3 = 0.995)
 UNITS = {"force": "N", "power": "W", "velocity": "m/s", "acceleration": "m/s^2", "jerk": "m/s^3"}
 
 
@@ -49,6 +66,9 @@ class LimitCheck:
     violations: list[Violation] = field(default_factory=list)
     energy_j: float = 0.0  # work delivered by the drives (positive power only)
     net_work_j: float = 0.0  # integral of sum f qd over time
+    # per limit: how far the peaks between samples (interval_peaks) raised the sampled peak, as a
+    # share of the limit (absent where the check had none)
+    between: dict[str, float] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -101,9 +121,114 @@ def beyond(values: np.ndarray, bound: float, tolerance: float = LIMIT_TOLERANCE)
     return values > bound * (1 + tolerance)
 
 
+def _newton(y: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Coefficients (y0, d01, c2) of the quadratics y0 + (d01 + c2 (u - x1)) u through
+    (x_i, y[:, i]), for y (m, 3, k) and nodes x = (0, x1, x2)."""
+    y0, y1, y2 = y[:, 0], y[:, 1], y[:, 2]
+    d01 = (y1 - y0) / x[1]
+    return y0, d01, ((y2 - y1) / (x[2] - x[1]) - d01) / x[2]
+
+
+def _at(coef: tuple[np.ndarray, np.ndarray, np.ndarray], x1: float, u: np.ndarray | float) -> np.ndarray:
+    y0, d01, c2 = coef
+    return y0 + (d01 + c2 * (u - x1)) * u
+
+
+def _vertex(coef: tuple[np.ndarray, np.ndarray, np.ndarray], x1: float) -> np.ndarray:
+    """Where each quadratic turns, clipped to [0, 1] (1 for a straight line)."""
+    _, d01, c2 = coef
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.where(c2 != 0.0, 0.5 * x1 - d01 / (2.0 * c2), 1.0)
+    return np.clip(u, 0.0, 1.0)
+
+
+@dataclass
+class IntervalPeaks:
+    """Per limit, the largest magnitude between samples on each grid interval and drive (m, 4),
+    0 where the interval is judged by its samples alone, and where it lies (``fraction`` of the
+    interval, (m, 4))."""
+
+    law: GridLaw
+    values: dict[str, np.ndarray]
+    fraction: dict[str, np.ndarray]
+
+    def place(self, name: str, interval: int, drive: int) -> tuple[float, float]:
+        """Path position (m) and time (s) of a limit's peak on one interval and drive."""
+        law = self.law
+        s = float(law.s[interval] + (law.s[interval + 1] - law.s[interval]) * self.fraction[name][interval, drive])
+        return s, float(law.times_at(np.array([s]))[0])
+
+
+def interval_peaks(traj: Trajectory, samples: Samples, regular: np.ndarray,
+                   fractions: np.ndarray) -> IntervalPeaks | None:
+    """The peak of each limited quantity on each grid interval of ``traj``'s :class:`GridLaw`
+    between its samples, from models through three of them (fractions 0, about 1/2 and the last
+    of ``fractions``).  The samples are taken at the interval's own sdd, so the interval's end is
+    included (the next interval's first sample has the next sdd).
+
+    The path speed is exact everywhere (sd^2 is linear in s on an interval), so only smooth
+    factors are modelled by quadratics in s: the drive rate per path speed k = qd / sd, the drive
+    acceleration, and the force less its viscous part (which is viscous * k sd); power is force
+    times drive speed.  Each model is taken at the interval's end and where the quadratic through
+    the quantity's own samples turns (its peak inside the interval).
+
+    ``regular``: the indices in ``samples`` of the law's check times (``len(fractions)`` per
+    interval, in order, then the end).  Only where the quantities are smooth: no breakpoint of
+    the path strictly inside the interval, and every drive moving one way on it at more than
+    NEAR_REST friction sign scales (where there is dry friction); 0 elsewhere.  None for fewer
+    than 3 samples per interval.
+    """
+    law, per = traj.law, len(fractions)
+    if per < 3:
+        return None
+    m = len(law.dt)
+    rows = regular[:-1].reshape(m, per)
+    ends = np.append(rows[1:, 0], regular[-1])  # the drive speed at an interval's end (qd = k sd: no sdd in it)
+    fr = traj.machine.friction
+    rest = NEAR_REST * fr.sign_velocity_scale if fr.coulomb or fr.normal_coefficient else 0.0
+    qd = samples.qd
+    way = np.sign(qd[rows[:, 0]])
+    slowest = way * qd[ends]  # each drive's speed the way it moves at the interval's start
+    for j in range(per):
+        slowest = np.minimum(slowest, way * qd[rows[:, j]])
+    smooth = slowest > rest
+    b = np.asarray(traj.path.breakpoints(), dtype=float)
+    s0, s1 = law.s[:-1] - law.s[0], law.s[1:] - law.s[0]
+    eps = 1e-12 + 1e-9 * (s1 - s0)
+    smooth &= (np.searchsorted(b, s1 - eps, "left") <= np.searchsorted(b, s0 + eps, "right"))[:, None]
+    pick = [0, per // 2, per - 1]
+    x, x1 = fractions[pick], float(fractions[pick[1]])
+    visc = fr.viscous
+    cols = rows[:, pick]
+    f3, qd3, sd3 = samples.f[cols], samples.qd[cols], samples.sd[cols][:, :, None]  # (m, 3, 4), (m, 3, 1)
+    with np.errstate(divide="ignore", invalid="ignore"):  # (sd = 0 only where qd = 0: not smooth)
+        rate = np.where(sd3 > 0, qd3 / sd3, 0.0)
+    stacked = np.concatenate([rate, f3 - visc * qd3, samples.qdd[cols], f3, f3 * qd3, qd3], axis=2)  # (m, 3, 24)
+    coef = _newton(stacked, x)  # blocks of 4 columns: rate, force less viscous, acceleration, force, power, speed
+    rate_c, rest_c, acc_c = (tuple(c[:, None, i:i + 4] for c in coef) for i in (0, 4, 8))  # (m, 1, 4)
+    # The models where force, power and speed turn, and at the end: (m, 4, 4), [place, drive].
+    u = np.ones((m, 4, 4))
+    u[:, :3] = _vertex(tuple(c[:, 12:24].reshape(m, 3, 4) for c in coef), x1)
+    x2 = law.sd**2
+    speed = _at(rate_c, x1, u) * np.sqrt(np.maximum(x2[:-1, None, None] + (x2[1:] - x2[:-1])[:, None, None] * u, 0.0))
+    force = _at(rest_c, x1, u) + fr.viscous * speed
+    u_acc = _vertex(acc_c, x1)  # (m, 1, 4)
+    inside = np.abs(np.concatenate([force[:, :1], force[:, 1:2] * speed[:, 1:2], speed[:, 2:3],
+                                    _at(acc_c, x1, u_acc)], axis=1))
+    at_end = np.abs(np.concatenate([force[:, 3:], force[:, 3:] * speed[:, 3:], speed[:, 3:],
+                                    _at(acc_c, x1, 1.0)], axis=1))
+    peak = np.where(smooth[:, None], np.maximum(inside, at_end), 0.0)  # (m, 4 limits, 4 drives)
+    frac = np.where(inside > at_end, np.concatenate([u[:, :3], u_acc], axis=1), 1.0)
+    names = ("force", "power", "velocity", "acceleration")
+    values = {name: peak[:, i] for i, name in enumerate(names)}
+    where = {name: frac[:, i] for i, name in enumerate(names)}
+    return IntervalPeaks(law, values, where)
+
+
 def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance: float = LIMIT_TOLERANCE,
-                  jerk_samples: Samples | None = None) -> LimitCheck:
-    """Compare the samples with the limits; a violation is beyond ``(1 + tolerance) * limit``."""
+                  jerk_samples: Samples | None = None, between: IntervalPeaks | None = None) -> LimitCheck:
+    """Compare the samples, and the peaks ``between`` them where given, with the limits; a
+    violation is beyond ``(1 + tolerance) * limit``."""
     values = limit_magnitudes(samples.f, samples.power, samples.qd, samples.qdd)
     times, positions = {k: samples.t for k in values}, {k: samples.s for k in values}
     js = jerk_samples if jerk_samples is not None else samples
@@ -111,37 +236,71 @@ def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance:
         values["jerk"] = np.abs(jerk_of(js))
         times["jerk"], positions["jerk"] = js.t[1:], js.s[1:]
     peaks = {k: v.max(axis=0) for k, v in values.items()}
-    util, violations = {}, []
+    model = between.values if between is not None else {}
+    util, violations, added = {}, [], {}
     for name, v in values.items():
         bound = getattr(limits, name)
+        if name in model and len(model[name]):
+            sampled = peaks[name]
+            peaks[name] = np.maximum(sampled, model[name].max(axis=0))
+            if bound is not None:
+                added[name] = float((peaks[name] - sampled).max() / bound)
         if bound is None:
             continue
         util[name] = float(peaks[name].max() / bound)
-        over = beyond(v, bound, tolerance)
-        for drive in np.flatnonzero(over.any(axis=0)):
+        for drive in np.flatnonzero(beyond(peaks[name], bound, tolerance)):
             i = int(np.argmax(v[:, drive]))
-            s = float(positions[name][i])
-            violations.append(Violation(name, int(drive) + 1, float(v[i, drive]), bound,
-                                        float(times[name][i]), s, str(traj.path.source(s))))
+            value, t, s = float(v[i, drive]), float(times[name][i]), float(positions[name][i])
+            if name in model and len(model[name]):
+                j = int(np.argmax(model[name][:, drive]))
+                if model[name][j, drive] > value:
+                    value = float(model[name][j, drive])
+                    s, t = between.place(name, j, int(drive))
+            violations.append(Violation(name, int(drive) + 1, value, bound, t, s, str(traj.path.source(s))))
     p = samples.power.sum(axis=1)
     energy = float(np.trapezoid(np.clip(samples.power, 0, None).sum(axis=1), samples.t))
-    return LimitCheck(peaks, util, violations, energy, float(np.trapezoid(p, samples.t)))
+    return LimitCheck(peaks, util, violations, energy, float(np.trapezoid(p, samples.t)), added)
+
+
+def _grid_states(grid: PathGrid, law: GridLaw, times: np.ndarray, regular: np.ndarray,
+                 fractions: np.ndarray) -> tuple | None:
+    """(sample indices, tip, pose, dpose/ds, d2pose/ds2) of the samples at the law's grid points
+    that ``grid`` has evaluated (each interval's first: the law is at exactly its grid s there);
+    None if ``grid`` is not this law's grid."""
+    m, per = len(law.dt), len(fractions)
+    if grid.tip is None or grid.n < m or not np.array_equal(grid.s[:m], law.s[:m]):
+        return None
+    rows = np.searchsorted(times, regular[:m * per:per])
+    return rows, grid.tip[:m], grid.p[:m], grid.dp[:m], grid.ddp[:m]
 
 
 def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = CHECK_SAMPLES,
-                     tolerance: float = LIMIT_TOLERANCE, check_jerk: bool = False) -> LimitCheck:
+                     tolerance: float = LIMIT_TOLERANCE, check_jerk: bool = False,
+                     grid: PathGrid | None = None) -> LimitCheck:
     """Sample ``traj`` densely and check every limit (jerk only if ``check_jerk``).
 
     Samples: ``n_samples`` spread over time by the law, plus both sides of every geometric
     breakpoint, the middle of every element between breakpoints and a point every 3 degrees of
-    turning, so that no corner blend, however short, is stepped over.
+    turning, so that no corner blend, however short, is stepped over.  On a grid law, also the
+    peaks between samples (:func:`interval_peaks`; see the module docstring).  ``grid``: the
+    path and poses already evaluated at a grid law's points (the solve's own grid, e.g. a
+    window's, from its first point on): the samples there take them instead of evaluating the
+    path again.
     """
     b = join_points(traj.path)
     at_s = np.union1d(b, 0.5 * (b[1:] + b[:-1])) if len(b) > 2 else b
     at_s = refine_by_turning(traj.path, at_s, CHECK_TURN)
-    times = np.union1d(traj.law.check_times(n_samples), traj.law.times_at(at_s))
-    samples = traj.sample(times)
-    jerk_samples = traj.sample(traj.law.jerk_times(n_samples)) if check_jerk else None
+    law = traj.law
+    regular = law.check_times(n_samples)
+    times = np.union1d(regular, law.times_at(at_s))
+    known = None
+    if grid is not None and isinstance(law, GridLaw):
+        known = _grid_states(grid, law, times, regular, law.check_fractions(n_samples))
+    samples = traj.sample_drives(times, known)
+    jerk_samples = traj.sample_drives(law.jerk_times(n_samples)) if check_jerk else None
     if not check_jerk:
         limits = replace(limits, jerk=None)
-    return check_samples(traj, samples, limits, tolerance, jerk_samples)
+    between = None
+    if isinstance(law, GridLaw):
+        between = interval_peaks(traj, samples, np.searchsorted(times, regular), law.check_fractions(n_samples))
+    return check_samples(traj, samples, limits, tolerance, jerk_samples, between)
