@@ -269,7 +269,7 @@ def moves_from_items(items: Iterable[Item], settings: KlipperSettings | None = N
                 now = None
             continue
         start = item.start
-        if start is not last_end or not known:  # (the same tuple is the same place: nothing to test)
+        if start is not last_end or not known:  # (the last move's own end: the toolhead is there, to rounding)
             sx, sy, sz = start[0] * 1e3, start[1] * 1e3, start[2] * 1e3
             if not known or abs(px - sx) > 1e-9 or abs(py - sy) > 1e-9 or abs(pz - sz) > 1e-9:
                 px, py, pz = sx, sy, sz  # a G92 or the first move: the reader's start is where the toolhead is
