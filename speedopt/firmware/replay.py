@@ -124,10 +124,12 @@ def _tip_states(p: Plan, smp: dict[str, np.ndarray], offset: tuple[float, float,
     """Tip position, velocity, acceleration (x, y, z m, theta rad) and their rates, (N, 4) each."""
     t = p.moves
     k = smp["move"]
-    r = p.axes_r[k, :3]
-    pos = (t.start[k, :3] + r * smp["dist"][:, None]) * 1e-3 + np.asarray(offset)
-    dth = (t.theta[k, 1] - t.theta[k, 0]) / p.move_d[k]  # rad per mm
-    th = t.theta[k, 0] + dth * smp["dist"]
+    # (whole rows gathered by take, then sliced: indexing [k, :3] gathers the same ~10x slower)
+    r = np.take(p.axes_r, k, axis=0)[:, :3]
+    theta = np.take(t.theta, k, axis=0)
+    pos = (np.take(t.start, k, axis=0)[:, :3] + r * smp["dist"][:, None]) * 1e-3 + np.asarray(offset)
+    dth = (theta[:, 1] - theta[:, 0]) / p.move_d[k]  # rad per mm
+    th = theta[:, 0] + dth * smp["dist"]
     vel = r * smp["speed"][:, None] * 1e-3
     acc = r * smp["accel"][:, None] * 1e-3
     return [np.column_stack([pos, th]), np.column_stack([vel, dth * smp["speed"]]),
