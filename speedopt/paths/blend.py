@@ -200,19 +200,23 @@ class SegmentPath(ToolPath):
         for order in orders:
             if order not in (0, 1, 2, 3):
                 raise ValueError(f"order must be 0..3, not {order}")
-        phi = self._phi0[i] + self._omega[i] * sl
+        # (np.take: the same rows as indexing, several times faster for (n, 4) tables)
+        take = np.take
+        omega = take(self._omega, i)
+        phi = take(self._phi0, i) + omega * sl
         cos, sin = np.cos(phi)[:, None], np.sin(phi)[:, None]
-        e1, e2 = self._e1[i], self._e2[i]
+        e1, e2 = take(self._e1, i, axis=0), take(self._e2, i, axis=0)
         c = cos * e1 + sin * e2  # radial unit vector
         p = cos * e2 - sin * e1  # its derivative with respect to phi
-        rr, w = self._rr[i][:, None], self._omega[i][:, None]
-        r = self._r[i][:, None] + rr * sl[:, None]
+        rr, w = take(self._rr, i)[:, None], omega[:, None]
+        r = take(self._r, i)[:, None] + rr * sl[:, None]
+        v = take(self._v, i, axis=0)
         outs = []
         for order in orders:
             if order == 0:
-                out = self._c[i] + r * c + self._v[i] * sl[:, None]
+                out = take(self._c, i, axis=0) + r * c + v * sl[:, None]
             elif order == 1:
-                out = rr * c + r * w * p + self._v[i]
+                out = rr * c + r * w * p + v
             elif order == 2:
                 out = 2 * rr * w * p - r * w * w * c
             else:

@@ -116,6 +116,12 @@ def limit_magnitudes(f: np.ndarray, power: np.ndarray, qd: np.ndarray, qdd: np.n
     return {"force": np.abs(f), "power": np.abs(power), "velocity": np.abs(qd), "acceleration": np.abs(qdd)}
 
 
+def column_max(values: np.ndarray) -> np.ndarray:
+    """``values.max(axis=0)`` of an (n, k) array, column by column: the same maxima (NaN where a
+    column has one), several times faster for a few columns."""
+    return np.array([values[:, j].max() for j in range(values.shape[1])])
+
+
 def beyond(values: np.ndarray, bound: float, tolerance: float = LIMIT_TOLERANCE) -> np.ndarray:
     """Where ``values`` violate ``bound``: beyond ``(1 + tolerance) * bound``."""
     return values > bound * (1 + tolerance)
@@ -186,11 +192,11 @@ def interval_peaks(traj: Trajectory, samples: Samples, regular: np.ndarray,
     ends = np.append(rows[1:, 0], regular[-1])  # the drive speed at an interval's end (qd = k sd: no sdd in it)
     fr = traj.machine.friction
     rest = NEAR_REST * fr.sign_velocity_scale if fr.coulomb or fr.normal_coefficient else 0.0
-    qd = samples.qd
-    way = np.sign(qd[rows[:, 0]])
-    slowest = way * qd[ends]  # each drive's speed the way it moves at the interval's start
+    qd, take = samples.qd, np.take  # (np.take: the rows indexing gives, several times faster on (n, 4))
+    way = np.sign(take(qd, rows[:, 0], axis=0))
+    slowest = way * take(qd, ends, axis=0)  # each drive's speed the way it moves at the interval's start
     for j in range(per):
-        slowest = np.minimum(slowest, way * qd[rows[:, j]])
+        slowest = np.minimum(slowest, way * take(qd, rows[:, j], axis=0))
     smooth = slowest > rest
     b = np.asarray(traj.path.breakpoints(), dtype=float)
     s0, s1 = law.s[:-1] - law.s[0], law.s[1:] - law.s[0]
@@ -200,10 +206,12 @@ def interval_peaks(traj: Trajectory, samples: Samples, regular: np.ndarray,
     x, x1 = fractions[pick], float(fractions[pick[1]])
     visc = fr.viscous
     cols = rows[:, pick]
-    f3, qd3, sd3 = samples.f[cols], samples.qd[cols], samples.sd[cols][:, :, None]  # (m, 3, 4), (m, 3, 1)
+    f3, qd3 = take(samples.f, cols, axis=0), take(qd, cols, axis=0)  # (m, 3, 4)
+    sd3 = take(samples.sd, cols)[:, :, None]
     with np.errstate(divide="ignore", invalid="ignore"):  # (sd = 0 only where qd = 0: not smooth)
         rate = np.where(sd3 > 0, qd3 / sd3, 0.0)
-    stacked = np.concatenate([rate, f3 - visc * qd3, samples.qdd[cols], f3, f3 * qd3, qd3], axis=2)  # (m, 3, 24)
+    stacked = np.concatenate([rate, f3 - visc * qd3, take(samples.qdd, cols, axis=0), f3, f3 * qd3, qd3],
+                             axis=2)  # (m, 3, 24)
     coef = _newton(stacked, x)  # blocks of 4 columns: rate, force less viscous, acceleration, force, power, speed
     rate_c, rest_c, acc_c = (tuple(c[:, None, i:i + 4] for c in coef) for i in (0, 4, 8))  # (m, 1, 4)
     # The models where force, power and speed turn, and at the end: (m, 4, 4), [place, drive].
@@ -235,14 +243,14 @@ def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance:
     if len(js.t) > 1:
         values["jerk"] = np.abs(jerk_of(js))
         times["jerk"], positions["jerk"] = js.t[1:], js.s[1:]
-    peaks = {k: v.max(axis=0) for k, v in values.items()}
+    peaks = {k: column_max(v) for k, v in values.items()}
     model = between.values if between is not None else {}
     util, violations, added = {}, [], {}
     for name, v in values.items():
         bound = getattr(limits, name)
         if name in model and len(model[name]):
             sampled = peaks[name]
-            peaks[name] = np.maximum(sampled, model[name].max(axis=0))
+            peaks[name] = np.maximum(sampled, column_max(model[name]))
             if bound is not None:
                 added[name] = float((peaks[name] - sampled).max() / bound)
         if bound is None:
