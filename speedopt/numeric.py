@@ -44,6 +44,13 @@ JIT_AFTER = 50_000  # states: compiling (~0.2 s) costs about as much as this man
 COMPILE_FLAGS = ("-O2", "-fPIC", "-shared")  # no -ffast-math: results must stay bit-identical
 
 
+def column_max(values: np.ndarray) -> np.ndarray:
+    """``values.max(axis=0)`` of an (n, k) array, column by column: the same maxima (NaN where a
+    column has one), several times faster for a few columns (numpy reduces such an array over
+    its long axis some ten times slower)."""
+    return np.array([values[:, j].max() for j in range(values.shape[1])])
+
+
 def jit_mode() -> str:
     """``auto``, ``always`` or ``never`` from the environment variable SPEEDOPT_JIT."""
     v = os.environ.get("SPEEDOPT_JIT", "auto").strip().lower()

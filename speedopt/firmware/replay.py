@@ -27,6 +27,7 @@ from ..errors import SpeedoptError
 from ..gcode.reader import Item, parse_gcode
 from ..kinematics import pose_from_tip
 from ..machine import Limits, Machine, reference_machine
+from ..numeric import column_max
 from .klipper import KlipperSettings, Plan, moves_from_items, plan
 
 MAX_STEP = 2e-3  # s: longest sub-step of a phase between force samples
@@ -159,14 +160,14 @@ def replay_plan(p: Plan, machine: Machine | None = None, limits: Limits | None =
     for part in _sample_chunks(p, max_step, CHUNK):
         n += len(part["move"])
         pose = pose_from_tip(machine, _tip_states(p, part, offset))
-        out = dyn.full(*pose)
+        out = dyn.drives(*pose)
         force, velocity = np.abs(out["f"]), np.abs(out["qd"])
         vals = {"force": force, "power": force * velocity, "velocity": velocity,  # (|f qd| = |f| |qd| exactly)
                 "acceleration": np.abs(out["qdd"])}
-        # Per drive, column by column: numpy reduces an (n, 4) array over its long axis, or over its
-        # four columns at once, some ten times slower.  A column's max is NaN or inf where any of
-        # its values is, so the maxima say whether every state is finite.
-        maxima = {name: np.array([v[:, j].max() for j in range(v.shape[1])]) for name, v in vals.items()}
+        # Per drive, column by column (numpy reduces an (n, 4) array over its four columns at once
+        # some ten times slower).  A column's max is NaN or inf where any of its values is, so the
+        # maxima say whether every state is finite.
+        maxima = {name: column_max(v) for name, v in vals.items()}
         if not all(np.isfinite(m).all() for m in maxima.values()):
             raise SpeedoptError(f"{file or '<gcode>'}: the replayed motion leaves the machine's reach "
                                     "(non-finite drive states; check --offset)")

@@ -19,7 +19,7 @@ from ..timing.check import LimitCheck
 from ..timing.laws import grid_times_at
 from ..timing.trajectory import CSV_COLUMNS, Trajectory
 from ..timing.travel import rest_time
-from .feeds import FeedPieces, feed_pieces, feed_pieces_many, piece_cuts, piece_cuts_many, travel_cuts
+from .feeds import FeedPieces, feed_pieces, feed_pieces_many, piece_cuts_many, travel_cuts
 from .options import PieceRule
 from .report import RetimeReport
 
@@ -87,13 +87,7 @@ class Timeline:
                     feature: str | None) -> None:
         """The move occupying [a, b] (m) of a profile (positions S, times T, speeds V) is final:
         its F pieces (:meth:`finish_moves` hands moves to a firmware encoder instead)."""
-        if b <= a or len(S) < 2:
-            return  # zero-length moves (F-only) keep their line and take no time
-        # An arc keeps one piece (and stays a G2/G3): split, it would become chords off the arc.
-        cuts = [b] if m.arc is not None else piece_cuts(a, b, S, V, self.rule)
-        times = grid_times_at(S, T, V, np.array([a, *cuts]))
-        self.entries[m.line] = feed_pieces(m, a, b, cuts, times)
-        self.report.add_time(feature or m.feature or "unknown", float(times[-1] - times[0]))
+        self._finish_feeds([m], np.array([a], dtype=float), np.array([b], dtype=float), S, T, V, feature)
 
     def finish_moves(self, moves: list[Move], a: np.ndarray, b: np.ndarray, S: np.ndarray, T: np.ndarray,
                      V: np.ndarray, feature: str | None, encoder: Any = None) -> None:
@@ -118,11 +112,13 @@ class Timeline:
 
     def _finish_feeds(self, moves: list[Move], a: np.ndarray, b: np.ndarray, S: np.ndarray, T: np.ndarray,
                       V: np.ndarray, feature: str | None) -> None:
-        """:meth:`finish_move` of every move, the cuts, times and F pieces of all at once."""
+        """The F pieces of moves of one profile, the cuts, times and feeds of all at once; a
+        zero-length move (F-only) keeps its line and takes no time, an arc keeps one piece (and
+        stays a G2/G3: split, it would become chords off the arc)."""
         if len(S) < 2:
             return
         a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-        timed = np.flatnonzero(b > a)  # zero-length moves (F-only) keep their line and take no time
+        timed = np.flatnonzero(b > a)
         if not len(timed):
             return
         moves, a, b = [moves[i] for i in timed], a[timed], b[timed]

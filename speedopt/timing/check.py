@@ -27,6 +27,7 @@ import numpy as np
 
 from ..errors import InfeasibleError
 from ..machine import Limits
+from ..numeric import column_max
 from .grid import PathGrid, join_points, refine_by_turning
 from .laws import GridLaw
 from .trajectory import Samples, Trajectory
@@ -114,12 +115,6 @@ def jerk_of(samples: Samples) -> np.ndarray:
 def limit_magnitudes(f: np.ndarray, power: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> dict[str, np.ndarray]:
     """What each limit bounds, per sample and drive: |f| (N), |f qd| (W), |qd| (m/s), |qdd| (m/s^2)."""
     return {"force": np.abs(f), "power": np.abs(power), "velocity": np.abs(qd), "acceleration": np.abs(qdd)}
-
-
-def column_max(values: np.ndarray) -> np.ndarray:
-    """``values.max(axis=0)`` of an (n, k) array, column by column: the same maxima (NaN where a
-    column has one), several times faster for a few columns."""
-    return np.array([values[:, j].max() for j in range(values.shape[1])])
 
 
 def beyond(values: np.ndarray, bound: float, tolerance: float = LIMIT_TOLERANCE) -> np.ndarray:

@@ -74,9 +74,7 @@ class Trajectory:
 
     def sample(self, t: np.ndarray) -> Samples:
         """Every state quantity at times t (s), by the exact inverse dynamics."""
-        t = np.atleast_1d(np.asarray(t, dtype=float))
-        s, sd, sdd = (np.broadcast_to(x, t.shape).astype(float) for x in self.law.state(t))
-        tip, p, pd, pdd = path_states(self.machine, self.path, s, sd, sdd)
+        t, s, sd, sdd, tip, p, pd, pdd = self._states(t)
         out = dynamics_for(self.machine).full(p, pd, pdd)
         return Samples(t=t, s=s, sd=sd, sdd=sdd, tip=tip, pose=p, pd=pd, pdd=pdd, q=out["q"],
                        qd=out["qd"], qdd=out["qdd"], f=out["f"], f_rigid=out["f_rigid"], normal=out["normal"])
@@ -88,6 +86,14 @@ class Trajectory:
         ``known``: (indices into t, tip, pose, dpose/ds, d2pose/ds2) where the path and poses are
         already evaluated at the law's s (e.g. a solve's grid), so only the other samples
         evaluate the path."""
+        t, s, sd, sdd, tip, p, pd, pdd = self._states(t, known)
+        out = dynamics_for(self.machine).drives(p, pd, pdd)
+        return Samples(t=t, s=s, sd=sd, sdd=sdd, tip=tip, pose=p, pd=pd, pdd=pdd, q=out["q"],
+                       qd=out["qd"], qdd=out["qdd"], f=out["f"])
+
+    def _states(self, t: np.ndarray, known: tuple | None = None) -> tuple[np.ndarray, ...]:
+        """(t, s, sd, sdd, tip, pose, pose rate, pose acceleration) at times t (see
+        :meth:`sample_drives` for ``known``)."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
         s, sd, sdd = (np.broadcast_to(x, t.shape).astype(float) for x in self.law.state(t))
         if known is None:
@@ -103,9 +109,7 @@ class Trajectory:
                 whole[rest], whole[rows] = part, value
             sd_, sdd_ = sd[:, None], sdd[:, None]
             pd, pdd = dp * sd_, dp * sdd_ + ddp * sd_**2  # (states_from_tip's rule)
-        out = dynamics_for(self.machine).drives(p, pd, pdd)
-        return Samples(t=t, s=s, sd=sd, sdd=sdd, tip=tip, pose=p, pd=pd, pdd=pdd, q=out["q"],
-                       qd=out["qd"], qdd=out["qdd"], f=out["f"])
+        return t, s, sd, sdd, tip, p, pd, pdd
 
     def sample_uniform(self, n: int) -> Samples:
         return self.sample(np.linspace(0.0, self.duration, n))

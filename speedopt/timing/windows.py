@@ -193,7 +193,7 @@ class WindowedTiming:
             raise
         self.windows_solved += 1
         self.grid_points += grid.n
-        return grid.s, np.sqrt(np.maximum(x, 0.0)), info, grid
+        return grid, np.sqrt(np.maximum(x, 0.0)), info
 
     def _xcap(self, s: np.ndarray) -> np.ndarray | None:
         """Upper bound on sd^2 at path positions s (m): the cap of every move touching s (a point on
@@ -232,7 +232,8 @@ class WindowedTiming:
         before s_keep (a corner, where the next window's entry is least sensitive)."""
         limits = self.solve_limits
         for attempt in range(REPAIRS + 1):
-            s, sd, sinfo, grid = self._solve(s0, s_far, sd_start, sd_end, limits, s_keep)
+            grid, sd, sinfo = self._solve(s0, s_far, sd_start, sd_end, limits, s_keep)
+            s = grid.s
             if s_keep is None:
                 k = len(s) - 1
             else:
