@@ -7,6 +7,10 @@
 * ``drive_states``: the outputs a limit check reads (f, q, qd, qdd), the same expressions as
   ``newton_euler``'s, so bit-identical values, at about three quarters of its cost per state
   (fewer outputs to write and scatter);
+* ``three_rates``: the rigid-body forces, normal reactions and drive rates of one pose under three
+  sets of pose rates at once (what a time-scaled travel profile reads, :meth:`Dynamics.at_three_rates`),
+  the same expressions as ``newton_euler``'s with the pose's own terms computed once (common
+  subexpressions merged), so bit-identical values at about a third of three evaluations' cost;
 * ``path_coefficients``: Function (p, dp, ddp) -> the coefficients of the drive forces along a
   path, f_rigid(s) = a sdd + b sd^2 + c, the normal reactions likewise, and the drive rates
   qd = k sd, qdd = k sdd + k2 sd^2.  Derived symbolically from the Newton-Euler expressions;
@@ -19,6 +23,7 @@ know nothing of paths or solvers.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from functools import lru_cache
 
 import casadi as ca
@@ -30,6 +35,8 @@ from .newton_euler import build_newton_euler
 from .virtual_work import build_virtual_work
 
 DRIVE_STATES = ("f", "q", "qd", "qdd")  # what a limit check reads: forces, drive positions and rates
+# What at_three_rates gives of each rate set: all four of the first, fewer of the others.
+THREE_RATES = (("f_rigid", "normal", "qd", "qdd"), ("f_rigid", "normal"), ("normal",))
 
 __all__ = ["Dynamics", "dynamics_for", "build_newton_euler", "build_virtual_work"]
 
@@ -52,6 +59,7 @@ class Dynamics:
         self.drive_states = ca.Function("drive_states", [p, pd, pdd], [out[k] for k in DRIVE_STATES],
                                         ["p", "pd", "pdd"], list(DRIVE_STATES))
         self.path_coefficients = _build_path_coefficients(ne)
+        self.three_rates = _build_three_rates(ne)
         self.jit = jit
         self._evaluators: dict[str, BatchEvaluator] = {}
 
@@ -68,7 +76,7 @@ class Dynamics:
         if self.jit == "never":
             return False
         evs = [self.evaluator(fn) for fn in (self.newton_euler, self.drive_states, self.inverse_dynamics,
-                                             self.path_coefficients)]
+                                             self.path_coefficients, self.three_rates)]
         for ev in evs:
             ev.compile_now()
         return all(ev.compiled for ev in evs)
@@ -86,6 +94,14 @@ class Dynamics:
         """Drive forces, positions, velocities and accelerations (f, q, qd, qdd) for N states, by
         name: the values of :meth:`full` without the rigid-body forces and normal reactions."""
         return dict(zip(DRIVE_STATES, self.evaluate(self.drive_states, p, pd, pdd)))
+
+    def at_three_rates(self, p: np.ndarray,
+                       rates: Sequence[tuple[np.ndarray, np.ndarray]]) -> list[dict[str, np.ndarray]]:
+        """For N poses p and three (pd, pdd) rate sets (each array (N, 4)): per rate set the
+        outputs of :meth:`full` named in THREE_RATES (f_rigid, normal, qd, qdd of the first;
+        f_rigid, normal of the second; normal of the third), the same values to the last bit."""
+        out = iter(self.evaluate(self.three_rates, p, *(x for pair in rates for x in pair)))
+        return [{name: next(out) for name in names} for names in THREE_RATES]
 
     def full(self, p: np.ndarray, pd: np.ndarray, pdd: np.ndarray) -> dict[str, np.ndarray]:
         """All Newton-Euler outputs for N states, by name."""
@@ -118,6 +134,23 @@ def _build_path_coefficients(ne: ca.Function) -> ca.Function:
     k2 = at_rest(0.5 * ca.jacobian(ca.jacobian(qdd, sd), sd))
     return ca.Function("path_coefficients", [p, dp, ddp], [fa, fb, fc, na, nb, nc, k, k2],
                        ["p", "dp", "ddp"], ["a", "b", "c", "normal_a", "normal_b", "normal_c", "k", "k2"])
+
+
+def _build_three_rates(ne: ca.Function) -> ca.Function:
+    """(p, pd_1, pdd_1, pd_2, pdd_2, pd_3, pdd_3) -> THREE_RATES of each rate set: ``ne`` three
+    times at the same pose, its terms of the pose alone merged into one (CasADi's ``cse``: the
+    same operations on the same operands, so the same values; without it, three copies)."""
+    p = ca.SX.sym("p", 4)
+    rates = [(ca.SX.sym(f"pd_{i}", 4), ca.SX.sym(f"pdd_{i}", 4)) for i in (1, 2, 3)]
+    names_out = ne.name_out()
+    outs, names = [], []
+    for i, ((pd, pdd), wanted) in enumerate(zip(rates, THREE_RATES, strict=True), start=1):
+        out = dict(zip(names_out, ne(p, pd, pdd)))
+        outs += [out[k] for k in wanted]
+        names += [f"{k}_{i}" for k in wanted]
+    cse = getattr(ca, "cse", None)  # CasADi 3.6 and later
+    return ca.Function("three_rates", [p, *(x for pair in rates for x in pair)], cse(outs) if cse else outs,
+                       ["p", *(n for i in (1, 2, 3) for n in (f"pd_{i}", f"pdd_{i}"))], names)
 
 
 def dynamics_for(machine: Machine, jit: bool | str | None = None) -> Dynamics:

@@ -617,11 +617,11 @@ def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
     base_laws = [ruckig_law(path.length, v0, a0, j0, place)
                  for path, (v0, a0, j0), place in zip(paths, triples, places, strict=True)]
     t, edges, (*_, p, pd, pdd) = _law_states(machine, paths, base_laws, N_SAMPLES, lines)
-    # Each profile at lam^2 = 1, 0 and 1/2 (see _ScaledProfile), in one evaluation.
-    zero, n = np.zeros_like(pd), len(t)
-    out = dynamics_for(machine).full(np.vstack([p, p, p]), np.vstack([pd, zero, pd * math.sqrt(0.5)]),
-                                     np.vstack([pdd, zero, pdd * 0.5]))
-    moving, rest, half = ({k: v[a:a + n] for k, v in out.items()} for a in (0, n, 2 * n))
+    # Each profile at lam^2 = 1, 0 and 1/2 (see _ScaledProfile), in one evaluation (the poses'
+    # terms once for all three; only the outputs the bisection reads).
+    zero = np.zeros_like(pd)
+    moving, rest, half = dynamics_for(machine).at_three_rates(p, [(pd, pdd), (zero, zero),
+                                                                   (pd * math.sqrt(0.5), pdd * 0.5)])
     lams = _ScaledProfiles(machine, t, edges, moving, rest, half).largest_scales(limits, places).tolist()
     # Re-check every chosen law with the exact inverse dynamics (one sampling serves every limit,
     # jerk included); a line whose samples between the bisection's find an overshoot backs off.

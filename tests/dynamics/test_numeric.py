@@ -112,6 +112,26 @@ def test_drive_states_are_the_full_outputs_bit_for_bit(machine, states, jit):
     assert np.abs(drives["f"]).max() > 0.1  # moving states with real forces, not a trivial match
 
 
+@pytest.mark.parametrize("jit", ["never", "always"])
+def test_three_rates_are_the_full_outputs_bit_for_bit(machine, states, jit):
+    """The travel profile's Function (one pose, three rate sets, the pose's terms merged) gives
+    the Newton-Euler outputs of each rate set to the last bit (and their signs), at rest too."""
+    from speedopt.dynamics import THREE_RATES, Dynamics
+
+    dyn = Dynamics(machine, jit=jit)
+    p, pd, pdd = states
+    rates = [(pd, pdd), (np.zeros_like(pd), np.zeros_like(pdd)), (pd * 0.7071067811865476, pdd * 0.5)]
+    got = dyn.at_three_rates(p, rates)
+    for (rpd, rpdd), names, out in zip(rates, THREE_RATES, got, strict=True):
+        full = dyn.full(p, rpd, rpdd)
+        assert list(out) == list(names)
+        for name in names:
+            assert np.array_equal(out[name], full[name]) and np.array_equal(np.signbit(out[name]),
+                                                                            np.signbit(full[name])), name
+    assert dyn.three_rates.n_instructions() < 0.8 * 3 * dyn.newton_euler.n_instructions()  # merged
+    assert not np.array_equal(got[0]["f_rigid"], got[1]["f_rigid"])  # moving and resting differ
+
+
 def test_dynamics_compile_now(machine, tmp_path, monkeypatch):
     from speedopt.dynamics import Dynamics
 
