@@ -446,12 +446,48 @@ def _powers3(x: np.ndarray) -> np.ndarray:
     return np.array([v**3 for v in x.tolist()])
 
 
+class _KeptSamples:
+    """The samples of a :class:`_ScaledProfiles` that :meth:`_ScaledProfiles.ok` evaluates: their
+    rows of its arrays, the travel of each (``g``), the travels that have any (``groups``) and
+    where each one's rows start (``edges``, with the end).  ``limits`` None keeps every sample."""
+
+    def __init__(self, prof: _ScaledProfiles, limits: Limits | None):
+        a, b, c = prof.n2
+        if limits is None or (limits.force is None and limits.power is None):
+            rows = np.arange(len(prof.g))
+        else:
+            fr = prof.fr
+            r0, step = prof.rigid0, prof.rigid_step
+            size = np.abs(r0) + np.abs(step)
+            rigid = np.maximum(np.abs(r0), np.abs(r0 + step)) + 1e-12 * size
+            n2 = a + np.maximum(b, 0.0) + np.maximum(c, 0.0) + 1e-12 * (np.abs(a) + np.abs(b) + np.abs(c))
+            mag = abs(fr.coulomb) + abs(fr.normal_coefficient) * np.sqrt(np.maximum(n2, 0.0) + NORMAL_EPS**2)
+            qd = np.abs(prof.qd1)
+            f = (rigid + mag + abs(fr.viscous) * qd) * (1.0 + 1e-9)
+            safe = np.isfinite(f)  # NaN never counts as safe
+            if limits.force is not None:
+                safe &= f < limits.force
+            if limits.power is not None:
+                safe &= f * qd < limits.power
+            rows = np.flatnonzero(~safe.all(axis=1))
+        self.g = np.take(prof.g, rows)
+        self.rigid0, self.rigid_step, self.qd1 = (np.take(x, rows, axis=0) for x in (prof.rigid0, prof.rigid_step,
+                                                                                      prof.qd1))
+        self.n2 = tuple(np.take(x, rows, axis=0) for x in (a, b, c))
+        first = np.ones(len(rows), dtype=bool)
+        first[1:] = self.g[1:] != self.g[:-1]
+        starts = np.flatnonzero(first)
+        self.groups = self.g[starts]
+        self.edges = np.append(starts, len(rows))
+
+
 class _ScaledProfiles:
     """:class:`_ScaledProfile` of many travels at once (flat arrays cut at ``edges``): the
-    bisection runs for all of them together, one numpy pass over every travel's samples per
-    step, with exactly the one-travel arithmetic (the same lam results)."""
+    bisection runs for all of them together, one numpy pass per step over the samples that may
+    bind (:meth:`kept`), with exactly the one-travel arithmetic (the same lam results)."""
 
-    def __init__(self, machine: Machine, t: np.ndarray, edges: np.ndarray, moving: dict, rest: dict, half: dict):
+    def __init__(self, machine: Machine, t: np.ndarray, edges: np.ndarray, moving: dict, rest: dict, half: dict,
+                 prune: bool = True):
         self.machine, self.t, self.edges, self.g = machine, t, edges, _groups(edges)
         self.moving, self.rest, self.half = moving, rest, half
         self.fr = machine.friction
@@ -462,6 +498,25 @@ class _ScaledProfiles:
         self.jerk1 = _peaks(_group_jerk(t, moving["qdd"], edges), edges).max(axis=1)
         self.qd_peak = _peaks(np.abs(self.qd1), edges).max(axis=1)
         self.qdd_peak = _peaks(np.abs(moving["qdd"]), edges).max(axis=1)
+        self.prune = prune
+        self._kept: dict[tuple, _KeptSamples] = {}
+
+    def kept(self, limits: Limits) -> _KeptSamples:
+        """The samples whose force or power may reach ``limits`` at some lam in [0, 1] (all of
+        them unless ``prune``), cached per limit pair.
+
+        The others cannot decide a candidate: for lam in [0, 1] (so lam^2 in [0, 1]) the rigid
+        force lies between its values at lam^2 = 0 and 1, |N|^2 = a + lam^2 b + lam^4 c is at most
+        a + max(b, 0) + max(c, 0), |tanh| <= 1 and |qd| <= |qd1|, which bounds |f| and |f qd| of
+        every candidate; with a margin far above the few roundings of :meth:`ok` (relative 1e-9,
+        plus 1e-12 of the magnitudes summed), a sample whose bounds stay below both limits on every
+        drive has |f| <= force and |f qd| <= power exactly as :meth:`ok` computes them, whatever
+        lam: dropping it changes no group's verdict (a peak above a limit is elsewhere, or none)."""
+        key = (limits.force, limits.power)
+        got = self._kept.get(key)
+        if got is None:
+            got = self._kept[key] = _KeptSamples(self, limits) if self.prune else _KeptSamples(self, None)
+        return got
 
     def one(self, i: int) -> _ScaledProfile:
         """The one-travel profile of travel i."""
@@ -481,13 +536,16 @@ class _ScaledProfiles:
             bad |= self.jerk1 * _powers3(lam) > limits.jerk
         if limits.force is None and limits.power is None:
             return ~bad
-        # The force and power terms of every sample (velocity and acceleration are the scalar
-        # checks above exactly: max |lam x| = lam max |x|).
+        # The force and power terms of every sample that may bind (see kept; velocity and
+        # acceleration are the scalar checks above exactly: max |lam x| = lam max |x|).
         # (In place, in the one-travel order of operations: the same values.)
-        lr, l2r = lam[self.g][:, None], l2[self.g][:, None]
-        f = l2r * self.rigid_step
-        f += self.rigid0  # the rigid forces
-        a, b, c = self.n2
+        k = self.kept(limits)
+        if not len(k.g):
+            return ~bad
+        lr, l2r = lam[k.g][:, None], l2[k.g][:, None]
+        f = l2r * k.rigid_step
+        f += k.rigid0  # the rigid forces
+        a, b, c = k.n2
         mag = l2r * c
         mag += b
         mag *= l2r
@@ -498,15 +556,15 @@ class _ScaledProfiles:
         fr = self.fr
         mag *= fr.normal_coefficient
         mag += fr.coulomb
-        qd = lr * self.qd1
+        qd = lr * k.qd1
         sign = _tanh(qd / fr.sign_velocity_scale)
         sign *= mag
         f += sign
         f += fr.viscous * qd
         if limits.force is not None:
-            bad |= _peaks(np.abs(f), self.edges).max(axis=1) > limits.force
+            bad[k.groups] |= _peaks(np.abs(f), k.edges).max(axis=1) > limits.force
         if limits.power is not None:
-            bad |= _peaks(np.abs(f * qd), self.edges).max(axis=1) > limits.power
+            bad[k.groups] |= _peaks(np.abs(f * qd), k.edges).max(axis=1) > limits.power
         return ~bad
 
     def largest_scales(self, limits: Limits, places: list[str]) -> np.ndarray:

@@ -218,9 +218,49 @@ def test_scaled_profiles_equal_scaled_profile(machine, lines):
     dyn = dynamics_for(machine)
     outs = [dyn.full(p, pd, pdd), dyn.full(p, 0 * pd, 0 * pdd), dyn.full(p, pd * math.sqrt(0.5), pdd * 0.5)]
     many = _ScaledProfiles(machine, t, edges, *outs)
+    assert 0 < len(many.kept(limits).g) < len(t)  # the bisection evaluates only the samples that may bind
     lams = many.largest_scales(limits, [str(p.source(0.0)) for p in lines])
     for i in range(len(lines)):
         assert lams[i] == many.one(i).largest_scale(limits, "here")
+
+
+@pytest.mark.parametrize("force,power", [(0.7, None), (None, 0.3), (0.6, 0.3), (1.0, 1.0)])
+def test_pruned_candidates_decide_like_every_sample(machine, lines, force, power):
+    """ok() on only the samples that may bind (kept) gives every travel's verdict of ok() on all
+    samples, also with the limit set exactly at a candidate's own peak (the verdict then hangs
+    on the last bit), while it evaluates fewer samples."""
+    limits = travel_limits(machine, default_limits(machine, force=force and force * machine.limits.force,
+                                                   power=power and power * machine.limits.power))
+    laws = [ruckig_law(p.length, *_triple(p, machine, limits, None)) for p in lines]
+    t, edges, (*_, p, pd, pdd) = _law_states(machine, lines, laws, N_SAMPLES)
+    dyn = dynamics_for(machine)
+    zero = np.zeros_like(pd)
+    outs = dyn.at_three_rates(p, [(pd, pdd), (zero, zero), (pd * math.sqrt(0.5), pdd * 0.5)])
+    pruned, every = _ScaledProfiles(machine, t, edges, *outs), _ScaledProfiles(machine, t, edges, *outs, prune=False)
+    assert len(every.kept(limits).g) == len(t) > len(pruned.kept(limits).g)
+    rng = np.random.default_rng(7)
+    n = len(lines)
+    for lam in [np.ones(n), np.zeros(n), *rng.uniform(0.0, 1.0, (40, n)), rng.uniform(0.0, 1e-3, n)]:
+        assert np.array_equal(pruned.ok(lam, limits), every.ok(lam, limits))
+    # a limit exactly at the largest |f| of one candidate: that candidate passes, a hair lower fails
+    lam = rng.uniform(0.2, 1.0, n)
+    l2 = (lam * lam)[every.g][:, None]
+    f_all = _peak_force(every, lam, l2)
+    at = replace(limits, force=float(f_all.max()), power=None)
+    assert np.array_equal(pruned.ok(lam, at), every.ok(lam, at)) and every.ok(lam, at).all()
+    below = replace(at, force=float(np.nextafter(f_all.max(), 0.0)))
+    assert np.array_equal(pruned.ok(lam, below), every.ok(lam, below)) and not every.ok(lam, below).all()
+
+
+def _peak_force(prof, lam, l2):
+    """|f| of every sample at the candidates ``lam``, as ok() computes it."""
+    from speedopt.dynamics.friction import NORMAL_EPS
+    from speedopt.timing.travel import _tanh
+    a, b, c = prof.n2
+    fr = prof.fr
+    mag = np.sqrt(np.maximum(a + l2 * (b + l2 * c), 0.0) + NORMAL_EPS**2) * fr.normal_coefficient + fr.coulomb
+    qd = lam[prof.g][:, None] * prof.qd1
+    return np.abs(l2 * prof.rigid_step + prof.rigid0 + _tanh(qd / fr.sign_velocity_scale) * mag + fr.viscous * qd)
 
 
 def test_batches_with_other_paths_and_retime_paths(machine, lines):
