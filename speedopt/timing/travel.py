@@ -469,7 +469,7 @@ class _KeptSamples:
                 safe &= f < limits.force
             if limits.power is not None:
                 safe &= f * qd < limits.power
-            rows = np.flatnonzero(~safe.all(axis=1))
+            rows = np.flatnonzero(~_row_all(safe))
         self.g = np.take(prof.g, rows)
         self.rigid0, self.rigid_step, self.qd1 = (np.take(x, rows, axis=0) for x in (prof.rigid0, prof.rigid_step,
                                                                                       prof.qd1))
@@ -637,24 +637,62 @@ def _checks(trajs: list[Trajectory], t: np.ndarray, edges: np.ndarray, states: t
     peaks = {k: _peaks(v, edges) for k, v in values.items()}
     peaks["jerk"] = _peaks(_group_jerk(t, qdd, edges), edges)
     dt = np.diff(t)
-    energy = dt * (np.clip(power, 0, None).sum(axis=1)[1:] + np.clip(power, 0, None).sum(axis=1)[:-1]) / 2.0
-    work = dt * (power.sum(axis=1)[1:] + power.sum(axis=1)[:-1]) / 2.0
+    positive, net = _row_sums(np.clip(power, 0, None)), _row_sums(power)
+    energy = dt * (positive[1:] + positive[:-1]) / 2.0
+    work = dt * (net[1:] + net[:-1]) / 2.0
     bounds = {name: getattr(limits, name) for name in peaks if getattr(limits, name) is not None}
     over = np.diff(edges) < 2  # check_samples has no jerk for one sample: let it check those alone
+    # each travel's largest peak over its drives, per limit, as a share of the limit
+    shares = {name: (_row_max(peaks[name]) / bound).tolist() for name, bound in bounds.items()}
     for name, bound in bounds.items():
-        over |= beyond(peaks[name], bound).any(axis=1)
+        over |= _row_any(beyond(peaks[name], bound))
     checks = []
-    for i, traj in enumerate(trajs):
-        a, b = int(edges[i]), int(edges[i + 1])
-        if over[i]:
+    edge = edges.tolist()
+    for i, (traj, is_over) in enumerate(zip(trajs, over.tolist(), strict=True)):
+        a, b = edge[i], edge[i + 1]
+        if is_over:
             st = tuple(x[a:b] for x in states)
             samples = _samples(t[a:b], st, {k: v[a:b] for k, v in out.items()})
             checks.append(check_samples(traj, samples, limits, jerk_samples=samples))
             continue
         pk = {k: v[i] for k, v in peaks.items()}
-        util = {name: float(pk[name].max() / bound) for name, bound in bounds.items()}
+        util = {name: share[i] for name, share in shares.items()}
         checks.append(LimitCheck(pk, util, [], float(energy[a:b - 1].sum()), float(work[a:b - 1].sum())))
     return checks
+
+
+def _row_sums(x: np.ndarray) -> np.ndarray:
+    """``x.sum(axis=1)`` of an (n, k) array, column by column in numpy's own order for so few
+    terms (0.0, then each column in turn: the same values and signed zeros), much faster."""
+    out = 0.0 + x[:, 0]
+    for j in range(1, x.shape[1]):
+        out += x[:, j]
+    return out
+
+
+def _row_max(x: np.ndarray) -> np.ndarray:
+    """``x.max(axis=1)`` of an (n, k) array, column by column (a maximum is exact; NaN propagates
+    as in numpy's), much faster."""
+    out = x[:, 0].copy()
+    for j in range(1, x.shape[1]):
+        np.maximum(out, x[:, j], out=out)
+    return out
+
+
+def _row_all(x: np.ndarray) -> np.ndarray:
+    """``x.all(axis=1)`` of an (n, k) boolean array, column by column."""
+    out = x[:, 0].copy()
+    for j in range(1, x.shape[1]):
+        out &= x[:, j]
+    return out
+
+
+def _row_any(x: np.ndarray) -> np.ndarray:
+    """``x.any(axis=1)`` of an (n, k) boolean array, column by column."""
+    out = x[:, 0].copy()
+    for j in range(1, x.shape[1]):
+        out |= x[:, j]
+    return out
 
 
 def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
