@@ -358,10 +358,11 @@ class _Lines:
         sl = np.minimum(s - self.s0[g], self.seg_length[g])
         # SegmentPath.evaluate_segments of a line, whose arc terms are exact zeros (phi = 0:
         # cos 1, sin 0; r, rr, omega, e1, e2 zero): only the signs of zeros need their "+ 0.0".
+        # (rows gathered with np.take: numpy indexes rows of an (n, 4) array several times slower)
         if order == 0:
-            out = (self.c[g] + 0.0) + self.v[g] * sl[:, None]
+            out = (np.take(self.c, g, axis=0) + 0.0) + np.take(self.v, g, axis=0) * sl[:, None]
         elif order == 1:
-            out = self.v[g] + 0.0
+            out = np.take(self.v, g, axis=0) + 0.0
         else:
             out = np.zeros((len(g), 4))
         out[:, 3] /= ROTATION_RADIUS
@@ -395,13 +396,19 @@ class StackedLaws:
 
     def state(self, g: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(s, sd, sdd) of law ``g[i]`` at time ``t[i]``, for every i."""
-        t = np.clip(t, 0.0, self.duration[g])
-        t0 = self.t0[g]
-        k = np.clip((t0 <= t[:, None]).sum(axis=1) - 1, 0, 6)  # searchsorted(side="right") - 1
-        d = t - t0[np.arange(len(t)), k]
-        j, a, v, p = self.j[g, k], self.a[g, k], self.v[g, k], self.p[g, k]
+        t = np.clip(t, 0.0, np.take(self.duration, g))
+        # the phase of each time: searchsorted(side="right") - 1 in its law's start times, counted
+        # phase by phase (one pass per phase start, not per (sample, phase) pair)
+        k = np.full(len(t), -1)
+        for col in self.t0.T:
+            k += np.take(col, g) <= t
+        np.clip(k, 0, 6, out=k)
+        flat = g * self.t0.shape[1] + k  # the phase's index in each flattened (laws, m) table
+        d = t - np.take(self.t0, flat)
+        a, v, p = (np.take(x, g * x.shape[1] + k) for x in (self.a, self.v, self.p))
+        j = np.take(self.j, g * self.j.shape[1] + k)
         s = p + d * (v + d * (a / 2 + d * j / 6))
-        return np.clip(s, 0.0, self.length[g]), v + d * (a + d * j / 2), a + d * j
+        return np.clip(s, 0.0, np.take(self.length, g)), v + d * (a + d * j / 2), a + d * j
 
 
 def _groups(edges: np.ndarray) -> np.ndarray:
