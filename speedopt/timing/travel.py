@@ -500,11 +500,12 @@ class _ScaledProfiles:
         self.fr = machine.friction
         self.rigid0, self.rigid_step = rest["f_rigid"], moving["f_rigid"] - rest["f_rigid"]
         y0, yh, y1 = rest["normal"] ** 2, half["normal"] ** 2, moving["normal"] ** 2
-        self.n2 = (y0, (y1 - y0) - 2 * (y1 - 2 * yh + y0), 2 * (y1 - 2 * yh + y0))
+        curvature = 2 * (y1 - 2 * yh + y0)
+        self.n2 = (y0, (y1 - y0) - curvature, curvature)
         self.qd1 = moving["qd"]
-        self.jerk1 = _peaks(_group_jerk(t, moving["qdd"], edges), edges).max(axis=1)
-        self.qd_peak = _peaks(np.abs(self.qd1), edges).max(axis=1)
-        self.qdd_peak = _peaks(np.abs(moving["qdd"]), edges).max(axis=1)
+        self.jerk1 = _row_max(_peaks(_group_jerk(t, moving["qdd"], edges), edges))
+        self.qd_peak = _row_max(_peaks(np.abs(self.qd1), edges))
+        self.qdd_peak = _row_max(_peaks(np.abs(moving["qdd"]), edges))
         self.prune = prune
         self._kept: dict[tuple, _KeptSamples] = {}
 
@@ -574,7 +575,7 @@ class _ScaledProfiles:
             bad[k.groups] |= _peaks(np.abs(f * qd), k.edges).max(axis=1) > limits.power
         return ~bad
 
-    def largest_scales(self, limits: Limits, places: list[str]) -> np.ndarray:
+    def largest_scales(self, limits: Limits, places: Sequence[str]) -> np.ndarray:
         """:meth:`_ScaledProfile.largest_scale` of every travel, the bisections stepped together
         (a travel done early keeps its result; the error is the first infeasible travel's)."""
         n = len(self.edges) - 1
@@ -702,6 +703,29 @@ def _row_any(x: np.ndarray) -> np.ndarray:
     return out
 
 
+class _Places(Sequence[str]):
+    """Where each path starts, as text (``str(path.source(0.0))``), made only when an error needs it."""
+
+    def __init__(self, paths: Sequence[ToolPath]):
+        self.paths = paths
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def __getitem__(self, i):  # type: ignore[override]
+        if isinstance(i, slice):
+            return [str(p.source(0.0)) for p in self.paths[i]]
+        return str(self.paths[i].source(0.0))
+
+
+def _ruckig_law(length: float, v: float, a: float, j: float, places: Sequence[str], i: int) -> RuckigLaw:
+    """:func:`ruckig_law` naming ``places[i]`` if it fails (ruckig is deterministic: the same failure)."""
+    try:
+        return ruckig_law(length, v, a, j)
+    except TimingError:
+        return ruckig_law(length, v, a, j, places[i])
+
+
 def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
                  n_check: int = N_CHECK,
                  max_speed: float | Sequence[float | None] | None = None) -> list[TravelResult]:
@@ -714,11 +738,11 @@ def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
     limits = travel_limits(machine, limits)
     check_limits = limits if limits.jerk is not None else replace(limits, jerk=None)
     caps = list(max_speed) if isinstance(max_speed, Sequence) else [max_speed] * len(paths)
-    places = [str(path.source(0.0)) for path in paths]
+    places = _Places(paths)
     lines = _Lines.of(paths)
     triples = _base_triples(paths, machine, limits, caps, lines)
-    base_laws = [ruckig_law(path.length, v0, a0, j0, place)
-                 for path, (v0, a0, j0), place in zip(paths, triples, places, strict=True)]
+    base_laws = [_ruckig_law(path.length, v0, a0, j0, places, i) for i, (path, (v0, a0, j0)) in enumerate(zip(
+        paths, triples, strict=True))]
     t, edges, (*_, p, pd, pdd) = _law_states(machine, paths, base_laws, N_SAMPLES, lines)
     # Each profile at lam^2 = 1, 0 and 1/2 (see _ScaledProfile), in one evaluation (the poses'
     # terms once for all three; only the outputs the bisection reads).
@@ -735,7 +759,7 @@ def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
         for i in todo:
             lam = lams[i] * BACKOFF**attempt
             v0, a0, j0 = triples[i]
-            law = ruckig_law(paths[i].length, v0 * lam, a0 * lam**2, j0 * lam**3, places[i])
+            law = _ruckig_law(paths[i].length, v0 * lam, a0 * lam**2, j0 * lam**3, places, i)
             trajs.append(Trajectory(paths[i], machine, law, method="travel"))
         t, edges, states = _law_states(machine, [paths[i] for i in todo], [tr.law for tr in trajs], n_check,
                                        lines.take(todo) if lines is not None else None)

@@ -299,3 +299,15 @@ def test_row_reductions_are_numpys_bit_for_bit():
         assert np.array_equal(got, ref, equal_nan=True) and np.array_equal(np.signbit(got), np.signbit(ref))
     b = x > 1.0
     assert np.array_equal(_row_any(b), b.any(axis=1)) and np.array_equal(_row_all(b), b.all(axis=1))
+
+
+def test_a_travel_ruckig_cannot_plan_is_named():
+    """The places are made only for errors: a travel ruckig cannot plan (no speed at all) is still
+    named by its file and line, in the batch as alone."""
+    from speedopt.errors import TimingError
+    from speedopt.machine import reference_machine
+    machine = reference_machine()
+    paths = [MovePath(line_path((0.0, 0.0, 0.1), (0.01, 0.0, 0.1)), "f.gcode", 10 + i) for i in range(3)]
+    with pytest.raises(TimingError, match=r"10\.000 mm travel at f\.gcode, line 11") as err:
+        plan_travels(paths, machine, default_limits(machine), max_speed=[None, 0.0, None])
+    assert err.value.place == "f.gcode, line 11"
