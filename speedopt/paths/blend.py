@@ -21,7 +21,7 @@ flat representation (``_Seg``) and one join rule; split, each half would need th
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -251,17 +251,23 @@ class BlendedPath(SegmentPath):
 
     ``moves[k]`` occupies ``intervals[k] = (s_start, s_end)`` (m); zero-length moves get empty
     intervals.  ``max_deviation_m`` is the largest measured tip distance from the original
-    moves; ``cusps`` lists the s of joins left unblended by the join rule (reversals and joins
-    too tight to blend: the tangent jumps there and the timing stops).
+    moves (given, or measured on first use by a function of no arguments, with
+    ``deviation_bound_m`` bounding it: see :meth:`may_deviate_beyond`); ``cusps`` lists the s of
+    joins left unblended by the join rule (reversals and joins too tight to blend: the tangent
+    jumps there and the timing stops).
     """
 
     def __init__(self, segments: Sequence[_Seg] | SegmentTable, moves: Sequence[Move], intervals: np.ndarray,
-                 max_deviation_m: float, cusps: np.ndarray, tolerance: float, file: str | None,
-                 origin: np.ndarray | None = None):
+                 max_deviation_m: float | Callable[[], float], cusps: np.ndarray, tolerance: float,
+                 file: str | None, origin: np.ndarray | None = None, deviation_bound_m: float = math.inf):
         super().__init__(segments, name=file or "G-code", origin=origin)
         self.moves = list(moves)
         self.intervals = intervals
-        self.max_deviation_m = max_deviation_m
+        if callable(max_deviation_m):
+            self._measure, self._max_deviation, self.deviation_bound_m = max_deviation_m, None, deviation_bound_m
+        else:
+            self._measure, self._max_deviation = None, float(max_deviation_m)
+            self.deviation_bound_m = self._max_deviation
         self.cusps = cusps
         self.tolerance = tolerance
         self.file = file
@@ -270,6 +276,20 @@ class BlendedPath(SegmentPath):
             keep = np.array([0])
         self._lookup = keep
         self._lookup_s = intervals[keep, 0] if len(keep) else np.array([0.0])
+
+    @property
+    def max_deviation_m(self) -> float:
+        """The largest tip distance (m) of the path from the original moves (measured on first use)."""
+        if self._max_deviation is None:
+            self._max_deviation, self._measure = self._measure(), None
+        return self._max_deviation
+
+    def may_deviate_beyond(self, deviation_m: float) -> bool:
+        """Whether :attr:`max_deviation_m` may exceed ``deviation_m`` (m): False without measuring
+        where its bound is below (a running maximum over many paths measures few of them)."""
+        if self._max_deviation is None:
+            return self.deviation_bound_m >= deviation_m
+        return self._max_deviation > deviation_m
 
     def move_at(self, s: float) -> Move:
         """The original move whose interval contains s."""
@@ -385,11 +405,12 @@ def _line_join_table(t1: np.ndarray, t2: np.ndarray, la: np.ndarray, lb: np.ndar
     ``verdict`` is STRAIGHT (no blend), CUSP, BLEND (``d``, the arc's ``centre``, ``n``, ``r``,
     ``sweep`` and ``dev``), or SCALAR (a degenerate arc: for :func:`_blend_join`).
 
-    Without ``every_dev`` only the largest deviation over the blends is measured (``max_dev``),
-    and ``dev`` is a bound on each: r (1 - cos(sweep / 2)), the distance of the arc's middle from
-    the lines in q-space, which no tip point of the arc exceeds (a projection to xyz shortens
-    distances).  The joins measured are those whose bound reaches (within a picometre of
-    rounding) what the join of the largest bound measures: none of the others can deviate more."""
+    Without ``every_dev`` the deviations are not measured: ``dev`` is a bound on each, r (1 -
+    cos(sweep / 2)), the distance of the arc's middle from the lines in q-space, which no tip
+    point of the arc exceeds (a projection to xyz shortens distances); ``max_bound`` bounds the
+    largest (a picometre of rounding slack included) and ``max_dev()`` measures it.  The joins
+    it measures are those whose bound reaches (within that slack) what the join of the largest
+    bound measures: none of the others can deviate more."""
     cosang = np.clip(np.einsum("ij,ij->i", t1, t2), -1.0, 1.0)
     angle = np.arctan2(np.linalg.norm(t2 - cosang[:, None] * t1, axis=1), cosang)
     blend = (angle >= COLLINEAR_ANGLE) & (angle <= CUSP_ANGLE)
@@ -423,11 +444,15 @@ def _line_join_table(t1: np.ndarray, t2: np.ndarray, la: np.ndarray, lb: np.ndar
     if not every_dev and len(blends):
         bound = dev[blends]
         top = int(np.argmax(bound))
-        reached = float(measured(blends[[top]])[0])
+
+        def max_dev() -> float:
+            reached = float(measured(blends[[top]])[0])
+            near = bound * (1.0 + 1e-9) + 1e-12 >= reached
+            near[top] = True
+            return float(measured(blends[near]).max())
+
         # (the slack covers the roundings of the bound and of the measurement: a picometre)
-        near = bound * (1.0 + 1e-9) + 1e-12 >= reached
-        near[top] = True
-        out["max_dev"] = float(measured(blends[near]).max())
+        out["max_bound"], out["max_dev"] = float(bound[top]) * (1.0 + 1e-9) + 1e-12, max_dev
     return out
 
 
@@ -519,9 +544,13 @@ def _line_chain(moves: Sequence[Move], starts: np.ndarray, ends: np.ndarray, tol
     }
     columns = {k: val[present] for k, val in cols.items()}
     cusps = after_body[verdict == CUSP]
-    max_dev = max(0.0, table.get("max_dev", 0.0))
+    if "max_dev" in table:
+        measure = table["max_dev"]
+        max_dev, bound = (lambda: max(0.0, measure())), max(0.0, table["max_bound"])
+    else:
+        max_dev, bound = 0.0, 0.0
     return BlendedPath(SegmentTable(**columns), moves, intervals, max_dev, cusps, tolerance, file,
-                       starts[0].copy())
+                       starts[0].copy(), deviation_bound_m=bound)
 
 
 def blend_corners(moves: Sequence[Move], tolerance: float = DEFAULT_TOLERANCE, *,

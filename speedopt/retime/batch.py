@@ -94,7 +94,9 @@ class ShortChainBatch:
         ivl = np.vstack([p.intervals + o for p, o in zip(paths, off, strict=True)])
         cusps = [np.asarray(p.cusps, float) + o for p, o in zip(paths, off, strict=True)]
         rep = tl.report
-        rep.max_blend_deviation_mm = max(rep.max_blend_deviation_mm, max(p.max_deviation_m for p in paths) * 1e3)
+        for p in paths:  # measured only where it may raise the maximum
+            if p.may_deviate_beyond(rep.max_blend_deviation_mm * 1e-3):
+                rep.max_blend_deviation_mm = max(rep.max_blend_deviation_mm, p.max_deviation_m * 1e3)
         moves = [m for moves, _ in batch for m in moves]
         stops = np.unique(np.concatenate([path.joints, *cusps]))
         wt = WindowedTiming(path, opts.machine, opts.limits, opts.window, move_intervals=ivl,

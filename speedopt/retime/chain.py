@@ -118,7 +118,8 @@ class ChainTimer:
         stats.peak_chain_moves = max(stats.peak_chain_moves, len(self.moves))  # held to time this path
         path = blend_corners([shifted(m, opts.offset) for m in moves], opts.tolerance, file=opts.source_name)
         rep = tl.report
-        rep.max_blend_deviation_mm = max(rep.max_blend_deviation_mm, path.max_deviation_m * 1e3)
+        if path.may_deviate_beyond(rep.max_blend_deviation_mm * 1e-3):  # (else it cannot raise the maximum)
+            rep.max_blend_deviation_mm = max(rep.max_blend_deviation_mm, path.max_deviation_m * 1e3)
         ivl = path.intervals
         if self.carry is None:
             offset, start, first = 0.0, 0.0, 0

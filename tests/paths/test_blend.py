@@ -350,3 +350,24 @@ def test_line_chains_in_arrays_are_the_move_by_move_path(seed, box_chains, monke
             assert getattr(a, name).dtype == getattr(b, name).dtype, name
         assert a.max_deviation_m == b.max_deviation_m and a.length == b.length
     assert sum(len(p.cusps) for p in fast) > 0 and sum(p.max_deviation_m > 0 for p in fast) > 0
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_deviation_bound_decides_what_a_running_maximum_measures(seed, box_chains):
+    """A line chain measures its deviation only when asked: its bound is never below the
+    measurement, and a running maximum that skips paths whose bound it exceeds is the maximum
+    of every path's measured deviation (the report's figure)."""
+    rng = np.random.default_rng(seed)
+    chains_ = [moves_of(_random_line_program(rng, 40))[1:] for _ in range(8)] + box_chains[seed::5][:30]
+    measured = [blend_corners(ch, TOL).max_deviation_m for ch in chains_]
+    running, skipped = 0.0, 0
+    for ch, value in zip(chains_, measured, strict=True):
+        path = blend_corners(ch, TOL)
+        assert path.deviation_bound_m >= value
+        if path.may_deviate_beyond(running):
+            running = max(running, path.max_deviation_m)
+        else:
+            assert path._max_deviation is None  # not measured
+            assert value <= running
+            skipped += 1
+    assert running == max(measured) > 0 and skipped > len(chains_) // 2
