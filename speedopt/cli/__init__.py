@@ -22,6 +22,10 @@ from .signals import Terminated, terminate_cleanly
 
 # Subcommand modules, each with register(subparsers) setting func=run(args) -> int.
 COMMANDS = ["optimise", "trajectory", "paper", "sweep", "retime", "validate", "replay"]
+# The module of each command name (aliases included): a named command imports only its own
+# module (the others pull in what it may not need: optimise-duration alone costs 0.2 s).
+COMMAND_MODULES = {"optimise-duration": "optimise", "optimize-duration": "optimise", "trajectory": "trajectory",
+                   "paper": "paper", "sweep": "sweep", "retime": "retime", "validate": "validate", "replay": "replay"}
 DEBUG_ENV = "SPEEDOPT_DEBUG"
 REPORT_HINT = ("this is a bug in speedopt: please report it with the command line and input files; "
                f"--debug or {DEBUG_ENV}=1 shows the traceback")
@@ -39,7 +43,9 @@ class Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {one_line(message)} (see {self.prog} --help)\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every command, or with ``command`` (a name in :data:`COMMAND_MODULES`) of
+    that one only (its module alone is imported)."""
     parser = Parser(
         prog="speedopt",
         description="Time-optimal print timing for a 4-DOF parallel 3D printer, from its inverse dynamics. "
@@ -48,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true",
                         help=f"show the traceback of an internal error (or set {DEBUG_ENV}=1)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMANDS:
+    for name in [COMMAND_MODULES[command]] if command in COMMAND_MODULES else COMMANDS:
         try:
             module = importlib.import_module(f".{name}", __name__)
         except ModuleNotFoundError as exc:
@@ -93,7 +99,9 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError:  # not the main thread (an embedding program): leave signals alone
             previous = None
         try:
-            parser = build_parser()
+            # (a command's options, help and errors need its parser only; no command or a
+            # mistyped one gets every command's)
+            parser = build_parser(_command_of(argv))
         finally:
             if previous is not None:
                 signal.signal(signal.SIGINT, previous)

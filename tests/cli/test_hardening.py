@@ -282,6 +282,20 @@ def test_entry_module_imports_nothing_heavy():
     assert res.returncode == 0 and res.stdout.strip() == "[]", res.stdout + res.stderr
 
 
+def test_a_named_command_imports_its_own_module_only():
+    """Every command name (aliases too) maps to its module, and naming one builds its parser
+    alone: ``retime`` loads neither the optimiser's nor the sweep's command module."""
+    parser = cli.build_parser()
+    assert set(parser._subparsers._group_actions[0].choices) == set(cli.COMMAND_MODULES)
+    code = ("import sys; from speedopt.cli import main\n"
+            "try:\n    main(['retime', '--help'])\nexcept SystemExit:\n    pass\n"
+            "print(sorted(m for m in sys.modules if m.startswith('speedopt.cli.') and m != 'speedopt.cli.common'))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                         env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.splitlines()[-1] == "['speedopt.cli.retime', 'speedopt.cli.signals']"
+
+
 def test_console_script_bad_option_end_to_end(tmp_path):
     """The real process: one stderr line, exit 2, nothing on stdout."""
     res = subprocess.run([sys.executable, "-m", "speedopt.cli", "sweep", "--durations", "4:inf:1"],
