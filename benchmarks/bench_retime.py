@@ -3,9 +3,11 @@
 1. PrusaSlicer slices a model (a cylinder written here as STL, centred on the machine origin) and
    ``speedopt retime --jobs 1`` re-times the G-code it wrote, one after the other in the same run;
    each is a child process and its CPU time (user + system) comes from ``getrusage`` of the
-   children, so other load on the shared machine does not count.  Reported: both CPU times and
-   their ratio (issue 16's target: re-timing at most 3x the slicing).  Without ``prusa-slicer``
-   (``apt-get install prusa-slicer``) the benchmark says so and measures only part 2.
+   children, so other load on the shared machine does not count.  The children import speedopt from
+   bytecode written by a warm-up run, as a pip-installed package does (see ``_child_env``).
+   Reported: both CPU times and their ratio (issue 16's target: re-timing at most 3x the
+   slicing).  Without ``prusa-slicer`` (``apt-get install prusa-slicer``) the benchmark says so
+   and measures only part 2.
 2. Every fixture re-timed by ``speedopt retime`` in a child process, with one process
    (``--jobs 1``) and with all cores (``--jobs`` = the core count): moves per CPU second (CPU of
    the whole process tree) and per wall second.  The output is identical either way (tested).
@@ -33,11 +35,21 @@ QUICK_CYLINDER = {"radius_mm": 10.0, "height_mm": 4.0}
 SLICER_OPTIONS = ["--layer-height", "0.2"]
 
 
+def _child_env(pycache: Path, env: dict | None) -> dict:
+    """The environment of a child: this checkout first on the path, and bytecode kept in
+    ``pycache`` (written by the warm-up run), as an installed package has it from pip: with
+    PYTHONDONTWRITEBYTECODE set (some shells and containers do) every process would compile
+    speedopt's sources again, some 0.2 CPU s no user pays."""
+    out = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONPYCACHEPREFIX": str(pycache), **(env or {})}
+    out.pop("PYTHONDONTWRITEBYTECODE", None)
+    return out
+
+
 def _child(cmd: list[str], env: dict | None = None) -> dict:
     """Run ``cmd`` to completion; its CPU time (user + system, s, its own children included) and wall time."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     wall = time.perf_counter()
-    r = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT), **(env or {})})
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env)
     wall = time.perf_counter() - wall
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
@@ -49,7 +61,7 @@ def _child(cmd: list[str], env: dict | None = None) -> dict:
 def _retime(gcode: Path, out_dir: Path, jobs: int, env: dict | None = None) -> dict:
     out, report = out_dir / f"{gcode.stem}.j{jobs}.gcode", out_dir / f"{gcode.stem}.j{jobs}.json"
     res = _child([sys.executable, "-m", "speedopt", "retime", str(gcode), "-o", str(out), "--report", str(report),
-                  "--jobs", str(jobs)], env)
+                  "--jobs", str(jobs)], _child_env(out_dir / "pycache", env))
     moves = json.loads(report.read_text())["moves"]
     return {**res, "file": gcode.name, "jobs": jobs, "moves": moves, "moves_per_cpu_s": moves / res["cpu_s"],
             "moves_per_wall_s": moves / res["wall_s"]}
@@ -73,7 +85,7 @@ def run(quick: bool = False) -> dict:
     jobs_all = os.cpu_count() or 1
     with tempfile.TemporaryDirectory(prefix="speedopt-bench-retime-") as tmp:
         work = Path(tmp)
-        _retime(DATA / "box-20mm.gcode", work, 1)  # warm the on-disk caches (compiled dynamics and kernel)
+        _retime(DATA / "box-20mm.gcode", work, 1)  # warm the on-disk caches (compiled dynamics, kernels, bytecode)
         gcode, sliced = _slice(work, quick)
         retimed = _retime(gcode, work, 1) if gcode is not None else None
         # the same with toppra instead of the compiled TOPP-RA kernel (same output)
@@ -98,7 +110,8 @@ def run(quick: bool = False) -> dict:
     md += ("`speedopt retime` on the PrusaSlicer fixtures (reference machine, tolerance 0.02 mm) in a child process, "
            f"one process (`--jobs 1`) and all {jobs_all} cores (`--jobs {jobs_all}`: segments of about 1000 moves "
            "cut at travels and retractions timed in worker processes; CPU time of the whole process tree). "
-           "Start-up (imports, loading the cached compiled code) is included, and so is the default run's replay of "
+           "Start-up (imports from bytecode, as installed; loading the cached compiled code) is included, and so is "
+           "the default run's replay of "
            "the written Klipper output through Klipper's look-ahead (the report's `realised` block; "
            "`--no-realised` skips it). Target of issue 16: at least "
            "5000 moves per CPU s on every fixture in one process.\n\n"
