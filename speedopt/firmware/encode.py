@@ -47,7 +47,17 @@ from ..paths.blend import ARC, SegmentPath
 from ..paths.concat import ConcatPath
 from ..timing.travel import StackedLaws, linspaces
 from .kernel import load_kernel
-from .klipper import SQRT2_MINUS_1, KlipperSettings, MoveTable, _flush_current, _junction_caps, _move_setup
+from .klipper import (
+    EXTRUDE_ONLY_ACCEL,
+    MIN_MOVE_MM,
+    NO_JUNCTION_LIMIT,
+    SQRT2_MINUS_1,
+    KlipperSettings,
+    MoveTable,
+    _flush_current,
+    _junction_caps,
+    _move_setup,
+)
 
 DEFAULT_CHORD_ANGLE_DEG = 10.0
 ACCEL_GRID = 1.05  # accelerations are rounded down to powers of this ratio
@@ -971,11 +981,23 @@ class ChainEncoder:
         rows["moving"] = moving
         return rows, base
 
-    def _junctions(self, r: dict[str, np.ndarray], feed: np.ndarray, accel: np.ndarray):
+    def _junctions(self, r: dict[str, np.ndarray], feed: np.ndarray, accel: np.ndarray, kernel: bool = True):
         """Klipper's junction caps ((mm/s)^2, at each row's start), the rows' 2 d accel and their
-        squared cruise caps, for the rows ``r`` written with ``feed`` (mm/min) and ``accel`` (mm/s^2)."""
+        squared cruise caps, for the rows ``r`` written with ``feed`` (mm/min) and ``accel`` (mm/s^2).
+        By the compiled loop where there is one and ``kernel``, else by the planner's own
+        :func:`~speedopt.firmware.klipper._move_setup` and :func:`~speedopt.firmware.klipper._junction_caps`."""
         n = len(feed)
         pr = self.printer
+        lib = load_kernel() if kernel else None
+        if lib is not None:
+            cap, delta, cruise = np.zeros(n), np.zeros(n), np.zeros(n)
+            ends = (np.ascontiguousarray(r[k], dtype=float) for k in ("xyz_start", "e_start", "xyz", "e_end"))
+            lib.junction_table(n, *ends, np.ascontiguousarray(feed, dtype=float),
+                               np.ascontiguousarray(accel, dtype=float), pr.max_velocity,
+                               self.square_corner_velocity**2 * SQRT2_MINUS_1, pr.extrude_only_velocity,
+                               pr.extrude_only_accel, pr.instant_corner_velocity, MIN_MOVE_MM, EXTRUDE_ONLY_ACCEL,
+                               NO_JUNCTION_LIMIT, cap, delta, cruise)
+            return np.nan_to_num(cap, nan=0.0), delta, cruise
         table = MoveTable(np.column_stack([r["xyz_start"], r["e_start"]]), np.column_stack([r["xyz"], r["e_end"]]),
                           np.zeros((n, 2)), feed / 60.0, np.full(n, pr.max_velocity), accel,
                           self.square_corner_velocity**2 * SQRT2_MINUS_1 / accel, accel, r["restart"],

@@ -247,3 +247,78 @@ void level_plan(long n, const double *cap, const double *delta, const double *to
     for (long j = n - 1; j >= base; j--)
         f[j] = PY_MIN(f[j], f[j + 1] + delta[j]);
 }
+
+/* numpy.minimum / numpy.maximum of two doubles: a NaN in either is the result (the first if both). */
+#define NP_MIN(p, q) (((p) <= (q) || isnan(p)) ? (p) : (q))
+#define NP_MAX(p, q) (((p) >= (q) || isnan(p)) ? (p) : (q))
+
+/* Klipper's Move.__init__ with the extruder's check_move, and calc_junction's caps that do not
+   depend on the look-ahead ("current" look-ahead), for rows written as the encoder writes them:
+   the loop form of speedopt.firmware.klipper._move_setup and _junction_caps, the same operations
+   in the same order.  Row i goes from (xyz0[i], e0[i]) to (xyz1[i], e1[i]) (mm; xyz n x 3) at
+   F feed[i] (mm/min) and acceleration accel[i] (mm/s^2), its junction deviation jd_num / accel[i].
+   Out: cap[i] the junction cap at row i's start ((mm/s)^2; NaN at row 0 and where a row is
+   extrude-only), delta_v2[i] = 2 d accel and max_cruise_v2[i]. */
+void junction_table(long n, const double *xyz0, const double *e0, const double *xyz1, const double *e1,
+                    const double *feed, const double *accel, double max_velocity, double jd_num,
+                    double extrude_only_velocity, double extrude_only_accel, double instant_corner_velocity,
+                    double min_move, double extrude_only_move_accel, double no_junction_limit,
+                    double *cap, double *delta_v2, double *max_cruise_v2)
+{
+    double pr[4] = {0.0, 0.0, 0.0, 0.0}, p_acc = 0.0, p_jd = 0.0;
+    int p_kin = 0;
+    for (long i = 0; i < n; i++) {
+        double ax[4] = {xyz1[3 * i] - xyz0[3 * i], xyz1[3 * i + 1] - xyz0[3 * i + 1],
+                        xyz1[3 * i + 2] - xyz0[3 * i + 2], e1[i] - e0[i]};
+        double move_d = sqrt(ax[0] * ax[0] + ax[1] * ax[1] + ax[2] * ax[2]);
+        int kin = move_d >= min_move;
+        if (!kin) {
+            ax[0] = ax[1] = ax[2] = 0.0;
+            move_d = fabs(ax[3]);
+        }
+        double speed = feed[i] / 60.0;
+        double acc = kin ? accel[i] : extrude_only_move_accel;
+        double velocity = kin ? NP_MIN(speed, max_velocity) : speed;
+        double inv = move_d > 0 ? 1.0 / move_d : 0.0;
+        double r[4] = {ax[0] * inv, ax[1] * inv, ax[2] * inv, ax[3] * inv};
+        double mc = velocity * velocity;
+        int limited = (ax[3] != 0) && ((ax[0] == 0 && ax[1] == 0) || r[3] < 0);
+        if (limited) {
+            double inv_r = 1.0 / fabs(r[3]);
+            double v_lim = extrude_only_velocity * inv_r, a_lim = extrude_only_accel * inv_r;
+            if (v_lim * v_lim < mc)
+                mc = v_lim * v_lim;
+            acc = NP_MIN(acc, a_lim);
+        }
+        double delta = 2.0 * move_d * acc;
+        double jd = jd_num / accel[i];
+        cap[i] = NAN;
+        if (i > 0 && kin && p_kin) {
+            double diff_r = r[3] - pr[3];
+            double pmc = max_cruise_v2[i - 1];
+            double ev = instant_corner_velocity / fabs(diff_r);
+            double extruder_v2 = diff_r != 0 ? ev * ev : mc;
+            double cos_t = -(r[0] * pr[0] + r[1] * pr[1] + r[2] * pr[2]);
+            double base = NP_MIN(NP_MIN(mc, pmc), extruder_v2);
+            base = NP_MIN(base, no_junction_limit);
+            double sin_d2 = sqrt(NP_MAX(0.5 * (1.0 - cos_t), 0.0));
+            double cos_d2 = sqrt(NP_MAX(0.5 * (1.0 + cos_t), 0.0));
+            double oms = 1.0 - sin_d2;
+            double v2 = base;
+            if (oms > 0 && cos_d2 > 0) {
+                double r_jd = sin_d2 / oms, q = 0.25 * sin_d2 / cos_d2;
+                double lim = NP_MIN(NP_MIN(NP_MIN(r_jd * jd * acc, r_jd * p_jd * p_acc), delta * q),
+                                    delta_v2[i - 1] * q);
+                v2 = NP_MIN(base, lim);
+            }
+            cap[i] = v2;
+        }
+        delta_v2[i] = delta;
+        max_cruise_v2[i] = mc;
+        for (int k = 0; k < 4; k++)
+            pr[k] = r[k];
+        p_acc = acc;
+        p_jd = jd;
+        p_kin = kin;
+    }
+}

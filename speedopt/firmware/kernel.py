@@ -2,7 +2,8 @@
 
 ``line_caps`` (the acceleration caps of written lines, :class:`~speedopt.firmware.encode._LineLoads`),
 ``junction_forward``, ``flush_current`` and ``klipper_profile`` (Klipper's look-ahead,
-:mod:`speedopt.firmware.klipper`),
+:mod:`speedopt.firmware.klipper`), ``junction_table`` (its move set-up and junction caps for the
+encoder's rows, :meth:`~speedopt.firmware.encode.ChainEncoder._junctions`),
 ``level_plan`` (the end pieces' levels, :class:`~speedopt.firmware.encode.ChainEncoder`):
 the loop forms of numpy and Python code that stays the reference and the fallback, with the same
 operations in the same order (built without fast-math and without fused multiply-adds).  The
@@ -34,6 +35,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.junction_forward.argtypes = [ctypes.c_long, dp, dp, dp, bp, dp, dp]
     lib.level_plan.restype = None
     lib.level_plan.argtypes = [ctypes.c_long, dp, dp, dp, bp, ctypes.c_long, ctypes.c_double, ctypes.c_int, dp]
+    lib.junction_table.restype = None
+    lib.junction_table.argtypes = [ctypes.c_long, *[dp] * 6, *[ctypes.c_double] * 8, *[dp] * 3]
     lib.klipper_profile.restype = ctypes.c_int
     lib.klipper_profile.argtypes = [ctypes.c_long, dp, dp, dp, bp, ctypes.c_long, ctypes.c_double, ctypes.c_int,
                                     ctypes.c_int, dp, dp, dp]

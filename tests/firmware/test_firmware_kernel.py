@@ -11,6 +11,7 @@ from speedopt.firmware.encode import ChainEncoder
 from speedopt.firmware.kernel import load_kernel
 from speedopt.firmware.klipper import KlipperSettings, moves_from_items, plan
 from speedopt.gcode import parse_gcode
+from speedopt.machine import load_machine
 
 DATA = Path(__file__).parents[1] / "data"
 
@@ -75,3 +76,39 @@ def test_compiled_level_plan_is_the_python_one():
             np.testing.assert_array_equal(
                 ChainEncoder._level_plan(cap, delta, top, restart, base, carry, final),
                 ChainEncoder._level_plan(cap, delta, top, restart, base, carry, final, kernel=False))
+
+
+def _random_rows(rng: np.random.Generator, n: int) -> dict[str, np.ndarray]:
+    """Rows as the encoder writes them: mm positions at 3 decimals, with repeats (extrude-only
+    rows), pure retractions, retracting moves, straight runs and reversals among them."""
+    xyz = np.round(np.cumsum(rng.normal(0, 2, (n + 1, 3)) * (rng.random((n + 1, 1)) > 0.15), axis=0), 3)
+    repeat = np.flatnonzero(rng.random(n) < 0.1) + 1
+    xyz[repeat] = xyz[repeat - 1]  # no XYZ motion: extrude-only rows
+    straight = np.flatnonzero(rng.random(n) < 0.15) + 1
+    xyz[straight[straight < n]] = 2 * xyz[straight[straight < n] - 1] - xyz[np.maximum(straight[straight < n] - 2, 0)]
+    de = rng.uniform(0, 0.2, n + 1) * (rng.random(n + 1) > 0.1) - (rng.random(n + 1) < 0.1) * rng.uniform(0, 2)
+    e = np.cumsum(de)
+    return {"xyz_start": xyz[:-1], "xyz": xyz[1:], "e_start": e[:-1], "e_end": e[1:]}
+
+
+def test_compiled_junction_table_is_the_planners():
+    """The encoder's junction caps, move set-up and cruise caps by the compiled loop and by the
+    planner's own numpy functions (extrude-only rows, retractions, straight joins, reversals, the
+    extruder's limits binding or not): the same floats, NaN where the planner has NaN."""
+    rng = np.random.default_rng(3)
+    cases = 0
+    for trial in range(400):
+        n = int(rng.integers(1, 80))
+        rows = _random_rows(rng, n)
+        feed = rng.uniform(60.0, 3e4, n)
+        accel = rng.uniform(50.0, 5e4, n)
+        printer = KlipperSettings(max_velocity=float(rng.choice([300.0, 5000.0])),
+                                  max_extrude_only_velocity=float(rng.choice([1.0, 50.0, 1e4])),
+                                  max_extrude_only_accel=float(rng.choice([10.0, 1e3, 1e6])))
+        encoder = ChainEncoder(load_machine(), load_machine().limits, 2e-5, printer=printer)
+        compiled = encoder._junctions(rows | {"restart": np.zeros(n, bool)}, feed, accel)
+        python = encoder._junctions(rows | {"restart": np.zeros(n, bool)}, feed, accel, kernel=False)
+        for a, b in zip(compiled, python, strict=True):
+            np.testing.assert_array_equal(a, b)
+        cases += n
+    assert cases > 10000
