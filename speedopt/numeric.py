@@ -115,6 +115,25 @@ def kernel_switched_on(variable: str) -> bool:
     return os.environ.get(variable, "1").strip().lower() not in ("0", "false", "no", "off", "never")
 
 
+def array_pointer(dtype) -> type:
+    """A ctypes argument type for a C-contiguous numpy array of ``dtype`` (passed as its data
+    pointer): numpy's ``ndpointer`` checks the same, but through four Python calls per argument
+    (about 5 us); a kernel called hundreds of times per window with ten arrays pays that."""
+    want = np.dtype(dtype)
+
+    class ArrayPointer:
+        @staticmethod
+        def from_param(a: np.ndarray) -> ctypes.c_void_p:
+            if a.__class__ is not np.ndarray or (a.dtype is not want and a.dtype != want) \
+                    or not a.flags.c_contiguous:
+                raise TypeError(f"a C-contiguous {want} numpy array is needed, not {type(a).__name__} "
+                                f"{getattr(a, 'dtype', '')}")
+            return ctypes.c_void_p(a.__array_interface__["data"][0])
+
+    ArrayPointer.__name__ = f"ArrayPointer_{want}"
+    return ArrayPointer
+
+
 class CKernel:
     """A hand-written C ``source`` compiled with :data:`KERNEL_FLAGS` (cached like the Functions)
     and loaded with ctypes, its functions typed by ``declare``: tried once per process, the outcome

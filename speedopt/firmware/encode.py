@@ -990,14 +990,14 @@ class ChainEncoder:
         pr = self.printer
         lib = load_kernel() if kernel else None
         if lib is not None:
-            cap, delta, cruise = np.zeros(n), np.zeros(n), np.zeros(n)
+            cap, delta, cruise = np.empty(n), np.empty(n), np.empty(n)
             ends = (np.ascontiguousarray(r[k], dtype=float) for k in ("xyz_start", "e_start", "xyz", "e_end"))
             lib.junction_table(n, *ends, np.ascontiguousarray(feed, dtype=float),
                                np.ascontiguousarray(accel, dtype=float), pr.max_velocity,
                                self.square_corner_velocity**2 * SQRT2_MINUS_1, pr.extrude_only_velocity,
                                pr.extrude_only_accel, pr.instant_corner_velocity, MIN_MOVE_MM, EXTRUDE_ONLY_ACCEL,
-                               NO_JUNCTION_LIMIT, cap, delta, cruise)
-            return np.nan_to_num(cap, nan=0.0), delta, cruise
+                               NO_JUNCTION_LIMIT, 0.0, cap, delta, cruise)  # (0 for NaN: the caps are finite)
+            return cap, delta, cruise
         table = MoveTable(np.column_stack([r["xyz_start"], r["e_start"]]), np.column_stack([r["xyz"], r["e_end"]]),
                           np.zeros((n, 2)), feed / 60.0, np.full(n, pr.max_velocity), accel,
                           self.square_corner_velocity**2 * SQRT2_MINUS_1 / accel, accel, r["restart"],

@@ -257,13 +257,13 @@ void level_plan(long n, const double *cap, const double *delta, const double *to
    the loop form of speedopt.firmware.klipper._move_setup and _junction_caps, the same operations
    in the same order.  Row i goes from (xyz0[i], e0[i]) to (xyz1[i], e1[i]) (mm; xyz n x 3) at
    F feed[i] (mm/min) and acceleration accel[i] (mm/s^2), its junction deviation jd_num / accel[i].
-   Out: cap[i] the junction cap at row i's start ((mm/s)^2; NaN at row 0 and where a row is
-   extrude-only), delta_v2[i] = 2 d accel and max_cruise_v2[i]. */
+   Out: cap[i] the junction cap at row i's start ((mm/s)^2; no_cap where the planner's is NaN:
+   at row 0 and where a row is extrude-only), delta_v2[i] = 2 d accel and max_cruise_v2[i]. */
 void junction_table(long n, const double *xyz0, const double *e0, const double *xyz1, const double *e1,
                     const double *feed, const double *accel, double max_velocity, double jd_num,
                     double extrude_only_velocity, double extrude_only_accel, double instant_corner_velocity,
                     double min_move, double extrude_only_move_accel, double no_junction_limit,
-                    double *cap, double *delta_v2, double *max_cruise_v2)
+                    double no_cap, double *cap, double *delta_v2, double *max_cruise_v2)
 {
     double pr[4] = {0.0, 0.0, 0.0, 0.0}, p_acc = 0.0, p_jd = 0.0;
     int p_kin = 0;
@@ -292,7 +292,7 @@ void junction_table(long n, const double *xyz0, const double *e0, const double *
         }
         double delta = 2.0 * move_d * acc;
         double jd = jd_num / accel[i];
-        cap[i] = NAN;
+        cap[i] = no_cap;
         if (i > 0 && kin && p_kin) {
             double diff_r = r[3] - pr[3];
             double pmc = max_cruise_v2[i - 1];
@@ -311,7 +311,7 @@ void junction_table(long n, const double *xyz0, const double *e0, const double *
                                     delta_v2[i - 1] * q);
                 v2 = NP_MIN(base, lim);
             }
-            cap[i] = v2;
+            cap[i] = isnan(v2) ? no_cap : v2;
         }
         delta_v2[i] = delta;
         max_cruise_v2[i] = mc;

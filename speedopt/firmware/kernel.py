@@ -19,14 +19,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..numeric import CKernel
+from ..numeric import CKernel, array_pointer
 
 SOURCE = Path(__file__).with_name("kernel.c")
 
 
 def _declare(lib: ctypes.CDLL) -> None:
-    dp = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
-    bp = np.ctypeslib.ndpointer(dtype=np.uint8, flags="C_CONTIGUOUS")
+    dp, bp = array_pointer(np.float64), array_pointer(np.uint8)
     lib.line_caps.restype = None
     lib.line_caps.argtypes = [ctypes.c_long, *[dp] * 4, *[ctypes.c_double] * 9, dp, bp]
     lib.flush_current.restype = None
@@ -36,7 +35,7 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.level_plan.restype = None
     lib.level_plan.argtypes = [ctypes.c_long, dp, dp, dp, bp, ctypes.c_long, ctypes.c_double, ctypes.c_int, dp]
     lib.junction_table.restype = None
-    lib.junction_table.argtypes = [ctypes.c_long, *[dp] * 6, *[ctypes.c_double] * 8, *[dp] * 3]
+    lib.junction_table.argtypes = [ctypes.c_long, *[dp] * 6, *[ctypes.c_double] * 9, *[dp] * 3]
     lib.klipper_profile.restype = ctypes.c_int
     lib.klipper_profile.argtypes = [ctypes.c_long, dp, dp, dp, bp, ctypes.c_long, ctypes.c_double, ctypes.c_int,
                                     ctypes.c_int, dp, dp, dp]

@@ -136,3 +136,25 @@ def test_auto_uses_a_cached_library_from_the_first_evaluation(machine, states, t
     warm = BatchEvaluator(fn, "auto")
     assert np.array_equal(warm(*states)[0], reference)
     assert warm.compiled and warm.states == len(states[0])
+
+
+def test_array_pointer_passes_only_what_a_kernel_can_read():
+    """The kernels' fast argument type: the data pointer of a C-contiguous array of its dtype, and a
+    TypeError (ctypes' ArgumentError at a call) for a strided view, another dtype or byte order, or a list."""
+    import ctypes
+
+    from speedopt.numeric import array_pointer
+
+    f64, u8 = array_pointer(np.float64), array_pointer(np.uint8)
+    a = np.arange(6.0).reshape(2, 3)
+    assert f64.from_param(a).value == a.ctypes.data
+    assert u8.from_param(np.zeros(4, np.uint8)).value is not None
+    for bad in (a[:, ::2], a.T, a.astype(np.float32), a.astype(">f8"), a.tolist(), np.arange(6)):
+        with pytest.raises(TypeError):
+            f64.from_param(bad)
+    libc = ctypes.CDLL(None)  # a real call through the type: memset of the array's bytes
+    libc.memset.argtypes, libc.memset.restype = [f64, ctypes.c_int, ctypes.c_size_t], ctypes.c_void_p
+    libc.memset(a, 0, a.nbytes)
+    assert not a.any()
+    with pytest.raises(ctypes.ArgumentError):
+        libc.memset(a[:, ::2], 0, 8)

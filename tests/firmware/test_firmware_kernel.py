@@ -97,7 +97,7 @@ def test_compiled_junction_table_is_the_planners():
     extruder's limits binding or not): the same floats, NaN where the planner has NaN."""
     rng = np.random.default_rng(3)
     cases = 0
-    for trial in range(400):
+    for _ in range(400):
         n = int(rng.integers(1, 80))
         rows = _random_rows(rng, n)
         feed = rng.uniform(60.0, 3e4, n)
