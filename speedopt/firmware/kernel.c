@@ -69,6 +69,8 @@ void line_caps(long m, const double *table, const double *low, const double *hig
             double speeds[4] = {low[i], high[i], inner, low[i]};
             int n_speeds = low[i] == 0.0 ? 4 : 3;
             for (int s = 0; s < n_speeds; s++) {
+                if (s == 2 && (inner == low[i] || inner == high[i]))
+                    continue; /* the same speed again: the same terms (clipped, or no turn inside) */
                 double sd = speeds[s], qd = k[e] * sd, sd2 = sd * sd;
                 double sgn = tanh(qd / scale);
                 if (s == 3 && !(sd > 0))
