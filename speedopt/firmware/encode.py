@@ -31,7 +31,6 @@ SI inside; the entry handed to the writer (:class:`PolylineEntry`) is in G-code 
 
 from __future__ import annotations
 
-import copy
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -200,6 +199,7 @@ class _LineLoads:
         more = np.flatnonzero(ln >= MIDDLE_FROM)
         per = 2 * half[more] - 1
         self.extra = extra = np.repeat(more, per)
+        self._line_extra = None  # (made by lines())
         step = np.arange(len(extra)) - np.repeat(np.cumsum(per) - per, per) + 1  # 1 .. 2 half - 1
         u = step / (2.0 * half[extra])
         tip = np.vstack([p0, p1, p0[extra] + u[:, None] * d[extra]])
@@ -219,6 +219,12 @@ class _LineLoads:
                                          ("acceleration", limits.acceleration))})
         self._no_speeds()
 
+    def _copy(self) -> _LineLoads:
+        """A shallow copy (copy.copy goes through __reduce_ex__, some 25 us)."""
+        out = object.__new__(_LineLoads)
+        out.__dict__.update(self.__dict__)
+        return out
+
     def _no_speeds(self) -> None:
         """Rest, either sign, no speed terms yet: what :meth:`at` replaces."""
         self.sign, self.low, self.high, self._by_speed = np.zeros(self.m), np.zeros(self.m), np.zeros(self.m), None
@@ -227,7 +233,7 @@ class _LineLoads:
         """These lines run at speeds from ``v_low`` (None: rest) to ``v`` (m/s, one per line) with
         an acceleration of the ``sign`` (+1, -1, 0: both; None: both) on each: a copy that checks
         those (the terms that do not depend on the acceleration are made where numpy needs them)."""
-        out = copy.copy(self)
+        out = self._copy()
         extra = self.extra
         points = lambda x: np.concatenate([x, x, x[extra]])  # noqa: E731  (a value per line, per point)
         out.sign = np.zeros(self.m) if sign is None else points(sign).astype(float)
@@ -278,15 +284,19 @@ class _LineLoads:
     def lines(self, idx: np.ndarray) -> _LineLoads:
         """The loads of the lines ``idx`` only (in that order, repeats allowed), without their speeds."""
         n = self.n
-        first = np.searchsorted(self.extra, np.arange(n + 1))  # each line's extra points (sorted by line)
-        count = np.diff(first)[idx]
+        if self._line_extra is None:  # each line's first extra point and count (extra is sorted by line)
+            first = np.searchsorted(self.extra, np.arange(n + 1))
+            self._line_extra = first[:-1], np.diff(first)
+        first, per = self._line_extra
+        count = per[idx]
         start = np.repeat(first[idx] - np.cumsum(count) + count, count)
         extra_points = 2 * n + start + np.arange(count.sum())
         points = np.concatenate([idx, n + idx, extra_points]).astype(int)
-        out = copy.copy(self)
+        out = self._copy()
         out.n, out.m, out.length = len(idx), len(points), self.length[idx]
         out.extra = np.repeat(np.arange(len(idx)), count)
         out.table = self.table[points]
+        out._line_extra = None
         out._no_speeds()
         return out
 
@@ -305,10 +315,11 @@ class _LineLoads:
             return np.concatenate([v[:p.n] for v, p in pairs] + [v[p.n:2 * p.n] for v, p in pairs]
                                   + [v[2 * p.n:] for v, p in pairs])
 
-        out = copy.copy(parts[0])
+        out = parts[0]._copy()
         out.n = int(start[-1])
         out.table = order([p.table for p in parts])
         out.extra = np.concatenate([p.extra + s for p, s in zip(parts, start[:-1], strict=True)])
+        out._line_extra = None
         out.length = np.concatenate([p.length for p in parts])
         out.m = 2 * out.n + len(out.extra)
         out._no_speeds()
@@ -442,7 +453,7 @@ class _LineLoads:
 
     def _take(self, at: np.ndarray) -> _LineLoads:
         """The loads at the points ``at`` only (for :meth:`ok` and :meth:`bisected`)."""
-        out = copy.copy(self)
+        out = self._copy()
         out.m, out.sign, out.low, out.high = len(at), self.sign[at], self.low[at], self.high[at]
         out.table = self.table[at]
         out._by_speed = None if self._by_speed is None else \
