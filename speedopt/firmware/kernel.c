@@ -37,6 +37,8 @@ static void bound_roots(double a, double beta, double mc, double aa, double q1, 
             double x = xs[r];
             if (!isfinite(x) || x == 0.0)
                 continue;
+            if ((x > 0 && !(x < *up)) || (x < 0 && !(-x < *down)))
+                continue; /* it would not lower the cap of its sign: no need to test it */
             double n2 = (aa * x + 2.0 * q1) * x + q0;
             double f = a * x + beta + mc * sqrt(n2 > 0.0 ? n2 : 0.0);
             if (fabs(f) >= bound * (1.0 - 1e-6)) {
