@@ -767,14 +767,15 @@ class ChainEncoder:
             restart = near <= VERTEX_EPS
         if self.last_s is None:
             restart[0] = True
-        starts = np.zeros((n, 4))
-        if restart.any():
-            # (as the file has it: the line before ends there with the slicer's digits)
-            starts[restart] = path.evaluate(a[restart] - offset + JOINT_STEP, 0)
         arc = inside_arcs(path, b - offset)
-        ends = np.zeros((n, 4))
-        if (~arc).any():
-            ends[~arc] = path.evaluate(b[~arc] - offset - JOINT_STEP, 0)
+        # Restarted moves' starts (as the file has it: the line before ends there with the
+        # slicer's digits) and the ends of moves off the blends, in one evaluation.
+        starts, ends = np.zeros((n, 4)), np.zeros((n, 4))
+        at_start, at_end = np.flatnonzero(restart), np.flatnonzero(~arc)
+        if len(at_start) or len(at_end):
+            points = path.evaluate(np.concatenate([a[at_start] - offset + JOINT_STEP,
+                                                   b[at_end] - offset - JOINT_STEP]), 0)
+            starts[at_start], ends[at_end] = points[:len(at_start)], points[len(at_start):]
         # The points of each move, in order: its vertices, then off the blends its own end, or where
         # it ends on a polygon side a cut of the side there (a collinear join, free for Klipper), so
         # that each move's E lies on its own lines, in proportion to length.
