@@ -67,6 +67,79 @@ def _retime(gcode: Path, out_dir: Path, jobs: int, env: dict | None = None) -> d
             "moves_per_wall_s": moves / res["wall_s"]}
 
 
+# Where a re-timing's CPU time goes: (stage, module, attribute, generator?) patched with a timer in
+# a child process (``--stages``).  The stages do not nest in one another; "other" is the rest (the
+# stream's glue, feeds, reading lines, the report).  The timers add about a microsecond per call.
+STAGES = [
+    ("parsing", "speedopt.retime.run", "parse_gcode", True),
+    ("blending", "speedopt.retime.chain", "blend_corners", False),
+    ("blending", "speedopt.retime.batch", "blend_corners", False),
+    ("window solve (topp)", "speedopt.timing.windows", "WindowedTiming._solve", False),
+    ("window re-check", "speedopt.timing.windows", "WindowedTiming._kept", False),
+    ("Klipper encoding", "speedopt.firmware.encode", "ChainEncoder.release", False),
+    ("travels", "speedopt.retime.travels", "TravelQueue.plan", False),
+    ("writing", "speedopt.gcode.writer", "RetimedWriter.lines", True),
+    ("realised replay", "speedopt.retime.run", "add_realised", False),
+]
+
+
+def _stage_timer(fn, stage: str, spent: dict, generator: bool):
+    """``fn`` with its CPU time added to ``spent[stage]`` (a generator's: each step's)."""
+    clock = time.process_time
+    if generator:
+        def timed(*args, **kwargs):
+            it = iter(fn(*args, **kwargs))
+            while True:
+                t = clock()
+                try:
+                    item = next(it)
+                except StopIteration:
+                    spent[stage] += clock() - t
+                    return
+                spent[stage] += clock() - t
+                yield item
+    else:
+        def timed(*args, **kwargs):
+            t = clock()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                spent[stage] += clock() - t
+    return timed
+
+
+def _stages_child(gcode: str, out: str, report: str) -> None:
+    """In a child: ``speedopt retime --jobs 1`` in-process with every stage timed; prints JSON."""
+    import importlib
+
+    from speedopt.cli import main
+
+    spent = {stage: 0.0 for stage, *_ in STAGES}
+    for stage, module, attribute, generator in STAGES:
+        owner = importlib.import_module(module)
+        *path, name = attribute.split(".")
+        for part in path:
+            owner = getattr(owner, part)
+        setattr(owner, name, _stage_timer(getattr(owner, name), stage, spent, generator))
+    start = time.process_time()  # interpreter start-up and imports up to here
+    if main(["retime", gcode, "-o", out, "--report", report, "--jobs", "1"]) != 0:
+        raise SystemExit("speedopt retime failed")
+    total = time.process_time()
+    print(json.dumps({"total_s": total, "start_up_s": start, **spent,
+                      "other": total - start - sum(spent.values())}))
+
+
+def _stages(gcode: Path, out_dir: Path) -> dict:
+    out, report = out_dir / f"{gcode.stem}.stages.gcode", out_dir / f"{gcode.stem}.stages.json"
+    r = subprocess.run([sys.executable, "-m", "benchmarks.bench_retime", "--stages", str(gcode), str(out),
+                        str(report)], capture_output=True, text=True, cwd=ROOT,
+                       env=_child_env(out_dir / "pycache", None))
+    if r.returncode != 0:
+        raise RuntimeError(f"stage profile of {gcode.name}: exit {r.returncode}: {r.stderr.strip()[-300:]}")
+    data = json.loads(r.stdout.strip().splitlines()[-1])
+    return {"file": gcode.name, "moves": json.loads(report.read_text())["moves"], **data}
+
+
 def _slice(work: Path, quick: bool) -> tuple[Path | None, dict]:
     """The sliced cylinder's G-code and the slicer's figures, or (None, why not)."""
     if shutil.which("prusa-slicer") is None:
@@ -92,6 +165,7 @@ def run(quick: bool = False) -> dict:
         with_toppra = _retime(gcode, work, 1, {"SPEEDOPT_TOPP_KERNEL": "0"}) if gcode is not None else None
         fixtures = [_retime(DATA / name, work, jobs) for name in (FIXTURES[:2] if quick else FIXTURES)
                     for jobs in (1, jobs_all)]
+        stages = [_stages(DATA / name, work) for name in (FIXTURES[:2] if quick else FIXTURES)]
     if retimed is not None:
         ratio = retimed["cpu_s"] / sliced["cpu_s"]
         md = (f"PrusaSlicer slices a cylinder (radius {sliced['radius_mm']:g} mm, {sliced['height_mm']:g} mm high, "
@@ -116,7 +190,23 @@ def run(quick: bool = False) -> dict:
            "`--no-realised` skips it). Target of issue 16: at least "
            "5000 moves per CPU s on every fixture in one process.\n\n"
            + table(["file", "jobs", "moves", "CPU [s]", "wall [s]", "moves per CPU s", "moves per wall s"], rows))
+    names = ["start_up_s"] + list(dict.fromkeys(stage for stage, *_ in STAGES)) + ["other"]
+    labels = ["start-up"] + names[1:-1] + ["other"]
+    md += ("\nWhere the CPU time goes, one process (`--jobs 1`, the Klipper output, realised replay included), "
+           "each stage timed in the same child (`python -m benchmarks.bench_retime --stages FILE OUT REPORT`); "
+           "CPU s and share of the total:\n\n"
+           + table(["stage", *[f"{st['file']} ({st['moves']:,} moves)" for st in stages]],
+                   [[label, *[f"{st[name]:.2f} ({st[name] / st['total_s']:.0%})" for st in stages]]
+                    for label, name in zip(labels, names, strict=True)]
+                   + [["total", *[f"{st['total_s']:.2f}" for st in stages]]]))
     return {"title": "Re-timing G-code against slicing it; moves per CPU second", "markdown": md,
             "data": {"slice": sliced, "retime_sliced": retimed, "retime_sliced_toppra": with_toppra,
                      "ratio_retime_to_slice_cpu": ratio,
-                     "fixtures": fixtures}}
+                     "fixtures": fixtures, "stages": stages}}
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 5 and sys.argv[1] == "--stages":
+        _stages_child(*sys.argv[2:])
+    else:
+        raise SystemExit("usage: python -m benchmarks.bench_retime --stages FILE.gcode OUT.gcode REPORT.json")
