@@ -122,10 +122,17 @@ def polygon_vertices(path, chord_angle: float, tolerance: float, original_arcs: 
     path or a concatenation of them): s in the path's own coordinate (the middle of the arc
     piece each vertex stands for), (n, 4) tip x, y, z m and theta rad, and the turn (rad) at each."""
     out_s, out_p, out_d = [], [], []
-    for sp, off in _segment_tables(path):
+    stacked = getattr(path, "_table", None) if isinstance(path, ConcatPath) else None
+    if stacked is not None:  # every part's segments in one table: one pass (the same values, in the same order)
+        tables = [(stacked, path.offsets[:-1][np.repeat(np.arange(len(path.parts)), path._count)])]
+    else:
+        tables = _segment_tables(path)
+    for sp, off in tables:
         i = np.flatnonzero((sp.kind == ARC) & (sp.seg_length > 0) & (np.abs(sp._omega) > 0))
         if not len(i):
             continue
+        if isinstance(off, np.ndarray):
+            off = off[i]
         length, w, r = sp.seg_length[i], sp._omega[i], sp._r[i]
         turn = np.abs(w) * length
         d_max = np.full(len(i), chord_angle)
@@ -143,7 +150,7 @@ def polygon_vertices(path, chord_angle: float, tolerance: float, original_arcs: 
         q = sp._c[j] + rad[:, None] * (np.cos(phi)[:, None] * sp._e1[j] + np.sin(phi)[:, None] * sp._e2[j]) \
             + sp._v[j] * sl[:, None]
         q[:, 3] /= ROTATION_RADIUS
-        out_s.append(off + sp.s0[j] + sl)
+        out_s.append((off[arc] if isinstance(off, np.ndarray) else off) + sp.s0[j] + sl)
         out_p.append(q)
         out_d.append(d[arc])
     if not out_s:

@@ -4,6 +4,7 @@ a blend: the polygon is the same however the path is cut into moves."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 
@@ -74,3 +75,23 @@ def test_moves_ending_inside_blends_write_the_same_polygon():
     for m, (_, a, b) in zip(split, parts, strict=True):
         assert len(m.s1) and m.s0[0] == a and m.s1[-1] == b  # every part writes lines, from its start to its end
         assert math.isclose(m.length, float(np.linalg.norm((m.p1 - m.p0)[:, :3], axis=1).sum()))
+
+
+def test_polygon_of_a_batch_in_one_pass_is_the_part_by_part_one():
+    """The polygon vertices of a batch of chains from one pass over their stacked segments: the
+    same floats as part by part (each part's vertices shifted by its offset, then in order of s)."""
+    from speedopt.firmware.encode import polygon_vertices
+    from speedopt.gcode import read_gcode
+    from speedopt.gcode.chains import chains
+    from speedopt.paths.concat import ConcatPath
+
+    prints = [obj for kind, obj in chains(read_gcode(Path(__file__).parents[1] / "data" / "box-20mm.gcode"))
+              if kind == "print"]
+    batch = ConcatPath([blend_corners(ch, 2e-5) for ch in prints[40:80]])
+    angle = math.radians(10.0)
+    one_pass = polygon_vertices(batch, angle, 2e-5, False, 1e-5)
+    batch._table = None  # what a batch of other paths gets: part by part
+    by_part = polygon_vertices(batch, angle, 2e-5, False, 1e-5)
+    assert len(one_pass[0]) > 100 and len(batch.parts) == 40
+    for a, b in zip(one_pass, by_part, strict=True):
+        np.testing.assert_array_equal(a, b)
