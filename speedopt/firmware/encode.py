@@ -160,6 +160,20 @@ def polygon_vertices(path, chord_angle: float, tolerance: float, original_arcs: 
     return s[order], p[order], d[order]
 
 
+def _part_search(s0: np.ndarray, keys: np.ndarray, key: np.ndarray, local: np.ndarray, first: np.ndarray,
+                 last: np.ndarray) -> np.ndarray:
+    """Per query, ``searchsorted(s0[first:last + 1], local, "right") - 1`` clipped into the part
+    (its rows first..last of a stacked table): found on the table's ``keys`` (part * span + s0),
+    then moved to the exact row where the keys' rounding put it off."""
+    i = np.clip(np.searchsorted(keys, key, "right") - 1, first, last)
+    while True:
+        down = (i > first) & (s0[i] > local)
+        up = (i < last) & (s0[np.minimum(i + 1, len(s0) - 1)] <= local)
+        if not (down.any() or up.any()):
+            return i
+        i = i - down + up
+
+
 def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
     """For each ``s``: True if it lies inside a circular segment of ``path`` or at a join between
     two of them (a point at a joint of a concatenation belongs to the part before it)."""
@@ -168,6 +182,16 @@ def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
     tables = _segment_tables(path)
     offsets = np.array([o for _, o in tables])
     part = np.clip(np.searchsorted(offsets, s - eps, "left") - 1, 0, len(tables) - 1)
+    stacked = getattr(path, "_table", None) if isinstance(path, ConcatPath) else None
+    if stacked is not None and len(s):  # every part at once on the stacked table (the same verdicts)
+        local = s - offsets[part]
+        first, last = path._first[part], path._first[part] + path._count[part] - 1
+        i = _part_search(stacked.s0, path._keys, part * path._span + local, local, first, last)
+        is_arc = stacked.kind[i] == ARC
+        inside = is_arc & (stacked.s0[i] + eps < local) & (local < stacked.s0[i] + stacked.seg_length[i] - eps)
+        at_join = (np.abs(local - stacked.s0[i]) <= eps) & (i > first) & is_arc \
+            & (stacked.kind[np.maximum(i - 1, 0)] == ARC)
+        return (inside | at_join) & (local >= -eps) & (local <= path._lengths[part] + eps)
     for k in np.unique(part):
         sp, off = tables[k]
         sel = np.flatnonzero(part == k)

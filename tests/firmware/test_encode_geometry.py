@@ -95,3 +95,50 @@ def test_polygon_of_a_batch_in_one_pass_is_the_part_by_part_one():
     assert len(one_pass[0]) > 100 and len(batch.parts) == 40
     for a, b in zip(one_pass, by_part, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_inside_arcs_of_a_batch_in_one_pass_is_the_part_by_part_verdict():
+    """Whether points of a batch lie inside its blends, found on the stacked table: the same verdict
+    as part by part, at every breakpoint, within rounding of one, at the joints and in between."""
+    from speedopt.gcode import read_gcode
+    from speedopt.gcode.chains import chains
+    from speedopt.paths.concat import ConcatPath
+
+    prints = [obj for kind, obj in chains(read_gcode(Path(__file__).parents[1] / "data" / "box-20mm.gcode"))
+              if kind == "print"]
+    batch = ConcatPath([blend_corners(ch, 2e-5) for ch in prints[100:160]])
+    bp = np.concatenate([part.breakpoints() + off for part, off in zip(batch.parts, batch.offsets, strict=False)])
+    rng = np.random.default_rng(0)
+    s = np.concatenate([bp, bp + 5e-13, bp - 5e-13, bp + 2e-12, bp - 2e-12, np.nextafter(bp, np.inf),
+                        rng.uniform(0.0, batch.length, 2000)])
+    one_pass = inside_arcs(batch, s)
+    batch._table = None
+    by_part = inside_arcs(batch, s)
+    np.testing.assert_array_equal(one_pass, by_part)
+    assert 0.05 < one_pass.mean() < 0.95
+
+
+def test_part_search_is_each_parts_own_searchsorted():
+    """The stacked search finds each query's row as a searchsorted on its own part would, also where
+    the keys (part * span + s0) round two rows together: gaps of an ulp, repeats, many parts."""
+    from speedopt.firmware.encode import _part_search
+
+    rng = np.random.default_rng(1)
+    parts = []
+    for _ in range(300):
+        n = int(rng.integers(1, 12))
+        gaps = rng.choice([0.0, 1e-16, 1e-15, 1e-6, 1e-3], size=n - 1)
+        parts.append(np.concatenate([[0.0], np.cumsum(gaps + rng.uniform(0, 1e-3, n - 1) * (gaps > 1e-7))]))
+    count = np.array([len(p) for p in parts])
+    first = np.concatenate([[0], np.cumsum(count)[:-1]])
+    s0 = np.concatenate(parts)
+    span = float(max(p[-1] for p in parts)) * 4.0 + 1.0
+    keys = np.repeat(np.arange(len(parts)), count) * span + s0
+    part = rng.integers(0, len(parts), 5000)
+    local = np.array([rng.choice(parts[k]) + rng.choice([0.0, 1e-16, -1e-16, 5e-16, 1e-4]) for k in part])
+    found = _part_search(s0, keys, part * span + local, local, first[part], first[part] + count[part] - 1)
+    expected = [first[k] + np.clip(np.searchsorted(parts[k], x, "right") - 1, 0, len(parts[k]) - 1)
+                for k, x in zip(part, local, strict=True)]
+    np.testing.assert_array_equal(found, expected)
+    rough = np.clip(np.searchsorted(keys, part * span + local, "right") - 1, first[part], first[part] + count[part] - 1)
+    assert (rough != found).any()  # the keys alone would have put some off
