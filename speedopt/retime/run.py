@@ -35,7 +35,7 @@ from ..timing.trajectory import CSV_COLUMNS
 from .options import RetimeOptions
 from .realised import add_realised, wants_realised
 from .report import HEADER_MARK, RetimeReport, header_lines
-from .segments import ProgressBar, Segmented
+from .segments import Segmented, progress_bar
 from .timeline import CsvSink
 from .written import WrittenTimes
 
@@ -77,8 +77,8 @@ def retime_lines(lines: Iterable[str], emit: Callable[[str], None], options: Ret
     sink = CsvSink(options.csv_rows) if csv is not None else None
     show = sys.stderr.isatty() if options.progress is None else options.progress
     source = _EstimateLines(lines)
-    with single_threaded_blas(), ProgressBar(total=total, unit="move", desc="re-timing", file=sys.stderr,
-                                             disable=not show) as bar:
+    with single_threaded_blas(), progress_bar(show, total=total, unit="move", desc="re-timing",
+                                              file=sys.stderr) as bar:
         Segmented(options, report, written.counting(emit), sink, bar, written.item).run(
             parse_gcode(source, options.source_name))
     report.slicer_estimate_s = source.estimate.value

@@ -28,8 +28,6 @@ from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
-from tqdm import tqdm
-
 from ..blas import single_threaded_blas
 from ..dynamics import dynamics_for
 from ..errors import SpeedoptError
@@ -66,17 +64,32 @@ def time_segment(options: RetimeOptions, items: Iterable[Item], bar: Any, csv: C
     return timing, timeline.report, timeline.t
 
 
-class ProgressBar(tqdm):
-    """tqdm without its monitor thread (it only tunes redraw intervals): with no other thread
-    running, worker processes can be forked safely (:func:`speedopt.parallel.start_context`)."""
+def progress_bar(show: bool, **settings: Any):
+    """A tqdm bar (``settings``: tqdm's) without its monitor thread (it only tunes redraw
+    intervals: with no other thread running, worker processes can be forked safely,
+    :func:`speedopt.parallel.start_context`), or where nothing is shown a bar that counts nothing
+    (tqdm is then not even imported: a run in a script or a slicer plugin does not pay for it)."""
+    if not show:
+        return _NoBar()
+    from tqdm import tqdm
 
-    monitor_interval = 0
+    class ProgressBar(tqdm):
+        monitor_interval = 0
+
+    return ProgressBar(**settings)
 
 
 class _NoBar:
-    """Progress is the parent's to show (a worker creates no tqdm, whose lock a fork may copy held)."""
+    """No progress shown: in a worker process progress is the parent's to show (a worker creates no
+    tqdm, whose lock a fork may copy held), and a run without a terminal shows none."""
 
     def update(self, n: int = 1) -> None:
+        pass
+
+    def __enter__(self) -> _NoBar:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
         pass
 
 
@@ -155,7 +168,7 @@ class Segmented:
     """
 
     def __init__(self, options: RetimeOptions, report: RetimeReport, emit: Callable[[str], None],
-                 csv: CsvSink | None, bar: tqdm, watch: Callable[[Item, FeedPieces | None], None] | None = None):
+                 csv: CsvSink | None, bar: Any, watch: Callable[[Item, FeedPieces | None], None] | None = None):
         self.options, self.report, self.emit, self.csv, self.bar = options, report, emit, csv, bar
         self.watch = watch
         self.on_time_line = csv is not None or options.keep_trajectories  # these need one time line

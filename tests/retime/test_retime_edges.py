@@ -137,3 +137,22 @@ def test_a_wipe_while_retracting_keeps_the_slicers_filament_rate():
         seconds = math.hypot(x1 - x0, y1 - y0) / (words["F"] / 60)
         assert words["F"] <= 2400 + 1e-6 and abs(words["E"]) / seconds <= slicer_rate * (1 + 1e-3)
         x0, y0 = x1, y1
+
+
+def test_progress_bar_counts_every_move_and_costs_nothing_when_hidden(capsys):
+    """Shown, the bar ends at the number of moves re-timed; hidden, the output is the same and
+    tqdm is not even imported (a slicer plugin's run pays nothing for it)."""
+    import os
+    import subprocess
+    import sys
+
+    shown, report = retime_gcode(SQUARE, file="sq.gcode", progress=True)
+    err = capsys.readouterr().err
+    assert f"{report.moves}/{report.moves}" in err.splitlines()[-1] and "re-timing" in err
+    hidden, _ = retime_gcode(SQUARE, file="sq.gcode", progress=False)
+    assert hidden == shown and capsys.readouterr().err == ""
+    code = ("import sys; from speedopt.retime import retime_gcode; "
+            f"retime_gcode({SQUARE!r}, file='sq.gcode', progress=False); print('tqdm' in sys.modules)")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "PYTHONPATH": str(Path(__file__).parents[2])})
+    assert res.returncode == 0 and res.stdout.strip() == "False", res.stderr
