@@ -31,7 +31,6 @@ SI inside; the entry handed to the writer (:class:`PolylineEntry`) is in G-code 
 
 from __future__ import annotations
 
-import copy
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -123,10 +122,17 @@ def polygon_vertices(path, chord_angle: float, tolerance: float, original_arcs: 
     path or a concatenation of them): s in the path's own coordinate (the middle of the arc
     piece each vertex stands for), (n, 4) tip x, y, z m and theta rad, and the turn (rad) at each."""
     out_s, out_p, out_d = [], [], []
-    for sp, off in _segment_tables(path):
+    stacked = getattr(path, "_table", None) if isinstance(path, ConcatPath) else None
+    if stacked is not None:  # every part's segments in one table: one pass (the same values, in the same order)
+        tables = [(stacked, path.offsets[:-1][np.repeat(np.arange(len(path.parts)), path._count)])]
+    else:
+        tables = _segment_tables(path)
+    for sp, off in tables:
         i = np.flatnonzero((sp.kind == ARC) & (sp.seg_length > 0) & (np.abs(sp._omega) > 0))
         if not len(i):
             continue
+        if isinstance(off, np.ndarray):
+            off = off[i]
         length, w, r = sp.seg_length[i], sp._omega[i], sp._r[i]
         turn = np.abs(w) * length
         d_max = np.full(len(i), chord_angle)
@@ -144,7 +150,7 @@ def polygon_vertices(path, chord_angle: float, tolerance: float, original_arcs: 
         q = sp._c[j] + rad[:, None] * (np.cos(phi)[:, None] * sp._e1[j] + np.sin(phi)[:, None] * sp._e2[j]) \
             + sp._v[j] * sl[:, None]
         q[:, 3] /= ROTATION_RADIUS
-        out_s.append(off + sp.s0[j] + sl)
+        out_s.append((off[arc] if isinstance(off, np.ndarray) else off) + sp.s0[j] + sl)
         out_p.append(q)
         out_d.append(d[arc])
     if not out_s:
@@ -152,6 +158,20 @@ def polygon_vertices(path, chord_angle: float, tolerance: float, original_arcs: 
     s, p, d = np.concatenate(out_s), np.vstack(out_p), np.concatenate(out_d)
     order = np.argsort(s, kind="stable")
     return s[order], p[order], d[order]
+
+
+def _part_search(s0: np.ndarray, keys: np.ndarray, key: np.ndarray, local: np.ndarray, first: np.ndarray,
+                 last: np.ndarray) -> np.ndarray:
+    """Per query, ``searchsorted(s0[first:last + 1], local, "right") - 1`` clipped into the part
+    (its rows first..last of a stacked table): found on the table's ``keys`` (part * span + s0),
+    then moved to the exact row where the keys' rounding put it off."""
+    i = np.clip(np.searchsorted(keys, key, "right") - 1, first, last)
+    while True:
+        down = (i > first) & (s0[i] > local)
+        up = (i < last) & (s0[np.minimum(i + 1, len(s0) - 1)] <= local)
+        if not (down.any() or up.any()):
+            return i
+        i = i - down + up
 
 
 def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
@@ -162,6 +182,16 @@ def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
     tables = _segment_tables(path)
     offsets = np.array([o for _, o in tables])
     part = np.clip(np.searchsorted(offsets, s - eps, "left") - 1, 0, len(tables) - 1)
+    stacked = getattr(path, "_table", None) if isinstance(path, ConcatPath) else None
+    if stacked is not None and len(s):  # every part at once on the stacked table (the same verdicts)
+        local = s - offsets[part]
+        first, last = path._first[part], path._first[part] + path._count[part] - 1
+        i = _part_search(stacked.s0, path._keys, part * path._span + local, local, first, last)
+        is_arc = stacked.kind[i] == ARC
+        inside = is_arc & (stacked.s0[i] + eps < local) & (local < stacked.s0[i] + stacked.seg_length[i] - eps)
+        at_join = (np.abs(local - stacked.s0[i]) <= eps) & (i > first) & is_arc \
+            & (stacked.kind[np.maximum(i - 1, 0)] == ARC)
+        return (inside | at_join) & (local >= -eps) & (local <= path._lengths[part] + eps)
     for k in np.unique(part):
         sp, off = tables[k]
         sel = np.flatnonzero(part == k)
@@ -200,6 +230,7 @@ class _LineLoads:
         more = np.flatnonzero(ln >= MIDDLE_FROM)
         per = 2 * half[more] - 1
         self.extra = extra = np.repeat(more, per)
+        self._line_extra = None  # (made by lines())
         step = np.arange(len(extra)) - np.repeat(np.cumsum(per) - per, per) + 1  # 1 .. 2 half - 1
         u = step / (2.0 * half[extra])
         tip = np.vstack([p0, p1, p0[extra] + u[:, None] * d[extra]])
@@ -219,6 +250,12 @@ class _LineLoads:
                                          ("acceleration", limits.acceleration))})
         self._no_speeds()
 
+    def _copy(self) -> _LineLoads:
+        """A shallow copy (copy.copy goes through __reduce_ex__, some 25 us)."""
+        out = object.__new__(_LineLoads)
+        out.__dict__.update(self.__dict__)
+        return out
+
     def _no_speeds(self) -> None:
         """Rest, either sign, no speed terms yet: what :meth:`at` replaces."""
         self.sign, self.low, self.high, self._by_speed = np.zeros(self.m), np.zeros(self.m), np.zeros(self.m), None
@@ -227,7 +264,7 @@ class _LineLoads:
         """These lines run at speeds from ``v_low`` (None: rest) to ``v`` (m/s, one per line) with
         an acceleration of the ``sign`` (+1, -1, 0: both; None: both) on each: a copy that checks
         those (the terms that do not depend on the acceleration are made where numpy needs them)."""
-        out = copy.copy(self)
+        out = self._copy()
         extra = self.extra
         points = lambda x: np.concatenate([x, x, x[extra]])  # noqa: E731  (a value per line, per point)
         out.sign = np.zeros(self.m) if sign is None else points(sign).astype(float)
@@ -278,15 +315,19 @@ class _LineLoads:
     def lines(self, idx: np.ndarray) -> _LineLoads:
         """The loads of the lines ``idx`` only (in that order, repeats allowed), without their speeds."""
         n = self.n
-        first = np.searchsorted(self.extra, np.arange(n + 1))  # each line's extra points (sorted by line)
-        count = np.diff(first)[idx]
+        if self._line_extra is None:  # each line's first extra point and count (extra is sorted by line)
+            first = np.searchsorted(self.extra, np.arange(n + 1))
+            self._line_extra = first[:-1], np.diff(first)
+        first, per = self._line_extra
+        count = per[idx]
         start = np.repeat(first[idx] - np.cumsum(count) + count, count)
         extra_points = 2 * n + start + np.arange(count.sum())
         points = np.concatenate([idx, n + idx, extra_points]).astype(int)
-        out = copy.copy(self)
+        out = self._copy()
         out.n, out.m, out.length = len(idx), len(points), self.length[idx]
         out.extra = np.repeat(np.arange(len(idx)), count)
         out.table = self.table[points]
+        out._line_extra = None
         out._no_speeds()
         return out
 
@@ -305,10 +346,11 @@ class _LineLoads:
             return np.concatenate([v[:p.n] for v, p in pairs] + [v[p.n:2 * p.n] for v, p in pairs]
                                   + [v[2 * p.n:] for v, p in pairs])
 
-        out = copy.copy(parts[0])
+        out = parts[0]._copy()
         out.n = int(start[-1])
         out.table = order([p.table for p in parts])
         out.extra = np.concatenate([p.extra + s for p, s in zip(parts, start[:-1], strict=True)])
+        out._line_extra = None
         out.length = np.concatenate([p.length for p in parts])
         out.m = 2 * out.n + len(out.extra)
         out._no_speeds()
@@ -442,7 +484,7 @@ class _LineLoads:
 
     def _take(self, at: np.ndarray) -> _LineLoads:
         """The loads at the points ``at`` only (for :meth:`ok` and :meth:`bisected`)."""
-        out = copy.copy(self)
+        out = self._copy()
         out.m, out.sign, out.low, out.high = len(at), self.sign[at], self.low[at], self.high[at]
         out.table = self.table[at]
         out._by_speed = None if self._by_speed is None else \
@@ -756,14 +798,15 @@ class ChainEncoder:
             restart = near <= VERTEX_EPS
         if self.last_s is None:
             restart[0] = True
-        starts = np.zeros((n, 4))
-        if restart.any():
-            # (as the file has it: the line before ends there with the slicer's digits)
-            starts[restart] = path.evaluate(a[restart] - offset + JOINT_STEP, 0)
         arc = inside_arcs(path, b - offset)
-        ends = np.zeros((n, 4))
-        if (~arc).any():
-            ends[~arc] = path.evaluate(b[~arc] - offset - JOINT_STEP, 0)
+        # Restarted moves' starts (as the file has it: the line before ends there with the
+        # slicer's digits) and the ends of moves off the blends, in one evaluation.
+        starts, ends = np.zeros((n, 4)), np.zeros((n, 4))
+        at_start, at_end = np.flatnonzero(restart), np.flatnonzero(~arc)
+        if len(at_start) or len(at_end):
+            points = path.evaluate(np.concatenate([a[at_start] - offset + JOINT_STEP,
+                                                   b[at_end] - offset - JOINT_STEP]), 0)
+            starts[at_start], ends[at_end] = points[:len(at_start)], points[len(at_start):]
         # The points of each move, in order: its vertices, then off the blends its own end, or where
         # it ends on a polygon side a cut of the side there (a collinear join, free for Klipper), so
         # that each move's E lies on its own lines, in proportion to length.
@@ -990,14 +1033,14 @@ class ChainEncoder:
         pr = self.printer
         lib = load_kernel() if kernel else None
         if lib is not None:
-            cap, delta, cruise = np.zeros(n), np.zeros(n), np.zeros(n)
+            cap, delta, cruise = np.empty(n), np.empty(n), np.empty(n)
             ends = (np.ascontiguousarray(r[k], dtype=float) for k in ("xyz_start", "e_start", "xyz", "e_end"))
             lib.junction_table(n, *ends, np.ascontiguousarray(feed, dtype=float),
                                np.ascontiguousarray(accel, dtype=float), pr.max_velocity,
                                self.square_corner_velocity**2 * SQRT2_MINUS_1, pr.extrude_only_velocity,
                                pr.extrude_only_accel, pr.instant_corner_velocity, MIN_MOVE_MM, EXTRUDE_ONLY_ACCEL,
-                               NO_JUNCTION_LIMIT, cap, delta, cruise)
-            return np.nan_to_num(cap, nan=0.0), delta, cruise
+                               NO_JUNCTION_LIMIT, 0.0, cap, delta, cruise)  # (0 for NaN: the caps are finite)
+            return cap, delta, cruise
         table = MoveTable(np.column_stack([r["xyz_start"], r["e_start"]]), np.column_stack([r["xyz"], r["e_end"]]),
                           np.zeros((n, 2)), feed / 60.0, np.full(n, pr.max_velocity), accel,
                           self.square_corner_velocity**2 * SQRT2_MINUS_1 / accel, accel, r["restart"],

@@ -37,6 +37,8 @@ static void bound_roots(double a, double beta, double mc, double aa, double q1, 
             double x = xs[r];
             if (!isfinite(x) || x == 0.0)
                 continue;
+            if ((x > 0 && !(x < *up)) || (x < 0 && !(-x < *down)))
+                continue; /* it would not lower the cap of its sign: no need to test it */
             double n2 = (aa * x + 2.0 * q1) * x + q0;
             double f = a * x + beta + mc * sqrt(n2 > 0.0 ? n2 : 0.0);
             if (fabs(f) >= bound * (1.0 - 1e-6)) {
@@ -69,6 +71,8 @@ void line_caps(long m, const double *table, const double *low, const double *hig
             double speeds[4] = {low[i], high[i], inner, low[i]};
             int n_speeds = low[i] == 0.0 ? 4 : 3;
             for (int s = 0; s < n_speeds; s++) {
+                if (s == 2 && (inner == low[i] || inner == high[i]))
+                    continue; /* the same speed again: the same terms (clipped, or no turn inside) */
                 double sd = speeds[s], qd = k[e] * sd, sd2 = sd * sd;
                 double sgn = tanh(qd / scale);
                 if (s == 3 && !(sd > 0))
@@ -257,13 +261,13 @@ void level_plan(long n, const double *cap, const double *delta, const double *to
    the loop form of speedopt.firmware.klipper._move_setup and _junction_caps, the same operations
    in the same order.  Row i goes from (xyz0[i], e0[i]) to (xyz1[i], e1[i]) (mm; xyz n x 3) at
    F feed[i] (mm/min) and acceleration accel[i] (mm/s^2), its junction deviation jd_num / accel[i].
-   Out: cap[i] the junction cap at row i's start ((mm/s)^2; NaN at row 0 and where a row is
-   extrude-only), delta_v2[i] = 2 d accel and max_cruise_v2[i]. */
+   Out: cap[i] the junction cap at row i's start ((mm/s)^2; no_cap where the planner's is NaN:
+   at row 0 and where a row is extrude-only), delta_v2[i] = 2 d accel and max_cruise_v2[i]. */
 void junction_table(long n, const double *xyz0, const double *e0, const double *xyz1, const double *e1,
                     const double *feed, const double *accel, double max_velocity, double jd_num,
                     double extrude_only_velocity, double extrude_only_accel, double instant_corner_velocity,
                     double min_move, double extrude_only_move_accel, double no_junction_limit,
-                    double *cap, double *delta_v2, double *max_cruise_v2)
+                    double no_cap, double *cap, double *delta_v2, double *max_cruise_v2)
 {
     double pr[4] = {0.0, 0.0, 0.0, 0.0}, p_acc = 0.0, p_jd = 0.0;
     int p_kin = 0;
@@ -292,7 +296,7 @@ void junction_table(long n, const double *xyz0, const double *e0, const double *
         }
         double delta = 2.0 * move_d * acc;
         double jd = jd_num / accel[i];
-        cap[i] = NAN;
+        cap[i] = no_cap;
         if (i > 0 && kin && p_kin) {
             double diff_r = r[3] - pr[3];
             double pmc = max_cruise_v2[i - 1];
@@ -311,7 +315,7 @@ void junction_table(long n, const double *xyz0, const double *e0, const double *
                                     delta_v2[i - 1] * q);
                 v2 = NP_MIN(base, lim);
             }
-            cap[i] = v2;
+            cap[i] = isnan(v2) ? no_cap : v2;
         }
         delta_v2[i] = delta;
         max_cruise_v2[i] = mc;
