@@ -147,36 +147,53 @@ class Kinematics:
         Jacobian's condition number stays below ``max_condition``.
         """
         poses = np.atleast_2d(poses)
+        out: list[str | None] = [None] * len(poses)
+        checked = self._workspace_terms(poses)
+        for i in np.flatnonzero(checked[0]):
+            out[i] = self._workspace_message(checked, int(i))
+        return out
+
+    def first_unusable(self, poses: np.ndarray) -> tuple[int, str] | None:
+        """The first pose :meth:`check_workspace` rejects, with its message; None if all are usable
+        (the same checks, without a message per pose)."""
+        poses = np.atleast_2d(poses)
+        checked = self._workspace_terms(poses)
+        bad = np.flatnonzero(checked[0])
+        return None if not len(bad) else (int(bad[0]), self._workspace_message(checked, int(bad[0])))
+
+    def _workspace_terms(self, poses: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(unusable (n,), reach_ok, along, perp (n, 4) each, scaled Jacobians (n, 4, 4))."""
         ws = self.machine.workspace
         L = self.machine.link_length
-        n = len(poses)
         perp = self.batch("perpendicular_distance")(poses)[0]
         min_along = L * math.sin(ws.min_link_elevation_deg * RAD_PER_DEG)
-        out: list[str | None] = [None] * n
         reach_ok = perp < L
-        along = np.sqrt(np.clip(L**2 - perp**2, 0.0, None))
+        along = np.sqrt(np.maximum(L**2 - perp**2, 0.0))
         elev_ok = along >= min_along
         J = self.batch("jacobian")(poses)[0]
         J = J * np.array([1.0, 1.0, 1.0, 1.0 / ws.theta_scale])
         cond_ok = condition_within(J, ws.max_condition)
-        for i in np.flatnonzero(~(reach_ok.all(axis=1) & elev_ok.all(axis=1) & cond_ok)):
-            if not reach_ok[i].all():
-                j = int(np.argmax(perp[i]))
-                out[i] = (f"pod {j + 1} cannot reach: distance to its rail {perp[i, j]:.4f} m "
-                          f">= link length {L:.4f} m")
-            elif not elev_ok[i].all():
-                j = int(np.argmin(along[i]))
-                ang = math.degrees(math.asin(min(1.0, along[i, j] / L)))
-                out[i] = (f"pod {j + 1} links are {ang:.2f} deg from perpendicular to the rail "
-                          f"(minimum {ws.min_link_elevation_deg} deg): near-singular")
-            else:
-                cond = float(condition_numbers(J[i:i + 1])[0])
-                u, _, _ = np.linalg.svd(J[i])
-                j = int(np.argmax(np.abs(u[:, -1])))
-                what = "singular" if not np.isfinite(cond) or cond > 1e12 else "near-singular"
-                out[i] = (f"Jacobian condition number {cond:.3g} > {ws.max_condition:g} "
-                          f"(pod {j + 1} contributes most to the weak direction): {what} pose")
-        return out
+        return ~(reach_ok.all(axis=1) & elev_ok.all(axis=1) & cond_ok), reach_ok, along, perp, J
+
+    def _workspace_message(self, checked: tuple[np.ndarray, ...], i: int) -> str:
+        """Why pose i of :meth:`_workspace_terms` is unusable."""
+        _, reach_ok, along, perp, J = checked
+        ws = self.machine.workspace
+        L = self.machine.link_length
+        if not reach_ok[i].all():
+            j = int(np.argmax(perp[i]))
+            return f"pod {j + 1} cannot reach: distance to its rail {perp[i, j]:.4f} m >= link length {L:.4f} m"
+        if not (along[i] >= L * math.sin(ws.min_link_elevation_deg * RAD_PER_DEG)).all():
+            j = int(np.argmin(along[i]))
+            ang = math.degrees(math.asin(min(1.0, along[i, j] / L)))
+            return (f"pod {j + 1} links are {ang:.2f} deg from perpendicular to the rail "
+                    f"(minimum {ws.min_link_elevation_deg} deg): near-singular")
+        cond = float(condition_numbers(J[i:i + 1])[0])
+        u, _, _ = np.linalg.svd(J[i])
+        j = int(np.argmax(np.abs(u[:, -1])))
+        what = "singular" if not np.isfinite(cond) or cond > 1e12 else "near-singular"
+        return (f"Jacobian condition number {cond:.3g} > {ws.max_condition:g} "
+                f"(pod {j + 1} contributes most to the weak direction): {what} pose")
 
 
 def condition_within(J: np.ndarray, max_condition: float) -> np.ndarray:

@@ -44,6 +44,11 @@ JIT_AFTER = 50_000  # states: compiling (~0.2 s) costs about as much as this man
 COMPILE_FLAGS = ("-O2", "-fPIC", "-shared")  # no -ffast-math: results must stay bit-identical
 
 
+# np.clip's ufunc itself: np.clip(a, lo, hi) with both bounds given calls exactly this after some
+# Python-level checks that cost several times the clipping of a small array (same values)
+clip = np._core.umath.clip
+
+
 def column_max(values: np.ndarray) -> np.ndarray:
     """``values.max(axis=0)`` of an (n, k) array, column by column: the same maxima (NaN where a
     column has one), several times faster for a few columns (numpy reduces such an array over

@@ -27,7 +27,7 @@ import numpy as np
 
 from ..errors import InfeasibleError
 from ..machine import Limits
-from ..numeric import column_max
+from ..numeric import clip, column_max
 from .grid import PathGrid, join_points, refine_by_turning
 from .laws import GridLaw
 from .trajectory import Samples, Trajectory
@@ -140,7 +140,7 @@ def _vertex(coef: tuple[np.ndarray, np.ndarray, np.ndarray], x1: float) -> np.nd
     _, d01, c2 = coef
     with np.errstate(divide="ignore", invalid="ignore"):
         u = np.where(c2 != 0.0, 0.5 * x1 - d01 / (2.0 * c2), 1.0)
-    return np.clip(u, 0.0, 1.0)
+    return clip(u, 0.0, 1.0)
 
 
 @dataclass
@@ -261,7 +261,7 @@ def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance:
                     s, t = between.place(name, j, int(drive))
             violations.append(Violation(name, int(drive) + 1, value, bound, t, s, str(traj.path.source(s))))
     p = samples.power.sum(axis=1)
-    energy = float(np.trapezoid(np.clip(samples.power, 0, None).sum(axis=1), samples.t))
+    energy = float(np.trapezoid(np.maximum(samples.power, 0).sum(axis=1), samples.t))
     return LimitCheck(peaks, util, violations, energy, float(np.trapezoid(p, samples.t)), added)
 
 

@@ -14,6 +14,7 @@ import numpy as np
 from ..dynamics import dynamics_for
 from ..kinematics import pose_from_tip
 from ..machine import Machine
+from ..numeric import clip
 from ..paths.base import ToolPath
 
 
@@ -51,7 +52,7 @@ def join_points(path: ToolPath) -> np.ndarray:
     At a join the path gives the element that starts there; the point just before it shows the
     one that ends there, whose curvature (and so drive forces) can differ a lot.
     """
-    b = np.unique(np.clip(path.breakpoints(), 0.0, path.length))
+    b = np.unique(clip(path.breakpoints(), 0.0, path.length))
     inner = b[1:-1]
     return np.union1d(b, inner[np.diff(b)[:-1] > 2 * CHECK_OFFSET] - CHECK_OFFSET)
 
@@ -68,7 +69,7 @@ def refine_by_turning(path: ToolPath, s: np.ndarray, max_turn: float) -> np.ndar
     d = path.evaluate(s, 1)[:, :3]
     norm = np.linalg.norm(d, axis=1, keepdims=True)
     u = np.divide(d, norm, out=np.zeros_like(d), where=norm > 0)
-    turn = np.arccos(np.clip((u[1:] * u[:-1]).sum(axis=1), -1.0, 1.0))
+    turn = np.arccos(clip((u[1:] * u[:-1]).sum(axis=1), -1.0, 1.0))
     turn[(norm[1:, 0] == 0) | (norm[:-1, 0] == 0)] = 0.0  # an A-only stretch: the tip does not turn
     extra = np.maximum(np.ceil(turn / max_turn).astype(int) - 1, 0)
     if not extra.any():
@@ -97,7 +98,7 @@ def make_grid(path: ToolPath, n: int) -> np.ndarray:
     if not length > 0:
         return np.zeros(1)
     s = np.linspace(0.0, length, max(2, n))
-    s = refine_by_turning(path, np.union1d(s, np.clip(path.breakpoints(), 0.0, length)), GRID_TURN)
+    s = refine_by_turning(path, np.union1d(s, clip(path.breakpoints(), 0.0, length)), GRID_TURN)
     keep = np.concatenate([[True], np.diff(s) > GRID_RESOLUTION])
     s = s[keep]
     s = s[s < length - GRID_RESOLUTION]  # the end is the last point, whatever came close to it

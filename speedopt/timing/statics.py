@@ -55,10 +55,7 @@ def _first_fault(machine: Machine, tips: np.ndarray, poses: np.ndarray | None = 
         return int(bad[0]), None
     if poses is None:
         poses = pose_from_tip(machine, [tips])[0]
-    for i, msg in enumerate(kinematics_for(machine).check_workspace(poses)):
-        if msg is not None:
-            return i, msg
-    return None
+    return kinematics_for(machine).first_unusable(poses)
 
 
 def assert_reachable(path: ToolPath, machine: Machine, s: np.ndarray, tips: np.ndarray | None = None,

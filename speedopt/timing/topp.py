@@ -48,6 +48,7 @@ import numpy as np
 
 from ..errors import InfeasibleError, TimingError
 from ..machine import Limits, Machine
+from ..numeric import clip
 from ..paths.base import ToolPath
 from . import kernel
 from .check import CHECK_SAMPLES, LIMIT_TOLERANCE, check_trajectory, tightened
@@ -94,6 +95,16 @@ def _rail_basis(machine: Machine) -> np.ndarray:
     return np.array(out)
 
 
+@lru_cache(maxsize=32)
+def _polygon(machine: Machine, m_dirs: int) -> tuple[float, list[np.ndarray]]:
+    """mu sec(pi/M) and, per drive, the M directions d_m (M, 3) in the plane normal to its rail:
+    what :func:`_normal_rows` multiplies the normal reaction coefficients by (worked out once)."""
+    angles = 2 * math.pi * np.arange(m_dirs) / m_dirs
+    sec = 1.0 / math.cos(math.pi / m_dirs) if m_dirs > 2 else 1.0
+    dirs = [np.cos(angles)[:, None] * basis[0] + np.sin(angles)[:, None] * basis[1] for basis in _rail_basis(machine)]
+    return machine.friction.normal_coefficient * sec, dirs
+
+
 def constraint_rows(grid: PathGrid, machine: Machine, limits: Limits, x0: np.ndarray | None,
                     xbound_x: np.ndarray, reversals: np.ndarray | None = None,
                     power_rows: bool | None = None) -> RowSet:
@@ -118,7 +129,7 @@ def constraint_rows(grid: PathGrid, machine: Machine, limits: Limits, x0: np.nda
     m_dirs = NORMAL_DIRECTIONS if fr.normal_coefficient > 0 else 1
     n_rows = max(m_dirs, 4 if x0 is not None else 2)  # per drive and side; cycles shorter lists
     cyc = np.arange(n_rows) % m_dirs
-    basis = _rail_basis(machine)
+    polygon = _polygon(machine, m_dirs)
     if reversals is None:
         reversals = reversal_flags(grid.k).astype(bool)
     power = x0 is not None and limits.power is not None
@@ -131,7 +142,7 @@ def constraint_rows(grid: PathGrid, machine: Machine, limits: Limits, x0: np.nda
         k = grid.k[:, i]
         ak = np.abs(k)[:, None]
         a, b, c = grid.a[:, i:i + 1], grid.b[:, i:i + 1], grid.c[:, i:i + 1]
-        up_a, up_b, up_c = (r[:, cyc] for r in _opposing_friction(grid, i, basis[i], fr, m_dirs, x0))
+        up_a, up_b, up_c = (r[:, cyc] for r in _opposing_friction(grid, i, polygon, fr, x0))
         lo_a, lo_b, lo_c = _helping_friction(k, fr, x0, xbound_x, n_rows)
         for side in (+1.0, -1.0):
             # Friction counts against this side of the limit where it pushes the force that way
@@ -168,6 +179,7 @@ class RowSource:
         self.xbound_x, self.reversals, self.power_rows = xbound_x, np.asarray(reversals, dtype=bool), power_rows
         self._normals = None
         self._live = None
+        self._x_creep = None
 
     def rows(self, x0: np.ndarray | None) -> RowSet:
         return constraint_rows(self.grid, self.machine, self.limits, x0, self.xbound_x, self.reversals,
@@ -187,12 +199,15 @@ class RowSource:
         n_rows = max(m_dirs, 4 if x0 is not None else 2)
         power = self._power(x0)
         if self._normals is None:  # (n, 4, m_dirs) each, computed as constraint_rows does
-            basis = _rail_basis(self.machine)
-            per_drive = [_normal_rows(grid, i, basis[i], fr, m_dirs) for i in range(4)]
-            self._normals = [np.stack([d[j] for d in per_drive], axis=1) for j in range(3)]
+            polygon = _polygon(self.machine, m_dirs)
+            self._normals = [np.empty((grid.n, 4, m_dirs)) for _ in range(3)]
+            for i in range(4):
+                _normal_rows(grid, i, polygon, tuple(x[:, i] for x in self._normals))
         g0 = g1 = None
         if power:
-            g0, g1 = _power_tangent(grid, self.machine, limits.power, x0)
+            if self._x_creep is None:
+                self._x_creep = power_speed_bound(grid, self.machine, limits.power) ** 2
+            g0, g1 = _power_tangent(grid, self.machine, limits.power, x0, self._x_creep)
         per_side = n_rows * ((limits.force is not None) + power)
         r = 4 * (2 * per_side + 2 * (limits.acceleration is not None))
         params = kernel.RowParams(
@@ -229,10 +244,10 @@ def power_speed_bound(grid: PathGrid, machine: Machine, power: float) -> np.ndar
         return power / (np.abs(grid.k) * creep).max(axis=1)
 
 
-def _opposing_friction(grid: PathGrid, i: int, basis: np.ndarray, fr, m_dirs: int, x0):
+def _opposing_friction(grid: PathGrid, i: int, polygon: tuple[float, list[np.ndarray]], fr, x0):
     """Upper bounds on drive i's friction as rows (n, m_dirs) of (a, b, c): Coulomb, mu |N| by a
-    polygon of m_dirs directions, viscous by the tangent of sqrt at x0 (omitted when x0 is None)."""
-    ra, rb, rc = _normal_rows(grid, i, basis, fr, m_dirs)
+    polygon (:func:`_polygon`), viscous by the tangent of sqrt at x0 (omitted when x0 is None)."""
+    ra, rb, rc = _normal_rows(grid, i, polygon)
     rc = rc + fr.coulomb
     if x0 is not None:
         r0 = np.sqrt(np.maximum(x0, X_FLOOR))[:, None]
@@ -242,23 +257,32 @@ def _opposing_friction(grid: PathGrid, i: int, basis: np.ndarray, fr, m_dirs: in
     return ra, rb, rc
 
 
-def _normal_rows(grid: PathGrid, i: int, basis: np.ndarray, fr, m_dirs: int) -> tuple[np.ndarray, ...]:
+def _normal_rows(grid: PathGrid, i: int, polygon: tuple[float, list[np.ndarray]],
+                 out: tuple[np.ndarray, ...] | None = None) -> tuple[np.ndarray, ...]:
     """mu sec(pi/M) d_m . (normal_a, normal_b, normal_c) of drive i, each (n, m_dirs): the polygon's rows
-    of mu |N| before Coulomb and viscous friction are added."""
-    angles = 2 * math.pi * np.arange(m_dirs) / m_dirs
-    sec = 1.0 / math.cos(math.pi / m_dirs) if m_dirs > 2 else 1.0
-    d = np.cos(angles)[:, None] * basis[0] + np.sin(angles)[:, None] * basis[1]  # (m, 3)
-    mu = fr.normal_coefficient * sec
-    return tuple(mu * (coef[:, i] @ d.T) for coef in (grid.normal_a, grid.normal_b, grid.normal_c))
+    of mu |N| before Coulomb and viscous friction are added (``polygon``: :func:`_polygon`).
+    ``out``: three (n, m_dirs) arrays (e.g. views of one drive in (n, 4, m_dirs)) to write them to."""
+    mu, dirs = polygon
+    d = dirs[i]
+    coefs = (grid.normal_a, grid.normal_b, grid.normal_c)
+    if out is None:
+        return tuple(mu * (coef[:, i] @ d.T) for coef in coefs)
+    for coef, o in zip(coefs, out, strict=True):
+        np.multiply(mu, coef[:, i] @ d.T, out=o)
+    return out
 
 
-def _power_tangent(grid: PathGrid, machine: Machine, power: float, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _power_tangent(grid: PathGrid, machine: Machine, power: float, x0: np.ndarray,
+                   x_creep: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(g0, g1), each (n,): P / sqrt(x) >= g0 + g1 x, the tangent at x0.
 
     The tangent bounds it from below everywhere but is poor far below x0; it is never placed above
     the speed at which creeping forces alone reach the power limit, so that standing still always
-    stays admissible."""
-    r0 = np.sqrt(np.clip(x0, X_FLOOR, power_speed_bound(grid, machine, power) ** 2))
+    stays admissible (``x_creep``: that speed squared, :func:`power_speed_bound` ** 2, where the
+    caller has it)."""
+    if x_creep is None:
+        x_creep = power_speed_bound(grid, machine, power) ** 2
+    r0 = np.sqrt(clip(x0, X_FLOOR, x_creep))
     return 1.5 * power / r0, -0.5 * power / r0**3
 
 
@@ -466,7 +490,7 @@ def _estimate_from(s: np.ndarray, cap: np.ndarray, u_up: np.ndarray, u_dn: np.nd
                    sd_start: float, sd_end: float) -> np.ndarray:
     """:func:`_estimate` from the rows' bounds per point (:func:`_row_bounds`)."""
     cap = np.minimum(np.maximum(cap, 0.0), xbound)
-    u_up, u_dn = np.clip(u_up, 0.0, 1e4), np.clip(u_dn, 0.0, 1e4)
+    u_up, u_dn = clip(u_up, 0.0, 1e4), clip(u_dn, 0.0, 1e4)
     ds = np.diff(s)
     gain = np.concatenate([[0.0], np.cumsum(2 * ds * u_up[:-1])])
     start = cap.copy()
@@ -485,8 +509,8 @@ def _stop_indices(s: np.ndarray, stops: np.ndarray | None) -> np.ndarray:
     if stops is None or not len(stops):
         return np.array([], dtype=int)
     stops = np.asarray(stops, dtype=float)
-    hi = np.clip(np.searchsorted(s, stops), 0, len(s) - 1)
-    lo = np.clip(hi - 1, 0, len(s) - 1)
+    hi = clip(np.searchsorted(s, stops), 0, len(s) - 1)
+    lo = clip(hi - 1, 0, len(s) - 1)
     at = np.where(np.abs(s[lo] - stops) <= np.abs(s[hi] - stops), lo, hi)
     off = np.abs(s[at] - stops)
     if np.any(off > 2 * GRID_RESOLUTION):

@@ -27,6 +27,15 @@
 #define RA_TINY 1e-8  /* the algorithm's: forward-pass shrink */
 #define RA_SMALL 1e-5 /* the algorithm's: start-speed slack */
 #define MAX_TRIES 10
+/* Whether t = -num / den provably lies beyond the bound (den > 0: t > bound; den < 0: t < bound),
+   given q = bound * den rounded: -num beyond q by far more than q's rounding (and any underflow).
+   Then fl(t) cannot move the bound either (rounding is monotonic), and the division is skipped.
+   TOPP_DIVIDE_ALWAYS (the tests' reference build) divides every row: the same result bit for bit. */
+#ifdef TOPP_DIVIDE_ALWAYS
+#define BEYOND(neg_num, q) 0
+#else
+#define BEYOND(neg_num, q) ((neg_num) > (q) + fabs(q) * 1e-12 + 1e-300)
+#endif
 /* Python's max(p, q) and min(p, q): the first argument unless the second is strictly beyond it
    (which decides what a NaN gives) */
 #define PY_MAX(p, q) ((q) > (p) ? (q) : (p))
@@ -62,10 +71,10 @@ static lp_sol lp1(double v0, long m, const double *a, const double *b, double lo
    incremental algorithm, rows taken in the order of the warm start hint `warm` first. */
 static lp_sol lp2(const double *v, long m, const double *a, const double *b, const double *c,
                   const double *low, const double *high, const long *warm,
-                  long *order, double *a1, double *b1) {
+                  long *order) {
     lp_sol s, s1;
-    double cur[2], zp[2], dt[2], v1, aj, bj, cj, den, t, d2;
-    long i, j, k, m1, row = 2;
+    double cur[2], zp[2], dt[2], v1, aj, bj, cj, den, num, q, t, d2, plo, phi;
+    long i, j, k, m1, row = 2, palo, pahi;
     s.ok = 0;
     for (i = 0; i < 2; i++) {
         if (low[i] > high[i]) return s;
@@ -90,29 +99,40 @@ static lp_sol lp2(const double *v, long m, const double *a, const double *b, con
         dt[0] = -b[i];
         dt[1] = a[i];
         v1 = dt[0] * v[0] + dt[1] * v[1];
+        /* The projected 1-variable problem on t (the rows before k, then the box), solved as its
+           rows come: each row is a1 t + b1 <= 0 with a1 = +-1 (or none), for which lp1's -b1 / a1
+           is t_j exactly, so its strict min and max are taken here in the same order.  A row
+           whose t_j provably cannot move the bound skips its division (BEYOND): the same bounds
+           and active rows, bit for bit, at a fraction of the divisions. */
         m1 = 4 + k;
+        plo = -BIG; phi = BIG; palo = -1; pahi = -2;
         for (j = 0; j < m1; j++) {
-            if (j == k) { aj = -1; bj = 0; cj = low[0]; }
+            if (j < k) { aj = a[order[j]]; bj = b[order[j]]; cj = c[order[j]]; }
+            else if (j == k) { aj = -1; bj = 0; cj = low[0]; }
             else if (j == k + 1) { aj = 1; bj = 0; cj = -high[0]; }
             else if (j == k + 2) { aj = 0; bj = -1; cj = low[1]; }
-            else if (j == k + 3) { aj = 0; bj = 1; cj = -high[1]; }
-            else { aj = a[order[j]]; bj = b[order[j]]; cj = c[order[j]]; }
+            else { aj = 0; bj = 1; cj = -high[1]; }
             den = dt[0] * aj + dt[1] * bj;
+            num = cj + zp[1] * bj + zp[0] * aj;
             if (den > TINY) {
-                t = -(cj + zp[1] * bj + zp[0] * aj) / den;
-                a1[j] = 1.0;
-                b1[j] = -t;
+                q = phi * den;
+                if (!BEYOND(-num, q)) {
+                    t = -num / den;
+                    if (t < phi) { phi = t; pahi = j; }
+                }
             } else if (den < -TINY) {
-                t = -(cj + zp[1] * bj + zp[0] * aj) / den;
-                a1[j] = -1.0;
-                b1[j] = t;
-            } else {
-                if (cj + zp[1] * bj + zp[0] * aj > SMALL) return s; /* parallel and infeasible */
-                a1[j] = 0;
-                b1[j] = -1.0;
+                q = plo * den;
+                if (!BEYOND(-num, q)) {
+                    t = -num / den;
+                    if (t > plo) { plo = t; palo = j; }
+                }
+            } else if (num > SMALL) {
+                return s; /* parallel and infeasible */
             }
         }
-        s1 = lp1(v1, m1, a1, b1, -BIG, BIG);
+        s1.ok = !(plo > phi);
+        if (fabs(v1) < TINY || v1 < 0) { s1.x[0] = plo; s1.active[0] = palo; }
+        else { s1.x[0] = phi; s1.active[0] = pahi; }
         if (!s1.ok) return s;
         cur[0] = zp[0] + s1.x[0] * dt[0];
         cur[1] = zp[1] + s1.x[0] * dt[1];
@@ -155,19 +175,17 @@ int topp_passes(long n, long r, const double *s, const double *a, const double *
                 const double *xbound, double x_start, double x_end, double *K, double *xs) {
     long m = 2 + 2 * r, i, j, tries = 0;
     long warm_upper[2] = {0, 0}, warm_lower[2] = {0, 0};
-    double *A, *B, *C, *a1, *b1, *bx, low[2], high[2], v[2], ds, x_next, u;
+    double *A, *B, *C, *bx, low[2], high[2], v[2], ds, x_next, u;
     long *order;
     lp_sol hi, lo, fw;
     int status = 0;
 
-    A = malloc(sizeof(double) * (size_t)(5 * m + 8));
+    A = malloc(sizeof(double) * (size_t)(4 * m));
     order = malloc(sizeof(long) * (size_t)m);
     if (A == NULL || order == NULL) { free(A); free(order); return -1; }
     B = A + m;
     C = B + m;
-    a1 = C + m;
-    b1 = a1 + m + 4;
-    bx = a1;  /* the forward pass's 1-variable rows: it projects nothing, so a1's space is free */
+    bx = C + m;  /* the forward pass's 1-variable rows */
 
     for (i = 0; i < n; i++) { K[2 * i] = 0.0; K[2 * i + 1] = 0.0; }
     K[2 * (n - 1)] = x_end;
@@ -184,10 +202,10 @@ int topp_passes(long n, long r, const double *s, const double *a, const double *
         v[0] = -1e-9; v[1] = 1.0;   /* largest x */
         /* toppra keeps one warm start for objectives minimising x (its "upper" solver) and one
            for those maximising it (the "lower" one) */
-        hi = lp2(v, m, A, B, C, low, high, warm_lower, order, a1, b1);
+        hi = lp2(v, m, A, B, C, low, high, warm_lower, order);
         if (hi.ok) { warm_lower[0] = hi.active[0]; warm_lower[1] = hi.active[1]; }
         v[0] = 1e-9; v[1] = -1.0;   /* smallest x */
-        lo = lp2(v, m, A, B, C, low, high, warm_upper, order, a1, b1);
+        lo = lp2(v, m, A, B, C, low, high, warm_upper, order);
         if (lo.ok) { warm_upper[0] = lo.active[0]; warm_upper[1] = lo.active[1]; }
         K[2 * i] = lo.ok ? lo.x[1] : NAN;
         K[2 * i + 1] = hi.ok ? hi.x[1] : NAN;

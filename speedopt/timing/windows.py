@@ -31,6 +31,7 @@ import numpy as np
 
 from ..errors import InfeasibleError, TimingError
 from ..machine import Limits, Machine
+from ..numeric import clip
 from ..paths.base import ToolPath
 from ..paths.subpath import SubPath
 from .check import LimitCheck, check_trajectory, tightened
@@ -201,11 +202,11 @@ class WindowedTiming:
         if self._caps is None:
             return None
         iv, caps = self._iv, self._caps
-        i = np.clip(np.searchsorted(iv[:, 0], s, "right") - 1, 0, len(iv) - 1)
+        i = clip(np.searchsorted(iv[:, 0], s, "right") - 1, 0, len(iv) - 1)
         cap = np.where((s >= iv[i, 0] - MIN_GAP) & (s <= iv[i, 1] + MIN_GAP), caps[i], np.inf)
-        prev = np.clip(i - 1, 0, len(iv) - 1)
+        prev = clip(i - 1, 0, len(iv) - 1)
         cap = np.where(np.abs(s - iv[prev, 1]) <= MIN_GAP, np.minimum(cap, caps[prev]), cap)
-        nxt = np.clip(i + 1, 0, len(iv) - 1)
+        nxt = clip(i + 1, 0, len(iv) - 1)
         cap = np.where(np.abs(s - iv[nxt, 0]) <= MIN_GAP, np.minimum(cap, caps[nxt]), cap)
         return np.where(np.isfinite(cap), cap**2, np.inf)
 
@@ -237,8 +238,8 @@ class WindowedTiming:
             if s_keep is None:
                 k = len(s) - 1
             else:
-                hi = int(np.clip(np.searchsorted(s, s_keep - s0), 1, len(s) - 2))
-                lo = int(np.clip(np.searchsorted(s, (s_keep - s0) * (1 - KEEP_SLACK)), 1, hi))
+                hi = int(clip(np.searchsorted(s, s_keep - s0), 1, len(s) - 2))
+                lo = int(clip(np.searchsorted(s, (s_keep - s0) * (1 - KEEP_SLACK)), 1, hi))
                 k = lo + int(np.argmin(sd[lo:hi + 1]))
             win = self._kept(s0, s, sd, k, t_start, {**sinfo, **info, "repairs": attempt}, grid)
             if win.check.ok:
@@ -358,7 +359,7 @@ class _FastSubPath(SubPath):
         bp = np.concatenate([[0.0], local_bp, [self.length]])
         h = np.unique(hint[(hint > 0) & (hint < self.length)])
         if len(h):
-            j = np.clip(np.searchsorted(bp, h), 1, len(bp) - 1)
+            j = clip(np.searchsorted(bp, h), 1, len(bp) - 1)
             near = np.minimum(np.abs(h - bp[j - 1]), np.abs(bp[j] - h))
             h = h[near > MIN_GAP]
             if len(h) > 1:

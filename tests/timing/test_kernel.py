@@ -162,3 +162,62 @@ def test_rows_built_in_c_are_constraint_rows(machine, friction, limits):
     source = topp.RowSource(grid, machine, limits, xbound, flags, None)
     empty = topp.RowSource(left, machine, limits, xbound, flags, None)
     _assert_same([(grid.s, source, empty, np.zeros(0, dtype=int), x, xbound, 0.0, 0.0) for x in (None, x0)])
+
+
+def _divide_always_kernel():
+    """The kernel built with TOPP_DIVIDE_ALWAYS: every row of the projected problems divides (the
+    skip of rows that provably cannot move a bound is off), the reference for that skip."""
+    import ctypes
+
+    from speedopt.numeric import KERNEL_FLAGS, cached_library
+
+    lib = ctypes.CDLL(str(cached_library(kernel.SOURCE.read_bytes(), "toppra_kernel_divide_always",
+                                         (*KERNEL_FLAGS, "-DTOPP_DIVIDE_ALWAYS"))))
+    kernel._declare(lib)
+    return lib
+
+
+def _assert_bitwise_same_passes(problems, reference) -> int:
+    """Run every recorded problem through the kernel and ``reference``; the status, x and K must
+    agree bit for bit (NaN included).  Returns how many problems were compared."""
+    lib = kernel.load_kernel()
+    count = 0
+    for s, right, left, redo, x0, xbound, sd_start, sd_end in problems:
+        params, points = right.kernel_args(x0)
+        left_points = left.kernel_args(None if x0 is None else x0[redo])[1] if len(redo) else kernel.RowPoints(0)
+        outs = [kernel.topp_rows_passes(k, params, points, left_points, s, redo, xbound, sd_start**2, sd_end**2)
+                for k in (lib, reference)]
+        (status, x, K), (status_ref, x_ref, K_ref) = outs
+        assert status == status_ref
+        assert np.array_equal(x.view(np.int64), x_ref.view(np.int64))
+        assert np.array_equal(K.view(np.int64), K_ref.view(np.int64))
+        count += 1
+    return count
+
+
+def test_skipped_divisions_change_no_bit(machine):
+    """The projected 1-variable problems skip the division of rows that provably cannot move a
+    bound: on random paths (sharp corners, rest and moving ends), random limits including tight
+    ones, and a fixture's chains, the passes equal the always-dividing build bit for bit."""
+    reference = _divide_always_kernel()
+    rng = np.random.default_rng(11)
+    base = default_limits(machine)
+    problems = []
+    for trial in range(8):
+        pts = np.cumsum(rng.uniform(-0.01, 0.01, (7, 3)), axis=0) + [0.0, 0.0, 0.05]
+        text = [f"G1 X{p[0] * 1e3:.3f} Y{p[1] * 1e3:.3f} Z{p[2] * 1e3:.3f} F{rng.uniform(1500, 9000):.0f}"
+                for p in pts]
+        moves = [m for m in parse_gcode(["G90", "G21", *text]) if isinstance(m, Move)][1:]
+        path = blend_corners(moves, float(rng.uniform(0.005, 0.05)) * 1e-3)
+        scale = rng.uniform(0.3, 1.5, 4)
+        limits = replace(base, force=base.force * scale[0], power=base.power * scale[1],
+                         velocity=base.velocity * scale[2], acceleration=base.acceleration * scale[3])
+        sd = (0.0, 0.0) if trial % 2 else (0.0, float(rng.uniform(0.0, 0.05)))
+        try:
+            problems += _recorded(lambda p=path, v=sd, lim=limits: topp_profile(p, machine, lim, 300, *v,
+                                                                                  max_rounds=2))
+        except InfeasibleError:
+            pass  # limits this tight can be infeasible on a path: no passes of it are compared
+    lines = read_lines(DATA / "box-20mm.gcode")[:400]
+    problems += _recorded(lambda: retime_gcode(lines, file="box-20mm.gcode"))
+    assert _assert_bitwise_same_passes(problems, reference) >= 20
