@@ -161,7 +161,7 @@ class IntervalPeaks:
 
 
 def interval_peaks(traj: Trajectory, samples: Samples, regular: np.ndarray,
-                   fractions: np.ndarray) -> IntervalPeaks | None:
+                   fractions: np.ndarray, breakpoints: np.ndarray | None = None) -> IntervalPeaks | None:
     """The peak of each limited quantity on each grid interval of ``traj``'s :class:`GridLaw`
     between its samples, from models through three of them (fractions 0, about 1/2 and the last
     of ``fractions``).  The samples are taken at the interval's own sdd, so the interval's end is
@@ -177,7 +177,8 @@ def interval_peaks(traj: Trajectory, samples: Samples, regular: np.ndarray,
     interval, in order, then the end).  Only where the quantities are smooth: no breakpoint of
     the path strictly inside the interval, and every drive moving one way on it at more than
     NEAR_REST friction sign scales (where there is dry friction); 0 elsewhere.  None for fewer
-    than 3 samples per interval.
+    than 3 samples per interval.  ``breakpoints``: ``traj.path.breakpoints()``, where the caller
+    has them.
     """
     law, per = traj.law, len(fractions)
     if per < 3:
@@ -193,7 +194,7 @@ def interval_peaks(traj: Trajectory, samples: Samples, regular: np.ndarray,
     for j in range(per):
         slowest = np.minimum(slowest, way * take(qd, rows[:, j], axis=0))
     smooth = slowest > rest
-    b = np.asarray(traj.path.breakpoints(), dtype=float)
+    b = np.asarray(traj.path.breakpoints() if breakpoints is None else breakpoints, dtype=float)
     s0, s1 = law.s[:-1] - law.s[0], law.s[1:] - law.s[0]
     eps = 1e-12 + 1e-9 * (s1 - s0)
     smooth &= (np.searchsorted(b, s1 - eps, "left") <= np.searchsorted(b, s0 + eps, "right"))[:, None]
@@ -232,7 +233,8 @@ def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance:
                   jerk_samples: Samples | None = None, between: IntervalPeaks | None = None) -> LimitCheck:
     """Compare the samples, and the peaks ``between`` them where given, with the limits; a
     violation is beyond ``(1 + tolerance) * limit``."""
-    values = limit_magnitudes(samples.f, samples.power, samples.qd, samples.qdd)
+    power = samples.power  # (a product each time it is read)
+    values = limit_magnitudes(samples.f, power, samples.qd, samples.qdd)
     times, positions = {k: samples.t for k in values}, {k: samples.s for k in values}
     js = jerk_samples if jerk_samples is not None else samples
     if len(js.t) > 1:
@@ -260,8 +262,8 @@ def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance:
                     value = float(model[name][j, drive])
                     s, t = between.place(name, j, int(drive))
             violations.append(Violation(name, int(drive) + 1, value, bound, t, s, str(traj.path.source(s))))
-    p = samples.power.sum(axis=1)
-    energy = float(np.trapezoid(np.maximum(samples.power, 0).sum(axis=1), samples.t))
+    p = power.sum(axis=1)
+    energy = float(np.trapezoid(np.maximum(power, 0).sum(axis=1), samples.t))
     return LimitCheck(peaks, util, violations, energy, float(np.trapezoid(p, samples.t)), added)
 
 
@@ -290,7 +292,8 @@ def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = CHECK_SA
     window's, from its first point on): the samples there take them instead of evaluating the
     path again.
     """
-    b = join_points(traj.path)
+    breakpoints = traj.path.breakpoints()
+    b = join_points(traj.path, breakpoints)
     at_s = np.union1d(b, 0.5 * (b[1:] + b[:-1])) if len(b) > 2 else b
     at_s = refine_by_turning(traj.path, at_s, CHECK_TURN)
     law = traj.law
@@ -305,5 +308,6 @@ def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = CHECK_SA
         limits = replace(limits, jerk=None)
     between = None
     if isinstance(law, GridLaw):
-        between = interval_peaks(traj, samples, np.searchsorted(times, regular), law.check_fractions(n_samples))
+        between = interval_peaks(traj, samples, np.searchsorted(times, regular), law.check_fractions(n_samples),
+                                 breakpoints)
     return check_samples(traj, samples, limits, tolerance, jerk_samples, between)

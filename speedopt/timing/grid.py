@@ -46,13 +46,14 @@ LEFT_EPS = 1e-10  # m: "just before" a grid point, for the data of the element t
 CHECK_OFFSET = 1e-9  # m: the re-check samples this far either side of every join
 
 
-def join_points(path: ToolPath) -> np.ndarray:
+def join_points(path: ToolPath, breakpoints: np.ndarray | None = None) -> np.ndarray:
     """Every breakpoint and a point CHECK_OFFSET before each interior one (for the re-check).
 
     At a join the path gives the element that starts there; the point just before it shows the
     one that ends there, whose curvature (and so drive forces) can differ a lot.
+    ``breakpoints``: ``path.breakpoints()``, where the caller has them.
     """
-    b = np.unique(clip(path.breakpoints(), 0.0, path.length))
+    b = np.unique(clip(path.breakpoints() if breakpoints is None else breakpoints, 0.0, path.length))
     inner = b[1:-1]
     return np.union1d(b, inner[np.diff(b)[:-1] > 2 * CHECK_OFFSET] - CHECK_OFFSET)
 

@@ -576,7 +576,7 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     # The left rows equal the right ones except at joins and where the reversal flags differ.
     rev_right, rev_left = (reversal_flags(g.k).astype(bool) for g in (grid, left))
     redo = np.union1d(jumps, np.flatnonzero((rev_right != rev_left).any(axis=1)))
-    left_sub = PathGrid(*(getattr(left, f.name)[redo] for f in fields(PathGrid)))
+    left_sub = PathGrid(*(np.take(getattr(left, f.name), redo, axis=0) for f in fields(PathGrid)))
 
     power_rows = bool(power_can_bind(grid, limits, xbound).any() or power_can_bind(left, limits, xbound).any())
 

@@ -102,11 +102,14 @@ class Trajectory:
             rows, *given = known
             rest = np.ones(len(t), bool)
             rest[rows] = False
-            evaluated = self.path.evaluate_orders(s[rest], (0, 1, 2))
-            tip, p, dp, ddp = (np.empty((len(t), 4)) for _ in range(4))
-            for whole, part, value in zip((tip, p, dp, ddp), (evaluated[0], *pose_from_tip(self.machine, evaluated)),
-                                          given, strict=True):
-                whole[rest], whole[rows] = part, value
+            others = np.flatnonzero(rest)
+            evaluated = self.path.evaluate_orders(np.take(s, others), (0, 1, 2))
+            # each whole table gathered from [evaluated rows; given rows] in one np.take (numpy
+            # assigns rows through an index several times slower)
+            place = np.empty(len(t), dtype=np.intp)
+            place[np.concatenate([others, rows])] = np.arange(len(t))
+            tip, p, dp, ddp = (np.take(np.concatenate([part, value]), place, axis=0) for part, value in
+                               zip((evaluated[0], *pose_from_tip(self.machine, evaluated)), given, strict=True))
             sd_, sdd_ = sd[:, None], sdd[:, None]
             pd, pdd = dp * sd_, dp * sdd_ + ddp * sd_**2  # (states_from_tip's rule)
         return t, s, sd, sdd, tip, p, pd, pdd

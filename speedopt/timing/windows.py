@@ -179,7 +179,10 @@ class WindowedTiming:
             reach = s if s_keep is None else s[s <= s_keep - s0]
 
             def on_grid(grid):
-                at = np.isin(grid.s, reach)
+                if len(grid.s) == len(s):  # no midpoints added: the grid is s, and reach its start
+                    at = slice(0, len(reach))
+                else:
+                    at = np.isin(grid.s, reach)
                 assert_reachable(sub, self.machine, grid.s[at], grid.tip[at], grid.p[at])
         j = self.joints
         stops = j[(j > s0 + MIN_GAP) & (j < s1 - MIN_GAP)] - s0
