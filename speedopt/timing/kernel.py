@@ -97,17 +97,33 @@ class RowPoints(ctypes.Structure):
                                           "xmax", "g0", "g1")]
 
 
-def row_points(n: int, arrays: dict[str, np.ndarray | None]) -> RowPoints:
+# what every call of one row source passes the same (the others depend on the tangent points)
+SHARED_POINTS = frozenset(("a", "b", "c", "k", "k2", "na", "nb", "nc", "reversal", "xmax"))
+
+
+def row_points(n: int, arrays: dict[str, np.ndarray | None], known: dict | None = None) -> RowPoints:
     """A :class:`RowPoints` over ``arrays`` (name -> array or None; made contiguous float64 here,
-    bool arrays bytes), which keeps the arrays it points into alive as long as itself."""
+    bool arrays bytes), which keeps the arrays it points into alive as long as itself.
+
+    ``known``: a dict this fills with the converted arrays and their addresses by name, and on
+    later calls reads for the names it holds (the caller's arrays for those names must be the
+    same), so that what several calls share is converted once."""
     keep, pointers = [], {}
+    if known:
+        for name, (arr, address) in known.items():
+            keep.append(arr)
+            pointers[name] = address
     for name, value in arrays.items():
+        if name in pointers:
+            continue
         if value is None:
             pointers[name] = None
             continue
         arr = np.ascontiguousarray(value, dtype=np.uint8 if value.dtype == bool else np.float64)
         keep.append(arr)
         pointers[name] = arr.ctypes.data
+        if known is not None and name in SHARED_POINTS:
+            known[name] = (arr, pointers[name])
     points = RowPoints(n, **pointers)
     points.arrays = keep
     return points

@@ -180,6 +180,7 @@ class RowSource:
         self._normals = None
         self._live = None
         self._x_creep = None
+        self._known_points: dict = {}  # kernel.row_points' converted arrays, shared by every call
 
     def rows(self, x0: np.ndarray | None) -> RowSet:
         return constraint_rows(self.grid, self.machine, self.limits, x0, self.xbound_x, self.reversals,
@@ -219,7 +220,7 @@ class RowSource:
         points = kernel.row_points(grid.n, {
             "a": grid.a, "b": grid.b, "c": grid.c, "k": grid.k, "k2": grid.k2, "na": na, "nb": nb, "nc": nc,
             "reversal": self.reversals, "live": self._live if power else None, "x0": x0, "xmax": self.xbound_x,
-            "g0": g0, "g1": g1})
+            "g0": g0, "g1": g1}, self._known_points)
         return params, points
 
 
@@ -606,6 +607,8 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     while needs_rounds and rounds < max_rounds:
         rounds += 1
         x = solve(x)
+        if rounds == max_rounds:
+            break  # the last round: no convergence test to make
         durations.append(GridLaw(grid.s, np.sqrt(x), "topp").duration)
         if len(durations) > 1 and abs(durations[-2] - durations[-1]) <= rel_tol * durations[-1]:
             break
