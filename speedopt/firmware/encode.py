@@ -31,7 +31,6 @@ SI inside; the entry handed to the writer (:class:`PolylineEntry`) is in G-code 
 
 from __future__ import annotations
 
-import copy
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -47,7 +46,17 @@ from ..paths.blend import ARC, SegmentPath
 from ..paths.concat import ConcatPath
 from ..timing.travel import StackedLaws, linspaces
 from .kernel import load_kernel
-from .klipper import SQRT2_MINUS_1, KlipperSettings, MoveTable, _flush_current, _junction_caps, _move_setup
+from .klipper import (
+    EXTRUDE_ONLY_ACCEL,
+    MIN_MOVE_MM,
+    NO_JUNCTION_LIMIT,
+    SQRT2_MINUS_1,
+    KlipperSettings,
+    MoveTable,
+    _flush_current,
+    _junction_caps,
+    _move_setup,
+)
 
 DEFAULT_CHORD_ANGLE_DEG = 10.0
 ACCEL_GRID = 1.05  # accelerations are rounded down to powers of this ratio
@@ -190,6 +199,7 @@ class _LineLoads:
         more = np.flatnonzero(ln >= MIDDLE_FROM)
         per = 2 * half[more] - 1
         self.extra = extra = np.repeat(more, per)
+        self._line_extra = None  # (made by lines())
         step = np.arange(len(extra)) - np.repeat(np.cumsum(per) - per, per) + 1  # 1 .. 2 half - 1
         u = step / (2.0 * half[extra])
         tip = np.vstack([p0, p1, p0[extra] + u[:, None] * d[extra]])
@@ -209,6 +219,12 @@ class _LineLoads:
                                          ("acceleration", limits.acceleration))})
         self._no_speeds()
 
+    def _copy(self) -> _LineLoads:
+        """A shallow copy (copy.copy goes through __reduce_ex__, some 25 us)."""
+        out = object.__new__(_LineLoads)
+        out.__dict__.update(self.__dict__)
+        return out
+
     def _no_speeds(self) -> None:
         """Rest, either sign, no speed terms yet: what :meth:`at` replaces."""
         self.sign, self.low, self.high, self._by_speed = np.zeros(self.m), np.zeros(self.m), np.zeros(self.m), None
@@ -217,7 +233,7 @@ class _LineLoads:
         """These lines run at speeds from ``v_low`` (None: rest) to ``v`` (m/s, one per line) with
         an acceleration of the ``sign`` (+1, -1, 0: both; None: both) on each: a copy that checks
         those (the terms that do not depend on the acceleration are made where numpy needs them)."""
-        out = copy.copy(self)
+        out = self._copy()
         extra = self.extra
         points = lambda x: np.concatenate([x, x, x[extra]])  # noqa: E731  (a value per line, per point)
         out.sign = np.zeros(self.m) if sign is None else points(sign).astype(float)
@@ -268,15 +284,19 @@ class _LineLoads:
     def lines(self, idx: np.ndarray) -> _LineLoads:
         """The loads of the lines ``idx`` only (in that order, repeats allowed), without their speeds."""
         n = self.n
-        first = np.searchsorted(self.extra, np.arange(n + 1))  # each line's extra points (sorted by line)
-        count = np.diff(first)[idx]
+        if self._line_extra is None:  # each line's first extra point and count (extra is sorted by line)
+            first = np.searchsorted(self.extra, np.arange(n + 1))
+            self._line_extra = first[:-1], np.diff(first)
+        first, per = self._line_extra
+        count = per[idx]
         start = np.repeat(first[idx] - np.cumsum(count) + count, count)
         extra_points = 2 * n + start + np.arange(count.sum())
         points = np.concatenate([idx, n + idx, extra_points]).astype(int)
-        out = copy.copy(self)
+        out = self._copy()
         out.n, out.m, out.length = len(idx), len(points), self.length[idx]
         out.extra = np.repeat(np.arange(len(idx)), count)
         out.table = self.table[points]
+        out._line_extra = None
         out._no_speeds()
         return out
 
@@ -295,10 +315,11 @@ class _LineLoads:
             return np.concatenate([v[:p.n] for v, p in pairs] + [v[p.n:2 * p.n] for v, p in pairs]
                                   + [v[2 * p.n:] for v, p in pairs])
 
-        out = copy.copy(parts[0])
+        out = parts[0]._copy()
         out.n = int(start[-1])
         out.table = order([p.table for p in parts])
         out.extra = np.concatenate([p.extra + s for p, s in zip(parts, start[:-1], strict=True)])
+        out._line_extra = None
         out.length = np.concatenate([p.length for p in parts])
         out.m = 2 * out.n + len(out.extra)
         out._no_speeds()
@@ -432,7 +453,7 @@ class _LineLoads:
 
     def _take(self, at: np.ndarray) -> _LineLoads:
         """The loads at the points ``at`` only (for :meth:`ok` and :meth:`bisected`)."""
-        out = copy.copy(self)
+        out = self._copy()
         out.m, out.sign, out.low, out.high = len(at), self.sign[at], self.low[at], self.high[at]
         out.table = self.table[at]
         out._by_speed = None if self._by_speed is None else \
@@ -971,11 +992,23 @@ class ChainEncoder:
         rows["moving"] = moving
         return rows, base
 
-    def _junctions(self, r: dict[str, np.ndarray], feed: np.ndarray, accel: np.ndarray):
+    def _junctions(self, r: dict[str, np.ndarray], feed: np.ndarray, accel: np.ndarray, kernel: bool = True):
         """Klipper's junction caps ((mm/s)^2, at each row's start), the rows' 2 d accel and their
-        squared cruise caps, for the rows ``r`` written with ``feed`` (mm/min) and ``accel`` (mm/s^2)."""
+        squared cruise caps, for the rows ``r`` written with ``feed`` (mm/min) and ``accel`` (mm/s^2).
+        By the compiled loop where there is one and ``kernel``, else by the planner's own
+        :func:`~speedopt.firmware.klipper._move_setup` and :func:`~speedopt.firmware.klipper._junction_caps`."""
         n = len(feed)
         pr = self.printer
+        lib = load_kernel() if kernel else None
+        if lib is not None:
+            cap, delta, cruise = np.empty(n), np.empty(n), np.empty(n)
+            ends = (np.ascontiguousarray(r[k], dtype=float) for k in ("xyz_start", "e_start", "xyz", "e_end"))
+            lib.junction_table(n, *ends, np.ascontiguousarray(feed, dtype=float),
+                               np.ascontiguousarray(accel, dtype=float), pr.max_velocity,
+                               self.square_corner_velocity**2 * SQRT2_MINUS_1, pr.extrude_only_velocity,
+                               pr.extrude_only_accel, pr.instant_corner_velocity, MIN_MOVE_MM, EXTRUDE_ONLY_ACCEL,
+                               NO_JUNCTION_LIMIT, 0.0, cap, delta, cruise)  # (0 for NaN: the caps are finite)
+            return cap, delta, cruise
         table = MoveTable(np.column_stack([r["xyz_start"], r["e_start"]]), np.column_stack([r["xyz"], r["e_end"]]),
                           np.zeros((n, 2)), feed / 60.0, np.full(n, pr.max_velocity), accel,
                           self.square_corner_velocity**2 * SQRT2_MINUS_1 / accel, accel, r["restart"],
