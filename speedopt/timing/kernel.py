@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..numeric import CKernel
+from ..numeric import CKernel, array_pointer
 
 SOURCE = Path(__file__).with_name("toppra_kernel.c")
 
@@ -31,8 +31,7 @@ SOURCE = Path(__file__).with_name("toppra_kernel.c")
 DONE, UNCONTROLLABLE, START_NOT_CONTROLLABLE = 0, 1, 2
 
 def _declare(lib: ctypes.CDLL) -> None:
-    dp = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
-    lp = np.ctypeslib.ndpointer(dtype=np.int64, flags="C_CONTIGUOUS")
+    dp, lp = array_pointer(np.float64), array_pointer(np.int64)
     lib.topp_passes.restype = ctypes.c_int
     lib.topp_passes.argtypes = [ctypes.c_long, ctypes.c_long, dp, dp, dp, dp, lp, dp, dp, dp, dp,
                                 ctypes.c_double, ctypes.c_double, dp, dp]
@@ -121,7 +120,7 @@ def row_points(n: int, arrays: dict[str, np.ndarray | None], known: dict | None 
             continue
         arr = np.ascontiguousarray(value, dtype=np.uint8 if value.dtype == bool else np.float64)
         keep.append(arr)
-        pointers[name] = arr.ctypes.data
+        pointers[name] = arr.__array_interface__["data"][0]
         if known is not None and name in SHARED_POINTS:
             known[name] = (arr, pointers[name])
     points = RowPoints(n, **pointers)
