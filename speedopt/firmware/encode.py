@@ -122,10 +122,17 @@ def polygon_vertices(path, chord_angle: float, tolerance: float, original_arcs: 
     path or a concatenation of them): s in the path's own coordinate (the middle of the arc
     piece each vertex stands for), (n, 4) tip x, y, z m and theta rad, and the turn (rad) at each."""
     out_s, out_p, out_d = [], [], []
-    for sp, off in _segment_tables(path):
+    stacked = getattr(path, "_table", None) if isinstance(path, ConcatPath) else None
+    if stacked is not None:  # every part's segments in one table: one pass (the same values, in the same order)
+        tables = [(stacked, path.offsets[:-1][np.repeat(np.arange(len(path.parts)), path._count)])]
+    else:
+        tables = _segment_tables(path)
+    for sp, off in tables:
         i = np.flatnonzero((sp.kind == ARC) & (sp.seg_length > 0) & (np.abs(sp._omega) > 0))
         if not len(i):
             continue
+        if isinstance(off, np.ndarray):
+            off = off[i]
         length, w, r = sp.seg_length[i], sp._omega[i], sp._r[i]
         turn = np.abs(w) * length
         d_max = np.full(len(i), chord_angle)
@@ -143,7 +150,7 @@ def polygon_vertices(path, chord_angle: float, tolerance: float, original_arcs: 
         q = sp._c[j] + rad[:, None] * (np.cos(phi)[:, None] * sp._e1[j] + np.sin(phi)[:, None] * sp._e2[j]) \
             + sp._v[j] * sl[:, None]
         q[:, 3] /= ROTATION_RADIUS
-        out_s.append(off + sp.s0[j] + sl)
+        out_s.append((off[arc] if isinstance(off, np.ndarray) else off) + sp.s0[j] + sl)
         out_p.append(q)
         out_d.append(d[arc])
     if not out_s:
@@ -151,6 +158,20 @@ def polygon_vertices(path, chord_angle: float, tolerance: float, original_arcs: 
     s, p, d = np.concatenate(out_s), np.vstack(out_p), np.concatenate(out_d)
     order = np.argsort(s, kind="stable")
     return s[order], p[order], d[order]
+
+
+def _part_search(s0: np.ndarray, keys: np.ndarray, key: np.ndarray, local: np.ndarray, first: np.ndarray,
+                 last: np.ndarray) -> np.ndarray:
+    """Per query, ``searchsorted(s0[first:last + 1], local, "right") - 1`` clipped into the part
+    (its rows first..last of a stacked table): found on the table's ``keys`` (part * span + s0),
+    then moved to the exact row where the keys' rounding put it off."""
+    i = np.clip(np.searchsorted(keys, key, "right") - 1, first, last)
+    while True:
+        down = (i > first) & (s0[i] > local)
+        up = (i < last) & (s0[np.minimum(i + 1, len(s0) - 1)] <= local)
+        if not (down.any() or up.any()):
+            return i
+        i = i - down + up
 
 
 def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
@@ -161,6 +182,16 @@ def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
     tables = _segment_tables(path)
     offsets = np.array([o for _, o in tables])
     part = np.clip(np.searchsorted(offsets, s - eps, "left") - 1, 0, len(tables) - 1)
+    stacked = getattr(path, "_table", None) if isinstance(path, ConcatPath) else None
+    if stacked is not None and len(s):  # every part at once on the stacked table (the same verdicts)
+        local = s - offsets[part]
+        first, last = path._first[part], path._first[part] + path._count[part] - 1
+        i = _part_search(stacked.s0, path._keys, part * path._span + local, local, first, last)
+        is_arc = stacked.kind[i] == ARC
+        inside = is_arc & (stacked.s0[i] + eps < local) & (local < stacked.s0[i] + stacked.seg_length[i] - eps)
+        at_join = (np.abs(local - stacked.s0[i]) <= eps) & (i > first) & is_arc \
+            & (stacked.kind[np.maximum(i - 1, 0)] == ARC)
+        return (inside | at_join) & (local >= -eps) & (local <= path._lengths[part] + eps)
     for k in np.unique(part):
         sp, off = tables[k]
         sel = np.flatnonzero(part == k)
@@ -767,14 +798,15 @@ class ChainEncoder:
             restart = near <= VERTEX_EPS
         if self.last_s is None:
             restart[0] = True
-        starts = np.zeros((n, 4))
-        if restart.any():
-            # (as the file has it: the line before ends there with the slicer's digits)
-            starts[restart] = path.evaluate(a[restart] - offset + JOINT_STEP, 0)
         arc = inside_arcs(path, b - offset)
-        ends = np.zeros((n, 4))
-        if (~arc).any():
-            ends[~arc] = path.evaluate(b[~arc] - offset - JOINT_STEP, 0)
+        # Restarted moves' starts (as the file has it: the line before ends there with the
+        # slicer's digits) and the ends of moves off the blends, in one evaluation.
+        starts, ends = np.zeros((n, 4)), np.zeros((n, 4))
+        at_start, at_end = np.flatnonzero(restart), np.flatnonzero(~arc)
+        if len(at_start) or len(at_end):
+            points = path.evaluate(np.concatenate([a[at_start] - offset + JOINT_STEP,
+                                                   b[at_end] - offset - JOINT_STEP]), 0)
+            starts[at_start], ends[at_end] = points[:len(at_start)], points[len(at_start):]
         # The points of each move, in order: its vertices, then off the blends its own end, or where
         # it ends on a polygon side a cut of the side there (a collinear join, free for Klipper), so
         # that each move's E lies on its own lines, in proportion to length.
