@@ -36,24 +36,14 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from .arrays import clip, column_max  # noqa: F401  (numpy helpers the numeric code shares)
+
 log = logging.getLogger(__name__)
 
 MIN_CHUNK = 16
 MAX_CHUNK = 4096
 JIT_AFTER = 50_000  # states: compiling (~0.2 s) costs about as much as this many VM evaluations
 COMPILE_FLAGS = ("-O2", "-fPIC", "-shared")  # no -ffast-math: results must stay bit-identical
-
-
-# np.clip's ufunc itself: np.clip(a, lo, hi) with both bounds given calls exactly this after some
-# Python-level checks that cost several times the clipping of a small array (same values)
-clip = np._core.umath.clip
-
-
-def column_max(values: np.ndarray) -> np.ndarray:
-    """``values.max(axis=0)`` of an (n, k) array, column by column: the same maxima (NaN where a
-    column has one), several times faster for a few columns (numpy reduces such an array over
-    its long axis some ten times slower)."""
-    return np.array([values[:, j].max() for j in range(values.shape[1])])
 
 
 def jit_mode() -> str:

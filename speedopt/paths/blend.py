@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..arrays import clip
 from ..gcode.reader import Move
 from .base import ROTATION_RADIUS, PathSource, ToolPath
 from .geometry import arc_shape, polyline_distance
@@ -181,14 +182,14 @@ class SegmentPath(ToolPath):
         """Tip ``(x, y, z, theta)`` or its ``order``-th s-derivative (0..3), shape ``(len(s), 4)``; m, rad."""
         if order not in (0, 1, 2, 3):
             raise ValueError(f"order must be 0..3, not {order}")
-        s = np.clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self._length)
-        i = np.clip(np.searchsorted(self.s0, s, side="right") - 1, 0, len(self.s0) - 1)
+        s = clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self._length)
+        i = clip(self.s0.searchsorted(s, side="right") - 1, 0, len(self.s0) - 1)
         return self.evaluate_segments(i, np.minimum(s - self.s0[i], self.seg_length[i]), order)
 
     def evaluate_orders(self, s: np.ndarray, orders: Sequence[int] = (0, 1, 2)) -> list[np.ndarray]:
         """:meth:`evaluate` for each of ``orders``, each s's segment found once."""
-        s = np.clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self._length)
-        i = np.clip(np.searchsorted(self.s0, s, side="right") - 1, 0, len(self.s0) - 1)
+        s = clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self._length)
+        i = clip(self.s0.searchsorted(s, side="right") - 1, 0, len(self.s0) - 1)
         return self.evaluate_segments_orders(i, np.minimum(s - self.s0[i], self.seg_length[i]), orders)
 
     def evaluate_segments(self, i: np.ndarray, sl: np.ndarray, order: int = 0) -> np.ndarray:
@@ -411,7 +412,7 @@ def _line_join_table(t1: np.ndarray, t2: np.ndarray, la: np.ndarray, lb: np.ndar
     largest (a picometre of rounding slack included) and ``max_dev()`` measures it.  The joins
     it measures are those whose bound reaches (within that slack) what the join of the largest
     bound measures: none of the others can deviate more."""
-    cosang = np.clip(np.einsum("ij,ij->i", t1, t2), -1.0, 1.0)
+    cosang = clip(np.einsum("ij,ij->i", t1, t2), -1.0, 1.0)
     angle = np.arctan2(np.linalg.norm(t2 - cosang[:, None] * t1, axis=1), cosang)
     blend = (angle >= COLLINEAR_ANGLE) & (angle <= CUSP_ANGLE)
     with np.errstate(divide="ignore", invalid="ignore"):

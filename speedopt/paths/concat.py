@@ -13,6 +13,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from ..arrays import clip
 from .base import PathSource, ToolPath
 from .blend import SegmentPath
 
@@ -73,18 +74,18 @@ class ConcatPath(ToolPath):
         return self.offsets[1:-1]
 
     def _index(self, s: np.ndarray) -> np.ndarray:
-        return np.clip(np.searchsorted(self.offsets, s, side="right") - 1, 0, len(self.parts) - 1)
+        return clip(self.offsets.searchsorted(s, side="right") - 1, 0, len(self.parts) - 1)
 
     def evaluate(self, s: np.ndarray, order: int = 0) -> np.ndarray:
         return self.evaluate_orders(s, (order,))[0]
 
     def evaluate_orders(self, s: np.ndarray, orders: Sequence[int] = (0, 1, 2)) -> list[np.ndarray]:
         """:meth:`evaluate` for each of ``orders``, each s's part and segment found once."""
-        s = np.clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self.length)
+        s = clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self.length)
         idx = self._index(s)
         local = s - self.offsets[idx]
         g = self._snap_s
-        j = np.clip(np.searchsorted(g, s), 1, len(g) - 1)
+        j = clip(g.searchsorted(s), 1, len(g) - 1)
         j = np.where(np.abs(g[j - 1] - s) <= np.abs(g[j] - s), j - 1, j)
         snap = np.abs(g[j] - s) <= SNAP
         idx = np.where(snap, self._snap_part[j], idx)
@@ -105,9 +106,9 @@ class ConcatPath(ToolPath):
         done for all parts at once on the stacked table: local s shifted by part index keeps the
         parts apart (every local s0 lies in [0, length] of its part)."""
         t = self._table
-        local = np.clip(local, 0.0, self._lengths[part])
-        i = np.searchsorted(self._keys, part * self._span + local, side="right") - 1
-        i = np.clip(i, self._first[part], self._first[part] + self._count[part] - 1)
+        local = clip(local, 0.0, self._lengths[part])
+        i = self._keys.searchsorted(part * self._span + local, side="right") - 1
+        i = clip(i, self._first[part], self._first[part] + self._count[part] - 1)
         sl = np.minimum(local - t.s0[i], t.seg_length[i])
         return t.evaluate_segments_orders(i, sl, orders)
 

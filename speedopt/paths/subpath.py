@@ -11,6 +11,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from ..arrays import clip
 from .base import PathSource, ToolPath
 
 END_SIDE = 1e-12  # m: a view's end derivatives are evaluated this far inside it
@@ -49,7 +50,7 @@ class SubPath(ToolPath):
     def evaluate_orders(self, s: np.ndarray, orders: Sequence[int] = (0, 1, 2)) -> list[np.ndarray]:
         """:meth:`evaluate` for each of ``orders``, in one call to the parent where the derivatives
         are taken at the same places as the pose (everywhere but at the view's end)."""
-        s = np.clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self.length)
+        s = clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self.length)
         at = self.s0 + s
         derivatives = self.length > 0 and any(k > 0 for k in orders)
         end = np.flatnonzero(s >= self.length) if derivatives else np.zeros(0, int)

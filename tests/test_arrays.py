@@ -1,0 +1,28 @@
+"""speedopt.arrays: cheaper forms of numpy calls, the same values to the bit."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from speedopt.arrays import clip, column_max
+
+
+def test_clip_is_np_clip_bit_for_bit():
+    """Floats with signed zeros, NaN and infinities, ints, array bounds and scalars: the values,
+    dtypes and signs of zero np.clip gives."""
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.normal(size=200), [-0.0, 0.0, np.nan, np.inf, -np.inf, 1.0, -1.0]])
+    lo, hi = rng.uniform(-1, 0, len(x)), rng.uniform(0, 1, len(x))
+    for args in ((x, 0.0, 1.0), (x, -1.0, 1.0), (x, lo, hi), (np.arange(-5, 6), 0, 3), (-0.0, 0.0, 1.0),
+                 (np.int64(7), 1, 4)):
+        a, b = np.asarray(clip(*args)), np.asarray(np.clip(*args))
+        assert a.dtype == b.dtype
+        np.testing.assert_array_equal(a, b)
+        assert np.array_equal(np.signbit(a), np.signbit(b))
+
+
+def test_column_max_is_max_over_axis_0():
+    rng = np.random.default_rng(1)
+    v = rng.normal(size=(300, 4))
+    v[17, 2] = np.nan
+    np.testing.assert_array_equal(column_max(v), v.max(axis=0))
