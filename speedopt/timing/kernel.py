@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..numeric import CKernel
+from ..numeric import CKernel, array_pointer
 
 SOURCE = Path(__file__).with_name("toppra_kernel.c")
 
@@ -31,8 +31,7 @@ SOURCE = Path(__file__).with_name("toppra_kernel.c")
 DONE, UNCONTROLLABLE, START_NOT_CONTROLLABLE = 0, 1, 2
 
 def _declare(lib: ctypes.CDLL) -> None:
-    dp = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
-    lp = np.ctypeslib.ndpointer(dtype=np.int64, flags="C_CONTIGUOUS")
+    dp, lp = array_pointer(np.float64), array_pointer(np.int64)
     lib.topp_passes.restype = ctypes.c_int
     lib.topp_passes.argtypes = [ctypes.c_long, ctypes.c_long, dp, dp, dp, dp, lp, dp, dp, dp, dp,
                                 ctypes.c_double, ctypes.c_double, dp, dp]
@@ -97,17 +96,33 @@ class RowPoints(ctypes.Structure):
                                           "xmax", "g0", "g1")]
 
 
-def row_points(n: int, arrays: dict[str, np.ndarray | None]) -> RowPoints:
+# what every call of one row source passes the same (the others depend on the tangent points)
+SHARED_POINTS = frozenset(("a", "b", "c", "k", "k2", "na", "nb", "nc", "reversal", "xmax"))
+
+
+def row_points(n: int, arrays: dict[str, np.ndarray | None], known: dict | None = None) -> RowPoints:
     """A :class:`RowPoints` over ``arrays`` (name -> array or None; made contiguous float64 here,
-    bool arrays bytes), which keeps the arrays it points into alive as long as itself."""
+    bool arrays bytes), which keeps the arrays it points into alive as long as itself.
+
+    ``known``: a dict this fills with the converted arrays and their addresses by name, and on
+    later calls reads for the names it holds (the caller's arrays for those names must be the
+    same), so that what several calls share is converted once."""
     keep, pointers = [], {}
+    if known:
+        for name, (arr, address) in known.items():
+            keep.append(arr)
+            pointers[name] = address
     for name, value in arrays.items():
+        if name in pointers:
+            continue
         if value is None:
             pointers[name] = None
             continue
         arr = np.ascontiguousarray(value, dtype=np.uint8 if value.dtype == bool else np.float64)
         keep.append(arr)
-        pointers[name] = arr.ctypes.data
+        pointers[name] = arr.__array_interface__["data"][0]
+        if known is not None and name in SHARED_POINTS:
+            known[name] = (arr, pointers[name])
     points = RowPoints(n, **pointers)
     points.arrays = keep
     return points
