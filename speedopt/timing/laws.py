@@ -10,6 +10,8 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
+from ..arrays import clip
+
 LAWS = ("constant", "quintic")
 DEFAULT_RAMP_FRACTION = 0.05  # of the duration, for each of the start and stop ramps
 INVERSION_SAMPLES = 200001  # s(t) table inverted by interpolation where a law has no closed-form inverse
@@ -54,7 +56,7 @@ class QuinticLaw(TimeLaw):
 
     def state(self, t):
         T, S = self.duration, self.length
-        x = np.clip(np.asarray(t, dtype=float) / T, 0.0, 1.0)
+        x = clip(np.asarray(t, dtype=float) / T, 0.0, 1.0)
         s = S * x**3 * (10 - 15 * x + 6 * x**2)
         sd = S / T * 30 * x**2 * (1 - x) ** 2
         sdd = S / T**2 * 60 * x * (1 - x) * (1 - 2 * x)
@@ -81,11 +83,11 @@ class ConstantSpeedLaw(TimeLaw):
     def state(self, t):
         T, V = self.duration, self.speed
         tr = self.ramp_fraction * T
-        t = np.clip(np.asarray(t, dtype=float), 0.0, T)
+        t = clip(np.asarray(t, dtype=float), 0.0, T)
         # Time from the nearer end, and +1 for the start ramp, -1 for the stop ramp.
         start = t < 0.5 * T
         tau = np.where(start, t, T - t)
-        x = np.clip(tau / tr, 0.0, 1.0)
+        x = clip(tau / tr, 0.0, 1.0)
         h = x**3 * (10 - 15 * x + 6 * x**2)
         dh = 30 * x**2 * (1 - x) ** 2 / tr
         H = tr * x**4 * (2.5 - 3 * x + x**2)  # integral of h over the ramp, tr/2 at x = 1
@@ -128,8 +130,8 @@ class GridLaw(TimeLaw):
         self.length = float(self.s[-1] - self.s[0])
 
     def state(self, t):
-        t = np.clip(np.asarray(t, dtype=float), 0.0, self.duration)
-        k = np.clip(np.searchsorted(self.t, t, side="right") - 1, 0, len(self.dt) - 1)
+        t = clip(np.asarray(t, dtype=float), 0.0, self.duration)
+        k = clip(np.searchsorted(self.t, t, side="right") - 1, 0, len(self.dt) - 1)
         tau = t - self.t[k]
         u = self.sdd[k]
         return self.s[k] + self.sd[k] * tau + 0.5 * u * tau**2, self.sd[k] + u * tau, u
@@ -139,7 +141,7 @@ class GridLaw(TimeLaw):
         return self.t
 
     def times_at(self, s: np.ndarray) -> np.ndarray:
-        s = np.clip(np.asarray(s, dtype=float), self.s[0], self.s[-1])
+        s = clip(np.asarray(s, dtype=float), self.s[0], self.s[-1])
         return grid_times_at(self.s, self.t, self.sd, s, self.sdd)
 
     def check_fractions(self, n: int) -> np.ndarray:
@@ -169,13 +171,13 @@ def grid_times_at(s_grid: np.ndarray, t_grid: np.ndarray, sd_grid: np.ndarray, s
     the grid take the time of its nearer end.
     """
     s = np.asarray(s, dtype=float)
-    k = np.clip(np.searchsorted(s_grid, s, side="right") - 1, 0, len(s_grid) - 2)
+    k = clip(np.searchsorted(s_grid, s, side="right") - 1, 0, len(s_grid) - 2)
     ds = s_grid[k + 1] - s_grid[k]
     if sdd is None:
         sdd_k = (sd_grid[k + 1] ** 2 - sd_grid[k] ** 2) / (2 * np.where(ds > 0, ds, 1.0))
     else:
         sdd_k = sdd[k]
-    d = np.clip(s - s_grid[k], 0.0, ds)
+    d = clip(s - s_grid[k], 0.0, ds)
     return t_grid[k] + _time_to_reach(sd_grid[k], sdd_k, d)
 
 
