@@ -3,7 +3,8 @@
 1. PrusaSlicer slices a model (a cylinder written here as STL, centred on the machine origin) and
    ``speedopt retime --jobs 1`` re-times the G-code it wrote, one after the other in the same run;
    each is a child process and its CPU time (user + system) comes from ``getrusage`` of the
-   children, so other load on the shared machine does not count.  The children import speedopt from
+   children, so other load on the shared machine does not count (each child the best of
+   :data:`REPEATS` runs: the load still slows a run down).  The children import speedopt from
    bytecode written by a warm-up run, as a pip-installed package does (see ``_child_env``).
    Reported: both CPU times and their ratio (issue 16's target: re-timing at most 3x the
    slicing).  Without ``prusa-slicer`` (``apt-get install prusa-slicer``) the benchmark says so
@@ -11,6 +12,8 @@
 2. Every fixture re-timed by ``speedopt retime`` in a child process, with one process
    (``--jobs 1``) and with all cores (``--jobs`` = the core count): moves per CPU second (CPU of
    the whole process tree) and per wall second.  The output is identical either way (tested).
+3. Where the time goes: each fixture re-timed once more (``--jobs 1``) with every stage's CPU
+   time taken in the same child (:data:`STAGES`).
 """
 
 from __future__ import annotations
@@ -45,23 +48,31 @@ def _child_env(pycache: Path, env: dict | None) -> dict:
     return out
 
 
-def _child(cmd: list[str], env: dict | None = None) -> dict:
-    """Run ``cmd`` to completion; its CPU time (user + system, s, its own children included) and wall time."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    wall = time.perf_counter()
-    r = subprocess.run(cmd, capture_output=True, text=True, env=env)
-    wall = time.perf_counter() - wall
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    if r.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd[:4])} ... exit {r.returncode}: {r.stderr.strip()[-300:]}")
-    return {"cpu_s": cpu, "wall_s": wall}
+REPEATS = 2  # every child is run this many times and its lowest CPU time kept (the machines are shared)
 
 
-def _retime(gcode: Path, out_dir: Path, jobs: int, env: dict | None = None) -> dict:
+def _child(cmd: list[str], env: dict | None = None, repeats: int = REPEATS) -> dict:
+    """Run ``cmd`` to completion ``repeats`` times; the run of least CPU time (user + system, s,
+    its own children included): its CPU and wall time."""
+    best = None
+    for _ in range(repeats):
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        wall = time.perf_counter()
+        r = subprocess.run(cmd, capture_output=True, text=True, env=env)
+        wall = time.perf_counter() - wall
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+        if r.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd[:4])} ... exit {r.returncode}: {r.stderr.strip()[-300:]}")
+        if best is None or cpu < best["cpu_s"]:
+            best = {"cpu_s": cpu, "wall_s": wall}
+    return best
+
+
+def _retime(gcode: Path, out_dir: Path, jobs: int, env: dict | None = None, repeats: int = REPEATS) -> dict:
     out, report = out_dir / f"{gcode.stem}.j{jobs}.gcode", out_dir / f"{gcode.stem}.j{jobs}.json"
     res = _child([sys.executable, "-m", "speedopt", "retime", str(gcode), "-o", str(out), "--report", str(report),
-                  "--jobs", str(jobs)], _child_env(out_dir / "pycache", env))
+                  "--jobs", str(jobs)], _child_env(out_dir / "pycache", env), repeats)
     moves = json.loads(report.read_text())["moves"]
     return {**res, "file": gcode.name, "jobs": jobs, "moves": moves, "moves_per_cpu_s": moves / res["cpu_s"],
             "moves_per_wall_s": moves / res["wall_s"]}
@@ -158,7 +169,8 @@ def run(quick: bool = False) -> dict:
     jobs_all = os.cpu_count() or 1
     with tempfile.TemporaryDirectory(prefix="speedopt-bench-retime-") as tmp:
         work = Path(tmp)
-        _retime(DATA / "box-20mm.gcode", work, 1)  # warm the on-disk caches (compiled dynamics, kernels, bytecode)
+        # warm the on-disk caches (compiled dynamics, kernels, bytecode)
+        _retime(DATA / "box-20mm.gcode", work, 1, repeats=1)
         gcode, sliced = _slice(work, quick)
         retimed = _retime(gcode, work, 1) if gcode is not None else None
         # the same with toppra instead of the compiled TOPP-RA kernel (same output)
@@ -175,7 +187,7 @@ def run(quick: bool = False) -> dict:
               "issue 16: at most 3x; then no slower than slicing). With toppra in place of the compiled TOPP-RA "
               f"kernel (`SPEEDOPT_TOPP_KERNEL=0`) the re-timing takes {with_toppra['cpu_s']:.2f} CPU s "
               f"({with_toppra['cpu_s'] / sliced['cpu_s']:.1f}x the slicing). All are child processes measured by "
-              "getrusage in the same run.\n\n")
+              f"getrusage in the same run, each the best of {REPEATS} runs.\n\n")
     else:
         ratio = None
         md = f"Slicing comparison skipped: {sliced['skipped']}.\n\n"
@@ -192,7 +204,7 @@ def run(quick: bool = False) -> dict:
            + table(["file", "jobs", "moves", "CPU [s]", "wall [s]", "moves per CPU s", "moves per wall s"], rows))
     names = ["start_up_s"] + list(dict.fromkeys(stage for stage, *_ in STAGES)) + ["other"]
     labels = ["start-up"] + names[1:-1] + ["other"]
-    md += ("\nWhere the CPU time goes, one process (`--jobs 1`, the Klipper output, realised replay included), "
+    md += ("\n\nWhere the CPU time goes, one process (`--jobs 1`, the Klipper output, realised replay included), "
            "each stage timed in the same child (`python -m benchmarks.bench_retime --stages FILE OUT REPORT`); "
            "CPU s and share of the total:\n\n"
            + table(["stage", *[f"{st['file']} ({st['moves']:,} moves)" for st in stages]],
