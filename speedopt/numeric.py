@@ -36,8 +36,6 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from .arrays import clip, column_max  # noqa: F401  (numpy helpers the numeric code shares)
-
 log = logging.getLogger(__name__)
 
 MIN_CHUNK = 16

@@ -22,12 +22,12 @@ from typing import Any
 
 import numpy as np
 
+from ..arrays import column_max
 from ..dynamics import dynamics_for
 from ..errors import SpeedoptError
 from ..gcode.reader import Item, parse_gcode
 from ..kinematics import pose_from_tip
 from ..machine import Limits, Machine, reference_machine
-from ..numeric import column_max
 from .klipper import KlipperSettings, Plan, moves_from_items, plan
 
 MAX_STEP = 2e-3  # s: longest sub-step of a phase between force samples

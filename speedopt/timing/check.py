@@ -25,9 +25,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from ..arrays import clip, column_max
 from ..errors import InfeasibleError
 from ..machine import Limits
-from ..numeric import clip, column_max
 from .grid import PathGrid, join_points, refine_by_turning
 from .laws import GridLaw
 from .trajectory import Samples, Trajectory

@@ -46,9 +46,9 @@ from functools import lru_cache
 
 import numpy as np
 
+from ..arrays import clip
 from ..errors import InfeasibleError, TimingError
 from ..machine import Limits, Machine
-from ..numeric import clip
 from ..paths.base import ToolPath
 from . import kernel
 from .check import CHECK_SAMPLES, LIMIT_TOLERANCE, check_trajectory, tightened

@@ -29,9 +29,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from ..arrays import clip
 from ..errors import InfeasibleError, TimingError
 from ..machine import Limits, Machine
-from ..numeric import clip
 from ..paths.base import ToolPath
 from ..paths.subpath import SubPath
 from .check import LimitCheck, check_trajectory, tightened
