@@ -87,17 +87,20 @@ def test_kernel_matches_toppra_on_the_fixtures_chains(name):
     _assert_same(problems)
 
 
+def _zigzag_moves(rng: np.random.Generator, points: int) -> list[Move]:
+    """A zig-zag of short moves (points - 1 of them) with sharp corners near the middle of the
+    region, at random feeds."""
+    pts = np.cumsum(rng.uniform(-0.01, 0.01, (points, 3)), axis=0) + [0.0, 0.0, 0.05]
+    text = [f"G1 X{p[0] * 1e3:.3f} Y{p[1] * 1e3:.3f} Z{p[2] * 1e3:.3f} F{rng.uniform(1500, 9000):.0f}" for p in pts]
+    return [m for m in parse_gcode(["G90", "G21", *text]) if isinstance(m, Move)][1:]
+
+
 def test_kernel_matches_toppra_on_random_paths(machine):
     rng = np.random.default_rng(7)
     limits = default_limits(machine)
     problems = []
     for trial in range(6):
-        # a zig-zag of short moves with sharp corners near the middle of the region
-        pts = np.cumsum(rng.uniform(-0.01, 0.01, (6, 3)), axis=0) + [0.0, 0.0, 0.05]
-        text = [f"G1 X{p[0] * 1e3:.3f} Y{p[1] * 1e3:.3f} Z{p[2] * 1e3:.3f} F{rng.uniform(1500, 9000):.0f}"
-                for p in pts]
-        moves = [m for m in parse_gcode(["G90", "G21", *text]) if isinstance(m, Move)][1:]
-        path = blend_corners(moves, 0.02e-3)
+        path = blend_corners(_zigzag_moves(rng, 6), 0.02e-3)
         sd = (0.0, 0.0) if trial % 2 else (0.0, float(rng.uniform(0.0, 0.05)))
         problems += _recorded(lambda p=path, v=sd: topp_profile(p, machine, limits, 300, *v))
     _assert_same(problems)
@@ -204,10 +207,7 @@ def test_skipped_divisions_change_no_bit(machine):
     base = default_limits(machine)
     problems = []
     for trial in range(8):
-        pts = np.cumsum(rng.uniform(-0.01, 0.01, (7, 3)), axis=0) + [0.0, 0.0, 0.05]
-        text = [f"G1 X{p[0] * 1e3:.3f} Y{p[1] * 1e3:.3f} Z{p[2] * 1e3:.3f} F{rng.uniform(1500, 9000):.0f}"
-                for p in pts]
-        moves = [m for m in parse_gcode(["G90", "G21", *text]) if isinstance(m, Move)][1:]
+        moves = _zigzag_moves(rng, 7)
         path = blend_corners(moves, float(rng.uniform(0.005, 0.05)) * 1e-3)
         scale = rng.uniform(0.3, 1.5, 4)
         limits = replace(base, force=base.force * scale[0], power=base.power * scale[1],
