@@ -18,6 +18,8 @@ import contextlib
 import ctypes
 import itertools
 import math
+import multiprocessing
+import multiprocessing.connection
 import os
 import signal
 import threading
@@ -105,16 +107,28 @@ def _die_with_parent() -> None:
     """End this worker when the process that started it is gone (killed, even by SIGKILL), so that
     no worker outlives a re-timing, blocked on its result pipe and holding the parent's stdout
     (a slicer waiting for its post-processing script would hang).  On Linux the kernel sends
-    SIGKILL when the parent dies (PR_SET_PDEATHSIG); everywhere, a thread watches the parent id."""
+    SIGKILL when the parent dies (PR_SET_PDEATHSIG); everywhere, a thread watches the parent id
+    and multiprocessing's parent sentinel, which also tells of a parent that died between the
+    fork and this call (the id read here is then already the reaper's)."""
     parent = os.getppid()
     with contextlib.suppress(Exception):  # not Linux, or no libc: the watchdog alone
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
-    if os.getppid() != parent:  # the parent died before the request above took effect
+    sentinel = getattr(multiprocessing.parent_process(), "sentinel", None)
+
+    def parent_gone(timeout: float) -> bool:
+        if os.getppid() != parent:
+            return True
+        if sentinel is None:
+            time.sleep(timeout)
+            return False
+        return bool(multiprocessing.connection.wait([sentinel], timeout))
+
+    if parent_gone(0.0):  # the parent died before the request above took effect, or before the fork's child got here
         os._exit(1)
 
     def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(WATCHDOG_PERIOD)
+        while not parent_gone(WATCHDOG_PERIOD):
+            pass
         os._exit(1)
 
     threading.Thread(target=watch, name="speedopt-parent-watchdog", daemon=True).start()

@@ -85,3 +85,44 @@ def test_workers_die_with_their_parent_and_nothing_is_left(tmp_path, sig):
     if sig != signal.SIGKILL:
         assert proc.returncode == 128 + sig and len(err.decode().strip().splitlines()) == 1, err
         assert sorted(p.name for p in tmp_path.iterdir()) == ["in.gcode"]
+
+
+RACE = """
+import multiprocessing, os, signal, sys, time
+from concurrent.futures import ProcessPoolExecutor
+from speedopt.retime import segments
+
+def start(pid_file):
+    with open(pid_file + ".tmp", "w") as f:
+        f.write(str(os.getpid()))
+    os.replace(pid_file + ".tmp", pid_file)
+    time.sleep(1.0)  # the parent is killed meanwhile: this worker starts up an orphan
+    segments._die_with_parent()
+    time.sleep(120)  # what a worker left behind does: wait for work that never comes
+
+pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork"), initializer=start,
+                           initargs=(sys.argv[1],))
+pool.submit(int, 1)
+while not os.path.exists(sys.argv[1]):
+    time.sleep(0.01)
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs Linux /proc to see the worker")
+def test_a_worker_whose_parent_died_before_its_start_up_ends(tmp_path):
+    """A worker that reaches its start-up only after the re-timing was killed (right after the
+    fork, before the worker could ask to die with it) ends at once instead of waiting forever."""
+    pid_file, err = tmp_path / "worker.pid", tmp_path / "stderr.txt"
+    with err.open("wb") as stderr:  # (a file, not a pipe: an orphan holding a pipe would block the wait)
+        res = subprocess.run([sys.executable, "-c", RACE, str(pid_file)], stdout=subprocess.DEVNULL, stderr=stderr,
+                             timeout=60, env={**os.environ, "PYTHONPATH": str(Path(__file__).parents[2])})
+    assert res.returncode == -signal.SIGKILL, err.read_text()[-500:]
+    worker = int(pid_file.read_text())
+    gone_by = time.monotonic() + 10
+    while _alive(worker) and time.monotonic() < gone_by:
+        time.sleep(0.05)
+    left = _alive(worker)
+    if left:
+        os.kill(worker, signal.SIGKILL)
+    assert not left, "the orphaned worker outlived its parent"
