@@ -20,6 +20,31 @@ from .blend import SegmentPath
 SNAP = 1e-13  # m: positions this close to a part's breakpoint are that breakpoint (rounding of offsets)
 
 
+def _breakpoints_by_part(parts: Sequence[ToolPath]) -> tuple[np.ndarray, np.ndarray]:
+    """Every part's breakpoints clipped into it and with 0 (local s, in order, part by part) and
+    the part of each."""
+    local, owner = [], []
+    for i, p in enumerate(parts):
+        b = np.union1d(np.clip(np.asarray(p.breakpoints(), float), 0.0, p.length), [0.0])
+        local.append(b)
+        owner.append(np.full(len(b), i))
+    return np.concatenate(local), np.concatenate(owner)
+
+
+def _segment_breakpoints(parts: Sequence[SegmentPath]) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_breakpoints_by_part` of segment paths from their segment starts, all at once: a
+    part's breakpoints are its segment starts (0 first, none decreasing) and its length, without
+    repeats (the same values)."""
+    counts = np.array([len(p.s0) for p in parts])
+    ends = np.cumsum(counts)
+    s0 = np.concatenate([p.s0 for p in parts])
+    values = np.insert(s0, ends, [p.length for p in parts])  # each part's length after its starts
+    owner = np.repeat(np.arange(len(parts)), counts + 1)
+    keep = np.ones(len(values), bool)
+    keep[1:] = (values[1:] != values[:-1]) | (owner[1:] != owner[:-1])
+    return values[keep], owner[keep]
+
+
 class ConcatPath(ToolPath):
     """``parts`` one after the other: part i occupies ``[offsets[i], offsets[i] + length_i]`` (m)."""
 
@@ -30,25 +55,19 @@ class ConcatPath(ToolPath):
         lengths = np.array([p.length for p in self.parts], dtype=float)
         self.offsets = np.concatenate([[0.0], np.cumsum(lengths)])
         self.name = name
-        self._bp = np.unique(np.concatenate(
-            [np.clip(np.asarray(p.breakpoints(), float), 0.0, p.length) + o
-             for p, o in zip(self.parts, self.offsets[:-1], strict=True)] + [self.offsets]))
         self.moves = [m for p in self.parts for m in getattr(p, "moves", [])]
         # Each part's own breakpoints (exact local values) and where they sit along this path:
         # s near one (s - offset rounds) is evaluated exactly there, so that a grid point at a
         # breakpoint sees the segment starting there, as on the part itself.  A part's end is
         # left out: there the next part starts (right-continuous).
-        local, where, owner = [], [], []
-        for i, (p, o) in enumerate(zip(self.parts, self.offsets[:-1], strict=True)):
-            b = np.unique(np.clip(np.asarray(p.breakpoints(), float), 0.0, p.length))
-            b = np.union1d(b, [0.0])
-            if i < len(self.parts) - 1:
-                b = b[b < p.length]
-            local.append(b)
-            where.append(b + o)
-            owner.append(np.full(len(b), i))
-        self._snap_s, self._snap_local = np.concatenate(where), np.concatenate(local)
-        self._snap_part = np.concatenate(owner)
+        if all(type(p).breakpoints is SegmentPath.breakpoints for p in self.parts):
+            b, part = _segment_breakpoints(self.parts)
+        else:
+            b, part = _breakpoints_by_part(self.parts)
+        self._bp = np.unique(np.concatenate([b + self.offsets[part], self.offsets]))
+        inner = (part == len(self.parts) - 1) | (b < np.array([p.length for p in self.parts], dtype=float)[part])
+        self._snap_local, self._snap_part = b[inner], part[inner]
+        self._snap_s = self._snap_local + self.offsets[self._snap_part]
         # Parts made of line/arc segments (G-code chains) are evaluated in one go from one table
         # of all their segments: a part's segment k is row first[part] + k.
         self._table = None

@@ -371,3 +371,35 @@ def test_deviation_bound_decides_what_a_running_maximum_measures(seed, box_chain
             assert value <= running
             skipped += 1
     assert running == max(measured) > 0 and skipped > len(chains_) // 2
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_batch_breakpoints_from_segment_starts_are_the_part_by_part_ones(seed, box_chains, monkeypatch):
+    """A batch of chains finds its parts' breakpoints from their segment starts all at once: the
+    same breakpoints, snap points, local values and parts as part by part (chains with zero-length
+    moves, repeats, reversals and single moves among them)."""
+    import speedopt.paths.concat as concat
+
+    rng = np.random.default_rng(seed)
+    chains_ = [moves_of(_random_line_program(rng, int(rng.integers(2, 30))))[1:] for _ in range(12)]
+    chains_ += box_chains[seed::7][:25]
+    paths = [blend_corners(ch, TOL) for ch in chains_]
+    order = rng.permutation(len(paths))
+    fast = concat.ConcatPath([paths[i] for i in order])
+    monkeypatch.setattr(concat, "_segment_breakpoints", concat._breakpoints_by_part)
+    slow = concat.ConcatPath([paths[i] for i in order])
+    # and as the batch found them one part at a time before
+    parts, off = fast.parts, fast.offsets
+    reference = {"_bp": np.unique(np.concatenate([np.clip(p.breakpoints(), 0.0, p.length) + o
+                                                  for p, o in zip(parts, off[:-1], strict=True)] + [off]))}
+    local = [np.union1d(np.unique(np.clip(p.breakpoints(), 0.0, p.length)), [0.0]) for p in parts]
+    local = [b if i == len(parts) - 1 else b[b < p.length] for i, (b, p) in enumerate(zip(local, parts, strict=True))]
+    reference["_snap_local"] = np.concatenate(local)
+    reference["_snap_s"] = np.concatenate([b + o for b, o in zip(local, off[:-1], strict=True)])
+    reference["_snap_part"] = np.concatenate([np.full(len(b), i) for i, b in enumerate(local)])
+    for name, expected in reference.items():
+        for built in (fast, slow):
+            got = getattr(built, name)
+            assert got.dtype == expected.dtype and np.array_equal(got, expected), name
+            assert np.array_equal(np.signbit(got), np.signbit(expected)), name
+    assert len(fast._bp) > len(paths)
