@@ -20,3 +20,37 @@ def column_max(values: np.ndarray) -> np.ndarray:
     column has one), several times faster for a few columns (numpy reduces such an array over
     its long axis some ten times slower)."""
     return np.array([values[:, j].max() for j in range(values.shape[1])])
+
+
+def row_sums(x: np.ndarray) -> np.ndarray:
+    """``x.sum(axis=1)`` of an (n, k) array, column by column in numpy's own order for so few
+    terms (0.0, then each column in turn: the same values and signed zeros), much faster."""
+    out = 0.0 + x[:, 0]
+    for j in range(1, x.shape[1]):
+        out += x[:, j]
+    return out
+
+
+def row_max(x: np.ndarray) -> np.ndarray:
+    """``x.max(axis=1)`` of an (n, k) array, column by column (a maximum is exact; NaN propagates
+    as in numpy's), much faster."""
+    out = x[:, 0].copy()
+    for j in range(1, x.shape[1]):
+        np.maximum(out, x[:, j], out=out)
+    return out
+
+
+def row_all(x: np.ndarray) -> np.ndarray:
+    """``x.all(axis=1)`` of an (n, k) boolean array, column by column."""
+    out = x[:, 0].copy()
+    for j in range(1, x.shape[1]):
+        out &= x[:, j]
+    return out
+
+
+def row_any(x: np.ndarray) -> np.ndarray:
+    """``x.any(axis=1)`` of an (n, k) boolean array, column by column."""
+    out = x[:, 0].copy()
+    for j in range(1, x.shape[1]):
+        out |= x[:, j]
+    return out

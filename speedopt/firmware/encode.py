@@ -122,11 +122,9 @@ def polygon_vertices(path, chord_angle: float, tolerance: float, original_arcs: 
     path or a concatenation of them): s in the path's own coordinate (the middle of the arc
     piece each vertex stands for), (n, 4) tip x, y, z m and theta rad, and the turn (rad) at each."""
     out_s, out_p, out_d = [], [], []
-    stacked = getattr(path, "_table", None) if isinstance(path, ConcatPath) else None
-    if stacked is not None:  # every part's segments in one table: one pass (the same values, in the same order)
-        tables = [(stacked, path.offsets[:-1][np.repeat(np.arange(len(path.parts)), path._count)])]
-    else:
-        tables = _segment_tables(path)
+    stacked = path.segment_table if isinstance(path, ConcatPath) else None
+    # every part's segments in one table: one pass (the same values, in the same order)
+    tables = [(stacked[0], path.offsets[stacked[1]])] if stacked is not None else _segment_tables(path)
     for sp, off in tables:
         i = np.flatnonzero((sp.kind == ARC) & (sp.seg_length > 0) & (np.abs(sp._omega) > 0))
         if not len(i):
@@ -160,20 +158,6 @@ def polygon_vertices(path, chord_angle: float, tolerance: float, original_arcs: 
     return s[order], p[order], d[order]
 
 
-def _part_search(s0: np.ndarray, keys: np.ndarray, key: np.ndarray, local: np.ndarray, first: np.ndarray,
-                 last: np.ndarray) -> np.ndarray:
-    """Per query, ``searchsorted(s0[first:last + 1], local, "right") - 1`` clipped into the part
-    (its rows first..last of a stacked table): found on the table's ``keys`` (part * span + s0),
-    then moved to the exact row where the keys' rounding put it off."""
-    i = np.clip(np.searchsorted(keys, key, "right") - 1, first, last)
-    while True:
-        down = (i > first) & (s0[i] > local)
-        up = (i < last) & (s0[np.minimum(i + 1, len(s0) - 1)] <= local)
-        if not (down.any() or up.any()):
-            return i
-        i = i - down + up
-
-
 def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
     """For each ``s``: True if it lies inside a circular segment of ``path`` or at a join between
     two of them (a point at a joint of a concatenation belongs to the part before it)."""
@@ -182,16 +166,17 @@ def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
     tables = _segment_tables(path)
     offsets = np.array([o for _, o in tables])
     part = np.clip(np.searchsorted(offsets, s - eps, "left") - 1, 0, len(tables) - 1)
-    stacked = getattr(path, "_table", None) if isinstance(path, ConcatPath) else None
+    stacked = path.segment_table if isinstance(path, ConcatPath) else None
     if stacked is not None and len(s):  # every part at once on the stacked table (the same verdicts)
-        local = s - offsets[part]
-        first, last = path._first[part], path._first[part] + path._count[part] - 1
-        i = _part_search(stacked.s0, path._keys, part * path._span + local, local, first, last)
-        is_arc = stacked.kind[i] == ARC
-        inside = is_arc & (stacked.s0[i] + eps < local) & (local < stacked.s0[i] + stacked.seg_length[i] - eps)
-        at_join = (np.abs(local - stacked.s0[i]) <= eps) & (i > first) & is_arc \
-            & (stacked.kind[np.maximum(i - 1, 0)] == ARC)
-        return (inside | at_join) & (local >= -eps) & (local <= path._lengths[part] + eps)
+        (table, row_part), local = stacked, s - offsets[part]
+        i = path.segment_rows(part, local)
+        before = np.maximum(i - 1, 0)
+        is_arc = table.kind[i] == ARC
+        inside = is_arc & (table.s0[i] + eps < local) & (local < table.s0[i] + table.seg_length[i] - eps)
+        at_join = (np.abs(local - table.s0[i]) <= eps) & (i > 0) & (row_part[before] == part) & is_arc \
+            & (table.kind[before] == ARC)  # (row i - 1 of the same part: i is not the part's first)
+        lengths = np.array([sp.length for sp, _ in tables])
+        return (inside | at_join) & (local >= -eps) & (local <= lengths[part] + eps)
     for k in np.unique(part):
         sp, off = tables[k]
         sel = np.flatnonzero(part == k)

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from ..arrays import column_max
+from ..arrays import column_max, row_any
 from ..dynamics import dynamics_for
 from ..errors import SpeedoptError
 from ..gcode.reader import Item, parse_gcode
@@ -175,10 +175,7 @@ def replay_plan(p: Plan, machine: Machine | None = None, limits: Limits | None =
             peaks[name] = np.maximum(peaks[name], maxima[name])
             lim = getattr(limits, name)
             if lim is not None:
-                bound = lim * (1 + tol)
-                over = v[:, 0] > bound
-                for j in range(1, v.shape[1]):
-                    over |= v[:, j] > bound
+                over = row_any(v > lim * (1 + tol))
                 if over.any():
                     above[name] += float(part["weight"][over].sum())
     motion = p.motion_time

@@ -77,9 +77,7 @@ class ConcatPath(ToolPath):
             self._first = np.concatenate([[0], np.cumsum(counts)[:-1]])
             self._count = np.array(counts)
         self._lengths = np.array([p.length for p in self.parts], dtype=float)
-        if self._table is not None:
-            # Row r of part p is keyed p * span + s0: sorted by part, then by s0 within the part
-            # (span exceeds every part length), so one searchsorted finds each part's segment.
+        if self._table is not None:  # (the keys of segment_rows)
             self._span = float(self._lengths.max()) * 4.0 + 1.0
             self._keys = np.repeat(np.arange(len(self.parts)), self._count) * self._span + self._table.s0
 
@@ -120,14 +118,35 @@ class ConcatPath(ToolPath):
                 out[sel] = value
         return outs
 
+    @property
+    def segment_table(self) -> tuple[SegmentPath, np.ndarray] | None:
+        """Every part's segments in one table (for evaluation by row: its s0 are the parts' own)
+        and the part of each row, in order; None unless every part is a :class:`SegmentPath`."""
+        if self._table is None:
+            return None
+        return self._table, np.repeat(np.arange(len(self.parts)), self._count)
+
+    def segment_rows(self, part: np.ndarray, local: np.ndarray) -> np.ndarray:
+        """The row of :attr:`segment_table` each (part, local s) falls in: the part's own segment
+        lookup (``searchsorted(s0, local, "right") - 1`` clipped into the part, as
+        SegmentPath.evaluate does), for all parts at once.  Found on keys part * span + s0
+        (span exceeds every part length: sorted by part, then s0), then moved to the exact row
+        where the keys' rounding put it off."""
+        s0, first = self._table.s0, self._first[part]
+        last = first + self._count[part] - 1
+        i = clip(self._keys.searchsorted(part * self._span + local, side="right") - 1, first, last)
+        while True:
+            down = (i > first) & (s0[i] > local)
+            up = (i < last) & (s0[np.minimum(i + 1, len(s0) - 1)] <= local)
+            if not (down.any() or up.any()):
+                return i
+            i = i - down + up
+
     def _evaluate_table(self, part: np.ndarray, local: np.ndarray, orders: Sequence[int]) -> list[np.ndarray]:
-        """Each part's own segment lookup (searchsorted on its s0, as SegmentPath.evaluate does),
-        done for all parts at once on the stacked table: local s shifted by part index keeps the
-        parts apart (every local s0 lies in [0, length] of its part)."""
+        """Each part's own segment evaluation, for all parts at once on the stacked table."""
         t = self._table
         local = clip(local, 0.0, self._lengths[part])
-        i = self._keys.searchsorted(part * self._span + local, side="right") - 1
-        i = clip(i, self._first[part], self._first[part] + self._count[part] - 1)
+        i = self.segment_rows(part, local)
         sl = np.minimum(local - t.s0[i], t.seg_length[i])
         return t.evaluate_segments_orders(i, sl, orders)
 

@@ -25,6 +25,7 @@ from functools import cached_property
 import numpy as np
 import ruckig
 
+from ..arrays import row_all, row_any, row_max, row_sums
 from ..dynamics import dynamics_for
 from ..dynamics.friction import NORMAL_EPS
 from ..errors import InfeasibleError, TimingError
@@ -476,7 +477,7 @@ class _KeptSamples:
                 safe &= f < limits.force
             if limits.power is not None:
                 safe &= f * qd < limits.power
-            rows = np.flatnonzero(~_row_all(safe))
+            rows = np.flatnonzero(~row_all(safe))
         self.g = np.take(prof.g, rows)
         self.rigid0, self.rigid_step, self.qd1 = (np.take(x, rows, axis=0) for x in (prof.rigid0, prof.rigid_step,
                                                                                       prof.qd1))
@@ -503,9 +504,9 @@ class _ScaledProfiles:
         curvature = 2 * (y1 - 2 * yh + y0)
         self.n2 = (y0, (y1 - y0) - curvature, curvature)
         self.qd1 = moving["qd"]
-        self.jerk1 = _row_max(_peaks(_group_jerk(t, moving["qdd"], edges), edges))
-        self.qd_peak = _row_max(_peaks(np.abs(self.qd1), edges))
-        self.qdd_peak = _row_max(_peaks(np.abs(moving["qdd"]), edges))
+        self.jerk1 = row_max(_peaks(_group_jerk(t, moving["qdd"], edges), edges))
+        self.qd_peak = row_max(_peaks(np.abs(self.qd1), edges))
+        self.qdd_peak = row_max(_peaks(np.abs(moving["qdd"]), edges))
         self.prune = prune
         self._kept: dict[tuple, _KeptSamples] = {}
 
@@ -645,15 +646,15 @@ def _checks(trajs: list[Trajectory], t: np.ndarray, edges: np.ndarray, states: t
     peaks = {k: _peaks(v, edges) for k, v in values.items()}
     peaks["jerk"] = _peaks(_group_jerk(t, qdd, edges), edges)
     dt = np.diff(t)
-    positive, net = _row_sums(np.clip(power, 0, None)), _row_sums(power)
+    positive, net = row_sums(np.clip(power, 0, None)), row_sums(power)
     energy = dt * (positive[1:] + positive[:-1]) / 2.0
     work = dt * (net[1:] + net[:-1]) / 2.0
     bounds = {name: getattr(limits, name) for name in peaks if getattr(limits, name) is not None}
     over = np.diff(edges) < 2  # check_samples has no jerk for one sample: let it check those alone
     # each travel's largest peak over its drives, per limit, as a share of the limit
-    shares = {name: (_row_max(peaks[name]) / bound).tolist() for name, bound in bounds.items()}
+    shares = {name: (row_max(peaks[name]) / bound).tolist() for name, bound in bounds.items()}
     for name, bound in bounds.items():
-        over |= _row_any(beyond(peaks[name], bound))
+        over |= row_any(beyond(peaks[name], bound))
     checks = []
     edge = edges.tolist()
     for i, (traj, is_over) in enumerate(zip(trajs, over.tolist(), strict=True)):
@@ -667,40 +668,6 @@ def _checks(trajs: list[Trajectory], t: np.ndarray, edges: np.ndarray, states: t
         util = {name: share[i] for name, share in shares.items()}
         checks.append(LimitCheck(pk, util, [], float(energy[a:b - 1].sum()), float(work[a:b - 1].sum())))
     return checks
-
-
-def _row_sums(x: np.ndarray) -> np.ndarray:
-    """``x.sum(axis=1)`` of an (n, k) array, column by column in numpy's own order for so few
-    terms (0.0, then each column in turn: the same values and signed zeros), much faster."""
-    out = 0.0 + x[:, 0]
-    for j in range(1, x.shape[1]):
-        out += x[:, j]
-    return out
-
-
-def _row_max(x: np.ndarray) -> np.ndarray:
-    """``x.max(axis=1)`` of an (n, k) array, column by column (a maximum is exact; NaN propagates
-    as in numpy's), much faster."""
-    out = x[:, 0].copy()
-    for j in range(1, x.shape[1]):
-        np.maximum(out, x[:, j], out=out)
-    return out
-
-
-def _row_all(x: np.ndarray) -> np.ndarray:
-    """``x.all(axis=1)`` of an (n, k) boolean array, column by column."""
-    out = x[:, 0].copy()
-    for j in range(1, x.shape[1]):
-        out &= x[:, j]
-    return out
-
-
-def _row_any(x: np.ndarray) -> np.ndarray:
-    """``x.any(axis=1)`` of an (n, k) boolean array, column by column."""
-    out = x[:, 0].copy()
-    for j in range(1, x.shape[1]):
-        out |= x[:, j]
-    return out
 
 
 class _Places(Sequence[str]):

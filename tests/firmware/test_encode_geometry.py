@@ -118,27 +118,30 @@ def test_inside_arcs_of_a_batch_in_one_pass_is_the_part_by_part_verdict():
     assert 0.05 < one_pass.mean() < 0.95
 
 
-def test_part_search_is_each_parts_own_searchsorted():
-    """The stacked search finds each query's row as a searchsorted on its own part would, also where
-    the keys (part * span + s0) round two rows together: gaps of an ulp, repeats, many parts."""
-    from speedopt.firmware.encode import _part_search
+def test_segment_rows_are_each_parts_own_searchsorted():
+    """A batch finds each query's segment as a searchsorted on its own part would, also where the
+    keys (part * span + s0) round two rows together: gaps of an ulp, repeats, many parts."""
+    from speedopt.paths.blend import LINE, SegmentPath, SegmentTable
+    from speedopt.paths.concat import ConcatPath
 
     rng = np.random.default_rng(1)
-    parts = []
+    paths = []
     for _ in range(300):
         n = int(rng.integers(1, 12))
         gaps = rng.choice([0.0, 1e-16, 1e-15, 1e-6, 1e-3], size=n - 1)
-        parts.append(np.concatenate([[0.0], np.cumsum(gaps + rng.uniform(0, 1e-3, n - 1) * (gaps > 1e-7))]))
-    count = np.array([len(p) for p in parts])
+        length = np.append(gaps + rng.uniform(0, 1e-3, n - 1) * (gaps > 1e-7), 1e-3)
+        zeros, v = np.zeros((n, 4)), np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
+        paths.append(SegmentPath(SegmentTable(np.full(n, LINE, np.int8), length, zeros, zeros, zeros, v,
+                                              *(np.zeros(n) for _ in range(4)))))
+    batch = ConcatPath(paths)
+    count = np.array([len(p.s0) for p in paths])
     first = np.concatenate([[0], np.cumsum(count)[:-1]])
-    s0 = np.concatenate(parts)
-    span = float(max(p[-1] for p in parts)) * 4.0 + 1.0
-    keys = np.repeat(np.arange(len(parts)), count) * span + s0
-    part = rng.integers(0, len(parts), 5000)
-    local = np.array([rng.choice(parts[k]) + rng.choice([0.0, 1e-16, -1e-16, 5e-16, 1e-4]) for k in part])
-    found = _part_search(s0, keys, part * span + local, local, first[part], first[part] + count[part] - 1)
-    expected = [first[k] + np.clip(np.searchsorted(parts[k], x, "right") - 1, 0, len(parts[k]) - 1)
+    part = rng.integers(0, len(paths), 5000)
+    local = np.array([rng.choice(paths[k].s0) + rng.choice([0.0, 1e-16, -1e-16, 5e-16, 1e-4]) for k in part])
+    found = batch.segment_rows(part, local)
+    expected = [first[k] + np.clip(np.searchsorted(paths[k].s0, x, "right") - 1, 0, len(paths[k].s0) - 1)
                 for k, x in zip(part, local, strict=True)]
     np.testing.assert_array_equal(found, expected)
-    rough = np.clip(np.searchsorted(keys, part * span + local, "right") - 1, first[part], first[part] + count[part] - 1)
+    rough = np.clip(np.searchsorted(batch._keys, part * batch._span + local, "right") - 1, first[part],
+                    first[part] + count[part] - 1)
     assert (rough != found).any()  # the keys alone would have put some off

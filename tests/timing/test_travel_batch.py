@@ -288,17 +288,17 @@ def test_tanh_shortcut_is_numpys_tanh():
 def test_row_reductions_are_numpys_bit_for_bit():
     """The column-by-column row sums, maxima and logical reductions of the batched re-check give
     numpy's axis=1 results to the last bit, signed zeros and NaN included."""
-    from speedopt.timing.travel import _row_all, _row_any, _row_max, _row_sums
+    from speedopt.arrays import row_all, row_any, row_max, row_sums
     rng = np.random.default_rng(5)
     x = rng.normal(size=(200_000, 4)) * 10.0 ** rng.integers(-9, 9, size=(200_000, 4))
     zeros = rng.random(x.shape) < 0.25
     x[zeros] = np.where(rng.random(zeros.sum()) < 0.5, 0.0, -0.0)
     x[rng.integers(0, len(x), 50), rng.integers(0, 4, 50)] = np.nan
-    for got, ref in ((_row_sums(x), x.sum(axis=1)), (_row_sums(np.clip(x, 0, None)), np.clip(x, 0, None).sum(axis=1)),
-                     (_row_max(x), x.max(axis=1))):
+    for got, ref in ((row_sums(x), x.sum(axis=1)), (row_sums(np.clip(x, 0, None)), np.clip(x, 0, None).sum(axis=1)),
+                     (row_max(x), x.max(axis=1))):
         assert np.array_equal(got, ref, equal_nan=True) and np.array_equal(np.signbit(got), np.signbit(ref))
     b = x > 1.0
-    assert np.array_equal(_row_any(b), b.any(axis=1)) and np.array_equal(_row_all(b), b.all(axis=1))
+    assert np.array_equal(row_any(b), b.any(axis=1)) and np.array_equal(row_all(b), b.all(axis=1))
 
 
 def test_a_travel_ruckig_cannot_plan_is_named():
