@@ -69,6 +69,17 @@ def time_derivative(expr: ca.SX, x: ca.SX, xdot: ca.SX) -> ca.SX:
     return ca.jtimes(expr, x, xdot)
 
 
+def frobenius_condition_bound(M: ca.SX) -> ca.SX:
+    """||M||_F ||M^-1||_F of a 4x4 matrix, by its cofactors (||M^-1||_F = ||cof M||_F / |det M|):
+    an upper bound on the 2-norm condition number (by at most a factor 4), inf or NaN where M is
+    singular or not finite."""
+    cof = [[ca.det(M[[r for r in range(4) if r != i], [c for c in range(4) if c != j]]) for j in range(4)]
+           for i in range(4)]
+    det = sum((-1) ** j * M[0, j] * cof[0][j] for j in range(4))
+    cof_squares = sum(cof[i][j] ** 2 for i in range(4) for j in range(4))
+    return ca.sqrt(ca.sumsqr(M) * cof_squares) / ca.fabs(det)
+
+
 class Kinematics:
     """CasADi functions of one machine's kinematics; use :func:`kinematics_for` to get one."""
 
@@ -92,6 +103,15 @@ class Kinematics:
         self.jacobian = ca.Function("jacobian", [p], [J], ["p"], ["J"])
         self.rates = ca.Function("drive_rates", [p, pd, pdd], [q, qd, qdd], ["p", "pd", "pdd"], ["q", "qd", "qdd"])
         self.perpendicular_distance = ca.Function("perpendicular_distance", [p], [perp], ["p"], ["d"])
+        # The workspace check in one call (:meth:`first_unusable`): 1 where every pod reaches with
+        # its links far enough from perpendicular (the tests of :meth:`_workspace_terms`, in its
+        # arithmetic), and a bound on the scaled Jacobian's condition number.
+        ws, L = machine.workspace, machine.link_length
+        along = ca.sqrt(ca.fmax(L**2 - perp**2, 0.0))
+        reaches = ca.mmin(ca.vertcat(perp < L, along >= L * math.sin(ws.min_link_elevation_deg * RAD_PER_DEG)))
+        scaled = J @ ca.diag(ca.DM([1.0, 1.0, 1.0, 1.0 / ws.theta_scale]))
+        self.workspace_terms = ca.Function("workspace_terms", [p], [reaches, frobenius_condition_bound(scaled)],
+                                           ["p"], ["reaches", "bound"])
         # Forward kinematics: Newton on q(p) - q_target, from a guess (built on first use: CasADi
         # refuses a structurally singular Jacobian, which only a broken geometry has).
         q_target = ca.SX.sym("q", 4)
@@ -155,11 +175,25 @@ class Kinematics:
 
     def first_unusable(self, poses: np.ndarray) -> tuple[int, str] | None:
         """The first pose :meth:`check_workspace` rejects, with its message; None if all are usable
-        (the same checks, without a message per pose)."""
+        (the same checks, without a message per pose).
+
+        The distances and the condition bound come from one compiled call (``workspace_terms``);
+        the Jacobian and its singular values only where the bound does not settle the condition
+        test (see :func:`condition_within`, whose verdicts these are)."""
         poses = np.atleast_2d(poses)
-        checked = self._workspace_terms(poses)
-        bad = np.flatnonzero(checked[0])
-        return None if not len(bad) else (int(bad[0]), self._workspace_message(checked, int(bad[0])))
+        ws = self.machine.workspace
+        reaches, bound = (x[:, 0] for x in self.batch("workspace_terms")(poses))
+        usable = reaches == 1.0
+        with np.errstate(invalid="ignore"):
+            unsure = np.flatnonzero(~(bound * (1.0 + 1e-9) <= ws.max_condition))  # NaN: not sure either
+        if len(unsure):
+            J = self.batch("jacobian")(poses[unsure])[0] * np.array([1.0, 1.0, 1.0, 1.0 / ws.theta_scale])
+            usable[unsure] &= condition_numbers(J) <= ws.max_condition
+        bad = np.flatnonzero(~usable)
+        if not len(bad):
+            return None
+        i = int(bad[0])
+        return i, self._workspace_message(self._workspace_terms(poses[i:i + 1]), 0)
 
     def _workspace_terms(self, poses: np.ndarray) -> tuple[np.ndarray, ...]:
         """(unusable (n,), reach_ok, along, perp (n, 4) each, scaled Jacobians (n, 4, 4))."""

@@ -137,3 +137,22 @@ def test_condition_verdicts_match_the_singular_values():
         assert want.any() and not want.all()
         np.testing.assert_array_equal(condition_within(J, limit), want)
         np.testing.assert_array_equal(condition_within(J[3:], limit), want[3:])  # no singular one: the bound path
+
+
+def test_first_unusable_is_the_workspace_checks_first_rejection(machine):
+    """first_unusable (one compiled call for reach, link elevation and a condition bound; singular
+    values only where the bound is not sure) names the same first pose, with the same message, as
+    check_workspace, on poses from well inside to far outside the workspace and not a number."""
+    kin = kinematics_for(machine)
+    rng = np.random.default_rng(7)
+    spread = np.repeat(np.linspace(0.02, 1.0, 200), 30)[:, None]  # batches of 30 from near home to far out
+    poses = kin.home_pose() + rng.normal(size=(6000, 4)) * [0.12, 0.12, 0.08, 0.6] * spread
+    poses[::97] = np.nan
+    seen = set()
+    for k in range(0, len(poses), 30):
+        batch = poses[k:k + 30]
+        msgs = kin.check_workspace(batch)
+        first = next(((i, m) for i, m in enumerate(msgs) if m is not None), None)
+        assert kin.first_unusable(batch) == first
+        seen.add(None if first is None else first[1].split(":")[0][:12])
+    assert None in seen and len(seen) >= 3  # usable batches and several kinds of rejection
