@@ -42,6 +42,9 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.build_rows.argtypes = [pp, gp, dp, dp, dp]
     lib.row_bounds.restype = ctypes.c_int
     lib.row_bounds.argtypes = [pp, gp, dp, dp, dp]
+    lib.topp_estimate_passes.restype = ctypes.c_int
+    lib.topp_estimate_passes.argtypes = [pp, pp, gp, gp, lp, dp, lp, dp, ctypes.c_double, ctypes.c_double,
+                                         ctypes.c_double, ctypes.c_double, dp, dp, dp, dp, dp, dp, dp, dp, dp, dp]
 
 
 KERNEL = CKernel(SOURCE, "toppra_kernel", "SPEEDOPT_TOPP_KERNEL", _declare, "toppra is used")
@@ -157,3 +160,26 @@ def row_bounds(lib, params: RowParams, points: RowPoints) -> tuple[np.ndarray, n
     if lib.row_bounds(ctypes.byref(params), ctypes.byref(points), cap, u_up, u_dn) < 0:
         raise MemoryError("TOPP-RA kernel: out of memory")
     return cap, u_up, u_dn
+
+
+def topp_estimate_passes(lib, params: tuple[RowParams, RowParams], right: RowPoints, left: RowPoints, s: np.ndarray,
+                         redo: np.ndarray, xbound: np.ndarray, x_start: float, x_end: float, power: float,
+                         x_creep: tuple[np.ndarray, np.ndarray]) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+    """Status, x (n,), K (n, 2) and the tangent points x0 (n,): the estimate of
+    :func:`speedopt.timing.topp._estimate_from` on the bounds of ``right``'s rows without tangent
+    points (``params[0]``), then :func:`topp_rows_passes` on the rows of ``params[1]`` at those
+    tangent points, with the power tangents there (``power`` (W) and ``x_creep`` per point of
+    ``right`` and ``left``, where ``params[1]`` has power rows), in one call."""
+    n, nl = right.n, left.n
+    redo = np.ascontiguousarray(redo, dtype=np.int64)
+    left_index = np.full(n, -1, dtype=np.int64)
+    left_index[redo] = np.arange(len(redo), dtype=np.int64)
+    x0, g0, g1, K, x = np.empty(n), np.empty(n), np.empty(n), np.zeros((n, 2)), np.zeros(n)
+    x0l, g0l, g1l = np.empty(max(nl, 1)), np.empty(max(nl, 1)), np.empty(max(nl, 1))
+    status = lib.topp_estimate_passes(ctypes.byref(params[0]), ctypes.byref(params[1]), ctypes.byref(right),
+                                      ctypes.byref(left), redo, _rows(s), left_index, _rows(xbound), float(x_start),
+                                      float(x_end), 1.5 * power, -0.5 * power, _rows(x_creep[0]), _rows(x_creep[1]),
+                                      x0, g0, g1, x0l, g0l, g1l, K, x)
+    if status < 0:
+        raise MemoryError("TOPP-RA kernel: out of memory")
+    return status, x, K, x0

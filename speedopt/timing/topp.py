@@ -186,42 +186,63 @@ class RowSource:
         return constraint_rows(self.grid, self.machine, self.limits, x0, self.xbound_x, self.reversals,
                                self.power_rows)
 
-    def _power(self, x0) -> bool:
-        if x0 is None or self.limits.power is None:
+    def _power(self, with_x0: bool) -> bool:
+        if not with_x0 or self.limits.power is None:
             return False
         if self._live is None:
             self._live = power_can_bind(self.grid, self.limits, self.xbound_x)
         return bool(self._live.any()) if self.power_rows is None else bool(self.power_rows)
 
-    def kernel_args(self, x0: np.ndarray | None) -> tuple[kernel.RowParams, kernel.RowPoints]:
-        """The kernel's row parameters and points for tangent points ``x0``."""
-        grid, fr, limits = self.grid, self.machine.friction, self.limits
+    def _creep(self) -> np.ndarray:
+        """x at which the creeping forces alone reach the power limit (:func:`power_speed_bound` ** 2)."""
+        if self._x_creep is None:
+            self._x_creep = power_speed_bound(self.grid, self.machine, self.limits.power) ** 2
+        return self._x_creep
+
+    def _kernel_params(self, with_x0: bool) -> kernel.RowParams:
+        """The kernel's row parameters, with tangent points or without."""
+        fr, limits = self.machine.friction, self.limits
         m_dirs = NORMAL_DIRECTIONS if fr.normal_coefficient > 0 else 1
-        n_rows = max(m_dirs, 4 if x0 is not None else 2)
-        power = self._power(x0)
+        n_rows = max(m_dirs, 4 if with_x0 else 2)
+        power = self._power(with_x0)
+        per_side = n_rows * ((limits.force is not None) + power)
+        r = 4 * (2 * per_side + 2 * (limits.acceleration is not None))
+        return kernel.RowParams(
+            force=limits.force or 0.0, acceleration=limits.acceleration or 0.0, coulomb=fr.coulomb,
+            viscous=fr.viscous, sat_coulomb=math.tanh(3.0) * fr.coulomb, sign_rate3=3 * fr.sign_velocity_scale,
+            has_force=limits.force is not None, has_power=power, has_acceleration=limits.acceleration is not None,
+            has_x0=with_x0, m_dirs=m_dirs, n_rows=n_rows, r=max(r, 1))
+
+    def _kernel_points(self, power: bool, x0, g0, g1) -> kernel.RowPoints:
+        grid = self.grid
         if self._normals is None:  # (n, 4, m_dirs) each, computed as constraint_rows does
+            m_dirs = NORMAL_DIRECTIONS if self.machine.friction.normal_coefficient > 0 else 1
             polygon = _polygon(self.machine, m_dirs)
             self._normals = [np.empty((grid.n, 4, m_dirs)) for _ in range(3)]
             for i in range(4):
                 _normal_rows(grid, i, polygon, tuple(x[:, i] for x in self._normals))
-        g0 = g1 = None
-        if power:
-            if self._x_creep is None:
-                self._x_creep = power_speed_bound(grid, self.machine, limits.power) ** 2
-            g0, g1 = _power_tangent(grid, self.machine, limits.power, x0, self._x_creep)
-        per_side = n_rows * ((limits.force is not None) + power)
-        r = 4 * (2 * per_side + 2 * (limits.acceleration is not None))
-        params = kernel.RowParams(
-            force=limits.force or 0.0, acceleration=limits.acceleration or 0.0, coulomb=fr.coulomb,
-            viscous=fr.viscous, sat_coulomb=math.tanh(3.0) * fr.coulomb, sign_rate3=3 * fr.sign_velocity_scale,
-            has_force=limits.force is not None, has_power=power, has_acceleration=limits.acceleration is not None,
-            has_x0=x0 is not None, m_dirs=m_dirs, n_rows=n_rows, r=max(r, 1))
         na, nb, nc = self._normals
-        points = kernel.row_points(grid.n, {
+        return kernel.row_points(grid.n, {
             "a": grid.a, "b": grid.b, "c": grid.c, "k": grid.k, "k2": grid.k2, "na": na, "nb": nb, "nc": nc,
             "reversal": self.reversals, "live": self._live if power else None, "x0": x0, "xmax": self.xbound_x,
             "g0": g0, "g1": g1}, self._known_points)
-        return params, points
+
+    def kernel_args(self, x0: np.ndarray | None) -> tuple[kernel.RowParams, kernel.RowPoints]:
+        """The kernel's row parameters and points for tangent points ``x0``."""
+        params = self._kernel_params(x0 is not None)
+        power = bool(params.has_power)
+        g0 = g1 = None
+        if power:
+            g0, g1 = _power_tangent(self.grid, self.machine, self.limits.power, x0, self._creep())
+        return params, self._kernel_points(power, x0, g0, g1)
+
+    def kernel_estimate_args(self) -> tuple[kernel.RowParams, kernel.RowParams, kernel.RowPoints, np.ndarray]:
+        """For :func:`kernel.topp_estimate_passes`: the row parameters without and with tangent
+        points, the points (the kernel fills in the tangent points and power tangents) and the
+        creep bound of the power tangents (:meth:`_creep`; ``xbound_x`` where there are no power rows)."""
+        p0, p1 = self._kernel_params(False), self._kernel_params(True)
+        power = bool(p1.has_power)
+        return p0, p1, self._kernel_points(power, None, None, None), self._creep() if power else self.xbound_x
 
 
 def power_can_bind(grid: PathGrid, limits: Limits, xbound_x: np.ndarray) -> np.ndarray:
@@ -427,10 +448,36 @@ def source_passes(s: np.ndarray, right: RowSource, left: RowSource, redo: np.nda
         return (np.sqrt(x) if status == DONE else None), K
 
 
+def estimated_passes(s: np.ndarray, right: RowSource, left: RowSource, redo: np.ndarray, xbound: np.ndarray,
+                     sd_start: float, sd_end: float) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray]:
+    """:func:`source_passes` at the tangent points of :func:`_source_estimate`: sd (or None), K and
+    those tangent points.  The compiled kernel makes the estimate, the power tangents and the
+    passes in one call, bit-identical to the steps one by one."""
+    lib = load_kernel()
+    if lib is None:
+        x0 = _source_estimate(right, xbound, sd_start, sd_end)
+        return (*source_passes(s, right, left, redo, x0, xbound, sd_start, sd_end), x0)
+    p0, p1, points, creep = right.kernel_estimate_args()
+    left_points, left_creep = (left.kernel_estimate_args()[2:] if len(redo) else (kernel.RowPoints(0), np.zeros(1)))
+    status, x, K, x0 = kernel.topp_estimate_passes(lib, (p0, p1), points, left_points, s, redo, xbound, sd_start**2,
+                                                   sd_end**2, right.limits.power or 0.0, (creep, left_creep))
+    with np.errstate(invalid="ignore"):  # sqrt of a rounding below 0 at a forced stop, as toppra's
+        return (np.sqrt(x) if status == DONE else None), K, x0
+
+
 def _solve(grid: PathGrid, right: RowSource, left: RowSource, redo: np.ndarray, x0: np.ndarray | None,
            xbound: np.ndarray, sd_start: float, sd_end: float, path: ToolPath) -> np.ndarray:
     """One TOPP-RA run; returns x = sd^2 on the grid or raises InfeasibleError saying where."""
     sd, K = source_passes(grid.s, right, left, redo, x0, xbound, sd_start, sd_end)
+    if sd is not None:
+        return sd**2
+    raise _diagnose(grid, right.rows(x0), xbound, K, path, sd_start, sd_end)
+
+
+def _solve_estimated(grid: PathGrid, right: RowSource, left: RowSource, redo: np.ndarray, xbound: np.ndarray,
+                     sd_start: float, sd_end: float, path: ToolPath) -> np.ndarray:
+    """:func:`_solve` at the tangent points of :func:`_source_estimate` (:func:`estimated_passes`)."""
+    sd, K, x0 = estimated_passes(grid.s, right, left, redo, xbound, sd_start, sd_end)
     if sd is not None:
         return sd**2
     raise _diagnose(grid, right.rows(x0), xbound, K, path, sd_start, sd_end)
@@ -584,8 +631,11 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     right = RowSource(grid, machine, limits, xbound, rev_right, power_rows)
     left_source = RowSource(left_sub, machine, limits, xbound[redo], rev_left[redo], power_rows)
 
-    def solve(x0):
-        x = np.array(_solve(grid, right, left_source, redo, x0, xbound, sd_start, sd_end, path), dtype=float)
+    def solve(x0, estimated: bool = False):
+        if estimated:  # at the estimate's tangent points
+            x = np.array(_solve_estimated(grid, right, left_source, redo, xbound, sd_start, sd_end, path), dtype=float)
+        else:
+            x = np.array(_solve(grid, right, left_source, redo, x0, xbound, sd_start, sd_end, path), dtype=float)
         # toppra takes sqrt of x, which at a rest point can come out a rounding below 0 (NaN);
         # anywhere else NaN means its passes failed numerically: say so, never time it as a stop.
         x[rest] = 0.0
@@ -599,14 +649,14 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
         return x
 
     needs_rounds = limits.power is not None or not machine.friction.is_zero
-    if estimate_start and needs_rounds and max_rounds > 0:
-        x = _source_estimate(right, xbound, sd_start, sd_end)  # x0 None: no power rows whatever power_rows says
-    else:
-        x = solve(None)
+    # the first tangent points: the estimate's (its rows without tangent points: no power rows
+    # whatever power_rows says), or the solution without power and viscous terms
+    estimated = estimate_start and needs_rounds and max_rounds > 0
+    x = None if estimated else solve(None)
     durations, rounds = [], 0
     while needs_rounds and rounds < max_rounds:
         rounds += 1
-        x = solve(x)
+        x = solve(None, estimated=True) if estimated and rounds == 1 else solve(x)
         if rounds == max_rounds:
             break  # the last round: no convergence test to make
         durations.append(GridLaw(grid.s, np.sqrt(x), "topp").duration)

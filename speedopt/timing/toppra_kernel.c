@@ -404,3 +404,88 @@ int topp_rows_passes(const row_params *P, const row_points *right, const row_poi
     free(rows);
     return status;
 }
+
+/* ---- the tangent points from the estimate, then the passes (speedopt.timing.topp.estimated_passes) ---- */
+
+/* numpy's clip, minimum and maximum of float64 (NaN in, NaN out) and Python's min(p, q) */
+static double np_clip(double x, double lo, double hi) {
+    double m = isnan(x) ? x : (x > lo ? x : lo);
+    return isnan(m) ? m : (m < hi ? m : hi);
+}
+static double np_min(double p, double q) { return (isnan(p) || isnan(q)) ? NAN : (p <= q ? p : q); }
+#define UNIT_MAX 1e4  /* topp._estimate_from's clip of the path accelerations at rest */
+
+/* topp._estimate_from: x (n,) from the rows' bounds per point (cap, u_up, u_dn; overwritten). */
+static void estimate_from(long n, const double *s, double *cap, double *u_up, double *u_dn, const double *xbound,
+                          double x_start, double x_end, double *x) {
+    long i;
+    double gain, loss, run, t;
+    for (i = 0; i < n; i++) {
+        cap[i] = np_min(np_max(cap[i], 0.0), xbound[i]);
+        u_up[i] = np_clip(u_up[i], 0.0, UNIT_MAX);
+        u_dn[i] = np_clip(u_dn[i], 0.0, UNIT_MAX);
+    }
+    /* forward: gain_i = cumsum of 2 ds u_up (gain_0 = 0), fwd = gain + running min of (start - gain) */
+    gain = 0.0;
+    run = PY_MIN(cap[0], x_start) - gain;
+    x[0] = gain + run;
+    for (i = 1; i < n; i++) {
+        t = (2 * (s[i] - s[i - 1])) * u_up[i - 1];
+        gain = i == 1 ? t : gain + t;
+        run = np_min(run, cap[i] - gain);
+        x[i] = gain + run;
+    }
+    /* backward: loss_i = the sum from the end of 2 ds u_dn of the next point (loss_{n-1} = 0) */
+    loss = 0.0;
+    run = PY_MIN(cap[n - 1], x_end) - loss;
+    x[n - 1] = np_min(x[n - 1], loss + run);
+    for (i = n - 2; i >= 0; i--) {
+        t = (2 * (s[i + 1] - s[i])) * u_dn[i + 1];
+        loss = i == n - 2 ? t : loss + t;
+        run = np_min(run, cap[i] - loss);
+        x[i] = np_min(x[i], loss + run);
+    }
+}
+
+/* topp._power_tangent at x0 (n points): g0 = c0 / r0, g1 = c1 / r0^3, r0 = sqrt(clip(x0, X_FLOOR, x_creep)) */
+static void power_tangent(long n, const double *x0, const double *x_creep, double c0, double c1, double *g0,
+                          double *g1) {
+    long i;
+    double r0;
+    for (i = 0; i < n; i++) {
+        r0 = sqrt(np_clip(x0[i], X_FLOOR, x_creep[i]));
+        g0[i] = c0 / r0;
+        g1[i] = c1 / pow(r0, 3.0);
+    }
+}
+
+/* The estimate's tangent points x0 (n,) from the rows of `right` without tangent points (P0), the
+   power tangents at them (P1->has_power: c0 = 1.5 P, c1 = -0.5 P, x_creep per point of right and
+   of left) into g0, g1 (right) and g0l, g1l (left, at the points redo names; x0l = x0 there),
+   then topp_rows_passes with the rows of P1.  The same status codes; -1 when out of memory. */
+int topp_estimate_passes(const row_params *P0, const row_params *P1, const row_points *right, const row_points *left,
+                         const long *redo, const double *s, const long *left_index, const double *xbound,
+                         double x_start, double x_end, double c0, double c1, const double *x_creep,
+                         const double *x_creep_left, double *x0, double *g0, double *g1, double *x0l, double *g0l,
+                         double *g1l, double *K, double *xs) {
+    long n = right->n, nl = left->n, l;
+    row_points R = *right, L = *left;
+    double *bounds = malloc(sizeof(double) * (size_t)(3 * n));
+    int status;
+    if (bounds == NULL) return -1;
+    R.x0 = NULL;
+    status = row_bounds(P0, &R, bounds, bounds + n, bounds + 2 * n);
+    if (status == 0) estimate_from(n, s, bounds, bounds + n, bounds + 2 * n, xbound, x_start, x_end, x0);
+    free(bounds);
+    if (status < 0) return status;
+    for (l = 0; l < nl; l++) x0l[l] = x0[redo[l]];
+    R.x0 = x0;
+    L.x0 = x0l;
+    if (P1->has_power) {
+        power_tangent(n, x0, x_creep, c0, c1, g0, g1);
+        power_tangent(nl, x0l, x_creep_left, c0, c1, g0l, g1l);
+        R.g0 = g0; R.g1 = g1;
+        L.g0 = g0l; L.g1 = g1l;
+    }
+    return topp_rows_passes(P1, &R, &L, s, left_index, xbound, x_start, x_end, K, xs);
+}

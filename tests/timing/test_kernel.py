@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +16,7 @@ from speedopt.paths import paper_helix
 from speedopt.paths.blend import blend_corners
 from speedopt.retime import read_lines, retime_gcode
 from speedopt.timing import default_limits, kernel, topp
-from speedopt.timing.grid import SPEED_CAP, make_grid, path_grid_pair, velocity_bound_x
+from speedopt.timing.grid import SPEED_CAP, PathGrid, make_grid, path_grid_pair, velocity_bound_x
 from speedopt.timing.topp import topp_profile
 
 DATA = Path(__file__).parents[1] / "data"
@@ -27,18 +27,40 @@ pytestmark = pytest.mark.skipif(kernel.load_kernel() is None, reason="no C compi
 
 def _recorded(run) -> list[tuple]:
     """The arguments of every TOPP-RA pass ``run()`` asks for (``topp.source_passes``: the rows'
-    sources, tangent points and bounds)."""
-    calls, passes = [], topp.source_passes
+    sources, tangent points and bounds).  A pass at the estimate's tangent points
+    (``topp.estimated_passes``, one kernel call for the estimate and the passes) is first held
+    to the same steps one by one (the numpy estimate, then the kernel's passes at it: the same
+    tangent points, profile and controllable sets bit for bit), then recorded as those steps'
+    ``source_passes`` arguments."""
+    calls, passes, estimated = [], topp.source_passes, topp.estimated_passes
 
     def record(*args):
         calls.append(args)
         return passes(*args)
 
-    topp.source_passes = record
+    def record_estimated(*args):
+        sd, K, x0 = estimated(*args)
+        s, right, left, redo, xbound, sd_start, sd_end = args
+        lib = kernel.load_kernel()
+        kernel.KERNEL.loaded[:] = [None]  # the estimate in numpy
+        try:
+            x0_ref = topp._source_estimate(right, xbound, sd_start, sd_end)
+        finally:
+            kernel.KERNEL.loaded[:] = [lib]
+        assert np.array_equal(x0, x0_ref, equal_nan=True)
+        problem = (s, right, left, redo, x0_ref, xbound, sd_start, sd_end)
+        sd_ref, K_ref = passes(*problem)
+        assert (sd is None) == (sd_ref is None)
+        assert sd is None or np.array_equal(sd.view(np.int64), sd_ref.view(np.int64))
+        assert np.array_equal(K.view(np.int64), K_ref.view(np.int64))
+        calls.append(problem)
+        return sd, K, x0
+
+    topp.source_passes, topp.estimated_passes = record, record_estimated
     try:
         run()
     finally:
-        topp.source_passes = passes
+        topp.source_passes, topp.estimated_passes = passes, estimated
     return calls
 
 
@@ -103,6 +125,8 @@ def test_kernel_matches_toppra_on_random_paths(machine):
         path = blend_corners(_zigzag_moves(rng, 6), 0.02e-3)
         sd = (0.0, 0.0) if trial % 2 else (0.0, float(rng.uniform(0.0, 0.05)))
         problems += _recorded(lambda p=path, v=sd: topp_profile(p, machine, limits, 300, *v))
+        problems += _recorded(lambda p=path, v=sd: topp_profile(p, machine, limits, 300, *v, max_rounds=2,
+                                                                estimate_start=True))
     _assert_same(problems)
 
 
@@ -165,6 +189,15 @@ def test_rows_built_in_c_are_constraint_rows(machine, friction, limits):
     source = topp.RowSource(grid, machine, limits, xbound, flags, None)
     empty = topp.RowSource(left, machine, limits, xbound, flags, None)
     _assert_same([(grid.s, source, empty, np.zeros(0, dtype=int), x, xbound, 0.0, 0.0) for x in (None, x0)])
+    # at the estimate's tangent points, in one kernel call, with left rows at some points
+    redo = np.array([1, 40, 41, 150, grid.n - 1])
+    power_rows = limits.power is not None
+    source = topp.RowSource(grid, machine, limits, xbound, flags, power_rows)
+    left_sub = topp.RowSource(PathGrid(*(np.take(getattr(left, f.name), redo, axis=0) for f in fields(PathGrid))),
+                              machine, limits, xbound[redo], flags[redo], power_rows)
+    for sd_start in (0.0, 0.05):
+        assert len(_recorded(lambda v=sd_start: topp.estimated_passes(grid.s, source, left_sub, redo, xbound, v,
+                                                                       0.0))) == 1
 
 
 def _divide_always_kernel():
