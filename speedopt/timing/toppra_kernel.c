@@ -19,6 +19,7 @@
 
 #include <math.h>
 #include <stdlib.h>
+#include <string.h>
 
 #define TINY 1e-10    /* the solver's tolerances */
 #define SMALL 1e-8
@@ -47,17 +48,19 @@ typedef struct {
     long active[2];
 } lp_sol;
 
-/* max v0 t subject to a t + b <= 0, low <= t <= high (v0 <= 0 or about 0: the smallest t). */
-static lp_sol lp1(double v0, long m, const double *a, const double *b, double low, double high) {
+/* max v0 t subject to a t + (bx x + cx) <= 0, low <= t <= high (v0 <= 0 or about 0: the
+   smallest t); the constant of each row is worked out only where the row bounds t. */
+static lp_sol lp1(double v0, long m, const double *a, const double *bx, const double *cx, double x, double low,
+                  double high) {
     lp_sol s;
     double lo = low, hi = high, t;
     long alo = -1, ahi = -2, i;
     for (i = 0; i < m; i++) {
         if (a[i] > TINY) {
-            t = -b[i] / a[i];
+            t = -(bx[i] * x + cx[i]) / a[i];
             if (t < hi) { hi = t; ahi = i; }
         } else if (a[i] < -TINY) {
-            t = -b[i] / a[i];
+            t = -(bx[i] * x + cx[i]) / a[i];
             if (t > lo) { lo = t; alo = i; }
         }
     }
@@ -68,78 +71,78 @@ static lp_sol lp1(double v0, long m, const double *a, const double *b, double lo
 }
 
 /* max v . (u, x) subject to a u + b x + c <= 0 (m rows) and low <= (u, x) <= high; Seidel's
-   incremental algorithm, rows taken in the order of the warm start hint `warm` first. */
+   incremental algorithm, the rows in the order of the warm start hint `warm` first (when it
+   names two different rows), then all others in their order. */
+#define NO_ROW (-100)  /* no row bounds the projected problem (a failure) */
+/* One row (aj, bj, cj) of the projected 1-variable problem on t: each row is a1 t + b1 <= 0 with
+   a1 = +-1 (or none), for which lp1's -b1 / a1 is t_j exactly, so its strict min and max are
+   taken here in the same order.  A row whose t_j provably cannot move the bound skips its
+   division (BEYOND): the same bounds and binding rows, bit for bit.  `code`: the row's index
+   (>= 0) or the box bound's (-1 .. -4). */
+#define PROJECT(aj, bj, cj, code) do {                                                             \
+        den = dt0 * (aj) + dt1 * (bj);                                                             \
+        num = (cj) + zp1 * (bj) + zp0 * (aj);                                                      \
+        if (den > TINY) {                                                                          \
+            q = phi * den;                                                                         \
+            if (!BEYOND(-num, q)) { t = -num / den; if (t < phi) { phi = t; pahi = (code); } }     \
+        } else if (den < -TINY) {                                                                  \
+            q = plo * den;                                                                         \
+            if (!BEYOND(-num, q)) { t = -num / den; if (t > plo) { plo = t; palo = (code); } }     \
+        } else if (num > SMALL) {                                                                  \
+            return s; /* parallel and infeasible */                                                \
+        }                                                                                          \
+    } while (0)
+#define PROJECT_RANGE(from, to) for (j = (from); j < (to); j++) PROJECT(a[j], b[j], c[j], j)
+
 static lp_sol lp2(const double *v, long m, const double *a, const double *b, const double *c,
-                  const double *low, const double *high, const long *warm,
-                  long *order) {
-    lp_sol s, s1;
-    double cur[2], zp[2], dt[2], v1, aj, bj, cj, den, num, q, t, d2, plo, phi;
-    long i, j, k, m1, row = 2, palo, pahi;
+                  const double *low, const double *high, const long *warm) {
+    lp_sol s;
+    double cur[2], zp0, zp1, dt0, dt1, v1, den, num, q, t, d2, plo, phi, x1;
+    long i, j, g, h, palo, pahi, bound, nseg = 1, from[5], to[5];
     s.ok = 0;
     for (i = 0; i < 2; i++) {
         if (low[i] > high[i]) return s;
         if (v[i] > TINY) { cur[i] = high[i]; s.active[i] = i == 0 ? -2 : -4; }
         else { cur[i] = low[i]; s.active[i] = i == 0 ? -1 : -3; }
     }
+    /* the order as ranges of rows: w1, w0, then the others in their order; or all in order */
+    from[0] = 0; to[0] = m;
     if (warm[0] >= 0 && warm[0] < m && warm[1] >= 0 && warm[1] < m && warm[0] != warm[1]) {
-        order[0] = warm[1];
-        order[1] = warm[0];
-        for (i = 0; i < m; i++)
-            if (i != warm[0] && i != warm[1]) order[row++] = i;
-    } else {
-        for (i = 0; i < m; i++) order[i] = i;
+        long lo_w = warm[0] < warm[1] ? warm[0] : warm[1], hi_w = warm[0] < warm[1] ? warm[1] : warm[0];
+        from[0] = warm[1]; to[0] = warm[1] + 1;
+        from[1] = warm[0]; to[1] = warm[0] + 1;
+        from[2] = 0; to[2] = lo_w;
+        from[3] = lo_w + 1; to[3] = hi_w;
+        from[4] = hi_w + 1; to[4] = m;
+        nseg = 5;
     }
-    for (k = 0; k < m; k++) {
-        i = order[k];
-        if (a[i] * cur[0] + b[i] * cur[1] + c[i] < TINY) continue;
-        s.active[0] = i;
-        d2 = a[i] * a[i] + b[i] * b[i];
-        zp[0] = -a[i] * c[i] / d2;
-        zp[1] = -b[i] * c[i] / d2;
-        dt[0] = -b[i];
-        dt[1] = a[i];
-        v1 = dt[0] * v[0] + dt[1] * v[1];
-        /* The projected 1-variable problem on t (the rows before k, then the box), solved as its
-           rows come: each row is a1 t + b1 <= 0 with a1 = +-1 (or none), for which lp1's -b1 / a1
-           is t_j exactly, so its strict min and max are taken here in the same order.  A row
-           whose t_j provably cannot move the bound skips its division (BEYOND): the same bounds
-           and active rows, bit for bit, at a fraction of the divisions. */
-        m1 = 4 + k;
-        plo = -BIG; phi = BIG; palo = -1; pahi = -2;
-        for (j = 0; j < m1; j++) {
-            if (j < k) { aj = a[order[j]]; bj = b[order[j]]; cj = c[order[j]]; }
-            else if (j == k) { aj = -1; bj = 0; cj = low[0]; }
-            else if (j == k + 1) { aj = 1; bj = 0; cj = -high[0]; }
-            else if (j == k + 2) { aj = 0; bj = -1; cj = low[1]; }
-            else { aj = 0; bj = 1; cj = -high[1]; }
-            den = dt[0] * aj + dt[1] * bj;
-            num = cj + zp[1] * bj + zp[0] * aj;
-            if (den > TINY) {
-                q = phi * den;
-                if (!BEYOND(-num, q)) {
-                    t = -num / den;
-                    if (t < phi) { phi = t; pahi = j; }
-                }
-            } else if (den < -TINY) {
-                q = plo * den;
-                if (!BEYOND(-num, q)) {
-                    t = -num / den;
-                    if (t > plo) { plo = t; palo = j; }
-                }
-            } else if (num > SMALL) {
-                return s; /* parallel and infeasible */
-            }
+    for (g = 0; g < nseg; g++) {
+        for (i = from[g]; i < to[g]; i++) {
+            if (a[i] * cur[0] + b[i] * cur[1] + c[i] < TINY) continue;
+            s.active[0] = i;
+            d2 = a[i] * a[i] + b[i] * b[i];
+            zp0 = -a[i] * c[i] / d2;
+            zp1 = -b[i] * c[i] / d2;
+            dt0 = -b[i];
+            dt1 = a[i];
+            v1 = dt0 * v[0] + dt1 * v[1];
+            /* the projected problem: the rows before this one in the order, then the box */
+            plo = -BIG; phi = BIG; palo = NO_ROW; pahi = NO_ROW;
+            for (h = 0; h < g; h++) PROJECT_RANGE(from[h], to[h]);
+            PROJECT_RANGE(from[g], i);
+            PROJECT(-1, 0, low[0], -1);
+            PROJECT(1, 0, -high[0], -2);
+            PROJECT(0, -1, low[1], -3);
+            PROJECT(0, 1, -high[1], -4);
+            if (plo > phi) return s;
+            if (fabs(v1) < TINY || v1 < 0) { x1 = plo; bound = palo; }
+            else { x1 = phi; bound = pahi; }
+            cur[0] = zp0 + x1 * dt0;
+            cur[1] = zp1 + x1 * dt1;
+            /* a bound of the projected problem itself (no row) counts as a failure */
+            if (bound == NO_ROW) return s;
+            s.active[1] = bound;
         }
-        s1.ok = !(plo > phi);
-        if (fabs(v1) < TINY || v1 < 0) { s1.x[0] = plo; s1.active[0] = palo; }
-        else { s1.x[0] = phi; s1.active[0] = pahi; }
-        if (!s1.ok) return s;
-        cur[0] = zp[0] + s1.x[0] * dt[0];
-        cur[1] = zp[1] + s1.x[0] * dt[1];
-        /* a bound of the projected problem itself (negative index) counts as a failure */
-        if (s1.active[0] >= 0 && s1.active[0] < k) s.active[1] = order[s1.active[0]];
-        else if (s1.active[0] >= k && s1.active[0] <= k + 3) s.active[1] = -1 - (s1.active[0] - k);
-        else return s;
     }
     s.ok = 1;
     s.x[0] = cur[0];
@@ -166,6 +169,26 @@ static void stage_rows(long i, long r, double two_ds, const double *a, const dou
     }
 }
 
+/* stage_rows for rows with no -0 (normalised: + 0.0 changes none of them, nor qa + two_ds qb) */
+static void stage_rows_normalised(long i, long r, double two_ds, const double *a, const double *b, const double *c,
+                                  const long *left_index, const double *la, const double *lb, const double *lc,
+                                  double *A, double *B, double *C) {
+    const double *qa, *qb, *qc;
+    long j, li = left_index[i + 1];
+    if (li < 0) { qa = a + (i + 1) * r; qb = b + (i + 1) * r; qc = c + (i + 1) * r; }
+    else { qa = la + li * r; qb = lb + li * r; qc = lc + li * r; }
+    memcpy(A, a + i * r, sizeof(double) * (size_t)r);
+    memcpy(B, b + i * r, sizeof(double) * (size_t)r);
+    memcpy(C, c + i * r, sizeof(double) * (size_t)r);
+    for (j = 0; j < r; j++) A[r + j] = qa[j] + two_ds * qb[j];
+    memcpy(B + r, qb, sizeof(double) * (size_t)r);
+    memcpy(C + r, qc, sizeof(double) * (size_t)r);
+}
+
+static int passes_impl(long n, long r, const double *s, const double *a, const double *b, const double *c,
+                       const long *left_index, const double *la, const double *lb, const double *lc,
+                       const double *xbound, double x_start, double x_end, double *K, double *xs, int normalised);
+
 /* Backward pass (controllable sets K, (n, 2)) then forward pass (x = sd^2, (n,)).
    Returns 0: done (x may hold NaN where the forward pass gave up after MAX_TRIES),
    1: a controllable set is empty or not a number (K up to there, zeros before it),
@@ -173,26 +196,30 @@ static void stage_rows(long i, long r, double two_ds, const double *a, const dou
 int topp_passes(long n, long r, const double *s, const double *a, const double *b, const double *c,
                 const long *left_index, const double *la, const double *lb, const double *lc,
                 const double *xbound, double x_start, double x_end, double *K, double *xs) {
+    return passes_impl(n, r, s, a, b, c, left_index, la, lb, lc, xbound, x_start, x_end, K, xs, 0);
+}
+
+static int passes_impl(long n, long r, const double *s, const double *a, const double *b, const double *c,
+                       const long *left_index, const double *la, const double *lb, const double *lc,
+                       const double *xbound, double x_start, double x_end, double *K, double *xs, int normalised) {
     long m = 2 + 2 * r, i, j, tries = 0;
     long warm_upper[2] = {0, 0}, warm_lower[2] = {0, 0};
-    double *A, *B, *C, *bx, low[2], high[2], v[2], ds, x_next, u;
-    long *order;
+    double *A, *B, *C, low[2], high[2], v[2], ds, x_next, u;
     lp_sol hi, lo, fw;
     int status = 0;
 
-    A = malloc(sizeof(double) * (size_t)(4 * m));
-    order = malloc(sizeof(long) * (size_t)m);
-    if (A == NULL || order == NULL) { free(A); free(order); return -1; }
+    A = malloc(sizeof(double) * (size_t)(3 * m));
+    if (A == NULL) return -1;
     B = A + m;
     C = B + m;
-    bx = C + m;  /* the forward pass's 1-variable rows */
 
     for (i = 0; i < n; i++) { K[2 * i] = 0.0; K[2 * i + 1] = 0.0; }
     K[2 * (n - 1)] = x_end;
     K[2 * (n - 1) + 1] = x_end;
     for (i = n - 2; i >= 0; i--) {
         ds = s[i + 1] - s[i];
-        stage_rows(i, r, 2 * ds, a, b, c, left_index, la, lb, lc, A + 2, B + 2, C + 2);
+        (normalised ? stage_rows_normalised : stage_rows)(i, r, 2 * ds, a, b, c, left_index, la, lb, lc, A + 2, B + 2,
+                                                          C + 2);
         A[0] = -2 * ds; B[0] = -1.0; C[0] = K[2 * (i + 1)];
         A[1] = 2 * ds;  B[1] = 1.0;  C[1] = -K[2 * (i + 1) + 1];
         low[0] = -VAR_MAX;
@@ -202,10 +229,10 @@ int topp_passes(long n, long r, const double *s, const double *a, const double *
         v[0] = -1e-9; v[1] = 1.0;   /* largest x */
         /* toppra keeps one warm start for objectives minimising x (its "upper" solver) and one
            for those maximising it (the "lower" one) */
-        hi = lp2(v, m, A, B, C, low, high, warm_lower, order);
+        hi = lp2(v, m, A, B, C, low, high, warm_lower);
         if (hi.ok) { warm_lower[0] = hi.active[0]; warm_lower[1] = hi.active[1]; }
         v[0] = 1e-9; v[1] = -1.0;   /* smallest x */
-        lo = lp2(v, m, A, B, C, low, high, warm_upper, order);
+        lo = lp2(v, m, A, B, C, low, high, warm_upper);
         if (lo.ok) { warm_upper[0] = lo.active[0]; warm_upper[1] = lo.active[1]; }
         K[2 * i] = lo.ok ? lo.x[1] : NAN;
         K[2 * i + 1] = hi.ok ? hi.x[1] : NAN;
@@ -217,13 +244,13 @@ int topp_passes(long n, long r, const double *s, const double *a, const double *
     xs[0] = x_start;
     for (i = 0; i < n - 1;) {
         ds = s[i + 1] - s[i];
-        stage_rows(i, r, 2 * ds, a, b, c, left_index, la, lb, lc, A + 2, B + 2, C + 2);
+        (normalised ? stage_rows_normalised : stage_rows)(i, r, 2 * ds, a, b, c, left_index, la, lb, lc, A + 2, B + 2,
+                                                          C + 2);
         A[0] = -2 * ds; B[0] = -1.0; C[0] = K[2 * (i + 1)];
         A[1] = 2 * ds;  B[1] = 1.0;  C[1] = -K[2 * (i + 1) + 1];
         if (isnan(xs[i])) { fw.ok = 0; }
         else {
-            for (j = 0; j < m; j++) bx[j] = B[j] * xs[i] + C[j];
-            fw = lp1(2 * ds, m, A, bx, -VAR_MAX, VAR_MAX);  /* largest u at this x */
+            fw = lp1(2 * ds, m, A, B, C, xs[i], -VAR_MAX, VAR_MAX);  /* largest u at this x */
         }
         if (!fw.ok) {
             if (tries < MAX_TRIES) {
@@ -243,7 +270,6 @@ int topp_passes(long n, long r, const double *s, const double *a, const double *
     }
 done:
     free(A);
-    free(order);
     return status;
 }
 
@@ -397,10 +423,14 @@ int topp_rows_passes(const row_params *P, const row_points *right, const row_poi
     double *rows = malloc(sizeof(double) * (size_t)(3 * (n + nl) * r));
     int status;
     if (rows == NULL) return -1;
+    long j, total;
     build_rows(P, right, rows, rows + n * r, rows + 2 * n * r);
     if (left->n > 0) build_rows(P, left, rows + 3 * n * r, rows + 3 * n * r + nl * r, rows + 3 * n * r + 2 * nl * r);
-    status = topp_passes(n, r, s, rows, rows + n * r, rows + 2 * n * r, left_index, rows + 3 * n * r,
-                         rows + 3 * n * r + nl * r, rows + 3 * n * r + 2 * nl * r, xbound, x_start, x_end, K, xs);
+    /* + 0.0 once here (what stage_rows adds per stage): -0 becomes +0, nothing else changes */
+    total = 3 * (n + (left->n > 0 ? nl : 0)) * r;
+    for (j = 0; j < total; j++) rows[j] = rows[j] + 0.0;
+    status = passes_impl(n, r, s, rows, rows + n * r, rows + 2 * n * r, left_index, rows + 3 * n * r,
+                         rows + 3 * n * r + nl * r, rows + 3 * n * r + 2 * nl * r, xbound, x_start, x_end, K, xs, 1);
     free(rows);
     return status;
 }
