@@ -42,6 +42,10 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.build_rows.argtypes = [pp, gp, dp, dp, dp]
     lib.row_bounds.restype = ctypes.c_int
     lib.row_bounds.argtypes = [pp, gp, dp, dp, dp]
+    lib.normal_rows.restype = None
+    lib.normal_rows.argtypes = [ctypes.c_long, dp, dp, ctypes.c_double, ctypes.c_long, dp]
+    lib.creep_bound.restype = None
+    lib.creep_bound.argtypes = [ctypes.c_long, dp, dp, dp, ctypes.c_double, ctypes.c_double, ctypes.c_double, dp]
     lib.topp_estimate_passes.restype = ctypes.c_int
     lib.topp_estimate_passes.argtypes = [pp, pp, gp, gp, lp, dp, lp, dp, ctypes.c_double, ctypes.c_double,
                                          ctypes.c_double, ctypes.c_double, dp, dp, dp, dp, dp, dp, dp, dp, dp, dp]
@@ -183,3 +187,22 @@ def topp_estimate_passes(lib, params: tuple[RowParams, RowParams], right: RowPoi
     if status < 0:
         raise MemoryError("TOPP-RA kernel: out of memory")
     return status, x, K, x0
+
+
+def normal_rows(lib, normal: np.ndarray, dirs: np.ndarray, mu: float) -> np.ndarray:
+    """mu (d . N) per point, drive and direction, (n, 4, m): ``normal`` (n, 4, 3) the normal
+    reaction coefficients, ``dirs`` (4, m, 3) each drive's directions; each dot product
+    accumulated with fused multiply-adds in the order of its terms (as a BLAS matrix product
+    does: :func:`speedopt.timing.topp.compiled_normals_exact` checks it before they are used)."""
+    n, m = len(normal), dirs.shape[1]
+    out = np.empty((n, 4, m))
+    lib.normal_rows(n, _rows(normal), _rows(dirs), float(mu), m, out)
+    return out
+
+
+def creep_bound(lib, c: np.ndarray, k: np.ndarray, normal_c: np.ndarray, coulomb: float, mu: float,
+                power: float) -> np.ndarray:
+    """:func:`speedopt.timing.topp.power_speed_bound` squared, per point (the same values)."""
+    out = np.empty(len(c))
+    lib.creep_bound(len(c), _rows(c), _rows(k), _rows(normal_c), float(coulomb), float(mu), float(power), out)
+    return out

@@ -194,9 +194,15 @@ class RowSource:
         return bool(self._live.any()) if self.power_rows is None else bool(self.power_rows)
 
     def _creep(self) -> np.ndarray:
-        """x at which the creeping forces alone reach the power limit (:func:`power_speed_bound` ** 2)."""
+        """x at which the creeping forces alone reach the power limit (:func:`power_speed_bound` ** 2,
+        in the kernel where there is one: the same values)."""
         if self._x_creep is None:
-            self._x_creep = power_speed_bound(self.grid, self.machine, self.limits.power) ** 2
+            lib, grid, fr = load_kernel(), self.grid, self.machine.friction
+            if lib is not None:
+                self._x_creep = kernel.creep_bound(lib, grid.c, grid.k, grid.normal_c, fr.coulomb,
+                                                   fr.normal_coefficient, self.limits.power)
+            else:
+                self._x_creep = power_speed_bound(grid, self.machine, self.limits.power) ** 2
         return self._x_creep
 
     def _kernel_params(self, with_x0: bool) -> kernel.RowParams:
@@ -217,10 +223,16 @@ class RowSource:
         grid = self.grid
         if self._normals is None:  # (n, 4, m_dirs) each, computed as constraint_rows does
             m_dirs = NORMAL_DIRECTIONS if self.machine.friction.normal_coefficient > 0 else 1
-            polygon = _polygon(self.machine, m_dirs)
-            self._normals = [np.empty((grid.n, 4, m_dirs)) for _ in range(3)]
-            for i in range(4):
-                _normal_rows(grid, i, polygon, tuple(x[:, i] for x in self._normals))
+            lib = load_kernel()
+            if lib is not None and grid.n >= 2 and compiled_normals_exact(self.machine, m_dirs):
+                mu, dirs = _polygon_array(self.machine, m_dirs)
+                self._normals = [kernel.normal_rows(lib, coef, dirs, mu)
+                                 for coef in (grid.normal_a, grid.normal_b, grid.normal_c)]
+            else:
+                polygon = _polygon(self.machine, m_dirs)
+                self._normals = [np.empty((grid.n, 4, m_dirs)) for _ in range(3)]
+                for i in range(4):
+                    _normal_rows(grid, i, polygon, tuple(x[:, i] for x in self._normals))
         na, nb, nc = self._normals
         return kernel.row_points(grid.n, {
             "a": grid.a, "b": grid.b, "c": grid.c, "k": grid.k, "k2": grid.k2, "na": na, "nb": nb, "nc": nc,
@@ -292,6 +304,35 @@ def _normal_rows(grid: PathGrid, i: int, polygon: tuple[float, list[np.ndarray]]
     for coef, o in zip(coefs, out, strict=True):
         np.multiply(mu, coef[:, i] @ d.T, out=o)
     return out
+
+
+@lru_cache(maxsize=32)
+def _polygon_array(machine: Machine, m_dirs: int) -> tuple[float, np.ndarray]:
+    """:func:`_polygon` with the directions of the four drives stacked, (4, M, 3)."""
+    mu, dirs = _polygon(machine, m_dirs)
+    return mu, np.ascontiguousarray(np.stack(dirs))
+
+
+@lru_cache(maxsize=32)
+def compiled_normals_exact(machine: Machine, m_dirs: int) -> bool:
+    """Whether the kernel's polygon rows (:func:`kernel.normal_rows`) are :func:`_normal_rows`'
+    bit for bit on this machine's BLAS, checked once on random coefficients of several grid
+    sizes (numpy's matrix product of at least two points: fused multiply-adds in the order of the
+    terms); where not, :class:`RowSource` uses numpy's."""
+    lib = load_kernel()
+    if lib is None:
+        return False
+    rng = np.random.default_rng(0)
+    mu, dirs = _polygon_array(machine, m_dirs)
+    polygon = _polygon(machine, m_dirs)
+    for n in (2, 3, 5, 8, 17, 64, 301, 2000):
+        coefs = [rng.normal(size=(n, 4, 3)) * 10.0 ** rng.uniform(-4, 4, size=(n, 4, 3)) for _ in range(3)]
+        grid = PathGrid(*([None] * 7), *coefs, None, None)
+        for i in range(4):
+            ours = [kernel.normal_rows(lib, coef, dirs, mu)[:, i] for coef in coefs]
+            if any(not np.array_equal(a, b) for a, b in zip(ours, _normal_rows(grid, i, polygon), strict=True)):
+                return False
+    return True
 
 
 def _power_tangent(grid: PathGrid, machine: Machine, power: float, x0: np.ndarray,

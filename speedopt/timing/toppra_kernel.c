@@ -519,3 +519,58 @@ int topp_estimate_passes(const row_params *P0, const row_params *P1, const row_p
     }
     return topp_rows_passes(P1, &R, &L, s, left_index, xbound, x_start, x_end, K, xs);
 }
+
+/* ---- what the rows are built from, worked out from the grid (speedopt.timing.topp.RowSource) ---- */
+
+/* mu sec(pi/M) (d_m . N) of every point, drive and direction: out (n, 4, m_dirs) from the normal
+   reaction coefficients N (n, 4, 3) and the directions dirs (4, m_dirs, 3), each dot product as
+   the BLAS's matrix product accumulates it (fused multiply-adds in the order of the three terms;
+   speedopt.timing.topp.normal_rows_exact checks that it is, once, before using this). */
+__attribute__((target("fma"))) static void normal_rows_fused(long n, const double *N, const double *dirs, double mu,
+                                                             long m_dirs, double *out) {
+    long p, i, j;
+    for (p = 0; p < n; p++)
+        for (i = 0; i < 4; i++) {
+            const double *x = N + (4 * p + i) * 3;
+            for (j = 0; j < m_dirs; j++) {
+                const double *y = dirs + (i * m_dirs + j) * 3;
+                out[(4 * p + i) * m_dirs + j] = mu * __builtin_fma(x[2], y[2], __builtin_fma(x[1], y[1], x[0] * y[0]));
+            }
+        }
+}
+
+static void normal_rows_libm(long n, const double *N, const double *dirs, double mu, long m_dirs, double *out) {
+    long p, i, j;
+    for (p = 0; p < n; p++)
+        for (i = 0; i < 4; i++) {
+            const double *x = N + (4 * p + i) * 3;
+            for (j = 0; j < m_dirs; j++) {
+                const double *y = dirs + (i * m_dirs + j) * 3;
+                out[(4 * p + i) * m_dirs + j] = mu * fma(x[2], y[2], fma(x[1], y[1], x[0] * y[0]));
+            }
+        }
+}
+
+void normal_rows(long n, const double *N, const double *dirs, double mu, long m_dirs, double *out) {
+    if (__builtin_cpu_supports("fma")) normal_rows_fused(n, N, dirs, mu, m_dirs, out);
+    else normal_rows_libm(n, N, dirs, mu, m_dirs, out);  /* the same values, more slowly */
+}
+
+/* topp.power_speed_bound(...) ** 2 per point: (P / max_i |k_i| (|c_i| + coulomb + mu |N_c,i|))^2 with
+   |N| = sqrt((N0^2 + N1^2) + N2^2) as numpy's norm sums it; NaN as numpy's max gives it. */
+void creep_bound(long n, const double *c, const double *k, const double *Nc, double coulomb, double mu, double power,
+                 double *out) {
+    long p, i;
+    double best, v, t;
+    const double *x;
+    for (p = 0; p < n; p++) {
+        best = 0.0;
+        for (i = 0; i < 4; i++) {
+            x = Nc + (4 * p + i) * 3;
+            v = fabs(k[4 * p + i]) * ((fabs(c[4 * p + i]) + coulomb) + mu * sqrt((x[0] * x[0] + x[1] * x[1]) + x[2] * x[2]));
+            best = i == 0 ? v : np_max(best, v);
+        }
+        t = power / best;
+        out[p] = t * t;
+    }
+}

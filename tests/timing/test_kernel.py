@@ -254,3 +254,32 @@ def test_skipped_divisions_change_no_bit(machine):
     lines = read_lines(DATA / "box-20mm.gcode")[:400]
     problems += _recorded(lambda: retime_gcode(lines, file="box-20mm.gcode"))
     assert _assert_bitwise_same_passes(problems, reference) >= 20
+
+
+def test_polygon_rows_and_creep_bound_in_c_are_numpys(machine):
+    """The kernel's polygon rows (where compiled_normals_exact holds) and creep bound equal
+    _normal_rows and power_speed_bound ** 2 bit for bit, on the helix's coefficients and on
+    random ones with drives at rest (k = 0: no bound) and a NaN."""
+    lib = kernel.load_kernel()
+    path = paper_helix()
+    grid, _, _ = path_grid_pair(path, machine, make_grid(path, 200))
+    rng = np.random.default_rng(5)
+    k = rng.normal(size=(50, 4))
+    k[:5] = 0.0
+    k[7, 2] = np.nan
+    random = replace(grid, c=rng.normal(size=(50, 4)), k=k, normal_c=rng.normal(size=(50, 4, 3)),
+                     normal_a=rng.normal(size=(50, 4, 3)), normal_b=rng.normal(size=(50, 4, 3)))
+    fr = machine.friction
+    for g in (grid, random):
+        with np.errstate(invalid="ignore"):
+            ours = kernel.creep_bound(lib, g.c, g.k, g.normal_c, fr.coulomb, fr.normal_coefficient, 3.0)
+            theirs = topp.power_speed_bound(g, machine, 3.0) ** 2
+        assert np.array_equal(ours.view(np.int64), theirs.view(np.int64))
+        if topp.compiled_normals_exact(machine, topp.NORMAL_DIRECTIONS):
+            mu, dirs = topp._polygon_array(machine, topp.NORMAL_DIRECTIONS)
+            for i in range(4):
+                theirs = topp._normal_rows(g, i, topp._polygon(machine, topp.NORMAL_DIRECTIONS))
+                for coef, want in zip((g.normal_a, g.normal_b, g.normal_c), theirs, strict=True):
+                    got = np.ascontiguousarray(kernel.normal_rows(lib, coef, dirs, mu)[:, i])
+                    assert np.array_equal(got.view(np.int64), want.view(np.int64))
+    assert np.isinf(ours[:5]).all() and np.isnan(ours[7])
