@@ -11,7 +11,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from ..arrays import clip
+from ..arrays import clip, row_max, row_sums
 from ..dynamics import dynamics_for
 from ..kinematics import pose_from_tip
 from ..machine import Machine
@@ -68,9 +68,9 @@ def refine_by_turning(path: ToolPath, s: np.ndarray, max_turn: float) -> np.ndar
     the largest drive force can sit anywhere inside it, so it needs points inside.
     """
     d = path.evaluate(s, 1)[:, :3]
-    norm = np.linalg.norm(d, axis=1, keepdims=True)
+    norm = np.sqrt(row_sums(d * d))[:, None]  # np.linalg.norm(d, axis=1)'s sums, column by column
     u = np.divide(d, norm, out=np.zeros_like(d), where=norm > 0)
-    turn = np.arccos(clip((u[1:] * u[:-1]).sum(axis=1), -1.0, 1.0))
+    turn = np.arccos(clip(row_sums(u[1:] * u[:-1]), -1.0, 1.0))
     turn[(norm[1:, 0] == 0) | (norm[:-1, 0] == 0)] = 0.0  # an A-only stretch: the tip does not turn
     extra = np.maximum(np.ceil(turn / max_turn).astype(int) - 1, 0)
     if not extra.any():
@@ -161,5 +161,5 @@ def velocity_bound_x(grid: PathGrid, velocity_limit: float | None, cap: float) -
     if velocity_limit is None:
         return np.full(grid.n, cap)
     with np.errstate(divide="ignore"):
-        x = (velocity_limit / np.abs(grid.k).max(axis=1)) ** 2
+        x = (velocity_limit / row_max(np.abs(grid.k))) ** 2
     return np.minimum(x, cap)

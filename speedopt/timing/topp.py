@@ -46,7 +46,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..arrays import clip
+from ..arrays import clip, row_any
 from ..errors import InfeasibleError, TimingError
 from ..machine import Limits, Machine
 from ..paths.base import ToolPath
@@ -174,11 +174,11 @@ class RowSource:
     (:meth:`rows`) or in the compiled kernel (:meth:`kernel_args`), bit-identical either way."""
 
     def __init__(self, grid: PathGrid, machine: Machine, limits: Limits, xbound_x: np.ndarray,
-                 reversals: np.ndarray, power_rows: bool | None = None):
+                 reversals: np.ndarray, power_rows: bool | None = None, live: np.ndarray | None = None):
         self.grid, self.machine, self.limits = grid, machine, limits
         self.xbound_x, self.reversals, self.power_rows = xbound_x, np.asarray(reversals, dtype=bool), power_rows
         self._normals = None
-        self._live = None
+        self._live = live  # power_can_bind(grid, limits, xbound_x), where the caller has it
         self._x_creep = None
         self._known_points: dict = {}  # kernel.row_points' converted arrays, shared by every call
 
@@ -664,13 +664,15 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     rest = np.union1d(at, ends).astype(int)
     # The left rows equal the right ones except at joins and where the reversal flags differ.
     rev_right, rev_left = (reversal_flags(g.k).astype(bool) for g in (grid, left))
-    redo = np.union1d(jumps, np.flatnonzero((rev_right != rev_left).any(axis=1)))
+    redo = np.union1d(jumps, np.flatnonzero(row_any(rev_right != rev_left)))
     left_sub = PathGrid(*(np.take(getattr(left, f.name), redo, axis=0) for f in fields(PathGrid)))
 
-    power_rows = bool(power_can_bind(grid, limits, xbound).any() or power_can_bind(left, limits, xbound).any())
+    live_right, live_left = power_can_bind(grid, limits, xbound), power_can_bind(left, limits, xbound)
+    power_rows = bool(live_right.any() or live_left.any())
 
-    right = RowSource(grid, machine, limits, xbound, rev_right, power_rows)
-    left_source = RowSource(left_sub, machine, limits, xbound[redo], rev_left[redo], power_rows)
+    right = RowSource(grid, machine, limits, xbound, rev_right, power_rows, live_right)
+    left_source = RowSource(left_sub, machine, limits, xbound[redo], rev_left[redo], power_rows,
+                            np.take(live_left, redo, axis=0))  # power_can_bind is row by row
 
     def solve(x0, estimated: bool = False):
         if estimated:  # at the estimate's tangent points
