@@ -94,6 +94,30 @@ static lp_sol lp1(double v0, long m, const double *a, const double *bx, const do
     } while (0)
 #define PROJECT_RANGE(from, to) for (j = (from); j < (to); j++) PROJECT(a[j], b[j], c[j], j)
 
+/* The first row i in [from, to) with a[i] u + b[i] x + c[i] < TINY false (NaN included), or `to`:
+   the same sums as row by row, four rows at a time in two-lane vectors (each lane rounds as a
+   scalar does; no fused multiply-adds). */
+typedef double pair __attribute__((vector_size(16)));
+static long first_violated(const double *a, const double *b, const double *c, double u, double x, long from,
+                           long to) {
+    long i = from;
+    pair uu = {u, u}, xx = {x, x}, pa, pb, pc, val, val2;
+    for (; i + 4 <= to; i += 4) {
+        __builtin_memcpy(&pa, a + i, sizeof pa);
+        __builtin_memcpy(&pb, b + i, sizeof pb);
+        __builtin_memcpy(&pc, c + i, sizeof pc);
+        val = pa * uu + pb * xx + pc;
+        __builtin_memcpy(&pa, a + i + 2, sizeof pa);
+        __builtin_memcpy(&pb, b + i + 2, sizeof pb);
+        __builtin_memcpy(&pc, c + i + 2, sizeof pc);
+        val2 = pa * uu + pb * xx + pc;
+        if (!(val[0] < TINY && val[1] < TINY && val2[0] < TINY && val2[1] < TINY)) break;
+    }
+    for (; i < to; i++)
+        if (!(a[i] * u + b[i] * x + c[i] < TINY)) return i;
+    return to;
+}
+
 static lp_sol lp2(const double *v, long m, const double *a, const double *b, const double *c,
                   const double *low, const double *high, const long *warm) {
     lp_sol s;
@@ -118,7 +142,8 @@ static lp_sol lp2(const double *v, long m, const double *a, const double *b, con
     }
     for (g = 0; g < nseg; g++) {
         for (i = from[g]; i < to[g]; i++) {
-            if (a[i] * cur[0] + b[i] * cur[1] + c[i] < TINY) continue;
+            i = first_violated(a, b, c, cur[0], cur[1], i, to[g]);
+            if (i == to[g]) break;
             s.active[0] = i;
             d2 = a[i] * a[i] + b[i] * b[i];
             zp0 = -a[i] * c[i] / d2;
@@ -526,8 +551,15 @@ int topp_estimate_passes(const row_params *P0, const row_params *P1, const row_p
    reaction coefficients N (n, 4, 3) and the directions dirs (4, m_dirs, 3), each dot product as
    the BLAS's matrix product accumulates it (fused multiply-adds in the order of the three terms;
    speedopt.timing.topp.normal_rows_exact checks that it is, once, before using this). */
-__attribute__((target("fma"))) static void normal_rows_fused(long n, const double *N, const double *dirs, double mu,
-                                                             long m_dirs, double *out) {
+#if defined(__x86_64__) || defined(__i386__)
+#define FUSED_TARGET __attribute__((target("fma")))  /* the instruction, where the CPU has it */
+#define HAS_FUSED() __builtin_cpu_supports("fma")
+#else
+#define FUSED_TARGET
+#define HAS_FUSED() 0  /* libm's fma: the instruction itself where the architecture always has it */
+#endif
+FUSED_TARGET static void normal_rows_fused(long n, const double *N, const double *dirs, double mu,
+                                           long m_dirs, double *out) {
     long p, i, j;
     for (p = 0; p < n; p++)
         for (i = 0; i < 4; i++) {
@@ -552,7 +584,7 @@ static void normal_rows_libm(long n, const double *N, const double *dirs, double
 }
 
 void normal_rows(long n, const double *N, const double *dirs, double mu, long m_dirs, double *out) {
-    if (__builtin_cpu_supports("fma")) normal_rows_fused(n, N, dirs, mu, m_dirs, out);
+    if (HAS_FUSED()) normal_rows_fused(n, N, dirs, mu, m_dirs, out);
     else normal_rows_libm(n, N, dirs, mu, m_dirs, out);  /* the same values, more slowly */
 }
 
