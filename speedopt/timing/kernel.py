@@ -47,8 +47,9 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.creep_bound.restype = None
     lib.creep_bound.argtypes = [ctypes.c_long, dp, dp, dp, ctypes.c_double, ctypes.c_double, ctypes.c_double, dp]
     lib.topp_estimate_passes.restype = ctypes.c_int
+    vp = ctypes.c_void_p  # an array's address or None
     lib.topp_estimate_passes.argtypes = [pp, pp, gp, gp, lp, dp, lp, dp, ctypes.c_double, ctypes.c_double,
-                                         ctypes.c_double, ctypes.c_double, dp, dp, dp, dp, dp, dp, dp, dp, dp, dp]
+                                         vp, vp, dp, dp, dp, dp, dp, dp, dp, dp]
 
 
 KERNEL = CKernel(SOURCE, "toppra_kernel", "SPEEDOPT_TOPP_KERNEL", _declare, "toppra is used")
@@ -92,7 +93,8 @@ class RowParams(ctypes.Structure):
     _fields_ = [(name, ctypes.c_double) for name in
                 ("force", "acceleration", "coulomb", "viscous", "sat_coulomb", "sign_rate3")] + \
                [(name, ctypes.c_long) for name in
-                ("has_force", "has_power", "has_acceleration", "has_x0", "m_dirs", "n_rows", "r")]
+                ("has_force", "has_power", "has_acceleration", "has_x0", "m_dirs", "n_rows", "r")] + \
+               [(name, ctypes.c_double) for name in ("polygon_mu", "normal_mu", "power")] + [("dirs", ctypes.c_void_p)]
 
 
 class RowPoints(ctypes.Structure):
@@ -100,11 +102,12 @@ class RowPoints(ctypes.Structure):
 
     _fields_ = [("n", ctypes.c_long)] + [(name, ctypes.c_void_p) for name in
                                          ("a", "b", "c", "k", "k2", "na", "nb", "nc", "reversal", "live", "x0",
-                                          "xmax", "g0", "g1")]
+                                          "xmax", "g0", "g1", "normal_a", "normal_b", "normal_c")]
 
 
 # what every call of one row source passes the same (the others depend on the tangent points)
-SHARED_POINTS = frozenset(("a", "b", "c", "k", "k2", "na", "nb", "nc", "reversal", "xmax"))
+SHARED_POINTS = frozenset(("a", "b", "c", "k", "k2", "na", "nb", "nc", "reversal", "xmax", "normal_a", "normal_b",
+                           "normal_c"))
 
 
 def row_points(n: int, arrays: dict[str, np.ndarray | None], known: dict | None = None) -> RowPoints:
@@ -167,23 +170,27 @@ def row_bounds(lib, params: RowParams, points: RowPoints) -> tuple[np.ndarray, n
 
 
 def topp_estimate_passes(lib, params: tuple[RowParams, RowParams], right: RowPoints, left: RowPoints, s: np.ndarray,
-                         redo: np.ndarray, xbound: np.ndarray, x_start: float, x_end: float, power: float,
-                         x_creep: tuple[np.ndarray, np.ndarray]) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+                         redo: np.ndarray, xbound: np.ndarray, x_start: float, x_end: float,
+                         x_creep: tuple[np.ndarray | None, np.ndarray | None]
+                         ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
     """Status, x (n,), K (n, 2) and the tangent points x0 (n,): the estimate of
     :func:`speedopt.timing.topp._estimate_from` on the bounds of ``right``'s rows without tangent
     points (``params[0]``), then :func:`topp_rows_passes` on the rows of ``params[1]`` at those
-    tangent points, with the power tangents there (``power`` (W) and ``x_creep`` per point of
-    ``right`` and ``left``, where ``params[1]`` has power rows), in one call."""
+    tangent points, with the power tangents there (where ``params[1]`` has power rows; ``x_creep``
+    per point of ``right`` and ``left``, None: :func:`creep_bound`'s, worked out in C), in one
+    call.  Points without polygon rows (``na`` None) get them from their raw coefficients
+    (:func:`normal_rows`)."""
     n, nl = right.n, left.n
     redo = np.ascontiguousarray(redo, dtype=np.int64)
     left_index = np.full(n, -1, dtype=np.int64)
     left_index[redo] = np.arange(len(redo), dtype=np.int64)
     x0, g0, g1, K, x = np.empty(n), np.empty(n), np.empty(n), np.zeros((n, 2)), np.zeros(n)
     x0l, g0l, g1l = np.empty(max(nl, 1)), np.empty(max(nl, 1)), np.empty(max(nl, 1))
+    creep = [None if c is None else _rows(c) for c in x_creep]
     status = lib.topp_estimate_passes(ctypes.byref(params[0]), ctypes.byref(params[1]), ctypes.byref(right),
                                       ctypes.byref(left), redo, _rows(s), left_index, _rows(xbound), float(x_start),
-                                      float(x_end), 1.5 * power, -0.5 * power, _rows(x_creep[0]), _rows(x_creep[1]),
-                                      x0, g0, g1, x0l, g0l, g1l, K, x)
+                                      float(x_end), *(None if c is None else c.__array_interface__["data"][0]
+                                                      for c in creep), x0, g0, g1, x0l, g0l, g1l, K, x)
     if status < 0:
         raise MemoryError("TOPP-RA kernel: out of memory")
     return status, x, K, x0

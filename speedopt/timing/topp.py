@@ -213,14 +213,30 @@ class RowSource:
         power = self._power(with_x0)
         per_side = n_rows * ((limits.force is not None) + power)
         r = 4 * (2 * per_side + 2 * (limits.acceleration is not None))
+        polygon_mu, dirs = _polygon_array(self.machine, m_dirs)
         return kernel.RowParams(
             force=limits.force or 0.0, acceleration=limits.acceleration or 0.0, coulomb=fr.coulomb,
             viscous=fr.viscous, sat_coulomb=math.tanh(3.0) * fr.coulomb, sign_rate3=3 * fr.sign_velocity_scale,
             has_force=limits.force is not None, has_power=power, has_acceleration=limits.acceleration is not None,
-            has_x0=with_x0, m_dirs=m_dirs, n_rows=n_rows, r=max(r, 1))
+            has_x0=with_x0, m_dirs=m_dirs, n_rows=n_rows, r=max(r, 1), polygon_mu=polygon_mu,
+            normal_mu=fr.normal_coefficient, power=limits.power or 0.0,
+            dirs=dirs.__array_interface__["data"][0])  # kept alive by _polygon_array's cache
 
-    def _kernel_points(self, power: bool, x0, g0, g1) -> kernel.RowPoints:
+    def _normals_in_kernel(self) -> bool:
+        """Whether the kernel can make this grid's polygon rows itself (:func:`compiled_normals_exact`)."""
+        m_dirs = NORMAL_DIRECTIONS if self.machine.friction.normal_coefficient > 0 else 1
+        return self.grid.n >= 2 and load_kernel() is not None and compiled_normals_exact(self.machine, m_dirs)
+
+    def _kernel_points(self, power: bool, x0, g0, g1, raw_normals: bool = False) -> kernel.RowPoints:
+        """The kernel's points; ``raw_normals``: the normal coefficients instead of the polygon rows
+        (for :func:`kernel.topp_estimate_passes`, where :meth:`_normals_in_kernel`)."""
         grid = self.grid
+        if raw_normals:
+            return kernel.row_points(grid.n, {
+                "a": grid.a, "b": grid.b, "c": grid.c, "k": grid.k, "k2": grid.k2, "na": None, "nb": None, "nc": None,
+                "reversal": self.reversals, "live": self._live if power else None, "x0": None, "xmax": self.xbound_x,
+                "g0": None, "g1": None, "normal_a": grid.normal_a, "normal_b": grid.normal_b,
+                "normal_c": grid.normal_c})
         if self._normals is None:  # (n, 4, m_dirs) each, computed as constraint_rows does
             m_dirs = NORMAL_DIRECTIONS if self.machine.friction.normal_coefficient > 0 else 1
             lib = load_kernel()
@@ -248,13 +264,16 @@ class RowSource:
             g0, g1 = _power_tangent(self.grid, self.machine, self.limits.power, x0, self._creep())
         return params, self._kernel_points(power, x0, g0, g1)
 
-    def kernel_estimate_args(self) -> tuple[kernel.RowParams, kernel.RowParams, kernel.RowPoints, np.ndarray]:
+    def kernel_estimate_args(self) -> tuple[kernel.RowParams, kernel.RowParams, kernel.RowPoints, np.ndarray | None]:
         """For :func:`kernel.topp_estimate_passes`: the row parameters without and with tangent
-        points, the points (the kernel fills in the tangent points and power tangents) and the
-        creep bound of the power tangents (:meth:`_creep`; ``xbound_x`` where there are no power rows)."""
+        points, the points (the kernel fills in the tangent points and power tangents, and the
+        polygon rows where :meth:`_normals_in_kernel`) and the creep bound of the power tangents
+        (None: the kernel works it out, the same values as :meth:`_creep`)."""
         p0, p1 = self._kernel_params(False), self._kernel_params(True)
         power = bool(p1.has_power)
-        return p0, p1, self._kernel_points(power, None, None, None), self._creep() if power else self.xbound_x
+        in_kernel = self._normals_in_kernel()
+        points = self._kernel_points(power, None, None, None, raw_normals=in_kernel)
+        return p0, p1, points, None if in_kernel or not power else self._creep()
 
 
 def power_can_bind(grid: PathGrid, limits: Limits, xbound_x: np.ndarray) -> np.ndarray:
@@ -499,9 +518,9 @@ def estimated_passes(s: np.ndarray, right: RowSource, left: RowSource, redo: np.
         x0 = _source_estimate(right, xbound, sd_start, sd_end)
         return (*source_passes(s, right, left, redo, x0, xbound, sd_start, sd_end), x0)
     p0, p1, points, creep = right.kernel_estimate_args()
-    left_points, left_creep = (left.kernel_estimate_args()[2:] if len(redo) else (kernel.RowPoints(0), np.zeros(1)))
+    left_points, left_creep = (left.kernel_estimate_args()[2:] if len(redo) else (kernel.RowPoints(0), None))
     status, x, K, x0 = kernel.topp_estimate_passes(lib, (p0, p1), points, left_points, s, redo, xbound, sd_start**2,
-                                                   sd_end**2, right.limits.power or 0.0, (creep, left_creep))
+                                                   sd_end**2, (creep, left_creep))
     with np.errstate(invalid="ignore"):  # sqrt of a rounding below 0 at a forced stop, as toppra's
         return (np.sqrt(x) if status == DONE else None), K, x0
 

@@ -315,6 +315,9 @@ typedef struct {
     double sat_coulomb, sign_rate3;    /* tanh(3) * coulomb, 3 * sign velocity scale */
     long has_force, has_power, has_acceleration, has_x0;
     long m_dirs, n_rows, r;            /* normal directions, rows per drive and side, rows per point */
+    double polygon_mu, normal_mu;      /* mu sec(pi/M) and mu (topp._polygon, friction.normal_coefficient) */
+    double power;                      /* the power limit (W), where has_power */
+    const double *dirs;                /* (4, m_dirs, 3): each drive's polygon directions */
 } row_params;
 
 typedef struct {
@@ -325,6 +328,7 @@ typedef struct {
     const unsigned char *live;         /* (n, 4): the power row can bind (has_power) */
     const double *x0, *xmax;           /* (n,): tangent points (has_x0), bound on x */
     const double *g0, *g1;             /* (n,): P / sqrt(x) >= g0 + g1 x (has_power) */
+    const double *normal_a, *normal_b, *normal_c;  /* (n, 4, 3): where na is NULL, na .. nc from these */
 } row_points;
 
 /* The r rows of point p, in constraint_rows' order: per drive, per side (+, -) its force then its
@@ -514,37 +518,6 @@ static void power_tangent(long n, const double *x0, const double *x_creep, doubl
     }
 }
 
-/* The estimate's tangent points x0 (n,) from the rows of `right` without tangent points (P0), the
-   power tangents at them (P1->has_power: c0 = 1.5 P, c1 = -0.5 P, x_creep per point of right and
-   of left) into g0, g1 (right) and g0l, g1l (left, at the points redo names; x0l = x0 there),
-   then topp_rows_passes with the rows of P1.  The same status codes; -1 when out of memory. */
-int topp_estimate_passes(const row_params *P0, const row_params *P1, const row_points *right, const row_points *left,
-                         const long *redo, const double *s, const long *left_index, const double *xbound,
-                         double x_start, double x_end, double c0, double c1, const double *x_creep,
-                         const double *x_creep_left, double *x0, double *g0, double *g1, double *x0l, double *g0l,
-                         double *g1l, double *K, double *xs) {
-    long n = right->n, nl = left->n, l;
-    row_points R = *right, L = *left;
-    double *bounds = malloc(sizeof(double) * (size_t)(3 * n));
-    int status;
-    if (bounds == NULL) return -1;
-    R.x0 = NULL;
-    status = row_bounds(P0, &R, bounds, bounds + n, bounds + 2 * n);
-    if (status == 0) estimate_from(n, s, bounds, bounds + n, bounds + 2 * n, xbound, x_start, x_end, x0);
-    free(bounds);
-    if (status < 0) return status;
-    for (l = 0; l < nl; l++) x0l[l] = x0[redo[l]];
-    R.x0 = x0;
-    L.x0 = x0l;
-    if (P1->has_power) {
-        power_tangent(n, x0, x_creep, c0, c1, g0, g1);
-        power_tangent(nl, x0l, x_creep_left, c0, c1, g0l, g1l);
-        R.g0 = g0; R.g1 = g1;
-        L.g0 = g0l; L.g1 = g1l;
-    }
-    return topp_rows_passes(P1, &R, &L, s, left_index, xbound, x_start, x_end, K, xs);
-}
-
 /* ---- what the rows are built from, worked out from the grid (speedopt.timing.topp.RowSource) ---- */
 
 /* mu sec(pi/M) (d_m . N) of every point, drive and direction: out (n, 4, m_dirs) from the normal
@@ -605,4 +578,61 @@ void creep_bound(long n, const double *c, const double *k, const double *Nc, dou
         t = power / best;
         out[p] = t * t;
     }
+}
+
+/* The polygon rows of G's points into buf (3 n 4 m_dirs) from its raw normal coefficients. */
+static void fill_normals(const row_params *P, row_points *G, double *buf) {
+    long size = G->n * 4 * P->m_dirs;
+    normal_rows(G->n, G->normal_a, P->dirs, P->polygon_mu, P->m_dirs, buf);
+    normal_rows(G->n, G->normal_b, P->dirs, P->polygon_mu, P->m_dirs, buf + size);
+    normal_rows(G->n, G->normal_c, P->dirs, P->polygon_mu, P->m_dirs, buf + 2 * size);
+    G->na = buf;
+    G->nb = buf + size;
+    G->nc = buf + 2 * size;
+}
+
+/* The estimate's tangent points x0 (n,) from the rows of `right` without tangent points (P0), the
+   power tangents at them (P1->has_power; x_creep per point of right and of left, or NULL: worked
+   out here, creep_bound) into g0, g1 (right) and g0l, g1l (left, at the points redo names; x0l =
+   x0 there), then topp_rows_passes with the rows of P1.  Points whose na is NULL get their polygon
+   rows here (normal_rows).  The same status codes; -1 when out of memory. */
+int topp_estimate_passes(const row_params *P0, const row_params *P1, const row_points *right, const row_points *left,
+                         const long *redo, const double *s, const long *left_index, const double *xbound,
+                         double x_start, double x_end, const double *x_creep, const double *x_creep_left,
+                         double *x0, double *g0, double *g1, double *x0l, double *g0l, double *g1l, double *K,
+                         double *xs) {
+    long n = right->n, nl = left->n, l, md = P1->m_dirs;
+    row_points R = *right, L = *left;
+    double *work = malloc(sizeof(double) * (size_t)(3 * n + (n + nl) + 3 * (n + nl) * 4 * md)), *bounds, *creep, *normals;
+    int status;
+    if (work == NULL) return -1;
+    bounds = work;
+    creep = bounds + 3 * n;
+    normals = creep + n + nl;
+    if (R.na == NULL) fill_normals(P1, &R, normals);
+    if (L.na == NULL && nl > 0) fill_normals(P1, &L, normals + 3 * n * 4 * md);
+    R.x0 = NULL;
+    status = row_bounds(P0, &R, bounds, bounds + n, bounds + 2 * n);
+    if (status == 0) estimate_from(n, s, bounds, bounds + n, bounds + 2 * n, xbound, x_start, x_end, x0);
+    if (status < 0) { free(work); return status; }
+    for (l = 0; l < nl; l++) x0l[l] = x0[redo[l]];
+    R.x0 = x0;
+    L.x0 = x0l;
+    if (P1->has_power) {
+        if (x_creep == NULL) {
+            creep_bound(n, R.c, R.k, R.normal_c, P1->coulomb, P1->normal_mu, P1->power, creep);
+            x_creep = creep;
+        }
+        if (x_creep_left == NULL && nl > 0) {
+            creep_bound(nl, L.c, L.k, L.normal_c, P1->coulomb, P1->normal_mu, P1->power, creep + n);
+            x_creep_left = creep + n;
+        }
+        power_tangent(n, x0, x_creep, 1.5 * P1->power, -0.5 * P1->power, g0, g1);
+        power_tangent(nl, x0l, x_creep_left, 1.5 * P1->power, -0.5 * P1->power, g0l, g1l);
+        R.g0 = g0; R.g1 = g1;
+        L.g0 = g0l; L.g1 = g1l;
+    }
+    status = topp_rows_passes(P1, &R, &L, s, left_index, xbound, x_start, x_end, K, xs);
+    free(work);
+    return status;
 }
