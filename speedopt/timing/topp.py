@@ -52,7 +52,16 @@ from ..machine import Limits, Machine
 from ..paths.base import ToolPath
 from . import kernel
 from .check import CHECK_SAMPLES, LIMIT_TOLERANCE, check_trajectory, tightened
-from .grid import GRID_RESOLUTION, SPEED_CAP, PathGrid, make_grid, path_grid_pair, rest_midpoints, velocity_bound_x
+from .grid import (
+    GRID_RESOLUTION,
+    SPEED_CAP,
+    PathGrid,
+    machine_memo,
+    make_grid,
+    path_grid_pair,
+    rest_midpoints,
+    velocity_bound_x,
+)
 from .kernel import DONE, load_kernel, topp_passes
 from .laws import GridLaw
 from .result import TimingResult, rechecked
@@ -223,9 +232,9 @@ class RowSource:
             dirs=dirs.__array_interface__["data"][0])  # kept alive by _polygon_array's cache
 
     def _normals_in_kernel(self) -> bool:
-        """Whether the kernel can make this grid's polygon rows itself (:func:`compiled_normals_exact`)."""
+        """Whether the kernel (loaded) can make this grid's polygon rows itself (:func:`compiled_normals_exact`)."""
         m_dirs = NORMAL_DIRECTIONS if self.machine.friction.normal_coefficient > 0 else 1
-        return self.grid.n >= 2 and load_kernel() is not None and compiled_normals_exact(self.machine, m_dirs)
+        return self.grid.n >= 2 and compiled_normals_exact(self.machine, m_dirs)
 
     def _kernel_points(self, power: bool, x0, g0, g1, raw_normals: bool = False) -> kernel.RowPoints:
         """The kernel's points; ``raw_normals``: the normal coefficients instead of the polygon rows
@@ -264,13 +273,15 @@ class RowSource:
             g0, g1 = _power_tangent(self.grid, self.machine, self.limits.power, x0, self._creep())
         return params, self._kernel_points(power, x0, g0, g1)
 
-    def kernel_estimate_args(self) -> tuple[kernel.RowParams, kernel.RowParams, kernel.RowPoints, np.ndarray | None]:
-        """For :func:`kernel.topp_estimate_passes`: the row parameters without and with tangent
-        points, the points (the kernel fills in the tangent points and power tangents, and the
-        polygon rows where :meth:`_normals_in_kernel`) and the creep bound of the power tangents
-        (None: the kernel works it out, the same values as :meth:`_creep`)."""
-        p0, p1 = self._kernel_params(False), self._kernel_params(True)
-        power = bool(p1.has_power)
+    def kernel_estimate_args(self, params: bool = True) -> tuple[kernel.RowParams | None, kernel.RowParams | None,
+                                                                 kernel.RowPoints, np.ndarray | None]:
+        """For :func:`kernel.topp_estimate_passes` (with the kernel loaded): the row parameters
+        without and with tangent points (None, None unless ``params``), the points (the kernel
+        fills in the tangent points and power tangents, and the polygon rows where
+        :meth:`_normals_in_kernel`) and the creep bound of the power tangents (None: the kernel
+        works it out, the same values as :meth:`_creep`)."""
+        p0, p1 = (self._kernel_params(False), self._kernel_params(True)) if params else (None, None)
+        power = self._power(True)
         in_kernel = self._normals_in_kernel()
         points = self._kernel_points(power, None, None, None, raw_normals=in_kernel)
         return p0, p1, points, None if in_kernel or not power else self._creep()
@@ -325,6 +336,7 @@ def _normal_rows(grid: PathGrid, i: int, polygon: tuple[float, list[np.ndarray]]
     return out
 
 
+@machine_memo
 @lru_cache(maxsize=32)
 def _polygon_array(machine: Machine, m_dirs: int) -> tuple[float, np.ndarray]:
     """:func:`_polygon` with the directions of the four drives stacked, (4, M, 3)."""
@@ -332,6 +344,7 @@ def _polygon_array(machine: Machine, m_dirs: int) -> tuple[float, np.ndarray]:
     return mu, np.ascontiguousarray(np.stack(dirs))
 
 
+@machine_memo
 @lru_cache(maxsize=32)
 def compiled_normals_exact(machine: Machine, m_dirs: int) -> bool:
     """Whether the kernel's polygon rows (:func:`kernel.normal_rows`) are :func:`_normal_rows`'
@@ -518,7 +531,7 @@ def estimated_passes(s: np.ndarray, right: RowSource, left: RowSource, redo: np.
         x0 = _source_estimate(right, xbound, sd_start, sd_end)
         return (*source_passes(s, right, left, redo, x0, xbound, sd_start, sd_end), x0)
     p0, p1, points, creep = right.kernel_estimate_args()
-    left_points, left_creep = (left.kernel_estimate_args()[2:] if len(redo) else (kernel.RowPoints(0), None))
+    left_points, left_creep = left.kernel_estimate_args(params=False)[2:] if len(redo) else (kernel.RowPoints(0), None)
     status, x, K, x0 = kernel.topp_estimate_passes(lib, (p0, p1), points, left_points, s, redo, xbound, sd_start**2,
                                                    sd_end**2, (creep, left_creep))
     with np.errstate(invalid="ignore"):  # sqrt of a rounding below 0 at a forced stop, as toppra's
