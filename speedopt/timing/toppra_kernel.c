@@ -332,8 +332,10 @@ typedef struct {
 } row_points;
 
 /* The r rows of point p, in constraint_rows' order: per drive, per side (+, -) its force then its
-   power block of n_rows rows each, then the drive's two acceleration rows. */
-static void point_rows(const row_params *P, const row_points *G, long p, double *A, double *B, double *C) {
+   power block of n_rows rows each, then the drive's two acceleration rows; z added to each: -0.0
+   keeps every value as it is, 0.0 turns -0 into +0 (what the passes add to every row). */
+static void point_rows(const row_params *P, const row_points *G, long p, double *A, double *B, double *C,
+                       double z) {
     long i, j, q = 0, nr = P->n_rows, md = P->m_dirs, nchord = P->has_x0 ? 2 : 1, ncombo = 2 * nchord;
     double ua[MAX_DIRS], ub[MAX_DIRS], uc[MAX_DIRS], lb[MAX_DIRS], lc[MAX_DIRS];
     double fa[MAX_DIRS], fb[MAX_DIRS], fc[MAX_DIRS], opa[MAX_DIRS], opb[MAX_DIRS], opc[MAX_DIRS];
@@ -390,29 +392,33 @@ static void point_rows(const row_params *P, const row_points *G, long p, double 
                 fc[j] = side * c + w * uc[j] - (1 - w) * lc[j];
             }
             if (P->has_force)
-                for (j = 0; j < nr; j++, q++) { A[q] = fa[j]; B[q] = fb[j]; C[q] = fc[j] - P->force; }
+                for (j = 0; j < nr; j++, q++) { A[q] = fa[j] + z; B[q] = fb[j] + z; C[q] = (fc[j] - P->force) + z; }
             if (P->has_power) {
                 int on = G->live[4 * p + i] != 0;
                 for (j = 0; j < nr; j++, q++) {
-                    A[q] = on ? ak * fa[j] : 0.0;
-                    B[q] = on ? ak * fb[j] - g1 : 0.0;
-                    C[q] = on ? ak * fc[j] - g0 : -1.0;
+                    A[q] = (on ? ak * fa[j] : 0.0) + z;
+                    B[q] = (on ? ak * fb[j] - g1 : 0.0) + z;
+                    C[q] = (on ? ak * fc[j] - g0 : -1.0) + z;
                 }
             }
         }
         if (P->has_acceleration) {
             double k2 = G->k2[4 * p + i];
-            A[q] = k;  B[q] = k2;  C[q] = -P->acceleration; q++;
-            A[q] = -k; B[q] = -k2; C[q] = -P->acceleration; q++;
+            A[q] = k + z;  B[q] = k2 + z;  C[q] = -P->acceleration + z; q++;
+            A[q] = -k + z; B[q] = -k2 + z; C[q] = -P->acceleration + z; q++;
         }
     }
     if (q == 0) { A[0] = 0.0; B[0] = 0.0; C[0] = -1.0; }  /* 0 <= 1: no limit at all */
 }
 
+static void build_rows_plus(const row_params *P, const row_points *G, double *A, double *B, double *C, double z) {
+    long p, r = P->r;
+    for (p = 0; p < G->n; p++) point_rows(P, G, p, A + p * r, B + p * r, C + p * r, z);
+}
+
 /* All rows of G's points into (n, r) arrays. */
 void build_rows(const row_params *P, const row_points *G, double *A, double *B, double *C) {
-    long p, r = P->r;
-    for (p = 0; p < G->n; p++) point_rows(P, G, p, A + p * r, B + p * r, C + p * r);
+    build_rows_plus(P, G, A, B, C, -0.0);
 }
 
 /* Per point, what topp._estimate reads of the rows: the smallest -c/b over b > 0 (cap), -c/a over
@@ -426,7 +432,7 @@ int row_bounds(const row_params *P, const row_points *G, double *cap, double *u_
     C = B + r;
     for (p = 0; p < G->n; p++) {
         double m0 = INFINITY, m1 = INFINITY, m2 = INFINITY;
-        point_rows(P, G, p, A, B, C);
+        point_rows(P, G, p, A, B, C, -0.0);
         for (j = 0; j < r; j++) {
             t = B[j] > 0 ? -C[j] / B[j] : INFINITY;
             if (!isnan(m0) && (isnan(t) || t < m0)) m0 = t;
@@ -452,12 +458,10 @@ int topp_rows_passes(const row_params *P, const row_points *right, const row_poi
     double *rows = malloc(sizeof(double) * (size_t)(3 * (n + nl) * r));
     int status;
     if (rows == NULL) return -1;
-    long j, total;
-    build_rows(P, right, rows, rows + n * r, rows + 2 * n * r);
-    if (left->n > 0) build_rows(P, left, rows + 3 * n * r, rows + 3 * n * r + nl * r, rows + 3 * n * r + 2 * nl * r);
-    /* + 0.0 once here (what stage_rows adds per stage): -0 becomes +0, nothing else changes */
-    total = 3 * (n + (left->n > 0 ? nl : 0)) * r;
-    for (j = 0; j < total; j++) rows[j] = rows[j] + 0.0;
+    /* + 0.0 on every row as it is built (what stage_rows adds per stage): -0 becomes +0, nothing else */
+    build_rows_plus(P, right, rows, rows + n * r, rows + 2 * n * r, 0.0);
+    if (left->n > 0)
+        build_rows_plus(P, left, rows + 3 * n * r, rows + 3 * n * r + nl * r, rows + 3 * n * r + 2 * nl * r, 0.0);
     status = passes_impl(n, r, s, rows, rows + n * r, rows + 2 * n * r, left_index, rows + 3 * n * r,
                          rows + 3 * n * r + nl * r, rows + 3 * n * r + 2 * nl * r, xbound, x_start, x_end, K, xs, 1);
     free(rows);
