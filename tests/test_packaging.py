@@ -1,0 +1,35 @@
+"""What an installed speedopt needs besides its Python modules is declared as package data.
+
+An editable install and the tests read the source tree, so a data file missing from
+``[tool.setuptools.package-data]`` goes unnoticed there, while ``pip install .`` leaves it out:
+without its C source a compiled kernel is silently replaced by its (slower) reference code.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import tomllib
+from pathlib import Path
+
+import speedopt
+
+ROOT = Path(speedopt.__file__).resolve().parent.parent
+DATA_SUFFIXES = (".c", ".toml")  # read at run time from beside the modules
+
+
+def _declared() -> dict[str, list[str]]:
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text("utf-8"))
+    return config["tool"]["setuptools"]["package-data"]
+
+
+def test_every_data_file_of_the_package_is_installed():
+    declared = _declared()
+    files = [p for p in (ROOT / "speedopt").rglob("*") if p.suffix in DATA_SUFFIXES and "__pycache__" not in p.parts]
+    assert any(p.name == "kernel.c" for p in files)  # (the search finds the kernels' sources)
+    missing = []
+    for path in files:
+        package = ".".join(path.parent.relative_to(ROOT).parts)
+        patterns = declared.get(package, []) + declared.get("*", [])
+        if not any(fnmatch.fnmatch(path.name, pattern) for pattern in patterns):
+            missing.append(str(path.relative_to(ROOT)))
+    assert not missing, f"not in pyproject.toml's package-data, so not installed: {missing}"
