@@ -3,10 +3,14 @@
 ``BatchEvaluator(fn)(*arrays)`` evaluates ``fn`` on N states given as (N, n_i) arrays and returns
 (N, r) arrays, or (N, r, c) for matrix outputs.  Three things make it fast:
 
-* ``Function.map`` over chunks whose sizes are powers of two (a handful of mapped Functions per
-  function, at most MIN_CHUNK - 1 padded states per call);
-* ``Function.buffer``: inputs and outputs are bound once to preallocated numpy arrays, so a call
-  converts nothing (going through DM costs more than the evaluation itself for wide outputs);
+* a compiled Function is called state by state on the rows of the caller's arrays by a small C
+  loop (``eval_rows.c``, compiled and cached like the kernels; ``SPEEDOPT_EVAL_KERNEL=0`` turns it
+  off): no chunks, no copies, some 15 us per call less than the mapped path (the evaluations of a
+  re-timing are mostly a few hundred states each);
+* otherwise ``Function.map`` over chunks whose sizes are powers of two (a handful of mapped
+  Functions per function, at most MIN_CHUNK - 1 padded states per call), with ``Function.buffer``:
+  inputs and outputs bound once to preallocated numpy arrays, so a call converts nothing (going
+  through DM costs more than the evaluation itself for wide outputs);
 * tiered compilation: after JIT_AFTER states on CasADi's virtual machine, the Function is
   generated as C, compiled with the system compiler and loaded with ``casadi.external``.  The
   compiled code performs the same floating-point operations in the same order (no fast-math), so
@@ -108,6 +112,16 @@ def kernel_switched_on(variable: str) -> bool:
     return os.environ.get(variable, "1").strip().lower() not in ("0", "false", "no", "off", "never")
 
 
+def data_address(a: np.ndarray) -> int:
+    """The address of ``a``'s first element (``a`` C-contiguous and not empty): through the buffer
+    protocol, three times faster than ``__array_interface__``, which builds a dictionary (and is
+    needed for a read-only array only)."""
+    try:
+        return ctypes.addressof(ctypes.c_char.from_buffer(a))
+    except (TypeError, ValueError):
+        return a.__array_interface__["data"][0]
+
+
 def array_pointer(dtype) -> type:
     """A ctypes argument type for a C-contiguous numpy array of ``dtype`` (passed as its data
     pointer): numpy's ``ndpointer`` checks the same, but through four Python calls per argument
@@ -121,7 +135,7 @@ def array_pointer(dtype) -> type:
                     or not a.flags.c_contiguous:
                 raise TypeError(f"a C-contiguous {want} numpy array is needed, not {type(a).__name__} "
                                 f"{getattr(a, 'dtype', '')}")
-            return ctypes.c_void_p(a.__array_interface__["data"][0])
+            return ctypes.c_void_p(data_address(a))
 
     ArrayPointer.__name__ = f"ArrayPointer_{want}"
     return ArrayPointer
@@ -160,22 +174,94 @@ class CKernel:
             return self.loaded[0]
 
 
-def compile_function(fn: ca.Function, build: bool = True) -> ca.Function | None:
-    """``fn`` generated as C, compiled (or found in the cache) and loaded; None if it is not in
-    the cache and not ``build``.  Raises CompileError."""
+def compiled_library(fn: ca.Function, build: bool = True) -> Path | None:
+    """The shared library of ``fn`` generated as C and compiled (or found in the cache); None if
+    it is not in the cache and not ``build``.  Raises CompileError."""
     with tempfile.TemporaryDirectory(prefix="speedopt-jit-", ignore_cleanup_errors=True) as tmp:
         name = f"{fn.name()}.c"
         gen = ca.CodeGenerator(name, {"with_header": False})
         gen.add(fn)
         gen.generate(tmp + os.sep)
         source = Path(tmp, name).read_bytes()
-    target = cached_library(source, fn.name(), COMPILE_FLAGS, ca.__version__.encode(), build)
+    return cached_library(source, fn.name(), COMPILE_FLAGS, ca.__version__.encode(), build)
+
+
+def compile_function(fn: ca.Function, build: bool = True) -> ca.Function | None:
+    """``fn`` generated as C, compiled (or found in the cache) and loaded; None if it is not in
+    the cache and not ``build``.  Raises CompileError."""
+    target = compiled_library(fn, build)
     if target is None:
         return None
+    return _external(fn, target)
+
+
+def _external(fn: ca.Function, target: Path) -> ca.Function:
     try:
         return ca.external(fn.name(), str(target))
     except RuntimeError as exc:
         raise CompileError(f"loading {target} failed: {exc}") from None
+
+
+def _declare_rows(lib: ctypes.CDLL) -> None:
+    lib.eval_rows.restype = ctypes.c_int
+    lib.eval_rows.argtypes = [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p,
+                              ctypes.c_int64, *[ctypes.c_void_p] * 6]
+
+
+EVAL_ROWS = CKernel(Path(__file__).with_name("eval_rows.c"), "eval_rows", "SPEEDOPT_EVAL_KERNEL", _declare_rows,
+                    "Function.map is used")
+
+
+class _DirectCall:
+    """A compiled Function's generated C entry point called once per state by ``eval_rows``
+    (``eval_rows.c``) on the rows of the caller's arrays: no chunks, no copies in or out.  The
+    same compiled code as ``casadi.external`` runs, so the values are the same to the last bit.
+    Raises OSError or CompileError where the library does not have what this needs."""
+
+    def __init__(self, fn: ca.Function, library: Path, rows: ctypes.CDLL):
+        lib = ctypes.CDLL(str(library))
+        name = fn.name()
+        int_size = getattr(lib, f"{name}_casadi_int_size")  # (the generated file's prefix is the name)
+        int_size.restype = ctypes.c_int
+        if int_size() != ctypes.sizeof(ctypes.c_longlong):
+            raise CompileError(f"{library}: casadi_int is not a long long")
+        sizes = [ctypes.c_longlong() for _ in range(4)]
+        work = getattr(lib, f"{name}_work")
+        work.restype = ctypes.c_int
+        if work(*(ctypes.byref(x) for x in sizes)) != 0:
+            raise CompileError(f"{library}: {name}_work failed")
+        sz_arg, sz_res, sz_iw, sz_w = (max(x.value, 1) for x in sizes)
+        incref = getattr(lib, f"{name}_incref", None)
+        if incref is not None:
+            incref()
+        self._lib, self._rows = lib, rows  # (kept loaded)
+        self._entry = ctypes.cast(getattr(lib, name), ctypes.c_void_p).value
+        self.n_in, self.n_out = fn.n_in(), fn.n_out()
+        self.nnz_out = [fn.nnz_out(i) for i in range(self.n_out)]
+        self._in = np.zeros(self.n_in, np.uintp)
+        self._out = np.zeros(self.n_out, np.uintp)
+        self._in_width = np.array([fn.nnz_in(i) for i in range(self.n_in)], np.int64)
+        self._out_width = np.array(self.nnz_out, np.int64)
+        self._work = [np.zeros(sz_arg, np.uintp), np.zeros(sz_res, np.uintp), np.zeros(sz_iw, np.int64),
+                      np.zeros(sz_w)]
+        self._out_offsets = np.cumsum([0, *self.nnz_out]).astype(np.int64)
+        self._out_bounds = list(zip(self._out_offsets[:-1].tolist(), self._out_offsets[1:].tolist()))
+        self._fixed = [data_address(a) for a in (self._in, self._in_width)], \
+            [data_address(a) for a in (self._out, self._out_width, *self._work)]
+
+    def __call__(self, arrays: list[np.ndarray], n: int) -> list[np.ndarray]:
+        """Outputs' nonzeros (n, nnz_j) for the C-contiguous float inputs (n, nnz_i), n > 0."""
+        for j, a in enumerate(arrays):
+            self._in[j] = data_address(a)
+        # All outputs in one block, each one's (n, nnz_j) rows a contiguous part of it.
+        block = np.empty(n * self._out_offsets[-1])
+        self._out[:] = data_address(block) + (8 * n) * self._out_offsets[:-1]
+        (ins, in_width), (out, out_width, arg, res, iw, w) = self._fixed
+        status = self._rows.eval_rows(self._entry, n, self.n_in, ins, in_width, self.n_out, out, out_width,
+                                      arg, res, iw, w)
+        if status != 0:
+            raise RuntimeError(f"evaluation failed (code {status})")
+        return [block[a * n:b * n].reshape(n, b - a) for a, b in self._out_bounds]
 
 
 class _Bound:
@@ -204,6 +290,7 @@ class BatchEvaluator:
         self.compiled = False
         self.states = 0
         self._bound: dict[int, _Bound] = {}
+        self._direct: _DirectCall | None = None
         self._lock = threading.Lock()
         # Output i's nonzero t sits at (row, col) of a (rows, cols) state: its flat C-order index.
         self._scatter = []
@@ -217,6 +304,8 @@ class BatchEvaluator:
         self._shapes = [(fn.size1_out(i),) if fn.size2_out(i) == 1 else (fn.size1_out(i), fn.size2_out(i))
                         for i in range(fn.n_out())]
         self._widths = [fn.size1_out(i) * fn.size2_out(i) for i in range(fn.n_out())]
+        self._all_dense_vectors = all(idx is None for idx in self._scatter)  # nonzeros (N, r) are the results
+        self._dense = [fn.sparsity_out(i).is_dense() for i in range(fn.n_out())]
         self._nnz_in = [fn.nnz_in(i) for i in range(fn.n_in())]
         if self.mode == "always":
             self._compile()
@@ -231,15 +320,29 @@ class BatchEvaluator:
         """Compile (or load from the cache); with ``build`` False only load, and try once more later."""
         self.mode = "done" if build else "auto-tried"  # one attempt to build only
         try:
-            fn = compile_function(self.fn, build)
+            target = compiled_library(self.fn, build)
+            fn = None if target is None else _external(self.fn, target)
         except CompileError as exc:
             self.mode = "done"
             log.info("%s stays on the CasADi virtual machine: %s", self.fn.name(), exc)
             return
         if fn is None:
             return
+        self._direct = self._direct_call(target)
         self.fn, self.mode, self.compiled = fn, "done", True
         self._bound.clear()
+
+    def _direct_call(self, target: Path) -> _DirectCall | None:
+        """The compiled library called state by state on the arrays themselves, or None (the
+        kernel is off or failed, or the library lacks an entry point): Function.map is used."""
+        rows = EVAL_ROWS.load()
+        if rows is None:
+            return None
+        try:
+            return _DirectCall(self.fn, target, rows)
+        except (OSError, AttributeError, CompileError) as exc:
+            log.info("%s: %s, Function.map is used", self.fn.name(), exc)
+            return None
 
     def _chunks(self, n: int) -> list[tuple[int, int, int]]:
         """(start, count, mapped size) covering n states: powers of two, the last one padded."""
@@ -253,33 +356,44 @@ class BatchEvaluator:
         return out
 
     def __call__(self, *arrays: np.ndarray) -> list[np.ndarray]:
-        fn = self.fn
-        arrays = [np.asarray(a, dtype=float).reshape(len(a), k) for a, k in zip(arrays, self._nnz_in)]
+        arrays = [np.ascontiguousarray(a, dtype=float).reshape(len(a), k) for a, k in zip(arrays, self._nnz_in)]
         n = len(arrays[0])
-        shapes = self._shapes
-        results = [np.zeros((n, w)) for w in self._widths]
         if n == 0:
-            return [r.reshape(0, *s) for r, s in zip(results, shapes)]
+            return [np.zeros((0, *s)) for s in self._shapes]
         with self._lock:
             self.states += n
             if self.mode == "auto":  # first evaluation: the compiled Function if the cache has it
                 self._compile(build=False)
             if self.mode == "auto-tried" and self.states > JIT_AFTER:
                 self._compile()
-            for start, count, size in self._chunks(n):
-                b = self._bound.get(size)
-                if b is None:
-                    b = self._bound[size] = _Bound(self.fn, size)
-                for buf, a in zip(b.inputs, arrays):
-                    buf[:count] = a[start:start + count]
-                    if count < size:
-                        buf[count:] = a[start + count - 1]  # pad with the last state
-                b.run()
-                if b.buffer.ret() != 0:
-                    raise RuntimeError(f"{fn.name()}: evaluation failed (code {b.buffer.ret()})")
-                for res, out, idx in zip(results, b.outputs, self._scatter):
-                    if idx is None:
-                        res[start:start + count] = out[:count]
-                    else:
-                        res[start:start + count, idx] = out[:count]
-        return [r.reshape(n, *s) for r, s in zip(results, shapes)]
+            nonzeros = self._direct(arrays, n) if self._direct is not None else self._mapped(arrays, n)
+        if self._all_dense_vectors:
+            return nonzeros
+        results = []
+        for out, idx, w, s, dense in zip(nonzeros, self._scatter, self._widths, self._shapes, self._dense):
+            if dense and idx is not None:  # a dense matrix: its nonzeros are column by column
+                out = np.ascontiguousarray(out.reshape(n, s[1], s[0]).transpose(0, 2, 1))
+            elif idx is not None:  # a sparse output: its nonzeros in their places
+                full = np.zeros((n, w))
+                full[:, idx] = out
+                out = full.reshape(n, *s)
+            results.append(out)
+        return results
+
+    def _mapped(self, arrays: list[np.ndarray], n: int) -> list[np.ndarray]:
+        """The outputs' nonzeros (n, nnz) by Function.map over chunks (see :meth:`_chunks`)."""
+        nonzeros = [np.empty((n, self.fn.nnz_out(i))) for i in range(self.fn.n_out())]
+        for start, count, size in self._chunks(n):
+            b = self._bound.get(size)
+            if b is None:
+                b = self._bound[size] = _Bound(self.fn, size)
+            for buf, a in zip(b.inputs, arrays):
+                buf[:count] = a[start:start + count]
+                if count < size:
+                    buf[count:] = a[start + count - 1]  # pad with the last state
+            b.run()
+            if b.buffer.ret() != 0:
+                raise RuntimeError(f"{self.fn.name()}: evaluation failed (code {b.buffer.ret()})")
+            for res, out in zip(nonzeros, b.outputs):
+                res[start:start + count] = out[:count]
+        return nonzeros

@@ -178,3 +178,41 @@ def test_array_pointer_passes_only_what_a_kernel_can_read():
     assert not a.any()
     with pytest.raises(ctypes.ArgumentError):
         libc.memset(a[:, ::2], 0, 8)
+
+
+@pytest.mark.parametrize("n", [1, 17, 300])
+def test_direct_calls_are_the_mapped_calls_bit_for_bit(machine, n, monkeypatch):
+    """A compiled Function called state by state on the arrays themselves (eval_rows.c) gives what
+    Function.map over chunks gives, to the last bit and sign, in the same shapes: for matrix and
+    structurally sparse outputs too, and from strided inputs."""
+    from speedopt.dynamics import Dynamics
+
+    rng = np.random.default_rng(n)
+    p = np.column_stack([rng.uniform(-0.03, 0.03, (n, 2)), rng.uniform(0.0, 0.05, n), rng.uniform(-0.3, 0.3, n)])
+    wide = rng.normal(0.0, 0.5, (n, 8))
+    states = [p, wide[:, ::2], wide[:, 1::2] * 5.0]  # (strided views: copied once, as the map path reads them)
+    names = ("newton_euler", "path_coefficients", "drive_states")
+    dyn = Dynamics(machine, jit="always")
+    directs = [dyn.evaluator(getattr(dyn, name)) for name in names]  # (compiled now, the kernel on)
+    monkeypatch.setenv("SPEEDOPT_EVAL_KERNEL", "0")
+    mapped_dyn = Dynamics(machine, jit="always")
+    for name, direct in zip(names, directs, strict=True):
+        mapped = mapped_dyn.evaluator(getattr(mapped_dyn, name))
+        if not direct.compiled:
+            pytest.skip("no working C compiler")
+        got, want = direct(*states), mapped(*states)
+        assert direct._direct is not None and mapped._direct is None  # (the two paths are compared)
+        for g, w in zip(got, want, strict=True):
+            assert g.shape == w.shape and g.flags.c_contiguous
+            assert np.array_equal(g, w) and np.array_equal(np.signbit(g), np.signbit(w)), name
+        assert direct.states == n
+
+
+def test_data_address_of_writable_and_read_only_arrays():
+    from speedopt.numeric import data_address
+
+    a = np.arange(12.0).reshape(3, 4)
+    assert data_address(a) == a.ctypes.data
+    frozen = a[1:].copy()
+    frozen.flags.writeable = False
+    assert data_address(frozen) == frozen.ctypes.data
