@@ -126,7 +126,7 @@ def polygon_vertices(path, chord_angle: float, tolerance: float, original_arcs: 
     # every part's segments in one table: one pass (the same values, in the same order)
     tables = [(stacked[0], path.offsets[stacked[1]])] if stacked is not None else _segment_tables(path)
     for sp, off in tables:
-        i = np.flatnonzero((sp.kind == ARC) & (sp.seg_length > 0) & (np.abs(sp._omega) > 0))
+        i = ((sp.kind == ARC) & (sp.seg_length > 0) & (np.abs(sp._omega) > 0)).nonzero()[0]
         if not len(i):
             continue
         if isinstance(off, np.ndarray):
@@ -139,8 +139,8 @@ def polygon_vertices(path, chord_angle: float, tolerance: float, original_arcs: 
             d_max = np.where(wide, 2 * np.arccos(1 / (1 + 0.5 * tolerance / np.where(r > 0, r, 1.0))), d_max)
         n = chord_counts(turn, r, d_max, min_chord)
         d = turn / n
-        arc = np.repeat(np.arange(len(i)), n)
-        k = np.arange(len(arc)) - np.repeat(np.cumsum(n) - n, n)
+        arc = np.arange(len(i)).repeat(n)
+        k = np.arange(len(arc)) - (n.cumsum() - n).repeat(n)
         sl = (k + 0.5) * (length / n)[arc]
         j = i[arc]
         phi = sp._phi0[j] + w[arc] * sl
@@ -165,7 +165,7 @@ def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
     out = np.zeros(len(s), bool)
     tables = _segment_tables(path)
     offsets = np.array([o for _, o in tables])
-    part = np.clip(np.searchsorted(offsets, s - eps, "left") - 1, 0, len(tables) - 1)
+    part = np.clip(offsets.searchsorted(s - eps, "left") - 1, 0, len(tables) - 1)
     stacked = path.segment_table if isinstance(path, ConcatPath) else None
     if stacked is not None and len(s):  # every part at once on the stacked table (the same verdicts)
         (table, row_part), local = stacked, s - offsets[part]
@@ -179,9 +179,9 @@ def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
         return (inside | at_join) & (local >= -eps) & (local <= lengths[part] + eps)
     for k in np.unique(part):
         sp, off = tables[k]
-        sel = np.flatnonzero(part == k)
+        sel = (part == k).nonzero()[0]
         local = s[sel] - off
-        i = np.clip(np.searchsorted(sp.s0, local, side="right") - 1, 0, len(sp.s0) - 1)
+        i = np.clip(sp.s0.searchsorted(local, side="right") - 1, 0, len(sp.s0) - 1)
         is_arc = sp.kind[i] == ARC
         inside = is_arc & (sp.s0[i] + eps < local) & (local < sp.s0[i] + sp.seg_length[i] - eps)
         at_join = (np.abs(local - sp.s0[i]) <= eps) & (i > 0) & is_arc & (sp.kind[np.maximum(i - 1, 0)] == ARC)
@@ -212,11 +212,11 @@ class _LineLoads:
         # A longer line is sampled inside too (the loads change with the position): its middle and
         # every SAMPLE_STEP at most, these points coming after the ends.
         half = np.maximum(np.ceil(ln / (2.0 * SAMPLE_STEP)), 1).astype(int)  # 2 half + 1 points along the line
-        more = np.flatnonzero(ln >= MIDDLE_FROM)
+        more = (ln >= MIDDLE_FROM).nonzero()[0]
         per = 2 * half[more] - 1
-        self.extra = extra = np.repeat(more, per)
+        self.extra = extra = more.repeat(per)
         self._line_extra = None  # (made by lines())
-        step = np.arange(len(extra)) - np.repeat(np.cumsum(per) - per, per) + 1  # 1 .. 2 half - 1
+        step = np.arange(len(extra)) - (per.cumsum() - per).repeat(per) + 1  # 1 .. 2 half - 1
         u = step / (2.0 * half[extra])
         tip = np.vstack([p0, p1, p0[extra] + u[:, None] * d[extra]])
         dtip = np.vstack([dp, dp, dp[extra]])
@@ -301,16 +301,16 @@ class _LineLoads:
         """The loads of the lines ``idx`` only (in that order, repeats allowed), without their speeds."""
         n = self.n
         if self._line_extra is None:  # each line's first extra point and count (extra is sorted by line)
-            first = np.searchsorted(self.extra, np.arange(n + 1))
+            first = self.extra.searchsorted(np.arange(n + 1))
             self._line_extra = first[:-1], np.diff(first)
         first, per = self._line_extra
         count = per[idx]
-        start = np.repeat(first[idx] - np.cumsum(count) + count, count)
+        start = (first[idx] - count.cumsum() + count).repeat(count)
         extra_points = 2 * n + start + np.arange(count.sum())
         points = np.concatenate([idx, n + idx, extra_points]).astype(int)
         out = self._copy()
         out.n, out.m, out.length = len(idx), len(points), self.length[idx]
-        out.extra = np.repeat(np.arange(len(idx)), count)
+        out.extra = np.arange(len(idx)).repeat(count)
         out.table = self.table[points]
         out._line_extra = None
         out._no_speeds()
@@ -352,7 +352,7 @@ class _LineLoads:
         else:  # within the cap, which is the first limit crossing from cruise (ok() where that is not so)
             cap, broken = self._largest_compiled(lib)
             good = x <= cap
-            odd = np.flatnonzero(broken | (cap <= MIN_ACCEL) | (x > MAX_ACCEL))
+            odd = (broken | (cap <= MIN_ACCEL) | (x > MAX_ACCEL)).nonzero()[0]
             if len(odd):
                 good[odd] = self._take(odd).ok(x[odd])
         return self.per_line(good, np.logical_and) | (self.length == 0)
@@ -414,7 +414,7 @@ class _LineLoads:
         by the compiled loop (:mod:`speedopt.firmware.kernel`) where there is one and ``kernel``, else in numpy."""
         lib = load_kernel() if kernel else None
         cap, broken = self._largest_numpy() if lib is None else self._largest_compiled(lib)
-        at = np.flatnonzero(broken)
+        at = broken.nonzero()[0]
         if len(at):
             # Cruising breaks a limit there, which the one sign that matters may still mend (slowing
             # down sheds a power excess): those few points are searched for by bisection.
@@ -519,8 +519,8 @@ def grid_speed(v: np.ndarray) -> np.ndarray:
 def peak_speeds(S: np.ndarray, V: np.ndarray, s0: np.ndarray, s1: np.ndarray) -> np.ndarray:
     """The peak of the profile V(S) over each [s0, s1] (m/s), ends interpolated."""
     out = np.maximum(np.interp(s0, S, V), np.interp(s1, S, V))
-    i0, i1 = np.searchsorted(S, s0, "right"), np.searchsorted(S, s1, "left")
-    inner = np.flatnonzero(i1 > i0)
+    i0, i1 = S.searchsorted(s0, "right"), S.searchsorted(s1, "left")
+    inner = (i1 > i0).nonzero()[0]
     if len(inner):
         # The profile's own samples inside each interval: one reduction over (start, end) pairs.
         padded = np.append(V, V[-1])
@@ -535,19 +535,19 @@ def band_split(S: np.ndarray, V: np.ndarray, s0: np.ndarray, s1: np.ndarray, p0:
     power of :data:`BAND` (pieces no shorter than ``BAND_PIECE``): each piece then gets the cap of
     its own speed range (the power limit makes the cap fall with speed).  Interior joins turn 0;
     ``owner`` (the move of each line) is kept for every piece, ``first`` for the first only."""
-    i0, i1 = np.searchsorted(S, s0, "right"), np.searchsorted(S, s1, "left")
-    long = np.flatnonzero((s1 - s0 > 2 * BAND_PIECE) & (i1 > i0 + 1))
+    i0, i1 = S.searchsorted(s0, "right"), S.searchsorted(s1, "left")
+    long = ((s1 - s0 > 2 * BAND_PIECE) & (i1 > i0 + 1)).nonzero()[0]
     if not len(long):
         return s0, s1, p0, p1, d0, d1, owner, first
     # The samples where the profile's band changes, once for all the long lines' samples: a line's
     # crossings are those strictly inside its samples i0 .. i1 - 1.
     start = int(i0[long].min())
     band = np.floor(np.log(np.maximum(V[start:int(i1[long].max())], 1e-4)) / math.log(BAND))
-    change = np.flatnonzero(np.diff(band) != 0) + 1 + start
-    left, right = np.searchsorted(change, i0[long], "right"), np.searchsorted(change, i1[long], "left")
+    change = (np.diff(band) != 0).nonzero()[0] + 1 + start
+    left, right = change.searchsorted(i0[long], "right"), change.searchsorted(i1[long], "left")
     per = right - left
-    at = np.repeat(left - np.cumsum(per) + per, per) + np.arange(per.sum())
-    line = np.repeat(long, per)
+    at = (left - per.cumsum() + per).repeat(per) + np.arange(per.sum())
+    line = long.repeat(per)
     c = S[change[at]]
     keep = s1[line] - c >= BAND_PIECE
     # A crossing is cut where it is BAND_PIECE past the line's last cut (or its start): in order.
@@ -564,12 +564,12 @@ def band_split(S: np.ndarray, V: np.ndarray, s0: np.ndarray, s1: np.ndarray, p0:
         return s0, s1, p0, p1, d0, d1, owner, first
     count = np.ones(len(s0), int)
     np.add.at(count, cut_line, 1)
-    line = np.repeat(np.arange(len(s0)), count)
-    begin = np.cumsum(count) - count
-    piece = np.arange(len(line)) - np.repeat(begin, count)
+    line = np.arange(len(s0)).repeat(count)
+    begin = count.cumsum() - count
+    piece = np.arange(len(line)) - begin.repeat(count)
     a, b = s0[line].copy(), s1[line].copy()
     cut_line = np.array(cut_line)
-    rank = np.arange(len(cut_line)) - np.searchsorted(cut_line, cut_line)  # 0 for a line's first cut
+    rank = np.arange(len(cut_line)) - cut_line.searchsorted(cut_line)  # 0 for a line's first cut
     a[begin[cut_line] + rank + 1] = cut_at
     b[begin[cut_line] + rank] = cut_at
     last = piece == count[line] - 1
@@ -730,7 +730,7 @@ class ChainEncoder:
     def _written(self, p: np.ndarray) -> np.ndarray:
         """Tip points (machine frame, m and rad) as the file writes them (0.001 mm, 0.001 deg)."""
         g = p - self.gcode_offset
-        g = np.column_stack([np.round(g[:, :3] * 1e3, 3) * 1e-3, np.radians(np.round(np.degrees(g[:, 3]), 3))])
+        g = np.column_stack([(g[:, :3] * 1e3).round(3) * 1e-3, np.radians(np.degrees(g[:, 3]).round(3))])
         return g + self.gcode_offset
 
     def add(self, m: Move, a: float, b: float, S: np.ndarray, V: np.ndarray, duration: float) -> None:
@@ -769,15 +769,15 @@ class ChainEncoder:
         b = np.array([g[2] for g in group])
         n = len(group)
         # A vertex at a move's end (within rounding of s) is the move's own, not the next one's.
-        lo = np.searchsorted(vs, a + VERTEX_EPS, "right")
-        hi = np.searchsorted(vs, b + VERTEX_EPS, "right")
+        lo = vs.searchsorted(a + VERTEX_EPS, "right")
+        hi = vs.searchsorted(b + VERTEX_EPS, "right")
         # A chain's start, or the next chain of a batch (at a joint of its path): the toolhead is
         # at P(a), at rest.  At a joint a concatenated path evaluates to the next part's start,
         # so a move's end is taken just before it.
         joints = np.asarray(getattr(path, "joints", np.zeros(0)), float)
         restart = np.zeros(n, bool)
         if len(joints):
-            j = np.clip(np.searchsorted(joints, a - offset), 1, len(joints)) - 1
+            j = np.clip(joints.searchsorted(a - offset), 1, len(joints)) - 1
             near = np.minimum(np.abs(joints[j] - (a - offset)),
                               np.abs(joints[np.minimum(j + 1, len(joints) - 1)] - (a - offset)))
             restart = near <= VERTEX_EPS
@@ -787,7 +787,7 @@ class ChainEncoder:
         # Restarted moves' starts (as the file has it: the line before ends there with the
         # slicer's digits) and the ends of moves off the blends, in one evaluation.
         starts, ends = np.zeros((n, 4)), np.zeros((n, 4))
-        at_start, at_end = np.flatnonzero(restart), np.flatnonzero(~arc)
+        at_start, at_end = restart.nonzero()[0], (~arc).nonzero()[0]
         if len(at_start) or len(at_end):
             points = path.evaluate(np.concatenate([a[at_start] - offset + JOINT_STEP,
                                                    b[at_end] - offset - JOINT_STEP]), 0)
@@ -798,21 +798,21 @@ class ChainEncoder:
         nv = hi - lo
         extra, extra_p = ~arc, ends.copy()  # a point after the vertices (at s = b), and where it is
         on_side = arc & (hi < len(vs))
-        own = np.flatnonzero(on_side & (nv > 0))  # the side from the move's last vertex
+        own = (on_side & (nv > 0)).nonzero()[0]  # the side from the move's last vertex
         if len(own):
             w = hi[own]
             extra[own], point = self._side_cut(b[own], vs[w - 1], vp[w - 1], vs[w], vp[w])
             extra_p[own] = point
         # The last point of each move with points (s, point, turn there): where it leaves the toolhead.
         out_s, out_p, out_d = b.copy(), extra_p.copy(), np.zeros(n)
-        at_vertex = np.flatnonzero(~extra & (nv > 0))
+        at_vertex = (~extra & (nv > 0)).nonzero()[0]
         out_s[at_vertex], out_p[at_vertex], out_d[at_vertex] = (x[hi[at_vertex] - 1] for x in (vs, vp, vd))
         has_points = extra | (nv > 0)
 
         def before(i: int) -> tuple:
             """Where the toolhead is before move ``i``'s points (after a restart there: its start): the
             point rounded as written, but a move's own end off the blends as evaluated."""
-            moved, rest = np.flatnonzero(has_points[:i]), np.flatnonzero(restart[:i + 1])
+            moved, rest = has_points[:i].nonzero()[0], restart[:i + 1].nonzero()[0]
             j, k = moved[-1] if len(moved) else -1, rest[-1] if len(rest) else -1
             if k > j:
                 return float(a[k]), starts[k], 0.0
@@ -822,7 +822,7 @@ class ChainEncoder:
 
         # A move with no vertex of its own ends on the side from the point before it: in order, as
         # that point may be such a cut too (rare: the fixtures have none).
-        for i in np.flatnonzero(on_side & (nv == 0)):
+        for i in (on_side & (nv == 0)).nonzero()[0]:
             s_u, p_u, _ = before(i)
             cut, point = self._side_cut(b[i:i + 1], np.array([s_u]), p_u[None, :], vs[hi[i]:hi[i] + 1],
                                         vp[hi[i]:hi[i] + 1])
@@ -831,14 +831,14 @@ class ChainEncoder:
                 extra_p[i] = out_p[i] = point[0]
         last_s, last_p, last_turn = before(n)
         count = nv + extra
-        owner = np.repeat(np.arange(n), count)
+        owner = np.arange(n).repeat(count)
         if not len(owner):
             self.pending.extend(self._no_lines(g, restart[i]) for i, g in enumerate(group))
             self.last_s, self.last_p, self.last_turn = last_s, last_p, last_turn
             return
-        pos = np.arange(len(owner)) - np.repeat(np.cumsum(count) - count, count)
+        pos = np.arange(len(owner)) - (count.cumsum() - count).repeat(count)
         s1, p1, d1 = b[owner], extra_p[owner], np.zeros(len(owner))
-        vertex = np.flatnonzero(pos < nv[owner])
+        vertex = (pos < nv[owner]).nonzero()[0]
         v = lo[owner[vertex]] + pos[vertex]
         s1[vertex], p1[vertex], d1[vertex] = vs[v], vp[v], vd[v]
         p1 = self._written(p1)
@@ -861,7 +861,7 @@ class ChainEncoder:
         v0, v1 = np.interp(s0, S, V), np.interp(s1, S, V)
         seg = np.linalg.norm((p1 - p0)[:, :3], axis=1)
         # (plain ints and floats: slicing by them is faster; a move's one line is its own sum)
-        bounds, seg_length, restart = np.searchsorted(owner, np.arange(n + 1)).tolist(), seg.tolist(), restart.tolist()
+        bounds, seg_length, restart = owner.searchsorted(np.arange(n + 1)).tolist(), seg.tolist(), restart.tolist()
         table = {"s0": s0, "s1": s1, "p0": p0, "p1": p1, "d0": d0, "d1": d1, "peak": peak, "low": low, "v0": v0,
                  "v1": v1}
         for i, g in enumerate(group):
@@ -919,8 +919,8 @@ class ChainEncoder:
         level0, level1 = grid_speed(v0), grid_speed(v1)
         # The pieces of every line at once: [end piece at its start], middle, [end piece at its end].
         count = 1 + bound0.astype(int) + bound1
-        line = np.repeat(np.arange(len(length)), count)
-        pos = np.arange(len(line)) - np.repeat(np.cumsum(count) - count, count)
+        line = np.arange(len(length)).repeat(count)
+        pos = np.arange(len(line)) - (count.cumsum() - count).repeat(count)
         end0 = bound0[line] & (pos == 0)
         end1 = bound1[line] & (pos == count[line] - 1)
         is_end = end0 | end1
@@ -934,14 +934,14 @@ class ChainEncoder:
         accel = np.where(end0, acc0[line], np.where(end1, acc1[line], one_way[line]))
         accel_two = np.where(is_end, accel, cap[line])
         # E in proportion to the written length along each move.
-        move_of_line = np.repeat(np.arange(len(moves)), lines_of)
-        first_line = np.searchsorted(move_of_line, np.arange(len(moves)))
-        cum = np.cumsum(length)
+        move_of_line = np.arange(len(moves)).repeat(lines_of)
+        first_line = move_of_line.searchsorted(np.arange(len(moves)))
+        cum = length.cumsum()
         before = np.where(first_line > 0, cum[np.maximum(first_line - 1, 0)], 0.0)
         total = cum[np.append(first_line[1:], len(length)) - 1] - before
         with np.errstate(divide="ignore", invalid="ignore"):
             frac_end = (cum - before[move_of_line]) / total[move_of_line]
-        for i in np.flatnonzero(total <= 0):  # no written length: by s instead
+        for i in (total <= 0).nonzero()[0]:  # no written length: by s instead
             x, y = first_line[i], first_line[i] + lines_of[i]
             m = moves[i]
             frac_end[x:y] = np.clip((m.s1 - m.s0[0]) / (m.s1[-1] - m.s0[0]), 0.0, 1.0) if m.s1[-1] > m.s0[0] \
@@ -953,13 +953,13 @@ class ChainEncoder:
         q = p0[line] + u[:, None] * (p1[line] - p0[line])
         q = np.where((u >= 1.0)[:, None], p1[line], self._written(q))
         g = q - self.gcode_offset
-        table = {"xyz": np.round(g[:, :3] * 1e3, 3), "a_deg": np.degrees(g[:, 3]),
+        table = {"xyz": (g[:, :3] * 1e3).round(3), "a_deg": np.degrees(g[:, 3]),
                  "frac": frac_start[line] + u * (frac_end[line] - frac_start[line]),
-                 "feed": np.maximum(np.round(speed * 6e4 / FEED_STEP) * FEED_STEP, FEED_STEP),
+                 "feed": np.maximum((speed * 6e4 / FEED_STEP).round() * FEED_STEP, FEED_STEP),
                  "accel": grid_accel(accel), "accel_two": grid_accel(accel_two), "kind": kind,
                  "sign": np.where(is_end, 0.0, sign[line]), "tip": q,
                  "whole_line": np.where(count[line] == 1, line, -1)}  # its line in ``loads``, if it is one
-        bounds = np.searchsorted(move_of_line[line], np.arange(len(moves) + 1)).tolist()
+        bounds = move_of_line[line].searchsorted(np.arange(len(moves) + 1)).tolist()
         for i, m in enumerate(moves):
             m.pieces = _Pieces(table, bounds[i], bounds[i + 1])
             m.loads = loads
@@ -983,12 +983,12 @@ class ChainEncoder:
         base = 1 if self.carry is not None else 0
         count = np.array([len(m.pieces) for m in moves], dtype=int)
         e_delta = np.array([m.e_delta for m in moves], dtype=float)
-        e0 = np.cumsum(np.concatenate([[self.e_written], e_delta]))[:-1]  # E written before each move (sequential)
-        owner = np.repeat(np.arange(len(moves)), count)
+        e0 = np.concatenate([[self.e_written], e_delta]).cumsum()[:-1]  # E written before each move (sequential)
+        owner = np.arange(len(moves)).repeat(count)
         e_end = np.concatenate([self.carry[0]["e_end"] if base else np.zeros(0),
                                 e0[owner] + rows["frac"][base:] * e_delta[owner]])
-        start_row = base + np.cumsum(count) - count
-        opens = np.flatnonzero((count > 0) & np.array([m.restart for m in moves], dtype=bool))
+        start_row = base + count.cumsum() - count
+        opens = ((count > 0) & np.array([m.restart for m in moves], dtype=bool)).nonzero()[0]
         restart = np.zeros(base + int(count.sum()), bool)
         restart[start_row[opens]] = True
         first = [(int(start_row[i]), moves[i].p0[0]) for i in opens]
@@ -998,12 +998,12 @@ class ChainEncoder:
             e_start[0] = self.carry[0]["e_start"][0]
         for r, tip in first:  # a chain's start: from its own first point, at rest
             tip_start[r] = tip
-        xyz_start = np.round((tip_start[:, :3] - self.gcode_offset[:3]) * 1e3, 3)
+        xyz_start = ((tip_start[:, :3] - self.gcode_offset[:3]) * 1e3).round(3)
         rows.update(tip_start=tip_start, xyz_start=xyz_start, e_start=e_start, e_end=e_end, restart=restart)
         moving = np.any(xyz_start != rows["xyz"], axis=1)
         moving[:base] = True
-        for j in np.flatnonzero(restart & ~moving):
-            nxt = np.flatnonzero(moving[j:])
+        for j in (restart & ~moving).nonzero()[0]:
+            nxt = moving[j:].nonzero()[0]
             if len(nxt):
                 restart[j + nxt[0]] = True
         rows["moving"] = moving
@@ -1125,7 +1125,7 @@ class ChainEncoder:
             source.append(seen[id(m.loads)])
         count = [len(m.pieces) for m in self.pending]
         source = np.array(source, dtype=int)
-        batch = np.concatenate([np.full(base, -1), np.repeat(source, count)])
+        batch = np.concatenate([np.full(base, -1), source.repeat(count)])
         whole = _gathered([m.pieces for m in self.pending], ("whole_line",))["whole_line"] if self.pending \
             else np.zeros(0, int)
         line = np.concatenate([np.full(base, -1), whole])
@@ -1134,11 +1134,11 @@ class ChainEncoder:
         batch[line < 0] = -1
         parts, order = [], []
         for i, s in enumerate(sources):
-            use = np.flatnonzero(batch == i)
+            use = (batch == i).nonzero()[0]
             if len(use):
                 parts.append(s.lines(line[use]))
                 order.append(use)
-        fresh = np.flatnonzero(batch < 0)
+        fresh = (batch < 0).nonzero()[0]
         if len(fresh):
             parts.append(_LineLoads(self.machine, self.limits, r["tip_start"][maybe[fresh]], r["tip"][maybe[fresh]]))
             order.append(fresh)
@@ -1159,7 +1159,7 @@ class ChainEncoder:
         line_bad = np.zeros(len(kind), bool)
         check = (kind != END) & (accel > r["accel_two"])
         check[:base] = False
-        up, down = np.flatnonzero(check & (c2 > s2)), np.flatnonzero(check & (c2 > e2))
+        up, down = (check & (c2 > s2)).nonzero()[0], (check & (c2 > e2)).nonzero()[0]
         j = np.concatenate([up, down])  # speeding up from the start, slowing down to the end: one evaluation
         if len(j):
             rows, slot = loads
@@ -1194,7 +1194,7 @@ class ChainEncoder:
         if count == 0:
             return {}
         rows, base = self._rows(self.pending)
-        idx = np.flatnonzero(rows["moving"])
+        idx = rows["moving"].nonzero()[0]
         r = {k: v[idx] for k, v in rows.items()}
         kind, accel = r["kind"].copy(), r["accel"].copy()
         feed = r["feed"].copy()
@@ -1202,10 +1202,10 @@ class ChainEncoder:
             carry_p, carry_k = (self.carry[1], self.carry[2]) if base else (0.0, 0.0)
             end_cap = np.full(len(idx), np.inf)
             is_end = kind == END
-            mono = np.flatnonzero(kind == MONO)
+            mono = (kind == MONO).nonzero()[0]
             # The rows :meth:`_violations` may check (their accelerations only fall to the two-sided
             # caps, which are not checked): their path coefficients once for every round.
-            maybe = np.flatnonzero((kind != END) & (accel > r["accel_two"]) & (np.arange(len(kind)) >= base))
+            maybe = ((kind != END) & (accel > r["accel_two"]) & (np.arange(len(kind)) >= base)).nonzero()[0]
             loads = self._row_loads(r, idx, maybe, base)
             for attempt in range(MAX_ROUNDS):
                 if attempt == MAX_ROUNDS - 1:  # the last attempt: every line at its two-sided cap
@@ -1250,7 +1250,7 @@ class ChainEncoder:
         written = idx[(idx >= base) & (idx < j)]
         if len(written):  # the last written line that moves carries the plans on
             last = int(written[-1])
-            c = int(np.searchsorted(idx, last))
+            c = int(idx.searchsorted(last))
             row = {key: rows[key][last:last + 1] for key in ("xyz", "a_deg", "frac", "sign", "tip", "tip_start",
                                                              "e_start", "e_end")}
             row.update(feed=full_feed[last:last + 1], accel=full_accel[last:last + 1],
@@ -1300,7 +1300,7 @@ def travel_entries(machine: Machine, limits: Limits, start: np.ndarray, end: np.
     stacked = StackedLaws.of(list(laws))
     if stacked is not None:  # every law's 65 samples in one pass (the same arithmetic as law.state)
         n = len(laws)
-        _, sd, sdd = stacked.state(np.repeat(np.arange(n), 65), linspaces(stacked.duration, 65).ravel())
+        _, sd, sdd = stacked.state(np.arange(n).repeat(65), linspaces(stacked.duration, 65).ravel())
         peak_v, peak_a = sd.reshape(n, 65).max(axis=1), np.abs(sdd).reshape(n, 65).max(axis=1)
     else:
         peak_v, peak_a = np.zeros(len(laws)), np.zeros(len(laws))

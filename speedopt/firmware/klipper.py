@@ -438,7 +438,7 @@ def plan(t: MoveTable) -> Plan:
     m = _move_setup(t)
     legacy = t.settings.lookahead == "legacy"
     cap = _junction_caps(t, m)
-    stops = np.flatnonzero(t.stop_before).tolist()
+    stops = t.stop_before.nonzero()[0].tolist()
     if not stops or stops[0] != 0:
         stops = [0, *stops]
     bounds = stops + [n]

@@ -74,14 +74,14 @@ def _phases(p: Plan, max_step: float = MAX_STEP) -> dict[str, np.ndarray]:
     """Every kinematic phase (accelerating, cruising, decelerating) longer than MIN_PHASE_S: its
     move, duration (s), start speed (mm/s), acceleration (mm/s^2), start distance into the move
     (mm) and its number of midpoint samples."""
-    k = np.flatnonzero(p.kinematic)
+    k = p.kinematic.nonzero()[0]
     accel_d = (p.cruise_v[k] ** 2 - p.start_v[k] ** 2) * (0.5 / p.accel[k])
     cruise_d = p.cruise_v[k] * p.cruise_t[k]
     dt = np.stack([p.accel_t[k], p.cruise_t[k], p.decel_t[k]], axis=1).ravel()
     v0 = np.stack([p.start_v[k], p.cruise_v[k], p.cruise_v[k]], axis=1).ravel()
     acc = np.stack([p.accel[k], 0.0 * p.accel[k], -p.accel[k]], axis=1).ravel()
     d0 = np.stack([0.0 * accel_d, accel_d, accel_d + cruise_d], axis=1).ravel()
-    mv = np.repeat(k, 3)
+    mv = k.repeat(3)
     keep = dt > MIN_PHASE_S
     dt = dt[keep]
     n = np.clip(np.ceil(dt / max_step), 1, MAX_SAMPLES_PER_PHASE).astype(int)
@@ -92,8 +92,8 @@ def _samples(ph: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """The sample points of the phases ``ph`` (see :func:`phase_samples`)."""
     dt, v0, acc, d0, mv, n = (ph[key] for key in ("dt", "v0", "acc", "d0", "move", "n"))
     counts = n + 2  # both ends plus n midpoints
-    at = np.repeat(np.arange(len(dt)), counts)
-    j = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    at = np.arange(len(dt)).repeat(counts)
+    j = np.arange(counts.sum()) - (counts.cumsum() - counts).repeat(counts)
     nn = n[at]
     frac = np.where(j == 0, 0.0, np.where(j == nn + 1, 1.0, (j - 0.5) / nn))
     weight = np.where((j == 0) | (j == nn + 1), 0.0, dt[at] / nn)
@@ -112,11 +112,11 @@ def _sample_chunks(p: Plan, max_step: float, chunk: int) -> Iterator[dict[str, n
     """:func:`phase_samples` in pieces of whole phases, about ``chunk`` samples each (the samples
     of a long print are never all in memory)."""
     ph = _phases(p, max_step)
-    ends = np.cumsum(ph["n"] + 2)
+    ends = (ph["n"] + 2).cumsum()
     lo = 0
     while lo < len(ends):
         before = ends[lo - 1] if lo else 0
-        hi = max(lo + 1, int(np.searchsorted(ends, before + chunk, side="right")))
+        hi = max(lo + 1, int(ends.searchsorted(before + chunk, side="right")))
         yield _samples({key: v[lo:hi] for key, v in ph.items()})
         lo = hi
 
@@ -126,9 +126,9 @@ def _tip_states(p: Plan, smp: dict[str, np.ndarray], offset: tuple[float, float,
     t = p.moves
     k = smp["move"]
     # (whole rows gathered by take, then sliced: indexing [k, :3] gathers the same ~10x slower)
-    r = np.take(p.axes_r, k, axis=0)[:, :3]
-    theta = np.take(t.theta, k, axis=0)
-    pos = (np.take(t.start, k, axis=0)[:, :3] + r * smp["dist"][:, None]) * 1e-3 + np.asarray(offset)
+    r = p.axes_r.take(k, axis=0)[:, :3]
+    theta = t.theta.take(k, axis=0)
+    pos = (t.start.take(k, axis=0)[:, :3] + r * smp["dist"][:, None]) * 1e-3 + np.asarray(offset)
     dth = (theta[:, 1] - theta[:, 0]) / p.move_d[k]  # rad per mm
     th = theta[:, 0] + dth * smp["dist"]
     vel = r * smp["speed"][:, None] * 1e-3

@@ -167,7 +167,7 @@ class SegmentPath(ToolPath):
         t = segments
         self.kind = t.kind
         self.seg_length = t.length
-        ends = np.cumsum(self.seg_length)  # sequential sums, as blend_corners accumulates s
+        ends = self.seg_length.cumsum()  # sequential sums, as blend_corners accumulates s
         self.s0 = np.concatenate([[0.0], ends[:-1]])
         self._length = float(ends[-1])
         self._c, self._e1, self._e2, self._v = t.c, t.e1, t.e2, t.v
@@ -201,21 +201,21 @@ class SegmentPath(ToolPath):
         for order in orders:
             if order not in (0, 1, 2, 3):
                 raise ValueError(f"order must be 0..3, not {order}")
-        # (np.take: the same rows as indexing, several times faster for (n, 4) tables)
-        take = np.take
-        omega = take(self._omega, i)
-        phi = take(self._phi0, i) + omega * sl
+        # (take: the same rows as indexing, several times faster for (n, 4) tables; the method,
+        # as np.take's wrapper costs twice the gather itself here)
+        omega = self._omega.take(i)
+        phi = self._phi0.take(i) + omega * sl
         cos, sin = np.cos(phi)[:, None], np.sin(phi)[:, None]
-        e1, e2 = take(self._e1, i, axis=0), take(self._e2, i, axis=0)
+        e1, e2 = self._e1.take(i, axis=0), self._e2.take(i, axis=0)
         c = cos * e1 + sin * e2  # radial unit vector
         p = cos * e2 - sin * e1  # its derivative with respect to phi
-        rr, w = take(self._rr, i)[:, None], omega[:, None]
-        r = take(self._r, i)[:, None] + rr * sl[:, None]
-        v = take(self._v, i, axis=0)
+        rr, w = self._rr.take(i)[:, None], omega[:, None]
+        r = self._r.take(i)[:, None] + rr * sl[:, None]
+        v = self._v.take(i, axis=0)
         outs = []
         for order in orders:
             if order == 0:
-                out = take(self._c, i, axis=0) + r * c + v * sl[:, None]
+                out = self._c.take(i, axis=0) + r * c + v * sl[:, None]
             elif order == 1:
                 out = rr * c + r * w * p + v
             elif order == 2:
@@ -272,7 +272,7 @@ class BlendedPath(SegmentPath):
         self.cusps = cusps
         self.tolerance = tolerance
         self.file = file
-        keep = np.flatnonzero(intervals[:, 1] > intervals[:, 0]) if len(intervals) else np.array([], int)
+        keep = (intervals[:, 1] > intervals[:, 0]).nonzero()[0] if len(intervals) else np.array([], int)
         if len(keep) == 0 and len(intervals):
             keep = np.array([0])
         self._lookup = keep
@@ -294,7 +294,7 @@ class BlendedPath(SegmentPath):
 
     def move_at(self, s: float) -> Move:
         """The original move whose interval contains s."""
-        j = int(np.clip(np.searchsorted(self._lookup_s, s, side="right") - 1, 0, len(self._lookup) - 1))
+        j = int(np.clip(self._lookup_s.searchsorted(s, side="right") - 1, 0, len(self._lookup) - 1))
         return self.moves[int(self._lookup[j])]
 
     def source(self, s: float) -> PathSource:
@@ -441,7 +441,7 @@ def _line_join_table(t1: np.ndarray, t2: np.ndarray, la: np.ndarray, lb: np.ndar
     verdict = np.where((angle > CUSP_ANGLE) | (np.isfinite(r) & (r < MIN_RADIUS)), CUSP, verdict)
     verdict = np.where(angle < COLLINEAR_ANGLE, STRAIGHT, verdict)
     out = {"verdict": verdict, "d": d, "centre": centre, "n": n, "r": r, "sweep": sweep, "dev": dev}
-    blends = np.flatnonzero(verdict == BLEND)
+    blends = (verdict == BLEND).nonzero()[0]
     if not every_dev and len(blends):
         bound = dev[blends]
         top = int(np.argmax(bound))
@@ -496,7 +496,7 @@ def _line_chain(moves: Sequence[Move], starts: np.ndarray, ends: np.ndarray, tol
         return None
     delta = ends - starts
     length = np.linalg.norm(delta, axis=1)
-    prims = np.flatnonzero(length > 0)  # the moves with a segment (_move_seg gives None for the others)
+    prims = (length > 0).nonzero()[0]  # the moves with a segment (_move_seg gives None for the others)
     if not len(prims):
         return None
     ln, c = length[prims], starts[prims]
@@ -519,11 +519,11 @@ def _line_chain(moves: Sequence[Move], starts: np.ndarray, ends: np.ndarray, tol
     # Elements in order: each prim's body (if longer than 0), then its blend arc; s after each
     # slot by one sequential sum, as the move-by-move route accumulates it.
     present = np.column_stack([body, blended])
-    s_slot = np.concatenate([[0.0], np.cumsum(np.column_stack([body_length, arc_length])[present])])
-    s_slot = s_slot[np.cumsum(present.ravel())].reshape(-1, 2)
+    s_slot = np.concatenate([[0.0], np.column_stack([body_length, arc_length])[present].cumsum()])
+    s_slot = s_slot[present.ravel().cumsum()].reshape(-1, 2)
     after_body = s_slot[:, 0]
     prim_end = np.where(blended, after_body + 0.5 * arc_length, after_body)
-    last = np.searchsorted(prims, np.arange(len(moves)), "right") - 1  # the last prim up to each move
+    last = prims.searchsorted(np.arange(len(moves)), "right") - 1  # the last prim up to each move
     end = np.where(last >= 0, prim_end[np.maximum(last, 0)], 0.0)  # a move without a segment: where the last ended
     intervals = np.column_stack([np.concatenate([[0.0], end[:-1]]), end])
     kind = np.zeros((len(prims), 2), np.int8)
@@ -564,7 +564,7 @@ def blend_corners(moves: Sequence[Move], tolerance: float = DEFAULT_TOLERANCE, *
     """
     start = np.array([(*m.start, m.theta_start) for m in moves], dtype=float).reshape(-1, 4)
     end = np.array([(*m.end, m.theta_end) for m in moves], dtype=float).reshape(-1, 4)
-    gap = np.flatnonzero((np.abs(end[:-1] - start[1:]) > _CONTINUITY_TOL).any(axis=1))
+    gap = (np.abs(end[:-1] - start[1:]) > _CONTINUITY_TOL).any(axis=1).nonzero()[0]
     if len(gap):
         prev, cur = moves[gap[0]], moves[gap[0] + 1]
         raise ValueError(f"moves at lines {prev.line} and {cur.line} do not connect")

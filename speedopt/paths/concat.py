@@ -36,10 +36,10 @@ def _segment_breakpoints(parts: Sequence[SegmentPath]) -> tuple[np.ndarray, np.n
     part's breakpoints are its segment starts (0 first, none decreasing) and its length, without
     repeats (the same values)."""
     counts = np.array([len(p.s0) for p in parts])
-    ends = np.cumsum(counts)
+    ends = counts.cumsum()
     s0 = np.concatenate([p.s0 for p in parts])
     values = np.insert(s0, ends, [p.length for p in parts])  # each part's length after its starts
-    owner = np.repeat(np.arange(len(parts)), counts + 1)
+    owner = np.arange(len(parts)).repeat(counts + 1)
     keep = np.ones(len(values), bool)
     keep[1:] = (values[1:] != values[:-1]) | (owner[1:] != owner[:-1])
     return values[keep], owner[keep]
@@ -53,7 +53,7 @@ class ConcatPath(ToolPath):
             raise ValueError("a concatenated path needs at least one part")
         self.parts = list(parts)
         lengths = np.array([p.length for p in self.parts], dtype=float)
-        self.offsets = np.concatenate([[0.0], np.cumsum(lengths)])
+        self.offsets = np.concatenate([[0.0], lengths.cumsum()])
         self.name = name
         self.moves = [m for p in self.parts for m in getattr(p, "moves", [])]
         # Each part's own breakpoints (exact local values) and where they sit along this path:
@@ -79,7 +79,7 @@ class ConcatPath(ToolPath):
         self._lengths = np.array([p.length for p in self.parts], dtype=float)
         if self._table is not None:  # (the keys of segment_rows)
             self._span = float(self._lengths.max()) * 4.0 + 1.0
-            self._keys = np.repeat(np.arange(len(self.parts)), self._count) * self._span + self._table.s0
+            self._keys = np.arange(len(self.parts)).repeat(self._count) * self._span + self._table.s0
 
     @property
     def length(self) -> float:
@@ -124,7 +124,7 @@ class ConcatPath(ToolPath):
         and the part of each row, in order; None unless every part is a :class:`SegmentPath`."""
         if self._table is None:
             return None
-        return self._table, np.repeat(np.arange(len(self.parts)), self._count)
+        return self._table, np.arange(len(self.parts)).repeat(self._count)
 
     def segment_rows(self, part: np.ndarray, local: np.ndarray) -> np.ndarray:
         """The row of :attr:`segment_table` each (part, local s) falls in: the part's own segment

@@ -151,8 +151,8 @@ class ChainTimer:
         iv = self.iv[self.p0:]
         with np.errstate(invalid="ignore"):
             moving = iv[:, 1] > iv[:, 0]
-            holding = np.flatnonzero(moving & (iv[:, 0] <= c) & (iv[:, 1] > c))
-            before = np.flatnonzero(moving)
+            holding = (moving & (iv[:, 0] <= c) & (iv[:, 1] > c)).nonzero()[0]
+            before = moving.nonzero()[0]
         p = self.p0
         if len(holding):
             i = self.p0 + int(holding[0])
@@ -182,7 +182,7 @@ class ChainTimer:
         tl.trajectory("print", float(self.span_t0 + win.t_start), win.trajectory, win.check)
         s1 = win.s1 + win.offset
         moves, iv = self.moves, self.iv
-        beyond = np.flatnonzero(~(iv[self.j:, 1] <= s1 + JOIN_TOL))  # the first move ending past the kept part
+        beyond = (~(iv[self.j:, 1] <= s1 + JOIN_TOL)).nonzero()[0]  # the first move ending past the kept part
         done = len(moves) if last or not len(beyond) else self.j + int(beyond[0])
         if done > self.j:
             tl.finish_moves(moves[self.j:done], iv[self.j:done, 0], iv[self.j:done, 1], self.S, self.T, self.V,
@@ -190,5 +190,5 @@ class ChainTimer:
             self.j = done
         tl.release(self.encoder, last)
         if self.j < len(moves) and math.isfinite(iv[self.j, 0]):  # keep the profile from the next unfinished move
-            cut = max(0, int(np.searchsorted(self.S, iv[self.j, 0], "right")) - 1)
+            cut = max(0, int(self.S.searchsorted(iv[self.j, 0], "right")) - 1)
             self.S, self.T, self.V = self.S[cut:], self.T[cut:], self.V[cut:]

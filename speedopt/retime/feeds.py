@@ -54,7 +54,7 @@ def shifted(m: Move, offset: tuple[float, float, float]) -> Move:
 def piece_cuts(a: float, b: float, s: np.ndarray, sd: np.ndarray, rule: PieceRule) -> list[float]:
     """Cut positions (m) of [a, b] on the profile ``sd(s)``: where sd changed by more than the
     rule's fraction since the last cut; the last cut is ``b``."""
-    lo, hi = np.searchsorted(s, a, "right"), np.searchsorted(s, b, "left")
+    lo, hi = s.searchsorted(a, "right"), s.searchsorted(b, "left")
     cuts: list[float] = []
     if hi > lo and rule.max_pieces > 1:
         ref = float(np.interp(a, s, sd))
@@ -79,23 +79,23 @@ def piece_cuts_many(a: np.ndarray, b: np.ndarray, s: np.ndarray, sd: np.ndarray,
     The rule is sequential (each cut moves the reference), so it runs in rounds: each finds the
     next cut of every move still cutting, over the profile points after its last cut."""
     n = len(a)
-    lo, hi = np.searchsorted(s, a, "right"), np.searchsorted(s, b, "left")
+    lo, hi = s.searchsorted(a, "right"), s.searchsorted(b, "left")
     cutting = (hi > lo) & (rule.max_pieces > 1)
     if whole is not None:
         cutting &= ~whole
     ref, last, pos, count = np.interp(a, s, sd), a.astype(float), lo.copy(), np.zeros(n, int)
     found_at, found_move = [], []
     while True:
-        move = np.flatnonzero(cutting & (pos < hi))
+        move = (cutting & (pos < hi)).nonzero()[0]
         if not len(move):
             break
         span = hi[move] - pos[move]
-        owner = np.repeat(np.arange(len(move)), span)
-        j = pos[move][owner] + np.arange(len(owner)) - np.repeat(np.cumsum(span) - span, span)
+        owner = np.arange(len(move)).repeat(span)
+        j = pos[move][owner] + np.arange(len(owner)) - (span.cumsum() - span).repeat(span)
         si, vi = s[j], sd[j]
         r, mv = ref[move][owner], move[owner]
-        hit = np.flatnonzero((si - last[mv] >= rule.min_length) & (b[mv] - si >= rule.min_length)
-                             & (np.abs(vi - r) > rule.split_fraction * np.maximum(r, vi)))
+        hit = ((si - last[mv] >= rule.min_length) & (b[mv] - si >= rule.min_length)
+                             & (np.abs(vi - r) > rule.split_fraction * np.maximum(r, vi))).nonzero()[0]
         first = hit[np.unique(owner[hit], return_index=True)[1]]  # each move's first point that cuts
         done = np.ones(len(move), bool)
         done[owner[first]] = False
@@ -119,7 +119,7 @@ def feed_pieces_many(moves: list[Move], a: np.ndarray, b: np.ndarray, cuts: np.n
     in the same order (one more per move than ``cuts``)."""
     n = len(moves)
     count = np.bincount(owner, minlength=n)
-    start = np.cumsum(count) - count  # each move's first cut in the flat arrays
+    start = count.cumsum() - count  # each move's first cut in the flat arrays
     last = start + count - 1
     length_mm = np.array([move_length_mm(m) for m in moves])
     with np.errstate(divide="ignore", invalid="ignore"):

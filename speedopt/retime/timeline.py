@@ -118,7 +118,7 @@ class Timeline:
         if len(S) < 2:
             return
         a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-        timed = np.flatnonzero(b > a)
+        timed = (b > a).nonzero()[0]
         if not len(timed):
             return
         moves, a, b = [moves[i] for i in timed], a[timed], b[timed]
@@ -130,8 +130,8 @@ class Timeline:
         times = grid_times_at(S, T, V, at[order])
         entries = feed_pieces_many(moves, a, b, cuts, owner, times)
         count = np.bincount(owner, minlength=len(a))
-        ends = (np.cumsum(count + 1) - 1).tolist()
-        first = (np.cumsum(count + 1) - count - 1).tolist()
+        ends = ((count + 1).cumsum() - 1).tolist()
+        first = ((count + 1).cumsum() - count - 1).tolist()
         times = times.tolist()
         for m, entry, x, y in zip(moves, entries, first, ends, strict=True):
             self.entries[m.line] = entry
