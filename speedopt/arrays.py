@@ -54,3 +54,21 @@ def row_any(x: np.ndarray) -> np.ndarray:
     for j in range(1, x.shape[1]):
         out |= x[:, j]
     return out
+
+
+def unique(values: np.ndarray) -> np.ndarray:
+    """``np.unique(values)`` of a 1-D float or integer array: sorted (numpy's default sort), the
+    first of each run of equal values kept, every NaN after the first dropped, as numpy does for
+    an array it cannot hash (floats; numpy 2.4).  Without np.unique's wrappers, and without its
+    first call importing numpy.ma (some 0.03 s of every process's start-up)."""
+    out = np.sort(values, axis=None)
+    if len(out) < 2:
+        return out
+    keep = np.empty(len(out), bool)
+    keep[0] = True
+    np.not_equal(out[1:], out[:-1], out=keep[1:])
+    if out.dtype.kind == "f" and out[-1] != out[-1]:  # NaN sorts last: keep the first
+        first_nan = int(out.searchsorted(out[-1], "left"))
+        keep[first_nan] = True
+        keep[first_nan + 1:] = False
+    return out[keep]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from speedopt.arrays import clip, column_max
+from speedopt.arrays import clip, column_max, unique
 
 
 def test_clip_is_np_clip_bit_for_bit():
@@ -26,3 +26,20 @@ def test_column_max_is_max_over_axis_0():
     v = rng.normal(size=(300, 4))
     v[17, 2] = np.nan
     np.testing.assert_array_equal(column_max(v), v.max(axis=0))
+
+
+def test_unique_is_np_unique_bit_for_bit():
+    """Repeats, signed zeros (which of -0.0 and 0.0 is kept follows the sort), NaNs, infinities,
+    ints, one value, none: the values, dtypes and signs np.unique gives."""
+    rng = np.random.default_rng(2)
+    grid = np.round(rng.uniform(0, 1, 300), 2)  # many repeats
+    cases = [grid, np.concatenate([grid, [0.0, -0.0, -0.0, 0.0]]), np.array([-0.0, 0.0]), np.array([0.0, -0.0]),
+             np.concatenate([grid, [np.nan, 1.0, np.nan, np.inf, -np.inf]]), np.array([np.nan, np.nan]),
+             rng.integers(-5, 6, 50), np.array([3.0]), np.zeros(0), grid.reshape(30, 10)]
+    for x in cases:
+        a, b = unique(x), np.unique(x)
+        assert a.dtype == b.dtype and a.shape == b.shape
+        np.testing.assert_array_equal(a, b)
+        if a.dtype.kind == "f":
+            assert np.array_equal(np.signbit(a), np.signbit(b))
+    assert len(unique(cases[1])) < len(cases[1])  # (duplicates were there to drop)

@@ -37,6 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..arrays import unique
 from ..dynamics import dynamics_for
 from ..gcode.reader import Move
 from ..kinematics import pose_from_tip
@@ -177,7 +178,7 @@ def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
             & (table.kind[before] == ARC)  # (row i - 1 of the same part: i is not the part's first)
         lengths = np.array([sp.length for sp, _ in tables])
         return (inside | at_join) & (local >= -eps) & (local <= lengths[part] + eps)
-    for k in np.unique(part):
+    for k in unique(part):
         sp, off = tables[k]
         sel = (part == k).nonzero()[0]
         local = s[sel] - off

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..arrays import clip
+from ..arrays import clip, unique
 from ..gcode.reader import Move
 from .base import ROTATION_RADIUS, PathSource, ToolPath
 from .geometry import arc_shape, polyline_distance
@@ -228,7 +228,7 @@ class SegmentPath(ToolPath):
 
     def breakpoints(self) -> np.ndarray:
         """All segment joins, including 0 and length (m)."""
-        return np.unique(np.concatenate([self.s0, [self._length]]))
+        return unique(np.concatenate([self.s0, [self._length]]))
 
     @classmethod
     def stacked(cls, paths: Sequence[SegmentPath]) -> SegmentPath:

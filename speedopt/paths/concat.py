@@ -13,7 +13,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..arrays import clip
+from ..arrays import clip, unique
 from .base import PathSource, ToolPath
 from .blend import SegmentPath
 
@@ -64,7 +64,7 @@ class ConcatPath(ToolPath):
             b, part = _segment_breakpoints(self.parts)
         else:
             b, part = _breakpoints_by_part(self.parts)
-        self._bp = np.unique(np.concatenate([b + self.offsets[part], self.offsets]))
+        self._bp = unique(np.concatenate([b + self.offsets[part], self.offsets]))
         inner = (part == len(self.parts) - 1) | (b < np.array([p.length for p in self.parts], dtype=float)[part])
         self._snap_local, self._snap_part = b[inner], part[inner]
         self._snap_s = self._snap_local + self.offsets[self._snap_part]
@@ -110,7 +110,7 @@ class ConcatPath(ToolPath):
         if self._table is not None:
             return self._evaluate_table(idx, local, orders)
         outs = [np.empty((len(s), 4)) for _ in orders]
-        for i in np.unique(idx):
+        for i in unique(idx):
             sel = idx == i
             part = self.parts[i]
             for out, value in zip(outs, part.evaluate_orders(np.clip(local[sel], 0.0, part.length), orders),

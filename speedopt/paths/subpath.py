@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..arrays import clip
+from ..arrays import clip, unique
 from .base import PathSource, ToolPath
 
 END_SIDE = 1e-12  # m: a view's end derivatives are evaluated this far inside it
@@ -75,10 +75,10 @@ class SubPath(ToolPath):
         bp = self.parent.breakpoints()
         inside = bp[(bp > self.s0) & (bp < self.s1)] - self.s0
         hint = self._hint[(self._hint > 0.0) & (self._hint < self.length)]
-        return np.unique(np.concatenate([[0.0], inside, hint, [self.length]]))
+        return unique(np.concatenate([[0.0], inside, hint, [self.length]]))
 
     def joins(self) -> np.ndarray:
         """The parent's joins inside the view (local s) and its ends; no grid hints."""
         bp = self.parent.joins()
         inside = bp[(bp > self.s0) & (bp < self.s1)] - self.s0
-        return np.unique(np.concatenate([[0.0], inside, [self.length]]))
+        return unique(np.concatenate([[0.0], inside, [self.length]]))

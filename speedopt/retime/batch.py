@@ -15,6 +15,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from ..arrays import unique
 from ..errors import SpeedoptError
 from ..gcode.reader import Move
 from ..paths.blend import BlendedPath, blend_corners
@@ -98,7 +99,7 @@ class ShortChainBatch:
             if p.may_deviate_beyond(rep.max_blend_deviation_mm * 1e-3):
                 rep.max_blend_deviation_mm = max(rep.max_blend_deviation_mm, p.max_deviation_m * 1e3)
         moves = [m for moves, _ in batch for m in moves]
-        stops = np.unique(np.concatenate([path.joints, *cusps]))
+        stops = unique(np.concatenate([path.joints, *cusps]))
         wt = WindowedTiming(path, opts.machine, opts.limits, opts.window, move_intervals=ivl,
                             move_speed_caps=opts.caps.for_moves(moves, ivl),
                             joints=stops[(stops > 0) & (stops < path.length)])
