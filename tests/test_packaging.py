@@ -33,3 +33,21 @@ def test_every_data_file_of_the_package_is_installed():
         if not any(fnmatch.fnmatch(path.name, pattern) for pattern in patterns):
             missing.append(str(path.relative_to(ROOT)))
     assert not missing, f"not in pyproject.toml's package-data, so not installed: {missing}"
+
+
+def test_the_console_script_is_the_program_entry():
+    """``speedopt`` (the console script) and ``python -m speedopt`` run the same entry, which sets
+    the garbage collector for one batch job before running the command."""
+    import importlib
+    import subprocess
+    import sys
+
+    target = tomllib.loads((ROOT / "pyproject.toml").read_text("utf-8"))["project"]["scripts"]["speedopt"]
+    module, _, name = target.partition(":")
+    assert callable(getattr(importlib.import_module(module), name))
+    code = ("import gc, sys\nfrom speedopt.cli import run_program\nsys.argv = ['speedopt', '--version']\n"
+            "try:\n    run_program()\nexcept SystemExit:\n    pass\n"
+            "print(gc.get_threshold()[0], gc.get_freeze_count() > 0)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split()[-2:] == ["10000", "True"]
+    assert "run_program()" in (ROOT / "speedopt" / "__main__.py").read_text("utf-8")

@@ -12,6 +12,7 @@ One error path for every subcommand (:func:`main`):
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib
 import os
 import signal
@@ -87,6 +88,18 @@ def _debug_wanted(argv: list[str], args: argparse.Namespace | None) -> bool:
 
 def _command_of(argv: list[str]) -> str:
     return next((a for a in argv if not a.startswith("-")), "")
+
+
+def run_program() -> int:
+    """The ``speedopt`` program (console script and ``python -m speedopt``): :func:`main` in a
+    process that does nothing else, so its garbage collector is set for one batch job: what is
+    loaded by then is never collected (``gc.freeze``), and a young generation collects after
+    10,000 allocations instead of 700 (a re-timing allocates millions of small objects, nearly
+    all freed by reference counting: the default settings spend about 1.5 % of a run on
+    collections that find nothing)."""
+    gc.freeze()
+    gc.set_threshold(10_000, 20, 20)
+    return main()
 
 
 def main(argv: list[str] | None = None) -> int:
