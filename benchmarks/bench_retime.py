@@ -123,7 +123,7 @@ def _stages_child(gcode: str, out: str, report: str) -> None:
     """In a child: ``speedopt retime --jobs 1`` in-process with every stage timed; prints JSON."""
     import importlib
 
-    from speedopt.cli import main
+    from speedopt.cli import collect_for_one_job, main
 
     spent = {stage: 0.0 for stage, *_ in STAGES}
     for stage, module, attribute, generator in STAGES:
@@ -132,6 +132,7 @@ def _stages_child(gcode: str, out: str, report: str) -> None:
         for part in path:
             owner = getattr(owner, part)
         setattr(owner, name, _stage_timer(getattr(owner, name), stage, spent, generator))
+    collect_for_one_job()  # as the speedopt program runs
     start = time.process_time()  # interpreter start-up and imports up to here
     if main(["retime", gcode, "-o", out, "--report", report, "--jobs", "1"]) != 0:
         raise SystemExit("speedopt retime failed")

@@ -92,14 +92,19 @@ def _command_of(argv: list[str]) -> str:
 
 def run_program() -> int:
     """The ``speedopt`` program (console script and ``python -m speedopt``): :func:`main` in a
-    process that does nothing else, so its garbage collector is set for one batch job: what is
-    loaded by then is never collected (``gc.freeze``), and a young generation collects after
-    10,000 allocations instead of 700 (a re-timing allocates millions of small objects, nearly
-    all freed by reference counting: the default settings spend about 1.5 % of a run on
-    collections that find nothing)."""
+    process that does nothing else, with the garbage collector set for it (:func:`collect_for_one_job`)."""
+    collect_for_one_job()
+    return main()
+
+
+def collect_for_one_job() -> None:
+    """Set this process's garbage collector for one batch job: what is loaded by now is never
+    collected (``gc.freeze``), and the young generation collects after 10,000 allocations instead
+    of 700.  A re-timing allocates millions of small objects, nearly all freed by reference
+    counting: the default settings spend about 1.5 % of a run on collections that find nothing.
+    For a process that runs one command and exits (an embedding program keeps its own settings)."""
     gc.freeze()
     gc.set_threshold(10_000, 20, 20)
-    return main()
 
 
 def main(argv: list[str] | None = None) -> int:
