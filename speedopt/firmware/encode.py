@@ -156,7 +156,7 @@ def polygon_vertices(path, chord_angle: float, tolerance: float, original_arcs: 
         return np.zeros(0), np.zeros((0, 4)), np.zeros(0)
     s, p, d = np.concatenate(out_s), np.vstack(out_p), np.concatenate(out_d)
     order = np.argsort(s, kind="stable")
-    return s[order], p[order], d[order]
+    return s[order], p.take(order, axis=0), d[order]
 
 
 def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
@@ -219,8 +219,9 @@ class _LineLoads:
         self._line_extra = None  # (made by lines())
         step = np.arange(len(extra)) - (per.cumsum() - per).repeat(per) + 1  # 1 .. 2 half - 1
         u = step / (2.0 * half[extra])
-        tip = np.vstack([p0, p1, p0[extra] + u[:, None] * d[extra]])
-        dtip = np.vstack([dp, dp, dp[extra]])
+        # (rows gathered by take: several times faster than indexing for (n, 4) arrays)
+        tip = np.vstack([p0, p1, p0.take(extra, axis=0) + u[:, None] * d.take(extra, axis=0)])
+        dtip = np.vstack([dp, dp, dp.take(extra, axis=0)])
         pose, pose_d, pose_dd = pose_from_tip(machine, [tip, dtip, np.zeros_like(tip)])
         dyn = dynamics_for(machine)
         a, b, c, na, nb, nc, k, k2 = dyn.evaluate(dyn.path_coefficients, pose, pose_d, pose_dd)
@@ -312,7 +313,7 @@ class _LineLoads:
         out = self._copy()
         out.n, out.m, out.length = len(idx), len(points), self.length[idx]
         out.extra = np.arange(len(idx)).repeat(count)
-        out.table = self.table[points]
+        out.table = self.table.take(points, axis=0)
         out._line_extra = None
         out._no_speeds()
         return out
@@ -472,9 +473,9 @@ class _LineLoads:
         """The loads at the points ``at`` only (for :meth:`ok` and :meth:`bisected`)."""
         out = self._copy()
         out.m, out.sign, out.low, out.high = len(at), self.sign[at], self.low[at], self.high[at]
-        out.table = self.table[at]
+        out.table = self.table.take(at, axis=0)
         out._by_speed = None if self._by_speed is None else \
-            [tuple(None if t is None else t[at] for t in terms) for terms in self._by_speed]
+            [tuple(None if t is None else t.take(at, axis=0) for t in terms) for terms in self._by_speed]
         return out
 
     def bisected(self) -> np.ndarray:
@@ -576,8 +577,9 @@ def band_split(S: np.ndarray, V: np.ndarray, s0: np.ndarray, s1: np.ndarray, p0:
     last = piece == count[line] - 1
     span = s1[line] - s0[line]
     u0, u1 = (a - s0[line]) / span, (b - s0[line]) / span
-    q0 = p0[line] + u0[:, None] * (p1[line] - p0[line])
-    q1 = np.where(last[:, None], p1[line], p0[line] + u1[:, None] * (p1[line] - p0[line]))
+    p0_line, p1_line = p0.take(line, axis=0), p1.take(line, axis=0)
+    q0 = p0_line + u0[:, None] * (p1_line - p0_line)
+    q1 = np.where(last[:, None], p1_line, p0_line + u1[:, None] * (p1_line - p0_line))
     return (a, b, q0, q1, np.where(piece == 0, d0[line], 0.0), np.where(last, d1[line], 0.0), owner[line],
             first[line] & (piece == 0))
 
@@ -802,12 +804,12 @@ class ChainEncoder:
         own = (on_side & (nv > 0)).nonzero()[0]  # the side from the move's last vertex
         if len(own):
             w = hi[own]
-            extra[own], point = self._side_cut(b[own], vs[w - 1], vp[w - 1], vs[w], vp[w])
+            extra[own], point = self._side_cut(b[own], vs[w - 1], vp.take(w - 1, axis=0), vs[w], vp.take(w, axis=0))
             extra_p[own] = point
         # The last point of each move with points (s, point, turn there): where it leaves the toolhead.
         out_s, out_p, out_d = b.copy(), extra_p.copy(), np.zeros(n)
         at_vertex = (~extra & (nv > 0)).nonzero()[0]
-        out_s[at_vertex], out_p[at_vertex], out_d[at_vertex] = (x[hi[at_vertex] - 1] for x in (vs, vp, vd))
+        out_s[at_vertex], out_p[at_vertex], out_d[at_vertex] = (x.take(hi[at_vertex] - 1, axis=0) for x in (vs, vp, vd))
         has_points = extra | (nv > 0)
 
         def before(i: int) -> tuple:
@@ -838,10 +840,10 @@ class ChainEncoder:
             self.last_s, self.last_p, self.last_turn = last_s, last_p, last_turn
             return
         pos = np.arange(len(owner)) - (count.cumsum() - count).repeat(count)
-        s1, p1, d1 = b[owner], extra_p[owner], np.zeros(len(owner))
+        s1, p1, d1 = b[owner], extra_p.take(owner, axis=0), np.zeros(len(owner))
         vertex = (pos < nv[owner]).nonzero()[0]
         v = lo[owner[vertex]] + pos[vertex]
-        s1[vertex], p1[vertex], d1[vertex] = vs[v], vp[v], vd[v]
+        s1[vertex], p1[vertex], d1[vertex] = vs[v], vp.take(v, axis=0), vd[v]
         p1 = self._written(p1)
         first = restart[owner] & (pos == 0)
         # Each line starts where the one before it ends, a restarted move's first at its start.
@@ -850,14 +852,14 @@ class ChainEncoder:
         s0 = np.concatenate([[init_s], s1[:-1]])
         p0 = np.vstack([init_p[None, :], p1[:-1]])
         d0 = np.concatenate([[self.last_turn], d1[:-1]])
-        s0[first], p0[first], d0[first] = a[owner[first]], starts[owner[first]], 0.0
+        s0[first], p0[first], d0[first] = a[owner[first]], starts.take(owner[first], axis=0), 0.0
         s0, s1, p0, p1, d0, d1, owner, first = band_split(S, V, s0, s1, p0, p1, d0, d1, owner, first)
         p1 = self._written(p1)  # the cut points as written (the vertices were already)
         # A move's own end (not on a blend) is written with the slicer's digits (see the writer).
         own_end = ~arc[owner] & (s1 == b[owner])
-        p1[own_end] = ends[owner[own_end]]
+        p1[own_end] = ends.take(owner[own_end], axis=0)
         p0 = np.vstack([init_p[None, :], p1[:-1]])
-        p0[first] = starts[owner[first]]
+        p0[first] = starts.take(owner[first], axis=0)
         peak, low = peak_speeds(S, V, s0, s1), -peak_speeds(S, -V, s0, s1)
         v0, v1 = np.interp(s0, S, V), np.interp(s1, S, V)
         seg = np.linalg.norm((p1 - p0)[:, :3], axis=1)
@@ -951,8 +953,9 @@ class ChainEncoder:
         frac_end[last_line] = 1.0
         frac_start = np.concatenate([[0.0], frac_end[:-1]])
         frac_start[first_line] = 0.0
-        q = p0[line] + u[:, None] * (p1[line] - p0[line])
-        q = np.where((u >= 1.0)[:, None], p1[line], self._written(q))
+        p0_line, p1_line = p0.take(line, axis=0), p1.take(line, axis=0)
+        q = p0_line + u[:, None] * (p1_line - p0_line)
+        q = np.where((u >= 1.0)[:, None], p1_line, self._written(q))
         g = q - self.gcode_offset
         table = {"xyz": (g[:, :3] * 1e3).round(3), "a_deg": np.degrees(g[:, 3]),
                  "frac": frac_start[line] + u * (frac_end[line] - frac_start[line]),
@@ -1196,7 +1199,7 @@ class ChainEncoder:
             return {}
         rows, base = self._rows(self.pending)
         idx = rows["moving"].nonzero()[0]
-        r = {k: v[idx] for k, v in rows.items()}
+        r = {k: v.take(idx, axis=0) for k, v in rows.items()}
         kind, accel = r["kind"].copy(), r["accel"].copy()
         feed = r["feed"].copy()
         if len(idx) > base:
