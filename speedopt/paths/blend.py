@@ -499,8 +499,8 @@ def _line_chain(moves: Sequence[Move], starts: np.ndarray, ends: np.ndarray, tol
     prims = (length > 0).nonzero()[0]  # the moves with a segment (_move_seg gives None for the others)
     if not len(prims):
         return None
-    ln, c = length[prims], starts[prims]
-    v = delta[prims] / ln[:, None]
+    ln, c = length[prims], starts.take(prims, axis=0)  # (take: rows several times faster than indexing)
+    v = delta.take(prims, axis=0) / ln[:, None]
     table = _line_join_table(v[:-1], v[1:], ln[:-1], ln[1:], c[:-1] + v[:-1] * ln[:-1, None], tolerance,
                              every_dev=False)
     verdict = np.append(table["verdict"], STRAIGHT)  # per prim: the join after it
