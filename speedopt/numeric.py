@@ -3,9 +3,13 @@
 ``BatchEvaluator(fn)(*arrays)`` evaluates ``fn`` on N states given as (N, n_i) arrays and returns
 (N, r) arrays, or (N, r, c) for matrix outputs.  Three things make it fast:
 
-* a compiled Function is called state by state on the rows of the caller's arrays by a small C
-  loop (``eval_rows.c``, compiled and cached like the kernels; ``SPEEDOPT_EVAL_KERNEL=0`` turns it
-  off): no chunks, no copies, some 15 us per call less than the mapped path (the evaluations of a
+* a compiled SX Function is also written as C that evaluates two states at a time
+  (:func:`pairs_source`: CasADi's instructions on pairs of doubles, one SIMD operation for both
+  states, so each state gets exactly CasADi's operations, at half the cost per state), called
+  once for all states on the rows of the caller's arrays; a Function with an instruction it does
+  not write runs CasADi's own code state by state through a small C loop (``eval_rows.c``).  Both
+  are compiled and cached like the kernels (``SPEEDOPT_EVAL_KERNEL=0`` turns them off): no
+  chunks, no copies, some 15 us per call less than the mapped path (the evaluations of a
   re-timing are mostly a few hundred states each);
 * otherwise ``Function.map`` over chunks whose sizes are powers of two (a handful of mapped
   Functions per function, at most MIN_CHUNK - 1 padded states per call), with ``Function.buffer``:
@@ -29,6 +33,7 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import logging
+import math
 import os
 import shutil
 import subprocess
@@ -213,12 +218,43 @@ EVAL_ROWS = CKernel(Path(__file__).with_name("eval_rows.c"), "eval_rows", "SPEED
 
 
 class _DirectCall:
-    """A compiled Function's generated C entry point called once per state by ``eval_rows``
-    (``eval_rows.c``) on the rows of the caller's arrays: no chunks, no copies in or out.  The
-    same compiled code as ``casadi.external`` runs, so the values are the same to the last bit.
-    Raises OSError or CompileError where the library does not have what this needs."""
+    """One call evaluates all the states, on the rows of the caller's arrays: no chunks, no
+    copies in or out (a subclass runs the compiled code: :meth:`_run`)."""
+
+    def __init__(self, fn: ca.Function):
+        self.n_in, self.n_out = fn.n_in(), fn.n_out()
+        self.nnz_out = [fn.nnz_out(i) for i in range(self.n_out)]
+        self._in = np.zeros(self.n_in, np.uintp)
+        self._out = np.zeros(self.n_out, np.uintp)
+        self._in_width = np.array([fn.nnz_in(i) for i in range(self.n_in)], np.int64)
+        self._out_width = np.array(self.nnz_out, np.int64)
+        self._out_offsets = np.cumsum([0, *self.nnz_out]).astype(np.int64)
+        self._out_bounds = list(zip(self._out_offsets[:-1].tolist(), self._out_offsets[1:].tolist()))
+        self._pointers = [data_address(a) for a in (self._in, self._in_width, self._out, self._out_width)]
+
+    def __call__(self, arrays: list[np.ndarray], n: int) -> list[np.ndarray]:
+        """Outputs' nonzeros (n, nnz_j) for the C-contiguous float inputs (n, nnz_i), n > 0."""
+        for j, a in enumerate(arrays):
+            self._in[j] = data_address(a)
+        # All outputs in one block, each one's (n, nnz_j) rows a contiguous part of it.
+        block = np.empty(n * self._out_offsets[-1])
+        self._out[:] = data_address(block) + (8 * n) * self._out_offsets[:-1]
+        status = self._run(n)
+        if status != 0:
+            raise RuntimeError(f"evaluation failed (code {status})")
+        return [block[a * n:b * n].reshape(n, b - a) for a, b in self._out_bounds]
+
+    def _run(self, n: int) -> int:
+        raise NotImplementedError
+
+
+class _RowsCall(_DirectCall):
+    """CasADi's generated C entry point (the library ``casadi.external`` loads) called once per
+    state by ``eval_rows`` (``eval_rows.c``): the same compiled code, so the same values.
+    Raises OSError, AttributeError or CompileError where the library lacks what this needs."""
 
     def __init__(self, fn: ca.Function, library: Path, rows: ctypes.CDLL):
+        super().__init__(fn)
         lib = ctypes.CDLL(str(library))
         name = fn.name()
         int_size = getattr(lib, f"{name}_casadi_int_size")  # (the generated file's prefix is the name)
@@ -236,32 +272,92 @@ class _DirectCall:
             incref()
         self._lib, self._rows = lib, rows  # (kept loaded)
         self._entry = ctypes.cast(getattr(lib, name), ctypes.c_void_p).value
-        self.n_in, self.n_out = fn.n_in(), fn.n_out()
-        self.nnz_out = [fn.nnz_out(i) for i in range(self.n_out)]
-        self._in = np.zeros(self.n_in, np.uintp)
-        self._out = np.zeros(self.n_out, np.uintp)
-        self._in_width = np.array([fn.nnz_in(i) for i in range(self.n_in)], np.int64)
-        self._out_width = np.array(self.nnz_out, np.int64)
         self._work = [np.zeros(sz_arg, np.uintp), np.zeros(sz_res, np.uintp), np.zeros(sz_iw, np.int64),
                       np.zeros(sz_w)]
-        self._out_offsets = np.cumsum([0, *self.nnz_out]).astype(np.int64)
-        self._out_bounds = list(zip(self._out_offsets[:-1].tolist(), self._out_offsets[1:].tolist()))
-        self._fixed = [data_address(a) for a in (self._in, self._in_width)], \
-            [data_address(a) for a in (self._out, self._out_width, *self._work)]
+        self._work_pointers = [data_address(a) for a in self._work]
 
-    def __call__(self, arrays: list[np.ndarray], n: int) -> list[np.ndarray]:
-        """Outputs' nonzeros (n, nnz_j) for the C-contiguous float inputs (n, nnz_i), n > 0."""
-        for j, a in enumerate(arrays):
-            self._in[j] = data_address(a)
-        # All outputs in one block, each one's (n, nnz_j) rows a contiguous part of it.
-        block = np.empty(n * self._out_offsets[-1])
-        self._out[:] = data_address(block) + (8 * n) * self._out_offsets[:-1]
-        (ins, in_width), (out, out_width, arg, res, iw, w) = self._fixed
-        status = self._rows.eval_rows(self._entry, n, self.n_in, ins, in_width, self.n_out, out, out_width,
-                                      arg, res, iw, w)
-        if status != 0:
-            raise RuntimeError(f"evaluation failed (code {status})")
-        return [block[a * n:b * n].reshape(n, b - a) for a, b in self._out_bounds]
+    def _run(self, n: int) -> int:
+        ins, in_width, out, out_width = self._pointers
+        return self._rows.eval_rows(self._entry, n, self.n_in, ins, in_width, self.n_out, out, out_width,
+                                    *self._work_pointers)
+
+
+# CasADi's SX instructions that pairs_source writes, as C of the pair operands a and b: the
+# operations CasADi's own generated C (and its virtual machine) performs, lane by lane.
+_PAIR_OPERATORS = {ca.OP_ADD: "{a} + {b}", ca.OP_SUB: "{a} - {b}", ca.OP_MUL: "{a} * {b}", ca.OP_DIV: "{a} / {b}",
+                   ca.OP_NEG: "-{a}", ca.OP_TWICE: "2. * {a}", ca.OP_SQ: "{a} * {a}", ca.OP_INV: "1. / {a}"}
+_PAIR_CALLS = {ca.OP_SQRT: "sqrt", ca.OP_SIN: "sin", ca.OP_COS: "cos", ca.OP_TAN: "tan", ca.OP_TANH: "tanh",
+               ca.OP_EXP: "exp", ca.OP_LOG: "log", ca.OP_FABS: "fabs", ca.OP_ATAN: "atan", ca.OP_ASIN: "asin",
+               ca.OP_ACOS: "acos"}
+_PAIR_CALLS2 = {ca.OP_ATAN2: "atan2", ca.OP_FMIN: "fmin", ca.OP_FMAX: "fmax"}
+
+
+def _c_double(value: float) -> str:
+    if math.isnan(value):
+        return "NAN"
+    if math.isinf(value):
+        return "INFINITY" if value > 0 else "(-INFINITY)"
+    return value.hex()  # (exact)
+
+
+def pairs_source(fn: ca.Function, name: str) -> bytes | None:
+    """C for ``fn`` (an SX Function) evaluated two states at a time: each instruction of CasADi's
+    algorithm applied to a pair of doubles (GCC/Clang vector extensions: one SIMD operation for
+    both, a library call per lane for sin, cos, ...), so each state gets exactly the operations
+    CasADi's code performs, in the same order, at about half the cost per state.  None where
+    ``fn`` is not an SX Function or has an instruction not written here.
+
+    ``int name(n, in, in_width, out, out_width)``: input j's rows in[j] (n, in_width[j]), output
+    j's nonzeros out[j] (n, out_width[j]), C-contiguous."""
+    if not fn.is_a("SXFunction"):
+        return None
+    lines = ["#include <math.h>", "#include <stdint.h>",
+             "typedef double pair __attribute__((vector_size(16)));",
+             f"int {name}(int64_t n, const double *const *in, const int64_t *in_width, double *const *out,",
+             "           const int64_t *out_width) {"]
+    lines += [f"    pair {', '.join(f'w{k}' for k in range(x, min(x + 16, fn.sz_w())))};"
+              for x in range(0, fn.sz_w(), 16)]
+    lines += ["    for (int64_t i = 0; i < n; i += 2) {",
+              "        int64_t i1 = i + 1 < n ? i + 1 : i;  /* an odd last state pairs with itself */"]
+    for k in range(fn.n_instructions()):
+        op, out, arg = fn.instruction_id(k), fn.instruction_output(k), fn.instruction_input(k)
+        if op == ca.OP_INPUT:
+            at = f"in[{arg[0]}][%s * in_width[{arg[0]}] + {arg[1]}]"
+            code = f"w{out[0]} = (pair){{{at % 'i'}, {at % 'i1'}}};"
+        elif op == ca.OP_OUTPUT:
+            at = f"out[{out[0]}][%s * out_width[{out[0]}] + {out[1]}]"
+            code = f"{at % 'i'} = w{arg[0]}[0]; {at % 'i1'} = w{arg[0]}[1];"
+        elif op == ca.OP_CONST:
+            c = _c_double(float(fn.instruction_constant(k)))
+            code = f"w{out[0]} = (pair){{{c}, {c}}};"
+        elif op in _PAIR_OPERATORS:
+            code = f"w{out[0]} = " + _PAIR_OPERATORS[op].format(a=f"w{arg[0]}", b=f"w{arg[-1]}") + ";"
+        elif op in _PAIR_CALLS:
+            f = _PAIR_CALLS[op]
+            code = f"w{out[0]} = (pair){{{f}(w{arg[0]}[0]), {f}(w{arg[0]}[1])}};"
+        elif op in _PAIR_CALLS2:
+            f = _PAIR_CALLS2[op]
+            code = f"w{out[0]} = (pair){{{f}(w{arg[0]}[0], w{arg[1]}[0]), {f}(w{arg[0]}[1], w{arg[1]}[1])}};"
+        else:
+            return None
+        lines.append("        " + code)
+    lines += ["    }", "    return 0;", "}", ""]
+    return "\n".join(lines).encode()
+
+
+class _PairsCall(_DirectCall):
+    """``fn`` as :func:`pairs_source`'s code, compiled (and cached) like the kernels."""
+
+    def __init__(self, fn: ca.Function, source: bytes):
+        super().__init__(fn)
+        name = f"{fn.name()}_pairs"
+        self._lib = ctypes.CDLL(str(cached_library(source, name, KERNEL_FLAGS)))
+        self._entry = getattr(self._lib, name)
+        self._entry.restype = ctypes.c_int
+        self._entry.argtypes = [ctypes.c_int64, *[ctypes.c_void_p] * 4]
+
+    def _run(self, n: int) -> int:
+        return self._entry(n, *self._pointers)
 
 
 class _Bound:
@@ -281,7 +377,7 @@ class _Bound:
 class BatchEvaluator:
     """Evaluate one CasADi Function on many states; see the module docstring."""
 
-    def __init__(self, fn: ca.Function, mode: str | None = None):
+    def __init__(self, fn: ca.Function, mode: str | None = None, pairs: bool = True):
         for i in range(fn.n_in()):
             if not fn.sparsity_in(i).is_dense():
                 raise ValueError(f"{fn.name()}: input {fn.name_in(i)} is not dense")
@@ -291,6 +387,7 @@ class BatchEvaluator:
         self.states = 0
         self._bound: dict[int, _Bound] = {}
         self._direct: _DirectCall | None = None
+        self.pairs = pairs  # the compiled Function as pairs_source's code where it can be
         self._lock = threading.Lock()
         # Output i's nonzero t sits at (row, col) of a (rows, cols) state: its flat C-order index.
         self._scatter = []
@@ -333,13 +430,20 @@ class BatchEvaluator:
         self._bound.clear()
 
     def _direct_call(self, target: Path) -> _DirectCall | None:
-        """The compiled library called state by state on the arrays themselves, or None (the
-        kernel is off or failed, or the library lacks an entry point): Function.map is used."""
+        """The compiled code called once for all states on the arrays themselves: the Function
+        two states at a time (:func:`pairs_source`), else CasADi's library state by state; None
+        where the kernel is off or neither works (Function.map is used)."""
         rows = EVAL_ROWS.load()
         if rows is None:
             return None
+        source = pairs_source(self.fn, f"{self.fn.name()}_pairs") if self.pairs else None
+        if source is not None:
+            try:
+                return _PairsCall(self.fn, source)
+            except (OSError, AttributeError, CompileError) as exc:
+                log.info("%s: two states at a time failed (%s), one at a time instead", self.fn.name(), exc)
         try:
-            return _DirectCall(self.fn, target, rows)
+            return _RowsCall(self.fn, target, rows)
         except (OSError, AttributeError, CompileError) as exc:
             log.info("%s: %s, Function.map is used", self.fn.name(), exc)
             return None

@@ -180,32 +180,53 @@ def test_array_pointer_passes_only_what_a_kernel_can_read():
         libc.memset(a[:, ::2], 0, 8)
 
 
-@pytest.mark.parametrize("n", [1, 17, 300])
+@pytest.mark.parametrize("n", [1, 2, 17, 300])
 def test_direct_calls_are_the_mapped_calls_bit_for_bit(machine, n, monkeypatch):
-    """A compiled Function called state by state on the arrays themselves (eval_rows.c) gives what
+    """A compiled Function evaluated on the arrays themselves, two states at a time
+    (pairs_source's code) or state by state (CasADi's code through eval_rows.c), gives what
     Function.map over chunks gives, to the last bit and sign, in the same shapes: for matrix and
-    structurally sparse outputs too, and from strided inputs."""
+    structurally sparse outputs too, odd counts (the last state alone), and strided inputs."""
     from speedopt.dynamics import Dynamics
+    from speedopt.numeric import _PairsCall, _RowsCall
 
     rng = np.random.default_rng(n)
     p = np.column_stack([rng.uniform(-0.03, 0.03, (n, 2)), rng.uniform(0.0, 0.05, n), rng.uniform(-0.3, 0.3, n)])
     wide = rng.normal(0.0, 0.5, (n, 8))
+    wide[0, :2] = [0.0, -0.0]  # (at rest, a signed zero: the friction's smoothed sign sees it)
     states = [p, wide[:, ::2], wide[:, 1::2] * 5.0]  # (strided views: copied once, as the map path reads them)
-    names = ("newton_euler", "path_coefficients", "drive_states")
+    names = ("newton_euler", "path_coefficients", "drive_states", "three_rates")
     dyn = Dynamics(machine, jit="always")
-    directs = [dyn.evaluator(getattr(dyn, name)) for name in names]  # (compiled now, the kernel on)
-    monkeypatch.setenv("SPEEDOPT_EVAL_KERNEL", "0")
-    mapped_dyn = Dynamics(machine, jit="always")
-    for name, direct in zip(names, directs, strict=True):
-        mapped = mapped_dyn.evaluator(getattr(mapped_dyn, name))
-        if not direct.compiled:
+    for name in names:
+        fn = getattr(dyn, name)
+        args = states if fn.n_in() == 3 else [p, *states[1:], states[1] * 0.5, states[2], -states[1], states[2] * 2]
+        pairs = BatchEvaluator(fn, "always")
+        rows = BatchEvaluator(fn, "always", pairs=False)
+        if not pairs.compiled:
             pytest.skip("no working C compiler")
-        got, want = direct(*states), mapped(*states)
-        assert direct._direct is not None and mapped._direct is None  # (the two paths are compared)
-        for g, w in zip(got, want, strict=True):
-            assert g.shape == w.shape and g.flags.c_contiguous
-            assert np.array_equal(g, w) and np.array_equal(np.signbit(g), np.signbit(w)), name
-        assert direct.states == n
+        monkeypatch.setenv("SPEEDOPT_EVAL_KERNEL", "0")
+        mapped = BatchEvaluator(fn, "always")
+        monkeypatch.delenv("SPEEDOPT_EVAL_KERNEL")
+        assert isinstance(pairs._direct, _PairsCall) and isinstance(rows._direct, _RowsCall)
+        assert mapped._direct is None  # (the three paths are compared)
+        want = mapped(*args)
+        for got in (pairs(*args), rows(*args)):
+            for g, w in zip(got, want, strict=True):
+                assert g.shape == w.shape and g.flags.c_contiguous
+                assert np.array_equal(g, w) and np.array_equal(np.signbit(g), np.signbit(w)), name
+        assert pairs.states == n
+
+
+def test_pairs_source_writes_only_what_it_knows():
+    """An instruction pairs_source does not write (here a comparison) gives no source: the
+    evaluator then calls CasADi's own code; and a constant is written exactly."""
+    from speedopt.numeric import pairs_source
+
+    x = ca.SX.sym("x")
+    assert pairs_source(ca.Function("f", [x], [ca.if_else(x < 0.5, x, 2 * x)]), "f") is None
+    third = pairs_source(ca.Function("g", [x], [x * 0.1 + ca.sin(x)]), "g").decode()
+    assert (0.1).hex() in third and "sin(w" in third
+    m = ca.MX.sym("m")
+    assert pairs_source(ca.Function("h", [m], [2 * m]), "h") is None  # (an MX Function: not SX instructions)
 
 
 def test_data_address_of_writable_and_read_only_arrays():
