@@ -3,10 +3,18 @@
 ``BatchEvaluator(fn)(*arrays)`` evaluates ``fn`` on N states given as (N, n_i) arrays and returns
 (N, r) arrays, or (N, r, c) for matrix outputs.  Three things make it fast:
 
-* ``Function.map`` over chunks whose sizes are powers of two (a handful of mapped Functions per
-  function, at most MIN_CHUNK - 1 padded states per call);
-* ``Function.buffer``: inputs and outputs are bound once to preallocated numpy arrays, so a call
-  converts nothing (going through DM costs more than the evaluation itself for wide outputs);
+* a compiled SX Function is also written as C that evaluates two states at a time
+  (:func:`pairs_source`: CasADi's instructions on pairs of doubles, one SIMD operation for both
+  states, so each state gets exactly CasADi's operations, at half the cost per state), called
+  once for all states on the rows of the caller's arrays; a Function with an instruction it does
+  not write runs CasADi's own code state by state through a small C loop (``eval_rows.c``).  Both
+  are compiled and cached like the kernels (``SPEEDOPT_EVAL_KERNEL=0`` turns them off): no
+  chunks, no copies, some 15 us per call less than the mapped path (the evaluations of a
+  re-timing are mostly a few hundred states each);
+* otherwise ``Function.map`` over chunks whose sizes are powers of two (a handful of mapped
+  Functions per function, at most MIN_CHUNK - 1 padded states per call), with ``Function.buffer``:
+  inputs and outputs bound once to preallocated numpy arrays, so a call converts nothing (going
+  through DM costs more than the evaluation itself for wide outputs);
 * tiered compilation: after JIT_AFTER states on CasADi's virtual machine, the Function is
   generated as C, compiled with the system compiler and loaded with ``casadi.external``.  The
   compiled code performs the same floating-point operations in the same order (no fast-math), so
@@ -25,6 +33,7 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import logging
+import math
 import os
 import shutil
 import subprocess
@@ -108,6 +117,16 @@ def kernel_switched_on(variable: str) -> bool:
     return os.environ.get(variable, "1").strip().lower() not in ("0", "false", "no", "off", "never")
 
 
+def data_address(a: np.ndarray) -> int:
+    """The address of ``a``'s first element (``a`` C-contiguous and not empty): through the buffer
+    protocol, three times faster than ``__array_interface__``, which builds a dictionary (and is
+    needed for a read-only array only)."""
+    try:
+        return ctypes.addressof(ctypes.c_char.from_buffer(a))
+    except (TypeError, ValueError):
+        return a.__array_interface__["data"][0]
+
+
 def array_pointer(dtype) -> type:
     """A ctypes argument type for a C-contiguous numpy array of ``dtype`` (passed as its data
     pointer): numpy's ``ndpointer`` checks the same, but through four Python calls per argument
@@ -121,7 +140,7 @@ def array_pointer(dtype) -> type:
                     or not a.flags.c_contiguous:
                 raise TypeError(f"a C-contiguous {want} numpy array is needed, not {type(a).__name__} "
                                 f"{getattr(a, 'dtype', '')}")
-            return ctypes.c_void_p(a.__array_interface__["data"][0])
+            return ctypes.c_void_p(data_address(a))
 
     ArrayPointer.__name__ = f"ArrayPointer_{want}"
     return ArrayPointer
@@ -160,22 +179,185 @@ class CKernel:
             return self.loaded[0]
 
 
-def compile_function(fn: ca.Function, build: bool = True) -> ca.Function | None:
-    """``fn`` generated as C, compiled (or found in the cache) and loaded; None if it is not in
-    the cache and not ``build``.  Raises CompileError."""
+def compiled_library(fn: ca.Function, build: bool = True) -> Path | None:
+    """The shared library of ``fn`` generated as C and compiled (or found in the cache); None if
+    it is not in the cache and not ``build``.  Raises CompileError."""
     with tempfile.TemporaryDirectory(prefix="speedopt-jit-", ignore_cleanup_errors=True) as tmp:
         name = f"{fn.name()}.c"
         gen = ca.CodeGenerator(name, {"with_header": False})
         gen.add(fn)
         gen.generate(tmp + os.sep)
         source = Path(tmp, name).read_bytes()
-    target = cached_library(source, fn.name(), COMPILE_FLAGS, ca.__version__.encode(), build)
+    return cached_library(source, fn.name(), COMPILE_FLAGS, ca.__version__.encode(), build)
+
+
+def compile_function(fn: ca.Function, build: bool = True) -> ca.Function | None:
+    """``fn`` generated as C, compiled (or found in the cache) and loaded; None if it is not in
+    the cache and not ``build``.  Raises CompileError."""
+    target = compiled_library(fn, build)
     if target is None:
         return None
+    return _external(fn, target)
+
+
+def _external(fn: ca.Function, target: Path) -> ca.Function:
     try:
         return ca.external(fn.name(), str(target))
     except RuntimeError as exc:
         raise CompileError(f"loading {target} failed: {exc}") from None
+
+
+def _declare_rows(lib: ctypes.CDLL) -> None:
+    lib.eval_rows.restype = ctypes.c_int
+    lib.eval_rows.argtypes = [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p,
+                              ctypes.c_int64, *[ctypes.c_void_p] * 6]
+
+
+EVAL_ROWS = CKernel(Path(__file__).with_name("eval_rows.c"), "eval_rows", "SPEEDOPT_EVAL_KERNEL", _declare_rows,
+                    "Function.map is used")
+
+
+class _DirectCall:
+    """One call evaluates all the states, on the rows of the caller's arrays: no chunks, no
+    copies in or out (a subclass runs the compiled code: :meth:`_run`)."""
+
+    def __init__(self, fn: ca.Function):
+        self.n_in, self.n_out = fn.n_in(), fn.n_out()
+        self.nnz_out = [fn.nnz_out(i) for i in range(self.n_out)]
+        self._in = np.zeros(self.n_in, np.uintp)
+        self._out = np.zeros(self.n_out, np.uintp)
+        self._in_width = np.array([fn.nnz_in(i) for i in range(self.n_in)], np.int64)
+        self._out_width = np.array(self.nnz_out, np.int64)
+        self._out_offsets = np.cumsum([0, *self.nnz_out]).astype(np.int64)
+        self._out_bounds = list(zip(self._out_offsets[:-1].tolist(), self._out_offsets[1:].tolist()))
+        self._pointers = [data_address(a) for a in (self._in, self._in_width, self._out, self._out_width)]
+
+    def __call__(self, arrays: list[np.ndarray], n: int) -> list[np.ndarray]:
+        """Outputs' nonzeros (n, nnz_j) for the C-contiguous float inputs (n, nnz_i), n > 0."""
+        for j, a in enumerate(arrays):
+            self._in[j] = data_address(a)
+        # All outputs in one block, each one's (n, nnz_j) rows a contiguous part of it.
+        block = np.empty(n * self._out_offsets[-1])
+        self._out[:] = data_address(block) + (8 * n) * self._out_offsets[:-1]
+        status = self._run(n)
+        if status != 0:
+            raise RuntimeError(f"evaluation failed (code {status})")
+        return [block[a * n:b * n].reshape(n, b - a) for a, b in self._out_bounds]
+
+    def _run(self, n: int) -> int:
+        raise NotImplementedError
+
+
+class _RowsCall(_DirectCall):
+    """CasADi's generated C entry point (the library ``casadi.external`` loads) called once per
+    state by ``eval_rows`` (``eval_rows.c``): the same compiled code, so the same values.
+    Raises OSError, AttributeError or CompileError where the library lacks what this needs."""
+
+    def __init__(self, fn: ca.Function, library: Path, rows: ctypes.CDLL):
+        super().__init__(fn)
+        lib = ctypes.CDLL(str(library))
+        name = fn.name()
+        int_size = getattr(lib, f"{name}_casadi_int_size")  # (the generated file's prefix is the name)
+        int_size.restype = ctypes.c_int
+        if int_size() != ctypes.sizeof(ctypes.c_longlong):
+            raise CompileError(f"{library}: casadi_int is not a long long")
+        sizes = [ctypes.c_longlong() for _ in range(4)]
+        work = getattr(lib, f"{name}_work")
+        work.restype = ctypes.c_int
+        if work(*(ctypes.byref(x) for x in sizes)) != 0:
+            raise CompileError(f"{library}: {name}_work failed")
+        sz_arg, sz_res, sz_iw, sz_w = (max(x.value, 1) for x in sizes)
+        incref = getattr(lib, f"{name}_incref", None)
+        if incref is not None:
+            incref()
+        self._lib, self._rows = lib, rows  # (kept loaded)
+        self._entry = ctypes.cast(getattr(lib, name), ctypes.c_void_p).value
+        self._work = [np.zeros(sz_arg, np.uintp), np.zeros(sz_res, np.uintp), np.zeros(sz_iw, np.int64),
+                      np.zeros(sz_w)]
+        self._work_pointers = [data_address(a) for a in self._work]
+
+    def _run(self, n: int) -> int:
+        ins, in_width, out, out_width = self._pointers
+        return self._rows.eval_rows(self._entry, n, self.n_in, ins, in_width, self.n_out, out, out_width,
+                                    *self._work_pointers)
+
+
+# CasADi's SX instructions that pairs_source writes, as C of the pair operands a and b: the
+# operations CasADi's own generated C (and its virtual machine) performs, lane by lane.
+_PAIR_OPERATORS = {ca.OP_ADD: "{a} + {b}", ca.OP_SUB: "{a} - {b}", ca.OP_MUL: "{a} * {b}", ca.OP_DIV: "{a} / {b}",
+                   ca.OP_NEG: "-{a}", ca.OP_TWICE: "2. * {a}", ca.OP_SQ: "{a} * {a}", ca.OP_INV: "1. / {a}"}
+_PAIR_CALLS = {ca.OP_SQRT: "sqrt", ca.OP_SIN: "sin", ca.OP_COS: "cos", ca.OP_TAN: "tan", ca.OP_TANH: "tanh",
+               ca.OP_EXP: "exp", ca.OP_LOG: "log", ca.OP_FABS: "fabs", ca.OP_ATAN: "atan", ca.OP_ASIN: "asin",
+               ca.OP_ACOS: "acos"}
+_PAIR_CALLS2 = {ca.OP_ATAN2: "atan2", ca.OP_FMIN: "fmin", ca.OP_FMAX: "fmax"}
+
+
+def _c_double(value: float) -> str:
+    if math.isnan(value):
+        return "NAN"
+    if math.isinf(value):
+        return "INFINITY" if value > 0 else "(-INFINITY)"
+    return value.hex()  # (exact)
+
+
+def pairs_source(fn: ca.Function, name: str) -> bytes | None:
+    """C for ``fn`` (an SX Function) evaluated two states at a time: each instruction of CasADi's
+    algorithm applied to a pair of doubles (GCC/Clang vector extensions: one SIMD operation for
+    both, a library call per lane for sin, cos, ...), so each state gets exactly the operations
+    CasADi's code performs, in the same order, at about half the cost per state.  None where
+    ``fn`` is not an SX Function or has an instruction not written here.
+
+    ``int name(n, in, in_width, out, out_width)``: input j's rows in[j] (n, in_width[j]), output
+    j's nonzeros out[j] (n, out_width[j]), C-contiguous."""
+    if not fn.is_a("SXFunction"):
+        return None
+    lines = ["#include <math.h>", "#include <stdint.h>",
+             "typedef double pair __attribute__((vector_size(16)));",
+             f"int {name}(int64_t n, const double *const *in, const int64_t *in_width, double *const *out,",
+             "           const int64_t *out_width) {"]
+    lines += [f"    pair {', '.join(f'w{k}' for k in range(x, min(x + 16, fn.sz_w())))};"
+              for x in range(0, fn.sz_w(), 16)]
+    lines += ["    for (int64_t i = 0; i < n; i += 2) {",
+              "        int64_t i1 = i + 1 < n ? i + 1 : i;  /* an odd last state pairs with itself */"]
+    for k in range(fn.n_instructions()):
+        op, out, arg = fn.instruction_id(k), fn.instruction_output(k), fn.instruction_input(k)
+        if op == ca.OP_INPUT:
+            at = f"in[{arg[0]}][%s * in_width[{arg[0]}] + {arg[1]}]"
+            code = f"w{out[0]} = (pair){{{at % 'i'}, {at % 'i1'}}};"
+        elif op == ca.OP_OUTPUT:
+            at = f"out[{out[0]}][%s * out_width[{out[0]}] + {out[1]}]"
+            code = f"{at % 'i'} = w{arg[0]}[0]; {at % 'i1'} = w{arg[0]}[1];"
+        elif op == ca.OP_CONST:
+            c = _c_double(float(fn.instruction_constant(k)))
+            code = f"w{out[0]} = (pair){{{c}, {c}}};"
+        elif op in _PAIR_OPERATORS:
+            code = f"w{out[0]} = " + _PAIR_OPERATORS[op].format(a=f"w{arg[0]}", b=f"w{arg[-1]}") + ";"
+        elif op in _PAIR_CALLS:
+            f = _PAIR_CALLS[op]
+            code = f"w{out[0]} = (pair){{{f}(w{arg[0]}[0]), {f}(w{arg[0]}[1])}};"
+        elif op in _PAIR_CALLS2:
+            f = _PAIR_CALLS2[op]
+            code = f"w{out[0]} = (pair){{{f}(w{arg[0]}[0], w{arg[1]}[0]), {f}(w{arg[0]}[1], w{arg[1]}[1])}};"
+        else:
+            return None
+        lines.append("        " + code)
+    lines += ["    }", "    return 0;", "}", ""]
+    return "\n".join(lines).encode()
+
+
+class _PairsCall(_DirectCall):
+    """``fn`` as :func:`pairs_source`'s code, compiled (and cached) like the kernels."""
+
+    def __init__(self, fn: ca.Function, source: bytes):
+        super().__init__(fn)
+        name = f"{fn.name()}_pairs"
+        self._lib = ctypes.CDLL(str(cached_library(source, name, KERNEL_FLAGS)))
+        self._entry = getattr(self._lib, name)
+        self._entry.restype = ctypes.c_int
+        self._entry.argtypes = [ctypes.c_int64, *[ctypes.c_void_p] * 4]
+
+    def _run(self, n: int) -> int:
+        return self._entry(n, *self._pointers)
 
 
 class _Bound:
@@ -195,7 +377,7 @@ class _Bound:
 class BatchEvaluator:
     """Evaluate one CasADi Function on many states; see the module docstring."""
 
-    def __init__(self, fn: ca.Function, mode: str | None = None):
+    def __init__(self, fn: ca.Function, mode: str | None = None, pairs: bool = True):
         for i in range(fn.n_in()):
             if not fn.sparsity_in(i).is_dense():
                 raise ValueError(f"{fn.name()}: input {fn.name_in(i)} is not dense")
@@ -204,6 +386,8 @@ class BatchEvaluator:
         self.compiled = False
         self.states = 0
         self._bound: dict[int, _Bound] = {}
+        self._direct: _DirectCall | None = None
+        self.pairs = pairs  # the compiled Function as pairs_source's code where it can be
         self._lock = threading.Lock()
         # Output i's nonzero t sits at (row, col) of a (rows, cols) state: its flat C-order index.
         self._scatter = []
@@ -217,6 +401,8 @@ class BatchEvaluator:
         self._shapes = [(fn.size1_out(i),) if fn.size2_out(i) == 1 else (fn.size1_out(i), fn.size2_out(i))
                         for i in range(fn.n_out())]
         self._widths = [fn.size1_out(i) * fn.size2_out(i) for i in range(fn.n_out())]
+        self._all_dense_vectors = all(idx is None for idx in self._scatter)  # nonzeros (N, r) are the results
+        self._dense = [fn.sparsity_out(i).is_dense() for i in range(fn.n_out())]
         self._nnz_in = [fn.nnz_in(i) for i in range(fn.n_in())]
         if self.mode == "always":
             self._compile()
@@ -231,15 +417,36 @@ class BatchEvaluator:
         """Compile (or load from the cache); with ``build`` False only load, and try once more later."""
         self.mode = "done" if build else "auto-tried"  # one attempt to build only
         try:
-            fn = compile_function(self.fn, build)
+            target = compiled_library(self.fn, build)
+            fn = None if target is None else _external(self.fn, target)
         except CompileError as exc:
             self.mode = "done"
             log.info("%s stays on the CasADi virtual machine: %s", self.fn.name(), exc)
             return
         if fn is None:
             return
+        self._direct = self._direct_call(target)
         self.fn, self.mode, self.compiled = fn, "done", True
         self._bound.clear()
+
+    def _direct_call(self, target: Path) -> _DirectCall | None:
+        """The compiled code called once for all states on the arrays themselves: the Function
+        two states at a time (:func:`pairs_source`), else CasADi's library state by state; None
+        where the kernel is off or neither works (Function.map is used)."""
+        rows = EVAL_ROWS.load()
+        if rows is None:
+            return None
+        source = pairs_source(self.fn, f"{self.fn.name()}_pairs") if self.pairs else None
+        if source is not None:
+            try:
+                return _PairsCall(self.fn, source)
+            except (OSError, AttributeError, CompileError) as exc:
+                log.info("%s: two states at a time failed (%s), one at a time instead", self.fn.name(), exc)
+        try:
+            return _RowsCall(self.fn, target, rows)
+        except (OSError, AttributeError, CompileError) as exc:
+            log.info("%s: %s, Function.map is used", self.fn.name(), exc)
+            return None
 
     def _chunks(self, n: int) -> list[tuple[int, int, int]]:
         """(start, count, mapped size) covering n states: powers of two, the last one padded."""
@@ -253,33 +460,44 @@ class BatchEvaluator:
         return out
 
     def __call__(self, *arrays: np.ndarray) -> list[np.ndarray]:
-        fn = self.fn
-        arrays = [np.asarray(a, dtype=float).reshape(len(a), k) for a, k in zip(arrays, self._nnz_in)]
+        arrays = [np.ascontiguousarray(a, dtype=float).reshape(len(a), k) for a, k in zip(arrays, self._nnz_in)]
         n = len(arrays[0])
-        shapes = self._shapes
-        results = [np.zeros((n, w)) for w in self._widths]
         if n == 0:
-            return [r.reshape(0, *s) for r, s in zip(results, shapes)]
+            return [np.zeros((0, *s)) for s in self._shapes]
         with self._lock:
             self.states += n
             if self.mode == "auto":  # first evaluation: the compiled Function if the cache has it
                 self._compile(build=False)
             if self.mode == "auto-tried" and self.states > JIT_AFTER:
                 self._compile()
-            for start, count, size in self._chunks(n):
-                b = self._bound.get(size)
-                if b is None:
-                    b = self._bound[size] = _Bound(self.fn, size)
-                for buf, a in zip(b.inputs, arrays):
-                    buf[:count] = a[start:start + count]
-                    if count < size:
-                        buf[count:] = a[start + count - 1]  # pad with the last state
-                b.run()
-                if b.buffer.ret() != 0:
-                    raise RuntimeError(f"{fn.name()}: evaluation failed (code {b.buffer.ret()})")
-                for res, out, idx in zip(results, b.outputs, self._scatter):
-                    if idx is None:
-                        res[start:start + count] = out[:count]
-                    else:
-                        res[start:start + count, idx] = out[:count]
-        return [r.reshape(n, *s) for r, s in zip(results, shapes)]
+            nonzeros = self._direct(arrays, n) if self._direct is not None else self._mapped(arrays, n)
+        if self._all_dense_vectors:
+            return nonzeros
+        results = []
+        for out, idx, w, s, dense in zip(nonzeros, self._scatter, self._widths, self._shapes, self._dense):
+            if dense and idx is not None:  # a dense matrix: its nonzeros are column by column
+                out = np.ascontiguousarray(out.reshape(n, s[1], s[0]).transpose(0, 2, 1))
+            elif idx is not None:  # a sparse output: its nonzeros in their places
+                full = np.zeros((n, w))
+                full[:, idx] = out
+                out = full.reshape(n, *s)
+            results.append(out)
+        return results
+
+    def _mapped(self, arrays: list[np.ndarray], n: int) -> list[np.ndarray]:
+        """The outputs' nonzeros (n, nnz) by Function.map over chunks (see :meth:`_chunks`)."""
+        nonzeros = [np.empty((n, self.fn.nnz_out(i))) for i in range(self.fn.n_out())]
+        for start, count, size in self._chunks(n):
+            b = self._bound.get(size)
+            if b is None:
+                b = self._bound[size] = _Bound(self.fn, size)
+            for buf, a in zip(b.inputs, arrays):
+                buf[:count] = a[start:start + count]
+                if count < size:
+                    buf[count:] = a[start + count - 1]  # pad with the last state
+            b.run()
+            if b.buffer.ret() != 0:
+                raise RuntimeError(f"{self.fn.name()}: evaluation failed (code {b.buffer.ret()})")
+            for res, out in zip(nonzeros, b.outputs):
+                res[start:start + count] = out[:count]
+        return nonzeros
