@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..numeric import CKernel, array_pointer
+from ..numeric import CKernel, array_pointer, data_address
 
 SOURCE = Path(__file__).with_name("toppra_kernel.c")
 
@@ -130,7 +130,7 @@ def row_points(n: int, arrays: dict[str, np.ndarray | None], known: dict | None 
             continue
         arr = np.ascontiguousarray(value, dtype=np.uint8 if value.dtype == bool else np.float64)
         keep.append(arr)
-        pointers[name] = arr.__array_interface__["data"][0]
+        pointers[name] = data_address(arr)
         if known is not None and name in SHARED_POINTS:
             known[name] = (arr, pointers[name])
     points = RowPoints(n, **pointers)
@@ -189,7 +189,7 @@ def topp_estimate_passes(lib, params: tuple[RowParams, RowParams], right: RowPoi
     creep = [None if c is None else _rows(c) for c in x_creep]
     status = lib.topp_estimate_passes(ctypes.byref(params[0]), ctypes.byref(params[1]), ctypes.byref(right),
                                       ctypes.byref(left), redo, _rows(s), left_index, _rows(xbound), float(x_start),
-                                      float(x_end), *(None if c is None else c.__array_interface__["data"][0]
+                                      float(x_end), *(None if c is None else data_address(c)
                                                       for c in creep), x0, g0, g1, x0l, g0l, g1l, K, x)
     if status < 0:
         raise MemoryError("TOPP-RA kernel: out of memory")

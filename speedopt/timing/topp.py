@@ -49,6 +49,7 @@ import numpy as np
 from ..arrays import clip, row_any
 from ..errors import InfeasibleError, TimingError
 from ..machine import Limits, Machine
+from ..numeric import data_address
 from ..paths.base import ToolPath
 from . import kernel
 from .check import CHECK_SAMPLES, LIMIT_TOLERANCE, check_trajectory, tightened
@@ -229,7 +230,7 @@ class RowSource:
             has_force=limits.force is not None, has_power=power, has_acceleration=limits.acceleration is not None,
             has_x0=with_x0, m_dirs=m_dirs, n_rows=n_rows, r=max(r, 1), polygon_mu=polygon_mu,
             normal_mu=fr.normal_coefficient, power=limits.power or 0.0,
-            dirs=dirs.__array_interface__["data"][0])  # kept alive by _polygon_array's cache
+            dirs=data_address(dirs))  # kept alive by _polygon_array's cache
 
     def _normals_in_kernel(self) -> bool:
         """Whether the kernel (loaded) can make this grid's polygon rows itself (:func:`compiled_normals_exact`)."""
