@@ -530,7 +530,7 @@ static void power_tangent(long n, const double *x0, const double *x_creep, doubl
    speedopt.timing.topp.normal_rows_exact checks that it is, once, before using this). */
 #if defined(__x86_64__) || defined(__i386__)
 #define FUSED_TARGET __attribute__((target("fma")))  /* the instruction, where the CPU has it */
-#define HAS_FUSED() __builtin_cpu_supports("fma")
+#define HAS_FUSED() (__builtin_cpu_init(), __builtin_cpu_supports("fma"))
 #else
 #define FUSED_TARGET
 #define HAS_FUSED() 0  /* libm's fma: the instruction itself where the architecture always has it */
