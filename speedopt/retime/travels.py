@@ -11,16 +11,17 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from functools import cached_property
 
 import numpy as np
 
 from ..errors import InfeasibleError
 from ..firmware.encode import travel_entries
 from ..gcode.reader import Move
-from ..paths.base import PathSource, ToolPath
+from ..paths.base import ROTATION_RADIUS, PathSource, ToolPath
 from ..paths.blend import line_path
-from ..timing.statics import assert_reachable, first_unreachable
-from ..timing.travel import plan_travels
+from ..timing.statics import _first_fault, assert_reachable
+from ..timing.travel import LineTable, linspaces_ragged, plan_travels
 from .feeds import shifted
 from .options import RetimeOptions
 from .safe import failure_reason, is_timing_failure, time_safely
@@ -51,6 +52,30 @@ class MovePath(ToolPath):
         return PathSource(self.file, self.line)
 
 
+class TravelPath(MovePath):
+    """The :class:`MovePath` of a straight travel from ``start`` to ``end`` (m, machine
+    coordinates), A from ``theta0`` to ``theta1`` (rad), whose SegmentPath (``line_path``) is made
+    only when something evaluates the travel on its own: the queue evaluates and plans its
+    travels from one :class:`~speedopt.timing.travel.LineTable` of all of them (``line_row``,
+    set by :meth:`TravelQueue.lines`, with the same values)."""
+
+    def __init__(self, start: Sequence[float], end: Sequence[float], theta0: float, theta1: float, file: str,
+                 line: int):
+        self.start, self.end, self.theta0, self.theta1 = start, end, theta0, theta1
+        self.file, self.line = file, line
+        self.name = f"{file}, line {line}"
+        self.line_row: tuple[LineTable, int] | None = None
+        self._length: float | None = None
+
+    @cached_property
+    def inner(self) -> ToolPath:  # type: ignore[override]
+        return line_path(self.start, self.end, self.theta0, self.theta1)
+
+    @property
+    def length(self) -> float:
+        return self._length if self._length is not None else self.inner.length
+
+
 class TravelQueue:
     """Straight travels waiting to be planned, in file order."""
 
@@ -66,21 +91,39 @@ class TravelQueue:
         """Queue a straight travel; True when the queue should be planned now."""
         opts = self.options
         sm = shifted(m, opts.offset)
-        path = MovePath(line_path(sm.start, sm.end, sm.theta_start, sm.theta_end), opts.source_name, m.line)
-        self.pending.append((m, path))
+        self.pending.append((m, TravelPath(sm.start, sm.end, sm.theta_start, sm.theta_end, opts.source_name, m.line)))
         return len(self.pending) >= opts.stream.travel_batch or self.timeline.in_order
 
     def drop_from(self, line: int) -> None:
         """Forget the travels at or after ``line`` (an earlier error ends the segment there)."""
         self.pending = [tr for tr in self.pending if tr[0].line < line]
 
+    def lines(self) -> LineTable:
+        """One table of the pending travels' lines; each travel's path gets its row and length."""
+        paths = [p for _, p in self.pending]
+        q0 = np.array([(*p.start, p.theta0) for p in paths], dtype=float).reshape(-1, 4)
+        q1 = np.array([(*p.end, p.theta1) for p in paths], dtype=float).reshape(-1, 4)
+        q0[:, 3] *= ROTATION_RADIUS  # as line_path's q rows
+        q1[:, 3] *= ROTATION_RADIUS
+        table = LineTable.between(q0, q1)
+        for i, (p, length) in enumerate(zip(paths, table.length.tolist(), strict=True)):
+            p.line_row, p._length = (table, i), length
+        return table
+
     def check(self) -> tuple[int | None, list[np.ndarray]]:
         """The index of the first pending travel that is not reachable (None: all fine) and the
-        samples it was checked at."""
+        samples the travels were checked at (a sample every ``travel_check_spacing`` along each
+        line, both ends included; the list only when one is bad): what
+        :func:`~speedopt.timing.statics.first_unreachable` finds on the travels' paths, in one
+        evaluation of all their lines."""
+        table = self.lines()
         spacing = self.options.stream.travel_check_spacing
-        samples = [np.linspace(0.0, p.length, max(2, int(math.ceil(p.length / spacing)) + 1))
-                   for _, p in self.pending]
-        return first_unreachable([p for _, p in self.pending], self.options.machine, samples), samples
+        counts = [max(2, int(math.ceil(length / spacing)) + 1) for length in table.length.tolist()]
+        s, g, edges = linspaces_ragged(table.length, counts)
+        fault = _first_fault(self.options.machine, table.evaluate(g, s))
+        if fault is None:
+            return None, []
+        return int(g[fault[0]]), np.split(s, edges[1:-1])
 
     def take(self) -> list[tuple[Move, ToolPath]]:
         """The pending travels; the queue is emptied."""

@@ -173,7 +173,7 @@ def travel_limits(machine: Machine, limits: Limits) -> Limits:
 
 
 def _base_triples(paths: list[ToolPath], machine: Machine, limits: Limits, max_speeds: Sequence[float | None],
-                  lines: _Lines | None = None) -> list[tuple[float, float, float]]:
+                  lines: LineTable | None = None) -> list[tuple[float, float, float]]:
     """Path (v, a, j) per line at which the drive velocity/acceleration/jerk limits would just
     bind if dq/ds were constant: ``limit / max_i |dq_i/ds|`` along the line (dq/ds by differences
     of the inverse kinematics, one CasADi call for every line; ``lines``: the paths' table)."""
@@ -318,6 +318,26 @@ def linspaces(stop: np.ndarray, n: int) -> np.ndarray:
     return y
 
 
+def linspaces_ragged(stop: np.ndarray, counts: Sequence[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``np.linspace(0, stop[i], counts[i])`` for every i (each count at least 2), one after
+    another (numpy's arithmetic), with the line of every sample and the edges between the lines."""
+    stop = np.asarray(stop, dtype=float)
+    counts = np.asarray(counts, dtype=int)
+    edges = np.concatenate([[0], np.cumsum(counts)])
+    g = np.repeat(np.arange(len(counts)), counts)
+    k = (np.arange(edges[-1]) - np.repeat(edges[:-1], counts)).astype(float)  # the sample's place in its line
+    div = (counts - 1).astype(float)
+    step = stop / div
+    y = k * np.take(step, g)
+    zero = step == 0  # linspace's denormal guard: (k / div) * delta
+    if zero.any():
+        at = zero[g]
+        y[at] = k[at] / div[g[at]] * stop[g[at]]
+    y += 0.0
+    y[edges[1:] - 1] = stop
+    return y, g, edges
+
+
 def _segment_line(path: ToolPath) -> SegmentPath | None:
     """The one-segment :class:`SegmentPath` that evaluates ``path`` (the path itself, or the one
     a wrapper such as the re-timing's per-move path delegates to), else None."""
@@ -325,16 +345,32 @@ def _segment_line(path: ToolPath) -> SegmentPath | None:
     return inner if isinstance(inner, SegmentPath) and len(inner.kind) == 1 else None
 
 
-class _Lines:
+class LineTable:
     """Many straight lines evaluated at once: ``evaluate(g, s, order)`` is ``paths[g].evaluate(s,
     order)`` for every sample, one numpy pass for all lines (None from :meth:`of` unless every
-    path is a one-segment straight :class:`SegmentPath`)."""
+    path is a one-segment straight :class:`SegmentPath`, or a row of a table, ``line_row``)."""
 
     def __init__(self, c: np.ndarray, v: np.ndarray, s0: np.ndarray, seg_length: np.ndarray, length: np.ndarray):
         self.c, self.v, self.s0, self.seg_length, self.length = c, v, s0, seg_length, length
 
     @classmethod
-    def of(cls, paths: Sequence[ToolPath]) -> _Lines | None:
+    def between(cls, q0: np.ndarray, q1: np.ndarray) -> LineTable:
+        """The lines from rows ``q0`` to rows ``q1`` ((n, 4): x, y, z in m and ROTATION_RADIUS
+        times A), with :func:`~speedopt.paths.blend.line_path`'s arithmetic: the same lengths,
+        directions and starts as its SegmentPath of each line, without making one per line."""
+        d = q1 - q0
+        # np.linalg.norm of a vector is sqrt(x.dot(x)): the same dot, line by line
+        length = np.array([math.sqrt(row.dot(row)) for row in d])
+        v = np.zeros_like(d)
+        np.divide(d, length[:, None], out=v, where=length[:, None] > 0)  # a line of length 0 has v = 0
+        return cls(np.array(q0, dtype=float), v, np.zeros(len(d)), length, length.copy())
+
+    @classmethod
+    def of(cls, paths: Sequence[ToolPath]) -> LineTable | None:
+        rows = [getattr(p, "line_row", None) for p in paths]
+        if rows and rows[0] is not None and all(r is not None and r[0] is rows[0][0] for r in rows):
+            table, index = rows[0][0], [r[1] for r in rows]
+            return table if index == list(range(len(table.length))) else table.take(index)
         segs = [_segment_line(p) for p in paths]
         if not segs or any(sg is None for sg in segs):
             return None
@@ -349,10 +385,10 @@ class _Lines:
         return cls(column("_c"), column("_v"), column("s0"), column("seg_length"),
                    np.array([sg.length for sg in segs]))  # type: ignore[union-attr]
 
-    def take(self, rows: Sequence[int]) -> _Lines:
+    def take(self, rows: Sequence[int]) -> LineTable:
         """The lines ``rows`` (indices)."""
         rows = np.asarray(rows, dtype=int)
-        return _Lines(self.c[rows], self.v[rows], self.s0[rows], self.seg_length[rows], self.length[rows])
+        return LineTable(self.c[rows], self.v[rows], self.s0[rows], self.seg_length[rows], self.length[rows])
 
     def evaluate(self, g: np.ndarray, s: np.ndarray, order: int = 0) -> np.ndarray:
         s = np.clip(s, 0.0, self.length[g])
@@ -616,12 +652,12 @@ class _ScaledProfiles:
 
 
 def _law_states(machine: Machine, paths: list[ToolPath], laws: list[TimeLaw], n: int,
-                lines: _Lines | None = None) -> tuple[np.ndarray, np.ndarray, tuple]:
+                lines: LineTable | None = None) -> tuple[np.ndarray, np.ndarray, tuple]:
     """Check times (``law.check_times(n)`` of every law, flat), their edges and the states
     (s, sd, sdd, tip, p, pd, pdd) of every travel there (flat): :func:`_states_many`, in one
     numpy pass for straight lines under seven-phase ruckig laws (``lines``: the paths' table if
     known)."""
-    lines, table = lines or _Lines.of(paths), StackedLaws.of(laws)
+    lines, table = lines or LineTable.of(paths), StackedLaws.of(laws)
     if lines is None or table is None:
         times = [law.check_times(n) for law in laws]
         edges = np.concatenate([[0], np.cumsum([len(t) for t in times])])
@@ -706,7 +742,7 @@ def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
     check_limits = limits if limits.jerk is not None else replace(limits, jerk=None)
     caps = list(max_speed) if isinstance(max_speed, Sequence) else [max_speed] * len(paths)
     places = _Places(paths)
-    lines = _Lines.of(paths)
+    lines = LineTable.of(paths)
     triples = _base_triples(paths, machine, limits, caps, lines)
     base_laws = [_ruckig_law(path.length, v0, a0, j0, places, i) for i, (path, (v0, a0, j0)) in enumerate(zip(
         paths, triples, strict=True))]

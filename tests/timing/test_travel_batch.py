@@ -33,10 +33,10 @@ from speedopt.timing.travel import (
     N_CHECK,
     N_PROBE,
     N_SAMPLES,
+    LineTable,
     StackedLaws,
     _checks,
     _law_states,
-    _Lines,
     _samples,
     _ScaledProfile,
     _ScaledProfiles,
@@ -176,7 +176,7 @@ def test_vectorised_states_and_lines_are_the_one_travel_values(machine, lines):
         for mine, theirs in zip((s[a:b], sd[a:b], sdd[a:b]), law.state(law.check_times(37)), strict=True):
             assert np.array_equal(mine, theirs)
         for order in range(3):
-            mine, theirs = _Lines.of(lines).evaluate(g[a:b], s[a:b], order), path.evaluate(s[a:b], order)
+            mine, theirs = LineTable.of(lines).evaluate(g[a:b], s[a:b], order), path.evaluate(s[a:b], order)
             assert np.array_equal(mine, theirs) and np.array_equal(np.signbit(mine), np.signbit(theirs))
 
 
@@ -269,7 +269,7 @@ def test_batches_with_other_paths_and_retime_paths(machine, lines):
     # down the path-by-path evaluation, with the same results as one at a time.
     wrapped = [MovePath(p, "f.gcode", 10 + i) for i, p in enumerate(lines[:3])]
     plain = _PlainLine((0.0, 0.0, 0.1, 0.0), (0.02, 0.01, 0.1, 0.0))
-    assert _Lines.of(wrapped) is not None and _Lines.of([*lines[:2], plain]) is None
+    assert LineTable.of(wrapped) is not None and LineTable.of([*lines[:2], plain]) is None
     mixed = [*wrapped, plain]
     for path, res in zip(mixed, plan_travels(mixed, machine, limits), strict=True):
         lam, law, check = _one_at_a_time(path, machine, limits)
@@ -311,3 +311,75 @@ def test_a_travel_ruckig_cannot_plan_is_named():
     with pytest.raises(TimingError, match=r"10\.000 mm travel at f\.gcode, line 11") as err:
         plan_travels(paths, machine, default_limits(machine), max_speed=[None, 0.0, None])
     assert err.value.place == "f.gcode, line 11"
+
+
+def _travel_ends(machine, rng):
+    """(start, end, theta0, theta1) of random travels, a pure tilt and a zero-length one."""
+    a, b = random_tips(machine, 40, rng), random_tips(machine, 40, rng)
+    ends = [(tuple(p[:3]), tuple(q[:3]), float(p[3]), float(q[3])) for p, q in zip(a, b, strict=True)]
+    z = 0.5 * (machine.workspace.z_min + machine.workspace.z_max)
+    return ends + [((0.01, 0.01, z), (0.01, 0.01, z), 0.0, 0.05), ((0.02, 0.0, z), (0.02, 0.0, z), 0.1, 0.1)]
+
+
+def test_line_table_is_line_paths_arithmetic(machine):
+    """LineTable.between gives every line's SegmentPath values (line_path's) bit for bit, and the
+    re-timing's travel paths evaluate and plan through their row of it like the SegmentPath."""
+    from speedopt.paths.base import ROTATION_RADIUS
+    from speedopt.retime.travels import TravelPath
+    ends = _travel_ends(machine, np.random.default_rng(3))
+    q0 = np.array([(*a, t0) for a, _, t0, _ in ends])
+    q1 = np.array([(*b, t1) for _, b, _, t1 in ends])
+    q0[:, 3] *= ROTATION_RADIUS
+    q1[:, 3] *= ROTATION_RADIUS
+    table, paths = LineTable.between(q0, q1), [line_path(*e) for e in ends]
+    reference = LineTable.of(paths)
+    for name in ("c", "v", "s0", "seg_length", "length"):
+        mine, theirs = getattr(table, name), getattr(reference, name)
+        assert np.array_equal(mine, theirs) and np.array_equal(np.signbit(mine), np.signbit(theirs)), name
+    travels = [TravelPath(*e, "f.gcode", i + 1) for i, e in enumerate(ends)]
+    for i, p in enumerate(travels):
+        p.line_row, p._length = (table, i), float(table.length[i])
+    assert LineTable.of(travels) is table and np.array_equal(LineTable.of(travels[3:5]).c, table.c[3:5])
+    alone = TravelPath(*ends[7], "f.gcode", 8)  # no row: its own line_path
+    assert alone.length == paths[7].length and np.array_equal(alone.evaluate(np.array([0.0, 1e-3])),
+                                                                paths[7].evaluate(np.array([0.0, 1e-3])))
+    limits = default_limits(machine)
+    for mine, theirs in zip(plan_travels(travels[:6], machine, limits), plan_travels(paths[:6], machine, limits),
+                            strict=True):
+        assert mine.scale == theirs.scale and mine.duration == theirs.duration
+        assert mine.check.utilisation == theirs.check.utilisation
+
+
+def test_ragged_linspaces_are_numpys():
+    from speedopt.timing.travel import linspaces_ragged
+    stop = np.array([0.0, 1e-3, 0.0423, 5e-324, 0.3, 1e-9])
+    counts = [2, 2, 23, 3, 151, 7]
+    s, g, edges = linspaces_ragged(stop, counts)
+    assert np.array_equal(g, np.repeat(np.arange(len(stop)), counts)) and edges[-1] == len(s)
+    for i, (x, n) in enumerate(zip(stop, counts, strict=True)):
+        ref = np.linspace(0.0, x, n)
+        mine = s[edges[i]:edges[i + 1]]
+        assert np.array_equal(mine, ref) and np.array_equal(np.signbit(mine), np.signbit(ref))
+
+
+def test_travel_queue_finds_the_first_unreachable_travel_like_its_paths(machine):
+    """The queue's one evaluation of all its lines finds the travel (and its samples) that
+    first_unreachable finds path by path, and none when all are reachable."""
+    from speedopt.retime.options import RetimeOptions
+    from speedopt.retime.travels import TravelPath, TravelQueue
+    from speedopt.timing.statics import first_unreachable
+    ends = _travel_ends(machine, np.random.default_rng(4))
+    ws = machine.workspace
+    z = 0.5 * (ws.z_min + ws.z_max)
+    outside = ((0.0, 0.0, z), (2.0 * ws.radius, 0.0, z), 0.0, 0.0)
+    queue = TravelQueue(RetimeOptions(machine=machine), None)
+    spacing = queue.options.stream.travel_check_spacing
+    for travels in (ends, ends[:5] + [outside] + ends[5:] + [outside]):
+        queue.pending = [(None, TravelPath(*e, "f.gcode", i + 1)) for i, e in enumerate(travels)]
+        bad, samples = queue.check()
+        paths = [line_path(*e) for e in travels]
+        ref_samples = [np.linspace(0.0, p.length, max(2, int(math.ceil(p.length / spacing)) + 1)) for p in paths]
+        assert bad == first_unreachable(paths, machine, ref_samples)
+        if bad is not None:
+            assert bad == 5 and len(samples) == len(travels)
+            assert all(np.array_equal(a, b) for a, b in zip(samples, ref_samples, strict=True))
