@@ -120,7 +120,8 @@ class TravelQueue:
         spacing = self.options.stream.travel_check_spacing
         counts = [max(2, int(math.ceil(length / spacing)) + 1) for length in table.length.tolist()]
         s, g, edges = linspaces_ragged(table.length, counts)
-        fault = _first_fault(self.options.machine, table.evaluate(g, s))
+        tips = table.evaluate(g, s)
+        fault = _first_fault(self.options.machine, tips, table.poses(self.options.machine, g, s, tips, orders=1)[0])
         if fault is None:
             return None, []
         return int(g[fault[0]]), np.split(s, edges[1:-1])

@@ -29,7 +29,7 @@ from ..arrays import row_all, row_any, row_max, row_sums
 from ..dynamics import dynamics_for
 from ..dynamics.friction import NORMAL_EPS
 from ..errors import InfeasibleError, TimingError
-from ..kinematics import kinematics_for, pose_from_tip
+from ..kinematics import _rot_yz, kinematics_for, pose_from_tip
 from ..machine import Extruder, Limits, Machine
 from ..paths.base import ROTATION_RADIUS, ToolPath
 from ..paths.blend import LINE, SegmentPath
@@ -179,9 +179,11 @@ def _base_triples(paths: list[ToolPath], machine: Machine, limits: Limits, max_s
     of the inverse kinematics, one CasADi call for every line; ``lines``: the paths' table)."""
     if lines is None:
         tips = np.vstack([p.evaluate(np.linspace(0.0, p.length, N_PROBE)) for p in paths])
+        poses = pose_from_tip(machine, [tips])[0]
     else:
-        tips = lines.evaluate(np.repeat(np.arange(len(paths)), N_PROBE), linspaces(lines.length, N_PROBE).ravel())
-    q = kinematics_for(machine).drive_positions(pose_from_tip(machine, [tips])[0]).reshape(len(paths), N_PROBE, 4)
+        g, s = np.repeat(np.arange(len(paths)), N_PROBE), linspaces(lines.length, N_PROBE).ravel()
+        poses = lines.poses(machine, g, s, orders=1)[0]
+    q = kinematics_for(machine).drive_positions(poses).reshape(len(paths), N_PROBE, 4)
     length = np.array([path.length for path in paths])
     slopes = np.abs(np.diff(q, axis=1)).max(axis=(1, 2)) / np.maximum(length / (N_PROBE - 1), 1e-15)
     out = []
@@ -384,6 +386,59 @@ class LineTable:
             return None
         return cls(column("_c"), column("_v"), column("s0"), column("seg_length"),
                    np.array([sg.length for sg in segs]))  # type: ignore[union-attr]
+
+    def poses(self, machine: Machine, g: np.ndarray, s: np.ndarray, tip: np.ndarray | None = None,
+              orders: int = 3) -> list[np.ndarray]:
+        """``pose_from_tip(machine, [self.evaluate(g, s, k) for k in range(orders)])``, the same
+        values (``tip``: the tips at s, if known): on a line whose A does not change, the nozzle's
+        offset and the tip's derivatives are one per line, so their rotations are computed once
+        per line, not per sample (pose_from_tip works sample by sample; the samples whose A is not
+        bit for bit their line's, e.g. on a tilt, go through it)."""
+        tip = self.evaluate(g, s, 0) if tip is None else tip
+        n = len(self.length)
+        index, at = np.arange(n), np.zeros(n)
+        line_tips = [self.evaluate(index, at, k) for k in range(orders)]  # each line's rows at s = 0
+        first = line_tips[0][:, 3]
+        same = np.take(self.v[:, 3] == 0.0, g) & (tip[:, 3].view(np.int64) == np.take(first, g).view(np.int64))
+        if not same.all():
+            out = [np.empty((len(g), 4)) for _ in range(orders)]
+            others = np.flatnonzero(~same)
+            go, so = np.take(g, others), np.take(s, others)
+            tips = [np.take(tip, others, axis=0), *(self.evaluate(go, so, k) for k in range(1, orders))]
+            for o, pose in zip(out, pose_from_tip(machine, tips), strict=True):
+                o[others] = pose
+            rows = np.flatnonzero(same)
+            if len(rows):
+                for o, pose in zip(out, self.poses(machine, np.take(g, rows), np.take(s, rows),
+                                                   np.take(tip, rows, axis=0), orders), strict=True):
+                    o[rows] = pose
+            return out
+        # pose_from_tip's operations, each line's terms gathered to its samples
+        nozzle = np.array(machine.nozzle)
+        r = [_rot_yz(first, nozzle, k) for k in range(orders)]  # d^k/dtheta^k Rx(theta) nozzle
+        pose = tip.copy()
+        pose[:, :3] -= np.take(r[0], g, axis=0)
+        out = [pose]
+        for order in range(1, orders):
+            line = line_tips[order].copy()
+            if order == 1:
+                off = r[1] * line_tips[1][:, 3:4]
+            else:
+                t1, t2 = line_tips[1][:, 3:4], line_tips[2][:, 3:4]
+                off = r[2] * t1**2 + r[1] * t2
+            line[:, :3] -= off
+            out.append(np.take(line, g, axis=0))
+        return out
+
+    def states(self, machine: Machine, g: np.ndarray, s: np.ndarray, sd: np.ndarray,
+               sdd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:func:`~speedopt.timing.trajectory.states_from_tip` of the samples ``s`` (m) on lines
+        ``g`` at path speeds sd and accelerations sdd: (tip, pose, pose rate, pose acceleration),
+        its arithmetic with the poses of :meth:`poses`."""
+        tip = self.evaluate(g, s, 0)
+        p, dp, ddp = self.poses(machine, g, s, tip)
+        sd, sdd = sd[:, None], sdd[:, None]
+        return tip, p, dp * sd, dp * sdd + ddp * sd**2
 
     def take(self, rows: Sequence[int]) -> LineTable:
         """The lines ``rows`` (indices)."""
@@ -666,7 +721,7 @@ def _law_states(machine: Machine, paths: list[ToolPath], laws: list[TimeLaw], n:
     t, edges = table.check_times(n)
     g = _groups(edges)
     s, sd, sdd = table.state(g, t)
-    tip, p, pd, pdd = states_from_tip(machine, [lines.evaluate(g, s, k) for k in range(3)], sd, sdd)
+    tip, p, pd, pdd = lines.states(machine, g, s, sd, sdd)
     return t, edges, (s, sd, sdd, tip, p, pd, pdd)
 
 

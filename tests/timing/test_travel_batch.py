@@ -383,3 +383,21 @@ def test_travel_queue_finds_the_first_unreachable_travel_like_its_paths(machine)
         if bad is not None:
             assert bad == 5 and len(samples) == len(travels)
             assert all(np.array_equal(a, b) for a, b in zip(samples, ref_samples, strict=True))
+
+
+def test_line_states_are_states_from_tip(machine, lines):
+    """LineTable.states (the pose terms once per line of constant A) gives states_from_tip's
+    values bit for bit, on batches with tilts (samples through pose_from_tip) and without."""
+    from speedopt.timing.trajectory import states_from_tip
+    rng = np.random.default_rng(11)
+    flat = [p for p in lines if p.evaluate(np.array([0.0]), 1)[0, 3] == 0.0]
+    assert 0 < len(flat) < len(lines)
+    for paths in (lines, flat):
+        table = LineTable.of(paths)
+        g = np.repeat(np.arange(len(paths)), 30)
+        s = rng.uniform(-0.01, 1.01, len(g)) * np.take(table.length, g)
+        sd, sdd = rng.uniform(0.0, 0.5, len(g)), rng.uniform(-20.0, 20.0, len(g))
+        mine = table.states(machine, g, s, sd, sdd)
+        theirs = states_from_tip(machine, [table.evaluate(g, s, k) for k in range(3)], sd, sdd)
+        for a, b in zip(mine, theirs, strict=True):
+            assert np.array_equal(a, b) and np.array_equal(np.signbit(a), np.signbit(b))
