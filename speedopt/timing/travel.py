@@ -18,6 +18,7 @@ Units SI: m, s, m/s, m/s^2, m/s^3.
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from functools import cached_property
@@ -45,6 +46,7 @@ N_SAMPLES = 96  # time samples of the profile for the bisection (plus the phase 
 N_CHECK = 96  # time samples of the final exact re-check (plus the phase boundaries)
 BISECTION_TOL = 2e-3  # relative width of the final bracket on lam
 BACKOFF, BACKOFFS = 0.99, 6  # lam is reduced by this factor if the final re-check fails
+NARROW_AT = (3, 6)  # bisection steps after which the samples that may bind are found again, under each travel's hi
 MIN_SCALE = 1e-4  # smallest lam tried: a travel slower than this fraction of the drive-limit profile is infeasible
 
 
@@ -118,14 +120,28 @@ class RuckigLaw(TimeLaw):
 RUCKIG_NUDGES = (0.0, 1e-9, 1e-6)
 
 
+_RUCKIG = threading.local()
+
+
+def _rest_to_rest() -> tuple[ruckig.Ruckig, ruckig.InputParameter]:
+    """This thread's one-DoF ruckig planner and its input from rest to rest (the target position
+    and limits are set per law): made once, not per law (an offline calculate reads only its
+    input; the same trajectories)."""
+    got = getattr(_RUCKIG, "planner", None)
+    if got is None:
+        otg, inp = ruckig.Ruckig(1), ruckig.InputParameter(1)
+        inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [0.0], [0.0]
+        inp.target_velocity, inp.target_acceleration = [0.0], [0.0]
+        got = _RUCKIG.planner = (otg, inp)
+    return got
+
+
 def ruckig_law(length: float, v: float, a: float, j: float, place: str | None = None) -> RuckigLaw:
     """Time-optimal rest-to-rest law over ``length`` (m) under path limits v, a, j (see RUCKIG_NUDGES).
 
     Raises TimingError (naming ``place``) if ruckig cannot plan it at all."""
-    otg = ruckig.Ruckig(1)
-    inp = ruckig.InputParameter(1)
-    inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [0.0], [0.0]
-    inp.target_position, inp.target_velocity, inp.target_acceleration = [float(length)], [0.0], [0.0]
+    otg, inp = _rest_to_rest()
+    inp.target_position = [float(length)]
     inp.max_velocity, inp.max_acceleration = [float(v)], [float(a)]
     result: object = None
     for nudge in RUCKIG_NUDGES:
@@ -467,15 +483,27 @@ class StackedLaws:
 
     def __init__(self, laws: list[RuckigLaw]):
         self.laws = laws
-        dt, self.p, self.v, self.a, self.j = (np.array([law.phases[k] for law in laws]) for k in range(5))
+        # every law's phases (7 durations, 8 p, v, a, 7 j) and its duration and length as one row
+        rows = np.array([[*law.phases[0], *law.phases[1], *law.phases[2], *law.phases[3], *law.phases[4],
+                          law.duration, law.length] for law in laws]).reshape(len(laws), 40)
+        dt, self.p, self.v, self.a, self.j = rows[:, :7], rows[:, 7:15], rows[:, 15:23], rows[:, 23:31], rows[:, 31:38]
         self.t0 = np.concatenate([np.zeros((len(laws), 1)), np.cumsum(dt, axis=1)], axis=1)  # RuckigLaw._t
-        self.duration = np.array([law.duration for law in laws])
-        self.length = np.array([law.length for law in laws])
+        self.duration, self.length = rows[:, 38].copy(), rows[:, 39].copy()
+        self.p, self.v, self.a, self.j = (np.ascontiguousarray(x) for x in (self.p, self.v, self.a, self.j))
+        for i, law in enumerate(laws):
+            law._stacked = (self, i)
 
     @classmethod
     def of(cls, laws: list[TimeLaw]) -> StackedLaws | None:
+        """The laws stacked (the table they were last stacked in, if it is exactly these laws)."""
+        if not laws:
+            return None
+        last = getattr(laws[0], "_stacked", None)
+        if last is not None and len(last[0].laws) == len(laws) and all(
+                a is b for a, b in zip(last[0].laws, laws, strict=True)):
+            return last[0]
         ok = all(isinstance(law, RuckigLaw) and law._vectorised and len(law.phases[0]) == 7 for law in laws)
-        return cls(laws) if ok and laws else None  # type: ignore[arg-type]
+        return cls(laws) if ok else None  # type: ignore[arg-type]
 
     def check_times(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Every law's :meth:`RuckigLaw.check_times` one after another, and the edges (n + 1,)
@@ -550,12 +578,12 @@ class _KeptSamples:
     rows of its arrays, the travel of each (``g``), the travels that have any (``groups``) and
     where each one's rows start (``edges``, with the end).  ``limits`` None keeps every sample."""
 
-    def __init__(self, prof: _ScaledProfiles, limits: Limits | None):
+    def __init__(self, prof: _ScaledProfiles | _KeptSamples, limits: Limits | None, scale: np.ndarray | None = None):
         a, b, c = prof.n2
+        self.fr = fr = prof.fr
         if limits is None or (limits.force is None and limits.power is None):
             rows = np.arange(len(prof.g))
-        else:
-            fr = prof.fr
+        elif scale is None:
             r0, step = prof.rigid0, prof.rigid_step
             size = np.abs(r0) + np.abs(step)
             rigid = np.maximum(np.abs(r0), np.abs(r0 + step)) + 1e-12 * size
@@ -569,6 +597,27 @@ class _KeptSamples:
             if limits.power is not None:
                 safe &= f * qd < limits.power
             rows = np.flatnonzero(~row_all(safe))
+        else:
+            # the same bounds for lam in [0, h] (h = scale of the sample's travel, at most 1): the
+            # rigid force lies between its values at lam^2 = 0 and h^2, |N|^2 is at most
+            # a + max(b, 0) h^2 + max(c, 0) h^4 (h^2 <= 1), |qd| at most h |qd1|; a travel of
+            # scale 0 keeps no samples
+            h = np.take(scale, prof.g)[:, None]
+            h2 = h * h
+            r0, step = prof.rigid0, prof.rigid_step
+            size = np.abs(r0) + np.abs(step)
+            rigid = np.maximum(np.abs(r0), np.abs(r0 + h2 * step)) + 1e-12 * size
+            n2 = (a + np.maximum(b, 0.0) * h2 + np.maximum(c, 0.0) * (h2 * h2)
+                  + 1e-12 * (np.abs(a) + np.abs(b) + np.abs(c)))
+            mag = abs(fr.coulomb) + abs(fr.normal_coefficient) * np.sqrt(np.maximum(n2, 0.0) + NORMAL_EPS**2)
+            qd = np.abs(prof.qd1) * h
+            f = (rigid + mag + abs(fr.viscous) * qd) * (1.0 + 1e-9)
+            safe = np.isfinite(f)
+            if limits.force is not None:
+                safe &= f < limits.force
+            if limits.power is not None:
+                safe &= f * qd < limits.power
+            rows = np.flatnonzero(~row_all(safe) & (h[:, 0] > 0))
         self.g = np.take(prof.g, rows)
         self.rigid0, self.rigid_step, self.qd1 = (np.take(x, rows, axis=0) for x in (prof.rigid0, prof.rigid_step,
                                                                                       prof.qd1))
@@ -624,8 +673,9 @@ class _ScaledProfiles:
         part = [{k: v[a:b] for k, v in d.items()} for d in (self.moving, self.rest, self.half)]
         return _ScaledProfile(self.machine, self.t[a:b], *part)
 
-    def ok(self, lam: np.ndarray, limits: Limits) -> np.ndarray:
-        """:meth:`_ScaledProfile.ok` of every travel at its own ``lam``."""
+    def ok(self, lam: np.ndarray, limits: Limits, kept: _KeptSamples | None = None) -> np.ndarray:
+        """:meth:`_ScaledProfile.ok` of every travel at its own ``lam`` (``kept``: the samples that
+        may bind at these lams, if narrower than :meth:`kept`'s)."""
         l2 = lam * lam
         bad = np.zeros(len(lam), dtype=bool)
         if limits.velocity is not None:
@@ -639,7 +689,7 @@ class _ScaledProfiles:
         # The force and power terms of every sample that may bind (see kept; velocity and
         # acceleration are the scalar checks above exactly: max |lam x| = lam max |x|).
         # (In place, in the one-travel order of operations: the same values.)
-        k = self.kept(limits)
+        k = self.kept(limits) if kept is None else kept
         if not len(k.g):
             return ~bad
         lr, l2r = lam[k.g][:, None], l2[k.g][:, None]
@@ -662,9 +712,9 @@ class _ScaledProfiles:
         f += sign
         f += fr.viscous * qd
         if limits.force is not None:
-            bad[k.groups] |= _peaks(np.abs(f), k.edges).max(axis=1) > limits.force
+            bad[k.groups] |= row_max(_peaks(np.abs(f), k.edges)) > limits.force
         if limits.power is not None:
-            bad[k.groups] |= _peaks(np.abs(f * qd), k.edges).max(axis=1) > limits.power
+            bad[k.groups] |= row_max(_peaks(np.abs(f * qd), k.edges)) > limits.power
         return ~bad
 
     def largest_scales(self, limits: Limits, places: Sequence[str]) -> np.ndarray:
@@ -675,6 +725,7 @@ class _ScaledProfiles:
         stage = np.where(self.ok(np.ones(n), limits), 3, 1)  # 1: halving hi, 2: bisecting, 3: done
         lo[stage == 3] = 1.0
         failed: dict[int, float] = {}
+        kept, steps = None, 0
         while (stage < 3).any():
             halving = stage == 1
             hi[halving] *= 0.5
@@ -691,7 +742,14 @@ class _ScaledProfiles:
             todo = halving | bisect
             if not todo.any():
                 break
-            good = self.ok(np.where(todo, lam, 0.0), limits)
+            steps += 1
+            if steps in NARROW_AT and (limits.force is not None or limits.power is not None):
+                # every later candidate of a travel is at most its hi now if it bisects, at most
+                # min(1, 2 hi) if it is halving (its bracket may become [hi, 2 hi]), none if it is
+                # done: fewer samples may bind
+                top = np.where(bisect, hi, np.where(halving, np.minimum(1.0, 2 * hi), 0.0))
+                kept = _KeptSamples(self.kept(limits) if kept is None else kept, limits, top)
+            good = self.ok(np.where(todo, lam, 0.0), limits, kept)
             found = halving & good  # the halving found a feasible hi: bracket [hi, 2 hi]
             lo[found], hi[found] = hi[found], np.minimum(1.0, 2 * hi[found])
             stage[found] = 2

@@ -401,3 +401,32 @@ def test_line_states_are_states_from_tip(machine, lines):
         theirs = states_from_tip(machine, [table.evaluate(g, s, k) for k in range(3)], sd, sdd)
         for a, b in zip(mine, theirs, strict=True):
             assert np.array_equal(a, b) and np.array_equal(np.signbit(a), np.signbit(b))
+
+
+@pytest.mark.parametrize("force,power", [(0.7, None), (0.25, None), (0.08, None), (None, 0.05), (0.5, 0.02),
+                                         (None, 0.002)])
+def test_bisection_with_narrowed_samples_is_the_one_travel_bisection(machine, lines, force, power):
+    """The batched bisection, which drops the samples that cannot bind under each travel's bracket
+    as it narrows (also while a travel is still halving toward small scales), finds every
+    travel's lam of the one-travel bisection over all its samples."""
+    limits = travel_limits(machine, default_limits(machine, force=force and force * machine.limits.force,
+                                                   power=power and power * machine.limits.power))
+    laws = [ruckig_law(p.length, *_triple(p, machine, limits, None)) for p in lines]
+    t, edges, (*_, p, pd, pdd) = _law_states(machine, lines, laws, N_SAMPLES)
+    zero = np.zeros_like(pd)
+    outs = dynamics_for(machine).at_three_rates(p, [(pd, pdd), (zero, zero), (pd * math.sqrt(0.5), pdd * 0.5)])
+    many = _ScaledProfiles(machine, t, edges, *outs)
+    try:
+        lams = many.largest_scales(limits, [str(p.source(0.0)) for p in lines])
+    except InfeasibleError:
+        lams = None
+    ref = []
+    for i in range(len(lines)):
+        try:
+            ref.append(many.one(i).largest_scale(limits, "here"))
+        except InfeasibleError:
+            ref.append(None)
+    if lams is None:
+        assert None in ref
+    else:
+        assert lams.tolist() == ref
