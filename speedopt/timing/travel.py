@@ -415,8 +415,14 @@ class LineTable:
         index, at = np.arange(n), np.zeros(n)
         line_tips = [self.evaluate(index, at, k) for k in range(orders)]  # each line's rows at s = 0
         first = line_tips[0][:, 3]
-        same = np.take(self.v[:, 3] == 0.0, g) & (tip[:, 3].view(np.int64) == np.take(first, g).view(np.int64))
-        if not same.all():
+        flat = self.v[:, 3] == 0.0
+        # On a line of constant A, evaluate's A, ((c + 0.0) + v sl) / R with v = +-0, is its value at
+        # s = 0 wherever sl is finite (s not NaN); otherwise each sample's A is compared bit for bit.
+        if flat.all() and not np.isnan(s).any():
+            same = None
+        else:
+            same = np.take(flat, g) & (tip[:, 3].view(np.int64) == np.take(first, g).view(np.int64))
+        if same is not None and not same.all():
             out = [np.empty((len(g), 4)) for _ in range(orders)]
             others = np.flatnonzero(~same)
             go, so = np.take(g, others), np.take(s, others)
@@ -806,6 +812,7 @@ def _checks(trajs: list[Trajectory], t: np.ndarray, edges: np.ndarray, states: t
         over |= row_any(beyond(peaks[name], bound))
     checks = []
     edge = edges.tolist()
+    add = np.add.reduce
     for i, (traj, is_over) in enumerate(zip(trajs, over.tolist(), strict=True)):
         a, b = edge[i], edge[i + 1]
         if is_over:
@@ -815,7 +822,8 @@ def _checks(trajs: list[Trajectory], t: np.ndarray, edges: np.ndarray, states: t
             continue
         pk = {k: v[i] for k, v in peaks.items()}
         util = {name: share[i] for name, share in shares.items()}
-        checks.append(LimitCheck(pk, util, [], float(energy[a:b - 1].sum()), float(work[a:b - 1].sum())))
+        # (np.add.reduce: what ndarray.sum calls, without its Python wrapper)
+        checks.append(LimitCheck(pk, util, [], float(add(energy[a:b - 1])), float(add(work[a:b - 1]))))
     return checks
 
 
