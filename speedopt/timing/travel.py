@@ -488,7 +488,7 @@ class StackedLaws:
     (None from :meth:`of` unless every law has the vectorised seven-phase form)."""
 
     def __init__(self, laws: list[RuckigLaw]):
-        self.laws = laws
+        self.size = len(laws)
         # every law's phases (7 durations, 8 p, v, a, 7 j) and its duration and length as one row
         rows = np.array([[*law.phases[0], *law.phases[1], *law.phases[2], *law.phases[3], *law.phases[4],
                           law.duration, law.length] for law in laws]).reshape(len(laws), 40)
@@ -496,7 +496,7 @@ class StackedLaws:
         self.t0 = np.concatenate([np.zeros((len(laws), 1)), np.cumsum(dt, axis=1)], axis=1)  # RuckigLaw._t
         self.duration, self.length = rows[:, 38].copy(), rows[:, 39].copy()
         self.p, self.v, self.a, self.j = (np.ascontiguousarray(x) for x in (self.p, self.v, self.a, self.j))
-        for i, law in enumerate(laws):
+        for i, law in enumerate(laws):  # (the table holds no law: no reference cycle)
             law._stacked = (self, i)
 
     @classmethod
@@ -505,9 +505,11 @@ class StackedLaws:
         if not laws:
             return None
         last = getattr(laws[0], "_stacked", None)
-        if last is not None and len(last[0].laws) == len(laws) and all(
-                a is b for a, b in zip(last[0].laws, laws, strict=True)):
-            return last[0]
+        if last is not None and last[0].size == len(laws):
+            table = last[0]
+            if all((st := getattr(law, "_stacked", None)) is not None and st[0] is table and st[1] == i
+                   for i, law in enumerate(laws)):
+                return table
         ok = all(isinstance(law, RuckigLaw) and law._vectorised and len(law.phases[0]) == 7 for law in laws)
         return cls(laws) if ok else None  # type: ignore[arg-type]
 
@@ -813,15 +815,19 @@ def _checks(trajs: list[Trajectory], t: np.ndarray, edges: np.ndarray, states: t
     checks = []
     edge = edges.tolist()
     add = np.add.reduce
-    for i, (traj, is_over) in enumerate(zip(trajs, over.tolist(), strict=True)):
+    # each travel's peaks (rows of the per-limit tables) and shares, zipped at C speed
+    names, share_names = list(peaks), list(shares)
+    peak_rows = zip(*(list(v) for v in peaks.values()), strict=True)
+    share_rows = zip(*shares.values(), strict=True) if shares else iter(lambda: (), None)
+    for i, (traj, is_over, pks, sh) in enumerate(zip(trajs, over.tolist(), peak_rows, share_rows)):
         a, b = edge[i], edge[i + 1]
         if is_over:
             st = tuple(x[a:b] for x in states)
             samples = _samples(t[a:b], st, {k: v[a:b] for k, v in out.items()})
             checks.append(check_samples(traj, samples, limits, jerk_samples=samples))
             continue
-        pk = {k: v[i] for k, v in peaks.items()}
-        util = {name: share[i] for name, share in shares.items()}
+        pk = dict(zip(names, pks, strict=True))
+        util = dict(zip(share_names, sh, strict=True))
         # (np.add.reduce: what ndarray.sum calls, without its Python wrapper)
         checks.append(LimitCheck(pk, util, [], float(add(energy[a:b - 1])), float(add(work[a:b - 1]))))
     return checks

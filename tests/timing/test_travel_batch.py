@@ -430,3 +430,13 @@ def test_bisection_with_narrowed_samples_is_the_one_travel_bisection(machine, li
         assert None in ref
     else:
         assert lams.tolist() == ref
+
+
+def test_stacked_laws_are_reused_only_for_the_same_laws(machine, lines):
+    laws = [ruckig_law(p.length, *_triple(p, machine, default_limits(machine), None)) for p in lines[:6]]
+    table = StackedLaws.of(laws)
+    assert StackedLaws.of(list(laws)) is table
+    for other in (laws[1:], laws[::-1], [*laws[:5], ruckig_law(0.01, 0.1, 1.0, 100.0)]):
+        fresh = StackedLaws.of(other)
+        assert fresh is not table and np.array_equal(fresh.duration, [law.duration for law in other])
+    assert StackedLaws.of(laws) is not table  # its laws are rows of newer tables now
