@@ -76,6 +76,15 @@ class TravelPath(MovePath):
         return self._length if self._length is not None else self.inner.length
 
 
+def _machine_ends(m: Move, path: ToolPath, offset: tuple[float, float, float]) -> tuple[tuple, tuple]:
+    """(x, y, z, A) of a travel's start and end in machine coordinates (m, rad): its path's, which
+    holds them already, else the shifted move's."""
+    if isinstance(path, TravelPath):
+        return (*path.start, path.theta0), (*path.end, path.theta1)
+    sm = shifted(m, offset)
+    return (*sm.start, sm.theta_start), (*sm.end, sm.theta_end)
+
+
 class TravelQueue:
     """Straight travels waiting to be planned, in file order."""
 
@@ -155,11 +164,10 @@ class TravelQueue:
         if self.options.firmware != "klipper":
             return [None] * len(batch)
         use = [i for i, (m, _) in enumerate(batch) if not m.inches and m.arc is None]
-        moves = [shifted(batch[i][0], self.options.offset) for i in use]
-        made = travel_entries(self.options.machine, self.options.limits,
-                              np.array([[*m.start, m.theta_start] for m in moves]).reshape(-1, 4),
-                              np.array([[*m.end, m.theta_end] for m in moves]).reshape(-1, 4),
-                              [planned[i].law for i in use], self.options.offset)
+        ends = [_machine_ends(*batch[i], self.options.offset) for i in use]
+        start, end = (np.array([e[k] for e in ends]).reshape(-1, 4) for k in (0, 1))
+        made = travel_entries(self.options.machine, self.options.limits, start, end, [planned[i].law for i in use],
+                              self.options.offset)
         out = [None] * len(batch)
         for i, e in zip(use, made, strict=True):
             out[i] = e
