@@ -21,13 +21,16 @@ Intervals with a breakpoint inside or a drive near rest are judged by their samp
 
 from __future__ import annotations
 
+import ctypes
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 
-from ..arrays import clip, column_max
+from ..arrays import clip, column_max, row_sums
 from ..errors import InfeasibleError
 from ..machine import Limits
+from ..numeric import CKernel, array_pointer
 from .grid import PathGrid, join_points, refine_by_turning
 from .laws import GridLaw
 from .trajectory import Samples, Trajectory
@@ -40,6 +43,26 @@ LIMIT_TOLERANCE = 0.005
 CHECK_SAMPLES = 4000  # samples spread over time by the law in a re-check (breakpoints and turns come on top)
 NEAR_REST = 3.0  # drive speeds within this many friction sign scales of 0: the sign is turning (tanh 3 = 0.995)
 UNITS = {"force": "N", "power": "W", "velocity": "m/s", "acceleration": "m/s^2", "jerk": "m/s^3"}
+LIMITS = ("force", "power", "velocity", "acceleration")  # the limits on samples, in the kernel's order
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    dp, lp, i64, f64 = array_pointer(np.float64), array_pointer(np.int64), ctypes.c_int64, ctypes.c_double
+    lib.interval_peaks.restype = None
+    lib.interval_peaks.argtypes = [i64, i64, lp, dp, dp, dp, dp, dp, dp, dp, i64, dp, f64, f64, dp, dp, dp]
+    lib.sample_peaks.restype = None
+    lib.sample_peaks.argtypes = [i64, dp, dp, dp, dp, dp]
+
+
+# The peaks' arithmetic in C (check_kernel.c): the same operations in the same order as the numpy
+# reference here (_interval_peaks_reference, _sample_peaks_reference), so the same values to the
+# bit; SPEEDOPT_CHECK_KERNEL=0 (or no compiler) uses the reference.
+KERNEL = CKernel(Path(__file__).with_name("check_kernel.c"), "check_kernel", "SPEEDOPT_CHECK_KERNEL", _declare,
+                 "the re-check's peaks are taken in numpy")
+
+
+def _f64(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
 
 
 @dataclass
@@ -152,6 +175,8 @@ class IntervalPeaks:
     law: GridLaw
     values: dict[str, np.ndarray]
     fraction: dict[str, np.ndarray]
+    # per limit, the largest value over the intervals per drive (column_max of ``values``), where known
+    maxima: dict[str, np.ndarray] | None = None
 
     def place(self, name: str, interval: int, drive: int) -> tuple[float, float]:
         """Path position (m) and time (s) of a limit's peak on one interval and drive."""
@@ -180,9 +205,30 @@ def interval_peaks(traj: Trajectory, samples: Samples, regular: np.ndarray,
     than 3 samples per interval.  ``breakpoints``: ``traj.path.breakpoints()``, where the caller
     has them.
     """
-    law, per = traj.law, len(fractions)
-    if per < 3:
+    if len(fractions) < 3:
         return None
+    b = traj.path.breakpoints() if breakpoints is None else breakpoints
+    lib = KERNEL.load()
+    if lib is None:
+        return _interval_peaks_reference(traj, samples, regular, fractions, b)
+    law, per = traj.law, len(fractions)
+    m = len(law.dt)
+    fr = traj.machine.friction
+    rest = NEAR_REST * fr.sign_velocity_scale if fr.coulomb or fr.normal_coefficient else 0.0
+    x, b = _f64(fractions[[0, per // 2, per - 1]]), _f64(b)
+    peak, frac, maxima = np.empty((m, 4, 4)), np.empty((m, 4, 4)), np.empty((4, 4))
+    lib.interval_peaks(m, per, np.ascontiguousarray(regular, dtype=np.int64), _f64(samples.f), _f64(samples.qd),
+                       _f64(samples.qdd), _f64(samples.sd), _f64(law.s), _f64(law.sd), b, len(b), x,
+                       float(rest), float(fr.viscous), peak, frac, maxima)
+    return IntervalPeaks(law, {name: peak[:, i] for i, name in enumerate(LIMITS)},
+                         {name: frac[:, i] for i, name in enumerate(LIMITS)},
+                         {name: maxima[i] for i, name in enumerate(LIMITS)})
+
+
+def _interval_peaks_reference(traj: Trajectory, samples: Samples, regular: np.ndarray,
+                              fractions: np.ndarray, breakpoints: np.ndarray) -> IntervalPeaks:
+    """:func:`interval_peaks` in numpy (the reference of the C kernel; at least 3 fractions)."""
+    law, per = traj.law, len(fractions)
     m = len(law.dt)
     rows = regular[:-1].reshape(m, per)
     ends = np.append(rows[1:, 0], regular[-1])  # the drive speed at an interval's end (qd = k sd: no sdd in it)
@@ -194,7 +240,7 @@ def interval_peaks(traj: Trajectory, samples: Samples, regular: np.ndarray,
     for j in range(per):
         slowest = np.minimum(slowest, way * take(qd, rows[:, j], axis=0))
     smooth = slowest > rest
-    b = np.asarray(traj.path.breakpoints() if breakpoints is None else breakpoints, dtype=float)
+    b = np.asarray(breakpoints, dtype=float)
     s0, s1 = law.s[:-1] - law.s[0], law.s[1:] - law.s[0]
     eps = 1e-12 + 1e-9 * (s1 - s0)
     smooth &= (np.searchsorted(b, s1 - eps, "left") <= np.searchsorted(b, s0 + eps, "right"))[:, None]
@@ -223,37 +269,68 @@ def interval_peaks(traj: Trajectory, samples: Samples, regular: np.ndarray,
                                     _at(acc_c, x1, 1.0)], axis=1))
     peak = np.where(smooth[:, None], np.maximum(inside, at_end), 0.0)  # (m, 4 limits, 4 drives)
     frac = np.where(inside > at_end, np.concatenate([u[:, :3], u_acc], axis=1), 1.0)
-    names = ("force", "power", "velocity", "acceleration")
-    values = {name: peak[:, i] for i, name in enumerate(names)}
-    where = {name: frac[:, i] for i, name in enumerate(names)}
+    values = {name: peak[:, i] for i, name in enumerate(LIMITS)}
+    where = {name: frac[:, i] for i, name in enumerate(LIMITS)}
     return IntervalPeaks(law, values, where)
+
+
+def _sample_peaks_reference(samples: Samples, jerk_samples: Samples) -> dict[str, np.ndarray]:
+    """Per limit, the largest magnitude over the samples per drive (4,): force, power, velocity,
+    acceleration, then jerk (from ``jerk_samples``, if it has two samples or more), in numpy."""
+    values = limit_magnitudes(samples.f, samples.power, samples.qd, samples.qdd)
+    if len(jerk_samples.t) > 1:
+        values["jerk"] = np.abs(jerk_of(jerk_samples))
+    return {k: column_max(v) for k, v in values.items()}
+
+
+def sample_peaks(samples: Samples, jerk_samples: Samples) -> dict[str, np.ndarray]:
+    """:func:`_sample_peaks_reference`, by the C kernel where it is available (the same values)."""
+    lib = KERNEL.load()
+    n = len(samples.t)
+    if lib is None or n == 0 or len(jerk_samples.t) == 0:
+        return _sample_peaks_reference(samples, jerk_samples)
+    out = np.empty((5, 4))
+    lib.sample_peaks(n, _f64(samples.t), _f64(samples.f), _f64(samples.qd), _f64(samples.qdd), out)
+    peaks = {name: out[i] for i, name in enumerate(LIMITS)}
+    nj = len(jerk_samples.t)
+    if jerk_samples is not samples and nj > 1:
+        out = np.empty((5, 4))  # (the peaks above are views of the first)
+        lib.sample_peaks(nj, _f64(jerk_samples.t), _f64(jerk_samples.f), _f64(jerk_samples.qd),
+                         _f64(jerk_samples.qdd), out)
+    if nj > 1:
+        peaks["jerk"] = out[4]
+    return peaks
 
 
 def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance: float = LIMIT_TOLERANCE,
                   jerk_samples: Samples | None = None, between: IntervalPeaks | None = None) -> LimitCheck:
     """Compare the samples, and the peaks ``between`` them where given, with the limits; a
     violation is beyond ``(1 + tolerance) * limit``."""
-    power = samples.power  # (a product each time it is read)
-    values = limit_magnitudes(samples.f, power, samples.qd, samples.qdd)
-    times, positions = {k: samples.t for k in values}, {k: samples.s for k in values}
     js = jerk_samples if jerk_samples is not None else samples
-    if len(js.t) > 1:
-        values["jerk"] = np.abs(jerk_of(js))
-        times["jerk"], positions["jerk"] = js.t[1:], js.s[1:]
-    peaks = {k: column_max(v) for k, v in values.items()}
+    peaks = sample_peaks(samples, js)
     model = between.values if between is not None else {}
+    maxima = between.maxima if between is not None and between.maxima is not None else \
+        {name: column_max(v) for name, v in model.items() if len(v)}
     util, violations, added = {}, [], {}
-    for name, v in values.items():
+    values = None  # the magnitudes per sample, only for a violation's place
+    for name in list(peaks):
         bound = getattr(limits, name)
         if name in model and len(model[name]):
             sampled = peaks[name]
-            peaks[name] = np.maximum(sampled, column_max(model[name]))
+            peaks[name] = np.maximum(sampled, maxima[name])
             if bound is not None:
                 added[name] = float((peaks[name] - sampled).max() / bound)
         if bound is None:
             continue
         util[name] = float(peaks[name].max() / bound)
         for drive in np.flatnonzero(beyond(peaks[name], bound, tolerance)):
+            if values is None:
+                values = limit_magnitudes(samples.f, samples.power, samples.qd, samples.qdd)
+                times, positions = {k: samples.t for k in values}, {k: samples.s for k in values}
+                if len(js.t) > 1:
+                    values["jerk"] = np.abs(jerk_of(js))
+                    times["jerk"], positions["jerk"] = js.t[1:], js.s[1:]
+            v = values[name]
             i = int(np.argmax(v[:, drive]))
             value, t, s = float(v[i, drive]), float(times[name][i]), float(positions[name][i])
             if name in model and len(model[name]):
@@ -262,9 +339,12 @@ def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance:
                     value = float(model[name][j, drive])
                     s, t = between.place(name, j, int(drive))
             violations.append(Violation(name, int(drive) + 1, value, bound, t, s, str(traj.path.source(s))))
-    p = power.sum(axis=1)
-    energy = float(np.trapezoid(np.maximum(power, 0).sum(axis=1), samples.t))
-    return LimitCheck(peaks, util, violations, energy, float(np.trapezoid(p, samples.t)), added)
+    power = samples.power
+    # np.trapezoid's arithmetic (the sums over drives in numpy's order: row_sums)
+    dt = np.diff(samples.t)
+    positive, net = row_sums(np.maximum(power, 0)), row_sums(power)
+    energy = float((dt * (positive[1:] + positive[:-1]) / 2.0).sum())
+    return LimitCheck(peaks, util, violations, energy, float((dt * (net[1:] + net[:-1]) / 2.0).sum()), added)
 
 
 def _grid_states(grid: PathGrid, law: GridLaw, times: np.ndarray, regular: np.ndarray,
