@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..arrays import clip, column_max, row_sums
+from ..arrays import clip, column_max
 from ..errors import InfeasibleError
 from ..machine import Limits
 from ..numeric import CKernel, array_pointer
@@ -50,12 +50,14 @@ def _declare(lib: ctypes.CDLL) -> None:
     dp, lp, i64, f64 = array_pointer(np.float64), array_pointer(np.int64), ctypes.c_int64, ctypes.c_double
     lib.interval_peaks.restype = None
     lib.interval_peaks.argtypes = [i64, i64, lp, dp, dp, dp, dp, dp, dp, dp, i64, dp, f64, f64, dp, dp, dp]
-    lib.sample_peaks.restype = None
-    lib.sample_peaks.argtypes = [i64, dp, dp, dp, dp, dp]
+    lib.grid_sample_times.restype = ctypes.c_int64
+    lib.grid_sample_times.argtypes = [i64, i64, dp, dp, dp, dp, f64, i64, dp, dp, dp, dp, lp, dp, dp, dp]
+    lib.check_peaks.restype = None
+    lib.check_peaks.argtypes = [i64, dp, dp, dp, dp, i64, i64, dp, dp, i64, dp, dp, f64, dp, dp, dp, dp, dp, dp]
 
 
 # The peaks' arithmetic in C (check_kernel.c): the same operations in the same order as the numpy
-# reference here (_interval_peaks_reference, _sample_peaks_reference), so the same values to the
+# reference here (_interval_peaks_reference, _verdicts_reference), so the same values to the
 # bit; SPEEDOPT_CHECK_KERNEL=0 (or no compiler) uses the reference.
 KERNEL = CKernel(Path(__file__).with_name("check_kernel.c"), "check_kernel", "SPEEDOPT_CHECK_KERNEL", _declare,
                  "the re-check's peaks are taken in numpy")
@@ -283,23 +285,56 @@ def _sample_peaks_reference(samples: Samples, jerk_samples: Samples) -> dict[str
     return {k: column_max(v) for k, v in values.items()}
 
 
-def sample_peaks(samples: Samples, jerk_samples: Samples) -> dict[str, np.ndarray]:
-    """:func:`_sample_peaks_reference`, by the C kernel where it is available (the same values)."""
+def _verdicts_reference(samples: Samples, jerk_samples: Samples, limits: Limits, tolerance: float,
+                        between: IntervalPeaks | None) -> tuple:
+    """(peaks, utilisation, added, {limit: drives beyond it}, energy, net work) of
+    :func:`check_samples`, in numpy (the reference of the C kernel)."""
+    peaks = _sample_peaks_reference(samples, jerk_samples)
+    model = between.values if between is not None else {}
+    util, added, over = {}, {}, {}
+    for name in list(peaks):
+        bound = getattr(limits, name)
+        if name in model and len(model[name]):
+            sampled = peaks[name]
+            peaks[name] = np.maximum(sampled, column_max(model[name]))
+            if bound is not None:
+                added[name] = float((peaks[name] - sampled).max() / bound)
+        if bound is None:
+            continue
+        util[name] = float(peaks[name].max() / bound)
+        over[name] = np.flatnonzero(beyond(peaks[name], bound, tolerance)).tolist()
+    power = samples.power
+    p = power.sum(axis=1)
+    energy = float(np.trapezoid(np.maximum(power, 0).sum(axis=1), samples.t))
+    return peaks, util, added, over, energy, float(np.trapezoid(p, samples.t))
+
+
+def _verdicts(samples: Samples, jerk_samples: Samples, limits: Limits, tolerance: float,
+              between: IntervalPeaks | None) -> tuple:
+    """:func:`_verdicts_reference` by the C kernel where it is available: the same values."""
     lib = KERNEL.load()
-    n = len(samples.t)
-    if lib is None or n == 0 or len(jerk_samples.t) == 0:
-        return _sample_peaks_reference(samples, jerk_samples)
-    out = np.empty((5, 4))
-    lib.sample_peaks(n, _f64(samples.t), _f64(samples.f), _f64(samples.qd), _f64(samples.qdd), out)
-    peaks = {name: out[i] for i, name in enumerate(LIMITS)}
-    nj = len(jerk_samples.t)
-    if jerk_samples is not samples and nj > 1:
-        out = np.empty((5, 4))  # (the peaks above are views of the first)
-        lib.sample_peaks(nj, _f64(jerk_samples.t), _f64(jerk_samples.f), _f64(jerk_samples.qd),
-                         _f64(jerk_samples.qdd), out)
-    if nj > 1:
-        peaks["jerk"] = out[4]
-    return peaks
+    n, nj = len(samples.t), len(jerk_samples.t)
+    bounds = [getattr(limits, name) for name in (*LIMITS, "jerk")]
+    model = between.values if between is not None else {}
+    if lib is None or n == 0 or nj == 0 or 0.0 in bounds or any(len(v) == 0 for v in model.values()):
+        return _verdicts_reference(samples, jerk_samples, limits, tolerance, between)
+    has_model = between is not None
+    if has_model and between.maxima is None:
+        between.maxima = {name: column_max(v) for name, v in model.items()}
+    model_max = np.array([between.maxima[name] for name in LIMITS]) if has_model else np.zeros((4, 4))
+    own = jerk_samples is samples
+    peaks, added, util, over, energy = np.empty((5, 4)), np.empty(5), np.empty(5), np.empty((5, 4)), np.empty(2)
+    lib.check_peaks(n, _f64(samples.t), _f64(samples.f), _f64(samples.qd), _f64(samples.qdd), int(own), nj,
+                    _f64(jerk_samples.t), _f64(jerk_samples.qdd), int(has_model), _f64(model_max),
+                    np.array([np.nan if b is None else float(b) for b in bounds]), 1 + tolerance, peaks, added,
+                    util, over, energy, np.empty(max(n - 1, 1)))
+    names = (*LIMITS, "jerk") if nj > 1 else LIMITS
+    added_l, util_l = added.tolist(), util.tolist()
+    util_d = {name: util_l[i] for i, name in enumerate(names) if bounds[i] is not None}
+    added_d = {name: added_l[i] for i, name in enumerate(LIMITS) if has_model and bounds[i] is not None}
+    over_d = {name: np.flatnonzero(over[i]).tolist() for i, name in enumerate(names) if bounds[i] is not None}
+    e = energy.tolist()
+    return {name: peaks[i] for i, name in enumerate(names)}, util_d, added_d, over_d, e[0], e[1]
 
 
 def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance: float = LIMIT_TOLERANCE,
@@ -307,55 +342,59 @@ def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance:
     """Compare the samples, and the peaks ``between`` them where given, with the limits; a
     violation is beyond ``(1 + tolerance) * limit``."""
     js = jerk_samples if jerk_samples is not None else samples
-    peaks = sample_peaks(samples, js)
-    model = between.values if between is not None else {}
-    maxima = between.maxima if between is not None and between.maxima is not None else \
-        {name: column_max(v) for name, v in model.items() if len(v)}
-    util, violations, added = {}, [], {}
-    values = None  # the magnitudes per sample, only for a violation's place
-    for name in list(peaks):
-        bound = getattr(limits, name)
-        if name in model and len(model[name]):
-            sampled = peaks[name]
-            peaks[name] = np.maximum(sampled, maxima[name])
-            if bound is not None:
-                added[name] = float((peaks[name] - sampled).max() / bound)
-        if bound is None:
-            continue
-        util[name] = float(peaks[name].max() / bound)
-        for drive in np.flatnonzero(beyond(peaks[name], bound, tolerance)):
-            if values is None:
-                values = limit_magnitudes(samples.f, samples.power, samples.qd, samples.qdd)
-                times, positions = {k: samples.t for k in values}, {k: samples.s for k in values}
-                if len(js.t) > 1:
-                    values["jerk"] = np.abs(jerk_of(js))
-                    times["jerk"], positions["jerk"] = js.t[1:], js.s[1:]
-            v = values[name]
-            i = int(np.argmax(v[:, drive]))
-            value, t, s = float(v[i, drive]), float(times[name][i]), float(positions[name][i])
-            if name in model and len(model[name]):
-                j = int(np.argmax(model[name][:, drive]))
-                if model[name][j, drive] > value:
-                    value = float(model[name][j, drive])
-                    s, t = between.place(name, j, int(drive))
-            violations.append(Violation(name, int(drive) + 1, value, bound, t, s, str(traj.path.source(s))))
-    power = samples.power
-    # np.trapezoid's arithmetic (the sums over drives in numpy's order: row_sums)
-    dt = np.diff(samples.t)
-    positive, net = row_sums(np.maximum(power, 0)), row_sums(power)
-    energy = float((dt * (positive[1:] + positive[:-1]) / 2.0).sum())
-    return LimitCheck(peaks, util, violations, energy, float((dt * (net[1:] + net[:-1]) / 2.0).sum()), added)
+    peaks, util, added, over, energy, net = _verdicts(samples, js, limits, tolerance, between)
+    violations = []
+    if any(over.values()):
+        model = between.values if between is not None else {}
+        values = limit_magnitudes(samples.f, samples.power, samples.qd, samples.qdd)
+        times, positions = {k: samples.t for k in values}, {k: samples.s for k in values}
+        if len(js.t) > 1:
+            values["jerk"] = np.abs(jerk_of(js))
+            times["jerk"], positions["jerk"] = js.t[1:], js.s[1:]
+        for name, drives in over.items():
+            bound, v = getattr(limits, name), values[name]
+            for drive in drives:
+                i = int(np.argmax(v[:, drive]))
+                value, t, s = float(v[i, drive]), float(times[name][i]), float(positions[name][i])
+                if name in model and len(model[name]):
+                    j = int(np.argmax(model[name][:, drive]))
+                    if model[name][j, drive] > value:
+                        value = float(model[name][j, drive])
+                        s, t = between.place(name, j, int(drive))
+                violations.append(Violation(name, int(drive) + 1, value, bound, t, s, str(traj.path.source(s))))
+    return LimitCheck(peaks, util, violations, energy, net, added)
+
+
+def grid_sample_times(law: GridLaw, n_samples: int, at_s: np.ndarray) -> tuple | None:
+    """(times, regular, (s, sd, sdd)) of a re-check by the C kernel: ``times`` =
+    ``np.union1d(law.check_times(n_samples), law.times_at(at_s))``, ``regular`` the index in
+    ``times`` of each check time and ``law.state(times)``, the same values; None where the kernel
+    is not available or the union is not a plain merge of the two (numpy's way is then taken)."""
+    lib = KERNEL.load()
+    if lib is None:
+        return None
+    m, per = len(law.dt), len(law.check_fractions(n_samples))
+    at_s = _f64(at_s)
+    na, nc = len(at_s), m * per + 1
+    times, regular = np.empty(nc + na), np.empty(nc, dtype=np.int64)
+    s, sd, sdd = np.empty(nc + na), np.empty(nc + na), np.empty(nc + na)
+    n = lib.grid_sample_times(m, per, _f64(law.s), _f64(law.sd), _f64(law.t), _f64(law.sdd), float(law.duration),
+                              na, at_s, np.empty(nc), np.empty(max(na, 1)), times, regular, s, sd, sdd)
+    if n < 0:
+        return None
+    return times[:n], regular, (s[:n], sd[:n], sdd[:n])
 
 
 def _grid_states(grid: PathGrid, law: GridLaw, times: np.ndarray, regular: np.ndarray,
-                 fractions: np.ndarray) -> tuple | None:
+                 fractions: np.ndarray, at: np.ndarray | None = None) -> tuple | None:
     """(sample indices, tip, pose, dpose/ds, d2pose/ds2) of the samples at the law's grid points
     that ``grid`` has evaluated (each interval's first: the law is at exactly its grid s there);
-    None if ``grid`` is not this law's grid."""
+    None if ``grid`` is not this law's grid.  ``at``: ``np.searchsorted(times, regular)``, where
+    the caller has it."""
     m, per = len(law.dt), len(fractions)
     if grid.tip is None or grid.n < m or not np.array_equal(grid.s[:m], law.s[:m]):
         return None
-    rows = np.searchsorted(times, regular[:m * per:per])
+    rows = np.searchsorted(times, regular[:m * per:per]) if at is None else at[:m * per:per]
     return rows, grid.tip[:m], grid.p[:m], grid.dp[:m], grid.ddp[:m]
 
 
@@ -377,17 +416,22 @@ def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = CHECK_SA
     at_s = np.union1d(b, 0.5 * (b[1:] + b[:-1])) if len(b) > 2 else b
     at_s = refine_by_turning(traj.path, at_s, CHECK_TURN)
     law = traj.law
-    regular = law.check_times(n_samples)
-    times = np.union1d(regular, law.times_at(at_s))
+    on_grid = isinstance(law, GridLaw)
+    merged = grid_sample_times(law, n_samples, at_s) if on_grid else None
+    if merged is None:
+        regular = law.check_times(n_samples)
+        times = np.union1d(regular, law.times_at(at_s))
+        at, states = np.searchsorted(times, regular), None
+    else:
+        (times, at, states), regular = merged, None
     known = None
-    if grid is not None and isinstance(law, GridLaw):
-        known = _grid_states(grid, law, times, regular, law.check_fractions(n_samples))
-    samples = traj.sample_drives(times, known)
+    if grid is not None and on_grid:
+        known = _grid_states(grid, law, times, regular, law.check_fractions(n_samples), at)
+    samples = traj.sample_drives(times, known, states)
     jerk_samples = traj.sample_drives(law.jerk_times(n_samples)) if check_jerk else None
     if not check_jerk:
         limits = replace(limits, jerk=None)
     between = None
-    if isinstance(law, GridLaw):
-        between = interval_peaks(traj, samples, np.searchsorted(times, regular), law.check_fractions(n_samples),
-                                 breakpoints)
+    if on_grid:
+        between = interval_peaks(traj, samples, at, law.check_fractions(n_samples), breakpoints)
     return check_samples(traj, samples, limits, tolerance, jerk_samples, between)

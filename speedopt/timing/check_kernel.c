@@ -147,3 +147,143 @@ void sample_peaks(int64_t n, const double *t, const double *f, const double *qd,
         out[4 * D + d] = mj;
     }
 }
+
+/* numpy's pairwise summation of n doubles (add.reduce on a contiguous array: blocks of 8
+ * partial sums up to 128 values, halves beyond) */
+static double pairwise_sum(const double *a, int64_t n) {
+    if (n < 8) {
+        double res = -0.0;
+        for (int64_t i = 0; i < n; i++) res += a[i];
+        return res;
+    }
+    if (n <= 128) {
+        double r[8], res;
+        int64_t i;
+        for (int j = 0; j < 8; j++) r[j] = a[j];
+        for (i = 8; i < n - (n % 8); i += 8)
+            for (int j = 0; j < 8; j++) r[j] += a[i + j];
+        res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
+        for (; i < n; i++) res += a[i];
+        return res;
+    }
+    int64_t n2 = n / 2;
+    n2 -= n2 % 8;
+    return pairwise_sum(a, n2) + pairwise_sum(a + n2, n - n2);
+}
+
+/* the largest |jerk| per drive over n samples (out, 4), as sample_peaks' jerk row */
+static void jerk_peaks(int64_t n, const double *t, const double *qdd, double *out) {
+    for (int d = 0; d < D; d++) {
+        double mj = -INFINITY;
+        for (int64_t i = 1; i < n; i++) {
+            double dt = t[i] - t[i - 1];
+            double j = (qdd[i * D + d] - qdd[(i - 1) * D + d]) / dt;
+            mj = reduce_max(mj, fabs(dt > 0 ? j : 0.0));
+        }
+        out[d] = mj;
+    }
+}
+
+/* check_samples after the samples: the sampled peaks (sample_peaks; with own_jerk 0, the jerk
+ * from the nj samples tj, qddj instead), raised to the peaks between samples model_max (4
+ * limits, 4 drives) if has_model, and per limit l with a bound (bounds[l] not NaN):
+ * util[l] = the largest peak / bound, added[l] = the largest rise by the model / bound,
+ * over[l * 4 + d] = 1 where the peak is beyond bound * scale.  energy[0]: the trapezoid integral
+ * of the positive power summed over the drives, energy[1]: of the power (np.trapezoid's
+ * arithmetic, numpy's summation order); work: n - 1 doubles of scratch. */
+void check_peaks(int64_t n, const double *t, const double *f, const double *qd, const double *qdd,
+                 int64_t own_jerk, int64_t nj, const double *tj, const double *qddj, int64_t has_model,
+                 const double *model_max, const double *bounds, double scale, double *peaks, double *added,
+                 double *util, double *over, double *energy, double *work) {
+    sample_peaks(n, t, f, qd, qdd, peaks);
+    if (!own_jerk && nj > 1) jerk_peaks(nj, tj, qddj, peaks + 4 * D);
+    for (int l = 0; l < 5; l++) {
+        double rise = -INFINITY, top = -INFINITY;
+        for (int d = 0; d < D; d++) {
+            double p = peaks[l * D + d];
+            if (has_model && l < 4) {
+                double raised = np_maximum(p, model_max[l * D + d]);
+                rise = reduce_max(rise, raised - p);
+                p = peaks[l * D + d] = raised;
+            }
+            top = reduce_max(top, p);
+        }
+        double bound = bounds[l];
+        added[l] = rise / bound;
+        util[l] = top / bound;
+        for (int d = 0; d < D; d++)
+            over[l * D + d] = (bound == bound && peaks[l * D + d] > bound * scale) ? 1.0 : 0.0;
+    }
+    for (int w = 0; w < 2; w++) {
+        double prev = 0.0;
+        for (int64_t i = 0; i < n; i++) {
+            double row = 0.0;  /* (row_sums' order) */
+            for (int d = 0; d < D; d++) {
+                double p = f[i * D + d] * qd[i * D + d];
+                row += w == 0 ? np_maximum(p, 0.0) : p;
+            }
+            if (i > 0) work[i - 1] = (t[i] - t[i - 1]) * (row + prev) / 2.0;
+            prev = row;
+        }
+        energy[w] = 0.0 + pairwise_sum(work, n - 1);
+    }
+}
+
+/* ---- the sample times of a grid law (laws.py: GridLaw.check_times, times_at, state) ---- */
+
+static inline int64_t clip_index(int64_t i, int64_t lo, int64_t hi) { return i < lo ? lo : (i > hi ? hi : i); }
+
+/* laws.py's _time_to_reach: time to cover d from speed v0 at constant acceleration a */
+static inline double time_to_reach(double v0, double a, double d) {
+    double disc = sqrt(np_maximum(v0 * v0 + 2 * a * d, 0.0));
+    return (v0 + disc > 0) ? 2 * d / (v0 + disc) : 0.0;
+}
+
+/* A grid law's check times (m * per + 1: GridLaw.check_times with `per` fractions j / per), the
+ * times at the path positions at_s (na, sorted: GridLaw.times_at), their union (np.union1d) in
+ * times, the index in times of each check time (np.searchsorted) in regular, and the law's
+ * state (s, sd, sdd: GridLaw.state) at every time.  law_s, law_sd, law_t: m + 1 grid values;
+ * law_sdd: m.  Scratch: check (m * per + 1), at_t (na).  Returns the number of times, or -1
+ * where the union is not a plain merge (a time list out of order, a NaN or a negative zero):
+ * the caller takes numpy's way then. */
+int64_t grid_sample_times(int64_t m, int64_t per, const double *law_s, const double *law_sd, const double *law_t,
+                          const double *law_sdd, double duration, int64_t na, const double *at_s, double *check,
+                          double *at_t, double *times, int64_t *regular, double *s, double *sd, double *sdd) {
+    const int64_t nc = m * per + 1;
+    for (int64_t k = 0; k < m; k++) {
+        double ds = law_s[k + 1] - law_s[k];
+        for (int64_t j = 0; j < per; j++) {
+            double s_in = law_s[k] + ds * ((double)j / (double)per);
+            check[k * per + j] = law_t[k] + time_to_reach(law_sd[k], law_sdd[k], s_in - law_s[k]);
+        }
+    }
+    check[nc - 1] = duration;
+    const double s_lo = law_s[0], s_hi = law_s[m];
+    for (int64_t i = 0; i < na; i++) {
+        double x = np_clip(at_s[i], s_lo, s_hi);
+        int64_t k = clip_index(search_right(law_s, m + 1, x) - 1, 0, m - 1);
+        double ds = law_s[k + 1] - law_s[k];
+        double d = np_clip(x - law_s[k], 0.0, ds);
+        at_t[i] = law_t[k] + time_to_reach(law_sd[k], law_sdd[k], d);
+    }
+    for (int64_t i = 0; i < nc; i++)
+        if (check[i] != check[i] || (check[i] == 0.0 && signbit(check[i])) || (i && check[i] < check[i - 1])) return -1;
+    for (int64_t i = 0; i < na; i++)
+        if (at_t[i] != at_t[i] || (at_t[i] == 0.0 && signbit(at_t[i])) || (i && at_t[i] < at_t[i - 1])) return -1;
+    int64_t a = 0, b = 0, n = 0;
+    while (a < nc || b < na) {
+        int from_check = b >= na || (a < nc && check[a] <= at_t[b]);
+        double v = from_check ? check[a] : at_t[b];
+        if (n == 0 || v != times[n - 1]) times[n++] = v;
+        if (from_check) regular[a++] = n - 1; else b++;
+    }
+    for (int64_t i = 0; i < n; i++) {
+        double tc = np_clip(times[i], 0.0, duration);
+        int64_t k = clip_index(search_right(law_t, m + 1, tc) - 1, 0, m - 1);
+        double tau = tc - law_t[k], u = law_sdd[k];
+        s[i] = law_s[k] + law_sd[k] * tau + 0.5 * u * (tau * tau);
+        sd[i] = law_sd[k] + u * tau;
+        sdd[i] = u;
+    }
+    return n;
+}

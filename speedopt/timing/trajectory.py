@@ -79,23 +79,28 @@ class Trajectory:
         return Samples(t=t, s=s, sd=sd, sdd=sdd, tip=tip, pose=p, pd=pd, pdd=pdd, q=out["q"],
                        qd=out["qd"], qdd=out["qdd"], f=out["f"], f_rigid=out["f_rigid"], normal=out["normal"])
 
-    def sample_drives(self, t: np.ndarray, known: tuple | None = None) -> Samples:
+    def sample_drives(self, t: np.ndarray, known: tuple | None = None, law_states: tuple | None = None) -> Samples:
         """:meth:`sample` without the rigid-body forces and normal reactions (None): what a limit
         check reads, by a leaner compiled Function with the same values.
 
         ``known``: (indices into t, tip, pose, dpose/ds, d2pose/ds2) where the path and poses are
         already evaluated at the law's s (e.g. a solve's grid), so only the other samples
-        evaluate the path."""
-        t, s, sd, sdd, tip, p, pd, pdd = self._states(t, known)
+        evaluate the path.  ``law_states``: ``self.law.state(t)`` (s, sd, sdd, each (N,)),
+        where the caller has it."""
+        t, s, sd, sdd, tip, p, pd, pdd = self._states(t, known, law_states)
         out = dynamics_for(self.machine).drives(p, pd, pdd)
         return Samples(t=t, s=s, sd=sd, sdd=sdd, tip=tip, pose=p, pd=pd, pdd=pdd, q=out["q"],
                        qd=out["qd"], qdd=out["qdd"], f=out["f"])
 
-    def _states(self, t: np.ndarray, known: tuple | None = None) -> tuple[np.ndarray, ...]:
+    def _states(self, t: np.ndarray, known: tuple | None = None,
+                law_states: tuple | None = None) -> tuple[np.ndarray, ...]:
         """(t, s, sd, sdd, tip, pose, pose rate, pose acceleration) at times t (see
-        :meth:`sample_drives` for ``known``)."""
+        :meth:`sample_drives` for ``known`` and ``law_states``)."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
-        s, sd, sdd = (np.broadcast_to(x, t.shape).astype(float) for x in self.law.state(t))
+        if law_states is None:
+            s, sd, sdd = (np.broadcast_to(x, t.shape).astype(float) for x in self.law.state(t))
+        else:
+            s, sd, sdd = law_states
         if known is None:
             tip, p, pd, pdd = path_states(self.machine, self.path, s, sd, sdd)
         else:

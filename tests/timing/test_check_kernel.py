@@ -128,3 +128,45 @@ def test_random_samples_are_bit_identical(machine, monkeypatch, seed):
         b = _reference(monkeypatch, check.check_samples, traj, samples, limits, jerk_samples=js, between=want)
         assert _same_check(a, b)
         assert a.violations
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 8, 9, 129, 1000, 20001])
+def test_energy_and_jerk_of_any_length_are_bit_identical(machine, monkeypatch, n):
+    """numpy sums the trapezoids pairwise (blocks of 8 up to 128 terms, halves beyond): every
+    branch; jerk from other samples than the limits' (more of them, or fewer)."""
+    rng = np.random.default_rng(n)
+    traj, samples, _ = _random_case(machine, rng, m=max(1, n // 3), per=3)
+    pick = np.sort(rng.choice(len(samples.t), n, replace=False))
+    one = Samples(**{k: (v[pick] if isinstance(v, np.ndarray) else v) for k, v in samples.__dict__.items()})
+    limits = Limits(force=10.0, power=2.0, velocity=None, acceleration=60.0, jerk=1e4)
+    for js in (None, samples, Samples(**{**one.__dict__, "t": one.t[:2].copy(), "qdd": one.qdd[:2].copy()})):
+        a = check.check_samples(traj, one, limits, jerk_samples=js)
+        b = _reference(monkeypatch, check.check_samples, traj, one, limits, jerk_samples=js)
+        assert _same_check(a, b)
+        assert (a.energy_j > 0) == (n > 1) and ("jerk" in a.peaks) == (len((js or one).t) > 1)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_grid_sample_times_are_numpys(seed):
+    """The re-check's sample times in C: the law's check times merged with its times at path
+    positions (rests, repeated and out-of-range positions included), their indices and the law's
+    state there, as numpy's union1d / searchsorted / GridLaw.state to the bit."""
+    rng = np.random.default_rng(100 + seed)
+    m = 20 + 30 * seed
+    sd = rng.uniform(0.0, 0.3, m + 1)
+    sd[rng.integers(0, m + 1, m // 4)] = 0.0
+    sd[0] = 0.1
+    for k in range(m):
+        if sd[k] == 0.0 and sd[k + 1] == 0.0:
+            sd[k + 1] = 0.02
+    law = GridLaw(np.cumsum(np.concatenate([[0.5], rng.uniform(1e-4, 2e-3, m)])), sd, "random")
+    at_s = np.sort(np.concatenate([rng.uniform(law.s[0] - 1e-3, law.s[-1] + 1e-3, 3 * m), law.s[::3],
+                                   law.s[1::4]]))
+    n_samples = (3 + seed % 3) * m
+    got = check.grid_sample_times(law, n_samples, at_s)
+    regular = law.check_times(n_samples)
+    times = np.union1d(regular, law.times_at(at_s))
+    assert got is not None
+    assert _same(got[0], times) and np.array_equal(got[1], np.searchsorted(times, regular))
+    assert _same(list(got[2]), list(law.state(times)))
+    assert check.grid_sample_times(law, n_samples, at_s[::-1]) is None  # not a merge: numpy's way
