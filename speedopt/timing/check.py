@@ -17,6 +17,11 @@ at the interval's end).  The samples alone would leave a first-order gap: the la
 interval runs to the next interval's first sample, which has the next sdd.
 ``LimitCheck.between`` gives how much this raised each limit's peak, as a share of the limit.
 Intervals with a breakpoint inside or a drive near rest are judged by their samples alone.
+
+Compiled.  Around the inverse dynamics, a re-check's arithmetic runs in C (``check_kernel.c``):
+a grid law's sample times and states, the peaks between samples, the sampled peaks, the verdicts
+and the energy; the numpy code here is its reference (the same operations in the same order, so
+the same values to the bit) and runs instead without a compiler or with SPEEDOPT_CHECK_KERNEL=0.
 """
 
 from __future__ import annotations
@@ -48,7 +53,7 @@ LIMITS = ("force", "power", "velocity", "acceleration")  # the limits on samples
 
 def _declare(lib: ctypes.CDLL) -> None:
     dp, lp, i64, f64 = array_pointer(np.float64), array_pointer(np.int64), ctypes.c_int64, ctypes.c_double
-    lib.interval_peaks.restype = None
+    lib.interval_peaks.restype = ctypes.c_int64
     lib.interval_peaks.argtypes = [i64, i64, lp, dp, dp, dp, dp, dp, dp, dp, i64, dp, f64, f64, dp, dp, dp]
     lib.grid_sample_times.restype = ctypes.c_int64
     lib.grid_sample_times.argtypes = [i64, i64, dp, dp, dp, dp, f64, i64, dp, dp, dp, dp, lp, dp, dp, dp]
@@ -219,9 +224,10 @@ def interval_peaks(traj: Trajectory, samples: Samples, regular: np.ndarray,
     rest = NEAR_REST * fr.sign_velocity_scale if fr.coulomb or fr.normal_coefficient else 0.0
     x, b = _f64(fractions[[0, per // 2, per - 1]]), _f64(b)
     peak, frac, maxima = np.empty((m, 4, 4)), np.empty((m, 4, 4)), np.empty((4, 4))
-    lib.interval_peaks(m, per, np.ascontiguousarray(regular, dtype=np.int64), _f64(samples.f), _f64(samples.qd),
-                       _f64(samples.qdd), _f64(samples.sd), _f64(law.s), _f64(law.sd), b, len(b), x,
-                       float(rest), float(fr.viscous), peak, frac, maxima)
+    if lib.interval_peaks(m, per, np.ascontiguousarray(regular, dtype=np.int64), _f64(samples.f), _f64(samples.qd),
+                          _f64(samples.qdd), _f64(samples.sd), _f64(law.s), _f64(law.sd), b, len(b), x,
+                          float(rest), float(fr.viscous), peak, frac, maxima) < 0:
+        return _interval_peaks_reference(traj, samples, regular, fractions, b)  # (breakpoints out of order)
     return IntervalPeaks(law, {name: peak[:, i] for i, name in enumerate(LIMITS)},
                          {name: frac[:, i] for i, name in enumerate(LIMITS)},
                          {name: maxima[i] for i, name in enumerate(LIMITS)})
@@ -327,7 +333,7 @@ def _verdicts(samples: Samples, jerk_samples: Samples, limits: Limits, tolerance
     lib.check_peaks(n, _f64(samples.t), _f64(samples.f), _f64(samples.qd), _f64(samples.qdd), int(own), nj,
                     _f64(jerk_samples.t), _f64(jerk_samples.qdd), int(has_model), _f64(model_max),
                     np.array([np.nan if b is None else float(b) for b in bounds]), 1 + tolerance, peaks, added,
-                    util, over, energy, np.empty(max(n - 1, 1)))
+                    util, over, energy, np.empty(max(2 * (n - 1), 1)))
     names = (*LIMITS, "jerk") if nj > 1 else LIMITS
     added_l, util_l = added.tolist(), util.tolist()
     util_d = {name: util_l[i] for i, name in enumerate(names) if bounds[i] is not None}

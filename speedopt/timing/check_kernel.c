@@ -26,22 +26,23 @@ static inline int np_less(double a, double b) { return a < b || (b != b && a == 
 /* a running max-reduce as numpy's (NaN once seen stays) */
 static inline double reduce_max(double acc, double x) { return (acc != acc) ? acc : ((x != x || x > acc) ? x : acc); }
 
-/* np.searchsorted(b, v, "left") and "right" on a sorted b of n values */
-static int64_t search_left(const double *b, int64_t n, double v) {
-    int64_t lo = 0, hi = n;
-    while (lo < hi) {
-        int64_t mid = lo + (hi - lo) / 2;
-        if (np_less(b[mid], v)) lo = mid + 1; else hi = mid;
-    }
-    return lo;
+/* np.searchsorted(b, v, "left") and "right" on a sorted b of n values, walking from a guess pos
+ * (a few steps where successive values are close): exact for a sorted b, whatever the guess */
+static inline int64_t walk_left(const double *b, int64_t n, double v, int64_t pos) {
+    while (pos < n && np_less(b[pos], v)) pos++;
+    while (pos > 0 && !np_less(b[pos - 1], v)) pos--;
+    return pos;
 }
-static int64_t search_right(const double *b, int64_t n, double v) {
-    int64_t lo = 0, hi = n;
-    while (lo < hi) {
-        int64_t mid = lo + (hi - lo) / 2;
-        if (np_less(v, b[mid])) hi = mid; else lo = mid + 1;
-    }
-    return lo;
+static inline int64_t walk_right(const double *b, int64_t n, double v, int64_t pos) {
+    while (pos < n && !np_less(v, b[pos])) pos++;
+    while (pos > 0 && np_less(v, b[pos - 1])) pos--;
+    return pos;
+}
+/* b sorted in numpy's order (np.searchsorted's results are only defined then) */
+static int sorted(const double *b, int64_t n) {
+    for (int64_t i = 1; i < n; i++)
+        if (np_less(b[i], b[i - 1])) return 0;
+    return 1;
 }
 
 typedef struct { double y0, d01, c2; } Quadratic;
@@ -66,11 +67,14 @@ static inline double vertex(Quadratic q, double x1) {
  * b (nb,): the path's breakpoints (sorted); x (3,): the fractions of the three modelled samples;
  * rest: the speed below which a drive is near rest; visc: the viscous coefficient.
  * Out: peak and frac (m, 4 limits, 4 drives) as check.py's, and model_max (4 limits, 4 drives):
- * each limit's largest peak over the intervals per drive (NaN-propagating, as column_max). */
-void interval_peaks(int64_t m, int64_t per, const int64_t *regular, const double *f, const double *qd,
-                    const double *qdd, const double *sd, const double *law_s, const double *law_sd,
-                    const double *b, int64_t nb, const double *x, double rest, double visc,
-                    double *peak, double *frac, double *model_max) {
+ * each limit's largest peak over the intervals per drive (NaN-propagating, as column_max).
+ * Returns 0, or -1 (nothing done) if b is not sorted. */
+int64_t interval_peaks(int64_t m, int64_t per, const int64_t *regular, const double *f, const double *qd,
+                       const double *qdd, const double *sd, const double *law_s, const double *law_sd,
+                       const double *b, int64_t nb, const double *x, double rest, double visc,
+                       double *peak, double *frac, double *model_max) {
+    if (!sorted(b, nb)) return -1;
+    int64_t lo = 0, hi = 0;
     const int64_t pick1 = per / 2, pick2 = per - 1;
     const double x1 = x[1], x2 = x[2], x21 = x[2] - x[1];
     const double s_first = law_s[0];
@@ -82,7 +86,9 @@ void interval_peaks(int64_t m, int64_t per, const int64_t *regular, const double
         /* no breakpoint strictly inside the interval */
         double s0 = law_s[k] - s_first, s1 = law_s[k + 1] - s_first;
         double eps = 1e-12 + 1e-9 * (s1 - s0);
-        int no_break = search_left(b, nb, s1 - eps) <= search_right(b, nb, s0 + eps);
+        hi = walk_left(b, nb, s1 - eps, hi);
+        lo = walk_right(b, nb, s0 + eps, lo);
+        int no_break = hi <= lo;
         double v2a = law_sd[k] * law_sd[k], v2b = law_sd[k + 1] * law_sd[k + 1];
         double dv2 = v2b - v2a;
         double sd0 = sd[c0], sd1 = sd[c1], sd2 = sd[c2];
@@ -121,31 +127,7 @@ void interval_peaks(int64_t m, int64_t per, const int64_t *regular, const double
             }
         }
     }
-}
-
-/* check_samples' sampled peaks over n samples: out (5 limits, 4 drives) = the largest |f|,
- * |f qd|, |qd|, |qdd| and (n > 1) |jerk| per drive, jerk as check.py's jerk_by_differences
- * (0 where two samples share a time). */
-void sample_peaks(int64_t n, const double *t, const double *f, const double *qd, const double *qdd,
-                  double *out) {
-    for (int d = 0; d < D; d++) {
-        double mf = fabs(f[d]), mp = fabs(f[d] * qd[d]), mv = fabs(qd[d]), ma = fabs(qdd[d]), mj = -INFINITY;
-        for (int64_t i = 1; i < n; i++) {
-            int64_t o = i * D + d;
-            mf = reduce_max(mf, fabs(f[o]));
-            mp = reduce_max(mp, fabs(f[o] * qd[o]));
-            mv = reduce_max(mv, fabs(qd[o]));
-            ma = reduce_max(ma, fabs(qdd[o]));
-            double dt = t[i] - t[i - 1];
-            double j = (qdd[o] - qdd[o - D]) / dt;
-            mj = reduce_max(mj, fabs(dt > 0 ? j : 0.0));
-        }
-        out[0 * D + d] = mf;
-        out[1 * D + d] = mp;
-        out[2 * D + d] = mv;
-        out[3 * D + d] = ma;
-        out[4 * D + d] = mj;
-    }
+    return 0;
 }
 
 /* numpy's pairwise summation of n doubles (add.reduce on a contiguous array: blocks of 8
@@ -171,62 +153,76 @@ static double pairwise_sum(const double *a, int64_t n) {
     return pairwise_sum(a, n2) + pairwise_sum(a + n2, n - n2);
 }
 
-/* the largest |jerk| per drive over n samples (out, 4), as sample_peaks' jerk row */
-static void jerk_peaks(int64_t n, const double *t, const double *qdd, double *out) {
-    for (int d = 0; d < D; d++) {
-        double mj = -INFINITY;
-        for (int64_t i = 1; i < n; i++) {
-            double dt = t[i] - t[i - 1];
-            double j = (qdd[i * D + d] - qdd[(i - 1) * D + d]) / dt;
-            mj = reduce_max(mj, fabs(dt > 0 ? j : 0.0));
-        }
-        out[d] = mj;
-    }
-}
-
-/* check_samples after the samples: the sampled peaks (sample_peaks; with own_jerk 0, the jerk
- * from the nj samples tj, qddj instead), raised to the peaks between samples model_max (4
- * limits, 4 drives) if has_model, and per limit l with a bound (bounds[l] not NaN):
- * util[l] = the largest peak / bound, added[l] = the largest rise by the model / bound,
- * over[l * 4 + d] = 1 where the peak is beyond bound * scale.  energy[0]: the trapezoid integral
- * of the positive power summed over the drives, energy[1]: of the power (np.trapezoid's
- * arithmetic, numpy's summation order); work: n - 1 doubles of scratch. */
+/* check_samples after the samples, in one pass over the n samples: the largest |f|, |f qd|, |qd|,
+ * |qdd| and (n > 1) |jerk| per drive (peaks, 5 limits x 4 drives; jerk as check.py's
+ * jerk_by_differences, 0 where two samples share a time; with own_jerk 0, from the nj samples tj,
+ * qddj instead), raised to the peaks between samples model_max (4 limits, 4 drives) if
+ * has_model, and per limit l with a bound (bounds[l] not NaN): util[l] = the largest peak /
+ * bound, added[l] = the largest rise by the model / bound, over[l * 4 + d] = 1 where the peak is
+ * beyond bound * scale.  energy[0]: the trapezoid integral of the positive power summed over the
+ * drives, energy[1]: of the power (np.trapezoid's arithmetic, numpy's summation order; the sums
+ * over drives as row_sums').  work: 2 (n - 1) doubles of scratch. */
 void check_peaks(int64_t n, const double *t, const double *f, const double *qd, const double *qdd,
                  int64_t own_jerk, int64_t nj, const double *tj, const double *qddj, int64_t has_model,
                  const double *model_max, const double *bounds, double scale, double *peaks, double *added,
                  double *util, double *over, double *energy, double *work) {
-    sample_peaks(n, t, f, qd, qdd, peaks);
-    if (!own_jerk && nj > 1) jerk_peaks(nj, tj, qddj, peaks + 4 * D);
-    for (int l = 0; l < 5; l++) {
-        double rise = -INFINITY, top = -INFINITY;
+    double top[5][D];
+    for (int l = 0; l < 5; l++)
+        for (int d = 0; d < D; d++) top[l][d] = -INFINITY;
+    double *w_pos = work, *w_net = work + (n > 1 ? n - 1 : 0);
+    double prev_pos = 0.0, prev_net = 0.0;
+    for (int64_t i = 0; i < n; i++) {
+        double row_pos = 0.0, row_net = 0.0;
+        double dt = i ? t[i] - t[i - 1] : 0.0;
         for (int d = 0; d < D; d++) {
-            double p = peaks[l * D + d];
+            int64_t o = i * D + d;
+            double p = f[o] * qd[o];
+            top[0][d] = reduce_max(top[0][d], fabs(f[o]));
+            top[1][d] = reduce_max(top[1][d], fabs(p));
+            top[2][d] = reduce_max(top[2][d], fabs(qd[o]));
+            top[3][d] = reduce_max(top[3][d], fabs(qdd[o]));
+            if (i && own_jerk) {
+                double j = (qdd[o] - qdd[o - D]) / dt;
+                top[4][d] = reduce_max(top[4][d], fabs(dt > 0 ? j : 0.0));
+            }
+            row_pos += np_maximum(p, 0.0);
+            row_net += p;
+        }
+        if (i) {
+            w_pos[i - 1] = dt * (row_pos + prev_pos) / 2.0;
+            w_net[i - 1] = dt * (row_net + prev_net) / 2.0;
+        }
+        prev_pos = row_pos;
+        prev_net = row_net;
+    }
+    if (!own_jerk)
+        for (int64_t i = 1; i < nj; i++) {
+            double dt = tj[i] - tj[i - 1];
+            for (int d = 0; d < D; d++) {
+                double j = (qddj[i * D + d] - qddj[(i - 1) * D + d]) / dt;
+                top[4][d] = reduce_max(top[4][d], fabs(dt > 0 ? j : 0.0));
+            }
+        }
+    for (int l = 0; l < 5; l++) {
+        double rise = -INFINITY, largest = -INFINITY;
+        for (int d = 0; d < D; d++) {
+            double p = top[l][d];
             if (has_model && l < 4) {
                 double raised = np_maximum(p, model_max[l * D + d]);
                 rise = reduce_max(rise, raised - p);
-                p = peaks[l * D + d] = raised;
+                p = raised;
             }
-            top = reduce_max(top, p);
+            peaks[l * D + d] = p;
+            largest = reduce_max(largest, p);
         }
         double bound = bounds[l];
         added[l] = rise / bound;
-        util[l] = top / bound;
+        util[l] = largest / bound;
         for (int d = 0; d < D; d++)
             over[l * D + d] = (bound == bound && peaks[l * D + d] > bound * scale) ? 1.0 : 0.0;
     }
-    for (int w = 0; w < 2; w++) {
-        double prev = 0.0;
-        for (int64_t i = 0; i < n; i++) {
-            double row = 0.0;  /* (row_sums' order) */
-            for (int d = 0; d < D; d++) {
-                double p = f[i * D + d] * qd[i * D + d];
-                row += w == 0 ? np_maximum(p, 0.0) : p;
-            }
-            if (i > 0) work[i - 1] = (t[i] - t[i - 1]) * (row + prev) / 2.0;
-            prev = row;
-        }
-        energy[w] = 0.0 + pairwise_sum(work, n - 1);
-    }
+    energy[0] = 0.0 + pairwise_sum(w_pos, n - 1);
+    energy[1] = 0.0 + pairwise_sum(w_net, n - 1);
 }
 
 /* ---- the sample times of a grid law (laws.py: GridLaw.check_times, times_at, state) ---- */
@@ -244,8 +240,8 @@ static inline double time_to_reach(double v0, double a, double d) {
  * times, the index in times of each check time (np.searchsorted) in regular, and the law's
  * state (s, sd, sdd: GridLaw.state) at every time.  law_s, law_sd, law_t: m + 1 grid values;
  * law_sdd: m.  Scratch: check (m * per + 1), at_t (na).  Returns the number of times, or -1
- * where the union is not a plain merge (a time list out of order, a NaN or a negative zero):
- * the caller takes numpy's way then. */
+ * where the union is not a plain merge (a time list out of order, a NaN or a negative zero) or
+ * the grid is not sorted: the caller takes numpy's way then. */
 int64_t grid_sample_times(int64_t m, int64_t per, const double *law_s, const double *law_sd, const double *law_t,
                           const double *law_sdd, double duration, int64_t na, const double *at_s, double *check,
                           double *at_t, double *times, int64_t *regular, double *s, double *sd, double *sdd) {
@@ -258,10 +254,13 @@ int64_t grid_sample_times(int64_t m, int64_t per, const double *law_s, const dou
         }
     }
     check[nc - 1] = duration;
+    if (!sorted(law_s, m + 1) || !sorted(law_t, m + 1)) return -1;
     const double s_lo = law_s[0], s_hi = law_s[m];
+    int64_t pos = 0;
     for (int64_t i = 0; i < na; i++) {
         double x = np_clip(at_s[i], s_lo, s_hi);
-        int64_t k = clip_index(search_right(law_s, m + 1, x) - 1, 0, m - 1);
+        pos = walk_right(law_s, m + 1, x, pos);
+        int64_t k = clip_index(pos - 1, 0, m - 1);
         double ds = law_s[k + 1] - law_s[k];
         double d = np_clip(x - law_s[k], 0.0, ds);
         at_t[i] = law_t[k] + time_to_reach(law_sd[k], law_sdd[k], d);
@@ -277,9 +276,11 @@ int64_t grid_sample_times(int64_t m, int64_t per, const double *law_s, const dou
         if (n == 0 || v != times[n - 1]) times[n++] = v;
         if (from_check) regular[a++] = n - 1; else b++;
     }
+    pos = 0;
     for (int64_t i = 0; i < n; i++) {
         double tc = np_clip(times[i], 0.0, duration);
-        int64_t k = clip_index(search_right(law_t, m + 1, tc) - 1, 0, m - 1);
+        pos = walk_right(law_t, m + 1, tc, pos);
+        int64_t k = clip_index(pos - 1, 0, m - 1);
         double tau = tc - law_t[k], u = law_sdd[k];
         s[i] = law_s[k] + law_sd[k] * tau + 0.5 * u * (tau * tau);
         sd[i] = law_sd[k] + u * tau;

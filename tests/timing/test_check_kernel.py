@@ -122,6 +122,9 @@ def test_random_samples_are_bit_identical(machine, monkeypatch, seed):
     assert _same(got.values, want.values) and _same(got.fraction, want.fraction)
     assert _same(got.maxima, {k: check.column_max(v) for k, v in want.values.items()})
     assert any((v > 0).any() for v in got.values.values())  # some intervals are modelled
+    back = check.interval_peaks(traj, samples, regular, fractions, breakpoints[::-1])  # (numpy's way: unsorted)
+    assert _same(back.values, _reference(monkeypatch, check.interval_peaks, traj, samples, regular, fractions,
+                                         breakpoints[::-1]).values)
     limits = Limits(force=10.0, power=2.0, velocity=0.4, acceleration=60.0, jerk=1e4)
     for js in (None, samples, Samples(**{**samples.__dict__, "t": samples.t[::-1].copy()})):
         a = check.check_samples(traj, samples, limits, jerk_samples=js, between=got)
