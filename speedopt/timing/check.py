@@ -251,7 +251,7 @@ def _interval_peaks_reference(traj: Trajectory, samples: Samples, regular: np.nd
     b = np.asarray(breakpoints, dtype=float)
     s0, s1 = law.s[:-1] - law.s[0], law.s[1:] - law.s[0]
     eps = 1e-12 + 1e-9 * (s1 - s0)
-    smooth &= (np.searchsorted(b, s1 - eps, "left") <= np.searchsorted(b, s0 + eps, "right"))[:, None]
+    smooth &= (b.searchsorted(s1 - eps, "left") <= b.searchsorted(s0 + eps, "right"))[:, None]
     pick = [0, per // 2, per - 1]
     x, x1 = fractions[pick], float(fractions[pick[1]])
     visc = fr.viscous
@@ -308,7 +308,7 @@ def _verdicts_reference(samples: Samples, jerk_samples: Samples, limits: Limits,
         if bound is None:
             continue
         util[name] = float(peaks[name].max() / bound)
-        over[name] = np.flatnonzero(beyond(peaks[name], bound, tolerance)).tolist()
+        over[name] = beyond(peaks[name], bound, tolerance).nonzero()[0].tolist()
     power = samples.power
     p = power.sum(axis=1)
     energy = float(np.trapezoid(np.maximum(power, 0).sum(axis=1), samples.t))
@@ -338,7 +338,7 @@ def _verdicts(samples: Samples, jerk_samples: Samples, limits: Limits, tolerance
     added_l, util_l = added.tolist(), util.tolist()
     util_d = {name: util_l[i] for i, name in enumerate(names) if bounds[i] is not None}
     added_d = {name: added_l[i] for i, name in enumerate(LIMITS) if has_model and bounds[i] is not None}
-    over_d = {name: np.flatnonzero(over[i]).tolist() for i, name in enumerate(names) if bounds[i] is not None}
+    over_d = {name: over[i].nonzero()[0].tolist() for i, name in enumerate(names) if bounds[i] is not None}
     e = energy.tolist()
     return {name: peaks[i] for i, name in enumerate(names)}, util_d, added_d, over_d, e[0], e[1]
 
@@ -395,12 +395,12 @@ def _grid_states(grid: PathGrid, law: GridLaw, times: np.ndarray, regular: np.nd
                  fractions: np.ndarray, at: np.ndarray | None = None) -> tuple | None:
     """(sample indices, tip, pose, dpose/ds, d2pose/ds2) of the samples at the law's grid points
     that ``grid`` has evaluated (each interval's first: the law is at exactly its grid s there);
-    None if ``grid`` is not this law's grid.  ``at``: ``np.searchsorted(times, regular)``, where
+    None if ``grid`` is not this law's grid.  ``at``: ``times.searchsorted(regular)``, where
     the caller has it."""
     m, per = len(law.dt), len(fractions)
     if grid.tip is None or grid.n < m or not np.array_equal(grid.s[:m], law.s[:m]):
         return None
-    rows = np.searchsorted(times, regular[:m * per:per]) if at is None else at[:m * per:per]
+    rows = times.searchsorted(regular[:m * per:per]) if at is None else at[:m * per:per]
     return rows, grid.tip[:m], grid.p[:m], grid.dp[:m], grid.ddp[:m]
 
 
@@ -427,7 +427,7 @@ def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = CHECK_SA
     if merged is None:
         regular = law.check_times(n_samples)
         times = np.union1d(regular, law.times_at(at_s))
-        at, states = np.searchsorted(times, regular), None
+        at, states = times.searchsorted(regular), None
     else:
         (times, at, states), regular = merged, None
     known = None

@@ -124,14 +124,14 @@ class GridLaw(TimeLaw):
             k = int(np.argmax(speed_sum <= 0))
             raise ValueError(f"speed is zero on both ends of grid interval {k} (s = {self.s[k]:.4g} m)")
         self.dt = 2 * ds / speed_sum
-        self.t = np.concatenate([[0.0], np.cumsum(self.dt)])
+        self.t = np.concatenate([[0.0], self.dt.cumsum()])
         self.sdd = (self.sd[1:] ** 2 - self.sd[:-1] ** 2) / (2 * ds)
         self.duration = float(self.t[-1])
         self.length = float(self.s[-1] - self.s[0])
 
     def state(self, t):
         t = clip(np.asarray(t, dtype=float), 0.0, self.duration)
-        k = clip(np.searchsorted(self.t, t, side="right") - 1, 0, len(self.dt) - 1)
+        k = clip(self.t.searchsorted(t, side="right") - 1, 0, len(self.dt) - 1)
         tau = t - self.t[k]
         u = self.sdd[k]
         return self.s[k] + self.sd[k] * tau + 0.5 * u * tau**2, self.sd[k] + u * tau, u
@@ -171,7 +171,7 @@ def grid_times_at(s_grid: np.ndarray, t_grid: np.ndarray, sd_grid: np.ndarray, s
     the grid take the time of its nearer end.
     """
     s = np.asarray(s, dtype=float)
-    k = clip(np.searchsorted(s_grid, s, side="right") - 1, 0, len(s_grid) - 2)
+    k = clip(s_grid.searchsorted(s, side="right") - 1, 0, len(s_grid) - 2)
     ds = s_grid[k + 1] - s_grid[k]
     if sdd is None:
         sdd_k = (sd_grid[k + 1] ** 2 - sd_grid[k] ** 2) / (2 * np.where(ds > 0, ds, 1.0))

@@ -107,13 +107,13 @@ class Trajectory:
             rows, *given = known
             rest = np.ones(len(t), bool)
             rest[rows] = False
-            others = np.flatnonzero(rest)
-            evaluated = self.path.evaluate_orders(np.take(s, others), (0, 1, 2))
+            others = rest.nonzero()[0]
+            evaluated = self.path.evaluate_orders(s.take(others), (0, 1, 2))
             # each whole table gathered from [evaluated rows; given rows] in one np.take (numpy
             # assigns rows through an index several times slower)
             place = np.empty(len(t), dtype=np.intp)
             place[np.concatenate([others, rows])] = np.arange(len(t))
-            tip, p, dp, ddp = (np.take(np.concatenate([part, value]), place, axis=0) for part, value in
+            tip, p, dp, ddp = (np.concatenate([part, value]).take(place, axis=0) for part, value in
                                zip((evaluated[0], *pose_from_tip(self.machine, evaluated)), given, strict=True))
             sd_, sdd_ = sd[:, None], sdd[:, None]
             pd, pdd = dp * sd_, dp * sdd_ + ddp * sd_**2  # (states_from_tip's rule)

@@ -87,7 +87,7 @@ class RuckigLaw(TimeLaw):
         if not self._vectorised:
             out = np.array([self.at_time(x) for x in np.ravel(t)]).reshape(*np.shape(t), 3)
             return out[..., 0], out[..., 1], out[..., 2]
-        k = np.clip(np.searchsorted(self._t, t, side="right") - 1, 0, 6)
+        k = np.clip(self._t.searchsorted(t, side="right") - 1, 0, 6)
         d = t - self._t[k]
         p, v, a, j = (x[k] for x in self._pvaj)
         s = p + d * (v + d * (a / 2 + d * j / 6))
@@ -197,7 +197,7 @@ def _base_triples(paths: list[ToolPath], machine: Machine, limits: Limits, max_s
         tips = np.vstack([p.evaluate(np.linspace(0.0, p.length, N_PROBE)) for p in paths])
         poses = pose_from_tip(machine, [tips])[0]
     else:
-        g, s = np.repeat(np.arange(len(paths)), N_PROBE), linspaces(lines.length, N_PROBE).ravel()
+        g, s = np.arange(len(paths)).repeat(N_PROBE), linspaces(lines.length, N_PROBE).ravel()
         poses = lines.poses(machine, g, s, orders=1)[0]
     q = kinematics_for(machine).drive_positions(poses).reshape(len(paths), N_PROBE, 4)
     length = np.array([path.length for path in paths])
@@ -341,12 +341,12 @@ def linspaces_ragged(stop: np.ndarray, counts: Sequence[int]) -> tuple[np.ndarra
     another (numpy's arithmetic), with the line of every sample and the edges between the lines."""
     stop = np.asarray(stop, dtype=float)
     counts = np.asarray(counts, dtype=int)
-    edges = np.concatenate([[0], np.cumsum(counts)])
-    g = np.repeat(np.arange(len(counts)), counts)
-    k = (np.arange(edges[-1]) - np.repeat(edges[:-1], counts)).astype(float)  # the sample's place in its line
+    edges = np.concatenate([[0], counts.cumsum()])
+    g = np.arange(len(counts)).repeat(counts)
+    k = (np.arange(edges[-1]) - edges[:-1].repeat(counts)).astype(float)  # the sample's place in its line
     div = (counts - 1).astype(float)
     step = stop / div
-    y = k * np.take(step, g)
+    y = k * step.take(g)
     zero = step == 0  # linspace's denormal guard: (k / div) * delta
     if zero.any():
         at = zero[g]
@@ -421,25 +421,25 @@ class LineTable:
         if flat.all() and not np.isnan(s).any():
             same = None
         else:
-            same = np.take(flat, g) & (tip[:, 3].view(np.int64) == np.take(first, g).view(np.int64))
+            same = flat.take(g) & (tip[:, 3].view(np.int64) == first.take(g).view(np.int64))
         if same is not None and not same.all():
             out = [np.empty((len(g), 4)) for _ in range(orders)]
-            others = np.flatnonzero(~same)
-            go, so = np.take(g, others), np.take(s, others)
-            tips = [np.take(tip, others, axis=0), *(self.evaluate(go, so, k) for k in range(1, orders))]
+            others = (~same).nonzero()[0]
+            go, so = g.take(others), s.take(others)
+            tips = [tip.take(others, axis=0), *(self.evaluate(go, so, k) for k in range(1, orders))]
             for o, pose in zip(out, pose_from_tip(machine, tips), strict=True):
                 o[others] = pose
-            rows = np.flatnonzero(same)
+            rows = same.nonzero()[0]
             if len(rows):
-                for o, pose in zip(out, self.poses(machine, np.take(g, rows), np.take(s, rows),
-                                                   np.take(tip, rows, axis=0), orders), strict=True):
+                for o, pose in zip(out, self.poses(machine, g.take(rows), s.take(rows),
+                                                   tip.take(rows, axis=0), orders), strict=True):
                     o[rows] = pose
             return out
         # pose_from_tip's operations, each line's terms gathered to its samples
         nozzle = np.array(machine.nozzle)
         r = [_rot_yz(first, nozzle, k) for k in range(orders)]  # d^k/dtheta^k Rx(theta) nozzle
         pose = tip.copy()
-        pose[:, :3] -= np.take(r[0], g, axis=0)
+        pose[:, :3] -= r[0].take(g, axis=0)
         out = [pose]
         for order in range(1, orders):
             line = line_tips[order].copy()
@@ -449,7 +449,7 @@ class LineTable:
                 t1, t2 = line_tips[1][:, 3:4], line_tips[2][:, 3:4]
                 off = r[2] * t1**2 + r[1] * t2
             line[:, :3] -= off
-            out.append(np.take(line, g, axis=0))
+            out.append(line.take(g, axis=0))
         return out
 
     def states(self, machine: Machine, g: np.ndarray, s: np.ndarray, sd: np.ndarray,
@@ -474,9 +474,9 @@ class LineTable:
         # cos 1, sin 0; r, rr, omega, e1, e2 zero): only the signs of zeros need their "+ 0.0".
         # (rows gathered with np.take: numpy indexes rows of an (n, 4) array several times slower)
         if order == 0:
-            out = (np.take(self.c, g, axis=0) + 0.0) + np.take(self.v, g, axis=0) * sl[:, None]
+            out = (self.c.take(g, axis=0) + 0.0) + self.v.take(g, axis=0) * sl[:, None]
         elif order == 1:
-            out = np.take(self.v, g, axis=0) + 0.0
+            out = self.v.take(g, axis=0) + 0.0
         else:
             out = np.zeros((len(g), 4))
         out[:, 3] /= ROTATION_RADIUS
@@ -493,7 +493,7 @@ class StackedLaws:
         rows = np.array([[*law.phases[0], *law.phases[1], *law.phases[2], *law.phases[3], *law.phases[4],
                           law.duration, law.length] for law in laws]).reshape(len(laws), 40)
         dt, self.p, self.v, self.a, self.j = rows[:, :7], rows[:, 7:15], rows[:, 15:23], rows[:, 23:31], rows[:, 31:38]
-        self.t0 = np.concatenate([np.zeros((len(laws), 1)), np.cumsum(dt, axis=1)], axis=1)  # RuckigLaw._t
+        self.t0 = np.concatenate([np.zeros((len(laws), 1)), dt.cumsum(axis=1)], axis=1)  # RuckigLaw._t
         self.duration, self.length = rows[:, 38].copy(), rows[:, 39].copy()
         self.p, self.v, self.a, self.j = (np.ascontiguousarray(x) for x in (self.p, self.v, self.a, self.j))
         for i, law in enumerate(laws):  # (the table holds no law: no reference cycle)
@@ -520,28 +520,28 @@ class StackedLaws:
         rows.sort(axis=1)
         keep = np.ones(rows.shape, dtype=bool)
         keep[:, 1:] = rows[:, 1:] != rows[:, :-1]
-        return rows[keep], np.concatenate([[0], np.cumsum(keep.sum(axis=1))])
+        return rows[keep], np.concatenate([[0], keep.sum(axis=1).cumsum()])
 
     def state(self, g: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(s, sd, sdd) of law ``g[i]`` at time ``t[i]``, for every i."""
-        t = np.clip(t, 0.0, np.take(self.duration, g))
+        t = np.clip(t, 0.0, self.duration.take(g))
         # the phase of each time: searchsorted(side="right") - 1 in its law's start times, counted
         # phase by phase (one pass per phase start, not per (sample, phase) pair)
         k = np.full(len(t), -1)
         for col in self.t0.T:
-            k += np.take(col, g) <= t
+            k += col.take(g) <= t
         np.clip(k, 0, 6, out=k)
         flat = g * self.t0.shape[1] + k  # the phase's index in each flattened (laws, m) table
-        d = t - np.take(self.t0, flat)
-        a, v, p = (np.take(x, g * x.shape[1] + k) for x in (self.a, self.v, self.p))
-        j = np.take(self.j, g * self.j.shape[1] + k)
+        d = t - self.t0.take(flat)
+        a, v, p = (x.take(g * x.shape[1] + k) for x in (self.a, self.v, self.p))
+        j = self.j.take(g * self.j.shape[1] + k)
         s = p + d * (v + d * (a / 2 + d * j / 6))
-        return np.clip(s, 0.0, np.take(self.length, g)), v + d * (a + d * j / 2), a + d * j
+        return np.clip(s, 0.0, self.length.take(g)), v + d * (a + d * j / 2), a + d * j
 
 
 def _groups(edges: np.ndarray) -> np.ndarray:
     """The group of every element of a flat array cut at ``edges``."""
-    return np.repeat(np.arange(len(edges) - 1), np.diff(edges))
+    return np.arange(len(edges) - 1).repeat(np.diff(edges))
 
 
 def _peaks(values: np.ndarray, edges: np.ndarray) -> np.ndarray:
@@ -604,13 +604,13 @@ class _KeptSamples:
                 safe &= f < limits.force
             if limits.power is not None:
                 safe &= f * qd < limits.power
-            rows = np.flatnonzero(~row_all(safe))
+            rows = (~row_all(safe)).nonzero()[0]
         else:
             # the same bounds for lam in [0, h] (h = scale of the sample's travel, at most 1): the
             # rigid force lies between its values at lam^2 = 0 and h^2, |N|^2 is at most
             # a + max(b, 0) h^2 + max(c, 0) h^4 (h^2 <= 1), |qd| at most h |qd1|; a travel of
             # scale 0 keeps no samples
-            h = np.take(scale, prof.g)[:, None]
+            h = scale.take(prof.g)[:, None]
             h2 = h * h
             r0, step = prof.rigid0, prof.rigid_step
             size = np.abs(r0) + np.abs(step)
@@ -625,14 +625,14 @@ class _KeptSamples:
                 safe &= f < limits.force
             if limits.power is not None:
                 safe &= f * qd < limits.power
-            rows = np.flatnonzero(~row_all(safe) & (h[:, 0] > 0))
-        self.g = np.take(prof.g, rows)
-        self.rigid0, self.rigid_step, self.qd1 = (np.take(x, rows, axis=0) for x in (prof.rigid0, prof.rigid_step,
+            rows = (~row_all(safe) & (h[:, 0] > 0)).nonzero()[0]
+        self.g = prof.g.take(rows)
+        self.rigid0, self.rigid_step, self.qd1 = (x.take(rows, axis=0) for x in (prof.rigid0, prof.rigid_step,
                                                                                       prof.qd1))
-        self.n2 = tuple(np.take(x, rows, axis=0) for x in (a, b, c))
+        self.n2 = tuple(x.take(rows, axis=0) for x in (a, b, c))
         first = np.ones(len(rows), dtype=bool)
         first[1:] = self.g[1:] != self.g[:-1]
-        starts = np.flatnonzero(first)
+        starts = first.nonzero()[0]
         self.groups = self.g[starts]
         self.edges = np.append(starts, len(rows))
 
@@ -738,7 +738,7 @@ class _ScaledProfiles:
             halving = stage == 1
             hi[halving] *= 0.5
             small = halving & (hi < MIN_SCALE)
-            for i in np.flatnonzero(small):
+            for i in small.nonzero()[0]:
                 failed[int(i)] = float(hi[i])
             stage[small] = 4  # infeasible
             bisect = stage == 2
