@@ -17,17 +17,25 @@ at the interval's end).  The samples alone would leave a first-order gap: the la
 interval runs to the next interval's first sample, which has the next sdd.
 ``LimitCheck.between`` gives how much this raised each limit's peak, as a share of the limit.
 Intervals with a breakpoint inside or a drive near rest are judged by their samples alone.
+
+Compiled.  Around the inverse dynamics, a re-check's arithmetic runs in C (``check_kernel.c``):
+a grid law's sample times and states, the peaks between samples, the sampled peaks, the verdicts
+and the energy; the numpy code here is its reference (the same operations in the same order, so
+the same values to the bit) and runs instead without a compiler or with SPEEDOPT_CHECK_KERNEL=0.
 """
 
 from __future__ import annotations
 
+import ctypes
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 
 from ..arrays import clip, column_max
 from ..errors import InfeasibleError
 from ..machine import Limits
+from ..numeric import CKernel, array_pointer
 from .grid import PathGrid, join_points, refine_by_turning
 from .laws import GridLaw
 from .trajectory import Samples, Trajectory
@@ -40,6 +48,28 @@ LIMIT_TOLERANCE = 0.005
 CHECK_SAMPLES = 4000  # samples spread over time by the law in a re-check (breakpoints and turns come on top)
 NEAR_REST = 3.0  # drive speeds within this many friction sign scales of 0: the sign is turning (tanh 3 = 0.995)
 UNITS = {"force": "N", "power": "W", "velocity": "m/s", "acceleration": "m/s^2", "jerk": "m/s^3"}
+LIMITS = ("force", "power", "velocity", "acceleration")  # the limits on samples, in the kernel's order
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    dp, lp, i64, f64 = array_pointer(np.float64), array_pointer(np.int64), ctypes.c_int64, ctypes.c_double
+    lib.interval_peaks.restype = ctypes.c_int64
+    lib.interval_peaks.argtypes = [i64, i64, lp, dp, dp, dp, dp, dp, dp, dp, i64, dp, f64, f64, dp, dp, dp]
+    lib.grid_sample_times.restype = ctypes.c_int64
+    lib.grid_sample_times.argtypes = [i64, i64, dp, dp, dp, dp, f64, i64, dp, dp, dp, dp, lp, dp, dp, dp]
+    lib.check_peaks.restype = None
+    lib.check_peaks.argtypes = [i64, dp, dp, dp, dp, i64, i64, dp, dp, i64, dp, dp, f64, dp, dp, dp, dp, dp, dp]
+
+
+# The peaks' arithmetic in C (check_kernel.c): the same operations in the same order as the numpy
+# reference here (_interval_peaks_reference, _verdicts_reference), so the same values to the
+# bit; SPEEDOPT_CHECK_KERNEL=0 (or no compiler) uses the reference.
+KERNEL = CKernel(Path(__file__).with_name("check_kernel.c"), "check_kernel", "SPEEDOPT_CHECK_KERNEL", _declare,
+                 "the re-check's peaks are taken in numpy")
+
+
+def _f64(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
 
 
 @dataclass
@@ -152,6 +182,8 @@ class IntervalPeaks:
     law: GridLaw
     values: dict[str, np.ndarray]
     fraction: dict[str, np.ndarray]
+    # per limit, the largest value over the intervals per drive (column_max of ``values``), where known
+    maxima: dict[str, np.ndarray] | None = None
 
     def place(self, name: str, interval: int, drive: int) -> tuple[float, float]:
         """Path position (m) and time (s) of a limit's peak on one interval and drive."""
@@ -180,9 +212,31 @@ def interval_peaks(traj: Trajectory, samples: Samples, regular: np.ndarray,
     than 3 samples per interval.  ``breakpoints``: ``traj.path.breakpoints()``, where the caller
     has them.
     """
-    law, per = traj.law, len(fractions)
-    if per < 3:
+    if len(fractions) < 3:
         return None
+    b = traj.path.breakpoints() if breakpoints is None else breakpoints
+    lib = KERNEL.load()
+    if lib is None:
+        return _interval_peaks_reference(traj, samples, regular, fractions, b)
+    law, per = traj.law, len(fractions)
+    m = len(law.dt)
+    fr = traj.machine.friction
+    rest = NEAR_REST * fr.sign_velocity_scale if fr.coulomb or fr.normal_coefficient else 0.0
+    x, b = _f64(fractions[[0, per // 2, per - 1]]), _f64(b)
+    peak, frac, maxima = np.empty((m, 4, 4)), np.empty((m, 4, 4)), np.empty((4, 4))
+    if lib.interval_peaks(m, per, np.ascontiguousarray(regular, dtype=np.int64), _f64(samples.f), _f64(samples.qd),
+                          _f64(samples.qdd), _f64(samples.sd), _f64(law.s), _f64(law.sd), b, len(b), x,
+                          float(rest), float(fr.viscous), peak, frac, maxima) < 0:
+        return _interval_peaks_reference(traj, samples, regular, fractions, b)  # (breakpoints out of order)
+    return IntervalPeaks(law, {name: peak[:, i] for i, name in enumerate(LIMITS)},
+                         {name: frac[:, i] for i, name in enumerate(LIMITS)},
+                         {name: maxima[i] for i, name in enumerate(LIMITS)})
+
+
+def _interval_peaks_reference(traj: Trajectory, samples: Samples, regular: np.ndarray,
+                              fractions: np.ndarray, breakpoints: np.ndarray) -> IntervalPeaks:
+    """:func:`interval_peaks` in numpy (the reference of the C kernel; at least 3 fractions)."""
+    law, per = traj.law, len(fractions)
     m = len(law.dt)
     rows = regular[:-1].reshape(m, per)
     ends = np.append(rows[1:, 0], regular[-1])  # the drive speed at an interval's end (qd = k sd: no sdd in it)
@@ -194,10 +248,10 @@ def interval_peaks(traj: Trajectory, samples: Samples, regular: np.ndarray,
     for j in range(per):
         slowest = np.minimum(slowest, way * take(qd, rows[:, j], axis=0))
     smooth = slowest > rest
-    b = np.asarray(traj.path.breakpoints() if breakpoints is None else breakpoints, dtype=float)
+    b = np.asarray(breakpoints, dtype=float)
     s0, s1 = law.s[:-1] - law.s[0], law.s[1:] - law.s[0]
     eps = 1e-12 + 1e-9 * (s1 - s0)
-    smooth &= (np.searchsorted(b, s1 - eps, "left") <= np.searchsorted(b, s0 + eps, "right"))[:, None]
+    smooth &= (b.searchsorted(s1 - eps, "left") <= b.searchsorted(s0 + eps, "right"))[:, None]
     pick = [0, per // 2, per - 1]
     x, x1 = fractions[pick], float(fractions[pick[1]])
     visc = fr.viscous
@@ -223,27 +277,28 @@ def interval_peaks(traj: Trajectory, samples: Samples, regular: np.ndarray,
                                     _at(acc_c, x1, 1.0)], axis=1))
     peak = np.where(smooth[:, None], np.maximum(inside, at_end), 0.0)  # (m, 4 limits, 4 drives)
     frac = np.where(inside > at_end, np.concatenate([u[:, :3], u_acc], axis=1), 1.0)
-    names = ("force", "power", "velocity", "acceleration")
-    values = {name: peak[:, i] for i, name in enumerate(names)}
-    where = {name: frac[:, i] for i, name in enumerate(names)}
+    values = {name: peak[:, i] for i, name in enumerate(LIMITS)}
+    where = {name: frac[:, i] for i, name in enumerate(LIMITS)}
     return IntervalPeaks(law, values, where)
 
 
-def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance: float = LIMIT_TOLERANCE,
-                  jerk_samples: Samples | None = None, between: IntervalPeaks | None = None) -> LimitCheck:
-    """Compare the samples, and the peaks ``between`` them where given, with the limits; a
-    violation is beyond ``(1 + tolerance) * limit``."""
-    power = samples.power  # (a product each time it is read)
-    values = limit_magnitudes(samples.f, power, samples.qd, samples.qdd)
-    times, positions = {k: samples.t for k in values}, {k: samples.s for k in values}
-    js = jerk_samples if jerk_samples is not None else samples
-    if len(js.t) > 1:
-        values["jerk"] = np.abs(jerk_of(js))
-        times["jerk"], positions["jerk"] = js.t[1:], js.s[1:]
-    peaks = {k: column_max(v) for k, v in values.items()}
+def _sample_peaks_reference(samples: Samples, jerk_samples: Samples) -> dict[str, np.ndarray]:
+    """Per limit, the largest magnitude over the samples per drive (4,): force, power, velocity,
+    acceleration, then jerk (from ``jerk_samples``, if it has two samples or more), in numpy."""
+    values = limit_magnitudes(samples.f, samples.power, samples.qd, samples.qdd)
+    if len(jerk_samples.t) > 1:
+        values["jerk"] = np.abs(jerk_of(jerk_samples))
+    return {k: column_max(v) for k, v in values.items()}
+
+
+def _verdicts_reference(samples: Samples, jerk_samples: Samples, limits: Limits, tolerance: float,
+                        between: IntervalPeaks | None) -> tuple:
+    """(peaks, utilisation, added, {limit: drives beyond it}, energy, net work) of
+    :func:`check_samples`, in numpy (the reference of the C kernel)."""
+    peaks = _sample_peaks_reference(samples, jerk_samples)
     model = between.values if between is not None else {}
-    util, violations, added = {}, [], {}
-    for name, v in values.items():
+    util, added, over = {}, {}, {}
+    for name in list(peaks):
         bound = getattr(limits, name)
         if name in model and len(model[name]):
             sampled = peaks[name]
@@ -253,29 +308,99 @@ def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance:
         if bound is None:
             continue
         util[name] = float(peaks[name].max() / bound)
-        for drive in np.flatnonzero(beyond(peaks[name], bound, tolerance)):
-            i = int(np.argmax(v[:, drive]))
-            value, t, s = float(v[i, drive]), float(times[name][i]), float(positions[name][i])
-            if name in model and len(model[name]):
-                j = int(np.argmax(model[name][:, drive]))
-                if model[name][j, drive] > value:
-                    value = float(model[name][j, drive])
-                    s, t = between.place(name, j, int(drive))
-            violations.append(Violation(name, int(drive) + 1, value, bound, t, s, str(traj.path.source(s))))
+        over[name] = beyond(peaks[name], bound, tolerance).nonzero()[0].tolist()
+    power = samples.power
     p = power.sum(axis=1)
     energy = float(np.trapezoid(np.maximum(power, 0).sum(axis=1), samples.t))
-    return LimitCheck(peaks, util, violations, energy, float(np.trapezoid(p, samples.t)), added)
+    return peaks, util, added, over, energy, float(np.trapezoid(p, samples.t))
+
+
+def _verdicts(samples: Samples, jerk_samples: Samples, limits: Limits, tolerance: float,
+              between: IntervalPeaks | None) -> tuple:
+    """:func:`_verdicts_reference` by the C kernel where it is available: the same values."""
+    lib = KERNEL.load()
+    n, nj = len(samples.t), len(jerk_samples.t)
+    bounds = [getattr(limits, name) for name in (*LIMITS, "jerk")]
+    model = between.values if between is not None else {}
+    if lib is None or n == 0 or nj == 0 or 0.0 in bounds or any(len(v) == 0 for v in model.values()):
+        return _verdicts_reference(samples, jerk_samples, limits, tolerance, between)
+    has_model = between is not None
+    if has_model and between.maxima is None:
+        between.maxima = {name: column_max(v) for name, v in model.items()}
+    model_max = np.array([between.maxima[name] for name in LIMITS]) if has_model else np.zeros((4, 4))
+    own = jerk_samples is samples
+    peaks, added, util, over, energy = np.empty((5, 4)), np.empty(5), np.empty(5), np.empty((5, 4)), np.empty(2)
+    lib.check_peaks(n, _f64(samples.t), _f64(samples.f), _f64(samples.qd), _f64(samples.qdd), int(own), nj,
+                    _f64(jerk_samples.t), _f64(jerk_samples.qdd), int(has_model), _f64(model_max),
+                    np.array([np.nan if b is None else float(b) for b in bounds]), 1 + tolerance, peaks, added,
+                    util, over, energy, np.empty(max(2 * (n - 1), 1)))
+    names = (*LIMITS, "jerk") if nj > 1 else LIMITS
+    added_l, util_l = added.tolist(), util.tolist()
+    util_d = {name: util_l[i] for i, name in enumerate(names) if bounds[i] is not None}
+    added_d = {name: added_l[i] for i, name in enumerate(LIMITS) if has_model and bounds[i] is not None}
+    over_d = {name: over[i].nonzero()[0].tolist() for i, name in enumerate(names) if bounds[i] is not None}
+    e = energy.tolist()
+    return {name: peaks[i] for i, name in enumerate(names)}, util_d, added_d, over_d, e[0], e[1]
+
+
+def check_samples(traj: Trajectory, samples: Samples, limits: Limits, tolerance: float = LIMIT_TOLERANCE,
+                  jerk_samples: Samples | None = None, between: IntervalPeaks | None = None) -> LimitCheck:
+    """Compare the samples, and the peaks ``between`` them where given, with the limits; a
+    violation is beyond ``(1 + tolerance) * limit``."""
+    js = jerk_samples if jerk_samples is not None else samples
+    peaks, util, added, over, energy, net = _verdicts(samples, js, limits, tolerance, between)
+    violations = []
+    if any(over.values()):
+        model = between.values if between is not None else {}
+        values = limit_magnitudes(samples.f, samples.power, samples.qd, samples.qdd)
+        times, positions = {k: samples.t for k in values}, {k: samples.s for k in values}
+        if len(js.t) > 1:
+            values["jerk"] = np.abs(jerk_of(js))
+            times["jerk"], positions["jerk"] = js.t[1:], js.s[1:]
+        for name, drives in over.items():
+            bound, v = getattr(limits, name), values[name]
+            for drive in drives:
+                i = int(np.argmax(v[:, drive]))
+                value, t, s = float(v[i, drive]), float(times[name][i]), float(positions[name][i])
+                if name in model and len(model[name]):
+                    j = int(np.argmax(model[name][:, drive]))
+                    if model[name][j, drive] > value:
+                        value = float(model[name][j, drive])
+                        s, t = between.place(name, j, int(drive))
+                violations.append(Violation(name, int(drive) + 1, value, bound, t, s, str(traj.path.source(s))))
+    return LimitCheck(peaks, util, violations, energy, net, added)
+
+
+def grid_sample_times(law: GridLaw, n_samples: int, at_s: np.ndarray) -> tuple | None:
+    """(times, regular, (s, sd, sdd)) of a re-check by the C kernel: ``times`` =
+    ``np.union1d(law.check_times(n_samples), law.times_at(at_s))``, ``regular`` the index in
+    ``times`` of each check time and ``law.state(times)``, the same values; None where the kernel
+    is not available or the union is not a plain merge of the two (numpy's way is then taken)."""
+    lib = KERNEL.load()
+    if lib is None:
+        return None
+    m, per = len(law.dt), len(law.check_fractions(n_samples))
+    at_s = _f64(at_s)
+    na, nc = len(at_s), m * per + 1
+    times, regular = np.empty(nc + na), np.empty(nc, dtype=np.int64)
+    s, sd, sdd = np.empty(nc + na), np.empty(nc + na), np.empty(nc + na)
+    n = lib.grid_sample_times(m, per, _f64(law.s), _f64(law.sd), _f64(law.t), _f64(law.sdd), float(law.duration),
+                              na, at_s, np.empty(nc), np.empty(max(na, 1)), times, regular, s, sd, sdd)
+    if n < 0:
+        return None
+    return times[:n], regular, (s[:n], sd[:n], sdd[:n])
 
 
 def _grid_states(grid: PathGrid, law: GridLaw, times: np.ndarray, regular: np.ndarray,
-                 fractions: np.ndarray) -> tuple | None:
+                 fractions: np.ndarray, at: np.ndarray | None = None) -> tuple | None:
     """(sample indices, tip, pose, dpose/ds, d2pose/ds2) of the samples at the law's grid points
     that ``grid`` has evaluated (each interval's first: the law is at exactly its grid s there);
-    None if ``grid`` is not this law's grid."""
+    None if ``grid`` is not this law's grid.  ``at``: ``times.searchsorted(regular)``, where
+    the caller has it."""
     m, per = len(law.dt), len(fractions)
     if grid.tip is None or grid.n < m or not np.array_equal(grid.s[:m], law.s[:m]):
         return None
-    rows = np.searchsorted(times, regular[:m * per:per])
+    rows = times.searchsorted(regular[:m * per:per]) if at is None else at[:m * per:per]
     return rows, grid.tip[:m], grid.p[:m], grid.dp[:m], grid.ddp[:m]
 
 
@@ -297,17 +422,22 @@ def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = CHECK_SA
     at_s = np.union1d(b, 0.5 * (b[1:] + b[:-1])) if len(b) > 2 else b
     at_s = refine_by_turning(traj.path, at_s, CHECK_TURN)
     law = traj.law
-    regular = law.check_times(n_samples)
-    times = np.union1d(regular, law.times_at(at_s))
+    on_grid = isinstance(law, GridLaw)
+    merged = grid_sample_times(law, n_samples, at_s) if on_grid else None
+    if merged is None:
+        regular = law.check_times(n_samples)
+        times = np.union1d(regular, law.times_at(at_s))
+        at, states = times.searchsorted(regular), None
+    else:
+        (times, at, states), regular = merged, None
     known = None
-    if grid is not None and isinstance(law, GridLaw):
-        known = _grid_states(grid, law, times, regular, law.check_fractions(n_samples))
-    samples = traj.sample_drives(times, known)
+    if grid is not None and on_grid:
+        known = _grid_states(grid, law, times, regular, law.check_fractions(n_samples), at)
+    samples = traj.sample_drives(times, known, states)
     jerk_samples = traj.sample_drives(law.jerk_times(n_samples)) if check_jerk else None
     if not check_jerk:
         limits = replace(limits, jerk=None)
     between = None
-    if isinstance(law, GridLaw):
-        between = interval_peaks(traj, samples, np.searchsorted(times, regular), law.check_fractions(n_samples),
-                                 breakpoints)
+    if on_grid:
+        between = interval_peaks(traj, samples, at, law.check_fractions(n_samples), breakpoints)
     return check_samples(traj, samples, limits, tolerance, jerk_samples, between)

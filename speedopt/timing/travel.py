@@ -18,6 +18,7 @@ Units SI: m, s, m/s, m/s^2, m/s^3.
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from functools import cached_property
@@ -29,7 +30,7 @@ from ..arrays import row_all, row_any, row_max, row_sums
 from ..dynamics import dynamics_for
 from ..dynamics.friction import NORMAL_EPS
 from ..errors import InfeasibleError, TimingError
-from ..kinematics import kinematics_for, pose_from_tip
+from ..kinematics import _rot_yz, kinematics_for, pose_from_tip
 from ..machine import Extruder, Limits, Machine
 from ..paths.base import ROTATION_RADIUS, ToolPath
 from ..paths.blend import LINE, SegmentPath
@@ -45,6 +46,7 @@ N_SAMPLES = 96  # time samples of the profile for the bisection (plus the phase 
 N_CHECK = 96  # time samples of the final exact re-check (plus the phase boundaries)
 BISECTION_TOL = 2e-3  # relative width of the final bracket on lam
 BACKOFF, BACKOFFS = 0.99, 6  # lam is reduced by this factor if the final re-check fails
+NARROW_AT = (3, 6)  # bisection steps after which the samples that may bind are found again, under each travel's hi
 MIN_SCALE = 1e-4  # smallest lam tried: a travel slower than this fraction of the drive-limit profile is infeasible
 
 
@@ -85,7 +87,7 @@ class RuckigLaw(TimeLaw):
         if not self._vectorised:
             out = np.array([self.at_time(x) for x in np.ravel(t)]).reshape(*np.shape(t), 3)
             return out[..., 0], out[..., 1], out[..., 2]
-        k = np.clip(np.searchsorted(self._t, t, side="right") - 1, 0, 6)
+        k = np.clip(self._t.searchsorted(t, side="right") - 1, 0, 6)
         d = t - self._t[k]
         p, v, a, j = (x[k] for x in self._pvaj)
         s = p + d * (v + d * (a / 2 + d * j / 6))
@@ -118,14 +120,28 @@ class RuckigLaw(TimeLaw):
 RUCKIG_NUDGES = (0.0, 1e-9, 1e-6)
 
 
+_RUCKIG = threading.local()
+
+
+def _rest_to_rest() -> tuple[ruckig.Ruckig, ruckig.InputParameter]:
+    """This thread's one-DoF ruckig planner and its input from rest to rest (the target position
+    and limits are set per law): made once, not per law (an offline calculate reads only its
+    input; the same trajectories)."""
+    got = getattr(_RUCKIG, "planner", None)
+    if got is None:
+        otg, inp = ruckig.Ruckig(1), ruckig.InputParameter(1)
+        inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [0.0], [0.0]
+        inp.target_velocity, inp.target_acceleration = [0.0], [0.0]
+        got = _RUCKIG.planner = (otg, inp)
+    return got
+
+
 def ruckig_law(length: float, v: float, a: float, j: float, place: str | None = None) -> RuckigLaw:
     """Time-optimal rest-to-rest law over ``length`` (m) under path limits v, a, j (see RUCKIG_NUDGES).
 
     Raises TimingError (naming ``place``) if ruckig cannot plan it at all."""
-    otg = ruckig.Ruckig(1)
-    inp = ruckig.InputParameter(1)
-    inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [0.0], [0.0]
-    inp.target_position, inp.target_velocity, inp.target_acceleration = [float(length)], [0.0], [0.0]
+    otg, inp = _rest_to_rest()
+    inp.target_position = [float(length)]
     inp.max_velocity, inp.max_acceleration = [float(v)], [float(a)]
     result: object = None
     for nudge in RUCKIG_NUDGES:
@@ -173,15 +189,17 @@ def travel_limits(machine: Machine, limits: Limits) -> Limits:
 
 
 def _base_triples(paths: list[ToolPath], machine: Machine, limits: Limits, max_speeds: Sequence[float | None],
-                  lines: _Lines | None = None) -> list[tuple[float, float, float]]:
+                  lines: LineTable | None = None) -> list[tuple[float, float, float]]:
     """Path (v, a, j) per line at which the drive velocity/acceleration/jerk limits would just
     bind if dq/ds were constant: ``limit / max_i |dq_i/ds|`` along the line (dq/ds by differences
     of the inverse kinematics, one CasADi call for every line; ``lines``: the paths' table)."""
     if lines is None:
         tips = np.vstack([p.evaluate(np.linspace(0.0, p.length, N_PROBE)) for p in paths])
+        poses = pose_from_tip(machine, [tips])[0]
     else:
-        tips = lines.evaluate(np.repeat(np.arange(len(paths)), N_PROBE), linspaces(lines.length, N_PROBE).ravel())
-    q = kinematics_for(machine).drive_positions(pose_from_tip(machine, [tips])[0]).reshape(len(paths), N_PROBE, 4)
+        g, s = np.arange(len(paths)).repeat(N_PROBE), linspaces(lines.length, N_PROBE).ravel()
+        poses = lines.poses(machine, g, s, orders=1)[0]
+    q = kinematics_for(machine).drive_positions(poses).reshape(len(paths), N_PROBE, 4)
     length = np.array([path.length for path in paths])
     slopes = np.abs(np.diff(q, axis=1)).max(axis=(1, 2)) / np.maximum(length / (N_PROBE - 1), 1e-15)
     out = []
@@ -318,6 +336,26 @@ def linspaces(stop: np.ndarray, n: int) -> np.ndarray:
     return y
 
 
+def linspaces_ragged(stop: np.ndarray, counts: Sequence[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``np.linspace(0, stop[i], counts[i])`` for every i (each count at least 2), one after
+    another (numpy's arithmetic), with the line of every sample and the edges between the lines."""
+    stop = np.asarray(stop, dtype=float)
+    counts = np.asarray(counts, dtype=int)
+    edges = np.concatenate([[0], counts.cumsum()])
+    g = np.arange(len(counts)).repeat(counts)
+    k = (np.arange(edges[-1]) - edges[:-1].repeat(counts)).astype(float)  # the sample's place in its line
+    div = (counts - 1).astype(float)
+    step = stop / div
+    y = k * step.take(g)
+    zero = step == 0  # linspace's denormal guard: (k / div) * delta
+    if zero.any():
+        at = zero[g]
+        y[at] = k[at] / div[g[at]] * stop[g[at]]
+    y += 0.0
+    y[edges[1:] - 1] = stop
+    return y, g, edges
+
+
 def _segment_line(path: ToolPath) -> SegmentPath | None:
     """The one-segment :class:`SegmentPath` that evaluates ``path`` (the path itself, or the one
     a wrapper such as the re-timing's per-move path delegates to), else None."""
@@ -325,16 +363,32 @@ def _segment_line(path: ToolPath) -> SegmentPath | None:
     return inner if isinstance(inner, SegmentPath) and len(inner.kind) == 1 else None
 
 
-class _Lines:
+class LineTable:
     """Many straight lines evaluated at once: ``evaluate(g, s, order)`` is ``paths[g].evaluate(s,
     order)`` for every sample, one numpy pass for all lines (None from :meth:`of` unless every
-    path is a one-segment straight :class:`SegmentPath`)."""
+    path is a one-segment straight :class:`SegmentPath`, or a row of a table, ``line_row``)."""
 
     def __init__(self, c: np.ndarray, v: np.ndarray, s0: np.ndarray, seg_length: np.ndarray, length: np.ndarray):
         self.c, self.v, self.s0, self.seg_length, self.length = c, v, s0, seg_length, length
 
     @classmethod
-    def of(cls, paths: Sequence[ToolPath]) -> _Lines | None:
+    def between(cls, q0: np.ndarray, q1: np.ndarray) -> LineTable:
+        """The lines from rows ``q0`` to rows ``q1`` ((n, 4): x, y, z in m and ROTATION_RADIUS
+        times A), with :func:`~speedopt.paths.blend.line_path`'s arithmetic: the same lengths,
+        directions and starts as its SegmentPath of each line, without making one per line."""
+        d = q1 - q0
+        # np.linalg.norm of a vector is sqrt(x.dot(x)): the same dot, line by line
+        length = np.array([math.sqrt(row.dot(row)) for row in d])
+        v = np.zeros_like(d)
+        np.divide(d, length[:, None], out=v, where=length[:, None] > 0)  # a line of length 0 has v = 0
+        return cls(np.array(q0, dtype=float), v, np.zeros(len(d)), length, length.copy())
+
+    @classmethod
+    def of(cls, paths: Sequence[ToolPath]) -> LineTable | None:
+        rows = [getattr(p, "line_row", None) for p in paths]
+        if rows and rows[0] is not None and all(r is not None and r[0] is rows[0][0] for r in rows):
+            table, index = rows[0][0], [r[1] for r in rows]
+            return table if index == list(range(len(table.length))) else table.take(index)
         segs = [_segment_line(p) for p in paths]
         if not segs or any(sg is None for sg in segs):
             return None
@@ -349,10 +403,69 @@ class _Lines:
         return cls(column("_c"), column("_v"), column("s0"), column("seg_length"),
                    np.array([sg.length for sg in segs]))  # type: ignore[union-attr]
 
-    def take(self, rows: Sequence[int]) -> _Lines:
+    def poses(self, machine: Machine, g: np.ndarray, s: np.ndarray, tip: np.ndarray | None = None,
+              orders: int = 3) -> list[np.ndarray]:
+        """``pose_from_tip(machine, [self.evaluate(g, s, k) for k in range(orders)])``, the same
+        values (``tip``: the tips at s, if known): on a line whose A does not change, the nozzle's
+        offset and the tip's derivatives are one per line, so their rotations are computed once
+        per line, not per sample (pose_from_tip works sample by sample; the samples whose A is not
+        bit for bit their line's, e.g. on a tilt, go through it)."""
+        tip = self.evaluate(g, s, 0) if tip is None else tip
+        n = len(self.length)
+        index, at = np.arange(n), np.zeros(n)
+        line_tips = [self.evaluate(index, at, k) for k in range(orders)]  # each line's rows at s = 0
+        first = line_tips[0][:, 3]
+        flat = self.v[:, 3] == 0.0
+        # On a line of constant A, evaluate's A, ((c + 0.0) + v sl) / R with v = +-0, is its value at
+        # s = 0 wherever sl is finite (s not NaN); otherwise each sample's A is compared bit for bit.
+        if flat.all() and not np.isnan(s).any():
+            same = None
+        else:
+            same = flat.take(g) & (tip[:, 3].view(np.int64) == first.take(g).view(np.int64))
+        if same is not None and not same.all():
+            out = [np.empty((len(g), 4)) for _ in range(orders)]
+            others = (~same).nonzero()[0]
+            go, so = g.take(others), s.take(others)
+            tips = [tip.take(others, axis=0), *(self.evaluate(go, so, k) for k in range(1, orders))]
+            for o, pose in zip(out, pose_from_tip(machine, tips), strict=True):
+                o[others] = pose
+            rows = same.nonzero()[0]
+            if len(rows):
+                for o, pose in zip(out, self.poses(machine, g.take(rows), s.take(rows),
+                                                   tip.take(rows, axis=0), orders), strict=True):
+                    o[rows] = pose
+            return out
+        # pose_from_tip's operations, each line's terms gathered to its samples
+        nozzle = np.array(machine.nozzle)
+        r = [_rot_yz(first, nozzle, k) for k in range(orders)]  # d^k/dtheta^k Rx(theta) nozzle
+        pose = tip.copy()
+        pose[:, :3] -= r[0].take(g, axis=0)
+        out = [pose]
+        for order in range(1, orders):
+            line = line_tips[order].copy()
+            if order == 1:
+                off = r[1] * line_tips[1][:, 3:4]
+            else:
+                t1, t2 = line_tips[1][:, 3:4], line_tips[2][:, 3:4]
+                off = r[2] * t1**2 + r[1] * t2
+            line[:, :3] -= off
+            out.append(line.take(g, axis=0))
+        return out
+
+    def states(self, machine: Machine, g: np.ndarray, s: np.ndarray, sd: np.ndarray,
+               sdd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:func:`~speedopt.timing.trajectory.states_from_tip` of the samples ``s`` (m) on lines
+        ``g`` at path speeds sd and accelerations sdd: (tip, pose, pose rate, pose acceleration),
+        its arithmetic with the poses of :meth:`poses`."""
+        tip = self.evaluate(g, s, 0)
+        p, dp, ddp = self.poses(machine, g, s, tip)
+        sd, sdd = sd[:, None], sdd[:, None]
+        return tip, p, dp * sd, dp * sdd + ddp * sd**2
+
+    def take(self, rows: Sequence[int]) -> LineTable:
         """The lines ``rows`` (indices)."""
         rows = np.asarray(rows, dtype=int)
-        return _Lines(self.c[rows], self.v[rows], self.s0[rows], self.seg_length[rows], self.length[rows])
+        return LineTable(self.c[rows], self.v[rows], self.s0[rows], self.seg_length[rows], self.length[rows])
 
     def evaluate(self, g: np.ndarray, s: np.ndarray, order: int = 0) -> np.ndarray:
         s = np.clip(s, 0.0, self.length[g])
@@ -361,9 +474,9 @@ class _Lines:
         # cos 1, sin 0; r, rr, omega, e1, e2 zero): only the signs of zeros need their "+ 0.0".
         # (rows gathered with np.take: numpy indexes rows of an (n, 4) array several times slower)
         if order == 0:
-            out = (np.take(self.c, g, axis=0) + 0.0) + np.take(self.v, g, axis=0) * sl[:, None]
+            out = (self.c.take(g, axis=0) + 0.0) + self.v.take(g, axis=0) * sl[:, None]
         elif order == 1:
-            out = np.take(self.v, g, axis=0) + 0.0
+            out = self.v.take(g, axis=0) + 0.0
         else:
             out = np.zeros((len(g), 4))
         out[:, 3] /= ROTATION_RADIUS
@@ -375,16 +488,30 @@ class StackedLaws:
     (None from :meth:`of` unless every law has the vectorised seven-phase form)."""
 
     def __init__(self, laws: list[RuckigLaw]):
-        self.laws = laws
-        dt, self.p, self.v, self.a, self.j = (np.array([law.phases[k] for law in laws]) for k in range(5))
-        self.t0 = np.concatenate([np.zeros((len(laws), 1)), np.cumsum(dt, axis=1)], axis=1)  # RuckigLaw._t
-        self.duration = np.array([law.duration for law in laws])
-        self.length = np.array([law.length for law in laws])
+        self.size = len(laws)
+        # every law's phases (7 durations, 8 p, v, a, 7 j) and its duration and length as one row
+        rows = np.array([[*law.phases[0], *law.phases[1], *law.phases[2], *law.phases[3], *law.phases[4],
+                          law.duration, law.length] for law in laws]).reshape(len(laws), 40)
+        dt, self.p, self.v, self.a, self.j = rows[:, :7], rows[:, 7:15], rows[:, 15:23], rows[:, 23:31], rows[:, 31:38]
+        self.t0 = np.concatenate([np.zeros((len(laws), 1)), dt.cumsum(axis=1)], axis=1)  # RuckigLaw._t
+        self.duration, self.length = rows[:, 38].copy(), rows[:, 39].copy()
+        self.p, self.v, self.a, self.j = (np.ascontiguousarray(x) for x in (self.p, self.v, self.a, self.j))
+        for i, law in enumerate(laws):  # (the table holds no law: no reference cycle)
+            law._stacked = (self, i)
 
     @classmethod
     def of(cls, laws: list[TimeLaw]) -> StackedLaws | None:
+        """The laws stacked (the table they were last stacked in, if it is exactly these laws)."""
+        if not laws:
+            return None
+        last = getattr(laws[0], "_stacked", None)
+        if last is not None and last[0].size == len(laws):
+            table = last[0]
+            if all((st := getattr(law, "_stacked", None)) is not None and st[0] is table and st[1] == i
+                   for i, law in enumerate(laws)):
+                return table
         ok = all(isinstance(law, RuckigLaw) and law._vectorised and len(law.phases[0]) == 7 for law in laws)
-        return cls(laws) if ok and laws else None  # type: ignore[arg-type]
+        return cls(laws) if ok else None  # type: ignore[arg-type]
 
     def check_times(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Every law's :meth:`RuckigLaw.check_times` one after another, and the edges (n + 1,)
@@ -393,28 +520,28 @@ class StackedLaws:
         rows.sort(axis=1)
         keep = np.ones(rows.shape, dtype=bool)
         keep[:, 1:] = rows[:, 1:] != rows[:, :-1]
-        return rows[keep], np.concatenate([[0], np.cumsum(keep.sum(axis=1))])
+        return rows[keep], np.concatenate([[0], keep.sum(axis=1).cumsum()])
 
     def state(self, g: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(s, sd, sdd) of law ``g[i]`` at time ``t[i]``, for every i."""
-        t = np.clip(t, 0.0, np.take(self.duration, g))
+        t = np.clip(t, 0.0, self.duration.take(g))
         # the phase of each time: searchsorted(side="right") - 1 in its law's start times, counted
         # phase by phase (one pass per phase start, not per (sample, phase) pair)
         k = np.full(len(t), -1)
         for col in self.t0.T:
-            k += np.take(col, g) <= t
+            k += col.take(g) <= t
         np.clip(k, 0, 6, out=k)
         flat = g * self.t0.shape[1] + k  # the phase's index in each flattened (laws, m) table
-        d = t - np.take(self.t0, flat)
-        a, v, p = (np.take(x, g * x.shape[1] + k) for x in (self.a, self.v, self.p))
-        j = np.take(self.j, g * self.j.shape[1] + k)
+        d = t - self.t0.take(flat)
+        a, v, p = (x.take(g * x.shape[1] + k) for x in (self.a, self.v, self.p))
+        j = self.j.take(g * self.j.shape[1] + k)
         s = p + d * (v + d * (a / 2 + d * j / 6))
-        return np.clip(s, 0.0, np.take(self.length, g)), v + d * (a + d * j / 2), a + d * j
+        return np.clip(s, 0.0, self.length.take(g)), v + d * (a + d * j / 2), a + d * j
 
 
 def _groups(edges: np.ndarray) -> np.ndarray:
     """The group of every element of a flat array cut at ``edges``."""
-    return np.repeat(np.arange(len(edges) - 1), np.diff(edges))
+    return np.arange(len(edges) - 1).repeat(np.diff(edges))
 
 
 def _peaks(values: np.ndarray, edges: np.ndarray) -> np.ndarray:
@@ -459,12 +586,12 @@ class _KeptSamples:
     rows of its arrays, the travel of each (``g``), the travels that have any (``groups``) and
     where each one's rows start (``edges``, with the end).  ``limits`` None keeps every sample."""
 
-    def __init__(self, prof: _ScaledProfiles, limits: Limits | None):
+    def __init__(self, prof: _ScaledProfiles | _KeptSamples, limits: Limits | None, scale: np.ndarray | None = None):
         a, b, c = prof.n2
+        self.fr = fr = prof.fr
         if limits is None or (limits.force is None and limits.power is None):
             rows = np.arange(len(prof.g))
-        else:
-            fr = prof.fr
+        elif scale is None:
             r0, step = prof.rigid0, prof.rigid_step
             size = np.abs(r0) + np.abs(step)
             rigid = np.maximum(np.abs(r0), np.abs(r0 + step)) + 1e-12 * size
@@ -477,14 +604,35 @@ class _KeptSamples:
                 safe &= f < limits.force
             if limits.power is not None:
                 safe &= f * qd < limits.power
-            rows = np.flatnonzero(~row_all(safe))
-        self.g = np.take(prof.g, rows)
-        self.rigid0, self.rigid_step, self.qd1 = (np.take(x, rows, axis=0) for x in (prof.rigid0, prof.rigid_step,
+            rows = (~row_all(safe)).nonzero()[0]
+        else:
+            # the same bounds for lam in [0, h] (h = scale of the sample's travel, at most 1): the
+            # rigid force lies between its values at lam^2 = 0 and h^2, |N|^2 is at most
+            # a + max(b, 0) h^2 + max(c, 0) h^4 (h^2 <= 1), |qd| at most h |qd1|; a travel of
+            # scale 0 keeps no samples
+            h = scale.take(prof.g)[:, None]
+            h2 = h * h
+            r0, step = prof.rigid0, prof.rigid_step
+            size = np.abs(r0) + np.abs(step)
+            rigid = np.maximum(np.abs(r0), np.abs(r0 + h2 * step)) + 1e-12 * size
+            n2 = (a + np.maximum(b, 0.0) * h2 + np.maximum(c, 0.0) * (h2 * h2)
+                  + 1e-12 * (np.abs(a) + np.abs(b) + np.abs(c)))
+            mag = abs(fr.coulomb) + abs(fr.normal_coefficient) * np.sqrt(np.maximum(n2, 0.0) + NORMAL_EPS**2)
+            qd = np.abs(prof.qd1) * h
+            f = (rigid + mag + abs(fr.viscous) * qd) * (1.0 + 1e-9)
+            safe = np.isfinite(f)
+            if limits.force is not None:
+                safe &= f < limits.force
+            if limits.power is not None:
+                safe &= f * qd < limits.power
+            rows = (~row_all(safe) & (h[:, 0] > 0)).nonzero()[0]
+        self.g = prof.g.take(rows)
+        self.rigid0, self.rigid_step, self.qd1 = (x.take(rows, axis=0) for x in (prof.rigid0, prof.rigid_step,
                                                                                       prof.qd1))
-        self.n2 = tuple(np.take(x, rows, axis=0) for x in (a, b, c))
+        self.n2 = tuple(x.take(rows, axis=0) for x in (a, b, c))
         first = np.ones(len(rows), dtype=bool)
         first[1:] = self.g[1:] != self.g[:-1]
-        starts = np.flatnonzero(first)
+        starts = first.nonzero()[0]
         self.groups = self.g[starts]
         self.edges = np.append(starts, len(rows))
 
@@ -533,8 +681,9 @@ class _ScaledProfiles:
         part = [{k: v[a:b] for k, v in d.items()} for d in (self.moving, self.rest, self.half)]
         return _ScaledProfile(self.machine, self.t[a:b], *part)
 
-    def ok(self, lam: np.ndarray, limits: Limits) -> np.ndarray:
-        """:meth:`_ScaledProfile.ok` of every travel at its own ``lam``."""
+    def ok(self, lam: np.ndarray, limits: Limits, kept: _KeptSamples | None = None) -> np.ndarray:
+        """:meth:`_ScaledProfile.ok` of every travel at its own ``lam`` (``kept``: the samples that
+        may bind at these lams, if narrower than :meth:`kept`'s)."""
         l2 = lam * lam
         bad = np.zeros(len(lam), dtype=bool)
         if limits.velocity is not None:
@@ -548,7 +697,7 @@ class _ScaledProfiles:
         # The force and power terms of every sample that may bind (see kept; velocity and
         # acceleration are the scalar checks above exactly: max |lam x| = lam max |x|).
         # (In place, in the one-travel order of operations: the same values.)
-        k = self.kept(limits)
+        k = self.kept(limits) if kept is None else kept
         if not len(k.g):
             return ~bad
         lr, l2r = lam[k.g][:, None], l2[k.g][:, None]
@@ -571,9 +720,9 @@ class _ScaledProfiles:
         f += sign
         f += fr.viscous * qd
         if limits.force is not None:
-            bad[k.groups] |= _peaks(np.abs(f), k.edges).max(axis=1) > limits.force
+            bad[k.groups] |= row_max(_peaks(np.abs(f), k.edges)) > limits.force
         if limits.power is not None:
-            bad[k.groups] |= _peaks(np.abs(f * qd), k.edges).max(axis=1) > limits.power
+            bad[k.groups] |= row_max(_peaks(np.abs(f * qd), k.edges)) > limits.power
         return ~bad
 
     def largest_scales(self, limits: Limits, places: Sequence[str]) -> np.ndarray:
@@ -584,11 +733,12 @@ class _ScaledProfiles:
         stage = np.where(self.ok(np.ones(n), limits), 3, 1)  # 1: halving hi, 2: bisecting, 3: done
         lo[stage == 3] = 1.0
         failed: dict[int, float] = {}
+        kept, steps = None, 0
         while (stage < 3).any():
             halving = stage == 1
             hi[halving] *= 0.5
             small = halving & (hi < MIN_SCALE)
-            for i in np.flatnonzero(small):
+            for i in small.nonzero()[0]:
                 failed[int(i)] = float(hi[i])
             stage[small] = 4  # infeasible
             bisect = stage == 2
@@ -600,7 +750,14 @@ class _ScaledProfiles:
             todo = halving | bisect
             if not todo.any():
                 break
-            good = self.ok(np.where(todo, lam, 0.0), limits)
+            steps += 1
+            if steps in NARROW_AT and (limits.force is not None or limits.power is not None):
+                # every later candidate of a travel is at most its hi now if it bisects, at most
+                # min(1, 2 hi) if it is halving (its bracket may become [hi, 2 hi]), none if it is
+                # done: fewer samples may bind
+                top = np.where(bisect, hi, np.where(halving, np.minimum(1.0, 2 * hi), 0.0))
+                kept = _KeptSamples(self.kept(limits) if kept is None else kept, limits, top)
+            good = self.ok(np.where(todo, lam, 0.0), limits, kept)
             found = halving & good  # the halving found a feasible hi: bracket [hi, 2 hi]
             lo[found], hi[found] = hi[found], np.minimum(1.0, 2 * hi[found])
             stage[found] = 2
@@ -616,12 +773,12 @@ class _ScaledProfiles:
 
 
 def _law_states(machine: Machine, paths: list[ToolPath], laws: list[TimeLaw], n: int,
-                lines: _Lines | None = None) -> tuple[np.ndarray, np.ndarray, tuple]:
+                lines: LineTable | None = None) -> tuple[np.ndarray, np.ndarray, tuple]:
     """Check times (``law.check_times(n)`` of every law, flat), their edges and the states
     (s, sd, sdd, tip, p, pd, pdd) of every travel there (flat): :func:`_states_many`, in one
     numpy pass for straight lines under seven-phase ruckig laws (``lines``: the paths' table if
     known)."""
-    lines, table = lines or _Lines.of(paths), StackedLaws.of(laws)
+    lines, table = lines or LineTable.of(paths), StackedLaws.of(laws)
     if lines is None or table is None:
         times = [law.check_times(n) for law in laws]
         edges = np.concatenate([[0], np.cumsum([len(t) for t in times])])
@@ -630,7 +787,7 @@ def _law_states(machine: Machine, paths: list[ToolPath], laws: list[TimeLaw], n:
     t, edges = table.check_times(n)
     g = _groups(edges)
     s, sd, sdd = table.state(g, t)
-    tip, p, pd, pdd = states_from_tip(machine, [lines.evaluate(g, s, k) for k in range(3)], sd, sdd)
+    tip, p, pd, pdd = lines.states(machine, g, s, sd, sdd)
     return t, edges, (s, sd, sdd, tip, p, pd, pdd)
 
 
@@ -657,16 +814,22 @@ def _checks(trajs: list[Trajectory], t: np.ndarray, edges: np.ndarray, states: t
         over |= row_any(beyond(peaks[name], bound))
     checks = []
     edge = edges.tolist()
-    for i, (traj, is_over) in enumerate(zip(trajs, over.tolist(), strict=True)):
+    add = np.add.reduce
+    # each travel's peaks (rows of the per-limit tables) and shares, zipped at C speed
+    names, share_names = list(peaks), list(shares)
+    peak_rows = zip(*(list(v) for v in peaks.values()), strict=True)
+    share_rows = zip(*shares.values(), strict=True) if shares else iter(lambda: (), None)
+    for i, (traj, is_over, pks, sh) in enumerate(zip(trajs, over.tolist(), peak_rows, share_rows)):
         a, b = edge[i], edge[i + 1]
         if is_over:
             st = tuple(x[a:b] for x in states)
             samples = _samples(t[a:b], st, {k: v[a:b] for k, v in out.items()})
             checks.append(check_samples(traj, samples, limits, jerk_samples=samples))
             continue
-        pk = {k: v[i] for k, v in peaks.items()}
-        util = {name: share[i] for name, share in shares.items()}
-        checks.append(LimitCheck(pk, util, [], float(energy[a:b - 1].sum()), float(work[a:b - 1].sum())))
+        pk = dict(zip(names, pks, strict=True))
+        util = dict(zip(share_names, sh, strict=True))
+        # (np.add.reduce: what ndarray.sum calls, without its Python wrapper)
+        checks.append(LimitCheck(pk, util, [], float(add(energy[a:b - 1])), float(add(work[a:b - 1]))))
     return checks
 
 
@@ -706,7 +869,7 @@ def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
     check_limits = limits if limits.jerk is not None else replace(limits, jerk=None)
     caps = list(max_speed) if isinstance(max_speed, Sequence) else [max_speed] * len(paths)
     places = _Places(paths)
-    lines = _Lines.of(paths)
+    lines = LineTable.of(paths)
     triples = _base_triples(paths, machine, limits, caps, lines)
     base_laws = [_ruckig_law(path.length, v0, a0, j0, places, i) for i, (path, (v0, a0, j0)) in enumerate(zip(
         paths, triples, strict=True))]

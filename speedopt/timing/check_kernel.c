@@ -1,0 +1,290 @@
+/* The re-check's arithmetic after the inverse dynamics (speedopt/timing/check.py): the peaks
+ * between samples of interval_peaks and the sampled peaks of check_samples.
+ *
+ * The numpy code in check.py is the reference: every value here comes from the same
+ * floating-point operations in the same order (compiled without fast-math or fused multiply-adds),
+ * and numpy's rules for NaN and comparisons are kept (np.maximum / np.minimum / max-reduce
+ * propagate NaN, np.clip is max-then-min, np.sign, np.searchsorted's order with NaN last), so
+ * the results are bit-identical to it (tests/timing/test_check_kernel.py holds them to it).
+ * Arrays are C-contiguous float64 (N, 4) per drive unless said otherwise; indices are int64.
+ */
+#include <math.h>
+#include <stdint.h>
+
+#define D 4 /* drives */
+
+static inline double np_maximum(double a, double b) { return (a >= b || a != a) ? a : b; }
+static inline double np_minimum(double a, double b) { return (a <= b || a != a) ? a : b; }
+/* numpy's clip for floats: the larger of x and lo (x if NaN), then the smaller of that and hi */
+static inline double np_clip(double x, double lo, double hi) {
+    double y = (x != x) ? x : (x > lo ? x : lo);
+    return (y != y) ? y : (y < hi ? y : hi);
+}
+static inline double np_sign(double x) { return x > 0.0 ? 1.0 : (x < 0.0 ? -1.0 : (x == 0.0 ? 0.0 : x)); }
+/* numpy's sort order for floats: NaN after everything */
+static inline int np_less(double a, double b) { return a < b || (b != b && a == a); }
+/* a running max-reduce as numpy's (NaN once seen stays) */
+static inline double reduce_max(double acc, double x) { return (acc != acc) ? acc : ((x != x || x > acc) ? x : acc); }
+
+/* np.searchsorted(b, v, "left") and "right" on a sorted b of n values, walking from a guess pos
+ * (a few steps where successive values are close): exact for a sorted b, whatever the guess */
+static inline int64_t walk_left(const double *b, int64_t n, double v, int64_t pos) {
+    while (pos < n && np_less(b[pos], v)) pos++;
+    while (pos > 0 && !np_less(b[pos - 1], v)) pos--;
+    return pos;
+}
+static inline int64_t walk_right(const double *b, int64_t n, double v, int64_t pos) {
+    while (pos < n && !np_less(v, b[pos])) pos++;
+    while (pos > 0 && np_less(v, b[pos - 1])) pos--;
+    return pos;
+}
+/* b sorted in numpy's order (np.searchsorted's results are only defined then) */
+static int sorted(const double *b, int64_t n) {
+    for (int64_t i = 1; i < n; i++)
+        if (np_less(b[i], b[i - 1])) return 0;
+    return 1;
+}
+
+typedef struct { double y0, d01, c2; } Quadratic;
+
+/* check.py's _newton: through (0, y0), (x1, y1), (x2, y2) */
+static inline Quadratic newton(double y0, double y1, double y2, double x1, double x2, double x21) {
+    Quadratic q;
+    q.y0 = y0;
+    q.d01 = (y1 - y0) / x1;
+    q.c2 = ((y2 - y1) / x21 - q.d01) / x2;
+    return q;
+}
+static inline double at(Quadratic q, double x1, double u) { return q.y0 + (q.d01 + q.c2 * (u - x1)) * u; }
+static inline double vertex(Quadratic q, double x1) {
+    double u = (q.c2 != 0.0) ? 0.5 * x1 - q.d01 / (2.0 * q.c2) : 1.0;
+    return np_clip(u, 0.0, 1.0);
+}
+
+/* interval_peaks on m intervals of `per` samples each.
+ * regular (m * per + 1): the sample indices of the law's check times, then the end;
+ * f, qd, qdd: the samples; sd (N,): their path speeds; law_s, law_sd (m + 1): the grid;
+ * b (nb,): the path's breakpoints (sorted); x (3,): the fractions of the three modelled samples;
+ * rest: the speed below which a drive is near rest; visc: the viscous coefficient.
+ * Out: peak and frac (m, 4 limits, 4 drives) as check.py's, and model_max (4 limits, 4 drives):
+ * each limit's largest peak over the intervals per drive (NaN-propagating, as column_max).
+ * Returns 0, or -1 (nothing done) if b is not sorted. */
+int64_t interval_peaks(int64_t m, int64_t per, const int64_t *regular, const double *f, const double *qd,
+                       const double *qdd, const double *sd, const double *law_s, const double *law_sd,
+                       const double *b, int64_t nb, const double *x, double rest, double visc,
+                       double *peak, double *frac, double *model_max) {
+    if (!sorted(b, nb)) return -1;
+    int64_t lo = 0, hi = 0;
+    const int64_t pick1 = per / 2, pick2 = per - 1;
+    const double x1 = x[1], x2 = x[2], x21 = x[2] - x[1];
+    const double s_first = law_s[0];
+    for (int i = 0; i < 4 * D; i++) model_max[i] = -INFINITY;
+    for (int64_t k = 0; k < m; k++) {
+        const int64_t *row = regular + k * per;
+        const int64_t end = row[per];  /* the next interval's first sample, or the end */
+        const int64_t c0 = row[0], c1 = row[pick1], c2 = row[pick2];
+        /* no breakpoint strictly inside the interval */
+        double s0 = law_s[k] - s_first, s1 = law_s[k + 1] - s_first;
+        double eps = 1e-12 + 1e-9 * (s1 - s0);
+        hi = walk_left(b, nb, s1 - eps, hi);
+        lo = walk_right(b, nb, s0 + eps, lo);
+        int no_break = hi <= lo;
+        double v2a = law_sd[k] * law_sd[k], v2b = law_sd[k + 1] * law_sd[k + 1];
+        double dv2 = v2b - v2a;
+        double sd0 = sd[c0], sd1 = sd[c1], sd2 = sd[c2];
+        for (int d = 0; d < D; d++) {
+            double way = np_sign(qd[c0 * D + d]);
+            double slowest = way * qd[end * D + d];
+            for (int64_t j = 0; j < per; j++) slowest = np_minimum(slowest, way * qd[row[j] * D + d]);
+            int smooth = (slowest > rest) && no_break;
+            double fa = f[c0 * D + d], fb = f[c1 * D + d], fc = f[c2 * D + d];
+            double qa = qd[c0 * D + d], qb = qd[c1 * D + d], qc = qd[c2 * D + d];
+            Quadratic rate = newton(sd0 > 0 ? qa / sd0 : 0.0, sd1 > 0 ? qb / sd1 : 0.0, sd2 > 0 ? qc / sd2 : 0.0,
+                                    x1, x2, x21);
+            Quadratic less = newton(fa - visc * qa, fb - visc * qb, fc - visc * qc, x1, x2, x21);
+            Quadratic acc = newton(qdd[c0 * D + d], qdd[c1 * D + d], qdd[c2 * D + d], x1, x2, x21);
+            double u[4];
+            u[0] = vertex(newton(fa, fb, fc, x1, x2, x21), x1);
+            u[1] = vertex(newton(fa * qa, fb * qb, fc * qc, x1, x2, x21), x1);
+            u[2] = vertex(newton(qa, qb, qc, x1, x2, x21), x1);
+            u[3] = 1.0;
+            double speed[4], force[4];
+            for (int p = 0; p < 4; p++) {
+                double v2 = v2a + dv2 * u[p];
+                speed[p] = at(rate, x1, u[p]) * sqrt(np_maximum(v2, 0.0));
+                force[p] = at(less, x1, u[p]) + visc * speed[p];
+            }
+            double u_acc = vertex(acc, x1);
+            double inside[4] = {fabs(force[0]), fabs(force[1] * speed[1]), fabs(speed[2]), fabs(at(acc, x1, u_acc))};
+            double at_end[4] = {fabs(force[3]), fabs(force[3] * speed[3]), fabs(speed[3]), fabs(at(acc, x1, 1.0))};
+            double where[4] = {u[0], u[1], u[2], u_acc};
+            for (int l = 0; l < 4; l++) {
+                int64_t o = (k * 4 + l) * D + d;
+                double v = smooth ? np_maximum(inside[l], at_end[l]) : 0.0;
+                peak[o] = v;
+                frac[o] = inside[l] > at_end[l] ? where[l] : 1.0;
+                model_max[l * D + d] = reduce_max(model_max[l * D + d], v);
+            }
+        }
+    }
+    return 0;
+}
+
+/* numpy's pairwise summation of n doubles (add.reduce on a contiguous array: blocks of 8
+ * partial sums up to 128 values, halves beyond) */
+static double pairwise_sum(const double *a, int64_t n) {
+    if (n < 8) {
+        double res = -0.0;
+        for (int64_t i = 0; i < n; i++) res += a[i];
+        return res;
+    }
+    if (n <= 128) {
+        double r[8], res;
+        int64_t i;
+        for (int j = 0; j < 8; j++) r[j] = a[j];
+        for (i = 8; i < n - (n % 8); i += 8)
+            for (int j = 0; j < 8; j++) r[j] += a[i + j];
+        res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
+        for (; i < n; i++) res += a[i];
+        return res;
+    }
+    int64_t n2 = n / 2;
+    n2 -= n2 % 8;
+    return pairwise_sum(a, n2) + pairwise_sum(a + n2, n - n2);
+}
+
+/* check_samples after the samples, in one pass over the n samples: the largest |f|, |f qd|, |qd|,
+ * |qdd| and (n > 1) |jerk| per drive (peaks, 5 limits x 4 drives; jerk as check.py's
+ * jerk_by_differences, 0 where two samples share a time; with own_jerk 0, from the nj samples tj,
+ * qddj instead), raised to the peaks between samples model_max (4 limits, 4 drives) if
+ * has_model, and per limit l with a bound (bounds[l] not NaN): util[l] = the largest peak /
+ * bound, added[l] = the largest rise by the model / bound, over[l * 4 + d] = 1 where the peak is
+ * beyond bound * scale.  energy[0]: the trapezoid integral of the positive power summed over the
+ * drives, energy[1]: of the power (np.trapezoid's arithmetic, numpy's summation order; the sums
+ * over drives as row_sums').  work: 2 (n - 1) doubles of scratch. */
+void check_peaks(int64_t n, const double *t, const double *f, const double *qd, const double *qdd,
+                 int64_t own_jerk, int64_t nj, const double *tj, const double *qddj, int64_t has_model,
+                 const double *model_max, const double *bounds, double scale, double *peaks, double *added,
+                 double *util, double *over, double *energy, double *work) {
+    double top[5][D];
+    for (int l = 0; l < 5; l++)
+        for (int d = 0; d < D; d++) top[l][d] = -INFINITY;
+    double *w_pos = work, *w_net = work + (n > 1 ? n - 1 : 0);
+    double prev_pos = 0.0, prev_net = 0.0;
+    for (int64_t i = 0; i < n; i++) {
+        double row_pos = 0.0, row_net = 0.0;
+        double dt = i ? t[i] - t[i - 1] : 0.0;
+        for (int d = 0; d < D; d++) {
+            int64_t o = i * D + d;
+            double p = f[o] * qd[o];
+            top[0][d] = reduce_max(top[0][d], fabs(f[o]));
+            top[1][d] = reduce_max(top[1][d], fabs(p));
+            top[2][d] = reduce_max(top[2][d], fabs(qd[o]));
+            top[3][d] = reduce_max(top[3][d], fabs(qdd[o]));
+            if (i && own_jerk) {
+                double j = (qdd[o] - qdd[o - D]) / dt;
+                top[4][d] = reduce_max(top[4][d], fabs(dt > 0 ? j : 0.0));
+            }
+            row_pos += np_maximum(p, 0.0);
+            row_net += p;
+        }
+        if (i) {
+            w_pos[i - 1] = dt * (row_pos + prev_pos) / 2.0;
+            w_net[i - 1] = dt * (row_net + prev_net) / 2.0;
+        }
+        prev_pos = row_pos;
+        prev_net = row_net;
+    }
+    if (!own_jerk)
+        for (int64_t i = 1; i < nj; i++) {
+            double dt = tj[i] - tj[i - 1];
+            for (int d = 0; d < D; d++) {
+                double j = (qddj[i * D + d] - qddj[(i - 1) * D + d]) / dt;
+                top[4][d] = reduce_max(top[4][d], fabs(dt > 0 ? j : 0.0));
+            }
+        }
+    for (int l = 0; l < 5; l++) {
+        double rise = -INFINITY, largest = -INFINITY;
+        for (int d = 0; d < D; d++) {
+            double p = top[l][d];
+            if (has_model && l < 4) {
+                double raised = np_maximum(p, model_max[l * D + d]);
+                rise = reduce_max(rise, raised - p);
+                p = raised;
+            }
+            peaks[l * D + d] = p;
+            largest = reduce_max(largest, p);
+        }
+        double bound = bounds[l];
+        added[l] = rise / bound;
+        util[l] = largest / bound;
+        for (int d = 0; d < D; d++)
+            over[l * D + d] = (bound == bound && peaks[l * D + d] > bound * scale) ? 1.0 : 0.0;
+    }
+    energy[0] = 0.0 + pairwise_sum(w_pos, n - 1);
+    energy[1] = 0.0 + pairwise_sum(w_net, n - 1);
+}
+
+/* ---- the sample times of a grid law (laws.py: GridLaw.check_times, times_at, state) ---- */
+
+static inline int64_t clip_index(int64_t i, int64_t lo, int64_t hi) { return i < lo ? lo : (i > hi ? hi : i); }
+
+/* laws.py's _time_to_reach: time to cover d from speed v0 at constant acceleration a */
+static inline double time_to_reach(double v0, double a, double d) {
+    double disc = sqrt(np_maximum(v0 * v0 + 2 * a * d, 0.0));
+    return (v0 + disc > 0) ? 2 * d / (v0 + disc) : 0.0;
+}
+
+/* A grid law's check times (m * per + 1: GridLaw.check_times with `per` fractions j / per), the
+ * times at the path positions at_s (na, sorted: GridLaw.times_at), their union (np.union1d) in
+ * times, the index in times of each check time (np.searchsorted) in regular, and the law's
+ * state (s, sd, sdd: GridLaw.state) at every time.  law_s, law_sd, law_t: m + 1 grid values;
+ * law_sdd: m.  Scratch: check (m * per + 1), at_t (na).  Returns the number of times, or -1
+ * where the union is not a plain merge (a time list out of order, a NaN or a negative zero) or
+ * the grid is not sorted: the caller takes numpy's way then. */
+int64_t grid_sample_times(int64_t m, int64_t per, const double *law_s, const double *law_sd, const double *law_t,
+                          const double *law_sdd, double duration, int64_t na, const double *at_s, double *check,
+                          double *at_t, double *times, int64_t *regular, double *s, double *sd, double *sdd) {
+    const int64_t nc = m * per + 1;
+    for (int64_t k = 0; k < m; k++) {
+        double ds = law_s[k + 1] - law_s[k];
+        for (int64_t j = 0; j < per; j++) {
+            double s_in = law_s[k] + ds * ((double)j / (double)per);
+            check[k * per + j] = law_t[k] + time_to_reach(law_sd[k], law_sdd[k], s_in - law_s[k]);
+        }
+    }
+    check[nc - 1] = duration;
+    if (!sorted(law_s, m + 1) || !sorted(law_t, m + 1)) return -1;
+    const double s_lo = law_s[0], s_hi = law_s[m];
+    int64_t pos = 0;
+    for (int64_t i = 0; i < na; i++) {
+        double x = np_clip(at_s[i], s_lo, s_hi);
+        pos = walk_right(law_s, m + 1, x, pos);
+        int64_t k = clip_index(pos - 1, 0, m - 1);
+        double ds = law_s[k + 1] - law_s[k];
+        double d = np_clip(x - law_s[k], 0.0, ds);
+        at_t[i] = law_t[k] + time_to_reach(law_sd[k], law_sdd[k], d);
+    }
+    for (int64_t i = 0; i < nc; i++)
+        if (check[i] != check[i] || (check[i] == 0.0 && signbit(check[i])) || (i && check[i] < check[i - 1])) return -1;
+    for (int64_t i = 0; i < na; i++)
+        if (at_t[i] != at_t[i] || (at_t[i] == 0.0 && signbit(at_t[i])) || (i && at_t[i] < at_t[i - 1])) return -1;
+    int64_t a = 0, b = 0, n = 0;
+    while (a < nc || b < na) {
+        int from_check = b >= na || (a < nc && check[a] <= at_t[b]);
+        double v = from_check ? check[a] : at_t[b];
+        if (n == 0 || v != times[n - 1]) times[n++] = v;
+        if (from_check) regular[a++] = n - 1; else b++;
+    }
+    pos = 0;
+    for (int64_t i = 0; i < n; i++) {
+        double tc = np_clip(times[i], 0.0, duration);
+        pos = walk_right(law_t, m + 1, tc, pos);
+        int64_t k = clip_index(pos - 1, 0, m - 1);
+        double tau = tc - law_t[k], u = law_sdd[k];
+        s[i] = law_s[k] + law_sd[k] * tau + 0.5 * u * (tau * tau);
+        sd[i] = law_sd[k] + u * tau;
+        sdd[i] = u;
+    }
+    return n;
+}
