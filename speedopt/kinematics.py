@@ -169,7 +169,7 @@ class Kinematics:
         poses = np.atleast_2d(poses)
         out: list[str | None] = [None] * len(poses)
         checked = self._workspace_terms(poses)
-        for i in np.flatnonzero(checked[0]):
+        for i in checked[0].nonzero()[0]:
             out[i] = self._workspace_message(checked, int(i))
         return out
 
@@ -185,11 +185,11 @@ class Kinematics:
         reaches, bound = (x[:, 0] for x in self.batch("workspace_terms")(poses))
         usable = reaches == 1.0
         with np.errstate(invalid="ignore"):
-            unsure = np.flatnonzero(~(bound * (1.0 + 1e-9) <= ws.max_condition))  # NaN: not sure either
+            unsure = (~(bound * (1.0 + 1e-9) <= ws.max_condition)).nonzero()[0]  # NaN: not sure either
         if len(unsure):
             J = self.batch("jacobian")(poses[unsure])[0] * np.array([1.0, 1.0, 1.0, 1.0 / ws.theta_scale])
             usable[unsure] &= condition_numbers(J) <= ws.max_condition
-        bad = np.flatnonzero(~usable)
+        bad = (~usable).nonzero()[0]
         if not len(bad):
             return None
         i = int(bad[0])
@@ -239,7 +239,7 @@ def condition_within(J: np.ndarray, max_condition: float) -> np.ndarray:
     within the limit (every usable pose of the reference machine: 3-9 against 50) that settles it;
     elsewhere :func:`condition_numbers` does."""
     within = np.zeros(len(J), bool)
-    finite = np.flatnonzero(np.isfinite(J).all(axis=(1, 2)))
+    finite = np.isfinite(J).all(axis=(1, 2)).nonzero()[0]
     exact = finite
     if len(finite):
         Jf = J[finite]
@@ -336,8 +336,8 @@ def check_region(machine: Machine, per_axis: int = 9) -> None:
     X, Y, Z = np.meshgrid(g, g, np.linspace(ws.z_min, ws.z_max, max(2, per_axis // 2)))
     inside = X**2 + Y**2 <= ws.radius**2 * (1 + 1e-12)
     ring = np.linspace(0, 2 * np.pi, 4 * per_axis, endpoint=False)
-    xs = np.concatenate([X[inside], np.repeat(ws.radius * np.cos(ring), 2)])
-    ys = np.concatenate([Y[inside], np.repeat(ws.radius * np.sin(ring), 2)])
+    xs = np.concatenate([X[inside], (ws.radius * np.cos(ring)).repeat(2)])
+    ys = np.concatenate([Y[inside], (ws.radius * np.sin(ring)).repeat(2)])
     zs = np.concatenate([Z[inside], np.tile([ws.z_min, ws.z_max], len(ring))])
     th_max = math.radians(ws.theta_max_deg)
     for theta in (0.0, -th_max, th_max):

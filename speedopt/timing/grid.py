@@ -13,7 +13,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from ..arrays import clip, row_max, row_sums
+from ..arrays import clip, row_max, row_sums, unique
 from ..dynamics import dynamics_for
 from ..kinematics import pose_from_tip
 from ..machine import Machine
@@ -79,7 +79,7 @@ def join_points(path: ToolPath, breakpoints: np.ndarray | None = None) -> np.nda
     one that ends there, whose curvature (and so drive forces) can differ a lot.
     ``breakpoints``: ``path.breakpoints()``, where the caller has them.
     """
-    b = np.unique(clip(path.breakpoints() if breakpoints is None else breakpoints, 0.0, path.length))
+    b = unique(clip(path.breakpoints() if breakpoints is None else breakpoints, 0.0, path.length))
     inner = b[1:-1]
     return np.union1d(b, inner[np.diff(b)[:-1] > 2 * CHECK_OFFSET] - CHECK_OFFSET)
 
@@ -101,11 +101,11 @@ def refine_by_turning(path: ToolPath, s: np.ndarray, max_turn: float) -> np.ndar
     extra = np.maximum(np.ceil(turn / max_turn).astype(int) - 1, 0)
     if not extra.any():
         return s
-    idx = np.flatnonzero(extra > 0)
+    idx = (extra > 0).nonzero()[0]
     reps = extra[idx]
-    base = np.repeat(idx, reps)
-    step = np.arange(len(base)) - np.repeat(np.cumsum(reps) - reps, reps) + 1  # 1 .. k in each interval
-    frac = step / np.repeat(reps + 1, reps)
+    base = idx.repeat(reps)
+    step = np.arange(len(base)) - (np.cumsum(reps) - reps).repeat(reps) + 1  # 1 .. k in each interval
+    frac = step / (reps + 1).repeat(reps)
     new = s[base] + frac * (s[base + 1] - s[base])
     return np.union1d(s, new)
 
@@ -140,7 +140,7 @@ def rest_midpoints(s: np.ndarray, rest: np.ndarray) -> np.ndarray:
     ``rest``, where sd = 0): the speed must be positive somewhere on each interval."""
     if len(rest) < 2:
         return s
-    rest = np.unique(rest)
+    rest = unique(rest)
     both = rest[:-1][np.diff(rest) == 1]
     return np.union1d(s, 0.5 * (s[both] + s[both + 1])) if len(both) else s
 
@@ -168,9 +168,9 @@ def path_grid_pair(path: ToolPath, machine: Machine, s: np.ndarray) -> tuple[Pat
     """
     s = np.asarray(s, dtype=float)
     joins = np.asarray(path.joins(), dtype=float)  # never empty: 0 and the length at least
-    k = np.searchsorted(joins, s[1:])
+    k = joins.searchsorted(s[1:])
     gap = np.minimum(np.abs(joins[np.minimum(k, len(joins) - 1)] - s[1:]), np.abs(joins[np.maximum(k - 1, 0)] - s[1:]))
-    jumps = 1 + np.flatnonzero(gap <= 1e-12)
+    jumps = 1 + (gap <= 1e-12).nonzero()[0]
     n = len(s)
     both = path_grid(path, machine, np.concatenate([s, np.maximum(s[jumps] - LEFT_EPS, s[jumps - 1])]))
     grid = PathGrid(*(getattr(both, f.name)[:n] for f in fields(PathGrid)))

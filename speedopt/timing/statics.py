@@ -53,7 +53,7 @@ def _first_fault(machine: Machine, tips: np.ndarray, poses: np.ndarray | None = 
     (checked only when every tip is inside); None if all are fine.  ``poses``: the tips' poses,
     when the caller has them already."""
     inside = machine.workspace.contains_tip(tips[:, :3], tips[:, 3])
-    bad = np.flatnonzero(~inside)
+    bad = (~inside).nonzero()[0]
     if len(bad):
         return int(bad[0]), None
     if poses is None:
@@ -90,7 +90,7 @@ def first_unreachable(paths: list[ToolPath], machine: Machine, samples: list[np.
     fault = _first_fault(machine, tips)
     if fault is None:
         return None
-    owner = np.repeat(np.arange(len(paths)), [len(s) for s in samples])
+    owner = np.arange(len(paths)).repeat([len(s) for s in samples])
     return int(owner[fault[0]])
 
 
@@ -107,7 +107,7 @@ def assert_quasi_static_feasible(path: ToolPath, machine: Machine, limits: Limit
         return
     s, f = quasi_static_forces(path, machine, n)
     over = np.abs(f) - limits.force
-    bad = np.flatnonzero(over.max(axis=1) > 0)
+    bad = (over.max(axis=1) > 0).nonzero()[0]
     if len(bad):  # name the first place along the path, and its worst drive
         i = int(bad[0])
         j = int(np.argmax(over[i]))

@@ -559,10 +559,10 @@ def _solve_estimated(grid: PathGrid, right: RowSource, left: RowSource, redo: np
 
 def _diagnose(grid, rows, xbound, K, path, sd_start, sd_end) -> InfeasibleError:
     """Name the drive, the limit and the path position where no timing is feasible."""
-    bad = np.flatnonzero(~np.isfinite(K).all(axis=1) | (K[:, 1] < K[:, 0] - 1e-9)) if K is not None else []
+    bad = (~np.isfinite(K).all(axis=1) | (K[:, 1] < K[:, 0] - 1e-9)).nonzero()[0] if K is not None else []
     i = int(bad[-1]) if len(bad) else 0  # the backward pass fails first near the end
     # A row with c > 0 and a = 0 fails at rest whatever the acceleration: name the first such place.
-    stuck = np.flatnonzero(((rows.c > 0) & (np.abs(rows.a) < 1e-12)).any(axis=1))
+    stuck = ((rows.c > 0) & (np.abs(rows.a) < 1e-12)).any(axis=1).nonzero()[0]
     if len(stuck):
         i = int(stuck[0])
     slack = np.where(np.abs(rows.a[i]) < 1e-12, rows.c[i], -np.inf)
@@ -614,11 +614,11 @@ def _estimate_from(s: np.ndarray, cap: np.ndarray, u_up: np.ndarray, u_dn: np.nd
     cap = np.minimum(np.maximum(cap, 0.0), xbound)
     u_up, u_dn = clip(u_up, 0.0, 1e4), clip(u_dn, 0.0, 1e4)
     ds = np.diff(s)
-    gain = np.concatenate([[0.0], np.cumsum(2 * ds * u_up[:-1])])
+    gain = np.concatenate([[0.0], (2 * ds * u_up[:-1]).cumsum()])
     start = cap.copy()
     start[0] = min(cap[0], sd_start**2)
     fwd = gain + np.minimum.accumulate(start - gain)
-    loss = np.concatenate([np.cumsum((2 * ds * u_dn[1:])[::-1])[::-1], [0.0]])
+    loss = np.concatenate([(2 * ds * u_dn[1:])[::-1].cumsum()[::-1], [0.0]])
     end = cap.copy()
     end[-1] = min(cap[-1], sd_end**2)
     bwd = loss + np.minimum.accumulate((end - loss)[::-1])[::-1]
@@ -631,7 +631,7 @@ def _stop_indices(s: np.ndarray, stops: np.ndarray | None) -> np.ndarray:
     if stops is None or not len(stops):
         return np.array([], dtype=int)
     stops = np.asarray(stops, dtype=float)
-    hi = clip(np.searchsorted(s, stops), 0, len(s) - 1)
+    hi = clip(s.searchsorted(stops), 0, len(s) - 1)
     lo = clip(hi - 1, 0, len(s) - 1)
     at = np.where(np.abs(s[lo] - stops) <= np.abs(s[hi] - stops), lo, hi)
     off = np.abs(s[at] - stops)
@@ -644,7 +644,7 @@ def _stop_indices(s: np.ndarray, stops: np.ndarray | None) -> np.ndarray:
 
 def _check_moves(s: np.ndarray, x: np.ndarray, path: ToolPath) -> None:
     """Raise TimingError where a grid interval has zero speed at both ends (it would take forever)."""
-    still = np.flatnonzero((x[:-1] <= 0.0) & (x[1:] <= 0.0) & (np.diff(s) > 0))
+    still = ((x[:-1] <= 0.0) & (x[1:] <= 0.0) & (np.diff(s) > 0)).nonzero()[0]
     if len(still):
         place = str(path.source(float(s[still[0]])))
         raise TimingError(f"topp: the speed profile is zero on both ends of a grid interval at {place} "
@@ -676,10 +676,10 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     if len(s2) > len(s):  # two rest points next to each other: the speed must rise between them
         if xcap is not None:  # a midpoint's cap: the lower of its neighbours'
             new = np.setdiff1d(s2, s)
-            j = np.searchsorted(s, new)
+            j = s.searchsorted(new)
             cap2 = np.empty(len(s2))
-            cap2[np.searchsorted(s2, s)] = xcap
-            cap2[np.searchsorted(s2, new)] = np.minimum(xcap[j - 1], xcap[j])
+            cap2[s2.searchsorted(s)] = xcap
+            cap2[s2.searchsorted(new)] = np.minimum(xcap[j - 1], xcap[j])
             xcap = cap2
         s = s2
         at = _stop_indices(s, stops)
@@ -697,15 +697,15 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     rest = np.union1d(at, ends).astype(int)
     # The left rows equal the right ones except at joins and where the reversal flags differ.
     rev_right, rev_left = (reversal_flags(g.k).astype(bool) for g in (grid, left))
-    redo = np.union1d(jumps, np.flatnonzero(row_any(rev_right != rev_left)))
-    left_sub = PathGrid(*(np.take(getattr(left, f.name), redo, axis=0) for f in fields(PathGrid)))
+    redo = np.union1d(jumps, row_any(rev_right != rev_left).nonzero()[0])
+    left_sub = PathGrid(*(getattr(left, f.name).take(redo, axis=0) for f in fields(PathGrid)))
 
     live_right, live_left = power_can_bind(grid, limits, xbound), power_can_bind(left, limits, xbound)
     power_rows = bool(live_right.any() or live_left.any())
 
     right = RowSource(grid, machine, limits, xbound, rev_right, power_rows, live_right)
     left_source = RowSource(left_sub, machine, limits, xbound[redo], rev_left[redo], power_rows,
-                            np.take(live_left, redo, axis=0))  # power_can_bind is row by row
+                            live_left.take(redo, axis=0))  # power_can_bind is row by row
 
     def solve(x0, estimated: bool = False):
         if estimated:  # at the estimate's tangent points
@@ -715,7 +715,7 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
         # toppra takes sqrt of x, which at a rest point can come out a rounding below 0 (NaN);
         # anywhere else NaN means its passes failed numerically: say so, never time it as a stop.
         x[rest] = 0.0
-        bad = np.flatnonzero(~np.isfinite(x))
+        bad = (~np.isfinite(x)).nonzero()[0]
         if len(bad):
             place = str(path.source(float(grid.s[bad[0]])))
             raise TimingError(f"topp: the TOPP-RA passes returned no speed (NaN) from {place} on (a numerical "

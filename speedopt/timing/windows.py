@@ -29,7 +29,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..arrays import clip
+from ..arrays import clip, unique
 from ..errors import InfeasibleError, TimingError
 from ..machine import Limits, Machine
 from ..paths.base import ToolPath
@@ -144,8 +144,8 @@ class WindowedTiming:
         parts = [np.zeros(0)]
         m = self.settings.min_points_per_move
         if m > 0 and len(self._iv):
-            lo = np.searchsorted(self._iv[:, 1], s0, "right")
-            hi = np.searchsorted(self._iv[:, 0], s1, "left")
+            lo = self._iv[:, 1].searchsorted(s0, "right")
+            hi = self._iv[:, 0].searchsorted(s1, "left")
             iv = self._iv[lo:hi]
             if len(iv):
                 frac = np.arange(1, m + 1) / (m + 1)
@@ -153,7 +153,7 @@ class WindowedTiming:
                 parts.append(pts.ravel() - s0)
         if self._caps is not None:  # where the cap changes from one move to the next: a grid point
             iv, caps = self._iv, self._caps
-            change = np.flatnonzero(caps[1:] != caps[:-1])
+            change = (caps[1:] != caps[:-1]).nonzero()[0]
             ends = iv[change, 1]
             parts.append(ends[(ends > s0) & (ends < s1)] - s0)
         hint = np.concatenate(parts)
@@ -162,7 +162,7 @@ class WindowedTiming:
     def _sub(self, s0: float, s1: float) -> SubPath:
         bp = self._bp
         return _FastSubPath(self.path, s0, s1, self._hints(s0, s1),
-                            bp[np.searchsorted(bp, s0, "right"):np.searchsorted(bp, s1, "left")] - s0)
+                            bp[bp.searchsorted(s0, "right"):bp.searchsorted(s1, "left")] - s0)
 
     # --- solving -------------------------------------------------------------------------
 
@@ -205,7 +205,7 @@ class WindowedTiming:
         if self._caps is None:
             return None
         iv, caps = self._iv, self._caps
-        i = clip(np.searchsorted(iv[:, 0], s, "right") - 1, 0, len(iv) - 1)
+        i = clip(iv[:, 0].searchsorted(s, "right") - 1, 0, len(iv) - 1)
         cap = np.where((s >= iv[i, 0] - MIN_GAP) & (s <= iv[i, 1] + MIN_GAP), caps[i], np.inf)
         prev = clip(i - 1, 0, len(iv) - 1)
         cap = np.where(np.abs(s - iv[prev, 1]) <= MIN_GAP, np.minimum(cap, caps[prev]), cap)
@@ -241,8 +241,8 @@ class WindowedTiming:
             if s_keep is None:
                 k = len(s) - 1
             else:
-                hi = int(clip(np.searchsorted(s, s_keep - s0), 1, len(s) - 2))
-                lo = int(clip(np.searchsorted(s, (s_keep - s0) * (1 - KEEP_SLACK)), 1, hi))
+                hi = int(clip(s.searchsorted(s_keep - s0), 1, len(s) - 2))
+                lo = int(clip(s.searchsorted((s_keep - s0) * (1 - KEEP_SLACK)), 1, hi))
                 k = lo + int(np.argmin(sd[lo:hi + 1]))
             win = self._kept(s0, s, sd, k, t_start, {**sinfo, **info, "repairs": attempt}, grid)
             if win.check.ok:
@@ -311,7 +311,7 @@ class WindowedTiming:
         stops = np.asarray(stops if stops is not None else [], float)
         if valid_end is not None:
             stops = stops[stops < valid_end]  # beyond it this path is not the chain's
-        cuts = np.unique(np.concatenate([[start], stops, [self.path.length]]))
+        cuts = unique(np.concatenate([[start], stops, [self.path.length]]))
         cuts = cuts[(cuts >= start) & (cuts <= self.path.length)]
         if len(cuts) < 2:
             cuts = np.array([start, max(start, self.path.length)])
@@ -360,14 +360,14 @@ class _FastSubPath(SubPath):
     def __init__(self, parent: ToolPath, s0: float, s1: float, hint: np.ndarray, local_bp: np.ndarray):
         super().__init__(parent, s0, s1, hint)
         bp = np.concatenate([[0.0], local_bp, [self.length]])
-        h = np.unique(hint[(hint > 0) & (hint < self.length)])
+        h = unique(hint[(hint > 0) & (hint < self.length)])
         if len(h):
-            j = clip(np.searchsorted(bp, h), 1, len(bp) - 1)
+            j = clip(bp.searchsorted(h), 1, len(bp) - 1)
             near = np.minimum(np.abs(h - bp[j - 1]), np.abs(bp[j] - h))
             h = h[near > MIN_GAP]
             if len(h) > 1:
                 h = h[np.concatenate([[True], np.diff(h) > MIN_GAP])]
-        self._points = np.unique(np.concatenate([bp, h]))
+        self._points = unique(np.concatenate([bp, h]))
         self._joins = bp
 
     def breakpoints(self) -> np.ndarray:
