@@ -72,3 +72,8 @@ def unique(values: np.ndarray) -> np.ndarray:
         keep[first_nan] = True
         keep[first_nan + 1:] = False
     return out[keep]
+
+
+def union(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.union1d(a, b)``: :func:`unique` of both, as numpy computes it."""
+    return unique(np.concatenate((a, b), axis=None))

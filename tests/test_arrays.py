@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from speedopt.arrays import clip, column_max, unique
+from speedopt.arrays import clip, column_max, union, unique
 
 
 def test_clip_is_np_clip_bit_for_bit():
@@ -43,3 +43,14 @@ def test_unique_is_np_unique_bit_for_bit():
         if a.dtype.kind == "f":
             assert np.array_equal(np.signbit(a), np.signbit(b))
     assert len(unique(cases[1])) < len(cases[1])  # (duplicates were there to drop)
+
+
+def test_union_is_np_union1d_bit_for_bit():
+    rng = np.random.default_rng(3)
+    a = np.round(rng.uniform(0, 1, 100), 2)
+    for x, y in ((a, a[::3] + 0.005), (a, [0.0]), (np.array([-0.0, 1.0]), np.array([0.0])), (a[:0], a[:0]),
+                 (np.array([np.nan]), a), (rng.integers(0, 9, 20), rng.integers(5, 15, 20))):
+        u, v = union(x, y), np.union1d(x, y)
+        assert u.dtype == v.dtype
+        np.testing.assert_array_equal(u, v)
+        assert np.array_equal(np.signbit(u), np.signbit(v))

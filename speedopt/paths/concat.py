@@ -13,7 +13,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..arrays import clip, unique
+from ..arrays import clip, union, unique
 from .base import PathSource, ToolPath
 from .blend import SegmentPath
 
@@ -25,7 +25,7 @@ def _breakpoints_by_part(parts: Sequence[ToolPath]) -> tuple[np.ndarray, np.ndar
     the part of each."""
     local, owner = [], []
     for i, p in enumerate(parts):
-        b = np.union1d(np.clip(np.asarray(p.breakpoints(), float), 0.0, p.length), [0.0])
+        b = union(np.clip(np.asarray(p.breakpoints(), float), 0.0, p.length), [0.0])
         local.append(b)
         owner.append(np.full(len(b), i))
     return np.concatenate(local), np.concatenate(owner)

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..arrays import clip, column_max
+from ..arrays import clip, column_max, union
 from ..errors import InfeasibleError
 from ..machine import Limits
 from ..numeric import CKernel, array_pointer
@@ -419,14 +419,14 @@ def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = CHECK_SA
     """
     breakpoints = traj.path.breakpoints()
     b = join_points(traj.path, breakpoints)
-    at_s = np.union1d(b, 0.5 * (b[1:] + b[:-1])) if len(b) > 2 else b
+    at_s = union(b, 0.5 * (b[1:] + b[:-1])) if len(b) > 2 else b
     at_s = refine_by_turning(traj.path, at_s, CHECK_TURN)
     law = traj.law
     on_grid = isinstance(law, GridLaw)
     merged = grid_sample_times(law, n_samples, at_s) if on_grid else None
     if merged is None:
         regular = law.check_times(n_samples)
-        times = np.union1d(regular, law.times_at(at_s))
+        times = union(regular, law.times_at(at_s))
         at, states = times.searchsorted(regular), None
     else:
         (times, at, states), regular = merged, None

@@ -13,7 +13,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from ..arrays import clip, row_max, row_sums, unique
+from ..arrays import clip, row_max, row_sums, union, unique
 from ..dynamics import dynamics_for
 from ..kinematics import pose_from_tip
 from ..machine import Machine
@@ -81,7 +81,7 @@ def join_points(path: ToolPath, breakpoints: np.ndarray | None = None) -> np.nda
     """
     b = unique(clip(path.breakpoints() if breakpoints is None else breakpoints, 0.0, path.length))
     inner = b[1:-1]
-    return np.union1d(b, inner[np.diff(b)[:-1] > 2 * CHECK_OFFSET] - CHECK_OFFSET)
+    return union(b, inner[np.diff(b)[:-1] > 2 * CHECK_OFFSET] - CHECK_OFFSET)
 
 
 GRID_TURN = np.radians(10.0)  # largest change of tangent direction across one grid interval
@@ -107,7 +107,7 @@ def refine_by_turning(path: ToolPath, s: np.ndarray, max_turn: float) -> np.ndar
     step = np.arange(len(base)) - (np.cumsum(reps) - reps).repeat(reps) + 1  # 1 .. k in each interval
     frac = step / (reps + 1).repeat(reps)
     new = s[base] + frac * (s[base + 1] - s[base])
-    return np.union1d(s, new)
+    return union(s, new)
 
 
 # The grid resolution rule: grid points closer than GRID_RESOLUTION merge (geometry finer than that
@@ -125,7 +125,7 @@ def make_grid(path: ToolPath, n: int) -> np.ndarray:
     if not length > 0:
         return np.zeros(1)
     s = np.linspace(0.0, length, max(2, n))
-    s = refine_by_turning(path, np.union1d(s, clip(path.breakpoints(), 0.0, length)), GRID_TURN)
+    s = refine_by_turning(path, union(s, clip(path.breakpoints(), 0.0, length)), GRID_TURN)
     keep = np.concatenate([[True], np.diff(s) > GRID_RESOLUTION])
     s = s[keep]
     s = s[s < length - GRID_RESOLUTION]  # the end is the last point, whatever came close to it
@@ -142,7 +142,7 @@ def rest_midpoints(s: np.ndarray, rest: np.ndarray) -> np.ndarray:
         return s
     rest = unique(rest)
     both = rest[:-1][np.diff(rest) == 1]
-    return np.union1d(s, 0.5 * (s[both] + s[both + 1])) if len(both) else s
+    return union(s, 0.5 * (s[both] + s[both + 1])) if len(both) else s
 
 
 def path_grid(path: ToolPath, machine: Machine, s: np.ndarray) -> PathGrid:

@@ -26,7 +26,7 @@ from functools import cached_property
 import numpy as np
 import ruckig
 
-from ..arrays import row_all, row_any, row_max, row_sums
+from ..arrays import row_all, row_any, row_max, row_sums, union
 from ..dynamics import dynamics_for
 from ..dynamics.friction import NORMAL_EPS
 from ..errors import InfeasibleError, TimingError
@@ -94,7 +94,7 @@ class RuckigLaw(TimeLaw):
         return np.clip(s, 0.0, self.length), v + d * (a + d * j / 2), a + d * j
 
     def check_times(self, n: int) -> np.ndarray:
-        return np.union1d(np.linspace(0.0, self.duration, n), np.clip(self._t, 0.0, self.duration))
+        return union(np.linspace(0.0, self.duration, n), np.clip(self._t, 0.0, self.duration))
 
     def jerk_times(self, n: int) -> np.ndarray:
         return self.check_times(n)
