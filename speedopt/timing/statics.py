@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 
+from ..arrays import union
 from ..dynamics import dynamics_for
 from ..errors import InfeasibleError
 from ..kinematics import WorkspaceError, kinematics_for, pose_from_tip
@@ -29,7 +30,7 @@ def quasi_static_forces(path: ToolPath, machine: Machine, n: int = 2000) -> tupl
     The curvature term p'' sd^2 is left out on purpose: it vanishes as the speed goes to zero, but
     on a tight corner blend it is not small at any fixed creep speed.
     """
-    s = np.union1d(np.linspace(0.0, path.length, n), path.breakpoints())
+    s = union(np.linspace(0.0, path.length, n), path.breakpoints())
     p, dp = pose_from_tip(machine, path.evaluate_orders(s, (0, 1)))
     return s, dynamics_for(machine).forces(p, dp * creep_speed(machine), np.zeros_like(p))
 
@@ -96,7 +97,7 @@ def first_unreachable(paths: list[ToolPath], machine: Machine, samples: list[np.
 
 def assert_path_usable(path: ToolPath, machine: Machine, n: int = 2000) -> None:
     """:func:`assert_reachable` on ``n`` points along the path and every breakpoint."""
-    assert_reachable(path, machine, np.union1d(np.linspace(0.0, path.length, n), path.breakpoints()))
+    assert_reachable(path, machine, union(np.linspace(0.0, path.length, n), path.breakpoints()))
 
 
 def assert_quasi_static_feasible(path: ToolPath, machine: Machine, limits: Limits, n: int = 2000) -> None:

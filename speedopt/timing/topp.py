@@ -46,7 +46,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..arrays import clip, row_any
+from ..arrays import clip, row_any, union
 from ..errors import InfeasibleError, TimingError
 from ..machine import Limits, Machine
 from ..numeric import data_address
@@ -694,10 +694,10 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     # A forced stop gets a bound a rounding above 0: with exactly 0, toppra's backward pass can
     # return the empty controllable set [2e-16, 0] there and its forward pass NaN from there on.
     xbound[at] = np.minimum(xbound[at], X_STOP)
-    rest = np.union1d(at, ends).astype(int)
+    rest = union(at, ends).astype(int)
     # The left rows equal the right ones except at joins and where the reversal flags differ.
     rev_right, rev_left = (reversal_flags(g.k).astype(bool) for g in (grid, left))
-    redo = np.union1d(jumps, row_any(rev_right != rev_left).nonzero()[0])
+    redo = union(jumps, row_any(rev_right != rev_left).nonzero()[0])
     left_sub = PathGrid(*(getattr(left, f.name).take(redo, axis=0) for f in fields(PathGrid)))
 
     live_right, live_left = power_can_bind(grid, limits, xbound), power_can_bind(left, limits, xbound)
