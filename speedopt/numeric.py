@@ -283,13 +283,12 @@ class _RowsCall(_DirectCall):
 
 
 # CasADi's SX instructions that pairs_source writes, as C of the pair operands a and b: the
-# operations CasADi's own generated C (and its virtual machine) performs, lane by lane.
+# operations CasADi's own generated C (and its virtual machine) performs, lane by lane.  Only
+# those speedopt's Functions use, each held to CasADi's results by the tests; any other
+# instruction leaves the Function to CasADi's code.
 _PAIR_OPERATORS = {ca.OP_ADD: "{a} + {b}", ca.OP_SUB: "{a} - {b}", ca.OP_MUL: "{a} * {b}", ca.OP_DIV: "{a} / {b}",
-                   ca.OP_NEG: "-{a}", ca.OP_TWICE: "2. * {a}", ca.OP_SQ: "{a} * {a}", ca.OP_INV: "1. / {a}"}
-_PAIR_CALLS = {ca.OP_SQRT: "sqrt", ca.OP_SIN: "sin", ca.OP_COS: "cos", ca.OP_TAN: "tan", ca.OP_TANH: "tanh",
-               ca.OP_EXP: "exp", ca.OP_LOG: "log", ca.OP_FABS: "fabs", ca.OP_ATAN: "atan", ca.OP_ASIN: "asin",
-               ca.OP_ACOS: "acos"}
-_PAIR_CALLS2 = {ca.OP_ATAN2: "atan2", ca.OP_FMIN: "fmin", ca.OP_FMAX: "fmax"}
+                   ca.OP_NEG: "-{a}", ca.OP_TWICE: "2. * {a}", ca.OP_SQ: "{a} * {a}"}
+_PAIR_CALLS = {ca.OP_SQRT: "sqrt", ca.OP_SIN: "sin", ca.OP_COS: "cos", ca.OP_TANH: "tanh"}
 
 
 def _c_double(value: float) -> str:
@@ -335,9 +334,6 @@ def pairs_source(fn: ca.Function, name: str) -> bytes | None:
         elif op in _PAIR_CALLS:
             f = _PAIR_CALLS[op]
             code = f"w{out[0]} = (pair){{{f}(w{arg[0]}[0]), {f}(w{arg[0]}[1])}};"
-        elif op in _PAIR_CALLS2:
-            f = _PAIR_CALLS2[op]
-            code = f"w{out[0]} = (pair){{{f}(w{arg[0]}[0], w{arg[1]}[0]), {f}(w{arg[0]}[1], w{arg[1]}[1])}};"
         else:
             return None
         lines.append("        " + code)
