@@ -84,7 +84,7 @@ def test_workers_die_with_their_parent_and_nothing_is_left(tmp_path, sig):
     assert src.read_bytes() == before, (proc.returncode, err.decode()[-2000:], [_cmdline(p) for p in workers])
     if sig != signal.SIGKILL:
         assert proc.returncode == 128 + sig and len(err.decode().strip().splitlines()) == 1, err
-        assert sorted(p.name for p in tmp_path.iterdir()) == ["in.gcode"]
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["in.gcode"], err.decode()[-2000:]
 
 
 RACE = """
