@@ -217,6 +217,13 @@ class Segmented:
             for process in list(processes.values()):
                 with contextlib.suppress(Exception):
                     process.kill()  # SIGKILL: a worker has nothing to save, and no handler of ours runs
+        thread = getattr(pool, "_executor_manager_thread", None)
+        if thread is not None and thread.ident is None:
+            # A signal came during the first submit, between the workers' fork and the start of
+            # the executor's manager thread: there is no thread to wait for (joining it raises
+            # RuntimeError, which replaced "stopped by SIGHUP" with an internal error in CI).
+            pool.shutdown(wait=False, cancel_futures=True)
+            return
         # Waiting costs nothing once the workers are dead, and lets the executor's manager thread
         # close its wake-up pipe before the interpreter's exit hook writes to it (a race that
         # printed "OSError: Bad file descriptor" after "stopped by SIGTERM").

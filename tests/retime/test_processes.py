@@ -126,3 +126,29 @@ def test_a_worker_whose_parent_died_before_its_start_up_ends(tmp_path):
     if left:
         os.kill(worker, signal.SIGKILL)
     assert not left, "the orphaned worker outlived its parent"
+
+
+def test_a_signal_between_the_workers_fork_and_the_pool_thread_start_still_ends_cleanly():
+    """A termination signal can land in the first submit after the workers are forked and before
+    the executor's manager thread starts (CI saw it: SIGHUP became "internal error: RuntimeError:
+    cannot join thread before it is started"): closing such a pool kills its workers and raises
+    nothing, so the Terminated exception goes on unwinding."""
+    import concurrent.futures.process as cf_process
+    import multiprocessing
+
+    from speedopt.retime.segments import Segmented
+
+    if not (hasattr(cf_process.ProcessPoolExecutor, "_launch_processes")
+            and hasattr(cf_process, "_ExecutorManagerThread")):
+        pytest.skip("this Python's process pool has other internals")
+    method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+    pool = cf_process.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context(method))
+    pool._launch_processes()  # what the first submit does first ...
+    pool._executor_manager_thread = cf_process._ExecutorManagerThread(pool)  # ... then the signal, before start()
+    workers = list(pool._processes.values())
+    segmented = Segmented.__new__(Segmented)
+    segmented.pool = pool
+    segmented._close_pool(kill=True)
+    for process in workers:
+        process.join(timeout=10)
+    assert segmented.pool is None and not any(p.is_alive() for p in workers)
