@@ -18,7 +18,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import SpeedoptError
-from .machine import Machine, MachineError, rotation_x
+from .machine import Machine, MachineError, machine_memo, rotation_x
 from .machine import load_machine as _load_machine_file
 from .numeric import BatchEvaluator
 
@@ -271,6 +271,7 @@ def condition_numbers(J: np.ndarray) -> np.ndarray:
     return cond
 
 
+@machine_memo
 @lru_cache(maxsize=16)
 def kinematics_for(machine: Machine) -> Kinematics:
     """The (cached) :class:`Kinematics` of ``machine``."""

@@ -13,8 +13,10 @@ ranges that checks them live together, so that a key and its range cannot drift 
 from __future__ import annotations
 
 import difflib
+import functools
 import math
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
 from importlib import resources
 from pathlib import Path as FilePath
@@ -35,6 +37,24 @@ class MachineError(SpeedoptError):
         self.source, self.key = source, key
         super().__init__(f"{source}: {key}: {message}")
 
+
+
+def machine_memo(fn: Callable) -> Callable:
+    """``fn(machine, *args)`` (a function cached by machine, e.g. with lru_cache) with its results
+    for the last machine object kept by identity: hashing a Machine costs microseconds, and a
+    re-timing asks for the same machine's objects (dynamics, kinematics) many times per window."""
+    last: dict = {}
+
+    @functools.wraps(fn)
+    def memo(machine: Machine, *args):
+        hit = last.get(args)
+        if hit is not None and hit[0] is machine:
+            return hit[1]
+        value = fn(machine, *args)
+        last[args] = (machine, value)
+        return value
+
+    return memo
 
 @dataclass(frozen=True)
 class Pod:

@@ -429,8 +429,7 @@ class BatchEvaluator:
         """The compiled code called once for all states on the arrays themselves: the Function
         two states at a time (:func:`pairs_source`), else CasADi's library state by state; None
         where the kernel is off or neither works (Function.map is used)."""
-        rows = EVAL_ROWS.load()
-        if rows is None:
+        if not EVAL_ROWS.enabled():  # (SPEEDOPT_EVAL_KERNEL=0 switches both off)
             return None
         source = pairs_source(self.fn, f"{self.fn.name()}_pairs") if self.pairs else None
         if source is not None:
@@ -438,6 +437,9 @@ class BatchEvaluator:
                 return _PairsCall(self.fn, source)
             except (OSError, AttributeError, CompileError) as exc:
                 log.info("%s: two states at a time failed (%s), one at a time instead", self.fn.name(), exc)
+        rows = EVAL_ROWS.load()
+        if rows is None:
+            return None
         try:
             return _RowsCall(self.fn, target, rows)
         except (OSError, AttributeError, CompileError) as exc:

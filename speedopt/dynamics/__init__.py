@@ -29,7 +29,7 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from ..machine import Machine
+from ..machine import Machine, machine_memo
 from ..numeric import BatchEvaluator, jit_mode
 from .newton_euler import build_newton_euler
 from .virtual_work import build_virtual_work
@@ -164,6 +164,7 @@ def dynamics_for(machine: Machine, jit: bool | str | None = None) -> Dynamics:
     return _cached_dynamics(machine, str(mode))
 
 
+@machine_memo
 @lru_cache(maxsize=32)
 def _cached_dynamics(machine: Machine, jit: str) -> Dynamics:
     return Dynamics(machine, jit)

@@ -7,8 +7,6 @@ CasADi call evaluates all of them for every grid point; both TOPP and the NLP re
 
 from __future__ import annotations
 
-import functools
-from collections.abc import Callable
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -17,31 +15,7 @@ from ..arrays import clip, row_max, row_sums, union, unique
 from ..dynamics import dynamics_for
 from ..kinematics import pose_from_tip
 from ..machine import Machine
-from ..numeric import jit_mode
 from ..paths.base import ToolPath
-
-
-def machine_memo(fn: Callable) -> Callable:
-    """``fn(machine, *args)`` (a function cached by machine, e.g. with lru_cache) with its results
-    for the last machine object kept by identity: hashing a Machine costs microseconds, and a
-    re-timing asks for the same machine's objects many times per window."""
-    last: dict = {}
-
-    @functools.wraps(fn)
-    def memo(machine: Machine, *args):
-        hit = last.get(args)
-        if hit is not None and hit[0] is machine:
-            return hit[1]
-        value = fn(machine, *args)
-        last[args] = (machine, value)
-        return value
-
-    return memo
-
-
-@machine_memo
-def _dynamics(machine: Machine, jit_mode: str):
-    return dynamics_for(machine)
 
 
 @dataclass
@@ -150,7 +124,7 @@ def path_grid(path: ToolPath, machine: Machine, s: np.ndarray) -> PathGrid:
     at each point; :func:`path_grid_pair` adds the one ending there)."""
     tip = path.evaluate_orders(s, (0, 1, 2))
     p, dp, ddp = pose_from_tip(machine, tip)
-    dyn = _dynamics(machine, jit_mode())  # dynamics_for(machine)
+    dyn = dynamics_for(machine)
     a, b, c, na, nb, nc, k, k2 = dyn.evaluate(dyn.path_coefficients, p, dp, ddp)
     n = len(s)
     return PathGrid(s, p, dp, ddp, a, b, c, na.reshape(n, 4, 3), nb.reshape(n, 4, 3), nc.reshape(n, 4, 3), k, k2,

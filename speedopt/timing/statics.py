@@ -12,9 +12,6 @@ from ..errors import InfeasibleError
 from ..kinematics import WorkspaceError, kinematics_for, pose_from_tip
 from ..machine import Limits, Machine
 from ..paths.base import PathSource, ToolPath
-from .grid import machine_memo
-
-_kinematics = machine_memo(kinematics_for)  # kinematics_for, without hashing the same machine again
 
 
 def creep_speed(machine: Machine) -> float:
@@ -59,7 +56,7 @@ def _first_fault(machine: Machine, tips: np.ndarray, poses: np.ndarray | None = 
         return int(bad[0]), None
     if poses is None:
         poses = pose_from_tip(machine, [tips])[0]
-    return _kinematics(machine).first_unusable(poses)
+    return kinematics_for(machine).first_unusable(poses)
 
 
 def assert_reachable(path: ToolPath, machine: Machine, s: np.ndarray, tips: np.ndarray | None = None,

@@ -48,7 +48,7 @@ import numpy as np
 
 from ..arrays import clip, row_any, union
 from ..errors import InfeasibleError, TimingError
-from ..machine import Limits, Machine
+from ..machine import Limits, Machine, machine_memo
 from ..numeric import data_address
 from ..paths.base import ToolPath
 from . import kernel
@@ -57,7 +57,6 @@ from .grid import (
     GRID_RESOLUTION,
     SPEED_CAP,
     PathGrid,
-    machine_memo,
     make_grid,
     path_grid_pair,
     rest_midpoints,

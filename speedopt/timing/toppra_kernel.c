@@ -535,20 +535,10 @@ static void power_tangent(long n, const double *x0, const double *x_creep, doubl
 #define FUSED_TARGET
 #define HAS_FUSED() 0  /* libm's fma: the instruction itself where the architecture always has it */
 #endif
-FUSED_TARGET static void normal_rows_fused(long n, const double *N, const double *dirs, double mu,
-                                           long m_dirs, double *out) {
-    long p, i, j;
-    for (p = 0; p < n; p++)
-        for (i = 0; i < 4; i++) {
-            const double *x = N + (4 * p + i) * 3;
-            for (j = 0; j < m_dirs; j++) {
-                const double *y = dirs + (i * m_dirs + j) * 3;
-                out[(4 * p + i) * m_dirs + j] = mu * __builtin_fma(x[2], y[2], __builtin_fma(x[1], y[1], x[0] * y[0]));
-            }
-        }
-}
-
-static void normal_rows_libm(long n, const double *N, const double *dirs, double mu, long m_dirs, double *out) {
+/* The loop, inlined into both callers: into the one built for FMA, fma() becomes the instruction;
+   elsewhere it is libm's fma, the same correctly rounded value. */
+static inline __attribute__((always_inline)) void normal_rows_loop(long n, const double *N, const double *dirs,
+                                                                   double mu, long m_dirs, double *out) {
     long p, i, j;
     for (p = 0; p < n; p++)
         for (i = 0; i < 4; i++) {
@@ -558,6 +548,15 @@ static void normal_rows_libm(long n, const double *N, const double *dirs, double
                 out[(4 * p + i) * m_dirs + j] = mu * fma(x[2], y[2], fma(x[1], y[1], x[0] * y[0]));
             }
         }
+}
+
+FUSED_TARGET static void normal_rows_fused(long n, const double *N, const double *dirs, double mu,
+                                           long m_dirs, double *out) {
+    normal_rows_loop(n, N, dirs, mu, m_dirs, out);
+}
+
+static void normal_rows_libm(long n, const double *N, const double *dirs, double mu, long m_dirs, double *out) {
+    normal_rows_loop(n, N, dirs, mu, m_dirs, out);
 }
 
 void normal_rows(long n, const double *N, const double *dirs, double mu, long m_dirs, double *out) {
