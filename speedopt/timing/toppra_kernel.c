@@ -336,10 +336,10 @@ typedef struct {
    keeps every value as it is, 0.0 turns -0 into +0 (what the passes add to every row). */
 static void point_rows(const row_params *P, const row_points *G, long p, double *A, double *B, double *C,
                        double z) {
-    long i, j, q = 0, nr = P->n_rows, md = P->m_dirs, nchord = P->has_x0 ? 2 : 1, ncombo = 2 * nchord;
+    long i, j, l, q = 0, nr = P->n_rows, md = P->m_dirs, nchord = P->has_x0 ? 2 : 1, ncombo = 2 * nchord;
     double ua[MAX_DIRS], ub[MAX_DIRS], uc[MAX_DIRS], lb[MAX_DIRS], lc[MAX_DIRS];
     double fa[MAX_DIRS], fb[MAX_DIRS], fc[MAX_DIRS], opa[MAX_DIRS], opb[MAX_DIRS], opc[MAX_DIRS];
-    double cb[2], cc[2], vb[2], vc[2];
+    double cb[2], cc[2], vb[2], vc[2], lbc[4], lcc[4];
     double k, ak, akc, a, b, c, r0 = 0, xf = 0, t, x1, top, slope, side, w, g0 = 0, g1 = 0;
     int s_i;
     if (P->has_x0) {
@@ -363,7 +363,9 @@ static void point_rows(const row_params *P, const row_points *G, long p, double 
                 opc[j] = opc[j] + P->viscous * ak * 0.5 * r0;
             }
         }
-        for (j = 0; j < nr; j++) { ua[j] = opa[j % md]; ub[j] = opb[j % md]; uc[j] = opc[j % md]; }
+        /* the rows cycle through the md directions and the ncombo combinations: each value worked
+           out once, then repeated (no integer divisions per row) */
+        for (j = 0, l = 0; j < nr; j++, l = l + 1 == md ? 0 : l + 1) { ua[j] = opa[l]; ub[j] = opb[l]; uc[j] = opc[l]; }
         /* friction helping: the Coulomb ramp and the chords of sqrt, every combination a row */
         akc = np_max(ak, TINY_RATE);
         t = P->sign_rate3 / akc;
@@ -378,11 +380,12 @@ static void point_rows(const row_params *P, const row_points *G, long p, double 
         } else {
             vb[0] = 0.0 * akc; vc[0] = 0.0 * akc;
         }
-        for (j = 0; j < nr; j++) {
-            long combo = j % ncombo;
-            lb[j] = cb[combo / nchord] + P->viscous * akc * vb[combo % nchord];
-            lc[j] = cc[combo / nchord] + P->viscous * akc * vc[combo % nchord];
+        for (l = 0; l < ncombo; l++) {  /* combination l: Coulomb bound l / nchord, chord l % nchord */
+            long cl = nchord == 2 ? l >> 1 : l, vl = nchord == 2 ? l & 1 : 0;
+            lbc[l] = cb[cl] + P->viscous * akc * vb[vl];
+            lcc[l] = cc[cl] + P->viscous * akc * vc[vl];
         }
+        for (j = 0, l = 0; j < nr; j++, l = l + 1 == ncombo ? 0 : l + 1) { lb[j] = lbc[l]; lc[j] = lcc[l]; }
         for (s_i = 0; s_i < 2; s_i++) {
             side = s_i == 0 ? 1.0 : -1.0;
             w = (np_sign(k) * side > 0 || G->reversal[4 * p + i]) ? 1.0 : 0.0;
