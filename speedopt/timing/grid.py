@@ -140,6 +140,21 @@ def path_grid_pair(path: ToolPath, machine: Machine, s: np.ndarray) -> tuple[Pat
     Also returns those indices.  Both sides are evaluated in one pass over the path and one
     dynamics call (each point's data are the same as evaluated alone).
     """
+    grid, both, jumps = path_grid_sides(path, machine, s)
+    n = grid.n
+    left = PathGrid(*(np.array(getattr(grid, f.name), copy=True) for f in fields(PathGrid)))
+    if len(jumps):
+        for f in fields(PathGrid):
+            if f.name != "s":
+                getattr(left, f.name)[jumps] = getattr(both, f.name)[n:]
+    return grid, left, jumps
+
+
+def path_grid_sides(path: ToolPath, machine: Machine, s: np.ndarray) -> tuple[PathGrid, PathGrid, np.ndarray]:
+    """:func:`path_grid_pair` without the left grid built: the right grid (the first ``len(s)``
+    points of the evaluation), the whole evaluation ``both`` (its points after the first
+    ``len(s)``: the left sides at the grid points ``jumps``) and ``jumps``; the left grid is the
+    right one with those rows replaced (:func:`left_rows` takes rows of it)."""
     s = np.asarray(s, dtype=float)
     joins = np.asarray(path.joins(), dtype=float)  # never empty: 0 and the length at least
     k = joins.searchsorted(s[1:])
@@ -148,12 +163,20 @@ def path_grid_pair(path: ToolPath, machine: Machine, s: np.ndarray) -> tuple[Pat
     n = len(s)
     both = path_grid(path, machine, np.concatenate([s, np.maximum(s[jumps] - LEFT_EPS, s[jumps - 1])]))
     grid = PathGrid(*(getattr(both, f.name)[:n] for f in fields(PathGrid)))
-    left = PathGrid(*(np.array(getattr(grid, f.name), copy=True) for f in fields(PathGrid)))
-    if len(jumps):
-        for f in fields(PathGrid):
-            if f.name != "s":
-                getattr(left, f.name)[jumps] = getattr(both, f.name)[n:]
-    return grid, left, jumps
+    return grid, both, jumps
+
+
+def left_rows(grid: PathGrid, both: PathGrid, jumps: np.ndarray, at: np.ndarray) -> PathGrid:
+    """The rows ``at`` (grid indices, increasing) of :func:`path_grid_pair`'s left grid, from
+    :func:`path_grid_sides`' results (the same values, without building the whole left grid)."""
+    at = np.asarray(at, dtype=np.int64)
+    rows = at.copy()
+    if len(jumps) and len(at):
+        pos = jumps.searchsorted(at)
+        hit = (pos < len(jumps)) & (jumps.take(np.minimum(pos, len(jumps) - 1)) == at)
+        rows[hit] = grid.n + pos[hit]
+    return PathGrid(*(grid.s.take(at) if f.name == "s" else None if getattr(both, f.name) is None
+                      else getattr(both, f.name).take(rows, axis=0) for f in fields(PathGrid)))
 
 
 def velocity_bound_x(grid: PathGrid, velocity_limit: float | None, cap: float) -> np.ndarray:

@@ -128,7 +128,10 @@ def row_points(n: int, arrays: dict[str, np.ndarray | None], known: dict | None 
         if value is None:
             pointers[name] = None
             continue
-        arr = np.ascontiguousarray(value, dtype=np.uint8 if value.dtype == bool else np.float64)
+        if value.dtype == bool:  # numpy's bools are bytes of 0 and 1: viewed, not converted
+            arr = np.ascontiguousarray(value).view(np.uint8)
+        else:
+            arr = np.ascontiguousarray(value, dtype=np.float64)
         keep.append(arr)
         pointers[name] = data_address(arr)
         if known is not None and name in SHARED_POINTS:

@@ -41,7 +41,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
@@ -57,8 +57,9 @@ from .grid import (
     GRID_RESOLUTION,
     SPEED_CAP,
     PathGrid,
+    left_rows,
     make_grid,
-    path_grid_pair,
+    path_grid_sides,
     rest_midpoints,
     velocity_bound_x,
 )
@@ -177,6 +178,9 @@ def constraint_rows(grid: PathGrid, machine: Machine, limits: Limits, x0: np.nda
     return RowSet(np.hstack(blocks_a), np.hstack(blocks_b), np.hstack(blocks_c), np.array(drives), names)
 
 
+_PARAMS_MEMO: dict = {}  # (with_x0, power) -> (machine, limits, kernel.RowParams): RowSource._kernel_params
+
+
 class RowSource:
     """What the constraint rows of a set of grid points are built from (:func:`constraint_rows`'s
     arguments but ``x0``), with what does not depend on ``x0`` worked out once: the rows in numpy
@@ -215,21 +219,33 @@ class RowSource:
         return self._x_creep
 
     def _kernel_params(self, with_x0: bool) -> kernel.RowParams:
-        """The kernel's row parameters, with tangent points or without."""
+        """The kernel's row parameters, with tangent points or without (the last ones made for this
+        machine and these limits are kept, by identity: the windows of one timing share them; the
+        kernel only reads them)."""
+        power = self._power(with_x0)
+        key = (with_x0, power)
+        hit = _PARAMS_MEMO.get(key)
+        if hit is not None and hit[0] is self.machine and hit[1] is self.limits:
+            return hit[2]
+        params = self._make_kernel_params(with_x0, power)
+        _PARAMS_MEMO[key] = (self.machine, self.limits, params)
+        return params
+
+    def _make_kernel_params(self, with_x0: bool, power: bool) -> kernel.RowParams:
         fr, limits = self.machine.friction, self.limits
         m_dirs = NORMAL_DIRECTIONS if fr.normal_coefficient > 0 else 1
         n_rows = max(m_dirs, 4 if with_x0 else 2)
-        power = self._power(with_x0)
         per_side = n_rows * ((limits.force is not None) + power)
         r = 4 * (2 * per_side + 2 * (limits.acceleration is not None))
         polygon_mu, dirs = _polygon_array(self.machine, m_dirs)
-        return kernel.RowParams(
+        params = kernel.RowParams(
             force=limits.force or 0.0, acceleration=limits.acceleration or 0.0, coulomb=fr.coulomb,
             viscous=fr.viscous, sat_coulomb=math.tanh(3.0) * fr.coulomb, sign_rate3=3 * fr.sign_velocity_scale,
             has_force=limits.force is not None, has_power=power, has_acceleration=limits.acceleration is not None,
             has_x0=with_x0, m_dirs=m_dirs, n_rows=n_rows, r=max(r, 1), polygon_mu=polygon_mu,
-            normal_mu=fr.normal_coefficient, power=limits.power or 0.0,
-            dirs=data_address(dirs))  # kept alive by _polygon_array's cache
+            normal_mu=fr.normal_coefficient, power=limits.power or 0.0, dirs=data_address(dirs))
+        params.dirs_array = dirs  # what dirs points into lives as long as the parameters
+        return params
 
     def _normals_in_kernel(self) -> bool:
         """Whether the kernel (loaded) can make this grid's polygon rows itself (:func:`compiled_normals_exact`)."""
@@ -683,11 +699,15 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
         s = s2
         at = _stop_indices(s, stops)
         ends = [i for i, sd in ((0, sd_start), (len(s) - 1, sd_end)) if sd == 0.0]
-    grid, left, jumps = path_grid_pair(path, machine, s)
+    grid, both, jumps = path_grid_sides(path, machine, s)
     if on_grid is not None:
         on_grid(grid)
-    xbound = np.minimum(velocity_bound_x(grid, limits.velocity, SPEED_CAP**2),
-                        velocity_bound_x(left, limits.velocity, SPEED_CAP**2))
+    # The left grid (path_grid_pair's) is the right one but at the joins ``jumps``; what is row by
+    # row is worked out on those rows only: the same values as on the whole left grid.
+    left_jumps = left_rows(grid, both, jumps, jumps)
+    xbound = velocity_bound_x(grid, limits.velocity, SPEED_CAP**2)
+    if len(jumps):
+        xbound[jumps] = np.minimum(xbound[jumps], velocity_bound_x(left_jumps, limits.velocity, SPEED_CAP**2))
     if xcap is not None:
         xbound = np.minimum(xbound, xcap)
     # A forced stop gets a bound a rounding above 0: with exactly 0, toppra's backward pass can
@@ -695,16 +715,18 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     xbound[at] = np.minimum(xbound[at], X_STOP)
     rest = union(at, ends).astype(int)
     # The left rows equal the right ones except at joins and where the reversal flags differ.
-    rev_right, rev_left = (reversal_flags(g.k).astype(bool) for g in (grid, left))
+    left_k = grid.k.copy()
+    left_k[jumps] = left_jumps.k
+    rev_right, rev_left = (reversal_flags(k).astype(bool) for k in (grid.k, left_k))
     redo = union(jumps, row_any(rev_right != rev_left).nonzero()[0])
-    left_sub = PathGrid(*(getattr(left, f.name).take(redo, axis=0) for f in fields(PathGrid)))
+    left_sub = left_rows(grid, both, jumps, redo)
 
-    live_right, live_left = power_can_bind(grid, limits, xbound), power_can_bind(left, limits, xbound)
-    power_rows = bool(live_right.any() or live_left.any())
+    live_right, live_left = power_can_bind(grid, limits, xbound), power_can_bind(left_sub, limits, xbound[redo])
+    power_rows = bool(live_right.any() or live_left.any())  # the left grid's other rows are the right ones
 
     right = RowSource(grid, machine, limits, xbound, rev_right, power_rows, live_right)
     left_source = RowSource(left_sub, machine, limits, xbound[redo], rev_left[redo], power_rows,
-                            live_left.take(redo, axis=0))  # power_can_bind is row by row
+                            live_left)  # power_can_bind is row by row
 
     def solve(x0, estimated: bool = False):
         if estimated:  # at the estimate's tangent points

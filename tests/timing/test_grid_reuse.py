@@ -11,7 +11,15 @@ from speedopt.gcode import Move, parse_gcode
 from speedopt.kinematics import pose_from_tip
 from speedopt.paths.blend import blend_corners
 from speedopt.timing import default_limits
-from speedopt.timing.grid import LEFT_EPS, PathGrid, make_grid, path_grid, path_grid_pair
+from speedopt.timing.grid import (
+    LEFT_EPS,
+    PathGrid,
+    left_rows,
+    make_grid,
+    path_grid,
+    path_grid_pair,
+    path_grid_sides,
+)
 from speedopt.timing.statics import UnreachableError
 from speedopt.timing.windows import WindowedTiming, WindowSettings
 
@@ -40,6 +48,23 @@ def test_path_grid_pair_gives_each_side_as_evaluated_alone(machine):
     # what the reachability check reads of the grid: the tips and their poses
     assert np.array_equal(grid.tip, path.evaluate(s))
     assert np.array_equal(grid.p, pose_from_tip(machine, [path.evaluate(s)])[0])
+
+
+def test_left_rows_are_the_left_grids_rows(machine):
+    # the rows the TOPP solve takes of the left grid, without building it: every join, some
+    # smooth points around them, none, and all of them, bit for bit path_grid_pair's
+    rng = np.random.default_rng(7)
+    path = _path(np.cumsum(rng.uniform(-8.0, 8.0, (10, 2)), axis=0))
+    s = make_grid(path, 400)
+    grid, left, jumps = path_grid_pair(path, machine, s)
+    right, both, jumps2 = path_grid_sides(path, machine, s)
+    assert np.array_equal(jumps, jumps2) and len(jumps) > 5
+    smooth = np.setdiff1d(np.arange(len(s)), jumps)
+    for at in (jumps, np.union1d(jumps, rng.choice(smooth, 30, replace=False)), np.zeros(0, int), np.arange(len(s))):
+        rows = left_rows(right, both, jumps, at)
+        for f in fields(PathGrid):
+            assert np.array_equal(getattr(rows, f.name), getattr(left, f.name)[at]), f.name
+            assert np.array_equal(getattr(right, f.name), getattr(grid, f.name)), f.name
 
 
 def test_windows_name_the_first_unreachable_move(machine):
