@@ -41,6 +41,7 @@ class PathGrid:
         return len(self.s)
 
 
+GRID_FIELDS = tuple(f.name for f in fields(PathGrid))  # PathGrid's fields in order (dataclasses.fields costs us)
 SPEED_CAP = 5.0  # m/s along the path when no drive velocity limit applies (far above any print speed)
 LEFT_EPS = 1e-10  # m: "just before" a grid point, for the data of the element that ends there
 CHECK_OFFSET = 1e-9  # m: the re-check samples this far either side of every join
@@ -69,9 +70,14 @@ def refine_by_turning(path: ToolPath, s: np.ndarray, max_turn: float) -> np.ndar
     """
     d = path.evaluate(s, 1)[:, :3]
     norm = np.sqrt(row_sums(d * d))[:, None]  # np.linalg.norm(d, axis=1)'s sums, column by column
-    u = np.divide(d, norm, out=np.zeros_like(d), where=norm > 0)
-    turn = np.arccos(clip(row_sums(u[1:] * u[:-1]), -1.0, 1.0))
-    turn[(norm[1:, 0] == 0) | (norm[:-1, 0] == 0)] = 0.0  # an A-only stretch: the tip does not turn
+    moving = norm > 0
+    if moving.all():  # the usual case: the same quotients without the masked division's cost
+        u = d / norm
+        turn = np.arccos(clip(row_sums(u[1:] * u[:-1]), -1.0, 1.0))
+    else:
+        u = np.divide(d, norm, out=np.zeros_like(d), where=moving)
+        turn = np.arccos(clip(row_sums(u[1:] * u[:-1]), -1.0, 1.0))
+        turn[(norm[1:, 0] == 0) | (norm[:-1, 0] == 0)] = 0.0  # an A-only stretch: the tip does not turn
     extra = np.maximum(np.ceil(turn / max_turn).astype(int) - 1, 0)
     if not extra.any():
         return s
@@ -100,10 +106,12 @@ def make_grid(path: ToolPath, n: int) -> np.ndarray:
         return np.zeros(1)
     s = np.linspace(0.0, length, max(2, n))
     s = refine_by_turning(path, union(s, clip(path.breakpoints(), 0.0, length)), GRID_TURN)
-    keep = np.concatenate([[True], np.diff(s) > GRID_RESOLUTION])
+    keep = np.empty(len(s), dtype=bool)  # a point closer than that to the previous one goes
+    keep[0] = True
+    np.greater(s[1:] - s[:-1], GRID_RESOLUTION, out=keep[1:])
+    keep &= s < length - GRID_RESOLUTION  # the end is the last point, whatever came close to it
     s = s[keep]
-    s = s[s < length - GRID_RESOLUTION]  # the end is the last point, whatever came close to it
-    s = np.append(s, length) if len(s) else np.array([0.0, length])
+    s = np.concatenate((s, (length,))) if len(s) else np.array([0.0, length])
     if len(s) == 2:
         s = np.array([0.0, 0.5 * length, length])
     return s
@@ -142,11 +150,11 @@ def path_grid_pair(path: ToolPath, machine: Machine, s: np.ndarray) -> tuple[Pat
     """
     grid, both, jumps = path_grid_sides(path, machine, s)
     n = grid.n
-    left = PathGrid(*(np.array(getattr(grid, f.name), copy=True) for f in fields(PathGrid)))
+    left = PathGrid(*(np.array(getattr(grid, name), copy=True) for name in GRID_FIELDS))
     if len(jumps):
-        for f in fields(PathGrid):
-            if f.name != "s":
-                getattr(left, f.name)[jumps] = getattr(both, f.name)[n:]
+        for name in GRID_FIELDS:
+            if name != "s":
+                getattr(left, name)[jumps] = getattr(both, name)[n:]
     return grid, left, jumps
 
 
@@ -162,7 +170,7 @@ def path_grid_sides(path: ToolPath, machine: Machine, s: np.ndarray) -> tuple[Pa
     jumps = 1 + (gap <= 1e-12).nonzero()[0]
     n = len(s)
     both = path_grid(path, machine, np.concatenate([s, np.maximum(s[jumps] - LEFT_EPS, s[jumps - 1])]))
-    grid = PathGrid(*(getattr(both, f.name)[:n] for f in fields(PathGrid)))
+    grid = PathGrid(*(getattr(both, name)[:n] for name in GRID_FIELDS))
     return grid, both, jumps
 
 
@@ -175,14 +183,19 @@ def left_rows(grid: PathGrid, both: PathGrid, jumps: np.ndarray, at: np.ndarray)
         pos = jumps.searchsorted(at)
         hit = (pos < len(jumps)) & (jumps.take(np.minimum(pos, len(jumps) - 1)) == at)
         rows[hit] = grid.n + pos[hit]
-    return PathGrid(*(grid.s.take(at) if f.name == "s" else None if getattr(both, f.name) is None
-                      else getattr(both, f.name).take(rows, axis=0) for f in fields(PathGrid)))
+    return PathGrid(*(grid.s.take(at) if name == "s" else None if getattr(both, name) is None
+                      else getattr(both, name).take(rows, axis=0) for name in GRID_FIELDS))
 
 
 def velocity_bound_x(grid: PathGrid, velocity_limit: float | None, cap: float) -> np.ndarray:
     """Upper bound on x = sd^2 from the drive velocity limit (and a global cap), per grid point."""
+    return velocity_bound_rows(grid.k, velocity_limit, cap)
+
+
+def velocity_bound_rows(k: np.ndarray, velocity_limit: float | None, cap: float) -> np.ndarray:
+    """:func:`velocity_bound_x` from the drive rates ``k`` (n, 4) alone (row by row)."""
     if velocity_limit is None:
-        return np.full(grid.n, cap)
+        return np.full(len(k), cap)
     with np.errstate(divide="ignore"):
-        x = (velocity_limit / row_max(np.abs(grid.k))) ** 2
+        x = (velocity_limit / row_max(np.abs(k))) ** 2
     return np.minimum(x, cap)

@@ -61,6 +61,7 @@ from .grid import (
     make_grid,
     path_grid_sides,
     rest_midpoints,
+    velocity_bound_rows,
     velocity_bound_x,
 )
 from .kernel import DONE, load_kernel, topp_passes
@@ -429,12 +430,18 @@ def _helping_friction(k: np.ndarray, fr, x0, xmax: np.ndarray, n_rows: int):
 
 def reversal_flags(k: np.ndarray) -> np.ndarray:
     """1.0 where a drive reverses within an adjacent grid interval (friction may point either way)."""
+    return _reversals(k).astype(float)
+
+
+def _reversals(k: np.ndarray) -> np.ndarray:
+    """:func:`reversal_flags` as bools, of the grid points along the second last axis of ``k``
+    (..., n, 4): several grids' rates stacked are flagged each on its own."""
     sigma = np.sign(k)
-    flips = sigma[1:] * sigma[:-1] <= 0
+    flips = sigma[..., 1:, :] * sigma[..., :-1, :] <= 0
     out = np.abs(k) < TINY_RATE
-    out[1:] |= flips
-    out[:-1] |= flips
-    return out.astype(float)
+    out[..., 1:, :] |= flips
+    out[..., :-1, :] |= flips
+    return out
 
 
 ROW_BLOCK = 8  # rows per toppra constraint (see _row_constraints)
@@ -659,7 +666,11 @@ def _stop_indices(s: np.ndarray, stops: np.ndarray | None) -> np.ndarray:
 
 def _check_moves(s: np.ndarray, x: np.ndarray, path: ToolPath) -> None:
     """Raise TimingError where a grid interval has zero speed at both ends (it would take forever)."""
-    still = ((x[:-1] <= 0.0) & (x[1:] <= 0.0) & (np.diff(s) > 0)).nonzero()[0]
+    still = x <= 0.0
+    still = still[:-1] & still[1:]
+    if not still.any():  # no two still ends in a row (the usual case)
+        return
+    still = (still & (np.diff(s) > 0)).nonzero()[0]
     if len(still):
         place = str(path.source(float(s[still[0]])))
         raise TimingError(f"topp: the speed profile is zero on both ends of a grid interval at {place} "
@@ -704,20 +715,23 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
         on_grid(grid)
     # The left grid (path_grid_pair's) is the right one but at the joins ``jumps``; what is row by
     # row is worked out on those rows only: the same values as on the whole left grid.
-    left_jumps = left_rows(grid, both, jumps, jumps)
+    n = grid.n
+    left_jump_k = both.k[n:]  # the left grid's rates at the joins
     xbound = velocity_bound_x(grid, limits.velocity, SPEED_CAP**2)
     if len(jumps):
-        xbound[jumps] = np.minimum(xbound[jumps], velocity_bound_x(left_jumps, limits.velocity, SPEED_CAP**2))
+        xbound[jumps] = np.minimum(xbound[jumps], velocity_bound_rows(left_jump_k, limits.velocity, SPEED_CAP**2))
     if xcap is not None:
         xbound = np.minimum(xbound, xcap)
     # A forced stop gets a bound a rounding above 0: with exactly 0, toppra's backward pass can
     # return the empty controllable set [2e-16, 0] there and its forward pass NaN from there on.
     xbound[at] = np.minimum(xbound[at], X_STOP)
-    rest = union(at, ends).astype(int)
+    rest = np.concatenate((at, np.array(ends, dtype=int)))  # x is set to 0 there (each index once or more)
     # The left rows equal the right ones except at joins and where the reversal flags differ.
-    left_k = grid.k.copy()
-    left_k[jumps] = left_jumps.k
-    rev_right, rev_left = (reversal_flags(k).astype(bool) for k in (grid.k, left_k))
+    rates = np.empty((2, n, 4))  # the right grid's rates and the left one's, flagged in one go
+    rates[0] = grid.k
+    rates[1] = grid.k
+    rates[1][jumps] = left_jump_k
+    rev_right, rev_left = _reversals(rates)
     redo = union(jumps, row_any(rev_right != rev_left).nonzero()[0])
     left_sub = left_rows(grid, both, jumps, redo)
 
@@ -729,15 +743,16 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
                             live_left)  # power_can_bind is row by row
 
     def solve(x0, estimated: bool = False):
-        if estimated:  # at the estimate's tangent points
-            x = np.array(_solve_estimated(grid, right, left_source, redo, xbound, sd_start, sd_end, path), dtype=float)
+        if estimated:  # at the estimate's tangent points (a new array: sd**2)
+            x = np.asarray(_solve_estimated(grid, right, left_source, redo, xbound, sd_start, sd_end, path),
+                           dtype=float)
         else:
             x = np.array(_solve(grid, right, left_source, redo, x0, xbound, sd_start, sd_end, path), dtype=float)
         # toppra takes sqrt of x, which at a rest point can come out a rounding below 0 (NaN);
         # anywhere else NaN means its passes failed numerically: say so, never time it as a stop.
         x[rest] = 0.0
-        bad = (~np.isfinite(x)).nonzero()[0]
-        if len(bad):
+        if not np.isfinite(x).all():
+            bad = (~np.isfinite(x)).nonzero()[0]
             place = str(path.source(float(grid.s[bad[0]])))
             raise TimingError(f"topp: the TOPP-RA passes returned no speed (NaN) from {place} on (a numerical "
                               "failure, not a limit)", None, None, place)

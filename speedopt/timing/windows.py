@@ -366,7 +366,10 @@ class _FastSubPath(SubPath):
             near = np.minimum(np.abs(h - bp[j - 1]), np.abs(bp[j] - h))
             h = h[near > MIN_GAP]
             if len(h) > 1:
-                h = h[np.concatenate([[True], np.diff(h) > MIN_GAP])]
+                keep = np.empty(len(h), dtype=bool)
+                keep[0] = True
+                np.greater(h[1:] - h[:-1], MIN_GAP, out=keep[1:])
+                h = h[keep]
         self._points = unique(np.concatenate([bp, h]))
         self._joins = bp
 
