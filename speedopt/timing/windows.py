@@ -127,6 +127,7 @@ class WindowedTiming:
             # a cap no speed reaches is no cap (topp never exceeds SPEED_CAP): same grid, same timing
             caps = np.where(np.isfinite(caps) & (caps > 0) & (caps < SPEED_CAP), caps, np.inf)[moving]
             self._caps = caps if np.isfinite(caps).any() else None
+        self._move_points = None  # (moves, min_points_per_move): the hints inside each move (_hints)
         self.windows_solved = 0
         self.fallbacks = 0
         self.grid_points = 0
@@ -146,11 +147,12 @@ class WindowedTiming:
         if m > 0 and len(self._iv):
             lo = self._iv[:, 1].searchsorted(s0, "right")
             hi = self._iv[:, 0].searchsorted(s1, "left")
-            iv = self._iv[lo:hi]
-            if len(iv):
-                frac = np.arange(1, m + 1) / (m + 1)
-                pts = iv[:, :1] + (iv[:, 1:] - iv[:, :1]) * frac[None, :]
-                parts.append(pts.ravel() - s0)
+            if hi > lo:
+                if self._move_points is None:  # every move's points, worked out once (row by row)
+                    iv = self._iv
+                    frac = np.arange(1, m + 1) / (m + 1)
+                    self._move_points = iv[:, :1] + (iv[:, 1:] - iv[:, :1]) * frac[None, :]
+                parts.append(self._move_points[lo:hi].ravel() - s0)
         if self._caps is not None:  # where the cap changes from one move to the next: a grid point
             iv, caps = self._iv, self._caps
             change = (caps[1:] != caps[:-1]).nonzero()[0]
