@@ -331,6 +331,49 @@ typedef struct {
     const double *normal_a, *normal_b, *normal_c;  /* (n, 4, 3): where na is NULL, na .. nc from these */
 } row_points;
 
+/* One side's force and power blocks of point_rows (nr even), two rows per vector: sa, sb, sc are
+   side * (a, b, c); the same operations in the same order as point_rows' scalar loops, lane by
+   lane (no fused multiply-adds).  Returns the next row. */
+static long side_rows_pairs(const row_params *P, long nr, double sa, double sb, double sc, double w,
+                            const double *ua, const double *ub, const double *uc, const double *lb,
+                            const double *lc, int on, double ak, double g0, double g1, double z, double *A,
+                            double *B, double *C, long q) {
+    long j;
+    pair SA = {sa, sa}, SB = {sb, sb}, SC = {sc, sc}, W = {w, w}, NW = {1 - w, 1 - w}, Z = {z, z};
+    pair ZERO = {0.0, 0.0}, FORCE = {P->force, P->force}, AK = {ak, ak}, G0 = {g0, g0}, G1 = {g1, g1};
+    pair OFF_A = {0.0 + z, 0.0 + z}, OFF_C = {-1.0 + z, -1.0 + z};
+    pair fa[MAX_DIRS / 2], fb[MAX_DIRS / 2], fc[MAX_DIRS / 2], u, l;
+    for (j = 0; j < nr; j += 2) {
+        __builtin_memcpy(&u, ua + j, sizeof u);
+        fa[j / 2] = SA + W * u - NW * ZERO;
+        __builtin_memcpy(&u, ub + j, sizeof u);
+        __builtin_memcpy(&l, lb + j, sizeof l);
+        fb[j / 2] = SB + W * u - NW * l;
+        __builtin_memcpy(&u, uc + j, sizeof u);
+        __builtin_memcpy(&l, lc + j, sizeof l);
+        fc[j / 2] = SC + W * u - NW * l;
+    }
+    if (P->has_force)
+        for (j = 0; j < nr; j += 2, q += 2) {
+            u = fa[j / 2] + Z; __builtin_memcpy(A + q, &u, sizeof u);
+            u = fb[j / 2] + Z; __builtin_memcpy(B + q, &u, sizeof u);
+            u = (fc[j / 2] - FORCE) + Z; __builtin_memcpy(C + q, &u, sizeof u);
+        }
+    if (P->has_power)
+        for (j = 0; j < nr; j += 2, q += 2) {
+            if (on) {
+                u = AK * fa[j / 2] + Z; __builtin_memcpy(A + q, &u, sizeof u);
+                u = (AK * fb[j / 2] - G1) + Z; __builtin_memcpy(B + q, &u, sizeof u);
+                u = (AK * fc[j / 2] - G0) + Z; __builtin_memcpy(C + q, &u, sizeof u);
+            } else {
+                __builtin_memcpy(A + q, &OFF_A, sizeof u);
+                __builtin_memcpy(B + q, &OFF_A, sizeof u);
+                __builtin_memcpy(C + q, &OFF_C, sizeof u);
+            }
+        }
+    return q;
+}
+
 /* The r rows of point p, in constraint_rows' order: per drive, per side (+, -) its force then its
    power block of n_rows rows each, then the drive's two acceleration rows; z added to each: -0.0
    keeps every value as it is, 0.0 turns -0 into +0 (what the passes add to every row). */
@@ -389,6 +432,11 @@ static void point_rows(const row_params *P, const row_points *G, long p, double 
         for (s_i = 0; s_i < 2; s_i++) {
             side = s_i == 0 ? 1.0 : -1.0;
             w = (np_sign(k) * side > 0 || G->reversal[4 * p + i]) ? 1.0 : 0.0;
+            if ((nr & 1) == 0) {  /* two rows at a time: each lane the scalar operations below */
+                q = side_rows_pairs(P, nr, side * a, side * b, side * c, w, ua, ub, uc, lb, lc,
+                                    P->has_power && G->live[4 * p + i] != 0, ak, g0, g1, z, A, B, C, q);
+                continue;
+            }
             for (j = 0; j < nr; j++) {
                 fa[j] = side * a + w * ua[j] - (1 - w) * 0.0;
                 fb[j] = side * b + w * ub[j] - (1 - w) * lb[j];
