@@ -125,8 +125,7 @@ def row_points(n: int, arrays: dict[str, np.ndarray | None], known: dict | None 
     for name, value in arrays.items():
         if name in pointers:
             continue
-        if value is None:
-            pointers[name] = None
+        if value is None:  # a field not given is NULL
             continue
         if value.dtype == bool:  # numpy's bools are bytes of 0 and 1: viewed, not converted
             arr = np.ascontiguousarray(value).view(np.uint8)
