@@ -123,8 +123,9 @@ def _stages_child(gcode: str, out: str, report: str) -> None:
     """In a child: ``speedopt retime --jobs 1`` in-process with every stage timed; prints JSON."""
     import importlib
 
-    from speedopt.cli import collect_for_one_job, main
+    from speedopt.cli import collect_for_one_job, main, one_blas_thread
 
+    one_blas_thread()  # as the speedopt program runs (before the stages' modules import numpy)
     spent = {stage: 0.0 for stage, *_ in STAGES}
     for stage, module, attribute, generator in STAGES:
         owner = importlib.import_module(module)

@@ -8,10 +8,12 @@ without its C source a compiled kernel is silently replaced by its (slower) refe
 from __future__ import annotations
 
 import fnmatch
+import os
 import tomllib
 from pathlib import Path
 
 import speedopt
+from speedopt.cli import BLAS_THREAD_ENV
 
 ROOT = Path(speedopt.__file__).resolve().parent.parent
 DATA_SUFFIXES = (".c", ".toml")  # read at run time from beside the modules
@@ -37,7 +39,7 @@ def test_every_data_file_of_the_package_is_installed():
 
 def test_the_console_script_is_the_program_entry():
     """``speedopt`` (the console script) and ``python -m speedopt`` run the same entry, which sets
-    the garbage collector for one batch job before running the command."""
+    the garbage collector for one batch job and OpenBLAS to one thread before running the command."""
     import importlib
     import subprocess
     import sys
@@ -47,7 +49,14 @@ def test_the_console_script_is_the_program_entry():
     assert callable(getattr(importlib.import_module(module), name))
     code = ("import gc, sys\nfrom speedopt.cli import run_program\nsys.argv = ['speedopt', '--version']\n"
             "try:\n    run_program()\nexcept SystemExit:\n    pass\n"
-            "print(gc.get_threshold()[0], gc.get_freeze_count() > 0)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    assert out.split()[-2:] == ["10000", "True"]
+            "import numpy, threadpoolctl\n"
+            "blas = [p['num_threads'] for p in threadpoolctl.threadpool_info() if p['user_api'] == 'blas']\n"
+            "print(gc.get_threshold()[0], gc.get_freeze_count() > 0, blas)")
+    env = {k: v for k, v in os.environ.items() if k not in BLAS_THREAD_ENV}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env).stdout
+    assert out.split()[-3:] == ["10000", "True", "[1]"]
+    # a thread count the user chose is left alone
+    env["OMP_NUM_THREADS"] = "2"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env).stdout
+    assert out.split()[-1] == "[2]"
     assert "run_program()" in (ROOT / "speedopt" / "__main__.py").read_text("utf-8")

@@ -90,11 +90,30 @@ def _command_of(argv: list[str]) -> str:
     return next((a for a in argv if not a.startswith("-")), "")
 
 
+# The variables OpenBLAS reads for its thread count, in its order of precedence.
+BLAS_THREAD_ENV = ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")
+
+
 def run_program() -> int:
     """The ``speedopt`` program (console script and ``python -m speedopt``): :func:`main` in a
-    process that does nothing else, with the garbage collector set for it (:func:`collect_for_one_job`)."""
+    process that does nothing else, with one BLAS thread (:func:`one_blas_thread`) and the garbage
+    collector set for it (:func:`collect_for_one_job`)."""
+    one_blas_thread()
     collect_for_one_job()
     return main()
+
+
+def one_blas_thread() -> None:
+    """Start OpenBLAS with one thread, unless the environment already says how many.
+
+    speedopt's BLAS work is many small products, which run fastest on one thread (threads
+    contending on a few cores make them far slower; the re-timing and the sweeps limit BLAS to one
+    thread anyway, see :mod:`speedopt.blas`), so the thread pool OpenBLAS starts when numpy is
+    imported only costs: about 0.1 CPU s per run, a sixth of a short re-timing's start-up.  It
+    must happen before numpy is imported; sub-processes inherit it.
+    """
+    if "numpy" not in sys.modules and not any(os.environ.get(k) for k in BLAS_THREAD_ENV):
+        os.environ["OPENBLAS_NUM_THREADS"] = "1"
 
 
 def collect_for_one_job() -> None:
