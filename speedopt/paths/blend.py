@@ -20,9 +20,11 @@ flat representation (``_Seg``) and one join rule; split, each half would need th
 
 from __future__ import annotations
 
+import ctypes
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -427,15 +429,9 @@ def _line_join_table(t1: np.ndarray, t2: np.ndarray, la: np.ndarray, lb: np.ndar
         r = c2 / (2 * h)
         sweep = 2 * np.arctan2(h, along)
         centre = p0 + r[:, None] * n
-
-
-        def measured(j):  # 17 points along each arc, as _sample(segs, 17) takes them
-            phi = (r[j] * sweep[j])[:, None] * (np.arange(17) / 16.0)[None, :] * (1.0 / r[j])[:, None]
-            pts = centre[j, None, :] + r[j, None, None] * (np.cos(phi)[..., None] * -n[j, None, :]
-                                                           + np.sin(phi)[..., None] * t1[j, None, :])
-            return _tip_distance_many(pts, np.stack([p0[j], corner[j], p1[j]], axis=1))
-
-        dev = measured(slice(None)) if every_dev else 2.0 * r * np.sin(0.25 * sweep) ** 2  # r (1 - cos(sweep / 2))
+        geometry = (t1, t2, corner, d, r, sweep, centre, n)
+        dev = _measured(slice(None), *geometry) if every_dev else 2.0 * r * np.sin(0.25 * sweep) ** 2
+        # (the bound: r (1 - cos(sweep / 2)))
         sound = blend & (h > 1e-12 * np.sqrt(c2)) & np.isfinite(dev) & np.isfinite(centre).all(axis=1)
     verdict = np.where(sound, BLEND, SCALAR)
     verdict = np.where((angle > CUSP_ANGLE) | (np.isfinite(r) & (r < MIN_RADIUS)), CUSP, verdict)
@@ -443,18 +439,34 @@ def _line_join_table(t1: np.ndarray, t2: np.ndarray, la: np.ndarray, lb: np.ndar
     out = {"verdict": verdict, "d": d, "centre": centre, "n": n, "r": r, "sweep": sweep, "dev": dev}
     blends = (verdict == BLEND).nonzero()[0]
     if not every_dev and len(blends):
-        bound = dev[blends]
-        top = int(np.argmax(bound))
-
-        def max_dev() -> float:
-            reached = float(measured(blends[[top]])[0])
-            near = bound * (1.0 + 1e-9) + 1e-12 >= reached
-            near[top] = True
-            return float(measured(blends[near]).max())
-
+        top = int(np.argmax(dev[blends]))
         # (the slack covers the roundings of the bound and of the measurement: a picometre)
-        out["max_bound"], out["max_dev"] = float(bound[top]) * (1.0 + 1e-9) + 1e-12, max_dev
+        out["max_bound"] = float(dev[blends[top]]) * (1.0 + 1e-9) + 1e-12
+        out["max_dev"] = lambda: _largest_deviation(verdict, dev, top, geometry)
     return out
+
+
+def _measured(j, t1: np.ndarray, t2: np.ndarray, corner: np.ndarray, d: np.ndarray, r: np.ndarray,
+              sweep: np.ndarray, centre: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """The tip deviations of the blend arcs of joins ``j`` (an index or slice into the join
+    arrays of :func:`_line_join_table`), measured on 17 points along each arc, as
+    ``_sample(segs, 17)`` takes them, against the two lines."""
+    p0, p1 = corner[j] - d[j, None] * t1[j], corner[j] + d[j, None] * t2[j]
+    phi = (r[j] * sweep[j])[:, None] * (np.arange(17) / 16.0)[None, :] * (1.0 / r[j])[:, None]
+    pts = centre[j, None, :] + r[j, None, None] * (np.cos(phi)[..., None] * -n[j, None, :]
+                                                   + np.sin(phi)[..., None] * t1[j, None, :])
+    return _tip_distance_many(pts, np.stack([p0, corner[j], p1], axis=1))
+
+
+def _largest_deviation(verdict: np.ndarray, dev: np.ndarray, top: int, geometry: tuple) -> float:
+    """The largest measured deviation of the blends (``verdict`` BLEND) whose bound ``dev`` reaches
+    (within a picometre) the measurement of the blend of the largest bound (``top``-th blend)."""
+    blends = (verdict == BLEND).nonzero()[0]
+    bound = dev[blends]
+    reached = float(_measured(blends[[top]], *geometry)[0])
+    near = bound * (1.0 + 1e-9) + 1e-12 >= reached
+    near[top] = True
+    return float(_measured(blends[near], *geometry).max())
 
 
 def _line_joins(pairs: Sequence[tuple[_Seg, _Seg]], tolerance: float) -> list:
@@ -554,6 +566,129 @@ def _line_chain(moves: Sequence[Move], starts: np.ndarray, ends: np.ndarray, tol
                        starts[0].copy(), deviation_bound_m=bound)
 
 
+# The compiled line-chain blending (blend_kernel.c): the offsets (multiples of the number of moves
+# n) of its outputs in one float64 buffer, in the kernel's order; then the origin (4 values) and
+# the largest deviation bound.
+_OUT = dict(intervals=0, length=2, v=3, c=7, d=11, r=12, sweep=13, dev=14, centre=15, normal=19,
+            seg_length=23, seg_c=25, seg_e1=33, seg_e2=41, seg_v=49, seg_r=57, seg_rr=59, seg_phi0=61,
+            seg_omega=63, cusps=65, origin=67)
+_KERNEL_SOURCE = Path(__file__).with_name("blend_kernel.c")
+_KERNEL_STATE: list = []  # [library or None] once decided
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    from ..numeric import array_pointer
+
+    lib.line_chain.restype = ctypes.c_int
+    lib.line_chain.argtypes = [ctypes.c_long, array_pointer(np.float64), *[ctypes.c_double] * 6,
+                               array_pointer(np.float64), array_pointer(np.int8), array_pointer(np.int64)]
+    lib.trig.restype = None
+    lib.trig.argtypes = [ctypes.c_long, *[array_pointer(np.float64)] * 3]
+
+
+def blend_kernel() -> ctypes.CDLL | None:
+    """The compiled line-chain blending, or None: no C compiler, ``SPEEDOPT_BLEND_KERNEL=0``, or
+    its results are not the numpy reference's on this machine (:func:`compiled_blending_exact`).
+    Decided once per process."""
+    if not _KERNEL_STATE:
+        from ..numeric import CKernel
+
+        lib = CKernel(_KERNEL_SOURCE, "blend_kernel", "SPEEDOPT_BLEND_KERNEL", _declare,
+                      "numpy blends the corners").load()
+        _KERNEL_STATE.append(lib if lib is not None and compiled_blending_exact(lib) else None)
+    return _KERNEL_STATE[0]
+
+
+def compiled_blending_exact(lib: ctypes.CDLL) -> bool:
+    """Whether the kernel's blends are :func:`_line_chain`'s bit for bit here.  Its arithmetic is
+    numpy's operation by operation, but its tan, atan2 and sin are libm's, while numpy may use SIMD
+    versions of its own (e.g. on AVX-512 machines): checked on 3,000 values of each over the
+    ranges a join uses, and on random chains with straight, sharp, reversing and empty moves
+    (a few ms, once per process)."""
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.uniform(0.0, math.pi / 4, 1000), rng.uniform(0.0, 2 * math.pi, 1000),
+                        10.0 ** rng.uniform(-9, 0, 1000)])
+    y = rng.normal(size=len(x)) * 10.0 ** rng.uniform(-6, 0, len(x))
+    out = np.empty((3, len(x)))
+    lib.trig(len(x), x, y, out)
+    if not (np.array_equal(out[0], np.tan(x)) and np.array_equal(out[1], np.arctan2(y, x))
+            and np.array_equal(out[2], np.sin(x))):
+        return False
+    for n in (1, 2, 3, 9, 60, 150):
+        steps = rng.normal(size=(n, 4)) * 10.0 ** rng.uniform(-6, -2, size=(n, 1))
+        steps[rng.random(n) < 0.1] = 0.0  # moves without a length
+        turn, straight = rng.random(n - 1) < 0.2, rng.random(n - 1) < 0.2
+        steps[1:][turn] = -steps[:-1][turn] * rng.uniform(0.5, 2.0, size=(int(turn.sum()), 1))  # reversals
+        steps[1:][straight] = steps[:-1][straight] * (1 + 1e-9)  # (nearly) straight on
+        steps[:, 3] *= 0.1 / ROTATION_RADIUS  # theta, rad
+        points = np.concatenate([np.zeros((1, 4)), steps.cumsum(axis=0)])
+        moves = [_ProbeMove() for _ in range(n)]
+        want = _line_chain(moves, points[:-1] * _Q_SCALE, points[1:] * _Q_SCALE, DEFAULT_TOLERANCE, None)
+        got = _line_chain_compiled(lib, moves, np.concatenate([points[:-1], points[1:]], axis=1),
+                                   DEFAULT_TOLERANCE, None)
+        if not _same_path(want, got):
+            return False
+    return True
+
+
+class _ProbeMove:
+    """A straight move of the probe chains (what :func:`_line_chain` reads of a Move)."""
+
+    arc = None
+
+
+_Q_SCALE = np.array([1.0, 1.0, 1.0, ROTATION_RADIUS])  # (x, y, z, theta) -> q-space
+
+
+def _same_path(a: BlendedPath | None, b: BlendedPath | None) -> bool:
+    if a is None or b is None:
+        return a is None and b is None
+    arrays = ("kind", "seg_length", "_c", "_e1", "_e2", "_v", "_r", "_rr", "_phi0", "_omega", "intervals", "cusps")
+    return (all(np.array_equal(getattr(a, k), getattr(b, k)) for k in arrays)
+            and a.deviation_bound_m == b.deviation_bound_m and a.max_deviation_m == b.max_deviation_m)
+
+
+def _line_chain_compiled(lib: ctypes.CDLL, moves: Sequence[Move], points: np.ndarray, tolerance: float,
+                         file: str | None) -> BlendedPath | None:
+    """:func:`_line_chain` by the kernel: ``points`` (n, 8) each move's start and end (x, y, z m,
+    theta rad; scaled to q-space in place).  Raises ValueError where moves do not connect."""
+    n = len(moves)
+    out, small, counts = np.empty(67 * n + 5), np.empty(4 * n, np.int8), np.zeros(5, np.int64)
+    status = lib.line_chain(n, points, tolerance, ROTATION_RADIUS, _CONTINUITY_TOL, COLLINEAR_ANGLE, CUSP_ANGLE,
+                            MIN_RADIUS, out, small, counts)
+    if status == 1:
+        k = int(counts[4])
+        raise ValueError(f"moves at lines {moves[k].line} and {moves[k + 1].line} do not connect")
+    if status != 0:
+        return None
+    prims, m, n_cusps, top, _ = counts.tolist()
+    o = {k: v * n for k, v in _OUT.items()}
+
+    def rows(key: str, count: int, width: int = 1) -> np.ndarray:
+        part = out[o[key]:o[key] + count * width]
+        return part.reshape(count, width) if width > 1 else part
+
+    table = SegmentTable(small[n:n + m], rows("seg_length", m), rows("seg_c", m, 4), rows("seg_e1", m, 4),
+                         rows("seg_e2", m, 4), rows("seg_v", m, 4), rows("seg_r", m), rows("seg_rr", m),
+                         rows("seg_phi0", m), rows("seg_omega", m))
+    if top >= 0:
+        joins = prims - 1
+        v, c, ln = rows("v", prims, 4), rows("c", prims, 4), rows("length", prims)
+        verdict, dev = small[:joins], rows("dev", joins)
+        geometry = (v[:-1], v[1:], None, rows("d", joins), rows("r", joins), rows("sweep", joins),
+                    rows("centre", joins, 4), rows("normal", joins, 4))
+
+        def measure() -> float:
+            corner = c[:-1] + v[:-1] * ln[:-1, None]
+            return max(0.0, _largest_deviation(verdict, dev, top, (*geometry[:2], corner, *geometry[3:])))
+
+        max_dev, bound = measure, max(0.0, float(out[o["origin"] + 4]) * (1.0 + 1e-9) + 1e-12)
+    else:
+        max_dev, bound = 0.0, 0.0
+    return BlendedPath(table, moves, rows("intervals", n, 2), max_dev, rows("cusps", n_cusps), tolerance, file,
+                       out[o["origin"]:o["origin"] + 4], deviation_bound_m=bound)
+
+
 def blend_corners(moves: Sequence[Move], tolerance: float = DEFAULT_TOLERANCE, *,
                   file: str | None = None) -> BlendedPath:
     """Blend the corners of a continuous chain of moves into a C1 path (tolerance in m).
@@ -562,6 +697,10 @@ def blend_corners(moves: Sequence[Move], tolerance: float = DEFAULT_TOLERANCE, *
     ``tolerance`` of the corner and sets back at most half of each adjacent segment.  ``file``
     names the G-code for :meth:`BlendedPath.source`.
     """
+    if moves and not any(m.arc is not None for m in moves) and (lib := blend_kernel()) is not None:
+        points = np.array([(*m.start, m.theta_start, *m.end, m.theta_end) for m in moves], dtype=float)
+        path = _line_chain_compiled(lib, moves, points.reshape(-1, 8), tolerance, file)
+        return path if path is not None else _blend_moves(moves, tolerance, file)
     start = np.array([(*m.start, m.theta_start) for m in moves], dtype=float).reshape(-1, 4)
     end = np.array([(*m.end, m.theta_end) for m in moves], dtype=float).reshape(-1, 4)
     gap = (np.abs(end[:-1] - start[1:]) > _CONTINUITY_TOL).any(axis=1).nonzero()[0]
@@ -574,6 +713,11 @@ def blend_corners(moves: Sequence[Move], tolerance: float = DEFAULT_TOLERANCE, *
         path = _line_chain(moves, start, end, tolerance, file)
         if path is not None:
             return path
+    return _blend_moves(moves, tolerance, file)
+
+
+def _blend_moves(moves: Sequence[Move], tolerance: float, file: str | None) -> BlendedPath:
+    """:func:`blend_corners` move by move (arcs, and joins :func:`_line_chain` leaves to :func:`_blend_join`)."""
     segs = [_move_seg(m) for m in moves]
     prims = [k for k, sg in enumerate(segs) if sg is not None]
     blends: dict[int, tuple[float, list[_Seg]]] = {}  # keyed by the move before the join

@@ -341,15 +341,41 @@ def test_line_chains_in_arrays_are_the_move_by_move_path(seed, box_chains, monke
     # a join a few microradians from straight (found by the stream fuzzing): its bound needs no cancellation
     chains_.append(moves_of("G21\nG90\nM83\nG1 Z0.3 F3000\nG1 X0 Y0 F3000\nG1 X0.796242 Y0.604978 E0.050010\n"
                             "G1 X1.592485 Y1.209955 E0.050010")[-2:])
-    fast = [blend_corners(ch, TOL) for ch in chains_]
+    routes = []
+    if blend.blend_kernel() is not None:  # the compiled arrays (blend_kernel.c)
+        routes.append([blend_corners(ch, TOL) for ch in chains_])
+    monkeypatch.setattr(blend, "_KERNEL_STATE", [None])
+    routes.append([blend_corners(ch, TOL) for ch in chains_])  # numpy's arrays
     monkeypatch.setattr(blend, "_line_chain", lambda *args: None)
     slow = [blend_corners(ch, TOL) for ch in chains_]
-    for a, b in zip(fast, slow, strict=True):
-        for name in _TABLE:
-            assert np.array_equal(getattr(a, name), getattr(b, name)), name
-            assert getattr(a, name).dtype == getattr(b, name).dtype, name
-        assert a.max_deviation_m == b.max_deviation_m and a.length == b.length
-    assert sum(len(p.cusps) for p in fast) > 0 and sum(p.max_deviation_m > 0 for p in fast) > 0
+    for fast in routes:
+        for a, b in zip(fast, slow, strict=True):
+            for name in _TABLE:
+                assert np.array_equal(getattr(a, name), getattr(b, name)), name
+                assert getattr(a, name).dtype == getattr(b, name).dtype, name
+            assert a.max_deviation_m == b.max_deviation_m and a.length == b.length
+            assert a.deviation_bound_m >= a.max_deviation_m
+        assert sum(len(p.cusps) for p in fast) > 0 and sum(p.max_deviation_m > 0 for p in fast) > 0
+    if len(routes) == 2:  # the compiled route's bound is the numpy route's
+        assert [a.deviation_bound_m for a in routes[0]] == [b.deviation_bound_m for b in routes[1]]
+
+
+def test_the_compiled_blending_is_used_only_where_it_is_the_reference(tmp_path):
+    """The kernel passes its check against numpy here; a kernel that sums a dot product in
+    another order (numpy's einsum pairs the terms) fails it, and the numpy route is then used."""
+    import speedopt.paths.blend as blend
+    from speedopt.numeric import CKernel
+
+    if blend.blend_kernel() is None:
+        pytest.skip("no C compiler")
+    assert blend.compiled_blending_exact(blend.blend_kernel())
+    source = blend._KERNEL_SOURCE.read_text()
+    swapped = source.replace("return (p0 + p2) + (p1 + p3);", "return ((p0 + p1) + p2) + p3;")
+    assert swapped != source
+    (tmp_path / "blend_kernel.c").write_text(swapped)
+    wrong = CKernel(tmp_path / "blend_kernel.c", "blend_kernel_test_order", "SPEEDOPT_BLEND_KERNEL",
+                    blend._declare, "").load()
+    assert wrong is not None and not blend.compiled_blending_exact(wrong)
 
 
 @pytest.mark.parametrize("seed", range(3))
