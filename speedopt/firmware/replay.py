@@ -9,15 +9,21 @@ reports the time, the peak of each per drive, the share of the motion time durin
 is above each limit (each midpoint stands for its sub-step), and the velocity jumps at corners
 (Klipper changes direction instantly at a junction; the jump is |v_out - v_in|, mm/s).
 
+The samples and their tip states are computed by a small compiled loop (``replay_kernel.c``, the
+same operations as :func:`_samples` and :func:`_tip_states`, which are the reference and the
+fallback).
+
 The firmware plans in mm; the machine is SI: positions are converted at the boundary here, and
 ``offset`` (m) is added to G-code coordinates to get machine coordinates.
 """
 
 from __future__ import annotations
 
+import ctypes
 import math
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -137,6 +143,57 @@ def _tip_states(p: Plan, smp: dict[str, np.ndarray], offset: tuple[float, float,
             np.column_stack([acc, dth * smp["accel"]])]
 
 
+def _declare(lib: ctypes.CDLL) -> None:
+    from ..numeric import array_pointer
+
+    dp, lp = array_pointer(np.float64), array_pointer(np.int64)
+    lib.replay_samples.restype = None
+    lib.replay_samples.argtypes = [ctypes.c_long, *[dp] * 4, lp, lp, ctypes.c_long, dp, ctypes.c_long, *[dp] * 3,
+                                   *[ctypes.c_double] * 3, *[dp] * 4]
+
+
+_KERNEL_STATE: list = []  # [library or None] once tried
+
+
+def replay_kernel() -> ctypes.CDLL | None:
+    """The compiled sampling (``replay_kernel.c``), or None: no C compiler or
+    ``SPEEDOPT_REPLAY_KERNEL=0`` (then :func:`_samples` and :func:`_tip_states`)."""
+    if not _KERNEL_STATE:
+        from ..numeric import CKernel
+
+        _KERNEL_STATE.append(CKernel(Path(__file__).with_name("replay_kernel.c"), "replay_kernel",
+                                     "SPEEDOPT_REPLAY_KERNEL", _declare, "numpy samples the replay").load())
+    return _KERNEL_STATE[0]
+
+
+def _state_chunks(p: Plan, max_step: float, chunk: int, offset: tuple[float, float, float]
+                  ) -> Iterator[tuple[list[np.ndarray], np.ndarray]]:
+    """The tip states (:func:`_tip_states`) and weights of :func:`_sample_chunks`' pieces."""
+    lib = replay_kernel()
+    if lib is None:
+        for part in _sample_chunks(p, max_step, chunk):
+            yield _tip_states(p, part, offset), part["weight"]
+        return
+    ph = _phases(p, max_step)
+    ends = (ph["n"] + 2).cumsum()
+    t = p.moves
+    tables = [np.ascontiguousarray(a, dtype=float) for a in (t.start, p.axes_r, t.theta, p.move_d)]
+    start, axes_r, theta, move_d = tables
+    columns = [np.ascontiguousarray(ph[key], dtype=float) for key in ("dt", "v0", "acc", "d0")]
+    move, nmid = (np.ascontiguousarray(ph[key], dtype=np.int64) for key in ("move", "n"))
+    off = [float(v) for v in offset]
+    lo = 0
+    while lo < len(ends):
+        before = int(ends[lo - 1]) if lo else 0
+        hi = max(lo + 1, int(ends.searchsorted(before + chunk, side="right")))
+        n = int(ends[hi - 1]) - before
+        tips, weight = [np.empty((n, 4)) for _ in range(3)], np.empty(n)
+        lib.replay_samples(hi - lo, *(c[lo:hi] for c in columns), move[lo:hi], nmid[lo:hi], start.shape[1], start,
+                           axes_r.shape[1], axes_r, theta, move_d, *off, *tips, weight)
+        yield tips, weight
+        lo = hi
+
+
 def corner_jumps(p: Plan) -> np.ndarray:
     """|v_in - v_out| (mm/s) at every junction of two kinematic moves that the firmware does not stop at."""
     kin = p.kinematic
@@ -157,9 +214,9 @@ def replay_plan(p: Plan, machine: Machine | None = None, limits: Limits | None =
     peaks = {name: np.zeros(4) for name in LIMIT_NAMES}
     above = {name: 0.0 for name in LIMIT_NAMES}
     tol = 1e-9
-    for part in _sample_chunks(p, max_step, CHUNK):
-        n += len(part["move"])
-        pose = pose_from_tip(machine, _tip_states(p, part, offset))
+    for tips, weight in _state_chunks(p, max_step, CHUNK, offset):
+        n += len(weight)
+        pose = pose_from_tip(machine, tips)
         out = dyn.drives(*pose)
         force, velocity = np.abs(out["f"]), np.abs(out["qd"])
         vals = {"force": force, "power": force * velocity, "velocity": velocity,  # (|f qd| = |f| |qd| exactly)
@@ -177,7 +234,7 @@ def replay_plan(p: Plan, machine: Machine | None = None, limits: Limits | None =
             if lim is not None:
                 over = row_any(v > lim * (1 + tol))
                 if over.any():
-                    above[name] += float(part["weight"][over].sum())
+                    above[name] += float(weight[over].sum())
     motion = p.motion_time
     jumps = corner_jumps(p)
     lim = {name: getattr(limits, name) for name in LIMIT_NAMES}

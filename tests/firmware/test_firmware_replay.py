@@ -139,3 +139,38 @@ def test_table_is_the_same_without_the_readers_shared_positions():
         for name in ("start", "end", "theta", "speed", "max_velocity", "accel", "junction_deviation",
                      "smoothing_accel", "stop_before", "line"):
             np.testing.assert_array_equal(getattr(shared, name), getattr(fresh, name))
+
+
+@pytest.mark.parametrize("chunk", [20_000, 37])
+def test_compiled_sampling_is_the_numpy_sampling(monkeypatch, chunk):
+    """The compiled sampling (replay_kernel.c) gives the tip states and weights of _samples and
+    _tip_states bit for bit (signs of zeros included), in pieces or in one, on moves that turn A,
+    extrude only, and reverse, with an offset; the replay's figures are then the same too."""
+    import speedopt.firmware.replay as replay
+    from speedopt.retime import RetimeOptions
+
+    if replay.replay_kernel() is None:
+        pytest.skip("no C compiler")
+    rng = np.random.default_rng(3)
+    lines = ["G21", "G90", "M83", "G1 X0 Y0 Z0.3 F6000"]
+    for i in range(60):
+        x, y = rng.uniform(-20, 20, size=2)
+        lines.append(f"G1 X{x:.3f} Y{y:.3f} A{rng.uniform(-5, 5) if i % 3 == 0 else 0:.3f} E{rng.uniform(0, 1):.4f} "
+                     f"F{rng.uniform(600, 12000):.0f}")
+        if i % 10 == 0:
+            lines.append("G1 E-0.8 F2400")  # extrude only
+    p = plan(moves_from_items(parse_gcode(lines, "a.gcode"), KlipperSettings(max_accel=20000.0)))
+    offset = (0.001, -0.0025, 0.0)
+    monkeypatch.setattr(replay, "CHUNK", chunk)
+    compiled = list(replay._state_chunks(p, replay.MAX_STEP, chunk, offset))
+    opts = RetimeOptions()
+    fast = replay.replay_plan(p, opts.machine, opts.limits, offset)
+    monkeypatch.setattr(replay, "_KERNEL_STATE", [None])
+    reference = list(replay._state_chunks(p, replay.MAX_STEP, chunk, offset))
+    assert len(compiled) == len(reference) >= (1 if chunk > 1000 else 5)
+    for (tips, weight), (ref_tips, ref_weight) in zip(compiled, reference, strict=True):
+        assert np.array_equal(weight, ref_weight)
+        for a, b in zip(tips, ref_tips, strict=True):
+            assert a.shape == b.shape and np.array_equal(a, b) and np.array_equal(np.signbit(a), np.signbit(b))
+    assert np.ptp(np.concatenate([t[0][:, 3] for t, _ in compiled])) > 0  # A turned
+    assert fast.as_json() == replay.replay_plan(p, opts.machine, opts.limits, offset).as_json()
