@@ -7,11 +7,15 @@ from dataclasses import fields
 import numpy as np
 import pytest
 
+from speedopt.arrays import clip, row_sums, union
+from speedopt.errors import TimingError
 from speedopt.gcode import Move, parse_gcode
 from speedopt.kinematics import pose_from_tip
+from speedopt.paths import paper_helix
 from speedopt.paths.blend import blend_corners
 from speedopt.timing import default_limits
 from speedopt.timing.grid import (
+    GRID_TURN,
     LEFT_EPS,
     PathGrid,
     left_rows,
@@ -19,8 +23,10 @@ from speedopt.timing.grid import (
     path_grid,
     path_grid_pair,
     path_grid_sides,
+    refine_by_turning,
 )
 from speedopt.timing.statics import UnreachableError
+from speedopt.timing.topp import _check_moves, _reversals, reversal_flags
 from speedopt.timing.windows import WindowedTiming, WindowSettings
 
 
@@ -76,3 +82,55 @@ def test_windows_name_the_first_unreachable_move(machine):
             pass
     assert e.value.line == 4 + 9 and "printable region" in str(e.value)  # moves from line 4 on
     assert timing.windows_solved >= 3  # the windows before it were timed
+
+
+def _refined_with_masked_division(path, s, max_turn):
+    """refine_by_turning's turning angles as first written (every row through the masked division)."""
+    d = path.evaluate(s, 1)[:, :3]
+    norm = np.sqrt(row_sums(d * d))[:, None]
+    u = np.divide(d, norm, out=np.zeros_like(d), where=norm > 0)
+    turn = np.arccos(clip(row_sums(u[1:] * u[:-1]), -1.0, 1.0))
+    turn[(norm[1:, 0] == 0) | (norm[:-1, 0] == 0)] = 0.0
+    return np.maximum(np.ceil(turn / max_turn).astype(int) - 1, 0)
+
+
+@pytest.mark.parametrize("a_only", [False, True])
+def test_refine_by_turning_is_the_masked_division(a_only):
+    # with every tangent non-zero the division is unmasked: the same points, bit for bit; an
+    # A-only move (zero tip tangent) goes the masked way and adds no points there
+    text = ["G90", "G21", "G1 X0 Y0 Z20 F3000", "G1 X10 Y0 Z20", "G1 X10 Y10 Z20"]
+    if a_only:
+        text.append("G1 A5")
+    text += ["G1 X0 Y10 Z20", "G1 X3 Y2 Z20"]
+    moves = [m for m in parse_gcode(text) if isinstance(m, Move)][1:]
+    path = blend_corners(moves, 0.02e-3)
+    s = union(np.linspace(0.0, path.length, 300), path.breakpoints())
+    assert (np.linalg.norm(path.evaluate(s, 1)[:, :3], axis=1) == 0).any() == a_only
+    extra = _refined_with_masked_division(path, s, GRID_TURN)
+    assert extra.any()
+    idx = (extra > 0).nonzero()[0]
+    reps = extra[idx]
+    base = idx.repeat(reps)
+    step = np.arange(len(base)) - (np.cumsum(reps) - reps).repeat(reps) + 1
+    new = s[base] + step / (reps + 1).repeat(reps) * (s[base + 1] - s[base])
+    assert np.array_equal(refine_by_turning(path, s, GRID_TURN), union(s, new))
+
+
+def test_stacked_reversal_flags_are_each_grids():
+    rng = np.random.default_rng(3)
+    k = rng.normal(size=(2, 60, 4))
+    k[0, 10:14, 1] = 0.0
+    k[1, 30, 2] = 1e-12
+    k[1, 40, 3] = np.nan
+    both = _reversals(k)
+    for i in range(2):
+        assert np.array_equal(both[i], reversal_flags(k[i]).astype(bool))
+    assert both[0, 10:14, 1].all() and both[1, 30, 2]
+
+
+def test_still_intervals_are_found_where_two_still_points_meet():
+    s = np.array([0.0, 1e-3, 1e-3, 2e-3, 3e-3])
+    _check_moves(s, np.array([0.0, 1.0, 0.0, 1.0, 0.0]), paper_helix())  # no two still points in a row
+    _check_moves(s, np.array([1.0, 0.0, 0.0, 1.0, 0.0]), paper_helix())  # two, but no length between
+    with pytest.raises(TimingError, match="zero on both ends"):
+        _check_moves(s, np.array([1.0, 1.0, 0.0, 0.0, 1.0]), paper_helix())
