@@ -62,7 +62,6 @@ from .grid import (
     path_grid_sides,
     rest_midpoints,
     velocity_bound_rows,
-    velocity_bound_x,
 )
 from .kernel import DONE, load_kernel, topp_passes
 from .laws import GridLaw
@@ -717,9 +716,10 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     # row is worked out on those rows only: the same values as on the whole left grid.
     n = grid.n
     left_jump_k = both.k[n:]  # the left grid's rates at the joins
-    xbound = velocity_bound_x(grid, limits.velocity, SPEED_CAP**2)
+    bound = velocity_bound_rows(both.k, limits.velocity, SPEED_CAP**2)  # both sides' at once (row by row)
+    xbound = bound[:n]
     if len(jumps):
-        xbound[jumps] = np.minimum(xbound[jumps], velocity_bound_rows(left_jump_k, limits.velocity, SPEED_CAP**2))
+        xbound[jumps] = np.minimum(xbound[jumps], bound[n:])
     if xcap is not None:
         xbound = np.minimum(xbound, xcap)
     # A forced stop gets a bound a rounding above 0: with exactly 0, toppra's backward pass can
