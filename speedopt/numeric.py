@@ -112,6 +112,40 @@ def cached_library(source: bytes, name: str, flags: Sequence[str], key: bytes = 
 KERNEL_FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")  # hand-written kernels: no FMA either
 
 
+def checked_once(name: str, check: Callable[[], bool], key: bytes = b"") -> bool:
+    """``check()`` (does a compiled routine agree with its numpy reference here?) run once per
+    machine, not once per process: its verdict is kept in the cache directory under a hash of
+    ``name``, ``key`` (e.g. the routine's library, which names its source's hash) and what the
+    verdict depends on besides: numpy's version and the processor features numpy dispatches on
+    (numpy picks SIMD versions of its functions by them), the C library's version (libm), the
+    platform and Python.  Without a writable cache it runs in every process."""
+    import platform
+    import sys
+
+    try:
+        features = sorted(k for k, v in np._core._multiarray_umath.__cpu_features__.items() if v)
+    except AttributeError:  # (numpy without the table: the processor as the OS names it)
+        features = [platform.processor()]
+    identity = repr((name, np.__version__, features, platform.libc_ver(), platform.machine(), sys.version))
+    digest = hashlib.sha256(identity.encode() + key).hexdigest()[:20]
+    marker = cache_dir() / f"{name}-{digest}.checked"
+    try:
+        verdict = marker.read_text("ascii")
+        if verdict in ("same", "differs"):
+            return verdict == "same"
+    except OSError:
+        pass
+    same = bool(check())
+    try:
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        staged = marker.with_suffix(f".{os.getpid()}.tmp")
+        staged.write_text("same" if same else "differs", "ascii")
+        os.replace(staged, marker)  # atomic: concurrent processes see all or nothing
+    except OSError:
+        pass
+    return same
+
+
 def kernel_switched_on(variable: str) -> bool:
     """False when the environment ``variable`` says 0/no/off/never (the reference code is used)."""
     return os.environ.get(variable, "1").strip().lower() not in ("0", "false", "no", "off", "never")

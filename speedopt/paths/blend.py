@@ -589,13 +589,15 @@ def _declare(lib: ctypes.CDLL) -> None:
 def blend_kernel() -> ctypes.CDLL | None:
     """The compiled line-chain blending, or None: no C compiler, ``SPEEDOPT_BLEND_KERNEL=0``, or
     its results are not the numpy reference's on this machine (:func:`compiled_blending_exact`).
-    Decided once per process."""
+    Decided once per process (the check itself runs once per machine)."""
     if not _KERNEL_STATE:
-        from ..numeric import CKernel
+        from ..numeric import CKernel, checked_once
 
         lib = CKernel(_KERNEL_SOURCE, "blend_kernel", "SPEEDOPT_BLEND_KERNEL", _declare,
                       "numpy blends the corners").load()
-        _KERNEL_STATE.append(lib if lib is not None and compiled_blending_exact(lib) else None)
+        exact = lib is not None and checked_once("blend_kernel", lambda: compiled_blending_exact(lib),
+                                                 _KERNEL_SOURCE.read_bytes())
+        _KERNEL_STATE.append(lib if exact else None)
     return _KERNEL_STATE[0]
 
 
@@ -604,7 +606,7 @@ def compiled_blending_exact(lib: ctypes.CDLL) -> bool:
     numpy's operation by operation, but its tan, atan2 and sin are libm's, while numpy may use SIMD
     versions of its own (e.g. on AVX-512 machines): checked on 3,000 values of each over the
     ranges a join uses, and on random chains with straight, sharp, reversing and empty moves
-    (a few ms, once per process)."""
+    (a few ms, once per machine: :func:`speedopt.numeric.checked_once`)."""
     rng = np.random.default_rng(0)
     x = np.concatenate([rng.uniform(0.0, math.pi / 4, 1000), rng.uniform(0.0, 2 * math.pi, 1000),
                         10.0 ** rng.uniform(-9, 0, 1000)])

@@ -237,3 +237,27 @@ def test_data_address_of_writable_and_read_only_arrays():
     frozen = a[1:].copy()
     frozen.flags.writeable = False
     assert data_address(frozen) == frozen.ctypes.data
+
+
+def test_a_check_runs_once_per_machine_and_its_verdict_is_kept(tmp_path, monkeypatch):
+    """checked_once keeps each verdict (agrees or not) in the cache, keyed by the name and key;
+    without a writable cache the check runs every time."""
+    from speedopt.numeric import checked_once
+
+    monkeypatch.setenv("SPEEDOPT_CACHE", str(tmp_path / "cache"))
+    calls = []
+
+    def check(verdict):
+        def run():
+            calls.append(verdict)
+            return verdict
+        return run
+
+    assert checked_once("probe", check(True), b"v1") and checked_once("probe", check(False), b"v1")
+    assert not checked_once("probe", check(False), b"v2") and not checked_once("probe", check(True), b"v2")
+    assert not checked_once("other", check(False), b"v1")
+    assert calls == [True, False, False]
+    assert sorted(p.read_text() for p in (tmp_path / "cache").glob("*.checked")) == ["differs", "differs", "same"]
+    (tmp_path / "file").write_text("")
+    monkeypatch.setenv("SPEEDOPT_CACHE", str(tmp_path / "file" / "cache"))  # cannot be created
+    assert checked_once("probe", check(True)) and checked_once("probe", check(True)) and len(calls) == 5
