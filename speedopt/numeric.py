@@ -21,8 +21,10 @@
   results do not change; only the speed does (about 10x).  The shared library is cached on disk
   under its source's hash (``$SPEEDOPT_CACHE`` or ``$XDG_CACHE_HOME/speedopt``), so a machine is
   compiled once, ever, and a Function whose library is in the cache uses it from its first
-  evaluation (generating the source to find it costs a few hundredths of a second).  Without a
-  working compiler the virtual machine is used.
+  evaluation.  The libraries are recorded under a hash of the serialized Function
+  (:func:`function_key`), so a later process finds them without generating their C again (that
+  cost 5-20 ms per Function, about 0.1 s per re-timing).  Without a working compiler the
+  virtual machine is used.
 
 ``SPEEDOPT_JIT``: ``auto`` (default, as above), ``1`` (compile before the first evaluation) or
 ``0`` (never compile).  Symbolic code stays in the modules that build the Functions.
@@ -213,6 +215,47 @@ class CKernel:
             return self.loaded[0]
 
 
+def function_key(fn: ca.Function) -> str:
+    """A name for what the code generated from ``fn`` depends on: the Function itself (its
+    serialized form), CasADi's version and this module's source (:func:`pairs_source`), hashed.
+    Finding a Function's libraries by it costs one serialization (1-3 ms) instead of generating
+    their C (5-20 ms per Function, every process)."""
+    if not _MODULE_DIGEST:
+        _MODULE_DIGEST.append(hashlib.sha256(Path(__file__).read_bytes() + ca.__version__.encode()).digest())
+    return hashlib.sha256(fn.serialize().encode() + _MODULE_DIGEST[0]).hexdigest()[:24]
+
+
+_MODULE_DIGEST: list[bytes] = []  # [this module's source and CasADi's version, hashed] once computed
+
+
+def _known_library(fn: ca.Function, key: str, kind: str) -> Path | str | None:
+    """The library of ``kind`` ("casadi" or "pairs") recorded for ``fn`` under ``key``; "none"
+    where none can be made (pairs_source does not write the Function); None if not recorded or
+    the library is gone."""
+    try:
+        name = (cache_dir() / f"{fn.name()}-{key}.{kind}").read_text("utf-8").strip()
+    except OSError:
+        return None
+    if name == "none":
+        return name
+    target = cache_dir() / name
+    return target if name and "/" not in name and target.exists() else None
+
+
+def _record_library(fn: ca.Function, key: str, kind: str, target: Path | None) -> None:
+    """Record ``target`` (a library in the cache directory; None: none can be made) for
+    :func:`_known_library`; nothing where the cache is not writable."""
+    if target is not None and target.parent != cache_dir():
+        return  # (built outside the cache: not kept)
+    record = cache_dir() / f"{fn.name()}-{key}.{kind}"
+    try:
+        staged = record.with_suffix(f".{os.getpid()}.tmp")
+        staged.write_text("none" if target is None else target.name, "utf-8")
+        os.replace(staged, record)  # atomic: concurrent processes see all or nothing
+    except OSError:
+        pass
+
+
 def compiled_library(fn: ca.Function, build: bool = True) -> Path | None:
     """The shared library of ``fn`` generated as C and compiled (or found in the cache); None if
     it is not in the cache and not ``build``.  Raises CompileError."""
@@ -376,12 +419,12 @@ def pairs_source(fn: ca.Function, name: str) -> bytes | None:
 
 
 class _PairsCall(_DirectCall):
-    """``fn`` as :func:`pairs_source`'s code, compiled (and cached) like the kernels."""
+    """``fn`` as :func:`pairs_source`'s code, compiled (and cached) like the kernels: ``library``."""
 
-    def __init__(self, fn: ca.Function, source: bytes):
+    def __init__(self, fn: ca.Function, library: Path):
         super().__init__(fn)
         name = f"{fn.name()}_pairs"
-        self._lib = ctypes.CDLL(str(cached_library(source, name, KERNEL_FLAGS)))
+        self._lib = ctypes.CDLL(str(library))
         self._entry = getattr(self._lib, name)
         self._entry.restype = ctypes.c_int
         self._entry.argtypes = [ctypes.c_int64, *[ctypes.c_void_p] * 4]
@@ -418,6 +461,7 @@ class BatchEvaluator:
         self._bound: dict[int, _Bound] = {}
         self._direct: _DirectCall | None = None
         self.pairs = pairs  # the compiled Function as pairs_source's code where it can be
+        self._key: str | None = None  # function_key, once needed
         self._lock = threading.Lock()
         # Output i's nonzero t sits at (row, col) of a (rows, cols) state: its flat C-order index.
         self._scatter = []
@@ -444,10 +488,17 @@ class BatchEvaluator:
                 self._compile()
 
     def _compile(self, build: bool = True) -> None:
-        """Compile (or load from the cache); with ``build`` False only load, and try once more later."""
+        """Compile (or load from the cache); with ``build`` False only load, and try once more later.
+        The libraries found are recorded under the Function's :func:`function_key`, so that a
+        later process finds them without generating their code again."""
         self.mode = "done" if build else "auto-tried"  # one attempt to build only
         try:
-            target = compiled_library(self.fn, build)
+            self._key = self._key or function_key(self.fn)
+            target = _known_library(self.fn, self._key, "casadi")
+            if not isinstance(target, Path):
+                target = compiled_library(self.fn, build)
+                if target is not None:
+                    _record_library(self.fn, self._key, "casadi", target)
             fn = None if target is None else _external(self.fn, target)
         except CompileError as exc:
             self.mode = "done"
@@ -465,10 +516,11 @@ class BatchEvaluator:
         where the kernel is off or neither works (Function.map is used)."""
         if not EVAL_ROWS.enabled():  # (SPEEDOPT_EVAL_KERNEL=0 switches both off)
             return None
-        source = pairs_source(self.fn, f"{self.fn.name()}_pairs") if self.pairs else None
-        if source is not None:
+        if self.pairs:
             try:
-                return _PairsCall(self.fn, source)
+                library = self._pairs_library()
+                if library is not None:
+                    return _PairsCall(self.fn, library)
             except (OSError, AttributeError, CompileError) as exc:
                 log.info("%s: two states at a time failed (%s), one at a time instead", self.fn.name(), exc)
         rows = EVAL_ROWS.load()
@@ -479,6 +531,19 @@ class BatchEvaluator:
         except (OSError, AttributeError, CompileError) as exc:
             log.info("%s: %s, Function.map is used", self.fn.name(), exc)
             return None
+
+    def _pairs_library(self) -> Path | None:
+        """:func:`pairs_source`'s library for the Function (found by its key, else written and
+        compiled, and recorded); None where pairs_source does not write it.  Raises CompileError."""
+        known = _known_library(self.fn, self._key, "pairs")
+        if isinstance(known, Path):
+            return known
+        if known == "none":
+            return None
+        source = pairs_source(self.fn, f"{self.fn.name()}_pairs")
+        library = None if source is None else cached_library(source, f"{self.fn.name()}_pairs", KERNEL_FLAGS)
+        _record_library(self.fn, self._key, "pairs", library)
+        return library
 
     def _chunks(self, n: int) -> list[tuple[int, int, int]]:
         """(start, count, mapped size) covering n states: powers of two, the last one padded."""

@@ -261,3 +261,36 @@ def test_a_check_runs_once_per_machine_and_its_verdict_is_kept(tmp_path, monkeyp
     (tmp_path / "file").write_text("")
     monkeypatch.setenv("SPEEDOPT_CACHE", str(tmp_path / "file" / "cache"))  # cannot be created
     assert checked_once("probe", check(True)) and checked_once("probe", check(True)) and len(calls) == 5
+
+
+def test_a_later_process_finds_the_libraries_by_the_functions_key(machine, states, tmp_path, monkeypatch):
+    """Once compiled, a Function's libraries (CasADi's code and the two-states-at-a-time code)
+    are found by its function_key without generating their code again, with the same results;
+    a record whose library is gone, or another Function, generates it anew."""
+    import speedopt.numeric as numeric
+
+    monkeypatch.setenv("SPEEDOPT_CACHE", str(tmp_path))
+    fn = dynamics_for(machine, jit=False).drive_states
+    first = BatchEvaluator(fn, "always")
+    if not first.compiled:
+        pytest.skip("no working C compiler")
+    reference = first(*states)
+    assert {p.suffix for p in tmp_path.glob(f"drive_states-{numeric.function_key(fn)}.*")} == {".casadi", ".pairs"}
+
+    def no_code(*args, **kwargs):
+        raise AssertionError("code generated again")
+
+    with monkeypatch.context() as m:
+        m.setattr(numeric, "compiled_library", no_code)
+        m.setattr(numeric, "pairs_source", no_code)
+        later = BatchEvaluator(fn, "auto")
+        out = later(*states)
+        assert later.compiled and isinstance(later._direct, numeric._PairsCall)
+        assert all(np.array_equal(a, b) for a, b in zip(out, reference, strict=True))
+        with pytest.raises(AssertionError, match="generated again"):
+            BatchEvaluator(dynamics_for(machine, jit=False).inverse_dynamics, "always")
+    pairs = next(tmp_path.glob("drive_states_pairs-*.so"))
+    pairs.unlink()  # the record now names a missing library: made again
+    again = BatchEvaluator(fn, "always")
+    assert isinstance(again._direct, numeric._PairsCall) and pairs.exists()
+    assert all(np.array_equal(a, b) for a, b in zip(again(*states), reference, strict=True))
