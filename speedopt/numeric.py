@@ -228,12 +228,12 @@ def function_key(fn: ca.Function) -> str:
 _MODULE_DIGEST: list[bytes] = []  # [this module's source and CasADi's version, hashed] once computed
 
 
-def _known_library(fn: ca.Function, key: str, kind: str) -> Path | str | None:
-    """The library of ``kind`` ("casadi" or "pairs") recorded for ``fn`` under ``key``; "none"
-    where none can be made (pairs_source does not write the Function); None if not recorded or
-    the library is gone."""
+def _known_library(fn: ca.Function | str, key: str, kind: str) -> Path | str | None:
+    """The library of ``kind`` ("casadi" or "pairs") recorded for ``fn`` (or its name) under
+    ``key``; "none" where none can be made (pairs_source does not write the Function); None if
+    not recorded or the library is gone."""
     try:
-        name = (cache_dir() / f"{fn.name()}-{key}.{kind}").read_text("utf-8").strip()
+        name = (cache_dir() / f"{fn if isinstance(fn, str) else fn.name()}-{key}.{kind}").read_text("utf-8").strip()
     except OSError:
         return None
     if name == "none":
@@ -277,9 +277,9 @@ def compile_function(fn: ca.Function, build: bool = True) -> ca.Function | None:
     return _external(fn, target)
 
 
-def _external(fn: ca.Function, target: Path) -> ca.Function:
+def _external(fn: ca.Function, target: Path, name: str | None = None) -> ca.Function:
     try:
-        return ca.external(fn.name(), str(target))
+        return ca.external(name or fn.name(), str(target))
     except RuntimeError as exc:
         raise CompileError(f"loading {target} failed: {exc}") from None
 
@@ -447,6 +447,29 @@ class _Bound:
             self.buffer.set_res(i, memoryview(a))
 
 
+def recorded_evaluator(name: str, key: str, mode: str | None = None) -> BatchEvaluator | None:
+    """A :class:`BatchEvaluator` of the Function ``name`` whose :func:`function_key` is ``key``,
+    made from its compiled libraries alone (recorded by an earlier process), without the symbolic
+    Function; None where they are not all recorded or the mode never compiles.  The same code, so
+    the same results, without building the Function (the dynamics' take about 0.15 s)."""
+    mode = mode or jit_mode()
+    if mode == "never":
+        return None
+    casadi = _known_library(name, key, "casadi")
+    pairs = _known_library(name, key, "pairs") if EVAL_ROWS.enabled() else "none"
+    if not isinstance(casadi, Path) or pairs is None:
+        return None
+    try:
+        fn = _external(ca.Function(), casadi, name)
+        ev = BatchEvaluator(fn, "done")
+        ev._key, ev.compiled = key, True
+        ev._direct = _PairsCall(fn, pairs) if isinstance(pairs, Path) else ev._rows_call(casadi)
+    except (OSError, AttributeError, CompileError, RuntimeError) as exc:
+        log.info("%s: its recorded libraries cannot be loaded (%s); it is built instead", name, exc)
+        return None
+    return ev
+
+
 class BatchEvaluator:
     """Evaluate one CasADi Function on many states; see the module docstring."""
 
@@ -523,6 +546,10 @@ class BatchEvaluator:
                     return _PairsCall(self.fn, library)
             except (OSError, AttributeError, CompileError) as exc:
                 log.info("%s: two states at a time failed (%s), one at a time instead", self.fn.name(), exc)
+        return self._rows_call(target)
+
+    def _rows_call(self, target: Path) -> _DirectCall | None:
+        """CasADi's library ``target`` called state by state (``eval_rows.c``); None where that fails."""
         rows = EVAL_ROWS.load()
         if rows is None:
             return None

@@ -17,20 +17,27 @@
 * ``evaluate(fn, *arrays)``: numeric evaluation of N states at once (arrays of shape (N, n)),
   mapped, copy-free and compiled once it pays (:mod:`speedopt.numeric`).
 
-The Functions themselves stay symbolic (the NLP embeds them).  Everything is SI.  The dynamics
-know nothing of paths or solvers.
+The Functions themselves stay symbolic, each built on first use (building all five takes about
+0.15 s).  Their numeric evaluation needs none of them where an earlier process compiled them for
+the same machine and the same code: :class:`FunctionRecords` keeps which compiled code belongs
+to which Function, and :meth:`Dynamics.evaluator` loads it directly.  Everything is SI.  The
+dynamics know nothing of paths or solvers.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
 from collections.abc import Sequence
 from functools import lru_cache
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
 from ..machine import Machine, machine_memo
-from ..numeric import BatchEvaluator, jit_mode
+from ..numeric import BatchEvaluator, cache_dir, function_key, jit_mode, recorded_evaluator
 from .newton_euler import build_newton_euler
 from .virtual_work import build_virtual_work
 
@@ -38,7 +45,67 @@ DRIVE_STATES = ("f", "q", "qd", "qdd")  # what a limit check reads: forces, driv
 # What at_three_rates gives of each rate set: all four of the first, fewer of the others.
 THREE_RATES = (("f_rigid", "normal", "qd", "qdd"), ("f_rigid", "normal"), ("normal",))
 
+FUNCTIONS = ("newton_euler", "drive_states", "inverse_dynamics", "path_coefficients", "three_rates")
+
 __all__ = ["Dynamics", "dynamics_for", "build_newton_euler", "build_virtual_work"]
+
+
+class FunctionRecords:
+    """Which :func:`~speedopt.numeric.function_key` each of a machine's Functions has, kept in
+    the cache directory for later processes, under a hash of the machine (its repr: every field,
+    floats exactly) and of what builds its Functions: CasADi's version and the size and
+    modification time of every module of this package (the way Python checks its bytecode
+    caches), so that any change of the code is a new record.  A process that finds a record
+    evaluates the Function from its compiled code without building it."""
+
+    def __init__(self, machine: Machine):
+        self.machine = machine
+        self._path: Path | None = None
+        self._keys: dict[str, str] | None = None
+
+    def path(self) -> Path:
+        if self._path is None:
+            package = Path(__file__).resolve().parent.parent
+            parts = [repr(self.machine), ca.__version__]
+            for folder, dirs, files in os.walk(package):
+                dirs[:] = sorted(d for d in dirs if d != "__pycache__")
+                for name in sorted(files):
+                    if name.endswith(".py"):
+                        st = os.stat(os.path.join(folder, name))
+                        parts.append(f"{os.path.relpath(os.path.join(folder, name), package)}:{st.st_size}:"
+                                     f"{st.st_mtime_ns}")
+            digest = hashlib.sha256("\n".join(parts).encode()).hexdigest()[:24]
+            self._path = cache_dir() / f"dynamics-{digest}.json"
+        return self._path
+
+    def _read(self) -> dict[str, str]:
+        if self._keys is None:
+            try:
+                keys = json.loads(self.path().read_text("utf-8"))
+                self._keys = {k: v for k, v in keys.items() if isinstance(k, str) and isinstance(v, str)}
+            except (OSError, ValueError, AttributeError):
+                self._keys = {}
+        return self._keys
+
+    def key(self, name: str) -> str | None:
+        """The recorded function key of the Function ``name`` (None: not recorded)."""
+        return self._read().get(name)
+
+    def note(self, name: str, fn: ca.Function) -> None:
+        """Record ``fn``'s key (nothing where the cache is not writable)."""
+        keys = self._read()
+        key = function_key(fn)
+        if keys.get(name) == key:
+            return
+        keys[name] = key
+        try:
+            target = self.path()
+            target.parent.mkdir(parents=True, exist_ok=True)
+            staged = target.with_suffix(f".{os.getpid()}.tmp")
+            staged.write_text(json.dumps(keys, sort_keys=True), "utf-8")
+            os.replace(staged, target)  # atomic: concurrent processes see all or nothing
+        except OSError:
+            pass
 
 
 class Dynamics:
@@ -50,24 +117,70 @@ class Dynamics:
 
     def __init__(self, machine: Machine, jit: str = "auto"):
         self.machine = machine
-        ne = build_newton_euler(machine)
-        p, pd, pdd = (ca.SX.sym(n, 4) for n in ("p", "pd", "pdd"))
-        self.newton_euler = ne
-        self.inverse_dynamics = ca.Function("inverse_dynamics", [p, pd, pdd], [ne(p, pd, pdd)[0]],
-                                            ["p", "pd", "pdd"], ["f"])
-        out = dict(zip(ne.name_out(), ne(p, pd, pdd)))
-        self.drive_states = ca.Function("drive_states", [p, pd, pdd], [out[k] for k in DRIVE_STATES],
-                                        ["p", "pd", "pdd"], list(DRIVE_STATES))
-        self.path_coefficients = _build_path_coefficients(ne)
-        self.three_rates = _build_three_rates(ne)
         self.jit = jit
         self._evaluators: dict[str, BatchEvaluator] = {}
+        self._functions: dict[str, ca.Function] = {}
+        self._records = FunctionRecords(machine)
 
-    def evaluator(self, fn: ca.Function) -> BatchEvaluator:
-        """The (cached) :class:`~speedopt.numeric.BatchEvaluator` of one of this machine's Functions."""
-        ev = self._evaluators.get(fn.name())
+    # The symbolic Functions, each built on first use (the numeric evaluation of a process that
+    # finds their compiled code recorded does not need them: see evaluator).
+    @property
+    def newton_euler(self) -> ca.Function:
+        return self._function("newton_euler")
+
+    @property
+    def inverse_dynamics(self) -> ca.Function:
+        return self._function("inverse_dynamics")
+
+    @property
+    def drive_states(self) -> ca.Function:
+        return self._function("drive_states")
+
+    @property
+    def path_coefficients(self) -> ca.Function:
+        return self._function("path_coefficients")
+
+    @property
+    def three_rates(self) -> ca.Function:
+        return self._function("three_rates")
+
+    def _function(self, name: str) -> ca.Function:
+        fn = self._functions.get(name)
+        if fn is None:
+            fn = self._functions[name] = self._build(name)
+            if self.jit != "never":
+                self._records.note(name, fn)
+        return fn
+
+    def _build(self, name: str) -> ca.Function:
+        if name == "newton_euler":
+            return build_newton_euler(self.machine)
+        ne = self.newton_euler
+        if name == "path_coefficients":
+            return _build_path_coefficients(ne)
+        if name == "three_rates":
+            return _build_three_rates(ne)
+        p, pd, pdd = (ca.SX.sym(n, 4) for n in ("p", "pd", "pdd"))
+        if name == "inverse_dynamics":
+            return ca.Function("inverse_dynamics", [p, pd, pdd], [ne(p, pd, pdd)[0]], ["p", "pd", "pdd"], ["f"])
+        if name == "drive_states":
+            out = dict(zip(ne.name_out(), ne(p, pd, pdd)))
+            return ca.Function("drive_states", [p, pd, pdd], [out[k] for k in DRIVE_STATES], ["p", "pd", "pdd"],
+                               list(DRIVE_STATES))
+        raise KeyError(name)
+
+    def evaluator(self, fn: ca.Function | str) -> BatchEvaluator:
+        """The (cached) :class:`~speedopt.numeric.BatchEvaluator` of one of this machine's
+        Functions (or its name): from its compiled code alone where an earlier process recorded
+        it for this machine and this code (:class:`FunctionRecords`), else from the Function."""
+        name = fn if isinstance(fn, str) else fn.name()
+        ev = self._evaluators.get(name)
         if ev is None:
-            ev = self._evaluators[fn.name()] = BatchEvaluator(fn, self.jit)
+            key = self._records.key(name) if name not in self._functions and self.jit != "never" else None
+            ev = recorded_evaluator(name, key, self.jit) if key is not None else None
+            if ev is None:
+                ev = BatchEvaluator(self._function(name) if isinstance(fn, str) else fn, self.jit)
+            self._evaluators[name] = ev
         return ev
 
     def compile(self) -> bool:
@@ -75,38 +188,37 @@ class Dynamics:
         a worker process of a big re-timing); False if no compiler works (the VM is used)."""
         if self.jit == "never":
             return False
-        evs = [self.evaluator(fn) for fn in (self.newton_euler, self.drive_states, self.inverse_dynamics,
-                                             self.path_coefficients, self.three_rates)]
+        evs = [self.evaluator(name) for name in FUNCTIONS]
         for ev in evs:
             ev.compile_now()
         return all(ev.compiled for ev in evs)
 
-    def evaluate(self, fn: ca.Function, *arrays: np.ndarray) -> list[np.ndarray]:
-        """Evaluate ``fn`` on N states given as (N, n_i) arrays; returns (N, r) arrays, or
-        (N, r, c) for matrix outputs."""
+    def evaluate(self, fn: ca.Function | str, *arrays: np.ndarray) -> list[np.ndarray]:
+        """Evaluate ``fn`` (a Function of this machine's, or its name) on N states given as (N, n_i)
+        arrays; returns (N, r) arrays, or (N, r, c) for matrix outputs."""
         return self.evaluator(fn)(*arrays)
 
     def forces(self, p: np.ndarray, pd: np.ndarray, pdd: np.ndarray) -> np.ndarray:
         """Drive forces (N, 4) for N states (each (N, 4))."""
-        return self.evaluate(self.inverse_dynamics, p, pd, pdd)[0]
+        return self.evaluate("inverse_dynamics", p, pd, pdd)[0]
 
     def drives(self, p: np.ndarray, pd: np.ndarray, pdd: np.ndarray) -> dict[str, np.ndarray]:
         """Drive forces, positions, velocities and accelerations (f, q, qd, qdd) for N states, by
         name: the values of :meth:`full` without the rigid-body forces and normal reactions."""
-        return dict(zip(DRIVE_STATES, self.evaluate(self.drive_states, p, pd, pdd)))
+        return dict(zip(DRIVE_STATES, self.evaluate("drive_states", p, pd, pdd)))
 
     def at_three_rates(self, p: np.ndarray,
                        rates: Sequence[tuple[np.ndarray, np.ndarray]]) -> list[dict[str, np.ndarray]]:
         """For N poses p and three (pd, pdd) rate sets (each array (N, 4)): per rate set the
         outputs of :meth:`full` named in THREE_RATES (f_rigid, normal, qd, qdd of the first;
         f_rigid, normal of the second; normal of the third), the same values to the last bit."""
-        out = iter(self.evaluate(self.three_rates, p, *(x for pair in rates for x in pair)))
+        out = iter(self.evaluate("three_rates", p, *(x for pair in rates for x in pair)))
         return [{name: next(out) for name in names} for names in THREE_RATES]
 
     def full(self, p: np.ndarray, pd: np.ndarray, pdd: np.ndarray) -> dict[str, np.ndarray]:
         """All Newton-Euler outputs for N states, by name."""
-        out = self.evaluate(self.newton_euler, p, pd, pdd)
-        return dict(zip(self.newton_euler.name_out(), out))
+        ev = self.evaluator("newton_euler")
+        return dict(zip(ev.fn.name_out(), ev(p, pd, pdd)))
 
 
 def _build_path_coefficients(ne: ca.Function) -> ca.Function:

@@ -224,7 +224,7 @@ class _LineLoads:
         dtip = np.vstack([dp, dp, dp.take(extra, axis=0)])
         pose, pose_d, pose_dd = pose_from_tip(machine, [tip, dtip, np.zeros_like(tip)])
         dyn = dynamics_for(machine)
-        a, b, c, na, nb, nc, k, k2 = dyn.evaluate(dyn.path_coefficients, pose, pose_d, pose_dd)
+        a, b, c, na, nb, nc, k, k2 = dyn.evaluate("path_coefficients", pose, pose_d, pose_dd)
         # |N|^2 = |N1 x + N0|^2 with N0 = nb sd^2 + nc, from the dot products of each drive's three
         # normal vectors (4 values per point instead of 12 for every speed and acceleration tried).
         na, nb, nc = (v.reshape(-1, 4, 3) for v in (na, nb, nc))

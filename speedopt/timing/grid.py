@@ -125,7 +125,7 @@ def path_grid(path: ToolPath, machine: Machine, s: np.ndarray) -> PathGrid:
     tip = path.evaluate_orders(s, (0, 1, 2))
     p, dp, ddp = pose_from_tip(machine, tip)
     dyn = dynamics_for(machine)
-    a, b, c, na, nb, nc, k, k2 = dyn.evaluate(dyn.path_coefficients, p, dp, ddp)
+    a, b, c, na, nb, nc, k, k2 = dyn.evaluate("path_coefficients", p, dp, ddp)
     n = len(s)
     return PathGrid(s, p, dp, ddp, a, b, c, na.reshape(n, 4, 3), nb.reshape(n, 4, 3), nc.reshape(n, 4, 3), k, k2,
                     tip[0])

@@ -294,3 +294,42 @@ def test_a_later_process_finds_the_libraries_by_the_functions_key(machine, state
     again = BatchEvaluator(fn, "always")
     assert isinstance(again._direct, numeric._PairsCall) and pairs.exists()
     assert all(np.array_equal(a, b) for a, b in zip(again(*states), reference, strict=True))
+
+
+def test_a_later_process_evaluates_the_dynamics_without_building_them(machine, states, tmp_path, monkeypatch):
+    """Once a process has compiled a machine's Functions, a later one (a new Dynamics) evaluates
+    them from their recorded compiled code without building any symbolic Function, with the same
+    results bit for bit; another machine, or a Dynamics that never compiles, builds its own."""
+    from speedopt.dynamics import Dynamics, FunctionRecords
+
+    monkeypatch.setenv("SPEEDOPT_CACHE", str(tmp_path))
+    first = Dynamics(machine, "always")
+    if not first.compile():
+        pytest.skip("no working C compiler")
+    expected = (first.drives(*states), first.full(*states), first.forces(*states),
+                first.evaluate("path_coefficients", *states), first.at_three_rates(states[0], [states[1:]] * 3))
+    later = Dynamics(machine, "auto")
+    got = (later.drives(*states), later.full(*states), later.forces(*states),
+           later.evaluate("path_coefficients", *states), later.at_three_rates(states[0], [states[1:]] * 3))
+    assert later._functions == {}  # nothing symbolic was built
+    flat = [v for part in (got, expected) for v in _flatten(part)]
+    half = len(flat) // 2
+    assert half > 20 and all(np.array_equal(a, b) for a, b in zip(flat[:half], flat[half:], strict=True))
+    assert later.path_coefficients.name() == "path_coefficients"  # the symbolic Functions on demand
+    heavier = machine.with_values(platform_mass=machine.platform_mass * 2)
+    assert FunctionRecords(heavier).path() != FunctionRecords(machine).path()
+    assert FunctionRecords(heavier).key("drive_states") is None
+    never = Dynamics(machine, "never")
+    never.drives(*states)
+    assert "drive_states" in never._functions
+
+
+def _flatten(x):
+    if isinstance(x, dict):
+        for k in sorted(x):
+            yield from _flatten(x[k])
+    elif isinstance(x, (list, tuple)):
+        for v in x:
+            yield from _flatten(v)
+    else:
+        yield x
