@@ -33,7 +33,9 @@ from pathlib import Path
 import numpy as np
 
 from ..arrays import clip, column_max, union
+from ..dynamics import dynamics_for
 from ..errors import InfeasibleError
+from ..kinematics import pose_from_tip
 from ..machine import Limits
 from ..numeric import CKernel, array_pointer
 from .grid import PathGrid, join_points, refine_by_turning
@@ -59,6 +61,15 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.grid_sample_times.argtypes = [i64, i64, dp, dp, dp, dp, f64, i64, dp, dp, dp, dp, lp, dp, dp, dp]
     lib.check_peaks.restype = None
     lib.check_peaks.argtypes = [i64, dp, dp, dp, dp, i64, i64, dp, dp, i64, dp, dp, f64, dp, dp, dp, dp, dp, dp]
+    lib.turn_dots.restype = None
+    lib.turn_dots.argtypes = [i64, dp, dp, dp, dp]
+    lib.window_samples.restype = ctypes.c_int64
+    lib.window_samples.argtypes = [i64, dp, dp, dp, f64, i64, dp, i64, i64, dp, dp, dp, dp, f64, dp, dp, dp, lp, dp,
+                                   dp, dp, i64, dp, lp, lp, lp, dp, lp]
+    lib.window_states.restype = None
+    lib.window_states.argtypes = [i64, i64, lp, dp, dp, dp, dp, dp, dp, dp, dp, dp, dp, dp, dp, dp, dp]
+    lib.window_verdicts.restype = ctypes.c_int64
+    lib.window_verdicts.argtypes = [i64, i64, i64, lp, dp, dp, dp, dp, dp, dp, dp, dp, i64, dp, dp]
 
 
 # The peaks' arithmetic in C (check_kernel.c): the same operations in the same order as the numpy
@@ -417,12 +428,18 @@ def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = CHECK_SA
     window's, from its first point on): the samples there take them instead of evaluating the
     path again.
     """
+    law = traj.law
+    on_grid = isinstance(law, GridLaw)
+    if on_grid and not check_jerk:
+        lib = KERNEL.load()
+        if lib is not None:
+            done = _check_grid_window(lib, traj, limits, n_samples, tolerance, grid)
+            if done is not None:
+                return done
     breakpoints = traj.path.breakpoints()
     b = join_points(traj.path, breakpoints)
     at_s = union(b, 0.5 * (b[1:] + b[:-1])) if len(b) > 2 else b
     at_s = refine_by_turning(traj.path, at_s, CHECK_TURN)
-    law = traj.law
-    on_grid = isinstance(law, GridLaw)
     merged = grid_sample_times(law, n_samples, at_s) if on_grid else None
     if merged is None:
         regular = law.check_times(n_samples)
@@ -441,3 +458,86 @@ def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = CHECK_SA
     if on_grid:
         between = interval_peaks(traj, samples, at, law.check_fractions(n_samples), breakpoints)
     return check_samples(traj, samples, limits, tolerance, jerk_samples, between)
+
+
+_NO_ROWS = np.zeros((1, 4))  # (the grid's tables where a window has none: never read)
+
+
+def _check_grid_window(lib: ctypes.CDLL, traj: Trajectory, limits: Limits, n_samples: int, tolerance: float,
+                       grid: PathGrid | None) -> LimitCheck | None:
+    """:func:`check_trajectory` of a grid law without jerk, its arithmetic in four kernel calls
+    around the path, pose and dynamics evaluations (the same operations in the same order as the
+    numpy steps it replaces, so the same LimitCheck); None where a kernel declines (numpy's way
+    is taken then)."""
+    bounds = [limits.force, limits.power, limits.velocity, limits.acceleration, None]
+    if 0.0 in bounds:
+        return None
+    path, law, machine = traj.path, traj.law, traj.machine
+    breakpoints = path.breakpoints()
+    b = join_points(path, breakpoints)
+    at_s = _f64(union(b, 0.5 * (b[1:] + b[:-1])) if len(b) > 2 else b)
+    na = len(at_s)
+    # refine_by_turning(path, at_s, CHECK_TURN): the directions' arithmetic in C, numpy's arccos
+    if na > 1:
+        unit, dots, flat = np.empty((na, 4)), np.empty(na - 1), np.empty(na - 1)
+        lib.turn_dots(na, _f64(path.evaluate(at_s, 1)), unit, dots, flat)
+    else:
+        dots, flat = np.zeros(1), np.ones(1)
+    turn = np.arccos(dots)
+    fractions = law.check_fractions(n_samples)
+    m, per = len(law.dt), len(fractions)
+    nc = m * per + 1
+    grid_s = grid.s if grid is not None and grid.tip is not None else _NO_ROWS[0]
+    gn = len(grid_s) if grid is not None and grid.tip is not None else -1
+    law_s, law_sd, law_t, law_sdd = _f64(law.s), _f64(law.sd), _f64(law.t), _f64(law.sdd)
+    rows, known, counts = np.empty(max(m, 1), dtype=np.int64), np.empty(1, dtype=np.int64), np.empty(2, dtype=np.int64)
+    regular = np.empty(nc, dtype=np.int64)
+    cap = 8 * na + 64
+    for _ in range(2):
+        size = nc + na + cap
+        refined, at_t, check = np.empty(na + cap), np.empty(na + cap), np.empty(nc)
+        times, s, sd, sdd, s_others = np.empty(size), np.empty(size), np.empty(size), np.empty(size), np.empty(size)
+        others = np.empty(size, dtype=np.int64)
+        n = lib.window_samples(na, at_s, turn, flat, float(CHECK_TURN), cap, refined, m, per, law_s, law_sd, law_t,
+                               law_sdd, float(law.duration), check, at_t, times, regular, s, sd, sdd, gn,
+                               _f64(grid_s), rows, known, others, s_others, counts)
+        if n != -2:
+            break
+        cap = int(counts[0])  # (the number of extra points, where the first guess was too small)
+    if n < 0:
+        return None
+    n_others = int(counts[1])
+    times, s, sd, sdd = times[:n], s[:n], sd[:n], sdd[:n]
+    evaluated = path.evaluate_orders(s_others[:n_others], (0, 1, 2))
+    pose = pose_from_tip(machine, evaluated)
+    if known[0]:
+        given, nr = [_f64(x[:m]) for x in (grid.tip, grid.p, grid.dp, grid.ddp)], m
+    else:
+        given, nr = [_NO_ROWS] * 4, 0
+    tip, p, pd, pdd = np.empty((n, 4)), np.empty((n, 4)), np.empty((n, 4)), np.empty((n, 4))
+    lib.window_states(n, nr, rows, _f64(evaluated[0]), *(_f64(x) for x in pose), *given, sd, sdd, tip, p, pd, pdd)
+    out = dynamics_for(machine).drives(p, pd, pdd)
+    f, qd, qdd = _f64(out["f"]), _f64(out["qd"]), _f64(out["qdd"])
+    fr = machine.friction
+    rest = NEAR_REST * fr.sign_velocity_scale if fr.coulomb or fr.normal_coefficient else 0.0
+    x = fractions[[0, per // 2, per - 1]] if per >= 3 else np.zeros(3)
+    params = np.array([*x.tolist(), float(rest), float(fr.viscous),
+                       *(np.nan if v is None else float(v) for v in bounds), 1 + tolerance])
+    res = np.empty(52)
+    bp = _f64(breakpoints)
+    if lib.window_verdicts(n, m, per, regular, times, f, qd, qdd, sd, law_s, law_sd, bp, len(bp), params, res) < 0:
+        return None
+    samples = Samples(t=times, s=s, sd=sd, sdd=sdd, tip=tip, pose=p, pd=pd, pdd=pdd, q=out["q"], qd=out["qd"],
+                      qdd=out["qdd"], f=out["f"])
+    names = (*LIMITS, "jerk") if n > 1 else LIMITS
+    values = res.tolist()
+    has_model = per >= 3
+    over = {name: (res[30 + 4 * i:34 + 4 * i]).nonzero()[0].tolist()
+            for i, name in enumerate(names) if bounds[i] is not None}
+    if any(over.values()):  # the violations' values and places: the separate steps
+        between = interval_peaks(traj, samples, regular, fractions, breakpoints)
+        return check_samples(traj, samples, replace(limits, jerk=None), tolerance, None, between)
+    peaks = res[:20].reshape(5, 4)
+    util = {name: values[25 + i] for i, name in enumerate(names) if bounds[i] is not None}
+    added = {name: values[20 + i] for i, name in enumerate(LIMITS) if has_model and bounds[i] is not None}
+    return LimitCheck({name: peaks[i] for i, name in enumerate(names)}, util, [], values[50], values[51], added)

@@ -10,6 +10,7 @@
  */
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 
 #define D 4 /* drives */
 
@@ -287,4 +288,163 @@ int64_t grid_sample_times(int64_t m, int64_t per, const double *law_s, const dou
         sdd[i] = u;
     }
     return n;
+}
+
+/* ---- a window re-check in few calls (check.py: _check_grid_window) ---- */
+
+/* grid.py's refine_by_turning before its arccos: the tip directions d (n, 4; x, y, z used) made
+ * unit (0 where the length is 0), the clipped dot products of neighbours in dots (n - 1), and
+ * flat[k] = 1 where either neighbour has no direction (the tip does not turn there): row_sums'
+ * order (0.0, then x, y, z), np.divide's, np.clip's. */
+void turn_dots(int64_t n, const double *d, double *unit, double *dots, double *flat) {
+    for (int64_t i = 0; i < n; i++) {
+        const double *r = d + i * 4;
+        double norm = sqrt(((0.0 + r[0] * r[0]) + r[1] * r[1]) + r[2] * r[2]);
+        for (int c = 0; c < 3; c++) unit[i * 4 + c] = norm > 0 ? r[c] / norm : 0.0;
+        unit[i * 4 + 3] = norm;
+    }
+    for (int64_t k = 0; k + 1 < n; k++) {
+        const double *a = unit + (k + 1) * 4, *b = unit + k * 4;
+        dots[k] = np_clip(((0.0 + a[0] * b[0]) + a[1] * b[1]) + a[2] * b[2], -1.0, 1.0);
+        flat[k] = (a[3] == 0 || b[3] == 0) ? 1.0 : 0.0;
+    }
+}
+
+/* values v in numpy's union1d terms: finite or infinite, no NaN, no negative zero */
+static inline int plain(double v) { return v == v && !(v == 0.0 && signbit(v)); }
+
+/* np.union1d of two sorted (non-decreasing) lists of plain values: their merge, equal values once.
+ * Returns the length, or -1 if a list is out of order or holds a value that is not plain. */
+static int64_t merge_unique(const double *a, int64_t na, const double *b, int64_t nb, double *out) {
+    for (int64_t i = 0; i < na; i++) if (!plain(a[i]) || (i && a[i] < a[i - 1])) return -1;
+    for (int64_t i = 0; i < nb; i++) if (!plain(b[i]) || (i && b[i] < b[i - 1])) return -1;
+    int64_t i = 0, j = 0, n = 0;
+    while (i < na || j < nb) {
+        double v = (j >= nb || (i < na && a[i] <= b[j])) ? a[i++] : b[j++];
+        if (n == 0 || v != out[n - 1]) out[n++] = v;
+    }
+    return n;
+}
+
+/* The rest of refine_by_turning (from turn = arccos(dots), flat as turn_dots gives) on the na
+ * sorted unique positions at_s, then grid_sample_times on the refined positions, then the
+ * samples a solve's grid has evaluated: check.py's _grid_states and Trajectory._states' split.
+ * refined: scratch of na + cap values, cap the most extra points the caller has room for (more:
+ * -2 is returned with their number in counts[0]); check, at_t: grid_sample_times' scratch
+ * (m * per + 1, and na + cap).  grid_s (gn values, or gn = -1 for no grid): the grid's
+ * points, known where its first m equal the law's (then rows (m) are the indices of the
+ * samples at the law's grid points and known[0] = 1).  others (n): the indices of the other
+ * samples, s_others their positions; counts[0] = the number of samples, counts[1] = of
+ * others.  times, s, sd, sdd, others, s_others: room for m * per + 1 + na + cap.  Returns the
+ * number of samples, -2 (see refined), or -1 where numpy's way must be taken (see
+ * grid_sample_times, merge_unique; a turn NaN or huge; the rows not increasing). */
+int64_t window_samples(int64_t na, const double *at_s, const double *turn, const double *flat, double max_turn,
+                       int64_t cap, double *refined, int64_t m, int64_t per, const double *law_s,
+                       const double *law_sd, const double *law_t, const double *law_sdd, double duration,
+                       double *check, double *at_t, double *times, int64_t *regular, double *s, double *sd,
+                       double *sdd, int64_t gn, const double *grid_s, int64_t *rows, int64_t *known,
+                       int64_t *others, double *s_others, int64_t *counts) {
+    /* the extra points, in order, after at_s in refined */
+    double *extra = refined + na;
+    int64_t ne = 0;
+    for (int64_t k = 0; k + 1 < na; k++) {
+        if (flat[k] != 0.0) continue;
+        double q = ceil(turn[k] / max_turn);
+        if (!(q == q) || q > 1e9) return -1;
+        int64_t e = (int64_t)q - 1;
+        if (e <= 0) continue;
+        if (ne + e > cap) { ne += e; continue; }  /* (counted only: -2 below) */
+        double lo = at_s[k], span = at_s[k + 1] - at_s[k];
+        for (int64_t step = 1; step <= e; step++) extra[ne++] = lo + ((double)step / (double)(e + 1)) * span;
+    }
+    if (ne > cap) { counts[0] = ne; return -2; }
+    const double *pos = at_s;
+    int64_t np_ = na;
+    if (ne) {  /* (refine_by_turning gives its input itself where nothing is added) */
+        int64_t nm = merge_unique(at_s, na, extra, ne, at_t);
+        if (nm < 0) return -1;
+        for (int64_t i = 0; i < nm; i++) refined[i] = at_t[i];
+        pos = refined;
+        np_ = nm;
+    }
+    int64_t n = grid_sample_times(m, per, law_s, law_sd, law_t, law_sdd, duration, np_, pos, check, at_t, times,
+                                  regular, s, sd, sdd);
+    if (n < 0) return -1;
+    known[0] = 0;
+    int64_t nr = 0;
+    if (gn >= m) {
+        int same = 1;
+        for (int64_t k = 0; k < m; k++)
+            if (!(grid_s[k] == law_s[k])) { same = 0; break; }
+        if (same) {
+            for (int64_t k = 0; k < m; k++) {
+                rows[k] = regular[k * per];
+                if (k && rows[k] <= rows[k - 1]) return -1;
+            }
+            known[0] = 1;
+            nr = m;
+        }
+    }
+    int64_t r = 0, no = 0;
+    for (int64_t i = 0; i < n; i++) {
+        if (r < nr && rows[r] == i) { r++; continue; }
+        others[no] = i;
+        s_others[no++] = s[i];
+    }
+    counts[0] = n;
+    counts[1] = no;
+    return n;
+}
+
+/* Trajectory._states' tables from the evaluated samples (the others, in order) and the grid's
+ * (at rows, nr of them, increasing): tip and pose gathered, pose rate dp sd and acceleration
+ * dp sdd + ddp sd^2 (states_from_tip's order). */
+void window_states(int64_t n, int64_t nr, const int64_t *rows, const double *e_tip, const double *e_p,
+                   const double *e_dp, const double *e_ddp, const double *g_tip, const double *g_p,
+                   const double *g_dp, const double *g_ddp, const double *sd, const double *sdd, double *tip,
+                   double *p, double *pd, double *pdd) {
+    int64_t r = 0, e = 0;
+    for (int64_t i = 0; i < n; i++) {
+        const double *t_, *p_, *dp, *ddp;
+        if (r < nr && rows[r] == i) {
+            t_ = g_tip + r * D; p_ = g_p + r * D; dp = g_dp + r * D; ddp = g_ddp + r * D;
+            r++;
+        } else {
+            t_ = e_tip + e * D; p_ = e_p + e * D; dp = e_dp + e * D; ddp = e_ddp + e * D;
+            e++;
+        }
+        double v = sd[i], a = sdd[i], v2 = v * v;
+        for (int d = 0; d < D; d++) {
+            tip[i * D + d] = t_[d];
+            p[i * D + d] = p_[d];
+            pd[i * D + d] = dp[d] * v;
+            pdd[i * D + d] = dp[d] * a + ddp[d] * v2;
+        }
+    }
+}
+
+/* interval_peaks (when per >= 3) and check_peaks of a grid law's window in one call, the
+ * samples' own jerk (check_trajectory without check_jerk): params = the three fractions x, rest,
+ * visc, the five bounds (NaN: none), scale; out (52) = peaks (5 x 4), added (5), util (5), over
+ * (5 x 4), energy (2) as check_peaks gives them.  Returns 0, or -1 where interval_peaks did
+ * nothing (breakpoints out of order) or memory ran out: the caller takes the separate calls. */
+int64_t window_verdicts(int64_t n, int64_t m, int64_t per, const int64_t *regular, const double *t, const double *f,
+                        const double *qd, const double *qdd, const double *sd, const double *law_s,
+                        const double *law_sd, const double *b, int64_t nb, const double *params, double *out) {
+    double model_max[4 * D];
+    int64_t has_model = per >= 3;
+    double *work = malloc(sizeof(double) * (size_t)(2 * (n > 1 ? n - 1 : 1) + (has_model ? 32 * m : 0)));
+    if (!work) return -1;
+    if (has_model) {
+        double *peak = work + 2 * (n > 1 ? n - 1 : 1), *frac = peak + 16 * m;
+        if (interval_peaks(m, per, regular, f, qd, qdd, sd, law_s, law_sd, b, nb, params, params[3], params[4],
+                           peak, frac, model_max) < 0) {
+            free(work);
+            return -1;
+        }
+    }
+    check_peaks(n, t, f, qd, qdd, 1, n, t, qdd, has_model, model_max, params + 5, params[10], out, out + 20,
+                out + 25, out + 30, out + 50, work);
+    free(work);
+    return 0;
 }
