@@ -38,7 +38,7 @@ from ..errors import InfeasibleError
 from ..kinematics import pose_from_tip
 from ..machine import Limits
 from ..numeric import CKernel, array_pointer
-from .grid import PathGrid, join_points, refine_by_turning
+from .grid import CHECK_OFFSET, PathGrid, join_points, refine_by_turning
 from .laws import GridLaw
 from .trajectory import Samples, Trajectory
 
@@ -68,6 +68,8 @@ def _declare(lib: ctypes.CDLL) -> None:
                                    dp, dp, i64, dp, lp, lp, lp, dp, lp]
     lib.window_states.restype = None
     lib.window_states.argtypes = [i64, i64, lp, dp, dp, dp, dp, dp, dp, dp, dp, dp, dp, dp, dp, dp, dp]
+    lib.check_points.restype = ctypes.c_int64
+    lib.check_points.argtypes = [i64, dp, f64, f64, dp, dp]
     lib.window_verdicts.restype = ctypes.c_int64
     lib.window_verdicts.argtypes = [i64, i64, i64, lp, dp, dp, dp, dp, dp, dp, dp, dp, i64, dp, dp]
 
@@ -473,9 +475,14 @@ def _check_grid_window(lib: ctypes.CDLL, traj: Trajectory, limits: Limits, n_sam
     if 0.0 in bounds:
         return None
     path, law, machine = traj.path, traj.law, traj.machine
-    breakpoints = path.breakpoints()
-    b = join_points(path, breakpoints)
-    at_s = _f64(union(b, 0.5 * (b[1:] + b[:-1])) if len(b) > 2 else b)
+    breakpoints = bp = _f64(path.breakpoints())
+    at_s = np.empty(4 * len(bp))  # join_points and the midpoints between them, as check_trajectory's
+    na = lib.check_points(len(bp), bp, float(path.length), CHECK_OFFSET, at_s, np.empty(4 * len(bp)))
+    if na < 0:
+        b = join_points(path, breakpoints)
+        at_s = _f64(union(b, 0.5 * (b[1:] + b[:-1])) if len(b) > 2 else b)
+    else:
+        at_s = at_s[:na]
     na = len(at_s)
     # refine_by_turning(path, at_s, CHECK_TURN): the directions' arithmetic in C, numpy's arccos
     if na > 1:
@@ -524,7 +531,6 @@ def _check_grid_window(lib: ctypes.CDLL, traj: Trajectory, limits: Limits, n_sam
     params = np.array([*x.tolist(), float(rest), float(fr.viscous),
                        *(np.nan if v is None else float(v) for v in bounds), 1 + tolerance])
     res = np.empty(52)
-    bp = _f64(breakpoints)
     if lib.window_verdicts(n, m, per, regular, times, f, qd, qdd, sd, law_s, law_sd, bp, len(bp), params, res) < 0:
         return None
     samples = Samples(t=times, s=s, sd=sd, sdd=sdd, tip=tip, pose=p, pd=pd, pdd=pdd, q=out["q"], qd=out["qd"],

@@ -448,3 +448,31 @@ int64_t window_verdicts(int64_t n, int64_t m, int64_t per, const int64_t *regula
     free(work);
     return 0;
 }
+
+/* The re-check's positions before the turns (check_trajectory): grid.py's join_points of the nb
+ * breakpoints bp (clipped to [0, length], sorted unique; a point `offset` before each interior
+ * one more than 2 offset after its predecessor), and with more than two of those the midpoints
+ * of their intervals (np.union1d of both).  out: room for 4 nb values; scratch: 4 nb.  Returns
+ * the count, or -1 where numpy's way must be taken (breakpoints out of order after clipping, a
+ * NaN or a negative zero). */
+int64_t check_points(int64_t nb, const double *bp, double length, double offset, double *out, double *scratch) {
+    double *b = scratch, *joins = scratch + nb, *jp = scratch + 2 * nb;
+    int64_t n = 0;
+    for (int64_t i = 0; i < nb; i++) {
+        double v = np_clip(bp[i], 0.0, length);
+        if (!plain(v) || (n && v < b[n - 1])) return -1;
+        if (n == 0 || v != b[n - 1]) b[n++] = v;
+    }
+    int64_t nj = 0;
+    for (int64_t j = 1; j + 1 < n; j++)
+        if (b[j] - b[j - 1] > 2 * offset) joins[nj++] = b[j] - offset;
+    int64_t np_ = merge_unique(b, n, joins, nj, jp);
+    if (np_ < 0) return -1;
+    if (np_ <= 2) {
+        for (int64_t i = 0; i < np_; i++) out[i] = jp[i];
+        return np_;
+    }
+    double *mids = scratch;  /* (b and joins are done with) */
+    for (int64_t k = 0; k + 1 < np_; k++) mids[k] = 0.5 * (jp[k + 1] + jp[k]);
+    return merge_unique(jp, np_, mids, np_ - 1, out);
+}
