@@ -463,6 +463,9 @@ def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = CHECK_SA
 
 
 _NO_ROWS = np.zeros((1, 4))  # (the grid's tables where a window has none: never read)
+# room for the turns' extra points of a window re-check, a * (points before the turns) + b, before
+# the kernel is asked again with the exact count (most windows need far less)
+EXTRA_ROOM = (8, 64)
 
 
 def _check_grid_window(lib: ctypes.CDLL, traj: Trajectory, limits: Limits, n_samples: int, tolerance: float,
@@ -499,7 +502,7 @@ def _check_grid_window(lib: ctypes.CDLL, traj: Trajectory, limits: Limits, n_sam
     law_s, law_sd, law_t, law_sdd = _f64(law.s), _f64(law.sd), _f64(law.t), _f64(law.sdd)
     rows, known, counts = np.empty(max(m, 1), dtype=np.int64), np.empty(1, dtype=np.int64), np.empty(2, dtype=np.int64)
     regular = np.empty(nc, dtype=np.int64)
-    cap = 8 * na + 64
+    cap = EXTRA_ROOM[0] * na + EXTRA_ROOM[1]
     for _ in range(2):
         size = nc + na + cap
         refined, at_t, check = np.empty(na + cap), np.empty(na + cap), np.empty(nc)

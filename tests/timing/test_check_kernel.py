@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -173,3 +174,71 @@ def test_grid_sample_times_are_numpys(seed):
     assert _same(got[0], times) and np.array_equal(got[1], np.searchsorted(times, regular))
     assert _same(list(got[2]), list(law.state(times)))
     assert check.grid_sample_times(law, n_samples, at_s[::-1]) is None  # not a merge: numpy's way
+
+
+def _blended(rng, n_points: int):
+    from speedopt.gcode import Move, parse_gcode
+    from speedopt.paths.blend import blend_corners
+
+    points = np.cumsum(rng.uniform(-8.0, 8.0, (n_points, 2)), axis=0)
+    text = ["G90", "G21", "G1 X0 Y0 Z20 F3000"] + [f"G1 X{x:.3f} Y{y:.3f} Z20" for x, y in points]
+    return blend_corners([m for m in parse_gcode(text) if isinstance(m, Move)][1:], 0.02e-3)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_grid_law_rechecks_are_bit_identical(machine, monkeypatch, seed):
+    """check_trajectory of a grid law in its few kernel calls (_check_grid_window) against the
+    numpy steps, field by field: blended corners and a helix, 1 to 5 samples per interval, the
+    solve's grid given (its rows reused), absent or not the law's, limits met and exceeded."""
+    from speedopt.paths.subpath import SubPath
+    from speedopt.timing import default_limits
+    from speedopt.timing.grid import make_grid, path_grid
+
+    rng = np.random.default_rng(seed)
+    path = _blended(rng, 6 + seed) if seed % 4 != 3 else HelixPath(radius=0.02, turns=0.3, height=0.001)
+    if seed % 2:
+        path = SubPath(path, 0.1 * path.length, 0.8 * path.length)
+    s = make_grid(path, 40 + 20 * seed)
+    sd = rng.uniform(0.01, 0.15, len(s))
+    sd[0] = sd[-1] = 0.0
+    law = GridLaw(s, sd, "random")
+    traj = Trajectory(path, machine, law)
+    grid = path_grid(path, machine, s)
+    other = path_grid(path, machine, np.concatenate([s[:2], s[2:] * (1 - 1e-9)]))
+    limits = default_limits(machine)
+    high = Limits(**{k: None if v is None else 1e4 * v for k, v in limits.as_dict().items()})
+    low = Limits(**{k: None if v is None else 0.2 * v for k, v in limits.as_dict().items()})
+    met = 0
+    if seed % 3 == 2:  # no room for the turns' points at first: the kernel is asked twice
+        monkeypatch.setattr(check, "EXTRA_ROOM", (0, 0))
+    for per in (1, 2, 3, 5):
+        for g in (grid, None, other):
+            for lim in (high, limits, low):
+                kwargs = dict(n_samples=per * (len(s) - 1), grid=g)
+                got = check.check_trajectory(traj, lim, **kwargs)
+                want = _reference(monkeypatch, check.check_trajectory, traj, lim, **kwargs)
+                assert _same_check(got, want), (per, g is grid, lim is low)
+                met += not got.violations
+    assert got.violations and met >= 12
+
+
+def test_check_points_are_join_points_and_midpoints():
+    """The re-check's positions before the turns in C: grid.join_points and np.union1d with the
+    midpoints, to the bit (duplicates, points closer than the join offset, clipping); -1 (numpy's
+    way) for breakpoints out of order or a NaN."""
+    from speedopt.timing.grid import CHECK_OFFSET
+
+    lib = check.KERNEL.load()
+    rng = np.random.default_rng(3)
+    for case in range(30):
+        length = 0.05
+        b = np.sort(rng.uniform(-0.01, 0.06, 5 + case))
+        b[rng.integers(0, len(b), 3)] = b[rng.integers(0, len(b), 3)]  # repeats
+        b = np.sort(np.concatenate([b, b[:4] + rng.choice([0.5, 1.0, 2.0, 3.0], 4) * CHECK_OFFSET, [0.0, length]]))
+        out = np.empty(4 * len(b))
+        n = lib.check_points(len(b), b, length, CHECK_OFFSET, out, np.empty(4 * len(b)))
+        j = check.join_points(SimpleNamespace(length=length), b)  # (a path of that length, breakpoints b)
+        want = np.union1d(j, 0.5 * (j[1:] + j[:-1])) if len(j) > 2 else j
+        assert n == len(want) and out[:n].tobytes() == want.tobytes()
+    for bad in (b[::-1].copy(), np.array([0.0, np.nan, length])):
+        assert lib.check_points(len(bad), bad, length, CHECK_OFFSET, out, np.empty(4 * len(bad))) == -1
