@@ -22,6 +22,11 @@ Compiled.  Around the inverse dynamics, a re-check's arithmetic runs in C (``che
 a grid law's sample times and states, the peaks between samples, the sampled peaks, the verdicts
 and the energy; the numpy code here is its reference (the same operations in the same order, so
 the same values to the bit) and runs instead without a compiler or with SPEEDOPT_CHECK_KERNEL=0.
+A window's re-check (a grid law, no jerk: :func:`_check_grid_window`) makes five kernel calls
+around its two path evaluations, one pose and one dynamics evaluation: the join points and
+midpoints; the turns' directions (numpy's arccos between); the turns' points, the sample times
+and states with the grid's rows split off; the states gathered with their pose rates; then the
+peaks between samples, the sampled peaks and the verdicts in one call.
 """
 
 from __future__ import annotations
@@ -470,7 +475,7 @@ EXTRA_ROOM = (8, 64)
 
 def _check_grid_window(lib: ctypes.CDLL, traj: Trajectory, limits: Limits, n_samples: int, tolerance: float,
                        grid: PathGrid | None) -> LimitCheck | None:
-    """:func:`check_trajectory` of a grid law without jerk, its arithmetic in four kernel calls
+    """:func:`check_trajectory` of a grid law without jerk, its arithmetic in five kernel calls
     around the path, pose and dynamics evaluations (the same operations in the same order as the
     numpy steps it replaces, so the same LimitCheck); None where a kernel declines (numpy's way
     is taken then)."""
