@@ -70,10 +70,10 @@ static inline double vertex(Quadratic q, double x1) {
  * Out: peak and frac (m, 4 limits, 4 drives) as check.py's, and model_max (4 limits, 4 drives):
  * each limit's largest peak over the intervals per drive (NaN-propagating, as column_max).
  * Returns 0, or -1 (nothing done) if b is not sorted. */
-int64_t interval_peaks(int64_t m, int64_t per, const int64_t *regular, const double *f, const double *qd,
-                       const double *qdd, const double *sd, const double *law_s, const double *law_sd,
-                       const double *b, int64_t nb, const double *x, double rest, double visc,
-                       double *peak, double *frac, double *model_max) {
+static inline __attribute__((always_inline)) int64_t
+peaks_between(int64_t m, int64_t per, const int64_t *regular, const double *f, const double *qd, const double *qdd,
+              const double *sd, const double *law_s, const double *law_sd, const double *b, int64_t nb,
+              const double *x, double rest, double visc, double *peak, double *frac, double *model_max, int write) {
     if (!sorted(b, nb)) return -1;
     int64_t lo = 0, hi = 0;
     const int64_t pick1 = per / 2, pick2 = per - 1;
@@ -98,6 +98,10 @@ int64_t interval_peaks(int64_t m, int64_t per, const int64_t *regular, const dou
             double slowest = way * qd[end * D + d];
             for (int64_t j = 0; j < per; j++) slowest = np_minimum(slowest, way * qd[row[j] * D + d]);
             int smooth = (slowest > rest) && no_break;
+            if (!write && !smooth) {  /* (its peak is 0: only the maxima are wanted) */
+                for (int l = 0; l < 4; l++) model_max[l * D + d] = reduce_max(model_max[l * D + d], 0.0);
+                continue;
+            }
             double fa = f[c0 * D + d], fb = f[c1 * D + d], fc = f[c2 * D + d];
             double qa = qd[c0 * D + d], qb = qd[c1 * D + d], qc = qd[c2 * D + d];
             Quadratic rate = newton(sd0 > 0 ? qa / sd0 : 0.0, sd1 > 0 ? qb / sd1 : 0.0, sd2 > 0 ? qc / sd2 : 0.0,
@@ -120,15 +124,33 @@ int64_t interval_peaks(int64_t m, int64_t per, const int64_t *regular, const dou
             double at_end[4] = {fabs(force[3]), fabs(force[3] * speed[3]), fabs(speed[3]), fabs(at(acc, x1, 1.0))};
             double where[4] = {u[0], u[1], u[2], u_acc};
             for (int l = 0; l < 4; l++) {
-                int64_t o = (k * 4 + l) * D + d;
                 double v = smooth ? np_maximum(inside[l], at_end[l]) : 0.0;
-                peak[o] = v;
-                frac[o] = inside[l] > at_end[l] ? where[l] : 1.0;
+                if (write) {
+                    int64_t o = (k * 4 + l) * D + d;
+                    peak[o] = v;
+                    frac[o] = inside[l] > at_end[l] ? where[l] : 1.0;
+                }
                 model_max[l * D + d] = reduce_max(model_max[l * D + d], v);
             }
         }
     }
     return 0;
+}
+
+int64_t interval_peaks(int64_t m, int64_t per, const int64_t *regular, const double *f, const double *qd,
+                       const double *qdd, const double *sd, const double *law_s, const double *law_sd,
+                       const double *b, int64_t nb, const double *x, double rest, double visc,
+                       double *peak, double *frac, double *model_max) {
+    return peaks_between(m, per, regular, f, qd, qdd, sd, law_s, law_sd, b, nb, x, rest, visc, peak, frac,
+                         model_max, 1);
+}
+
+/* interval_peaks' model_max alone (peak and frac not written) */
+static int64_t interval_maxima(int64_t m, int64_t per, const int64_t *regular, const double *f, const double *qd,
+                               const double *qdd, const double *sd, const double *law_s, const double *law_sd,
+                               const double *b, int64_t nb, const double *x, double rest, double visc,
+                               double *model_max) {
+    return peaks_between(m, per, regular, f, qd, qdd, sd, law_s, law_sd, b, nb, x, rest, visc, 0, 0, model_max, 0);
 }
 
 /* numpy's pairwise summation of n doubles (add.reduce on a contiguous array: blocks of 8
@@ -433,16 +455,11 @@ int64_t window_verdicts(int64_t n, int64_t m, int64_t per, const int64_t *regula
                         const double *law_sd, const double *b, int64_t nb, const double *params, double *out) {
     double model_max[4 * D];
     int64_t has_model = per >= 3;
-    double *work = malloc(sizeof(double) * (size_t)(2 * (n > 1 ? n - 1 : 1) + (has_model ? 32 * m : 0)));
+    if (has_model && interval_maxima(m, per, regular, f, qd, qdd, sd, law_s, law_sd, b, nb, params, params[3],
+                                     params[4], model_max) < 0)
+        return -1;
+    double *work = malloc(sizeof(double) * (size_t)(2 * (n > 1 ? n - 1 : 1)));
     if (!work) return -1;
-    if (has_model) {
-        double *peak = work + 2 * (n > 1 ? n - 1 : 1), *frac = peak + 16 * m;
-        if (interval_peaks(m, per, regular, f, qd, qdd, sd, law_s, law_sd, b, nb, params, params[3], params[4],
-                           peak, frac, model_max) < 0) {
-            free(work);
-            return -1;
-        }
-    }
     check_peaks(n, t, f, qd, qdd, 1, n, t, qdd, has_model, model_max, params + 5, params[10], out, out + 20,
                 out + 25, out + 30, out + 50, work);
     free(work);
