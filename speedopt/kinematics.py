@@ -20,7 +20,7 @@ import numpy as np
 from .errors import SpeedoptError
 from .machine import Machine, MachineError, machine_memo, rotation_x
 from .machine import load_machine as _load_machine_file
-from .numeric import BatchEvaluator
+from .numeric import BatchEvaluator, FunctionRecords, jit_mode, recorded_evaluator
 
 RAD_PER_DEG = math.pi / 180.0
 
@@ -85,6 +85,30 @@ class Kinematics:
 
     def __init__(self, machine: Machine):
         self.machine = machine
+        self._functions: dict[str, ca.Function] | None = None
+        self._fk: ca.Function | None = None
+        self._batch: dict[str, BatchEvaluator] = {}
+        self._records = FunctionRecords("kinematics", repr(machine))
+
+    # The symbolic Functions, built together on first use (about 0.05 s): the numeric evaluation
+    # of a process that finds their compiled code recorded does not need them (see batch).
+    inverse = property(lambda self: self._symbolic()["inverse"])
+    jacobian = property(lambda self: self._symbolic()["jacobian"])
+    rates = property(lambda self: self._symbolic()["rates"])
+    perpendicular_distance = property(lambda self: self._symbolic()["perpendicular_distance"])
+    workspace_terms = property(lambda self: self._symbolic()["workspace_terms"])
+    _fk_residual = property(lambda self: self._symbolic()["fk_residual"])
+
+    def _symbolic(self) -> dict[str, ca.Function]:
+        if self._functions is None:
+            self._functions = self._build()
+            if jit_mode() != "never":
+                for name, fn in self._functions.items():
+                    self._records.note(name, fn)
+        return self._functions
+
+    def _build(self) -> dict[str, ca.Function]:
+        machine = self.machine
         sk = symbolic_kinematics(machine)
         p = sk.p
         pd, pdd = ca.SX.sym("pd", 4), ca.SX.sym("pdd", 4)
@@ -99,10 +123,11 @@ class Kinematics:
             k = ca.DM(pod.rail_direction)
             perp2.append(ca.dot(d, d) - ca.dot(k, d) ** 2)
         perp = ca.sqrt(ca.vertcat(*perp2))
-        self.inverse = ca.Function("inverse_kinematics", [p], [q], ["p"], ["q"])
-        self.jacobian = ca.Function("jacobian", [p], [J], ["p"], ["J"])
-        self.rates = ca.Function("drive_rates", [p, pd, pdd], [q, qd, qdd], ["p", "pd", "pdd"], ["q", "qd", "qdd"])
-        self.perpendicular_distance = ca.Function("perpendicular_distance", [p], [perp], ["p"], ["d"])
+        out = {"inverse": ca.Function("inverse_kinematics", [p], [q], ["p"], ["q"]),
+               "jacobian": ca.Function("jacobian", [p], [J], ["p"], ["J"]),
+               "rates": ca.Function("drive_rates", [p, pd, pdd], [q, qd, qdd], ["p", "pd", "pdd"],
+                                    ["q", "qd", "qdd"]),
+               "perpendicular_distance": ca.Function("perpendicular_distance", [p], [perp], ["p"], ["d"])}
         # The workspace check in one call (:meth:`first_unusable`): 1 where every pod reaches with
         # its links far enough from perpendicular (the tests of :meth:`_workspace_terms`, in its
         # arithmetic), and a bound on the scaled Jacobian's condition number.
@@ -110,20 +135,26 @@ class Kinematics:
         along = ca.sqrt(ca.fmax(L**2 - perp**2, 0.0))
         reaches = ca.mmin(ca.vertcat(perp < L, along >= L * math.sin(ws.min_link_elevation_deg * RAD_PER_DEG)))
         scaled = J @ ca.diag(ca.DM([1.0, 1.0, 1.0, 1.0 / ws.theta_scale]))
-        self.workspace_terms = ca.Function("workspace_terms", [p], [reaches, frobenius_condition_bound(scaled)],
-                                           ["p"], ["reaches", "bound"])
-        # Forward kinematics: Newton on q(p) - q_target, from a guess (built on first use: CasADi
-        # refuses a structurally singular Jacobian, which only a broken geometry has).
+        out["workspace_terms"] = ca.Function("workspace_terms", [p], [reaches, frobenius_condition_bound(scaled)],
+                                             ["p"], ["reaches", "bound"])
+        # Forward kinematics: Newton on q(p) - q_target, from a guess (the rootfinder is built on
+        # first use: CasADi refuses a structurally singular Jacobian, which only a broken geometry has).
         q_target = ca.SX.sym("q", 4)
-        self._fk_residual = ca.Function("fk_residual", [p, q_target], [q - q_target])
-        self._fk: ca.Function | None = None
-        self._batch: dict[str, BatchEvaluator] = {}
+        out["fk_residual"] = ca.Function("fk_residual", [p, q_target], [q - q_target])
+        return out
 
     def batch(self, name: str) -> BatchEvaluator:
-        """Numeric evaluation of ``getattr(self, name)`` over many states (built once)."""
-        if name not in self._batch:
-            self._batch[name] = BatchEvaluator(getattr(self, name))
-        return self._batch[name]
+        """Numeric evaluation of ``getattr(self, name)`` over many states (built once): from its
+        compiled code alone where an earlier process recorded it for this machine and this code
+        (:class:`~speedopt.numeric.FunctionRecords`), else from the Function."""
+        ev = self._batch.get(name)
+        if ev is None:
+            known = self._records.get(name) if self._functions is None else None
+            ev = recorded_evaluator(*known) if known is not None else None
+            if ev is None:
+                ev = BatchEvaluator(getattr(self, name))
+            self._batch[name] = ev
+        return ev
 
     # --- numeric helpers (arrays of shape (N, 4)) --------------------------------------------
 

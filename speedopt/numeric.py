@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import json
 import logging
 import math
 import os
@@ -445,6 +446,77 @@ class _Bound:
             self.buffer.set_arg(i, memoryview(a))
         for i, a in enumerate(self.outputs):
             self.buffer.set_res(i, memoryview(a))
+
+
+class FunctionRecords:
+    """Which :func:`function_key` each Function of one object (a machine's dynamics or
+    kinematics) has, kept in the cache directory for later processes, under a hash of the
+    object's ``identity`` (e.g. the machine's repr: every field, floats exactly) and of what
+    builds its Functions: CasADi's version and the size and modification time of every module of
+    this package (the way Python checks its bytecode caches), so that any change of the code is a
+    new record.  A process that finds a record evaluates the Function from its compiled code
+    (:func:`recorded_evaluator`) without building it."""
+
+    def __init__(self, kind: str, identity: str):
+        self.kind, self.identity = kind, identity
+        self._path: Path | None = None
+        self._entries: dict[str, tuple[str, str]] | None = None
+
+    def path(self) -> Path:
+        if self._path is None:
+            digest = hashlib.sha256(f"{self.kind}\n{self.identity}\n{_code_signature()}".encode()).hexdigest()[:24]
+            self._path = cache_dir() / f"{self.kind}-{digest}.json"
+        return self._path
+
+    def _read(self) -> dict[str, tuple[str, str]]:
+        if self._entries is None:
+            self._entries = {}
+            try:
+                for name, entry in json.loads(self.path().read_text("utf-8")).items():
+                    if isinstance(entry, list) and len(entry) == 2 and all(isinstance(x, str) for x in entry):
+                        self._entries[name] = (entry[0], entry[1])
+            except (OSError, ValueError, AttributeError):
+                pass
+        return self._entries
+
+    def get(self, name: str) -> tuple[str, str] | None:
+        """(Function name, function key) recorded for ``name`` (None: not recorded)."""
+        return self._read().get(name)
+
+    def note(self, name: str, fn: ca.Function) -> None:
+        """Record ``fn`` under ``name`` (nothing where the cache is not writable)."""
+        entries = self._read()
+        entry = (fn.name(), function_key(fn))
+        if entries.get(name) == entry:
+            return
+        entries[name] = entry
+        try:
+            target = self.path()
+            target.parent.mkdir(parents=True, exist_ok=True)
+            staged = target.with_suffix(f".{os.getpid()}.tmp")
+            staged.write_text(json.dumps({k: list(v) for k, v in entries.items()}, sort_keys=True), "utf-8")
+            os.replace(staged, target)  # atomic: concurrent processes see all or nothing
+        except OSError:
+            pass
+
+
+_CODE_SIGNATURE: list[str] = []
+
+
+def _code_signature() -> str:
+    """CasADi's version and every module of this package by size and modification time (once per process)."""
+    if not _CODE_SIGNATURE:
+        package = Path(__file__).resolve().parent
+        parts = [ca.__version__]
+        for folder, dirs, files in os.walk(package):
+            dirs[:] = sorted(d for d in dirs if d != "__pycache__")
+            for name in sorted(files):
+                if name.endswith(".py"):
+                    path = os.path.join(folder, name)
+                    st = os.stat(path)
+                    parts.append(f"{os.path.relpath(path, package)}:{st.st_size}:{st.st_mtime_ns}")
+        _CODE_SIGNATURE.append("\n".join(parts))
+    return _CODE_SIGNATURE[0]
 
 
 def recorded_evaluator(name: str, key: str, mode: str | None = None) -> BatchEvaluator | None:

@@ -156,3 +156,28 @@ def test_first_unusable_is_the_workspace_checks_first_rejection(machine):
         assert kin.first_unusable(batch) == first
         seen.add(None if first is None else first[1].split(":")[0][:12])
     assert None in seen and len(seen) >= 3  # usable batches and several kinds of rejection
+
+
+def test_a_later_process_evaluates_the_kinematics_without_building_them(machine, tmp_path, monkeypatch):
+    """Once a process has compiled a machine's kinematics, a later one (a new Kinematics) checks
+    the workspace and evaluates the drives from the recorded compiled code, building no symbolic
+    Function, with the same values bit for bit."""
+    from speedopt.kinematics import Kinematics
+
+    monkeypatch.setenv("SPEEDOPT_CACHE", str(tmp_path))
+    monkeypatch.setenv("SPEEDOPT_JIT", "always")
+    rng = np.random.default_rng(5)
+    poses = np.column_stack([rng.uniform(-0.03, 0.03, (40, 2)), rng.uniform(0.0, 0.05, 40), rng.uniform(-0.3, 0.3, 40)])
+    poses[3, 0] = 5.0  # unreachable
+    first = Kinematics(machine)
+    if not first.batch("inverse").compiled:
+        pytest.skip("no working C compiler")
+    expected = [first.drive_positions(poses), *first.drive_rates(poses, poses, poses)]
+    verdicts = (first.check_workspace(poses), first.first_unusable(poses))
+    monkeypatch.setenv("SPEEDOPT_JIT", "auto")
+    later = Kinematics(machine)
+    got = [later.drive_positions(poses), *later.drive_rates(poses, poses, poses)]
+    assert (later.check_workspace(poses), later.first_unusable(poses)) == verdicts and verdicts[1][0] == 3
+    assert later._functions is None  # nothing symbolic was built
+    assert all(np.array_equal(a, b, equal_nan=True) for a, b in zip(got, expected, strict=True))
+    assert later.jacobian.name() == "jacobian" and later._functions is not None  # the Functions on demand

@@ -19,25 +19,21 @@
 
 The Functions themselves stay symbolic, each built on first use (building all five takes about
 0.15 s).  Their numeric evaluation needs none of them where an earlier process compiled them for
-the same machine and the same code: :class:`FunctionRecords` keeps which compiled code belongs
+the same machine and the same code: :class:`~speedopt.numeric.FunctionRecords` keeps which compiled code belongs
 to which Function, and :meth:`Dynamics.evaluator` loads it directly.  Everything is SI.  The
 dynamics know nothing of paths or solvers.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
-import os
 from collections.abc import Sequence
 from functools import lru_cache
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
 from ..machine import Machine, machine_memo
-from ..numeric import BatchEvaluator, cache_dir, function_key, jit_mode, recorded_evaluator
+from ..numeric import BatchEvaluator, FunctionRecords, jit_mode, recorded_evaluator
 from .newton_euler import build_newton_euler
 from .virtual_work import build_virtual_work
 
@@ -48,64 +44,6 @@ THREE_RATES = (("f_rigid", "normal", "qd", "qdd"), ("f_rigid", "normal"), ("norm
 FUNCTIONS = ("newton_euler", "drive_states", "inverse_dynamics", "path_coefficients", "three_rates")
 
 __all__ = ["Dynamics", "dynamics_for", "build_newton_euler", "build_virtual_work"]
-
-
-class FunctionRecords:
-    """Which :func:`~speedopt.numeric.function_key` each of a machine's Functions has, kept in
-    the cache directory for later processes, under a hash of the machine (its repr: every field,
-    floats exactly) and of what builds its Functions: CasADi's version and the size and
-    modification time of every module of this package (the way Python checks its bytecode
-    caches), so that any change of the code is a new record.  A process that finds a record
-    evaluates the Function from its compiled code without building it."""
-
-    def __init__(self, machine: Machine):
-        self.machine = machine
-        self._path: Path | None = None
-        self._keys: dict[str, str] | None = None
-
-    def path(self) -> Path:
-        if self._path is None:
-            package = Path(__file__).resolve().parent.parent
-            parts = [repr(self.machine), ca.__version__]
-            for folder, dirs, files in os.walk(package):
-                dirs[:] = sorted(d for d in dirs if d != "__pycache__")
-                for name in sorted(files):
-                    if name.endswith(".py"):
-                        st = os.stat(os.path.join(folder, name))
-                        parts.append(f"{os.path.relpath(os.path.join(folder, name), package)}:{st.st_size}:"
-                                     f"{st.st_mtime_ns}")
-            digest = hashlib.sha256("\n".join(parts).encode()).hexdigest()[:24]
-            self._path = cache_dir() / f"dynamics-{digest}.json"
-        return self._path
-
-    def _read(self) -> dict[str, str]:
-        if self._keys is None:
-            try:
-                keys = json.loads(self.path().read_text("utf-8"))
-                self._keys = {k: v for k, v in keys.items() if isinstance(k, str) and isinstance(v, str)}
-            except (OSError, ValueError, AttributeError):
-                self._keys = {}
-        return self._keys
-
-    def key(self, name: str) -> str | None:
-        """The recorded function key of the Function ``name`` (None: not recorded)."""
-        return self._read().get(name)
-
-    def note(self, name: str, fn: ca.Function) -> None:
-        """Record ``fn``'s key (nothing where the cache is not writable)."""
-        keys = self._read()
-        key = function_key(fn)
-        if keys.get(name) == key:
-            return
-        keys[name] = key
-        try:
-            target = self.path()
-            target.parent.mkdir(parents=True, exist_ok=True)
-            staged = target.with_suffix(f".{os.getpid()}.tmp")
-            staged.write_text(json.dumps(keys, sort_keys=True), "utf-8")
-            os.replace(staged, target)  # atomic: concurrent processes see all or nothing
-        except OSError:
-            pass
 
 
 class Dynamics:
@@ -120,7 +58,7 @@ class Dynamics:
         self.jit = jit
         self._evaluators: dict[str, BatchEvaluator] = {}
         self._functions: dict[str, ca.Function] = {}
-        self._records = FunctionRecords(machine)
+        self._records = FunctionRecords("dynamics", repr(machine))
 
     # The symbolic Functions, each built on first use (the numeric evaluation of a process that
     # finds their compiled code recorded does not need them: see evaluator).
@@ -172,12 +110,13 @@ class Dynamics:
     def evaluator(self, fn: ca.Function | str) -> BatchEvaluator:
         """The (cached) :class:`~speedopt.numeric.BatchEvaluator` of one of this machine's
         Functions (or its name): from its compiled code alone where an earlier process recorded
-        it for this machine and this code (:class:`FunctionRecords`), else from the Function."""
+        it for this machine and this code (:class:`~speedopt.numeric.FunctionRecords`), else from
+        the Function."""
         name = fn if isinstance(fn, str) else fn.name()
         ev = self._evaluators.get(name)
         if ev is None:
-            key = self._records.key(name) if name not in self._functions and self.jit != "never" else None
-            ev = recorded_evaluator(name, key, self.jit) if key is not None else None
+            known = self._records.get(name) if name not in self._functions and self.jit != "never" else None
+            ev = recorded_evaluator(*known, self.jit) if known is not None else None
             if ev is None:
                 ev = BatchEvaluator(self._function(name) if isinstance(fn, str) else fn, self.jit)
             self._evaluators[name] = ev

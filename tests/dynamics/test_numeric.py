@@ -300,7 +300,8 @@ def test_a_later_process_evaluates_the_dynamics_without_building_them(machine, s
     """Once a process has compiled a machine's Functions, a later one (a new Dynamics) evaluates
     them from their recorded compiled code without building any symbolic Function, with the same
     results bit for bit; another machine, or a Dynamics that never compiles, builds its own."""
-    from speedopt.dynamics import Dynamics, FunctionRecords
+    from speedopt.dynamics import Dynamics
+    from speedopt.numeric import FunctionRecords
 
     monkeypatch.setenv("SPEEDOPT_CACHE", str(tmp_path))
     first = Dynamics(machine, "always")
@@ -317,8 +318,9 @@ def test_a_later_process_evaluates_the_dynamics_without_building_them(machine, s
     assert half > 20 and all(np.array_equal(a, b) for a, b in zip(flat[:half], flat[half:], strict=True))
     assert later.path_coefficients.name() == "path_coefficients"  # the symbolic Functions on demand
     heavier = machine.with_values(platform_mass=machine.platform_mass * 2)
-    assert FunctionRecords(heavier).path() != FunctionRecords(machine).path()
-    assert FunctionRecords(heavier).key("drive_states") is None
+    assert FunctionRecords("dynamics", repr(heavier)).path() != FunctionRecords("dynamics", repr(machine)).path()
+    assert FunctionRecords("dynamics", repr(heavier)).get("drive_states") is None
+    assert FunctionRecords("dynamics", repr(machine)).get("drive_states")[0] == "drive_states"
     never = Dynamics(machine, "never")
     never.drives(*states)
     assert "drive_states" in never._functions
