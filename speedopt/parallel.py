@@ -20,17 +20,20 @@ Results never depend on the start method: workers compute the same floating-poin
 
 from __future__ import annotations
 
-import multiprocessing
 import threading
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing.context import BaseContext
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # (imported where a pool starts: a run without workers does not load them)
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing.context import BaseContext
 
 
 def start_context(preload: Sequence[str] = ()) -> BaseContext:
     """The multiprocessing context for a new pool: fork if this process runs one thread and
     fork exists, else forkserver (preloading the ``preload`` modules), else spawn."""
+    import multiprocessing
+
     methods = multiprocessing.get_all_start_methods()
     if "fork" in methods and threading.active_count() == 1:
         return multiprocessing.get_context("fork")
@@ -43,5 +46,7 @@ def start_context(preload: Sequence[str] = ()) -> BaseContext:
 def process_pool(jobs: int, preload: Sequence[str] = (), initializer: Callable[..., Any] | None = None,
                  initargs: tuple = ()) -> ProcessPoolExecutor:
     """A pool of ``jobs`` worker processes started by :func:`start_context`."""
+    from concurrent.futures import ProcessPoolExecutor
+
     return ProcessPoolExecutor(max_workers=jobs, mp_context=start_context(preload), initializer=initializer,
                                initargs=initargs)

@@ -18,8 +18,6 @@ import contextlib
 import ctypes
 import itertools
 import math
-import multiprocessing
-import multiprocessing.connection
 import os
 import signal
 import threading
@@ -27,7 +25,6 @@ import time
 import warnings
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
 from ..blas import single_threaded_blas
@@ -110,6 +107,8 @@ def _die_with_parent() -> None:
     SIGKILL when the parent dies (PR_SET_PDEATHSIG); everywhere, a thread watches the parent id
     and multiprocessing's parent sentinel, which also tells of a parent that died between the
     fork and this call (the id read here is then already the reaper's)."""
+    import multiprocessing.connection
+
     parent = os.getppid()
     with contextlib.suppress(Exception):  # not Linux, or no libc: the watchdog alone
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
@@ -274,6 +273,8 @@ class Segmented:
     # --- timing in worker processes ------------------------------------------------------------
 
     def _submit(self, items: list[Item]) -> None:
+        from concurrent.futures.process import BrokenProcessPool  # (only a run with workers imports them)
+
         if self.pool is None:
             self.pool = self.options.stream.pool_factory(self.jobs, preload=[__name__], initializer=_worker_init,
                                                          initargs=(self.options,))
@@ -288,6 +289,8 @@ class Segmented:
             self._collect()
 
     def _collect(self) -> None:
+        from concurrent.futures.process import BrokenProcessPool
+
         items, future = self.inflight[0]
         try:
             timing, part = future.result()  # a worker's SpeedoptError is raised here, in file order
