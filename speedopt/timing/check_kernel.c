@@ -10,6 +10,7 @@
  */
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 
 #define D 4 /* drives */
 
@@ -69,10 +70,10 @@ static inline double vertex(Quadratic q, double x1) {
  * Out: peak and frac (m, 4 limits, 4 drives) as check.py's, and model_max (4 limits, 4 drives):
  * each limit's largest peak over the intervals per drive (NaN-propagating, as column_max).
  * Returns 0, or -1 (nothing done) if b is not sorted. */
-int64_t interval_peaks(int64_t m, int64_t per, const int64_t *regular, const double *f, const double *qd,
-                       const double *qdd, const double *sd, const double *law_s, const double *law_sd,
-                       const double *b, int64_t nb, const double *x, double rest, double visc,
-                       double *peak, double *frac, double *model_max) {
+static inline __attribute__((always_inline)) int64_t
+peaks_between(int64_t m, int64_t per, const int64_t *regular, const double *f, const double *qd, const double *qdd,
+              const double *sd, const double *law_s, const double *law_sd, const double *b, int64_t nb,
+              const double *x, double rest, double visc, double *peak, double *frac, double *model_max, int write) {
     if (!sorted(b, nb)) return -1;
     int64_t lo = 0, hi = 0;
     const int64_t pick1 = per / 2, pick2 = per - 1;
@@ -97,6 +98,10 @@ int64_t interval_peaks(int64_t m, int64_t per, const int64_t *regular, const dou
             double slowest = way * qd[end * D + d];
             for (int64_t j = 0; j < per; j++) slowest = np_minimum(slowest, way * qd[row[j] * D + d]);
             int smooth = (slowest > rest) && no_break;
+            if (!write && !smooth) {  /* (its peak is 0: only the maxima are wanted) */
+                for (int l = 0; l < 4; l++) model_max[l * D + d] = reduce_max(model_max[l * D + d], 0.0);
+                continue;
+            }
             double fa = f[c0 * D + d], fb = f[c1 * D + d], fc = f[c2 * D + d];
             double qa = qd[c0 * D + d], qb = qd[c1 * D + d], qc = qd[c2 * D + d];
             Quadratic rate = newton(sd0 > 0 ? qa / sd0 : 0.0, sd1 > 0 ? qb / sd1 : 0.0, sd2 > 0 ? qc / sd2 : 0.0,
@@ -119,15 +124,33 @@ int64_t interval_peaks(int64_t m, int64_t per, const int64_t *regular, const dou
             double at_end[4] = {fabs(force[3]), fabs(force[3] * speed[3]), fabs(speed[3]), fabs(at(acc, x1, 1.0))};
             double where[4] = {u[0], u[1], u[2], u_acc};
             for (int l = 0; l < 4; l++) {
-                int64_t o = (k * 4 + l) * D + d;
                 double v = smooth ? np_maximum(inside[l], at_end[l]) : 0.0;
-                peak[o] = v;
-                frac[o] = inside[l] > at_end[l] ? where[l] : 1.0;
+                if (write) {
+                    int64_t o = (k * 4 + l) * D + d;
+                    peak[o] = v;
+                    frac[o] = inside[l] > at_end[l] ? where[l] : 1.0;
+                }
                 model_max[l * D + d] = reduce_max(model_max[l * D + d], v);
             }
         }
     }
     return 0;
+}
+
+int64_t interval_peaks(int64_t m, int64_t per, const int64_t *regular, const double *f, const double *qd,
+                       const double *qdd, const double *sd, const double *law_s, const double *law_sd,
+                       const double *b, int64_t nb, const double *x, double rest, double visc,
+                       double *peak, double *frac, double *model_max) {
+    return peaks_between(m, per, regular, f, qd, qdd, sd, law_s, law_sd, b, nb, x, rest, visc, peak, frac,
+                         model_max, 1);
+}
+
+/* interval_peaks' model_max alone (peak and frac not written) */
+static int64_t interval_maxima(int64_t m, int64_t per, const int64_t *regular, const double *f, const double *qd,
+                               const double *qdd, const double *sd, const double *law_s, const double *law_sd,
+                               const double *b, int64_t nb, const double *x, double rest, double visc,
+                               double *model_max) {
+    return peaks_between(m, per, regular, f, qd, qdd, sd, law_s, law_sd, b, nb, x, rest, visc, 0, 0, model_max, 0);
 }
 
 /* numpy's pairwise summation of n doubles (add.reduce on a contiguous array: blocks of 8
@@ -287,4 +310,186 @@ int64_t grid_sample_times(int64_t m, int64_t per, const double *law_s, const dou
         sdd[i] = u;
     }
     return n;
+}
+
+/* ---- a window re-check in few calls (check.py: _check_grid_window) ---- */
+
+/* grid.py's refine_by_turning before its arccos: the tip directions d (n, 4; x, y, z used) made
+ * unit (0 where the length is 0), the clipped dot products of neighbours in dots (n - 1), and
+ * flat[k] = 1 where either neighbour has no direction (the tip does not turn there): row_sums'
+ * order (0.0, then x, y, z), np.divide's, np.clip's. */
+void turn_dots(int64_t n, const double *d, double *unit, double *dots, double *flat) {
+    for (int64_t i = 0; i < n; i++) {
+        const double *r = d + i * 4;
+        double norm = sqrt(((0.0 + r[0] * r[0]) + r[1] * r[1]) + r[2] * r[2]);
+        for (int c = 0; c < 3; c++) unit[i * 4 + c] = norm > 0 ? r[c] / norm : 0.0;
+        unit[i * 4 + 3] = norm;
+    }
+    for (int64_t k = 0; k + 1 < n; k++) {
+        const double *a = unit + (k + 1) * 4, *b = unit + k * 4;
+        dots[k] = np_clip(((0.0 + a[0] * b[0]) + a[1] * b[1]) + a[2] * b[2], -1.0, 1.0);
+        flat[k] = (a[3] == 0 || b[3] == 0) ? 1.0 : 0.0;
+    }
+}
+
+/* values v in numpy's union1d terms: finite or infinite, no NaN, no negative zero */
+static inline int plain(double v) { return v == v && !(v == 0.0 && signbit(v)); }
+
+/* np.union1d of two sorted (non-decreasing) lists of plain values: their merge, equal values once.
+ * Returns the length, or -1 if a list is out of order or holds a value that is not plain. */
+static int64_t merge_unique(const double *a, int64_t na, const double *b, int64_t nb, double *out) {
+    for (int64_t i = 0; i < na; i++) if (!plain(a[i]) || (i && a[i] < a[i - 1])) return -1;
+    for (int64_t i = 0; i < nb; i++) if (!plain(b[i]) || (i && b[i] < b[i - 1])) return -1;
+    int64_t i = 0, j = 0, n = 0;
+    while (i < na || j < nb) {
+        double v = (j >= nb || (i < na && a[i] <= b[j])) ? a[i++] : b[j++];
+        if (n == 0 || v != out[n - 1]) out[n++] = v;
+    }
+    return n;
+}
+
+/* The rest of refine_by_turning (from turn = arccos(dots), flat as turn_dots gives) on the na
+ * sorted unique positions at_s, then grid_sample_times on the refined positions, then the
+ * samples a solve's grid has evaluated: check.py's _grid_states and Trajectory._states' split.
+ * refined: scratch of na + cap values, cap the most extra points the caller has room for (more:
+ * -2 is returned with their number in counts[0]); check, at_t: grid_sample_times' scratch
+ * (m * per + 1, and na + cap).  grid_s (gn values, or gn = -1 for no grid): the grid's
+ * points, known where its first m equal the law's (then rows (m) are the indices of the
+ * samples at the law's grid points and known[0] = 1).  others (n): the indices of the other
+ * samples, s_others their positions; counts[0] = the number of samples, counts[1] = of
+ * others.  times, s, sd, sdd, others, s_others: room for m * per + 1 + na + cap.  Returns the
+ * number of samples, -2 (see refined), or -1 where numpy's way must be taken (see
+ * grid_sample_times, merge_unique; a turn NaN or huge; the rows not increasing). */
+int64_t window_samples(int64_t na, const double *at_s, const double *turn, const double *flat, double max_turn,
+                       int64_t cap, double *refined, int64_t m, int64_t per, const double *law_s,
+                       const double *law_sd, const double *law_t, const double *law_sdd, double duration,
+                       double *check, double *at_t, double *times, int64_t *regular, double *s, double *sd,
+                       double *sdd, int64_t gn, const double *grid_s, int64_t *rows, int64_t *known,
+                       int64_t *others, double *s_others, int64_t *counts) {
+    /* the extra points, in order, after at_s in refined */
+    double *extra = refined + na;
+    int64_t ne = 0;
+    for (int64_t k = 0; k + 1 < na; k++) {
+        if (flat[k] != 0.0) continue;
+        double q = ceil(turn[k] / max_turn);
+        if (!(q == q) || q > 1e9) return -1;
+        int64_t e = (int64_t)q - 1;
+        if (e <= 0) continue;
+        if (ne + e > cap) { ne += e; continue; }  /* (counted only: -2 below) */
+        double lo = at_s[k], span = at_s[k + 1] - at_s[k];
+        for (int64_t step = 1; step <= e; step++) extra[ne++] = lo + ((double)step / (double)(e + 1)) * span;
+    }
+    if (ne > cap) { counts[0] = ne; return -2; }
+    const double *pos = at_s;
+    int64_t np_ = na;
+    if (ne) {  /* (refine_by_turning gives its input itself where nothing is added) */
+        int64_t nm = merge_unique(at_s, na, extra, ne, at_t);
+        if (nm < 0) return -1;
+        for (int64_t i = 0; i < nm; i++) refined[i] = at_t[i];
+        pos = refined;
+        np_ = nm;
+    }
+    int64_t n = grid_sample_times(m, per, law_s, law_sd, law_t, law_sdd, duration, np_, pos, check, at_t, times,
+                                  regular, s, sd, sdd);
+    if (n < 0) return -1;
+    known[0] = 0;
+    int64_t nr = 0;
+    if (gn >= m) {
+        int same = 1;
+        for (int64_t k = 0; k < m; k++)
+            if (!(grid_s[k] == law_s[k])) { same = 0; break; }
+        if (same) {
+            for (int64_t k = 0; k < m; k++) {
+                rows[k] = regular[k * per];
+                if (k && rows[k] <= rows[k - 1]) return -1;
+            }
+            known[0] = 1;
+            nr = m;
+        }
+    }
+    int64_t r = 0, no = 0;
+    for (int64_t i = 0; i < n; i++) {
+        if (r < nr && rows[r] == i) { r++; continue; }
+        others[no] = i;
+        s_others[no++] = s[i];
+    }
+    counts[0] = n;
+    counts[1] = no;
+    return n;
+}
+
+/* Trajectory._states' tables from the evaluated samples (the others, in order) and the grid's
+ * (at rows, nr of them, increasing): tip and pose gathered, pose rate dp sd and acceleration
+ * dp sdd + ddp sd^2 (states_from_tip's order). */
+void window_states(int64_t n, int64_t nr, const int64_t *rows, const double *e_tip, const double *e_p,
+                   const double *e_dp, const double *e_ddp, const double *g_tip, const double *g_p,
+                   const double *g_dp, const double *g_ddp, const double *sd, const double *sdd, double *tip,
+                   double *p, double *pd, double *pdd) {
+    int64_t r = 0, e = 0;
+    for (int64_t i = 0; i < n; i++) {
+        const double *t_, *p_, *dp, *ddp;
+        if (r < nr && rows[r] == i) {
+            t_ = g_tip + r * D; p_ = g_p + r * D; dp = g_dp + r * D; ddp = g_ddp + r * D;
+            r++;
+        } else {
+            t_ = e_tip + e * D; p_ = e_p + e * D; dp = e_dp + e * D; ddp = e_ddp + e * D;
+            e++;
+        }
+        double v = sd[i], a = sdd[i], v2 = v * v;
+        for (int d = 0; d < D; d++) {
+            tip[i * D + d] = t_[d];
+            p[i * D + d] = p_[d];
+            pd[i * D + d] = dp[d] * v;
+            pdd[i * D + d] = dp[d] * a + ddp[d] * v2;
+        }
+    }
+}
+
+/* interval_peaks (when per >= 3) and check_peaks of a grid law's window in one call, the
+ * samples' own jerk (check_trajectory without check_jerk): params = the three fractions x, rest,
+ * visc, the five bounds (NaN: none), scale; out (52) = peaks (5 x 4), added (5), util (5), over
+ * (5 x 4), energy (2) as check_peaks gives them.  Returns 0, or -1 where interval_peaks did
+ * nothing (breakpoints out of order) or memory ran out: the caller takes the separate calls. */
+int64_t window_verdicts(int64_t n, int64_t m, int64_t per, const int64_t *regular, const double *t, const double *f,
+                        const double *qd, const double *qdd, const double *sd, const double *law_s,
+                        const double *law_sd, const double *b, int64_t nb, const double *params, double *out) {
+    double model_max[4 * D];
+    int64_t has_model = per >= 3;
+    if (has_model && interval_maxima(m, per, regular, f, qd, qdd, sd, law_s, law_sd, b, nb, params, params[3],
+                                     params[4], model_max) < 0)
+        return -1;
+    double *work = malloc(sizeof(double) * (size_t)(2 * (n > 1 ? n - 1 : 1)));
+    if (!work) return -1;
+    check_peaks(n, t, f, qd, qdd, 1, n, t, qdd, has_model, model_max, params + 5, params[10], out, out + 20,
+                out + 25, out + 30, out + 50, work);
+    free(work);
+    return 0;
+}
+
+/* The re-check's positions before the turns (check_trajectory): grid.py's join_points of the nb
+ * breakpoints bp (clipped to [0, length], sorted unique; a point `offset` before each interior
+ * one more than 2 offset after its predecessor), and with more than two of those the midpoints
+ * of their intervals (np.union1d of both).  out: room for 4 nb values; scratch: 4 nb.  Returns
+ * the count, or -1 where numpy's way must be taken (breakpoints out of order after clipping, a
+ * NaN or a negative zero). */
+int64_t check_points(int64_t nb, const double *bp, double length, double offset, double *out, double *scratch) {
+    double *b = scratch, *joins = scratch + nb, *jp = scratch + 2 * nb;
+    int64_t n = 0;
+    for (int64_t i = 0; i < nb; i++) {
+        double v = np_clip(bp[i], 0.0, length);
+        if (!plain(v) || (n && v < b[n - 1])) return -1;
+        if (n == 0 || v != b[n - 1]) b[n++] = v;
+    }
+    int64_t nj = 0;
+    for (int64_t j = 1; j + 1 < n; j++)
+        if (b[j] - b[j - 1] > 2 * offset) joins[nj++] = b[j] - offset;
+    int64_t np_ = merge_unique(b, n, joins, nj, jp);
+    if (np_ < 0) return -1;
+    if (np_ <= 2) {
+        for (int64_t i = 0; i < np_; i++) out[i] = jp[i];
+        return np_;
+    }
+    double *mids = scratch;  /* (b and joins are done with) */
+    for (int64_t k = 0; k + 1 < np_; k++) mids[k] = 0.5 * (jp[k + 1] + jp[k]);
+    return merge_unique(jp, np_, mids, np_ - 1, out);
 }
