@@ -47,9 +47,10 @@ from functools import lru_cache
 import numpy as np
 
 from ..arrays import clip, row_any, union
+from ..blas import blas_identity
 from ..errors import InfeasibleError, TimingError
 from ..machine import Limits, Machine, machine_memo
-from ..numeric import data_address
+from ..numeric import checked_once, data_address
 from ..paths.base import ToolPath
 from . import kernel
 from .check import CHECK_SAMPLES, LIMIT_TOLERANCE, check_trajectory, tightened
@@ -364,12 +365,18 @@ def _polygon_array(machine: Machine, m_dirs: int) -> tuple[float, np.ndarray]:
 @lru_cache(maxsize=32)
 def compiled_normals_exact(machine: Machine, m_dirs: int) -> bool:
     """Whether the kernel's polygon rows (:func:`kernel.normal_rows`) are :func:`_normal_rows`'
-    bit for bit on this machine's BLAS, checked once on random coefficients of several grid
-    sizes (numpy's matrix product of at least two points: fused multiply-adds in the order of the
-    terms); where not, :class:`RowSource` uses numpy's."""
+    bit for bit on this machine's BLAS, checked on random coefficients of several grid sizes
+    (numpy's matrix product of at least two points: fused multiply-adds in the order of the
+    terms); where not, :class:`RowSource` uses numpy's.  Checked once per machine and BLAS build
+    (:func:`speedopt.numeric.checked_once`; about 10 ms)."""
     lib = load_kernel()
     if lib is None:
         return False
+    key = f"{machine!r}\n{m_dirs}\n{blas_identity()}\n".encode() + kernel.SOURCE.read_bytes()
+    return checked_once("topp_normal_rows", lambda: _normals_agree(lib, machine, m_dirs), key)
+
+
+def _normals_agree(lib, machine: Machine, m_dirs: int) -> bool:
     rng = np.random.default_rng(0)
     mu, dirs = _polygon_array(machine, m_dirs)
     polygon = _polygon(machine, m_dirs)
