@@ -191,6 +191,24 @@ def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
 
 
 TABLE = 11  # values per point and drive in _LineLoads.table
+_TABLE_EXACT: list[bool] = []  # (compiled_table_exact's verdict, once made)
+
+
+def compiled_table_exact() -> bool:
+    """Whether the compiled table's dot products are einsum's on this machine, bit for bit (einsum's
+    order of summation is numpy's own choice, which can depend on the build and the processor):
+    checked once per process on random vectors of several magnitudes, with zeros of both signs."""
+    if not _TABLE_EXACT:
+        rng = np.random.default_rng(16)
+        m = 61
+        cols = [rng.normal(size=(m, 4)) for _ in range(5)]
+        cols += [rng.normal(size=(m, 12)) * rng.choice([1e-9, 1.0, 1e7], (m, 12)) for _ in range(3)]
+        for x in cols[5:]:
+            x[rng.random(x.shape) < 0.1] = 0.0
+            x[rng.random(x.shape) < 0.1] = -0.0
+        compiled = _LineLoads._table(*cols, exact_checked=True)
+        _TABLE_EXACT.append(compiled.tobytes() == _LineLoads._table(*cols, kernel=False).tobytes())
+    return _TABLE_EXACT[0]
 
 
 class _LineLoads:
@@ -227,15 +245,33 @@ class _LineLoads:
         a, b, c, na, nb, nc, k, k2 = dyn.evaluate(dyn.path_coefficients, pose, pose_d, pose_dd)
         # |N|^2 = |N1 x + N0|^2 with N0 = nb sd^2 + nc, from the dot products of each drive's three
         # normal vectors (4 values per point instead of 12 for every speed and acceleration tried).
-        na, nb, nc = (v.reshape(-1, 4, 3) for v in (na, nb, nc))
-        dots = [np.einsum("ijk,ijk->ij", u, w) for u, w in ((na, na), (na, nb), (na, nc), (nb, nb), (nb, nc), (nc, nc))]
-        self.table = np.ascontiguousarray(np.stack([a, b, c, k, k2, *dots], axis=1))  # (m, TABLE, 4)
+        self.table = self._table(a, b, c, k, k2, na, nb, nc)
         self.n, self.m = n, 2 * n + len(extra)
         self.friction = machine.friction
         self.limits = limits.replace(**{name: None if value is None else LOAD_MARGIN * value for name, value in
                                         (("force", limits.force), ("power", limits.power),
                                          ("acceleration", limits.acceleration))})
         self._no_speeds()
+
+    @staticmethod
+    def _table(a, b, c, k, k2, na, nb, nc, kernel: bool = True, exact_checked: bool = False) -> np.ndarray:
+        """(m, TABLE, 4): the path coefficients a, b, c, k, k2 ((m, 4) each) and the dot products
+        of the normal vectors na, nb, nc ((m, 12) each): by the compiled loop where there is one,
+        ``kernel`` and it sums as einsum does on this machine (:func:`compiled_table_exact`), else
+        by einsum."""
+        lib = load_kernel() if kernel else None
+        if lib is not None and not exact_checked and not compiled_table_exact():
+            lib = None
+        cols = [np.ascontiguousarray(x, dtype=float) for x in (a, b, c, k, k2, na, nb, nc)]
+        m = len(cols[0])
+        if lib is not None and m and all(x.shape == (m, 4) for x in cols[:5]) \
+                and all(x.shape == (m, 12) for x in cols[5:]):
+            table = np.empty((m, TABLE, 4))
+            lib.line_table(m, *cols, table)
+            return table
+        na, nb, nc = (v.reshape(-1, 4, 3) for v in (na, nb, nc))
+        dots = [np.einsum("ijk,ijk->ij", u, w) for u, w in ((na, na), (na, nb), (na, nc), (nb, nb), (nb, nc), (nc, nc))]
+        return np.ascontiguousarray(np.stack([a, b, c, k, k2, *dots], axis=1))
 
     def _copy(self) -> _LineLoads:
         """A shallow copy (copy.copy goes through __reduce_ex__, some 25 us)."""
@@ -342,6 +378,54 @@ class _LineLoads:
         out.m = 2 * out.n + len(out.extra)
         out._no_speeds()
         return out
+
+    def _limit_args(self) -> tuple[float, ...]:
+        """The limits and friction as the compiled cap loops take them (-1: no limit)."""
+        lim, fr = self.limits, self.friction
+        return (-1.0 if lim.force is None else lim.force, -1.0 if lim.power is None else lim.power,
+                -1.0 if lim.acceleration is None else lim.acceleration, fr.coulomb, fr.normal_coefficient,
+                fr.viscous, fr.sign_velocity_scale, MIN_ACCEL, MAX_ACCEL)
+
+    def caps_two(self, v: np.ndarray, v_low: np.ndarray, sign: np.ndarray,
+                 kernel: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """``at(v).caps()`` and ``at(v, v_low, sign).caps()``: by one compiled pass where there is
+        a compiled kernel and ``kernel`` (the same floats; the reference where cruising breaks a
+        limit somewhere, which the bisection of :meth:`largest` handles)."""
+        lib = load_kernel() if kernel else None
+        if lib is not None and self.n:
+            n = self.n
+            line = np.concatenate([np.arange(n), np.arange(n), self.extra])
+            rest, ranged = np.empty(n), np.empty(n)
+            if lib.line_caps_two(n, self.m, line, self.table, np.ascontiguousarray(v_low, dtype=float),
+                                 np.ascontiguousarray(v, dtype=float), np.ascontiguousarray(sign, dtype=float),
+                                 self.length, *self._limit_args(), rest, ranged) == 0:
+                return rest, ranged
+        return self.at(v).caps(), self.at(v, v_low, sign).caps()
+
+    def holds_lines(self, idx: np.ndarray, v: np.ndarray, v_low: np.ndarray, sign: np.ndarray,
+                    accel: np.ndarray, kernel: bool = True) -> np.ndarray:
+        """``lines(idx).at(v, v_low, sign).holds(accel)``: by one compiled pass over the lines'
+        points in this table where there is a compiled kernel and ``kernel`` (the same verdicts;
+        the reference where the caps alone do not decide)."""
+        lib = load_kernel() if kernel else None
+        if lib is not None and len(idx):
+            n = self.n
+            if self._line_extra is None:
+                first = self.extra.searchsorted(np.arange(n + 1))
+                self._line_extra = first[:-1], np.diff(first)
+            first, per = self._line_extra
+            count = per[idx]
+            lines = np.arange(len(idx))
+            start = (first[idx] - count.cumsum() + count).repeat(count)
+            point = np.concatenate([idx, n + idx, 2 * n + start + np.arange(count.sum())]).astype(np.intp)
+            line = np.concatenate([lines, lines, lines.repeat(count)])
+            good = np.empty(len(idx), np.uint8)
+            if lib.line_holds(len(idx), len(point), point, line, self.table, np.ascontiguousarray(v_low, dtype=float),
+                              np.ascontiguousarray(v, dtype=float), np.ascontiguousarray(sign, dtype=float),
+                              np.ascontiguousarray(accel, dtype=float), self.length[idx], *self._limit_args(),
+                              good) == 0:
+                return good.view(bool)
+        return self.lines(idx).at(v, v_low, sign).holds(accel)
 
     def holds(self, accel: np.ndarray, kernel: bool = True) -> np.ndarray:
         """Whether the acceleration ``accel`` (m/s^2, one per line) keeps every drive within its
@@ -898,7 +982,7 @@ class ChainEncoder:
         falling = (v0 > v1) & (peak <= v0 * (1 + tol)) & (low >= v1 * (1 - tol))
         sign = rising.astype(float) - falling
         loads = _LineLoads(self.machine, self.limits, p0, p1)  # the path coefficients once for both caps
-        cap, one_way = loads.at(peak).caps(), loads.at(peak, low, sign).caps()
+        cap, one_way = loads.caps_two(peak, low, sign)
         length = np.linalg.norm((p1 - p0)[:, :3], axis=1)
         # What Klipper's corner rule needs of each line at its start and end vertex (m/s^2).
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -1169,7 +1253,7 @@ class ChainEncoder:
             rows, slot = loads
             low = np.sqrt(np.concatenate([s2[up], e2[down]])) * 1e-3
             sign = np.concatenate([np.ones(len(up)), -np.ones(len(down))])
-            good = rows.lines(slot[j]).at(np.sqrt(c2[j]) * 1e-3, low, sign).holds(accel[j] * 1e-3)
+            good = rows.holds_lines(slot[j], np.sqrt(c2[j]) * 1e-3, low, sign, accel[j] * 1e-3)
             line_bad[j[~good]] = True
         return end_bad, line_bad
 

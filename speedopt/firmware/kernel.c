@@ -51,70 +51,192 @@ static void bound_roots(double a, double beta, double mc, double aa, double q1, 
     }
 }
 
+/* The limits and friction of line_caps, in one place. */
+struct cap_limits {
+    double force, power, accel, coulomb, mu, viscous, scale, min_accel, max_accel;
+};
+
+/* One speed sd of drive e of a point (t: its 44 table values): what the limits allow of the
+   acceleration along the line, folded into up and down (the caps for speeding up and slowing
+   down), and *brk set where cruising at sd already breaks a limit; off_rest: just off rest
+   (friction full in the direction of motion where sd is 0). */
+static inline void speed_caps(const double *t, int e, double sd, int off_rest, const struct cap_limits *lim,
+                              double *up, double *down, int *brk)
+{
+    const double *a = t, *b = t + 4, *c = t + 8, *k = t + 12, *k2 = t + 16, *aa = t + 20, *ab = t + 24,
+                 *ac = t + 28, *bb = t + 32, *bc = t + 36, *cc = t + 40;
+    double qd = k[e] * sd, sd2 = sd * sd;
+    double sgn = tanh(qd / lim->scale);
+    if (off_rest && !(sd > 0))
+        sgn = k[e] > 0 ? 1.0 : (k[e] < 0 ? -1.0 : 0.0);
+    double bound = lim->force >= 0 ? lim->force : INFINITY;
+    if (lim->power >= 0 && qd != 0) {
+        double p = lim->power / fabs(qd);
+        if (p < bound)
+            bound = p;
+    }
+    if (isfinite(bound)) {
+        double beta = b[e] * sd2 + c[e] + lim->coulomb * sgn + lim->viscous * qd;
+        double mc = lim->mu * sgn;
+        double q1 = ab[e] * sd2 + ac[e];
+        double q0 = (bb[e] * sd2 + 2.0 * bc[e]) * sd2 + cc[e];
+        if (fabs(beta + mc * sqrt(q0)) > bound)
+            *brk = 1;
+        bound_roots(a[e], beta, mc, aa[e], q1, q0, bound, up, down);
+    }
+    if (lim->accel >= 0) {
+        double k2sd2 = k2[e] * sd2;
+        if (fabs(k2sd2) > lim->accel)
+            *brk = 1;
+        if (k[e] != 0) {
+            double hi = (lim->accel - k2sd2) / k[e], lo = (-lim->accel - k2sd2) / k[e];
+            double top = k[e] > 0 ? hi : lo, bottom = k[e] > 0 ? lo : hi;
+            if (top < *up)
+                *up = top;
+            if (-bottom < *down)
+                *down = -bottom;
+        }
+    }
+}
+
+/* Where drive e's speed terms b sd^2 + viscous k sd peak (0 where b is 0). */
+static inline double speed_turn(const double *t, int e, double viscous)
+{
+    double b = t[4 + e], k = t[12 + e];
+    return b != 0 ? -viscous * k / (2.0 * b) : 0.0;
+}
+
+/* The speeds low and high, the drives' turns between them, and at rest (low == 0) just off it:
+   their caps folded into up and down (the high speed left out with skip_high). */
+static inline void range_caps(const double *t, double low, double high, int skip_high, const struct cap_limits *lim,
+                              double *up, double *down, int *brk)
+{
+    for (int e = 0; e < 4; e++) {
+        double turn = speed_turn(t, e, lim->viscous);
+        double inner = turn < low ? low : (turn > high ? high : turn);
+        speed_caps(t, e, low, 0, lim, up, down, brk);
+        if (!skip_high)
+            speed_caps(t, e, high, 0, lim, up, down, brk);
+        if (!(inner == low || inner == high)) /* else the same speed again: the same terms */
+            speed_caps(t, e, inner, 0, lim, up, down, brk);
+        if (low == 0.0)
+            speed_caps(t, e, low, 1, lim, up, down, brk);
+    }
+}
+
+/* The cap of the signs that matter from up and down, within [min_accel, max_accel]. */
+static inline double signed_cap(double up, double down, double sign, const struct cap_limits *lim)
+{
+    double out = INFINITY;
+    if (sign >= 0 && up < out)
+        out = up;
+    if (sign <= 0 && down < out)
+        out = down;
+    return out < lim->min_accel ? lim->min_accel : (out > lim->max_accel ? lim->max_accel : out);
+}
+
 /* cap[i]: the largest acceleration of the signs that matter (sign[i] >= 0: speeding up,
    <= 0: slowing down), within [min_accel, max_accel]; broken[i] = 1 where cruising at one of the
    speeds already breaks a limit (the caller searches those by bisection).  force, power, accel:
-   the limits, < 0 for none. */
+   the limits, < 0 for none.  (Each cap is the lowest of the bounds found, whatever the order
+   the speeds and drives are taken in.) */
 void line_caps(long m, const double *table, const double *low, const double *high, const double *sign,
                double force, double power, double accel, double coulomb, double mu, double viscous,
                double scale, double min_accel, double max_accel, double *cap, unsigned char *broken)
 {
+    struct cap_limits lim = {force, power, accel, coulomb, mu, viscous, scale, min_accel, max_accel};
     for (long i = 0; i < m; i++) {
         double up = max_accel, down = max_accel;
         int brk = 0;
-        const double *a = table + 44 * i, *b = a + 4, *c = a + 8, *k = a + 12, *k2 = a + 16, *aa = a + 20,
-                     *ab = a + 24, *ac = a + 28, *bb = a + 32, *bc = a + 36, *cc = a + 40;
-        for (int j = 0; j < 4; j++) {
-            int e = j;
-            double turn = b[e] != 0 ? -viscous * k[e] / (2.0 * b[e]) : 0.0;
-            double inner = turn < low[i] ? low[i] : (turn > high[i] ? high[i] : turn);
-            double speeds[4] = {low[i], high[i], inner, low[i]};
-            int n_speeds = low[i] == 0.0 ? 4 : 3;
-            for (int s = 0; s < n_speeds; s++) {
-                if (s == 2 && (inner == low[i] || inner == high[i]))
-                    continue; /* the same speed again: the same terms (clipped, or no turn inside) */
-                double sd = speeds[s], qd = k[e] * sd, sd2 = sd * sd;
-                double sgn = tanh(qd / scale);
-                if (s == 3 && !(sd > 0))
-                    sgn = k[e] > 0 ? 1.0 : (k[e] < 0 ? -1.0 : 0.0);
-                double bound = force >= 0 ? force : INFINITY;
-                if (power >= 0 && qd != 0) {
-                    double p = power / fabs(qd);
-                    if (p < bound)
-                        bound = p;
-                }
-                if (isfinite(bound)) {
-                    double beta = b[e] * sd2 + c[e] + coulomb * sgn + viscous * qd;
-                    double mc = mu * sgn;
-                    double q1 = ab[e] * sd2 + ac[e];
-                    double q0 = (bb[e] * sd2 + 2.0 * bc[e]) * sd2 + cc[e];
-                    if (fabs(beta + mc * sqrt(q0)) > bound)
-                        brk = 1;
-                    bound_roots(a[e], beta, mc, aa[e], q1, q0, bound, &up, &down);
-                }
-                if (accel >= 0) {
-                    double k2sd2 = k2[e] * sd2;
-                    if (fabs(k2sd2) > accel)
-                        brk = 1;
-                    if (k[e] != 0) {
-                        double hi = (accel - k2sd2) / k[e], lo = (-accel - k2sd2) / k[e];
-                        double top = k[e] > 0 ? hi : lo, bottom = k[e] > 0 ? lo : hi;
-                        if (top < up)
-                            up = top;
-                        if (-bottom < down)
-                            down = -bottom;
-                    }
-                }
-            }
-        }
-        double out = INFINITY;
-        if (sign[i] >= 0 && up < out)
-            out = up;
-        if (sign[i] <= 0 && down < out)
-            out = down;
-        cap[i] = out < min_accel ? min_accel : (out > max_accel ? max_accel : out);
+        range_caps(table + 44 * i, low[i], high[i], 0, &lim, &up, &down, &brk);
+        cap[i] = signed_cap(up, down, sign[i], &lim);
         broken[i] = (unsigned char)brk;
     }
+}
+
+/* The lowest of the caps in cap_line over the lines that have a length (min_accel where none
+   has): what a line without one gets (speedopt.firmware.encode._LineLoads.caps). */
+static void fill_lengthless(long n, const double *length, double min_accel, double *cap_line)
+{
+    double lowest = INFINITY;
+    int any = 0;
+    for (long l = 0; l < n; l++)
+        if (length[l] > 0) {
+            any = 1;
+            if (cap_line[l] < lowest)
+                lowest = cap_line[l];
+        }
+    for (long l = 0; l < n; l++)
+        if (!(length[l] > 0))
+            cap_line[l] = any ? lowest : min_accel;
+}
+
+/* speedopt.firmware.encode._LineLoads.caps for two speed ranges at once, on the m points of n
+   lines (point i belongs to line line[i]; low, high and sign per line): from rest to high with
+   either sign (cap_rest), and from low to high with sign (cap_range), each the lowest over the
+   line's points.  The high speed's terms are the same in both and made once.  Returns the number
+   of points where cruising breaks a limit in either (then the caller's reference code is used). */
+long line_caps_two(long n, long m, const long *line, const double *table, const double *low, const double *high,
+                   const double *sign, const double *length, double force, double power, double accel,
+                   double coulomb, double mu, double viscous, double scale, double min_accel, double max_accel,
+                   double *cap_rest, double *cap_range)
+{
+    struct cap_limits lim = {force, power, accel, coulomb, mu, viscous, scale, min_accel, max_accel};
+    long broken = 0;
+    for (long l = 0; l < n; l++)
+        cap_rest[l] = cap_range[l] = INFINITY;
+    for (long i = 0; i < m; i++) {
+        const double *t = table + 44 * i;
+        long l = line[i];
+        double up_h = max_accel, down_h = max_accel, up_r = max_accel, down_r = max_accel;
+        double up = max_accel, down = max_accel;
+        int brk = 0;
+        for (int e = 0; e < 4; e++)
+            speed_caps(t, e, high[l], 0, &lim, &up_h, &down_h, &brk);
+        range_caps(t, 0.0, high[l], 1, &lim, &up_r, &down_r, &brk);
+        range_caps(t, low[l], high[l], 1, &lim, &up, &down, &brk);
+        double rest = signed_cap(up_r < up_h ? up_r : up_h, down_r < down_h ? down_r : down_h, 0.0, &lim);
+        double range = signed_cap(up < up_h ? up : up_h, down < down_h ? down : down_h, sign[l], &lim);
+        if (rest < cap_rest[l])
+            cap_rest[l] = rest;
+        if (range < cap_range[l])
+            cap_range[l] = range;
+        broken += brk;
+    }
+    fill_lengthless(n, length, min_accel, cap_rest);
+    fill_lengthless(n, length, min_accel, cap_range);
+    return broken;
+}
+
+/* speedopt.firmware.encode._LineLoads.holds on p points of n lines: point k is row point[k] of
+   the table and belongs to line line[k] (low, high, sign and the acceleration x per line).
+   good[l] = 1 where x[l] is within the cap at every point of line l, or the line has no length.
+   Returns the number of points where the cap alone does not decide (cruising breaks a limit, the
+   cap is at min_accel, or x is above max_accel): then the caller's reference code is used. */
+long line_holds(long n, long p, const long *point, const long *line, const double *table, const double *low,
+                const double *high, const double *sign, const double *x, const double *length, double force,
+                double power, double accel, double coulomb, double mu, double viscous, double scale,
+                double min_accel, double max_accel, unsigned char *good)
+{
+    struct cap_limits lim = {force, power, accel, coulomb, mu, viscous, scale, min_accel, max_accel};
+    long odd = 0;
+    for (long l = 0; l < n; l++)
+        good[l] = 1;
+    for (long k = 0; k < p; k++) {
+        long l = line[k];
+        double up = max_accel, down = max_accel;
+        int brk = 0;
+        range_caps(table + 44 * point[k], low[l], high[l], 0, &lim, &up, &down, &brk);
+        double cap = signed_cap(up, down, sign[l], &lim);
+        if (brk || cap <= min_accel || x[l] > max_accel)
+            odd++;
+        if (!(x[l] <= cap))
+            good[l] = 0;
+    }
+    for (long l = 0; l < n; l++)
+        if (length[l] == 0)
+            good[l] = 1;
+    return odd;
 }
 
 /* Klipper's current look-ahead flush of one stretch (rest after its last move): the loop form of
@@ -324,5 +446,29 @@ void junction_table(long n, const double *xyz0, const double *e0, const double *
         p_acc = acc;
         p_jd = jd;
         p_kin = kin;
+    }
+}
+
+/* speedopt.firmware.encode._LineLoads's table of m points (m x 11 x 4, see line_caps) from the
+   path coefficients a, b, c, k, k2 (m x 4) and the normal-reaction vectors na, nb, nc (m x 4 x 3):
+   the dot products as numpy's einsum "ijk,ijk->ij" sums them here (elements 0 and 2, then 1, onto
+   0: numpy's own order, which the caller checks once per process, see _LineLoads._table). */
+void line_table(long m, const double *a, const double *b, const double *c, const double *k, const double *k2,
+                const double *na, const double *nb, const double *nc, double *table)
+{
+    for (long i = 0; i < m; i++) {
+        double *t = table + 44 * i;
+        const double *cols[5] = {a, b, c, k, k2};
+        for (int q = 0; q < 5; q++)
+            for (int e = 0; e < 4; e++)
+                t[4 * q + e] = cols[q][4 * i + e];
+        const double *pairs[6][2] = {{na, na}, {na, nb}, {na, nc}, {nb, nb}, {nb, nc}, {nc, nc}};
+        for (int q = 0; q < 6; q++)
+            for (int e = 0; e < 4; e++) {
+                const double *u = pairs[q][0] + 12 * i + 3 * e, *w = pairs[q][1] + 12 * i + 3 * e;
+                double s = u[0] * w[0] + u[2] * w[2];
+                s += u[1] * w[1];
+                t[4 * (5 + q) + e] = 0.0 + s;
+            }
     }
 }

@@ -1,6 +1,8 @@
 """The compiled loops of :mod:`speedopt.firmware` (``kernel.c``), loaded with ctypes.
 
-``line_caps`` (the acceleration caps of written lines, :class:`~speedopt.firmware.encode._LineLoads`),
+``line_caps``, ``line_caps_two`` and ``line_holds`` (the acceleration caps of written lines, and
+whether accelerations hold on them, :class:`~speedopt.firmware.encode._LineLoads`; ``line_table``
+its table of path coefficients),
 ``junction_forward``, ``flush_current`` and ``klipper_profile`` (Klipper's look-ahead,
 :mod:`speedopt.firmware.klipper`), ``junction_table`` (its move set-up and junction caps for the
 encoder's rows, :meth:`~speedopt.firmware.encode.ChainEncoder._junctions`),
@@ -15,6 +17,7 @@ source is compiled once with the system C compiler and cached on disk like the T
 from __future__ import annotations
 
 import ctypes
+import os
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +31,13 @@ def _declare(lib: ctypes.CDLL) -> None:
     dp, bp = array_pointer(np.float64), array_pointer(np.uint8)
     lib.line_caps.restype = None
     lib.line_caps.argtypes = [ctypes.c_long, *[dp] * 4, *[ctypes.c_double] * 9, dp, bp]
+    ip = array_pointer(np.intp)
+    lib.line_caps_two.restype = ctypes.c_long
+    lib.line_caps_two.argtypes = [ctypes.c_long, ctypes.c_long, ip, *[dp] * 5, *[ctypes.c_double] * 9, dp, dp]
+    lib.line_holds.restype = ctypes.c_long
+    lib.line_holds.argtypes = [ctypes.c_long, ctypes.c_long, ip, ip, *[dp] * 6, *[ctypes.c_double] * 9, bp]
+    lib.line_table.restype = None
+    lib.line_table.argtypes = [ctypes.c_long, *[dp] * 9]
     lib.flush_current.restype = None
     lib.flush_current.argtypes = [ctypes.c_long, *[dp] * 8, bp]
     lib.junction_forward.restype = None
@@ -45,5 +55,10 @@ KERNEL = CKernel(SOURCE, "firmware_kernel", "SPEEDOPT_FIRMWARE_KERNEL", _declare
 
 
 def load_kernel():
-    """The loaded library, or None (no compiler, failed build, or disabled); tried once."""
+    """The loaded library, or None (no compiler, failed build, or disabled); tried once.  Once
+    loaded, and while the switch is not set, the library is returned at once (the encoder asks a
+    few dozen times per window; the switch is still read every time)."""
+    loaded = KERNEL.loaded
+    if loaded and KERNEL.variable not in os.environ:
+        return loaded[0]
     return KERNEL.load()

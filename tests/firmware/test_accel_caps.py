@@ -96,3 +96,60 @@ def test_compiled_check_agrees_with_numpy(lines):
     compiled, reference = loads.holds(accel), loads.holds(accel, kernel=False)
     assert not (compiled & ~reference).any()
     assert (compiled == reference).mean() > 0.99 and 0.2 < compiled.mean() < 0.8
+
+
+def _random_lines(rng: np.random.Generator, n: int):
+    """Lines as in ``lines`` with some of no length, rest and moving low speeds, all signs."""
+    p0 = np.array([0.0, 0.0, 0.05, 0.0]) + rng.uniform(-0.04, 0.04, (n, 4)) * [1, 1, 0.5, 0]
+    d = rng.normal(size=(n, 4)) * [1, 1, 0.3, 0]
+    d /= np.linalg.norm(d[:, :3], axis=1)[:, None]
+    p1 = p0 + d * rng.choice([0.0, 1e-4, 1e-3, 5e-3, 2e-2], n)[:, None]
+    v = rng.uniform(0.0, 1.5, n)
+    low = v * rng.uniform(0, 1, n) * (rng.random(n) > 0.3)
+    return p0, p1, v, low, rng.choice([-1.0, 0.0, 1.0], n)
+
+
+@pytest.mark.parametrize("limits", [{}, {"power": math.inf}, {"force": math.inf}, {"acceleration": math.inf}])
+def test_compiled_line_caps_and_checks_are_the_point_loops(limits):
+    """Both caps of a cut in one compiled pass, and whether accelerations hold on chosen lines in
+    one pass over their points: the same floats and verdicts as the point-by-point loop (the
+    compiled passes answer in most cases; where cruising breaks a limit they hand back)."""
+    if load_kernel() is None:
+        pytest.skip("no C compiler: the numpy caps are the only ones")
+    machine = load_machine()
+    lim = machine.limits.replace(**limits)
+    rng = np.random.default_rng(11)
+    answered = 0
+    for _ in range(12):
+        p0, p1, v, low, sign = _random_lines(rng, int(rng.integers(1, 200)))
+        loads = encode._LineLoads(machine, lim, p0, p1)
+        rest, ranged = loads.caps_two(v, low, sign)
+        assert rest.tobytes() == loads.at(v).caps().tobytes()
+        assert ranged.tobytes() == loads.at(v, low, sign).caps().tobytes()
+        idx = rng.integers(0, len(p0), 150)
+        accel = ranged[idx] * rng.uniform(0.9, 1.1, len(idx))
+        held = loads.holds_lines(idx, v[idx], low[idx], sign[idx], accel)
+        np.testing.assert_array_equal(held, loads.lines(idx).at(v[idx], low[idx], sign[idx]).holds(accel))
+        lib = load_kernel()
+        n = loads.n
+        line = np.concatenate([np.arange(n), np.arange(n), loads.extra])
+        answered += lib.line_caps_two(n, loads.m, line, loads.table, low, v, sign, loads.length,
+                                      *loads._limit_args(), np.empty(n), np.empty(n)) == 0
+    assert answered >= 3
+
+
+def test_compiled_table_is_einsums():
+    """The loads' table (path coefficients and the normal vectors' dot products) by the compiled
+    loop and by einsum: the same bytes (zeros of both signs, magnitudes far apart)."""
+    if load_kernel() is None:
+        pytest.skip("no C compiler: einsum is the only one")
+    assert encode.compiled_table_exact()
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        m = int(rng.integers(1, 400))
+        cols = [rng.normal(size=(m, 4)) for _ in range(5)]
+        cols += [rng.normal(size=(m, 12)) * rng.choice([1e-20, 1.0, 1e20], (m, 12)) for _ in range(3)]
+        for x in cols[5:]:
+            x[rng.random(x.shape) < 0.2] = 0.0
+            x[rng.random(x.shape) < 0.1] = -0.0
+        assert encode._LineLoads._table(*cols).tobytes() == encode._LineLoads._table(*cols, kernel=False).tobytes()
