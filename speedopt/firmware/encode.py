@@ -616,7 +616,7 @@ def peak_speeds(S: np.ndarray, V: np.ndarray, s0: np.ndarray, s1: np.ndarray) ->
 
 
 def band_split(S: np.ndarray, V: np.ndarray, s0: np.ndarray, s1: np.ndarray, p0: np.ndarray, p1: np.ndarray,
-               d0: np.ndarray, d1: np.ndarray, owner: np.ndarray, first: np.ndarray):
+               d0: np.ndarray, d1: np.ndarray, owner: np.ndarray, first: np.ndarray, kernel: bool = True):
     """Lines longer than two :data:`BAND_PIECE` cut collinearly where the profile V(S) crosses a
     power of :data:`BAND` (pieces no shorter than ``BAND_PIECE``): each piece then gets the cap of
     its own speed range (the power limit makes the cap fall with speed).  Interior joins turn 0;
@@ -630,6 +630,10 @@ def band_split(S: np.ndarray, V: np.ndarray, s0: np.ndarray, s1: np.ndarray, p0:
     start = int(i0[long].min())
     band = np.floor(np.log(np.maximum(V[start:int(i1[long].max())], 1e-4)) / math.log(BAND))
     change = (np.diff(band) != 0).nonzero()[0] + 1 + start
+    lib = load_kernel() if kernel else None
+    if lib is not None:  # the rest by the compiled loop (the same floats)
+        out = _band_pieces(lib, S, s0, s1, p0, p1, d0, d1, owner, first, i0, i1, long, change)
+        return (s0, s1, p0, p1, d0, d1, owner, first) if out is None else out
     left, right = change.searchsorted(i0[long], "right"), change.searchsorted(i1[long], "left")
     per = right - left
     at = (left - per.cumsum() + per).repeat(per) + np.arange(per.sum())
@@ -667,6 +671,30 @@ def band_split(S: np.ndarray, V: np.ndarray, s0: np.ndarray, s1: np.ndarray, p0:
     return (a, b, q0, q1, np.where(piece == 0, d0[line], 0.0), np.where(last, d1[line], 0.0), owner[line],
             first[line] & (piece == 0))
 
+
+
+def _band_pieces(lib, S, s0, s1, p0, p1, d0, d1, owner, first, i0, i1, long, change) -> tuple | None:
+    """:func:`band_split`'s cuts and pieces by the compiled loop (None: nothing is cut)."""
+    n = len(s0)
+    is_long = np.zeros(n, np.uint8)
+    is_long[long] = 1
+    f64 = lambda x: np.ascontiguousarray(x, dtype=float)  # noqa: E731
+    ints = lambda x: np.ascontiguousarray(x, dtype=np.intp)  # noqa: E731
+    args = (n, f64(s0), f64(s1), f64(p0), f64(p1), f64(d0), f64(d1), ints(owner),
+            np.ascontiguousarray(first, dtype=np.uint8), ints(i0), ints(i1), is_long, len(change), ints(change),
+            f64(S), BAND_PIECE)
+    capacity = n + len(change)
+    while True:
+        out = (np.empty(capacity), np.empty(capacity), np.empty((capacity, 4)), np.empty((capacity, 4)),
+               np.empty(capacity), np.empty(capacity), np.empty(capacity, np.intp), np.empty(capacity, np.uint8))
+        pieces = lib.band_pieces(*args, capacity, *out)
+        if pieces >= 0:
+            break
+        capacity = -pieces
+    if pieces == 0:
+        return None
+    a, b, q0, q1, e0, e1, owners, firsts = (x[:pieces] for x in out)
+    return a, b, q0, q1, e0, e1, owners, firsts.view(bool)
 
 
 END, MONO = 1, 2  # piece kinds: a cruising end piece at a vertex; a middle piece between two of them
@@ -956,7 +984,12 @@ class ChainEncoder:
             if x == y:
                 self.pending.append(self._no_lines(g, restart[i]))
                 continue
-            written = seg_length[x] if y == x + 1 else float(seg[x:y].sum())
+            if y - x < 8:  # numpy's sum of fewer than 8 values: in order, from 0 (lengths are >= 0)
+                written = 0.0
+                for length in seg_length[x:y]:
+                    written += length
+            else:
+                written = float(seg[x:y].sum())
             top = g[8] * written / g[9] if g[9] > 0 else g[8]
             self.pending.append(_MoveLines(g[0], g[4], g[3], restart[i], (table, x, y), written, top))
         self.last_s, self.last_p, self.last_turn = last_s, last_p, last_turn
@@ -983,6 +1016,20 @@ class ChainEncoder:
         sign = rising.astype(float) - falling
         loads = _LineLoads(self.machine, self.limits, p0, p1)  # the path coefficients once for both caps
         cap, one_way = loads.caps_two(peak, low, sign)
+        table, bounds = self._pieces(moves, lines_of, cat, p0, p1, d0, d1, v0, v1, peak, cap, one_way, sign)
+        for i, m in enumerate(moves):
+            m.pieces = _Pieces(table, bounds[i], bounds[i + 1])
+            m.loads = loads
+
+    def _pieces(self, moves: list[_MoveLines], lines_of: list[int], cat: dict[str, np.ndarray], p0, p1, d0, d1,
+                v0, v1, peak, cap, one_way, sign, kernel: bool = True) -> tuple[dict[str, np.ndarray], list[int]]:
+        """The pieces of the lines of ``moves`` (see :meth:`_cut`) as a table, and each move's
+        first piece (and the end): by the compiled loop where there is one and ``kernel`` (the
+        same floats; the tangents and the geometric grids stay numpy's), else in numpy."""
+        lib = load_kernel() if kernel else None
+        if lib is not None:
+            return self._pieces_compiled(lib, moves, lines_of, cat, p0, p1, d0, d1, v0, v1, peak, cap, one_way,
+                                         sign)
         length = np.linalg.norm((p1 - p0)[:, :3], axis=1)
         # What Klipper's corner rule needs of each line at its start and end vertex (m/s^2).
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -1048,9 +1095,27 @@ class ChainEncoder:
                  "sign": np.where(is_end, 0.0, sign[line]), "tip": q,
                  "whole_line": np.where(count[line] == 1, line, -1)}  # its line in ``loads``, if it is one
         bounds = move_of_line[line].searchsorted(np.arange(len(moves) + 1)).tolist()
-        for i, m in enumerate(moves):
-            m.pieces = _Pieces(table, bounds[i], bounds[i + 1])
-            m.loads = loads
+        return table, bounds
+
+    def _pieces_compiled(self, lib, moves, lines_of, cat, p0, p1, d0, d1, v0, v1, peak, cap, one_way, sign):
+        n, count = len(p0), len(moves)
+        f64 = lambda x: np.ascontiguousarray(x, dtype=float)  # noqa: E731
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tan0, tan1 = np.tan(0.5 * d0), np.tan(0.5 * d1)
+        level0, level1 = grid_speed(v0), grid_speed(v1)
+        first_line = np.zeros(count + 1, np.intp)
+        np.cumsum(lines_of, out=first_line[1:])
+        size = 3 * n
+        out = [np.empty(n), np.empty(n), np.empty((size, 3)), *(np.empty(size) for _ in range(5)),
+               np.empty(size, np.intp), np.empty(size), np.empty((size, 4)), np.empty(size, np.intp),
+               np.empty(count + 1, np.intp)]
+        pieces = lib.cut_pieces(n, count, first_line, f64(p0), f64(p1), *(f64(x) for x in (
+            d0, d1, v0, v1, peak, cap, np.maximum(cap, one_way), sign, tan0, tan1, level0, level1, cat["s0"], cat["s1"],
+            self.gcode_offset)), MIN_CUT, END_PIECE, CORNER_MARGIN, CORNER_MARGIN * 2.0, FEED_STEP, END, MONO, *out)
+        xyz, a_deg, frac, feed, accel, accel_two, kind, psign, tip, whole = (x[:pieces] for x in out[2:-1])
+        table = {"xyz": xyz, "a_deg": a_deg, "frac": frac, "feed": feed, "accel": grid_accel(accel),
+                 "accel_two": grid_accel(accel_two), "kind": kind, "sign": psign, "tip": tip, "whole_line": whole}
+        return table, out[-1].tolist()
 
     @staticmethod
     def _no_pieces() -> _Pieces:
@@ -1257,6 +1322,80 @@ class ChainEncoder:
             line_bad[j[~good]] = True
         return end_bad, line_bad
 
+    def _rounds(self, r: dict[str, np.ndarray], kind: np.ndarray, accel: np.ndarray, base: int, final: bool,
+                carry_p: float, carry_k: float, loads: tuple[_LineLoads, np.ndarray], kernel: bool = True) -> tuple:
+        """:meth:`release`'s rounds on the rows ``r``: F and the accelerations written, the level
+        plan (speed^2 at each row's start and the end) and the lowest end speed^2 of Klipper's
+        plans of the last round.  By one compiled call where there is a compiled kernel and
+        ``kernel`` (the same floats; the numpy code where a check is not decided by the caps)."""
+        lib = load_kernel() if kernel else None
+        if lib is not None:
+            out = self._rounds_compiled(lib, r, kind, accel, base, final, carry_p, carry_k, loads)
+            if out is not None:
+                return out
+        end_cap = np.full(len(kind), np.inf)
+        is_end = kind == END
+        mono = (kind == MONO).nonzero()[0]
+        for attempt in range(MAX_ROUNDS):
+            if attempt == MAX_ROUNDS - 1:  # the last attempt: every line at its two-sided cap
+                accel = np.where(kind == END, accel, r["accel_two"])
+            cap, delta, top = self._junctions(r, np.minimum(r["feed"], end_cap), accel)
+            v2 = self._level_plan(cap, delta * np.where(is_end, 0.0, PLAN_SHARE), top, r["restart"], base,
+                                  carry_p, final)
+            # F of an end piece: its planned speed, rounded down as written (1e-9 relative: the
+            # level can be a written F read back, squared and rooted); of a one-way middle
+            # piece: the higher of its two levels.
+            feed = r["feed"].copy()
+            level = np.floor(np.sqrt(v2[:-1]) * (60.0 / FEED_STEP) * (1 + 1e-9)) * FEED_STEP
+            feed[is_end] = np.maximum(np.minimum(level[is_end], end_cap[is_end]), FEED_STEP)
+            feed[mono] = np.maximum(feed[mono - 1], feed[mono + 1])
+            cap, delta, top = self._junctions(r, feed, accel)
+            # Klipper's plan, with a stop at every chain's start and end, and with the travels
+            # there (not in the plan) free: the realised plan lies between the two, and both
+            # bound what is checked.
+            stop = self._klipper_profile(cap, delta, top, r["restart"], base, carry_k, final)
+            if final or not base or r["restart"].any():
+                s2, c2, e2 = self._klipper_profile(cap, delta, top, r["restart"], base, carry_k, False, free=True)
+                s2, c2, e2 = np.minimum(s2, stop[0]), np.maximum(c2, stop[1]), np.minimum(e2, stop[2])
+            else:  # no chain starts or ends here: the two plans are one
+                s2, c2, e2 = stop
+            end_bad, line_bad = self._violations(r, kind, accel, s2, c2, e2, base, loads)
+            if not (end_bad.any() or line_bad.any()):
+                break
+            low = np.sqrt(np.minimum(s2, e2)[end_bad]) * (60.0 / FEED_STEP)
+            end_cap[end_bad] = np.maximum(np.floor(low) * FEED_STEP - FEED_STEP, FEED_STEP)
+            accel = np.where(line_bad, r["accel_two"], accel)
+        return feed, accel, v2, e2
+
+    def _rounds_compiled(self, lib, r, kind, accel, base, final, carry_p, carry_k, loads) -> tuple | None:
+        n = len(kind)
+        rows, slot = loads
+        if rows._line_extra is None:
+            first = rows.extra.searchsorted(np.arange(rows.n + 1))
+            rows._line_extra = first[:-1], np.diff(first)
+        first, per = rows._line_extra
+        pr = self.printer
+        printer = np.array([pr.max_velocity, self.square_corner_velocity**2 * SQRT2_MINUS_1, pr.extrude_only_velocity,
+                            pr.extrude_only_accel, pr.instant_corner_velocity, MIN_MOVE_MM, EXTRUDE_ONLY_ACCEL,
+                            NO_JUNCTION_LIMIT, 0.0])
+        steps = np.array([PLAN_SHARE, FEED_STEP, 60.0 / FEED_STEP, 1 + 1e-9])
+        both = bool(final or not base or r["restart"].any())
+        feed, accel_out, v2, s2, c2, e2 = np.empty(n), np.empty(n), np.empty(n + 1), np.empty(n), np.empty(n), \
+            np.empty(n)
+        f64 = lambda x: np.ascontiguousarray(x, dtype=float)  # noqa: E731
+        table = rows.table if rows.m else np.zeros((1, TABLE, 4))
+        made = lib.release_rounds(n, *(f64(r[k]) for k in ("xyz_start", "e_start", "xyz", "e_end", "feed")), f64(accel),
+                                  f64(r["accel_two"]), np.ascontiguousarray(kind, dtype=np.intp),
+                                  np.ascontiguousarray(r["restart"], dtype=np.uint8), printer, base, float(carry_p),
+                                  float(carry_k), int(final), int(both), MAX_ROUNDS, steps, END, MONO, rows.n, table,
+                                  np.ascontiguousarray(first, dtype=np.intp), np.ascontiguousarray(per, dtype=np.intp),
+                                  f64(rows.length) if rows.n else np.zeros(1),
+                                  np.ascontiguousarray(slot, dtype=np.intp),
+                                  np.array(rows._limit_args()), feed, accel_out, v2, s2, c2, e2)
+        if made == -1:
+            raise MemoryError("firmware kernel: out of memory")
+        return None if made < 0 else (feed, accel_out, v2, e2)
+
     def release(self, final: bool) -> dict[int, PolylineEntry]:
         """The entries of the moves whose levels are final (all of them with ``final``: the chain ends).
 
@@ -1288,51 +1427,22 @@ class ChainEncoder:
         feed = r["feed"].copy()
         if len(idx) > base:
             carry_p, carry_k = (self.carry[1], self.carry[2]) if base else (0.0, 0.0)
-            end_cap = np.full(len(idx), np.inf)
-            is_end = kind == END
-            mono = (kind == MONO).nonzero()[0]
             # The rows :meth:`_violations` may check (their accelerations only fall to the two-sided
             # caps, which are not checked): their path coefficients once for every round.
             maybe = ((kind != END) & (accel > r["accel_two"]) & (np.arange(len(kind)) >= base)).nonzero()[0]
             loads = self._row_loads(r, idx, maybe, base)
-            for attempt in range(MAX_ROUNDS):
-                if attempt == MAX_ROUNDS - 1:  # the last attempt: every line at its two-sided cap
-                    accel = np.where(kind == END, accel, r["accel_two"])
-                cap, delta, top = self._junctions(r, np.minimum(r["feed"], end_cap), accel)
-                v2 = self._level_plan(cap, delta * np.where(is_end, 0.0, PLAN_SHARE), top, r["restart"], base,
-                                      carry_p, final)
-                # F of an end piece: its planned speed, rounded down as written (1e-9 relative: the
-                # level can be a written F read back, squared and rooted); of a one-way middle
-                # piece: the higher of its two levels.
-                feed = r["feed"].copy()
-                level = np.floor(np.sqrt(v2[:-1]) * (60.0 / FEED_STEP) * (1 + 1e-9)) * FEED_STEP
-                feed[is_end] = np.maximum(np.minimum(level[is_end], end_cap[is_end]), FEED_STEP)
-                feed[mono] = np.maximum(feed[mono - 1], feed[mono + 1])
-                cap, delta, top = self._junctions(r, feed, accel)
-                # Klipper's plan, with a stop at every chain's start and end, and with the travels
-                # there (not in the plan) free: the realised plan lies between the two, and both
-                # bound what is checked.
-                stop = self._klipper_profile(cap, delta, top, r["restart"], base, carry_k, final)
-                if final or not base or r["restart"].any():
-                    s2, c2, e2 = self._klipper_profile(cap, delta, top, r["restart"], base, carry_k, False, free=True)
-                    s2, c2, e2 = np.minimum(s2, stop[0]), np.maximum(c2, stop[1]), np.minimum(e2, stop[2])
-                else:  # no chain starts or ends here: the two plans are one
-                    s2, c2, e2 = stop
-                end_bad, line_bad = self._violations(r, kind, accel, s2, c2, e2, base, loads)
-                if not (end_bad.any() or line_bad.any()):
-                    break
-                low = np.sqrt(np.minimum(s2, e2)[end_bad]) * (60.0 / FEED_STEP)
-                end_cap[end_bad] = np.maximum(np.floor(low) * FEED_STEP - FEED_STEP, FEED_STEP)
-                accel = np.where(line_bad, r["accel_two"], accel)
+            feed, accel, v2, e2 = self._rounds(r, kind, accel, base, final, carry_p, carry_k, loads)
         out: dict[int, PolylineEntry] = {}
         full_feed, full_accel = rows["feed"].copy(), rows["accel"].copy()
         full_feed[idx], full_accel[idx] = feed, accel
-        # Every released point as a row of plain floats at once (frac, x, y, z, A, F, accel).
-        points = np.column_stack([rows["frac"], rows["xyz"], rows["a_deg"], full_feed, full_accel]).tolist()
+        # Every released point as a tuple of plain floats at once (frac, x, y, z, A, F, accel).
+        xyz = rows["xyz"]
+        points = list(zip(rows["frac"].tolist(), xyz[:, 0].tolist(), xyz[:, 1].tolist(), xyz[:, 2].tolist(),
+                          rows["a_deg"].tolist(), full_feed.tolist(), full_accel.tolist()))
         j = base
         for m in self.pending[:count]:
             k = len(m.pieces)
-            out[m.line] = PolylineEntry(tuple(map(tuple, points[j:j + k])), m.duration)
+            out[m.line] = PolylineEntry(tuple(points[j:j + k]), m.duration)
             j += k
             self.e_written += m.e_delta
         written = idx[(idx >= base) & (idx < j)]

@@ -189,7 +189,9 @@ long line_caps_two(long n, long m, const long *line, const double *table, const 
         const double *t = table + 44 * i;
         long l = line[i];
         double up_h = max_accel, down_h = max_accel, up_r = max_accel, down_r = max_accel;
-        double up = max_accel, down = max_accel;
+        /* (a sign that does not matter for the range: -inf, which no bound lowers and which
+           prunes the roots of that sign) */
+        double up = sign[l] >= 0 ? max_accel : -INFINITY, down = sign[l] <= 0 ? max_accel : -INFINITY;
         int brk = 0;
         for (int e = 0; e < 4; e++)
             speed_caps(t, e, high[l], 0, &lim, &up_h, &down_h, &brk);
@@ -224,7 +226,12 @@ long line_holds(long n, long p, const long *point, const long *line, const doubl
         good[l] = 1;
     for (long k = 0; k < p; k++) {
         long l = line[k];
-        double up = max_accel, down = max_accel;
+        /* Only whether the cap reaches x matters (and whether it is at min_accel): the bounds start
+           at x (where x is inside (min_accel, max_accel]) instead of max_accel, which prunes the
+           roots above it; a cap found at x holds, as the full one would (it is x or above), and
+           one below x is the full cap.  A sign that does not matter starts at -inf. */
+        double from = x[l] > min_accel && x[l] <= max_accel ? x[l] : max_accel;
+        double up = sign[l] >= 0 ? from : -INFINITY, down = sign[l] <= 0 ? from : -INFINITY;
         int brk = 0;
         range_caps(table + 44 * point[k], low[l], high[l], 0, &lim, &up, &down, &brk);
         double cap = signed_cap(up, down, sign[l], &lim);
@@ -471,4 +478,373 @@ void line_table(long m, const double *a, const double *b, const double *c, const
                 t[4 * (5 + q) + e] = 0.0 + s;
             }
     }
+}
+
+/* numpy.round(x, 3) (multiply by 1000, round half to even, divide by 1000). */
+static inline double round3(double x)
+{
+    return rint(x * 1000.0) / 1000.0;
+}
+
+/* speedopt.firmware.encode.ChainEncoder._pieces: the n lines of a cut (of the moves given by
+   first_line, moves + 1 values: move i has lines first_line[i] .. first_line[i + 1] - 1) cut into
+   pieces, the same operations in the same order as the numpy code.  In: the lines' points p0, p1
+   (n x 4, m and rad, machine frame), turns d0, d1, end speeds v0, v1, peak speeds, two-sided caps
+   cap, one-way caps one_way (already at least cap), signs, tan(d0 / 2), tan(d1 / 2), the grid
+   speeds level0, level1, s at both ends, the G-code offset (4); work: length, frac_end (n each).
+   Out (at most 3 n pieces): xyz (mm, 3 decimals), a_deg, frac, feed, accel and accel_two (m/s^2,
+   not yet on the grid), kind, sign, tip (x 4) and whole (the line of a piece that is its whole
+   line, else -1) per piece; move_start[i]: move i's first piece (moves + 1 values).  Returns the
+   number of pieces. */
+long cut_pieces(long n, long moves, const long *first_line, const double *p0, const double *p1, const double *d0,
+                const double *d1, const double *v0, const double *v1, const double *peak, const double *cap,
+                const double *one_way, const double *sign, const double *tan0, const double *tan1,
+                const double *level0, const double *level1, const double *s0, const double *s1,
+                const double *offset, double min_cut, double end_piece, double corner_margin, double corner2,
+                double feed_step, long end_kind, long mono_kind, double *length, double *frac_end, double *xyz,
+                double *a_deg, double *frac, double *feed, double *accel, double *accel_two, long *kind,
+                double *psign, double *tip, long *whole, long *move_start)
+{
+    const double r2d = 180.0 / M_PI, d2r = M_PI / 180.0;
+    double cum = 0.0;
+    for (long l = 0; l < n; l++) {
+        double dx = p1[4 * l] - p0[4 * l], dy = p1[4 * l + 1] - p0[4 * l + 1], dz = p1[4 * l + 2] - p0[4 * l + 2];
+        length[l] = sqrt(dx * dx + dy * dy + dz * dz);
+    }
+    /* E in proportion to the written length along each move (by s where a move has none). */
+    for (long i = 0; i < moves; i++) {
+        long x = first_line[i], y = first_line[i + 1];
+        double before = cum;
+        for (long l = x; l < y; l++) {
+            cum = l == 0 ? length[0] : cum + length[l];
+            frac_end[l] = cum;
+        }
+        double total = cum - before;
+        for (long l = x; l < y; l++)
+            frac_end[l] = (frac_end[l] - before) / total;
+        if (total <= 0) {
+            for (long l = x; l < y; l++) {
+                if (s1[y - 1] > s0[x]) {
+                    double f = (s1[l] - s0[x]) / (s1[y - 1] - s0[x]);
+                    frac_end[l] = f < 0.0 ? 0.0 : (f > 1.0 ? 1.0 : f);
+                } else {
+                    frac_end[l] = 1.0;
+                }
+            }
+        }
+        frac_end[y - 1] = 1.0;
+    }
+    long p = 0, move = 0;
+    for (long l = 0; l < n; l++) {
+        while (move < moves && first_line[move] == l)
+            move_start[move++] = p;
+        double ln = length[l];
+        double need0 = ln > 0 ? 2.0 * (v0[l] * v0[l]) * tan0[l] / ln : 0.0;
+        double need1 = ln > 0 ? 2.0 * (v1[l] * v1[l]) * tan1[l] / ln : 0.0;
+        int cut = ln >= min_cut;
+        double quarter = 0.25 * ln;
+        double eps = end_piece <= quarter ? end_piece : quarter;
+        int b0 = 0, b1 = 0;
+        for (int round = 0; round < 2; round++) {
+            double first = ln - eps * (double)b1, last = ln - eps * (double)b0;
+            double f1 = first >= 1e-12 || isnan(first) ? first : 1e-12;
+            double l1 = last >= 1e-12 || isnan(last) ? last : 1e-12;
+            b0 = (need0 * ln / f1 * corner_margin > cap[l]) && d0[l] > 0 && cut;
+            b1 = (need1 * ln / l1 * corner_margin > cap[l]) && d1[l] > 0 && cut;
+        }
+        double acc0 = corner2 * (level0[l] * level0[l]) * tan0[l] / eps;
+        double acc1 = corner2 * (level1[l] * level1[l]) * tan1[l] / eps;
+        double fs = (l == first_line[move - 1]) ? 0.0 : frac_end[l - 1];
+        int count = 1 + b0 + b1;
+        for (int pos = 0; pos < count; pos++, p++) {
+            int end0 = b0 && pos == 0, end1 = b1 && pos == count - 1, is_end = end0 || end1;
+            double u = end0 ? eps / ln : ((end1 || !b1) ? 1.0 : 1.0 - eps / ln);
+            kind[p] = is_end ? end_kind : ((b0 && b1) ? mono_kind : 0);
+            double speed = end0 ? level0[l] : (end1 ? level1[l] : peak[l]);
+            accel[p] = end0 ? acc0 : (end1 ? acc1 : one_way[l]);
+            accel_two[p] = is_end ? accel[p] : cap[l];
+            psign[p] = is_end ? 0.0 : sign[l];
+            whole[p] = count == 1 ? l : -1;
+            frac[p] = fs + u * (frac_end[l] - fs);
+            double step = rint(speed * 6e4 / feed_step) * feed_step;
+            feed[p] = step >= feed_step || isnan(step) ? step : feed_step;
+            double *q = tip + 4 * p;
+            for (int c = 0; c < 4; c++) {
+                double a = p0[4 * l + c], b = p1[4 * l + c];
+                q[c] = a + u * (b - a);
+            }
+            if (u >= 1.0) {
+                for (int c = 0; c < 4; c++)
+                    q[c] = p1[4 * l + c];
+            } else { /* as written: 0.001 mm, 0.001 deg (ChainEncoder._written) */
+                for (int c = 0; c < 3; c++)
+                    q[c] = round3((q[c] - offset[c]) * 1e3) * 1e-3 + offset[c];
+                q[3] = round3((q[3] - offset[3]) * r2d) * d2r + offset[3];
+            }
+            for (int c = 0; c < 3; c++)
+                xyz[3 * p + c] = round3((q[c] - offset[c]) * 1e3);
+            a_deg[p] = (q[3] - offset[3]) * r2d;
+        }
+    }
+    while (move < moves)
+        move_start[move++] = p;
+    move_start[moves] = p;
+    return p;
+}
+
+/* The rows of the check of speedopt.firmware.encode.ChainEncoder._violations: the lines whose
+   acceleration is above their two-sided cap (from row base) and which speed up from their start
+   (first, low = their start speed) or slow down to their end (then, low = their end speed), in
+   that order; whether each holds (line_holds on the loads: row i is line slot[i] of a table of
+   n_lines lines, line l's inner points from 2 n_lines + first[l], per[l] of them), marked in
+   line_bad.  Returns 0, or -2 where the caps alone do not decide a check. */
+static long check_lines(long n, long base, const long *kind, long end_kind, const double *accel,
+                        const double *accel_two, const double *s2, const double *c2, const double *e2,
+                        long n_lines, const double *table, const long *first, const long *per, const double *length,
+                        const long *slot, const double *lims, long *rows, long *points, long *point_line,
+                        double *spec, unsigned char *good, unsigned char *line_bad)
+{
+    long nj = 0;
+    double *low = spec, *high = spec + 2 * n, *sign = spec + 4 * n, *x = spec + 6 * n, *len = spec + 8 * n;
+    for (int side = 0; side < 2; side++)
+        for (long i = base; i < n; i++) {
+            if (kind[i] == end_kind || !(accel[i] > accel_two[i]))
+                continue;
+            if (side == 0 ? !(c2[i] > s2[i]) : !(c2[i] > e2[i]))
+                continue;
+            rows[nj] = i;
+            low[nj] = sqrt(side == 0 ? s2[i] : e2[i]) * 1e-3;
+            sign[nj] = side == 0 ? 1.0 : -1.0;
+            nj++;
+        }
+    for (long i = 0; i < n; i++)
+        line_bad[i] = 0;
+    if (!nj)
+        return 0;
+    long p = 0;
+    for (long k = 0; k < nj; k++)
+        if (slot[rows[k]] < 0)
+            return -2; /* (not a row the caller expected to be checked) */
+    for (long k = 0; k < nj; k++) {
+        long l = slot[rows[k]];
+        high[k] = sqrt(c2[rows[k]]) * 1e-3;
+        x[k] = accel[rows[k]] * 1e-3;
+        len[k] = length[l];
+        points[p] = l;
+        point_line[p++] = k;
+        points[p] = n_lines + l;
+        point_line[p++] = k;
+    }
+    for (long k = 0; k < nj; k++) {
+        long l = slot[rows[k]];
+        for (long q = 0; q < per[l]; q++) {
+            points[p] = 2 * n_lines + first[l] + q;
+            point_line[p++] = k;
+        }
+    }
+    if (line_holds(nj, p, points, point_line, table, low, high, sign, x, len, lims[0], lims[1], lims[2], lims[3],
+                   lims[4], lims[5], lims[6], lims[7], lims[8], good) != 0)
+        return -2;
+    for (long k = 0; k < nj; k++)
+        if (!good[k])
+            line_bad[rows[k]] = 1;
+    return 0;
+}
+
+/* The rounds of speedopt.firmware.encode.ChainEncoder.release (see _rounds there) on its n rows:
+   the end pieces' levels planned, Klipper's look-ahead run on the lines as written (stopping, and
+   with both_plans also free at the chain's ends: the lowest starts and ends and highest cruises
+   of the two), the rows that break the encoding mended, at most `rounds` times (the last with
+   every line at its two-sided cap).  Row data: start and end points (xyz0, xyz1 mm, n x 3; e0,
+   e1), F (feed0), accelerations (accel0 and accel_two), kinds, restarts; printer: the nine
+   settings of junction_table (after n); steps: plan share, feed step, 60 / feed step, 1 + 1e-9;
+   the loads as check_lines takes them, lims the nine limits of line_caps.  Out: feed, accel, the
+   level plan v2 (n + 1) and the check's s2, c2, e2 of the last round.  Returns the number of
+   rounds made, -1 when out of memory, -2 where the caps alone do not decide a check (the caller's
+   reference code is used then). */
+long release_rounds(long n, const double *xyz0, const double *e0, const double *xyz1, const double *e1,
+                    const double *feed0, const double *accel0, const double *accel_two, const long *kind,
+                    const unsigned char *restart, const double *printer, long base, double carry_p, double carry_k,
+                    int final, int both_plans, long rounds, const double *steps, long end_kind, long mono_kind,
+                    long n_lines, const double *table, const long *first, const long *per, const double *length,
+                    const long *slot, const double *lims, double *feed, double *accel, double *v2, double *s2,
+                    double *c2, double *e2)
+{
+    double *work = malloc(sizeof(double) * 20 * (n + 1));
+    long *rows = malloc(sizeof(long) * 2 * n), *npts = NULL, *pl = NULL;
+    unsigned char *flags = malloc(3 * (n + 1));
+    long most = 0;
+    for (long i = base; i < n; i++)
+        if (slot[i] >= 0 && 2 * (2 + per[slot[i]]) > 0)
+            most += 2 * (2 + per[slot[i]]);
+    npts = malloc(sizeof(long) * (most + 1));
+    pl = malloc(sizeof(long) * (most + 1));
+    if (!work || !rows || !flags || !npts || !pl) {
+        free(work);
+        free(rows);
+        free(flags);
+        free(npts);
+        free(pl);
+        return -1;
+    }
+    double *end_cap = work, *cap = work + (n + 1), *delta = work + 2 * (n + 1), *top = work + 3 * (n + 1),
+           *delta2 = work + 4 * (n + 1), *fs = work + 5 * (n + 1), *fc = work + 6 * (n + 1),
+           *fe = work + 7 * (n + 1), *f1 = work + 8 * (n + 1), *mono_feed = work + 9 * (n + 1),
+           *spec = work + 10 * (n + 1);
+    unsigned char *line_bad = flags, *good = flags + (n + 1);
+    double share = steps[0], step = steps[1], per_step = steps[2], above = steps[3];
+    long made = 0, status = 0;
+    for (long i = 0; i < n; i++) {
+        end_cap[i] = INFINITY;
+        accel[i] = accel0[i];
+    }
+    for (long attempt = 0; attempt < rounds; attempt++) {
+        made = attempt + 1;
+        if (attempt == rounds - 1)
+            for (long i = 0; i < n; i++)
+                accel[i] = kind[i] == end_kind ? accel[i] : accel_two[i];
+        for (long i = 0; i < n; i++)
+            f1[i] = NP_MIN(feed0[i], end_cap[i]);
+        junction_table(n, xyz0, e0, xyz1, e1, f1, accel, printer[0], printer[1], printer[2], printer[3], printer[4],
+                       printer[5], printer[6], printer[7], printer[8], cap, delta, top);
+        for (long i = 0; i < n; i++)
+            delta2[i] = delta[i] * (kind[i] == end_kind ? 0.0 : share);
+        level_plan(n, cap, delta2, top, restart, base, carry_p, final, v2);
+        for (long i = 0; i < n; i++) {
+            feed[i] = feed0[i];
+            if (kind[i] == end_kind) {
+                double level = floor(sqrt(v2[i]) * per_step * above) * step;
+                double low = NP_MIN(level, end_cap[i]);
+                feed[i] = NP_MAX(low, step);
+            }
+        }
+        for (long i = 0; i < n; i++)
+            if (kind[i] == mono_kind)
+                mono_feed[i] = NP_MAX(feed[i == 0 ? n - 1 : i - 1], feed[i + 1]);
+        for (long i = 0; i < n; i++)
+            if (kind[i] == mono_kind)
+                feed[i] = mono_feed[i];
+        junction_table(n, xyz0, e0, xyz1, e1, feed, accel, printer[0], printer[1], printer[2], printer[3], printer[4],
+                       printer[5], printer[6], printer[7], printer[8], cap, delta, top);
+        for (long i = 0; i < n; i++)
+            s2[i] = c2[i] = e2[i] = 0.0;
+        if (klipper_profile(n, cap, delta, top, restart, base, carry_k, final, 0, s2, c2, e2) != 0) {
+            status = -1;
+            break;
+        }
+        if (both_plans) {
+            for (long i = 0; i < n; i++)
+                fs[i] = fc[i] = fe[i] = 0.0;
+            if (klipper_profile(n, cap, delta, top, restart, base, carry_k, 0, 1, fs, fc, fe) != 0) {
+                status = -1;
+                break;
+            }
+            for (long i = 0; i < n; i++) {
+                s2[i] = NP_MIN(fs[i], s2[i]);
+                c2[i] = NP_MAX(fc[i], c2[i]);
+                e2[i] = NP_MIN(fe[i], e2[i]);
+            }
+        }
+        if (check_lines(n, base, kind, end_kind, accel, accel_two, s2, c2, e2, n_lines, table, first, per, length,
+                        slot, lims, rows, npts, pl, spec, good, line_bad) != 0) {
+            status = -2;
+            break;
+        }
+        int any = 0;
+        for (long i = base; i < n; i++) {
+            int end_bad = kind[i] == end_kind && (c2[i] > s2[i] || c2[i] > e2[i]);
+            if (end_bad) {
+                double low = sqrt(NP_MIN(s2[i], e2[i])) * per_step;
+                end_cap[i] = NP_MAX(floor(low) * step - step, step);
+            }
+            if (line_bad[i])
+                accel[i] = accel_two[i];
+            any |= end_bad || line_bad[i];
+        }
+        if (!any)
+            break;
+    }
+    free(work);
+    free(rows);
+    free(flags);
+    free(npts);
+    free(pl);
+    return status ? status : made;
+}
+
+/* speedopt.firmware.encode.band_split after the samples where the profile's band changes are
+   found (change, nc ascending sample numbers; S the profile's s): line l (s0..s1, points p0, p1
+   n x 4, turns d0, d1, move owner, chain start first) with long_[l] set is cut at the changes
+   strictly between its samples i0[l] and i1[l] that are band_piece before its end and band_piece
+   past its last cut (or its start), in order.  Out (at most `capacity` pieces): the pieces' s
+   (a, b), points (q0, q1, x 4), turns, owners and chain starts, the same operations as numpy's.
+   Returns the number of pieces (0 where nothing is cut: the lines stay as they are), or minus the
+   capacity needed where `capacity` is too small. */
+long band_pieces(long n, const double *s0, const double *s1, const double *p0, const double *p1, const double *d0,
+                 const double *d1, const long *owner, const unsigned char *first, const long *i0, const long *i1,
+                 const unsigned char *long_, long nc, const long *change, const double *S, double band_piece,
+                 long capacity, double *a, double *b, double *q0, double *q1, double *e0, double *e1,
+                 long *owner_out, unsigned char *first_out)
+{
+    long pieces = 0, cuts = 0, k = 0;
+    /* first pass: how many pieces, and whether any line is cut */
+    for (int pass = 0; pass < 2; pass++) {
+        long p = 0;
+        for (long l = 0; l < n; l++) {
+            long x = p;
+            double since = s0[l];
+            if (pass == 1) {
+                a[p] = s0[l];
+            }
+            if (long_[l]) {
+                /* change.searchsorted(i0, "right") .. change.searchsorted(i1, "left") */
+                long lo = 0, hi = nc;
+                while (lo < hi) {
+                    long mid = (lo + hi) / 2;
+                    if (change[mid] <= i0[l])
+                        lo = mid + 1;
+                    else
+                        hi = mid;
+                }
+                for (k = lo; k < nc && change[k] < i1[l]; k++) {
+                    double c = S[change[k]];
+                    if (!(s1[l] - c >= band_piece) || !(c - since >= band_piece))
+                        continue;
+                    if (pass == 1) {
+                        b[p] = c;
+                        a[p + 1] = c;
+                    }
+                    since = c;
+                    p++;
+                }
+            }
+            if (pass == 1) {
+                b[p] = s1[l];
+                double span = s1[l] - s0[l];
+                for (long j = x; j <= p; j++) {
+                    double u0 = (a[j] - s0[l]) / span, u1 = (b[j] - s0[l]) / span;
+                    int last = j == p;
+                    for (int c = 0; c < 4; c++) {
+                        double from = p0[4 * l + c], to = p1[4 * l + c];
+                        q0[4 * j + c] = from + u0 * (to - from);
+                        q1[4 * j + c] = last ? to : from + u1 * (to - from);
+                    }
+                    e0[j] = j == x ? d0[l] : 0.0;
+                    e1[j] = last ? d1[l] : 0.0;
+                    owner_out[j] = owner[l];
+                    first_out[j] = first[l] && j == x;
+                }
+            }
+            p++;
+        }
+        if (pass == 0) {
+            pieces = p;
+            cuts = p - n;
+            if (cuts == 0)
+                return 0;
+            if (pieces > capacity)
+                return -pieces;
+        }
+    }
+    return pieces;
 }

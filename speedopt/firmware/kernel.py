@@ -2,11 +2,15 @@
 
 ``line_caps``, ``line_caps_two`` and ``line_holds`` (the acceleration caps of written lines, and
 whether accelerations hold on them, :class:`~speedopt.firmware.encode._LineLoads`; ``line_table``
-its table of path coefficients),
+its table of path coefficients), ``band_pieces`` (the collinear cuts of
+:func:`~speedopt.firmware.encode.band_split`), ``cut_pieces`` (the pieces of cut lines,
+:meth:`~speedopt.firmware.encode.ChainEncoder._pieces`),
 ``junction_forward``, ``flush_current`` and ``klipper_profile`` (Klipper's look-ahead,
 :mod:`speedopt.firmware.klipper`), ``junction_table`` (its move set-up and junction caps for the
 encoder's rows, :meth:`~speedopt.firmware.encode.ChainEncoder._junctions`),
-``level_plan`` (the end pieces' levels, :class:`~speedopt.firmware.encode.ChainEncoder`):
+``level_plan`` (the end pieces' levels, :class:`~speedopt.firmware.encode.ChainEncoder`),
+``release_rounds`` (a release's rounds of those, with the checks,
+:meth:`~speedopt.firmware.encode.ChainEncoder._rounds`):
 the loop forms of numpy and Python code that stays the reference and the fallback, with the same
 operations in the same order (built without fast-math and without fused multiply-adds).  The
 source is compiled once with the system C compiler and cached on disk like the TOPP-RA kernel
@@ -38,6 +42,16 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.line_holds.argtypes = [ctypes.c_long, ctypes.c_long, ip, ip, *[dp] * 6, *[ctypes.c_double] * 9, bp]
     lib.line_table.restype = None
     lib.line_table.argtypes = [ctypes.c_long, *[dp] * 9]
+    lib.cut_pieces.restype = ctypes.c_long
+    lib.cut_pieces.argtypes = [ctypes.c_long, ctypes.c_long, ip, *[dp] * 17, *[ctypes.c_double] * 5,
+                               ctypes.c_long, ctypes.c_long, *[dp] * 8, ip, dp, dp, ip, ip]
+    lib.release_rounds.restype = ctypes.c_long
+    lib.release_rounds.argtypes = [ctypes.c_long, *[dp] * 7, ip, bp, dp, ctypes.c_long, ctypes.c_double,
+                                   ctypes.c_double, ctypes.c_int, ctypes.c_int, ctypes.c_long, dp, ctypes.c_long,
+                                   ctypes.c_long, ctypes.c_long, dp, ip, ip, dp, ip, dp, *[dp] * 6]
+    lib.band_pieces.restype = ctypes.c_long
+    lib.band_pieces.argtypes = [ctypes.c_long, *[dp] * 6, ip, bp, ip, ip, bp, ctypes.c_long, ip, dp, ctypes.c_double,
+                                ctypes.c_long, *[dp] * 6, ip, bp]
     lib.flush_current.restype = None
     lib.flush_current.argtypes = [ctypes.c_long, *[dp] * 8, bp]
     lib.junction_forward.restype = None

@@ -112,3 +112,55 @@ def test_compiled_junction_table_is_the_planners():
             np.testing.assert_array_equal(a, b)
         cases += n
     assert cases > 10000
+
+
+def test_compiled_bands_pieces_and_rounds_are_the_numpy_ones(monkeypatch):
+    """The collinear cuts of long lines, the pieces of cut lines (end pieces, middle pieces, E
+    fractions, written points, F and accelerations) and a release's rounds (levels, Klipper's
+    plans, the checks and what they mend) by the compiled loops and by numpy, on every cut and
+    release of the box fixture's first layers and of a square with sharp corners: the same bytes."""
+    from speedopt.firmware import encode
+    from speedopt.retime import RetimeOptions, retime_gcode
+
+    compared = []
+    pieces = encode.ChainEncoder._pieces
+
+    def both(self, *args, kernel=True):
+        table, bounds = pieces(self, *args)
+        ref_table, ref_bounds = pieces(self, *args, kernel=False)
+        assert bounds == ref_bounds
+        for key, ref in ref_table.items():
+            got = table[key]
+            assert got.dtype == ref.dtype and got.shape == ref.shape and got.tobytes() == ref.tobytes(), key
+        compared.append(len(table["kind"]))
+        return table, bounds
+
+    rounds = encode.ChainEncoder._rounds
+
+    def both_rounds(self, *args, kernel=True):
+        got = rounds(self, *args)
+        for a, b in zip(got, rounds(self, *args, kernel=False), strict=True):
+            assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+        compared_rounds.append(len(got[0]))
+        return got
+
+    band_split = encode.band_split
+
+    def both_bands(*args, kernel=True):
+        got = band_split(*args)
+        for a, b in zip(got, band_split(*args, kernel=False), strict=True):
+            assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+        compared_bands.append(len(got[0]) > len(args[2]))
+        return got
+
+    compared_rounds, compared_bands = [], []
+    monkeypatch.setattr(encode, "band_split", both_bands)
+    monkeypatch.setattr(encode.ChainEncoder, "_pieces", both)
+    monkeypatch.setattr(encode.ChainEncoder, "_rounds", both_rounds)
+    square = ["G21", "G90", "M82", "G92 E0", "G1 X-10 Y-10 Z0.3 F6000", "G1 X10 Y-10 E1 F1800", "G1 X10 Y10 E2",
+              "G1 X-10 Y10 E3", "G1 X-10 Y-9 E3.05", "G1 X0 Y0 F6000"]
+    lines = (DATA / "box-20mm.gcode").read_text().splitlines()[:1200]
+    for source in (square, lines):
+        retime_gcode(source, options=RetimeOptions(firmware="klipper", jobs=1))
+    assert len(compared) > 10 and sum(compared) > 2000
+    assert len(compared_rounds) > 10 and sum(compared_bands) > 5
