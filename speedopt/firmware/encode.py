@@ -1285,17 +1285,20 @@ class ChainEncoder:
         line = np.where(batch < 0, -1, line)  # (a move without loads has no lines of its own)
         batch, line = batch[idx[maybe]], line[idx[maybe]]
         batch[line < 0] = -1
-        parts, order = [], []
-        for i, s in enumerate(sources):
-            use = (batch == i).nonzero()[0]
-            if len(use):
-                parts.append(s.lines(line[use]))
-                order.append(use)
+        uses = [(s, use) for s, use in ((s, (batch == i).nonzero()[0]) for i, s in enumerate(sources)) if len(use)]
         fresh = (batch < 0).nonzero()[0]
+        slot = np.full(len(r["kind"]), -1)
+        if len(uses) == 1 and not len(fresh):  # all of one batch's lines: its loads, by its line numbers
+            s, use = uses[0]
+            slot[maybe[use]] = line[use]
+            return s, slot
+        parts, order = [], []
+        for s, use in uses:
+            parts.append(s.lines(line[use]))
+            order.append(use)
         if len(fresh):
             parts.append(_LineLoads(self.machine, self.limits, r["tip_start"][maybe[fresh]], r["tip"][maybe[fresh]]))
             order.append(fresh)
-        slot = np.full(len(r["kind"]), -1)
         if parts:
             slot[maybe[np.concatenate(order)]] = np.arange(len(maybe))
         return _LineLoads.joined(parts, self.machine, self.limits), slot

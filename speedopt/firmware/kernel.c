@@ -18,6 +18,10 @@
    (a x + beta -+ L)^2 = mu'^2 |N|^2; a root is kept where |f| is at the bound (1e-6 relative).
 */
 
+/* -O3 (over KERNEL_FLAGS' -O2): some 15 % off line_caps_two; the same IEEE operations (no fast-math,
+   no contraction). */
+#pragma GCC optimize("O3", "fp-contract=off")
+
 #include <math.h>
 #include <stdlib.h>
 
