@@ -159,14 +159,27 @@ def polygon_vertices(path, chord_angle: float, tolerance: float, original_arcs: 
     return s[order], p.take(order, axis=0), d[order]
 
 
+_PART_TABLES: list[tuple] = []  # the last path's (path, its _segment_tables, their offsets and lengths)
+
+
+def _part_tables(path) -> tuple[list[tuple[SegmentPath, float]], np.ndarray, np.ndarray]:
+    """``_segment_tables(path)``, the parts' offsets and lengths: kept for the last path asked
+    about (a window's releases ask about the same path again and again)."""
+    if _PART_TABLES and _PART_TABLES[0][0] is path:
+        return _PART_TABLES[0][1:]
+    tables = _segment_tables(path)
+    entry = (path, tables, np.array([o for _, o in tables]), np.array([sp.length for sp, _ in tables]))
+    _PART_TABLES[:] = [entry]
+    return entry[1:]
+
+
 def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
     """For each ``s``: True if it lies inside a circular segment of ``path`` or at a join between
     two of them (a point at a joint of a concatenation belongs to the part before it)."""
     s = np.asarray(s, float)
     out = np.zeros(len(s), bool)
-    tables = _segment_tables(path)
-    offsets = np.array([o for _, o in tables])
-    part = np.clip(offsets.searchsorted(s - eps, "left") - 1, 0, len(tables) - 1)
+    tables, offsets, lengths = _part_tables(path)
+    part = np.minimum(np.maximum(offsets.searchsorted(s - eps, "left") - 1, 0), len(tables) - 1)
     stacked = path.segment_table if isinstance(path, ConcatPath) else None
     if stacked is not None and len(s):  # every part at once on the stacked table (the same verdicts)
         (table, row_part), local = stacked, s - offsets[part]
@@ -176,7 +189,6 @@ def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
         inside = is_arc & (table.s0[i] + eps < local) & (local < table.s0[i] + table.seg_length[i] - eps)
         at_join = (np.abs(local - table.s0[i]) <= eps) & (i > 0) & (row_part[before] == part) & is_arc \
             & (table.kind[before] == ARC)  # (row i - 1 of the same part: i is not the part's first)
-        lengths = np.array([sp.length for sp, _ in tables])
         return (inside | at_join) & (local >= -eps) & (local <= lengths[part] + eps)
     for k in unique(part):
         sp, off = tables[k]
@@ -225,6 +237,46 @@ class _LineLoads:
 
     def __init__(self, machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray):
         n = len(p0)
+        self._line_extra = None  # (made by lines())
+        points = self._points(p0, p1)
+        if points is not None:
+            tip, dtip = points
+        else:
+            tip, dtip = self._points_numpy(p0, p1)
+        pose, pose_d, pose_dd = pose_from_tip(machine, [tip, dtip, np.zeros_like(tip)])
+        dyn = dynamics_for(machine)
+        a, b, c, na, nb, nc, k, k2 = dyn.evaluate(dyn.path_coefficients, pose, pose_d, pose_dd)
+        # |N|^2 = |N1 x + N0|^2 with N0 = nb sd^2 + nc, from the dot products of each drive's three
+        # normal vectors (4 values per point instead of 12 for every speed and acceleration tried).
+        self.table = self._table(a, b, c, k, k2, na, nb, nc)
+        self.n, self.m = n, 2 * n + len(self.extra)
+        self.friction = machine.friction
+        self.limits = limits.replace(**{name: None if value is None else LOAD_MARGIN * value for name, value in
+                                        (("force", limits.force), ("power", limits.power),
+                                         ("acceleration", limits.acceleration))})
+        self._no_speeds()
+
+    def _points(self, p0: np.ndarray, p1: np.ndarray, kernel: bool = True) -> tuple | None:
+        """:meth:`_points_numpy` by the compiled loop where there is one and ``kernel`` (the same
+        floats), else None."""
+        lib = load_kernel() if kernel else None
+        n = len(p0)
+        if lib is None or not n:
+            return None
+        p0, p1 = np.ascontiguousarray(p0, dtype=float), np.ascontiguousarray(p1, dtype=float)
+        capacity = 2 * n + n // 2 + 8
+        while True:
+            length, tip, dtip, extra = np.empty(n), np.empty((capacity, 4)), np.empty((capacity, 4)), \
+                np.empty(max(capacity - 2 * n, 1), np.intp)
+            m = lib.line_points(n, p0, p1, 2.0 * SAMPLE_STEP, MIDDLE_FROM, capacity, length, tip, dtip, extra)
+            if m >= 0:
+                break
+            capacity = -m
+        self.length, self.extra = length, extra[:m - 2 * n]
+        return tip[:m], dtip[:m]
+
+    def _points_numpy(self, p0: np.ndarray, p1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The points the loads are evaluated at: tips and unit directions (sets ``length`` and ``extra``)."""
         d = p1 - p0
         self.length = ln = np.linalg.norm(d[:, :3], axis=1)
         dp = np.divide(d, ln[:, None], out=np.zeros_like(d), where=ln[:, None] > 0)
@@ -234,24 +286,12 @@ class _LineLoads:
         more = (ln >= MIDDLE_FROM).nonzero()[0]
         per = 2 * half[more] - 1
         self.extra = extra = more.repeat(per)
-        self._line_extra = None  # (made by lines())
         step = np.arange(len(extra)) - (per.cumsum() - per).repeat(per) + 1  # 1 .. 2 half - 1
         u = step / (2.0 * half[extra])
         # (rows gathered by take: several times faster than indexing for (n, 4) arrays)
         tip = np.vstack([p0, p1, p0.take(extra, axis=0) + u[:, None] * d.take(extra, axis=0)])
         dtip = np.vstack([dp, dp, dp.take(extra, axis=0)])
-        pose, pose_d, pose_dd = pose_from_tip(machine, [tip, dtip, np.zeros_like(tip)])
-        dyn = dynamics_for(machine)
-        a, b, c, na, nb, nc, k, k2 = dyn.evaluate(dyn.path_coefficients, pose, pose_d, pose_dd)
-        # |N|^2 = |N1 x + N0|^2 with N0 = nb sd^2 + nc, from the dot products of each drive's three
-        # normal vectors (4 values per point instead of 12 for every speed and acceleration tried).
-        self.table = self._table(a, b, c, k, k2, na, nb, nc)
-        self.n, self.m = n, 2 * n + len(extra)
-        self.friction = machine.friction
-        self.limits = limits.replace(**{name: None if value is None else LOAD_MARGIN * value for name, value in
-                                        (("force", limits.force), ("power", limits.power),
-                                         ("acceleration", limits.acceleration))})
-        self._no_speeds()
+        return tip, dtip
 
     @staticmethod
     def _table(a, b, c, k, k2, na, nb, nc, kernel: bool = True, exact_checked: bool = False) -> np.ndarray:
@@ -615,6 +655,22 @@ def peak_speeds(S: np.ndarray, V: np.ndarray, s0: np.ndarray, s1: np.ndarray) ->
     return out
 
 
+def line_speeds(S: np.ndarray, V: np.ndarray, s0: np.ndarray, s1: np.ndarray,
+                kernel: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The profile V(S)'s peak and lowest speed over each [s0, s1] (m/s) and its speeds at both
+    ends: by the compiled loop where there is one and ``kernel`` (the same floats; numpy where a
+    maximum of zeros or a NaN could make the two differ)."""
+    lib = load_kernel() if kernel else None
+    n = len(s0)
+    if lib is not None and len(S) >= 2 and n:
+        out = np.empty((4, n))
+        if lib.line_speeds(n, np.ascontiguousarray(s0, dtype=float), np.ascontiguousarray(s1, dtype=float), len(S),
+                           np.ascontiguousarray(S, dtype=float), np.ascontiguousarray(V, dtype=float),
+                           *out) == 0:
+            return out[0], out[1], out[2], out[3]
+    return peak_speeds(S, V, s0, s1), -peak_speeds(S, -V, s0, s1), np.interp(s0, S, V), np.interp(s1, S, V)
+
+
 def band_split(S: np.ndarray, V: np.ndarray, s0: np.ndarray, s1: np.ndarray, p0: np.ndarray, p1: np.ndarray,
                d0: np.ndarray, d1: np.ndarray, owner: np.ndarray, first: np.ndarray, kernel: bool = True):
     """Lines longer than two :data:`BAND_PIECE` cut collinearly where the profile V(S) crosses a
@@ -892,7 +948,7 @@ class ChainEncoder:
         joints = np.asarray(getattr(path, "joints", np.zeros(0)), float)
         restart = np.zeros(n, bool)
         if len(joints):
-            j = np.clip(joints.searchsorted(a - offset), 1, len(joints)) - 1
+            j = np.minimum(np.maximum(joints.searchsorted(a - offset), 1), len(joints)) - 1
             near = np.minimum(np.abs(joints[j] - (a - offset)),
                               np.abs(joints[np.minimum(j + 1, len(joints) - 1)] - (a - offset)))
             restart = near <= VERTEX_EPS
@@ -972,8 +1028,7 @@ class ChainEncoder:
         p1[own_end] = ends.take(owner[own_end], axis=0)
         p0 = np.vstack([init_p[None, :], p1[:-1]])
         p0[first] = starts.take(owner[first], axis=0)
-        peak, low = peak_speeds(S, V, s0, s1), -peak_speeds(S, -V, s0, s1)
-        v0, v1 = np.interp(s0, S, V), np.interp(s1, S, V)
+        peak, low, v0, v1 = line_speeds(S, V, s0, s1)
         seg = np.linalg.norm((p1 - p0)[:, :3], axis=1)
         # (plain ints and floats: slicing by them is faster; a move's one line is its own sum)
         bounds, seg_length, restart = owner.searchsorted(np.arange(n + 1)).tolist(), seg.tolist(), restart.tolist()

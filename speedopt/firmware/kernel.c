@@ -115,12 +115,13 @@ static inline double speed_turn(const double *t, int e, double viscous)
 static inline void range_caps(const double *t, double low, double high, int skip_high, const struct cap_limits *lim,
                               double *up, double *down, int *brk)
 {
+    if (!skip_high) /* (first: it binds most often, and the bounds it sets prune the roots after it) */
+        for (int e = 0; e < 4; e++)
+            speed_caps(t, e, high, 0, lim, up, down, brk);
     for (int e = 0; e < 4; e++) {
         double turn = speed_turn(t, e, lim->viscous);
         double inner = turn < low ? low : (turn > high ? high : turn);
         speed_caps(t, e, low, 0, lim, up, down, brk);
-        if (!skip_high)
-            speed_caps(t, e, high, 0, lim, up, down, brk);
         if (!(inner == low || inner == high)) /* else the same speed again: the same terms */
             speed_caps(t, e, inner, 0, lim, up, down, brk);
         if (low == 0.0)
@@ -192,13 +193,15 @@ long line_caps_two(long n, long m, const long *line, const double *table, const 
     for (long i = 0; i < m; i++) {
         const double *t = table + 44 * i;
         long l = line[i];
-        double up_h = max_accel, down_h = max_accel, up_r = max_accel, down_r = max_accel;
-        /* (a sign that does not matter for the range: -inf, which no bound lowers and which
-           prunes the roots of that sign) */
-        double up = sign[l] >= 0 ? max_accel : -INFINITY, down = sign[l] <= 0 ? max_accel : -INFINITY;
+        double up_h = max_accel, down_h = max_accel;
         int brk = 0;
         for (int e = 0; e < 4; e++)
             speed_caps(t, e, high[l], 0, &lim, &up_h, &down_h, &brk);
+        /* Both ranges start from the high speed's bounds (each cap is the lowest bound; starting
+           lower only prunes roots above it); a sign that does not matter for the range starts at
+           -inf, which no bound lowers and which prunes the roots of that sign. */
+        double up_r = up_h, down_r = down_h;
+        double up = sign[l] >= 0 ? up_h : -INFINITY, down = sign[l] <= 0 ? down_h : -INFINITY;
         range_caps(t, 0.0, high[l], 1, &lim, &up_r, &down_r, &brk);
         range_caps(t, low[l], high[l], 1, &lim, &up, &down, &brk);
         double rest = signed_cap(up_r < up_h ? up_r : up_h, down_r < down_h ? down_r : down_h, 0.0, &lim);
@@ -851,4 +854,146 @@ long band_pieces(long n, const double *s0, const double *s1, const double *p0, c
         }
     }
     return pieces;
+}
+
+/* speedopt.firmware.encode._LineLoads's points of n lines p0 -> p1 (n x 4): the same operations as
+   its numpy code.  length[l] the line's length (xyz), the points' tips (tip, m x 4: the starts,
+   the ends, then each line longer than middle_from at 2 half - 1 inner points, half =
+   max(ceil(length / step2), 1)) and their directions (dtip: the line's unit direction, 0 for no
+   length), extra[k] the line of inner point k.  Returns m, or minus the capacity (points) needed
+   where `capacity` is too small. */
+long line_points(long n, const double *p0, const double *p1, double step2, double middle_from, long capacity,
+                 double *length, double *tip, double *dtip, long *extra)
+{
+    long m = 2 * n;
+    for (long l = 0; l < n; l++) {
+        double dx = p1[4 * l] - p0[4 * l], dy = p1[4 * l + 1] - p0[4 * l + 1], dz = p1[4 * l + 2] - p0[4 * l + 2];
+        length[l] = sqrt(dx * dx + dy * dy + dz * dz);
+        if (length[l] >= middle_from) {
+            double half = ceil(length[l] / step2);
+            half = half >= 1 || isnan(half) ? half : 1;
+            m += 2 * (long)half - 1;
+        }
+    }
+    if (m > capacity)
+        return -m;
+    long k = 2 * n;
+    for (long l = 0; l < n; l++) {
+        double d[4], dp[4];
+        for (int c = 0; c < 4; c++) {
+            d[c] = p1[4 * l + c] - p0[4 * l + c];
+            dp[c] = length[l] > 0 ? d[c] / length[l] : 0.0;
+            tip[4 * l + c] = p0[4 * l + c];
+            tip[4 * (n + l) + c] = p1[4 * l + c];
+            dtip[4 * l + c] = dtip[4 * (n + l) + c] = dp[c];
+        }
+        if (!(length[l] >= middle_from))
+            continue;
+        double half = ceil(length[l] / step2);
+        long h = (long)(half >= 1 || isnan(half) ? half : 1);
+        for (long step = 1; step <= 2 * h - 1; step++, k++) {
+            double u = (double)step / (2.0 * (double)h);
+            for (int c = 0; c < 4; c++) {
+                tip[4 * k + c] = p0[4 * l + c] + u * d[c];
+                dtip[4 * k + c] = dp[c];
+            }
+            extra[k - 2 * n] = l;
+        }
+    }
+    return m;
+}
+
+/* numpy.interp(x, xp, fp) (xp ascending, k >= 2 values; fp negated with neg): numpy's steps. */
+static inline double np_interp(double x, long k, const double *xp, const double *fp, int neg)
+{
+#define FP(j) (neg ? -fp[j] : fp[j])
+    if (isnan(x))
+        return x;
+    if (x > xp[k - 1])
+        return FP(k - 1);
+    if (x < xp[0])
+        return FP(0);
+    long lo = 0, hi = k; /* the last j with xp[j] <= x */
+    while (lo < hi) {
+        long mid = lo + ((hi - lo) >> 1);
+        if (x >= xp[mid])
+            lo = mid + 1;
+        else
+            hi = mid;
+    }
+    long j = lo - 1;
+    if (j == k - 1 || xp[j] == x)
+        return FP(j);
+    double slope = (FP(j + 1) - FP(j)) / (xp[j + 1] - xp[j]);
+    double y = slope * (x - xp[j]) + FP(j);
+    if (isnan(y)) {
+        y = slope * (x - xp[j + 1]) + FP(j + 1);
+        if (isnan(y) && FP(j) == FP(j + 1))
+            y = FP(j);
+    }
+    return y;
+#undef FP
+}
+
+/* numpy.maximum(p, q), flagging where its result could depend on numpy's loop (zeros of both
+   signs compared, or a NaN): then *odd is set. */
+static inline double np_max_checked(double p, double q, int *odd)
+{
+    if (isnan(p) || isnan(q) || (p == 0.0 && q == 0.0 && signbit(p) != signbit(q)))
+        *odd = 1;
+    return NP_MAX(p, q);
+}
+
+/* speedopt.firmware.encode.ChainEncoder._group's speeds of n lines s0..s1 on the profile V(S)
+   (k >= 2 samples, S ascending): the peak (peak_speeds), the lowest (-peak_speeds on -V), and the
+   speeds at both ends (numpy.interp).  Returns 0, or 1 where numpy's result could differ from this
+   loop's (a reduction of zeros, NaN; the caller's numpy code is used then). */
+int line_speeds(long n, const double *s0, const double *s1, long k, const double *S, const double *V,
+                double *peak, double *low, double *v0, double *v1)
+{
+    int odd = 0;
+    for (long l = 0; l < n; l++) {
+        /* searchsorted(s0, "right") and searchsorted(s1, "left") */
+        long lo = 0, hi = k;
+        while (lo < hi) {
+            long mid = lo + ((hi - lo) >> 1);
+            if (S[mid] <= s0[l])
+                lo = mid + 1;
+            else
+                hi = mid;
+        }
+        long i0 = lo;
+        lo = 0, hi = k;
+        while (lo < hi) {
+            long mid = lo + ((hi - lo) >> 1);
+            if (S[mid] < s1[l])
+                lo = mid + 1;
+            else
+                hi = mid;
+        }
+        long i1 = lo;
+        for (int neg = 0; neg < 2; neg++) {
+            double a = np_interp(s0[l], k, S, V, neg), b = np_interp(s1[l], k, S, V, neg);
+            if (!neg) {
+                v0[l] = a;
+                v1[l] = b;
+            }
+            double out = np_max_checked(a, b, &odd);
+            if (i1 > i0) {
+                double m = neg ? -V[i0] : V[i0];
+                for (long i = i0 + 1; i < i1; i++) {
+                    double v = neg ? -V[i] : V[i];
+                    m = np_max_checked(m, v, &odd);
+                }
+                if (m == 0.0)
+                    odd = 1; /* (a maximum of zeros: its sign is the loop's) */
+                out = np_max_checked(out, m, &odd);
+            }
+            if (neg)
+                low[l] = -out;
+            else
+                peak[l] = out;
+        }
+    }
+    return odd;
 }

@@ -2,7 +2,8 @@
 
 ``line_caps``, ``line_caps_two`` and ``line_holds`` (the acceleration caps of written lines, and
 whether accelerations hold on them, :class:`~speedopt.firmware.encode._LineLoads`; ``line_table``
-its table of path coefficients), ``band_pieces`` (the collinear cuts of
+its table of path coefficients, ``line_points`` the points it is evaluated at), ``line_speeds``
+(the profile's speeds along written lines), ``band_pieces`` (the collinear cuts of
 :func:`~speedopt.firmware.encode.band_split`), ``cut_pieces`` (the pieces of cut lines,
 :meth:`~speedopt.firmware.encode.ChainEncoder._pieces`),
 ``junction_forward``, ``flush_current`` and ``klipper_profile`` (Klipper's look-ahead,
@@ -52,6 +53,11 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.band_pieces.restype = ctypes.c_long
     lib.band_pieces.argtypes = [ctypes.c_long, *[dp] * 6, ip, bp, ip, ip, bp, ctypes.c_long, ip, dp, ctypes.c_double,
                                 ctypes.c_long, *[dp] * 6, ip, bp]
+    lib.line_points.restype = ctypes.c_long
+    lib.line_points.argtypes = [ctypes.c_long, dp, dp, ctypes.c_double, ctypes.c_double, ctypes.c_long, dp, dp, dp,
+                                ip]
+    lib.line_speeds.restype = ctypes.c_int
+    lib.line_speeds.argtypes = [ctypes.c_long, dp, dp, ctypes.c_long, *[dp] * 6]
     lib.flush_current.restype = None
     lib.flush_current.argtypes = [ctypes.c_long, *[dp] * 8, bp]
     lib.junction_forward.restype = None

@@ -153,3 +153,21 @@ def test_compiled_table_is_einsums():
             x[rng.random(x.shape) < 0.2] = 0.0
             x[rng.random(x.shape) < 0.1] = -0.0
         assert encode._LineLoads._table(*cols).tobytes() == encode._LineLoads._table(*cols, kernel=False).tobytes()
+
+
+def test_compiled_points_are_numpys():
+    """The points the loads are evaluated at (ends, inner points of longer lines, directions, lines
+    without length among them) by the compiled loop and by numpy: the same bytes."""
+    if load_kernel() is None:
+        pytest.skip("no C compiler: numpy is the only one")
+    rng = np.random.default_rng(9)
+    loads = object.__new__(encode._LineLoads)
+    for _ in range(100):
+        n = int(rng.integers(1, 150))
+        p0 = rng.normal(size=(n, 4)) * 0.05
+        p1 = p0 + rng.normal(size=(n, 4)) * rng.choice([0.0, 1e-4, 1e-3, 5e-3, 2e-2, 0.1], (n, 1))
+        compiled = loads._points(p0, p1)
+        length, extra = loads.length.copy(), loads.extra.copy()
+        reference = loads._points_numpy(p0, p1)
+        assert all(a.tobytes() == b.tobytes() for a, b in zip(compiled, reference, strict=True))
+        assert length.tobytes() == loads.length.tobytes() and extra.tobytes() == loads.extra.tobytes()

@@ -164,3 +164,29 @@ def test_compiled_bands_pieces_and_rounds_are_the_numpy_ones(monkeypatch):
         retime_gcode(source, options=RetimeOptions(firmware="klipper", jobs=1))
     assert len(compared) > 10 and sum(compared) > 2000
     assert len(compared_rounds) > 10 and sum(compared_bands) > 5
+
+
+def test_compiled_line_speeds_are_numpys():
+    """The profile's peak, lowest and end speeds along lines by the compiled loop and by numpy
+    (lines outside the profile, on its samples, without length; repeated samples; stops): the
+    same bytes (the compiled loop hands back where numpy's order could show, zeros compared)."""
+    from speedopt.firmware import encode
+
+    rng = np.random.default_rng(4)
+    answered = 0
+    for _ in range(2000):
+        k = int(rng.integers(2, 80))
+        S = np.sort(rng.uniform(0, 0.1, k))
+        if rng.random() < 0.2:
+            j = rng.integers(0, k - 1)
+            S[j + 1] = S[j]
+        V = rng.uniform(0, 1, k) * (rng.random(k) > 0.02)
+        n = int(rng.integers(1, 40))
+        s0 = rng.uniform(-0.01, 0.11, n)
+        s0[: n // 2] = S[rng.integers(0, k, n // 2)]
+        s1 = s0 + rng.uniform(0, 0.05, n) * (rng.random(n) > 0.1)
+        got, ref = encode.line_speeds(S, V, s0, s1), encode.line_speeds(S, V, s0, s1, kernel=False)
+        assert all(a.tobytes() == b.tobytes() for a, b in zip(got, ref, strict=True))
+        out = np.empty((4, n))
+        answered += load_kernel().line_speeds(n, s0, s1, k, S, V, *out) == 0
+    assert answered > 1000
