@@ -898,8 +898,14 @@ class ChainEncoder:
             self.paths.pop(0)
         return self.paths[0]
 
-    def _written(self, p: np.ndarray) -> np.ndarray:
-        """Tip points (machine frame, m and rad) as the file writes them (0.001 mm, 0.001 deg)."""
+    def _written(self, p: np.ndarray, kernel: bool = True) -> np.ndarray:
+        """Tip points (machine frame, m and rad) as the file writes them (0.001 mm, 0.001 deg); by
+        the compiled loop where there is one and ``kernel`` (the same floats)."""
+        lib = load_kernel() if kernel else None
+        if lib is not None and len(p):
+            out = np.empty((len(p), 4))
+            lib.written_points(len(p), np.ascontiguousarray(p, dtype=float), self.gcode_offset, out)
+            return out
         g = p - self.gcode_offset
         g = np.column_stack([(g[:, :3] * 1e3).round(3) * 1e-3, np.radians(np.degrees(g[:, 3]).round(3))])
         return g + self.gcode_offset
@@ -1480,7 +1486,8 @@ class ChainEncoder:
             return {}
         rows, base = self._rows(self.pending)
         idx = rows["moving"].nonzero()[0]
-        r = {k: v.take(idx, axis=0) for k, v in rows.items()}
+        # (every row moves, as a rule: then the rows themselves, which nothing below changes)
+        r = dict(rows) if len(idx) == len(rows["moving"]) else {k: v.take(idx, axis=0) for k, v in rows.items()}
         kind, accel = r["kind"].copy(), r["accel"].copy()
         feed = r["feed"].copy()
         if len(idx) > base:

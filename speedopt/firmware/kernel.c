@@ -997,3 +997,15 @@ int line_speeds(long n, const double *s0, const double *s1, long k, const double
     }
     return odd;
 }
+
+/* speedopt.firmware.encode.ChainEncoder._written: n tip points (n x 4, m and rad, machine frame)
+   as the file writes them (0.001 mm, 0.001 deg after the G-code offset), numpy's operations. */
+void written_points(long n, const double *p, const double *offset, double *out)
+{
+    const double r2d = 180.0 / M_PI, d2r = M_PI / 180.0;
+    for (long i = 0; i < n; i++) {
+        for (int c = 0; c < 3; c++)
+            out[4 * i + c] = round3((p[4 * i + c] - offset[c]) * 1e3) * 1e-3 + offset[c];
+        out[4 * i + 3] = round3((p[4 * i + 3] - offset[3]) * r2d) * d2r + offset[3];
+    }
+}

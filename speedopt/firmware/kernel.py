@@ -6,6 +6,7 @@ its table of path coefficients, ``line_points`` the points it is evaluated at), 
 (the profile's speeds along written lines), ``band_pieces`` (the collinear cuts of
 :func:`~speedopt.firmware.encode.band_split`), ``cut_pieces`` (the pieces of cut lines,
 :meth:`~speedopt.firmware.encode.ChainEncoder._pieces`),
+``written_points`` (points as written, :meth:`~speedopt.firmware.encode.ChainEncoder._written`),
 ``junction_forward``, ``flush_current`` and ``klipper_profile`` (Klipper's look-ahead,
 :mod:`speedopt.firmware.klipper`), ``junction_table`` (its move set-up and junction caps for the
 encoder's rows, :meth:`~speedopt.firmware.encode.ChainEncoder._junctions`),
@@ -58,6 +59,8 @@ def _declare(lib: ctypes.CDLL) -> None:
                                 ip]
     lib.line_speeds.restype = ctypes.c_int
     lib.line_speeds.argtypes = [ctypes.c_long, dp, dp, ctypes.c_long, *[dp] * 6]
+    lib.written_points.restype = None
+    lib.written_points.argtypes = [ctypes.c_long, dp, dp, dp]
     lib.flush_current.restype = None
     lib.flush_current.argtypes = [ctypes.c_long, *[dp] * 8, bp]
     lib.junction_forward.restype = None

@@ -190,3 +190,16 @@ def test_compiled_line_speeds_are_numpys():
         out = np.empty((4, n))
         answered += load_kernel().line_speeds(n, s0, s1, k, S, V, *out) == 0
     assert answered > 1000
+
+
+def test_compiled_written_points_are_numpys():
+    """Tip points rounded as the file writes them (0.001 mm, 0.001 deg, after G-code offsets) by the
+    compiled loop and by numpy: the same bytes (zeros of both signs among them)."""
+    machine = load_machine()
+    rng = np.random.default_rng(2)
+    for offset in ((0.0, 0.0, 0.0), (0.1, -0.05, 0.002)):
+        encoder = ChainEncoder(machine, machine.limits, 2e-5, gcode_offset=offset)
+        for _ in range(50):
+            p = rng.normal(size=(int(rng.integers(1, 300)), 4)) * rng.choice([1e-3, 0.05, 1.0])
+            p[rng.random(p.shape) < 0.05] = -0.0
+            assert encoder._written(p).tobytes() == encoder._written(p, kernel=False).tobytes()
