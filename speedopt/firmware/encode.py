@@ -159,14 +159,27 @@ def polygon_vertices(path, chord_angle: float, tolerance: float, original_arcs: 
     return s[order], p.take(order, axis=0), d[order]
 
 
+_PART_TABLES: list[tuple] = []  # the last path's (path, its _segment_tables, their offsets and lengths)
+
+
+def _part_tables(path) -> tuple[list[tuple[SegmentPath, float]], np.ndarray, np.ndarray]:
+    """``_segment_tables(path)``, the parts' offsets and lengths: kept for the last path asked
+    about (a window's releases ask about the same path again and again)."""
+    if _PART_TABLES and _PART_TABLES[0][0] is path:
+        return _PART_TABLES[0][1:]
+    tables = _segment_tables(path)
+    entry = (path, tables, np.array([o for _, o in tables]), np.array([sp.length for sp, _ in tables]))
+    _PART_TABLES[:] = [entry]
+    return entry[1:]
+
+
 def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
     """For each ``s``: True if it lies inside a circular segment of ``path`` or at a join between
     two of them (a point at a joint of a concatenation belongs to the part before it)."""
     s = np.asarray(s, float)
     out = np.zeros(len(s), bool)
-    tables = _segment_tables(path)
-    offsets = np.array([o for _, o in tables])
-    part = np.clip(offsets.searchsorted(s - eps, "left") - 1, 0, len(tables) - 1)
+    tables, offsets, lengths = _part_tables(path)
+    part = np.minimum(np.maximum(offsets.searchsorted(s - eps, "left") - 1, 0), len(tables) - 1)
     stacked = path.segment_table if isinstance(path, ConcatPath) else None
     if stacked is not None and len(s):  # every part at once on the stacked table (the same verdicts)
         (table, row_part), local = stacked, s - offsets[part]
@@ -176,7 +189,6 @@ def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
         inside = is_arc & (table.s0[i] + eps < local) & (local < table.s0[i] + table.seg_length[i] - eps)
         at_join = (np.abs(local - table.s0[i]) <= eps) & (i > 0) & (row_part[before] == part) & is_arc \
             & (table.kind[before] == ARC)  # (row i - 1 of the same part: i is not the part's first)
-        lengths = np.array([sp.length for sp, _ in tables])
         return (inside | at_join) & (local >= -eps) & (local <= lengths[part] + eps)
     for k in unique(part):
         sp, off = tables[k]
@@ -191,6 +203,24 @@ def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
 
 
 TABLE = 11  # values per point and drive in _LineLoads.table
+_TABLE_EXACT: list[bool] = []  # (compiled_table_exact's verdict, once made)
+
+
+def compiled_table_exact() -> bool:
+    """Whether the compiled table's dot products are einsum's on this machine, bit for bit (einsum's
+    order of summation is numpy's own choice, which can depend on the build and the processor):
+    checked once per process on random vectors of several magnitudes, with zeros of both signs."""
+    if not _TABLE_EXACT:
+        rng = np.random.default_rng(16)
+        m = 61
+        cols = [rng.normal(size=(m, 4)) for _ in range(5)]
+        cols += [rng.normal(size=(m, 12)) * rng.choice([1e-9, 1.0, 1e7], (m, 12)) for _ in range(3)]
+        for x in cols[5:]:
+            x[rng.random(x.shape) < 0.1] = 0.0
+            x[rng.random(x.shape) < 0.1] = -0.0
+        compiled = _LineLoads._table(*cols, exact_checked=True)
+        _TABLE_EXACT.append(compiled.tobytes() == _LineLoads._table(*cols, kernel=False).tobytes())
+    return _TABLE_EXACT[0]
 
 
 class _LineLoads:
@@ -207,6 +237,46 @@ class _LineLoads:
 
     def __init__(self, machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray):
         n = len(p0)
+        self._line_extra = None  # (made by lines())
+        points = self._points(p0, p1)
+        if points is not None:
+            tip, dtip = points
+        else:
+            tip, dtip = self._points_numpy(p0, p1)
+        pose, pose_d, pose_dd = pose_from_tip(machine, [tip, dtip, np.zeros_like(tip)])
+        dyn = dynamics_for(machine)
+        a, b, c, na, nb, nc, k, k2 = dyn.evaluate("path_coefficients", pose, pose_d, pose_dd)
+        # |N|^2 = |N1 x + N0|^2 with N0 = nb sd^2 + nc, from the dot products of each drive's three
+        # normal vectors (4 values per point instead of 12 for every speed and acceleration tried).
+        self.table = self._table(a, b, c, k, k2, na, nb, nc)
+        self.n, self.m = n, 2 * n + len(self.extra)
+        self.friction = machine.friction
+        self.limits = limits.replace(**{name: None if value is None else LOAD_MARGIN * value for name, value in
+                                        (("force", limits.force), ("power", limits.power),
+                                         ("acceleration", limits.acceleration))})
+        self._no_speeds()
+
+    def _points(self, p0: np.ndarray, p1: np.ndarray, kernel: bool = True) -> tuple | None:
+        """:meth:`_points_numpy` by the compiled loop where there is one and ``kernel`` (the same
+        floats), else None."""
+        lib = load_kernel() if kernel else None
+        n = len(p0)
+        if lib is None or not n:
+            return None
+        p0, p1 = np.ascontiguousarray(p0, dtype=float), np.ascontiguousarray(p1, dtype=float)
+        capacity = 2 * n + n // 2 + 8
+        while True:
+            length, tip, dtip, extra = np.empty(n), np.empty((capacity, 4)), np.empty((capacity, 4)), \
+                np.empty(max(capacity - 2 * n, 1), np.intp)
+            m = lib.line_points(n, p0, p1, 2.0 * SAMPLE_STEP, MIDDLE_FROM, capacity, length, tip, dtip, extra)
+            if m >= 0:
+                break
+            capacity = -m
+        self.length, self.extra = length, extra[:m - 2 * n]
+        return tip[:m], dtip[:m]
+
+    def _points_numpy(self, p0: np.ndarray, p1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The points the loads are evaluated at: tips and unit directions (sets ``length`` and ``extra``)."""
         d = p1 - p0
         self.length = ln = np.linalg.norm(d[:, :3], axis=1)
         dp = np.divide(d, ln[:, None], out=np.zeros_like(d), where=ln[:, None] > 0)
@@ -216,26 +286,32 @@ class _LineLoads:
         more = (ln >= MIDDLE_FROM).nonzero()[0]
         per = 2 * half[more] - 1
         self.extra = extra = more.repeat(per)
-        self._line_extra = None  # (made by lines())
         step = np.arange(len(extra)) - (per.cumsum() - per).repeat(per) + 1  # 1 .. 2 half - 1
         u = step / (2.0 * half[extra])
         # (rows gathered by take: several times faster than indexing for (n, 4) arrays)
         tip = np.vstack([p0, p1, p0.take(extra, axis=0) + u[:, None] * d.take(extra, axis=0)])
         dtip = np.vstack([dp, dp, dp.take(extra, axis=0)])
-        pose, pose_d, pose_dd = pose_from_tip(machine, [tip, dtip, np.zeros_like(tip)])
-        dyn = dynamics_for(machine)
-        a, b, c, na, nb, nc, k, k2 = dyn.evaluate("path_coefficients", pose, pose_d, pose_dd)
-        # |N|^2 = |N1 x + N0|^2 with N0 = nb sd^2 + nc, from the dot products of each drive's three
-        # normal vectors (4 values per point instead of 12 for every speed and acceleration tried).
+        return tip, dtip
+
+    @staticmethod
+    def _table(a, b, c, k, k2, na, nb, nc, kernel: bool = True, exact_checked: bool = False) -> np.ndarray:
+        """(m, TABLE, 4): the path coefficients a, b, c, k, k2 ((m, 4) each) and the dot products
+        of the normal vectors na, nb, nc ((m, 12) each): by the compiled loop where there is one,
+        ``kernel`` and it sums as einsum does on this machine (:func:`compiled_table_exact`), else
+        by einsum."""
+        lib = load_kernel() if kernel else None
+        if lib is not None and not exact_checked and not compiled_table_exact():
+            lib = None
+        cols = [np.ascontiguousarray(x, dtype=float) for x in (a, b, c, k, k2, na, nb, nc)]
+        m = len(cols[0])
+        if lib is not None and m and all(x.shape == (m, 4) for x in cols[:5]) \
+                and all(x.shape == (m, 12) for x in cols[5:]):
+            table = np.empty((m, TABLE, 4))
+            lib.line_table(m, *cols, table)
+            return table
         na, nb, nc = (v.reshape(-1, 4, 3) for v in (na, nb, nc))
         dots = [np.einsum("ijk,ijk->ij", u, w) for u, w in ((na, na), (na, nb), (na, nc), (nb, nb), (nb, nc), (nc, nc))]
-        self.table = np.ascontiguousarray(np.stack([a, b, c, k, k2, *dots], axis=1))  # (m, TABLE, 4)
-        self.n, self.m = n, 2 * n + len(extra)
-        self.friction = machine.friction
-        self.limits = limits.replace(**{name: None if value is None else LOAD_MARGIN * value for name, value in
-                                        (("force", limits.force), ("power", limits.power),
-                                         ("acceleration", limits.acceleration))})
-        self._no_speeds()
+        return np.ascontiguousarray(np.stack([a, b, c, k, k2, *dots], axis=1))
 
     def _copy(self) -> _LineLoads:
         """A shallow copy (copy.copy goes through __reduce_ex__, some 25 us)."""
@@ -342,6 +418,54 @@ class _LineLoads:
         out.m = 2 * out.n + len(out.extra)
         out._no_speeds()
         return out
+
+    def _limit_args(self) -> tuple[float, ...]:
+        """The limits and friction as the compiled cap loops take them (-1: no limit)."""
+        lim, fr = self.limits, self.friction
+        return (-1.0 if lim.force is None else lim.force, -1.0 if lim.power is None else lim.power,
+                -1.0 if lim.acceleration is None else lim.acceleration, fr.coulomb, fr.normal_coefficient,
+                fr.viscous, fr.sign_velocity_scale, MIN_ACCEL, MAX_ACCEL)
+
+    def caps_two(self, v: np.ndarray, v_low: np.ndarray, sign: np.ndarray,
+                 kernel: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """``at(v).caps()`` and ``at(v, v_low, sign).caps()``: by one compiled pass where there is
+        a compiled kernel and ``kernel`` (the same floats; the reference where cruising breaks a
+        limit somewhere, which the bisection of :meth:`largest` handles)."""
+        lib = load_kernel() if kernel else None
+        if lib is not None and self.n:
+            n = self.n
+            line = np.concatenate([np.arange(n), np.arange(n), self.extra])
+            rest, ranged = np.empty(n), np.empty(n)
+            if lib.line_caps_two(n, self.m, line, self.table, np.ascontiguousarray(v_low, dtype=float),
+                                 np.ascontiguousarray(v, dtype=float), np.ascontiguousarray(sign, dtype=float),
+                                 self.length, *self._limit_args(), rest, ranged) == 0:
+                return rest, ranged
+        return self.at(v).caps(), self.at(v, v_low, sign).caps()
+
+    def holds_lines(self, idx: np.ndarray, v: np.ndarray, v_low: np.ndarray, sign: np.ndarray,
+                    accel: np.ndarray, kernel: bool = True) -> np.ndarray:
+        """``lines(idx).at(v, v_low, sign).holds(accel)``: by one compiled pass over the lines'
+        points in this table where there is a compiled kernel and ``kernel`` (the same verdicts;
+        the reference where the caps alone do not decide)."""
+        lib = load_kernel() if kernel else None
+        if lib is not None and len(idx):
+            n = self.n
+            if self._line_extra is None:
+                first = self.extra.searchsorted(np.arange(n + 1))
+                self._line_extra = first[:-1], np.diff(first)
+            first, per = self._line_extra
+            count = per[idx]
+            lines = np.arange(len(idx))
+            start = (first[idx] - count.cumsum() + count).repeat(count)
+            point = np.concatenate([idx, n + idx, 2 * n + start + np.arange(count.sum())]).astype(np.intp)
+            line = np.concatenate([lines, lines, lines.repeat(count)])
+            good = np.empty(len(idx), np.uint8)
+            if lib.line_holds(len(idx), len(point), point, line, self.table, np.ascontiguousarray(v_low, dtype=float),
+                              np.ascontiguousarray(v, dtype=float), np.ascontiguousarray(sign, dtype=float),
+                              np.ascontiguousarray(accel, dtype=float), self.length[idx], *self._limit_args(),
+                              good) == 0:
+                return good.view(bool)
+        return self.lines(idx).at(v, v_low, sign).holds(accel)
 
     def holds(self, accel: np.ndarray, kernel: bool = True) -> np.ndarray:
         """Whether the acceleration ``accel`` (m/s^2, one per line) keeps every drive within its
@@ -531,8 +655,24 @@ def peak_speeds(S: np.ndarray, V: np.ndarray, s0: np.ndarray, s1: np.ndarray) ->
     return out
 
 
+def line_speeds(S: np.ndarray, V: np.ndarray, s0: np.ndarray, s1: np.ndarray,
+                kernel: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The profile V(S)'s peak and lowest speed over each [s0, s1] (m/s) and its speeds at both
+    ends: by the compiled loop where there is one and ``kernel`` (the same floats; numpy where a
+    maximum of zeros or a NaN could make the two differ)."""
+    lib = load_kernel() if kernel else None
+    n = len(s0)
+    if lib is not None and len(S) >= 2 and n:
+        out = np.empty((4, n))
+        if lib.line_speeds(n, np.ascontiguousarray(s0, dtype=float), np.ascontiguousarray(s1, dtype=float), len(S),
+                           np.ascontiguousarray(S, dtype=float), np.ascontiguousarray(V, dtype=float),
+                           *out) == 0:
+            return out[0], out[1], out[2], out[3]
+    return peak_speeds(S, V, s0, s1), -peak_speeds(S, -V, s0, s1), np.interp(s0, S, V), np.interp(s1, S, V)
+
+
 def band_split(S: np.ndarray, V: np.ndarray, s0: np.ndarray, s1: np.ndarray, p0: np.ndarray, p1: np.ndarray,
-               d0: np.ndarray, d1: np.ndarray, owner: np.ndarray, first: np.ndarray):
+               d0: np.ndarray, d1: np.ndarray, owner: np.ndarray, first: np.ndarray, kernel: bool = True):
     """Lines longer than two :data:`BAND_PIECE` cut collinearly where the profile V(S) crosses a
     power of :data:`BAND` (pieces no shorter than ``BAND_PIECE``): each piece then gets the cap of
     its own speed range (the power limit makes the cap fall with speed).  Interior joins turn 0;
@@ -546,6 +686,10 @@ def band_split(S: np.ndarray, V: np.ndarray, s0: np.ndarray, s1: np.ndarray, p0:
     start = int(i0[long].min())
     band = np.floor(np.log(np.maximum(V[start:int(i1[long].max())], 1e-4)) / math.log(BAND))
     change = (np.diff(band) != 0).nonzero()[0] + 1 + start
+    lib = load_kernel() if kernel else None
+    if lib is not None:  # the rest by the compiled loop (the same floats)
+        out = _band_pieces(lib, S, s0, s1, p0, p1, d0, d1, owner, first, i0, i1, long, change)
+        return (s0, s1, p0, p1, d0, d1, owner, first) if out is None else out
     left, right = change.searchsorted(i0[long], "right"), change.searchsorted(i1[long], "left")
     per = right - left
     at = (left - per.cumsum() + per).repeat(per) + np.arange(per.sum())
@@ -583,6 +727,30 @@ def band_split(S: np.ndarray, V: np.ndarray, s0: np.ndarray, s1: np.ndarray, p0:
     return (a, b, q0, q1, np.where(piece == 0, d0[line], 0.0), np.where(last, d1[line], 0.0), owner[line],
             first[line] & (piece == 0))
 
+
+
+def _band_pieces(lib, S, s0, s1, p0, p1, d0, d1, owner, first, i0, i1, long, change) -> tuple | None:
+    """:func:`band_split`'s cuts and pieces by the compiled loop (None: nothing is cut)."""
+    n = len(s0)
+    is_long = np.zeros(n, np.uint8)
+    is_long[long] = 1
+    f64 = lambda x: np.ascontiguousarray(x, dtype=float)  # noqa: E731
+    ints = lambda x: np.ascontiguousarray(x, dtype=np.intp)  # noqa: E731
+    args = (n, f64(s0), f64(s1), f64(p0), f64(p1), f64(d0), f64(d1), ints(owner),
+            np.ascontiguousarray(first, dtype=np.uint8), ints(i0), ints(i1), is_long, len(change), ints(change),
+            f64(S), BAND_PIECE)
+    capacity = n + len(change)
+    while True:
+        out = (np.empty(capacity), np.empty(capacity), np.empty((capacity, 4)), np.empty((capacity, 4)),
+               np.empty(capacity), np.empty(capacity), np.empty(capacity, np.intp), np.empty(capacity, np.uint8))
+        pieces = lib.band_pieces(*args, capacity, *out)
+        if pieces >= 0:
+            break
+        capacity = -pieces
+    if pieces == 0:
+        return None
+    a, b, q0, q1, e0, e1, owners, firsts = (x[:pieces] for x in out)
+    return a, b, q0, q1, e0, e1, owners, firsts.view(bool)
 
 
 END, MONO = 1, 2  # piece kinds: a cruising end piece at a vertex; a middle piece between two of them
@@ -730,8 +898,14 @@ class ChainEncoder:
             self.paths.pop(0)
         return self.paths[0]
 
-    def _written(self, p: np.ndarray) -> np.ndarray:
-        """Tip points (machine frame, m and rad) as the file writes them (0.001 mm, 0.001 deg)."""
+    def _written(self, p: np.ndarray, kernel: bool = True) -> np.ndarray:
+        """Tip points (machine frame, m and rad) as the file writes them (0.001 mm, 0.001 deg); by
+        the compiled loop where there is one and ``kernel`` (the same floats)."""
+        lib = load_kernel() if kernel else None
+        if lib is not None and len(p):
+            out = np.empty((len(p), 4))
+            lib.written_points(len(p), np.ascontiguousarray(p, dtype=float), self.gcode_offset, out)
+            return out
         g = p - self.gcode_offset
         g = np.column_stack([(g[:, :3] * 1e3).round(3) * 1e-3, np.radians(np.degrees(g[:, 3]).round(3))])
         return g + self.gcode_offset
@@ -780,7 +954,7 @@ class ChainEncoder:
         joints = np.asarray(getattr(path, "joints", np.zeros(0)), float)
         restart = np.zeros(n, bool)
         if len(joints):
-            j = np.clip(joints.searchsorted(a - offset), 1, len(joints)) - 1
+            j = np.minimum(np.maximum(joints.searchsorted(a - offset), 1), len(joints)) - 1
             near = np.minimum(np.abs(joints[j] - (a - offset)),
                               np.abs(joints[np.minimum(j + 1, len(joints) - 1)] - (a - offset)))
             restart = near <= VERTEX_EPS
@@ -860,8 +1034,7 @@ class ChainEncoder:
         p1[own_end] = ends.take(owner[own_end], axis=0)
         p0 = np.vstack([init_p[None, :], p1[:-1]])
         p0[first] = starts.take(owner[first], axis=0)
-        peak, low = peak_speeds(S, V, s0, s1), -peak_speeds(S, -V, s0, s1)
-        v0, v1 = np.interp(s0, S, V), np.interp(s1, S, V)
+        peak, low, v0, v1 = line_speeds(S, V, s0, s1)
         seg = np.linalg.norm((p1 - p0)[:, :3], axis=1)
         # (plain ints and floats: slicing by them is faster; a move's one line is its own sum)
         bounds, seg_length, restart = owner.searchsorted(np.arange(n + 1)).tolist(), seg.tolist(), restart.tolist()
@@ -872,7 +1045,12 @@ class ChainEncoder:
             if x == y:
                 self.pending.append(self._no_lines(g, restart[i]))
                 continue
-            written = seg_length[x] if y == x + 1 else float(seg[x:y].sum())
+            if y - x < 8:  # numpy's sum of fewer than 8 values: in order, from 0 (lengths are >= 0)
+                written = 0.0
+                for length in seg_length[x:y]:
+                    written += length
+            else:
+                written = float(seg[x:y].sum())
             top = g[8] * written / g[9] if g[9] > 0 else g[8]
             self.pending.append(_MoveLines(g[0], g[4], g[3], restart[i], (table, x, y), written, top))
         self.last_s, self.last_p, self.last_turn = last_s, last_p, last_turn
@@ -898,7 +1076,21 @@ class ChainEncoder:
         falling = (v0 > v1) & (peak <= v0 * (1 + tol)) & (low >= v1 * (1 - tol))
         sign = rising.astype(float) - falling
         loads = _LineLoads(self.machine, self.limits, p0, p1)  # the path coefficients once for both caps
-        cap, one_way = loads.at(peak).caps(), loads.at(peak, low, sign).caps()
+        cap, one_way = loads.caps_two(peak, low, sign)
+        table, bounds = self._pieces(moves, lines_of, cat, p0, p1, d0, d1, v0, v1, peak, cap, one_way, sign)
+        for i, m in enumerate(moves):
+            m.pieces = _Pieces(table, bounds[i], bounds[i + 1])
+            m.loads = loads
+
+    def _pieces(self, moves: list[_MoveLines], lines_of: list[int], cat: dict[str, np.ndarray], p0, p1, d0, d1,
+                v0, v1, peak, cap, one_way, sign, kernel: bool = True) -> tuple[dict[str, np.ndarray], list[int]]:
+        """The pieces of the lines of ``moves`` (see :meth:`_cut`) as a table, and each move's
+        first piece (and the end): by the compiled loop where there is one and ``kernel`` (the
+        same floats; the tangents and the geometric grids stay numpy's), else in numpy."""
+        lib = load_kernel() if kernel else None
+        if lib is not None:
+            return self._pieces_compiled(lib, moves, lines_of, cat, p0, p1, d0, d1, v0, v1, peak, cap, one_way,
+                                         sign)
         length = np.linalg.norm((p1 - p0)[:, :3], axis=1)
         # What Klipper's corner rule needs of each line at its start and end vertex (m/s^2).
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -964,9 +1156,27 @@ class ChainEncoder:
                  "sign": np.where(is_end, 0.0, sign[line]), "tip": q,
                  "whole_line": np.where(count[line] == 1, line, -1)}  # its line in ``loads``, if it is one
         bounds = move_of_line[line].searchsorted(np.arange(len(moves) + 1)).tolist()
-        for i, m in enumerate(moves):
-            m.pieces = _Pieces(table, bounds[i], bounds[i + 1])
-            m.loads = loads
+        return table, bounds
+
+    def _pieces_compiled(self, lib, moves, lines_of, cat, p0, p1, d0, d1, v0, v1, peak, cap, one_way, sign):
+        n, count = len(p0), len(moves)
+        f64 = lambda x: np.ascontiguousarray(x, dtype=float)  # noqa: E731
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tan0, tan1 = np.tan(0.5 * d0), np.tan(0.5 * d1)
+        level0, level1 = grid_speed(v0), grid_speed(v1)
+        first_line = np.zeros(count + 1, np.intp)
+        np.cumsum(lines_of, out=first_line[1:])
+        size = 3 * n
+        out = [np.empty(n), np.empty(n), np.empty((size, 3)), *(np.empty(size) for _ in range(5)),
+               np.empty(size, np.intp), np.empty(size), np.empty((size, 4)), np.empty(size, np.intp),
+               np.empty(count + 1, np.intp)]
+        pieces = lib.cut_pieces(n, count, first_line, f64(p0), f64(p1), *(f64(x) for x in (
+            d0, d1, v0, v1, peak, cap, np.maximum(cap, one_way), sign, tan0, tan1, level0, level1, cat["s0"], cat["s1"],
+            self.gcode_offset)), MIN_CUT, END_PIECE, CORNER_MARGIN, CORNER_MARGIN * 2.0, FEED_STEP, END, MONO, *out)
+        xyz, a_deg, frac, feed, accel, accel_two, kind, psign, tip, whole = (x[:pieces] for x in out[2:-1])
+        table = {"xyz": xyz, "a_deg": a_deg, "frac": frac, "feed": feed, "accel": grid_accel(accel),
+                 "accel_two": grid_accel(accel_two), "kind": kind, "sign": psign, "tip": tip, "whole_line": whole}
+        return table, out[-1].tolist()
 
     @staticmethod
     def _no_pieces() -> _Pieces:
@@ -1136,17 +1346,20 @@ class ChainEncoder:
         line = np.where(batch < 0, -1, line)  # (a move without loads has no lines of its own)
         batch, line = batch[idx[maybe]], line[idx[maybe]]
         batch[line < 0] = -1
-        parts, order = [], []
-        for i, s in enumerate(sources):
-            use = (batch == i).nonzero()[0]
-            if len(use):
-                parts.append(s.lines(line[use]))
-                order.append(use)
+        uses = [(s, use) for s, use in ((s, (batch == i).nonzero()[0]) for i, s in enumerate(sources)) if len(use)]
         fresh = (batch < 0).nonzero()[0]
+        slot = np.full(len(r["kind"]), -1)
+        if len(uses) == 1 and not len(fresh):  # all of one batch's lines: its loads, by its line numbers
+            s, use = uses[0]
+            slot[maybe[use]] = line[use]
+            return s, slot
+        parts, order = [], []
+        for s, use in uses:
+            parts.append(s.lines(line[use]))
+            order.append(use)
         if len(fresh):
             parts.append(_LineLoads(self.machine, self.limits, r["tip_start"][maybe[fresh]], r["tip"][maybe[fresh]]))
             order.append(fresh)
-        slot = np.full(len(r["kind"]), -1)
         if parts:
             slot[maybe[np.concatenate(order)]] = np.arange(len(maybe))
         return _LineLoads.joined(parts, self.machine, self.limits), slot
@@ -1169,9 +1382,83 @@ class ChainEncoder:
             rows, slot = loads
             low = np.sqrt(np.concatenate([s2[up], e2[down]])) * 1e-3
             sign = np.concatenate([np.ones(len(up)), -np.ones(len(down))])
-            good = rows.lines(slot[j]).at(np.sqrt(c2[j]) * 1e-3, low, sign).holds(accel[j] * 1e-3)
+            good = rows.holds_lines(slot[j], np.sqrt(c2[j]) * 1e-3, low, sign, accel[j] * 1e-3)
             line_bad[j[~good]] = True
         return end_bad, line_bad
+
+    def _rounds(self, r: dict[str, np.ndarray], kind: np.ndarray, accel: np.ndarray, base: int, final: bool,
+                carry_p: float, carry_k: float, loads: tuple[_LineLoads, np.ndarray], kernel: bool = True) -> tuple:
+        """:meth:`release`'s rounds on the rows ``r``: F and the accelerations written, the level
+        plan (speed^2 at each row's start and the end) and the lowest end speed^2 of Klipper's
+        plans of the last round.  By one compiled call where there is a compiled kernel and
+        ``kernel`` (the same floats; the numpy code where a check is not decided by the caps)."""
+        lib = load_kernel() if kernel else None
+        if lib is not None:
+            out = self._rounds_compiled(lib, r, kind, accel, base, final, carry_p, carry_k, loads)
+            if out is not None:
+                return out
+        end_cap = np.full(len(kind), np.inf)
+        is_end = kind == END
+        mono = (kind == MONO).nonzero()[0]
+        for attempt in range(MAX_ROUNDS):
+            if attempt == MAX_ROUNDS - 1:  # the last attempt: every line at its two-sided cap
+                accel = np.where(kind == END, accel, r["accel_two"])
+            cap, delta, top = self._junctions(r, np.minimum(r["feed"], end_cap), accel)
+            v2 = self._level_plan(cap, delta * np.where(is_end, 0.0, PLAN_SHARE), top, r["restart"], base,
+                                  carry_p, final)
+            # F of an end piece: its planned speed, rounded down as written (1e-9 relative: the
+            # level can be a written F read back, squared and rooted); of a one-way middle
+            # piece: the higher of its two levels.
+            feed = r["feed"].copy()
+            level = np.floor(np.sqrt(v2[:-1]) * (60.0 / FEED_STEP) * (1 + 1e-9)) * FEED_STEP
+            feed[is_end] = np.maximum(np.minimum(level[is_end], end_cap[is_end]), FEED_STEP)
+            feed[mono] = np.maximum(feed[mono - 1], feed[mono + 1])
+            cap, delta, top = self._junctions(r, feed, accel)
+            # Klipper's plan, with a stop at every chain's start and end, and with the travels
+            # there (not in the plan) free: the realised plan lies between the two, and both
+            # bound what is checked.
+            stop = self._klipper_profile(cap, delta, top, r["restart"], base, carry_k, final)
+            if final or not base or r["restart"].any():
+                s2, c2, e2 = self._klipper_profile(cap, delta, top, r["restart"], base, carry_k, False, free=True)
+                s2, c2, e2 = np.minimum(s2, stop[0]), np.maximum(c2, stop[1]), np.minimum(e2, stop[2])
+            else:  # no chain starts or ends here: the two plans are one
+                s2, c2, e2 = stop
+            end_bad, line_bad = self._violations(r, kind, accel, s2, c2, e2, base, loads)
+            if not (end_bad.any() or line_bad.any()):
+                break
+            low = np.sqrt(np.minimum(s2, e2)[end_bad]) * (60.0 / FEED_STEP)
+            end_cap[end_bad] = np.maximum(np.floor(low) * FEED_STEP - FEED_STEP, FEED_STEP)
+            accel = np.where(line_bad, r["accel_two"], accel)
+        return feed, accel, v2, e2
+
+    def _rounds_compiled(self, lib, r, kind, accel, base, final, carry_p, carry_k, loads) -> tuple | None:
+        n = len(kind)
+        rows, slot = loads
+        if rows._line_extra is None:
+            first = rows.extra.searchsorted(np.arange(rows.n + 1))
+            rows._line_extra = first[:-1], np.diff(first)
+        first, per = rows._line_extra
+        pr = self.printer
+        printer = np.array([pr.max_velocity, self.square_corner_velocity**2 * SQRT2_MINUS_1, pr.extrude_only_velocity,
+                            pr.extrude_only_accel, pr.instant_corner_velocity, MIN_MOVE_MM, EXTRUDE_ONLY_ACCEL,
+                            NO_JUNCTION_LIMIT, 0.0])
+        steps = np.array([PLAN_SHARE, FEED_STEP, 60.0 / FEED_STEP, 1 + 1e-9])
+        both = bool(final or not base or r["restart"].any())
+        feed, accel_out, v2, s2, c2, e2 = np.empty(n), np.empty(n), np.empty(n + 1), np.empty(n), np.empty(n), \
+            np.empty(n)
+        f64 = lambda x: np.ascontiguousarray(x, dtype=float)  # noqa: E731
+        table = rows.table if rows.m else np.zeros((1, TABLE, 4))
+        made = lib.release_rounds(n, *(f64(r[k]) for k in ("xyz_start", "e_start", "xyz", "e_end", "feed")), f64(accel),
+                                  f64(r["accel_two"]), np.ascontiguousarray(kind, dtype=np.intp),
+                                  np.ascontiguousarray(r["restart"], dtype=np.uint8), printer, base, float(carry_p),
+                                  float(carry_k), int(final), int(both), MAX_ROUNDS, steps, END, MONO, rows.n, table,
+                                  np.ascontiguousarray(first, dtype=np.intp), np.ascontiguousarray(per, dtype=np.intp),
+                                  f64(rows.length) if rows.n else np.zeros(1),
+                                  np.ascontiguousarray(slot, dtype=np.intp),
+                                  np.array(rows._limit_args()), feed, accel_out, v2, s2, c2, e2)
+        if made == -1:
+            raise MemoryError("firmware kernel: out of memory")
+        return None if made < 0 else (feed, accel_out, v2, e2)
 
     def release(self, final: bool) -> dict[int, PolylineEntry]:
         """The entries of the moves whose levels are final (all of them with ``final``: the chain ends).
@@ -1199,56 +1486,28 @@ class ChainEncoder:
             return {}
         rows, base = self._rows(self.pending)
         idx = rows["moving"].nonzero()[0]
-        r = {k: v.take(idx, axis=0) for k, v in rows.items()}
+        # (every row moves, as a rule: then the rows themselves, which nothing below changes)
+        r = dict(rows) if len(idx) == len(rows["moving"]) else {k: v.take(idx, axis=0) for k, v in rows.items()}
         kind, accel = r["kind"].copy(), r["accel"].copy()
         feed = r["feed"].copy()
         if len(idx) > base:
             carry_p, carry_k = (self.carry[1], self.carry[2]) if base else (0.0, 0.0)
-            end_cap = np.full(len(idx), np.inf)
-            is_end = kind == END
-            mono = (kind == MONO).nonzero()[0]
             # The rows :meth:`_violations` may check (their accelerations only fall to the two-sided
             # caps, which are not checked): their path coefficients once for every round.
             maybe = ((kind != END) & (accel > r["accel_two"]) & (np.arange(len(kind)) >= base)).nonzero()[0]
             loads = self._row_loads(r, idx, maybe, base)
-            for attempt in range(MAX_ROUNDS):
-                if attempt == MAX_ROUNDS - 1:  # the last attempt: every line at its two-sided cap
-                    accel = np.where(kind == END, accel, r["accel_two"])
-                cap, delta, top = self._junctions(r, np.minimum(r["feed"], end_cap), accel)
-                v2 = self._level_plan(cap, delta * np.where(is_end, 0.0, PLAN_SHARE), top, r["restart"], base,
-                                      carry_p, final)
-                # F of an end piece: its planned speed, rounded down as written (1e-9 relative: the
-                # level can be a written F read back, squared and rooted); of a one-way middle
-                # piece: the higher of its two levels.
-                feed = r["feed"].copy()
-                level = np.floor(np.sqrt(v2[:-1]) * (60.0 / FEED_STEP) * (1 + 1e-9)) * FEED_STEP
-                feed[is_end] = np.maximum(np.minimum(level[is_end], end_cap[is_end]), FEED_STEP)
-                feed[mono] = np.maximum(feed[mono - 1], feed[mono + 1])
-                cap, delta, top = self._junctions(r, feed, accel)
-                # Klipper's plan, with a stop at every chain's start and end, and with the travels
-                # there (not in the plan) free: the realised plan lies between the two, and both
-                # bound what is checked.
-                stop = self._klipper_profile(cap, delta, top, r["restart"], base, carry_k, final)
-                if final or not base or r["restart"].any():
-                    s2, c2, e2 = self._klipper_profile(cap, delta, top, r["restart"], base, carry_k, False, free=True)
-                    s2, c2, e2 = np.minimum(s2, stop[0]), np.maximum(c2, stop[1]), np.minimum(e2, stop[2])
-                else:  # no chain starts or ends here: the two plans are one
-                    s2, c2, e2 = stop
-                end_bad, line_bad = self._violations(r, kind, accel, s2, c2, e2, base, loads)
-                if not (end_bad.any() or line_bad.any()):
-                    break
-                low = np.sqrt(np.minimum(s2, e2)[end_bad]) * (60.0 / FEED_STEP)
-                end_cap[end_bad] = np.maximum(np.floor(low) * FEED_STEP - FEED_STEP, FEED_STEP)
-                accel = np.where(line_bad, r["accel_two"], accel)
+            feed, accel, v2, e2 = self._rounds(r, kind, accel, base, final, carry_p, carry_k, loads)
         out: dict[int, PolylineEntry] = {}
         full_feed, full_accel = rows["feed"].copy(), rows["accel"].copy()
         full_feed[idx], full_accel[idx] = feed, accel
-        # Every released point as a row of plain floats at once (frac, x, y, z, A, F, accel).
-        points = np.column_stack([rows["frac"], rows["xyz"], rows["a_deg"], full_feed, full_accel]).tolist()
+        # Every released point as a tuple of plain floats at once (frac, x, y, z, A, F, accel).
+        xyz = rows["xyz"]
+        points = list(zip(rows["frac"].tolist(), xyz[:, 0].tolist(), xyz[:, 1].tolist(), xyz[:, 2].tolist(),
+                          rows["a_deg"].tolist(), full_feed.tolist(), full_accel.tolist()))
         j = base
         for m in self.pending[:count]:
             k = len(m.pieces)
-            out[m.line] = PolylineEntry(tuple(map(tuple, points[j:j + k])), m.duration)
+            out[m.line] = PolylineEntry(tuple(points[j:j + k]), m.duration)
             j += k
             self.e_written += m.e_delta
         written = idx[(idx >= base) & (idx < j)]
