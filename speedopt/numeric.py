@@ -275,12 +275,13 @@ def compile_function(fn: ca.Function, build: bool = True) -> ca.Function | None:
     target = compiled_library(fn, build)
     if target is None:
         return None
-    return _external(fn, target)
+    return _external(fn.name(), target)
 
 
-def _external(fn: ca.Function, target: Path, name: str | None = None) -> ca.Function:
+def _external(name: str, target: Path) -> ca.Function:
+    """The Function ``name`` of the compiled library ``target``.  Raises CompileError."""
     try:
-        return ca.external(name or fn.name(), str(target))
+        return ca.external(name, str(target))
     except RuntimeError as exc:
         raise CompileError(f"loading {target} failed: {exc}") from None
 
@@ -532,7 +533,7 @@ def recorded_evaluator(name: str, key: str, mode: str | None = None) -> BatchEva
     if not isinstance(casadi, Path) or pairs is None:
         return None
     try:
-        fn = _external(ca.Function(), casadi, name)
+        fn = _external(name, casadi)
         ev = BatchEvaluator(fn, "done")
         ev._key, ev.compiled = key, True
         ev._direct = _PairsCall(fn, pairs) if isinstance(pairs, Path) else ev._rows_call(casadi)
@@ -594,7 +595,7 @@ class BatchEvaluator:
                 target = compiled_library(self.fn, build)
                 if target is not None:
                     _record_library(self.fn, self._key, "casadi", target)
-            fn = None if target is None else _external(self.fn, target)
+            fn = None if target is None else _external(self.fn.name(), target)
         except CompileError as exc:
             self.mode = "done"
             log.info("%s stays on the CasADi virtual machine: %s", self.fn.name(), exc)
