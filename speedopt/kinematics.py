@@ -17,6 +17,7 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
+from . import path_kernel
 from .errors import SpeedoptError
 from .machine import Machine, MachineError, machine_memo, rotation_x
 from .machine import load_machine as _load_machine_file
@@ -293,8 +294,14 @@ def pose_from_tip(machine: Machine, tip_derivs: list[np.ndarray]) -> list[np.nda
     """Poses from tip data: ``tip_derivs[k]`` is the k-th derivative (N, 4) of (tip x, y, z, theta).
 
     O = tip - Rx(theta) nozzle; derivatives follow by the chain rule (orders 0..3 supported).
-    Returns the pose derivatives of the same orders.
+    Returns the pose derivatives of the same orders.  Orders 0..2 of float64 arrays are computed
+    by :mod:`speedopt.path_kernel` where it is loaded (the same values).
     """
+    lib = path_kernel.load()
+    if lib is not None:
+        out = path_kernel.poses(lib, np.array(machine.nozzle, dtype=float), tip_derivs)
+        if out is not None:
+            return out
     nozzle = np.array(machine.nozzle)
     th = tip_derivs[0][:, 3]
     r = [_rot_yz(th, nozzle, k) for k in range(len(tip_derivs))]  # d^k/dtheta^k Rx(theta) n

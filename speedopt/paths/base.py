@@ -52,6 +52,12 @@ class ToolPath(ABC):
         where the orders share work (finding the segment of each s, its angles)."""
         return [self.evaluate(s, k) for k in orders]
 
+    def _kernel(self):
+        """(library, table) for :func:`speedopt.path_kernel.evaluate` of this path's own
+        :meth:`evaluate_orders`, or None (numpy evaluates it): paths made of segment tables
+        override it."""
+        return None
+
     def source(self, s: float) -> PathSource:
         """Human-readable place on the path, e.g. a G-code line; override where known."""
         return PathSource(f"{self.name} at s = {s * 1e3:.2f} mm of {self.length * 1e3:.2f} mm")

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import path_kernel
 from ..arrays import clip, unique
 from ..gcode.reader import Move
 from .base import ROTATION_RADIUS, PathSource, ToolPath
@@ -49,6 +50,8 @@ ARC_JOIN_ANGLE = 1e-3  # rad: joins involving an arc straighter than this need n
 MIN_RADIUS = 1e-6  # m: no arc on a blended path is tighter (the G-code's own resolution, 0.001 mm)
 CUSP_ANGLE = math.pi - 1e-6  # rad: a reversal this sharp is a cusp whatever the radius rule says
 _CONTINUITY_TOL = 1e-9  # m
+KERNEL_ORDERS = frozenset((0, 1, 2))  # the orders speedopt.path_kernel evaluates (order 3 stays with numpy)
+_UNSET = object()
 
 @dataclass(slots=True)
 class _Seg:
@@ -178,8 +181,25 @@ class SegmentPath(ToolPath):
         """Total path parameter (m)."""
         return self._length
 
+    def _kernel(self):
+        """(library, table) of the compiled evaluation (:mod:`speedopt.path_kernel`; the table
+        made on first use), or None: numpy evaluates."""
+        lib = path_kernel.load()
+        if lib is None:
+            return None
+        table = self.__dict__.get("_kernel_table", _UNSET)
+        if table is _UNSET:
+            table = self._kernel_table = path_kernel.segment_table(self)
+        return None if table is None else (lib, table)
+
     def evaluate(self, s: np.ndarray, order: int = 0) -> np.ndarray:
         """Tip ``(x, y, z, theta)`` or its ``order``-th s-derivative (0..3), shape ``(len(s), 4)``; m, rad."""
+        if order in KERNEL_ORDERS:
+            kernel = self._kernel()
+            if kernel is not None:
+                out = path_kernel.evaluate(*kernel, np.ascontiguousarray(s, dtype=float).reshape(-1), (order,))
+                if out is not None:
+                    return out[0]
         if order not in (0, 1, 2, 3):
             raise ValueError(f"order must be 0..3, not {order}")
         s = clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self._length)
@@ -188,6 +208,12 @@ class SegmentPath(ToolPath):
 
     def evaluate_orders(self, s: np.ndarray, orders: Sequence[int] = (0, 1, 2)) -> list[np.ndarray]:
         """:meth:`evaluate` for each of ``orders``, each s's segment found once."""
+        if KERNEL_ORDERS.issuperset(orders):
+            kernel = self._kernel()
+            if kernel is not None:
+                out = path_kernel.evaluate(*kernel, np.ascontiguousarray(s, dtype=float).reshape(-1), orders)
+                if out is not None:
+                    return out
         s = clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self._length)
         i = clip(self.s0.searchsorted(s, side="right") - 1, 0, len(self.s0) - 1)
         return self.evaluate_segments_orders(i, np.minimum(s - self.s0[i], self.seg_length[i]), orders)

@@ -13,9 +13,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from .. import path_kernel
 from ..arrays import clip, union, unique
 from .base import PathSource, ToolPath
-from .blend import SegmentPath
+from .blend import _UNSET, KERNEL_ORDERS, SegmentPath
 
 SNAP = 1e-13  # m: positions this close to a part's breakpoint are that breakpoint (rounding of offsets)
 
@@ -93,11 +94,30 @@ class ConcatPath(ToolPath):
     def _index(self, s: np.ndarray) -> np.ndarray:
         return clip(self.offsets.searchsorted(s, side="right") - 1, 0, len(self.parts) - 1)
 
+    def _kernel(self):
+        """(library, table) of the compiled evaluation (:mod:`speedopt.path_kernel`; parts that
+        are all segment paths, the table made on first use), or None: numpy evaluates."""
+        if self._table is None:
+            return None
+        lib = path_kernel.load()
+        if lib is None:
+            return None
+        table = self.__dict__.get("_kernel_table", _UNSET)
+        if table is _UNSET:
+            table = self._kernel_table = path_kernel.concat_table(self)
+        return None if table is None else (lib, table)
+
     def evaluate(self, s: np.ndarray, order: int = 0) -> np.ndarray:
         return self.evaluate_orders(s, (order,))[0]
 
     def evaluate_orders(self, s: np.ndarray, orders: Sequence[int] = (0, 1, 2)) -> list[np.ndarray]:
         """:meth:`evaluate` for each of ``orders``, each s's part and segment found once."""
+        if KERNEL_ORDERS.issuperset(orders):
+            kernel = self._kernel()
+            if kernel is not None:
+                out = path_kernel.evaluate(*kernel, np.ascontiguousarray(s, dtype=float).reshape(-1), orders)
+                if out is not None:
+                    return out
         s = clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self.length)
         idx = self._index(s)
         local = s - self.offsets[idx]

@@ -1,0 +1,169 @@
+"""Compiled evaluation of line/arc tip paths and of the poses under them (``path_kernel.c``).
+
+A window's solve and re-check evaluate the path at a few hundred s at a time, a thousand times a
+file; numpy spends most of such a call in the overhead of some eighty small operations.  The
+kernel does the same arithmetic point by point in one call: :func:`evaluate` is
+``SegmentPath``/``ConcatPath``/``SubPath.evaluate_orders`` and :func:`poses` is
+:func:`speedopt.kinematics.pose_from_tip`, bit for bit (the same operations in the same order,
+tests/test_path_kernel.py holds them to numpy).  Their cos and sin are libm's: the kernel is used
+only after a check, once per process, that they equal numpy's on a probe set (numpy may use SIMD
+trigonometry of its own on some machines).  ``SPEEDOPT_PATH_KERNEL=0`` switches it off (numpy
+is the reference and the fallback: no compiler, a failed build, orders above 2, NaN positions).
+SI units throughout (m, rad).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+SOURCE = Path(__file__).with_name("path_kernel.c")
+ROW = 22  # values per segment row (see the C source)
+
+
+class PathTable(ctypes.Structure):
+    """The C ``path_table``: a path's segment rows and, for a concatenation, its parts."""
+
+    _fields_ = [("concat", ctypes.c_int64), ("nseg", ctypes.c_int64), ("seg", ctypes.c_void_p),
+                ("length", ctypes.c_double), ("nparts", ctypes.c_int64), ("offsets", ctypes.c_void_p),
+                ("lengths", ctypes.c_void_p), ("first", ctypes.c_void_p), ("count", ctypes.c_void_p),
+                ("nsnap", ctypes.c_int64), ("snap_s", ctypes.c_void_p), ("snap_local", ctypes.c_void_p),
+                ("snap_part", ctypes.c_void_p)]
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    vp, i64, dbl = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
+    lib.path_evaluate.restype = ctypes.c_int
+    lib.path_evaluate.argtypes = [vp, i64, vp, i64, dbl, dbl, dbl, i64, vp, vp, vp]
+    lib.pose_from_tip.restype = None
+    lib.pose_from_tip.argtypes = [i64, vp, i64, vp, vp, vp, vp, vp, vp]
+    lib.trig_probe.restype = None
+    lib.trig_probe.argtypes = [i64, vp, vp, vp]
+
+
+VARIABLE = "SPEEDOPT_PATH_KERNEL"
+_checked: list = []  # [library or None] once built and its trigonometry compared with numpy's
+
+
+def data_address(a: np.ndarray) -> int:
+    """The address of ``a``'s first element (:func:`speedopt.numeric.data_address`, which this
+    module imports only once a kernel is asked for: the paths load without CasADi)."""
+    try:
+        return ctypes.addressof(ctypes.c_char.from_buffer(a))
+    except (TypeError, ValueError):
+        return a.__array_interface__["data"][0]
+
+
+def trig_probe_values() -> np.ndarray:
+    """Angles (rad) on which libm's cos and sin must equal numpy's: dense over the turns the
+    paths and the platform use, near multiples of pi/2, tiny and large ones."""
+    quarter = np.arange(-16, 17) * (np.pi / 2)
+    return np.concatenate([
+        np.linspace(-8.0, 8.0, 4001), (np.arange(4000) * 0.7390851332151607) % 20.0 - 10.0,
+        np.linspace(-1e-3, 1e-3, 501), np.geomspace(1e-15, 1e4, 400), -np.geomspace(1e-15, 1e4, 400),
+        quarter, quarter + 1e-9, quarter - 1e-9, np.nextafter(quarter, np.inf), [0.0, -0.0]])
+
+
+def trig_exact(lib: ctypes.CDLL) -> bool:
+    """Whether the kernel's cos and sin equal numpy's, to the bit, on :func:`trig_probe_values`."""
+    x = trig_probe_values()
+    c, s = np.empty_like(x), np.empty_like(x)
+    lib.trig_probe(len(x), data_address(x), data_address(c), data_address(s))
+    return bool((c.view(np.int64) == np.cos(x).view(np.int64)).all()
+                and (s.view(np.int64) == np.sin(x).view(np.int64)).all())
+
+
+def load() -> ctypes.CDLL | None:
+    """The kernel library when it is switched on, built and its trigonometry is numpy's; else None."""
+    if not _switched_on():
+        return None
+    if not _checked:
+        from .numeric import CKernel
+
+        lib = CKernel(SOURCE, "path_kernel", VARIABLE, _declare, "numpy evaluates paths and poses").load()
+        _checked.append(lib if lib is not None and trig_exact(lib) else None)
+    return _checked[0]
+
+
+def _switched_on() -> bool:
+    """:func:`speedopt.numeric.kernel_switched_on` of SPEEDOPT_PATH_KERNEL."""
+    return os.environ.get(VARIABLE, "1").strip().lower() not in ("0", "false", "no", "off", "never")
+
+
+
+def segment_table(path) -> PathTable | None:
+    """The C table of a :class:`speedopt.paths.blend.SegmentPath` (kept on it), or None when a
+    value is not finite (numpy's rules for those stay numpy's)."""
+    rows = np.ascontiguousarray(np.column_stack([path.s0, path.seg_length, path._c, path._e1, path._e2, path._v,
+                                                 path._r, path._rr, path._phi0, path._omega]), dtype=float)
+    if rows.shape[1] != ROW or not len(rows) or not np.isfinite(rows).all():
+        return None
+    table = PathTable(0, len(rows), data_address(rows), float(path.length))
+    table.keep = rows
+    return table
+
+
+def concat_table(path) -> PathTable | None:
+    """The C table of a :class:`speedopt.paths.concat.ConcatPath` whose parts are segment paths."""
+    stacked = getattr(path, "_table", None)
+    if stacked is None or not len(path._snap_s):
+        return None
+    inner = segment_table(stacked)
+    if inner is None:
+        return None
+    keep = [np.ascontiguousarray(a, dtype=dt) for a, dt in
+            ((path.offsets, float), (path._lengths, float), (path._first, np.int64), (path._count, np.int64),
+             (path._snap_s, float), (path._snap_local, float), (path._snap_part, np.int64))]
+    if not all(np.isfinite(a).all() for a in keep):
+        return None
+    offsets, lengths, first, count, snap_s, snap_local, snap_part = keep
+    table = PathTable(1, inner.nseg, inner.seg, float(path.length), len(lengths), *(data_address(a) for a in keep[:4]),
+                      len(snap_s), data_address(snap_s), data_address(snap_local), data_address(snap_part))
+    table.keep = (inner.keep, keep)
+    return table
+
+
+def evaluate(lib: ctypes.CDLL, table: PathTable, s: np.ndarray, orders: Sequence[int],
+             view: tuple[float, float, float, bool] | None = None) -> list[np.ndarray] | None:
+    """The path's ``evaluate_orders(s, orders)`` (orders among 0, 1, 2, each once), or, with
+    ``view = (s0, length, inside, derivatives)``, its SubPath's (see SubPath.evaluate_orders);
+    None where numpy must do it (no points, a NaN s)."""
+    n = len(s)
+    if not n or len(set(orders)) != len(orders):
+        return None
+    block = np.empty((len(orders), n, 4))  # one allocation: the orders' tables are its rows
+    address, size = data_address(block), 32 * n
+    where = {k: address + size * j for j, k in enumerate(orders)}
+    o0, o1, o2 = (where.get(k) for k in (0, 1, 2))
+    if view is None:
+        status = lib.path_evaluate(ctypes.addressof(table), n, data_address(s), 0, 0.0, 0.0, 0.0, 0, o0, o1, o2)
+    else:
+        status = lib.path_evaluate(ctypes.addressof(table), n, data_address(s), 1, view[0], view[1], view[2],
+                                   1 if view[3] else 0, o0, o1, o2)
+    if status != 0:
+        return None
+    return list(block)
+
+
+def poses(lib: ctypes.CDLL, nozzle: np.ndarray, tips: Sequence[np.ndarray]) -> list[np.ndarray] | None:
+    """``pose_from_tip`` of tips and their first and second s-derivatives (1 to 3 arrays (n, 4)),
+    or None where numpy must do it (other shapes or types, no points)."""
+    m = len(tips)
+    if not 1 <= m <= 3:
+        return None
+    n = len(tips[0])
+    for t in tips:
+        if t.__class__ is not np.ndarray or t.dtype != np.float64 or t.shape != (n, 4) or not t.flags.c_contiguous:
+            return None
+    if not n:
+        return None
+    block = np.empty((m, n, 4))
+    address = data_address(block)
+    ptr = [data_address(a) for a in tips] + [None] * (3 - m)
+    optr = [address + 32 * n * k if k < m else None for k in range(3)]
+    lib.pose_from_tip(n, data_address(nozzle), m, *ptr, *optr)
+    return list(block)
