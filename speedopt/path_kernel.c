@@ -15,12 +15,14 @@
 
 #define ROTATION_RADIUS 0.05
 #define SNAP 1e-13
-#define ROW 22 /* s0, length, c[4], e1[4], e2[4], v[4], r, rr, phi0, omega */
 
 typedef struct {
     int64_t concat;        /* 0: one SegmentPath; 1: a ConcatPath of SegmentPaths on one table */
     int64_t nseg;
-    const double *seg;     /* (nseg, ROW); s0 are each part's own */
+    const double *s0;      /* (nseg,) each segment's start (each part's own in a ConcatPath) */
+    const double *seg_length;
+    const double *c, *e1, *e2, *v; /* (nseg, 4) each */
+    const double *r, *rr, *phi0, *omega;
     double length;         /* the path's length */
     int64_t nparts;        /* ConcatPath only from here */
     const double *offsets; /* nparts + 1 */
@@ -64,14 +66,29 @@ static inline int64_t search_left(const double *a, int64_t n, double v) {
     return lo;
 }
 
-/* the same on a strided column (the s0 of the segment rows) */
-static inline int64_t search_rows_right(const double *rows, int64_t first, int64_t n, double v) {
-    int64_t lo = 0, hi = n;
-    while (lo < hi) {
-        int64_t mid = lo + ((hi - lo) >> 1);
-        if (rows[(first + mid) * ROW] <= v) lo = mid + 1; else hi = mid;
+/* The searches above started where the previous point's ended (s mostly increases along a call):
+ * on a sorted array the answer is unique, so checking the guess and its successor first gives the
+ * same index as the full search.  hint[]: the last answers, -1 before the first. */
+typedef struct {
+    int64_t part, snap, row;
+} hints;
+
+static inline int64_t near_right(const double *a, int64_t n, double v, int64_t *h) {
+    int64_t g = *h;
+    if (g >= 0 && g <= n) {
+        if ((g == 0 || a[g - 1] <= v) && (g == n || a[g] > v)) return g;
+        if (g < n && a[g] <= v && (g + 1 == n || a[g + 1] > v)) return *h = g + 1;
     }
-    return lo;
+    return *h = search_right(a, n, v);
+}
+
+static inline int64_t near_left(const double *a, int64_t n, double v, int64_t *h) {
+    int64_t g = *h;
+    if (g >= 0 && g <= n) {
+        if ((g == 0 || a[g - 1] < v) && (g == n || a[g] >= v)) return g;
+        if (g < n && a[g] < v && (g + 1 == n || a[g + 1] >= v)) return *h = g + 1;
+    }
+    return *h = search_left(a, n, v);
 }
 
 static inline double minimum(double a, double b) { /* np.minimum for numbers */
@@ -79,20 +96,20 @@ static inline double minimum(double a, double b) { /* np.minimum for numbers */
 }
 
 /* The segment row and local arc length of path s (the path's own evaluate_orders). */
-static void locate(const path_table *t, double s, int64_t *row, double *sl) {
-    const double *seg = t->seg;
+static void locate(const path_table *t, hints *h, double s, int64_t *row, double *sl) {
+    const double *s0 = t->s0;
     s = clipd(s, 0.0, t->length);
     if (!t->concat) {
-        int64_t i = clipi(search_rows_right(seg, 0, t->nseg, s) - 1, 0, t->nseg - 1);
+        int64_t i = clipi(near_right(s0, t->nseg, s, &h->row) - 1, 0, t->nseg - 1);
         *row = i;
-        *sl = minimum(s - seg[i * ROW], seg[i * ROW + 1]);
+        *sl = minimum(s - s0[i], t->seg_length[i]);
         return;
     }
     int64_t np_ = t->nparts, ng = t->nsnap;
-    int64_t idx = clipi(search_right(t->offsets, np_ + 1, s) - 1, 0, np_ - 1);
+    int64_t idx = clipi(near_right(t->offsets, np_ + 1, s, &h->part) - 1, 0, np_ - 1);
     double local = s - t->offsets[idx];
     const double *g = t->snap_s;
-    int64_t j = clipi(search_left(g, ng, s), 1, ng - 1);
+    int64_t j = clipi(near_left(g, ng, s, &h->snap), 1, ng - 1);
     int64_t jm = j - 1 < 0 ? j - 1 + ng : j - 1, jj = j < 0 ? j + ng : j;
     if (fabs(g[jm] - s) <= fabs(g[jj] - s)) jj = jm;
     if (fabs(g[jj] - s) <= SNAP) {
@@ -101,10 +118,12 @@ static void locate(const path_table *t, double s, int64_t *row, double *sl) {
     }
     local = clipd(local, 0.0, t->lengths[idx]);
     int64_t first = t->first[idx], cnt = t->count[idx];
-    int64_t k = clipi(search_rows_right(seg, first, cnt, local) - 1, 0, cnt - 1);
+    int64_t hint = h->row - first; /* (the last row: a guess inside this part, or a miss) */
+    int64_t k = clipi(near_right(s0 + first, cnt, local, &hint) - 1, 0, cnt - 1);
+    h->row = first + hint;
     int64_t i = first + k;
     *row = i;
-    *sl = minimum(local - seg[i * ROW], seg[i * ROW + 1]);
+    *sl = minimum(local - s0[i], t->seg_length[i]);
 }
 
 /* cos and sin of the last angle: the same angle again (every line's phi = 0, a platform angle
@@ -126,9 +145,10 @@ static inline void cos_sin(trig_cache *m, double x, double *c, double *s) {
 }
 
 /* SegmentPath.evaluate_segments_orders at (row, sl) for orders 0, 1, 2 (out: NULL to skip). */
-static void segment_point(trig_cache *m, const double *q, double sl, double *o0, double *o1, double *o2) {
-    const double *c0 = q + 2, *e1 = q + 6, *e2 = q + 10, *v = q + 14;
-    double r0 = q[18], rr = q[19], phi0 = q[20], w = q[21];
+static void segment_point(trig_cache *m, const path_table *t, int64_t i, double sl, double *o0, double *o1,
+                          double *o2) {
+    const double *c0 = t->c + 4 * i, *e1 = t->e1 + 4 * i, *e2 = t->e2 + 4 * i, *v = t->v + 4 * i;
+    double r0 = t->r[i], rr = t->rr[i], phi0 = t->phi0[i], w = t->omega[i];
     double phi = phi0 + w * sl;
     double cs, sn;
     cos_sin(m, phi, &cs, &sn);
@@ -154,11 +174,12 @@ static void segment_point(trig_cache *m, const double *q, double sl, double *o0,
     }
 }
 
-static void path_point(trig_cache *m, const path_table *t, double s, double *o0, double *o1, double *o2) {
+static void path_point(trig_cache *m, hints *h, const path_table *t, double s, double *o0, double *o1,
+                       double *o2) {
     int64_t i;
     double sl;
-    locate(t, s, &i, &sl);
-    segment_point(m, t->seg + i * ROW, sl, o0, o1, o2);
+    locate(t, h, s, &i, &sl);
+    segment_point(m, t, i, sl, o0, o1, o2);
 }
 
 /* The path (sub = 0) or its SubPath view [sub_s0, sub_s0 + sub_len] (sub = 1; ``inside``: where
@@ -170,18 +191,19 @@ int path_evaluate(const path_table *t, int64_t n, const double *s, int64_t sub, 
     for (int64_t k = 0; k < n; k++)
         if (isnan(s[k])) return -1;
     trig_cache m = {0, 0.0, 0.0, 0.0};
+    hints h = {-1, -1, -1};
     for (int64_t k = 0; k < n; k++) {
         double *o0 = out0 ? out0 + 4 * k : NULL, *o1 = out1 ? out1 + 4 * k : NULL, *o2 = out2 ? out2 + 4 * k : NULL;
         if (!sub) {
-            path_point(&m, t, s[k], o0, o1, o2);
+            path_point(&m, &h, t, s[k], o0, o1, o2);
             continue;
         }
         double x = clipd(s[k], 0.0, sub_len), at = sub_s0 + x;
         if (derivatives && x >= sub_len) {
-            path_point(&m, t, inside, NULL, o1, o2);
-            if (o0) path_point(&m, t, at, o0, NULL, NULL);
+            path_point(&m, &h, t, inside, NULL, o1, o2);
+            if (o0) path_point(&m, &h, t, at, o0, NULL, NULL);
         } else {
-            path_point(&m, t, at, o0, o1, o2);
+            path_point(&m, &h, t, at, o0, o1, o2);
         }
     }
     return 0;
@@ -233,4 +255,20 @@ void trig_probe(int64_t n, const double *x, double *c, double *s) {
         c[k] = cs;
         s[k] = sn;
     }
+}
+
+/* ConcatPath.segment_rows: the row of each (part, local s) in the stacked table (the part's own
+ * searchsorted(s0, local, "right") - 1, clipped into the part).  Returns 0, or -1 for a NaN local
+ * or a part out of range (the caller uses numpy). */
+int segment_rows(const path_table *t, int64_t n, const int64_t *part, const double *local, int64_t *rows) {
+    for (int64_t k = 0; k < n; k++)
+        if (isnan(local[k]) || part[k] < 0 || part[k] >= t->nparts) return -1;
+    int64_t hint = -1, last_part = -1;
+    for (int64_t k = 0; k < n; k++) {
+        int64_t p = part[k], first = t->first[p], cnt = t->count[p];
+        if (p != last_part) hint = -1;
+        last_part = p;
+        rows[k] = first + clipi(near_right(t->s0 + first, cnt, local[k], &hint) - 1, 0, cnt - 1);
+    }
+    return 0;
 }

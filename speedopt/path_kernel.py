@@ -22,14 +22,21 @@ from pathlib import Path
 import numpy as np
 
 SOURCE = Path(__file__).with_name("path_kernel.c")
-ROW = 22  # values per segment row (see the C source)
+
+
+# a SegmentPath's arrays the kernel reads, in the order of the C struct's fields
+COLUMNS = ("s0", "seg_length", "_c", "_e1", "_e2", "_v", "_r", "_rr", "_phi0", "_omega")
+COLUMN_WIDTHS = (1, 1, 4, 4, 4, 4, 1, 1, 1, 1)
+BLOCK_WIDTH = sum(COLUMN_WIDTHS)  # values per segment in SegmentPath.stacked's block
+_BLOCK_STARTS = tuple(sum(COLUMN_WIDTHS[:k]) for k in range(len(COLUMNS)))  # each column's, in segment counts
 
 
 class PathTable(ctypes.Structure):
     """The C ``path_table``: a path's segment rows and, for a concatenation, its parts."""
 
-    _fields_ = [("concat", ctypes.c_int64), ("nseg", ctypes.c_int64), ("seg", ctypes.c_void_p),
-                ("length", ctypes.c_double), ("nparts", ctypes.c_int64), ("offsets", ctypes.c_void_p),
+    _fields_ = [("concat", ctypes.c_int64), ("nseg", ctypes.c_int64),
+                *((name, ctypes.c_void_p) for name in COLUMNS), ("length", ctypes.c_double),
+                ("nparts", ctypes.c_int64), ("offsets", ctypes.c_void_p),
                 ("lengths", ctypes.c_void_p), ("first", ctypes.c_void_p), ("count", ctypes.c_void_p),
                 ("nsnap", ctypes.c_int64), ("snap_s", ctypes.c_void_p), ("snap_local", ctypes.c_void_p),
                 ("snap_part", ctypes.c_void_p)]
@@ -41,6 +48,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.path_evaluate.argtypes = [vp, i64, vp, i64, dbl, dbl, dbl, i64, vp, vp, vp]
     lib.pose_from_tip.restype = None
     lib.pose_from_tip.argtypes = [i64, vp, i64, vp, vp, vp, vp, vp, vp]
+    lib.segment_rows.restype = ctypes.c_int
+    lib.segment_rows.argtypes = [vp, i64, vp, vp, vp]
     lib.trig_probe.restype = None
     lib.trig_probe.argtypes = [i64, vp, vp, vp]
 
@@ -89,41 +98,89 @@ def load() -> ctypes.CDLL | None:
     return _checked[0]
 
 
-def _switched_on() -> bool:
-    """:func:`speedopt.numeric.kernel_switched_on` of SPEEDOPT_PATH_KERNEL."""
-    return os.environ.get(VARIABLE, "1").strip().lower() not in ("0", "false", "no", "off", "never")
+_ENVIRON = getattr(os.environ, "_data", None) if os.name == "posix" else None  # os.environ's bytes -> bytes
+_VARIABLE_KEY = VARIABLE.encode()
 
+
+def _switched_on() -> bool:
+    """:func:`speedopt.numeric.kernel_switched_on` of SPEEDOPT_PATH_KERNEL, read on every call (a
+    test may switch it) from os.environ's own mapping where it has one: os.environ.get costs a
+    tenth of a small evaluation."""
+    if _ENVIRON is not None:
+        value = _ENVIRON.get(_VARIABLE_KEY)
+        if value is None:
+            return True
+        value = value.decode(errors="replace")
+    else:
+        value = os.environ.get(VARIABLE, "1")
+    return value.strip().lower() not in ("0", "false", "no", "off", "never")
+
+
+
+def _sorted(values: np.ndarray, starts: np.ndarray | None = None) -> bool:
+    """Whether ``values`` never decrease (but where a new run begins, at the indices ``starts``)
+    and hold no NaN: the kernel's searches then find numpy's searchsorted's indices (the unique
+    ones)."""
+    if len(values) < 2:
+        return bool((values == values).all())
+    up = values[1:] >= values[:-1]
+    if starts is None:
+        return bool(up.all())
+    up[starts[1:] - 1] = True  # (starts: 0, then increasing row indices)
+    first = values.take(starts)
+    return bool(up.all()) and bool((first == first).all())
+
+
+def _columns(path) -> tuple[list[np.ndarray], list[int]] | None:
+    """The path's :data:`COLUMNS`, each C-contiguous float64 of the segments' count, and their
+    addresses (None otherwise)."""
+    cols = [getattr(path, name) for name in COLUMNS]
+    n = len(cols[0])
+    block = path.__dict__.get("_block")
+    if block is not None and n and all(a.base is block for a in cols):  # SegmentPath.stacked's: at known places
+        base = data_address(block)
+        return cols, [base + 8 * n * at for at in _BLOCK_STARTS]
+    for a, width in zip(cols, COLUMN_WIDTHS, strict=True):
+        if a.__class__ is not np.ndarray or a.dtype != np.float64 or not a.flags.c_contiguous \
+                or a.shape != ((n,) if width == 1 else (n, width)):
+            return None
+    return (cols, [data_address(a) for a in cols]) if n else None
 
 
 def segment_table(path) -> PathTable | None:
-    """The C table of a :class:`speedopt.paths.blend.SegmentPath` (kept on it), or None when a
-    value is not finite (numpy's rules for those stay numpy's)."""
-    rows = np.ascontiguousarray(np.column_stack([path.s0, path.seg_length, path._c, path._e1, path._e2, path._v,
-                                                 path._r, path._rr, path._phi0, path._omega]), dtype=float)
-    if rows.shape[1] != ROW or not len(rows) or not np.isfinite(rows).all():
+    """The C table of a :class:`speedopt.paths.blend.SegmentPath` (its own arrays, kept by the
+    table: no copy), or None when its segment starts decrease or are NaN (then numpy's
+    searchsorted has no unique answer for the kernel to find)."""
+    columns = _columns(path)
+    if columns is None or not _sorted(columns[0][0]):
         return None
-    table = PathTable(0, len(rows), data_address(rows), float(path.length))
-    table.keep = rows
+    cols, addresses = columns
+    table = PathTable(0, len(cols[0]), *addresses, float(path.length))
+    table.keep = cols
     return table
 
 
 def concat_table(path) -> PathTable | None:
-    """The C table of a :class:`speedopt.paths.concat.ConcatPath` whose parts are segment paths."""
+    """The C table of a :class:`speedopt.paths.concat.ConcatPath` whose parts are segment paths
+    (their stacked table), or None (see :func:`segment_table`; the offsets and snap points too)."""
     stacked = getattr(path, "_table", None)
     if stacked is None or not len(path._snap_s):
         return None
-    inner = segment_table(stacked)
-    if inner is None:
+    columns = _columns(stacked)
+    first = np.ascontiguousarray(path._first, dtype=np.int64)
+    if columns is None or first[0] != 0 or not _sorted(columns[0][0], first):
         return None
+    cols, addresses = columns
     keep = [np.ascontiguousarray(a, dtype=dt) for a, dt in
-            ((path.offsets, float), (path._lengths, float), (path._first, np.int64), (path._count, np.int64),
+            ((path.offsets, float), (path._lengths, float), (first, np.int64), (path._count, np.int64),
              (path._snap_s, float), (path._snap_local, float), (path._snap_part, np.int64))]
-    if not all(np.isfinite(a).all() for a in keep):
+    if not (_sorted(keep[0]) and _sorted(keep[4])):
         return None
     offsets, lengths, first, count, snap_s, snap_local, snap_part = keep
-    table = PathTable(1, inner.nseg, inner.seg, float(path.length), len(lengths), *(data_address(a) for a in keep[:4]),
-                      len(snap_s), data_address(snap_s), data_address(snap_local), data_address(snap_part))
-    table.keep = (inner.keep, keep)
+    table = PathTable(1, len(cols[0]), *addresses, float(path.length), len(lengths),
+                      *(data_address(a) for a in keep[:4]), len(snap_s), data_address(snap_s),
+                      data_address(snap_local), data_address(snap_part))
+    table.keep = (cols, keep)
     return table
 
 
@@ -147,6 +204,20 @@ def evaluate(lib: ctypes.CDLL, table: PathTable, s: np.ndarray, orders: Sequence
     if status != 0:
         return None
     return list(block)
+
+
+def segment_rows(lib: ctypes.CDLL, table: PathTable, part: np.ndarray, local: np.ndarray) -> np.ndarray | None:
+    """ConcatPath.segment_rows of a concatenation's table, or None where numpy must do it (other
+    types or shapes, no points, NaN, a part out of range)."""
+    n = len(part)
+    if not n or part.__class__ is not np.ndarray or local.__class__ is not np.ndarray or part.dtype != np.int64 \
+            or local.dtype != np.float64 or part.shape != (n,) or local.shape != (n,) or not part.flags.c_contiguous \
+            or not local.flags.c_contiguous:
+        return None
+    rows = np.empty(n, dtype=np.int64)
+    if lib.segment_rows(ctypes.addressof(table), n, data_address(part), data_address(local), data_address(rows)):
+        return None
+    return rows
 
 
 def poses(lib: ctypes.CDLL, nozzle: np.ndarray, tips: Sequence[np.ndarray]) -> list[np.ndarray] | None:

@@ -261,8 +261,18 @@ class SegmentPath(ToolPath):
         """One table of every segment of ``paths`` (for evaluation by segment index only: its s0
         and length are those of the parts, not of a path)."""
         out = cls.__new__(cls)
-        for name in ("kind", "seg_length", "s0", "_c", "_e1", "_e2", "_v", "_r", "_rr", "_phi0", "_omega"):
-            setattr(out, name, np.concatenate([getattr(p, name) for p in paths]))
+        out.kind = np.concatenate([p.kind for p in paths])
+        # The float columns side by side in one block (each a contiguous view of it, the same
+        # values as concatenated alone): the compiled evaluation finds them all from one address.
+        n = len(out.kind)
+        block = np.empty(n * path_kernel.BLOCK_WIDTH)
+        at = 0
+        for name, width in zip(path_kernel.COLUMNS, path_kernel.COLUMN_WIDTHS, strict=True):
+            column = block[at:at + n * width].reshape((n, width) if width > 1 else n)
+            np.concatenate([getattr(p, name) for p in paths], out=column)
+            setattr(out, name, column)
+            at += n * width
+        out._block = block
         out._length, out.name, out.description = 0.0, "segments", None
         return out
 

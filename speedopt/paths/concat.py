@@ -39,7 +39,13 @@ def _segment_breakpoints(parts: Sequence[SegmentPath]) -> tuple[np.ndarray, np.n
     counts = np.array([len(p.s0) for p in parts])
     ends = counts.cumsum()
     s0 = np.concatenate([p.s0 for p in parts])
-    values = np.insert(s0, ends, [p.length for p in parts])  # each part's length after its starts
+    # np.insert(s0, ends, lengths): each part's length after its starts (placed by hand, the same array)
+    at = ends + np.arange(len(parts))
+    values = np.empty(len(s0) + len(parts))
+    starts = np.ones(len(values), bool)
+    starts[at] = False
+    values[starts] = s0
+    values[at] = [p.length for p in parts]
     owner = np.arange(len(parts)).repeat(counts + 1)
     keep = np.ones(len(values), bool)
     keep[1:] = (values[1:] != values[:-1]) | (owner[1:] != owner[:-1])
@@ -54,6 +60,7 @@ class ConcatPath(ToolPath):
             raise ValueError("a concatenated path needs at least one part")
         self.parts = list(parts)
         lengths = np.array([p.length for p in self.parts], dtype=float)
+        self._lengths = lengths
         self.offsets = np.concatenate([[0.0], lengths.cumsum()])
         self.name = name
         self.moves = [m for p in self.parts for m in getattr(p, "moves", [])]
@@ -66,18 +73,17 @@ class ConcatPath(ToolPath):
         else:
             b, part = _breakpoints_by_part(self.parts)
         self._bp = unique(np.concatenate([b + self.offsets[part], self.offsets]))
-        inner = (part == len(self.parts) - 1) | (b < np.array([p.length for p in self.parts], dtype=float)[part])
+        inner = (part == len(self.parts) - 1) | (b < lengths[part])
         self._snap_local, self._snap_part = b[inner], part[inner]
         self._snap_s = self._snap_local + self.offsets[self._snap_part]
         # Parts made of line/arc segments (G-code chains) are evaluated in one go from one table
         # of all their segments: a part's segment k is row first[part] + k.
         self._table = None
         if all(isinstance(p, SegmentPath) for p in self.parts):
-            counts = [len(p.s0) for p in self.parts]
+            counts = np.array([len(p.s0) for p in self.parts])
             self._table = SegmentPath.stacked(self.parts)
-            self._first = np.concatenate([[0], np.cumsum(counts)[:-1]])
-            self._count = np.array(counts)
-        self._lengths = np.array([p.length for p in self.parts], dtype=float)
+            self._first = np.concatenate([[0], counts.cumsum()[:-1]])
+            self._count = counts
         if self._table is not None:  # (the keys of segment_rows)
             self._span = float(self._lengths.max()) * 4.0 + 1.0
             self._keys = np.arange(len(self.parts)).repeat(self._count) * self._span + self._table.s0
@@ -152,6 +158,11 @@ class ConcatPath(ToolPath):
         SegmentPath.evaluate does), for all parts at once.  Found on keys part * span + s0
         (span exceeds every part length: sorted by part, then s0), then moved to the exact row
         where the keys' rounding put it off."""
+        kernel = self._kernel()
+        if kernel is not None:
+            rows = path_kernel.segment_rows(*kernel, part, local)
+            if rows is not None:
+                return rows
         s0, first = self._table.s0, self._first[part]
         last = first + self._count[part] - 1
         i = clip(self._keys.searchsorted(part * self._span + local, side="right") - 1, first, last)

@@ -33,8 +33,20 @@ class SubPath(ToolPath):
             raise ValueError(f"sub-path [{s0}, {s1}] m is not inside [0, {parent.length}] m")
         self.parent = parent
         self.s0, self.s1 = float(s0), float(min(s1, parent.length))
-        self.name = f"{parent.name} [{self.s0 * 1e3:.3f}, {self.s1 * 1e3:.3f}] mm"
+        self._name: str | tuple = (parent.name, self.s0, self.s1)  # formatted on first use (most views never are)
         self._hint = np.zeros(0) if grid_hint is None else np.asarray(grid_hint, dtype=float)
+
+    @property
+    def name(self) -> str:
+        """The parent's name and the view's stretch in mm."""
+        if isinstance(self._name, tuple):
+            parent, s0, s1 = self._name
+            self._name = f"{parent} [{s0 * 1e3:.3f}, {s1 * 1e3:.3f}] mm"
+        return self._name
+
+    @name.setter
+    def name(self, value: str) -> None:
+        self._name = value
 
     @property
     def length(self) -> float:

@@ -13,7 +13,7 @@ from speedopt import path_kernel
 from speedopt.gcode import Move, chains, parse_gcode, read_gcode
 from speedopt.kinematics import pose_from_tip
 from speedopt.machine import load_machine
-from speedopt.paths.blend import blend_corners, line_path
+from speedopt.paths.blend import SegmentPath, blend_corners, line_path
 from speedopt.paths.concat import ConcatPath
 from speedopt.paths.helix import paper_helix
 from speedopt.paths.subpath import SubPath
@@ -142,3 +142,38 @@ def test_trigonometry_check_sees_a_difference():
             c[n // 2] = np.nextafter(c[n // 2], np.inf)
 
     assert not path_kernel.trig_exact(OffByOne())
+
+
+def test_tables_whose_searches_have_no_unique_answer_stay_with_numpy(box_paths):
+    path = box_paths[0]
+    assert path_kernel.segment_table(path) is not None
+    two = SegmentPath.stacked([path, path])  # the starts restart at the second path: not sorted
+    assert path_kernel.segment_table(two) is None
+    nan = SegmentPath.stacked([path])
+    nan.s0 = nan.s0.copy()
+    nan.s0[-1] = math.nan
+    assert path_kernel.segment_table(nan) is None
+
+
+def test_view_names_are_formatted_when_asked(box_paths):
+    path = box_paths[1]
+    sub = SubPath(path, 0.25 * path.length, 0.5 * path.length)
+    assert sub.name == f"{path.name} [{sub.s0 * 1e3:.3f}, {sub.s1 * 1e3:.3f}] mm"
+    sub.name = "renamed"
+    assert sub.name == "renamed" and sub.source(0.0) == path.source(sub.s0)
+
+
+def test_segment_rows_are_numpys(box_paths, monkeypatch):
+    rng = np.random.default_rng(5)
+    concat = ConcatPath(box_paths[:30])
+    part = rng.integers(0, len(concat.parts), 2000)
+    lengths = concat._lengths[part]
+    local = np.concatenate([rng.uniform(-0.1, 1.1, 1500) * lengths[:1500],
+                            concat._table.s0[concat._first[part[1500:]] + (concat._count[part[1500:]] - 1) // 2]])
+    got = concat.segment_rows(part, local)
+    want = reference(monkeypatch, concat.segment_rows, part, local)
+    assert got.dtype == want.dtype and (got == want).all()
+    s = np.sort(rng.uniform(0.0, concat.length, 3000))  # the encoder's use: sorted, part by part
+    idx = np.clip(concat.offsets.searchsorted(s, "left") - 1, 0, len(concat.parts) - 1)
+    local = s - concat.offsets[idx]
+    assert (concat.segment_rows(idx, local) == reference(monkeypatch, concat.segment_rows, idx, local)).all()
