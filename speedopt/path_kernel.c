@@ -272,3 +272,29 @@ int segment_rows(const path_table *t, int64_t n, const int64_t *part, const doub
     }
     return 0;
 }
+
+static int sorted_numbers(const double *a, int64_t n) { /* no NaN, never decreasing */
+    for (int64_t k = 0; k < n; k++)
+        if (isnan(a[k]) || (k > 0 && !(a[k] >= a[k - 1]))) return 0;
+    return 1;
+}
+
+/* Whether the searches of path_evaluate and segment_rows find numpy's indices on this table:
+ * the arrays they search are sorted numbers (numpy's searchsorted has no unique answer
+ * otherwise), each part's rows follow the previous part's, and every snap point names a part. */
+int table_valid(const path_table *t) {
+    if (t->nseg < 1) return 0;
+    if (!t->concat) return sorted_numbers(t->s0, t->nseg);
+    if (t->nparts < 1 || t->nsnap < 1 || !sorted_numbers(t->offsets, t->nparts + 1)
+        || !sorted_numbers(t->snap_s, t->nsnap))
+        return 0;
+    int64_t next = 0;
+    for (int64_t p = 0; p < t->nparts; p++) {
+        if (t->first[p] != next || t->count[p] < 1 || !sorted_numbers(t->s0 + next, t->count[p])) return 0;
+        next += t->count[p];
+    }
+    if (next != t->nseg) return 0;
+    for (int64_t j = 0; j < t->nsnap; j++)
+        if (t->snap_part[j] < 0 || t->snap_part[j] >= t->nparts) return 0;
+    return 1;
+}

@@ -50,6 +50,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.pose_from_tip.argtypes = [i64, vp, i64, vp, vp, vp, vp, vp, vp]
     lib.segment_rows.restype = ctypes.c_int
     lib.segment_rows.argtypes = [vp, i64, vp, vp, vp]
+    lib.table_valid.restype = ctypes.c_int
+    lib.table_valid.argtypes = [vp]
     lib.trig_probe.restype = None
     lib.trig_probe.argtypes = [i64, vp, vp, vp]
 
@@ -117,20 +119,6 @@ def _switched_on() -> bool:
 
 
 
-def _sorted(values: np.ndarray, starts: np.ndarray | None = None) -> bool:
-    """Whether ``values`` never decrease (but where a new run begins, at the indices ``starts``)
-    and hold no NaN: the kernel's searches then find numpy's searchsorted's indices (the unique
-    ones)."""
-    if len(values) < 2:
-        return bool((values == values).all())
-    up = values[1:] >= values[:-1]
-    if starts is None:
-        return bool(up.all())
-    up[starts[1:] - 1] = True  # (starts: 0, then increasing row indices)
-    first = values.take(starts)
-    return bool(up.all()) and bool((first == first).all())
-
-
 def _columns(path) -> tuple[list[np.ndarray], list[int]] | None:
     """The path's :data:`COLUMNS`, each C-contiguous float64 of the segments' count, and their
     addresses (None otherwise)."""
@@ -147,41 +135,41 @@ def _columns(path) -> tuple[list[np.ndarray], list[int]] | None:
     return (cols, [data_address(a) for a in cols]) if n else None
 
 
-def segment_table(path) -> PathTable | None:
+def segment_table(lib: ctypes.CDLL, path) -> PathTable | None:
     """The C table of a :class:`speedopt.paths.blend.SegmentPath` (its own arrays, kept by the
     table: no copy), or None when its segment starts decrease or are NaN (then numpy's
-    searchsorted has no unique answer for the kernel to find)."""
+    searchsorted has no unique answer for the kernel to find: the C ``table_valid``)."""
     columns = _columns(path)
-    if columns is None or not _sorted(columns[0][0]):
+    if columns is None:
         return None
     cols, addresses = columns
     table = PathTable(0, len(cols[0]), *addresses, float(path.length))
     table.keep = cols
-    return table
+    return table if lib.table_valid(ctypes.addressof(table)) else None
 
 
-def concat_table(path) -> PathTable | None:
+def concat_table(lib: ctypes.CDLL, path) -> PathTable | None:
     """The C table of a :class:`speedopt.paths.concat.ConcatPath` whose parts are segment paths
     (their stacked table), or None (see :func:`segment_table`; the offsets and snap points too)."""
     stacked = getattr(path, "_table", None)
     if stacked is None or not len(path._snap_s):
         return None
     columns = _columns(stacked)
-    first = np.ascontiguousarray(path._first, dtype=np.int64)
-    if columns is None or first[0] != 0 or not _sorted(columns[0][0], first):
+    if columns is None:
         return None
     cols, addresses = columns
     keep = [np.ascontiguousarray(a, dtype=dt) for a, dt in
-            ((path.offsets, float), (path._lengths, float), (first, np.int64), (path._count, np.int64),
+            ((path.offsets, float), (path._lengths, float), (path._first, np.int64), (path._count, np.int64),
              (path._snap_s, float), (path._snap_local, float), (path._snap_part, np.int64))]
-    if not (_sorted(keep[0]) and _sorted(keep[4])):
-        return None
     offsets, lengths, first, count, snap_s, snap_local, snap_part = keep
+    if not (len(offsets) == len(lengths) + 1 == len(first) + 1 == len(count) + 1
+            and len(snap_s) == len(snap_local) == len(snap_part)):
+        return None
     table = PathTable(1, len(cols[0]), *addresses, float(path.length), len(lengths),
                       *(data_address(a) for a in keep[:4]), len(snap_s), data_address(snap_s),
                       data_address(snap_local), data_address(snap_part))
     table.keep = (cols, keep)
-    return table
+    return table if lib.table_valid(ctypes.addressof(table)) else None
 
 
 def evaluate(lib: ctypes.CDLL, table: PathTable, s: np.ndarray, orders: Sequence[int],

@@ -189,7 +189,7 @@ class SegmentPath(ToolPath):
             return None
         table = self.__dict__.get("_kernel_table", _UNSET)
         if table is _UNSET:
-            table = self._kernel_table = path_kernel.segment_table(self)
+            table = self._kernel_table = path_kernel.segment_table(lib, self)
         return None if table is None else (lib, table)
 
     def evaluate(self, s: np.ndarray, order: int = 0) -> np.ndarray:

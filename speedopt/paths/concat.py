@@ -110,7 +110,7 @@ class ConcatPath(ToolPath):
             return None
         table = self.__dict__.get("_kernel_table", _UNSET)
         if table is _UNSET:
-            table = self._kernel_table = path_kernel.concat_table(self)
+            table = self._kernel_table = path_kernel.concat_table(lib, self)
         return None if table is None else (lib, table)
 
     def evaluate(self, s: np.ndarray, order: int = 0) -> np.ndarray:

@@ -94,15 +94,21 @@ class SubPath(ToolPath):
         """The parent's source at ``s0 + s`` (e.g. the G-code line)."""
         return self.parent.source(self.s0 + min(max(float(s), 0.0), self.length))
 
+    def _inside(self, bp: np.ndarray) -> np.ndarray:
+        """The values of ``bp`` strictly inside (s0, s1), in local s: by two binary searches where
+        the parent's breakpoints are sorted and unique (a ConcatPath's: the same values), else by
+        masks."""
+        if getattr(self.parent, "_bp", None) is bp:
+            return bp[bp.searchsorted(self.s0, "right"):bp.searchsorted(self.s1, "left")] - self.s0
+        return bp[(bp > self.s0) & (bp < self.s1)] - self.s0
+
     def breakpoints(self) -> np.ndarray:
         """The parent's breakpoints inside the view (local s), its ends, and the grid hints."""
-        bp = self.parent.breakpoints()
-        inside = bp[(bp > self.s0) & (bp < self.s1)] - self.s0
+        inside = self._inside(self.parent.breakpoints())
         hint = self._hint[(self._hint > 0.0) & (self._hint < self.length)]
         return unique(np.concatenate([[0.0], inside, hint, [self.length]]))
 
     def joins(self) -> np.ndarray:
         """The parent's joins inside the view (local s) and its ends; no grid hints."""
-        bp = self.parent.joins()
-        inside = bp[(bp > self.s0) & (bp < self.s1)] - self.s0
+        inside = self._inside(self.parent.joins())
         return unique(np.concatenate([[0.0], inside, [self.length]]))

@@ -146,13 +146,13 @@ def test_trigonometry_check_sees_a_difference():
 
 def test_tables_whose_searches_have_no_unique_answer_stay_with_numpy(box_paths):
     path = box_paths[0]
-    assert path_kernel.segment_table(path) is not None
+    assert path_kernel.segment_table(path_kernel.load(), path) is not None
     two = SegmentPath.stacked([path, path])  # the starts restart at the second path: not sorted
-    assert path_kernel.segment_table(two) is None
+    assert path_kernel.segment_table(path_kernel.load(), two) is None
     nan = SegmentPath.stacked([path])
     nan.s0 = nan.s0.copy()
     nan.s0[-1] = math.nan
-    assert path_kernel.segment_table(nan) is None
+    assert path_kernel.segment_table(path_kernel.load(), nan) is None
 
 
 def test_view_names_are_formatted_when_asked(box_paths):
