@@ -125,10 +125,12 @@ def row_points(n: int, arrays: dict[str, np.ndarray | None], known: dict | None 
     for name, value in arrays.items():
         if name in pointers:
             continue
-        if value is None:
-            pointers[name] = None
+        if value is None:  # a field not given is NULL
             continue
-        arr = np.ascontiguousarray(value, dtype=np.uint8 if value.dtype == bool else np.float64)
+        if value.dtype == bool:  # numpy's bools are bytes of 0 and 1: viewed, not converted
+            arr = np.ascontiguousarray(value).view(np.uint8)
+        else:
+            arr = np.ascontiguousarray(value, dtype=np.float64)
         keep.append(arr)
         pointers[name] = data_address(arr)
         if known is not None and name in SHARED_POINTS:

@@ -41,7 +41,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
@@ -57,10 +57,11 @@ from .grid import (
     GRID_RESOLUTION,
     SPEED_CAP,
     PathGrid,
+    left_rows,
     make_grid,
-    path_grid_pair,
+    path_grid_sides,
     rest_midpoints,
-    velocity_bound_x,
+    velocity_bound_rows,
 )
 from .kernel import DONE, load_kernel, topp_passes
 from .laws import GridLaw
@@ -177,6 +178,9 @@ def constraint_rows(grid: PathGrid, machine: Machine, limits: Limits, x0: np.nda
     return RowSet(np.hstack(blocks_a), np.hstack(blocks_b), np.hstack(blocks_c), np.array(drives), names)
 
 
+_PARAMS_MEMO: dict = {}  # (with_x0, power) -> (machine, limits, kernel.RowParams): RowSource._kernel_params
+
+
 class RowSource:
     """What the constraint rows of a set of grid points are built from (:func:`constraint_rows`'s
     arguments but ``x0``), with what does not depend on ``x0`` worked out once: the rows in numpy
@@ -215,21 +219,33 @@ class RowSource:
         return self._x_creep
 
     def _kernel_params(self, with_x0: bool) -> kernel.RowParams:
-        """The kernel's row parameters, with tangent points or without."""
+        """The kernel's row parameters, with tangent points or without (the last ones made for this
+        machine and these limits are kept, by identity: the windows of one timing share them; the
+        kernel only reads them)."""
+        power = self._power(with_x0)
+        key = (with_x0, power)
+        hit = _PARAMS_MEMO.get(key)
+        if hit is not None and hit[0] is self.machine and hit[1] is self.limits:
+            return hit[2]
+        params = self._make_kernel_params(with_x0, power)
+        _PARAMS_MEMO[key] = (self.machine, self.limits, params)
+        return params
+
+    def _make_kernel_params(self, with_x0: bool, power: bool) -> kernel.RowParams:
         fr, limits = self.machine.friction, self.limits
         m_dirs = NORMAL_DIRECTIONS if fr.normal_coefficient > 0 else 1
         n_rows = max(m_dirs, 4 if with_x0 else 2)
-        power = self._power(with_x0)
         per_side = n_rows * ((limits.force is not None) + power)
         r = 4 * (2 * per_side + 2 * (limits.acceleration is not None))
         polygon_mu, dirs = _polygon_array(self.machine, m_dirs)
-        return kernel.RowParams(
+        params = kernel.RowParams(
             force=limits.force or 0.0, acceleration=limits.acceleration or 0.0, coulomb=fr.coulomb,
             viscous=fr.viscous, sat_coulomb=math.tanh(3.0) * fr.coulomb, sign_rate3=3 * fr.sign_velocity_scale,
             has_force=limits.force is not None, has_power=power, has_acceleration=limits.acceleration is not None,
             has_x0=with_x0, m_dirs=m_dirs, n_rows=n_rows, r=max(r, 1), polygon_mu=polygon_mu,
-            normal_mu=fr.normal_coefficient, power=limits.power or 0.0,
-            dirs=data_address(dirs))  # kept alive by _polygon_array's cache
+            normal_mu=fr.normal_coefficient, power=limits.power or 0.0, dirs=data_address(dirs))
+        params.dirs_array = dirs  # what dirs points into lives as long as the parameters
+        return params
 
     def _normals_in_kernel(self) -> bool:
         """Whether the kernel (loaded) can make this grid's polygon rows itself (:func:`compiled_normals_exact`)."""
@@ -413,12 +429,18 @@ def _helping_friction(k: np.ndarray, fr, x0, xmax: np.ndarray, n_rows: int):
 
 def reversal_flags(k: np.ndarray) -> np.ndarray:
     """1.0 where a drive reverses within an adjacent grid interval (friction may point either way)."""
+    return _reversals(k).astype(float)
+
+
+def _reversals(k: np.ndarray) -> np.ndarray:
+    """:func:`reversal_flags` as bools, of the grid points along the second last axis of ``k``
+    (..., n, 4): several grids' rates stacked are flagged each on its own."""
     sigma = np.sign(k)
-    flips = sigma[1:] * sigma[:-1] <= 0
+    flips = sigma[..., 1:, :] * sigma[..., :-1, :] <= 0
     out = np.abs(k) < TINY_RATE
-    out[1:] |= flips
-    out[:-1] |= flips
-    return out.astype(float)
+    out[..., 1:, :] |= flips
+    out[..., :-1, :] |= flips
+    return out
 
 
 ROW_BLOCK = 8  # rows per toppra constraint (see _row_constraints)
@@ -643,7 +665,11 @@ def _stop_indices(s: np.ndarray, stops: np.ndarray | None) -> np.ndarray:
 
 def _check_moves(s: np.ndarray, x: np.ndarray, path: ToolPath) -> None:
     """Raise TimingError where a grid interval has zero speed at both ends (it would take forever)."""
-    still = ((x[:-1] <= 0.0) & (x[1:] <= 0.0) & (np.diff(s) > 0)).nonzero()[0]
+    still = x <= 0.0
+    still = still[:-1] & still[1:]
+    if not still.any():  # no two still ends in a row (the usual case)
+        return
+    still = (still & (np.diff(s) > 0)).nonzero()[0]
     if len(still):
         place = str(path.source(float(s[still[0]])))
         raise TimingError(f"topp: the speed profile is zero on both ends of a grid interval at {place} "
@@ -683,39 +709,50 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
         s = s2
         at = _stop_indices(s, stops)
         ends = [i for i, sd in ((0, sd_start), (len(s) - 1, sd_end)) if sd == 0.0]
-    grid, left, jumps = path_grid_pair(path, machine, s)
+    grid, both, jumps = path_grid_sides(path, machine, s)
     if on_grid is not None:
         on_grid(grid)
-    xbound = np.minimum(velocity_bound_x(grid, limits.velocity, SPEED_CAP**2),
-                        velocity_bound_x(left, limits.velocity, SPEED_CAP**2))
+    # The left grid (path_grid_pair's) is the right one but at the joins ``jumps``; what is row by
+    # row is worked out on those rows only: the same values as on the whole left grid.
+    n = grid.n
+    left_jump_k = both.k[n:]  # the left grid's rates at the joins
+    bound = velocity_bound_rows(both.k, limits.velocity, SPEED_CAP**2)  # both sides' at once (row by row)
+    xbound = bound[:n]
+    if len(jumps):
+        xbound[jumps] = np.minimum(xbound[jumps], bound[n:])
     if xcap is not None:
         xbound = np.minimum(xbound, xcap)
     # A forced stop gets a bound a rounding above 0: with exactly 0, toppra's backward pass can
     # return the empty controllable set [2e-16, 0] there and its forward pass NaN from there on.
     xbound[at] = np.minimum(xbound[at], X_STOP)
-    rest = union(at, ends).astype(int)
+    rest = np.concatenate((at, np.array(ends, dtype=int)))  # x is set to 0 there (each index once or more)
     # The left rows equal the right ones except at joins and where the reversal flags differ.
-    rev_right, rev_left = (reversal_flags(g.k).astype(bool) for g in (grid, left))
+    rates = np.empty((2, n, 4))  # the right grid's rates and the left one's, flagged in one go
+    rates[0] = grid.k
+    rates[1] = grid.k
+    rates[1][jumps] = left_jump_k
+    rev_right, rev_left = _reversals(rates)
     redo = union(jumps, row_any(rev_right != rev_left).nonzero()[0])
-    left_sub = PathGrid(*(getattr(left, f.name).take(redo, axis=0) for f in fields(PathGrid)))
+    left_sub = left_rows(grid, both, jumps, redo)
 
-    live_right, live_left = power_can_bind(grid, limits, xbound), power_can_bind(left, limits, xbound)
-    power_rows = bool(live_right.any() or live_left.any())
+    live_right, live_left = power_can_bind(grid, limits, xbound), power_can_bind(left_sub, limits, xbound[redo])
+    power_rows = bool(live_right.any() or live_left.any())  # the left grid's other rows are the right ones
 
     right = RowSource(grid, machine, limits, xbound, rev_right, power_rows, live_right)
     left_source = RowSource(left_sub, machine, limits, xbound[redo], rev_left[redo], power_rows,
-                            live_left.take(redo, axis=0))  # power_can_bind is row by row
+                            live_left)  # power_can_bind is row by row
 
     def solve(x0, estimated: bool = False):
-        if estimated:  # at the estimate's tangent points
-            x = np.array(_solve_estimated(grid, right, left_source, redo, xbound, sd_start, sd_end, path), dtype=float)
+        if estimated:  # at the estimate's tangent points (a new array: sd**2)
+            x = np.asarray(_solve_estimated(grid, right, left_source, redo, xbound, sd_start, sd_end, path),
+                           dtype=float)
         else:
             x = np.array(_solve(grid, right, left_source, redo, x0, xbound, sd_start, sd_end, path), dtype=float)
         # toppra takes sqrt of x, which at a rest point can come out a rounding below 0 (NaN);
         # anywhere else NaN means its passes failed numerically: say so, never time it as a stop.
         x[rest] = 0.0
-        bad = (~np.isfinite(x)).nonzero()[0]
-        if len(bad):
+        if not np.isfinite(x).all():
+            bad = (~np.isfinite(x)).nonzero()[0]
             place = str(path.source(float(grid.s[bad[0]])))
             raise TimingError(f"topp: the TOPP-RA passes returned no speed (NaN) from {place} on (a numerical "
                               "failure, not a limit)", None, None, place)
