@@ -112,3 +112,94 @@ def test_compiled_junction_table_is_the_planners():
             np.testing.assert_array_equal(a, b)
         cases += n
     assert cases > 10000
+
+
+def test_compiled_bands_pieces_and_rounds_are_the_numpy_ones(monkeypatch):
+    """The collinear cuts of long lines, the pieces of cut lines (end pieces, middle pieces, E
+    fractions, written points, F and accelerations) and a release's rounds (levels, Klipper's
+    plans, the checks and what they mend) by the compiled loops and by numpy, on every cut and
+    release of the box fixture's first layers and of a square with sharp corners: the same bytes."""
+    from speedopt.firmware import encode
+    from speedopt.retime import RetimeOptions, retime_gcode
+
+    compared = []
+    pieces = encode.ChainEncoder._pieces
+
+    def both(self, *args, kernel=True):
+        table, bounds = pieces(self, *args)
+        ref_table, ref_bounds = pieces(self, *args, kernel=False)
+        assert bounds == ref_bounds
+        for key, ref in ref_table.items():
+            got = table[key]
+            assert got.dtype == ref.dtype and got.shape == ref.shape and got.tobytes() == ref.tobytes(), key
+        compared.append(len(table["kind"]))
+        return table, bounds
+
+    rounds = encode.ChainEncoder._rounds
+
+    def both_rounds(self, *args, kernel=True):
+        got = rounds(self, *args)
+        for a, b in zip(got, rounds(self, *args, kernel=False), strict=True):
+            assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+        compared_rounds.append(len(got[0]))
+        return got
+
+    band_split = encode.band_split
+
+    def both_bands(*args, kernel=True):
+        got = band_split(*args)
+        for a, b in zip(got, band_split(*args, kernel=False), strict=True):
+            assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+        compared_bands.append(len(got[0]) > len(args[2]))
+        return got
+
+    compared_rounds, compared_bands = [], []
+    monkeypatch.setattr(encode, "band_split", both_bands)
+    monkeypatch.setattr(encode.ChainEncoder, "_pieces", both)
+    monkeypatch.setattr(encode.ChainEncoder, "_rounds", both_rounds)
+    square = ["G21", "G90", "M82", "G92 E0", "G1 X-10 Y-10 Z0.3 F6000", "G1 X10 Y-10 E1 F1800", "G1 X10 Y10 E2",
+              "G1 X-10 Y10 E3", "G1 X-10 Y-9 E3.05", "G1 X0 Y0 F6000"]
+    lines = (DATA / "box-20mm.gcode").read_text().splitlines()[:1200]
+    for source in (square, lines):
+        retime_gcode(source, options=RetimeOptions(firmware="klipper", jobs=1))
+    assert len(compared) > 10 and sum(compared) > 2000
+    assert len(compared_rounds) > 10 and sum(compared_bands) > 5
+
+
+def test_compiled_line_speeds_are_numpys():
+    """The profile's peak, lowest and end speeds along lines by the compiled loop and by numpy
+    (lines outside the profile, on its samples, without length; repeated samples; stops): the
+    same bytes (the compiled loop hands back where numpy's order could show, zeros compared)."""
+    from speedopt.firmware import encode
+
+    rng = np.random.default_rng(4)
+    answered = 0
+    for _ in range(2000):
+        k = int(rng.integers(2, 80))
+        S = np.sort(rng.uniform(0, 0.1, k))
+        if rng.random() < 0.2:
+            j = rng.integers(0, k - 1)
+            S[j + 1] = S[j]
+        V = rng.uniform(0, 1, k) * (rng.random(k) > 0.02)
+        n = int(rng.integers(1, 40))
+        s0 = rng.uniform(-0.01, 0.11, n)
+        s0[: n // 2] = S[rng.integers(0, k, n // 2)]
+        s1 = s0 + rng.uniform(0, 0.05, n) * (rng.random(n) > 0.1)
+        got, ref = encode.line_speeds(S, V, s0, s1), encode.line_speeds(S, V, s0, s1, kernel=False)
+        assert all(a.tobytes() == b.tobytes() for a, b in zip(got, ref, strict=True))
+        out = np.empty((4, n))
+        answered += load_kernel().line_speeds(n, s0, s1, k, S, V, *out) == 0
+    assert answered > 1000
+
+
+def test_compiled_written_points_are_numpys():
+    """Tip points rounded as the file writes them (0.001 mm, 0.001 deg, after G-code offsets) by the
+    compiled loop and by numpy: the same bytes (zeros of both signs among them)."""
+    machine = load_machine()
+    rng = np.random.default_rng(2)
+    for offset in ((0.0, 0.0, 0.0), (0.1, -0.05, 0.002)):
+        encoder = ChainEncoder(machine, machine.limits, 2e-5, gcode_offset=offset)
+        for _ in range(50):
+            p = rng.normal(size=(int(rng.integers(1, 300)), 4)) * rng.choice([1e-3, 0.05, 1.0])
+            p[rng.random(p.shape) < 0.05] = -0.0
+            assert encoder._written(p).tobytes() == encoder._written(p, kernel=False).tobytes()
