@@ -13,9 +13,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from .. import path_kernel
 from ..arrays import clip, union, unique
 from .base import PathSource, ToolPath
-from .blend import SegmentPath
+from .blend import _UNSET, KERNEL_ORDERS, SegmentPath
 
 SNAP = 1e-13  # m: positions this close to a part's breakpoint are that breakpoint (rounding of offsets)
 
@@ -38,7 +39,13 @@ def _segment_breakpoints(parts: Sequence[SegmentPath]) -> tuple[np.ndarray, np.n
     counts = np.array([len(p.s0) for p in parts])
     ends = counts.cumsum()
     s0 = np.concatenate([p.s0 for p in parts])
-    values = np.insert(s0, ends, [p.length for p in parts])  # each part's length after its starts
+    # np.insert(s0, ends, lengths): each part's length after its starts (placed by hand, the same array)
+    at = ends + np.arange(len(parts))
+    values = np.empty(len(s0) + len(parts))
+    starts = np.ones(len(values), bool)
+    starts[at] = False
+    values[starts] = s0
+    values[at] = [p.length for p in parts]
     owner = np.arange(len(parts)).repeat(counts + 1)
     keep = np.ones(len(values), bool)
     keep[1:] = (values[1:] != values[:-1]) | (owner[1:] != owner[:-1])
@@ -53,6 +60,7 @@ class ConcatPath(ToolPath):
             raise ValueError("a concatenated path needs at least one part")
         self.parts = list(parts)
         lengths = np.array([p.length for p in self.parts], dtype=float)
+        self._lengths = lengths
         self.offsets = np.concatenate([[0.0], lengths.cumsum()])
         self.name = name
         self.moves = [m for p in self.parts for m in getattr(p, "moves", [])]
@@ -65,18 +73,17 @@ class ConcatPath(ToolPath):
         else:
             b, part = _breakpoints_by_part(self.parts)
         self._bp = unique(np.concatenate([b + self.offsets[part], self.offsets]))
-        inner = (part == len(self.parts) - 1) | (b < np.array([p.length for p in self.parts], dtype=float)[part])
+        inner = (part == len(self.parts) - 1) | (b < lengths[part])
         self._snap_local, self._snap_part = b[inner], part[inner]
         self._snap_s = self._snap_local + self.offsets[self._snap_part]
         # Parts made of line/arc segments (G-code chains) are evaluated in one go from one table
         # of all their segments: a part's segment k is row first[part] + k.
         self._table = None
         if all(isinstance(p, SegmentPath) for p in self.parts):
-            counts = [len(p.s0) for p in self.parts]
+            counts = np.array([len(p.s0) for p in self.parts])
             self._table = SegmentPath.stacked(self.parts)
-            self._first = np.concatenate([[0], np.cumsum(counts)[:-1]])
-            self._count = np.array(counts)
-        self._lengths = np.array([p.length for p in self.parts], dtype=float)
+            self._first = np.concatenate([[0], counts.cumsum()[:-1]])
+            self._count = counts
         if self._table is not None:  # (the keys of segment_rows)
             self._span = float(self._lengths.max()) * 4.0 + 1.0
             self._keys = np.arange(len(self.parts)).repeat(self._count) * self._span + self._table.s0
@@ -93,11 +100,30 @@ class ConcatPath(ToolPath):
     def _index(self, s: np.ndarray) -> np.ndarray:
         return clip(self.offsets.searchsorted(s, side="right") - 1, 0, len(self.parts) - 1)
 
+    def _kernel(self):
+        """(library, table) of the compiled evaluation (:mod:`speedopt.path_kernel`; parts that
+        are all segment paths, the table made on first use), or None: numpy evaluates."""
+        if self._table is None:
+            return None
+        lib = path_kernel.load()
+        if lib is None:
+            return None
+        table = self.__dict__.get("_kernel_table", _UNSET)
+        if table is _UNSET:
+            table = self._kernel_table = path_kernel.concat_table(lib, self)
+        return None if table is None else (lib, table)
+
     def evaluate(self, s: np.ndarray, order: int = 0) -> np.ndarray:
         return self.evaluate_orders(s, (order,))[0]
 
     def evaluate_orders(self, s: np.ndarray, orders: Sequence[int] = (0, 1, 2)) -> list[np.ndarray]:
         """:meth:`evaluate` for each of ``orders``, each s's part and segment found once."""
+        if KERNEL_ORDERS.issuperset(orders):
+            kernel = self._kernel()
+            if kernel is not None:
+                out = path_kernel.evaluate(*kernel, np.ascontiguousarray(s, dtype=float).reshape(-1), orders)
+                if out is not None:
+                    return out
         s = clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self.length)
         idx = self._index(s)
         local = s - self.offsets[idx]
@@ -132,6 +158,11 @@ class ConcatPath(ToolPath):
         SegmentPath.evaluate does), for all parts at once.  Found on keys part * span + s0
         (span exceeds every part length: sorted by part, then s0), then moved to the exact row
         where the keys' rounding put it off."""
+        kernel = self._kernel()
+        if kernel is not None:
+            rows = path_kernel.segment_rows(*kernel, part, local)
+            if rows is not None:
+                return rows
         s0, first = self._table.s0, self._first[part]
         last = first + self._count[part] - 1
         i = clip(self._keys.searchsorted(part * self._span + local, side="right") - 1, first, last)

@@ -11,8 +11,11 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from .. import path_kernel
 from ..arrays import clip, unique
 from .base import PathSource, ToolPath
+
+KERNEL_ORDERS = frozenset((0, 1, 2))  # the orders speedopt.path_kernel evaluates
 
 END_SIDE = 1e-12  # m: a view's end derivatives are evaluated this far inside it
 
@@ -30,8 +33,20 @@ class SubPath(ToolPath):
             raise ValueError(f"sub-path [{s0}, {s1}] m is not inside [0, {parent.length}] m")
         self.parent = parent
         self.s0, self.s1 = float(s0), float(min(s1, parent.length))
-        self.name = f"{parent.name} [{self.s0 * 1e3:.3f}, {self.s1 * 1e3:.3f}] mm"
+        self._name: str | tuple = (parent.name, self.s0, self.s1)  # formatted on first use (most views never are)
         self._hint = np.zeros(0) if grid_hint is None else np.asarray(grid_hint, dtype=float)
+
+    @property
+    def name(self) -> str:
+        """The parent's name and the view's stretch in mm."""
+        if isinstance(self._name, tuple):
+            parent, s0, s1 = self._name
+            self._name = f"{parent} [{s0 * 1e3:.3f}, {s1 * 1e3:.3f}] mm"
+        return self._name
+
+    @name.setter
+    def name(self, value: str) -> None:
+        self._name = value
 
     @property
     def length(self) -> float:
@@ -50,6 +65,15 @@ class SubPath(ToolPath):
     def evaluate_orders(self, s: np.ndarray, orders: Sequence[int] = (0, 1, 2)) -> list[np.ndarray]:
         """:meth:`evaluate` for each of ``orders``, in one call to the parent where the derivatives
         are taken at the same places as the pose (everywhere but at the view's end)."""
+        if KERNEL_ORDERS.issuperset(orders):
+            kernel = self.parent._kernel()
+            if kernel is not None:  # the same, point by point in one compiled call
+                length = self.length
+                view = (self.s0, length, self.s1 - min(END_SIDE, 0.5 * length),
+                        length > 0 and any(k > 0 for k in orders))
+                out = path_kernel.evaluate(*kernel, np.ascontiguousarray(s, dtype=float).reshape(-1), orders, view)
+                if out is not None:
+                    return out
         s = clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self.length)
         at = self.s0 + s
         derivatives = self.length > 0 and any(k > 0 for k in orders)
@@ -70,15 +94,21 @@ class SubPath(ToolPath):
         """The parent's source at ``s0 + s`` (e.g. the G-code line)."""
         return self.parent.source(self.s0 + min(max(float(s), 0.0), self.length))
 
+    def _inside(self, bp: np.ndarray) -> np.ndarray:
+        """The values of ``bp`` strictly inside (s0, s1), in local s: by two binary searches where
+        the parent's breakpoints are sorted and unique (a ConcatPath's: the same values), else by
+        masks."""
+        if getattr(self.parent, "_bp", None) is bp:
+            return bp[bp.searchsorted(self.s0, "right"):bp.searchsorted(self.s1, "left")] - self.s0
+        return bp[(bp > self.s0) & (bp < self.s1)] - self.s0
+
     def breakpoints(self) -> np.ndarray:
         """The parent's breakpoints inside the view (local s), its ends, and the grid hints."""
-        bp = self.parent.breakpoints()
-        inside = bp[(bp > self.s0) & (bp < self.s1)] - self.s0
+        inside = self._inside(self.parent.breakpoints())
         hint = self._hint[(self._hint > 0.0) & (self._hint < self.length)]
         return unique(np.concatenate([[0.0], inside, hint, [self.length]]))
 
     def joins(self) -> np.ndarray:
         """The parent's joins inside the view (local s) and its ends; no grid hints."""
-        bp = self.parent.joins()
-        inside = bp[(bp > self.s0) & (bp < self.s1)] - self.s0
+        inside = self._inside(self.parent.joins())
         return unique(np.concatenate([[0.0], inside, [self.length]]))
