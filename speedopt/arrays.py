@@ -7,6 +7,8 @@ same results, to the bit, more cheaply.  numpy only: every stage may use them.
 
 from __future__ import annotations
 
+import ctypes
+
 import numpy as np
 
 # np.clip's ufunc itself: np.clip(a, lo, hi) with both bounds given calls exactly this after some
@@ -77,3 +79,13 @@ def unique(values: np.ndarray) -> np.ndarray:
 def union(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``np.union1d(a, b)``: :func:`unique` of both, as numpy computes it."""
     return unique(np.concatenate((a, b), axis=None))
+
+
+def data_address(a: np.ndarray) -> int:
+    """The address of ``a``'s first element (``a`` C-contiguous and not empty), for a compiled
+    kernel: through the buffer protocol, three times faster than ``__array_interface__``, which
+    builds a dictionary (and is needed for a read-only array only)."""
+    try:
+        return ctypes.addressof(ctypes.c_char.from_buffer(a))
+    except (TypeError, ValueError):
+        return a.__array_interface__["data"][0]

@@ -48,6 +48,8 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from .arrays import data_address
+
 log = logging.getLogger(__name__)
 
 MIN_CHUNK = 16
@@ -152,16 +154,6 @@ def checked_once(name: str, check: Callable[[], bool], key: bytes = b"") -> bool
 def kernel_switched_on(variable: str) -> bool:
     """False when the environment ``variable`` says 0/no/off/never (the reference code is used)."""
     return os.environ.get(variable, "1").strip().lower() not in ("0", "false", "no", "off", "never")
-
-
-def data_address(a: np.ndarray) -> int:
-    """The address of ``a``'s first element (``a`` C-contiguous and not empty): through the buffer
-    protocol, three times faster than ``__array_interface__``, which builds a dictionary (and is
-    needed for a read-only array only)."""
-    try:
-        return ctypes.addressof(ctypes.c_char.from_buffer(a))
-    except (TypeError, ValueError):
-        return a.__array_interface__["data"][0]
 
 
 def array_pointer(dtype) -> type:

@@ -16,10 +16,12 @@ from __future__ import annotations
 
 import ctypes
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
+
+from .arrays import data_address
 
 SOURCE = Path(__file__).with_name("path_kernel.c")
 
@@ -60,15 +62,6 @@ VARIABLE = "SPEEDOPT_PATH_KERNEL"
 _checked: list = []  # [library or None] once built and its trigonometry compared with numpy's
 
 
-def data_address(a: np.ndarray) -> int:
-    """The address of ``a``'s first element (:func:`speedopt.numeric.data_address`, which this
-    module imports only once a kernel is asked for: the paths load without CasADi)."""
-    try:
-        return ctypes.addressof(ctypes.c_char.from_buffer(a))
-    except (TypeError, ValueError):
-        return a.__array_interface__["data"][0]
-
-
 def trig_probe_values() -> np.ndarray:
     """Angles (rad) on which libm's cos and sin must equal numpy's: dense over the turns the
     paths and the platform use, near multiples of pi/2, tiny and large ones."""
@@ -100,23 +93,24 @@ def load() -> ctypes.CDLL | None:
     return _checked[0]
 
 
-_ENVIRON = getattr(os.environ, "_data", None) if os.name == "posix" else None  # os.environ's bytes -> bytes
-_VARIABLE_KEY = VARIABLE.encode()
-
-
 def _switched_on() -> bool:
-    """:func:`speedopt.numeric.kernel_switched_on` of SPEEDOPT_PATH_KERNEL, read on every call (a
-    test may switch it) from os.environ's own mapping where it has one: os.environ.get costs a
-    tenth of a small evaluation."""
-    if _ENVIRON is not None:
-        value = _ENVIRON.get(_VARIABLE_KEY)
-        if value is None:
-            return True
-        value = value.decode(errors="replace")
-    else:
-        value = os.environ.get(VARIABLE, "1")
-    return value.strip().lower() not in ("0", "false", "no", "off", "never")
+    """SPEEDOPT_PATH_KERNEL, read on every call (a test may switch it)."""
+    return os.environ.get(VARIABLE, "1").strip().lower() not in ("0", "false", "no", "off", "never")
 
+
+def table_of(path, build: Callable) -> tuple[ctypes.CDLL, PathTable] | None:
+    """(library, table) of ``path``'s compiled evaluation, the table made by ``build(lib, path)``
+    on first use and kept on the path; None where numpy evaluates (no kernel, or no table)."""
+    lib = load()
+    if lib is None:
+        return None
+    table = path.__dict__.get("_kernel_table", _UNSET)
+    if table is _UNSET:
+        table = path._kernel_table = build(lib, path)
+    return None if table is None else (lib, table)
+
+
+_UNSET = object()
 
 
 def _columns(path) -> tuple[list[np.ndarray], list[int]] | None:

@@ -53,7 +53,7 @@ MIN_RADIUS = 1e-6  # m: no arc on a blended path is tighter (the G-code's own re
 CUSP_ANGLE = math.pi - 1e-6  # rad: a reversal this sharp is a cusp whatever the radius rule says
 _CONTINUITY_TOL = 1e-9  # m
 KERNEL_ORDERS = frozenset((0, 1, 2))  # the orders speedopt.path_kernel evaluates (order 3 stays with numpy)
-_UNSET = object()
+
 
 @dataclass(slots=True)
 class _Seg:
@@ -186,13 +186,7 @@ class SegmentPath(ToolPath):
     def _kernel(self):
         """(library, table) of the compiled evaluation (:mod:`speedopt.path_kernel`; the table
         made on first use), or None: numpy evaluates."""
-        lib = path_kernel.load()
-        if lib is None:
-            return None
-        table = self.__dict__.get("_kernel_table", _UNSET)
-        if table is _UNSET:
-            table = self._kernel_table = path_kernel.segment_table(lib, self)
-        return None if table is None else (lib, table)
+        return path_kernel.table_of(self, path_kernel.segment_table)
 
     def evaluate(self, s: np.ndarray, order: int = 0) -> np.ndarray:
         """Tip ``(x, y, z, theta)`` or its ``order``-th s-derivative (0..3), shape ``(len(s), 4)``; m, rad."""

@@ -16,7 +16,7 @@ import numpy as np
 from .. import path_kernel
 from ..arrays import clip, union, unique
 from .base import PathSource, ToolPath
-from .blend import _UNSET, KERNEL_ORDERS, SegmentPath
+from .blend import KERNEL_ORDERS, SegmentPath
 
 SNAP = 1e-13  # m: positions this close to a part's breakpoint are that breakpoint (rounding of offsets)
 
@@ -105,13 +105,7 @@ class ConcatPath(ToolPath):
         are all segment paths, the table made on first use), or None: numpy evaluates."""
         if self._table is None:
             return None
-        lib = path_kernel.load()
-        if lib is None:
-            return None
-        table = self.__dict__.get("_kernel_table", _UNSET)
-        if table is _UNSET:
-            table = self._kernel_table = path_kernel.concat_table(lib, self)
-        return None if table is None else (lib, table)
+        return path_kernel.table_of(self, path_kernel.concat_table)
 
     def evaluate(self, s: np.ndarray, order: int = 0) -> np.ndarray:
         return self.evaluate_orders(s, (order,))[0]
