@@ -50,9 +50,12 @@ def is_rest_point(item: Item) -> bool:
 
 
 def time_segment(options: RetimeOptions, items: Iterable[Item], bar: Any, csv: CsvSink | None = None,
-                 t0: float = 0.0) -> tuple[dict[int, FeedPieces], RetimeReport, float]:
-    """Time a segment on its own: (feed pieces by line, its report, the time at its end)."""
+                 t0: float = 0.0, deviation_known_mm: float = 0.0) -> tuple[dict[int, FeedPieces], RetimeReport, float]:
+    """Time a segment on its own: (feed pieces by line, its report, the time at its end).
+    ``deviation_known_mm``: the largest blend deviation of the segments before (the report keeps
+    the maximum), so that this one measures only paths that may exceed it."""
     timeline = Timeline(RetimeReport.empty(options), options.pieces, bar, csv, options.keep_trajectories, t0)
+    timeline.report.max_blend_deviation_mm = deviation_known_mm
     timing: dict[int, FeedPieces] = {}
 
     def record(item: Item, pieces: FeedPieces | None) -> None:
@@ -254,7 +257,8 @@ class Segmented:
     # --- timing here ---------------------------------------------------------------------------
 
     def _here(self, items: list[Item]) -> None:
-        timing, part, t = time_segment(self.options, items, self.bar, self.csv, self._t0)
+        timing, part, t = time_segment(self.options, items, self.bar, self.csv, self._t0,
+                                       self.report.max_blend_deviation_mm)
         self._advance(t, part)
         self._write(items, timing, part)
 
@@ -263,6 +267,7 @@ class Segmented:
         self.report.stats.streamed += 1
         timeline = Timeline(RetimeReport.empty(self.options), self.options.pieces, self.bar, self.csv,
                             self.options.keep_trajectories, self._t0)
+        timeline.report.max_blend_deviation_mm = self.report.max_blend_deviation_mm  # (see time_segment)
         stream = Stream(self.options, timeline, self._write_item)
         try:
             stream.run(items)

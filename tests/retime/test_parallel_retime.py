@@ -252,3 +252,26 @@ def test_cli_caps_in_the_report(tmp_path):
     assert caps["filament_diameter_mm"] == 1.75 and caps["filament_diameter_from"] == "machine file"
     assert {(f["from"], f["mm3_s"]) for f in caps["flow_limits"]} == {("command line", 6.0), ("machine file", 15.0)}
     assert max(m.feed for m in _feeds((tmp_path / "o.gcode").read_text().splitlines())) <= 80 * 60 + 0.05
+
+
+def test_a_segment_measures_only_the_blends_that_can_raise_the_known_deviation(monkeypatch):
+    """time_segment given the largest blend deviation of the segments before measures only the
+    paths that may exceed it, and reports max(known, its own): the file's maximum is the same."""
+    import speedopt.paths.blend as blend
+    from speedopt.retime import RetimeOptions
+    from speedopt.retime.segments import _NoBar, time_segment
+
+    path = Path(__file__).resolve().parent.parent / "data" / "box-20mm.gcode"
+    items = list(parse_gcode(path.read_text().splitlines()[:900], path.name))
+    options = RetimeOptions(jobs=1)
+    measured = []
+    original = blend._largest_deviation
+    monkeypatch.setattr(blend, "_largest_deviation", lambda *a: measured.append(1) or original(*a))
+    timing, report, _ = time_segment(options, items, _NoBar())
+    own, alone = report.max_blend_deviation_mm, len(measured)
+    assert own > 0 and alone >= 1
+    for known in (0.5 * own, own, 10.0 * own):  # (10x: beyond any blend's bound at this tolerance)
+        measured.clear()
+        again, seeded, _ = time_segment(options, items, _NoBar(), deviation_known_mm=known)
+        assert seeded.max_blend_deviation_mm == max(known, own) and again == timing
+        assert len(measured) <= alone and (known < 10.0 * own or not measured)
