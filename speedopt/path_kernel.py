@@ -24,6 +24,7 @@ import numpy as np
 from .arrays import data_address
 
 SOURCE = Path(__file__).with_name("path_kernel.c")
+ORDERS = frozenset((0, 1, 2))  # the derivative orders the kernel evaluates (order 3 stays with numpy)
 
 
 # a SegmentPath's arrays the kernel reads, in the order of the C struct's fields

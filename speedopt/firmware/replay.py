@@ -34,6 +34,7 @@ from ..errors import SpeedoptError
 from ..gcode.reader import Item, parse_gcode
 from ..kinematics import pose_from_tip
 from ..machine import Limits, Machine, reference_machine
+from ..numeric import CKernel, array_pointer
 from .klipper import KlipperSettings, Plan, moves_from_items, plan
 
 MAX_STEP = 2e-3  # s: longest sub-step of a phase between force samples
@@ -144,26 +145,20 @@ def _tip_states(p: Plan, smp: dict[str, np.ndarray], offset: tuple[float, float,
 
 
 def _declare(lib: ctypes.CDLL) -> None:
-    from ..numeric import array_pointer
-
     dp, lp = array_pointer(np.float64), array_pointer(np.int64)
     lib.replay_samples.restype = None
     lib.replay_samples.argtypes = [ctypes.c_long, *[dp] * 4, lp, lp, ctypes.c_long, dp, ctypes.c_long, *[dp] * 3,
                                    *[ctypes.c_double] * 3, *[dp] * 4]
 
 
-_KERNEL_STATE: list = []  # [library or None] once tried
+KERNEL = CKernel(Path(__file__).with_name("replay_kernel.c"), "replay_kernel", "SPEEDOPT_REPLAY_KERNEL", _declare,
+                 "numpy samples the replay")
 
 
 def replay_kernel() -> ctypes.CDLL | None:
     """The compiled sampling (``replay_kernel.c``), or None: no C compiler or
     ``SPEEDOPT_REPLAY_KERNEL=0`` (then :func:`_samples` and :func:`_tip_states`)."""
-    if not _KERNEL_STATE:
-        from ..numeric import CKernel
-
-        _KERNEL_STATE.append(CKernel(Path(__file__).with_name("replay_kernel.c"), "replay_kernel",
-                                     "SPEEDOPT_REPLAY_KERNEL", _declare, "numpy samples the replay").load())
-    return _KERNEL_STATE[0]
+    return KERNEL.load()
 
 
 def _state_chunks(p: Plan, max_step: float, chunk: int, offset: tuple[float, float, float]

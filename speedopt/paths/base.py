@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import path_kernel
+
 # Rotation contributes to the path parameter as if a point this far from the axis moved.
 ROTATION_RADIUS = 0.05  # m
 
@@ -57,6 +59,17 @@ class ToolPath(ABC):
         :meth:`evaluate_orders`, or None (numpy evaluates it): paths made of segment tables
         override it."""
         return None
+
+    def _compiled_orders(self, s: np.ndarray, orders: Sequence[int],
+                         view: tuple[float, float, float, bool] | None = None) -> list[np.ndarray] | None:
+        """:meth:`evaluate_orders` (or, with ``view``, a SubPath's of this path) by the compiled
+        kernel, the same values; None where numpy must evaluate (no kernel or table, order 3)."""
+        if not path_kernel.ORDERS.issuperset(orders):
+            return None
+        kernel = self._kernel()
+        if kernel is None:
+            return None
+        return path_kernel.evaluate(*kernel, np.ascontiguousarray(s, dtype=float).reshape(-1), orders, view)
 
     def source(self, s: float) -> PathSource:
         """Human-readable place on the path, e.g. a G-code line; override where known."""

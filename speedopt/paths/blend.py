@@ -52,7 +52,6 @@ ARC_JOIN_ANGLE = 1e-3  # rad: joins involving an arc straighter than this need n
 MIN_RADIUS = 1e-6  # m: no arc on a blended path is tighter (the G-code's own resolution, 0.001 mm)
 CUSP_ANGLE = math.pi - 1e-6  # rad: a reversal this sharp is a cusp whatever the radius rule says
 _CONTINUITY_TOL = 1e-9  # m
-KERNEL_ORDERS = frozenset((0, 1, 2))  # the orders speedopt.path_kernel evaluates (order 3 stays with numpy)
 
 
 @dataclass(slots=True)
@@ -190,12 +189,9 @@ class SegmentPath(ToolPath):
 
     def evaluate(self, s: np.ndarray, order: int = 0) -> np.ndarray:
         """Tip ``(x, y, z, theta)`` or its ``order``-th s-derivative (0..3), shape ``(len(s), 4)``; m, rad."""
-        if order in KERNEL_ORDERS:
-            kernel = self._kernel()
-            if kernel is not None:
-                out = path_kernel.evaluate(*kernel, np.ascontiguousarray(s, dtype=float).reshape(-1), (order,))
-                if out is not None:
-                    return out[0]
+        out = self._compiled_orders(s, (order,))
+        if out is not None:
+            return out[0]
         if order not in (0, 1, 2, 3):
             raise ValueError(f"order must be 0..3, not {order}")
         s = clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self._length)
@@ -204,12 +200,9 @@ class SegmentPath(ToolPath):
 
     def evaluate_orders(self, s: np.ndarray, orders: Sequence[int] = (0, 1, 2)) -> list[np.ndarray]:
         """:meth:`evaluate` for each of ``orders``, each s's segment found once."""
-        if KERNEL_ORDERS.issuperset(orders):
-            kernel = self._kernel()
-            if kernel is not None:
-                out = path_kernel.evaluate(*kernel, np.ascontiguousarray(s, dtype=float).reshape(-1), orders)
-                if out is not None:
-                    return out
+        out = self._compiled_orders(s, orders)
+        if out is not None:
+            return out
         s = clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self._length)
         i = clip(self.s0.searchsorted(s, side="right") - 1, 0, len(self.s0) - 1)
         return self.evaluate_segments_orders(i, np.minimum(s - self.s0[i], self.seg_length[i]), orders)

@@ -16,7 +16,7 @@ import numpy as np
 from .. import path_kernel
 from ..arrays import clip, union, unique
 from .base import PathSource, ToolPath
-from .blend import KERNEL_ORDERS, SegmentPath
+from .blend import SegmentPath
 
 SNAP = 1e-13  # m: positions this close to a part's breakpoint are that breakpoint (rounding of offsets)
 
@@ -112,12 +112,9 @@ class ConcatPath(ToolPath):
 
     def evaluate_orders(self, s: np.ndarray, orders: Sequence[int] = (0, 1, 2)) -> list[np.ndarray]:
         """:meth:`evaluate` for each of ``orders``, each s's part and segment found once."""
-        if KERNEL_ORDERS.issuperset(orders):
-            kernel = self._kernel()
-            if kernel is not None:
-                out = path_kernel.evaluate(*kernel, np.ascontiguousarray(s, dtype=float).reshape(-1), orders)
-                if out is not None:
-                    return out
+        out = self._compiled_orders(s, orders)
+        if out is not None:
+            return out
         s = clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self.length)
         idx = self._index(s)
         local = s - self.offsets[idx]

@@ -11,11 +11,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .. import path_kernel
 from ..arrays import clip, unique
 from .base import PathSource, ToolPath
-
-KERNEL_ORDERS = frozenset((0, 1, 2))  # the orders speedopt.path_kernel evaluates
 
 END_SIDE = 1e-12  # m: a view's end derivatives are evaluated this far inside it
 
@@ -65,15 +62,11 @@ class SubPath(ToolPath):
     def evaluate_orders(self, s: np.ndarray, orders: Sequence[int] = (0, 1, 2)) -> list[np.ndarray]:
         """:meth:`evaluate` for each of ``orders``, in one call to the parent where the derivatives
         are taken at the same places as the pose (everywhere but at the view's end)."""
-        if KERNEL_ORDERS.issuperset(orders):
-            kernel = self.parent._kernel()
-            if kernel is not None:  # the same, point by point in one compiled call
-                length = self.length
-                view = (self.s0, length, self.s1 - min(END_SIDE, 0.5 * length),
-                        length > 0 and any(k > 0 for k in orders))
-                out = path_kernel.evaluate(*kernel, np.ascontiguousarray(s, dtype=float).reshape(-1), orders, view)
-                if out is not None:
-                    return out
+        length = self.length  # (the same, point by point in one compiled call of the parent's)
+        view = (self.s0, length, self.s1 - min(END_SIDE, 0.5 * length), length > 0 and any(k > 0 for k in orders))
+        out = self.parent._compiled_orders(s, orders, view)
+        if out is not None:
+            return out
         s = clip(np.asarray(s, dtype=float).reshape(-1), 0.0, self.length)
         at = self.s0 + s
         derivatives = self.length > 0 and any(k > 0 for k in orders)

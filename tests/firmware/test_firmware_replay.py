@@ -165,7 +165,7 @@ def test_compiled_sampling_is_the_numpy_sampling(monkeypatch, chunk):
     compiled = list(replay._state_chunks(p, replay.MAX_STEP, chunk, offset))
     opts = RetimeOptions()
     fast = replay.replay_plan(p, opts.machine, opts.limits, offset)
-    monkeypatch.setattr(replay, "_KERNEL_STATE", [None])
+    monkeypatch.setenv("SPEEDOPT_REPLAY_KERNEL", "0")
     reference = list(replay._state_chunks(p, replay.MAX_STEP, chunk, offset))
     assert len(compiled) == len(reference) >= (1 if chunk > 1000 else 5)
     for (tips, weight), (ref_tips, ref_weight) in zip(compiled, reference, strict=True):
