@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..arrays import clip, column_max, union
+from ..arrays import clip, column_max, data_address, union
 from ..dynamics import dynamics_for
 from ..errors import InfeasibleError
 from ..kinematics import pose_from_tip
@@ -77,6 +77,15 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.check_points.argtypes = [i64, dp, f64, f64, dp, dp]
     lib.window_verdicts.restype = ctypes.c_int64
     lib.window_verdicts.argtypes = [i64, i64, i64, lp, dp, dp, dp, dp, dp, dp, dp, dp, i64, dp, dp]
+    # A window re-check's calls again, every array passed as its address (c_void_p): a numpy array
+    # argument costs about 2 us of conversion, and a window's five calls take some 70 of them;
+    # _check_grid_window passes addresses into its own workspaces and of arrays it has checked.
+    void, arrays = ctypes.c_void_p, (dp, lp)
+    lib.by_address = {}
+    for name in ("check_points", "turn_dots", "window_samples", "window_states", "window_verdicts"):
+        fn, ref = lib[name], getattr(lib, name)
+        fn.restype, fn.argtypes = ref.restype, [void if t in arrays else t for t in ref.argtypes]
+        lib.by_address[name] = fn
 
 
 # The peaks' arithmetic in C (check_kernel.c): the same operations in the same order as the numpy
@@ -482,76 +491,110 @@ def _check_grid_window(lib: ctypes.CDLL, traj: Trajectory, limits: Limits, n_sam
     bounds = [limits.force, limits.power, limits.velocity, limits.acceleration, None]
     if 0.0 in bounds:
         return None
+    fast = lib.by_address
+    address = data_address
     path, law, machine = traj.path, traj.law, traj.machine
     breakpoints = bp = _f64(path.breakpoints())
-    at_s = np.empty(4 * len(bp))  # join_points and the midpoints between them, as check_trajectory's
-    na = lib.check_points(len(bp), bp, float(path.length), CHECK_OFFSET, at_s, np.empty(4 * len(bp)))
+    nb = len(bp)
+    a_bp = address(bp)
+    # join_points and the midpoints between them, as check_trajectory's (then scratch)
+    room = np.empty(8 * nb)
+    a_room = address(room)
+    na = fast["check_points"](nb, a_bp, float(path.length), CHECK_OFFSET, a_room, a_room + 32 * nb)
     if na < 0:
         b = join_points(path, breakpoints)
         at_s = _f64(union(b, 0.5 * (b[1:] + b[:-1])) if len(b) > 2 else b)
     else:
-        at_s = at_s[:na]
+        at_s = room[:na]
     na = len(at_s)
+    a_at_s = address(at_s)
     # refine_by_turning(path, at_s, CHECK_TURN): the directions' arithmetic in C, numpy's arccos
     if na > 1:
-        unit, dots, flat = np.empty((na, 4)), np.empty(na - 1), np.empty(na - 1)
-        lib.turn_dots(na, _f64(path.evaluate(at_s, 1)), unit, dots, flat)
+        directions = _f64(path.evaluate(at_s, 1))
+        dots, unit_flat = np.empty(na - 1), np.empty(5 * na - 1)
+        a_uf = address(unit_flat)
+        fast["turn_dots"](na, address(directions), a_uf, address(dots), a_uf + 32 * na)
+        flat = unit_flat[4 * na:]
     else:
         dots, flat = np.zeros(1), np.ones(1)
     turn = np.arccos(dots)
-    fractions = law.check_fractions(n_samples)
-    m, per = len(law.dt), len(fractions)
+    n_intervals = len(law.dt)
+    m = n_intervals
+    # law.check_fractions(n_samples): per = ceil(n_samples / m) at least 1, fractions j / per
+    per = max(1, int(np.ceil(n_samples / m)))
     nc = m * per + 1
-    grid_s = grid.s if grid is not None and grid.tip is not None else _NO_ROWS[0]
-    gn = len(grid_s) if grid is not None and grid.tip is not None else -1
+    has_grid = grid is not None and grid.tip is not None
+    grid_s = _f64(grid.s) if has_grid else _NO_ROWS[0]
+    gn = len(grid_s) if has_grid else -1
     law_s, law_sd, law_t, law_sdd = _f64(law.s), _f64(law.sd), _f64(law.t), _f64(law.sdd)
-    rows, known, counts = np.empty(max(m, 1), dtype=np.int64), np.empty(1, dtype=np.int64), np.empty(2, dtype=np.int64)
-    regular = np.empty(nc, dtype=np.int64)
+    a_law = [address(x) for x in (law_s, law_sd, law_t, law_sdd)]
+    a_turn, a_flat, a_grid_s = address(turn), address(flat), address(grid_s)
     cap = EXTRA_ROOM[0] * na + EXTRA_ROOM[1]
     for _ in range(2):
         size = nc + na + cap
-        refined, at_t, check = np.empty(na + cap), np.empty(na + cap), np.empty(nc)
-        times, s, sd, sdd, s_others = np.empty(size), np.empty(size), np.empty(size), np.empty(size), np.empty(size)
-        others = np.empty(size, dtype=np.int64)
-        n = lib.window_samples(na, at_s, turn, flat, float(CHECK_TURN), cap, refined, m, per, law_s, law_sd, law_t,
-                               law_sdd, float(law.duration), check, at_t, times, regular, s, sd, sdd, gn,
-                               _f64(grid_s), rows, known, others, s_others, counts)
+        # float workspace: refined, at_t (na + cap each), check (nc), times, s, sd, sdd, s_others
+        # (size each), then the verdicts' params (11) and results (52); int: others (size), rows
+        # (m), regular (nc), known (1), counts (2)
+        work = np.empty(2 * (na + cap) + nc + 5 * size + 63)
+        ints = np.empty(size + m + nc + 3, dtype=np.int64)
+        a_w, a_i = address(work), address(ints)
+        o_check = 2 * (na + cap)
+        o_times = o_check + nc
+        o_i_rows, o_i_regular = size, size + m
+        o_i_known = o_i_regular + nc
+        n = fast["window_samples"](na, a_at_s, a_turn, a_flat, float(CHECK_TURN), cap, a_w, m, per, *a_law,
+                                   float(law.duration), a_w + 8 * o_check, a_w + 8 * (na + cap),
+                                   a_w + 8 * o_times, a_i + 8 * o_i_regular, a_w + 8 * (o_times + size),
+                                   a_w + 8 * (o_times + 2 * size), a_w + 8 * (o_times + 3 * size), gn, a_grid_s,
+                                   a_i + 8 * o_i_rows, a_i + 8 * o_i_known, a_i, a_w + 8 * (o_times + 4 * size),
+                                   a_i + 8 * (o_i_known + 1))
         if n != -2:
             break
-        cap = int(counts[0])  # (the number of extra points, where the first guess was too small)
+        cap = int(ints[o_i_known + 1])  # (the number of extra points, where the first guess was too small)
     if n < 0:
         return None
-    n_others = int(counts[1])
-    times, s, sd, sdd = times[:n], s[:n], sd[:n], sdd[:n]
-    evaluated = path.evaluate_orders(s_others[:n_others], (0, 1, 2))
+    known, n_others = int(ints[o_i_known]), int(ints[o_i_known + 2])
+    times, s, sd, sdd, s_others = (work[o_times + k * size:o_times + k * size + n] for k in range(5))
+    regular = ints[o_i_regular:o_i_regular + nc]
+    evaluated = path.evaluate_orders(work[o_times + 4 * size:o_times + 4 * size + n_others], (0, 1, 2))
     pose = pose_from_tip(machine, evaluated)
-    if known[0]:
-        given, nr = [_f64(x[:m]) for x in (grid.tip, grid.p, grid.dp, grid.ddp)], m
+    # (the arrays whose addresses are passed are held here until the call returns)
+    inputs = [_f64(x) for x in (evaluated[0], *pose)]
+    if known:
+        inputs += [_f64(x[:m]) for x in (grid.tip, grid.p, grid.dp, grid.ddp)]
+        nr = m
     else:
-        given, nr = [_NO_ROWS] * 4, 0
-    tip, p, pd, pdd = np.empty((n, 4)), np.empty((n, 4)), np.empty((n, 4)), np.empty((n, 4))
-    lib.window_states(n, nr, rows, _f64(evaluated[0]), *(_f64(x) for x in pose), *given, sd, sdd, tip, p, pd, pdd)
+        inputs += [_NO_ROWS] * 4
+        nr = 0
+    states = np.empty((4, n, 4))  # tip, pose, pose rate, pose acceleration
+    a_states = address(states)
+    fast["window_states"](n, nr, a_i + 8 * o_i_rows, *(address(x) for x in inputs), address(sd), address(sdd),
+                          *(a_states + 32 * n * k for k in range(4)))
+    tip, p, pd, pdd = states
     out = dynamics_for(machine).drives(p, pd, pdd)
     f, qd, qdd = _f64(out["f"]), _f64(out["qd"]), _f64(out["qdd"])
     fr = machine.friction
     rest = NEAR_REST * fr.sign_velocity_scale if fr.coulomb or fr.normal_coefficient else 0.0
-    x = fractions[[0, per // 2, per - 1]] if per >= 3 else np.zeros(3)
-    params = np.array([*x.tolist(), float(rest), float(fr.viscous),
-                       *(np.nan if v is None else float(v) for v in bounds), 1 + tolerance])
-    res = np.empty(52)
-    if lib.window_verdicts(n, m, per, regular, times, f, qd, qdd, sd, law_s, law_sd, bp, len(bp), params, res) < 0:
+    x = [0.0, (per // 2) / per, (per - 1) / per] if per >= 3 else [0.0, 0.0, 0.0]  # (fractions[[0, per // 2, per - 1]])
+    o_params = o_times + 5 * size
+    work[o_params:o_params + 11] = [*x, float(rest), float(fr.viscous),
+                                    *(np.nan if v is None else float(v) for v in bounds), 1 + tolerance]
+    if fast["window_verdicts"](n, m, per, a_i + 8 * o_i_regular, address(times), address(f), address(qd),
+                               address(qdd), address(sd), a_law[0], a_law[1], a_bp, nb, a_w + 8 * o_params,
+                               a_w + 8 * (o_params + 11)) < 0:
         return None
-    samples = Samples(t=times, s=s, sd=sd, sdd=sdd, tip=tip, pose=p, pd=pd, pdd=pdd, q=out["q"], qd=out["qd"],
-                      qdd=out["qdd"], f=out["f"])
+    res = work[o_params + 11:o_params + 63]
     names = (*LIMITS, "jerk") if n > 1 else LIMITS
     values = res.tolist()
     has_model = per >= 3
     over = {name: (res[30 + 4 * i:34 + 4 * i]).nonzero()[0].tolist()
             for i, name in enumerate(names) if bounds[i] is not None}
     if any(over.values()):  # the violations' values and places: the separate steps
-        between = interval_peaks(traj, samples, regular, fractions, breakpoints)
+        samples = Samples(t=times, s=s, sd=sd, sdd=sdd, tip=tip, pose=p, pd=pd, pdd=pdd, q=out["q"], qd=out["qd"],
+                          qdd=out["qdd"], f=out["f"])
+        between = interval_peaks(traj, samples, regular, law.check_fractions(n_samples), breakpoints)
         return check_samples(traj, samples, replace(limits, jerk=None), tolerance, None, between)
-    peaks = res[:20].reshape(5, 4)
+    peaks = res[:20].copy().reshape(5, 4)
     util = {name: values[25 + i] for i, name in enumerate(names) if bounds[i] is not None}
     added = {name: values[20 + i] for i, name in enumerate(LIMITS) if has_model and bounds[i] is not None}
     return LimitCheck({name: peaks[i] for i, name in enumerate(names)}, util, [], values[50], values[51], added)
