@@ -26,7 +26,9 @@ A window's re-check (a grid law, no jerk: :func:`_check_grid_window`) makes five
 around its two path evaluations, one pose and one dynamics evaluation: the join points and
 midpoints; the turns' directions (numpy's arccos between); the turns' points, the sample times
 and states with the grid's rows split off; the states gathered with their pose rates; then the
-peaks between samples, the sampled peaks and the verdicts in one call.
+peaks between samples, the sampled peaks and the verdicts in one call.  That last call takes
+the four drives as the lanes of vector instructions where the processor has AVX2 (the same
+operations lane by lane: the same values; ``check_lanes(0)`` in the library runs the scalar code).
 """
 
 from __future__ import annotations
@@ -77,6 +79,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.check_points.argtypes = [i64, dp, f64, f64, dp, dp]
     lib.window_verdicts.restype = ctypes.c_int64
     lib.window_verdicts.argtypes = [i64, i64, i64, lp, dp, dp, dp, dp, dp, dp, dp, dp, i64, dp, dp]
+    lib.check_lanes.restype = ctypes.c_int64
+    lib.check_lanes.argtypes = [i64]
     # A window re-check's calls again, every array passed as its address (c_void_p): a numpy array
     # argument costs about 2 us of conversion, and a window's five calls take some 70 of them;
     # _check_grid_window passes addresses into its own workspaces and of arrays it has checked.

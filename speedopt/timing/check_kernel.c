@@ -145,12 +145,182 @@ int64_t interval_peaks(int64_t m, int64_t per, const int64_t *regular, const dou
                          model_max, 1);
 }
 
+/* ---- interval_peaks' maxima four drives at a time ----
+ * The drives' lanes in GCC/Clang vector types: + - * / and the comparisons act lane by lane with
+ * IEEE arithmetic, so every lane is the scalar code's value to the bit (sqrt and the selections
+ * lane by lane too).  It is compiled for AVX2 (four lanes per instruction, no FMA: the flags'
+ * -ffp-contract=off holds) and runs where the processor has it (else the scalar code above: GCC
+ * lowers four-lane vectors to slower code without AVX); elsewhere than x86 the scalar code. */
+#if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
+#define VECTOR_TARGET __attribute__((target("avx2")))
+#define VECTOR_SUPPORTED() __builtin_cpu_supports("avx2")
+#else
+#define VECTOR_TARGET
+#define VECTOR_SUPPORTED() 0
+#endif
+/* whether the lanes' code runs: -1 not yet decided (then: where the processor has AVX2) */
+static int lanes_state = -1;
+static int use_lanes(void) {
+    if (lanes_state < 0) lanes_state = VECTOR_SUPPORTED() ? 1 : 0;
+    return lanes_state;
+}
+/* the tests' switch: 0 the scalar code, 1 the lanes' where supported, -1 decide again; returns
+ * whether the lanes' code runs now */
+int64_t check_lanes(int64_t mode) {
+    lanes_state = mode == 0 ? 0 : (mode > 0 && VECTOR_SUPPORTED() ? 1 : -1);
+    return use_lanes();
+}
+
+typedef double v4d __attribute__((vector_size(4 * sizeof(double))));
+typedef int64_t v4l __attribute__((vector_size(4 * sizeof(int64_t))));
+
+VECTOR_TARGET static inline v4d v_load(const double *p) { v4d v; __builtin_memcpy(&v, p, sizeof v); return v; }
+VECTOR_TARGET static inline v4d v_all(double x) { v4d v = {x, x, x, x}; return v; }
+/* m ? a : b lane by lane (m lanes all ones or all zeros, as comparisons give) */
+VECTOR_TARGET static inline v4d v_sel(v4l m, v4d a, v4d b) { return (v4d)((m & (v4l)a) | (~m & (v4l)b)); }
+VECTOR_TARGET static inline v4d v_maximum(v4d a, v4d b) { return v_sel((a >= b) | (a != a), a, b); }
+VECTOR_TARGET static inline v4d v_minimum(v4d a, v4d b) { return v_sel((a <= b) | (a != a), a, b); }
+VECTOR_TARGET static inline v4d v_clip01(v4d x) {
+    v4d y = v_sel(x != x, x, v_sel(x > 0.0, x, v_all(0.0)));
+    return v_sel(y != y, y, v_sel(y < 1.0, y, v_all(1.0)));
+}
+VECTOR_TARGET static inline v4d v_sign(v4d x) {
+    return v_sel(x > 0.0, v_all(1.0), v_sel(x < 0.0, v_all(-1.0), v_sel(x == 0.0, v_all(0.0), x)));
+}
+VECTOR_TARGET static inline v4d v_abs(v4d x) {
+    return (v4d)((v4l)x & (v4l){INT64_MAX, INT64_MAX, INT64_MAX, INT64_MAX});
+}
+VECTOR_TARGET static inline v4d v_sqrt(v4d x) { v4d r; for (int d = 0; d < D; d++) r[d] = sqrt(x[d]); return r; }
+VECTOR_TARGET static inline v4d v_reduce_max(v4d acc, v4d x) {
+    return v_sel(acc != acc, acc, v_sel((x != x) | (x > acc), x, acc));
+}
+
+typedef struct { v4d y0, d01, c2; } Quadratics;
+
+VECTOR_TARGET static inline Quadratics v_newton(v4d y0, v4d y1, v4d y2, double x1, double x2, double x21) {
+    Quadratics q;
+    q.y0 = y0;
+    q.d01 = (y1 - y0) / x1;
+    q.c2 = ((y2 - y1) / x21 - q.d01) / x2;
+    return q;
+}
+VECTOR_TARGET static inline v4d v_at(Quadratics q, double x1, v4d u) { return q.y0 + (q.d01 + q.c2 * (u - x1)) * u; }
+VECTOR_TARGET static inline v4d v_vertex(Quadratics q, double x1) {
+    v4d u = v_sel(q.c2 != 0.0, 0.5 * x1 - q.d01 / (2.0 * q.c2), v_all(1.0));
+    return v_clip01(u);
+}
+
+/* interval_peaks' model_max alone (peak and frac not written): peaks_between's values, the four
+ * drives as lanes */
+VECTOR_TARGET static int64_t
+interval_maxima_lanes(int64_t m, int64_t per, const int64_t *regular, const double *f, const double *qd,
+                      const double *qdd, const double *sd, const double *law_s, const double *law_sd,
+                      const double *b, int64_t nb, const double *x, double rest, double visc, double *model_max) {
+    if (!sorted(b, nb)) return -1;
+    int64_t lo = 0, hi = 0;
+    const int64_t pick1 = per / 2, pick2 = per - 1;
+    const double x1 = x[1], x2 = x[2], x21 = x[2] - x[1];
+    const double s_first = law_s[0];
+    v4d top[4];
+    for (int l = 0; l < 4; l++) top[l] = v_all(-INFINITY);
+    const v4d zero = v_all(0.0), one = v_all(1.0);
+    for (int64_t k = 0; k < m; k++) {
+        const int64_t *row = regular + k * per;
+        const int64_t end = row[per];
+        const int64_t c0 = row[0], c1 = row[pick1], c2 = row[pick2];
+        double s0 = law_s[k] - s_first, s1 = law_s[k + 1] - s_first;
+        double eps = 1e-12 + 1e-9 * (s1 - s0);
+        hi = walk_left(b, nb, s1 - eps, hi);
+        lo = walk_right(b, nb, s0 + eps, lo);
+        v4d qa = v_load(qd + c0 * D);
+        v4d way = v_sign(qa);
+        v4d slowest = way * v_load(qd + end * D);
+        for (int64_t j = 0; j < per; j++) slowest = v_minimum(slowest, way * v_load(qd + row[j] * D));
+        v4l smooth = (slowest > rest);
+        if (!(hi <= lo)) smooth = (v4l){0, 0, 0, 0};
+        if (!(smooth[0] | smooth[1] | smooth[2] | smooth[3])) {  /* (every peak 0) */
+            for (int l = 0; l < 4; l++) top[l] = v_reduce_max(top[l], zero);
+            continue;
+        }
+        double v2a = law_sd[k] * law_sd[k], v2b = law_sd[k + 1] * law_sd[k + 1];
+        double dv2 = v2b - v2a;
+        double sd0 = sd[c0], sd1 = sd[c1], sd2 = sd[c2];
+        v4d fa = v_load(f + c0 * D), fb = v_load(f + c1 * D), fc = v_load(f + c2 * D);
+        v4d qb = v_load(qd + c1 * D), qc = v_load(qd + c2 * D);
+        Quadratics rate = v_newton(sd0 > 0 ? qa / sd0 : zero, sd1 > 0 ? qb / sd1 : zero, sd2 > 0 ? qc / sd2 : zero,
+                                   x1, x2, x21);
+        Quadratics less = v_newton(fa - visc * qa, fb - visc * qb, fc - visc * qc, x1, x2, x21);
+        Quadratics acc = v_newton(v_load(qdd + c0 * D), v_load(qdd + c1 * D), v_load(qdd + c2 * D), x1, x2, x21);
+        v4d u[4];
+        u[0] = v_vertex(v_newton(fa, fb, fc, x1, x2, x21), x1);
+        u[1] = v_vertex(v_newton(fa * qa, fb * qb, fc * qc, x1, x2, x21), x1);
+        u[2] = v_vertex(v_newton(qa, qb, qc, x1, x2, x21), x1);
+        u[3] = one;
+        v4d speed[4], force[4];
+        for (int p = 0; p < 4; p++) {
+            v4d v2 = v2a + dv2 * u[p];
+            speed[p] = v_at(rate, x1, u[p]) * v_sqrt(v_maximum(v2, zero));
+            force[p] = v_at(less, x1, u[p]) + visc * speed[p];
+        }
+        v4d u_acc = v_vertex(acc, x1);
+        v4d inside[4] = {v_abs(force[0]), v_abs(force[1] * speed[1]), v_abs(speed[2]), v_abs(v_at(acc, x1, u_acc))};
+        v4d at_end[4] = {v_abs(force[3]), v_abs(force[3] * speed[3]), v_abs(speed[3]), v_abs(v_at(acc, x1, one))};
+        for (int l = 0; l < 4; l++)
+            top[l] = v_reduce_max(top[l], v_sel(smooth, v_maximum(inside[l], at_end[l]), zero));
+    }
+    for (int l = 0; l < 4; l++)
+        for (int d = 0; d < D; d++) model_max[l * D + d] = top[l][d];
+    return 0;
+}
+
 /* interval_peaks' model_max alone (peak and frac not written) */
-static int64_t interval_maxima(int64_t m, int64_t per, const int64_t *regular, const double *f, const double *qd,
+static int64_t interval_maxima_scalar(int64_t m, int64_t per, const int64_t *regular, const double *f, const double *qd,
                                const double *qdd, const double *sd, const double *law_s, const double *law_sd,
                                const double *b, int64_t nb, const double *x, double rest, double visc,
                                double *model_max) {
     return peaks_between(m, per, regular, f, qd, qdd, sd, law_s, law_sd, b, nb, x, rest, visc, 0, 0, model_max, 0);
+}
+
+static int64_t interval_maxima(int64_t m, int64_t per, const int64_t *regular, const double *f, const double *qd,
+                               const double *qdd, const double *sd, const double *law_s, const double *law_sd,
+                               const double *b, int64_t nb, const double *x, double rest, double visc,
+                               double *model_max) {
+    return (use_lanes() ? interval_maxima_lanes : interval_maxima_scalar)(m, per, regular, f, qd, qdd, sd, law_s,
+                                                                          law_sd, b, nb, x, rest, visc, model_max);
+}
+
+/* check_peaks' pass over the samples with their own jerk, the four drives as lanes: top (5
+ * limits x 4 drives) and the trapezoids' terms w_pos, w_net (n - 1 each), the scalar loop's values */
+VECTOR_TARGET static void sample_tops_lanes(int64_t n, const double *t, const double *f, const double *qd,
+                                            const double *qdd, double top_out[5][D], double *w_pos, double *w_net) {
+    v4d top[5];
+    for (int l = 0; l < 5; l++) top[l] = v_all(-INFINITY);
+    const v4d zero = v_all(0.0);
+    double prev_pos = 0.0, prev_net = 0.0;
+    v4d prev_qdd = zero;
+    for (int64_t i = 0; i < n; i++) {
+        v4d fi = v_load(f + i * D), qi = v_load(qd + i * D), ai = v_load(qdd + i * D);
+        v4d p = fi * qi;
+        top[0] = v_reduce_max(top[0], v_abs(fi));
+        top[1] = v_reduce_max(top[1], v_abs(p));
+        top[2] = v_reduce_max(top[2], v_abs(qi));
+        top[3] = v_reduce_max(top[3], v_abs(ai));
+        v4d pos = v_maximum(p, zero);
+        double row_pos = (((0.0 + pos[0]) + pos[1]) + pos[2]) + pos[3];
+        double row_net = (((0.0 + p[0]) + p[1]) + p[2]) + p[3];
+        if (i) {
+            double dt = t[i] - t[i - 1];
+            v4d j = (ai - prev_qdd) / dt;
+            top[4] = v_reduce_max(top[4], v_abs(dt > 0 ? j : zero));
+            w_pos[i - 1] = dt * (row_pos + prev_pos) / 2.0;
+            w_net[i - 1] = dt * (row_net + prev_net) / 2.0;
+        }
+        prev_qdd = ai;
+        prev_pos = row_pos;
+        prev_net = row_net;
+    }
+    for (int l = 0; l < 5; l++)
+        for (int d = 0; d < D; d++) top_out[l][d] = top[l][d];
 }
 
 /* numpy's pairwise summation of n doubles (add.reduce on a contiguous array: blocks of 8
@@ -194,7 +364,8 @@ void check_peaks(int64_t n, const double *t, const double *f, const double *qd, 
         for (int d = 0; d < D; d++) top[l][d] = -INFINITY;
     double *w_pos = work, *w_net = work + (n > 1 ? n - 1 : 0);
     double prev_pos = 0.0, prev_net = 0.0;
-    for (int64_t i = 0; i < n; i++) {
+    if (own_jerk && use_lanes()) sample_tops_lanes(n, t, f, qd, qdd, top, w_pos, w_net);
+    else for (int64_t i = 0; i < n; i++) {
         double row_pos = 0.0, row_net = 0.0;
         double dt = i ? t[i] - t[i - 1] : 0.0;
         for (int d = 0; d < D; d++) {

@@ -43,9 +43,22 @@ def _reference(monkeypatch, fn, *args, **kwargs):
         return fn(*args, **kwargs)
 
 
-def test_window_rechecks_of_a_print_are_bit_identical(monkeypatch):
+@pytest.fixture(params=["lanes", "scalar"])
+def lanes(request):
+    """The window verdicts' vector code (where the processor has AVX2) or its scalar code."""
+    lib = check.KERNEL.load()
+    on = lib.check_lanes(1 if request.param == "lanes" else 0)
+    if request.param == "lanes" and not on:
+        lib.check_lanes(-1)
+        pytest.skip("no AVX2: the scalar code runs")
+    yield request.param
+    lib.check_lanes(-1)
+
+
+def test_window_rechecks_of_a_print_are_bit_identical(monkeypatch, lanes):
     """Every window re-check of a re-timed print (the box's first layers and a Cura vase): the
-    kernel's LimitCheck equals the numpy one field by field, violations included."""
+    kernel's LimitCheck equals the numpy one field by field, violations included (the verdicts'
+    vector code and its scalar code)."""
     from speedopt.retime import retime_gcode
     from speedopt.timing import windows
 
@@ -186,10 +199,11 @@ def _blended(rng, n_points: int):
 
 
 @pytest.mark.parametrize("seed", range(8))
-def test_grid_law_rechecks_are_bit_identical(machine, monkeypatch, seed):
+def test_grid_law_rechecks_are_bit_identical(machine, monkeypatch, seed, lanes):
     """check_trajectory of a grid law in its few kernel calls (_check_grid_window) against the
     numpy steps, field by field: blended corners and a helix, 1 to 5 samples per interval, the
-    solve's grid given (its rows reused), absent or not the law's, limits met and exceeded."""
+    solve's grid given (its rows reused), absent or not the law's, limits met and exceeded; the
+    verdicts' vector code and its scalar code."""
     from speedopt.paths.subpath import SubPath
     from speedopt.timing import default_limits
     from speedopt.timing.grid import make_grid, path_grid
