@@ -113,6 +113,7 @@ class WindowedTiming:
         self.settings = settings or WindowSettings()
         self.check_reach = check_reach
         self._bp = np.asarray(path.breakpoints(), dtype=float)
+        self._bp_sorted = bool((self._bp[1:] >= self._bp[:-1]).all())  # (False with a NaN)
         if move_intervals is None:
             move_intervals = np.column_stack([self._bp[:-1], self._bp[1:]])
         iv = np.asarray(move_intervals, dtype=float).reshape(-1, 2)
@@ -220,7 +221,10 @@ class WindowedTiming:
         """The solved grid's first k intervals as a window, re-checked (at the grid points on the
         path and poses ``grid``, the solve's own evaluation of them, where given)."""
         s_local, sd = s_local[:k + 1], sd[:k + 1]
-        sub = SubPath(self.path, s0, s0 + float(s_local[-1]))
+        if self._bp_sorted:
+            sub = _KeptPath(self.path, s0, s0 + float(s_local[-1]), self._bp)
+        else:
+            sub = SubPath(self.path, s0, s0 + float(s_local[-1]))
         try:
             law = GridLaw(s_local, sd, "topp")
         except ValueError as exc:
@@ -380,3 +384,21 @@ class _FastSubPath(SubPath):
 
     def joins(self) -> np.ndarray:
         return self._joins
+
+
+class _KeptPath(SubPath):
+    """A window's kept SubPath whose breakpoints are cut from the parent's once, by two binary
+    searches (``parent_bp``: the parent's breakpoints, sorted): the values SubPath.breakpoints
+    gives, without asking the parent again."""
+
+    def __init__(self, parent: ToolPath, s0: float, s1: float, parent_bp: np.ndarray):
+        super().__init__(parent, s0, s1)
+        self._parent_bp = parent_bp
+        self._points: np.ndarray | None = None
+
+    def breakpoints(self) -> np.ndarray:
+        if self._points is None:
+            bp = self._parent_bp
+            inside = bp[bp.searchsorted(self.s0, "right"):bp.searchsorted(self.s1, "left")] - self.s0
+            self._points = unique(np.concatenate([[0.0], inside, [self.length]]))
+        return self._points
