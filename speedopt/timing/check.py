@@ -480,6 +480,14 @@ def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = CHECK_SA
     return check_samples(traj, samples, limits, tolerance, jerk_samples, between)
 
 
+def check_windows(trajectories: list[Trajectory], limits: Limits, n_samples: list[int],
+                  grids: list[PathGrid | None]) -> list[LimitCheck]:
+    """:func:`check_trajectory` of each of several windows (grid laws, without jerk), the same
+    LimitChecks, ``n_samples`` and ``grid`` per window."""
+    return [check_trajectory(traj, limits, n_samples=n, grid=g)
+            for traj, n, g in zip(trajectories, n_samples, grids, strict=True)]
+
+
 _NO_ROWS = np.zeros((1, 4))  # (the grid's tables where a window has none: never read)
 # room for the turns' extra points of a window re-check, a * (points before the turns) + b, before
 # the kernel is asked again with the exact count (most windows need far less)
