@@ -29,6 +29,8 @@ and states with the grid's rows split off; the states gathered with their pose r
 peaks between samples, the sampled peaks and the verdicts in one call.  That last call takes
 the four drives as the lanes of vector instructions where the processor has AVX2 (the same
 operations lane by lane: the same values; ``check_lanes(0)`` in the library runs the scalar code).
+Several windows on views of one path (:func:`check_windows`, a span's windows solved ahead)
+share their path, pose and dynamics evaluations: one call each for all of them.
 """
 
 from __future__ import annotations

@@ -16,7 +16,10 @@ constrains each interval's end with the geometry ending there).  Limits are solv
 ``margin`` of their value; every kept window is re-checked with the exact inverse dynamics
 (:func:`~speedopt.timing.check.check_trajectory`), and a window whose re-check finds an
 overshoot between grid points is re-solved with the overshooting limits tightened by the
-overshoot.
+overshoot.  A span solves up to CHECK_BATCH windows ahead of their re-checks, on the assumption
+that each passes, and re-checks them as one batch (:func:`~speedopt.timing.check.check_windows`);
+where one fails, it is repaired as above and the windows solved after it are solved again from
+its new end: the same windows as re-checked one by one.
 
 Units SI: m, s, m/s.
 """
