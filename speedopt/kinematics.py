@@ -13,8 +13,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
-import casadi as ca
 import numpy as np
 
 from . import path_kernel
@@ -22,6 +22,9 @@ from .errors import SpeedoptError
 from .machine import Machine, MachineError, machine_memo, rotation_x
 from .machine import load_machine as _load_machine_file
 from .numeric import BatchEvaluator, FunctionRecords, jit_mode, recorded_evaluator
+
+if TYPE_CHECKING:
+    import casadi as ca  # (imported where symbolic expressions are built: see numeric.FunctionRecords)
 
 RAD_PER_DEG = math.pi / 180.0
 
@@ -32,6 +35,8 @@ class WorkspaceError(SpeedoptError):
 
 def rot_x(theta: ca.SX | float) -> ca.SX:
     """Rotation matrix about x (symbolic)."""
+    import casadi as ca
+
     return ca.vertcat(*(ca.horzcat(*row) for row in rotation_x(ca.cos(theta), ca.sin(theta))))
 
 
@@ -47,6 +52,8 @@ class SymbolicKinematics:
 
 def symbolic_kinematics(machine: Machine) -> SymbolicKinematics:
     """Build A_i(p), S_i(p) and q(p) for ``machine`` (fresh symbols each call)."""
+    import casadi as ca
+
     p = ca.SX.sym("p", 4)
     origin, rot = p[:3], rot_x(p[3])
     L = machine.link_length
@@ -67,6 +74,8 @@ def symbolic_kinematics(machine: Machine) -> SymbolicKinematics:
 
 def time_derivative(expr: ca.SX, x: ca.SX, xdot: ca.SX) -> ca.SX:
     """d/dt expr(x) = (d expr / dx) xdot, by forward-mode AD (no Jacobian formed)."""
+    import casadi as ca
+
     return ca.jtimes(expr, x, xdot)
 
 
@@ -74,6 +83,8 @@ def frobenius_condition_bound(M: ca.SX) -> ca.SX:
     """||M||_F ||M^-1||_F of a 4x4 matrix, by its cofactors (||M^-1||_F = ||cof M||_F / |det M|):
     an upper bound on the 2-norm condition number (by at most a factor 4), inf or NaN where M is
     singular or not finite."""
+    import casadi as ca
+
     cof = [[ca.det(M[[r for r in range(4) if r != i], [c for c in range(4) if c != j]]) for j in range(4)]
            for i in range(4)]
     det = sum((-1) ** j * M[0, j] * cof[0][j] for j in range(4))
@@ -109,6 +120,8 @@ class Kinematics:
         return self._functions
 
     def _build(self) -> dict[str, ca.Function]:
+        import casadi as ca
+
         machine = self.machine
         sk = symbolic_kinematics(machine)
         p = sk.p
@@ -171,6 +184,8 @@ class Kinematics:
         """Poses (N, 4) with drive positions q (N, 4), by Newton from ``guess`` (default: home)."""
         q = np.atleast_2d(q)
         if self._fk is None:
+            import casadi as ca
+
             try:
                 self._fk = ca.rootfinder("forward_kinematics", "newton", self._fk_residual,
                                          {"abstol": 1e-13, "max_iter": 50, "error_on_fail": False})

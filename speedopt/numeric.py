@@ -44,11 +44,15 @@ import tempfile
 import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import casadi as ca
 import numpy as np
 
 from .arrays import data_address
+
+if TYPE_CHECKING:
+    import casadi as ca  # (imported where a Function is built or loaded: a process that finds its
+    # Functions recorded (FunctionRecords) evaluates them without importing CasADi, ~40 ms)
 
 log = logging.getLogger(__name__)
 
@@ -213,6 +217,8 @@ def function_key(fn: ca.Function) -> str:
     serialized form), CasADi's version and this module's source (:func:`pairs_source`), hashed.
     Finding a Function's libraries by it costs one serialization (1-3 ms) instead of generating
     their C (5-20 ms per Function, every process)."""
+    import casadi as ca
+
     if not _MODULE_DIGEST:
         _MODULE_DIGEST.append(hashlib.sha256(Path(__file__).read_bytes() + ca.__version__.encode()).digest())
     return hashlib.sha256(fn.serialize().encode() + _MODULE_DIGEST[0]).hexdigest()[:24]
@@ -252,6 +258,8 @@ def _record_library(fn: ca.Function, key: str, kind: str, target: Path | None) -
 def compiled_library(fn: ca.Function, build: bool = True) -> Path | None:
     """The shared library of ``fn`` generated as C and compiled (or found in the cache); None if
     it is not in the cache and not ``build``.  Raises CompileError."""
+    import casadi as ca
+
     with tempfile.TemporaryDirectory(prefix="speedopt-jit-", ignore_cleanup_errors=True) as tmp:
         name = f"{fn.name()}.c"
         gen = ca.CodeGenerator(name, {"with_header": False})
@@ -272,6 +280,8 @@ def compile_function(fn: ca.Function, build: bool = True) -> ca.Function | None:
 
 def _external(name: str, target: Path) -> ca.Function:
     """The Function ``name`` of the compiled library ``target``.  Raises CompileError."""
+    import casadi as ca
+
     try:
         return ca.external(name, str(target))
     except RuntimeError as exc:
@@ -288,16 +298,63 @@ EVAL_ROWS = CKernel(Path(__file__).with_name("eval_rows.c"), "eval_rows", "SPEED
                     "Function.map is used")
 
 
+class FunctionLayout:
+    """What evaluating a Function needs to know of it besides its code: its name, the nonzero
+    counts of its (dense) inputs, and its outputs' names, shapes and nonzero places.  Kept with a
+    Function's record (:class:`FunctionRecords`) as plain JSON, so that a later process evaluates
+    the compiled code without CasADi's Function object (nor importing CasADi)."""
+
+    __slots__ = ("name", "nnz_in", "names_out", "shapes_out", "places_out")
+
+    def __init__(self, name: str, nnz_in: Sequence[int], names_out: Sequence[str],
+                 shapes_out: Sequence[tuple[int, int]], places_out: Sequence[Sequence[int] | None]):
+        self.name = name
+        self.nnz_in = list(nnz_in)
+        self.names_out = list(names_out)
+        self.shapes_out = [(int(r), int(c)) for r, c in shapes_out]  # (rows, columns) of each output
+        # each output's nonzeros as flat C-order indices into its (rows, columns); None: dense
+        self.places_out = [None if p is None else list(p) for p in places_out]
+
+    @classmethod
+    def of(cls, fn: ca.Function) -> FunctionLayout:
+        """``fn``'s layout.  Raises ValueError for an input that is not dense."""
+        for i in range(fn.n_in()):
+            if not fn.sparsity_in(i).is_dense():
+                raise ValueError(f"{fn.name()}: input {fn.name_in(i)} is not dense")
+        places = []
+        for i in range(fn.n_out()):
+            sp = fn.sparsity_out(i)
+            rows, cols = sp.get_triplet()
+            places.append(None if sp.is_dense() else [r * fn.size2_out(i) + c for r, c in zip(rows, cols)])
+        return cls(fn.name(), [fn.nnz_in(i) for i in range(fn.n_in())], fn.name_out(),
+                   [(fn.size1_out(i), fn.size2_out(i)) for i in range(fn.n_out())], places)
+
+    @property
+    def nnz_out(self) -> list[int]:
+        return [r * c if p is None else len(p) for (r, c), p in zip(self.shapes_out, self.places_out)]
+
+    def to_json(self) -> dict:
+        return {"name": self.name, "nnz_in": self.nnz_in, "names_out": self.names_out,
+                "shapes_out": [list(x) for x in self.shapes_out], "places_out": self.places_out}
+
+    @classmethod
+    def from_json(cls, data: dict) -> FunctionLayout:
+        """The layout ``to_json`` wrote.  Raises KeyError, TypeError or ValueError if it is not one."""
+        return cls(str(data["name"]), [int(k) for k in data["nnz_in"]], [str(k) for k in data["names_out"]],
+                   [(int(r), int(c)) for r, c in data["shapes_out"]],
+                   [None if p is None else [int(k) for k in p] for p in data["places_out"]])
+
+
 class _DirectCall:
     """One call evaluates all the states, on the rows of the caller's arrays: no chunks, no
     copies in or out (a subclass runs the compiled code: :meth:`_run`)."""
 
-    def __init__(self, fn: ca.Function):
-        self.n_in, self.n_out = fn.n_in(), fn.n_out()
-        self.nnz_out = [fn.nnz_out(i) for i in range(self.n_out)]
+    def __init__(self, layout: FunctionLayout):
+        self.n_in, self.n_out = len(layout.nnz_in), len(layout.names_out)
+        self.nnz_out = layout.nnz_out
         self._in = np.zeros(self.n_in, np.uintp)
         self._out = np.zeros(self.n_out, np.uintp)
-        self._in_width = np.array([fn.nnz_in(i) for i in range(self.n_in)], np.int64)
+        self._in_width = np.array(layout.nnz_in, np.int64)
         self._out_width = np.array(self.nnz_out, np.int64)
         self._out_offsets = np.cumsum([0, *self.nnz_out]).astype(np.int64)
         self._out_bounds = list(zip(self._out_offsets[:-1].tolist(), self._out_offsets[1:].tolist()))
@@ -324,10 +381,10 @@ class _RowsCall(_DirectCall):
     state by ``eval_rows`` (``eval_rows.c``): the same compiled code, so the same values.
     Raises OSError, AttributeError or CompileError where the library lacks what this needs."""
 
-    def __init__(self, fn: ca.Function, library: Path, rows: ctypes.CDLL):
-        super().__init__(fn)
+    def __init__(self, layout: FunctionLayout, library: Path, rows: ctypes.CDLL):
+        super().__init__(layout)
         lib = ctypes.CDLL(str(library))
-        name = fn.name()
+        name = layout.name
         int_size = getattr(lib, f"{name}_casadi_int_size")  # (the generated file's prefix is the name)
         int_size.restype = ctypes.c_int
         if int_size() != ctypes.sizeof(ctypes.c_longlong):
@@ -357,9 +414,9 @@ class _RowsCall(_DirectCall):
 # operations CasADi's own generated C (and its virtual machine) performs, lane by lane.  Only
 # those speedopt's Functions use, each held to CasADi's results by the tests; any other
 # instruction leaves the Function to CasADi's code.
-_PAIR_OPERATORS = {ca.OP_ADD: "{a} + {b}", ca.OP_SUB: "{a} - {b}", ca.OP_MUL: "{a} * {b}", ca.OP_DIV: "{a} / {b}",
-                   ca.OP_NEG: "-{a}", ca.OP_TWICE: "2. * {a}", ca.OP_SQ: "{a} * {a}"}
-_PAIR_CALLS = {ca.OP_SQRT: "sqrt", ca.OP_SIN: "sin", ca.OP_COS: "cos", ca.OP_TANH: "tanh"}
+_PAIR_OPERATORS = {"OP_ADD": "{a} + {b}", "OP_SUB": "{a} - {b}", "OP_MUL": "{a} * {b}", "OP_DIV": "{a} / {b}",
+                   "OP_NEG": "-{a}", "OP_TWICE": "2. * {a}", "OP_SQ": "{a} * {a}"}  # (by CasADi's constant names)
+_PAIR_CALLS = {"OP_SQRT": "sqrt", "OP_SIN": "sin", "OP_COS": "cos", "OP_TANH": "tanh"}
 
 
 def _c_double(value: float) -> str:
@@ -379,8 +436,12 @@ def pairs_source(fn: ca.Function, name: str) -> bytes | None:
 
     ``int name(n, in, in_width, out, out_width)``: input j's rows in[j] (n, in_width[j]), output
     j's nonzeros out[j] (n, out_width[j]), C-contiguous."""
+    import casadi as ca
+
     if not fn.is_a("SXFunction"):
         return None
+    operators = {getattr(ca, k): v for k, v in _PAIR_OPERATORS.items()}
+    calls = {getattr(ca, k): v for k, v in _PAIR_CALLS.items()}
     lines = ["#include <math.h>", "#include <stdint.h>",
              "typedef double pair __attribute__((vector_size(16)));",
              f"int {name}(int64_t n, const double *const *in, const int64_t *in_width, double *const *out,",
@@ -400,10 +461,10 @@ def pairs_source(fn: ca.Function, name: str) -> bytes | None:
         elif op == ca.OP_CONST:
             c = _c_double(float(fn.instruction_constant(k)))
             code = f"w{out[0]} = (pair){{{c}, {c}}};"
-        elif op in _PAIR_OPERATORS:
-            code = f"w{out[0]} = " + _PAIR_OPERATORS[op].format(a=f"w{arg[0]}", b=f"w{arg[-1]}") + ";"
-        elif op in _PAIR_CALLS:
-            f = _PAIR_CALLS[op]
+        elif op in operators:
+            code = f"w{out[0]} = " + operators[op].format(a=f"w{arg[0]}", b=f"w{arg[-1]}") + ";"
+        elif op in calls:
+            f = calls[op]
             code = f"w{out[0]} = (pair){{{f}(w{arg[0]}[0]), {f}(w{arg[0]}[1])}};"
         else:
             return None
@@ -413,11 +474,11 @@ def pairs_source(fn: ca.Function, name: str) -> bytes | None:
 
 
 class _PairsCall(_DirectCall):
-    """``fn`` as :func:`pairs_source`'s code, compiled (and cached) like the kernels: ``library``."""
+    """A Function as :func:`pairs_source`'s code, compiled (and cached) like the kernels: ``library``."""
 
-    def __init__(self, fn: ca.Function, library: Path):
-        super().__init__(fn)
-        name = f"{fn.name()}_pairs"
+    def __init__(self, layout: FunctionLayout, library: Path):
+        super().__init__(layout)
+        name = f"{layout.name}_pairs"
         self._lib = ctypes.CDLL(str(library))
         self._entry = getattr(self._lib, name)
         self._entry.restype = ctypes.c_int
@@ -453,7 +514,7 @@ class FunctionRecords:
     def __init__(self, kind: str, identity: str):
         self.kind, self.identity = kind, identity
         self._path: Path | None = None
-        self._entries: dict[str, tuple[str, str]] | None = None
+        self._entries: dict[str, tuple[str, dict]] | None = None
 
     def path(self) -> Path:
         if self._path is None:
@@ -461,25 +522,33 @@ class FunctionRecords:
             self._path = cache_dir() / f"{self.kind}-{digest}.json"
         return self._path
 
-    def _read(self) -> dict[str, tuple[str, str]]:
+    def _read(self) -> dict[str, tuple[str, dict]]:
         if self._entries is None:
             self._entries = {}
             try:
                 for name, entry in json.loads(self.path().read_text("utf-8")).items():
-                    if isinstance(entry, list) and len(entry) == 2 and all(isinstance(x, str) for x in entry):
+                    if isinstance(entry, list) and len(entry) == 2 and isinstance(entry[0], str) \
+                            and isinstance(entry[1], dict):
                         self._entries[name] = (entry[0], entry[1])
             except (OSError, ValueError, AttributeError):
                 pass
         return self._entries
 
-    def get(self, name: str) -> tuple[str, str] | None:
-        """(Function name, function key) recorded for ``name`` (None: not recorded)."""
-        return self._read().get(name)
+    def get(self, name: str) -> tuple[str, FunctionLayout] | None:
+        """(function key, layout) of the Function recorded for ``name`` (None: not recorded, or
+        the record is not readable)."""
+        entry = self._read().get(name)
+        if entry is None:
+            return None
+        try:
+            return entry[0], FunctionLayout.from_json(entry[1])
+        except (KeyError, TypeError, ValueError):
+            return None
 
     def note(self, name: str, fn: ca.Function) -> None:
         """Record ``fn`` under ``name`` (nothing where the cache is not writable)."""
         entries = self._read()
-        entry = (fn.name(), function_key(fn))
+        entry = (function_key(fn), FunctionLayout.of(fn).to_json())
         if entries.get(name) == entry:
             return
         entries[name] = entry
@@ -497,10 +566,11 @@ _CODE_SIGNATURE: list[str] = []
 
 
 def _code_signature() -> str:
-    """CasADi's version and every module of this package by size and modification time (once per process)."""
+    """CasADi's installed files and every module of this package by size and modification time
+    (once per process; CasADi's without importing it)."""
     if not _CODE_SIGNATURE:
         package = Path(__file__).resolve().parent
-        parts = [ca.__version__]
+        parts = _casadi_files()
         for folder, dirs, files in os.walk(package):
             dirs[:] = sorted(d for d in dirs if d != "__pycache__")
             for name in sorted(files):
@@ -512,23 +582,42 @@ def _code_signature() -> str:
     return _CODE_SIGNATURE[0]
 
 
-def recorded_evaluator(name: str, key: str, mode: str | None = None) -> BatchEvaluator | None:
-    """A :class:`BatchEvaluator` of the Function ``name`` whose :func:`function_key` is ``key``,
-    made from its compiled libraries alone (recorded by an earlier process), without the symbolic
-    Function; None where they are not all recorded or the mode never compiles.  The same code, so
-    the same results, without building the Function (the dynamics' take about 0.15 s)."""
+def _casadi_files() -> list[str]:
+    """The files of the installed CasADi package (its Python and its core libraries) by name,
+    size and modification time: what an installed version of it is, found without the ~40 ms of
+    importing it.  Raises CompileError where it is not installed."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("casadi")
+    if spec is None or not spec.submodule_search_locations:
+        raise CompileError("CasADi is not installed")
+    parts = []
+    for folder in spec.submodule_search_locations:
+        for name in sorted(os.listdir(folder)):
+            if name in ("__init__.py", "casadi.py") or name.startswith(("_casadi.", "libcasadi.")):
+                st = os.stat(os.path.join(folder, name))
+                parts.append(f"casadi/{name}:{st.st_size}:{st.st_mtime_ns}")
+    return parts
+
+
+def recorded_evaluator(key: str, layout: FunctionLayout, mode: str | None = None) -> BatchEvaluator | None:
+    """A :class:`BatchEvaluator` of the Function laid out as ``layout`` whose :func:`function_key`
+    is ``key``, made from its compiled libraries alone (recorded by an earlier process), without
+    the symbolic Function (nor CasADi, where the compiled code is called directly); None where
+    they are not all recorded or the mode never compiles.  The same code, so the same results,
+    without building the Function (the dynamics' take about 0.15 s)."""
     mode = mode or jit_mode()
     if mode == "never":
         return None
+    name = layout.name
     casadi = _known_library(name, key, "casadi")
     pairs = _known_library(name, key, "pairs") if EVAL_ROWS.enabled() else "none"
     if not isinstance(casadi, Path) or pairs is None:
         return None
     try:
-        fn = _external(name, casadi)
-        ev = BatchEvaluator(fn, "done")
-        ev._key, ev.compiled = key, True
-        ev._direct = _PairsCall(fn, pairs) if isinstance(pairs, Path) else ev._rows_call(casadi)
+        ev = BatchEvaluator(None, "done", layout=layout)
+        ev._key, ev._library, ev.compiled = key, casadi, True
+        ev._direct = _PairsCall(layout, pairs) if isinstance(pairs, Path) else ev._rows_call(casadi)
     except (OSError, AttributeError, CompileError, RuntimeError) as exc:
         log.info("%s: its recorded libraries cannot be loaded (%s); it is built instead", name, exc)
         return None
@@ -538,11 +627,13 @@ def recorded_evaluator(name: str, key: str, mode: str | None = None) -> BatchEva
 class BatchEvaluator:
     """Evaluate one CasADi Function on many states; see the module docstring."""
 
-    def __init__(self, fn: ca.Function, mode: str | None = None, pairs: bool = True):
-        for i in range(fn.n_in()):
-            if not fn.sparsity_in(i).is_dense():
-                raise ValueError(f"{fn.name()}: input {fn.name_in(i)} is not dense")
-        self.fn = fn
+    def __init__(self, fn: ca.Function | None, mode: str | None = None, pairs: bool = True,
+                 layout: FunctionLayout | None = None):
+        """``fn``, or (for :func:`recorded_evaluator`, which sets the compiled code up) its ``layout``
+        alone: the Function is then loaded from its compiled library only if the code needs it."""
+        self.layout = layout = layout or FunctionLayout.of(fn)
+        self._fn = fn
+        self._library: Path | None = None  # (the compiled library the Function comes from, once known)
         self.mode = mode or jit_mode()
         self.compiled = False
         self.states = 0
@@ -551,23 +642,25 @@ class BatchEvaluator:
         self.pairs = pairs  # the compiled Function as pairs_source's code where it can be
         self._key: str | None = None  # function_key, once needed
         self._lock = threading.Lock()
-        # Output i's nonzero t sits at (row, col) of a (rows, cols) state: its flat C-order index.
-        self._scatter = []
-        for i in range(fn.n_out()):
-            sp = fn.sparsity_out(i)
-            rows, cols = sp.get_triplet()
-            idx = np.asarray(rows) * fn.size2_out(i) + np.asarray(cols)
-            dense_vector = fn.size2_out(i) == 1 and sp.is_dense()
-            self._scatter.append(None if dense_vector else idx)
+        # Output i's nonzero t sits at (row, col) of a (rows, cols) state: its flat C-order index
+        # (None for a dense column: its nonzeros are the result; "dense" for a dense matrix).
+        self._scatter = [("dense" if c > 1 else None) if idx is None else np.asarray(idx, dtype=np.intp)
+                         for (r, c), idx in zip(layout.shapes_out, layout.places_out)]
         # (N, r) for column outputs, (N, r, c) for matrices: the per-state shape of each output
-        self._shapes = [(fn.size1_out(i),) if fn.size2_out(i) == 1 else (fn.size1_out(i), fn.size2_out(i))
-                        for i in range(fn.n_out())]
-        self._widths = [fn.size1_out(i) * fn.size2_out(i) for i in range(fn.n_out())]
+        self._shapes = [(r,) if c == 1 else (r, c) for r, c in layout.shapes_out]
+        self._widths = [r * c for r, c in layout.shapes_out]
         self._all_dense_vectors = all(idx is None for idx in self._scatter)  # nonzeros (N, r) are the results
-        self._dense = [fn.sparsity_out(i).is_dense() for i in range(fn.n_out())]
-        self._nnz_in = [fn.nnz_in(i) for i in range(fn.n_in())]
+        self._nnz_in = layout.nnz_in
         if self.mode == "always":
             self._compile()
+
+    @property
+    def fn(self) -> ca.Function:
+        """The Function (where the evaluator was made from a layout: loaded from its compiled
+        library on first use)."""
+        if self._fn is None:
+            self._fn = _external(self.layout.name, self._library)
+        return self._fn
 
     def compile_now(self) -> None:
         """Compile before the next evaluation, whatever the mode (one attempt; no-op if done)."""
@@ -590,12 +683,12 @@ class BatchEvaluator:
             fn = None if target is None else _external(self.fn.name(), target)
         except CompileError as exc:
             self.mode = "done"
-            log.info("%s stays on the CasADi virtual machine: %s", self.fn.name(), exc)
+            log.info("%s stays on the CasADi virtual machine: %s", self.layout.name, exc)
             return
         if fn is None:
             return
         self._direct = self._direct_call(target)
-        self.fn, self.mode, self.compiled = fn, "done", True
+        self._fn, self._library, self.mode, self.compiled = fn, target, "done", True
         self._bound.clear()
 
     def _direct_call(self, target: Path) -> _DirectCall | None:
@@ -608,9 +701,9 @@ class BatchEvaluator:
             try:
                 library = self._pairs_library()
                 if library is not None:
-                    return _PairsCall(self.fn, library)
+                    return _PairsCall(self.layout, library)
             except (OSError, AttributeError, CompileError) as exc:
-                log.info("%s: two states at a time failed (%s), one at a time instead", self.fn.name(), exc)
+                log.info("%s: two states at a time failed (%s), one at a time instead", self.layout.name, exc)
         return self._rows_call(target)
 
     def _rows_call(self, target: Path) -> _DirectCall | None:
@@ -619,9 +712,9 @@ class BatchEvaluator:
         if rows is None:
             return None
         try:
-            return _RowsCall(self.fn, target, rows)
+            return _RowsCall(self.layout, target, rows)
         except (OSError, AttributeError, CompileError) as exc:
-            log.info("%s: %s, Function.map is used", self.fn.name(), exc)
+            log.info("%s: %s, Function.map is used", self.layout.name, exc)
             return None
 
     def _pairs_library(self) -> Path | None:
@@ -663,10 +756,12 @@ class BatchEvaluator:
         if self._all_dense_vectors:
             return nonzeros
         results = []
-        for out, idx, w, s, dense in zip(nonzeros, self._scatter, self._widths, self._shapes, self._dense):
-            if dense and idx is not None:  # a dense matrix: its nonzeros are column by column
+        for out, idx, w, s in zip(nonzeros, self._scatter, self._widths, self._shapes):
+            if idx is None:  # a dense column: its nonzeros
+                pass
+            elif isinstance(idx, str):  # a dense matrix: its nonzeros are column by column
                 out = np.ascontiguousarray(out.reshape(n, s[1], s[0]).transpose(0, 2, 1))
-            elif idx is not None:  # a sparse output: its nonzeros in their places
+            else:  # a sparse output: its nonzeros in their places
                 full = np.zeros((n, w))
                 full[:, idx] = out
                 out = full.reshape(n, *s)
@@ -675,7 +770,7 @@ class BatchEvaluator:
 
     def _mapped(self, arrays: list[np.ndarray], n: int) -> list[np.ndarray]:
         """The outputs' nonzeros (n, nnz) by Function.map over chunks (see :meth:`_chunks`)."""
-        nonzeros = [np.empty((n, self.fn.nnz_out(i))) for i in range(self.fn.n_out())]
+        nonzeros = [np.empty((n, k)) for k in self.layout.nnz_out]
         for start, count, size in self._chunks(n):
             b = self._bound.get(size)
             if b is None:
@@ -686,7 +781,7 @@ class BatchEvaluator:
                     buf[count:] = a[start + count - 1]  # pad with the last state
             b.run()
             if b.buffer.ret() != 0:
-                raise RuntimeError(f"{self.fn.name()}: evaluation failed (code {b.buffer.ret()})")
+                raise RuntimeError(f"{self.layout.name}: evaluation failed (code {b.buffer.ret()})")
             for res, out in zip(nonzeros, b.outputs):
                 res[start:start + count] = out[:count]
         return nonzeros

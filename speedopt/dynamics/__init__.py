@@ -26,16 +26,22 @@ dynamics know nothing of paths or solvers.
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Sequence
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
-import casadi as ca
 import numpy as np
 
 from ..machine import Machine, machine_memo
 from ..numeric import BatchEvaluator, FunctionRecords, jit_mode, recorded_evaluator
-from .newton_euler import build_newton_euler
-from .virtual_work import build_virtual_work
+
+if TYPE_CHECKING:  # (CasADi and the symbolic builders are imported where a Function is built:
+    # a process whose Functions are recorded evaluates their compiled code without them)
+    import casadi as ca
+
+    from .newton_euler import build_newton_euler
+    from .virtual_work import build_virtual_work
 
 DRIVE_STATES = ("f", "q", "qd", "qdd")  # what a limit check reads: forces, drive positions and rates
 # What at_three_rates gives of each rate set: all four of the first, fewer of the others.
@@ -44,6 +50,15 @@ THREE_RATES = (("f_rigid", "normal", "qd", "qdd"), ("f_rigid", "normal"), ("norm
 FUNCTIONS = ("newton_euler", "drive_states", "inverse_dynamics", "path_coefficients", "three_rates")
 
 __all__ = ["Dynamics", "dynamics_for", "build_newton_euler", "build_virtual_work"]
+_BUILDERS = {"build_newton_euler": ".newton_euler", "build_virtual_work": ".virtual_work"}
+
+
+def __getattr__(name: str) -> object:  # (PEP 562: the symbolic builders, imported on first use)
+    if name not in _BUILDERS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(_BUILDERS[name], __name__), name)
+    globals()[name] = value
+    return value
 
 
 class Dynamics:
@@ -91,7 +106,11 @@ class Dynamics:
         return fn
 
     def _build(self, name: str) -> ca.Function:
+        import casadi as ca
+
         if name == "newton_euler":
+            from .newton_euler import build_newton_euler
+
             return build_newton_euler(self.machine)
         ne = self.newton_euler
         if name == "path_coefficients":
@@ -157,12 +176,14 @@ class Dynamics:
     def full(self, p: np.ndarray, pd: np.ndarray, pdd: np.ndarray) -> dict[str, np.ndarray]:
         """All Newton-Euler outputs for N states, by name."""
         ev = self.evaluator("newton_euler")
-        return dict(zip(ev.fn.name_out(), ev(p, pd, pdd)))
+        return dict(zip(ev.layout.names_out, ev(p, pd, pdd)))
 
 
 def _build_path_coefficients(ne: ca.Function) -> ca.Function:
     """Along a path p(s): pd = dp sd, pdd = dp sdd + ddp sd^2, so every rigid-body quantity is
     a sdd + b sd^2 + c exactly; take a, b, c by symbolic differentiation in (sd, sdd)."""
+    import casadi as ca
+
     p, dp, ddp = (ca.SX.sym(n, 4) for n in ("p", "dp", "ddp"))
     sd, sdd = ca.SX.sym("sd"), ca.SX.sym("sdd")
     out = ne(p, dp * sd, dp * sdd + ddp * sd**2)
@@ -191,6 +212,8 @@ def _build_three_rates(ne: ca.Function) -> ca.Function:
     """(p, pd_1, pdd_1, pd_2, pdd_2, pd_3, pdd_3) -> THREE_RATES of each rate set: ``ne`` three
     times at the same pose, its terms of the pose alone merged into one (CasADi's ``cse``: the
     same operations on the same operands, so the same values; without it, three copies)."""
+    import casadi as ca
+
     p = ca.SX.sym("p", 4)
     rates = [(ca.SX.sym(f"pd_{i}", 4), ca.SX.sym(f"pdd_{i}", 4)) for i in (1, 2, 3)]
     names_out = ne.name_out()

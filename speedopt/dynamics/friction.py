@@ -8,18 +8,25 @@ reaches 0.995 of full Coulomb friction at 3 mm/s, far below printing speeds.
 
 from __future__ import annotations
 
-import casadi as ca
+from typing import TYPE_CHECKING
 
 from ..machine import Friction
+
+if TYPE_CHECKING:
+    import casadi as ca  # (imported where the expressions are built: NORMAL_EPS is read without it)
 
 NORMAL_EPS = 1e-6  # N: smoothing of |N| near zero, far below any physical normal force
 
 
 def smooth_sign(v: ca.SX, scale: float) -> ca.SX:
+    import casadi as ca
+
     return ca.tanh(v / scale)
 
 
 def smooth_norm(vec: ca.SX) -> ca.SX:
+    import casadi as ca
+
     return ca.sqrt(ca.dot(vec, vec) + NORMAL_EPS**2)
 
 

@@ -50,7 +50,6 @@ from dataclasses import replace
 from ..errors import SpeedoptError
 from ..machine import Limits, Machine, reference_machine
 from ..paths import ToolPath, load_path
-from .nlp import optimise_nlp
 from .result import TimingResult
 from .topp import optimise_topp
 from .uniform import shortest_uniform_duration
@@ -100,5 +99,7 @@ def optimise_methods(path: ToolPath | str | None, machine: Machine | None, limit
             topp_result = optimise_topp(path, machine, limits, grid or DEFAULT_GRID["topp"], sd_start, sd_end)
             yield topp_result
         else:
+            from .nlp import optimise_nlp  # (CasADi's NLP: imported by the one method that needs it)
+
             yield optimise_nlp(path, machine, limits, grid or DEFAULT_GRID["nlp"], sd_start, sd_end,
                                warm_start=topp_result)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -320,10 +322,66 @@ def test_a_later_process_evaluates_the_dynamics_without_building_them(machine, s
     heavier = machine.with_values(platform_mass=machine.platform_mass * 2)
     assert FunctionRecords("dynamics", repr(heavier)).path() != FunctionRecords("dynamics", repr(machine)).path()
     assert FunctionRecords("dynamics", repr(heavier)).get("drive_states") is None
-    assert FunctionRecords("dynamics", repr(machine)).get("drive_states")[0] == "drive_states"
+    key, layout = FunctionRecords("dynamics", repr(machine)).get("drive_states")
+    assert key == first.evaluator("drive_states")._key and layout.name == "drive_states"
+    assert layout.names_out == ["f", "q", "qd", "qdd"] and layout.nnz_in == [4, 4, 4]
     never = Dynamics(machine, "never")
     never.drives(*states)
     assert "drive_states" in never._functions
+
+
+def test_a_recorded_layout_evaluates_sparse_and_matrix_outputs_as_the_function(states, tmp_path, monkeypatch):
+    """An evaluator made from a recorded layout and the compiled code alone (no Function) places
+    dense columns, dense matrices (column-major nonzeros) and sparse outputs as the Function's
+    own evaluator does, bit for bit, and loads the Function itself only when asked for it."""
+    from speedopt.numeric import FunctionLayout, function_key, recorded_evaluator
+
+    monkeypatch.setenv("SPEEDOPT_CACHE", str(tmp_path))
+    p, pd, _ = (ca.SX.sym(n, 4) for n in ("p", "pd", "pdd"))
+    outer = ca.mtimes(p, pd.T)[:, :3]  # a dense 4 x 3 matrix
+    sparse = ca.diag(ca.sin(p)) + ca.SX(ca.Sparsity.triplet(4, 4, [0], [3]), pd[1])  # 5 nonzeros of 16
+    fn = ca.Function("layout_probe", [p, pd], [ca.sqrt(p * p + pd * pd), outer, sparse], ["p", "pd"],
+                     ["column", "outer", "sparse"])
+    first = BatchEvaluator(fn, "always")
+    if not first.compiled:
+        pytest.skip("no working C compiler")
+    layout = FunctionLayout.from_json(json.loads(json.dumps(FunctionLayout.of(fn).to_json())))
+    assert layout.places_out[:2] == [None, None] and len(layout.places_out[2]) == 5
+    later = recorded_evaluator(function_key(fn), layout, "auto")
+    assert later is not None and later._fn is None
+    want, got = first(*states[:2]), later(*states[:2])
+    assert [g.shape for g in got] == [(37, 4), (37, 4, 3), (37, 4, 4)]
+    assert all(np.array_equal(a, b) for a, b in zip(got, want, strict=True))
+    assert all(np.array_equal(a, b) for a, b in zip(want, _direct(fn, states[:2]), strict=True))
+    assert later.fn.name() == "layout_probe" and later.fn.name_out() == ["column", "outer", "sparse"]
+
+
+def test_a_later_process_evaluates_recorded_functions_without_importing_casadi(machine, tmp_path):
+    """A process that finds its machine's Functions recorded evaluates the dynamics and the
+    kinematics from their compiled code without importing CasADi (about 40 ms of start-up), with
+    the values the process that built them had, bit for bit."""
+    import os
+    import subprocess
+    import sys
+
+    script = (
+        "import sys, numpy as np\n"
+        "from speedopt.dynamics import Dynamics\n"
+        "from speedopt.kinematics import Kinematics\n"
+        "from speedopt.machine import reference_machine\n"
+        "m = reference_machine()\n"
+        "x = np.linspace(-1, 1, 60).reshape(15, 4) * [0.02, 0.02, 0.02, 0.2] + [0, 0, 0.03, 0]\n"
+        "v = Dynamics(m, sys.argv[1]).forces(x, x * 0.5, x * 3.0)\n"
+        "q = Kinematics(m).drive_positions(x)\n"
+        "print('casadi' in sys.modules, np.concatenate([v.ravel(), q.ravel()]).tobytes().hex())\n")
+    env = {**os.environ, "SPEEDOPT_CACHE": str(tmp_path)}
+    runs = [subprocess.run([sys.executable, "-c", script, mode], capture_output=True, text=True, check=True,
+                           env={**env, "SPEEDOPT_JIT": mode}).stdout.split() for mode in ("always", "auto")]
+    if runs[0][0] != "True":
+        pytest.fail("the building process should have imported CasADi")
+    if not list(tmp_path.glob("dynamics-*.json")):
+        pytest.skip("no working C compiler")
+    assert runs[1] == ["False", runs[0][1]]
 
 
 def _flatten(x):
