@@ -12,13 +12,11 @@ ranges that checks them live together, so that a key and its range cannot drift 
 
 from __future__ import annotations
 
-import difflib
 import functools
 import math
 import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
-from importlib import resources
 from pathlib import Path as FilePath
 from typing import Any
 
@@ -285,6 +283,8 @@ def _bounds_of(key: str) -> tuple[float | None, float, str] | None:
 
 def _unknown(source: str, where: str, key: str, allowed: list[str]) -> MachineError:
     key = str(key)
+    import difflib  # (only for this message)
+
     hint = difflib.get_close_matches(key, allowed, n=1)
     extra = f" (did you mean '{hint[0]}'?)" if hint else f" (allowed: {', '.join(allowed)})"
     return MachineError(source, f"{where}{key}", "unknown key" + extra)
@@ -496,7 +496,9 @@ def _check_reach(machine: Machine, source: str) -> None:
 def load_machine(path: str | FilePath | None = None) -> Machine:
     """Load a machine TOML file; ``None`` or ``"reference"`` gives the built-in reference machine."""
     if path is None or str(path) == REFERENCE:
-        text = resources.files("speedopt.machines").joinpath("reference.toml").read_text("utf-8")
+        # (read beside this module, as the package installs it: importlib.resources costs ~8 ms
+        # of imports per process for the same file)
+        text = (FilePath(__file__).parent / "machines" / "reference.toml").read_text("utf-8")
         source = "reference.toml (built-in)"
     else:
         fp = FilePath(path)

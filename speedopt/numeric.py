@@ -39,7 +39,6 @@ import logging
 import math
 import os
 import shutil
-import subprocess
 import tempfile
 import threading
 from collections.abc import Callable, Sequence
@@ -95,6 +94,8 @@ def cached_library(source: bytes, name: str, flags: Sequence[str], key: bytes = 
         return target
     if not build:
         return None
+    import subprocess  # (only to compile: a warm cache never does)
+
     compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
     if compiler is None:
         raise CompileError("no C compiler found (set CC)")

@@ -8,13 +8,16 @@ relative to the including file, as Klipper does (glob patterns included).
 
 from __future__ import annotations
 
-import configparser
 import glob
 import math
 import os
+from typing import TYPE_CHECKING
 
 from ..errors import SpeedoptError
 from .klipper import KlipperSettings
+
+if TYPE_CHECKING:
+    import configparser
 
 # The keys read, each a KlipperSettings field of the same name.
 PRINTER_KEYS = ("max_velocity", "max_accel", "minimum_cruise_ratio", "max_accel_to_decel", "square_corner_velocity")
@@ -23,6 +26,8 @@ EXTRUDER_KEYS = ("instant_corner_velocity", "max_extrude_only_velocity", "max_ex
 
 
 def _parser() -> configparser.RawConfigParser:
+    import configparser
+
     return configparser.RawConfigParser(inline_comment_prefixes=("#", ";"), comment_prefixes=("#", ";"),
                                         strict=False, delimiters=(":", "="), interpolation=None)
 
@@ -33,6 +38,8 @@ class PrinterConfigError(SpeedoptError):
 
 def _sections(path: str, seen: set[str]) -> list[tuple[str, str, dict[str, str]]]:
     """(file, section, values) of ``path`` and its includes, in the order Klipper reads them."""
+    import configparser  # (imported by a run that reads a printer.cfg only)
+
     real = os.path.realpath(path)
     if real in seen:
         raise PrinterConfigError(f"{path}: includes itself")
