@@ -107,13 +107,15 @@ class SpeedCaps:
         """True when moves of ``feature`` keep the slicer's F as a cap."""
         return bool(self._keep) and feature_key(feature) in self._keep
 
-    def binding(self, m: Move) -> tuple[float, str | None]:
+    def binding(self, m: Move, length: float | None = None) -> tuple[float, str | None]:
         """The path-speed cap of one move (m/s; inf when none applies) and which cap it is
-        (:data:`MAX_SPEED`, :data:`FLOW`, :data:`SLICER_SPEED`; None: none)."""
+        (:data:`MAX_SPEED`, :data:`FLOW`, :data:`SLICER_SPEED`; None: none); ``length``: the
+        move's :func:`tip_length_m` where the caller has it."""
         cap, which = (math.inf, None) if self.max_speed is None else (self.max_speed, MAX_SPEED)
         if m.kind != "extrude" or m.e_delta <= 0:
             return cap, which
-        length = tip_length_m(m)
+        if length is None:
+            length = tip_length_m(m)
         if length <= 0:
             return cap, which
         if self._flow is not None:
@@ -137,8 +139,9 @@ class SpeedCaps:
         cut), so the cap on the path is scaled by that ratio: the written F stays within it."""
         if not self.active:
             return None
-        caps = np.array([self.move_cap(m) for m in moves])
-        original = np.array([tip_length_m(m) for m in moves])  # 0 for A-only moves: no scaling
+        lengths = [tip_length_m(m) for m in moves]  # 0 for A-only moves: no scaling
+        caps = np.array([self.binding(m, length)[0] for m, length in zip(moves, lengths)])
+        original = np.array(lengths)
         blended = intervals[:, 1] - intervals[:, 0]
         with np.errstate(divide="ignore", invalid="ignore"):
             ratio = np.where(original > 0, np.minimum(blended / original, 1.0), 1.0)

@@ -36,8 +36,9 @@ def encoder_for(options: RetimeOptions) -> ChainEncoder | None:
     caps = options.caps
 
     def speed_cap(m: Move) -> tuple[float, float]:
-        cap, which = caps.binding(m)
-        return cap, (tip_length_m(m) if which == FLOW else 0.0)
+        length = tip_length_m(m)
+        cap, which = caps.binding(m, length)
+        return cap, (length if which == FLOW else 0.0)
 
     return ChainEncoder(options.machine, options.limits, options.tolerance, math.radians(options.chord_angle_deg),
                         options.offset, options.printer, speed_cap if caps.active else None)
