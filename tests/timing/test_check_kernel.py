@@ -58,11 +58,11 @@ def lanes(request):
 def test_window_rechecks_of_a_print_are_bit_identical(monkeypatch, lanes):
     """Every window re-check of a re-timed print (the box's first layers and a Cura vase): the
     kernel's LimitCheck equals the numpy one field by field, violations included (the verdicts'
-    vector code and its scalar code)."""
+    vector code and its scalar code; windows one by one and in a span's batches)."""
     from speedopt.retime import retime_gcode
     from speedopt.timing import windows
 
-    original, seen = windows.check_trajectory, []
+    original, batch, seen, batches = windows.check_trajectory, windows.check_windows, [], []
 
     def both(traj, limits, **kwargs):
         got = original(traj, limits, **kwargs)
@@ -77,11 +77,19 @@ def test_window_rechecks_of_a_print_are_bit_identical(monkeypatch, lanes):
         seen.append(got)
         return got
 
+    def batch_and_each(trajs, limits, ns, grids):
+        got = batch(trajs, limits, ns, grids)
+        for traj, n, grid, c in zip(trajs, ns, grids, got, strict=True):
+            assert _same_check(c, both(traj, limits, n_samples=n, grid=grid))
+        batches.append(len(trajs))
+        return got
+
     monkeypatch.setattr(windows, "check_trajectory", both)
+    monkeypatch.setattr(windows, "check_windows", batch_and_each)
     lines = (DATA / "box-20mm.gcode").read_text().splitlines()[:900]
     retime_gcode(lines, file="box-20mm.gcode")
     retime_gcode((DATA / "corpus" / "cura-star-vase.gcode").read_text().splitlines()[:700], file="vase")
-    assert len(seen) > 10
+    assert len(seen) > 10 and max(batches) > 1
 
 
 def _random_case(machine, rng, m: int, per: int):
