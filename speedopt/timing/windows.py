@@ -384,6 +384,9 @@ class _Ahead:
 
     def __init__(self, timing: WindowedTiming, b: float, valid_end: float | None):
         self.timing, self.b, self.valid_end = timing, b, valid_end
+        # how many windows to solve ahead: doubled up to CHECK_BATCH while re-checks pass, 1 after
+        # a failure (a window solved after a failing one is solved again: little work lost)
+        self.depth = min(2, CHECK_BATCH)
         # (arguments, window or None, its exception or None, the counters' increments by its solve)
         self.queue: list[tuple[tuple, Window | None, Exception | None, int, int]] = []
 
@@ -397,7 +400,7 @@ class _Ahead:
 
     def _fill(self, args: tuple) -> None:
         wt = self.timing
-        while len(self.queue) < CHECK_BATCH:
+        while len(self.queue) < self.depth:
             solved, points = wt.windows_solved, wt.grid_points
             try:
                 win = wt._window(*args, defer=True)
@@ -423,6 +426,7 @@ class _Ahead:
             for w, c in zip(todo, checks, strict=True):
                 w.check = c
                 del w._recheck
+            self.depth = min(2 * self.depth, CHECK_BATCH) if all(w.check.ok for w in todo) else 1
         _, win, error, *_ = self.queue.pop(0)
         if error is not None:
             self.drop()
