@@ -29,8 +29,6 @@ and states with the grid's rows split off; the states gathered with their pose r
 peaks between samples, the sampled peaks and the verdicts in one call.  That last call takes
 the four drives as the lanes of vector instructions where the processor has AVX2 (the same
 operations lane by lane: the same values; ``check_lanes(0)`` in the library runs the scalar code).
-Several windows on views of one path (:func:`check_windows`, a span's windows solved ahead)
-share their path, pose and dynamics evaluations: one call each for all of them.
 """
 
 from __future__ import annotations
@@ -38,18 +36,15 @@ from __future__ import annotations
 import ctypes
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 
-from .. import path_kernel
 from ..arrays import clip, column_max, data_address, union
 from ..dynamics import dynamics_for
 from ..errors import InfeasibleError
 from ..kinematics import pose_from_tip
 from ..machine import Limits
 from ..numeric import CKernel, array_pointer
-from ..paths.subpath import END_SIDE, SubPath
 from .grid import CHECK_OFFSET, PathGrid, join_points, refine_by_turning
 from .laws import GridLaw
 from .trajectory import Samples, Trajectory
@@ -86,9 +81,6 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.window_verdicts.argtypes = [i64, i64, i64, lp, dp, dp, dp, dp, dp, dp, dp, dp, i64, dp, dp]
     lib.check_lanes.restype = ctypes.c_int64
     lib.check_lanes.argtypes = [i64]
-    lib.view_positions.restype = ctypes.c_int64
-    lib.view_positions.argtypes = [i64, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
-                                   ctypes.c_void_p, ctypes.c_void_p]
     # A window re-check's calls again, every array passed as its address (c_void_p): a numpy array
     # argument costs about 2 us of conversion, and a window's five calls take some 70 of them;
     # _check_grid_window passes addresses into its own workspaces and of arrays it has checked.
@@ -486,203 +478,6 @@ def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = CHECK_SA
     if on_grid:
         between = interval_peaks(traj, samples, at, law.check_fractions(n_samples), breakpoints)
     return check_samples(traj, samples, limits, tolerance, jerk_samples, between)
-
-
-def check_windows(trajectories: list[Trajectory], limits: Limits, n_samples: list[int],
-                  grids: list[PathGrid | None], tolerance: float = LIMIT_TOLERANCE) -> list[LimitCheck]:
-    """:func:`check_trajectory` of each of several windows (grid laws, without jerk), the same
-    LimitChecks, ``n_samples`` and ``grid`` per window: where the windows are views (SubPath) of
-    one path, their path, pose and dynamics evaluations in one call each for all of them
-    (:func:`_check_grid_windows`)."""
-    lib = KERNEL.load()
-    if lib is not None and len(trajectories) > 1:
-        done = _check_grid_windows(lib, trajectories, limits, n_samples, tolerance, grids)
-        if done is not None:
-            return done
-    return [check_trajectory(traj, limits, n_samples=n, tolerance=tolerance, grid=g)
-            for traj, n, g in zip(trajectories, n_samples, grids, strict=True)]
-
-
-def _views_evaluated(lib: ctypes.CDLL, parent, views: np.ndarray, offsets: np.ndarray, s: np.ndarray,
-                     orders: tuple) -> list[np.ndarray] | None:
-    """``SubPath.evaluate_orders`` of several views of ``parent`` (``views`` (w, 3): s0, length,
-    inside; window w's points ``s[offsets[w]:offsets[w + 1]]``), in one compiled call of the
-    parent's: the same values (the parent's kernel takes each point on its own, and a view's point
-    is the parent's at s0 + s, its derivatives inside the view at its end); None where the parent
-    has no compiled evaluation or an s is NaN."""
-    n = len(s)
-    if n == 0:
-        return None
-    pos, at, ends = np.empty(n), np.empty(n), np.empty(n, dtype=np.int64)
-    ne = lib.view_positions(len(views), data_address(offsets), data_address(s), data_address(views),
-                            data_address(pos), data_address(at), data_address(ends))
-    if ne < 0:
-        return None
-    out = parent._compiled_orders(pos, orders)
-    if out is None:
-        return None
-    if ne and 0 in orders:  # the pose at a view's end itself
-        ends = ends[:ne]
-        pose = parent._compiled_orders(at.take(ends), (0,))
-        if pose is None:
-            return None
-        out[orders.index(0)][ends] = pose[0]
-    return out
-
-
-def _check_grid_windows(lib: ctypes.CDLL, trajectories: list[Trajectory], limits: Limits, n_samples: list[int],
-                        tolerance: float, grids: list[PathGrid | None]) -> list[LimitCheck] | None:
-    """:func:`_check_grid_window` of several windows on views of one path, their two path
-    evaluations, the pose and the dynamics evaluation each one call for all of them (the kernel
-    calls window by window, on their parts of the common arrays): the same LimitChecks.  None
-    where the windows are not such views or the path kernel is off (the caller checks them one
-    by one)."""
-    bounds = [limits.force, limits.power, limits.velocity, limits.acceleration, None]
-    first = trajectories[0]
-    parent, machine = getattr(first.path, "parent", None), first.machine
-    if 0.0 in bounds or parent is None or path_kernel.load() is None:
-        return None
-    for traj in trajectories:
-        if not (isinstance(traj.path, SubPath) and traj.path.parent is parent and traj.machine is machine
-                and isinstance(traj.law, GridLaw) and len(traj.law.dt) > 0):
-            return None
-    fast, address = lib.by_address, data_address
-    nw = len(trajectories)
-    views = np.empty((nw, 3))
-    # the join points and midpoints of every window (check_trajectory's), then their directions
-    wins = []
-    for w, traj in enumerate(trajectories):
-        path = traj.path
-        length = path.length
-        views[w] = (path.s0, length, path.s1 - min(END_SIDE, 0.5 * length))
-        bp = _f64(path.breakpoints())
-        nb = len(bp)
-        room = np.empty(8 * nb)
-        a_room = address(room)
-        na = fast["check_points"](nb, address(bp), float(length), CHECK_OFFSET, a_room, a_room + 32 * nb)
-        if na < 0:
-            b = join_points(path, bp)
-            at_s = _f64(union(b, 0.5 * (b[1:] + b[:-1])) if len(b) > 2 else b)
-        else:
-            at_s = room[:na]
-        wins.append([traj, bp, at_s])
-    counts = [len(x[2]) for x in wins]
-    offsets = np.zeros(nw + 1, dtype=np.int64)
-    np.cumsum(counts, out=offsets[1:])
-    directions = _views_evaluated(lib, parent, views, offsets, np.concatenate([x[2] for x in wins]), (1,))
-    if directions is None:
-        return None
-    directions = _f64(directions[0])
-    a_dir = address(directions)
-    samples_at = []
-    for w, (traj, _, at_s) in enumerate(wins):
-        law, na = traj.law, len(at_s)
-        if na > 1:
-            dots, unit_flat = np.empty(na - 1), np.empty(5 * na - 1)
-            a_uf = address(unit_flat)
-            fast["turn_dots"](na, a_dir + 32 * int(offsets[w]), a_uf, address(dots), a_uf + 32 * na)
-            flat = unit_flat[4 * na:]
-        else:
-            dots, flat = np.zeros(1), np.ones(1)
-        turn = np.arccos(dots)
-        m = len(law.dt)
-        per = max(1, int(np.ceil(n_samples[w] / m)))
-        nc = m * per + 1
-        grid = grids[w]
-        has_grid = grid is not None and grid.tip is not None
-        grid_s = _f64(grid.s) if has_grid else _NO_ROWS[0]
-        law_arrays = [_f64(x) for x in (law.s, law.sd, law.t, law.sdd)]
-        a_law = [address(x) for x in law_arrays]
-        cap = EXTRA_ROOM[0] * na + EXTRA_ROOM[1]
-        for _ in range(2):
-            size = nc + na + cap
-            work = np.empty(2 * (na + cap) + nc + 5 * size + 63)
-            ints = np.empty(size + m + nc + 3, dtype=np.int64)
-            a_w, a_i = address(work), address(ints)
-            o_check, o_times = 2 * (na + cap), 2 * (na + cap) + nc
-            o_i_known = size + m + nc
-            n = fast["window_samples"](na, address(at_s), address(turn), address(flat), float(CHECK_TURN), cap, a_w,
-                                       m, per, *a_law, float(law.duration), a_w + 8 * o_check, a_w + 8 * (na + cap),
-                                       a_w + 8 * o_times, a_i + 8 * (size + m), a_w + 8 * (o_times + size),
-                                       a_w + 8 * (o_times + 2 * size), a_w + 8 * (o_times + 3 * size),
-                                       len(grid_s) if has_grid else -1, address(grid_s), a_i + 8 * size,
-                                       a_i + 8 * o_i_known, a_i, a_w + 8 * (o_times + 4 * size),
-                                       a_i + 8 * (o_i_known + 1))
-            if n != -2:
-                break
-            cap = int(ints[o_i_known + 1])
-        if n < 0:
-            return None  # (numpy's way for this window: all of them one by one, the same values)
-        samples_at.append(SimpleNamespace(m=m, per=per, n=n, known=int(ints[o_i_known]),
-                                          n_others=int(ints[o_i_known + 2]), work=work, ints=ints, size=size,
-                                          o_times=o_times, law_arrays=law_arrays, grid=grid))
-    # the other samples' path and poses, all windows' in one evaluation each
-    others = np.zeros(nw + 1, dtype=np.int64)
-    np.cumsum([x.n_others for x in samples_at], out=others[1:])
-    s_others = np.concatenate([x.work[x.o_times + 4 * x.size:x.o_times + 4 * x.size + x.n_others]
-                               for x in samples_at])
-    evaluated = _views_evaluated(lib, parent, views, others, s_others, (0, 1, 2))
-    if evaluated is None:
-        return None
-    pose = pose_from_tip(machine, evaluated)
-    inputs = [_f64(x) for x in (evaluated[0], *pose)]
-    a_inputs = [address(x) for x in inputs]
-    starts = np.zeros(nw + 1, dtype=np.int64)
-    np.cumsum([x.n for x in samples_at], out=starts[1:])
-    total = int(starts[-1])
-    states = np.empty((4, total, 4))  # tip, pose, pose rate, pose acceleration of every window's samples
-    a_states = address(states)
-    for w, x in enumerate(samples_at):
-        m, n, grid, work, size, o_times = x.m, x.n, x.grid, x.work, x.size, x.o_times
-        if x.known:
-            given = [_f64(x[:m]) for x in (grid.tip, grid.p, grid.dp, grid.ddp)]
-            nr = m
-        else:
-            given, nr = [_NO_ROWS] * 4, 0
-        o, c = 32 * int(others[w]), 32 * int(starts[w])
-        a_w = address(work)
-        fast["window_states"](n, nr, address(x.ints) + 8 * size, *(a + o for a in a_inputs),
-                              *(address(g) for g in given), a_w + 8 * (o_times + 2 * size),
-                              a_w + 8 * (o_times + 3 * size), *(a_states + 32 * total * k + c for k in range(4)))
-    tip, p, pd, pdd = states
-    out = dynamics_for(machine).drives(p, pd, pdd)
-    f, qd, qdd = _f64(out["f"]), _f64(out["qd"]), _f64(out["qdd"])
-    a_f, a_qd, a_qdd = address(f), address(qd), address(qdd)
-    fr = machine.friction
-    rest = NEAR_REST * fr.sign_velocity_scale if fr.coulomb or fr.normal_coefficient else 0.0
-    checks = []
-    for w, part in enumerate(samples_at):
-        m, per, n, work, ints, size, o_times = part.m, part.per, part.n, part.work, part.ints, part.size, part.o_times
-        law_arrays, traj, bp = part.law_arrays, wins[w][0], wins[w][1]
-        x = [0.0, (per // 2) / per, (per - 1) / per] if per >= 3 else [0.0, 0.0, 0.0]
-        o_params = o_times + 5 * size
-        work[o_params:o_params + 11] = [*x, float(rest), float(fr.viscous),
-                                        *(np.nan if v is None else float(v) for v in bounds), 1 + tolerance]
-        a_w, a_i, c = address(work), address(ints), 32 * int(starts[w])
-        if fast["window_verdicts"](n, m, per, a_i + 8 * (size + m), a_w + 8 * o_times, a_f + c, a_qd + c, a_qdd + c,
-                                   a_w + 8 * (o_times + 2 * size), address(law_arrays[0]), address(law_arrays[1]),
-                                   address(bp), len(bp), a_w + 8 * o_params, a_w + 8 * (o_params + 11)) < 0:
-            return None
-        res = work[o_params + 11:o_params + 63]
-        names = (*LIMITS, "jerk") if n > 1 else LIMITS
-        values = res.tolist()
-        over = {name: (res[30 + 4 * i:34 + 4 * i]).nonzero()[0].tolist()
-                for i, name in enumerate(names) if bounds[i] is not None}
-        if any(over.values()):  # the violations' values and places: the separate steps
-            rows = slice(int(starts[w]), int(starts[w + 1]))
-            times, s, sd, sdd = (work[o_times + k * size:o_times + k * size + n] for k in range(4))
-            samples = Samples(t=times, s=s, sd=sd, sdd=sdd, tip=tip[rows], pose=p[rows], pd=pd[rows], pdd=pdd[rows],
-                              q=out["q"][rows], qd=out["qd"][rows], qdd=out["qdd"][rows], f=out["f"][rows])
-            regular = ints[size + m:size + m + m * per + 1]
-            between = interval_peaks(traj, samples, regular, traj.law.check_fractions(n_samples[w]), bp)
-            checks.append(check_samples(traj, samples, replace(limits, jerk=None), tolerance, None, between))
-            continue
-        peaks = res[:20].copy().reshape(5, 4)
-        util = {name: values[25 + i] for i, name in enumerate(names) if bounds[i] is not None}
-        added = {name: values[20 + i] for i, name in enumerate(LIMITS) if per >= 3 and bounds[i] is not None}
-        checks.append(LimitCheck({name: peaks[i] for i, name in enumerate(names)}, util, [], values[50], values[51],
-                                 added))
-    return checks
 
 
 _NO_ROWS = np.zeros((1, 4))  # (the grid's tables where a window has none: never read)

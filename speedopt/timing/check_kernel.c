@@ -664,30 +664,3 @@ int64_t check_points(int64_t nb, const double *bp, double length, double offset,
     for (int64_t k = 0; k + 1 < np_; k++) mids[k] = 0.5 * (jp[k + 1] + jp[k]);
     return merge_unique(jp, np_, mids, np_ - 1, out);
 }
-
-/* The positions at which the parent of several SubPath views evaluates their points (a batch of
- * windows' re-checks: SubPath.evaluate_orders' view, point by point as path_kernel.c's
- * path_evaluate takes it): window w has the points s[offsets[w]:offsets[w + 1]] and the view
- * views[3 w:3 w + 3] = (s0, length, inside).  pos: where the derivatives are taken (inside at a
- * view's end, where it has a length), at: where the pose is (s0 + s clipped to [0, length]);
- * ends (room for n): the indices where the two differ.  Returns their number, or -1 for a NaN s
- * (path_evaluate declines those: the caller evaluates window by window). */
-int64_t view_positions(int64_t nw, const int64_t *offsets, const double *s, const double *views, double *pos,
-                       double *at, int64_t *ends) {
-    int64_t ne = 0;
-    for (int64_t w = 0; w < nw; w++) {
-        double s0 = views[3 * w], len = views[3 * w + 1], inside = views[3 * w + 2];
-        for (int64_t k = offsets[w]; k < offsets[w + 1]; k++) {
-            if (s[k] != s[k]) return -1;
-            double x = np_clip(s[k], 0.0, len), a = s0 + x;
-            at[k] = a;
-            if (len > 0 && x >= len) {
-                pos[k] = inside;
-                ends[ne++] = k;
-            } else {
-                pos[k] = a;
-            }
-        }
-    }
-    return ne;
-}

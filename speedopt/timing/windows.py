@@ -16,10 +16,7 @@ constrains each interval's end with the geometry ending there).  Limits are solv
 ``margin`` of their value; every kept window is re-checked with the exact inverse dynamics
 (:func:`~speedopt.timing.check.check_trajectory`), and a window whose re-check finds an
 overshoot between grid points is re-solved with the overshooting limits tightened by the
-overshoot.  A span solves up to CHECK_BATCH windows ahead of their re-checks, on the assumption
-that each passes, and re-checks them as one batch (:func:`~speedopt.timing.check.check_windows`);
-where one fails, it is repaired as above and the windows solved after it are solved again from
-its new end: the same windows as re-checked one by one.
+overshoot.
 
 Units SI: m, s, m/s.
 """
@@ -37,7 +34,7 @@ from ..errors import InfeasibleError, TimingError
 from ..machine import Limits, Machine
 from ..paths.base import ToolPath
 from ..paths.subpath import SubPath
-from .check import LimitCheck, check_trajectory, check_windows, tightened
+from .check import LimitCheck, check_trajectory, tightened
 from .grid import GRID_RESOLUTION, SPEED_CAP, PathGrid, make_grid
 from .laws import GridLaw
 from .statics import assert_reachable
@@ -52,7 +49,6 @@ TIGHTENING = 0.995  # an exceeded limit is re-solved at 0.5 % below limit / over
 # later check may find a little more than this one measured
 KEEP_SLACK = 0.3  # the kept part ends at the slowest grid point in its last 30 %
 FALLBACK_SPEEDS = (0.9, 0.6)  # entry-speed reductions tried before a stop
-CHECK_BATCH = 8  # windows solved ahead of their re-checks, which then run as one batch
 
 
 @dataclass(frozen=True)
@@ -221,10 +217,9 @@ class WindowedTiming:
         return np.where(np.isfinite(cap), cap**2, np.inf)
 
     def _kept(self, s0: float, s_local: np.ndarray, sd: np.ndarray, k: int, t_start: float,
-              info: dict, grid: PathGrid | None = None, defer: bool = False) -> Window:
+              info: dict, grid: PathGrid | None = None) -> Window:
         """The solved grid's first k intervals as a window, re-checked (at the grid points on the
-        path and poses ``grid``, the solve's own evaluation of them, where given); with ``defer``
-        not re-checked yet (``check`` None, ``_recheck`` its arguments: see :meth:`span`)."""
+        path and poses ``grid``, the solve's own evaluation of them, where given)."""
         s_local, sd = s_local[:k + 1], sd[:k + 1]
         if self._bp_sorted:
             sub = _KeptPath(self.path, s0, s0 + float(s_local[-1]), self._bp)
@@ -237,30 +232,16 @@ class WindowedTiming:
             raise TimingError(f"topp: no motion possible near {place} ({exc})", None, None, place) from None
         traj = Trajectory(sub, self.machine, law, method="topp-windows")
         n = max(2, self.settings.check_per_interval * (len(s_local) - 1))
-        check = None if defer else check_trajectory(traj, self.limits, n_samples=n, grid=grid)
-        win = Window(s0, s0 + float(s_local[-1]), s0 + s_local, sd, t_start, traj, check, dict(info), self.offset)
-        if defer:
-            win._recheck = (n, grid)
-        return win
+        check = check_trajectory(traj, self.limits, n_samples=n, grid=grid)
+        return Window(s0, s0 + float(s_local[-1]), s0 + s_local, sd, t_start, traj, check, dict(info), self.offset)
 
     def _window(self, s0: float, s_far: float, s_keep: float | None, sd_start: float, sd_end: float,
-                t_start: float, *, first: Window | None = None, defer: bool = False, **info) -> Window:
+                t_start: float, **info) -> Window:
         """Solve [s0, s_far] from sd_start to sd_end and keep [s0, s_k] (all if s_keep is None),
         re-checked; s_k is the slowest grid point in the last KEEP_SLACK of the kept length
-        before s_keep (a corner, where the next window's entry is least sensitive).
-
-        ``defer``: only the first solve, not re-checked (:meth:`span` re-checks such windows in
-        batches); ``first``: that solve, re-checked since, from which the repairs go on."""
+        before s_keep (a corner, where the next window's entry is least sensitive)."""
         limits = self.solve_limits
         for attempt in range(REPAIRS + 1):
-            if attempt == 0 and first is not None:
-                win = first
-                if not win.check.ok:
-                    if REPAIRS == 0:
-                        raise win.check.error("topp-windows", "window")
-                    limits = tightened(limits, win.check, TIGHTENING)
-                    continue
-                return win
             grid, sd, sinfo = self._solve(s0, s_far, sd_start, sd_end, limits, s_keep)
             s = grid.s
             if s_keep is None:
@@ -269,9 +250,7 @@ class WindowedTiming:
                 hi = int(clip(s.searchsorted(s_keep - s0), 1, len(s) - 2))
                 lo = int(clip(s.searchsorted((s_keep - s0) * (1 - KEEP_SLACK)), 1, hi))
                 k = lo + int(np.argmin(sd[lo:hi + 1]))
-            win = self._kept(s0, s, sd, k, t_start, {**sinfo, **info, "repairs": attempt}, grid, defer)
-            if defer:
-                return win
+            win = self._kept(s0, s, sd, k, t_start, {**sinfo, **info, "repairs": attempt}, grid)
             if win.check.ok:
                 return win
             if attempt == REPAIRS:
@@ -299,17 +278,15 @@ class WindowedTiming:
                 yield pending
             return None
         s_a = a
-        ahead = _Ahead(self, b, valid_end)
         while True:
             s_far = min(s_a + st.window + st.lookahead, b)
             last = s_far >= b - MIN_LENGTH
             if valid_end is not None and (s_far > valid_end or last):
-                ahead.drop()
                 if pending is None and carry is not None:
                     return carry  # no progress on this part: hand the same state on
                 return Carry(owner, pending, s_a + self.offset, v, t)
             try:
-                win = ahead.window((s_a, b if last else s_far, None if last else s_a + st.window, v, 0.0, t))
+                win = self._window(s_a, b if last else s_far, None if last else s_a + st.window, v, 0.0, t)
             except InfeasibleError:
                 if pending is None or v == 0.0:
                     raise
@@ -358,82 +335,8 @@ class WindowedTiming:
         self.carry = result
         return result
 
-    def _next_args(self, win: Window, b: float, valid_end: float | None) -> tuple | None:
-        """The arguments :meth:`span` gives :meth:`_window` after ``win`` (None where it stops
-        there: the span's end, or an open span's valid end)."""
-        st = self.settings
-        s_a = win.s1
-        s_far = min(s_a + st.window + st.lookahead, b)
-        last = s_far >= b - MIN_LENGTH
-        if valid_end is not None and (s_far > valid_end or last):
-            return None
-        return (s_a, b if last else s_far, None if last else s_a + st.window, float(win.sd[-1]), 0.0,
-                win.t_start + win.duration)
-
-
-class _Ahead:
-    """The windows of one span solved ahead, on the assumption that each passes its re-check, so
-    that their re-checks run in one batch (:func:`~speedopt.timing.check.check_windows`).
-
-    :meth:`window` gives what ``timing._window(*args)`` gives (the same window, or the same
-    exception): the next window solved ahead where it was solved from exactly ``args``, its
-    re-check from the batch, the repairs as ``_window`` makes them where it fails; the windows
-    solved after a window that is repaired (or after the span's state changes otherwise) are
-    dropped, and the timing's counters forget their solves.
-    """
-
-    def __init__(self, timing: WindowedTiming, b: float, valid_end: float | None):
-        self.timing, self.b, self.valid_end = timing, b, valid_end
-        # how many windows to solve ahead: doubled up to CHECK_BATCH while re-checks pass, 1 after
-        # a failure (a window solved after a failing one is solved again: little work lost)
-        self.depth = min(2, CHECK_BATCH)
-        # (arguments, window or None, its exception or None, the counters' increments by its solve)
-        self.queue: list[tuple[tuple, Window | None, Exception | None, int, int]] = []
-
-    def drop(self) -> None:
-        """Forget the windows solved ahead (their solves leave the counters)."""
-        wt = self.timing
-        for *_, solved, points in self.queue:
-            wt.windows_solved -= solved
-            wt.grid_points -= points
-        self.queue.clear()
-
-    def _fill(self, args: tuple) -> None:
-        wt = self.timing
-        while len(self.queue) < self.depth:
-            solved, points = wt.windows_solved, wt.grid_points
-            try:
-                win = wt._window(*args, defer=True)
-            except Exception as exc:  # raised again when (and if) the span gets there
-                self.queue.append((args, None, exc, wt.windows_solved - solved, wt.grid_points - points))
-                return
-            self.queue.append((args, win, None, wt.windows_solved - solved, wt.grid_points - points))
-            if args[2] is None:  # (the span's last window)
-                return
-            args = wt._next_args(win, self.b, self.valid_end)
-            if args is None:
-                return
-
-    def window(self, args: tuple) -> Window:
-        wt = self.timing
-        if not self.queue or self.queue[0][0] != args:
-            self.drop()
-            self._fill(args)
-        todo = [item[1] for item in self.queue if item[1] is not None and item[1].check is None]
-        if todo:
-            checks = check_windows([w.trajectory for w in todo], wt.limits, [w._recheck[0] for w in todo],
-                                   [w._recheck[1] for w in todo])
-            for w, c in zip(todo, checks, strict=True):
-                w.check = c
-                del w._recheck
-            self.depth = min(2 * self.depth, CHECK_BATCH) if all(w.check.ok for w in todo) else 1
-        _, win, error, *_ = self.queue.pop(0)
-        if error is not None:
-            self.drop()
-            raise error
-        if not win.check.ok:
-            self.drop()  # (solved from this window's end: no longer the span's)
-        return wt._window(*args, first=win)
+    # Old names ("piece" now means a stretch of one move written with one F; see the naming note
+    # in speedopt.timing), kept until speedopt.retime calls span() and spans().
 
 
 @dataclass

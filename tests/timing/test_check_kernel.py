@@ -58,11 +58,11 @@ def lanes(request):
 def test_window_rechecks_of_a_print_are_bit_identical(monkeypatch, lanes):
     """Every window re-check of a re-timed print (the box's first layers and a Cura vase): the
     kernel's LimitCheck equals the numpy one field by field, violations included (the verdicts'
-    vector code and its scalar code; windows one by one and in a span's batches)."""
+    vector code and its scalar code)."""
     from speedopt.retime import retime_gcode
     from speedopt.timing import windows
 
-    original, batch, seen, batches = windows.check_trajectory, windows.check_windows, [], []
+    original, seen = windows.check_trajectory, []
 
     def both(traj, limits, **kwargs):
         got = original(traj, limits, **kwargs)
@@ -77,19 +77,11 @@ def test_window_rechecks_of_a_print_are_bit_identical(monkeypatch, lanes):
         seen.append(got)
         return got
 
-    def batch_and_each(trajs, limits, ns, grids):
-        got = batch(trajs, limits, ns, grids)
-        for traj, n, grid, c in zip(trajs, ns, grids, got, strict=True):
-            assert _same_check(c, both(traj, limits, n_samples=n, grid=grid))
-        batches.append(len(trajs))
-        return got
-
     monkeypatch.setattr(windows, "check_trajectory", both)
-    monkeypatch.setattr(windows, "check_windows", batch_and_each)
     lines = (DATA / "box-20mm.gcode").read_text().splitlines()[:900]
     retime_gcode(lines, file="box-20mm.gcode")
     retime_gcode((DATA / "corpus" / "cura-star-vase.gcode").read_text().splitlines()[:700], file="vase")
-    assert len(seen) > 10 and max(batches) > 1
+    assert len(seen) > 10
 
 
 def _random_case(machine, rng, m: int, per: int):
@@ -264,41 +256,3 @@ def test_check_points_are_join_points_and_midpoints():
         assert n == len(want) and out[:n].tobytes() == want.tobytes()
     for bad in (b[::-1].copy(), np.array([0.0, np.nan, length])):
         assert lib.check_points(len(bad), bad, length, CHECK_OFFSET, out, np.empty(4 * len(bad))) == -1
-
-
-@pytest.mark.parametrize("seed", range(3))
-def test_window_batches_are_checked_as_one_by_one(machine, monkeypatch, seed, lanes):
-    """check_windows on several views of one path (their path, pose and dynamics evaluations in
-    one call each: _check_grid_windows) gives check_trajectory's LimitCheck for each, field by
-    field: the solve's grid given or not, limits met and exceeded, a view's end at the path's."""
-    from speedopt.paths.subpath import SubPath
-    from speedopt.timing import default_limits
-    from speedopt.timing.grid import make_grid, path_grid
-
-    rng = np.random.default_rng(10 + seed)
-    parent = _blended(rng, 12)
-    cuts = np.sort(rng.uniform(0.0, parent.length, 5))
-    cuts = np.concatenate([[0.0], cuts, [parent.length]])
-    trajs, grids, ns = [], [], []
-    for k, (a, b) in enumerate(zip(cuts[:-1], cuts[1:], strict=True)):
-        view = SubPath(parent, float(a), float(b))
-        s = make_grid(view, 10 + 7 * k)
-        sd = rng.uniform(0.01, 0.15, len(s))
-        if k == 0:
-            sd[0] = 0.0
-        trajs.append(Trajectory(view, machine, GridLaw(s, sd, "random")))
-        grids.append(path_grid(view, machine, s) if k % 3 != 1 else None)
-        ns.append((1 + k % 4) * (len(s) - 1))
-    limits = default_limits(machine)
-    high = Limits(**{k: None if v is None else 1e4 * v for k, v in limits.as_dict().items()})
-    low = Limits(**{k: None if v is None else 0.3 * v for k, v in limits.as_dict().items()})
-    called, seen = [], []
-    original = check._check_grid_windows
-    monkeypatch.setattr(check, "_check_grid_windows", lambda *a: called.append(1) or original(*a))
-    for lim in (high, limits, low):
-        got = check.check_windows(trajs, lim, ns, grids)
-        want = [check.check_trajectory(t, lim, n_samples=n, grid=g) for t, n, g in zip(trajs, ns, grids, strict=True)]
-        assert all(_same_check(a, b) for a, b in zip(got, want, strict=True))
-        seen += got
-    assert called and any(c.violations for c in seen) and not all(c.violations for c in seen)
-    assert original(check.KERNEL.load(), trajs, limits, ns, check.LIMIT_TOLERANCE, grids) is not None
