@@ -14,6 +14,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import textwrap
 import warnings
 from pathlib import Path
@@ -246,29 +247,34 @@ def test_ctrl_c_while_running_is_one_line(capsys, monkeypatch):
     assert code == 130 and lines == ["speedopt trajectory: interrupted"]
 
 
-def test_ctrl_c_while_modules_load_is_one_line():
-    """SIGINT delivered while CasADi is being imported (the first ~2 s of every command): exit 130, one line.
+@pytest.mark.parametrize(("module", "line"), [("numpy", "speedopt: interrupted"),
+                                              ("casadi", "speedopt optimise-duration: interrupted")])
+def test_ctrl_c_while_modules_load_is_one_line(module, line):
+    """SIGINT delivered while a heavy module is being imported: exit 130, one line.  numpy loads
+    with the command's module (before the command runs); CasADi where the command first builds
+    the machine's Functions (a run that finds them compiled never imports it).
 
-    The child sends itself SIGINT from an import hook the moment casadi is imported, so the signal
-    lands inside the real import of the heavy modules, deterministically.
+    The child sends itself SIGINT from an import hook the moment the module is imported, so the
+    signal lands inside the real import, deterministically (a fresh cache makes the command build).
     """
-    child = textwrap.dedent("""
+    child = textwrap.dedent(f"""
         import os, signal, sys
 
-        class InterruptOnCasadi:
+        class InterruptOn:
             def find_spec(self, name, path=None, target=None):
-                if name == "casadi":
+                if name == {module!r}:
                     os.kill(os.getpid(), signal.SIGINT)
                 return None
 
-        sys.meta_path.insert(0, InterruptOnCasadi())
+        sys.meta_path.insert(0, InterruptOn())
         from speedopt.cli import main
         sys.exit(main(["optimise-duration"]))
     """)
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    res = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True, timeout=120, env=env)
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, "PYTHONPATH": str(REPO), "SPEEDOPT_CACHE": cache}
+        res = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True, timeout=120, env=env)
     assert res.returncode == 130, res.stderr
-    assert res.stderr.splitlines() == ["speedopt: interrupted"]
+    assert res.stderr.splitlines() == [line]
     assert res.stdout == ""
 
 
