@@ -174,17 +174,27 @@ def _m204_words(code: str) -> dict[str, float]:
     return {k.upper(): float(v) for k, v in _WORD.findall(code.split(None, 1)[1] if " " in code.strip() else "")}
 
 
+@functools.lru_cache(maxsize=1024)
+def _m204_accel(text: str) -> float | None:
+    """The acceleration (mm/s^2) an M204 line sets (``S``, else the least of ``P`` and ``T``), or
+    None if it sets none: per distinct line text, as the written files repeat a few of them."""
+    words = _m204_words(split_comment(text)[0])
+    if words.get("S", 0) > 0:
+        return words["S"]
+    if words.get("P", 0) > 0 and words.get("T", 0) > 0:
+        return min(words["P"], words["T"])
+    return None
+
+
 def apply_command(state: _ToolheadState, item: Passthrough) -> bool:
     """Apply a pass-through command to the toolhead state; True if it flushes the queue."""
     name = (item.command or "").upper()
-    code, _ = split_comment(item.text)
     if name == "M204":
-        words = _m204_words(code)
-        if words.get("S", 0) > 0:
-            state.max_accel = words["S"]
-        elif words.get("P", 0) > 0 and words.get("T", 0) > 0:
-            state.max_accel = min(words["P"], words["T"])
+        accel = _m204_accel(item.text)
+        if accel is not None:
+            state.max_accel = accel
         return False
+    code, _ = split_comment(item.text)
     if name == "SET_VELOCITY_LIMIT":
         p = _extended_params(code)
         if p.get("VELOCITY", 0) > 0:
@@ -223,7 +233,8 @@ def _arc_points(m: Move) -> list[tuple[float, float, float, float, float]]:
     return pts
 
 
-ROW_BLOCK = 4096  # planner rows gathered as tuples before they become arrays (bounds that memory)
+ROW_BLOCK = 4096  # planner rows gathered as Python floats before they become arrays (bounds that memory)
+ROW_WIDTH = 17  # numbers per planner row (see moves_from_items)
 
 
 def moves_from_items(items: Iterable[Item], settings: KlipperSettings | None = None,
@@ -240,21 +251,18 @@ def moves_from_items(items: Iterable[Item], settings: KlipperSettings | None = N
                         settings.max_accel_to_decel if settings.max_accel_to_decel is not None
                         else 0.5 * settings.max_accel)
     legacy = settings.lookahead == "legacy"
-    # Per row: X Y Z E at both ends, A at both ends and F / 60 (11 floats); the toolhead's values
-    # when it was queued (one tuple shared by the rows between two commands); stop; G-code line.
-    rows: list[tuple] = []
-    toolhead: list[tuple[float, float, float, float]] = []
-    stops: list[bool] = []
-    lines: list[int] = []
-    blocks: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # rows as arrays, ROW_BLOCK at a time
+    # Per row, one after another in one flat list: X Y Z E at both ends, A at both ends and F / 60,
+    # the toolhead's values when it was queued (max velocity, accel, junction deviation,
+    # smoothing accel), stop (0 / 1) and G-code line: ROW_WIDTH numbers (a flat list of floats
+    # becomes an array several times faster than rows of tuples, and holds ~3x less meanwhile).
+    flat: list = []
+    extend = flat.extend
+    blocks: list[np.ndarray] = []  # rows as arrays, ROW_BLOCK at a time
+    block_size = ROW_BLOCK * ROW_WIDTH
 
-    def close_block() -> None:  # (a row as tuples holds ~20 Python objects: ~10x its floats as an array)
-        blocks.append((np.hstack([np.array(rows, dtype=float), np.array(toolhead, dtype=float)]),
-                       np.array(stops, dtype=bool), np.array(lines, dtype=int)))
-        rows.clear()
-        toolhead.clear()
-        stops.clear()
-        lines.clear()
+    def close_block() -> None:
+        blocks.append(np.array(flat, dtype=float).reshape(-1, ROW_WIDTH))
+        flat.clear()
 
     e = 0.0
     px = py = pz = 0.0
@@ -262,11 +270,20 @@ def moves_from_items(items: Iterable[Item], settings: KlipperSettings | None = N
     last_end = None  # the last move's end, which the reader hands on as the next move's start
     stop = True
     now = None  # the toolhead's values for the next move; None after a command that may change them
+    by_accel: dict[float, tuple] = {}  # the toolhead's values per accel while only M204 changes it
     for item in items:
         if isinstance(item, Passthrough):
-            if item.command:
-                stop = apply_command(st, item) or stop
-                now = None
+            command = item.command
+            if command:
+                if command == "M204":  # (the commonest command of a written file, thousands of times)
+                    accel = _m204_accel(item.text)
+                    if accel is not None:
+                        st.max_accel = accel
+                    now = by_accel.get(st.max_accel)
+                else:
+                    stop = apply_command(st, item) or stop
+                    now = None
+                    by_accel.clear()
             continue
         start = item.start
         if start is not last_end or not known:  # (the last move's own end: the toolhead is there, to rounding)
@@ -276,42 +293,40 @@ def moves_from_items(items: Iterable[Item], settings: KlipperSettings | None = N
                 known = True
         end = last_end = item.end
         if now is None:
-            now = (st.max_velocity, st.max_accel, st.junction_deviation(), st.smoothing_accel(legacy))
+            now = by_accel[st.max_accel] = (st.max_velocity, st.max_accel, st.junction_deviation(),
+                                            st.smoothing_accel(legacy))
         feed = item.feed
         speed = (feed if feed is not None else default_feed) / 60.0
         if item.arc is not None:
             e0, th0 = e, item.theta_start
             for x, y, z, f, th in _arc_points(item):
                 e1 = e0 + f * item.e_delta
-                rows.append((px, py, pz, e, x, y, z, e1, th0, th, speed))
-                toolhead.append(now)
-                stops.append(stop)
-                lines.append(item.line)
+                extend((px, py, pz, e, x, y, z, e1, th0, th, speed))
+                extend(now)
+                extend((stop, item.line))
                 px, py, pz, e, th0, stop = x, y, z, e1, th, False
-            if len(rows) >= ROW_BLOCK:
+            if len(flat) >= block_size:
                 close_block()
             continue
         ex, ey, ez = end[0] * 1e3, end[1] * 1e3, end[2] * 1e3
         e1 = e + item.e_delta
         if ex == px and ey == py and ez == pz and e1 == e:
             continue  # F-only or A-only: no motion Klipper would queue
-        rows.append((px, py, pz, e, ex, ey, ez, e1, item.theta_start, item.theta_end, speed))
-        toolhead.append(now)
-        stops.append(stop)
-        lines.append(item.line)
+        extend((px, py, pz, e, ex, ey, ez, e1, item.theta_start, item.theta_end, speed))
+        extend(now)
+        extend((stop, item.line))
         px, py, pz, e, stop = ex, ey, ez, e1, False
-        if len(rows) >= ROW_BLOCK:
+        if len(flat) >= block_size:
             close_block()
-    if rows:
+    if flat:
         close_block()
     if not blocks:
         z = np.zeros((0, 4))
         return MoveTable(z, z.copy(), np.zeros((0, 2)), *(np.zeros(0) for _ in range(5)),
                          np.zeros(0, bool), np.zeros(0, int), settings)
-    a = blocks[0][0] if len(blocks) == 1 else np.concatenate([b[0] for b in blocks])
-    stop_before, line = (np.concatenate([b[k] for b in blocks]) for k in (1, 2))
+    a = blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
     return MoveTable(a[:, 0:4], a[:, 4:8], a[:, 8:10], a[:, 10], a[:, 11], a[:, 12], a[:, 13], a[:, 14],
-                     stop_before, line, settings)
+                     a[:, 15] != 0.0, a[:, 16].astype(int), settings)
 
 
 @dataclass

@@ -174,3 +174,40 @@ def test_compiled_sampling_is_the_numpy_sampling(monkeypatch, chunk):
             assert a.shape == b.shape and np.array_equal(a, b) and np.array_equal(np.signbit(a), np.signbit(b))
     assert np.ptp(np.concatenate([t[0][:, 3] for t, _ in compiled])) > 0  # A turned
     assert fast.as_json() == replay.replay_plan(p, opts.machine, opts.limits, offset).as_json()
+
+
+@pytest.mark.parametrize("lookahead", ["current", "legacy"])
+def test_table_toolhead_values_follow_the_commands_row_by_row(lookahead):
+    """moves_from_items reads M204 lines by their acceleration and reuses the toolhead's values
+    per acceleration until another command may change them: every row still has the values
+    apply_command's state gives when its move is queued, through M204 S, P/T, none, lower case
+    and comments, between SET_VELOCITY_LIMIT changes and flushes."""
+    from speedopt.firmware.klipper import _ToolheadState, apply_command
+    from speedopt.gcode.reader import Passthrough
+
+    accels = ["M204 S2500", "M204 S4000 ; fast", "M204 P3000 T2000", "M204", "m204 S1200", "M204 S2500"]
+    lines = ["G21", "G90", "M83", "G1 X0 Y0 Z0.3 F6000"]
+    for i in range(48):
+        lines.append(accels[i % len(accels)])
+        if i % 11 == 5:
+            lines.append(f"SET_VELOCITY_LIMIT VELOCITY={300 + i} SQUARE_CORNER_VELOCITY={3 + i % 4} "
+                         f"MINIMUM_CRUISE_RATIO=0.{i % 7} ACCEL_TO_DECEL={900 + 10 * i}")
+        if i % 13 == 7:
+            lines.append("G4 P10")
+        lines.append(f"G1 X{(i % 5) * 3.5} Y{(i % 3) * 4.25} E0.1")
+    settings = KlipperSettings(lookahead=lookahead, max_accel=3000)
+    items = list(parse_gcode(lines, "t.gcode"))
+    table = moves_from_items(items, settings)
+    st = _ToolheadState(settings.max_velocity, settings.max_accel, settings.square_corner_velocity,
+                        settings.minimum_cruise_ratio, 0.5 * settings.max_accel)
+    expected = []
+    for item in items:
+        if isinstance(item, Passthrough):
+            if item.command:
+                apply_command(st, item)
+        elif item.start != item.end or item.e_delta != 0:  # (no arcs here: one row per such move)
+            expected.append((st.max_velocity, st.max_accel, st.junction_deviation(),
+                             st.smoothing_accel(lookahead == "legacy")))
+    got = np.column_stack([table.max_velocity, table.accel, table.junction_deviation, table.smoothing_accel])
+    assert len(set(table.accel.tolist())) >= 4 and len(set(table.max_velocity.tolist())) >= 4
+    np.testing.assert_array_equal(got, np.array(expected))
