@@ -17,11 +17,13 @@ Units SI: m, s, m/s, m/s^2, m/s^3.
 
 from __future__ import annotations
 
+import ctypes
 import math
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from functools import cached_property
+from pathlib import Path
 
 import numpy as np
 import ruckig
@@ -32,6 +34,7 @@ from ..dynamics.friction import NORMAL_EPS
 from ..errors import InfeasibleError, TimingError
 from ..kinematics import _rot_yz, kinematics_for, pose_from_tip
 from ..machine import Extruder, Limits, Machine
+from ..numeric import CKernel, array_pointer
 from ..paths.base import ROTATION_RADIUS, ToolPath
 from ..paths.blend import LINE, SegmentPath
 from .check import LimitCheck, beyond, check_samples, jerk_by_differences, limit_magnitudes
@@ -48,6 +51,27 @@ BISECTION_TOL = 2e-3  # relative width of the final bracket on lam
 BACKOFF, BACKOFFS = 0.99, 6  # lam is reduced by this factor if the final re-check fails
 NARROW_AT = (3, 6)  # bisection steps after which the samples that may bind are found again, under each travel's hi
 MIN_SCALE = 1e-4  # smallest lam tried: a travel slower than this fraction of the drive-limit profile is infeasible
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    dp, lp, bp = array_pointer(np.float64), array_pointer(np.int64), array_pointer(np.uint8)
+    d, n = ctypes.c_double, ctypes.c_long
+    lib.travel_prune.restype = None
+    lib.travel_prune.argtypes = [n, *[dp] * 6, lp, *[d] * 3, d, d, d, n, lp, lp, bp]
+    lib.travel_advance.restype = ctypes.c_long
+    lib.travel_advance.argtypes = [n, *[dp] * 6, lp, *[dp] * 3, *[d] * 8, *[d] * 5, n, lp, lp, bp, lp, dp, dp, dp,
+                                   lp, lp, lp, dp, dp, dp, lp]
+
+
+KERNEL = CKernel(Path(__file__).with_name("travel_kernel.c"), "travel_kernel", "SPEEDOPT_TRAVEL_KERNEL", _declare,
+                 "numpy bisects the travels' scales")
+
+
+def travel_kernel() -> ctypes.CDLL | None:
+    """The compiled bisections (``travel_kernel.c``), or None: no C compiler,
+    ``SPEEDOPT_TRAVEL_KERNEL=0``, or a numpy whose tanh is not exactly +-1 from TANH_ONE on (then
+    :meth:`_ScaledProfiles.largest_scales` bisects in numpy)."""
+    return KERNEL.load() if _TANH_SATURATES else None
 
 
 class RuckigLaw(TimeLaw):
@@ -727,7 +751,63 @@ class _ScaledProfiles:
 
     def largest_scales(self, limits: Limits, places: Sequence[str]) -> np.ndarray:
         """:meth:`_ScaledProfile.largest_scale` of every travel, the bisections stepped together
-        (a travel done early keeps its result; the error is the first infeasible travel's)."""
+        (a travel done early keeps its result; the error is the first infeasible travel's): in
+        the compiled kernel if there is one (:meth:`_compiled_scales`), else in numpy."""
+        lib = travel_kernel()
+        if lib is not None:
+            lo, failed = self._compiled_scales(lib, limits)
+        else:
+            lo, failed = self._numpy_scales(limits)
+        if failed:
+            i = min(failed)
+            limit, drive = self.one(i).failing(failed[i], limits) or (None, None)
+            which = f"the {limit} limit" + (f" of drive {drive}" if drive else "") if limit else "the limits"
+            raise InfeasibleError(f"travel: {which} cannot be met at any speed at {places[i]} (even {MIN_SCALE:g} of "
+                                  "the drive-limit profile fails)", limit, drive, places[i])
+        return lo
+
+    def _compiled_scales(self, lib: ctypes.CDLL, limits: Limits) -> tuple[np.ndarray, dict[int, float]]:
+        """:meth:`_numpy_scales` in ``travel_kernel.c``: every travel's candidates in turn, each
+        judged on the samples that may bind at it (``kept``'s bound, narrowed after a travel's
+        third and sixth candidates as NARROW_AT), with ok's operations; numpy computes the tanh
+        of the arguments that are not saturated, one call per step of all the bisections."""
+        n = len(self.edges) - 1
+        fr = self.fr
+        which = sum(bit for bit, bound in zip((1, 2, 4, 8, 16), (limits.force, limits.power, limits.velocity,
+                                                                   limits.acceleration, limits.jerk), strict=True)
+                    if bound is not None)
+        bounds = [float(b) if b is not None else 0.0 for b in (limits.force, limits.power, limits.velocity,
+                                                               limits.acceleration, limits.jerk)]
+        a, b, c = self.n2
+        samples = [np.ascontiguousarray(x, dtype=float) for x in (self.rigid0, self.rigid_step, a, b, c, self.qd1)]
+        edges = np.ascontiguousarray(self.edges, dtype=np.int64)
+        size = int(edges[-1])
+        rows, kept, finite = np.empty(size, dtype=np.int64), np.empty(n, dtype=np.int64), np.empty(n, dtype=np.uint8)
+        friction = (float(fr.coulomb), float(fr.normal_coefficient), float(fr.viscous))
+        if which & 3:
+            lib.travel_prune(n, *samples, edges, *friction, NORMAL_EPS**2, bounds[0], bounds[1], which, rows, kept,
+                             finite)
+        else:
+            kept[:] = 0
+        peaks = [np.ascontiguousarray(x, dtype=float) for x in (self.qd_peak, self.qdd_peak, self.jerk1)]
+        stage, pending, tstart, steps = (np.zeros(n, dtype=np.int64) for _ in range(4))
+        lo, hi, lam, failed_hi = np.zeros(n), np.ones(n), np.zeros(n), np.zeros(n)
+        xbuf, tbuf = np.empty(4 * size), np.empty(4 * size)
+        out = np.zeros(1, dtype=np.int64)
+        constants = (*friction, float(fr.sign_velocity_scale), NORMAL_EPS**2, TANH_ONE, BISECTION_TOL, MIN_SCALE,
+                     *bounds, which)
+        state = (rows, kept, finite, stage, lo, hi, lam, pending, tstart, steps, failed_hi, xbuf, tbuf, out)
+        while True:
+            count = lib.travel_advance(n, *samples, edges, *peaks, *constants, *state)
+            if not out[0]:
+                break
+            if count:
+                np.tanh(xbuf[:count], out=tbuf[:count])
+        return lo, {int(i): float(failed_hi[i]) for i in (stage == 4).nonzero()[0]}
+
+    def _numpy_scales(self, limits: Limits) -> tuple[np.ndarray, dict[int, float]]:
+        """The bisections stepped together in numpy: every travel's result (lo) and the scale
+        (hi) at which each infeasible travel gave up."""
         n = len(self.edges) - 1
         lo, hi = np.zeros(n), np.ones(n)
         stage = np.where(self.ok(np.ones(n), limits), 3, 1)  # 1: halving hi, 2: bisecting, 3: done
@@ -763,13 +843,7 @@ class _ScaledProfiles:
             stage[found] = 2
             up, down = bisect & good, bisect & ~good
             lo[up], hi[down] = lam[up], lam[down]
-        if failed:
-            i = min(failed)
-            limit, drive = self.one(i).failing(failed[i], limits) or (None, None)
-            which = f"the {limit} limit" + (f" of drive {drive}" if drive else "") if limit else "the limits"
-            raise InfeasibleError(f"travel: {which} cannot be met at any speed at {places[i]} (even {MIN_SCALE:g} of "
-                                  "the drive-limit profile fails)", limit, drive, places[i])
-        return lo
+        return lo, failed
 
 
 def _law_states(machine: Machine, paths: list[ToolPath], laws: list[TimeLaw], n: int,

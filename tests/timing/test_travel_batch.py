@@ -440,3 +440,39 @@ def test_stacked_laws_are_reused_only_for_the_same_laws(machine, lines):
         fresh = StackedLaws.of(other)
         assert fresh is not table and np.array_equal(fresh.duration, [law.duration for law in other])
     assert StackedLaws.of(laws) is not table  # its laws are rows of newer tables now
+
+
+@pytest.mark.parametrize("force,power,velocity,jerk", [
+    (0.7, None, 1.0, 1.0), (0.25, None, 1.0, None), (0.5, 0.02, 0.5, 1.0), (None, 0.05, 1.0, 1.0),
+    (None, None, 0.3, 0.2), (1e-6, None, 1.0, 1.0)])
+def test_compiled_bisection_is_the_numpy_bisection(machine, lines, force, power, velocity, jerk):
+    """travel_kernel.c's bisections (their own narrowing, early verdicts, numpy's tanh of the
+    unsaturated arguments) find every travel's lam bit for bit and give up on the same travels at
+    the same scale as the numpy bisection, also where some samples' forces are NaN or inf."""
+    from speedopt.timing.travel import travel_kernel
+
+    lib = travel_kernel()
+    if lib is None:
+        pytest.skip("no C compiler (or numpy's tanh does not saturate)")
+    ml = machine.limits
+    limits = travel_limits(machine, replace(default_limits(machine, force=force and force * ml.force,
+                                                           power=power and power * ml.power),
+                                            velocity=velocity * ml.velocity, jerk=jerk and jerk * ml.jerk))
+    laws = [ruckig_law(p.length, *_triple(p, machine, limits, None)) for p in lines]
+    t, edges, (*_, p, pd, pdd) = _law_states(machine, lines, laws, N_SAMPLES)
+    zero = np.zeros_like(pd)
+    outs = dynamics_for(machine).at_three_rates(p, [(pd, pdd), (zero, zero), (pd * math.sqrt(0.5), pdd * 0.5)])
+    for broken in (False, True):
+        if broken:  # a NaN force on one travel, an infinite one on another
+            for out, row, value in ((outs[0], edges[2] + 5, np.nan), (outs[1], edges[4] + 3, np.inf)):
+                out["f_rigid"] = out["f_rigid"].copy()
+                out["f_rigid"][row, 1] = value
+        many = _ScaledProfiles(machine, t, edges, *outs)
+        compiled, gave_up = many._compiled_scales(lib, limits)
+        with np.errstate(invalid="ignore"):
+            ref, ref_gave_up = _ScaledProfiles(machine, t, edges, *outs)._numpy_scales(limits)
+        assert compiled.tobytes() == ref.tobytes() and gave_up == ref_gave_up
+        if force == 1e-6:
+            assert gave_up  # nothing holds the platform up with that force: every travel gives up
+        elif not broken:  # some travels bisected to a scale below 1
+            assert ((compiled > 0) & (compiled < 1)).any()

@@ -1,0 +1,261 @@
+/* Compiled bisections of many travels' time scalings (speedopt.timing.travel).
+
+   The loop form of _ScaledProfiles.largest_scales / ok / _KeptSamples, which stay the reference
+   and the fallback: the same candidates lam of every travel's bisection, each judged with the
+   same floating-point operations in the same order (build without -ffast-math and with
+   -ffp-contract=off), so the same verdicts and the same results.
+
+   numpy's tanh is not libm's on every processor (it has SIMD versions of its own), so this code
+   never calls tanh: travel_advance collects the arguments x = lam qd1 / sign_velocity_scale
+   whose tanh is not +-1 (|x| < TANH_ONE, or NaN) in xbuf; the caller puts np.tanh of them in
+   tbuf, and the next call reads them back in the same order.
+
+   Per travel: stage 0 (its first candidate, lam = 1, pending), 1 (halving hi), 2 (bisecting),
+   3 (done: lo is the result), 4 (infeasible: failed_hi).  Samples (rows of the (N, 4) arrays)
+   of travel i are rows edges[i]..edges[i+1]; the rows that may bind (see travel_prune) are
+   kept, compacted, in rows[edges[i] .. edges[i] + kept[i]).
+*/
+
+#include <math.h>
+
+#define FORCE 1
+#define POWER 2
+#define VELOCITY 4
+#define ACCELERATION 8
+#define JERK 16
+
+typedef struct {
+    const double *rigid0, *rigid_step, *a, *b, *c, *qd1;  /* (N, 4) each */
+    const long *edges;                                     /* (n + 1,) */
+    const double *qd_peak, *qdd_peak, *jerk1;              /* (n,) */
+    double coulomb, normal_coefficient, viscous, sign_scale, eps2, tanh_one, tol, min_scale;
+    double force, power, velocity, acceleration, jerk;
+    long which;                                            /* FORCE | POWER | ... : the limits set */
+} Profiles;
+
+static double np_max0(double x) { return (x >= 0.0 || isnan(x)) ? x : 0.0; }  /* np.maximum(x, 0.0) */
+static double dmax(double x, double y) { return (x >= y || isnan(x)) ? x : y; }   /* np.maximum */
+
+/* _KeptSamples' bound of one sample under scales up to h (h = 1: lam in [0, 1]): 1 if some drive
+   may reach the force or power limit (or is not finite); *finite = 0 where a bound is not. */
+static int may_bind(const Profiles *P, long row, double h, int *finite)
+{
+    double h2 = h * h;
+    int bind = 0;
+    for (int d = 0; d < 4; d++) {
+        long k = 4 * row + d;
+        double r0 = P->rigid0[k], step = P->rigid_step[k], a = P->a[k], b = P->b[k], c = P->c[k];
+        double size = fabs(r0) + fabs(step);
+        double rigid = dmax(fabs(r0), fabs(r0 + h2 * step)) + 1e-12 * size;
+        double n2 = ((a + np_max0(b) * h2) + np_max0(c) * (h2 * h2)) + 1e-12 * ((fabs(a) + fabs(b)) + fabs(c));
+        double mag = fabs(P->coulomb) + fabs(P->normal_coefficient) * sqrt(np_max0(n2) + P->eps2);
+        double qd = fabs(P->qd1[k]) * h;
+        double f = ((rigid + mag) + fabs(P->viscous) * qd) * (1.0 + 1e-9);
+        int safe = isfinite(f);
+        if (!safe)
+            *finite = 0;
+        if ((P->which & FORCE) && !(f < P->force))
+            safe = 0;
+        if ((P->which & POWER) && !(f * qd < P->power))
+            safe = 0;
+        if (!safe)
+            bind = 1;
+    }
+    return bind;
+}
+
+/* Keep, of travel i's kept rows, those that may bind at scales up to h; finite[i]: every kept
+   row's bound is finite (then no force or power of a candidate is NaN). */
+static void prune(const Profiles *P, long i, double h, long *rows, long *kept, unsigned char *finite)
+{
+    long base = P->edges[i], m = 0;
+    int fin = 1;
+    if (h > 0.0) {
+        for (long r = 0; r < kept[i]; r++) {
+            long row = rows[base + r];
+            if (may_bind(P, row, h, &fin))
+                rows[base + m++] = row;
+        }
+    }
+    kept[i] = m;
+    finite[i] = (unsigned char)fin;
+}
+
+void travel_prune(long n, const double *rigid0, const double *rigid_step, const double *a, const double *b,
+                  const double *c, const double *qd1, const long *edges, double coulomb, double normal_coefficient,
+                  double viscous, double eps2, double force, double power, long which, long *rows, long *kept,
+                  unsigned char *finite)
+{
+    Profiles P = {rigid0, rigid_step, a, b, c, qd1, edges, 0, 0, 0, coulomb, normal_coefficient, viscous, 1.0, eps2,
+                  0.0, 0.0, 0.0, force, power, 0.0, 0.0, 0.0, which};
+    for (long i = 0; i < n; i++) {
+        kept[i] = edges[i + 1] - edges[i];
+        for (long r = 0; r < kept[i]; r++)
+            rows[edges[i] + r] = edges[i] + r;
+        prune(&P, i, 1.0, rows, kept, finite);
+    }
+}
+
+/* The tanh arguments of one sample's four drives at scale lam that are not saturated, written
+   to xbuf at *t on. */
+static void arguments(const Profiles *P, long row, double lam, double *xbuf, long *t)
+{
+    for (int d = 0; d < 4; d++) {
+        double x = lam * P->qd1[4 * row + d] / P->sign_scale;
+        if (!(fabs(x) >= P->tanh_one))
+            xbuf[(*t)++] = x;
+    }
+}
+
+/* One sample's four drive forces at scale lam (ok's arithmetic), the tanh values that are not
+   +-1 read from tbuf at *t on (in the order arguments wrote their arguments). */
+static void forces(const Profiles *P, long row, double lam, double l2, const double *tbuf, long *t, double *f,
+                   double *qd)
+{
+    for (int d = 0; d < 4; d++) {
+        long k = 4 * row + d;
+        double fr = l2 * P->rigid_step[k] + P->rigid0[k];
+        double mag = ((l2 * P->c[k] + P->b[k]) * l2) + P->a[k];
+        mag = np_max0(mag) + P->eps2;
+        mag = sqrt(mag) * P->normal_coefficient + P->coulomb;
+        double v = lam * P->qd1[k];
+        double x = v / P->sign_scale;
+        double sign = fabs(x) >= P->tanh_one ? copysign(1.0, x) : tbuf[(*t)++];
+        sign *= mag;
+        fr += sign;
+        fr += P->viscous * v;
+        f[d] = fr;
+        qd[d] = v;
+    }
+}
+
+/* The verdict of travel i's pending candidate lam on its force and power (1: within). */
+static int forces_ok(const Profiles *P, long i, double lam, const long *rows, const long *kept,
+                     const unsigned char *finite, const double *tbuf, long t)
+{
+    double l2 = lam * lam, f[4], qd[4];
+    double peak_f = 0.0, peak_p = 0.0;
+    int nan_f = 0, nan_p = 0, over_f = 0, over_p = 0;
+    long base = P->edges[i];
+    for (long r = 0; r < kept[i]; r++) {
+        forces(P, rows[base + r], lam, l2, tbuf, &t, f, qd);
+        for (int d = 0; d < 4; d++) {
+            double af = fabs(f[d]), ap = fabs(f[d] * qd[d]);
+            if (isnan(af)) nan_f = 1; else if (af > peak_f) peak_f = af;
+            if (isnan(ap)) nan_p = 1; else if (ap > peak_p) peak_p = ap;
+        }
+        over_f = (P->which & FORCE) && peak_f > P->force;
+        over_p = (P->which & POWER) && peak_p > P->power;
+        if (finite[i] && (over_f || over_p))
+            return 0;  /* no NaN can follow: the peak is above a limit */
+    }
+    /* numpy's maxima propagate NaN, and NaN > limit is false */
+    return !((over_f && !nan_f) || (over_p && !nan_p));
+}
+
+/* The scalar checks of ok at lam (1: within). */
+static int scalars_ok(const Profiles *P, long i, double lam)
+{
+    double l2 = lam * lam;
+    if ((P->which & VELOCITY) && lam * P->qd_peak[i] > P->velocity)
+        return 0;
+    if ((P->which & ACCELERATION) && l2 * P->qdd_peak[i] > P->acceleration)
+        return 0;
+    volatile double three = 3.0;  /* (lam**3 as Python computes it: libm's pow, never x*x*x) */
+    if ((P->which & JERK) && P->jerk1[i] * pow(lam, three) > P->jerk)
+        return 0;
+    return 1;
+}
+
+/* One step of every travel's bisection: the pending candidates judged (their tanh values in
+   tbuf), the state moved on, and the next candidates proposed: their scalar checks done and the
+   tanh arguments of those that need the force and power checks written to xbuf.  Returns the
+   number of tanh arguments written; out[0] = the candidates now pending. */
+long travel_advance(long n, const double *rigid0, const double *rigid_step, const double *a, const double *b,
+                    const double *c, const double *qd1, const long *edges, const double *qd_peak,
+                    const double *qdd_peak, const double *jerk1, double coulomb, double normal_coefficient,
+                    double viscous, double sign_scale, double eps2, double tanh_one, double tol, double min_scale,
+                    double force, double power, double velocity, double acceleration, double jerk, long which,
+                    long *rows, long *kept, unsigned char *finite, long *stage, double *lo, double *hi, double *lam,
+                    long *pending, long *tstart, long *steps, double *failed_hi, double *xbuf, const double *tbuf,
+                    long *out)
+{
+    Profiles P = {rigid0, rigid_step, a, b, c, qd1, edges, qd_peak, qdd_peak, jerk1, coulomb, normal_coefficient,
+                  viscous, sign_scale, eps2, tanh_one, tol, min_scale, force, power, velocity, acceleration, jerk,
+                  which};
+    int checks_forces = (which & (FORCE | POWER)) != 0;
+    long t = 0, waiting = 0;
+    for (long i = 0; i < n; i++) {
+        if (pending[i]) {  /* the verdict: 2 = failed a scalar check, 1 = force and power to check */
+            int good = pending[i] == 1 ? forces_ok(&P, i, lam[i], rows, kept, finite, tbuf, tstart[i]) : 0;
+            if (pending[i] == 3)
+                good = 1;  /* within the scalar checks, no force or power to check */
+            pending[i] = 0;
+            if (stage[i] == 0) {
+                if (good) {
+                    stage[i] = 3;
+                    lo[i] = 1.0;
+                } else {
+                    stage[i] = 1;
+                    lo[i] = 0.0;
+                    hi[i] = 1.0;
+                }
+            } else if (stage[i] == 1) {
+                if (good) {
+                    lo[i] = hi[i];
+                    hi[i] = 2 * hi[i] < 1.0 ? 2 * hi[i] : 1.0;  /* np.minimum(1.0, 2 hi) */
+                    stage[i] = 2;
+                }
+            } else if (good) {
+                lo[i] = lam[i];
+            } else {
+                hi[i] = lam[i];
+            }
+        }
+        /* the next candidate */
+        double cand;
+        if (stage[i] == 0) {
+            cand = 1.0;
+        } else if (stage[i] == 1) {
+            hi[i] *= 0.5;
+            if (hi[i] < min_scale) {
+                failed_hi[i] = hi[i];
+                stage[i] = 4;
+                continue;
+            }
+            cand = hi[i];
+        } else if (stage[i] == 2) {
+            if (!(hi[i] - lo[i] > tol * hi[i])) {
+                stage[i] = 3;
+                continue;
+            }
+            cand = 0.5 * (lo[i] + hi[i]);
+        } else {
+            continue;
+        }
+        lam[i] = cand;
+        waiting++;
+        if (stage[i] != 0) {  /* the samples that may bind at the candidates to come (as NARROW_AT) */
+            steps[i]++;
+            if (checks_forces && (steps[i] == 3 || steps[i] == 6)) {
+                double top = stage[i] == 2 ? hi[i] : (2 * hi[i] < 1.0 ? 2 * hi[i] : 1.0);
+                prune(&P, i, top, rows, kept, finite);
+            }
+        }
+        if (!scalars_ok(&P, i, cand)) {
+            pending[i] = 2;
+            continue;
+        }
+        if (!checks_forces || kept[i] == 0) {
+            pending[i] = 3;
+            continue;
+        }
+        pending[i] = 1;
+        tstart[i] = t;
+        long base = edges[i];
+        for (long r = 0; r < kept[i]; r++)
+            arguments(&P, rows[base + r], cand, xbuf, &t);
+    }
+    out[0] = waiting;
+    return t;
+}
