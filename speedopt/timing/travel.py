@@ -58,6 +58,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     d, n = ctypes.c_double, ctypes.c_long
     lib.travel_prune.restype = None
     lib.travel_prune.argtypes = [n, *[dp] * 6, lp, *[d] * 3, d, d, d, n, lp, lp, bp]
+    lib.travel_states.restype = ctypes.c_long
+    lib.travel_states.argtypes = [n, n, *[dp] * 12, d, *[dp] * 3, lp, *[dp] * 8]
     lib.travel_advance.restype = ctypes.c_long
     lib.travel_advance.argtypes = [n, *[dp] * 6, lp, *[dp] * 3, *[d] * 8, *[d] * 5, n, lp, lp, bp, lp, dp, dp, dp,
                                    lp, lp, lp, dp, dp, dp, lp]
@@ -460,12 +462,20 @@ class LineTable:
                     o[rows] = pose
             return out
         # pose_from_tip's operations, each line's terms gathered to its samples
-        nozzle = np.array(machine.nozzle)
-        r = [_rot_yz(first, nozzle, k) for k in range(orders)]  # d^k/dtheta^k Rx(theta) nozzle
+        offset, lines = self._pose_terms(machine, line_tips)
         pose = tip.copy()
-        pose[:, :3] -= r[0].take(g, axis=0)
-        out = [pose]
-        for order in range(1, orders):
+        pose[:, :3] -= offset.take(g, axis=0)
+        return [pose, *(line.take(g, axis=0) for line in lines)]
+
+    def _pose_terms(self, machine: Machine, line_tips: list[np.ndarray]) -> tuple[np.ndarray, list[np.ndarray]]:
+        """The per-line terms of :meth:`poses` on lines of constant A, from each line's tip rows
+        at s = 0 (orders 0..): the nozzle's offset Rx(A) nozzle (n, 3) and the pose's
+        derivatives in s of orders 1.. (n, 4 each)."""
+        first = line_tips[0][:, 3]
+        nozzle = np.array(machine.nozzle)
+        r = [_rot_yz(first, nozzle, k) for k in range(len(line_tips))]  # d^k/dtheta^k Rx(theta) nozzle
+        out = []
+        for order in range(1, len(line_tips)):
             line = line_tips[order].copy()
             if order == 1:
                 off = r[1] * line_tips[1][:, 3:4]
@@ -473,8 +483,8 @@ class LineTable:
                 t1, t2 = line_tips[1][:, 3:4], line_tips[2][:, 3:4]
                 off = r[2] * t1**2 + r[1] * t2
             line[:, :3] -= off
-            out.append(line.take(g, axis=0))
-        return out
+            out.append(line)
+        return r[0], out
 
     def states(self, machine: Machine, g: np.ndarray, s: np.ndarray, sd: np.ndarray,
                sdd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -858,11 +868,38 @@ def _law_states(machine: Machine, paths: list[ToolPath], laws: list[TimeLaw], n:
         edges = np.concatenate([[0], np.cumsum([len(t) for t in times])])
         states = _states_many(machine, paths, laws, times)
         return np.concatenate(times), edges, tuple(np.concatenate([st[k] for st in states]) for k in range(7))
+    lib = travel_kernel()
+    if lib is not None and n >= 2 and (lines.v[:, 3] == 0.0).all():
+        got = _compiled_states(lib, machine, lines, table, n)
+        if got is not None:
+            return got
     t, edges = table.check_times(n)
     g = _groups(edges)
     s, sd, sdd = table.state(g, t)
     tip, p, pd, pdd = lines.states(machine, g, s, sd, sdd)
     return t, edges, (s, sd, sdd, tip, p, pd, pdd)
+
+
+def _compiled_states(lib: ctypes.CDLL, machine: Machine, lines: LineTable, table: StackedLaws, n: int
+                     ) -> tuple[np.ndarray, np.ndarray, tuple] | None:
+    """:func:`_law_states` of lines of constant A in ``travel_kernel.c`` (check times, law
+    states, tips and poses in one pass, the poses' per-line terms from numpy), or None where some
+    s is NaN (then :meth:`LineTable.poses` compares A sample by sample)."""
+    count = len(lines.length)
+    index, at = np.arange(count), np.zeros(count)
+    offset, (dp, ddp) = lines._pose_terms(machine, [lines.evaluate(index, at, k) for k in range(3)])
+    size = count * (n + 8)  # at most n times and 8 phase starts per law
+    edges = np.empty(count + 1, dtype=np.int64)
+    t, s, sd, sdd = (np.empty(size) for _ in range(4))
+    tip, p, pd, pdd = (np.empty((size, 4)) for _ in range(4))
+    laws = (table.t0, table.p, table.v, table.a, table.j, table.duration, table.length)
+    line = (lines.c, lines.v, lines.s0, lines.seg_length, lines.length)
+    m = lib.travel_states(count, n, *(np.ascontiguousarray(x, dtype=float) for x in (*laws, *line)),
+                          ROTATION_RADIUS, *(np.ascontiguousarray(x, dtype=float) for x in (offset, dp, ddp)),
+                          edges, t, s, sd, sdd, tip, p, pd, pdd)
+    if m < 0:
+        return None
+    return t[:m], edges, (s[:m], sd[:m], sdd[:m], tip[:m], p[:m], pd[:m], pdd[:m])
 
 
 def _checks(trajs: list[Trajectory], t: np.ndarray, edges: np.ndarray, states: tuple, out: dict,

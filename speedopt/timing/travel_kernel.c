@@ -259,3 +259,83 @@ long travel_advance(long n, const double *rigid0, const double *rigid_step, cons
     out[0] = waiting;
     return t;
 }
+
+/* np.clip(x, lo, hi) (NaN propagates) and np.minimum(x, y) */
+static double np_clip(double x, double lo, double hi)
+{
+    double m = isnan(x) ? x : (x > lo ? x : lo);
+    return isnan(m) ? m : (m < hi ? m : hi);
+}
+static double np_min(double x, double y) { return (x <= y || isnan(x)) ? x : y; }
+
+/* _law_states of straight lines of constant A under seven-phase ruckig laws (law i on line i):
+   StackedLaws.check_times(n) (linspace(0, duration, n) and the clipped phase starts, sorted,
+   repeats dropped), StackedLaws.state there, LineTable.states with the poses of
+   LineTable.poses' per-line terms (r0: the nozzle's offset, dp / ddp: the pose's derivatives in
+   s, one row per line).  Writes edges (n_laws + 1) and every sample's t, s, sd, sdd, tip, pose,
+   pd, pdd; returns the number of samples, or -1 where some s is NaN (then numpy's code runs). */
+long travel_states(long n_laws, long n, const double *t0, const double *p, const double *v, const double *a,
+                   const double *j, const double *duration, const double *law_length, const double *c,
+                   const double *dirs, const double *s0, const double *seg_length, const double *line_length,
+                   double rotation_radius, const double *r0, const double *dp, const double *ddp, long *edges,
+                   double *t, double *s, double *sd, double *sdd, double *tip, double *pose, double *pd, double *pdd)
+{
+    long m = 0;
+    edges[0] = 0;
+    for (long i = 0; i < n_laws; i++) {
+        const double *st = t0 + 8 * i;
+        double dur = duration[i], step = dur / (double)(n - 1);
+        double starts[8];
+        for (int q = 0; q < 8; q++)
+            starts[q] = np_clip(st[q], 0.0, dur);
+        /* merge the linspace (ascending) and the phase starts (ascending), dropping repeats */
+        long first = m;
+        int q = 0;
+        for (long k = 0; k < n || q < 8;) {
+            double y = 0.0;
+            if (k < n) {
+                y = k == n - 1 ? dur : (step == 0.0 ? ((double)k / (double)(n - 1)) * dur : (double)k * step);
+            }
+            double next;
+            if (k < n && (q >= 8 || !(starts[q] < y))) {
+                next = y;
+                k++;
+            } else {
+                next = starts[q++];
+            }
+            if (m == first || next != t[m - 1])
+                t[m++] = next;
+        }
+        edges[i + 1] = m;
+        for (long r = first; r < m; r++) {
+            double tt = np_clip(t[r], 0.0, dur);
+            long k = -1;
+            for (int col = 0; col < 8; col++)
+                k += st[col] <= tt;
+            k = k < 0 ? 0 : (k > 6 ? 6 : k);
+            double d = tt - st[k];
+            double pa = a[8 * i + k], pv = v[8 * i + k], pp = p[8 * i + k], pj = j[7 * i + k];
+            double ss = pp + d * (pv + d * (pa / 2 + d * pj / 6));
+            if (isnan(ss))
+                return -1;
+            ss = np_clip(ss, 0.0, law_length[i]);
+            double v1 = pv + d * (pa + d * pj / 2), v2 = pa + d * pj;
+            s[r] = ss;
+            sd[r] = v1;
+            sdd[r] = v2;
+            double sc = np_clip(ss, 0.0, line_length[i]);
+            double sl = np_min(sc - s0[i], seg_length[i]);
+            double *o = tip + 4 * r, *ps = pose + 4 * r, *o1 = pd + 4 * r, *o2 = pdd + 4 * r;
+            for (int col = 0; col < 4; col++)
+                o[col] = (c[4 * i + col] + 0.0) + dirs[4 * i + col] * sl;
+            o[3] /= rotation_radius;
+            for (int col = 0; col < 4; col++) {
+                ps[col] = col < 3 ? o[col] - r0[3 * i + col] : o[col];
+                double d1 = dp[4 * i + col], d2 = ddp[4 * i + col];
+                o1[col] = d1 * v1;
+                o2[col] = d1 * v2 + d2 * (v1 * v1);
+            }
+        }
+    }
+    return m;
+}

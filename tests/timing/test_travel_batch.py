@@ -476,3 +476,47 @@ def test_compiled_bisection_is_the_numpy_bisection(machine, lines, force, power,
             assert gave_up  # nothing holds the platform up with that force: every travel gives up
         elif not broken:  # some travels bisected to a scale below 1
             assert ((compiled > 0) & (compiled < 1)).any()
+
+
+@pytest.mark.parametrize("n", [2, 3, N_SAMPLES])
+def test_compiled_law_states_are_the_numpy_law_states(machine, lines, n):
+    """travel_kernel.c's check times, law states, tips and poses of lines of constant A (also a
+    tilted constant A, a line of length 0 and a very short one) are numpy's bit for bit, signs
+    of zeros included; lines that turn A go to numpy's code."""
+    import speedopt.timing.travel as travel
+
+    lib = travel.travel_kernel()
+    if lib is None:
+        pytest.skip("no C compiler")
+    ws = machine.workspace
+    zm = 0.5 * (ws.z_min + ws.z_max)
+    ends = [(p.evaluate(np.zeros(1))[0], p.evaluate(np.array([p.length]))[0]) for p in lines]
+    flat = [line_path(a[:3], b[:3], a[3], a[3]) for a, b in ends]  # the random lines at their first A
+    flat += [line_path((0.01, -0.02, zm), (-0.03, 0.02, zm + 1e-3), 0.1, 0.1),
+             line_path((0.0, 0.0, zm), (0.0, 0.0, zm))]
+    assert len(flat) > 20
+    laws = [ruckig_law(p.length, *_triple(p, machine, default_limits(machine), None)) for p in flat]
+    table, stacked = LineTable.of(flat), StackedLaws.of(laws)
+    got = travel._compiled_states(lib, machine, table, stacked, n)
+    t, edges = stacked.check_times(n)
+    g = travel._groups(edges)
+    s, sd, sdd = stacked.state(g, t)
+    ref = (t, edges, (s, sd, sdd, *table.states(machine, g, s, sd, sdd)))
+    assert got is not None and got[1].tolist() == ref[1].tolist()
+    for mine, theirs in zip((got[0], *got[2]), (ref[0], *ref[2]), strict=True):
+        assert mine.shape == theirs.shape
+        assert np.array_equal(mine, theirs) and np.array_equal(np.signbit(mine), np.signbit(theirs))
+    # _law_states uses it exactly where the lines keep A
+    tilted = [*flat[:3], lines[-2]]
+    assert lines[-2].evaluate(np.zeros(1), 1)[0, 3] != 0.0
+    for paths in (flat, tilted):
+        laws = [ruckig_law(p.length, *_triple(p, machine, default_limits(machine), None)) for p in paths]
+        mine = _law_states(machine, paths, laws, n)
+        kernel = travel.travel_kernel
+        try:
+            travel.travel_kernel = lambda: None
+            theirs = _law_states(machine, paths, laws, n)
+        finally:
+            travel.travel_kernel = kernel
+        for a, b in zip((mine[0], mine[1], *mine[2]), (theirs[0], theirs[1], *theirs[2]), strict=True):
+            assert np.array_equal(a, b) and np.array_equal(np.signbit(a), np.signbit(b))
