@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import ruckig
 
-from ..arrays import row_all, row_any, row_max, row_sums, union
+from ..arrays import data_address, row_all, row_any, row_max, row_sums, union
 from ..dynamics import dynamics_for
 from ..dynamics.friction import NORMAL_EPS
 from ..errors import InfeasibleError, TimingError
@@ -58,11 +58,15 @@ def _declare(lib: ctypes.CDLL) -> None:
     d, n = ctypes.c_double, ctypes.c_long
     lib.travel_prune.restype = None
     lib.travel_prune.argtypes = [n, *[dp] * 6, lp, *[d] * 3, d, d, d, n, lp, lp, bp]
+    lib.travel_group_checks.restype = lib.travel_group_peaks.restype = None
+    lib.travel_group_checks.argtypes = [n, lp, *[dp] * 12]
+    lib.travel_group_peaks.argtypes = [n, lp, *[dp] * 6]
+    lib.travel_sum.restype = d
+    lib.travel_sum.argtypes = [dp, n]
     lib.travel_states.restype = ctypes.c_long
     lib.travel_states.argtypes = [n, n, *[dp] * 12, d, *[dp] * 3, lp, *[dp] * 8]
     lib.travel_advance.restype = ctypes.c_long
-    lib.travel_advance.argtypes = [n, *[dp] * 6, lp, *[dp] * 3, *[d] * 8, *[d] * 5, n, lp, lp, bp, lp, dp, dp, dp,
-                                   lp, lp, lp, dp, dp, dp, lp]
+    lib.travel_advance.argtypes = [n, lp, dp, n]
 
 
 KERNEL = CKernel(Path(__file__).with_name("travel_kernel.c"), "travel_kernel", "SPEEDOPT_TRAVEL_KERNEL", _declare,
@@ -686,9 +690,18 @@ class _ScaledProfiles:
         curvature = 2 * (y1 - 2 * yh + y0)
         self.n2 = (y0, (y1 - y0) - curvature, curvature)
         self.qd1 = moving["qd"]
-        self.jerk1 = row_max(_peaks(_group_jerk(t, moving["qdd"], edges), edges))
-        self.qd_peak = row_max(_peaks(np.abs(self.qd1), edges))
-        self.qdd_peak = row_max(_peaks(np.abs(moving["qdd"]), edges))
+        lib = travel_kernel()
+        if lib is not None:  # the same peaks in one pass (travel_group_peaks)
+            groups = len(edges) - 1
+            velocity, acceleration, jerk = (np.empty((groups, 4)) for _ in range(3))
+            lib.travel_group_peaks(groups, np.ascontiguousarray(edges, dtype=np.int64),
+                                   *(np.ascontiguousarray(x, dtype=float) for x in (t, self.qd1, moving["qdd"])),
+                                   velocity, acceleration, jerk)
+            self.jerk1, self.qd_peak, self.qdd_peak = row_max(jerk), row_max(velocity), row_max(acceleration)
+        else:
+            self.jerk1 = row_max(_peaks(_group_jerk(t, moving["qdd"], edges), edges))
+            self.qd_peak = row_max(_peaks(np.abs(self.qd1), edges))
+            self.qdd_peak = row_max(_peaks(np.abs(moving["qdd"]), edges))
         self.prune = prune
         self._kept: dict[tuple, _KeptSamples] = {}
 
@@ -804,11 +817,13 @@ class _ScaledProfiles:
         lo, hi, lam, failed_hi = np.zeros(n), np.ones(n), np.zeros(n), np.zeros(n)
         xbuf, tbuf = np.empty(4 * size), np.empty(4 * size)
         out = np.zeros(1, dtype=np.int64)
-        constants = (*friction, float(fr.sign_velocity_scale), NORMAL_EPS**2, TANH_ONE, BISECTION_TOL, MIN_SCALE,
-                     *bounds, which)
-        state = (rows, kept, finite, stage, lo, hi, lam, pending, tstart, steps, failed_hi, xbuf, tbuf, out)
+        constants = np.array([*friction, float(fr.sign_velocity_scale), NORMAL_EPS**2, TANH_ONE, BISECTION_TOL,
+                              MIN_SCALE, *bounds])
+        arrays = (*samples, edges, *peaks, rows, kept, finite, stage, lo, hi, lam, pending, tstart, steps, failed_hi,
+                  xbuf, tbuf, out)  # (alive until the loop ends: the kernel holds their addresses)
+        addresses = np.array([data_address(x) for x in arrays], dtype=np.int64)
         while True:
-            count = lib.travel_advance(n, *samples, edges, *peaks, *constants, *state)
+            count = lib.travel_advance(n, addresses, constants, which)
             if not out[0]:
                 break
             if count:
@@ -909,14 +924,26 @@ def _checks(trajs: list[Trajectory], t: np.ndarray, edges: np.ndarray, states: t
     the peaks of all of them in one pass; a travel with a violation (or a single sample) is
     checked alone."""
     f, qd, qdd = out["f"], out["qd"], out["qdd"]
-    power = f * qd
-    values = limit_magnitudes(f, power, qd, qdd)
-    peaks = {k: _peaks(v, edges) for k, v in values.items()}
-    peaks["jerk"] = _peaks(_group_jerk(t, qdd, edges), edges)
-    dt = np.diff(t)
-    positive, net = row_sums(np.clip(power, 0, None)), row_sums(power)
-    energy = dt * (positive[1:] + positive[:-1]) / 2.0
-    work = dt * (net[1:] + net[:-1]) / 2.0
+    lib = travel_kernel()
+    if lib is not None:  # the peaks, energies and works of every travel in one pass (travel_group_checks)
+        groups = len(edges) - 1
+        tables = [np.empty((groups, 4)) for _ in range(5)]
+        energy, work = np.empty(groups), np.empty(groups)
+        lib.travel_group_checks(groups, np.ascontiguousarray(edges, dtype=np.int64),
+                                *(np.ascontiguousarray(x, dtype=float) for x in (t, f, qd, qdd)), *tables, energy, work,
+                                np.empty(len(t)))
+        peaks = dict(zip(("force", "power", "velocity", "acceleration", "jerk"), tables, strict=True))
+        sums: tuple[list, list] | None = (energy.tolist(), work.tolist())
+    else:
+        power = f * qd
+        values = limit_magnitudes(f, power, qd, qdd)
+        peaks = {k: _peaks(v, edges) for k, v in values.items()}
+        peaks["jerk"] = _peaks(_group_jerk(t, qdd, edges), edges)
+        dt = np.diff(t)
+        positive, net = row_sums(np.clip(power, 0, None)), row_sums(power)
+        energy = dt * (positive[1:] + positive[:-1]) / 2.0
+        work = dt * (net[1:] + net[:-1]) / 2.0
+        sums = None
     bounds = {name: getattr(limits, name) for name in peaks if getattr(limits, name) is not None}
     over = np.diff(edges) < 2  # check_samples has no jerk for one sample: let it check those alone
     # each travel's largest peak over its drives, per limit, as a share of the limit
@@ -939,6 +966,9 @@ def _checks(trajs: list[Trajectory], t: np.ndarray, edges: np.ndarray, states: t
             continue
         pk = dict(zip(names, pks, strict=True))
         util = dict(zip(share_names, sh, strict=True))
+        if sums is not None:
+            checks.append(LimitCheck(pk, util, [], sums[0][i], sums[1][i]))
+            continue
         # (np.add.reduce: what ndarray.sum calls, without its Python wrapper)
         checks.append(LimitCheck(pk, util, [], float(add(energy[a:b - 1])), float(add(work[a:b - 1]))))
     return checks

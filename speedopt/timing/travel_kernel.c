@@ -171,7 +171,7 @@ static int scalars_ok(const Profiles *P, long i, double lam)
    tbuf), the state moved on, and the next candidates proposed: their scalar checks done and the
    tanh arguments of those that need the force and power checks written to xbuf.  Returns the
    number of tanh arguments written; out[0] = the candidates now pending. */
-long travel_advance(long n, const double *rigid0, const double *rigid_step, const double *a, const double *b,
+static long advance(long n, const double *rigid0, const double *rigid_step, const double *a, const double *b,
                     const double *c, const double *qd1, const long *edges, const double *qd_peak,
                     const double *qdd_peak, const double *jerk1, double coulomb, double normal_coefficient,
                     double viscous, double sign_scale, double eps2, double tanh_one, double tol, double min_scale,
@@ -260,6 +260,18 @@ long travel_advance(long n, const double *rigid0, const double *rigid_step, cons
     return t;
 }
 
+/* advance with its arrays' addresses in one table (one ctypes argument instead of 25: the
+   caller steps many times per batch): rigid0, rigid_step, a, b, c, qd1, edges, qd_peak,
+   qdd_peak, jerk1, rows, kept, finite, stage, lo, hi, lam, pending, tstart, steps, failed_hi,
+   xbuf, tbuf, out; k: coulomb, normal_coefficient, viscous, sign_scale, eps2, tanh_one, tol,
+   min_scale, force, power, velocity, acceleration, jerk. */
+long travel_advance(long n, void *const *p, const double *k, long which)
+{
+    return advance(n, p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], k[0], k[1], k[2], k[3], k[4], k[5],
+                   k[6], k[7], k[8], k[9], k[10], k[11], k[12], which, p[10], p[11], p[12], p[13], p[14], p[15],
+                   p[16], p[17], p[18], p[19], p[20], p[21], p[22], p[23]);
+}
+
 /* np.clip(x, lo, hi) (NaN propagates) and np.minimum(x, y) */
 static double np_clip(double x, double lo, double hi)
 {
@@ -338,4 +350,105 @@ long travel_states(long n_laws, long n, const double *t0, const double *p, const
         }
     }
     return m;
+}
+
+/* numpy's sum of a contiguous array (np.add.reduce): 0.0 plus its pairwise summation (blocks
+   of at most 128 in eight running sums, longer arrays halved at a multiple of 8). */
+static double pairwise(const double *x, long n)
+{
+    if (n < 8) {
+        double res = 0.0;
+        for (long i = 0; i < n; i++)
+            res += x[i];
+        return res;
+    }
+    if (n <= 128) {
+        double r[8];
+        long i;
+        for (int q = 0; q < 8; q++)
+            r[q] = x[q];
+        for (i = 8; i < n - (n % 8); i += 8)
+            for (int q = 0; q < 8; q++)
+                r[q] += x[i + q];
+        double res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
+        for (; i < n; i++)
+            res += x[i];
+        return res;
+    }
+    long half = n / 2;
+    half -= half % 8;
+    return pairwise(x, half) + pairwise(x + half, n - half);
+}
+
+double travel_sum(const double *x, long n) { return 0.0 + pairwise(x, n); }
+
+/* Per group (rows edges[g]..edges[g+1] of the samples), what _checks reads of its samples: the
+   peaks (numpy's maxima, NaN propagating) of |f|, |f qd|, |qd|, |qdd| and of the jerk by
+   differences (_group_jerk: |diff qdd / diff t| where the time advances, 0 else and at a
+   group's last sample), each (G, 4), and the energy and work (trapezoids of the positive and
+   the net power summed over the drives, np.add.reduce of each group's).  Without f (NULL) only
+   the peaks of |qd|, |qdd| and the jerk.  trap: scratch of N doubles. */
+void travel_group_checks(long groups, const long *edges, const double *t, const double *f, const double *qd,
+                         const double *qdd, double *peak_f, double *peak_p, double *peak_v, double *peak_a,
+                         double *peak_j, double *energy, double *work, double *trap)
+{
+    for (long g = 0; g < groups; g++) {
+        long a = edges[g], b = edges[g + 1];
+        for (int d = 0; d < 4; d++) {
+            double mf = 0.0, mp = 0.0, mv = 0.0, ma = 0.0, mj = 0.0;
+            for (long i = a; i < b; i++) {
+                long k = 4 * i + d;
+                double v = fabs(qd[k]), acc = fabs(qdd[k]), j = 0.0;
+                if (i + 1 < b) {
+                    double dt = t[i + 1] - t[i];
+                    double jj = (qdd[k + 4] - qdd[k]) / dt;
+                    j = dt > 0 ? fabs(jj) : 0.0;
+                }
+                if (i == a) {
+                    mv = v, ma = acc, mj = j;
+                } else {
+                    mv = dmax(mv, v), ma = dmax(ma, acc), mj = dmax(mj, j);
+                }
+                if (f) {
+                    double ff = fabs(f[k]), pp = fabs(f[k] * qd[k]);
+                    if (i == a)
+                        mf = ff, mp = pp;
+                    else
+                        mf = dmax(mf, ff), mp = dmax(mp, pp);
+                }
+            }
+            peak_v[4 * g + d] = mv;
+            peak_a[4 * g + d] = ma;
+            peak_j[4 * g + d] = mj;
+            if (f) {
+                peak_f[4 * g + d] = mf;
+                peak_p[4 * g + d] = mp;
+            }
+        }
+        if (!f)
+            continue;
+        /* row sums (0.0, then each drive in turn) of the clipped and of the net power, and their
+           trapezoids between consecutive samples */
+        for (int net = 0; net < 2; net++) {
+            double before = 0.0;
+            for (long i = a; i < b; i++) {
+                double sum = 0.0;
+                for (int d = 0; d < 4; d++) {
+                    double p = f[4 * i + d] * qd[4 * i + d];
+                    sum += net ? p : np_max0(p);
+                }
+                if (i > a)
+                    trap[i - 1] = (t[i] - t[i - 1]) * (sum + before) / 2.0;
+                before = sum;
+            }
+            (net ? work : energy)[g] = 0.0 + pairwise(trap + a, b - 1 - a);
+        }
+    }
+}
+
+/* travel_group_checks without forces: the peaks of |qd|, |qdd| and the jerk only. */
+void travel_group_peaks(long groups, const long *edges, const double *t, const double *qd, const double *qdd,
+                        double *peak_v, double *peak_a, double *peak_j)
+{
+    travel_group_checks(groups, edges, t, 0, qd, qdd, 0, 0, peak_v, peak_a, peak_j, 0, 0, 0);
 }

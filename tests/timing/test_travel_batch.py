@@ -520,3 +520,48 @@ def test_compiled_law_states_are_the_numpy_law_states(machine, lines, n):
             travel.travel_kernel = kernel
         for a, b in zip((mine[0], mine[1], *mine[2]), (theirs[0], theirs[1], *theirs[2]), strict=True):
             assert np.array_equal(a, b) and np.array_equal(np.signbit(a), np.signbit(b))
+
+
+def test_compiled_group_checks_are_numpys(machine, lines):
+    """travel_kernel.c's per-travel peaks, jerks, energies and works (_checks, _ScaledProfiles)
+    are numpy's bit for bit: groups of one sample, repeated times (no jerk there), NaN and inf
+    states, and numpy's pairwise sums of every length."""
+    import speedopt.timing.travel as travel
+
+    lib = travel.travel_kernel()
+    if lib is None:
+        pytest.skip("no C compiler")
+    rng = np.random.default_rng(5)
+    for n in [*range(0, 300), 1000, 4099]:
+        x = rng.normal(size=n) * 10.0 ** rng.uniform(-6, 6, size=n)
+        assert lib.travel_sum(np.ascontiguousarray(x), n) == np.add.reduce(x)
+    limits = travel_limits(machine, default_limits(machine))
+    laws = [ruckig_law(p.length, *_triple(p, machine, limits, None)) for p in lines]
+    t, edges, states = _law_states(machine, lines, laws, 24)
+    t = t.copy()
+    t[edges[3] + 4] = t[edges[3] + 3]  # a repeated time
+    out = dict(dynamics_for(machine).drives(*states[4:]))
+    out["f"] = out["f"].copy()
+    out["f"][edges[5] + 2, 1], out["qdd"][edges[6] + 1, 2], out["f"][edges[7] + 2, 3] = np.nan, np.inf, -np.inf
+    assert (np.diff(edges) == 1).any()  # the line of no motion: one sample
+    trajs = [Trajectory(p, machine, law, method="travel") for p, law in zip(lines, laws, strict=True)]
+    mine = _checks(trajs, t, edges, states, out, limits)
+    kernel = travel.travel_kernel
+    try:
+        travel.travel_kernel = lambda: None
+        with np.errstate(invalid="ignore"):
+            theirs = _checks(trajs, t, edges, states, out, limits)
+            moving = {"qd": out["qd"], "qdd": out["qdd"], "f_rigid": out["f"], "normal": out["f"]}
+            ref = _ScaledProfiles(machine, t, edges, moving, moving, moving)
+    finally:
+        travel.travel_kernel = kernel
+    for a, b in zip(mine, theirs, strict=True):
+        assert list(a.peaks) == list(b.peaks) and repr(a.utilisation) == repr(b.utilisation)
+        for name in a.peaks:
+            assert np.array_equal(a.peaks[name], b.peaks[name], equal_nan=True)
+        assert repr((a.energy_j, a.net_work_j)) == repr((b.energy_j, b.net_work_j))
+        assert len(a.violations) == len(b.violations)
+    with np.errstate(invalid="ignore"):
+        got = _ScaledProfiles(machine, t, edges, moving, moving, moving)
+    for name in ("jerk1", "qd_peak", "qdd_peak"):
+        assert np.array_equal(getattr(got, name), getattr(ref, name), equal_nan=True)
