@@ -149,6 +149,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.replay_samples.restype = None
     lib.replay_samples.argtypes = [ctypes.c_long, *[dp] * 4, lp, lp, ctypes.c_long, dp, ctypes.c_long, *[dp] * 3,
                                    *[ctypes.c_double] * 3, *[dp] * 4]
+    lib.replay_loads.restype = None
+    lib.replay_loads.argtypes = [ctypes.c_long, *[dp] * 4, lp, dp, dp, dp, lp, dp]
 
 
 KERNEL = CKernel(Path(__file__).with_name("replay_kernel.c"), "replay_kernel", "SPEEDOPT_REPLAY_KERNEL", _declare,
@@ -209,10 +211,27 @@ def replay_plan(p: Plan, machine: Machine | None = None, limits: Limits | None =
     peaks = {name: np.zeros(4) for name in LIMIT_NAMES}
     above = {name: 0.0 for name in LIMIT_NAMES}
     tol = 1e-9
+    lib = replay_kernel()
+    bounds = [getattr(limits, name) for name in LIMIT_NAMES]
+    has_limit = np.array([b is not None for b in bounds], dtype=np.int64)
+    over_at = np.array([b * (1 + tol) if b is not None else 0.0 for b in bounds])
     for tips, weight in _state_chunks(p, max_step, CHUNK, offset):
         n += len(weight)
         pose = pose_from_tip(machine, tips)
         out = dyn.drives(*pose)
+        if lib is not None:  # the same maxima and sums in one pass (replay_loads)
+            table, sums, count = np.empty((4, 4)), np.zeros(4), np.zeros(4, dtype=np.int64)
+            lib.replay_loads(len(weight), *(np.ascontiguousarray(out[k], dtype=float) for k in ("f", "qd", "qdd")),
+                             np.ascontiguousarray(weight, dtype=float), has_limit, over_at, table, sums, count,
+                             np.empty(len(weight)))
+            if not np.isfinite(table).all():
+                raise SpeedoptError(f"{file or '<gcode>'}: the replayed motion leaves the machine's reach "
+                                    "(non-finite drive states; check --offset)")
+            for k, name in enumerate(LIMIT_NAMES):
+                peaks[name] = np.maximum(peaks[name], table[k])
+                if count[k]:
+                    above[name] += float(sums[k])
+            continue
         force, velocity = np.abs(out["f"]), np.abs(out["qd"])
         vals = {"force": force, "power": force * velocity, "velocity": velocity,  # (|f qd| = |f| |qd| exactly)
                 "acceleration": np.abs(out["qdd"])}

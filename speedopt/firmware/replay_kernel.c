@@ -9,7 +9,12 @@
    position (x y z m, theta rad), velocity and acceleration (tip0, tip1, tip2: (N, 4) each) come
    from the move's start (mm) and axis ratios (per mm), its A angle at both ends (rad) and its
    length (mm); weight is the time a sample stands for (s; 0 at the phase ends).
+
+   replay_loads: the loads replay_plan takes of each piece's drive states (the column maxima and
+   the weights summed where a limit is exceeded), the same operations as its numpy code.
 */
+
+#include <math.h>
 
 void replay_samples(long n_phases, const double *dt, const double *v0, const double *acc, const double *d0,
                     const long *move, const long *nmid, long start_width, const double *start, long axes_width,
@@ -39,5 +44,79 @@ void replay_samples(long n_phases, const double *dt, const double *v0, const dou
             v[3] = dth * speed;
             a[3] = dth * accel;
         }
+    }
+}
+
+/* numpy's sum of a contiguous array (ndarray.sum): 0.0 plus its pairwise summation (blocks of
+   at most 128 in eight running sums, longer arrays halved at a multiple of 8). */
+static double pairwise(const double *x, long n)
+{
+    if (n < 8) {
+        double res = 0.0;
+        for (long i = 0; i < n; i++)
+            res += x[i];
+        return res;
+    }
+    if (n <= 128) {
+        double r[8];
+        long i;
+        for (int q = 0; q < 8; q++)
+            r[q] = x[q];
+        for (i = 8; i < n - (n % 8); i += 8)
+            for (int q = 0; q < 8; q++)
+                r[q] += x[i + q];
+        double res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
+        for (; i < n; i++)
+            res += x[i];
+        return res;
+    }
+    long half = n / 2;
+    half -= half % 8;
+    return pairwise(x, half) + pairwise(x + half, n - half);
+}
+
+static int is_nan(double x) { return x != x; }
+
+/* replay_plan's loads of one piece of n samples (f, qd, qdd: (n, 4)): per limit (force,
+   |f| |qd|, |qd|, |qdd|, in that order) the column maxima (numpy's: NaN propagates) in
+   maxima (4 x 4), and, for each limit k with has_limit[k], the sum (ndarray.sum's) of the
+   weights of the samples where any drive is above bounds[k] (count[k] of them; sums[k] is
+   left alone where none is).  scratch: n doubles. */
+void replay_loads(long n, const double *f, const double *qd, const double *qdd, const double *weight,
+                  const long *has_limit, const double *bounds, double *maxima, double *sums, long *count,
+                  double *scratch)
+{
+    for (int k = 0; k < 4; k++)
+        for (int d = 0; d < 4; d++)
+            maxima[4 * k + d] = 0.0;
+    for (long i = 0; i < n; i++) {
+        for (int d = 0; d < 4; d++) {
+            double af = fabs(f[4 * i + d]), av = fabs(qd[4 * i + d]), aa = fabs(qdd[4 * i + d]);
+            double v[4] = {af, af * av, av, aa};
+            for (int k = 0; k < 4; k++) {
+                double *m = maxima + 4 * k + d;
+                if (i == 0 || !(*m >= v[k] || is_nan(*m)))
+                    *m = v[k];
+            }
+        }
+    }
+    for (int k = 0; k < 4; k++) {
+        count[k] = 0;
+        if (!has_limit[k])
+            continue;
+        long m = 0;
+        for (long i = 0; i < n; i++) {
+            int over = 0;
+            for (int d = 0; d < 4; d++) {
+                double af = fabs(f[4 * i + d]), av = fabs(qd[4 * i + d]), aa = fabs(qdd[4 * i + d]);
+                double v = k == 0 ? af : (k == 1 ? af * av : (k == 2 ? av : aa));
+                over |= v > bounds[k];
+            }
+            if (over)
+                scratch[m++] = weight[i];
+        }
+        count[k] = m;
+        if (m)
+            sums[k] = 0.0 + pairwise(scratch, m);
     }
 }

@@ -211,3 +211,36 @@ def test_table_toolhead_values_follow_the_commands_row_by_row(lookahead):
     got = np.column_stack([table.max_velocity, table.accel, table.junction_deviation, table.smoothing_accel])
     assert len(set(table.accel.tolist())) >= 4 and len(set(table.max_velocity.tolist())) >= 4
     np.testing.assert_array_equal(got, np.array(expected))
+
+
+@pytest.mark.parametrize("chunk", [20_000, 300])
+def test_compiled_loads_are_the_numpy_loads(monkeypatch, chunk):
+    """replay_loads (replay_kernel.c) gives replay_plan's peaks and time shares above every limit
+    bit for bit, with limits low enough that each is exceeded over many samples (numpy's pairwise
+    sums of the weights, long and short), in pieces or in one."""
+    import dataclasses
+
+    import speedopt.firmware.replay as replay
+    from speedopt.retime import RetimeOptions
+
+    if replay.replay_kernel() is None:
+        pytest.skip("no C compiler")
+    rng = np.random.default_rng(11)
+    lines = ["G21", "G90", "M83", "G1 X0 Y0 Z0.3 F6000"]
+    for _ in range(80):
+        x, y = rng.uniform(-25, 25, size=2)
+        lines.append(f"G1 X{x:.3f} Y{y:.3f} E{rng.uniform(0, 1):.4f} F{rng.uniform(1200, 18000):.0f}")
+    p = plan(moves_from_items(parse_gcode(lines, "l.gcode"), KlipperSettings(max_accel=15000.0)))
+    opts = RetimeOptions()
+    ml = opts.machine.limits
+    low = dataclasses.replace(ml, force=0.4 * ml.force, power=0.1 * ml.power, velocity=0.1 * ml.velocity,
+                              acceleration=0.2 * ml.acceleration)
+    monkeypatch.setattr(replay, "CHUNK", chunk)
+    for limits in (opts.limits, low, dataclasses.replace(low, power=None)):
+        fast = replay.replay_plan(p, opts.machine, limits)
+        with monkeypatch.context() as m:
+            m.setenv("SPEEDOPT_REPLAY_KERNEL", "0")
+            reference = replay.replay_plan(p, opts.machine, limits)
+        assert repr(fast.as_json()) == repr(reference.as_json())
+        if limits is low:
+            assert all(0 < share < 1 for share in fast.time_above.values())
