@@ -17,21 +17,24 @@ Units SI: m, s, m/s, m/s^2, m/s^3.
 
 from __future__ import annotations
 
+import ctypes
 import math
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from functools import cached_property
+from pathlib import Path
 
 import numpy as np
 import ruckig
 
-from ..arrays import row_all, row_any, row_max, row_sums, union
+from ..arrays import data_address, row_all, row_any, row_max, row_sums, union
 from ..dynamics import dynamics_for
 from ..dynamics.friction import NORMAL_EPS
 from ..errors import InfeasibleError, TimingError
 from ..kinematics import _rot_yz, kinematics_for, pose_from_tip
 from ..machine import Extruder, Limits, Machine
+from ..numeric import CKernel, array_pointer
 from ..paths.base import ROTATION_RADIUS, ToolPath
 from ..paths.blend import LINE, SegmentPath
 from .check import LimitCheck, beyond, check_samples, jerk_by_differences, limit_magnitudes
@@ -48,6 +51,33 @@ BISECTION_TOL = 2e-3  # relative width of the final bracket on lam
 BACKOFF, BACKOFFS = 0.99, 6  # lam is reduced by this factor if the final re-check fails
 NARROW_AT = (3, 6)  # bisection steps after which the samples that may bind are found again, under each travel's hi
 MIN_SCALE = 1e-4  # smallest lam tried: a travel slower than this fraction of the drive-limit profile is infeasible
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    dp, lp, bp = array_pointer(np.float64), array_pointer(np.int64), array_pointer(np.uint8)
+    d, n = ctypes.c_double, ctypes.c_long
+    lib.travel_prune.restype = None
+    lib.travel_prune.argtypes = [n, *[dp] * 6, lp, *[d] * 3, d, d, d, n, lp, lp, bp]
+    lib.travel_group_checks.restype = lib.travel_group_peaks.restype = None
+    lib.travel_group_checks.argtypes = [n, lp, *[dp] * 12]
+    lib.travel_group_peaks.argtypes = [n, lp, *[dp] * 6]
+    lib.travel_sum.restype = d
+    lib.travel_sum.argtypes = [dp, n]
+    lib.travel_states.restype = ctypes.c_long
+    lib.travel_states.argtypes = [n, n, *[dp] * 12, d, *[dp] * 3, lp, *[dp] * 8]
+    lib.travel_advance.restype = ctypes.c_long
+    lib.travel_advance.argtypes = [n, lp, dp, n]
+
+
+KERNEL = CKernel(Path(__file__).with_name("travel_kernel.c"), "travel_kernel", "SPEEDOPT_TRAVEL_KERNEL", _declare,
+                 "numpy bisects the travels' scales")
+
+
+def travel_kernel() -> ctypes.CDLL | None:
+    """The compiled bisections (``travel_kernel.c``), or None: no C compiler,
+    ``SPEEDOPT_TRAVEL_KERNEL=0``, or a numpy whose tanh is not exactly +-1 from TANH_ONE on (then
+    :meth:`_ScaledProfiles.largest_scales` bisects in numpy)."""
+    return KERNEL.load() if _TANH_SATURATES else None
 
 
 class RuckigLaw(TimeLaw):
@@ -436,12 +466,20 @@ class LineTable:
                     o[rows] = pose
             return out
         # pose_from_tip's operations, each line's terms gathered to its samples
-        nozzle = np.array(machine.nozzle)
-        r = [_rot_yz(first, nozzle, k) for k in range(orders)]  # d^k/dtheta^k Rx(theta) nozzle
+        offset, lines = self._pose_terms(machine, line_tips)
         pose = tip.copy()
-        pose[:, :3] -= r[0].take(g, axis=0)
-        out = [pose]
-        for order in range(1, orders):
+        pose[:, :3] -= offset.take(g, axis=0)
+        return [pose, *(line.take(g, axis=0) for line in lines)]
+
+    def _pose_terms(self, machine: Machine, line_tips: list[np.ndarray]) -> tuple[np.ndarray, list[np.ndarray]]:
+        """The per-line terms of :meth:`poses` on lines of constant A, from each line's tip rows
+        at s = 0 (orders 0..): the nozzle's offset Rx(A) nozzle (n, 3) and the pose's
+        derivatives in s of orders 1.. (n, 4 each)."""
+        first = line_tips[0][:, 3]
+        nozzle = np.array(machine.nozzle)
+        r = [_rot_yz(first, nozzle, k) for k in range(len(line_tips))]  # d^k/dtheta^k Rx(theta) nozzle
+        out = []
+        for order in range(1, len(line_tips)):
             line = line_tips[order].copy()
             if order == 1:
                 off = r[1] * line_tips[1][:, 3:4]
@@ -449,8 +487,8 @@ class LineTable:
                 t1, t2 = line_tips[1][:, 3:4], line_tips[2][:, 3:4]
                 off = r[2] * t1**2 + r[1] * t2
             line[:, :3] -= off
-            out.append(line.take(g, axis=0))
-        return out
+            out.append(line)
+        return r[0], out
 
     def states(self, machine: Machine, g: np.ndarray, s: np.ndarray, sd: np.ndarray,
                sdd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -652,9 +690,18 @@ class _ScaledProfiles:
         curvature = 2 * (y1 - 2 * yh + y0)
         self.n2 = (y0, (y1 - y0) - curvature, curvature)
         self.qd1 = moving["qd"]
-        self.jerk1 = row_max(_peaks(_group_jerk(t, moving["qdd"], edges), edges))
-        self.qd_peak = row_max(_peaks(np.abs(self.qd1), edges))
-        self.qdd_peak = row_max(_peaks(np.abs(moving["qdd"]), edges))
+        lib = travel_kernel()
+        if lib is not None:  # the same peaks in one pass (travel_group_peaks)
+            groups = len(edges) - 1
+            velocity, acceleration, jerk = (np.empty((groups, 4)) for _ in range(3))
+            lib.travel_group_peaks(groups, np.ascontiguousarray(edges, dtype=np.int64),
+                                   *(np.ascontiguousarray(x, dtype=float) for x in (t, self.qd1, moving["qdd"])),
+                                   velocity, acceleration, jerk)
+            self.jerk1, self.qd_peak, self.qdd_peak = row_max(jerk), row_max(velocity), row_max(acceleration)
+        else:
+            self.jerk1 = row_max(_peaks(_group_jerk(t, moving["qdd"], edges), edges))
+            self.qd_peak = row_max(_peaks(np.abs(self.qd1), edges))
+            self.qdd_peak = row_max(_peaks(np.abs(moving["qdd"]), edges))
         self.prune = prune
         self._kept: dict[tuple, _KeptSamples] = {}
 
@@ -727,7 +774,65 @@ class _ScaledProfiles:
 
     def largest_scales(self, limits: Limits, places: Sequence[str]) -> np.ndarray:
         """:meth:`_ScaledProfile.largest_scale` of every travel, the bisections stepped together
-        (a travel done early keeps its result; the error is the first infeasible travel's)."""
+        (a travel done early keeps its result; the error is the first infeasible travel's): in
+        the compiled kernel if there is one (:meth:`_compiled_scales`), else in numpy."""
+        lib = travel_kernel()
+        if lib is not None:
+            lo, failed = self._compiled_scales(lib, limits)
+        else:
+            lo, failed = self._numpy_scales(limits)
+        if failed:
+            i = min(failed)
+            limit, drive = self.one(i).failing(failed[i], limits) or (None, None)
+            which = f"the {limit} limit" + (f" of drive {drive}" if drive else "") if limit else "the limits"
+            raise InfeasibleError(f"travel: {which} cannot be met at any speed at {places[i]} (even {MIN_SCALE:g} of "
+                                  "the drive-limit profile fails)", limit, drive, places[i])
+        return lo
+
+    def _compiled_scales(self, lib: ctypes.CDLL, limits: Limits) -> tuple[np.ndarray, dict[int, float]]:
+        """:meth:`_numpy_scales` in ``travel_kernel.c``: every travel's candidates in turn, each
+        judged on the samples that may bind at it (``kept``'s bound, narrowed after a travel's
+        third and sixth candidates as NARROW_AT), with ok's operations; numpy computes the tanh
+        of the arguments that are not saturated, one call per step of all the bisections."""
+        n = len(self.edges) - 1
+        fr = self.fr
+        which = sum(bit for bit, bound in zip((1, 2, 4, 8, 16), (limits.force, limits.power, limits.velocity,
+                                                                   limits.acceleration, limits.jerk), strict=True)
+                    if bound is not None)
+        bounds = [float(b) if b is not None else 0.0 for b in (limits.force, limits.power, limits.velocity,
+                                                               limits.acceleration, limits.jerk)]
+        a, b, c = self.n2
+        samples = [np.ascontiguousarray(x, dtype=float) for x in (self.rigid0, self.rigid_step, a, b, c, self.qd1)]
+        edges = np.ascontiguousarray(self.edges, dtype=np.int64)
+        size = int(edges[-1])
+        rows, kept, finite = np.empty(size, dtype=np.int64), np.empty(n, dtype=np.int64), np.empty(n, dtype=np.uint8)
+        friction = (float(fr.coulomb), float(fr.normal_coefficient), float(fr.viscous))
+        if which & 3:
+            lib.travel_prune(n, *samples, edges, *friction, NORMAL_EPS**2, bounds[0], bounds[1], which, rows, kept,
+                             finite)
+        else:
+            kept[:] = 0
+        peaks = [np.ascontiguousarray(x, dtype=float) for x in (self.qd_peak, self.qdd_peak, self.jerk1)]
+        stage, pending, tstart, steps = (np.zeros(n, dtype=np.int64) for _ in range(4))
+        lo, hi, lam, failed_hi = np.zeros(n), np.ones(n), np.zeros(n), np.zeros(n)
+        xbuf, tbuf = np.empty(4 * size), np.empty(4 * size)
+        out = np.zeros(1, dtype=np.int64)
+        constants = np.array([*friction, float(fr.sign_velocity_scale), NORMAL_EPS**2, TANH_ONE, BISECTION_TOL,
+                              MIN_SCALE, *bounds])
+        arrays = (*samples, edges, *peaks, rows, kept, finite, stage, lo, hi, lam, pending, tstart, steps, failed_hi,
+                  xbuf, tbuf, out)  # (alive until the loop ends: the kernel holds their addresses)
+        addresses = np.array([data_address(x) for x in arrays], dtype=np.int64)
+        while True:
+            count = lib.travel_advance(n, addresses, constants, which)
+            if not out[0]:
+                break
+            if count:
+                np.tanh(xbuf[:count], out=tbuf[:count])
+        return lo, {int(i): float(failed_hi[i]) for i in (stage == 4).nonzero()[0]}
+
+    def _numpy_scales(self, limits: Limits) -> tuple[np.ndarray, dict[int, float]]:
+        """The bisections stepped together in numpy: every travel's result (lo) and the scale
+        (hi) at which each infeasible travel gave up."""
         n = len(self.edges) - 1
         lo, hi = np.zeros(n), np.ones(n)
         stage = np.where(self.ok(np.ones(n), limits), 3, 1)  # 1: halving hi, 2: bisecting, 3: done
@@ -763,13 +868,7 @@ class _ScaledProfiles:
             stage[found] = 2
             up, down = bisect & good, bisect & ~good
             lo[up], hi[down] = lam[up], lam[down]
-        if failed:
-            i = min(failed)
-            limit, drive = self.one(i).failing(failed[i], limits) or (None, None)
-            which = f"the {limit} limit" + (f" of drive {drive}" if drive else "") if limit else "the limits"
-            raise InfeasibleError(f"travel: {which} cannot be met at any speed at {places[i]} (even {MIN_SCALE:g} of "
-                                  "the drive-limit profile fails)", limit, drive, places[i])
-        return lo
+        return lo, failed
 
 
 def _law_states(machine: Machine, paths: list[ToolPath], laws: list[TimeLaw], n: int,
@@ -784,11 +883,38 @@ def _law_states(machine: Machine, paths: list[ToolPath], laws: list[TimeLaw], n:
         edges = np.concatenate([[0], np.cumsum([len(t) for t in times])])
         states = _states_many(machine, paths, laws, times)
         return np.concatenate(times), edges, tuple(np.concatenate([st[k] for st in states]) for k in range(7))
+    lib = travel_kernel()
+    if lib is not None and n >= 2 and (lines.v[:, 3] == 0.0).all():
+        got = _compiled_states(lib, machine, lines, table, n)
+        if got is not None:
+            return got
     t, edges = table.check_times(n)
     g = _groups(edges)
     s, sd, sdd = table.state(g, t)
     tip, p, pd, pdd = lines.states(machine, g, s, sd, sdd)
     return t, edges, (s, sd, sdd, tip, p, pd, pdd)
+
+
+def _compiled_states(lib: ctypes.CDLL, machine: Machine, lines: LineTable, table: StackedLaws, n: int
+                     ) -> tuple[np.ndarray, np.ndarray, tuple] | None:
+    """:func:`_law_states` of lines of constant A in ``travel_kernel.c`` (check times, law
+    states, tips and poses in one pass, the poses' per-line terms from numpy), or None where some
+    s is NaN (then :meth:`LineTable.poses` compares A sample by sample)."""
+    count = len(lines.length)
+    index, at = np.arange(count), np.zeros(count)
+    offset, (dp, ddp) = lines._pose_terms(machine, [lines.evaluate(index, at, k) for k in range(3)])
+    size = count * (n + 8)  # at most n times and 8 phase starts per law
+    edges = np.empty(count + 1, dtype=np.int64)
+    t, s, sd, sdd = (np.empty(size) for _ in range(4))
+    tip, p, pd, pdd = (np.empty((size, 4)) for _ in range(4))
+    laws = (table.t0, table.p, table.v, table.a, table.j, table.duration, table.length)
+    line = (lines.c, lines.v, lines.s0, lines.seg_length, lines.length)
+    m = lib.travel_states(count, n, *(np.ascontiguousarray(x, dtype=float) for x in (*laws, *line)),
+                          ROTATION_RADIUS, *(np.ascontiguousarray(x, dtype=float) for x in (offset, dp, ddp)),
+                          edges, t, s, sd, sdd, tip, p, pd, pdd)
+    if m < 0:
+        return None
+    return t[:m], edges, (s[:m], sd[:m], sdd[:m], tip[:m], p[:m], pd[:m], pdd[:m])
 
 
 def _checks(trajs: list[Trajectory], t: np.ndarray, edges: np.ndarray, states: tuple, out: dict,
@@ -798,14 +924,26 @@ def _checks(trajs: list[Trajectory], t: np.ndarray, edges: np.ndarray, states: t
     the peaks of all of them in one pass; a travel with a violation (or a single sample) is
     checked alone."""
     f, qd, qdd = out["f"], out["qd"], out["qdd"]
-    power = f * qd
-    values = limit_magnitudes(f, power, qd, qdd)
-    peaks = {k: _peaks(v, edges) for k, v in values.items()}
-    peaks["jerk"] = _peaks(_group_jerk(t, qdd, edges), edges)
-    dt = np.diff(t)
-    positive, net = row_sums(np.clip(power, 0, None)), row_sums(power)
-    energy = dt * (positive[1:] + positive[:-1]) / 2.0
-    work = dt * (net[1:] + net[:-1]) / 2.0
+    lib = travel_kernel()
+    if lib is not None:  # the peaks, energies and works of every travel in one pass (travel_group_checks)
+        groups = len(edges) - 1
+        tables = [np.empty((groups, 4)) for _ in range(5)]
+        energy, work = np.empty(groups), np.empty(groups)
+        lib.travel_group_checks(groups, np.ascontiguousarray(edges, dtype=np.int64),
+                                *(np.ascontiguousarray(x, dtype=float) for x in (t, f, qd, qdd)), *tables, energy, work,
+                                np.empty(len(t)))
+        peaks = dict(zip(("force", "power", "velocity", "acceleration", "jerk"), tables, strict=True))
+        sums: tuple[list, list] | None = (energy.tolist(), work.tolist())
+    else:
+        power = f * qd
+        values = limit_magnitudes(f, power, qd, qdd)
+        peaks = {k: _peaks(v, edges) for k, v in values.items()}
+        peaks["jerk"] = _peaks(_group_jerk(t, qdd, edges), edges)
+        dt = np.diff(t)
+        positive, net = row_sums(np.clip(power, 0, None)), row_sums(power)
+        energy = dt * (positive[1:] + positive[:-1]) / 2.0
+        work = dt * (net[1:] + net[:-1]) / 2.0
+        sums = None
     bounds = {name: getattr(limits, name) for name in peaks if getattr(limits, name) is not None}
     over = np.diff(edges) < 2  # check_samples has no jerk for one sample: let it check those alone
     # each travel's largest peak over its drives, per limit, as a share of the limit
@@ -828,6 +966,9 @@ def _checks(trajs: list[Trajectory], t: np.ndarray, edges: np.ndarray, states: t
             continue
         pk = dict(zip(names, pks, strict=True))
         util = dict(zip(share_names, sh, strict=True))
+        if sums is not None:
+            checks.append(LimitCheck(pk, util, [], sums[0][i], sums[1][i]))
+            continue
         # (np.add.reduce: what ndarray.sum calls, without its Python wrapper)
         checks.append(LimitCheck(pk, util, [], float(add(energy[a:b - 1])), float(add(work[a:b - 1]))))
     return checks
