@@ -206,18 +206,30 @@ TABLE = 11  # values per point and drive in _LineLoads.table
 _TABLE_EXACT: list[bool] = []  # (compiled_table_exact's verdict, once made)
 
 
+def _check_values(seed: int, shape: tuple[int, ...]) -> np.ndarray:
+    """Deterministic values in [-1, 1) (a multiplicative hash of each index; numpy.random costs
+    some 20 ms of import per process for the same purpose)."""
+    count = math.prod(shape)
+    h = (np.arange(count, dtype=np.uint64) + np.uint64(seed * count + 1)) * np.uint64(0x9E3779B97F4A7C15)
+    h ^= h >> np.uint64(29)
+    h *= np.uint64(0xBF58476D1CE4E5B9)
+    h ^= h >> np.uint64(32)
+    return ((h >> np.uint64(11)).astype(float) * 2.0**-52 - 1.0).reshape(shape)
+
+
 def compiled_table_exact() -> bool:
     """Whether the compiled table's dot products are einsum's on this machine, bit for bit (einsum's
     order of summation is numpy's own choice, which can depend on the build and the processor):
-    checked once per process on random vectors of several magnitudes, with zeros of both signs."""
+    checked once per process on hashed vectors of several magnitudes, with zeros of both signs."""
     if not _TABLE_EXACT:
-        rng = np.random.default_rng(16)
         m = 61
-        cols = [rng.normal(size=(m, 4)) for _ in range(5)]
-        cols += [rng.normal(size=(m, 12)) * rng.choice([1e-9, 1.0, 1e7], (m, 12)) for _ in range(3)]
-        for x in cols[5:]:
-            x[rng.random(x.shape) < 0.1] = 0.0
-            x[rng.random(x.shape) < 0.1] = -0.0
+        cols = [_check_values(q, (m, 4)) for q in range(5)]
+        for q in range(5, 8):
+            pick = _check_values(q + 10, (m, 12))
+            x = _check_values(q, (m, 12)) * np.where(pick < -1 / 3, 1e-9, np.where(pick < 1 / 3, 1.0, 1e7))
+            x[np.abs(pick - 0.5) < 0.1] = 0.0
+            x[np.abs(pick + 0.9) < 0.1] = -0.0
+            cols.append(x)
         compiled = _LineLoads._table(*cols, exact_checked=True)
         _TABLE_EXACT.append(compiled.tobytes() == _LineLoads._table(*cols, kernel=False).tobytes())
     return _TABLE_EXACT[0]
@@ -939,15 +951,73 @@ class ChainEncoder:
         return np.minimum(lam, 1.0 - lam) * side >= MIN_PIECE, p_u + lam[:, None] * (p_w - p_u)
 
     def _group(self, group: list[tuple]) -> None:
-        """:meth:`_geometry` for consecutive moves on one path and one profile."""
+        """:meth:`_geometry` for consecutive moves on one path and one profile: by two compiled
+        calls around the band splits where there is a compiled kernel (the same floats), else by
+        :meth:`_group_numpy`."""
+        lib = load_kernel()
+        if lib is None:
+            self._group_numpy(group)
+            return
         path, offset, vs, vp, vd, _ = group[0][5]
         S, V = group[0][6], group[0][7]
-        a = np.array([g[1] for g in group])
-        b = np.array([g[2] for g in group])
         n = len(group)
-        # A vertex at a move's end (within rounding of s) is the move's own, not the next one's.
-        lo = vs.searchsorted(a + VERTEX_EPS, "right")
-        hi = vs.searchsorted(b + VERTEX_EPS, "right")
+        ab, flags, se = np.empty((2, n)), np.zeros((2, n), np.uint8), np.zeros((2, n, 4))
+        ab[0], ab[1] = [g[1] for g in group], [g[2] for g in group]
+        a, b = ab[0], ab[1]
+        restart, arc = self._move_ends(path, offset, a, b, se[0], se[1])
+        flags[0], flags[1] = restart, arc
+        have_last = self.last_s is not None
+        last = np.array([self.last_s, *self.last_p, self.last_turn] if have_last else [0.0] * 5 + [self.last_turn])
+        capacity = int(len(vs)) + n
+        after = np.empty(6)
+        while True:
+            out_f, out_p = np.empty((4, capacity)), np.empty((2, capacity, 4))
+            owner, first = np.empty(capacity, np.intp), np.empty(capacity, np.uint8)
+            lines = lib.group_points(n, ab, flags, se, len(vs), vs, vp, vd, int(have_last), last, self.gcode_offset,
+                                     VERTEX_EPS, MIN_PIECE, capacity, np.empty(10 * n), np.empty(2 * n, np.intp),
+                                     np.empty(2 * n, np.uint8), out_f, out_p, owner, first, after)
+            if lines >= 0:
+                break
+            capacity = -lines
+        last_s, last_p, last_turn = float(after[0]), after[1:5], float(after[5])
+        if not lines:
+            self.pending.extend(self._no_lines(g, restart[i]) for i, g in enumerate(group))
+            self.last_s, self.last_p, self.last_turn = last_s, last_p, last_turn
+            return
+        s0, s1, d0, d1 = (x[:lines] for x in out_f)
+        p0, p1 = out_p[0, :lines], out_p[1, :lines]
+        owner, first = owner[:lines], first[:lines].view(bool)
+        s0, s1, p0, p1, d0, d1, owner, first = band_split(S, V, s0, s1, p0, p1, d0, d1, owner, first)
+        L = len(s0)
+        init = np.ascontiguousarray(self.last_p if have_last else se[0, 0], dtype=float)
+        speeds, seg, written = np.empty((4, L)), np.empty(L), np.empty(n)
+        bounds = np.empty(n + 1, np.intp)
+        p0, p1 = np.empty((L, 4)), np.ascontiguousarray(p1, dtype=float)
+        odd = lib.group_finish(L, n, np.ascontiguousarray(s1, dtype=float), p1,
+                               np.ascontiguousarray(owner, dtype=np.intp),
+                               np.ascontiguousarray(first, dtype=np.uint8), flags[1], b, se[1], se[0], init,
+                               self.gcode_offset, np.ascontiguousarray(s0, dtype=float), len(S),
+                               np.ascontiguousarray(S, dtype=float), np.ascontiguousarray(V, dtype=float), p0,
+                               *speeds, seg, bounds, written)
+        peak, low, v0, v1 = line_speeds(S, V, s0, s1) if odd else speeds
+        table = {"s0": s0, "s1": s1, "p0": p0, "p1": p1, "d0": d0, "d1": d1, "peak": peak, "low": low, "v0": v0,
+                 "v1": v1}
+        bounds, written, restart = bounds.tolist(), written.tolist(), restart.tolist()
+        for i, g in enumerate(group):
+            x, y = bounds[i], bounds[i + 1]
+            if x == y:
+                self.pending.append(self._no_lines(g, restart[i]))
+                continue
+            top = g[8] * written[i] / g[9] if g[9] > 0 else g[8]
+            self.pending.append(_MoveLines(g[0], g[4], g[3], restart[i], (table, x, y), written[i], top))
+        self.last_s, self.last_p, self.last_turn = last_s, last_p, last_turn
+
+    def _move_ends(self, path, offset: float, a: np.ndarray, b: np.ndarray, starts: np.ndarray,
+                   ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Which moves [a, b] (chain s) restart (from rest at P(a)) and which end inside a blend
+        (``inside_arcs``); the restarted moves' starts and the ends off the blends evaluated into
+        ``starts`` and ``ends`` ((n, 4) each, zeros elsewhere)."""
+        n = len(a)
         # A chain's start, or the next chain of a batch (at a joint of its path): the toolhead is
         # at P(a), at rest.  At a joint a concatenated path evaluates to the next part's start,
         # so a move's end is taken just before it.
@@ -963,12 +1033,25 @@ class ChainEncoder:
         arc = inside_arcs(path, b - offset)
         # Restarted moves' starts (as the file has it: the line before ends there with the
         # slicer's digits) and the ends of moves off the blends, in one evaluation.
-        starts, ends = np.zeros((n, 4)), np.zeros((n, 4))
         at_start, at_end = restart.nonzero()[0], (~arc).nonzero()[0]
         if len(at_start) or len(at_end):
             points = path.evaluate(np.concatenate([a[at_start] - offset + JOINT_STEP,
                                                    b[at_end] - offset - JOINT_STEP]), 0)
             starts[at_start], ends[at_end] = points[:len(at_start)], points[len(at_start):]
+        return restart, arc
+
+    def _group_numpy(self, group: list[tuple]) -> None:
+        """:meth:`_group` in numpy (the reference)."""
+        path, offset, vs, vp, vd, _ = group[0][5]
+        S, V = group[0][6], group[0][7]
+        a = np.array([g[1] for g in group])
+        b = np.array([g[2] for g in group])
+        n = len(group)
+        # A vertex at a move's end (within rounding of s) is the move's own, not the next one's.
+        lo = vs.searchsorted(a + VERTEX_EPS, "right")
+        hi = vs.searchsorted(b + VERTEX_EPS, "right")
+        starts, ends = np.zeros((n, 4)), np.zeros((n, 4))
+        restart, arc = self._move_ends(path, offset, a, b, starts, ends)
         # The points of each move, in order: its vertices, then off the blends its own end, or where
         # it ends on a polygon side a cut of the side there (a collinear join, free for Klipper), so
         # that each move's E lies on its own lines, in proportion to length.

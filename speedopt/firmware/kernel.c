@@ -1009,3 +1009,241 @@ void written_points(long n, const double *p, const double *offset, double *out)
         out[4 * i + 3] = round3((p[4 * i + 3] - offset[3]) * r2d) * d2r + offset[3];
     }
 }
+
+/* One point as written (written_points on a single point). */
+static inline void written_one(const double *p, const double *offset, double *out)
+{
+    written_points(1, p, offset, out);
+}
+
+/* numpy.searchsorted(xs, x, side) of ascending xs (k values): right (right != 0) or left. */
+static inline long search_sorted(const double *xs, long k, double x, int right)
+{
+    long lo = 0, hi = k;
+    while (lo < hi) {
+        long mid = lo + ((hi - lo) >> 1);
+        if (right ? xs[mid] <= x : xs[mid] < x)
+            lo = mid + 1;
+        else
+            hi = mid;
+    }
+    return lo;
+}
+
+/* ChainEncoder._side_cut for one move ending at b on the polygon side (s_u, p_u) -> (s_w, p_w):
+   whether the side is cut there (returned) and the point (numpy's operations). */
+static inline int side_cut(double b, double s_u, const double *p_u, double s_w, const double *p_w, double min_piece,
+                           double *point)
+{
+    double lam = s_w > s_u ? (b - s_u) / (s_w - s_u) : 0.0;
+    double d[4];
+    for (int c = 0; c < 4; c++)
+        d[c] = p_w[c] - p_u[c];
+    double side = sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
+    for (int c = 0; c < 4; c++)
+        point[c] = p_u[c] + lam * d[c];
+    double rest = 1.0 - lam;
+    double m = lam < rest || isnan(lam) ? lam : rest; /* numpy.minimum (NaN propagates) */
+    return m * side >= min_piece;
+}
+
+/* speedopt.firmware.encode.ChainEncoder._group_numpy, its first part: the written lines (before
+   the band splits) of n moves [a, b] on the polygon with nvert vertices (vs, vp n x 4, vd), the
+   same operations in the same order.  restart[i] and arc[i] (move i starts from rest; its end is
+   inside a blend), starts and ends (n x 4: its start where it restarts, its end off the blends,
+   evaluated).  The last written point before them: have_last, last (s, x, y, z, theta, turn).
+   Packed: ab (a, then b), flags (restart, then arc), se (starts, then ends).  Work: work_f
+   (10 n), work_i (2 n), work_u (2 n).  Out (capacity lines): out_f rows s0, s1, d0, d1 (4 x
+   capacity), out_pts p0, then p1 (2 x capacity x 4), owner, first; after (s, point, turn: 6):
+   where the toolhead is after the moves.  Returns the number of lines, or minus the lines needed
+   where capacity is too small. */
+long group_points(long n, const double *ab, const unsigned char *flags, const double *se, long nvert,
+                  const double *vs, const double *vp, const double *vd, int have_last, const double *last,
+                  const double *offset, double vertex_eps, double min_piece, long capacity, double *work_f,
+                  long *work_i, unsigned char *work_u, double *out_f, double *out_pts, long *owner,
+                  unsigned char *first, double *after)
+{
+    const double *a = ab, *b = ab + n, *starts = se, *ends = se + 4 * n;
+    const unsigned char *restart = flags, *arc = flags + n;
+    long *lo = work_i, *hi = work_i + n;
+    unsigned char *extra = work_u, *has_points = work_u + n;
+    double *extra_p = work_f, *out_p = work_f + 4 * n, *out_s = work_f + 8 * n, *out_d = work_f + 9 * n;
+    double *s0 = out_f, *s1 = out_f + capacity, *d0 = out_f + 2 * capacity, *d1 = out_f + 3 * capacity;
+    double *p0 = out_pts, *p1 = out_pts + 4 * capacity;
+    long lines = 0;
+    for (long i = 0; i < n; i++) {
+        lo[i] = search_sorted(vs, nvert, a[i] + vertex_eps, 1);
+        hi[i] = search_sorted(vs, nvert, b[i] + vertex_eps, 1);
+        long nv = hi[i] - lo[i];
+        extra[i] = !arc[i];
+        for (int c = 0; c < 4; c++)
+            extra_p[4 * i + c] = ends[4 * i + c];
+        if (arc[i] && hi[i] < nvert && nv > 0) { /* the side from the move's last vertex */
+            long w = hi[i];
+            extra[i] = (unsigned char)side_cut(b[i], vs[w - 1], vp + 4 * (w - 1), vs[w], vp + 4 * w, min_piece,
+                                               extra_p + 4 * i);
+        }
+    }
+    for (long i = 0; i < n; i++) {
+        long nv = hi[i] - lo[i];
+        out_s[i] = b[i];
+        out_d[i] = 0.0;
+        for (int c = 0; c < 4; c++)
+            out_p[4 * i + c] = extra_p[4 * i + c];
+        if (!extra[i] && nv > 0) {
+            long v = hi[i] - 1;
+            out_s[i] = vs[v];
+            out_d[i] = vd[v];
+            for (int c = 0; c < 4; c++)
+                out_p[4 * i + c] = vp[4 * v + c];
+        }
+        has_points[i] = extra[i] || nv > 0;
+    }
+    /* Where the toolhead is before each move's points (ChainEncoder._group_numpy's before()),
+       kept as the moves are passed: moved (the last move with points), rest (the last restart). */
+    long moved = -1, rest = -1;
+    for (long i = 0; i <= n; i++) {
+        if (i < n && restart[i])
+            rest = i;
+        double s_u, p_u[4], turn;
+        if (rest > moved) {
+            s_u = a[rest];
+            turn = 0.0;
+            for (int c = 0; c < 4; c++)
+                p_u[c] = starts[4 * rest + c];
+        } else if (moved < 0) {
+            s_u = last[0];
+            turn = last[5];
+            for (int c = 0; c < 4; c++)
+                p_u[c] = last[1 + c];
+        } else {
+            s_u = out_s[moved];
+            turn = out_d[moved];
+            if (arc[moved])
+                written_one(out_p + 4 * moved, offset, p_u);
+            else
+                for (int c = 0; c < 4; c++)
+                    p_u[c] = out_p[4 * moved + c];
+        }
+        if (i == n) {
+            after[0] = s_u;
+            for (int c = 0; c < 4; c++)
+                after[1 + c] = p_u[c];
+            after[5] = turn;
+            break;
+        }
+        /* A move with no vertex of its own ends on the side from the point before it (rare). */
+        if (arc[i] && hi[i] < nvert && hi[i] == lo[i]) {
+            double point[4];
+            if (side_cut(b[i], s_u, p_u, vs[hi[i]], vp + 4 * hi[i], min_piece, point)) {
+                extra[i] = has_points[i] = 1;
+                for (int c = 0; c < 4; c++)
+                    extra_p[4 * i + c] = out_p[4 * i + c] = point[c];
+            }
+        }
+        if (has_points[i])
+            moved = i;
+        lines += hi[i] - lo[i] + extra[i];
+    }
+    if (lines > capacity)
+        return -lines;
+    long l = 0;
+    for (long i = 0; i < n; i++) {
+        long nv = hi[i] - lo[i], count = nv + extra[i];
+        for (long pos = 0; pos < count; pos++, l++) {
+            owner[l] = i;
+            first[l] = restart[i] && pos == 0;
+            if (pos < nv) {
+                long v = lo[i] + pos;
+                s1[l] = vs[v];
+                d1[l] = vd[v];
+                written_one(vp + 4 * v, offset, p1 + 4 * l);
+            } else {
+                s1[l] = b[i];
+                d1[l] = 0.0;
+                written_one(extra_p + 4 * i, offset, p1 + 4 * l);
+            }
+        }
+    }
+    for (l = 0; l < lines; l++) {
+        const double *from = l ? p1 + 4 * (l - 1) : (have_last ? last + 1 : starts);
+        s0[l] = l ? s1[l - 1] : (have_last ? last[0] : a[0]);
+        d0[l] = l ? d1[l - 1] : last[5];
+        if (first[l]) {
+            s0[l] = a[owner[l]];
+            d0[l] = 0.0;
+            from = starts + 4 * owner[l];
+        }
+        for (int c = 0; c < 4; c++)
+            p0[4 * l + c] = from[c];
+    }
+    return lines;
+}
+
+/* numpy's sum of n doubles (pairwise: sequential below 8, eight accumulators up to 128, halves above). */
+static double np_pairwise_sum(const double *x, long n)
+{
+    if (n < 8) {
+        double res = 0.0;
+        for (long i = 0; i < n; i++)
+            res += x[i];
+        return res;
+    }
+    if (n <= 128) {
+        double r[8];
+        for (int j = 0; j < 8; j++)
+            r[j] = x[j];
+        long i;
+        for (i = 8; i < n - (n % 8); i += 8)
+            for (int j = 0; j < 8; j++)
+                r[j] += x[i + j];
+        double res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
+        for (; i < n; i++)
+            res += x[i];
+        return res;
+    }
+    long n2 = n / 2;
+    n2 -= n2 % 8;
+    return np_pairwise_sum(x, n2) + np_pairwise_sum(x + n2, n - n2);
+}
+
+/* speedopt.firmware.encode.ChainEncoder._group_numpy, its last part, on the L lines after the band
+   splits: the end points as written (again, as the numpy code does), a move's own end off the
+   blends as evaluated (ends), the start points (p0: from init, n x 4 starts at a restart), the
+   profile's speeds (line_speeds), the written lengths seg, each move's first line (bounds, n + 1)
+   and written length (written, numpy's sum).  Returns line_speeds' verdict (0: decided here). */
+int group_finish(long L, long n, const double *s1, double *p1, const long *owner, const unsigned char *first,
+                 const unsigned char *arc, const double *b, const double *ends, const double *starts,
+                 const double *init, const double *offset, const double *s0, long k, const double *S,
+                 const double *V, double *p0, double *peak, double *low, double *v0, double *v1, double *seg,
+                 long *bounds, double *written)
+{
+    if (k < 2)
+        return 1; /* (numpy.interp on fewer than two samples: the caller's numpy code) */
+    for (long l = 0; l < L; l++) {
+        long i = owner[l];
+        double q[4];
+        written_one(p1 + 4 * l, offset, q);
+        for (int c = 0; c < 4; c++)
+            p1[4 * l + c] = q[c];
+        if (!arc[i] && s1[l] == b[i])
+            for (int c = 0; c < 4; c++)
+                p1[4 * l + c] = ends[4 * i + c];
+    }
+    for (long l = 0; l < L; l++) {
+        const double *from = first[l] ? starts + 4 * owner[l] : (l ? p1 + 4 * (l - 1) : init);
+        for (int c = 0; c < 4; c++)
+            p0[4 * l + c] = from[c];
+        double dx = p1[4 * l] - p0[4 * l], dy = p1[4 * l + 1] - p0[4 * l + 1], dz = p1[4 * l + 2] - p0[4 * l + 2];
+        seg[l] = sqrt(dx * dx + dy * dy + dz * dz);
+    }
+    long l = 0;
+    for (long i = 0; i <= n; i++) {
+        while (l < L && owner[l] < i)
+            l++;
+        bounds[i] = l;
+    }
+    for (long i = 0; i < n; i++)
+        written[i] = np_pairwise_sum(seg + bounds[i], bounds[i + 1] - bounds[i]);
+    return line_speeds(L, s0, s1, k, S, V, peak, low, v0, v1);
+}

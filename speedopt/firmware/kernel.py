@@ -12,7 +12,9 @@ its table of path coefficients, ``line_points`` the points it is evaluated at), 
 encoder's rows, :meth:`~speedopt.firmware.encode.ChainEncoder._junctions`),
 ``level_plan`` (the end pieces' levels, :class:`~speedopt.firmware.encode.ChainEncoder`),
 ``release_rounds`` (a release's rounds of those, with the checks,
-:meth:`~speedopt.firmware.encode.ChainEncoder._rounds`):
+:meth:`~speedopt.firmware.encode.ChainEncoder._rounds`), ``group_points`` and ``group_finish``
+(the written lines of a group of moves before and after their band splits,
+:meth:`~speedopt.firmware.encode.ChainEncoder._group`):
 the loop forms of numpy and Python code that stays the reference and the fallback, with the same
 operations in the same order (built without fast-math and without fused multiply-adds).  The
 source is compiled once with the system C compiler and cached on disk like the TOPP-RA kernel
@@ -69,6 +71,12 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.level_plan.argtypes = [ctypes.c_long, dp, dp, dp, bp, ctypes.c_long, ctypes.c_double, ctypes.c_int, dp]
     lib.junction_table.restype = None
     lib.junction_table.argtypes = [ctypes.c_long, *[dp] * 6, *[ctypes.c_double] * 9, *[dp] * 3]
+    lib.group_points.restype = ctypes.c_long
+    lib.group_points.argtypes = [ctypes.c_long, dp, bp, dp, ctypes.c_long, dp, dp, dp, ctypes.c_int, dp, dp,
+                                 ctypes.c_double, ctypes.c_double, ctypes.c_long, dp, ip, bp, dp, dp, ip, bp, dp]
+    lib.group_finish.restype = ctypes.c_int
+    lib.group_finish.argtypes = [ctypes.c_long, ctypes.c_long, dp, dp, ip, bp, bp, dp, dp, dp, dp, dp, dp,
+                                 ctypes.c_long, dp, dp, dp, *[dp] * 4, dp, ip, dp]
     lib.klipper_profile.restype = ctypes.c_int
     lib.klipper_profile.argtypes = [ctypes.c_long, dp, dp, dp, bp, ctypes.c_long, ctypes.c_double, ctypes.c_int,
                                     ctypes.c_int, dp, dp, dp]

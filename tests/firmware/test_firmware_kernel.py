@@ -203,3 +203,76 @@ def test_compiled_written_points_are_numpys():
             p = rng.normal(size=(int(rng.integers(1, 300)), 4)) * rng.choice([1e-3, 0.05, 1.0])
             p[rng.random(p.shape) < 0.05] = -0.0
             assert encoder._written(p).tobytes() == encoder._written(p, kernel=False).tobytes()
+
+
+def _same_lines(got: list, ref: list) -> None:
+    from speedopt.firmware import encode
+
+    assert len(got) == len(ref)
+    for m, r in zip(got, ref, strict=True):
+        assert (m.line, m.restart, m.length, m.top, m.count) == (r.line, r.restart, r.length, r.top, r.count)
+        for key in encode._LINE_COLUMNS:
+            assert getattr(m, key).tobytes() == getattr(r, key).tobytes(), key
+
+
+def test_compiled_group_lines_are_numpys(monkeypatch):
+    """The written lines of every group of timed moves (vertices, side cuts at moves' ends on the
+    blends, restarts, band splits, end points as written, speeds, written lengths) by the
+    compiled calls and by numpy, on the box fixture's first layers, a square and an arc, and on
+    the square's path cut into short moves (some ending on a blend's side without a vertex of
+    their own): the same bytes, and the same point left for the next group."""
+    from speedopt.firmware import encode
+    from speedopt.retime import RetimeOptions, retime_gcode
+
+    group = encode.ChainEncoder._group
+    compared, groups = [], []
+
+    def both(self, moves):
+        before = (self.last_s, self.last_p, self.last_turn, len(self.pending))
+        group(self, moves)
+        got = self.pending[before[3]:]
+        after = (self.last_s, self.last_p, self.last_turn)
+        kept, self.pending = self.pending, []
+        self.last_s, self.last_p, self.last_turn = before[:3]
+        self._group_numpy(moves)
+        ref, self.pending = self.pending, kept
+        assert (self.last_s, self.last_turn) == (after[0], after[2])
+        assert np.asarray(self.last_p).tobytes() == np.asarray(after[1]).tobytes()
+        self.last_s, self.last_p, self.last_turn = after
+        _same_lines(got, ref)
+        compared.append(sum(m.count for m in got))
+        groups.append((self, moves))
+
+    monkeypatch.setattr(encode.ChainEncoder, "_group", both)
+    square = ["G21", "G90", "M82", "G92 E0", "G1 X-10 Y-10 Z0.3 F6000", "G1 X10 Y-10 E1 F1800", "G1 X10 Y10 E2",
+              "G1 X-10 Y10 E3", "G1 X-10 Y-9 E3.05", "G2 X-9 Y-10 I1 J0 E3.1", "G1 X0 Y0 F6000"]
+    lines = (DATA / "box-20mm.gcode").read_text().splitlines()[:1200]
+    for source in (square, lines):
+        retime_gcode(source, options=RetimeOptions(firmware="klipper", jobs=1))
+    assert len(compared) > 10 and sum(compared) > 2000
+    # The group with the most vertices cut into short moves: between its vertices at a quarter and
+    # a half of their distance (a move on a blend's side without a vertex), and at its own ends.
+    encoder, moves = max(groups, key=lambda g: len(g[1][0][5][2]))
+    path, offset, vs = moves[0][5][:3]
+    a0, b0 = moves[0][1], moves[-1][2]
+    inner = vs[(vs > a0) & (vs < b0)]
+    step = np.diff(inner)
+    ends = np.unique(np.concatenate([[a0, b0], [m[2] for m in moves], inner[:-1] + 0.25 * step,
+                                     inner[:-1] + 0.5 * step]))
+    short = [(k, float(x), float(y), 0.01, 0.001, *moves[0][5:]) for k, (x, y) in enumerate(zip(ends[:-1], ends[1:]))]
+    b = ends[1:]
+    hi = vs.searchsorted(b + encode.VERTEX_EPS, "right")
+    side_only = encode.inside_arcs(path, b - offset) & (hi < len(vs)) \
+        & (hi == vs.searchsorted(ends[:-1] + encode.VERTEX_EPS, "right"))
+    assert side_only.sum() > 10
+    for last in (None, (float(moves[0][1]), moves[0][5][3][0], 0.3)):
+        runs = []
+        for name in ("_group", "_group_numpy"):
+            fresh = ChainEncoder(encoder.machine, encoder.limits, encoder.tolerance)
+            if last is not None:
+                fresh.last_s, fresh.last_p, fresh.last_turn = last
+            getattr(fresh, name)(short) if name == "_group_numpy" else group(fresh, short)
+            runs.append(fresh)
+        _same_lines(runs[0].pending, runs[1].pending)
+        assert (runs[0].last_s, runs[0].last_turn) == (runs[1].last_s, runs[1].last_turn)
+        assert runs[0].last_p.tobytes() == np.asarray(runs[1].last_p).tobytes()
