@@ -173,10 +173,53 @@ def _part_tables(path) -> tuple[list[tuple[SegmentPath, float]], np.ndarray, np.
     return entry[1:]
 
 
-def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
+_ARC_TABLES: list[tuple] = []  # the last path's segment table as the compiled inside_arcs takes it (or None)
+
+
+def _arc_table(path) -> tuple | None:
+    """The segments of ``path`` (a blended path, or a concatenation of them with a stacked table)
+    as the compiled :func:`inside_arcs` takes them: part offsets and lengths, each row's kind,
+    s0, length and part, each part's first row and row count (None: another kind of path)."""
+    if _ARC_TABLES and _ARC_TABLES[0][0] is path:
+        return _ARC_TABLES[0][1]
+    table = None
+    if isinstance(path, ConcatPath):
+        stacked = path.segment_table
+        if stacked is not None:
+            sp, row_part = stacked
+            parts = len(path.parts)
+            first = row_part.searchsorted(np.arange(parts + 1))
+            table = (parts, np.ascontiguousarray(path.offsets[:-1], dtype=float),
+                     np.array([p.length for p in path.parts], dtype=float), sp, row_part.astype(np.intp),
+                     first[:-1].astype(np.intp), np.diff(first).astype(np.intp))
+    elif isinstance(path, SegmentPath):
+        rows = len(path.s0)
+        table = (1, np.zeros(1), np.array([path.length], dtype=float), path, np.zeros(rows, np.intp),
+                 np.zeros(1, np.intp), np.full(1, rows, np.intp))
+    if table is not None:
+        sp = table[3]
+        if not (table[6] > 0).all() or sp.kind.dtype != np.int8:
+            table = None
+        else:
+            table = (*table[:3], *(np.ascontiguousarray(x, dtype=d) for x, d in (
+                (sp.kind, np.int8), (sp.s0, float), (sp.seg_length, float))), *table[4:])
+    _ARC_TABLES[:] = [(path, table)]
+    return table
+
+
+def inside_arcs(path, s: np.ndarray, eps: float = 1e-12, kernel: bool = True) -> np.ndarray:
     """For each ``s``: True if it lies inside a circular segment of ``path`` or at a join between
-    two of them (a point at a joint of a concatenation belongs to the part before it)."""
+    two of them (a point at a joint of a concatenation belongs to the part before it).  By the
+    compiled loop where there is one and ``kernel`` (the same verdicts), else in numpy."""
     s = np.asarray(s, float)
+    lib = load_kernel() if kernel and len(s) else None
+    table = _arc_table(path) if lib is not None else None
+    if table is not None:
+        parts, offsets, lengths, kind, s0, seg_length, row_part, first, count = table
+        out = np.empty(len(s), np.uint8)
+        lib.inside_arcs(len(s), np.ascontiguousarray(s), eps, parts, offsets, lengths, kind, s0, seg_length,
+                        row_part, first, count, ARC, out)
+        return out.view(bool)
     out = np.zeros(len(s), bool)
     tables, offsets, lengths = _part_tables(path)
     part = np.minimum(np.maximum(offsets.searchsorted(s - eps, "left") - 1, 0), len(tables) - 1)
@@ -235,6 +278,20 @@ def compiled_table_exact() -> bool:
     return _TABLE_EXACT[0]
 
 
+_MARGINS: list[tuple[Limits, Limits]] = []  # the last limits asked about, with LOAD_MARGIN applied
+
+
+def _with_margin(limits: Limits) -> Limits:
+    """``limits`` with the force, power and acceleration limits times :data:`LOAD_MARGIN` (kept
+    for the last limits object: every cut of a run asks with the same one)."""
+    if _MARGINS and _MARGINS[0][0] is limits:
+        return _MARGINS[0][1]
+    out = limits.replace(**{name: None if value is None else LOAD_MARGIN * value for name, value in
+                            (("force", limits.force), ("power", limits.power), ("acceleration", limits.acceleration))})
+    _MARGINS[:] = [(limits, out)]
+    return out
+
+
 class _LineLoads:
     """The drive loads along straight lines as functions of the acceleration along them.
 
@@ -263,9 +320,7 @@ class _LineLoads:
         self.table = self._table(a, b, c, k, k2, na, nb, nc)
         self.n, self.m = n, 2 * n + len(self.extra)
         self.friction = machine.friction
-        self.limits = limits.replace(**{name: None if value is None else LOAD_MARGIN * value for name, value in
-                                        (("force", limits.force), ("power", limits.power),
-                                         ("acceleration", limits.acceleration))})
+        self.limits = _with_margin(limits)
         self._no_speeds()
 
     def _points(self, p0: np.ndarray, p1: np.ndarray, kernel: bool = True) -> tuple | None:
@@ -885,6 +940,7 @@ class ChainEncoder:
         # The last written piece (a row), and its end speed^2 in the level plan and in Klipper's plan.
         self.carry: tuple[dict[str, np.ndarray], float, float] | None = None
         self.e_written = 0.0  # mm of E of the released moves (the planner sees differences only)
+        self._round_constants: tuple | None = None  # (limits, the printer, steps, limits as _rounds_compiled passes them)
 
     @property
     def first_pending_line(self) -> float:
@@ -1246,19 +1302,21 @@ class ChainEncoder:
         f64 = lambda x: np.ascontiguousarray(x, dtype=float)  # noqa: E731
         with np.errstate(divide="ignore", invalid="ignore"):
             tan0, tan1 = np.tan(0.5 * d0), np.tan(0.5 * d1)
-        level0, level1 = grid_speed(v0), grid_speed(v1)
+        level0, level1 = grid_speed(np.stack([v0, v1]))  # (both at once: numpy's values, element by element)
         first_line = np.zeros(count + 1, np.intp)
-        np.cumsum(lines_of, out=first_line[1:])
+        np.cumsum(np.array(lines_of, dtype=np.intp), out=first_line[1:])
         size = 3 * n
-        out = [np.empty(n), np.empty(n), np.empty((size, 3)), *(np.empty(size) for _ in range(5)),
+        accels = np.empty((2, size))  # accel and accel_two, put on the grid at once below
+        out = [np.empty(n), np.empty(n), np.empty((size, 3)), *(np.empty(size) for _ in range(3)), *accels,
                np.empty(size, np.intp), np.empty(size), np.empty((size, 4)), np.empty(size, np.intp),
                np.empty(count + 1, np.intp)]
         pieces = lib.cut_pieces(n, count, first_line, f64(p0), f64(p1), *(f64(x) for x in (
             d0, d1, v0, v1, peak, cap, np.maximum(cap, one_way), sign, tan0, tan1, level0, level1, cat["s0"], cat["s1"],
             self.gcode_offset)), MIN_CUT, END_PIECE, CORNER_MARGIN, CORNER_MARGIN * 2.0, FEED_STEP, END, MONO, *out)
-        xyz, a_deg, frac, feed, accel, accel_two, kind, psign, tip, whole = (x[:pieces] for x in out[2:-1])
-        table = {"xyz": xyz, "a_deg": a_deg, "frac": frac, "feed": feed, "accel": grid_accel(accel),
-                 "accel_two": grid_accel(accel_two), "kind": kind, "sign": psign, "tip": tip, "whole_line": whole}
+        xyz, a_deg, frac, feed, _, _, kind, psign, tip, whole = (x[:pieces] for x in out[2:-1])
+        accel, accel_two = grid_accel(accels[:, :pieces])
+        table = {"xyz": xyz, "a_deg": a_deg, "frac": frac, "feed": feed, "accel": accel,
+                 "accel_two": accel_two, "kind": kind, "sign": psign, "tip": tip, "whole_line": whole}
         return table, out[-1].tolist()
 
     @staticmethod
@@ -1521,11 +1579,14 @@ class ChainEncoder:
             first = rows.extra.searchsorted(np.arange(rows.n + 1))
             rows._line_extra = first[:-1], np.diff(first)
         first, per = rows._line_extra
-        pr = self.printer
-        printer = np.array([pr.max_velocity, self.square_corner_velocity**2 * SQRT2_MINUS_1, pr.extrude_only_velocity,
-                            pr.extrude_only_accel, pr.instant_corner_velocity, MIN_MOVE_MM, EXTRUDE_ONLY_ACCEL,
-                            NO_JUNCTION_LIMIT, 0.0])
-        steps = np.array([PLAN_SHARE, FEED_STEP, 60.0 / FEED_STEP, 1 + 1e-9])
+        if self._round_constants is None or self._round_constants[0] is not rows.limits:
+            pr = self.printer
+            printer = np.array([pr.max_velocity, self.square_corner_velocity**2 * SQRT2_MINUS_1,
+                                pr.extrude_only_velocity, pr.extrude_only_accel, pr.instant_corner_velocity,
+                                MIN_MOVE_MM, EXTRUDE_ONLY_ACCEL, NO_JUNCTION_LIMIT, 0.0])
+            self._round_constants = (rows.limits, printer, np.array([PLAN_SHARE, FEED_STEP, 60.0 / FEED_STEP, 1 + 1e-9]),
+                                     np.array(rows._limit_args()))
+        _, printer, steps, limit_args = self._round_constants
         both = bool(final or not base or r["restart"].any())
         feed, accel_out, v2, s2, c2, e2 = np.empty(n), np.empty(n), np.empty(n + 1), np.empty(n), np.empty(n), \
             np.empty(n)
@@ -1538,7 +1599,7 @@ class ChainEncoder:
                                   np.ascontiguousarray(first, dtype=np.intp), np.ascontiguousarray(per, dtype=np.intp),
                                   f64(rows.length) if rows.n else np.zeros(1),
                                   np.ascontiguousarray(slot, dtype=np.intp),
-                                  np.array(rows._limit_args()), feed, accel_out, v2, s2, c2, e2)
+                                  limit_args, feed, accel_out, v2, s2, c2, e2)
         if made == -1:
             raise MemoryError("firmware kernel: out of memory")
         return None if made < 0 else (feed, accel_out, v2, e2)

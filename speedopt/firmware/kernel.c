@@ -1247,3 +1247,28 @@ int group_finish(long L, long n, const double *s1, double *p1, const long *owner
         written[i] = np_pairwise_sum(seg + bounds[i], bounds[i + 1] - bounds[i]);
     return line_speeds(L, s0, s1, k, S, V, peak, low, v0, v1);
 }
+
+/* speedopt.firmware.encode.inside_arcs on a table of segments (kind, s0, seg_length per row; rows
+   of part p from first[p], count[p] of them, row_part their parts) of parts at offsets (parts
+   values) with lengths: for each of the n values s whether it lies inside a circular segment
+   (kind arc_kind) or at a join between two of the same part, the same comparisons as numpy. */
+void inside_arcs(long n, const double *s, double eps, long parts, const double *offsets, const double *lengths,
+                 const signed char *kind, const double *s0, const double *seg_length, const long *row_part,
+                 const long *first, const long *count, long arc_kind, unsigned char *out)
+{
+    for (long q = 0; q < n; q++) {
+        long part = search_sorted(offsets, parts, s[q] - eps, 0) - 1;
+        part = part > 0 ? part : 0;
+        part = part < parts - 1 ? part : parts - 1;
+        double local = s[q] - offsets[part];
+        long j = search_sorted(s0 + first[part], count[part], local, 1) - 1;
+        j = j > 0 ? j : 0;
+        j = j < count[part] - 1 ? j : count[part] - 1;
+        long i = first[part] + j, before = i > 0 ? i - 1 : 0;
+        int is_arc = kind[i] == arc_kind;
+        int inside = is_arc && s0[i] + eps < local && local < s0[i] + seg_length[i] - eps;
+        int at_join = fabs(local - s0[i]) <= eps && i > 0 && row_part[before] == part && is_arc
+                      && kind[before] == arc_kind;
+        out[q] = (inside || at_join) && local >= -eps && local <= lengths[part] + eps;
+    }
+}

@@ -14,7 +14,8 @@ encoder's rows, :meth:`~speedopt.firmware.encode.ChainEncoder._junctions`),
 ``release_rounds`` (a release's rounds of those, with the checks,
 :meth:`~speedopt.firmware.encode.ChainEncoder._rounds`), ``group_points`` and ``group_finish``
 (the written lines of a group of moves before and after their band splits,
-:meth:`~speedopt.firmware.encode.ChainEncoder._group`):
+:meth:`~speedopt.firmware.encode.ChainEncoder._group`), ``inside_arcs`` (which points lie on
+blends, :func:`~speedopt.firmware.encode.inside_arcs`):
 the loop forms of numpy and Python code that stays the reference and the fallback, with the same
 operations in the same order (built without fast-math and without fused multiply-adds).  The
 source is compiled once with the system C compiler and cached on disk like the TOPP-RA kernel
@@ -77,6 +78,9 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.group_finish.restype = ctypes.c_int
     lib.group_finish.argtypes = [ctypes.c_long, ctypes.c_long, dp, dp, ip, bp, bp, dp, dp, dp, dp, dp, dp,
                                  ctypes.c_long, dp, dp, dp, *[dp] * 4, dp, ip, dp]
+    lib.inside_arcs.restype = None
+    lib.inside_arcs.argtypes = [ctypes.c_long, dp, ctypes.c_double, ctypes.c_long, dp, dp, array_pointer(np.int8), dp,
+                                dp, ip, ip, ip, ctypes.c_long, bp]
     lib.klipper_profile.restype = ctypes.c_int
     lib.klipper_profile.argtypes = [ctypes.c_long, dp, dp, dp, bp, ctypes.c_long, ctypes.c_double, ctypes.c_int,
                                     ctypes.c_int, dp, dp, dp]
@@ -85,11 +89,18 @@ def _declare(lib: ctypes.CDLL) -> None:
 KERNEL = CKernel(SOURCE, "firmware_kernel", "SPEEDOPT_FIRMWARE_KERNEL", _declare, "the reference code is used")
 
 
+# The environment as os.environ keeps it, and the switch's key there: looking the key up in it
+# costs 0.1 us where ``in os.environ`` costs some 2 us (a KeyError raised and caught).
+_ENVIRON = getattr(os.environ, "_data", None)
+_SWITCH_KEY = os.environ.encodekey(KERNEL.variable) if _ENVIRON is not None and hasattr(os.environ, "encodekey") \
+    else None
+
+
 def load_kernel():
     """The loaded library, or None (no compiler, failed build, or disabled); tried once.  Once
     loaded, and while the switch is not set, the library is returned at once (the encoder asks a
     few dozen times per window; the switch is still read every time)."""
     loaded = KERNEL.loaded
-    if loaded and KERNEL.variable not in os.environ:
+    if loaded and (_SWITCH_KEY not in _ENVIRON if _SWITCH_KEY is not None else KERNEL.variable not in os.environ):
         return loaded[0]
     return KERNEL.load()

@@ -217,15 +217,15 @@ def _same_lines(got: list, ref: list) -> None:
 
 def test_compiled_group_lines_are_numpys(monkeypatch):
     """The written lines of every group of timed moves (vertices, side cuts at moves' ends on the
-    blends, restarts, band splits, end points as written, speeds, written lengths) by the
-    compiled calls and by numpy, on the box fixture's first layers, a square and an arc, and on
+    blends, restarts, band splits, end points as written, speeds, written lengths, and which
+    points lie on the blends) by the compiled calls and by numpy, on the box fixture's first layers, a square and an arc, and on
     the square's path cut into short moves (some ending on a blend's side without a vertex of
     their own): the same bytes, and the same point left for the next group."""
     from speedopt.firmware import encode
     from speedopt.retime import RetimeOptions, retime_gcode
 
     group = encode.ChainEncoder._group
-    compared, groups = [], []
+    compared, groups, arcs = [], [], []
 
     def both(self, moves):
         before = (self.last_s, self.last_p, self.last_turn, len(self.pending))
@@ -241,6 +241,13 @@ def test_compiled_group_lines_are_numpys(monkeypatch):
         self.last_s, self.last_p, self.last_turn = after
         _same_lines(got, ref)
         compared.append(sum(m.count for m in got))
+        # which points lie on the blends: at the moves' ends, at and about the breakpoints, and along
+        path, offset = moves[0][5][:2]
+        bp = path.breakpoints()
+        probe = np.concatenate([[g[2] - offset for g in moves], bp, *(bp + d for d in (-2e-12, -1e-12, 1e-12, 2e-12)),
+                                np.linspace(-1e-3, path.length + 1e-3, 101)])
+        arcs.append(encode.inside_arcs(path, probe).sum())
+        assert (encode.inside_arcs(path, probe) == encode.inside_arcs(path, probe, kernel=False)).all()
         groups.append((self, moves))
 
     monkeypatch.setattr(encode.ChainEncoder, "_group", both)
@@ -249,7 +256,7 @@ def test_compiled_group_lines_are_numpys(monkeypatch):
     lines = (DATA / "box-20mm.gcode").read_text().splitlines()[:1200]
     for source in (square, lines):
         retime_gcode(source, options=RetimeOptions(firmware="klipper", jobs=1))
-    assert len(compared) > 10 and sum(compared) > 2000
+    assert len(compared) > 10 and sum(compared) > 2000 and sum(arcs) > 1000
     # The group with the most vertices cut into short moves: between its vertices at a quarter and
     # a half of their distance (a move on a blend's side without a vertex), and at its own ends.
     encoder, moves = max(groups, key=lambda g: len(g[1][0][5][2]))
