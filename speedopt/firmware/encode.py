@@ -940,7 +940,7 @@ class ChainEncoder:
         # The last written piece (a row), and its end speed^2 in the level plan and in Klipper's plan.
         self.carry: tuple[dict[str, np.ndarray], float, float] | None = None
         self.e_written = 0.0  # mm of E of the released moves (the planner sees differences only)
-        self._round_constants: tuple | None = None  # (limits, the printer, steps, limits as _rounds_compiled passes them)
+        self._round_constants: tuple | None = None  # (limits; printer, steps, limits as _rounds_compiled passes them)
 
     @property
     def first_pending_line(self) -> float:
@@ -1584,8 +1584,8 @@ class ChainEncoder:
             printer = np.array([pr.max_velocity, self.square_corner_velocity**2 * SQRT2_MINUS_1,
                                 pr.extrude_only_velocity, pr.extrude_only_accel, pr.instant_corner_velocity,
                                 MIN_MOVE_MM, EXTRUDE_ONLY_ACCEL, NO_JUNCTION_LIMIT, 0.0])
-            self._round_constants = (rows.limits, printer, np.array([PLAN_SHARE, FEED_STEP, 60.0 / FEED_STEP, 1 + 1e-9]),
-                                     np.array(rows._limit_args()))
+            steps = np.array([PLAN_SHARE, FEED_STEP, 60.0 / FEED_STEP, 1 + 1e-9])
+            self._round_constants = (rows.limits, printer, steps, np.array(rows._limit_args()))
         _, printer, steps, limit_args = self._round_constants
         both = bool(final or not base or r["restart"].any())
         feed, accel_out, v2, s2, c2, e2 = np.empty(n), np.empty(n), np.empty(n + 1), np.empty(n), np.empty(n), \

@@ -218,8 +218,8 @@ def _same_lines(got: list, ref: list) -> None:
 def test_compiled_group_lines_are_numpys(monkeypatch):
     """The written lines of every group of timed moves (vertices, side cuts at moves' ends on the
     blends, restarts, band splits, end points as written, speeds, written lengths, and which
-    points lie on the blends) by the compiled calls and by numpy, on the box fixture's first layers, a square and an arc, and on
-    the square's path cut into short moves (some ending on a blend's side without a vertex of
+    points lie on the blends) by the compiled calls and by numpy, on the box fixture's first
+    layers, a square and an arc, and on a path cut into short moves (some ending on a blend's side without a vertex of
     their own): the same bytes, and the same point left for the next group."""
     from speedopt.firmware import encode
     from speedopt.retime import RetimeOptions, retime_gcode
