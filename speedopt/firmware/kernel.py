@@ -36,11 +36,33 @@ from ..numeric import CKernel, array_pointer
 SOURCE = Path(__file__).with_name("kernel.c")
 
 
+def pointer(dtype) -> type:
+    """:func:`speedopt.numeric.array_pointer` at about half its cost per argument (the encoder
+    passes some 150 arrays per release): a writable C-contiguous array of ``dtype`` goes as a
+    reference to its buffer (the buffer protocol checks contiguity), anything else through
+    ``array_pointer``'s checks (read-only and empty arrays are passed, the rest refused)."""
+    want, checked = np.dtype(dtype), array_pointer(dtype)
+    from_buffer, byref, ndarray = ctypes.c_char.from_buffer, ctypes.byref, np.ndarray
+
+    class Pointer:
+        @staticmethod
+        def from_param(a: np.ndarray):
+            if a.__class__ is ndarray and a.dtype is want:
+                try:
+                    return byref(from_buffer(a))
+                except (TypeError, ValueError):
+                    pass
+            return checked.from_param(a)
+
+    Pointer.__name__ = f"Pointer_{want}"
+    return Pointer
+
+
 def _declare(lib: ctypes.CDLL) -> None:
-    dp, bp = array_pointer(np.float64), array_pointer(np.uint8)
+    dp, bp = pointer(np.float64), pointer(np.uint8)
     lib.line_caps.restype = None
     lib.line_caps.argtypes = [ctypes.c_long, *[dp] * 4, *[ctypes.c_double] * 9, dp, bp]
-    ip = array_pointer(np.intp)
+    ip = pointer(np.intp)
     lib.line_caps_two.restype = ctypes.c_long
     lib.line_caps_two.argtypes = [ctypes.c_long, ctypes.c_long, ip, *[dp] * 5, *[ctypes.c_double] * 9, dp, dp]
     lib.line_holds.restype = ctypes.c_long
@@ -79,7 +101,7 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.group_finish.argtypes = [ctypes.c_long, ctypes.c_long, dp, dp, ip, bp, bp, dp, dp, dp, dp, dp, dp,
                                  ctypes.c_long, dp, dp, dp, *[dp] * 4, dp, ip, dp]
     lib.inside_arcs.restype = None
-    lib.inside_arcs.argtypes = [ctypes.c_long, dp, ctypes.c_double, ctypes.c_long, dp, dp, array_pointer(np.int8), dp,
+    lib.inside_arcs.argtypes = [ctypes.c_long, dp, ctypes.c_double, ctypes.c_long, dp, dp, pointer(np.int8), dp,
                                 dp, ip, ip, ip, ctypes.c_long, bp]
     lib.klipper_profile.restype = ctypes.c_int
     lib.klipper_profile.argtypes = [ctypes.c_long, dp, dp, dp, bp, ctypes.c_long, ctypes.c_double, ctypes.c_int,
