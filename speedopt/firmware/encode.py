@@ -1007,9 +1007,9 @@ class ChainEncoder:
         return np.minimum(lam, 1.0 - lam) * side >= MIN_PIECE, p_u + lam[:, None] * (p_w - p_u)
 
     def _group(self, group: list[tuple]) -> None:
-        """:meth:`_geometry` for consecutive moves on one path and one profile: by two compiled
-        calls around the band splits where there is a compiled kernel (the same floats), else by
-        :meth:`_group_numpy`."""
+        """:meth:`_geometry` for consecutive moves on one path and one profile: by one compiled
+        call (points, band splits, speeds, lengths) where there is a compiled kernel (the same
+        floats), else by :meth:`_group_numpy`."""
         lib = load_kernel()
         if lib is None:
             self._group_numpy(group)
@@ -1024,38 +1024,35 @@ class ChainEncoder:
         flags[0], flags[1] = restart, arc
         have_last = self.last_s is not None
         last = np.array([self.last_s, *self.last_p, self.last_turn] if have_last else [0.0] * 5 + [self.last_turn])
-        capacity = int(len(vs)) + n
-        after = np.empty(6)
+        change = self._band_changes(S, V, min(float(a.min()), self.last_s if have_last else math.inf),
+                                    float(b.max()) + VERTEX_EPS)
+        cap1 = int(len(vs)) + n
+        cap2 = cap1 + len(change)
+        after, need = np.empty(6), np.zeros(2, np.intp)
+        S, V = np.ascontiguousarray(S, dtype=float), np.ascontiguousarray(V, dtype=float)
         while True:
-            out_f, out_p = np.empty((4, capacity)), np.empty((2, capacity, 4))
-            owner, first = np.empty(capacity, np.intp), np.empty(capacity, np.uint8)
-            lines = lib.group_points(n, ab, flags, se, len(vs), vs, vp, vd, int(have_last), last, self.gcode_offset,
-                                     VERTEX_EPS, MIN_PIECE, capacity, np.empty(10 * n), np.empty(2 * n, np.intp),
-                                     np.empty(2 * n, np.uint8), out_f, out_p, owner, first, after)
-            if lines >= 0:
+            lines_f, lines_p = np.empty((9, cap2)), np.empty((2, cap2, 4))
+            owner, first = np.empty(cap2, np.intp), np.empty(cap2, np.uint8)
+            bounds, written = np.empty(n + 1, np.intp), np.empty(n)
+            got = lib.group_lines(n, ab, flags, se, len(vs), vs, vp, vd, int(have_last), last, self.gcode_offset,
+                                  VERTEX_EPS, MIN_PIECE, len(S), S, V, len(change), change, BAND_PIECE,
+                                  2 * BAND_PIECE, cap1, cap2, np.empty(10 * n + 12 * cap1),
+                                  np.empty(2 * n + 3 * cap1, np.intp), np.empty(2 * n + 2 * cap1, np.uint8), lines_f,
+                                  lines_p, owner, first, bounds, written, after, need)
+            if got != -1:
                 break
-            capacity = -lines
+            cap1 = max(cap1, int(need[0]))
+            cap2 = max(cap2, int(need[1]), cap1 + len(change))
         last_s, last_p, last_turn = float(after[0]), after[1:5], float(after[5])
-        if not lines:
+        if not got:
             self.pending.extend(self._no_lines(g, restart[i]) for i, g in enumerate(group))
             self.last_s, self.last_p, self.last_turn = last_s, last_p, last_turn
             return
-        s0, s1, d0, d1 = (x[:lines] for x in out_f)
-        p0, p1 = out_p[0, :lines], out_p[1, :lines]
-        owner, first = owner[:lines], first[:lines].view(bool)
-        s0, s1, p0, p1, d0, d1, owner, first = band_split(S, V, s0, s1, p0, p1, d0, d1, owner, first)
-        L = len(s0)
-        init = np.ascontiguousarray(self.last_p if have_last else se[0, 0], dtype=float)
-        speeds, seg, written = np.empty((4, L)), np.empty(L), np.empty(n)
-        bounds = np.empty(n + 1, np.intp)
-        p0, p1 = np.empty((L, 4)), np.ascontiguousarray(p1, dtype=float)
-        odd = lib.group_finish(L, n, np.ascontiguousarray(s1, dtype=float), p1,
-                               np.ascontiguousarray(owner, dtype=np.intp),
-                               np.ascontiguousarray(first, dtype=np.uint8), flags[1], b, se[1], se[0], init,
-                               self.gcode_offset, np.ascontiguousarray(s0, dtype=float), len(S),
-                               np.ascontiguousarray(S, dtype=float), np.ascontiguousarray(V, dtype=float), p0,
-                               *speeds, seg, bounds, written)
-        peak, low, v0, v1 = line_speeds(S, V, s0, s1) if odd else speeds
+        L = got if got > 0 else -2 - got
+        s0, s1, d0, d1, peak, low, v0, v1 = (x[:L] for x in lines_f[:8])
+        p0, p1 = lines_p[0, :L], lines_p[1, :L]
+        if got < 0:  # (the speeds where the compiled loop could differ from numpy's)
+            peak, low, v0, v1 = line_speeds(S, V, s0, s1)
         table = {"s0": s0, "s1": s1, "p0": p0, "p1": p1, "d0": d0, "d1": d1, "peak": peak, "low": low, "v0": v0,
                  "v1": v1}
         bounds, written, restart = bounds.tolist(), written.tolist(), restart.tolist()
@@ -1067,6 +1064,17 @@ class ChainEncoder:
             top = g[8] * written[i] / g[9] if g[9] > 0 else g[8]
             self.pending.append(_MoveLines(g[0], g[4], g[3], restart[i], (table, x, y), written[i], top))
         self.last_s, self.last_p, self.last_turn = last_s, last_p, last_turn
+
+    @staticmethod
+    def _band_changes(S: np.ndarray, V: np.ndarray, s_low: float, s_high: float) -> np.ndarray:
+        """The samples of the profile V(S) where its band (see :func:`band_split`) changes, among
+        those between ``s_low`` and ``s_high``: where every line of a group lies (the changes
+        inside a line's samples are band_split's, element by element)."""
+        start, end = int(S.searchsorted(s_low, "right")), int(S.searchsorted(s_high, "left"))
+        if end - start < 2:
+            return np.zeros(0, np.intp)
+        band = np.floor(np.log(np.maximum(V[start:end], 1e-4)) / math.log(BAND))
+        return ((np.diff(band) != 0).nonzero()[0] + (1 + start)).astype(np.intp)
 
     def _move_ends(self, path, offset: float, a: np.ndarray, b: np.ndarray, starts: np.ndarray,
                    ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

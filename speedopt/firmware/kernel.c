@@ -1218,8 +1218,6 @@ int group_finish(long L, long n, const double *s1, double *p1, const long *owner
                  const double *V, double *p0, double *peak, double *low, double *v0, double *v1, double *seg,
                  long *bounds, double *written)
 {
-    if (k < 2)
-        return 1; /* (numpy.interp on fewer than two samples: the caller's numpy code) */
     for (long l = 0; l < L; l++) {
         long i = owner[l];
         double q[4];
@@ -1245,6 +1243,8 @@ int group_finish(long L, long n, const double *s1, double *p1, const long *owner
     }
     for (long i = 0; i < n; i++)
         written[i] = np_pairwise_sum(seg + bounds[i], bounds[i + 1] - bounds[i]);
+    if (k < 2)
+        return 1; /* (numpy.interp on fewer than two samples: the caller's numpy code) */
     return line_speeds(L, s0, s1, k, S, V, peak, low, v0, v1);
 }
 
@@ -1271,4 +1271,66 @@ void inside_arcs(long n, const double *s, double eps, long parts, const double *
                       && kind[before] == arc_kind;
         out[q] = (inside || at_join) && local >= -eps && local <= lengths[part] + eps;
     }
+}
+
+/* speedopt.firmware.encode.ChainEncoder._group_numpy in one call: group_points (into the work
+   space), band_split's cuts (band_pieces, at the samples change where the profile's band changes:
+   any range of samples that holds every line's), group_finish on the pieces.  Arguments as for
+   those (k samples S, V; two_band = 2 band_piece).  Work: work_f (10 n + 12 cap1), work_i (2 n + 3
+   cap1), work_u (2 n + 2 cap1).  Out (cap2 pieces): lines_f rows s0, s1, d0, d1, peak, low, v0, v1,
+   seg (9 x cap2), lines_p rows p0, p1 (2 x cap2 x 4), owner, first; per move bounds (n + 1) and
+   written (n); after (6).  need: the lines and pieces needed.  Returns the number of pieces, -1
+   where cap1 or cap2 is too small (see need), or -2 - L where line_speeds did not decide (L
+   pieces made: the caller's numpy code makes their speeds). */
+long group_lines(long n, const double *ab, const unsigned char *flags, const double *se, long nvert,
+                 const double *vs, const double *vp, const double *vd, int have_last, const double *last,
+                 const double *offset, double vertex_eps, double min_piece, long k, const double *S,
+                 const double *V, long nc, const long *change, double band_piece, double two_band, long cap1,
+                 long cap2, double *work_f, long *work_i, unsigned char *work_u, double *lines_f,
+                 double *lines_p, long *owner, unsigned char *first, long *bounds, double *written,
+                 double *after, long *need)
+{
+    double *pre_f = work_f + 10 * n, *pre_p = pre_f + 4 * cap1;
+    long *pre_owner = work_i + 2 * n, *i0 = pre_owner + cap1, *i1 = i0 + cap1;
+    unsigned char *pre_first = work_u + 2 * n, *is_long = pre_first + cap1;
+    need[0] = need[1] = 0;
+    long lines = group_points(n, ab, flags, se, nvert, vs, vp, vd, have_last, last, offset, vertex_eps, min_piece,
+                              cap1, work_f, work_i, work_u, pre_f, pre_p, pre_owner, pre_first, after);
+    if (lines < 0) {
+        need[0] = -lines;
+        return -1;
+    }
+    need[0] = lines;
+    const double *s0 = pre_f, *s1 = pre_f + cap1, *d0 = pre_f + 2 * cap1, *d1 = pre_f + 3 * cap1;
+    const double *p0 = pre_p, *p1 = pre_p + 4 * cap1;
+    for (long l = 0; l < lines; l++) {
+        i0[l] = search_sorted(S, k, s0[l], 1);
+        i1[l] = search_sorted(S, k, s1[l], 0);
+        is_long[l] = s1[l] - s0[l] > two_band && i1[l] > i0[l] + 1;
+    }
+    double *a = lines_f, *b = lines_f + cap2, *e0 = lines_f + 2 * cap2, *e1 = lines_f + 3 * cap2;
+    double *q0 = lines_p, *q1 = lines_p + 4 * cap2;
+    long pieces = lines ? band_pieces(lines, s0, s1, p0, p1, d0, d1, pre_owner, pre_first, i0, i1, is_long, nc,
+                                      change, S, band_piece, cap2, a, b, q0, q1, e0, e1, owner, first) : 0;
+    if (pieces < 0 || lines > cap2) {
+        need[1] = pieces < 0 ? -pieces : lines;
+        return -1;
+    }
+    if (pieces == 0) { /* nothing cut: the lines as they are */
+        pieces = lines;
+        for (long l = 0; l < lines; l++) {
+            a[l] = s0[l], b[l] = s1[l], e0[l] = d0[l], e1[l] = d1[l];
+            owner[l] = pre_owner[l], first[l] = pre_first[l];
+            for (int c = 0; c < 4; c++)
+                q0[4 * l + c] = p0[4 * l + c], q1[4 * l + c] = p1[4 * l + c];
+        }
+    }
+    need[1] = pieces;
+    if (!pieces)
+        return 0;
+    const double *init = have_last ? last + 1 : se;
+    int odd = group_finish(pieces, n, b, q1, owner, first, flags + n, ab + n, se + 4 * n, se, init, offset, a, k, S,
+                           V, q0, lines_f + 4 * cap2, lines_f + 5 * cap2, lines_f + 6 * cap2, lines_f + 7 * cap2,
+                           lines_f + 8 * cap2, bounds, written);
+    return odd ? -2 - pieces : pieces;
 }

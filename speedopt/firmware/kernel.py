@@ -12,8 +12,8 @@ its table of path coefficients, ``line_points`` the points it is evaluated at), 
 encoder's rows, :meth:`~speedopt.firmware.encode.ChainEncoder._junctions`),
 ``level_plan`` (the end pieces' levels, :class:`~speedopt.firmware.encode.ChainEncoder`),
 ``release_rounds`` (a release's rounds of those, with the checks,
-:meth:`~speedopt.firmware.encode.ChainEncoder._rounds`), ``group_points`` and ``group_finish``
-(the written lines of a group of moves before and after their band splits,
+:meth:`~speedopt.firmware.encode.ChainEncoder._rounds`), ``group_lines`` (the written
+lines of a group of moves: their points, band splits, speeds and lengths,
 :meth:`~speedopt.firmware.encode.ChainEncoder._group`), ``inside_arcs`` (which points lie on
 blends, :func:`~speedopt.firmware.encode.inside_arcs`):
 the loop forms of numpy and Python code that stays the reference and the fallback, with the same
@@ -94,12 +94,11 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.level_plan.argtypes = [ctypes.c_long, dp, dp, dp, bp, ctypes.c_long, ctypes.c_double, ctypes.c_int, dp]
     lib.junction_table.restype = None
     lib.junction_table.argtypes = [ctypes.c_long, *[dp] * 6, *[ctypes.c_double] * 9, *[dp] * 3]
-    lib.group_points.restype = ctypes.c_long
-    lib.group_points.argtypes = [ctypes.c_long, dp, bp, dp, ctypes.c_long, dp, dp, dp, ctypes.c_int, dp, dp,
-                                 ctypes.c_double, ctypes.c_double, ctypes.c_long, dp, ip, bp, dp, dp, ip, bp, dp]
-    lib.group_finish.restype = ctypes.c_int
-    lib.group_finish.argtypes = [ctypes.c_long, ctypes.c_long, dp, dp, ip, bp, bp, dp, dp, dp, dp, dp, dp,
-                                 ctypes.c_long, dp, dp, dp, *[dp] * 4, dp, ip, dp]
+    lib.group_lines.restype = ctypes.c_long
+    lib.group_lines.argtypes = [ctypes.c_long, dp, bp, dp, ctypes.c_long, dp, dp, dp, ctypes.c_int, dp, dp,
+                                ctypes.c_double, ctypes.c_double, ctypes.c_long, dp, dp, ctypes.c_long, ip,
+                                ctypes.c_double, ctypes.c_double, ctypes.c_long, ctypes.c_long, dp, ip, bp, dp, dp, ip,
+                                bp, ip, dp, dp, ip]
     lib.inside_arcs.restype = None
     lib.inside_arcs.argtypes = [ctypes.c_long, dp, ctypes.c_double, ctypes.c_long, dp, dp, pointer(np.int8), dp,
                                 dp, ip, ip, ip, ctypes.c_long, bp]

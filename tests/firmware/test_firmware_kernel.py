@@ -154,6 +154,7 @@ def test_compiled_bands_pieces_and_rounds_are_the_numpy_ones(monkeypatch):
         return got
 
     compared_rounds, compared_bands = [], []
+    monkeypatch.setattr(encode.ChainEncoder, "_group", encode.ChainEncoder._group_numpy)  # (band_split's user)
     monkeypatch.setattr(encode, "band_split", both_bands)
     monkeypatch.setattr(encode.ChainEncoder, "_pieces", both)
     monkeypatch.setattr(encode.ChainEncoder, "_rounds", both_rounds)
@@ -250,13 +251,21 @@ def test_compiled_group_lines_are_numpys(monkeypatch):
         assert (encode.inside_arcs(path, probe) == encode.inside_arcs(path, probe, kernel=False)).all()
         groups.append((self, moves))
 
+    band_split, cut = encode.band_split, []
+
+    def counted(*args, **kwargs):
+        out = band_split(*args, **kwargs)
+        cut.append(len(out[0]) > len(args[2]))
+        return out
+
+    monkeypatch.setattr(encode, "band_split", counted)  # (called by the numpy code)
     monkeypatch.setattr(encode.ChainEncoder, "_group", both)
     square = ["G21", "G90", "M82", "G92 E0", "G1 X-10 Y-10 Z0.3 F6000", "G1 X10 Y-10 E1 F1800", "G1 X10 Y10 E2",
               "G1 X-10 Y10 E3", "G1 X-10 Y-9 E3.05", "G2 X-9 Y-10 I1 J0 E3.1", "G1 X0 Y0 F6000"]
     lines = (DATA / "box-20mm.gcode").read_text().splitlines()[:1200]
     for source in (square, lines):
         retime_gcode(source, options=RetimeOptions(firmware="klipper", jobs=1))
-    assert len(compared) > 10 and sum(compared) > 2000 and sum(arcs) > 1000
+    assert len(compared) > 10 and sum(compared) > 2000 and sum(arcs) > 1000 and sum(cut) > 5
     # The group with the most vertices cut into short moves: between its vertices at a quarter and
     # a half of their distance (a move on a blend's side without a vertex), and at its own ends.
     encoder, moves = max(groups, key=lambda g: len(g[1][0][5][2]))
