@@ -845,7 +845,8 @@ class _Pieces:
 
 def _gathered(parts: list, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
     """The rows of ``parts`` (:class:`_Pieces`, or dictionaries of whole rows) one after another,
-    per key; neighbouring views of one table are taken as one slice."""
+    per key; neighbouring views of one table are taken as one slice (the arrays may be views of
+    the tables: not to be written to)."""
     runs: list[list] = []  # [table, x, y]
     for part in parts:
         if isinstance(part, _Pieces):
@@ -855,6 +856,9 @@ def _gathered(parts: list, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
                 runs.append([part.table, part.x, part.y])
         else:
             runs.append([part, 0, len(part["kind"])])
+    if len(runs) == 1:  # one slice of one table (as a rule: a release's moves were cut together): views of it
+        table, x, y = runs[0]
+        return {k: table[k][x:y] for k in keys}
     return {k: np.concatenate([table[k][x:y] for table, x, y in runs]) for k in keys}
 
 
@@ -1074,7 +1078,7 @@ class ChainEncoder:
         if end - start < 2:
             return np.zeros(0, np.intp)
         band = np.floor(np.log(np.maximum(V[start:end], 1e-4)) / math.log(BAND))
-        return ((np.diff(band) != 0).nonzero()[0] + (1 + start)).astype(np.intp)
+        return (((band[1:] - band[:-1]) != 0).nonzero()[0] + (1 + start)).astype(np.intp)  # (np.diff's steps)
 
     def _move_ends(self, path, offset: float, a: np.ndarray, b: np.ndarray, starts: np.ndarray,
                    ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
