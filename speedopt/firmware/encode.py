@@ -943,6 +943,7 @@ class ChainEncoder:
         self.pending: list[_MoveLines] = []
         # The last written piece (a row), and its end speed^2 in the level plan and in Klipper's plan.
         self.carry: tuple[dict[str, np.ndarray], float, float] | None = None
+        self._counts: list[int] = []  # the pieces of each pending move, as the last _rows found them
         self.e_written = 0.0  # mm of E of the released moves (the planner sees differences only)
         self._round_constants: tuple | None = None  # (limits; printer, steps, limits as _rounds_compiled passes them)
 
@@ -1345,10 +1346,11 @@ class ChainEncoder:
         parts = [m.pieces for m in moves]
         if self.carry is not None:
             parts = [self.carry[0], *parts]
-        keys = ("xyz", "a_deg", "frac", "feed", "accel", "accel_two", "kind", "sign", "tip")
+        keys = ("xyz", "a_deg", "frac", "feed", "accel", "accel_two", "kind", "sign", "tip", "whole_line")
         rows = _gathered(parts, keys)
         base = 1 if self.carry is not None else 0
-        count = np.array([len(m.pieces) for m in moves], dtype=int)
+        self._counts = [m.pieces.y - m.pieces.x for m in moves]  # (each move's pieces, for release)
+        count = np.array(self._counts, dtype=int)
         e_delta = np.array([m.e_delta for m in moves], dtype=float)
         e0 = np.concatenate([[self.e_written], e_delta]).cumsum()[:-1]  # E written before each move (sequential)
         owner = np.arange(len(moves)).repeat(count)
@@ -1474,11 +1476,12 @@ class ChainEncoder:
                 out[0][j], out[1][j], out[2][j] = s2[i], c2[i], e2[i]
         return out[0], out[1], out[2]
 
-    def _row_loads(self, r: dict[str, np.ndarray], idx: np.ndarray, maybe: np.ndarray,
+    def _row_loads(self, rows: dict[str, np.ndarray], r: dict[str, np.ndarray], idx: np.ndarray, maybe: np.ndarray,
                    base: int) -> tuple[_LineLoads, np.ndarray]:
         """The loads of the rows ``maybe`` (of ``r``, the moving rows ``idx`` of the pending
-        pieces after ``base`` carried ones), and each row's place among them: a piece that is a
-        whole line reuses the loads its line was cut with, the others are evaluated here."""
+        pieces' ``rows`` after ``base`` carried ones, see :meth:`_rows`), and each row's place
+        among them: a piece that is a whole line reuses the loads its line was cut with, the
+        others are evaluated here."""
         seen: dict[int, int] = {}  # id of a cut batch's loads -> its number in ``sources``
         sources: list[_LineLoads] = []
         source = []  # per pending move: its loads' number, -1 for none
@@ -1490,12 +1493,9 @@ class ChainEncoder:
                 seen[id(m.loads)] = len(sources)
                 sources.append(m.loads)
             source.append(seen[id(m.loads)])
-        count = [len(m.pieces) for m in self.pending]
         source = np.array(source, dtype=int)
-        batch = np.concatenate([np.full(base, -1), source.repeat(count)])
-        whole = _gathered([m.pieces for m in self.pending], ("whole_line",))["whole_line"] if self.pending \
-            else np.zeros(0, int)
-        line = np.concatenate([np.full(base, -1), whole])
+        batch = np.concatenate([np.full(base, -1), source.repeat(self._counts)])
+        line = rows["whole_line"]  # (-1 on the carried row)
         line = np.where(batch < 0, -1, line)  # (a move without loads has no lines of its own)
         batch, line = batch[idx[maybe]], line[idx[maybe]]
         batch[line < 0] = -1
@@ -1651,7 +1651,7 @@ class ChainEncoder:
             # The rows :meth:`_violations` may check (their accelerations only fall to the two-sided
             # caps, which are not checked): their path coefficients once for every round.
             maybe = ((kind != END) & (accel > r["accel_two"]) & (np.arange(len(kind)) >= base)).nonzero()[0]
-            loads = self._row_loads(r, idx, maybe, base)
+            loads = self._row_loads(rows, r, idx, maybe, base)
             feed, accel, v2, e2 = self._rounds(r, kind, accel, base, final, carry_p, carry_k, loads)
         out: dict[int, PolylineEntry] = {}
         full_feed, full_accel = rows["feed"].copy(), rows["accel"].copy()
@@ -1661,8 +1661,7 @@ class ChainEncoder:
         points = list(zip(rows["frac"].tolist(), xyz[:, 0].tolist(), xyz[:, 1].tolist(), xyz[:, 2].tolist(),
                           rows["a_deg"].tolist(), full_feed.tolist(), full_accel.tolist()))
         j = base
-        for m in self.pending[:count]:
-            k = len(m.pieces)
+        for m, k in zip(self.pending[:count], self._counts, strict=False):
             out[m.line] = PolylineEntry(tuple(points[j:j + k]), m.duration)
             j += k
             self.e_written += m.e_delta
@@ -1673,7 +1672,7 @@ class ChainEncoder:
             row = {key: rows[key][last:last + 1] for key in ("xyz", "a_deg", "frac", "sign", "tip", "tip_start",
                                                              "e_start", "e_end")}
             row.update(feed=full_feed[last:last + 1], accel=full_accel[last:last + 1],
-                       accel_two=full_accel[last:last + 1], kind=np.zeros(1, int))
+                       accel_two=full_accel[last:last + 1], kind=np.zeros(1, int), whole_line=np.full(1, -1))
             self.carry = (row, float(v2[c + 1]), float(e2[c]))
         del self.pending[:count]
         return out
