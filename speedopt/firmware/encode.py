@@ -188,10 +188,10 @@ def _arc_table(path) -> tuple | None:
         if stacked is not None:
             sp, row_part = stacked
             parts = len(path.parts)
-            first = row_part.searchsorted(np.arange(parts + 1))
+            first = np.ascontiguousarray(row_part.searchsorted(np.arange(parts + 1)), dtype=np.intp)
             table = (parts, np.ascontiguousarray(path.offsets[:-1], dtype=float),
-                     np.array([p.length for p in path.parts], dtype=float), sp, row_part.astype(np.intp),
-                     first[:-1].astype(np.intp), np.diff(first).astype(np.intp))
+                     np.array([p.length for p in path.parts], dtype=float), sp,
+                     np.ascontiguousarray(row_part, dtype=np.intp), first[:-1], first[1:] - first[:-1])
     elif isinstance(path, SegmentPath):
         rows = len(path.s0)
         table = (1, np.zeros(1), np.array([path.length], dtype=float), path, np.zeros(rows, np.intp),
@@ -1214,10 +1214,18 @@ class ChainEncoder:
 
     def _cut(self, moves: list[_MoveLines]) -> None:
         """Cut the lines of ``moves`` into pieces (see the class docstring), caps for all at once."""
-        lines_of = [m.count for m in moves]
-        cat = _gathered([_Pieces(*m.source) for m in moves], _LINE_COLUMNS)
+        lines_of, tops, runs = [], [], []  # (the moves' lines: runs of rows of their groups' tables)
+        for m in moves:
+            table, x, y = m.source
+            lines_of.append(y - x)
+            tops.append(m.top)
+            if runs and runs[-1][0] is table and runs[-1][2] == x:
+                runs[-1][2] = y
+            else:
+                runs.append([table, x, y])
+        cat = _gathered([_Pieces(*run) for run in runs], _LINE_COLUMNS)
         p0, p1 = cat["p0"], cat["p1"]
-        top = np.repeat([m.top for m in moves], lines_of)
+        top = np.repeat(tops, lines_of)
         # F of a line is at most its move's cap (a line can reach into the next move's interval).
         d0, d1, peak = cat["d0"], cat["d1"], np.minimum(cat["peak"], top)
         v0, v1 = np.minimum(cat["v0"], top), np.minimum(cat["v1"], top)
