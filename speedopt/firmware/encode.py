@@ -34,6 +34,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from itertools import accumulate
 
 import numpy as np
 
@@ -1321,11 +1322,9 @@ class ChainEncoder:
     def _pieces_compiled(self, lib, moves, lines_of, cat, p0, p1, d0, d1, v0, v1, peak, cap, one_way, sign):
         n, count = len(p0), len(moves)
         f64 = lambda x: np.ascontiguousarray(x, dtype=float)  # noqa: E731
-        with np.errstate(divide="ignore", invalid="ignore"):
-            tan0, tan1 = np.tan(0.5 * d0), np.tan(0.5 * d1)
+        tan0, tan1 = np.tan(0.5 * d0), np.tan(0.5 * d1)  # (turns are finite: no warning to silence)
         level0, level1 = grid_speed(np.stack([v0, v1]))  # (both at once: numpy's values, element by element)
-        first_line = np.zeros(count + 1, np.intp)
-        np.cumsum(np.array(lines_of, dtype=np.intp), out=first_line[1:])
+        first_line = np.array([0, *accumulate(lines_of)], dtype=np.intp)
         size = 3 * n
         accels = np.empty((2, size))  # accel and accel_two, put on the grid at once below
         out = [np.empty(n), np.empty(n), np.empty((size, 3)), *(np.empty(size) for _ in range(3)), *accels,
@@ -1351,21 +1350,27 @@ class ChainEncoder:
         """The pieces of ``moves`` as rows of Klipper's move queue, after the last written piece
         (row 0 when there is one, ``base`` 1), with the lines that round to no motion left out
         (the writer skips them): positions (mm), E (mm), restarts, tip points (machine frame)."""
-        parts = [m.pieces for m in moves]
+        parts, counts, e_deltas, restarts = [], [], [], []  # (per move, in one pass)
         if self.carry is not None:
-            parts = [self.carry[0], *parts]
+            parts.append(self.carry[0])
+        for m in moves:
+            pieces = m.pieces
+            parts.append(pieces)
+            counts.append(pieces.y - pieces.x)
+            e_deltas.append(m.e_delta)
+            restarts.append(m.restart)
         keys = ("xyz", "a_deg", "frac", "feed", "accel", "accel_two", "kind", "sign", "tip", "whole_line")
         rows = _gathered(parts, keys)
         base = 1 if self.carry is not None else 0
-        self._counts = [m.pieces.y - m.pieces.x for m in moves]  # (each move's pieces, for release)
-        count = np.array(self._counts, dtype=int)
-        e_delta = np.array([m.e_delta for m in moves], dtype=float)
+        self._counts = counts  # (each move's pieces, for release)
+        count = np.array(counts, dtype=int)
+        e_delta = np.array(e_deltas, dtype=float)
         e0 = np.concatenate([[self.e_written], e_delta]).cumsum()[:-1]  # E written before each move (sequential)
         owner = np.arange(len(moves)).repeat(count)
         e_end = np.concatenate([self.carry[0]["e_end"] if base else np.zeros(0),
                                 e0[owner] + rows["frac"][base:] * e_delta[owner]])
         start_row = base + count.cumsum() - count
-        opens = ((count > 0) & np.array([m.restart for m in moves], dtype=bool)).nonzero()[0]
+        opens = ((count > 0) & np.array(restarts, dtype=bool)).nonzero()[0]
         restart = np.zeros(base + int(count.sum()), bool)
         restart[start_row[opens]] = True
         first = [(int(start_row[i]), moves[i].p0[0]) for i in opens]
