@@ -34,6 +34,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from itertools import accumulate
 
 import numpy as np
 
@@ -173,10 +174,53 @@ def _part_tables(path) -> tuple[list[tuple[SegmentPath, float]], np.ndarray, np.
     return entry[1:]
 
 
-def inside_arcs(path, s: np.ndarray, eps: float = 1e-12) -> np.ndarray:
+_ARC_TABLES: list[tuple] = []  # the last path's segment table as the compiled inside_arcs takes it (or None)
+
+
+def _arc_table(path) -> tuple | None:
+    """The segments of ``path`` (a blended path, or a concatenation of them with a stacked table)
+    as the compiled :func:`inside_arcs` takes them: part offsets and lengths, each row's kind,
+    s0, length and part, each part's first row and row count (None: another kind of path)."""
+    if _ARC_TABLES and _ARC_TABLES[0][0] is path:
+        return _ARC_TABLES[0][1]
+    table = None
+    if isinstance(path, ConcatPath):
+        stacked = path.segment_table
+        if stacked is not None:
+            sp, row_part = stacked
+            parts = len(path.parts)
+            first = np.ascontiguousarray(row_part.searchsorted(np.arange(parts + 1)), dtype=np.intp)
+            table = (parts, np.ascontiguousarray(path.offsets[:-1], dtype=float),
+                     np.array([p.length for p in path.parts], dtype=float), sp,
+                     np.ascontiguousarray(row_part, dtype=np.intp), first[:-1], first[1:] - first[:-1])
+    elif isinstance(path, SegmentPath):
+        rows = len(path.s0)
+        table = (1, np.zeros(1), np.array([path.length], dtype=float), path, np.zeros(rows, np.intp),
+                 np.zeros(1, np.intp), np.full(1, rows, np.intp))
+    if table is not None:
+        sp = table[3]
+        if not (table[6] > 0).all() or sp.kind.dtype != np.int8:
+            table = None
+        else:
+            table = (*table[:3], *(np.ascontiguousarray(x, dtype=d) for x, d in (
+                (sp.kind, np.int8), (sp.s0, float), (sp.seg_length, float))), *table[4:])
+    _ARC_TABLES[:] = [(path, table)]
+    return table
+
+
+def inside_arcs(path, s: np.ndarray, eps: float = 1e-12, kernel: bool = True) -> np.ndarray:
     """For each ``s``: True if it lies inside a circular segment of ``path`` or at a join between
-    two of them (a point at a joint of a concatenation belongs to the part before it)."""
+    two of them (a point at a joint of a concatenation belongs to the part before it).  By the
+    compiled loop where there is one and ``kernel`` (the same verdicts), else in numpy."""
     s = np.asarray(s, float)
+    lib = load_kernel() if kernel and len(s) else None
+    table = _arc_table(path) if lib is not None else None
+    if table is not None:
+        parts, offsets, lengths, kind, s0, seg_length, row_part, first, count = table
+        out = np.empty(len(s), np.uint8)
+        lib.inside_arcs(len(s), np.ascontiguousarray(s), eps, parts, offsets, lengths, kind, s0, seg_length,
+                        row_part, first, count, ARC, out)
+        return out.view(bool)
     out = np.zeros(len(s), bool)
     tables, offsets, lengths = _part_tables(path)
     part = np.minimum(np.maximum(offsets.searchsorted(s - eps, "left") - 1, 0), len(tables) - 1)
@@ -206,21 +250,47 @@ TABLE = 11  # values per point and drive in _LineLoads.table
 _TABLE_EXACT: list[bool] = []  # (compiled_table_exact's verdict, once made)
 
 
+def _check_values(seed: int, shape: tuple[int, ...]) -> np.ndarray:
+    """Deterministic values in [-1, 1) (a multiplicative hash of each index; numpy.random costs
+    some 20 ms of import per process for the same purpose)."""
+    count = math.prod(shape)
+    h = (np.arange(count, dtype=np.uint64) + np.uint64(seed * count + 1)) * np.uint64(0x9E3779B97F4A7C15)
+    h ^= h >> np.uint64(29)
+    h *= np.uint64(0xBF58476D1CE4E5B9)
+    h ^= h >> np.uint64(32)
+    return ((h >> np.uint64(11)).astype(float) * 2.0**-52 - 1.0).reshape(shape)
+
+
 def compiled_table_exact() -> bool:
     """Whether the compiled table's dot products are einsum's on this machine, bit for bit (einsum's
     order of summation is numpy's own choice, which can depend on the build and the processor):
-    checked once per process on random vectors of several magnitudes, with zeros of both signs."""
+    checked once per process on hashed vectors of several magnitudes, with zeros of both signs."""
     if not _TABLE_EXACT:
-        rng = np.random.default_rng(16)
         m = 61
-        cols = [rng.normal(size=(m, 4)) for _ in range(5)]
-        cols += [rng.normal(size=(m, 12)) * rng.choice([1e-9, 1.0, 1e7], (m, 12)) for _ in range(3)]
-        for x in cols[5:]:
-            x[rng.random(x.shape) < 0.1] = 0.0
-            x[rng.random(x.shape) < 0.1] = -0.0
+        cols = [_check_values(q, (m, 4)) for q in range(5)]
+        for q in range(5, 8):
+            pick = _check_values(q + 10, (m, 12))
+            x = _check_values(q, (m, 12)) * np.where(pick < -1 / 3, 1e-9, np.where(pick < 1 / 3, 1.0, 1e7))
+            x[np.abs(pick - 0.5) < 0.1] = 0.0
+            x[np.abs(pick + 0.9) < 0.1] = -0.0
+            cols.append(x)
         compiled = _LineLoads._table(*cols, exact_checked=True)
         _TABLE_EXACT.append(compiled.tobytes() == _LineLoads._table(*cols, kernel=False).tobytes())
     return _TABLE_EXACT[0]
+
+
+_MARGINS: list[tuple[Limits, Limits]] = []  # the last limits asked about, with LOAD_MARGIN applied
+
+
+def _with_margin(limits: Limits) -> Limits:
+    """``limits`` with the force, power and acceleration limits times :data:`LOAD_MARGIN` (kept
+    for the last limits object: every cut of a run asks with the same one)."""
+    if _MARGINS and _MARGINS[0][0] is limits:
+        return _MARGINS[0][1]
+    out = limits.replace(**{name: None if value is None else LOAD_MARGIN * value for name, value in
+                            (("force", limits.force), ("power", limits.power), ("acceleration", limits.acceleration))})
+    _MARGINS[:] = [(limits, out)]
+    return out
 
 
 class _LineLoads:
@@ -251,9 +321,7 @@ class _LineLoads:
         self.table = self._table(a, b, c, k, k2, na, nb, nc)
         self.n, self.m = n, 2 * n + len(self.extra)
         self.friction = machine.friction
-        self.limits = limits.replace(**{name: None if value is None else LOAD_MARGIN * value for name, value in
-                                        (("force", limits.force), ("power", limits.power),
-                                         ("acceleration", limits.acceleration))})
+        self.limits = _with_margin(limits)
         self._no_speeds()
 
     def _points(self, p0: np.ndarray, p1: np.ndarray, kernel: bool = True) -> tuple | None:
@@ -778,7 +846,8 @@ class _Pieces:
 
 def _gathered(parts: list, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
     """The rows of ``parts`` (:class:`_Pieces`, or dictionaries of whole rows) one after another,
-    per key; neighbouring views of one table are taken as one slice."""
+    per key; neighbouring views of one table are taken as one slice (the arrays may be views of
+    the tables: not to be written to)."""
     runs: list[list] = []  # [table, x, y]
     for part in parts:
         if isinstance(part, _Pieces):
@@ -788,6 +857,9 @@ def _gathered(parts: list, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
                 runs.append([part.table, part.x, part.y])
         else:
             runs.append([part, 0, len(part["kind"])])
+    if len(runs) == 1:  # one slice of one table (as a rule: a release's moves were cut together): views of it
+        table, x, y = runs[0]
+        return {k: table[k][x:y] for k in keys}
     return {k: np.concatenate([table[k][x:y] for table, x, y in runs]) for k in keys}
 
 
@@ -800,7 +872,7 @@ def _column(name: str) -> property:
                     doc=f"The move's lines' {name} (a view of its group's table).")
 
 
-@dataclass
+@dataclass(slots=True)  # (some 15 % cheaper to make: one per move)
 class _MoveLines:
     """A move's written lines (chain s m; written tip points, machine frame m and rad), and the
     pieces they are cut into (filled when the move is first planned).  The lines are rows x..y of
@@ -872,7 +944,9 @@ class ChainEncoder:
         self.pending: list[_MoveLines] = []
         # The last written piece (a row), and its end speed^2 in the level plan and in Klipper's plan.
         self.carry: tuple[dict[str, np.ndarray], float, float] | None = None
+        self._counts: list[int] = []  # the pieces of each pending move, as the last _rows found them
         self.e_written = 0.0  # mm of E of the released moves (the planner sees differences only)
+        self._round_constants: tuple | None = None  # (limits; printer, steps, limits as _rounds_compiled passes them)
 
     @property
     def first_pending_line(self) -> float:
@@ -939,15 +1013,81 @@ class ChainEncoder:
         return np.minimum(lam, 1.0 - lam) * side >= MIN_PIECE, p_u + lam[:, None] * (p_w - p_u)
 
     def _group(self, group: list[tuple]) -> None:
-        """:meth:`_geometry` for consecutive moves on one path and one profile."""
+        """:meth:`_geometry` for consecutive moves on one path and one profile: by one compiled
+        call (points, band splits, speeds, lengths) where there is a compiled kernel (the same
+        floats), else by :meth:`_group_numpy`."""
+        lib = load_kernel()
+        if lib is None:
+            self._group_numpy(group)
+            return
         path, offset, vs, vp, vd, _ = group[0][5]
         S, V = group[0][6], group[0][7]
-        a = np.array([g[1] for g in group])
-        b = np.array([g[2] for g in group])
         n = len(group)
-        # A vertex at a move's end (within rounding of s) is the move's own, not the next one's.
-        lo = vs.searchsorted(a + VERTEX_EPS, "right")
-        hi = vs.searchsorted(b + VERTEX_EPS, "right")
+        ab, flags, se = np.empty((2, n)), np.zeros((2, n), np.uint8), np.zeros((2, n, 4))
+        ab[0], ab[1] = [g[1] for g in group], [g[2] for g in group]
+        a, b = ab[0], ab[1]
+        restart, arc = self._move_ends(path, offset, a, b, se[0], se[1])
+        flags[0], flags[1] = restart, arc
+        have_last = self.last_s is not None
+        last = np.array([self.last_s, *self.last_p, self.last_turn] if have_last else [0.0] * 5 + [self.last_turn])
+        change = self._band_changes(S, V, min(float(a.min()), self.last_s if have_last else math.inf),
+                                    float(b.max()) + VERTEX_EPS)
+        cap1 = int(len(vs)) + n
+        cap2 = cap1 + len(change)
+        after, need = np.empty(6), np.zeros(2, np.intp)
+        S, V = np.ascontiguousarray(S, dtype=float), np.ascontiguousarray(V, dtype=float)
+        while True:
+            lines_f, lines_p = np.empty((9, cap2)), np.empty((2, cap2, 4))
+            owner, first = np.empty(cap2, np.intp), np.empty(cap2, np.uint8)
+            bounds, written = np.empty(n + 1, np.intp), np.empty(n)
+            got = lib.group_lines(n, ab, flags, se, len(vs), vs, vp, vd, int(have_last), last, self.gcode_offset,
+                                  VERTEX_EPS, MIN_PIECE, len(S), S, V, len(change), change, BAND_PIECE,
+                                  2 * BAND_PIECE, cap1, cap2, np.empty(10 * n + 12 * cap1),
+                                  np.empty(2 * n + 3 * cap1, np.intp), np.empty(2 * n + 2 * cap1, np.uint8), lines_f,
+                                  lines_p, owner, first, bounds, written, after, need)
+            if got != -1:
+                break
+            cap1 = max(cap1, int(need[0]))
+            cap2 = max(cap2, int(need[1]), cap1 + len(change))
+        last_s, last_p, last_turn = float(after[0]), after[1:5], float(after[5])
+        if not got:
+            self.pending.extend(self._no_lines(g, restart[i]) for i, g in enumerate(group))
+            self.last_s, self.last_p, self.last_turn = last_s, last_p, last_turn
+            return
+        L = got if got > 0 else -2 - got
+        s0, s1, d0, d1, peak, low, v0, v1 = (x[:L] for x in lines_f[:8])
+        p0, p1 = lines_p[0, :L], lines_p[1, :L]
+        if got < 0:  # (the speeds where the compiled loop could differ from numpy's)
+            peak, low, v0, v1 = line_speeds(S, V, s0, s1)
+        table = {"s0": s0, "s1": s1, "p0": p0, "p1": p1, "d0": d0, "d1": d1, "peak": peak, "low": low, "v0": v0,
+                 "v1": v1}
+        bounds, written, restart = bounds.tolist(), written.tolist(), restart.tolist()
+        for i, g in enumerate(group):
+            x, y = bounds[i], bounds[i + 1]
+            if x == y:
+                self.pending.append(self._no_lines(g, restart[i]))
+                continue
+            top = g[8] * written[i] / g[9] if g[9] > 0 else g[8]
+            self.pending.append(_MoveLines(g[0], g[4], g[3], restart[i], (table, x, y), written[i], top))
+        self.last_s, self.last_p, self.last_turn = last_s, last_p, last_turn
+
+    @staticmethod
+    def _band_changes(S: np.ndarray, V: np.ndarray, s_low: float, s_high: float) -> np.ndarray:
+        """The samples of the profile V(S) where its band (see :func:`band_split`) changes, among
+        those between ``s_low`` and ``s_high``: where every line of a group lies (the changes
+        inside a line's samples are band_split's, element by element)."""
+        start, end = int(S.searchsorted(s_low, "right")), int(S.searchsorted(s_high, "left"))
+        if end - start < 2:
+            return np.zeros(0, np.intp)
+        band = np.floor(np.log(np.maximum(V[start:end], 1e-4)) / math.log(BAND))
+        return (((band[1:] - band[:-1]) != 0).nonzero()[0] + (1 + start)).astype(np.intp)  # (np.diff's steps)
+
+    def _move_ends(self, path, offset: float, a: np.ndarray, b: np.ndarray, starts: np.ndarray,
+                   ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Which moves [a, b] (chain s) restart (from rest at P(a)) and which end inside a blend
+        (``inside_arcs``); the restarted moves' starts and the ends off the blends evaluated into
+        ``starts`` and ``ends`` ((n, 4) each, zeros elsewhere)."""
+        n = len(a)
         # A chain's start, or the next chain of a batch (at a joint of its path): the toolhead is
         # at P(a), at rest.  At a joint a concatenated path evaluates to the next part's start,
         # so a move's end is taken just before it.
@@ -963,12 +1103,25 @@ class ChainEncoder:
         arc = inside_arcs(path, b - offset)
         # Restarted moves' starts (as the file has it: the line before ends there with the
         # slicer's digits) and the ends of moves off the blends, in one evaluation.
-        starts, ends = np.zeros((n, 4)), np.zeros((n, 4))
         at_start, at_end = restart.nonzero()[0], (~arc).nonzero()[0]
         if len(at_start) or len(at_end):
             points = path.evaluate(np.concatenate([a[at_start] - offset + JOINT_STEP,
                                                    b[at_end] - offset - JOINT_STEP]), 0)
             starts[at_start], ends[at_end] = points[:len(at_start)], points[len(at_start):]
+        return restart, arc
+
+    def _group_numpy(self, group: list[tuple]) -> None:
+        """:meth:`_group` in numpy (the reference)."""
+        path, offset, vs, vp, vd, _ = group[0][5]
+        S, V = group[0][6], group[0][7]
+        a = np.array([g[1] for g in group])
+        b = np.array([g[2] for g in group])
+        n = len(group)
+        # A vertex at a move's end (within rounding of s) is the move's own, not the next one's.
+        lo = vs.searchsorted(a + VERTEX_EPS, "right")
+        hi = vs.searchsorted(b + VERTEX_EPS, "right")
+        starts, ends = np.zeros((n, 4)), np.zeros((n, 4))
+        restart, arc = self._move_ends(path, offset, a, b, starts, ends)
         # The points of each move, in order: its vertices, then off the blends its own end, or where
         # it ends on a polygon side a cut of the side there (a collinear join, free for Klipper), so
         # that each move's E lies on its own lines, in proportion to length.
@@ -1062,10 +1215,18 @@ class ChainEncoder:
 
     def _cut(self, moves: list[_MoveLines]) -> None:
         """Cut the lines of ``moves`` into pieces (see the class docstring), caps for all at once."""
-        lines_of = [m.count for m in moves]
-        cat = _gathered([_Pieces(*m.source) for m in moves], _LINE_COLUMNS)
+        lines_of, tops, runs = [], [], []  # (the moves' lines: runs of rows of their groups' tables)
+        for m in moves:
+            table, x, y = m.source
+            lines_of.append(y - x)
+            tops.append(m.top)
+            if runs and runs[-1][0] is table and runs[-1][2] == x:
+                runs[-1][2] = y
+            else:
+                runs.append([table, x, y])
+        cat = _gathered([_Pieces(*run) for run in runs], _LINE_COLUMNS)
         p0, p1 = cat["p0"], cat["p1"]
-        top = np.repeat([m.top for m in moves], lines_of)
+        top = np.repeat(tops, lines_of)
         # F of a line is at most its move's cap (a line can reach into the next move's interval).
         d0, d1, peak = cat["d0"], cat["d1"], np.minimum(cat["peak"], top)
         v0, v1 = np.minimum(cat["v0"], top), np.minimum(cat["v1"], top)
@@ -1161,21 +1322,21 @@ class ChainEncoder:
     def _pieces_compiled(self, lib, moves, lines_of, cat, p0, p1, d0, d1, v0, v1, peak, cap, one_way, sign):
         n, count = len(p0), len(moves)
         f64 = lambda x: np.ascontiguousarray(x, dtype=float)  # noqa: E731
-        with np.errstate(divide="ignore", invalid="ignore"):
-            tan0, tan1 = np.tan(0.5 * d0), np.tan(0.5 * d1)
-        level0, level1 = grid_speed(v0), grid_speed(v1)
-        first_line = np.zeros(count + 1, np.intp)
-        np.cumsum(lines_of, out=first_line[1:])
+        tan0, tan1 = np.tan(0.5 * d0), np.tan(0.5 * d1)  # (turns are finite: no warning to silence)
+        level0, level1 = grid_speed(np.stack([v0, v1]))  # (both at once: numpy's values, element by element)
+        first_line = np.array([0, *accumulate(lines_of)], dtype=np.intp)
         size = 3 * n
-        out = [np.empty(n), np.empty(n), np.empty((size, 3)), *(np.empty(size) for _ in range(5)),
+        accels = np.empty((2, size))  # accel and accel_two, put on the grid at once below
+        out = [np.empty(n), np.empty(n), np.empty((size, 3)), *(np.empty(size) for _ in range(3)), *accels,
                np.empty(size, np.intp), np.empty(size), np.empty((size, 4)), np.empty(size, np.intp),
                np.empty(count + 1, np.intp)]
         pieces = lib.cut_pieces(n, count, first_line, f64(p0), f64(p1), *(f64(x) for x in (
             d0, d1, v0, v1, peak, cap, np.maximum(cap, one_way), sign, tan0, tan1, level0, level1, cat["s0"], cat["s1"],
             self.gcode_offset)), MIN_CUT, END_PIECE, CORNER_MARGIN, CORNER_MARGIN * 2.0, FEED_STEP, END, MONO, *out)
-        xyz, a_deg, frac, feed, accel, accel_two, kind, psign, tip, whole = (x[:pieces] for x in out[2:-1])
-        table = {"xyz": xyz, "a_deg": a_deg, "frac": frac, "feed": feed, "accel": grid_accel(accel),
-                 "accel_two": grid_accel(accel_two), "kind": kind, "sign": psign, "tip": tip, "whole_line": whole}
+        xyz, a_deg, frac, feed, _, _, kind, psign, tip, whole = (x[:pieces] for x in out[2:-1])
+        accel, accel_two = grid_accel(accels[:, :pieces])
+        table = {"xyz": xyz, "a_deg": a_deg, "frac": frac, "feed": feed, "accel": accel,
+                 "accel_two": accel_two, "kind": kind, "sign": psign, "tip": tip, "whole_line": whole}
         return table, out[-1].tolist()
 
     @staticmethod
@@ -1189,20 +1350,27 @@ class ChainEncoder:
         """The pieces of ``moves`` as rows of Klipper's move queue, after the last written piece
         (row 0 when there is one, ``base`` 1), with the lines that round to no motion left out
         (the writer skips them): positions (mm), E (mm), restarts, tip points (machine frame)."""
-        parts = [m.pieces for m in moves]
+        parts, counts, e_deltas, restarts = [], [], [], []  # (per move, in one pass)
         if self.carry is not None:
-            parts = [self.carry[0], *parts]
-        keys = ("xyz", "a_deg", "frac", "feed", "accel", "accel_two", "kind", "sign", "tip")
+            parts.append(self.carry[0])
+        for m in moves:
+            pieces = m.pieces
+            parts.append(pieces)
+            counts.append(pieces.y - pieces.x)
+            e_deltas.append(m.e_delta)
+            restarts.append(m.restart)
+        keys = ("xyz", "a_deg", "frac", "feed", "accel", "accel_two", "kind", "sign", "tip", "whole_line")
         rows = _gathered(parts, keys)
         base = 1 if self.carry is not None else 0
-        count = np.array([len(m.pieces) for m in moves], dtype=int)
-        e_delta = np.array([m.e_delta for m in moves], dtype=float)
+        self._counts = counts  # (each move's pieces, for release)
+        count = np.array(counts, dtype=int)
+        e_delta = np.array(e_deltas, dtype=float)
         e0 = np.concatenate([[self.e_written], e_delta]).cumsum()[:-1]  # E written before each move (sequential)
         owner = np.arange(len(moves)).repeat(count)
         e_end = np.concatenate([self.carry[0]["e_end"] if base else np.zeros(0),
                                 e0[owner] + rows["frac"][base:] * e_delta[owner]])
         start_row = base + count.cumsum() - count
-        opens = ((count > 0) & np.array([m.restart for m in moves], dtype=bool)).nonzero()[0]
+        opens = ((count > 0) & np.array(restarts, dtype=bool)).nonzero()[0]
         restart = np.zeros(base + int(count.sum()), bool)
         restart[start_row[opens]] = True
         first = [(int(start_row[i]), moves[i].p0[0]) for i in opens]
@@ -1321,11 +1489,12 @@ class ChainEncoder:
                 out[0][j], out[1][j], out[2][j] = s2[i], c2[i], e2[i]
         return out[0], out[1], out[2]
 
-    def _row_loads(self, r: dict[str, np.ndarray], idx: np.ndarray, maybe: np.ndarray,
+    def _row_loads(self, rows: dict[str, np.ndarray], r: dict[str, np.ndarray], idx: np.ndarray, maybe: np.ndarray,
                    base: int) -> tuple[_LineLoads, np.ndarray]:
         """The loads of the rows ``maybe`` (of ``r``, the moving rows ``idx`` of the pending
-        pieces after ``base`` carried ones), and each row's place among them: a piece that is a
-        whole line reuses the loads its line was cut with, the others are evaluated here."""
+        pieces' ``rows`` after ``base`` carried ones, see :meth:`_rows`), and each row's place
+        among them: a piece that is a whole line reuses the loads its line was cut with, the
+        others are evaluated here."""
         seen: dict[int, int] = {}  # id of a cut batch's loads -> its number in ``sources``
         sources: list[_LineLoads] = []
         source = []  # per pending move: its loads' number, -1 for none
@@ -1337,12 +1506,9 @@ class ChainEncoder:
                 seen[id(m.loads)] = len(sources)
                 sources.append(m.loads)
             source.append(seen[id(m.loads)])
-        count = [len(m.pieces) for m in self.pending]
         source = np.array(source, dtype=int)
-        batch = np.concatenate([np.full(base, -1), source.repeat(count)])
-        whole = _gathered([m.pieces for m in self.pending], ("whole_line",))["whole_line"] if self.pending \
-            else np.zeros(0, int)
-        line = np.concatenate([np.full(base, -1), whole])
+        batch = np.concatenate([np.full(base, -1), source.repeat(self._counts)])
+        line = rows["whole_line"]  # (-1 on the carried row)
         line = np.where(batch < 0, -1, line)  # (a move without loads has no lines of its own)
         batch, line = batch[idx[maybe]], line[idx[maybe]]
         batch[line < 0] = -1
@@ -1438,11 +1604,14 @@ class ChainEncoder:
             first = rows.extra.searchsorted(np.arange(rows.n + 1))
             rows._line_extra = first[:-1], np.diff(first)
         first, per = rows._line_extra
-        pr = self.printer
-        printer = np.array([pr.max_velocity, self.square_corner_velocity**2 * SQRT2_MINUS_1, pr.extrude_only_velocity,
-                            pr.extrude_only_accel, pr.instant_corner_velocity, MIN_MOVE_MM, EXTRUDE_ONLY_ACCEL,
-                            NO_JUNCTION_LIMIT, 0.0])
-        steps = np.array([PLAN_SHARE, FEED_STEP, 60.0 / FEED_STEP, 1 + 1e-9])
+        if self._round_constants is None or self._round_constants[0] is not rows.limits:
+            pr = self.printer
+            printer = np.array([pr.max_velocity, self.square_corner_velocity**2 * SQRT2_MINUS_1,
+                                pr.extrude_only_velocity, pr.extrude_only_accel, pr.instant_corner_velocity,
+                                MIN_MOVE_MM, EXTRUDE_ONLY_ACCEL, NO_JUNCTION_LIMIT, 0.0])
+            steps = np.array([PLAN_SHARE, FEED_STEP, 60.0 / FEED_STEP, 1 + 1e-9])
+            self._round_constants = (rows.limits, printer, steps, np.array(rows._limit_args()))
+        _, printer, steps, limit_args = self._round_constants
         both = bool(final or not base or r["restart"].any())
         feed, accel_out, v2, s2, c2, e2 = np.empty(n), np.empty(n), np.empty(n + 1), np.empty(n), np.empty(n), \
             np.empty(n)
@@ -1455,7 +1624,7 @@ class ChainEncoder:
                                   np.ascontiguousarray(first, dtype=np.intp), np.ascontiguousarray(per, dtype=np.intp),
                                   f64(rows.length) if rows.n else np.zeros(1),
                                   np.ascontiguousarray(slot, dtype=np.intp),
-                                  np.array(rows._limit_args()), feed, accel_out, v2, s2, c2, e2)
+                                  limit_args, feed, accel_out, v2, s2, c2, e2)
         if made == -1:
             raise MemoryError("firmware kernel: out of memory")
         return None if made < 0 else (feed, accel_out, v2, e2)
@@ -1495,7 +1664,7 @@ class ChainEncoder:
             # The rows :meth:`_violations` may check (their accelerations only fall to the two-sided
             # caps, which are not checked): their path coefficients once for every round.
             maybe = ((kind != END) & (accel > r["accel_two"]) & (np.arange(len(kind)) >= base)).nonzero()[0]
-            loads = self._row_loads(r, idx, maybe, base)
+            loads = self._row_loads(rows, r, idx, maybe, base)
             feed, accel, v2, e2 = self._rounds(r, kind, accel, base, final, carry_p, carry_k, loads)
         out: dict[int, PolylineEntry] = {}
         full_feed, full_accel = rows["feed"].copy(), rows["accel"].copy()
@@ -1505,8 +1674,7 @@ class ChainEncoder:
         points = list(zip(rows["frac"].tolist(), xyz[:, 0].tolist(), xyz[:, 1].tolist(), xyz[:, 2].tolist(),
                           rows["a_deg"].tolist(), full_feed.tolist(), full_accel.tolist()))
         j = base
-        for m in self.pending[:count]:
-            k = len(m.pieces)
+        for m, k in zip(self.pending[:count], self._counts, strict=False):
             out[m.line] = PolylineEntry(tuple(points[j:j + k]), m.duration)
             j += k
             self.e_written += m.e_delta
@@ -1517,7 +1685,7 @@ class ChainEncoder:
             row = {key: rows[key][last:last + 1] for key in ("xyz", "a_deg", "frac", "sign", "tip", "tip_start",
                                                              "e_start", "e_end")}
             row.update(feed=full_feed[last:last + 1], accel=full_accel[last:last + 1],
-                       accel_two=full_accel[last:last + 1], kind=np.zeros(1, int))
+                       accel_two=full_accel[last:last + 1], kind=np.zeros(1, int), whole_line=np.full(1, -1))
             self.carry = (row, float(v2[c + 1]), float(e2[c]))
         del self.pending[:count]
         return out

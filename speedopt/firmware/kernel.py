@@ -12,7 +12,10 @@ its table of path coefficients, ``line_points`` the points it is evaluated at), 
 encoder's rows, :meth:`~speedopt.firmware.encode.ChainEncoder._junctions`),
 ``level_plan`` (the end pieces' levels, :class:`~speedopt.firmware.encode.ChainEncoder`),
 ``release_rounds`` (a release's rounds of those, with the checks,
-:meth:`~speedopt.firmware.encode.ChainEncoder._rounds`):
+:meth:`~speedopt.firmware.encode.ChainEncoder._rounds`), ``group_lines`` (the written
+lines of a group of moves: their points, band splits, speeds and lengths,
+:meth:`~speedopt.firmware.encode.ChainEncoder._group`), ``inside_arcs`` (which points lie on
+blends, :func:`~speedopt.firmware.encode.inside_arcs`):
 the loop forms of numpy and Python code that stays the reference and the fallback, with the same
 operations in the same order (built without fast-math and without fused multiply-adds).  The
 source is compiled once with the system C compiler and cached on disk like the TOPP-RA kernel
@@ -33,11 +36,33 @@ from ..numeric import CKernel, array_pointer
 SOURCE = Path(__file__).with_name("kernel.c")
 
 
+def pointer(dtype) -> type:
+    """:func:`speedopt.numeric.array_pointer` at about half its cost per argument (the encoder
+    passes some 150 arrays per release): a writable C-contiguous array of ``dtype`` goes as a
+    reference to its buffer (the buffer protocol checks contiguity), anything else through
+    ``array_pointer``'s checks (read-only and empty arrays are passed, the rest refused)."""
+    want, checked = np.dtype(dtype), array_pointer(dtype)
+    from_buffer, byref, ndarray = ctypes.c_char.from_buffer, ctypes.byref, np.ndarray
+
+    class Pointer:
+        @staticmethod
+        def from_param(a: np.ndarray):
+            if a.__class__ is ndarray and a.dtype is want:
+                try:
+                    return byref(from_buffer(a))
+                except (TypeError, ValueError):
+                    pass
+            return checked.from_param(a)
+
+    Pointer.__name__ = f"Pointer_{want}"
+    return Pointer
+
+
 def _declare(lib: ctypes.CDLL) -> None:
-    dp, bp = array_pointer(np.float64), array_pointer(np.uint8)
+    dp, bp = pointer(np.float64), pointer(np.uint8)
     lib.line_caps.restype = None
     lib.line_caps.argtypes = [ctypes.c_long, *[dp] * 4, *[ctypes.c_double] * 9, dp, bp]
-    ip = array_pointer(np.intp)
+    ip = pointer(np.intp)
     lib.line_caps_two.restype = ctypes.c_long
     lib.line_caps_two.argtypes = [ctypes.c_long, ctypes.c_long, ip, *[dp] * 5, *[ctypes.c_double] * 9, dp, dp]
     lib.line_holds.restype = ctypes.c_long
@@ -69,6 +94,14 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.level_plan.argtypes = [ctypes.c_long, dp, dp, dp, bp, ctypes.c_long, ctypes.c_double, ctypes.c_int, dp]
     lib.junction_table.restype = None
     lib.junction_table.argtypes = [ctypes.c_long, *[dp] * 6, *[ctypes.c_double] * 9, *[dp] * 3]
+    lib.group_lines.restype = ctypes.c_long
+    lib.group_lines.argtypes = [ctypes.c_long, dp, bp, dp, ctypes.c_long, dp, dp, dp, ctypes.c_int, dp, dp,
+                                ctypes.c_double, ctypes.c_double, ctypes.c_long, dp, dp, ctypes.c_long, ip,
+                                ctypes.c_double, ctypes.c_double, ctypes.c_long, ctypes.c_long, dp, ip, bp, dp, dp, ip,
+                                bp, ip, dp, dp, ip]
+    lib.inside_arcs.restype = None
+    lib.inside_arcs.argtypes = [ctypes.c_long, dp, ctypes.c_double, ctypes.c_long, dp, dp, pointer(np.int8), dp,
+                                dp, ip, ip, ip, ctypes.c_long, bp]
     lib.klipper_profile.restype = ctypes.c_int
     lib.klipper_profile.argtypes = [ctypes.c_long, dp, dp, dp, bp, ctypes.c_long, ctypes.c_double, ctypes.c_int,
                                     ctypes.c_int, dp, dp, dp]
@@ -77,11 +110,18 @@ def _declare(lib: ctypes.CDLL) -> None:
 KERNEL = CKernel(SOURCE, "firmware_kernel", "SPEEDOPT_FIRMWARE_KERNEL", _declare, "the reference code is used")
 
 
+# The environment as os.environ keeps it, and the switch's key there: looking the key up in it
+# costs 0.1 us where ``in os.environ`` costs some 2 us (a KeyError raised and caught).
+_ENVIRON = getattr(os.environ, "_data", None)
+_SWITCH_KEY = os.environ.encodekey(KERNEL.variable) if _ENVIRON is not None and hasattr(os.environ, "encodekey") \
+    else None
+
+
 def load_kernel():
     """The loaded library, or None (no compiler, failed build, or disabled); tried once.  Once
     loaded, and while the switch is not set, the library is returned at once (the encoder asks a
     few dozen times per window; the switch is still read every time)."""
     loaded = KERNEL.loaded
-    if loaded and KERNEL.variable not in os.environ:
+    if loaded and (_SWITCH_KEY not in _ENVIRON if _SWITCH_KEY is not None else KERNEL.variable not in os.environ):
         return loaded[0]
     return KERNEL.load()
