@@ -5,6 +5,8 @@ point) and forward pass (greedy, one 1-variable LP per grid point) on rows ``a u
 with the same floating-point operations in the same order as toppra 0.6 with its Seidel solver
 wrapper, so the profile is bit-identical to toppra's on the same rows (tests/timing/test_kernel.py checks
 it), at about a tenth of toppra's cost per grid point (its Python loop and set-up copies go).
+Where the processor has AVX2 the passes take eight rows at a time in vectors, bit-identical to the
+scalar code (:func:`use_vectors`).
 
 :func:`topp_rows_passes` builds the rows in C first, from the grid's coefficients (the same
 operations in the same order as :func:`speedopt.timing.topp.constraint_rows`, so the rows are
@@ -50,6 +52,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     vp = ctypes.c_void_p  # an array's address or None
     lib.topp_estimate_passes.argtypes = [pp, pp, gp, gp, lp, dp, lp, dp, ctypes.c_double, ctypes.c_double,
                                          vp, vp, dp, dp, dp, dp, dp, dp, dp, dp]
+    lib.topp_vectors.restype = ctypes.c_int
+    lib.topp_vectors.argtypes = [ctypes.c_int]
 
 
 KERNEL = CKernel(SOURCE, "toppra_kernel", "SPEEDOPT_TOPP_KERNEL", _declare, "toppra is used")
@@ -58,6 +62,13 @@ KERNEL = CKernel(SOURCE, "toppra_kernel", "SPEEDOPT_TOPP_KERNEL", _declare, "top
 def load_kernel():
     """The loaded kernel library, or None (no compiler, failed build, or disabled); tried once."""
     return KERNEL.load()
+
+
+def use_vectors(lib, want: bool | None = None) -> bool:
+    """Whether the passes run in AVX2 vectors (the same results bit for bit as the scalar code):
+    ``want`` None the default (where the processor has AVX2), False the scalar code, True the
+    vectors where the processor has them.  Returns the choice in effect (for the tests)."""
+    return bool(lib.topp_vectors(-1 if want is None else int(want)))
 
 
 def _rows(x: np.ndarray) -> np.ndarray:

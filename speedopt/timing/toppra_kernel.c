@@ -48,61 +48,120 @@ typedef struct {
     long active[2];
 } lp_sol;
 
-/* max v0 t subject to a t + (bx x + cx) <= 0, low <= t <= high (v0 <= 0 or about 0: the
-   smallest t); the constant of each row is worked out only where the row bounds t. */
-static lp_sol lp1(double v0, long m, const double *a, const double *bx, const double *cx, double x, double low,
-                  double high) {
-    lp_sol s;
-    double lo = low, hi = high, t;
-    long alo = -1, ahi = -2, i;
-    for (i = 0; i < m; i++) {
+/* Row folds in vectors, where the processor has AVX2 (topp_vectors; the passes are compiled twice,
+   for AVX2 and for any processor, and the library picks at the first call).  The 1-variable
+   problems (lp1 and Seidel's projected problems) and the scan for the first violated row take
+   eight rows at a time, in two sets of four lanes: each lane does the operations the scalar code
+   does for its row, rounding as it does (no fused multiply-adds), and every row divides (the same
+   bounds as with the skip of BEYOND, see above).  The strict min / max of each lane keeps its
+   first row; the lanes then give the smallest (largest) value and the first row holding it, which
+   is what the scalar fold over the rows in order gives (ties keep the earlier row, NaN is never
+   taken).  The scalar code is the reference: the tests compare the two bit for bit, and
+   TOPP_DIVIDE_ALWAYS builds the scalar code alone. */
+#if (defined(__x86_64__) || defined(__i386__)) && !defined(TOPP_DIVIDE_ALWAYS)
+#define VECTOR_TARGET 1
+#define VECTOR_FN static __attribute__((target("avx2")))
+#else
+#define VECTOR_TARGET 0
+#endif
+typedef double pair __attribute__((vector_size(16)));
+typedef double quad __attribute__((vector_size(32)));
+typedef long lquad __attribute__((vector_size(32)));
+#define LANES 4
+#define QUAD(v) ((quad){(v), (v), (v), (v)})
+#define LQUAD(v) ((lquad){(v), (v), (v), (v)})
+#define IOTA(j) ((lquad){(j), (j) + 1, (j) + 2, (j) + 3})
+#define BLEND(mask, p, q) ((quad)(((mask) & (lquad)(p)) | (~(mask) & (lquad)(q))))
+#define LBLEND(mask, p, q) (((mask) & (p)) | (~(mask) & (q)))
+#define INLINE static inline __attribute__((always_inline))
+
+/* The bounds of a 1-variable problem on t being folded over its rows: the largest lower bound
+   lo (from row ilo) and the smallest upper bound hi (row ihi), each kept from the first row that
+   gives it (strict comparisons). */
+#define NO_ROW (-100)  /* no row bounds the projected problem (a failure) */
+typedef struct {
+    double lo, hi;
+    long ilo, ihi;
+} fold1;
+
+/* A stage's rows as three blocks of global row indices [start[k], start[k + 1]): the two rows of
+   the next controllable set, the rows at s_i and the left rows at s_{i+1} (see the top), read
+   where they are (no copies). */
+typedef struct {
+    const double *a[3], *b[3], *c[3];
+    long start[4];
+} stage;
+
+/* `call` on each block's part of the stage's rows [from, to), in order, with a_, b_, c_ its rows,
+   n_ their count and lo_ the global index of the first. */
+#define FOR_BLOCKS(S, from, to, call) do {                                                         \
+        long k_, lo_, hi_;                                                                         \
+        for (k_ = 0; k_ < 3; k_++) {                                                               \
+            lo_ = (from) > (S)->start[k_] ? (from) : (S)->start[k_];                               \
+            hi_ = (to) < (S)->start[k_ + 1] ? (to) : (S)->start[k_ + 1];                           \
+            if (lo_ < hi_) {                                                                       \
+                const double *a_ = (S)->a[k_] + (lo_ - (S)->start[k_]);                            \
+                const double *b_ = (S)->b[k_] + (lo_ - (S)->start[k_]);                            \
+                const double *c_ = (S)->c[k_] + (lo_ - (S)->start[k_]);                            \
+                long n_ = hi_ - lo_;                                                               \
+                call;                                                                              \
+            }                                                                                      \
+        }                                                                                          \
+    } while (0)
+
+/* lp1's rows a[0 .. n) (indices code0 ..) folded into f: a t + (bx x + cx) <= 0. */
+INLINE void fold_lp1_scalar(fold1 *f, const double *a, const double *bx, const double *cx, long n, long code0,
+                            double x) {
+    long i;
+    double t;
+    for (i = 0; i < n; i++) {
         if (a[i] > TINY) {
             t = -(bx[i] * x + cx[i]) / a[i];
-            if (t < hi) { hi = t; ahi = i; }
+            if (t < f->hi) { f->hi = t; f->ihi = code0 + i; }
         } else if (a[i] < -TINY) {
             t = -(bx[i] * x + cx[i]) / a[i];
-            if (t > lo) { lo = t; alo = i; }
+            if (t > f->lo) { f->lo = t; f->ilo = code0 + i; }
         }
     }
-    s.ok = !(lo > hi);
-    if (fabs(v0) < TINY || v0 < 0) { s.x[0] = lo; s.active[0] = alo; }
-    else { s.x[0] = hi; s.active[0] = ahi; }
-    return s;
 }
 
-/* max v . (u, x) subject to a u + b x + c <= 0 (m rows) and low <= (u, x) <= high; Seidel's
-   incremental algorithm, the rows in the order of the warm start hint `warm` first (when it
-   names two different rows), then all others in their order. */
-#define NO_ROW (-100)  /* no row bounds the projected problem (a failure) */
 /* One row (aj, bj, cj) of the projected 1-variable problem on t: each row is a1 t + b1 <= 0 with
    a1 = +-1 (or none), for which lp1's -b1 / a1 is t_j exactly, so its strict min and max are
    taken here in the same order.  A row whose t_j provably cannot move the bound skips its
    division (BEYOND): the same bounds and binding rows, bit for bit.  `code`: the row's index
-   (>= 0) or the box bound's (-1 .. -4). */
+   (>= 0) or the box bound's (-1 .. -4).  Returns 0 from the function where the row is parallel
+   and infeasible. */
 #define PROJECT(aj, bj, cj, code) do {                                                             \
         den = dt0 * (aj) + dt1 * (bj);                                                             \
         num = (cj) + zp1 * (bj) + zp0 * (aj);                                                      \
         if (den > TINY) {                                                                          \
-            q = phi * den;                                                                         \
-            if (!BEYOND(-num, q)) { t = -num / den; if (t < phi) { phi = t; pahi = (code); } }     \
+            q = f->hi * den;                                                                       \
+            if (!BEYOND(-num, q)) { t = -num / den; if (t < f->hi) { f->hi = t; f->ihi = (code); } } \
         } else if (den < -TINY) {                                                                  \
-            q = plo * den;                                                                         \
-            if (!BEYOND(-num, q)) { t = -num / den; if (t > plo) { plo = t; palo = (code); } }     \
+            q = f->lo * den;                                                                       \
+            if (!BEYOND(-num, q)) { t = -num / den; if (t > f->lo) { f->lo = t; f->ilo = (code); } } \
         } else if (num > SMALL) {                                                                  \
-            return s; /* parallel and infeasible */                                                \
+            return 0; /* parallel and infeasible */                                                \
         }                                                                                          \
     } while (0)
-#define PROJECT_RANGE(from, to) for (j = (from); j < (to); j++) PROJECT(a[j], b[j], c[j], j)
 
-/* The first row i in [from, to) with a[i] u + b[i] x + c[i] < TINY false (NaN included), or `to`:
-   the same sums as row by row, four rows at a time in two-lane vectors (each lane rounds as a
-   scalar does; no fused multiply-adds). */
-typedef double pair __attribute__((vector_size(16)));
-static long first_violated(const double *a, const double *b, const double *c, double u, double x, long from,
-                           long to) {
-    long i = from;
+/* The projected problem's rows a[0 .. n) (indices code0 ..) folded into f: the row (a, b, c) on
+   the line (zp0 + t dt0, zp1 + t dt1).  0 where a row is parallel to the line and infeasible
+   (then the projected problem is, whatever f holds), else 1. */
+INLINE int fold_projected_scalar(fold1 *f, const double *a, const double *b, const double *c, long n, long code0,
+                                 double dt0, double dt1, double zp0, double zp1) {
+    long j;
+    double den, num, q, t;
+    for (j = 0; j < n; j++) PROJECT(a[j], b[j], c[j], code0 + j);
+    return 1;
+}
+
+/* The first row i in a[0 .. n) with a[i] u + b[i] x + c[i] < TINY false (NaN included), or n:
+   the same sums as row by row, four rows at a time in two-lane vectors. */
+INLINE long first_violated_scalar(const double *a, const double *b, const double *c, double u, double x, long n) {
+    long i = 0;
     pair uu = {u, u}, xx = {x, x}, pa, pb, pc, val, val2;
-    for (; i + 4 <= to; i += 4) {
+    for (; i + 4 <= n; i += 4) {
         __builtin_memcpy(&pa, a + i, sizeof pa);
         __builtin_memcpy(&pb, b + i, sizeof pb);
         __builtin_memcpy(&pc, c + i, sizeof pc);
@@ -113,16 +172,190 @@ static long first_violated(const double *a, const double *b, const double *c, do
         val2 = pa * uu + pb * xx + pc;
         if (!(val[0] < TINY && val[1] < TINY && val2[0] < TINY && val2[1] < TINY)) break;
     }
-    for (; i < to; i++)
+    for (; i < n; i++)
         if (!(a[i] * u + b[i] * x + c[i] < TINY)) return i;
+    return n;
+}
+
+#if VECTOR_TARGET
+/* Two sets of lanes' bounds into f, as the rows in order would have moved it: per lane the
+   smaller (larger) value, the earlier row on a tie, then across the lanes likewise.  A lane no
+   row moved holds f's bound and NO_ROW: every row's value in a lane is strictly beyond f's. */
+VECTOR_FN void fold_lanes(fold1 *f, quad PLO, lquad ILO, quad PHI, lquad IHI, quad PLO2, lquad ILO2, quad PHI2,
+                          lquad IHI2) {
+    lquad m = (PHI2 < PHI) | ((PHI2 == PHI) & (IHI2 < IHI));
+    double lo, hi;
+    long ilo, ihi, k;
+    PHI = BLEND(m, PHI2, PHI);
+    IHI = LBLEND(m, IHI2, IHI);
+    m = (PLO2 > PLO) | ((PLO2 == PLO) & (ILO2 < ILO));
+    PLO = BLEND(m, PLO2, PLO);
+    ILO = LBLEND(m, ILO2, ILO);
+    lo = PLO[0]; hi = PHI[0]; ilo = ILO[0]; ihi = IHI[0];
+    for (k = 1; k < LANES; k++) {
+        if (PHI[k] < hi || (PHI[k] == hi && IHI[k] < ihi)) { hi = PHI[k]; ihi = IHI[k]; }
+        if (PLO[k] > lo || (PLO[k] == lo && ILO[k] < ilo)) { lo = PLO[k]; ilo = ILO[k]; }
+    }
+    if (hi < f->hi) { f->hi = hi; f->ihi = ihi; }
+    if (lo > f->lo) { f->lo = lo; f->ilo = ilo; }
+}
+
+/* One lane set's step of a fold: the values T4 of rows J bound from above where UP, from below
+   where DN (masks), strictly. */
+#define LANE_STEP(T4, UP, DN, J, PLO, ILO, PHI, IHI) do {                                          \
+        lquad upm_ = (UP) & ((T4) < PHI), dnm_ = (DN) & ((T4) > PLO);                              \
+        PHI = BLEND(upm_, T4, PHI);                                                                \
+        IHI = LBLEND(upm_, J, IHI);                                                                \
+        PLO = BLEND(dnm_, T4, PLO);                                                                \
+        ILO = LBLEND(dnm_, J, ILO);                                                                \
+    } while (0)
+
+VECTOR_FN void fold_lp1_vector(fold1 *f, const double *a, const double *bx, const double *cx, long n, long code0,
+                               double x) {
+    long i = 0;
+    if (n >= 2 * LANES) {
+        quad X = QUAD(x), PLO = QUAD(f->lo), PHI = QUAD(f->hi), PLO2 = PLO, PHI2 = PHI, va, vb, vc, t4;
+        lquad ILO = LQUAD(NO_ROW), IHI = ILO, ILO2 = ILO, IHI2 = ILO, J = IOTA(code0), J2 = J + LQUAD(LANES);
+        for (; i + 2 * LANES <= n; i += 2 * LANES, J += LQUAD(2 * LANES), J2 += LQUAD(2 * LANES)) {
+            __builtin_memcpy(&va, a + i, sizeof va);
+            __builtin_memcpy(&vb, bx + i, sizeof vb);
+            __builtin_memcpy(&vc, cx + i, sizeof vc);
+            t4 = -(vb * X + vc) / va;
+            LANE_STEP(t4, va > QUAD(TINY), va < QUAD(-TINY), J, PLO, ILO, PHI, IHI);
+            __builtin_memcpy(&va, a + i + LANES, sizeof va);
+            __builtin_memcpy(&vb, bx + i + LANES, sizeof vb);
+            __builtin_memcpy(&vc, cx + i + LANES, sizeof vc);
+            t4 = -(vb * X + vc) / va;
+            LANE_STEP(t4, va > QUAD(TINY), va < QUAD(-TINY), J2, PLO2, ILO2, PHI2, IHI2);
+        }
+        fold_lanes(f, PLO, ILO, PHI, IHI, PLO2, ILO2, PHI2, IHI2);
+    }
+    fold_lp1_scalar(f, a + i, bx + i, cx + i, n - i, code0 + i, x);
+}
+
+/* One lane set's step of a projected fold: rows a + off .. of four, their parallel infeasible
+   rows or'ed into BAD. */
+#define PROJECT_STEP(off, J, PLO, ILO, PHI, IHI) do {                                              \
+        quad va_, vb_, vc_, d_, n_, t_;                                                           \
+        lquad up_, dn_;                                                                            \
+        __builtin_memcpy(&va_, a + j + (off), sizeof va_);                                         \
+        __builtin_memcpy(&vb_, b + j + (off), sizeof vb_);                                         \
+        __builtin_memcpy(&vc_, c + j + (off), sizeof vc_);                                         \
+        d_ = DT0 * va_ + DT1 * vb_;                                                                \
+        n_ = vc_ + ZP1 * vb_ + ZP0 * va_;                                                          \
+        t_ = -n_ / d_;                                                                             \
+        up_ = d_ > QUAD(TINY);                                                                     \
+        dn_ = d_ < QUAD(-TINY);                                                                    \
+        bad |= ~(up_ | dn_) & (n_ > QUAD(SMALL));                                                  \
+        LANE_STEP(t_, up_, dn_, J, PLO, ILO, PHI, IHI);                                            \
+    } while (0)
+
+VECTOR_FN int fold_projected_vector(fold1 *f, const double *a, const double *b, const double *c, long n, long code0,
+                                    double dt0, double dt1, double zp0, double zp1) {
+    long j = 0;
+    if (n >= 2 * LANES) {
+        quad DT0 = QUAD(dt0), DT1 = QUAD(dt1), ZP0 = QUAD(zp0), ZP1 = QUAD(zp1);
+        quad PLO = QUAD(f->lo), PHI = QUAD(f->hi), PLO2 = PLO, PHI2 = PHI;
+        lquad ILO = LQUAD(NO_ROW), IHI = ILO, ILO2 = ILO, IHI2 = ILO, J = IOTA(code0), J2 = J + LQUAD(LANES);
+        lquad bad = LQUAD(0);
+        for (; j + 2 * LANES <= n; j += 2 * LANES, J += LQUAD(2 * LANES), J2 += LQUAD(2 * LANES)) {
+            PROJECT_STEP(0, J, PLO, ILO, PHI, IHI);
+            PROJECT_STEP(LANES, J2, PLO2, ILO2, PHI2, IHI2);
+        }
+        /* a parallel infeasible row anywhere fails the problem: where, and what the other rows
+           gave, does not matter */
+        if (__builtin_ia32_movmskpd256((quad)bad)) return 0;
+        fold_lanes(f, PLO, ILO, PHI, IHI, PLO2, ILO2, PHI2, IHI2);
+    }
+    return fold_projected_scalar(f, a + j, b + j, c + j, n - j, code0 + j, dt0, dt1, zp0, zp1);
+}
+
+VECTOR_FN long first_violated_vector(const double *a, const double *b, const double *c, double u, double x, long n) {
+    long i = 0;
+    quad uu = QUAD(u), xx = QUAD(x), pa, pb, pc, p2, q2, r2;
+    lquad ok;
+    for (; i + 2 * LANES <= n; i += 2 * LANES) {
+        __builtin_memcpy(&pa, a + i, sizeof pa);
+        __builtin_memcpy(&pb, b + i, sizeof pb);
+        __builtin_memcpy(&pc, c + i, sizeof pc);
+        __builtin_memcpy(&p2, a + i + LANES, sizeof p2);
+        __builtin_memcpy(&q2, b + i + LANES, sizeof q2);
+        __builtin_memcpy(&r2, c + i + LANES, sizeof r2);
+        ok = (pa * uu + pb * xx + pc < QUAD(TINY)) & (p2 * uu + q2 * xx + r2 < QUAD(TINY));
+        if (__builtin_ia32_movmskpd256((quad)ok) != 15) break;
+    }
+    for (; i < n; i++)
+        if (!(a[i] * u + b[i] * x + c[i] < TINY)) return i;
+    return n;
+}
+#endif
+
+/* The folds, in vectors where vec (a constant where the passes are compiled) */
+INLINE void fold_lp1_rows(fold1 *f, const double *a, const double *bx, const double *cx, long n, long code0, double x,
+                          int vec) {
+#if VECTOR_TARGET
+    if (vec) { fold_lp1_vector(f, a, bx, cx, n, code0, x); return; }
+#endif
+    (void)vec;
+    fold_lp1_scalar(f, a, bx, cx, n, code0, x);
+}
+
+INLINE int fold_projected_rows(fold1 *f, const double *a, const double *b, const double *c, long n, long code0,
+                               double dt0, double dt1, double zp0, double zp1, int vec) {
+#if VECTOR_TARGET
+    if (vec) return fold_projected_vector(f, a, b, c, n, code0, dt0, dt1, zp0, zp1);
+#endif
+    (void)vec;
+    return fold_projected_scalar(f, a, b, c, n, code0, dt0, dt1, zp0, zp1);
+}
+
+INLINE long first_violated(const double *a, const double *b, const double *c, double u, double x, long n, int vec) {
+#if VECTOR_TARGET
+    if (vec) return first_violated_vector(a, b, c, u, x, n);
+#endif
+    (void)vec;
+    return first_violated_scalar(a, b, c, u, x, n);
+}
+
+/* max v0 t subject to a t + (bx x + cx) <= 0 (the stage's rows), low <= t <= high (v0 <= 0 or
+   about 0: the smallest t). */
+INLINE lp_sol lp1(double v0, const stage *S, double x, double low, double high, int vec) {
+    lp_sol s;
+    fold1 f = {low, high, -1, -2};
+    FOR_BLOCKS(S, 0, S->start[3], fold_lp1_rows(&f, a_, b_, c_, n_, lo_, x, vec));
+    s.ok = !(f.lo > f.hi);
+    if (fabs(v0) < TINY || v0 < 0) { s.x[0] = f.lo; s.active[0] = f.ilo; }
+    else { s.x[0] = f.hi; s.active[0] = f.ihi; }
+    return s;
+}
+
+/* The box rows of the projected problem, after its rows (see lp2). */
+INLINE int fold_box(fold1 *f, const double *low, const double *high, double dt0, double dt1, double zp0, double zp1) {
+    double den, num, q, t;
+    PROJECT(-1, 0, low[0], -1);
+    PROJECT(1, 0, -high[0], -2);
+    PROJECT(0, -1, low[1], -3);
+    PROJECT(0, 1, -high[1], -4);
+    return 1;
+}
+
+/* first_violated over the stage's rows [from, to): the global index, or to */
+INLINE long stage_first_violated(const stage *S, double u, double x, long from, long to, int vec) {
+    FOR_BLOCKS(S, from, to, {
+        long at_ = first_violated(a_, b_, c_, u, x, n_, vec);
+        if (at_ < n_) return lo_ + at_;
+    });
     return to;
 }
 
-static lp_sol lp2(const double *v, long m, const double *a, const double *b, const double *c,
-                  const double *low, const double *high, const long *warm) {
+/* max v . (u, x) subject to a u + b x + c <= 0 (the stage's rows) and low <= (u, x) <= high;
+   Seidel's incremental algorithm, the rows in the order of the warm start hint `warm` first (when
+   it names two different rows), then all others in their order. */
+INLINE lp_sol lp2(const double *v, const stage *S, const double *low, const double *high, const long *warm, int vec) {
     lp_sol s;
-    double cur[2], zp0, zp1, dt0, dt1, v1, den, num, q, t, d2, plo, phi, x1;
-    long i, j, g, h, palo, pahi, bound, nseg = 1, from[5], to[5];
+    double cur[2], zp0, zp1, dt0, dt1, v1, d2, x1, ai, bi, ci;
+    long i, g, h, bound, m = S->start[3], nseg = 1, from[5], to[5], blk;
+    fold1 f;
     s.ok = 0;
     for (i = 0; i < 2; i++) {
         if (low[i] > high[i]) return s;
@@ -142,26 +375,31 @@ static lp_sol lp2(const double *v, long m, const double *a, const double *b, con
     }
     for (g = 0; g < nseg; g++) {
         for (i = from[g]; i < to[g]; i++) {
-            i = first_violated(a, b, c, cur[0], cur[1], i, to[g]);
+            i = stage_first_violated(S, cur[0], cur[1], i, to[g], vec);
             if (i == to[g]) break;
             s.active[0] = i;
-            d2 = a[i] * a[i] + b[i] * b[i];
-            zp0 = -a[i] * c[i] / d2;
-            zp1 = -b[i] * c[i] / d2;
-            dt0 = -b[i];
-            dt1 = a[i];
+            blk = i < S->start[1] ? 0 : i < S->start[2] ? 1 : 2;
+            ai = S->a[blk][i - S->start[blk]];
+            bi = S->b[blk][i - S->start[blk]];
+            ci = S->c[blk][i - S->start[blk]];
+            d2 = ai * ai + bi * bi;
+            zp0 = -ai * ci / d2;
+            zp1 = -bi * ci / d2;
+            dt0 = -bi;
+            dt1 = ai;
             v1 = dt0 * v[0] + dt1 * v[1];
             /* the projected problem: the rows before this one in the order, then the box */
-            plo = -BIG; phi = BIG; palo = NO_ROW; pahi = NO_ROW;
-            for (h = 0; h < g; h++) PROJECT_RANGE(from[h], to[h]);
-            PROJECT_RANGE(from[g], i);
-            PROJECT(-1, 0, low[0], -1);
-            PROJECT(1, 0, -high[0], -2);
-            PROJECT(0, -1, low[1], -3);
-            PROJECT(0, 1, -high[1], -4);
-            if (plo > phi) return s;
-            if (fabs(v1) < TINY || v1 < 0) { x1 = plo; bound = palo; }
-            else { x1 = phi; bound = pahi; }
+            f.lo = -BIG; f.hi = BIG; f.ilo = NO_ROW; f.ihi = NO_ROW;
+            for (h = 0; h <= g; h++) {
+                long end = h < g ? to[h] : i;
+                FOR_BLOCKS(S, from[h], end, {
+                    if (!fold_projected_rows(&f, a_, b_, c_, n_, lo_, dt0, dt1, zp0, zp1, vec)) return s;
+                });
+            }
+            if (!fold_box(&f, low, high, dt0, dt1, zp0, zp1)) return s;
+            if (f.lo > f.hi) return s;
+            if (fabs(v1) < TINY || v1 < 0) { x1 = f.lo; bound = f.ilo; }
+            else { x1 = f.hi; bound = f.ihi; }
             cur[0] = zp0 + x1 * dt0;
             cur[1] = zp1 + x1 * dt1;
             /* a bound of the projected problem itself (no row) counts as a failure */
@@ -175,78 +413,46 @@ static lp_sol lp2(const double *v, long m, const double *a, const double *b, con
     return s;
 }
 
-/* Stage i's rows 2.. into (A, B, C): the rows at i, then the left rows at i+1 (see the top). */
-static void stage_rows(long i, long r, double two_ds, const double *a, const double *b, const double *c,
-                       const long *left_index, const double *la, const double *lb, const double *lc,
-                       double *A, double *B, double *C) {
-    const double *pa = a + i * r, *pb = b + i * r, *pc = c + i * r, *qa, *qb, *qc;
-    long j, li = left_index[i + 1];
-    if (li < 0) { qa = a + (i + 1) * r; qb = b + (i + 1) * r; qc = c + (i + 1) * r; }
-    else { qa = la + li * r; qb = lb + li * r; qc = lc + li * r; }
-    /* + 0.0: toppra multiplies the rows by an identity matrix first, which turns -0 into +0 */
-    for (j = 0; j < r; j++) {
-        A[j] = pa[j] + 0.0;
-        B[j] = pb[j] + 0.0;
-        C[j] = pc[j] + 0.0;
-        A[r + j] = (qa[j] + two_ds * qb[j]) + 0.0;
-        B[r + j] = qb[j] + 0.0;
-        C[r + j] = qc[j] + 0.0;
-    }
-}
-
-/* stage_rows for rows with no -0 (normalised: + 0.0 changes none of them, nor qa + two_ds qb) */
-static void stage_rows_normalised(long i, long r, double two_ds, const double *a, const double *b, const double *c,
-                                  const long *left_index, const double *la, const double *lb, const double *lc,
-                                  double *A, double *B, double *C) {
+/* Stage i's blocks (see stage): the rows of the next controllable set in K2 (set by the caller),
+   the rows at i, and the left rows at i+1 with their a moved to stage i's variables in A (r). */
+INLINE void stage_at(stage *S, long i, long r, double two_ds, const double *a, const double *b, const double *c,
+                     const long *left_index, const double *la, const double *lb, const double *lc, const double *K2,
+                     double *A) {
     const double *qa, *qb, *qc;
     long j, li = left_index[i + 1];
     if (li < 0) { qa = a + (i + 1) * r; qb = b + (i + 1) * r; qc = c + (i + 1) * r; }
     else { qa = la + li * r; qb = lb + li * r; qc = lc + li * r; }
-    memcpy(A, a + i * r, sizeof(double) * (size_t)r);
-    memcpy(B, b + i * r, sizeof(double) * (size_t)r);
-    memcpy(C, c + i * r, sizeof(double) * (size_t)r);
-    for (j = 0; j < r; j++) A[r + j] = qa[j] + two_ds * qb[j];
-    memcpy(B + r, qb, sizeof(double) * (size_t)r);
-    memcpy(C + r, qc, sizeof(double) * (size_t)r);
+    for (j = 0; j < r; j++) A[j] = qa[j] + two_ds * qb[j];
+    S->a[0] = K2; S->b[0] = K2 + 2; S->c[0] = K2 + 4;
+    S->a[1] = a + i * r; S->b[1] = b + i * r; S->c[1] = c + i * r;
+    S->a[2] = A; S->b[2] = qb; S->c[2] = qc;
+    S->start[0] = 0; S->start[1] = 2; S->start[2] = 2 + r; S->start[3] = 2 + 2 * r;
 }
 
-static int passes_impl(long n, long r, const double *s, const double *a, const double *b, const double *c,
+/* Backward pass (controllable sets K, (n, 2)) then forward pass (x = sd^2, (n,)) on rows with no
+   -0 (normalised: + 0.0, which toppra's product with an identity matrix adds, changes none of
+   them, nor qa + two_ds qb).  The status codes of topp_passes. */
+INLINE int passes_impl(long n, long r, const double *s, const double *a, const double *b, const double *c,
                        const long *left_index, const double *la, const double *lb, const double *lc,
-                       const double *xbound, double x_start, double x_end, double *K, double *xs, int normalised);
-
-/* Backward pass (controllable sets K, (n, 2)) then forward pass (x = sd^2, (n,)).
-   Returns 0: done (x may hold NaN where the forward pass gave up after MAX_TRIES),
-   1: a controllable set is empty or not a number (K up to there, zeros before it),
-   2: the start speed is not controllable, -1: out of memory. */
-int topp_passes(long n, long r, const double *s, const double *a, const double *b, const double *c,
-                const long *left_index, const double *la, const double *lb, const double *lc,
-                const double *xbound, double x_start, double x_end, double *K, double *xs) {
-    return passes_impl(n, r, s, a, b, c, left_index, la, lb, lc, xbound, x_start, x_end, K, xs, 0);
-}
-
-static int passes_impl(long n, long r, const double *s, const double *a, const double *b, const double *c,
-                       const long *left_index, const double *la, const double *lb, const double *lc,
-                       const double *xbound, double x_start, double x_end, double *K, double *xs, int normalised) {
-    long m = 2 + 2 * r, i, j, tries = 0;
+                       const double *xbound, double x_start, double x_end, double *K, double *xs, int vec) {
+    long i, j, tries = 0;
     long warm_upper[2] = {0, 0}, warm_lower[2] = {0, 0};
-    double *A, *B, *C, low[2], high[2], v[2], ds, x_next, u;
+    double *A, K2[6], low[2], high[2], v[2], ds, x_next, u;
     lp_sol hi, lo, fw;
+    stage S;
     int status = 0;
 
-    A = malloc(sizeof(double) * (size_t)(3 * m));
+    A = malloc(sizeof(double) * (size_t)(r > 0 ? r : 1));
     if (A == NULL) return -1;
-    B = A + m;
-    C = B + m;
 
     for (i = 0; i < n; i++) { K[2 * i] = 0.0; K[2 * i + 1] = 0.0; }
     K[2 * (n - 1)] = x_end;
     K[2 * (n - 1) + 1] = x_end;
     for (i = n - 2; i >= 0; i--) {
         ds = s[i + 1] - s[i];
-        (normalised ? stage_rows_normalised : stage_rows)(i, r, 2 * ds, a, b, c, left_index, la, lb, lc, A + 2, B + 2,
-                                                          C + 2);
-        A[0] = -2 * ds; B[0] = -1.0; C[0] = K[2 * (i + 1)];
-        A[1] = 2 * ds;  B[1] = 1.0;  C[1] = -K[2 * (i + 1) + 1];
+        stage_at(&S, i, r, 2 * ds, a, b, c, left_index, la, lb, lc, K2, A);
+        K2[0] = -2 * ds; K2[2] = -1.0; K2[4] = K[2 * (i + 1)];
+        K2[1] = 2 * ds;  K2[3] = 1.0;  K2[5] = -K[2 * (i + 1) + 1];
         low[0] = -VAR_MAX;
         high[0] = VAR_MAX;
         low[1] = 0.0 > -VAR_MAX ? 0.0 : -VAR_MAX;
@@ -254,10 +460,10 @@ static int passes_impl(long n, long r, const double *s, const double *a, const d
         v[0] = -1e-9; v[1] = 1.0;   /* largest x */
         /* toppra keeps one warm start for objectives minimising x (its "upper" solver) and one
            for those maximising it (the "lower" one) */
-        hi = lp2(v, m, A, B, C, low, high, warm_lower);
+        hi = lp2(v, &S, low, high, warm_lower, vec);
         if (hi.ok) { warm_lower[0] = hi.active[0]; warm_lower[1] = hi.active[1]; }
         v[0] = 1e-9; v[1] = -1.0;   /* smallest x */
-        lo = lp2(v, m, A, B, C, low, high, warm_upper);
+        lo = lp2(v, &S, low, high, warm_upper, vec);
         if (lo.ok) { warm_upper[0] = lo.active[0]; warm_upper[1] = lo.active[1]; }
         K[2 * i] = lo.ok ? lo.x[1] : NAN;
         K[2 * i + 1] = hi.ok ? hi.x[1] : NAN;
@@ -269,13 +475,12 @@ static int passes_impl(long n, long r, const double *s, const double *a, const d
     xs[0] = x_start;
     for (i = 0; i < n - 1;) {
         ds = s[i + 1] - s[i];
-        (normalised ? stage_rows_normalised : stage_rows)(i, r, 2 * ds, a, b, c, left_index, la, lb, lc, A + 2, B + 2,
-                                                          C + 2);
-        A[0] = -2 * ds; B[0] = -1.0; C[0] = K[2 * (i + 1)];
-        A[1] = 2 * ds;  B[1] = 1.0;  C[1] = -K[2 * (i + 1) + 1];
+        stage_at(&S, i, r, 2 * ds, a, b, c, left_index, la, lb, lc, K2, A);
+        K2[0] = -2 * ds; K2[2] = -1.0; K2[4] = K[2 * (i + 1)];
+        K2[1] = 2 * ds;  K2[3] = 1.0;  K2[5] = -K[2 * (i + 1) + 1];
         if (isnan(xs[i])) { fw.ok = 0; }
         else {
-            fw = lp1(2 * ds, m, A, B, C, xs[i], -VAR_MAX, VAR_MAX);  /* largest u at this x */
+            fw = lp1(2 * ds, &S, xs[i], -VAR_MAX, VAR_MAX, vec);  /* largest u at this x */
         }
         if (!fw.ok) {
             if (tries < MAX_TRIES) {
@@ -295,6 +500,77 @@ static int passes_impl(long n, long r, const double *s, const double *a, const d
     }
 done:
     free(A);
+    return status;
+}
+
+#if VECTOR_TARGET
+VECTOR_FN int passes_vector(long n, long r, const double *s, const double *a, const double *b, const double *c,
+                            const long *left_index, const double *la, const double *lb, const double *lc,
+                            const double *xbound, double x_start, double x_end, double *K, double *xs) {
+    return passes_impl(n, r, s, a, b, c, left_index, la, lb, lc, xbound, x_start, x_end, K, xs, 1);
+}
+#endif
+
+static int passes_scalar(long n, long r, const double *s, const double *a, const double *b, const double *c,
+                         const long *left_index, const double *la, const double *lb, const double *lc,
+                         const double *xbound, double x_start, double x_end, double *K, double *xs) {
+    return passes_impl(n, r, s, a, b, c, left_index, la, lb, lc, xbound, x_start, x_end, K, xs, 0);
+}
+
+static int vector_level = -1;  /* -1: not chosen yet; 0: scalar; 1: AVX2 vectors */
+
+/* The passes' code: want < 0 the default (the AVX2 vectors where the processor has them), 0 the
+   scalar code, 1 the vectors where the processor has them.  Returns the one in effect (0 or 1). */
+int topp_vectors(int want) {
+#if VECTOR_TARGET
+    int has = (__builtin_cpu_init(), __builtin_cpu_supports("avx2")) ? 1 : 0;
+#else
+    int has = 0;
+#endif
+    vector_level = want == 0 ? 0 : has;
+    return vector_level;
+}
+
+static int passes_normalised(long n, long r, const double *s, const double *a, const double *b, const double *c,
+                             const long *left_index, const double *la, const double *lb, const double *lc,
+                             const double *xbound, double x_start, double x_end, double *K, double *xs) {
+    if (vector_level < 0) topp_vectors(-1);
+#if VECTOR_TARGET
+    if (vector_level > 0)
+        return passes_vector(n, r, s, a, b, c, left_index, la, lb, lc, xbound, x_start, x_end, K, xs);
+#endif
+    return passes_scalar(n, r, s, a, b, c, left_index, la, lb, lc, xbound, x_start, x_end, K, xs);
+}
+
+/* Backward pass (controllable sets K, (n, 2)) then forward pass (x = sd^2, (n,)) on the rows
+   a, b, c (n, r) and the left rows la, lb, lc at the points left_index names (-1: none).
+   Returns 0: done (x may hold NaN where the forward pass gave up after MAX_TRIES),
+   1: a controllable set is empty or not a number (K up to there, zeros before it),
+   2: the start speed is not controllable, -1: out of memory. */
+int topp_passes(long n, long r, const double *s, const double *a, const double *b, const double *c,
+                const long *left_index, const double *la, const double *lb, const double *lc,
+                const double *xbound, double x_start, double x_end, double *K, double *xs) {
+    long i, nl = 0, size;
+    double *rows;
+    int status;
+    for (i = 0; i < n; i++) if (left_index[i] + 1 > nl) nl = left_index[i] + 1;
+    size = (n + nl) * r;
+    rows = malloc(sizeof(double) * (size_t)(3 * size > 0 ? 3 * size : 1));
+    if (rows == NULL) return -1;
+    /* + 0.0 on every row: -0 becomes +0 (toppra's product with an identity matrix), nothing else */
+    for (i = 0; i < n * r; i++) {
+        rows[i] = a[i] + 0.0;
+        rows[size + i] = b[i] + 0.0;
+        rows[2 * size + i] = c[i] + 0.0;
+    }
+    for (i = 0; i < nl * r; i++) {
+        rows[n * r + i] = la[i] + 0.0;
+        rows[size + n * r + i] = lb[i] + 0.0;
+        rows[2 * size + n * r + i] = lc[i] + 0.0;
+    }
+    status = passes_normalised(n, r, s, rows, rows + size, rows + 2 * size, left_index, rows + n * r,
+                               rows + size + n * r, rows + 2 * size + n * r, xbound, x_start, x_end, K, xs);
+    free(rows);
     return status;
 }
 
@@ -513,8 +789,9 @@ int topp_rows_passes(const row_params *P, const row_points *right, const row_poi
     build_rows_plus(P, right, rows, rows + n * r, rows + 2 * n * r, 0.0);
     if (left->n > 0)
         build_rows_plus(P, left, rows + 3 * n * r, rows + 3 * n * r + nl * r, rows + 3 * n * r + 2 * nl * r, 0.0);
-    status = passes_impl(n, r, s, rows, rows + n * r, rows + 2 * n * r, left_index, rows + 3 * n * r,
-                         rows + 3 * n * r + nl * r, rows + 3 * n * r + 2 * nl * r, xbound, x_start, x_end, K, xs, 1);
+    status = passes_normalised(n, r, s, rows, rows + n * r, rows + 2 * n * r, left_index, rows + 3 * n * r,
+                               rows + 3 * n * r + nl * r, rows + 3 * n * r + 2 * nl * r, xbound, x_start, x_end, K,
+                               xs);
     free(rows);
     return status;
 }
@@ -588,7 +865,7 @@ static void power_tangent(long n, const double *x0, const double *x_creep, doubl
 #endif
 /* The loop, inlined into both callers: into the one built for FMA, fma() becomes the instruction;
    elsewhere it is libm's fma, the same correctly rounded value. */
-static inline __attribute__((always_inline)) void normal_rows_loop(long n, const double *N, const double *dirs,
+INLINE void normal_rows_loop(long n, const double *N, const double *dirs,
                                                                    double mu, long m_dirs, double *out) {
     long p, i, j;
     for (p = 0; p < n; p++)

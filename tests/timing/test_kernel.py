@@ -283,3 +283,74 @@ def test_polygon_rows_and_creep_bound_in_c_are_numpys(machine):
                     got = np.ascontiguousarray(kernel.normal_rows(lib, coef, dirs, mu)[:, i])
                     assert np.array_equal(got.view(np.int64), want.view(np.int64))
     assert np.isinf(ours[:5]).all() and np.isnan(ours[7])
+
+
+def _passes_both_ways(lib, *args) -> list:
+    """kernel.topp_passes with the vector code and with the scalar code (the default restored)."""
+    outs = []
+    try:
+        for want in (True, False):
+            kernel.use_vectors(lib, want)
+            outs.append(kernel.topp_passes(lib, *args))
+    finally:
+        kernel.use_vectors(lib)
+    return outs
+
+
+def _assert_bitwise(outs) -> None:
+    (status, x, K), (status_ref, x_ref, K_ref) = outs
+    assert status == status_ref
+    assert np.array_equal(x.view(np.int64), x_ref.view(np.int64))
+    assert np.array_equal(K.view(np.int64), K_ref.view(np.int64))
+
+
+def test_vector_passes_are_the_scalar_ones(machine):
+    """The passes in AVX2 vectors (where the processor has them) equal the scalar code bit for bit:
+    on the fixture's chains and random paths with tight limits (the rows built in C), and on random
+    rows full of exact duplicates, ties, zeros, parallel infeasible rows and NaN (every status)."""
+    lib = kernel.load_kernel()
+    if not kernel.use_vectors(lib, True):
+        kernel.use_vectors(lib)
+        pytest.skip("no AVX2 here: only the scalar code runs")
+    kernel.use_vectors(lib)
+    rng = np.random.default_rng(13)
+    base = default_limits(machine)
+    problems = []
+    for trial in range(6):
+        path = blend_corners(_zigzag_moves(rng, 7), float(rng.uniform(0.005, 0.05)) * 1e-3)
+        scale = rng.uniform(0.3, 1.5, 4)
+        limits = replace(base, force=base.force * scale[0], power=base.power * scale[1],
+                         velocity=base.velocity * scale[2], acceleration=base.acceleration * scale[3])
+        try:
+            problems += _recorded(lambda p=path, lim=limits, v=trial % 2: topp_profile(p, machine, lim, 300, 0.0,
+                                                                                         0.02 * v, max_rounds=2))
+        except InfeasibleError:
+            pass
+    problems += _recorded(lambda: retime_gcode(read_lines(DATA / "box-20mm.gcode")[:400], file="box-20mm.gcode"))
+    assert len(problems) >= 20
+    for s, right, left, redo, x0, xbound, sd_start, sd_end in problems:
+        rows = right.rows(x0)
+        sub = left.rows(None if x0 is None else x0[redo]) if len(redo) else rows
+        if not len(redo):
+            sub = topp.RowSet(rows.a[:0], rows.b[:0], rows.c[:0], rows.drive, rows.limit)
+        _assert_bitwise(_passes_both_ways(lib, s, rows.a, rows.b, rows.c, redo, sub.a, sub.b, sub.c, xbound,
+                                          sd_start**2, sd_end**2))
+    statuses = set()
+    for trial in range(60):
+        n, r = int(rng.integers(3, 40)), int(rng.integers(1, 30))
+        # few distinct values, so that rows repeat and projected values tie
+        a, b, c = (rng.choice(np.array([-2.0, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0]), size=(n, r)) for _ in range(3))
+        c = c - rng.choice([0.0, 1.0, 3.0])
+        if trial % 5 == 0:
+            a[rng.random((n, r)) < 0.3] = 0.0
+            b[rng.random((n, r)) < 0.3] = 0.0
+        if trial % 7 == 0:
+            c[rng.integers(n), rng.integers(r)] = np.nan
+        s = np.cumsum(rng.uniform(0.0, 0.01, n))
+        redo = np.unique(rng.integers(1, n, size=int(rng.integers(0, 4))))
+        la, lb, lc = (x[redo] + rng.choice([0.0, 0.5], size=(len(redo), r)) for x in (a, b, c))
+        xbound = rng.uniform(0.0, 3.0, n)
+        outs = _passes_both_ways(lib, s, a, b, c, redo, la, lb, lc, xbound, float(rng.uniform(0, 0.5)), 0.0)
+        _assert_bitwise(outs)
+        statuses.add(outs[0][0])
+    assert {kernel.DONE, kernel.UNCONTROLLABLE} <= statuses
