@@ -650,20 +650,66 @@ static long side_rows_pairs(const row_params *P, long nr, double sa, double sb, 
     return q;
 }
 
+/* side_rows_pairs four rows per vector (nr a multiple of 4; where the passes run in vectors). */
+INLINE long side_rows_quads(const row_params *P, long nr, double sa, double sb, double sc, double w, const double *ua,
+                            const double *ub, const double *uc, const double *lb, const double *lc, int on, double ak,
+                            double g0, double g1, double z, double *A, double *B, double *C, long q) {
+    long j;
+    quad SA = QUAD(sa), SB = QUAD(sb), SC = QUAD(sc), W = QUAD(w), NW = QUAD(1 - w), Z = QUAD(z);
+    quad ZERO = QUAD(0.0), FORCE = QUAD(P->force), AK = QUAD(ak), G0 = QUAD(g0), G1 = QUAD(g1);
+    quad OFF_A = QUAD(0.0 + z), OFF_C = QUAD(-1.0 + z);
+    quad fa[MAX_DIRS / 4], fb[MAX_DIRS / 4], fc[MAX_DIRS / 4], u, l;
+    for (j = 0; j < nr; j += 4) {
+        __builtin_memcpy(&u, ua + j, sizeof u);
+        fa[j / 4] = SA + W * u - NW * ZERO;
+        __builtin_memcpy(&u, ub + j, sizeof u);
+        __builtin_memcpy(&l, lb + j, sizeof l);
+        fb[j / 4] = SB + W * u - NW * l;
+        __builtin_memcpy(&u, uc + j, sizeof u);
+        __builtin_memcpy(&l, lc + j, sizeof l);
+        fc[j / 4] = SC + W * u - NW * l;
+    }
+    if (P->has_force)
+        for (j = 0; j < nr; j += 4, q += 4) {
+            u = fa[j / 4] + Z; __builtin_memcpy(A + q, &u, sizeof u);
+            u = fb[j / 4] + Z; __builtin_memcpy(B + q, &u, sizeof u);
+            u = (fc[j / 4] - FORCE) + Z; __builtin_memcpy(C + q, &u, sizeof u);
+        }
+    if (P->has_power)
+        for (j = 0; j < nr; j += 4, q += 4) {
+            if (on) {
+                u = AK * fa[j / 4] + Z; __builtin_memcpy(A + q, &u, sizeof u);
+                u = (AK * fb[j / 4] - G1) + Z; __builtin_memcpy(B + q, &u, sizeof u);
+                u = (AK * fc[j / 4] - G0) + Z; __builtin_memcpy(C + q, &u, sizeof u);
+            } else {
+                __builtin_memcpy(A + q, &OFF_A, sizeof u);
+                __builtin_memcpy(B + q, &OFF_A, sizeof u);
+                __builtin_memcpy(C + q, &OFF_C, sizeof u);
+            }
+        }
+    return q;
+}
+
 /* The r rows of point p, in constraint_rows' order: per drive, per side (+, -) its force then its
    power block of n_rows rows each, then the drive's two acceleration rows; z added to each: -0.0
    keeps every value as it is, 0.0 turns -0 into +0 (what the passes add to every row). */
-static void point_rows(const row_params *P, const row_points *G, long p, double *A, double *B, double *C,
-                       double z) {
+INLINE void point_rows_impl(const row_params *P, const row_points *G, long p, double *A, double *B, double *C,
+                            double z, int vec) {
     long i, j, l, q = 0, nr = P->n_rows, md = P->m_dirs, nchord = P->has_x0 ? 2 : 1, ncombo = 2 * nchord;
     double ua[MAX_DIRS], ub[MAX_DIRS], uc[MAX_DIRS], lb[MAX_DIRS], lc[MAX_DIRS];
     double fa[MAX_DIRS], fb[MAX_DIRS], fc[MAX_DIRS], opa[MAX_DIRS], opb[MAX_DIRS], opc[MAX_DIRS];
     double cb[2], cc[2], vb[2], vc[2], lbc[4], lcc[4];
-    double k, ak, akc, a, b, c, r0 = 0, xf = 0, t, x1, top, slope, side, w, g0 = 0, g1 = 0;
+    double k, ak, akc, a, b, c, r0 = 0, xf = 0, t, x1, top, slope = 0, side, w, g0 = 0, g1 = 0, up_b, up_c;
+    double inv_r0 = 0, chord_c = 0;
+    const double *pua, *pub, *puc;
     int s_i;
-    if (P->has_x0) {
+    if (P->has_x0) {  /* what is the same for every drive, worked out once */
         xf = np_max(G->x0[p], X_FLOOR);
         r0 = sqrt(xf);
+        top = np_max(G->xmax[p], 1.01 * xf);
+        slope = (sqrt(top) - r0) / (top - xf);
+        inv_r0 = 1.0 / r0;
+        chord_c = r0 - slope * xf;
     }
     if (P->has_power) { g0 = G->g0[p]; g1 = G->g1[p]; }
     for (i = 0; i < 4; i++) {
@@ -673,18 +719,28 @@ static void point_rows(const row_params *P, const row_points *G, long p, double 
         b = G->b[4 * p + i];
         c = G->c[4 * p + i];
         /* friction against the limit: Coulomb, mu |N| by the polygon, viscous by sqrt's tangent */
-        for (j = 0; j < md; j++) {
-            opa[j] = G->na[(4 * p + i) * md + j];
-            opb[j] = G->nb[(4 * p + i) * md + j];
-            opc[j] = G->nc[(4 * p + i) * md + j] + P->coulomb;
-            if (P->has_x0) {
-                opb[j] = opb[j] + P->viscous * ak * 0.5 / r0;
-                opc[j] = opc[j] + P->viscous * ak * 0.5 * r0;
+        if (P->has_x0) {
+            up_b = P->viscous * ak * 0.5 / r0;
+            up_c = P->viscous * ak * 0.5 * r0;
+            for (j = 0; j < md; j++) {
+                opa[j] = G->na[(4 * p + i) * md + j];
+                opb[j] = G->nb[(4 * p + i) * md + j] + up_b;
+                opc[j] = (G->nc[(4 * p + i) * md + j] + P->coulomb) + up_c;
+            }
+        } else {
+            for (j = 0; j < md; j++) {
+                opa[j] = G->na[(4 * p + i) * md + j];
+                opb[j] = G->nb[(4 * p + i) * md + j];
+                opc[j] = G->nc[(4 * p + i) * md + j] + P->coulomb;
             }
         }
         /* the rows cycle through the md directions and the ncombo combinations: each value worked
            out once, then repeated (no integer divisions per row) */
-        for (j = 0, l = 0; j < nr; j++, l = l + 1 == md ? 0 : l + 1) { ua[j] = opa[l]; ub[j] = opb[l]; uc[j] = opc[l]; }
+        if (md == nr) { pua = opa; pub = opb; puc = opc; }
+        else {
+            for (j = 0, l = 0; j < nr; j++, l = l + 1 == md ? 0 : l + 1) { ua[j] = opa[l]; ub[j] = opb[l]; uc[j] = opc[l]; }
+            pua = ua; pub = ub; puc = uc;
+        }
         /* friction helping: the Coulomb ramp and the chords of sqrt, every combination a row */
         akc = np_max(ak, TINY_RATE);
         t = P->sign_rate3 / akc;
@@ -692,10 +748,8 @@ static void point_rows(const row_params *P, const row_points *G, long p, double 
         cb[0] = P->sat_coulomb / x1; cc[0] = 0.0 * x1;
         cb[1] = 0.0 * x1;            cc[1] = P->sat_coulomb + 0.0 * x1;
         if (P->has_x0) {
-            top = np_max(G->xmax[p], 1.01 * xf);
-            slope = (sqrt(top) - r0) / (top - xf);
-            vb[0] = 1.0 / r0; vc[0] = 0.0 * r0;
-            vb[1] = slope;    vc[1] = r0 - slope * xf;
+            vb[0] = inv_r0; vc[0] = 0.0 * r0;
+            vb[1] = slope;  vc[1] = chord_c;
         } else {
             vb[0] = 0.0 * akc; vc[0] = 0.0 * akc;
         }
@@ -708,15 +762,20 @@ static void point_rows(const row_params *P, const row_points *G, long p, double 
         for (s_i = 0; s_i < 2; s_i++) {
             side = s_i == 0 ? 1.0 : -1.0;
             w = (np_sign(k) * side > 0 || G->reversal[4 * p + i]) ? 1.0 : 0.0;
+            if (vec && (nr & 3) == 0) {  /* four rows at a time: each lane the scalar operations below */
+                q = side_rows_quads(P, nr, side * a, side * b, side * c, w, pua, pub, puc, lb, lc,
+                                    P->has_power && G->live[4 * p + i] != 0, ak, g0, g1, z, A, B, C, q);
+                continue;
+            }
             if ((nr & 1) == 0) {  /* two rows at a time: each lane the scalar operations below */
-                q = side_rows_pairs(P, nr, side * a, side * b, side * c, w, ua, ub, uc, lb, lc,
+                q = side_rows_pairs(P, nr, side * a, side * b, side * c, w, pua, pub, puc, lb, lc,
                                     P->has_power && G->live[4 * p + i] != 0, ak, g0, g1, z, A, B, C, q);
                 continue;
             }
             for (j = 0; j < nr; j++) {
-                fa[j] = side * a + w * ua[j] - (1 - w) * 0.0;
-                fb[j] = side * b + w * ub[j] - (1 - w) * lb[j];
-                fc[j] = side * c + w * uc[j] - (1 - w) * lc[j];
+                fa[j] = side * a + w * pua[j] - (1 - w) * 0.0;
+                fb[j] = side * b + w * pub[j] - (1 - w) * lb[j];
+                fc[j] = side * c + w * puc[j] - (1 - w) * lc[j];
             }
             if (P->has_force)
                 for (j = 0; j < nr; j++, q++) { A[q] = fa[j] + z; B[q] = fb[j] + z; C[q] = (fc[j] - P->force) + z; }
@@ -738,6 +797,28 @@ static void point_rows(const row_params *P, const row_points *G, long p, double 
     if (q == 0) { A[0] = 0.0; B[0] = 0.0; C[0] = -1.0; }  /* 0 <= 1: no limit at all */
 }
 
+static void point_rows_scalar(const row_params *P, const row_points *G, long p, double *A, double *B, double *C,
+                              double z) {
+    point_rows_impl(P, G, p, A, B, C, z, 0);
+}
+
+#if VECTOR_TARGET
+VECTOR_FN void point_rows_vector(const row_params *P, const row_points *G, long p, double *A, double *B, double *C,
+                                 double z) {
+    point_rows_impl(P, G, p, A, B, C, z, 1);
+}
+#endif
+
+/* The rows of point p into A, B, C (r each), in vectors where the passes run in them (the same
+   values bit for bit) */
+static void point_rows(const row_params *P, const row_points *G, long p, double *A, double *B, double *C, double z) {
+    if (vector_level < 0) topp_vectors(-1);
+#if VECTOR_TARGET
+    if (vector_level > 0) { point_rows_vector(P, G, p, A, B, C, z); return; }
+#endif
+    point_rows_scalar(P, G, p, A, B, C, z);
+}
+
 static void build_rows_plus(const row_params *P, const row_points *G, double *A, double *B, double *C, double z) {
     long p, r = P->r;
     for (p = 0; p < G->n; p++) point_rows(P, G, p, A + p * r, B + p * r, C + p * r, z);
@@ -747,6 +828,51 @@ static void build_rows_plus(const row_params *P, const row_points *G, double *A,
 void build_rows(const row_params *P, const row_points *G, double *A, double *B, double *C) {
     build_rows_plus(P, G, A, B, C, -0.0);
 }
+
+#if VECTOR_TARGET
+/* row_bounds' three minimums of one point's r rows in vectors; 0 (and nothing set) where a value
+   is NaN or a minimum is zero: there the order of the rows decides (NaN's payload, the sign of
+   zero), and the rows are taken one by one instead. */
+VECTOR_FN int bounds_vector(long r, const double *A, const double *B, const double *C, double *m0, double *m1,
+                            double *m2) {
+    quad M0 = QUAD(INFINITY), M1 = M0, M2 = M0, va, vb, vc, t;
+    lquad nan = LQUAD(0);
+    double out[3];
+    long j, k;
+    for (j = 0; j + LANES <= r; j += LANES) {
+        __builtin_memcpy(&va, A + j, sizeof va);
+        __builtin_memcpy(&vb, B + j, sizeof vb);
+        __builtin_memcpy(&vc, C + j, sizeof vc);
+        t = BLEND(vb > QUAD(0.0), -vc / vb, QUAD(INFINITY));
+        nan |= t != t;
+        M0 = BLEND(t < M0, t, M0);
+        t = BLEND(va > QUAD(0.0), -vc / va, QUAD(INFINITY));
+        nan |= t != t;
+        M1 = BLEND(t < M1, t, M1);
+        t = BLEND(va < QUAD(0.0), vc / va, QUAD(INFINITY));
+        nan |= t != t;
+        M2 = BLEND(t < M2, t, M2);
+    }
+    if (__builtin_ia32_movmskpd256((quad)nan)) return 0;
+    out[0] = INFINITY; out[1] = INFINITY; out[2] = INFINITY;
+    for (k = 0; k < LANES; k++) {
+        if (M0[k] < out[0]) out[0] = M0[k];
+        if (M1[k] < out[1]) out[1] = M1[k];
+        if (M2[k] < out[2]) out[2] = M2[k];
+    }
+    for (; j < r; j++) {
+        double t0 = B[j] > 0 ? -C[j] / B[j] : INFINITY, t1 = A[j] > 0 ? -C[j] / A[j] : INFINITY;
+        double t2 = A[j] < 0 ? C[j] / A[j] : INFINITY;
+        if (isnan(t0) || isnan(t1) || isnan(t2)) return 0;
+        if (t0 < out[0]) out[0] = t0;
+        if (t1 < out[1]) out[1] = t1;
+        if (t2 < out[2]) out[2] = t2;
+    }
+    if (out[0] == 0 || out[1] == 0 || out[2] == 0) return 0;
+    *m0 = out[0]; *m1 = out[1]; *m2 = out[2];
+    return 1;
+}
+#endif
 
 /* Per point, what topp._estimate reads of the rows: the smallest -c/b over b > 0 (cap), -c/a over
    a > 0 (u_up) and c/a over a < 0 (u_dn); inf where there is none, NaN as numpy's min gives it.
@@ -760,6 +886,16 @@ int row_bounds(const row_params *P, const row_points *G, double *cap, double *u_
     for (p = 0; p < G->n; p++) {
         double m0 = INFINITY, m1 = INFINITY, m2 = INFINITY;
         point_rows(P, G, p, A, B, C, -0.0);
+#if VECTOR_TARGET
+        /* in vectors the minimum of values that are neither NaN nor zero (where the order of the
+           rows does not matter); otherwise row by row */
+        if (vector_level > 0 && bounds_vector(r, A, B, C, &m0, &m1, &m2)) {
+            cap[p] = m0;
+            u_up[p] = m1;
+            u_dn[p] = m2;
+            continue;
+        }
+#endif
         for (j = 0; j < r; j++) {
             t = B[j] > 0 ? -C[j] / B[j] : INFINITY;
             if (!isnan(m0) && (isnan(t) || t < m0)) m0 = t;

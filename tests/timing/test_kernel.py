@@ -354,3 +354,48 @@ def test_vector_passes_are_the_scalar_ones(machine):
         _assert_bitwise(outs)
         statuses.add(outs[0][0])
     assert {kernel.DONE, kernel.UNCONTROLLABLE} <= statuses
+
+
+def test_vector_rows_and_bounds_are_the_scalar_ones(machine):
+    """The rows and the estimate's bounds built in AVX2 vectors (where the processor has them)
+    equal the scalar code's bit for bit: on the helix's grid with and without tangent points, and
+    on random coefficients with drives at rest, NaN and zero bounds (where the vectors hand over
+    to the scalar code)."""
+    lib = kernel.load_kernel()
+    if not kernel.use_vectors(lib, True):
+        kernel.use_vectors(lib)
+        pytest.skip("no AVX2 here: only the scalar code runs")
+    kernel.use_vectors(lib)
+    path = paper_helix()
+    limits = replace(default_limits(machine), power=2.0)
+    grid, _, _ = path_grid_pair(path, machine, make_grid(path, 200))
+    rng = np.random.default_rng(17)
+    n = grid.n
+    k = rng.normal(size=(n, 4))
+    k[:5] = 0.0
+    c = rng.normal(size=(n, 4))
+    c[10:14] = limits.force  # rows whose constant is zero: a zero bound
+    c[20, 1] = np.nan
+    random = replace(grid, a=rng.normal(size=(n, 4)), b=rng.normal(size=(n, 4)), c=c, k=k)
+    x0 = rng.uniform(0.0, 0.04, n)
+    x0[::7] = 0.0
+    fr = machine.friction
+    frictionless = replace(machine, friction=replace(fr, coulomb=0.0, normal_coefficient=0.0, viscous=0.0))
+    zeros = 0
+    for m, g in ((machine, grid), (machine, random), (frictionless, random)):  # the last: rows with c = 0
+        xbound = velocity_bound_x(g, limits.velocity, SPEED_CAP**2)
+        source = topp.RowSource(g, m, limits, xbound, rng.random((n, 4)) < 0.3, None)
+        for x in (None, x0):
+            args = source.kernel_args(x)
+            outs = []
+            try:
+                for want in (True, False):
+                    kernel.use_vectors(lib, want)
+                    with np.errstate(invalid="ignore", divide="ignore"):
+                        outs.append((*kernel.build_rows(lib, *args), *kernel.row_bounds(lib, *args)))
+            finally:
+                kernel.use_vectors(lib)
+            for ours, theirs in zip(*outs, strict=True):
+                assert np.array_equal(ours.view(np.int64), theirs.view(np.int64))
+            zeros += int((outs[0][3] == 0).sum())
+    assert zeros > 0
