@@ -179,7 +179,7 @@ def constraint_rows(grid: PathGrid, machine: Machine, limits: Limits, x0: np.nda
     return RowSet(np.hstack(blocks_a), np.hstack(blocks_b), np.hstack(blocks_c), np.array(drives), names)
 
 
-_PARAMS_MEMO: dict = {}  # (with_x0, power) -> (machine, limits, kernel.RowParams): RowSource._kernel_params
+_PARAMS_MEMO: dict = {}  # (with_x0, power, force, acceleration, power limit) -> (machine, kernel.RowParams)
 
 
 class RowSource:
@@ -221,15 +221,19 @@ class RowSource:
 
     def _kernel_params(self, with_x0: bool) -> kernel.RowParams:
         """The kernel's row parameters, with tangent points or without (the last ones made for this
-        machine and these limits are kept, by identity: the windows of one timing share them; the
-        kernel only reads them)."""
+        machine, by identity, and limits equal to these are kept: every chain's windows share them;
+        the kernel only reads them; they depend on the limits only through ``x or 0.0`` and
+        ``x is None``, which equal limits give alike, -0.0 and 0.0 included)."""
         power = self._power(with_x0)
-        key = (with_x0, power)
+        limits = self.limits
+        key = (with_x0, power, limits.force, limits.acceleration, limits.power)
         hit = _PARAMS_MEMO.get(key)
-        if hit is not None and hit[0] is self.machine and hit[1] is self.limits:
-            return hit[2]
+        if hit is not None and hit[0] is self.machine:
+            return hit[1]
         params = self._make_kernel_params(with_x0, power)
-        _PARAMS_MEMO[key] = (self.machine, self.limits, params)
+        if len(_PARAMS_MEMO) >= 64:  # tightened limits of many repairs: keep the memo small
+            _PARAMS_MEMO.clear()
+        _PARAMS_MEMO[key] = (self.machine, params)
         return params
 
     def _make_kernel_params(self, with_x0: bool, power: bool) -> kernel.RowParams:
