@@ -417,12 +417,21 @@ INLINE lp_sol lp2(const double *v, const stage *S, const double *low, const doub
    the rows at i, and the left rows at i+1 with their a moved to stage i's variables in A (r). */
 INLINE void stage_at(stage *S, long i, long r, double two_ds, const double *a, const double *b, const double *c,
                      const long *left_index, const double *la, const double *lb, const double *lc, const double *K2,
-                     double *A) {
+                     double *A, int vec) {
     const double *qa, *qb, *qc;
-    long j, li = left_index[i + 1];
+    long j = 0, li = left_index[i + 1];
     if (li < 0) { qa = a + (i + 1) * r; qb = b + (i + 1) * r; qc = c + (i + 1) * r; }
     else { qa = la + li * r; qb = lb + li * r; qc = lc + li * r; }
-    for (j = 0; j < r; j++) A[j] = qa[j] + two_ds * qb[j];
+    if (vec) {  /* four at a time, each lane the scalar operations */
+        quad TWO_DS = QUAD(two_ds), u, w;
+        for (; j + LANES <= r; j += LANES) {
+            __builtin_memcpy(&u, qa + j, sizeof u);
+            __builtin_memcpy(&w, qb + j, sizeof w);
+            u = u + TWO_DS * w;
+            __builtin_memcpy(A + j, &u, sizeof u);
+        }
+    }
+    for (; j < r; j++) A[j] = qa[j] + two_ds * qb[j];
     S->a[0] = K2; S->b[0] = K2 + 2; S->c[0] = K2 + 4;
     S->a[1] = a + i * r; S->b[1] = b + i * r; S->c[1] = c + i * r;
     S->a[2] = A; S->b[2] = qb; S->c[2] = qc;
@@ -450,7 +459,7 @@ INLINE int passes_impl(long n, long r, const double *s, const double *a, const d
     K[2 * (n - 1) + 1] = x_end;
     for (i = n - 2; i >= 0; i--) {
         ds = s[i + 1] - s[i];
-        stage_at(&S, i, r, 2 * ds, a, b, c, left_index, la, lb, lc, K2, A);
+        stage_at(&S, i, r, 2 * ds, a, b, c, left_index, la, lb, lc, K2, A, vec);
         K2[0] = -2 * ds; K2[2] = -1.0; K2[4] = K[2 * (i + 1)];
         K2[1] = 2 * ds;  K2[3] = 1.0;  K2[5] = -K[2 * (i + 1) + 1];
         low[0] = -VAR_MAX;
@@ -475,7 +484,7 @@ INLINE int passes_impl(long n, long r, const double *s, const double *a, const d
     xs[0] = x_start;
     for (i = 0; i < n - 1;) {
         ds = s[i + 1] - s[i];
-        stage_at(&S, i, r, 2 * ds, a, b, c, left_index, la, lb, lc, K2, A);
+        stage_at(&S, i, r, 2 * ds, a, b, c, left_index, la, lb, lc, K2, A, vec);
         K2[0] = -2 * ds; K2[2] = -1.0; K2[4] = K[2 * (i + 1)];
         K2[1] = 2 * ds;  K2[3] = 1.0;  K2[5] = -K[2 * (i + 1) + 1];
         if (isnan(xs[i])) { fw.ok = 0; }
