@@ -17,6 +17,12 @@
    bit-identical to it), so that no (n, r) row matrices are built in Python.
 */
 
+/* -O3 on top of the common flags: more inlining and unrolling, the same floating-point operations
+   (no fast-math, no contraction: the results do not depend on it) */
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC optimize("O3")
+#endif
+
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
