@@ -1009,3 +1009,328 @@ void written_points(long n, const double *p, const double *offset, double *out)
         out[4 * i + 3] = round3((p[4 * i + 3] - offset[3]) * r2d) * d2r + offset[3];
     }
 }
+
+/* One point as written (written_points on a single point). */
+static inline void written_one(const double *p, const double *offset, double *out)
+{
+    written_points(1, p, offset, out);
+}
+
+/* numpy.searchsorted(xs, x, side) of ascending xs (k values): right (right != 0) or left. */
+static inline long search_sorted(const double *xs, long k, double x, int right)
+{
+    long lo = 0, hi = k;
+    while (lo < hi) {
+        long mid = lo + ((hi - lo) >> 1);
+        if (right ? xs[mid] <= x : xs[mid] < x)
+            lo = mid + 1;
+        else
+            hi = mid;
+    }
+    return lo;
+}
+
+/* ChainEncoder._side_cut for one move ending at b on the polygon side (s_u, p_u) -> (s_w, p_w):
+   whether the side is cut there (returned) and the point (numpy's operations). */
+static inline int side_cut(double b, double s_u, const double *p_u, double s_w, const double *p_w, double min_piece,
+                           double *point)
+{
+    double lam = s_w > s_u ? (b - s_u) / (s_w - s_u) : 0.0;
+    double d[4];
+    for (int c = 0; c < 4; c++)
+        d[c] = p_w[c] - p_u[c];
+    double side = sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
+    for (int c = 0; c < 4; c++)
+        point[c] = p_u[c] + lam * d[c];
+    double rest = 1.0 - lam;
+    double m = lam < rest || isnan(lam) ? lam : rest; /* numpy.minimum (NaN propagates) */
+    return m * side >= min_piece;
+}
+
+/* speedopt.firmware.encode.ChainEncoder._group_numpy, its first part: the written lines (before
+   the band splits) of n moves [a, b] on the polygon with nvert vertices (vs, vp n x 4, vd), the
+   same operations in the same order.  restart[i] and arc[i] (move i starts from rest; its end is
+   inside a blend), starts and ends (n x 4: its start where it restarts, its end off the blends,
+   evaluated).  The last written point before them: have_last, last (s, x, y, z, theta, turn).
+   Packed: ab (a, then b), flags (restart, then arc), se (starts, then ends).  Work: work_f
+   (10 n), work_i (2 n), work_u (2 n).  Out (capacity lines): out_f rows s0, s1, d0, d1 (4 x
+   capacity), out_pts p0, then p1 (2 x capacity x 4), owner, first; after (s, point, turn: 6):
+   where the toolhead is after the moves.  Returns the number of lines, or minus the lines needed
+   where capacity is too small. */
+long group_points(long n, const double *ab, const unsigned char *flags, const double *se, long nvert,
+                  const double *vs, const double *vp, const double *vd, int have_last, const double *last,
+                  const double *offset, double vertex_eps, double min_piece, long capacity, double *work_f,
+                  long *work_i, unsigned char *work_u, double *out_f, double *out_pts, long *owner,
+                  unsigned char *first, double *after)
+{
+    const double *a = ab, *b = ab + n, *starts = se, *ends = se + 4 * n;
+    const unsigned char *restart = flags, *arc = flags + n;
+    long *lo = work_i, *hi = work_i + n;
+    unsigned char *extra = work_u, *has_points = work_u + n;
+    double *extra_p = work_f, *out_p = work_f + 4 * n, *out_s = work_f + 8 * n, *out_d = work_f + 9 * n;
+    double *s0 = out_f, *s1 = out_f + capacity, *d0 = out_f + 2 * capacity, *d1 = out_f + 3 * capacity;
+    double *p0 = out_pts, *p1 = out_pts + 4 * capacity;
+    long lines = 0;
+    for (long i = 0; i < n; i++) {
+        lo[i] = search_sorted(vs, nvert, a[i] + vertex_eps, 1);
+        hi[i] = search_sorted(vs, nvert, b[i] + vertex_eps, 1);
+        long nv = hi[i] - lo[i];
+        extra[i] = !arc[i];
+        for (int c = 0; c < 4; c++)
+            extra_p[4 * i + c] = ends[4 * i + c];
+        if (arc[i] && hi[i] < nvert && nv > 0) { /* the side from the move's last vertex */
+            long w = hi[i];
+            extra[i] = (unsigned char)side_cut(b[i], vs[w - 1], vp + 4 * (w - 1), vs[w], vp + 4 * w, min_piece,
+                                               extra_p + 4 * i);
+        }
+    }
+    for (long i = 0; i < n; i++) {
+        long nv = hi[i] - lo[i];
+        out_s[i] = b[i];
+        out_d[i] = 0.0;
+        for (int c = 0; c < 4; c++)
+            out_p[4 * i + c] = extra_p[4 * i + c];
+        if (!extra[i] && nv > 0) {
+            long v = hi[i] - 1;
+            out_s[i] = vs[v];
+            out_d[i] = vd[v];
+            for (int c = 0; c < 4; c++)
+                out_p[4 * i + c] = vp[4 * v + c];
+        }
+        has_points[i] = extra[i] || nv > 0;
+    }
+    /* Where the toolhead is before each move's points (ChainEncoder._group_numpy's before()),
+       kept as the moves are passed: moved (the last move with points), rest (the last restart). */
+    long moved = -1, rest = -1;
+    for (long i = 0; i <= n; i++) {
+        if (i < n && restart[i])
+            rest = i;
+        double s_u, p_u[4], turn;
+        if (rest > moved) {
+            s_u = a[rest];
+            turn = 0.0;
+            for (int c = 0; c < 4; c++)
+                p_u[c] = starts[4 * rest + c];
+        } else if (moved < 0) {
+            s_u = last[0];
+            turn = last[5];
+            for (int c = 0; c < 4; c++)
+                p_u[c] = last[1 + c];
+        } else {
+            s_u = out_s[moved];
+            turn = out_d[moved];
+            if (arc[moved])
+                written_one(out_p + 4 * moved, offset, p_u);
+            else
+                for (int c = 0; c < 4; c++)
+                    p_u[c] = out_p[4 * moved + c];
+        }
+        if (i == n) {
+            after[0] = s_u;
+            for (int c = 0; c < 4; c++)
+                after[1 + c] = p_u[c];
+            after[5] = turn;
+            break;
+        }
+        /* A move with no vertex of its own ends on the side from the point before it (rare). */
+        if (arc[i] && hi[i] < nvert && hi[i] == lo[i]) {
+            double point[4];
+            if (side_cut(b[i], s_u, p_u, vs[hi[i]], vp + 4 * hi[i], min_piece, point)) {
+                extra[i] = has_points[i] = 1;
+                for (int c = 0; c < 4; c++)
+                    extra_p[4 * i + c] = out_p[4 * i + c] = point[c];
+            }
+        }
+        if (has_points[i])
+            moved = i;
+        lines += hi[i] - lo[i] + extra[i];
+    }
+    if (lines > capacity)
+        return -lines;
+    long l = 0;
+    for (long i = 0; i < n; i++) {
+        long nv = hi[i] - lo[i], count = nv + extra[i];
+        for (long pos = 0; pos < count; pos++, l++) {
+            owner[l] = i;
+            first[l] = restart[i] && pos == 0;
+            if (pos < nv) {
+                long v = lo[i] + pos;
+                s1[l] = vs[v];
+                d1[l] = vd[v];
+                written_one(vp + 4 * v, offset, p1 + 4 * l);
+            } else {
+                s1[l] = b[i];
+                d1[l] = 0.0;
+                written_one(extra_p + 4 * i, offset, p1 + 4 * l);
+            }
+        }
+    }
+    for (l = 0; l < lines; l++) {
+        const double *from = l ? p1 + 4 * (l - 1) : (have_last ? last + 1 : starts);
+        s0[l] = l ? s1[l - 1] : (have_last ? last[0] : a[0]);
+        d0[l] = l ? d1[l - 1] : last[5];
+        if (first[l]) {
+            s0[l] = a[owner[l]];
+            d0[l] = 0.0;
+            from = starts + 4 * owner[l];
+        }
+        for (int c = 0; c < 4; c++)
+            p0[4 * l + c] = from[c];
+    }
+    return lines;
+}
+
+/* numpy's sum of n doubles (pairwise: sequential below 8, eight accumulators up to 128, halves above). */
+static double np_pairwise_sum(const double *x, long n)
+{
+    if (n < 8) {
+        double res = 0.0;
+        for (long i = 0; i < n; i++)
+            res += x[i];
+        return res;
+    }
+    if (n <= 128) {
+        double r[8];
+        for (int j = 0; j < 8; j++)
+            r[j] = x[j];
+        long i;
+        for (i = 8; i < n - (n % 8); i += 8)
+            for (int j = 0; j < 8; j++)
+                r[j] += x[i + j];
+        double res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
+        for (; i < n; i++)
+            res += x[i];
+        return res;
+    }
+    long n2 = n / 2;
+    n2 -= n2 % 8;
+    return np_pairwise_sum(x, n2) + np_pairwise_sum(x + n2, n - n2);
+}
+
+/* speedopt.firmware.encode.ChainEncoder._group_numpy, its last part, on the L lines after the band
+   splits: the end points as written (again, as the numpy code does), a move's own end off the
+   blends as evaluated (ends), the start points (p0: from init, n x 4 starts at a restart), the
+   profile's speeds (line_speeds), the written lengths seg, each move's first line (bounds, n + 1)
+   and written length (written, numpy's sum).  Returns line_speeds' verdict (0: decided here). */
+int group_finish(long L, long n, const double *s1, double *p1, const long *owner, const unsigned char *first,
+                 const unsigned char *arc, const double *b, const double *ends, const double *starts,
+                 const double *init, const double *offset, const double *s0, long k, const double *S,
+                 const double *V, double *p0, double *peak, double *low, double *v0, double *v1, double *seg,
+                 long *bounds, double *written)
+{
+    for (long l = 0; l < L; l++) {
+        long i = owner[l];
+        double q[4];
+        written_one(p1 + 4 * l, offset, q);
+        for (int c = 0; c < 4; c++)
+            p1[4 * l + c] = q[c];
+        if (!arc[i] && s1[l] == b[i])
+            for (int c = 0; c < 4; c++)
+                p1[4 * l + c] = ends[4 * i + c];
+    }
+    for (long l = 0; l < L; l++) {
+        const double *from = first[l] ? starts + 4 * owner[l] : (l ? p1 + 4 * (l - 1) : init);
+        for (int c = 0; c < 4; c++)
+            p0[4 * l + c] = from[c];
+        double dx = p1[4 * l] - p0[4 * l], dy = p1[4 * l + 1] - p0[4 * l + 1], dz = p1[4 * l + 2] - p0[4 * l + 2];
+        seg[l] = sqrt(dx * dx + dy * dy + dz * dz);
+    }
+    long l = 0;
+    for (long i = 0; i <= n; i++) {
+        while (l < L && owner[l] < i)
+            l++;
+        bounds[i] = l;
+    }
+    for (long i = 0; i < n; i++)
+        written[i] = np_pairwise_sum(seg + bounds[i], bounds[i + 1] - bounds[i]);
+    if (k < 2)
+        return 1; /* (numpy.interp on fewer than two samples: the caller's numpy code) */
+    return line_speeds(L, s0, s1, k, S, V, peak, low, v0, v1);
+}
+
+/* speedopt.firmware.encode.inside_arcs on a table of segments (kind, s0, seg_length per row; rows
+   of part p from first[p], count[p] of them, row_part their parts) of parts at offsets (parts
+   values) with lengths: for each of the n values s whether it lies inside a circular segment
+   (kind arc_kind) or at a join between two of the same part, the same comparisons as numpy. */
+void inside_arcs(long n, const double *s, double eps, long parts, const double *offsets, const double *lengths,
+                 const signed char *kind, const double *s0, const double *seg_length, const long *row_part,
+                 const long *first, const long *count, long arc_kind, unsigned char *out)
+{
+    for (long q = 0; q < n; q++) {
+        long part = search_sorted(offsets, parts, s[q] - eps, 0) - 1;
+        part = part > 0 ? part : 0;
+        part = part < parts - 1 ? part : parts - 1;
+        double local = s[q] - offsets[part];
+        long j = search_sorted(s0 + first[part], count[part], local, 1) - 1;
+        j = j > 0 ? j : 0;
+        j = j < count[part] - 1 ? j : count[part] - 1;
+        long i = first[part] + j, before = i > 0 ? i - 1 : 0;
+        int is_arc = kind[i] == arc_kind;
+        int inside = is_arc && s0[i] + eps < local && local < s0[i] + seg_length[i] - eps;
+        int at_join = fabs(local - s0[i]) <= eps && i > 0 && row_part[before] == part && is_arc
+                      && kind[before] == arc_kind;
+        out[q] = (inside || at_join) && local >= -eps && local <= lengths[part] + eps;
+    }
+}
+
+/* speedopt.firmware.encode.ChainEncoder._group_numpy in one call: group_points (into the work
+   space), band_split's cuts (band_pieces, at the samples change where the profile's band changes:
+   any range of samples that holds every line's), group_finish on the pieces.  Arguments as for
+   those (k samples S, V; two_band = 2 band_piece).  Work: work_f (10 n + 12 cap1), work_i (2 n + 3
+   cap1), work_u (2 n + 2 cap1).  Out (cap2 pieces): lines_f rows s0, s1, d0, d1, peak, low, v0, v1,
+   seg (9 x cap2), lines_p rows p0, p1 (2 x cap2 x 4), owner, first; per move bounds (n + 1) and
+   written (n); after (6).  need: the lines and pieces needed.  Returns the number of pieces, -1
+   where cap1 or cap2 is too small (see need), or -2 - L where line_speeds did not decide (L
+   pieces made: the caller's numpy code makes their speeds). */
+long group_lines(long n, const double *ab, const unsigned char *flags, const double *se, long nvert,
+                 const double *vs, const double *vp, const double *vd, int have_last, const double *last,
+                 const double *offset, double vertex_eps, double min_piece, long k, const double *S,
+                 const double *V, long nc, const long *change, double band_piece, double two_band, long cap1,
+                 long cap2, double *work_f, long *work_i, unsigned char *work_u, double *lines_f,
+                 double *lines_p, long *owner, unsigned char *first, long *bounds, double *written,
+                 double *after, long *need)
+{
+    double *pre_f = work_f + 10 * n, *pre_p = pre_f + 4 * cap1;
+    long *pre_owner = work_i + 2 * n, *i0 = pre_owner + cap1, *i1 = i0 + cap1;
+    unsigned char *pre_first = work_u + 2 * n, *is_long = pre_first + cap1;
+    need[0] = need[1] = 0;
+    long lines = group_points(n, ab, flags, se, nvert, vs, vp, vd, have_last, last, offset, vertex_eps, min_piece,
+                              cap1, work_f, work_i, work_u, pre_f, pre_p, pre_owner, pre_first, after);
+    if (lines < 0) {
+        need[0] = -lines;
+        return -1;
+    }
+    need[0] = lines;
+    const double *s0 = pre_f, *s1 = pre_f + cap1, *d0 = pre_f + 2 * cap1, *d1 = pre_f + 3 * cap1;
+    const double *p0 = pre_p, *p1 = pre_p + 4 * cap1;
+    for (long l = 0; l < lines; l++) {
+        i0[l] = search_sorted(S, k, s0[l], 1);
+        i1[l] = search_sorted(S, k, s1[l], 0);
+        is_long[l] = s1[l] - s0[l] > two_band && i1[l] > i0[l] + 1;
+    }
+    double *a = lines_f, *b = lines_f + cap2, *e0 = lines_f + 2 * cap2, *e1 = lines_f + 3 * cap2;
+    double *q0 = lines_p, *q1 = lines_p + 4 * cap2;
+    long pieces = lines ? band_pieces(lines, s0, s1, p0, p1, d0, d1, pre_owner, pre_first, i0, i1, is_long, nc,
+                                      change, S, band_piece, cap2, a, b, q0, q1, e0, e1, owner, first) : 0;
+    if (pieces < 0 || lines > cap2) {
+        need[1] = pieces < 0 ? -pieces : lines;
+        return -1;
+    }
+    if (pieces == 0) { /* nothing cut: the lines as they are */
+        pieces = lines;
+        for (long l = 0; l < lines; l++) {
+            a[l] = s0[l], b[l] = s1[l], e0[l] = d0[l], e1[l] = d1[l];
+            owner[l] = pre_owner[l], first[l] = pre_first[l];
+            for (int c = 0; c < 4; c++)
+                q0[4 * l + c] = p0[4 * l + c], q1[4 * l + c] = p1[4 * l + c];
+        }
+    }
+    need[1] = pieces;
+    if (!pieces)
+        return 0;
+    const double *init = have_last ? last + 1 : se;
+    int odd = group_finish(pieces, n, b, q1, owner, first, flags + n, ab + n, se + 4 * n, se, init, offset, a, k, S,
+                           V, q0, lines_f + 4 * cap2, lines_f + 5 * cap2, lines_f + 6 * cap2, lines_f + 7 * cap2,
+                           lines_f + 8 * cap2, bounds, written);
+    return odd ? -2 - pieces : pieces;
+}

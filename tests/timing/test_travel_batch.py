@@ -440,3 +440,128 @@ def test_stacked_laws_are_reused_only_for_the_same_laws(machine, lines):
         fresh = StackedLaws.of(other)
         assert fresh is not table and np.array_equal(fresh.duration, [law.duration for law in other])
     assert StackedLaws.of(laws) is not table  # its laws are rows of newer tables now
+
+
+@pytest.mark.parametrize("force,power,velocity,jerk", [
+    (0.7, None, 1.0, 1.0), (0.25, None, 1.0, None), (0.5, 0.02, 0.5, 1.0), (None, 0.05, 1.0, 1.0),
+    (None, None, 0.3, 0.2), (1e-6, None, 1.0, 1.0)])
+def test_compiled_bisection_is_the_numpy_bisection(machine, lines, force, power, velocity, jerk):
+    """travel_kernel.c's bisections (their own narrowing, early verdicts, numpy's tanh of the
+    unsaturated arguments) find every travel's lam bit for bit and give up on the same travels at
+    the same scale as the numpy bisection, also where some samples' forces are NaN or inf."""
+    from speedopt.timing.travel import travel_kernel
+
+    lib = travel_kernel()
+    if lib is None:
+        pytest.skip("no C compiler (or numpy's tanh does not saturate)")
+    ml = machine.limits
+    limits = travel_limits(machine, replace(default_limits(machine, force=force and force * ml.force,
+                                                           power=power and power * ml.power),
+                                            velocity=velocity * ml.velocity, jerk=jerk and jerk * ml.jerk))
+    laws = [ruckig_law(p.length, *_triple(p, machine, limits, None)) for p in lines]
+    t, edges, (*_, p, pd, pdd) = _law_states(machine, lines, laws, N_SAMPLES)
+    zero = np.zeros_like(pd)
+    outs = dynamics_for(machine).at_three_rates(p, [(pd, pdd), (zero, zero), (pd * math.sqrt(0.5), pdd * 0.5)])
+    for broken in (False, True):
+        if broken:  # a NaN force on one travel, an infinite one on another
+            for out, row, value in ((outs[0], edges[2] + 5, np.nan), (outs[1], edges[4] + 3, np.inf)):
+                out["f_rigid"] = out["f_rigid"].copy()
+                out["f_rigid"][row, 1] = value
+        many = _ScaledProfiles(machine, t, edges, *outs)
+        compiled, gave_up = many._compiled_scales(lib, limits)
+        with np.errstate(invalid="ignore"):
+            ref, ref_gave_up = _ScaledProfiles(machine, t, edges, *outs)._numpy_scales(limits)
+        assert compiled.tobytes() == ref.tobytes() and gave_up == ref_gave_up
+        if force == 1e-6:
+            assert gave_up  # nothing holds the platform up with that force: every travel gives up
+        elif not broken:  # some travels bisected to a scale below 1
+            assert ((compiled > 0) & (compiled < 1)).any()
+
+
+@pytest.mark.parametrize("n", [2, 3, N_SAMPLES])
+def test_compiled_law_states_are_the_numpy_law_states(machine, lines, n):
+    """travel_kernel.c's check times, law states, tips and poses of lines of constant A (also a
+    tilted constant A, a line of length 0 and a very short one) are numpy's bit for bit, signs
+    of zeros included; lines that turn A go to numpy's code."""
+    import speedopt.timing.travel as travel
+
+    lib = travel.travel_kernel()
+    if lib is None:
+        pytest.skip("no C compiler")
+    ws = machine.workspace
+    zm = 0.5 * (ws.z_min + ws.z_max)
+    ends = [(p.evaluate(np.zeros(1))[0], p.evaluate(np.array([p.length]))[0]) for p in lines]
+    flat = [line_path(a[:3], b[:3], a[3], a[3]) for a, b in ends]  # the random lines at their first A
+    flat += [line_path((0.01, -0.02, zm), (-0.03, 0.02, zm + 1e-3), 0.1, 0.1),
+             line_path((0.0, 0.0, zm), (0.0, 0.0, zm))]
+    assert len(flat) > 20
+    laws = [ruckig_law(p.length, *_triple(p, machine, default_limits(machine), None)) for p in flat]
+    table, stacked = LineTable.of(flat), StackedLaws.of(laws)
+    got = travel._compiled_states(lib, machine, table, stacked, n)
+    t, edges = stacked.check_times(n)
+    g = travel._groups(edges)
+    s, sd, sdd = stacked.state(g, t)
+    ref = (t, edges, (s, sd, sdd, *table.states(machine, g, s, sd, sdd)))
+    assert got is not None and got[1].tolist() == ref[1].tolist()
+    for mine, theirs in zip((got[0], *got[2]), (ref[0], *ref[2]), strict=True):
+        assert mine.shape == theirs.shape
+        assert np.array_equal(mine, theirs) and np.array_equal(np.signbit(mine), np.signbit(theirs))
+    # _law_states uses it exactly where the lines keep A
+    tilted = [*flat[:3], lines[-2]]
+    assert lines[-2].evaluate(np.zeros(1), 1)[0, 3] != 0.0
+    for paths in (flat, tilted):
+        laws = [ruckig_law(p.length, *_triple(p, machine, default_limits(machine), None)) for p in paths]
+        mine = _law_states(machine, paths, laws, n)
+        kernel = travel.travel_kernel
+        try:
+            travel.travel_kernel = lambda: None
+            theirs = _law_states(machine, paths, laws, n)
+        finally:
+            travel.travel_kernel = kernel
+        for a, b in zip((mine[0], mine[1], *mine[2]), (theirs[0], theirs[1], *theirs[2]), strict=True):
+            assert np.array_equal(a, b) and np.array_equal(np.signbit(a), np.signbit(b))
+
+
+def test_compiled_group_checks_are_numpys(machine, lines):
+    """travel_kernel.c's per-travel peaks, jerks, energies and works (_checks, _ScaledProfiles)
+    are numpy's bit for bit: groups of one sample, repeated times (no jerk there), NaN and inf
+    states, and numpy's pairwise sums of every length."""
+    import speedopt.timing.travel as travel
+
+    lib = travel.travel_kernel()
+    if lib is None:
+        pytest.skip("no C compiler")
+    rng = np.random.default_rng(5)
+    for n in [*range(0, 300), 1000, 4099]:
+        x = rng.normal(size=n) * 10.0 ** rng.uniform(-6, 6, size=n)
+        assert lib.travel_sum(np.ascontiguousarray(x), n) == np.add.reduce(x)
+    limits = travel_limits(machine, default_limits(machine))
+    laws = [ruckig_law(p.length, *_triple(p, machine, limits, None)) for p in lines]
+    t, edges, states = _law_states(machine, lines, laws, 24)
+    t = t.copy()
+    t[edges[3] + 4] = t[edges[3] + 3]  # a repeated time
+    out = dict(dynamics_for(machine).drives(*states[4:]))
+    out["f"] = out["f"].copy()
+    out["f"][edges[5] + 2, 1], out["qdd"][edges[6] + 1, 2], out["f"][edges[7] + 2, 3] = np.nan, np.inf, -np.inf
+    assert (np.diff(edges) == 1).any()  # the line of no motion: one sample
+    trajs = [Trajectory(p, machine, law, method="travel") for p, law in zip(lines, laws, strict=True)]
+    mine = _checks(trajs, t, edges, states, out, limits)
+    kernel = travel.travel_kernel
+    try:
+        travel.travel_kernel = lambda: None
+        with np.errstate(invalid="ignore"):
+            theirs = _checks(trajs, t, edges, states, out, limits)
+            moving = {"qd": out["qd"], "qdd": out["qdd"], "f_rigid": out["f"], "normal": out["f"]}
+            ref = _ScaledProfiles(machine, t, edges, moving, moving, moving)
+    finally:
+        travel.travel_kernel = kernel
+    for a, b in zip(mine, theirs, strict=True):
+        assert list(a.peaks) == list(b.peaks) and repr(a.utilisation) == repr(b.utilisation)
+        for name in a.peaks:
+            assert np.array_equal(a.peaks[name], b.peaks[name], equal_nan=True)
+        assert repr((a.energy_j, a.net_work_j)) == repr((b.energy_j, b.net_work_j))
+        assert len(a.violations) == len(b.violations)
+    with np.errstate(invalid="ignore"):
+        got = _ScaledProfiles(machine, t, edges, moving, moving, moving)
+    for name in ("jerk1", "qd_peak", "qdd_peak"):
+        assert np.array_equal(getattr(got, name), getattr(ref, name), equal_nan=True)
