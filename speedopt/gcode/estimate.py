@@ -29,7 +29,10 @@ _ESTIMATE_LINE = re.compile(
 
 def is_estimate_line(line: str) -> bool:
     """True for the comment lines :func:`slicer_estimate` reads (a cheap pre-filter)."""
-    return line.startswith(";") and _ESTIMATE_LINE.search(line) is not None
+    # Every such line has "time" in some case; in ASCII text lower() finds it exactly as the
+    # pattern's IGNORECASE does (which also takes a few non-ASCII letters: those lines are searched).
+    return line.startswith(";") and (not line.isascii() or "time" in line.lower()) \
+        and _ESTIMATE_LINE.search(line) is not None
 
 
 def _duration_s(text: str) -> float | None:

@@ -43,7 +43,8 @@ def is_m73(text: str) -> bool:
 
 def is_time_line(text: str) -> bool:
     """True for the lines :func:`retimed_lines` rewrites: M73 and the slicer's time comments."""
-    return is_m73(text) or is_estimate_line(text)
+    # ("73" first: no other character upper-cases to a digit, so every M73 line has it)
+    return ("73" in text and is_m73(text)) or is_estimate_line(text)
 
 
 def _number_like(original: str, value: float) -> str:

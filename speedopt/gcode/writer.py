@@ -259,10 +259,13 @@ class RetimedWriter:
         from where the one before it ends (the first from wherever the printer is), so the points
         land where they would in absolute coordinates and the move ends where the original does."""
         words, comment = _words(move)
-        o = move.origin
-        origin = (o[0] * 1e3, o[1] * 1e3, o[2] * 1e3, math.degrees(move.theta_origin))
         tail = f" {comment}" if comment else ""
         relative = move.relative_xyz
+        if points and not relative and "A" not in words:
+            yield from self._polyline_xyz(move, points, words, tail)
+            return
+        o = move.origin
+        origin = (o[0] * 1e3, o[1] * 1e3, o[2] * 1e3, math.degrees(move.theta_origin))
         if relative:  # where the printer is (G-code coordinates): the last polyline's point, else the move's start
             start = (*(v * 1e3 for v in move.start), math.degrees(move.theta_start))
             here = [float(p) if p is not None else round(start[i] - origin[i], MAX_DECIMALS)
@@ -337,3 +340,80 @@ class RetimedWriter:
             self.pos = [p if p is not None and float(p) == h else _fmt_exact(h) for p, h in zip(self.pos, here)]
         if move.relative_e:
             self.e_carry += move.e_delta - emitted
+
+    def _polyline_xyz(self, move: Move, points, words: dict[str, str], tail: str) -> list[str]:
+        """:meth:`_polyline`'s commonest case, absolute XYZ without an A word and with points: the
+        same lines by the same steps, the axes unrolled and the writer's state in locals."""
+        o = move.origin
+        ox, oy, oz = o[0] * 1e3, o[1] * 1e3, o[2] * 1e3
+        relative_e = move.relative_e
+        has_e = "E" in words or (relative_e and self.e_carry != 0.0)
+        e_start = None if relative_e else float(words.get("E", "0")) - move.e_delta
+        e_delta = move.e_delta
+        emitted = 0.0
+        word_x, word_y, word_z = words.get("X"), words.get("Y"), words.get("Z")
+        pos = self.pos
+        px, py, pz = pos[0], pos[1], pos[2]
+        accel_now, feed_now = self.accel_now, self.feed_now
+        out: list[str] = []
+        n_last = len(points) - 1
+        for n, (f, x, y, z, _, feed, accel) in enumerate(points):
+            tx = f"{x - ox:.3f}"
+            if tx == "-0.000":  # (_fmt's "no -0.000": the only such text of 3 decimals)
+                tx = "0.000"
+            ty = f"{y - oy:.3f}"
+            if ty == "-0.000":
+                ty = "0.000"
+            tz = f"{z - oz:.3f}"
+            if tz == "-0.000":
+                tz = "0.000"
+            last = n == n_last
+            if last:  # the move's own end keeps the slicer's digits where they round to the same
+                if word_x is not None and word_x != tx and _fmt(float(word_x), 3) == tx:
+                    tx = word_x
+                if word_y is not None and word_y != ty and _fmt(float(word_y), 3) == ty:
+                    ty = word_y
+                if word_z is not None and word_z != tz and _fmt(float(word_z), 3) == tz:
+                    tz = word_z
+            line = "G1"
+            if tx != px:
+                line += " X" + tx
+                px = tx
+            if ty != py:
+                line += " Y" + ty
+                py = ty
+            if tz != pz:
+                line += " Z" + tz
+                pz = tz
+            if len(line) == 2:
+                continue  # (as in _polyline: no E-only line)
+            if accel != accel_now:
+                out.append(f"M204 S{accel:.0f}")
+                accel_now = accel
+            if has_e:
+                if e_start is not None:
+                    if last and f >= 1.0:
+                        value = words["E"]
+                    else:
+                        value = f"{e_start + f * e_delta:.5f}"
+                        if value == "-0.00000":
+                            value = "0.00000"
+                else:
+                    value = _fmt(self.e_carry + f * e_delta - emitted, 5)
+                    emitted += float(value) - self.e_carry
+                    self.e_carry = 0.0
+                line += " E" + value
+            if feed != feed_now:
+                ftext = f"{feed:.1f}" if 0.1 <= feed < math.inf else _fmt_feed(feed, 1)
+                if float(ftext) != feed_now:
+                    line += " F" + ftext
+                    feed_now = float(ftext)
+            out.append(line + tail)
+            tail = ""
+        if tail:
+            out.append(tail.lstrip())
+        pos[0], pos[1], pos[2] = px, py, pz
+        self.accel_now, self.feed_now = accel_now, feed_now
+        if relative_e:
+            self.e_carry += move.e_delta - emitted
+        return out

@@ -72,23 +72,36 @@ class WrittenTimes:
             if is_time_line(item.text):
                 self.time_lines.append((self.lines, self.t, item.text))
             return
-        feature = feature_of(item)
-        self.slicer_by_feature[feature] = self.slicer_by_feature.get(feature, 0.0) + slicer_time(item)
+        # (feature_of and slicer_time inline: this runs for every move of the file)
+        kind = item.kind
+        feature = kind if kind == "travel" or kind == "retract" else item.feature or "unknown"
+        if kind == "retract":
+            spent = rest_time(item.e_delta, item.feed)
+        elif (item.start == item.end and item.theta_start == item.theta_end and item.arc is None) or not item.feed:
+            spent = 0.0
+        else:
+            spent = move_length_mm(item) / item.feed * 60.0
+        by_feature = self.slicer_by_feature
+        by_feature[feature] = by_feature.get(feature, 0.0) + spent
         if pieces is None:
-            if item.kind == "retract":
+            if kind == "retract":
                 self.t += rest_time(item.e_delta, item.feed, self.extruder)
             return
         if hasattr(pieces, "points"):  # a firmware encoding: F is a cap; the time is speedopt's
             self.t += pieces.duration
-            fastest = pieces.peak_feed
+            fastest = None  # (pieces.peak_feed, found only where a cap may have bound)
         else:
             length, done, fastest = move_length_mm(item), 0.0, 0.0
             for f, feed in pieces:
                 self.t += (f - done) * length / feed * 60.0
                 done, fastest = f, max(fastest, feed)
-        if item.kind == "extrude" and self.caps.active:
+        if kind == "extrude" and self.caps.active:
             cap, which = self.caps.binding(item)
-            if which is not None and fastest / 60.0 * 1e-3 >= CAP_REACHED * cap:
+            if which is None:
+                return
+            if fastest is None:
+                fastest = pieces.peak_feed
+            if fastest / 60.0 * 1e-3 >= CAP_REACHED * cap:
                 self.capped[which] = self.capped.get(which, 0) + 1
                 per = self.capped_by_feature.setdefault(feature, {})
                 per[which] = per.get(which, 0) + 1
