@@ -107,6 +107,20 @@ class Passthrough:
 
 Item = Move | Passthrough
 
+_new_object = object.__new__
+_SET_PASS_LINE, _SET_PASS_TEXT, _SET_PASS_COMMAND = (Passthrough.line.__set__, Passthrough.text.__set__,
+                                                     Passthrough.command.__set__)
+
+
+def _passthrough(line: int, text: str, command: str | None) -> Passthrough:
+    """``Passthrough(line, text, command)``, without the frozen dataclass's ``__init__`` (which sets
+    each field through ``object.__setattr__``: it cost the parser as much as a whole Move)."""
+    item = _new_object(Passthrough)
+    _SET_PASS_LINE(item, line)
+    _SET_PASS_TEXT(item, text)
+    _SET_PASS_COMMAND(item, command)
+    return item
+
 _NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)"
 _SINGLE_WORD = re.compile(rf"([A-Za-z])({_NUMBER}(?:[eE][-+]?\d+)?)")
 _COMPACT_WORD = re.compile(rf"([A-Za-z])({_NUMBER})")
@@ -262,6 +276,7 @@ def parse_gcode(lines: Iterable[str], file: str | None = None) -> Iterator[Item]
     Line numbers are 1-based.  Raises :class:`GcodeError` naming ``file`` and the line.
     """
     state = _State()
+    linear_move, radians = _LINEAR_MOVE.fullmatch, math.radians
     for number, raw in enumerate(lines, 1):
         text = raw.rstrip("\r\n")
         if number == 1 and text.startswith("\ufeff"):
@@ -273,13 +288,56 @@ def parse_gcode(lines: Iterable[str], file: str | None = None) -> Iterator[Item]
         if comment:
             _comment_hints(state, comment)
             if not code:
-                yield Passthrough(number, text, None)
+                yield _passthrough(number, text, None)
                 continue
-        linear = _LINEAR_MOVE.fullmatch(code)
-        if linear is not None:
+        linear = linear_move(code)
+        if linear is not None:  # (_linear, inline: the commonest line; the same steps in mm, where unit = 1)
             g, x, y, z, e, f = linear.groups()
-            yield _linear(state, "G1" if g == "1" else "G0", x and float(x), y and float(y), z and float(z),
-                          e and float(e), f and float(f), number, text, file)
+            inches = state.inches
+            unit = INCH_MM if inches else 1.0
+            if f is not None:
+                f = float(f)
+                if f < 0:
+                    raise _fail(f"F value {f:g} is negative", number, file)
+                if f > 0:
+                    state.feed = f * unit if inches else f
+            x0, y0, z0 = state.pos
+            relative = state.relative
+            if inches:
+                x1 = x0 if x is None else (x0 if relative else 0.0) + float(x) * unit
+                y1 = y0 if y is None else (y0 if relative else 0.0) + float(y) * unit
+                z1 = z0 if z is None else (z0 if relative else 0.0) + float(z) * unit
+            else:  # (v * 1.0 is v, bit for bit)
+                x1 = x0 if x is None else (x0 if relative else 0.0) + float(x)
+                y1 = y0 if y is None else (y0 if relative else 0.0) + float(y)
+                z1 = z0 if z is None else (z0 if relative else 0.0) + float(z)
+            e_mode = state.e_mode
+            relative_e = e_mode == "rel" or (e_mode is None and relative)
+            e_delta = 0.0
+            if e is not None:
+                e_value = float(e) * unit if inches else float(e)
+                if relative_e:
+                    e_delta = e_value
+                    state.e = state.e + e_value
+                else:
+                    e_delta = e_value - state.e
+                    state.e = e_value
+            if x1 != x0 or y1 != y0 or z1 != z0:
+                kind = "extrude" if e_delta > 0 and g == "1" else "travel"
+            else:
+                kind = "retract" if e_delta != 0 else "travel"
+            o = state.origin
+            start = state.pos_m
+            if start is None:
+                start = ((x0 + o[0]) * MM, (y0 + o[1]) * MM, (z0 + o[2]) * MM)
+            end = ((x1 + o[0]) * MM, (y1 + o[1]) * MM, (z1 + o[2]) * MM)
+            theta = radians(state.a + state.a_origin)
+            move = Move(number, kind, start, end, theta, theta, e_delta, state.feed, state.feature, None, text,
+                        "G1" if g == "1" else "G0", state.layer, state.layer_z, relative, relative_e, inches,
+                        state.origin_m, state.a_origin_rad)
+            state.pos = [x1, y1, z1]
+            state.pos_m = end
+            yield move
             continue
         classic = _CLASSIC_NAME.match(code)
         if classic is not None:
@@ -287,7 +345,7 @@ def parse_gcode(lines: Iterable[str], file: str | None = None) -> Iterator[Item]
             if name not in _PARSED_COMMANDS:  # (the path below, without its steps that cannot apply)
                 if _CONTROL.search(code):
                     raise _fail("control or undecodable character in a command (binary junk?)", number, file)
-                yield Passthrough(number, text, name)
+                yield _passthrough(number, text, name)
                 continue
         plain = _PLAIN_MOVE.fullmatch(code)  # (no control character can be in it)
         if plain is not None:
@@ -307,7 +365,7 @@ def parse_gcode(lines: Iterable[str], file: str | None = None) -> Iterator[Item]
                 yield _motion(state, command, params, number, text, file)
             continue
         if not code.strip():
-            yield Passthrough(number, text, None)
+            yield _passthrough(number, text, None)
             continue
         if _CONTROL.search(code):
             raise _fail("control or undecodable character in a command (binary junk?)", number, file)
@@ -316,11 +374,11 @@ def parse_gcode(lines: Iterable[str], file: str | None = None) -> Iterator[Item]
         if first.startswith("N") and len(head) > 1:
             first = head[1].split(None, 1)[0].upper()
         if first in _STRING_COMMANDS:
-            yield Passthrough(number, text, first)
+            yield _passthrough(number, text, first)
             continue
         other = _unparsed_command(code)
         if other is not None:
-            yield Passthrough(number, text, other)
+            yield _passthrough(number, text, other)
             continue
         words = tokenize(code, number, file)
         item = _apply(state, words, number, text, file)
