@@ -27,6 +27,7 @@ from .reader import (
 )
 
 MAX_DECIMALS = 9  # a relative remainder keeps the original's digits, up to this many
+TEXT_MEMO = 1 << 16  # entries of each of a writer's number-text memos
 
 
 def _fmt(value: float, decimals: int) -> str:
@@ -66,9 +67,13 @@ def _fmt_feed(value: float, decimals: int) -> str:
 def _words(move: Move) -> tuple[dict[str, str], str]:
     code, comment = split_comment(move.text)
     # The words tokenize gives (G, then the rest as written), without its general steps.
-    linear = _LINEAR_MOVE.fullmatch(code)
-    if linear is not None:  # (the commonest line, X Y Z E F in this order: fewer steps again)
-        g, x, y, z, e, f = linear.groups()
+    matched = move.words  # (the reader's match of this line, where it was the commonest kind)
+    if matched is not None and matched[0] == code:
+        _, g, x, y, z, e, f = matched
+    else:
+        linear = _LINEAR_MOVE.fullmatch(code)
+        g, x, y, z, e, f = linear.groups() if linear is not None else (None,) * 6
+    if g is not None:  # (the commonest line, X Y Z E F in this order: fewer steps again)
         words = {"G": g}
         if x is not None:
             words["X"] = x
@@ -208,6 +213,12 @@ class RetimedWriter:
         self.pos: list[str | None] = [None, None, None, None]  # X Y Z A as last written by a polyline
         self.e_carry = 0.0  # relative E not written yet (a polyline move ending before its end point)
         self.default_accel = default_accel  # M204 S restored before moves that are not polylines
+        # Texts of the numbers a polyline writes, by value: a print goes through the same X, Y, Z,
+        # F and accelerations layer after layer (about 9 in 10 are found here), and formatting a
+        # float costs several times a lookup.  Bounded: emptied when one grows past TEXT_MEMO.
+        self._mm3: dict[float, str] = {}  # value (mm) -> _fmt(value, 3)
+        self._feeds: dict[float, tuple[str, float]] = {}  # F (mm/min) -> its text and that text's value
+        self._accels: dict[float, str] = {}  # accel (mm/s^2) -> its M204 line
 
     def finish(self) -> Iterator[str]:
         if not self.prologue:  # the prologue was written (a file without moves gets neither)
@@ -223,7 +234,13 @@ class RetimedWriter:
             yield from self.prologue
             self.prologue = []
         if pieces is not None and hasattr(pieces, "points"):
-            yield from self._polyline(item, pieces.points)
+            points = pieces.points
+            if points and not item.relative_xyz:  # (the commonest case, without _polyline's generator)
+                words, comment = _words(item)
+                if "A" not in words:
+                    yield from self._polyline_xyz(item, points, words, f" {comment}" if comment else "")
+                    return
+            yield from self._polyline(item, points)
             return
         drift = self._drift(item)
         self.pos = [None, None, None, None]
@@ -257,13 +274,11 @@ class RetimedWriter:
         from the file's G92 origin, rounded to 3 decimals).  The last point, where it is the
         move's own end, keeps the slicer's digits.  In relative XYZ (G91) each line is the step
         from where the one before it ends (the first from wherever the printer is), so the points
-        land where they would in absolute coordinates and the move ends where the original does."""
+        land where they would in absolute coordinates and the move ends where the original does.
+        (:meth:`lines` writes the commonest case by :meth:`_polyline_xyz`, the same lines.)"""
         words, comment = _words(move)
         tail = f" {comment}" if comment else ""
         relative = move.relative_xyz
-        if points and not relative and "A" not in words:
-            yield from self._polyline_xyz(move, points, words, tail)
-            return
         o = move.origin
         origin = (o[0] * 1e3, o[1] * 1e3, o[2] * 1e3, math.degrees(move.theta_origin))
         if relative:  # where the printer is (G-code coordinates): the last polyline's point, else the move's start
@@ -343,7 +358,9 @@ class RetimedWriter:
 
     def _polyline_xyz(self, move: Move, points, words: dict[str, str], tail: str) -> list[str]:
         """:meth:`_polyline`'s commonest case, absolute XYZ without an A word and with points: the
-        same lines by the same steps, the axes unrolled and the writer's state in locals."""
+        same lines by the same steps, the axes unrolled, the writer's state in locals and the
+        numbers' texts memoised by value (equal floats have equal texts; 0.0 and -0.0, equal keys,
+        both give "0.000")."""
         o = move.origin
         ox, oy, oz = o[0] * 1e3, o[1] * 1e3, o[2] * 1e3
         relative_e = move.relative_e
@@ -355,18 +372,32 @@ class RetimedWriter:
         pos = self.pos
         px, py, pz = pos[0], pos[1], pos[2]
         accel_now, feed_now = self.accel_now, self.feed_now
+        mm3, feeds, accels = self._mm3, self._feeds, self._accels
+        known = mm3.get
         out: list[str] = []
         n_last = len(points) - 1
         for n, (f, x, y, z, _, feed, accel) in enumerate(points):
-            tx = f"{x - ox:.3f}"
-            if tx == "-0.000":  # (_fmt's "no -0.000": the only such text of 3 decimals)
-                tx = "0.000"
-            ty = f"{y - oy:.3f}"
-            if ty == "-0.000":
-                ty = "0.000"
-            tz = f"{z - oz:.3f}"
-            if tz == "-0.000":
-                tz = "0.000"
+            v = x - ox
+            tx = known(v)
+            if tx is None:
+                tx = f"{v:.3f}"
+                if tx == "-0.000":  # (_fmt's "no -0.000": the only such text of 3 decimals)
+                    tx = "0.000"
+                mm3[v] = tx
+            v = y - oy
+            ty = known(v)
+            if ty is None:
+                ty = f"{v:.3f}"
+                if ty == "-0.000":
+                    ty = "0.000"
+                mm3[v] = ty
+            v = z - oz
+            tz = known(v)
+            if tz is None:
+                tz = f"{v:.3f}"
+                if tz == "-0.000":
+                    tz = "0.000"
+                mm3[v] = tz
             last = n == n_last
             if last:  # the move's own end keeps the slicer's digits where they round to the same
                 if word_x is not None and word_x != tx and _fmt(float(word_x), 3) == tx:
@@ -388,7 +419,10 @@ class RetimedWriter:
             if len(line) == 2:
                 continue  # (as in _polyline: no E-only line)
             if accel != accel_now:
-                out.append(f"M204 S{accel:.0f}")
+                text = accels.get(accel)
+                if text is None:
+                    text = accels[accel] = f"M204 S{accel:.0f}"
+                out.append(text)
                 accel_now = accel
             if has_e:
                 if e_start is not None:
@@ -404,10 +438,13 @@ class RetimedWriter:
                     self.e_carry = 0.0
                 line += " E" + value
             if feed != feed_now:
-                ftext = f"{feed:.1f}" if 0.1 <= feed < math.inf else _fmt_feed(feed, 1)
-                if float(ftext) != feed_now:
-                    line += " F" + ftext
-                    feed_now = float(ftext)
+                feed_text = feeds.get(feed)
+                if feed_text is None:
+                    ftext = f"{feed:.1f}" if 0.1 <= feed < math.inf else _fmt_feed(feed, 1)
+                    feed_text = feeds[feed] = (ftext, float(ftext))
+                if feed_text[1] != feed_now:
+                    line += " F" + feed_text[0]
+                    feed_now = feed_text[1]
             out.append(line + tail)
             tail = ""
         if tail:
@@ -416,4 +453,8 @@ class RetimedWriter:
         self.accel_now, self.feed_now = accel_now, feed_now
         if relative_e:
             self.e_carry += move.e_delta - emitted
+        if len(mm3) > TEXT_MEMO or len(feeds) > TEXT_MEMO or len(accels) > TEXT_MEMO:
+            mm3.clear()
+            feeds.clear()
+            accels.clear()
         return out

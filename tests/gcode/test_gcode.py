@@ -437,8 +437,8 @@ def test_fast_paths_read_what_the_general_parser_reads(text):
     for a, b in zip(fast, general, strict=True):
         assert type(a) is type(b)
         if isinstance(a, Move):
-            assert {k: getattr(a, k) for k in a.__dataclass_fields__ if k != "text"} == \
-                {k: getattr(b, k) for k in b.__dataclass_fields__ if k != "text"}
+            assert {k: getattr(a, k) for k in a.__dataclass_fields__ if k not in ("text", "words")} == \
+                {k: getattr(b, k) for k in b.__dataclass_fields__ if k not in ("text", "words")}
         else:
             assert (a.line, a.command) == (b.line, b.command)
 
