@@ -466,3 +466,59 @@ def test_writer_reads_plain_moves_as_the_tokenizer_does():
         words, tail = _words(move)
         assert list(words.items()) == list(dict(tokenize(code)).items())
         assert tail == (";" + comment if comment else "")
+
+
+def test_writer_reads_a_changed_line_again():
+    """The reader's match kept on a move (Move.words) is used only for the line it was made from."""
+    from dataclasses import replace
+
+    from speedopt.gcode.writer import _words
+
+    move = moves_of("G1 X10.5 Y-3 E1.25 ; c")[0]
+    assert move.words is not None and _words(move) == ({"G": "1", "X": "10.5", "Y": "-3", "E": "1.25"}, "; c")
+    assert _words(replace(move, text="G1 X7 Z.2 E2")) == ({"G": "1", "X": "7", "Z": ".2", "E": "2"}, "")
+    assert moves_of("G1 X1 A5")[0].words is None  # (not the commonest kind of line)
+
+
+def test_polyline_fast_path_writes_the_general_lines():
+    """RetimedWriter.lines writes an absolute polyline without A by _polyline_xyz (unrolled, with
+    number texts memoised by value): the same lines and writer state as the general _polyline, on
+    random polylines whose values sit on rounding ties, round to -0.000, repeat, end on the move's
+    own digits or have feeds below 0.1."""
+    import random
+
+    text = ("G1 X10.5 Y-3 E1.25 ; c\nG1 X0 Y0 Z0.2 E2\nG0 X1 Y2\nG1 X18.502 Y0 F7800\nG92 X5 Y5\n"
+            "G1 X6.25 Y7 E3 F1200\nM83\nG1 X1 Y1 E.5\nG1 X2.0005 Y-0.0004 E.25 ; tie")
+    moves = moves_of(text)
+    rng = random.Random(7)
+    values = [0.0, -0.0, 0.0005, -0.0004, 1.0005, 2.0015, 10.5, -3.0, 0.2, 7.0, 18.502, 123.4564999, 5.0,
+              -5.0, 0.0625, 1e-9, -1e-9]
+    fast, general = RetimedWriter(), RetimedWriter()
+    for _ in range(3000):
+        move = rng.choice(moves)
+        n = rng.randint(1, 6)
+        fractions = sorted(rng.random() for _ in range(n - 1)) + [rng.choice([1.0, 1.0, 0.999])]
+        origin = [v * 1e3 for v in move.origin]
+        points = []
+        for f in fractions:
+            at_end = f == 1.0 and rng.random() < 0.5
+            xyz = [move.end[i] * 1e3 if at_end else origin[i] + rng.choice(values) for i in range(3)]
+            points.append((f, *xyz, 0.0, rng.choice([1800.0, 1800.04, 0.05, 2400.55, 7800.0, 0.1]),
+                           rng.choice([3000.0, 1500.0, 2999.5])))
+        if rng.random() < 0.05:
+            points = points[:-1] + [points[-2] if len(points) > 1 else points[-1]]
+        got = list(fast.lines(move, _Points(tuple(points))))
+        want = list(general._polyline(move, tuple(points)))
+        assert got == want
+        assert (fast.pos, fast.accel_now, fast.feed_now, fast.e_carry) == \
+            (general.pos, general.accel_now, general.feed_now, general.e_carry)
+        if rng.random() < 0.1:  # a G92 or a move written verbatim between polylines
+            for w in (fast, general):
+                w.pos = [None, None, None, None]
+
+
+class _Points:
+    """A polyline entry as RetimedWriter.lines takes it (an object with ``points``)."""
+
+    def __init__(self, points):
+        self.points = points
