@@ -32,13 +32,57 @@ def strict_utf8_lines(path: str | Path, error: Callable[[str, int, str], Excepti
                       strip_newlines: bool = False) -> Iterator[str]:
     """The lines of ``path`` (strict UTF-8), read lazily, with their newlines unless
     ``strip_newlines``; a bad byte raises ``error(message, line number, str(path))``."""
+    if strip_newlines:
+        yield from _stripped_lines(path, error)
+        return
     with open(path, "rb") as f:
         for number, raw in enumerate(f, 1):
+            yield _decoded(raw, number, path, error)
+
+
+def _decoded(raw: bytes, number: int, path: str | Path, error: Callable[[str, int, str], Exception]) -> str:
+    try:
+        return raw.decode("utf-8", errors="strict")
+    except UnicodeDecodeError as exc:
+        raise error(f"not valid UTF-8 ({exc.reason} at byte {exc.start})", number, str(path)) from None
+
+
+READ_BLOCK = 1 << 18  # bytes read and decoded at once by strict_utf8_lines(strip_newlines=True)
+
+
+def _stripped_lines(path: str | Path, error: Callable[[str, int, str], Exception]) -> Iterator[str]:
+    """:func:`strict_utf8_lines` without newlines, a block of whole lines decoded at once (a
+    newline byte is never part of a UTF-8 sequence, so the lines and their texts are the same);
+    a block with a bad byte is decoded line by line, so the lines before it come first and the
+    error is the one line's."""
+    number = 0
+    with open(path, "rb") as f:
+        rest = b""
+        while True:
+            block = f.read(READ_BLOCK)
+            if not block:
+                break
+            block = rest + block if rest else block
+            end = block.rfind(b"\n")
+            if end < 0:
+                rest = block
+                continue
+            rest = block[end + 1:]
             try:
-                text = raw.decode("utf-8", errors="strict")
-            except UnicodeDecodeError as exc:
-                raise error(f"not valid UTF-8 ({exc.reason} at byte {exc.start})", number, str(path)) from None
-            yield text.rstrip("\r\n") if strip_newlines else text
+                text = block[:end].decode("utf-8", errors="strict")
+            except UnicodeDecodeError:
+                for raw in block[:end].split(b"\n"):
+                    number += 1
+                    yield _decoded(raw + b"\n", number, path, error).rstrip("\r\n")
+                continue
+            texts = text.split("\n")
+            number += len(texts)
+            if "\r" in text:
+                yield from [line.rstrip("\r\n") for line in texts]
+            else:
+                yield from texts
+        if rest:
+            yield _decoded(rest, number + 1, path, error).rstrip("\r\n")
 
 
 def temp_prefix(path: Path) -> str:

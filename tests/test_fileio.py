@@ -95,3 +95,45 @@ def test_retime_in_place_through_a_symlink_retimes_the_real_file(tmp_path):
     link.symlink_to(real)
     retime_file(link, progress=False)
     assert link.is_symlink() and real.read_text().startswith("; re-timed by speedopt")
+
+
+@pytest.mark.parametrize("block", [1, 3, 16, 1 << 18])
+def test_lines_read_in_blocks_are_the_lines_read_one_by_one(tmp_path, monkeypatch, block):
+    """strict_utf8_lines(strip_newlines=True) decodes a block of lines at once: the same lines, the
+    same error (line and byte) after the same lines, whatever the block size, for line ends
+    \\n, \\r\\n and \\r, multi-byte characters, a BOM, bad bytes and a last line without newline."""
+    import random
+
+    from speedopt import fileio
+
+    def one_by_one(path):
+        with open(path, "rb") as f:
+            for number, raw in enumerate(f, 1):
+                try:
+                    yield raw.decode("utf-8").rstrip("\r\n")
+                except UnicodeDecodeError as exc:
+                    raise GcodeError(f"not valid UTF-8 ({exc.reason} at byte {exc.start})", number, str(path)) from None
+
+    def read(lines):
+        out = []
+        try:
+            out.extend(lines)
+        except GcodeError as exc:
+            out.append(str(exc))
+        return out
+
+    monkeypatch.setattr(fileio, "READ_BLOCK", block)
+    rng = random.Random(block)
+    pieces = [b"G1 X1 Y2", b"\n", b"\r\n", b"\r", b"\xc3\xa9", b"\xe2\x82\xac", b"\xe2\x82", b"\xff",
+              b"\xef\xbb\xbf", b";c", b"\n\n", b"\xed\xa0\x80"]
+    path = tmp_path / "lines.gcode"
+    errors = 0
+    for _ in range(300):
+        data = b"".join(rng.choice(pieces) for _ in range(rng.randint(0, 40)))
+        if rng.random() < 0.6:
+            data = data.replace(b"\xff", b"x").replace(b"\xe2\x82", b"y").replace(b"\xed\xa0\x80", b"z")
+        path.write_bytes(data)
+        want = read(one_by_one(path))
+        assert read(strict_utf8_lines(path, GcodeError, strip_newlines=True)) == want
+        errors += bool(want) and want[-1].startswith(str(path))
+    assert errors > 20  # (bad bytes were met)
