@@ -356,6 +356,13 @@ class RetimedWriter:
         if move.relative_e:
             self.e_carry += move.e_delta - emitted
 
+    def _mm3_text(self, value: float) -> str:
+        """``_fmt(value, 3)``, memoised (:meth:`_polyline_xyz`)."""
+        text = self._mm3.get(value)
+        if text is None:
+            text = self._mm3[value] = _fmt(value, 3)
+        return text
+
     def _polyline_xyz(self, move: Move, points, words: dict[str, str], tail: str) -> list[str]:
         """:meth:`_polyline`'s commonest case, absolute XYZ without an A word and with points: the
         same lines by the same steps, the axes unrolled, the writer's state in locals and the
@@ -400,11 +407,11 @@ class RetimedWriter:
                 mm3[v] = tz
             last = n == n_last
             if last:  # the move's own end keeps the slicer's digits where they round to the same
-                if word_x is not None and word_x != tx and _fmt(float(word_x), 3) == tx:
+                if word_x is not None and word_x != tx and self._mm3_text(float(word_x)) == tx:
                     tx = word_x
-                if word_y is not None and word_y != ty and _fmt(float(word_y), 3) == ty:
+                if word_y is not None and word_y != ty and self._mm3_text(float(word_y)) == ty:
                     ty = word_y
-                if word_z is not None and word_z != tz and _fmt(float(word_z), 3) == tz:
+                if word_z is not None and word_z != tz and self._mm3_text(float(word_z)) == tz:
                     tz = word_z
             line = "G1"
             if tx != px:

@@ -17,6 +17,7 @@ pieces it is written with.  From them it keeps
 
 from __future__ import annotations
 
+import operator
 from collections.abc import Callable, Iterable, Iterator, Sequence
 
 from ..gcode.printer_times import is_time_line, retimed_lines
@@ -27,6 +28,7 @@ from .caps import SpeedCaps
 from .feeds import move_length_mm
 from .report import RetimeReport
 
+_FEED = operator.itemgetter(5)  # a polyline point's F (mm/min)
 CAP_REACHED = 0.99  # a move is "capped" when its fastest written piece is within 1 % of its cap
 
 
@@ -99,8 +101,8 @@ class WrittenTimes:
             cap, which = self.caps.binding(item)
             if which is None:
                 return
-            if fastest is None:
-                fastest = pieces.peak_feed
+            if fastest is None:  # (PolylineEntry.peak_feed, without its generator: the same maximum)
+                fastest = max(map(_FEED, pieces.points), default=0.0)
             if fastest / 60.0 * 1e-3 >= CAP_REACHED * cap:
                 self.capped[which] = self.capped.get(which, 0) + 1
                 per = self.capped_by_feature.setdefault(feature, {})
