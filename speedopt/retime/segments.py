@@ -236,12 +236,19 @@ class Segmented:
     def _write_item(self, item: Item, pieces: FeedPieces | None) -> None:
         if self.watch is not None:
             self.watch(item, pieces)
+        emit = self.emit
         for line in self.writer.lines(item, pieces):
-            self.emit(line)
+            emit(line)
 
     def _write(self, items: list[Item], timing: dict[int, FeedPieces], part: RetimeReport) -> None:
+        # (_write_item inline, its attributes looked up once: this runs for every item of the file)
+        watch, lines, emit, pieces_of = self.watch, self.writer.lines, self.emit, timing.get
         for item in items:
-            self._write_item(item, None if isinstance(item, Passthrough) else timing.get(item.line))
+            pieces = None if isinstance(item, Passthrough) else pieces_of(item.line)
+            if watch is not None:
+                watch(item, pieces)
+            for line in lines(item, pieces):
+                emit(line)
         self.report.merge(part)
 
     @property
