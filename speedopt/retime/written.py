@@ -77,12 +77,14 @@ class WrittenTimes:
         # (feature_of and slicer_time inline: this runs for every move of the file)
         kind = item.kind
         feature = kind if kind == "travel" or kind == "retract" else item.feature or "unknown"
+        length_mm = None  # move_length_mm(item), where found
         if kind == "retract":
             spent = rest_time(item.e_delta, item.feed)
         elif (item.start == item.end and item.theta_start == item.theta_end and item.arc is None) or not item.feed:
             spent = 0.0
         else:
-            spent = move_length_mm(item) / item.feed * 60.0
+            length_mm = move_length_mm(item)
+            spent = length_mm / item.feed * 60.0
         by_feature = self.slicer_by_feature
         by_feature[feature] = by_feature.get(feature, 0.0) + spent
         if pieces is None:
@@ -93,12 +95,14 @@ class WrittenTimes:
             self.t += pieces.duration
             fastest = None  # (pieces.peak_feed, found only where a cap may have bound)
         else:
-            length, done, fastest = move_length_mm(item), 0.0, 0.0
+            length, done, fastest = move_length_mm(item) if length_mm is None else length_mm, 0.0, 0.0
             for f, feed in pieces:
                 self.t += (f - done) * length / feed * 60.0
                 done, fastest = f, max(fastest, feed)
         if kind == "extrude" and self.caps.active:
-            cap, which = self.caps.binding(item)
+            tip_m = None if length_mm is None else (  # (tip_length_m, from the length above)
+                length_mm * 1e-3 if item.arc is not None or item.start != item.end else 0.0)
+            cap, which = self.caps.binding(item, tip_m)
             if which is None:
                 return
             if fastest is None:  # (PolylineEntry.peak_feed, without its generator: the same maximum)
