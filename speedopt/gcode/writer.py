@@ -10,6 +10,7 @@ Lines are yielded without newlines.
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Iterator, Sequence
 
 from ..paths.geometry import arc_shape
@@ -57,6 +58,8 @@ def _fmt_exact(value: float, at_least: int = 3) -> str:
 def _fmt_feed(value: float, decimals: int) -> str:
     """A feed with ``decimals`` decimals, or more when that would round a tiny positive feed to 0
     (a printer ignores F0 and would keep the previous, faster feed)."""
+    if decimals == 1 and 0.1 <= value < math.inf:  # (the commonest case: finite, and 0.1 or more)
+        return f"{value:.1f}"
     if not (math.isfinite(value) and value > 0):
         raise ValueError(f"feed must be finite and > 0, got {value!r}")
     if value < 10.0 ** -decimals:
@@ -130,7 +133,7 @@ def _pieces(move: Move, pieces: Sequence[tuple[float, float]],
         increasing = fractions[0] > 0.0
     else:
         fractions = [float(f) for f, _ in pieces]
-        increasing = all(b > a for a, b in zip([0.0] + fractions[:-1], fractions, strict=True))
+        increasing = all(map(operator.lt, [0.0, *fractions[:-1]], fractions))  # (each a < b: equal lengths)
     if not fractions or abs(fractions[-1] - 1.0) > 1e-12 or not increasing:
         raise ValueError(f"line {move.line}: fractions must increase to 1.0, got {fractions}")
     words, comment = _words(move)
