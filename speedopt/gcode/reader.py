@@ -163,6 +163,7 @@ _LINEAR_MOVE = re.compile(r"[ \t]*+G([01])" + "".join(rf"(?:[ \t]++{a}({_NUMBER_
 # A classic command such as "M204 S3000" at the start of the line, its number without leading
 # zeros (so that it is the command's name as _unparsed_command gives it).
 _CLASSIC_NAME = re.compile(r"[GMT](?:0|[1-9]\d*+)(?=[ \t]|\Z)")
+PASSED_MEMO = 4096  # command lines whose name parse_gcode keeps (emptied when full)
 _MOVE_LETTERS = set("XYZAEFIJRNS")
 _LINEAR_LETTERS = set("XYZEF")
 _MAGNITUDE_LETTERS = set("XYZAEFIJR")
@@ -281,6 +282,7 @@ def parse_gcode(lines: Iterable[str], file: str | None = None) -> Iterator[Item]
     """
     state = _State()
     linear_move, radians = _LINEAR_MOVE.fullmatch, math.radians
+    passed: dict[str, str] = {}  # code -> name of the passed-through classic commands met (their code decides it)
     for number, raw in enumerate(lines, 1):
         text = raw.rstrip("\r\n")
         if number == 1 and text.startswith("\ufeff"):
@@ -344,12 +346,19 @@ def parse_gcode(lines: Iterable[str], file: str | None = None) -> Iterator[Item]
             state.pos_m = end
             yield move
             continue
+        name = passed.get(code)  # (a command line seen before: "M204 S3000" comes back thousands of times)
+        if name is not None:
+            yield _passthrough(number, text, name)
+            continue
         classic = _CLASSIC_NAME.match(code)
         if classic is not None:
             name = classic.group()
             if name not in _PARSED_COMMANDS:  # (the path below, without its steps that cannot apply)
                 if _CONTROL.search(code):
                     raise _fail("control or undecodable character in a command (binary junk?)", number, file)
+                if len(passed) >= PASSED_MEMO:
+                    passed.clear()
+                passed[code] = name
                 yield _passthrough(number, text, name)
                 continue
         plain = _PLAIN_MOVE.fullmatch(code)  # (no control character can be in it)
