@@ -290,9 +290,11 @@ def parse_gcode(lines: Iterable[str], file: str | None = None) -> Iterator[Item]
         if "\x00" in text:
             raise _fail("NUL byte in line (binary junk?)", number, file)
         i = text.find(";")
-        code, comment = (text, "") if i < 0 else (text[:i], text[i:])
-        if comment:
-            _comment_hints(state, comment)
+        if i < 0:
+            code = text
+        else:
+            code = text[:i]
+            _comment_hints(state, text[i:])
             if not code:
                 yield _passthrough(number, text, None)
                 continue
