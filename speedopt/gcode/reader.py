@@ -33,9 +33,10 @@ modules that must change together.
 from __future__ import annotations
 
 import math
+import operator
 import re
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 from ..errors import SpeedoptError
 
@@ -99,6 +100,11 @@ class Move:
         """True when neither the tip nor A moves (F-only or E-only commands); a full circle moves."""
         return self.start == self.end and self.theta_start == self.theta_end and self.arc is None
 
+    def __reduce_ex__(self, protocol: object) -> tuple:
+        # Pickled (to the worker processes) as the constructor's arguments: a third of the time and
+        # size of the slots' default form; ``words`` is left out (only the writer reads it).
+        return Move, _MOVE_VALUES(self)
+
 
 @dataclass(slots=True, frozen=True)
 class Passthrough:
@@ -110,6 +116,7 @@ class Passthrough:
 
 
 Item = Move | Passthrough
+_MOVE_VALUES = operator.attrgetter(*(f.name for f in fields(Move) if f.name != "words"))
 
 _new_object = object.__new__
 _SET_PASS_LINE, _SET_PASS_TEXT, _SET_PASS_COMMAND = (Passthrough.line.__set__, Passthrough.text.__set__,

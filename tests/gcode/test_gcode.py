@@ -522,3 +522,19 @@ class _Points:
 
     def __init__(self, points):
         self.points = points
+
+
+def test_moves_pickle_as_their_values_without_the_line_match():
+    """Moves go to worker processes pickled as the constructor's arguments: the same moves (every
+    field but the writer's line match, which stays behind), copies too."""
+    import copy
+    import pickle
+
+    items = list(read_gcode(DATA / "box-20mm.gcode"))[:3000]
+    back = pickle.loads(pickle.dumps(items, protocol=pickle.HIGHEST_PROTOCOL))
+    assert back == items and [type(a) for a in back] == [type(b) for b in items]
+    moves = [m for m in back if isinstance(m, Move)]
+    assert moves and all(m.words is None for m in moves)
+    assert any(m.words is not None for m in items if isinstance(m, Move))
+    move = next(m for m in items if isinstance(m, Move) and m.arc is None and m.kind == "extrude")
+    assert copy.copy(move) == move and copy.deepcopy(move) == move
