@@ -114,6 +114,10 @@ class Passthrough:
     text: str
     command: str | None = None
 
+    def __reduce_ex__(self, protocol: object) -> tuple:
+        # (pickled as its fields, made again without the frozen __init__: a third of the default's time)
+        return _passthrough, (self.line, self.text, self.command)
+
 
 Item = Move | Passthrough
 _MOVE_VALUES = operator.attrgetter(*(f.name for f in fields(Move) if f.name != "words"))

@@ -538,3 +538,5 @@ def test_moves_pickle_as_their_values_without_the_line_match():
     assert any(m.words is not None for m in items if isinstance(m, Move))
     move = next(m for m in items if isinstance(m, Move) and m.arc is None and m.kind == "extrude")
     assert copy.copy(move) == move and copy.deepcopy(move) == move
+    passed = [p for p in items if isinstance(p, Passthrough)]
+    assert passed and pickle.loads(pickle.dumps(passed)) == passed and copy.copy(passed[0]) == passed[0]
