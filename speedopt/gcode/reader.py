@@ -90,10 +90,10 @@ class Move:
     inches: bool = False
     origin: Vec3 = (0.0, 0.0, 0.0)  # m: machine position of the file's zero (G92 moves it)
     theta_origin: float = 0.0  # rad, likewise for A
-    # The reader's match of the commonest line (G0/G1 with X Y Z E F): the code part of ``text``
-    # and its G X Y Z E F word texts (None where absent), so that the writer need not read the
-    # line again; None for other lines.  Not part of the move's value (equality, repr).
-    words: tuple[str | None, ...] | None = field(default=None, compare=False, repr=False)
+    # The reader's match of the commonest line (G0/G1 with X Y Z E F: _LINEAR_MOVE on the code part
+    # of ``text``), so that the writer need not read the line again; None for other lines.  Not
+    # part of the move's value (equality, repr), nor pickled (worker processes do not write).
+    words: re.Match | None = field(default=None, compare=False, repr=False)
 
     @property
     def is_zero_length(self) -> bool:
@@ -311,8 +311,7 @@ def parse_gcode(lines: Iterable[str], file: str | None = None) -> Iterator[Item]
                 continue
         linear = linear_move(code)
         if linear is not None:  # (_linear, inline: the commonest line; the same steps in mm, where unit = 1)
-            words = linear.group(0, 1, 2, 3, 4, 5, 6)
-            _, g, x, y, z, e, f = words
+            g, x, y, z, e, f = linear.groups()
             inches = state.inches
             unit = INCH_MM if inches else 1.0
             if f is not None:
@@ -354,7 +353,7 @@ def parse_gcode(lines: Iterable[str], file: str | None = None) -> Iterator[Item]
             theta = radians(state.a + state.a_origin)
             move = Move(number, kind, start, end, theta, theta, e_delta, state.feed, state.feature, None, text,
                         "G1" if g == "1" else "G0", state.layer, state.layer_z, relative, relative_e, inches,
-                        state.origin_m, state.a_origin_rad, words)
+                        state.origin_m, state.a_origin_rad, linear)
             state.pos = [x1, y1, z1]
             state.pos_m = end
             yield move

@@ -71,8 +71,8 @@ def _words(move: Move) -> tuple[dict[str, str], str]:
     code, comment = split_comment(move.text)
     # The words tokenize gives (G, then the rest as written), without its general steps.
     matched = move.words  # (the reader's match of this line, where it was the commonest kind)
-    if matched is not None and matched[0] == code:
-        _, g, x, y, z, e, f = matched
+    if matched is not None and matched.re is _LINEAR_MOVE and matched.string == code:
+        g, x, y, z, e, f = matched.groups()
     else:
         linear = _LINEAR_MOVE.fullmatch(code)
         g, x, y, z, e, f = linear.groups() if linear is not None else (None,) * 6
