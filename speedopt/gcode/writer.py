@@ -10,6 +10,7 @@ Lines are yielded without newlines.
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Iterator, Sequence
 
 from ..paths.geometry import arc_shape
@@ -27,6 +28,7 @@ from .reader import (
 )
 
 MAX_DECIMALS = 9  # a relative remainder keeps the original's digits, up to this many
+TEXT_MEMO = 1 << 16  # entries of each of a writer's number-text memos
 
 
 def _fmt(value: float, decimals: int) -> str:
@@ -56,6 +58,8 @@ def _fmt_exact(value: float, at_least: int = 3) -> str:
 def _fmt_feed(value: float, decimals: int) -> str:
     """A feed with ``decimals`` decimals, or more when that would round a tiny positive feed to 0
     (a printer ignores F0 and would keep the previous, faster feed)."""
+    if decimals == 1 and 0.1 <= value < math.inf:  # (the commonest case: finite, and 0.1 or more)
+        return f"{value:.1f}"
     if not (math.isfinite(value) and value > 0):
         raise ValueError(f"feed must be finite and > 0, got {value!r}")
     if value < 10.0 ** -decimals:
@@ -66,9 +70,13 @@ def _fmt_feed(value: float, decimals: int) -> str:
 def _words(move: Move) -> tuple[dict[str, str], str]:
     code, comment = split_comment(move.text)
     # The words tokenize gives (G, then the rest as written), without its general steps.
-    linear = _LINEAR_MOVE.fullmatch(code)
-    if linear is not None:  # (the commonest line, X Y Z E F in this order: fewer steps again)
-        g, x, y, z, e, f = linear.groups()
+    matched = move.words  # (the reader's match of this line, where it was the commonest kind)
+    if matched is not None and matched.re is _LINEAR_MOVE and matched.string == code:
+        g, x, y, z, e, f = matched.groups()
+    else:
+        linear = _LINEAR_MOVE.fullmatch(code)
+        g, x, y, z, e, f = linear.groups() if linear is not None else (None,) * 6
+    if g is not None:  # (the commonest line, X Y Z E F in this order: fewer steps again)
         words = {"G": g}
         if x is not None:
             words["X"] = x
@@ -125,7 +133,7 @@ def _pieces(move: Move, pieces: Sequence[tuple[float, float]],
         increasing = fractions[0] > 0.0
     else:
         fractions = [float(f) for f, _ in pieces]
-        increasing = all(b > a for a, b in zip([0.0] + fractions[:-1], fractions, strict=True))
+        increasing = all(map(operator.lt, [0.0, *fractions[:-1]], fractions))  # (each a < b: equal lengths)
     if not fractions or abs(fractions[-1] - 1.0) > 1e-12 or not increasing:
         raise ValueError(f"line {move.line}: fractions must increase to 1.0, got {fractions}")
     words, comment = _words(move)
@@ -208,6 +216,12 @@ class RetimedWriter:
         self.pos: list[str | None] = [None, None, None, None]  # X Y Z A as last written by a polyline
         self.e_carry = 0.0  # relative E not written yet (a polyline move ending before its end point)
         self.default_accel = default_accel  # M204 S restored before moves that are not polylines
+        # Texts of the numbers a polyline writes, by value: a print goes through the same X, Y, Z,
+        # F and accelerations layer after layer (about 9 in 10 are found here), and formatting a
+        # float costs several times a lookup.  Bounded: emptied when one grows past TEXT_MEMO.
+        self._mm3: dict[float, str] = {}  # value (mm) -> _fmt(value, 3)
+        self._feeds: dict[float, tuple[str, float]] = {}  # F (mm/min) -> its text and that text's value
+        self._accels: dict[float, str] = {}  # accel (mm/s^2) -> its M204 line
 
     def finish(self) -> Iterator[str]:
         if not self.prologue:  # the prologue was written (a file without moves gets neither)
@@ -223,7 +237,13 @@ class RetimedWriter:
             yield from self.prologue
             self.prologue = []
         if pieces is not None and hasattr(pieces, "points"):
-            yield from self._polyline(item, pieces.points)
+            points = pieces.points
+            if points and not item.relative_xyz:  # (the commonest case, without _polyline's generator)
+                words, comment = _words(item)
+                if "A" not in words:
+                    yield from self._polyline_xyz(item, points, words, f" {comment}" if comment else "")
+                    return
+            yield from self._polyline(item, points)
             return
         drift = self._drift(item)
         self.pos = [None, None, None, None]
@@ -257,12 +277,13 @@ class RetimedWriter:
         from the file's G92 origin, rounded to 3 decimals).  The last point, where it is the
         move's own end, keeps the slicer's digits.  In relative XYZ (G91) each line is the step
         from where the one before it ends (the first from wherever the printer is), so the points
-        land where they would in absolute coordinates and the move ends where the original does."""
+        land where they would in absolute coordinates and the move ends where the original does.
+        (:meth:`lines` writes the commonest case by :meth:`_polyline_xyz`, the same lines.)"""
         words, comment = _words(move)
-        o = move.origin
-        origin = (o[0] * 1e3, o[1] * 1e3, o[2] * 1e3, math.degrees(move.theta_origin))
         tail = f" {comment}" if comment else ""
         relative = move.relative_xyz
+        o = move.origin
+        origin = (o[0] * 1e3, o[1] * 1e3, o[2] * 1e3, math.degrees(move.theta_origin))
         if relative:  # where the printer is (G-code coordinates): the last polyline's point, else the move's start
             start = (*(v * 1e3 for v in move.start), math.degrees(move.theta_start))
             here = [float(p) if p is not None else round(start[i] - origin[i], MAX_DECIMALS)
@@ -337,3 +358,113 @@ class RetimedWriter:
             self.pos = [p if p is not None and float(p) == h else _fmt_exact(h) for p, h in zip(self.pos, here)]
         if move.relative_e:
             self.e_carry += move.e_delta - emitted
+
+    def _mm3_text(self, value: float) -> str:
+        """``_fmt(value, 3)``, memoised (:meth:`_polyline_xyz`)."""
+        text = self._mm3.get(value)
+        if text is None:
+            text = self._mm3[value] = _fmt(value, 3)
+        return text
+
+    def _polyline_xyz(self, move: Move, points, words: dict[str, str], tail: str) -> list[str]:
+        """:meth:`_polyline`'s commonest case, absolute XYZ without an A word and with points: the
+        same lines by the same steps, the axes unrolled, the writer's state in locals and the
+        numbers' texts memoised by value (equal floats have equal texts; 0.0 and -0.0, equal keys,
+        both give "0.000")."""
+        o = move.origin
+        ox, oy, oz = o[0] * 1e3, o[1] * 1e3, o[2] * 1e3
+        relative_e = move.relative_e
+        has_e = "E" in words or (relative_e and self.e_carry != 0.0)
+        e_start = None if relative_e else float(words.get("E", "0")) - move.e_delta
+        e_delta = move.e_delta
+        emitted = 0.0
+        word_x, word_y, word_z = words.get("X"), words.get("Y"), words.get("Z")
+        pos = self.pos
+        px, py, pz = pos[0], pos[1], pos[2]
+        accel_now, feed_now = self.accel_now, self.feed_now
+        mm3, feeds, accels = self._mm3, self._feeds, self._accels
+        known = mm3.get
+        out: list[str] = []
+        n_last = len(points) - 1
+        for n, (f, x, y, z, _, feed, accel) in enumerate(points):
+            v = x - ox
+            tx = known(v)
+            if tx is None:
+                tx = f"{v:.3f}"
+                if tx == "-0.000":  # (_fmt's "no -0.000": the only such text of 3 decimals)
+                    tx = "0.000"
+                mm3[v] = tx
+            v = y - oy
+            ty = known(v)
+            if ty is None:
+                ty = f"{v:.3f}"
+                if ty == "-0.000":
+                    ty = "0.000"
+                mm3[v] = ty
+            v = z - oz
+            tz = known(v)
+            if tz is None:
+                tz = f"{v:.3f}"
+                if tz == "-0.000":
+                    tz = "0.000"
+                mm3[v] = tz
+            last = n == n_last
+            if last:  # the move's own end keeps the slicer's digits where they round to the same
+                if word_x is not None and word_x != tx and self._mm3_text(float(word_x)) == tx:
+                    tx = word_x
+                if word_y is not None and word_y != ty and self._mm3_text(float(word_y)) == ty:
+                    ty = word_y
+                if word_z is not None and word_z != tz and self._mm3_text(float(word_z)) == tz:
+                    tz = word_z
+            line = "G1"
+            if tx != px:
+                line += " X" + tx
+                px = tx
+            if ty != py:
+                line += " Y" + ty
+                py = ty
+            if tz != pz:
+                line += " Z" + tz
+                pz = tz
+            if len(line) == 2:
+                continue  # (as in _polyline: no E-only line)
+            if accel != accel_now:
+                text = accels.get(accel)
+                if text is None:
+                    text = accels[accel] = f"M204 S{accel:.0f}"
+                out.append(text)
+                accel_now = accel
+            if has_e:
+                if e_start is not None:
+                    if last and f >= 1.0:
+                        value = words["E"]
+                    else:
+                        value = f"{e_start + f * e_delta:.5f}"
+                        if value == "-0.00000":
+                            value = "0.00000"
+                else:
+                    value = _fmt(self.e_carry + f * e_delta - emitted, 5)
+                    emitted += float(value) - self.e_carry
+                    self.e_carry = 0.0
+                line += " E" + value
+            if feed != feed_now:
+                feed_text = feeds.get(feed)
+                if feed_text is None:
+                    ftext = f"{feed:.1f}" if 0.1 <= feed < math.inf else _fmt_feed(feed, 1)
+                    feed_text = feeds[feed] = (ftext, float(ftext))
+                if feed_text[1] != feed_now:
+                    line += " F" + feed_text[0]
+                    feed_now = feed_text[1]
+            out.append(line + tail)
+            tail = ""
+        if tail:
+            out.append(tail.lstrip())
+        pos[0], pos[1], pos[2] = px, py, pz
+        self.accel_now, self.feed_now = accel_now, feed_now
+        if relative_e:
+            self.e_carry += move.e_delta - emitted
+        if len(mm3) > TEXT_MEMO or len(feeds) > TEXT_MEMO or len(accels) > TEXT_MEMO:
+            mm3.clear()
+            feeds.clear()
+            accels.clear()
+        return out
