@@ -120,6 +120,7 @@ def cached_library(source: bytes, name: str, flags: Sequence[str], key: bytes = 
 
 
 KERNEL_FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")  # hand-written kernels: no FMA either
+NUMPY_SUM = Path(__file__).with_name("numpy_sum.c")  # np_pairwise_sum: numpy's summation order, for a prelude
 
 
 def checked_once(name: str, check: Callable[[], bool], key: bytes = b"") -> bool:
@@ -187,8 +188,9 @@ class CKernel:
     :func:`kernel_switched_on`) or no compiler works (logged, saying ``instead`` what is used)."""
 
     def __init__(self, source: Path, name: str, variable: str, declare: Callable[[ctypes.CDLL], None],
-                 instead: str):
+                 instead: str, prelude: Sequence[Path] = ()):
         self.source, self.name, self.variable, self.declare, self.instead = source, name, variable, declare, instead
+        self.prelude = tuple(prelude)  # C put before the source (code several kernels share, e.g. NUMPY_SUM)
         self.loaded: list = []  # [library or None] once tried
         self._lock = threading.Lock()
 
@@ -204,7 +206,8 @@ class CKernel:
             if not self.loaded:
                 lib = None
                 try:
-                    lib = ctypes.CDLL(str(cached_library(self.source.read_bytes(), self.name, KERNEL_FLAGS)))
+                    code = b"".join(p.read_bytes() for p in (*self.prelude, self.source))
+                    lib = ctypes.CDLL(str(cached_library(code, self.name, KERNEL_FLAGS)))
                     self.declare(lib)
                 except (OSError, CompileError) as exc:
                     log.info("%s unavailable, %s: %s", self.name, self.instead, exc)

@@ -1180,33 +1180,6 @@ long group_points(long n, const double *ab, const unsigned char *flags, const do
     return lines;
 }
 
-/* numpy's sum of n doubles (pairwise: sequential below 8, eight accumulators up to 128, halves above). */
-static double np_pairwise_sum(const double *x, long n)
-{
-    if (n < 8) {
-        double res = 0.0;
-        for (long i = 0; i < n; i++)
-            res += x[i];
-        return res;
-    }
-    if (n <= 128) {
-        double r[8];
-        for (int j = 0; j < 8; j++)
-            r[j] = x[j];
-        long i;
-        for (i = 8; i < n - (n % 8); i += 8)
-            for (int j = 0; j < 8; j++)
-                r[j] += x[i + j];
-        double res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
-        for (; i < n; i++)
-            res += x[i];
-        return res;
-    }
-    long n2 = n / 2;
-    n2 -= n2 % 8;
-    return np_pairwise_sum(x, n2) + np_pairwise_sum(x + n2, n - n2);
-}
-
 /* speedopt.firmware.encode.ChainEncoder._group_numpy, its last part, on the L lines after the band
    splits: the end points as written (again, as the numpy code does), a move's own end off the
    blends as evaluated (ends), the start points (p0: from init, n x 4 starts at a restart), the

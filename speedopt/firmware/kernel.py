@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..numeric import CKernel, array_pointer
+from ..numeric import NUMPY_SUM, CKernel, array_pointer
 
 SOURCE = Path(__file__).with_name("kernel.c")
 
@@ -107,7 +107,8 @@ def _declare(lib: ctypes.CDLL) -> None:
                                     ctypes.c_int, dp, dp, dp]
 
 
-KERNEL = CKernel(SOURCE, "firmware_kernel", "SPEEDOPT_FIRMWARE_KERNEL", _declare, "the reference code is used")
+KERNEL = CKernel(SOURCE, "firmware_kernel", "SPEEDOPT_FIRMWARE_KERNEL", _declare, "the reference code is used",
+                 prelude=(NUMPY_SUM,))
 
 
 # The environment as os.environ keeps it, and the switch's key there: looking the key up in it

@@ -34,7 +34,7 @@ from ..errors import SpeedoptError
 from ..gcode.reader import Item, parse_gcode
 from ..kinematics import pose_from_tip
 from ..machine import Limits, Machine, reference_machine
-from ..numeric import CKernel, array_pointer
+from ..numeric import NUMPY_SUM, CKernel, array_pointer
 from .klipper import KlipperSettings, Plan, moves_from_items, plan
 
 MAX_STEP = 2e-3  # s: longest sub-step of a phase between force samples
@@ -154,7 +154,7 @@ def _declare(lib: ctypes.CDLL) -> None:
 
 
 KERNEL = CKernel(Path(__file__).with_name("replay_kernel.c"), "replay_kernel", "SPEEDOPT_REPLAY_KERNEL", _declare,
-                 "numpy samples the replay")
+                 "numpy samples the replay", prelude=(NUMPY_SUM,))
 
 
 def replay_kernel() -> ctypes.CDLL | None:

@@ -47,34 +47,6 @@ void replay_samples(long n_phases, const double *dt, const double *v0, const dou
     }
 }
 
-/* numpy's sum of a contiguous array (ndarray.sum): 0.0 plus its pairwise summation (blocks of
-   at most 128 in eight running sums, longer arrays halved at a multiple of 8). */
-static double pairwise(const double *x, long n)
-{
-    if (n < 8) {
-        double res = 0.0;
-        for (long i = 0; i < n; i++)
-            res += x[i];
-        return res;
-    }
-    if (n <= 128) {
-        double r[8];
-        long i;
-        for (int q = 0; q < 8; q++)
-            r[q] = x[q];
-        for (i = 8; i < n - (n % 8); i += 8)
-            for (int q = 0; q < 8; q++)
-                r[q] += x[i + q];
-        double res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
-        for (; i < n; i++)
-            res += x[i];
-        return res;
-    }
-    long half = n / 2;
-    half -= half % 8;
-    return pairwise(x, half) + pairwise(x + half, n - half);
-}
-
 static int is_nan(double x) { return x != x; }
 
 /* replay_plan's loads of one piece of n samples (f, qd, qdd: (n, 4)): per limit (force,
@@ -117,6 +89,6 @@ void replay_loads(long n, const double *f, const double *qd, const double *qdd, 
         }
         count[k] = m;
         if (m)
-            sums[k] = 0.0 + pairwise(scratch, m);
+            sums[k] = 0.0 + np_pairwise_sum(scratch, m);
     }
 }

@@ -352,35 +352,7 @@ long travel_states(long n_laws, long n, const double *t0, const double *p, const
     return m;
 }
 
-/* numpy's sum of a contiguous array (np.add.reduce): 0.0 plus its pairwise summation (blocks
-   of at most 128 in eight running sums, longer arrays halved at a multiple of 8). */
-static double pairwise(const double *x, long n)
-{
-    if (n < 8) {
-        double res = 0.0;
-        for (long i = 0; i < n; i++)
-            res += x[i];
-        return res;
-    }
-    if (n <= 128) {
-        double r[8];
-        long i;
-        for (int q = 0; q < 8; q++)
-            r[q] = x[q];
-        for (i = 8; i < n - (n % 8); i += 8)
-            for (int q = 0; q < 8; q++)
-                r[q] += x[i + q];
-        double res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
-        for (; i < n; i++)
-            res += x[i];
-        return res;
-    }
-    long half = n / 2;
-    half -= half % 8;
-    return pairwise(x, half) + pairwise(x + half, n - half);
-}
-
-double travel_sum(const double *x, long n) { return 0.0 + pairwise(x, n); }
+double travel_sum(const double *x, long n) { return 0.0 + np_pairwise_sum(x, n); }
 
 /* Per group (rows edges[g]..edges[g+1] of the samples), what _checks reads of its samples: the
    peaks (numpy's maxima, NaN propagating) of |f|, |f qd|, |qd|, |qdd| and of the jerk by
@@ -441,7 +413,7 @@ void travel_group_checks(long groups, const long *edges, const double *t, const 
                     trap[i - 1] = (t[i] - t[i - 1]) * (sum + before) / 2.0;
                 before = sum;
             }
-            (net ? work : energy)[g] = 0.0 + pairwise(trap + a, b - 1 - a);
+            (net ? work : energy)[g] = 0.0 + np_pairwise_sum(trap + a, b - 1 - a);
         }
     }
 }
