@@ -622,88 +622,54 @@ typedef struct {
     const double *normal_a, *normal_b, *normal_c;  /* (n, 4, 3): where na is NULL, na .. nc from these */
 } row_points;
 
-/* One side's force and power blocks of point_rows (nr even), two rows per vector: sa, sb, sc are
-   side * (a, b, c); the same operations in the same order as point_rows' scalar loops, lane by
-   lane (no fused multiply-adds).  Returns the next row. */
-static long side_rows_pairs(const row_params *P, long nr, double sa, double sb, double sc, double w,
-                            const double *ua, const double *ub, const double *uc, const double *lb,
-                            const double *lc, int on, double ak, double g0, double g1, double z, double *A,
-                            double *B, double *C, long q) {
-    long j;
-    pair SA = {sa, sa}, SB = {sb, sb}, SC = {sc, sc}, W = {w, w}, NW = {1 - w, 1 - w}, Z = {z, z};
-    pair ZERO = {0.0, 0.0}, FORCE = {P->force, P->force}, AK = {ak, ak}, G0 = {g0, g0}, G1 = {g1, g1};
-    pair OFF_A = {0.0 + z, 0.0 + z}, OFF_C = {-1.0 + z, -1.0 + z};
-    pair fa[MAX_DIRS / 2], fb[MAX_DIRS / 2], fc[MAX_DIRS / 2], u, l;
-    for (j = 0; j < nr; j += 2) {
-        __builtin_memcpy(&u, ua + j, sizeof u);
-        fa[j / 2] = SA + W * u - NW * ZERO;
-        __builtin_memcpy(&u, ub + j, sizeof u);
-        __builtin_memcpy(&l, lb + j, sizeof l);
-        fb[j / 2] = SB + W * u - NW * l;
-        __builtin_memcpy(&u, uc + j, sizeof u);
-        __builtin_memcpy(&l, lc + j, sizeof l);
-        fc[j / 2] = SC + W * u - NW * l;
-    }
-    if (P->has_force)
-        for (j = 0; j < nr; j += 2, q += 2) {
-            u = fa[j / 2] + Z; __builtin_memcpy(A + q, &u, sizeof u);
-            u = fb[j / 2] + Z; __builtin_memcpy(B + q, &u, sizeof u);
-            u = (fc[j / 2] - FORCE) + Z; __builtin_memcpy(C + q, &u, sizeof u);
-        }
-    if (P->has_power)
-        for (j = 0; j < nr; j += 2, q += 2) {
-            if (on) {
-                u = AK * fa[j / 2] + Z; __builtin_memcpy(A + q, &u, sizeof u);
-                u = (AK * fb[j / 2] - G1) + Z; __builtin_memcpy(B + q, &u, sizeof u);
-                u = (AK * fc[j / 2] - G0) + Z; __builtin_memcpy(C + q, &u, sizeof u);
-            } else {
-                __builtin_memcpy(A + q, &OFF_A, sizeof u);
-                __builtin_memcpy(B + q, &OFF_A, sizeof u);
-                __builtin_memcpy(C + q, &OFF_C, sizeof u);
-            }
-        }
-    return q;
+/* One side's force and power blocks of point_rows, LANES rows per vector of type VEC (nr a
+   multiple of LANES; SPLAT(v): v in every lane): sa, sb, sc are side * (a, b, c); the same
+   operations in the same order as point_rows' scalar loops, lane by lane (no fused multiply-adds).
+   Returns the next row.  Written once for pairs (side_rows_pairs) and, where the passes run in
+   vectors, quads (side_rows_quads). */
+#define SIDE_ROWS(QUALIFIER, NAME, VEC, LANES, SPLAT)                                                       \
+QUALIFIER long NAME(const row_params *P, long nr, double sa, double sb, double sc, double w, const double *ua, \
+                    const double *ub, const double *uc, const double *lb, const double *lc, int on, double ak, \
+                    double g0, double g1, double z, double *A, double *B, double *C, long q) {               \
+    long j;                                                                                                  \
+    VEC SA = SPLAT(sa), SB = SPLAT(sb), SC = SPLAT(sc), W = SPLAT(w), NW = SPLAT(1 - w), Z = SPLAT(z);      \
+    VEC ZERO = SPLAT(0.0), FORCE = SPLAT(P->force), AK = SPLAT(ak), G0 = SPLAT(g0), G1 = SPLAT(g1);         \
+    VEC OFF_A = SPLAT(0.0 + z), OFF_C = SPLAT(-1.0 + z);                                                     \
+    VEC fa[MAX_DIRS / LANES], fb[MAX_DIRS / LANES], fc[MAX_DIRS / LANES], u, l;                              \
+    for (j = 0; j < nr; j += LANES) {                                                                        \
+        __builtin_memcpy(&u, ua + j, sizeof u);                                                              \
+        fa[j / LANES] = SA + W * u - NW * ZERO;                                                              \
+        __builtin_memcpy(&u, ub + j, sizeof u);                                                              \
+        __builtin_memcpy(&l, lb + j, sizeof l);                                                              \
+        fb[j / LANES] = SB + W * u - NW * l;                                                                 \
+        __builtin_memcpy(&u, uc + j, sizeof u);                                                              \
+        __builtin_memcpy(&l, lc + j, sizeof l);                                                              \
+        fc[j / LANES] = SC + W * u - NW * l;                                                                 \
+    }                                                                                                        \
+    if (P->has_force)                                                                                        \
+        for (j = 0; j < nr; j += LANES, q += LANES) {                                                        \
+            u = fa[j / LANES] + Z; __builtin_memcpy(A + q, &u, sizeof u);                                    \
+            u = fb[j / LANES] + Z; __builtin_memcpy(B + q, &u, sizeof u);                                    \
+            u = (fc[j / LANES] - FORCE) + Z; __builtin_memcpy(C + q, &u, sizeof u);                          \
+        }                                                                                                    \
+    if (P->has_power)                                                                                        \
+        for (j = 0; j < nr; j += LANES, q += LANES) {                                                        \
+            if (on) {                                                                                        \
+                u = AK * fa[j / LANES] + Z; __builtin_memcpy(A + q, &u, sizeof u);                           \
+                u = (AK * fb[j / LANES] - G1) + Z; __builtin_memcpy(B + q, &u, sizeof u);                    \
+                u = (AK * fc[j / LANES] - G0) + Z; __builtin_memcpy(C + q, &u, sizeof u);                    \
+            } else {                                                                                         \
+                __builtin_memcpy(A + q, &OFF_A, sizeof u);                                                   \
+                __builtin_memcpy(B + q, &OFF_A, sizeof u);                                                   \
+                __builtin_memcpy(C + q, &OFF_C, sizeof u);                                                   \
+            }                                                                                                \
+        }                                                                                                    \
+    return q;                                                                                                \
 }
 
-/* side_rows_pairs four rows per vector (nr a multiple of 4; where the passes run in vectors). */
-INLINE long side_rows_quads(const row_params *P, long nr, double sa, double sb, double sc, double w, const double *ua,
-                            const double *ub, const double *uc, const double *lb, const double *lc, int on, double ak,
-                            double g0, double g1, double z, double *A, double *B, double *C, long q) {
-    long j;
-    quad SA = QUAD(sa), SB = QUAD(sb), SC = QUAD(sc), W = QUAD(w), NW = QUAD(1 - w), Z = QUAD(z);
-    quad ZERO = QUAD(0.0), FORCE = QUAD(P->force), AK = QUAD(ak), G0 = QUAD(g0), G1 = QUAD(g1);
-    quad OFF_A = QUAD(0.0 + z), OFF_C = QUAD(-1.0 + z);
-    quad fa[MAX_DIRS / 4], fb[MAX_DIRS / 4], fc[MAX_DIRS / 4], u, l;
-    for (j = 0; j < nr; j += 4) {
-        __builtin_memcpy(&u, ua + j, sizeof u);
-        fa[j / 4] = SA + W * u - NW * ZERO;
-        __builtin_memcpy(&u, ub + j, sizeof u);
-        __builtin_memcpy(&l, lb + j, sizeof l);
-        fb[j / 4] = SB + W * u - NW * l;
-        __builtin_memcpy(&u, uc + j, sizeof u);
-        __builtin_memcpy(&l, lc + j, sizeof l);
-        fc[j / 4] = SC + W * u - NW * l;
-    }
-    if (P->has_force)
-        for (j = 0; j < nr; j += 4, q += 4) {
-            u = fa[j / 4] + Z; __builtin_memcpy(A + q, &u, sizeof u);
-            u = fb[j / 4] + Z; __builtin_memcpy(B + q, &u, sizeof u);
-            u = (fc[j / 4] - FORCE) + Z; __builtin_memcpy(C + q, &u, sizeof u);
-        }
-    if (P->has_power)
-        for (j = 0; j < nr; j += 4, q += 4) {
-            if (on) {
-                u = AK * fa[j / 4] + Z; __builtin_memcpy(A + q, &u, sizeof u);
-                u = (AK * fb[j / 4] - G1) + Z; __builtin_memcpy(B + q, &u, sizeof u);
-                u = (AK * fc[j / 4] - G0) + Z; __builtin_memcpy(C + q, &u, sizeof u);
-            } else {
-                __builtin_memcpy(A + q, &OFF_A, sizeof u);
-                __builtin_memcpy(B + q, &OFF_A, sizeof u);
-                __builtin_memcpy(C + q, &OFF_C, sizeof u);
-            }
-        }
-    return q;
-}
+#define PAIR(v) ((pair){(v), (v)})
+SIDE_ROWS(static, side_rows_pairs, pair, 2, PAIR)
+SIDE_ROWS(INLINE, side_rows_quads, quad, 4, QUAD)
 
 /* The r rows of point p, in constraint_rows' order: per drive, per side (+, -) its force then its
    power block of n_rows rows each, then the drive's two acceleration rows; z added to each: -0.0
