@@ -111,18 +111,11 @@ KERNEL = CKernel(SOURCE, "firmware_kernel", "SPEEDOPT_FIRMWARE_KERNEL", _declare
                  prelude=(NUMPY_SUM,))
 
 
-# The environment as os.environ keeps it, and the switch's key there: looking the key up in it
-# costs 0.1 us where ``in os.environ`` costs some 2 us (a KeyError raised and caught).
-_ENVIRON = getattr(os.environ, "_data", None)
-_SWITCH_KEY = os.environ.encodekey(KERNEL.variable) if _ENVIRON is not None and hasattr(os.environ, "encodekey") \
-    else None
-
-
 def load_kernel():
     """The loaded library, or None (no compiler, failed build, or disabled); tried once.  Once
     loaded, and while the switch is not set, the library is returned at once (the encoder asks a
     few dozen times per window; the switch is still read every time)."""
     loaded = KERNEL.loaded
-    if loaded and (_SWITCH_KEY not in _ENVIRON if _SWITCH_KEY is not None else KERNEL.variable not in os.environ):
+    if loaded and KERNEL.variable not in os.environ:
         return loaded[0]
     return KERNEL.load()
