@@ -49,6 +49,7 @@ def _child_env(pycache: Path, env: dict | None) -> dict:
 
 
 REPEATS = 2  # every child is run this many times and its lowest CPU time kept (the machines are shared)
+SLICE_ROUNDS = 3  # slicing and re-timing the cylinder alternate this many times (their ratio is the figure)
 
 
 def _child(cmd: list[str], env: dict | None = None, repeats: int = REPEATS) -> dict:
@@ -153,7 +154,7 @@ def _stages(gcode: Path, out_dir: Path) -> dict:
     return {"file": gcode.name, "moves": json.loads(report.read_text())["moves"], **data}
 
 
-def _slice(work: Path, quick: bool) -> tuple[Path | None, dict]:
+def _slice(work: Path, quick: bool, repeats: int = REPEATS) -> tuple[Path | None, dict]:
     """The sliced cylinder's G-code and the slicer's figures, or (None, why not)."""
     if shutil.which("prusa-slicer") is None:
         return None, {"skipped": "prusa-slicer not found (apt-get install -y prusa-slicer)"}
@@ -163,8 +164,27 @@ def _slice(work: Path, quick: bool) -> tuple[Path | None, dict]:
     stl = _write_stl(work / "cylinder.stl", _facets_prism(_circle(shape["radius_mm"], 96), 0.0, shape["height_mm"]))
     gcode = work / "cylinder.gcode"
     res = _child(["prusa-slicer", "--export-gcode", "--center", "0,0", f"--bed-shape={BED}", *PRUSA_COMMON,
-                  *SLICER_OPTIONS, "-o", str(gcode), str(stl)])
+                  *SLICER_OPTIONS, "-o", str(gcode), str(stl)], repeats=repeats)
     return gcode, {**res, **shape}
+
+
+def _slice_and_retime(work: Path, quick: bool) -> tuple[Path | None, dict, dict | None]:
+    """The cylinder sliced and re-timed in turn, SLICE_ROUNDS times: the best CPU time of each.
+    Alternating them lets both see the same machine (PrusaSlicer's threads make its CPU time vary
+    with the load, 0.9-1.2 s here); the same G-code every round."""
+    gcode, sliced = _slice(work, quick, repeats=1)
+    if gcode is None:
+        return None, sliced, None
+    retimed = None
+    for n in range(SLICE_ROUNDS):
+        if n:
+            again = _slice(work, quick, repeats=1)[1]
+            if again["cpu_s"] < sliced["cpu_s"]:
+                sliced = again
+        r = _retime(gcode, work, 1, repeats=1)
+        if retimed is None or r["cpu_s"] < retimed["cpu_s"]:
+            retimed = r
+    return gcode, sliced, retimed
 
 
 def run(quick: bool = False) -> dict:
@@ -173,8 +193,7 @@ def run(quick: bool = False) -> dict:
         work = Path(tmp)
         # warm the on-disk caches (compiled dynamics, kernels, bytecode)
         _retime(DATA / "box-20mm.gcode", work, 1, repeats=1)
-        gcode, sliced = _slice(work, quick)
-        retimed = _retime(gcode, work, 1) if gcode is not None else None
+        gcode, sliced, retimed = _slice_and_retime(work, quick)
         # the same with toppra instead of the compiled TOPP-RA kernel (same output)
         with_toppra = _retime(gcode, work, 1, {"SPEEDOPT_TOPP_KERNEL": "0"}) if gcode is not None else None
         fixtures = [_retime(DATA / name, work, jobs) for name in (FIXTURES[:2] if quick else FIXTURES)
@@ -189,7 +208,8 @@ def run(quick: bool = False) -> dict:
               "issue 16: at most 3x; then no slower than slicing). With toppra in place of the compiled TOPP-RA "
               f"kernel (`SPEEDOPT_TOPP_KERNEL=0`) the re-timing takes {with_toppra['cpu_s']:.2f} CPU s "
               f"({with_toppra['cpu_s'] / sliced['cpu_s']:.1f}x the slicing). All are child processes measured by "
-              f"getrusage in the same run, each the best of {REPEATS} runs.\n\n")
+              f"getrusage in the same run: the slicing and the re-timing alternated {SLICE_ROUNDS} times, the best "
+              f"of each; the others each the best of {REPEATS} runs.\n\n")
     else:
         ratio = None
         md = f"Slicing comparison skipped: {sliced['skipped']}.\n\n"
