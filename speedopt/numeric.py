@@ -435,46 +435,86 @@ def pairs_source(fn: ca.Function, name: str) -> bytes | None:
     """C for ``fn`` (an SX Function) evaluated two states at a time: each instruction of CasADi's
     algorithm applied to a pair of doubles (GCC/Clang vector extensions: one SIMD operation for
     both, a library call per lane for sin, cos, ...), so each state gets exactly the operations
-    CasADi's code performs, in the same order, at about half the cost per state.  None where
-    ``fn`` is not an SX Function or has an instruction not written here.
+    CasADi's code performs, in the same order, at about half the cost per state.  On an x86
+    processor with AVX2 the same code runs four states at a time (chosen at the first call;
+    ``name_lanes(2)`` keeps two, any other value as many as the processor allows): every lane the
+    same operations, so the same results, at some 0.6-0.8x the cost of pairs.  None where ``fn`` is
+    not an SX Function or has an instruction not written here.
 
     ``int name(n, in, in_width, out, out_width)``: input j's rows in[j] (n, in_width[j]), output
     j's nonzeros out[j] (n, out_width[j]), C-contiguous."""
-    import casadi as ca
-
     if not fn.is_a("SXFunction"):
         return None
+    signature = "(int64_t n, const double *const *in, const int64_t *in_width, double *const *out, " \
+                "const int64_t *out_width)"
+    pairs = _lanes_body(fn, 2)
+    if pairs is None:
+        return None
+    lines = ["#include <math.h>", "#include <stdint.h>",
+             "typedef double vec2 __attribute__((vector_size(16)));",
+             f"static int {name}_2{signature} {{", *pairs,
+             "#if defined(__x86_64__) || defined(__i386__)",
+             "typedef double vec4 __attribute__((vector_size(32)));",
+             f"__attribute__((target(\"avx2\"))) static int {name}_4{signature} {{", *_lanes_body(fn, 4),
+             "#define HAS_LANES_4 1",
+             "#endif",
+             "static int lanes;  /* 2 or 4; 0: not chosen yet */",
+             f"int {name}_lanes(int want) {{  /* 2; else as many as the processor allows */",
+             "    int most = 2;",
+             "#ifdef HAS_LANES_4",
+             "    __builtin_cpu_init();",
+             "    if (__builtin_cpu_supports(\"avx2\"))",
+             "        most = 4;",
+             "#endif",
+             "    lanes = want == 2 ? 2 : most;",
+             "    return lanes;",
+             "}",
+             f"int {name}{signature} {{",
+             "    if (!lanes)",
+             f"        {name}_lanes(0);",
+             "#ifdef HAS_LANES_4",
+             "    if (lanes == 4)",
+             f"        return {name}_4(n, in, in_width, out, out_width);",
+             "#endif",
+             f"    return {name}_2(n, in, in_width, out, out_width);",
+             "}", ""]
+    return "\n".join(lines).encode()
+
+
+def _lanes_body(fn: ca.Function, lanes: int) -> list[str] | None:
+    """The body of :func:`pairs_source`'s function for ``lanes`` states per vector (type
+    ``vec{lanes}``): the last states of an uneven count repeat the last state (their lanes
+    compute it again and store the same values)."""
+    import casadi as ca
+
     operators = {getattr(ca, k): v for k, v in _PAIR_OPERATORS.items()}
     calls = {getattr(ca, k): v for k, v in _PAIR_CALLS.items()}
-    lines = ["#include <math.h>", "#include <stdint.h>",
-             "typedef double pair __attribute__((vector_size(16)));",
-             f"int {name}(int64_t n, const double *const *in, const int64_t *in_width, double *const *out,",
-             "           const int64_t *out_width) {"]
-    lines += [f"    pair {', '.join(f'w{k}' for k in range(x, min(x + 16, fn.sz_w())))};"
-              for x in range(0, fn.sz_w(), 16)]
-    lines += ["    for (int64_t i = 0; i < n; i += 2) {",
-              "        int64_t i1 = i + 1 < n ? i + 1 : i;  /* an odd last state pairs with itself */"]
+    vec = f"vec{lanes}"
+    rows = ["i", *(f"i{j}" for j in range(1, lanes))]
+    lines = [f"    {vec} {', '.join(f'w{k}' for k in range(x, min(x + 16, fn.sz_w())))};"
+             for x in range(0, fn.sz_w(), 16)]
+    lines += [f"    for (int64_t i = 0; i < n; i += {lanes}) {{"]
+    lines += [f"        int64_t i{j} = i + {j} < n ? i + {j} : n - 1;" for j in range(1, lanes)]
     for k in range(fn.n_instructions()):
         op, out, arg = fn.instruction_id(k), fn.instruction_output(k), fn.instruction_input(k)
         if op == ca.OP_INPUT:
             at = f"in[{arg[0]}][%s * in_width[{arg[0]}] + {arg[1]}]"
-            code = f"w{out[0]} = (pair){{{at % 'i'}, {at % 'i1'}}};"
+            code = f"w{out[0]} = ({vec}){{{', '.join(at % r for r in rows)}}};"
         elif op == ca.OP_OUTPUT:
             at = f"out[{out[0]}][%s * out_width[{out[0]}] + {out[1]}]"
-            code = f"{at % 'i'} = w{arg[0]}[0]; {at % 'i1'} = w{arg[0]}[1];"
+            code = " ".join(f"{at % r} = w{arg[0]}[{j}];" for j, r in enumerate(rows))
         elif op == ca.OP_CONST:
             c = _c_double(float(fn.instruction_constant(k)))
-            code = f"w{out[0]} = (pair){{{c}, {c}}};"
+            code = f"w{out[0]} = ({vec}){{{', '.join([c] * lanes)}}};"
         elif op in operators:
             code = f"w{out[0]} = " + operators[op].format(a=f"w{arg[0]}", b=f"w{arg[-1]}") + ";"
         elif op in calls:
             f = calls[op]
-            code = f"w{out[0]} = (pair){{{f}(w{arg[0]}[0]), {f}(w{arg[0]}[1])}};"
+            code = f"w{out[0]} = ({vec}){{{', '.join(f'{f}(w{arg[0]}[{j}])' for j in range(lanes))}}};"
         else:
             return None
         lines.append("        " + code)
-    lines += ["    }", "    return 0;", "}", ""]
-    return "\n".join(lines).encode()
+    return [*lines, "    }", "    return 0;", "}"]
 
 
 class _PairsCall(_DirectCall):
@@ -487,6 +527,15 @@ class _PairsCall(_DirectCall):
         self._entry = getattr(self._lib, name)
         self._entry.restype = ctypes.c_int
         self._entry.argtypes = [ctypes.c_int64, *[ctypes.c_void_p] * 4]
+        self._lanes = getattr(self._lib, f"{name}_lanes")
+        self._lanes.restype = ctypes.c_int
+        self._lanes.argtypes = [ctypes.c_int]
+
+    def lanes(self, want: int = 0) -> int:
+        """Evaluate 2 states per vector instruction from now on (``want`` 2), else as many as the
+        processor allows (4 with AVX2); returns the number used.  (For the tests: the results are
+        the same.)"""
+        return self._lanes(want)
 
     def _run(self, n: int) -> int:
         return self._entry(n, *self._pointers)

@@ -184,7 +184,7 @@ def test_array_pointer_passes_only_what_a_kernel_can_read():
 
 @pytest.mark.parametrize("n", [1, 2, 17, 300])
 def test_direct_calls_are_the_mapped_calls_bit_for_bit(machine, n, monkeypatch):
-    """A compiled Function evaluated on the arrays themselves, two states at a time
+    """A compiled Function evaluated on the arrays themselves, two or four states at a time
     (pairs_source's code) or state by state (CasADi's code through eval_rows.c), gives what
     Function.map over chunks gives, to the last bit and sign, in the same shapes: for matrix and
     structurally sparse outputs too, odd counts (the last state alone), and strided inputs."""
@@ -198,6 +198,7 @@ def test_direct_calls_are_the_mapped_calls_bit_for_bit(machine, n, monkeypatch):
     states = [p, wide[:, ::2], wide[:, 1::2] * 5.0]  # (strided views: copied once, as the map path reads them)
     names = ("newton_euler", "path_coefficients", "drive_states", "three_rates")
     dyn = Dynamics(machine, jit="always")
+    used = set()
     for name in names:
         fn = getattr(dyn, name)
         args = states if fn.n_in() == 3 else [p, *states[1:], states[1] * 0.5, states[2], -states[1], states[2] * 2]
@@ -211,11 +212,17 @@ def test_direct_calls_are_the_mapped_calls_bit_for_bit(machine, n, monkeypatch):
         assert isinstance(pairs._direct, _PairsCall) and isinstance(rows._direct, _RowsCall)
         assert mapped._direct is None  # (the three paths are compared)
         want = mapped(*args)
-        for got in (pairs(*args), rows(*args)):
+        runs = []
+        for lanes in (2, 4):  # (four states per vector where the processor has AVX2)
+            used.add(pairs._direct.lanes(lanes))
+            runs.append(pairs(*args))
+        pairs._direct.lanes(0)
+        for got in (*runs, rows(*args)):
             for g, w in zip(got, want, strict=True):
                 assert g.shape == w.shape and g.flags.c_contiguous
                 assert np.array_equal(g, w) and np.array_equal(np.signbit(g), np.signbit(w)), name
-        assert pairs.states == n
+        assert pairs.states == 2 * n
+    assert 2 in used
 
 
 def test_pairs_source_writes_only_what_it_knows():
