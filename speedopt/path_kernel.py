@@ -15,13 +15,13 @@ SI units throughout (m, rad).
 from __future__ import annotations
 
 import ctypes
-import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from .arrays import data_address
+from .numeric import CKernel
 
 SOURCE = Path(__file__).with_name("path_kernel.c")
 ORDERS = frozenset((0, 1, 2))  # the derivative orders the kernel evaluates (order 3 stays with numpy)
@@ -60,6 +60,7 @@ def _declare(lib: ctypes.CDLL) -> None:
 
 
 VARIABLE = "SPEEDOPT_PATH_KERNEL"
+KERNEL = CKernel(SOURCE, "path_kernel", VARIABLE, _declare, "numpy evaluates paths and poses")
 _checked: list = []  # [library or None] once built and its trigonometry compared with numpy's
 
 
@@ -84,19 +85,12 @@ def trig_exact(lib: ctypes.CDLL) -> bool:
 
 def load() -> ctypes.CDLL | None:
     """The kernel library when it is switched on, built and its trigonometry is numpy's; else None."""
-    if not _switched_on():
+    if not KERNEL.enabled():  # (read on every call: a test may switch it)
         return None
     if not _checked:
-        from .numeric import CKernel
-
-        lib = CKernel(SOURCE, "path_kernel", VARIABLE, _declare, "numpy evaluates paths and poses").load()
+        lib = KERNEL.load()
         _checked.append(lib if lib is not None and trig_exact(lib) else None)
     return _checked[0]
-
-
-def _switched_on() -> bool:
-    """SPEEDOPT_PATH_KERNEL, read on every call (a test may switch it)."""
-    return os.environ.get(VARIABLE, "1").strip().lower() not in ("0", "false", "no", "off", "never")
 
 
 def table_of(path, build: Callable) -> tuple[ctypes.CDLL, PathTable] | None:

@@ -36,33 +36,11 @@ from ..numeric import NUMPY_SUM, CKernel, array_pointer
 SOURCE = Path(__file__).with_name("kernel.c")
 
 
-def pointer(dtype) -> type:
-    """:func:`speedopt.numeric.array_pointer` at about half its cost per argument (the encoder
-    passes some 150 arrays per release): a writable C-contiguous array of ``dtype`` goes as a
-    reference to its buffer (the buffer protocol checks contiguity), anything else through
-    ``array_pointer``'s checks (read-only and empty arrays are passed, the rest refused)."""
-    want, checked = np.dtype(dtype), array_pointer(dtype)
-    from_buffer, byref, ndarray = ctypes.c_char.from_buffer, ctypes.byref, np.ndarray
-
-    class Pointer:
-        @staticmethod
-        def from_param(a: np.ndarray):
-            if a.__class__ is ndarray and a.dtype is want:
-                try:
-                    return byref(from_buffer(a))
-                except (TypeError, ValueError):
-                    pass
-            return checked.from_param(a)
-
-    Pointer.__name__ = f"Pointer_{want}"
-    return Pointer
-
-
 def _declare(lib: ctypes.CDLL) -> None:
-    dp, bp = pointer(np.float64), pointer(np.uint8)
+    dp, bp = array_pointer(np.float64), array_pointer(np.uint8)
     lib.line_caps.restype = None
     lib.line_caps.argtypes = [ctypes.c_long, *[dp] * 4, *[ctypes.c_double] * 9, dp, bp]
-    ip = pointer(np.intp)
+    ip = array_pointer(np.intp)
     lib.line_caps_two.restype = ctypes.c_long
     lib.line_caps_two.argtypes = [ctypes.c_long, ctypes.c_long, ip, *[dp] * 5, *[ctypes.c_double] * 9, dp, dp]
     lib.line_holds.restype = ctypes.c_long
@@ -100,7 +78,7 @@ def _declare(lib: ctypes.CDLL) -> None:
                                 ctypes.c_double, ctypes.c_double, ctypes.c_long, ctypes.c_long, dp, ip, bp, dp, dp, ip,
                                 bp, ip, dp, dp, ip]
     lib.inside_arcs.restype = None
-    lib.inside_arcs.argtypes = [ctypes.c_long, dp, ctypes.c_double, ctypes.c_long, dp, dp, pointer(np.int8), dp,
+    lib.inside_arcs.argtypes = [ctypes.c_long, dp, ctypes.c_double, ctypes.c_long, dp, dp, array_pointer(np.int8), dp,
                                 dp, ip, ip, ip, ctypes.c_long, bp]
     lib.klipper_profile.restype = ctypes.c_int
     lib.klipper_profile.argtypes = [ctypes.c_long, dp, dp, dp, bp, ctypes.c_long, ctypes.c_double, ctypes.c_int,
