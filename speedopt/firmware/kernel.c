@@ -24,6 +24,7 @@
 
 #include <math.h>
 #include <stdlib.h>
+#include <string.h>
 
 static void bound_roots(double a, double beta, double mc, double aa, double q1, double q0, double bound,
                         double *up, double *down)
@@ -605,14 +606,23 @@ long cut_pieces(long n, long moves, const long *first_line, const double *p0, co
    that order; whether each holds (line_holds on the loads: row i is line slot[i] of a table of
    n_lines lines, line l's inner points from 2 n_lines + first[l], per[l] of them), marked in
    line_bad.  Returns 0, or -2 where the caps alone do not decide a check. */
+/* A check's inputs (low, high and x speed and acceleration of one row and side) and its verdict, kept
+   from the round before: a check made again on the same bits has the same verdict (line_holds is a
+   function of them and of the row's points, which do not change within a release). */
+struct check_memo {
+    double low, high, x;
+    unsigned char known, good;
+};
+
 static long check_lines(long n, long base, const long *kind, long end_kind, const double *accel,
                         const double *accel_two, const double *s2, const double *c2, const double *e2,
                         long n_lines, const double *table, const long *first, const long *per, const double *length,
                         const long *slot, const double *lims, long *rows, long *points, long *point_line,
-                        double *spec, unsigned char *good, unsigned char *line_bad)
+                        double *spec, unsigned char *good, unsigned char *line_bad, struct check_memo *memo)
 {
     long nj = 0;
     double *low = spec, *high = spec + 2 * n, *sign = spec + 4 * n, *x = spec + 6 * n, *len = spec + 8 * n;
+    long *memo_of = rows + 2 * n; /* (each fresh check's memo entry) */
     for (int side = 0; side < 2; side++)
         for (long i = base; i < n; i++) {
             if (kind[i] == end_kind || !(accel[i] > accel_two[i]))
@@ -622,6 +632,7 @@ static long check_lines(long n, long base, const long *kind, long end_kind, cons
             rows[nj] = i;
             low[nj] = sqrt(side == 0 ? s2[i] : e2[i]) * 1e-3;
             sign[nj] = side == 0 ? 1.0 : -1.0;
+            memo_of[nj] = 2 * i + side;
             nj++;
         }
     for (long i = 0; i < n; i++)
@@ -632,29 +643,57 @@ static long check_lines(long n, long base, const long *kind, long end_kind, cons
     for (long k = 0; k < nj; k++)
         if (slot[rows[k]] < 0)
             return -2; /* (not a row the caller expected to be checked) */
+    /* The checks made before on the same bits take their verdicts; the others are compacted to
+       the front, in order, for line_holds. */
+    long fresh = 0;
     for (long k = 0; k < nj; k++) {
+        long i = rows[k];
+        double hk = sqrt(c2[i]) * 1e-3, xk = accel[i] * 1e-3, lk = low[k];
+        struct check_memo *m = memo + memo_of[k];
+        if (m->known && memcmp(&m->low, &lk, sizeof lk) == 0 && memcmp(&m->high, &hk, sizeof hk) == 0
+                && memcmp(&m->x, &xk, sizeof xk) == 0) {
+            if (!m->good)
+                line_bad[i] = 1;
+            continue;
+        }
+        rows[fresh] = i;
+        memo_of[fresh] = memo_of[k];
+        low[fresh] = lk;
+        sign[fresh] = sign[k];
+        high[fresh] = hk;
+        x[fresh] = xk;
+        fresh++;
+    }
+    if (!fresh)
+        return 0;
+    for (long k = 0; k < fresh; k++) {
         long l = slot[rows[k]];
-        high[k] = sqrt(c2[rows[k]]) * 1e-3;
-        x[k] = accel[rows[k]] * 1e-3;
         len[k] = length[l];
         points[p] = l;
         point_line[p++] = k;
         points[p] = n_lines + l;
         point_line[p++] = k;
     }
-    for (long k = 0; k < nj; k++) {
+    for (long k = 0; k < fresh; k++) {
         long l = slot[rows[k]];
         for (long q = 0; q < per[l]; q++) {
             points[p] = 2 * n_lines + first[l] + q;
             point_line[p++] = k;
         }
     }
-    if (line_holds(nj, p, points, point_line, table, low, high, sign, x, len, lims[0], lims[1], lims[2], lims[3],
+    if (line_holds(fresh, p, points, point_line, table, low, high, sign, x, len, lims[0], lims[1], lims[2], lims[3],
                    lims[4], lims[5], lims[6], lims[7], lims[8], good) != 0)
         return -2;
-    for (long k = 0; k < nj; k++)
+    for (long k = 0; k < fresh; k++) {
+        struct check_memo *m = memo + memo_of[k];
+        m->low = low[k];
+        m->high = high[k];
+        m->x = x[k];
+        m->known = 1;
+        m->good = good[k];
         if (!good[k])
             line_bad[rows[k]] = 1;
+    }
     return 0;
 }
 
@@ -678,15 +717,17 @@ long release_rounds(long n, const double *xyz0, const double *e0, const double *
                     double *c2, double *e2)
 {
     double *work = malloc(sizeof(double) * 20 * (n + 1));
-    long *rows = malloc(sizeof(long) * 2 * n), *npts = NULL, *pl = NULL;
+    long *rows = malloc(sizeof(long) * (4 * n + 1)), *npts = NULL, *pl = NULL;
     unsigned char *flags = malloc(3 * (n + 1));
+    struct check_memo *memo = calloc(2 * n + 1, sizeof(struct check_memo));
     long most = 0;
     for (long i = base; i < n; i++)
         if (slot[i] >= 0 && 2 * (2 + per[slot[i]]) > 0)
             most += 2 * (2 + per[slot[i]]);
     npts = malloc(sizeof(long) * (most + 1));
     pl = malloc(sizeof(long) * (most + 1));
-    if (!work || !rows || !flags || !npts || !pl) {
+    if (!work || !rows || !flags || !npts || !pl || !memo) {
+        free(memo);
         free(work);
         free(rows);
         free(flags);
@@ -753,7 +794,7 @@ long release_rounds(long n, const double *xyz0, const double *e0, const double *
             }
         }
         if (check_lines(n, base, kind, end_kind, accel, accel_two, s2, c2, e2, n_lines, table, first, per, length,
-                        slot, lims, rows, npts, pl, spec, good, line_bad) != 0) {
+                        slot, lims, rows, npts, pl, spec, good, line_bad, memo) != 0) {
             status = -2;
             break;
         }
@@ -771,6 +812,7 @@ long release_rounds(long n, const double *xyz0, const double *e0, const double *
         if (!any)
             break;
     }
+    free(memo);
     free(work);
     free(rows);
     free(flags);
