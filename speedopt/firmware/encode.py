@@ -863,6 +863,7 @@ def _gathered(parts: list, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
     return {k: np.concatenate([table[k][x:y] for table, x, y in runs]) for k in keys}
 
 
+_ROW_KEYS = ("xyz", "a_deg", "frac", "feed", "accel", "accel_two", "kind", "sign", "tip", "whole_line")
 _LINE_COLUMNS = ("s0", "s1", "p0", "p1", "d0", "d1", "peak", "low", "v0", "v1")
 _NO_LINES = {k: np.zeros((0, 4)) if k in ("p0", "p1") else np.zeros(0) for k in _LINE_COLUMNS}
 
@@ -1346,10 +1347,52 @@ class ChainEncoder:
                         "accel": np.zeros(0), "accel_two": np.zeros(0), "kind": np.zeros(0, int),
                         "sign": np.zeros(0), "tip": np.zeros((0, 4)), "whole_line": np.zeros(0, int)}, 0, 0)
 
-    def _rows(self, moves: list[_MoveLines]) -> tuple[dict[str, np.ndarray], int]:
+    def _rows(self, moves: list[_MoveLines], kernel: bool = True) -> tuple[dict[str, np.ndarray], int]:
         """The pieces of ``moves`` as rows of Klipper's move queue, after the last written piece
         (row 0 when there is one, ``base`` 1), with the lines that round to no motion left out
-        (the writer skips them): positions (mm), E (mm), restarts, tip points (machine frame)."""
+        (the writer skips them): positions (mm), E (mm), restarts, tip points (machine frame).
+        By the compiled loop where there is one and ``kernel`` (the same floats), else in numpy."""
+        lib = load_kernel() if kernel else None
+        if lib is None:
+            return self._rows_numpy(moves)
+        parts, counts, e_deltas, opens = [], [], [], []  # (per move, in one pass)
+        if self.carry is not None:
+            parts.append(self.carry[0])
+        for i, m in enumerate(moves):
+            pieces = m.pieces
+            parts.append(pieces)
+            k = pieces.y - pieces.x
+            counts.append(k)
+            e_deltas.append(m.e_delta)
+            if m.restart and k:
+                opens.append(i)
+        rows = _gathered(parts, _ROW_KEYS)
+        base = 1 if self.carry is not None else 0
+        self._counts = counts  # (each move's pieces, for release)
+        total = len(rows["frac"])
+        floats, flags = np.empty(9 * total), np.empty(2 * total, np.uint8)
+        e_start, e_end = floats[:total], floats[total:2 * total]
+        tip_start, xyz_start = floats[2 * total:6 * total].reshape(total, 4), floats[6 * total:].reshape(total, 3)
+        if opens:
+            open_tip = np.array([moves[i].source[0]["p0"][moves[i].source[1]] for i in opens], dtype=float)
+        else:
+            open_tip = np.zeros((1, 4))
+        if base:
+            c = self.carry[0]
+            carry = np.array([float(c["e_end"][0]), float(c["e_start"][0]), *c["tip_start"][0].tolist()])
+        else:
+            carry = np.zeros(6)
+        lib.release_rows(total, base, len(moves), np.array(counts, dtype=np.intp), np.array(e_deltas, dtype=float),
+                         len(opens), np.array(opens or [0], dtype=np.intp), open_tip,
+                         np.ascontiguousarray(rows["frac"], dtype=float), np.ascontiguousarray(rows["tip"], dtype=float),
+                         np.ascontiguousarray(rows["xyz"], dtype=float), carry, float(self.e_written),
+                         self.gcode_offset, e_start, e_end, tip_start, xyz_start, flags[:total], flags[total:])
+        rows.update(tip_start=tip_start, xyz_start=xyz_start, e_start=e_start, e_end=e_end,
+                    restart=flags[:total].view(bool), moving=flags[total:].view(bool))
+        return rows, base
+
+    def _rows_numpy(self, moves: list[_MoveLines]) -> tuple[dict[str, np.ndarray], int]:
+        """:meth:`_rows` in numpy (the reference)."""
         parts, counts, e_deltas, restarts = [], [], [], []  # (per move, in one pass)
         if self.carry is not None:
             parts.append(self.carry[0])
@@ -1359,8 +1402,7 @@ class ChainEncoder:
             counts.append(pieces.y - pieces.x)
             e_deltas.append(m.e_delta)
             restarts.append(m.restart)
-        keys = ("xyz", "a_deg", "frac", "feed", "accel", "accel_two", "kind", "sign", "tip", "whole_line")
-        rows = _gathered(parts, keys)
+        rows = _gathered(parts, _ROW_KEYS)
         base = 1 if self.carry is not None else 0
         self._counts = counts  # (each move's pieces, for release)
         count = np.array(counts, dtype=int)

@@ -1349,3 +1349,66 @@ long group_lines(long n, const double *ab, const unsigned char *flags, const dou
                            lines_f + 8 * cap2, bounds, written);
     return odd ? -2 - pieces : pieces;
 }
+
+/* speedopt.firmware.encode.ChainEncoder._rows after the pieces are gathered: the total rows (base
+   carried ones first, then the pieces of `moves` moves, count[i] of move i, whose E is e_delta[i]),
+   their fractions of E (frac), end points (tip, n x 4, machine frame) and written ends (xyz mm,
+   n x 3); carry (with base): the carried row's E at its end and start and its start point (6
+   values); opens: the moves that start a chain (they have pieces), with their first points
+   (open_tip, x 4).  Out: each row's E at its start and end, start point (x 4) and as written (xyz
+   mm, x 3), restarts and whether it moves as written (a restart on a row that does not moves on
+   to the next that does): the same operations in the same order as numpy's. */
+void release_rows(long total, long base, long moves, const long *count, const double *e_delta, long opens,
+                  const long *open_move, const double *open_tip, const double *frac, const double *tip,
+                  const double *xyz, const double *carry, double e_written, const double *offset, double *e_start,
+                  double *e_end, double *tip_start, double *xyz_start, unsigned char *restart,
+                  unsigned char *moving)
+{
+    double e0 = e_written;
+    long r = base;
+    if (base)
+        e_end[0] = carry[0];
+    for (long i = 0; i < moves; i++) {
+        for (long k = 0; k < count[i]; k++, r++)
+            e_end[r] = e0 + frac[r] * e_delta[i];
+        e0 = e0 + e_delta[i];
+    }
+    for (long j = 0; j < total; j++) {
+        const double *from = j ? tip + 4 * (j - 1) : (base ? carry + 2 : tip);
+        for (int c = 0; c < 4; c++)
+            tip_start[4 * j + c] = from[c];
+        e_start[j] = j ? e_end[j - 1] : (base ? carry[1] : e_written);
+        restart[j] = 0;
+    }
+    if (opens) {
+        long o = 0, row = base;
+        for (long i = 0; i < moves && o < opens; i++) {
+            if (open_move[o] == i) {
+                for (int c = 0; c < 4; c++)
+                    tip_start[4 * row + c] = open_tip[4 * o + c];
+                restart[row] = 1;
+                o++;
+            }
+            row += count[i];
+        }
+    }
+    for (long j = 0; j < total; j++) {
+        int moves_here = j < base;
+        for (int c = 0; c < 3; c++) {
+            double w = round3((tip_start[4 * j + c] - offset[c]) * 1e3);
+            xyz_start[3 * j + c] = w;
+            if (w != xyz[3 * j + c])
+                moves_here = 1;
+        }
+        moving[j] = (unsigned char)moves_here;
+    }
+    for (long j = 0; j < total; j++) {
+        if (!restart[j] || moving[j])
+            continue;
+        for (long q = j + 1; q < total; q++)
+            if (moving[q]) {
+                restart[q] = 1;
+                break;
+            }
+    }
+}

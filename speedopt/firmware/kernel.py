@@ -15,7 +15,8 @@ encoder's rows, :meth:`~speedopt.firmware.encode.ChainEncoder._junctions`),
 :meth:`~speedopt.firmware.encode.ChainEncoder._rounds`), ``group_lines`` (the written
 lines of a group of moves: their points, band splits, speeds and lengths,
 :meth:`~speedopt.firmware.encode.ChainEncoder._group`), ``inside_arcs`` (which points lie on
-blends, :func:`~speedopt.firmware.encode.inside_arcs`):
+blends, :func:`~speedopt.firmware.encode.inside_arcs`), ``release_rows`` (the E, start points,
+restarts and motion of a release's rows, :meth:`~speedopt.firmware.encode.ChainEncoder._rows`):
 the loop forms of numpy and Python code that stays the reference and the fallback, with the same
 operations in the same order (built without fast-math and without fused multiply-adds).  The
 source is compiled once with the system C compiler and cached on disk like the TOPP-RA kernel
@@ -80,6 +81,9 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.inside_arcs.restype = None
     lib.inside_arcs.argtypes = [ctypes.c_long, dp, ctypes.c_double, ctypes.c_long, dp, dp, array_pointer(np.int8), dp,
                                 dp, ip, ip, ip, ctypes.c_long, bp]
+    lib.release_rows.restype = None
+    lib.release_rows.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_long, ip, dp, ctypes.c_long, ip, dp, dp, dp,
+                                 dp, dp, ctypes.c_double, dp, dp, dp, dp, dp, bp, bp]
     lib.klipper_profile.restype = ctypes.c_int
     lib.klipper_profile.argtypes = [ctypes.c_long, dp, dp, dp, bp, ctypes.c_long, ctypes.c_double, ctypes.c_int,
                                     ctypes.c_int, dp, dp, dp]

@@ -116,8 +116,9 @@ def test_compiled_junction_table_is_the_planners():
 
 def test_compiled_bands_pieces_and_rounds_are_the_numpy_ones(monkeypatch):
     """The collinear cuts of long lines, the pieces of cut lines (end pieces, middle pieces, E
-    fractions, written points, F and accelerations) and a release's rounds (levels, Klipper's
-    plans, the checks and what they mend) by the compiled loops and by numpy, on every cut and
+    fractions, written points, F and accelerations), a release's rows (E, start points, restarts,
+    motion) and its rounds (levels, Klipper's plans, the checks and what they mend) by the
+    compiled loops and by numpy, on every cut and
     release of the box fixture's first layers and of a square with sharp corners: the same bytes."""
     from speedopt.firmware import encode
     from speedopt.retime import RetimeOptions, retime_gcode
@@ -153,7 +154,21 @@ def test_compiled_bands_pieces_and_rounds_are_the_numpy_ones(monkeypatch):
         compared_bands.append(len(got[0]) > len(args[2]))
         return got
 
-    compared_rounds, compared_bands = [], []
+    rows_of = encode.ChainEncoder._rows
+
+    def both_rows(self, moves, kernel=True):
+        ref, ref_base = self._rows_numpy(moves)
+        counts, self._counts = self._counts, None
+        got, base = rows_of(self, moves)
+        assert base == ref_base and self._counts == counts and set(got) == set(ref)
+        for key, want in ref.items():
+            have = got[key]
+            assert have.dtype == want.dtype and have.shape == want.shape and have.tobytes() == want.tobytes(), key
+        compared_rows.append(int(got["restart"].sum()))
+        return got, base
+
+    compared_rounds, compared_bands, compared_rows = [], [], []
+    monkeypatch.setattr(encode.ChainEncoder, "_rows", both_rows)
     monkeypatch.setattr(encode.ChainEncoder, "_group", encode.ChainEncoder._group_numpy)  # (band_split's user)
     monkeypatch.setattr(encode, "band_split", both_bands)
     monkeypatch.setattr(encode.ChainEncoder, "_pieces", both)
@@ -165,6 +180,7 @@ def test_compiled_bands_pieces_and_rounds_are_the_numpy_ones(monkeypatch):
         retime_gcode(source, options=RetimeOptions(firmware="klipper", jobs=1))
     assert len(compared) > 10 and sum(compared) > 2000
     assert len(compared_rounds) > 10 and sum(compared_bands) > 5
+    assert len(compared_rows) > 10 and sum(compared_rows) > 10  # (chain starts among them)
 
 
 def test_compiled_line_speeds_are_numpys():
