@@ -1384,8 +1384,8 @@ class ChainEncoder:
             carry = np.zeros(6)
         lib.release_rows(total, base, len(moves), np.array(counts, dtype=np.intp), np.array(e_deltas, dtype=float),
                          len(opens), np.array(opens or [0], dtype=np.intp), open_tip,
-                         np.ascontiguousarray(rows["frac"], dtype=float), np.ascontiguousarray(rows["tip"], dtype=float),
-                         np.ascontiguousarray(rows["xyz"], dtype=float), carry, float(self.e_written),
+                         *(np.ascontiguousarray(rows[k], dtype=float) for k in ("frac", "tip", "xyz")), carry,
+                         float(self.e_written),
                          self.gcode_offset, e_start, e_end, tip_start, xyz_start, flags[:total], flags[total:])
         rows.update(tip_start=tip_start, xyz_start=xyz_start, e_start=e_start, e_end=e_end,
                     restart=flags[:total].view(bool), moving=flags[total:].view(bool))
