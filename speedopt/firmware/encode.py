@@ -1062,14 +1062,13 @@ class ChainEncoder:
             peak, low, v0, v1 = line_speeds(S, V, s0, s1)
         table = {"s0": s0, "s1": s1, "p0": p0, "p1": p1, "d0": d0, "d1": d1, "peak": peak, "low": low, "v0": v0,
                  "v1": v1}
-        bounds, written, restart = bounds.tolist(), written.tolist(), restart.tolist()
-        for i, g in enumerate(group):
-            x, y = bounds[i], bounds[i + 1]
+        bounds = bounds.tolist()
+        append = self.pending.append
+        for g, x, y, w, rs in zip(group, bounds, bounds[1:], written.tolist(), restart.tolist(), strict=False):
             if x == y:
-                self.pending.append(self._no_lines(g, restart[i]))
-                continue
-            top = g[8] * written[i] / g[9] if g[9] > 0 else g[8]
-            self.pending.append(_MoveLines(g[0], g[4], g[3], restart[i], (table, x, y), written[i], top))
+                append(self._no_lines(g, rs))
+            else:
+                append(_MoveLines(g[0], g[4], g[3], rs, (table, x, y), w, g[8] * w / g[9] if g[9] > 0 else g[8]))
         self.last_s, self.last_p, self.last_turn = last_s, last_p, last_turn
 
     @staticmethod
@@ -1216,18 +1215,17 @@ class ChainEncoder:
 
     def _cut(self, moves: list[_MoveLines]) -> None:
         """Cut the lines of ``moves`` into pieces (see the class docstring), caps for all at once."""
-        lines_of, tops, runs = [], [], []  # (the moves' lines: runs of rows of their groups' tables)
-        for m in moves:
-            table, x, y = m.source
-            lines_of.append(y - x)
-            tops.append(m.top)
+        sources = [m.source for m in moves]
+        lines_of = [y - x for _, x, y in sources]
+        runs = []  # (the moves' lines: runs of rows of their groups' tables)
+        for table, x, y in sources:
             if runs and runs[-1][0] is table and runs[-1][2] == x:
                 runs[-1][2] = y
             else:
                 runs.append([table, x, y])
         cat = _gathered([_Pieces(*run) for run in runs], _LINE_COLUMNS)
         p0, p1 = cat["p0"], cat["p1"]
-        top = np.repeat(tops, lines_of)
+        top = np.array([m.top for m in moves]).repeat(lines_of)
         # F of a line is at most its move's cap (a line can reach into the next move's interval).
         d0, d1, peak = cat["d0"], cat["d1"], np.minimum(cat["peak"], top)
         v0, v1 = np.minimum(cat["v0"], top), np.minimum(cat["v1"], top)
@@ -1240,8 +1238,8 @@ class ChainEncoder:
         loads = _LineLoads(self.machine, self.limits, p0, p1)  # the path coefficients once for both caps
         cap, one_way = loads.caps_two(peak, low, sign)
         table, bounds = self._pieces(moves, lines_of, cat, p0, p1, d0, d1, v0, v1, peak, cap, one_way, sign)
-        for i, m in enumerate(moves):
-            m.pieces = _Pieces(table, bounds[i], bounds[i + 1])
+        for m, x, y in zip(moves, bounds, bounds[1:], strict=False):  # (bounds: one more)
+            m.pieces = _Pieces(table, x, y)
             m.loads = loads
 
     def _pieces(self, moves: list[_MoveLines], lines_of: list[int], cat: dict[str, np.ndarray], p0, p1, d0, d1,
@@ -1355,18 +1353,11 @@ class ChainEncoder:
         lib = load_kernel() if kernel else None
         if lib is None:
             return self._rows_numpy(moves)
-        parts, counts, e_deltas, opens = [], [], [], []  # (per move, in one pass)
-        if self.carry is not None:
-            parts.append(self.carry[0])
-        for i, m in enumerate(moves):
-            pieces = m.pieces
-            parts.append(pieces)
-            k = pieces.y - pieces.x
-            counts.append(k)
-            e_deltas.append(m.e_delta)
-            if m.restart and k:
-                opens.append(i)
-        rows = _gathered(parts, _ROW_KEYS)
+        parts = [m.pieces for m in moves]
+        counts = [p.y - p.x for p in parts]
+        e_deltas = [m.e_delta for m in moves]
+        opens = [i for i, m in enumerate(moves) if m.restart and counts[i]]
+        rows = _gathered([self.carry[0], *parts] if self.carry is not None else parts, _ROW_KEYS)
         base = 1 if self.carry is not None else 0
         self._counts = counts  # (each move's pieces, for release)
         total = len(rows["frac"])
@@ -1537,18 +1528,13 @@ class ChainEncoder:
         pieces' ``rows`` after ``base`` carried ones, see :meth:`_rows`), and each row's place
         among them: a piece that is a whole line reuses the loads its line was cut with, the
         others are evaluated here."""
-        seen: dict[int, int] = {}  # id of a cut batch's loads -> its number in ``sources``
-        sources: list[_LineLoads] = []
-        source = []  # per pending move: its loads' number, -1 for none
-        for m in self.pending:
-            if m.loads is None:
-                source.append(-1)
-                continue
-            if id(m.loads) not in seen:
-                seen[id(m.loads)] = len(sources)
-                sources.append(m.loads)
-            source.append(seen[id(m.loads)])
-        source = np.array(source, dtype=int)
+        of_move = [m.loads for m in self.pending]
+        ids = list(map(id, of_move))
+        by_id = {i: x for i, x in zip(ids, of_move, strict=True) if x is not None}  # (in order of first use)
+        sources: list[_LineLoads] = list(by_id.values())
+        seen = dict(zip(by_id, range(len(sources))))  # id of a cut batch's loads -> its number in ``sources``
+        seen[id(None)] = -1
+        source = np.array(list(map(seen.__getitem__, ids)), dtype=int)  # per pending move (-1: none)
         batch = np.concatenate([np.full(base, -1), source.repeat(self._counts)])
         line = rows["whole_line"]  # (-1 on the carried row)
         line = np.where(batch < 0, -1, line)  # (a move without loads has no lines of its own)
@@ -1680,15 +1666,19 @@ class ChainEncoder:
         one-way cap does not hold for what Klipper does there gets its two-sided cap, and the
         plan is made again, until no row breaks the encoding."""
         self._geometry()
-        total = sum(m.length for m in self.pending)
-        if not self.pending or (not final and total < 2 * TAIL):
+        pending = self.pending
+        total = sum([m.length for m in pending])
+        if not pending or (not final and total < 2 * TAIL):
             return {}
-        new = [m for m in self.pending if m.pieces is None and m.count]
+        new, none = [], None
+        for m in pending:
+            if m.pieces is None:
+                if m.source[2] > m.source[1]:
+                    new.append(m)
+                else:  # (one table for every move without lines: nothing writes to it)
+                    m.pieces = none = none or self._no_pieces()
         if new:
             self._cut(new)
-        for m in self.pending:
-            if m.pieces is None:
-                m.pieces = self._no_pieces()
         count, tail = len(self.pending), 0.0
         while not final and count > 0 and tail < TAIL:
             count -= 1
@@ -1715,11 +1705,12 @@ class ChainEncoder:
         xyz = rows["xyz"]
         points = list(zip(rows["frac"].tolist(), xyz[:, 0].tolist(), xyz[:, 1].tolist(), xyz[:, 2].tolist(),
                           rows["a_deg"].tolist(), full_feed.tolist(), full_accel.tolist()))
-        j = base
+        j, e_written = base, self.e_written
         for m, k in zip(self.pending[:count], self._counts, strict=False):
             out[m.line] = PolylineEntry(tuple(points[j:j + k]), m.duration)
             j += k
-            self.e_written += m.e_delta
+            e_written += m.e_delta
+        self.e_written = e_written
         written = idx[(idx >= base) & (idx < j)]
         if len(written):  # the last written line that moves carries the plans on
             last = int(written[-1])
