@@ -26,8 +26,29 @@
 #include <stdlib.h>
 #include <string.h>
 
-static void bound_roots(double a, double beta, double mc, double aa, double q1, double q0, double bound,
-                        double *up, double *down)
+/* Whether a nonzero bound x would lower none of the `count` caps (up: speeding up, down: slowing
+   down) of its sign: then it need not be tested. */
+static inline int lowers_none(double x, const double *up, const double *down, int count)
+{
+    for (int q = 0; q < count; q++)
+        if ((x > 0 && x < up[q]) || (x < 0 && -x < down[q]))
+            return 0;
+    return 1;
+}
+
+/* A bound x found at the limit: folded into each of the `count` caps of its sign. */
+static inline void fold_bound(double x, double *up, double *down, int count)
+{
+    for (int q = 0; q < count; q++) {
+        if (x > 0 && x < up[q])
+            up[q] = x;
+        if (x < 0 && -x < down[q])
+            down[q] = -x;
+    }
+}
+
+static inline void bound_roots(double a, double beta, double mc, double aa, double q1, double q0, double bound,
+                               double *up, double *down, int count)
 {
     double mm = mc * mc, quad = a * a - mm * aa;
     for (int side = 0; side < 2; side++) {
@@ -42,16 +63,12 @@ static void bound_roots(double a, double beta, double mc, double aa, double q1, 
             double x = xs[r];
             if (!isfinite(x) || x == 0.0)
                 continue;
-            if ((x > 0 && !(x < *up)) || (x < 0 && !(-x < *down)))
-                continue; /* it would not lower the cap of its sign: no need to test it */
+            if (lowers_none(x, up, down, count))
+                continue; /* it would not lower a cap of its sign: no need to test it */
             double n2 = (aa * x + 2.0 * q1) * x + q0;
             double f = a * x + beta + mc * sqrt(n2 > 0.0 ? n2 : 0.0);
-            if (fabs(f) >= bound * (1.0 - 1e-6)) {
-                if (x > 0 && x < *up)
-                    *up = x;
-                if (x < 0 && -x < *down)
-                    *down = -x;
-            }
+            if (fabs(f) >= bound * (1.0 - 1e-6))
+                fold_bound(x, up, down, count);
         }
     }
 }
@@ -63,10 +80,11 @@ struct cap_limits {
 
 /* One speed sd of drive e of a point (t: its 44 table values): what the limits allow of the
    acceleration along the line, folded into up and down (the caps for speeding up and slowing
-   down), and *brk set where cruising at sd already breaks a limit; off_rest: just off rest
-   (friction full in the direction of motion where sd is 0). */
-static inline void speed_caps(const double *t, int e, double sd, int off_rest, const struct cap_limits *lim,
-                              double *up, double *down, int *brk)
+   down; `count` pairs of them, each the lowest of its own bounds: a speed that two speed ranges
+   check is evaluated once for both), and *brk set where cruising at sd already breaks a limit;
+   off_rest: just off rest (friction full in the direction of motion where sd is 0). */
+static inline void speed_caps_n(const double *t, int e, double sd, int off_rest, const struct cap_limits *lim,
+                                double *up, double *down, int count, int *brk)
 {
     const double *a = t, *b = t + 4, *c = t + 8, *k = t + 12, *k2 = t + 16, *aa = t + 20, *ab = t + 24,
                  *ac = t + 28, *bb = t + 32, *bc = t + 36, *cc = t + 40;
@@ -87,7 +105,7 @@ static inline void speed_caps(const double *t, int e, double sd, int off_rest, c
         double q0 = (bb[e] * sd2 + 2.0 * bc[e]) * sd2 + cc[e];
         if (fabs(beta + mc * sqrt(q0)) > bound)
             *brk = 1;
-        bound_roots(a[e], beta, mc, aa[e], q1, q0, bound, up, down);
+        bound_roots(a[e], beta, mc, aa[e], q1, q0, bound, up, down, count);
     }
     if (lim->accel >= 0) {
         double k2sd2 = k2[e] * sd2;
@@ -96,12 +114,20 @@ static inline void speed_caps(const double *t, int e, double sd, int off_rest, c
         if (k[e] != 0) {
             double hi = (lim->accel - k2sd2) / k[e], lo = (-lim->accel - k2sd2) / k[e];
             double top = k[e] > 0 ? hi : lo, bottom = k[e] > 0 ? lo : hi;
-            if (top < *up)
-                *up = top;
-            if (-bottom < *down)
-                *down = -bottom;
+            for (int q = 0; q < count; q++) {
+                if (top < up[q])
+                    up[q] = top;
+                if (-bottom < down[q])
+                    down[q] = -bottom;
+            }
         }
     }
+}
+
+static inline void speed_caps(const double *t, int e, double sd, int off_rest, const struct cap_limits *lim,
+                              double *up, double *down, int *brk)
+{
+    speed_caps_n(t, e, sd, off_rest, lim, up, down, 1, brk);
 }
 
 /* Where drive e's speed terms b sd^2 + viscous k sd peak (0 where b is 0). */
@@ -127,6 +153,42 @@ static inline void range_caps(const double *t, double low, double high, int skip
             speed_caps(t, e, inner, 0, lim, up, down, brk);
         if (low == 0.0)
             speed_caps(t, e, low, 1, lim, up, down, brk);
+    }
+}
+
+/* range_caps (without the high speed) from rest to high into the caps ups[0], downs[0] and from low
+   to high into ups[1], downs[1], each speed that both check evaluated once for both: the same caps
+   (each is the lowest of its own bounds, whatever else is folded beside it). */
+static inline void two_range_caps(const double *t, double low, double high, const struct cap_limits *lim,
+                                  double *ups, double *downs, int *brk)
+{
+    int same = low == 0.0 && !signbit(low); /* (the same speeds, bit for bit) */
+    for (int e = 0; e < 4; e++) {
+        double turn = speed_turn(t, e, lim->viscous);
+        double inner_r = turn < 0.0 ? 0.0 : (turn > high ? high : turn);
+        int in_r = !(inner_r == 0.0 || inner_r == high);
+        if (same) {
+            speed_caps_n(t, e, 0.0, 0, lim, ups, downs, 2, brk);
+            if (in_r)
+                speed_caps_n(t, e, inner_r, 0, lim, ups, downs, 2, brk);
+            speed_caps_n(t, e, 0.0, 1, lim, ups, downs, 2, brk);
+            continue;
+        }
+        double inner = turn < low ? low : (turn > high ? high : turn);
+        int in = !(inner == low || inner == high);
+        speed_caps(t, e, 0.0, 0, lim, ups, downs, brk);
+        speed_caps(t, e, low, 0, lim, ups + 1, downs + 1, brk);
+        if (in_r && in && inner_r == inner) {
+            speed_caps_n(t, e, inner, 0, lim, ups, downs, 2, brk);
+        } else {
+            if (in_r)
+                speed_caps(t, e, inner_r, 0, lim, ups, downs, brk);
+            if (in)
+                speed_caps(t, e, inner, 0, lim, ups + 1, downs + 1, brk);
+        }
+        speed_caps(t, e, 0.0, 1, lim, ups, downs, brk);
+        if (low == 0.0)
+            speed_caps(t, e, low, 1, lim, ups + 1, downs + 1, brk);
     }
 }
 
@@ -201,10 +263,9 @@ long line_caps_two(long n, long m, const long *line, const double *table, const 
         /* Both ranges start from the high speed's bounds (each cap is the lowest bound; starting
            lower only prunes roots above it); a sign that does not matter for the range starts at
            -inf, which no bound lowers and which prunes the roots of that sign. */
-        double up_r = up_h, down_r = down_h;
-        double up = sign[l] >= 0 ? up_h : -INFINITY, down = sign[l] <= 0 ? down_h : -INFINITY;
-        range_caps(t, 0.0, high[l], 1, &lim, &up_r, &down_r, &brk);
-        range_caps(t, low[l], high[l], 1, &lim, &up, &down, &brk);
+        double ups[2] = {up_h, sign[l] >= 0 ? up_h : -INFINITY}, downs[2] = {down_h, sign[l] <= 0 ? down_h : -INFINITY};
+        two_range_caps(t, low[l], high[l], &lim, ups, downs, &brk);
+        double up_r = ups[0], down_r = downs[0], up = ups[1], down = downs[1];
         double rest = signed_cap(up_r < up_h ? up_r : up_h, down_r < down_h ? down_r : down_h, 0.0, &lim);
         double range = signed_cap(up < up_h ? up : up_h, down < down_h ? down : down_h, sign[l], &lim);
         if (rest < cap_rest[l])
