@@ -1321,22 +1321,27 @@ class ChainEncoder:
     def _pieces_compiled(self, lib, moves, lines_of, cat, p0, p1, d0, d1, v0, v1, peak, cap, one_way, sign):
         n, count = len(p0), len(moves)
         f64 = lambda x: np.ascontiguousarray(x, dtype=float)  # noqa: E731
-        tan0, tan1 = np.tan(0.5 * d0), np.tan(0.5 * d1)  # (turns are finite: no warning to silence)
-        level0, level1 = grid_speed(np.stack([v0, v1]))  # (both at once: numpy's values, element by element)
+        # tan(d0 / 2) and tan(d1 / 2), and the grid speeds of v0 and v1, each pair at once (numpy's
+        # values, element by element; turns are finite: no warning to silence)
+        tan = np.tan(np.multiply(0.5, np.stack([d0, d1])))
+        level = grid_speed(np.stack([v0, v1]))
         first_line = np.array([0, *accumulate(lines_of)], dtype=np.intp)
         size = 3 * n
-        accels = np.empty((2, size))  # accel and accel_two, put on the grid at once below
-        out = [np.empty(n), np.empty(n), np.empty((size, 3)), *(np.empty(size) for _ in range(3)), *accels,
-               np.empty(size, np.intp), np.empty(size), np.empty((size, 4)), np.empty(size, np.intp),
-               np.empty(count + 1, np.intp)]
-        pieces = lib.cut_pieces(n, count, first_line, f64(p0), f64(p1), *(f64(x) for x in (
-            d0, d1, v0, v1, peak, cap, np.maximum(cap, one_way), sign, tan0, tan1, level0, level1, cat["s0"], cat["s1"],
-            self.gcode_offset)), MIN_CUT, END_PIECE, CORNER_MARGIN, CORNER_MARGIN * 2.0, FEED_STEP, END, MONO, *out)
-        xyz, a_deg, frac, feed, _, _, kind, psign, tip, whole = (x[:pieces] for x in out[2:-1])
-        accel, accel_two = grid_accel(accels[:, :pieces])
+        fout, iout = np.empty(2 * n + 13 * size), np.empty(2 * size + count + 1, np.intp)  # (see cut_pieces_packed)
+        pieces = lib.cut_pieces_packed(n, count, first_line, f64(p0), f64(p1), *(f64(x) for x in (
+            d0, d1, v0, v1, peak, cap, np.maximum(cap, one_way), sign, tan, level, cat["s0"], cat["s1"],
+            self.gcode_offset)), MIN_CUT, END_PIECE, CORNER_MARGIN, CORNER_MARGIN * 2.0, FEED_STEP, END, MONO,
+            fout, iout)
+        rest = 2 * n + 3 * size
+        xyz = fout[2 * n:rest].reshape(size, 3)[:pieces]
+        a_deg, frac, feed = (fout[rest + k * size:rest + k * size + pieces] for k in range(3))
+        accel, accel_two = grid_accel(fout[rest + 3 * size:rest + 5 * size].reshape(2, size)[:, :pieces])
+        psign = fout[rest + 5 * size:rest + 5 * size + pieces]
+        tip = fout[rest + 6 * size:].reshape(size, 4)[:pieces]
         table = {"xyz": xyz, "a_deg": a_deg, "frac": frac, "feed": feed, "accel": accel,
-                 "accel_two": accel_two, "kind": kind, "sign": psign, "tip": tip, "whole_line": whole}
-        return table, out[-1].tolist()
+                 "accel_two": accel_two, "kind": iout[:pieces], "sign": psign, "tip": tip,
+                 "whole_line": iout[size:size + pieces]}
+        return table, iout[2 * size:].tolist()
 
     @staticmethod
     def _no_pieces() -> _Pieces:

@@ -51,6 +51,9 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.cut_pieces.restype = ctypes.c_long
     lib.cut_pieces.argtypes = [ctypes.c_long, ctypes.c_long, ip, *[dp] * 17, *[ctypes.c_double] * 5,
                                ctypes.c_long, ctypes.c_long, *[dp] * 8, ip, dp, dp, ip, ip]
+    lib.cut_pieces_packed.restype = ctypes.c_long
+    lib.cut_pieces_packed.argtypes = [ctypes.c_long, ctypes.c_long, ip, *[dp] * 15, *[ctypes.c_double] * 5,
+                                      ctypes.c_long, ctypes.c_long, dp, ip]
     lib.release_rounds.restype = ctypes.c_long
     lib.release_rounds.argtypes = [ctypes.c_long, *[dp] * 7, ip, bp, dp, ctypes.c_long, ctypes.c_double,
                                    ctypes.c_double, ctypes.c_int, ctypes.c_int, ctypes.c_long, dp, ctypes.c_long,
