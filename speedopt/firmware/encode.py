@@ -990,7 +990,9 @@ class ChainEncoder:
         ``duration`` (s).  Its lines are made at the next release, with the other moves timed on
         the same path and profile (the arrays are not changed later)."""
         cap, per_length = self.speed_cap(m) if self.speed_cap is not None else (math.inf, 0.0)
-        self.timed.append((m.line, a, b, m.e_delta, duration, self._use_path(b), S, V, cap, per_length))
+        paths = self.paths  # (the oldest path holds, as a rule: _use_path only where one may not)
+        path = self._use_path(b) if len(paths) > 1 and b > paths[0][5] + JOINT_STEP else paths[0]
+        self.timed.append((m.line, a, b, m.e_delta, duration, path, S, V, cap, per_length))
 
     def _geometry(self) -> None:
         """The written lines of the moves timed since the last release (see :meth:`add`)."""
