@@ -88,10 +88,13 @@ static inline void speed_caps_n(const double *t, int e, double sd, int off_rest,
 {
     const double *a = t, *b = t + 4, *c = t + 8, *k = t + 12, *k2 = t + 16, *aa = t + 20, *ab = t + 24,
                  *ac = t + 28, *bb = t + 32, *bc = t + 36, *cc = t + 40;
-    double qd = k[e] * sd, sd2 = sd * sd;
-    double sgn = tanh(qd / lim->scale);
-    if (off_rest && !(sd > 0))
+    double qd = k[e] * sd, sd2 = sd * sd, sgn;
+    if (off_rest && !(sd > 0)) {
         sgn = k[e] > 0 ? 1.0 : (k[e] < 0 ? -1.0 : 0.0);
+    } else { /* (tanh(+-0) is +-0, C99 F.9.2.6: at rest no call is made) */
+        double u = qd / lim->scale;
+        sgn = u == 0.0 ? u : tanh(u);
+    }
     double bound = lim->force >= 0 ? lim->force : INFINITY;
     if (lim->power >= 0 && qd != 0) {
         double p = lim->power / fabs(qd);
