@@ -443,13 +443,17 @@ class _LineLoads:
             terms.append((qd, beta, fr.normal_coefficient * sign_qd, q1, q0, k2 * sd2, self._bound(qd)))
         return terms
 
+    def _extra_runs(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each line's first extra point and count (extra is sorted by line), made on first use."""
+        if self._line_extra is None:
+            first = self.extra.searchsorted(np.arange(self.n + 1))
+            self._line_extra = first[:-1], np.diff(first)
+        return self._line_extra
+
     def lines(self, idx: np.ndarray) -> _LineLoads:
         """The loads of the lines ``idx`` only (in that order, repeats allowed), without their speeds."""
         n = self.n
-        if self._line_extra is None:  # each line's first extra point and count (extra is sorted by line)
-            first = self.extra.searchsorted(np.arange(n + 1))
-            self._line_extra = first[:-1], np.diff(first)
-        first, per = self._line_extra
+        first, per = self._extra_runs()
         count = per[idx]
         start = (first[idx] - count.cumsum() + count).repeat(count)
         extra_points = 2 * n + start + np.arange(count.sum())
@@ -483,6 +487,44 @@ class _LineLoads:
         out.extra = np.concatenate([p.extra + s for p, s in zip(parts, start[:-1], strict=True)])
         out._line_extra = None
         out.length = np.concatenate([p.length for p in parts])
+        out.m = 2 * out.n + len(out.extra)
+        out._no_speeds()
+        return out
+
+    @staticmethod
+    def picked(picks: list[tuple[_LineLoads, np.ndarray | None]], machine: Machine, limits: Limits) -> _LineLoads:
+        """``joined`` of ``loads.lines(idx)`` for each ``(loads, idx)`` of ``picks`` (idx None: the
+        loads as they are): the same loads, each part's rows gathered once into place instead of
+        copied twice."""
+        if len(picks) < 2:
+            return _LineLoads.joined([s if idx is None else s.lines(idx) for s, idx in picks], machine, limits)
+        heads, tails, rest, lengths, extras = [], [], [], [], []
+        start = 0
+        for s, idx in picks:
+            n, table = s.n, s.table
+            if idx is None:
+                heads.append(table[:n])
+                tails.append(table[n:2 * n])
+                rest.append(table[2 * n:])
+                lengths.append(s.length)
+                extras.append(s.extra + start)
+                start += n
+                continue
+            first, per = s._extra_runs()
+            count = per[idx]
+            begin = (first[idx] - count.cumsum() + count).repeat(count)
+            heads.append(table.take(idx, axis=0))
+            tails.append(table.take(n + idx, axis=0))
+            rest.append(table.take(2 * n + begin + np.arange(count.sum()), axis=0))
+            lengths.append(s.length[idx])
+            extras.append(np.arange(len(idx)).repeat(count) + start)
+            start += len(idx)
+        out = picks[0][0]._copy()
+        out.n = start
+        out.table = np.concatenate(heads + tails + rest)
+        out.extra = np.concatenate(extras)
+        out._line_extra = None
+        out.length = np.concatenate(lengths)
         out.m = 2 * out.n + len(out.extra)
         out._no_speeds()
         return out
@@ -1554,16 +1596,17 @@ class ChainEncoder:
             s, use = uses[0]
             slot[maybe[use]] = line[use]
             return s, slot
-        parts, order = [], []
+        picks, order = [], []
         for s, use in uses:
-            parts.append(s.lines(line[use]))
+            picks.append((s, line[use]))
             order.append(use)
         if len(fresh):
-            parts.append(_LineLoads(self.machine, self.limits, r["tip_start"][maybe[fresh]], r["tip"][maybe[fresh]]))
+            picks.append((_LineLoads(self.machine, self.limits, r["tip_start"][maybe[fresh]], r["tip"][maybe[fresh]]),
+                          None))
             order.append(fresh)
-        if parts:
+        if picks:
             slot[maybe[np.concatenate(order)]] = np.arange(len(maybe))
-        return _LineLoads.joined(parts, self.machine, self.limits), slot
+        return _LineLoads.picked(picks, self.machine, self.limits), slot
 
     def _violations(self, r: dict[str, np.ndarray], kind, accel, s2, c2, e2, base: int,
                     loads: tuple[_LineLoads | None, np.ndarray]) -> tuple:

@@ -138,6 +138,22 @@ def test_compiled_line_caps_and_checks_are_the_point_loops(limits):
     assert answered >= 3
 
 
+def test_picked_lines_are_the_joined_lines():
+    """Lines picked from several loads (repeats, lines with inner points, a part taken whole) in
+    one gather: the loads that joining the picked parts gives, the same bytes."""
+    machine = load_machine()
+    rng = np.random.default_rng(3)
+    sources = [encode._LineLoads(machine, machine.limits, *_random_lines(rng, k)[:2]) for k in (40, 25, 7)]
+    for _ in range(5):
+        picks = [(s, rng.integers(0, s.n, int(rng.integers(1, 30)))) for s in sources[:2]] + [(sources[2], None)]
+        got = encode._LineLoads.picked(picks, machine, machine.limits)
+        want = encode._LineLoads.joined([s if i is None else s.lines(i) for s, i in picks], machine, machine.limits)
+        assert (got.n, got.m) == (want.n, want.m) and (got.extra > 0).any()
+        for key in ("table", "extra", "length", "sign", "low", "high"):
+            a, b = getattr(got, key), getattr(want, key)
+            assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes(), key
+
+
 def test_compiled_table_is_einsums():
     """The loads' table (path coefficients and the normal vectors' dot products) by the compiled
     loop and by einsum: the same bytes (zeros of both signs, magnitudes far apart)."""
