@@ -75,6 +75,9 @@ class SpeedCaps:
     diameter_from: str = "caller"
     _flow: FlowLimit | None = field(init=False, repr=False, compare=False, default=None)
     _keep: frozenset[str] = field(init=False, repr=False, compare=False, default=frozenset())
+    # (binding's constants, worked out once: it runs about three times for every extruding move)
+    _top: tuple[float, str | None] = field(init=False, repr=False, compare=False, default=(math.inf, None))
+    _area: float = field(init=False, repr=False, compare=False, default=0.0)
 
     def __post_init__(self) -> None:
         for name in ("max_speed", "max_flow", "filament_diameter"):
@@ -88,6 +91,8 @@ class SpeedCaps:
             limits.append(FlowLimit(self.max_flow, "caller", "max_flow"))
         object.__setattr__(self, "_flow", min(limits, key=lambda f: f.value) if limits else None)
         object.__setattr__(self, "_keep", frozenset(feature_key(f) for f in self.keep_slicer_speeds) - {""})
+        object.__setattr__(self, "_top", (math.inf, None) if self.max_speed is None else (self.max_speed, MAX_SPEED))
+        object.__setattr__(self, "_area", math.pi * self.diameter**2 / 4)
 
     @property
     def flow(self) -> FlowLimit | None:
@@ -111,16 +116,16 @@ class SpeedCaps:
         """The path-speed cap of one move (m/s; inf when none applies) and which cap it is
         (:data:`MAX_SPEED`, :data:`FLOW`, :data:`SLICER_SPEED`; None: none); ``length``: the
         move's :func:`tip_length_m` where the caller has it."""
-        cap, which = (math.inf, None) if self.max_speed is None else (self.max_speed, MAX_SPEED)
+        cap, which = self._top
         if m.kind != "extrude" or m.e_delta <= 0:
             return cap, which
         if length is None:
             length = tip_length_m(m)
         if length <= 0:
             return cap, which
-        if self._flow is not None:
-            area = math.pi * self.diameter**2 / 4
-            flow_cap = self._flow.value * length / (area * m.e_delta * 1e-3)
+        flow = self._flow
+        if flow is not None:
+            flow_cap = flow.value * length / (self._area * m.e_delta * 1e-3)
             if flow_cap < cap:
                 cap, which = flow_cap, FLOW
         if self._keep and m.feed is not None and feature_key(m.feature) in self._keep:
