@@ -21,7 +21,7 @@ from . import path_kernel
 from .errors import SpeedoptError
 from .machine import Machine, MachineError, machine_memo, rotation_x
 from .machine import load_machine as _load_machine_file
-from .numeric import BatchEvaluator, FunctionRecords, jit_mode, recorded_evaluator
+from .numeric import BatchEvaluator, FunctionRecords, checked_once, code_signature, jit_mode, recorded_evaluator
 
 if TYPE_CHECKING:
     import casadi as ca  # (imported where symbolic expressions are built: see numeric.FunctionRecords)
@@ -407,7 +407,17 @@ def check_region(machine: Machine, per_axis: int = 9) -> None:
 
 
 def load_checked_machine(path: str | None = None) -> Machine:
-    """:func:`speedopt.machine.load_machine` plus :func:`check_region`: the loader users call."""
+    """:func:`speedopt.machine.load_machine` plus :func:`check_region`: the loader users call.
+
+    A machine that passed the check is known to the cache directory (under its repr, the code
+    and what numpy's arithmetic depends on: :func:`speedopt.numeric.checked_once`), so that later
+    processes skip it (some 5-10 ms of kinematics each); a machine that fails is checked, and
+    named, every time."""
     machine = _load_machine_file(path)
-    check_region(machine)
+
+    def passes() -> bool:
+        check_region(machine)  # (raises MachineError where it does not pass)
+        return True
+
+    checked_once("machine_region", passes, (repr(machine) + "\n" + code_signature()).encode())
     return machine

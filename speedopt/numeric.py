@@ -124,12 +124,13 @@ NUMPY_SUM = Path(__file__).with_name("numpy_sum.c")  # np_pairwise_sum: numpy's 
 
 
 def checked_once(name: str, check: Callable[[], bool], key: bytes = b"") -> bool:
-    """``check()`` (does a compiled routine agree with its numpy reference here?) run once per
-    machine, not once per process: its verdict is kept in the cache directory under a hash of
-    ``name``, ``key`` (e.g. the routine's library, which names its source's hash) and what the
-    verdict depends on besides: numpy's version and the processor features numpy dispatches on
-    (numpy picks SIMD versions of its functions by them), the C library's version (libm), the
-    platform and Python.  Without a writable cache it runs in every process."""
+    """``check()`` (does a compiled routine agree with its numpy reference here? does a printer's
+    region pass the workspace check?) run once per computer, not once per process: its verdict is
+    kept in the cache directory under a hash of ``name``, ``key`` (e.g. the routine's library,
+    which names its source's hash) and what the verdict depends on besides: numpy's version and
+    the processor features numpy dispatches on (numpy picks SIMD versions of its functions by
+    them), the C library's version (libm), the platform and Python.  An exception from ``check``
+    records nothing.  Without a writable cache it runs in every process."""
     import platform
     import sys
 
@@ -580,7 +581,7 @@ class FunctionRecords:
 
     def path(self) -> Path:
         if self._path is None:
-            digest = hashlib.sha256(f"{self.kind}\n{self.identity}\n{_code_signature()}".encode()).hexdigest()[:24]
+            digest = hashlib.sha256(f"{self.kind}\n{self.identity}\n{code_signature()}".encode()).hexdigest()[:24]
             self._path = cache_dir() / f"{self.kind}-{digest}.json"
         return self._path
 
@@ -627,7 +628,7 @@ class FunctionRecords:
 _CODE_SIGNATURE: list[str] = []
 
 
-def _code_signature() -> str:
+def code_signature() -> str:
     """CasADi's installed files and every module of this package by size and modification time
     (once per process; CasADi's without importing it)."""
     if not _CODE_SIGNATURE:
