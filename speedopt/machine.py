@@ -472,25 +472,30 @@ def _check_reach(machine: Machine, source: str) -> None:
     """Every pod must reach every corner of the printable region (links longer than the distance)."""
     ws = machine.workspace
     th = math.radians(ws.theta_max_deg)
-    nozzle = np.array(machine.nozzle)
-    for ang in np.linspace(0, 2 * np.pi, 16, endpoint=False):
-        for z in (ws.z_min, ws.z_max):
-            for theta in (-th, 0.0, th):
-                tip = np.array([ws.radius * math.cos(ang), ws.radius * math.sin(ang), z])
-                rot = np.array(rotation_x(math.cos(theta), math.sin(theta)))
-                origin = tip - rot @ nozzle
-                for i, pod in enumerate(machine.pods, start=1):
-                    att = np.array(pod.attachment)
-                    a = origin + (rot @ att if pod.body == "platform" else att)
-                    d = a - np.array(pod.rail_point)
-                    k = np.array(pod.rail_direction)
-                    perp = d - (d @ k) * k
-                    if np.linalg.norm(perp) >= machine.link_length:
-                        raise MachineError(
-                            source, "[links] length",
-                            f"{machine.link_length} m is too short: pod {i} cannot reach tip "
-                            f"({tip[0]:.3f}, {tip[1]:.3f}, {tip[2]:.3f}) m at theta = {math.degrees(theta):.0f} deg "
-                            f"(needs > {np.linalg.norm(perp):.3f} m)")
+    # Every corner at once (16 angles, then z_min/z_max, then theta -th, 0, +th; one numpy pass
+    # instead of 384 small ones: some 5 ms of each process's start-up); the first corner and pod
+    # out of reach in that order is named.
+    ang, z, theta = (a.ravel() for a in np.meshgrid(np.linspace(0, 2 * np.pi, 16, endpoint=False),
+                                                      [ws.z_min, ws.z_max], [-th, 0.0, th], indexing="ij"))
+    tips = np.column_stack([ws.radius * np.cos(ang), ws.radius * np.sin(ang), z])
+    c, s = np.cos(theta), np.sin(theta)
+    rot = np.stack([np.stack(np.broadcast_arrays(*row, c)[:3], axis=-1) for row in rotation_x(c, s)], axis=1)
+    origin = tips - rot @ np.array(machine.nozzle)
+    perp = np.empty((len(tips), len(machine.pods)))
+    for i, pod in enumerate(machine.pods):
+        att = np.array(pod.attachment)
+        d = origin + (rot @ att if pod.body == "platform" else att) - np.array(pod.rail_point)
+        k = np.array(pod.rail_direction)
+        perp[:, i] = np.linalg.norm(d - (d @ k)[:, None] * k, axis=1)
+    far = (perp >= machine.link_length).ravel().nonzero()[0]
+    if len(far):
+        corner, i = divmod(int(far[0]), len(machine.pods))
+        tip = tips[corner]
+        raise MachineError(
+            source, "[links] length",
+            f"{machine.link_length} m is too short: pod {i + 1} cannot reach tip "
+            f"({tip[0]:.3f}, {tip[1]:.3f}, {tip[2]:.3f}) m at theta = {math.degrees(theta[corner]):.0f} deg "
+            f"(needs > {perp[corner, i]:.3f} m)")
 
 
 def load_machine(path: str | FilePath | None = None) -> Machine:

@@ -97,6 +97,75 @@ def test_near_singular_geometry_inside_region_is_rejected(tmp_path):
         speedopt.load_machine(f)
 
 
+def test_a_machine_that_passed_the_region_check_is_not_checked_again(tmp_path, monkeypatch):
+    """The check's pass is kept per machine (and code) for later processes; a failing machine is
+    checked, and named, every time."""
+    import uuid
+
+    from speedopt import kinematics
+
+    calls = []
+    real = kinematics.check_region
+    monkeypatch.setattr(kinematics, "check_region", lambda m: (calls.append(m.source), real(m)))
+    d = reference_dict()
+    d["machine"]["description"] = f"region check {uuid.uuid4()}"  # (a machine no earlier run has seen)
+    good = tmp_path / "good.toml"
+    good.write_text(_to_toml(d))
+    d["pods"][1]["attachment"] = [-0.04, 0.0, 0.0]  # (singular: see above)
+    d["pods"][3]["attachment"] = [0.04, 0.0, 0.0]
+    bad = tmp_path / "bad.toml"
+    bad.write_text(_to_toml(d))
+    assert kinematics.load_checked_machine(good) == kinematics.load_checked_machine(good)
+    assert calls == [str(good)]
+    for _ in range(2):
+        with pytest.raises(MachineError, match=r"\[workspace\]: .*singular pose"):
+            kinematics.load_checked_machine(bad)
+    assert calls == [str(good), str(bad), str(bad)]
+
+
+def _first_out_of_reach(machine):
+    """The corner and pod the reach check names, corner by corner and pod by pod (its reference)."""
+    import numpy as np
+
+    from speedopt.machine import rotation_x
+
+    ws = machine.workspace
+    th = math.radians(ws.theta_max_deg)
+    for ang in np.linspace(0, 2 * np.pi, 16, endpoint=False):
+        for z in (ws.z_min, ws.z_max):
+            for theta in (-th, 0.0, th):
+                tip = np.array([ws.radius * math.cos(ang), ws.radius * math.sin(ang), z])
+                rot = np.array(rotation_x(math.cos(theta), math.sin(theta)))
+                origin = tip - rot @ np.array(machine.nozzle)
+                for i, pod in enumerate(machine.pods, start=1):
+                    att = np.array(pod.attachment)
+                    d = origin + (rot @ att if pod.body == "platform" else att) - np.array(pod.rail_point)
+                    k = np.array(pod.rail_direction)
+                    if np.linalg.norm(d - (d @ k) * k) >= machine.link_length:
+                        return f"pod {i} cannot reach tip ({tip[0]:.3f}, {tip[1]:.3f}, {tip[2]:.3f}) m at theta = " \
+                               f"{math.degrees(theta):.0f} deg"
+    return None
+
+
+def test_the_reach_check_names_the_first_corner_out_of_reach():
+    from dataclasses import replace
+
+    from speedopt.machine import _check_reach
+
+    named = set()
+    for length in [0.25 + 0.0005 * k for k in range(301)]:
+        machine = replace(reference_machine(), link_length=length)
+        expected = _first_out_of_reach(machine)
+        if expected is None:
+            _check_reach(machine, "m.toml")
+            continue
+        with pytest.raises(MachineError, match="m.toml: \\[links\\] length: ") as err:
+            _check_reach(machine, "m.toml")
+        assert expected in str(err.value)
+        named.add(expected)
+    assert len(named) >= 5  # (several corners, at several angles)
+
+
 def _to_toml(d) -> str:
     """Minimal TOML writer for the machine schema (tables, arrays of tables, numbers, strings, lists)."""
     def val(v):
