@@ -47,7 +47,7 @@ from ..paths.base import ROTATION_RADIUS
 from ..paths.blend import ARC, SegmentPath
 from ..paths.concat import ConcatPath
 from ..timing.travel import StackedLaws, linspaces
-from .kernel import load_kernel
+from .kernel import hold_kernel, load_kernel, release_kernel
 from .klipper import (
     EXTRUDE_ONLY_ACCEL,
     MIN_MOVE_MM,
@@ -1714,7 +1714,16 @@ class ChainEncoder:
         the lines as they will be written (:meth:`_klipper_profile`) and checked
         (:meth:`_violations`): an end piece that would change speed gets a lower F, a line whose
         one-way cap does not hold for what Klipper does there gets its two-sided cap, and the
-        plan is made again, until no row breaks the encoding."""
+        plan is made again, until no row breaks the encoding.  (The kernel's switch is read once
+        for the whole release.)"""
+        hold_kernel()
+        try:
+            return self._release(final)
+        finally:
+            release_kernel()
+
+    def _release(self, final: bool) -> dict[int, PolylineEntry]:
+        """:meth:`release` (the kernel's switch held)."""
         self._geometry()
         pending = self.pending
         total = sum([m.length for m in pending])

@@ -96,10 +96,26 @@ KERNEL = CKernel(SOURCE, "firmware_kernel", "SPEEDOPT_FIRMWARE_KERNEL", _declare
                  prelude=(NUMPY_SUM,))
 
 
+HELD: list = []  # the answer of load_kernel while a caller holds it (see hold_kernel)
+
+
+def hold_kernel() -> None:
+    """Until :func:`release_kernel`, :func:`load_kernel` answers what it answers now without
+    reading the switch again (the encoder's release asks some ten times: one reading for all)."""
+    HELD[:] = [load_kernel()]
+
+
+def release_kernel() -> None:
+    """:func:`load_kernel` reads the switch again."""
+    HELD.clear()
+
+
 def load_kernel():
     """The loaded library, or None (no compiler, failed build, or disabled); tried once.  Once
     loaded, and while the switch is not set, the library is returned at once (the encoder asks a
-    few dozen times per window; the switch is still read every time)."""
+    few dozen times per window; the switch is still read every time, but while it is held)."""
+    if HELD:
+        return HELD[0]
     loaded = KERNEL.loaded
     if loaded and KERNEL.variable not in os.environ:
         return loaded[0]
