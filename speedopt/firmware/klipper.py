@@ -42,12 +42,17 @@ from __future__ import annotations
 import functools
 import math
 import re
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from ..gcode.reader import Item, Move, Passthrough, arc_sweep, split_comment
+from ..fileio import READ_BLOCK
+from ..fileio import _decoded as decoded_line
+from ..gcode.reader import _LINEAR_MOVE, MM, GcodeError, Item, Move, Passthrough, arc_sweep, parse_gcode, split_comment
+from ..gcode.reader import _State as _ReaderState
 from .kernel import load_kernel
 
 SQRT2_MINUS_1 = math.sqrt(2.0) - 1.0
@@ -245,88 +250,312 @@ def moves_from_items(items: Iterable[Item], settings: KlipperSettings | None = N
     A move before any F uses ``default_feed`` (mm/min).  Moves that change only A are dropped
     (Klipper has no A axis of its own: this machine's kinematics would carry it).
     """
-    settings = settings or KlipperSettings()
-    st = _ToolheadState(settings.max_velocity, settings.max_accel, settings.square_corner_velocity,
-                        settings.minimum_cruise_ratio,
-                        settings.max_accel_to_decel if settings.max_accel_to_decel is not None
-                        else 0.5 * settings.max_accel)
-    legacy = settings.lookahead == "legacy"
-    # Per row, one after another in one flat list: X Y Z E at both ends, A at both ends and F / 60,
-    # the toolhead's values when it was queued (max velocity, accel, junction deviation,
-    # smoothing accel), stop (0 / 1) and G-code line: ROW_WIDTH numbers (a flat list of floats
-    # becomes an array several times faster than rows of tuples, and holds ~3x less meanwhile).
-    flat: list = []
-    extend = flat.extend
-    blocks: list[np.ndarray] = []  # rows as arrays, ROW_BLOCK at a time
-    block_size = ROW_BLOCK * ROW_WIDTH
+    rows = _MoveRows(settings, default_feed)
+    rows.add_items(items)
+    return rows.table()
 
-    def close_block() -> None:
-        blocks.append(np.array(flat, dtype=float).reshape(-1, ROW_WIDTH))
-        flat.clear()
 
-    e = 0.0
-    px = py = pz = 0.0
-    known = False  # where the toolhead is (px, py, pz mm): not before the first move
-    last_end = None  # the last move's end, which the reader hands on as the next move's start
-    stop = True
-    now = None  # the toolhead's values for the next move; None after a command that may change them
-    by_accel: dict[float, tuple] = {}  # the toolhead's values per accel while only M204 changes it
-    for item in items:
-        if isinstance(item, Passthrough):
-            command = item.command
-            if command:
-                if command == "M204":  # (the commonest command of a written file, thousands of times)
-                    accel = _m204_accel(item.text)
+def moves_from_lines(lines: Iterable[str], settings: KlipperSettings | None = None, file: str | None = None,
+                     default_feed: float = 1500.0) -> MoveTable:
+    """``moves_from_items(parse_gcode(lines, file), settings, default_feed)``, the same table (and
+    the same errors), read faster where the lines are speedopt's own output (see
+    :meth:`_MoveRows.add_lines`)."""
+    rows = _MoveRows(settings, default_feed)
+    rows.add_lines(lines, file)
+    return rows.table()
+
+
+_NOT_M204 = object()  # (_MoveRows.add_lines: a code that is not a bare M204 line)
+
+
+class _MoveRows:
+    """The rows of :func:`moves_from_items` as they are gathered: the toolhead's state and where it is."""
+
+    def __init__(self, settings: KlipperSettings | None, default_feed: float):
+        self.settings = settings = settings or KlipperSettings()
+        self.default_feed = default_feed
+        self.st = _ToolheadState(settings.max_velocity, settings.max_accel, settings.square_corner_velocity,
+                                 settings.minimum_cruise_ratio,
+                                 settings.max_accel_to_decel if settings.max_accel_to_decel is not None
+                                 else 0.5 * settings.max_accel)
+        self.legacy = settings.lookahead == "legacy"
+        # Per row, one after another in one flat list: X Y Z E at both ends, A at both ends and F / 60,
+        # the toolhead's values when it was queued (max velocity, accel, junction deviation,
+        # smoothing accel), stop (0 / 1) and G-code line: ROW_WIDTH numbers (a flat list of floats
+        # becomes an array several times faster than rows of tuples, and holds ~3x less meanwhile).
+        self.flat: list = []
+        self.blocks: list[np.ndarray] = []  # rows as arrays, ROW_BLOCK at a time
+        self.e = 0.0
+        self.px = self.py = self.pz = 0.0
+        self.known = False  # where the toolhead is (px, py, pz mm): not before the first move
+        self.last_end = None  # the last move's end, which the reader hands on as the next move's start
+        self.stop = True
+        self.now = None  # the toolhead's values for the next move; None after a command that may change them
+        self.by_accel: dict[float, tuple] = {}  # the toolhead's values per accel while only M204 changes it
+
+    def _close_block(self) -> None:
+        self.blocks.append(np.array(self.flat, dtype=float).reshape(-1, ROW_WIDTH))
+        self.flat.clear()
+
+    def add_items(self, items: Iterable[Item]) -> None:
+        """Add the rows of parsed items (the general step, for any item)."""
+        st, legacy, flat, default_feed = self.st, self.legacy, self.flat, self.default_feed
+        extend = flat.extend
+        block_size = ROW_BLOCK * ROW_WIDTH
+        e, px, py, pz, known, last_end = self.e, self.px, self.py, self.pz, self.known, self.last_end
+        stop, now, by_accel = self.stop, self.now, self.by_accel
+        for item in items:
+            if isinstance(item, Passthrough):
+                command = item.command
+                if command:
+                    if command == "M204":  # (the commonest command of a written file, thousands of times)
+                        accel = _m204_accel(item.text)
+                        if accel is not None:
+                            st.max_accel = accel
+                        now = by_accel.get(st.max_accel)
+                    else:
+                        stop = apply_command(st, item) or stop
+                        now = None
+                        by_accel.clear()
+                continue
+            start = item.start
+            if start is not last_end or not known:  # (the last move's own end: the toolhead is there, to rounding)
+                sx, sy, sz = start[0] * 1e3, start[1] * 1e3, start[2] * 1e3
+                if not known or abs(px - sx) > 1e-9 or abs(py - sy) > 1e-9 or abs(pz - sz) > 1e-9:
+                    px, py, pz = sx, sy, sz  # a G92 or the first move: the reader's start is where the toolhead is
+                    known = True
+            end = last_end = item.end
+            if now is None:
+                now = by_accel[st.max_accel] = (st.max_velocity, st.max_accel, st.junction_deviation(),
+                                                st.smoothing_accel(legacy))
+            feed = item.feed
+            speed = (feed if feed is not None else default_feed) / 60.0
+            if item.arc is not None:
+                e0, th0 = e, item.theta_start
+                for x, y, z, f, th in _arc_points(item):
+                    e1 = e0 + f * item.e_delta
+                    extend((px, py, pz, e, x, y, z, e1, th0, th, speed))
+                    extend(now)
+                    extend((stop, item.line))
+                    px, py, pz, e, th0, stop = x, y, z, e1, th, False
+                if len(flat) >= block_size:
+                    self._close_block()
+                continue
+            ex, ey, ez = end[0] * 1e3, end[1] * 1e3, end[2] * 1e3
+            e1 = e + item.e_delta
+            if ex == px and ey == py and ez == pz and e1 == e:
+                continue  # F-only or A-only: no motion Klipper would queue
+            extend((px, py, pz, e, ex, ey, ez, e1, item.theta_start, item.theta_end, speed))
+            extend(now)
+            extend((stop, item.line))
+            px, py, pz, e, stop = ex, ey, ez, e1, False
+            if len(flat) >= block_size:
+                self._close_block()
+        self.e, self.px, self.py, self.pz, self.known, self.last_end = e, px, py, pz, known, last_end
+        self.stop, self.now = stop, now
+
+    def add_lines(self, lines: Iterable[str], file: str | None) -> None:
+        """Add the rows of G-code lines, as :meth:`add_items` of their parse would.
+
+        The lines of speedopt's own output are mostly of three kinds, read here directly: ``G0``/``G1``
+        lines of the reader's commonest form (``_LINEAR_MOVE``: X Y Z E F) in absolute mm, bare
+        ``M204`` lines (once the reader has named a line's code M204, the same code is M204 again)
+        and comments (:meth:`add_file`'s compiled scan reads ``G92 E<number>`` too).  Any other
+        line (and a move line in inches or G91, or one the reader would reject) goes to the reader
+        itself (:func:`parse_gcode` on the same reader state) and its items to :meth:`add_items`.
+        The steps below are the reader's and :meth:`add_items`' for those lines, less what the
+        planner does not read (kind, feature, layer, the line's text).
+        """
+        state = _ReaderState()
+        st, legacy, flat, default_feed = self.st, self.legacy, self.flat, self.default_feed
+        extend = flat.extend
+        block_size = ROW_BLOCK * ROW_WIDTH
+        linear_move, radians = _LINEAR_MOVE.fullmatch, math.radians
+        m204: dict[str, Any] = {}  # code -> the acceleration its M204 line sets (None: none), or _NOT_M204
+        m204_of = m204.get
+        e, px, py, pz, known, last_end = self.e, self.px, self.py, self.pz, self.known, self.last_end
+        stop, now, by_accel = self.stop, self.now, self.by_accel
+        for number, raw in enumerate(lines, 1):
+            text = raw.rstrip("\r\n")
+            if "\x00" not in text and number > 1:  # (line 1 may start with a byte-order mark: the reader's)
+                i = text.find(";")
+                code = text if i < 0 else text[:i]
+                if not code:
+                    continue  # a comment (a Passthrough without a command)
+                accel = m204_of(code, _NOT_M204)
+                if accel is not _NOT_M204:
                     if accel is not None:
                         st.max_accel = accel
                     now = by_accel.get(st.max_accel)
-                else:
-                    stop = apply_command(st, item) or stop
-                    now = None
-                    by_accel.clear()
-            continue
-        start = item.start
-        if start is not last_end or not known:  # (the last move's own end: the toolhead is there, to rounding)
-            sx, sy, sz = start[0] * 1e3, start[1] * 1e3, start[2] * 1e3
-            if not known or abs(px - sx) > 1e-9 or abs(py - sy) > 1e-9 or abs(pz - sz) > 1e-9:
-                px, py, pz = sx, sy, sz  # a G92 or the first move: the reader's start is where the toolhead is
-                known = True
-        end = last_end = item.end
-        if now is None:
-            now = by_accel[st.max_accel] = (st.max_velocity, st.max_accel, st.junction_deviation(),
-                                            st.smoothing_accel(legacy))
-        feed = item.feed
-        speed = (feed if feed is not None else default_feed) / 60.0
-        if item.arc is not None:
-            e0, th0 = e, item.theta_start
-            for x, y, z, f, th in _arc_points(item):
-                e1 = e0 + f * item.e_delta
-                extend((px, py, pz, e, x, y, z, e1, th0, th, speed))
-                extend(now)
-                extend((stop, item.line))
-                px, py, pz, e, th0, stop = x, y, z, e1, th, False
-            if len(flat) >= block_size:
-                close_block()
-            continue
-        ex, ey, ez = end[0] * 1e3, end[1] * 1e3, end[2] * 1e3
-        e1 = e + item.e_delta
-        if ex == px and ey == py and ez == pz and e1 == e:
-            continue  # F-only or A-only: no motion Klipper would queue
-        extend((px, py, pz, e, ex, ey, ez, e1, item.theta_start, item.theta_end, speed))
-        extend(now)
-        extend((stop, item.line))
-        px, py, pz, e, stop = ex, ey, ez, e1, False
-        if len(flat) >= block_size:
-            close_block()
-    if flat:
-        close_block()
-    if not blocks:
-        z = np.zeros((0, 4))
-        return MoveTable(z, z.copy(), np.zeros((0, 2)), *(np.zeros(0) for _ in range(5)),
-                         np.zeros(0, bool), np.zeros(0, int), settings)
-    a = blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
-    return MoveTable(a[:, 0:4], a[:, 4:8], a[:, 8:10], a[:, 10], a[:, 11], a[:, 12], a[:, 13], a[:, 14],
-                     a[:, 15] != 0.0, a[:, 16].astype(int), settings)
+                    continue
+                linear = linear_move(code)
+                if linear is not None and not state.inches and not state.relative:
+                    g, x, y, z, ew, f = linear.groups()
+                    f = None if f is None else float(f)
+                if linear is not None and not state.inches and not state.relative and (f is None or f >= 0):
+                    # The reader's step (parse_gcode's _LINEAR_MOVE branch, in mm and absolute XYZ;
+                    # a negative F goes to the reader, which says what is wrong)
+                    if f is not None and f > 0:
+                        state.feed = f
+                    x0, y0, z0 = pos = state.pos
+                    x1 = x0 if x is None else 0.0 + float(x)
+                    y1 = y0 if y is None else 0.0 + float(y)
+                    z1 = z0 if z is None else 0.0 + float(z)
+                    e_delta = 0.0
+                    if ew is not None:
+                        e_value = float(ew)
+                        if state.e_mode == "rel":
+                            e_delta = e_value
+                            state.e = state.e + e_value
+                        else:
+                            e_delta = e_value - state.e
+                            state.e = e_value
+                    o = state.origin
+                    start = state.pos_m
+                    if start is None:
+                        start = ((x0 + o[0]) * MM, (y0 + o[1]) * MM, (z0 + o[2]) * MM)
+                    end = ((x1 + o[0]) * MM, (y1 + o[1]) * MM, (z1 + o[2]) * MM)
+                    theta = radians(state.a + state.a_origin)
+                    pos[0], pos[1], pos[2] = x1, y1, z1  # (the reader makes a new list; nothing else holds it)
+                    state.pos_m = end
+                    # add_items' step for a straight move
+                    if start is not last_end or not known:
+                        sx, sy, sz = start[0] * 1e3, start[1] * 1e3, start[2] * 1e3
+                        if not known or abs(px - sx) > 1e-9 or abs(py - sy) > 1e-9 or abs(pz - sz) > 1e-9:
+                            px, py, pz = sx, sy, sz
+                            known = True
+                    last_end = end
+                    if now is None:
+                        now = by_accel[st.max_accel] = (st.max_velocity, st.max_accel, st.junction_deviation(),
+                                                        st.smoothing_accel(legacy))
+                    feed = state.feed
+                    speed = (feed if feed is not None else default_feed) / 60.0
+                    ex, ey, ez = end[0] * 1e3, end[1] * 1e3, end[2] * 1e3
+                    e1 = e + e_delta
+                    if ex == px and ey == py and ez == pz and e1 == e:
+                        continue
+                    extend((px, py, pz, e, ex, ey, ez, e1, theta, theta, speed))
+                    extend(now)
+                    extend((stop, number))
+                    px, py, pz, e, stop = ex, ey, ez, e1, False
+                    if len(flat) >= block_size:
+                        self._close_block()
+                    continue
+            # Any other line: the reader's own step, then add_items'
+            items = list(parse_gcode((text,), file, state=state, first_line=number))
+            if len(items) == 1 and isinstance(items[0], Passthrough) and items[0].command == "M204" and number > 1:
+                m204[split_comment(text)[0]] = _m204_accel(text)
+            self.e, self.px, self.py, self.pz, self.known, self.last_end = e, px, py, pz, known, last_end
+            self.stop, self.now = stop, now
+            self.add_items(items)
+            e, px, py, pz, known, last_end = self.e, self.px, self.py, self.pz, self.known, self.last_end
+            stop, now = self.stop, self.now
+        self.e, self.px, self.py, self.pz, self.known, self.last_end = e, px, py, pz, known, last_end
+        self.stop, self.now = stop, now
+
+    def _reader_line(self, state: _ReaderState, text: str, number: int, file: str | None) -> None:
+        """Add the rows of one line that the reader itself reads (on ``state``)."""
+        items = list(parse_gcode((text,), file, state=state, first_line=number))
+        self.add_items(items)
+        if self.flat:
+            self._close_block()
+
+    def add_file(self, path: str | Path, file: str | None, scan: Callable) -> None:
+        """:meth:`add_lines` of the file ``path``'s lines (``iter_lines``: strict UTF-8), read by
+        the compiled ``scan`` (``scan_moves`` of ``speedopt/firmware/replay_kernel.c``) where they
+        are of its kinds, and by the reader (:meth:`_reader_line`) where not."""
+        state = _ReaderState()
+        st = self.st
+        values, flags = np.zeros(19), np.zeros(9, dtype=np.int64)
+        count, reason = np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64)
+        rows = np.empty((ROW_BLOCK, ROW_WIDTH))
+        taken = 0  # rows[:taken] are in self.blocks
+        number = 1
+
+        def scanned(chunk: bytes, number: int) -> int:
+            """Scan the whole lines of ``chunk``, the first numbered ``number``; the next line's number."""
+            nonlocal rows, taken
+            pos, end = 0, len(chunk)
+            while pos < end:
+                pos_m = state.pos_m
+                linked = pos_m is not None and pos_m is self.last_end
+                values[:] = [*state.pos, state.e, state.feed or 0.0, *state.origin,
+                             math.radians(state.a + state.a_origin), *(pos_m or (0.0, 0.0, 0.0)), self.e, self.px,
+                             self.py, self.pz, st.max_accel, st.max_velocity, self.default_feed]
+                flags[:] = [state.feed is not None, pos_m is not None, linked, self.known, self.stop,
+                            state.e_mode == "rel", not state.inches and not state.relative, 0, number]
+                pos = scan(chunk, pos, end, values, flags, rows, count, ROW_BLOCK, reason)
+                k = int(count[0])
+                if k > taken:  # the rows the scan made, with the toolhead's values of their accel
+                    made = rows[taken:k]
+                    made[:, 13] = (st.scv**2 * SQRT2_MINUS_1) / made[:, 12]
+                    made[:, 14] = (np.minimum(st.requested_accel_to_decel, made[:, 12]) if self.legacy
+                                   else made[:, 12] * (1.0 - st.mcr))
+                    self.blocks.append(made)
+                    taken = k
+                v, f = values.tolist(), flags.tolist()
+                state.pos = v[0:3]
+                state.e = v[3]
+                if f[0]:
+                    state.feed = v[4]
+                if f[7]:  # moves read: the planner's last end, the reader's too unless a G92 came after it
+                    self.last_end = (v[9], v[10], v[11])
+                    state.pos_m = self.last_end if f[1] else None
+                elif not f[1]:  # a G92
+                    state.pos_m = None
+                self.e, self.px, self.py, self.pz = v[12], v[13], v[14], v[15]
+                self.known, self.stop = bool(f[3]), bool(f[4])
+                if st.max_accel != v[16]:
+                    st.max_accel = v[16]
+                    self.now = None  # (the toolhead's values of the new accel: found again when needed)
+                number = f[8]
+                if reason[0] == 2:  # the rows are full
+                    rows, taken = np.empty((ROW_BLOCK, ROW_WIDTH)), 0
+                    count[0] = 0
+                elif reason[0] == 1:  # a line for the reader
+                    nl = chunk.find(b"\n", pos)
+                    nl = end if nl < 0 else nl
+                    self._reader_line(state, chunk[pos:nl].decode("utf-8").rstrip("\r\n"), number, file)
+                    pos, number = nl + 1, number + 1
+            return number
+
+        with open(path, "rb") as f:
+            rest = b""
+            while True:
+                block = f.read(READ_BLOCK)
+                if not block:
+                    break
+                block = rest + block if rest else block
+                end = block.rfind(b"\n")
+                if end < 0:
+                    rest = block
+                    continue
+                rest, chunk = block[end + 1:], block[:end + 1]
+                try:
+                    chunk.decode("utf-8", errors="strict")
+                except UnicodeDecodeError:  # (the reader's error, at its line, after the lines before it)
+                    for raw in chunk[:-1].split(b"\n"):
+                        text = decoded_line(raw + b"\n", number, path, GcodeError).rstrip("\r\n")
+                        self._reader_line(state, text, number, file)
+                        number += 1
+                    continue
+                number = scanned(chunk, number)
+            if rest:
+                decoded_line(rest, number, path, GcodeError)  # (raises, naming the line, if not UTF-8)
+                scanned(rest + b"\n", number)
+
+    def table(self) -> MoveTable:
+        """The rows gathered, as the planner's table."""
+        if self.flat:
+            self._close_block()
+        blocks, settings = self.blocks, self.settings
+        if not blocks:
+            z = np.zeros((0, 4))
+            return MoveTable(z, z.copy(), np.zeros((0, 2)), *(np.zeros(0) for _ in range(5)),
+                             np.zeros(0, bool), np.zeros(0, int), settings)
+        a = blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
+        return MoveTable(a[:, 0:4], a[:, 4:8], a[:, 8:10], a[:, 10], a[:, 11], a[:, 12], a[:, 13], a[:, 14],
+                         a[:, 15] != 0.0, a[:, 16].astype(int), settings)
 
 
 @dataclass

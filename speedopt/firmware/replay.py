@@ -31,11 +31,12 @@ import numpy as np
 from ..arrays import column_max, row_any
 from ..dynamics import dynamics_for
 from ..errors import SpeedoptError
+from ..gcode.files import iter_lines
 from ..gcode.reader import Item, parse_gcode
 from ..kinematics import pose_from_tip
 from ..machine import Limits, Machine, reference_machine
 from ..numeric import NUMPY_SUM, CKernel, array_pointer
-from .klipper import KlipperSettings, Plan, moves_from_items, plan
+from .klipper import KlipperSettings, MoveTable, Plan, _MoveRows, moves_from_items, moves_from_lines, plan
 
 MAX_STEP = 2e-3  # s: longest sub-step of a phase between force samples
 MAX_SAMPLES_PER_PHASE = 64
@@ -151,6 +152,8 @@ def _declare(lib: ctypes.CDLL) -> None:
                                    *[ctypes.c_double] * 3, *[dp] * 4]
     lib.replay_loads.restype = None
     lib.replay_loads.argtypes = [ctypes.c_long, *[dp] * 4, lp, dp, dp, dp, lp, dp]
+    lib.scan_moves.restype = ctypes.c_long
+    lib.scan_moves.argtypes = [ctypes.c_char_p, ctypes.c_long, ctypes.c_long, dp, lp, dp, lp, ctypes.c_long, lp]
 
 
 KERNEL = CKernel(Path(__file__).with_name("replay_kernel.c"), "replay_kernel", "SPEEDOPT_REPLAY_KERNEL", _declare,
@@ -189,6 +192,19 @@ def _state_chunks(p: Plan, max_step: float, chunk: int, offset: tuple[float, flo
                            axes_r.shape[1], axes_r, theta, move_d, *off, *tips, weight)
         yield tips, weight
         lo = hi
+
+
+def moves_from_file(path: str | Path, settings: KlipperSettings | None = None, file: str | None = None) -> MoveTable:
+    """``moves_from_items(read_gcode(path), settings)``: the same table (and the same errors), its
+    lines of speedopt's own kinds read by the compiled scan (``scan_moves``, see
+    :meth:`speedopt.firmware.klipper._MoveRows.add_lines`), the others by the reader."""
+    file = str(path) if file is None else file
+    lib = replay_kernel()
+    if lib is None:
+        return moves_from_lines(iter_lines(path), settings, file)
+    rows = _MoveRows(settings, 1500.0)
+    rows.add_file(path, file, lib.scan_moves)
+    return rows.table()
 
 
 def corner_jumps(p: Plan) -> np.ndarray:

@@ -92,3 +92,263 @@ void replay_loads(long n, const double *f, const double *qd, const double *qdd, 
             sums[k] = 0.0 + np_pairwise_sum(scratch, m);
     }
 }
+
+/* scan_moves: the planner's rows of the lines in buf[pos:len) (whole lines, "\n" ends each;
+   speedopt.firmware.klipper._MoveRows.add_lines' reading of speedopt's own output), the same
+   steps as the reader (speedopt.gcode.reader.parse_gcode) and moves_from_items for three kinds of
+   line: a comment or empty line (nothing), a bare "M204 S<digits>" (its S > 0 is the toolhead's
+   acceleration), a bare "G92 E<number>" (the reader's E renamed) and a G0/G1 of the reader's _LINEAR_MOVE form (X Y Z E F in that order, each of
+   at most six integer digits) when the reader is in mm and absolute XYZ.  Any other line (and
+   line 1, a NUL byte, a negative F, a number too long to copy) stops the scan there: the caller
+   reads it with the reader itself and calls again after it.
+
+   st (doubles): 0-2 the reader's position (mm, file coordinates), 3 its E, 4 its F (when
+   flag 0), 5-7 its G92 origin (mm), 8 the moves' A (rad), 9-11 the last end (m, when flag 1),
+   12 the planner's E, 13-15 where the toolhead is (mm), 16 the toolhead's accel, 17 its max
+   velocity, 18 the default F (mm/min).
+   flags: 0 F known, 1 last end known (the reader's pos_m), 2 it is the planner's last end,
+   3 the toolhead's place known, 4 stop before the next row, 5 E relative (M83), 6 the reader in
+   mm and absolute XYZ, 7 moves read (set here), 8 in: the next line's number, out: the number
+   of the line the scan stopped at.
+   rows: ROW_WIDTH (17) doubles each, rows[*n_rows...cap) free; columns 13 and 14 (junction
+   deviation, smoothing accel) are left for the caller.  Returns the offset the scan stopped at
+   (len at the end, or where the rows are full); *reason is 0 at the end, 1 at a line for the
+   reader, 2 with the rows full. */
+
+#include <stdlib.h>
+#include <string.h>
+
+#define SCAN_ROW 17
+
+/* A number of _LINEAR_MOVE at p ([-+]?(\d{1,6}(\.\d*)?|\.\d+), then a blank or the end): its
+   end, or NULL. */
+static const char *scan_number6(const char *p, const char *end)
+{
+    if (p < end && (*p == '-' || *p == '+'))
+        p++;
+    if (p < end && *p >= '0' && *p <= '9') {
+        int digits = 0;
+        while (p < end && *p >= '0' && *p <= '9' && digits < 6) {
+            p++;
+            digits++;
+        }
+        if (p < end && *p == '.') {
+            p++;
+            while (p < end && *p >= '0' && *p <= '9')
+                p++;
+        }
+    } else if (p < end && *p == '.') {
+        p++;
+        if (!(p < end && *p >= '0' && *p <= '9'))
+            return NULL;
+        while (p < end && *p >= '0' && *p <= '9')
+            p++;
+    } else {
+        return NULL;
+    }
+    if (p < end && *p != ' ' && *p != '\t')
+        return NULL;
+    return p;
+}
+
+/* The number in [p, q) as Python's float() reads it (both round correctly); 0 if it cannot be
+   copied or strtod reads other than all of it. */
+static int scan_value(const char *p, const char *q, double *out)
+{
+    char text[64];
+    long n = q - p;
+    char *stop;
+    if (n <= 0 || n >= (long)sizeof text)
+        return 0;
+    memcpy(text, p, n);
+    text[n] = 0;
+    *out = strtod(text, &stop);
+    return stop == text + n;
+}
+
+static int is_blank(char c) { return c == ' ' || c == '\t'; }
+
+long scan_moves(const char *buf, long pos, long len, double *st, long *flags, double *rows, long *n_rows,
+                long cap, long *reason)
+{
+    static const char letters[] = "XYZEF";
+    long number = flags[8], k = *n_rows;
+    *reason = 0;
+    while (pos < len) {
+        if (k >= cap) { /* (before the line: the caller makes room and calls again from it) */
+            *reason = 2;
+            flags[8] = number;
+            *n_rows = k;
+            return pos;
+        }
+        const char *line = buf + pos;
+        const char *nl = memchr(line, '\n', len - pos);
+        const char *text_end = nl ? nl : buf + len;
+        long next = nl ? (nl - buf) + 1 : len;
+        while (text_end > line && (text_end[-1] == '\r' || text_end[-1] == '\n'))
+            text_end--;
+        if (number == 1 || memchr(line, 0, text_end - line))
+            goto reader;
+        const char *code_end = memchr(line, ';', text_end - line);
+        if (!code_end)
+            code_end = text_end;
+        if (code_end == line)
+            goto done; /* a comment or an empty line */
+        if (code_end - line > 6 && memcmp(line, "M204 S", 6) == 0) {
+            const char *p = line + 6, *q = p;
+            while (q < code_end && *q >= '0' && *q <= '9')
+                q++;
+            const char *digits_end = q;
+            while (q < code_end && is_blank(*q))
+                q++;
+            double v;
+            if (digits_end == p || q != code_end || !scan_value(p, digits_end, &v) || !(v > 0))
+                goto reader;
+            st[16] = v;
+            goto done;
+        }
+        if (code_end - line > 5 && memcmp(line, "G92 E", 5) == 0) {
+            /* the reader's _set_position of E alone (its number as _LINEAR_MOVE's, so within
+               MAX_MAGNITUDE_MM); apply_command: G92 neither flushes nor changes the toolhead */
+            const char *q = scan_number6(line + 5, code_end);
+            double v;
+            if (!q || !flags[6] || !scan_value(line + 5, q, &v))
+                goto reader;
+            while (q < code_end && is_blank(*q))
+                q++;
+            if (q != code_end)
+                goto reader;
+            st[3] = v;
+            flags[1] = flags[2] = 0; /* the next move starts from the position, not from the last end */
+            goto done;
+        }
+        {
+            const char *p = line;
+            while (p < code_end && is_blank(*p))
+                p++;
+            if (!(code_end - p >= 2 && p[0] == 'G' && (p[1] == '0' || p[1] == '1')))
+                goto reader;
+            p += 2;
+            const char *word[5] = {0, 0, 0, 0, 0}, *word_end[5];
+            int next_letter = 0;
+            for (;;) {
+                const char *q = p;
+                while (q < code_end && is_blank(*q))
+                    q++;
+                if (q == code_end)
+                    break;
+                if (q == p)
+                    goto reader; /* a word must follow a blank */
+                int i = next_letter;
+                while (i < 5 && letters[i] != *q)
+                    i++;
+                if (i == 5)
+                    goto reader;
+                const char *e = scan_number6(q + 1, code_end);
+                if (!e)
+                    goto reader;
+                word[i] = q + 1;
+                word_end[i] = e;
+                next_letter = i + 1;
+                p = e;
+            }
+            if (!flags[6])
+                goto reader;
+            double value[5];
+            for (int i = 0; i < 5; i++)
+                if (word[i] && !scan_value(word[i], word_end[i], &value[i]))
+                    goto reader;
+            if (word[4] && value[4] < 0)
+                goto reader; /* the reader says what is wrong */
+            if (word[4] && value[4] > 0) {
+                st[4] = value[4];
+                flags[0] = 1;
+            }
+            /* the reader's step (parse_gcode's _LINEAR_MOVE branch, in mm and absolute XYZ) */
+            double x0 = st[0], y0 = st[1], z0 = st[2];
+            double x1 = word[0] ? 0.0 + value[0] : x0;
+            double y1 = word[1] ? 0.0 + value[1] : y0;
+            double z1 = word[2] ? 0.0 + value[2] : z0;
+            double e_delta = 0.0;
+            if (word[3]) {
+                if (flags[5]) {
+                    e_delta = value[3];
+                    st[3] = st[3] + value[3];
+                } else {
+                    e_delta = value[3] - st[3];
+                    st[3] = value[3];
+                }
+            }
+            double sx, sy, sz;
+            if (flags[1]) {
+                sx = st[9];
+                sy = st[10];
+                sz = st[11];
+            } else {
+                sx = (x0 + st[5]) * 1e-3;
+                sy = (y0 + st[6]) * 1e-3;
+                sz = (z0 + st[7]) * 1e-3;
+            }
+            double end_x = (x1 + st[5]) * 1e-3, end_y = (y1 + st[6]) * 1e-3, end_z = (z1 + st[7]) * 1e-3;
+            st[0] = x1;
+            st[1] = y1;
+            st[2] = z1;
+            st[9] = end_x;
+            st[10] = end_y;
+            st[11] = end_z;
+            /* moves_from_items' step for a straight move */
+            if (!flags[2] || !flags[3]) {
+                sx = sx * 1e3;
+                sy = sy * 1e3;
+                sz = sz * 1e3;
+                if (!flags[3] || fabs(st[13] - sx) > 1e-9 || fabs(st[14] - sy) > 1e-9 || fabs(st[15] - sz) > 1e-9) {
+                    st[13] = sx;
+                    st[14] = sy;
+                    st[15] = sz;
+                    flags[3] = 1;
+                }
+            }
+            flags[1] = flags[2] = flags[7] = 1;
+            double speed = (flags[0] ? st[4] : st[18]) / 60.0;
+            double ex = end_x * 1e3, ey = end_y * 1e3, ez = end_z * 1e3;
+            double e1 = st[12] + e_delta;
+            if (ex == st[13] && ey == st[14] && ez == st[15] && e1 == st[12])
+                goto done; /* F-only: no motion */
+            double *row = rows + SCAN_ROW * k++;
+            row[0] = st[13];
+            row[1] = st[14];
+            row[2] = st[15];
+            row[3] = st[12];
+            row[4] = ex;
+            row[5] = ey;
+            row[6] = ez;
+            row[7] = e1;
+            row[8] = st[8];
+            row[9] = st[8];
+            row[10] = speed;
+            row[11] = st[17];
+            row[12] = st[16];
+            row[13] = 0.0;
+            row[14] = 0.0;
+            row[15] = flags[4] ? 1.0 : 0.0;
+            row[16] = (double)number;
+            st[13] = ex;
+            st[14] = ey;
+            st[15] = ez;
+            st[12] = e1;
+            flags[4] = 0;
+        }
+    done:
+        pos = next;
+        number++;
+        continue;
+    reader:
+        *reason = 1;
+        flags[8] = number;
+        *n_rows = k;
+        return pos;
+    }
+    flags[8] = number;
+    *n_rows = k;
+    return pos;
+}

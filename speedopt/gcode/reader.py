@@ -286,15 +286,18 @@ def _comment_hints(state: _State, comment: str) -> None:
             state.layer_z = z * MM
 
 
-def parse_gcode(lines: Iterable[str], file: str | None = None) -> Iterator[Item]:
+def parse_gcode(lines: Iterable[str], file: str | None = None, *, state: _State | None = None,
+                first_line: int = 1) -> Iterator[Item]:
     """Parse G-code lines (with or without newlines) into Moves and Passthroughs, streaming.
 
     Line numbers are 1-based.  Raises :class:`GcodeError` naming ``file`` and the line.
+    ``state`` and ``first_line``: go on from the reader state of the lines before (a reader of
+    its own that hands a line it does not know to this one: ``state`` is changed in place).
     """
-    state = _State()
+    state = _State() if state is None else state
     linear_move, radians = _LINEAR_MOVE.fullmatch, math.radians
     passed: dict[str, str] = {}  # code -> name of the passed-through classic commands met (their code decides it)
-    for number, raw in enumerate(lines, 1):
+    for number, raw in enumerate(lines, first_line):
         text = raw.rstrip("\r\n")
         if number == 1 and text.startswith("\ufeff"):
             text = text[1:]

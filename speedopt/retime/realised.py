@@ -24,9 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from ..firmware import moves_from_items, plan, replay_plan
-from ..gcode import parse_gcode
-from ..gcode.files import iter_lines
+from ..firmware import plan, replay_plan
+from ..firmware.replay import moves_from_file
 from .options import RetimeOptions
 from .report import RetimeReport
 
@@ -54,7 +53,8 @@ def realised_block(path: str | Path, options: RetimeOptions, report: RetimeRepor
     start = time.process_time()
     printer = options.printer
     # speedopt.firmware.replay_lines, with the planned moves kept to see where max_velocity binds
-    table = moves_from_items(parse_gcode(iter_lines(path), str(path)), printer)
+    # (moves_from_file: the table of moves_from_items(parse_gcode(...)), read faster from speedopt's own lines)
+    table = moves_from_file(path, printer)
     planned = plan(table)
     r = replay_plan(planned, options.machine, options.limits, options.offset, file=str(path))
     kinematic = planned.kinematic
