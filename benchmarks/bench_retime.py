@@ -90,7 +90,7 @@ STAGES = [
     ("window re-check", "speedopt.timing.windows", "WindowedTiming._kept", False),
     ("Klipper encoding", "speedopt.firmware.encode", "ChainEncoder.release", False),
     ("travels", "speedopt.retime.travels", "TravelQueue.plan", False),
-    ("writing", "speedopt.gcode.writer", "RetimedWriter.lines", True),
+    ("writing", "speedopt.gcode.writer", "RetimedWriter.item_lines", False),
     ("realised replay", "speedopt.retime.run", "add_realised", False),
 ]
 

@@ -222,45 +222,51 @@ class RetimedWriter:
         self._mm3: dict[float, str] = {}  # value (mm) -> _fmt(value, 3)
         self._feeds: dict[float, tuple[str, float]] = {}  # F (mm/min) -> its text and that text's value
         self._accels: dict[float, str] = {}  # accel (mm/s^2) -> its M204 line
+        self._words3: dict[str, str] = {}  # a move's X/Y/Z word -> _fmt(float(word), 3)
 
     def finish(self) -> Iterator[str]:
         if not self.prologue:  # the prologue was written (a file without moves gets neither)
             yield from self.epilogue
 
     def lines(self, item: Item, pieces) -> Iterator[str]:
+        """The output lines of ``item`` (:meth:`item_lines`, one at a time)."""
+        yield from self.item_lines(item, pieces)
+
+    def item_lines(self, item: Item, pieces) -> list[str]:
+        """The output lines of ``item`` written with ``pieces``, as a list (the writer's state moves on)."""
         if isinstance(item, Passthrough):
-            if (item.command or "").upper() == "G92":
+            if item.command is not None and item.command.upper() == "G92":
                 self.pos = [None, None, None, None]  # the same place has other coordinates now
-            yield item.text
-            return
+            return [item.text]
+        out = []
         if self.prologue:
-            yield from self.prologue
+            out += self.prologue
             self.prologue = []
         if pieces is not None and hasattr(pieces, "points"):
             points = pieces.points
             if points and not item.relative_xyz:  # (the commonest case, without _polyline's generator)
                 words, comment = _words(item)
                 if "A" not in words:
-                    yield from self._polyline_xyz(item, points, words, f" {comment}" if comment else "")
-                    return
-            yield from self._polyline(item, points)
-            return
+                    return self._polyline_xyz(item, points, words, f" {comment}" if comment else "", out)
+            out += self._polyline(item, points)
+            return out
         drift = self._drift(item)
         self.pos = [None, None, None, None]
         if self.default_accel is not None and self.accel_now not in (None, self.default_accel):
-            yield f"M204 S{self.default_accel:.0f}"
+            out.append(f"M204 S{self.default_accel:.0f}")
             self.accel_now = self.default_accel
         if pieces is not None:
-            yield from _pieces(item, pieces, drift)
+            out += _pieces(item, pieces, drift)
             self.feed_now = float(pieces[-1][1])
-            return
+            return out
         text = item.text
         if item.feed is not None and self.feed_now is not None and self.feed_now != item.feed \
                 and "F" not in _words(item)[0]:
             text = _with_feed(item, item.feed)
         if item.feed is not None:
             self.feed_now = item.feed
-        yield text
+        out.append(text)
+        return out
 
     def _drift(self, move: Move) -> tuple[float, float, float, float]:
         """For a relative move after a polyline: its start less the polyline's last point (mm, deg)."""
@@ -359,18 +365,16 @@ class RetimedWriter:
         if move.relative_e:
             self.e_carry += move.e_delta - emitted
 
-    def _mm3_text(self, value: float) -> str:
-        """``_fmt(value, 3)``, memoised (:meth:`_polyline_xyz`)."""
-        text = self._mm3.get(value)
-        if text is None:
-            text = self._mm3[value] = _fmt(value, 3)
+    def _word3(self, word: str) -> str:
+        """``_fmt(float(word), 3)`` of a G-code number's text, memoised by the text (:meth:`_polyline_xyz`)."""
+        text = self._words3[word] = _fmt(float(word), 3)
         return text
 
-    def _polyline_xyz(self, move: Move, points, words: dict[str, str], tail: str) -> list[str]:
+    def _polyline_xyz(self, move: Move, points, words: dict[str, str], tail: str, out: list[str]) -> list[str]:
         """:meth:`_polyline`'s commonest case, absolute XYZ without an A word and with points: the
-        same lines by the same steps, the axes unrolled, the writer's state in locals and the
-        numbers' texts memoised by value (equal floats have equal texts; 0.0 and -0.0, equal keys,
-        both give "0.000")."""
+        same lines by the same steps (appended to ``out``, which is returned), the axes unrolled,
+        the writer's state in locals and the numbers' texts memoised by value (equal floats have
+        equal texts; 0.0 and -0.0, equal keys, both give "0.000")."""
         o = move.origin
         ox, oy, oz = o[0] * 1e3, o[1] * 1e3, o[2] * 1e3
         relative_e = move.relative_e
@@ -383,8 +387,7 @@ class RetimedWriter:
         px, py, pz = pos[0], pos[1], pos[2]
         accel_now, feed_now = self.accel_now, self.feed_now
         mm3, feeds, accels = self._mm3, self._feeds, self._accels
-        known = mm3.get
-        out: list[str] = []
+        known, word3 = mm3.get, self._words3.get
         n_last = len(points) - 1
         for n, (f, x, y, z, _, feed, accel) in enumerate(points):
             v = x - ox
@@ -410,11 +413,11 @@ class RetimedWriter:
                 mm3[v] = tz
             last = n == n_last
             if last:  # the move's own end keeps the slicer's digits where they round to the same
-                if word_x is not None and word_x != tx and self._mm3_text(float(word_x)) == tx:
+                if word_x is not None and word_x != tx and (word3(word_x) or self._word3(word_x)) == tx:
                     tx = word_x
-                if word_y is not None and word_y != ty and self._mm3_text(float(word_y)) == ty:
+                if word_y is not None and word_y != ty and (word3(word_y) or self._word3(word_y)) == ty:
                     ty = word_y
-                if word_z is not None and word_z != tz and self._mm3_text(float(word_z)) == tz:
+                if word_z is not None and word_z != tz and (word3(word_z) or self._word3(word_z)) == tz:
                     tz = word_z
             line = "G1"
             if tx != px:
@@ -463,8 +466,9 @@ class RetimedWriter:
         self.accel_now, self.feed_now = accel_now, feed_now
         if relative_e:
             self.e_carry += move.e_delta - emitted
-        if len(mm3) > TEXT_MEMO or len(feeds) > TEXT_MEMO or len(accels) > TEXT_MEMO:
+        if len(mm3) > TEXT_MEMO or len(feeds) > TEXT_MEMO or len(accels) > TEXT_MEMO or len(self._words3) > TEXT_MEMO:
             mm3.clear()
             feeds.clear()
             accels.clear()
+            self._words3.clear()
         return out

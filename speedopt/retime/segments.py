@@ -236,19 +236,31 @@ class Segmented:
     def _write_item(self, item: Item, pieces: FeedPieces | None) -> None:
         if self.watch is not None:
             self.watch(item, pieces)
+        lines = self.writer.item_lines(item, pieces)
+        emit_lines = getattr(self.emit, "emit_lines", None)  # (an emit that takes an item's lines at once)
+        if emit_lines is not None:
+            emit_lines(lines)
+            return
         emit = self.emit
-        for line in self.writer.lines(item, pieces):
+        for line in lines:
             emit(line)
 
     def _write(self, items: list[Item], timing: dict[int, FeedPieces], part: RetimeReport) -> None:
         # (_write_item inline, its attributes looked up once: this runs for every item of the file)
-        watch, lines, emit, pieces_of = self.watch, self.writer.lines, self.emit, timing.get
+        watch, item_lines, emit, pieces_of = self.watch, self.writer.item_lines, self.emit, timing.get
+        emit_lines = getattr(emit, "emit_lines", None)
         for item in items:
-            pieces = None if isinstance(item, Passthrough) else pieces_of(item.line)
+            if isinstance(item, Passthrough):
+                pieces = None
+            else:
+                pieces = pieces_of(item.line)
             if watch is not None:
                 watch(item, pieces)
-            for line in lines(item, pieces):
-                emit(line)
+            if emit_lines is not None:
+                emit_lines(item_lines(item, pieces))
+            else:
+                for line in item_lines(item, pieces):
+                    emit(line)
         self.report.merge(part)
 
     @property

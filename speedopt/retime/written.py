@@ -62,10 +62,17 @@ class WrittenTimes:
         self.capped_by_feature: dict[str, dict[str, int]] = {}
 
     def counting(self, emit: Callable[[str], None]) -> Callable[[str], None]:
-        """``emit`` that also counts the lines it is given (to index the time lines)."""
+        """``emit`` that also counts the lines it is given (to index the time lines); its
+        ``emit_lines(lines)`` emits a list of lines, counted at once."""
         def counted(line: str) -> None:
             emit(line)
             self.lines += 1
+
+        def emit_lines(lines: list[str]) -> None:
+            for line in lines:
+                emit(line)
+            self.lines += len(lines)
+        counted.emit_lines = emit_lines
         return counted
 
     def item(self, item: Item, pieces: Sequence[tuple[float, float]] | None) -> None:
