@@ -245,9 +245,18 @@ class RetimedWriter:
         if pieces is not None and hasattr(pieces, "points"):
             points = pieces.points
             if points and not item.relative_xyz:  # (the commonest case, without _polyline's generator)
+                text = item.text
+                i = text.find(";")
+                code = text if i < 0 else text[:i]
+                matched = item.words  # (_words' first case: the reader's match of this line gives the words)
+                if matched is not None and matched.re is _LINEAR_MOVE and matched.string == code:
+                    _, x, y, z, e, _ = matched.groups()
+                    return self._polyline_xyz(item, points, x, y, z, e, "" if i < 0 else f" {text[i:]}", out)
                 words, comment = _words(item)
                 if "A" not in words:
-                    return self._polyline_xyz(item, points, words, f" {comment}" if comment else "", out)
+                    g = words.get
+                    return self._polyline_xyz(item, points, g("X"), g("Y"), g("Z"), g("E"),
+                                              f" {comment}" if comment else "", out)
             out += self._polyline(item, points)
             return out
         drift = self._drift(item)
@@ -370,19 +379,20 @@ class RetimedWriter:
         text = self._words3[word] = _fmt(float(word), 3)
         return text
 
-    def _polyline_xyz(self, move: Move, points, words: dict[str, str], tail: str, out: list[str]) -> list[str]:
-        """:meth:`_polyline`'s commonest case, absolute XYZ without an A word and with points: the
-        same lines by the same steps (appended to ``out``, which is returned), the axes unrolled,
-        the writer's state in locals and the numbers' texts memoised by value (equal floats have
-        equal texts; 0.0 and -0.0, equal keys, both give "0.000")."""
+    def _polyline_xyz(self, move: Move, points, word_x: str | None, word_y: str | None, word_z: str | None,
+                      word_e: str | None, tail: str, out: list[str]) -> list[str]:
+        """:meth:`_polyline`'s commonest case, absolute XYZ without an A word and with points (the
+        move's X Y Z E words, None where it has none): the same lines by the same steps (appended
+        to ``out``, which is returned), the axes unrolled, the writer's state in locals and the
+        numbers' texts memoised by value (equal floats have equal texts; 0.0 and -0.0, equal keys,
+        both give "0.000")."""
         o = move.origin
         ox, oy, oz = o[0] * 1e3, o[1] * 1e3, o[2] * 1e3
         relative_e = move.relative_e
-        has_e = "E" in words or (relative_e and self.e_carry != 0.0)
-        e_start = None if relative_e else float(words.get("E", "0")) - move.e_delta
+        has_e = word_e is not None or (relative_e and self.e_carry != 0.0)
+        e_start = None if relative_e else float("0" if word_e is None else word_e) - move.e_delta
         e_delta = move.e_delta
         emitted = 0.0
-        word_x, word_y, word_z = words.get("X"), words.get("Y"), words.get("Z")
         pos = self.pos
         px, py, pz = pos[0], pos[1], pos[2]
         accel_now, feed_now = self.accel_now, self.feed_now
@@ -440,7 +450,7 @@ class RetimedWriter:
             if has_e:
                 if e_start is not None:
                     if last and f >= 1.0:
-                        value = words["E"]
+                        value = word_e
                     else:
                         value = f"{e_start + f * e_delta:.5f}"
                         if value == "-0.00000":
