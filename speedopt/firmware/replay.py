@@ -11,7 +11,9 @@ is above each limit (each midpoint stands for its sub-step), and the velocity ju
 
 The samples and their tip states are computed by a small compiled loop (``replay_kernel.c``, the
 same operations as :func:`_samples` and :func:`_tip_states`, which are the reference and the
-fallback).
+fallback).  :func:`moves_from_file` reads a file's moves with the same kernel's ``scan_moves``
+where its lines are of the kinds speedopt writes, and with the reader elsewhere: the table of
+``moves_from_items`` of the reader's items, bit for bit.
 
 The firmware plans in mm; the machine is SI: positions are converted at the boundary here, and
 ``offset`` (m) is added to G-code coordinates to get machine coordinates.
