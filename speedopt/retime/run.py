@@ -242,6 +242,14 @@ def _stream_file_to(path: str | Path, out: TextIO, opts: RetimeOptions, csv: Csv
         except OSError as exc:
             raise _body_error(name, exc) from None
 
+    def emit_lines(lines: list[str]) -> None:  # (an item's lines: one write)
+        if lines:
+            try:
+                body.write("\n".join(lines) + "\n")
+            except OSError as exc:
+                raise _body_error(name, exc) from None
+    emit.emit_lines = emit_lines
+
     try:
         written = WrittenTimes()
         report = retime_lines(iter_lines(path), emit, opts, csv=csv, settings=read_file_settings(path),

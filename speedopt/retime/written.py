@@ -63,14 +63,20 @@ class WrittenTimes:
 
     def counting(self, emit: Callable[[str], None]) -> Callable[[str], None]:
         """``emit`` that also counts the lines it is given (to index the time lines); its
-        ``emit_lines(lines)`` emits a list of lines, counted at once."""
+        ``emit_lines(lines)`` emits a list of lines, counted at once (by ``emit``'s own
+        ``emit_lines`` where it has one)."""
         def counted(line: str) -> None:
             emit(line)
             self.lines += 1
 
+        inner = getattr(emit, "emit_lines", None)
+
         def emit_lines(lines: list[str]) -> None:
-            for line in lines:
-                emit(line)
+            if inner is not None:
+                inner(lines)
+            else:
+                for line in lines:
+                    emit(line)
             self.lines += len(lines)
         counted.emit_lines = emit_lines
         return counted
