@@ -100,7 +100,11 @@ def run_program() -> int:
     collector set for it (:func:`collect_for_one_job`)."""
     one_blas_thread()
     collect_for_one_job()
-    return main()
+    code = main()
+    # The process exits next: the interpreter's last collections would search every object made
+    # since start-up for cycles (some 15 ms of a short run), and the memory is the system's now.
+    gc.freeze()
+    return code
 
 
 def one_blas_thread() -> None:
