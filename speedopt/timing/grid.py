@@ -7,15 +7,17 @@ CasADi call evaluates all of them for every grid point; both TOPP and the NLP re
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 
 import numpy as np
 
-from ..arrays import clip, row_max, row_sums, union, unique
+from ..arrays import clip, data_address, row_max, row_sums, union, unique
 from ..dynamics import dynamics_for
 from ..kinematics import pose_from_tip
 from ..machine import Machine
 from ..paths.base import ToolPath
+from .kernel import load_kernel
 
 
 @dataclass
@@ -104,6 +106,11 @@ def make_grid(path: ToolPath, n: int) -> np.ndarray:
     length = path.length
     if not length > 0:
         return np.zeros(1)
+    lib = load_kernel()
+    if lib is not None:
+        s = _compiled_grid(lib, path, max(2, n), float(length))
+        if s is not None:
+            return s
     s = np.linspace(0.0, length, max(2, n))
     s = refine_by_turning(path, union(s, clip(path.breakpoints(), 0.0, length)), GRID_TURN)
     keep = np.empty(len(s), dtype=bool)  # a point closer than that to the previous one goes
@@ -115,6 +122,42 @@ def make_grid(path: ToolPath, n: int) -> np.ndarray:
     if len(s) == 2:
         s = np.array([0.0, 0.5 * length, length])
     return s
+
+
+def _compiled_grid(lib, path: ToolPath, m: int, length: float) -> np.ndarray | None:
+    """:func:`make_grid` with its arithmetic in the TOPP kernel (``grid_start``, ``grid_turn_dots``,
+    ``grid_finish``: the same values) around the path's evaluation and numpy's arccos; None where
+    numpy's way must be taken (see the C source)."""
+    bp = path.breakpoints()
+    if bp.__class__ is not np.ndarray or bp.dtype != np.float64 or not bp.flags.c_contiguous:
+        bp = np.ascontiguousarray(bp, dtype=np.float64)
+    nbp = bp.size
+    work = np.empty(2 * (m + nbp) + 1)  # linspace (m), the clipped breakpoints (nbp), their union
+    address = data_address(work)
+    n = lib.grid_start(m, length, data_address(bp) if nbp else None, nbp, address, address + 8 * m,
+                       address + 8 * (m + nbp))
+    if n < 2:
+        return None
+    s = work[m + nbp:m + nbp + n]
+    d = path.evaluate(s, 1)
+    if d.__class__ is not np.ndarray or d.dtype != np.float64 or not d.flags.c_contiguous or d.shape != (n, 4):
+        d = np.ascontiguousarray(d, dtype=np.float64).reshape(n, 4)
+    dots = np.empty(5 * n)  # unit directions (4 n), then the dot products (n - 1)
+    flat = np.empty(n, dtype=np.uint8)
+    a_dots = data_address(dots)
+    if lib.grid_turn_dots(n, data_address(d), a_dots, a_dots + 32 * n, data_address(flat)) < 0:
+        return None
+    turn = np.arccos(dots[4 * n:5 * n - 1])
+    for cap in (4 * n + 16, (n - 1) * max(int(math.ceil(math.pi / GRID_TURN)), 1)):
+        out = np.empty(2 * cap + n + 3)  # the extra points (cap), then the grid (n + cap + 3)
+        a_out = data_address(out)
+        count = lib.grid_finish(n, data_address(s), data_address(turn), data_address(flat), GRID_TURN, length,
+                                GRID_RESOLUTION, cap, a_out, a_out + 8 * cap)
+        if count != -2:
+            break
+    if count < 0:
+        return None
+    return out[cap:cap + count]
 
 
 def rest_midpoints(s: np.ndarray, rest: np.ndarray) -> np.ndarray:

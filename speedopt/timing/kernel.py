@@ -52,6 +52,13 @@ def _declare(lib: ctypes.CDLL) -> None:
     vp = ctypes.c_void_p  # an array's address or None
     lib.topp_estimate_passes.argtypes = [pp, pp, gp, gp, lp, dp, lp, dp, ctypes.c_double, ctypes.c_double,
                                          vp, vp, dp, dp, dp, dp, dp, dp, dp, dp]
+    lg, vp = ctypes.c_long, ctypes.c_void_p  # the grid's functions take addresses (into one block each)
+    lib.grid_start.restype = lg
+    lib.grid_start.argtypes = [lg, ctypes.c_double, vp, lg, vp, vp, vp]
+    lib.grid_turn_dots.restype = lg
+    lib.grid_turn_dots.argtypes = [lg, vp, vp, vp, vp]
+    lib.grid_finish.restype = lg
+    lib.grid_finish.argtypes = [lg, vp, vp, vp, ctypes.c_double, ctypes.c_double, ctypes.c_double, lg, vp, vp]
     lib.topp_vectors.restype = ctypes.c_int
     lib.topp_vectors.argtypes = [ctypes.c_int]
 

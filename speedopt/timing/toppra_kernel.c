@@ -1084,3 +1084,110 @@ int topp_estimate_passes(const row_params *P0, const row_params *P1, const row_p
     free(work);
     return status;
 }
+
+/* ---- the grid (speedopt.timing.grid.make_grid) in three calls around the path's evaluation and
+   numpy's arccos ---- */
+
+/* a value in numpy's union1d terms: not NaN, not a negative zero (then sorted unique lists are
+   one list whatever the order of equal values) */
+static int plain_value(double v) { return v == v && !(v == 0.0 && signbit(v)); }
+
+/* np.union1d of two sorted (non-decreasing) lists of plain values: their merge, equal values once;
+   -1 if a list is out of order or holds a value that is not plain. */
+static long merge_unique_sorted(const double *a, long na, const double *b, long nb, double *out) {
+    long i, j, n = 0;
+    for (i = 0; i < na; i++) if (!plain_value(a[i]) || (i && a[i] < a[i - 1])) return -1;
+    for (i = 0; i < nb; i++) if (!plain_value(b[i]) || (i && b[i] < b[i - 1])) return -1;
+    i = 0;
+    j = 0;
+    while (i < na || j < nb) {
+        double v = (j >= nb || (i < na && a[i] <= b[j])) ? a[i++] : b[j++];
+        if (n == 0 || v != out[n - 1]) out[n++] = v;
+    }
+    return n;
+}
+
+/* make_grid's first points: np.linspace(0.0, length, m) (m >= 2: i * step + 0.0, the end set to
+   length) and np.clip(bp, 0.0, length) (nbp values; clipped is scratch), their union into out
+   (m + nbp values at most).  Returns the count, or -1 where numpy's way must be taken (a step of
+   zero, which linspace treats apart; values NaN or out of order). */
+long grid_start(long m, double length, const double *bp, long nbp, double *lin, double *clipped, double *out) {
+    long i;
+    double step = length / (double)(m - 1), v;
+    if (!(step != 0.0) || !isfinite(step) || !isfinite(length)) return -1;
+    for (i = 0; i < m; i++) lin[i] = (double)i * step + 0.0;
+    lin[m - 1] = length;
+    for (i = 0; i < nbp; i++) {  /* numpy's clip of a float: max then min, NaN kept */
+        v = bp[i];
+        v = isnan(v) ? v : (v > 0.0 ? v : 0.0);
+        clipped[i] = isnan(v) ? v : (v < length ? v : length);
+    }
+    return merge_unique_sorted(lin, m, clipped, nbp, out);
+}
+
+/* refine_by_turning before its arccos: the clipped dot products (n - 1) of neighbouring unit tip
+   directions d (n, 4; x, y, z used), row_sums' order (0.0, then x, y, z), and flat[k] = 1 where a
+   neighbour has no direction (the tip does not turn there; numpy's masked division).  Returns 0,
+   or -1 where a direction is not finite (numpy's way then). */
+long grid_turn_dots(long n, const double *d, double *unit, double *dots, unsigned char *flat) {
+    long i, k;
+    int c;
+    for (i = 0; i < n; i++) {
+        const double *r = d + i * 4;
+        double norm = sqrt(((0.0 + r[0] * r[0]) + r[1] * r[1]) + r[2] * r[2]);
+        if (!isfinite(norm)) return -1;
+        for (c = 0; c < 3; c++) unit[i * 4 + c] = norm > 0 ? r[c] / norm : 0.0;
+        unit[i * 4 + 3] = norm;
+    }
+    for (k = 0; k + 1 < n; k++) {
+        const double *a = unit + (k + 1) * 4, *b = unit + k * 4;
+        dots[k] = np_clip(((0.0 + a[0] * b[0]) + a[1] * b[1]) + a[2] * b[2], -1.0, 1.0);
+        flat[k] = (a[3] == 0 || b[3] == 0) ? 1 : 0;
+    }
+    return 0;
+}
+
+/* The rest of make_grid from turn = arccos(dots) (n - 1) and flat: the points refine_by_turning
+   adds inside each interval turning by more than max_turn, merged with s (n, sorted unique), then
+   the points closer than resolution to the one before them (or to the end) dropped, the end added
+   (and the midpoint where only the two ends remain).  extra: room for cap points; out: for
+   n + cap + 3.  Returns the count, -2 where more than cap points are added, or -1 where numpy's
+   way must be taken (a turn NaN or too large, the points out of order). */
+long grid_finish(long n, const double *s, const double *turn, const unsigned char *flat, double max_turn,
+                 double length, double resolution, long cap, double *extra, double *out) {
+    long k, step, e, ne = 0, m, i, kept = 0;
+    double q, lo, span, end = length - resolution;
+    for (k = 0; k + 1 < n; k++) {
+        if (flat[k]) continue;
+        q = ceil(turn[k] / max_turn);
+        if (!(q == q) || q > 1e9) return -1;
+        e = (long)q - 1;
+        if (e <= 0) continue;
+        if (ne + e > cap) return -2;  /* (the caller retries with room for every turn) */
+        lo = s[k];
+        span = s[k + 1] - s[k];
+        for (step = 1; step <= e; step++) extra[ne++] = lo + ((double)step / (double)(e + 1)) * span;
+    }
+    if (ne) {
+        m = merge_unique_sorted(s, n, extra, ne, out);
+        if (m < 0) return -1;
+    } else {
+        for (i = 0; i < n; i++) out[i] = s[i];
+        m = n;
+    }
+    /* keep[i]: s[i] - s[i - 1] > resolution (s[0] kept), and s[i] < length - resolution (in place:
+       each test reads the unfiltered value before it, saved) */
+    {
+        double prev = out[0];
+        for (i = 0; i < m; i++) {
+            double v = out[i];
+            int keep = (i == 0 || v - prev > resolution) && v < end;
+            prev = v;
+            if (keep) out[kept++] = v;
+        }
+    }
+    if (kept == 0) { out[0] = 0.0; out[1] = length; kept = 2; }
+    else out[kept++] = length;
+    if (kept == 2) { out[0] = 0.0; out[1] = 0.5 * length; out[2] = length; kept = 3; }
+    return kept;
+}

@@ -399,3 +399,50 @@ def test_vector_rows_and_bounds_are_the_scalar_ones(machine):
                 assert np.array_equal(ours.view(np.int64), theirs.view(np.int64))
             zeros += int((outs[0][3] == 0).sum())
     assert zeros > 0
+
+
+def _numpy_grid(path, n: int) -> np.ndarray:
+    """make_grid without the kernel (numpy's way, the reference)."""
+    from speedopt.timing import grid as grid_module
+
+    lib = kernel.load_kernel()
+    kernel.KERNEL.loaded[:] = [None]
+    try:
+        assert grid_module.load_kernel() is None
+        return make_grid(path, n)
+    finally:
+        kernel.KERNEL.loaded[:] = [lib]
+
+
+def test_grid_in_c_is_numpys():
+    """make_grid with its arithmetic in the kernel (the union, the turns' extra points, the merge to
+    the grid resolution) equals numpy's bit for bit: on random zig-zags with sharp corners (many
+    points added inside turns), sub-paths of them (hints, ends near breakpoints), an A-only move
+    (no tip direction: no points there), a path far shorter than the resolution and grids from
+    2 to 2000 points."""
+    from speedopt.paths.subpath import SubPath
+
+    rng = np.random.default_rng(17)
+    paths = [blend_corners(_zigzag_moves(rng, int(rng.integers(3, 12))), float(rng.uniform(0.005, 0.05)) * 1e-3)
+             for _ in range(6)]
+    text = ["G90", "G21", "G1 X0 Y0 Z20 F3000", "G1 X10 Y0 Z20", "G1 X10 Y10 Z20", "G1 A5", "G1 X0 Y10 Z20"]
+    paths.append(blend_corners([m for m in parse_gcode(text) if isinstance(m, Move)][1:], 0.02e-3))
+    paths.append(paper_helix())
+    for p in list(paths):
+        length = p.length
+        for _ in range(3):
+            a, b = np.sort(rng.uniform(0.0, length, 2))
+            paths.append(SubPath(p, a, b, rng.uniform(0.0, b - a, 4)))
+        bp = p.breakpoints()
+        if len(bp) > 2:  # a view ending a hair after a breakpoint, and one far shorter than the resolution
+            paths.append(SubPath(p, 0.0, float(bp[1]) + 3e-10))
+            paths.append(SubPath(p, float(bp[1]), float(bp[1]) + 4e-10))
+    compared = added = 0
+    for p in paths:
+        for n in (2, 3, 17, 300, 2000):
+            ours, theirs = make_grid(p, n), _numpy_grid(p, n)
+            assert ours.shape == theirs.shape
+            assert np.array_equal(ours.view(np.int64), theirs.view(np.int64))
+            compared += 1
+            added += len(theirs) > n + len(p.breakpoints())
+    assert compared >= 100 and added >= 10  # (turns refined on many of them)
