@@ -59,6 +59,9 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.grid_turn_dots.argtypes = [lg, vp, vp, vp, vp]
     lib.grid_finish.restype = lg
     lib.grid_finish.argtypes = [lg, vp, vp, vp, ctypes.c_double, ctypes.c_double, ctypes.c_double, lg, vp, vp]
+    lib.topp_estimate_profile.restype = ctypes.c_long
+    lib.topp_estimate_profile.argtypes = [pp, pp, gp, gp, vp, vp, vp, ctypes.c_double, ctypes.c_double, vp, vp,
+                                          vp, ctypes.c_long, vp, vp]
     lib.topp_vectors.restype = ctypes.c_int
     lib.topp_vectors.argtypes = [ctypes.c_int]
 
@@ -214,6 +217,40 @@ def topp_estimate_passes(lib, params: tuple[RowParams, RowParams], right: RowPoi
     if status < 0:
         raise MemoryError("TOPP-RA kernel: out of memory")
     return status, x, K, x0
+
+
+def topp_estimate_profile(lib, params: tuple[RowParams, RowParams], right: RowPoints, left: RowPoints,
+                          s: np.ndarray, redo: np.ndarray, xbound: np.ndarray, x_start: float, x_end: float,
+                          x_creep: tuple[np.ndarray | None, np.ndarray | None], rest: np.ndarray
+                          ) -> tuple[int, np.ndarray, int, int]:
+    """Status, x (n,) and two indices: :func:`topp_estimate_passes`' profile as
+    :func:`speedopt.timing.topp.topp_profile` makes it of the passes' x (sd = sqrt(x), then
+    sd**2, 0 at the points ``rest``), the first point whose x is not finite and the first grid
+    interval of positive length with both ends still (x <= 0) (-1: none of either), in one call.
+    x is meaningful only where the status is DONE (then the passes' K and x0 are not kept: ask
+    :func:`topp_estimate_passes` for them)."""
+    n = right.n
+    redo, rest = _indices(redo), _indices(rest)
+    out = np.empty(n + 2)  # x (n), then the two indices
+    address = data_address(out)
+    info = address + 8 * n
+    creep = [None if c is None else _rows(c) for c in x_creep]
+    status = lib.topp_estimate_profile(ctypes.byref(params[0]), ctypes.byref(params[1]), ctypes.byref(right),
+                                       ctypes.byref(left), data_address(redo) if len(redo) else None,
+                                       data_address(_rows(s)), data_address(_rows(xbound)), float(x_start),
+                                       float(x_end), *(None if c is None else data_address(c) for c in creep),
+                                       data_address(rest) if len(rest) else None, len(rest), address, info)
+    if status < 0:
+        raise MemoryError("TOPP-RA kernel: out of memory")
+    x = out[:n]
+    flags = out[n:n + 2].view(np.int64) if status == DONE else np.array([-1, -1])
+    return status, x, int(flags[0]), int(flags[1])
+
+
+def _indices(i: np.ndarray) -> np.ndarray:
+    if i.__class__ is np.ndarray and i.dtype == np.int64 and i.flags.c_contiguous:
+        return i
+    return np.ascontiguousarray(i, dtype=np.int64)
 
 
 def normal_rows(lib, normal: np.ndarray, dirs: np.ndarray, mu: float) -> np.ndarray:

@@ -682,9 +682,41 @@ def _check_moves(s: np.ndarray, x: np.ndarray, path: ToolPath) -> None:
         return
     still = (still & (np.diff(s) > 0)).nonzero()[0]
     if len(still):
-        place = str(path.source(float(s[still[0]])))
-        raise TimingError(f"topp: the speed profile is zero on both ends of a grid interval at {place} "
-                          "(a numerical failure, not a limit)", None, None, place)
+        raise _still_error(s, int(still[0]), path)
+
+
+def _still_error(s: np.ndarray, i: int, path: ToolPath) -> TimingError:
+    """:func:`_check_moves`' error for the grid interval starting at point i."""
+    place = str(path.source(float(s[i])))
+    return TimingError(f"topp: the speed profile is zero on both ends of a grid interval at {place} "
+                       "(a numerical failure, not a limit)", None, None, place)
+
+
+def _no_speed_error(s: np.ndarray, i: int, path: ToolPath) -> TimingError:
+    """The error where the passes' x is not a number from grid point i on."""
+    place = str(path.source(float(s[i])))
+    return TimingError(f"topp: the TOPP-RA passes returned no speed (NaN) from {place} on (a numerical "
+                       "failure, not a limit)", None, None, place)
+
+
+def _estimated_profile(lib, grid: PathGrid, right: RowSource, left: RowSource, redo: np.ndarray,
+                       xbound: np.ndarray, sd_start: float, sd_end: float, rest: np.ndarray,
+                       path: ToolPath) -> np.ndarray | None:
+    """topp_profile's x at the estimate's tangent points (:func:`_solve_estimated`, then 0 at the
+    points ``rest``, the checks for NaN and for still intervals) in one kernel call
+    (:func:`kernel.topp_estimate_profile`: the same values); None where the passes fail (the
+    caller's way then names the limit, drive and place)."""
+    p0, p1, points, creep = right.kernel_estimate_args()
+    left_points, left_creep = left.kernel_estimate_args(params=False)[2:] if len(redo) else (kernel.RowPoints(0), None)
+    status, x, bad, still = kernel.topp_estimate_profile(lib, (p0, p1), points, left_points, grid.s, redo, xbound,
+                                                         sd_start**2, sd_end**2, (creep, left_creep), rest)
+    if status != DONE:
+        return None
+    if bad >= 0:
+        raise _no_speed_error(grid.s, bad, path)
+    if still >= 0:
+        raise _still_error(grid.s, still, path)
+    return x
 
 
 def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: int = 2000,
@@ -754,6 +786,10 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
                             live_left)  # power_can_bind is row by row
 
     def solve(x0, estimated: bool = False):
+        if estimated and (lib := load_kernel()) is not None:  # the steps below in one kernel call
+            x = _estimated_profile(lib, grid, right, left_source, redo, xbound, sd_start, sd_end, rest, path)
+            if x is not None:
+                return x
         if estimated:  # at the estimate's tangent points (a new array: sd**2)
             x = np.asarray(_solve_estimated(grid, right, left_source, redo, xbound, sd_start, sd_end, path),
                            dtype=float)
@@ -763,10 +799,7 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
         # anywhere else NaN means its passes failed numerically: say so, never time it as a stop.
         x[rest] = 0.0
         if not np.isfinite(x).all():
-            bad = (~np.isfinite(x)).nonzero()[0]
-            place = str(path.source(float(grid.s[bad[0]])))
-            raise TimingError(f"topp: the TOPP-RA passes returned no speed (NaN) from {place} on (a numerical "
-                              "failure, not a limit)", None, None, place)
+            raise _no_speed_error(grid.s, int((~np.isfinite(x)).nonzero()[0][0]), path)
         x = np.maximum(x, 0.0)
         _check_moves(grid.s, x, path)
         return x

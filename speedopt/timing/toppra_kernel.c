@@ -1191,3 +1191,45 @@ long grid_finish(long n, const double *s, const double *turn, const unsigned cha
     if (kept == 2) { out[0] = 0.0; out[1] = 0.5 * length; out[2] = length; kept = 3; }
     return kept;
 }
+
+/* ---- topp.topp_profile's solve at the estimate's tangent points, with what it does to x after ---- */
+
+/* topp_estimate_passes (its left_index made here from redo, its work arrays allocated here), then
+   what topp_profile does with the profile: x = (sqrt x)^2 as sd**2 gives it, 0 at the rest points
+   (rest, nrest indices), then info[0] = the first point whose x is not finite (-1: none) and
+   info[1] = the first grid interval whose two ends are still (x <= 0) and whose length is positive
+   (topp._check_moves; -1: none).  x_out (n) is written only where the passes are done (status 0).
+   The same status codes; -1 when out of memory. */
+long topp_estimate_profile(const row_params *P0, const row_params *P1, const row_points *right,
+                           const row_points *left, const long *redo, const double *s, const double *xbound,
+                           double x_start, double x_end, const double *x_creep, const double *x_creep_left,
+                           const long *rest, long nrest, double *x_out, long *info) {
+    long n = right->n, nl = left->n, i, l, nw = nl > 0 ? nl : 1;
+    double *work = malloc(sizeof(double) * (size_t)(6 * n + 3 * nw)), v;
+    long *left_index = malloc(sizeof(long) * (size_t)(n > 0 ? n : 1));
+    int status;
+    if (work == NULL || left_index == NULL) { free(work); free(left_index); return -1; }
+    for (i = 0; i < n; i++) left_index[i] = -1;
+    for (l = 0; l < nl; l++) left_index[redo[l]] = l;
+    for (i = 3 * n; i < 6 * n; i++) work[i] = 0.0;  /* K (2 n) and xs (n), as np.zeros */
+    status = topp_estimate_passes(P0, P1, right, left, redo, s, left_index, xbound, x_start, x_end, x_creep,
+                                  x_creep_left, work, work + n, work + 2 * n, work + 6 * n, work + 6 * n + nw,
+                                  work + 6 * n + 2 * nw, work + 3 * n, work + 5 * n);
+    free(left_index);
+    info[0] = -1;
+    info[1] = -1;
+    if (status == 0) {
+        for (i = 0; i < n; i++) {
+            v = sqrt(work[5 * n + i]);
+            x_out[i] = v * v;
+        }
+        for (l = 0; l < nrest; l++) x_out[rest[l]] = 0.0;
+        for (i = 0; i < n; i++)
+            if (!isfinite(x_out[i])) { info[0] = i; break; }
+        if (info[0] < 0)
+            for (i = 0; i + 1 < n; i++)
+                if (x_out[i] <= 0.0 && x_out[i + 1] <= 0.0 && s[i + 1] - s[i] > 0) { info[1] = i; break; }
+    }
+    free(work);
+    return status;
+}

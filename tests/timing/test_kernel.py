@@ -31,8 +31,10 @@ def _recorded(run) -> list[tuple]:
     (``topp.estimated_passes``, one kernel call for the estimate and the passes) is first held
     to the same steps one by one (the numpy estimate, then the kernel's passes at it: the same
     tangent points, profile and controllable sets bit for bit), then recorded as those steps'
-    ``source_passes`` arguments."""
-    calls, passes, estimated = [], topp.source_passes, topp.estimated_passes
+    ``source_passes`` arguments.  topp_profile takes the steps one by one here (not its one kernel
+    call of them, ``topp._estimated_profile``, which test_estimated_profile_in_one_call_is_the_steps_one_by_one
+    holds to them)."""
+    calls, passes, estimated, profile = [], topp.source_passes, topp.estimated_passes, topp._estimated_profile
 
     def record(*args):
         calls.append(args)
@@ -56,11 +58,11 @@ def _recorded(run) -> list[tuple]:
         calls.append(problem)
         return sd, K, x0
 
-    topp.source_passes, topp.estimated_passes = record, record_estimated
+    topp.source_passes, topp.estimated_passes, topp._estimated_profile = record, record_estimated, lambda *a: None
     try:
         run()
     finally:
-        topp.source_passes, topp.estimated_passes = passes, estimated
+        topp.source_passes, topp.estimated_passes, topp._estimated_profile = passes, estimated, profile
     return calls
 
 
@@ -446,3 +448,37 @@ def test_grid_in_c_is_numpys():
             compared += 1
             added += len(theirs) > n + len(p.breakpoints())
     assert compared >= 100 and added >= 10  # (turns refined on many of them)
+
+
+def test_estimated_profile_in_one_call_is_the_steps_one_by_one(machine, monkeypatch):
+    """topp_profile's solve at the estimate's tangent points in one kernel call (the passes, then
+    sd**2, rest points set to 0, the NaN and still-interval checks) gives the same x bit for bit as
+    the steps one by one, with forced stops and moving ends, and the same error where the limits
+    are infeasible."""
+    rng = np.random.default_rng(23)
+    base = default_limits(machine)
+    cases = []
+    for trial in range(8):
+        path = blend_corners(_zigzag_moves(rng, 7), float(rng.uniform(0.005, 0.05)) * 1e-3)
+        bp = path.breakpoints()
+        stops = bp[1:-1][rng.random(len(bp) - 2) < 0.3] if trial % 2 else None
+        scale = rng.uniform(0.3, 1.5, 4)
+        if trial == 7:
+            scale[0] = 0.01  # a force limit below gravity's: infeasible at rest
+        limits = replace(base, force=base.force * scale[0], power=base.power * scale[1],
+                         velocity=base.velocity * scale[2], acceleration=base.acceleration * scale[3])
+        cases.append((path, limits, (0.0, 0.02 * (trial % 3)), stops))
+
+    def run(path, limits, ends, stops):
+        try:
+            return topp_profile(path, machine, limits, 200, *ends, max_rounds=1, estimate_start=True, stops=stops)[1]
+        except InfeasibleError as exc:
+            return str(exc)
+
+    ours = [run(*c) for c in cases]
+    monkeypatch.setattr(topp, "_estimated_profile", lambda *args: None)
+    theirs = [run(*c) for c in cases]
+    for a, b in zip(ours, theirs, strict=True):
+        assert type(a) is type(b)
+        assert a == b if isinstance(a, str) else np.array_equal(a.view(np.int64), b.view(np.int64))
+    assert sum(isinstance(a, np.ndarray) for a in ours) >= 5 and isinstance(ours[7], str)
