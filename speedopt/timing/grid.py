@@ -208,6 +208,19 @@ def path_grid_sides(path: ToolPath, machine: Machine, s: np.ndarray) -> tuple[Pa
     right one with those rows replaced (:func:`left_rows` takes rows of it)."""
     s = np.asarray(s, dtype=float)
     joins = np.asarray(path.joins(), dtype=float)  # never empty: 0 and the length at least
+    lib = load_kernel()
+    if lib is not None and s.ndim == 1 and joins.ndim == 1:  # the joins and the left points in one call
+        n = len(s)
+        s_c = s if s.flags.c_contiguous else np.ascontiguousarray(s)
+        joins = joins if joins.flags.c_contiguous else np.ascontiguousarray(joins)
+        s_both, jumps = np.empty(2 * n + 1), np.empty(n + 1, dtype=np.int64)
+        m = lib.grid_sides(n, data_address(s_c) if n else None, len(joins), data_address(joins) if len(joins) else None,
+                           LEFT_EPS, data_address(jumps), data_address(s_both))
+        if m >= 0:
+            jumps = jumps[:m]
+            both = path_grid(path, machine, s_both[:n + m])
+            grid = PathGrid(*(getattr(both, name)[:n] for name in GRID_FIELDS))
+            return grid, both, jumps
     k = joins.searchsorted(s[1:])
     gap = np.minimum(np.abs(joins[np.minimum(k, len(joins) - 1)] - s[1:]), np.abs(joins[np.maximum(k - 1, 0)] - s[1:]))
     jumps = 1 + (gap <= 1e-12).nonzero()[0]
@@ -217,15 +230,18 @@ def path_grid_sides(path: ToolPath, machine: Machine, s: np.ndarray) -> tuple[Pa
     return grid, both, jumps
 
 
-def left_rows(grid: PathGrid, both: PathGrid, jumps: np.ndarray, at: np.ndarray) -> PathGrid:
+def left_rows(grid: PathGrid, both: PathGrid, jumps: np.ndarray, at: np.ndarray,
+              rows: np.ndarray | None = None) -> PathGrid:
     """The rows ``at`` (grid indices, increasing) of :func:`path_grid_pair`'s left grid, from
-    :func:`path_grid_sides`' results (the same values, without building the whole left grid)."""
+    :func:`path_grid_sides`' results (the same values, without building the whole left grid).
+    ``rows``: the rows of ``both`` holding them, where the caller has them (``grid_setup``)."""
     at = np.asarray(at, dtype=np.int64)
-    rows = at.copy()
-    if len(jumps) and len(at):
-        pos = jumps.searchsorted(at)
-        hit = (pos < len(jumps)) & (jumps.take(np.minimum(pos, len(jumps) - 1)) == at)
-        rows[hit] = grid.n + pos[hit]
+    if rows is None:
+        rows = at.copy()
+        if len(jumps) and len(at):
+            pos = jumps.searchsorted(at)
+            hit = (pos < len(jumps)) & (jumps.take(np.minimum(pos, len(jumps) - 1)) == at)
+            rows[hit] = grid.n + pos[hit]
     return PathGrid(*(grid.s.take(at) if name == "s" else None if getattr(both, name) is None
                       else getattr(both, name).take(rows, axis=0) for name in GRID_FIELDS))
 

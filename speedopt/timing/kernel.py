@@ -59,6 +59,11 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.grid_turn_dots.argtypes = [lg, vp, vp, vp, vp]
     lib.grid_finish.restype = lg
     lib.grid_finish.argtypes = [lg, vp, vp, vp, ctypes.c_double, ctypes.c_double, ctypes.c_double, lg, vp, vp]
+    lib.grid_sides.restype = lg
+    lib.grid_sides.argtypes = [lg, vp, lg, vp, ctypes.c_double, vp, vp]
+    lib.grid_setup.restype = lg
+    lib.grid_setup.argtypes = [lg, lg, vp, vp, lg, ctypes.c_double, ctypes.c_double, vp, lg, vp, lg, lg,
+                               ctypes.c_double, ctypes.c_double, vp, vp, vp, vp, vp, vp, vp]
     lib.topp_estimate_profile.restype = ctypes.c_long
     lib.topp_estimate_profile.argtypes = [pp, pp, gp, gp, vp, vp, vp, ctypes.c_double, ctypes.c_double, vp, vp,
                                           vp, ctypes.c_long, vp, vp]

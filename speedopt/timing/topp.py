@@ -757,6 +757,59 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
         on_grid(grid)
     # The left grid (path_grid_pair's) is the right one but at the joins ``jumps``; what is row by
     # row is worked out on those rows only: the same values as on the whole left grid.
+    rest = np.concatenate((at, np.array(ends, dtype=int)))  # x is set to 0 there (each index once or more)
+    setup = _compiled_setup(grid, both, jumps, limits, xcap, at)
+    if setup is not None:  # what follows, in one kernel call
+        xbound, rev_right, rev_left, redo, rows, live_right, live_left = setup
+        left_sub = left_rows(grid, both, jumps, redo, rows)
+        power_rows = bool(live_right.any() or live_left.any())
+        right = RowSource(grid, machine, limits, xbound, rev_right, power_rows, live_right)
+        left_source = RowSource(left_sub, machine, limits, xbound[redo], rev_left, power_rows, live_left)
+    else:
+        xbound, right, left_source, redo = _setup(grid, both, jumps, machine, limits, xcap, at)
+    return _rounds(path, machine, limits, grid, right, left_source, redo, xbound, rest, sd_start, sd_end,
+                   max_rounds, rel_tol, estimate_start)
+
+
+def _compiled_setup(grid: PathGrid, both: PathGrid, jumps: np.ndarray, limits: Limits, xcap: np.ndarray | None,
+                    at: np.ndarray) -> tuple | None:
+    """:func:`_setup`'s bounds, reversal and power flags, redo and the left rows' rows of ``both``
+    in one kernel call (``grid_setup``: the same values); None where numpy's way must be taken."""
+    lib = load_kernel()
+    if lib is None:
+        return None
+    n, k_both = grid.n, both.k
+    if k_both.__class__ is not np.ndarray or k_both.dtype != np.float64 or not k_both.flags.c_contiguous \
+            or k_both.shape != (n + len(jumps), 4):
+        return None
+    jumps = jumps if jumps.dtype == np.int64 and jumps.flags.c_contiguous else np.ascontiguousarray(jumps, np.int64)
+    at = at if at.dtype == np.int64 and at.flags.c_contiguous else np.ascontiguousarray(at, np.int64)
+    if xcap is not None:
+        xcap = np.ascontiguousarray(xcap, dtype=np.float64)
+        if xcap.shape != (n,):
+            return None
+    xbound = np.empty(n)
+    ints = np.empty(2 * n + 1, dtype=np.int64)  # redo, rows
+    flags = np.empty(16 * n + 1, dtype=np.uint8)  # rev, rev_left, live, live_left (n x 4 each)
+    a_ints, a_flags = data_address(ints), data_address(flags)
+    velocity, power, force = limits.velocity, limits.power, limits.force
+    nredo = lib.grid_setup(n, len(jumps), data_address(k_both), data_address(jumps) if len(jumps) else None,
+                           velocity is not None, float(velocity or 0.0), SPEED_CAP**2,
+                           None if xcap is None else data_address(xcap), len(at), data_address(at) if len(at) else None,
+                           power is not None, force is not None, float(force or 0.0), float(power or 0.0),
+                           data_address(xbound), a_flags, a_flags + 4 * n, a_ints, a_ints + 8 * n,
+                           a_flags + 8 * n, a_flags + 12 * n)
+    if nredo < 0:
+        return None
+    flags = flags.view(bool)
+    return (xbound, flags[:4 * n].reshape(n, 4), flags[4 * n:4 * (n + nredo)].reshape(nredo, 4), ints[:nredo],
+            ints[n:n + nredo], flags[8 * n:12 * n].reshape(n, 4), flags[12 * n:4 * (3 * n + nredo)].reshape(nredo, 4))
+
+
+def _setup(grid: PathGrid, both: PathGrid, jumps: np.ndarray, machine: Machine, limits: Limits,
+           xcap: np.ndarray | None, at: np.ndarray) -> tuple[np.ndarray, RowSource, RowSource, np.ndarray]:
+    """topp_profile's bounds on x, its two row sources (the grid's and its left side's at ``redo``)
+    and redo, in numpy."""
     n = grid.n
     left_jump_k = both.k[n:]  # the left grid's rates at the joins
     bound = velocity_bound_rows(both.k, limits.velocity, SPEED_CAP**2)  # both sides' at once (row by row)
@@ -768,7 +821,6 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     # A forced stop gets a bound a rounding above 0: with exactly 0, toppra's backward pass can
     # return the empty controllable set [2e-16, 0] there and its forward pass NaN from there on.
     xbound[at] = np.minimum(xbound[at], X_STOP)
-    rest = np.concatenate((at, np.array(ends, dtype=int)))  # x is set to 0 there (each index once or more)
     # The left rows equal the right ones except at joins and where the reversal flags differ.
     rates = np.empty((2, n, 4))  # the right grid's rates and the left one's, flagged in one go
     rates[0] = grid.k
@@ -784,6 +836,13 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     right = RowSource(grid, machine, limits, xbound, rev_right, power_rows, live_right)
     left_source = RowSource(left_sub, machine, limits, xbound[redo], rev_left[redo], power_rows,
                             live_left)  # power_can_bind is row by row
+    return xbound, right, left_source, redo
+
+
+def _rounds(path: ToolPath, machine: Machine, limits: Limits, grid: PathGrid, right: RowSource,
+            left_source: RowSource, redo: np.ndarray, xbound: np.ndarray, rest: np.ndarray, sd_start: float,
+            sd_end: float, max_rounds: int, rel_tol: float, estimate_start: bool) -> tuple[PathGrid, np.ndarray, dict]:
+    """topp_profile's solves, from the grid's row sources on."""
 
     def solve(x0, estimated: bool = False):
         if estimated and (lib := load_kernel()) is not None:  # the steps below in one kernel call

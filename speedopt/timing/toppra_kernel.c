@@ -1233,3 +1233,125 @@ long topp_estimate_profile(const row_params *P0, const row_params *P1, const row
     free(work);
     return status;
 }
+
+/* ---- topp_profile's set-up of a grid's solve (speedopt.timing.topp.topp_profile) ---- */
+
+/* path_grid_sides' joins: the grid points s[i] (i >= 1; n points) within 1e-12 of a join (joins,
+   nj sorted values, as numpy's searchsorted and the two neighbours give it) into jumps, and s with
+   max(s[i] - left_eps, s[i - 1]) of each appended into both (n + jumps).  Returns the number of
+   jumps, or -1 where numpy's way must be taken (NaN, joins out of order, a zero or an equal pair
+   in the maximum, where numpy's choice of a signed zero would decide). */
+long grid_sides(long n, const double *s, long nj, const double *joins, double left_eps, long *jumps,
+                double *both) {
+    long i, lo, hi, mid, k, m = 0;
+    double v, g0, g1, gap, a, b;
+    if (nj < 1) return -1;
+    for (i = 0; i < nj; i++) if (joins[i] != joins[i] || (i && joins[i] < joins[i - 1])) return -1;
+    for (i = 0; i < n; i++) {
+        if (s[i] != s[i]) return -1;
+        both[i] = s[i];
+    }
+    for (i = 1; i < n; i++) {
+        v = s[i];
+        lo = 0;
+        hi = nj;  /* the first k with joins[k] >= v (searchsorted, side left) */
+        while (lo < hi) {
+            mid = lo + (hi - lo) / 2;
+            if (joins[mid] < v) lo = mid + 1; else hi = mid;
+        }
+        k = lo;
+        g0 = fabs(joins[k < nj - 1 ? k : nj - 1] - v);
+        g1 = fabs(joins[k - 1 > 0 ? k - 1 : 0] - v);
+        gap = g1 < g0 ? g1 : g0;  /* (neither is NaN) */
+        if (gap <= 1e-12) jumps[m++] = i;
+    }
+    for (k = 0; k < m; k++) {
+        i = jumps[k];
+        a = s[i] - left_eps;
+        b = s[i - 1];
+        if (a == 0.0 || b == 0.0 || a == b) return -1;
+        both[n + k] = a > b ? a : b;
+    }
+    return m;
+}
+
+/* topp_profile's bounds, reversal flags and power flags of a grid (n points) and of its left side
+   at the joins jumps (nj; their rates the rows n .. of k_both (n + nj, 4)): xbound (n) as
+   velocity_bound_rows of both sides (their minimum at the joins), xcap's (or NULL) and X_STOP's at
+   the stops at (nat); the reversal flags of the right rates (rev, n x 4) and of the left ones;
+   redo (the jumps and the points whose flags differ, increasing) with the left flags there
+   (rev_left, nredo x 4) and the rows of k_both holding their rates (rows); power_can_bind of both
+   (live, live_left; has_power / has_force: whether the limits are set).  Returns nredo, -1
+   where numpy's way must be taken (NaN rates or bounds), -2 when out of memory. */
+#define X_STOP_BOUND 1e-12  /* topp.X_STOP */
+long grid_setup(long n, long nj, const double *k_both, const long *jumps, long has_velocity, double velocity,
+                double cap, const double *xcap, long nat, const long *at, long has_power, long has_force,
+                double force, double power, double *xbound, unsigned char *rev, unsigned char *rev_left,
+                long *redo, long *rows, unsigned char *live, unsigned char *live_left) {
+    long i, j, c, p, nredo = 0, ntot = n + nj;
+    double m, x, t;
+    const double *kl;
+    double *bound = malloc(sizeof(double) * (size_t)(ntot > 0 ? ntot : 1));
+    long *jump_at = malloc(sizeof(long) * (size_t)(n > 0 ? n : 1));
+    double sig_prev[4], sig[4];
+    if (bound == NULL || jump_at == NULL) { free(bound); free(jump_at); return -2; }
+    if (has_velocity && velocity != velocity) { free(bound); free(jump_at); return -1; }
+    for (i = 0; i < ntot * 4; i++) if (k_both[i] != k_both[i]) { free(bound); free(jump_at); return -1; }
+    for (i = 0; i < ntot; i++) {  /* velocity_bound_rows: (v / max |k|)^2, at most cap */
+        if (!has_velocity) { bound[i] = cap; continue; }
+        m = fabs(k_both[4 * i]);
+        for (c = 1; c < 4; c++) m = fabs(k_both[4 * i + c]) > m ? fabs(k_both[4 * i + c]) : m;
+        t = velocity / m;
+        x = t * t;
+        bound[i] = x < cap ? x : cap;  /* (x is not NaN: m is not) */
+    }
+    for (i = 0; i < n; i++) { xbound[i] = bound[i]; jump_at[i] = -1; }
+    for (j = 0; j < nj; j++) {
+        i = jumps[j];
+        jump_at[i] = j;
+        xbound[i] = bound[n + j] < xbound[i] ? bound[n + j] : xbound[i];
+    }
+    if (xcap != NULL)
+        for (i = 0; i < n; i++) {
+            if (xcap[i] != xcap[i]) { free(bound); free(jump_at); return -1; }
+            xbound[i] = xcap[i] < xbound[i] ? xcap[i] : xbound[i];
+        }
+    for (j = 0; j < nat; j++) xbound[at[j]] = X_STOP_BOUND < xbound[at[j]] ? X_STOP_BOUND : xbound[at[j]];
+    /* the reversal flags (topp._reversals) of the right rates, then of the left ones (the right
+       ones but at the joins), and where they differ */
+    for (p = 0; p < 2; p++) {
+        unsigned char *out = p == 0 ? rev : rev_left;  /* (rev_left: n x 4 scratch first) */
+        for (i = 0; i < n; i++) {
+            const double *kk = p == 1 && jump_at[i] >= 0 ? k_both + 4 * (n + jump_at[i]) : k_both + 4 * i;
+            for (c = 0; c < 4; c++) {
+                sig[c] = kk[c] > 0 ? 1.0 : (kk[c] < 0 ? -1.0 : 0.0);
+                out[4 * i + c] = fabs(kk[c]) < TINY_RATE;
+                if (i > 0 && sig[c] * sig_prev[c] <= 0) { out[4 * i + c] = 1; out[4 * (i - 1) + c] = 1; }
+                sig_prev[c] = sig[c];
+            }
+        }
+    }
+    for (i = 0; i < n; i++) {
+        int differ = jump_at[i] >= 0;
+        for (c = 0; c < 4 && !differ; c++) differ = rev[4 * i + c] != rev_left[4 * i + c];
+        if (differ) {
+            for (c = 0; c < 4; c++) rev_left[4 * nredo + c] = rev_left[4 * i + c];  /* (nredo <= i) */
+            redo[nredo] = i;
+            rows[nredo++] = jump_at[i] >= 0 ? n + jump_at[i] : i;
+        }
+    }
+    /* power_can_bind: force |k| sqrt(max(xbound, 0)) > power */
+    for (i = 0; i < n + nredo; i++) {
+        int left_side = i >= n;
+        long at_row = left_side ? rows[i - n] : i;
+        unsigned char *out = left_side ? live_left + 4 * (i - n) : live + 4 * i;
+        double xb = left_side ? xbound[redo[i - n]] : xbound[i], r;
+        kl = k_both + 4 * at_row;
+        r = sqrt(xb > 0.0 ? xb : 0.0);
+        for (c = 0; c < 4; c++)
+            out[c] = !has_power ? 0 : !has_force ? 1 : (force * fabs(kl[c])) * r > power;
+    }
+    free(bound);
+    free(jump_at);
+    return nredo;
+}

@@ -482,3 +482,52 @@ def test_estimated_profile_in_one_call_is_the_steps_one_by_one(machine, monkeypa
         assert type(a) is type(b)
         assert a == b if isinstance(a, str) else np.array_equal(a.view(np.int64), b.view(np.int64))
     assert sum(isinstance(a, np.ndarray) for a in ours) >= 5 and isinstance(ours[7], str)
+
+
+def test_grid_setup_in_c_is_numpys(machine):
+    """The joins and left points of path_grid_sides, and topp_profile's bounds on x, reversal flags,
+    redo, left rows and power flags in C (grid_sides, grid_setup) equal numpy's bit for bit: random
+    zig-zags with forced stops and speed caps, limits with and without a velocity, power or force
+    limit, drives reversing."""
+    from dataclasses import fields as dataclass_fields
+
+    from speedopt.timing import grid as grid_module
+
+    rng = np.random.default_rng(29)
+    base = default_limits(machine)
+    variants = [base, replace(base, velocity=None), replace(base, power=None), replace(base, force=None),
+                replace(base, power=base.power * 0.05)]
+    lib = kernel.load_kernel()
+    compared = 0
+    for trial in range(10):
+        path = blend_corners(_zigzag_moves(rng, int(rng.integers(3, 9))), float(rng.uniform(0.005, 0.05)) * 1e-3)
+        s = make_grid(path, int(rng.integers(20, 300)))
+        ours = grid_module.path_grid_sides(path, machine, s)
+        kernel.KERNEL.loaded[:] = [None]
+        try:
+            theirs = grid_module.path_grid_sides(path, machine, s)
+        finally:
+            kernel.KERNEL.loaded[:] = [lib]
+        assert np.array_equal(ours[2], theirs[2]) and len(ours[2]) > 0
+        for a, b in zip(ours[:2], theirs[:2], strict=True):
+            for f in dataclass_fields(PathGrid):
+                assert np.array_equal(getattr(a, f.name), getattr(b, f.name)), f.name
+        grid, both, jumps = ours
+        n = grid.n
+        at = np.unique(rng.integers(0, n, int(rng.integers(0, 4))))
+        xcap = rng.uniform(0.001, 0.05, n) if trial % 2 else None
+        for limits in variants:
+            setup = topp._compiled_setup(grid, both, jumps, limits, xcap, at)
+            assert setup is not None
+            xbound, rev_right, rev_left, redo, rows, live_right, live_left = setup
+            xb_ref, right, left, redo_ref = topp._setup(grid, both, jumps, machine, limits, xcap, at)
+            assert np.array_equal(xbound.view(np.int64), xb_ref.view(np.int64))
+            assert np.array_equal(redo, redo_ref)
+            assert np.array_equal(rev_right, right.reversals) and np.array_equal(rev_left, left.reversals)
+            assert np.array_equal(live_right, right._live) and np.array_equal(live_left, left._live)
+            left_sub = grid_module.left_rows(grid, both, jumps, redo, rows)
+            for f in dataclass_fields(PathGrid):
+                mine, ref = getattr(left_sub, f.name), getattr(left.grid, f.name)
+                assert (mine is None and ref is None) or np.array_equal(mine, ref), f.name
+            compared += 1
+    assert compared == 50
