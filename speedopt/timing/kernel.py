@@ -64,6 +64,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.grid_setup.restype = lg
     lib.grid_setup.argtypes = [lg, lg, vp, vp, lg, ctypes.c_double, ctypes.c_double, vp, lg, vp, lg, lg,
                                ctypes.c_double, ctypes.c_double, vp, vp, vp, vp, vp, vp, vp]
+    lib.grid_rests.restype = lg
+    lib.grid_rests.argtypes = [lg, vp, lg, vp, ctypes.c_double, lg, lg, vp, vp]
     lib.topp_estimate_profile.restype = ctypes.c_long
     lib.topp_estimate_profile.argtypes = [pp, pp, gp, gp, vp, vp, vp, ctypes.c_double, ctypes.c_double, vp, vp,
                                           vp, ctypes.c_long, vp, vp]
@@ -134,6 +136,31 @@ class RowPoints(ctypes.Structure):
 # what every call of one row source passes the same (the others depend on the tangent points)
 SHARED_POINTS = frozenset(("a", "b", "c", "k", "k2", "na", "nb", "nc", "reversal", "xmax", "normal_a", "normal_b",
                            "normal_c"))
+
+
+_F64, _BOOL = np.dtype(np.float64), np.dtype(bool)
+
+
+def raw_points(n: int, a, b, c, k, k2, reversal, live, xmax, normal_a, normal_b, normal_c) -> RowPoints:
+    """:func:`row_points` of a grid's coefficients with its raw normal coefficients (no polygon rows,
+    tangent points or power tangents: what :func:`topp_estimate_passes` fills in), the arrays
+    given in the order of the fields (None: NULL), without the dictionary."""
+    keep, addresses = [], []
+    for value in (a, b, c, k, k2, reversal, live, xmax, normal_a, normal_b, normal_c):
+        if value is None:
+            addresses.append(None)
+            continue
+        if value.__class__ is not np.ndarray or not value.flags.c_contiguous \
+                or (value.dtype is not _F64 and value.dtype is not _BOOL):
+            value = np.ascontiguousarray(value).view(np.uint8) if value.dtype == bool \
+                else np.ascontiguousarray(value, dtype=np.float64)
+        keep.append(value)
+        addresses.append(data_address(value) if value.size else None)
+    a, b, c, k, k2, reversal, live, xmax, normal_a, normal_b, normal_c = addresses
+    points = RowPoints(n, a, b, c, k, k2, None, None, None, reversal, live, None, xmax, None, None, normal_a, normal_b,
+                       normal_c)
+    points.arrays = keep
+    return points
 
 
 def row_points(n: int, arrays: dict[str, np.ndarray | None], known: dict | None = None) -> RowPoints:

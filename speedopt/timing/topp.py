@@ -262,11 +262,9 @@ class RowSource:
         (for :func:`kernel.topp_estimate_passes`, where :meth:`_normals_in_kernel`)."""
         grid = self.grid
         if raw_normals:
-            return kernel.row_points(grid.n, {
-                "a": grid.a, "b": grid.b, "c": grid.c, "k": grid.k, "k2": grid.k2, "na": None, "nb": None, "nc": None,
-                "reversal": self.reversals, "live": self._live if power else None, "x0": None, "xmax": self.xbound_x,
-                "g0": None, "g1": None, "normal_a": grid.normal_a, "normal_b": grid.normal_b,
-                "normal_c": grid.normal_c})
+            return kernel.raw_points(grid.n, grid.a, grid.b, grid.c, grid.k, grid.k2, self.reversals,
+                                     self._live if power else None, self.xbound_x, grid.normal_a, grid.normal_b,
+                                     grid.normal_c)
         if self._normals is None:  # (n, 4, m_dirs) each, computed as constraint_rows does
             m_dirs = NORMAL_DIRECTIONS if self.machine.friction.normal_coefficient > 0 else 1
             lib = load_kernel()
@@ -738,6 +736,11 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     path is evaluated once for both).
     """
     s = make_grid(path, grid_points) if s is None else s
+    rests = _compiled_rests(s, stops, sd_start, sd_end)
+    if rests is not None:  # no midpoints to add (the usual case): the stops and rest points in one call
+        at, rest = rests
+        return _solve_grid(path, machine, limits, s, at, rest, xcap, on_grid, sd_start, sd_end, max_rounds, rel_tol,
+                           estimate_start)
     at = _stop_indices(s, stops)
     ends = [i for i, sd in ((0, sd_start), (len(s) - 1, sd_end)) if sd == 0.0]
     s2 = rest_midpoints(s, np.concatenate([at, ends]).astype(int))
@@ -752,12 +755,46 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
         s = s2
         at = _stop_indices(s, stops)
         ends = [i for i, sd in ((0, sd_start), (len(s) - 1, sd_end)) if sd == 0.0]
+    rest = np.concatenate((at, np.array(ends, dtype=int)))  # x is set to 0 there (each index once or more)
+    return _solve_grid(path, machine, limits, s, at, rest, xcap, on_grid, sd_start, sd_end, max_rounds, rel_tol,
+                       estimate_start)
+
+
+def _compiled_rests(s: np.ndarray, stops: np.ndarray | None, sd_start: float, sd_end: float
+                    ) -> tuple[np.ndarray, np.ndarray] | None:
+    """topp_profile's stop indices and rest points where no midpoints are to be added, in one
+    kernel call (``grid_rests``: the same values); None where numpy's way must be taken (no
+    kernel, midpoints to add, a stop off the grid: numpy raises)."""
+    lib = load_kernel()
+    if lib is None or s.__class__ is not np.ndarray or s.dtype != np.float64 or not s.flags.c_contiguous \
+            or s.ndim != 1:
+        return None
+    if stops is None:
+        stops = _NO_STOPS
+    elif stops.__class__ is not np.ndarray or stops.dtype != np.float64 or not stops.flags.c_contiguous:
+        stops = np.ascontiguousarray(stops, dtype=np.float64).reshape(-1)
+    m = len(stops)
+    ints = np.empty(2 * m + 2, dtype=np.int64)  # at (m), then the rest points (m + 2)
+    address = data_address(ints)
+    count = lib.grid_rests(len(s), data_address(s), m, data_address(stops) if m else None, 2 * GRID_RESOLUTION,
+                           sd_start == 0.0, sd_end == 0.0, address, address + 8 * m)
+    if count < 0:
+        return None
+    return ints[:m], ints[m:m + count]
+
+
+_NO_STOPS = np.zeros(0)
+
+
+def _solve_grid(path: ToolPath, machine: Machine, limits: Limits, s: np.ndarray, at: np.ndarray, rest: np.ndarray,
+                xcap: np.ndarray | None, on_grid, sd_start: float, sd_end: float, max_rounds: int, rel_tol: float,
+                estimate_start: bool) -> tuple[PathGrid, np.ndarray, dict]:
+    """topp_profile on its final grid ``s``, with the stops' indices ``at`` and the rest points."""
     grid, both, jumps = path_grid_sides(path, machine, s)
     if on_grid is not None:
         on_grid(grid)
     # The left grid (path_grid_pair's) is the right one but at the joins ``jumps``; what is row by
     # row is worked out on those rows only: the same values as on the whole left grid.
-    rest = np.concatenate((at, np.array(ends, dtype=int)))  # x is set to 0 there (each index once or more)
     setup = _compiled_setup(grid, both, jumps, limits, xcap, at)
     if setup is not None:  # what follows, in one kernel call
         xbound, rev_right, rev_left, redo, rows, live_right, live_left = setup

@@ -1355,3 +1355,44 @@ long grid_setup(long n, long nj, const double *k_both, const long *jumps, long h
     free(jump_at);
     return nredo;
 }
+
+/* topp_profile's rest points on a grid s (n sorted points) with no midpoints to add: the grid
+   indices at (nstops) of the forced stops (topp._stop_indices: the nearer of the two neighbours
+   searchsorted gives, the lower on a tie), then into rest (nstops + 2) at and the ends where their
+   speed is 0 (start_rest, end_rest).  Returns the count of rest, or -1 where numpy's way must be
+   taken: a stop NaN or farther than far from every grid point (numpy raises), or two rest points
+   next to each other (topp.rest_midpoints adds a point between them). */
+long grid_rests(long n, const double *s, long nstops, const double *stops, double far, long start_rest,
+                long end_rest, long *at, long *rest) {
+    long i, j, lo, hi, mid, k, nr = 0;
+    unsigned char *flag;
+    double v;
+    if (n < 1) return -1;
+    for (i = 0; i < n; i++) if (s[i] != s[i]) return -1;  /* (numpy sorts NaN last) */
+    for (j = 0; j < nstops; j++) {
+        v = stops[j];
+        if (v != v) return -1;
+        lo = 0;
+        hi = n;  /* searchsorted, side left */
+        while (lo < hi) {
+            mid = lo + (hi - lo) / 2;
+            if (s[mid] < v) lo = mid + 1; else hi = mid;
+        }
+        hi = lo < n - 1 ? lo : n - 1;
+        lo = hi - 1 > 0 ? hi - 1 : 0;
+        k = fabs(s[lo] - v) <= fabs(s[hi] - v) ? lo : hi;
+        if (!(fabs(s[k] - v) <= far)) return -1;
+        at[j] = k;
+        rest[nr++] = k;
+    }
+    if (start_rest) rest[nr++] = 0;
+    if (end_rest) rest[nr++] = n - 1;
+    if (nr < 2) return nr;
+    flag = calloc((size_t)n, 1);
+    if (flag == NULL) return -1;
+    for (i = 0; i < nr; i++) flag[rest[i]] = 1;
+    for (i = 0; i + 1 < n; i++)
+        if (flag[i] && flag[i + 1]) { free(flag); return -1; }
+    free(flag);
+    return nr;
+}

@@ -531,3 +531,36 @@ def test_grid_setup_in_c_is_numpys(machine):
                 assert (mine is None and ref is None) or np.array_equal(mine, ref), f.name
             compared += 1
     assert compared == 50
+
+
+def test_rest_points_in_c_are_numpys():
+    """topp_profile's stop indices and rest points in C (grid_rests) equal _stop_indices' and the
+    ends', and are not taken (None: numpy's way) where rest_midpoints would add points or a stop is
+    off the grid (numpy raises there)."""
+    from speedopt.timing.grid import rest_midpoints
+
+    rng = np.random.default_rng(31)
+    taken = declined = 0
+    for trial in range(300):
+        n = int(rng.integers(1, 40))
+        s = np.cumsum(rng.uniform(1e-9, 1e-3, n)) - 1e-9
+        pick = rng.integers(0, n, int(rng.integers(0, 5)))
+        stops = s[pick] + rng.choice([0.0, 1e-9, -1.5e-9, 3e-9], len(pick)) if trial % 7 else None
+        ends = (float(rng.choice([0.0, 0.1])), float(rng.choice([0.0, 0.1])))
+        got = topp._compiled_rests(s, stops, *ends)
+        try:
+            at = topp._stop_indices(s, stops)
+        except Exception:
+            assert got is None
+            declined += 1
+            continue
+        idx = [i for i, sd in ((0, ends[0]), (n - 1, ends[1])) if sd == 0.0]
+        rest = np.concatenate((at, np.array(idx, dtype=int)))
+        if len(rest_midpoints(s, rest.astype(int))) > n:
+            assert got is None
+            declined += 1
+            continue
+        assert got is not None
+        assert np.array_equal(got[0], at) and np.array_equal(got[1], rest)
+        taken += 1
+    assert taken > 100 and declined > 20
