@@ -66,6 +66,8 @@ def _declare(lib: ctypes.CDLL) -> None:
                                ctypes.c_double, ctypes.c_double, vp, vp, vp, vp, vp, vp, vp]
     lib.grid_rests.restype = lg
     lib.grid_rests.argtypes = [lg, vp, lg, vp, ctypes.c_double, lg, lg, vp, vp]
+    lib.first_outside.restype = lg
+    lib.first_outside.argtypes = [lg, vp, ctypes.c_double, ctypes.c_double, ctypes.c_double, ctypes.c_double]
     lib.topp_estimate_profile.restype = ctypes.c_long
     lib.topp_estimate_profile.argtypes = [pp, pp, gp, gp, vp, vp, vp, ctypes.c_double, ctypes.c_double, vp, vp,
                                           vp, ctypes.c_long, vp, vp]

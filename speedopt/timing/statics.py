@@ -11,7 +11,9 @@ from ..dynamics import dynamics_for
 from ..errors import InfeasibleError
 from ..kinematics import WorkspaceError, kinematics_for, pose_from_tip
 from ..machine import Limits, Machine
+from ..numeric import data_address
 from ..paths.base import PathSource, ToolPath
+from .kernel import load_kernel
 
 
 def creep_speed(machine: Machine) -> float:
@@ -50,13 +52,29 @@ def _first_fault(machine: Machine, tips: np.ndarray, poses: np.ndarray | None = 
     it lies outside the printable region, ``(index, reason)`` if the kinematics reject its pose
     (checked only when every tip is inside); None if all are fine.  ``poses``: the tips' poses,
     when the caller has them already."""
-    inside = machine.workspace.contains_tip(tips[:, :3], tips[:, 3])
-    bad = (~inside).nonzero()[0]
-    if len(bad):
-        return int(bad[0]), None
+    first = _first_outside(machine, tips)
+    if first is None:
+        inside = machine.workspace.contains_tip(tips[:, :3], tips[:, 3])
+        bad = (~inside).nonzero()[0]
+        first = int(bad[0]) if len(bad) else -1
+    if first >= 0:
+        return first, None
     if poses is None:
         poses = pose_from_tip(machine, [tips])[0]
     return kinematics_for(machine).first_unusable(poses)
+
+
+def _first_outside(machine: Machine, tips: np.ndarray) -> int | None:
+    """The first tip ``machine.workspace.contains_tip`` rejects (-1: none), by the TOPP kernel
+    (``first_outside``: the same test, its bounds worked out here as contains_tip does), or None
+    where numpy must test (no kernel, tips not a C-contiguous (n, 4) float array)."""
+    lib = load_kernel()
+    if lib is None or tips.__class__ is not np.ndarray or tips.dtype != np.float64 or tips.ndim != 2 \
+            or tips.shape[1] != 4 or not tips.flags.c_contiguous or not len(tips):
+        return None
+    ws, tol = machine.workspace, 1e-9  # (contains_tip's default tolerance)
+    return lib.first_outside(len(tips), data_address(tips), (ws.radius + tol) ** 2, ws.z_min - tol, ws.z_max + tol,
+                             math.radians(ws.theta_max_deg) + tol)
 
 
 def assert_reachable(path: ToolPath, machine: Machine, s: np.ndarray, tips: np.ndarray | None = None,

@@ -1396,3 +1396,18 @@ long grid_rests(long n, const double *s, long nstops, const double *stops, doubl
     free(flag);
     return nr;
 }
+
+/* ---- the reachability check's region test (speedopt.timing.statics._first_fault) ---- */
+
+/* The first of n tips (x, y, z, theta rows) that Workspace.contains_tip rejects: not
+   x^2 + y^2 <= r2_max, z_lo <= z <= z_hi and |theta| <= theta_max (the bounds as contains_tip
+   works them out, its tolerance included; NaN fails), or -1 where all are inside. */
+long first_outside(long n, const double *tips, double r2_max, double z_lo, double z_hi, double theta_max) {
+    long i;
+    for (i = 0; i < n; i++) {
+        const double *t = tips + 4 * i;
+        if (!((t[0] * t[0] + t[1] * t[1] <= r2_max) && (t[2] >= z_lo) && (t[2] <= z_hi) && (fabs(t[3]) <= theta_max)))
+            return i;
+    }
+    return -1;
+}

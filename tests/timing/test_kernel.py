@@ -564,3 +564,27 @@ def test_rest_points_in_c_are_numpys():
         assert np.array_equal(got[0], at) and np.array_equal(got[1], rest)
         taken += 1
     assert taken > 100 and declined > 20
+
+
+def test_region_test_in_c_is_contains_tips(machine):
+    """The reachability check's region test in C (statics._first_outside) names the first tip
+    Workspace.contains_tip rejects: random tips around the region's bounds, some exactly on them
+    (with the tolerance), NaN ones, and all inside."""
+    from speedopt.timing import statics
+
+    ws = machine.workspace
+    rng = np.random.default_rng(37)
+    edges = [ws.radius + 1e-9, ws.z_min - 1e-9, ws.z_max + 1e-9, np.radians(ws.theta_max_deg) + 1e-9]
+    for trial in range(400):
+        n = int(rng.integers(1, 30))
+        r = ws.radius * rng.uniform(0.0, 1.0 + 2e-9 if trial % 3 else 0.99, n)
+        phi = rng.uniform(0.0, 2 * np.pi, n)
+        z = rng.uniform(ws.z_min - (1e-9 if trial % 3 else 0.0), ws.z_max + (1e-9 if trial % 3 else 0.0), n)
+        theta = np.radians(ws.theta_max_deg) * rng.uniform(-1.0 - 1e-8, 1.0 + 1e-8, n) * (trial % 3 != 0)
+        tips = np.column_stack([r * np.cos(phi), r * np.sin(phi), z, theta])
+        if trial % 5 == 1:
+            tips[rng.integers(n), rng.integers(4)] = np.nan
+        if trial % 7 == 2:  # exactly on an edge
+            tips[rng.integers(n)] = [edges[0], 0.0, edges[2], -edges[3]]
+        bad = (~ws.contains_tip(tips[:, :3], tips[:, 3])).nonzero()[0]
+        assert statics._first_outside(machine, np.ascontiguousarray(tips)) == (int(bad[0]) if len(bad) else -1)
