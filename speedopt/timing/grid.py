@@ -206,9 +206,13 @@ def path_grid_sides(path: ToolPath, machine: Machine, s: np.ndarray) -> tuple[Pa
     points of the evaluation), the whole evaluation ``both`` (its points after the first
     ``len(s)``: the left sides at the grid points ``jumps``) and ``jumps``; the left grid is the
     right one with those rows replaced (:func:`left_rows` takes rows of it)."""
+    return grid_sides(load_kernel(), path, machine, s)
+
+
+def grid_sides(lib, path: ToolPath, machine: Machine, s: np.ndarray) -> tuple[PathGrid, PathGrid, np.ndarray]:
+    """:func:`path_grid_sides` with ``lib`` load_kernel()'s (the caller has looked it up)."""
     s = np.asarray(s, dtype=float)
     joins = np.asarray(path.joins(), dtype=float)  # never empty: 0 and the length at least
-    lib = load_kernel()
     if lib is not None and s.ndim == 1 and joins.ndim == 1:  # the joins and the left points in one call
         n = len(s)
         s_c = s if s.flags.c_contiguous else np.ascontiguousarray(s)

@@ -58,9 +58,9 @@ from .grid import (
     GRID_RESOLUTION,
     SPEED_CAP,
     PathGrid,
+    grid_sides,
     left_rows,
     make_grid,
-    path_grid_sides,
     rest_midpoints,
     velocity_bound_rows,
 )
@@ -736,11 +736,12 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     path is evaluated once for both).
     """
     s = make_grid(path, grid_points) if s is None else s
-    rests = _compiled_rests(s, stops, sd_start, sd_end)
+    lib = load_kernel()  # (once: every step below is given it)
+    rests = _compiled_rests(lib, s, stops, sd_start, sd_end)
     if rests is not None:  # no midpoints to add (the usual case): the stops and rest points in one call
         at, rest = rests
-        return _solve_grid(path, machine, limits, s, at, rest, xcap, on_grid, sd_start, sd_end, max_rounds, rel_tol,
-                           estimate_start)
+        return _solve_grid(lib, path, machine, limits, s, at, rest, xcap, on_grid, sd_start, sd_end, max_rounds,
+                           rel_tol, estimate_start)
     at = _stop_indices(s, stops)
     ends = [i for i, sd in ((0, sd_start), (len(s) - 1, sd_end)) if sd == 0.0]
     s2 = rest_midpoints(s, np.concatenate([at, ends]).astype(int))
@@ -756,16 +757,15 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
         at = _stop_indices(s, stops)
         ends = [i for i, sd in ((0, sd_start), (len(s) - 1, sd_end)) if sd == 0.0]
     rest = np.concatenate((at, np.array(ends, dtype=int)))  # x is set to 0 there (each index once or more)
-    return _solve_grid(path, machine, limits, s, at, rest, xcap, on_grid, sd_start, sd_end, max_rounds, rel_tol,
-                       estimate_start)
+    return _solve_grid(lib, path, machine, limits, s, at, rest, xcap, on_grid, sd_start, sd_end, max_rounds,
+                       rel_tol, estimate_start)
 
 
-def _compiled_rests(s: np.ndarray, stops: np.ndarray | None, sd_start: float, sd_end: float
+def _compiled_rests(lib, s: np.ndarray, stops: np.ndarray | None, sd_start: float, sd_end: float
                     ) -> tuple[np.ndarray, np.ndarray] | None:
     """topp_profile's stop indices and rest points where no midpoints are to be added, in one
     kernel call (``grid_rests``: the same values); None where numpy's way must be taken (no
-    kernel, midpoints to add, a stop off the grid: numpy raises)."""
-    lib = load_kernel()
+    kernel, midpoints to add, a stop off the grid: numpy raises).  ``lib``: load_kernel()'s."""
     if lib is None or s.__class__ is not np.ndarray or s.dtype != np.float64 or not s.flags.c_contiguous \
             or s.ndim != 1:
         return None
@@ -786,16 +786,17 @@ def _compiled_rests(s: np.ndarray, stops: np.ndarray | None, sd_start: float, sd
 _NO_STOPS = np.zeros(0)
 
 
-def _solve_grid(path: ToolPath, machine: Machine, limits: Limits, s: np.ndarray, at: np.ndarray, rest: np.ndarray,
-                xcap: np.ndarray | None, on_grid, sd_start: float, sd_end: float, max_rounds: int, rel_tol: float,
-                estimate_start: bool) -> tuple[PathGrid, np.ndarray, dict]:
-    """topp_profile on its final grid ``s``, with the stops' indices ``at`` and the rest points."""
-    grid, both, jumps = path_grid_sides(path, machine, s)
+def _solve_grid(lib, path: ToolPath, machine: Machine, limits: Limits, s: np.ndarray, at: np.ndarray,
+                rest: np.ndarray, xcap: np.ndarray | None, on_grid, sd_start: float, sd_end: float, max_rounds: int,
+                rel_tol: float, estimate_start: bool) -> tuple[PathGrid, np.ndarray, dict]:
+    """topp_profile on its final grid ``s``, with the stops' indices ``at`` and the rest points
+    (``lib``: load_kernel()'s)."""
+    grid, both, jumps = grid_sides(lib, path, machine, s)
     if on_grid is not None:
         on_grid(grid)
     # The left grid (path_grid_pair's) is the right one but at the joins ``jumps``; what is row by
     # row is worked out on those rows only: the same values as on the whole left grid.
-    setup = _compiled_setup(grid, both, jumps, limits, xcap, at)
+    setup = _compiled_setup(lib, grid, both, jumps, limits, xcap, at)
     if setup is not None:  # what follows, in one kernel call
         xbound, rev_right, rev_left, redo, rows, live_right, live_left = setup
         left_sub = left_rows(grid, both, jumps, redo, rows)
@@ -804,15 +805,15 @@ def _solve_grid(path: ToolPath, machine: Machine, limits: Limits, s: np.ndarray,
         left_source = RowSource(left_sub, machine, limits, xbound[redo], rev_left, power_rows, live_left)
     else:
         xbound, right, left_source, redo = _setup(grid, both, jumps, machine, limits, xcap, at)
-    return _rounds(path, machine, limits, grid, right, left_source, redo, xbound, rest, sd_start, sd_end,
+    return _rounds(lib, path, machine, limits, grid, right, left_source, redo, xbound, rest, sd_start, sd_end,
                    max_rounds, rel_tol, estimate_start)
 
 
-def _compiled_setup(grid: PathGrid, both: PathGrid, jumps: np.ndarray, limits: Limits, xcap: np.ndarray | None,
+def _compiled_setup(lib, grid: PathGrid, both: PathGrid, jumps: np.ndarray, limits: Limits, xcap: np.ndarray | None,
                     at: np.ndarray) -> tuple | None:
     """:func:`_setup`'s bounds, reversal and power flags, redo and the left rows' rows of ``both``
-    in one kernel call (``grid_setup``: the same values); None where numpy's way must be taken."""
-    lib = load_kernel()
+    in one kernel call (``grid_setup``: the same values); None where numpy's way must be taken
+    (``lib``: load_kernel()'s)."""
     if lib is None:
         return None
     n, k_both = grid.n, both.k
@@ -876,13 +877,13 @@ def _setup(grid: PathGrid, both: PathGrid, jumps: np.ndarray, machine: Machine, 
     return xbound, right, left_source, redo
 
 
-def _rounds(path: ToolPath, machine: Machine, limits: Limits, grid: PathGrid, right: RowSource,
+def _rounds(lib, path: ToolPath, machine: Machine, limits: Limits, grid: PathGrid, right: RowSource,
             left_source: RowSource, redo: np.ndarray, xbound: np.ndarray, rest: np.ndarray, sd_start: float,
             sd_end: float, max_rounds: int, rel_tol: float, estimate_start: bool) -> tuple[PathGrid, np.ndarray, dict]:
-    """topp_profile's solves, from the grid's row sources on."""
+    """topp_profile's solves, from the grid's row sources on (``lib``: load_kernel()'s)."""
 
     def solve(x0, estimated: bool = False):
-        if estimated and (lib := load_kernel()) is not None:  # the steps below in one kernel call
+        if estimated and lib is not None:  # the steps below in one kernel call
             x = _estimated_profile(lib, grid, right, left_source, redo, xbound, sd_start, sd_end, rest, path)
             if x is not None:
                 return x

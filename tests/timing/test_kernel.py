@@ -517,7 +517,7 @@ def test_grid_setup_in_c_is_numpys(machine):
         at = np.unique(rng.integers(0, n, int(rng.integers(0, 4))))
         xcap = rng.uniform(0.001, 0.05, n) if trial % 2 else None
         for limits in variants:
-            setup = topp._compiled_setup(grid, both, jumps, limits, xcap, at)
+            setup = topp._compiled_setup(lib, grid, both, jumps, limits, xcap, at)
             assert setup is not None
             xbound, rev_right, rev_left, redo, rows, live_right, live_left = setup
             xb_ref, right, left, redo_ref = topp._setup(grid, both, jumps, machine, limits, xcap, at)
@@ -547,7 +547,7 @@ def test_rest_points_in_c_are_numpys():
         pick = rng.integers(0, n, int(rng.integers(0, 5)))
         stops = s[pick] + rng.choice([0.0, 1e-9, -1.5e-9, 3e-9], len(pick)) if trial % 7 else None
         ends = (float(rng.choice([0.0, 0.1])), float(rng.choice([0.0, 0.1])))
-        got = topp._compiled_rests(s, stops, *ends)
+        got = topp._compiled_rests(kernel.load_kernel(), s, stops, *ends)
         try:
             at = topp._stop_indices(s, stops)
         except Exception:
