@@ -234,11 +234,15 @@ def grid_sides(lib, path: ToolPath, machine: Machine, s: np.ndarray) -> tuple[Pa
     return grid, both, jumps
 
 
+COEFFICIENT_FIELDS = frozenset(("s", "a", "b", "c", "normal_a", "normal_b", "normal_c", "k", "k2"))  # not the poses
+
+
 def left_rows(grid: PathGrid, both: PathGrid, jumps: np.ndarray, at: np.ndarray,
-              rows: np.ndarray | None = None) -> PathGrid:
+              rows: np.ndarray | None = None, coefficients_only: bool = False) -> PathGrid:
     """The rows ``at`` (grid indices, increasing) of :func:`path_grid_pair`'s left grid, from
     :func:`path_grid_sides`' results (the same values, without building the whole left grid).
-    ``rows``: the rows of ``both`` holding them, where the caller has them (``grid_setup``)."""
+    ``rows``: the rows of ``both`` holding them, where the caller has them (``grid_setup``);
+    ``coefficients_only``: the poses and tips left None (the constraint rows read none of them)."""
     at = np.asarray(at, dtype=np.int64)
     if rows is None:
         rows = at.copy()
@@ -247,6 +251,7 @@ def left_rows(grid: PathGrid, both: PathGrid, jumps: np.ndarray, at: np.ndarray,
             hit = (pos < len(jumps)) & (jumps.take(np.minimum(pos, len(jumps) - 1)) == at)
             rows[hit] = grid.n + pos[hit]
     return PathGrid(*(grid.s.take(at) if name == "s" else None if getattr(both, name) is None
+                      or (coefficients_only and name not in COEFFICIENT_FIELDS)
                       else getattr(both, name).take(rows, axis=0) for name in GRID_FIELDS))
 
 

@@ -141,6 +141,7 @@ SHARED_POINTS = frozenset(("a", "b", "c", "k", "k2", "na", "nb", "nc", "reversal
 
 
 _F64, _BOOL = np.dtype(np.float64), np.dtype(bool)
+_address, _from_buffer = ctypes.addressof, ctypes.c_char.from_buffer
 
 
 def raw_points(n: int, a, b, c, k, k2, reversal, live, xmax, normal_a, normal_b, normal_c) -> RowPoints:
@@ -152,12 +153,19 @@ def raw_points(n: int, a, b, c, k, k2, reversal, live, xmax, normal_a, normal_b,
         if value is None:
             addresses.append(None)
             continue
-        if value.__class__ is not np.ndarray or not value.flags.c_contiguous \
-                or (value.dtype is not _F64 and value.dtype is not _BOOL):
+        if value.__class__ is not np.ndarray or (value.dtype is not _F64 and value.dtype is not _BOOL):
             value = np.ascontiguousarray(value).view(np.uint8) if value.dtype == bool \
                 else np.ascontiguousarray(value, dtype=np.float64)
         keep.append(value)
-        addresses.append(data_address(value) if value.size else None)
+        try:  # (the buffer protocol checks that it is C-contiguous)
+            addresses.append(_address(_from_buffer(value)))
+        except (TypeError, ValueError):  # read-only, empty or not contiguous
+            if not value.size:
+                addresses.append(None)
+                continue
+            value = np.ascontiguousarray(value)
+            keep.append(value)
+            addresses.append(data_address(value))
     a, b, c, k, k2, reversal, live, xmax, normal_a, normal_b, normal_c = addresses
     points = RowPoints(n, a, b, c, k, k2, None, None, None, reversal, live, None, xmax, None, None, normal_a, normal_b,
                        normal_c)

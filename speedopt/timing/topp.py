@@ -799,7 +799,7 @@ def _solve_grid(lib, path: ToolPath, machine: Machine, limits: Limits, s: np.nda
     setup = _compiled_setup(lib, grid, both, jumps, limits, xcap, at)
     if setup is not None:  # what follows, in one kernel call
         xbound, rev_right, rev_left, redo, rows, live_right, live_left = setup
-        left_sub = left_rows(grid, both, jumps, redo, rows)
+        left_sub = left_rows(grid, both, jumps, redo, rows, coefficients_only=True)  # (the rows read no pose)
         power_rows = bool(live_right.any() or live_left.any())
         right = RowSource(grid, machine, limits, xbound, rev_right, power_rows, live_right)
         left_source = RowSource(left_sub, machine, limits, xbound[redo], rev_left, power_rows, live_left)
