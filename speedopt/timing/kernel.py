@@ -62,8 +62,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.grid_sides.restype = lg
     lib.grid_sides.argtypes = [lg, vp, lg, vp, ctypes.c_double, vp, vp]
     lib.grid_setup.restype = lg
-    lib.grid_setup.argtypes = [lg, lg, vp, vp, lg, ctypes.c_double, ctypes.c_double, vp, lg, vp, lg, lg,
-                               ctypes.c_double, ctypes.c_double, vp, vp, vp, vp, vp, vp, vp]
+    lib.grid_setup.argtypes = [lg, lg, vp, vp, lg, ctypes.c_double, ctypes.c_double, vp, lg, vp, ctypes.c_double,
+                               lg, lg, ctypes.c_double, ctypes.c_double, vp, vp, vp, vp, vp, vp, vp]
     lib.grid_rests.restype = lg
     lib.grid_rests.argtypes = [lg, vp, lg, vp, ctypes.c_double, lg, lg, vp, vp]
     lib.first_outside.restype = lg

@@ -834,7 +834,8 @@ def _compiled_setup(lib, grid: PathGrid, both: PathGrid, jumps: np.ndarray, limi
     nredo = lib.grid_setup(n, len(jumps), data_address(k_both), data_address(jumps) if len(jumps) else None,
                            velocity is not None, float(velocity or 0.0), SPEED_CAP**2,
                            None if xcap is None else data_address(xcap), len(at), data_address(at) if len(at) else None,
-                           power is not None, force is not None, float(force or 0.0), float(power or 0.0),
+                           float(X_STOP), power is not None, force is not None, float(force or 0.0),
+                           float(power or 0.0),
                            data_address(xbound), a_flags, a_flags + 4 * n, a_ints, a_ints + 8 * n,
                            a_flags + 8 * n, a_flags + 12 * n)
     if nredo < 0:

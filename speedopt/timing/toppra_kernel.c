@@ -1277,15 +1277,14 @@ long grid_sides(long n, const double *s, long nj, const double *joins, double le
 
 /* topp_profile's bounds, reversal flags and power flags of a grid (n points) and of its left side
    at the joins jumps (nj; their rates the rows n .. of k_both (n + nj, 4)): xbound (n) as
-   velocity_bound_rows of both sides (their minimum at the joins), xcap's (or NULL) and X_STOP's at
-   the stops at (nat); the reversal flags of the right rates (rev, n x 4) and of the left ones;
+   velocity_bound_rows of both sides (their minimum at the joins), xcap's (or NULL) and x_stop's
+   (topp.X_STOP) at the stops at (nat); the reversal flags of the right rates (rev, n x 4) and of the left ones;
    redo (the jumps and the points whose flags differ, increasing) with the left flags there
    (rev_left, nredo x 4) and the rows of k_both holding their rates (rows); power_can_bind of both
    (live, live_left; has_power / has_force: whether the limits are set).  Returns nredo, -1
    where numpy's way must be taken (NaN rates or bounds), -2 when out of memory. */
-#define X_STOP_BOUND 1e-12  /* topp.X_STOP */
 long grid_setup(long n, long nj, const double *k_both, const long *jumps, long has_velocity, double velocity,
-                double cap, const double *xcap, long nat, const long *at, long has_power, long has_force,
+                double cap, const double *xcap, long nat, const long *at, double x_stop, long has_power, long has_force,
                 double force, double power, double *xbound, unsigned char *rev, unsigned char *rev_left,
                 long *redo, long *rows, unsigned char *live, unsigned char *live_left) {
     long i, j, c, p, nredo = 0, ntot = n + nj;
@@ -1316,7 +1315,8 @@ long grid_setup(long n, long nj, const double *k_both, const long *jumps, long h
             if (xcap[i] != xcap[i]) { free(bound); free(jump_at); return -1; }
             xbound[i] = xcap[i] < xbound[i] ? xcap[i] : xbound[i];
         }
-    for (j = 0; j < nat; j++) xbound[at[j]] = X_STOP_BOUND < xbound[at[j]] ? X_STOP_BOUND : xbound[at[j]];
+    if (x_stop != x_stop) { free(bound); free(jump_at); return -1; }
+    for (j = 0; j < nat; j++) xbound[at[j]] = x_stop < xbound[at[j]] ? x_stop : xbound[at[j]];
     /* the reversal flags (topp._reversals) of the right rates, then of the left ones (the right
        ones but at the joins), and where they differ */
     for (p = 0; p < 2; p++) {
