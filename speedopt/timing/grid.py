@@ -7,15 +7,17 @@ CasADi call evaluates all of them for every grid point; both TOPP and the NLP re
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 
 import numpy as np
 
-from ..arrays import clip, row_max, row_sums, union, unique
+from ..arrays import clip, data_address, row_max, row_sums, union, unique
 from ..dynamics import dynamics_for
 from ..kinematics import pose_from_tip
 from ..machine import Machine
 from ..paths.base import ToolPath
+from .kernel import load_kernel
 
 
 @dataclass
@@ -104,6 +106,11 @@ def make_grid(path: ToolPath, n: int) -> np.ndarray:
     length = path.length
     if not length > 0:
         return np.zeros(1)
+    lib = load_kernel()
+    if lib is not None:
+        s = _compiled_grid(lib, path, max(2, n), float(length))
+        if s is not None:
+            return s
     s = np.linspace(0.0, length, max(2, n))
     s = refine_by_turning(path, union(s, clip(path.breakpoints(), 0.0, length)), GRID_TURN)
     keep = np.empty(len(s), dtype=bool)  # a point closer than that to the previous one goes
@@ -115,6 +122,42 @@ def make_grid(path: ToolPath, n: int) -> np.ndarray:
     if len(s) == 2:
         s = np.array([0.0, 0.5 * length, length])
     return s
+
+
+def _compiled_grid(lib, path: ToolPath, m: int, length: float) -> np.ndarray | None:
+    """:func:`make_grid` with its arithmetic in the TOPP kernel (``grid_start``, ``grid_turn_dots``,
+    ``grid_finish``: the same values) around the path's evaluation and numpy's arccos; None where
+    numpy's way must be taken (see the C source)."""
+    bp = path.breakpoints()
+    if bp.__class__ is not np.ndarray or bp.dtype != np.float64 or not bp.flags.c_contiguous:
+        bp = np.ascontiguousarray(bp, dtype=np.float64)
+    nbp = bp.size
+    work = np.empty(2 * (m + nbp) + 1)  # linspace (m), the clipped breakpoints (nbp), their union
+    address = data_address(work)
+    n = lib.grid_start(m, length, data_address(bp) if nbp else None, nbp, address, address + 8 * m,
+                       address + 8 * (m + nbp))
+    if n < 2:
+        return None
+    s = work[m + nbp:m + nbp + n]
+    d = path.evaluate(s, 1)
+    if d.__class__ is not np.ndarray or d.dtype != np.float64 or not d.flags.c_contiguous or d.shape != (n, 4):
+        d = np.ascontiguousarray(d, dtype=np.float64).reshape(n, 4)
+    dots = np.empty(5 * n)  # unit directions (4 n), then the dot products (n - 1)
+    flat = np.empty(n, dtype=np.uint8)
+    a_dots = data_address(dots)
+    if lib.grid_turn_dots(n, data_address(d), a_dots, a_dots + 32 * n, data_address(flat)) < 0:
+        return None
+    turn = np.arccos(dots[4 * n:5 * n - 1])
+    for cap in (4 * n + 16, (n - 1) * max(int(math.ceil(math.pi / GRID_TURN)), 1)):
+        out = np.empty(2 * cap + n + 3)  # the extra points (cap), then the grid (n + cap + 3)
+        a_out = data_address(out)
+        count = lib.grid_finish(n, data_address(s), data_address(turn), data_address(flat), GRID_TURN, length,
+                                GRID_RESOLUTION, cap, a_out, a_out + 8 * cap)
+        if count != -2:
+            break
+    if count < 0:
+        return None
+    return out[cap:cap + count]
 
 
 def rest_midpoints(s: np.ndarray, rest: np.ndarray) -> np.ndarray:
@@ -163,8 +206,25 @@ def path_grid_sides(path: ToolPath, machine: Machine, s: np.ndarray) -> tuple[Pa
     points of the evaluation), the whole evaluation ``both`` (its points after the first
     ``len(s)``: the left sides at the grid points ``jumps``) and ``jumps``; the left grid is the
     right one with those rows replaced (:func:`left_rows` takes rows of it)."""
+    return grid_sides(load_kernel(), path, machine, s)
+
+
+def grid_sides(lib, path: ToolPath, machine: Machine, s: np.ndarray) -> tuple[PathGrid, PathGrid, np.ndarray]:
+    """:func:`path_grid_sides` with ``lib`` load_kernel()'s (the caller has looked it up)."""
     s = np.asarray(s, dtype=float)
     joins = np.asarray(path.joins(), dtype=float)  # never empty: 0 and the length at least
+    if lib is not None and s.ndim == 1 and joins.ndim == 1:  # the joins and the left points in one call
+        n = len(s)
+        s_c = s if s.flags.c_contiguous else np.ascontiguousarray(s)
+        joins = joins if joins.flags.c_contiguous else np.ascontiguousarray(joins)
+        s_both, jumps = np.empty(2 * n + 1), np.empty(n + 1, dtype=np.int64)
+        m = lib.grid_sides(n, data_address(s_c) if n else None, len(joins), data_address(joins) if len(joins) else None,
+                           LEFT_EPS, data_address(jumps), data_address(s_both))
+        if m >= 0:
+            jumps = jumps[:m]
+            both = path_grid(path, machine, s_both[:n + m])
+            grid = PathGrid(*(getattr(both, name)[:n] for name in GRID_FIELDS))
+            return grid, both, jumps
     k = joins.searchsorted(s[1:])
     gap = np.minimum(np.abs(joins[np.minimum(k, len(joins) - 1)] - s[1:]), np.abs(joins[np.maximum(k - 1, 0)] - s[1:]))
     jumps = 1 + (gap <= 1e-12).nonzero()[0]
@@ -174,16 +234,24 @@ def path_grid_sides(path: ToolPath, machine: Machine, s: np.ndarray) -> tuple[Pa
     return grid, both, jumps
 
 
-def left_rows(grid: PathGrid, both: PathGrid, jumps: np.ndarray, at: np.ndarray) -> PathGrid:
+COEFFICIENT_FIELDS = frozenset(("s", "a", "b", "c", "normal_a", "normal_b", "normal_c", "k", "k2"))  # not the poses
+
+
+def left_rows(grid: PathGrid, both: PathGrid, jumps: np.ndarray, at: np.ndarray,
+              rows: np.ndarray | None = None, coefficients_only: bool = False) -> PathGrid:
     """The rows ``at`` (grid indices, increasing) of :func:`path_grid_pair`'s left grid, from
-    :func:`path_grid_sides`' results (the same values, without building the whole left grid)."""
+    :func:`path_grid_sides`' results (the same values, without building the whole left grid).
+    ``rows``: the rows of ``both`` holding them, where the caller has them (``grid_setup``);
+    ``coefficients_only``: the poses and tips left None (the constraint rows read none of them)."""
     at = np.asarray(at, dtype=np.int64)
-    rows = at.copy()
-    if len(jumps) and len(at):
-        pos = jumps.searchsorted(at)
-        hit = (pos < len(jumps)) & (jumps.take(np.minimum(pos, len(jumps) - 1)) == at)
-        rows[hit] = grid.n + pos[hit]
+    if rows is None:
+        rows = at.copy()
+        if len(jumps) and len(at):
+            pos = jumps.searchsorted(at)
+            hit = (pos < len(jumps)) & (jumps.take(np.minimum(pos, len(jumps) - 1)) == at)
+            rows[hit] = grid.n + pos[hit]
     return PathGrid(*(grid.s.take(at) if name == "s" else None if getattr(both, name) is None
+                      or (coefficients_only and name not in COEFFICIENT_FIELDS)
                       else getattr(both, name).take(rows, axis=0) for name in GRID_FIELDS))
 
 

@@ -58,9 +58,9 @@ from .grid import (
     GRID_RESOLUTION,
     SPEED_CAP,
     PathGrid,
+    grid_sides,
     left_rows,
     make_grid,
-    path_grid_sides,
     rest_midpoints,
     velocity_bound_rows,
 )
@@ -262,11 +262,9 @@ class RowSource:
         (for :func:`kernel.topp_estimate_passes`, where :meth:`_normals_in_kernel`)."""
         grid = self.grid
         if raw_normals:
-            return kernel.row_points(grid.n, {
-                "a": grid.a, "b": grid.b, "c": grid.c, "k": grid.k, "k2": grid.k2, "na": None, "nb": None, "nc": None,
-                "reversal": self.reversals, "live": self._live if power else None, "x0": None, "xmax": self.xbound_x,
-                "g0": None, "g1": None, "normal_a": grid.normal_a, "normal_b": grid.normal_b,
-                "normal_c": grid.normal_c})
+            return kernel.raw_points(grid.n, grid.a, grid.b, grid.c, grid.k, grid.k2, self.reversals,
+                                     self._live if power else None, self.xbound_x, grid.normal_a, grid.normal_b,
+                                     grid.normal_c)
         if self._normals is None:  # (n, 4, m_dirs) each, computed as constraint_rows does
             m_dirs = NORMAL_DIRECTIONS if self.machine.friction.normal_coefficient > 0 else 1
             lib = load_kernel()
@@ -682,9 +680,41 @@ def _check_moves(s: np.ndarray, x: np.ndarray, path: ToolPath) -> None:
         return
     still = (still & (np.diff(s) > 0)).nonzero()[0]
     if len(still):
-        place = str(path.source(float(s[still[0]])))
-        raise TimingError(f"topp: the speed profile is zero on both ends of a grid interval at {place} "
-                          "(a numerical failure, not a limit)", None, None, place)
+        raise _still_error(s, int(still[0]), path)
+
+
+def _still_error(s: np.ndarray, i: int, path: ToolPath) -> TimingError:
+    """:func:`_check_moves`' error for the grid interval starting at point i."""
+    place = str(path.source(float(s[i])))
+    return TimingError(f"topp: the speed profile is zero on both ends of a grid interval at {place} "
+                       "(a numerical failure, not a limit)", None, None, place)
+
+
+def _no_speed_error(s: np.ndarray, i: int, path: ToolPath) -> TimingError:
+    """The error where the passes' x is not a number from grid point i on."""
+    place = str(path.source(float(s[i])))
+    return TimingError(f"topp: the TOPP-RA passes returned no speed (NaN) from {place} on (a numerical "
+                       "failure, not a limit)", None, None, place)
+
+
+def _estimated_profile(lib, grid: PathGrid, right: RowSource, left: RowSource, redo: np.ndarray,
+                       xbound: np.ndarray, sd_start: float, sd_end: float, rest: np.ndarray,
+                       path: ToolPath) -> np.ndarray | None:
+    """topp_profile's x at the estimate's tangent points (:func:`_solve_estimated`, then 0 at the
+    points ``rest``, the checks for NaN and for still intervals) in one kernel call
+    (:func:`kernel.topp_estimate_profile`: the same values); None where the passes fail (the
+    caller's way then names the limit, drive and place)."""
+    p0, p1, points, creep = right.kernel_estimate_args()
+    left_points, left_creep = left.kernel_estimate_args(params=False)[2:] if len(redo) else (kernel.RowPoints(0), None)
+    status, x, bad, still = kernel.topp_estimate_profile(lib, (p0, p1), points, left_points, grid.s, redo, xbound,
+                                                         sd_start**2, sd_end**2, (creep, left_creep), rest)
+    if status != DONE:
+        return None
+    if bad >= 0:
+        raise _no_speed_error(grid.s, bad, path)
+    if still >= 0:
+        raise _still_error(grid.s, still, path)
+    return x
 
 
 def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: int = 2000,
@@ -706,6 +736,12 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     path is evaluated once for both).
     """
     s = make_grid(path, grid_points) if s is None else s
+    lib = load_kernel()  # (once: every step below is given it)
+    rests = _compiled_rests(lib, s, stops, sd_start, sd_end)
+    if rests is not None:  # no midpoints to add (the usual case): the stops and rest points in one call
+        at, rest = rests
+        return _solve_grid(lib, path, machine, limits, s, at, rest, xcap, on_grid, sd_start, sd_end, max_rounds,
+                           rel_tol, estimate_start)
     at = _stop_indices(s, stops)
     ends = [i for i, sd in ((0, sd_start), (len(s) - 1, sd_end)) if sd == 0.0]
     s2 = rest_midpoints(s, np.concatenate([at, ends]).astype(int))
@@ -720,11 +756,99 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
         s = s2
         at = _stop_indices(s, stops)
         ends = [i for i, sd in ((0, sd_start), (len(s) - 1, sd_end)) if sd == 0.0]
-    grid, both, jumps = path_grid_sides(path, machine, s)
+    rest = np.concatenate((at, np.array(ends, dtype=int)))  # x is set to 0 there (each index once or more)
+    return _solve_grid(lib, path, machine, limits, s, at, rest, xcap, on_grid, sd_start, sd_end, max_rounds,
+                       rel_tol, estimate_start)
+
+
+def _compiled_rests(lib, s: np.ndarray, stops: np.ndarray | None, sd_start: float, sd_end: float
+                    ) -> tuple[np.ndarray, np.ndarray] | None:
+    """topp_profile's stop indices and rest points where no midpoints are to be added, in one
+    kernel call (``grid_rests``: the same values); None where numpy's way must be taken (no
+    kernel, midpoints to add, a stop off the grid: numpy raises).  ``lib``: load_kernel()'s."""
+    if lib is None or s.__class__ is not np.ndarray or s.dtype != np.float64 or not s.flags.c_contiguous \
+            or s.ndim != 1:
+        return None
+    if stops is None:
+        stops = _NO_STOPS
+    elif stops.__class__ is not np.ndarray or stops.dtype != np.float64 or not stops.flags.c_contiguous:
+        stops = np.ascontiguousarray(stops, dtype=np.float64).reshape(-1)
+    m = len(stops)
+    ints = np.empty(2 * m + 2, dtype=np.int64)  # at (m), then the rest points (m + 2)
+    address = data_address(ints)
+    count = lib.grid_rests(len(s), data_address(s), m, data_address(stops) if m else None, 2 * GRID_RESOLUTION,
+                           sd_start == 0.0, sd_end == 0.0, address, address + 8 * m)
+    if count < 0:
+        return None
+    return ints[:m], ints[m:m + count]
+
+
+_NO_STOPS = np.zeros(0)
+
+
+def _solve_grid(lib, path: ToolPath, machine: Machine, limits: Limits, s: np.ndarray, at: np.ndarray,
+                rest: np.ndarray, xcap: np.ndarray | None, on_grid, sd_start: float, sd_end: float, max_rounds: int,
+                rel_tol: float, estimate_start: bool) -> tuple[PathGrid, np.ndarray, dict]:
+    """topp_profile on its final grid ``s``, with the stops' indices ``at`` and the rest points
+    (``lib``: load_kernel()'s)."""
+    grid, both, jumps = grid_sides(lib, path, machine, s)
     if on_grid is not None:
         on_grid(grid)
     # The left grid (path_grid_pair's) is the right one but at the joins ``jumps``; what is row by
     # row is worked out on those rows only: the same values as on the whole left grid.
+    setup = _compiled_setup(lib, grid, both, jumps, limits, xcap, at)
+    if setup is not None:  # what follows, in one kernel call
+        xbound, rev_right, rev_left, redo, rows, live_right, live_left = setup
+        left_sub = left_rows(grid, both, jumps, redo, rows, coefficients_only=True)  # (the rows read no pose)
+        power_rows = bool(live_right.any() or live_left.any())
+        right = RowSource(grid, machine, limits, xbound, rev_right, power_rows, live_right)
+        left_source = RowSource(left_sub, machine, limits, xbound[redo], rev_left, power_rows, live_left)
+    else:
+        xbound, right, left_source, redo = _setup(grid, both, jumps, machine, limits, xcap, at)
+    return _rounds(lib, path, machine, limits, grid, right, left_source, redo, xbound, rest, sd_start, sd_end,
+                   max_rounds, rel_tol, estimate_start)
+
+
+def _compiled_setup(lib, grid: PathGrid, both: PathGrid, jumps: np.ndarray, limits: Limits, xcap: np.ndarray | None,
+                    at: np.ndarray) -> tuple | None:
+    """:func:`_setup`'s bounds, reversal and power flags, redo and the left rows' rows of ``both``
+    in one kernel call (``grid_setup``: the same values); None where numpy's way must be taken
+    (``lib``: load_kernel()'s)."""
+    if lib is None:
+        return None
+    n, k_both = grid.n, both.k
+    if k_both.__class__ is not np.ndarray or k_both.dtype != np.float64 or not k_both.flags.c_contiguous \
+            or k_both.shape != (n + len(jumps), 4):
+        return None
+    jumps = jumps if jumps.dtype == np.int64 and jumps.flags.c_contiguous else np.ascontiguousarray(jumps, np.int64)
+    at = at if at.dtype == np.int64 and at.flags.c_contiguous else np.ascontiguousarray(at, np.int64)
+    if xcap is not None:
+        xcap = np.ascontiguousarray(xcap, dtype=np.float64)
+        if xcap.shape != (n,):
+            return None
+    xbound = np.empty(n)
+    ints = np.empty(2 * n + 1, dtype=np.int64)  # redo, rows
+    flags = np.empty(16 * n + 1, dtype=np.uint8)  # rev, rev_left, live, live_left (n x 4 each)
+    a_ints, a_flags = data_address(ints), data_address(flags)
+    velocity, power, force = limits.velocity, limits.power, limits.force
+    nredo = lib.grid_setup(n, len(jumps), data_address(k_both), data_address(jumps) if len(jumps) else None,
+                           velocity is not None, float(velocity or 0.0), SPEED_CAP**2,
+                           None if xcap is None else data_address(xcap), len(at), data_address(at) if len(at) else None,
+                           float(X_STOP), power is not None, force is not None, float(force or 0.0),
+                           float(power or 0.0),
+                           data_address(xbound), a_flags, a_flags + 4 * n, a_ints, a_ints + 8 * n,
+                           a_flags + 8 * n, a_flags + 12 * n)
+    if nredo < 0:
+        return None
+    flags = flags.view(bool)
+    return (xbound, flags[:4 * n].reshape(n, 4), flags[4 * n:4 * (n + nredo)].reshape(nredo, 4), ints[:nredo],
+            ints[n:n + nredo], flags[8 * n:12 * n].reshape(n, 4), flags[12 * n:4 * (3 * n + nredo)].reshape(nredo, 4))
+
+
+def _setup(grid: PathGrid, both: PathGrid, jumps: np.ndarray, machine: Machine, limits: Limits,
+           xcap: np.ndarray | None, at: np.ndarray) -> tuple[np.ndarray, RowSource, RowSource, np.ndarray]:
+    """topp_profile's bounds on x, its two row sources (the grid's and its left side's at ``redo``)
+    and redo, in numpy."""
     n = grid.n
     left_jump_k = both.k[n:]  # the left grid's rates at the joins
     bound = velocity_bound_rows(both.k, limits.velocity, SPEED_CAP**2)  # both sides' at once (row by row)
@@ -736,7 +860,6 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     # A forced stop gets a bound a rounding above 0: with exactly 0, toppra's backward pass can
     # return the empty controllable set [2e-16, 0] there and its forward pass NaN from there on.
     xbound[at] = np.minimum(xbound[at], X_STOP)
-    rest = np.concatenate((at, np.array(ends, dtype=int)))  # x is set to 0 there (each index once or more)
     # The left rows equal the right ones except at joins and where the reversal flags differ.
     rates = np.empty((2, n, 4))  # the right grid's rates and the left one's, flagged in one go
     rates[0] = grid.k
@@ -752,8 +875,19 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
     right = RowSource(grid, machine, limits, xbound, rev_right, power_rows, live_right)
     left_source = RowSource(left_sub, machine, limits, xbound[redo], rev_left[redo], power_rows,
                             live_left)  # power_can_bind is row by row
+    return xbound, right, left_source, redo
+
+
+def _rounds(lib, path: ToolPath, machine: Machine, limits: Limits, grid: PathGrid, right: RowSource,
+            left_source: RowSource, redo: np.ndarray, xbound: np.ndarray, rest: np.ndarray, sd_start: float,
+            sd_end: float, max_rounds: int, rel_tol: float, estimate_start: bool) -> tuple[PathGrid, np.ndarray, dict]:
+    """topp_profile's solves, from the grid's row sources on (``lib``: load_kernel()'s)."""
 
     def solve(x0, estimated: bool = False):
+        if estimated and lib is not None:  # the steps below in one kernel call
+            x = _estimated_profile(lib, grid, right, left_source, redo, xbound, sd_start, sd_end, rest, path)
+            if x is not None:
+                return x
         if estimated:  # at the estimate's tangent points (a new array: sd**2)
             x = np.asarray(_solve_estimated(grid, right, left_source, redo, xbound, sd_start, sd_end, path),
                            dtype=float)
@@ -763,10 +897,7 @@ def topp_profile(path: ToolPath, machine: Machine, limits: Limits, grid_points: 
         # anywhere else NaN means its passes failed numerically: say so, never time it as a stop.
         x[rest] = 0.0
         if not np.isfinite(x).all():
-            bad = (~np.isfinite(x)).nonzero()[0]
-            place = str(path.source(float(grid.s[bad[0]])))
-            raise TimingError(f"topp: the TOPP-RA passes returned no speed (NaN) from {place} on (a numerical "
-                              "failure, not a limit)", None, None, place)
+            raise _no_speed_error(grid.s, int((~np.isfinite(x)).nonzero()[0][0]), path)
         x = np.maximum(x, 0.0)
         _check_moves(grid.s, x, path)
         return x

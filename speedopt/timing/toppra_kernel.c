@@ -1084,3 +1084,330 @@ int topp_estimate_passes(const row_params *P0, const row_params *P1, const row_p
     free(work);
     return status;
 }
+
+/* ---- the grid (speedopt.timing.grid.make_grid) in three calls around the path's evaluation and
+   numpy's arccos ---- */
+
+/* a value in numpy's union1d terms: not NaN, not a negative zero (then sorted unique lists are
+   one list whatever the order of equal values) */
+static int plain_value(double v) { return v == v && !(v == 0.0 && signbit(v)); }
+
+/* np.union1d of two sorted (non-decreasing) lists of plain values: their merge, equal values once;
+   -1 if a list is out of order or holds a value that is not plain. */
+static long merge_unique_sorted(const double *a, long na, const double *b, long nb, double *out) {
+    long i, j, n = 0;
+    for (i = 0; i < na; i++) if (!plain_value(a[i]) || (i && a[i] < a[i - 1])) return -1;
+    for (i = 0; i < nb; i++) if (!plain_value(b[i]) || (i && b[i] < b[i - 1])) return -1;
+    i = 0;
+    j = 0;
+    while (i < na || j < nb) {
+        double v = (j >= nb || (i < na && a[i] <= b[j])) ? a[i++] : b[j++];
+        if (n == 0 || v != out[n - 1]) out[n++] = v;
+    }
+    return n;
+}
+
+/* make_grid's first points: np.linspace(0.0, length, m) (m >= 2: i * step + 0.0, the end set to
+   length) and np.clip(bp, 0.0, length) (nbp values; clipped is scratch), their union into out
+   (m + nbp values at most).  Returns the count, or -1 where numpy's way must be taken (a step of
+   zero, which linspace treats apart; values NaN or out of order). */
+long grid_start(long m, double length, const double *bp, long nbp, double *lin, double *clipped, double *out) {
+    long i;
+    double step = length / (double)(m - 1), v;
+    if (!(step != 0.0) || !isfinite(step) || !isfinite(length)) return -1;
+    for (i = 0; i < m; i++) lin[i] = (double)i * step + 0.0;
+    lin[m - 1] = length;
+    for (i = 0; i < nbp; i++) {  /* numpy's clip of a float: max then min, NaN kept */
+        v = bp[i];
+        v = isnan(v) ? v : (v > 0.0 ? v : 0.0);
+        clipped[i] = isnan(v) ? v : (v < length ? v : length);
+    }
+    return merge_unique_sorted(lin, m, clipped, nbp, out);
+}
+
+/* refine_by_turning before its arccos: the clipped dot products (n - 1) of neighbouring unit tip
+   directions d (n, 4; x, y, z used), row_sums' order (0.0, then x, y, z), and flat[k] = 1 where a
+   neighbour has no direction (the tip does not turn there; numpy's masked division).  Returns 0,
+   or -1 where a direction is not finite (numpy's way then). */
+long grid_turn_dots(long n, const double *d, double *unit, double *dots, unsigned char *flat) {
+    long i, k;
+    int c;
+    for (i = 0; i < n; i++) {
+        const double *r = d + i * 4;
+        double norm = sqrt(((0.0 + r[0] * r[0]) + r[1] * r[1]) + r[2] * r[2]);
+        if (!isfinite(norm)) return -1;
+        for (c = 0; c < 3; c++) unit[i * 4 + c] = norm > 0 ? r[c] / norm : 0.0;
+        unit[i * 4 + 3] = norm;
+    }
+    for (k = 0; k + 1 < n; k++) {
+        const double *a = unit + (k + 1) * 4, *b = unit + k * 4;
+        dots[k] = np_clip(((0.0 + a[0] * b[0]) + a[1] * b[1]) + a[2] * b[2], -1.0, 1.0);
+        flat[k] = (a[3] == 0 || b[3] == 0) ? 1 : 0;
+    }
+    return 0;
+}
+
+/* The rest of make_grid from turn = arccos(dots) (n - 1) and flat: the points refine_by_turning
+   adds inside each interval turning by more than max_turn, merged with s (n, sorted unique), then
+   the points closer than resolution to the one before them (or to the end) dropped, the end added
+   (and the midpoint where only the two ends remain).  extra: room for cap points; out: for
+   n + cap + 3.  Returns the count, -2 where more than cap points are added, or -1 where numpy's
+   way must be taken (a turn NaN or too large, the points out of order). */
+long grid_finish(long n, const double *s, const double *turn, const unsigned char *flat, double max_turn,
+                 double length, double resolution, long cap, double *extra, double *out) {
+    long k, step, e, ne = 0, m, i, kept = 0;
+    double q, lo, span, end = length - resolution;
+    for (k = 0; k + 1 < n; k++) {
+        if (flat[k]) continue;
+        q = ceil(turn[k] / max_turn);
+        if (!(q == q) || q > 1e9) return -1;
+        e = (long)q - 1;
+        if (e <= 0) continue;
+        if (ne + e > cap) return -2;  /* (the caller retries with room for every turn) */
+        lo = s[k];
+        span = s[k + 1] - s[k];
+        for (step = 1; step <= e; step++) extra[ne++] = lo + ((double)step / (double)(e + 1)) * span;
+    }
+    if (ne) {
+        m = merge_unique_sorted(s, n, extra, ne, out);
+        if (m < 0) return -1;
+    } else {
+        for (i = 0; i < n; i++) out[i] = s[i];
+        m = n;
+    }
+    /* keep[i]: s[i] - s[i - 1] > resolution (s[0] kept), and s[i] < length - resolution (in place:
+       each test reads the unfiltered value before it, saved) */
+    {
+        double prev = out[0];
+        for (i = 0; i < m; i++) {
+            double v = out[i];
+            int keep = (i == 0 || v - prev > resolution) && v < end;
+            prev = v;
+            if (keep) out[kept++] = v;
+        }
+    }
+    if (kept == 0) { out[0] = 0.0; out[1] = length; kept = 2; }
+    else out[kept++] = length;
+    if (kept == 2) { out[0] = 0.0; out[1] = 0.5 * length; out[2] = length; kept = 3; }
+    return kept;
+}
+
+/* ---- topp.topp_profile's solve at the estimate's tangent points, with what it does to x after ---- */
+
+/* topp_estimate_passes (its left_index made here from redo, its work arrays allocated here), then
+   what topp_profile does with the profile: x = (sqrt x)^2 as sd**2 gives it, 0 at the rest points
+   (rest, nrest indices), then info[0] = the first point whose x is not finite (-1: none) and
+   info[1] = the first grid interval whose two ends are still (x <= 0) and whose length is positive
+   (topp._check_moves; -1: none).  x_out (n) is written only where the passes are done (status 0).
+   The same status codes; -1 when out of memory. */
+long topp_estimate_profile(const row_params *P0, const row_params *P1, const row_points *right,
+                           const row_points *left, const long *redo, const double *s, const double *xbound,
+                           double x_start, double x_end, const double *x_creep, const double *x_creep_left,
+                           const long *rest, long nrest, double *x_out, long *info) {
+    long n = right->n, nl = left->n, i, l, nw = nl > 0 ? nl : 1;
+    double *work = malloc(sizeof(double) * (size_t)(6 * n + 3 * nw)), v;
+    long *left_index = malloc(sizeof(long) * (size_t)(n > 0 ? n : 1));
+    int status;
+    if (work == NULL || left_index == NULL) { free(work); free(left_index); return -1; }
+    for (i = 0; i < n; i++) left_index[i] = -1;
+    for (l = 0; l < nl; l++) left_index[redo[l]] = l;
+    for (i = 3 * n; i < 6 * n; i++) work[i] = 0.0;  /* K (2 n) and xs (n), as np.zeros */
+    status = topp_estimate_passes(P0, P1, right, left, redo, s, left_index, xbound, x_start, x_end, x_creep,
+                                  x_creep_left, work, work + n, work + 2 * n, work + 6 * n, work + 6 * n + nw,
+                                  work + 6 * n + 2 * nw, work + 3 * n, work + 5 * n);
+    free(left_index);
+    info[0] = -1;
+    info[1] = -1;
+    if (status == 0) {
+        for (i = 0; i < n; i++) {
+            v = sqrt(work[5 * n + i]);
+            x_out[i] = v * v;
+        }
+        for (l = 0; l < nrest; l++) x_out[rest[l]] = 0.0;
+        for (i = 0; i < n; i++)
+            if (!isfinite(x_out[i])) { info[0] = i; break; }
+        if (info[0] < 0)
+            for (i = 0; i + 1 < n; i++)
+                if (x_out[i] <= 0.0 && x_out[i + 1] <= 0.0 && s[i + 1] - s[i] > 0) { info[1] = i; break; }
+    }
+    free(work);
+    return status;
+}
+
+/* ---- topp_profile's set-up of a grid's solve (speedopt.timing.topp.topp_profile) ---- */
+
+/* path_grid_sides' joins: the grid points s[i] (i >= 1; n points) within 1e-12 of a join (joins,
+   nj sorted values, as numpy's searchsorted and the two neighbours give it) into jumps, and s with
+   max(s[i] - left_eps, s[i - 1]) of each appended into both (n + jumps).  Returns the number of
+   jumps, or -1 where numpy's way must be taken (NaN, joins out of order, a zero or an equal pair
+   in the maximum, where numpy's choice of a signed zero would decide). */
+long grid_sides(long n, const double *s, long nj, const double *joins, double left_eps, long *jumps,
+                double *both) {
+    long i, lo, hi, mid, k, m = 0;
+    double v, g0, g1, gap, a, b;
+    if (nj < 1) return -1;
+    for (i = 0; i < nj; i++) if (joins[i] != joins[i] || (i && joins[i] < joins[i - 1])) return -1;
+    for (i = 0; i < n; i++) {
+        if (s[i] != s[i]) return -1;
+        both[i] = s[i];
+    }
+    for (i = 1; i < n; i++) {
+        v = s[i];
+        lo = 0;
+        hi = nj;  /* the first k with joins[k] >= v (searchsorted, side left) */
+        while (lo < hi) {
+            mid = lo + (hi - lo) / 2;
+            if (joins[mid] < v) lo = mid + 1; else hi = mid;
+        }
+        k = lo;
+        g0 = fabs(joins[k < nj - 1 ? k : nj - 1] - v);
+        g1 = fabs(joins[k - 1 > 0 ? k - 1 : 0] - v);
+        gap = g1 < g0 ? g1 : g0;  /* (neither is NaN) */
+        if (gap <= 1e-12) jumps[m++] = i;
+    }
+    for (k = 0; k < m; k++) {
+        i = jumps[k];
+        a = s[i] - left_eps;
+        b = s[i - 1];
+        if (a == 0.0 || b == 0.0 || a == b) return -1;
+        both[n + k] = a > b ? a : b;
+    }
+    return m;
+}
+
+/* topp_profile's bounds, reversal flags and power flags of a grid (n points) and of its left side
+   at the joins jumps (nj; their rates the rows n .. of k_both (n + nj, 4)): xbound (n) as
+   velocity_bound_rows of both sides (their minimum at the joins), xcap's (or NULL) and x_stop's
+   (topp.X_STOP) at the stops at (nat); the reversal flags of the right rates (rev, n x 4) and of the left ones;
+   redo (the jumps and the points whose flags differ, increasing) with the left flags there
+   (rev_left, nredo x 4) and the rows of k_both holding their rates (rows); power_can_bind of both
+   (live, live_left; has_power / has_force: whether the limits are set).  Returns nredo, -1
+   where numpy's way must be taken (NaN rates or bounds), -2 when out of memory. */
+long grid_setup(long n, long nj, const double *k_both, const long *jumps, long has_velocity, double velocity,
+                double cap, const double *xcap, long nat, const long *at, double x_stop, long has_power, long has_force,
+                double force, double power, double *xbound, unsigned char *rev, unsigned char *rev_left,
+                long *redo, long *rows, unsigned char *live, unsigned char *live_left) {
+    long i, j, c, p, nredo = 0, ntot = n + nj;
+    double m, x, t;
+    const double *kl;
+    double *bound = malloc(sizeof(double) * (size_t)(ntot > 0 ? ntot : 1));
+    long *jump_at = malloc(sizeof(long) * (size_t)(n > 0 ? n : 1));
+    double sig_prev[4], sig[4];
+    if (bound == NULL || jump_at == NULL) { free(bound); free(jump_at); return -2; }
+    if (has_velocity && velocity != velocity) { free(bound); free(jump_at); return -1; }
+    for (i = 0; i < ntot * 4; i++) if (k_both[i] != k_both[i]) { free(bound); free(jump_at); return -1; }
+    for (i = 0; i < ntot; i++) {  /* velocity_bound_rows: (v / max |k|)^2, at most cap */
+        if (!has_velocity) { bound[i] = cap; continue; }
+        m = fabs(k_both[4 * i]);
+        for (c = 1; c < 4; c++) m = fabs(k_both[4 * i + c]) > m ? fabs(k_both[4 * i + c]) : m;
+        t = velocity / m;
+        x = t * t;
+        bound[i] = x < cap ? x : cap;  /* (x is not NaN: m is not) */
+    }
+    for (i = 0; i < n; i++) { xbound[i] = bound[i]; jump_at[i] = -1; }
+    for (j = 0; j < nj; j++) {
+        i = jumps[j];
+        jump_at[i] = j;
+        xbound[i] = bound[n + j] < xbound[i] ? bound[n + j] : xbound[i];
+    }
+    if (xcap != NULL)
+        for (i = 0; i < n; i++) {
+            if (xcap[i] != xcap[i]) { free(bound); free(jump_at); return -1; }
+            xbound[i] = xcap[i] < xbound[i] ? xcap[i] : xbound[i];
+        }
+    if (x_stop != x_stop) { free(bound); free(jump_at); return -1; }
+    for (j = 0; j < nat; j++) xbound[at[j]] = x_stop < xbound[at[j]] ? x_stop : xbound[at[j]];
+    /* the reversal flags (topp._reversals) of the right rates, then of the left ones (the right
+       ones but at the joins), and where they differ */
+    for (p = 0; p < 2; p++) {
+        unsigned char *out = p == 0 ? rev : rev_left;  /* (rev_left: n x 4 scratch first) */
+        for (i = 0; i < n; i++) {
+            const double *kk = p == 1 && jump_at[i] >= 0 ? k_both + 4 * (n + jump_at[i]) : k_both + 4 * i;
+            for (c = 0; c < 4; c++) {
+                sig[c] = kk[c] > 0 ? 1.0 : (kk[c] < 0 ? -1.0 : 0.0);
+                out[4 * i + c] = fabs(kk[c]) < TINY_RATE;
+                if (i > 0 && sig[c] * sig_prev[c] <= 0) { out[4 * i + c] = 1; out[4 * (i - 1) + c] = 1; }
+                sig_prev[c] = sig[c];
+            }
+        }
+    }
+    for (i = 0; i < n; i++) {
+        int differ = jump_at[i] >= 0;
+        for (c = 0; c < 4 && !differ; c++) differ = rev[4 * i + c] != rev_left[4 * i + c];
+        if (differ) {
+            for (c = 0; c < 4; c++) rev_left[4 * nredo + c] = rev_left[4 * i + c];  /* (nredo <= i) */
+            redo[nredo] = i;
+            rows[nredo++] = jump_at[i] >= 0 ? n + jump_at[i] : i;
+        }
+    }
+    /* power_can_bind: force |k| sqrt(max(xbound, 0)) > power */
+    for (i = 0; i < n + nredo; i++) {
+        int left_side = i >= n;
+        long at_row = left_side ? rows[i - n] : i;
+        unsigned char *out = left_side ? live_left + 4 * (i - n) : live + 4 * i;
+        double xb = left_side ? xbound[redo[i - n]] : xbound[i], r;
+        kl = k_both + 4 * at_row;
+        r = sqrt(xb > 0.0 ? xb : 0.0);
+        for (c = 0; c < 4; c++)
+            out[c] = !has_power ? 0 : !has_force ? 1 : (force * fabs(kl[c])) * r > power;
+    }
+    free(bound);
+    free(jump_at);
+    return nredo;
+}
+
+/* topp_profile's rest points on a grid s (n sorted points) with no midpoints to add: the grid
+   indices at (nstops) of the forced stops (topp._stop_indices: the nearer of the two neighbours
+   searchsorted gives, the lower on a tie), then into rest (nstops + 2) at and the ends where their
+   speed is 0 (start_rest, end_rest).  Returns the count of rest, or -1 where numpy's way must be
+   taken: a stop NaN or farther than far from every grid point (numpy raises), or two rest points
+   next to each other (topp.rest_midpoints adds a point between them). */
+long grid_rests(long n, const double *s, long nstops, const double *stops, double far, long start_rest,
+                long end_rest, long *at, long *rest) {
+    long i, j, lo, hi, mid, k, nr = 0;
+    unsigned char *flag;
+    double v;
+    if (n < 1) return -1;
+    for (i = 0; i < n; i++) if (s[i] != s[i]) return -1;  /* (numpy sorts NaN last) */
+    for (j = 0; j < nstops; j++) {
+        v = stops[j];
+        if (v != v) return -1;
+        lo = 0;
+        hi = n;  /* searchsorted, side left */
+        while (lo < hi) {
+            mid = lo + (hi - lo) / 2;
+            if (s[mid] < v) lo = mid + 1; else hi = mid;
+        }
+        hi = lo < n - 1 ? lo : n - 1;
+        lo = hi - 1 > 0 ? hi - 1 : 0;
+        k = fabs(s[lo] - v) <= fabs(s[hi] - v) ? lo : hi;
+        if (!(fabs(s[k] - v) <= far)) return -1;
+        at[j] = k;
+        rest[nr++] = k;
+    }
+    if (start_rest) rest[nr++] = 0;
+    if (end_rest) rest[nr++] = n - 1;
+    if (nr < 2) return nr;
+    flag = calloc((size_t)n, 1);
+    if (flag == NULL) return -1;
+    for (i = 0; i < nr; i++) flag[rest[i]] = 1;
+    for (i = 0; i + 1 < n; i++)
+        if (flag[i] && flag[i + 1]) { free(flag); return -1; }
+    free(flag);
+    return nr;
+}
+
+/* ---- the reachability check's region test (speedopt.timing.statics._first_fault) ---- */
+
+/* The first of n tips (x, y, z, theta rows) that Workspace.contains_tip rejects: not
+   x^2 + y^2 <= r2_max, z_lo <= z <= z_hi and |theta| <= theta_max (the bounds as contains_tip
+   works them out, its tolerance included; NaN fails), or -1 where all are inside. */
+long first_outside(long n, const double *tips, double r2_max, double z_lo, double z_hi, double theta_max) {
+    long i;
+    for (i = 0; i < n; i++) {
+        const double *t = tips + 4 * i;
+        if (!((t[0] * t[0] + t[1] * t[1] <= r2_max) && (t[2] >= z_lo) && (t[2] <= z_hi) && (fabs(t[3]) <= theta_max)))
+            return i;
+    }
+    return -1;
+}

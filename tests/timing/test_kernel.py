@@ -31,8 +31,10 @@ def _recorded(run) -> list[tuple]:
     (``topp.estimated_passes``, one kernel call for the estimate and the passes) is first held
     to the same steps one by one (the numpy estimate, then the kernel's passes at it: the same
     tangent points, profile and controllable sets bit for bit), then recorded as those steps'
-    ``source_passes`` arguments."""
-    calls, passes, estimated = [], topp.source_passes, topp.estimated_passes
+    ``source_passes`` arguments.  topp_profile takes the steps one by one here (not its one kernel
+    call of them, ``topp._estimated_profile``, which test_estimated_profile_in_one_call_is_the_steps_one_by_one
+    holds to them)."""
+    calls, passes, estimated, profile = [], topp.source_passes, topp.estimated_passes, topp._estimated_profile
 
     def record(*args):
         calls.append(args)
@@ -56,11 +58,11 @@ def _recorded(run) -> list[tuple]:
         calls.append(problem)
         return sd, K, x0
 
-    topp.source_passes, topp.estimated_passes = record, record_estimated
+    topp.source_passes, topp.estimated_passes, topp._estimated_profile = record, record_estimated, lambda *a: None
     try:
         run()
     finally:
-        topp.source_passes, topp.estimated_passes = passes, estimated
+        topp.source_passes, topp.estimated_passes, topp._estimated_profile = passes, estimated, profile
     return calls
 
 
@@ -399,3 +401,190 @@ def test_vector_rows_and_bounds_are_the_scalar_ones(machine):
                 assert np.array_equal(ours.view(np.int64), theirs.view(np.int64))
             zeros += int((outs[0][3] == 0).sum())
     assert zeros > 0
+
+
+def _numpy_grid(path, n: int) -> np.ndarray:
+    """make_grid without the kernel (numpy's way, the reference)."""
+    from speedopt.timing import grid as grid_module
+
+    lib = kernel.load_kernel()
+    kernel.KERNEL.loaded[:] = [None]
+    try:
+        assert grid_module.load_kernel() is None
+        return make_grid(path, n)
+    finally:
+        kernel.KERNEL.loaded[:] = [lib]
+
+
+def test_grid_in_c_is_numpys():
+    """make_grid with its arithmetic in the kernel (the union, the turns' extra points, the merge to
+    the grid resolution) equals numpy's bit for bit: on random zig-zags with sharp corners (many
+    points added inside turns), sub-paths of them (hints, ends near breakpoints), an A-only move
+    (no tip direction: no points there), a path far shorter than the resolution and grids from
+    2 to 2000 points."""
+    from speedopt.paths.subpath import SubPath
+
+    rng = np.random.default_rng(17)
+    paths = [blend_corners(_zigzag_moves(rng, int(rng.integers(3, 12))), float(rng.uniform(0.005, 0.05)) * 1e-3)
+             for _ in range(6)]
+    text = ["G90", "G21", "G1 X0 Y0 Z20 F3000", "G1 X10 Y0 Z20", "G1 X10 Y10 Z20", "G1 A5", "G1 X0 Y10 Z20"]
+    paths.append(blend_corners([m for m in parse_gcode(text) if isinstance(m, Move)][1:], 0.02e-3))
+    paths.append(paper_helix())
+    for p in list(paths):
+        length = p.length
+        for _ in range(3):
+            a, b = np.sort(rng.uniform(0.0, length, 2))
+            paths.append(SubPath(p, a, b, rng.uniform(0.0, b - a, 4)))
+        bp = p.breakpoints()
+        if len(bp) > 2:  # a view ending a hair after a breakpoint, and one far shorter than the resolution
+            paths.append(SubPath(p, 0.0, float(bp[1]) + 3e-10))
+            paths.append(SubPath(p, float(bp[1]), float(bp[1]) + 4e-10))
+    compared = added = 0
+    for p in paths:
+        for n in (2, 3, 17, 300, 2000):
+            ours, theirs = make_grid(p, n), _numpy_grid(p, n)
+            assert ours.shape == theirs.shape
+            assert np.array_equal(ours.view(np.int64), theirs.view(np.int64))
+            compared += 1
+            added += len(theirs) > n + len(p.breakpoints())
+    assert compared >= 100 and added >= 10  # (turns refined on many of them)
+
+
+def test_estimated_profile_in_one_call_is_the_steps_one_by_one(machine, monkeypatch):
+    """topp_profile's solve at the estimate's tangent points in one kernel call (the passes, then
+    sd**2, rest points set to 0, the NaN and still-interval checks) gives the same x bit for bit as
+    the steps one by one, with forced stops and moving ends, and the same error where the limits
+    are infeasible."""
+    rng = np.random.default_rng(23)
+    base = default_limits(machine)
+    cases = []
+    for trial in range(8):
+        path = blend_corners(_zigzag_moves(rng, 7), float(rng.uniform(0.005, 0.05)) * 1e-3)
+        bp = path.breakpoints()
+        stops = bp[1:-1][rng.random(len(bp) - 2) < 0.3] if trial % 2 else None
+        scale = rng.uniform(0.3, 1.5, 4)
+        if trial == 7:
+            scale[0] = 0.01  # a force limit below gravity's: infeasible at rest
+        limits = replace(base, force=base.force * scale[0], power=base.power * scale[1],
+                         velocity=base.velocity * scale[2], acceleration=base.acceleration * scale[3])
+        cases.append((path, limits, (0.0, 0.02 * (trial % 3)), stops))
+
+    def run(path, limits, ends, stops):
+        try:
+            return topp_profile(path, machine, limits, 200, *ends, max_rounds=1, estimate_start=True, stops=stops)[1]
+        except InfeasibleError as exc:
+            return str(exc)
+
+    ours = [run(*c) for c in cases]
+    monkeypatch.setattr(topp, "_estimated_profile", lambda *args: None)
+    theirs = [run(*c) for c in cases]
+    for a, b in zip(ours, theirs, strict=True):
+        assert type(a) is type(b)
+        assert a == b if isinstance(a, str) else np.array_equal(a.view(np.int64), b.view(np.int64))
+    assert sum(isinstance(a, np.ndarray) for a in ours) >= 5 and isinstance(ours[7], str)
+
+
+def test_grid_setup_in_c_is_numpys(machine):
+    """The joins and left points of path_grid_sides, and topp_profile's bounds on x, reversal flags,
+    redo, left rows and power flags in C (grid_sides, grid_setup) equal numpy's bit for bit: random
+    zig-zags with forced stops and speed caps, limits with and without a velocity, power or force
+    limit, drives reversing."""
+    from dataclasses import fields as dataclass_fields
+
+    from speedopt.timing import grid as grid_module
+
+    rng = np.random.default_rng(29)
+    base = default_limits(machine)
+    variants = [base, replace(base, velocity=None), replace(base, power=None), replace(base, force=None),
+                replace(base, power=base.power * 0.05)]
+    lib = kernel.load_kernel()
+    compared = 0
+    for trial in range(10):
+        path = blend_corners(_zigzag_moves(rng, int(rng.integers(3, 9))), float(rng.uniform(0.005, 0.05)) * 1e-3)
+        s = make_grid(path, int(rng.integers(20, 300)))
+        ours = grid_module.path_grid_sides(path, machine, s)
+        kernel.KERNEL.loaded[:] = [None]
+        try:
+            theirs = grid_module.path_grid_sides(path, machine, s)
+        finally:
+            kernel.KERNEL.loaded[:] = [lib]
+        assert np.array_equal(ours[2], theirs[2]) and len(ours[2]) > 0
+        for a, b in zip(ours[:2], theirs[:2], strict=True):
+            for f in dataclass_fields(PathGrid):
+                assert np.array_equal(getattr(a, f.name), getattr(b, f.name)), f.name
+        grid, both, jumps = ours
+        n = grid.n
+        at = np.unique(rng.integers(0, n, int(rng.integers(0, 4))))
+        xcap = rng.uniform(0.001, 0.05, n) if trial % 2 else None
+        for limits in variants:
+            setup = topp._compiled_setup(lib, grid, both, jumps, limits, xcap, at)
+            assert setup is not None
+            xbound, rev_right, rev_left, redo, rows, live_right, live_left = setup
+            xb_ref, right, left, redo_ref = topp._setup(grid, both, jumps, machine, limits, xcap, at)
+            assert np.array_equal(xbound.view(np.int64), xb_ref.view(np.int64))
+            assert np.array_equal(redo, redo_ref)
+            assert np.array_equal(rev_right, right.reversals) and np.array_equal(rev_left, left.reversals)
+            assert np.array_equal(live_right, right._live) and np.array_equal(live_left, left._live)
+            left_sub = grid_module.left_rows(grid, both, jumps, redo, rows)
+            for f in dataclass_fields(PathGrid):
+                mine, ref = getattr(left_sub, f.name), getattr(left.grid, f.name)
+                assert (mine is None and ref is None) or np.array_equal(mine, ref), f.name
+            compared += 1
+    assert compared == 50
+
+
+def test_rest_points_in_c_are_numpys():
+    """topp_profile's stop indices and rest points in C (grid_rests) equal _stop_indices' and the
+    ends', and are not taken (None: numpy's way) where rest_midpoints would add points or a stop is
+    off the grid (numpy raises there)."""
+    from speedopt.timing.grid import rest_midpoints
+
+    rng = np.random.default_rng(31)
+    taken = declined = 0
+    for trial in range(300):
+        n = int(rng.integers(1, 40))
+        s = np.cumsum(rng.uniform(1e-9, 1e-3, n)) - 1e-9
+        pick = rng.integers(0, n, int(rng.integers(0, 5)))
+        stops = s[pick] + rng.choice([0.0, 1e-9, -1.5e-9, 3e-9], len(pick)) if trial % 7 else None
+        ends = (float(rng.choice([0.0, 0.1])), float(rng.choice([0.0, 0.1])))
+        got = topp._compiled_rests(kernel.load_kernel(), s, stops, *ends)
+        try:
+            at = topp._stop_indices(s, stops)
+        except Exception:
+            assert got is None
+            declined += 1
+            continue
+        idx = [i for i, sd in ((0, ends[0]), (n - 1, ends[1])) if sd == 0.0]
+        rest = np.concatenate((at, np.array(idx, dtype=int)))
+        if len(rest_midpoints(s, rest.astype(int))) > n:
+            assert got is None
+            declined += 1
+            continue
+        assert got is not None
+        assert np.array_equal(got[0], at) and np.array_equal(got[1], rest)
+        taken += 1
+    assert taken > 100 and declined > 20
+
+
+def test_region_test_in_c_is_contains_tips(machine):
+    """The reachability check's region test in C (statics._first_outside) names the first tip
+    Workspace.contains_tip rejects: random tips around the region's bounds, some exactly on them
+    (with the tolerance), NaN ones, and all inside."""
+    from speedopt.timing import statics
+
+    ws = machine.workspace
+    rng = np.random.default_rng(37)
+    edges = [ws.radius + 1e-9, ws.z_min - 1e-9, ws.z_max + 1e-9, np.radians(ws.theta_max_deg) + 1e-9]
+    for trial in range(400):
+        n = int(rng.integers(1, 30))
+        r = ws.radius * rng.uniform(0.0, 1.0 + 2e-9 if trial % 3 else 0.99, n)
+        phi = rng.uniform(0.0, 2 * np.pi, n)
+        z = rng.uniform(ws.z_min - (1e-9 if trial % 3 else 0.0), ws.z_max + (1e-9 if trial % 3 else 0.0), n)
+        theta = np.radians(ws.theta_max_deg) * rng.uniform(-1.0 - 1e-8, 1.0 + 1e-8, n) * (trial % 3 != 0)
+        tips = np.column_stack([r * np.cos(phi), r * np.sin(phi), z, theta])
+        if trial % 5 == 1:
+            tips[rng.integers(n), rng.integers(4)] = np.nan
+        if trial % 7 == 2:  # exactly on an edge
+            tips[rng.integers(n)] = [edges[0], 0.0, edges[2], -edges[3]]
+        bad = (~ws.contains_tip(tips[:, :3], tips[:, 3])).nonzero()[0]
+        assert statics._first_outside(machine, np.ascontiguousarray(tips)) == (int(bad[0]) if len(bad) else -1)
