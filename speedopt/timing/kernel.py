@@ -52,6 +52,25 @@ def _declare(lib: ctypes.CDLL) -> None:
     vp = ctypes.c_void_p  # an array's address or None
     lib.topp_estimate_passes.argtypes = [pp, pp, gp, gp, lp, dp, lp, dp, ctypes.c_double, ctypes.c_double,
                                          vp, vp, dp, dp, dp, dp, dp, dp, dp, dp]
+    lg, vp = ctypes.c_long, ctypes.c_void_p  # the grid's functions take addresses (into one block each)
+    lib.grid_start.restype = lg
+    lib.grid_start.argtypes = [lg, ctypes.c_double, vp, lg, vp, vp, vp]
+    lib.grid_turn_dots.restype = lg
+    lib.grid_turn_dots.argtypes = [lg, vp, vp, vp, vp]
+    lib.grid_finish.restype = lg
+    lib.grid_finish.argtypes = [lg, vp, vp, vp, ctypes.c_double, ctypes.c_double, ctypes.c_double, lg, vp, vp]
+    lib.grid_sides.restype = lg
+    lib.grid_sides.argtypes = [lg, vp, lg, vp, ctypes.c_double, vp, vp]
+    lib.grid_setup.restype = lg
+    lib.grid_setup.argtypes = [lg, lg, vp, vp, lg, ctypes.c_double, ctypes.c_double, vp, lg, vp, ctypes.c_double,
+                               lg, lg, ctypes.c_double, ctypes.c_double, vp, vp, vp, vp, vp, vp, vp]
+    lib.grid_rests.restype = lg
+    lib.grid_rests.argtypes = [lg, vp, lg, vp, ctypes.c_double, lg, lg, vp, vp]
+    lib.first_outside.restype = lg
+    lib.first_outside.argtypes = [lg, vp, ctypes.c_double, ctypes.c_double, ctypes.c_double, ctypes.c_double]
+    lib.topp_estimate_profile.restype = ctypes.c_long
+    lib.topp_estimate_profile.argtypes = [pp, pp, gp, gp, vp, vp, vp, ctypes.c_double, ctypes.c_double, vp, vp,
+                                          vp, ctypes.c_long, vp, vp]
     lib.topp_vectors.restype = ctypes.c_int
     lib.topp_vectors.argtypes = [ctypes.c_int]
 
@@ -119,6 +138,39 @@ class RowPoints(ctypes.Structure):
 # what every call of one row source passes the same (the others depend on the tangent points)
 SHARED_POINTS = frozenset(("a", "b", "c", "k", "k2", "na", "nb", "nc", "reversal", "xmax", "normal_a", "normal_b",
                            "normal_c"))
+
+
+_F64, _BOOL = np.dtype(np.float64), np.dtype(bool)
+_address, _from_buffer = ctypes.addressof, ctypes.c_char.from_buffer
+
+
+def raw_points(n: int, a, b, c, k, k2, reversal, live, xmax, normal_a, normal_b, normal_c) -> RowPoints:
+    """:func:`row_points` of a grid's coefficients with its raw normal coefficients (no polygon rows,
+    tangent points or power tangents: what :func:`topp_estimate_passes` fills in), the arrays
+    given in the order of the fields (None: NULL), without the dictionary."""
+    keep, addresses = [], []
+    for value in (a, b, c, k, k2, reversal, live, xmax, normal_a, normal_b, normal_c):
+        if value is None:
+            addresses.append(None)
+            continue
+        if value.__class__ is not np.ndarray or (value.dtype is not _F64 and value.dtype is not _BOOL):
+            value = np.ascontiguousarray(value).view(np.uint8) if value.dtype == bool \
+                else np.ascontiguousarray(value, dtype=np.float64)
+        keep.append(value)
+        try:  # (the buffer protocol checks that it is C-contiguous)
+            addresses.append(_address(_from_buffer(value)))
+        except (TypeError, ValueError):  # read-only, empty or not contiguous
+            if not value.size:
+                addresses.append(None)
+                continue
+            value = np.ascontiguousarray(value)
+            keep.append(value)
+            addresses.append(data_address(value))
+    a, b, c, k, k2, reversal, live, xmax, normal_a, normal_b, normal_c = addresses
+    points = RowPoints(n, a, b, c, k, k2, None, None, None, reversal, live, None, xmax, None, None, normal_a, normal_b,
+                       normal_c)
+    points.arrays = keep
+    return points
 
 
 def row_points(n: int, arrays: dict[str, np.ndarray | None], known: dict | None = None) -> RowPoints:
@@ -207,6 +259,40 @@ def topp_estimate_passes(lib, params: tuple[RowParams, RowParams], right: RowPoi
     if status < 0:
         raise MemoryError("TOPP-RA kernel: out of memory")
     return status, x, K, x0
+
+
+def topp_estimate_profile(lib, params: tuple[RowParams, RowParams], right: RowPoints, left: RowPoints,
+                          s: np.ndarray, redo: np.ndarray, xbound: np.ndarray, x_start: float, x_end: float,
+                          x_creep: tuple[np.ndarray | None, np.ndarray | None], rest: np.ndarray
+                          ) -> tuple[int, np.ndarray, int, int]:
+    """Status, x (n,) and two indices: :func:`topp_estimate_passes`' profile as
+    :func:`speedopt.timing.topp.topp_profile` makes it of the passes' x (sd = sqrt(x), then
+    sd**2, 0 at the points ``rest``), the first point whose x is not finite and the first grid
+    interval of positive length with both ends still (x <= 0) (-1: none of either), in one call.
+    x is meaningful only where the status is DONE (then the passes' K and x0 are not kept: ask
+    :func:`topp_estimate_passes` for them)."""
+    n = right.n
+    redo, rest = _indices(redo), _indices(rest)
+    out = np.empty(n + 2)  # x (n), then the two indices
+    address = data_address(out)
+    info = address + 8 * n
+    creep = [None if c is None else _rows(c) for c in x_creep]
+    status = lib.topp_estimate_profile(ctypes.byref(params[0]), ctypes.byref(params[1]), ctypes.byref(right),
+                                       ctypes.byref(left), data_address(redo) if len(redo) else None,
+                                       data_address(_rows(s)), data_address(_rows(xbound)), float(x_start),
+                                       float(x_end), *(None if c is None else data_address(c) for c in creep),
+                                       data_address(rest) if len(rest) else None, len(rest), address, info)
+    if status < 0:
+        raise MemoryError("TOPP-RA kernel: out of memory")
+    x = out[:n]
+    flags = out[n:n + 2].view(np.int64) if status == DONE else np.array([-1, -1])
+    return status, x, int(flags[0]), int(flags[1])
+
+
+def _indices(i: np.ndarray) -> np.ndarray:
+    if i.__class__ is np.ndarray and i.dtype == np.int64 and i.flags.c_contiguous:
+        return i
+    return np.ascontiguousarray(i, dtype=np.int64)
 
 
 def normal_rows(lib, normal: np.ndarray, dirs: np.ndarray, mu: float) -> np.ndarray:
