@@ -37,10 +37,12 @@ def strict_utf8_lines(path: str | Path, error: Callable[[str, int, str], Excepti
         return
     with open(path, "rb") as f:
         for number, raw in enumerate(f, 1):
-            yield _decoded(raw, number, path, error)
+            yield decoded_line(raw, number, path, error)
 
 
-def _decoded(raw: bytes, number: int, path: str | Path, error: Callable[[str, int, str], Exception]) -> str:
+def decoded_line(raw: bytes, number: int, path: str | Path, error: Callable[[str, int, str], Exception]) -> str:
+    """The text of line ``number`` of ``path`` (its bytes ``raw``); ``error(message, number, path)``
+    raised where they are not UTF-8."""
     try:
         return raw.decode("utf-8", errors="strict")
     except UnicodeDecodeError as exc:
@@ -50,12 +52,9 @@ def _decoded(raw: bytes, number: int, path: str | Path, error: Callable[[str, in
 READ_BLOCK = 1 << 18  # bytes read and decoded at once by strict_utf8_lines(strip_newlines=True)
 
 
-def _stripped_lines(path: str | Path, error: Callable[[str, int, str], Exception]) -> Iterator[str]:
-    """:func:`strict_utf8_lines` without newlines, a block of whole lines decoded at once (a
-    newline byte is never part of a UTF-8 sequence, so the lines and their texts are the same);
-    a block with a bad byte is decoded line by line, so the lines before it come first and the
-    error is the one line's."""
-    number = 0
+def whole_line_blocks(path: str | Path) -> Iterator[bytes]:
+    """The bytes of the file ``path`` in blocks of about :data:`READ_BLOCK`, each ending at a
+    newline; last, what follows the file's last newline (a block without one), if anything."""
     with open(path, "rb") as f:
         rest = b""
         while True:
@@ -68,21 +67,34 @@ def _stripped_lines(path: str | Path, error: Callable[[str, int, str], Exception
                 rest = block
                 continue
             rest = block[end + 1:]
-            try:
-                text = block[:end].decode("utf-8", errors="strict")
-            except UnicodeDecodeError:
-                for raw in block[:end].split(b"\n"):
-                    number += 1
-                    yield _decoded(raw + b"\n", number, path, error).rstrip("\r\n")
-                continue
-            texts = text.split("\n")
-            number += len(texts)
-            if "\r" in text:
-                yield from [line.rstrip("\r\n") for line in texts]
-            else:
-                yield from texts
+            yield block[:end + 1]
         if rest:
-            yield _decoded(rest, number + 1, path, error).rstrip("\r\n")
+            yield rest
+
+
+def _stripped_lines(path: str | Path, error: Callable[[str, int, str], Exception]) -> Iterator[str]:
+    """:func:`strict_utf8_lines` without newlines, a block of whole lines decoded at once (a
+    newline byte is never part of a UTF-8 sequence, so the lines and their texts are the same);
+    a block with a bad byte is decoded line by line, so the lines before it come first and the
+    error is the one line's."""
+    number = 0
+    for block in whole_line_blocks(path):
+        if not block.endswith(b"\n"):  # the end of a file without a last newline
+            yield decoded_line(block, number + 1, path, error).rstrip("\r\n")
+            break
+        try:
+            text = block[:-1].decode("utf-8", errors="strict")
+        except UnicodeDecodeError:
+            for raw in block[:-1].split(b"\n"):
+                number += 1
+                yield decoded_line(raw + b"\n", number, path, error).rstrip("\r\n")
+            continue
+        texts = text.split("\n")
+        number += len(texts)
+        if "\r" in text:
+            yield from [line.rstrip("\r\n") for line in texts]
+        else:
+            yield from texts
 
 
 def temp_prefix(path: Path) -> str:

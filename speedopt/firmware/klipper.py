@@ -49,8 +49,7 @@ from typing import Any
 
 import numpy as np
 
-from ..fileio import READ_BLOCK
-from ..fileio import _decoded as decoded_line
+from ..fileio import decoded_line, whole_line_blocks
 from ..gcode.reader import _LINEAR_MOVE, MM, GcodeError, Item, Move, Passthrough, arc_sweep, parse_gcode, split_comment
 from ..gcode.reader import _State as _ReaderState
 from .kernel import load_kernel
@@ -519,30 +518,20 @@ class _MoveRows:
                     pos, number = nl + 1, number + 1
             return number
 
-        with open(path, "rb") as f:
-            rest = b""
-            while True:
-                block = f.read(READ_BLOCK)
-                if not block:
-                    break
-                block = rest + block if rest else block
-                end = block.rfind(b"\n")
-                if end < 0:
-                    rest = block
-                    continue
-                rest, chunk = block[end + 1:], block[:end + 1]
-                try:
-                    chunk.decode("utf-8", errors="strict")
-                except UnicodeDecodeError:  # (the reader's error, at its line, after the lines before it)
-                    for raw in chunk[:-1].split(b"\n"):
-                        text = decoded_line(raw + b"\n", number, path, GcodeError).rstrip("\r\n")
-                        self._reader_line(state, text, number, file)
-                        number += 1
-                    continue
-                number = scanned(chunk, number)
-            if rest:
-                decoded_line(rest, number, path, GcodeError)  # (raises, naming the line, if not UTF-8)
-                scanned(rest + b"\n", number)
+        for chunk in whole_line_blocks(path):
+            if not chunk.endswith(b"\n"):  # the end of a file without a last newline
+                decoded_line(chunk, number, path, GcodeError)  # (raises, naming the line, if not UTF-8)
+                scanned(chunk + b"\n", number)
+                break
+            try:
+                chunk.decode("utf-8", errors="strict")
+            except UnicodeDecodeError:  # (the reader's error, at its line, after the lines before it)
+                for raw in chunk[:-1].split(b"\n"):
+                    text = decoded_line(raw + b"\n", number, path, GcodeError).rstrip("\r\n")
+                    self._reader_line(state, text, number, file)
+                    number += 1
+                continue
+            number = scanned(chunk, number)
 
     def table(self) -> MoveTable:
         """The rows gathered, as the planner's table."""

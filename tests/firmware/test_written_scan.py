@@ -10,6 +10,7 @@ import random
 import numpy as np
 import pytest
 
+from speedopt import fileio
 from speedopt.firmware import KlipperSettings, klipper, moves_from_items, replay
 from speedopt.gcode import parse_gcode
 from speedopt.gcode.files import iter_lines
@@ -90,7 +91,7 @@ def test_random_lines_give_the_readers_table(tmp_path, monkeypatch, seed):
     rng = random.Random(seed)
     if seed % 2:  # small row blocks and read blocks: the scan's restarts at full rows and block ends
         monkeypatch.setattr(klipper, "ROW_BLOCK", 3)
-        monkeypatch.setattr(klipper, "READ_BLOCK", 97)
+        monkeypatch.setattr(fileio, "READ_BLOCK", 97)
     for n in range(60):
         lines = [_line(rng) for _ in range(rng.randint(1, 40))]
         if n % 7 == 0:
