@@ -67,6 +67,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.travel_states.argtypes = [n, n, *[dp] * 12, d, *[dp] * 3, lp, *[dp] * 8]
     lib.travel_advance.restype = ctypes.c_long
     lib.travel_advance.argtypes = [n, lp, dp, n]
+    lib.travel_law_state.restype = ctypes.c_long
+    lib.travel_law_state.argtypes = [n, n, lp, dp, dp, dp]
 
 
 KERNEL = CKernel(Path(__file__).with_name("travel_kernel.c"), "travel_kernel", "SPEEDOPT_TRAVEL_KERNEL", _declare,
@@ -95,9 +97,9 @@ class RuckigLaw(TimeLaw):
         prof = trajectory.profiles[0][0]
         # The constant-jerk phases: durations, start position, velocity, acceleration, and jerk
         # (lists; the arrays below are made on first use, many laws' at once by StackedLaws).
-        self.phases = (prof.t, prof.p, prof.v, prof.a, prof.j)
+        self.phases = phases = (prof.t, prof.p, prof.v, prof.a, prof.j)
         # A rest start has no braking pre-phase; keep the slow exact path otherwise.
-        self._vectorised = prof.brake.duration == 0.0 and len(prof.j) == 7
+        self._vectorised = prof.brake.duration == 0.0 and len(phases[4]) == 7
 
     @cached_property
     def _t(self) -> np.ndarray:
@@ -400,6 +402,7 @@ class LineTable:
 
     def __init__(self, c: np.ndarray, v: np.ndarray, s0: np.ndarray, seg_length: np.ndarray, length: np.ndarray):
         self.c, self.v, self.s0, self.seg_length, self.length = c, v, s0, seg_length, length
+        self._terms: tuple | None = None  # (machine, line_tips, offset, lines) of _line_terms
 
     @classmethod
     def between(cls, q0: np.ndarray, q1: np.ndarray) -> LineTable:
@@ -441,9 +444,7 @@ class LineTable:
         per line, not per sample (pose_from_tip works sample by sample; the samples whose A is not
         bit for bit their line's, e.g. on a tilt, go through it)."""
         tip = self.evaluate(g, s, 0) if tip is None else tip
-        n = len(self.length)
-        index, at = np.arange(n), np.zeros(n)
-        line_tips = [self.evaluate(index, at, k) for k in range(orders)]  # each line's rows at s = 0
+        line_tips = self._line_terms(machine)[0][:orders]  # each line's rows at s = 0
         first = line_tips[0][:, 3]
         flat = self.v[:, 3] == 0.0
         # On a line of constant A, evaluate's A, ((c + 0.0) + v sl) / R with v = +-0, is its value at
@@ -466,10 +467,23 @@ class LineTable:
                     o[rows] = pose
             return out
         # pose_from_tip's operations, each line's terms gathered to its samples
-        offset, lines = self._pose_terms(machine, line_tips)
+        _, offset, lines = self._line_terms(machine)
+        lines = lines[:orders - 1]
         pose = tip.copy()
         pose[:, :3] -= offset.take(g, axis=0)
         return [pose, *(line.take(g, axis=0) for line in lines)]
+
+    def _line_terms(self, machine: Machine) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray]]:
+        """Each line's tip rows at s = 0 (orders 0-2) and :meth:`_pose_terms` of them (orders 1
+        and 2), computed once per table and machine (the reachability check, the starting
+        triples and both samplings of a batch read the same ones)."""
+        got = self._terms
+        if got is None or got[0] is not machine:
+            n = len(self.length)
+            index, at = np.arange(n), np.zeros(n)
+            line_tips = [self.evaluate(index, at, k) for k in range(3)]
+            got = self._terms = (machine, line_tips, *self._pose_terms(machine, line_tips))
+        return got[1], got[2], got[3]
 
     def _pose_terms(self, machine: Machine, line_tips: list[np.ndarray]) -> tuple[np.ndarray, list[np.ndarray]]:
         """The per-line terms of :meth:`poses` on lines of constant A, from each line's tip rows
@@ -502,6 +516,8 @@ class LineTable:
 
     def take(self, rows: Sequence[int]) -> LineTable:
         """The lines ``rows`` (indices)."""
+        if isinstance(rows, range) and rows == range(len(self.length)):
+            return self
         rows = np.asarray(rows, dtype=int)
         return LineTable(self.c[rows], self.v[rows], self.s0[rows], self.seg_length[rows], self.length[rows])
 
@@ -528,8 +544,15 @@ class StackedLaws:
     def __init__(self, laws: list[RuckigLaw]):
         self.size = len(laws)
         # every law's phases (7 durations, 8 p, v, a, 7 j) and its duration and length as one row
-        rows = np.array([[*law.phases[0], *law.phases[1], *law.phases[2], *law.phases[3], *law.phases[4],
-                          law.duration, law.length] for law in laws]).reshape(len(laws), 40)
+        # (one flat list read by np.fromiter: the same floats, without numpy's discovery of nested lists)
+        flat: list[float] = []
+        extend, append = flat.extend, flat.append
+        for law in laws:
+            t, p, v, a, j = law.phases
+            if len(t) != 7 or len(p) != 8 or len(v) != 8 or len(a) != 8 or len(j) != 7:
+                raise ValueError("StackedLaws needs seven-phase ruckig laws")
+            extend(t), extend(p), extend(v), extend(a), extend(j), append(law.duration), append(law.length)
+        rows = np.fromiter(flat, float, len(flat)).reshape(len(laws), 40)
         dt, self.p, self.v, self.a, self.j = rows[:, :7], rows[:, 7:15], rows[:, 15:23], rows[:, 23:31], rows[:, 31:38]
         self.t0 = np.concatenate([np.zeros((len(laws), 1)), dt.cumsum(axis=1)], axis=1)  # RuckigLaw._t
         self.duration, self.length = rows[:, 38].copy(), rows[:, 39].copy()
@@ -561,7 +584,13 @@ class StackedLaws:
         return rows[keep], np.concatenate([[0], keep.sum(axis=1).cumsum()])
 
     def state(self, g: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(s, sd, sdd) of law ``g[i]`` at time ``t[i]``, for every i."""
+        """(s, sd, sdd) of law ``g[i]`` at time ``t[i]``, for every i (in ``travel_kernel.c``
+        where it is loaded: the same arithmetic)."""
+        lib = travel_kernel()
+        if lib is not None:
+            got = self._compiled_state(lib, g, t)
+            if got is not None:
+                return got
         t = np.clip(t, 0.0, self.duration.take(g))
         # the phase of each time: searchsorted(side="right") - 1 in its law's start times, counted
         # phase by phase (one pass per phase start, not per (sample, phase) pair)
@@ -575,6 +604,26 @@ class StackedLaws:
         j = self.j.take(g * self.j.shape[1] + k)
         s = p + d * (v + d * (a / 2 + d * j / 6))
         return np.clip(s, 0.0, self.length.take(g)), v + d * (a + d * j / 2), a + d * j
+
+
+    def _compiled_state(self, lib: ctypes.CDLL, g: np.ndarray, t: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """:meth:`state` by ``travel_law_state``, or None where the arguments are not flat arrays of
+        one length or some law index is out of range (then numpy's code runs, and raises)."""
+        g, t = np.asarray(g), np.asarray(t)
+        if g.ndim != 1 or t.ndim != 1 or len(g) != len(t) or g.dtype.kind not in "iu" or t.dtype != np.float64:
+            return None
+        out = np.empty((3, len(t)))
+        if lib.travel_law_state(len(t), self.size, np.ascontiguousarray(g, dtype=np.int64), np.ascontiguousarray(t),
+                                self._law_table, out) < 0:
+            return None
+        return out[0], out[1], out[2]
+
+    @cached_property
+    def _law_table(self) -> np.ndarray:
+        """t0, p, v, a (8 columns each), j (7), duration, length of every law, one row each (41)."""
+        return np.ascontiguousarray(np.concatenate([self.t0, self.p, self.v, self.a, self.j, self.duration[:, None],
+                                                    self.length[:, None]], axis=1))
 
 
 def _groups(edges: np.ndarray) -> np.ndarray:
@@ -901,8 +950,7 @@ def _compiled_states(lib: ctypes.CDLL, machine: Machine, lines: LineTable, table
     states, tips and poses in one pass, the poses' per-line terms from numpy), or None where some
     s is NaN (then :meth:`LineTable.poses` compares A sample by sample)."""
     count = len(lines.length)
-    index, at = np.arange(count), np.zeros(count)
-    offset, (dp, ddp) = lines._pose_terms(machine, [lines.evaluate(index, at, k) for k in range(3)])
+    _, offset, (dp, ddp) = lines._line_terms(machine)
     size = count * (n + 8)  # at most n times and 8 phase starts per law
     edges = np.empty(count + 1, dtype=np.int64)
     t, s, sd, sdd = (np.empty(size) for _ in range(4))
@@ -997,6 +1045,30 @@ def _ruckig_law(length: float, v: float, a: float, j: float, places: Sequence[st
         return ruckig_law(length, v, a, j, places[i])
 
 
+def _ruckig_laws(plans: Sequence[tuple[int, float, float, float, float]], places: Sequence[str]) -> list[RuckigLaw]:
+    """:func:`_ruckig_law` of every (i, length, v, a, j) of ``plans``, in one loop: a law ruckig
+    plans at the first try is made here (the same input and call as ruckig_law's first, so the
+    same trajectory), any other goes through _ruckig_law (its nudges, its error)."""
+    otg, inp = _rest_to_rest()
+    calculate, trajectory, error = otg.calculate, ruckig.Trajectory, ruckig.RuckigError
+    working, finished = ruckig.Result.Working, ruckig.Result.Finished
+    laws = []
+    for i, length, v, a, j in plans:
+        inp.target_position = [float(length)]
+        inp.max_velocity, inp.max_acceleration = [float(v)], [float(a)]
+        inp.max_jerk = [float(j) * (1.0 - RUCKIG_NUDGES[0])]
+        traj = trajectory(1)
+        try:
+            result = calculate(inp, traj)
+        except error:
+            result = None
+        if result == working or result == finished:
+            laws.append(RuckigLaw(traj, length))
+        else:
+            laws.append(_ruckig_law(length, v, a, j, places, i))
+    return laws
+
+
 def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
                  n_check: int = N_CHECK,
                  max_speed: float | Sequence[float | None] | None = None) -> list[TravelResult]:
@@ -1012,8 +1084,8 @@ def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
     places = _Places(paths)
     lines = LineTable.of(paths)
     triples = _base_triples(paths, machine, limits, caps, lines)
-    base_laws = [_ruckig_law(path.length, v0, a0, j0, places, i) for i, (path, (v0, a0, j0)) in enumerate(zip(
-        paths, triples, strict=True))]
+    base_laws = _ruckig_laws([(i, path.length, v0, a0, j0) for i, (path, (v0, a0, j0)) in enumerate(zip(
+        paths, triples, strict=True))], places)
     t, edges, (*_, p, pd, pdd) = _law_states(machine, paths, base_laws, N_SAMPLES, lines)
     # Each profile at lam^2 = 1, 0 and 1/2 (see _ScaledProfile), in one evaluation (the poses'
     # terms once for all three; only the outputs the bisection reads).
@@ -1024,14 +1096,15 @@ def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
     # Re-check every chosen law with the exact inverse dynamics (one sampling serves every limit,
     # jerk included); a line whose samples between the bisection's find an overshoot backs off.
     results: list[TravelResult | None] = [None] * len(paths)
-    todo = list(range(len(paths)))
+    todo: Sequence[int] = range(len(paths))  # (a range: lines.take gives the table itself)
     for attempt in range(BACKOFFS):
-        trajs = []
+        plans = []
         for i in todo:
             lam = lams[i] * BACKOFF**attempt
             v0, a0, j0 = triples[i]
-            law = _ruckig_law(paths[i].length, v0 * lam, a0 * lam**2, j0 * lam**3, places, i)
-            trajs.append(Trajectory(paths[i], machine, law, method="travel"))
+            plans.append((i, paths[i].length, v0 * lam, a0 * lam**2, j0 * lam**3))
+        trajs = [Trajectory(paths[i], machine, law, method="travel")
+                 for i, law in zip(todo, _ruckig_laws(plans, places), strict=True)]
         t, edges, states = _law_states(machine, [paths[i] for i in todo], [tr.law for tr in trajs], n_check,
                                        lines.take(todo) if lines is not None else None)
         out = dynamics_for(machine).drives(*states[4:])

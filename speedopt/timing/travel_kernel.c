@@ -424,3 +424,30 @@ void travel_group_peaks(long groups, const long *edges, const double *t, const d
 {
     travel_group_checks(groups, edges, t, 0, qd, qdd, 0, 0, peak_v, peak_a, peak_j, 0, 0, 0);
 }
+
+/* StackedLaws.state: (s, sd, sdd) of law g[r] at time t[r] for every r, into out (3, m): rows of
+   laws (41 doubles each: t0[8], p[8], v[8], a[8], j[7], duration, length).  Returns -1 where some
+   g is out of range (numpy's take raises there), else 0. */
+long travel_law_state(long m, long n_laws, const long *g, const double *t, const double *laws, double *out)
+{
+    double *s = out, *sd = out + m, *sdd = out + 2 * m;
+    for (long r = 0; r < m; r++)
+        if (g[r] < 0 || g[r] >= n_laws)
+            return -1;
+    for (long r = 0; r < m; r++) {
+        const double *row = laws + 41 * g[r];
+        const double *st = row, *pp = row + 8, *pv = row + 16, *pa = row + 24, *pj = row + 32;
+        double tt = np_clip(t[r], 0.0, row[39]);
+        long k = -1;
+        for (int col = 0; col < 8; col++)
+            k += st[col] <= tt;
+        k = k < 0 ? 0 : (k > 6 ? 6 : k);
+        double d = tt - st[k];
+        double a = pa[k], v = pv[k], p = pp[k], j = pj[k];
+        double ss = p + d * (v + d * (a / 2 + d * j / 6));
+        s[r] = np_clip(ss, 0.0, row[40]);
+        sd[r] = v + d * (a + d * j / 2);
+        sdd[r] = a + d * j;
+    }
+    return 0;
+}

@@ -565,3 +565,63 @@ def test_compiled_group_checks_are_numpys(machine, lines):
         got = _ScaledProfiles(machine, t, edges, moving, moving, moving)
     for name in ("jerk1", "qd_peak", "qdd_peak"):
         assert np.array_equal(getattr(got, name), getattr(ref, name), equal_nan=True)
+
+
+def test_compiled_law_state_is_numpys(machine, lines):
+    """travel_kernel.c's StackedLaws.state (what the Klipper encoder samples every travel's law
+    with) is numpy's bit for bit: times before, at and after every phase start and the ends, NaN
+    and -0.0; an index out of range goes to numpy (which raises)."""
+    import speedopt.timing.travel as travel
+
+    lib = travel.travel_kernel()
+    if lib is None:
+        pytest.skip("no C compiler")
+    laws = [ruckig_law(p.length, *_triple(p, machine, default_limits(machine), None)) for p in lines]
+    stacked = StackedLaws.of(laws)
+    rng = np.random.default_rng(3)
+    g = rng.integers(0, len(laws), 6000)
+    t = rng.uniform(-0.1, 1.2, len(g)) * stacked.duration[g]
+    starts = stacked.t0[g, rng.integers(0, 8, len(g))]
+    t[::3] = starts[::3]
+    t[1::7] = np.nextafter(starts[1::7], np.inf)
+    t[2::11] = stacked.duration[g[2::11]]
+    t[::101], t[5::103] = np.nan, -0.0
+    mine = stacked.state(g, t)
+    kernel = travel.travel_kernel
+    try:
+        travel.travel_kernel = lambda: None
+        theirs = stacked.state(g, t)
+        assert stacked._compiled_state(lib, np.array([0, len(laws)]), np.zeros(2)) is None
+        with pytest.raises(IndexError):
+            stacked.state(np.array([len(laws)]), np.zeros(1))
+    finally:
+        travel.travel_kernel = kernel
+    for a, b in zip(mine, theirs, strict=True):
+        assert a.tobytes() == b.tobytes()
+
+
+def test_batched_ruckig_laws_are_ruckig_law(machine, lines):
+    """_ruckig_laws (one loop for a batch) makes the laws ruckig_law makes, and a plan ruckig
+    fails at first goes through ruckig_law's nudges (the rest-to-rest length 2 a^3 / j^2)."""
+    from speedopt.timing.travel import _Places, _ruckig_laws
+
+    plans = [(i, p.length, *_triple(p, machine, default_limits(machine), None)) for i, p in enumerate(lines)]
+    plans.append((len(plans), 0.010, 1.0, 50.0, 5000.0))
+    for law, (_, length, v, a, j) in zip(_ruckig_laws(plans, _Places(lines)), plans, strict=True):
+        ref = ruckig_law(length, v, a, j)
+        assert repr((law.phases, law.duration, law.length, law._vectorised)) == repr(
+            (ref.phases, ref.duration, ref.length, ref._vectorised))
+
+
+def test_line_table_terms_are_kept_per_machine(machine, lines):
+    """A table's per-line pose terms are computed once and serve every order (the same poses as
+    a fresh table's); take of all its rows in order is the table itself."""
+    table = LineTable.of(lines[:-2])
+    n = len(table.length)
+    g, s = np.arange(n).repeat(3), np.tile([0.0, 1e-3, 2e-3], n)
+    first = table.poses(machine, g, s, orders=1)
+    assert table.take(range(n)) is table and table.take([0, 1]) is not table
+    fresh = LineTable.of(lines[:-2])
+    for mine, theirs in zip((*first, *table.poses(machine, g, s)), (*fresh.poses(machine, g, s, orders=1),
+                                                                   *fresh.poses(machine, g, s)), strict=True):
+        assert mine.tobytes() == theirs.tobytes()
