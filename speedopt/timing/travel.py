@@ -68,6 +68,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.travel_advance.restype = ctypes.c_long
     lib.travel_advance.argtypes = [n, lp, dp, n]
     lib.travel_law_state.restype = ctypes.c_long
+    lib.travel_coefficients.restype = None
+    lib.travel_coefficients.argtypes = [n, *[dp] * 9]
     lib.travel_law_state.argtypes = [n, n, lp, dp, dp, dp]
 
 
@@ -541,17 +543,21 @@ class StackedLaws:
     """Many :class:`RuckigLaw` s stacked: their check times and states in one numpy pass each
     (None from :meth:`of` unless every law has the vectorised seven-phase form)."""
 
-    def __init__(self, laws: list[RuckigLaw]):
+    def __init__(self, laws: list[RuckigLaw], flat: list[float] | None = None):
         self.size = len(laws)
         # every law's phases (7 durations, 8 p, v, a, 7 j) and its duration and length as one row
-        # (one flat list read by np.fromiter: the same floats, without numpy's discovery of nested lists)
-        flat: list[float] = []
-        extend, append = flat.extend, flat.append
-        for law in laws:
-            t, p, v, a, j = law.phases
-            if len(t) != 7 or len(p) != 8 or len(v) != 8 or len(a) != 8 or len(j) != 7:
-                raise ValueError("StackedLaws needs seven-phase ruckig laws")
-            extend(t), extend(p), extend(v), extend(a), extend(j), append(law.duration), append(law.length)
+        # (one flat list read by np.fromiter: the same floats, without numpy's discovery of nested
+        # lists; ``flat``: that list, where the laws' maker wrote it)
+        if flat is None:
+            flat = []
+            extend, append = flat.extend, flat.append
+            for law in laws:
+                t, p, v, a, j = law.phases
+                if len(t) != 7 or len(p) != 8 or len(v) != 8 or len(a) != 8 or len(j) != 7:
+                    raise ValueError("StackedLaws needs seven-phase ruckig laws")
+                extend(t), extend(p), extend(v), extend(a), extend(j), append(law.duration), append(law.length)
+        if len(flat) != 40 * len(laws):
+            raise ValueError("StackedLaws needs seven-phase ruckig laws")
         rows = np.fromiter(flat, float, len(flat)).reshape(len(laws), 40)
         dt, self.p, self.v, self.a, self.j = rows[:, :7], rows[:, 7:15], rows[:, 15:23], rows[:, 23:31], rows[:, 31:38]
         self.t0 = np.concatenate([np.zeros((len(laws), 1)), dt.cumsum(axis=1)], axis=1)  # RuckigLaw._t
@@ -734,12 +740,20 @@ class _ScaledProfiles:
         self.machine, self.t, self.edges, self.g = machine, t, edges, _groups(edges)
         self.moving, self.rest, self.half = moving, rest, half
         self.fr = machine.friction
-        self.rigid0, self.rigid_step = rest["f_rigid"], moving["f_rigid"] - rest["f_rigid"]
-        y0, yh, y1 = rest["normal"] ** 2, half["normal"] ** 2, moving["normal"] ** 2
-        curvature = 2 * (y1 - 2 * yh + y0)
-        self.n2 = (y0, (y1 - y0) - curvature, curvature)
+        self.rigid0 = rest["f_rigid"]
         self.qd1 = moving["qd"]
         lib = travel_kernel()
+        terms = (self.rigid0, moving["f_rigid"], rest["normal"], half["normal"], moving["normal"])
+        if lib is not None and all(x.shape == self.rigid0.shape for x in terms):  # in one pass (travel_coefficients)
+            step, a, b, c = (np.empty(self.rigid0.shape) for _ in range(4))
+            lib.travel_coefficients(self.rigid0.size, *(np.ascontiguousarray(x, dtype=float) for x in terms),
+                                    step, a, b, c)
+            self.rigid_step, self.n2 = step, (a, b, c)
+        else:
+            self.rigid_step = moving["f_rigid"] - rest["f_rigid"]
+            y0, yh, y1 = rest["normal"] ** 2, half["normal"] ** 2, moving["normal"] ** 2
+            curvature = 2 * (y1 - 2 * yh + y0)
+            self.n2 = (y0, (y1 - y0) - curvature, curvature)
         if lib is not None:  # the same peaks in one pass (travel_group_peaks)
             groups = len(edges) - 1
             velocity, acceleration, jerk = (np.empty((groups, 4)) for _ in range(3))
@@ -1052,7 +1066,9 @@ def _ruckig_laws(plans: Sequence[tuple[int, float, float, float, float]], places
     otg, inp = _rest_to_rest()
     calculate, trajectory, error = otg.calculate, ruckig.Trajectory, ruckig.RuckigError
     working, finished = ruckig.Result.Working, ruckig.Result.Finished
-    laws = []
+    laws: list[RuckigLaw] = []
+    # the laws' rows of their StackedLaws, written as each law is made (None once one is not vectorised)
+    flat: list[float] | None = []
     for i, length, v, a, j in plans:
         inp.target_position = [float(length)]
         inp.max_velocity, inp.max_acceleration = [float(v)], [float(a)]
@@ -1062,10 +1078,18 @@ def _ruckig_laws(plans: Sequence[tuple[int, float, float, float, float]], places
             result = calculate(inp, traj)
         except error:
             result = None
-        if result == working or result == finished:
-            laws.append(RuckigLaw(traj, length))
-        else:
-            laws.append(_ruckig_law(length, v, a, j, places, i))
+        law = RuckigLaw(traj, length) if result == working or result == finished else _ruckig_law(
+            length, v, a, j, places, i)
+        laws.append(law)
+        if flat is not None:
+            if law._vectorised and len(law.phases[0]) == 7:
+                for x in law.phases:
+                    flat.extend(x)
+                flat.append(law.duration), flat.append(law.length)
+            else:
+                flat = None
+    if flat is not None and laws and len(flat) == 40 * len(laws):
+        StackedLaws(laws, flat)  # (each law keeps its row: StackedLaws.of finds them)
     return laws
 
 

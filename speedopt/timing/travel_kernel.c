@@ -451,3 +451,20 @@ long travel_law_state(long m, long n_laws, const long *g, const double *t, const
     }
     return 0;
 }
+
+/* _ScaledProfiles' terms of m values: the rigid forces' step moving - rest, and |N|^2's
+   coefficients in lam^2 through the three evaluations (a = y0, b = (y1 - y0) - c,
+   c = 2 (y1 - 2 yh + y0), each y the normal squared): numpy's operations in numpy's order. */
+void travel_coefficients(long m, const double *rest_f, const double *moving_f, const double *rest_n,
+                         const double *half_n, const double *moving_n, double *step, double *a, double *b,
+                         double *c)
+{
+    for (long k = 0; k < m; k++) {
+        step[k] = moving_f[k] - rest_f[k];
+        double y0 = rest_n[k] * rest_n[k], yh = half_n[k] * half_n[k], y1 = moving_n[k] * moving_n[k];
+        double curvature = 2 * ((y1 - 2 * yh) + y0);
+        a[k] = y0;
+        b[k] = (y1 - y0) - curvature;
+        c[k] = curvature;
+    }
+}

@@ -625,3 +625,31 @@ def test_line_table_terms_are_kept_per_machine(machine, lines):
     for mine, theirs in zip((*first, *table.poses(machine, g, s)), (*fresh.poses(machine, g, s, orders=1),
                                                                    *fresh.poses(machine, g, s)), strict=True):
         assert mine.tobytes() == theirs.tobytes()
+
+
+def test_compiled_profile_terms_are_numpys(machine, lines):
+    """travel_kernel.c's rigid-force steps and |N|^2 coefficients of a batch's profiles
+    (_ScaledProfiles) are numpy's bit for bit, also with NaN, inf and signed zeros among them."""
+    import speedopt.timing.travel as travel
+
+    if travel.travel_kernel() is None:
+        pytest.skip("no C compiler")
+    limits = travel_limits(machine, default_limits(machine))
+    laws = [ruckig_law(p.length, *_triple(p, machine, limits, None)) for p in lines]
+    t, edges, (*_, p, pd, pdd) = _law_states(machine, lines, laws, N_SAMPLES)
+    zero = np.zeros_like(pd)
+    outs = dynamics_for(machine).at_three_rates(p, [(pd, pdd), (zero, zero), (pd * math.sqrt(0.5), pdd * 0.5)])
+    for out, name, value in ((outs[0], "f_rigid", np.nan), (outs[1], "normal", np.inf), (outs[2], "normal", -0.0),
+                             (outs[1], "f_rigid", -0.0), (outs[0], "normal", -np.inf)):
+        out[name] = out[name].copy()
+        out[name][7, 2] = value
+    mine = _ScaledProfiles(machine, t, edges, *outs)
+    kernel = travel.travel_kernel
+    try:
+        travel.travel_kernel = lambda: None
+        with np.errstate(invalid="ignore"):
+            theirs = _ScaledProfiles(machine, t, edges, *outs)
+    finally:
+        travel.travel_kernel = kernel
+    for a, b in zip((mine.rigid_step, *mine.n2), (theirs.rigid_step, *theirs.n2), strict=True):
+        assert a.tobytes() == b.tobytes()
