@@ -91,6 +91,7 @@ class TravelQueue:
     def __init__(self, options: RetimeOptions, timeline: Timeline):
         self.options, self.timeline = options, timeline
         self.pending: list[tuple[Move, ToolPath]] = []
+        self._ends: tuple[list, np.ndarray, np.ndarray] | None = None  # (paths, starts, ends) of lines()
 
     @property
     def first_line(self) -> float:
@@ -112,6 +113,7 @@ class TravelQueue:
         paths = [p for _, p in self.pending]
         q0 = np.array([(*p.start, p.theta0) for p in paths], dtype=float).reshape(-1, 4)
         q1 = np.array([(*p.end, p.theta1) for p in paths], dtype=float).reshape(-1, 4)
+        self._ends = (paths, q0.copy(), q1.copy())  # the machine ends (m, rad) of these paths, for _entries
         q0[:, 3] *= ROTATION_RADIUS  # as line_path's q rows
         q1[:, 3] *= ROTATION_RADIUS
         table = LineTable.between(q0, q1)
@@ -164,8 +166,13 @@ class TravelQueue:
         if self.options.firmware != "klipper":
             return [None] * len(batch)
         use = [i for i, (m, _) in enumerate(batch) if not m.inches and m.arc is None]
-        ends = [_machine_ends(*batch[i], self.options.offset) for i in use]
-        start, end = (np.array([e[k] for e in ends]).reshape(-1, 4) for k in (0, 1))
+        known = self._ends
+        if (known is not None and len(known[0]) == len(batch) and len(use) == len(batch)
+                and all(p is q for p, (_, q) in zip(known[0], batch, strict=True))):
+            start, end = known[1], known[2]  # lines() made them from these paths: the same rows
+        else:
+            ends = [_machine_ends(*batch[i], self.options.offset) for i in use]
+            start, end = (np.array([e[k] for e in ends]).reshape(-1, 4) for k in (0, 1))
         made = travel_entries(self.options.machine, self.options.limits, start, end, [planned[i].law for i in use],
                               self.options.offset)
         out = [None] * len(batch)

@@ -223,7 +223,8 @@ def travel_limits(machine: Machine, limits: Limits) -> Limits:
 
 
 def _base_triples(paths: list[ToolPath], machine: Machine, limits: Limits, max_speeds: Sequence[float | None],
-                  lines: LineTable | None = None) -> list[tuple[float, float, float]]:
+                  lines: LineTable | None = None, lengths: Sequence[float] | None = None
+                  ) -> list[tuple[float, float, float]]:
     """Path (v, a, j) per line at which the drive velocity/acceleration/jerk limits would just
     bind if dq/ds were constant: ``limit / max_i |dq_i/ds|`` along the line (dq/ds by differences
     of the inverse kinematics, one CasADi call for every line; ``lines``: the paths' table)."""
@@ -234,7 +235,7 @@ def _base_triples(paths: list[ToolPath], machine: Machine, limits: Limits, max_s
         g, s = np.arange(len(paths)).repeat(N_PROBE), linspaces(lines.length, N_PROBE).ravel()
         poses = lines.poses(machine, g, s, orders=1)[0]
     q = kinematics_for(machine).drive_positions(poses).reshape(len(paths), N_PROBE, 4)
-    length = np.array([path.length for path in paths])
+    length = np.array([path.length for path in paths] if lengths is None else lengths)  # (lengths: the paths')
     slopes = np.abs(np.diff(q, axis=1)).max(axis=(1, 2)) / np.maximum(length / (N_PROBE - 1), 1e-15)
     out = []
     for k, max_speed in zip(slopes.tolist(), max_speeds, strict=True):
@@ -1107,9 +1108,10 @@ def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
     caps = list(max_speed) if isinstance(max_speed, Sequence) else [max_speed] * len(paths)
     places = _Places(paths)
     lines = LineTable.of(paths)
-    triples = _base_triples(paths, machine, limits, caps, lines)
-    base_laws = _ruckig_laws([(i, path.length, v0, a0, j0) for i, (path, (v0, a0, j0)) in enumerate(zip(
-        paths, triples, strict=True))], places)
+    lengths = [path.length for path in paths]
+    triples = _base_triples(paths, machine, limits, caps, lines, lengths)
+    base_laws = _ruckig_laws([(i, length, v0, a0, j0) for i, (length, (v0, a0, j0)) in enumerate(zip(
+        lengths, triples, strict=True))], places)
     t, edges, (*_, p, pd, pdd) = _law_states(machine, paths, base_laws, N_SAMPLES, lines)
     # Each profile at lam^2 = 1, 0 and 1/2 (see _ScaledProfile), in one evaluation (the poses'
     # terms once for all three; only the outputs the bisection reads).
@@ -1126,7 +1128,7 @@ def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
         for i in todo:
             lam = lams[i] * BACKOFF**attempt
             v0, a0, j0 = triples[i]
-            plans.append((i, paths[i].length, v0 * lam, a0 * lam**2, j0 * lam**3))
+            plans.append((i, lengths[i], v0 * lam, a0 * lam**2, j0 * lam**3))
         trajs = [Trajectory(paths[i], machine, law, method="travel")
                  for i, law in zip(todo, _ruckig_laws(plans, places), strict=True)]
         t, edges, states = _law_states(machine, [paths[i] for i in todo], [tr.law for tr in trajs], n_check,
