@@ -879,7 +879,8 @@ class _ScaledProfiles:
         peaks = [np.ascontiguousarray(x, dtype=float) for x in (self.qd_peak, self.qdd_peak, self.jerk1)]
         stage, pending, tstart, steps = (np.zeros(n, dtype=np.int64) for _ in range(4))
         lo, hi, lam, failed_hi = np.zeros(n), np.ones(n), np.zeros(n), np.zeros(n)
-        xbuf, tbuf = np.empty(4 * size), np.empty(4 * size)
+        args = 4 * int(kept.sum()) if which & 3 else 0  # (the tanh arguments of a step: of kept rows only)
+        xbuf, tbuf = np.empty(max(args, 1)), np.empty(max(args, 1))
         out = np.zeros(1, dtype=np.int64)
         constants = np.array([*friction, float(fr.sign_velocity_scale), NORMAL_EPS**2, TANH_ONE, BISECTION_TOL,
                               MIN_SCALE, *bounds])
@@ -1060,6 +1061,19 @@ def _ruckig_law(length: float, v: float, a: float, j: float, places: Sequence[st
         return ruckig_law(length, v, a, j, places[i])
 
 
+_ZEROS: list[np.ndarray] = []  # [read-only zeros (rows, 4)], grown as needed
+
+
+def _zero_rows(n: int) -> np.ndarray:
+    """Zeros (n, 4), read-only: a view of one array kept per process (the rest rates of the
+    profiles, not a fresh array of fresh pages per batch)."""
+    if not _ZEROS or len(_ZEROS[0]) < n:
+        zeros = np.zeros((max(n, 2 * len(_ZEROS[0]) if _ZEROS else n), 4))
+        zeros.flags.writeable = False
+        _ZEROS[:] = [zeros]
+    return _ZEROS[0][:n]
+
+
 def _ruckig_laws(plans: Sequence[tuple[int, float, float, float, float]], places: Sequence[str]) -> list[RuckigLaw]:
     """:func:`_ruckig_law` of every (i, length, v, a, j) of ``plans``, in one loop: a law ruckig
     plans at the first try is made here (the same input and call as ruckig_law's first, so the
@@ -1115,7 +1129,7 @@ def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
     t, edges, (*_, p, pd, pdd) = _law_states(machine, paths, base_laws, N_SAMPLES, lines)
     # Each profile at lam^2 = 1, 0 and 1/2 (see _ScaledProfile), in one evaluation (the poses'
     # terms once for all three; only the outputs the bisection reads).
-    zero = np.zeros_like(pd)
+    zero = _zero_rows(len(pd))
     moving, rest, half = dynamics_for(machine).at_three_rates(p, [(pd, pdd), (zero, zero),
                                                                    (pd * math.sqrt(0.5), pdd * 0.5)])
     lams = _ScaledProfiles(machine, t, edges, moving, rest, half).largest_scales(limits, places).tolist()
