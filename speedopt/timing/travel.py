@@ -1015,12 +1015,15 @@ def _checks(trajs: list[Trajectory], t: np.ndarray, edges: np.ndarray, states: t
     for name, bound in bounds.items():
         over |= row_any(beyond(peaks[name], bound))
     checks = []
-    edge = edges.tolist()
-    add = np.add.reduce
     # each travel's peaks (rows of the per-limit tables) and shares, zipped at C speed
     names, share_names = list(peaks), list(shares)
     peak_rows = zip(*(list(v) for v in peaks.values()), strict=True)
     share_rows = zip(*shares.values(), strict=True) if shares else iter(lambda: (), None)
+    if sums is not None and not over.any():  # (every travel within its limits: no one checked alone)
+        return [LimitCheck(dict(zip(names, pks, strict=True)), dict(zip(share_names, sh, strict=True)), [], e, w)
+                for pks, sh, e, w in zip(peak_rows, share_rows, *sums)]
+    edge = edges.tolist()
+    add = np.add.reduce
     for i, (traj, is_over, pks, sh) in enumerate(zip(trajs, over.tolist(), peak_rows, share_rows)):
         a, b = edge[i], edge[i + 1]
         if is_over:
