@@ -68,6 +68,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.travel_advance.restype = ctypes.c_long
     lib.travel_advance.argtypes = [n, lp, dp, n]
     lib.travel_law_state.restype = ctypes.c_long
+    lib.travel_vectors.restype = ctypes.c_int
+    lib.travel_vectors.argtypes = [ctypes.c_int]
     lib.travel_coefficients.restype = None
     lib.travel_coefficients.argtypes = [n, *[dp] * 9]
     lib.travel_law_state.argtypes = [n, n, lp, dp, dp, dp]

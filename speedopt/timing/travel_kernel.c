@@ -64,13 +64,91 @@ static int may_bind(const Profiles *P, long row, double h, int *finite)
     return bind;
 }
 
+/* may_bind with the four drives as the lanes of AVX2 vectors, where the processor has them
+   (travel_vectors): each lane does the scalar code's operations in its order, rounding as it does
+   (IEEE sqrt, no fused multiply-adds), numpy's NaN rules as blends; the scalar code is the
+   reference and the tests compare the two bit for bit. */
+#if defined(__x86_64__) || defined(__i386__)
+#define TRAVEL_VECTORS 1
+#include <immintrin.h>
+#define VEC_FN static __attribute__((target("avx2")))
+
+VEC_FN __m256d vec_abs(__m256d x) { return _mm256_and_pd(x, _mm256_castsi256_pd(_mm256_set1_epi64x(0x7fffffffffffffffLL))); }
+/* np.maximum(x, y): x where x >= y or x is NaN, else y */
+VEC_FN __m256d vec_max(__m256d x, __m256d y)
+{
+    __m256d keep = _mm256_or_pd(_mm256_cmp_pd(x, y, _CMP_GE_OQ), _mm256_cmp_pd(x, x, _CMP_UNORD_Q));
+    return _mm256_blendv_pd(y, x, keep);
+}
+
+VEC_FN int may_bind_vector(const Profiles *P, long row, double h, int *finite)
+{
+    long k = 4 * row;
+    __m256d h2 = _mm256_set1_pd(h * h), zero = _mm256_setzero_pd(), tiny = _mm256_set1_pd(1e-12);
+    __m256d r0 = _mm256_loadu_pd(P->rigid0 + k), step = _mm256_loadu_pd(P->rigid_step + k);
+    __m256d a = _mm256_loadu_pd(P->a + k), b = _mm256_loadu_pd(P->b + k), c = _mm256_loadu_pd(P->c + k);
+    __m256d size = _mm256_add_pd(vec_abs(r0), vec_abs(step));
+    __m256d rigid = _mm256_add_pd(vec_max(vec_abs(r0), vec_abs(_mm256_add_pd(r0, _mm256_mul_pd(h2, step)))),
+                                  _mm256_mul_pd(tiny, size));
+    __m256d n2 = _mm256_add_pd(_mm256_add_pd(a, _mm256_mul_pd(vec_max(b, zero), h2)),
+                               _mm256_mul_pd(vec_max(c, zero), _mm256_mul_pd(h2, h2)));
+    n2 = _mm256_add_pd(n2, _mm256_mul_pd(tiny, _mm256_add_pd(_mm256_add_pd(vec_abs(a), vec_abs(b)), vec_abs(c))));
+    __m256d root = _mm256_sqrt_pd(_mm256_add_pd(vec_max(n2, zero), _mm256_set1_pd(P->eps2)));
+    __m256d mag = _mm256_add_pd(_mm256_set1_pd(fabs(P->coulomb)),
+                                _mm256_mul_pd(_mm256_set1_pd(fabs(P->normal_coefficient)), root));
+    __m256d qd = _mm256_mul_pd(vec_abs(_mm256_loadu_pd(P->qd1 + k)), _mm256_set1_pd(h));
+    __m256d f = _mm256_add_pd(_mm256_add_pd(rigid, mag), _mm256_mul_pd(_mm256_set1_pd(fabs(P->viscous)), qd));
+    f = _mm256_mul_pd(f, _mm256_set1_pd(1.0 + 1e-9));
+    __m256d fin = _mm256_cmp_pd(_mm256_sub_pd(f, f), zero, _CMP_EQ_OQ);  /* isfinite */
+    __m256d safe = fin;
+    if (P->which & FORCE)
+        safe = _mm256_and_pd(safe, _mm256_cmp_pd(f, _mm256_set1_pd(P->force), _CMP_LT_OQ));
+    if (P->which & POWER)
+        safe = _mm256_and_pd(safe, _mm256_cmp_pd(_mm256_mul_pd(f, qd), _mm256_set1_pd(P->power), _CMP_LT_OQ));
+    if (_mm256_movemask_pd(fin) != 15)
+        *finite = 0;
+    return _mm256_movemask_pd(safe) != 15;
+}
+#else
+#define TRAVEL_VECTORS 0
+#endif
+
+static int vector_level = -1;  /* -1: not chosen yet; 0: scalar; 1: AVX2 vectors */
+
+/* The prunes' code: want < 0 the default (the AVX2 vectors where the processor has them), 0 the
+   scalar code, 1 the vectors where the processor has them.  Returns the one in effect (0 or 1). */
+int travel_vectors(int want)
+{
+#if TRAVEL_VECTORS
+    int has = (__builtin_cpu_init(), __builtin_cpu_supports("avx2")) ? 1 : 0;
+#else
+    int has = 0;
+#endif
+    vector_level = want == 0 ? 0 : has;
+    return vector_level;
+}
+
 /* Keep, of travel i's kept rows, those that may bind at scales up to h; finite[i]: every kept
    row's bound is finite (then no force or power of a candidate is NaN). */
 static void prune(const Profiles *P, long i, double h, long *rows, long *kept, unsigned char *finite)
 {
     long base = P->edges[i], m = 0;
     int fin = 1;
+    if (vector_level < 0)
+        travel_vectors(-1);
     if (h > 0.0) {
+#if TRAVEL_VECTORS
+        if (vector_level > 0) {
+            for (long r = 0; r < kept[i]; r++) {
+                long row = rows[base + r];
+                if (may_bind_vector(P, row, h, &fin))
+                    rows[base + m++] = row;
+            }
+            kept[i] = m;
+            finite[i] = (unsigned char)fin;
+            return;
+        }
+#endif
         for (long r = 0; r < kept[i]; r++) {
             long row = rows[base + r];
             if (may_bind(P, row, h, &fin))

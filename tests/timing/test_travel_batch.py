@@ -653,3 +653,52 @@ def test_compiled_profile_terms_are_numpys(machine, lines):
         travel.travel_kernel = kernel
     for a, b in zip((mine.rigid_step, *mine.n2), (theirs.rigid_step, *theirs.n2), strict=True):
         assert a.tobytes() == b.tobytes()
+
+
+@pytest.mark.parametrize("force,power", [(0.7, None), (None, 0.05), (0.5, 0.02), (1e-6, None)])
+def test_vector_prunes_are_the_scalar_prunes(machine, lines, force, power):
+    """travel_kernel.c's prune with the four drives in AVX2 lanes keeps the rows the scalar code
+    keeps, with the same finite flags, at scales 1 and below, also with NaN, inf and signed zeros
+    among the terms (and the bisections give the same scales either way)."""
+    import speedopt.timing.travel as travel
+
+    lib = travel.travel_kernel()
+    if lib is None:
+        pytest.skip("no C compiler")
+    if lib.travel_vectors(1) == 0:
+        lib.travel_vectors(-1)
+        pytest.skip("no AVX2 on this processor")
+    ml = machine.limits
+    limits = travel_limits(machine, default_limits(machine, force=force and force * ml.force,
+                                                   power=power and power * ml.power))
+    laws = [ruckig_law(p.length, *_triple(p, machine, limits, None)) for p in lines]
+    t, edges, (*_, p, pd, pdd) = _law_states(machine, lines, laws, N_SAMPLES)
+    zero = np.zeros_like(pd)
+    outs = dynamics_for(machine).at_three_rates(p, [(pd, pdd), (zero, zero), (pd * math.sqrt(0.5), pdd * 0.5)])
+    rng = np.random.default_rng(11)
+    for out, name in ((outs[0], "f_rigid"), (outs[1], "normal"), (outs[2], "normal"), (outs[1], "f_rigid")):
+        out[name] = out[name].copy()
+        picks = rng.integers(0, out[name].size, 12)
+        out[name].flat[picks] = rng.choice([np.nan, np.inf, -np.inf, -0.0, 1e300], 12)
+    prof = _ScaledProfiles(machine, t, edges, *outs)
+    a, b, c = prof.n2
+    samples = [np.ascontiguousarray(x, dtype=float) for x in (prof.rigid0, prof.rigid_step, a, b, c, prof.qd1)]
+    e = np.ascontiguousarray(edges, dtype=np.int64)
+    fr = machine.friction
+    got = []
+    try:
+        for want in (0, 1):
+            assert lib.travel_vectors(want) == want
+            rows, kept, finite = np.empty(int(e[-1]), dtype=np.int64), np.empty(len(e) - 1, dtype=np.int64), \
+                np.empty(len(e) - 1, dtype=np.uint8)
+            which = (1 if limits.force is not None else 0) | (2 if limits.power is not None else 0)
+            lib.travel_prune(len(e) - 1, *samples, e, float(fr.coulomb), float(fr.normal_coefficient),
+                             float(fr.viscous), travel.NORMAL_EPS**2, limits.force or 0.0, limits.power or 0.0, which,
+                             rows, kept, finite)
+            kept_rows = [rows[e[i]:e[i] + kept[i]].tolist() for i in range(len(kept))]
+            with np.errstate(invalid="ignore"):
+                got.append((kept_rows, finite.tolist(), prof._compiled_scales(lib, limits)))
+    finally:
+        lib.travel_vectors(-1)
+    assert got[0][:2] == got[1][:2] and sum(len(r) for r in got[0][0]) > 0
+    assert got[0][2][0].tobytes() == got[1][2][0].tobytes() and got[0][2][1] == got[1][2][1]
