@@ -231,6 +231,57 @@ static int forces_ok(const Profiles *P, long i, double lam, const long *rows, co
     return !((over_f && !nan_f) || (over_p && !nan_p));
 }
 
+#if TRAVEL_VECTORS
+/* forces_ok with the four drives as AVX2 lanes (see may_bind_vector): the same forces; each
+   lane keeps its drives' largest |f| and |f qd| (NaN aside) and whether one was NaN, and the
+   largest of the lanes is the scalar code's running peak (a maximum is exact in any order). */
+VEC_FN int forces_ok_vector(const Profiles *P, long i, double lam, const long *rows, const long *kept,
+                            const unsigned char *finite, const double *tbuf, long t)
+{
+    double l2 = lam * lam;
+    __m256d L2 = _mm256_set1_pd(l2), LAM = _mm256_set1_pd(lam), zero = _mm256_setzero_pd();
+    __m256d eps2 = _mm256_set1_pd(P->eps2), nc = _mm256_set1_pd(P->normal_coefficient);
+    __m256d coulomb = _mm256_set1_pd(P->coulomb), viscous = _mm256_set1_pd(P->viscous);
+    __m256d scale = _mm256_set1_pd(P->sign_scale);
+    __m256d peak_f = zero, peak_p = zero, nan_f = zero, nan_p = zero;
+    __m256d force = _mm256_set1_pd(P->force), power = _mm256_set1_pd(P->power);
+    int check_f = (P->which & FORCE) != 0, check_p = (P->which & POWER) != 0;
+    long base = P->edges[i];
+    double x[4], sign[4];
+    for (long r = 0; r < kept[i]; r++) {
+        long k = 4 * rows[base + r];
+        __m256d fr = _mm256_add_pd(_mm256_mul_pd(L2, _mm256_loadu_pd(P->rigid_step + k)), _mm256_loadu_pd(P->rigid0 + k));
+        __m256d mag = _mm256_add_pd(_mm256_mul_pd(_mm256_add_pd(_mm256_mul_pd(L2, _mm256_loadu_pd(P->c + k)),
+                                                                _mm256_loadu_pd(P->b + k)), L2),
+                                    _mm256_loadu_pd(P->a + k));
+        mag = _mm256_add_pd(vec_max(mag, zero), eps2);
+        mag = _mm256_add_pd(_mm256_mul_pd(_mm256_sqrt_pd(mag), nc), coulomb);
+        __m256d v = _mm256_mul_pd(LAM, _mm256_loadu_pd(P->qd1 + k));
+        _mm256_storeu_pd(x, _mm256_div_pd(v, scale));
+        for (int d = 0; d < 4; d++)  /* (the drives' tanh values in the order arguments wrote them) */
+            sign[d] = fabs(x[d]) >= P->tanh_one ? copysign(1.0, x[d]) : tbuf[t++];
+        fr = _mm256_add_pd(fr, _mm256_mul_pd(_mm256_loadu_pd(sign), mag));
+        fr = _mm256_add_pd(fr, _mm256_mul_pd(viscous, v));
+        __m256d af = vec_abs(fr), ap = vec_abs(_mm256_mul_pd(fr, v));
+        nan_f = _mm256_or_pd(nan_f, _mm256_cmp_pd(af, af, _CMP_UNORD_Q));
+        nan_p = _mm256_or_pd(nan_p, _mm256_cmp_pd(ap, ap, _CMP_UNORD_Q));
+        peak_f = _mm256_blendv_pd(peak_f, af, _mm256_cmp_pd(af, peak_f, _CMP_GT_OQ));
+        peak_p = _mm256_blendv_pd(peak_p, ap, _mm256_cmp_pd(ap, peak_p, _CMP_GT_OQ));
+        if (finite[i]) {
+            int over_f = check_f && _mm256_movemask_pd(_mm256_cmp_pd(peak_f, force, _CMP_GT_OQ));
+            int over_p = check_p && _mm256_movemask_pd(_mm256_cmp_pd(peak_p, power, _CMP_GT_OQ));
+            if (over_f || over_p)
+                return 0;  /* no NaN can follow: the peak is above a limit */
+        }
+    }
+    int over_f = check_f && _mm256_movemask_pd(_mm256_cmp_pd(peak_f, force, _CMP_GT_OQ));
+    int over_p = check_p && _mm256_movemask_pd(_mm256_cmp_pd(peak_p, power, _CMP_GT_OQ));
+    int any_nan_f = _mm256_movemask_pd(nan_f) != 0, any_nan_p = _mm256_movemask_pd(nan_p) != 0;
+    /* numpy's maxima propagate NaN, and NaN > limit is false */
+    return !((over_f && !any_nan_f) || (over_p && !any_nan_p));
+}
+#endif
+
 /* The scalar checks of ok at lam (1: within). */
 static int scalars_ok(const Profiles *P, long i, double lam)
 {
@@ -263,9 +314,19 @@ static long advance(long n, const double *rigid0, const double *rigid_step, cons
                   which};
     int checks_forces = (which & (FORCE | POWER)) != 0;
     long t = 0, waiting = 0;
+    if (vector_level < 0)
+        travel_vectors(-1);
     for (long i = 0; i < n; i++) {
         if (pending[i]) {  /* the verdict: 2 = failed a scalar check, 1 = force and power to check */
-            int good = pending[i] == 1 ? forces_ok(&P, i, lam[i], rows, kept, finite, tbuf, tstart[i]) : 0;
+            int good = 0;
+            if (pending[i] == 1) {
+#if TRAVEL_VECTORS
+                if (vector_level > 0)
+                    good = forces_ok_vector(&P, i, lam[i], rows, kept, finite, tbuf, tstart[i]);
+                else
+#endif
+                    good = forces_ok(&P, i, lam[i], rows, kept, finite, tbuf, tstart[i]);
+            }
             if (pending[i] == 3)
                 good = 1;  /* within the scalar checks, no force or power to check */
             pending[i] = 0;
