@@ -68,11 +68,11 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.travel_advance.restype = ctypes.c_long
     lib.travel_advance.argtypes = [n, lp, dp, n]
     lib.travel_law_state.restype = ctypes.c_long
-    lib.travel_vectors.restype = ctypes.c_int
-    lib.travel_vectors.argtypes = [ctypes.c_int]
+    lib.travel_law_state.argtypes = [n, n, lp, dp, dp, dp]
     lib.travel_coefficients.restype = None
     lib.travel_coefficients.argtypes = [n, *[dp] * 9]
-    lib.travel_law_state.argtypes = [n, n, lp, dp, dp, dp]
+    lib.travel_vectors.restype = ctypes.c_int
+    lib.travel_vectors.argtypes = [ctypes.c_int]
 
 
 KERNEL = CKernel(Path(__file__).with_name("travel_kernel.c"), "travel_kernel", "SPEEDOPT_TRAVEL_KERNEL", _declare,
@@ -613,7 +613,6 @@ class StackedLaws:
         j = self.j.take(g * self.j.shape[1] + k)
         s = p + d * (v + d * (a / 2 + d * j / 6))
         return np.clip(s, 0.0, self.length.take(g)), v + d * (a + d * j / 2), a + d * j
-
 
     def _compiled_state(self, lib: ctypes.CDLL, g: np.ndarray, t: np.ndarray
                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
