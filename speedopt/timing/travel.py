@@ -67,6 +67,12 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.travel_states.argtypes = [n, n, *[dp] * 12, d, *[dp] * 3, lp, *[dp] * 8]
     lib.travel_advance.restype = ctypes.c_long
     lib.travel_advance.argtypes = [n, lp, dp, n]
+    lib.travel_law_state.restype = ctypes.c_long
+    lib.travel_law_state.argtypes = [n, n, lp, dp, dp, dp]
+    lib.travel_coefficients.restype = None
+    lib.travel_coefficients.argtypes = [n, *[dp] * 9]
+    lib.travel_vectors.restype = ctypes.c_int
+    lib.travel_vectors.argtypes = [ctypes.c_int]
 
 
 KERNEL = CKernel(Path(__file__).with_name("travel_kernel.c"), "travel_kernel", "SPEEDOPT_TRAVEL_KERNEL", _declare,
@@ -95,9 +101,9 @@ class RuckigLaw(TimeLaw):
         prof = trajectory.profiles[0][0]
         # The constant-jerk phases: durations, start position, velocity, acceleration, and jerk
         # (lists; the arrays below are made on first use, many laws' at once by StackedLaws).
-        self.phases = (prof.t, prof.p, prof.v, prof.a, prof.j)
+        self.phases = phases = (prof.t, prof.p, prof.v, prof.a, prof.j)
         # A rest start has no braking pre-phase; keep the slow exact path otherwise.
-        self._vectorised = prof.brake.duration == 0.0 and len(prof.j) == 7
+        self._vectorised = prof.brake.duration == 0.0 and len(phases[4]) == 7
 
     @cached_property
     def _t(self) -> np.ndarray:
@@ -219,7 +225,8 @@ def travel_limits(machine: Machine, limits: Limits) -> Limits:
 
 
 def _base_triples(paths: list[ToolPath], machine: Machine, limits: Limits, max_speeds: Sequence[float | None],
-                  lines: LineTable | None = None) -> list[tuple[float, float, float]]:
+                  lines: LineTable | None = None, lengths: Sequence[float] | None = None
+                  ) -> list[tuple[float, float, float]]:
     """Path (v, a, j) per line at which the drive velocity/acceleration/jerk limits would just
     bind if dq/ds were constant: ``limit / max_i |dq_i/ds|`` along the line (dq/ds by differences
     of the inverse kinematics, one CasADi call for every line; ``lines``: the paths' table)."""
@@ -230,7 +237,7 @@ def _base_triples(paths: list[ToolPath], machine: Machine, limits: Limits, max_s
         g, s = np.arange(len(paths)).repeat(N_PROBE), linspaces(lines.length, N_PROBE).ravel()
         poses = lines.poses(machine, g, s, orders=1)[0]
     q = kinematics_for(machine).drive_positions(poses).reshape(len(paths), N_PROBE, 4)
-    length = np.array([path.length for path in paths])
+    length = np.array([path.length for path in paths] if lengths is None else lengths)  # (lengths: the paths')
     slopes = np.abs(np.diff(q, axis=1)).max(axis=(1, 2)) / np.maximum(length / (N_PROBE - 1), 1e-15)
     out = []
     for k, max_speed in zip(slopes.tolist(), max_speeds, strict=True):
@@ -400,6 +407,7 @@ class LineTable:
 
     def __init__(self, c: np.ndarray, v: np.ndarray, s0: np.ndarray, seg_length: np.ndarray, length: np.ndarray):
         self.c, self.v, self.s0, self.seg_length, self.length = c, v, s0, seg_length, length
+        self._terms: tuple | None = None  # (machine, line_tips, offset, lines) of _line_terms
 
     @classmethod
     def between(cls, q0: np.ndarray, q1: np.ndarray) -> LineTable:
@@ -441,9 +449,7 @@ class LineTable:
         per line, not per sample (pose_from_tip works sample by sample; the samples whose A is not
         bit for bit their line's, e.g. on a tilt, go through it)."""
         tip = self.evaluate(g, s, 0) if tip is None else tip
-        n = len(self.length)
-        index, at = np.arange(n), np.zeros(n)
-        line_tips = [self.evaluate(index, at, k) for k in range(orders)]  # each line's rows at s = 0
+        line_tips = self._line_terms(machine)[0][:orders]  # each line's rows at s = 0
         first = line_tips[0][:, 3]
         flat = self.v[:, 3] == 0.0
         # On a line of constant A, evaluate's A, ((c + 0.0) + v sl) / R with v = +-0, is its value at
@@ -466,10 +472,23 @@ class LineTable:
                     o[rows] = pose
             return out
         # pose_from_tip's operations, each line's terms gathered to its samples
-        offset, lines = self._pose_terms(machine, line_tips)
+        _, offset, lines = self._line_terms(machine)
+        lines = lines[:orders - 1]
         pose = tip.copy()
         pose[:, :3] -= offset.take(g, axis=0)
         return [pose, *(line.take(g, axis=0) for line in lines)]
+
+    def _line_terms(self, machine: Machine) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray]]:
+        """Each line's tip rows at s = 0 (orders 0-2) and :meth:`_pose_terms` of them (orders 1
+        and 2), computed once per table and machine (the reachability check, the starting
+        triples and both samplings of a batch read the same ones)."""
+        got = self._terms
+        if got is None or got[0] is not machine:
+            n = len(self.length)
+            index, at = np.arange(n), np.zeros(n)
+            line_tips = [self.evaluate(index, at, k) for k in range(3)]
+            got = self._terms = (machine, line_tips, *self._pose_terms(machine, line_tips))
+        return got[1], got[2], got[3]
 
     def _pose_terms(self, machine: Machine, line_tips: list[np.ndarray]) -> tuple[np.ndarray, list[np.ndarray]]:
         """The per-line terms of :meth:`poses` on lines of constant A, from each line's tip rows
@@ -502,6 +521,8 @@ class LineTable:
 
     def take(self, rows: Sequence[int]) -> LineTable:
         """The lines ``rows`` (indices)."""
+        if isinstance(rows, range) and rows == range(len(self.length)):
+            return self
         rows = np.asarray(rows, dtype=int)
         return LineTable(self.c[rows], self.v[rows], self.s0[rows], self.seg_length[rows], self.length[rows])
 
@@ -525,11 +546,22 @@ class StackedLaws:
     """Many :class:`RuckigLaw` s stacked: their check times and states in one numpy pass each
     (None from :meth:`of` unless every law has the vectorised seven-phase form)."""
 
-    def __init__(self, laws: list[RuckigLaw]):
+    def __init__(self, laws: list[RuckigLaw], flat: list[float] | None = None):
         self.size = len(laws)
         # every law's phases (7 durations, 8 p, v, a, 7 j) and its duration and length as one row
-        rows = np.array([[*law.phases[0], *law.phases[1], *law.phases[2], *law.phases[3], *law.phases[4],
-                          law.duration, law.length] for law in laws]).reshape(len(laws), 40)
+        # (one flat list read by np.fromiter: the same floats, without numpy's discovery of nested
+        # lists; ``flat``: that list, where the laws' maker wrote it)
+        if flat is None:
+            flat = []
+            extend, append = flat.extend, flat.append
+            for law in laws:
+                t, p, v, a, j = law.phases
+                if len(t) != 7 or len(p) != 8 or len(v) != 8 or len(a) != 8 or len(j) != 7:
+                    raise ValueError("StackedLaws needs seven-phase ruckig laws")
+                extend(t), extend(p), extend(v), extend(a), extend(j), append(law.duration), append(law.length)
+        if len(flat) != 40 * len(laws):
+            raise ValueError("StackedLaws needs seven-phase ruckig laws")
+        rows = np.fromiter(flat, float, len(flat)).reshape(len(laws), 40)
         dt, self.p, self.v, self.a, self.j = rows[:, :7], rows[:, 7:15], rows[:, 15:23], rows[:, 23:31], rows[:, 31:38]
         self.t0 = np.concatenate([np.zeros((len(laws), 1)), dt.cumsum(axis=1)], axis=1)  # RuckigLaw._t
         self.duration, self.length = rows[:, 38].copy(), rows[:, 39].copy()
@@ -561,7 +593,13 @@ class StackedLaws:
         return rows[keep], np.concatenate([[0], keep.sum(axis=1).cumsum()])
 
     def state(self, g: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(s, sd, sdd) of law ``g[i]`` at time ``t[i]``, for every i."""
+        """(s, sd, sdd) of law ``g[i]`` at time ``t[i]``, for every i (in ``travel_kernel.c``
+        where it is loaded: the same arithmetic)."""
+        lib = travel_kernel()
+        if lib is not None:
+            got = self._compiled_state(lib, g, t)
+            if got is not None:
+                return got
         t = np.clip(t, 0.0, self.duration.take(g))
         # the phase of each time: searchsorted(side="right") - 1 in its law's start times, counted
         # phase by phase (one pass per phase start, not per (sample, phase) pair)
@@ -575,6 +613,25 @@ class StackedLaws:
         j = self.j.take(g * self.j.shape[1] + k)
         s = p + d * (v + d * (a / 2 + d * j / 6))
         return np.clip(s, 0.0, self.length.take(g)), v + d * (a + d * j / 2), a + d * j
+
+    def _compiled_state(self, lib: ctypes.CDLL, g: np.ndarray, t: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """:meth:`state` by ``travel_law_state``, or None where the arguments are not flat arrays of
+        one length or some law index is out of range (then numpy's code runs, and raises)."""
+        g, t = np.asarray(g), np.asarray(t)
+        if g.ndim != 1 or t.ndim != 1 or len(g) != len(t) or g.dtype.kind not in "iu" or t.dtype != np.float64:
+            return None
+        out = np.empty((3, len(t)))
+        if lib.travel_law_state(len(t), self.size, np.ascontiguousarray(g, dtype=np.int64), np.ascontiguousarray(t),
+                                self._law_table, out) < 0:
+            return None
+        return out[0], out[1], out[2]
+
+    @cached_property
+    def _law_table(self) -> np.ndarray:
+        """t0, p, v, a (8 columns each), j (7), duration, length of every law, one row each (41)."""
+        return np.ascontiguousarray(np.concatenate([self.t0, self.p, self.v, self.a, self.j, self.duration[:, None],
+                                                    self.length[:, None]], axis=1))
 
 
 def _groups(edges: np.ndarray) -> np.ndarray:
@@ -685,12 +742,20 @@ class _ScaledProfiles:
         self.machine, self.t, self.edges, self.g = machine, t, edges, _groups(edges)
         self.moving, self.rest, self.half = moving, rest, half
         self.fr = machine.friction
-        self.rigid0, self.rigid_step = rest["f_rigid"], moving["f_rigid"] - rest["f_rigid"]
-        y0, yh, y1 = rest["normal"] ** 2, half["normal"] ** 2, moving["normal"] ** 2
-        curvature = 2 * (y1 - 2 * yh + y0)
-        self.n2 = (y0, (y1 - y0) - curvature, curvature)
+        self.rigid0 = rest["f_rigid"]
         self.qd1 = moving["qd"]
         lib = travel_kernel()
+        terms = (self.rigid0, moving["f_rigid"], rest["normal"], half["normal"], moving["normal"])
+        if lib is not None and all(x.shape == self.rigid0.shape for x in terms):  # in one pass (travel_coefficients)
+            step, a, b, c = (np.empty(self.rigid0.shape) for _ in range(4))
+            lib.travel_coefficients(self.rigid0.size, *(np.ascontiguousarray(x, dtype=float) for x in terms),
+                                    step, a, b, c)
+            self.rigid_step, self.n2 = step, (a, b, c)
+        else:
+            self.rigid_step = moving["f_rigid"] - rest["f_rigid"]
+            y0, yh, y1 = rest["normal"] ** 2, half["normal"] ** 2, moving["normal"] ** 2
+            curvature = 2 * (y1 - 2 * yh + y0)
+            self.n2 = (y0, (y1 - y0) - curvature, curvature)
         if lib is not None:  # the same peaks in one pass (travel_group_peaks)
             groups = len(edges) - 1
             velocity, acceleration, jerk = (np.empty((groups, 4)) for _ in range(3))
@@ -815,7 +880,8 @@ class _ScaledProfiles:
         peaks = [np.ascontiguousarray(x, dtype=float) for x in (self.qd_peak, self.qdd_peak, self.jerk1)]
         stage, pending, tstart, steps = (np.zeros(n, dtype=np.int64) for _ in range(4))
         lo, hi, lam, failed_hi = np.zeros(n), np.ones(n), np.zeros(n), np.zeros(n)
-        xbuf, tbuf = np.empty(4 * size), np.empty(4 * size)
+        args = 4 * int(kept.sum()) if which & 3 else 0  # (the tanh arguments of a step: of kept rows only)
+        xbuf, tbuf = np.empty(max(args, 1)), np.empty(max(args, 1))
         out = np.zeros(1, dtype=np.int64)
         constants = np.array([*friction, float(fr.sign_velocity_scale), NORMAL_EPS**2, TANH_ONE, BISECTION_TOL,
                               MIN_SCALE, *bounds])
@@ -901,8 +967,7 @@ def _compiled_states(lib: ctypes.CDLL, machine: Machine, lines: LineTable, table
     states, tips and poses in one pass, the poses' per-line terms from numpy), or None where some
     s is NaN (then :meth:`LineTable.poses` compares A sample by sample)."""
     count = len(lines.length)
-    index, at = np.arange(count), np.zeros(count)
-    offset, (dp, ddp) = lines._pose_terms(machine, [lines.evaluate(index, at, k) for k in range(3)])
+    _, offset, (dp, ddp) = lines._line_terms(machine)
     size = count * (n + 8)  # at most n times and 8 phase starts per law
     edges = np.empty(count + 1, dtype=np.int64)
     t, s, sd, sdd = (np.empty(size) for _ in range(4))
@@ -951,12 +1016,15 @@ def _checks(trajs: list[Trajectory], t: np.ndarray, edges: np.ndarray, states: t
     for name, bound in bounds.items():
         over |= row_any(beyond(peaks[name], bound))
     checks = []
-    edge = edges.tolist()
-    add = np.add.reduce
     # each travel's peaks (rows of the per-limit tables) and shares, zipped at C speed
     names, share_names = list(peaks), list(shares)
     peak_rows = zip(*(list(v) for v in peaks.values()), strict=True)
     share_rows = zip(*shares.values(), strict=True) if shares else iter(lambda: (), None)
+    if sums is not None and not over.any():  # (every travel within its limits: no one checked alone)
+        return [LimitCheck(dict(zip(names, pks, strict=True)), dict(zip(share_names, sh, strict=True)), [], e, w)
+                for pks, sh, e, w in zip(peak_rows, share_rows, *sums)]
+    edge = edges.tolist()
+    add = np.add.reduce
     for i, (traj, is_over, pks, sh) in enumerate(zip(trajs, over.tolist(), peak_rows, share_rows)):
         a, b = edge[i], edge[i + 1]
         if is_over:
@@ -997,6 +1065,53 @@ def _ruckig_law(length: float, v: float, a: float, j: float, places: Sequence[st
         return ruckig_law(length, v, a, j, places[i])
 
 
+_ZEROS: list[np.ndarray] = []  # [read-only zeros (rows, 4)], grown as needed
+
+
+def _zero_rows(n: int) -> np.ndarray:
+    """Zeros (n, 4), read-only: a view of one array kept per process (the rest rates of the
+    profiles, not a fresh array of fresh pages per batch)."""
+    if not _ZEROS or len(_ZEROS[0]) < n:
+        zeros = np.zeros((max(n, 2 * len(_ZEROS[0]) if _ZEROS else n), 4))
+        zeros.flags.writeable = False
+        _ZEROS[:] = [zeros]
+    return _ZEROS[0][:n]
+
+
+def _ruckig_laws(plans: Sequence[tuple[int, float, float, float, float]], places: Sequence[str]) -> list[RuckigLaw]:
+    """:func:`_ruckig_law` of every (i, length, v, a, j) of ``plans``, in one loop: a law ruckig
+    plans at the first try is made here (the same input and call as ruckig_law's first, so the
+    same trajectory), any other goes through _ruckig_law (its nudges, its error)."""
+    otg, inp = _rest_to_rest()
+    calculate, trajectory, error = otg.calculate, ruckig.Trajectory, ruckig.RuckigError
+    working, finished = ruckig.Result.Working, ruckig.Result.Finished
+    laws: list[RuckigLaw] = []
+    # the laws' rows of their StackedLaws, written as each law is made (None once one is not vectorised)
+    flat: list[float] | None = []
+    for i, length, v, a, j in plans:
+        inp.target_position = [float(length)]
+        inp.max_velocity, inp.max_acceleration = [float(v)], [float(a)]
+        inp.max_jerk = [float(j) * (1.0 - RUCKIG_NUDGES[0])]
+        traj = trajectory(1)
+        try:
+            result = calculate(inp, traj)
+        except error:
+            result = None
+        law = RuckigLaw(traj, length) if result == working or result == finished else _ruckig_law(
+            length, v, a, j, places, i)
+        laws.append(law)
+        if flat is not None:
+            if law._vectorised and len(law.phases[0]) == 7:
+                for x in law.phases:
+                    flat.extend(x)
+                flat.append(law.duration), flat.append(law.length)
+            else:
+                flat = None
+    if flat is not None and laws and len(flat) == 40 * len(laws):
+        StackedLaws(laws, flat)  # (each law keeps its row: StackedLaws.of finds them)
+    return laws
+
+
 def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
                  n_check: int = N_CHECK,
                  max_speed: float | Sequence[float | None] | None = None) -> list[TravelResult]:
@@ -1011,27 +1126,29 @@ def plan_travels(paths: list[ToolPath], machine: Machine, limits: Limits,
     caps = list(max_speed) if isinstance(max_speed, Sequence) else [max_speed] * len(paths)
     places = _Places(paths)
     lines = LineTable.of(paths)
-    triples = _base_triples(paths, machine, limits, caps, lines)
-    base_laws = [_ruckig_law(path.length, v0, a0, j0, places, i) for i, (path, (v0, a0, j0)) in enumerate(zip(
-        paths, triples, strict=True))]
+    lengths = [path.length for path in paths]
+    triples = _base_triples(paths, machine, limits, caps, lines, lengths)
+    base_laws = _ruckig_laws([(i, length, v0, a0, j0) for i, (length, (v0, a0, j0)) in enumerate(zip(
+        lengths, triples, strict=True))], places)
     t, edges, (*_, p, pd, pdd) = _law_states(machine, paths, base_laws, N_SAMPLES, lines)
     # Each profile at lam^2 = 1, 0 and 1/2 (see _ScaledProfile), in one evaluation (the poses'
     # terms once for all three; only the outputs the bisection reads).
-    zero = np.zeros_like(pd)
+    zero = _zero_rows(len(pd))
     moving, rest, half = dynamics_for(machine).at_three_rates(p, [(pd, pdd), (zero, zero),
                                                                    (pd * math.sqrt(0.5), pdd * 0.5)])
     lams = _ScaledProfiles(machine, t, edges, moving, rest, half).largest_scales(limits, places).tolist()
     # Re-check every chosen law with the exact inverse dynamics (one sampling serves every limit,
     # jerk included); a line whose samples between the bisection's find an overshoot backs off.
     results: list[TravelResult | None] = [None] * len(paths)
-    todo = list(range(len(paths)))
+    todo: Sequence[int] = range(len(paths))  # (a range: lines.take gives the table itself)
     for attempt in range(BACKOFFS):
-        trajs = []
+        plans = []
         for i in todo:
             lam = lams[i] * BACKOFF**attempt
             v0, a0, j0 = triples[i]
-            law = _ruckig_law(paths[i].length, v0 * lam, a0 * lam**2, j0 * lam**3, places, i)
-            trajs.append(Trajectory(paths[i], machine, law, method="travel"))
+            plans.append((i, lengths[i], v0 * lam, a0 * lam**2, j0 * lam**3))
+        trajs = [Trajectory(paths[i], machine, law, method="travel")
+                 for i, law in zip(todo, _ruckig_laws(plans, places), strict=True)]
         t, edges, states = _law_states(machine, [paths[i] for i in todo], [tr.law for tr in trajs], n_check,
                                        lines.take(todo) if lines is not None else None)
         out = dynamics_for(machine).drives(*states[4:])

@@ -64,13 +64,91 @@ static int may_bind(const Profiles *P, long row, double h, int *finite)
     return bind;
 }
 
+/* may_bind with the four drives as the lanes of AVX2 vectors, where the processor has them
+   (travel_vectors): each lane does the scalar code's operations in its order, rounding as it does
+   (IEEE sqrt, no fused multiply-adds), numpy's NaN rules as blends; the scalar code is the
+   reference and the tests compare the two bit for bit. */
+#if defined(__x86_64__) || defined(__i386__)
+#define TRAVEL_VECTORS 1
+#include <immintrin.h>
+#define VEC_FN static __attribute__((target("avx2")))
+
+VEC_FN __m256d vec_abs(__m256d x) { return _mm256_and_pd(x, _mm256_castsi256_pd(_mm256_set1_epi64x(0x7fffffffffffffffLL))); }
+/* np.maximum(x, y): x where x >= y or x is NaN, else y */
+VEC_FN __m256d vec_max(__m256d x, __m256d y)
+{
+    __m256d keep = _mm256_or_pd(_mm256_cmp_pd(x, y, _CMP_GE_OQ), _mm256_cmp_pd(x, x, _CMP_UNORD_Q));
+    return _mm256_blendv_pd(y, x, keep);
+}
+
+VEC_FN int may_bind_vector(const Profiles *P, long row, double h, int *finite)
+{
+    long k = 4 * row;
+    __m256d h2 = _mm256_set1_pd(h * h), zero = _mm256_setzero_pd(), tiny = _mm256_set1_pd(1e-12);
+    __m256d r0 = _mm256_loadu_pd(P->rigid0 + k), step = _mm256_loadu_pd(P->rigid_step + k);
+    __m256d a = _mm256_loadu_pd(P->a + k), b = _mm256_loadu_pd(P->b + k), c = _mm256_loadu_pd(P->c + k);
+    __m256d size = _mm256_add_pd(vec_abs(r0), vec_abs(step));
+    __m256d rigid = _mm256_add_pd(vec_max(vec_abs(r0), vec_abs(_mm256_add_pd(r0, _mm256_mul_pd(h2, step)))),
+                                  _mm256_mul_pd(tiny, size));
+    __m256d n2 = _mm256_add_pd(_mm256_add_pd(a, _mm256_mul_pd(vec_max(b, zero), h2)),
+                               _mm256_mul_pd(vec_max(c, zero), _mm256_mul_pd(h2, h2)));
+    n2 = _mm256_add_pd(n2, _mm256_mul_pd(tiny, _mm256_add_pd(_mm256_add_pd(vec_abs(a), vec_abs(b)), vec_abs(c))));
+    __m256d root = _mm256_sqrt_pd(_mm256_add_pd(vec_max(n2, zero), _mm256_set1_pd(P->eps2)));
+    __m256d mag = _mm256_add_pd(_mm256_set1_pd(fabs(P->coulomb)),
+                                _mm256_mul_pd(_mm256_set1_pd(fabs(P->normal_coefficient)), root));
+    __m256d qd = _mm256_mul_pd(vec_abs(_mm256_loadu_pd(P->qd1 + k)), _mm256_set1_pd(h));
+    __m256d f = _mm256_add_pd(_mm256_add_pd(rigid, mag), _mm256_mul_pd(_mm256_set1_pd(fabs(P->viscous)), qd));
+    f = _mm256_mul_pd(f, _mm256_set1_pd(1.0 + 1e-9));
+    __m256d fin = _mm256_cmp_pd(_mm256_sub_pd(f, f), zero, _CMP_EQ_OQ);  /* isfinite */
+    __m256d safe = fin;
+    if (P->which & FORCE)
+        safe = _mm256_and_pd(safe, _mm256_cmp_pd(f, _mm256_set1_pd(P->force), _CMP_LT_OQ));
+    if (P->which & POWER)
+        safe = _mm256_and_pd(safe, _mm256_cmp_pd(_mm256_mul_pd(f, qd), _mm256_set1_pd(P->power), _CMP_LT_OQ));
+    if (_mm256_movemask_pd(fin) != 15)
+        *finite = 0;
+    return _mm256_movemask_pd(safe) != 15;
+}
+#else
+#define TRAVEL_VECTORS 0
+#endif
+
+static int vector_level = -1;  /* -1: not chosen yet; 0: scalar; 1: AVX2 vectors */
+
+/* The prunes' code: want < 0 the default (the AVX2 vectors where the processor has them), 0 the
+   scalar code, 1 the vectors where the processor has them.  Returns the one in effect (0 or 1). */
+int travel_vectors(int want)
+{
+#if TRAVEL_VECTORS
+    int has = (__builtin_cpu_init(), __builtin_cpu_supports("avx2")) ? 1 : 0;
+#else
+    int has = 0;
+#endif
+    vector_level = want == 0 ? 0 : has;
+    return vector_level;
+}
+
 /* Keep, of travel i's kept rows, those that may bind at scales up to h; finite[i]: every kept
    row's bound is finite (then no force or power of a candidate is NaN). */
 static void prune(const Profiles *P, long i, double h, long *rows, long *kept, unsigned char *finite)
 {
     long base = P->edges[i], m = 0;
     int fin = 1;
+    if (vector_level < 0)
+        travel_vectors(-1);
     if (h > 0.0) {
+#if TRAVEL_VECTORS
+        if (vector_level > 0) {
+            for (long r = 0; r < kept[i]; r++) {
+                long row = rows[base + r];
+                if (may_bind_vector(P, row, h, &fin))
+                    rows[base + m++] = row;
+            }
+            kept[i] = m;
+            finite[i] = (unsigned char)fin;
+            return;
+        }
+#endif
         for (long r = 0; r < kept[i]; r++) {
             long row = rows[base + r];
             if (may_bind(P, row, h, &fin))
@@ -153,6 +231,57 @@ static int forces_ok(const Profiles *P, long i, double lam, const long *rows, co
     return !((over_f && !nan_f) || (over_p && !nan_p));
 }
 
+#if TRAVEL_VECTORS
+/* forces_ok with the four drives as AVX2 lanes (see may_bind_vector): the same forces; each
+   lane keeps its drives' largest |f| and |f qd| (NaN aside) and whether one was NaN, and the
+   largest of the lanes is the scalar code's running peak (a maximum is exact in any order). */
+VEC_FN int forces_ok_vector(const Profiles *P, long i, double lam, const long *rows, const long *kept,
+                            const unsigned char *finite, const double *tbuf, long t)
+{
+    double l2 = lam * lam;
+    __m256d L2 = _mm256_set1_pd(l2), LAM = _mm256_set1_pd(lam), zero = _mm256_setzero_pd();
+    __m256d eps2 = _mm256_set1_pd(P->eps2), nc = _mm256_set1_pd(P->normal_coefficient);
+    __m256d coulomb = _mm256_set1_pd(P->coulomb), viscous = _mm256_set1_pd(P->viscous);
+    __m256d scale = _mm256_set1_pd(P->sign_scale);
+    __m256d peak_f = zero, peak_p = zero, nan_f = zero, nan_p = zero;
+    __m256d force = _mm256_set1_pd(P->force), power = _mm256_set1_pd(P->power);
+    int check_f = (P->which & FORCE) != 0, check_p = (P->which & POWER) != 0;
+    long base = P->edges[i];
+    double x[4], sign[4];
+    for (long r = 0; r < kept[i]; r++) {
+        long k = 4 * rows[base + r];
+        __m256d fr = _mm256_add_pd(_mm256_mul_pd(L2, _mm256_loadu_pd(P->rigid_step + k)), _mm256_loadu_pd(P->rigid0 + k));
+        __m256d mag = _mm256_add_pd(_mm256_mul_pd(_mm256_add_pd(_mm256_mul_pd(L2, _mm256_loadu_pd(P->c + k)),
+                                                                _mm256_loadu_pd(P->b + k)), L2),
+                                    _mm256_loadu_pd(P->a + k));
+        mag = _mm256_add_pd(vec_max(mag, zero), eps2);
+        mag = _mm256_add_pd(_mm256_mul_pd(_mm256_sqrt_pd(mag), nc), coulomb);
+        __m256d v = _mm256_mul_pd(LAM, _mm256_loadu_pd(P->qd1 + k));
+        _mm256_storeu_pd(x, _mm256_div_pd(v, scale));
+        for (int d = 0; d < 4; d++)  /* (the drives' tanh values in the order arguments wrote them) */
+            sign[d] = fabs(x[d]) >= P->tanh_one ? copysign(1.0, x[d]) : tbuf[t++];
+        fr = _mm256_add_pd(fr, _mm256_mul_pd(_mm256_loadu_pd(sign), mag));
+        fr = _mm256_add_pd(fr, _mm256_mul_pd(viscous, v));
+        __m256d af = vec_abs(fr), ap = vec_abs(_mm256_mul_pd(fr, v));
+        nan_f = _mm256_or_pd(nan_f, _mm256_cmp_pd(af, af, _CMP_UNORD_Q));
+        nan_p = _mm256_or_pd(nan_p, _mm256_cmp_pd(ap, ap, _CMP_UNORD_Q));
+        peak_f = _mm256_blendv_pd(peak_f, af, _mm256_cmp_pd(af, peak_f, _CMP_GT_OQ));
+        peak_p = _mm256_blendv_pd(peak_p, ap, _mm256_cmp_pd(ap, peak_p, _CMP_GT_OQ));
+        if (finite[i]) {
+            int over_f = check_f && _mm256_movemask_pd(_mm256_cmp_pd(peak_f, force, _CMP_GT_OQ));
+            int over_p = check_p && _mm256_movemask_pd(_mm256_cmp_pd(peak_p, power, _CMP_GT_OQ));
+            if (over_f || over_p)
+                return 0;  /* no NaN can follow: the peak is above a limit */
+        }
+    }
+    int over_f = check_f && _mm256_movemask_pd(_mm256_cmp_pd(peak_f, force, _CMP_GT_OQ));
+    int over_p = check_p && _mm256_movemask_pd(_mm256_cmp_pd(peak_p, power, _CMP_GT_OQ));
+    int any_nan_f = _mm256_movemask_pd(nan_f) != 0, any_nan_p = _mm256_movemask_pd(nan_p) != 0;
+    /* numpy's maxima propagate NaN, and NaN > limit is false */
+    return !((over_f && !any_nan_f) || (over_p && !any_nan_p));
+}
+#endif
+
 /* The scalar checks of ok at lam (1: within). */
 static int scalars_ok(const Profiles *P, long i, double lam)
 {
@@ -185,9 +314,19 @@ static long advance(long n, const double *rigid0, const double *rigid_step, cons
                   which};
     int checks_forces = (which & (FORCE | POWER)) != 0;
     long t = 0, waiting = 0;
+    if (vector_level < 0)
+        travel_vectors(-1);
     for (long i = 0; i < n; i++) {
         if (pending[i]) {  /* the verdict: 2 = failed a scalar check, 1 = force and power to check */
-            int good = pending[i] == 1 ? forces_ok(&P, i, lam[i], rows, kept, finite, tbuf, tstart[i]) : 0;
+            int good = 0;
+            if (pending[i] == 1) {
+#if TRAVEL_VECTORS
+                if (vector_level > 0)
+                    good = forces_ok_vector(&P, i, lam[i], rows, kept, finite, tbuf, tstart[i]);
+                else
+#endif
+                    good = forces_ok(&P, i, lam[i], rows, kept, finite, tbuf, tstart[i]);
+            }
             if (pending[i] == 3)
                 good = 1;  /* within the scalar checks, no force or power to check */
             pending[i] = 0;
@@ -423,4 +562,48 @@ void travel_group_peaks(long groups, const long *edges, const double *t, const d
                         double *peak_v, double *peak_a, double *peak_j)
 {
     travel_group_checks(groups, edges, t, 0, qd, qdd, 0, 0, peak_v, peak_a, peak_j, 0, 0, 0);
+}
+
+/* StackedLaws.state: (s, sd, sdd) of law g[r] at time t[r] for every r, into out (3, m): rows of
+   laws (41 doubles each: t0[8], p[8], v[8], a[8], j[7], duration, length).  Returns -1 where some
+   g is out of range (numpy's take raises there), else 0. */
+long travel_law_state(long m, long n_laws, const long *g, const double *t, const double *laws, double *out)
+{
+    double *s = out, *sd = out + m, *sdd = out + 2 * m;
+    for (long r = 0; r < m; r++)
+        if (g[r] < 0 || g[r] >= n_laws)
+            return -1;
+    for (long r = 0; r < m; r++) {
+        const double *row = laws + 41 * g[r];
+        const double *st = row, *pp = row + 8, *pv = row + 16, *pa = row + 24, *pj = row + 32;
+        double tt = np_clip(t[r], 0.0, row[39]);
+        long k = -1;
+        for (int col = 0; col < 8; col++)
+            k += st[col] <= tt;
+        k = k < 0 ? 0 : (k > 6 ? 6 : k);
+        double d = tt - st[k];
+        double a = pa[k], v = pv[k], p = pp[k], j = pj[k];
+        double ss = p + d * (v + d * (a / 2 + d * j / 6));
+        s[r] = np_clip(ss, 0.0, row[40]);
+        sd[r] = v + d * (a + d * j / 2);
+        sdd[r] = a + d * j;
+    }
+    return 0;
+}
+
+/* _ScaledProfiles' terms of m values: the rigid forces' step moving - rest, and |N|^2's
+   coefficients in lam^2 through the three evaluations (a = y0, b = (y1 - y0) - c,
+   c = 2 (y1 - 2 yh + y0), each y the normal squared): numpy's operations in numpy's order. */
+void travel_coefficients(long m, const double *rest_f, const double *moving_f, const double *rest_n,
+                         const double *half_n, const double *moving_n, double *step, double *a, double *b,
+                         double *c)
+{
+    for (long k = 0; k < m; k++) {
+        step[k] = moving_f[k] - rest_f[k];
+        double y0 = rest_n[k] * rest_n[k], yh = half_n[k] * half_n[k], y1 = moving_n[k] * moving_n[k];
+        double curvature = 2 * ((y1 - 2 * yh) + y0);
+        a[k] = y0;
+        b[k] = (y1 - y0) - curvature;
+        c[k] = curvature;
+    }
 }

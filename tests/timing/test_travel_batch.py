@@ -565,3 +565,140 @@ def test_compiled_group_checks_are_numpys(machine, lines):
         got = _ScaledProfiles(machine, t, edges, moving, moving, moving)
     for name in ("jerk1", "qd_peak", "qdd_peak"):
         assert np.array_equal(getattr(got, name), getattr(ref, name), equal_nan=True)
+
+
+def test_compiled_law_state_is_numpys(machine, lines):
+    """travel_kernel.c's StackedLaws.state (what the Klipper encoder samples every travel's law
+    with) is numpy's bit for bit: times before, at and after every phase start and the ends, NaN
+    and -0.0; an index out of range goes to numpy (which raises)."""
+    import speedopt.timing.travel as travel
+
+    lib = travel.travel_kernel()
+    if lib is None:
+        pytest.skip("no C compiler")
+    laws = [ruckig_law(p.length, *_triple(p, machine, default_limits(machine), None)) for p in lines]
+    stacked = StackedLaws.of(laws)
+    rng = np.random.default_rng(3)
+    g = rng.integers(0, len(laws), 6000)
+    t = rng.uniform(-0.1, 1.2, len(g)) * stacked.duration[g]
+    starts = stacked.t0[g, rng.integers(0, 8, len(g))]
+    t[::3] = starts[::3]
+    t[1::7] = np.nextafter(starts[1::7], np.inf)
+    t[2::11] = stacked.duration[g[2::11]]
+    t[::101], t[5::103] = np.nan, -0.0
+    mine = stacked.state(g, t)
+    kernel = travel.travel_kernel
+    try:
+        travel.travel_kernel = lambda: None
+        theirs = stacked.state(g, t)
+        assert stacked._compiled_state(lib, np.array([0, len(laws)]), np.zeros(2)) is None
+        with pytest.raises(IndexError):
+            stacked.state(np.array([len(laws)]), np.zeros(1))
+    finally:
+        travel.travel_kernel = kernel
+    for a, b in zip(mine, theirs, strict=True):
+        assert a.tobytes() == b.tobytes()
+
+
+def test_batched_ruckig_laws_are_ruckig_law(machine, lines):
+    """_ruckig_laws (one loop for a batch) makes the laws ruckig_law makes, and a plan ruckig
+    fails at first goes through ruckig_law's nudges (the rest-to-rest length 2 a^3 / j^2)."""
+    from speedopt.timing.travel import _Places, _ruckig_laws
+
+    plans = [(i, p.length, *_triple(p, machine, default_limits(machine), None)) for i, p in enumerate(lines)]
+    plans.append((len(plans), 0.010, 1.0, 50.0, 5000.0))
+    for law, (_, length, v, a, j) in zip(_ruckig_laws(plans, _Places(lines)), plans, strict=True):
+        ref = ruckig_law(length, v, a, j)
+        assert repr((law.phases, law.duration, law.length, law._vectorised)) == repr(
+            (ref.phases, ref.duration, ref.length, ref._vectorised))
+
+
+def test_line_table_terms_are_kept_per_machine(machine, lines):
+    """A table's per-line pose terms are computed once and serve every order (the same poses as
+    a fresh table's); take of all its rows in order is the table itself."""
+    table = LineTable.of(lines[:-2])
+    n = len(table.length)
+    g, s = np.arange(n).repeat(3), np.tile([0.0, 1e-3, 2e-3], n)
+    first = table.poses(machine, g, s, orders=1)
+    assert table.take(range(n)) is table and table.take([0, 1]) is not table
+    fresh = LineTable.of(lines[:-2])
+    for mine, theirs in zip((*first, *table.poses(machine, g, s)), (*fresh.poses(machine, g, s, orders=1),
+                                                                   *fresh.poses(machine, g, s)), strict=True):
+        assert mine.tobytes() == theirs.tobytes()
+
+
+def test_compiled_profile_terms_are_numpys(machine, lines):
+    """travel_kernel.c's rigid-force steps and |N|^2 coefficients of a batch's profiles
+    (_ScaledProfiles) are numpy's bit for bit, also with NaN, inf and signed zeros among them."""
+    import speedopt.timing.travel as travel
+
+    if travel.travel_kernel() is None:
+        pytest.skip("no C compiler")
+    limits = travel_limits(machine, default_limits(machine))
+    laws = [ruckig_law(p.length, *_triple(p, machine, limits, None)) for p in lines]
+    t, edges, (*_, p, pd, pdd) = _law_states(machine, lines, laws, N_SAMPLES)
+    zero = np.zeros_like(pd)
+    outs = dynamics_for(machine).at_three_rates(p, [(pd, pdd), (zero, zero), (pd * math.sqrt(0.5), pdd * 0.5)])
+    for out, name, value in ((outs[0], "f_rigid", np.nan), (outs[1], "normal", np.inf), (outs[2], "normal", -0.0),
+                             (outs[1], "f_rigid", -0.0), (outs[0], "normal", -np.inf)):
+        out[name] = out[name].copy()
+        out[name][7, 2] = value
+    mine = _ScaledProfiles(machine, t, edges, *outs)
+    kernel = travel.travel_kernel
+    try:
+        travel.travel_kernel = lambda: None
+        with np.errstate(invalid="ignore"):
+            theirs = _ScaledProfiles(machine, t, edges, *outs)
+    finally:
+        travel.travel_kernel = kernel
+    for a, b in zip((mine.rigid_step, *mine.n2), (theirs.rigid_step, *theirs.n2), strict=True):
+        assert a.tobytes() == b.tobytes()
+
+
+@pytest.mark.parametrize("force,power", [(0.7, None), (None, 0.05), (0.5, 0.02), (1e-6, None)])
+def test_vector_prunes_are_the_scalar_prunes(machine, lines, force, power):
+    """travel_kernel.c's prune with the four drives in AVX2 lanes keeps the rows the scalar code
+    keeps, with the same finite flags, at scales 1 and below, also with NaN, inf and signed zeros
+    among the terms (and the bisections give the same scales either way)."""
+    import speedopt.timing.travel as travel
+
+    lib = travel.travel_kernel()
+    if lib is None:
+        pytest.skip("no C compiler")
+    if lib.travel_vectors(1) == 0:
+        lib.travel_vectors(-1)
+        pytest.skip("no AVX2 on this processor")
+    ml = machine.limits
+    limits = travel_limits(machine, default_limits(machine, force=force and force * ml.force,
+                                                   power=power and power * ml.power))
+    laws = [ruckig_law(p.length, *_triple(p, machine, limits, None)) for p in lines]
+    t, edges, (*_, p, pd, pdd) = _law_states(machine, lines, laws, N_SAMPLES)
+    zero = np.zeros_like(pd)
+    outs = dynamics_for(machine).at_three_rates(p, [(pd, pdd), (zero, zero), (pd * math.sqrt(0.5), pdd * 0.5)])
+    rng = np.random.default_rng(11)
+    for out, name in ((outs[0], "f_rigid"), (outs[1], "normal"), (outs[2], "normal"), (outs[1], "f_rigid")):
+        out[name] = out[name].copy()
+        picks = rng.integers(0, out[name].size, 12)
+        out[name].flat[picks] = rng.choice([np.nan, np.inf, -np.inf, -0.0, 1e300], 12)
+    prof = _ScaledProfiles(machine, t, edges, *outs)
+    a, b, c = prof.n2
+    samples = [np.ascontiguousarray(x, dtype=float) for x in (prof.rigid0, prof.rigid_step, a, b, c, prof.qd1)]
+    e = np.ascontiguousarray(edges, dtype=np.int64)
+    fr = machine.friction
+    got = []
+    try:
+        for want in (0, 1):
+            assert lib.travel_vectors(want) == want
+            rows, kept, finite = np.empty(int(e[-1]), dtype=np.int64), np.empty(len(e) - 1, dtype=np.int64), \
+                np.empty(len(e) - 1, dtype=np.uint8)
+            which = (1 if limits.force is not None else 0) | (2 if limits.power is not None else 0)
+            lib.travel_prune(len(e) - 1, *samples, e, float(fr.coulomb), float(fr.normal_coefficient),
+                             float(fr.viscous), travel.NORMAL_EPS**2, limits.force or 0.0, limits.power or 0.0, which,
+                             rows, kept, finite)
+            kept_rows = [rows[e[i]:e[i] + kept[i]].tolist() for i in range(len(kept))]
+            with np.errstate(invalid="ignore"):
+                got.append((kept_rows, finite.tolist(), prof._compiled_scales(lib, limits)))
+    finally:
+        lib.travel_vectors(-1)
+    assert got[0][:2] == got[1][:2] and sum(len(r) for r in got[0][0]) > 0
+    assert got[0][2][0].tobytes() == got[1][2][0].tobytes() and got[0][2][1] == got[1][2][1]
