@@ -118,9 +118,12 @@ class RetimeReport:
         return out
 
     def add_check(self, check: LimitCheck) -> None:
-        """Raise the peaks to those of a re-checked trajectory."""
-        self.peak_force_N = np.maximum(self.peak_force_N, check.peaks["force"]).tolist()
-        self.peak_power_W = np.maximum(self.peak_power_W, check.peaks["power"]).tolist()
+        """Raise the peaks to those of a re-checked trajectory (np.maximum's rule, NaN included, on
+        four numbers: in Python, as every window and travel calls this)."""
+        self.peak_force_N = [a if a > b or a != a else b
+                             for a, b in zip(self.peak_force_N, check.peaks["force"].tolist(), strict=True)]
+        self.peak_power_W = [a if a > b or a != a else b
+                             for a, b in zip(self.peak_power_W, check.peaks["power"].tolist(), strict=True)]
 
     def add_time(self, feature: str, seconds: float) -> None:
         self.by_feature[feature] = self.by_feature.get(feature, 0.0) + seconds

@@ -133,6 +133,22 @@ def test_report_merge_adds_and_takes_maxima():
     assert a.by_feature == {"perimeter": 1.0, "travel": 2.5}
 
 
+def test_report_add_check_takes_numpys_maxima():
+    """A trajectory's peaks raise the report's as np.maximum does: NaN kept, signed zeros."""
+    from types import SimpleNamespace
+
+    values = [0.0, -0.0, 1.0, 2.5, float("nan"), float("inf"), -1.0]
+    for a in values:
+        for b in values:
+            report = RetimeReport(file="f", machine="m", peak_force_N=[a, b, a, 1.0], peak_power_W=[b, a, 0.0, -0.0])
+            before_f, before_p = list(report.peak_force_N), list(report.peak_power_W)
+            check = SimpleNamespace(peaks={"force": np.array([b, a, -0.0, 1.0]), "power": np.array([a, b, b, a])})
+            report.add_check(check)
+            for got, old, new in ((report.peak_force_N, before_f, "force"), (report.peak_power_W, before_p, "power")):
+                ref = np.maximum(old, check.peaks[new])
+                assert np.array_equal(got, ref, equal_nan=True) and (np.signbit(got) == np.signbit(ref)).all()
+
+
 @pytest.mark.slow
 def test_long_chain_streamed_here_between_segments():
     """A stretch with no rest point within max_segment_items items (the vase's spiral) is streamed
