@@ -575,34 +575,6 @@ long cut_pieces(long n, long moves, const long *first_line, const double *p0, co
                 const double *offset, double min_cut, double end_piece, double corner_margin, double corner2,
                 double feed_step, long end_kind, long mono_kind, double *length, double *frac_end, double *xyz,
                 double *a_deg, double *frac, double *feed, double *accel, double *accel_two, long *kind,
-                double *psign, double *tip, long *whole, long *move_start);
-
-/* cut_pieces with its two-row inputs and its outputs in blocks (fewer arguments to convert): tan
-   and level hold tan(d0 / 2), tan(d1 / 2) and level0, level1 (2 x n each); fout the length and
-   frac_end work (n each), then xyz (3 size), a_deg, frac, feed, accel, accel_two, sign (size each)
-   and tip (4 size), size = 3 n; iout kind and whole (size each), then move_start (moves + 1). */
-long cut_pieces_packed(long n, long moves, const long *first_line, const double *p0, const double *p1,
-                       const double *d0, const double *d1, const double *v0, const double *v1, const double *peak,
-                       const double *cap, const double *one_way, const double *sign, const double *tan,
-                       const double *level, const double *s0, const double *s1, const double *offset,
-                       double min_cut, double end_piece, double corner_margin, double corner2, double feed_step,
-                       long end_kind, long mono_kind, double *fout, long *iout)
-{
-    long size = 3 * n;
-    double *length = fout, *frac_end = fout + n, *xyz = fout + 2 * n, *rest = xyz + 3 * size;
-    return cut_pieces(n, moves, first_line, p0, p1, d0, d1, v0, v1, peak, cap, one_way, sign, tan, tan + n, level,
-                      level + n, s0, s1, offset, min_cut, end_piece, corner_margin, corner2, feed_step, end_kind,
-                      mono_kind, length, frac_end, xyz, rest, rest + size, rest + 2 * size, rest + 3 * size,
-                      rest + 4 * size, iout, rest + 5 * size, rest + 6 * size, iout + size, iout + 2 * size);
-}
-
-long cut_pieces(long n, long moves, const long *first_line, const double *p0, const double *p1, const double *d0,
-                const double *d1, const double *v0, const double *v1, const double *peak, const double *cap,
-                const double *one_way, const double *sign, const double *tan0, const double *tan1,
-                const double *level0, const double *level1, const double *s0, const double *s1,
-                const double *offset, double min_cut, double end_piece, double corner_margin, double corner2,
-                double feed_step, long end_kind, long mono_kind, double *length, double *frac_end, double *xyz,
-                double *a_deg, double *frac, double *feed, double *accel, double *accel_two, long *kind,
                 double *psign, double *tip, long *whole, long *move_start)
 {
     const double r2d = 180.0 / M_PI, d2r = M_PI / 180.0;
@@ -690,6 +662,25 @@ long cut_pieces(long n, long moves, const long *first_line, const double *p0, co
         move_start[move++] = p;
     move_start[moves] = p;
     return p;
+}
+
+/* cut_pieces with its two-row inputs and its outputs in blocks (fewer arguments to convert): tan
+   and level hold tan(d0 / 2), tan(d1 / 2) and level0, level1 (2 x n each); fout the length and
+   frac_end work (n each), then xyz (3 size), a_deg, frac, feed, accel, accel_two, sign (size each)
+   and tip (4 size), size = 3 n; iout kind and whole (size each), then move_start (moves + 1). */
+long cut_pieces_packed(long n, long moves, const long *first_line, const double *p0, const double *p1,
+                       const double *d0, const double *d1, const double *v0, const double *v1, const double *peak,
+                       const double *cap, const double *one_way, const double *sign, const double *tan,
+                       const double *level, const double *s0, const double *s1, const double *offset,
+                       double min_cut, double end_piece, double corner_margin, double corner2, double feed_step,
+                       long end_kind, long mono_kind, double *fout, long *iout)
+{
+    long size = 3 * n;
+    double *length = fout, *frac_end = fout + n, *xyz = fout + 2 * n, *rest = xyz + 3 * size;
+    return cut_pieces(n, moves, first_line, p0, p1, d0, d1, v0, v1, peak, cap, one_way, sign, tan, tan + n, level,
+                      level + n, s0, s1, offset, min_cut, end_piece, corner_margin, corner2, feed_step, end_kind,
+                      mono_kind, length, frac_end, xyz, rest, rest + size, rest + 2 * size, rest + 3 * size,
+                      rest + 4 * size, iout, rest + 5 * size, rest + 6 * size, iout + size, iout + 2 * size);
 }
 
 /* The rows of the check of speedopt.firmware.encode.ChainEncoder._violations: the lines whose

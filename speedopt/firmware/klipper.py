@@ -45,12 +45,11 @@ import re
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from ..fileio import decoded_line, whole_line_blocks
-from ..gcode.reader import _LINEAR_MOVE, MM, GcodeError, Item, Move, Passthrough, arc_sweep, parse_gcode, split_comment
+from ..gcode.reader import GcodeError, Item, Move, Passthrough, arc_sweep, parse_gcode, split_comment
 from ..gcode.reader import _State as _ReaderState
 from .kernel import load_kernel
 
@@ -249,25 +248,12 @@ def moves_from_items(items: Iterable[Item], settings: KlipperSettings | None = N
     A move before any F uses ``default_feed`` (mm/min).  Moves that change only A are dropped
     (Klipper has no A axis of its own: this machine's kinematics would carry it).
     """
-    rows = _MoveRows(settings, default_feed)
+    rows = MoveRows(settings, default_feed)
     rows.add_items(items)
     return rows.table()
 
 
-def moves_from_lines(lines: Iterable[str], settings: KlipperSettings | None = None, file: str | None = None,
-                     default_feed: float = 1500.0) -> MoveTable:
-    """``moves_from_items(parse_gcode(lines, file), settings, default_feed)``, the same table (and
-    the same errors), read faster where the lines are speedopt's own output (see
-    :meth:`_MoveRows.add_lines`)."""
-    rows = _MoveRows(settings, default_feed)
-    rows.add_lines(lines, file)
-    return rows.table()
-
-
-_NOT_M204 = object()  # (_MoveRows.add_lines: a code that is not a bare M204 line)
-
-
-class _MoveRows:
+class MoveRows:
     """The rows of :func:`moves_from_items` as they are gathered: the toolhead's state and where it is."""
 
     def __init__(self, settings: KlipperSettings | None, default_feed: float):
@@ -353,105 +339,6 @@ class _MoveRows:
         self.e, self.px, self.py, self.pz, self.known, self.last_end = e, px, py, pz, known, last_end
         self.stop, self.now = stop, now
 
-    def add_lines(self, lines: Iterable[str], file: str | None) -> None:
-        """Add the rows of G-code lines, as :meth:`add_items` of their parse would.
-
-        The lines of speedopt's own output are mostly of three kinds, read here directly: ``G0``/``G1``
-        lines of the reader's commonest form (``_LINEAR_MOVE``: X Y Z E F) in absolute mm, bare
-        ``M204`` lines (once the reader has named a line's code M204, the same code is M204 again)
-        and comments (:meth:`add_file`'s compiled scan reads ``G92 E<number>`` too).  Any other
-        line (and a move line in inches or G91, or one the reader would reject) goes to the reader
-        itself (:func:`parse_gcode` on the same reader state) and its items to :meth:`add_items`.
-        The steps below are the reader's and :meth:`add_items`' for those lines, less what the
-        planner does not read (kind, feature, layer, the line's text).
-        """
-        state = _ReaderState()
-        st, legacy, flat, default_feed = self.st, self.legacy, self.flat, self.default_feed
-        extend = flat.extend
-        block_size = ROW_BLOCK * ROW_WIDTH
-        linear_move, radians = _LINEAR_MOVE.fullmatch, math.radians
-        m204: dict[str, Any] = {}  # code -> the acceleration its M204 line sets (None: none), or _NOT_M204
-        m204_of = m204.get
-        e, px, py, pz, known, last_end = self.e, self.px, self.py, self.pz, self.known, self.last_end
-        stop, now, by_accel = self.stop, self.now, self.by_accel
-        for number, raw in enumerate(lines, 1):
-            text = raw.rstrip("\r\n")
-            if "\x00" not in text and number > 1:  # (line 1 may start with a byte-order mark: the reader's)
-                i = text.find(";")
-                code = text if i < 0 else text[:i]
-                if not code:
-                    continue  # a comment (a Passthrough without a command)
-                accel = m204_of(code, _NOT_M204)
-                if accel is not _NOT_M204:
-                    if accel is not None:
-                        st.max_accel = accel
-                    now = by_accel.get(st.max_accel)
-                    continue
-                linear = linear_move(code)
-                if linear is not None and not state.inches and not state.relative:
-                    g, x, y, z, ew, f = linear.groups()
-                    f = None if f is None else float(f)
-                if linear is not None and not state.inches and not state.relative and (f is None or f >= 0):
-                    # The reader's step (parse_gcode's _LINEAR_MOVE branch, in mm and absolute XYZ;
-                    # a negative F goes to the reader, which says what is wrong)
-                    if f is not None and f > 0:
-                        state.feed = f
-                    x0, y0, z0 = pos = state.pos
-                    x1 = x0 if x is None else 0.0 + float(x)
-                    y1 = y0 if y is None else 0.0 + float(y)
-                    z1 = z0 if z is None else 0.0 + float(z)
-                    e_delta = 0.0
-                    if ew is not None:
-                        e_value = float(ew)
-                        if state.e_mode == "rel":
-                            e_delta = e_value
-                            state.e = state.e + e_value
-                        else:
-                            e_delta = e_value - state.e
-                            state.e = e_value
-                    o = state.origin
-                    start = state.pos_m
-                    if start is None:
-                        start = ((x0 + o[0]) * MM, (y0 + o[1]) * MM, (z0 + o[2]) * MM)
-                    end = ((x1 + o[0]) * MM, (y1 + o[1]) * MM, (z1 + o[2]) * MM)
-                    theta = radians(state.a + state.a_origin)
-                    pos[0], pos[1], pos[2] = x1, y1, z1  # (the reader makes a new list; nothing else holds it)
-                    state.pos_m = end
-                    # add_items' step for a straight move
-                    if start is not last_end or not known:
-                        sx, sy, sz = start[0] * 1e3, start[1] * 1e3, start[2] * 1e3
-                        if not known or abs(px - sx) > 1e-9 or abs(py - sy) > 1e-9 or abs(pz - sz) > 1e-9:
-                            px, py, pz = sx, sy, sz
-                            known = True
-                    last_end = end
-                    if now is None:
-                        now = by_accel[st.max_accel] = (st.max_velocity, st.max_accel, st.junction_deviation(),
-                                                        st.smoothing_accel(legacy))
-                    feed = state.feed
-                    speed = (feed if feed is not None else default_feed) / 60.0
-                    ex, ey, ez = end[0] * 1e3, end[1] * 1e3, end[2] * 1e3
-                    e1 = e + e_delta
-                    if ex == px and ey == py and ez == pz and e1 == e:
-                        continue
-                    extend((px, py, pz, e, ex, ey, ez, e1, theta, theta, speed))
-                    extend(now)
-                    extend((stop, number))
-                    px, py, pz, e, stop = ex, ey, ez, e1, False
-                    if len(flat) >= block_size:
-                        self._close_block()
-                    continue
-            # Any other line: the reader's own step, then add_items'
-            items = list(parse_gcode((text,), file, state=state, first_line=number))
-            if len(items) == 1 and isinstance(items[0], Passthrough) and items[0].command == "M204" and number > 1:
-                m204[split_comment(text)[0]] = _m204_accel(text)
-            self.e, self.px, self.py, self.pz, self.known, self.last_end = e, px, py, pz, known, last_end
-            self.stop, self.now = stop, now
-            self.add_items(items)
-            e, px, py, pz, known, last_end = self.e, self.px, self.py, self.pz, self.known, self.last_end
-            stop, now = self.stop, self.now
-        self.e, self.px, self.py, self.pz, self.known, self.last_end = e, px, py, pz, known, last_end
-        self.stop, self.now = stop, now
-
     def _reader_line(self, state: _ReaderState, text: str, number: int, file: str | None) -> None:
         """Add the rows of one line that the reader itself reads (on ``state``)."""
         items = list(parse_gcode((text,), file, state=state, first_line=number))
@@ -460,9 +347,10 @@ class _MoveRows:
             self._close_block()
 
     def add_file(self, path: str | Path, file: str | None, scan: Callable) -> None:
-        """:meth:`add_lines` of the file ``path``'s lines (``iter_lines``: strict UTF-8), read by
-        the compiled ``scan`` (``scan_moves`` of ``speedopt/firmware/replay_kernel.c``) where they
-        are of its kinds, and by the reader (:meth:`_reader_line`) where not."""
+        """The rows of the file ``path``'s lines (``iter_lines``: strict UTF-8), the table of
+        :meth:`add_items` of the reader's items bit for bit: read by the compiled ``scan``
+        (``scan_moves`` of ``speedopt/firmware/replay_kernel.c``) where they are of its kinds, and
+        by the reader (:meth:`_reader_line`) where not."""
         state = _ReaderState()
         st = self.st
         values, flags = np.zeros(19), np.zeros(9, dtype=np.int64)

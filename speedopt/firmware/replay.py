@@ -38,7 +38,7 @@ from ..gcode.reader import Item, parse_gcode
 from ..kinematics import pose_from_tip
 from ..machine import Limits, Machine, reference_machine
 from ..numeric import NUMPY_SUM, CKernel, array_pointer
-from .klipper import KlipperSettings, MoveTable, Plan, _MoveRows, moves_from_items, moves_from_lines, plan
+from .klipper import KlipperSettings, MoveRows, MoveTable, Plan, moves_from_items, plan
 
 MAX_STEP = 2e-3  # s: longest sub-step of a phase between force samples
 MAX_SAMPLES_PER_PHASE = 64
@@ -199,12 +199,13 @@ def _state_chunks(p: Plan, max_step: float, chunk: int, offset: tuple[float, flo
 def moves_from_file(path: str | Path, settings: KlipperSettings | None = None, file: str | None = None) -> MoveTable:
     """``moves_from_items(read_gcode(path), settings)``: the same table (and the same errors), its
     lines of speedopt's own kinds read by the compiled scan (``scan_moves``, see
-    :meth:`speedopt.firmware.klipper._MoveRows.add_lines`), the others by the reader."""
+    :meth:`speedopt.firmware.klipper.MoveRows.add_file`), the others by the reader (all of them
+    where the kernel is off or no compiler is found)."""
     file = str(path) if file is None else file
     lib = replay_kernel()
     if lib is None:
-        return moves_from_lines(iter_lines(path), settings, file)
-    rows = _MoveRows(settings, 1500.0)
+        return moves_from_items(parse_gcode(iter_lines(path), file), settings)
+    rows = MoveRows(settings, 1500.0)
     rows.add_file(path, file, lib.scan_moves)
     return rows.table()
 

@@ -1,4 +1,4 @@
-"""The planner's table read from lines and files (moves_from_lines, moves_from_file: the realised
+"""The planner's table read from a file by the compiled scan (moves_from_file: the realised
 replay's reading of the written file) is moves_from_items of the reader's items, bit for bit, with
 the same errors: on random snippets of every kind of line (the fast kinds, near misses of them,
 modes, G92, arcs, bad input) and on a written file."""
@@ -59,12 +59,11 @@ def _line(rng: random.Random) -> str:
 
 
 def _tables(lines: list[str], settings: KlipperSettings, tmp_path, name: str) -> list:
-    """[items, lines, file] tables of the lines (or the error's text)."""
+    """[items, file] tables of the lines (or the error's text): the reader's and the scan's."""
     out = []
     path = tmp_path / name
     path.write_bytes("\n".join(lines).encode("utf-8") + (b"\n" if len(lines) % 2 else b""))
     runs = (lambda: moves_from_items(parse_gcode(iter_lines(path), str(path)), settings),
-            lambda: klipper.moves_from_lines(iter_lines(path), settings, str(path)),
             lambda: replay.moves_from_file(path, settings))
     for run in runs:
         try:
