@@ -792,6 +792,17 @@ class BatchEvaluator:
         _record_library(self.fn, self._key, "pairs", library)
         return library
 
+    def pairs_entry(self) -> int | None:
+        """The address of the compiled pairs code (:func:`pairs_source`: ``int f(n, in, in_width,
+        out, out_width)``) this evaluator calls for all states at once, once it is compiled; None
+        before that or where it evaluates another way.  For a kernel that evaluates the Function
+        on its own arrays: the same code, so the same values (the caller adds its states to
+        ``states``)."""
+        direct = self._direct
+        if self.mode != "done" or direct.__class__ is not _PairsCall:
+            return None
+        return ctypes.cast(direct._entry, ctypes.c_void_p).value
+
     def _chunks(self, n: int) -> list[tuple[int, int, int]]:
         """(start, count, mapped size) covering n states: powers of two, the last one padded."""
         out, start = [], 0

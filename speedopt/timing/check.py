@@ -45,6 +45,7 @@ from ..errors import InfeasibleError
 from ..kinematics import pose_from_tip
 from ..machine import Limits
 from ..numeric import CKernel, array_pointer
+from ..paths.subpath import END_SIDE, SubPath
 from .grid import CHECK_OFFSET, PathGrid, join_points, refine_by_turning
 from .laws import GridLaw
 from .trajectory import Samples, Trajectory
@@ -81,6 +82,12 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.window_verdicts.argtypes = [i64, i64, i64, lp, dp, dp, dp, dp, dp, dp, dp, dp, i64, dp, dp]
     lib.check_lanes.restype = ctypes.c_int64
     lib.check_lanes.argtypes = [i64]
+    void = ctypes.c_void_p
+    lib.acos_probe.restype = None
+    lib.acos_probe.argtypes = [i64, void, void]
+    lib.window_check.restype = ctypes.c_int64
+    lib.window_check.argtypes = [i64, i64, void, f64, f64, f64, f64, void, void, void, void, i64, i64, void, void,
+                                 void, void, f64, i64, void, void, void, void, void, void, i64, void, void, void]
     # A window re-check's calls again, every array passed as its address (c_void_p): a numpy array
     # argument costs about 2 us of conversion, and a window's five calls take some 70 of them;
     # _check_grid_window passes addresses into its own workspaces and of arrays it has checked.
@@ -453,7 +460,9 @@ def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = CHECK_SA
     if on_grid and not check_jerk:
         lib = KERNEL.load()
         if lib is not None:
-            done = _check_grid_window(lib, traj, limits, n_samples, tolerance, grid)
+            done = _check_window_at_once(lib, traj, limits, n_samples, tolerance, grid)
+            if done is None:
+                done = _check_grid_window(lib, traj, limits, n_samples, tolerance, grid)
             if done is not None:
                 return done
     breakpoints = traj.path.breakpoints()
@@ -478,6 +487,132 @@ def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = CHECK_SA
     if on_grid:
         between = interval_peaks(traj, samples, at, law.check_fractions(n_samples), breakpoints)
     return check_samples(traj, samples, limits, tolerance, jerk_samples, between)
+
+
+def _acos_probe_values() -> np.ndarray:
+    """Cosines on which libm's acos must equal numpy's arccos: dense over [-1, 1], near +-1
+    (the small turns of most samples), near 0, and the ends themselves."""
+    near = np.geomspace(1e-17, 1.0, 3000)
+    return np.concatenate([np.linspace(-1.0, 1.0, 20001), 1.0 - near, near - 1.0, near, -near,
+                           np.cos(np.linspace(0.0, np.pi, 4001)), [0.0, -0.0, 1.0, -1.0, np.nextafter(1.0, 0.0),
+                                                                     np.nextafter(-1.0, 0.0)]])
+
+
+_acos_checked: list = []  # [whether the kernel's acos is numpy's arccos] once compared
+
+
+def _acos_exact(lib: ctypes.CDLL) -> bool:
+    """Whether the kernel's acos gives numpy's arccos to the bit on :func:`_acos_probe_values`
+    (numpy may use SIMD code of its own on some processors: then the window's turns stay with
+    numpy); compared once per process (about 1 ms)."""
+    if not _acos_checked:
+        x = _acos_probe_values()
+        out = np.empty_like(x)
+        lib.acos_probe(len(x), data_address(x), data_address(out))
+        _acos_checked.append(bool((out.view(np.int64) == np.arccos(x).view(np.int64)).all()))
+    return _acos_checked[0]
+
+
+# per drive evaluator: (address of its pairs code, its output widths and the indices of f, qd, qdd)
+_DRIVE_CODE: dict = {}
+# per path kernel library: the addresses of its path_evaluate and pose_from_tip
+_PATH_CODE: dict = {}
+_AT_ONCE_TYPES: dict = {}  # per path type: whether it evaluates as a plain SubPath view
+
+
+def _drive_code(evaluator) -> tuple[int, int, np.ndarray] | None:
+    """(entry, outputs, io) of the drive states' pairs code for :func:`_check_window_at_once`, or
+    None where it is not (yet) the evaluator's way or its outputs are not dense 4-vectors."""
+    known = _DRIVE_CODE.get(evaluator)
+    if known is not None:
+        return known
+    entry = evaluator.pairs_entry()
+    if entry is None:
+        return None
+    layout = evaluator.layout
+    names = list(layout.names_out)
+    if list(layout.nnz_in) != [4, 4, 4] or any(p is not None for p in layout.places_out) \
+            or any(shape != (4, 1) for shape in layout.shapes_out) or not {"f", "qd", "qdd"} <= set(names) \
+            or len(names) > 16:
+        return None
+    io = np.array([*layout.nnz_out, *(names.index(k) for k in ("f", "qd", "qdd"))], dtype=np.int64)
+    known = _DRIVE_CODE[evaluator] = (entry, len(names), io)
+    return known
+
+
+def _check_window_at_once(lib: ctypes.CDLL, traj: Trajectory, limits: Limits, n_samples: int, tolerance: float,
+                          grid: PathGrid | None) -> LimitCheck | None:
+    """:func:`_check_grid_window` in one kernel call (``window_check``) that also evaluates the
+    path, the poses and the drive states, through the same compiled code the separate calls use
+    (the path kernel on the view's parent, the drive Function's pairs code) and libm's acos
+    where it is numpy's arccos: the same LimitCheck.  None where that is not possible (a path
+    without a kernel table, the dynamics not compiled yet) or a limit is exceeded (the separate
+    calls then find the violations' values and places)."""
+    path = traj.path
+    plain = _AT_ONCE_TYPES.get(path.__class__)
+    if plain is None:
+        plain = _AT_ONCE_TYPES[path.__class__] = isinstance(path, SubPath) \
+            and path.__class__.evaluate_orders is SubPath.evaluate_orders
+    if not plain:
+        return None
+    kernel = path.parent._kernel()
+    if kernel is None:
+        return None
+    plib, table = kernel
+    code = _PATH_CODE.get(plib)
+    if code is None:
+        code = _PATH_CODE[plib] = tuple(ctypes.cast(fn, ctypes.c_void_p).value
+                                        for fn in (plib.path_evaluate, plib.pose_from_tip))
+    machine = traj.machine
+    drives = _drive_code(dynamics_for(machine).evaluator("drive_states"))
+    if drives is None or not _acos_exact(lib):
+        return None
+    entry, nout, io = drives
+    bounds = [limits.force, limits.power, limits.velocity, limits.acceleration, None]
+    if 0.0 in bounds:
+        return None
+    parent_bp = getattr(path, "_parent_bp", None)
+    if parent_bp is not None and path._points is None:  # (windows._KeptPath: cut from the parent's in C)
+        cut, bp = 1, _f64(parent_bp)
+    else:
+        cut, bp = 0, _f64(path.breakpoints())
+    law = traj.law
+    m = len(law.dt)
+    per = max(1, int(np.ceil(n_samples / m)))  # (law.check_fractions(n_samples))
+    has_grid = grid is not None and grid.tip is not None
+    address = data_address
+    if has_grid:
+        g = [_f64(grid.s), *(_f64(x[:m]) for x in (grid.tip, grid.p, grid.dp, grid.ddp))]
+        gn, g_addr = len(g[0]), [address(x) for x in g]
+    else:
+        gn, g_addr = -1, [address(_NO_ROWS)] * 5
+    law_arrays = [_f64(x) for x in (law.s, law.sd, law.t, law.sdd)]
+    fr = machine.friction
+    rest = NEAR_REST * fr.sign_velocity_scale if fr.coulomb or fr.normal_coefficient else 0.0
+    x = [0.0, (per // 2) / per, (per - 1) / per] if per >= 3 else [0.0, 0.0, 0.0]
+    work = np.array([CHECK_OFFSET, float(CHECK_TURN), *x, float(rest), float(fr.viscous),
+                     *(np.nan if v is None else float(v) for v in bounds), 1 + tolerance, *EXTRA_ROOM,
+                     *[0.0] * 54])
+    nozzle = np.array(machine.nozzle, dtype=float)
+    length = path.length
+    a_work = address(work)
+    status = lib.window_check(cut, len(bp), address(bp), path.s0, path.s1, length,
+                              path.s1 - min(END_SIDE, 0.5 * length), ctypes.addressof(table), *code,
+                              address(nozzle), m, per, *(address(a) for a in law_arrays), float(law.duration), gn,
+                              *g_addr, entry, nout, address(io), a_work, a_work + 8 * 15)
+    if status != 0:
+        return None
+    res = work[15:]
+    values = res.tolist()
+    n = int(values[52])
+    evaluator = dynamics_for(machine).evaluator("drive_states")
+    evaluator.states += n
+    names = (*LIMITS, "jerk") if n > 1 else LIMITS
+    has_model = per >= 3
+    peaks = res[:20].copy().reshape(5, 4)
+    util = {name: values[25 + i] for i, name in enumerate(names) if bounds[i] is not None}
+    added = {name: values[20 + i] for i, name in enumerate(LIMITS) if has_model and bounds[i] is not None}
+    return LimitCheck({name: peaks[i] for i, name in enumerate(names)}, util, [], values[50], values[51], added)
 
 
 _NO_ROWS = np.zeros((1, 4))  # (the grid's tables where a window has none: never read)

@@ -664,3 +664,170 @@ int64_t check_points(int64_t nb, const double *bp, double length, double offset,
     for (int64_t k = 0; k + 1 < np_; k++) mids[k] = 0.5 * (jp[k + 1] + jp[k]);
     return merge_unique(jp, np_, mids, np_ - 1, out);
 }
+
+/* ---- a window re-check in one call (check.py: _check_window_at_once) ----
+ * The five calls above and, between them, what check.py asks of other compiled code: the path's
+ * tip and its derivatives (path_kernel.c's path_evaluate on a SubPath view), the poses
+ * (path_kernel.c's pose_from_tip), the drive states (the CasADi Function's pairs code,
+ * speedopt.numeric.pairs_source) and numpy's arccos of the turns' dot products (libm's acos,
+ * used only after check.py found it equal to numpy's on this machine: acos_probe).  Those are
+ * passed by address, so each value is the one the separate calls give. */
+
+typedef int (*path_evaluate_fn)(const void *t, int64_t n, const double *s, int64_t sub, double sub_s0,
+                                double sub_len, double inside, int64_t derivatives, double *o0, double *o1, double *o2);
+typedef void (*pose_from_tip_fn)(int64_t n, const double *nozzle, int64_t norders, const double *t0, const double *t1,
+                                 const double *t2, double *p0, double *p1, double *p2);
+typedef int (*pairs_fn)(int64_t n, const double *const *in, const int64_t *in_width, double *const *out,
+                        const int64_t *out_width);
+
+/* acos as window_check takes it, for check.py's once-per-process comparison with numpy's arccos */
+void acos_probe(int64_t n, const double *x, double *out) {
+    for (int64_t k = 0; k < n; k++) out[k] = acos(x[k]);
+}
+
+/* one workspace per thread, kept between calls (a window's arrays are some 100 kB: no fresh
+ * pages each time) */
+static __thread double *window_ws = NULL;
+static __thread size_t window_ws_size = 0;
+static double *window_workspace(size_t n) {
+    if (n > window_ws_size) {  /* (realloc: what the first values hold stays) */
+        double *grown = realloc(window_ws, n * sizeof(double));
+        if (!grown) return NULL;
+        window_ws = grown;
+        window_ws_size = n;
+    }
+    return window_ws;
+}
+
+/* np.searchsorted on a sorted array without NaN */
+static int64_t search_sorted(const double *a, int64_t n, double v, int right) {
+    int64_t lo = 0, hi = n;
+    while (lo < hi) {
+        int64_t mid = lo + (hi - lo) / 2;
+        if (right ? !(v < a[mid]) : a[mid] < v) lo = mid + 1; else hi = mid;
+    }
+    return lo;
+}
+
+/* _check_grid_window of a grid law on a SubPath view [s0, s0 + length] of a path with a kernel
+ * table (path_kernel.c's path_table), in one call.
+ * Breakpoints: cut = 1: the view's from its parent's (bp, nbp sorted, no NaN; windows.py's
+ * _KeptPath.breakpoints: [0, those strictly inside (s0, s1) less s0, length], unique); cut = 0:
+ * bp are the view's own.  inside: where the view's end derivatives are taken (SubPath).
+ * The law: law_s, law_sd, law_t (m + 1), law_sdd (m), duration, per samples per interval.  The
+ * solve's grid: grid_s (gn; -1: none) and its tip, pose and pose derivatives (rows from 0).
+ * io: the drive Function's output widths (nout of them: io[0..nout)), then the output indices
+ * of f, qd, qdd.  params (15): CHECK_OFFSET, CHECK_TURN, then window_verdicts' 11 params, then
+ * the extra room's factor and constant (window_samples' cap) as doubles.
+ * out (54): window_verdicts' 52, then the number of samples and of samples evaluated on the path.
+ * Returns 0 (no limit exceeded), 1 (one is: the caller takes the separate steps for the
+ * violations' places) or -1 where numpy's way (or the separate calls) must be taken. */
+int64_t window_check(int64_t cut, int64_t nbp, const double *bp, double s0, double s1, double length,
+                     double inside, const void *table, const void *path_eval_p, const void *pose_p,
+                     const double *nozzle, int64_t m, int64_t per, const double *law_s, const double *law_sd,
+                     const double *law_t, const double *law_sdd, double duration, int64_t gn,
+                     const double *grid_s, const double *g_tip, const double *g_p, const double *g_dp,
+                     const double *g_ddp, const void *pairs_p, int64_t nout, const int64_t *io,
+                     const double *params, double *out) {
+    path_evaluate_fn path_eval = (path_evaluate_fn)path_eval_p;
+    pose_from_tip_fn poses = (pose_from_tip_fn)pose_p;
+    pairs_fn drives = (pairs_fn)pairs_p;
+    const int64_t derivatives = length > 0;
+    /* the view's breakpoints */
+    int64_t lo = 0, hi = 0, nb_room = cut ? 2 : nbp;
+    if (cut) {
+        lo = search_sorted(bp, nbp, s0, 1);
+        hi = search_sorted(bp, nbp, s1, 0);
+        if (hi > lo) nb_room += hi - lo;
+    }
+    double *b = window_workspace((size_t)(9 * nb_room + 8));
+    if (!b) return -1;
+    int64_t nb = 0;
+    if (cut) {
+        b[nb++] = 0.0;
+        for (int64_t i = lo; i < hi; i++) {
+            double v = bp[i] - s0;
+            if (v != b[nb - 1]) b[nb++] = v;
+        }
+        if (length != b[nb - 1]) b[nb++] = length;
+        for (int64_t i = 1; i < nb; i++)
+            if (!(b[i] > b[i - 1])) return -1;  /* (not np.unique's order: cannot happen for a sorted parent) */
+    } else {
+        for (int64_t i = 0; i < nbp; i++) b[i] = bp[i];
+        nb = nbp;
+    }
+    /* join points and midpoints (4 nb), scratch (4 nb) */
+    double *at_s = b + nb_room;
+    int64_t na = check_points(nb, b, length, params[0], at_s, at_s + 4 * nb_room);
+    if (na < 0) return -1;
+    /* the directions and turns */
+    const double cap_a = params[13], cap_b = params[14];
+    int64_t cap = (int64_t)cap_a * na + (int64_t)cap_b;
+    const int64_t nc = m * per + 1;
+    for (int attempt = 0; attempt < 2; attempt++) {
+        const int64_t size = nc + na + cap;
+        /* floats: b (nb_room), at_s (8 nb_room), dirs, unit (4 na each), dots, flat, turn (na each),
+         * refined, at_t (na + cap each), check (nc), times, s, sd, sdd, s_others (size each), then
+         * e0, e1, e2, ep0, ep1, ep2, tip, p, pd, pdd (4 size each), the drives' outputs, the ints */
+        int64_t width = 0;
+        for (int64_t j = 0; j < nout; j++) width += io[j];
+        size_t floats = (size_t)(9 * nb_room + 8 + 11 * na + 3 + 2 * (na + cap) + nc + 5 * size + 40 * size
+                                 + width * size);
+        size_t ints = (size_t)(size + m + nc + 3);
+        double *w = window_workspace(floats + ints);
+        if (!w) return -1;
+        b = w;
+        at_s = b + nb_room;
+        double *dirs = at_s + 8 * nb_room, *unit = dirs + 4 * na, *dots = unit + 4 * na, *flat = dots + na + 1;
+        double *turn = flat + na + 1, *refined = turn + na + 1, *at_t = refined + na + cap, *check = at_t + na + cap;
+        double *times = check + nc, *s = times + size, *sd = s + size, *sdd = sd + size, *s_others = sdd + size;
+        double *e0 = s_others + size, *e1 = e0 + 4 * size, *e2 = e1 + 4 * size;
+        double *ep0 = e2 + 4 * size, *ep1 = ep0 + 4 * size, *ep2 = ep1 + 4 * size;
+        double *tip = ep2 + 4 * size, *p = tip + 4 * size, *pd = p + 4 * size, *pdd = pd + 4 * size;
+        double *dout = pdd + 4 * size;
+        int64_t *iw = (int64_t *)(dout + width * size);
+        int64_t *others = iw, *rows = others + size, *regular = rows + m, *known = regular + nc, *cnt = known + 1;
+        if (na > 1) {
+            if (path_eval(table, na, at_s, 1, s0, length, inside, derivatives, NULL, dirs, NULL) != 0) return -1;
+            turn_dots(na, dirs, unit, dots, flat);
+            for (int64_t k = 0; k + 1 < na; k++) turn[k] = acos(dots[k]);
+        } else {
+            turn[0] = acos(0.0);
+            flat[0] = 1.0;
+        }
+        int64_t n = window_samples(na, at_s, turn, flat, params[1], cap, refined, m, per, law_s, law_sd, law_t,
+                                   law_sdd, duration, check, at_t, times, regular, s, sd, sdd, gn, grid_s, rows,
+                                   known, others, s_others, cnt);
+        if (n == -2) {
+            cap = cnt[0];
+            continue;
+        }
+        if (n < 0) return -1;
+        int64_t no = cnt[1];
+        if (no) {
+            if (path_eval(table, no, s_others, 1, s0, length, inside, derivatives, e0, e1, e2) != 0) return -1;
+            poses(no, nozzle, 3, e0, e1, e2, ep0, ep1, ep2);
+        }
+        int64_t nr = known[0] ? m : 0;
+        window_states(n, nr, rows, e0, ep0, ep1, ep2, g_tip, g_p, g_dp, g_ddp, sd, sdd, tip, p, pd, pdd);
+        const double *in[3] = {p, pd, pdd};
+        const int64_t in_width[3] = {4, 4, 4};
+        double *outs[16];
+        if (nout > 16) return -1;
+        double *o = dout;
+        for (int64_t j = 0; j < nout; j++) {
+            outs[j] = o;
+            o += io[j] * n;
+        }
+        if (drives(n, in, in_width, outs, io) != 0) return -1;
+        const double *f = outs[io[nout]], *qd = outs[io[nout + 1]], *qdd = outs[io[nout + 2]];
+        if (window_verdicts(n, m, per, regular, times, f, qd, qdd, sd, law_s, law_sd, b, nb, params + 2, out) < 0)
+            return -1;
+        out[52] = (double)n;
+        out[53] = (double)no;
+        for (int i = 0; i < 4 * D; i++)  /* the limits with a bound (params[7..10] not NaN) */
+            if (out[30 + i] != 0.0 && params[2 + 5 + i / D] == params[2 + 5 + i / D]) return 1;
+        return 0;
+    }
+    return -1;
+}
