@@ -256,3 +256,47 @@ def test_check_points_are_join_points_and_midpoints():
         assert n == len(want) and out[:n].tobytes() == want.tobytes()
     for bad in (b[::-1].copy(), np.array([0.0, np.nan, length])):
         assert lib.check_points(len(bad), bad, length, CHECK_OFFSET, out, np.empty(4 * len(bad))) == -1
+
+
+def test_window_rechecks_in_one_call_are_the_separate_calls(monkeypatch, lanes):
+    """A window's re-check in one kernel call (window_check: the path, poses and drive states
+    evaluated through the same compiled code, by address) gives the LimitCheck of the five
+    separate calls and of the numpy steps, field by field, on every window of a print's first
+    layers; where a limit is exceeded it declines (the separate calls find the places)."""
+    from speedopt.retime import retime_gcode
+    from speedopt.timing import windows
+
+    lib = check.KERNEL.load()
+    original, seen = windows.check_trajectory, []
+
+    def both(traj, limits, n_samples, grid):
+        got = check._check_window_at_once(lib, traj, limits, n_samples, check.LIMIT_TOLERANCE, grid)
+        if traj.path.__dict__.get("_points") is not None:
+            traj.path._points = None  # (the separate calls cut the breakpoints again: the same values)
+        apart = check._check_grid_window(lib, traj, limits, n_samples, check.LIMIT_TOLERANCE, grid)
+        want = _reference(monkeypatch, original, traj, limits, n_samples=n_samples, grid=grid)
+        assert _same_check(apart, want)
+        if got is not None:
+            assert _same_check(got, want)
+            seen.append(got)
+        low = Limits(**{k: None if v is None else 0.9 * v * max(want.utilisation.get(k, 1.0), 1e-3)
+                        for k, v in limits.as_dict().items()})
+        assert check._check_window_at_once(lib, traj, low, n_samples, check.LIMIT_TOLERANCE, grid) is None
+        return want
+
+    monkeypatch.setattr(windows, "check_trajectory", both)
+    lines = (DATA / "box-20mm.gcode").read_text().splitlines()[:900]
+    retime_gcode(lines, file="box-20mm.gcode")
+    retime_gcode(lines, file="box-20mm.gcode")  # (the drive Function compiled by now: every window in one call)
+    assert len(seen) > 10
+
+
+def test_kernel_acos_is_numpys_arccos_where_it_is_used():
+    """The one-call re-check takes libm's acos only where it equals numpy's arccos on the probe
+    values (and the probe holds the small turns most samples have)."""
+    lib = check.KERNEL.load()
+    x = check._acos_probe_values()
+    assert (x >= -1.0).all() and (x <= 1.0).all() and (x > 1.0 - 1e-15).sum() > 10
+    out = np.empty_like(x)
+    lib.acos_probe(len(x), x.ctypes.data, out.ctypes.data)
+    assert check._acos_exact(lib) == (out.tobytes() == np.arccos(x).tobytes())
