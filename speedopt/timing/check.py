@@ -83,6 +83,11 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.check_lanes.restype = ctypes.c_int64
     lib.check_lanes.argtypes = [i64]
     void = ctypes.c_void_p
+    lib.grid_law.restype = ctypes.c_int64
+    lib.grid_law.argtypes = [i64, void, void, void, void, void]
+    lib.window_points.restype = ctypes.c_int64
+    lib.window_points.argtypes = [i64, void, f64, f64, f64, i64, void, i64, i64, void, f64, i64, void, void, void,
+                                  void]
     lib.acos_probe.restype = None
     lib.acos_probe.argtypes = [i64, void, void]
     lib.window_check.restype = ctypes.c_int64

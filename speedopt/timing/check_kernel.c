@@ -831,3 +831,110 @@ int64_t window_check(int64_t cut, int64_t nbp, const double *bp, double s0, doub
     }
     return -1;
 }
+
+/* ---- a grid law's tables (laws.py: GridLaw.__init__) ----
+ * From the grid s and the speeds sd (n >= 2 points; sd already np.maximum(sd, 0.0), which numpy
+ * does: its rule for signed zeros is its own): dt = 2 ds / (sd_k + sd_k+1), t = [0, cumsum(dt)]
+ * (numpy's running sum), sdd = (sd_k+1^2 - sd_k^2) / (2 ds), ds = np.diff(s).  Returns 0, or
+ * 1 + k for the first interval k whose speeds sum to <= 0 (GridLaw's error; nothing written). */
+int64_t grid_law(int64_t n, const double *s, const double *sd, double *dt, double *t, double *sdd) {
+    for (int64_t k = 0; k + 1 < n; k++)
+        if (sd[k] + sd[k + 1] <= 0) return 1 + k;
+    t[0] = 0.0;
+    for (int64_t k = 0; k + 1 < n; k++) {
+        double ds = s[k + 1] - s[k], twice = 2 * ds;
+        dt[k] = twice / (sd[k] + sd[k + 1]);
+        t[k + 1] = k ? t[k] + dt[k] : dt[k];
+        sdd[k] = (sd[k + 1] * sd[k + 1] - sd[k] * sd[k]) / twice;
+    }
+    return 0;
+}
+
+/* ---- a window's solved stretch (windows.py: WindowedTiming._hints, _FastSubPath) ----
+ * The stretch [s0, s1] of a path (s1 as asked; length: the SubPath's, its end clipped to the
+ * path's): its joins and grid points (local s).  bp (nbp, sorted, no NaN): the path's
+ * breakpoints; those in (s0, s1) less s0 come between 0 and length as the joins.  Hints: per
+ * move touching the stretch (iv: niv move intervals (start, end) rows, both columns sorted) its
+ * per points iv0 + (iv1 - iv0) (j / (per + 1)), and the cap ends ce (nce) inside (s0, s1), less
+ * s0, those in (0, s1 - s0) and (0, length) kept, sorted (numpy's order) and unique, dropped
+ * within min_gap of a join, then within min_gap of the previous one left (not the first);
+ * points = np.unique of joins and hints.  joins, points: room for nbp + 2 and nbp + 2 + room;
+ * scratch: room values.  cut (2): the numbers of joins and of points.  Returns 0, -2 where the
+ * hints need more room than `room` (their number in cut[0]), or -1 where numpy's way is taken
+ * (the joins out of order). */
+static void move_range(int64_t niv, const double *iv, double s0, double s1, int64_t per, int64_t *lo, int64_t *hi) {
+    *lo = *hi = 0;
+    if (per <= 0 || niv <= 0) return;
+    int64_t a = 0, b = niv;  /* iv[:, 1].searchsorted(s0, "right") */
+    while (a < b) { int64_t mid = a + (b - a) / 2; if (!(s0 < iv[2 * mid + 1])) a = mid + 1; else b = mid; }
+    *lo = a;
+    a = 0; b = niv;  /* iv[:, 0].searchsorted(s1, "left") */
+    while (a < b) { int64_t mid = a + (b - a) / 2; if (iv[2 * mid] < s1) a = mid + 1; else b = mid; }
+    *hi = a;
+}
+
+int64_t window_points(int64_t nbp, const double *bp, double s0, double s1, double length, int64_t niv,
+                      const double *iv, int64_t per, int64_t nce, const double *ce, double min_gap, int64_t room,
+                      double *joins, double *points, double *scratch, int64_t *cut) {
+    const double hint_end = s1 - s0;
+    int64_t lo, hi;
+    move_range(niv, iv, s0, s1, per, &lo, &hi);
+    int64_t need = (hi > lo ? (hi - lo) * per : 0) + nce;
+    if (need > room) { cut[0] = need; return -2; }
+    int64_t a = search_sorted(bp, nbp, s0, 1), b = search_sorted(bp, nbp, s1, 0);
+    int64_t nj = 0;
+    joins[nj++] = 0.0;
+    for (int64_t i = a; i < b; i++) joins[nj++] = bp[i] - s0;
+    joins[nj++] = length;
+    for (int64_t i = 1; i < nj; i++)
+        if (np_less(joins[i], joins[i - 1])) return -1;
+    double *h = scratch;
+    int64_t nh = 0;
+    for (int64_t k = lo; k < hi; k++) {
+        double start = iv[2 * k], span = iv[2 * k + 1] - iv[2 * k];
+        for (int64_t j = 0; j < per; j++) {
+            double v = (start + span * ((double)(j + 1) / (double)(per + 1))) - s0;
+            if (v > 0 && v < hint_end && v < length) h[nh++] = v;
+        }
+    }
+    for (int64_t k = 0; k < nce; k++) {
+        double e = ce[k];
+        if (e > s0 && e < s1) {
+            double v = e - s0;
+            if (v > 0 && v < hint_end && v < length) h[nh++] = v;
+        }
+    }
+    /* sorted (insertion: the hints come nearly sorted; positive finite values, so any sort gives
+     * numpy's order), equal values once */
+    for (int64_t i = 1; i < nh; i++) {
+        double v = h[i];
+        int64_t j = i;
+        while (j > 0 && h[j - 1] > v) { h[j] = h[j - 1]; j--; }
+        h[j] = v;
+    }
+    int64_t nu = 0;
+    for (int64_t i = 0; i < nh; i++)
+        if (nu == 0 || h[i] != h[nu - 1]) h[nu++] = h[i];
+    int64_t nf = 0;  /* away from the joins */
+    for (int64_t i = 0; i < nu; i++) {
+        int64_t j = search_sorted(joins, nj, h[i], 0);
+        j = j < 1 ? 1 : (j > nj - 1 ? nj - 1 : j);
+        double near = np_minimum(fabs(h[i] - joins[j - 1]), fabs(joins[j] - h[i]));
+        if (near > min_gap) h[nf++] = h[i];
+    }
+    int64_t nk = 0;  /* away from the previous hint left */
+    double prev = 0.0;
+    for (int64_t i = 0; i < nf; i++) {
+        double v = h[i];
+        if (i == 0 || v - prev > min_gap) h[nk++] = v;
+        prev = v;
+    }
+    int64_t np_ = 0, x = 0, y = 0;  /* np.unique of both: their merge, equal values once */
+    while (x < nj || y < nk) {
+        double v = (y >= nk || (x < nj && joins[x] <= h[y])) ? joins[x++] : h[y++];
+        if (np_ == 0 || v != points[np_ - 1]) points[np_++] = v;
+    }
+    cut[0] = nj;
+    cut[1] = np_;
+    return 0;
+}

@@ -10,7 +10,7 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from ..arrays import clip
+from ..arrays import clip, data_address
 
 LAWS = ("constant", "quintic")
 DEFAULT_RAMP_FRACTION = 0.05  # of the duration, for each of the start and stop ramps
@@ -118,6 +118,9 @@ class GridLaw(TimeLaw):
         self.s = np.asarray(s, dtype=float)
         self.sd = np.maximum(np.asarray(sd, dtype=float), 0.0)
         self.name = name
+        n = len(self.s)
+        if _tables(self, n):
+            return
         ds = np.diff(self.s)
         speed_sum = self.sd[:-1] + self.sd[1:]
         if np.any(speed_sum <= 0):
@@ -160,6 +163,33 @@ class GridLaw(TimeLaw):
         tau = _time_to_reach(self.sd[:-1, None], self.sdd[:, None], s_in - self.s[:-1, None])
         times = (self.t[:-1, None] + tau).ravel()
         return np.concatenate([times, [self.duration]])
+
+
+def _tables(law: GridLaw, n: int) -> bool:
+    """GridLaw's dt, t, sdd, duration and length by the re-check's kernel (``grid_law`` in
+    check_kernel.c: the same operations in the same order, so the same values); False where
+    numpy must make them (no kernel, fewer than 2 points, other shapes).  Raises GridLaw's
+    ValueError for an interval with both speeds 0."""
+    s, sd = law.s, law.sd
+    if n < 2 or s.shape != (n,) or sd.shape != (n,):
+        return False
+    from .check import KERNEL  # (check imports this module)
+
+    lib = KERNEL.load()
+    if lib is None:
+        return False
+    if not s.flags.c_contiguous:
+        s = np.ascontiguousarray(s)
+    block = np.empty(3 * n - 2)  # dt (n - 1), t (n), sdd (n - 1)
+    at = data_address(block)
+    status = lib.grid_law(n, data_address(s), data_address(sd), at, at + 8 * (n - 1), at + 16 * n - 8)
+    if status:
+        k = status - 1
+        raise ValueError(f"speed is zero on both ends of grid interval {k} (s = {law.s[k]:.4g} m)")
+    law.dt, law.t, law.sdd = block[:n - 1], block[n - 1:2 * n - 1], block[2 * n - 1:]
+    law.duration = float(law.t[-1])
+    law.length = float(law.s[-1] - law.s[0])
+    return True
 
 
 def grid_times_at(s_grid: np.ndarray, t_grid: np.ndarray, sd_grid: np.ndarray, s: np.ndarray,

@@ -29,12 +29,12 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..arrays import clip, unique
+from ..arrays import clip, data_address, unique
 from ..errors import InfeasibleError, TimingError
 from ..machine import Limits, Machine
 from ..paths.base import ToolPath
 from ..paths.subpath import SubPath
-from .check import LimitCheck, check_trajectory, tightened
+from .check import KERNEL, LimitCheck, check_trajectory, tightened
 from .grid import GRID_RESOLUTION, SPEED_CAP, PathGrid, make_grid
 from .laws import GridLaw
 from .statics import assert_reachable
@@ -129,6 +129,8 @@ class WindowedTiming:
             caps = np.where(np.isfinite(caps) & (caps > 0) & (caps < SPEED_CAP), caps, np.inf)[moving]
             self._caps = caps if np.isfinite(caps).any() else None
         self._move_points = None  # (moves, min_points_per_move): the hints inside each move (_hints)
+        self._ends: np.ndarray | None = None  # _cap_ends, once needed
+        self._cut: bool | None = None  # whether _sub's kernel may cut the stretches (sorted tables)
         self.windows_solved = 0
         self.fallbacks = 0
         self.grid_points = 0
@@ -164,8 +166,28 @@ class WindowedTiming:
 
     def _sub(self, s0: float, s1: float) -> SubPath:
         bp = self._bp
+        if self._cut is None:  # (the kernel's binary searches are numpy's on sorted tables)
+            iv = self._iv
+            self._cut = self._bp_sorted and bool((iv[1:] >= iv[:-1]).all()) and bp.flags.c_contiguous \
+                and iv.flags.c_contiguous and iv.dtype == np.float64
+        if self._cut:
+            lib = KERNEL.load()
+            if lib is not None:
+                sub = _FastSubPath.cut(lib, self, s0, s1)
+                if sub is not None:
+                    return sub
         return _FastSubPath(self.path, s0, s1, self._hints(s0, s1),
                             bp[bp.searchsorted(s0, "right"):bp.searchsorted(s1, "left")] - s0)
+
+    def _cap_ends(self) -> np.ndarray:
+        """Where the speed cap changes from one move to the next (m, the moves' ends; _hints)."""
+        if self._ends is None:
+            if self._caps is None:
+                self._ends = np.zeros(0)
+            else:
+                change = (self._caps[1:] != self._caps[:-1]).nonzero()[0]
+                self._ends = np.ascontiguousarray(self._iv[change, 1])
+        return self._ends
 
     # --- solving -------------------------------------------------------------------------
 
@@ -378,6 +400,39 @@ class _FastSubPath(SubPath):
                 h = h[keep]
         self._points = unique(np.concatenate([bp, h]))
         self._joins = bp
+
+    @classmethod
+    def cut(cls, lib, timing: WindowedTiming, s0: float, s1: float) -> _FastSubPath | None:
+        """The stretch ``[s0, s1]`` of ``timing``'s path with the hints of
+        :meth:`WindowedTiming._hints`, its breakpoints and joins cut by the kernel
+        (``window_points``: the same values); None where numpy must (``timing``'s breakpoints
+        and move intervals sorted, as the caller checked)."""
+        sub = cls.__new__(cls)
+        SubPath.__init__(sub, timing.path, s0, s1)
+        bp, iv, ends = timing._bp, timing._iv, timing._cap_ends()
+        per = timing.settings.min_points_per_move
+        nbp, nce = len(bp), len(ends)
+        room = (nbp + 2) * max(per, 1) + nce + 8
+        address = data_address
+        for _ in range(2):
+            # joins (nbp + 2), points (nbp + 2 + room), scratch (room), the two counts
+            at_counts = 2 * (nbp + 2) + 2 * room
+            work = np.empty(at_counts + 2)
+            a = address(work)
+            status = lib.window_points(nbp, address(bp) if nbp else a, s0, s1, sub.length, len(iv),
+                                       address(iv) if len(iv) else a, per, nce, address(ends) if nce else a,
+                                       MIN_GAP, room, a, a + 8 * (nbp + 2), a + 8 * (at_counts - room),
+                                       a + 8 * at_counts)
+            counts = work[at_counts:].view(np.int64)
+            if status != -2:
+                break
+            room = int(counts[0])
+        if status < 0:
+            return None
+        nj, npoints = int(counts[0]), int(counts[1])
+        sub._joins = work[:nj].copy()
+        sub._points = work[nbp + 2:nbp + 2 + npoints].copy()
+        return sub
 
     def breakpoints(self) -> np.ndarray:
         return self._points

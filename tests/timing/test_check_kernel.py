@@ -300,3 +300,80 @@ def test_kernel_acos_is_numpys_arccos_where_it_is_used():
     out = np.empty_like(x)
     lib.acos_probe(len(x), x.ctypes.data, out.ctypes.data)
     assert check._acos_exact(lib) == (out.tobytes() == np.arccos(x).tobytes())
+
+
+def _numpy_law(s, sd):
+    """GridLaw's tables by its numpy code (the kernel switched off)."""
+    from speedopt.timing import laws
+
+    law = object.__new__(GridLaw)
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(laws, "_tables", lambda law, n: False)
+        GridLaw.__init__(law, s, sd, "numpy")
+    return law
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_grid_law_tables_are_numpys(seed):
+    """GridLaw's dt, t, sdd, duration and length by the kernel (grid_law) equal numpy's to the
+    bit: random grids, speeds at rest, negative and signed-zero speeds (np.maximum's), a NaN;
+    the same error for an interval with both speeds 0."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(2, 400))
+    s = np.cumsum(rng.uniform(0.0, 1e-3, n)) * (1.0 if seed % 2 else 1e-3)
+    sd = rng.uniform(-0.02, 0.3, n)
+    sd[rng.random(n) < 0.1] = -0.0
+    sd[0] = 0.05
+    for k in range(n - 1):
+        if max(sd[k], 0.0) == 0.0 and max(sd[k + 1], 0.0) == 0.0:
+            sd[k + 1] = 0.01
+    if seed == 5:
+        sd[n // 2] = np.nan
+    got, want = GridLaw(s, sd, "kernel"), _numpy_law(s, sd)
+    for name in ("s", "sd", "dt", "t", "sdd"):
+        assert getattr(got, name).tobytes() == getattr(want, name).tobytes(), name
+    assert _same([got.duration, got.length], [want.duration, want.length])
+    stop = sd.copy()
+    stop[n // 2:n // 2 + 2] = (0.0, -0.0) if n > 3 else stop[n // 2:n // 2 + 2]
+    if n > 3:
+        with pytest.raises(ValueError) as kernel_error:
+            GridLaw(s, stop, "kernel")
+        with pytest.raises(ValueError) as numpy_error:
+            _numpy_law(s, stop)
+        assert str(kernel_error.value) == str(numpy_error.value)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_window_stretches_are_numpys(machine, seed):
+    """A window's solved stretch cut by the kernel (window_points: its joins and grid points,
+    the hints inside moves and at cap changes) equals _FastSubPath's numpy cut to the bit: a
+    chain's moves, one to three points per move, caps, stretches starting and ending on joins,
+    beyond the path's end, and hints closer than MIN_GAP to joins and to each other."""
+    from speedopt.timing import default_limits, windows
+
+    rng = np.random.default_rng(seed)
+    path = _blended(rng, 8 + 3 * seed)
+    bp = path.breakpoints()
+    iv = np.column_stack([bp[:-1], bp[1:]])
+    if seed % 3 == 1:  # hints within MIN_GAP of a join and of each other
+        iv[1, 0] = iv[1, 0] - 0.5 * windows.MIN_GAP
+        iv[2, 1] = iv[2, 0] + 1.5 * windows.MIN_GAP
+    caps = rng.choice([0.02, 0.05, np.inf], len(iv)) if seed % 2 else None
+    settings = windows.WindowSettings(min_points_per_move=1 + seed % 3)
+    timing = windows.WindowedTiming(path, machine, default_limits(machine), settings, iv, move_speed_caps=caps)
+    lib = check.KERNEL.load()
+    cuts = 0
+    for _ in range(40):
+        s0 = float(rng.choice([rng.uniform(0.0, path.length), rng.choice(bp)]))
+        s1 = float(min(s0 + rng.uniform(0.0, 0.5 * path.length), path.length * (1 + 1e-13)))
+        if rng.random() < 0.2:
+            s1 = float(rng.choice(bp[bp >= s0]))
+        got = windows._FastSubPath.cut(lib, timing, s0, s1)
+        want = windows._FastSubPath(path, s0, s1, timing._hints(s0, s1),
+                                    bp[bp.searchsorted(s0, "right"):bp.searchsorted(s1, "left")] - s0)
+        assert got is not None
+        assert got.breakpoints().tobytes() == want.breakpoints().tobytes()
+        assert got.joins().tobytes() == want.joins().tobytes()
+        assert (got.s0, got.s1) == (want.s0, want.s1)
+        cuts += len(want.breakpoints()) > len(want.joins())
+    assert cuts > 10
