@@ -569,7 +569,8 @@ def _check_window_at_once(lib: ctypes.CDLL, traj: Trajectory, limits: Limits, n_
         code = _PATH_CODE[plib] = tuple(ctypes.cast(fn, ctypes.c_void_p).value
                                         for fn in (plib.path_evaluate, plib.pose_from_tip))
     machine = traj.machine
-    drives = _drive_code(dynamics_for(machine).evaluator("drive_states"))
+    evaluator = dynamics_for(machine).evaluator("drive_states")
+    drives = _drive_code(evaluator)
     if drives is None or not _acos_exact(lib):
         return None
     entry, nout, io = drives
@@ -610,7 +611,6 @@ def _check_window_at_once(lib: ctypes.CDLL, traj: Trajectory, limits: Limits, n_
     res = work[15:]
     values = res.tolist()
     n = int(values[52])
-    evaluator = dynamics_for(machine).evaluator("drive_states")
     evaluator.states += n
     names = (*LIMITS, "jerk") if n > 1 else LIMITS
     has_model = per >= 3

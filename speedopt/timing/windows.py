@@ -106,11 +106,8 @@ class WindowedTiming:
                  move_speed_caps: np.ndarray | None = None, offset: float = 0.0,
                  joints: np.ndarray | None = None):
         self.path, self.machine = path, machine
-        self.limits = replace(limits, jerk=None)  # topp does not model jerk
-        m = (settings or WindowSettings()).margin
-        self.solve_limits = replace(self.limits, **{k: v * m for k, v in self.limits.as_dict().items()
-                                                    if v is not None and k != "jerk"})
         self.settings = settings or WindowSettings()
+        self.limits, self.solve_limits = _window_limits(limits, self.settings.margin)
         self.check_reach = check_reach
         self._bp = np.asarray(path.breakpoints(), dtype=float)
         self._bp_sorted = bool((self._bp[1:] >= self._bp[:-1]).all())  # (False with a NaN)
@@ -210,12 +207,13 @@ class WindowedTiming:
                     at = np.isin(grid.s, reach)
                 assert_reachable(sub, self.machine, grid.s[at], grid.tip[at], grid.p[at])
         j = self.joints
-        stops = j[(j > s0 + MIN_GAP) & (j < s1 - MIN_GAP)] - s0
+        stops = j[(j > s0 + MIN_GAP) & (j < s1 - MIN_GAP)] - s0 if len(j) else j
         try:
             grid, x, info = topp_profile(sub, self.machine, limits, n, sd_start, sd_end,
                                          max_rounds=self.settings.max_rounds, rel_tol=self.settings.rel_tol,
                                          stops=stops, estimate_start=self.settings.estimate_start,
-                                         xcap=self._xcap(s0 + s), s=s, on_grid=on_grid)
+                                         xcap=None if self._caps is None else self._xcap(s0 + s), s=s,
+                                         on_grid=on_grid)
         except InfeasibleError:
             if self.check_reach and s_keep is not None:
                 assert_reachable(sub, self.machine, s)  # an unreachable point is the better message
@@ -269,8 +267,8 @@ class WindowedTiming:
             if s_keep is None:
                 k = len(s) - 1
             else:
-                hi = int(clip(s.searchsorted(s_keep - s0), 1, len(s) - 2))
-                lo = int(clip(s.searchsorted((s_keep - s0) * (1 - KEEP_SLACK)), 1, hi))
+                hi = min(max(int(s.searchsorted(s_keep - s0)), 1), len(s) - 2)  # (clip's order)
+                lo = min(max(int(s.searchsorted((s_keep - s0) * (1 - KEEP_SLACK))), 1), hi)
                 k = lo + int(np.argmin(sd[lo:hi + 1]))
             win = self._kept(s0, s, sd, k, t_start, {**sinfo, **info, "repairs": attempt}, grid)
             if win.check.ok:
@@ -359,6 +357,24 @@ class WindowedTiming:
 
     # Old names ("piece" now means a stretch of one move written with one F; see the naming note
     # in speedopt.timing), kept until speedopt.retime calls span() and spans().
+
+
+_LIMITS: dict = {}  # (limits, margin) -> _window_limits' pair (Limits are frozen: shared)
+
+
+def _window_limits(limits: Limits, margin: float) -> tuple[Limits, Limits]:
+    """(limits without jerk, those solved with: each limit times ``margin``) of a WindowedTiming,
+    made once per limits and margin (a timing is made per chain)."""
+    key = (limits, margin)
+    known = _LIMITS.get(key)
+    if known is None:
+        checked = replace(limits, jerk=None)  # topp does not model jerk
+        solved = replace(checked, **{k: v * margin for k, v in checked.as_dict().items()
+                                     if v is not None and k != "jerk"})
+        if len(_LIMITS) > 64:
+            _LIMITS.clear()
+        known = _LIMITS[key] = (checked, solved)
+    return known
 
 
 @dataclass
