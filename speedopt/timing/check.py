@@ -45,6 +45,7 @@ from ..errors import InfeasibleError
 from ..kinematics import pose_from_tip
 from ..machine import Limits
 from ..numeric import CKernel, array_pointer
+from ..paths.base import ToolPath
 from ..paths.subpath import END_SIDE, SubPath
 from .grid import CHECK_OFFSET, PathGrid, join_points, refine_by_turning
 from .laws import GridLaw
@@ -88,6 +89,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.window_points.restype = ctypes.c_int64
     lib.window_points.argtypes = [i64, void, f64, f64, f64, i64, void, i64, i64, void, f64, i64, void, void, void,
                                   void]
+    lib.window_grid.restype = ctypes.c_int64
+    lib.window_grid.argtypes = [i64, f64, i64, void, void, void, f64, f64, f64, f64, i64, void, void]
     lib.acos_probe.restype = None
     lib.acos_probe.argtypes = [i64, void, void]
     lib.window_check.restype = ctypes.c_int64
@@ -545,15 +548,10 @@ def _drive_code(evaluator) -> tuple[int, int, np.ndarray] | None:
     return known
 
 
-def _check_window_at_once(lib: ctypes.CDLL, traj: Trajectory, limits: Limits, n_samples: int, tolerance: float,
-                          grid: PathGrid | None) -> LimitCheck | None:
-    """:func:`_check_grid_window` in one kernel call (``window_check``) that also evaluates the
-    path, the poses and the drive states, through the same compiled code the separate calls use
-    (the path kernel on the view's parent, the drive Function's pairs code) and libm's acos
-    where it is numpy's arccos: the same LimitCheck.  None where that is not possible (a path
-    without a kernel table, the dynamics not compiled yet) or a limit is exceeded (the separate
-    calls then find the violations' values and places)."""
-    path = traj.path
+def _path_code(path: ToolPath) -> tuple | None:
+    """(path kernel library, its table of ``path``'s parent, the addresses of its path_evaluate
+    and pose_from_tip) where ``path`` is a SubPath view evaluated by the path kernel as a plain
+    view (no override of its evaluation), else None."""
     plain = _AT_ONCE_TYPES.get(path.__class__)
     if plain is None:
         plain = _AT_ONCE_TYPES[path.__class__] = isinstance(path, SubPath) \
@@ -568,6 +566,50 @@ def _check_window_at_once(lib: ctypes.CDLL, traj: Trajectory, limits: Limits, n_
     if code is None:
         code = _PATH_CODE[plib] = tuple(ctypes.cast(fn, ctypes.c_void_p).value
                                         for fn in (plib.path_evaluate, plib.pose_from_tip))
+    return plib, table, *code
+
+
+def solve_grid(path: SubPath, n: int, max_turn: float, resolution: float) -> np.ndarray | None:
+    """``grid.make_grid(path, n)`` (with its GRID_TURN and GRID_RESOLUTION as ``max_turn`` and
+    ``resolution``) of a window's SubPath in one kernel call (``window_grid``: the path's
+    directions through the path kernel, numpy's arccos as libm's acos where they are equal, the
+    same operations in the same order, so the same grid); None where make_grid must do it (no
+    kernel, a path without a kernel table, a NaN)."""
+    lib = KERNEL.load()
+    if lib is None:
+        return None
+    code = _path_code(path)
+    if code is None or not _acos_exact(lib):
+        return None
+    _, table, evaluate, _ = code
+    bp = _f64(path.breakpoints())
+    length = path.length
+    room = 2 * (max(2, n) + len(bp)) + 64
+    for _ in range(2):
+        out = np.empty(room + 1)
+        a = data_address(out)
+        k = lib.window_grid(n, length, len(bp), data_address(bp) if len(bp) else a, ctypes.addressof(table),
+                            evaluate, path.s0, path.s1 - min(END_SIDE, 0.5 * length), max_turn, resolution, room, a,
+                            a + 8 * room)
+        if k != -2:
+            break
+        room = int(out[room:].view(np.int64)[0])
+    return out[:k].copy() if k > 0 else None
+
+
+def _check_window_at_once(lib: ctypes.CDLL, traj: Trajectory, limits: Limits, n_samples: int, tolerance: float,
+                          grid: PathGrid | None) -> LimitCheck | None:
+    """:func:`_check_grid_window` in one kernel call (``window_check``) that also evaluates the
+    path, the poses and the drive states, through the same compiled code the separate calls use
+    (the path kernel on the view's parent, the drive Function's pairs code) and libm's acos
+    where it is numpy's arccos: the same LimitCheck.  None where that is not possible (a path
+    without a kernel table, the dynamics not compiled yet) or a limit is exceeded (the separate
+    calls then find the violations' values and places)."""
+    path = traj.path
+    found = _path_code(path)
+    if found is None:
+        return None
+    _, table, *code = found
     machine = traj.machine
     evaluator = dynamics_for(machine).evaluator("drive_states")
     drives = _drive_code(evaluator)

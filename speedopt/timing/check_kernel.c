@@ -938,3 +938,94 @@ int64_t window_points(int64_t nbp, const double *bp, double s0, double s1, doubl
     cut[1] = np_;
     return 0;
 }
+
+/* ---- a window's solve grid (grid.py's make_grid, as windows.py calls it) ----
+ * make_grid(path, n) of a SubPath view [s0, s0 + length] of a path with a kernel table: about
+ * n points evenly (np.linspace), the view's breakpoints bp (nb, sorted, unique) clipped to
+ * [0, length], points inside turns of the tip's direction beyond max_turn (refine_by_turning:
+ * the directions by path_evaluate, numpy's arccos as libm's acos, used only where check.py
+ * found them equal), points closer than resolution to the one before dropped, and the end.
+ * out: room for `room` values.  Returns the number of points; -2 where they need more room than
+ * `room` (their number in need[0]); -1 where numpy's way must be taken (a NaN, lists out of
+ * order, a step of 0). */
+int64_t window_grid(int64_t n, double length, int64_t nb, const double *bp, const void *table,
+                    const void *path_eval_p, double s0, double inside, double max_turn, double resolution,
+                    int64_t room, double *out, int64_t *need) {
+    path_evaluate_fn path_eval = (path_evaluate_fn)path_eval_p;
+    if (!(length > 0)) {
+        if (room < 1) { need[0] = 1; return -2; }
+        out[0] = 0.0;
+        return 1;
+    }
+    const int64_t N = n > 2 ? n : 2;
+    const double step = length / (double)(N - 1);
+    if (step == 0.0) return -1;
+    const int64_t nu_room = N + nb;
+    /* lin (N), clipped (nb), u (nu_room), dirs, unit (4 nu_room each), dots, flat, turn (nu_room
+     * + 1 each), then the extra points and the merge (grown below) */
+    size_t base = (size_t)(N + nb + 12 * nu_room + 3);
+    double *w = window_workspace(base + 2 * (size_t)nu_room + 16);
+    if (!w) return -1;
+    double *lin = w, *cb = lin + N, *u = cb + nb;
+    for (int64_t i = 0; i < N; i++) lin[i] = (double)i * step + 0.0;
+    lin[N - 1] = length;
+    for (int64_t i = 0; i < nb; i++) cb[i] = np_clip(bp[i], 0.0, length);
+    int64_t nu = merge_unique(lin, N, cb, nb, u);
+    if (nu < 0) return -1;
+    double *dirs = u + nu_room, *unit = dirs + 4 * nu_room, *dots = unit + 4 * nu_room;
+    double *flat = dots + nu_room + 1, *turn = flat + nu_room + 1;
+    if (path_eval(table, nu, u, 1, s0, length, inside, 1, NULL, dirs, NULL) != 0) return -1;
+    turn_dots(nu, dirs, unit, dots, flat);
+    int64_t ne = 0;
+    for (int64_t k = 0; k + 1 < nu; k++) {
+        if (flat[k] != 0.0) continue;
+        turn[k] = acos(dots[k]);
+        double q = ceil(turn[k] / max_turn);
+        if (!(q == q) || q > 1e9) return -1;
+        if ((int64_t)q - 1 > 0) ne += (int64_t)q - 1;
+    }
+    w = window_workspace(base + 2 * (size_t)(nu_room + ne) + 16);
+    if (!w) return -1;
+    lin = w; cb = lin + N; u = cb + nb;
+    dirs = u + nu_room; unit = dirs + 4 * nu_room; dots = unit + 4 * nu_room;
+    flat = dots + nu_room + 1; turn = flat + nu_room + 1;
+    double *extra = turn + nu_room + 1, *r = extra + ne;
+    const double *pts = u;
+    int64_t nr = nu;
+    if (ne) {
+        int64_t e_at = 0;
+        for (int64_t k = 0; k + 1 < nu; k++) {
+            if (flat[k] != 0.0) continue;
+            int64_t e = (int64_t)ceil(turn[k] / max_turn) - 1;
+            if (e <= 0) continue;
+            double lo = u[k], span = u[k + 1] - u[k];
+            for (int64_t st = 1; st <= e; st++) extra[e_at++] = lo + ((double)st / (double)(e + 1)) * span;
+        }
+        nr = merge_unique(u, nu, extra, ne, r);
+        if (nr < 0) return -1;
+        pts = r;
+    }
+    /* the points kept: more than resolution after the one before (the first always), before
+     * length - resolution; then the end */
+    int64_t m = 0;
+    double last_ok = length - resolution;
+    if (room < nr + 3) { need[0] = nr + 3; return -2; }
+    for (int64_t i = 0; i < nr; i++) {
+        int keep = i == 0 || pts[i] - pts[i - 1] > resolution;
+        if (keep && pts[i] < last_ok) out[m++] = pts[i];
+    }
+    if (m) {
+        out[m++] = length;
+    } else {
+        out[0] = 0.0;
+        out[1] = length;
+        m = 2;
+    }
+    if (m == 2) {
+        out[0] = 0.0;
+        out[1] = 0.5 * length;
+        out[2] = length;
+        m = 3;
+    }
+    return m;
+}
