@@ -29,6 +29,17 @@ and states with the grid's rows split off; the states gathered with their pose r
 peaks between samples, the sampled peaks and the verdicts in one call.  That last call takes
 the four drives as the lanes of vector instructions where the processor has AVX2 (the same
 operations lane by lane: the same values; ``check_lanes(0)`` in the library runs the scalar code).
+
+One call.  Where the window's path is a SubPath of a path the path kernel evaluates and the
+drive Function runs as its compiled pairs code, the whole re-check is one kernel call
+(:func:`_check_window_at_once`, ``window_check``): the five calls above, and between them the
+path kernel's ``path_evaluate`` and ``pose_from_tip`` and the pairs code, called by address (the
+same compiled code, so the same values), and libm's acos for numpy's arccos, used only after a
+once-per-process check that they agree to the bit on this machine (:func:`_acos_exact`).  A
+window whose re-check finds a limit exceeded is re-checked by the five calls, which also give the
+violations' values and places.  The same library cuts a window's solved stretch and its solve
+grid for :mod:`speedopt.timing.windows` (``window_points``, ``window_grid``: grid.make_grid's
+rule, :func:`solve_grid`) and makes a GridLaw's tables (``grid_law``).
 """
 
 from __future__ import annotations
