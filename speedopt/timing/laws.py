@@ -165,6 +165,9 @@ class GridLaw(TimeLaw):
         return np.concatenate([times, [self.duration]])
 
 
+_CHECK_KERNEL: list = []  # [speedopt.timing.check.KERNEL], once imported
+
+
 def _tables(law: GridLaw, n: int) -> bool:
     """GridLaw's dt, t, sdd, duration and length by the re-check's kernel (``grid_law`` in
     check_kernel.c: the same operations in the same order, so the same values); False where
@@ -173,9 +176,11 @@ def _tables(law: GridLaw, n: int) -> bool:
     s, sd = law.s, law.sd
     if n < 2 or s.shape != (n,) or sd.shape != (n,):
         return False
-    from .check import KERNEL  # (check imports this module)
+    if not _CHECK_KERNEL:
+        from .check import KERNEL  # (check imports this module)
 
-    lib = KERNEL.load()
+        _CHECK_KERNEL.append(KERNEL)
+    lib = _CHECK_KERNEL[0].load()
     if lib is None:
         return False
     if not s.flags.c_contiguous:
