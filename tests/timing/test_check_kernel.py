@@ -402,3 +402,27 @@ def test_window_solve_grids_are_make_grids(machine, seed):
         assert got is not None and got.tobytes() == want.tobytes()
         refined += len(want) > max(2, n) + len(sub.breakpoints())
     assert refined > 3
+
+
+def test_window_stretch_asks_for_room(machine):
+    """window_points with too little room for the hints says how much it needs (-2) and, given
+    it, cuts the stretch _FastSubPath.cut does (moves finer than the path's breakpoints)."""
+    from speedopt.timing import default_limits, windows
+
+    path = _blended(np.random.default_rng(1), 6)
+    bp = path.breakpoints()
+    edges = np.linspace(0.0, path.length, 60)  # many more moves than joins
+    timing = windows.WindowedTiming(path, machine, default_limits(machine), None, np.column_stack([edges[:-1],
+                                                                                                 edges[1:]]))
+    lib = check.KERNEL.load()
+    s0, s1 = 0.1 * path.length, 0.9 * path.length
+    iv, nbp = timing._iv, len(bp)
+    work, cut = np.empty(4 * nbp + 200), np.zeros(2, dtype=np.int64)
+    a = work.ctypes.data
+    assert lib.window_points(nbp, bp.ctypes.data, s0, s1, s1 - s0, len(iv), iv.ctypes.data, 1, 0, a, windows.MIN_GAP,
+                             4, a, a + 8 * (nbp + 2), a + 8 * (2 * nbp + 8), cut.ctypes.data) == -2
+    assert cut[0] > 40
+    got = windows._FastSubPath.cut(lib, timing, s0, s1)
+    want = windows._FastSubPath(path, s0, s1, timing._hints(s0, s1),
+                                bp[bp.searchsorted(s0, "right"):bp.searchsorted(s1, "left")] - s0)
+    assert got.breakpoints().tobytes() == want.breakpoints().tobytes() and len(want.breakpoints()) > 40
