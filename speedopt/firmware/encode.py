@@ -47,7 +47,7 @@ from ..paths.base import ROTATION_RADIUS
 from ..paths.blend import ARC, SegmentPath
 from ..paths.concat import ConcatPath
 from ..timing.travel import StackedLaws, linspaces
-from .kernel import load_kernel
+from .kernel import hold_kernel, load_kernel, release_kernel
 from .klipper import (
     EXTRUDE_ONLY_ACCEL,
     MIN_MOVE_MM,
@@ -443,13 +443,17 @@ class _LineLoads:
             terms.append((qd, beta, fr.normal_coefficient * sign_qd, q1, q0, k2 * sd2, self._bound(qd)))
         return terms
 
+    def _extra_runs(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each line's first extra point and count (extra is sorted by line), made on first use."""
+        if self._line_extra is None:
+            first = self.extra.searchsorted(np.arange(self.n + 1))
+            self._line_extra = first[:-1], np.diff(first)
+        return self._line_extra
+
     def lines(self, idx: np.ndarray) -> _LineLoads:
         """The loads of the lines ``idx`` only (in that order, repeats allowed), without their speeds."""
         n = self.n
-        if self._line_extra is None:  # each line's first extra point and count (extra is sorted by line)
-            first = self.extra.searchsorted(np.arange(n + 1))
-            self._line_extra = first[:-1], np.diff(first)
-        first, per = self._line_extra
+        first, per = self._extra_runs()
         count = per[idx]
         start = (first[idx] - count.cumsum() + count).repeat(count)
         extra_points = 2 * n + start + np.arange(count.sum())
@@ -483,6 +487,44 @@ class _LineLoads:
         out.extra = np.concatenate([p.extra + s for p, s in zip(parts, start[:-1], strict=True)])
         out._line_extra = None
         out.length = np.concatenate([p.length for p in parts])
+        out.m = 2 * out.n + len(out.extra)
+        out._no_speeds()
+        return out
+
+    @staticmethod
+    def picked(picks: list[tuple[_LineLoads, np.ndarray | None]], machine: Machine, limits: Limits) -> _LineLoads:
+        """``joined`` of ``loads.lines(idx)`` for each ``(loads, idx)`` of ``picks`` (idx None: the
+        loads as they are): the same loads, each part's rows gathered once into place instead of
+        copied twice."""
+        if len(picks) < 2:
+            return _LineLoads.joined([s if idx is None else s.lines(idx) for s, idx in picks], machine, limits)
+        heads, tails, rest, lengths, extras = [], [], [], [], []
+        start = 0
+        for s, idx in picks:
+            n, table = s.n, s.table
+            if idx is None:
+                heads.append(table[:n])
+                tails.append(table[n:2 * n])
+                rest.append(table[2 * n:])
+                lengths.append(s.length)
+                extras.append(s.extra + start)
+                start += n
+                continue
+            first, per = s._extra_runs()
+            count = per[idx]
+            begin = (first[idx] - count.cumsum() + count).repeat(count)
+            heads.append(table.take(idx, axis=0))
+            tails.append(table.take(n + idx, axis=0))
+            rest.append(table.take(2 * n + begin + np.arange(count.sum()), axis=0))
+            lengths.append(s.length[idx])
+            extras.append(np.arange(len(idx)).repeat(count) + start)
+            start += len(idx)
+        out = picks[0][0]._copy()
+        out.n = start
+        out.table = np.concatenate(heads + tails + rest)
+        out.extra = np.concatenate(extras)
+        out._line_extra = None
+        out.length = np.concatenate(lengths)
         out.m = 2 * out.n + len(out.extra)
         out._no_speeds()
         return out
@@ -863,6 +905,7 @@ def _gathered(parts: list, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
     return {k: np.concatenate([table[k][x:y] for table, x, y in runs]) for k in keys}
 
 
+_ROW_KEYS = ("xyz", "a_deg", "frac", "feed", "accel", "accel_two", "kind", "sign", "tip", "whole_line")
 _LINE_COLUMNS = ("s0", "s1", "p0", "p1", "d0", "d1", "peak", "low", "v0", "v1")
 _NO_LINES = {k: np.zeros((0, 4)) if k in ("p0", "p1") else np.zeros(0) for k in _LINE_COLUMNS}
 
@@ -989,7 +1032,9 @@ class ChainEncoder:
         ``duration`` (s).  Its lines are made at the next release, with the other moves timed on
         the same path and profile (the arrays are not changed later)."""
         cap, per_length = self.speed_cap(m) if self.speed_cap is not None else (math.inf, 0.0)
-        self.timed.append((m.line, a, b, m.e_delta, duration, self._use_path(b), S, V, cap, per_length))
+        paths = self.paths  # (the oldest path holds, as a rule: _use_path only where one may not)
+        path = self._use_path(b) if len(paths) > 1 and b > paths[0][5] + JOINT_STEP else paths[0]
+        self.timed.append((m.line, a, b, m.e_delta, duration, path, S, V, cap, per_length))
 
     def _geometry(self) -> None:
         """The written lines of the moves timed since the last release (see :meth:`add`)."""
@@ -1061,14 +1106,13 @@ class ChainEncoder:
             peak, low, v0, v1 = line_speeds(S, V, s0, s1)
         table = {"s0": s0, "s1": s1, "p0": p0, "p1": p1, "d0": d0, "d1": d1, "peak": peak, "low": low, "v0": v0,
                  "v1": v1}
-        bounds, written, restart = bounds.tolist(), written.tolist(), restart.tolist()
-        for i, g in enumerate(group):
-            x, y = bounds[i], bounds[i + 1]
+        bounds = bounds.tolist()
+        append = self.pending.append
+        for g, x, y, w, rs in zip(group, bounds, bounds[1:], written.tolist(), restart.tolist(), strict=False):
             if x == y:
-                self.pending.append(self._no_lines(g, restart[i]))
-                continue
-            top = g[8] * written[i] / g[9] if g[9] > 0 else g[8]
-            self.pending.append(_MoveLines(g[0], g[4], g[3], restart[i], (table, x, y), written[i], top))
+                append(self._no_lines(g, rs))
+            else:
+                append(_MoveLines(g[0], g[4], g[3], rs, (table, x, y), w, g[8] * w / g[9] if g[9] > 0 else g[8]))
         self.last_s, self.last_p, self.last_turn = last_s, last_p, last_turn
 
     @staticmethod
@@ -1215,18 +1259,17 @@ class ChainEncoder:
 
     def _cut(self, moves: list[_MoveLines]) -> None:
         """Cut the lines of ``moves`` into pieces (see the class docstring), caps for all at once."""
-        lines_of, tops, runs = [], [], []  # (the moves' lines: runs of rows of their groups' tables)
-        for m in moves:
-            table, x, y = m.source
-            lines_of.append(y - x)
-            tops.append(m.top)
+        sources = [m.source for m in moves]
+        lines_of = [y - x for _, x, y in sources]
+        runs = []  # (the moves' lines: runs of rows of their groups' tables)
+        for table, x, y in sources:
             if runs and runs[-1][0] is table and runs[-1][2] == x:
                 runs[-1][2] = y
             else:
                 runs.append([table, x, y])
         cat = _gathered([_Pieces(*run) for run in runs], _LINE_COLUMNS)
         p0, p1 = cat["p0"], cat["p1"]
-        top = np.repeat(tops, lines_of)
+        top = np.array([m.top for m in moves]).repeat(lines_of)
         # F of a line is at most its move's cap (a line can reach into the next move's interval).
         d0, d1, peak = cat["d0"], cat["d1"], np.minimum(cat["peak"], top)
         v0, v1 = np.minimum(cat["v0"], top), np.minimum(cat["v1"], top)
@@ -1239,8 +1282,8 @@ class ChainEncoder:
         loads = _LineLoads(self.machine, self.limits, p0, p1)  # the path coefficients once for both caps
         cap, one_way = loads.caps_two(peak, low, sign)
         table, bounds = self._pieces(moves, lines_of, cat, p0, p1, d0, d1, v0, v1, peak, cap, one_way, sign)
-        for i, m in enumerate(moves):
-            m.pieces = _Pieces(table, bounds[i], bounds[i + 1])
+        for m, x, y in zip(moves, bounds, bounds[1:], strict=False):  # (bounds: one more)
+            m.pieces = _Pieces(table, x, y)
             m.loads = loads
 
     def _pieces(self, moves: list[_MoveLines], lines_of: list[int], cat: dict[str, np.ndarray], p0, p1, d0, d1,
@@ -1322,22 +1365,27 @@ class ChainEncoder:
     def _pieces_compiled(self, lib, moves, lines_of, cat, p0, p1, d0, d1, v0, v1, peak, cap, one_way, sign):
         n, count = len(p0), len(moves)
         f64 = lambda x: np.ascontiguousarray(x, dtype=float)  # noqa: E731
-        tan0, tan1 = np.tan(0.5 * d0), np.tan(0.5 * d1)  # (turns are finite: no warning to silence)
-        level0, level1 = grid_speed(np.stack([v0, v1]))  # (both at once: numpy's values, element by element)
+        # tan(d0 / 2) and tan(d1 / 2), and the grid speeds of v0 and v1, each pair at once (numpy's
+        # values, element by element; turns are finite: no warning to silence)
+        tan = np.tan(np.multiply(0.5, np.stack([d0, d1])))
+        level = grid_speed(np.stack([v0, v1]))
         first_line = np.array([0, *accumulate(lines_of)], dtype=np.intp)
         size = 3 * n
-        accels = np.empty((2, size))  # accel and accel_two, put on the grid at once below
-        out = [np.empty(n), np.empty(n), np.empty((size, 3)), *(np.empty(size) for _ in range(3)), *accels,
-               np.empty(size, np.intp), np.empty(size), np.empty((size, 4)), np.empty(size, np.intp),
-               np.empty(count + 1, np.intp)]
-        pieces = lib.cut_pieces(n, count, first_line, f64(p0), f64(p1), *(f64(x) for x in (
-            d0, d1, v0, v1, peak, cap, np.maximum(cap, one_way), sign, tan0, tan1, level0, level1, cat["s0"], cat["s1"],
-            self.gcode_offset)), MIN_CUT, END_PIECE, CORNER_MARGIN, CORNER_MARGIN * 2.0, FEED_STEP, END, MONO, *out)
-        xyz, a_deg, frac, feed, _, _, kind, psign, tip, whole = (x[:pieces] for x in out[2:-1])
-        accel, accel_two = grid_accel(accels[:, :pieces])
+        fout, iout = np.empty(2 * n + 13 * size), np.empty(2 * size + count + 1, np.intp)  # (see cut_pieces_packed)
+        pieces = lib.cut_pieces_packed(n, count, first_line, f64(p0), f64(p1), *(f64(x) for x in (
+            d0, d1, v0, v1, peak, cap, np.maximum(cap, one_way), sign, tan, level, cat["s0"], cat["s1"],
+            self.gcode_offset)), MIN_CUT, END_PIECE, CORNER_MARGIN, CORNER_MARGIN * 2.0, FEED_STEP, END, MONO,
+            fout, iout)
+        rest = 2 * n + 3 * size
+        xyz = fout[2 * n:rest].reshape(size, 3)[:pieces]
+        a_deg, frac, feed = (fout[rest + k * size:rest + k * size + pieces] for k in range(3))
+        accel, accel_two = grid_accel(fout[rest + 3 * size:rest + 5 * size].reshape(2, size)[:, :pieces])
+        psign = fout[rest + 5 * size:rest + 5 * size + pieces]
+        tip = fout[rest + 6 * size:].reshape(size, 4)[:pieces]
         table = {"xyz": xyz, "a_deg": a_deg, "frac": frac, "feed": feed, "accel": accel,
-                 "accel_two": accel_two, "kind": kind, "sign": psign, "tip": tip, "whole_line": whole}
-        return table, out[-1].tolist()
+                 "accel_two": accel_two, "kind": iout[:pieces], "sign": psign, "tip": tip,
+                 "whole_line": iout[size:size + pieces]}
+        return table, iout[2 * size:].tolist()
 
     @staticmethod
     def _no_pieces() -> _Pieces:
@@ -1346,10 +1394,45 @@ class ChainEncoder:
                         "accel": np.zeros(0), "accel_two": np.zeros(0), "kind": np.zeros(0, int),
                         "sign": np.zeros(0), "tip": np.zeros((0, 4)), "whole_line": np.zeros(0, int)}, 0, 0)
 
-    def _rows(self, moves: list[_MoveLines]) -> tuple[dict[str, np.ndarray], int]:
+    def _rows(self, moves: list[_MoveLines], kernel: bool = True) -> tuple[dict[str, np.ndarray], int]:
         """The pieces of ``moves`` as rows of Klipper's move queue, after the last written piece
         (row 0 when there is one, ``base`` 1), with the lines that round to no motion left out
-        (the writer skips them): positions (mm), E (mm), restarts, tip points (machine frame)."""
+        (the writer skips them): positions (mm), E (mm), restarts, tip points (machine frame).
+        By the compiled loop where there is one and ``kernel`` (the same floats), else in numpy."""
+        lib = load_kernel() if kernel else None
+        if lib is None:
+            return self._rows_numpy(moves)
+        parts = [m.pieces for m in moves]
+        counts = [p.y - p.x for p in parts]
+        e_deltas = [m.e_delta for m in moves]
+        opens = [i for i, m in enumerate(moves) if m.restart and counts[i]]
+        rows = _gathered([self.carry[0], *parts] if self.carry is not None else parts, _ROW_KEYS)
+        base = 1 if self.carry is not None else 0
+        self._counts = counts  # (each move's pieces, for release)
+        total = len(rows["frac"])
+        floats, flags = np.empty(9 * total), np.empty(2 * total, np.uint8)
+        e_start, e_end = floats[:total], floats[total:2 * total]
+        tip_start, xyz_start = floats[2 * total:6 * total].reshape(total, 4), floats[6 * total:].reshape(total, 3)
+        if opens:
+            open_tip = np.array([moves[i].source[0]["p0"][moves[i].source[1]] for i in opens], dtype=float)
+        else:
+            open_tip = np.zeros((1, 4))
+        if base:
+            c = self.carry[0]
+            carry = np.array([float(c["e_end"][0]), float(c["e_start"][0]), *c["tip_start"][0].tolist()])
+        else:
+            carry = np.zeros(6)
+        lib.release_rows(total, base, len(moves), np.array(counts, dtype=np.intp), np.array(e_deltas, dtype=float),
+                         len(opens), np.array(opens or [0], dtype=np.intp), open_tip,
+                         *(np.ascontiguousarray(rows[k], dtype=float) for k in ("frac", "tip", "xyz")), carry,
+                         float(self.e_written),
+                         self.gcode_offset, e_start, e_end, tip_start, xyz_start, flags[:total], flags[total:])
+        rows.update(tip_start=tip_start, xyz_start=xyz_start, e_start=e_start, e_end=e_end,
+                    restart=flags[:total].view(bool), moving=flags[total:].view(bool))
+        return rows, base
+
+    def _rows_numpy(self, moves: list[_MoveLines]) -> tuple[dict[str, np.ndarray], int]:
+        """:meth:`_rows` in numpy (the reference)."""
         parts, counts, e_deltas, restarts = [], [], [], []  # (per move, in one pass)
         if self.carry is not None:
             parts.append(self.carry[0])
@@ -1359,8 +1442,7 @@ class ChainEncoder:
             counts.append(pieces.y - pieces.x)
             e_deltas.append(m.e_delta)
             restarts.append(m.restart)
-        keys = ("xyz", "a_deg", "frac", "feed", "accel", "accel_two", "kind", "sign", "tip", "whole_line")
-        rows = _gathered(parts, keys)
+        rows = _gathered(parts, _ROW_KEYS)
         base = 1 if self.carry is not None else 0
         self._counts = counts  # (each move's pieces, for release)
         count = np.array(counts, dtype=int)
@@ -1495,18 +1577,13 @@ class ChainEncoder:
         pieces' ``rows`` after ``base`` carried ones, see :meth:`_rows`), and each row's place
         among them: a piece that is a whole line reuses the loads its line was cut with, the
         others are evaluated here."""
-        seen: dict[int, int] = {}  # id of a cut batch's loads -> its number in ``sources``
-        sources: list[_LineLoads] = []
-        source = []  # per pending move: its loads' number, -1 for none
-        for m in self.pending:
-            if m.loads is None:
-                source.append(-1)
-                continue
-            if id(m.loads) not in seen:
-                seen[id(m.loads)] = len(sources)
-                sources.append(m.loads)
-            source.append(seen[id(m.loads)])
-        source = np.array(source, dtype=int)
+        of_move = [m.loads for m in self.pending]
+        ids = list(map(id, of_move))
+        by_id = {i: x for i, x in zip(ids, of_move, strict=True) if x is not None}  # (in order of first use)
+        sources: list[_LineLoads] = list(by_id.values())
+        seen = dict(zip(by_id, range(len(sources))))  # id of a cut batch's loads -> its number in ``sources``
+        seen[id(None)] = -1
+        source = np.array(list(map(seen.__getitem__, ids)), dtype=int)  # per pending move (-1: none)
         batch = np.concatenate([np.full(base, -1), source.repeat(self._counts)])
         line = rows["whole_line"]  # (-1 on the carried row)
         line = np.where(batch < 0, -1, line)  # (a move without loads has no lines of its own)
@@ -1519,16 +1596,17 @@ class ChainEncoder:
             s, use = uses[0]
             slot[maybe[use]] = line[use]
             return s, slot
-        parts, order = [], []
+        picks, order = [], []
         for s, use in uses:
-            parts.append(s.lines(line[use]))
+            picks.append((s, line[use]))
             order.append(use)
         if len(fresh):
-            parts.append(_LineLoads(self.machine, self.limits, r["tip_start"][maybe[fresh]], r["tip"][maybe[fresh]]))
+            picks.append((_LineLoads(self.machine, self.limits, r["tip_start"][maybe[fresh]], r["tip"][maybe[fresh]]),
+                          None))
             order.append(fresh)
-        if parts:
+        if picks:
             slot[maybe[np.concatenate(order)]] = np.arange(len(maybe))
-        return _LineLoads.joined(parts, self.machine, self.limits), slot
+        return _LineLoads.picked(picks, self.machine, self.limits), slot
 
     def _violations(self, r: dict[str, np.ndarray], kind, accel, s2, c2, e2, base: int,
                     loads: tuple[_LineLoads | None, np.ndarray]) -> tuple:
@@ -1636,17 +1714,30 @@ class ChainEncoder:
         the lines as they will be written (:meth:`_klipper_profile`) and checked
         (:meth:`_violations`): an end piece that would change speed gets a lower F, a line whose
         one-way cap does not hold for what Klipper does there gets its two-sided cap, and the
-        plan is made again, until no row breaks the encoding."""
+        plan is made again, until no row breaks the encoding.  (The kernel's switch is read once
+        for the whole release.)"""
+        hold_kernel()
+        try:
+            return self._release(final)
+        finally:
+            release_kernel()
+
+    def _release(self, final: bool) -> dict[int, PolylineEntry]:
+        """:meth:`release` (the kernel's switch held)."""
         self._geometry()
-        total = sum(m.length for m in self.pending)
-        if not self.pending or (not final and total < 2 * TAIL):
+        pending = self.pending
+        total = sum([m.length for m in pending])
+        if not pending or (not final and total < 2 * TAIL):
             return {}
-        new = [m for m in self.pending if m.pieces is None and m.count]
+        new, none = [], None
+        for m in pending:
+            if m.pieces is None:
+                if m.source[2] > m.source[1]:
+                    new.append(m)
+                else:  # (one table for every move without lines: nothing writes to it)
+                    m.pieces = none = none or self._no_pieces()
         if new:
             self._cut(new)
-        for m in self.pending:
-            if m.pieces is None:
-                m.pieces = self._no_pieces()
         count, tail = len(self.pending), 0.0
         while not final and count > 0 and tail < TAIL:
             count -= 1
@@ -1673,11 +1764,12 @@ class ChainEncoder:
         xyz = rows["xyz"]
         points = list(zip(rows["frac"].tolist(), xyz[:, 0].tolist(), xyz[:, 1].tolist(), xyz[:, 2].tolist(),
                           rows["a_deg"].tolist(), full_feed.tolist(), full_accel.tolist()))
-        j = base
+        j, e_written = base, self.e_written
         for m, k in zip(self.pending[:count], self._counts, strict=False):
             out[m.line] = PolylineEntry(tuple(points[j:j + k]), m.duration)
             j += k
-            self.e_written += m.e_delta
+            e_written += m.e_delta
+        self.e_written = e_written
         written = idx[(idx >= base) & (idx < j)]
         if len(written):  # the last written line that moves carries the plans on
             last = int(written[-1])

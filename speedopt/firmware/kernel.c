@@ -24,9 +24,31 @@
 
 #include <math.h>
 #include <stdlib.h>
+#include <string.h>
 
-static void bound_roots(double a, double beta, double mc, double aa, double q1, double q0, double bound,
-                        double *up, double *down)
+/* Whether a nonzero bound x would lower none of the `count` caps (up: speeding up, down: slowing
+   down) of its sign: then it need not be tested. */
+static inline int lowers_none(double x, const double *up, const double *down, int count)
+{
+    for (int q = 0; q < count; q++)
+        if ((x > 0 && x < up[q]) || (x < 0 && -x < down[q]))
+            return 0;
+    return 1;
+}
+
+/* A bound x found at the limit: folded into each of the `count` caps of its sign. */
+static inline void fold_bound(double x, double *up, double *down, int count)
+{
+    for (int q = 0; q < count; q++) {
+        if (x > 0 && x < up[q])
+            up[q] = x;
+        if (x < 0 && -x < down[q])
+            down[q] = -x;
+    }
+}
+
+static inline void bound_roots(double a, double beta, double mc, double aa, double q1, double q0, double bound,
+                               double *up, double *down, int count)
 {
     double mm = mc * mc, quad = a * a - mm * aa;
     for (int side = 0; side < 2; side++) {
@@ -41,16 +63,12 @@ static void bound_roots(double a, double beta, double mc, double aa, double q1, 
             double x = xs[r];
             if (!isfinite(x) || x == 0.0)
                 continue;
-            if ((x > 0 && !(x < *up)) || (x < 0 && !(-x < *down)))
-                continue; /* it would not lower the cap of its sign: no need to test it */
+            if (lowers_none(x, up, down, count))
+                continue; /* it would not lower a cap of its sign: no need to test it */
             double n2 = (aa * x + 2.0 * q1) * x + q0;
             double f = a * x + beta + mc * sqrt(n2 > 0.0 ? n2 : 0.0);
-            if (fabs(f) >= bound * (1.0 - 1e-6)) {
-                if (x > 0 && x < *up)
-                    *up = x;
-                if (x < 0 && -x < *down)
-                    *down = -x;
-            }
+            if (fabs(f) >= bound * (1.0 - 1e-6))
+                fold_bound(x, up, down, count);
         }
     }
 }
@@ -62,17 +80,21 @@ struct cap_limits {
 
 /* One speed sd of drive e of a point (t: its 44 table values): what the limits allow of the
    acceleration along the line, folded into up and down (the caps for speeding up and slowing
-   down), and *brk set where cruising at sd already breaks a limit; off_rest: just off rest
-   (friction full in the direction of motion where sd is 0). */
-static inline void speed_caps(const double *t, int e, double sd, int off_rest, const struct cap_limits *lim,
-                              double *up, double *down, int *brk)
+   down; `count` pairs of them, each the lowest of its own bounds: a speed that two speed ranges
+   check is evaluated once for both), and *brk set where cruising at sd already breaks a limit;
+   off_rest: just off rest (friction full in the direction of motion where sd is 0). */
+static inline void speed_caps_n(const double *t, int e, double sd, int off_rest, const struct cap_limits *lim,
+                                double *up, double *down, int count, int *brk)
 {
     const double *a = t, *b = t + 4, *c = t + 8, *k = t + 12, *k2 = t + 16, *aa = t + 20, *ab = t + 24,
                  *ac = t + 28, *bb = t + 32, *bc = t + 36, *cc = t + 40;
-    double qd = k[e] * sd, sd2 = sd * sd;
-    double sgn = tanh(qd / lim->scale);
-    if (off_rest && !(sd > 0))
+    double qd = k[e] * sd, sd2 = sd * sd, sgn;
+    if (off_rest && !(sd > 0)) {
         sgn = k[e] > 0 ? 1.0 : (k[e] < 0 ? -1.0 : 0.0);
+    } else { /* (tanh(+-0) is +-0, C99 F.9.2.6: at rest no call is made) */
+        double u = qd / lim->scale;
+        sgn = u == 0.0 ? u : tanh(u);
+    }
     double bound = lim->force >= 0 ? lim->force : INFINITY;
     if (lim->power >= 0 && qd != 0) {
         double p = lim->power / fabs(qd);
@@ -86,7 +108,7 @@ static inline void speed_caps(const double *t, int e, double sd, int off_rest, c
         double q0 = (bb[e] * sd2 + 2.0 * bc[e]) * sd2 + cc[e];
         if (fabs(beta + mc * sqrt(q0)) > bound)
             *brk = 1;
-        bound_roots(a[e], beta, mc, aa[e], q1, q0, bound, up, down);
+        bound_roots(a[e], beta, mc, aa[e], q1, q0, bound, up, down, count);
     }
     if (lim->accel >= 0) {
         double k2sd2 = k2[e] * sd2;
@@ -95,12 +117,20 @@ static inline void speed_caps(const double *t, int e, double sd, int off_rest, c
         if (k[e] != 0) {
             double hi = (lim->accel - k2sd2) / k[e], lo = (-lim->accel - k2sd2) / k[e];
             double top = k[e] > 0 ? hi : lo, bottom = k[e] > 0 ? lo : hi;
-            if (top < *up)
-                *up = top;
-            if (-bottom < *down)
-                *down = -bottom;
+            for (int q = 0; q < count; q++) {
+                if (top < up[q])
+                    up[q] = top;
+                if (-bottom < down[q])
+                    down[q] = -bottom;
+            }
         }
     }
+}
+
+static inline void speed_caps(const double *t, int e, double sd, int off_rest, const struct cap_limits *lim,
+                              double *up, double *down, int *brk)
+{
+    speed_caps_n(t, e, sd, off_rest, lim, up, down, 1, brk);
 }
 
 /* Where drive e's speed terms b sd^2 + viscous k sd peak (0 where b is 0). */
@@ -126,6 +156,42 @@ static inline void range_caps(const double *t, double low, double high, int skip
             speed_caps(t, e, inner, 0, lim, up, down, brk);
         if (low == 0.0)
             speed_caps(t, e, low, 1, lim, up, down, brk);
+    }
+}
+
+/* range_caps (without the high speed) from rest to high into the caps ups[0], downs[0] and from low
+   to high into ups[1], downs[1], each speed that both check evaluated once for both: the same caps
+   (each is the lowest of its own bounds, whatever else is folded beside it). */
+static inline void two_range_caps(const double *t, double low, double high, const struct cap_limits *lim,
+                                  double *ups, double *downs, int *brk)
+{
+    int same = low == 0.0 && !signbit(low); /* (the same speeds, bit for bit) */
+    for (int e = 0; e < 4; e++) {
+        double turn = speed_turn(t, e, lim->viscous);
+        double inner_r = turn < 0.0 ? 0.0 : (turn > high ? high : turn);
+        int in_r = !(inner_r == 0.0 || inner_r == high);
+        if (same) {
+            speed_caps_n(t, e, 0.0, 0, lim, ups, downs, 2, brk);
+            if (in_r)
+                speed_caps_n(t, e, inner_r, 0, lim, ups, downs, 2, brk);
+            speed_caps_n(t, e, 0.0, 1, lim, ups, downs, 2, brk);
+            continue;
+        }
+        double inner = turn < low ? low : (turn > high ? high : turn);
+        int in = !(inner == low || inner == high);
+        speed_caps(t, e, 0.0, 0, lim, ups, downs, brk);
+        speed_caps(t, e, low, 0, lim, ups + 1, downs + 1, brk);
+        if (in_r && in && inner_r == inner) {
+            speed_caps_n(t, e, inner, 0, lim, ups, downs, 2, brk);
+        } else {
+            if (in_r)
+                speed_caps(t, e, inner_r, 0, lim, ups, downs, brk);
+            if (in)
+                speed_caps(t, e, inner, 0, lim, ups + 1, downs + 1, brk);
+        }
+        speed_caps(t, e, 0.0, 1, lim, ups, downs, brk);
+        if (low == 0.0)
+            speed_caps(t, e, low, 1, lim, ups + 1, downs + 1, brk);
     }
 }
 
@@ -200,10 +266,9 @@ long line_caps_two(long n, long m, const long *line, const double *table, const 
         /* Both ranges start from the high speed's bounds (each cap is the lowest bound; starting
            lower only prunes roots above it); a sign that does not matter for the range starts at
            -inf, which no bound lowers and which prunes the roots of that sign. */
-        double up_r = up_h, down_r = down_h;
-        double up = sign[l] >= 0 ? up_h : -INFINITY, down = sign[l] <= 0 ? down_h : -INFINITY;
-        range_caps(t, 0.0, high[l], 1, &lim, &up_r, &down_r, &brk);
-        range_caps(t, low[l], high[l], 1, &lim, &up, &down, &brk);
+        double ups[2] = {up_h, sign[l] >= 0 ? up_h : -INFINITY}, downs[2] = {down_h, sign[l] <= 0 ? down_h : -INFINITY};
+        two_range_caps(t, low[l], high[l], &lim, ups, downs, &brk);
+        double up_r = ups[0], down_r = downs[0], up = ups[1], down = downs[1];
         double rest = signed_cap(up_r < up_h ? up_r : up_h, down_r < down_h ? down_r : down_h, 0.0, &lim);
         double range = signed_cap(up < up_h ? up : up_h, down < down_h ? down : down_h, sign[l], &lim);
         if (rest < cap_rest[l])
@@ -510,6 +575,34 @@ long cut_pieces(long n, long moves, const long *first_line, const double *p0, co
                 const double *offset, double min_cut, double end_piece, double corner_margin, double corner2,
                 double feed_step, long end_kind, long mono_kind, double *length, double *frac_end, double *xyz,
                 double *a_deg, double *frac, double *feed, double *accel, double *accel_two, long *kind,
+                double *psign, double *tip, long *whole, long *move_start);
+
+/* cut_pieces with its two-row inputs and its outputs in blocks (fewer arguments to convert): tan
+   and level hold tan(d0 / 2), tan(d1 / 2) and level0, level1 (2 x n each); fout the length and
+   frac_end work (n each), then xyz (3 size), a_deg, frac, feed, accel, accel_two, sign (size each)
+   and tip (4 size), size = 3 n; iout kind and whole (size each), then move_start (moves + 1). */
+long cut_pieces_packed(long n, long moves, const long *first_line, const double *p0, const double *p1,
+                       const double *d0, const double *d1, const double *v0, const double *v1, const double *peak,
+                       const double *cap, const double *one_way, const double *sign, const double *tan,
+                       const double *level, const double *s0, const double *s1, const double *offset,
+                       double min_cut, double end_piece, double corner_margin, double corner2, double feed_step,
+                       long end_kind, long mono_kind, double *fout, long *iout)
+{
+    long size = 3 * n;
+    double *length = fout, *frac_end = fout + n, *xyz = fout + 2 * n, *rest = xyz + 3 * size;
+    return cut_pieces(n, moves, first_line, p0, p1, d0, d1, v0, v1, peak, cap, one_way, sign, tan, tan + n, level,
+                      level + n, s0, s1, offset, min_cut, end_piece, corner_margin, corner2, feed_step, end_kind,
+                      mono_kind, length, frac_end, xyz, rest, rest + size, rest + 2 * size, rest + 3 * size,
+                      rest + 4 * size, iout, rest + 5 * size, rest + 6 * size, iout + size, iout + 2 * size);
+}
+
+long cut_pieces(long n, long moves, const long *first_line, const double *p0, const double *p1, const double *d0,
+                const double *d1, const double *v0, const double *v1, const double *peak, const double *cap,
+                const double *one_way, const double *sign, const double *tan0, const double *tan1,
+                const double *level0, const double *level1, const double *s0, const double *s1,
+                const double *offset, double min_cut, double end_piece, double corner_margin, double corner2,
+                double feed_step, long end_kind, long mono_kind, double *length, double *frac_end, double *xyz,
+                double *a_deg, double *frac, double *feed, double *accel, double *accel_two, long *kind,
                 double *psign, double *tip, long *whole, long *move_start)
 {
     const double r2d = 180.0 / M_PI, d2r = M_PI / 180.0;
@@ -605,14 +698,23 @@ long cut_pieces(long n, long moves, const long *first_line, const double *p0, co
    that order; whether each holds (line_holds on the loads: row i is line slot[i] of a table of
    n_lines lines, line l's inner points from 2 n_lines + first[l], per[l] of them), marked in
    line_bad.  Returns 0, or -2 where the caps alone do not decide a check. */
+/* A check's inputs (low, high and x speed and acceleration of one row and side) and its verdict, kept
+   from the round before: a check made again on the same bits has the same verdict (line_holds is a
+   function of them and of the row's points, which do not change within a release). */
+struct check_memo {
+    double low, high, x;
+    unsigned char known, good;
+};
+
 static long check_lines(long n, long base, const long *kind, long end_kind, const double *accel,
                         const double *accel_two, const double *s2, const double *c2, const double *e2,
                         long n_lines, const double *table, const long *first, const long *per, const double *length,
                         const long *slot, const double *lims, long *rows, long *points, long *point_line,
-                        double *spec, unsigned char *good, unsigned char *line_bad)
+                        double *spec, unsigned char *good, unsigned char *line_bad, struct check_memo *memo)
 {
     long nj = 0;
     double *low = spec, *high = spec + 2 * n, *sign = spec + 4 * n, *x = spec + 6 * n, *len = spec + 8 * n;
+    long *memo_of = rows + 2 * n; /* (each fresh check's memo entry) */
     for (int side = 0; side < 2; side++)
         for (long i = base; i < n; i++) {
             if (kind[i] == end_kind || !(accel[i] > accel_two[i]))
@@ -622,6 +724,7 @@ static long check_lines(long n, long base, const long *kind, long end_kind, cons
             rows[nj] = i;
             low[nj] = sqrt(side == 0 ? s2[i] : e2[i]) * 1e-3;
             sign[nj] = side == 0 ? 1.0 : -1.0;
+            memo_of[nj] = 2 * i + side;
             nj++;
         }
     for (long i = 0; i < n; i++)
@@ -632,29 +735,57 @@ static long check_lines(long n, long base, const long *kind, long end_kind, cons
     for (long k = 0; k < nj; k++)
         if (slot[rows[k]] < 0)
             return -2; /* (not a row the caller expected to be checked) */
+    /* The checks made before on the same bits take their verdicts; the others are compacted to
+       the front, in order, for line_holds. */
+    long fresh = 0;
     for (long k = 0; k < nj; k++) {
+        long i = rows[k];
+        double hk = sqrt(c2[i]) * 1e-3, xk = accel[i] * 1e-3, lk = low[k];
+        struct check_memo *m = memo + memo_of[k];
+        if (m->known && memcmp(&m->low, &lk, sizeof lk) == 0 && memcmp(&m->high, &hk, sizeof hk) == 0
+                && memcmp(&m->x, &xk, sizeof xk) == 0) {
+            if (!m->good)
+                line_bad[i] = 1;
+            continue;
+        }
+        rows[fresh] = i;
+        memo_of[fresh] = memo_of[k];
+        low[fresh] = lk;
+        sign[fresh] = sign[k];
+        high[fresh] = hk;
+        x[fresh] = xk;
+        fresh++;
+    }
+    if (!fresh)
+        return 0;
+    for (long k = 0; k < fresh; k++) {
         long l = slot[rows[k]];
-        high[k] = sqrt(c2[rows[k]]) * 1e-3;
-        x[k] = accel[rows[k]] * 1e-3;
         len[k] = length[l];
         points[p] = l;
         point_line[p++] = k;
         points[p] = n_lines + l;
         point_line[p++] = k;
     }
-    for (long k = 0; k < nj; k++) {
+    for (long k = 0; k < fresh; k++) {
         long l = slot[rows[k]];
         for (long q = 0; q < per[l]; q++) {
             points[p] = 2 * n_lines + first[l] + q;
             point_line[p++] = k;
         }
     }
-    if (line_holds(nj, p, points, point_line, table, low, high, sign, x, len, lims[0], lims[1], lims[2], lims[3],
+    if (line_holds(fresh, p, points, point_line, table, low, high, sign, x, len, lims[0], lims[1], lims[2], lims[3],
                    lims[4], lims[5], lims[6], lims[7], lims[8], good) != 0)
         return -2;
-    for (long k = 0; k < nj; k++)
+    for (long k = 0; k < fresh; k++) {
+        struct check_memo *m = memo + memo_of[k];
+        m->low = low[k];
+        m->high = high[k];
+        m->x = x[k];
+        m->known = 1;
+        m->good = good[k];
         if (!good[k])
             line_bad[rows[k]] = 1;
+    }
     return 0;
 }
 
@@ -678,15 +809,17 @@ long release_rounds(long n, const double *xyz0, const double *e0, const double *
                     double *c2, double *e2)
 {
     double *work = malloc(sizeof(double) * 20 * (n + 1));
-    long *rows = malloc(sizeof(long) * 2 * n), *npts = NULL, *pl = NULL;
+    long *rows = malloc(sizeof(long) * (4 * n + 1)), *npts = NULL, *pl = NULL;
     unsigned char *flags = malloc(3 * (n + 1));
+    struct check_memo *memo = calloc(2 * n + 1, sizeof(struct check_memo));
     long most = 0;
     for (long i = base; i < n; i++)
         if (slot[i] >= 0 && 2 * (2 + per[slot[i]]) > 0)
             most += 2 * (2 + per[slot[i]]);
     npts = malloc(sizeof(long) * (most + 1));
     pl = malloc(sizeof(long) * (most + 1));
-    if (!work || !rows || !flags || !npts || !pl) {
+    if (!work || !rows || !flags || !npts || !pl || !memo) {
+        free(memo);
         free(work);
         free(rows);
         free(flags);
@@ -753,7 +886,7 @@ long release_rounds(long n, const double *xyz0, const double *e0, const double *
             }
         }
         if (check_lines(n, base, kind, end_kind, accel, accel_two, s2, c2, e2, n_lines, table, first, per, length,
-                        slot, lims, rows, npts, pl, spec, good, line_bad) != 0) {
+                        slot, lims, rows, npts, pl, spec, good, line_bad, memo) != 0) {
             status = -2;
             break;
         }
@@ -771,6 +904,7 @@ long release_rounds(long n, const double *xyz0, const double *e0, const double *
         if (!any)
             break;
     }
+    free(memo);
     free(work);
     free(rows);
     free(flags);
@@ -1306,4 +1440,67 @@ long group_lines(long n, const double *ab, const unsigned char *flags, const dou
                            V, q0, lines_f + 4 * cap2, lines_f + 5 * cap2, lines_f + 6 * cap2, lines_f + 7 * cap2,
                            lines_f + 8 * cap2, bounds, written);
     return odd ? -2 - pieces : pieces;
+}
+
+/* speedopt.firmware.encode.ChainEncoder._rows after the pieces are gathered: the total rows (base
+   carried ones first, then the pieces of `moves` moves, count[i] of move i, whose E is e_delta[i]),
+   their fractions of E (frac), end points (tip, n x 4, machine frame) and written ends (xyz mm,
+   n x 3); carry (with base): the carried row's E at its end and start and its start point (6
+   values); opens: the moves that start a chain (they have pieces), with their first points
+   (open_tip, x 4).  Out: each row's E at its start and end, start point (x 4) and as written (xyz
+   mm, x 3), restarts and whether it moves as written (a restart on a row that does not moves on
+   to the next that does): the same operations in the same order as numpy's. */
+void release_rows(long total, long base, long moves, const long *count, const double *e_delta, long opens,
+                  const long *open_move, const double *open_tip, const double *frac, const double *tip,
+                  const double *xyz, const double *carry, double e_written, const double *offset, double *e_start,
+                  double *e_end, double *tip_start, double *xyz_start, unsigned char *restart,
+                  unsigned char *moving)
+{
+    double e0 = e_written;
+    long r = base;
+    if (base)
+        e_end[0] = carry[0];
+    for (long i = 0; i < moves; i++) {
+        for (long k = 0; k < count[i]; k++, r++)
+            e_end[r] = e0 + frac[r] * e_delta[i];
+        e0 = e0 + e_delta[i];
+    }
+    for (long j = 0; j < total; j++) {
+        const double *from = j ? tip + 4 * (j - 1) : (base ? carry + 2 : tip);
+        for (int c = 0; c < 4; c++)
+            tip_start[4 * j + c] = from[c];
+        e_start[j] = j ? e_end[j - 1] : (base ? carry[1] : e_written);
+        restart[j] = 0;
+    }
+    if (opens) {
+        long o = 0, row = base;
+        for (long i = 0; i < moves && o < opens; i++) {
+            if (open_move[o] == i) {
+                for (int c = 0; c < 4; c++)
+                    tip_start[4 * row + c] = open_tip[4 * o + c];
+                restart[row] = 1;
+                o++;
+            }
+            row += count[i];
+        }
+    }
+    for (long j = 0; j < total; j++) {
+        int moves_here = j < base;
+        for (int c = 0; c < 3; c++) {
+            double w = round3((tip_start[4 * j + c] - offset[c]) * 1e3);
+            xyz_start[3 * j + c] = w;
+            if (w != xyz[3 * j + c])
+                moves_here = 1;
+        }
+        moving[j] = (unsigned char)moves_here;
+    }
+    for (long j = 0; j < total; j++) {
+        if (!restart[j] || moving[j])
+            continue;
+        for (long q = j + 1; q < total; q++)
+            if (moving[q]) {
+                restart[q] = 1;
+                break;
+            }
+    }
 }

@@ -15,7 +15,8 @@ encoder's rows, :meth:`~speedopt.firmware.encode.ChainEncoder._junctions`),
 :meth:`~speedopt.firmware.encode.ChainEncoder._rounds`), ``group_lines`` (the written
 lines of a group of moves: their points, band splits, speeds and lengths,
 :meth:`~speedopt.firmware.encode.ChainEncoder._group`), ``inside_arcs`` (which points lie on
-blends, :func:`~speedopt.firmware.encode.inside_arcs`):
+blends, :func:`~speedopt.firmware.encode.inside_arcs`), ``release_rows`` (the E, start points,
+restarts and motion of a release's rows, :meth:`~speedopt.firmware.encode.ChainEncoder._rows`):
 the loop forms of numpy and Python code that stays the reference and the fallback, with the same
 operations in the same order (built without fast-math and without fused multiply-adds).  The
 source is compiled once with the system C compiler and cached on disk like the TOPP-RA kernel
@@ -50,6 +51,9 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.cut_pieces.restype = ctypes.c_long
     lib.cut_pieces.argtypes = [ctypes.c_long, ctypes.c_long, ip, *[dp] * 17, *[ctypes.c_double] * 5,
                                ctypes.c_long, ctypes.c_long, *[dp] * 8, ip, dp, dp, ip, ip]
+    lib.cut_pieces_packed.restype = ctypes.c_long
+    lib.cut_pieces_packed.argtypes = [ctypes.c_long, ctypes.c_long, ip, *[dp] * 15, *[ctypes.c_double] * 5,
+                                      ctypes.c_long, ctypes.c_long, dp, ip]
     lib.release_rounds.restype = ctypes.c_long
     lib.release_rounds.argtypes = [ctypes.c_long, *[dp] * 7, ip, bp, dp, ctypes.c_long, ctypes.c_double,
                                    ctypes.c_double, ctypes.c_int, ctypes.c_int, ctypes.c_long, dp, ctypes.c_long,
@@ -80,6 +84,9 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.inside_arcs.restype = None
     lib.inside_arcs.argtypes = [ctypes.c_long, dp, ctypes.c_double, ctypes.c_long, dp, dp, array_pointer(np.int8), dp,
                                 dp, ip, ip, ip, ctypes.c_long, bp]
+    lib.release_rows.restype = None
+    lib.release_rows.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_long, ip, dp, ctypes.c_long, ip, dp, dp, dp,
+                                 dp, dp, ctypes.c_double, dp, dp, dp, dp, dp, bp, bp]
     lib.klipper_profile.restype = ctypes.c_int
     lib.klipper_profile.argtypes = [ctypes.c_long, dp, dp, dp, bp, ctypes.c_long, ctypes.c_double, ctypes.c_int,
                                     ctypes.c_int, dp, dp, dp]
@@ -89,10 +96,26 @@ KERNEL = CKernel(SOURCE, "firmware_kernel", "SPEEDOPT_FIRMWARE_KERNEL", _declare
                  prelude=(NUMPY_SUM,))
 
 
+HELD: list = []  # the answer of load_kernel while a caller holds it (see hold_kernel)
+
+
+def hold_kernel() -> None:
+    """Until :func:`release_kernel`, :func:`load_kernel` answers what it answers now without
+    reading the switch again (the encoder's release asks some ten times: one reading for all)."""
+    HELD[:] = [load_kernel()]
+
+
+def release_kernel() -> None:
+    """:func:`load_kernel` reads the switch again."""
+    HELD.clear()
+
+
 def load_kernel():
     """The loaded library, or None (no compiler, failed build, or disabled); tried once.  Once
     loaded, and while the switch is not set, the library is returned at once (the encoder asks a
-    few dozen times per window; the switch is still read every time)."""
+    few dozen times per window; the switch is still read every time, but while it is held)."""
+    if HELD:
+        return HELD[0]
     loaded = KERNEL.loaded
     if loaded and KERNEL.variable not in os.environ:
         return loaded[0]
