@@ -37,9 +37,8 @@ path kernel's ``path_evaluate`` and ``pose_from_tip`` and the pairs code, called
 same compiled code, so the same values), and libm's acos for numpy's arccos, used only after a
 once-per-process check that they agree to the bit on this machine (:func:`_acos_exact`).  A
 window whose re-check finds a limit exceeded is re-checked by the five calls, which also give the
-violations' values and places.  The same library cuts a window's solved stretch and its solve
-grid for :mod:`speedopt.timing.windows` (``window_points``, ``window_grid``: grid.make_grid's
-rule, :func:`solve_grid`) and makes a GridLaw's tables (``grid_law``).
+violations' values and places.  The same library cuts a window's solved stretch for
+:mod:`speedopt.timing.windows` (``window_points``) and makes a GridLaw's tables (``grid_law``).
 """
 
 from __future__ import annotations
@@ -100,8 +99,6 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.window_points.restype = ctypes.c_int64
     lib.window_points.argtypes = [i64, void, f64, f64, f64, i64, void, i64, i64, void, f64, i64, void, void, void,
                                   void]
-    lib.window_grid.restype = ctypes.c_int64
-    lib.window_grid.argtypes = [i64, f64, i64, void, void, void, f64, f64, f64, f64, i64, void, void]
     lib.acos_probe.restype = None
     lib.acos_probe.argtypes = [i64, void, void]
     lib.window_check.restype = ctypes.c_int64
@@ -578,34 +575,6 @@ def _path_code(path: ToolPath) -> tuple | None:
         code = _PATH_CODE[plib] = tuple(ctypes.cast(fn, ctypes.c_void_p).value
                                         for fn in (plib.path_evaluate, plib.pose_from_tip))
     return plib, table, *code
-
-
-def solve_grid(path: SubPath, n: int, max_turn: float, resolution: float) -> np.ndarray | None:
-    """``grid.make_grid(path, n)`` (with its GRID_TURN and GRID_RESOLUTION as ``max_turn`` and
-    ``resolution``) of a window's SubPath in one kernel call (``window_grid``: the path's
-    directions through the path kernel, numpy's arccos as libm's acos where they are equal, the
-    same operations in the same order, so the same grid); None where make_grid must do it (no
-    kernel, a path without a kernel table, a NaN)."""
-    lib = KERNEL.load()
-    if lib is None:
-        return None
-    code = _path_code(path)
-    if code is None or not _acos_exact(lib):
-        return None
-    _, table, evaluate, _ = code
-    bp = _f64(path.breakpoints())
-    length = path.length
-    room = 2 * (max(2, n) + len(bp)) + 64
-    for _ in range(2):
-        out = np.empty(room + 1)
-        a = data_address(out)
-        k = lib.window_grid(n, length, len(bp), data_address(bp) if len(bp) else a, ctypes.addressof(table),
-                            evaluate, path.s0, path.s1 - min(END_SIDE, 0.5 * length), max_turn, resolution, room, a,
-                            a + 8 * room)
-        if k != -2:
-            break
-        room = int(out[room:].view(np.int64)[0])
-    return out[:k].copy() if k > 0 else None
 
 
 def _check_window_at_once(lib: ctypes.CDLL, traj: Trajectory, limits: Limits, n_samples: int, tolerance: float,

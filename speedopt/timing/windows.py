@@ -34,8 +34,8 @@ from ..errors import InfeasibleError, TimingError
 from ..machine import Limits, Machine
 from ..paths.base import ToolPath
 from ..paths.subpath import SubPath
-from .check import KERNEL, LimitCheck, check_trajectory, solve_grid, tightened
-from .grid import GRID_RESOLUTION, GRID_TURN, SPEED_CAP, PathGrid, make_grid
+from .check import KERNEL, LimitCheck, check_trajectory, tightened
+from .grid import GRID_RESOLUTION, SPEED_CAP, PathGrid, make_grid
 from .laws import GridLaw
 from .statics import assert_reachable
 from .topp import topp_profile
@@ -192,9 +192,7 @@ class WindowedTiming:
                s_keep: float | None = None):
         sub = self._sub(s0, s1)
         n = max(2, int(math.ceil(sub.length / self.settings.spacing)) + 1)
-        s = solve_grid(sub, n, GRID_TURN, GRID_RESOLUTION)  # (by the kernel, else:)
-        if s is None:
-            s = make_grid(sub, n)  # the grid topp_profile builds from the same arguments
+        s = make_grid(sub, n)  # the grid topp_profile builds from the same arguments
         on_grid = None
         if self.check_reach:
             # The look-ahead beyond s_keep is checked when a later window keeps it (or below, if

@@ -379,31 +379,6 @@ def test_window_stretches_are_numpys(machine, seed):
     assert cuts > 10
 
 
-@pytest.mark.parametrize("seed", range(6))
-def test_window_solve_grids_are_make_grids(machine, seed):
-    """A window's solve grid in one kernel call (solve_grid: window_grid) equals grid.make_grid
-    of the same stretch to the bit: blended corners (points inside their turns), stretches from
-    a few nanometres to most of the path, 1 to 400 points asked for."""
-    from speedopt.timing import default_limits, windows
-    from speedopt.timing.grid import GRID_RESOLUTION, GRID_TURN, make_grid
-
-    rng = np.random.default_rng(seed)
-    path = _blended(rng, 6 + 4 * seed)
-    timing = windows.WindowedTiming(path, machine, default_limits(machine))
-    bp = path.breakpoints()
-    refined = 0
-    for _ in range(30):
-        s0 = float(rng.choice([rng.uniform(0.0, path.length), rng.choice(bp)]))
-        s1 = float(min(s0 + rng.choice([1e-9, 1e-6, rng.uniform(0.0, 0.6 * path.length)]), path.length))
-        sub = timing._sub(s0, s1)
-        n = int(rng.choice([1, 2, 3, 40, 400]))
-        got = check.solve_grid(sub, n, GRID_TURN, GRID_RESOLUTION)
-        want = make_grid(sub, n)
-        assert got is not None and got.tobytes() == want.tobytes()
-        refined += len(want) > max(2, n) + len(sub.breakpoints())
-    assert refined > 3
-
-
 def test_window_stretch_asks_for_room(machine):
     """window_points with too little room for the hints says how much it needs (-2) and, given
     it, cuts the stretch _FastSubPath.cut does (moves finer than the path's breakpoints)."""
