@@ -681,7 +681,7 @@ INLINE void point_rows_impl(const row_params *P, const row_points *G, long p, do
     double fa[MAX_DIRS], fb[MAX_DIRS], fc[MAX_DIRS], opa[MAX_DIRS], opb[MAX_DIRS], opc[MAX_DIRS];
     double cb[2], cc[2], vb[2], vc[2], lbc[4], lcc[4];
     double k, ak, akc, a, b, c, r0 = 0, xf = 0, t, x1, top, slope = 0, side, w, g0 = 0, g1 = 0, up_b, up_c;
-    double inv_r0 = 0, chord_c = 0;
+    double inv_r0 = 0, chord_c = 0, x1v[4], cb0v[4], upbv[4];
     const double *pua, *pub, *puc;
     int s_i;
     if (P->has_x0) {  /* what is the same for every drive, worked out once */
@@ -693,6 +693,19 @@ INLINE void point_rows_impl(const row_params *P, const row_points *G, long p, do
         chord_c = r0 - slope * xf;
     }
     if (P->has_power) { g0 = G->g0[p]; g1 = G->g1[p]; }
+    if (vec) {  /* the drives' divisions below, the four drives as the lanes of one division each */
+        const double *kp = G->k + 4 * p;
+        quad ak4 = {fabs(kp[0]), fabs(kp[1]), fabs(kp[2]), fabs(kp[3])};
+        quad akc4 = {np_max(ak4[0], TINY_RATE), np_max(ak4[1], TINY_RATE), np_max(ak4[2], TINY_RATE),
+                     np_max(ak4[3], TINY_RATE)};
+        quad t4 = QUAD(P->sign_rate3) / akc4, x14 = t4 * t4, cb04 = QUAD(P->sat_coulomb) / x14;
+        __builtin_memcpy(x1v, &x14, sizeof x14);
+        __builtin_memcpy(cb0v, &cb04, sizeof cb04);
+        if (P->has_x0) {
+            quad upb4 = ((QUAD(P->viscous) * ak4) * QUAD(0.5)) / QUAD(r0);
+            __builtin_memcpy(upbv, &upb4, sizeof upb4);
+        }
+    }
     for (i = 0; i < 4; i++) {
         k = G->k[4 * p + i];
         ak = fabs(k);
@@ -700,7 +713,36 @@ INLINE void point_rows_impl(const row_params *P, const row_points *G, long p, do
         b = G->b[4 * p + i];
         c = G->c[4 * p + i];
         /* friction against the limit: Coulomb, mu |N| by the polygon, viscous by sqrt's tangent */
-        if (P->has_x0) {
+        if (vec && md == nr && (nr & 3) == 0) {
+            /* the same sums four at a time, loaded and stored as the vectors that read them: rows
+               written as single values and read back as vectors stall the processor (its store
+               forwarding fails) */
+            const double *na = G->na + (4 * p + i) * md, *nb = G->nb + (4 * p + i) * md;
+            const double *nc = G->nc + (4 * p + i) * md;
+            quad va, vb, vc, coulomb = QUAD(P->coulomb);
+            if (P->has_x0) {
+                quad add_b = QUAD(upbv[i]), add_c = QUAD(P->viscous * ak * 0.5 * r0);
+                for (j = 0; j < md; j += LANES) {
+                    __builtin_memcpy(&va, na + j, sizeof va);
+                    __builtin_memcpy(&vb, nb + j, sizeof vb);
+                    __builtin_memcpy(&vc, nc + j, sizeof vc);
+                    vb = vb + add_b;
+                    vc = (vc + coulomb) + add_c;
+                    __builtin_memcpy(opa + j, &va, sizeof va);
+                    __builtin_memcpy(opb + j, &vb, sizeof vb);
+                    __builtin_memcpy(opc + j, &vc, sizeof vc);
+                }
+            } else
+                for (j = 0; j < md; j += LANES) {
+                    __builtin_memcpy(&va, na + j, sizeof va);
+                    __builtin_memcpy(&vb, nb + j, sizeof vb);
+                    __builtin_memcpy(&vc, nc + j, sizeof vc);
+                    vc = vc + coulomb;
+                    __builtin_memcpy(opa + j, &va, sizeof va);
+                    __builtin_memcpy(opb + j, &vb, sizeof vb);
+                    __builtin_memcpy(opc + j, &vc, sizeof vc);
+                }
+        } else if (P->has_x0) {
             up_b = P->viscous * ak * 0.5 / r0;
             up_c = P->viscous * ak * 0.5 * r0;
             for (j = 0; j < md; j++) {
@@ -724,9 +766,15 @@ INLINE void point_rows_impl(const row_params *P, const row_points *G, long p, do
         }
         /* friction helping: the Coulomb ramp and the chords of sqrt, every combination a row */
         akc = np_max(ak, TINY_RATE);
-        t = P->sign_rate3 / akc;
-        x1 = t * t;
-        cb[0] = P->sat_coulomb / x1; cc[0] = 0.0 * x1;
+        if (vec) {
+            x1 = x1v[i];
+            cb[0] = cb0v[i];
+        } else {
+            t = P->sign_rate3 / akc;
+            x1 = t * t;
+            cb[0] = P->sat_coulomb / x1;
+        }
+        cc[0] = 0.0 * x1;
         cb[1] = 0.0 * x1;            cc[1] = P->sat_coulomb + 0.0 * x1;
         if (P->has_x0) {
             vb[0] = inv_r0; vc[0] = 0.0 * r0;
@@ -739,7 +787,15 @@ INLINE void point_rows_impl(const row_params *P, const row_points *G, long p, do
             lbc[l] = cb[cl] + P->viscous * akc * vb[vl];
             lcc[l] = cc[cl] + P->viscous * akc * vc[vl];
         }
-        for (j = 0, l = 0; j < nr; j++, l = l + 1 == ncombo ? 0 : l + 1) { lb[j] = lbc[l]; lc[j] = lcc[l]; }
+        if (vec && (nr & 3) == 0) {  /* (as vectors, for the vectors that read them: see above) */
+            quad vb4 = ncombo == 4 ? (quad){lbc[0], lbc[1], lbc[2], lbc[3]} : (quad){lbc[0], lbc[1], lbc[0], lbc[1]};
+            quad vc4 = ncombo == 4 ? (quad){lcc[0], lcc[1], lcc[2], lcc[3]} : (quad){lcc[0], lcc[1], lcc[0], lcc[1]};
+            for (j = 0; j < nr; j += LANES) {
+                __builtin_memcpy(lb + j, &vb4, sizeof vb4);
+                __builtin_memcpy(lc + j, &vc4, sizeof vc4);
+            }
+        } else
+            for (j = 0, l = 0; j < nr; j++, l = l + 1 == ncombo ? 0 : l + 1) { lb[j] = lbc[l]; lc[j] = lcc[l]; }
         for (s_i = 0; s_i < 2; s_i++) {
             side = s_i == 0 ? 1.0 : -1.0;
             w = (np_sign(k) * side > 0 || G->reversal[4 * p + i]) ? 1.0 : 0.0;
