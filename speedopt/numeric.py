@@ -121,6 +121,7 @@ def cached_library(source: bytes, name: str, flags: Sequence[str], key: bytes = 
 
 KERNEL_FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")  # hand-written kernels: no FMA either
 NUMPY_SUM = Path(__file__).with_name("numpy_sum.c")  # np_pairwise_sum: numpy's summation order, for a prelude
+VECTOR_CHOICE = Path(__file__).with_name("vector_choice.c")  # vector_choice: AVX2 or scalar code, for a prelude
 
 
 def checked_once(name: str, check: Callable[[], bool], key: bytes = b"") -> bool:
@@ -208,6 +209,10 @@ class CKernel:
         """False when the environment variable says 0/no/off/never (the reference code is used)."""
         return kernel_switched_on(self.variable)
 
+    def code(self) -> bytes:
+        """The C compiled: the prelude's files, then the source."""
+        return b"".join(p.read_bytes() for p in (*self.prelude, self.source))
+
     def load(self) -> ctypes.CDLL | None:
         """The loaded library, or None (switched off, no compiler, or a failed build)."""
         if not self.enabled():
@@ -216,8 +221,7 @@ class CKernel:
             if not self.loaded:
                 lib = None
                 try:
-                    code = b"".join(p.read_bytes() for p in (*self.prelude, self.source))
-                    lib = ctypes.CDLL(str(cached_library(code, self.name, KERNEL_FLAGS)))
+                    lib = ctypes.CDLL(str(cached_library(self.code(), self.name, KERNEL_FLAGS)))
                     self.declare(lib)
                 except (OSError, CompileError) as exc:
                     log.info("%s unavailable, %s: %s", self.name, self.instead, exc)

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..numeric import CKernel, array_pointer, data_address
+from ..numeric import VECTOR_CHOICE, CKernel, array_pointer, data_address
 
 SOURCE = Path(__file__).with_name("toppra_kernel.c")
 
@@ -75,7 +75,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.topp_vectors.argtypes = [ctypes.c_int]
 
 
-KERNEL = CKernel(SOURCE, "toppra_kernel", "SPEEDOPT_TOPP_KERNEL", _declare, "toppra is used")
+KERNEL = CKernel(SOURCE, "toppra_kernel", "SPEEDOPT_TOPP_KERNEL", _declare, "toppra is used",
+                 prelude=(VECTOR_CHOICE,))
 
 
 def load_kernel():

@@ -537,12 +537,7 @@ static int vector_level = -1;  /* -1: not chosen yet; 0: scalar; 1: AVX2 vectors
 /* The passes' code: want < 0 the default (the AVX2 vectors where the processor has them), 0 the
    scalar code, 1 the vectors where the processor has them.  Returns the one in effect (0 or 1). */
 int topp_vectors(int want) {
-#if VECTOR_TARGET
-    int has = (__builtin_cpu_init(), __builtin_cpu_supports("avx2")) ? 1 : 0;
-#else
-    int has = 0;
-#endif
-    vector_level = want == 0 ? 0 : has;
+    vector_level = vector_choice(want, VECTOR_TARGET);
     return vector_level;
 }
 

@@ -34,7 +34,7 @@ from ..dynamics.friction import NORMAL_EPS
 from ..errors import InfeasibleError, TimingError
 from ..kinematics import _rot_yz, kinematics_for, pose_from_tip
 from ..machine import Extruder, Limits, Machine
-from ..numeric import NUMPY_SUM, CKernel, array_pointer
+from ..numeric import NUMPY_SUM, VECTOR_CHOICE, CKernel, array_pointer
 from ..paths.base import ROTATION_RADIUS, ToolPath
 from ..paths.blend import LINE, SegmentPath
 from .check import LimitCheck, beyond, check_samples, jerk_by_differences, limit_magnitudes
@@ -76,7 +76,7 @@ def _declare(lib: ctypes.CDLL) -> None:
 
 
 KERNEL = CKernel(Path(__file__).with_name("travel_kernel.c"), "travel_kernel", "SPEEDOPT_TRAVEL_KERNEL", _declare,
-                 "numpy bisects the travels' scales", prelude=(NUMPY_SUM,))
+                 "numpy bisects the travels' scales", prelude=(NUMPY_SUM, VECTOR_CHOICE))
 
 
 def travel_kernel() -> ctypes.CDLL | None:

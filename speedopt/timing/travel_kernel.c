@@ -119,12 +119,7 @@ static int vector_level = -1;  /* -1: not chosen yet; 0: scalar; 1: AVX2 vectors
    scalar code, 1 the vectors where the processor has them.  Returns the one in effect (0 or 1). */
 int travel_vectors(int want)
 {
-#if TRAVEL_VECTORS
-    int has = (__builtin_cpu_init(), __builtin_cpu_supports("avx2")) ? 1 : 0;
-#else
-    int has = 0;
-#endif
-    vector_level = want == 0 ? 0 : has;
+    vector_level = vector_choice(want, TRAVEL_VECTORS);
     return vector_level;
 }
 

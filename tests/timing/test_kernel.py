@@ -209,7 +209,7 @@ def _divide_always_kernel():
 
     from speedopt.numeric import KERNEL_FLAGS, cached_library
 
-    lib = ctypes.CDLL(str(cached_library(kernel.SOURCE.read_bytes(), "toppra_kernel_divide_always",
+    lib = ctypes.CDLL(str(cached_library(kernel.KERNEL.code(), "toppra_kernel_divide_always",
                                          (*KERNEL_FLAGS, "-DTOPP_DIVIDE_ALWAYS"))))
     kernel._declare(lib)
     return lib
