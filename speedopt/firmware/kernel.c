@@ -247,10 +247,10 @@ static void fill_lengthless(long n, const double *length, double min_accel, doub
    either sign (cap_rest), and from low to high with sign (cap_range), each the lowest over the
    line's points.  The high speed's terms are the same in both and made once.  Returns the number
    of points where cruising breaks a limit in either (then the caller's reference code is used). */
-long line_caps_two(long n, long m, const long *line, const double *table, const double *low, const double *high,
-                   const double *sign, const double *length, double force, double power, double accel,
-                   double coulomb, double mu, double viscous, double scale, double min_accel, double max_accel,
-                   double *cap_rest, double *cap_range)
+static long line_caps_two_scalar(long n, long m, const long *line, const double *table, const double *low,
+                                 const double *high, const double *sign, const double *length, double force,
+                                 double power, double accel, double coulomb, double mu, double viscous, double scale,
+                                 double min_accel, double max_accel, double *cap_rest, double *cap_range)
 {
     struct cap_limits lim = {force, power, accel, coulomb, mu, viscous, scale, min_accel, max_accel};
     long broken = 0;
@@ -280,6 +280,236 @@ long line_caps_two(long n, long m, const long *line, const double *table, const 
     fill_lengthless(n, length, min_accel, cap_rest);
     fill_lengthless(n, length, min_accel, cap_range);
     return broken;
+}
+
+/* line_caps_two with the four drives as the lanes of AVX2 vectors, where the processor has them
+   (line_caps_vectors, chosen at the first call): each lane does speed_caps_n's operations for its
+   drive in their order, rounding as they do (IEEE sqrt and division, no fused multiply-adds; tanh
+   stays libm's, lane by lane), with the comparisons' NaN rules as blends.  Every speed the scalar
+   code checks for a drive is checked in its lane (a speed checked twice adds the same bounds
+   again), and every root is tested (the scalar code only skips roots that would lower no cap).
+   The bounds are folded in another order than the scalar code's: each cap is the lowest of its
+   bounds whatever the order, except that of a +0 and a -0 the first is kept; both are below
+   min_accel and come out as min_accel, so the vectors are used only where min_accel > 0.  The
+   scalar code is the reference: the tests compare the two bit for bit. */
+#if defined(__x86_64__) || defined(__i386__)
+#define CAPS_VECTORS 1
+#include <immintrin.h>
+#define CAPS_FN static inline __attribute__((target("avx2"), always_inline))
+
+CAPS_FN __m256d caps_abs(__m256d x)
+{
+    return _mm256_and_pd(x, _mm256_castsi256_pd(_mm256_set1_epi64x(0x7fffffffffffffffLL)));
+}
+
+/* acc lowered to x in the lanes of keep where x < acc (the scalar fold's strict comparison) */
+CAPS_FN __m256d caps_lower(__m256d acc, __m256d x, __m256d keep)
+{
+    return _mm256_blendv_pd(acc, x, _mm256_and_pd(keep, _mm256_cmp_pd(x, acc, _CMP_LT_OQ)));
+}
+
+/* speed_caps_n for the four drives at the speeds sd (lanes outside `active` add nothing): the
+   lowest accepted bound of each sign into *up and *down, and the lanes where cruising breaks a
+   limit into *brk. */
+CAPS_FN void speed_caps_vec(const double *t, __m256d sd, int off_rest, __m256d active,
+                            const struct cap_limits *lim, __m256d *up, __m256d *down, __m256d *brk)
+{
+    const __m256d zero = _mm256_setzero_pd(), inf = _mm256_set1_pd(INFINITY);
+    __m256d a = _mm256_loadu_pd(t), b = _mm256_loadu_pd(t + 4), c = _mm256_loadu_pd(t + 8),
+            k = _mm256_loadu_pd(t + 12), k2 = _mm256_loadu_pd(t + 16), aa = _mm256_loadu_pd(t + 20),
+            ab = _mm256_loadu_pd(t + 24), ac = _mm256_loadu_pd(t + 28), bb = _mm256_loadu_pd(t + 32),
+            bc = _mm256_loadu_pd(t + 36), cc = _mm256_loadu_pd(t + 40);
+    __m256d qd = _mm256_mul_pd(k, sd), sd2 = _mm256_mul_pd(sd, sd);
+    double sdl[4], kl[4], qdl[4], sgl[4];
+    _mm256_storeu_pd(sdl, sd);
+    _mm256_storeu_pd(kl, k);
+    _mm256_storeu_pd(qdl, qd);
+    for (int e = 0; e < 4; e++) {
+        if (off_rest && !(sdl[e] > 0)) {
+            sgl[e] = kl[e] > 0 ? 1.0 : (kl[e] < 0 ? -1.0 : 0.0);
+        } else {
+            double u = qdl[e] / lim->scale;
+            sgl[e] = u == 0.0 ? u : tanh(u);
+        }
+    }
+    __m256d sgn = _mm256_loadu_pd(sgl);
+    __m256d bound = _mm256_set1_pd(lim->force >= 0 ? lim->force : INFINITY);
+    if (lim->power >= 0) {
+        __m256d p = _mm256_div_pd(_mm256_set1_pd(lim->power), caps_abs(qd));
+        __m256d take = _mm256_and_pd(_mm256_cmp_pd(qd, zero, _CMP_NEQ_UQ), _mm256_cmp_pd(p, bound, _CMP_LT_OQ));
+        bound = _mm256_blendv_pd(bound, p, take);
+    }
+    /* (the acceleration's bounds first: they bind most often and prune the roots after them) */
+    if (lim->accel >= 0) {
+        __m256d acc = _mm256_set1_pd(lim->accel), k2sd2 = _mm256_mul_pd(k2, sd2);
+        *brk = _mm256_or_pd(*brk, _mm256_and_pd(active, _mm256_cmp_pd(caps_abs(k2sd2), acc, _CMP_GT_OQ)));
+        __m256d moving = _mm256_and_pd(active, _mm256_cmp_pd(k, zero, _CMP_NEQ_UQ));
+        __m256d hi = _mm256_div_pd(_mm256_sub_pd(acc, k2sd2), k);
+        __m256d lo = _mm256_div_pd(_mm256_sub_pd(_mm256_set1_pd(-lim->accel), k2sd2), k);
+        __m256d positive = _mm256_cmp_pd(k, zero, _CMP_GT_OQ);
+        __m256d top = _mm256_blendv_pd(lo, hi, positive), bottom = _mm256_blendv_pd(hi, lo, positive);
+        *up = caps_lower(*up, top, moving);
+        /* -bottom: the sign flipped, as C's unary minus */
+        *down = caps_lower(*down, _mm256_xor_pd(bottom, _mm256_set1_pd(-0.0)), moving);
+    }
+    __m256d finite = _mm256_and_pd(active, _mm256_cmp_pd(caps_abs(bound), inf, _CMP_LT_OQ));
+    if (_mm256_movemask_pd(finite)) {
+        __m256d beta = _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(b, sd2), c),
+                                                   _mm256_mul_pd(_mm256_set1_pd(lim->coulomb), sgn)),
+                                     _mm256_mul_pd(_mm256_set1_pd(lim->viscous), qd));
+        __m256d mc = _mm256_mul_pd(_mm256_set1_pd(lim->mu), sgn);
+        __m256d q1 = _mm256_add_pd(_mm256_mul_pd(ab, sd2), ac);
+        __m256d q0 = _mm256_add_pd(
+            _mm256_mul_pd(_mm256_add_pd(_mm256_mul_pd(bb, sd2), _mm256_mul_pd(_mm256_set1_pd(2.0), bc)), sd2), cc);
+        __m256d cruise = caps_abs(_mm256_add_pd(beta, _mm256_mul_pd(mc, _mm256_sqrt_pd(q0))));
+        *brk = _mm256_or_pd(*brk, _mm256_and_pd(finite, _mm256_cmp_pd(cruise, bound, _CMP_GT_OQ)));
+        __m256d mm = _mm256_mul_pd(mc, mc), quad = _mm256_sub_pd(_mm256_mul_pd(a, a), _mm256_mul_pd(mm, aa));
+        __m256d at_bound = _mm256_mul_pd(bound, _mm256_set1_pd(1.0 - 1e-6));
+        for (int side = 0; side < 2; side++) {
+            __m256d shift = _mm256_sub_pd(beta, _mm256_mul_pd(_mm256_set1_pd(side == 0 ? 1.0 : -1.0), bound));
+            __m256d half_b = _mm256_sub_pd(_mm256_mul_pd(a, shift), _mm256_mul_pd(mm, q1));
+            __m256d cst = _mm256_sub_pd(_mm256_mul_pd(shift, shift), _mm256_mul_pd(mm, q0));
+            __m256d disc = _mm256_sub_pd(_mm256_mul_pd(half_b, half_b), _mm256_mul_pd(quad, cst));
+            __m256d root = _mm256_sqrt_pd(_mm256_blendv_pd(zero, disc, _mm256_cmp_pd(disc, zero, _CMP_GT_OQ)));
+            __m256d signed_root = _mm256_blendv_pd(_mm256_xor_pd(root, _mm256_set1_pd(-0.0)), root,
+                                                   _mm256_cmp_pd(half_b, zero, _CMP_GE_OQ));
+            /* -(p): the sign flipped, as C's unary minus */
+            __m256d qq = _mm256_xor_pd(_mm256_add_pd(half_b, signed_root), _mm256_set1_pd(-0.0));
+            __m256d xs[2] = {_mm256_div_pd(qq, quad), _mm256_div_pd(cst, qq)};
+            for (int r = 0; r < 2; r++) {
+                __m256d x = xs[r];
+                __m256d ok = _mm256_and_pd(_mm256_and_pd(finite, _mm256_cmp_pd(caps_abs(x), inf, _CMP_LT_OQ)),
+                                           _mm256_cmp_pd(x, zero, _CMP_NEQ_UQ));
+                /* a root that would lower no cap of its sign need not be tested */
+                __m256d lowers = _mm256_or_pd(
+                    _mm256_and_pd(_mm256_cmp_pd(x, zero, _CMP_GT_OQ), _mm256_cmp_pd(x, *up, _CMP_LT_OQ)),
+                    _mm256_and_pd(_mm256_cmp_pd(x, zero, _CMP_LT_OQ),
+                                  _mm256_cmp_pd(_mm256_xor_pd(x, _mm256_set1_pd(-0.0)), *down, _CMP_LT_OQ)));
+                ok = _mm256_and_pd(ok, lowers);
+                if (!_mm256_movemask_pd(ok))
+                    continue;
+                __m256d n2 = _mm256_add_pd(
+                    _mm256_mul_pd(_mm256_add_pd(_mm256_mul_pd(aa, x), _mm256_mul_pd(_mm256_set1_pd(2.0), q1)), x), q0);
+                __m256d f = _mm256_add_pd(
+                    _mm256_add_pd(_mm256_mul_pd(a, x), beta),
+                    _mm256_mul_pd(mc, _mm256_sqrt_pd(_mm256_blendv_pd(zero, n2, _mm256_cmp_pd(n2, zero, _CMP_GT_OQ)))));
+                ok = _mm256_and_pd(ok, _mm256_cmp_pd(caps_abs(f), at_bound, _CMP_GE_OQ));
+                *up = caps_lower(*up, x, _mm256_and_pd(ok, _mm256_cmp_pd(x, zero, _CMP_GT_OQ)));
+                *down = caps_lower(*down, _mm256_xor_pd(x, _mm256_set1_pd(-0.0)),
+                                    _mm256_and_pd(ok, _mm256_cmp_pd(x, zero, _CMP_LT_OQ)));
+            }
+        }
+    }
+}
+
+CAPS_FN double caps_lowest(__m256d v)
+{
+    double l[4];
+    _mm256_storeu_pd(l, v);
+    double out = l[0];
+    for (int e = 1; e < 4; e++)
+        if (l[e] < out)
+            out = l[e];
+    return out;
+}
+
+__attribute__((target("avx2"))) static long line_caps_two_vector(
+    long n, long m, const long *line, const double *table, const double *low, const double *high, const double *sign,
+    const double *length, double force, double power, double accel, double coulomb, double mu, double viscous,
+    double scale, double min_accel, double max_accel, double *cap_rest, double *cap_range)
+{
+    struct cap_limits lim = {force, power, accel, coulomb, mu, viscous, scale, min_accel, max_accel};
+    const __m256d zero = _mm256_setzero_pd(), all = _mm256_castsi256_pd(_mm256_set1_epi64x(-1));
+    const __m256d vmax = _mm256_set1_pd(max_accel);
+    long broken = 0;
+    for (long l = 0; l < n; l++)
+        cap_rest[l] = cap_range[l] = INFINITY;
+    for (long i = 0; i < m; i++) {
+        const double *t = table + 44 * i;
+        long l = line[i];
+        double lw = low[l], hg = high[l];
+        __m256d brk = zero;
+        __m256d up_h = vmax, down_h = vmax;
+        __m256d vhigh = _mm256_set1_pd(hg), vlow = _mm256_set1_pd(lw);
+        speed_caps_vec(t, vhigh, 0, all, &lim, &up_h, &down_h, &brk);
+        /* the drives' turns (speed_turn) and the inner speeds of both ranges */
+        __m256d b = _mm256_loadu_pd(t + 4), k = _mm256_loadu_pd(t + 12);
+        __m256d turn = _mm256_blendv_pd(
+            zero,
+            _mm256_div_pd(_mm256_mul_pd(_mm256_set1_pd(-viscous), k),
+                          _mm256_mul_pd(_mm256_set1_pd(2.0), b)),
+            _mm256_cmp_pd(b, zero, _CMP_NEQ_UQ));
+        __m256d inner_r = _mm256_blendv_pd(_mm256_blendv_pd(turn, vhigh, _mm256_cmp_pd(turn, vhigh, _CMP_GT_OQ)), zero,
+                                           _mm256_cmp_pd(turn, zero, _CMP_LT_OQ));
+        __m256d in_r = _mm256_andnot_pd(_mm256_or_pd(_mm256_cmp_pd(inner_r, zero, _CMP_EQ_OQ),
+                                                     _mm256_cmp_pd(inner_r, vhigh, _CMP_EQ_OQ)), all);
+        /* caps of the range from rest (0) and from low (1), from the high speed's lowest bounds (a
+           sign that does not matter for the range from -inf: see line_caps_two_scalar) */
+        double uh = caps_lowest(up_h), dh = caps_lowest(down_h);
+        __m256d up0 = _mm256_set1_pd(uh), down0 = _mm256_set1_pd(dh);
+        __m256d up1 = _mm256_set1_pd(sign[l] >= 0 ? uh : -INFINITY), down1 = _mm256_set1_pd(sign[l] <= 0 ? dh : -INFINITY);
+        speed_caps_vec(t, zero, 0, all, &lim, &up0, &down0, &brk);
+        speed_caps_vec(t, zero, 1, all, &lim, &up0, &down0, &brk);
+        speed_caps_vec(t, inner_r, 0, in_r, &lim, &up0, &down0, &brk);
+        if (lw == 0.0 && !signbit(lw)) { /* the same speeds, bit for bit */
+            up1 = sign[l] >= 0 ? up0 : up1;
+            down1 = sign[l] <= 0 ? down0 : down1;
+        } else {
+            __m256d inner = _mm256_blendv_pd(_mm256_blendv_pd(turn, vhigh, _mm256_cmp_pd(turn, vhigh, _CMP_GT_OQ)),
+                                             vlow, _mm256_cmp_pd(turn, vlow, _CMP_LT_OQ));
+            __m256d in = _mm256_andnot_pd(_mm256_or_pd(_mm256_cmp_pd(inner, vlow, _CMP_EQ_OQ),
+                                                       _mm256_cmp_pd(inner, vhigh, _CMP_EQ_OQ)), all);
+            speed_caps_vec(t, vlow, 0, all, &lim, &up1, &down1, &brk);
+            speed_caps_vec(t, inner, 0, in, &lim, &up1, &down1, &brk);
+            if (lw == 0.0)
+                speed_caps_vec(t, vlow, 1, all, &lim, &up1, &down1, &brk);
+        }
+        double up_r = caps_lowest(up0), down_r = caps_lowest(down0), up = caps_lowest(up1), down = caps_lowest(down1);
+        double rest = signed_cap(up_r < uh ? up_r : uh, down_r < dh ? down_r : dh, 0.0, &lim);
+        double range = signed_cap(up < uh ? up : uh, down < dh ? down : dh, sign[l], &lim);
+        if (rest < cap_rest[l])
+            cap_rest[l] = rest;
+        if (range < cap_range[l])
+            cap_range[l] = range;
+        broken += _mm256_movemask_pd(brk) != 0;
+    }
+    fill_lengthless(n, length, min_accel, cap_rest);
+    fill_lengthless(n, length, min_accel, cap_range);
+    return broken;
+}
+#else
+#define CAPS_VECTORS 0
+#endif
+
+static int caps_level = -1; /* -1: not chosen yet; 0: scalar; 1: AVX2 vectors */
+
+/* line_caps_two's code: want < 0 the default (the AVX2 vectors where the processor has them), 0
+   the scalar code, 1 the vectors where the processor has them.  Returns the one in effect. */
+int line_caps_vectors(int want)
+{
+#if CAPS_VECTORS
+    int has = (__builtin_cpu_init(), __builtin_cpu_supports("avx2")) ? 1 : 0;
+#else
+    int has = 0;
+#endif
+    caps_level = want == 0 ? 0 : has;
+    return caps_level;
+}
+
+long line_caps_two(long n, long m, const long *line, const double *table, const double *low, const double *high,
+                   const double *sign, const double *length, double force, double power, double accel,
+                   double coulomb, double mu, double viscous, double scale, double min_accel, double max_accel,
+                   double *cap_rest, double *cap_range)
+{
+    if (caps_level < 0)
+        line_caps_vectors(-1);
+#if CAPS_VECTORS
+    if (caps_level > 0 && min_accel > 0)
+        return line_caps_two_vector(n, m, line, table, low, high, sign, length, force, power, accel, coulomb, mu,
+                                    viscous, scale, min_accel, max_accel, cap_rest, cap_range);
+#endif
+    return line_caps_two_scalar(n, m, line, table, low, high, sign, length, force, power, accel, coulomb, mu,
+                                viscous, scale, min_accel, max_accel, cap_rest, cap_range);
 }
 
 /* speedopt.firmware.encode._LineLoads.holds on p points of n lines: point k is row point[k] of

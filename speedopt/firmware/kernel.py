@@ -1,7 +1,8 @@
 """The compiled loops of :mod:`speedopt.firmware` (``kernel.c``), loaded with ctypes.
 
 ``line_caps``, ``line_caps_two`` and ``line_holds`` (the acceleration caps of written lines, and
-whether accelerations hold on them, :class:`~speedopt.firmware.encode._LineLoads`; ``line_table``
+whether accelerations hold on them; ``line_caps_two`` with the four drives in AVX2 vectors where the
+processor has them, :func:`caps_vectors`, :class:`~speedopt.firmware.encode._LineLoads`; ``line_table``
 its table of path coefficients, ``line_points`` the points it is evaluated at), ``line_speeds``
 (the profile's speeds along written lines), ``band_pieces`` (the collinear cuts of
 :func:`~speedopt.firmware.encode.band_split`), ``cut_pieces`` (the pieces of cut lines,
@@ -44,6 +45,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     ip = array_pointer(np.intp)
     lib.line_caps_two.restype = ctypes.c_long
     lib.line_caps_two.argtypes = [ctypes.c_long, ctypes.c_long, ip, *[dp] * 5, *[ctypes.c_double] * 9, dp, dp]
+    lib.line_caps_vectors.restype = ctypes.c_int
+    lib.line_caps_vectors.argtypes = [ctypes.c_int]
     lib.line_holds.restype = ctypes.c_long
     lib.line_holds.argtypes = [ctypes.c_long, ctypes.c_long, ip, ip, *[dp] * 6, *[ctypes.c_double] * 9, bp]
     lib.line_table.restype = None
@@ -90,6 +93,13 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.klipper_profile.restype = ctypes.c_int
     lib.klipper_profile.argtypes = [ctypes.c_long, dp, dp, dp, bp, ctypes.c_long, ctypes.c_double, ctypes.c_int,
                                     ctypes.c_int, dp, dp, dp]
+
+
+def caps_vectors(lib: ctypes.CDLL, want: bool | None = None) -> bool:
+    """Which code ``line_caps_two`` runs: None the default (the four drives in AVX2 vectors where
+    the processor has them), False the scalar code, True the vectors where the processor has them.
+    Returns whether the vectors are in effect (the tests run both and compare them bit for bit)."""
+    return bool(lib.line_caps_vectors(-1 if want is None else int(want)))
 
 
 KERNEL = CKernel(SOURCE, "firmware_kernel", "SPEEDOPT_FIRMWARE_KERNEL", _declare, "the reference code is used",

@@ -9,7 +9,7 @@ import pytest
 
 from speedopt.dynamics import dynamics_for
 from speedopt.firmware import encode
-from speedopt.firmware.kernel import load_kernel
+from speedopt.firmware.kernel import caps_vectors, load_kernel
 from speedopt.kinematics import pose_from_tip
 from speedopt.machine import load_machine
 
@@ -136,6 +136,72 @@ def test_compiled_line_caps_and_checks_are_the_point_loops(limits):
         answered += lib.line_caps_two(n, loads.m, line, loads.table, low, v, sign, loads.length,
                                       *loads._limit_args(), np.empty(n), np.empty(n)) == 0
     assert answered >= 3
+
+
+def _caps_both_widths(lib, n, m, line, table, low, high, sign, length, limits):
+    """line_caps_two by the scalar code and by the AVX2 vectors: (rest, range, broken) of each."""
+    out = []
+    try:
+        for want in (False, True):
+            caps_vectors(lib, want)
+            rest, ranged = np.full(n, 7.0), np.full(n, 7.0)
+            broken = lib.line_caps_two(n, m, line, table, low, high, sign, length, *limits, rest, ranged)
+            out.append((rest.tobytes(), ranged.tobytes(), broken))
+    finally:
+        caps_vectors(lib)
+    return out
+
+
+@pytest.mark.parametrize("limits", [{}, {"power": math.inf}, {"force": math.inf}, {"acceleration": math.inf}])
+def test_vector_line_caps_are_the_scalar_code(limits):
+    """line_caps_two with the four drives as AVX2 lanes equals the scalar code bit for bit: on the
+    loads of random lines (rest, moving low speeds, all signs), and on random tables and speeds
+    with NaN, infinities, zeros of both signs and tiny and huge values in every place."""
+    lib = load_kernel()
+    if lib is None:
+        pytest.skip("no C compiler: the numpy caps are the only ones")
+    if not caps_vectors(lib, True):
+        caps_vectors(lib)
+        pytest.skip("the processor has no AVX2: the scalar code is the only one")
+    caps_vectors(lib)
+    machine = load_machine()
+    lim = machine.limits.replace(**limits)
+    rng = np.random.default_rng(5)
+    for _ in range(8):
+        p0, p1, v, low, sign = _random_lines(rng, int(rng.integers(1, 200)))
+        loads = encode._LineLoads(machine, lim, p0, p1)
+        n = loads.n
+        line = np.concatenate([np.arange(n), np.arange(n), loads.extra])
+        low[rng.random(n) < 0.1] = -0.0
+        scalar, vector = _caps_both_widths(lib, n, loads.m, line, loads.table, low, v, sign, loads.length,
+                                           loads._limit_args())
+        assert scalar == vector
+    odd = np.array([np.nan, np.inf, -np.inf, 0.0, -0.0, 1e-300, -1e-300, 1e300, 5e-324, 1.0, -1.0])
+    base = loads._limit_args()
+    for trial in range(60):
+        n = int(rng.integers(1, 40))
+        per = rng.integers(1, 4, n)
+        line = np.repeat(np.arange(n), per).astype(np.intp)
+        m = len(line)
+        table = rng.normal(size=(m, 11, 4)) * 10.0 ** rng.integers(-3, 3, (m, 11, 4))
+        spots = rng.random(table.shape) < 0.05 * (trial % 3)
+        table[spots] = rng.choice(odd, spots.sum())
+        table[rng.random(table.shape) < 0.1] = 0.0
+        high = rng.uniform(0, 2, n)
+        low = high * rng.uniform(0, 1, n) * (rng.random(n) > 0.3)
+        sign = rng.choice([-1.0, 0.0, 1.0, -0.0], n)
+        for arr in (low, high, sign):
+            spots = rng.random(n) < 0.04 * (trial % 3)
+            arr[spots] = rng.choice(odd, spots.sum())
+        length = rng.choice([0.0, 1e-3, np.nan], n, p=[0.1, 0.85, 0.05])
+        limits = list(base)
+        if trial % 4 == 1:
+            limits[:3] = rng.choice([-1.0, 0.0, np.inf, 1e-3, 50.0], 3)
+        if trial % 4 == 2:
+            limits[3:7] = rng.choice([0.0, -0.0, 1e-4, 0.3, 2.0, np.inf], 4)
+        scalar, vector = _caps_both_widths(lib, n, m, line, np.ascontiguousarray(table), low, high, sign, length,
+                                           limits)
+        assert scalar == vector, trial
 
 
 def test_picked_lines_are_the_joined_lines():
