@@ -26,6 +26,43 @@
 #include <stdlib.h>
 #include <string.h>
 
+/* The friction's sign, tanh(u), without the call where |u| >= 22: libm's tanh is +-1 there (the
+   C library's tanh returns +-1 from 22 on; checked at the first call, at points from 22 up to
+   infinity, as a monotone tanh would be everywhere there: a libm that is not keeps the call).
+   Some three calls in four on the fixtures are there (u = k sd / scale, scale 1 mm/s). */
+#define TANH_FLAT_FROM 22.0
+static int tanh_flat = -1; /* -1: not checked yet */
+
+static int tanh_flat_check(void)
+{
+    volatile double from = TANH_FLAT_FROM; /* (volatile: checked at run time, not folded by the compiler) */
+    for (double x = from; x < 1e3; x = x * 1.0009765625 + 1e-3)
+        if (tanh(x) != 1.0 || tanh(-x) != -1.0)
+            return 0;
+    volatile double far[] = {22.000000000000004, 1e3, 1e10, 1e300, 1.7976931348623157e308, INFINITY};
+    for (int q = 0; q < 6; q++)
+        if (tanh(far[q]) != 1.0 || tanh(-far[q]) != -1.0)
+            return 0;
+    return 1;
+}
+
+static inline double sign_tanh(double u)
+{
+    if (tanh_flat < 0)
+        tanh_flat = tanh_flat_check();
+    if (tanh_flat && fabs(u) >= TANH_FLAT_FROM)
+        return u > 0 ? 1.0 : -1.0;
+    return tanh(u);
+}
+
+/* Whether tanh is taken as +-1 from 22 on (the check's verdict; for the tests). */
+int line_tanh_flat(void)
+{
+    if (tanh_flat < 0)
+        tanh_flat = tanh_flat_check();
+    return tanh_flat;
+}
+
 /* Whether a nonzero bound x would lower none of the `count` caps (up: speeding up, down: slowing
    down) of its sign: then it need not be tested. */
 static inline int lowers_none(double x, const double *up, const double *down, int count)
@@ -93,7 +130,7 @@ static inline void speed_caps_n(const double *t, int e, double sd, int off_rest,
         sgn = k[e] > 0 ? 1.0 : (k[e] < 0 ? -1.0 : 0.0);
     } else { /* (tanh(+-0) is +-0, C99 F.9.2.6: at rest no call is made) */
         double u = qd / lim->scale;
-        sgn = u == 0.0 ? u : tanh(u);
+        sgn = u == 0.0 ? u : sign_tanh(u);
     }
     double bound = lim->force >= 0 ? lim->force : INFINITY;
     if (lim->power >= 0 && qd != 0) {
@@ -329,7 +366,7 @@ CAPS_FN void speed_caps_vec(const double *t, __m256d sd, int off_rest, __m256d a
             sgl[e] = kl[e] > 0 ? 1.0 : (kl[e] < 0 ? -1.0 : 0.0);
         } else {
             double u = qdl[e] / lim->scale;
-            sgl[e] = u == 0.0 ? u : tanh(u);
+            sgl[e] = u == 0.0 ? u : sign_tanh(u);
         }
     }
     __m256d sgn = _mm256_loadu_pd(sgl);

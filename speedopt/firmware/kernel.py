@@ -45,6 +45,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     ip = array_pointer(np.intp)
     lib.line_caps_two.restype = ctypes.c_long
     lib.line_caps_two.argtypes = [ctypes.c_long, ctypes.c_long, ip, *[dp] * 5, *[ctypes.c_double] * 9, dp, dp]
+    lib.line_tanh_flat.restype = ctypes.c_int
+    lib.line_tanh_flat.argtypes = []
     lib.line_caps_vectors.restype = ctypes.c_int
     lib.line_caps_vectors.argtypes = [ctypes.c_int]
     lib.line_holds.restype = ctypes.c_long

@@ -204,6 +204,21 @@ def test_vector_line_caps_are_the_scalar_code(limits):
         assert scalar == vector, trial
 
 
+def test_flat_tanh_is_the_c_librarys():
+    """Where the kernel takes the friction's tanh as +-1 without the call (from 22 on, after its
+    check of the C library), the C library's tanh is +-1 there: at random points up to the
+    largest double (math.tanh is the C library's)."""
+    lib = load_kernel()
+    if lib is None:
+        pytest.skip("no C compiler: the numpy caps are the only ones")
+    if not lib.line_tanh_flat():
+        pytest.skip("this C library's tanh is not +-1 from 22 on: the kernel calls it")
+    rng = np.random.default_rng(9)
+    x = np.concatenate([22.0 + rng.uniform(0, 10, 2000), 10.0 ** rng.uniform(1.35, 308, 2000),
+                        [22.0, np.nextafter(22.0, 23.0), np.finfo(float).max, np.inf]])
+    assert all(math.tanh(v) == 1.0 and math.tanh(-v) == -1.0 for v in x.tolist())
+
+
 def test_picked_lines_are_the_joined_lines():
     """Lines picked from several loads (repeats, lines with inner points, a part taken whole) in
     one gather: the loads that joining the picked parts gives, the same bytes."""
