@@ -554,10 +554,11 @@ long line_caps_two(long n, long m, const long *line, const double *table, const 
    good[l] = 1 where x[l] is within the cap at every point of line l, or the line has no length.
    Returns the number of points where the cap alone does not decide (cruising breaks a limit, the
    cap is at min_accel, or x is above max_accel): then the caller's reference code is used. */
-long line_holds(long n, long p, const long *point, const long *line, const double *table, const double *low,
-                const double *high, const double *sign, const double *x, const double *length, double force,
-                double power, double accel, double coulomb, double mu, double viscous, double scale,
-                double min_accel, double max_accel, unsigned char *good)
+static long line_holds_scalar(long n, long p, const long *point, const long *line, const double *table,
+                              const double *low, const double *high, const double *sign, const double *x,
+                              const double *length, double force, double power, double accel, double coulomb,
+                              double mu, double viscous, double scale, double min_accel, double max_accel,
+                              unsigned char *good)
 {
     struct cap_limits lim = {force, power, accel, coulomb, mu, viscous, scale, min_accel, max_accel};
     long odd = 0;
@@ -583,6 +584,70 @@ long line_holds(long n, long p, const long *point, const long *line, const doubl
         if (length[l] == 0)
             good[l] = 1;
     return odd;
+}
+
+/* line_holds with the four drives as AVX2 lanes (line_caps_vectors), as line_caps_two_vector:
+   each lane the scalar code's operations, the bounds folded in another order (the same caps
+   where min_accel > 0). */
+#if CAPS_VECTORS
+__attribute__((target("avx2"))) static long line_holds_vector(
+    long n, long p, const long *point, const long *line, const double *table, const double *low, const double *high,
+    const double *sign, const double *x, const double *length, double force, double power, double accel,
+    double coulomb, double mu, double viscous, double scale, double min_accel, double max_accel, unsigned char *good)
+{
+    struct cap_limits lim = {force, power, accel, coulomb, mu, viscous, scale, min_accel, max_accel};
+    const __m256d zero = _mm256_setzero_pd(), all = _mm256_castsi256_pd(_mm256_set1_epi64x(-1));
+    long odd = 0;
+    for (long l = 0; l < n; l++)
+        good[l] = 1;
+    for (long q = 0; q < p; q++) {
+        long l = line[q];
+        const double *t = table + 44 * point[q];
+        double lw = low[l], hg = high[l];
+        double from = x[l] > min_accel && x[l] <= max_accel ? x[l] : max_accel;
+        __m256d up = _mm256_set1_pd(sign[l] >= 0 ? from : -INFINITY);
+        __m256d down = _mm256_set1_pd(sign[l] <= 0 ? from : -INFINITY);
+        __m256d brk = zero, vhigh = _mm256_set1_pd(hg), vlow = _mm256_set1_pd(lw);
+        speed_caps_vec(t, vhigh, 0, all, &lim, &up, &down, &brk);
+        __m256d b = _mm256_loadu_pd(t + 4), k = _mm256_loadu_pd(t + 12);
+        __m256d turn = _mm256_blendv_pd(
+            zero, _mm256_div_pd(_mm256_mul_pd(_mm256_set1_pd(-viscous), k), _mm256_mul_pd(_mm256_set1_pd(2.0), b)),
+            _mm256_cmp_pd(b, zero, _CMP_NEQ_UQ));
+        __m256d inner = _mm256_blendv_pd(_mm256_blendv_pd(turn, vhigh, _mm256_cmp_pd(turn, vhigh, _CMP_GT_OQ)), vlow,
+                                         _mm256_cmp_pd(turn, vlow, _CMP_LT_OQ));
+        __m256d in = _mm256_andnot_pd(_mm256_or_pd(_mm256_cmp_pd(inner, vlow, _CMP_EQ_OQ),
+                                                   _mm256_cmp_pd(inner, vhigh, _CMP_EQ_OQ)), all);
+        speed_caps_vec(t, vlow, 0, all, &lim, &up, &down, &brk);
+        speed_caps_vec(t, inner, 0, in, &lim, &up, &down, &brk);
+        if (lw == 0.0)
+            speed_caps_vec(t, vlow, 1, all, &lim, &up, &down, &brk);
+        double cap = signed_cap(caps_lowest(up), caps_lowest(down), sign[l], &lim);
+        if (_mm256_movemask_pd(brk) || cap <= min_accel || x[l] > max_accel)
+            odd++;
+        if (!(x[l] <= cap))
+            good[l] = 0;
+    }
+    for (long l = 0; l < n; l++)
+        if (length[l] == 0)
+            good[l] = 1;
+    return odd;
+}
+#endif
+
+long line_holds(long n, long p, const long *point, const long *line, const double *table, const double *low,
+                const double *high, const double *sign, const double *x, const double *length, double force,
+                double power, double accel, double coulomb, double mu, double viscous, double scale,
+                double min_accel, double max_accel, unsigned char *good)
+{
+    if (caps_level < 0)
+        line_caps_vectors(-1);
+#if CAPS_VECTORS
+    if (caps_level > 0 && min_accel > 0)
+        return line_holds_vector(n, p, point, line, table, low, high, sign, x, length, force, power, accel, coulomb,
+                                 mu, viscous, scale, min_accel, max_accel, good);
+#endif
+    return line_holds_scalar(n, p, point, line, table, low, high, sign, x, length, force, power, accel, coulomb, mu,
+                             viscous, scale, min_accel, max_accel, good);
 }
 
 /* Klipper's current look-ahead flush of one stretch (rest after its last move): the loop form of

@@ -138,15 +138,18 @@ def test_compiled_line_caps_and_checks_are_the_point_loops(limits):
     assert answered >= 3
 
 
-def _caps_both_widths(lib, n, m, line, table, low, high, sign, length, limits):
-    """line_caps_two by the scalar code and by the AVX2 vectors: (rest, range, broken) of each."""
+def _caps_both_widths(lib, n, m, line, table, low, high, sign, length, limits, x):
+    """line_caps_two, and line_holds of the accelerations x on every point, by the scalar code and
+    by the AVX2 vectors: (rest, range, broken, good, odd) of each."""
     out = []
+    point = np.arange(m, dtype=np.intp)
     try:
         for want in (False, True):
             caps_vectors(lib, want)
-            rest, ranged = np.full(n, 7.0), np.full(n, 7.0)
+            rest, ranged, good = np.full(n, 7.0), np.full(n, 7.0), np.full(n, 7, np.uint8)
             broken = lib.line_caps_two(n, m, line, table, low, high, sign, length, *limits, rest, ranged)
-            out.append((rest.tobytes(), ranged.tobytes(), broken))
+            odd = lib.line_holds(n, m, point, line, table, low, high, sign, x, length, *limits, good)
+            out.append((rest.tobytes(), ranged.tobytes(), broken, good.tobytes(), odd))
     finally:
         caps_vectors(lib)
     return out
@@ -154,7 +157,7 @@ def _caps_both_widths(lib, n, m, line, table, low, high, sign, length, limits):
 
 @pytest.mark.parametrize("limits", [{}, {"power": math.inf}, {"force": math.inf}, {"acceleration": math.inf}])
 def test_vector_line_caps_are_the_scalar_code(limits):
-    """line_caps_two with the four drives as AVX2 lanes equals the scalar code bit for bit: on the
+    """line_caps_two and line_holds with the four drives as AVX2 lanes equal the scalar code bit for bit: on the
     loads of random lines (rest, moving low speeds, all signs), and on random tables and speeds
     with NaN, infinities, zeros of both signs and tiny and huge values in every place."""
     lib = load_kernel()
@@ -173,9 +176,11 @@ def test_vector_line_caps_are_the_scalar_code(limits):
         n = loads.n
         line = np.concatenate([np.arange(n), np.arange(n), loads.extra])
         low[rng.random(n) < 0.1] = -0.0
+        x = loads.caps_two(v, low, sign)[1] * rng.choice([0.5, 0.99, 1.0, 1.01, 2.0, 1e4], n)
         scalar, vector = _caps_both_widths(lib, n, loads.m, line, loads.table, low, v, sign, loads.length,
-                                           loads._limit_args())
+                                           loads._limit_args(), x)
         assert scalar == vector
+        assert 0 < np.frombuffer(scalar[3], np.uint8).mean() < 1
     odd = np.array([np.nan, np.inf, -np.inf, 0.0, -0.0, 1e-300, -1e-300, 1e300, 5e-324, 1.0, -1.0])
     base = loads._limit_args()
     for trial in range(60):
@@ -199,8 +204,9 @@ def test_vector_line_caps_are_the_scalar_code(limits):
             limits[:3] = rng.choice([-1.0, 0.0, np.inf, 1e-3, 50.0], 3)
         if trial % 4 == 2:
             limits[3:7] = rng.choice([0.0, -0.0, 1e-4, 0.3, 2.0, np.inf], 4)
+        x = rng.choice([0.0, -0.0, 0.05, 0.3, 1.0, 5.0, 400.0, 600.0, np.nan, np.inf], n)
         scalar, vector = _caps_both_widths(lib, n, m, line, np.ascontiguousarray(table), low, high, sign, length,
-                                           limits)
+                                           limits, x)
         assert scalar == vector, trial
 
 
