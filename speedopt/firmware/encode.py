@@ -112,8 +112,8 @@ def chord_counts(turn: np.ndarray, radius: np.ndarray, chord_angle: np.ndarray, 
     "approximated centripetal" rule on the short sides gives the blend's own speed ``v^2 = a r``
     (one vertex is the slicer's sharp corner, taken at the square corner velocity)."""
     turn, radius = np.asarray(turn, float), np.asarray(radius, float)
-    with np.errstate(divide="ignore"):
-        widest = np.where(radius > 0, 2.0 * np.arctan(min_chord / (2.0 * np.where(radius > 0, radius, 1.0))), math.pi)
+    # (no division by zero: 2 r is positive where r is, and 2 elsewhere)
+    widest = np.where(radius > 0, 2.0 * np.arctan(min_chord / (2.0 * np.where(radius > 0, radius, 1.0))), math.pi)
     n = np.maximum(1, np.ceil(turn / np.maximum(chord_angle, widest) - 1e-9)).astype(int)
     return np.where(turn > chord_angle, np.maximum(n, 2), n)
 
@@ -155,7 +155,12 @@ def polygon_vertices(path, chord_angle: float, tolerance: float, original_arcs: 
         out_d.append(d[arc])
     if not out_s:
         return np.zeros(0), np.zeros((0, 4)), np.zeros(0)
-    s, p, d = np.concatenate(out_s), np.vstack(out_p), np.concatenate(out_d)
+    if len(out_s) == 1:  # (one table, as a rule: its arrays themselves)
+        s, p, d = out_s[0], out_p[0], out_d[0]
+    else:
+        s, p, d = np.concatenate(out_s), np.vstack(out_p), np.concatenate(out_d)
+    if len(s) < 2 or (s[1:] >= s[:-1]).all():  # already in order (as a rule; NaN never is): the stable sort's order
+        return s, p, d
     order = np.argsort(s, kind="stable")
     return s[order], p.take(order, axis=0), d[order]
 
