@@ -1765,16 +1765,20 @@ class ChainEncoder:
         out: dict[int, PolylineEntry] = {}
         full_feed, full_accel = rows["feed"].copy(), rows["accel"].copy()
         full_feed[idx], full_accel[idx] = feed, accel
-        # Every released point as a tuple of plain floats at once (frac, x, y, z, A, F, accel).
-        xyz = rows["xyz"]
-        points = list(zip(rows["frac"].tolist(), xyz[:, 0].tolist(), xyz[:, 1].tolist(), xyz[:, 2].tolist(),
-                          rows["a_deg"].tolist(), full_feed.tolist(), full_accel.tolist()))
-        j, e_written = base, self.e_written
+        # Every released point as a tuple of plain floats at once (frac, x, y, z, A, F, accel): the
+        # rows of the moves released (the tail's are made again at the next release).
+        end = base + sum(self._counts[:count])
+        xyz = rows["xyz"][base:end]
+        points = list(zip(rows["frac"][base:end].tolist(), xyz[:, 0].tolist(), xyz[:, 1].tolist(),
+                          xyz[:, 2].tolist(), rows["a_deg"][base:end].tolist(), full_feed[base:end].tolist(),
+                          full_accel[base:end].tolist()))
+        j, e_written = 0, self.e_written
         for m, k in zip(self.pending[:count], self._counts, strict=False):
             out[m.line] = PolylineEntry(tuple(points[j:j + k]), m.duration)
             j += k
             e_written += m.e_delta
         self.e_written = e_written
+        j += base
         written = idx[(idx >= base) & (idx < j)]
         if len(written):  # the last written line that moves carries the plans on
             last = int(written[-1])
