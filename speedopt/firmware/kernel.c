@@ -524,12 +524,7 @@ static int caps_level = -1; /* -1: not chosen yet; 0: scalar; 1: AVX2 vectors */
    the scalar code, 1 the vectors where the processor has them.  Returns the one in effect. */
 int line_caps_vectors(int want)
 {
-#if CAPS_VECTORS
-    int has = (__builtin_cpu_init(), __builtin_cpu_supports("avx2")) ? 1 : 0;
-#else
-    int has = 0;
-#endif
-    caps_level = want == 0 ? 0 : has;
+    caps_level = vector_choice(want, CAPS_VECTORS);
     return caps_level;
 }
 

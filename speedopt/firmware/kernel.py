@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..numeric import NUMPY_SUM, CKernel, array_pointer
+from ..numeric import NUMPY_SUM, VECTOR_CHOICE, CKernel, array_pointer
 
 SOURCE = Path(__file__).with_name("kernel.c")
 
@@ -105,7 +105,7 @@ def caps_vectors(lib: ctypes.CDLL, want: bool | None = None) -> bool:
 
 
 KERNEL = CKernel(SOURCE, "firmware_kernel", "SPEEDOPT_FIRMWARE_KERNEL", _declare, "the reference code is used",
-                 prelude=(NUMPY_SUM,))
+                 prelude=(NUMPY_SUM, VECTOR_CHOICE))
 
 
 HELD: list = []  # the answer of load_kernel while a caller holds it (see hold_kernel)
