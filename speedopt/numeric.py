@@ -161,7 +161,8 @@ def checked_once(name: str, check: Callable[[], bool], key: bytes = b"") -> bool
 
 def kernel_switched_on(variable: str) -> bool:
     """False when the environment ``variable`` says 0/no/off/never (the reference code is used)."""
-    return os.environ.get(variable, "1").strip().lower() not in ("0", "false", "no", "off", "never")
+    value = os.environ.get(variable)  # (read on every call: a kernel is switched at run time)
+    return value is None or value.strip().lower() not in ("0", "false", "no", "off", "never")
 
 
 def array_pointer(dtype) -> type:
@@ -217,6 +218,8 @@ class CKernel:
         """The loaded library, or None (switched off, no compiler, or a failed build)."""
         if not self.enabled():
             return None
+        if self.loaded:  # (tried: no lock needed to read the outcome)
+            return self.loaded[0]
         with self._lock:
             if not self.loaded:
                 lib = None

@@ -28,7 +28,6 @@ source is compiled once with the system C compiler and cached on disk like the T
 from __future__ import annotations
 
 import ctypes
-import os
 from pathlib import Path
 
 import numpy as np
@@ -123,12 +122,8 @@ def release_kernel() -> None:
 
 
 def load_kernel():
-    """The loaded library, or None (no compiler, failed build, or disabled); tried once.  Once
-    loaded, and while the switch is not set, the library is returned at once (the encoder asks a
-    few dozen times per window; the switch is still read every time, but while it is held)."""
+    """The loaded library, or None (no compiler, failed build, or disabled); tried once.  The
+    switch is read on every call, except while it is held (:func:`hold_kernel`)."""
     if HELD:
         return HELD[0]
-    loaded = KERNEL.loaded
-    if loaded and KERNEL.variable not in os.environ:
-        return loaded[0]
     return KERNEL.load()
