@@ -39,6 +39,7 @@ import logging
 import math
 import os
 import shutil
+import sys
 import tempfile
 import threading
 from collections.abc import Callable, Sequence
@@ -122,6 +123,53 @@ def cached_library(source: bytes, name: str, flags: Sequence[str], key: bytes = 
 KERNEL_FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")  # hand-written kernels: no FMA either
 NUMPY_SUM = Path(__file__).with_name("numpy_sum.c")  # np_pairwise_sum: numpy's summation order, for a prelude
 VECTOR_CHOICE = Path(__file__).with_name("vector_choice.c")  # vector_choice: AVX2 or scalar code, for a prelude
+NUMPY_LOOPS = Path(__file__).with_name("numpy_loops.c")  # np_tan, np_atan2, ...: numpy's own loops, for a prelude
+NUMPY_LOOP_UFUNCS = ("tan", "sin", "arctan2", "arccos")  # numpy_loops.c's order (its enum)
+
+
+class _UFuncHead(ctypes.Structure):
+    """The head of numpy's PyUFuncObject (numpy/ufuncobject.h), up to its loops' type numbers."""
+
+    _fields_ = [("ob_refcnt", ctypes.c_ssize_t), ("ob_type", ctypes.c_void_p), ("nin", ctypes.c_int),
+                ("nout", ctypes.c_int), ("nargs", ctypes.c_int), ("identity", ctypes.c_int),
+                ("functions", ctypes.POINTER(ctypes.c_void_p)), ("data", ctypes.POINTER(ctypes.c_void_p)),
+                ("ntypes", ctypes.c_int), ("reserved1", ctypes.c_int), ("name", ctypes.c_char_p),
+                ("types", ctypes.POINTER(ctypes.c_char))]
+
+
+def numpy_float64_loop(ufunc: np.ufunc) -> tuple[int, int] | None:
+    """The address of ``ufunc``'s inner loop for float64 arguments (the first of its loops whose
+    types are all float64: the one numpy's type resolution picks) and of its data, read off the
+    ufunc object; None where the object does not read as numpy's header says (its name, counts
+    and types must all be the ufunc's own), or there is no such loop.  numpy fills the table with
+    the loops its dispatch chose for this processor, so a kernel calling it computes what numpy
+    computes (numpy_loops.c)."""
+    if not isinstance(ufunc, np.ufunc) or sys.implementation.name != "cpython" or hasattr(sys, "gettotalrefcount") \
+            or "t" in getattr(sys, "abiflags", ""):
+        return None  # (the head's layout is that of CPython's default build: no debug, no free-threading)
+    head = _UFuncHead.from_address(id(ufunc))
+    if (head.nin, head.nout, head.nargs, head.ntypes) != (ufunc.nin, ufunc.nout, ufunc.nin + ufunc.nout, ufunc.ntypes) \
+            or head.name != ufunc.__name__.encode() or not head.functions or not head.types:
+        return None
+    double, wanted = np.dtype(np.float64).num, "d" * ufunc.nin + "->d"
+    for k, types in enumerate(ufunc.types[:head.ntypes]):
+        if types == wanted:
+            numbers = [head.types[k * head.nargs + a][0] for a in range(head.nargs)]
+            if numbers != [double] * head.nargs or not head.functions[k]:
+                return None
+            return head.functions[k], head.data[k] or 0
+    return None
+
+
+def install_numpy_loops(lib: ctypes.CDLL) -> None:
+    """Give a kernel compiled with the NUMPY_LOOPS prelude numpy's loops of NUMPY_LOOP_UFUNCS
+    (a loop that cannot be read keeps libm's function, see numpy_loops.c)."""
+    found = [numpy_float64_loop(getattr(np, name)) for name in NUMPY_LOOP_UFUNCS]
+    loops = (ctypes.c_void_p * len(found))(*[f[0] if f else None for f in found])
+    data = (ctypes.c_void_p * len(found))(*[f[1] if f else None for f in found])
+    lib.set_numpy_loops.restype = None
+    lib.set_numpy_loops.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
+    lib.set_numpy_loops(loops, data)
 
 
 def checked_once(name: str, check: Callable[[], bool], key: bytes = b"") -> bool:
@@ -225,6 +273,8 @@ class CKernel:
                 lib = None
                 try:
                     lib = ctypes.CDLL(str(cached_library(self.code(), self.name, KERNEL_FLAGS)))
+                    if NUMPY_LOOPS in self.prelude:
+                        install_numpy_loops(lib)
                     self.declare(lib)
                 except (OSError, CompileError) as exc:
                     log.info("%s unavailable, %s: %s", self.name, self.instead, exc)

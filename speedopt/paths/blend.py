@@ -614,22 +614,23 @@ def blend_kernel() -> ctypes.CDLL | None:
     its results are not the numpy reference's on this machine (:func:`compiled_blending_exact`).
     Decided once per process (the check itself runs once per machine)."""
     if not _KERNEL_STATE:
-        from ..numeric import CKernel, checked_once
+        from ..numeric import NUMPY_LOOPS, CKernel, checked_once
 
-        lib = CKernel(_KERNEL_SOURCE, "blend_kernel", "SPEEDOPT_BLEND_KERNEL", _declare,
-                      "numpy blends the corners").load()
-        exact = lib is not None and checked_once("blend_kernel", lambda: compiled_blending_exact(lib),
-                                                 _KERNEL_SOURCE.read_bytes())
+        kernel = CKernel(_KERNEL_SOURCE, "blend_kernel", "SPEEDOPT_BLEND_KERNEL", _declare,
+                         "numpy blends the corners", prelude=(NUMPY_LOOPS,))
+        lib = kernel.load()
+        exact = lib is not None and checked_once("blend_kernel", lambda: compiled_blending_exact(lib), kernel.code())
         _KERNEL_STATE.append(lib if exact else None)
     return _KERNEL_STATE[0]
 
 
 def compiled_blending_exact(lib: ctypes.CDLL) -> bool:
     """Whether the kernel's blends are :func:`_line_chain`'s bit for bit here.  Its arithmetic is
-    numpy's operation by operation, but its tan, atan2 and sin are libm's, while numpy may use SIMD
-    versions of its own (e.g. on AVX-512 machines): checked on 3,000 values of each over the
-    ranges a join uses, and on random chains with straight, sharp, reversing and empty moves
-    (a few ms, once per machine: :func:`speedopt.numeric.checked_once`)."""
+    numpy's operation by operation, and its tan, atan2 and sin are numpy's own loops where they
+    could be read off the ufuncs (else libm's, which numpy's SIMD versions, e.g. on AVX-512
+    machines, may not match): checked on 3,000 values of each over the ranges a join uses, and on
+    random chains with straight, sharp, reversing and empty moves (a few ms, once per machine:
+    :func:`speedopt.numeric.checked_once`)."""
     rng = np.random.default_rng(0)
     x = np.concatenate([rng.uniform(0.0, math.pi / 4, 1000), rng.uniform(0.0, 2 * math.pi, 1000),
                         10.0 ** rng.uniform(-9, 0, 1000)])

@@ -7,9 +7,9 @@
      - a row norm of a (n, 4) array (np.linalg.norm(x, axis=1)) sums the squares in order;
      - np.einsum("ij,ij->i") on (n, 4) rows sums the products as (p0 + p2) + (p1 + p3);
      - np.minimum and the clip ufunc return a NaN operand.
-   tan, atan2 and sin are libm's; numpy's may differ on some machines (SIMD versions), so the
-   caller uses this only after checking that it agrees with the reference on this machine
-   (speedopt.paths.blend.compiled_blending_exact).
+   tan, atan2 and sin are numpy's own loops (the numpy_loops.c prelude), which differ from libm's on
+   some machines (SIMD versions); the caller still uses this only after checking that it agrees
+   with the reference on this machine (speedopt.paths.blend.compiled_blending_exact).
 
    Input: n moves, each (start x y z theta, end x y z theta) in metres and radians, row-major (n, 8);
    the theta columns are scaled to q-space (by rotation_radius) in place.
@@ -124,9 +124,9 @@ int line_chain(long n, double *moves, double tolerance, double rotation_radius, 
         double cosang = nan_clip(dot_einsum(t1, t2), -1.0, 1.0);
         for (int a = 0; a < 4; a++)
             w[a] = t2[a] - cosang * t1[a];
-        double angle = atan2(norm_rows(w), cosang);
+        double angle = np_atan2(norm_rows(w), cosang);
         int blend = (angle >= collinear_angle) && (angle <= cusp_angle);
-        double d = nan_min(nan_min(tolerance / tan(angle / 4), 0.5 * la), 0.5 * lb);
+        double d = nan_min(nan_min(tolerance / np_tan(angle / 4), 0.5 * la), 0.5 * lb);
         for (int a = 0; a < 4; a++) {
             p0[a] = corner[a] - d * t1[a];
             p1[a] = corner[a] + d * t2[a];
@@ -139,7 +139,7 @@ int line_chain(long n, double *moves, double tolerance, double rotation_radius, 
         double h = norm_rows(perp);
         double c2 = dot_einsum(chord, chord);
         double r = c2 / (2 * h);
-        double sweep = 2 * atan2(h, along);
+        double sweep = 2 * np_atan2(h, along);
         int centre_finite = 1;
         for (int a = 0; a < 4; a++) {
             double nn = perp[a] / h;
@@ -147,7 +147,7 @@ int line_chain(long n, double *moves, double tolerance, double rotation_radius, 
             jcentre[4 * j + a] = p0[a] + r * nn;
             centre_finite = centre_finite && isfinite(jcentre[4 * j + a]);
         }
-        double s = sin(0.25 * sweep);
+        double s = np_sin(0.25 * sweep);
         double dev = 2.0 * r * (s * s);
         int sound = blend && (h > 1e-12 * sqrt(c2)) && isfinite(dev) && centre_finite;
         int verd = sound ? BLEND : SCALAR;
@@ -234,13 +234,13 @@ int line_chain(long n, double *moves, double tolerance, double rotation_radius, 
     return 0;
 }
 
-/* libm's tan(x), atan2(y, x) and sin(x), out (3, n): what line_chain uses, for the caller's check
-   that they are numpy's here. */
+/* tan(x), atan2(y, x) and sin(x) one value at a time, out (3, n): what line_chain uses, for the
+   caller's check that they are numpy's here. */
 void trig(long n, const double *x, const double *y, double *out)
 {
     for (long i = 0; i < n; i++) {
-        out[i] = tan(x[i]);
-        out[n + i] = atan2(y[i], x[i]);
-        out[2 * n + i] = sin(x[i]);
+        out[i] = np_tan(x[i]);
+        out[n + i] = np_atan2(y[i], x[i]);
+        out[2 * n + i] = np_sin(x[i]);
     }
 }

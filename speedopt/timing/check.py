@@ -34,8 +34,9 @@ One call.  Where the window's path is a SubPath of a path the path kernel evalua
 drive Function runs as its compiled pairs code, the whole re-check is one kernel call
 (:func:`_check_window_at_once`, ``window_check``): the five calls above, and between them the
 path kernel's ``path_evaluate`` and ``pose_from_tip`` and the pairs code, called by address (the
-same compiled code, so the same values), and libm's acos for numpy's arccos, used only after a
-once-per-process check that they agree to the bit on this machine (:func:`_acos_exact`).  A
+same compiled code, so the same values), and numpy's own arccos loop (``numpy_loops.c``; libm's acos
+where it cannot be read off the ufunc), used only after a once-per-process check that it agrees to
+the bit with np.arccos on this machine (:func:`_acos_exact`).  A
 window whose re-check finds a limit exceeded is re-checked by the five calls, which also give the
 violations' values and places.  The same library cuts a window's solved stretch for
 :mod:`speedopt.timing.windows` (``window_points``) and makes a GridLaw's tables (``grid_law``).
@@ -54,7 +55,7 @@ from ..dynamics import dynamics_for
 from ..errors import InfeasibleError
 from ..kinematics import pose_from_tip
 from ..machine import Limits
-from ..numeric import CKernel, array_pointer
+from ..numeric import NUMPY_LOOPS, CKernel, array_pointer
 from ..paths.base import ToolPath
 from ..paths.subpath import END_SIDE, SubPath
 from .grid import CHECK_OFFSET, PathGrid, join_points, refine_by_turning
@@ -119,7 +120,7 @@ def _declare(lib: ctypes.CDLL) -> None:
 # reference here (_interval_peaks_reference, _verdicts_reference), so the same values to the
 # bit; SPEEDOPT_CHECK_KERNEL=0 (or no compiler) uses the reference.
 KERNEL = CKernel(Path(__file__).with_name("check_kernel.c"), "check_kernel", "SPEEDOPT_CHECK_KERNEL", _declare,
-                 "the re-check's peaks are taken in numpy")
+                 "the re-check's peaks are taken in numpy", prelude=(NUMPY_LOOPS,))
 
 
 def _f64(a: np.ndarray) -> np.ndarray:
@@ -506,7 +507,7 @@ def check_trajectory(traj: Trajectory, limits: Limits, n_samples: int = CHECK_SA
 
 
 def _acos_probe_values() -> np.ndarray:
-    """Cosines on which libm's acos must equal numpy's arccos: dense over [-1, 1], near +-1
+    """Cosines on which the kernel's acos must equal numpy's arccos: dense over [-1, 1], near +-1
     (the small turns of most samples), near 0, and the ends themselves."""
     near = np.geomspace(1e-17, 1.0, 3000)
     return np.concatenate([np.linspace(-1.0, 1.0, 20001), 1.0 - near, near - 1.0, near, -near,
@@ -581,8 +582,8 @@ def _check_window_at_once(lib: ctypes.CDLL, traj: Trajectory, limits: Limits, n_
                           grid: PathGrid | None) -> LimitCheck | None:
     """:func:`_check_grid_window` in one kernel call (``window_check``) that also evaluates the
     path, the poses and the drive states, through the same compiled code the separate calls use
-    (the path kernel on the view's parent, the drive Function's pairs code) and libm's acos
-    where it is numpy's arccos: the same LimitCheck.  None where that is not possible (a path
+    (the path kernel on the view's parent, the drive Function's pairs code) and numpy's arccos
+    loop where it gives np.arccos' values: the same LimitCheck.  None where that is not possible (a path
     without a kernel table, the dynamics not compiled yet) or a limit is exceeded (the separate
     calls then find the violations' values and places)."""
     path = traj.path

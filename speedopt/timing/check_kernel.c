@@ -680,9 +680,10 @@ typedef void (*pose_from_tip_fn)(int64_t n, const double *nozzle, int64_t norder
 typedef int (*pairs_fn)(int64_t n, const double *const *in, const int64_t *in_width, double *const *out,
                         const int64_t *out_width);
 
-/* acos as window_check takes it, for check.py's once-per-process comparison with numpy's arccos */
+/* acos as window_check takes it (numpy's own loop, numpy_loops.c), for check.py's once-per-process
+ * comparison with numpy's arccos */
 void acos_probe(int64_t n, const double *x, double *out) {
-    for (int64_t k = 0; k < n; k++) out[k] = acos(x[k]);
+    np_unary_many(NP_ARCCOS, x, out, n);
 }
 
 /* one workspace per thread, kept between calls (a window's arrays are some 100 kB: no fresh
@@ -790,9 +791,9 @@ int64_t window_check(int64_t cut, int64_t nbp, const double *bp, double s0, doub
         if (na > 1) {
             if (path_eval(table, na, at_s, 1, s0, length, inside, derivatives, NULL, dirs, NULL) != 0) return -1;
             turn_dots(na, dirs, unit, dots, flat);
-            for (int64_t k = 0; k + 1 < na; k++) turn[k] = acos(dots[k]);
+            np_unary_many(NP_ARCCOS, dots, turn, na - 1);
         } else {
-            turn[0] = acos(0.0);
+            turn[0] = np_acos(0.0);
             flat[0] = 1.0;
         }
         int64_t n = window_samples(na, at_s, turn, flat, params[1], cap, refined, m, per, law_s, law_sd, law_t,

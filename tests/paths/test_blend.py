@@ -364,7 +364,7 @@ def test_the_compiled_blending_is_used_only_where_it_is_the_reference(tmp_path):
     """The kernel passes its check against numpy here; a kernel that sums a dot product in
     another order (numpy's einsum pairs the terms) fails it, and the numpy route is then used."""
     import speedopt.paths.blend as blend
-    from speedopt.numeric import CKernel
+    from speedopt.numeric import NUMPY_LOOPS, CKernel
 
     if blend.blend_kernel() is None:
         pytest.skip("no C compiler")
@@ -374,7 +374,7 @@ def test_the_compiled_blending_is_used_only_where_it_is_the_reference(tmp_path):
     assert swapped != source
     (tmp_path / "blend_kernel.c").write_text(swapped)
     wrong = CKernel(tmp_path / "blend_kernel.c", "blend_kernel_test_order", "SPEEDOPT_BLEND_KERNEL",
-                    blend._declare, "").load()
+                    blend._declare, "", prelude=(NUMPY_LOOPS,)).load()
     assert wrong is not None and not blend.compiled_blending_exact(wrong)
 
 

@@ -292,8 +292,8 @@ def test_window_rechecks_in_one_call_are_the_separate_calls(monkeypatch, lanes):
 
 
 def test_kernel_acos_is_numpys_arccos_where_it_is_used():
-    """The one-call re-check takes libm's acos only where it equals numpy's arccos on the probe
-    values (and the probe holds the small turns most samples have)."""
+    """The one-call re-check takes its acos (numpy's own loop, else libm's) only where it equals
+    numpy's arccos on the probe values (and the probe holds the small turns most samples have)."""
     lib = check.KERNEL.load()
     x = check._acos_probe_values()
     assert (x >= -1.0).all() and (x <= 1.0).all() and (x > 1.0 - 1e-15).sum() > 10
