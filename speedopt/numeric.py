@@ -124,7 +124,7 @@ KERNEL_FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")  # hand-written 
 NUMPY_SUM = Path(__file__).with_name("numpy_sum.c")  # np_pairwise_sum: numpy's summation order, for a prelude
 VECTOR_CHOICE = Path(__file__).with_name("vector_choice.c")  # vector_choice: AVX2 or scalar code, for a prelude
 NUMPY_LOOPS = Path(__file__).with_name("numpy_loops.c")  # np_tan, np_atan2, ...: numpy's own loops, for a prelude
-NUMPY_LOOP_UFUNCS = ("tan", "sin", "arctan2", "arccos")  # numpy_loops.c's order (its enum)
+NUMPY_LOOP_UFUNCS = ("tan", "sin", "arctan2", "arccos", "power")  # numpy_loops.c's order (its enum)
 
 
 class _UFuncHead(ctypes.Structure):

@@ -1,5 +1,5 @@
 """C kernels call numpy's own float64 loops (speedopt/numpy_loops.c), so that their tan, sin,
-arctan2 and arccos are numpy's to the bit on every processor, SIMD versions included (on
+arctan2, arccos and power are numpy's to the bit on every processor, SIMD versions included (on
 AVX-512 machines numpy's differ from libm's in the last bit)."""
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ void probe(long n, const double *x, const double *y, double *out)
         out[n + i] = np_sin(x[i]);
         out[2 * n + i] = np_atan2(y[i], x[i]);
         out[3 * n + i] = np_acos(y[i]);
+        out[5 * n + i] = np_pow(fabs(x[i]), y[i]);
     }
     np_unary_many(NP_ARCCOS, y, out + 4 * n, n);
 }
@@ -53,7 +54,7 @@ def _values() -> tuple[np.ndarray, np.ndarray]:
 
 
 def _run(lib, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    out = np.empty((5, len(x)))
+    out = np.empty((6, len(x)))
     lib.probe(len(x), x.ctypes.data, y.ctypes.data, out.ctypes.data)
     return out
 
@@ -63,7 +64,7 @@ def test_a_kernel_computes_numpys_functions_to_the_bit(tmp_path):
     infinities, signed zeros and denormals included."""
     x, y = _values()
     with np.errstate(all="ignore"):
-        want = np.stack([np.tan(x), np.sin(x), np.arctan2(y, x), np.arccos(y), np.arccos(y)])
+        want = np.stack([np.tan(x), np.sin(x), np.arctan2(y, x), np.arccos(y), np.arccos(y), np.abs(x) ** y])
         got = _run(_probe(tmp_path, "numpy_loops_probe"), x, y)
     assert got.tobytes() == want.tobytes()
 
@@ -93,4 +94,5 @@ def test_without_numpys_loops_the_kernel_computes_libms(tmp_path, monkeypatch):
                          [math.atan2(b, a) for a, b in zip(x, y)],
                          [math.acos(b) if abs(b) <= 1 else math.nan for b in y]])
     assert np.array_equal(got[:4], want, equal_nan=True)
+    assert np.array_equal(got[5], [math.pow(abs(a), b) for a, b in zip(x, y)])
     assert np.array_equal(got[3], got[4], equal_nan=True)

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..numeric import VECTOR_CHOICE, CKernel, array_pointer, data_address
+from ..numeric import NUMPY_LOOPS, VECTOR_CHOICE, CKernel, array_pointer, data_address
 
 SOURCE = Path(__file__).with_name("toppra_kernel.c")
 
@@ -76,7 +76,7 @@ def _declare(lib: ctypes.CDLL) -> None:
 
 
 KERNEL = CKernel(SOURCE, "toppra_kernel", "SPEEDOPT_TOPP_KERNEL", _declare, "toppra is used",
-                 prelude=(VECTOR_CHOICE,))
+                 prelude=(VECTOR_CHOICE, NUMPY_LOOPS))
 
 
 def load_kernel():

@@ -1014,7 +1014,7 @@ static void power_tangent(long n, const double *x0, const double *x_creep, doubl
     for (i = 0; i < n; i++) {
         r0 = sqrt(np_clip(x0[i], X_FLOOR, x_creep[i]));
         g0[i] = c0 / r0;
-        g1[i] = c1 / pow(r0, 3.0);
+        g1[i] = c1 / np_pow(r0, 3.0); /* (r0**3 in numpy: np.power's loop) */
     }
 }
 

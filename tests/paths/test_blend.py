@@ -330,6 +330,13 @@ def _random_line_program(rng: np.random.Generator, n: int) -> str:
     return "\n".join(lines)
 
 
+def _numpy_trig_is_libm() -> bool:
+    """Whether numpy's tan and arctan2 give math's (libm's) values here, on values a join uses."""
+    x = np.random.default_rng(0).uniform(0.0, math.pi, 4000)
+    return (np.tan(x / 4).tolist() == [math.tan(v / 4) for v in x]
+            and np.arctan2(np.sin(x), np.cos(x)).tolist() == [math.atan2(math.sin(v), math.cos(v)) for v in x])
+
+
 @pytest.mark.parametrize("seed", range(6))
 def test_line_chains_in_arrays_are_the_move_by_move_path(seed, box_chains, monkeypatch):
     """blend_corners builds a chain of straight moves in arrays: the same path to the last bit
@@ -348,12 +355,24 @@ def test_line_chains_in_arrays_are_the_move_by_move_path(seed, box_chains, monke
     routes.append([blend_corners(ch, TOL) for ch in chains_])  # numpy's arrays
     monkeypatch.setattr(blend, "_line_chain", lambda *args: None)
     slow = [blend_corners(ch, TOL) for ch in chains_]
+    # The move-by-move route takes math's tan and atan2 (libm's), the arrays numpy's; where numpy
+    # has SIMD versions of its own (AVX-512: SVML) they differ in the last bit, and so do the paths.
+    bitwise = _numpy_trig_is_libm()
     for fast in routes:
         for a, b in zip(fast, slow, strict=True):
             for name in _TABLE:
-                assert np.array_equal(getattr(a, name), getattr(b, name)), name
-                assert getattr(a, name).dtype == getattr(b, name).dtype, name
-            assert a.max_deviation_m == b.max_deviation_m and a.length == b.length
+                x, y = getattr(a, name), getattr(b, name)
+                assert x.dtype == y.dtype and x.shape == y.shape, name
+                if bitwise or x.dtype.kind != "f":
+                    assert np.array_equal(x, y), name
+            if bitwise:
+                assert a.max_deviation_m == b.max_deviation_m and a.length == b.length
+            else:  # (a nearly straight join's arc centre is ill-conditioned: compare the paths' points)
+                assert a.length == pytest.approx(b.length, rel=1e-12)
+                assert a.max_deviation_m == pytest.approx(b.max_deviation_m, rel=1e-6, abs=1e-15)
+                at = np.linspace(0.0, min(a.length, b.length), 501)
+                assert np.abs(a.evaluate(at) - b.evaluate(at)).max() < 1e-12
+                assert np.abs(a.evaluate(at, 1) - b.evaluate(at, 1)).max() < 1e-6
             assert a.deviation_bound_m >= a.max_deviation_m
         assert sum(len(p.cusps) for p in fast) > 0 and sum(p.max_deviation_m > 0 for p in fast) > 0
     if len(routes) == 2:  # the compiled route's bound is the numpy route's

@@ -207,10 +207,11 @@ def _divide_always_kernel():
     skip of rows that provably cannot move a bound is off), the reference for that skip."""
     import ctypes
 
-    from speedopt.numeric import KERNEL_FLAGS, cached_library
+    from speedopt.numeric import KERNEL_FLAGS, cached_library, install_numpy_loops
 
     lib = ctypes.CDLL(str(cached_library(kernel.KERNEL.code(), "toppra_kernel_divide_always",
                                          (*KERNEL_FLAGS, "-DTOPP_DIVIDE_ALWAYS"))))
+    install_numpy_loops(lib)
     kernel._declare(lib)
     return lib
 
