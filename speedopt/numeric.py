@@ -218,17 +218,18 @@ def array_pointer(dtype) -> type:
     pointer): numpy's ``ndpointer`` checks the same, but through four Python calls per argument
     (about 5 us); a kernel called hundreds of times per window with ten arrays pays that.  A
     writable array's address comes from its buffer (the buffer protocol checks that it is
-    C-contiguous): about 0.6 us, against 0.9 us for the checks written out, which read-only and
-    empty arrays take (the encoder passes some 150 arrays per release)."""
+    C-contiguous), passed by reference to the buffer's first byte (which also holds the buffer
+    for the call): about 0.4 us, against 0.9 us for the checks written out, which read-only and
+    empty arrays take (the encoder passes some 110 arrays per release)."""
     want = np.dtype(dtype)
-    from_buffer, address, void_p, ndarray = ctypes.c_char.from_buffer, ctypes.addressof, ctypes.c_void_p, np.ndarray
+    from_buffer, by_reference, ndarray = ctypes.c_char.from_buffer, ctypes.byref, np.ndarray
 
     class ArrayPointer:
         @staticmethod
-        def from_param(a: np.ndarray) -> ctypes.c_void_p:
+        def from_param(a: np.ndarray):
             if a.__class__ is ndarray and a.dtype is want:
                 try:
-                    return void_p(address(from_buffer(a)))
+                    return by_reference(from_buffer(a))
                 except (TypeError, ValueError):  # (read-only, empty, or not C-contiguous)
                     pass
             if a.__class__ is not ndarray or (a.dtype is not want and a.dtype != want) \

@@ -169,13 +169,19 @@ def test_array_pointer_passes_only_what_a_kernel_can_read():
 
     f64, u8 = array_pointer(np.float64), array_pointer(np.uint8)
     a = np.arange(6.0).reshape(2, 3)
-    assert f64.from_param(a).value == a.ctypes.data
-    assert u8.from_param(np.zeros(4, np.uint8)).value is not None
     for bad in (a[:, ::2], a.T, a.astype(np.float32), a.astype(">f8"), a.tolist(), np.arange(6)):
         with pytest.raises(TypeError):
             f64.from_param(bad)
-    libc = ctypes.CDLL(None)  # a real call through the type: memset of the array's bytes
+    libc = ctypes.CDLL(None)  # real calls through the type: memset returns the pointer it was given
     libc.memset.argtypes, libc.memset.restype = [f64, ctypes.c_int, ctypes.c_size_t], ctypes.c_void_p
+    read_only = np.arange(3.0)
+    read_only.flags.writeable = False
+    assert libc.memset(a, 0, 0) == a.ctypes.data and libc.memset(read_only, 0, 0) == read_only.ctypes.data
+    assert libc.memset(a[1], 0, 0) == a[1].ctypes.data  # (a row: its own first byte)
+    memset_u8 = ctypes.CDLL(None).memset
+    memset_u8.argtypes, memset_u8.restype = [u8, ctypes.c_int, ctypes.c_size_t], ctypes.c_void_p
+    b = np.ones(4, np.uint8)
+    assert memset_u8(b, 0, 4) == b.ctypes.data and not b.any()
     libc.memset(a, 0, a.nbytes)
     assert not a.any()
     with pytest.raises(ctypes.ArgumentError):
