@@ -34,7 +34,8 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from itertools import accumulate
+from itertools import accumulate, repeat
+from typing import NamedTuple
 
 import numpy as np
 
@@ -82,11 +83,12 @@ LOAD_MARGIN = 0.995  # caps hold each limit times this at the points sampled: be
 # two speeds) the loads measured up to 0.3 % higher (the windows solve within the same margin)
 
 
-@dataclass(frozen=True)
-class PolylineEntry:
+class PolylineEntry(NamedTuple):
     """A move written as a polyline: ``points`` are (fraction of the move's E at the point,
     x, y, z mm, A deg, F mm/min, accel mm/s^2), in order; the last is where the move's lines end.
-    ``duration`` (s) is speedopt's time for the move: what the written lines are meant to take."""
+    ``duration`` (s) is speedopt's time for the move: what the written lines are meant to take.
+    (A named tuple: a release makes one per move, :func:`_entries` all of them without a Python
+    call each.)"""
 
     points: tuple[tuple[float, float, float, float, float, float, float], ...]
     duration: float = 0.0
@@ -95,6 +97,14 @@ class PolylineEntry:
     def peak_feed(self) -> float:
         """The highest F written (mm/min; 0 for no lines)."""
         return max((p[5] for p in self.points), default=0.0)
+
+
+def _entries(lines: list[int], points: list[tuple], bounds: list[int], durations: list[float]) -> dict:
+    """``{lines[i]: PolylineEntry(tuple(points[bounds[i]:bounds[i + 1]]), durations[i])}`` built by
+    C-level iteration (tuple.__new__ on the named tuple's class: the same object its constructor
+    makes, some 0.5 us a move cheaper)."""
+    slices = map(tuple, map(points.__getitem__, map(slice, bounds, bounds[1:])))
+    return dict(zip(lines, map(tuple.__new__, repeat(PolylineEntry), zip(slices, durations))))
 
 
 def _segment_tables(path) -> list[tuple[SegmentPath, float]]:
@@ -1762,7 +1772,6 @@ class ChainEncoder:
             maybe = ((kind != END) & (accel > r["accel_two"]) & (np.arange(len(kind)) >= base)).nonzero()[0]
             loads = self._row_loads(rows, r, idx, maybe, base)
             feed, accel, v2, e2 = self._rounds(r, kind, accel, base, final, carry_p, carry_k, loads)
-        out: dict[int, PolylineEntry] = {}
         full_feed, full_accel = rows["feed"].copy(), rows["accel"].copy()
         full_feed[idx], full_accel[idx] = feed, accel
         # Every released point as a tuple of plain floats at once (frac, x, y, z, A, F, accel): the
@@ -1772,13 +1781,14 @@ class ChainEncoder:
         points = list(zip(rows["frac"][base:end].tolist(), xyz[:, 0].tolist(), xyz[:, 1].tolist(),
                           xyz[:, 2].tolist(), rows["a_deg"][base:end].tolist(), full_feed[base:end].tolist(),
                           full_accel[base:end].tolist()))
-        j, e_written = 0, self.e_written
-        for m, k in zip(self.pending[:count], self._counts, strict=False):
-            out[m.line] = PolylineEntry(tuple(points[j:j + k]), m.duration)
-            j += k
+        released = self.pending[:count]
+        bounds = [0, *accumulate(self._counts[:count])]
+        out = _entries([m.line for m in released], points, bounds, [m.duration for m in released])
+        e_written = self.e_written
+        for m in released:  # (in order, as the rows' E was summed)
             e_written += m.e_delta
         self.e_written = e_written
-        j += base
+        j = bounds[-1] + base
         written = idx[(idx >= base) & (idx < j)]
         if len(written):  # the last written line that moves carries the plans on
             last = int(written[-1])
