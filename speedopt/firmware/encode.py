@@ -34,7 +34,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from itertools import accumulate, repeat
+from itertools import chain, repeat
 from typing import NamedTuple
 
 import numpy as np
@@ -925,37 +925,84 @@ _LINE_COLUMNS = ("s0", "s1", "p0", "p1", "d0", "d1", "peak", "low", "v0", "v1")
 _NO_LINES = {k: np.zeros((0, 4)) if k in ("p0", "p1") else np.zeros(0) for k in _LINE_COLUMNS}
 
 
-def _column(name: str) -> property:
-    return property(lambda self: self.source[0][name][self.source[1]:self.source[2]],
-                    doc=f"The move's lines' {name} (a view of its group's table).")
-
-
-@dataclass(slots=True)  # (some 15 % cheaper to make: one per move)
-class _MoveLines:
-    """A move's written lines (chain s m; written tip points, machine frame m and rad), and the
-    pieces they are cut into (filled when the move is first planned).  The lines are rows x..y of
-    the table of the group they were made in (``source``: table, x, y), with the columns
-    ``_LINE_COLUMNS``: start and end s, start and end points, turns at both ends, the profile's
-    peak and lowest speed along each line and its speeds at both ends."""
+@dataclass(frozen=True)
+class _MoveView:
+    """One move of a :class:`_Moves` group, for inspection (the tests): its fields, and its lines'
+    columns (``_LINE_COLUMNS``) as views of the group's table."""
 
     line: int
     duration: float
-    e_delta: float  # mm
-    restart: bool  # the toolhead starts this move from rest (a chain's start)
-    source: tuple[dict[str, np.ndarray], int, int]
-    length: float = 0.0  # m, written
-    top: float = math.inf  # m/s: highest F of its lines (its speed cap, see ChainEncoder.speed_cap)
-    pieces: _Pieces | None = None
-    loads: _LineLoads | None = None  # the loads of the lines cut with it (for pieces that are whole lines)
+    e_delta: float
+    restart: bool
+    length: float
+    top: float
+    count: int
+    columns: dict[str, np.ndarray]
 
-    @property
-    def count(self) -> int:
-        """How many lines the move writes."""
-        return self.source[2] - self.source[1]
+    def __getattr__(self, name: str) -> np.ndarray:
+        if name in _LINE_COLUMNS:
+            return self.columns[name]
+        raise AttributeError(name)
 
 
-for _name in _LINE_COLUMNS:
-    setattr(_MoveLines, _name, _column(_name))
+@dataclass(slots=True)
+class _Moves:
+    """Consecutive timed moves of one group (one path and one profile, see
+    :meth:`ChainEncoder._group`) as arrays, one value per move: no Python object per move.
+
+    Move i's written lines (chain s m; written tip points, machine frame m and rad) are rows
+    ``bounds[i]`` to ``bounds[i + 1]`` of ``table``, with the columns ``_LINE_COLUMNS``: start
+    and end s, start and end points, turns at both ends, the profile's peak and lowest speed along
+    each line and its speeds at both ends.  Once cut (:meth:`ChainEncoder._cut`), its pieces are
+    rows ``piece_bounds[i]`` to ``piece_bounds[i + 1]`` of ``pieces`` (a table shared by the
+    groups cut together), and ``loads`` the loads of the lines cut with them (for pieces that are
+    whole lines)."""
+
+    lines: list[int]
+    durations: list[float]  # s
+    e_delta: np.ndarray  # mm
+    restart: np.ndarray  # bool: the toolhead starts the move from rest (a chain's start)
+    table: dict[str, np.ndarray]
+    bounds: np.ndarray  # intp, one more than moves
+    length: list[float]  # m, written (0 for a move without lines)
+    top: np.ndarray  # m/s: highest F of each move's lines (its speed cap, see ChainEncoder.speed_cap)
+    pieces: dict[str, np.ndarray] | None = None
+    piece_bounds: np.ndarray | None = None
+    loads: _LineLoads | None = None
+
+    def after(self, count: int) -> _Moves:
+        """The moves from ``count`` on (views of these arrays and tables)."""
+        return _Moves(self.lines[count:], self.durations[count:], self.e_delta[count:], self.restart[count:],
+                      self.table, self.bounds[count:], self.length[count:], self.top[count:], self.pieces,
+                      None if self.piece_bounds is None else self.piece_bounds[count:], self.loads)
+
+    def views(self) -> list[_MoveView]:
+        """Each move as a :class:`_MoveView` (for inspection)."""
+        b = self.bounds.tolist()
+        return [_MoveView(self.lines[i], self.durations[i], float(self.e_delta[i]), bool(self.restart[i]),
+                          self.length[i], float(self.top[i]), b[i + 1] - b[i],
+                          {k: self.table[k][b[i]:b[i + 1]] for k in _LINE_COLUMNS}) for i in range(len(self.lines))]
+
+
+def _timed_moves(cols: tuple, restart: np.ndarray, table: dict[str, np.ndarray], bounds: np.ndarray,
+                 written: np.ndarray) -> _Moves:
+    """The :class:`_Moves` of a group of :meth:`ChainEncoder.add` records (``cols``: their fields,
+    transposed), with their lines (``table``, ``bounds``) and written lengths.  A move's F cap
+    ``top`` is its speed cap, or for a flow cap that times its written length over the length its
+    E was written for (the same operations as on each move's floats)."""
+    count = bounds[1:] - bounds[:-1]
+    has = count > 0
+    length = np.where(has, written, 0.0)
+    cap, per = np.array(cols[8], dtype=float), np.array(cols[9], dtype=float)
+    flow = per > 0
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        top = np.where(flow, cap * length / np.where(flow, per, 1.0), cap)
+    top[~has] = math.inf
+    moves = _Moves(list(cols[0]), list(cols[4]), np.array(cols[3], dtype=float), np.asarray(restart, dtype=bool),
+                   table, np.asarray(bounds, dtype=np.intp), length.tolist(), top)
+    if not has.any():  # nothing to cut: no pieces
+        moves.pieces, moves.piece_bounds = ChainEncoder._no_pieces(), np.zeros(len(count) + 1, np.intp)
+    return moves
 
 
 class ChainEncoder:
@@ -999,17 +1046,17 @@ class ChainEncoder:
         self.last_p: np.ndarray | None = None  # as written
         self.last_turn = 0.0  # turn (rad) at the last written vertex
         self.timed: list[tuple] = []  # moves timed since the last release (see add)
-        self.pending: list[_MoveLines] = []
+        self.pending: list[_Moves] = []  # the moves not released, group by group
         # The last written piece (a row), and its end speed^2 in the level plan and in Klipper's plan.
         self.carry: tuple[dict[str, np.ndarray], float, float] | None = None
-        self._counts: list[int] = []  # the pieces of each pending move, as the last _rows found them
+        self._counts = np.zeros(0, np.intp)  # the pieces of each pending move, as the last _rows found them
         self.e_written = 0.0  # mm of E of the released moves (the planner sees differences only)
         self._round_constants: tuple | None = None  # (limits; printer, steps, limits as _rounds_compiled passes them)
 
     @property
     def first_pending_line(self) -> float:
         """The line of the first move whose entry is not released yet (inf: none)."""
-        return self.pending[0].line if self.pending else self.timed[0][0] if self.timed else math.inf
+        return self.pending[0].lines[0] if self.pending else self.timed[0][0] if self.timed else math.inf
 
     def reset(self) -> None:
         """Forget the moves not released (their chain is timed again another way)."""
@@ -1083,8 +1130,9 @@ class ChainEncoder:
         path, offset, vs, vp, vd, _ = group[0][5]
         S, V = group[0][6], group[0][7]
         n = len(group)
+        cols = tuple(zip(*group))  # (the records' fields, each for every move at once)
         ab, flags, se = np.empty((2, n)), np.zeros((2, n), np.uint8), np.zeros((2, n, 4))
-        ab[0], ab[1] = [g[1] for g in group], [g[2] for g in group]
+        ab[0], ab[1] = cols[1], cols[2]
         a, b = ab[0], ab[1]
         restart, arc = self._move_ends(path, offset, a, b, se[0], se[1])
         flags[0], flags[1] = restart, arc
@@ -1111,7 +1159,7 @@ class ChainEncoder:
             cap2 = max(cap2, int(need[1]), cap1 + len(change))
         last_s, last_p, last_turn = float(after[0]), after[1:5], float(after[5])
         if not got:
-            self.pending.extend(self._no_lines(g, restart[i]) for i, g in enumerate(group))
+            self.pending.append(_timed_moves(cols, restart, _NO_LINES, np.zeros(n + 1, np.intp), np.zeros(n)))
             self.last_s, self.last_p, self.last_turn = last_s, last_p, last_turn
             return
         L = got if got > 0 else -2 - got
@@ -1121,13 +1169,7 @@ class ChainEncoder:
             peak, low, v0, v1 = line_speeds(S, V, s0, s1)
         table = {"s0": s0, "s1": s1, "p0": p0, "p1": p1, "d0": d0, "d1": d1, "peak": peak, "low": low, "v0": v0,
                  "v1": v1}
-        bounds = bounds.tolist()
-        append = self.pending.append
-        for g, x, y, w, rs in zip(group, bounds, bounds[1:], written.tolist(), restart.tolist(), strict=False):
-            if x == y:
-                append(self._no_lines(g, rs))
-            else:
-                append(_MoveLines(g[0], g[4], g[3], rs, (table, x, y), w, g[8] * w / g[9] if g[9] > 0 else g[8]))
+        self.pending.append(_timed_moves(cols, restart, table, bounds, written))
         self.last_s, self.last_p, self.last_turn = last_s, last_p, last_turn
 
     @staticmethod
@@ -1221,8 +1263,9 @@ class ChainEncoder:
         last_s, last_p, last_turn = before(n)
         count = nv + extra
         owner = np.arange(n).repeat(count)
+        cols = tuple(zip(*group))
         if not len(owner):
-            self.pending.extend(self._no_lines(g, restart[i]) for i, g in enumerate(group))
+            self.pending.append(_timed_moves(cols, restart, _NO_LINES, np.zeros(n + 1, np.intp), np.zeros(n)))
             self.last_s, self.last_p, self.last_turn = last_s, last_p, last_turn
             return
         pos = np.arange(len(owner)) - (count.cumsum() - count).repeat(count)
@@ -1249,42 +1292,31 @@ class ChainEncoder:
         peak, low, v0, v1 = line_speeds(S, V, s0, s1)
         seg = np.linalg.norm((p1 - p0)[:, :3], axis=1)
         # (plain ints and floats: slicing by them is faster; a move's one line is its own sum)
-        bounds, seg_length, restart = owner.searchsorted(np.arange(n + 1)).tolist(), seg.tolist(), restart.tolist()
+        bounds = owner.searchsorted(np.arange(n + 1))
         table = {"s0": s0, "s1": s1, "p0": p0, "p1": p1, "d0": d0, "d1": d1, "peak": peak, "low": low, "v0": v0,
                  "v1": v1}
-        for i, g in enumerate(group):
-            x, y = bounds[i], bounds[i + 1]
-            if x == y:
-                self.pending.append(self._no_lines(g, restart[i]))
-                continue
-            if y - x < 8:  # numpy's sum of fewer than 8 values: in order, from 0 (lengths are >= 0)
-                written = 0.0
+        written, seg_length = np.zeros(n), seg.tolist()
+        for i, (x, y) in enumerate(zip(bounds.tolist(), bounds[1:].tolist())):
+            if y - x >= 8:
+                written[i] = seg[x:y].sum()
+            elif y > x:  # numpy's sum of fewer than 8 values: in order, from 0 (lengths are >= 0)
+                total = 0.0
                 for length in seg_length[x:y]:
-                    written += length
-            else:
-                written = float(seg[x:y].sum())
-            top = g[8] * written / g[9] if g[9] > 0 else g[8]
-            self.pending.append(_MoveLines(g[0], g[4], g[3], restart[i], (table, x, y), written, top))
+                    total += length
+                written[i] = total
+        self.pending.append(_timed_moves(cols, restart, table, bounds, written))
         self.last_s, self.last_p, self.last_turn = last_s, last_p, last_turn
 
-    @staticmethod
-    def _no_lines(g: tuple, restart: bool) -> _MoveLines:
-        """A timed move (an :meth:`add` record) that writes no line (nothing to go at 3 decimals)."""
-        return _MoveLines(g[0], g[4], g[3], bool(restart), (_NO_LINES, 0, 0))
-
-    def _cut(self, moves: list[_MoveLines]) -> None:
-        """Cut the lines of ``moves`` into pieces (see the class docstring), caps for all at once."""
-        sources = [m.source for m in moves]
-        lines_of = [y - x for _, x, y in sources]
-        runs = []  # (the moves' lines: runs of rows of their groups' tables)
-        for table, x, y in sources:
-            if runs and runs[-1][0] is table and runs[-1][2] == x:
-                runs[-1][2] = y
-            else:
-                runs.append([table, x, y])
-        cat = _gathered([_Pieces(*run) for run in runs], _LINE_COLUMNS)
+    def _cut(self, groups: list[_Moves]) -> None:
+        """Cut the lines of the moves of ``groups`` into pieces (see the class docstring), caps for all at once."""
+        # (the moves' lines: each group's table rows, one run per group)
+        cat = _gathered([_Pieces(g.table, int(g.bounds[0]), int(g.bounds[-1])) for g in groups], _LINE_COLUMNS)
+        lines_all = np.concatenate([g.bounds[1:] - g.bounds[:-1] for g in groups]) if len(groups) > 1 else \
+            groups[0].bounds[1:] - groups[0].bounds[:-1]
+        has = lines_all > 0
+        lines_of = lines_all[has]  # (the moves with lines)
         p0, p1 = cat["p0"], cat["p1"]
-        top = np.array([m.top for m in moves]).repeat(lines_of)
+        top = (np.concatenate([g.top for g in groups]) if len(groups) > 1 else groups[0].top).repeat(lines_all)
         # F of a line is at most its move's cap (a line can reach into the next move's interval).
         d0, d1, peak = cat["d0"], cat["d1"], np.minimum(cat["peak"], top)
         v0, v1 = np.minimum(cat["v0"], top), np.minimum(cat["v1"], top)
@@ -1296,20 +1328,25 @@ class ChainEncoder:
         sign = rising.astype(float) - falling
         loads = _LineLoads(self.machine, self.limits, p0, p1)  # the path coefficients once for both caps
         cap, one_way = loads.caps_two(peak, low, sign)
-        table, bounds = self._pieces(moves, lines_of, cat, p0, p1, d0, d1, v0, v1, peak, cap, one_way, sign)
-        for m, x, y in zip(moves, bounds, bounds[1:], strict=False):  # (bounds: one more)
-            m.pieces = _Pieces(table, x, y)
-            m.loads = loads
+        table, bounds = self._pieces(lines_of, cat, p0, p1, d0, d1, v0, v1, peak, cap, one_way, sign)
+        count = np.zeros(len(lines_all), np.intp)
+        count[has] = np.diff(bounds)
+        piece_bounds = np.concatenate([np.zeros(1, np.intp), count.cumsum()])
+        start = 0
+        for g in groups:
+            n = len(g.lines)
+            g.pieces, g.piece_bounds, g.loads = table, piece_bounds[start:start + n + 1], loads
+            start += n
 
-    def _pieces(self, moves: list[_MoveLines], lines_of: list[int], cat: dict[str, np.ndarray], p0, p1, d0, d1,
+    def _pieces(self, lines_of: np.ndarray, cat: dict[str, np.ndarray], p0, p1, d0, d1,
                 v0, v1, peak, cap, one_way, sign, kernel: bool = True) -> tuple[dict[str, np.ndarray], list[int]]:
-        """The pieces of the lines of ``moves`` (see :meth:`_cut`) as a table, and each move's
-        first piece (and the end): by the compiled loop where there is one and ``kernel`` (the
-        same floats; the tangents and the geometric grids stay numpy's), else in numpy."""
+        """The pieces of the lines ``cat`` of moves of ``lines_of`` lines each (none without; see
+        :meth:`_cut`) as a table, and each move's first piece (and the end): by the compiled loop
+        where there is one and ``kernel`` (the same floats; the tangents and the geometric grids
+        stay numpy's), else in numpy."""
         lib = load_kernel() if kernel else None
         if lib is not None:
-            return self._pieces_compiled(lib, moves, lines_of, cat, p0, p1, d0, d1, v0, v1, peak, cap, one_way,
-                                         sign)
+            return self._pieces_compiled(lib, lines_of, cat, p0, p1, d0, d1, v0, v1, peak, cap, one_way, sign)
         length = np.linalg.norm((p1 - p0)[:, :3], axis=1)
         # What Klipper's corner rule needs of each line at its start and end vertex (m/s^2).
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -1348,8 +1385,9 @@ class ChainEncoder:
         accel = np.where(end0, acc0[line], np.where(end1, acc1[line], one_way[line]))
         accel_two = np.where(is_end, accel, cap[line])
         # E in proportion to the written length along each move.
-        move_of_line = np.arange(len(moves)).repeat(lines_of)
-        first_line = move_of_line.searchsorted(np.arange(len(moves)))
+        moves = len(lines_of)
+        move_of_line = np.arange(moves).repeat(lines_of)
+        first_line = move_of_line.searchsorted(np.arange(moves))
         cum = length.cumsum()
         before = np.where(first_line > 0, cum[np.maximum(first_line - 1, 0)], 0.0)
         total = cum[np.append(first_line[1:], len(length)) - 1] - before
@@ -1357,9 +1395,8 @@ class ChainEncoder:
             frac_end = (cum - before[move_of_line]) / total[move_of_line]
         for i in (total <= 0).nonzero()[0]:  # no written length: by s instead
             x, y = first_line[i], first_line[i] + lines_of[i]
-            m = moves[i]
-            frac_end[x:y] = np.clip((m.s1 - m.s0[0]) / (m.s1[-1] - m.s0[0]), 0.0, 1.0) if m.s1[-1] > m.s0[0] \
-                else 1.0
+            s0, s1 = cat["s0"][x], cat["s1"][x:y]
+            frac_end[x:y] = np.clip((s1 - s0) / (s1[-1] - s0), 0.0, 1.0) if s1[-1] > s0 else 1.0
         last_line = np.append(first_line[1:], len(length)) - 1
         frac_end[last_line] = 1.0
         frac_start = np.concatenate([[0.0], frac_end[:-1]])
@@ -1374,17 +1411,17 @@ class ChainEncoder:
                  "accel": grid_accel(accel), "accel_two": grid_accel(accel_two), "kind": kind,
                  "sign": np.where(is_end, 0.0, sign[line]), "tip": q,
                  "whole_line": np.where(count[line] == 1, line, -1)}  # its line in ``loads``, if it is one
-        bounds = move_of_line[line].searchsorted(np.arange(len(moves) + 1)).tolist()
+        bounds = move_of_line[line].searchsorted(np.arange(moves + 1)).tolist()
         return table, bounds
 
-    def _pieces_compiled(self, lib, moves, lines_of, cat, p0, p1, d0, d1, v0, v1, peak, cap, one_way, sign):
-        n, count = len(p0), len(moves)
+    def _pieces_compiled(self, lib, lines_of, cat, p0, p1, d0, d1, v0, v1, peak, cap, one_way, sign):
+        n, count = len(p0), len(lines_of)
         f64 = lambda x: np.ascontiguousarray(x, dtype=float)  # noqa: E731
         # tan(d0 / 2) and tan(d1 / 2), and the grid speeds of v0 and v1, each pair at once (numpy's
         # values, element by element; turns are finite: no warning to silence)
         tan = np.tan(np.multiply(0.5, np.stack([d0, d1])))
         level = grid_speed(np.stack([v0, v1]))
-        first_line = np.array([0, *accumulate(lines_of)], dtype=np.intp)
+        first_line = np.concatenate([np.zeros(1, np.intp), lines_of.cumsum()]).astype(np.intp, copy=False)
         size = 3 * n
         fout, iout = np.empty(2 * n + 13 * size), np.empty(2 * size + count + 1, np.intp)  # (see cut_pieces_packed)
         pieces = lib.cut_pieces_packed(n, count, first_line, f64(p0), f64(p1), *(f64(x) for x in (
@@ -1409,36 +1446,59 @@ class ChainEncoder:
                         "accel": np.zeros(0), "accel_two": np.zeros(0), "kind": np.zeros(0, int),
                         "sign": np.zeros(0), "tip": np.zeros((0, 4)), "whole_line": np.zeros(0, int)}, 0, 0)
 
-    def _rows(self, moves: list[_MoveLines], kernel: bool = True) -> tuple[dict[str, np.ndarray], int]:
-        """The pieces of ``moves`` as rows of Klipper's move queue, after the last written piece
-        (row 0 when there is one, ``base`` 1), with the lines that round to no motion left out
-        (the writer skips them): positions (mm), E (mm), restarts, tip points (machine frame).
+    def _pending_moves(self) -> tuple[list, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The pending moves (all cut), group by group: their pieces (one part per group, after
+        the carried row), each move's piece count and E (mm), the moves that start from rest (a
+        chain's start) with pieces, and the start of their first lines ((k, 4))."""
+        groups = self.pending
+        parts: list = [_Pieces(g.pieces, int(g.piece_bounds[0]), int(g.piece_bounds[-1])) for g in groups]
+        if self.carry is not None:
+            parts.insert(0, self.carry[0])
+        if len(groups) == 1:
+            g = groups[0]
+            counts, e_delta, restart = g.piece_bounds[1:] - g.piece_bounds[:-1], g.e_delta, g.restart
+        else:
+            counts = np.concatenate([g.piece_bounds[1:] - g.piece_bounds[:-1] for g in groups])
+            e_delta = np.concatenate([g.e_delta for g in groups])
+            restart = np.concatenate([g.restart for g in groups])
+        opens = (restart & (counts > 0)).nonzero()[0]
+        tips, start = [], 0
+        for g in groups:
+            n = len(g.lines)
+            at = opens[(opens >= start) & (opens < start + n)] - start
+            if len(at):
+                tips.append(g.table["p0"].take(g.bounds[at], axis=0))
+            start += n
+        open_tip = tips[0] if len(tips) == 1 else np.concatenate(tips) if tips else np.zeros((0, 4))
+        return parts, counts, e_delta, opens, open_tip
+
+    def _rows(self, kernel: bool = True) -> tuple[dict[str, np.ndarray], int]:
+        """The pieces of the pending moves as rows of Klipper's move queue, after the last written
+        piece (row 0 when there is one, ``base`` 1), with the lines that round to no motion left
+        out (the writer skips them): positions (mm), E (mm), restarts, tip points (machine frame).
         By the compiled loop where there is one and ``kernel`` (the same floats), else in numpy."""
         lib = load_kernel() if kernel else None
         if lib is None:
-            return self._rows_numpy(moves)
-        parts = [m.pieces for m in moves]
-        counts = [p.y - p.x for p in parts]
-        e_deltas = [m.e_delta for m in moves]
-        opens = [i for i, m in enumerate(moves) if m.restart and counts[i]]
-        rows = _gathered([self.carry[0], *parts] if self.carry is not None else parts, _ROW_KEYS)
+            return self._rows_numpy()
+        parts, counts, e_delta, opens, open_tip = self._pending_moves()
+        rows = _gathered(parts, _ROW_KEYS)
         base = 1 if self.carry is not None else 0
         self._counts = counts  # (each move's pieces, for release)
         total = len(rows["frac"])
         floats, flags = np.empty(9 * total), np.empty(2 * total, np.uint8)
         e_start, e_end = floats[:total], floats[total:2 * total]
         tip_start, xyz_start = floats[2 * total:6 * total].reshape(total, 4), floats[6 * total:].reshape(total, 3)
-        if opens:
-            open_tip = np.array([moves[i].source[0]["p0"][moves[i].source[1]] for i in opens], dtype=float)
-        else:
-            open_tip = np.zeros((1, 4))
+        open_count = len(opens)
+        if not open_count:  # (the kernel reads no row of these)
+            opens, open_tip = np.zeros(1, np.intp), np.zeros((1, 4))
         if base:
             c = self.carry[0]
             carry = np.array([float(c["e_end"][0]), float(c["e_start"][0]), *c["tip_start"][0].tolist()])
         else:
             carry = np.zeros(6)
-        lib.release_rows(total, base, len(moves), np.array(counts, dtype=np.intp), np.array(e_deltas, dtype=float),
-                         len(opens), np.array(opens or [0], dtype=np.intp), open_tip,
+        lib.release_rows(total, base, len(counts), np.ascontiguousarray(counts, dtype=np.intp),
+                         np.ascontiguousarray(e_delta, dtype=float), open_count,
+                         np.ascontiguousarray(opens, dtype=np.intp), np.ascontiguousarray(open_tip, dtype=float),
                          *(np.ascontiguousarray(rows[k], dtype=float) for k in ("frac", "tip", "xyz")), carry,
                          float(self.e_written),
                          self.gcode_offset, e_start, e_end, tip_start, xyz_start, flags[:total], flags[total:])
@@ -1446,31 +1506,21 @@ class ChainEncoder:
                     restart=flags[:total].view(bool), moving=flags[total:].view(bool))
         return rows, base
 
-    def _rows_numpy(self, moves: list[_MoveLines]) -> tuple[dict[str, np.ndarray], int]:
+    def _rows_numpy(self) -> tuple[dict[str, np.ndarray], int]:
         """:meth:`_rows` in numpy (the reference)."""
-        parts, counts, e_deltas, restarts = [], [], [], []  # (per move, in one pass)
-        if self.carry is not None:
-            parts.append(self.carry[0])
-        for m in moves:
-            pieces = m.pieces
-            parts.append(pieces)
-            counts.append(pieces.y - pieces.x)
-            e_deltas.append(m.e_delta)
-            restarts.append(m.restart)
+        parts, counts, e_delta, opens, open_tip = self._pending_moves()
         rows = _gathered(parts, _ROW_KEYS)
         base = 1 if self.carry is not None else 0
         self._counts = counts  # (each move's pieces, for release)
-        count = np.array(counts, dtype=int)
-        e_delta = np.array(e_deltas, dtype=float)
+        count = np.asarray(counts, dtype=int)
         e0 = np.concatenate([[self.e_written], e_delta]).cumsum()[:-1]  # E written before each move (sequential)
-        owner = np.arange(len(moves)).repeat(count)
+        owner = np.arange(len(count)).repeat(count)
         e_end = np.concatenate([self.carry[0]["e_end"] if base else np.zeros(0),
                                 e0[owner] + rows["frac"][base:] * e_delta[owner]])
         start_row = base + count.cumsum() - count
-        opens = ((count > 0) & np.array(restarts, dtype=bool)).nonzero()[0]
         restart = np.zeros(base + int(count.sum()), bool)
         restart[start_row[opens]] = True
-        first = [(int(start_row[i]), moves[i].p0[0]) for i in opens]
+        first = [(int(start_row[i]), tip) for i, tip in zip(opens, open_tip, strict=True)]
         tip_start = np.vstack([self.carry[0]["tip_start"] if base else rows["tip"][:1], rows["tip"][:-1]])
         e_start = np.concatenate([[self.e_written], e_end[:-1]])  # (the carry row starts at its own, below)
         if base:
@@ -1592,14 +1642,18 @@ class ChainEncoder:
         pieces' ``rows`` after ``base`` carried ones, see :meth:`_rows`), and each row's place
         among them: a piece that is a whole line reuses the loads its line was cut with, the
         others are evaluated here."""
-        of_move = [m.loads for m in self.pending]
-        ids = list(map(id, of_move))
-        by_id = {i: x for i, x in zip(ids, of_move, strict=True) if x is not None}  # (in order of first use)
-        sources: list[_LineLoads] = list(by_id.values())
-        seen = dict(zip(by_id, range(len(sources))))  # id of a cut batch's loads -> its number in ``sources``
-        seen[id(None)] = -1
-        source = np.array(list(map(seen.__getitem__, ids)), dtype=int)  # per pending move (-1: none)
-        batch = np.concatenate([np.full(base, -1), source.repeat(self._counts)])
+        sources: list[_LineLoads] = []  # each cut batch's loads, in order of first use
+        seen: dict[int, int] = {}  # id of a cut batch's loads -> its number in ``sources``
+        source, pieces = [-1], [base]  # per pending group (-1: none), after the carried rows
+        for g in self.pending:
+            if g.loads is None:
+                source.append(-1)
+            else:
+                source.append(seen.setdefault(id(g.loads), len(sources)))
+                if source[-1] == len(sources):
+                    sources.append(g.loads)
+            pieces.append(int(g.piece_bounds[-1] - g.piece_bounds[0]))
+        batch = np.array(source).repeat(pieces)
         line = rows["whole_line"]  # (-1 on the carried row)
         line = np.where(batch < 0, -1, line)  # (a move without loads has no lines of its own)
         batch, line = batch[idx[maybe]], line[idx[maybe]]
@@ -1741,25 +1795,20 @@ class ChainEncoder:
         """:meth:`release` (the kernel's switch held)."""
         self._geometry()
         pending = self.pending
-        total = sum([m.length for m in pending])
+        lengths = pending[0].length if len(pending) == 1 else list(chain.from_iterable(g.length for g in pending))
+        total = sum(lengths)
         if not pending or (not final and total < 2 * TAIL):
             return {}
-        new, none = [], None
-        for m in pending:
-            if m.pieces is None:
-                if m.source[2] > m.source[1]:
-                    new.append(m)
-                else:  # (one table for every move without lines: nothing writes to it)
-                    m.pieces = none = none or self._no_pieces()
+        new = [g for g in pending if g.pieces is None]  # (the groups timed since the last cut: the last ones)
         if new:
             self._cut(new)
-        count, tail = len(self.pending), 0.0
+        count, tail = len(lengths), 0.0
         while not final and count > 0 and tail < TAIL:
             count -= 1
-            tail += self.pending[count].length
+            tail += lengths[count]
         if count == 0:
             return {}
-        rows, base = self._rows(self.pending)
+        rows, base = self._rows()
         idx = rows["moving"].nonzero()[0]
         # (every row moves, as a rule: then the rows themselves, which nothing below changes)
         r = dict(rows) if len(idx) == len(rows["moving"]) else {k: v.take(idx, axis=0) for k, v in rows.items()}
@@ -1776,17 +1825,21 @@ class ChainEncoder:
         full_feed[idx], full_accel[idx] = feed, accel
         # Every released point as a tuple of plain floats at once (frac, x, y, z, A, F, accel): the
         # rows of the moves released (the tail's are made again at the next release).
-        end = base + sum(self._counts[:count])
+        bounds = np.concatenate([np.zeros(1, np.intp), self._counts[:count].cumsum()]).tolist()
+        end = base + bounds[-1]
         xyz = rows["xyz"][base:end]
         points = list(zip(rows["frac"][base:end].tolist(), xyz[:, 0].tolist(), xyz[:, 1].tolist(),
                           xyz[:, 2].tolist(), rows["a_deg"][base:end].tolist(), full_feed[base:end].tolist(),
                           full_accel[base:end].tolist()))
-        released = self.pending[:count]
-        bounds = [0, *accumulate(self._counts[:count])]
-        out = _entries([m.line for m in released], points, bounds, [m.duration for m in released])
+        released = self._take(count)
+        lines = released[0].lines if len(released) == 1 else list(chain.from_iterable(g.lines for g in released))
+        durations = released[0].durations if len(released) == 1 else \
+            list(chain.from_iterable(g.durations for g in released))
+        out = _entries(lines, points, bounds, durations)
         e_written = self.e_written
-        for m in released:  # (in order, as the rows' E was summed)
-            e_written += m.e_delta
+        for g in released:  # (move by move, in order, as the rows' E was summed)
+            for e_delta in g.e_delta.tolist():
+                e_written += e_delta
         self.e_written = e_written
         j = bounds[-1] + base
         written = idx[(idx >= base) & (idx < j)]
@@ -1798,8 +1851,24 @@ class ChainEncoder:
             row.update(feed=full_feed[last:last + 1], accel=full_accel[last:last + 1],
                        accel_two=full_accel[last:last + 1], kind=np.zeros(1, int), whole_line=np.full(1, -1))
             self.carry = (row, float(v2[c + 1]), float(e2[c]))
-        del self.pending[:count]
         return out
+
+    def _take(self, count: int) -> list[_Moves]:
+        """The first ``count`` pending moves, group by group, taken off the pending ones."""
+        taken, pending = [], self.pending
+        while count:
+            g = pending[0]
+            n = len(g.lines)
+            if n <= count:
+                taken.append(pending.pop(0))
+                count -= n
+            else:
+                taken.append(_Moves(g.lines[:count], g.durations[:count], g.e_delta[:count], g.restart[:count],
+                                    g.table, g.bounds[:count + 1], g.length[:count], g.top[:count], g.pieces,
+                                    g.piece_bounds[:count + 1], g.loads))
+                pending[0] = g.after(count)
+                count = 0
+        return taken
 
 
 DESIGN_SPEED = 0.5  # m/s: chord junctions up to this speed are not limited by the square corner velocity

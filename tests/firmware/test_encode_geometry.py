@@ -32,7 +32,7 @@ def _lines(path, pieces: list[tuple[Move, float, float]]) -> list:
     for m, a, b in pieces:
         enc.add(m, a, b, S, V, 0.01)
     enc._geometry()
-    return enc.pending
+    return [m for group in enc.pending for m in group.views()]
 
 
 def test_moves_ending_inside_blends_write_the_same_polygon():

@@ -156,11 +156,11 @@ def test_compiled_bands_pieces_and_rounds_are_the_numpy_ones(monkeypatch):
 
     rows_of = encode.ChainEncoder._rows
 
-    def both_rows(self, moves, kernel=True):
-        ref, ref_base = self._rows_numpy(moves)
+    def both_rows(self, kernel=True):
+        ref, ref_base = self._rows_numpy()
         counts, self._counts = self._counts, None
-        got, base = rows_of(self, moves)
-        assert base == ref_base and self._counts == counts and set(got) == set(ref)
+        got, base = rows_of(self)
+        assert base == ref_base and self._counts.tobytes() == counts.tobytes() and set(got) == set(ref)
         for key, want in ref.items():
             have = got[key]
             assert have.dtype == want.dtype and have.shape == want.shape and have.tobytes() == want.tobytes(), key
@@ -223,8 +223,13 @@ def test_compiled_written_points_are_numpys():
 
 
 def _same_lines(got: list, ref: list) -> None:
+    """Groups of timed moves (``_Moves``), move by move: the same lines, the same bytes."""
     from speedopt.firmware import encode
 
+    assert len(got) == len(ref)
+    for g, r in zip(got, ref, strict=True):
+        assert g.bounds.tobytes() == r.bounds.tobytes() and g.top.tobytes() == r.top.tobytes()
+    got, ref = [m for g in got for m in g.views()], [m for g in ref for m in g.views()]
     assert len(got) == len(ref)
     for m, r in zip(got, ref, strict=True):
         assert (m.line, m.restart, m.length, m.top, m.count) == (r.line, r.restart, r.length, r.top, r.count)
@@ -257,7 +262,7 @@ def test_compiled_group_lines_are_numpys(monkeypatch):
         assert np.asarray(self.last_p).tobytes() == np.asarray(after[1]).tobytes()
         self.last_s, self.last_p, self.last_turn = after
         _same_lines(got, ref)
-        compared.append(sum(m.count for m in got))
+        compared.append(sum(m.count for g in got for m in g.views()))
         # which points lie on the blends: at the moves' ends, at and about the breakpoints, and along
         path, offset = moves[0][5][:2]
         bp = path.breakpoints()
