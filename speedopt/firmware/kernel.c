@@ -1356,7 +1356,81 @@ long line_points(long n, const double *p0, const double *p1, double step2, doubl
 }
 
 /* numpy.interp(x, xp, fp) (xp ascending, k >= 2 values; fp negated with neg): numpy's steps. */
-static inline double np_interp(double x, long k, const double *xp, const double *fp, int neg)
+/* numpy.searchsorted(xs, x, side) of ascending xs (k values): right (right != 0) or left. */
+static inline long search_sorted(const double *xs, long k, double x, int right)
+{
+    long lo = 0, hi = k;
+    while (lo < hi) {
+        long mid = lo + ((hi - lo) >> 1);
+        if (right ? xs[mid] <= x : xs[mid] < x)
+            lo = mid + 1;
+        else
+            hi = mid;
+    }
+    return lo;
+}
+
+/* Whether the k values xs ascend (never fall) and hold no NaN: then search_sorted's comparison
+   holds below one index and fails from it on, for any x (NaN too), and that index is its answer
+   however it is searched for (search_near). */
+static int ascending_clean(const double *xs, long k)
+{
+    for (long i = 0; i < k; i++)
+        if (isnan(xs[i]) || (i && xs[i] < xs[i - 1]))
+            return 0;
+    return 1;
+}
+
+/* search_sorted(xs, k, x, right) on xs that are ascending_clean, searched from the index hint
+   outwards, steps doubling, then by bisection: a few comparisons where the queries come in order
+   (the lines of a group do), instead of log2 k. */
+static inline long search_near(const double *xs, long k, double x, int right, long hint)
+{
+#define BELOW(i) (right ? xs[i] <= x : xs[i] < x)
+    long lo = 0, hi = k, step = 1; /* the answer lies in [lo, hi] */
+    hint = hint < 0 ? 0 : hint > k ? k : hint;
+    if (hint < k && BELOW(hint)) {
+        lo = hint + 1;
+        for (;;) {
+            long probe = lo + step - 1;
+            if (probe >= k)
+                break;
+            if (!BELOW(probe)) {
+                hi = probe;
+                break;
+            }
+            lo = probe + 1;
+            step <<= 1;
+        }
+    } else {
+        hi = hint;
+        for (;;) {
+            long probe = hi - step;
+            if (probe < 0)
+                break;
+            if (BELOW(probe)) {
+                lo = probe + 1;
+                break;
+            }
+            hi = probe;
+            step <<= 1;
+        }
+    }
+    while (lo < hi) {
+        long mid = lo + ((hi - lo) >> 1);
+        if (BELOW(mid))
+            lo = mid + 1;
+        else
+            hi = mid;
+    }
+    return lo;
+#undef BELOW
+}
+
+/* numpy.interp(x, xp, fp) (of -fp with neg), j being the last index with xp[j] <= x:
+   search_sorted(xp, k, x, 1) - 1, which the caller has found (its search was this function's own,
+   the same comparisons in the same order). */
+static inline double np_interp_at(double x, long j, long k, const double *xp, const double *fp, int neg)
 {
 #define FP(j) (neg ? -fp[j] : fp[j])
     if (isnan(x))
@@ -1365,15 +1439,6 @@ static inline double np_interp(double x, long k, const double *xp, const double 
         return FP(k - 1);
     if (x < xp[0])
         return FP(0);
-    long lo = 0, hi = k; /* the last j with xp[j] <= x */
-    while (lo < hi) {
-        long mid = lo + ((hi - lo) >> 1);
-        if (x >= xp[mid])
-            lo = mid + 1;
-        else
-            hi = mid;
-    }
-    long j = lo - 1;
     if (j == k - 1 || xp[j] == x)
         return FP(j);
     double slope = (FP(j + 1) - FP(j)) / (xp[j + 1] - xp[j]);
@@ -1400,32 +1465,26 @@ static inline double np_max_checked(double p, double q, int *odd)
    (k >= 2 samples, S ascending): the peak (peak_speeds), the lowest (-peak_speeds on -V), and the
    speeds at both ends (numpy.interp).  Returns 0, or 1 where numpy's result could differ from this
    loop's (a reduction of zeros, NaN; the caller's numpy code is used then). */
-int line_speeds(long n, const double *s0, const double *s1, long k, const double *S, const double *V,
-                double *peak, double *low, double *v0, double *v1)
+static int line_speeds_on(long n, const double *s0, const double *s1, long k, const double *S, const double *V,
+                          int clean, double *peak, double *low, double *v0, double *v1)
 {
     int odd = 0;
+    long h0 = 0, h1 = 0, h2 = 0;
     for (long l = 0; l < n; l++) {
-        /* searchsorted(s0, "right") and searchsorted(s1, "left") */
-        long lo = 0, hi = k;
-        while (lo < hi) {
-            long mid = lo + ((hi - lo) >> 1);
-            if (S[mid] <= s0[l])
-                lo = mid + 1;
-            else
-                hi = mid;
+        /* searchsorted(s0, "right") and searchsorted(s1, "left"), and numpy.interp's searches:
+           searchsorted(s1, "right") and i0 again (its search is i0's) */
+        long i0, i1, j1;
+        if (clean) {
+            i0 = h0 = search_near(S, k, s0[l], 1, h0);
+            i1 = h1 = search_near(S, k, s1[l], 0, h1);
+            j1 = h2 = search_near(S, k, s1[l], 1, h2);
+        } else {
+            i0 = search_sorted(S, k, s0[l], 1);
+            i1 = search_sorted(S, k, s1[l], 0);
+            j1 = search_sorted(S, k, s1[l], 1);
         }
-        long i0 = lo;
-        lo = 0, hi = k;
-        while (lo < hi) {
-            long mid = lo + ((hi - lo) >> 1);
-            if (S[mid] < s1[l])
-                lo = mid + 1;
-            else
-                hi = mid;
-        }
-        long i1 = lo;
         for (int neg = 0; neg < 2; neg++) {
-            double a = np_interp(s0[l], k, S, V, neg), b = np_interp(s1[l], k, S, V, neg);
+            double a = np_interp_at(s0[l], i0 - 1, k, S, V, neg), b = np_interp_at(s1[l], j1 - 1, k, S, V, neg);
             if (!neg) {
                 v0[l] = a;
                 v1[l] = b;
@@ -1450,6 +1509,12 @@ int line_speeds(long n, const double *s0, const double *s1, long k, const double
     return odd;
 }
 
+int line_speeds(long n, const double *s0, const double *s1, long k, const double *S, const double *V,
+                double *peak, double *low, double *v0, double *v1)
+{
+    return line_speeds_on(n, s0, s1, k, S, V, ascending_clean(S, k), peak, low, v0, v1);
+}
+
 /* speedopt.firmware.encode.ChainEncoder._written: n tip points (n x 4, m and rad, machine frame)
    as the file writes them (0.001 mm, 0.001 deg after the G-code offset), numpy's operations. */
 void written_points(long n, const double *p, const double *offset, double *out)
@@ -1466,20 +1531,6 @@ void written_points(long n, const double *p, const double *offset, double *out)
 static inline void written_one(const double *p, const double *offset, double *out)
 {
     written_points(1, p, offset, out);
-}
-
-/* numpy.searchsorted(xs, x, side) of ascending xs (k values): right (right != 0) or left. */
-static inline long search_sorted(const double *xs, long k, double x, int right)
-{
-    long lo = 0, hi = k;
-    while (lo < hi) {
-        long mid = lo + ((hi - lo) >> 1);
-        if (right ? xs[mid] <= x : xs[mid] < x)
-            lo = mid + 1;
-        else
-            hi = mid;
-    }
-    return lo;
 }
 
 /* ChainEncoder._side_cut for one move ending at b on the polygon side (s_u, p_u) -> (s_w, p_w):
@@ -1640,8 +1691,8 @@ long group_points(long n, const double *ab, const unsigned char *flags, const do
 int group_finish(long L, long n, const double *s1, double *p1, const long *owner, const unsigned char *first,
                  const unsigned char *arc, const double *b, const double *ends, const double *starts,
                  const double *init, const double *offset, const double *s0, long k, const double *S,
-                 const double *V, double *p0, double *peak, double *low, double *v0, double *v1, double *seg,
-                 long *bounds, double *written)
+                 const double *V, int clean, double *p0, double *peak, double *low, double *v0, double *v1,
+                 double *seg, long *bounds, double *written)
 {
     for (long l = 0; l < L; l++) {
         long i = owner[l];
@@ -1670,7 +1721,7 @@ int group_finish(long L, long n, const double *s1, double *p1, const long *owner
         written[i] = np_pairwise_sum(seg + bounds[i], bounds[i + 1] - bounds[i]);
     if (k < 2)
         return 1; /* (numpy.interp on fewer than two samples: the caller's numpy code) */
-    return line_speeds(L, s0, s1, k, S, V, peak, low, v0, v1);
+    return line_speeds_on(L, s0, s1, k, S, V, clean, peak, low, v0, v1);
 }
 
 /* speedopt.firmware.encode.inside_arcs on a table of segments (kind, s0, seg_length per row; rows
@@ -1728,9 +1779,10 @@ long group_lines(long n, const double *ab, const unsigned char *flags, const dou
     need[0] = lines;
     const double *s0 = pre_f, *s1 = pre_f + cap1, *d0 = pre_f + 2 * cap1, *d1 = pre_f + 3 * cap1;
     const double *p0 = pre_p, *p1 = pre_p + 4 * cap1;
+    int clean = ascending_clean(S, k); /* (the lines' searches on S then start from the line before's) */
     for (long l = 0; l < lines; l++) {
-        i0[l] = search_sorted(S, k, s0[l], 1);
-        i1[l] = search_sorted(S, k, s1[l], 0);
+        i0[l] = clean ? search_near(S, k, s0[l], 1, l ? i0[l - 1] : 0) : search_sorted(S, k, s0[l], 1);
+        i1[l] = clean ? search_near(S, k, s1[l], 0, l ? i1[l - 1] : 0) : search_sorted(S, k, s1[l], 0);
         is_long[l] = s1[l] - s0[l] > two_band && i1[l] > i0[l] + 1;
     }
     double *a = lines_f, *b = lines_f + cap2, *e0 = lines_f + 2 * cap2, *e1 = lines_f + 3 * cap2;
@@ -1755,7 +1807,7 @@ long group_lines(long n, const double *ab, const unsigned char *flags, const dou
         return 0;
     const double *init = have_last ? last + 1 : se;
     int odd = group_finish(pieces, n, b, q1, owner, first, flags + n, ab + n, se + 4 * n, se, init, offset, a, k, S,
-                           V, q0, lines_f + 4 * cap2, lines_f + 5 * cap2, lines_f + 6 * cap2, lines_f + 7 * cap2,
+                           V, clean, q0, lines_f + 4 * cap2, lines_f + 5 * cap2, lines_f + 6 * cap2, lines_f + 7 * cap2,
                            lines_f + 8 * cap2, bounds, written);
     return odd ? -2 - pieces : pieces;
 }

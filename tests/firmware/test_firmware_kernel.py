@@ -185,8 +185,9 @@ def test_compiled_bands_pieces_and_rounds_are_the_numpy_ones(monkeypatch):
 
 def test_compiled_line_speeds_are_numpys():
     """The profile's peak, lowest and end speeds along lines by the compiled loop and by numpy
-    (lines outside the profile, on its samples, without length; repeated samples; stops): the
-    same bytes (the compiled loop hands back where numpy's order could show, zeros compared)."""
+    (lines outside the profile, on its samples, without length, in order or not; repeated
+    samples; stops): the same bytes (the compiled loop hands back where numpy's order could show,
+    zeros compared)."""
     from speedopt.firmware import encode
 
     rng = np.random.default_rng(4)
@@ -201,6 +202,8 @@ def test_compiled_line_speeds_are_numpys():
         n = int(rng.integers(1, 40))
         s0 = rng.uniform(-0.01, 0.11, n)
         s0[: n // 2] = S[rng.integers(0, k, n // 2)]
+        if rng.random() < 0.5:  # in order along the profile, as a group's lines are (searched from the one before)
+            s0.sort()
         s1 = s0 + rng.uniform(0, 0.05, n) * (rng.random(n) > 0.1)
         got, ref = encode.line_speeds(S, V, s0, s1), encode.line_speeds(S, V, s0, s1, kernel=False)
         assert all(a.tobytes() == b.tobytes() for a, b in zip(got, ref, strict=True))
