@@ -129,10 +129,20 @@ def chord_counts(turn: np.ndarray, radius: np.ndarray, chord_angle: np.ndarray, 
 
 
 def polygon_vertices(path, chord_angle: float, tolerance: float, original_arcs: bool = True,
-                     min_chord: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                     min_chord: float = 0.0, kernel: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Vertices of the circumscribed polygons of every circular segment of ``path`` (a blended
     path or a concatenation of them): s in the path's own coordinate (the middle of the arc
-    piece each vertex stands for), (n, 4) tip x, y, z m and theta rad, and the turn (rad) at each."""
+    piece each vertex stands for), (n, 4) tip x, y, z m and theta rad, and the turn (rad) at each.
+    By the compiled loops where there are some and ``kernel`` (the same floats: numpy's arccos,
+    arctan, cos and sin between them), else in numpy."""
+    lib = load_kernel() if kernel else None
+    out = None if lib is None else _polygon_compiled(lib, path, chord_angle, tolerance, original_arcs, min_chord)
+    if out is not None:
+        s, p, d = out
+        if len(s) < 2 or (s[1:] >= s[:-1]).all():  # (as below)
+            return s, p, d
+        order = np.argsort(s, kind="stable")
+        return s[order], p.take(order, axis=0), d[order]
     out_s, out_p, out_d = [], [], []
     stacked = path.segment_table if isinstance(path, ConcatPath) else None
     # every part's segments in one table: one pass (the same values, in the same order)
@@ -173,6 +183,54 @@ def polygon_vertices(path, chord_angle: float, tolerance: float, original_arcs: 
         return s, p, d
     order = np.argsort(s, kind="stable")
     return s[order], p.take(order, axis=0), d[order]
+
+
+def _polygon_compiled(lib, path, chord_angle: float, tolerance: float, original_arcs: bool,
+                      min_chord: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """:func:`polygon_vertices`' vertices in the order of the segment table, by the compiled loops
+    (None: a path without one table, or counts numpy would not make)."""
+    if isinstance(path, ConcatPath):
+        stacked = path.segment_table
+        if stacked is None:
+            return None
+        sp, row_part = stacked
+        offsets, per_row = np.ascontiguousarray(path.offsets, dtype=float), 1
+        row_part = np.ascontiguousarray(row_part, dtype=np.intp)
+    elif isinstance(path, SegmentPath):
+        sp, row_part, offsets, per_row = path, np.zeros(1, np.intp), np.zeros(1), 0
+    else:
+        return None
+    if sp.kind.dtype != np.int8:
+        return None
+    f64 = lambda x: np.ascontiguousarray(x, dtype=float)  # noqa: E731
+    rows, half_tol = len(sp.kind), 0.5 * tolerance
+    r = f64(sp._r)
+    # numpy's arccos and arctan of their arguments on every row (the arcs' are read: numpy's
+    # values, element by element, as on the arcs alone)
+    r_or_one = np.where(r > 0, r, 1.0)
+    with np.errstate(over="ignore"):  # (a row that is no arc may have a tiny radius: nothing to warn of)
+        acos = np.arccos(1 / (1 + half_tol / r_or_one)) if original_arcs else r_or_one  # (read for G2/G3 arcs only)
+        atan = np.arctan(min_chord / (2.0 * r_or_one))
+    capacity = 2 * rows + 16
+    while True:
+        floats, row = np.empty(6 * capacity), np.empty(capacity, np.intp)
+        count = lib.polygon_points(rows, np.ascontiguousarray(sp.kind), ARC, f64(sp.seg_length), f64(sp._omega), r,
+                                   acos, atan, int(original_arcs), chord_angle, 1 / math.cos(chord_angle / 2) - 1,
+                                   half_tol, f64(sp._phi0), f64(sp.s0), offsets, row_part, per_row, capacity,
+                                   floats[:capacity], floats[capacity:2 * capacity], floats[2 * capacity:4 * capacity],
+                                   floats[4 * capacity:5 * capacity], row)
+        if count >= 0:
+            break
+        if count == -1:
+            return None
+        capacity = -2 - count
+    s, sl, d = floats[:count], floats[capacity:capacity + count], floats[4 * capacity:4 * capacity + count]
+    angles = floats[2 * capacity:2 * capacity + 2 * count]  # phi, then half the turns
+    cos = np.cos(angles)  # (numpy's values, element by element, of a contiguous array)
+    q = np.empty((count, 4))
+    lib.polygon_place(count, row, sl, cos[:count], np.sin(angles[:count]), cos[count:], r, f64(sp._rr), f64(sp._c),
+                      f64(sp._e1), f64(sp._e2), f64(sp._v), ROTATION_RADIUS, q)
+    return s, q, d
 
 
 _PART_TABLES: list[tuple] = []  # the last path's (path, its _segment_tables, their offsets and lengths)

@@ -1874,3 +1874,79 @@ void release_rows(long total, long base, long moves, const long *count, const do
             }
     }
 }
+
+/* speedopt.firmware.encode.polygon_vertices on a table of `rows` segments, its first part: the
+   arcs that turn (kind arc_kind, seg_length > 0, omega != 0), in order; each one's largest chord
+   angle (chord_angle, or 2 acos where `original` and the polygon of the chord angle would lie more
+   than half_tol outside the arc: r wide_factor > half_tol) and chord count (chord_counts: the
+   widest chord angle 2 atan where r > 0, else pi); acos and atan are numpy's arccos of
+   1 / (1 + half_tol / r') and arctan of min_chord / (2 r') on every row (r' = r where r > 0, else
+   1).  Out, per vertex: s (the part's offset, offsets[row_part[row]] or offsets[0], plus the row's
+   s0 and sl), sl along the arc, the angle phi there and half its turn (in one block: phi then
+   half, count each), d and its row.  Returns the vertex count, -1 where a count is not a number
+   numpy would make one of (nothing made), or -2 - count where capacity is too small. */
+long polygon_points(long rows, const signed char *kind, long arc_kind, const double *seg_length, const double *omega,
+                    const double *r, const double *acos_v, const double *atan_v, int original, double chord_angle,
+                    double wide_factor, double half_tol, const double *phi0, const double *s0, const double *offsets,
+                    const long *row_part, int per_row, long capacity, double *s, double *sl, double *angles,
+                    double *d, long *row)
+{
+    long total = 0;
+    for (int pass = 0; pass < 2; pass++) {
+        long at = 0;
+        double *phi = angles, *half = angles + total;
+        for (long j = 0; j < rows; j++) {
+            if (!(kind[j] == arc_kind && seg_length[j] > 0 && fabs(omega[j]) > 0))
+                continue;
+            double len = seg_length[j], w = omega[j], ra = r[j];
+            double turn = fabs(w) * len;
+            double dmax = chord_angle;
+            if (original && ra > 0 && ra * wide_factor > half_tol)
+                dmax = 2 * acos_v[j];
+            double widest = ra > 0 ? 2.0 * atan_v[j] : M_PI;
+            double v = ceil(turn / NP_MAX(dmax, widest) - 1e-9);
+            v = NP_MAX(1.0, v);
+            if (!(v >= 1.0 && v < 1e9))
+                return -1; /* (NaN or a count beyond reason: numpy's astype(int) makes nonsense of it) */
+            long n = (long)v;
+            if (turn > dmax && n < 2)
+                n = 2;
+            if (pass == 0) {
+                total += n;
+                continue;
+            }
+            double dv = turn / (double)n, step = len / (double)n;
+            double off = offsets[per_row ? row_part[j] : 0];
+            for (long k = 0; k < n; k++, at++) {
+                double x = ((double)k + 0.5) * step;
+                sl[at] = x;
+                phi[at] = phi0[j] + w * x;
+                half[at] = dv / 2;
+                d[at] = dv;
+                s[at] = off + s0[j] + x;
+                row[at] = j;
+            }
+        }
+        if (pass == 0 && total > capacity)
+            return -2 - total;
+    }
+    return total;
+}
+
+/* polygon_vertices' points of its count vertices (rows row, at sl along their arcs; cos and sin of
+   their angles, cos of half their turns, numpy's): the circumscribed polygon's vertex, radius
+   (r + rr sl) / cos(d / 2) from the arc's centre c along cos e1 + sin e2, plus v sl; theta over
+   rotation_radius (count x 4), numpy's operations in its order. */
+void polygon_place(long count, const long *row, const double *sl, const double *cos_phi, const double *sin_phi,
+                   const double *cos_half, const double *r, const double *rr, const double *c, const double *e1,
+                   const double *e2, const double *v, double rotation_radius, double *q)
+{
+    for (long i = 0; i < count; i++) {
+        long j = row[i];
+        double rad = (r[j] + rr[j] * sl[i]) / cos_half[i];
+        for (int k = 0; k < 4; k++)
+            q[4 * i + k] = c[4 * j + k] + rad * (cos_phi[i] * e1[4 * j + k] + sin_phi[i] * e2[4 * j + k])
+                           + v[4 * j + k] * sl[i];
+        q[4 * i + 3] /= rotation_radius;
+    }
+}

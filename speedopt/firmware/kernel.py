@@ -17,7 +17,9 @@ encoder's rows, :meth:`~speedopt.firmware.encode.ChainEncoder._junctions`),
 lines of a group of moves: their points, band splits, speeds and lengths,
 :meth:`~speedopt.firmware.encode.ChainEncoder._group`), ``inside_arcs`` (which points lie on
 blends, :func:`~speedopt.firmware.encode.inside_arcs`), ``release_rows`` (the E, start points,
-restarts and motion of a release's rows, :meth:`~speedopt.firmware.encode.ChainEncoder._rows`):
+restarts and motion of a release's rows, :meth:`~speedopt.firmware.encode.ChainEncoder._rows`),
+``polygon_points`` and ``polygon_place`` (the blends' circumscribed polygons,
+:func:`~speedopt.firmware.encode.polygon_vertices`, numpy's arccos, arctan, cos and sin between them):
 the loop forms of numpy and Python code that stays the reference and the fallback, with the same
 operations in the same order (built without fast-math and without fused multiply-adds).  The
 source is compiled once with the system C compiler and cached on disk like the TOPP-RA kernel
@@ -91,6 +93,11 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.release_rows.restype = None
     lib.release_rows.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_long, ip, dp, ctypes.c_long, ip, dp, dp, dp,
                                  dp, dp, ctypes.c_double, dp, dp, dp, dp, dp, bp, bp]
+    lib.polygon_points.restype = ctypes.c_long
+    lib.polygon_points.argtypes = [ctypes.c_long, array_pointer(np.int8), ctypes.c_long, *[dp] * 5, ctypes.c_int,
+                                   *[ctypes.c_double] * 3, dp, dp, dp, ip, ctypes.c_int, ctypes.c_long, *[dp] * 4, ip]
+    lib.polygon_place.restype = None
+    lib.polygon_place.argtypes = [ctypes.c_long, ip, *[dp] * 10, ctypes.c_double, dp]
     lib.klipper_profile.restype = ctypes.c_int
     lib.klipper_profile.argtypes = [ctypes.c_long, dp, dp, dp, bp, ctypes.c_long, ctypes.c_double, ctypes.c_int,
                                     ctypes.c_int, dp, dp, dp]

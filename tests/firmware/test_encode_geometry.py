@@ -145,3 +145,45 @@ def test_segment_rows_are_each_parts_own_searchsorted():
     rough = np.clip(np.searchsorted(batch._keys, part * batch._span + local, "right") - 1, first[part],
                     first[part] + count[part] - 1)
     assert (rough != found).any()  # the keys alone would have put some off
+
+
+def test_compiled_polygon_vertices_are_numpys():
+    """The blends' circumscribed polygons by the compiled loops (numpy's arccos, arctan, cos and sin
+    between them) and by numpy, on the box fixture's chains one by one and as a batch (its stacked
+    table), and on G2/G3 arcs of radii from 0.05 mm to 50 mm (polygons the tolerance makes
+    narrower among them), for several chord angles and shortest chords: the same bytes."""
+    from speedopt.firmware.encode import polygon_vertices
+    from speedopt.firmware.kernel import load_kernel
+    from speedopt.gcode import read_gcode
+    from speedopt.gcode.chains import chains
+    from speedopt.paths.concat import ConcatPath
+
+    if load_kernel() is None:
+        return
+    prints = [obj for kind, obj in chains(read_gcode(Path(__file__).parents[1] / "data" / "box-20mm.gcode"))
+              if kind == "print"]
+    paths = [blend_corners(ch, 2e-5) for ch in prints[30:90]]
+    paths.append(ConcatPath(paths[:40]))
+    rng = np.random.default_rng(5)
+    arcs = ["G21", "G90", "M82", "G92 E0", "G1 X0 Y0 Z0.3 F3000"]
+    x = e = 0.0
+    for radius in np.exp(rng.uniform(np.log(0.05), np.log(50.0), 40)):
+        e += 0.1
+        arcs.append(f"G2 X{x + 2 * radius:.3f} Y0 I{radius:.3f} J0 E{e:.4f}")
+        x += 2 * radius
+        arcs.append(f"G1 X{x:.3f} Y-1 E{e + 0.05:.4f}")
+        arcs.append(f"G1 X{x:.3f} Y0 E{e + 0.1:.4f}")
+        e += 0.1
+    arc_moves = [m for m in parse_gcode(arcs) if isinstance(m, Move) and m.e_delta > 0]
+    paths.append(blend_corners(arc_moves, 2e-5))
+    vertices = 0
+    for path in paths:
+        for angle in (math.radians(10.0), math.radians(3.0), 0.5):
+            for original in (False, True):
+                for min_chord in (0.0, 0.05e-3, 1e-3):
+                    got = polygon_vertices(path, angle, 2e-5, original, min_chord)
+                    ref = polygon_vertices(path, angle, 2e-5, original, min_chord, kernel=False)
+                    for a, b in zip(got, ref, strict=True):
+                        assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+                    vertices += len(got[0])
+    assert vertices > 50_000
