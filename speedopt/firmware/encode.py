@@ -1051,16 +1051,20 @@ def _timed_moves(cols: tuple, restart: np.ndarray, table: dict[str, np.ndarray],
     count = bounds[1:] - bounds[:-1]
     has = count > 0
     length = np.where(has, written, 0.0)
-    cap, per = np.array(cols[8], dtype=float), np.array(cols[9], dtype=float)
+    e_delta, cap, per = np.array((cols[3], cols[8], cols[9]), dtype=float)  # (one conversion for the three)
     flow = per > 0
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         top = np.where(flow, cap * length / np.where(flow, per, 1.0), cap)
     top[~has] = math.inf
-    moves = _Moves(list(cols[0]), list(cols[4]), np.array(cols[3], dtype=float), np.asarray(restart, dtype=bool),
+    moves = _Moves(list(cols[0]), list(cols[4]), e_delta, np.asarray(restart, dtype=bool),
                    table, np.asarray(bounds, dtype=np.intp), length.tolist(), top)
     if not has.any():  # nothing to cut: no pieces
         moves.pieces, moves.piece_bounds = ChainEncoder._no_pieces(), np.zeros(len(count) + 1, np.intp)
     return moves
+
+
+_DEFAULT_PRINTER = KlipperSettings()
+_ROUND_CONSTANTS: list = []  # (limits, friction, printer, square corner velocity), their constants for the rounds
 
 
 class ChainEncoder:
@@ -1092,7 +1096,9 @@ class ChainEncoder:
                  printer: KlipperSettings | None = None,
                  speed_cap: Callable[[Move], tuple[float, float]] | None = None):
         self.machine, self.limits, self.tolerance, self.chord_angle = machine, limits, tolerance, chord_angle
-        self.printer = (printer or KlipperSettings()).updated(lookahead="current")
+        printer = printer or _DEFAULT_PRINTER
+        # (a chain's encoder each: the settings themselves where they are already so, frozen as they are)
+        self.printer = printer if printer.lookahead == "current" else printer.updated(lookahead="current")
         # A move's speed cap (m/s) and, for a flow cap, the length (m) its E was written for: F of
         # its lines is capped at cap * (written length / that length), their E per length being
         # the move's E over its written length.  0: a plain speed cap.
@@ -1109,7 +1115,6 @@ class ChainEncoder:
         self.carry: tuple[dict[str, np.ndarray], float, float] | None = None
         self._counts = np.zeros(0, np.intp)  # the pieces of each pending move, as the last _rows found them
         self.e_written = 0.0  # mm of E of the released moves (the planner sees differences only)
-        self._round_constants: tuple | None = None  # (limits; printer, steps, limits as _rounds_compiled passes them)
 
     @property
     def first_pending_line(self) -> float:
@@ -1189,8 +1194,7 @@ class ChainEncoder:
         S, V = group[0][6], group[0][7]
         n = len(group)
         cols = tuple(zip(*group))  # (the records' fields, each for every move at once)
-        ab, flags, se = np.empty((2, n)), np.zeros((2, n), np.uint8), np.zeros((2, n, 4))
-        ab[0], ab[1] = cols[1], cols[2]
+        ab, flags, se = np.array(cols[1:3], dtype=float), np.zeros((2, n), np.uint8), np.zeros((2, n, 4))
         a, b = ab[0], ab[1]
         restart, arc = self._move_ends(path, offset, a, b, se[0], se[1])
         flags[0], flags[1] = restart, arc
@@ -1477,8 +1481,8 @@ class ChainEncoder:
         f64 = lambda x: np.ascontiguousarray(x, dtype=float)  # noqa: E731
         # tan(d0 / 2) and tan(d1 / 2), and the grid speeds of v0 and v1, each pair at once (numpy's
         # values, element by element; turns are finite: no warning to silence)
-        tan = np.tan(np.multiply(0.5, np.stack([d0, d1])))
-        level = grid_speed(np.stack([v0, v1]))
+        tan = np.tan(np.multiply(0.5, np.concatenate([d0, d1])))  # (d0's, then d1's: the kernel's 2 x n)
+        level = grid_speed(np.concatenate([v0, v1]))
         first_line = np.concatenate([np.zeros(1, np.intp), lines_of.cumsum()]).astype(np.intp, copy=False)
         size = 3 * n
         fout, iout = np.empty(2 * n + 13 * size), np.empty(2 * size + count + 1, np.intp)  # (see cut_pieces_packed)
@@ -1802,6 +1806,22 @@ class ChainEncoder:
             accel = np.where(line_bad, r["accel_two"], accel)
         return feed, accel, v2, e2
 
+    def _round_constants(self, rows: _LineLoads) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The printer's settings, the rounds' steps and the limits as :meth:`_rounds_compiled` passes
+        them, kept for the last limits, friction, printer and square corner velocity (every chain's
+        encoder of a run asks with the same)."""
+        key = (rows.limits, rows.friction, self.printer, self.square_corner_velocity)
+        if _ROUND_CONSTANTS and all(a is b for a, b in zip(_ROUND_CONSTANTS[0][:3], key[:3], strict=True)) \
+                and _ROUND_CONSTANTS[0][3] == key[3]:
+            return _ROUND_CONSTANTS[1]
+        pr = self.printer
+        printer = np.array([pr.max_velocity, self.square_corner_velocity**2 * SQRT2_MINUS_1,
+                            pr.extrude_only_velocity, pr.extrude_only_accel, pr.instant_corner_velocity,
+                            MIN_MOVE_MM, EXTRUDE_ONLY_ACCEL, NO_JUNCTION_LIMIT, 0.0])
+        steps = np.array([PLAN_SHARE, FEED_STEP, 60.0 / FEED_STEP, 1 + 1e-9])
+        _ROUND_CONSTANTS[:] = [key, (printer, steps, np.array(rows._limit_args()))]
+        return _ROUND_CONSTANTS[1]
+
     def _rounds_compiled(self, lib, r, kind, accel, base, final, carry_p, carry_k, loads) -> tuple | None:
         n = len(kind)
         rows, slot = loads
@@ -1809,14 +1829,7 @@ class ChainEncoder:
             first = rows.extra.searchsorted(np.arange(rows.n + 1))
             rows._line_extra = first[:-1], np.diff(first)
         first, per = rows._line_extra
-        if self._round_constants is None or self._round_constants[0] is not rows.limits:
-            pr = self.printer
-            printer = np.array([pr.max_velocity, self.square_corner_velocity**2 * SQRT2_MINUS_1,
-                                pr.extrude_only_velocity, pr.extrude_only_accel, pr.instant_corner_velocity,
-                                MIN_MOVE_MM, EXTRUDE_ONLY_ACCEL, NO_JUNCTION_LIMIT, 0.0])
-            steps = np.array([PLAN_SHARE, FEED_STEP, 60.0 / FEED_STEP, 1 + 1e-9])
-            self._round_constants = (rows.limits, printer, steps, np.array(rows._limit_args()))
-        _, printer, steps, limit_args = self._round_constants
+        printer, steps, limit_args = self._round_constants(rows)
         both = bool(final or not base or r["restart"].any())
         feed, accel_out, v2, s2, c2, e2 = np.empty(n), np.empty(n), np.empty(n + 1), np.empty(n), np.empty(n), \
             np.empty(n)
