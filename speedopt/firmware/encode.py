@@ -366,6 +366,9 @@ def _with_margin(limits: Limits) -> Limits:
     return out
 
 
+_INNER_POINTS = [0.5]  # points per line inside the lines the last _LineLoads had (times 1.25), for its capacity
+
+
 class _LineLoads:
     """The drive loads along straight lines as functions of the acceleration along them.
 
@@ -405,7 +408,9 @@ class _LineLoads:
         if lib is None or not n:
             return None
         p0, p1 = np.ascontiguousarray(p0, dtype=float), np.ascontiguousarray(p1, dtype=float)
-        capacity = 2 * n + n // 2 + 8
+        # (room for as many points inside each line as the last lines had, and some: a second call
+        # only where these need more)
+        capacity = 2 * n + int(n * _INNER_POINTS[0]) + 8
         while True:
             length, tip, dtip, extra = np.empty(n), np.empty((capacity, 4)), np.empty((capacity, 4)), \
                 np.empty(max(capacity - 2 * n, 1), np.intp)
@@ -413,6 +418,7 @@ class _LineLoads:
             if m >= 0:
                 break
             capacity = -m
+        _INNER_POINTS[0] = min(max(0.5, 1.25 * (m - 2 * n) / n), 64.0)
         self.length, self.extra = length, extra[:m - 2 * n]
         return tip[:m], dtip[:m]
 
