@@ -1569,7 +1569,7 @@ class ChainEncoder:
                          np.ascontiguousarray(opens, dtype=np.intp), np.ascontiguousarray(open_tip, dtype=float),
                          *(np.ascontiguousarray(rows[k], dtype=float) for k in ("frac", "tip", "xyz")), carry,
                          float(self.e_written),
-                         self.gcode_offset, e_start, e_end, tip_start, xyz_start, flags[:total], flags[total:])
+                         self.gcode_offset, floats, flags)
         rows.update(tip_start=tip_start, xyz_start=xyz_start, e_start=e_start, e_end=e_end,
                     restart=flags[:total].view(bool), moving=flags[total:].view(bool))
         return rows, base
@@ -1812,10 +1812,10 @@ class ChainEncoder:
             accel = np.where(line_bad, r["accel_two"], accel)
         return feed, accel, v2, e2
 
-    def _round_constants(self, rows: _LineLoads) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _round_constants(self, rows: _LineLoads) -> np.ndarray:
         """The printer's settings, the rounds' steps and the limits as :meth:`_rounds_compiled` passes
-        them, kept for the last limits, friction, printer and square corner velocity (every chain's
-        encoder of a run asks with the same)."""
+        them (one block: 9, 4 and 9 values), kept for the last limits, friction, printer and square
+        corner velocity (every chain's encoder of a run asks with the same)."""
         key = (rows.limits, rows.friction, self.printer, self.square_corner_velocity)
         if _ROUND_CONSTANTS and all(a is b for a, b in zip(_ROUND_CONSTANTS[0][:3], key[:3], strict=True)) \
                 and _ROUND_CONSTANTS[0][3] == key[3]:
@@ -1825,7 +1825,7 @@ class ChainEncoder:
                             pr.extrude_only_velocity, pr.extrude_only_accel, pr.instant_corner_velocity,
                             MIN_MOVE_MM, EXTRUDE_ONLY_ACCEL, NO_JUNCTION_LIMIT, 0.0])
         steps = np.array([PLAN_SHARE, FEED_STEP, 60.0 / FEED_STEP, 1 + 1e-9])
-        _ROUND_CONSTANTS[:] = [key, (printer, steps, np.array(rows._limit_args()))]
+        _ROUND_CONSTANTS[:] = [key, np.concatenate([printer, steps, rows._limit_args()])]
         return _ROUND_CONSTANTS[1]
 
     def _rounds_compiled(self, lib, r, kind, accel, base, final, carry_p, carry_k, loads) -> tuple | None:
@@ -1835,23 +1835,21 @@ class ChainEncoder:
             first = rows.extra.searchsorted(np.arange(rows.n + 1))
             rows._line_extra = first[:-1], np.diff(first)
         first, per = rows._line_extra
-        printer, steps, limit_args = self._round_constants(rows)
+        constants = self._round_constants(rows)
         both = bool(final or not base or r["restart"].any())
-        feed, accel_out, v2, s2, c2, e2 = np.empty(n), np.empty(n), np.empty(n + 1), np.empty(n), np.empty(n), \
-            np.empty(n)
+        out = np.empty(6 * n + 1)  # feed, accel, v2 (n + 1), s2, c2, e2: one block
         f64 = lambda x: np.ascontiguousarray(x, dtype=float)  # noqa: E731
         table = rows.table if rows.m else np.zeros((1, TABLE, 4))
         made = lib.release_rounds(n, *(f64(r[k]) for k in ("xyz_start", "e_start", "xyz", "e_end", "feed")), f64(accel),
                                   f64(r["accel_two"]), np.ascontiguousarray(kind, dtype=np.intp),
-                                  np.ascontiguousarray(r["restart"], dtype=np.uint8), printer, base, float(carry_p),
-                                  float(carry_k), int(final), int(both), MAX_ROUNDS, steps, END, MONO, rows.n, table,
+                                  np.ascontiguousarray(r["restart"], dtype=np.uint8), constants, base, float(carry_p),
+                                  float(carry_k), int(final), int(both), MAX_ROUNDS, END, MONO, rows.n, table,
                                   np.ascontiguousarray(first, dtype=np.intp), np.ascontiguousarray(per, dtype=np.intp),
                                   f64(rows.length) if rows.n else np.zeros(1),
-                                  np.ascontiguousarray(slot, dtype=np.intp),
-                                  limit_args, feed, accel_out, v2, s2, c2, e2)
+                                  np.ascontiguousarray(slot, dtype=np.intp), out)
         if made == -1:
             raise MemoryError("firmware kernel: out of memory")
-        return None if made < 0 else (feed, accel_out, v2, e2)
+        return None if made < 0 else (out[:n], out[n:2 * n], out[2 * n:3 * n + 1], out[5 * n + 1:])
 
     def release(self, final: bool) -> dict[int, PolylineEntry]:
         """The entries of the moves whose levels are final (all of them with ``final``: the chain ends).

@@ -1112,20 +1112,22 @@ static long check_lines(long n, long base, const long *kind, long end_kind, cons
    with both_plans also free at the chain's ends: the lowest starts and ends and highest cruises
    of the two), the rows that break the encoding mended, at most `rounds` times (the last with
    every line at its two-sided cap).  Row data: start and end points (xyz0, xyz1 mm, n x 3; e0,
-   e1), F (feed0), accelerations (accel0 and accel_two), kinds, restarts; printer: the nine
-   settings of junction_table (after n); steps: plan share, feed step, 60 / feed step, 1 + 1e-9;
-   the loads as check_lines takes them, lims the nine limits of line_caps.  Out: feed, accel, the
-   level plan v2 (n + 1) and the check's s2, c2, e2 of the last round.  Returns the number of
-   rounds made, -1 when out of memory, -2 where the caps alone do not decide a check (the caller's
-   reference code is used then). */
+   e1), F (feed0), accelerations (accel0 and accel_two), kinds, restarts; constants: the nine
+   settings of junction_table (after n), the steps (plan share, feed step, 60 / feed step,
+   1 + 1e-9) and the nine limits of line_caps, in one block (22 values); the loads as check_lines
+   takes them.  Out (one block of 6 n + 1): feed, accel, the level plan v2 (n + 1) and the
+   check's s2, c2, e2 of the last round.  Returns the number of rounds made, -1 when out of
+   memory, -2 where the caps alone do not decide a check (the caller's reference code is used
+   then). */
 long release_rounds(long n, const double *xyz0, const double *e0, const double *xyz1, const double *e1,
                     const double *feed0, const double *accel0, const double *accel_two, const long *kind,
-                    const unsigned char *restart, const double *printer, long base, double carry_p, double carry_k,
-                    int final, int both_plans, long rounds, const double *steps, long end_kind, long mono_kind,
+                    const unsigned char *restart, const double *constants, long base, double carry_p,
+                    double carry_k, int final, int both_plans, long rounds, long end_kind, long mono_kind,
                     long n_lines, const double *table, const long *first, const long *per, const double *length,
-                    const long *slot, const double *lims, double *feed, double *accel, double *v2, double *s2,
-                    double *c2, double *e2)
+                    const long *slot, double *out)
 {
+    const double *printer = constants, *steps = constants + 9, *lims = constants + 13;
+    double *feed = out, *accel = out + n, *v2 = out + 2 * n, *s2 = v2 + n + 1, *c2 = s2 + n, *e2 = c2 + n;
     double *work = malloc(sizeof(double) * 20 * (n + 1));
     long *rows = malloc(sizeof(long) * (4 * n + 1)), *npts = NULL, *pl = NULL;
     unsigned char *flags = malloc(3 * (n + 1));
@@ -1818,14 +1820,17 @@ long group_lines(long n, const double *ab, const unsigned char *flags, const dou
    n x 3); carry (with base): the carried row's E at its end and start and its start point (6
    values); opens: the moves that start a chain (they have pieces), with their first points
    (open_tip, x 4).  Out: each row's E at its start and end, start point (x 4) and as written (xyz
-   mm, x 3), restarts and whether it moves as written (a restart on a row that does not moves on
-   to the next that does): the same operations in the same order as numpy's. */
+   mm, x 3), in that order in `floats` (9 total), restarts and whether it moves as written (a
+   restart on a row that does not moves on to the next that does) in `flags` (2 total): the same
+   operations in the same order as numpy's. */
 void release_rows(long total, long base, long moves, const long *count, const double *e_delta, long opens,
                   const long *open_move, const double *open_tip, const double *frac, const double *tip,
-                  const double *xyz, const double *carry, double e_written, const double *offset, double *e_start,
-                  double *e_end, double *tip_start, double *xyz_start, unsigned char *restart,
-                  unsigned char *moving)
+                  const double *xyz, const double *carry, double e_written, const double *offset, double *floats,
+                  unsigned char *flags)
 {
+    double *e_start = floats, *e_end = floats + total, *tip_start = floats + 2 * total,
+           *xyz_start = floats + 6 * total;
+    unsigned char *restart = flags, *moving = flags + total;
     double e0 = e_written;
     long r = base;
     if (base)

@@ -62,8 +62,8 @@ def _declare(lib: ctypes.CDLL) -> None:
                                       ctypes.c_long, ctypes.c_long, dp, ip]
     lib.release_rounds.restype = ctypes.c_long
     lib.release_rounds.argtypes = [ctypes.c_long, *[dp] * 7, ip, bp, dp, ctypes.c_long, ctypes.c_double,
-                                   ctypes.c_double, ctypes.c_int, ctypes.c_int, ctypes.c_long, dp, ctypes.c_long,
-                                   ctypes.c_long, ctypes.c_long, dp, ip, ip, dp, ip, dp, *[dp] * 6]
+                                   ctypes.c_double, ctypes.c_int, ctypes.c_int, ctypes.c_long, ctypes.c_long,
+                                   ctypes.c_long, ctypes.c_long, dp, ip, ip, dp, ip, dp]
     lib.band_pieces.restype = ctypes.c_long
     lib.band_pieces.argtypes = [ctypes.c_long, *[dp] * 6, ip, bp, ip, ip, bp, ctypes.c_long, ip, dp, ctypes.c_double,
                                 ctypes.c_long, *[dp] * 6, ip, bp]
@@ -92,7 +92,7 @@ def _declare(lib: ctypes.CDLL) -> None:
                                 dp, ip, ip, ip, ctypes.c_long, bp]
     lib.release_rows.restype = None
     lib.release_rows.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_long, ip, dp, ctypes.c_long, ip, dp, dp, dp,
-                                 dp, dp, ctypes.c_double, dp, dp, dp, dp, dp, bp, bp]
+                                 dp, dp, ctypes.c_double, dp, dp, bp]
     lib.polygon_points.restype = ctypes.c_long
     lib.polygon_points.argtypes = [ctypes.c_long, array_pointer(np.int8), ctypes.c_long, *[dp] * 5, ctypes.c_int,
                                    *[ctypes.c_double] * 3, dp, dp, dp, ip, ctypes.c_int, ctypes.c_long, *[dp] * 4, ip]
