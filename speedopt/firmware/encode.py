@@ -468,7 +468,8 @@ class _LineLoads:
 
     def _no_speeds(self) -> None:
         """Rest, either sign, no speed terms yet: what :meth:`at` replaces."""
-        self.sign, self.low, self.high, self._by_speed = np.zeros(self.m), np.zeros(self.m), np.zeros(self.m), None
+        self.sign, self.low, self.high = np.zeros((3, self.m))  # (one allocation for the three)
+        self._by_speed = None
 
     def at(self, v: np.ndarray, v_low: np.ndarray | None = None, sign: np.ndarray | None = None) -> _LineLoads:
         """These lines run at speeds from ``v_low`` (None: rest) to ``v`` (m/s, one per line) with
@@ -577,30 +578,43 @@ class _LineLoads:
         copied twice."""
         if len(picks) < 2:
             return _LineLoads.joined([s if idx is None else s.lines(idx) for s, idx in picks], machine, limits)
-        heads, tails, rest, lengths, extras = [], [], [], [], []
-        start = 0
+        # Each part's rows gathered straight into their places in one table: every part's ends p0,
+        # then every part's ends p1, then the points inside.
+        parts, lengths, extras = [], [], []
+        start = inner_total = 0
         for s, idx in picks:
-            n, table = s.n, s.table
+            n = s.n
             if idx is None:
-                heads.append(table[:n])
-                tails.append(table[n:2 * n])
-                rest.append(table[2 * n:])
+                parts.append((s.table, n, None, n, None, len(s.table) - 2 * n))
                 lengths.append(s.length)
                 extras.append(s.extra + start)
                 start += n
+                inner_total += len(s.table) - 2 * n
                 continue
             first, per = s._extra_runs()
             count = per[idx]
-            begin = (first[idx] - count.cumsum() + count).repeat(count)
-            heads.append(table.take(idx, axis=0))
-            tails.append(table.take(n + idx, axis=0))
-            rest.append(table.take(2 * n + begin + np.arange(count.sum()), axis=0))
+            inner = 2 * n + (first[idx] - count.cumsum() + count).repeat(count) + np.arange(count.sum())
+            parts.append((s.table, n, idx, len(idx), inner, len(inner)))
             lengths.append(s.length[idx])
             extras.append(np.arange(len(idx)).repeat(count) + start)
             start += len(idx)
+            inner_total += len(inner)
+        table = np.empty((2 * start + inner_total, TABLE, 4))
+        head, inside = 0, 2 * start
+        for rows, n, idx, k, inner, r in parts:
+            if idx is None:
+                table[head:head + k] = rows[:n]
+                table[start + head:start + head + k] = rows[n:2 * n]
+                table[inside:inside + r] = rows[2 * n:]
+            else:  # (mode "clip": not buffered; every index is in range)
+                np.take(rows, idx, axis=0, out=table[head:head + k], mode="clip")
+                np.take(rows, n + idx, axis=0, out=table[start + head:start + head + k], mode="clip")
+                np.take(rows, inner, axis=0, out=table[inside:inside + r], mode="clip")
+            head += k
+            inside += r
         out = picks[0][0]._copy()
         out.n = start
-        out.table = np.concatenate(heads + tails + rest)
+        out.table = table
         out.extra = np.concatenate(extras)
         out._line_extra = None
         out.length = np.concatenate(lengths)
