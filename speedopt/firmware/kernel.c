@@ -1112,20 +1112,22 @@ static long check_lines(long n, long base, const long *kind, long end_kind, cons
    with both_plans also free at the chain's ends: the lowest starts and ends and highest cruises
    of the two), the rows that break the encoding mended, at most `rounds` times (the last with
    every line at its two-sided cap).  Row data: start and end points (xyz0, xyz1 mm, n x 3; e0,
-   e1), F (feed0), accelerations (accel0 and accel_two), kinds, restarts; printer: the nine
-   settings of junction_table (after n); steps: plan share, feed step, 60 / feed step, 1 + 1e-9;
-   the loads as check_lines takes them, lims the nine limits of line_caps.  Out: feed, accel, the
-   level plan v2 (n + 1) and the check's s2, c2, e2 of the last round.  Returns the number of
-   rounds made, -1 when out of memory, -2 where the caps alone do not decide a check (the caller's
-   reference code is used then). */
+   e1), F (feed0), accelerations (accel0 and accel_two), kinds, restarts; constants: the nine
+   settings of junction_table (after n), the steps (plan share, feed step, 60 / feed step,
+   1 + 1e-9) and the nine limits of line_caps, in one block (22 values); the loads as check_lines
+   takes them.  Out (one block of 6 n + 1): feed, accel, the level plan v2 (n + 1) and the
+   check's s2, c2, e2 of the last round.  Returns the number of rounds made, -1 when out of
+   memory, -2 where the caps alone do not decide a check (the caller's reference code is used
+   then). */
 long release_rounds(long n, const double *xyz0, const double *e0, const double *xyz1, const double *e1,
                     const double *feed0, const double *accel0, const double *accel_two, const long *kind,
-                    const unsigned char *restart, const double *printer, long base, double carry_p, double carry_k,
-                    int final, int both_plans, long rounds, const double *steps, long end_kind, long mono_kind,
+                    const unsigned char *restart, const double *constants, long base, double carry_p,
+                    double carry_k, int final, int both_plans, long rounds, long end_kind, long mono_kind,
                     long n_lines, const double *table, const long *first, const long *per, const double *length,
-                    const long *slot, const double *lims, double *feed, double *accel, double *v2, double *s2,
-                    double *c2, double *e2)
+                    const long *slot, double *out)
 {
+    const double *printer = constants, *steps = constants + 9, *lims = constants + 13;
+    double *feed = out, *accel = out + n, *v2 = out + 2 * n, *s2 = v2 + n + 1, *c2 = s2 + n, *e2 = c2 + n;
     double *work = malloc(sizeof(double) * 20 * (n + 1));
     long *rows = malloc(sizeof(long) * (4 * n + 1)), *npts = NULL, *pl = NULL;
     unsigned char *flags = malloc(3 * (n + 1));
@@ -1356,7 +1358,81 @@ long line_points(long n, const double *p0, const double *p1, double step2, doubl
 }
 
 /* numpy.interp(x, xp, fp) (xp ascending, k >= 2 values; fp negated with neg): numpy's steps. */
-static inline double np_interp(double x, long k, const double *xp, const double *fp, int neg)
+/* numpy.searchsorted(xs, x, side) of ascending xs (k values): right (right != 0) or left. */
+static inline long search_sorted(const double *xs, long k, double x, int right)
+{
+    long lo = 0, hi = k;
+    while (lo < hi) {
+        long mid = lo + ((hi - lo) >> 1);
+        if (right ? xs[mid] <= x : xs[mid] < x)
+            lo = mid + 1;
+        else
+            hi = mid;
+    }
+    return lo;
+}
+
+/* Whether the k values xs ascend (never fall) and hold no NaN: then search_sorted's comparison
+   holds below one index and fails from it on, for any x (NaN too), and that index is its answer
+   however it is searched for (search_near). */
+static int ascending_clean(const double *xs, long k)
+{
+    for (long i = 0; i < k; i++)
+        if (isnan(xs[i]) || (i && xs[i] < xs[i - 1]))
+            return 0;
+    return 1;
+}
+
+/* search_sorted(xs, k, x, right) on xs that are ascending_clean, searched from the index hint
+   outwards, steps doubling, then by bisection: a few comparisons where the queries come in order
+   (the lines of a group do), instead of log2 k. */
+static inline long search_near(const double *xs, long k, double x, int right, long hint)
+{
+#define BELOW(i) (right ? xs[i] <= x : xs[i] < x)
+    long lo = 0, hi = k, step = 1; /* the answer lies in [lo, hi] */
+    hint = hint < 0 ? 0 : hint > k ? k : hint;
+    if (hint < k && BELOW(hint)) {
+        lo = hint + 1;
+        for (;;) {
+            long probe = lo + step - 1;
+            if (probe >= k)
+                break;
+            if (!BELOW(probe)) {
+                hi = probe;
+                break;
+            }
+            lo = probe + 1;
+            step <<= 1;
+        }
+    } else {
+        hi = hint;
+        for (;;) {
+            long probe = hi - step;
+            if (probe < 0)
+                break;
+            if (BELOW(probe)) {
+                lo = probe + 1;
+                break;
+            }
+            hi = probe;
+            step <<= 1;
+        }
+    }
+    while (lo < hi) {
+        long mid = lo + ((hi - lo) >> 1);
+        if (BELOW(mid))
+            lo = mid + 1;
+        else
+            hi = mid;
+    }
+    return lo;
+#undef BELOW
+}
+
+/* numpy.interp(x, xp, fp) (of -fp with neg), j being the last index with xp[j] <= x:
+   search_sorted(xp, k, x, 1) - 1, which the caller has found (its search was this function's own,
+   the same comparisons in the same order). */
+static inline double np_interp_at(double x, long j, long k, const double *xp, const double *fp, int neg)
 {
 #define FP(j) (neg ? -fp[j] : fp[j])
     if (isnan(x))
@@ -1365,15 +1441,6 @@ static inline double np_interp(double x, long k, const double *xp, const double 
         return FP(k - 1);
     if (x < xp[0])
         return FP(0);
-    long lo = 0, hi = k; /* the last j with xp[j] <= x */
-    while (lo < hi) {
-        long mid = lo + ((hi - lo) >> 1);
-        if (x >= xp[mid])
-            lo = mid + 1;
-        else
-            hi = mid;
-    }
-    long j = lo - 1;
     if (j == k - 1 || xp[j] == x)
         return FP(j);
     double slope = (FP(j + 1) - FP(j)) / (xp[j + 1] - xp[j]);
@@ -1400,32 +1467,26 @@ static inline double np_max_checked(double p, double q, int *odd)
    (k >= 2 samples, S ascending): the peak (peak_speeds), the lowest (-peak_speeds on -V), and the
    speeds at both ends (numpy.interp).  Returns 0, or 1 where numpy's result could differ from this
    loop's (a reduction of zeros, NaN; the caller's numpy code is used then). */
-int line_speeds(long n, const double *s0, const double *s1, long k, const double *S, const double *V,
-                double *peak, double *low, double *v0, double *v1)
+static int line_speeds_on(long n, const double *s0, const double *s1, long k, const double *S, const double *V,
+                          int clean, double *peak, double *low, double *v0, double *v1)
 {
     int odd = 0;
+    long h0 = 0, h1 = 0, h2 = 0;
     for (long l = 0; l < n; l++) {
-        /* searchsorted(s0, "right") and searchsorted(s1, "left") */
-        long lo = 0, hi = k;
-        while (lo < hi) {
-            long mid = lo + ((hi - lo) >> 1);
-            if (S[mid] <= s0[l])
-                lo = mid + 1;
-            else
-                hi = mid;
+        /* searchsorted(s0, "right") and searchsorted(s1, "left"), and numpy.interp's searches:
+           searchsorted(s1, "right") and i0 again (its search is i0's) */
+        long i0, i1, j1;
+        if (clean) {
+            i0 = h0 = search_near(S, k, s0[l], 1, h0);
+            i1 = h1 = search_near(S, k, s1[l], 0, h1);
+            j1 = h2 = search_near(S, k, s1[l], 1, h2);
+        } else {
+            i0 = search_sorted(S, k, s0[l], 1);
+            i1 = search_sorted(S, k, s1[l], 0);
+            j1 = search_sorted(S, k, s1[l], 1);
         }
-        long i0 = lo;
-        lo = 0, hi = k;
-        while (lo < hi) {
-            long mid = lo + ((hi - lo) >> 1);
-            if (S[mid] < s1[l])
-                lo = mid + 1;
-            else
-                hi = mid;
-        }
-        long i1 = lo;
         for (int neg = 0; neg < 2; neg++) {
-            double a = np_interp(s0[l], k, S, V, neg), b = np_interp(s1[l], k, S, V, neg);
+            double a = np_interp_at(s0[l], i0 - 1, k, S, V, neg), b = np_interp_at(s1[l], j1 - 1, k, S, V, neg);
             if (!neg) {
                 v0[l] = a;
                 v1[l] = b;
@@ -1450,6 +1511,12 @@ int line_speeds(long n, const double *s0, const double *s1, long k, const double
     return odd;
 }
 
+int line_speeds(long n, const double *s0, const double *s1, long k, const double *S, const double *V,
+                double *peak, double *low, double *v0, double *v1)
+{
+    return line_speeds_on(n, s0, s1, k, S, V, ascending_clean(S, k), peak, low, v0, v1);
+}
+
 /* speedopt.firmware.encode.ChainEncoder._written: n tip points (n x 4, m and rad, machine frame)
    as the file writes them (0.001 mm, 0.001 deg after the G-code offset), numpy's operations. */
 void written_points(long n, const double *p, const double *offset, double *out)
@@ -1466,20 +1533,6 @@ void written_points(long n, const double *p, const double *offset, double *out)
 static inline void written_one(const double *p, const double *offset, double *out)
 {
     written_points(1, p, offset, out);
-}
-
-/* numpy.searchsorted(xs, x, side) of ascending xs (k values): right (right != 0) or left. */
-static inline long search_sorted(const double *xs, long k, double x, int right)
-{
-    long lo = 0, hi = k;
-    while (lo < hi) {
-        long mid = lo + ((hi - lo) >> 1);
-        if (right ? xs[mid] <= x : xs[mid] < x)
-            lo = mid + 1;
-        else
-            hi = mid;
-    }
-    return lo;
 }
 
 /* ChainEncoder._side_cut for one move ending at b on the polygon side (s_u, p_u) -> (s_w, p_w):
@@ -1640,8 +1693,8 @@ long group_points(long n, const double *ab, const unsigned char *flags, const do
 int group_finish(long L, long n, const double *s1, double *p1, const long *owner, const unsigned char *first,
                  const unsigned char *arc, const double *b, const double *ends, const double *starts,
                  const double *init, const double *offset, const double *s0, long k, const double *S,
-                 const double *V, double *p0, double *peak, double *low, double *v0, double *v1, double *seg,
-                 long *bounds, double *written)
+                 const double *V, int clean, double *p0, double *peak, double *low, double *v0, double *v1,
+                 double *seg, long *bounds, double *written)
 {
     for (long l = 0; l < L; l++) {
         long i = owner[l];
@@ -1670,7 +1723,7 @@ int group_finish(long L, long n, const double *s1, double *p1, const long *owner
         written[i] = np_pairwise_sum(seg + bounds[i], bounds[i + 1] - bounds[i]);
     if (k < 2)
         return 1; /* (numpy.interp on fewer than two samples: the caller's numpy code) */
-    return line_speeds(L, s0, s1, k, S, V, peak, low, v0, v1);
+    return line_speeds_on(L, s0, s1, k, S, V, clean, peak, low, v0, v1);
 }
 
 /* speedopt.firmware.encode.inside_arcs on a table of segments (kind, s0, seg_length per row; rows
@@ -1728,9 +1781,10 @@ long group_lines(long n, const double *ab, const unsigned char *flags, const dou
     need[0] = lines;
     const double *s0 = pre_f, *s1 = pre_f + cap1, *d0 = pre_f + 2 * cap1, *d1 = pre_f + 3 * cap1;
     const double *p0 = pre_p, *p1 = pre_p + 4 * cap1;
+    int clean = ascending_clean(S, k); /* (the lines' searches on S then start from the line before's) */
     for (long l = 0; l < lines; l++) {
-        i0[l] = search_sorted(S, k, s0[l], 1);
-        i1[l] = search_sorted(S, k, s1[l], 0);
+        i0[l] = clean ? search_near(S, k, s0[l], 1, l ? i0[l - 1] : 0) : search_sorted(S, k, s0[l], 1);
+        i1[l] = clean ? search_near(S, k, s1[l], 0, l ? i1[l - 1] : 0) : search_sorted(S, k, s1[l], 0);
         is_long[l] = s1[l] - s0[l] > two_band && i1[l] > i0[l] + 1;
     }
     double *a = lines_f, *b = lines_f + cap2, *e0 = lines_f + 2 * cap2, *e1 = lines_f + 3 * cap2;
@@ -1755,7 +1809,7 @@ long group_lines(long n, const double *ab, const unsigned char *flags, const dou
         return 0;
     const double *init = have_last ? last + 1 : se;
     int odd = group_finish(pieces, n, b, q1, owner, first, flags + n, ab + n, se + 4 * n, se, init, offset, a, k, S,
-                           V, q0, lines_f + 4 * cap2, lines_f + 5 * cap2, lines_f + 6 * cap2, lines_f + 7 * cap2,
+                           V, clean, q0, lines_f + 4 * cap2, lines_f + 5 * cap2, lines_f + 6 * cap2, lines_f + 7 * cap2,
                            lines_f + 8 * cap2, bounds, written);
     return odd ? -2 - pieces : pieces;
 }
@@ -1766,14 +1820,17 @@ long group_lines(long n, const double *ab, const unsigned char *flags, const dou
    n x 3); carry (with base): the carried row's E at its end and start and its start point (6
    values); opens: the moves that start a chain (they have pieces), with their first points
    (open_tip, x 4).  Out: each row's E at its start and end, start point (x 4) and as written (xyz
-   mm, x 3), restarts and whether it moves as written (a restart on a row that does not moves on
-   to the next that does): the same operations in the same order as numpy's. */
+   mm, x 3), in that order in `floats` (9 total), restarts and whether it moves as written (a
+   restart on a row that does not moves on to the next that does) in `flags` (2 total): the same
+   operations in the same order as numpy's. */
 void release_rows(long total, long base, long moves, const long *count, const double *e_delta, long opens,
                   const long *open_move, const double *open_tip, const double *frac, const double *tip,
-                  const double *xyz, const double *carry, double e_written, const double *offset, double *e_start,
-                  double *e_end, double *tip_start, double *xyz_start, unsigned char *restart,
-                  unsigned char *moving)
+                  const double *xyz, const double *carry, double e_written, const double *offset, double *floats,
+                  unsigned char *flags)
 {
+    double *e_start = floats, *e_end = floats + total, *tip_start = floats + 2 * total,
+           *xyz_start = floats + 6 * total;
+    unsigned char *restart = flags, *moving = flags + total;
     double e0 = e_written;
     long r = base;
     if (base)
@@ -1820,5 +1877,81 @@ void release_rows(long total, long base, long moves, const long *count, const do
                 restart[q] = 1;
                 break;
             }
+    }
+}
+
+/* speedopt.firmware.encode.polygon_vertices on a table of `rows` segments, its first part: the
+   arcs that turn (kind arc_kind, seg_length > 0, omega != 0), in order; each one's largest chord
+   angle (chord_angle, or 2 acos where `original` and the polygon of the chord angle would lie more
+   than half_tol outside the arc: r wide_factor > half_tol) and chord count (chord_counts: the
+   widest chord angle 2 atan where r > 0, else pi); acos and atan are numpy's arccos of
+   1 / (1 + half_tol / r') and arctan of min_chord / (2 r') on every row (r' = r where r > 0, else
+   1).  Out, per vertex: s (the part's offset, offsets[row_part[row]] or offsets[0], plus the row's
+   s0 and sl), sl along the arc, the angle phi there and half its turn (in one block: phi then
+   half, count each), d and its row.  Returns the vertex count, -1 where a count is not a number
+   numpy would make one of (nothing made), or -2 - count where capacity is too small. */
+long polygon_points(long rows, const signed char *kind, long arc_kind, const double *seg_length, const double *omega,
+                    const double *r, const double *acos_v, const double *atan_v, int original, double chord_angle,
+                    double wide_factor, double half_tol, const double *phi0, const double *s0, const double *offsets,
+                    const long *row_part, int per_row, long capacity, double *s, double *sl, double *angles,
+                    double *d, long *row)
+{
+    long total = 0;
+    for (int pass = 0; pass < 2; pass++) {
+        long at = 0;
+        double *phi = angles, *half = angles + total;
+        for (long j = 0; j < rows; j++) {
+            if (!(kind[j] == arc_kind && seg_length[j] > 0 && fabs(omega[j]) > 0))
+                continue;
+            double len = seg_length[j], w = omega[j], ra = r[j];
+            double turn = fabs(w) * len;
+            double dmax = chord_angle;
+            if (original && ra > 0 && ra * wide_factor > half_tol)
+                dmax = 2 * acos_v[j];
+            double widest = ra > 0 ? 2.0 * atan_v[j] : M_PI;
+            double v = ceil(turn / NP_MAX(dmax, widest) - 1e-9);
+            v = NP_MAX(1.0, v);
+            if (!(v >= 1.0 && v < 1e9))
+                return -1; /* (NaN or a count beyond reason: numpy's astype(int) makes nonsense of it) */
+            long n = (long)v;
+            if (turn > dmax && n < 2)
+                n = 2;
+            if (pass == 0) {
+                total += n;
+                continue;
+            }
+            double dv = turn / (double)n, step = len / (double)n;
+            double off = offsets[per_row ? row_part[j] : 0];
+            for (long k = 0; k < n; k++, at++) {
+                double x = ((double)k + 0.5) * step;
+                sl[at] = x;
+                phi[at] = phi0[j] + w * x;
+                half[at] = dv / 2;
+                d[at] = dv;
+                s[at] = off + s0[j] + x;
+                row[at] = j;
+            }
+        }
+        if (pass == 0 && total > capacity)
+            return -2 - total;
+    }
+    return total;
+}
+
+/* polygon_vertices' points of its count vertices (rows row, at sl along their arcs; cos and sin of
+   their angles, cos of half their turns, numpy's): the circumscribed polygon's vertex, radius
+   (r + rr sl) / cos(d / 2) from the arc's centre c along cos e1 + sin e2, plus v sl; theta over
+   rotation_radius (count x 4), numpy's operations in its order. */
+void polygon_place(long count, const long *row, const double *sl, const double *cos_phi, const double *sin_phi,
+                   const double *cos_half, const double *r, const double *rr, const double *c, const double *e1,
+                   const double *e2, const double *v, double rotation_radius, double *q)
+{
+    for (long i = 0; i < count; i++) {
+        long j = row[i];
+        double rad = (r[j] + rr[j] * sl[i]) / cos_half[i];
+        for (int k = 0; k < 4; k++)
+            q[4 * i + k] = c[4 * j + k] + rad * (cos_phi[i] * e1[4 * j + k] + sin_phi[i] * e2[4 * j + k])
+                           + v[4 * j + k] * sl[i];
+        q[4 * i + 3] /= rotation_radius;
     }
 }

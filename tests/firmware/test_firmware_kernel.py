@@ -156,11 +156,11 @@ def test_compiled_bands_pieces_and_rounds_are_the_numpy_ones(monkeypatch):
 
     rows_of = encode.ChainEncoder._rows
 
-    def both_rows(self, moves, kernel=True):
-        ref, ref_base = self._rows_numpy(moves)
+    def both_rows(self, kernel=True):
+        ref, ref_base = self._rows_numpy()
         counts, self._counts = self._counts, None
-        got, base = rows_of(self, moves)
-        assert base == ref_base and self._counts == counts and set(got) == set(ref)
+        got, base = rows_of(self)
+        assert base == ref_base and self._counts.tobytes() == counts.tobytes() and set(got) == set(ref)
         for key, want in ref.items():
             have = got[key]
             assert have.dtype == want.dtype and have.shape == want.shape and have.tobytes() == want.tobytes(), key
@@ -185,8 +185,9 @@ def test_compiled_bands_pieces_and_rounds_are_the_numpy_ones(monkeypatch):
 
 def test_compiled_line_speeds_are_numpys():
     """The profile's peak, lowest and end speeds along lines by the compiled loop and by numpy
-    (lines outside the profile, on its samples, without length; repeated samples; stops): the
-    same bytes (the compiled loop hands back where numpy's order could show, zeros compared)."""
+    (lines outside the profile, on its samples, without length, in order or not; repeated
+    samples; stops): the same bytes (the compiled loop hands back where numpy's order could show,
+    zeros compared)."""
     from speedopt.firmware import encode
 
     rng = np.random.default_rng(4)
@@ -201,6 +202,8 @@ def test_compiled_line_speeds_are_numpys():
         n = int(rng.integers(1, 40))
         s0 = rng.uniform(-0.01, 0.11, n)
         s0[: n // 2] = S[rng.integers(0, k, n // 2)]
+        if rng.random() < 0.5:  # in order along the profile, as a group's lines are (searched from the one before)
+            s0.sort()
         s1 = s0 + rng.uniform(0, 0.05, n) * (rng.random(n) > 0.1)
         got, ref = encode.line_speeds(S, V, s0, s1), encode.line_speeds(S, V, s0, s1, kernel=False)
         assert all(a.tobytes() == b.tobytes() for a, b in zip(got, ref, strict=True))
@@ -223,8 +226,13 @@ def test_compiled_written_points_are_numpys():
 
 
 def _same_lines(got: list, ref: list) -> None:
+    """Groups of timed moves (``_Moves``), move by move: the same lines, the same bytes."""
     from speedopt.firmware import encode
 
+    assert len(got) == len(ref)
+    for g, r in zip(got, ref, strict=True):
+        assert g.bounds.tobytes() == r.bounds.tobytes() and g.top.tobytes() == r.top.tobytes()
+    got, ref = [m for g in got for m in g.views()], [m for g in ref for m in g.views()]
     assert len(got) == len(ref)
     for m, r in zip(got, ref, strict=True):
         assert (m.line, m.restart, m.length, m.top, m.count) == (r.line, r.restart, r.length, r.top, r.count)
@@ -257,7 +265,7 @@ def test_compiled_group_lines_are_numpys(monkeypatch):
         assert np.asarray(self.last_p).tobytes() == np.asarray(after[1]).tobytes()
         self.last_s, self.last_p, self.last_turn = after
         _same_lines(got, ref)
-        compared.append(sum(m.count for m in got))
+        compared.append(sum(m.count for g in got for m in g.views()))
         # which points lie on the blends: at the moves' ends, at and about the breakpoints, and along
         path, offset = moves[0][5][:2]
         bp = path.breakpoints()
