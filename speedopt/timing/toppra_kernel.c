@@ -1055,7 +1055,41 @@ static void normal_rows_libm(long n, const double *N, const double *dirs, double
     normal_rows_loop(n, N, dirs, mu, m_dirs, out);
 }
 
+#if VECTOR_TARGET
+/* normal_rows_loop four directions at a time (m_dirs a multiple of four, at most MAX_DIRS): each
+   lane the same fused multiply-adds in the same order, from the directions transposed to
+   (4, 3, m_dirs) so that a vector loads four of one component */
+__attribute__((target("avx2,fma"))) static void normal_rows_vector(long n, const double *N, const double *dirs,
+                                                                    double mu, long m_dirs, double *out) {
+    double by_component[4 * 3 * MAX_DIRS];
+    long p, i, j, c;
+    quad MU = QUAD(mu), y0, y1, y2, v;
+    for (i = 0; i < 4; i++)
+        for (j = 0; j < m_dirs; j++)
+            for (c = 0; c < 3; c++) by_component[(i * 3 + c) * m_dirs + j] = dirs[(i * m_dirs + j) * 3 + c];
+    for (p = 0; p < n; p++)
+        for (i = 0; i < 4; i++) {
+            const double *x = N + (4 * p + i) * 3, *y = by_component + i * 3 * m_dirs;
+            quad x0 = QUAD(x[0]), x1 = QUAD(x[1]), x2 = QUAD(x[2]);
+            for (j = 0; j < m_dirs; j += LANES) {
+                __builtin_memcpy(&y0, y + j, sizeof y0);
+                __builtin_memcpy(&y1, y + m_dirs + j, sizeof y1);
+                __builtin_memcpy(&y2, y + 2 * m_dirs + j, sizeof y2);
+                v = MU * __builtin_ia32_vfmaddpd256(x2, y2, __builtin_ia32_vfmaddpd256(x1, y1, x0 * y0));
+                __builtin_memcpy(out + (4 * p + i) * m_dirs + j, &v, sizeof v);
+            }
+        }
+}
+#endif
+
 void normal_rows(long n, const double *N, const double *dirs, double mu, long m_dirs, double *out) {
+    if (vector_level < 0) topp_vectors(-1);
+#if VECTOR_TARGET
+    if (vector_level > 0 && (m_dirs & 3) == 0 && m_dirs <= MAX_DIRS && HAS_FUSED()) {
+        normal_rows_vector(n, N, dirs, mu, m_dirs, out);
+        return;
+    }
+#endif
     if (HAS_FUSED()) normal_rows_fused(n, N, dirs, mu, m_dirs, out);
     else normal_rows_libm(n, N, dirs, mu, m_dirs, out);  /* the same values, more slowly */
 }

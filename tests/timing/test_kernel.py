@@ -306,6 +306,36 @@ def _assert_bitwise(outs) -> None:
     assert np.array_equal(K.view(np.int64), K_ref.view(np.int64))
 
 
+def test_vector_polygon_rows_are_the_scalar_ones(machine):
+    """The polygon rows in AVX2 vectors with fused multiply-adds (where the processor has both)
+    equal the scalar loop's bit for bit: on random coefficients of every magnitude with NaN,
+    infinities and signed zeros, for 4, 8 and 16 directions (one direction: the scalar loop)."""
+    lib = kernel.load_kernel()
+    if not kernel.use_vectors(lib, True):
+        kernel.use_vectors(lib)
+        pytest.skip("no AVX2 here: only the scalar code runs")
+    kernel.use_vectors(lib)
+    rng = np.random.default_rng(23)
+    specials = np.array([np.nan, np.inf, -np.inf, 0.0, -0.0, 5e-324, 1e308, -1e308])
+    for m_dirs in (1, 4, 8, 16):
+        dirs = rng.normal(size=(4, m_dirs, 3))
+        dirs[0, 0, 1] = -0.0
+        for n in (1, 3, 40):
+            coef = rng.normal(size=(n, 4, 3)) * 10.0 ** rng.uniform(-300, 300, size=(n, 4, 3))
+            flat = coef.reshape(-1)
+            pick = rng.random(flat.size) < 0.2
+            flat[pick] = rng.choice(specials, size=int(pick.sum()))
+            mu = float(rng.uniform(0.01, 2.0))
+            outs = []
+            try:
+                for want in (True, False):
+                    kernel.use_vectors(lib, want)
+                    outs.append(kernel.normal_rows(lib, coef, dirs, mu))
+            finally:
+                kernel.use_vectors(lib)
+            assert np.array_equal(outs[0].view(np.int64), outs[1].view(np.int64))
+
+
 def test_vector_passes_are_the_scalar_ones(machine):
     """The passes in AVX2 vectors (where the processor has them) equal the scalar code bit for bit:
     on the fixture's chains and random paths with tight limits (the rows built in C), and on random
