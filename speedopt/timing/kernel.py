@@ -73,6 +73,8 @@ def _declare(lib: ctypes.CDLL) -> None:
                                           vp, ctypes.c_long, vp, vp]
     lib.topp_vectors.restype = ctypes.c_int
     lib.topp_vectors.argtypes = [ctypes.c_int]
+    lib.topp_window.restype = ctypes.c_long
+    lib.topp_window.argtypes = [ctypes.c_void_p]
 
 
 KERNEL = CKernel(SOURCE, "toppra_kernel", "SPEEDOPT_TOPP_KERNEL", _declare, "toppra is used",
@@ -134,6 +136,32 @@ class RowPoints(ctypes.Structure):
     _fields_ = [("n", ctypes.c_long)] + [(name, ctypes.c_void_p) for name in
                                          ("a", "b", "c", "k", "k2", "na", "nb", "nc", "reversal", "live", "x0",
                                           "xmax", "g0", "g1", "normal_a", "normal_b", "normal_c")]
+
+
+class WindowCall(ctypes.Structure):
+    """A window's solve in one call (``window_call`` in the C source, :func:`topp_window`)."""
+
+    _fields_ = [("n", ctypes.c_long), ("nj", ctypes.c_long)] + \
+               [(name, ctypes.c_void_p) for name in ("s", "a", "b", "c", "k", "k2", "normal_a", "normal_b", "normal_c",
+                                                     "jumps")] + \
+               [("has_velocity", ctypes.c_long), ("velocity", ctypes.c_double), ("cap", ctypes.c_double),
+                ("xcap", ctypes.c_void_p), ("nat", ctypes.c_long), ("at", ctypes.c_void_p), ("x_stop", ctypes.c_double),
+                ("has_power", ctypes.c_long), ("has_force", ctypes.c_long), ("force", ctypes.c_double),
+                ("power", ctypes.c_double), ("rest", ctypes.c_void_p), ("nrest", ctypes.c_long)] + \
+               [(name, ctypes.c_void_p) for name in ("P0", "P1", "P1_power")] + \
+               [("x_start", ctypes.c_double), ("x_end", ctypes.c_double)] + \
+               [(name, ctypes.c_void_p) for name in ("xbound", "flags", "ints", "x_out", "info")] + \
+               [("nredo", ctypes.c_long)]
+
+
+def topp_window(lib, call: WindowCall) -> int:
+    """``topp_window``: grid_setup, the left rows and :func:`topp_estimate_profile` of one window in
+    one call (see the C source for what ``call`` holds); its status (-3: grid_setup hands over to
+    numpy, -4: one left side only, whose polygon rows must be numpy's)."""
+    status = lib.topp_window(ctypes.addressof(call))
+    if status == -1:
+        raise MemoryError("TOPP-RA kernel: out of memory")
+    return status
 
 
 # what every call of one row source passes the same (the others depend on the tangent points)

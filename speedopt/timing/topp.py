@@ -37,6 +37,7 @@ to :func:`constraint_rows`, which builds them for toppra and for the messages on
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import math
 import time
@@ -182,6 +183,39 @@ def constraint_rows(grid: PathGrid, machine: Machine, limits: Limits, x0: np.nda
 _PARAMS_MEMO: dict = {}  # (with_x0, power, force, acceleration, power limit) -> (machine, kernel.RowParams)
 
 
+def _row_params(machine: Machine, limits: Limits, with_x0: bool, power: bool) -> kernel.RowParams:
+    """The kernel's row parameters, with tangent points or without, with power rows or without
+    (the last ones made for this machine, by identity, and limits equal to these are kept: every
+    chain's windows share them; the kernel only reads them; they depend on the limits only through
+    ``x or 0.0`` and ``x is None``, which equal limits give alike, -0.0 and 0.0 included)."""
+    key = (with_x0, power, limits.force, limits.acceleration, limits.power)
+    hit = _PARAMS_MEMO.get(key)
+    if hit is not None and hit[0] is machine:
+        return hit[1]
+    params = _make_row_params(machine, limits, with_x0, power)
+    if len(_PARAMS_MEMO) >= 64:  # tightened limits of many repairs: keep the memo small
+        _PARAMS_MEMO.clear()
+    _PARAMS_MEMO[key] = (machine, params)
+    return params
+
+
+def _make_row_params(machine: Machine, limits: Limits, with_x0: bool, power: bool) -> kernel.RowParams:
+    fr = machine.friction
+    m_dirs = NORMAL_DIRECTIONS if fr.normal_coefficient > 0 else 1
+    n_rows = max(m_dirs, 4 if with_x0 else 2)
+    per_side = n_rows * ((limits.force is not None) + power)
+    r = 4 * (2 * per_side + 2 * (limits.acceleration is not None))
+    polygon_mu, dirs = _polygon_array(machine, m_dirs)
+    params = kernel.RowParams(
+        force=limits.force or 0.0, acceleration=limits.acceleration or 0.0, coulomb=fr.coulomb,
+        viscous=fr.viscous, sat_coulomb=math.tanh(3.0) * fr.coulomb, sign_rate3=3 * fr.sign_velocity_scale,
+        has_force=limits.force is not None, has_power=power, has_acceleration=limits.acceleration is not None,
+        has_x0=with_x0, m_dirs=m_dirs, n_rows=n_rows, r=max(r, 1), polygon_mu=polygon_mu,
+        normal_mu=fr.normal_coefficient, power=limits.power or 0.0, dirs=data_address(dirs))
+    params.dirs_array = dirs  # what dirs points into lives as long as the parameters
+    return params
+
+
 class RowSource:
     """What the constraint rows of a set of grid points are built from (:func:`constraint_rows`'s
     arguments but ``x0``), with what does not depend on ``x0`` worked out once: the rows in numpy
@@ -220,37 +254,8 @@ class RowSource:
         return self._x_creep
 
     def _kernel_params(self, with_x0: bool) -> kernel.RowParams:
-        """The kernel's row parameters, with tangent points or without (the last ones made for this
-        machine, by identity, and limits equal to these are kept: every chain's windows share them;
-        the kernel only reads them; they depend on the limits only through ``x or 0.0`` and
-        ``x is None``, which equal limits give alike, -0.0 and 0.0 included)."""
-        power = self._power(with_x0)
-        limits = self.limits
-        key = (with_x0, power, limits.force, limits.acceleration, limits.power)
-        hit = _PARAMS_MEMO.get(key)
-        if hit is not None and hit[0] is self.machine:
-            return hit[1]
-        params = self._make_kernel_params(with_x0, power)
-        if len(_PARAMS_MEMO) >= 64:  # tightened limits of many repairs: keep the memo small
-            _PARAMS_MEMO.clear()
-        _PARAMS_MEMO[key] = (self.machine, params)
-        return params
-
-    def _make_kernel_params(self, with_x0: bool, power: bool) -> kernel.RowParams:
-        fr, limits = self.machine.friction, self.limits
-        m_dirs = NORMAL_DIRECTIONS if fr.normal_coefficient > 0 else 1
-        n_rows = max(m_dirs, 4 if with_x0 else 2)
-        per_side = n_rows * ((limits.force is not None) + power)
-        r = 4 * (2 * per_side + 2 * (limits.acceleration is not None))
-        polygon_mu, dirs = _polygon_array(self.machine, m_dirs)
-        params = kernel.RowParams(
-            force=limits.force or 0.0, acceleration=limits.acceleration or 0.0, coulomb=fr.coulomb,
-            viscous=fr.viscous, sat_coulomb=math.tanh(3.0) * fr.coulomb, sign_rate3=3 * fr.sign_velocity_scale,
-            has_force=limits.force is not None, has_power=power, has_acceleration=limits.acceleration is not None,
-            has_x0=with_x0, m_dirs=m_dirs, n_rows=n_rows, r=max(r, 1), polygon_mu=polygon_mu,
-            normal_mu=fr.normal_coefficient, power=limits.power or 0.0, dirs=data_address(dirs))
-        params.dirs_array = dirs  # what dirs points into lives as long as the parameters
-        return params
+        """The kernel's row parameters, with tangent points or without (:func:`_row_params`)."""
+        return _row_params(self.machine, self.limits, with_x0, self._power(with_x0))
 
     def _normals_in_kernel(self) -> bool:
         """Whether the kernel (loaded) can make this grid's polygon rows itself (:func:`compiled_normals_exact`)."""
@@ -794,6 +799,11 @@ def _solve_grid(lib, path: ToolPath, machine: Machine, limits: Limits, s: np.nda
     grid, both, jumps = grid_sides(lib, path, machine, s)
     if on_grid is not None:
         on_grid(grid)
+    if lib is not None and FUSED_WINDOW and estimate_start and max_rounds == 1 \
+            and (limits.power is not None or not machine.friction.is_zero):
+        x = _window_profile(lib, grid, both, jumps, machine, limits, xcap, at, rest, sd_start, sd_end, path)
+        if x is not None:  # (else the steps below, which name what failed)
+            return grid, x, {"grid_points": grid.n, "rounds": 1}
     # The left grid (path_grid_pair's) is the right one but at the joins ``jumps``; what is row by
     # row is worked out on those rows only: the same values as on the whole left grid.
     setup = _compiled_setup(lib, grid, both, jumps, limits, xcap, at)
@@ -807,6 +817,73 @@ def _solve_grid(lib, path: ToolPath, machine: Machine, limits: Limits, s: np.nda
         xbound, right, left_source, redo = _setup(grid, both, jumps, machine, limits, xcap, at)
     return _rounds(lib, path, machine, limits, grid, right, left_source, redo, xbound, rest, sd_start, sd_end,
                    max_rounds, rel_tol, estimate_start)
+
+
+FUSED_WINDOW = True  # _solve_grid's one kernel call for a window (False: the steps one by one; the tests)
+_F64 = np.dtype(np.float64)
+_I64 = np.dtype(np.int64)
+
+
+def _flat(x: np.ndarray | None, dtype: np.dtype) -> int | None:
+    """The address of ``x`` if it is a C-contiguous array of ``dtype``, else None."""
+    if x.__class__ is not np.ndarray or x.dtype != dtype or not x.flags.c_contiguous:
+        return None
+    return data_address(x)
+
+
+def _window_profile(lib, grid: PathGrid, both: PathGrid, jumps: np.ndarray, machine: Machine, limits: Limits,
+                    xcap: np.ndarray | None, at: np.ndarray, rest: np.ndarray, sd_start: float, sd_end: float,
+                    path: ToolPath) -> np.ndarray | None:
+    """What the rest of :func:`_solve_grid` gives for one round from the estimate's tangent points
+    (its set-up, row sources and :func:`_estimated_profile`: the same profile bit for bit, and the
+    same errors) in one kernel call (``topp_window``); None where that call cannot be made or its
+    passes fail (the caller then takes the steps one by one)."""
+    n = grid.n
+    m_dirs = NORMAL_DIRECTIONS if machine.friction.normal_coefficient > 0 else 1
+    if n < 2 or not compiled_normals_exact(machine, m_dirs):  # (the right points' polygon rows in the kernel)
+        return None
+    call = kernel.WindowCall()
+    addresses = [_flat(x, _F64) for x in (grid.s, both.a, both.b, both.c, both.k, both.k2, both.normal_a,
+                                           both.normal_b, both.normal_c)]
+    nj = len(jumps)
+    if None in addresses or both.k.shape != (n + nj, 4) or both.normal_a.shape != (n + nj, 4, 3) \
+            or both.normal_b.shape != (n + nj, 4, 3) or both.normal_c.shape != (n + nj, 4, 3) \
+            or both.a.shape != (n + nj, 4) or both.b.shape != (n + nj, 4) or both.c.shape != (n + nj, 4) \
+            or both.k2.shape != (n + nj, 4):
+        return None
+    call.s, call.a, call.b, call.c, call.k, call.k2, call.normal_a, call.normal_b, call.normal_c = addresses
+    keep = []  # what the call points into, converted here
+    for name, ints in (("jumps", jumps), ("at", at), ("rest", rest)):
+        if len(ints):
+            if _flat(ints, _I64) is None:
+                ints = np.ascontiguousarray(ints, dtype=np.int64)
+                keep.append(ints)
+            setattr(call, name, data_address(ints))
+    if xcap is not None:
+        xcap = np.ascontiguousarray(xcap, dtype=np.float64)
+        if xcap.shape != (n,):
+            return None
+        call.xcap = data_address(xcap)
+    velocity, power, force = limits.velocity, limits.power, limits.force
+    call.n, call.nj, call.nat, call.nrest = n, nj, len(at), len(rest)
+    call.has_velocity, call.velocity, call.cap = velocity is not None, float(velocity or 0.0), SPEED_CAP**2
+    call.x_stop, call.has_power, call.has_force = float(X_STOP), power is not None, force is not None
+    call.force, call.power = float(force or 0.0), float(power or 0.0)
+    p0, p1 = _row_params(machine, limits, False, False), _row_params(machine, limits, True, False)
+    p1_power = _row_params(machine, limits, True, True) if power is not None else p1
+    call.P0, call.P1, call.P1_power = (ctypes.addressof(p) for p in (p0, p1, p1_power))
+    call.x_start, call.x_end = sd_start**2, sd_end**2
+    xbound, x, info = np.empty(n), np.empty(n), np.empty(2, dtype=np.int64)
+    flags, ints = np.empty(16 * n + 1, dtype=np.uint8), np.empty(2 * n + 1, dtype=np.int64)
+    outputs = (xbound, flags, ints, x, info)
+    call.xbound, call.flags, call.ints, call.x_out, call.info = (data_address(v) for v in outputs)
+    if kernel.topp_window(lib, call) != DONE:
+        return None
+    if info[0] >= 0:
+        raise _no_speed_error(grid.s, int(info[0]), path)
+    if info[1] >= 0:
+        raise _still_error(grid.s, int(info[1]), path)
+    return x
 
 
 def _compiled_setup(lib, grid: PathGrid, both: PathGrid, jumps: np.ndarray, limits: Limits, xcap: np.ndarray | None,

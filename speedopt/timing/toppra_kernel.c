@@ -1496,3 +1496,94 @@ long first_outside(long n, const double *tips, double r2_max, double z_lo, doubl
     }
     return -1;
 }
+
+/* ---- a window's solve from its evaluated grid in one call (speedopt.timing.topp._window_profile) ---- */
+
+/* What topp_window reads and writes: the evaluation of both sides of a grid (n points, then the
+   left sides at the nj joins `jumps`: the rows n .. of each (n + nj, ...) array), grid_setup's
+   arguments, the rest points, the row parameters (P1 with power rows where the limits have a
+   power limit, P1 without them otherwise or where no power row can bind) and the outputs. */
+typedef struct {
+    long n, nj;
+    const double *s, *a, *b, *c, *k, *k2, *normal_a, *normal_b, *normal_c;  /* (n + nj, 4) / (n + nj, 4, 3) */
+    const long *jumps;
+    long has_velocity;
+    double velocity, cap;
+    const double *xcap;  /* (n,) or NULL */
+    long nat;
+    const long *at;
+    double x_stop;
+    long has_power, has_force;
+    double force, power;
+    const long *rest;
+    long nrest;
+    const row_params *P0, *P1, *P1_power;
+    double x_start, x_end;
+    double *xbound;            /* (n,) out: grid_setup's */
+    unsigned char *flags;      /* (16 n + 1) out: grid_setup's rev, rev_left, live, live_left */
+    long *ints;                /* (2 n + 1) out: grid_setup's redo, rows */
+    double *x_out;             /* (n,) out: the profile */
+    long *info;                /* (2,) out: topp_estimate_profile's */
+    long nredo;                /* out */
+} window_call;
+
+/* grid_setup on W's grid, the left sides' coefficients gathered from the rows grid_setup names
+   (left_rows), then topp_estimate_profile on the right and left points with their polygon rows
+   and creep bounds worked out here: what topp._solve_grid and topp._estimated_profile do for a
+   window (estimate_start, one round) with the kernel making the polygon rows.  Returns
+   topp_estimate_profile's status, -3 where grid_setup hands over to numpy (or is out of memory),
+   -4 where exactly one point has a left side (its polygon rows are numpy's, which for one point
+   may differ from the kernel's), -1 when out of memory. */
+long topp_window(window_call *W) {
+    long n = W->n, nredo, l, c, status;
+    unsigned char *rev = W->flags, *rev_left = W->flags + 4 * n, *live = W->flags + 8 * n, *live_left = W->flags + 12 * n;
+    long *redo = W->ints, *rows = W->ints + n;
+    row_points R, L;
+    double *gathered;
+    int power;
+    nredo = grid_setup(n, W->nj, W->k, W->jumps, W->has_velocity, W->velocity, W->cap, W->xcap, W->nat, W->at,
+                       W->x_stop, W->has_power, W->has_force, W->force, W->power, W->xbound, rev, rev_left, redo,
+                       rows, live, live_left);
+    W->nredo = nredo;
+    if (nredo < 0) return -3;
+    if (nredo == 1) return -4;
+    power = 0;
+    if (W->has_power)
+        for (l = 0; l < 4 * (n + nredo) && !power; l++) power = (l < 4 * n ? live[l] : live_left[l - 4 * n]) != 0;
+    /* the left points' coefficients: rows `rows` of each array, and their bounds xbound[redo] */
+    gathered = malloc(sizeof(double) * (size_t)(nredo > 0 ? nredo * (5 * 4 + 3 * 12 + 1) : 1));
+    if (gathered == NULL) return -1;
+    for (l = 0; l < nredo; l++) {
+        long row = rows[l];
+        for (c = 0; c < 4; c++) {
+            gathered[(0 * nredo + l) * 4 + c] = W->a[4 * row + c];
+            gathered[(1 * nredo + l) * 4 + c] = W->b[4 * row + c];
+            gathered[(2 * nredo + l) * 4 + c] = W->c[4 * row + c];
+            gathered[(3 * nredo + l) * 4 + c] = W->k[4 * row + c];
+            gathered[(4 * nredo + l) * 4 + c] = W->k2[4 * row + c];
+        }
+        for (c = 0; c < 12; c++) {
+            gathered[20 * nredo + l * 12 + c] = W->normal_a[12 * row + c];
+            gathered[32 * nredo + l * 12 + c] = W->normal_b[12 * row + c];
+            gathered[44 * nredo + l * 12 + c] = W->normal_c[12 * row + c];
+        }
+        gathered[56 * nredo + l] = W->xbound[redo[l]];
+    }
+    memset(&R, 0, sizeof R);
+    memset(&L, 0, sizeof L);
+    R.n = n; R.a = W->a; R.b = W->b; R.c = W->c; R.k = W->k; R.k2 = W->k2;
+    R.reversal = rev; R.live = power ? live : NULL; R.xmax = W->xbound;
+    R.normal_a = W->normal_a; R.normal_b = W->normal_b; R.normal_c = W->normal_c;
+    L.n = nredo;
+    if (nredo > 0) {
+        L.a = gathered; L.b = gathered + 4 * nredo; L.c = gathered + 8 * nredo; L.k = gathered + 12 * nredo;
+        L.k2 = gathered + 16 * nredo; L.reversal = rev_left; L.live = power ? live_left : NULL;
+        L.xmax = gathered + 56 * nredo;
+        L.normal_a = gathered + 20 * nredo; L.normal_b = gathered + 32 * nredo; L.normal_c = gathered + 44 * nredo;
+    }
+    status = topp_estimate_profile(W->P0, power ? W->P1_power : W->P1, &R, &L, nredo > 0 ? redo : NULL, W->s,
+                                   W->xbound, W->x_start, W->x_end, NULL, NULL, W->nrest > 0 ? W->rest : NULL,
+                                   W->nrest, W->x_out, W->info);
+    free(gathered);
+    return status;
+}

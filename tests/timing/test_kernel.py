@@ -33,7 +33,7 @@ def _recorded(run) -> list[tuple]:
     tangent points, profile and controllable sets bit for bit), then recorded as those steps'
     ``source_passes`` arguments.  topp_profile takes the steps one by one here (not its one kernel
     call of them, ``topp._estimated_profile``, which test_estimated_profile_in_one_call_is_the_steps_one_by_one
-    holds to them)."""
+    holds to them), nor topp._window_profile (test_window_in_one_call_is_the_steps_one_by_one)."""
     calls, passes, estimated, profile = [], topp.source_passes, topp.estimated_passes, topp._estimated_profile
 
     def record(*args):
@@ -59,10 +59,12 @@ def _recorded(run) -> list[tuple]:
         return sd, K, x0
 
     topp.source_passes, topp.estimated_passes, topp._estimated_profile = record, record_estimated, lambda *a: None
+    fused, topp.FUSED_WINDOW = topp.FUSED_WINDOW, False  # (a window's solve in one call records nothing)
     try:
         run()
     finally:
         topp.source_passes, topp.estimated_passes, topp._estimated_profile = passes, estimated, profile
+        topp.FUSED_WINDOW = fused
     return calls
 
 
@@ -505,6 +507,7 @@ def test_estimated_profile_in_one_call_is_the_steps_one_by_one(machine, monkeypa
         except InfeasibleError as exc:
             return str(exc)
 
+    monkeypatch.setattr(topp, "FUSED_WINDOW", False)  # (test_window_in_one_call_is_the_steps_one_by_one)
     ours = [run(*c) for c in cases]
     monkeypatch.setattr(topp, "_estimated_profile", lambda *args: None)
     theirs = [run(*c) for c in cases]
@@ -512,6 +515,64 @@ def test_estimated_profile_in_one_call_is_the_steps_one_by_one(machine, monkeypa
         assert type(a) is type(b)
         assert a == b if isinstance(a, str) else np.array_equal(a.view(np.int64), b.view(np.int64))
     assert sum(isinstance(a, np.ndarray) for a in ours) >= 5 and isinstance(ours[7], str)
+
+
+def test_window_in_one_call_is_the_steps_one_by_one(machine, monkeypatch):
+    """A window's solve in one kernel call (topp._window_profile: the set-up, the left rows, the
+    estimate and the passes) gives topp_profile the same x bit for bit as the steps one by one, and
+    the same error: random zig-zags with forced stops, moving ends, speed caps, binding and idle
+    power limits, no force limit, a path with one join (one left side: the steps), infeasible
+    limits, a frictionless machine without a power limit (no rounds: the steps); and the
+    fixture's windows (the re-timed G-code and report)."""
+    rng = np.random.default_rng(29)
+    base = default_limits(machine)
+    fr = machine.friction
+    frictionless = replace(machine, friction=replace(fr, coulomb=0.0, normal_coefficient=0.0, viscous=0.0))
+    cases = []
+    for trial in range(12):
+        path = blend_corners(_zigzag_moves(rng, 7 if trial != 9 else 2), float(rng.uniform(0.005, 0.05)) * 1e-3)
+        bp = path.breakpoints()
+        stops = bp[1:-1][rng.random(len(bp) - 2) < 0.3] if trial % 2 else None
+        scale = rng.uniform(0.3, 1.5, 4)
+        if trial == 7:
+            scale[0] = 0.01  # a force limit below gravity's: infeasible at rest
+        power = base.power * (0.02 if trial % 3 == 0 else scale[1])  # (a third binding hard)
+        limits = replace(base, force=None if trial == 5 else base.force * scale[0], power=power,
+                         velocity=base.velocity * scale[2], acceleration=base.acceleration * scale[3])
+        if trial == 11:
+            limits = replace(limits, power=None)
+        n = 200 if trial != 9 else 12
+        s = make_grid(path, n)
+        xcap = rng.uniform(0.001, 0.05, len(s)) if trial % 4 == 2 else None
+        cases.append((path, frictionless if trial == 11 else machine, limits, n, (0.0, 0.02 * (trial % 3)), stops,
+                      xcap, s))
+
+    def run(path, m, limits, n, ends, stops, xcap, s):
+        try:
+            return topp_profile(path, m, limits, n, *ends, max_rounds=1, estimate_start=True, stops=stops, xcap=xcap,
+                                s=s)[1]
+        except InfeasibleError as exc:
+            return str(exc)
+
+    calls = []
+    window = topp._window_profile
+    monkeypatch.setattr(topp, "_window_profile", lambda *args: calls.append(window(*args)) or calls[-1])
+    ours = [run(*c) for c in cases]
+    monkeypatch.setattr(topp, "FUSED_WINDOW", False)
+    theirs = [run(*c) for c in cases]
+    for a, b in zip(ours, theirs, strict=True):
+        assert type(a) is type(b)
+        assert a == b if isinstance(a, str) else np.array_equal(a.view(np.int64), b.view(np.int64))
+    assert sum(x is not None for x in calls) >= 6 and isinstance(ours[7], str)
+    assert sum(isinstance(a, np.ndarray) for a in ours) >= 8
+    lines = read_lines(DATA / "box-20mm.gcode")[:400]
+    monkeypatch.setattr(topp, "FUSED_WINDOW", True)
+    fused = retime_gcode(lines, file="box-20mm.gcode")
+    monkeypatch.setattr(topp, "FUSED_WINDOW", False)
+    steps = retime_gcode(lines, file="box-20mm.gcode")
+    assert fused[0] == steps[0]
+    ours, theirs = fused[1].as_json(), steps[1].as_json()
+    assert ours == theirs
 
 
 def test_grid_setup_in_c_is_numpys(machine):
