@@ -6,7 +6,8 @@ with the same floating-point operations in the same order as toppra 0.6 with its
 wrapper, so the profile is bit-identical to toppra's on the same rows (tests/timing/test_kernel.py checks
 it), at about a tenth of toppra's cost per grid point (its Python loop and set-up copies go).
 Where the processor has AVX2 the passes take eight rows at a time in vectors, bit-identical to the
-scalar code (:func:`use_vectors`).
+scalar code (:func:`use_vectors`); where it has AVX-512 too, a second build of the same source
+compiles those passes for it (:data:`KERNEL_AVX512`: the same operations, fewer cycles).
 
 :func:`topp_rows_passes` builds the rows in C first, from the grid's coefficients (the same
 operations in the same order as :func:`speedopt.timing.topp.constraint_rows`, so the rows are
@@ -75,15 +76,39 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.topp_vectors.argtypes = [ctypes.c_int]
     lib.topp_window.restype = ctypes.c_long
     lib.topp_window.argtypes = [ctypes.c_void_p]
+    lib.topp_cpu_avx512.restype = ctypes.c_int
+    lib.topp_cpu_avx512.argtypes = []
 
 
 KERNEL = CKernel(SOURCE, "toppra_kernel", "SPEEDOPT_TOPP_KERNEL", _declare, "toppra is used",
                  prelude=(VECTOR_CHOICE,))
+# The same source with its passes compiled for AVX-512 too (TOPP_AVX512: the same operations; see the
+# C source), used instead of KERNEL where the processor has AVX-512 (its own library, so that the
+# AVX2 build stays what every other processor runs and the tests compare both with the scalar code).
+KERNEL_AVX512 = CKernel(SOURCE, "toppra_kernel_avx512", "SPEEDOPT_TOPP_KERNEL", _declare, "its AVX2 build is used",
+                        prelude=(VECTOR_CHOICE, Path(__file__).with_name("toppra_avx512.c")))
+_CHOSEN: list = []  # [(KERNEL's library, the one load_kernel returns)] once chosen
 
 
 def load_kernel():
-    """The loaded kernel library, or None (no compiler, failed build, or disabled); tried once."""
-    return KERNEL.load()
+    """The loaded kernel library, or None (no compiler, failed build, or disabled); tried once:
+    KERNEL_AVX512's where it builds and the processor has AVX-512, else KERNEL's (which decides:
+    where KERNEL gives None, so does this)."""
+    lib = KERNEL.load()
+    if lib is None:
+        return None
+    if _CHOSEN and _CHOSEN[0][0] is lib:
+        return _CHOSEN[0][1]
+    wide = KERNEL_AVX512.load() if lib.topp_cpu_avx512() else None
+    chosen = lib if wide is None else wide
+    _CHOSEN[:] = [(lib, chosen)]
+    return chosen
+
+
+def kernel_code() -> bytes:
+    """The C that :func:`load_kernel`'s library was compiled from (for keys of checked verdicts)."""
+    lib = load_kernel()
+    return (KERNEL_AVX512 if lib is not None and lib is not KERNEL.load() else KERNEL).code()
 
 
 def use_vectors(lib, want: bool | None = None) -> bool:

@@ -379,7 +379,7 @@ def compiled_normals_exact(machine: Machine, m_dirs: int) -> bool:
     lib = load_kernel()
     if lib is None:
         return False
-    key = f"{machine!r}\n{m_dirs}\n{blas_identity()}\n".encode() + kernel.KERNEL.code()
+    key = f"{machine!r}\n{m_dirs}\n{blas_identity()}\n".encode() + kernel.kernel_code()
     return checked_once("topp_normal_rows", lambda: _normals_agree(lib, machine, m_dirs), key)
 
 

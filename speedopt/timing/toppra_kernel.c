@@ -66,7 +66,17 @@ typedef struct {
    TOPP_DIVIDE_ALWAYS builds the scalar code alone. */
 #if (defined(__x86_64__) || defined(__i386__)) && !defined(TOPP_DIVIDE_ALWAYS)
 #define VECTOR_TARGET 1
+/* TOPP_AVX512 (the second build, speedopt.timing.kernel.KERNEL_AVX512, for processors with it):
+   the passes' folds and scans compiled for AVX-512 as well: the same four-lane vectors and the
+   same operations (EVEX encodings, 32 registers, mask registers for the blends; no fused
+   multiply-adds: contraction is off), some 5 % fewer cycles in the passes.  The rows are built
+   with AVX2 alone in both builds (faster there). */
+#ifdef TOPP_AVX512
+#define VECTOR_FN static __attribute__((target("avx2,avx512f,avx512vl,avx512dq")))
+#else
 #define VECTOR_FN static __attribute__((target("avx2")))
+#endif
+#define ROWS_FN static __attribute__((target("avx2")))
 #else
 #define VECTOR_TARGET 0
 #endif
@@ -534,10 +544,23 @@ static int passes_scalar(long n, long r, const double *s, const double *a, const
 
 static int vector_level = -1;  /* -1: not chosen yet; 0: scalar; 1: AVX2 vectors */
 
+/* Whether the processor has AVX-512 F, VL and DQ (what the TOPP_AVX512 build's vector code needs). */
+int topp_cpu_avx512(void) {
+#if defined(__x86_64__) || defined(__i386__)
+    __builtin_cpu_init();
+    return __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512vl") && __builtin_cpu_supports("avx512dq");
+#else
+    return 0;
+#endif
+}
+
 /* The passes' code: want < 0 the default (the AVX2 vectors where the processor has them), 0 the
    scalar code, 1 the vectors where the processor has them.  Returns the one in effect (0 or 1). */
 int topp_vectors(int want) {
     vector_level = vector_choice(want, VECTOR_TARGET);
+#ifdef TOPP_AVX512
+    if (vector_level > 0 && !topp_cpu_avx512()) vector_level = 0;  /* (the AVX-512 build on a processor without) */
+#endif
     return vector_level;
 }
 
@@ -835,7 +858,7 @@ static void point_rows_scalar(const row_params *P, const row_points *G, long p, 
 }
 
 #if VECTOR_TARGET
-VECTOR_FN void point_rows_vector(const row_params *P, const row_points *G, long p, double *A, double *B, double *C,
+ROWS_FN void point_rows_vector(const row_params *P, const row_points *G, long p, double *A, double *B, double *C,
                                  double z) {
     point_rows_impl(P, G, p, A, B, C, z, 1);
 }
@@ -865,7 +888,7 @@ void build_rows(const row_params *P, const row_points *G, double *A, double *B, 
 /* row_bounds' three minimums of one point's r rows in vectors; 0 (and nothing set) where a value
    is NaN or a minimum is zero: there the order of the rows decides (NaN's payload, the sign of
    zero), and the rows are taken one by one instead. */
-VECTOR_FN int bounds_vector(long r, const double *A, const double *B, const double *C, double *m0, double *m1,
+ROWS_FN int bounds_vector(long r, const double *A, const double *B, const double *C, double *m0, double *m1,
                             double *m2) {
     quad M0 = QUAD(INFINITY), M1 = M0, M2 = M0, va, vb, vc, t;
     lquad nan = LQUAD(0);

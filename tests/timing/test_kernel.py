@@ -338,11 +338,22 @@ def test_vector_polygon_rows_are_the_scalar_ones(machine):
             assert np.array_equal(outs[0].view(np.int64), outs[1].view(np.int64))
 
 
-def test_vector_passes_are_the_scalar_ones(machine):
-    """The passes in AVX2 vectors (where the processor has them) equal the scalar code bit for bit:
-    on the fixture's chains and random paths with tight limits (the rows built in C), and on random
-    rows full of exact duplicates, ties, zeros, parallel infeasible rows and NaN (every status)."""
-    lib = kernel.load_kernel()
+def _builds() -> list:
+    """The kernel's builds that run here: the AVX2 one, and the AVX-512 one where the processor has it."""
+    lib = kernel.KERNEL.load()
+    return [lib] + ([kernel.KERNEL_AVX512.load()] if lib.topp_cpu_avx512() and kernel.KERNEL_AVX512.load() else [])
+
+
+@pytest.mark.parametrize("build", ["avx2", "avx512"])
+def test_vector_passes_are_the_scalar_ones(machine, build):
+    """The passes in AVX2 vectors (where the processor has them; and compiled for AVX-512, where it
+    has that) equal the scalar code bit for bit: on the fixture's chains and random paths with
+    tight limits (the rows built in C), and on random rows full of exact duplicates, ties, zeros,
+    parallel infeasible rows and NaN (every status)."""
+    builds = _builds()
+    if build == "avx512" and len(builds) < 2:
+        pytest.skip("no AVX-512 here")
+    lib = builds[0 if build == "avx2" else 1]
     if not kernel.use_vectors(lib, True):
         kernel.use_vectors(lib)
         pytest.skip("no AVX2 here: only the scalar code runs")
