@@ -66,7 +66,17 @@ typedef struct {
    TOPP_DIVIDE_ALWAYS builds the scalar code alone. */
 #if (defined(__x86_64__) || defined(__i386__)) && !defined(TOPP_DIVIDE_ALWAYS)
 #define VECTOR_TARGET 1
+/* TOPP_AVX512 (the second build, speedopt.timing.kernel.KERNEL_AVX512, for processors with it):
+   the passes' folds and scans compiled for AVX-512 as well: the same four-lane vectors and the
+   same operations (EVEX encodings, 32 registers, mask registers for the blends; no fused
+   multiply-adds: contraction is off), some 5 % fewer cycles in the passes.  The rows are built
+   with AVX2 alone in both builds (faster there). */
+#ifdef TOPP_AVX512
+#define VECTOR_FN static __attribute__((target("avx2,avx512f,avx512vl,avx512dq")))
+#else
 #define VECTOR_FN static __attribute__((target("avx2")))
+#endif
+#define ROWS_FN static __attribute__((target("avx2")))
 #else
 #define VECTOR_TARGET 0
 #endif
@@ -534,10 +544,23 @@ static int passes_scalar(long n, long r, const double *s, const double *a, const
 
 static int vector_level = -1;  /* -1: not chosen yet; 0: scalar; 1: AVX2 vectors */
 
+/* Whether the processor has AVX-512 F, VL and DQ (what the TOPP_AVX512 build's vector code needs). */
+int topp_cpu_avx512(void) {
+#if defined(__x86_64__) || defined(__i386__)
+    __builtin_cpu_init();
+    return __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512vl") && __builtin_cpu_supports("avx512dq");
+#else
+    return 0;
+#endif
+}
+
 /* The passes' code: want < 0 the default (the AVX2 vectors where the processor has them), 0 the
    scalar code, 1 the vectors where the processor has them.  Returns the one in effect (0 or 1). */
 int topp_vectors(int want) {
     vector_level = vector_choice(want, VECTOR_TARGET);
+#ifdef TOPP_AVX512
+    if (vector_level > 0 && !topp_cpu_avx512()) vector_level = 0;  /* (the AVX-512 build on a processor without) */
+#endif
     return vector_level;
 }
 
@@ -835,7 +858,7 @@ static void point_rows_scalar(const row_params *P, const row_points *G, long p, 
 }
 
 #if VECTOR_TARGET
-VECTOR_FN void point_rows_vector(const row_params *P, const row_points *G, long p, double *A, double *B, double *C,
+ROWS_FN void point_rows_vector(const row_params *P, const row_points *G, long p, double *A, double *B, double *C,
                                  double z) {
     point_rows_impl(P, G, p, A, B, C, z, 1);
 }
@@ -865,7 +888,7 @@ void build_rows(const row_params *P, const row_points *G, double *A, double *B, 
 /* row_bounds' three minimums of one point's r rows in vectors; 0 (and nothing set) where a value
    is NaN or a minimum is zero: there the order of the rows decides (NaN's payload, the sign of
    zero), and the rows are taken one by one instead. */
-VECTOR_FN int bounds_vector(long r, const double *A, const double *B, const double *C, double *m0, double *m1,
+ROWS_FN int bounds_vector(long r, const double *A, const double *B, const double *C, double *m0, double *m1,
                             double *m2) {
     quad M0 = QUAD(INFINITY), M1 = M0, M2 = M0, va, vb, vc, t;
     lquad nan = LQUAD(0);
@@ -1055,7 +1078,41 @@ static void normal_rows_libm(long n, const double *N, const double *dirs, double
     normal_rows_loop(n, N, dirs, mu, m_dirs, out);
 }
 
+#if VECTOR_TARGET
+/* normal_rows_loop four directions at a time (m_dirs a multiple of four, at most MAX_DIRS): each
+   lane the same fused multiply-adds in the same order, from the directions transposed to
+   (4, 3, m_dirs) so that a vector loads four of one component */
+__attribute__((target("avx2,fma"))) static void normal_rows_vector(long n, const double *N, const double *dirs,
+                                                                    double mu, long m_dirs, double *out) {
+    double by_component[4 * 3 * MAX_DIRS];
+    long p, i, j, c;
+    quad MU = QUAD(mu), y0, y1, y2, v;
+    for (i = 0; i < 4; i++)
+        for (j = 0; j < m_dirs; j++)
+            for (c = 0; c < 3; c++) by_component[(i * 3 + c) * m_dirs + j] = dirs[(i * m_dirs + j) * 3 + c];
+    for (p = 0; p < n; p++)
+        for (i = 0; i < 4; i++) {
+            const double *x = N + (4 * p + i) * 3, *y = by_component + i * 3 * m_dirs;
+            quad x0 = QUAD(x[0]), x1 = QUAD(x[1]), x2 = QUAD(x[2]);
+            for (j = 0; j < m_dirs; j += LANES) {
+                __builtin_memcpy(&y0, y + j, sizeof y0);
+                __builtin_memcpy(&y1, y + m_dirs + j, sizeof y1);
+                __builtin_memcpy(&y2, y + 2 * m_dirs + j, sizeof y2);
+                v = MU * __builtin_ia32_vfmaddpd256(x2, y2, __builtin_ia32_vfmaddpd256(x1, y1, x0 * y0));
+                __builtin_memcpy(out + (4 * p + i) * m_dirs + j, &v, sizeof v);
+            }
+        }
+}
+#endif
+
 void normal_rows(long n, const double *N, const double *dirs, double mu, long m_dirs, double *out) {
+    if (vector_level < 0) topp_vectors(-1);
+#if VECTOR_TARGET
+    if (vector_level > 0 && (m_dirs & 3) == 0 && m_dirs <= MAX_DIRS && HAS_FUSED()) {
+        normal_rows_vector(n, N, dirs, mu, m_dirs, out);
+        return;
+    }
+#endif
     if (HAS_FUSED()) normal_rows_fused(n, N, dirs, mu, m_dirs, out);
     else normal_rows_libm(n, N, dirs, mu, m_dirs, out);  /* the same values, more slowly */
 }
@@ -1461,4 +1518,95 @@ long first_outside(long n, const double *tips, double r2_max, double z_lo, doubl
             return i;
     }
     return -1;
+}
+
+/* ---- a window's solve from its evaluated grid in one call (speedopt.timing.topp._window_profile) ---- */
+
+/* What topp_window reads and writes: the evaluation of both sides of a grid (n points, then the
+   left sides at the nj joins `jumps`: the rows n .. of each (n + nj, ...) array), grid_setup's
+   arguments, the rest points, the row parameters (P1 with power rows where the limits have a
+   power limit, P1 without them otherwise or where no power row can bind) and the outputs. */
+typedef struct {
+    long n, nj;
+    const double *s, *a, *b, *c, *k, *k2, *normal_a, *normal_b, *normal_c;  /* (n + nj, 4) / (n + nj, 4, 3) */
+    const long *jumps;
+    long has_velocity;
+    double velocity, cap;
+    const double *xcap;  /* (n,) or NULL */
+    long nat;
+    const long *at;
+    double x_stop;
+    long has_power, has_force;
+    double force, power;
+    const long *rest;
+    long nrest;
+    const row_params *P0, *P1, *P1_power;
+    double x_start, x_end;
+    double *xbound;            /* (n,) out: grid_setup's */
+    unsigned char *flags;      /* (16 n + 1) out: grid_setup's rev, rev_left, live, live_left */
+    long *ints;                /* (2 n + 1) out: grid_setup's redo, rows */
+    double *x_out;             /* (n,) out: the profile */
+    long *info;                /* (2,) out: topp_estimate_profile's */
+    long nredo;                /* out */
+} window_call;
+
+/* grid_setup on W's grid, the left sides' coefficients gathered from the rows grid_setup names
+   (left_rows), then topp_estimate_profile on the right and left points with their polygon rows
+   and creep bounds worked out here: what topp._solve_grid and topp._estimated_profile do for a
+   window (estimate_start, one round) with the kernel making the polygon rows.  Returns
+   topp_estimate_profile's status, -3 where grid_setup hands over to numpy (or is out of memory),
+   -4 where exactly one point has a left side (its polygon rows are numpy's, which for one point
+   may differ from the kernel's), -1 when out of memory. */
+long topp_window(window_call *W) {
+    long n = W->n, nredo, l, c, status;
+    unsigned char *rev = W->flags, *rev_left = W->flags + 4 * n, *live = W->flags + 8 * n, *live_left = W->flags + 12 * n;
+    long *redo = W->ints, *rows = W->ints + n;
+    row_points R, L;
+    double *gathered;
+    int power;
+    nredo = grid_setup(n, W->nj, W->k, W->jumps, W->has_velocity, W->velocity, W->cap, W->xcap, W->nat, W->at,
+                       W->x_stop, W->has_power, W->has_force, W->force, W->power, W->xbound, rev, rev_left, redo,
+                       rows, live, live_left);
+    W->nredo = nredo;
+    if (nredo < 0) return -3;
+    if (nredo == 1) return -4;
+    power = 0;
+    if (W->has_power)
+        for (l = 0; l < 4 * (n + nredo) && !power; l++) power = (l < 4 * n ? live[l] : live_left[l - 4 * n]) != 0;
+    /* the left points' coefficients: rows `rows` of each array, and their bounds xbound[redo] */
+    gathered = malloc(sizeof(double) * (size_t)(nredo > 0 ? nredo * (5 * 4 + 3 * 12 + 1) : 1));
+    if (gathered == NULL) return -1;
+    for (l = 0; l < nredo; l++) {
+        long row = rows[l];
+        for (c = 0; c < 4; c++) {
+            gathered[(0 * nredo + l) * 4 + c] = W->a[4 * row + c];
+            gathered[(1 * nredo + l) * 4 + c] = W->b[4 * row + c];
+            gathered[(2 * nredo + l) * 4 + c] = W->c[4 * row + c];
+            gathered[(3 * nredo + l) * 4 + c] = W->k[4 * row + c];
+            gathered[(4 * nredo + l) * 4 + c] = W->k2[4 * row + c];
+        }
+        for (c = 0; c < 12; c++) {
+            gathered[20 * nredo + l * 12 + c] = W->normal_a[12 * row + c];
+            gathered[32 * nredo + l * 12 + c] = W->normal_b[12 * row + c];
+            gathered[44 * nredo + l * 12 + c] = W->normal_c[12 * row + c];
+        }
+        gathered[56 * nredo + l] = W->xbound[redo[l]];
+    }
+    memset(&R, 0, sizeof R);
+    memset(&L, 0, sizeof L);
+    R.n = n; R.a = W->a; R.b = W->b; R.c = W->c; R.k = W->k; R.k2 = W->k2;
+    R.reversal = rev; R.live = power ? live : NULL; R.xmax = W->xbound;
+    R.normal_a = W->normal_a; R.normal_b = W->normal_b; R.normal_c = W->normal_c;
+    L.n = nredo;
+    if (nredo > 0) {
+        L.a = gathered; L.b = gathered + 4 * nredo; L.c = gathered + 8 * nredo; L.k = gathered + 12 * nredo;
+        L.k2 = gathered + 16 * nredo; L.reversal = rev_left; L.live = power ? live_left : NULL;
+        L.xmax = gathered + 56 * nredo;
+        L.normal_a = gathered + 20 * nredo; L.normal_b = gathered + 32 * nredo; L.normal_c = gathered + 44 * nredo;
+    }
+    status = topp_estimate_profile(W->P0, power ? W->P1_power : W->P1, &R, &L, nredo > 0 ? redo : NULL, W->s,
+                                   W->xbound, W->x_start, W->x_end, NULL, NULL, W->nrest > 0 ? W->rest : NULL,
+                                   W->nrest, W->x_out, W->info);
+    free(gathered);
+    return status;
 }

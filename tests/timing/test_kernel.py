@@ -33,7 +33,7 @@ def _recorded(run) -> list[tuple]:
     tangent points, profile and controllable sets bit for bit), then recorded as those steps'
     ``source_passes`` arguments.  topp_profile takes the steps one by one here (not its one kernel
     call of them, ``topp._estimated_profile``, which test_estimated_profile_in_one_call_is_the_steps_one_by_one
-    holds to them)."""
+    holds to them), nor topp._window_profile (test_window_in_one_call_is_the_steps_one_by_one)."""
     calls, passes, estimated, profile = [], topp.source_passes, topp.estimated_passes, topp._estimated_profile
 
     def record(*args):
@@ -59,10 +59,12 @@ def _recorded(run) -> list[tuple]:
         return sd, K, x0
 
     topp.source_passes, topp.estimated_passes, topp._estimated_profile = record, record_estimated, lambda *a: None
+    fused, topp.FUSED_WINDOW = topp.FUSED_WINDOW, False  # (a window's solve in one call records nothing)
     try:
         run()
     finally:
         topp.source_passes, topp.estimated_passes, topp._estimated_profile = passes, estimated, profile
+        topp.FUSED_WINDOW = fused
     return calls
 
 
@@ -307,11 +309,52 @@ def _assert_bitwise(outs) -> None:
     assert np.array_equal(K.view(np.int64), K_ref.view(np.int64))
 
 
-def test_vector_passes_are_the_scalar_ones(machine):
-    """The passes in AVX2 vectors (where the processor has them) equal the scalar code bit for bit:
-    on the fixture's chains and random paths with tight limits (the rows built in C), and on random
-    rows full of exact duplicates, ties, zeros, parallel infeasible rows and NaN (every status)."""
+def test_vector_polygon_rows_are_the_scalar_ones(machine):
+    """The polygon rows in AVX2 vectors with fused multiply-adds (where the processor has both)
+    equal the scalar loop's bit for bit: on random coefficients of every magnitude with NaN,
+    infinities and signed zeros, for 4, 8 and 16 directions (one direction: the scalar loop)."""
     lib = kernel.load_kernel()
+    if not kernel.use_vectors(lib, True):
+        kernel.use_vectors(lib)
+        pytest.skip("no AVX2 here: only the scalar code runs")
+    kernel.use_vectors(lib)
+    rng = np.random.default_rng(23)
+    specials = np.array([np.nan, np.inf, -np.inf, 0.0, -0.0, 5e-324, 1e308, -1e308])
+    for m_dirs in (1, 4, 8, 16):
+        dirs = rng.normal(size=(4, m_dirs, 3))
+        dirs[0, 0, 1] = -0.0
+        for n in (1, 3, 40):
+            coef = rng.normal(size=(n, 4, 3)) * 10.0 ** rng.uniform(-300, 300, size=(n, 4, 3))
+            flat = coef.reshape(-1)
+            pick = rng.random(flat.size) < 0.2
+            flat[pick] = rng.choice(specials, size=int(pick.sum()))
+            mu = float(rng.uniform(0.01, 2.0))
+            outs = []
+            try:
+                for want in (True, False):
+                    kernel.use_vectors(lib, want)
+                    outs.append(kernel.normal_rows(lib, coef, dirs, mu))
+            finally:
+                kernel.use_vectors(lib)
+            assert np.array_equal(outs[0].view(np.int64), outs[1].view(np.int64))
+
+
+def _builds() -> list:
+    """The kernel's builds that run here: the AVX2 one, and the AVX-512 one where the processor has it."""
+    lib = kernel.KERNEL.load()
+    return [lib] + ([kernel.KERNEL_AVX512.load()] if lib.topp_cpu_avx512() and kernel.KERNEL_AVX512.load() else [])
+
+
+@pytest.mark.parametrize("build", ["avx2", "avx512"])
+def test_vector_passes_are_the_scalar_ones(machine, build):
+    """The passes in AVX2 vectors (where the processor has them; and compiled for AVX-512, where it
+    has that) equal the scalar code bit for bit: on the fixture's chains and random paths with
+    tight limits (the rows built in C), and on random rows full of exact duplicates, ties, zeros,
+    parallel infeasible rows and NaN (every status)."""
+    builds = _builds()
+    if build == "avx512" and len(builds) < 2:
+        pytest.skip("no AVX-512 here")
+    lib = builds[0 if build == "avx2" else 1]
     if not kernel.use_vectors(lib, True):
         kernel.use_vectors(lib)
         pytest.skip("no AVX2 here: only the scalar code runs")
@@ -476,6 +519,7 @@ def test_estimated_profile_in_one_call_is_the_steps_one_by_one(machine, monkeypa
         except InfeasibleError as exc:
             return str(exc)
 
+    monkeypatch.setattr(topp, "FUSED_WINDOW", False)  # (test_window_in_one_call_is_the_steps_one_by_one)
     ours = [run(*c) for c in cases]
     monkeypatch.setattr(topp, "_estimated_profile", lambda *args: None)
     theirs = [run(*c) for c in cases]
@@ -483,6 +527,64 @@ def test_estimated_profile_in_one_call_is_the_steps_one_by_one(machine, monkeypa
         assert type(a) is type(b)
         assert a == b if isinstance(a, str) else np.array_equal(a.view(np.int64), b.view(np.int64))
     assert sum(isinstance(a, np.ndarray) for a in ours) >= 5 and isinstance(ours[7], str)
+
+
+def test_window_in_one_call_is_the_steps_one_by_one(machine, monkeypatch):
+    """A window's solve in one kernel call (topp._window_profile: the set-up, the left rows, the
+    estimate and the passes) gives topp_profile the same x bit for bit as the steps one by one, and
+    the same error: random zig-zags with forced stops, moving ends, speed caps, binding and idle
+    power limits, no force limit, a path with one join (one left side: the steps), infeasible
+    limits, a frictionless machine without a power limit (no rounds: the steps); and the
+    fixture's windows (the re-timed G-code and report)."""
+    rng = np.random.default_rng(29)
+    base = default_limits(machine)
+    fr = machine.friction
+    frictionless = replace(machine, friction=replace(fr, coulomb=0.0, normal_coefficient=0.0, viscous=0.0))
+    cases = []
+    for trial in range(12):
+        path = blend_corners(_zigzag_moves(rng, 7 if trial != 9 else 2), float(rng.uniform(0.005, 0.05)) * 1e-3)
+        bp = path.breakpoints()
+        stops = bp[1:-1][rng.random(len(bp) - 2) < 0.3] if trial % 2 else None
+        scale = rng.uniform(0.3, 1.5, 4)
+        if trial == 7:
+            scale[0] = 0.01  # a force limit below gravity's: infeasible at rest
+        power = base.power * (0.02 if trial % 3 == 0 else scale[1])  # (a third binding hard)
+        limits = replace(base, force=None if trial == 5 else base.force * scale[0], power=power,
+                         velocity=base.velocity * scale[2], acceleration=base.acceleration * scale[3])
+        if trial == 11:
+            limits = replace(limits, power=None)
+        n = 200 if trial != 9 else 12
+        s = make_grid(path, n)
+        xcap = rng.uniform(0.001, 0.05, len(s)) if trial % 4 == 2 else None
+        cases.append((path, frictionless if trial == 11 else machine, limits, n, (0.0, 0.02 * (trial % 3)), stops,
+                      xcap, s))
+
+    def run(path, m, limits, n, ends, stops, xcap, s):
+        try:
+            return topp_profile(path, m, limits, n, *ends, max_rounds=1, estimate_start=True, stops=stops, xcap=xcap,
+                                s=s)[1]
+        except InfeasibleError as exc:
+            return str(exc)
+
+    calls = []
+    window = topp._window_profile
+    monkeypatch.setattr(topp, "_window_profile", lambda *args: calls.append(window(*args)) or calls[-1])
+    ours = [run(*c) for c in cases]
+    monkeypatch.setattr(topp, "FUSED_WINDOW", False)
+    theirs = [run(*c) for c in cases]
+    for a, b in zip(ours, theirs, strict=True):
+        assert type(a) is type(b)
+        assert a == b if isinstance(a, str) else np.array_equal(a.view(np.int64), b.view(np.int64))
+    assert sum(x is not None for x in calls) >= 6 and isinstance(ours[7], str)
+    assert sum(isinstance(a, np.ndarray) for a in ours) >= 8
+    lines = read_lines(DATA / "box-20mm.gcode")[:400]
+    monkeypatch.setattr(topp, "FUSED_WINDOW", True)
+    fused = retime_gcode(lines, file="box-20mm.gcode")
+    monkeypatch.setattr(topp, "FUSED_WINDOW", False)
+    steps = retime_gcode(lines, file="box-20mm.gcode")
+    assert fused[0] == steps[0]
+    ours, theirs = fused[1].as_json(), steps[1].as_json()
+    assert ours == theirs
 
 
 def test_grid_setup_in_c_is_numpys(machine):
