@@ -100,10 +100,10 @@ class ShortChainBatch:
                 rep.max_blend_deviation_mm = max(rep.max_blend_deviation_mm, p.max_deviation_m * 1e3)
         moves = [m for moves, _ in batch for m in moves]
         stops = unique(np.concatenate([path.joints, *cusps]))
-        wt = WindowedTiming(path, opts.machine, opts.limits, opts.window, move_intervals=ivl,
-                            move_speed_caps=opts.caps.for_moves(moves, ivl),
-                            joints=stops[(stops > 0) & (stops < path.length)])
         timer = ChainTimer(opts, tl, None, moves, ivl)
+        wt = WindowedTiming(path, opts.machine, opts.limits, opts.window, move_intervals=ivl,
+                            move_speed_caps=timer.speed_caps(moves, ivl),
+                            joints=stops[(stops > 0) & (stops < path.length)])
         if timer.encoder is not None:
             timer.encoder.set_path(path, 0.0, any(m.arc is not None for m in moves))
         timer.take(wt.spans(None), path.length)

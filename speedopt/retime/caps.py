@@ -11,15 +11,17 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
+from itertools import repeat
+from operator import attrgetter, eq
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..gcode.reader import Move
-from .feeds import tip_length_m
+from .feeds import tip_length_m, tip_lengths_m
 
 if TYPE_CHECKING:
     from ..gcode.slicer_config import SlicerSettings
@@ -28,6 +30,9 @@ if TYPE_CHECKING:
 DEFAULT_FILAMENT_DIAMETER = 1.75e-3  # m, when neither the caller, the slicer nor the machine says
 # Which cap bounds a move, in the report's counts.
 MAX_SPEED, FLOW, SLICER_SPEED = "max_speed", "flow", "slicer_speed"
+# The caps of :meth:`SpeedCaps.bindings` by number (its ``which``): none, then the three above.
+CAP_NAMES: tuple[str | None, ...] = (None, MAX_SPEED, FLOW, SLICER_SPEED)
+_KIND, _E_DELTA, _FEED, _FEATURE = attrgetter("kind"), attrgetter("e_delta"), attrgetter("feed"), attrgetter("feature")
 
 
 @lru_cache(maxsize=256)
@@ -134,19 +139,52 @@ class SpeedCaps:
                 cap, which = slicer_cap, SLICER_SPEED
         return cap, which
 
+    def bindings(self, moves: Sequence[Move]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`binding` of many moves at once, the same caps: (each move's
+        :func:`tip_length_m`, its cap in m/s, which cap it is as an index of :data:`CAP_NAMES`),
+        the rule's tests and arithmetic on arrays (no Python per move but where slicer speeds
+        are kept)."""
+        n = len(moves)
+        lengths = tip_lengths_m(moves)
+        top, top_which = self._top
+        cap = np.full(n, top)
+        which = np.full(n, CAP_NAMES.index(top_which), dtype=np.int8)
+        if not n or (self._flow is None and not self._keep):
+            return lengths, cap, which
+        e_delta = np.fromiter(map(_E_DELTA, moves), float, n)
+        extruding = np.fromiter(map(eq, map(_KIND, moves), repeat("extrude")), bool, n)
+        # (binding's "skip unless extruding, e_delta > 0 and length > 0", NaN passing as it does there)
+        capped = extruding & ~(e_delta <= 0) & ~(lengths <= 0)
+        flow = self._flow
+        if flow is not None:
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                flow_cap = flow.value * lengths / (self._area * e_delta * 1e-3)
+            lower = capped & (flow_cap < cap)
+            cap[lower] = flow_cap[lower]
+            which[lower] = CAP_NAMES.index(FLOW)
+        if self._keep:
+            feeds = list(map(_FEED, moves))
+            kept = np.fromiter((f is not None and feature_key(name) in self._keep
+                                for f, name in zip(feeds, map(_FEATURE, moves), strict=True)), bool, n)
+            slicer_cap = np.array([math.nan if f is None else f for f in feeds], float) / 60.0 * 1e-3
+            lower = capped & kept & (slicer_cap < cap)
+            cap[lower] = slicer_cap[lower]
+            which[lower] = CAP_NAMES.index(SLICER_SPEED)
+        return lengths, cap, which
+
     def move_cap(self, m: Move) -> float:
         """The path-speed cap of one move (m/s); inf when none applies."""
         return self.binding(m)[0]
 
-    def for_moves(self, moves: list[Move], intervals: np.ndarray) -> np.ndarray | None:
+    def for_moves(self, moves: list[Move], intervals: np.ndarray,
+                  bound: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray | None:
         """Caps (m/s) along a blended chain of ``moves`` occupying ``intervals`` (m).  A move's
         feed is written for its original length, longer than its blended interval (corners are
-        cut), so the cap on the path is scaled by that ratio: the written F stays within it."""
+        cut), so the cap on the path is scaled by that ratio: the written F stays within it.
+        ``bound``: the moves' :meth:`bindings`, where the caller has them."""
         if not self.active:
             return None
-        lengths = [tip_length_m(m) for m in moves]  # 0 for A-only moves: no scaling
-        caps = np.array([self.binding(m, length)[0] for m, length in zip(moves, lengths)])
-        original = np.array(lengths)
+        original, caps, _ = self.bindings(moves) if bound is None else bound  # length 0 (A only): no scaling
         blended = intervals[:, 1] - intervals[:, 0]
         with np.errstate(divide="ignore", invalid="ignore"):
             ratio = np.where(original > 0, np.minimum(blended / original, 1.0), 1.0)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
+from operator import attrgetter
 
 import numpy as np
 
@@ -20,28 +21,48 @@ from ..firmware.encode import ChainEncoder
 from ..gcode.reader import Move
 from ..paths.blend import blend_corners
 from ..timing.windows import Carry, Window, WindowedTiming
-from .caps import FLOW
+from .caps import CAP_NAMES, FLOW, SpeedCaps
 from .feeds import shifted, tip_length_m
 from .options import RetimeOptions
 from .safe import failure_reason, is_timing_failure, time_safely
 from .timeline import Timeline
 
 JOIN_TOL = 1e-12  # m: two windows' end and start this close are the same point
+_LINE = attrgetter("line")
 
 
-def encoder_for(options: RetimeOptions) -> ChainEncoder | None:
-    """The firmware encoder of a chain's moves (None: F pieces)."""
+def encoder_speed_cap(caps: SpeedCaps, m: Move) -> tuple[float, float]:
+    """What the encoder needs of a move's cap (:class:`~speedopt.firmware.encode.ChainEncoder`'s
+    ``speed_cap``): the cap (m/s) and, for a flow cap, the move's tip length (m; else 0)."""
+    length = tip_length_m(m)
+    cap, which = caps.binding(m, length)
+    return cap, (length if which == FLOW else 0.0)
+
+
+def encoder_speed_caps(bound: tuple[np.ndarray, np.ndarray, np.ndarray]) -> tuple[list[float], list[float]]:
+    """:func:`encoder_speed_cap` of many moves from their :meth:`SpeedCaps.bindings`, the same values."""
+    lengths, cap, which = bound
+    return cap.tolist(), np.where(which == CAP_NAMES.index(FLOW), lengths, 0.0).tolist()
+
+
+def encoder_for(options: RetimeOptions, caps_by_line: dict[int, tuple[float, float]] | None = None
+                ) -> ChainEncoder | None:
+    """The firmware encoder of a chain's moves (None: F pieces).  ``caps_by_line``: the
+    :func:`encoder_speed_cap` of each move, by line, kept up to date by the caller for every move
+    it hands the encoder (None: each move's worked out when the encoder asks)."""
     if options.firmware != "klipper":
         return None
     caps = options.caps
-
-    def speed_cap(m: Move) -> tuple[float, float]:
-        length = tip_length_m(m)
-        cap, which = caps.binding(m, length)
-        return cap, (length if which == FLOW else 0.0)
-
+    if not caps.active:
+        speed_cap = None
+    elif caps_by_line is None:
+        def speed_cap(m: Move) -> tuple[float, float]:
+            return encoder_speed_cap(caps, m)
+    else:
+        def speed_cap(m: Move) -> tuple[float, float]:
+            return caps_by_line[m.line]
     return ChainEncoder(options.machine, options.limits, options.tolerance, math.radians(options.chord_angle_deg),
-                        options.offset, options.printer, speed_cap if caps.active else None)
+                        options.offset, options.printer, speed_cap)
 
 
 class ChainTimer:
@@ -62,7 +83,9 @@ class ChainTimer:
         self.anchor = 0.0  # chain position of the end of moves[p0]'s interval
         self.S, self.T, self.V = np.zeros(0), np.zeros(0), np.zeros(0)  # profile: chain s, time, speed
         self.span, self.span_t0, self.end_t = -1, timeline.t, timeline.t
-        self.encoder = encoder_for(options)
+        # The encoder's speed cap of each unfinished move (see speed_caps), worked out per part or batch.
+        self.caps_by_line: dict[int, tuple[float, float]] = {}
+        self.encoder = encoder_for(options, self.caps_by_line)
 
     @property
     def open_line(self) -> float:
@@ -106,6 +129,19 @@ class ChainTimer:
         tl.report.warn(f"lines {moves[0].line}-{moves[-1].line}: timed with the safe profile (a stop at every "
                        f"vertex) because the time-optimal timing failed: {failure_reason(exc)}")
 
+    def speed_caps(self, moves: list[Move], intervals: np.ndarray, start: int = 0) -> np.ndarray | None:
+        """The caps of the timing of ``moves[start:]`` along ``intervals`` (theirs: see
+        :meth:`SpeedCaps.for_moves`), and the encoder's cap of every one of ``moves``, which are
+        all the moves it may still be handed (their bindings found at once)."""
+        caps = self.options.caps
+        if not caps.active:
+            return None
+        bound = caps.bindings(moves)
+        if self.encoder is not None:
+            self.caps_by_line.clear()
+            self.caps_by_line.update(zip(map(_LINE, moves), zip(*encoder_speed_caps(bound), strict=True)))
+        return caps.for_moves(moves[start:], intervals, tuple(x[start:] for x in bound))
+
     def take(self, windows: Iterable[tuple[int, Window]], end: float) -> None:
         """Make the moves final from the kept windows of a timing of their whole path (length ``end``, m)."""
         for index, win in windows:
@@ -128,8 +164,9 @@ class ChainTimer:
             offset = self.anchor - float(ivl[0, 1])
             start, first = min(max(self.carry.s - offset, 0.0), path.length), 1
         self.iv[self.p0 + first:] = ivl[first:] + offset
+        lo = min(self.j, self.p0)  # (the unfinished moves before this part's are still the encoder's)
         wt = WindowedTiming(path, opts.machine, opts.limits, opts.window, move_intervals=ivl,
-                            move_speed_caps=opts.caps.for_moves(moves, ivl), offset=offset)
+                            move_speed_caps=self.speed_caps(self.moves[lo:], ivl, self.p0 - lo), offset=offset)
         valid_end = float(ivl[-1, 0]) if more else None
         if self.encoder is not None:
             self.encoder.set_path(path, offset, any(m.arc is not None for m in moves),

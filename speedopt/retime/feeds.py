@@ -8,7 +8,10 @@ feeds are mm/min, because they are written to G-code as they are.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import replace
+from itertools import repeat
+from operator import attrgetter, is_not, ne
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -39,6 +42,37 @@ def move_length_mm(m: Move) -> float:
 def tip_length_m(m: Move) -> float:
     """The original move's XYZ length (m); 0 for an A-only move (its F is in degrees/min)."""
     return move_length_mm(m) * 1e-3 if m.arc is not None or m.start != m.end else 0.0
+
+
+_START, _END, _ARC = attrgetter("start"), attrgetter("end"), attrgetter("arc")
+
+
+def move_lengths_mm(moves: Sequence[Move]) -> np.ndarray:
+    """:func:`move_length_mm` of many moves, the same floats: the lines' lengths by ``math.dist``
+    mapped over them (no Python frame per move); arcs and moves without XYZ length (few) one by
+    one."""
+    n = len(moves)
+    d = np.fromiter(map(math.dist, map(_START, moves), map(_END, moves)), float, n)
+    arcs = np.fromiter(map(is_not, map(_ARC, moves), repeat(None)), bool, n)
+    for i in arcs.nonzero()[0].tolist():
+        m = moves[i]
+        d[i] = math.hypot(arc_shape(m.start, m.end, *m.arc).xy_length, m.end[2] - m.start[2])
+    out = d * 1e3
+    for i in (~(d > 0)).nonzero()[0].tolist():  # (NaN too, as move_length_mm's ``d > 0``)
+        m = moves[i]
+        out[i] = abs(math.degrees(m.theta_end - m.theta_start))
+    return out
+
+
+def tip_lengths_m(moves: Sequence[Move], lengths_mm: np.ndarray | None = None) -> np.ndarray:
+    """:func:`tip_length_m` of many moves, the same floats (``lengths_mm``: their
+    :func:`move_lengths_mm`, where the caller has them)."""
+    n = len(moves)
+    if lengths_mm is None:
+        lengths_mm = move_lengths_mm(moves)
+    arcs = np.fromiter(map(is_not, map(_ARC, moves), repeat(None)), bool, n)
+    moved = np.fromiter(map(ne, map(_START, moves), map(_END, moves)), bool, n)
+    return np.where(arcs | moved, lengths_mm * 1e-3, 0.0)
 
 
 def shifted(m: Move, offset: tuple[float, float, float]) -> Move:
@@ -121,7 +155,7 @@ def feed_pieces_many(moves: list[Move], a: np.ndarray, b: np.ndarray, cuts: np.n
     count = np.bincount(owner, minlength=n)
     start = count.cumsum() - count  # each move's first cut in the flat arrays
     last = start + count - 1
-    length_mm = np.array([move_length_mm(m) for m in moves])
+    length_mm = move_lengths_mm(moves)
     with np.errstate(divide="ignore", invalid="ignore"):
         f = (cuts - a[owner]) / (b[owner] - a[owner])
     f[last] = 1.0
