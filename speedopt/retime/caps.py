@@ -14,14 +14,13 @@ import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
-from itertools import repeat
-from operator import attrgetter, eq
+from operator import attrgetter
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..gcode.reader import Move
-from .feeds import tip_length_m, tip_lengths_m
+from .feeds import move_lengths, tip_length_m
 
 if TYPE_CHECKING:
     from ..gcode.slicer_config import SlicerSettings
@@ -33,6 +32,7 @@ MAX_SPEED, FLOW, SLICER_SPEED = "max_speed", "flow", "slicer_speed"
 # The caps of :meth:`SpeedCaps.bindings` by number (its ``which``): none, then the three above.
 CAP_NAMES: tuple[str | None, ...] = (None, MAX_SPEED, FLOW, SLICER_SPEED)
 _KIND, _E_DELTA, _FEED, _FEATURE = attrgetter("kind"), attrgetter("e_delta"), attrgetter("feed"), attrgetter("feature")
+_EXTRUDE = "extrude".__eq__
 
 
 @lru_cache(maxsize=256)
@@ -145,16 +145,17 @@ class SpeedCaps:
         the rule's tests and arithmetic on arrays (no Python per move but where slicer speeds
         are kept)."""
         n = len(moves)
-        lengths = tip_lengths_m(moves)
+        lengths = move_lengths(moves)[1]
         top, top_which = self._top
         cap = np.full(n, top)
         which = np.full(n, CAP_NAMES.index(top_which), dtype=np.int8)
         if not n or (self._flow is None and not self._keep):
             return lengths, cap, which
-        e_delta = np.fromiter(map(_E_DELTA, moves), float, n)
-        extruding = np.fromiter(map(eq, map(_KIND, moves), repeat("extrude")), bool, n)
+        e_delta = np.array(list(map(_E_DELTA, moves)), dtype=float)
         # (binding's "skip unless extruding, e_delta > 0 and length > 0", NaN passing as it does there)
-        capped = extruding & ~(e_delta <= 0) & ~(lengths <= 0)
+        capped = ~(e_delta <= 0) & ~(lengths <= 0)
+        if not all(map(_EXTRUDE, map(_KIND, moves))):
+            capped &= np.array(list(map(_EXTRUDE, map(_KIND, moves))), dtype=bool)
         flow = self._flow
         if flow is not None:
             with np.errstate(divide="ignore", invalid="ignore", over="ignore"):

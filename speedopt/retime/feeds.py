@@ -11,7 +11,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import replace
 from itertools import repeat
-from operator import attrgetter, is_not, ne
+from operator import attrgetter, is_not
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -45,34 +45,34 @@ def tip_length_m(m: Move) -> float:
 
 
 _START, _END, _ARC = attrgetter("start"), attrgetter("end"), attrgetter("arc")
+_POSITIVE = (0.0).__lt__
+
+
+def move_lengths(moves: Sequence[Move]) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`move_length_mm` and :func:`tip_length_m` of many moves, the same floats: the lines'
+    lengths by ``math.dist`` mapped over them (no Python frame per move); arcs and moves without
+    XYZ length (few) by those functions one by one."""
+    d = list(map(math.dist, map(_START, moves), map(_END, moves)))
+    dist = np.array(d, dtype=float)
+    length_mm = dist * 1e3
+    tip_m = length_mm * 1e-3
+    if any(map(_ARC, moves)) or not all(map(_POSITIVE, d)):  # (not d > 0: NaN too, as in move_length_mm)
+        odd = ~(dist > 0)
+        if any(map(_ARC, moves)):
+            odd |= np.fromiter(map(is_not, map(_ARC, moves), repeat(None)), bool, len(moves))
+        for i in odd.nonzero()[0].tolist():
+            length_mm[i], tip_m[i] = move_length_mm(moves[i]), tip_length_m(moves[i])
+    return length_mm, tip_m
 
 
 def move_lengths_mm(moves: Sequence[Move]) -> np.ndarray:
-    """:func:`move_length_mm` of many moves, the same floats: the lines' lengths by ``math.dist``
-    mapped over them (no Python frame per move); arcs and moves without XYZ length (few) one by
-    one."""
-    n = len(moves)
-    d = np.fromiter(map(math.dist, map(_START, moves), map(_END, moves)), float, n)
-    arcs = np.fromiter(map(is_not, map(_ARC, moves), repeat(None)), bool, n)
-    for i in arcs.nonzero()[0].tolist():
-        m = moves[i]
-        d[i] = math.hypot(arc_shape(m.start, m.end, *m.arc).xy_length, m.end[2] - m.start[2])
-    out = d * 1e3
-    for i in (~(d > 0)).nonzero()[0].tolist():  # (NaN too, as move_length_mm's ``d > 0``)
-        m = moves[i]
-        out[i] = abs(math.degrees(m.theta_end - m.theta_start))
-    return out
+    """:func:`move_length_mm` of many moves, the same floats (see :func:`move_lengths`)."""
+    return move_lengths(moves)[0]
 
 
-def tip_lengths_m(moves: Sequence[Move], lengths_mm: np.ndarray | None = None) -> np.ndarray:
-    """:func:`tip_length_m` of many moves, the same floats (``lengths_mm``: their
-    :func:`move_lengths_mm`, where the caller has them)."""
-    n = len(moves)
-    if lengths_mm is None:
-        lengths_mm = move_lengths_mm(moves)
-    arcs = np.fromiter(map(is_not, map(_ARC, moves), repeat(None)), bool, n)
-    moved = np.fromiter(map(ne, map(_START, moves), map(_END, moves)), bool, n)
-    return np.where(arcs | moved, lengths_mm * 1e-3, 0.0)
+def tip_lengths_m(moves: Sequence[Move]) -> np.ndarray:
+    """:func:`tip_length_m` of many moves, the same floats (see :func:`move_lengths`)."""
+    return move_lengths(moves)[1]
 
 
 def shifted(m: Move, offset: tuple[float, float, float]) -> Move:

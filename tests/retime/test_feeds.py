@@ -110,7 +110,6 @@ def test_lengths_of_many_moves_are_each_moves_own(seed):
     lengths = move_lengths_mm(moves)
     assert _same(lengths, [move_length_mm(m) for m in moves])
     assert _same(tip_lengths_m(moves), [tip_length_m(m) for m in moves])
-    assert _same(tip_lengths_m(moves, lengths), [tip_length_m(m) for m in moves])
     assert (lengths == 0).any() and np.isfinite(lengths).all()  # (A-only and zero-length moves are there)
     assert len(move_lengths_mm([])) == 0 and len(tip_lengths_m([])) == 0
 
