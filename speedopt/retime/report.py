@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields, replace
+from functools import reduce
+from itertools import groupby
+from operator import add, attrgetter, itemgetter
 from typing import Any
 
 import numpy as np
@@ -13,6 +17,7 @@ from ..paths.blend import DEFAULT_TOLERANCE
 from ..timing.check import LimitCheck
 from ..timing.trajectory import Trajectory
 
+_FEATURE, _FIRST, _SECOND = attrgetter("feature"), itemgetter(0), itemgetter(1)
 # Fields that add up when the reports of two parts of a file are merged.
 _ADDED = ("moves", "duration_s", "chains", "travels", "retractions", "windows", "fallbacks", "grid_points",
           "safe_fallbacks")
@@ -128,6 +133,20 @@ class RetimeReport:
     def add_time(self, feature: str, seconds: float) -> None:
         self.by_feature[feature] = self.by_feature.get(feature, 0.0) + seconds
         self.duration_s += seconds
+
+    def add_times(self, moves: Sequence[Any], seconds: list[float], feature: str | None = None) -> None:
+        """:meth:`add_time` of each of ``moves`` in turn under ``feature or m.feature or "unknown"``,
+        the same sums (each added in order, by ``functools.reduce``: no Python per move)."""
+        if not seconds:
+            return
+        by = self.by_feature
+        if feature:
+            by[feature] = reduce(add, seconds, by.get(feature, 0.0))
+        else:
+            for name, run in groupby(zip(map(_FEATURE, moves), seconds, strict=True), _FIRST):
+                name = name or "unknown"
+                by[name] = reduce(add, map(_SECOND, run), by.get(name, 0.0))
+        self.duration_s = reduce(add, seconds, self.duration_s)
 
     def warn(self, message: str) -> None:
         """Something the user should know about the output (a fallback, with its lines)."""

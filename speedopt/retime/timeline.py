@@ -9,6 +9,9 @@ releases moves whose entries are known to the writer.
 from __future__ import annotations
 
 import math
+from collections import deque
+from itertools import repeat
+from operator import attrgetter
 from typing import Any
 
 import numpy as np
@@ -24,6 +27,7 @@ from .options import PieceRule
 from .report import RetimeReport
 
 MAX_RETRACTION_S = 86400.0  # an E-only move that its F makes last longer than a day is a broken F
+_INCHES, _LINE = attrgetter("inches"), attrgetter("line")
 CSV_DT0 = 1e-3  # s: initial CSV sample interval (doubled whenever the rows would exceed the bound)
 
 
@@ -99,9 +103,27 @@ class Timeline:
             self._finish_feeds(moves, a, b, S, T, V, feature)
             return
         ends = np.column_stack([a, b]).ravel()
-        times = grid_times_at(S, T, V, ends).reshape(-1, 2).tolist()
-        at = np.interp(ends, S, T).reshape(-1, 2).tolist()
-        for m, lo, hi, (t0, t1), (u0, u1) in zip(moves, a.tolist(), b.tolist(), times, at, strict=True):
+        times = grid_times_at(S, T, V, ends).reshape(-1, 2)
+        at = np.interp(ends, S, T).reshape(-1, 2)
+        if any(map(_INCHES, moves)):  # (rare: inches keep F pieces, move by move)
+            self._finish_encoded_one_by_one(moves, a, b, S, T, V, feature, encoder, times, at)
+            return
+        timed = ~(b <= a)  # zero-length moves (F-only) keep their line and take no time
+        if not timed.all():
+            keep = timed.nonzero()[0]
+            moves, a, b, times, at = [moves[i] for i in keep.tolist()], a[keep], b[keep], times[keep], at[keep]
+        # (the encoder's per-move call remains; the loop around it and the sums run in C)
+        deque(map(encoder.add, moves, a.tolist(), b.tolist(), repeat(S), repeat(V), (at[:, 1] - at[:, 0]).tolist()),
+              maxlen=0)
+        self.report.add_times(moves, (times[:, 1] - times[:, 0]).tolist(), feature)
+
+    def _finish_encoded_one_by_one(self, moves: list[Move], a: np.ndarray, b: np.ndarray, S: np.ndarray,
+                                   T: np.ndarray, V: np.ndarray, feature: str | None, encoder: Any,
+                                   times: np.ndarray, at: np.ndarray) -> None:
+        """:meth:`finish_moves` move by move (the reference of its arrays, and where moves are in
+        inches); ``times`` and ``at``: each move's grid times and interpolated times at a and b."""
+        for m, lo, hi, (t0, t1), (u0, u1) in zip(moves, a.tolist(), b.tolist(), times.tolist(), at.tolist(),
+                                                 strict=True):
             if hi <= lo:
                 continue  # zero-length moves (F-only) keep their line and take no time
             if m.inches:
@@ -130,12 +152,9 @@ class Timeline:
         times = grid_times_at(S, T, V, at[order])
         entries = feed_pieces_many(moves, a, b, cuts, owner, times)
         count = np.bincount(owner, minlength=len(a))
-        ends = ((count + 1).cumsum() - 1).tolist()
-        first = ((count + 1).cumsum() - count - 1).tolist()
-        times = times.tolist()
-        for m, entry, x, y in zip(moves, entries, first, ends, strict=True):
-            self.entries[m.line] = entry
-            self.report.add_time(feature or m.feature or "unknown", float(times[y] - times[x]))
+        ends = (count + 1).cumsum() - 1
+        self.entries.update(zip(map(_LINE, moves), entries))
+        self.report.add_times(moves, (times[ends] - times[ends - count]).tolist(), feature)
 
     def release(self, encoder: Any, final: bool) -> None:
         """The entries of the moves ``encoder`` has made final (all of them with ``final``)."""
