@@ -22,7 +22,7 @@ from ..paths.blend import BlendedPath, blend_corners
 from ..paths.concat import ConcatPath
 from ..timing.windows import WindowedTiming
 from .chain import ChainTimer
-from .feeds import shifted
+from .feeds import has_arcs, line_length_sum, shifted_all
 from .options import RetimeOptions
 from .safe import is_timing_failure
 from .timeline import Timeline
@@ -44,10 +44,10 @@ class ShortChainBatch:
         """Queue a whole chain; False if it must be timed alone (too long, too short, or the time
         line must be in order).  ``before_timing`` runs if the queue is full and timed first."""
         opts, st = self.options, self.options.window
-        if self.timeline.csv is not None or not moves or sum(math.dist(m.start, m.end) for m in moves) > \
+        if self.timeline.csv is not None or not moves or line_length_sum(moves) > \
                 st.batch_length:
             return False  # the CSV wants the time line in order; long chains take the windowed route
-        path = blend_corners([shifted(m, opts.offset) for m in moves], opts.tolerance, file=opts.source_name)
+        path = blend_corners(shifted_all(moves, opts.offset), opts.tolerance, file=opts.source_name)
         if not opts.stream.min_batch_length < path.length <= st.batch_length:
             return False
         if self.queue and self.length + path.length > st.batch_length + st.lookahead:
@@ -105,6 +105,6 @@ class ShortChainBatch:
                             move_speed_caps=timer.speed_caps(moves, ivl),
                             joints=stops[(stops > 0) & (stops < path.length)])
         if timer.encoder is not None:
-            timer.encoder.set_path(path, 0.0, any(m.arc is not None for m in moves))
+            timer.encoder.set_path(path, 0.0, has_arcs(moves))
         timer.take(wt.spans(None), path.length)
         rep.add_solver_counts(wt.windows_solved, wt.fallbacks, wt.grid_points)

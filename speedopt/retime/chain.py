@@ -22,7 +22,7 @@ from ..gcode.reader import Move
 from ..paths.blend import blend_corners
 from ..timing.windows import Carry, Window, WindowedTiming
 from .caps import CAP_NAMES, FLOW, SpeedCaps
-from .feeds import shifted, tip_length_m
+from .feeds import has_arcs, line_length_sum, shifted_all, tip_length_m
 from .options import RetimeOptions
 from .safe import failure_reason, is_timing_failure, time_safely
 from .timeline import Timeline
@@ -102,7 +102,7 @@ class ChainTimer:
             st = self.options.window
             waiting = self.moves[self.p0:]
             if len(waiting) < self.options.stream.chain_part_moves or \
-                    sum(math.dist(m.start, m.end) for m in waiting) < 2 * (st.window + st.lookahead):
+                    line_length_sum(waiting) < 2 * (st.window + st.lookahead):
                 return  # too little new geometry for a part yet
         if more or self.carry is not None:
             self._time_part(more)  # a chain in parts: its parts carry speed, no fallback per part
@@ -153,7 +153,7 @@ class ChainTimer:
         moves = self.moves[self.p0:]
         stats = tl.report.stats
         stats.peak_chain_moves = max(stats.peak_chain_moves, len(self.moves))  # held to time this path
-        path = blend_corners([shifted(m, opts.offset) for m in moves], opts.tolerance, file=opts.source_name)
+        path = blend_corners(shifted_all(moves, opts.offset), opts.tolerance, file=opts.source_name)
         rep = tl.report
         if path.may_deviate_beyond(rep.max_blend_deviation_mm * 1e-3):  # (else it cannot raise the maximum)
             rep.max_blend_deviation_mm = max(rep.max_blend_deviation_mm, path.max_deviation_m * 1e3)
@@ -169,7 +169,7 @@ class ChainTimer:
                             move_speed_caps=self.speed_caps(self.moves[lo:], ivl, self.p0 - lo), offset=offset)
         valid_end = float(ivl[-1, 0]) if more else None
         if self.encoder is not None:
-            self.encoder.set_path(path, offset, any(m.arc is not None for m in moves),
+            self.encoder.set_path(path, offset, has_arcs(moves),
                                   math.inf if valid_end is None else valid_end + offset)
         if self.carry is not None:
             self.span = 0  # this part's first span continues the previous part's last one

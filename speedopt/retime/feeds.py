@@ -75,6 +75,23 @@ def tip_lengths_m(moves: Sequence[Move]) -> np.ndarray:
     return move_lengths(moves)[1]
 
 
+def line_length_sum(moves: Sequence[Move]) -> float:
+    """``sum(math.dist(m.start, m.end) for m in moves)`` (m), the same float, mapped in C."""
+    return sum(map(math.dist, map(_START, moves), map(_END, moves)))
+
+
+def has_arcs(moves: Sequence[Move]) -> bool:
+    """True when one of ``moves`` is an arc (G2/G3)."""
+    return any(map(is_not, map(_ARC, moves), repeat(None)))
+
+
+def shifted_all(moves: Sequence[Move], offset: tuple[float, float, float]) -> list[Move]:
+    """:func:`shifted` of every move, in a new list (the moves themselves where ``offset`` is 0)."""
+    if not any(offset):
+        return list(moves)
+    return [shifted(m, offset) for m in moves]
+
+
 def shifted(m: Move, offset: tuple[float, float, float]) -> Move:
     """``m`` in machine coordinates: G-code coordinates plus ``offset`` (m)."""
     if not any(offset):

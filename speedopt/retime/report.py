@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 from functools import reduce
 from itertools import groupby
 from operator import add, attrgetter, itemgetter
@@ -171,11 +171,16 @@ class RetimeReport:
         self.stats.merge(other.stats)
 
     def snapshot(self) -> RetimeReport:
-        """A copy to :meth:`restore` if what follows must be undone."""
-        return replace(self, peak_force_N=list(self.peak_force_N), peak_power_W=list(self.peak_power_W),
-                       by_feature=dict(self.by_feature), trajectories=list(self.trajectories),
-                       warnings=list(self.warnings),
-                       stats=replace(self.stats))
+        """A copy to :meth:`restore` if what follows must be undone (every batch of short chains
+        takes one: its fields copied as they are, without the constructor, the lists and
+        dictionaries the timing adds to copied too)."""
+        saved = object.__new__(RetimeReport)
+        saved.__dict__.update(self.__dict__)
+        saved.peak_force_N, saved.peak_power_W = list(self.peak_force_N), list(self.peak_power_W)
+        saved.by_feature, saved.trajectories = dict(self.by_feature), list(self.trajectories)
+        saved.warnings, saved.stats = list(self.warnings), object.__new__(StreamStats)
+        saved.stats.__dict__.update(self.stats.__dict__)
+        return saved
 
     def restore(self, saved: RetimeReport) -> None:
         """Back to a :meth:`snapshot` (in place: others hold this report)."""
