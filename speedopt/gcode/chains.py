@@ -32,38 +32,47 @@ def chain_parts(items: Iterable[Item], part: int | None = None) -> Iterator[tupl
     chain: list[Move] = []  # moves of the current chain not handed out yet
     last: Move | None = None  # the chain's last extrusion (None: no chain)
     pending: list[Move] = []  # zero-length travels that join the chain if it goes on
-
-    def close() -> Iterator[tuple[str, list[Move] | Move, bool]]:
-        nonlocal chain, last, pending
-        if last is not None:
-            yield "print", chain, False
-        for m in pending:
-            yield "travel", m, False
-        chain, last, pending = [], None, []
-
+    # (the chain's close is written out where it happens: a nested generator per close cost a
+    # quarter of the grouping)
     for item in items:
         if isinstance(item, Passthrough):
-            if item.command is not None and item.command not in CHAIN_SAFE_COMMANDS:
-                yield from close()
+            if last is not None and item.command is not None and item.command not in CHAIN_SAFE_COMMANDS:
+                yield "print", chain, False
+                for m in pending:
+                    yield "travel", m, False
+                chain, last, pending = [], None, []
             continue
-        if item.kind == "extrude":
+        kind = item.kind
+        if kind == "extrude":
             if last is not None and item.start == last.end and item.theta_start == last.theta_end:
-                chain.extend(pending)
-                pending = []
+                if pending:
+                    chain.extend(pending)
+                    pending = []
                 chain.append(item)
             else:
-                yield from close()
+                if last is not None:
+                    yield "print", chain, False
+                    for m in pending:
+                        yield "travel", m, False
+                    pending = []
                 chain = [item]
             last = item
             if part is not None and len(chain) >= part:
                 yield "print", chain, True
                 chain = []
-        elif item.kind == "travel" and item.is_zero_length and last is not None:
+        elif kind == "travel" and last is not None and item.is_zero_length:
             pending.append(item)
         else:
-            yield from close()
-            yield item.kind, item, False
-    yield from close()
+            if last is not None:
+                yield "print", chain, False
+                for m in pending:
+                    yield "travel", m, False
+                chain, last, pending = [], None, []
+            yield kind, item, False
+    if last is not None:
+        yield "print", chain, False
+        for m in pending:
+            yield "travel", m, False
 
 
 def chains(items: Iterable[Item]) -> Iterator[tuple[str, list[Move] | Move]]:
