@@ -10,6 +10,8 @@ next part's start; just before it the previous part's end.  Units SI (m, rad).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from itertools import chain, repeat
+from operator import attrgetter, is_
 
 import numpy as np
 
@@ -18,6 +20,7 @@ from ..arrays import clip, union, unique
 from .base import PathSource, ToolPath
 from .blend import SegmentPath
 
+_BREAKPOINTS = attrgetter("breakpoints")
 SNAP = 1e-13  # m: positions this close to a part's breakpoint are that breakpoint (rounding of offsets)
 
 
@@ -63,12 +66,12 @@ class ConcatPath(ToolPath):
         self._lengths = lengths
         self.offsets = np.concatenate([[0.0], lengths.cumsum()])
         self.name = name
-        self.moves = [m for p in self.parts for m in getattr(p, "moves", [])]
+        self.moves = list(chain.from_iterable(getattr(p, "moves", ()) for p in self.parts))
         # Each part's own breakpoints (exact local values) and where they sit along this path:
         # s near one (s - offset rounds) is evaluated exactly there, so that a grid point at a
         # breakpoint sees the segment starting there, as on the part itself.  A part's end is
         # left out: there the next part starts (right-continuous).
-        if all(type(p).breakpoints is SegmentPath.breakpoints for p in self.parts):
+        if all(map(is_, map(_BREAKPOINTS, map(type, self.parts)), repeat(SegmentPath.breakpoints))):
             b, part = _segment_breakpoints(self.parts)
         else:
             b, part = _breakpoints_by_part(self.parts)
@@ -79,14 +82,12 @@ class ConcatPath(ToolPath):
         # Parts made of line/arc segments (G-code chains) are evaluated in one go from one table
         # of all their segments: a part's segment k is row first[part] + k.
         self._table = None
-        if all(isinstance(p, SegmentPath) for p in self.parts):
+        if all(map(isinstance, self.parts, repeat(SegmentPath))):
             counts = np.array([len(p.s0) for p in self.parts])
             self._table = SegmentPath.stacked(self.parts)
             self._first = np.concatenate([[0], counts.cumsum()[:-1]])
             self._count = counts
-        if self._table is not None:  # (the keys of segment_rows)
-            self._span = float(self._lengths.max()) * 4.0 + 1.0
-            self._keys = np.arange(len(self.parts)).repeat(self._count) * self._span + self._table.s0
+        self._row_keys: tuple[float, np.ndarray] | None = None  # (segment_rows' keys, made on first use)
 
     @property
     def length(self) -> float:
@@ -154,9 +155,13 @@ class ConcatPath(ToolPath):
             rows = path_kernel.segment_rows(*kernel, part, local)
             if rows is not None:
                 return rows
+        if self._row_keys is None:  # (only here: the compiled lookup needs no keys)
+            span = float(self._lengths.max()) * 4.0 + 1.0
+            self._row_keys = span, np.arange(len(self.parts)).repeat(self._count) * span + self._table.s0
+        span, keys = self._row_keys
         s0, first = self._table.s0, self._first[part]
         last = first + self._count[part] - 1
-        i = clip(self._keys.searchsorted(part * self._span + local, side="right") - 1, first, last)
+        i = clip(keys.searchsorted(part * span + local, side="right") - 1, first, last)
         while True:
             down = (i > first) & (s0[i] > local)
             up = (i < last) & (s0[np.minimum(i + 1, len(s0) - 1)] <= local)

@@ -33,6 +33,7 @@ MAX_SPEED, FLOW, SLICER_SPEED = "max_speed", "flow", "slicer_speed"
 CAP_NAMES: tuple[str | None, ...] = (None, MAX_SPEED, FLOW, SLICER_SPEED)
 _KIND, _E_DELTA, _FEED, _FEATURE = attrgetter("kind"), attrgetter("e_delta"), attrgetter("feed"), attrgetter("feature")
 _EXTRUDE = "extrude".__eq__
+ARRAY_MIN_MOVES = 32  # fewer moves than this: their caps are found one by one (cheaper than numpy's set-up)
 
 
 @lru_cache(maxsize=256)
@@ -145,6 +146,11 @@ class SpeedCaps:
         the rule's tests and arithmetic on arrays (no Python per move but where slicer speeds
         are kept)."""
         n = len(moves)
+        if n < ARRAY_MIN_MOVES:  # (move by move: numpy's cost per call is more than a few moves')
+            lengths = np.array(list(map(tip_length_m, moves)), dtype=float)
+            bound = list(map(self.binding, moves, lengths.tolist()))
+            return lengths, np.array([c for c, _ in bound], dtype=float), \
+                np.array([CAP_NAMES.index(w) for _, w in bound], dtype=np.int8)
         lengths = move_lengths(moves)[1]
         top, top_which = self._top
         cap = np.full(n, top)

@@ -21,7 +21,7 @@ from ..firmware.encode import ChainEncoder
 from ..gcode.reader import Move
 from ..paths.blend import blend_corners
 from ..timing.windows import Carry, Window, WindowedTiming
-from .caps import CAP_NAMES, FLOW, SpeedCaps
+from .caps import ARRAY_MIN_MOVES, CAP_NAMES, FLOW, SpeedCaps
 from .feeds import has_arcs, line_length_sum, shifted_all, tip_length_m
 from .options import RetimeOptions
 from .safe import failure_reason, is_timing_failure, time_safely
@@ -48,8 +48,8 @@ def encoder_speed_caps(bound: tuple[np.ndarray, np.ndarray, np.ndarray]) -> tupl
 def encoder_for(options: RetimeOptions, caps_by_line: dict[int, tuple[float, float]] | None = None
                 ) -> ChainEncoder | None:
     """The firmware encoder of a chain's moves (None: F pieces).  ``caps_by_line``: the
-    :func:`encoder_speed_cap` of each move, by line, kept up to date by the caller for every move
-    it hands the encoder (None: each move's worked out when the encoder asks)."""
+    :func:`encoder_speed_cap` of moves, by line, where the caller has them (those of the others
+    are worked out when the encoder asks)."""
     if options.firmware != "klipper":
         return None
     caps = options.caps
@@ -60,7 +60,7 @@ def encoder_for(options: RetimeOptions, caps_by_line: dict[int, tuple[float, flo
             return encoder_speed_cap(caps, m)
     else:
         def speed_cap(m: Move) -> tuple[float, float]:
-            return caps_by_line[m.line]
+            return caps_by_line.get(m.line) or encoder_speed_cap(caps, m)
     return ChainEncoder(options.machine, options.limits, options.tolerance, math.radians(options.chord_angle_deg),
                         options.offset, options.printer, speed_cap)
 
@@ -136,9 +136,12 @@ class ChainTimer:
         caps = self.options.caps
         if not caps.active:
             return None
-        bound = caps.bindings(moves)
         if self.encoder is not None:
             self.caps_by_line.clear()
+        if len(moves) < ARRAY_MIN_MOVES:  # (a few moves: the encoder works out each one's when it asks)
+            return caps.for_moves(moves[start:], intervals)
+        bound = caps.bindings(moves)
+        if self.encoder is not None:
             self.caps_by_line.update(zip(map(_LINE, moves), zip(*encoder_speed_caps(bound), strict=True)))
         return caps.for_moves(moves[start:], intervals, tuple(x[start:] for x in bound))
 

@@ -28,6 +28,7 @@ from .report import RetimeReport
 
 MAX_RETRACTION_S = 86400.0  # an E-only move that its F makes last longer than a day is a broken F
 _INCHES, _LINE = attrgetter("inches"), attrgetter("line")
+ARRAY_MIN_MOVES = 16  # fewer moves than this are finished one by one (cheaper than the arrays' set-up)
 CSV_DT0 = 1e-3  # s: initial CSV sample interval (doubled whenever the rows would exceed the bound)
 
 
@@ -105,7 +106,7 @@ class Timeline:
         ends = np.column_stack([a, b]).ravel()
         times = grid_times_at(S, T, V, ends).reshape(-1, 2)
         at = np.interp(ends, S, T).reshape(-1, 2)
-        if any(map(_INCHES, moves)):  # (rare: inches keep F pieces, move by move)
+        if len(moves) < ARRAY_MIN_MOVES or any(map(_INCHES, moves)):  # (few moves; inches keep F pieces)
             self._finish_encoded_one_by_one(moves, a, b, S, T, V, feature, encoder, times, at)
             return
         timed = ~(b <= a)  # zero-length moves (F-only) keep their line and take no time

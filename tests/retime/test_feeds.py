@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from speedopt.gcode import Move, parse_gcode
-from speedopt.retime.caps import CAP_NAMES, FLOW, MAX_SPEED, SLICER_SPEED, SpeedCaps
+from speedopt.retime.caps import ARRAY_MIN_MOVES, CAP_NAMES, FLOW, MAX_SPEED, SLICER_SPEED, SpeedCaps
 from speedopt.retime.chain import encoder_speed_cap, encoder_speed_caps
 from speedopt.retime.feeds import (
     feed_pieces,
@@ -114,10 +114,11 @@ def test_lengths_of_many_moves_are_each_moves_own(seed):
     assert len(move_lengths_mm([])) == 0 and len(tip_lengths_m([])) == 0
 
 
+@pytest.mark.parametrize("n", [400, ARRAY_MIN_MOVES, ARRAY_MIN_MOVES - 1, 3])
 @pytest.mark.parametrize("caps", CAPS)
 @pytest.mark.parametrize("seed", range(3))
-def test_caps_of_many_moves_are_each_moves_own(caps, seed):
-    moves = _odd_moves(np.random.default_rng(seed))
+def test_caps_of_many_moves_are_each_moves_own(caps, seed, n):
+    moves = _odd_moves(np.random.default_rng(seed))[:n]
     lengths, cap, which = caps.bindings(moves)
     one = [caps.binding(m) for m in moves]
     assert _same(lengths, [tip_length_m(m) for m in moves])
@@ -128,7 +129,8 @@ def test_caps_of_many_moves_are_each_moves_own(caps, seed):
         [encoder_speed_cap(caps, m) for m in moves]
     given = {MAX_SPEED: caps.max_speed is not None, FLOW: caps.flow is not None,
              SLICER_SPEED: bool(caps.keep_slicer_speeds)}
-    assert {w for _, w in one} - {None} == {name for name, on in given.items() if on}  # each cap binds somewhere
+    if n > 100:  # each cap binds somewhere
+        assert {w for _, w in one} - {None} == {name for name, on in given.items() if on}
     iv = np.column_stack([np.zeros(len(moves)), lengths * np.random.default_rng(seed).uniform(0.5, 1.2, len(moves))])
     many = caps.for_moves(moves, iv)
     if caps.active:

@@ -12,7 +12,7 @@ from speedopt.gcode import Move
 from speedopt.retime.feeds import feed_pieces, piece_cuts
 from speedopt.retime.options import PieceRule
 from speedopt.retime.report import RetimeReport
-from speedopt.retime.timeline import Timeline
+from speedopt.retime.timeline import ARRAY_MIN_MOVES, Timeline
 from speedopt.timing.laws import grid_times_at
 
 FEATURES = [None, "", "Perimeter", "External perimeter", "Solid infill", "unknown"]
@@ -68,18 +68,18 @@ class _Recorder:
         self.added.append((m.line, a, b, id(S), id(V), np.float64(duration).tobytes()))
 
 
+@pytest.mark.parametrize("n", [60, ARRAY_MIN_MOVES, 5])
 @pytest.mark.parametrize("seed", range(4))
-def test_moves_finished_at_once_are_finished_move_by_move(seed):
+def test_moves_finished_at_once_are_finished_move_by_move(seed, n):
     rng = np.random.default_rng(seed)
-    n = 60
     S = np.cumsum(np.concatenate([[0.0], rng.uniform(1e-5, 1e-3, 400)]))
     V = np.abs(0.1 + 0.05 * np.sin(S * 300))
     V[[0, 200, -1]] = 0.0
     T = np.concatenate([[0.0], np.cumsum(2 * np.diff(S) / np.maximum(V[1:] + V[:-1], 1e-9))])
     edges = np.sort(rng.uniform(-1e-4, S[-1] + 1e-4, n + 1))  # (the ends outside the profile too)
-    edges[[3, 10]] = edges[[4, 11]]  # zero-length moves
+    edges[[1, 3]] = edges[[2, 4]]  # zero-length moves
     a, b = edges[:-1].copy(), edges[1:].copy()
-    b[20] = a[20] - 1e-5  # an interval that ends before it starts takes no time either
+    b[-2] = a[-2] - 1e-5  # an interval that ends before it starts takes no time either
     moves = _moves(rng, n)
     if seed == 3:  # moves in inches keep F pieces
         moves = [replace(m, inches=True) if i % 7 == 0 else m for i, m in enumerate(moves)]
@@ -96,7 +96,7 @@ def test_moves_finished_at_once_are_finished_move_by_move(seed):
                                                 np.interp(ends, S, T).reshape(-1, 2))
         runs.append((timeline, encoder))
     (fast, fast_encoder), (slow, slow_encoder) = runs
-    assert fast_encoder.added == slow_encoder.added and len(fast_encoder.added) >= n - 4 - 9 * (seed == 3)
+    assert fast_encoder.added == slow_encoder.added and len(fast_encoder.added) >= n - 3 - (n // 7 + 1) * (seed == 3)
     assert _same_sums(fast.report, slow.report)
     assert fast.entries == slow.entries and (len(fast.entries) > 0) == (seed == 3)
 
