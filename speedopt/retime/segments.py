@@ -56,14 +56,9 @@ def time_segment(options: RetimeOptions, items: Iterable[Item], bar: Any, csv: C
     the maximum), so that this one measures only paths that may exceed it."""
     timeline = Timeline(RetimeReport.empty(options), options.pieces, bar, csv, options.keep_trajectories, t0)
     timeline.report.max_blend_deviation_mm = deviation_known_mm
-    timing: dict[int, FeedPieces] = {}
-
-    def record(item: Item, pieces: FeedPieces | None) -> None:
-        if pieces is not None:
-            timing[item.line] = pieces
-
-    Stream(options, timeline, record).run(items)
-    return timing, timeline.report, timeline.t
+    stream = Stream(options, timeline)  # (no sink: it keeps the pieces)
+    stream.run(items)
+    return stream.timing, timeline.report, timeline.t
 
 
 def progress_bar(show: bool, **settings: Any):
@@ -349,8 +344,10 @@ class Segmented:
 
     def _run(self, items: Iterator[Item]) -> None:
         bounds = self.options.stream
+        segment_moves, max_items = bounds.segment_moves, bounds.max_segment_items
         seg: list[Item] = []
         moves = 0
+        # (is_rest_point inline, the bounds read once: this runs for every item of the file)
         while True:
             try:
                 item = next(items, None)
@@ -361,11 +358,15 @@ class Segmented:
                 error = None
                 break
             seg.append(item)
-            moves += isinstance(item, Move)
-            if is_rest_point(item) and (moves >= bounds.segment_moves or len(seg) >= bounds.max_segment_items // 2):
-                self._segment(seg)
-                seg, moves = [], 0
-            elif len(seg) >= bounds.max_segment_items:  # no rest point: stream up to the next one here
+            if isinstance(item, Move):
+                moves += 1
+                kind = item.kind
+                if (kind == "retract" or (kind == "travel" and not item.is_zero_length)) and \
+                        (moves >= segment_moves or len(seg) >= max_items // 2):
+                    self._segment(seg)
+                    seg, moves = [], 0
+                    continue
+            if len(seg) >= max_items:  # no rest point: stream up to the next one here
                 self._settle()
                 self._stream_here(itertools.chain(seg, _through_rest_point(items)))
                 seg, moves = [], 0

@@ -108,13 +108,15 @@ class Stream:
 
     Items read from the parser wait in ``buf`` until every move before them has its final timing
     (its chain was timed, its travel batch planned); then they go to ``sink(item, pieces)`` in
-    order (the writer, or a record of the timing) and are dropped, with their timing entries.
+    order (the writer; without a sink, their pieces are kept in ``timing``) and are dropped, with
+    their timing entries.
     Memory is bounded by one chain (plus at most a batch of pending travels), not by the file;
     the report's ``stats`` record the most items and feed entries that waited at once.
     """
 
-    def __init__(self, options: RetimeOptions, timeline: Timeline, sink: Sink):
+    def __init__(self, options: RetimeOptions, timeline: Timeline, sink: Sink | None = None):
         self.options, self.timeline, self.sink = options, timeline, sink
+        self.timing: dict[int, FeedPieces] = {}  # without a sink: the pieces of each move that has them, by line
         self.router = TimingRouter(options, timeline)
         self.buf: deque[Item] = deque()
         self.done_line = 0  # every move up to this line has been given to the router
@@ -129,11 +131,13 @@ class Stream:
             raise
 
     def _record(self, items: Iterable[Item]) -> Iterator[Item]:
+        buf, sink = self.buf, self.sink
         for item in items:
-            if not self.buf and isinstance(item, Passthrough):
-                self.sink(item, None)  # nothing before it is waiting
+            if not buf and isinstance(item, Passthrough):
+                if sink is not None:
+                    sink(item, None)  # nothing before it is waiting
             else:
-                self.buf.append(item)
+                buf.append(item)
             yield item
 
     def _release(self) -> None:
@@ -141,16 +145,19 @@ class Stream:
         buf, entries, stats = self.buf, self.timeline.entries, self.timeline.report.stats
         stats.peak_buffered = max(stats.peak_buffered, len(buf))
         stats.peak_entries = max(stats.peak_entries, len(entries))
-        blocked = self.router.open_line
+        blocked, done_line, sink, timing = self.router.open_line, self.done_line, self.sink, self.timing
         while buf:
             item = buf[0]
             pieces = None
             if isinstance(item, Move):
-                if item.line > self.done_line or item.line >= blocked:
+                if item.line > done_line or item.line >= blocked:
                     break
                 pieces = entries.pop(item.line, None)
             buf.popleft()
-            self.sink(item, pieces)
+            if sink is not None:
+                sink(item, pieces)
+            elif pieces is not None:
+                timing[item.line] = pieces
 
     def _run(self, items: Iterable[Item]) -> None:
         router, report, bounds = self.router, self.timeline.report, self.options.stream
