@@ -1041,6 +1041,29 @@ class ChainEncoder:
         path = self._use_path(b) if len(paths) > 1 and b > paths[0][5] + JOINT_STEP else paths[0]
         self.timed.append((m.line, a, b, m.e_delta, duration, path, S, V, cap, per_length))
 
+    def add_many(self, moves: list[Move], a: list[float], b: list[float], S: np.ndarray, V: np.ndarray,
+                 durations: list[float], caps: tuple[list[float], list[float]] | None = None) -> None:
+        """:meth:`add` of several moves of one profile, in order, the same records made by C-level
+        iteration (no Python per move); ``caps``: each move's speed cap and per-length value as
+        :attr:`speed_cap` gives them, where the caller has them (None: asked of it move by move)."""
+        from itertools import repeat  # (here: the module's imports as they were)
+        from operator import attrgetter
+
+        paths = self.paths
+        if len(paths) > 1 and any(map((paths[0][5] + JOINT_STEP).__lt__, b)):  # (an older path may give way)
+            for m, lo, hi, duration in zip(moves, a, b, durations, strict=True):
+                self.add(m, lo, hi, S, V, duration)
+            return
+        if caps is not None:
+            cap, per_length = caps
+        elif self.speed_cap is None:
+            cap, per_length = repeat(math.inf), repeat(0.0)
+        else:
+            pairs = list(map(self.speed_cap, moves))
+            cap, per_length = [c for c, _ in pairs], [p for _, p in pairs]
+        self.timed.extend(zip(map(attrgetter("line"), moves), a, b, map(attrgetter("e_delta"), moves), durations,
+                              repeat(paths[0]), repeat(S), repeat(V), cap, per_length))
+
     def _geometry(self) -> None:
         """The written lines of the moves timed since the last release (see :meth:`add`)."""
         timed, self.timed = self.timed, []

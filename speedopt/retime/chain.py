@@ -227,7 +227,7 @@ class ChainTimer:
         done = len(moves) if last or not len(beyond) else self.j + int(beyond[0])
         if done > self.j:
             tl.finish_moves(moves[self.j:done], iv[self.j:done, 0], iv[self.j:done, 1], self.S, self.T, self.V,
-                            self.feature, self.encoder)
+                            self.feature, self.encoder, self.caps_by_line)
             self.j = done
         tl.release(self.encoder, last)
         if self.j < len(moves) and math.isfinite(iv[self.j, 0]):  # keep the profile from the next unfinished move

@@ -9,8 +9,6 @@ releases moves whose entries are known to the writer.
 from __future__ import annotations
 
 import math
-from collections import deque
-from itertools import repeat
 from operator import attrgetter
 from typing import Any
 
@@ -95,11 +93,13 @@ class Timeline:
         self._finish_feeds([m], np.array([a], dtype=float), np.array([b], dtype=float), S, T, V, feature)
 
     def finish_moves(self, moves: list[Move], a: np.ndarray, b: np.ndarray, S: np.ndarray, T: np.ndarray,
-                     V: np.ndarray, feature: str | None, encoder: Any = None) -> None:
+                     V: np.ndarray, feature: str | None, encoder: Any = None,
+                     caps_by_line: dict[int, tuple[float, float]] | None = None) -> None:
         """Several moves of one profile are final (see :meth:`finish_move`).  ``encoder`` (a
         :class:`~speedopt.firmware.encode.ChainEncoder`) writes them for a firmware instead of as F
         pieces (moves in inches keep F pieces): it gets them here, with their times at both ends
-        evaluated at once, and their entries come with :meth:`release`."""
+        evaluated at once, and their entries come with :meth:`release`; ``caps_by_line``: the
+        encoder's speed cap of moves (see :func:`~speedopt.retime.chain.encoder_for`), where known."""
         if encoder is None or len(S) < 2:
             self._finish_feeds(moves, a, b, S, T, V, feature)
             return
@@ -113,9 +113,12 @@ class Timeline:
         if not timed.all():
             keep = timed.nonzero()[0]
             moves, a, b, times, at = [moves[i] for i in keep.tolist()], a[keep], b[keep], times[keep], at[keep]
-        # (the encoder's per-move call remains; the loop around it and the sums run in C)
-        deque(map(encoder.add, moves, a.tolist(), b.tolist(), repeat(S), repeat(V), (at[:, 1] - at[:, 0]).tolist()),
-              maxlen=0)
+        caps = None
+        if caps_by_line and moves:
+            pairs = list(map(caps_by_line.get, map(_LINE, moves)))
+            if None not in pairs:
+                caps = tuple(map(list, zip(*pairs, strict=True)))
+        encoder.add_many(moves, a.tolist(), b.tolist(), S, V, (at[:, 1] - at[:, 0]).tolist(), caps)
         self.report.add_times(moves, (times[:, 1] - times[:, 0]).tolist(), feature)
 
     def _finish_encoded_one_by_one(self, moves: list[Move], a: np.ndarray, b: np.ndarray, S: np.ndarray,

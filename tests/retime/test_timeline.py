@@ -3,18 +3,24 @@ the move-by-move rules they replace: the same floats, bit for bit, and the same 
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from speedopt.gcode import Move
+from speedopt.gcode import Move, chains, read_gcode
+from speedopt.paths.blend import blend_corners
+from speedopt.retime.caps import SpeedCaps
+from speedopt.retime.chain import encoder_for, encoder_speed_cap
 from speedopt.retime.feeds import feed_pieces, piece_cuts
-from speedopt.retime.options import PieceRule
+from speedopt.retime.options import PieceRule, RetimeOptions
 from speedopt.retime.report import RetimeReport
 from speedopt.retime.timeline import ARRAY_MIN_MOVES, Timeline
 from speedopt.timing.laws import grid_times_at
 
+DATA = Path(__file__).resolve().parents[1] / "data"
 FEATURES = [None, "", "Perimeter", "External perimeter", "Solid infill", "unknown"]
 
 
@@ -66,6 +72,10 @@ class _Recorder:
 
     def add(self, m, a, b, S, V, duration):
         self.added.append((m.line, a, b, id(S), id(V), np.float64(duration).tobytes()))
+
+    def add_many(self, moves, a, b, S, V, durations, caps=None):
+        for m, lo, hi, duration in zip(moves, a, b, durations, strict=True):
+            self.add(m, lo, hi, S, V, duration)
 
 
 @pytest.mark.parametrize("n", [60, ARRAY_MIN_MOVES, 5])
@@ -125,3 +135,41 @@ def test_feed_pieces_of_moves_finished_at_once_are_each_moves_own(seed):
             one.add_time(m.feature or "unknown", float(times[-1] - times[0]))
     assert not timeline.entries
     assert _same_sums(one, timeline.report)
+
+
+def _records(encoder) -> list[tuple]:
+    """The encoder's records, each path (its own tuple) by its place among those met."""
+    paths: dict[int, int] = {}
+    return [(line, a, b, e, np.float64(d).tobytes(), paths.setdefault(id(path), len(paths)), id(S), id(V), cap, per)
+            for line, a, b, e, d, path, S, V, cap, per in encoder.timed]
+
+
+@pytest.mark.parametrize("caps", [False, True])
+@pytest.mark.parametrize("flow", [None, 15e-9])
+def test_an_encoder_handed_moves_at_once_records_them_as_one_by_one(flow, caps):
+    moves = max((obj for kind, obj in chains(read_gcode(DATA / "paper-cylinder-vase.gcode")) if kind == "print"),
+                key=len)[:400]
+    options = RetimeOptions(caps=SpeedCaps(max_flow=flow), flow_limit=flow is not None).printable(None)
+    path = blend_corners(moves, options.tolerance)
+    S = np.linspace(0.0, path.length, 50)
+    V = np.full(50, 0.05)
+    iv = path.intervals
+    durations = (iv[:, 1] - iv[:, 0]).tolist()
+    table = dict(zip((m.line for m in moves), (encoder_speed_cap(options.caps, m) for m in moves), strict=True))
+    for parts in (1, 2):  # with two paths, the older gives way where a move ends past its valid end
+        one, many = encoder_for(options, table), encoder_for(options, table)
+        for encoder in (one, many):
+            encoder.set_path(path, 0.0, False, float(iv[200, 0]) if parts == 2 else math.inf)
+            if parts == 2:
+                encoder.set_path(path, 0.0, False)
+        for m, lo, hi, d in zip(moves, iv[:, 0].tolist(), iv[:, 1].tolist(), durations, strict=True):
+            one.add(m, lo, hi, S, V, d)
+        pairs = [table[m.line] for m in moves]
+        given = ([c for c, _ in pairs], [p for _, p in pairs]) if caps else None
+        for lo in range(0, len(moves), 150):
+            hi = lo + 150
+            many.add_many(moves[lo:hi], iv[lo:hi, 0].tolist(), iv[lo:hi, 1].tolist(), S, V, durations[lo:hi],
+                          None if given is None else (given[0][lo:hi], given[1][lo:hi]))
+        assert _records(many) == _records(one) and len(one.paths) == len(many.paths) == 1
+        assert len({r[5] for r in _records(one)}) == parts
+    assert any(r[9] > 0 for r in _records(one)) == (flow is not None)  # (flow caps bind, and record the length)
