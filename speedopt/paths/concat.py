@@ -87,7 +87,9 @@ class ConcatPath(ToolPath):
             self._table = SegmentPath.stacked(self.parts)
             self._first = np.concatenate([[0], counts.cumsum()[:-1]])
             self._count = counts
-        self._row_keys: tuple[float, np.ndarray] | None = None  # (segment_rows' keys, made on first use)
+        if self._table is not None:  # (the keys of segment_rows)
+            self._span = float(self._lengths.max()) * 4.0 + 1.0
+            self._keys = np.arange(len(self.parts)).repeat(self._count) * self._span + self._table.s0
 
     @property
     def length(self) -> float:
@@ -155,13 +157,9 @@ class ConcatPath(ToolPath):
             rows = path_kernel.segment_rows(*kernel, part, local)
             if rows is not None:
                 return rows
-        if self._row_keys is None:  # (only here: the compiled lookup needs no keys)
-            span = float(self._lengths.max()) * 4.0 + 1.0
-            self._row_keys = span, np.arange(len(self.parts)).repeat(self._count) * span + self._table.s0
-        span, keys = self._row_keys
         s0, first = self._table.s0, self._first[part]
         last = first + self._count[part] - 1
-        i = clip(keys.searchsorted(part * span + local, side="right") - 1, first, last)
+        i = clip(self._keys.searchsorted(part * self._span + local, side="right") - 1, first, last)
         while True:
             down = (i > first) & (s0[i] > local)
             up = (i < last) & (s0[np.minimum(i + 1, len(s0) - 1)] <= local)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from itertools import chain
 
 import numpy as np
 
@@ -98,7 +99,7 @@ class ShortChainBatch:
         for p in paths:  # measured only where it may raise the maximum
             if p.may_deviate_beyond(rep.max_blend_deviation_mm * 1e-3):
                 rep.max_blend_deviation_mm = max(rep.max_blend_deviation_mm, p.max_deviation_m * 1e3)
-        moves = [m for moves, _ in batch for m in moves]
+        moves = list(chain.from_iterable(moves for moves, _ in batch))
         stops = unique(np.concatenate([path.joints, *cusps]))
         timer = ChainTimer(opts, tl, None, moves, ivl)
         wt = WindowedTiming(path, opts.machine, opts.limits, opts.window, move_intervals=ivl,
