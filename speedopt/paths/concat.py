@@ -20,7 +20,7 @@ from ..arrays import clip, union, unique
 from .base import PathSource, ToolPath
 from .blend import SegmentPath
 
-_BREAKPOINTS = attrgetter("breakpoints")
+_BREAKPOINTS, _S0 = attrgetter("breakpoints"), attrgetter("s0")
 SNAP = 1e-13  # m: positions this close to a part's breakpoint are that breakpoint (rounding of offsets)
 
 
@@ -39,19 +39,14 @@ def _segment_breakpoints(parts: Sequence[SegmentPath]) -> tuple[np.ndarray, np.n
     """:func:`_breakpoints_by_part` of segment paths from their segment starts, all at once: a
     part's breakpoints are its segment starts (0 first, none decreasing) and its length, without
     repeats (the same values)."""
-    counts = np.array([len(p.s0) for p in parts])
-    ends = counts.cumsum()
-    s0 = np.concatenate([p.s0 for p in parts])
-    # np.insert(s0, ends, lengths): each part's length after its starts (placed by hand, the same array)
-    at = ends + np.arange(len(parts))
-    values = np.empty(len(s0) + len(parts))
-    starts = np.ones(len(values), bool)
-    starts[at] = False
-    values[starts] = s0
-    values[at] = [p.length for p in parts]
-    owner = np.arange(len(parts)).repeat(counts + 1)
-    keep = np.ones(len(values), bool)
-    keep[1:] = (values[1:] != values[:-1]) | (owner[1:] != owner[:-1])
+    n = len(parts)
+    counts = np.fromiter(map(len, map(_S0, parts)), np.intp, n)
+    values = np.concatenate(list(chain.from_iterable((p.s0, (p.length,)) for p in parts)))  # each part's length last
+    owner = np.arange(n).repeat(counts + 1)
+    keep = np.empty(len(values), bool)
+    keep[0] = True
+    np.not_equal(values[1:], values[:-1], out=keep[1:])
+    keep[(counts + 1).cumsum()[:-1]] = True  # each part's first value (a repeat of the last part's end is its own)
     return values[keep], owner[keep]
 
 
