@@ -93,14 +93,17 @@ class ShortChainBatch:
         paths = [p for _, p in batch]
         path = ConcatPath(paths, name=f"{opts.source_name}, {len(paths)} chains")
         off = path.offsets[:-1]
-        ivl = np.vstack([p.intervals + o for p, o in zip(paths, off, strict=True)])
-        cusps = [np.asarray(p.cusps, float) + o for p, o in zip(paths, off, strict=True)]
+        # every part's move intervals and cusps plus its offset, in one addition each (the same sums)
+        intervals = [p.intervals for p in paths]
+        ivl = np.concatenate(intervals) + off.repeat(np.fromiter(map(len, intervals), np.intp, len(paths)))[:, None]
+        cusps = [np.asarray(p.cusps, float) for p in paths]
+        cusps = np.concatenate(cusps) + off.repeat(np.fromiter(map(len, cusps), np.intp, len(paths)))
         rep = tl.report
         for p in paths:  # measured only where it may raise the maximum
             if p.may_deviate_beyond(rep.max_blend_deviation_mm * 1e-3):
                 rep.max_blend_deviation_mm = max(rep.max_blend_deviation_mm, p.max_deviation_m * 1e3)
         moves = list(chain.from_iterable(moves for moves, _ in batch))
-        stops = unique(np.concatenate([path.joints, *cusps]))
+        stops = unique(np.concatenate([path.joints, cusps]))
         timer = ChainTimer(opts, tl, None, moves, ivl)
         wt = WindowedTiming(path, opts.machine, opts.limits, opts.window, move_intervals=ivl,
                             move_speed_caps=timer.speed_caps(moves, ivl),
