@@ -56,9 +56,10 @@ def move_lengths(moves: Sequence[Move]) -> tuple[np.ndarray, np.ndarray]:
     dist = np.array(d, dtype=float)
     length_mm = dist * 1e3
     tip_m = length_mm * 1e-3
-    if any(map(_ARC, moves)) or not all(map(_POSITIVE, d)):  # (not d > 0: NaN too, as in move_length_mm)
+    arcs = has_arcs(moves)
+    if arcs or not all(map(_POSITIVE, d)):  # (not d > 0: NaN too, as in move_length_mm)
         odd = ~(dist > 0)
-        if any(map(_ARC, moves)):
+        if arcs:
             odd |= np.fromiter(map(is_not, map(_ARC, moves), repeat(None)), bool, len(moves))
         for i in odd.nonzero()[0].tolist():
             length_mm[i], tip_m[i] = move_length_mm(moves[i]), tip_length_m(moves[i])
