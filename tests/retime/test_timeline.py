@@ -173,3 +173,31 @@ def test_an_encoder_handed_moves_at_once_records_them_as_one_by_one(flow, caps):
         assert _records(many) == _records(one) and len(one.paths) == len(many.paths) == 1
         assert len({r[5] for r in _records(one)}) == parts
     assert any(r[9] > 0 for r in _records(one)) == (flow is not None)  # (flow caps bind, and record the length)
+
+
+def test_moves_finished_at_once_hand_the_encoder_their_caps_as_one_by_one():
+    moves = max((obj for kind, obj in chains(read_gcode(DATA / "paper-cylinder-vase.gcode")) if kind == "print"),
+                key=len)[:300]
+    options = RetimeOptions().printable(None)  # (the machine's flow limit and Klipper's top speed)
+    path = blend_corners(moves, options.tolerance)
+    S = np.linspace(0.0, path.length, 80)
+    V = 0.02 + 0.01 * np.sin(S * 50)
+    T = np.concatenate([[0.0], np.cumsum(2 * np.diff(S) / (V[1:] + V[:-1]))])
+    iv = path.intervals
+    table = dict(zip((m.line for m in moves), (encoder_speed_cap(options.caps, m) for m in moves), strict=True))
+    runs = []
+    for at_once in (True, False):
+        timeline, encoder = Timeline(_report(), PieceRule(), bar=None), encoder_for(options, table)
+        encoder.set_path(path, 0.0, False)
+        if at_once:
+            timeline.finish_moves(moves, iv[:, 0], iv[:, 1], S, T, V, None, encoder, table)
+        else:
+            ends = np.column_stack([iv[:, 0], iv[:, 1]]).ravel()
+            timeline._finish_encoded_one_by_one(moves, iv[:, 0], iv[:, 1], S, T, V, None, encoder,
+                                                grid_times_at(S, T, V, ends).reshape(-1, 2),
+                                                np.interp(ends, S, T).reshape(-1, 2))
+        runs.append((timeline, _records(encoder)))
+    (fast, fast_records), (slow, slow_records) = runs
+    assert fast_records == slow_records and len(fast_records) == int((iv[:, 1] > iv[:, 0]).sum()) > 250
+    assert any(r[9] > 0 for r in fast_records)  # flow caps bind
+    assert _same_sums(fast.report, slow.report)
