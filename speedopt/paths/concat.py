@@ -10,6 +10,8 @@ next part's start; just before it the previous part's end.  Units SI (m, rad).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from itertools import chain, repeat
+from operator import attrgetter, is_
 
 import numpy as np
 
@@ -18,6 +20,7 @@ from ..arrays import clip, union, unique
 from .base import PathSource, ToolPath
 from .blend import SegmentPath
 
+_BREAKPOINTS, _S0 = attrgetter("breakpoints"), attrgetter("s0")
 SNAP = 1e-13  # m: positions this close to a part's breakpoint are that breakpoint (rounding of offsets)
 
 
@@ -36,19 +39,14 @@ def _segment_breakpoints(parts: Sequence[SegmentPath]) -> tuple[np.ndarray, np.n
     """:func:`_breakpoints_by_part` of segment paths from their segment starts, all at once: a
     part's breakpoints are its segment starts (0 first, none decreasing) and its length, without
     repeats (the same values)."""
-    counts = np.array([len(p.s0) for p in parts])
-    ends = counts.cumsum()
-    s0 = np.concatenate([p.s0 for p in parts])
-    # np.insert(s0, ends, lengths): each part's length after its starts (placed by hand, the same array)
-    at = ends + np.arange(len(parts))
-    values = np.empty(len(s0) + len(parts))
-    starts = np.ones(len(values), bool)
-    starts[at] = False
-    values[starts] = s0
-    values[at] = [p.length for p in parts]
-    owner = np.arange(len(parts)).repeat(counts + 1)
-    keep = np.ones(len(values), bool)
-    keep[1:] = (values[1:] != values[:-1]) | (owner[1:] != owner[:-1])
+    n = len(parts)
+    counts = np.fromiter(map(len, map(_S0, parts)), np.intp, n)
+    values = np.concatenate(list(chain.from_iterable((p.s0, (p.length,)) for p in parts)))  # each part's length last
+    owner = np.arange(n).repeat(counts + 1)
+    keep = np.empty(len(values), bool)
+    keep[0] = True
+    np.not_equal(values[1:], values[:-1], out=keep[1:])
+    keep[(counts + 1).cumsum()[:-1]] = True  # each part's first value (a repeat of the last part's end is its own)
     return values[keep], owner[keep]
 
 
@@ -63,12 +61,12 @@ class ConcatPath(ToolPath):
         self._lengths = lengths
         self.offsets = np.concatenate([[0.0], lengths.cumsum()])
         self.name = name
-        self.moves = [m for p in self.parts for m in getattr(p, "moves", [])]
+        self.moves = list(chain.from_iterable(getattr(p, "moves", ()) for p in self.parts))
         # Each part's own breakpoints (exact local values) and where they sit along this path:
         # s near one (s - offset rounds) is evaluated exactly there, so that a grid point at a
         # breakpoint sees the segment starting there, as on the part itself.  A part's end is
         # left out: there the next part starts (right-continuous).
-        if all(type(p).breakpoints is SegmentPath.breakpoints for p in self.parts):
+        if all(map(is_, map(_BREAKPOINTS, map(type, self.parts)), repeat(SegmentPath.breakpoints))):
             b, part = _segment_breakpoints(self.parts)
         else:
             b, part = _breakpoints_by_part(self.parts)
@@ -79,7 +77,7 @@ class ConcatPath(ToolPath):
         # Parts made of line/arc segments (G-code chains) are evaluated in one go from one table
         # of all their segments: a part's segment k is row first[part] + k.
         self._table = None
-        if all(isinstance(p, SegmentPath) for p in self.parts):
+        if all(map(isinstance, self.parts, repeat(SegmentPath))):
             counts = np.array([len(p.s0) for p in self.parts])
             self._table = SegmentPath.stacked(self.parts)
             self._first = np.concatenate([[0], counts.cumsum()[:-1]])

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from itertools import chain
 
 import numpy as np
 
@@ -22,7 +23,7 @@ from ..paths.blend import BlendedPath, blend_corners
 from ..paths.concat import ConcatPath
 from ..timing.windows import WindowedTiming
 from .chain import ChainTimer
-from .feeds import shifted
+from .feeds import has_arcs, line_length_sum, shifted_all
 from .options import RetimeOptions
 from .safe import is_timing_failure
 from .timeline import Timeline
@@ -44,10 +45,10 @@ class ShortChainBatch:
         """Queue a whole chain; False if it must be timed alone (too long, too short, or the time
         line must be in order).  ``before_timing`` runs if the queue is full and timed first."""
         opts, st = self.options, self.options.window
-        if self.timeline.csv is not None or not moves or sum(math.dist(m.start, m.end) for m in moves) > \
+        if self.timeline.csv is not None or not moves or line_length_sum(moves) > \
                 st.batch_length:
             return False  # the CSV wants the time line in order; long chains take the windowed route
-        path = blend_corners([shifted(m, opts.offset) for m in moves], opts.tolerance, file=opts.source_name)
+        path = blend_corners(shifted_all(moves, opts.offset), opts.tolerance, file=opts.source_name)
         if not opts.stream.min_batch_length < path.length <= st.batch_length:
             return False
         if self.queue and self.length + path.length > st.batch_length + st.lookahead:
@@ -92,19 +93,22 @@ class ShortChainBatch:
         paths = [p for _, p in batch]
         path = ConcatPath(paths, name=f"{opts.source_name}, {len(paths)} chains")
         off = path.offsets[:-1]
-        ivl = np.vstack([p.intervals + o for p, o in zip(paths, off, strict=True)])
-        cusps = [np.asarray(p.cusps, float) + o for p, o in zip(paths, off, strict=True)]
+        # every part's move intervals and cusps plus its offset, in one addition each (the same sums)
+        intervals = [p.intervals for p in paths]
+        ivl = np.concatenate(intervals) + off.repeat(np.fromiter(map(len, intervals), np.intp, len(paths)))[:, None]
+        cusps = [np.asarray(p.cusps, float) for p in paths]
+        cusps = np.concatenate(cusps) + off.repeat(np.fromiter(map(len, cusps), np.intp, len(paths)))
         rep = tl.report
         for p in paths:  # measured only where it may raise the maximum
             if p.may_deviate_beyond(rep.max_blend_deviation_mm * 1e-3):
                 rep.max_blend_deviation_mm = max(rep.max_blend_deviation_mm, p.max_deviation_m * 1e3)
-        moves = [m for moves, _ in batch for m in moves]
-        stops = unique(np.concatenate([path.joints, *cusps]))
-        wt = WindowedTiming(path, opts.machine, opts.limits, opts.window, move_intervals=ivl,
-                            move_speed_caps=opts.caps.for_moves(moves, ivl),
-                            joints=stops[(stops > 0) & (stops < path.length)])
+        moves = list(chain.from_iterable(moves for moves, _ in batch))
+        stops = unique(np.concatenate([path.joints, cusps]))
         timer = ChainTimer(opts, tl, None, moves, ivl)
+        wt = WindowedTiming(path, opts.machine, opts.limits, opts.window, move_intervals=ivl,
+                            move_speed_caps=timer.speed_caps(moves, ivl),
+                            joints=stops[(stops > 0) & (stops < path.length)])
         if timer.encoder is not None:
-            timer.encoder.set_path(path, 0.0, any(m.arc is not None for m in moves))
+            timer.encoder.set_path(path, 0.0, has_arcs(moves))
         timer.take(wt.spans(None), path.length)
         rep.add_solver_counts(wt.windows_solved, wt.fallbacks, wt.grid_points)

@@ -8,7 +8,10 @@ feeds are mm/min, because they are written to G-code as they are.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import replace
+from itertools import repeat
+from operator import attrgetter, is_not
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -39,6 +42,55 @@ def move_length_mm(m: Move) -> float:
 def tip_length_m(m: Move) -> float:
     """The original move's XYZ length (m); 0 for an A-only move (its F is in degrees/min)."""
     return move_length_mm(m) * 1e-3 if m.arc is not None or m.start != m.end else 0.0
+
+
+_START, _END, _ARC = attrgetter("start"), attrgetter("end"), attrgetter("arc")
+_POSITIVE = (0.0).__lt__
+
+
+def move_lengths(moves: Sequence[Move]) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`move_length_mm` and :func:`tip_length_m` of many moves, the same floats: the lines'
+    lengths by ``math.dist`` mapped over them (no Python frame per move); arcs and moves without
+    XYZ length (few) by those functions one by one."""
+    d = list(map(math.dist, map(_START, moves), map(_END, moves)))
+    dist = np.array(d, dtype=float)
+    length_mm = dist * 1e3
+    tip_m = length_mm * 1e-3
+    arcs = has_arcs(moves)
+    if arcs or not all(map(_POSITIVE, d)):  # (not d > 0: NaN too, as in move_length_mm)
+        odd = ~(dist > 0)
+        if arcs:
+            odd |= np.fromiter(map(is_not, map(_ARC, moves), repeat(None)), bool, len(moves))
+        for i in odd.nonzero()[0].tolist():
+            length_mm[i], tip_m[i] = move_length_mm(moves[i]), tip_length_m(moves[i])
+    return length_mm, tip_m
+
+
+def move_lengths_mm(moves: Sequence[Move]) -> np.ndarray:
+    """:func:`move_length_mm` of many moves, the same floats (see :func:`move_lengths`)."""
+    return move_lengths(moves)[0]
+
+
+def tip_lengths_m(moves: Sequence[Move]) -> np.ndarray:
+    """:func:`tip_length_m` of many moves, the same floats (see :func:`move_lengths`)."""
+    return move_lengths(moves)[1]
+
+
+def line_length_sum(moves: Sequence[Move]) -> float:
+    """``sum(math.dist(m.start, m.end) for m in moves)`` (m), the same float, mapped in C."""
+    return sum(map(math.dist, map(_START, moves), map(_END, moves)))
+
+
+def has_arcs(moves: Sequence[Move]) -> bool:
+    """True when one of ``moves`` is an arc (G2/G3)."""
+    return any(map(is_not, map(_ARC, moves), repeat(None)))
+
+
+def shifted_all(moves: Sequence[Move], offset: tuple[float, float, float]) -> list[Move]:
+    """:func:`shifted` of every move, in a new list (the moves themselves where ``offset`` is 0)."""
+    if not any(offset):
+        return list(moves)
+    return [shifted(m, offset) for m in moves]
 
 
 def shifted(m: Move, offset: tuple[float, float, float]) -> Move:
@@ -121,7 +173,7 @@ def feed_pieces_many(moves: list[Move], a: np.ndarray, b: np.ndarray, cuts: np.n
     count = np.bincount(owner, minlength=n)
     start = count.cumsum() - count  # each move's first cut in the flat arrays
     last = start + count - 1
-    length_mm = np.array([move_length_mm(m) for m in moves])
+    length_mm = move_lengths_mm(moves)
     with np.errstate(divide="ignore", invalid="ignore"):
         f = (cuts - a[owner]) / (b[owner] - a[owner])
     f[last] = 1.0

@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields, replace
+from collections.abc import Sequence
+from dataclasses import dataclass, field, fields
+from functools import reduce
+from itertools import groupby
+from operator import add, attrgetter, itemgetter
 from typing import Any
 
 import numpy as np
@@ -13,6 +17,7 @@ from ..paths.blend import DEFAULT_TOLERANCE
 from ..timing.check import LimitCheck
 from ..timing.trajectory import Trajectory
 
+_FEATURE, _FIRST, _SECOND = attrgetter("feature"), itemgetter(0), itemgetter(1)
 # Fields that add up when the reports of two parts of a file are merged.
 _ADDED = ("moves", "duration_s", "chains", "travels", "retractions", "windows", "fallbacks", "grid_points",
           "safe_fallbacks")
@@ -129,6 +134,20 @@ class RetimeReport:
         self.by_feature[feature] = self.by_feature.get(feature, 0.0) + seconds
         self.duration_s += seconds
 
+    def add_times(self, moves: Sequence[Any], seconds: list[float], feature: str | None = None) -> None:
+        """:meth:`add_time` of each of ``moves`` in turn under ``feature or m.feature or "unknown"``,
+        the same sums (each added in order, by ``functools.reduce``: no Python per move)."""
+        if not seconds:
+            return
+        by = self.by_feature
+        if feature:
+            by[feature] = reduce(add, seconds, by.get(feature, 0.0))
+        else:
+            for name, run in groupby(zip(map(_FEATURE, moves), seconds, strict=True), _FIRST):
+                name = name or "unknown"
+                by[name] = reduce(add, map(_SECOND, run), by.get(name, 0.0))
+        self.duration_s = reduce(add, seconds, self.duration_s)
+
     def warn(self, message: str) -> None:
         """Something the user should know about the output (a fallback, with its lines)."""
         self.warnings.append(message)
@@ -152,11 +171,16 @@ class RetimeReport:
         self.stats.merge(other.stats)
 
     def snapshot(self) -> RetimeReport:
-        """A copy to :meth:`restore` if what follows must be undone."""
-        return replace(self, peak_force_N=list(self.peak_force_N), peak_power_W=list(self.peak_power_W),
-                       by_feature=dict(self.by_feature), trajectories=list(self.trajectories),
-                       warnings=list(self.warnings),
-                       stats=replace(self.stats))
+        """A copy to :meth:`restore` if what follows must be undone (every batch of short chains
+        takes one: its fields copied as they are, without the constructor, the lists and
+        dictionaries the timing adds to copied too)."""
+        saved = object.__new__(RetimeReport)
+        saved.__dict__.update(self.__dict__)
+        saved.peak_force_N, saved.peak_power_W = list(self.peak_force_N), list(self.peak_power_W)
+        saved.by_feature, saved.trajectories = dict(self.by_feature), list(self.trajectories)
+        saved.warnings, saved.stats = list(self.warnings), object.__new__(StreamStats)
+        saved.stats.__dict__.update(self.stats.__dict__)
+        return saved
 
     def restore(self, saved: RetimeReport) -> None:
         """Back to a :meth:`snapshot` (in place: others hold this report)."""
