@@ -9,10 +9,16 @@ Lines are yielded without newlines.
 
 from __future__ import annotations
 
+import ctypes
+import itertools
 import math
 import operator
 from collections.abc import Iterator, Sequence
+from pathlib import Path
 
+import numpy as np
+
+from ..numeric import CKernel
 from ..paths.geometry import arc_shape
 from .reader import (
     _CHECKSUM,
@@ -29,6 +35,30 @@ from .reader import (
 
 MAX_DECIMALS = 9  # a relative remainder keeps the original's digits, up to this many
 TEXT_MEMO = 1 << 16  # entries of each of a writer's number-text memos
+
+# writer_kernel.c: its item kinds, why it stops, and the size of its X/Y/Z text slots; the output
+# buffer is sized for BYTES_PER_POINT per point (typical lines; a fuller buffer grows)
+ITEM_LINE, ITEM_POLYLINE, ITEM_PYTHON = 0, 1, 2
+STOP_END, STOP_ITEM, STOP_DECLINED, STOP_FULL = 0, 1, 2, 3
+POS_SLOT, POS_NONE, POS_OTHER = 512, -1, -2
+BYTES_PER_POINT = 64
+_FLATTEN = itertools.chain.from_iterable
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    lib.write_items.restype = ctypes.c_long
+    lib.write_items.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_void_p, ctypes.c_char_p,
+                                *[ctypes.c_void_p] * 8, ctypes.c_long, *[ctypes.c_void_p] * 2]
+
+
+KERNEL = CKernel(Path(__file__).with_name("writer_kernel.c"), "writer_kernel", "SPEEDOPT_WRITER_KERNEL", _declare,
+                 "Python writes every item")
+
+
+def writer_kernel() -> ctypes.CDLL | None:
+    """The compiled writer (``writer_kernel.c``) of :meth:`RetimedWriter.batch_lines`, or None: no C
+    compiler, or ``SPEEDOPT_WRITER_KERNEL=0`` (then every item by :meth:`RetimedWriter.item_lines`)."""
+    return KERNEL.load()
 
 
 def _fmt(value: float, decimals: int) -> str:
@@ -231,6 +261,152 @@ class RetimedWriter:
     def lines(self, item: Item, pieces) -> Iterator[str]:
         """The output lines of ``item`` (:meth:`item_lines`, one at a time)."""
         yield from self.item_lines(item, pieces)
+
+    def batch_lines(self, items: Sequence[Item], pieces: Sequence, marks: Sequence[int] = ()
+                    ) -> tuple[list[str], list[int]]:
+        """The output lines of ``items``, each written with its ``pieces`` (:meth:`item_lines` of
+        one after the other: the same lines and state), and where the lines of the items at the
+        indices ``marks`` (increasing) start in them.  Passed-through lines and absolute
+        polylines are written by the compiled writer (``writer_kernel.c``) where it is
+        available, the other items (and any it declines) by :meth:`item_lines`."""
+        lib = writer_kernel()
+        n = len(items)
+        lines: list[str] = []
+        starts: list[int] = []
+        k = 0
+        if lib is None or n == 0:
+            item_lines, wanted = self.item_lines, set(marks)
+            for k in range(n):
+                if k in wanted:
+                    starts.append(len(lines))
+                lines += item_lines(items[k], pieces[k])
+            return lines, starts
+        while self.prologue and k < n:  # (up to the first move, which writes the prologue)
+            if k in marks:
+                starts.append(len(lines))
+            lines += self.item_lines(items[k], pieces[k])
+            k += 1
+        if k == n:
+            return lines, starts
+        kinds, texts, points, origins, e_deltas, relative_e, n_points = [], [], [], [], [], [], []
+        wanted = set(marks)
+        zero = (0.0, 0.0, 0.0)
+        for j in range(k, n):  # (what each item is, and the inputs of those the kernel writes)
+            item, p = items[j], pieces[j]
+            if p is None:
+                if type(item) is Passthrough and j not in wanted and (
+                        item.command is None or item.command.upper() != "G92"):
+                    kinds.append(ITEM_LINE)
+                    texts.append(item.text)
+                    origins.append(zero)
+                    e_deltas.append(0.0)
+                    relative_e.append(False)
+                    n_points.append(0)
+                    continue
+            else:
+                polyline = getattr(p, "points", None)
+                if polyline and not item.relative_xyz:
+                    kinds.append(ITEM_POLYLINE)
+                    texts.append(item.text)
+                    origins.append(item.origin)
+                    e_deltas.append(item.e_delta)
+                    relative_e.append(item.relative_e)
+                    points.append(polyline)
+                    n_points.append(len(polyline))
+                    continue
+            kinds.append(ITEM_PYTHON)
+            texts.append("")
+            origins.append(zero)
+            e_deltas.append(0.0)
+            relative_e.append(False)
+            n_points.append(0)
+        joined = "".join(texts)
+        text = joined.encode()
+        text_at = np.zeros(len(texts) + 1, dtype=np.int64)
+        # (where the text is ASCII, its items' bytes are their characters)
+        sizes = texts if len(text) == len(joined) else [t.encode() for t in texts]
+        np.cumsum(np.fromiter(map(len, sizes), np.int64, len(texts)), out=text_at[1:])
+        point_at = np.zeros(len(texts) + 1, dtype=np.int64)
+        np.cumsum(np.array(n_points, dtype=np.int64), out=point_at[1:])
+        rows = int(point_at[-1])
+        try:
+            flat = np.fromiter(_FLATTEN(_FLATTEN(points)), float, 7 * rows)
+            if rows and set(map(len, _FLATTEN(points))) != {7}:
+                raise ValueError("points of other than 7 values")
+            move_values = np.empty((len(texts), 5))
+            move_values[:, :3] = np.fromiter(_FLATTEN(origins), float, 3 * len(texts)).reshape(-1, 3)
+            move_values[:, 3] = e_deltas
+            move_values[:, 4] = relative_e
+        except (ValueError, TypeError):  # (points of other than 7 numbers: item_lines says what is wrong)
+            for j in range(k, n):
+                if j in wanted:
+                    starts.append(len(lines))
+                lines += self.item_lines(items[j], pieces[j])
+            return lines, starts
+        kind = np.array(kinds, dtype=np.int64)
+        state, pos, pos_len = np.zeros(5), ctypes.create_string_buffer(3 * POS_SLOT), np.zeros(3, dtype=np.int64)
+        out_len, stop = np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64)
+        capacity = len(text) + BYTES_PER_POINT * rows + len(texts) + 1024
+        out = ctypes.create_string_buffer(capacity)
+        inputs = (kind.ctypes.data, text, text_at.ctypes.data, point_at.ctypes.data, flat.ctypes.data,
+                  move_values.ctypes.data, state.ctypes.data, ctypes.addressof(pos), pos_len.ctypes.data)
+        results = (out_len.ctypes.data, stop.ctypes.data)
+        write_items, string_at, item_lines = lib.write_items, ctypes.string_at, self.item_lines
+        i, end = 0, len(texts)  # (the kernel's item i is items[k + i])
+        while i < end:
+            self._to_kernel(state, pos, pos_len)
+            out_len[0] = 0
+            i = write_items(i, end, *inputs, ctypes.addressof(out), capacity, *results)
+            self._from_kernel(state, pos, pos_len)
+            if out_len[0]:
+                lines += string_at(ctypes.addressof(out), int(out_len[0]) - 1).decode().split("\n")
+            why = int(stop[0])
+            if why == STOP_END:
+                break
+            if why == STOP_FULL:
+                if out_len[0] == 0:  # (one item's lines do not fit: a bigger buffer)
+                    capacity *= 4
+                    out = ctypes.create_string_buffer(capacity)
+                continue
+            # Python writes the item the kernel stopped at (declined, or of another kind), and
+            # the items of other kinds right after it.
+            while True:
+                if k + i in wanted:
+                    starts.append(len(lines))
+                lines += item_lines(items[k + i], pieces[k + i])
+                i += 1
+                if i == end or kinds[i] != ITEM_PYTHON:
+                    break
+        return lines, starts
+
+    def _to_kernel(self, state: np.ndarray, pos: ctypes.Array, pos_len: np.ndarray) -> None:
+        """The writer's state as writer_kernel.c reads it."""
+        feed, accel = self.feed_now, self.accel_now
+        state[0], state[1] = (0.0, 0.0) if feed is None else (feed, 1.0)
+        state[2], state[3] = (0.0, 0.0) if accel is None else (accel, 1.0)
+        state[4] = self.e_carry
+        for a in range(3):
+            text = self.pos[a]
+            if text is None:
+                pos_len[a] = POS_NONE
+                continue
+            data = text.encode()
+            if len(data) > POS_SLOT:
+                pos_len[a] = POS_OTHER  # (a text the kernel never writes: unequal to all of its own)
+                continue
+            ctypes.memmove(ctypes.addressof(pos) + a * POS_SLOT, data, len(data))
+            pos_len[a] = len(data)
+
+    def _from_kernel(self, state: np.ndarray, pos: ctypes.Array, pos_len: np.ndarray) -> None:
+        """The writer's state back from writer_kernel.c."""
+        self.feed_now = float(state[0]) if state[1] else None
+        self.accel_now = float(state[2]) if state[3] else None
+        self.e_carry = float(state[4])
+        raw = pos.raw
+        for a in range(3):
+            n = int(pos_len[a])
+            if n >= 0:
+                self.pos[a] = raw[a * POS_SLOT:a * POS_SLOT + n].decode()
 
     def item_lines(self, item: Item, pieces) -> list[str]:
         """The output lines of ``item`` written with ``pieces``, as a list (the writer's state moves on)."""

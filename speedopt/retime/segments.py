@@ -31,13 +31,14 @@ from ..blas import single_threaded_blas
 from ..dynamics import dynamics_for
 from ..errors import SpeedoptError
 from ..firmware.encode import klipper_epilogue, klipper_prologue
-from ..gcode.reader import Item, Move, Passthrough
+from ..gcode.reader import Item, Move
 from ..gcode.writer import RetimedWriter
 from .feeds import FeedPieces
 from .options import RetimeOptions
 from .report import RetimeReport
 from .stream import Stream
 from .timeline import CsvSink, Timeline
+from .written import write_items
 
 SegmentTiming = tuple[dict[int, FeedPieces], RetimeReport]
 PR_SET_PDEATHSIG = 1  # prctl(2): the signal this process gets when its parent dies
@@ -246,21 +247,7 @@ class Segmented:
             emit(line)
 
     def _write(self, items: list[Item], timing: dict[int, FeedPieces], part: RetimeReport) -> None:
-        # (_write_item inline, its attributes looked up once: this runs for every item of the file)
-        watch, item_lines, emit, pieces_of = self.watch, self.writer.item_lines, self.emit, timing.get
-        emit_lines = getattr(emit, "emit_lines", None)
-        for item in items:
-            if isinstance(item, Passthrough):
-                pieces = None
-            else:
-                pieces = pieces_of(item.line)
-            if watch is not None:
-                watch(item, pieces)
-            if emit_lines is not None:
-                emit_lines(item_lines(item, pieces))
-            else:
-                for line in item_lines(item, pieces):
-                    emit(line)
+        write_items(items, timing.get, self.writer, self.watch, self.emit)  # (all at once where it can)
         self.report.merge(part)
 
     @property

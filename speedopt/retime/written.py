@@ -19,9 +19,11 @@ from __future__ import annotations
 
 import operator
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from typing import Any
 
 from ..gcode.printer_times import is_time_line, retimed_lines
 from ..gcode.reader import Item, Move, Passthrough
+from ..gcode.writer import RetimedWriter
 from ..machine import Extruder
 from ..timing.travel import rest_time
 from .caps import SpeedCaps
@@ -48,6 +50,34 @@ def slicer_time(m: Move) -> float:
     return move_length_mm(m) / m.feed * 60.0
 
 
+def write_items(items: Sequence[Item], pieces_of: Callable[[int], Any], writer: RetimedWriter,
+                watch: Callable[[Item, Any], None] | None, emit: Callable[[str], None]) -> None:
+    """Write ``items`` in file order, each with the pieces ``pieces_of(line)`` gives its move (or
+    verbatim): ``watch(item, pieces)`` sees each just before its lines go to ``emit``.  Where
+    ``watch`` is a :class:`WrittenTimes`'s and ``emit`` takes a list of lines at once
+    (``emit.emit_lines``, as :meth:`WrittenTimes.counting` gives), all of them are watched,
+    written (:meth:`RetimedWriter.batch_lines`) and emitted at once: the same lines."""
+    pieces = [None if type(item) is Passthrough else pieces_of(item.line) for item in items]
+    written = getattr(watch, "__self__", None)
+    emit_lines = getattr(emit, "emit_lines", None)
+    if (watch is None or isinstance(written, WrittenTimes) and watch == written.item) and emit_lines is not None:
+        marks = written.items(items, pieces) if watch is not None else []
+        lines, starts = writer.batch_lines(items, pieces, marks)
+        if watch is not None:
+            written.place(starts)
+        emit_lines(lines)
+        return
+    item_lines = writer.item_lines
+    for item, p in zip(items, pieces, strict=True):
+        if watch is not None:
+            watch(item, p)
+        if emit_lines is not None:
+            emit_lines(item_lines(item, p))
+        else:
+            for line in item_lines(item, p):
+                emit(line)
+
+
 class WrittenTimes:
     """Elapsed time, time lines, the slicer's time per feature and the caps met, by output line."""
 
@@ -60,6 +90,7 @@ class WrittenTimes:
         self.slicer_by_feature: dict[str, float] = {}
         self.capped: dict[str, int] = {}
         self.capped_by_feature: dict[str, dict[str, int]] = {}
+        self._pending: list[tuple[float, str]] = []  # (elapsed s, text) of the time lines of items()
 
     def counting(self, emit: Callable[[str], None]) -> Callable[[str], None]:
         """``emit`` that also counts the lines it is given (to index the time lines); its
@@ -87,6 +118,29 @@ class WrittenTimes:
             if is_time_line(item.text):
                 self.time_lines.append((self.lines, self.t, item.text))
             return
+        self._move(item, pieces)
+
+    def items(self, items: Sequence[Item], pieces: Sequence) -> list[int]:
+        """:meth:`item` of each of ``items`` (with its ``pieces``), about to be written in one go:
+        the indices of its time lines, whose output lines :meth:`place` is told."""
+        marks, self._pending = [], []
+        move = self._move
+        for k, item in enumerate(items):
+            if type(item) is Passthrough:
+                if is_time_line(item.text):
+                    marks.append(k)
+                    self._pending.append((self.t, item.text))
+            else:
+                move(item, pieces[k])
+        return marks
+
+    def place(self, starts: Sequence[int]) -> None:
+        """Where the lines of the time lines of :meth:`items` start, counted from the next output line."""
+        self.time_lines += [(self.lines + start, t, text)
+                            for start, (t, text) in zip(starts, self._pending, strict=True)]
+        self._pending = []
+
+    def _move(self, item: Move, pieces) -> None:
         # (feature_of and slicer_time inline: this runs for every move of the file)
         kind = item.kind
         feature = kind if kind == "travel" or kind == "retract" else item.feature or "unknown"
