@@ -293,9 +293,10 @@ class RetimedWriter:
         zero = (0.0, 0.0, 0.0)
         for j in range(k, n):  # (what each item is, and the inputs of those the kernel writes)
             item, p = items[j], pieces[j]
-            if p is None:
-                if type(item) is Passthrough and j not in wanted and (
-                        item.command is None or item.command.upper() != "G92"):
+            if j in wanted:  # (Python writes it: where its lines start is then known)
+                pass
+            elif p is None:
+                if type(item) is Passthrough and (item.command is None or item.command.upper() != "G92"):
                     kinds.append(ITEM_LINE)
                     texts.append(item.text)
                     origins.append(zero)
