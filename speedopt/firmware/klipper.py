@@ -108,7 +108,15 @@ class KlipperSettings:
         return self.max_accel * self.default_extrude_ratio if a is None else a
 
     def updated(self, **changes: float | str | None) -> KlipperSettings:
-        return replace(self, **changes)
+        """These settings with ``changes``; themselves where every change is a value they hold
+        already, of the same type (frozen: the same as a copy; the encoder asks for
+        ``lookahead="current"`` once per chain, and a copy costs some 10 us)."""
+        fields = self.__dataclass_fields__
+        for name, value in changes.items():
+            held = getattr(self, name) if name in fields else None
+            if name not in fields or type(held) is not type(value) or held != value:
+                return replace(self, **changes)
+        return self
 
 
 @dataclass

@@ -122,17 +122,62 @@ class WrittenTimes:
 
     def items(self, items: Sequence[Item], pieces: Sequence) -> list[int]:
         """:meth:`item` of each of ``items`` (with its ``pieces``), about to be written in one go:
-        the indices of its time lines, whose output lines :meth:`place` is told."""
-        marks, self._pending = [], []
-        move = self._move
+        the indices of its time lines, whose output lines :meth:`place` is told.  (The commonest
+        move, a polyline that is not a retraction, by :meth:`_move`'s steps inline, the state in
+        locals; the others by :meth:`_move`.)"""
+        marks, pending = [], []
+        self._pending = pending
+        by_feature, move, length_of = self.slicer_by_feature, self._move, move_length_mm
+        caps = self.caps
+        active, binding = caps.active, caps.binding
+        capped: dict[tuple[str, str], int] = {}  # (feature, cap) -> moves, in the order met
+        t = self.t
         for k, item in enumerate(items):
             if type(item) is Passthrough:
                 if is_time_line(item.text):
                     marks.append(k)
-                    self._pending.append((self.t, item.text))
+                    pending.append((t, item.text))
+                continue
+            p = pieces[k]
+            kind = item.kind
+            points = getattr(p, "points", None) if p is not None else None
+            if points is None or kind == "retract":
+                if capped:  # (the counts so far first: the caps' keys stay in the order met)
+                    self._add_capped(capped)
+                self.t = t
+                move(item, p)
+                t = self.t
+                continue
+            feature = kind if kind == "travel" else item.feature or "unknown"
+            start, end, arc = item.start, item.end, item.arc
+            length_mm = None
+            if (start == end and item.theta_start == item.theta_end and arc is None) or not item.feed:
+                spent = 0.0
             else:
-                move(item, pieces[k])
+                length_mm = length_of(item)
+                spent = length_mm / item.feed * 60.0
+            by_feature[feature] = by_feature.get(feature, 0.0) + spent
+            t += p.duration
+            if kind == "extrude" and active:
+                tip_m = None if length_mm is None else (length_mm * 1e-3 if arc is not None or start != end else 0.0)
+                cap, which = binding(item, tip_m)
+                if which is not None:
+                    fastest = points[0][5] if len(points) == 1 else max(map(_FEED, points), default=0.0)
+                    if fastest / 60.0 * 1e-3 >= CAP_REACHED * cap:
+                        key = (feature, which)
+                        capped[key] = capped.get(key, 0) + 1
+        self.t = t
+        self._add_capped(capped)
         return marks
+
+    def _add_capped(self, capped: dict[tuple[str, str], int]) -> None:
+        """Add the moves ``capped`` counts by (feature, cap), and empty it.  Added in the order
+        they were met, the caps and features come in the order one move at a time gives them."""
+        for (feature, which), n in capped.items():
+            self.capped[which] = self.capped.get(which, 0) + n
+            per = self.capped_by_feature.setdefault(feature, {})
+            per[which] = per.get(which, 0) + n
+        capped.clear()
 
     def place(self, starts: Sequence[int]) -> None:
         """Where the lines of the time lines of :meth:`items` start, counted from the next output line."""

@@ -171,3 +171,18 @@ def test_synthetic_file_with_velocity_commands_matches_klippy(settings):
 @pytest.mark.parametrize("settings", SETTINGS, ids=["defaults", "fast"])
 def test_fixture_trapezoids_match_klippy(name, settings):
     assert _compare(read_lines(str(DATA / name)), settings) > 1000
+
+
+def test_updated_settings_are_themselves_where_nothing_changes():
+    """KlipperSettings.updated gives the settings themselves (frozen: as good as a copy) where every
+    change is a value they hold, of the same type; a copy with the changes otherwise."""
+    s = KlipperSettings(max_velocity=300.0)
+    assert s.updated() is s and s.updated(lookahead="current", max_velocity=300.0) is s
+    legacy = s.updated(lookahead="legacy")
+    assert legacy is not s and legacy.lookahead == "legacy" and legacy.max_velocity == 300.0
+    as_int = s.updated(max_velocity=300)  # (an equal value of another type: a copy that holds it)
+    assert as_int is not s and type(as_int.max_velocity) is int
+    with pytest.raises(TypeError):
+        s.updated(speed=1.0)
+    with pytest.raises(ValueError):
+        s.updated(lookahead="other")
