@@ -9,6 +9,7 @@ Lines are yielded without newlines.
 
 from __future__ import annotations
 
+import array
 import ctypes
 import itertools
 import math
@@ -38,17 +39,19 @@ TEXT_MEMO = 1 << 16  # entries of each of a writer's number-text memos
 
 # writer_kernel.c: its item kinds, why it stops, and the size of its X/Y/Z text slots; the output
 # buffer is sized for BYTES_PER_POINT per point (typical lines; a fuller buffer grows)
-ITEM_LINE, ITEM_POLYLINE, ITEM_PYTHON = 0, 1, 2
+ITEM_LINE, ITEM_POLYLINE, ITEM_PYTHON, ITEM_VERBATIM = 0, 1, 2, 3
 STOP_END, STOP_ITEM, STOP_DECLINED, STOP_FULL = 0, 1, 2, 3
 POS_SLOT, POS_NONE, POS_OTHER = 512, -1, -2
 BYTES_PER_POINT = 64
 _FLATTEN = itertools.chain.from_iterable
+_TEXT, _ORIGIN, _E_DELTA, _RELATIVE_E, _FEED, _POINTS = (
+    operator.attrgetter(name) for name in ("text", "origin", "e_delta", "relative_e", "feed", "points"))
 
 
 def _declare(lib: ctypes.CDLL) -> None:
     lib.write_items.restype = ctypes.c_long
-    lib.write_items.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_void_p, ctypes.c_char_p,
-                                *[ctypes.c_void_p] * 8, ctypes.c_long, *[ctypes.c_void_p] * 2]
+    lib.write_items.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_char_p,
+                                *[ctypes.c_void_p] * 9, ctypes.c_long, *[ctypes.c_void_p] * 2]
 
 
 KERNEL = CKernel(Path(__file__).with_name("writer_kernel.c"), "writer_kernel", "SPEEDOPT_WRITER_KERNEL", _declare,
@@ -288,76 +291,74 @@ class RetimedWriter:
             k += 1
         if k == n:
             return lines, starts
-        kinds, texts, points, origins, e_deltas, relative_e, n_points = [], [], [], [], [], [], []
-        wanted = set(marks)
-        zero = (0.0, 0.0, 0.0)
-        for j in range(k, n):  # (what each item is, and the inputs of those the kernel writes)
-            item, p = items[j], pieces[j]
-            if j in wanted:  # (Python writes it: where its lines start is then known)
-                pass
-            elif p is None:
-                if type(item) is Passthrough and (item.command is None or item.command.upper() != "G92"):
-                    kinds.append(ITEM_LINE)
-                    texts.append(item.text)
-                    origins.append(zero)
-                    e_deltas.append(0.0)
-                    relative_e.append(False)
-                    n_points.append(0)
-                    continue
+        kinds: list[int] = []  # what each item is (of items[k:])
+        add = kinds.append
+        for item, p in zip(items[k:], pieces[k:]):
+            if p is None:
+                if type(item) is Passthrough:
+                    add(ITEM_LINE if item.command is None or item.command.upper() != "G92" else ITEM_PYTHON)
+                elif not item.relative_xyz and not item.inches and (item.feed is None or item.feed == item.feed):
+                    add(ITEM_VERBATIM)  # (in mm, a modal F that is a number or none)
+                else:
+                    add(ITEM_PYTHON)
+            elif not item.relative_xyz and getattr(p, "points", None):
+                add(ITEM_POLYLINE)
             else:
-                polyline = getattr(p, "points", None)
-                if polyline and not item.relative_xyz:
-                    kinds.append(ITEM_POLYLINE)
-                    texts.append(item.text)
-                    origins.append(item.origin)
-                    e_deltas.append(item.e_delta)
-                    relative_e.append(item.relative_e)
-                    points.append(polyline)
-                    n_points.append(len(polyline))
-                    continue
-            kinds.append(ITEM_PYTHON)
-            texts.append("")
-            origins.append(zero)
-            e_deltas.append(0.0)
-            relative_e.append(False)
-            n_points.append(0)
+                add(ITEM_PYTHON)
+        wanted = set(marks)
+        for j in wanted:  # (Python writes them: where their lines start is then known)
+            if j >= k:
+                kinds[j - k] = ITEM_PYTHON
+        count = len(kinds)
+        kind = np.array(kinds, dtype=np.int64)
+        texts = list(map(_TEXT, items[k:]))  # (the kernel reads those of its own items only)
         joined = "".join(texts)
         text = joined.encode()
-        text_at = np.zeros(len(texts) + 1, dtype=np.int64)
+        text_at = np.zeros(count + 1, dtype=np.int64)
         # (where the text is ASCII, its items' bytes are their characters)
         sizes = texts if len(text) == len(joined) else [t.encode() for t in texts]
-        np.cumsum(np.fromiter(map(len, sizes), np.int64, len(texts)), out=text_at[1:])
-        point_at = np.zeros(len(texts) + 1, dtype=np.int64)
-        np.cumsum(np.array(n_points, dtype=np.int64), out=point_at[1:])
+        np.cumsum(np.fromiter(map(len, sizes), np.int64, count), out=text_at[1:])
+        slot = np.zeros(count, dtype=np.int64)  # an item's index among the items of its kind
+        at = {}
+        for one in (ITEM_POLYLINE, ITEM_VERBATIM):
+            at[one] = of_kind = np.flatnonzero(kind == one)
+            slot[of_kind] = np.arange(len(of_kind))
+        polylines = list(map(items.__getitem__, (at[ITEM_POLYLINE] + k).tolist()))
+        points = list(map(_POINTS, map(pieces.__getitem__, (at[ITEM_POLYLINE] + k).tolist())))
+        verbatim = list(map(items.__getitem__, (at[ITEM_VERBATIM] + k).tolist()))
+        point_at = np.zeros(len(points) + 1, dtype=np.int64)
+        np.cumsum(np.fromiter(map(len, points), np.int64, len(points)), out=point_at[1:])
         rows = int(point_at[-1])
         try:
-            flat = np.fromiter(_FLATTEN(_FLATTEN(points)), float, 7 * rows)
             if rows and set(map(len, _FLATTEN(points))) != {7}:
                 raise ValueError("points of other than 7 values")
-            move_values = np.empty((len(texts), 5))
-            move_values[:, :3] = np.fromiter(_FLATTEN(origins), float, 3 * len(texts)).reshape(-1, 3)
-            move_values[:, 3] = e_deltas
-            move_values[:, 4] = relative_e
+            flat = np.frombuffer(array.array("d", _FLATTEN(_FLATTEN(points))), float)  # (fromiter's values, sooner)
+            move_values = np.empty((len(polylines), 5))
+            move_values[:, :3] = np.fromiter(_FLATTEN(map(_ORIGIN, polylines)), float,
+                                             3 * len(polylines)).reshape(-1, 3)
+            move_values[:, 3] = np.fromiter(map(_E_DELTA, polylines), float, len(polylines))
+            move_values[:, 4] = np.fromiter(map(_RELATIVE_E, polylines), float, len(polylines))
+            feeds = np.fromiter((math.nan if f is None else f for f in map(_FEED, verbatim)), float, len(verbatim))
         except (ValueError, TypeError):  # (points of other than 7 numbers: item_lines says what is wrong)
             for j in range(k, n):
                 if j in wanted:
                     starts.append(len(lines))
                 lines += self.item_lines(items[j], pieces[j])
             return lines, starts
-        kind = np.array(kinds, dtype=np.int64)
-        state, pos, pos_len = np.zeros(5), ctypes.create_string_buffer(3 * POS_SLOT), np.zeros(3, dtype=np.int64)
+        state, pos, pos_len = np.zeros(8), ctypes.create_string_buffer(3 * POS_SLOT), np.zeros(3, dtype=np.int64)
         out_len, stop = np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64)
-        capacity = len(text) + BYTES_PER_POINT * rows + len(texts) + 1024
+        capacity = len(text) + BYTES_PER_POINT * rows + count + 1024
         out = ctypes.create_string_buffer(capacity)
-        inputs = (kind.ctypes.data, text, text_at.ctypes.data, point_at.ctypes.data, flat.ctypes.data,
-                  move_values.ctypes.data, state.ctypes.data, ctypes.addressof(pos), pos_len.ctypes.data)
+        inputs = (kind.ctypes.data, slot.ctypes.data, text, text_at.ctypes.data, point_at.ctypes.data,
+                  flat.ctypes.data, move_values.ctypes.data, feeds.ctypes.data, state.ctypes.data,
+                  ctypes.addressof(pos), pos_len.ctypes.data)
         results = (out_len.ctypes.data, stop.ctypes.data)
         write_items, string_at, item_lines = lib.write_items, ctypes.string_at, self.item_lines
-        i, end = 0, len(texts)  # (the kernel's item i is items[k + i])
-        while i < end:
+        i = 0  # (the kernel's item i is items[k + i])
+        while i < count:
             self._to_kernel(state, pos, pos_len)
             out_len[0] = 0
-            i = write_items(i, end, *inputs, ctypes.addressof(out), capacity, *results)
+            i = write_items(i, count, *inputs, ctypes.addressof(out), capacity, *results)
             self._from_kernel(state, pos, pos_len)
             if out_len[0]:
                 lines += string_at(ctypes.addressof(out), int(out_len[0]) - 1).decode().split("\n")
@@ -376,16 +377,18 @@ class RetimedWriter:
                     starts.append(len(lines))
                 lines += item_lines(items[k + i], pieces[k + i])
                 i += 1
-                if i == end or kinds[i] != ITEM_PYTHON:
+                if i == count or kinds[i] != ITEM_PYTHON:
                     break
         return lines, starts
 
     def _to_kernel(self, state: np.ndarray, pos: ctypes.Array, pos_len: np.ndarray) -> None:
         """The writer's state as writer_kernel.c reads it."""
-        feed, accel = self.feed_now, self.accel_now
+        feed, accel, default = self.feed_now, self.accel_now, self.default_accel
         state[0], state[1] = (0.0, 0.0) if feed is None else (feed, 1.0)
         state[2], state[3] = (0.0, 0.0) if accel is None else (accel, 1.0)
         state[4] = self.e_carry
+        state[5], state[6] = (0.0, 0.0) if default is None else (default, 1.0)
+        state[7] = 0.0
         for a in range(3):
             text = self.pos[a]
             if text is None:
@@ -403,11 +406,16 @@ class RetimedWriter:
         self.feed_now = float(state[0]) if state[1] else None
         self.accel_now = float(state[2]) if state[3] else None
         self.e_carry = float(state[4])
+        if state[7]:  # (a move written as it is: no position is known, A's neither)
+            self.pos[3] = None
         raw = pos.raw
         for a in range(3):
             n = int(pos_len[a])
             if n >= 0:
                 self.pos[a] = raw[a * POS_SLOT:a * POS_SLOT + n].decode()
+            elif n == POS_NONE:
+                self.pos[a] = None
+            # (POS_OTHER: Python's own text, which the kernel kept)
 
     def item_lines(self, item: Item, pieces) -> list[str]:
         """The output lines of ``item`` written with ``pieces``, as a list (the writer's state moves on)."""

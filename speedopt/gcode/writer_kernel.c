@@ -1,6 +1,8 @@
 /* The re-timed writer's commonest items in one pass (writer.py, RetimedWriter.batch_lines):
- * passed-through lines copied, and moves written as polylines in absolute XYZ without an A word
- * (RetimedWriter._polyline_xyz, the reference: the same lines by the same steps).
+ * passed-through lines copied, moves written as polylines in absolute XYZ without an A word
+ * (RetimedWriter._polyline_xyz, the reference: the same lines by the same steps) and absolute
+ * moves written as they are (RetimedWriter.item_lines without pieces: the default M204 S back,
+ * an F added where the printer's modal F is another).
  *
  * Numbers are printed by printf's "%.*f" and read by strtod: both correctly rounded (exact
  * decimal conversions, ties to even), as Python's format(x, ".3f") and float(text) are, so the
@@ -22,6 +24,7 @@
 
 #define ITEM_LINE 0      /* a line written as it is */
 #define ITEM_POLYLINE 1  /* a move with polyline points, absolute XYZ */
+#define ITEM_VERBATIM 3  /* a move without pieces, absolute XYZ, in mm */
 #define STOP_END 0
 #define STOP_ITEM 1      /* an item of another kind: Python writes it */
 #define STOP_DECLINED 2  /* an item this code does not write (non-finite values, another line form) */
@@ -164,6 +167,9 @@ static int same_text(const char *a, long a_len, const char *b, long b_len) {
 }
 
 /* One polyline item; STOP_END when written (state committed), else why not. */
+/* state: [0] modal F, [1] F known, [2] M204 S written last, [3] that known, [4] relative E not
+ * written yet, [5] the default M204 S, [6] that given, [7] set to 1 where a move reset the
+ * written positions (A's too, which Python keeps). */
 static int polyline(const char *text, long text_len, const double *points, long n_points, const double *move,
                     double *state, char *pos, int64_t *pos_len, Out *o) {
     const char *semicolon = memchr(text, ';', (size_t)text_len);
@@ -306,9 +312,55 @@ decline:
     return STOP_DECLINED;
 }
 
-long write_items(long start, long end, const int64_t *kind, const char *text, const int64_t *text_at,
-                 const int64_t *point_at, const double *points, const double *moves, double *state, char *pos,
-                 int64_t *pos_len, char *out, long out_cap, int64_t *out_len, int64_t *stop) {
+/* One move written as it is (feed: its modal F, NaN for none); STOP_END when written. */
+static int verbatim(const char *text, long text_len, double feed, double *state, int64_t *pos_len, Out *o) {
+    const char *semicolon = memchr(text, ';', (size_t)text_len);
+    const char *code_end = semicolon ? semicolon : text + text_len;
+    const char *word[5];
+    long word_len[5];
+    int has_feed = !isnan(feed);
+    if (!linear_words(text, code_end, word, word_len) || (has_feed && !(feed >= 0.1 && feed < INFINITY))
+        || (state[6] != 0.0 && !(state[5] > 0.0 && state[5] < INFINITY)))
+        return STOP_DECLINED;  /* (another line form; F below 0.1: _fmt_feed's other decimals) */
+    long start_len = o->len;
+    char number[NUM_MAX];
+    double ignored;
+    int accel_back = state[6] != 0.0 && state[3] != 0.0 && !(state[2] == state[5]);
+    if (accel_back) {  /* M204 S of the polylines before: the default back */
+        int m = fmt_fixed(number, state[5], 0, &ignored);
+        if (!put(o, "M204 S", 6) || !put(o, number, m) || !put(o, "\n", 1)) goto full;
+    }
+    if (has_feed && state[1] != 0.0 && state[0] != feed && word_len[4] < 0) {
+        /* the F the line relies on was displaced by ours: written (writer._with_feed) */
+        const char *code_last = code_end;
+        while (code_last > text && (code_last[-1] == ' ' || code_last[-1] == '\t')) code_last--;
+        int m = fmt_fixed(number, feed, 1, &ignored);
+        if (!put(o, text, code_last - text) || !put(o, " F", 2) || !put(o, number, m)) goto full;
+        if (semicolon && (!put(o, " ", 1) || !put(o, semicolon, text + text_len - semicolon))) goto full;
+    } else if (!put(o, text, text_len)) {
+        goto full;
+    }
+    if (!put(o, "\n", 1)) goto full;
+    if (accel_back) {
+        state[2] = state[5];
+        state[3] = 1.0;
+    }
+    if (has_feed) {
+        state[0] = feed;
+        state[1] = 1.0;
+    }
+    for (int a = 0; a < 3; a++) pos_len[a] = POS_NONE;
+    state[7] = 1.0;
+    return STOP_END;
+full:
+    o->len = start_len;
+    return STOP_FULL;
+}
+
+long write_items(long start, long end, const int64_t *kind, const int64_t *slot, const char *text,
+                 const int64_t *text_at, const int64_t *point_at, const double *points, const double *moves,
+                 const double *feeds, double *state, char *pos, int64_t *pos_len, char *out, long out_cap,
+                 int64_t *out_len, int64_t *stop) {
     Out o = {out, out_cap, *out_len};
     long k = start;
     int why = STOP_END;
@@ -321,9 +373,14 @@ long write_items(long start, long end, const int64_t *kind, const char *text, co
             put(&o, "\n", 1);
             continue;
         }
-        if (kind[k] != ITEM_POLYLINE) { why = STOP_ITEM; break; }
-        why = polyline(t, t_len, points + 7 * point_at[k], point_at[k + 1] - point_at[k], moves + 5 * k, state, pos,
-                       pos_len, &o);
+        long j = slot[k];  /* (the item's place among the items of its kind) */
+        if (kind[k] == ITEM_POLYLINE)
+            why = polyline(t, t_len, points + 7 * point_at[j], point_at[j + 1] - point_at[j], moves + 5 * j, state,
+                           pos, pos_len, &o);
+        else if (kind[k] == ITEM_VERBATIM)
+            why = verbatim(t, t_len, feeds[j], state, pos_len, &o);
+        else
+            why = STOP_ITEM;
         if (why != STOP_END) break;
     }
     *out_len = o.len;
