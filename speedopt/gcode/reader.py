@@ -32,13 +32,19 @@ modules that must change together.
 
 from __future__ import annotations
 
+import ctypes
+import itertools
 import math
 import operator
 import re
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
 
 from ..errors import SpeedoptError
+from ..numeric import CKernel
 
 MM = 1e-3  # m per mm
 INCH_MM = 25.4
@@ -91,8 +97,9 @@ class Move:
     origin: Vec3 = (0.0, 0.0, 0.0)  # m: machine position of the file's zero (G92 moves it)
     theta_origin: float = 0.0  # rad, likewise for A
     # The reader's match of the commonest line (G0/G1 with X Y Z E F: _LINEAR_MOVE on the code part
-    # of ``text``), so that the writer need not read the line again; None for other lines.  Not
-    # part of the move's value (equality, repr), nor pickled (worker processes do not write).
+    # of ``text``), so that the writer need not read the line again; None for other lines, and
+    # where the compiled scan read the line (the writer then matches it itself).  Not part of the
+    # move's value (equality, repr), nor pickled (worker processes do not write).
     words: re.Match | None = field(default=None, compare=False, repr=False)
 
     @property
@@ -175,6 +182,23 @@ _LINEAR_MOVE = re.compile(r"[ \t]*+G([01])" + "".join(rf"(?:[ \t]++{a}({_NUMBER_
 # zeros (so that it is the command's name as _unparsed_command gives it).
 _CLASSIC_NAME = re.compile(r"[GMT](?:0|[1-9]\d*+)(?=[ \t]|\Z)")
 PASSED_MEMO = 4096  # command lines whose name parse_gcode keeps (emptied when full)
+SCAN_LINES = 1024  # lines parse_gcode reads at a time (its compiled scan reads their plain moves at once)
+SCAN_MIN_LINES = 16  # fewer lines (a file's last few, a line at a time) are read by Python alone
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    lib.scan_linear.restype = ctypes.c_long
+    lib.scan_linear.argtypes = [ctypes.c_long, ctypes.c_char_p, *[ctypes.c_void_p] * 4]
+
+
+KERNEL = CKernel(Path(__file__).with_name("reader_kernel.c"), "reader_kernel", "SPEEDOPT_READER_KERNEL", _declare,
+                 "Python reads every line")
+
+
+def reader_kernel() -> ctypes.CDLL | None:
+    """The compiled scan of :func:`parse_gcode` (``reader_kernel.c``), or None: no C compiler, or
+    ``SPEEDOPT_READER_KERNEL=0`` (then Python reads every line, by the same steps)."""
+    return KERNEL.load()
 _MOVE_LETTERS = set("XYZAEFIJRNS")
 _LINEAR_LETTERS = set("XYZEF")
 _MAGNITUDE_LETTERS = set("XYZAEFIJR")
@@ -295,30 +319,60 @@ def parse_gcode(lines: Iterable[str], file: str | None = None, *, state: _State 
     its own that hands a line it does not know to this one: ``state`` is changed in place).
     """
     state = _State() if state is None else state
-    linear_move, radians = _LINEAR_MOVE.fullmatch, math.radians
+    linear_move, radians, nan = _LINEAR_MOVE.fullmatch, math.radians, math.nan
     passed: dict[str, str] = {}  # code -> name of the passed-through classic commands met (their code decides it)
-    for number, raw in enumerate(lines, first_line):
-        text = raw.rstrip("\r\n")
-        if number == 1 and text.startswith("\ufeff"):
-            text = text[1:]
-        if "\x00" in text:
-            raise _fail("NUL byte in line (binary junk?)", number, file)
-        i = text.find(";")
-        if i < 0:
-            code = text
-        else:
-            code = text[:i]
-            _comment_hints(state, text[i:])
-            if not code:
-                yield _passthrough(number, text, None)
-                continue
-        linear = linear_move(code)
-        if linear is not None:  # (_linear, inline: the commonest line; the same steps in mm, where unit = 1)
-            g, x, y, z, e, f = linear.groups()
+    lib = reader_kernel()
+    source = iter(lines)
+    number = first_line - 1
+    while True:
+        # The lines in blocks: the compiled scan reads a block's plain moves at once.  (extend
+        # keeps the lines read before an error of the source: their items come first, as
+        # one line at a time gives them.)
+        block: list[str] = []
+        error = None
+        try:
+            block.extend(itertools.islice(source, SCAN_LINES))
+        except Exception as exc:  # noqa: BLE001 - raised again below, after the lines before it
+            error = exc
+        scanned = _scan_block(lib, block) if lib is not None and len(block) >= SCAN_MIN_LINES else None
+        for index, raw in enumerate(block):
+            number += 1
+            if scanned is not None and scanned[0][index]:  # (the scan's numbers: the same floats as float's)
+                g1, x, y, z, e, f = scanned[1][index]
+                text, linear = raw, None
+            else:
+                text = raw.rstrip("\r\n")
+                if number == 1 and text.startswith("\ufeff"):
+                    text = text[1:]
+                if "\x00" in text:
+                    raise _fail("NUL byte in line (binary junk?)", number, file)
+                i = text.find(";")
+                if i < 0:
+                    code = text
+                else:
+                    code = text[:i]
+                    _comment_hints(state, text[i:])
+                    if not code:
+                        yield _passthrough(number, text, None)
+                        continue
+                linear = linear_move(code)
+                if linear is None:
+                    item = _other_line(state, code, text, number, file, passed)
+                    if item is not None:
+                        yield item
+                    continue
+                g, x, y, z, e, f = linear.groups()
+                g1 = g == "1"
+                x = nan if x is None else float(x)
+                y = nan if y is None else float(y)
+                z = nan if z is None else float(z)
+                e = nan if e is None else float(e)
+                f = nan if f is None else float(f)
+            # (_linear, inline: the commonest line, its numbers NaN where absent; the same steps
+            # in mm, where unit = 1)
             inches = state.inches
             unit = INCH_MM if inches else 1.0
-            if f is not None:
-                f = float(f)
+            if f == f:
                 if f < 0:
                     raise _fail(f"F value {f:g} is negative", number, file)
                 if f > 0:
@@ -326,18 +380,18 @@ def parse_gcode(lines: Iterable[str], file: str | None = None, *, state: _State 
             x0, y0, z0 = state.pos
             relative = state.relative
             if inches:
-                x1 = x0 if x is None else (x0 if relative else 0.0) + float(x) * unit
-                y1 = y0 if y is None else (y0 if relative else 0.0) + float(y) * unit
-                z1 = z0 if z is None else (z0 if relative else 0.0) + float(z) * unit
+                x1 = x0 if x != x else (x0 if relative else 0.0) + x * unit
+                y1 = y0 if y != y else (y0 if relative else 0.0) + y * unit
+                z1 = z0 if z != z else (z0 if relative else 0.0) + z * unit
             else:  # (v * 1.0 is v, bit for bit)
-                x1 = x0 if x is None else (x0 if relative else 0.0) + float(x)
-                y1 = y0 if y is None else (y0 if relative else 0.0) + float(y)
-                z1 = z0 if z is None else (z0 if relative else 0.0) + float(z)
+                x1 = x0 if x != x else (x0 if relative else 0.0) + x
+                y1 = y0 if y != y else (y0 if relative else 0.0) + y
+                z1 = z0 if z != z else (z0 if relative else 0.0) + z
             e_mode = state.e_mode
             relative_e = e_mode == "rel" or (e_mode is None and relative)
             e_delta = 0.0
-            if e is not None:
-                e_value = float(e) * unit if inches else float(e)
+            if e == e:
+                e_value = e * unit if inches else e
                 if relative_e:
                     e_delta = e_value
                     state.e = state.e + e_value
@@ -345,7 +399,7 @@ def parse_gcode(lines: Iterable[str], file: str | None = None, *, state: _State 
                     e_delta = e_value - state.e
                     state.e = e_value
             if x1 != x0 or y1 != y0 or z1 != z0:
-                kind = "extrude" if e_delta > 0 and g == "1" else "travel"
+                kind = "extrude" if e_delta > 0 and g1 else "travel"
             else:
                 kind = "retract" if e_delta != 0 else "travel"
             o = state.origin
@@ -355,64 +409,81 @@ def parse_gcode(lines: Iterable[str], file: str | None = None, *, state: _State 
             end = ((x1 + o[0]) * MM, (y1 + o[1]) * MM, (z1 + o[2]) * MM)
             theta = radians(state.a + state.a_origin)
             move = Move(number, kind, start, end, theta, theta, e_delta, state.feed, state.feature, None, text,
-                        "G1" if g == "1" else "G0", state.layer, state.layer_z, relative, relative_e, inches,
+                        "G1" if g1 else "G0", state.layer, state.layer_z, relative, relative_e, inches,
                         state.origin_m, state.a_origin_rad, linear)
             state.pos = [x1, y1, z1]
             state.pos_m = end
             yield move
-            continue
-        name = passed.get(code)  # (a command line seen before: "M204 S3000" comes back thousands of times)
-        if name is not None:
-            yield _passthrough(number, text, name)
-            continue
-        classic = _CLASSIC_NAME.match(code)
-        if classic is not None:
-            name = classic.group()
-            if name not in _PARSED_COMMANDS:  # (the path below, without its steps that cannot apply)
-                if _CONTROL.search(code):
-                    raise _fail("control or undecodable character in a command (binary junk?)", number, file)
-                if len(passed) >= PASSED_MEMO:
-                    passed.clear()
-                passed[code] = name
-                yield _passthrough(number, text, name)
-                continue
-        plain = _PLAIN_MOVE.fullmatch(code)  # (no control character can be in it)
-        if plain is not None:
-            params: dict[str, float] = {}
-            for letter, value in _PLAIN_WORD.findall(plain.group(2)):
-                if letter in params:
-                    raise _fail(f"word {letter} given twice", number, file)
-                v = float(value)  # plain digits: finite
-                if letter in _MAGNITUDE_LETTERS and abs(v) > MAX_MAGNITUDE_MM:
-                    v = _number(letter, value, number, file)  # (raises, naming the line)
-                params[letter] = v
-            command = _PLAIN_COMMANDS[plain.group(1)]
-            if command in ("G0", "G1") and params.keys() <= _LINEAR_LETTERS:
-                g = params.get
-                yield _linear(state, command, g("X"), g("Y"), g("Z"), g("E"), g("F"), number, text, file)
-            else:
-                yield _motion(state, command, params, number, text, file)
-            continue
-        if not code.strip():
-            yield _passthrough(number, text, None)
-            continue
-        if _CONTROL.search(code):
-            raise _fail("control or undecodable character in a command (binary junk?)", number, file)
-        head = code.split(None, 1)
-        first = head[0].upper()
-        if first.startswith("N") and len(head) > 1:
-            first = head[1].split(None, 1)[0].upper()
-        if first in _STRING_COMMANDS:
-            yield _passthrough(number, text, first)
-            continue
-        other = _unparsed_command(code)
-        if other is not None:
-            yield _passthrough(number, text, other)
-            continue
-        words = tokenize(code, number, file)
-        item = _apply(state, words, number, text, file)
-        if item is not None:
-            yield item
+        if error is not None:
+            raise error
+        if len(block) < SCAN_LINES:
+            return
+
+
+def _scan_block(lib: ctypes.CDLL, block: list[str]) -> tuple[list[int], list[list[float]]] | None:
+    """The compiled scan of a block of lines (``reader_kernel.c``): whether each is a plain move
+    it read, and its G (1.0 for G1) and X Y Z E F (NaN where absent); None where it finds none."""
+    joined = "\n".join(block)
+    data = joined.encode(errors="surrogatepass")  # (a line of any text: the scan reads ASCII lines only)
+    n = len(block)
+    # (ASCII: a line's bytes are its characters)
+    sized = block if len(data) == len(joined) else [line.encode(errors="surrogatepass") for line in block]
+    lengths = np.fromiter(map(len, sized), np.int64, n)
+    start = np.zeros(n, dtype=np.int64)
+    np.cumsum(lengths[:-1] + 1, out=start[1:])
+    end = start + lengths
+    linear, values = np.zeros(n, dtype=np.int64), np.empty((n, 6))
+    if not lib.scan_linear(n, data, start.ctypes.data, end.ctypes.data, linear.ctypes.data, values.ctypes.data):
+        return None
+    return linear.tolist(), values.tolist()
+
+
+def _other_line(state: _State, code: str, text: str, number: int, file: str | None,
+                passed: dict[str, str]) -> Item | None:
+    """The item of a line that is not the commonest move (:func:`parse_gcode`'s other cases;
+    ``passed``: its memo of passed-through command lines)."""
+    name = passed.get(code)  # (a command line seen before: "M204 S3000" comes back thousands of times)
+    if name is not None:
+        return _passthrough(number, text, name)
+    classic = _CLASSIC_NAME.match(code)
+    if classic is not None:
+        name = classic.group()
+        if name not in _PARSED_COMMANDS:  # (the path below, without its steps that cannot apply)
+            if _CONTROL.search(code):
+                raise _fail("control or undecodable character in a command (binary junk?)", number, file)
+            if len(passed) >= PASSED_MEMO:
+                passed.clear()
+            passed[code] = name
+            return _passthrough(number, text, name)
+    plain = _PLAIN_MOVE.fullmatch(code)  # (no control character can be in it)
+    if plain is not None:
+        params: dict[str, float] = {}
+        for letter, value in _PLAIN_WORD.findall(plain.group(2)):
+            if letter in params:
+                raise _fail(f"word {letter} given twice", number, file)
+            v = float(value)  # plain digits: finite
+            if letter in _MAGNITUDE_LETTERS and abs(v) > MAX_MAGNITUDE_MM:
+                v = _number(letter, value, number, file)  # (raises, naming the line)
+            params[letter] = v
+        command = _PLAIN_COMMANDS[plain.group(1)]
+        if command in ("G0", "G1") and params.keys() <= _LINEAR_LETTERS:
+            g = params.get
+            return _linear(state, command, g("X"), g("Y"), g("Z"), g("E"), g("F"), number, text, file)
+        return _motion(state, command, params, number, text, file)
+    if not code.strip():
+        return _passthrough(number, text, None)
+    if _CONTROL.search(code):
+        raise _fail("control or undecodable character in a command (binary junk?)", number, file)
+    head = code.split(None, 1)
+    first = head[0].upper()
+    if first.startswith("N") and len(head) > 1:
+        first = head[1].split(None, 1)[0].upper()
+    if first in _STRING_COMMANDS:
+        return _passthrough(number, text, first)
+    other = _unparsed_command(code)
+    if other is not None:
+        return _passthrough(number, text, other)
+    return _apply(state, tokenize(code, number, file), number, text, file)
 
 
 def _unparsed_command(code: str) -> str | None:
