@@ -184,6 +184,7 @@ _CLASSIC_NAME = re.compile(r"[GMT](?:0|[1-9]\d*+)(?=[ \t]|\Z)")
 PASSED_MEMO = 4096  # command lines whose name parse_gcode keeps (emptied when full)
 SCAN_LINES = 1024  # lines parse_gcode reads at a time (its compiled scan reads their plain moves at once)
 SCAN_MIN_LINES = 16  # fewer lines (a file's last few, a line at a time) are read by Python alone
+PLAIN_MOVE_C = Path(__file__).with_name("plain_move.c")  # _PLAIN_MOVE's moves in C, for the kernels' preludes
 
 
 def _declare(lib: ctypes.CDLL) -> None:
@@ -192,7 +193,7 @@ def _declare(lib: ctypes.CDLL) -> None:
 
 
 KERNEL = CKernel(Path(__file__).with_name("reader_kernel.c"), "reader_kernel", "SPEEDOPT_READER_KERNEL", _declare,
-                 "Python reads every line")
+                 "Python reads every line", prelude=(PLAIN_MOVE_C,))
 
 
 def reader_kernel() -> ctypes.CDLL | None:

@@ -27,6 +27,7 @@ from .reader import (
     _PLAIN_MOVE,
     _PLAIN_WORD,
     INCH_MM,
+    PLAIN_MOVE_C,
     Item,
     Move,
     Passthrough,
@@ -43,6 +44,7 @@ ITEM_LINE, ITEM_POLYLINE, ITEM_PYTHON, ITEM_VERBATIM = 0, 1, 2, 3
 STOP_END, STOP_ITEM, STOP_DECLINED, STOP_FULL = 0, 1, 2, 3
 POS_SLOT, POS_NONE, POS_OTHER = 512, -1, -2
 BYTES_PER_POINT = 64
+DECLINED_ENOUGH = 16  # items the kernel declines in a batch before Python writes the rest (if a quarter)
 _FLATTEN = itertools.chain.from_iterable
 _TEXT, _ORIGIN, _E_DELTA, _RELATIVE_E, _FEED, _POINTS = (
     operator.attrgetter(name) for name in ("text", "origin", "e_delta", "relative_e", "feed", "points"))
@@ -55,7 +57,7 @@ def _declare(lib: ctypes.CDLL) -> None:
 
 
 KERNEL = CKernel(Path(__file__).with_name("writer_kernel.c"), "writer_kernel", "SPEEDOPT_WRITER_KERNEL", _declare,
-                 "Python writes every item")
+                 "Python writes every item", prelude=(PLAIN_MOVE_C,))
 
 
 def writer_kernel() -> ctypes.CDLL | None:
@@ -307,7 +309,7 @@ class RetimedWriter:
                 add(ITEM_PYTHON)
         wanted = set(marks)
         for j in wanted:  # (Python writes them: where their lines start is then known)
-            if j >= k:
+            if k <= j < n:
                 kinds[j - k] = ITEM_PYTHON
         count = len(kinds)
         kind = np.array(kinds, dtype=np.int64)
@@ -345,24 +347,27 @@ class RetimedWriter:
                     starts.append(len(lines))
                 lines += self.item_lines(items[j], pieces[j])
             return lines, starts
-        state, pos, pos_len = np.zeros(8), ctypes.create_string_buffer(3 * POS_SLOT), np.zeros(3, dtype=np.int64)
-        out_len, stop = np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64)
+        # (the kernel's state and results in arrays of the array module: Python reads and sets
+        # their items several times faster than numpy's)
+        state, pos_len = array.array("d", bytes(8 * 8)), array.array("q", bytes(3 * 8))
+        pos = ctypes.create_string_buffer(3 * POS_SLOT)
+        out_len, stop = array.array("q", [0]), array.array("q", [0])
         capacity = len(text) + BYTES_PER_POINT * rows + count + 1024
         out = ctypes.create_string_buffer(capacity)
         inputs = (kind.ctypes.data, slot.ctypes.data, text, text_at.ctypes.data, point_at.ctypes.data,
-                  flat.ctypes.data, move_values.ctypes.data, feeds.ctypes.data, state.ctypes.data,
-                  ctypes.addressof(pos), pos_len.ctypes.data)
-        results = (out_len.ctypes.data, stop.ctypes.data)
+                  flat.ctypes.data, move_values.ctypes.data, feeds.ctypes.data, state.buffer_info()[0],
+                  ctypes.addressof(pos), pos_len.buffer_info()[0])
+        results = (out_len.buffer_info()[0], stop.buffer_info()[0])
         write_items, string_at, item_lines = lib.write_items, ctypes.string_at, self.item_lines
-        i = 0  # (the kernel's item i is items[k + i])
+        i = declined = 0  # (the kernel's item i is items[k + i])
         while i < count:
             self._to_kernel(state, pos, pos_len)
             out_len[0] = 0
             i = write_items(i, count, *inputs, ctypes.addressof(out), capacity, *results)
             self._from_kernel(state, pos, pos_len)
             if out_len[0]:
-                lines += string_at(ctypes.addressof(out), int(out_len[0]) - 1).decode().split("\n")
-            why = int(stop[0])
+                lines += string_at(ctypes.addressof(out), out_len[0] - 1).decode().split("\n")
+            why = stop[0]
             if why == STOP_END:
                 break
             if why == STOP_FULL:
@@ -370,6 +375,16 @@ class RetimedWriter:
                     capacity *= 4
                     out = ctypes.create_string_buffer(capacity)
                 continue
+            if why == STOP_DECLINED:
+                declined += 1
+                if declined >= DECLINED_ENOUGH and 4 * declined > i:
+                    # (lines of a form the kernel does not read, often: a return to Python costs
+                    # several items' time, so Python writes the rest, the same lines)
+                    for j in range(k + i, n):
+                        if j in wanted:
+                            starts.append(len(lines))
+                        lines += item_lines(items[j], pieces[j])
+                    break
             # Python writes the item the kernel stopped at (declined, or of another kind), and
             # the items of other kinds right after it.
             while True:
@@ -381,7 +396,7 @@ class RetimedWriter:
                     break
         return lines, starts
 
-    def _to_kernel(self, state: np.ndarray, pos: ctypes.Array, pos_len: np.ndarray) -> None:
+    def _to_kernel(self, state: array.array, pos: ctypes.Array, pos_len: array.array) -> None:
         """The writer's state as writer_kernel.c reads it."""
         feed, accel, default = self.feed_now, self.accel_now, self.default_accel
         state[0], state[1] = (0.0, 0.0) if feed is None else (feed, 1.0)
@@ -401,18 +416,18 @@ class RetimedWriter:
             ctypes.memmove(ctypes.addressof(pos) + a * POS_SLOT, data, len(data))
             pos_len[a] = len(data)
 
-    def _from_kernel(self, state: np.ndarray, pos: ctypes.Array, pos_len: np.ndarray) -> None:
+    def _from_kernel(self, state: array.array, pos: ctypes.Array, pos_len: array.array) -> None:
         """The writer's state back from writer_kernel.c."""
-        self.feed_now = float(state[0]) if state[1] else None
-        self.accel_now = float(state[2]) if state[3] else None
-        self.e_carry = float(state[4])
-        if state[7]:  # (a move written as it is: no position is known, A's neither)
+        feed, feed_known, accel, accel_known, self.e_carry, _, _, reset = state
+        self.feed_now = feed if feed_known else None
+        self.accel_now = accel if accel_known else None
+        if reset:  # (a move written as it is: no position is known, A's neither)
             self.pos[3] = None
-        raw = pos.raw
+        at = ctypes.addressof(pos)
         for a in range(3):
-            n = int(pos_len[a])
+            n = pos_len[a]
             if n >= 0:
-                self.pos[a] = raw[a * POS_SLOT:a * POS_SLOT + n].decode()
+                self.pos[a] = ctypes.string_at(at + a * POS_SLOT, n).decode()
             elif n == POS_NONE:
                 self.pos[a] = None
             # (POS_OTHER: Python's own text, which the kernel kept)

@@ -7,8 +7,8 @@
  * Numbers are printed by printf's "%.*f" and read by strtod: both correctly rounded (exact
  * decimal conversions, ties to even), as Python's format(x, ".3f") and float(text) are, so the
  * texts are Python's.  Non-finite values (printed differently) are declined: the item is then
- * written by Python.  A move line is read against the reader's _LINEAR_MOVE pattern (ASCII
- * digits only; another line is declined), its X Y Z E words kept as written.
+ * written by Python.  A move's line is read as the reader's plain move (plain_move.c: the words
+ * _words gives it; another line is declined), its X Y Z E words kept as written.
  *
  * write_items(start, end, ...) writes items start.. until one it does not write (kind 2, or
  * declined, or the output buffer is full): it returns that item's index (end when all are
@@ -34,49 +34,6 @@
 #define POS_OTHER (-2)   /* pos_len: a text this code never writes (Python keeps it) */
 #define WORD_MAX 63      /* longest word text read here */
 #define NUM_MAX 400      /* a double printed with %.5f fits */
-
-/* The length of _NUMBER_6, [-+]?+(?:\d{1,6}+(?:\.\d*+)?+|\.\d++), at p (0: no match). */
-static long number6(const char *p, const char *end) {
-    const char *q = p;
-    if (q < end && (*q == '-' || *q == '+')) q++;
-    if (q < end && *q >= '0' && *q <= '9') {
-        int digits = 0;
-        while (q < end && digits < 6 && *q >= '0' && *q <= '9') { q++; digits++; }
-        if (q < end && *q == '.') {
-            q++;
-            while (q < end && *q >= '0' && *q <= '9') q++;
-        }
-        return q - p;
-    }
-    if (q < end && *q == '.') {
-        const char *first = ++q;
-        while (q < end && *q >= '0' && *q <= '9') q++;
-        return q > first ? q - p : 0;
-    }
-    return 0;
-}
-
-/* The X Y Z E words of a code part matching _LINEAR_MOVE (fullmatch), each (start, length), length
- * -1 where absent; 0 where the code does not match. */
-static int linear_words(const char *p, const char *end, const char **word, long *word_len) {
-    static const char letters[5] = {'X', 'Y', 'Z', 'E', 'F'};
-    while (p < end && (*p == ' ' || *p == '\t')) p++;
-    if (end - p < 2 || p[0] != 'G' || (p[1] != '0' && p[1] != '1')) return 0;
-    p += 2;
-    for (int a = 0; a < 5; a++) {
-        word_len[a] = -1;
-        const char *q = p;
-        while (q < end && (*q == ' ' || *q == '\t')) q++;
-        if (q == p || q >= end || *q != letters[a]) continue;
-        long n = number6(q + 1, end);
-        if (n == 0) continue;
-        word[a] = q + 1;
-        word_len[a] = n;
-        p = q + 1 + n;
-    }
-    while (p < end && (*p == ' ' || *p == '\t')) p++;
-    return p == end;
-}
 
 static const double POWER10[6] = {1.0, 10.0, 100.0, 1000.0, 10000.0, 100000.0};
 
@@ -176,7 +133,8 @@ static int polyline(const char *text, long text_len, const double *points, long 
     const char *code_end = semicolon ? semicolon : text + text_len;
     const char *word[5];
     long word_len[5];
-    if (!linear_words(text, code_end, word, word_len)) return STOP_DECLINED;
+    int g1 = 0;
+    if (!plain_words(text, code_end, &g1, word, word_len)) return STOP_DECLINED;
     for (int a = 0; a < 4; a++)
         if (word_len[a] > WORD_MAX) return STOP_DECLINED;
     for (long n = 0; n < n_points; n++) {  /* (the values printed must be finite: Python prints nan, inf) */
@@ -319,7 +277,8 @@ static int verbatim(const char *text, long text_len, double feed, double *state,
     const char *word[5];
     long word_len[5];
     int has_feed = !isnan(feed);
-    if (!linear_words(text, code_end, word, word_len) || (has_feed && !(feed >= 0.1 && feed < INFINITY))
+    int g1 = 0;
+    if (!plain_words(text, code_end, &g1, word, word_len) || (has_feed && !(feed >= 0.1 && feed < INFINITY))
         || (state[6] != 0.0 && !(state[5] > 0.0 && state[5] < INFINITY)))
         return STOP_DECLINED;  /* (another line form; F below 0.1: _fmt_feed's other decimals) */
     long start_len = o->len;

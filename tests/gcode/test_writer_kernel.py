@@ -25,7 +25,8 @@ MOVE_LINES = [
     "G1 X1 Y1 E.5", "G1 X2.0005 Y-0.0004 E.25 ; tie", "G1\tX+1.\tY-.5  E0.0 ; \u00fc comment \u2192", "G1 Z.3",
     "G1 E-.8", "G1 X1 Y2 ;", "  G1 X3 Y4 E5 F1800  ", "G1 X0001234.5 Y1", "G1 X1 Y2 A5", "G1 X5 Y5 E1*57",
     "g1 x2 y3", "G1 X1.0000000000000000000000000000000000000000000000000000000000000000001 Y2",
-    "G1 X123.4564999 Y-0.0005 Z0.0625 E0.00001 F0.09",
+    "G1 X123.4564999 Y-0.0005 Z0.0625 E0.00001 F0.09", "G1 Z0.502 X-31.541 Y38.433 E1588.61289",
+    "G1 F1800 E.5 Y2 X1 ; reordered", "G0 F7800 Z.6",
 ]
 OTHER_LINES = ["M83", "M82", "G92 X5 Y5", "G92 E0", "M204 S3000", "; plain comment", "M73 P10 R5",
                "; estimated printing time (normal mode) = 1m 2s", "", "G91", "G90", "G20", "G21", "M117 h\u00e9"]
@@ -150,3 +151,20 @@ def test_retimed_fixture_is_the_same_with_the_kernel_off(monkeypatch, firmware):
     assert got[0] == want[0]
     assert got[1].as_json() == want[1].as_json()
     assert any(isinstance(m, Move) for m in parse_gcode(lines))
+
+
+@needs_kernel
+def test_a_batch_the_kernel_mostly_declines_is_written_as_python_writes_it(monkeypatch):
+    """Lines of a form the kernel does not read (a checksum), most of a batch: Python writes the
+    rest of it (the same lines), with the kernel's items before and between them."""
+    lines = []
+    for k in range(300):
+        lines.append(f"G1 X{k % 100}.5 Y{k % 37} E{k * 0.01:.5f}" + ("*1" if k % 5 else ""))
+        if k % 7 == 0:
+            lines.append("; between")
+    items = list(parse_gcode(lines, "t.gcode"))
+    pieces = [None if isinstance(m, Passthrough) else
+              PolylineEntry(((1.0, *(v * 1e3 for v in m.end), 0.0, 1800.0 + m.line % 3, 3000.0),), 1.0)
+              for m in items]
+    marks = [5, 150, 400]
+    assert outcome(monkeypatch, "1", 1, items, pieces, marks) == outcome(monkeypatch, "0", 1, items, pieces, marks)
