@@ -31,6 +31,7 @@ from .feeds import move_length_mm
 from .report import RetimeReport
 
 _FEED = operator.itemgetter(5)  # a polyline point's F (mm/min)
+_LINE = operator.attrgetter("line")
 CAP_REACHED = 0.99  # a move is "capped" when its fastest written piece is within 1 % of its cap
 
 
@@ -57,7 +58,9 @@ def write_items(items: Sequence[Item], pieces_of: Callable[[int], Any], writer: 
     ``watch`` is a :class:`WrittenTimes`'s and ``emit`` takes a list of lines at once
     (``emit.emit_lines``, as :meth:`WrittenTimes.counting` gives), all of them are watched,
     written (:meth:`RetimedWriter.batch_lines`) and emitted at once: the same lines."""
-    pieces = [None if type(item) is Passthrough else pieces_of(item.line) for item in items]
+    # (the pieces are keyed by the moves' lines, and no other item has a move's line: a
+    # passed-through line's pieces are None as it is)
+    pieces = list(map(pieces_of, map(_LINE, items)))
     written = getattr(watch, "__self__", None)
     emit_lines = getattr(emit, "emit_lines", None)
     if (watch is None or isinstance(written, WrittenTimes) and watch == written.item) and emit_lines is not None:
