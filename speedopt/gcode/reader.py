@@ -339,7 +339,8 @@ def parse_gcode(lines: Iterable[str], file: str | None = None, *, state: _State 
         for index, raw in enumerate(block):
             number += 1
             if scanned is not None and scanned[0][index]:  # (the scan's numbers: the same floats as float's)
-                g1, x, y, z, e, f = scanned[1][index]
+                g1 = scanned[0][index] == 2
+                x, y, z, e, f = next(scanned[1])
                 text, linear = raw, None
             else:
                 text = raw.rstrip("\r\n")
@@ -421,9 +422,10 @@ def parse_gcode(lines: Iterable[str], file: str | None = None, *, state: _State 
             return
 
 
-def _scan_block(lib: ctypes.CDLL, block: list[str]) -> tuple[list[int], list[list[float]]] | None:
+def _scan_block(lib: ctypes.CDLL, block: list[str]) -> tuple[list[int], Iterator[tuple[float, ...]]] | None:
     """The compiled scan of a block of lines (``reader_kernel.c``): whether each is a plain move
-    it read, and its G (1.0 for G1) and X Y Z E F (NaN where absent); None where it finds none."""
+    it read (1 for a G0, 2 for a G1, else 0), and the X Y Z E F of those moves in order (NaN
+    where absent); None where it finds none."""
     joined = "\n".join(block)
     data = joined.encode(errors="surrogatepass")  # (a line of any text: the scan reads ASCII lines only)
     n = len(block)
@@ -433,10 +435,12 @@ def _scan_block(lib: ctypes.CDLL, block: list[str]) -> tuple[list[int], list[lis
     start = np.zeros(n, dtype=np.int64)
     np.cumsum(lengths[:-1] + 1, out=start[1:])
     end = start + lengths
-    linear, values = np.zeros(n, dtype=np.int64), np.empty((n, 6))
-    if not lib.scan_linear(n, data, start.ctypes.data, end.ctypes.data, linear.ctypes.data, values.ctypes.data):
+    linear, values = np.zeros(n, dtype=np.int64), np.empty(5 * n)
+    found = lib.scan_linear(n, data, start.ctypes.data, end.ctypes.data, linear.ctypes.data, values.ctypes.data)
+    if not found:
         return None
-    return linear.tolist(), values.tolist()
+    numbers = iter(values[:5 * found].tolist())
+    return linear.tolist(), zip(numbers, numbers, numbers, numbers, numbers)  # (five a move, in order)
 
 
 def _other_line(state: _State, code: str, text: str, number: int, file: str | None,
