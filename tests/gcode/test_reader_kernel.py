@@ -19,7 +19,8 @@ FIXTURES = ["box-20mm.gcode", "paper-cylinder-solid.gcode", "paper-cylinder-vase
 needs_kernel = pytest.mark.skipif(reader_kernel() is None, reason="no C compiler: the reader kernel is not built")
 
 NUMBERS = ["10.5", "-3", ".3", "1.25", "1800", "-.8", "+1.", "0001234.5", "-0", "0", "0.000001", "999999.9",
-           "-1000000", "1e2", "0." + "0" * 70 + "1", "\u0663", "7"]
+           "-1000000", "1e2", "0." + "0" * 70 + "1", "\u0663", "7", "12345.678901234567891", "0.1", "0.3",
+           "0.0000000000000000000000015", "900719925474099.3", "-0.000", "2.675"]
 BAD_WORDS = ["X1000000.5", "I1", "F-5", "E.", "X", "Y1..2"]  # (each an error of the reader's)
 HEADS = ["G1", "G1", "G0", "G1", " G1", "\tG0", "G01", "g1"]
 OTHER = ["M83", "M82", "G91", "G90", "G20", "G21", "G92 X5 Y5", "G92 E0", "M204 S3000", "; c", ";TYPE:Perimeter",
