@@ -14,6 +14,7 @@ import ctypes
 import itertools
 import math
 import operator
+import struct
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -334,14 +335,15 @@ class RetimedWriter:
         try:
             if rows and set(map(len, _FLATTEN(points))) != {7}:
                 raise ValueError("points of other than 7 values")
-            flat = np.frombuffer(array.array("d", _FLATTEN(_FLATTEN(points))), float)  # (fromiter's values, sooner)
+            # (struct converts the floats in one C loop: faster than fromiter or array.array)
+            flat = np.frombuffer(struct.pack(f"{7 * rows}d", *_FLATTEN(_FLATTEN(points))), float)
             move_values = np.empty((len(polylines), 5))
             move_values[:, :3] = np.fromiter(_FLATTEN(map(_ORIGIN, polylines)), float,
                                              3 * len(polylines)).reshape(-1, 3)
             move_values[:, 3] = np.fromiter(map(_E_DELTA, polylines), float, len(polylines))
             move_values[:, 4] = np.fromiter(map(_RELATIVE_E, polylines), float, len(polylines))
             feeds = np.fromiter((math.nan if f is None else f for f in map(_FEED, verbatim)), float, len(verbatim))
-        except (ValueError, TypeError):  # (points of other than 7 numbers: item_lines says what is wrong)
+        except (ValueError, TypeError, struct.error):  # (points of other than 7 numbers: item_lines says what is wrong)
             for j in range(k, n):
                 if j in wanted:
                     starts.append(len(lines))

@@ -168,3 +168,13 @@ def test_a_batch_the_kernel_mostly_declines_is_written_as_python_writes_it(monke
               for m in items]
     marks = [5, 150, 400]
     assert outcome(monkeypatch, "1", 1, items, pieces, marks) == outcome(monkeypatch, "0", 1, items, pieces, marks)
+
+
+def test_points_that_are_not_numbers_fail_as_python_fails(monkeypatch):
+    """A point with a value that is no number, or not of seven values: the same error either way."""
+    items = list(parse_gcode([f"G1 X{k} Y1 E{k}" for k in range(40)], "t.gcode"))
+    for bad in ((1.0, None, 2.0, 0.2, 0.0, 1800.0, 3000.0), (1.0, 1.0, 2.0, 0.2, 0.0, 1800.0)):
+        pieces = [PolylineEntry(((1.0, *(v * 1e3 for v in m.end), 0.0, 1800.0, 3000.0),), 1.0) for m in items]
+        pieces[25] = PolylineEntry((bad,), 1.0)
+        got = outcome(monkeypatch, "1", 3, items, pieces, [])
+        assert got == outcome(monkeypatch, "0", 3, items, pieces, []) and got[0] in (TypeError, ValueError)
