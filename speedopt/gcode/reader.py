@@ -317,7 +317,9 @@ def parse_gcode(lines: Iterable[str], file: str | None = None, *, state: _State 
 
     Line numbers are 1-based.  Raises :class:`GcodeError` naming ``file`` and the line.
     ``state`` and ``first_line``: go on from the reader state of the lines before (a reader of
-    its own that hands a line it does not know to this one: ``state`` is changed in place).
+    its own that hands a line it does not know to this one: ``state`` is changed in place; its
+    modes, origin, A and the comments' feature and layer are read again after every line that
+    is not a plain move, which are the lines that change them).
     """
     state = _State() if state is None else state
     linear_move, radians, nan = _LINEAR_MOVE.fullmatch, math.radians, math.nan
@@ -336,6 +338,7 @@ def parse_gcode(lines: Iterable[str], file: str | None = None, *, state: _State 
         except Exception as exc:  # noqa: BLE001 - raised again below, after the lines before it
             error = exc
         scanned = _scan_block(lib, block) if lib is not None and len(block) >= SCAN_MIN_LINES else None
+        modes = None  # (the state a move takes but does not change, read again after any other line)
         for index, raw in enumerate(block):
             number += 1
             if scanned is not None and scanned[0][index]:  # (the scan's numbers: the same floats as float's)
@@ -343,6 +346,7 @@ def parse_gcode(lines: Iterable[str], file: str | None = None, *, state: _State 
                 x, y, z, e, f = next(scanned[1])
                 text, linear = raw, None
             else:
+                modes = None
                 text = raw.rstrip("\r\n")
                 if number == 1 and text.startswith("\ufeff"):
                     text = text[1:]
@@ -372,15 +376,19 @@ def parse_gcode(lines: Iterable[str], file: str | None = None, *, state: _State 
                 f = nan if f is None else float(f)
             # (_linear, inline: the commonest line, its numbers NaN where absent; the same steps
             # in mm, where unit = 1)
-            inches = state.inches
-            unit = INCH_MM if inches else 1.0
+            if modes is None:
+                e_mode, relative = state.e_mode, state.relative
+                modes = (state.inches, INCH_MM if state.inches else 1.0, relative,
+                         e_mode == "rel" or (e_mode is None and relative), state.origin,
+                         radians(state.a + state.a_origin), state.feature, state.layer, state.layer_z,
+                         state.origin_m, state.a_origin_rad)
+            inches, unit, relative, relative_e, o, theta, feature, layer, layer_z, origin_m, theta_origin = modes
             if f == f:
                 if f < 0:
                     raise _fail(f"F value {f:g} is negative", number, file)
                 if f > 0:
                     state.feed = f * unit if inches else f
             x0, y0, z0 = state.pos
-            relative = state.relative
             if inches:
                 x1 = x0 if x != x else (x0 if relative else 0.0) + x * unit
                 y1 = y0 if y != y else (y0 if relative else 0.0) + y * unit
@@ -389,8 +397,6 @@ def parse_gcode(lines: Iterable[str], file: str | None = None, *, state: _State 
                 x1 = x0 if x != x else (x0 if relative else 0.0) + x
                 y1 = y0 if y != y else (y0 if relative else 0.0) + y
                 z1 = z0 if z != z else (z0 if relative else 0.0) + z
-            e_mode = state.e_mode
-            relative_e = e_mode == "rel" or (e_mode is None and relative)
             e_delta = 0.0
             if e == e:
                 e_value = e * unit if inches else e
@@ -404,15 +410,13 @@ def parse_gcode(lines: Iterable[str], file: str | None = None, *, state: _State 
                 kind = "extrude" if e_delta > 0 and g1 else "travel"
             else:
                 kind = "retract" if e_delta != 0 else "travel"
-            o = state.origin
             start = state.pos_m
             if start is None:
                 start = ((x0 + o[0]) * MM, (y0 + o[1]) * MM, (z0 + o[2]) * MM)
             end = ((x1 + o[0]) * MM, (y1 + o[1]) * MM, (z1 + o[2]) * MM)
-            theta = radians(state.a + state.a_origin)
-            move = Move(number, kind, start, end, theta, theta, e_delta, state.feed, state.feature, None, text,
-                        "G1" if g1 else "G0", state.layer, state.layer_z, relative, relative_e, inches,
-                        state.origin_m, state.a_origin_rad, linear)
+            move = Move(number, kind, start, end, theta, theta, e_delta, state.feed, feature, None, text,
+                        "G1" if g1 else "G0", layer, layer_z, relative, relative_e, inches, origin_m, theta_origin,
+                        linear)
             state.pos = [x1, y1, z1]
             state.pos_m = end
             yield move
