@@ -4,10 +4,10 @@
  * moves written as they are (RetimedWriter.item_lines without pieces: the default M204 S back,
  * an F added where the printer's modal F is another).
  *
- * Numbers are printed by printf's "%.*f" and read by strtod: both correctly rounded (exact
- * decimal conversions, ties to even), as Python's format(x, ".3f") and float(text) are, so the
- * texts are Python's.  Non-finite values (printed differently) are declined: the item is then
- * written by Python.  A move's line is read as the reader's plain move (plain_move.c: the words
+ * Numbers are printed by an exact fixed-point conversion (fmt_fixed; printf's "%.*f" for very
+ * large ones) and words read by strtod: correctly rounded (exact decimal conversions, ties to
+ * even), as Python's format(x, ".3f") and float(text) are, so the texts are Python's.
+ * Non-finite values (printed differently) are declined: the item is then written by Python.  A move's line is read as the reader's plain move (plain_move.c: the words
  * _words gives it; another line is declined), its X Y Z E words kept as written.
  *
  * write_items(start, end, ...) writes items start.. until one it does not write (kind 2, or
