@@ -9,10 +9,18 @@ Lines are yielded without newlines.
 
 from __future__ import annotations
 
+import array
+import ctypes
+import itertools
 import math
 import operator
+import struct
 from collections.abc import Iterator, Sequence
+from pathlib import Path
 
+import numpy as np
+
+from ..numeric import CKernel
 from ..paths.geometry import arc_shape
 from .reader import (
     _CHECKSUM,
@@ -20,6 +28,7 @@ from .reader import (
     _PLAIN_MOVE,
     _PLAIN_WORD,
     INCH_MM,
+    PLAIN_MOVE_C,
     Item,
     Move,
     Passthrough,
@@ -29,6 +38,33 @@ from .reader import (
 
 MAX_DECIMALS = 9  # a relative remainder keeps the original's digits, up to this many
 TEXT_MEMO = 1 << 16  # entries of each of a writer's number-text memos
+
+# writer_kernel.c: its item kinds, why it stops, and the size of its X/Y/Z text slots; the output
+# buffer is sized for BYTES_PER_POINT per point (typical lines; a fuller buffer grows)
+ITEM_LINE, ITEM_POLYLINE, ITEM_PYTHON, ITEM_VERBATIM = 0, 1, 2, 3
+STOP_END, STOP_ITEM, STOP_DECLINED, STOP_FULL = 0, 1, 2, 3
+POS_SLOT, POS_NONE, POS_OTHER = 512, -1, -2
+BYTES_PER_POINT = 64
+DECLINED_ENOUGH = 16  # items the kernel declines in a batch before Python writes the rest (if a quarter)
+_FLATTEN = itertools.chain.from_iterable
+_TEXT, _ORIGIN, _E_DELTA, _RELATIVE_E, _FEED, _POINTS = (
+    operator.attrgetter(name) for name in ("text", "origin", "e_delta", "relative_e", "feed", "points"))
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    lib.write_items.restype = ctypes.c_long
+    lib.write_items.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_char_p,
+                                *[ctypes.c_void_p] * 9, ctypes.c_long, *[ctypes.c_void_p] * 2]
+
+
+KERNEL = CKernel(Path(__file__).with_name("writer_kernel.c"), "writer_kernel", "SPEEDOPT_WRITER_KERNEL", _declare,
+                 "Python writes every item", prelude=(PLAIN_MOVE_C,))
+
+
+def writer_kernel() -> ctypes.CDLL | None:
+    """The compiled writer (``writer_kernel.c``) of :meth:`RetimedWriter.batch_lines`, or None: no C
+    compiler, or ``SPEEDOPT_WRITER_KERNEL=0`` (then every item by :meth:`RetimedWriter.item_lines`)."""
+    return KERNEL.load()
 
 
 def _fmt(value: float, decimals: int) -> str:
@@ -231,6 +267,172 @@ class RetimedWriter:
     def lines(self, item: Item, pieces) -> Iterator[str]:
         """The output lines of ``item`` (:meth:`item_lines`, one at a time)."""
         yield from self.item_lines(item, pieces)
+
+    def batch_lines(self, items: Sequence[Item], pieces: Sequence, marks: Sequence[int] = ()
+                    ) -> tuple[list[str], list[int]]:
+        """The output lines of ``items``, each written with its ``pieces`` (:meth:`item_lines` of
+        one after the other: the same lines and state), and where the lines of the items at the
+        indices ``marks`` (increasing) start in them.  Passed-through lines and absolute
+        polylines are written by the compiled writer (``writer_kernel.c``) where it is
+        available, the other items (and any it declines) by :meth:`item_lines`."""
+        lib = writer_kernel()
+        n = len(items)
+        lines: list[str] = []
+        starts: list[int] = []
+        k = 0
+        if lib is None or n == 0:
+            item_lines, wanted = self.item_lines, set(marks)
+            for k in range(n):
+                if k in wanted:
+                    starts.append(len(lines))
+                lines += item_lines(items[k], pieces[k])
+            return lines, starts
+        while self.prologue and k < n:  # (up to the first move, which writes the prologue)
+            if k in marks:
+                starts.append(len(lines))
+            lines += self.item_lines(items[k], pieces[k])
+            k += 1
+        if k == n:
+            return lines, starts
+        kinds: list[int] = []  # what each item is (of items[k:])
+        add = kinds.append
+        for item, p in zip(items[k:], pieces[k:]):
+            if p is None:
+                if type(item) is Passthrough:
+                    add(ITEM_LINE if item.command is None or item.command.upper() != "G92" else ITEM_PYTHON)
+                elif not item.relative_xyz and not item.inches and (item.feed is None or item.feed == item.feed):
+                    add(ITEM_VERBATIM)  # (in mm, a modal F that is a number or none)
+                else:
+                    add(ITEM_PYTHON)
+            elif not item.relative_xyz and getattr(p, "points", None):
+                add(ITEM_POLYLINE)
+            else:
+                add(ITEM_PYTHON)
+        wanted = set(marks)
+        for j in wanted:  # (Python writes them: where their lines start is then known)
+            if k <= j < n:
+                kinds[j - k] = ITEM_PYTHON
+        count = len(kinds)
+        kind = np.array(kinds, dtype=np.int64)
+        texts = list(map(_TEXT, items[k:]))  # (the kernel reads those of its own items only)
+        joined = "".join(texts)
+        text = joined.encode()
+        text_at = np.zeros(count + 1, dtype=np.int64)
+        # (where the text is ASCII, its items' bytes are their characters)
+        sizes = texts if len(text) == len(joined) else [t.encode() for t in texts]
+        np.cumsum(np.fromiter(map(len, sizes), np.int64, count), out=text_at[1:])
+        slot = np.zeros(count, dtype=np.int64)  # an item's index among the items of its kind
+        at = {}
+        for one in (ITEM_POLYLINE, ITEM_VERBATIM):
+            at[one] = of_kind = np.flatnonzero(kind == one)
+            slot[of_kind] = np.arange(len(of_kind))
+        polylines = list(map(items.__getitem__, (at[ITEM_POLYLINE] + k).tolist()))
+        points = list(map(_POINTS, map(pieces.__getitem__, (at[ITEM_POLYLINE] + k).tolist())))
+        verbatim = list(map(items.__getitem__, (at[ITEM_VERBATIM] + k).tolist()))
+        point_at = np.zeros(len(points) + 1, dtype=np.int64)
+        np.cumsum(np.fromiter(map(len, points), np.int64, len(points)), out=point_at[1:])
+        rows = int(point_at[-1])
+        try:
+            if rows and set(map(len, _FLATTEN(points))) != {7}:
+                raise ValueError("points of other than 7 values")
+            # (struct converts the floats in one C loop: faster than fromiter or array.array)
+            flat = np.frombuffer(struct.pack(f"{7 * rows}d", *_FLATTEN(_FLATTEN(points))), float)
+            move_values = np.empty((len(polylines), 5))
+            move_values[:, :3] = np.fromiter(_FLATTEN(map(_ORIGIN, polylines)), float,
+                                             3 * len(polylines)).reshape(-1, 3)
+            move_values[:, 3] = np.fromiter(map(_E_DELTA, polylines), float, len(polylines))
+            move_values[:, 4] = np.fromiter(map(_RELATIVE_E, polylines), float, len(polylines))
+            feeds = np.fromiter((math.nan if f is None else f for f in map(_FEED, verbatim)), float, len(verbatim))
+        except (ValueError, TypeError, struct.error):  # (points of other than 7 numbers: item_lines says what is wrong)
+            for j in range(k, n):
+                if j in wanted:
+                    starts.append(len(lines))
+                lines += self.item_lines(items[j], pieces[j])
+            return lines, starts
+        # (the kernel's state and results in arrays of the array module: Python reads and sets
+        # their items several times faster than numpy's)
+        state, pos_len = array.array("d", bytes(8 * 8)), array.array("q", bytes(3 * 8))
+        pos = ctypes.create_string_buffer(3 * POS_SLOT)
+        out_len, stop = array.array("q", [0]), array.array("q", [0])
+        capacity = len(text) + BYTES_PER_POINT * rows + count + 1024
+        out = ctypes.create_string_buffer(capacity)
+        inputs = (kind.ctypes.data, slot.ctypes.data, text, text_at.ctypes.data, point_at.ctypes.data,
+                  flat.ctypes.data, move_values.ctypes.data, feeds.ctypes.data, state.buffer_info()[0],
+                  ctypes.addressof(pos), pos_len.buffer_info()[0])
+        results = (out_len.buffer_info()[0], stop.buffer_info()[0])
+        write_items, string_at, item_lines = lib.write_items, ctypes.string_at, self.item_lines
+        i = declined = 0  # (the kernel's item i is items[k + i])
+        while i < count:
+            self._to_kernel(state, pos, pos_len)
+            out_len[0] = 0
+            i = write_items(i, count, *inputs, ctypes.addressof(out), capacity, *results)
+            self._from_kernel(state, pos, pos_len)
+            if out_len[0]:
+                lines += string_at(ctypes.addressof(out), out_len[0] - 1).decode().split("\n")
+            why = stop[0]
+            if why == STOP_END:
+                break
+            if why == STOP_FULL:
+                if out_len[0] == 0:  # (one item's lines do not fit: a bigger buffer)
+                    capacity *= 4
+                    out = ctypes.create_string_buffer(capacity)
+                continue
+            if why == STOP_DECLINED:
+                declined += 1
+                if declined >= DECLINED_ENOUGH and 4 * declined > i:
+                    # (lines of a form the kernel does not read, often: a return to Python costs
+                    # several items' time, so Python writes the rest, the same lines)
+                    for j in range(k + i, n):
+                        if j in wanted:
+                            starts.append(len(lines))
+                        lines += item_lines(items[j], pieces[j])
+                    break
+            # Python writes the item the kernel stopped at (declined, or of another kind), and
+            # the items of other kinds right after it.
+            while True:
+                if k + i in wanted:
+                    starts.append(len(lines))
+                lines += item_lines(items[k + i], pieces[k + i])
+                i += 1
+                if i == count or kinds[i] != ITEM_PYTHON:
+                    break
+        return lines, starts
+
+    def _to_kernel(self, state: array.array, pos: ctypes.Array, pos_len: array.array) -> None:
+        """The writer's state as writer_kernel.c reads it."""
+        feed, accel, default = self.feed_now, self.accel_now, self.default_accel
+        state[0], state[1] = (0.0, 0.0) if feed is None else (feed, 1.0)
+        state[2], state[3] = (0.0, 0.0) if accel is None else (accel, 1.0)
+        state[4] = self.e_carry
+        state[5], state[6] = (0.0, 0.0) if default is None else (default, 1.0)
+        state[7] = 0.0
+        for a in range(3):
+            text = self.pos[a]
+            if text is None:
+                pos_len[a] = POS_NONE
+                continue
+            data = text.encode()
+            if len(data) > POS_SLOT:
+                pos_len[a] = POS_OTHER  # (a text the kernel never writes: unequal to all of its own)
+                continue
+            ctypes.memmove(ctypes.addressof(pos) + a * POS_SLOT, data, len(data))
+            pos_len[a] = len(data)
+
+    def _from_kernel(self, state: array.array, pos: ctypes.Array, pos_len: array.array) -> None:
+        """The writer's state back from writer_kernel.c."""
+        feed, feed_known, accel, accel_known, self.e_carry, _, _, reset = state
+        self.feed_now = feed if feed_known else None
+        self.accel_now = accel if accel_known else None
+        if reset:  # (a move written as it is: no position is known, A's neither)
+            self.pos[3] = None
+        at = ctypes.addressof(pos)
+        for a in range(3):
+            n = pos_len[a]
+            if n >= 0:
+                self.pos[a] = ctypes.string_at(at + a * POS_SLOT, n).decode()
+            elif n == POS_NONE:
+                self.pos[a] = None
+            # (POS_OTHER: Python's own text, which the kernel kept)
 
     def item_lines(self, item: Item, pieces) -> list[str]:
         """The output lines of ``item`` written with ``pieces``, as a list (the writer's state moves on)."""

@@ -19,9 +19,11 @@ from __future__ import annotations
 
 import operator
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from typing import Any
 
 from ..gcode.printer_times import is_time_line, retimed_lines
 from ..gcode.reader import Item, Move, Passthrough
+from ..gcode.writer import RetimedWriter
 from ..machine import Extruder
 from ..timing.travel import rest_time
 from .caps import SpeedCaps
@@ -29,6 +31,7 @@ from .feeds import move_length_mm
 from .report import RetimeReport
 
 _FEED = operator.itemgetter(5)  # a polyline point's F (mm/min)
+_LINE = operator.attrgetter("line")
 CAP_REACHED = 0.99  # a move is "capped" when its fastest written piece is within 1 % of its cap
 
 
@@ -48,6 +51,36 @@ def slicer_time(m: Move) -> float:
     return move_length_mm(m) / m.feed * 60.0
 
 
+def write_items(items: Sequence[Item], pieces_of: Callable[[int], Any], writer: RetimedWriter,
+                watch: Callable[[Item, Any], None] | None, emit: Callable[[str], None]) -> None:
+    """Write ``items`` in file order, each with the pieces ``pieces_of(line)`` gives its move (or
+    verbatim): ``watch(item, pieces)`` sees each just before its lines go to ``emit``.  Where
+    ``watch`` is a :class:`WrittenTimes`'s and ``emit`` takes a list of lines at once
+    (``emit.emit_lines``, as :meth:`WrittenTimes.counting` gives), all of them are watched,
+    written (:meth:`RetimedWriter.batch_lines`) and emitted at once: the same lines."""
+    # (the pieces are keyed by the moves' lines, and no other item has a move's line: a
+    # passed-through line's pieces are None as it is)
+    pieces = list(map(pieces_of, map(_LINE, items)))
+    written = getattr(watch, "__self__", None)
+    emit_lines = getattr(emit, "emit_lines", None)
+    if (watch is None or isinstance(written, WrittenTimes) and watch == written.item) and emit_lines is not None:
+        marks = written.items(items, pieces) if watch is not None else []
+        lines, starts = writer.batch_lines(items, pieces, marks)
+        if watch is not None:
+            written.place(starts)
+        emit_lines(lines)
+        return
+    item_lines = writer.item_lines
+    for item, p in zip(items, pieces, strict=True):
+        if watch is not None:
+            watch(item, p)
+        if emit_lines is not None:
+            emit_lines(item_lines(item, p))
+        else:
+            for line in item_lines(item, p):
+                emit(line)
+
+
 class WrittenTimes:
     """Elapsed time, time lines, the slicer's time per feature and the caps met, by output line."""
 
@@ -60,6 +93,7 @@ class WrittenTimes:
         self.slicer_by_feature: dict[str, float] = {}
         self.capped: dict[str, int] = {}
         self.capped_by_feature: dict[str, dict[str, int]] = {}
+        self._pending: list[tuple[float, str]] = []  # (elapsed s, text) of the time lines of items()
 
     def counting(self, emit: Callable[[str], None]) -> Callable[[str], None]:
         """``emit`` that also counts the lines it is given (to index the time lines); its
@@ -87,6 +121,74 @@ class WrittenTimes:
             if is_time_line(item.text):
                 self.time_lines.append((self.lines, self.t, item.text))
             return
+        self._move(item, pieces)
+
+    def items(self, items: Sequence[Item], pieces: Sequence) -> list[int]:
+        """:meth:`item` of each of ``items`` (with its ``pieces``), about to be written in one go:
+        the indices of its time lines, whose output lines :meth:`place` is told.  (The commonest
+        move, a polyline that is not a retraction, by :meth:`_move`'s steps inline, the state in
+        locals; the others by :meth:`_move`.)"""
+        marks, pending = [], []
+        self._pending = pending
+        by_feature, move, length_of = self.slicer_by_feature, self._move, move_length_mm
+        caps = self.caps
+        active, binding = caps.active, caps.binding
+        capped: dict[tuple[str, str], int] = {}  # (feature, cap) -> moves, in the order met
+        t = self.t
+        for k, item in enumerate(items):
+            if type(item) is Passthrough:
+                if is_time_line(item.text):
+                    marks.append(k)
+                    pending.append((t, item.text))
+                continue
+            p = pieces[k]
+            kind = item.kind
+            points = getattr(p, "points", None) if p is not None else None
+            if points is None or kind == "retract":
+                if capped:  # (the counts so far first: the caps' keys stay in the order met)
+                    self._add_capped(capped)
+                self.t = t
+                move(item, p)
+                t = self.t
+                continue
+            feature = kind if kind == "travel" else item.feature or "unknown"
+            start, end, arc = item.start, item.end, item.arc
+            length_mm = None
+            if (start == end and item.theta_start == item.theta_end and arc is None) or not item.feed:
+                spent = 0.0
+            else:
+                length_mm = length_of(item)
+                spent = length_mm / item.feed * 60.0
+            by_feature[feature] = by_feature.get(feature, 0.0) + spent
+            t += p.duration
+            if kind == "extrude" and active:
+                tip_m = None if length_mm is None else (length_mm * 1e-3 if arc is not None or start != end else 0.0)
+                cap, which = binding(item, tip_m)
+                if which is not None:
+                    fastest = points[0][5] if len(points) == 1 else max(map(_FEED, points), default=0.0)
+                    if fastest / 60.0 * 1e-3 >= CAP_REACHED * cap:
+                        key = (feature, which)
+                        capped[key] = capped.get(key, 0) + 1
+        self.t = t
+        self._add_capped(capped)
+        return marks
+
+    def _add_capped(self, capped: dict[tuple[str, str], int]) -> None:
+        """Add the moves ``capped`` counts by (feature, cap), and empty it.  Added in the order
+        they were met, the caps and features come in the order one move at a time gives them."""
+        for (feature, which), n in capped.items():
+            self.capped[which] = self.capped.get(which, 0) + n
+            per = self.capped_by_feature.setdefault(feature, {})
+            per[which] = per.get(which, 0) + n
+        capped.clear()
+
+    def place(self, starts: Sequence[int]) -> None:
+        """Where the lines of the time lines of :meth:`items` start, counted from the next output line."""
+        self.time_lines += [(self.lines + start, t, text)
+                            for start, (t, text) in zip(starts, self._pending, strict=True)]
+        self._pending = []
+
+    def _move(self, item: Move, pieces) -> None:
         # (feature_of and slicer_time inline: this runs for every move of the file)
         kind = item.kind
         feature = kind if kind == "travel" or kind == "retract" else item.feature or "unknown"
