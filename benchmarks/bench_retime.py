@@ -80,8 +80,9 @@ def _retime(gcode: Path, out_dir: Path, jobs: int, env: dict | None = None, repe
 
 
 # Where a re-timing's CPU time goes: (stage, module, attribute, generator?) patched with a timer in
-# a child process (``--stages``).  The stages do not nest in one another; "other" is the rest (the
-# stream's glue, feeds, reading lines, the report).  The timers add about a microsecond per call.
+# a child process (``--stages``).  The stages do not nest in one another (a stage's function called
+# from within the same stage, as batch_lines calls item_lines, is not timed twice); "other" is the
+# rest (the stream's glue, feeds, reading lines, the report).  The timers add about a microsecond per call.
 STAGES = [
     ("parsing", "speedopt.retime.run", "parse_gcode", True),
     ("blending", "speedopt.retime.chain", "blend_corners", False),
@@ -90,14 +91,17 @@ STAGES = [
     ("window re-check", "speedopt.timing.windows", "WindowedTiming._kept", False),
     ("Klipper encoding", "speedopt.firmware.encode", "ChainEncoder.release", False),
     ("travels", "speedopt.retime.travels", "TravelQueue.plan", False),
+    ("writing", "speedopt.gcode.writer", "RetimedWriter.batch_lines", False),
     ("writing", "speedopt.gcode.writer", "RetimedWriter.item_lines", False),
     ("realised replay", "speedopt.retime.run", "add_realised", False),
 ]
 
 
-def _stage_timer(fn, stage: str, spent: dict, generator: bool):
-    """``fn`` with its CPU time added to ``spent[stage]`` (a generator's: each step's)."""
+def _stage_timer(fn, stage: str, spent: dict, generator: bool, inside: set | None = None):
+    """``fn`` with its CPU time added to ``spent[stage]`` (a generator's: each step's); a call made
+    while ``stage`` is already being timed (``inside``: the stages being timed) is not added again."""
     clock = time.process_time
+    inside = set() if inside is None else inside
     if generator:
         def timed(*args, **kwargs):
             it = iter(fn(*args, **kwargs))
@@ -112,11 +116,15 @@ def _stage_timer(fn, stage: str, spent: dict, generator: bool):
                 yield item
     else:
         def timed(*args, **kwargs):
+            if stage in inside:
+                return fn(*args, **kwargs)
+            inside.add(stage)
             t = clock()
             try:
                 return fn(*args, **kwargs)
             finally:
                 spent[stage] += clock() - t
+                inside.discard(stage)
     return timed
 
 
@@ -127,13 +135,13 @@ def _stages_child(gcode: str, out: str, report: str) -> None:
     from speedopt.cli import collect_for_one_job, main, one_blas_thread
 
     one_blas_thread()  # as the speedopt program runs (before the stages' modules import numpy)
-    spent = {stage: 0.0 for stage, *_ in STAGES}
+    spent, inside = {stage: 0.0 for stage, *_ in STAGES}, set()
     for stage, module, attribute, generator in STAGES:
         owner = importlib.import_module(module)
         *path, name = attribute.split(".")
         for part in path:
             owner = getattr(owner, part)
-        setattr(owner, name, _stage_timer(getattr(owner, name), stage, spent, generator))
+        setattr(owner, name, _stage_timer(getattr(owner, name), stage, spent, generator, inside))
     collect_for_one_job()  # as the speedopt program runs
     start = time.process_time()  # interpreter start-up and imports up to here
     if main(["retime", gcode, "-o", out, "--report", report, "--jobs", "1"]) != 0:
