@@ -106,6 +106,8 @@ typedef struct {
 typedef struct {
     const double *a[3], *b[3], *c[3];
     long start[4];
+    double two_ds;  /* where a[2] holds the left rows' own a (moved_a): a[2] + two_ds b[2] is stage i's */
+    int moved_a;
 } stage;
 
 /* `call` on each block's part of the stage's rows [from, to), in order, with a_, b_, c_ its rows,
@@ -125,17 +127,19 @@ typedef struct {
         }                                                                                          \
     } while (0)
 
-/* lp1's rows a[0 .. n) (indices code0 ..) folded into f: a t + (bx x + cx) <= 0. */
+/* lp1's rows a[0 .. n) (indices code0 ..) folded into f: a t + (bx x + cx) <= 0; where `moved`,
+   each row's a is a + two_ds bx (stage_at's moved left rows, worked out here as it works them out). */
 INLINE void fold_lp1_scalar(fold1 *f, const double *a, const double *bx, const double *cx, long n, long code0,
-                            double x) {
+                            double x, int moved, double two_ds) {
     long i;
-    double t;
+    double t, ai;
     for (i = 0; i < n; i++) {
-        if (a[i] > TINY) {
-            t = -(bx[i] * x + cx[i]) / a[i];
+        ai = moved ? a[i] + two_ds * bx[i] : a[i];
+        if (ai > TINY) {
+            t = -(bx[i] * x + cx[i]) / ai;
             if (t < f->hi) { f->hi = t; f->ihi = code0 + i; }
-        } else if (a[i] < -TINY) {
-            t = -(bx[i] * x + cx[i]) / a[i];
+        } else if (ai < -TINY) {
+            t = -(bx[i] * x + cx[i]) / ai;
             if (t > f->lo) { f->lo = t; f->ilo = code0 + i; }
         }
     }
@@ -227,26 +231,29 @@ VECTOR_FN void fold_lanes(fold1 *f, quad PLO, lquad ILO, quad PHI, lquad IHI, qu
     } while (0)
 
 VECTOR_FN void fold_lp1_vector(fold1 *f, const double *a, const double *bx, const double *cx, long n, long code0,
-                               double x) {
+                               double x, int moved, double two_ds) {
     long i = 0;
     if (n >= 2 * LANES) {
         quad X = QUAD(x), PLO = QUAD(f->lo), PHI = QUAD(f->hi), PLO2 = PLO, PHI2 = PHI, va, vb, vc, t4;
+        quad TWO_DS = QUAD(two_ds);
         lquad ILO = LQUAD(NO_ROW), IHI = ILO, ILO2 = ILO, IHI2 = ILO, J = IOTA(code0), J2 = J + LQUAD(LANES);
         for (; i + 2 * LANES <= n; i += 2 * LANES, J += LQUAD(2 * LANES), J2 += LQUAD(2 * LANES)) {
             __builtin_memcpy(&va, a + i, sizeof va);
             __builtin_memcpy(&vb, bx + i, sizeof vb);
             __builtin_memcpy(&vc, cx + i, sizeof vc);
+            if (moved) va = va + TWO_DS * vb;
             t4 = -(vb * X + vc) / va;
             LANE_STEP(t4, va > QUAD(TINY), va < QUAD(-TINY), J, PLO, ILO, PHI, IHI);
             __builtin_memcpy(&va, a + i + LANES, sizeof va);
             __builtin_memcpy(&vb, bx + i + LANES, sizeof vb);
             __builtin_memcpy(&vc, cx + i + LANES, sizeof vc);
+            if (moved) va = va + TWO_DS * vb;
             t4 = -(vb * X + vc) / va;
             LANE_STEP(t4, va > QUAD(TINY), va < QUAD(-TINY), J2, PLO2, ILO2, PHI2, IHI2);
         }
         fold_lanes(f, PLO, ILO, PHI, IHI, PLO2, ILO2, PHI2, IHI2);
     }
-    fold_lp1_scalar(f, a + i, bx + i, cx + i, n - i, code0 + i, x);
+    fold_lp1_scalar(f, a + i, bx + i, cx + i, n - i, code0 + i, x, moved, two_ds);
 }
 
 /* One lane set's step of a projected fold: rows a + off .. of four, their parallel infeasible
@@ -308,12 +315,12 @@ VECTOR_FN long first_violated_vector(const double *a, const double *b, const dou
 
 /* The folds, in vectors where vec (a constant where the passes are compiled) */
 INLINE void fold_lp1_rows(fold1 *f, const double *a, const double *bx, const double *cx, long n, long code0, double x,
-                          int vec) {
+                          int moved, double two_ds, int vec) {
 #if VECTOR_TARGET
-    if (vec) { fold_lp1_vector(f, a, bx, cx, n, code0, x); return; }
+    if (vec) { fold_lp1_vector(f, a, bx, cx, n, code0, x, moved, two_ds); return; }
 #endif
     (void)vec;
-    fold_lp1_scalar(f, a, bx, cx, n, code0, x);
+    fold_lp1_scalar(f, a, bx, cx, n, code0, x, moved, two_ds);
 }
 
 INLINE int fold_projected_rows(fold1 *f, const double *a, const double *b, const double *c, long n, long code0,
@@ -338,7 +345,7 @@ INLINE long first_violated(const double *a, const double *b, const double *c, do
 INLINE lp_sol lp1(double v0, const stage *S, double x, double low, double high, int vec) {
     lp_sol s;
     fold1 f = {low, high, -1, -2};
-    FOR_BLOCKS(S, 0, S->start[3], fold_lp1_rows(&f, a_, b_, c_, n_, lo_, x, vec));
+    FOR_BLOCKS(S, 0, S->start[3], fold_lp1_rows(&f, a_, b_, c_, n_, lo_, x, S->moved_a && k_ == 2, S->two_ds, vec));
     s.ok = !(f.lo > f.hi);
     if (fabs(v0) < TINY || v0 < 0) { s.x[0] = f.lo; s.active[0] = f.ilo; }
     else { s.x[0] = f.hi; s.active[0] = f.ihi; }
@@ -430,15 +437,20 @@ INLINE lp_sol lp2(const double *v, const stage *S, const double *low, const doub
 }
 
 /* Stage i's blocks (see stage): the rows of the next controllable set in K2 (set by the caller),
-   the rows at i, and the left rows at i+1 with their a moved to stage i's variables in A (r). */
+   the rows at i, and the left rows at i+1 with their a moved to stage i's variables in A (r); or,
+   where `fold_moves` (for lp1, which reads each row once), with their own a, which lp1's fold
+   moves as it reads it (the same values, without A stored and read back). */
 INLINE void stage_at(stage *S, long i, long r, double two_ds, const double *a, const double *b, const double *c,
                      const long *left_index, const double *la, const double *lb, const double *lc, const double *K2,
-                     double *A, int vec) {
+                     double *A, int fold_moves, int vec) {
     const double *qa, *qb, *qc;
     long j = 0, li = left_index[i + 1];
     if (li < 0) { qa = a + (i + 1) * r; qb = b + (i + 1) * r; qc = c + (i + 1) * r; }
     else { qa = la + li * r; qb = lb + li * r; qc = lc + li * r; }
-    if (vec) {  /* four at a time, each lane the scalar operations */
+    S->two_ds = two_ds;
+    S->moved_a = fold_moves;
+    if (fold_moves) j = r;  /* (A is not made) */
+    else if (vec) {  /* four at a time, each lane the scalar operations */
         quad TWO_DS = QUAD(two_ds), u, w;
         for (; j + LANES <= r; j += LANES) {
             __builtin_memcpy(&u, qa + j, sizeof u);
@@ -450,7 +462,7 @@ INLINE void stage_at(stage *S, long i, long r, double two_ds, const double *a, c
     for (; j < r; j++) A[j] = qa[j] + two_ds * qb[j];
     S->a[0] = K2; S->b[0] = K2 + 2; S->c[0] = K2 + 4;
     S->a[1] = a + i * r; S->b[1] = b + i * r; S->c[1] = c + i * r;
-    S->a[2] = A; S->b[2] = qb; S->c[2] = qc;
+    S->a[2] = fold_moves ? qa : A; S->b[2] = qb; S->c[2] = qc;
     S->start[0] = 0; S->start[1] = 2; S->start[2] = 2 + r; S->start[3] = 2 + 2 * r;
 }
 
@@ -475,7 +487,7 @@ INLINE int passes_impl(long n, long r, const double *s, const double *a, const d
     K[2 * (n - 1) + 1] = x_end;
     for (i = n - 2; i >= 0; i--) {
         ds = s[i + 1] - s[i];
-        stage_at(&S, i, r, 2 * ds, a, b, c, left_index, la, lb, lc, K2, A, vec);
+        stage_at(&S, i, r, 2 * ds, a, b, c, left_index, la, lb, lc, K2, A, 0, vec);
         K2[0] = -2 * ds; K2[2] = -1.0; K2[4] = K[2 * (i + 1)];
         K2[1] = 2 * ds;  K2[3] = 1.0;  K2[5] = -K[2 * (i + 1) + 1];
         low[0] = -VAR_MAX;
@@ -500,7 +512,7 @@ INLINE int passes_impl(long n, long r, const double *s, const double *a, const d
     xs[0] = x_start;
     for (i = 0; i < n - 1;) {
         ds = s[i + 1] - s[i];
-        stage_at(&S, i, r, 2 * ds, a, b, c, left_index, la, lb, lc, K2, A, vec);
+        stage_at(&S, i, r, 2 * ds, a, b, c, left_index, la, lb, lc, K2, A, 1, vec);
         K2[0] = -2 * ds; K2[2] = -1.0; K2[4] = K[2 * (i + 1)];
         K2[1] = 2 * ds;  K2[3] = 1.0;  K2[5] = -K[2 * (i + 1) + 1];
         if (isnan(xs[i])) { fw.ok = 0; }
