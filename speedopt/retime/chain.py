@@ -132,16 +132,16 @@ class ChainTimer:
     def speed_caps(self, moves: list[Move], intervals: np.ndarray, start: int = 0) -> np.ndarray | None:
         """The caps of the timing of ``moves[start:]`` along ``intervals`` (theirs: see
         :meth:`SpeedCaps.for_moves`), and the encoder's cap of every one of ``moves``, which are
-        all the moves it may still be handed (their bindings found at once)."""
+        all the moves it may still be handed (their bindings found at once: for the encoder
+        too, which would otherwise work out each one's again when it asks)."""
         caps = self.options.caps
         if not caps.active:
             return None
-        if self.encoder is not None:
-            self.caps_by_line.clear()
-        if len(moves) < ARRAY_MIN_MOVES:  # (a few moves: the encoder works out each one's when it asks)
+        if self.encoder is None and len(moves) < ARRAY_MIN_MOVES:  # (a few moves: numpy's set-up costs more)
             return caps.for_moves(moves[start:], intervals)
         bound = caps.bindings(moves)
         if self.encoder is not None:
+            self.caps_by_line.clear()
             self.caps_by_line.update(zip(map(_LINE, moves), zip(*encoder_speed_caps(bound), strict=True)))
         return caps.for_moves(moves[start:], intervals, tuple(x[start:] for x in bound))
 
