@@ -60,6 +60,13 @@ class FlowLimit:
         return {"mm3_s": self.value * 1e9, "from": self.origin, "key": self.key}
 
 
+def bound_arrays(lengths: list[float], bound: list[tuple[float, str | None]]
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:meth:`SpeedCaps.bindings`' arrays from :meth:`SpeedCaps.bindings_one_by_one`'s lists."""
+    return np.array(lengths, dtype=float), np.array([c for c, _ in bound], dtype=float), \
+        np.array([CAP_NAMES.index(w) for _, w in bound], dtype=np.int8)
+
+
 @dataclass(frozen=True)
 class SpeedCaps:
     """Caps on the path speed besides the drive limits, e.g. what the hot end can melt (SI).
@@ -147,10 +154,7 @@ class SpeedCaps:
         are kept)."""
         n = len(moves)
         if n < ARRAY_MIN_MOVES:  # (move by move: numpy's cost per call is more than a few moves')
-            lengths = np.array(list(map(tip_length_m, moves)), dtype=float)
-            bound = list(map(self.binding, moves, lengths.tolist()))
-            return lengths, np.array([c for c, _ in bound], dtype=float), \
-                np.array([CAP_NAMES.index(w) for _, w in bound], dtype=np.int8)
+            return bound_arrays(*self.bindings_one_by_one(moves))
         lengths = move_lengths(moves)[1]
         top, top_which = self._top
         cap = np.full(n, top)
@@ -178,6 +182,12 @@ class SpeedCaps:
             cap[lower] = slicer_cap[lower]
             which[lower] = CAP_NAMES.index(SLICER_SPEED)
         return lengths, cap, which
+
+    def bindings_one_by_one(self, moves: Sequence[Move]) -> tuple[list[float], list[tuple[float, str | None]]]:
+        """Each move's :func:`tip_length_m` and its :meth:`binding` (cap, which), in lists: what
+        :meth:`bindings` finds for a few moves (:func:`bound_arrays` makes them its arrays)."""
+        lengths = list(map(tip_length_m, moves))
+        return lengths, list(map(self.binding, moves, lengths))
 
     def move_cap(self, m: Move) -> float:
         """The path-speed cap of one move (m/s); inf when none applies."""

@@ -21,7 +21,7 @@ from ..firmware.encode import ChainEncoder
 from ..gcode.reader import Move
 from ..paths.blend import blend_corners
 from ..timing.windows import Carry, Window, WindowedTiming
-from .caps import ARRAY_MIN_MOVES, CAP_NAMES, FLOW, SpeedCaps
+from .caps import ARRAY_MIN_MOVES, CAP_NAMES, FLOW, SpeedCaps, bound_arrays
 from .feeds import has_arcs, line_length_sum, shifted_all, tip_length_m
 from .options import RetimeOptions
 from .safe import failure_reason, is_timing_failure, time_safely
@@ -137,8 +137,14 @@ class ChainTimer:
         caps = self.options.caps
         if not caps.active:
             return None
-        if self.encoder is None and len(moves) < ARRAY_MIN_MOVES:  # (a few moves: numpy's set-up costs more)
-            return caps.for_moves(moves[start:], intervals)
+        if len(moves) < ARRAY_MIN_MOVES:  # (a few moves: move by move, in lists, numpy's set-up costs more)
+            if self.encoder is None:
+                return caps.for_moves(moves[start:], intervals)
+            lengths, pairs = caps.bindings_one_by_one(moves)
+            self.caps_by_line.clear()
+            self.caps_by_line.update(zip(map(_LINE, moves), [(cap, length if which == FLOW else 0.0)
+                                                             for (cap, which), length in zip(pairs, lengths)]))
+            return caps.for_moves(moves[start:], intervals, bound_arrays(lengths[start:], pairs[start:]))
         bound = caps.bindings(moves)
         if self.encoder is not None:
             self.caps_by_line.clear()

@@ -8,7 +8,7 @@ import pytest
 
 from speedopt.gcode import Move, parse_gcode
 from speedopt.retime.caps import ARRAY_MIN_MOVES, CAP_NAMES, FLOW, MAX_SPEED, SLICER_SPEED, SpeedCaps
-from speedopt.retime.chain import encoder_speed_cap, encoder_speed_caps
+from speedopt.retime.chain import ChainTimer, encoder_speed_cap, encoder_speed_caps
 from speedopt.retime.feeds import (
     feed_pieces,
     feed_pieces_many,
@@ -19,7 +19,9 @@ from speedopt.retime.feeds import (
     tip_length_m,
     tip_lengths_m,
 )
-from speedopt.retime.options import PieceRule
+from speedopt.retime.options import PieceRule, RetimeOptions
+from speedopt.retime.report import RetimeReport
+from speedopt.retime.timeline import Timeline
 from speedopt.timing.laws import grid_times_at
 
 
@@ -137,3 +139,26 @@ def test_caps_of_many_moves_are_each_moves_own(caps, seed, n):
         assert _same(many, [caps.for_moves([m], iv[i:i + 1])[0] for i, m in enumerate(moves)])
     else:
         assert many is None
+
+
+@pytest.mark.parametrize("n", [400, ARRAY_MIN_MOVES, ARRAY_MIN_MOVES - 1, 3])
+@pytest.mark.parametrize("caps", CAPS)
+@pytest.mark.parametrize("firmware", ["klipper", "generic"])
+def test_a_chains_speed_caps_and_its_encoders_are_each_moves_own(caps, firmware, n):
+    """ChainTimer.speed_caps, a few moves (in lists) or many (arrays): the timing's caps as
+    SpeedCaps.for_moves gives them, and the encoder's cap of every move as encoder_speed_cap does."""
+    moves = _odd_moves(np.random.default_rng(n))[:n]
+    options = RetimeOptions(caps=caps, firmware=firmware, flow_limit=False)
+    timer = ChainTimer(options, Timeline(RetimeReport.empty(options), PieceRule(), bar=None), None)
+    for start in (0, min(2, n - 1)):
+        iv = np.column_stack([np.zeros(n - start), np.random.default_rng(start).uniform(0.0, 0.05, n - start)])
+        timer.caps_by_line[-1] = (0.0, 0.0)  # (from an earlier part: dropped)
+        got = timer.speed_caps(moves, iv, start)
+        if not caps.active:
+            assert got is None
+            continue
+        assert _same(got, caps.for_moves(moves[start:], iv).tolist())
+        if firmware == "klipper":
+            assert timer.caps_by_line == {m.line: encoder_speed_cap(caps, m) for m in moves}
+        else:
+            assert timer.encoder is None
