@@ -12,6 +12,7 @@ kept only from the first unfinished move on, so memory is bounded by a part plus
 from __future__ import annotations
 
 import math
+from bisect import bisect_left
 from collections.abc import Iterable
 from operator import attrgetter
 
@@ -45,7 +46,46 @@ def encoder_speed_caps(bound: tuple[np.ndarray, np.ndarray, np.ndarray]) -> tupl
     return cap.tolist(), np.where(which == CAP_NAMES.index(FLOW), lengths, 0.0).tolist()
 
 
-def encoder_for(options: RetimeOptions, caps_by_line: dict[int, tuple[float, float]] | None = None
+class EncoderCaps:
+    """The encoder's speed cap (:func:`encoder_speed_cap`) of the moves a chain may still hand
+    it, in lists in the moves' order: a run of them (:meth:`run_of`) is sliced out, without a
+    dictionary by line but where the encoder asks move by move (:meth:`get`, made on first use)."""
+
+    def __init__(self) -> None:
+        self.lines: list[int] = []
+        self.caps: list[float] = []
+        self.lengths: list[float] = []  # m: the move's tip length where its cap is the flow's, else 0
+        self._by_line: dict[int, tuple[float, float]] | None = None
+
+    def set(self, moves: list[Move], caps: list[float], lengths: list[float]) -> None:
+        """These moves' caps (m/s) and lengths, instead of the ones before."""
+        self.lines, self.caps, self.lengths, self._by_line = list(map(_LINE, moves)), caps, lengths, None
+
+    def clear(self) -> None:
+        self.set([], [], [])
+
+    def __len__(self) -> int:
+        return len(self.lines)
+
+    def get(self, line: int) -> tuple[float, float] | None:
+        """The (cap, length) of the move at ``line`` (None: not known)."""
+        if self._by_line is None:
+            self._by_line = dict(zip(self.lines, zip(self.caps, self.lengths, strict=True), strict=True))
+        return self._by_line.get(line)
+
+    def run_of(self, moves: list[Move]) -> tuple[list[float], list[float]] | None:
+        """The caps and lengths of ``moves`` where they are a run of the moves held, in order (None: not)."""
+        lines = self.lines
+        if not moves or not lines:
+            return None
+        first = bisect_left(lines, moves[0].line)  # (lines rise along a chain; checked below all the same)
+        end = first + len(moves)
+        if lines[first:end] != list(map(_LINE, moves)):
+            return None
+        return self.caps[first:end], self.lengths[first:end]
+
+
+def encoder_for(options: RetimeOptions, caps_by_line: dict[int, tuple[float, float]] | EncoderCaps | None = None
                 ) -> ChainEncoder | None:
     """The firmware encoder of a chain's moves (None: F pieces).  ``caps_by_line``: the
     :func:`encoder_speed_cap` of moves, by line, where the caller has them (those of the others
@@ -84,7 +124,7 @@ class ChainTimer:
         self.S, self.T, self.V = np.zeros(0), np.zeros(0), np.zeros(0)  # profile: chain s, time, speed
         self.span, self.span_t0, self.end_t = -1, timeline.t, timeline.t
         # The encoder's speed cap of each unfinished move (see speed_caps), worked out per part or batch.
-        self.caps_by_line: dict[int, tuple[float, float]] = {}
+        self.caps_by_line = EncoderCaps()
         self.encoder = encoder_for(options, self.caps_by_line)
 
     @property
@@ -141,14 +181,12 @@ class ChainTimer:
             if self.encoder is None:
                 return caps.for_moves(moves[start:], intervals)
             lengths, pairs = caps.bindings_one_by_one(moves)
-            self.caps_by_line.clear()
-            self.caps_by_line.update(zip(map(_LINE, moves), [(cap, length if which == FLOW else 0.0)
-                                                             for (cap, which), length in zip(pairs, lengths)]))
+            self.caps_by_line.set(moves, [cap for cap, _ in pairs],
+                                  [length if which == FLOW else 0.0 for (_, which), length in zip(pairs, lengths)])
             return caps.for_moves(moves[start:], intervals, bound_arrays(lengths[start:], pairs[start:]))
         bound = caps.bindings(moves)
         if self.encoder is not None:
-            self.caps_by_line.clear()
-            self.caps_by_line.update(zip(map(_LINE, moves), zip(*encoder_speed_caps(bound), strict=True)))
+            self.caps_by_line.set(moves, *encoder_speed_caps(bound))
         return caps.for_moves(moves[start:], intervals, tuple(x[start:] for x in bound))
 
     def take(self, windows: Iterable[tuple[int, Window]], end: float) -> None:

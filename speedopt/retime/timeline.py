@@ -94,12 +94,13 @@ class Timeline:
 
     def finish_moves(self, moves: list[Move], a: np.ndarray, b: np.ndarray, S: np.ndarray, T: np.ndarray,
                      V: np.ndarray, feature: str | None, encoder: Any = None,
-                     caps_by_line: dict[int, tuple[float, float]] | None = None) -> None:
+                     caps_by_line: Any = None) -> None:
         """Several moves of one profile are final (see :meth:`finish_move`).  ``encoder`` (a
         :class:`~speedopt.firmware.encode.ChainEncoder`) writes them for a firmware instead of as F
         pieces (moves in inches keep F pieces): it gets them here, with their times at both ends
         evaluated at once, and their entries come with :meth:`release`; ``caps_by_line``: the
-        encoder's speed cap of moves (see :func:`~speedopt.retime.chain.encoder_for`), where known."""
+        encoder's speed cap of moves (see :func:`~speedopt.retime.chain.encoder_for`), where known:
+        a dictionary by line or an :class:`~speedopt.retime.chain.EncoderCaps`."""
         if encoder is None or len(S) < 2:
             self._finish_feeds(moves, a, b, S, T, V, feature)
             return
@@ -110,11 +111,17 @@ class Timeline:
             self._finish_encoded_one_by_one(moves, a, b, S, T, V, feature, encoder, times, at)
             return
         timed = ~(b <= a)  # zero-length moves (F-only) keep their line and take no time
+        all_moves, keep = moves, None
         if not timed.all():
-            keep = timed.nonzero()[0]
-            moves, a, b, times, at = [moves[i] for i in keep.tolist()], a[keep], b[keep], times[keep], at[keep]
+            keep = timed.nonzero()[0].tolist()
+            moves, a, b, times, at = [moves[i] for i in keep], a[keep], b[keep], times[keep], at[keep]
         caps = None
-        if caps_by_line and moves:
+        run_of = getattr(caps_by_line, "run_of", None)  # (an EncoderCaps: its lists sliced, before the
+        if run_of is not None and moves:                  # zero-length moves are left out)
+            caps = run_of(all_moves)
+            if caps is not None and keep is not None:
+                caps = tuple([values[i] for i in keep] for values in caps)
+        elif caps_by_line and moves:
             pairs = list(map(caps_by_line.get, map(_LINE, moves)))
             if None not in pairs:
                 caps = tuple(map(list, zip(*pairs, strict=True)))

@@ -13,7 +13,7 @@ import pytest
 from speedopt.gcode import Move, chains, read_gcode
 from speedopt.paths.blend import blend_corners
 from speedopt.retime.caps import SpeedCaps
-from speedopt.retime.chain import encoder_for, encoder_speed_cap
+from speedopt.retime.chain import EncoderCaps, encoder_for, encoder_speed_cap
 from speedopt.retime.feeds import feed_pieces, piece_cuts
 from speedopt.retime.options import PieceRule, RetimeOptions
 from speedopt.retime.report import RetimeReport
@@ -175,9 +175,12 @@ def test_an_encoder_handed_moves_at_once_records_them_as_one_by_one(flow, caps):
     assert any(r[9] > 0 for r in _records(one)) == (flow is not None)  # (flow caps bind, and record the length)
 
 
-def test_moves_finished_at_once_hand_the_encoder_their_caps_as_one_by_one():
+@pytest.mark.parametrize("listed", [False, True])
+def test_moves_finished_at_once_hand_the_encoder_their_caps_as_one_by_one(listed):
     moves = max((obj for kind, obj in chains(read_gcode(DATA / "paper-cylinder-vase.gcode")) if kind == "print"),
                 key=len)[:300]
+    moves.insert(150, replace(moves[149], line=moves[149].line, start=moves[149].end))  # (zero length: left out)
+    moves = [replace(m, line=k + 1) for k, m in enumerate(moves)]
     options = RetimeOptions().printable(None)  # (the machine's flow limit and Klipper's top speed)
     path = blend_corners(moves, options.tolerance)
     S = np.linspace(0.0, path.length, 80)
@@ -190,7 +193,11 @@ def test_moves_finished_at_once_hand_the_encoder_their_caps_as_one_by_one():
         timeline, encoder = Timeline(_report(), PieceRule(), bar=None), encoder_for(options, table)
         encoder.set_path(path, 0.0, False)
         if at_once:
-            timeline.finish_moves(moves, iv[:, 0], iv[:, 1], S, T, V, None, encoder, table)
+            given = table
+            if listed:  # (as a chain holds them: in lists, a run of them sliced out)
+                given = EncoderCaps()
+                given.set(moves, [table[m.line][0] for m in moves], [table[m.line][1] for m in moves])
+            timeline.finish_moves(moves, iv[:, 0], iv[:, 1], S, T, V, None, encoder, given)
         else:
             ends = np.column_stack([iv[:, 0], iv[:, 1]]).ravel()
             timeline._finish_encoded_one_by_one(moves, iv[:, 0], iv[:, 1], S, T, V, None, encoder,
