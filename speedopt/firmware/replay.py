@@ -31,13 +31,15 @@ from typing import Any
 import numpy as np
 
 from ..arrays import column_max, row_any
-from ..dynamics import dynamics_for
+from .. import path_kernel
+from ..dynamics import Dynamics, dynamics_for
 from ..errors import SpeedoptError
 from ..gcode.files import iter_lines
 from ..gcode.reader import Item, parse_gcode
 from ..kinematics import pose_from_tip
 from ..machine import Limits, Machine, reference_machine
 from ..numeric import NUMPY_SUM, CKernel, array_pointer
+from ..timing.check import _drive_code
 from .klipper import KlipperSettings, MoveRows, MoveTable, Plan, moves_from_items, plan
 
 MAX_STEP = 2e-3  # s: longest sub-step of a phase between force samples
@@ -154,6 +156,10 @@ def _declare(lib: ctypes.CDLL) -> None:
                                    *[ctypes.c_double] * 3, *[dp] * 4]
     lib.replay_loads.restype = None
     lib.replay_loads.argtypes = [ctypes.c_long, *[dp] * 4, lp, dp, dp, dp, lp, dp]
+    lib.replay_fused.restype = ctypes.c_int
+    lib.replay_fused.argtypes = [ctypes.c_long, *[dp] * 4, lp, lp, ctypes.c_long, dp, ctypes.c_long, *[dp] * 3,
+                                 *[ctypes.c_double] * 3, ctypes.c_void_p, dp, ctypes.c_void_p, ctypes.c_long, lp, lp,
+                                 dp, ctypes.c_long, dp, dp, dp, lp, dp, dp]
     lib.scan_moves.restype = ctypes.c_long
     lib.scan_moves.argtypes = [ctypes.c_char_p, ctypes.c_long, ctypes.c_long, dp, lp, dp, lp, ctypes.c_long, lp]
 
@@ -168,6 +174,36 @@ def replay_kernel() -> ctypes.CDLL | None:
     return KERNEL.load()
 
 
+class _KernelPhases:
+    """The phases of a plan as the replay kernel's arguments (``replay_samples``, ``replay_fused``)
+    and their pieces of about ``chunk`` samples (:func:`_sample_chunks`' pieces)."""
+
+    def __init__(self, p: Plan, max_step: float, offset: tuple[float, float, float]):
+        ph = _phases(p, max_step)
+        self.ends = (ph["n"] + 2).cumsum()
+        t = p.moves
+        self.tables = [np.ascontiguousarray(a, dtype=float) for a in (t.start, p.axes_r, t.theta, p.move_d)]
+        self.columns = [np.ascontiguousarray(ph[key], dtype=float) for key in ("dt", "v0", "acc", "d0")]
+        self.move, self.nmid = (np.ascontiguousarray(ph[key], dtype=np.int64) for key in ("move", "n"))
+        self.offset = [float(v) for v in offset]
+
+    def pieces(self, chunk: int) -> Iterator[tuple[int, int, int]]:
+        """(first phase, end phase, samples) of each piece."""
+        ends = self.ends
+        lo = 0
+        while lo < len(ends):
+            before = int(ends[lo - 1]) if lo else 0
+            hi = max(lo + 1, int(ends.searchsorted(before + chunk, side="right")))
+            yield lo, hi, int(ends[hi - 1]) - before
+            lo = hi
+
+    def arguments(self, lo: int, hi: int) -> list:
+        """The kernel's phase and table arguments for phases lo..hi-1."""
+        start, axes_r, theta, move_d = self.tables
+        return [hi - lo, *(c[lo:hi] for c in self.columns), self.move[lo:hi], self.nmid[lo:hi], start.shape[1], start,
+                axes_r.shape[1], axes_r, theta, move_d, *self.offset]
+
+
 def _state_chunks(p: Plan, max_step: float, chunk: int, offset: tuple[float, float, float]
                   ) -> Iterator[tuple[list[np.ndarray], np.ndarray]]:
     """The tip states (:func:`_tip_states`) and weights of :func:`_sample_chunks`' pieces."""
@@ -176,24 +212,41 @@ def _state_chunks(p: Plan, max_step: float, chunk: int, offset: tuple[float, flo
         for part in _sample_chunks(p, max_step, chunk):
             yield _tip_states(p, part, offset), part["weight"]
         return
-    ph = _phases(p, max_step)
-    ends = (ph["n"] + 2).cumsum()
-    t = p.moves
-    tables = [np.ascontiguousarray(a, dtype=float) for a in (t.start, p.axes_r, t.theta, p.move_d)]
-    start, axes_r, theta, move_d = tables
-    columns = [np.ascontiguousarray(ph[key], dtype=float) for key in ("dt", "v0", "acc", "d0")]
-    move, nmid = (np.ascontiguousarray(ph[key], dtype=np.int64) for key in ("move", "n"))
-    off = [float(v) for v in offset]
-    lo = 0
-    while lo < len(ends):
-        before = int(ends[lo - 1]) if lo else 0
-        hi = max(lo + 1, int(ends.searchsorted(before + chunk, side="right")))
-        n = int(ends[hi - 1]) - before
-        tips, weight = [np.empty((n, 4)) for _ in range(3)], np.empty(n)
-        lib.replay_samples(hi - lo, *(c[lo:hi] for c in columns), move[lo:hi], nmid[lo:hi], start.shape[1], start,
-                           axes_r.shape[1], axes_r, theta, move_d, *off, *tips, weight)
-        yield tips, weight
-        lo = hi
+    phases = _KernelPhases(p, max_step, offset)
+    for lo, hi, n in phases.pieces(chunk):
+        yield _piece_states(lib, phases, lo, hi, n)
+
+
+def _piece_states(lib: ctypes.CDLL, phases: _KernelPhases, lo: int, hi: int, n: int
+                  ) -> tuple[list[np.ndarray], np.ndarray]:
+    """``replay_samples``' tip states and weights of phases lo..hi-1 (n samples)."""
+    tips, weight = [np.empty((n, 4)) for _ in range(3)], np.empty(n)
+    lib.replay_samples(*phases.arguments(lo, hi), *tips, weight)
+    return tips, weight
+
+
+def _fused_code(dyn: Dynamics) -> tuple[int, int, int, np.ndarray] | None:
+    """(address of the path kernel's pose_from_tip, of the drive states' pairs code, its number of
+    outputs and their widths and places of f, qd, qdd) for ``replay_fused``: the code
+    :func:`~speedopt.kinematics.pose_from_tip` and ``dyn.drives`` run.  None where FUSED is off,
+    the path kernel is not loaded or the drive Function is not (yet) its pairs code."""
+    if not FUSED:
+        return None
+    plib = path_kernel.load()
+    if plib is None:
+        return None
+    drives = _drive_code(dyn.evaluator("drive_states"))
+    if drives is None:
+        return None
+    pose = _POSE_ADDRESS.get(plib)
+    if pose is None:
+        pose = _POSE_ADDRESS[plib] = ctypes.cast(plib.pose_from_tip, ctypes.c_void_p).value
+    return (pose, *drives)
+
+
+FUSED = True  # replay_fused where it can be (False: the separate calls; for the tests)
+FUSED_BLOCK = 256  # (replay_kernel.c's): samples per block of replay_fused
+_POSE_ADDRESS: dict = {}  # per path kernel library: the address of its pose_from_tip
 
 
 def moves_from_file(path: str | Path, settings: KlipperSettings | None = None, file: str | None = None) -> MoveTable:
@@ -234,15 +287,27 @@ def replay_plan(p: Plan, machine: Machine | None = None, limits: Limits | None =
     bounds = [getattr(limits, name) for name in LIMIT_NAMES]
     has_limit = np.array([b is not None for b in bounds], dtype=np.int64)
     over_at = np.array([b * (1 + tol) if b is not None else 0.0 for b in bounds])
-    for tips, weight in _state_chunks(p, max_step, CHUNK, offset):
-        n += len(weight)
-        pose = pose_from_tip(machine, tips)
-        out = dyn.drives(*pose)
-        if lib is not None:  # the same maxima and sums in one pass (replay_loads)
+    if lib is not None:  # the same maxima and sums, piece by piece in one pass (replay_loads, replay_fused)
+        phases = _KernelPhases(p, max_step, offset)
+        nozzle = np.array(machine.nozzle, dtype=float)
+        work = np.empty((24 + 4 * 16) * FUSED_BLOCK)
+        for lo, hi, m in phases.pieces(CHUNK):
+            n += m
             table, sums, count = np.empty((4, 4)), np.zeros(4), np.zeros(4, dtype=np.int64)
-            lib.replay_loads(len(weight), *(np.ascontiguousarray(out[k], dtype=float) for k in ("f", "qd", "qdd")),
-                             np.ascontiguousarray(weight, dtype=float), has_limit, over_at, table, sums, count,
-                             np.empty(len(weight)))
+            buffers = np.empty((5, m))  # the weights, and per limit those of the samples above it
+            code = _fused_code(dyn)
+            if code is not None:
+                pose, entry, nout, io = code
+                status = lib.replay_fused(*phases.arguments(lo, hi), pose, nozzle, entry, nout, io, has_limit,
+                                          over_at, m, buffers[0], table, sums, count, buffers[1:], work)
+                if status != 0:
+                    raise RuntimeError(f"the drive states' evaluation failed (code {status})")
+                dyn.evaluator("drive_states").states += m
+            else:
+                tips, weight = _piece_states(lib, phases, lo, hi, m)
+                out = dyn.drives(*pose_from_tip(machine, tips))
+                lib.replay_loads(m, *(np.ascontiguousarray(out[k], dtype=float) for k in ("f", "qd", "qdd")),
+                                 weight, has_limit, over_at, table, sums, count, buffers[1:])
             if not np.isfinite(table).all():
                 raise SpeedoptError(f"{file or '<gcode>'}: the replayed motion leaves the machine's reach "
                                     "(non-finite drive states; check --offset)")
@@ -250,7 +315,9 @@ def replay_plan(p: Plan, machine: Machine | None = None, limits: Limits | None =
                 peaks[name] = np.maximum(peaks[name], table[k])
                 if count[k]:
                     above[name] += float(sums[k])
-            continue
+    for tips, weight in _state_chunks(p, max_step, CHUNK, offset) if lib is None else ():
+        n += len(weight)
+        out = dyn.drives(*pose_from_tip(machine, tips))
         force, velocity = np.abs(out["f"]), np.abs(out["qd"])
         vals = {"force": force, "power": force * velocity, "velocity": velocity,  # (|f qd| = |f| |qd| exactly)
                 "acceleration": np.abs(out["qdd"])}

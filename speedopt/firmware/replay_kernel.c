@@ -12,9 +12,39 @@
 
    replay_loads: the loads replay_plan takes of each piece's drive states (the column maxima and
    the weights summed where a limit is exceeded), the same operations as its numpy code.
+
+   replay_fused: replay_samples, the poses, the drive states and replay_loads of a piece in one
+   call, a block of samples at a time (the poses and the drive states by address: the path
+   kernel's pose_from_tip and the drive Function's pairs code, the code the separate calls run).
 */
 
 #include <math.h>
+#include <stdint.h>
+
+/* Sample j of a phase (n midpoints) of move k: its tip states (4 each) and its weight. */
+static inline void replay_samples_at(long j, double dt, double v0, double acc, double d0, long k, long n,
+                                     long start_width, const double *start, long axes_width, const double *axes_r,
+                                     const double *theta, const double *move_d, double off_x, double off_y,
+                                     double off_z, double *p, double *v, double *a, double *weight)
+{
+    double offset[3] = {off_x, off_y, off_z};
+    const double *st = start + start_width * k, *r = axes_r + axes_width * k;
+    double theta0 = theta[2 * k], theta1 = theta[2 * k + 1], length = move_d[k];
+    double frac = j == 0 ? 0.0 : (j == n + 1 ? 1.0 : ((double)j - 0.5) / (double)n);
+    *weight = (j == 0 || j == n + 1) ? 0.0 : dt / (double)n;
+    double tau = frac * dt;
+    double dist = (d0 + v0 * tau) + (0.5 * acc) * (tau * tau);
+    double speed = v0 + acc * tau, accel = acc;
+    double dth = (theta1 - theta0) / length;
+    for (int c = 0; c < 3; c++) {
+        p[c] = (st[c] + r[c] * dist) * 1e-3 + offset[c];
+        v[c] = r[c] * speed * 1e-3;
+        a[c] = r[c] * accel * 1e-3;
+    }
+    p[3] = theta0 + dth * dist;
+    v[3] = dth * speed;
+    a[3] = dth * accel;
+}
 
 void replay_samples(long n_phases, const double *dt, const double *v0, const double *acc, const double *d0,
                     const long *move, const long *nmid, long start_width, const double *start, long axes_width,
@@ -22,75 +52,140 @@ void replay_samples(long n_phases, const double *dt, const double *v0, const dou
                     double off_z, double *tip0, double *tip1, double *tip2, double *weight)
 {
     long at = 0;
-    double offset[3] = {off_x, off_y, off_z};
-    for (long i = 0; i < n_phases; i++) {
-        long n = nmid[i], k = move[i];
-        const double *st = start + start_width * k, *r = axes_r + axes_width * k;
-        double theta0 = theta[2 * k], theta1 = theta[2 * k + 1], length = move_d[k];
-        for (long j = 0; j < n + 2; j++, at++) {
-            double frac = j == 0 ? 0.0 : (j == n + 1 ? 1.0 : ((double)j - 0.5) / (double)n);
-            weight[at] = (j == 0 || j == n + 1) ? 0.0 : dt[i] / (double)n;
-            double tau = frac * dt[i];
-            double dist = (d0[i] + v0[i] * tau) + (0.5 * acc[i]) * (tau * tau);
-            double speed = v0[i] + acc[i] * tau, accel = acc[i];
-            double dth = (theta1 - theta0) / length;
-            double *p = tip0 + 4 * at, *v = tip1 + 4 * at, *a = tip2 + 4 * at;
-            for (int c = 0; c < 3; c++) {
-                p[c] = (st[c] + r[c] * dist) * 1e-3 + offset[c];
-                v[c] = r[c] * speed * 1e-3;
-                a[c] = r[c] * accel * 1e-3;
-            }
-            p[3] = theta0 + dth * dist;
-            v[3] = dth * speed;
-            a[3] = dth * accel;
-        }
-    }
+    for (long i = 0; i < n_phases; i++)
+        for (long j = 0; j < nmid[i] + 2; j++, at++)
+            replay_samples_at(j, dt[i], v0[i], acc[i], d0[i], move[i], nmid[i], start_width, start, axes_width,
+                              axes_r, theta, move_d, off_x, off_y, off_z, tip0 + 4 * at, tip1 + 4 * at, tip2 + 4 * at,
+                              weight + at);
 }
 
 static int is_nan(double x) { return x != x; }
 
-/* replay_plan's loads of one piece of n samples (f, qd, qdd: (n, 4)): per limit (force,
-   |f| |qd|, |qd|, |qdd|, in that order) the column maxima (numpy's: NaN propagates) in
-   maxima (4 x 4), and, for each limit k with has_limit[k], the sum (ndarray.sum's) of the
-   weights of the samples where any drive is above bounds[k] (count[k] of them; sums[k] is
-   left alone where none is).  scratch: n doubles. */
-void replay_loads(long n, const double *f, const double *qd, const double *qdd, const double *weight,
-                  const long *has_limit, const double *bounds, double *maxima, double *sums, long *count,
-                  double *scratch)
+/* replay_plan's loads of samples first..first+n-1 of a piece (f, qd, qdd: (n, 4); weight: n):
+   per limit (force, |f| |qd|, |qd|, |qdd|, in that order) the running column maxima (numpy's:
+   NaN propagates; sample 0 of the piece sets them), and, for each limit k with has_limit[k], the
+   weights of the samples where any drive is above bounds[k] appended to scratch + k * stride
+   (count[k] of them so far).  One pass, the comparisons of replay_loads' numpy code. */
+static void loads_accumulate(long n, long first, const double *f, const double *qd, const double *qdd,
+                             const double *weight, const long *has_limit, const double *bounds, double *maxima,
+                             long *count, double *scratch, long stride)
 {
-    for (int k = 0; k < 4; k++)
-        for (int d = 0; d < 4; d++)
-            maxima[4 * k + d] = 0.0;
     for (long i = 0; i < n; i++) {
+        int over[4] = {0, 0, 0, 0};
         for (int d = 0; d < 4; d++) {
             double af = fabs(f[4 * i + d]), av = fabs(qd[4 * i + d]), aa = fabs(qdd[4 * i + d]);
             double v[4] = {af, af * av, av, aa};
             for (int k = 0; k < 4; k++) {
                 double *m = maxima + 4 * k + d;
-                if (i == 0 || !(*m >= v[k] || is_nan(*m)))
+                if (first + i == 0 || !(*m >= v[k] || is_nan(*m)))
                     *m = v[k];
+                over[k] |= v[k] > bounds[k];
             }
         }
+        for (int k = 0; k < 4; k++)
+            if (has_limit[k] && over[k])
+                scratch[k * stride + count[k]++] = weight[i];
     }
-    for (int k = 0; k < 4; k++) {
+}
+
+/* The sums (ndarray.sum's) of the weights loads_accumulate kept: sums[k] is left alone where
+   count[k] is 0. */
+static void loads_sums(const long *count, const double *scratch, long stride, double *sums)
+{
+    for (int k = 0; k < 4; k++)
+        if (count[k])
+            sums[k] = 0.0 + np_pairwise_sum(scratch + k * stride, count[k]);
+}
+
+/* replay_plan's loads of one piece of n samples (f, qd, qdd: (n, 4)): per limit the column
+   maxima in maxima (4 x 4), and, for each limit k with has_limit[k], the sum of the weights of
+   the samples where any drive is above bounds[k] (count[k] of them; sums[k] is left alone where
+   none is).  scratch: 4 n doubles. */
+void replay_loads(long n, const double *f, const double *qd, const double *qdd, const double *weight,
+                  const long *has_limit, const double *bounds, double *maxima, double *sums, long *count,
+                  double *scratch)
+{
+    for (int k = 0; k < 16; k++)
+        maxima[k] = 0.0;
+    for (int k = 0; k < 4; k++)
         count[k] = 0;
-        if (!has_limit[k])
-            continue;
-        long m = 0;
-        for (long i = 0; i < n; i++) {
-            int over = 0;
-            for (int d = 0; d < 4; d++) {
-                double af = fabs(f[4 * i + d]), av = fabs(qd[4 * i + d]), aa = fabs(qdd[4 * i + d]);
-                double v = k == 0 ? af : (k == 1 ? af * av : (k == 2 ? av : aa));
-                over |= v > bounds[k];
+    loads_accumulate(n, 0, f, qd, qdd, weight, has_limit, bounds, maxima, count, scratch, n);
+    loads_sums(count, scratch, n, sums);
+}
+
+typedef void (*pose_fn)(int64_t n, const double *nozzle, int64_t norders, const double *tip0, const double *tip1,
+                        const double *tip2, double *pose0, double *pose1, double *pose2);
+typedef int (*pairs_fn)(int64_t n, const double *const *in, const int64_t *in_width, double *const *out,
+                        const int64_t *out_width);
+
+#define FUSED_BLOCK 256 /* samples per block: the block's states stay in the cache */
+
+/* A block's states through the poses (the path kernel's pose_from_tip), the drive states (the
+   pairs code of the drive Function: outputs io[0..nout) wide, f, qd, qdd at io[nout..nout+3))
+   and into the loads.  work: 24 B + 4 nout B doubles.  Returns the pairs code's status. */
+static int fused_block(long b, long first, double *work, const double *weight, pose_fn pose, const double *nozzle,
+                       pairs_fn pairs, long nout, const int64_t *io, const long *has_limit, const double *bounds,
+                       double *maxima, long *count, double *scratch, long stride)
+{
+    double *tip = work, *pos = work + 12 * FUSED_BLOCK, *out = work + 24 * FUSED_BLOCK;
+    pose(b, nozzle, 3, tip, tip + 4 * FUSED_BLOCK, tip + 8 * FUSED_BLOCK, pos, pos + 4 * FUSED_BLOCK,
+         pos + 8 * FUSED_BLOCK);
+    const double *in[3] = {pos, pos + 4 * FUSED_BLOCK, pos + 8 * FUSED_BLOCK};
+    const int64_t in_width[3] = {4, 4, 4};
+    double *outs[16];
+    for (long j = 0; j < nout; j++)
+        outs[j] = out + 4 * FUSED_BLOCK * j;
+    int status = pairs(b, in, in_width, outs, io);
+    if (status)
+        return status;
+    loads_accumulate(b, first, outs[io[nout]], outs[io[nout + 1]], outs[io[nout + 2]], weight, has_limit, bounds,
+                     maxima, count, scratch, stride);
+    return 0;
+}
+
+/* replay_samples, pose_from_tip, the drive states and replay_loads of one piece of phases in one
+   call, FUSED_BLOCK samples at a time (no array of the piece's states): the same operations in
+   the same order on each sample, so the same maxima, counts and sums (nout <= 16, each output 4
+   wide).  weight: the piece's n samples' weights (written); scratch: 4 n doubles; work: as
+   fused_block's.  Returns 0, or the pairs code's status. */
+int replay_fused(long n_phases, const double *dt, const double *v0, const double *acc, const double *d0,
+                 const long *move, const long *nmid, long start_width, const double *start, long axes_width,
+                 const double *axes_r, const double *theta, const double *move_d, double off_x, double off_y,
+                 double off_z, const void *pose_address, const double *nozzle, const void *pairs_address, long nout,
+                 const int64_t *io, const long *has_limit, const double *bounds, long n, double *weight,
+                 double *maxima, double *sums, long *count, double *scratch, double *work)
+{
+    pose_fn pose = (pose_fn)pose_address;
+    pairs_fn pairs = (pairs_fn)pairs_address;
+    double *tip0 = work, *tip1 = work + 4 * FUSED_BLOCK, *tip2 = work + 8 * FUSED_BLOCK;
+    long at = 0, in_block = 0;
+    for (int k = 0; k < 16; k++)
+        maxima[k] = 0.0;
+    for (int k = 0; k < 4; k++)
+        count[k] = 0;
+    for (long i = 0; i < n_phases; i++) {
+        for (long j = 0; j < nmid[i] + 2; j++) {
+            replay_samples_at(j, dt[i], v0[i], acc[i], d0[i], move[i], nmid[i], start_width, start, axes_width,
+                              axes_r, theta, move_d, off_x, off_y, off_z, tip0 + 4 * in_block, tip1 + 4 * in_block,
+                              tip2 + 4 * in_block, weight + at);
+            at++;
+            if (++in_block == FUSED_BLOCK) {
+                int status = fused_block(in_block, at - in_block, work, weight + at - in_block, pose, nozzle, pairs,
+                                         nout, io, has_limit, bounds, maxima, count, scratch, n);
+                if (status)
+                    return status;
+                in_block = 0;
             }
-            if (over)
-                scratch[m++] = weight[i];
         }
-        count[k] = m;
-        if (m)
-            sums[k] = 0.0 + np_pairwise_sum(scratch, m);
     }
+    if (in_block) {
+        int status = fused_block(in_block, at - in_block, work, weight + at - in_block, pose, nozzle, pairs, nout,
+                                 io, has_limit, bounds, maxima, count, scratch, n);
+        if (status)
+            return status;
+    }
+    loads_sums(count, scratch, n, sums);
+    return 0;
 }
 
 /* scan_moves: the planner's rows of the lines in buf[pos:len) (whole lines, "\n" ends each;
