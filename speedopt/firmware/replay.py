@@ -30,8 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from ..arrays import column_max, row_any
 from .. import path_kernel
+from ..arrays import column_max, row_any
 from ..dynamics import Dynamics, dynamics_for
 from ..errors import SpeedoptError
 from ..gcode.files import iter_lines
