@@ -244,3 +244,55 @@ def test_compiled_loads_are_the_numpy_loads(monkeypatch, chunk):
         assert repr(fast.as_json()) == repr(reference.as_json())
         if limits is low:
             assert all(0 < share < 1 for share in fast.time_above.values())
+
+
+@pytest.mark.parametrize("chunk", [20_000, 300, 37])
+def test_fused_replay_is_the_replay_of_the_separate_calls(monkeypatch, chunk):
+    """replay_fused (samples, poses, drive states and loads a block at a time in one kernel call)
+    gives the report of the separate calls (replay_samples, pose_from_tip, the drive Function,
+    replay_loads) and of numpy bit for bit: pieces shorter and longer than a block, moves that
+    turn A, limits exceeded over many samples, and the same error where the motion leaves the
+    machine's reach."""
+    import dataclasses
+
+    import speedopt.firmware.replay as replay
+    from speedopt.dynamics import dynamics_for
+    from speedopt.errors import SpeedoptError
+    from speedopt.retime import RetimeOptions
+
+    opts = RetimeOptions()
+    dyn = dynamics_for(opts.machine)
+    dyn.evaluator("drive_states").compile_now()
+    if replay.replay_kernel() is None or replay._fused_code(dyn) is None:
+        pytest.skip("no C compiler")
+    rng = np.random.default_rng(5)
+    lines = ["G21", "G90", "M83", "G1 X0 Y0 Z0.3 F6000"]
+    for i in range(70):
+        x, y = rng.uniform(-25, 25, size=2)
+        lines.append(f"G1 X{x:.3f} Y{y:.3f} A{rng.uniform(-3, 3) if i % 4 == 0 else 0:.3f} "
+                     f"E{rng.uniform(0, 1):.4f} F{rng.uniform(1200, 18000):.0f}")
+        if i % 9 == 0:
+            lines.append("G1 E-0.8 F2400")
+    p = plan(moves_from_items(parse_gcode(lines, "f.gcode"), KlipperSettings(max_accel=15000.0)))
+    ml = opts.machine.limits
+    low = dataclasses.replace(ml, force=0.4 * ml.force, power=0.1 * ml.power, velocity=0.1 * ml.velocity,
+                              acceleration=0.2 * ml.acceleration)
+    monkeypatch.setattr(replay, "CHUNK", chunk)
+    offset = (0.001, -0.002, 0.0)
+    for limits in (opts.limits, low, dataclasses.replace(low, velocity=None)):
+        fused = replay.replay_plan(p, opts.machine, limits, offset)
+        with monkeypatch.context() as m:
+            m.setattr(replay, "FUSED", False)
+            separate = replay.replay_plan(p, opts.machine, limits, offset)
+        with monkeypatch.context() as m:
+            m.setenv("SPEEDOPT_REPLAY_KERNEL", "0")
+            reference = replay.replay_plan(p, opts.machine, limits, offset)
+        assert repr(fused.as_json()) == repr(separate.as_json()) == repr(reference.as_json())
+        assert fused.samples > replay.FUSED_BLOCK
+        if limits is low:
+            assert all(0 < share < 1 for share in fused.time_above.values())
+    for fused_on in (True, False):  # far out of reach: non-finite drive states, both ways
+        with monkeypatch.context() as m:
+            m.setattr(replay, "FUSED", fused_on)
+            with pytest.raises(SpeedoptError, match="non-finite"):
+                replay.replay_plan(p, opts.machine, opts.limits, (5.0, 5.0, 5.0))
