@@ -160,6 +160,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.replay_fused.argtypes = [ctypes.c_long, *[dp] * 4, lp, lp, ctypes.c_long, dp, ctypes.c_long, *[dp] * 3,
                                  *[ctypes.c_double] * 3, ctypes.c_void_p, dp, ctypes.c_void_p, ctypes.c_long, lp, lp,
                                  dp, ctypes.c_long, dp, dp, dp, lp, dp, dp]
+    lib.scan_value_probe.restype = None
+    lib.scan_value_probe.argtypes = [ctypes.c_char_p, ctypes.c_long, lp, lp, dp, lp]
     lib.scan_moves.restype = ctypes.c_long
     lib.scan_moves.argtypes = [ctypes.c_char_p, ctypes.c_long, ctypes.c_long, dp, lp, dp, lp, ctypes.c_long, lp]
 

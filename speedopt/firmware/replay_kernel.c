@@ -246,10 +246,44 @@ static const char *scan_number6(const char *p, const char *end)
     return p;
 }
 
+/* powers of ten exact as doubles (10^22 is the last) */
+static const double exact_tens[16] = {1e0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9, 1e10, 1e11, 1e12, 1e13,
+                                      1e14, 1e15};
+
+/* [-+]?digits[.digits] of at most 15 digits in [p, q) as m / 10^k, both exact doubles (m < 2^53):
+   one division, rounded correctly, is the correctly rounded value strtod and float() give
+   (Clinger's fast path).  0 for any other text (strtod reads it). */
+static int short_decimal(const char *p, const char *q, double *out)
+{
+    int negative = 0, digits = 0, fraction = -1;
+    uint64_t m = 0;
+    if (p < q && (*p == '-' || *p == '+'))
+        negative = *p++ == '-';
+    for (; p < q; p++) {
+        if (*p >= '0' && *p <= '9') {
+            m = 10 * m + (uint64_t)(*p - '0');
+            digits++;
+            if (fraction >= 0)
+                fraction++;
+        } else if (*p == '.' && fraction < 0) {
+            fraction = 0;
+        } else {
+            return 0;
+        }
+    }
+    if (digits == 0 || digits > 15)
+        return 0;
+    double v = (double)m / exact_tens[fraction > 0 ? fraction : 0];
+    *out = negative ? -v : v;
+    return 1;
+}
+
 /* The number in [p, q) as Python's float() reads it (both round correctly); 0 if it cannot be
    copied or strtod reads other than all of it. */
 static int scan_value(const char *p, const char *q, double *out)
 {
+    if (short_decimal(p, q, out))
+        return 1;
     char text[64];
     long n = q - p;
     char *stop;
@@ -259,6 +293,13 @@ static int scan_value(const char *p, const char *q, double *out)
     text[n] = 0;
     *out = strtod(text, &stop);
     return stop == text + n;
+}
+
+/* scan_value of n texts of buf, text i at [starts[i], ends[i]): its value and whether it reads (for the tests). */
+void scan_value_probe(const char *buf, long n, const long *starts, const long *ends, double *values, long *ok)
+{
+    for (long i = 0; i < n; i++)
+        ok[i] = scan_value(buf + starts[i], buf + ends[i], values + i);
 }
 
 static int is_blank(char c) { return c == ' ' || c == '\t'; }

@@ -296,3 +296,36 @@ def test_fused_replay_is_the_replay_of_the_separate_calls(monkeypatch, chunk):
             m.setattr(replay, "FUSED", fused_on)
             with pytest.raises(SpeedoptError, match="non-finite"):
                 replay.replay_plan(p, opts.machine, opts.limits, (5.0, 5.0, 5.0))
+
+
+def test_scanned_numbers_are_pythons_floats():
+    """scan_moves' numbers (replay_kernel.c's scan_value: a short decimal as one exact division,
+    strtod otherwise) are float()'s bit for bit: up to 15 digits and beyond, signs, signed zeros,
+    a leading or trailing point; texts that are no number do not read."""
+    import speedopt.firmware.replay as replay
+
+    lib = replay.replay_kernel()
+    if lib is None:
+        pytest.skip("no C compiler")
+    rng = np.random.default_rng(8)
+    texts = ["0", "-0", "+0", "-0.000", "0.", ".5", "-.5", "1.", "123456", "-999999.999999999", "999999.9999999999",
+             "0.000000000000001", "0.0000000000000001", "123456789012345", "1234567890123456", "0.1", "0.3",
+             "2.675", "-12.345678901234", "+7.25", "100000.000000000000001", "5e3", ".", "-", "1.2.3", "", "1-2",
+             "0.30000000000000004", "9007199254740993", "12345.6789012345"]
+    for _ in range(3000):
+        whole = str(rng.integers(0, 10 ** rng.integers(1, 7)))
+        frac = "".join(str(d) for d in rng.integers(0, 10, size=rng.integers(0, 14)))
+        sign = rng.choice(["", "-", "+"])
+        texts.append(f"{sign}{whole}.{frac}" if rng.random() < 0.9 else f"{sign}{whole}")
+    buf = "".join(texts).encode()
+    ends = np.cumsum([len(t) for t in texts]).astype(np.int64)
+    starts = (ends - [len(t) for t in texts]).astype(np.int64)
+    values, ok = np.zeros(len(texts)), np.zeros(len(texts), dtype=np.int64)
+    lib.scan_value_probe(buf, len(texts), starts, ends, values, ok)
+    for text, value, read in zip(texts, values.tolist(), ok.tolist(), strict=True):
+        try:
+            expected = float(text)
+        except ValueError:
+            assert not read, text
+            continue
+        assert read and math.copysign(1.0, value) == math.copysign(1.0, expected) and value == expected, text
