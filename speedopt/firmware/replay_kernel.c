@@ -20,30 +20,59 @@
 
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
 
-/* Sample j of a phase (n midpoints) of move k: its tip states (4 each) and its weight. */
-static inline void replay_samples_at(long j, double dt, double v0, double acc, double d0, long k, long n,
-                                     long start_width, const double *start, long axes_width, const double *axes_r,
-                                     const double *theta, const double *move_d, double off_x, double off_y,
-                                     double off_z, double *p, double *v, double *a, double *weight)
+/* What the samples of one phase (n midpoints) of move k share, computed once per phase (the
+   same operations on the same operands as per sample: the same values). */
+typedef struct {
+    double dt, v0, acc, d0, half_acc, mid_weight, dth, theta0, start[3], r[3], offset[3], tip_accel[4];
+    long n;
+} phase_setup;
+
+static inline void setup_phase(phase_setup *s, double dt, double v0, double acc, double d0, long k, long n,
+                               long start_width, const double *start, long axes_width, const double *axes_r,
+                               const double *theta, const double *move_d, double off_x, double off_y, double off_z)
 {
-    double offset[3] = {off_x, off_y, off_z};
     const double *st = start + start_width * k, *r = axes_r + axes_width * k;
-    double theta0 = theta[2 * k], theta1 = theta[2 * k + 1], length = move_d[k];
-    double frac = j == 0 ? 0.0 : (j == n + 1 ? 1.0 : ((double)j - 0.5) / (double)n);
-    *weight = (j == 0 || j == n + 1) ? 0.0 : dt / (double)n;
-    double tau = frac * dt;
-    double dist = (d0 + v0 * tau) + (0.5 * acc) * (tau * tau);
-    double speed = v0 + acc * tau, accel = acc;
-    double dth = (theta1 - theta0) / length;
+    s->dt = dt;
+    s->v0 = v0;
+    s->acc = acc;
+    s->d0 = d0;
+    s->n = n;
+    s->half_acc = 0.5 * acc;
+    s->mid_weight = dt / (double)n;
+    s->theta0 = theta[2 * k];
+    s->dth = (theta[2 * k + 1] - theta[2 * k]) / move_d[k];
+    s->offset[0] = off_x;
+    s->offset[1] = off_y;
+    s->offset[2] = off_z;
     for (int c = 0; c < 3; c++) {
-        p[c] = (st[c] + r[c] * dist) * 1e-3 + offset[c];
-        v[c] = r[c] * speed * 1e-3;
-        a[c] = r[c] * accel * 1e-3;
+        s->start[c] = st[c];
+        s->r[c] = r[c];
+        s->tip_accel[c] = r[c] * acc * 1e-3;
     }
-    p[3] = theta0 + dth * dist;
-    v[3] = dth * speed;
-    a[3] = dth * accel;
+    s->tip_accel[3] = s->dth * acc;
+}
+
+/* Sample j of the phase s: its tip states (4 each) and its weight. */
+static inline void phase_sample(const phase_setup *s, long j, double *p, double *v, double *a, double *weight)
+{
+    long n = s->n;
+    int end = j == 0 || j == n + 1;
+    double frac = j == 0 ? 0.0 : (j == n + 1 ? 1.0 : ((double)j - 0.5) / (double)n);
+    *weight = end ? 0.0 : s->mid_weight;
+    double tau = frac * s->dt;
+    double dist = (s->d0 + s->v0 * tau) + s->half_acc * (tau * tau);
+    double speed = s->v0 + s->acc * tau;
+    for (int c = 0; c < 3; c++) {
+        p[c] = (s->start[c] + s->r[c] * dist) * 1e-3 + s->offset[c];
+        v[c] = s->r[c] * speed * 1e-3;
+        a[c] = s->tip_accel[c];
+    }
+    p[3] = s->theta0 + s->dth * dist;
+    v[3] = s->dth * speed;
+    a[3] = s->tip_accel[3];
 }
 
 void replay_samples(long n_phases, const double *dt, const double *v0, const double *acc, const double *d0,
@@ -52,14 +81,38 @@ void replay_samples(long n_phases, const double *dt, const double *v0, const dou
                     double off_z, double *tip0, double *tip1, double *tip2, double *weight)
 {
     long at = 0;
-    for (long i = 0; i < n_phases; i++)
+    phase_setup s;
+    for (long i = 0; i < n_phases; i++) {
+        setup_phase(&s, dt[i], v0[i], acc[i], d0[i], move[i], nmid[i], start_width, start, axes_width, axes_r, theta,
+                    move_d, off_x, off_y, off_z);
         for (long j = 0; j < nmid[i] + 2; j++, at++)
-            replay_samples_at(j, dt[i], v0[i], acc[i], d0[i], move[i], nmid[i], start_width, start, axes_width,
-                              axes_r, theta, move_d, off_x, off_y, off_z, tip0 + 4 * at, tip1 + 4 * at, tip2 + 4 * at,
-                              weight + at);
+            phase_sample(&s, j, tip0 + 4 * at, tip1 + 4 * at, tip2 + 4 * at, weight + at);
+    }
 }
 
-static int is_nan(double x) { return x != x; }
+/* two drives of a sample as one SSE2 vector (GCC's and Clang's vector extensions: lane by lane
+   the scalar operations, so the same values) */
+typedef double drives2 __attribute__((vector_size(16)));
+typedef long long mask2 __attribute__((vector_size(16)));
+
+static inline drives2 load2(const double *p)
+{
+    drives2 x;
+    memcpy(&x, p, sizeof x);
+    return x;
+}
+
+static inline drives2 abs2(drives2 x) /* fabs: the sign bit cleared */
+{
+    const long long magnitude = 0x7fffffffffffffffLL;
+    return (drives2)((mask2)x & (mask2){magnitude, magnitude});
+}
+
+static inline drives2 max2(drives2 cur, drives2 v) /* np.maximum(cur, v): NaN propagates */
+{
+    mask2 keep = (cur >= v) | (cur != cur);
+    return (drives2)(((mask2)cur & keep) | ((mask2)v & ~keep));
+}
 
 /* replay_plan's loads of samples first..first+n-1 of a piece (f, qd, qdd: (n, 4); weight: n):
    per limit (force, |f| |qd|, |qd|, |qdd|, in that order) the running column maxima (numpy's:
@@ -70,21 +123,43 @@ static void loads_accumulate(long n, long first, const double *f, const double *
                              const double *weight, const long *has_limit, const double *bounds, double *maxima,
                              long *count, double *scratch, long stride)
 {
+    drives2 m[4][2], bound[4];
+    long kept[4];
+    int limited[4];
+    for (int k = 0; k < 4; k++) {
+        m[k][0] = load2(maxima + 4 * k);
+        m[k][1] = load2(maxima + 4 * k + 2);
+        bound[k] = (drives2){bounds[k], bounds[k]};
+        kept[k] = count[k];
+        limited[k] = has_limit[k] != 0;
+    }
+    if (first == 0 && n > 0) /* sample 0 sets the maxima (the maximum of it and itself is itself, to the bit) */
+        for (int h = 0; h < 2; h++) {
+            drives2 af = abs2(load2(f + 2 * h)), av = abs2(load2(qd + 2 * h)), aa = abs2(load2(qdd + 2 * h));
+            m[0][h] = af;
+            m[1][h] = af * av;
+            m[2][h] = av;
+            m[3][h] = aa;
+        }
     for (long i = 0; i < n; i++) {
-        int over[4] = {0, 0, 0, 0};
-        for (int d = 0; d < 4; d++) {
-            double af = fabs(f[4 * i + d]), av = fabs(qd[4 * i + d]), aa = fabs(qdd[4 * i + d]);
-            double v[4] = {af, af * av, av, aa};
+        mask2 over[4] = {{0, 0}, {0, 0}, {0, 0}, {0, 0}};
+        for (int h = 0; h < 2; h++) {
+            long at = 4 * i + 2 * h;
+            drives2 af = abs2(load2(f + at)), av = abs2(load2(qd + at)), aa = abs2(load2(qdd + at));
+            drives2 v[4] = {af, af * av, av, aa};
             for (int k = 0; k < 4; k++) {
-                double *m = maxima + 4 * k + d;
-                if (first + i == 0 || !(*m >= v[k] || is_nan(*m)))
-                    *m = v[k];
-                over[k] |= v[k] > bounds[k];
+                m[k][h] = max2(m[k][h], v[k]);
+                over[k] |= v[k] > bound[k];
             }
         }
         for (int k = 0; k < 4; k++)
-            if (has_limit[k] && over[k])
-                scratch[k * stride + count[k]++] = weight[i];
+            if (limited[k] && (over[k][0] | over[k][1]))
+                scratch[k * stride + kept[k]++] = weight[i];
+    }
+    for (int k = 0; k < 4; k++) {
+        memcpy(maxima + 4 * k, &m[k][0], sizeof m[k][0]);
+        memcpy(maxima + 4 * k + 2, &m[k][1], sizeof m[k][1]);
+        count[k] = kept[k];
     }
 }
 
@@ -163,11 +238,12 @@ int replay_fused(long n_phases, const double *dt, const double *v0, const double
         maxima[k] = 0.0;
     for (int k = 0; k < 4; k++)
         count[k] = 0;
+    phase_setup s;
     for (long i = 0; i < n_phases; i++) {
+        setup_phase(&s, dt[i], v0[i], acc[i], d0[i], move[i], nmid[i], start_width, start, axes_width, axes_r, theta,
+                    move_d, off_x, off_y, off_z);
         for (long j = 0; j < nmid[i] + 2; j++) {
-            replay_samples_at(j, dt[i], v0[i], acc[i], d0[i], move[i], nmid[i], start_width, start, axes_width,
-                              axes_r, theta, move_d, off_x, off_y, off_z, tip0 + 4 * in_block, tip1 + 4 * in_block,
-                              tip2 + 4 * in_block, weight + at);
+            phase_sample(&s, j, tip0 + 4 * in_block, tip1 + 4 * in_block, tip2 + 4 * in_block, weight + at);
             at++;
             if (++in_block == FUSED_BLOCK) {
                 int status = fused_block(in_block, at - in_block, work, weight + at - in_block, pose, nozzle, pairs,
@@ -209,9 +285,6 @@ int replay_fused(long n_phases, const double *dt, const double *v0, const double
    deviation, smoothing accel) are left for the caller.  Returns the offset the scan stopped at
    (len at the end, or where the rows are full); *reason is 0 at the end, 1 at a line for the
    reader, 2 with the rows full. */
-
-#include <stdlib.h>
-#include <string.h>
 
 #define SCAN_ROW 17
 

@@ -329,3 +329,42 @@ def test_scanned_numbers_are_pythons_floats():
             assert not read, text
             continue
         assert read and math.copysign(1.0, value) == math.copysign(1.0, expected) and value == expected, text
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 1000, 4099])
+def test_kernel_loads_are_numpys_on_random_states(n):
+    """replay_loads (replay_kernel.c) on random drive states with NaN, infinities and signed zeros:
+    the column maxima of |f|, |f| |qd|, |qd|, |qdd| are numpy's (NaN where a column has one, to
+    the bit) and each limit's sum is ndarray.sum of the weights of the samples above it."""
+    import speedopt.firmware.replay as replay
+
+    lib = replay.replay_kernel()
+    if lib is None:
+        pytest.skip("no C compiler")
+    rng = np.random.default_rng(n)
+    f, qd, qdd = (rng.normal(scale=s, size=(n, 4)) for s in (10.0, 1.0, 30.0))
+    weight = rng.uniform(0, 2e-3, size=n)
+    for a in (f, qd, qdd):
+        spots = rng.integers(0, n, size=(max(1, n // 50), 2))
+        a[spots[:, 0], spots[:, 1] % 4] = rng.choice([0.0, -0.0, np.inf, -np.inf, np.nan], size=len(spots))
+    if n > 1:
+        f[:, 0] = rng.choice([0.0, -0.0], size=n)  # a column of signed zeros only
+    bounds = np.array([12.0, 8.0, 1.2, 40.0])
+    has_limit = np.array([1, 1, 0, 1], dtype=np.int64)
+    table, sums, count = np.empty((4, 4)), np.full(4, -1.0), np.zeros(4, dtype=np.int64)
+    lib.replay_loads(n, f, qd, qdd, weight, has_limit, bounds, table, sums, count, np.empty(4 * n))
+    force, velocity = np.abs(f), np.abs(qd)
+    with np.errstate(invalid="ignore"):  # (inf * 0)
+        values = [force, force * velocity, velocity, np.abs(qdd)]
+    expected = np.array([v.max(axis=0) for v in values])
+    # (which NaN a column's maximum is does not matter: the replay stops at any)
+    assert np.array_equal(table, expected, equal_nan=True)
+    finite = ~np.isnan(expected)
+    assert np.array_equal(np.signbit(table[finite]), np.signbit(expected[finite]))
+    assert np.isnan(expected).any() if n > 100 else True
+    for k, v in enumerate(values):
+        over = (v > bounds[k]).any(axis=1)
+        if not has_limit[k] or not over.any():
+            assert count[k] == 0 and sums[k] == -1.0
+        else:
+            assert count[k] == over.sum() and sums[k] == weight[over].sum()
