@@ -11,7 +11,11 @@ is above each limit (each midpoint stands for its sub-step), and the velocity ju
 
 The samples and their tip states are computed by a small compiled loop (``replay_kernel.c``, the
 same operations as :func:`_samples` and :func:`_tip_states`, which are the reference and the
-fallback).  :func:`moves_from_file` reads a file's moves with the same kernel's ``scan_moves``
+fallback).  Once the drive Function is compiled to its pairs code, one kernel call per piece
+(``replay_fused``) samples, maps to poses and evaluates the drive states a block at a time, by
+address through the same compiled code :func:`~speedopt.kinematics.pose_from_tip` and
+``Dynamics.drives`` run (the path kernel's ``pose_from_tip``, the pairs code), and takes the
+loads: the same values without arrays of a piece's states (``FUSED`` False: the separate calls).  :func:`moves_from_file` reads a file's moves with the same kernel's ``scan_moves``
 where its lines are of the kinds speedopt writes, and with the reader elsewhere: the table of
 ``moves_from_items`` of the reader's items, bit for bit.
 
