@@ -15,8 +15,10 @@ fallback).  Once the drive Function is compiled to its pairs code, one kernel ca
 (``replay_fused``) samples, maps to poses and evaluates the drive states a block at a time, by
 address through the same compiled code :func:`~speedopt.kinematics.pose_from_tip` and
 ``Dynamics.drives`` run (the path kernel's ``pose_from_tip``, the pairs code), and takes the
-loads: the same values without arrays of a piece's states (``FUSED`` False: the separate calls).  :func:`moves_from_file` reads a file's moves with the same kernel's ``scan_moves``
-where its lines are of the kinds speedopt writes, and with the reader elsewhere: the table of
+loads: the same values without arrays of a piece's states (``FUSED`` False: the separate calls).
+
+:func:`moves_from_file` reads a file's moves with the same kernel's ``scan_moves`` where its
+lines are of the kinds speedopt writes, and with the reader elsewhere: the table of
 ``moves_from_items`` of the reader's items, bit for bit.
 
 The firmware plans in mm; the machine is SI: positions are converted at the boundary here, and
