@@ -12,9 +12,68 @@
 
    replay_loads: the loads replay_plan takes of each piece's drive states (the column maxima and
    the weights summed where a limit is exceeded), the same operations as its numpy code.
+
+   replay_fused: replay_samples, the poses, the drive states and replay_loads of a piece in one
+   call, a block of samples at a time (the poses and the drive states by address: the path
+   kernel's pose_from_tip and the drive Function's pairs code, the code the separate calls run).
 */
 
 #include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+/* What the samples of one phase (n midpoints) of move k share, computed once per phase (the
+   same operations on the same operands as per sample: the same values). */
+typedef struct {
+    double dt, v0, acc, d0, half_acc, mid_weight, dth, theta0, start[3], r[3], offset[3], tip_accel[4];
+    long n;
+} phase_setup;
+
+static inline void setup_phase(phase_setup *s, double dt, double v0, double acc, double d0, long k, long n,
+                               long start_width, const double *start, long axes_width, const double *axes_r,
+                               const double *theta, const double *move_d, double off_x, double off_y, double off_z)
+{
+    const double *st = start + start_width * k, *r = axes_r + axes_width * k;
+    s->dt = dt;
+    s->v0 = v0;
+    s->acc = acc;
+    s->d0 = d0;
+    s->n = n;
+    s->half_acc = 0.5 * acc;
+    s->mid_weight = dt / (double)n;
+    s->theta0 = theta[2 * k];
+    s->dth = (theta[2 * k + 1] - theta[2 * k]) / move_d[k];
+    s->offset[0] = off_x;
+    s->offset[1] = off_y;
+    s->offset[2] = off_z;
+    for (int c = 0; c < 3; c++) {
+        s->start[c] = st[c];
+        s->r[c] = r[c];
+        s->tip_accel[c] = r[c] * acc * 1e-3;
+    }
+    s->tip_accel[3] = s->dth * acc;
+}
+
+/* Sample j of the phase s: its tip states (4 each) and its weight. */
+static inline void phase_sample(const phase_setup *s, long j, double *p, double *v, double *a, double *weight)
+{
+    long n = s->n;
+    int end = j == 0 || j == n + 1;
+    double frac = j == 0 ? 0.0 : (j == n + 1 ? 1.0 : ((double)j - 0.5) / (double)n);
+    *weight = end ? 0.0 : s->mid_weight;
+    double tau = frac * s->dt;
+    double dist = (s->d0 + s->v0 * tau) + s->half_acc * (tau * tau);
+    double speed = s->v0 + s->acc * tau;
+    for (int c = 0; c < 3; c++) {
+        p[c] = (s->start[c] + s->r[c] * dist) * 1e-3 + s->offset[c];
+        v[c] = s->r[c] * speed * 1e-3;
+        a[c] = s->tip_accel[c];
+    }
+    p[3] = s->theta0 + s->dth * dist;
+    v[3] = s->dth * speed;
+    a[3] = s->tip_accel[3];
+}
 
 void replay_samples(long n_phases, const double *dt, const double *v0, const double *acc, const double *d0,
                     const long *move, const long *nmid, long start_width, const double *start, long axes_width,
@@ -22,75 +81,187 @@ void replay_samples(long n_phases, const double *dt, const double *v0, const dou
                     double off_z, double *tip0, double *tip1, double *tip2, double *weight)
 {
     long at = 0;
-    double offset[3] = {off_x, off_y, off_z};
+    phase_setup s;
     for (long i = 0; i < n_phases; i++) {
-        long n = nmid[i], k = move[i];
-        const double *st = start + start_width * k, *r = axes_r + axes_width * k;
-        double theta0 = theta[2 * k], theta1 = theta[2 * k + 1], length = move_d[k];
-        for (long j = 0; j < n + 2; j++, at++) {
-            double frac = j == 0 ? 0.0 : (j == n + 1 ? 1.0 : ((double)j - 0.5) / (double)n);
-            weight[at] = (j == 0 || j == n + 1) ? 0.0 : dt[i] / (double)n;
-            double tau = frac * dt[i];
-            double dist = (d0[i] + v0[i] * tau) + (0.5 * acc[i]) * (tau * tau);
-            double speed = v0[i] + acc[i] * tau, accel = acc[i];
-            double dth = (theta1 - theta0) / length;
-            double *p = tip0 + 4 * at, *v = tip1 + 4 * at, *a = tip2 + 4 * at;
-            for (int c = 0; c < 3; c++) {
-                p[c] = (st[c] + r[c] * dist) * 1e-3 + offset[c];
-                v[c] = r[c] * speed * 1e-3;
-                a[c] = r[c] * accel * 1e-3;
-            }
-            p[3] = theta0 + dth * dist;
-            v[3] = dth * speed;
-            a[3] = dth * accel;
-        }
+        setup_phase(&s, dt[i], v0[i], acc[i], d0[i], move[i], nmid[i], start_width, start, axes_width, axes_r, theta,
+                    move_d, off_x, off_y, off_z);
+        for (long j = 0; j < nmid[i] + 2; j++, at++)
+            phase_sample(&s, j, tip0 + 4 * at, tip1 + 4 * at, tip2 + 4 * at, weight + at);
     }
 }
 
-static int is_nan(double x) { return x != x; }
+/* two drives of a sample as one SSE2 vector (GCC's and Clang's vector extensions: lane by lane
+   the scalar operations, so the same values) */
+typedef double drives2 __attribute__((vector_size(16)));
+typedef long long mask2 __attribute__((vector_size(16)));
 
-/* replay_plan's loads of one piece of n samples (f, qd, qdd: (n, 4)): per limit (force,
-   |f| |qd|, |qd|, |qdd|, in that order) the column maxima (numpy's: NaN propagates) in
-   maxima (4 x 4), and, for each limit k with has_limit[k], the sum (ndarray.sum's) of the
-   weights of the samples where any drive is above bounds[k] (count[k] of them; sums[k] is
-   left alone where none is).  scratch: n doubles. */
+static inline drives2 load2(const double *p)
+{
+    drives2 x;
+    memcpy(&x, p, sizeof x);
+    return x;
+}
+
+static inline drives2 abs2(drives2 x) /* fabs: the sign bit cleared */
+{
+    const long long magnitude = 0x7fffffffffffffffLL;
+    return (drives2)((mask2)x & (mask2){magnitude, magnitude});
+}
+
+static inline drives2 max2(drives2 cur, drives2 v) /* np.maximum(cur, v): NaN propagates */
+{
+    mask2 keep = (cur >= v) | (cur != cur);
+    return (drives2)(((mask2)cur & keep) | ((mask2)v & ~keep));
+}
+
+/* replay_plan's loads of samples first..first+n-1 of a piece (f, qd, qdd: (n, 4); weight: n):
+   per limit (force, |f| |qd|, |qd|, |qdd|, in that order) the running column maxima (numpy's:
+   NaN propagates; sample 0 of the piece sets them), and, for each limit k with has_limit[k], the
+   weights of the samples where any drive is above bounds[k] appended to scratch + k * stride
+   (count[k] of them so far).  One pass, the comparisons of replay_loads' numpy code. */
+static void loads_accumulate(long n, long first, const double *f, const double *qd, const double *qdd,
+                             const double *weight, const long *has_limit, const double *bounds, double *maxima,
+                             long *count, double *scratch, long stride)
+{
+    drives2 m[4][2], bound[4];
+    long kept[4];
+    int limited[4];
+    for (int k = 0; k < 4; k++) {
+        m[k][0] = load2(maxima + 4 * k);
+        m[k][1] = load2(maxima + 4 * k + 2);
+        bound[k] = (drives2){bounds[k], bounds[k]};
+        kept[k] = count[k];
+        limited[k] = has_limit[k] != 0;
+    }
+    if (first == 0 && n > 0) /* sample 0 sets the maxima (the maximum of it and itself is itself, to the bit) */
+        for (int h = 0; h < 2; h++) {
+            drives2 af = abs2(load2(f + 2 * h)), av = abs2(load2(qd + 2 * h)), aa = abs2(load2(qdd + 2 * h));
+            m[0][h] = af;
+            m[1][h] = af * av;
+            m[2][h] = av;
+            m[3][h] = aa;
+        }
+    for (long i = 0; i < n; i++) {
+        mask2 over[4] = {{0, 0}, {0, 0}, {0, 0}, {0, 0}};
+        for (int h = 0; h < 2; h++) {
+            long at = 4 * i + 2 * h;
+            drives2 af = abs2(load2(f + at)), av = abs2(load2(qd + at)), aa = abs2(load2(qdd + at));
+            drives2 v[4] = {af, af * av, av, aa};
+            for (int k = 0; k < 4; k++) {
+                m[k][h] = max2(m[k][h], v[k]);
+                over[k] |= v[k] > bound[k];
+            }
+        }
+        for (int k = 0; k < 4; k++)
+            if (limited[k] && (over[k][0] | over[k][1]))
+                scratch[k * stride + kept[k]++] = weight[i];
+    }
+    for (int k = 0; k < 4; k++) {
+        memcpy(maxima + 4 * k, &m[k][0], sizeof m[k][0]);
+        memcpy(maxima + 4 * k + 2, &m[k][1], sizeof m[k][1]);
+        count[k] = kept[k];
+    }
+}
+
+/* The sums (ndarray.sum's) of the weights loads_accumulate kept: sums[k] is left alone where
+   count[k] is 0. */
+static void loads_sums(const long *count, const double *scratch, long stride, double *sums)
+{
+    for (int k = 0; k < 4; k++)
+        if (count[k])
+            sums[k] = 0.0 + np_pairwise_sum(scratch + k * stride, count[k]);
+}
+
+/* replay_plan's loads of one piece of n samples (f, qd, qdd: (n, 4)): per limit the column
+   maxima in maxima (4 x 4), and, for each limit k with has_limit[k], the sum of the weights of
+   the samples where any drive is above bounds[k] (count[k] of them; sums[k] is left alone where
+   none is).  scratch: 4 n doubles. */
 void replay_loads(long n, const double *f, const double *qd, const double *qdd, const double *weight,
                   const long *has_limit, const double *bounds, double *maxima, double *sums, long *count,
                   double *scratch)
 {
+    for (int k = 0; k < 16; k++)
+        maxima[k] = 0.0;
     for (int k = 0; k < 4; k++)
-        for (int d = 0; d < 4; d++)
-            maxima[4 * k + d] = 0.0;
-    for (long i = 0; i < n; i++) {
-        for (int d = 0; d < 4; d++) {
-            double af = fabs(f[4 * i + d]), av = fabs(qd[4 * i + d]), aa = fabs(qdd[4 * i + d]);
-            double v[4] = {af, af * av, av, aa};
-            for (int k = 0; k < 4; k++) {
-                double *m = maxima + 4 * k + d;
-                if (i == 0 || !(*m >= v[k] || is_nan(*m)))
-                    *m = v[k];
-            }
-        }
-    }
-    for (int k = 0; k < 4; k++) {
         count[k] = 0;
-        if (!has_limit[k])
-            continue;
-        long m = 0;
-        for (long i = 0; i < n; i++) {
-            int over = 0;
-            for (int d = 0; d < 4; d++) {
-                double af = fabs(f[4 * i + d]), av = fabs(qd[4 * i + d]), aa = fabs(qdd[4 * i + d]);
-                double v = k == 0 ? af : (k == 1 ? af * av : (k == 2 ? av : aa));
-                over |= v > bounds[k];
+    loads_accumulate(n, 0, f, qd, qdd, weight, has_limit, bounds, maxima, count, scratch, n);
+    loads_sums(count, scratch, n, sums);
+}
+
+typedef void (*pose_fn)(int64_t n, const double *nozzle, int64_t norders, const double *tip0, const double *tip1,
+                        const double *tip2, double *pose0, double *pose1, double *pose2);
+typedef int (*pairs_fn)(int64_t n, const double *const *in, const int64_t *in_width, double *const *out,
+                        const int64_t *out_width);
+
+#define FUSED_BLOCK 256 /* samples per block: the block's states stay in the cache */
+
+/* A block's states through the poses (the path kernel's pose_from_tip), the drive states (the
+   pairs code of the drive Function: outputs io[0..nout) wide, f, qd, qdd at io[nout..nout+3))
+   and into the loads.  work: 24 B + 4 nout B doubles.  Returns the pairs code's status. */
+static int fused_block(long b, long first, double *work, const double *weight, pose_fn pose, const double *nozzle,
+                       pairs_fn pairs, long nout, const int64_t *io, const long *has_limit, const double *bounds,
+                       double *maxima, long *count, double *scratch, long stride)
+{
+    double *tip = work, *pos = work + 12 * FUSED_BLOCK, *out = work + 24 * FUSED_BLOCK;
+    pose(b, nozzle, 3, tip, tip + 4 * FUSED_BLOCK, tip + 8 * FUSED_BLOCK, pos, pos + 4 * FUSED_BLOCK,
+         pos + 8 * FUSED_BLOCK);
+    const double *in[3] = {pos, pos + 4 * FUSED_BLOCK, pos + 8 * FUSED_BLOCK};
+    const int64_t in_width[3] = {4, 4, 4};
+    double *outs[16];
+    for (long j = 0; j < nout; j++)
+        outs[j] = out + 4 * FUSED_BLOCK * j;
+    int status = pairs(b, in, in_width, outs, io);
+    if (status)
+        return status;
+    loads_accumulate(b, first, outs[io[nout]], outs[io[nout + 1]], outs[io[nout + 2]], weight, has_limit, bounds,
+                     maxima, count, scratch, stride);
+    return 0;
+}
+
+/* replay_samples, pose_from_tip, the drive states and replay_loads of one piece of phases in one
+   call, FUSED_BLOCK samples at a time (no array of the piece's states): the same operations in
+   the same order on each sample, so the same maxima, counts and sums (nout <= 16, each output 4
+   wide).  weight: the piece's n samples' weights (written); scratch: 4 n doubles; work: as
+   fused_block's.  Returns 0, or the pairs code's status. */
+int replay_fused(long n_phases, const double *dt, const double *v0, const double *acc, const double *d0,
+                 const long *move, const long *nmid, long start_width, const double *start, long axes_width,
+                 const double *axes_r, const double *theta, const double *move_d, double off_x, double off_y,
+                 double off_z, const void *pose_address, const double *nozzle, const void *pairs_address, long nout,
+                 const int64_t *io, const long *has_limit, const double *bounds, long n, double *weight,
+                 double *maxima, double *sums, long *count, double *scratch, double *work)
+{
+    pose_fn pose = (pose_fn)pose_address;
+    pairs_fn pairs = (pairs_fn)pairs_address;
+    double *tip0 = work, *tip1 = work + 4 * FUSED_BLOCK, *tip2 = work + 8 * FUSED_BLOCK;
+    long at = 0, in_block = 0;
+    for (int k = 0; k < 16; k++)
+        maxima[k] = 0.0;
+    for (int k = 0; k < 4; k++)
+        count[k] = 0;
+    phase_setup s;
+    for (long i = 0; i < n_phases; i++) {
+        setup_phase(&s, dt[i], v0[i], acc[i], d0[i], move[i], nmid[i], start_width, start, axes_width, axes_r, theta,
+                    move_d, off_x, off_y, off_z);
+        for (long j = 0; j < nmid[i] + 2; j++) {
+            phase_sample(&s, j, tip0 + 4 * in_block, tip1 + 4 * in_block, tip2 + 4 * in_block, weight + at);
+            at++;
+            if (++in_block == FUSED_BLOCK) {
+                int status = fused_block(in_block, at - in_block, work, weight + at - in_block, pose, nozzle, pairs,
+                                         nout, io, has_limit, bounds, maxima, count, scratch, n);
+                if (status)
+                    return status;
+                in_block = 0;
             }
-            if (over)
-                scratch[m++] = weight[i];
         }
-        count[k] = m;
-        if (m)
-            sums[k] = 0.0 + np_pairwise_sum(scratch, m);
     }
+    if (in_block) {
+        int status = fused_block(in_block, at - in_block, work, weight + at - in_block, pose, nozzle, pairs, nout,
+                                 io, has_limit, bounds, maxima, count, scratch, n);
+        if (status)
+            return status;
+    }
+    loads_sums(count, scratch, n, sums);
+    return 0;
 }
 
 /* scan_moves: the planner's rows of the lines in buf[pos:len) (whole lines, "\n" ends each;
@@ -114,9 +285,6 @@ void replay_loads(long n, const double *f, const double *qd, const double *qdd, 
    deviation, smoothing accel) are left for the caller.  Returns the offset the scan stopped at
    (len at the end, or where the rows are full); *reason is 0 at the end, 1 at a line for the
    reader, 2 with the rows full. */
-
-#include <stdlib.h>
-#include <string.h>
 
 #define SCAN_ROW 17
 
@@ -151,10 +319,44 @@ static const char *scan_number6(const char *p, const char *end)
     return p;
 }
 
+/* powers of ten exact as doubles (10^22 is the last) */
+static const double exact_tens[16] = {1e0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9, 1e10, 1e11, 1e12, 1e13,
+                                      1e14, 1e15};
+
+/* [-+]?digits[.digits] of at most 15 digits in [p, q) as m / 10^k, both exact doubles (m < 2^53):
+   one division, rounded correctly, is the correctly rounded value strtod and float() give
+   (Clinger's fast path).  0 for any other text (strtod reads it). */
+static int short_decimal(const char *p, const char *q, double *out)
+{
+    int negative = 0, digits = 0, fraction = -1;
+    uint64_t m = 0;
+    if (p < q && (*p == '-' || *p == '+'))
+        negative = *p++ == '-';
+    for (; p < q; p++) {
+        if (*p >= '0' && *p <= '9') {
+            m = 10 * m + (uint64_t)(*p - '0');
+            digits++;
+            if (fraction >= 0)
+                fraction++;
+        } else if (*p == '.' && fraction < 0) {
+            fraction = 0;
+        } else {
+            return 0;
+        }
+    }
+    if (digits == 0 || digits > 15)
+        return 0;
+    double v = (double)m / exact_tens[fraction > 0 ? fraction : 0];
+    *out = negative ? -v : v;
+    return 1;
+}
+
 /* The number in [p, q) as Python's float() reads it (both round correctly); 0 if it cannot be
    copied or strtod reads other than all of it. */
 static int scan_value(const char *p, const char *q, double *out)
 {
+    if (short_decimal(p, q, out))
+        return 1;
     char text[64];
     long n = q - p;
     char *stop;
@@ -164,6 +366,13 @@ static int scan_value(const char *p, const char *q, double *out)
     text[n] = 0;
     *out = strtod(text, &stop);
     return stop == text + n;
+}
+
+/* scan_value of n texts of buf, text i at [starts[i], ends[i]): its value and whether it reads (for the tests). */
+void scan_value_probe(const char *buf, long n, const long *starts, const long *ends, double *values, long *ok)
+{
+    for (long i = 0; i < n; i++)
+        ok[i] = scan_value(buf + starts[i], buf + ends[i], values + i);
 }
 
 static int is_blank(char c) { return c == ' ' || c == '\t'; }

@@ -244,3 +244,127 @@ def test_compiled_loads_are_the_numpy_loads(monkeypatch, chunk):
         assert repr(fast.as_json()) == repr(reference.as_json())
         if limits is low:
             assert all(0 < share < 1 for share in fast.time_above.values())
+
+
+@pytest.mark.parametrize("chunk", [20_000, 300, 37])
+def test_fused_replay_is_the_replay_of_the_separate_calls(monkeypatch, chunk):
+    """replay_fused (samples, poses, drive states and loads a block at a time in one kernel call)
+    gives the report of the separate calls (replay_samples, pose_from_tip, the drive Function,
+    replay_loads) and of numpy bit for bit: pieces shorter and longer than a block, moves that
+    turn A, limits exceeded over many samples, and the same error where the motion leaves the
+    machine's reach."""
+    import dataclasses
+
+    import speedopt.firmware.replay as replay
+    from speedopt.dynamics import dynamics_for
+    from speedopt.errors import SpeedoptError
+    from speedopt.retime import RetimeOptions
+
+    opts = RetimeOptions()
+    dyn = dynamics_for(opts.machine)
+    dyn.evaluator("drive_states").compile_now()
+    if replay.replay_kernel() is None or replay._fused_code(dyn) is None:
+        pytest.skip("no C compiler")
+    rng = np.random.default_rng(5)
+    lines = ["G21", "G90", "M83", "G1 X0 Y0 Z0.3 F6000"]
+    for i in range(70):
+        x, y = rng.uniform(-25, 25, size=2)
+        lines.append(f"G1 X{x:.3f} Y{y:.3f} A{rng.uniform(-3, 3) if i % 4 == 0 else 0:.3f} "
+                     f"E{rng.uniform(0, 1):.4f} F{rng.uniform(1200, 18000):.0f}")
+        if i % 9 == 0:
+            lines.append("G1 E-0.8 F2400")
+    p = plan(moves_from_items(parse_gcode(lines, "f.gcode"), KlipperSettings(max_accel=15000.0)))
+    ml = opts.machine.limits
+    low = dataclasses.replace(ml, force=0.4 * ml.force, power=0.1 * ml.power, velocity=0.1 * ml.velocity,
+                              acceleration=0.2 * ml.acceleration)
+    monkeypatch.setattr(replay, "CHUNK", chunk)
+    offset = (0.001, -0.002, 0.0)
+    for limits in (opts.limits, low, dataclasses.replace(low, velocity=None)):
+        fused = replay.replay_plan(p, opts.machine, limits, offset)
+        with monkeypatch.context() as m:
+            m.setattr(replay, "FUSED", False)
+            separate = replay.replay_plan(p, opts.machine, limits, offset)
+        with monkeypatch.context() as m:
+            m.setenv("SPEEDOPT_REPLAY_KERNEL", "0")
+            reference = replay.replay_plan(p, opts.machine, limits, offset)
+        assert repr(fused.as_json()) == repr(separate.as_json()) == repr(reference.as_json())
+        assert fused.samples > replay.FUSED_BLOCK
+        if limits is low:
+            assert all(0 < share < 1 for share in fused.time_above.values())
+    for fused_on in (True, False):  # far out of reach: non-finite drive states, both ways
+        with monkeypatch.context() as m:
+            m.setattr(replay, "FUSED", fused_on)
+            with pytest.raises(SpeedoptError, match="non-finite"):
+                replay.replay_plan(p, opts.machine, opts.limits, (5.0, 5.0, 5.0))
+
+
+def test_scanned_numbers_are_pythons_floats():
+    """scan_moves' numbers (replay_kernel.c's scan_value: a short decimal as one exact division,
+    strtod otherwise) are float()'s bit for bit: up to 15 digits and beyond, signs, signed zeros,
+    a leading or trailing point; texts that are no number do not read."""
+    import speedopt.firmware.replay as replay
+
+    lib = replay.replay_kernel()
+    if lib is None:
+        pytest.skip("no C compiler")
+    rng = np.random.default_rng(8)
+    texts = ["0", "-0", "+0", "-0.000", "0.", ".5", "-.5", "1.", "123456", "-999999.999999999", "999999.9999999999",
+             "0.000000000000001", "0.0000000000000001", "123456789012345", "1234567890123456", "0.1", "0.3",
+             "2.675", "-12.345678901234", "+7.25", "100000.000000000000001", "5e3", ".", "-", "1.2.3", "", "1-2",
+             "0.30000000000000004", "9007199254740993", "12345.6789012345"]
+    for _ in range(3000):
+        whole = str(rng.integers(0, 10 ** rng.integers(1, 7)))
+        frac = "".join(str(d) for d in rng.integers(0, 10, size=rng.integers(0, 14)))
+        sign = rng.choice(["", "-", "+"])
+        texts.append(f"{sign}{whole}.{frac}" if rng.random() < 0.9 else f"{sign}{whole}")
+    buf = "".join(texts).encode()
+    ends = np.cumsum([len(t) for t in texts]).astype(np.int64)
+    starts = (ends - [len(t) for t in texts]).astype(np.int64)
+    values, ok = np.zeros(len(texts)), np.zeros(len(texts), dtype=np.int64)
+    lib.scan_value_probe(buf, len(texts), starts, ends, values, ok)
+    for text, value, read in zip(texts, values.tolist(), ok.tolist(), strict=True):
+        try:
+            expected = float(text)
+        except ValueError:
+            assert not read, text
+            continue
+        assert read and math.copysign(1.0, value) == math.copysign(1.0, expected) and value == expected, text
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 1000, 4099])
+def test_kernel_loads_are_numpys_on_random_states(n):
+    """replay_loads (replay_kernel.c) on random drive states with NaN, infinities and signed zeros:
+    the column maxima of |f|, |f| |qd|, |qd|, |qdd| are numpy's (NaN where a column has one, to
+    the bit) and each limit's sum is ndarray.sum of the weights of the samples above it."""
+    import speedopt.firmware.replay as replay
+
+    lib = replay.replay_kernel()
+    if lib is None:
+        pytest.skip("no C compiler")
+    rng = np.random.default_rng(n)
+    f, qd, qdd = (rng.normal(scale=s, size=(n, 4)) for s in (10.0, 1.0, 30.0))
+    weight = rng.uniform(0, 2e-3, size=n)
+    for a in (f, qd, qdd):
+        spots = rng.integers(0, n, size=(max(1, n // 50), 2))
+        a[spots[:, 0], spots[:, 1] % 4] = rng.choice([0.0, -0.0, np.inf, -np.inf, np.nan], size=len(spots))
+    if n > 1:
+        f[:, 0] = rng.choice([0.0, -0.0], size=n)  # a column of signed zeros only
+    bounds = np.array([12.0, 8.0, 1.2, 40.0])
+    has_limit = np.array([1, 1, 0, 1], dtype=np.int64)
+    table, sums, count = np.empty((4, 4)), np.full(4, -1.0), np.zeros(4, dtype=np.int64)
+    lib.replay_loads(n, f, qd, qdd, weight, has_limit, bounds, table, sums, count, np.empty(4 * n))
+    force, velocity = np.abs(f), np.abs(qd)
+    with np.errstate(invalid="ignore"):  # (inf * 0)
+        values = [force, force * velocity, velocity, np.abs(qdd)]
+    expected = np.array([v.max(axis=0) for v in values])
+    # (which NaN a column's maximum is does not matter: the replay stops at any)
+    assert np.array_equal(table, expected, equal_nan=True)
+    finite = ~np.isnan(expected)
+    assert np.array_equal(np.signbit(table[finite]), np.signbit(expected[finite]))
+    assert np.isnan(expected).any() if n > 100 else True
+    for k, v in enumerate(values):
+        over = (v > bounds[k]).any(axis=1)
+        if not has_limit[k] or not over.any():
+            assert count[k] == 0 and sums[k] == -1.0
+        else:
+            assert count[k] == over.sum() and sums[k] == weight[over].sum()
