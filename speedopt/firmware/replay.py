@@ -45,7 +45,7 @@ from ..gcode.reader import Item, parse_gcode
 from ..kinematics import pose_from_tip
 from ..machine import Limits, Machine, reference_machine
 from ..numeric import NUMPY_SUM, CKernel, array_pointer
-from ..timing.check import _drive_code
+from ..timing.check import drive_states_code
 from .klipper import KlipperSettings, MoveRows, MoveTable, Plan, moves_from_items, plan
 
 MAX_STEP = 2e-3  # s: longest sub-step of a phase between force samples
@@ -243,7 +243,7 @@ def _fused_code(dyn: Dynamics) -> tuple[int, int, int, np.ndarray] | None:
     plib = path_kernel.load()
     if plib is None:
         return None
-    drives = _drive_code(dyn.evaluator("drive_states"))
+    drives = drive_states_code(dyn.evaluator("drive_states"))
     if drives is None:
         return None
     pose = _POSE_ADDRESS.get(plib)

@@ -537,9 +537,10 @@ _PATH_CODE: dict = {}
 _AT_ONCE_TYPES: dict = {}  # per path type: whether it evaluates as a plain SubPath view
 
 
-def _drive_code(evaluator) -> tuple[int, int, np.ndarray] | None:
-    """(entry, outputs, io) of the drive states' pairs code for :func:`_check_window_at_once`, or
-    None where it is not (yet) the evaluator's way or its outputs are not dense 4-vectors."""
+def drive_states_code(evaluator) -> tuple[int, int, np.ndarray] | None:
+    """(entry, outputs, io) of the drive states' pairs code, for the kernels that call it by
+    address (:func:`_check_window_at_once`, the realised replay's ``replay_fused``), or None where
+    it is not (yet) the evaluator's way or its outputs are not dense 4-vectors."""
     known = _DRIVE_CODE.get(evaluator)
     if known is not None:
         return known
@@ -593,7 +594,7 @@ def _check_window_at_once(lib: ctypes.CDLL, traj: Trajectory, limits: Limits, n_
     _, table, *code = found
     machine = traj.machine
     evaluator = dynamics_for(machine).evaluator("drive_states")
-    drives = _drive_code(evaluator)
+    drives = drive_states_code(evaluator)
     if drives is None or not _acos_exact(lib):
         return None
     entry, nout, io = drives
