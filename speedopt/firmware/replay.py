@@ -304,14 +304,14 @@ def replay_plan(p: Plan, machine: Machine | None = None, limits: Limits | None =
             table, sums, count = np.empty((4, 4)), np.zeros(4), np.zeros(4, dtype=np.int64)
             buffers = np.empty((5, m))  # the weights, and per limit those of the samples above it
             code = _fused_code(dyn)
+            status = -1
             if code is not None:
                 pose, entry, nout, io = code
                 status = lib.replay_fused(*phases.arguments(lo, hi), pose, nozzle, entry, nout, io, has_limit,
                                           over_at, m, buffers[0], table, sums, count, buffers[1:], work)
-                if status != 0:
-                    raise RuntimeError(f"the drive states' evaluation failed (code {status})")
+            if status == 0:
                 dyn.evaluator("drive_states").states += m
-            else:
+            else:  # (the separate calls, which set the loads afresh: where the fused one cannot run or failed)
                 tips, weight = _piece_states(lib, phases, lo, hi, m)
                 out = dyn.drives(*pose_from_tip(machine, tips))
                 lib.replay_loads(m, *(np.ascontiguousarray(out[k], dtype=float) for k in ("f", "qd", "qdd")),

@@ -287,6 +287,12 @@ def test_fused_replay_is_the_replay_of_the_separate_calls(monkeypatch, chunk):
         with monkeypatch.context() as m:
             m.setenv("SPEEDOPT_REPLAY_KERNEL", "0")
             reference = replay.replay_plan(p, opts.machine, limits, offset)
+        lib = replay.replay_kernel()
+        with monkeypatch.context() as m:  # a fused call that fails (its evaluation's status) falls back
+            calls = []
+            m.setattr(lib, "replay_fused", lambda *args: calls.append(1) or 3)
+            fell_back = replay.replay_plan(p, opts.machine, limits, offset)
+        assert calls and repr(fell_back.as_json()) == repr(separate.as_json())
         assert repr(fused.as_json()) == repr(separate.as_json()) == repr(reference.as_json())
         assert fused.samples > replay.FUSED_BLOCK
         if limits is low:
