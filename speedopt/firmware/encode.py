@@ -39,7 +39,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..arrays import unique
+from ..arrays import data_address, unique
 from ..dynamics import dynamics_for
 from ..gcode.reader import Move
 from ..kinematics import pose_from_tip
@@ -366,6 +366,13 @@ def _with_margin(limits: Limits) -> Limits:
     return out
 
 
+def _limit_values(lim: Limits, fr) -> tuple[float, ...]:
+    """The limits ``lim`` and friction ``fr`` as the compiled cap loops take them (-1: no limit)."""
+    return (-1.0 if lim.force is None else lim.force, -1.0 if lim.power is None else lim.power,
+            -1.0 if lim.acceleration is None else lim.acceleration, fr.coulomb, fr.normal_coefficient,
+            fr.viscous, fr.sign_velocity_scale, MIN_ACCEL, MAX_ACCEL)
+
+
 _INNER_POINTS = [0.5]  # points per line inside the lines the last _LineLoads had (times 1.25), for its capacity
 
 
@@ -624,10 +631,7 @@ class _LineLoads:
 
     def _limit_args(self) -> tuple[float, ...]:
         """The limits and friction as the compiled cap loops take them (-1: no limit)."""
-        lim, fr = self.limits, self.friction
-        return (-1.0 if lim.force is None else lim.force, -1.0 if lim.power is None else lim.power,
-                -1.0 if lim.acceleration is None else lim.acceleration, fr.coulomb, fr.normal_coefficient,
-                fr.viscous, fr.sign_velocity_scale, MIN_ACCEL, MAX_ACCEL)
+        return _limit_values(self.limits, self.friction)
 
     def caps_two(self, v: np.ndarray, v_low: np.ndarray, sign: np.ndarray,
                  kernel: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -1081,6 +1085,40 @@ def _timed_moves(cols: tuple, restart: np.ndarray, table: dict[str, np.ndarray],
     if not has.any():  # nothing to cut: no pieces
         moves.pieces, moves.piece_bounds = ChainEncoder._no_pieces(), np.zeros(len(count) + 1, np.intp)
     return moves
+
+
+class _RowLoads:
+    """The loads of a release's rows that may be checked (see :meth:`ChainEncoder._row_loads`):
+    the tables they are in (``sources``: cut batches' loads, then those evaluated for the release),
+    and per row its source and line there (-1: none).  The compiled rounds read the rows' lines
+    from their sources; :meth:`joined` gives them as one table, each row's place in it, for the
+    reference code (the rows of each source gathered, then the evaluated ones)."""
+
+    __slots__ = ("sources", "source", "slot", "_picks", "_joined")
+
+    def __init__(self, sources: list[_LineLoads], source: np.ndarray, slot: np.ndarray, lines: list[np.ndarray],
+                 uses: list[np.ndarray], fresh: np.ndarray, maybe: np.ndarray, machine: Machine, limits: Limits):
+        self.sources, self.source, self.slot = sources, source, slot
+        self._picks = (lines, uses, fresh, maybe, machine, limits)
+        self._joined: tuple[_LineLoads, np.ndarray] | None = None
+
+    def joined(self) -> tuple[_LineLoads, np.ndarray]:
+        """One table of the rows' loads and each row's place in it (-1: none; made on first use)."""
+        if self._joined is None:
+            lines, uses, fresh, maybe, machine, limits = self._picks
+            if len(uses) == 1 and not len(fresh):  # all of one batch's lines: its loads, by its line numbers
+                self._joined = self.sources[0], self.slot
+            else:
+                picks = [(s, line) for s, line in zip(self.sources[:len(lines)], lines, strict=True)]
+                order = list(uses)
+                if len(fresh):
+                    picks.append((self.sources[-1], None))
+                    order.append(fresh)
+                slot = np.full(len(self.slot), -1)
+                if picks:
+                    slot[maybe[np.concatenate(order)]] = np.arange(len(maybe))
+                self._joined = _LineLoads.picked(picks, machine, limits), slot
+        return self._joined
 
 
 _DEFAULT_PRINTER = KlipperSettings()
@@ -1742,10 +1780,10 @@ class ChainEncoder:
         return out[0], out[1], out[2]
 
     def _row_loads(self, rows: dict[str, np.ndarray], r: dict[str, np.ndarray], idx: np.ndarray, maybe: np.ndarray,
-                   base: int) -> tuple[_LineLoads, np.ndarray]:
+                   base: int) -> _RowLoads:
         """The loads of the rows ``maybe`` (of ``r``, the moving rows ``idx`` of the pending
-        pieces' ``rows`` after ``base`` carried ones, see :meth:`_rows`), and each row's place
-        among them: a piece that is a whole line reuses the loads its line was cut with, the
+        pieces' ``rows`` after ``base`` carried ones, see :meth:`_rows`), each row's source and
+        line there: a piece that is a whole line reuses the loads its line was cut with, the
         others are evaluated here."""
         sources: list[_LineLoads] = []  # each cut batch's loads, in order of first use
         seen: dict[int, int] = {}  # id of a cut batch's loads -> its number in ``sources``
@@ -1765,22 +1803,18 @@ class ChainEncoder:
         batch[line < 0] = -1
         uses = [(s, use) for s, use in ((s, (batch == i).nonzero()[0]) for i, s in enumerate(sources)) if len(use)]
         fresh = (batch < 0).nonzero()[0]
-        slot = np.full(len(r["kind"]), -1)
-        if len(uses) == 1 and not len(fresh):  # all of one batch's lines: its loads, by its line numbers
-            s, use = uses[0]
-            slot[maybe[use]] = line[use]
-            return s, slot
-        picks, order = [], []
+        slot, row_source = np.full(len(r["kind"]), -1), np.full(len(r["kind"]), -1)
+        used = []
         for s, use in uses:
-            picks.append((s, line[use]))
-            order.append(use)
+            row_source[maybe[use]] = len(used)
+            slot[maybe[use]] = line[use]
+            used.append(s)
         if len(fresh):
-            picks.append((_LineLoads(self.machine, self.limits, r["tip_start"][maybe[fresh]], r["tip"][maybe[fresh]]),
-                          None))
-            order.append(fresh)
-        if picks:
-            slot[maybe[np.concatenate(order)]] = np.arange(len(maybe))
-        return _LineLoads.picked(picks, self.machine, self.limits), slot
+            row_source[maybe[fresh]] = len(used)
+            slot[maybe[fresh]] = np.arange(len(fresh))
+            used.append(_LineLoads(self.machine, self.limits, r["tip_start"][maybe[fresh]], r["tip"][maybe[fresh]]))
+        return _RowLoads(used, row_source, slot, [line[use] for _, use in uses], [use for _, use in uses],
+                         fresh, maybe, self.machine, self.limits)
 
     def _violations(self, r: dict[str, np.ndarray], kind, accel, s2, c2, e2, base: int,
                     loads: tuple[_LineLoads | None, np.ndarray]) -> tuple:
@@ -1815,6 +1849,8 @@ class ChainEncoder:
             out = self._rounds_compiled(lib, r, kind, accel, base, final, carry_p, carry_k, loads)
             if out is not None:
                 return out
+        if isinstance(loads, _RowLoads):  # (the reference reads one table)
+            loads = loads.joined()
         end_cap = np.full(len(kind), np.inf)
         is_end = kind == END
         mono = (kind == MONO).nonzero()[0]
@@ -1849,11 +1885,12 @@ class ChainEncoder:
             accel = np.where(line_bad, r["accel_two"], accel)
         return feed, accel, v2, e2
 
-    def _round_constants(self, rows: _LineLoads) -> np.ndarray:
+    def _round_constants(self) -> np.ndarray:
         """The printer's settings, the rounds' steps and the limits as :meth:`_rounds_compiled` passes
         them (one block: 9, 4 and 9 values), kept for the last limits, friction, printer and square
         corner velocity (every chain's encoder of a run asks with the same)."""
-        key = (rows.limits, rows.friction, self.printer, self.square_corner_velocity)
+        limits = _with_margin(self.limits)  # (the loads' limits: every _LineLoads of this encoder has them)
+        key = (limits, self.machine.friction, self.printer, self.square_corner_velocity)
         if _ROUND_CONSTANTS and all(a is b for a, b in zip(_ROUND_CONSTANTS[0][:3], key[:3], strict=True)) \
                 and _ROUND_CONSTANTS[0][3] == key[3]:
             return _ROUND_CONSTANTS[1]
@@ -1862,28 +1899,34 @@ class ChainEncoder:
                             pr.extrude_only_velocity, pr.extrude_only_accel, pr.instant_corner_velocity,
                             MIN_MOVE_MM, EXTRUDE_ONLY_ACCEL, NO_JUNCTION_LIMIT, 0.0])
         steps = np.array([PLAN_SHARE, FEED_STEP, 60.0 / FEED_STEP, 1 + 1e-9])
-        _ROUND_CONSTANTS[:] = [key, np.concatenate([printer, steps, rows._limit_args()])]
+        _ROUND_CONSTANTS[:] = [key, np.concatenate([printer, steps, _limit_values(limits, self.machine.friction)])]
         return _ROUND_CONSTANTS[1]
 
-    def _rounds_compiled(self, lib, r, kind, accel, base, final, carry_p, carry_k, loads) -> tuple | None:
+    def _rounds_compiled(self, lib, r, kind, accel, base, final, carry_p, carry_k, loads: _RowLoads) -> tuple | None:
         n = len(kind)
-        rows, slot = loads
-        if rows._line_extra is None:
-            first = rows.extra.searchsorted(np.arange(rows.n + 1))
-            rows._line_extra = first[:-1], np.diff(first)
-        first, per = rows._line_extra
-        constants = self._round_constants(rows)
+        # Each source's table, lines' first inner points and counts, and lengths, by address: the
+        # rows' lines are read where they are (no joined copy of the tables).
+        addresses = np.zeros((4, max(len(loads.sources), 1)), np.uintp)
+        n_lines = np.zeros(addresses.shape[1], np.intp)
+        held = []  # (the arrays whose addresses are passed, alive through the call)
+        for i, rows in enumerate(loads.sources):
+            first, per = rows._extra_runs()
+            arrays = (np.ascontiguousarray(rows.table, dtype=float), np.ascontiguousarray(first, dtype=np.intp),
+                      np.ascontiguousarray(per, dtype=np.intp), np.ascontiguousarray(rows.length, dtype=float))
+            for q, a in enumerate(arrays):
+                addresses[q, i] = data_address(a)
+            held.append(arrays)
+            n_lines[i] = rows.n
+        constants = self._round_constants()
         both = bool(final or not base or r["restart"].any())
         out = np.empty(6 * n + 1)  # feed, accel, v2 (n + 1), s2, c2, e2: one block
         f64 = lambda x: np.ascontiguousarray(x, dtype=float)  # noqa: E731
-        table = rows.table if rows.m else np.zeros((1, TABLE, 4))
         made = lib.release_rounds(n, *(f64(r[k]) for k in ("xyz_start", "e_start", "xyz", "e_end", "feed")), f64(accel),
                                   f64(r["accel_two"]), np.ascontiguousarray(kind, dtype=np.intp),
                                   np.ascontiguousarray(r["restart"], dtype=np.uint8), constants, base, float(carry_p),
-                                  float(carry_k), int(final), int(both), MAX_ROUNDS, END, MONO, rows.n, table,
-                                  np.ascontiguousarray(first, dtype=np.intp), np.ascontiguousarray(per, dtype=np.intp),
-                                  f64(rows.length) if rows.n else np.zeros(1),
-                                  np.ascontiguousarray(slot, dtype=np.intp), out)
+                                  float(carry_k), int(final), int(both), MAX_ROUNDS, END, MONO, *addresses, n_lines,
+                                  np.ascontiguousarray(loads.source, dtype=np.intp),
+                                  np.ascontiguousarray(loads.slot, dtype=np.intp), out)
         if made == -1:
             raise MemoryError("firmware kernel: out of memory")
         return None if made < 0 else (out[:n], out[n:2 * n], out[2 * n:3 * n + 1], out[5 * n + 1:])

@@ -1024,12 +1024,22 @@ struct check_memo {
     unsigned char known, good;
 };
 
+/* The loads of a release's rows, from several tables (each cut batch's, and the rows evaluated
+   for the release): source i's table of path coefficients (its n_lines[i] lines' ends p0, ends p1,
+   then the points inside, 44 values each), each line's first inner point and count, and its
+   length, as addresses; row r's line is slot[r] of source source[r] (-1: none). */
+struct load_sources {
+    const unsigned long *tables, *firsts, *pers, *lengths;
+    const long *n_lines, *source, *slot;
+};
+
 static long check_lines(long n, long base, const long *kind, long end_kind, const double *accel,
                         const double *accel_two, const double *s2, const double *c2, const double *e2,
-                        long n_lines, const double *table, const long *first, const long *per, const double *length,
-                        const long *slot, const double *lims, long *rows, long *points, long *point_line,
-                        double *spec, unsigned char *good, unsigned char *line_bad, struct check_memo *memo)
+                        const struct load_sources *src, const double *lims, long *rows, long *points,
+                        long *point_line, double *spec, double *gathered, unsigned char *good,
+                        unsigned char *line_bad, struct check_memo *memo)
 {
+    const long *slot = src->slot, *source = src->source;
     long nj = 0;
     double *low = spec, *high = spec + 2 * n, *sign = spec + 4 * n, *x = spec + 6 * n, *len = spec + 8 * n;
     long *memo_of = rows + 2 * n; /* (each fresh check's memo entry) */
@@ -1051,7 +1061,7 @@ static long check_lines(long n, long base, const long *kind, long end_kind, cons
         return 0;
     long p = 0;
     for (long k = 0; k < nj; k++)
-        if (slot[rows[k]] < 0)
+        if (slot[rows[k]] < 0 || source[rows[k]] < 0)
             return -2; /* (not a row the caller expected to be checked) */
     /* The checks made before on the same bits take their verdicts; the others are compacted to
        the front, in order, for line_holds. */
@@ -1076,23 +1086,31 @@ static long check_lines(long n, long base, const long *kind, long end_kind, cons
     }
     if (!fresh)
         return 0;
+    /* Each checked line's points gathered from its source's table, in the order of one joined
+       table's (every line's two ends, then the points inside): line_holds' verdicts are per point. */
     for (long k = 0; k < fresh; k++) {
-        long l = slot[rows[k]];
-        len[k] = length[l];
-        points[p] = l;
+        long i = rows[k], l = slot[i], s = source[i], m = src->n_lines[s];
+        const double *table = (const double *)src->tables[s];
+        len[k] = ((const double *)src->lengths[s])[l];
+        memcpy(gathered + 44 * p, table + 44 * l, 44 * sizeof(double));
+        points[p] = p;
         point_line[p++] = k;
-        points[p] = n_lines + l;
+        memcpy(gathered + 44 * p, table + 44 * (m + l), 44 * sizeof(double));
+        points[p] = p;
         point_line[p++] = k;
     }
     for (long k = 0; k < fresh; k++) {
-        long l = slot[rows[k]];
-        for (long q = 0; q < per[l]; q++) {
-            points[p] = 2 * n_lines + first[l] + q;
+        long i = rows[k], l = slot[i], s = source[i], m = src->n_lines[s];
+        const double *table = (const double *)src->tables[s];
+        long first = ((const long *)src->firsts[s])[l], per = ((const long *)src->pers[s])[l];
+        for (long q = 0; q < per; q++) {
+            memcpy(gathered + 44 * p, table + 44 * (2 * m + first + q), 44 * sizeof(double));
+            points[p] = p;
             point_line[p++] = k;
         }
     }
-    if (line_holds(fresh, p, points, point_line, table, low, high, sign, x, len, lims[0], lims[1], lims[2], lims[3],
-                   lims[4], lims[5], lims[6], lims[7], lims[8], good) != 0)
+    if (line_holds(fresh, p, points, point_line, gathered, low, high, sign, x, len, lims[0], lims[1], lims[2],
+                   lims[3], lims[4], lims[5], lims[6], lims[7], lims[8], good) != 0)
         return -2;
     for (long k = 0; k < fresh; k++) {
         struct check_memo *m = memo + memo_of[k];
@@ -1114,8 +1132,8 @@ static long check_lines(long n, long base, const long *kind, long end_kind, cons
    every line at its two-sided cap).  Row data: start and end points (xyz0, xyz1 mm, n x 3; e0,
    e1), F (feed0), accelerations (accel0 and accel_two), kinds, restarts; constants: the nine
    settings of junction_table (after n), the steps (plan share, feed step, 60 / feed step,
-   1 + 1e-9) and the nine limits of line_caps, in one block (22 values); the loads as check_lines
-   takes them.  Out (one block of 6 n + 1): feed, accel, the level plan v2 (n + 1) and the
+   1 + 1e-9) and the nine limits of line_caps, in one block (22 values); the loads as
+   struct load_sources has them.  Out (one block of 6 n + 1): feed, accel, the level plan v2 (n + 1) and the
    check's s2, c2, e2 of the last round.  Returns the number of rounds made, -1 when out of
    memory, -2 where the caps alone do not decide a check (the caller's reference code is used
    then). */
@@ -1123,9 +1141,11 @@ long release_rounds(long n, const double *xyz0, const double *e0, const double *
                     const double *feed0, const double *accel0, const double *accel_two, const long *kind,
                     const unsigned char *restart, const double *constants, long base, double carry_p,
                     double carry_k, int final, int both_plans, long rounds, long end_kind, long mono_kind,
-                    long n_lines, const double *table, const long *first, const long *per, const double *length,
-                    const long *slot, double *out)
+                    const unsigned long *tables, const unsigned long *firsts, const unsigned long *pers,
+                    const unsigned long *lengths, const long *n_lines, const long *source, const long *slot,
+                    double *out)
 {
+    const struct load_sources src = {tables, firsts, pers, lengths, n_lines, source, slot};
     const double *printer = constants, *steps = constants + 9, *lims = constants + 13;
     double *feed = out, *accel = out + n, *v2 = out + 2 * n, *s2 = v2 + n + 1, *c2 = s2 + n, *e2 = c2 + n;
     double *work = malloc(sizeof(double) * 20 * (n + 1));
@@ -1134,11 +1154,16 @@ long release_rounds(long n, const double *xyz0, const double *e0, const double *
     struct check_memo *memo = calloc(2 * n + 1, sizeof(struct check_memo));
     long most = 0;
     for (long i = base; i < n; i++)
-        if (slot[i] >= 0 && 2 * (2 + per[slot[i]]) > 0)
-            most += 2 * (2 + per[slot[i]]);
+        if (slot[i] >= 0 && source[i] >= 0) {
+            long per = ((const long *)pers[source[i]])[slot[i]];
+            if (2 * (2 + per) > 0)
+                most += 2 * (2 + per);
+        }
     npts = malloc(sizeof(long) * (most + 1));
     pl = malloc(sizeof(long) * (most + 1));
-    if (!work || !rows || !flags || !npts || !pl || !memo) {
+    double *gathered = malloc(sizeof(double) * 44 * (most + 1));
+    if (!work || !rows || !flags || !npts || !pl || !memo || !gathered) {
+        free(gathered);
         free(memo);
         free(work);
         free(rows);
@@ -1205,8 +1230,8 @@ long release_rounds(long n, const double *xyz0, const double *e0, const double *
                 e2[i] = NP_MIN(fe[i], e2[i]);
             }
         }
-        if (check_lines(n, base, kind, end_kind, accel, accel_two, s2, c2, e2, n_lines, table, first, per, length,
-                        slot, lims, rows, npts, pl, spec, good, line_bad, memo) != 0) {
+        if (check_lines(n, base, kind, end_kind, accel, accel_two, s2, c2, e2, &src, lims, rows, npts, pl, spec,
+                        gathered, good, line_bad, memo) != 0) {
             status = -2;
             break;
         }
@@ -1224,6 +1249,7 @@ long release_rounds(long n, const double *xyz0, const double *e0, const double *
         if (!any)
             break;
     }
+    free(gathered);
     free(memo);
     free(work);
     free(rows);

@@ -143,6 +143,8 @@ def test_compiled_bands_pieces_and_rounds_are_the_numpy_ones(monkeypatch):
         for a, b in zip(got, rounds(self, *args, kernel=False), strict=True):
             assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
         compared_rounds.append(len(got[0]))
+        loads = args[-1]  # (the rows' loads: read from their sources by the kernel, joined by the reference)
+        sourced.append((len(loads.sources), int((loads.source == len(loads.sources) - 1).sum())))
         return got
 
     band_split = encode.band_split
@@ -167,7 +169,7 @@ def test_compiled_bands_pieces_and_rounds_are_the_numpy_ones(monkeypatch):
         compared_rows.append(int(got["restart"].sum()))
         return got, base
 
-    compared_rounds, compared_bands, compared_rows = [], [], []
+    compared_rounds, compared_bands, compared_rows, sourced = [], [], [], []
     monkeypatch.setattr(encode.ChainEncoder, "_rows", both_rows)
     monkeypatch.setattr(encode.ChainEncoder, "_group", encode.ChainEncoder._group_numpy)  # (band_split's user)
     monkeypatch.setattr(encode, "band_split", both_bands)
@@ -180,7 +182,68 @@ def test_compiled_bands_pieces_and_rounds_are_the_numpy_ones(monkeypatch):
         retime_gcode(source, options=RetimeOptions(firmware="klipper", jobs=1))
     assert len(compared) > 10 and sum(compared) > 2000
     assert len(compared_rounds) > 10 and sum(compared_bands) > 5
+    assert sum(sources > 1 for sources, _ in sourced) >= 2  # (rows from several tables; see also below)
     assert len(compared_rows) > 10 and sum(compared_rows) > 10  # (chain starts among them)
+
+
+def _random_loads(machine, rng: np.random.Generator, n: int):
+    """Loads of ``n`` random lines in the printable region, 0.1-20 mm long (some with inner points)."""
+    from speedopt.firmware import encode
+
+    p0 = np.array([0.0, 0.0, 0.05, 0.0]) + rng.uniform(-0.04, 0.04, (n, 4)) * [1, 1, 0.5, 0]
+    d = rng.normal(size=(n, 4)) * [1, 1, 0.3, 0]
+    d /= np.linalg.norm(d[:, :3], axis=1)[:, None]
+    p1 = p0 + d * rng.choice([1e-4, 1e-3, 5e-3, 2e-2], n)[:, None]
+    return encode._LineLoads(machine, machine.limits, p0, p1)
+
+
+def test_compiled_rounds_read_the_rows_loads_where_they_are():
+    """A release's rounds with the rows' loads in several tables (two cut batches, lines picked
+    with repeats, and lines evaluated for the release) by the compiled loop, which reads each row's
+    line in its own table, and by the reference on the tables joined: the same bytes, with lines
+    found to break a limit (and mended) and lines that hold among them."""
+    from speedopt.firmware import encode
+
+    machine = load_machine()
+    rng = np.random.default_rng(11)
+    encoder = ChainEncoder(machine, machine.limits, 2e-5)
+    batches = [_random_loads(machine, rng, k) for k in (30, 12)]
+    mended = held = 0
+    for _ in range(120):
+        n = int(rng.integers(2, 60))
+        r = _random_rows(rng, n)
+        r["feed"] = rng.uniform(600.0, 3e4, n)
+        accel = np.floor(rng.uniform(500.0, 6e4, n))
+        r["accel_two"] = np.floor(accel * rng.uniform(0.2, 1.0, n))
+        r["restart"] = rng.random(n) < 0.05
+        kind = rng.choice([0, encode.END, encode.MONO], n, p=[0.7, 0.2, 0.1])
+        kind[[0, -1]] = 0  # (a middle piece has a neighbour on either side)
+        base = int(rng.integers(0, 2))
+        maybe = ((kind != encode.END) & (accel > r["accel_two"]) & (np.arange(n) >= base)).nonzero()[0]
+        which = rng.integers(0, 3, len(maybe))  # batch 0, batch 1, or evaluated here
+        uses = [(which == b).nonzero()[0] for b in range(2)]
+        uses = [(b, use) for b, use in zip(batches, uses, strict=True) if len(use)]
+        fresh = (which == 2).nonzero()[0]
+        source, slot, used, lines = np.full(n, -1), np.full(n, -1), [], []
+        for loads, use in uses:
+            line = rng.integers(0, loads.n, len(use))
+            source[maybe[use]], slot[maybe[use]] = len(used), line
+            used.append(loads)
+            lines.append(line)
+        if len(fresh):
+            source[maybe[fresh]], slot[maybe[fresh]] = len(used), np.arange(len(fresh))
+            used.append(_random_loads(machine, rng, len(fresh)))
+        row_loads = encode._RowLoads(used, source, slot, lines, [use for _, use in uses], fresh, maybe, machine,
+                                     machine.limits)
+        args = (r, kind, accel, base, bool(rng.random() < 0.5), float(rng.uniform(0, 1e5)), float(rng.uniform(0, 1e5)))
+        got = encoder._rounds(*args, row_loads)
+        want = encoder._rounds(*args, row_loads, kernel=False)
+        for a, b in zip(got, want, strict=True):
+            assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+        checked = (kind != encode.END) & (accel > r["accel_two"]) & (np.arange(n) >= base)
+        mended += int((checked & (got[1] == r["accel_two"])).sum())
+        held += int((checked & (got[1] == accel)).sum())
+    assert mended > 100 and held > 50
 
 
 def test_compiled_line_speeds_are_numpys():
