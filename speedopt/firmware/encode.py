@@ -1121,6 +1121,7 @@ class _RowLoads:
         return self._joined
 
 
+_NO_EXTRA = np.zeros(1, np.intp)  # (the inner points' lines of loads without any, as passed)
 _DEFAULT_PRINTER = KlipperSettings()
 _ROUND_CONSTANTS: list = []  # (limits, friction, printer, square corner velocity), their constants for the rounds
 
@@ -1904,19 +1905,19 @@ class ChainEncoder:
 
     def _rounds_compiled(self, lib, r, kind, accel, base, final, carry_p, carry_k, loads: _RowLoads) -> tuple | None:
         n = len(kind)
-        # Each source's table, lines' first inner points and counts, and lengths, by address: the
-        # rows' lines are read where they are (no joined copy of the tables).
-        addresses = np.zeros((4, max(len(loads.sources), 1)), np.uintp)
-        n_lines = np.zeros(addresses.shape[1], np.intp)
+        # Each source's table, inner points' lines and lines' lengths, by address: the rows' lines
+        # are read where they are (no joined copy of the tables).
+        count = max(len(loads.sources), 1)
+        addresses, sizes = np.zeros((3, count), np.uintp), np.zeros((2, count), np.intp)
         held = []  # (the arrays whose addresses are passed, alive through the call)
         for i, rows in enumerate(loads.sources):
-            first, per = rows._extra_runs()
-            arrays = (np.ascontiguousarray(rows.table, dtype=float), np.ascontiguousarray(first, dtype=np.intp),
-                      np.ascontiguousarray(per, dtype=np.intp), np.ascontiguousarray(rows.length, dtype=float))
+            extra = rows.extra if len(rows.extra) else _NO_EXTRA  # (an address to pass; no point is read)
+            arrays = (np.ascontiguousarray(rows.table, dtype=float), np.ascontiguousarray(extra, dtype=np.intp),
+                      np.ascontiguousarray(rows.length, dtype=float))
             for q, a in enumerate(arrays):
                 addresses[q, i] = data_address(a)
             held.append(arrays)
-            n_lines[i] = rows.n
+            sizes[0, i], sizes[1, i] = rows.n, len(rows.extra)
         constants = self._round_constants()
         both = bool(final or not base or r["restart"].any())
         out = np.empty(6 * n + 1)  # feed, accel, v2 (n + 1), s2, c2, e2: one block
@@ -1924,7 +1925,7 @@ class ChainEncoder:
         made = lib.release_rounds(n, *(f64(r[k]) for k in ("xyz_start", "e_start", "xyz", "e_end", "feed")), f64(accel),
                                   f64(r["accel_two"]), np.ascontiguousarray(kind, dtype=np.intp),
                                   np.ascontiguousarray(r["restart"], dtype=np.uint8), constants, base, float(carry_p),
-                                  float(carry_k), int(final), int(both), MAX_ROUNDS, END, MONO, *addresses, n_lines,
+                                  float(carry_k), int(final), int(both), MAX_ROUNDS, END, MONO, *addresses, *sizes,
                                   np.ascontiguousarray(loads.source, dtype=np.intp),
                                   np.ascontiguousarray(loads.slot, dtype=np.intp), out)
         if made == -1:

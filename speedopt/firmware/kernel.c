@@ -1026,12 +1026,38 @@ struct check_memo {
 
 /* The loads of a release's rows, from several tables (each cut batch's, and the rows evaluated
    for the release): source i's table of path coefficients (its n_lines[i] lines' ends p0, ends p1,
-   then the points inside, 44 values each), each line's first inner point and count, and its
-   length, as addresses; row r's line is slot[r] of source source[r] (-1: none). */
+   then the n_extra[i] points inside, 44 values each), the line of each inner point (ascending)
+   and each line's length, as addresses; row r's line is slot[r] of source source[r] (-1: none). */
 struct load_sources {
-    const unsigned long *tables, *firsts, *pers, *lengths;
-    const long *n_lines, *source, *slot;
+    const unsigned long *tables, *extras, *lengths;
+    const long *n_lines, *n_extra, *source, *slot;
 };
+
+/* Line l of source s's inner points: the first's number (returned in *first) and their count, as
+   numpy's searchsorted of l and l + 1 in the ascending lines of the points finds them. */
+static inline long inner_run(const struct load_sources *src, long s, long l, long *first)
+{
+    const long *extra = (const long *)src->extras[s];
+    long k = src->n_extra[s], lo = 0, hi = k;
+    while (lo < hi) { /* the first point of a line >= l */
+        long mid = lo + (hi - lo) / 2;
+        if (extra[mid] < l)
+            lo = mid + 1;
+        else
+            hi = mid;
+    }
+    long end = lo;
+    hi = k;
+    while (end < hi) { /* the first of a line >= l + 1 */
+        long mid = end + (hi - end) / 2;
+        if (extra[mid] < l + 1)
+            end = mid + 1;
+        else
+            hi = mid;
+    }
+    *first = lo;
+    return end - lo;
+}
 
 static long check_lines(long n, long base, const long *kind, long end_kind, const double *accel,
                         const double *accel_two, const double *s2, const double *c2, const double *e2,
@@ -1102,7 +1128,7 @@ static long check_lines(long n, long base, const long *kind, long end_kind, cons
     for (long k = 0; k < fresh; k++) {
         long i = rows[k], l = slot[i], s = source[i], m = src->n_lines[s];
         const double *table = (const double *)src->tables[s];
-        long first = ((const long *)src->firsts[s])[l], per = ((const long *)src->pers[s])[l];
+        long first, per = inner_run(src, s, l, &first);
         for (long q = 0; q < per; q++) {
             memcpy(gathered + 44 * p, table + 44 * (2 * m + first + q), 44 * sizeof(double));
             points[p] = p;
@@ -1141,11 +1167,10 @@ long release_rounds(long n, const double *xyz0, const double *e0, const double *
                     const double *feed0, const double *accel0, const double *accel_two, const long *kind,
                     const unsigned char *restart, const double *constants, long base, double carry_p,
                     double carry_k, int final, int both_plans, long rounds, long end_kind, long mono_kind,
-                    const unsigned long *tables, const unsigned long *firsts, const unsigned long *pers,
-                    const unsigned long *lengths, const long *n_lines, const long *source, const long *slot,
-                    double *out)
+                    const unsigned long *tables, const unsigned long *extras, const unsigned long *lengths,
+                    const long *n_lines, const long *n_extra, const long *source, const long *slot, double *out)
 {
-    const struct load_sources src = {tables, firsts, pers, lengths, n_lines, source, slot};
+    const struct load_sources src = {tables, extras, lengths, n_lines, n_extra, source, slot};
     const double *printer = constants, *steps = constants + 9, *lims = constants + 13;
     double *feed = out, *accel = out + n, *v2 = out + 2 * n, *s2 = v2 + n + 1, *c2 = s2 + n, *e2 = c2 + n;
     double *work = malloc(sizeof(double) * 20 * (n + 1));
@@ -1155,7 +1180,7 @@ long release_rounds(long n, const double *xyz0, const double *e0, const double *
     long most = 0;
     for (long i = base; i < n; i++)
         if (slot[i] >= 0 && source[i] >= 0) {
-            long per = ((const long *)pers[source[i]])[slot[i]];
+            long first, per = inner_run(&src, source[i], slot[i], &first);
             if (2 * (2 + per) > 0)
                 most += 2 * (2 + per);
         }

@@ -186,14 +186,15 @@ def test_compiled_bands_pieces_and_rounds_are_the_numpy_ones(monkeypatch):
     assert len(compared_rows) > 10 and sum(compared_rows) > 10  # (chain starts among them)
 
 
-def _random_loads(machine, rng: np.random.Generator, n: int):
-    """Loads of ``n`` random lines in the printable region, 0.1-20 mm long (some with inner points)."""
+def _random_loads(machine, rng: np.random.Generator, n: int, lengths=(1e-4, 1e-3, 5e-3, 2e-2)):
+    """Loads of ``n`` random lines in the printable region, of the ``lengths`` (m; from 1 mm on
+    with inner points)."""
     from speedopt.firmware import encode
 
     p0 = np.array([0.0, 0.0, 0.05, 0.0]) + rng.uniform(-0.04, 0.04, (n, 4)) * [1, 1, 0.5, 0]
     d = rng.normal(size=(n, 4)) * [1, 1, 0.3, 0]
     d /= np.linalg.norm(d[:, :3], axis=1)[:, None]
-    p1 = p0 + d * rng.choice([1e-4, 1e-3, 5e-3, 2e-2], n)[:, None]
+    p1 = p0 + d * rng.choice(lengths, n)[:, None]
     return encode._LineLoads(machine, machine.limits, p0, p1)
 
 
@@ -207,7 +208,8 @@ def test_compiled_rounds_read_the_rows_loads_where_they_are():
     machine = load_machine()
     rng = np.random.default_rng(11)
     encoder = ChainEncoder(machine, machine.limits, 2e-5)
-    batches = [_random_loads(machine, rng, k) for k in (30, 12)]
+    batches = [_random_loads(machine, rng, 30), _random_loads(machine, rng, 12, (1e-4, 5e-4))]  # (no inner points)
+    assert len(batches[0].extra) and not len(batches[1].extra)
     mended = held = 0
     for _ in range(120):
         n = int(rng.integers(2, 60))
@@ -232,7 +234,7 @@ def test_compiled_rounds_read_the_rows_loads_where_they_are():
             lines.append(line)
         if len(fresh):
             source[maybe[fresh]], slot[maybe[fresh]] = len(used), np.arange(len(fresh))
-            used.append(_random_loads(machine, rng, len(fresh)))
+            used.append(_random_loads(machine, rng, len(fresh), (1e-4, 2e-2) if rng.random() < 0.7 else (1e-4,)))
         row_loads = encode._RowLoads(used, source, slot, lines, [use for _, use in uses], fresh, maybe, machine,
                                      machine.limits)
         args = (r, kind, accel, base, bool(rng.random() < 0.5), float(rng.uniform(0, 1e5)), float(rng.uniform(0, 1e5)))
