@@ -391,6 +391,7 @@ class _LineLoads:
     def __init__(self, machine: Machine, limits: Limits, p0: np.ndarray, p1: np.ndarray):
         n = len(p0)
         self._line_extra = None  # (made by lines())
+        self._block = None  # (made by _source_block)
         points = self._points(p0, p1)
         if points is not None:
             tip, dtip = points
@@ -1090,15 +1091,16 @@ def _timed_moves(cols: tuple, restart: np.ndarray, table: dict[str, np.ndarray],
 class _RowLoads:
     """The loads of a release's rows that may be checked (see :meth:`ChainEncoder._row_loads`):
     the tables they are in (``sources``: cut batches' loads, then those evaluated for the release),
-    and per row its source and line there (-1: none).  The compiled rounds read the rows' lines
-    from their sources; :meth:`joined` gives them as one table, each row's place in it, for the
-    reference code (the rows of each source gathered, then the evaluated ones)."""
+    and per row its line among the sources' lines one after another (``slot``, -1: none).  The
+    compiled rounds read the rows' lines from their sources; :meth:`joined` gives them as one
+    table, each row's place in it, for the reference code (the rows of each source gathered,
+    then the evaluated ones)."""
 
-    __slots__ = ("sources", "source", "slot", "_picks", "_joined")
+    __slots__ = ("sources", "slot", "_picks", "_joined")
 
-    def __init__(self, sources: list[_LineLoads], source: np.ndarray, slot: np.ndarray, lines: list[np.ndarray],
-                 uses: list[np.ndarray], fresh: np.ndarray, maybe: np.ndarray, machine: Machine, limits: Limits):
-        self.sources, self.source, self.slot = sources, source, slot
+    def __init__(self, sources: list[_LineLoads], slot: np.ndarray, lines: list[np.ndarray], uses: list[np.ndarray],
+                 fresh: np.ndarray, maybe: np.ndarray, machine: Machine, limits: Limits):
+        self.sources, self.slot = sources, slot
         self._picks = (lines, uses, fresh, maybe, machine, limits)
         self._joined: tuple[_LineLoads, np.ndarray] | None = None
 
@@ -1120,8 +1122,30 @@ class _RowLoads:
                 self._joined = _LineLoads.picked(picks, machine, limits), slot
         return self._joined
 
+    def block(self) -> np.ndarray:
+        """The sources as the compiled rounds take them: per source the addresses of its table,
+        its inner points' lines and its lines' lengths, and its numbers of lines and inner points."""
+        blocks = [_source_block(s) for s in self.sources]
+        return blocks[0][1] if len(blocks) == 1 else np.concatenate([b for _, b in blocks]) if blocks else _NO_SOURCE
+
+
+def _source_block(loads: _LineLoads) -> tuple[tuple, np.ndarray]:
+    """:meth:`_RowLoads.block`'s values of one source, kept on it with the arrays they are the
+    addresses of (made again where one of those is not the loads' own any more)."""
+    kept = loads._block
+    if kept is not None and kept[0][0] is loads.table and kept[0][1] is loads.extra and kept[0][2] is loads.length:
+        return kept
+    arrays = (np.ascontiguousarray(loads.table, dtype=float),
+              np.ascontiguousarray(loads.extra if len(loads.extra) else _NO_EXTRA, dtype=np.intp),
+              np.ascontiguousarray(loads.length, dtype=float))
+    block = np.array([*(data_address(a) for a in arrays), loads.n, len(loads.extra)], dtype=np.uintp)
+    # (the loads' own arrays first, for the test above; the converted ones, whose addresses these are, held)
+    loads._block = kept = ((loads.table, loads.extra, loads.length, arrays), block)
+    return kept
+
 
 _NO_EXTRA = np.zeros(1, np.intp)  # (the inner points' lines of loads without any, as passed)
+_NO_SOURCE = np.zeros(5, np.uintp)  # (the block of no sources, as passed: never read)
 _DEFAULT_PRINTER = KlipperSettings()
 _ROUND_CONSTANTS: list = []  # (limits, friction, printer, square corner velocity), their constants for the rounds
 
@@ -1804,18 +1828,17 @@ class ChainEncoder:
         batch[line < 0] = -1
         uses = [(s, use) for s, use in ((s, (batch == i).nonzero()[0]) for i, s in enumerate(sources)) if len(use)]
         fresh = (batch < 0).nonzero()[0]
-        slot, row_source = np.full(len(r["kind"]), -1), np.full(len(r["kind"]), -1)
-        used = []
+        slot = np.full(len(r["kind"]), -1)
+        used, before = [], 0  # (the sources' lines one after another: the lines of those before)
         for s, use in uses:
-            row_source[maybe[use]] = len(used)
-            slot[maybe[use]] = line[use]
+            slot[maybe[use]] = line[use] + before if before else line[use]
             used.append(s)
+            before += s.n
         if len(fresh):
-            row_source[maybe[fresh]] = len(used)
-            slot[maybe[fresh]] = np.arange(len(fresh))
+            slot[maybe[fresh]] = np.arange(before, before + len(fresh))
             used.append(_LineLoads(self.machine, self.limits, r["tip_start"][maybe[fresh]], r["tip"][maybe[fresh]]))
-        return _RowLoads(used, row_source, slot, [line[use] for _, use in uses], [use for _, use in uses],
-                         fresh, maybe, self.machine, self.limits)
+        return _RowLoads(used, slot, [line[use] for _, use in uses], [use for _, use in uses], fresh, maybe,
+                         self.machine, self.limits)
 
     def _violations(self, r: dict[str, np.ndarray], kind, accel, s2, c2, e2, base: int,
                     loads: tuple[_LineLoads | None, np.ndarray]) -> tuple:
@@ -1905,19 +1928,6 @@ class ChainEncoder:
 
     def _rounds_compiled(self, lib, r, kind, accel, base, final, carry_p, carry_k, loads: _RowLoads) -> tuple | None:
         n = len(kind)
-        # Each source's table, inner points' lines and lines' lengths, by address: the rows' lines
-        # are read where they are (no joined copy of the tables).
-        count = max(len(loads.sources), 1)
-        addresses, sizes = np.zeros((3, count), np.uintp), np.zeros((2, count), np.intp)
-        held = []  # (the arrays whose addresses are passed, alive through the call)
-        for i, rows in enumerate(loads.sources):
-            extra = rows.extra if len(rows.extra) else _NO_EXTRA  # (an address to pass; no point is read)
-            arrays = (np.ascontiguousarray(rows.table, dtype=float), np.ascontiguousarray(extra, dtype=np.intp),
-                      np.ascontiguousarray(rows.length, dtype=float))
-            for q, a in enumerate(arrays):
-                addresses[q, i] = data_address(a)
-            held.append(arrays)
-            sizes[0, i], sizes[1, i] = rows.n, len(rows.extra)
         constants = self._round_constants()
         both = bool(final or not base or r["restart"].any())
         out = np.empty(6 * n + 1)  # feed, accel, v2 (n + 1), s2, c2, e2: one block
@@ -1925,9 +1935,8 @@ class ChainEncoder:
         made = lib.release_rounds(n, *(f64(r[k]) for k in ("xyz_start", "e_start", "xyz", "e_end", "feed")), f64(accel),
                                   f64(r["accel_two"]), np.ascontiguousarray(kind, dtype=np.intp),
                                   np.ascontiguousarray(r["restart"], dtype=np.uint8), constants, base, float(carry_p),
-                                  float(carry_k), int(final), int(both), MAX_ROUNDS, END, MONO, *addresses, *sizes,
-                                  np.ascontiguousarray(loads.source, dtype=np.intp),
-                                  np.ascontiguousarray(loads.slot, dtype=np.intp), out)
+                                  float(carry_k), int(final), int(both), MAX_ROUNDS, END, MONO, len(loads.sources),
+                                  loads.block(), np.ascontiguousarray(loads.slot, dtype=np.intp), out)
         if made == -1:
             raise MemoryError("firmware kernel: out of memory")
         return None if made < 0 else (out[:n], out[n:2 * n], out[2 * n:3 * n + 1], out[5 * n + 1:])

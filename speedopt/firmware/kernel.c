@@ -1025,20 +1025,38 @@ struct check_memo {
 };
 
 /* The loads of a release's rows, from several tables (each cut batch's, and the rows evaluated
-   for the release): source i's table of path coefficients (its n_lines[i] lines' ends p0, ends p1,
-   then the n_extra[i] points inside, 44 values each), the line of each inner point (ascending)
-   and each line's length, as addresses; row r's line is slot[r] of source source[r] (-1: none). */
+   for the release): `count` sources of five values each in `block`, the addresses of source i's
+   table of path coefficients (its lines' ends p0, ends p1, then the points inside, 44 values
+   each), of the line of each inner point (ascending) and of each line's length, then its number
+   of lines and of inner points.  Row r's line is slot[r] among the sources' lines one after
+   another (-1: none). */
 struct load_sources {
-    const unsigned long *tables, *extras, *lengths;
-    const long *n_lines, *n_extra, *source, *slot;
+    const unsigned long *block;
+    long count;
+    const long *slot;
 };
+
+/* Where the line numbered g among the sources' lines is: its source (-1: beyond them), and in
+   *line its number there. */
+static inline long line_source(const struct load_sources *src, long g, long *line)
+{
+    for (long s = 0; s < src->count; s++) {
+        long lines = (long)src->block[5 * s + 3];
+        if (g < lines) {
+            *line = g;
+            return s;
+        }
+        g -= lines;
+    }
+    return -1;
+}
 
 /* Line l of source s's inner points: the first's number (returned in *first) and their count, as
    numpy's searchsorted of l and l + 1 in the ascending lines of the points finds them. */
 static inline long inner_run(const struct load_sources *src, long s, long l, long *first)
 {
-    const long *extra = (const long *)src->extras[s];
-    long k = src->n_extra[s], lo = 0, hi = k;
+    const long *extra = (const long *)src->block[5 * s + 1];
+    long k = (long)src->block[5 * s + 4], lo = 0, hi = k;
     while (lo < hi) { /* the first point of a line >= l */
         long mid = lo + (hi - lo) / 2;
         if (extra[mid] < l)
@@ -1065,7 +1083,7 @@ static long check_lines(long n, long base, const long *kind, long end_kind, cons
                         long *point_line, double *spec, double *gathered, unsigned char *good,
                         unsigned char *line_bad, struct check_memo *memo)
 {
-    const long *slot = src->slot, *source = src->source;
+    const long *slot = src->slot;
     long nj = 0;
     double *low = spec, *high = spec + 2 * n, *sign = spec + 4 * n, *x = spec + 6 * n, *len = spec + 8 * n;
     long *memo_of = rows + 2 * n; /* (each fresh check's memo entry) */
@@ -1085,9 +1103,9 @@ static long check_lines(long n, long base, const long *kind, long end_kind, cons
         line_bad[i] = 0;
     if (!nj)
         return 0;
-    long p = 0;
+    long p = 0, line;
     for (long k = 0; k < nj; k++)
-        if (slot[rows[k]] < 0 || source[rows[k]] < 0)
+        if (slot[rows[k]] < 0 || line_source(src, slot[rows[k]], &line) < 0)
             return -2; /* (not a row the caller expected to be checked) */
     /* The checks made before on the same bits take their verdicts; the others are compacted to
        the front, in order, for line_holds. */
@@ -1115,9 +1133,9 @@ static long check_lines(long n, long base, const long *kind, long end_kind, cons
     /* Each checked line's points gathered from its source's table, in the order of one joined
        table's (every line's two ends, then the points inside): line_holds' verdicts are per point. */
     for (long k = 0; k < fresh; k++) {
-        long i = rows[k], l = slot[i], s = source[i], m = src->n_lines[s];
-        const double *table = (const double *)src->tables[s];
-        len[k] = ((const double *)src->lengths[s])[l];
+        long l, s = line_source(src, slot[rows[k]], &l), m = (long)src->block[5 * s + 3];
+        const double *table = (const double *)src->block[5 * s];
+        len[k] = ((const double *)src->block[5 * s + 2])[l];
         memcpy(gathered + 44 * p, table + 44 * l, 44 * sizeof(double));
         points[p] = p;
         point_line[p++] = k;
@@ -1126,8 +1144,8 @@ static long check_lines(long n, long base, const long *kind, long end_kind, cons
         point_line[p++] = k;
     }
     for (long k = 0; k < fresh; k++) {
-        long i = rows[k], l = slot[i], s = source[i], m = src->n_lines[s];
-        const double *table = (const double *)src->tables[s];
+        long l, s = line_source(src, slot[rows[k]], &l), m = (long)src->block[5 * s + 3];
+        const double *table = (const double *)src->block[5 * s];
         long first, per = inner_run(src, s, l, &first);
         for (long q = 0; q < per; q++) {
             memcpy(gathered + 44 * p, table + 44 * (2 * m + first + q), 44 * sizeof(double));
@@ -1167,10 +1185,9 @@ long release_rounds(long n, const double *xyz0, const double *e0, const double *
                     const double *feed0, const double *accel0, const double *accel_two, const long *kind,
                     const unsigned char *restart, const double *constants, long base, double carry_p,
                     double carry_k, int final, int both_plans, long rounds, long end_kind, long mono_kind,
-                    const unsigned long *tables, const unsigned long *extras, const unsigned long *lengths,
-                    const long *n_lines, const long *n_extra, const long *source, const long *slot, double *out)
+                    long sources, const unsigned long *source_block, const long *slot, double *out)
 {
-    const struct load_sources src = {tables, extras, lengths, n_lines, n_extra, source, slot};
+    const struct load_sources src = {source_block, sources, slot};
     const double *printer = constants, *steps = constants + 9, *lims = constants + 13;
     double *feed = out, *accel = out + n, *v2 = out + 2 * n, *s2 = v2 + n + 1, *c2 = s2 + n, *e2 = c2 + n;
     double *work = malloc(sizeof(double) * 20 * (n + 1));
@@ -1178,12 +1195,14 @@ long release_rounds(long n, const double *xyz0, const double *e0, const double *
     unsigned char *flags = malloc(3 * (n + 1));
     struct check_memo *memo = calloc(2 * n + 1, sizeof(struct check_memo));
     long most = 0;
-    for (long i = base; i < n; i++)
-        if (slot[i] >= 0 && source[i] >= 0) {
-            long first, per = inner_run(&src, source[i], slot[i], &first);
+    for (long i = base; i < n; i++) {
+        long l, s = slot[i] >= 0 ? line_source(&src, slot[i], &l) : -1;
+        if (s >= 0) {
+            long first, per = inner_run(&src, s, l, &first);
             if (2 * (2 + per) > 0)
                 most += 2 * (2 + per);
         }
+    }
     npts = malloc(sizeof(long) * (most + 1));
     pl = malloc(sizeof(long) * (most + 1));
     double *gathered = malloc(sizeof(double) * 44 * (most + 1));

@@ -63,7 +63,7 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.release_rounds.restype = ctypes.c_long
     lib.release_rounds.argtypes = [ctypes.c_long, *[dp] * 7, ip, bp, dp, ctypes.c_long, ctypes.c_double,
                                    ctypes.c_double, ctypes.c_int, ctypes.c_int, ctypes.c_long, ctypes.c_long,
-                                   ctypes.c_long, *[array_pointer(np.uintp)] * 3, ip, ip, ip, ip, dp]
+                                   ctypes.c_long, ctypes.c_long, array_pointer(np.uintp), ip, dp]
     lib.band_pieces.restype = ctypes.c_long
     lib.band_pieces.argtypes = [ctypes.c_long, *[dp] * 6, ip, bp, ip, ip, bp, ctypes.c_long, ip, dp, ctypes.c_double,
                                 ctypes.c_long, *[dp] * 6, ip, bp]

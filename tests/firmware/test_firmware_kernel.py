@@ -144,7 +144,7 @@ def test_compiled_bands_pieces_and_rounds_are_the_numpy_ones(monkeypatch):
             assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
         compared_rounds.append(len(got[0]))
         loads = args[-1]  # (the rows' loads: read from their sources by the kernel, joined by the reference)
-        sourced.append((len(loads.sources), int((loads.source == len(loads.sources) - 1).sum())))
+        sourced.append(len(loads.sources))
         return got
 
     band_split = encode.band_split
@@ -182,7 +182,7 @@ def test_compiled_bands_pieces_and_rounds_are_the_numpy_ones(monkeypatch):
         retime_gcode(source, options=RetimeOptions(firmware="klipper", jobs=1))
     assert len(compared) > 10 and sum(compared) > 2000
     assert len(compared_rounds) > 10 and sum(compared_bands) > 5
-    assert sum(sources > 1 for sources, _ in sourced) >= 2  # (rows from several tables; see also below)
+    assert sum(sources > 1 for sources in sourced) >= 2  # (rows from several tables; see also below)
     assert len(compared_rows) > 10 and sum(compared_rows) > 10  # (chain starts among them)
 
 
@@ -210,7 +210,7 @@ def test_compiled_rounds_read_the_rows_loads_where_they_are():
     encoder = ChainEncoder(machine, machine.limits, 2e-5)
     batches = [_random_loads(machine, rng, 30), _random_loads(machine, rng, 12, (1e-4, 5e-4))]  # (no inner points)
     assert len(batches[0].extra) and not len(batches[1].extra)
-    mended = held = 0
+    mended = held = compiled = 0
     for _ in range(120):
         n = int(rng.integers(2, 60))
         r = _random_rows(rng, n)
@@ -226,26 +226,30 @@ def test_compiled_rounds_read_the_rows_loads_where_they_are():
         uses = [(which == b).nonzero()[0] for b in range(2)]
         uses = [(b, use) for b, use in zip(batches, uses, strict=True) if len(use)]
         fresh = (which == 2).nonzero()[0]
-        source, slot, used, lines = np.full(n, -1), np.full(n, -1), [], []
+        slot, used, lines, before = np.full(n, -1), [], [], 0  # (slot: the line among all the sources' lines)
         for loads, use in uses:
             line = rng.integers(0, loads.n, len(use))
-            source[maybe[use]], slot[maybe[use]] = len(used), line
+            slot[maybe[use]] = before + line
             used.append(loads)
             lines.append(line)
+            before += loads.n
         if len(fresh):
-            source[maybe[fresh]], slot[maybe[fresh]] = len(used), np.arange(len(fresh))
+            slot[maybe[fresh]] = before + np.arange(len(fresh))
             used.append(_random_loads(machine, rng, len(fresh), (1e-4, 2e-2) if rng.random() < 0.7 else (1e-4,)))
-        row_loads = encode._RowLoads(used, source, slot, lines, [use for _, use in uses], fresh, maybe, machine,
+        row_loads = encode._RowLoads(used, slot, lines, [use for _, use in uses], fresh, maybe, machine,
                                      machine.limits)
         args = (r, kind, accel, base, bool(rng.random() < 0.5), float(rng.uniform(0, 1e5)), float(rng.uniform(0, 1e5)))
-        got = encoder._rounds(*args, row_loads)
+        got = encoder._rounds_compiled(load_kernel(), *args, row_loads)  # (None: the caps alone do not decide)
         want = encoder._rounds(*args, row_loads, kernel=False)
+        if got is None:
+            continue
+        compiled += 1
         for a, b in zip(got, want, strict=True):
             assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
         checked = (kind != encode.END) & (accel > r["accel_two"]) & (np.arange(n) >= base)
         mended += int((checked & (got[1] == r["accel_two"])).sum())
         held += int((checked & (got[1] == accel)).sum())
-    assert mended > 100 and held > 50
+    assert compiled > 100 and mended > 100 and held > 50
 
 
 def test_compiled_line_speeds_are_numpys():
