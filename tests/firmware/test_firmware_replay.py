@@ -289,8 +289,8 @@ def test_fused_replay_is_the_replay_of_the_separate_calls(monkeypatch, chunk):
             reference = replay.replay_plan(p, opts.machine, limits, offset)
         lib = replay.replay_kernel()
         with monkeypatch.context() as m:  # a fused call that fails (its evaluation's status) falls back
-            calls = []
-            m.setattr(lib, "replay_fused", lambda *args: calls.append(1) or 3)
+            calls: list = []
+            m.setattr(lib, "replay_fused", lambda *args, calls=calls: calls.append(1) or 3)
             fell_back = replay.replay_plan(p, opts.machine, limits, offset)
         assert calls and repr(fell_back.as_json()) == repr(separate.as_json())
         assert repr(fused.as_json()) == repr(separate.as_json()) == repr(reference.as_json())
