@@ -141,6 +141,21 @@ def test_table_is_the_same_without_the_readers_shared_positions():
             np.testing.assert_array_equal(getattr(shared, name), getattr(fresh, name))
 
 
+def _random_plan(seed: int, n: int, *, span: float, a_every: int, a_span: float, feeds: tuple[float, float],
+                 retract_every: int, max_accel: float):
+    """Klipper's plan of n random extruding moves within +-span mm, every a_every-th turning A
+    (within +-a_span degrees), every retract_every-th followed by an extrude-only retraction."""
+    rng = np.random.default_rng(seed)
+    lines = ["G21", "G90", "M83", "G1 X0 Y0 Z0.3 F6000"]
+    for i in range(n):
+        x, y = rng.uniform(-span, span, size=2)
+        lines.append(f"G1 X{x:.3f} Y{y:.3f} A{rng.uniform(-a_span, a_span) if i % a_every == 0 else 0:.3f} "
+                     f"E{rng.uniform(0, 1):.4f} F{rng.uniform(*feeds):.0f}")
+        if i % retract_every == 0:
+            lines.append("G1 E-0.8 F2400")  # extrude only
+    return plan(moves_from_items(parse_gcode(lines, "random.gcode"), KlipperSettings(max_accel=max_accel)))
+
+
 @pytest.mark.parametrize("chunk", [20_000, 37])
 def test_compiled_sampling_is_the_numpy_sampling(monkeypatch, chunk):
     """The compiled sampling (replay_kernel.c) gives the tip states and weights of _samples and
@@ -151,15 +166,7 @@ def test_compiled_sampling_is_the_numpy_sampling(monkeypatch, chunk):
 
     if replay.replay_kernel() is None:
         pytest.skip("no C compiler")
-    rng = np.random.default_rng(3)
-    lines = ["G21", "G90", "M83", "G1 X0 Y0 Z0.3 F6000"]
-    for i in range(60):
-        x, y = rng.uniform(-20, 20, size=2)
-        lines.append(f"G1 X{x:.3f} Y{y:.3f} A{rng.uniform(-5, 5) if i % 3 == 0 else 0:.3f} E{rng.uniform(0, 1):.4f} "
-                     f"F{rng.uniform(600, 12000):.0f}")
-        if i % 10 == 0:
-            lines.append("G1 E-0.8 F2400")  # extrude only
-    p = plan(moves_from_items(parse_gcode(lines, "a.gcode"), KlipperSettings(max_accel=20000.0)))
+    p = _random_plan(3, 60, span=20, a_every=3, a_span=5, feeds=(600, 12000), retract_every=10, max_accel=20000.0)
     offset = (0.001, -0.0025, 0.0)
     monkeypatch.setattr(replay, "CHUNK", chunk)
     compiled = list(replay._state_chunks(p, replay.MAX_STEP, chunk, offset))
@@ -265,15 +272,7 @@ def test_fused_replay_is_the_replay_of_the_separate_calls(monkeypatch, chunk):
     dyn.evaluator("drive_states").compile_now()
     if replay.replay_kernel() is None or replay._fused_code(dyn) is None:
         pytest.skip("no C compiler")
-    rng = np.random.default_rng(5)
-    lines = ["G21", "G90", "M83", "G1 X0 Y0 Z0.3 F6000"]
-    for i in range(70):
-        x, y = rng.uniform(-25, 25, size=2)
-        lines.append(f"G1 X{x:.3f} Y{y:.3f} A{rng.uniform(-3, 3) if i % 4 == 0 else 0:.3f} "
-                     f"E{rng.uniform(0, 1):.4f} F{rng.uniform(1200, 18000):.0f}")
-        if i % 9 == 0:
-            lines.append("G1 E-0.8 F2400")
-    p = plan(moves_from_items(parse_gcode(lines, "f.gcode"), KlipperSettings(max_accel=15000.0)))
+    p = _random_plan(5, 70, span=25, a_every=4, a_span=3, feeds=(1200, 18000), retract_every=9, max_accel=15000.0)
     ml = opts.machine.limits
     low = dataclasses.replace(ml, force=0.4 * ml.force, power=0.1 * ml.power, velocity=0.1 * ml.velocity,
                               acceleration=0.2 * ml.acceleration)
