@@ -124,8 +124,8 @@ class ChainTimer:
         self.S, self.T, self.V = np.zeros(0), np.zeros(0), np.zeros(0)  # profile: chain s, time, speed
         self.span, self.span_t0, self.end_t = -1, timeline.t, timeline.t
         # The encoder's speed cap of each unfinished move (see speed_caps), worked out per part or batch.
-        self.caps_by_line = EncoderCaps()
-        self.encoder = encoder_for(options, self.caps_by_line)
+        self.encoder_caps = EncoderCaps()
+        self.encoder = encoder_for(options, self.encoder_caps)
 
     @property
     def open_line(self) -> float:
@@ -181,12 +181,12 @@ class ChainTimer:
             if self.encoder is None:
                 return caps.for_moves(moves[start:], intervals)
             lengths, pairs = caps.bindings_one_by_one(moves)
-            self.caps_by_line.set(moves, [cap for cap, _ in pairs],
+            self.encoder_caps.set(moves, [cap for cap, _ in pairs],
                                   [length if which == FLOW else 0.0 for (_, which), length in zip(pairs, lengths)])
             return caps.for_moves(moves[start:], intervals, bound_arrays(lengths[start:], pairs[start:]))
         bound = caps.bindings(moves)
         if self.encoder is not None:
-            self.caps_by_line.set(moves, *encoder_speed_caps(bound))
+            self.encoder_caps.set(moves, *encoder_speed_caps(bound))
         return caps.for_moves(moves[start:], intervals, tuple(x[start:] for x in bound))
 
     def take(self, windows: Iterable[tuple[int, Window]], end: float) -> None:
@@ -271,7 +271,7 @@ class ChainTimer:
         done = len(moves) if last or not len(beyond) else self.j + int(beyond[0])
         if done > self.j:
             tl.finish_moves(moves[self.j:done], iv[self.j:done, 0], iv[self.j:done, 1], self.S, self.T, self.V,
-                            self.feature, self.encoder, self.caps_by_line)
+                            self.feature, self.encoder, self.encoder_caps)
             self.j = done
         tl.release(self.encoder, last)
         if self.j < len(moves) and math.isfinite(iv[self.j, 0]):  # keep the profile from the next unfinished move

@@ -153,14 +153,14 @@ def test_a_chains_speed_caps_and_its_encoders_are_each_moves_own(caps, firmware,
     for start in (0, min(2, n - 1)):
         iv = np.column_stack([np.zeros(n - start), np.random.default_rng(start).uniform(0.0, 0.05, n - start)])
         if timer.encoder is not None:
-            timer.caps_by_line.set(moves[:1], [0.0], [0.0])  # (from an earlier part: dropped)
+            timer.encoder_caps.set(moves[:1], [0.0], [0.0])  # (from an earlier part: dropped)
         got = timer.speed_caps(moves, iv, start)
         if not caps.active:
             assert got is None
             continue
         assert _same(got, caps.for_moves(moves[start:], iv).tolist())
         if firmware == "klipper":
-            table = timer.caps_by_line
+            table = timer.encoder_caps
             assert list(zip(table.caps, table.lengths, strict=True)) == [encoder_speed_cap(caps, m) for m in moves]
             assert [table.get(m.line) for m in moves] == [encoder_speed_cap(caps, m) for m in moves]
             assert table.run_of(moves[1:4]) == tuple(map(list, zip(*[encoder_speed_cap(caps, m) for m in moves[1:4]])))
