@@ -450,6 +450,28 @@ CAPS_FN double caps_lowest(__m256d v)
     return out;
 }
 
+/* The drives' turning speeds (speed_turn) of a point's table row t, four lanes. */
+CAPS_FN __m256d drive_turns(const double *t, double viscous)
+{
+    const __m256d zero = _mm256_setzero_pd();
+    __m256d b = _mm256_loadu_pd(t + 4), k = _mm256_loadu_pd(t + 12);
+    return _mm256_blendv_pd(
+        zero, _mm256_div_pd(_mm256_mul_pd(_mm256_set1_pd(-viscous), k), _mm256_mul_pd(_mm256_set1_pd(2.0), b)),
+        _mm256_cmp_pd(b, zero, _CMP_NEQ_UQ));
+}
+
+/* The turns clipped to [low, high], and in *inside the lanes strictly between them (the inner
+   speeds of a range, as the scalar code takes them). */
+CAPS_FN __m256d inner_speeds(__m256d turn, __m256d low, __m256d high, __m256d *inside)
+{
+    __m256d inner = _mm256_blendv_pd(_mm256_blendv_pd(turn, high, _mm256_cmp_pd(turn, high, _CMP_GT_OQ)), low,
+                                     _mm256_cmp_pd(turn, low, _CMP_LT_OQ));
+    *inside = _mm256_andnot_pd(_mm256_or_pd(_mm256_cmp_pd(inner, low, _CMP_EQ_OQ),
+                                            _mm256_cmp_pd(inner, high, _CMP_EQ_OQ)),
+                               _mm256_castsi256_pd(_mm256_set1_epi64x(-1)));
+    return inner;
+}
+
 __attribute__((target("avx2"))) static long line_caps_two_vector(
     long n, long m, const long *line, const double *table, const double *low, const double *high, const double *sign,
     const double *length, double force, double power, double accel, double coulomb, double mu, double viscous,
@@ -470,16 +492,8 @@ __attribute__((target("avx2"))) static long line_caps_two_vector(
         __m256d vhigh = _mm256_set1_pd(hg), vlow = _mm256_set1_pd(lw);
         speed_caps_vec(t, vhigh, 0, all, &lim, &up_h, &down_h, &brk);
         /* the drives' turns (speed_turn) and the inner speeds of both ranges */
-        __m256d b = _mm256_loadu_pd(t + 4), k = _mm256_loadu_pd(t + 12);
-        __m256d turn = _mm256_blendv_pd(
-            zero,
-            _mm256_div_pd(_mm256_mul_pd(_mm256_set1_pd(-viscous), k),
-                          _mm256_mul_pd(_mm256_set1_pd(2.0), b)),
-            _mm256_cmp_pd(b, zero, _CMP_NEQ_UQ));
-        __m256d inner_r = _mm256_blendv_pd(_mm256_blendv_pd(turn, vhigh, _mm256_cmp_pd(turn, vhigh, _CMP_GT_OQ)), zero,
-                                           _mm256_cmp_pd(turn, zero, _CMP_LT_OQ));
-        __m256d in_r = _mm256_andnot_pd(_mm256_or_pd(_mm256_cmp_pd(inner_r, zero, _CMP_EQ_OQ),
-                                                     _mm256_cmp_pd(inner_r, vhigh, _CMP_EQ_OQ)), all);
+        __m256d turn = drive_turns(t, viscous), in_r;
+        __m256d inner_r = inner_speeds(turn, zero, vhigh, &in_r);
         /* caps of the range from rest (0) and from low (1), from the high speed's lowest bounds (a
            sign that does not matter for the range from -inf: see line_caps_two_scalar) */
         double uh = caps_lowest(up_h), dh = caps_lowest(down_h);
@@ -492,10 +506,7 @@ __attribute__((target("avx2"))) static long line_caps_two_vector(
             up1 = sign[l] >= 0 ? up0 : up1;
             down1 = sign[l] <= 0 ? down0 : down1;
         } else {
-            __m256d inner = _mm256_blendv_pd(_mm256_blendv_pd(turn, vhigh, _mm256_cmp_pd(turn, vhigh, _CMP_GT_OQ)),
-                                             vlow, _mm256_cmp_pd(turn, vlow, _CMP_LT_OQ));
-            __m256d in = _mm256_andnot_pd(_mm256_or_pd(_mm256_cmp_pd(inner, vlow, _CMP_EQ_OQ),
-                                                       _mm256_cmp_pd(inner, vhigh, _CMP_EQ_OQ)), all);
+            __m256d in, inner = inner_speeds(turn, vlow, vhigh, &in);
             speed_caps_vec(t, vlow, 0, all, &lim, &up1, &down1, &brk);
             speed_caps_vec(t, inner, 0, in, &lim, &up1, &down1, &brk);
             if (lw == 0.0)
@@ -604,14 +615,7 @@ __attribute__((target("avx2"))) static long line_holds_vector(
         __m256d down = _mm256_set1_pd(sign[l] <= 0 ? from : -INFINITY);
         __m256d brk = zero, vhigh = _mm256_set1_pd(hg), vlow = _mm256_set1_pd(lw);
         speed_caps_vec(t, vhigh, 0, all, &lim, &up, &down, &brk);
-        __m256d b = _mm256_loadu_pd(t + 4), k = _mm256_loadu_pd(t + 12);
-        __m256d turn = _mm256_blendv_pd(
-            zero, _mm256_div_pd(_mm256_mul_pd(_mm256_set1_pd(-viscous), k), _mm256_mul_pd(_mm256_set1_pd(2.0), b)),
-            _mm256_cmp_pd(b, zero, _CMP_NEQ_UQ));
-        __m256d inner = _mm256_blendv_pd(_mm256_blendv_pd(turn, vhigh, _mm256_cmp_pd(turn, vhigh, _CMP_GT_OQ)), vlow,
-                                         _mm256_cmp_pd(turn, vlow, _CMP_LT_OQ));
-        __m256d in = _mm256_andnot_pd(_mm256_or_pd(_mm256_cmp_pd(inner, vlow, _CMP_EQ_OQ),
-                                                   _mm256_cmp_pd(inner, vhigh, _CMP_EQ_OQ)), all);
+        __m256d in, inner = inner_speeds(drive_turns(t, viscous), vlow, vhigh, &in);
         speed_caps_vec(t, vlow, 0, all, &lim, &up, &down, &brk);
         speed_caps_vec(t, inner, 0, in, &lim, &up, &down, &brk);
         if (lw == 0.0)

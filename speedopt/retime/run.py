@@ -80,7 +80,7 @@ def retime_lines(lines: Iterable[str], emit: Callable[[str], None], options: Ret
     source = _EstimateLines(lines)
     with single_threaded_blas(), progress_bar(show, total=total, unit="move", desc="re-timing",
                                               file=sys.stderr) as bar:
-        Segmented(options, report, written.counting(emit), sink, bar, written.item).run(
+        Segmented(options, report, written.counting(emit), sink, bar, written).run(
             parse_gcode(source, options.source_name))
     report.slicer_estimate_s = source.estimate.value
     written.fill(report)

@@ -38,7 +38,7 @@ from .options import RetimeOptions
 from .report import RetimeReport
 from .stream import Stream
 from .timeline import CsvSink, Timeline
-from .written import write_items
+from .written import WrittenTimes, write_items
 
 SegmentTiming = tuple[dict[int, FeedPieces], RetimeReport]
 PR_SET_PDEATHSIG = 1  # prctl(2): the signal this process gets when its parent dies
@@ -176,13 +176,14 @@ class Segmented:
     """Cut the parsed stream into segments at rest points and time each on its own, in order.
 
     ``emit`` receives the output lines in file order; ``report`` the merged segment reports;
-    ``watch(item, pieces)``, if given, sees each item just before its lines are emitted.
+    ``written``, if given, watches each item just before its lines are emitted
+    (:meth:`WrittenTimes.item`).
     """
 
     def __init__(self, options: RetimeOptions, report: RetimeReport, emit: Callable[[str], None],
-                 csv: CsvSink | None, bar: Any, watch: Callable[[Item, FeedPieces | None], None] | None = None):
+                 csv: CsvSink | None, bar: Any, written: WrittenTimes | None = None):
         self.options, self.report, self.emit, self.csv, self.bar = options, report, emit, csv, bar
-        self.watch = watch
+        self.written = written
         self.on_time_line = csv is not None or options.keep_trajectories  # these need one time line
         self.jobs = 1 if self.on_time_line else options.jobs
         self.writer = writer_for(options)
@@ -230,8 +231,8 @@ class Segmented:
     # --- output, in file order ---------------------------------------------------------------
 
     def _write_item(self, item: Item, pieces: FeedPieces | None) -> None:
-        if self.watch is not None:
-            self.watch(item, pieces)
+        if self.written is not None:
+            self.written.item(item, pieces)
         lines = self.writer.item_lines(item, pieces)
         emit_lines = getattr(self.emit, "emit_lines", None)  # (an emit that takes an item's lines at once)
         if emit_lines is not None:
@@ -242,7 +243,7 @@ class Segmented:
             emit(line)
 
     def _write(self, items: list[Item], timing: dict[int, FeedPieces], part: RetimeReport) -> None:
-        write_items(items, timing.get, self.writer, self.watch, self.emit)  # (all at once where it can)
+        write_items(items, timing.get, self.writer, self.written, self.emit)  # (all at once where it can)
         self.report.merge(part)
 
     @property

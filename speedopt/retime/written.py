@@ -52,33 +52,29 @@ def slicer_time(m: Move) -> float:
 
 
 def write_items(items: Sequence[Item], pieces_of: Callable[[int], Any], writer: RetimedWriter,
-                watch: Callable[[Item, Any], None] | None, emit: Callable[[str], None]) -> None:
+                written: WrittenTimes | None, emit: Callable[[str], None]) -> None:
     """Write ``items`` in file order, each with the pieces ``pieces_of(line)`` gives its move (or
-    verbatim): ``watch(item, pieces)`` sees each just before its lines go to ``emit``.  Where
-    ``watch`` is a :class:`WrittenTimes`'s and ``emit`` takes a list of lines at once
-    (``emit.emit_lines``, as :meth:`WrittenTimes.counting` gives), all of them are watched,
-    written (:meth:`RetimedWriter.batch_lines`) and emitted at once: the same lines."""
+    verbatim), ``written`` (if given) watching each just before its lines go to ``emit``.  Where
+    ``emit`` takes a list of lines at once (``emit.emit_lines``, as :meth:`WrittenTimes.counting`
+    gives), all of them are watched (:meth:`WrittenTimes.items`), written
+    (:meth:`RetimedWriter.batch_lines`) and emitted at once: the same lines."""
     # (the pieces are keyed by the moves' lines, and no other item has a move's line: a
     # passed-through line's pieces are None as it is)
     pieces = list(map(pieces_of, map(_LINE, items)))
-    written = getattr(watch, "__self__", None)
     emit_lines = getattr(emit, "emit_lines", None)
-    if (watch is None or isinstance(written, WrittenTimes) and watch == written.item) and emit_lines is not None:
-        marks = written.items(items, pieces) if watch is not None else []
+    if emit_lines is not None:
+        marks = written.items(items, pieces) if written is not None else []
         lines, starts = writer.batch_lines(items, pieces, marks)
-        if watch is not None:
+        if written is not None:
             written.place(starts)
         emit_lines(lines)
         return
     item_lines = writer.item_lines
     for item, p in zip(items, pieces, strict=True):
-        if watch is not None:
-            watch(item, p)
-        if emit_lines is not None:
-            emit_lines(item_lines(item, p))
-        else:
-            for line in item_lines(item, p):
-                emit(line)
+        if written is not None:
+            written.item(item, p)
+        for line in item_lines(item, p):
+            emit(line)
 
 
 class WrittenTimes:

@@ -132,21 +132,14 @@ static void prune(const Profiles *P, long i, double h, long *rows, long *kept, u
     if (vector_level < 0)
         travel_vectors(-1);
     if (h > 0.0) {
-#if TRAVEL_VECTORS
-        if (vector_level > 0) {
-            for (long r = 0; r < kept[i]; r++) {
-                long row = rows[base + r];
-                if (may_bind_vector(P, row, h, &fin))
-                    rows[base + m++] = row;
-            }
-            kept[i] = m;
-            finite[i] = (unsigned char)fin;
-            return;
-        }
-#endif
         for (long r = 0; r < kept[i]; r++) {
             long row = rows[base + r];
-            if (may_bind(P, row, h, &fin))
+#if TRAVEL_VECTORS
+            int binds = vector_level > 0 ? may_bind_vector(P, row, h, &fin) : may_bind(P, row, h, &fin);
+#else
+            int binds = may_bind(P, row, h, &fin);
+#endif
+            if (binds)
                 rows[base + m++] = row;
         }
     }

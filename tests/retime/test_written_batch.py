@@ -69,7 +69,7 @@ def test_write_items_emits_what_one_item_at_a_time_does():
         writer = RetimedWriter(["; prologue"], ["; end"], default_accel=3000.0)
         if batch:
             for k in range(0, len(items), 400):
-                write_items(items[k:k + 400], timing.get, writer, written.item, emit)
+                write_items(items[k:k + 400], timing.get, writer, written, emit)
         else:
             for item in items:
                 p = None if isinstance(item, Passthrough) else timing.get(item.line)
