@@ -71,11 +71,6 @@ def move_lengths_mm(moves: Sequence[Move]) -> np.ndarray:
     return move_lengths(moves)[0]
 
 
-def tip_lengths_m(moves: Sequence[Move]) -> np.ndarray:
-    """:func:`tip_length_m` of many moves, the same floats (see :func:`move_lengths`)."""
-    return move_lengths(moves)[1]
-
-
 def line_length_sum(moves: Sequence[Move]) -> float:
     """``sum(math.dist(m.start, m.end) for m in moves)`` (m), the same float, mapped in C."""
     return sum(map(math.dist, map(_START, moves), map(_END, moves)))

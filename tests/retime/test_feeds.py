@@ -13,11 +13,11 @@ from speedopt.retime.feeds import (
     feed_pieces,
     feed_pieces_many,
     move_length_mm,
+    move_lengths,
     move_lengths_mm,
     piece_cuts,
     piece_cuts_many,
     tip_length_m,
-    tip_lengths_m,
 )
 from speedopt.retime.options import PieceRule, RetimeOptions
 from speedopt.retime.report import RetimeReport
@@ -111,9 +111,9 @@ def test_lengths_of_many_moves_are_each_moves_own(seed):
                                       "G3 X10 Y0 I-3 J0 Z1 E2"], "t.gcode") if isinstance(m, Move)]
     lengths = move_lengths_mm(moves)
     assert _same(lengths, [move_length_mm(m) for m in moves])
-    assert _same(tip_lengths_m(moves), [tip_length_m(m) for m in moves])
+    assert _same(move_lengths(moves)[1], [tip_length_m(m) for m in moves])
     assert (lengths == 0).any() and np.isfinite(lengths).all()  # (A-only and zero-length moves are there)
-    assert len(move_lengths_mm([])) == 0 and len(tip_lengths_m([])) == 0
+    assert len(move_lengths_mm([])) == 0 and len(move_lengths([])[1]) == 0
 
 
 @pytest.mark.parametrize("n", [400, ARRAY_MIN_MOVES, ARRAY_MIN_MOVES - 1, 3])
